@@ -1,0 +1,184 @@
+"""Compact batch encoding for the hot path (documented in docs/encoding.md).
+
+A batch is N samples of one stream (one sensor, one segment or one joint) as a numpy
+structured array, little-endian, packed (no padding), behind an 8-byte header:
+
+    offset  size  field
+    0       2     magic b"KS"
+    2       1     version (1)
+    3       1     kind code (see KINDS)
+    4       4     N, sample count, uint32 little-endian
+    8       N*itemsize  the structured array's bytes
+
+Per-sample pydantic objects cost 1.5-2 µs each way; a batch costs one header check plus a
+zero-copy `np.frombuffer`, so the pipeline carries batches and only control messages are JSON.
+Units are SI: m/s², rad/s, µT, radians, nanoseconds. Quaternions are `w, x, y, z`.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+
+from schemas.errors import BatchDecodeError
+
+MAGIC = b"KS"
+VERSION = 1
+_HEADER = struct.Struct("<2sBBI")
+HEADER_SIZE = _HEADER.size  # 8
+
+# Orientation/segment flag bits.
+FLAG_REST = 1  # the filter detected rest
+FLAG_MAG_DIST = 2  # magnetic disturbance detected (heading held on gyro)
+FLAG_DEVICE = 4  # orientation came from the unit's on-board fusion (kind Q/E)
+FLAG_RESYNC = 8  # first sample after a filter reset or re-synchronisation
+FLAG_CALIBRATED = 16  # segment: a static-pose calibration is applied
+
+
+@dataclass(frozen=True)
+class BatchKind:
+    """One stream type: its code on the wire, name and numpy dtype (fields with units)."""
+
+    code: int
+    name: str
+    dtype: np.dtype
+    doc: str
+
+    def empty(self, n: int) -> np.ndarray:
+        return np.zeros(n, dtype=self.dtype)
+
+
+def _dt(fields: list[tuple]) -> np.dtype:
+    return np.dtype(fields, align=False)
+
+
+IMU = BatchKind(
+    1,
+    "imu",
+    _dt(
+        [
+            ("t_us", "<i8"),  # unit clock, µs since power-on
+            ("t_host_ns", "<i8"),  # host receive time, ns since the Unix epoch
+            ("seq", "<u4"),  # record counter
+            ("acc", "<f8", (3,)),  # specific force, m/s², sensor frame
+            ("gyr", "<f8", (3,)),  # angular rate, rad/s, sensor frame
+            ("mag", "<f8", (3,)),  # magnetic field, µT, sensor frame
+        ]
+    ),
+    "raw 9-DOF samples of one sensor (kind R), SI units",
+)
+
+DEVICE_QUAT = BatchKind(
+    2,
+    "device_quat",
+    _dt(
+        [
+            ("t_us", "<i8"),
+            ("t_host_ns", "<i8"),
+            ("seq", "<u4"),
+            ("quat", "<f8", (4,)),  # w, x, y, z; sensor -> ENU
+        ]
+    ),
+    "on-board orientation of one sensor (kind Q)",
+)
+
+DEVICE_EULER = BatchKind(
+    3,
+    "device_euler",
+    _dt(
+        [
+            ("t_us", "<i8"),
+            ("t_host_ns", "<i8"),
+            ("seq", "<u4"),
+            ("euler", "<f8", (3,)),  # yaw, pitch, roll, rad; intrinsic z-y'-x'', ENU
+        ]
+    ),
+    "on-board Euler angles of one sensor (kind E), radians",
+)
+
+ORIENTATION = BatchKind(
+    4,
+    "orientation",
+    _dt(
+        [
+            ("t_us", "<i8"),  # unit clock
+            ("t_ns", "<i8"),  # session clock, ns since the Unix epoch (host clock)
+            ("quat", "<f8", (4,)),  # w, x, y, z; sensor -> ENU
+            ("bias", "<f8", (3,)),  # gyroscope bias estimate, rad/s (0 for device data)
+            ("flags", "u1"),  # FLAG_* bits
+        ]
+    ),
+    "orientation of one sensor, from fusion or the unit",
+)
+
+SEGMENT = BatchKind(
+    5,
+    "segment",
+    _dt(
+        [
+            ("t_ns", "<i8"),  # session clock
+            ("quat", "<f8", (4,)),  # w, x, y, z; segment (ISB) frame -> ENU
+            ("flags", "u1"),
+        ]
+    ),
+    "orientation of one body segment of a bed",
+)
+
+JOINT = BatchKind(
+    6,
+    "joint",
+    _dt(
+        [
+            ("t_ns", "<i8"),  # session clock
+            ("angles", "<f8", (3,)),  # rad, in the order of the joint's motions; NaN padding
+        ]
+    ),
+    "angles of one joint of a bed (see schemas.joints for the motions)",
+)
+
+KINDS: dict[int, BatchKind] = {
+    k.code: k for k in (IMU, DEVICE_QUAT, DEVICE_EULER, ORIENTATION, SEGMENT, JOINT)
+}
+BY_NAME: dict[str, BatchKind] = {k.name: k for k in KINDS.values()}
+
+
+def encode(kind: BatchKind, samples: np.ndarray) -> bytes:
+    """Serialise a structured array of `kind.dtype` (shape (N,)) into one batch payload."""
+    if samples.dtype != kind.dtype:
+        samples = samples.astype(kind.dtype)
+    return _HEADER.pack(MAGIC, VERSION, kind.code, len(samples)) + samples.tobytes()
+
+
+def decode(
+    payload: bytes | bytearray | memoryview, expect: BatchKind | None = None
+) -> tuple[BatchKind, np.ndarray]:
+    """Parse one batch payload; returns the kind and a read-only structured array view.
+
+    Raises BatchDecodeError for a wrong magic, version, kind (or not `expect`) or length.
+    """
+    mv = memoryview(payload)
+    if len(mv) < HEADER_SIZE:
+        raise BatchDecodeError(f"batch too short: {len(mv)} bytes")
+    magic, version, code, n = _HEADER.unpack_from(mv)
+    if magic != MAGIC:
+        raise BatchDecodeError(f"bad batch magic {bytes(magic)!r}")
+    if version != VERSION:
+        raise BatchDecodeError(f"unsupported batch version {version}")
+    kind = KINDS.get(code)
+    if kind is None:
+        raise BatchDecodeError(f"unknown batch kind {code}")
+    if expect is not None and kind is not expect:
+        raise BatchDecodeError(f"expected a {expect.name} batch, got {kind.name}")
+    size = HEADER_SIZE + n * kind.dtype.itemsize
+    if len(mv) != size:
+        raise BatchDecodeError(
+            f"{kind.name} batch of {n} samples must be {size} bytes, got {len(mv)}"
+        )
+    return kind, np.frombuffer(mv, dtype=kind.dtype, count=n, offset=HEADER_SIZE)
+
+
+def concat(kind: BatchKind, parts: list[np.ndarray]) -> np.ndarray:
+    """Join batches of one kind (empty list gives an empty array)."""
+    return np.concatenate(parts) if parts else kind.empty(0)

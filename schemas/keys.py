@@ -1,0 +1,162 @@
+"""The Zenoh key space, built in this one module (documented in docs/keys.md).
+
+Every key starts with `kinestream/<site>/` so that a router can partition by site and access
+control can grant a clinic only its own subtree. Per-sample data is keyed by the physical
+source (`unit/<unit>/<sensor>`) until fusion assigns it to a patient's bed; from then on it is
+keyed by `bed/<bed>`.
+"""
+
+from __future__ import annotations
+
+import re
+
+ROOT = "kinestream"
+
+# Identifiers that become key chunks: no '/', '*', '$', '?', '#' or spaces can get in.
+ID_PATTERN = r"[A-Za-z0-9_-]{1,64}"
+_ID_RE = re.compile(ID_PATTERN)
+
+
+def check_id(value: str, *, what: str = "id") -> str:
+    """Return `value` if it is a safe key chunk, else raise ValueError naming `what`."""
+    if not _ID_RE.fullmatch(value):
+        raise ValueError(f"{what} {value!r} must be 1-64 characters of A-Z a-z 0-9 _ -")
+    return value
+
+
+def _site(site: str) -> str:
+    return f"{ROOT}/{check_id(site, what='site')}"
+
+
+# --- per-unit (physical source) keys, published by ingest ------------------------------------
+def unit_imu(site: str, unit: str, sensor: int | str) -> str:
+    """Raw 9-DOF batches (kind R) in SI units: `schemas.batches.IMU`."""
+    return f"{_site(site)}/unit/{unit}/{sensor}/imu"
+
+
+def unit_device_quat(site: str, unit: str, sensor: int | str) -> str:
+    """On-board orientation batches (kind Q): `schemas.batches.DEVICE_QUAT`."""
+    return f"{_site(site)}/unit/{unit}/{sensor}/quat"
+
+
+def unit_device_euler(site: str, unit: str, sensor: int | str) -> str:
+    """On-board Euler batches (kind E), radians: `schemas.batches.DEVICE_EULER`."""
+    return f"{_site(site)}/unit/{unit}/{sensor}/euler"
+
+
+def unit_status(site: str, unit: str) -> str:
+    """Unit status (kind S): `schemas.messages.UnitStatus`."""
+    return f"{_site(site)}/unit/{unit}/status"
+
+
+def unit_orientation(site: str, unit: str, sensor: int | str) -> str:
+    """Fused sensor orientation batches (sensor -> ENU): `schemas.batches.ORIENTATION`."""
+    return f"{_site(site)}/unit/{unit}/{sensor}/orientation"
+
+
+def unit_any(site: str, unit: str = "*", sensor: str = "*", leaf: str = "*") -> str:
+    """Selector over unit data; `leaf` is imu, quat, euler or orientation."""
+    return f"{_site(site)}/unit/{unit}/{sensor}/{leaf}"
+
+
+def unit_raw_all(site: str) -> list[str]:
+    """The three ingest sample streams of every unit of a site."""
+    return [unit_any(site, leaf=leaf) for leaf in ("imu", "quat", "euler")]
+
+
+# --- per-bed keys, published once data is assigned to a patient -------------------------------
+def bed_root(site: str, bed: str) -> str:
+    return f"{_site(site)}/bed/{check_id(bed, what='bed')}"
+
+
+def bed_segment(site: str, bed: str, segment: str) -> str:
+    """Calibrated segment orientation batches: `schemas.batches.SEGMENT`."""
+    return f"{bed_root(site, bed)}/segment/{segment}"
+
+
+def bed_joint(site: str, bed: str, joint: str) -> str:
+    """Joint angle batches, `joint` like `right_elbow`: `schemas.batches.JOINT`."""
+    return f"{bed_root(site, bed)}/joint/{joint}"
+
+
+def bed_calibration(site: str, bed: str) -> str:
+    """Calibration results (accepted or refused): `schemas.messages.Calibration`."""
+    return f"{bed_root(site, bed)}/calibration"
+
+
+def bed_calibrate(site: str, bed: str) -> str:
+    """Queryable: ask fusion to calibrate a bed now; the reply is a `Calibration`."""
+    return f"{bed_root(site, bed)}/calibrate"
+
+
+def bed_analytics(site: str, bed: str) -> str:
+    """Live exercise analytics: `schemas.messages.Analytics`."""
+    return f"{bed_root(site, bed)}/analytics"
+
+
+def bed_event(site: str, bed: str) -> str:
+    """Session events (start, stop, calibrated, ...): `schemas.messages.SessionEvent`."""
+    return f"{bed_root(site, bed)}/event"
+
+
+def bed_summary(site: str, bed: str) -> str:
+    """End-of-session summary: `schemas.messages.SessionSummary`."""
+    return f"{bed_root(site, bed)}/summary"
+
+
+def bed_any(site: str, bed: str = "*") -> str:
+    return f"{_site(site)}/bed/{bed}/**"
+
+
+# --- control and health ------------------------------------------------------------------------
+def assignment(site: str) -> str:
+    """Queryable on fusion: GET returns the current `ClinicConfig`; a query with a `ClinicConfig`
+    payload replaces the sensor assignment at run time."""
+    return f"{_site(site)}/control/assignment"
+
+
+def session_command(site: str, bed: str) -> str:
+    """Put a `SessionCommand` (start/stop) for a bed; the recorder and kinematics listen."""
+    return f"{bed_root(site, bed)}/command"
+
+
+def health(site: str, service: str, instance: str) -> str:
+    """Per-process health/statistics, once a second: `schemas.messages.*Health`."""
+    return f"{_site(site)}/health/{service}/{check_id(instance, what='instance')}"
+
+
+def health_any(site: str) -> str:
+    return f"{_site(site)}/health/**"
+
+
+def site_all(site: str) -> str:
+    return f"{_site(site)}/**"
+
+
+def parse(key: str) -> dict[str, str]:
+    """Split a concrete key into its parts, e.g. {'site':..., 'unit':..., 'sensor':..., 'leaf':...}.
+
+    Raises ValueError for a key outside the kinestream key space.
+    """
+    parts = key.split("/")
+    if len(parts) < 3 or parts[0] != ROOT:
+        raise ValueError(f"not a kinestream key: {key!r}")
+    out = {"site": parts[1], "scope": parts[2]}
+    rest = parts[3:]
+    if parts[2] == "unit" and len(rest) >= 2:
+        out["unit"] = rest[0]
+        if len(rest) == 2:
+            out["leaf"] = rest[1]
+        else:
+            out["sensor"], out["leaf"] = rest[1], rest[2]
+    elif parts[2] == "bed" and len(rest) >= 2:
+        out["bed"], out["leaf"] = rest[0], rest[1]
+        if len(rest) >= 3:
+            out["name"] = rest[2]
+    elif parts[2] == "health" and len(rest) == 2:
+        out["service"], out["instance"] = rest
+    elif parts[2] == "control" and rest:
+        out["leaf"] = rest[0]
+    else:
+        raise ValueError(f"not a kinestream key: {key!r}")
+    return out

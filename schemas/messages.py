@@ -1,0 +1,219 @@
+"""Control, health and result messages: pydantic v2 models, frozen, `extra="forbid"`, JSON.
+
+These are low-rate (one per second, per session or per event). Per-sample data travels as
+batches (`schemas.batches`). `to_bytes`/`from_bytes` are the wire form; `json_schemas()` gives
+the JSON Schema of every message for the recorder to register.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from schemas.config import ClinicConfig
+from schemas.errors import MessageDecodeError
+
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]  # w, x, y, z
+Mat3 = tuple[Vec3, Vec3, Vec3]
+
+
+class Message(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    def to_bytes(self) -> bytes:
+        return self.model_dump_json().encode()
+
+
+M = TypeVar("M", bound=Message)
+
+
+def from_bytes(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
+    """Parse a JSON message; raises MessageDecodeError with the model name on failure."""
+    try:
+        return cls.model_validate_json(bytes(payload))
+    except ValidationError as err:
+        raise MessageDecodeError(
+            f"invalid {cls.__name__}: {err.error_count()} error(s): {err}"
+        ) from None
+
+
+# --- ingest ------------------------------------------------------------------------------------
+class SensorCounters(Message):
+    unit: str
+    sensor: int
+    kind: Literal["R", "Q", "E"]
+    received: int = 0  # records accepted and published (including late ones)
+    lost: int = 0  # seq gaps not filled later
+    duplicate: int = 0
+    late: int = 0  # arrived behind the newest seq (reordered), still published
+    reboots: int = 0  # seq/t_us restarted: the unit rebooted
+    last_t_us: int = 0
+
+
+class IngestHealth(Message):
+    site: str
+    instance: str
+    t_ns: int  # host time of this report
+    uptime_s: float
+    datagrams: int
+    records: int  # records accepted
+    rejected: dict[str, int]  # reason -> count
+    oversize_datagrams: int
+    publish_errors: int = 0
+    sensors: list[SensorCounters]
+
+
+class UnitStatus(Message):
+    site: str
+    unit: str
+    t_host_ns: int
+    t_us: int
+    seq: int
+    fields: dict[str, str]
+
+
+# --- fusion and calibration --------------------------------------------------------------------
+class SensorCalibration(Message):
+    unit: str
+    sensor: int
+    segment: str
+    mount_nominal: Quat  # R_i of the configuration (sensor -> segment), w x y z
+    sensor_to_segment: Quat  # applied rotation (segment frame in the sensor frame), w x y z
+    correction_deg: float  # angle between nominal and calibrated mount
+    acc_mean: Vec3  # eq. 4, m/s², in the nominal segment frame (R_i a_i)
+    mag_mean: Vec3  # eq. 5, µT, in the nominal segment frame
+    basis: Mat3  # B_i of eq. 9: rows v1, v2, v3 (eq. 6-8) in the nominal segment frame
+    m_matrix: Mat3  # M_i of eq. 10 (identity for the reference sensor)
+    gyr_norm_max: float  # rad/s, stillness evidence
+    acc_std_max: float  # m/s²
+
+
+class Calibration(Message):
+    site: str
+    bed: str
+    t_ns: int  # session time of the end of the window
+    ok: bool
+    reason: str | None = None  # why it was refused
+    method: Literal["static", "functional"] = "static"
+    trigger: Literal["auto", "command", "replay"] = "command"
+    window_start_ns: int = 0
+    window_end_ns: int = 0
+    reference: str | None = None  # segment used as reference frame (paper: the forearm)
+    sensors: list[SensorCalibration] = Field(default_factory=list)
+
+
+class CalibrateRequest(Message):
+    duration_s: Annotated[float, Field(gt=0.2, le=30)] = 2.0
+    timeout_s: Annotated[float, Field(gt=0, le=120)] = 10.0
+
+
+class FusionHealth(Message):
+    site: str
+    instance: str
+    t_ns: int
+    samples_in: int
+    samples_out: int
+    unassigned: int  # samples from units no bed claims: counted and dropped
+    resyncs: int
+    resets: int
+    late_dropped: int
+    decode_errors: int
+    sensors: int
+
+
+# --- kinematics and analytics ------------------------------------------------------------------
+class Repetition(Message):
+    index: int
+    exercise: str
+    t_start_ns: int
+    t_end_ns: int
+    min_deg: float
+    max_deg: float
+    peak_velocity_deg_s: float
+
+
+class MotionAnalytics(Message):
+    column: str  # e.g. right_elbow_flexion_deg
+    min_deg: float
+    max_deg: float
+    peak_velocity_deg_s: float
+    repetitions: list[Repetition] = Field(default_factory=list)
+    counts: dict[str, int] = Field(default_factory=dict)  # exercise -> repetitions
+
+
+class Analytics(Message):
+    site: str
+    bed: str
+    t_ns: int
+    joint: str  # right_elbow
+    motions: list[MotionAnalytics]
+
+
+class KinematicsHealth(Message):
+    site: str
+    instance: str
+    t_ns: int
+    segments_in: int
+    angles_out: int
+    stale_skipped: int  # samples not emitted because a segment was stale
+    decode_errors: int
+
+
+# --- sessions ----------------------------------------------------------------------------------
+class SessionCommand(Message):
+    action: Literal["start", "stop"]
+    session_id: str | None = None
+
+
+class SessionEvent(Message):
+    site: str
+    bed: str
+    t_ns: int
+    kind: Literal["start", "stop", "calibrated", "calibration_refused", "assignment", "reset"]
+    session_id: str | None = None
+    detail: str = ""
+
+
+class SessionSummary(Message):
+    site: str
+    bed: str
+    patient: str
+    session_id: str
+    t_start_ns: int
+    t_end_ns: int
+    samples: dict[str, int]  # channel -> messages/samples recorded
+    loss: dict[str, int] = Field(default_factory=dict)
+    analytics: list[Analytics] = Field(default_factory=list)
+    calibration: Calibration | None = None
+
+
+class AssignmentReply(Message):
+    ok: bool
+    reason: str | None = None
+    config: ClinicConfig | None = None
+
+
+MESSAGES: tuple[type[Message], ...] = (
+    SensorCounters,
+    IngestHealth,
+    UnitStatus,
+    SensorCalibration,
+    Calibration,
+    CalibrateRequest,
+    FusionHealth,
+    Repetition,
+    MotionAnalytics,
+    Analytics,
+    KinematicsHealth,
+    SessionCommand,
+    SessionEvent,
+    SessionSummary,
+    AssignmentReply,
+)
+
+
+def json_schemas() -> dict[str, dict]:
+    """JSON Schema of every message, by model name."""
+    return {m.__name__: m.model_json_schema() for m in MESSAGES}

@@ -1,0 +1,79 @@
+"""Typed settings for every service: flags > environment > clinic-file section > defaults.
+
+Each service subclasses `ServiceSettings` with its own env prefix (KINESTREAM_INGEST_, ...) and
+its clinic-file section (`[ingest]`, ...). `load_settings` fills `site` from the clinic file.
+"""
+
+from __future__ import annotations
+
+import contextvars
+from pathlib import Path
+from typing import Any, ClassVar, TypeVar
+
+from pydantic import ValidationError
+from pydantic_settings import (
+    BaseSettings,
+    InitSettingsSource,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+)
+
+from schemas.config import format_validation_error, load_clinic_config
+from schemas.errors import ConfigError
+
+_FILE_VALUES: contextvars.ContextVar[dict[str, Any]] = contextvars.ContextVar(
+    "_FILE_VALUES", default={}
+)
+
+
+class LayeredSettings(BaseSettings):
+    """Settings read from flags, then the environment, then a clinic-file section."""
+
+    model_config = SettingsConfigDict(extra="forbid", frozen=True)
+    section: ClassVar[str] = ""
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        file_source = InitSettingsSource(settings_cls, init_kwargs=dict(_FILE_VALUES.get()))
+        return init_settings, env_settings, file_source
+
+
+class ServiceSettings(LayeredSettings):
+    """Base of every service's settings."""
+
+    site: str = "clinic"
+    config: Path | None = None  # the clinic TOML file
+    instance: str = "0"  # this process's id within its service (health keys, load sharing)
+
+
+S = TypeVar("S", bound=BaseSettings)
+
+
+def load_settings(cls: type[S], *, config: str | Path | None = None, **flags: Any) -> S:
+    """Build `cls` from flags (None values are ignored), environment and the clinic file."""
+    file_values: dict[str, Any] = {}
+    if config is not None:
+        clinic = load_clinic_config(config)
+        section = getattr(cls, "section", "")
+        file_values = dict(getattr(clinic, section)) if section else {}
+        if "site" in cls.model_fields:
+            file_values["site"] = clinic.site
+        if "config" in cls.model_fields:
+            flags["config"] = Path(config)
+    token = _FILE_VALUES.set(file_values)
+    try:
+        return cls(**{k: v for k, v in flags.items() if v is not None})
+    except ValidationError as err:
+        prefix = cls.model_config.get("env_prefix", "")
+        raise ConfigError(
+            format_validation_error(err, source=f"settings {cls.__name__} (env prefix {prefix})")
+        ) from None
+    finally:
+        _FILE_VALUES.reset(token)

@@ -1,0 +1,66 @@
+"""Zenoh session settings in one place, and the one helper that turns them into a zenoh.Config.
+
+Embedded default: peer mode, listening on an ephemeral loopback port and connecting to the
+local anchor `tcp/127.0.0.1:7447` (hosted by `kinestream run`/`demo`, or any peer or router
+that listens there), multicast scouting off. Peers learn each other's endpoints by gossip and
+connect directly, so traffic does not depend on the anchor once they have met.
+Client/router modes and a full Zenoh JSON5 file (TLS, access control) are settings.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any, ClassVar, Literal
+
+from pydantic import field_validator
+from pydantic_settings import NoDecode, SettingsConfigDict
+
+from schemas.settings import LayeredSettings
+
+DEFAULT_ANCHOR = "tcp/127.0.0.1:7447"
+
+
+class ZenohSettings(LayeredSettings):
+    model_config = SettingsConfigDict(env_prefix="KINESTREAM_ZENOH_", extra="forbid", frozen=True)
+    section: ClassVar[str] = "zenoh"
+
+    mode: Literal["peer", "client", "router"] = "peer"
+    connect: Annotated[list[str], NoDecode] = [DEFAULT_ANCHOR]
+    listen: Annotated[list[str], NoDecode] = ["tcp/127.0.0.1:0"]
+    multicast_scouting: bool = False
+    # A Zenoh JSON5 file (TLS, access control, ...): the base onto which the fields above go.
+    config_file: Path | None = None
+
+    @field_validator("connect", "listen", mode="before")
+    @classmethod
+    def _split(cls, v: Any) -> Any:
+        # Environment values: a JSON list or comma-separated endpoints ("" means none).
+        if isinstance(v, str):
+            v = v.strip()
+            if v.startswith("["):
+                return json.loads(v)
+            return [e.strip() for e in v.split(",") if e.strip()]
+        return v
+
+
+def zenoh_config(settings: ZenohSettings):  # -> zenoh.Config
+    import zenoh
+
+    if settings.config_file is not None:
+        conf = zenoh.Config.from_file(str(settings.config_file))
+    else:
+        conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(settings.mode))
+    conf.insert_json5("connect/endpoints", json.dumps(settings.connect))
+    conf.insert_json5("listen/endpoints", json.dumps(settings.listen))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+    return conf
+
+
+def open_session(settings: ZenohSettings | None = None):  # -> zenoh.Session
+    """Open a Zenoh session from settings (default: the embedded loopback peer)."""
+    import zenoh
+
+    zenoh.try_init_log_from_env()
+    return zenoh.open(zenoh_config(settings or ZenohSettings()))

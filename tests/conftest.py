@@ -1,0 +1,99 @@
+"""Shared fixtures: loopback Zenoh sessions, free ports, `kinestream` subprocesses."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared"
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def shared() -> Path:
+    if not SHARED.is_dir():
+        pytest.skip(f"shared material not found at {SHARED}")
+    return SHARED
+
+
+@pytest.fixture
+def anchor() -> Iterator[str]:
+    """A Zenoh peer listening on a free loopback port; yields its endpoint."""
+    from schemas.transport import ZenohSettings, open_session
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    session = open_session(ZenohSettings(listen=[endpoint], connect=[]))
+    try:
+        yield endpoint
+    finally:
+        session.close()
+
+
+@pytest.fixture
+def zsession(anchor: str):
+    """A peer session on loopback that meets the services at `anchor`."""
+    from schemas.transport import ZenohSettings, open_session
+
+    session = open_session(ZenohSettings(connect=[anchor]))
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def service_env(anchor: str, **extra: str) -> dict[str, str]:
+    env = dict(os.environ)
+    env["KINESTREAM_ZENOH_CONNECT"] = anchor
+    env["KINESTREAM_ZENOH_LISTEN"] = "tcp/127.0.0.1:0"
+    env["PYTHONUNBUFFERED"] = "1"
+    env.update(extra)
+    return env
+
+
+def kinestream(args: list[str], *, env: dict[str, str] | None = None, **kw) -> subprocess.Popen:
+    """Start `kinestream <args>` as a real process."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "services.cli", *args],
+        env=env,
+        cwd=ROOT,
+        stdout=kw.pop("stdout", subprocess.PIPE),
+        stderr=kw.pop("stderr", subprocess.STDOUT),
+        text=True,
+        **kw,
+    )
+
+
+def stop(proc: subprocess.Popen, timeout: float = 10.0) -> str:
+    """SIGINT then wait; returns the output. Kills if it does not stop in time."""
+    import signal
+
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    return out or ""
+
+
+def wait_for(cond, timeout: float = 10.0, interval: float = 0.05) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(interval)
+    return bool(cond())
