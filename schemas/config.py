@@ -50,8 +50,9 @@ class Bed(_Frozen):
         seen: dict[str, int] = {}
         for i, s in enumerate(self.sensors):
             if s.segment in seen:
+                first = seen[s.segment]
                 raise ValueError(
-                    f"segment {s.segment!r} assigned twice (sensors[{seen[s.segment]}] and sensors[{i}])"
+                    f"segment {s.segment!r} assigned twice (sensors[{first}] and sensors[{i}])"
                 )
             seen[s.segment] = i
         return self
@@ -71,18 +72,21 @@ class ClinicConfig(_Frozen):
     @model_validator(mode="after")
     def _unique(self) -> ClinicConfig:
         beds: set[str] = set()
-        owner: dict[tuple[str, int], str] = {}
-        for b in self.beds:
+        owner: dict[tuple[str, int], tuple[str, str]] = {}  # -> (place, bed id)
+        for bi, b in enumerate(self.beds):
             if b.id in beds:
-                raise ValueError(f"bed id {b.id!r} appears twice")
+                raise ValueError(f"beds[{bi}].id: bed id {b.id!r} appears twice")
             beds.add(b.id)
-            for s in b.sensors:
+            for si, s in enumerate(b.sensors):
                 k = (s.unit, s.sensor)
+                here = f"beds[{bi}].sensors[{si}]"
                 if k in owner:
+                    place, first_bed = owner[k]
                     raise ValueError(
-                        f"unit {s.unit} sensor {s.sensor} is assigned to both {owner[k]} and {b.id}"
+                        f"{here}: unit {s.unit} sensor {s.sensor} is already assigned at "
+                        f"{place} (bed {first_bed} and bed {b.id})"
                     )
-                owner[k] = b.id
+                owner[k] = (here, b.id)
         return self
 
     def bed(self, bed_id: str) -> Bed:

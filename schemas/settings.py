@@ -21,8 +21,9 @@ from pydantic_settings import (
 from schemas.config import format_validation_error, load_clinic_config
 from schemas.errors import ConfigError
 
-_FILE_VALUES: contextvars.ContextVar[dict[str, Any]] = contextvars.ContextVar(
-    "_FILE_VALUES", default={}
+# The clinic-file section being applied by load_settings (None outside a load).
+_FILE_VALUES: contextvars.ContextVar[dict[str, Any] | None] = contextvars.ContextVar(
+    "_FILE_VALUES", default=None
 )
 
 
@@ -41,7 +42,7 @@ class LayeredSettings(BaseSettings):
         dotenv_settings: PydanticBaseSettingsSource,
         file_secret_settings: PydanticBaseSettingsSource,
     ) -> tuple[PydanticBaseSettingsSource, ...]:
-        file_source = InitSettingsSource(settings_cls, init_kwargs=dict(_FILE_VALUES.get()))
+        file_source = InitSettingsSource(settings_cls, init_kwargs=dict(_FILE_VALUES.get() or {}))
         return init_settings, env_settings, file_source
 
 

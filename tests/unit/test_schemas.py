@@ -1,0 +1,235 @@
+"""The shared library: batch encoding, key space, clinic configuration, settings layering."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from schemas import batches, keys
+from schemas.config import load_clinic_config, parse_clinic_config
+from schemas.errors import BatchDecodeError, ConfigError, MessageDecodeError
+from schemas.joints import JOINTS, all_columns, joints_for
+from schemas.messages import CalibrateRequest, IngestHealth, from_bytes, json_schemas
+from schemas.settings import ServiceSettings, load_settings
+from schemas.transport import ZenohSettings
+
+EXAMPLE = """
+site = "clinic-a"
+auto_calibrate = true
+[ingest]
+host = "0.0.0.0"
+port = 7700
+[[beds]]
+id = "bed-1"
+patient = "p-001"
+[[beds.sensors]]
+unit = "imocap-3f2a9c"
+sensor = 0
+segment = "right_upper_arm"
+mount_deg = [0, 0, 90]
+[[beds.sensors]]
+unit = "imocap-3f2a9c"
+sensor = 1
+segment = "right_forearm"
+mount_deg = [180, 0, 90]
+"""
+
+
+@pytest.mark.parametrize("kind", list(batches.KINDS.values()), ids=lambda k: k.name)
+def test_batch_round_trip_every_kind(kind: batches.BatchKind) -> None:
+    rng = np.random.default_rng(kind.code)
+    a = kind.empty(17)
+    for name in kind.dtype.names:
+        field = a[name]
+        a[name] = (
+            rng.integers(0, 1000, size=field.shape)
+            if field.dtype.kind in "iu"
+            else rng.normal(size=field.shape)
+        )
+    payload = batches.encode(kind, a)
+    assert len(payload) == batches.HEADER_SIZE + 17 * kind.dtype.itemsize
+    got_kind, got = batches.decode(payload, expect=kind)
+    assert got_kind is kind
+    assert got.tobytes() == a.tobytes()
+
+
+def test_imu_layout_is_packed_little_endian() -> None:
+    # 8 + 8 + 4 + 9 * 8 bytes: the layout docs/encoding.md describes.
+    assert batches.IMU.dtype.itemsize == 92
+    a = batches.IMU.empty(1)
+    a["seq"] = 0x01020304
+    raw = batches.encode(batches.IMU, a)
+    assert raw[:8] == b"KS\x01\x01\x01\x00\x00\x00"
+    assert raw[8 + 16 : 8 + 20] == b"\x04\x03\x02\x01"
+
+
+@pytest.mark.parametrize(
+    ("payload", "message"),
+    [
+        (b"", "too short"),
+        (b"XX\x01\x01\x00\x00\x00\x00", "magic"),
+        (b"KS\x02\x01\x00\x00\x00\x00", "version"),
+        (b"KS\x01\x63\x00\x00\x00\x00", "unknown batch kind"),
+        (b"KS\x01\x01\x01\x00\x00\x00" + b"\x00" * 91, "must be 100 bytes"),
+    ],
+)
+def test_batch_decode_errors(payload: bytes, message: str) -> None:
+    with pytest.raises(BatchDecodeError, match=message):
+        batches.decode(payload)
+
+
+def test_batch_decode_rejects_other_kind() -> None:
+    payload = batches.encode(batches.JOINT, batches.JOINT.empty(2))
+    with pytest.raises(BatchDecodeError, match="expected a segment batch"):
+        batches.decode(payload, expect=batches.SEGMENT)
+
+
+@given(st.binary(max_size=300))
+def test_batch_decode_never_crashes_on_garbage(data: bytes) -> None:
+    try:
+        kind, arr = batches.decode(data)
+    except BatchDecodeError:
+        return
+    assert len(data) == batches.HEADER_SIZE + len(arr) * kind.dtype.itemsize
+
+
+def test_keys_carry_site_unit_sensor_and_bed() -> None:
+    k = keys.unit_imu("clinic-a", "imocap-3f2a9c", 1)
+    assert k == "kinestream/clinic-a/unit/imocap-3f2a9c/1/imu"
+    assert keys.parse(k) == {
+        "site": "clinic-a",
+        "scope": "unit",
+        "unit": "imocap-3f2a9c",
+        "sensor": "1",
+        "leaf": "imu",
+    }
+    j = keys.bed_joint("clinic-a", "bed-1", "right_elbow")
+    assert keys.parse(j)["bed"] == "bed-1"
+    assert keys.parse(j)["name"] == "right_elbow"
+    assert keys.parse(keys.health("clinic-a", "ingest", "0"))["service"] == "ingest"
+    with pytest.raises(ValueError, match="site"):
+        keys.unit_imu("clinic/a", "u", 0)
+    with pytest.raises(ValueError, match="not a kinestream key"):
+        keys.parse("other/clinic-a/unit/u/0/imu")
+
+
+def test_example_config_loads(tmp_path) -> None:
+    p = tmp_path / "clinic.toml"
+    p.write_text(EXAMPLE)
+    cfg = load_clinic_config(p)
+    assert cfg.site == "clinic-a"
+    assert cfg.ingest == {"host": "0.0.0.0", "port": 7700}
+    bed, sensor = cfg.sensor_map()[("imocap-3f2a9c", 1)]
+    assert bed.id == "bed-1"
+    assert sensor.segment == "right_forearm"
+    assert sensor.mount_deg == (180.0, 0.0, 90.0)
+
+
+@pytest.mark.parametrize(
+    ("edit", "field"),
+    [
+        (
+            lambda t: t.replace('segment = "right_forearm"', 'segment = "right_elbo"'),
+            "beds[0].sensors[1].segment",
+        ),
+        (lambda t: t.replace("sensor = 1", "sensor = 16"), "beds[0].sensors[1].sensor"),
+        (lambda t: t.replace('patient = "p-001"', 'patient = "Jane Doe"'), "beds[0].patient"),
+        (lambda t: t.replace('site = "clinic-a"', 'site = "clinic a"'), "site"),
+        (
+            lambda t: t.replace("sensor = 1", "sensor = 0"),
+            "beds[0].sensors[1]",
+        ),  # same sensor twice
+        (lambda t: t + "\nunknown = 1\n", "unknown"),
+    ],
+)
+def test_invalid_config_names_the_field(tmp_path, edit, field: str) -> None:
+    p = tmp_path / "clinic.toml"
+    p.write_text(edit(EXAMPLE))
+    with pytest.raises(ConfigError) as err:
+        load_clinic_config(p)
+    assert str(p) in str(err.value)
+    assert field in str(err.value)
+
+
+def test_config_file_errors_are_clear(tmp_path) -> None:
+    with pytest.raises(ConfigError, match="not found"):
+        load_clinic_config(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("site = ")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_clinic_config(bad)
+
+
+def test_sensor_assigned_to_two_beds_is_refused() -> None:
+    data = {
+        "site": "s",
+        "beds": [
+            {
+                "id": "b1",
+                "patient": "p1",
+                "sensors": [{"unit": "u", "sensor": 0, "segment": "thorax"}],
+            },
+            {
+                "id": "b2",
+                "patient": "p2",
+                "sensors": [{"unit": "u", "sensor": 0, "segment": "thorax"}],
+            },
+        ],
+    }
+    with pytest.raises(ConfigError, match=r"beds\[1\]\.sensors\[0\].*bed b1 and bed b2"):
+        parse_clinic_config(data)
+
+
+class _DemoSettings(ServiceSettings):
+    model_config = {"env_prefix": "KINESTREAM_DEMOSVC_"}
+    section = "ingest"
+    host: str = "127.0.0.1"
+    port: int = 1
+
+
+def test_settings_layering_flags_env_file_defaults(tmp_path, monkeypatch) -> None:
+    p = tmp_path / "clinic.toml"
+    p.write_text(EXAMPLE)
+    assert _DemoSettings().port == 1
+    s = load_settings(_DemoSettings, config=p)
+    assert (s.site, s.host, s.port) == ("clinic-a", "0.0.0.0", 7700)
+    monkeypatch.setenv("KINESTREAM_DEMOSVC_PORT", "7800")
+    assert load_settings(_DemoSettings, config=p).port == 7800
+    assert load_settings(_DemoSettings, config=p, port=7900, host=None).port == 7900
+    monkeypatch.setenv("KINESTREAM_DEMOSVC_PORT", "seventy")
+    with pytest.raises(ConfigError, match="port"):
+        load_settings(_DemoSettings, config=p)
+
+
+def test_zenoh_settings_from_environment(monkeypatch) -> None:
+    assert ZenohSettings().connect == ["tcp/127.0.0.1:7447"]
+    assert ZenohSettings().multicast_scouting is False
+    monkeypatch.setenv("KINESTREAM_ZENOH_CONNECT", "tcp/127.0.0.1:1,tcp/127.0.0.1:2")
+    monkeypatch.setenv("KINESTREAM_ZENOH_LISTEN", '["tcp/127.0.0.1:3"]')
+    s = ZenohSettings()
+    assert s.connect == ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"]
+    assert s.listen == ["tcp/127.0.0.1:3"]
+
+
+def test_messages_round_trip_and_schemas() -> None:
+    h = IngestHealth(
+        site="s", instance="0", t_ns=1, uptime_s=1.0, datagrams=2, records=3,
+        rejected={"bad_magic": 1}, oversize_datagrams=0, sensors=[],
+    )  # fmt: skip
+    assert from_bytes(IngestHealth, h.to_bytes()) == h
+    with pytest.raises(MessageDecodeError, match="CalibrateRequest"):
+        from_bytes(CalibrateRequest, b'{"duration_s": -1}')
+    schemas = json_schemas()
+    assert "Calibration" in schemas
+    assert schemas["Calibration"]["properties"]["ok"]["type"] == "boolean"
+
+
+def test_joint_catalog_columns() -> None:
+    assert JOINTS["elbow"].columns("right") == [
+        "right_elbow_flexion_deg",
+        "right_forearm_pronation_deg",
+    ]
+    assert "left_knee_flexion_deg" in all_columns()
+    assert joints_for(["left_upper_arm", "left_forearm"]) == ["left_elbow"]
