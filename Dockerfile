@@ -1,0 +1,10 @@
+# One image for every kinestream service: `docker run kinestream <command> ...`.
+FROM python:3.11-slim
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY schemas ./schemas
+COPY services ./services
+RUN pip install --no-cache-dir . && useradd --system --home /var/lib/kinestream kinestream \
+    && mkdir -p /var/lib/kinestream && chown kinestream /var/lib/kinestream
+USER kinestream
+ENTRYPOINT ["kinestream"]

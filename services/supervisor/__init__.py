@@ -1,0 +1,1 @@
+"""`kinestream run` and `kinestream demo`: the clinic's pipeline as supervised processes."""

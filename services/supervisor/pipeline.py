@@ -1,0 +1,99 @@
+"""The clinic pipeline: an anchor Zenoh peer plus ingest, fusion, kinematics and recorder."""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from pathlib import Path
+
+from schemas.transport import DEFAULT_ANCHOR, ZenohSettings, open_session
+from services.supervisor.children import Child, stop_all
+
+log = logging.getLogger("kinestream.run")
+
+
+def _env(zenoh: ZenohSettings, extra: dict[str, str]) -> dict[str, str]:
+    env = dict(os.environ)
+    env["KINESTREAM_ZENOH_MODE"] = "client" if zenoh.mode == "client" else "peer"
+    env["KINESTREAM_ZENOH_CONNECT"] = ",".join(zenoh.connect)
+    env["KINESTREAM_ZENOH_LISTEN"] = "tcp/127.0.0.1:0" if zenoh.mode != "client" else ""
+    if zenoh.config_file is not None:
+        env["KINESTREAM_ZENOH_CONFIG_FILE"] = str(zenoh.config_file)
+    env["PYTHONUNBUFFERED"] = "1"
+    env.update(extra)
+    return env
+
+
+class Pipeline:
+    """Starts every service as its own process and keeps them running until `stop()`.
+
+    config: clinic TOML; data: recording directory; zenoh: how the children reach each other
+    (default: this process hosts the anchor peer on tcp/127.0.0.1:7447); fusion_workers /
+    kinematics_workers: processes sharing the beds of the site.
+    """
+
+    def __init__(
+        self,
+        *,
+        config: Path,
+        data: Path,
+        zenoh: ZenohSettings,
+        fusion_workers: int = 1,
+        kinematics_workers: int = 1,
+        host_anchor: bool | None = None,
+    ) -> None:
+        self.config, self.data, self.zenoh = Path(config), Path(data), zenoh
+        if host_anchor is None:
+            host_anchor = zenoh.mode == "peer" and zenoh.connect == [DEFAULT_ANCHOR]
+        self.host_anchor = host_anchor
+        self._anchor = None
+        env = _env(zenoh, {})
+        cfg = ["--config", str(self.config)]
+        self.children = [Child("ingest", ["ingest", *cfg], env)]
+        for w in range(fusion_workers):
+            wenv = {
+                "KINESTREAM_FUSION_WORKERS": str(fusion_workers),
+                "KINESTREAM_FUSION_WORKER": str(w),
+            }
+            wenv["KINESTREAM_FUSION_INSTANCE"] = str(w)
+            self.children.append(Child(f"fusion-{w}", ["fusion", *cfg], _env(zenoh, wenv)))
+        for w in range(kinematics_workers):
+            wenv = {
+                "KINESTREAM_KINEMATICS_WORKERS": str(kinematics_workers),
+                "KINESTREAM_KINEMATICS_WORKER": str(w),
+                "KINESTREAM_KINEMATICS_INSTANCE": str(w),
+            }
+            self.children.append(Child(f"kinematics-{w}", ["kinematics", *cfg], _env(zenoh, wenv)))
+        self.children.append(Child("recorder", ["recorder", *cfg, "--data", str(self.data)], env))
+
+    def start(self) -> None:
+        if self.host_anchor:
+            listen = ZenohSettings(listen=[DEFAULT_ANCHOR], connect=[])
+            try:
+                self._anchor = open_session(listen)
+            except Exception as err:  # zenoh raises ZError for a port in use
+                from schemas.errors import KinestreamError
+
+                raise KinestreamError(
+                    f"cannot listen on {DEFAULT_ANCHOR} ({err}); is another kinestream run "
+                    "active? Give --connect/--listen to use other endpoints"
+                ) from None
+        self.data.mkdir(parents=True, exist_ok=True)
+        for c in self.children:
+            c.start()
+
+    def poll(self) -> None:
+        now = time.monotonic()
+        for c in self.children:
+            c.poll(now)
+
+    def child(self, name: str) -> Child:
+        return next(c for c in self.children if c.name == name)
+
+    def stop(self, *, timeout_s: float = 15.0) -> None:
+        # Sources first so that the recorder sees the last data before it closes its files.
+        stop_all(self.children, timeout_s=timeout_s)
+        if self._anchor is not None:
+            self._anchor.close()
+            self._anchor = None
