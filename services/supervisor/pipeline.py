@@ -45,8 +45,15 @@ class Pipeline:
     ) -> None:
         self.config, self.data, self.zenoh = Path(config), Path(data), zenoh
         if host_anchor is None:
-            host_anchor = zenoh.mode == "peer" and zenoh.connect == [DEFAULT_ANCHOR]
+            # Peer mode on loopback: host the meeting point unless someone already listens there.
+            host_anchor = (
+                zenoh.mode == "peer"
+                and bool(zenoh.connect)
+                and (zenoh.connect[0].startswith("tcp/127.0.0.1:"))
+            )
+        # The anchor is where the children meet: the first endpoint they connect to.
         self.host_anchor = host_anchor
+        self.anchor_endpoint = zenoh.connect[0] if zenoh.connect else DEFAULT_ANCHOR
         self._anchor = None
         env = _env(zenoh, {})
         cfg = ["--config", str(self.config)]
@@ -69,16 +76,12 @@ class Pipeline:
 
     def start(self) -> None:
         if self.host_anchor:
-            listen = ZenohSettings(listen=[DEFAULT_ANCHOR], connect=[])
+            listen = ZenohSettings(listen=[self.anchor_endpoint], connect=[])
             try:
                 self._anchor = open_session(listen)
             except Exception as err:  # zenoh raises ZError for a port in use
-                from schemas.errors import KinestreamError
-
-                raise KinestreamError(
-                    f"cannot listen on {DEFAULT_ANCHOR} ({err}); is another kinestream run "
-                    "active? Give --connect/--listen to use other endpoints"
-                ) from None
+                # Someone (a router, another peer) already listens there: meet the children there.
+                log.info("using the existing Zenoh endpoint %s (%s)", self.anchor_endpoint, err)
         self.data.mkdir(parents=True, exist_ok=True)
         for c in self.children:
             c.start()
