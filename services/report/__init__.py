@@ -1,0 +1,1 @@
+"""`kinestream report`: PNG + HTML report of a recorded session for the physiotherapist."""

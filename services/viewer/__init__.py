@@ -1,0 +1,1 @@
+"""`kinestream view`: live rerun view of every bed (paper stage 5)."""

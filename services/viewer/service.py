@@ -1,0 +1,118 @@
+"""Zenoh edge of the viewer: subscribe to a site's bed keys and feed the rerun scene.
+
+Zenoh callbacks only queue `(key, payload)`; the main thread decodes and logs, so the scene
+needs no locking and a slow viewer never blocks Zenoh.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+
+import numpy as np
+
+from schemas import keys
+from schemas.batches import JOINT, SEGMENT, decode
+from schemas.errors import KinestreamError
+from schemas.messages import Analytics, Calibration, SessionEvent, from_bytes
+from services.viewer.scene import Scene
+from services.viewer.settings import ViewerSettings
+
+log = logging.getLogger("kinestream.viewer")
+_BATCH_LEAVES = {"segment": SEGMENT, "joint": JOINT}
+_MESSAGES = {
+    "analytics": (Analytics, "on_analytics"),
+    "calibration": (Calibration, "on_calibration"),
+    "event": (SessionEvent, "on_event"),
+}
+
+
+def dispatch(scene: Scene, key: str, payload: bytes) -> bool:
+    """Route one Zenoh sample to the scene; False if the key is not one the viewer shows."""
+    return process(scene, [(key, payload)])["shown"] == 1
+
+
+def process(scene: Scene, items: list[tuple[str, bytes]]) -> dict[str, int]:
+    """Show a list of samples. Batches of one key are joined first, so a backlog costs one
+    rerun call per key instead of one per batch (rerun's per-call overhead dominates).
+    Returns counts: shown, ignored (keys the viewer does not show), errors."""
+    out = {"shown": 0, "ignored": 0, "errors": 0}
+    batches: dict[str, tuple[str, str, str, list[np.ndarray]]] = {}
+
+    def failed(key: str, err: Exception) -> None:
+        out["errors"] += 1
+        if out["errors"] <= 3:  # a flood of bad samples must not flood the log
+            log.warning("cannot show %s: %s", key, err)
+
+    for key, payload in items:
+        try:
+            parts = keys.parse(key)
+            bed, leaf, name = parts.get("bed"), parts.get("leaf"), parts.get("name", "")
+            if bed is None:
+                out["ignored"] += 1
+            elif leaf in _BATCH_LEAVES and name:
+                arr = decode(payload, expect=_BATCH_LEAVES[leaf])[1]
+                batches.setdefault(key, (bed, leaf, name, []))[3].append(arr)
+                out["shown"] += 1
+            elif leaf in _MESSAGES:
+                model, handler = _MESSAGES[leaf]
+                getattr(scene, handler)(bed, from_bytes(model, payload))
+                out["shown"] += 1
+            else:
+                out["ignored"] += 1
+        except (KinestreamError, ValueError) as err:
+            failed(key, err)
+    for key, (bed, leaf, name, arrs) in batches.items():
+        arr = np.concatenate(arrs) if len(arrs) > 1 else arrs[0]
+        try:
+            if leaf == "segment":
+                scene.on_segment(bed, name, arr["t_ns"], arr["quat"])
+            else:
+                scene.on_joint(bed, name, arr["t_ns"], arr["angles"])
+        except (KinestreamError, ValueError) as err:
+            failed(key, err)
+    return out
+
+
+def main(conf, settings: ViewerSettings, *, scene: Scene, stop: threading.Event) -> dict:
+    """Run until `stop` is set or `settings.duration_s` elapses; returns counters."""
+    import zenoh
+
+    q: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+    bed = keys.check_id(settings.bed, what="bed") if settings.bed else "*"
+    selector = keys.bed_any(settings.site, bed)
+    stats = {"samples": 0, "shown": 0, "errors": 0}
+    deadline = None if settings.duration_s is None else time.monotonic() + settings.duration_s
+    with zenoh.open(conf) as session:
+        session.declare_subscriber(
+            selector, lambda s: q.put((str(s.key_expr), s.payload.to_bytes()))
+        )
+        log.info("viewer subscribed to %s", selector)
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            try:
+                key, payload = q.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            _drain(scene, q, stats, first=(key, payload))
+        _drain(scene, q, stats)  # what already arrived when asked to stop is still shown
+    return stats
+
+
+def _drain(scene: Scene, q: queue.SimpleQueue, stats: dict, *, first=None, most: int = 500) -> None:
+    """Show everything queued (up to `most` samples at a time), joined per key."""
+    while True:
+        items = [first] if first is not None else []
+        first = None
+        while len(items) < most:
+            try:
+                items.append(q.get_nowait())
+            except queue.Empty:
+                break
+        if not items:
+            return
+        res = process(scene, items)
+        stats["samples"] += len(items)
+        stats["shown"] += res["shown"]
+        stats["errors"] += res["errors"]

@@ -1,0 +1,85 @@
+"""`kinestream view --save`: a real viewer process fed by a Zenoh publication on loopback."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from schemas import keys
+from schemas.batches import JOINT, SEGMENT, encode
+from schemas.messages import Analytics, MotionAnalytics
+from services.simulator.core import simulate_session
+from tests.conftest import kinestream, service_env, stop, wait_for
+from tests.unit.test_viewer import rrd_stats
+
+pytestmark = pytest.mark.integration
+SITE = "clinic-v"
+T0 = 1_600_000_000_000_000_000
+
+
+def test_view_save_records_every_bed(anchor, zsession, tmp_path):
+    rrd = tmp_path / "live.rrd"
+    proc = kinestream(
+        ["view", "--site", SITE, "--save", str(rrd), "--duration", "45"], env=service_env(anchor)
+    )
+    try:
+        beds = {
+            "bed-1": simulate_session(arm="right", seed=41, duration_s=8.0),
+            "bed-2": simulate_session(arm="left", seed=42, duration_s=8.0),
+        }
+        pubs = {}
+        for bed, s in beds.items():
+            for seg in s.segments:
+                pubs[(bed, seg)] = zsession.declare_publisher(keys.bed_segment(SITE, bed, seg))
+            pubs[(bed, "joint")] = zsession.declare_publisher(
+                keys.bed_joint(SITE, bed, f"{s.arm}_elbow")
+            )
+            pubs[(bed, "analytics")] = zsession.declare_publisher(keys.bed_analytics(SITE, bed))
+        # The viewer's subscriber is up once every publisher sees it.
+        assert wait_for(lambda: all(p.matching_status.matching for p in pubs.values()), 30)
+        sent = 0
+        for bed, s in beds.items():
+            t = T0 + np.round(s.t_s * 1e9).astype(np.int64)
+            for k in range(0, s.n, 30):
+                sl = slice(k, k + 30)
+                for seg in s.segments:
+                    arr = SEGMENT.empty(len(t[sl]))
+                    arr["t_ns"], arr["quat"] = t[sl], s.segment_quat[seg][sl]
+                    pubs[(bed, seg)].put(encode(SEGMENT, arr))
+                arr = JOINT.empty(len(t[sl]))
+                arr["t_ns"] = t[sl]
+                arr["angles"][:] = np.nan
+                for i, v in enumerate(s.angles.values()):
+                    arr["angles"][:, i] = np.radians(v[sl])
+                pubs[(bed, "joint")].put(encode(JOINT, arr))
+                sent += 3
+            col = f"{s.arm}_elbow_flexion_deg"
+            a = Analytics(
+                site=SITE,
+                bed=bed,
+                t_ns=int(t[-1]),
+                joint=f"{s.arm}_elbow",
+                motions=[
+                    MotionAnalytics(
+                        column=col,
+                        min_deg=float(s.angles[col].min()),
+                        max_deg=float(s.angles[col].max()),
+                        peak_velocity_deg_s=120.0,
+                        counts={"flexion_90": 1},
+                    )
+                ],
+            )
+            pubs[(bed, "analytics")].put(a.to_bytes())
+            sent += 1
+        # Reliable loopback delivery: wait until the viewer has had time to drain, then stop.
+        wait_for(lambda: proc.poll() is not None, 2.0)
+    finally:
+        out = stop(proc, timeout=30)
+    assert proc.returncode == 0, out
+    assert f"view: {sent} samples shown ({sent} received, 0 undecodable)" in out, out
+    assert "beds: bed-1, bed-2" in out
+    ents = rrd_stats(rrd)
+    for bed, side in (("bed-1", "right"), ("bed-2", "left")):
+        assert ents.get(f"/clinic/{bed}/limbs/{side}_arm", 0) >= 1, sorted(ents)
+        assert ents.get(f"/clinic/{bed}/angles/{side}_elbow_flexion_deg", 0) >= 1
+        assert ents.get(f"/clinic/{bed}/analytics", 0) >= 1
