@@ -2,7 +2,12 @@
 
 Sensor orientation `R_ES = R_EA * R_AS` (the true mount, misalignment included). Derivatives
 are central differences with a 1 ms step on the analytic (C2) trajectory, which is as accurate
-as a 1 kHz internal grid and costs three vectorised trajectory evaluations.
+as a 1 kHz internal grid and costs a few vectorised trajectory evaluations.
+
+The gyroscope reports the mean angular rate over the sample interval that ends at the sample
+time, as the MPU-9250's digital low-pass filter does (group delay of half a sample). A
+strapdown filter that integrates sample k over (t_{k-1}, t_k] is then exact; an instantaneous
+rate would make every filter lead the truth by half a sample (8 ms at 60 Hz).
 """
 
 from __future__ import annotations
@@ -58,16 +63,17 @@ def synthesize(
     t_s = np.asarray(t_s, dtype=np.float64)
     n = len(t_s)
     h = DIFF_STEP_S
-    # One vectorised evaluation at t - h, t, t + h.
-    r_upper, r_fore = model.segment_rotations(np.concatenate([t_s - h, t_s, t_s + h]))
-    p_upper, _, p_fore = model.positions(r_upper, r_fore)
+    dt = float(np.median(np.diff(t_s))) if n > 1 else h  # sample period, s
+    # One vectorised evaluation at t - h, t, t + h, and t - dt for the gyroscope.
+    r_upper, r_fore = model.segment_rotations(np.concatenate([t_s - h, t_s, t_s + h, t_s - dt]))
+    p_upper, _, p_fore = model.positions(r_upper[: 3 * n], r_fore[: 3 * n])
 
     rots, acc, gyr, mag, pos = [], [], [], [], []
     for i, (r_seg, p) in enumerate(((r_upper, p_upper), (r_fore, p_fore))):
         r_es = r_seg * mounts[i]
-        r_prev, r_now, r_next = r_es[:n], r_es[n : 2 * n], r_es[2 * n :]
-        # Body-frame angular velocity: rotvec(R(t-h)⁻¹ R(t+h)) / 2h.
-        omega = (r_prev.inv() * r_next).as_rotvec() / (2 * h)
+        r_now, r_before = r_es[n : 2 * n], r_es[3 * n :]
+        # Body-frame mean angular rate over (t - dt, t]: rotvec(R(t-dt)⁻¹ R(t)) / dt.
+        omega = (r_before.inv() * r_now).as_rotvec() / dt
         a_lin = (p[2 * n :] - 2 * p[n : 2 * n] + p[:n]) / (h * h)
         # Specific force: what an accelerometer at rest reads is +1 g upwards.
         f_e = a_lin + np.array([0.0, 0.0, G])

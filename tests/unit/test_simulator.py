@@ -170,13 +170,15 @@ def test_gyro_and_acc_match_the_motion() -> None:
     for i in (0, 1):
         r = to_rotation(s.sensor_quat[i])
         omega_fd = (r[:-1].inv() * r[1:]).as_rotvec() / dt
-        omega_mid = 0.5 * (s.gyr[i, :-1] + s.gyr[i, 1:])
-        assert np.abs(omega_fd - omega_mid).max() < 0.01  # rad/s, peaks are ~3.5 rad/s
+        # Sample k reports the mean rate over (t_{k-1}, t_k] (the MPU's low-pass, half a
+        # sample of delay): integrating it reproduces the orientation exactly.
+        assert np.abs(omega_fd - s.gyr[i, 1:]).max() < 1e-6  # rad/s, peaks are ~3.5 rad/s
         # Specific force rotated to ENU minus gravity = d²p/dt² of the sensor's position.
         f_e = r.apply(s.acc[i]) - [0, 0, G]
         p = s.sensor_pos[i]
         a_fd = (p[2:] - 2 * p[1:-1] + p[:-2]) / dt[1:] ** 2
         assert np.abs(a_fd - f_e[1:-1]).max() < 0.05
+    assert np.abs(s.gyr[1]).max() > 2.0  # the forearm really moves
     # The motion is real: the forearm's specific force departs from 1 g during the reps.
     assert np.abs(np.linalg.norm(s.acc[1], axis=1) - G).max() > 1.0
     assert np.rad2deg(np.linalg.norm(s.gyr[1], axis=1)).max() > 100.0
