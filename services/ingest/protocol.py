@@ -1,0 +1,413 @@
+"""IMC1 datagram parser (shared/protocol/imocap-udp-v1.md), pure: bytes in, numpy batches out.
+
+`parse_datagrams` takes every datagram of one receive drain and returns the accepted records
+grouped per (unit, sensor, kind) as structured arrays of the `schemas.batches` dtypes, in SI
+units (m/s², rad/s, µT, rad), plus rejections counted by reason (`REASONS`). A bad record never
+spoils the good ones beside it; a datagram over 1472 bytes is rejected whole.
+
+Speed: a datagram whose every record matches one compiled regex is handled in C (`findall`),
+then all records of the drain are converted at once (numpy); only a datagram holding a bad or
+non-ASCII record falls back to the line-by-line path, which names each record's fault.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from schemas.batches import DEVICE_EULER, DEVICE_QUAT, IMU, BatchKind
+from schemas.errors import KinestreamError
+
+MAX_DATAGRAM = 1472  # bytes: one Ethernet frame
+G = 9.80665  # m/s² per g (standard gravity)
+DEG = math.pi / 180.0
+MAGIC = "IMC1"
+SEQ_MAX = 2**32 - 1
+T_US_MAX = 2**63 - 1
+SENSOR_MAX = 15
+
+# Physically plausible ranges (MPU-9250 full scale), inclusive, in the wire units.
+ACC_MAX_G = 16.0
+GYR_MAX_DPS = 2000.0
+MAG_MAX_UT = 4900.0  # AK8963 full scale is ±4912 µT
+QUAT_NORM_TOL = 1e-3
+YAW_MAX_DEG = 360.0
+PITCH_MAX_DEG = 90.0
+ROLL_MAX_DEG = 360.0
+
+# Rejection reasons, in the order a record is checked (the first broken rule names it).
+REASONS: tuple[str, ...] = (
+    "oversize",  # the datagram is longer than 1472 bytes: all its records
+    "non_ascii",  # a byte outside 0x00-0x7F
+    "empty",  # nothing between two separators
+    "bad_magic",  # first field is not IMC1
+    "field_count",  # too few header fields, or wrong number of values for the kind
+    "bad_unit",  # not 1-32 of A-Z a-z 0-9 _ -
+    "bad_sensor",  # not an integer 0..15
+    "bad_seq",  # not an integer 0..2^32-1
+    "bad_t_us",  # not an integer 0..2^63-1
+    "bad_kind",  # not one of R Q E S
+    "bad_number",  # not a finite decimal number (nan, inf, empty, hex, _, spaces, overflow)
+    "bad_status",  # an S value that is not key=value
+    "out_of_range",  # R beyond full scale, E beyond its angle range
+    "quat_norm",  # Q with |norm - 1| > 1e-3
+)
+
+
+class IngestError(KinestreamError, ValueError):
+    """Invalid arguments to the ingest cores (never raised for bad input data)."""
+
+
+KIND_BATCH: dict[str, BatchKind] = {"R": IMU, "Q": DEVICE_QUAT, "E": DEVICE_EULER}
+N_VALUES: dict[str, int] = {"R": 9, "Q": 4, "E": 3}
+
+# --- the record grammar ---------------------------------------------------------------------
+_UNIT = r"[A-Za-z0-9_-]{1,32}"
+_SENSOR = r"[0-9]{1,5}"  # range-checked after conversion
+_SEQ = r"[0-9]{1,10}"  # fits int64; range-checked after conversion
+_T_US = r"[0-9]{1,19}"  # fits uint64; range-checked after conversion
+# A value: only the characters of a decimal number (no letters but e/E, so no nan/inf/hex, no
+# "_" or spaces); whether it is *one* well-formed number is float()'s verdict afterwards.
+_NUM = r"[-+.0-9eE]+"
+_PAIR_KEY = r"[A-Za-z0-9_.-]{1,32}"
+_PAIR_VAL = r"[!-+\--<>-~]{0,64}"  # printable ASCII except space , =
+_PAIR = rf"{_PAIR_KEY}={_PAIR_VAL}"
+
+
+def _values(n: int) -> str:
+    return rf"(?:{_NUM},){{{n - 1}}}{_NUM}"
+
+
+_BODY = (
+    rf"IMC1,({_UNIT}),({_SENSOR}),({_SEQ}),({_T_US}),"
+    rf"(?:R,({_values(9)})|Q,({_values(4)})|E,({_values(3)})|S,((?:{_PAIR},)*{_PAIR}))\r?"
+)
+# Groups: 1 unit, 2 sensor, 3 seq, 4 t_us, 5 R values, 6 Q values, 7 E values, 8 S pairs.
+_DATAGRAM_RE = re.compile(rf"^{_BODY}$", re.MULTILINE | re.ASCII)
+_RECORD_RE = re.compile(_BODY, re.ASCII)
+
+_UNIT_RE = re.compile(_UNIT, re.ASCII)
+_SENSOR_RE = re.compile(_SENSOR, re.ASCII)
+_SEQ_RE = re.compile(_SEQ, re.ASCII)
+_T_US_RE = re.compile(_T_US, re.ASCII)
+
+
+@dataclass(frozen=True)
+class StatusRecord:
+    """One accepted kind-S record (informational `key=value` pairs)."""
+
+    unit: str
+    sensor: int
+    seq: int
+    t_us: int
+    t_host_ns: int
+    fields: dict[str, str]
+    index: int  # arrival position in the drain (see `Parsed.order`)
+
+
+@dataclass
+class Parsed:
+    """The outcome of parsing one drain of datagrams.
+
+    `batches`: (unit, sensor, kind R/Q/E) -> structured array (N,) of `KIND_BATCH[kind].dtype`,
+    SI units, arrival order. `order`: same keys -> (N,) int64 arrival position of each sample
+    in the drain (status records share the numbering), so that one sensor's records of several
+    kinds can be put back in wire order. `records`: records seen (accepted + rejected);
+    `rejected`: reason -> count; `examples`: reason -> (datagram index, first offending record).
+    """
+
+    batches: dict[tuple[str, int, str], np.ndarray] = field(default_factory=dict)
+    order: dict[tuple[str, int, str], np.ndarray] = field(default_factory=dict)
+    status: list[StatusRecord] = field(default_factory=list)
+    datagrams: int = 0
+    oversize_datagrams: int = 0
+    records: int = 0
+    rejected: Counter[str] = field(default_factory=Counter)
+    examples: dict[str, tuple[int, str]] = field(default_factory=dict)
+
+    @property
+    def accepted(self) -> int:
+        return sum(len(b) for b in self.batches.values()) + len(self.status)
+
+    def reject(self, reason: str, example: str | bytes, *, datagram: int, n: int = 1) -> None:
+        self.rejected[reason] += n
+        if reason not in self.examples:
+            if isinstance(example, bytes):
+                example = example[:120].decode("ascii", "backslashreplace")
+            self.examples[reason] = (datagram, example[:120])
+
+
+# A record that passed the grammar: (unit, sensor, seq, t_us, r, q, e, s) strings, as findall
+# returns them; `dg` lists, per row, the index of its datagram in the drain.
+_Row = tuple[str, str, str, str, str, str, str, str]
+
+
+def diagnose(line: str) -> str:
+    """The rejection reason of one ASCII record (without separator) that fails the grammar."""
+    if line.endswith("\r"):
+        line = line[:-1]
+    if not line:
+        return "empty"
+    f = line.split(",")
+    if f[0] != MAGIC:
+        return "bad_magic"
+    if len(f) < 7:
+        return "field_count"
+    if not _UNIT_RE.fullmatch(f[1]):
+        return "bad_unit"
+    for value, pattern, limit, reason in (
+        (f[2], _SENSOR_RE, SENSOR_MAX, "bad_sensor"),
+        (f[3], _SEQ_RE, SEQ_MAX, "bad_seq"),
+        (f[4], _T_US_RE, T_US_MAX, "bad_t_us"),
+    ):
+        if not pattern.fullmatch(value) or int(value) > limit:
+            return reason
+    kind = f[5]
+    if kind == "S":
+        return "bad_status"  # the grammar failed, so some pair is not key=value
+    if kind not in N_VALUES:
+        return "bad_kind"
+    if len(f) - 6 != N_VALUES[kind]:
+        return "field_count"
+    return "bad_number"  # the grammar failed on a value
+
+
+def _lines(data: bytes) -> list[bytes]:
+    """The records of a datagram: split on \\n; one trailing \\n ends the last record."""
+    if data.endswith(b"\n"):
+        data = data[:-1]
+    return data.split(b"\n")
+
+
+def count_records(data: bytes) -> int:
+    """How many records a datagram holds (an empty datagram is one empty record)."""
+    nl = data.count(b"\n")
+    return nl if data.endswith(b"\n") else nl + 1
+
+
+def _slow(data: bytes, d: int, rows: list[_Row], dg: list[int], out: Parsed) -> None:
+    """Line by line: keep every record that matches the grammar, name the fault of the rest."""
+    for raw in _lines(data):
+        if not raw.isascii():
+            out.reject("non_ascii", raw, datagram=d)
+            continue
+        line = raw.decode("ascii")
+        m = _RECORD_RE.fullmatch(line)
+        if m is None:
+            out.reject(diagnose(line), line, datagram=d)
+            continue
+        rows.append(m.groups(""))  # type: ignore[arg-type]
+        dg.append(d)
+
+
+def parse_datagram(data: bytes, *, t_host_ns: int = 0) -> Parsed:
+    """Parse one datagram; `t_host_ns` its host receive time (ns since the Unix epoch)."""
+    return parse_datagrams([data], t_host_ns=[t_host_ns])
+
+
+def parse_datagrams(datagrams: Sequence[bytes], *, t_host_ns: Sequence[int]) -> Parsed:
+    """Parse the datagrams of one drain, in arrival order.
+
+    `t_host_ns` (len(datagrams),): host receive time of each datagram, ns since the Unix epoch;
+    every record of a datagram carries it.
+    """
+    if len(t_host_ns) != len(datagrams):
+        raise IngestError("one t_host_ns per datagram")
+    out = Parsed(datagrams=len(datagrams))
+    rows: list[_Row] = []
+    dg: list[int] = []
+    for d, data in enumerate(datagrams):
+        n_lines = count_records(data)
+        out.records += n_lines
+        if len(data) > MAX_DATAGRAM:
+            out.oversize_datagrams += 1
+            out.reject("oversize", data, datagram=d, n=n_lines)
+            continue
+        if data.isascii():
+            text = data.decode("ascii")
+            if text.endswith("\n"):
+                text = text[:-1]
+            found = _DATAGRAM_RE.findall(text)
+            # A match spans exactly one whole line, so equal counts mean every line matched.
+            if len(found) == n_lines:
+                rows.extend(found)
+                dg.extend([d] * n_lines)
+                continue
+        _slow(data, d, rows, dg, out)
+    if rows:
+        _convert(rows, dg, t_host_ns, out)
+    return out
+
+
+# Per-value limits in wire units (|v| <= limit), one row per data kind.
+_LIMITS: dict[str, np.ndarray] = {
+    "R": np.array([ACC_MAX_G] * 3 + [GYR_MAX_DPS] * 3 + [MAG_MAX_UT] * 3),
+    "E": np.array([YAW_MAX_DEG, PITCH_MAX_DEG, ROLL_MAX_DEG]),
+}
+
+
+def _header_faults(rows: list[_Row], dg: list[int], out: Parsed) -> tuple[list, list]:
+    """Drop rows whose sensor, seq or t_us is out of range (the grammar only bounds digits)."""
+    good_rows, good_dg = [], []
+    for row, d in zip(rows, dg, strict=True):
+        for value, limit, reason in (
+            (row[1], SENSOR_MAX, "bad_sensor"),
+            (row[2], SEQ_MAX, "bad_seq"),
+            (row[3], T_US_MAX, "bad_t_us"),
+        ):
+            if int(value) > limit:
+                out.reject(reason, ",".join((MAGIC, *row[:4])), datagram=d)
+                break
+        else:
+            good_rows.append(row)
+            good_dg.append(d)
+    return good_rows, good_dg
+
+
+def _convert(rows: list[_Row], dg: list[int], t_host_ns: Sequence[int], out: Parsed) -> None:
+    """Grammar-clean rows of a drain -> range checks, SI conversion, grouping.
+
+    Row i has arrival position i (`Parsed.order`). Written for few numpy calls per drain, so
+    that a one-record drain stays cheap while a large one is vectorised.
+    """
+    units, sensor_s, seq_s, tus_s, r_s, q_s, e_s, _ = zip(*rows, strict=True)
+    sensor = list(map(int, sensor_s))
+    seq = list(map(int, seq_s))
+    t_us = list(map(int, tus_s))
+    if max(sensor) > SENSOR_MAX or max(seq) > SEQ_MAX or max(t_us) > T_US_MAX:
+        rows, dg = _header_faults(rows, dg, out)
+        if rows:
+            _convert(rows, dg, t_host_ns, out)  # now clean; arrival order is kept
+        return
+    if all(r_s):
+        by_kind = {"R": list(range(len(rows)))}
+    else:
+        by_kind = {}
+        for i, row in enumerate(rows):
+            kind = "R" if row[4] else "Q" if row[5] else "E" if row[6] else "S"
+            by_kind.setdefault(kind, []).append(i)
+    for kind, sel in by_kind.items():
+        if kind == "S":
+            for i in sel:
+                out.status.append(
+                    StatusRecord(
+                        unit=rows[i][0],
+                        sensor=sensor[i],
+                        seq=seq[i],
+                        t_us=t_us[i],
+                        t_host_ns=int(t_host_ns[dg[i]]),
+                        fields=dict(p.split("=", 1) for p in rows[i][7].split(",")),
+                        index=i,
+                    )
+                )
+            continue
+        col = {"R": r_s, "Q": q_s, "E": e_s}[kind]
+        values = col if len(sel) == len(rows) else [col[i] for i in sel]
+        v = _floats(values, N_VALUES[kind])
+        keep = _value_faults(kind, v, values, dg, sel, out)
+        if keep is not None:
+            sel = [sel[i] for i in keep.tolist()]
+            if not sel:
+                continue
+            v = v[keep]
+        t_host = (
+            [t_host_ns[d] for d in dg] if len(sel) == len(rows) else [t_host_ns[dg[i]] for i in sel]
+        )
+        _emit(kind, sel, v, units, sensor, seq, t_us, t_host, out)
+
+
+LOADTXT_MIN_ROWS = 16  # numpy's C text reader beats split + float() from here on (~20%)
+
+
+def _floats(values: Sequence[str], n: int) -> np.ndarray:
+    """(N,) strings of `n` comma-separated numbers -> (N, n) float64; a row holding something
+    that is not one number ("1.2.3", "--1", "e5") becomes NaN (then rejected as bad_number).
+
+    Both readers convert with Python's correctly rounded `float()` rules; the grammar has
+    already excluded what they would accept beyond decimals (nan, inf, spaces, "_").
+    """
+    try:
+        if len(values) >= LOADTXT_MIN_ROWS:
+            return np.loadtxt(values, delimiter=",", dtype=np.float64, ndmin=2, comments=None)
+        return np.array(",".join(values).split(","), dtype=np.float64).reshape(-1, n)
+    except ValueError:
+        arr = np.empty((len(values), n))
+        for i, v in enumerate(values):
+            try:
+                arr[i] = [float(x) for x in v.split(",")]
+            except ValueError:
+                arr[i] = np.nan
+        return arr
+
+
+def _value_faults(
+    kind: str, v: np.ndarray, values: Sequence[str], dg: list[int], sel: list[int], out: Parsed
+) -> np.ndarray | None:
+    """Check (N, n) wire values of rows `sel` of one kind (`dg[row]`: their datagrams); None if
+    all are good, else the indices into `sel` to keep."""
+    with np.errstate(invalid="ignore"):
+        if kind == "Q":
+            dev = np.abs(np.sqrt(np.einsum("ij,ij->i", v, v)) - 1.0)
+            in_range = dev <= QUAT_NORM_TOL  # False for NaN
+        else:
+            in_range = (np.abs(v) <= _LIMITS[kind]).all(axis=1)  # False for NaN and inf
+    if in_range.all():
+        return None
+    finite = np.isfinite(v).all(axis=1)  # not finite: nan from _floats, or overflow (1e999)
+    for mask, reason in (
+        (~finite, "bad_number"),
+        (finite & ~in_range, "quat_norm" if kind == "Q" else "out_of_range"),
+    ):
+        bad = np.flatnonzero(mask)
+        if len(bad):
+            j = int(bad[0])
+            out.reject(reason, values[j], datagram=dg[sel[j]], n=len(bad))
+    return np.flatnonzero(finite & in_range)
+
+
+def _emit(
+    kind: str,
+    sel: list[int],
+    v: np.ndarray,
+    units: Sequence[str],
+    sensor: list[int],
+    seq: list[int],
+    t_us: list[int],
+    t_host: list[int],
+    out: Parsed,
+) -> None:
+    """Accepted rows `sel` (arrival positions) of one data kind with values `v` (len(sel), n)
+    in wire units and host times `t_host` (len(sel),) -> one SI array per (unit, sensor)."""
+    every = len(sel) == len(units)  # the common case: no gathering needed
+    arr = np.empty(len(sel), dtype=KIND_BATCH[kind].dtype)
+    arr["t_us"] = t_us if every else [t_us[i] for i in sel]
+    arr["t_host_ns"] = t_host
+    arr["seq"] = seq if every else [seq[i] for i in sel]
+    if kind == "R":
+        arr["acc"] = v[:, 0:3] * G
+        arr["gyr"] = v[:, 3:6] * DEG
+        arr["mag"] = v[:, 6:9]
+    elif kind == "Q":
+        arr["quat"] = v
+    else:
+        arr["euler"] = v * DEG
+    keys = list(zip(units, sensor, strict=True)) if every else [(units[i], sensor[i]) for i in sel]
+    pos = np.array(sel, dtype=np.int64)
+    streams = dict.fromkeys(keys)  # first-seen order
+    if len(streams) == 1:
+        out.batches[(*keys[0], kind)] = arr
+        out.order[(*keys[0], kind)] = pos
+        return
+    index = {k: c for c, k in enumerate(streams)}
+    code = np.fromiter(map(index.__getitem__, keys), dtype=np.int64, count=len(keys))
+    order = np.argsort(code, kind="stable")  # stable: arrival order within each stream
+    bounds = np.searchsorted(code[order], np.arange(len(index) + 1))
+    for (u, s), c in index.items():
+        idx = order[bounds[c] : bounds[c + 1]]
+        out.batches[(u, s, kind)] = arr[idx]
+        out.order[(u, s, kind)] = pos[idx]

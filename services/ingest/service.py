@@ -1,0 +1,184 @@
+"""The ingest edge: a UDP socket in, Zenoh batches out (the logic lives in the pure modules)."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import select
+import socket
+import threading
+import time
+from collections.abc import Callable
+
+import zenoh
+
+from schemas import keys
+from schemas.batches import encode
+from schemas.messages import UnitStatus
+from services.ingest.batcher import Batcher, DrainPolicy
+from services.ingest.health import IngestStats, RejectLog
+from services.ingest.protocol import IngestError, parse_datagrams
+from services.ingest.settings import IngestSettings
+from services.ingest.tracker import TrackerSet
+
+log = logging.getLogger("kinestream.ingest")
+
+_LEAF: dict[str, Callable[[str, str, int], str]] = {
+    "R": keys.unit_imu,
+    "Q": keys.unit_device_quat,
+    "E": keys.unit_device_euler,
+}
+
+
+def open_socket(settings: IngestSettings) -> tuple[socket.socket, int]:
+    """A non-blocking UDP socket bound to host:port; returns it and the effective SO_RCVBUF
+    (Linux reports twice the usable size and caps requests at net.core.rmem_max)."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, settings.rcvbuf)
+    force = getattr(socket, "SO_RCVBUFFORCE", None)
+    if force is not None and sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) < settings.rcvbuf:
+        with contextlib.suppress(OSError):  # beyond rmem_max: needs CAP_NET_ADMIN
+            sock.setsockopt(socket.SOL_SOCKET, force, settings.rcvbuf)
+    try:
+        sock.bind((settings.host, settings.port))
+    except OSError as err:
+        sock.close()
+        raise IngestError(f"cannot bind udp {settings.host}:{settings.port}: {err}") from None
+    sock.setblocking(False)
+    return sock, sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+
+
+class Ingest:
+    """Receive state of one process: trackers, statistics, cached publishers."""
+
+    def __init__(self, session: zenoh.Session, settings: IngestSettings) -> None:
+        self.session, self.settings, self.site = session, settings, settings.site
+        self.policy = DrainPolicy(flush_ms=settings.flush_ms, max_datagrams=settings.max_drain)
+        self.trackers = TrackerSet(window=settings.window, max_sensors=settings.max_sensors)
+        self.batcher = Batcher(max_batch=settings.max_batch)
+        self.stats = IngestStats()
+        self.rejects = RejectLog(period_s=settings.reject_log_period_s)
+        self._cc = (
+            zenoh.CongestionControl.BLOCK
+            if settings.block_on_congestion
+            else zenoh.CongestionControl.DROP
+        )
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self.started = time.monotonic()
+
+    def put(self, key: str, payload: bytes) -> None:
+        """Publish, declaring the key's publisher once; a failure is counted, never raised."""
+        try:
+            pub = self._pubs.get(key)
+            if pub is None:
+                pub = self._pubs[key] = self.session.declare_publisher(
+                    key, congestion_control=self._cc
+                )
+            pub.put(payload)
+        except Exception as err:
+            self.stats.publish_errors += 1
+            log.warning("publish on %s failed: %s", key, err)
+
+    def drain(self, sock: socket.socket) -> tuple[list[bytes], list[int], list[tuple]]:
+        """Every datagram waiting (bounded by the drain policy), each with its receive time."""
+        datagrams: list[bytes] = []
+        t_host: list[int] = []
+        sources: list[tuple] = []
+        # The policy's test (DrainPolicy.done) inlined: this loop runs once per datagram.
+        limit, flush_ns = self.policy.max_datagrams, int(self.policy.flush_ms * 1e6)
+        recv, now_ns = sock.recvfrom, time.time_ns
+        t0 = now_ns()
+        while len(datagrams) < limit:
+            try:
+                data, addr = recv(65536)  # any UDP datagram fits: oversize ones are seen whole
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as err:  # e.g. an ICMP error surfacing: never fatal
+                log.debug("recvfrom: %s", err)
+                break
+            t = now_ns()
+            t_host.append(t)
+            datagrams.append(data)
+            sources.append(addr)
+            if t - t0 >= flush_ns:
+                break
+        return datagrams, t_host, sources
+
+    def process(self, datagrams: list[bytes], t_host: list[int], sources: list[tuple]) -> None:
+        """One drain: parse, drop duplicates, publish one batch per stream, then status."""
+        parsed = parse_datagrams(datagrams, t_host_ns=t_host)
+        duplicates = self.trackers.apply(parsed)
+        self.stats.add(parsed, valid=parsed.accepted + duplicates)
+        if parsed.rejected:
+            self.rejects.add(parsed, sources=[f"{a[0]}:{a[1]}" for a in sources])
+        self.batcher.add_all(parsed.batches)
+        for (unit, sensor, letter), kind, samples in self.batcher.take():
+            self.put(_LEAF[letter](self.site, unit, sensor), encode(kind, samples))
+        for r in parsed.status:
+            msg = UnitStatus(
+                site=self.site,
+                unit=r.unit,
+                t_host_ns=r.t_host_ns,
+                t_us=r.t_us,
+                seq=r.seq,
+                fields=r.fields,
+            )
+            self.put(keys.unit_status(self.site, r.unit), msg.to_bytes())
+
+    def report(self, now: float) -> None:
+        """Publish the health message and the rejection log lines that are due."""
+        for line in self.rejects.lines(now):
+            log.warning(line)
+        health = self.stats.report(
+            site=self.site,
+            instance=self.settings.instance,
+            t_ns=time.time_ns(),
+            uptime_s=now - self.started,
+            trackers=self.trackers,
+        )
+        self.put(keys.health(self.site, "ingest", self.settings.instance), health.to_bytes())
+
+    def close(self) -> None:
+        for pub in self._pubs.values():
+            with contextlib.suppress(Exception):
+                pub.undeclare()
+        self._pubs.clear()
+
+
+def main(conf: zenoh.Config, settings: IngestSettings, *, stop: threading.Event) -> int:
+    """Receive, parse, account and publish until `stop` is set."""
+    sock, rcvbuf = open_socket(settings)
+    host, port = sock.getsockname()
+    if rcvbuf < settings.rcvbuf:
+        log.warning(
+            "SO_RCVBUF is %d bytes, not %d: raise net.core.rmem_max", rcvbuf, settings.rcvbuf
+        )
+    period = settings.health_period_s
+    with contextlib.closing(sock), zenoh.open(conf) as session:
+        ingest = Ingest(session, settings)
+        print(
+            f"ingest: listening on udp {host}:{port} (SO_RCVBUF {rcvbuf} bytes), "
+            f"site {settings.site}",
+            flush=True,
+        )
+        next_health = ingest.started + period
+        while not stop.is_set():
+            wait = min(0.25, max(0.0, next_health - time.monotonic()))
+            if select.select([sock], [], [], wait)[0]:
+                batch = ingest.drain(sock)
+                try:
+                    ingest.process(*batch)
+                except Exception:  # input must never stop the service
+                    log.exception("error processing %d datagram(s); continuing", len(batch[0]))
+            now = time.monotonic()
+            if now >= next_health:
+                next_health = max(next_health + period, now)
+                try:
+                    ingest.report(now)
+                except Exception:  # a report must not stop the service either
+                    log.exception("health report failed; continuing")
+        ingest.report(time.monotonic())
+        ingest.close()
+    return 0

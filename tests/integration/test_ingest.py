@@ -1,0 +1,293 @@
+"""A real `kinestream ingest` process: IMC1 over loopback UDP in, Zenoh batches out."""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from schemas import keys
+from schemas.batches import decode
+from schemas.messages import IngestHealth, UnitStatus, from_bytes
+from tests.conftest import ROOT, free_port, kinestream, service_env, stop, wait_for
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
+
+SITE = "itest"
+G = 9.80665
+DEG = math.pi / 180
+SEQ_MOD = 2**32
+
+
+class Collector:
+    """Every sample of the site, by key, in arrival order."""
+
+    def __init__(self, session) -> None:
+        self.lock = threading.Lock()
+        self.batches: dict[str, list[np.ndarray]] = defaultdict(list)
+        self.status: list[UnitStatus] = []
+        self.health: list[IngestHealth] = []
+        self.sub = session.declare_subscriber(keys.site_all(SITE), self._on)
+
+    def _on(self, sample) -> None:
+        key, payload = str(sample.key_expr), sample.payload.to_bytes()
+        leaf = key.rsplit("/", 1)[1]
+        with self.lock:
+            if "/health/" in key:
+                self.health.append(from_bytes(IngestHealth, payload))
+            elif leaf == "status":
+                self.status.append(from_bytes(UnitStatus, payload))
+            else:
+                self.batches[key].append(decode(payload)[1].copy())
+
+    def samples(self, key: str) -> np.ndarray:
+        with self.lock:
+            parts = list(self.batches.get(key, []))
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    def count(self) -> int:
+        with self.lock:
+            return sum(len(a) for parts in self.batches.values() for a in parts)
+
+    def last_health(self) -> IngestHealth | None:
+        with self.lock:
+            return self.health[-1] if self.health else None
+
+
+@pytest.fixture
+def ingest(anchor, zsession):
+    """A running ingest on a free UDP port, and a collector that has heard its health."""
+    port = free_port(socket.SOCK_DGRAM)
+    env = service_env(anchor, KINESTREAM_INGEST_HEALTH_PERIOD_S="0.2")
+    col = Collector(zsession)
+    proc = kinestream(
+        ["ingest", "--host", "127.0.0.1", "--port", str(port), "--site", SITE], env=env
+    )
+    try:
+        assert wait_for(lambda: col.last_health() is not None, timeout=30), stop(proc)
+        yield proc, port, col
+    finally:
+        out = stop(proc)
+        assert "Traceback" not in out, out
+
+
+def send(port: int, datagrams: list[bytes]) -> tuple[int, int]:
+    """Send to the ingest; returns the wall-clock window (ns) around the sending."""
+    t0 = time.time_ns()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for i, d in enumerate(datagrams):
+            s.sendto(d, ("127.0.0.1", port))
+            if i % 50 == 49:
+                time.sleep(0.002)  # a modest pace: this test is about content, not speed
+    return t0, time.time_ns()
+
+
+def health_when(col: Collector, cond, timeout: float = 20.0) -> IngestHealth:
+    assert wait_for(lambda: (h := col.last_health()) is not None and cond(h), timeout=timeout), (
+        col.last_health()
+    )
+    h = col.last_health()
+    assert h is not None
+    return h
+
+
+def sensors_of(h: IngestHealth) -> dict[tuple[str, int], object]:
+    return {(s.unit, s.sensor): s for s in h.sensors}
+
+
+# --- (1) known records -> exactly those samples, in SI units ------------------------------------
+def test_known_records_arrive_exactly_in_si(ingest) -> None:
+    _, port, col = ingest
+    rng = np.random.default_rng(7)
+    expected: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
+    datagrams: list[bytes] = []
+    unit = "imocap-3f2a9c"
+    for k in range(120):  # two sensors per datagram, kind R, seq wrapping at 2^32
+        lines = []
+        t_us = 20_000_000 + k * 16_667
+        for sensor in (0, 1):
+            seq = (SEQ_MOD - 60 + k) % SEQ_MOD
+            v = rng.uniform(-1, 1, 9) * [2, 2, 2, 300, 300, 300, 60, 60, 60]
+            txt = [f"{x:.6g}" for x in v]
+            f = [float(x) for x in txt]
+            lines.append(f"IMC1,{unit},{sensor},{seq},{t_us},R,{','.join(txt)}")
+            e = expected[keys.unit_imu(SITE, unit, sensor)]
+            e["seq"].append(seq)
+            e["t_us"].append(t_us)
+            e["acc"].append([x * G for x in f[:3]])
+            e["gyr"].append([x * DEG for x in f[3:6]])
+            e["mag"].append(f[6:])
+        if k % 10 == 3:  # a bad record beside the good ones: only it is rejected
+            lines.insert(1, f"IMC1,{unit},0,{k},{t_us},R,nan,0,0,0,0,0,0,0,0")
+        datagrams.append(("\r\n" if k % 2 else "\n").join(lines).encode())
+    for k in range(40):  # kind Q on one sensor, kind E on another, same datagram
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        qt = [repr(float(x)) for x in q]
+        eul = [f"{x:.4f}" for x in rng.uniform([-180, -89, -180], [180, 89, 180])]
+        t_us = 1_000 + k * 8_333
+        datagrams.append(
+            f"IMC1,unit-B,4,{k},{t_us},Q,{','.join(qt)}\nIMC1,unit-B,5,{k},{t_us},E,{','.join(eul)}\n".encode()
+        )
+        eq = expected[keys.unit_device_quat(SITE, "unit-B", 4)]
+        eq["seq"].append(k), eq["t_us"].append(t_us), eq["quat"].append([float(x) for x in qt])
+        ee = expected[keys.unit_device_euler(SITE, "unit-B", 5)]
+        ee["seq"].append(k), ee["t_us"].append(t_us)
+        ee["euler"].append([float(x) * DEG for x in eul])
+    datagrams.append(b"IMC1,unit-B,9,0,5,S,battery=87,rate=60,mode=STA")
+    datagrams.append(b"IMC1,unit-B,4,3,4,Q,1,0,0,0\n" * 60)  # > 1472 bytes: rejected whole
+    datagrams.append(b"IMC1,unit-B,4,99,9,Q,2,0,0,0\nIMC1,unit-B,\xff,1,2,Q,1,0,0,0")
+    t0, t1 = send(port, datagrams)
+
+    n_samples = sum(len(e["seq"]) for e in expected.values())
+    assert wait_for(lambda: col.count() >= n_samples and col.status, timeout=20), col.count()
+    time.sleep(0.3)  # nothing more may come
+    assert col.count() == n_samples
+    assert set(col.batches) == set(expected)
+    for key, e in expected.items():
+        got = col.samples(key)
+        assert got["seq"].tolist() == e["seq"], key
+        assert got["t_us"].tolist() == e["t_us"], key
+        assert ((got["t_host_ns"] >= t0) & (got["t_host_ns"] <= time.time_ns())).all()
+        for name in ("acc", "gyr", "mag", "quat", "euler"):
+            if name in e:
+                np.testing.assert_array_equal(got[name], np.array(e[name]), err_msg=key)
+    (st,) = col.status
+    assert (st.unit, st.seq, st.t_us, st.fields) == (
+        "unit-B", 0, 5, {"battery": "87", "rate": "60", "mode": "STA"}
+    )  # fmt: skip
+    assert t0 <= st.t_host_ns <= t1 + 1_000_000_000
+    h = health_when(col, lambda h: h.datagrams == len(datagrams))
+    assert h.rejected == {"bad_number": 12, "oversize": 60, "quat_norm": 1, "non_ascii": 1}
+    assert h.oversize_datagrams == 1
+    assert h.records == n_samples + 1  # + the status record
+    c = sensors_of(h)
+    assert (c[unit, 0].received, c[unit, 0].lost, c[unit, 0].kind) == (120, 0, "R")
+    assert (c["unit-B", 4].kind, c["unit-B", 5].kind, c["unit-B", 5].received) == ("Q", "E", 40)
+
+
+# --- (2) injected loss, duplication, reordering, reboot: exact counters -------------------------
+def reference_counts(wire: list[int]) -> dict[str, int]:
+    """Counters of a stream given as unwrapped positions in wire order (no reboot)."""
+    seen: set[int] = set()
+    newest, dup, late = None, 0, 0
+    for k in wire:
+        if k in seen:
+            dup += 1
+            continue
+        late += newest is not None and k < newest
+        seen.add(k)
+        newest = k if newest is None else max(newest, k)
+    return {"received": len(seen), "lost": max(seen) - min(seen) + 1 - len(seen),
+            "duplicate": dup, "late": late}  # fmt: skip
+
+
+def test_loss_dup_reorder_counters_are_exact(ingest) -> None:
+    _, port, col = ingest
+    n, start = 600, SEQ_MOD - 250  # wraps
+    sent = [k for k in range(n) if k % 23 != 5]  # loss
+    i = 0
+    while i + 1 < len(sent):  # adjacent swaps
+        if sent[i] % 29 == 10:
+            sent[i], sent[i + 1] = sent[i + 1], sent[i]
+            i += 2
+        else:
+            i += 1
+    wire = [x for k in sent for x in ([k, k] if k % 17 == 3 else [k])]  # duplicates
+    want = reference_counts(wire)
+    assert want["lost"] > 20 and want["duplicate"] > 20 and want["late"] > 10  # a real test
+
+    def line(k: int, seq: int, t_us: int) -> bytes:
+        return f"IMC1,lossy,3,{seq},{t_us},R,0,0,1,0.5,0,0,20,0,-40".encode()
+
+    datagrams = [line(k, (start + k) % SEQ_MOD, 5_000_000 + k * 8_333) for k in wire]
+    # Then the unit reboots: seq from 0, its clock from ~0.
+    datagrams += [line(0, s, 300_000 + s * 8_333) for s in range(50)]
+    send(port, datagrams)
+    total = want["received"] + 50
+    h = health_when(
+        col, lambda h: sum(s.received + s.duplicate for s in h.sensors) >= total + want["duplicate"]
+    )
+    (c,) = h.sensors
+    assert (c.unit, c.sensor) == ("lossy", 3)
+    assert (c.received, c.lost, c.duplicate, c.late, c.reboots) == (
+        total, want["lost"], want["duplicate"], want["late"], 1
+    )  # fmt: skip
+    assert c.last_t_us == 300_000 + 49 * 8_333
+    got = col.samples(keys.unit_imu(SITE, "lossy", 3))
+    first_copies = list(dict.fromkeys(wire))  # wire order without the duplicates
+    assert got["seq"].tolist() == [(start + k) % SEQ_MOD for k in first_copies] + list(range(50))
+
+
+# --- (3) the simulator into ingest ---------------------------------------------------------------
+SIMULATOR = ROOT / "services" / "simulator" / "app.py"
+
+
+def unwrap_span(seqs: list[int]) -> int:
+    """Positions from first to last sent, across the 2^32 wrap (seqs in wire order)."""
+    p = [((s - seqs[0] + 2**31) % SEQ_MOD) - 2**31 for s in seqs]
+    return max(p) - min(p) + 1
+
+
+@pytest.mark.skipif(not SIMULATOR.exists(), reason="the simulator is not there yet")
+def test_simulator_into_ingest(ingest, tmp_path: Path) -> None:
+    _, port, col = ingest
+    summary, sent_log = tmp_path / "summary.json", tmp_path / "sent.txt"
+    sim = subprocess.run(
+        [sys.executable, "-m", "services.cli", "simulate", "--port", str(port), "--speed", "max",
+         "--duration", "5", "--loss", "0.02", "--dup", "0.02", "--reorder", "0.02", "--seed", "3",
+         "--summary-json", str(summary), "--sent-log", str(sent_log)],
+        cwd=ROOT, capture_output=True, text=True, timeout=45,
+    )  # fmt: skip
+    assert sim.returncode == 0, sim.stdout + sim.stderr
+    s = json.loads(summary.read_text())
+    lines = sent_log.read_text().splitlines()
+    assert len(lines) == s["records"]
+    # What the wire carried, per sensor: seq in wire order; data lines by seq.
+    wire_seqs: dict[tuple[str, int], list[int]] = defaultdict(list)
+    data: dict[tuple[str, int], dict[int, list[str]]] = defaultdict(dict)
+    for ln in lines:
+        f = ln.split(",")
+        key = (f[1], int(f[2]))
+        wire_seqs[key].append(int(f[3]))
+        if f[5] == "R":
+            data[key][int(f[3])] = f
+    expected = {}
+    for u in s["units"]:
+        for sen in u["sensors"]:
+            key = (u["unit"], sen["sensor"])
+            # Losses before the first or after the last record sent cannot be seen as gaps.
+            unseen = sen["generated"] - unwrap_span(wire_seqs[key])
+            expected[key] = (sen["sent_unique"], sen["dropped"] - unseen, sen["duplicated"],
+                             sen["reordered"], 0)  # fmt: skip
+    assert sum(e[1] for e in expected.values()) > 0 and sum(e[2] for e in expected.values()) > 0
+
+    h = health_when(
+        col, lambda h: sum(x.received + x.duplicate for x in h.sensors) >= len(lines), timeout=30
+    )
+    got = {
+        (x.unit, x.sensor): (x.received, x.lost, x.duplicate, x.late, x.reboots) for x in h.sensors
+    }
+    assert got == expected
+    assert h.rejected == {} and h.datagrams == s["datagrams"] and h.records == s["records"]
+    # Every unique R record arrived once, in SI units.
+    for (unit, sensor), by_seq in data.items():
+        arr = col.samples(keys.unit_imu(SITE, unit, sensor))
+        assert sorted(arr["seq"].tolist()) == sorted(by_seq)
+        for row in arr:
+            f = [float(x) for x in by_seq[int(row["seq"])][6:]]
+            assert row["t_us"] == int(by_seq[int(row["seq"])][4])
+            np.testing.assert_array_equal(row["acc"], np.array(f[:3]) * G)
+            np.testing.assert_array_equal(row["gyr"], np.array(f[3:6]) * DEG)
+            np.testing.assert_array_equal(row["mag"], f[6:])
+    status_sent = {(ln.split(",")[1], int(ln.split(",")[3])) for ln in lines if ",S," in ln}
+    assert sorted((x.unit, x.seq) for x in col.status) == sorted(status_sent)

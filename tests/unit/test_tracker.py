@@ -1,0 +1,312 @@
+"""Per-sensor seq accounting: exact counts with loss, duplicates, reordering, wrap and reboots;
+batching and the rejection log."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from services.ingest.batcher import Batcher, DrainPolicy
+from services.ingest.health import IngestStats, RejectLog
+from services.ingest.protocol import parse_datagram, parse_datagrams
+from services.ingest.tracker import SEQ_MOD, SeqTracker, TrackerSet
+
+PERIOD_US = 16_667  # 60 Hz
+
+
+def feed(tr: SeqTracker, seq, t_us=None, *, chunks=None) -> np.ndarray:
+    seq = np.asarray(seq, dtype=np.int64) % SEQ_MOD
+    t_us = np.asarray(t_us if t_us is not None else seq * PERIOD_US, dtype=np.int64)
+    if chunks is None:
+        return tr.update(seq, t_us)
+    out, i = [], 0
+    for n in chunks:
+        out.append(tr.update(seq[i : i + n], t_us[i : i + n]))
+        i += n
+    out.append(tr.update(seq[i:], t_us[i:]))
+    return np.concatenate(out)
+
+
+def counts(tr: SeqTracker) -> tuple[int, int, int, int, int]:
+    c = tr.counts
+    return c.received, c.lost, c.duplicate, c.late, c.reboots
+
+
+def test_in_order_stream() -> None:
+    tr = SeqTracker()
+    assert feed(tr, range(100, 200)).all()
+    assert counts(tr) == (100, 0, 0, 0, 0)
+    assert tr.counts.last_t_us == 199 * PERIOD_US
+
+
+def test_loss_gaps() -> None:
+    tr = SeqTracker()
+    feed(tr, [0, 1, 2, 5, 6, 10])  # 3, 4 and 7, 8, 9 missing
+    assert counts(tr) == (6, 5, 0, 0, 0)
+
+
+def test_duplicates_are_dropped() -> None:
+    tr = SeqTracker()
+    keep = feed(tr, [0, 1, 1, 2, 0, 3, 3, 3])
+    assert keep.tolist() == [True, True, False, True, False, True, False, False]
+    assert counts(tr) == (4, 0, 4, 0, 0)
+
+
+def test_late_record_uncounts_loss() -> None:
+    tr = SeqTracker()
+    keep = feed(tr, [0, 2, 1, 3, 5, 4, 4])
+    assert keep.tolist() == [True] * 6 + [False]
+    assert counts(tr) == (6, 0, 1, 2, 0)
+
+
+def test_late_before_the_first_record() -> None:
+    tr = SeqTracker()
+    feed(tr, [11, 10, 12, 8])  # 10 and 8 arrive after a newer one; 9 never does
+    assert counts(tr) == (4, 1, 0, 2, 0)
+
+
+def test_wrap_around_is_not_loss() -> None:
+    tr = SeqTracker()
+    start = SEQ_MOD - 3
+    seq = np.arange(start, start + 8)  # ..., 2^32-1, 0, 1, ...
+    t = (np.arange(8) + 1000) * PERIOD_US
+    feed(tr, seq, t)
+    assert counts(tr) == (8, 0, 0, 0, 0)
+    # loss, a duplicate and a late record across the wrap
+    tr = SeqTracker()
+    order = [SEQ_MOD - 2, 0, SEQ_MOD - 1, 0, 3]
+    t = [(s - (SEQ_MOD - 2)) % SEQ_MOD * PERIOD_US for s in order]
+    keep = feed(tr, order, t)
+    assert keep.tolist() == [True, True, True, False, True]
+    assert counts(tr) == (4, 2, 1, 1, 0)  # 1 and 2 lost
+
+
+def test_reboot_seq_restarts_and_time_goes_back() -> None:
+    tr = SeqTracker()
+    feed(tr, range(5000, 5100), np.arange(100) * PERIOD_US + 60_000_000)
+    keep = feed(tr, range(0, 10), np.arange(10) * PERIOD_US + 500_000)  # power cycle
+    assert keep.all()
+    assert counts(tr) == (110, 0, 0, 0, 1)
+    feed(tr, [12], [500_000 + 12 * PERIOD_US])
+    assert (tr.counts.lost, tr.counts.reboots) == (2, 1)  # 10, 11: the new epoch is tracked
+
+
+def test_reboot_seq_forward_time_back() -> None:
+    tr = SeqTracker()
+    feed(tr, [10, 11, 12], [10_000_000, 10_016_667, 10_033_333])
+    feed(tr, [400], [2_000])  # random new start ahead of the old seq, clock restarted
+    assert counts(tr) == (4, 0, 0, 0, 1)
+
+
+def test_reboot_short_uptime_same_seq_other_time() -> None:
+    tr = SeqTracker()
+    feed(tr, [0, 1, 2, 3], [100, 16_767, 33_434, 50_101])
+    feed(tr, [0, 1], [120, 16_787])  # seq 0 seen, but with another t_us: a restart
+    assert counts(tr) == (6, 0, 0, 0, 1)
+
+
+def test_behind_by_a_window_is_a_reboot() -> None:
+    tr = SeqTracker(window=64)
+    feed(tr, range(1000, 1100))
+    feed(tr, [1099 - 63])  # the oldest position still remembered: a duplicate
+    assert (tr.counts.duplicate, tr.counts.reboots) == (1, 0)
+    feed(tr, [1099 - 64])  # seen long ago or not: too old to tell -> a restart
+    assert tr.counts.reboots == 1
+
+
+def test_late_record_must_fit_in_time() -> None:
+    tr = SeqTracker()
+    feed(tr, [0, 1, 3, 4], [0, 100, 300, 400])
+    feed(tr, [2], [250])  # fits between 1 (100) and 3 (300): late
+    assert counts(tr) == (5, 0, 0, 1, 0)
+    tr = SeqTracker()
+    feed(tr, [0, 1, 3, 4], [0, 100, 300, 400])
+    feed(tr, [2], [50])  # earlier than seq 1: cannot be seq 2 of this run
+    assert tr.counts.reboots == 1
+
+
+def test_window_validation() -> None:
+    with pytest.raises(ValueError):
+        SeqTracker(window=0)
+
+
+# --- property: an independent reference model --------------------------------------------------
+@st.composite
+def impaired_streams(draw):
+    """(wire seq list, expected counts) for a stream with loss, duplication and adjacent swaps."""
+    n = draw(st.integers(1, 300))
+    start = draw(st.one_of(st.integers(0, SEQ_MOD - 1), st.integers(SEQ_MOD - 300, SEQ_MOD - 1)))
+    flags = draw(st.lists(st.integers(0, 9), min_size=n, max_size=n))
+    sent = [i for i in range(n) if flags[i] != 0]  # 0: dropped
+    i = 0
+    while i + 1 < len(sent):  # 1: swapped with its successor (never overlapping)
+        if flags[sent[i]] == 1:
+            sent[i], sent[i + 1] = sent[i + 1], sent[i]
+            i += 2
+        else:
+            i += 1
+    wire = []
+    for k in sent:
+        wire += [k, k] if flags[k] == 2 else [k]  # 2: duplicated
+    # Reference on the unwrapped axis: no wrap, no window, no clocks.
+    seen: set[int] = set()
+    newest, dup, late = None, 0, 0
+    for k in wire:
+        if k in seen:
+            dup += 1
+            continue
+        if newest is not None and k < newest:
+            late += 1
+        seen.add(k)
+        newest = k if newest is None else max(newest, k)
+    lost = (max(seen) - min(seen) + 1 - len(seen)) if seen else 0
+    expect = (len(seen), lost, dup, late, 0)
+    seq = [(start + k) % SEQ_MOD for k in wire]
+    t = [1_000_000 + k * PERIOD_US for k in wire]
+    return seq, t, expect, draw(st.lists(st.integers(0, 40), max_size=8))
+
+
+@settings(max_examples=150, deadline=None)
+@given(impaired_streams())
+def test_counts_match_reference_model(stream) -> None:
+    seq, t, expect, chunks = stream
+    tr = SeqTracker()
+    keep = feed(tr, seq, t, chunks=chunks)
+    assert counts(tr) == expect
+    assert int((~keep).sum()) == expect[2]  # exactly the duplicates are dropped
+    # One record at a time gives the same result as vectorised runs.
+    one = SeqTracker()
+    keep1 = [bool(one.update(np.array([s]), np.array([u]))[0]) for s, u in zip(seq, t, strict=True)]
+    assert counts(one) == expect and keep1 == keep.tolist()
+
+
+# --- TrackerSet over parsed drains --------------------------------------------------------------
+def rec(unit: str, sensor: int, seq: int, kind: str = "R") -> str:
+    vals = {"R": "0,0,1,0,0,0,20,0,-40", "Q": "1,0,0,0", "S": "battery=80"}[kind]
+    return f"IMC1,{unit},{sensor},{seq},{seq * PERIOD_US},{kind},{vals}"
+
+
+def test_trackerset_merges_kinds_in_wire_order_and_drops_duplicates() -> None:
+    spec = [("u", 0, 10, "R"), ("u", 0, 11, "S"), ("u", 0, 12, "R"), ("u", 1, 10, "R"),
+            ("u", 0, 11, "S"), ("u", 0, 12, "R"), ("u", 1, 10, "R"), ("v", 0, 5, "Q")]  # fmt: skip
+    lines = [rec(*x) for x in spec]
+    p = parse_datagrams([ln.encode() for ln in lines], t_host_ns=list(range(len(lines))))
+    ts = TrackerSet()
+    assert ts.apply(p) == 3
+    assert p.batches[("u", 0, "R")]["seq"].tolist() == [10, 12]
+    assert p.batches[("u", 0, "R")]["t_host_ns"].tolist() == [0, 2]
+    assert p.batches[("u", 1, "R")]["seq"].tolist() == [10]
+    assert [s.seq for s in p.status] == [11]
+    c = {(x.unit, x.sensor): x for x in ts.counters()}
+    assert (c["u", 0].received, c["u", 0].lost, c["u", 0].duplicate, c["u", 0].kind) == (
+        3,
+        0,
+        2,
+        "R",
+    )
+    assert (c["u", 1].received, c["u", 1].duplicate) == (1, 1)
+    assert (c["v", 0].kind, c["v", 0].received) == ("Q", 1)
+
+
+def test_trackerset_counts_across_drains() -> None:
+    ts = TrackerSet()
+    for seqs in ([0, 1, 3], [2, 5], [5, 6]):
+        p = parse_datagram("\n".join(rec("u", 0, s) for s in seqs).encode())
+        ts.apply(p)
+    (c,) = ts.counters()
+    assert (c.received, c.lost, c.duplicate, c.late) == (6, 1, 1, 1)
+
+
+# --- batching -----------------------------------------------------------------------------------
+def test_batcher_concatenates_and_splits() -> None:
+    b = Batcher(max_batch=4)
+    for seqs in ([1, 2, 3], [4, 5, 6]):
+        p = parse_datagram("\n".join(rec("u", 0, s) for s in seqs).encode())
+        b.add_all(p.batches)
+    assert b.pending == 6
+    out = b.take()
+    assert [(k, kind.name, a["seq"].tolist()) for k, kind, a in out] == [
+        (("u", 0, "R"), "imu", [1, 2, 3, 4]),
+        (("u", 0, "R"), "imu", [5, 6]),
+    ]
+    assert b.pending == 0 and b.take() == []
+    with pytest.raises(ValueError):
+        Batcher(max_batch=0)
+
+
+def test_drain_policy() -> None:
+    pol = DrainPolicy(flush_ms=5.0, max_datagrams=10)
+    assert not pol.done(datagrams=9, elapsed_ns=4_999_999)
+    assert pol.done(datagrams=10, elapsed_ns=0)
+    assert pol.done(datagrams=1, elapsed_ns=5_000_000)
+
+
+# --- statistics and the rate-limited log --------------------------------------------------------
+def test_stats_report() -> None:
+    p = parse_datagram(
+        ("\n".join([rec("u", 0, 1), rec("u", 0, 1), "junk", "IMC1,u,0,2,3,R,nan"])).encode()
+    )
+    valid = p.accepted
+    ts = TrackerSet()
+    ts.apply(p)
+    stats = IngestStats()
+    stats.add(p, valid=valid)
+    h = stats.report(site="s", instance="0", t_ns=5, uptime_s=1.0, trackers=ts)
+    assert (h.datagrams, h.records, h.rejected) == (1, 2, {"bad_magic": 1, "field_count": 1})
+    assert (h.sensors[0].received, h.sensors[0].duplicate) == (1, 1)
+
+
+def test_reject_log_one_line_per_reason_per_period() -> None:
+    log = RejectLog(period_s=10.0)
+    bad = parse_datagram(b"junk\nIMC1,u,0,1,2,R,nan,0,0,0,0,0,0,0,0")
+    log.add(bad, sources=["10.0.0.7:5000"])
+    first = log.lines(100.0)
+    assert len(first) == 2 and "10.0.0.7:5000" in first[0] and "[bad_magic]" in first[0]
+    for _ in range(50):
+        log.add(bad, sources=["10.0.0.7:5000"])
+    assert log.lines(105.0) == []  # within the period: nothing
+    later = log.lines(110.0)
+    assert len(later) == 2 and later[0].startswith("rejected 50 record(s) [bad_magic]")
+    assert log.lines(200.0) == []  # nothing pending
+
+
+def test_sensor_limit_bounds_memory() -> None:
+    ts = TrackerSet(max_sensors=2)
+    lines = [rec("a", 0, 1), rec("b", 0, 1), rec("c", 0, 1), rec("c", 0, 2, "S"), rec("a", 0, 2)]
+    p = parse_datagram("\n".join(lines).encode())
+    assert ts.apply(p) == 0
+    assert set(p.batches) == {("a", 0, "R"), ("b", 0, "R")} and p.status == []
+    assert p.rejected == {"sensor_limit": 2}
+    assert p.accepted == 3 and len(ts.trackers) == 2
+    p = parse_datagram(rec("a", 0, 3).encode())  # known sensors keep working
+    ts.apply(p)
+    assert p.accepted == 1 and ts.tracker("a", 0).counts.received == 3
+
+
+# --- settings -----------------------------------------------------------------------------------
+def test_settings_layering(tmp_path, monkeypatch) -> None:
+    from schemas.errors import ConfigError
+    from schemas.settings import load_settings
+    from services.ingest.settings import IngestSettings
+
+    clinic = tmp_path / "clinic.toml"
+    clinic.write_text(
+        'site = "clinic-a"\n[ingest]\nhost = "127.0.0.1"\nport = 7711\nflush_ms = 2\n'
+    )
+    s = load_settings(IngestSettings, config=clinic)
+    assert (s.site, s.host, s.port, s.flush_ms, s.rcvbuf) == (
+        "clinic-a",
+        "127.0.0.1",
+        7711,
+        2,
+        4 << 20,
+    )
+    monkeypatch.setenv("KINESTREAM_INGEST_PORT", "7722")
+    assert load_settings(IngestSettings, config=clinic).port == 7722
+    assert load_settings(IngestSettings, config=clinic, port=7733).port == 7733
+    monkeypatch.delenv("KINESTREAM_INGEST_PORT")
+    clinic.write_text('site = "clinic-a"\n[ingest]\nport = 70000\n')
+    with pytest.raises(ConfigError, match="port"):
+        load_settings(IngestSettings, config=clinic)
