@@ -1,0 +1,701 @@
+"""The recorder's logic between the Zenoh edge and the files: route, sessions, channels.
+
+`Recorder.handle(key, payload, recv_ns)` takes one Zenoh sample exactly as received; `tick()`
+flushes chunks and applies idle timeouts; `close()` ends every session. No Zenoh here, so the
+benchmark and the tests drive it directly.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+
+import numpy as np
+
+from schemas import keys
+from schemas.batches import (
+    DEVICE_EULER,
+    DEVICE_QUAT,
+    IMU,
+    JOINT,
+    ORIENTATION,
+    SEGMENT,
+    BatchKind,
+    decode,
+)
+from schemas.config import ClinicConfig
+from schemas.errors import BatchDecodeError, MessageDecodeError
+from schemas.joints import split_joint_id
+from schemas.messages import (
+    Analytics,
+    Calibration,
+    FusionHealth,
+    IngestHealth,
+    KinematicsHealth,
+    Message,
+    SessionCommand,
+    SessionEvent,
+    SessionSummary,
+    UnitStatus,
+    from_bytes,
+)
+from schemas.recording import (
+    META_ASSIGNMENT,
+    META_SESSION,
+    META_SESSION_END,
+    VIEWER_WORLD_FRAME,
+    json_schema_name,
+    session_path,
+    viewer_imu_topic,
+    viewer_joint_topic,
+    viewer_mag_topic,
+    viewer_segment_topic,
+)
+from services.recorder import viewer_channels as vc
+from services.recorder.sessions import ALL_ACTIVE, BedRouter, Close, Open, SessionManager
+from services.recorder.settings import RecorderSettings
+from services.recorder.writer import SessionWriteError, SessionWriter
+
+log = logging.getLogger("kinestream.recorder")
+_VIEWER_BLOCK = 4096  # samples pending before the viewer channels are derived anyway
+
+_UNIT_BATCHES = {"imu": IMU, "quat": DEVICE_QUAT, "euler": DEVICE_EULER, "orientation": ORIENTATION}
+_BED_BATCHES = {"segment": SEGMENT, "joint": JOINT}
+_BED_JSON: dict[str, type[Message]] = {
+    "calibration": Calibration,
+    "analytics": Analytics,
+    "event": SessionEvent,
+    "summary": SessionSummary,
+    "command": SessionCommand,
+}
+_HEALTH: dict[str, type[Message]] = {
+    "ingest": IngestHealth,
+    "fusion": FusionHealth,
+    "kinematics": KinematicsHealth,
+}
+
+
+def software_version() -> str:
+    try:
+        return importlib_metadata.version("kinestream")
+    except importlib_metadata.PackageNotFoundError:
+        return "0+unknown"
+
+
+def _concat(arrs: list[np.ndarray]) -> np.ndarray:
+    """Join batches of one dtype (np.concatenate re-derives structured dtypes: 10x slower)."""
+    if len(arrs) == 1:
+        return arrs[0]
+    return np.frombuffer(b"".join(a.tobytes() for a in arrs), dtype=arrs[0].dtype)
+
+
+@dataclass
+class Route:
+    """What to do with one key (computed once per key)."""
+
+    beds: tuple[str, ...]
+    what: str  # "batch", "json", "command", "summary", "skip"
+    kind: BatchKind | None = None
+    model: type[Message] | None = None
+    time_field: str = "t_ns"
+    viewer: str = ""  # "imu", "segment", "joint" or ""
+    frame_id: str = ""  # unit/sensor, for the Imu viewer channel
+    name: str = ""  # segment or joint id
+    names: tuple[str, ...] = ()  # joint motion columns
+
+
+def classify(key: str, beds: tuple[str, ...]) -> Route:
+    try:
+        p = keys.parse(key)
+    except ValueError:
+        return Route((), "skip")
+    scope, leaf = p["scope"], p.get("leaf", "")
+    if scope == "unit":
+        if "sensor" in p and leaf in _UNIT_BATCHES:
+            kind = _UNIT_BATCHES[leaf]
+            tf = "t_ns" if kind is ORIENTATION else "t_host_ns"
+            viewer = "imu" if kind is IMU else ""
+            return Route(
+                beds,
+                "batch",
+                kind,
+                time_field=tf,
+                viewer=viewer,
+                frame_id=f"{p['unit']}/{p['sensor']}",
+            )
+        if leaf == "status":
+            return Route(beds, "json", model=UnitStatus)
+        return Route((), "skip")
+    if scope == "bed":
+        if leaf in _BED_BATCHES and "name" in p:
+            kind = _BED_BATCHES[leaf]
+            if kind is JOINT:
+                try:
+                    side, joint = split_joint_id(p["name"])
+                except ValueError:
+                    return Route(beds, "batch", kind, name=p["name"])
+                return Route(
+                    beds,
+                    "batch",
+                    kind,
+                    viewer="joint",
+                    name=p["name"],
+                    names=tuple(joint.columns(side)),
+                )
+            return Route(beds, "batch", kind, viewer="segment", name=p["name"])
+        model = _BED_JSON.get(leaf)
+        if model is SessionCommand:
+            return Route(beds, "command", model=model)
+        if model is SessionSummary:
+            return Route(beds, "summary", model=model)
+        if model is not None:
+            return Route(beds, "json", model=model)
+        return Route((), "skip")
+    if scope == "health":
+        return Route(beds, "json", model=_HEALTH.get(p.get("service", "")))
+    return Route((), "skip")
+
+
+@dataclass
+class TopicStats:
+    samples: int = 0
+    messages: int = 0
+    first_ns: int = 0
+    last_ns: int = 0
+
+
+@dataclass
+class Session:
+    """One open bed session: its writer and what the summary needs."""
+
+    bed: str
+    session_id: str
+    writer: SessionWriter | None  # None: the file could not be created
+    patient: str
+    start_ns: int
+    viewer: bool
+    imu_decimation: int
+    topics: dict[str, TopicStats] = field(default_factory=dict)
+    channels: dict[str, int] = field(default_factory=dict)
+    layout: vc.SegmentLayout = field(default_factory=vc.SegmentLayout)
+    imu_seen: dict[str, int] = field(default_factory=dict)
+    analytics: dict[str, Analytics] = field(default_factory=dict)
+    calibration: Calibration | None = None
+    lost_first: dict[str, int] = field(default_factory=dict)
+    lost_last: dict[str, int] = field(default_factory=dict)
+    summary_seen: bool = False
+    trigger: str = ""  # what opened the session: "data" or "command"
+    pending: dict[str, tuple[Route, list, list]] = field(default_factory=dict)  # viewer blocks
+    pending_n: int = 0
+    dropped: int = 0  # messages not written because the file failed
+
+    @property
+    def ok(self) -> bool:
+        return self.writer is not None and not self.writer.failed
+
+
+class Recorder:
+    """Routes samples to bed sessions and writes them; one instance per recorder process."""
+
+    def __init__(
+        self,
+        settings: RecorderSettings,
+        *,
+        config: ClinicConfig | None = None,
+        mono: Callable[[], float] = time.monotonic,
+        wall_ns: Callable[[], int] = time.time_ns,
+    ) -> None:
+        self.settings = settings
+        self.site = settings.site
+        self.config = config
+        self.router = BedRouter(site=self.site, config=config, beds=settings.beds)
+        self.manager = SessionManager(
+            idle_timeout_s=settings.idle_timeout_s, summary_grace_s=settings.summary_grace_s
+        )
+        self.sessions: dict[str, Session] = {}
+        self._routes: dict[str, Route] = {}
+        self._schemas: dict[type[Message], dict] = {}
+        self._mono = mono
+        self._wall_ns = wall_ns
+        self.version = software_version()
+        self.on_assignment_event: Callable[[], None] | None = None
+        # Publishes the recorder's own session events and summaries (set by the Zenoh edge,
+        # which must not deliver them back to this process).
+        self.publish: Callable[[str, bytes], None] | None = None
+        self._trigger_ns: int | None = None
+        # counters (also for the logs at exit)
+        self.received = 0
+        self.unrouted = 0
+        self.decode_errors = 0
+        self.errors: list[str] = []
+        self.closed_files: list[tuple[Path, int, str]] = []  # path, messages, reason
+        self.failed_files: list[Path] = []  # files that hit a write error (partial content)
+
+    # --- configuration -------------------------------------------------------------------------
+    def set_config(self, config: ClinicConfig | None) -> None:
+        """A new sensor assignment (run time): new keys route by it; open sessions continue."""
+        self.config = config
+        self.router.set_config(config)
+        self._routes.clear()
+
+    def _route(self, key: str) -> Route:
+        r = self._routes.get(key)
+        if r is None:
+            r = self._routes[key] = classify(key, self.router.beds_for(key))
+        return r
+
+    # --- input ---------------------------------------------------------------------------------
+    def handle(self, key: str, payload: bytes, recv_ns: int) -> None:
+        """One Zenoh sample: key, payload bytes exactly as received, receive time (ns)."""
+        self.received += 1
+        r = self._route(key)
+        if not r.beds:
+            self.unrouted += 1
+            return
+        if r.what == "batch":
+            self._batch(key, r, payload, recv_ns)
+        elif r.what == "skip":
+            return
+        else:
+            self._json(key, r, payload, recv_ns)
+
+    def _batch(self, key: str, r: Route, payload: bytes, recv_ns: int) -> None:
+        try:
+            _, arr = decode(payload, expect=r.kind)
+        except BatchDecodeError as err:
+            self.decode_errors += 1
+            if self.decode_errors <= 10 or self.decode_errors % 1000 == 0:
+                log.warning("not recorded: invalid batch on %s: %s", key, err)
+            return
+        log_time = int(arr[r.time_field][0]) if len(arr) else recv_ns
+        now = self._mono()
+        for bed in r.beds:
+            actions = self.manager.on_data(bed, now)
+            if actions:
+                self._trigger_ns = log_time  # the session starts at its first sample
+                for action in actions:
+                    self._apply(action)
+                self._trigger_ns = None
+            s = self.sessions.get(bed)
+            if s is not None:
+                self._write_batch(s, key, r, payload, arr, log_time, recv_ns)
+
+    def _json(self, key: str, r: Route, payload: bytes, recv_ns: int) -> None:
+        msg: Message | None = None
+        if r.model is not None:
+            try:
+                msg = from_bytes(r.model, payload)
+            except MessageDecodeError as err:
+                self.decode_errors += 1
+                log.warning("recording %s without schema: %s", key, err)
+        t = getattr(msg, "t_ns", None) or getattr(msg, "t_host_ns", None)
+        log_time = int(t) if isinstance(t, int) and t > 0 else recv_ns
+        beds = tuple(self.manager.active_beds()) if r.beds == (ALL_ACTIVE,) else r.beds
+        now = self._mono()
+        for bed in beds:
+            if r.what == "command" and isinstance(msg, SessionCommand):
+                for action in self.manager.on_command(bed, msg, now):
+                    self._apply(action)
+            s = self.sessions.get(bed)
+            if s is not None:
+                self._write_json(
+                    s, key, r.model if msg is not None else None, payload, log_time, recv_ns
+                )
+                self._note(s, msg)
+            # A summary for this very session (its id was announced by our start event)
+            # closes it; any other summary is only recorded.
+            mine = s is not None and getattr(msg, "session_id", None) == s.session_id
+            if r.what == "summary" and mine:
+                s.summary_seen = True
+                for action in self.manager.on_summary(bed, now):
+                    self._apply(action)
+        if isinstance(msg, SessionEvent) and msg.kind == "assignment" and self.on_assignment_event:
+            self.on_assignment_event()
+
+    def _note(self, s: Session, msg: Message | None) -> None:
+        """Keep what the recorder's own summary needs."""
+        if isinstance(msg, Analytics):
+            s.analytics[msg.joint] = msg
+        elif isinstance(msg, Calibration):
+            if msg.ok or s.calibration is None or not s.calibration.ok:
+                s.calibration = msg
+        elif isinstance(msg, IngestHealth) and self.config is not None:
+            mine = {(a.unit, a.sensor) for a in self._bed_sensors(s.bed)}
+            for c in msg.sensors:
+                if (c.unit, c.sensor) in mine:
+                    k = f"{c.unit}/{c.sensor}"
+                    s.lost_first.setdefault(k, c.lost)
+                    s.lost_last[k] = c.lost
+
+    def _bed_sensors(self, bed: str) -> list:
+        try:
+            return list(self.config.bed(bed).sensors) if self.config is not None else []
+        except KeyError:
+            return []
+
+    # --- writing -------------------------------------------------------------------------------
+    def _write_batch(
+        self,
+        s: Session,
+        key: str,
+        r: Route,
+        payload: bytes,
+        arr: np.ndarray,
+        log_time: int,
+        recv_ns: int,
+    ) -> None:
+        st = s.topics.get(key)
+        if st is None:
+            st = s.topics[key] = TopicStats(first_ns=log_time)
+        st.messages += 1
+        st.samples += len(arr)
+        if len(arr):
+            st.last_ns = int(arr[r.time_field][-1])
+        if not s.ok:
+            s.dropped += 1
+            return
+        w = s.writer
+        try:
+            cid = s.channels.get(key)
+            if cid is None:
+                cid = s.channels[key] = w.batch_channel(key, r.kind)
+            w.write(key, cid, log_time=log_time, publish_time=recv_ns, data=payload)
+            if s.viewer and r.viewer and len(arr):
+                self._queue_viewer(s, r, arr, recv_ns)
+        except SessionWriteError as err:
+            self._failed(s, err)
+
+    def _queue_viewer(self, s: Session, r: Route, arr: np.ndarray, recv_ns: int) -> None:
+        """Viewer messages are derived in blocks (one numpy pass per topic for many batches);
+        `tick` and `close` flush them before the chunk closes, so crash safety is unchanged."""
+        q = s.pending.get(r.frame_id or r.name)
+        if q is None:
+            q = s.pending[r.frame_id or r.name] = (r, [], [])
+        q[1].append(arr)
+        q[2].append(np.full(len(arr), recv_ns, dtype=np.int64))
+        s.pending_n += len(arr)
+        if s.pending_n >= _VIEWER_BLOCK:
+            self._flush_viewer(s)
+
+    def _flush_viewer(self, s: Session) -> None:
+        if not s.pending or not s.ok:
+            s.pending.clear()
+            s.pending_n = 0
+            return
+        pending, s.pending, s.pending_n = s.pending, {}, 0
+        try:
+            segs = {}
+            for r, arrs, recvs in pending.values():
+                arr = _concat(arrs)
+                recv = np.concatenate(recvs) if len(recvs) > 1 else recvs[0]
+                if r.viewer == "segment":
+                    segs[r.name] = (arr, recv)
+                else:
+                    self._viewer_block(s, r, arr, recv)
+            if segs:
+                self._viewer_segments(s, segs)
+        except SessionWriteError as err:
+            self._failed(s, err)
+
+    def _channel(self, s: Session, topic: str, make: Callable[[], int]) -> int:
+        cid = s.channels.get(topic)
+        if cid is None:
+            cid = s.channels[topic] = make()
+        return cid
+
+    def _viewer_block(self, s: Session, r: Route, arr: np.ndarray, recv: np.ndarray) -> None:
+        w = s.writer
+        if r.viewer == "imu":
+            seen = s.imu_seen.get(r.frame_id, 0)
+            s.imu_seen[r.frame_id] = seen + len(arr)
+            keep = vc.decimate_mask(len(arr), start=seen, every=s.imu_decimation)
+            if not keep.all():
+                arr, recv = arr[keep], recv[keep]
+            if not len(arr):
+                return
+            t = arr["t_host_ns"]
+            unit, _, sensor = r.frame_id.partition("/")
+            topic = viewer_imu_topic(unit, sensor)
+            cid = self._channel(s, topic, lambda: w.ros2_channel(topic, vc.IMU))
+            payloads = vc.imu_cdr(t_ns=t, acc=arr["acc"], gyr=arr["gyr"], frame_id=r.frame_id)
+            w.write_many(topic, cid, log_times=t, publish_times=recv, payloads=payloads)
+            mtopic = viewer_mag_topic(unit, sensor)
+            cid = self._channel(s, mtopic, lambda: w.ros2_channel(mtopic, vc.MAGNETIC_FIELD))
+            payloads = vc.magnetic_field_cdr(t_ns=t, mag_ut=arr["mag"], frame_id=r.frame_id)
+            w.write_many(mtopic, cid, log_times=t, publish_times=recv, payloads=payloads)
+        elif r.viewer == "joint":
+            topic = viewer_joint_topic(r.name)
+            cid = self._channel(s, topic, lambda: w.ros2_channel(topic, vc.JOINT_STATE))
+            t = arr["t_ns"]
+            payloads = vc.joint_state_cdr(
+                t_ns=t, positions_rad=arr["angles"][:, : len(r.names)], names=r.names
+            )
+            w.write_many(topic, cid, log_times=t, publish_times=recv, payloads=payloads)
+
+    def _viewer_segments(self, s: Session, segs: dict[str, tuple[np.ndarray, np.ndarray]]):
+        from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+
+        w = s.writer
+        origins = s.layout.origins({k: (a["t_ns"], a["quat"]) for k, (a, _) in segs.items()})
+        for name, (arr, recv) in segs.items():
+            topic = viewer_segment_topic(name)
+            cid = self._channel(
+                s, topic, lambda topic=topic: w.protobuf_channel(topic, FrameTransform)
+            )
+            t = arr["t_ns"]
+            payloads = vc.frame_transforms_packed(
+                t_ns=t,
+                quat_wxyz=arr["quat"],
+                translation_m=origins[name],
+                parent=VIEWER_WORLD_FRAME,
+                child=name,
+            )
+            w.write_many(topic, cid, log_times=t, publish_times=recv, payloads=payloads)
+
+    def _schema(self, model: type[Message]) -> dict:
+        sch = self._schemas.get(model)
+        if sch is None:
+            sch = self._schemas[model] = model.model_json_schema()
+        return sch
+
+    def _write_json(
+        self,
+        s: Session,
+        key: str,
+        model: type[Message] | None,
+        payload: bytes,
+        log_time: int,
+        recv_ns: int,
+    ) -> None:
+        st = s.topics.get(key)
+        if st is None:
+            st = s.topics[key] = TopicStats(first_ns=log_time)
+        st.messages += 1
+        st.last_ns = log_time
+        if not s.ok:
+            s.dropped += 1
+            return
+        w = s.writer
+        try:
+            cid = s.channels.get(key)
+            if cid is None:
+                if model is None:
+                    cid = w.json_channel(key, None, None)
+                else:
+                    cid = w.json_channel(key, json_schema_name(model), self._schema(model))
+                s.channels[key] = cid
+            w.write(key, cid, log_time=log_time, publish_time=recv_ns, data=payload)
+        except SessionWriteError as err:
+            self._failed(s, err)
+
+    def _failed(self, s: Session, err: SessionWriteError) -> None:
+        s.dropped += 1
+        msg = f"bed {s.bed}: {err}; this session's data is dropped, other beds keep recording"
+        self.errors.append(msg)
+        log.error("%s", msg)
+
+    # --- sessions ------------------------------------------------------------------------------
+    def _apply(self, action: Open | Close) -> None:
+        if isinstance(action, Open):
+            self._open(action)
+        else:
+            self._close(action)
+
+    def _patient(self, bed: str) -> str:
+        try:
+            return self.config.bed(bed).patient if self.config is not None else ""
+        except KeyError:
+            return ""
+
+    def _open(self, a: Open) -> None:
+        st = self.settings
+        path = session_path(st.data_dir, site=self.site, bed=a.bed, session_id=a.session_id)
+        start_ns = self._wall_ns()
+        if self._trigger_ns is not None:
+            start_ns = min(start_ns, self._trigger_ns)
+        writer: SessionWriter | None = None
+        try:
+            writer = SessionWriter(
+                path,
+                compression=st.compression,
+                chunk_period_s=st.chunk_period_s,
+                fsync=st.fsync,
+                clock=self._mono,
+            )
+        except SessionWriteError as err:
+            msg = f"bed {a.bed}: {err}; not recording this bed, other beds keep recording"
+            self.errors.append(msg)
+            log.error("%s", msg)
+        s = Session(
+            bed=a.bed,
+            session_id=a.session_id,
+            writer=writer,
+            patient=self._patient(a.bed),
+            start_ns=start_ns,
+            viewer=st.viewer_channels,
+            imu_decimation=st.imu_viewer_decimation,
+            trigger=a.trigger,
+        )
+        self.sessions[a.bed] = s
+        if writer is None:
+            return
+        try:
+            writer.metadata(META_SESSION, self._session_meta(s, trigger=a.trigger))
+            writer.metadata(META_ASSIGNMENT, self._assignment_meta(a.bed))
+        except SessionWriteError as err:
+            self._failed(s, err)
+            return
+        ev = SessionEvent(
+            site=self.site,
+            bed=a.bed,
+            t_ns=start_ns,
+            kind="start",
+            session_id=a.session_id,
+            detail=f"trigger={a.trigger}",
+        )
+        self._announce(s, keys.bed_event(self.site, a.bed), ev)
+        log.info("bed %s: session %s started (%s) -> %s", a.bed, a.session_id, a.trigger, path)
+
+    def _announce(self, s: Session, key: str, msg: Message) -> None:
+        """Write one of the recorder's own messages into the session and publish it."""
+        payload = msg.to_bytes()
+        t = getattr(msg, "t_ns", 0) or getattr(msg, "t_end_ns", 0) or self._wall_ns()
+        self._write_json(s, key, type(msg), payload, t, self._wall_ns())
+        if self.publish is not None:
+            try:
+                self.publish(key, payload)
+            except Exception as err:  # publishing is a courtesy; the file is what counts
+                log.warning("could not publish %s: %s", key, err)
+
+    def _session_meta(self, s: Session, *, trigger: str) -> dict:
+        return {
+            "site": self.site,
+            "bed": s.bed,
+            "patient": s.patient,
+            "session_id": s.session_id,
+            "software_version": self.version,
+            "start_ns": str(s.start_ns),
+            "trigger": trigger,
+        }
+
+    def _assignment_meta(self, bed: str) -> dict:
+        sensors = [a.model_dump(mode="json") for a in self._bed_sensors(bed)]
+        bed_json = ""
+        if self.config is not None:
+            try:
+                bed_json = self.config.bed(bed).model_dump_json()
+            except KeyError:
+                bed_json = ""
+        return {
+            "bed": bed_json,
+            "sensors": json.dumps(sensors),
+            "config": str(self.settings.config or ""),
+        }
+
+    def _rates(self, s: Session) -> dict[str, float]:
+        out = {}
+        for topic, st in s.topics.items():
+            if st.samples > 1 and st.last_ns > st.first_ns:
+                r = self._route(topic)
+                if r.what == "batch":
+                    out[topic] = round((st.samples - 1) / ((st.last_ns - st.first_ns) * 1e-9), 3)
+        return out
+
+    def _summary(self, s: Session, end_ns: int) -> SessionSummary:
+        firsts = [st.first_ns for st in s.topics.values() if st.first_ns]
+        lasts = [st.last_ns for st in s.topics.values() if st.last_ns]
+        samples = {
+            t: (st.samples if self._route(t).what == "batch" else st.messages)
+            for t, st in s.topics.items()
+        }
+        return SessionSummary(
+            site=self.site,
+            bed=s.bed,
+            patient=s.patient or "unknown",
+            session_id=s.session_id,
+            t_start_ns=min(firsts) if firsts else s.start_ns,
+            t_end_ns=max(lasts) if lasts else end_ns,
+            samples=samples,
+            loss={k: s.lost_last[k] - s.lost_first.get(k, 0) for k in s.lost_last},
+            analytics=list(s.analytics.values()),
+            calibration=s.calibration,
+        )
+
+    def _close(self, a: Close) -> None:
+        s = self.sessions.pop(a.bed, None)
+        if s is None:
+            return
+        end_ns = self._wall_ns()
+        w = s.writer
+        if w is None:
+            return
+        self._flush_viewer(s)
+        if w.failed:
+            with contextlib.suppress(SessionWriteError):
+                w.close()
+            self.failed_files.append(w.path)
+            return
+        source = "kinematics" if s.summary_seen else "recorder"
+        try:
+            ev = SessionEvent(
+                site=self.site,
+                bed=s.bed,
+                t_ns=end_ns,
+                kind="stop",
+                session_id=s.session_id,
+                detail=f"reason={a.reason}",
+            )
+            self._announce(s, keys.bed_event(self.site, s.bed), ev)
+            if not s.summary_seen:
+                self._announce(s, keys.bed_summary(self.site, s.bed), self._summary(s, end_ns))
+            w.metadata(
+                META_SESSION_END,
+                {
+                    "sample_rates": json.dumps(self._rates(s)),
+                    "end_ns": str(end_ns),
+                    "reason": a.reason,
+                    "summary_source": source,
+                    "samples": json.dumps({t: st.samples for t, st in s.topics.items()}),
+                    "dropped": str(s.dropped),
+                },
+            )
+            w.close()
+        except SessionWriteError as err:
+            self._failed(s, err)
+            with contextlib.suppress(SessionWriteError):
+                w.close()
+            self.failed_files.append(w.path)
+            return
+        n = sum(w.messages.values())
+        self.closed_files.append((w.path, n, a.reason))
+        log.info(
+            "bed %s: session %s closed (%s), %d messages -> %s",
+            s.bed,
+            s.session_id,
+            a.reason,
+            n,
+            w.path,
+        )
+
+    # --- time ----------------------------------------------------------------------------------
+    def tick(self) -> None:
+        """Flush chunks older than the chunk period; end idle and stopped sessions."""
+        for s in list(self.sessions.values()):
+            self._flush_viewer(s)
+            if s.ok:
+                try:
+                    s.writer.maybe_flush()
+                except SessionWriteError as err:
+                    self._failed(s, err)
+        for action in self.manager.tick(self._mono()):
+            self._apply(action)
+
+    def close(self, reason: str = "shutdown") -> None:
+        for action in self.manager.close_all(reason):
+            self._apply(action)

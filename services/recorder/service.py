@@ -1,0 +1,113 @@
+"""The recorder's Zenoh edge: one subscriber on the whole site, one loop that writes.
+
+Zenoh callbacks only append (key, payload, receive time) to a deque; the loop drains it into
+`Recorder.handle`, so file I/O never blocks Zenoh's threads and one thread owns every file.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from collections import deque
+
+from schemas import keys
+from schemas.config import ClinicConfig, load_clinic_config
+from schemas.messages import AssignmentReply
+from services.recorder.recorder import Recorder
+from services.recorder.settings import RecorderSettings
+
+log = logging.getLogger("kinestream.recorder")
+_TICK_S = 0.05  # flush/idle check period; chunk_period_s is the guarantee, this the resolution
+_DRAIN = 4096  # samples handled between two tick checks
+
+
+def _query_assignment(session, site: str) -> ClinicConfig | None:
+    """GET the run-time assignment from fusion (None if nobody answers)."""
+    for reply in session.get(keys.assignment(site), timeout=2.0):
+        ok = getattr(reply, "ok", None)
+        if ok is None:
+            continue
+        data = ok.payload.to_bytes()
+        try:
+            return ClinicConfig.model_validate_json(data)
+        except ValueError:
+            try:
+                rep = AssignmentReply.model_validate_json(data)
+            except ValueError:
+                continue
+            if rep.config is not None:
+                return rep.config
+    return None
+
+
+def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = None) -> int:
+    import zenoh
+
+    stop = stop or threading.Event()
+    config = load_clinic_config(settings.config) if settings.config is not None else None
+    rec = Recorder(settings, config=config)
+    queue: deque = deque()
+    refresh = threading.Event()
+    rec.on_assignment_event = refresh.set
+
+    def on_sample(sample) -> None:
+        queue.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    with zenoh.open(conf) as session:
+        sub = session.declare_subscriber(keys.site_all(settings.site), on_sample)
+        remote = zenoh.Locality.REMOTE  # not back into our own subscriber
+        rec.publish = lambda key, payload: session.put(key, payload, allowed_destination=remote)
+        pending: list = []
+
+        def refresher() -> None:
+            last = 0.0
+            while not stop.is_set():
+                # on an assignment event, and every 5 s while no assignment is known
+                due = rec.config is None and time.monotonic() - last > 5.0
+                if refresh.wait(0.2) or due:
+                    refresh.clear()
+                    last = time.monotonic()
+                    try:
+                        cfg = _query_assignment(session, settings.site)
+                    except Exception as err:  # a failed query must not stop recording
+                        log.warning("assignment query failed: %s", err)
+                        continue
+                    if cfg is not None:
+                        pending.append(cfg)
+
+        threading.Thread(target=refresher, name="assignment", daemon=True).start()
+        log.info(
+            "recording site %s (beds: %s) into %s",
+            settings.site,
+            ", ".join(settings.beds) or "all",
+            settings.data_dir,
+        )
+        print(f"recorder ready: site {settings.site} -> {settings.data_dir}", flush=True)
+        last_tick = 0.0
+        while not stop.is_set():
+            n = min(len(queue), _DRAIN)  # bounded, so chunks still close on time under load
+            for _ in range(n):
+                rec.handle(*queue.popleft())
+            if pending:
+                rec.set_config(pending.pop())
+                pending.clear()
+            now = time.monotonic()
+            if now - last_tick >= _TICK_S:
+                rec.tick()
+                last_tick = now
+            if not n:
+                stop.wait(0.005)
+        sub.undeclare()
+        while queue:
+            rec.handle(*queue.popleft())
+        rec.close("shutdown")
+    for path, n, reason in rec.closed_files:
+        print(f"recorded {n} messages -> {path} ({reason})", flush=True)
+    for err in rec.errors[:20]:
+        print(f"error: {err}", flush=True)
+    return 1 if rec.errors else 0

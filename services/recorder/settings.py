@@ -1,0 +1,48 @@
+"""Recorder settings: env prefix KINESTREAM_RECORDER_, clinic-file section [recorder]."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any, ClassVar, Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import NoDecode, SettingsConfigDict
+
+from schemas.settings import ServiceSettings
+
+
+class RecorderSettings(ServiceSettings):
+    model_config = SettingsConfigDict(
+        env_prefix="KINESTREAM_RECORDER_", extra="forbid", frozen=True
+    )
+    section: ClassVar[str] = "recorder"
+
+    # Files go to <data_dir>/<site>/<bed>/<session-id>.mcap.
+    data_dir: Path = Path("data")
+    # Record only these beds (empty: every bed of the site).
+    beds: Annotated[list[str], NoDecode] = []
+    # A session ends after this long without any data of its bed (s).
+    idle_timeout_s: Annotated[float, Field(gt=0)] = 10.0
+    # After a stop command, wait this long for kinematics' session summary (s).
+    summary_grace_s: Annotated[float, Field(ge=0, le=30)] = 2.0
+    # Close the open chunk at least this often (s): the most a kill -9 can lose.
+    chunk_period_s: Annotated[float, Field(gt=0, le=1.0)] = 0.5
+    compression: Literal["zstd", "lz4", "none"] = "zstd"
+    # fsync at every chunk: survives a power cut, not only a process crash.
+    fsync: bool = False
+    # Write the Foxglove/rerun viewer channels (FrameTransform, JointState, Imu).
+    viewer_channels: bool = True
+    # Keep one raw sample in N on the Imu/MagneticField viewer channels (the lossless
+    # channels always keep every sample).
+    imu_viewer_decimation: Annotated[int, Field(ge=1, le=1000)] = 1
+
+    @field_validator("beds", mode="before")
+    @classmethod
+    def _split(cls, v: Any) -> Any:
+        if isinstance(v, str):
+            v = v.strip()
+            if v.startswith("["):
+                return json.loads(v)
+            return [b.strip() for b in v.split(",") if b.strip()]
+        return v

@@ -1,0 +1,495 @@
+"""Viewer channels: batches -> one viewer message per sample, vectorised (pure core).
+
+Foxglove and rerun do not know kinestream's batch encoding, so the recorder also writes:
+
+- joints: ROS 2 `sensor_msgs/msg/JointState` (CDR), positions in radians (ROS convention),
+  names = the joint's motion columns (`right_elbow_flexion_deg`, ...);
+- raw IMU: `sensor_msgs/msg/Imu` (acc m/s², gyr rad/s, orientation unknown: covariance[0] = -1)
+  and `sensor_msgs/msg/MagneticField` (tesla = µT * 1e-6);
+- segments: protobuf `foxglove.FrameTransform`, parent `world` (ENU), child = segment name,
+  rotation = the segment orientation, translation = a nominal body layout (below) so a 3D panel
+  shows the limb as a chain rather than every frame at the origin.
+
+CDR here is little-endian XCDR1 (`00 01 00 00`), fields aligned to their size relative to the
+byte after the 4-byte encapsulation header. Every message of one topic has the same length, so
+N messages are one numpy structured array filled column-wise: the encoders return them as an
+(N, L) uint8 array (one message per row), which the writer appends to a chunk in one go.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from schemas.quat import to_rotation
+
+CDR_LE = b"\x00\x01\x00\x00"
+
+_TIME = """================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+================================================================================
+MSG: builtin_interfaces/Time
+int32 sec
+uint32 nanosec
+"""
+_VECTOR3 = """================================================================================
+MSG: geometry_msgs/Vector3
+float64 x
+float64 y
+float64 z
+"""
+_QUATERNION = """================================================================================
+MSG: geometry_msgs/Quaternion
+float64 x
+float64 y
+float64 z
+float64 w
+"""
+JOINT_STATE = "sensor_msgs/msg/JointState"
+JOINT_STATE_MSGDEF = (
+    "std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\n"
+    "float64[] effort\n" + _TIME
+)
+IMU = "sensor_msgs/msg/Imu"
+IMU_MSGDEF = (
+    "std_msgs/Header header\ngeometry_msgs/Quaternion orientation\n"
+    "float64[9] orientation_covariance\ngeometry_msgs/Vector3 angular_velocity\n"
+    "float64[9] angular_velocity_covariance\ngeometry_msgs/Vector3 linear_acceleration\n"
+    "float64[9] linear_acceleration_covariance\n" + _TIME + _QUATERNION + _VECTOR3
+)
+MAGNETIC_FIELD = "sensor_msgs/msg/MagneticField"
+MAGNETIC_FIELD_MSGDEF = (
+    "std_msgs/Header header\ngeometry_msgs/Vector3 magnetic_field\n"
+    "float64[9] magnetic_field_covariance\n" + _TIME + _VECTOR3
+)
+ROS2_MSGDEFS: dict[str, str] = {
+    JOINT_STATE: JOINT_STATE_MSGDEF,
+    IMU: IMU_MSGDEF,
+    MAGNETIC_FIELD: MAGNETIC_FIELD_MSGDEF,
+}
+FRAME_TRANSFORM = "foxglove.FrameTransform"
+
+
+class _CdrLayout:
+    """Builds the constant bytes of a CDR message and records where the variable fields go."""
+
+    def __init__(self) -> None:
+        self.buf = bytearray(CDR_LE)
+
+    @property
+    def pos(self) -> int:  # offset relative to the CDR origin (after the encapsulation header)
+        return len(self.buf) - 4
+
+    def align(self, n: int) -> None:
+        self.buf += b"\x00" * (-self.pos % n)
+
+    def u32(self, v: int) -> None:
+        self.align(4)
+        self.buf += struct.pack("<I", v)
+
+    def string(self, s: str) -> None:
+        raw = s.encode() + b"\x00"
+        self.u32(len(raw))
+        self.buf += raw
+
+    def reserve(self, n_bytes: int, *, align: int) -> int:
+        """Reserve `n_bytes` of zeros aligned to `align`; returns their absolute offset."""
+        self.align(align)
+        at = len(self.buf)
+        self.buf += b"\x00" * n_bytes
+        return at
+
+
+def rows(payloads: np.ndarray) -> list[bytes]:
+    """(N, L) uint8 messages -> N byte strings."""
+    buf, size = payloads.tobytes(), payloads.shape[1]
+    return [buf[i : i + size] for i in range(0, len(buf), size)]
+
+
+def _stamp(t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """builtin_interfaces/Time from ns since the epoch: (sec int32, nanosec uint32)."""
+    t = np.asarray(t_ns, dtype=np.int64)
+    return (t // 1_000_000_000).astype(np.int32), (t % 1_000_000_000).astype(np.uint32)
+
+
+@dataclass(frozen=True)
+class _Template:
+    dtype: np.dtype
+    record: bytes
+
+    def fill(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """(raw bytes (n*itemsize,) uint8, structured view of them): writing a field of the view
+        keeps the constant bytes between fields (a structured copy would not)."""
+        raw = np.frombuffer(self.record * n, dtype=np.uint8).copy()
+        return raw, raw.view(self.dtype)
+
+
+def _template(lay: _CdrLayout, fields: dict[str, tuple[int, str, tuple[int, ...]]]) -> _Template:
+    names = list(fields)
+    dt = np.dtype(
+        {
+            "names": names,
+            "formats": [
+                (fields[n][1], fields[n][2]) if fields[n][2] else fields[n][1] for n in names
+            ],
+            "offsets": [fields[n][0] for n in names],
+            "itemsize": len(lay.buf),
+        }
+    )
+    return _Template(dt, bytes(lay.buf))
+
+
+_JS_CACHE: dict[tuple[str, ...], _Template] = {}
+_FRAME_CACHE: dict[tuple[str, str], _Template] = {}
+
+
+def _joint_state_template(names: tuple[str, ...]) -> _Template:
+    tpl = _JS_CACHE.get(names)
+    if tpl is None:
+        lay = _CdrLayout()
+        stamp = lay.reserve(8, align=4)
+        lay.string("")  # frame_id
+        lay.u32(len(names))
+        for n in names:
+            lay.string(n)
+        lay.u32(len(names))  # position count
+        pos = lay.reserve(8 * len(names), align=8)
+        lay.u32(0)  # velocity: empty
+        lay.u32(0)  # effort: empty
+        tpl = _template(
+            lay,
+            {
+                "sec": (stamp, "<i4", ()),
+                "nsec": (stamp + 4, "<u4", ()),
+                "pos": (pos, "<f8", (len(names),)),
+            },
+        )
+        _JS_CACHE[names] = tpl
+    return tpl
+
+
+def joint_state_cdr(
+    *, t_ns: np.ndarray, positions_rad: np.ndarray, names: list[str] | tuple[str, ...]
+) -> np.ndarray:
+    """One CDR `sensor_msgs/msg/JointState` per sample.
+
+    t_ns: (N,) int64 ns since the epoch (header.stamp); positions_rad: (N, k) radians;
+    names: k joint names (motion columns). velocity and effort are empty.
+    """
+    names = tuple(names)
+    pos = np.asarray(positions_rad, dtype=np.float64).reshape(len(t_ns), len(names))
+    tpl = _joint_state_template(names)
+    raw, arr = tpl.fill(len(t_ns))
+    arr["sec"], arr["nsec"] = _stamp(t_ns)
+    arr["pos"] = pos
+    return raw.reshape(len(t_ns), tpl.dtype.itemsize)
+
+
+def _imu_template(frame_id: str) -> _Template:
+    key = ("imu", frame_id)
+    tpl = _FRAME_CACHE.get(key)
+    if tpl is None:
+        lay = _CdrLayout()
+        stamp = lay.reserve(8, align=4)
+        lay.string(frame_id)
+        body = lay.reserve(8 * 37, align=8)
+        # orientation (x y z w) = (0 0 0 1) and orientation_covariance[0] = -1: "no orientation".
+        lay.buf[body + 24 : body + 32] = struct.pack("<d", 1.0)
+        lay.buf[body + 32 : body + 40] = struct.pack("<d", -1.0)
+        tpl = _template(
+            lay,
+            {
+                "sec": (stamp, "<i4", ()),
+                "nsec": (stamp + 4, "<u4", ()),
+                "gyr": (body + 8 * 13, "<f8", (3,)),
+                "acc": (body + 8 * 25, "<f8", (3,)),
+            },
+        )
+        _FRAME_CACHE[key] = tpl
+    return tpl
+
+
+def imu_cdr(*, t_ns: np.ndarray, acc: np.ndarray, gyr: np.ndarray, frame_id: str) -> np.ndarray:
+    """One CDR `sensor_msgs/msg/Imu` per sample.
+
+    t_ns: (N,) ns; acc: (N, 3) m/s² (linear_acceleration); gyr: (N, 3) rad/s (angular_velocity);
+    covariances 0 (unknown), orientation flagged absent.
+    """
+    tpl = _imu_template(frame_id)
+    raw, arr = tpl.fill(len(t_ns))
+    arr["sec"], arr["nsec"] = _stamp(t_ns)
+    arr["gyr"] = gyr
+    arr["acc"] = acc
+    return raw.reshape(len(t_ns), tpl.dtype.itemsize)
+
+
+def _mag_template(frame_id: str) -> _Template:
+    key = ("mag", frame_id)
+    tpl = _FRAME_CACHE.get(key)
+    if tpl is None:
+        lay = _CdrLayout()
+        stamp = lay.reserve(8, align=4)
+        lay.string(frame_id)
+        body = lay.reserve(8 * 12, align=8)
+        tpl = _template(
+            lay,
+            {
+                "sec": (stamp, "<i4", ()),
+                "nsec": (stamp + 4, "<u4", ()),
+                "mag": (body, "<f8", (3,)),
+            },
+        )
+        _FRAME_CACHE[key] = tpl
+    return tpl
+
+
+def magnetic_field_cdr(*, t_ns: np.ndarray, mag_ut: np.ndarray, frame_id: str) -> np.ndarray:
+    """One CDR `sensor_msgs/msg/MagneticField` per sample. mag_ut: (N, 3) µT -> tesla."""
+    tpl = _mag_template(frame_id)
+    raw, arr = tpl.fill(len(t_ns))
+    arr["sec"], arr["nsec"] = _stamp(t_ns)
+    arr["mag"] = np.asarray(mag_ut, dtype=np.float64) * 1e-6
+    return raw.reshape(len(t_ns), tpl.dtype.itemsize)
+
+
+def _varint_len(v: np.ndarray) -> np.ndarray:
+    n = np.ones(len(v), dtype=np.int64)
+    for k in range(1, 10):
+        n += v >= (1 << (7 * k))
+    return n
+
+
+def _varint(v: np.ndarray, k: int) -> np.ndarray:
+    """(N,) non-negative ints -> (N, k) uint8, the canonical k-byte base-128 varints."""
+    b = ((v[:, None] >> (7 * np.arange(k, dtype=np.int64))) & 0x7F).astype(np.uint8)
+    b[:, :-1] |= 0x80
+    return b
+
+
+_FT_CACHE: dict[tuple[str, str, int, int], _Template] = {}
+
+
+def _ft_template(parent: str, child: str, ks: int, kn: int) -> _Template:
+    """FrameTransform wire layout with every field present (explicit zeros are valid proto3),
+    so that only the timestamp varints change length: one template per (ks, kn)."""
+    key = (parent, child, ks, kn)
+    tpl = _FT_CACHE.get(key)
+    if tpl is None:
+        pb, cb = parent.encode(), child.encode()
+        if len(pb) > 127 or len(cb) > 127:
+            raise ValueError("frame ids longer than 127 bytes are not supported")
+        buf = bytearray([0x0A, 2 + ks + kn, 0x08])  # 1: timestamp {1: seconds, 2: nanos}
+        sec = len(buf)
+        buf += bytes(ks) + b"\x10"
+        nsec = len(buf)
+        buf += bytes(kn)
+        buf += bytes([0x12, len(pb)]) + pb + bytes([0x1A, len(cb)]) + cb  # 2, 3: frame ids
+        fields = {"sec": (sec, "u1", (ks,)), "nsec": (nsec, "u1", (kn,))}
+        buf += bytes([0x22, 27])  # 4: translation {1: x, 2: y, 3: z} as fixed64 doubles
+        for i, name in enumerate(("tx", "ty", "tz")):
+            buf.append(0x09 + 8 * i)
+            fields[name] = (len(buf), "<f8", ())
+            buf += bytes(8)
+        buf += bytes([0x2A, 36])  # 5: rotation {1: x, 2: y, 3: z, 4: w}
+        for i, name in enumerate(("qx", "qy", "qz", "qw")):
+            buf.append(0x09 + 8 * i)
+            fields[name] = (len(buf), "<f8", ())
+            buf += bytes(8)
+        names = list(fields)
+        dt = np.dtype(
+            {
+                "names": names,
+                "formats": [
+                    (fields[n][1], fields[n][2]) if fields[n][2] else fields[n][1] for n in names
+                ],
+                "offsets": [fields[n][0] for n in names],
+                "itemsize": len(buf),
+            }
+        )
+        tpl = _FT_CACHE[key] = _Template(dt, bytes(buf))
+    return tpl
+
+
+def frame_transforms_packed(
+    *,
+    t_ns: np.ndarray,
+    quat_wxyz: np.ndarray,
+    translation_m: np.ndarray,
+    parent: str,
+    child: str,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One serialised `foxglove.FrameTransform` per sample, vectorised.
+
+    t_ns: (N,) ns; quat_wxyz: (N, 4) child -> parent rotation, w x y z; translation_m: (N, 3)
+    or (3,) metres, child origin in the parent frame. Returns (bytes of all messages
+    concatenated in sample order, (N,) uint8, and their sizes (N,) int64)."""
+    n = len(t_ns)
+    t = np.asarray(t_ns, dtype=np.int64)
+    sec, nsec = t // 1_000_000_000, t % 1_000_000_000
+    q = np.asarray(quat_wxyz, dtype=np.float64).reshape(n, 4)
+    tr = np.broadcast_to(np.asarray(translation_m, dtype=np.float64), (n, 3))
+    ks, kn = _varint_len(sec), _varint_len(nsec)
+    sizes = np.empty(n, dtype=np.int64)
+    groups = []
+    code = ks * 16 + kn
+    for c in np.unique(code).tolist():
+        a, b = divmod(c, 16)
+        idx = np.flatnonzero(code == c)
+        tpl = _ft_template(parent, child, a, b)
+        raw, arr = tpl.fill(len(idx))
+        arr["sec"], arr["nsec"] = _varint(sec[idx], a), _varint(nsec[idx], b)
+        arr["tx"], arr["ty"], arr["tz"] = tr[idx, 0], tr[idx, 1], tr[idx, 2]
+        arr["qw"], arr["qx"], arr["qy"], arr["qz"] = q[idx, 0], q[idx, 1], q[idx, 2], q[idx, 3]
+        sizes[idx] = tpl.dtype.itemsize
+        groups.append((idx, raw.reshape(len(idx), tpl.dtype.itemsize)))
+    starts = np.concatenate(([0], np.cumsum(sizes)[:-1])) if n else sizes
+    out = np.empty(int(sizes.sum()), dtype=np.uint8)
+    for idx, rows in groups:  # scatter each group back into sample order
+        out[starts[idx][:, None] + np.arange(rows.shape[1])] = rows
+    return out, sizes
+
+
+def split_packed(flat: np.ndarray, sizes: np.ndarray) -> list[bytes]:
+    """(concatenated bytes, sizes) -> one byte string per message."""
+    buf = flat.tobytes()
+    ends = np.cumsum(sizes).tolist()
+    return [buf[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
+
+
+def frame_transforms(
+    *,
+    t_ns: np.ndarray,
+    quat_wxyz: np.ndarray,
+    translation_m: np.ndarray,
+    parent: str,
+    child: str,
+) -> list[bytes]:
+    """`frame_transforms_packed` as one byte string per sample."""
+    return split_packed(
+        *frame_transforms_packed(
+            t_ns=t_ns, quat_wxyz=quat_wxyz, translation_m=translation_m, parent=parent, child=child
+        )
+    )
+
+
+# --- nominal body layout for the 3D view ----------------------------------------------------------
+# Segment lengths in metres (adult, rounded from anthropometric tables); only for display.
+SEGMENT_LENGTH_M: dict[str, float] = {
+    "head": 0.20,
+    "thorax": 0.45,
+    "pelvis": 0.10,
+    "upper_arm": 0.30,
+    "forearm": 0.26,
+    "hand": 0.09,
+    "thigh": 0.42,
+    "shank": 0.41,
+    "foot": 0.20,
+}
+# Where a root segment's origin sits in ENU when no parent is present (person facing east).
+_ROOT_M: dict[str, tuple[float, float, float]] = {
+    "thorax": (0.0, 0.0, 1.40),  # origin at the shoulder line, centre
+    "pelvis": (0.0, 0.0, 0.95),  # origin at the hip line, centre
+    "head": (0.0, 0.0, 1.50),
+}
+_SHOULDER_HALF_M = 0.18
+_HIP_HALF_M = 0.09
+
+
+def _base(segment: str) -> tuple[str, str]:
+    for side in ("right", "left"):
+        if segment.startswith(side + "_"):
+            return side, segment[len(side) + 1 :]
+    return "", segment
+
+
+def _parent_link(segment: str) -> tuple[str, np.ndarray] | None:
+    """(parent segment, this segment's origin in the parent's frame, metres) or None for roots.
+
+    Segment frames (ISB): Y points proximal, so a distal segment hangs at -Y of its parent;
+    Z points right, so the right shoulder/hip is at +Z of thorax/pelvis."""
+    side, base = _base(segment)
+    sz = 1.0 if side == "right" else -1.0
+    if base == "upper_arm":
+        return "thorax", np.array([0.0, 0.0, sz * _SHOULDER_HALF_M])
+    if base == "thigh":
+        return "pelvis", np.array([0.0, -SEGMENT_LENGTH_M["pelvis"], sz * _HIP_HALF_M])
+    if base == "head":
+        return "thorax", np.array([0.0, 0.05, 0.0])
+    chain = {"forearm": "upper_arm", "hand": "forearm", "shank": "thigh", "foot": "shank"}
+    if base in chain:
+        parent = f"{side}_{chain[base]}"
+        return parent, np.array([0.0, -SEGMENT_LENGTH_M[chain[base]], 0.0])
+    return None
+
+
+def _root_position(segment: str) -> np.ndarray:
+    side, base = _base(segment)
+    if base in _ROOT_M:
+        return np.array(_ROOT_M[base])
+    # A limb without its proximal segment: hang it where it would attach (facing east, so the
+    # right side is south, -Y in ENU).
+    sy = -1.0 if side == "right" else 1.0
+    if base in ("upper_arm", "forearm", "hand"):
+        return np.array([0.0, sy * _SHOULDER_HALF_M, _ROOT_M["thorax"][2]])
+    return np.array([0.0, sy * _HIP_HALF_M, _ROOT_M["pelvis"][2] - SEGMENT_LENGTH_M["pelvis"]])
+
+
+_DEPTH = {"thorax": 0, "pelvis": 0, "head": 1, "upper_arm": 1, "thigh": 1, "forearm": 2}
+_DEPTH |= {"shank": 2, "hand": 3, "foot": 3}
+
+
+@dataclass
+class SegmentLayout:
+    """Places each segment's origin in the chain from its parent's orientation at each sample.
+
+    Keeps the last sample (time, orientation, origin) of every segment between calls, so a
+    child sample before its parent's first new sample uses the parent's previous one."""
+
+    last: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=dict)
+
+    def origins(self, streams: dict[str, tuple[np.ndarray, np.ndarray]]) -> dict[str, np.ndarray]:
+        """streams: segment -> (t_ns (N,), quat w x y z (N, 4)) -> segment -> origin (N, 3) m."""
+        prev = dict(self.last)
+        seen: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        out: dict[str, np.ndarray] = {}
+        for seg in sorted(streams, key=lambda s: _DEPTH.get(_base(s)[1], 9)):
+            t, q = streams[seg]
+            t = np.asarray(t, dtype=np.int64)
+            org = np.broadcast_to(_root_position(seg), (len(t), 3)).copy()
+            link = _parent_link(seg)
+            if link is not None and len(t):
+                parent, offset = link
+                parts = [x for x in (prev.get(parent), seen.get(parent)) if x is not None]
+                if parts:
+                    pt = np.concatenate([p[0] for p in parts])
+                    pq = np.concatenate([p[1] for p in parts])
+                    po = np.concatenate([p[2] for p in parts])
+                    i = np.clip(np.searchsorted(pt, t, side="right") - 1, 0, len(pt) - 1)
+                    org = po[i] + to_rotation(pq[i]).apply(offset)
+            seen[seg] = (t, np.asarray(q, dtype=np.float64), org)
+            out[seg] = org
+            if len(t):
+                self.last[seg] = (t[-1:], seen[seg][1][-1:], org[-1:])
+        return out
+
+    def origin(self, segment: str) -> np.ndarray:
+        """Where `segment` would sit now, from its parents' last samples (ENU metres)."""
+        link = _parent_link(segment)
+        if link is None:
+            return _root_position(segment)
+        parent, offset = link
+        p = self.last.get(parent)
+        if p is None:
+            return _root_position(segment)
+        return p[2][-1] + to_rotation(p[1][-1]).apply(offset)
+
+
+def decimate_mask(n: int, *, start: int, every: int) -> np.ndarray:
+    """Keep one sample in `every` across consecutive batches; `start` = samples seen before."""
+    if every <= 1:
+        return np.ones(n, dtype=bool)
+    return (start + np.arange(n)) % every == 0

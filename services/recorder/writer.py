@@ -1,0 +1,362 @@
+"""One MCAP file of one bed session: channels, messages, metadata, time-based chunk flushing.
+
+Crash safety: the mcap writer keeps the open chunk in memory, so `maybe_flush` closes it (and
+hands the bytes to the OS) at least every `chunk_period_s`; after `kill -9` only that much is
+lost, and `kinestream recover` rebuilds the missing summary. No fsync by default: the OS keeps
+written pages across a process crash; `fsync=True` also survives a power cut, at a cost.
+
+Every OSError (unwritable directory, full disk) becomes a `SessionWriteError` naming the file;
+the writer is then `failed` and ignores further writes, so one bed's failure never stops others.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import BinaryIO
+
+import numpy as np
+from mcap.opcode import Opcode
+from mcap.records import MessageIndex
+from mcap.writer import CompressionType, Writer
+
+from schemas.batches import BatchKind
+from schemas.errors import KinestreamError
+from schemas.recording import (
+    BATCH_ENCODING,
+    BATCH_SCHEMA_ENCODING,
+    JSON_ENCODING,
+    JSON_SCHEMA_ENCODING,
+    batch_schema_data,
+    batch_schema_name,
+)
+from services.recorder import viewer_channels as vc
+
+COMPRESSION = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    "none": CompressionType.NONE,
+}
+_MESSAGE_OPCODE = 0x05
+_MESSAGE_HEADER = 2 + 4 + 8 + 8  # channel id, sequence, log time, publish time
+
+
+def _record_dtype(size: int) -> np.dtype:
+    """An MCAP Message record (opcode, length, channel, sequence, log/publish time, data)."""
+    fields = [("op", "u1"), ("len", "<u8"), ("ch", "<u2"), ("seq", "<u4"), ("log", "<u8")]
+    fields.append(("pub", "<u8"))
+    if size:
+        fields.append(("data", "u1", (size,)))
+    return np.dtype(fields)
+
+
+def _as_packed(payloads) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(payloads, tuple):
+        flat, sizes = payloads
+        return np.asarray(flat, dtype=np.uint8), np.asarray(sizes, dtype=np.int64)
+    sizes = np.fromiter((len(p) for p in payloads), dtype=np.int64, count=len(payloads))
+    return np.frombuffer(b"".join(payloads), dtype=np.uint8), sizes
+
+
+def _as_list(payloads) -> list[bytes]:
+    if isinstance(payloads, np.ndarray):
+        return [r.tobytes() for r in payloads]
+    if isinstance(payloads, tuple):
+        return vc.split_packed(*_as_packed(payloads))
+    return list(payloads)
+
+
+class _ArrayIndex(MessageIndex):
+    """A MessageIndex whose entries come in numpy blocks and are written in one go (mcap's
+    own writes two struct.pack calls per entry, ~1 µs per message)."""
+
+    def __init__(self, channel_id: int, records: list) -> None:
+        super().__init__(channel_id=channel_id, records=records)
+        self.blocks: list[np.ndarray] = []
+
+    def add(self, log_times: np.ndarray, offsets: np.ndarray) -> None:
+        self.blocks.append(np.column_stack((log_times, offsets)).astype("<u8"))
+
+    def write(self, stream) -> None:
+        parts = list(self.blocks)
+        if self.records:  # entries appended the ordinary way
+            parts.append(np.asarray(self.records, dtype="<u8").reshape(-1, 2))
+        pairs = np.concatenate(parts).tobytes() if parts else b""
+        stream.write(
+            struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(pairs), self.channel_id, len(pairs))
+        )
+        stream.write(pairs)
+
+
+class SessionWriteError(KinestreamError):
+    """A session file cannot be created or written; the message names the path."""
+
+
+def _why(err: OSError) -> str:
+    return err.strerror or str(err)
+
+
+class SessionWriter:
+    """Writes one `.mcap` file; not thread-safe (the recorder's one loop owns it)."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        compression: str = "zstd",
+        chunk_period_s: float = 0.5,
+        chunk_size: int = 8 * 1024 * 1024,
+        fsync: bool = False,
+        clock: Callable[[], float] = time.monotonic,
+        opener: Callable[[Path], BinaryIO] | None = None,
+    ) -> None:
+        """path: the file to create (parents made); compression: zstd, lz4 or none;
+        chunk_period_s: close the open chunk at least this often (s); chunk_size: also close it
+        beyond this many uncompressed bytes; opener: opens the file instead of open(path, "xb")."""
+        self.path = Path(path)
+        self.failed = False
+        self.error = ""
+        self.closed = False
+        self._fsync = fsync
+        self._clock = clock
+        self._period = chunk_period_s
+        self._last_flush = clock()
+        self._schemas: dict[tuple[str, str], int] = {}
+        self._channels: dict[str, int] = {}
+        self.messages: dict[str, int] = {}  # topic -> messages written
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            self.failed = True
+            raise SessionWriteError(
+                f"cannot create session directory {self.path.parent}: {_why(err)}"
+            ) from None
+        try:
+            if opener is not None:  # tests: e.g. /dev/full for a full disk
+                self._file = opener(self.path)
+            else:
+                self._file = open(self.path, "xb", buffering=1 << 20)  # noqa: SIM115
+        except OSError as err:
+            self.failed = True
+            raise SessionWriteError(
+                f"cannot create session file {self.path}: {_why(err)}"
+            ) from None
+        self._mcap = Writer(
+            self._file,
+            chunk_size=chunk_size,
+            compression=COMPRESSION[compression],
+        )
+        # The magic and header reach the file at once: even a file killed before its first
+        # chunk is recognisably MCAP.
+        try:
+            self._guard(lambda: self._mcap.start(profile="", library="kinestream-recorder"))
+            self._guard(self._file.flush)
+        except SessionWriteError:
+            self._close_file()
+            raise
+        # Bulk appends go straight into the mcap writer's open chunk (3-5x cheaper than one
+        # add_message per sample); they fall back to add_message if its internals change.
+        self._chunk = getattr(self._mcap, "_Writer__chunk_builder", None)
+        self._stats = getattr(self._mcap, "_Writer__statistics", None)
+        self._maybe_finalize = getattr(self._mcap, "_Writer__maybe_finalize_chunk", None)
+        self._bulk = all(
+            x is not None for x in (self._chunk, self._stats, self._maybe_finalize)
+        ) and hasattr(self._chunk, "record_writer")
+
+    # --- errors --------------------------------------------------------------------------------
+    def _guard(self, fn: Callable[[], object]) -> object:
+        if self.failed:
+            return None
+        try:
+            return fn()
+        except OSError as err:
+            self.failed = True
+            self.error = f"cannot write session file {self.path}: {_why(err)}"
+            raise SessionWriteError(self.error) from None
+
+    # --- channels ------------------------------------------------------------------------------
+    def _schema(self, name: str, encoding: str, data: bytes) -> int:
+        sid = self._schemas.get((name, encoding))
+        if sid is None:
+            sid = self._schemas[(name, encoding)] = int(
+                self._guard(lambda: self._mcap.register_schema(name, encoding, data))
+            )
+        return sid
+
+    def _channel(self, topic: str, encoding: str, schema_id: int) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            cid = self._channels[topic] = int(
+                self._guard(lambda: self._mcap.register_channel(topic, encoding, schema_id))
+            )
+            self.messages[topic] = 0
+        return cid
+
+    def channel_id(self, topic: str) -> int | None:
+        return self._channels.get(topic)
+
+    def batch_channel(self, topic: str, kind: BatchKind) -> int:
+        sid = self._schema(batch_schema_name(kind), BATCH_SCHEMA_ENCODING, batch_schema_data(kind))
+        return self._channel(topic, BATCH_ENCODING, sid)
+
+    def json_channel(self, topic: str, schema_name: str | None, schema: dict | None) -> int:
+        """JSON channel; without a schema (an unknown or invalid message) schema id 0."""
+        sid = 0
+        if schema_name is not None and schema is not None:
+            sid = self._schema(schema_name, JSON_SCHEMA_ENCODING, json.dumps(schema).encode())
+        return self._channel(topic, JSON_ENCODING, sid)
+
+    def ros2_channel(self, topic: str, type_name: str) -> int:
+        sid = self._schema(type_name, "ros2msg", vc.ROS2_MSGDEFS[type_name].encode())
+        return self._channel(topic, "cdr", sid)
+
+    def protobuf_channel(self, topic: str, message_class: type) -> int:
+        from mcap_protobuf.schema import build_file_descriptor_set
+
+        name = message_class.DESCRIPTOR.full_name
+        sid = self._schemas.get((name, "protobuf"))
+        if sid is None:
+            fds = build_file_descriptor_set(message_class).SerializeToString()
+            sid = self._schema(name, "protobuf", fds)
+        return self._channel(topic, "protobuf", sid)
+
+    # --- messages ------------------------------------------------------------------------------
+    def write(self, topic: str, channel_id: int, *, log_time: int, publish_time: int, data: bytes):
+        """One message (log/publish time in ns)."""
+        if self.failed:
+            return
+        self._guard(lambda: self._mcap.add_message(channel_id, log_time, data, publish_time))
+        self.messages[topic] += 1
+
+    def write_many(
+        self,
+        topic: str,
+        channel_id: int,
+        *,
+        log_times: np.ndarray,
+        publish_times: np.ndarray | int,
+        payloads: np.ndarray | tuple[np.ndarray, np.ndarray] | Sequence[bytes],
+    ) -> None:
+        """N messages of one channel, in order. log_times: (N,) ns; publish_times: (N,) or one
+        ns value; payloads: (N, L) uint8 (fixed size), (concatenated uint8, (N,) sizes), or N
+        byte strings."""
+        n = len(log_times)
+        if self.failed or n == 0:
+            return
+        lt = np.asarray(log_times, dtype=np.uint64)
+        pt = np.broadcast_to(np.asarray(publish_times, dtype=np.uint64), (n,))
+        if not self._bulk:
+            for t, p, d in zip(lt.tolist(), pt.tolist(), _as_list(payloads), strict=True):
+                self.write(topic, channel_id, log_time=t, publish_time=p, data=d)
+            return
+        if isinstance(payloads, np.ndarray):
+            size = payloads.shape[1]
+            rec = np.empty(n, dtype=_record_dtype(size))
+            rec["op"] = _MESSAGE_OPCODE
+            rec["len"] = _MESSAGE_HEADER + size
+            rec["ch"] = channel_id
+            rec["seq"] = 0
+            rec["log"] = lt
+            rec["pub"] = pt
+            rec["data"] = payloads
+            blob = rec.tobytes()
+            rel = np.arange(n, dtype=np.int64) * rec.dtype.itemsize
+        else:
+            flat, sizes = _as_packed(payloads)
+            head = np.empty(n, dtype=_record_dtype(0))
+            head["op"] = _MESSAGE_OPCODE
+            head["len"] = _MESSAGE_HEADER + sizes
+            head["ch"] = channel_id
+            head["seq"] = 0
+            head["log"] = lt
+            head["pub"] = pt
+            hs = head.dtype.itemsize
+            total = hs + sizes
+            rel = np.concatenate(([0], np.cumsum(total)[:-1]))
+            out = np.empty(int(total.sum()), dtype=np.uint8)
+            out[rel[:, None] + np.arange(hs)] = head.view(np.uint8).reshape(n, hs)
+            src = np.concatenate(([0], np.cumsum(sizes)[:-1]))
+            out[np.repeat(rel + hs - src, sizes) + np.arange(len(flat))] = flat
+            blob = out.tobytes()
+        self._append_records(channel_id, lt, rel, blob)
+        self.messages[topic] += n
+
+    def _append_records(self, channel_id: int, lt: np.ndarray, rel: np.ndarray, blob: bytes):
+        """Add ready-made Message records to the open chunk, with their index and statistics
+        (what mcap's ChunkBuilder.add_message and Writer.add_message do per message)."""
+        cb, st = self._chunk, self._stats
+        t_min, t_max = int(lt.min()), int(lt.max())
+        base = cb.record_writer.count
+        if cb.num_messages == 0:
+            cb.message_start_time = t_min
+        else:
+            cb.message_start_time = min(cb.message_start_time, t_min)
+        cb.message_end_time = max(cb.message_end_time, t_max)
+        idx = cb.message_indices.get(channel_id)
+        if idx is None:
+            idx = cb.message_indices[channel_id] = _ArrayIndex(channel_id=channel_id, records=[])
+        if isinstance(idx, _ArrayIndex):
+            idx.add(lt, rel.astype(np.uint64) + np.uint64(base))
+        else:
+            idx.records.extend(zip(lt.tolist(), (rel + base).tolist(), strict=True))
+        cb.num_messages += len(lt)
+        cb.record_writer.write(blob)
+        if st.message_count == 0:
+            st.message_start_time = t_min
+        else:
+            st.message_start_time = min(st.message_start_time, t_min)
+        st.message_end_time = max(st.message_end_time, t_max)
+        st.channel_message_counts[channel_id] += len(lt)
+        st.message_count += len(lt)
+        self._guard(self._maybe_finalize)
+
+    def metadata(self, name: str, data: dict[str, str]) -> None:
+        self._guard(lambda: self._mcap.add_metadata(name, data))
+
+    # --- flushing and closing ------------------------------------------------------------------
+    def flush(self) -> None:
+        """Close the open chunk and hand everything to the OS (and the disk with fsync)."""
+
+        def _do() -> None:
+            self._mcap.flush()
+            if self._fsync:
+                os.fsync(self._file.fileno())
+
+        self._guard(_do)
+        self._last_flush = self._clock()
+
+    def maybe_flush(self) -> bool:
+        """Flush if the open chunk is older than `chunk_period_s`; True if it flushed."""
+        if self.failed or self.closed or self._clock() - self._last_flush < self._period:
+            return False
+        self.flush()
+        return True
+
+    def close(self) -> None:
+        """Write the summary and footer and close the file (once). Raises SessionWriteError."""
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            if not self.failed:
+                self._guard(self._mcap.finish)
+                if self._fsync:
+                    self._guard(lambda: os.fsync(self._file.fileno()))
+        finally:
+            self._close_file()
+
+    def _close_file(self) -> None:
+        self.closed = True
+        try:
+            self._file.close()
+        except OSError as err:
+            if not self.failed:
+                self.failed = True
+                raise SessionWriteError(
+                    f"cannot write session file {self.path}: {_why(err)}"
+                ) from None
+            # a failed file's buffered bytes cannot be written: drop them

@@ -1,0 +1,465 @@
+"""Real `kinestream recorder` / `recover` / `replay` processes on loopback Zenoh."""
+
+from __future__ import annotations
+
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from schemas import keys
+from schemas.batches import DEVICE_QUAT, IMU, JOINT, SEGMENT, BatchKind, encode
+from schemas.messages import (
+    Analytics,
+    Calibration,
+    IngestHealth,
+    MotionAnalytics,
+    SessionEvent,
+    UnitStatus,
+)
+from schemas.recording import BATCH_ENCODING, JSON_ENCODING, open_session, scan
+from tests.conftest import ROOT, kinestream, service_env, stop, wait_for
+
+pytestmark = pytest.mark.integration
+SITE = "clinic-a"
+CLINIC = """
+site = "clinic-a"
+auto_calibrate = false
+
+[[beds]]
+id = "bed-1"
+patient = "p-001"
+sensors = [
+  { unit = "u1", sensor = 0, segment = "right_upper_arm" },
+  { unit = "u1", sensor = 1, segment = "right_forearm", mount_deg = [0.0, 0.0, 5.0] },
+]
+
+[[beds]]
+id = "bed-2"
+patient = "p-002"
+sensors = [{ unit = "u2", sensor = 0, segment = "left_forearm" }]
+"""
+DT = 8_333_333
+
+
+def _clinic(tmp_path: Path) -> Path:
+    p = tmp_path / "clinic.toml"
+    p.write_text(CLINIC)
+    return p
+
+
+def _batch(kind: BatchKind, i0: int, n: int, t0: int) -> np.ndarray:
+    rng = np.random.default_rng(i0 + 17 * kind.code)
+    a = kind.empty(n)
+    t = t0 + (i0 + np.arange(n, dtype=np.int64)) * DT
+    if kind in (IMU, DEVICE_QUAT):
+        a["t_us"] = (i0 + np.arange(n)) * 8333
+        a["t_host_ns"] = t
+        a["seq"] = i0 + np.arange(n)
+    if kind is IMU:
+        a["acc"], a["gyr"] = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+        a["mag"] = rng.normal(scale=30, size=(n, 3))
+    if kind in (DEVICE_QUAT, SEGMENT):
+        q = rng.normal(size=(n, 4))
+        a["quat"] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    if kind in (SEGMENT, JOINT):
+        a["t_ns"] = t
+    if kind is JOINT:
+        a["angles"] = rng.normal(size=(n, 3))
+    return a
+
+
+STREAMS: dict[str, tuple[BatchKind, str]] = {
+    keys.unit_imu(SITE, "u1", 0): (IMU, "bed-1"),
+    keys.unit_imu(SITE, "u1", 1): (IMU, "bed-1"),
+    keys.bed_segment(SITE, "bed-1", "right_upper_arm"): (SEGMENT, "bed-1"),
+    keys.bed_segment(SITE, "bed-1", "right_forearm"): (SEGMENT, "bed-1"),
+    keys.bed_joint(SITE, "bed-1", "right_elbow"): (JOINT, "bed-1"),
+    keys.unit_device_quat(SITE, "u2", 0): (DEVICE_QUAT, "bed-2"),
+    keys.bed_segment(SITE, "bed-2", "left_forearm"): (SEGMENT, "bed-2"),
+}
+
+
+def _publishers(zsession, topics) -> dict:
+    pubs = {k: zsession.declare_publisher(k) for k in topics}
+    assert wait_for(lambda: all(p.matching_status.matching for p in pubs.values()), timeout=20), (
+        "the recorder's subscriber was not seen"
+    )
+    return pubs
+
+
+def _count_on_disk(path: Path, encoding: str = BATCH_ENCODING) -> int:
+    try:
+        return sum(1 for _, ch, _ in scan(path) if ch.message_encoding == encoding)
+    except Exception:
+        return -1
+
+
+def _session_file(data: Path, bed: str) -> Path | None:
+    files = sorted((data / SITE / bed).glob("*.mcap")) if (data / SITE / bed).is_dir() else []
+    return files[0] if files else None
+
+
+_STARTED: list[subprocess.Popen] = []
+
+
+@pytest.fixture(autouse=True)
+def _no_leftovers():
+    """A failed assertion must not leave a recorder running."""
+    yield
+    while _STARTED:
+        proc = _STARTED.pop()
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+
+
+def _recorder(tmp_path: Path, anchor: str, *extra: str) -> subprocess.Popen:
+    args = ["recorder", "--config", str(_clinic(tmp_path)), "--data-dir", str(tmp_path / "data")]
+    proc = kinestream([*args, "--chunk-period", "0.2", *extra], env=service_env(anchor))
+    _STARTED.append(proc)
+    return proc
+
+
+def _json_messages(t0: int) -> dict[str, list[bytes]]:
+    cal = Calibration(site=SITE, bed="bed-1", t_ns=t0 + 1, ok=False, reason="patient moved")
+    an = Analytics(
+        site=SITE,
+        bed="bed-2",
+        t_ns=t0 + 2,
+        joint="left_elbow",
+        motions=[
+            MotionAnalytics(
+                column="left_elbow_flexion_deg", min_deg=1, max_deg=95, peak_velocity_deg_s=80.0
+            )
+        ],
+    )
+    ev = SessionEvent(site=SITE, bed="bed-1", t_ns=t0 + 3, kind="calibration_refused")
+    st = UnitStatus(site=SITE, unit="u1", t_host_ns=t0 + 4, t_us=99, seq=7, fields={"bat": "87"})
+    hl = IngestHealth(
+        site=SITE,
+        instance="0",
+        t_ns=t0 + 5,
+        uptime_s=2.0,
+        datagrams=1,
+        records=1,
+        rejected={},
+        oversize_datagrams=0,
+        sensors=[],
+    )
+    return {
+        keys.bed_calibration(SITE, "bed-1"): [cal.to_bytes()],
+        keys.bed_analytics(SITE, "bed-2"): [an.to_bytes()],
+        keys.bed_event(SITE, "bed-1"): [ev.to_bytes()],
+        keys.unit_status(SITE, "u1"): [st.to_bytes()],
+        keys.health(SITE, "ingest", "0"): [hl.to_bytes()],
+    }
+
+
+def test_two_beds_every_sample_in_order_one_file_per_bed(tmp_path, anchor, zsession):
+    announced: list[tuple[str, bytes]] = []
+    watch = zsession.declare_subscriber(
+        keys.bed_any(SITE),
+        lambda s: (
+            announced.append((str(s.key_expr), s.payload.to_bytes()))
+            if str(s.key_expr).endswith(("/event", "/summary"))
+            else None
+        ),
+    )
+    proc = _recorder(tmp_path, anchor)
+    t0 = time.time_ns()
+    json_msgs = _json_messages(t0)
+    pubs = _publishers(zsession, list(STREAMS) + list(json_msgs))
+    sent: dict[str, list[bytes]] = {}
+    nb, n = 40, 3
+    for b in range(nb):
+        for key, (kind, _) in STREAMS.items():
+            payload = encode(kind, _batch(kind, b * n, n, t0))
+            pubs[key].put(payload)
+            sent.setdefault(key, []).append(payload)
+        if b == 5:  # control messages once the sessions run
+            for key, msgs in json_msgs.items():
+                pubs[key].put(msgs[0])
+        time.sleep(0.002)
+    data = tmp_path / "data"
+    per_bed = {
+        b: sum(len(v) for k, v in sent.items() if STREAMS[k][1] == b) for b in ("bed-1", "bed-2")
+    }
+    for bed, count in per_bed.items():
+        assert wait_for(
+            lambda bed=bed, count=count: (
+                (f := _session_file(data, bed)) is not None and _count_on_disk(f) >= count
+            ),
+            timeout=20,
+        ), f"{bed}: not all on disk"
+    out = stop(proc)
+    assert proc.returncode == 0, out
+    files = {bed: sorted((data / SITE / bed).glob("*.mcap")) for bed in ("bed-1", "bed-2")}
+    assert {b: len(f) for b, f in files.items()} == {"bed-1": 1, "bed-2": 1}, out
+    for bed, (path,) in files.items():
+        rs = open_session(path)
+        assert not rs.torn
+        got: dict[str, list[bytes]] = {}
+        for r in rs.records():
+            if r.encoding not in (BATCH_ENCODING, JSON_ENCODING) or r.topic.endswith("/summary"):
+                continue
+            if r.topic.endswith("/event") and f'"session_id":"{path.stem}"' in r.data.decode():
+                continue  # the recorder's own start/stop events
+            got.setdefault(r.topic, []).append(r.data)
+        want = {k: v for k, v in sent.items() if STREAMS[k][1] == bed}
+        mine = {k: v for k, v in json_msgs.items() if bed in k or "/health/" in k}
+        if bed == "bed-1":
+            mine[keys.unit_status(SITE, "u1")] = json_msgs[keys.unit_status(SITE, "u1")]
+        assert got == {**want, **mine}, f"{bed}: recorded != published"
+        assert rs.metadata["kinestream.session"]["patient"] == (
+            "p-001" if bed == "bed-1" else "p-002"
+        )
+        assert rs.summary() is not None and rs.summary().samples[next(iter(want))] == nb * n
+    # the recorder announced each session (start, stop) and published its summary
+    assert wait_for(lambda: sum(k.endswith("/summary") for k, _ in announced) == 2, timeout=10)
+    watch.undeclare()
+    for bed, (path,) in files.items():
+        evs = [
+            SessionEvent.model_validate_json(p)
+            for k, p in announced
+            if k == keys.bed_event(SITE, bed) and b'"session_id"' in p
+        ]
+        mine = [(e.kind, e.session_id) for e in evs if e.session_id == path.stem]
+        assert mine == [("start", path.stem), ("stop", path.stem)]
+    assert open_session(files["bed-1"][0]).calibrations()[0].reason == "patient moved"
+    assert (
+        open_session(files["bed-2"][0]).messages(Analytics, leaf="analytics")[0].joint
+        == "left_elbow"
+    )
+
+
+def test_kill_9_then_recover_loses_at_most_one_second(tmp_path, anchor, zsession):
+    proc = _recorder(tmp_path, anchor, "--chunk-period", "0.5")
+    key = keys.bed_joint(SITE, "bed-1", "right_elbow")
+    pub = _publishers(zsession, [key])[key]
+    sent: list[tuple[float, bytes]] = []
+    i = 0
+    t_start = time.monotonic()
+    while time.monotonic() - t_start < 3.0:
+        payload = encode(JOINT, _batch(JOINT, i, 1, time.time_ns()))
+        pub.put(payload)
+        sent.append((time.monotonic(), payload))
+        i += 1
+        time.sleep(0.01)
+    t_kill = time.monotonic()
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    path = _session_file(tmp_path / "data", "bed-1")
+    assert path is not None
+    assert open_session(path).torn  # no footer: the recorder died
+    rec = subprocess.run(
+        [sys.executable, "-m", "services.cli", "recover", str(path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert rec.returncode == 0, rec.stderr
+    assert "recovered" in rec.stdout
+    rs = open_session(path)
+    assert not rs.torn
+    got = [r.data for r in rs.records(topic=lambda t: t == key)]
+    payloads = [p for _, p in sent]
+    assert got == payloads[: len(got)]  # in order, no gaps
+    must = sum(1 for t, _ in sent if t < t_kill - 1.0)
+    assert len(got) >= must, f"lost {len(sent) - len(got)} of {len(sent)} batches"
+    lost_s = sent[-1][0] - sent[len(got) - 1][0] if got else float("inf")
+    print(f"kill -9: {len(got)}/{len(sent)} batches recovered, {lost_s:.2f} s lost")
+    assert lost_s <= 1.0
+    rerun = shutil.which("rerun")
+    if rerun is not None:  # the recovered file is whole for viewers too
+        chk = subprocess.run(
+            [rerun, "mcap", "check", str(path)], capture_output=True, text=True, timeout=60
+        )
+        assert chk.returncode == 0, chk.stdout + chk.stderr
+
+
+def test_unwritable_bed_directory_is_reported_and_the_other_bed_records(tmp_path, anchor, zsession):
+    blocked = tmp_path / "data" / SITE / "bed-2"
+    blocked.parent.mkdir(parents=True)
+    blocked.write_text("not a directory")
+    proc = _recorder(tmp_path, anchor)
+    k1 = keys.bed_joint(SITE, "bed-1", "right_elbow")
+    k2 = keys.bed_joint(SITE, "bed-2", "left_elbow")
+    pubs = _publishers(zsession, [k1, k2])
+    t0 = time.time_ns()
+    sent = []
+    for b in range(20):
+        p1 = encode(JOINT, _batch(JOINT, b * 2, 2, t0))
+        pubs[k1].put(p1)
+        pubs[k2].put(encode(JOINT, _batch(JOINT, b * 2, 2, t0)))
+        sent.append(p1)
+        time.sleep(0.005)
+    data = tmp_path / "data"
+    assert wait_for(
+        lambda: (f := _session_file(data, "bed-1")) is not None and _count_on_disk(f) >= 20,
+        timeout=20,
+    )
+    out = stop(proc)
+    assert proc.returncode == 1, out  # it ran, but reports the failed bed
+    assert "bed-2" in out and str(blocked) in out and "error" in out.lower(), out
+    rs = open_session(_session_file(data, "bed-1"))
+    assert [r.data for r in rs.records(topic=lambda t: t == k1)] == sent
+
+
+def _recorded_raw(tmp_path: Path) -> tuple[Path, dict[str, list[bytes]], float]:
+    """A recording made in-process: raw streams (imu, quat, status) and segments, 1.2 s of
+    receive times. Returns the file, what it holds per key, and its span in seconds."""
+    from schemas.config import load_clinic_config
+    from services.recorder.recorder import Recorder
+    from services.recorder.settings import RecorderSettings
+
+    rec = Recorder(
+        RecorderSettings(site=SITE, data_dir=tmp_path / "rec"),
+        config=load_clinic_config(_clinic(tmp_path)),
+    )
+    t0 = time.time_ns()
+    held: dict[str, list[bytes]] = {}
+    streams = {
+        keys.unit_imu(SITE, "u1", 0): IMU,
+        keys.unit_imu(SITE, "u1", 1): IMU,
+        keys.unit_device_quat(SITE, "u1", 0): DEVICE_QUAT,
+        keys.bed_segment(SITE, "bed-1", "right_forearm"): SEGMENT,
+    }
+    steps = 60
+    for b in range(steps):
+        recv = t0 + b * 20_000_000  # one batch per stream every 20 ms
+        for key, kind in streams.items():
+            payload = encode(kind, _batch(kind, b * 2, 2, t0))
+            rec.handle(key, payload, recv)
+            held.setdefault(key, []).append(payload)
+        if b % 20 == 0:
+            st = UnitStatus(site=SITE, unit="u1", t_host_ns=recv, t_us=b, seq=b, fields={})
+            rec.handle(keys.unit_status(SITE, "u1"), st.to_bytes(), recv)
+            held.setdefault(keys.unit_status(SITE, "u1"), []).append(st.to_bytes())
+    rec.close()
+    paths = [p for p, _, _ in rec.closed_files if p.parent.name == "bed-1"]
+    return paths[0], held, (steps - 1) * 0.020
+
+
+def _replay(anchor: str, path: Path, *args: str) -> tuple[subprocess.CompletedProcess, float]:
+    t = time.monotonic()
+    cp = subprocess.run(
+        [sys.executable, "-m", "services.cli", "replay", str(path), *args],
+        cwd=ROOT,
+        env=service_env(anchor),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    return cp, time.monotonic() - t
+
+
+def test_replay_republishes_exactly_the_recorded_batches_with_scaled_timing(
+    tmp_path, anchor, zsession
+):
+    path, held, span = _recorded_raw(tmp_path)
+    raw = {k: v for k, v in held.items() if "/unit/" in k}
+    lock = threading.Lock()
+    got: list[tuple[str, bytes, float]] = []
+
+    def on_sample(s) -> None:
+        with lock:
+            got.append((str(s.key_expr), s.payload.to_bytes(), time.monotonic()))
+
+    sub = zsession.declare_subscriber(keys.site_all(SITE), on_sample)
+    spans = {}
+    for speed in ("1", "4"):
+        got.clear()
+        cp, _ = _replay(anchor, path, "--speed", speed, "--from", "raw")
+        assert cp.returncode == 0, cp.stderr
+        total = sum(len(v) for v in raw.values())
+        nbytes = sum(len(p) for v in raw.values() for p in v)
+        assert f"replayed {total} messages ({nbytes} bytes) from raw" in cp.stdout
+        assert "100%" in cp.stderr and "msgs" in cp.stderr  # the progress bar
+        assert wait_for(lambda total=total: len(got) >= total, timeout=10)
+        time.sleep(0.2)
+        with lock:
+            per: dict[str, list[bytes]] = {}
+            for k, d, _ in got:
+                per.setdefault(k, []).append(d)
+            times = [t for *_, t in got]
+        assert per == raw  # exactly the raw batches and statuses, bytes and order
+        spans[speed] = max(times) - min(times)
+    print(f"replay: recorded span {span:.2f} s, at 1x {spans['1']:.2f} s, at 4x {spans['4']:.2f} s")
+    assert 0.85 * span <= spans["1"] <= span + 0.5
+    assert spans["4"] <= spans["1"] / 2.5
+    sub.undeclare()
+    # orientation replay, retargeted to another site, as fast as possible
+    other: list[tuple[str, bytes]] = []
+    sub2 = zsession.declare_subscriber(
+        keys.site_all("replay-lab"), lambda s: other.append((str(s.key_expr), s.payload.to_bytes()))
+    )
+    cp, _ = _replay(anchor, path, "--speed", "max", "--from", "orientation", "--site", "replay-lab")
+    assert cp.returncode == 0, cp.stderr
+    seg = keys.bed_segment(SITE, "bed-1", "right_forearm")
+    assert wait_for(lambda: len(other) >= len(held[seg]), timeout=10)
+    assert other == [
+        (keys.bed_segment("replay-lab", "bed-1", "right_forearm"), p) for p in held[seg]
+    ]
+    sub2.undeclare()
+
+
+def test_assignment_change_at_run_time_reroutes_unit_data(tmp_path, anchor, zsession):
+    from schemas.config import load_clinic_config
+    from schemas.messages import AssignmentReply
+
+    cfg = load_clinic_config(_clinic(tmp_path))
+    moved = cfg.model_copy(
+        update={
+            "beds": [
+                cfg.beds[0],
+                cfg.beds[1].model_copy(
+                    update={
+                        "sensors": [
+                            *cfg.beds[1].sensors,
+                            cfg.beds[1]
+                            .sensors[0]
+                            .model_copy(update={"unit": "u9", "segment": "left_upper_arm"}),
+                        ]
+                    }
+                ),
+            ]
+        }
+    )
+    queried = threading.Event()
+
+    def on_query(q) -> None:
+        queried.set()
+        q.reply(keys.assignment(SITE), AssignmentReply(ok=True, config=moved).to_bytes())
+
+    qbl = zsession.declare_queryable(keys.assignment(SITE), on_query)
+    proc = _recorder(tmp_path, anchor)
+    k9 = keys.unit_imu(SITE, "u9", 0)
+    ev_key = keys.bed_event(SITE, "bed-2")
+    pubs = _publishers(zsession, [k9, ev_key])
+    t0 = time.time_ns()
+    pubs[k9].put(encode(IMU, _batch(IMU, 0, 2, t0)))  # nobody claims u9 yet: not recorded
+    time.sleep(0.3)
+    ev = SessionEvent(site=SITE, bed="bed-2", t_ns=t0, kind="assignment", detail="changed")
+    pubs[ev_key].put(ev.to_bytes())  # fusion announces a change: the recorder asks for it
+    assert queried.wait(10), "the recorder did not query the assignment"
+    time.sleep(0.5)
+    later = [encode(IMU, _batch(IMU, 2 + 2 * i, 2, t0)) for i in range(5)]
+    for p in later:
+        pubs[k9].put(p)
+    data = tmp_path / "data"
+    assert wait_for(
+        lambda: (f := _session_file(data, "bed-2")) is not None and _count_on_disk(f) >= 5,
+        timeout=20,
+    )
+    stop(proc)
+    qbl.undeclare()
+    rs = open_session(_session_file(data, "bed-2"))
+    assert [r.data for r in rs.records(topic=lambda t: t == k9)] == later

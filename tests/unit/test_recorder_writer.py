@@ -1,0 +1,553 @@
+"""Recorder core + MCAP writer + reader: lossless channels, metadata, time-based chunks,
+torn files and recovery, unwritable directory and full disk."""
+
+from __future__ import annotations
+
+import errno
+import io
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from schemas import keys
+from schemas.batches import IMU, JOINT, SEGMENT, BatchKind, encode
+from schemas.config import parse_clinic_config
+from schemas.messages import (
+    Analytics,
+    Calibration,
+    IngestHealth,
+    MotionAnalytics,
+    SensorCounters,
+    SessionCommand,
+    SessionEvent,
+    SessionSummary,
+)
+from schemas.recording import (
+    BATCH_ENCODING,
+    META_ASSIGNMENT,
+    META_SESSION,
+    META_SESSION_END,
+    RecordingError,
+    open_session,
+    scan,
+)
+from services.recorder import recorder as recorder_mod
+from services.recorder.recorder import Recorder
+from services.recorder.recover import recover
+from services.recorder.settings import RecorderSettings
+from services.recorder.writer import SessionWriteError, SessionWriter
+
+SITE = "clinic-a"
+T0 = 1_765_000_000_000_000_000
+DT = 8_333_333  # 120 Hz
+CFG = parse_clinic_config(
+    {
+        "site": SITE,
+        "beds": [
+            {
+                "id": "bed-1",
+                "patient": "p-001",
+                "sensors": [
+                    {
+                        "unit": "u1",
+                        "sensor": 0,
+                        "segment": "right_upper_arm",
+                        "mount_deg": [0, 5, 0],
+                    },
+                    {"unit": "u1", "sensor": 1, "segment": "right_forearm"},
+                ],
+            },
+            {
+                "id": "bed-2",
+                "patient": "p-002",
+                "sensors": [{"unit": "u2", "sensor": 0, "segment": "left_forearm"}],
+            },
+        ],
+    }
+)
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _batch(kind: BatchKind, i0: int, n: int, *, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed + i0)
+    a = kind.empty(n)
+    t = T0 + (i0 + np.arange(n, dtype=np.int64)) * DT
+    if kind is IMU:
+        a["t_us"] = (i0 + np.arange(n)) * 8333
+        a["t_host_ns"] = t + 1_000_000
+        a["seq"] = i0 + np.arange(n)
+        a["acc"] = rng.normal(size=(n, 3))
+        a["gyr"] = rng.normal(size=(n, 3))
+        a["mag"] = rng.normal(scale=30, size=(n, 3))
+    elif kind is SEGMENT:
+        a["t_ns"] = t
+        q = rng.normal(size=(n, 4))
+        a["quat"] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    elif kind is JOINT:
+        a["t_ns"] = t
+        a["angles"] = rng.normal(size=(n, 3))
+        a["angles"][:, 2] = np.nan
+    return a
+
+
+def _recorder(tmp_path: Path, clock: Clock | None = None, **kw) -> Recorder:
+    st = RecorderSettings(site=SITE, data_dir=tmp_path, **kw)
+    return Recorder(st, config=CFG, mono=clock or Clock())
+
+
+def _streams() -> dict[str, tuple[BatchKind, str]]:
+    return {
+        keys.unit_imu(SITE, "u1", 0): (IMU, "bed-1"),
+        keys.unit_imu(SITE, "u1", 1): (IMU, "bed-1"),
+        keys.bed_segment(SITE, "bed-1", "right_upper_arm"): (SEGMENT, "bed-1"),
+        keys.bed_segment(SITE, "bed-1", "right_forearm"): (SEGMENT, "bed-1"),
+        keys.bed_joint(SITE, "bed-1", "right_elbow"): (JOINT, "bed-1"),
+        keys.unit_imu(SITE, "u2", 0): (IMU, "bed-2"),
+        keys.bed_segment(SITE, "bed-2", "left_forearm"): (SEGMENT, "bed-2"),
+    }
+
+
+def _feed(rec: Recorder, *, batches: int = 12, n: int = 4, clock: Clock | None = None):
+    """Publish-like feed; returns topic -> payload list in send order."""
+    sent: dict[str, list[bytes]] = {}
+    for b in range(batches):
+        for key, (kind, _) in _streams().items():
+            payload = encode(kind, _batch(kind, b * n, n, seed=hash(key) % 1000))
+            rec.handle(key, payload, T0 + b * n * DT + 2_000_000)
+            sent.setdefault(key, []).append(payload)
+        if clock is not None:
+            clock.t += n * DT * 1e-9
+    return sent
+
+
+def _files(rec: Recorder) -> dict[str, Path]:
+    return {p.parent.name: p for p, _, _ in rec.closed_files}
+
+
+def test_every_batch_is_recorded_unchanged_in_order_one_file_per_bed(tmp_path):
+    rec = _recorder(tmp_path)
+    sent = _feed(rec)
+    cal = Calibration(site=SITE, bed="bed-1", t_ns=T0 + 5, ok=True, reference="right_forearm")
+    rec.handle(keys.bed_calibration(SITE, "bed-1"), cal.to_bytes(), T0 + 6)
+    health = IngestHealth(
+        site=SITE,
+        instance="0",
+        t_ns=T0 + 7,
+        uptime_s=1.0,
+        datagrams=10,
+        records=40,
+        rejected={},
+        oversize_datagrams=0,
+        sensors=[SensorCounters(unit="u1", sensor=0, kind="R", lost=3)],
+    )
+    rec.handle(keys.health(SITE, "ingest", "0"), health.to_bytes(), T0 + 8)
+    rec.handle(keys.unit_imu(SITE, "u9", 0), encode(IMU, _batch(IMU, 0, 2)), T0)  # unassigned
+    rec.close()
+    assert rec.errors == [] and rec.unrouted == 1
+    files = _files(rec)
+    assert sorted(files) == ["bed-1", "bed-2"]
+    for bed, path in files.items():
+        assert path.parent.parent.name == SITE and path.suffix == ".mcap"
+        rs = open_session(path)
+        assert not rs.torn
+        got: dict[str, list[bytes]] = {}
+        for r in rs.records():
+            if r.encoding == BATCH_ENCODING:
+                got.setdefault(r.topic, []).append(r.data)
+        want = {k: v for k, v in sent.items() if _streams()[k][1] == bed}
+        assert got == want  # every payload, byte for byte, in order, and nothing of the other bed
+        meta = rs.metadata[META_SESSION]
+        assert (meta["site"], meta["bed"], meta["session_id"]) == (SITE, bed, path.stem)
+        assert meta["patient"] == CFG.bed(bed).patient and meta["software_version"]
+        rates = json.loads(meta["sample_rates"])
+        assert rates[keys.unit_imu(SITE, "u1" if bed == "bed-1" else "u2", 0)] == pytest.approx(
+            120.0, rel=1e-3
+        )
+        sensors = json.loads(rs.metadata[META_ASSIGNMENT]["sensors"])
+        assert [(s["unit"], s["sensor"], s["segment"]) for s in sensors] == [
+            (s.unit, s.sensor, s.segment) for s in CFG.bed(bed).sensors
+        ]
+        assert rs.metadata[META_SESSION_END]["reason"] == "shutdown"
+        # health goes to every active session
+        hs = rs.messages(IngestHealth, leaf="ingest")
+        assert [h.t_ns for h in hs] == [T0 + 7]
+        summary = rs.summary()
+        assert summary is not None and summary.session_id == path.stem
+        assert summary.samples[keys.unit_imu(SITE, "u2", 0)] if bed == "bed-2" else True
+    rs1 = open_session(files["bed-1"])
+    assert rs1.calibrations() == [cal]
+    s1 = rs1.summary()
+    assert s1.calibration == cal and s1.loss == {"u1/0": 0}
+    assert s1.samples[keys.unit_imu(SITE, "u1", 0)] == 12 * 4
+    assert open_session(files["bed-2"]).calibrations() == []
+    # batches() and joint_angles() give the samples back
+    arrs = rs1.batch_arrays(JOINT)
+    joint_key = keys.bed_joint(SITE, "bed-1", "right_elbow")
+    want = np.concatenate([np.frombuffer(p[8:], dtype=JOINT.dtype) for p in sent[joint_key]])
+    np.testing.assert_array_equal(arrs[joint_key]["angles"][:, :2], want["angles"][:, :2])
+    t, cols = rs1.joint_angles()
+    np.testing.assert_array_equal(t, want["t_ns"])
+    assert sorted(cols) == ["right_elbow_flexion_deg", "right_forearm_pronation_deg"]
+    np.testing.assert_allclose(
+        cols["right_forearm_pronation_deg"], np.degrees(want["angles"][:, 1])
+    )
+    assert [t for t, _ in rs1.batches(SEGMENT, leaf="right_forearm")][:1] == [
+        keys.bed_segment(SITE, "bed-1", "right_forearm")
+    ]
+
+
+def test_chunks_reach_the_disk_within_the_chunk_period(tmp_path):
+    clock = Clock()
+    rec = _recorder(tmp_path, clock, chunk_period_s=0.5, viewer_channels=False)
+    key = keys.unit_imu(SITE, "u1", 0)
+    rec.handle(key, encode(IMU, _batch(IMU, 0, 10)), T0)
+    path = next((tmp_path / SITE / "bed-1").glob("*.mcap"))
+    on_disk = lambda: sum(1 for _, ch, _ in scan(path) if ch.message_encoding == BATCH_ENCODING)  # noqa: E731
+    rec.tick()
+    assert on_disk() == 0  # still in the open chunk, in memory
+    clock.t += 0.49
+    rec.tick()
+    assert on_disk() == 0
+    clock.t += 0.02
+    rec.tick()
+    assert on_disk() == 1  # the chunk was closed and written: a kill -9 now loses nothing
+    rs = open_session(path)
+    assert rs.torn  # no footer yet
+    assert rs.metadata[META_SESSION]["bed"] == "bed-1"
+    rec.close()
+    assert not open_session(path).torn
+
+
+def _torn_copy(tmp_path: Path, clock: Clock) -> tuple[Path, dict[str, list[bytes]], int]:
+    """A session flushed every batch, copied before close (no footer) and cut inside its last
+    chunk. Returns the copy, what was sent, and the messages in whole chunks."""
+    rec = _recorder(tmp_path / "rec", clock, chunk_period_s=0.1)
+    sent: dict[str, list[bytes]] = {}
+    key = keys.bed_joint(SITE, "bed-1", "right_elbow")
+    sizes = []
+    src = None
+    for b in range(10):
+        payload = encode(JOINT, _batch(JOINT, b * 5, 5))
+        rec.handle(key, payload, T0 + b)
+        sent.setdefault(key, []).append(payload)
+        clock.t += 0.2
+        rec.tick()
+        src = next((tmp_path / "rec" / SITE / "bed-1").glob("*.mcap"))
+        sizes.append(src.stat().st_size)
+    data = src.read_bytes()
+    rec.close()
+    cut = sizes[-2] + (sizes[-1] - sizes[-2]) // 2  # inside the last chunk
+    torn = tmp_path / "torn.mcap"
+    torn.write_bytes(data[:cut])
+    return torn, sent, 9
+
+
+def test_reader_and_recover_handle_a_torn_file(tmp_path):
+    clock = Clock()
+    torn, sent, whole = _torn_copy(tmp_path, clock)
+    key = keys.bed_joint(SITE, "bed-1", "right_elbow")
+    rs = open_session(torn)
+    assert rs.torn and rs.error
+    got = [r.data for r in rs.records(topic=lambda t: t == key)]
+    assert got == sent[key][:whole]
+    out = tmp_path / "whole.mcap"
+    stats = recover(torn, out)
+    assert stats.torn and stats.good_bytes < torn.stat().st_size
+    # every message of the whole chunks: 9 batches + 9 x 5 JointState viewer messages
+    assert stats.per_topic[key] == whole and stats.per_topic["/viewer/joint/right_elbow"] == 45
+    assert stats.per_topic[keys.bed_event(SITE, "bed-1")] == 1  # the recorder's start event
+    assert stats.metadata == 2  # session + assignment
+    with open(out, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.message_count == stats.messages
+    rs2 = open_session(out)
+    assert not rs2.torn
+    assert [r.data for r in rs2.records(topic=lambda t: t == key)] == sent[key][:whole]
+    assert rs2.metadata[META_SESSION]["bed"] == "bed-1"
+
+
+def test_recover_cli_rewrites_in_place_and_keeps_the_original(tmp_path, capsys):
+    from services.cli import main
+
+    clock = Clock()
+    torn, _, whole = _torn_copy(tmp_path, clock)
+    original = torn.read_bytes()
+    assert main(["recover", str(torn)]) == 0
+    out = capsys.readouterr().out
+    # the whole chunks: 9 batches, 45 JointState viewer messages and the start event
+    assert f"recovered {whole + 45 + 1} messages" in out and "torn tail" in out
+    assert (tmp_path / "torn.mcap.torn").read_bytes() == original
+    assert not open_session(torn).torn
+    assert main(["recover", str(torn)]) == 0
+    assert "nothing to recover" in capsys.readouterr().out
+
+
+def test_not_an_mcap_file_is_a_clear_error(tmp_path):
+    p = tmp_path / "x.mcap"
+    p.write_bytes(b"hello world, not mcap")
+    with pytest.raises(RecordingError, match="not an MCAP file"):
+        open_session(p)
+    with pytest.raises(RecordingError, match="cannot open"):
+        open_session(tmp_path / "missing.mcap")
+
+
+def test_unwritable_bed_directory_is_a_clear_error_other_beds_keep_recording(tmp_path, caplog):
+    (tmp_path / SITE).mkdir()
+    (tmp_path / SITE / "bed-2").write_text("a file where the directory should be")
+    rec = _recorder(tmp_path)
+    sent = _feed(rec, batches=3)
+    rec.close()
+    assert len(rec.errors) == 1
+    assert str(tmp_path / SITE / "bed-2") in rec.errors[0]
+    assert "bed-2" in caplog.text and str(tmp_path / SITE / "bed-2") in caplog.text
+    files = _files(rec)
+    assert list(files) == ["bed-1"]
+    rs = open_session(files["bed-1"])
+    key = keys.bed_joint(SITE, "bed-1", "right_elbow")
+    assert [r.data for r in rs.records(topic=lambda t: t == key)] == sent[key]
+
+
+class _Disk(io.RawIOBase):
+    """A file that fills up after `budget` bytes, like a disk that runs full."""
+
+    def __init__(self, budget: int) -> None:
+        self.budget, self.data = budget, bytearray()
+
+    def writable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def seek(self, offset: int, whence: int = 0) -> int:  # tell() only: an append-only file
+        assert (offset, whence) in ((0, 1), (len(self.data), 0))
+        return len(self.data)
+
+    def tell(self) -> int:
+        return len(self.data)
+
+    def write(self, b) -> int:
+        if len(self.data) + len(b) > self.budget:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        self.data += bytes(b)
+        return len(b)
+
+
+def test_full_disk_names_the_file(tmp_path):
+    path = tmp_path / "s.mcap"
+    with pytest.raises(SessionWriteError) as err:  # /dev/full: no space from the first byte
+        SessionWriter(path, opener=lambda p: open("/dev/full", "wb", buffering=1 << 16))  # noqa: SIM115
+    assert str(path) in str(err.value) and "No space left on device" in str(err.value)
+    w = SessionWriter(path, opener=lambda p: io.BufferedWriter(_Disk(4000), buffer_size=256))
+    cid = w.batch_channel("k", JOINT)
+    for i in range(100):
+        w.write("k", cid, log_time=i, publish_time=i, data=encode(JOINT, _batch(JOINT, i, 3)))
+    with pytest.raises(SessionWriteError) as err:
+        w.flush()
+    assert str(path) in str(err.value) and "No space left on device" in str(err.value)
+    assert w.failed
+    w.write("k", cid, log_time=2, publish_time=2, data=b"ignored")  # no raise once failed
+    w.close()
+
+
+def test_full_disk_on_one_bed_does_not_stop_the_other(tmp_path, monkeypatch):
+    real = recorder_mod.SessionWriter
+
+    def factory(path, **kw):
+        if "bed-2" in str(path):
+            kw["opener"] = lambda p: io.BufferedWriter(_Disk(3000), buffer_size=256)
+        return real(path, **kw)
+
+    monkeypatch.setattr(recorder_mod, "SessionWriter", factory)
+    clock = Clock()
+    rec = _recorder(tmp_path, clock, chunk_period_s=0.1)
+    sent = _feed(rec, batches=6, clock=clock)
+    for _ in range(3):
+        clock.t += 0.2
+        rec.tick()
+    rec.close()
+    assert rec.errors and all("bed-2" in e and "No space left on device" in e for e in rec.errors)
+    files = _files(rec)
+    assert list(files) == ["bed-1"]
+    rs = open_session(files["bed-1"])
+    key = keys.unit_imu(SITE, "u1", 1)
+    assert [r.data for r in rs.records(topic=lambda t: t == key)] == sent[key]
+
+
+def test_stop_command_then_this_sessions_summary_closes_it(tmp_path):
+    clock = Clock()
+    rec = _recorder(tmp_path, clock)
+    published: list[tuple[str, bytes]] = []
+    rec.publish = lambda k, p: published.append((k, p))
+    key = keys.bed_joint(SITE, "bed-1", "right_elbow")
+    rec.handle(key, encode(JOINT, _batch(JOINT, 0, 5)), T0)
+    sid = rec.manager.active("bed-1")
+    assert published[0][0] == keys.bed_event(SITE, "bed-1")
+    start = SessionEvent.model_validate_json(published[0][1])
+    assert (start.kind, start.session_id) == ("start", sid)
+    rec.handle(keys.session_command(SITE, "bed-1"), SessionCommand(action="stop").to_bytes(), T0)
+    rec.handle(key, encode(JOINT, _batch(JOINT, 5, 5)), T0)  # tail: still in this session
+    an = Analytics(
+        site=SITE,
+        bed="bed-1",
+        t_ns=T0 + 9,
+        joint="right_elbow",
+        motions=[
+            MotionAnalytics(
+                column="right_elbow_flexion_deg", min_deg=0, max_deg=91, peak_velocity_deg_s=120
+            )
+        ],
+    )
+    common = dict(site=SITE, bed="bed-1", patient="p-001", t_start_ns=T0, t_end_ns=T0 + 10)
+    other = SessionSummary(session_id="someone-else", samples={}, **common)
+    rec.handle(keys.bed_summary(SITE, "bed-1"), other.to_bytes(), T0 + 10)
+    assert rec.manager.active("bed-1") == sid  # another session's summary: only recorded
+    summ = SessionSummary(session_id=sid, samples={key: 10}, analytics=[an], **common)
+    rec.handle(keys.bed_summary(SITE, "bed-1"), summ.to_bytes(), T0 + 10)
+    assert rec.manager.active("bed-1") is None
+    clock.t += 1.0
+    rec.handle(key, encode(JOINT, _batch(JOINT, 10, 5)), T0)  # held: not a new session
+    rec.close()
+    files = [p for p, _, _ in rec.closed_files]
+    assert len(files) == 1
+    rs = open_session(files[0])
+    assert rs.summary() == summ
+    assert rs.messages(SessionSummary, leaf="summary") == [other, summ]
+    assert rs.metadata[META_SESSION_END]["summary_source"] == "kinematics"
+    assert rs.metadata[META_SESSION_END]["reason"] == "stop"
+    assert len(rs.batch_arrays(JOINT)[key]) == 10
+    assert [c.action for c in rs.messages(SessionCommand, leaf="command")] == ["stop"]
+    events = rs.messages(SessionEvent, leaf="event")
+    assert [(e.kind, e.session_id) for e in events] == [("start", sid), ("stop", sid)]
+    # published: start and stop events; no summary (this session had one)
+    assert [k.rsplit("/", 1)[-1] for k, _ in published] == ["event", "event"]
+
+
+def test_the_recorders_own_summary_is_written_and_published(tmp_path):
+    rec = _recorder(tmp_path)
+    published: list[tuple[str, bytes]] = []
+    rec.publish = lambda k, p: published.append((k, p))
+    _feed(rec, batches=2)
+    rec.close()
+    summaries = [
+        SessionSummary.model_validate_json(p) for k, p in published if k.endswith("/summary")
+    ]
+    assert sorted(s.bed for s in summaries) == ["bed-1", "bed-2"]
+    for s in summaries:
+        f = _files(rec)[s.bed]
+        assert open_session(f).summary() == s and s.session_id == f.stem
+
+
+def test_start_command_names_the_session_and_idle_ends_it(tmp_path):
+    clock = Clock()
+    rec = _recorder(tmp_path, clock, idle_timeout_s=2.0)
+    cmd = SessionCommand(action="start", session_id="visit-42")
+    rec.handle(keys.session_command(SITE, "bed-1"), cmd.to_bytes(), T0)
+    key = keys.bed_joint(SITE, "bed-1", "right_elbow")
+    rec.handle(key, encode(JOINT, _batch(JOINT, 0, 5)), T0)
+    clock.t += 2.5
+    rec.tick()
+    assert rec.closed_files and rec.closed_files[0][0].name == "visit-42.mcap"
+    assert rec.closed_files[0][2] == "idle"
+    rs = open_session(rec.closed_files[0][0])
+    assert rs.metadata[META_SESSION]["session_id"] == "visit-42"
+    assert rs.metadata[META_SESSION_END]["summary_source"] == "recorder"
+
+
+def test_invalid_input_is_counted_and_good_data_kept(tmp_path):
+    rec = _recorder(tmp_path)
+    key = keys.bed_joint(SITE, "bed-1", "right_elbow")
+    good = encode(JOINT, _batch(JOINT, 0, 5))
+    rec.handle(key, good, T0)
+    rec.handle(key, b"KS\x01\x06garbage", T0)  # bad length
+    rec.handle(key, encode(SEGMENT, _batch(SEGMENT, 0, 2)), T0)  # wrong kind for a joint key
+    rec.handle(keys.bed_calibration(SITE, "bed-1"), b'{"site": 1}', T0)  # not a Calibration
+    rec.close()
+    assert rec.decode_errors == 3
+    rs = open_session(rec.closed_files[0][0])
+    assert [r.data for r in rs.records(topic=lambda t: t == key)] == [good]
+    assert rs.calibrations() == []  # recorded without schema, not returned as a Calibration
+    raw = [r for r in rs.records(topic=lambda t: t.endswith("/calibration"))]
+    assert [r.data for r in raw] == [b'{"site": 1}'] and raw[0].schema_name == ""
+
+
+def test_lz4_and_no_viewer_channels(tmp_path):
+    rec = _recorder(tmp_path, compression="lz4", viewer_channels=False)
+    _feed(rec, batches=2)
+    rec.close()
+    rs = open_session(_files(rec)["bed-1"])
+    assert not any(t.startswith("/viewer") for t in rs.topics())
+    with open(rs.path, "rb") as f:
+        idx = make_reader(f).get_summary().chunk_indexes
+    assert {c.compression for c in idx} == {"lz4"}
+
+
+def test_recorded_file_copies_are_independent(tmp_path):
+    # open_session only reads: a file being written can be read concurrently
+    clock = Clock()
+    rec = _recorder(tmp_path, clock, chunk_period_s=0.1)
+    _feed(rec, batches=2, clock=clock)
+    clock.t += 0.2
+    rec.tick()
+    live = next((tmp_path / SITE / "bed-1").glob("*.mcap"))
+    snap = tmp_path / "snap.mcap"
+    shutil.copy(live, snap)
+    assert open_session(snap).torn
+    rec.close()
+    assert not open_session(live).torn
+
+
+@pytest.mark.parametrize("bulk", [True, False])
+@pytest.mark.parametrize("form", ["fixed", "packed", "list"])
+def test_write_many_forms_read_back_the_same(tmp_path, bulk, form):
+    w = SessionWriter(tmp_path / "m.mcap")
+    w._bulk = w._bulk and bulk  # False: the per-message fallback (other mcap versions)
+    cid = w.json_channel("t", None, None)
+    rows = [bytes([i]) * (5 + (i % 3 if form != "fixed" else 0)) for i in range(7)]
+    lt = np.arange(7, dtype=np.int64) * 10 + 1000
+    if form == "fixed":
+        payloads = np.frombuffer(b"".join(rows), dtype=np.uint8).reshape(7, 5)
+    elif form == "packed":
+        payloads = (np.frombuffer(b"".join(rows), np.uint8), np.array([len(r) for r in rows]))
+    else:
+        payloads = rows
+    w.write_many(
+        "t",
+        cid,
+        log_times=lt[:4],
+        publish_times=lt[:4] + 1,
+        payloads=payloads[:4]
+        if form != "packed"
+        else (payloads[0][: sum(len(r) for r in rows[:4])], payloads[1][:4]),
+    )
+    w.write("t", cid, log_time=1040, publish_time=7, data=b"single")
+    rest = (
+        payloads[4:]
+        if form != "packed"
+        else (payloads[0][sum(len(r) for r in rows[:4]) :], payloads[1][4:])
+    )
+    w.write_many("t", cid, log_times=lt[4:] + 5, publish_times=99, payloads=rest)
+    w.close()
+    got = [(m.log_time, m.publish_time, m.data) for _, _, m in scan(w.path)]
+    want = [(int(t), int(t) + 1, r) for t, r in zip(lt[:4], rows[:4], strict=True)]
+    want += [(1040, 7, b"single")]
+    want += [(int(t) + 5, 99, r) for t, r in zip(lt[4:], rows[4:], strict=True)]
+    assert got == want
+    with open(w.path, "rb") as f:  # the summary and message indexes agree with the data
+        reader = make_reader(f)
+        assert reader.get_summary().statistics.message_count == 8
+        assert [m.data for _, _, m in reader.iter_messages(log_time_order=True)] == [
+            r for *_, r in sorted(want, key=lambda x: x[0])
+        ]
