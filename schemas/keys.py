@@ -108,6 +108,12 @@ def bed_any(site: str, bed: str = "*") -> str:
     return f"{_site(site)}/bed/{bed}/**"
 
 
+def bed_leaf_any(site: str, leaf: str, *, named: bool = False, bed: str = "*") -> str:
+    """Selector over one leaf of every bed (or `bed`): e.g. `bed_leaf_any(site, "segment",
+    named=True)` for every segment batch of the site, `bed_leaf_any(site, "command")`."""
+    return f"{_site(site)}/bed/{bed}/{leaf}" + ("/*" if named else "")
+
+
 # --- control and health ------------------------------------------------------------------------
 def assignment(site: str) -> str:
     """Queryable on fusion: GET returns the current `ClinicConfig`; a query with a `ClinicConfig`

@@ -146,7 +146,8 @@ def classify(key: str, beds: tuple[str, ...]) -> Route:
                     kind,
                     viewer="joint",
                     name=p["name"],
-                    names=tuple(joint.columns(side)),
+                    # JointState positions are radians: the names drop the `_deg` suffix.
+                    names=tuple(c.removesuffix("_deg") for c in joint.columns(side)),
                 )
             return Route(beds, "batch", kind, viewer="segment", name=p["name"])
         model = _BED_JSON.get(leaf)

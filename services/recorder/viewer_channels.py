@@ -3,7 +3,7 @@
 Foxglove and rerun do not know kinestream's batch encoding, so the recorder also writes:
 
 - joints: ROS 2 `sensor_msgs/msg/JointState` (CDR), positions in radians (ROS convention),
-  names = the joint's motion columns (`right_elbow_flexion_deg`, ...);
+  names = the joint's motion columns without `_deg` (`right_elbow_flexion`, ...), radians;
 - raw IMU: `sensor_msgs/msg/Imu` (acc m/s², gyr rad/s, orientation unknown: covariance[0] = -1)
   and `sensor_msgs/msg/MagneticField` (tesla = µT * 1e-6);
 - segments: protobuf `foxglove.FrameTransform`, parent `world` (ENU), child = segment name,

@@ -242,7 +242,7 @@ def test_recorded_viewer_channels_decode_with_the_mcap_decoders(tmp_path):
             got.setdefault(ch.topic, []).append(msg)
     assert {k: len(v) for k, v in got.items()} == dict.fromkeys(topics, 20)
     js = got["/viewer/joint/right_elbow"]
-    assert list(js[0].name) == ["right_elbow_flexion_deg", "right_forearm_pronation_deg"]
+    assert list(js[0].name) == ["right_elbow_flexion", "right_forearm_pronation"]
     np.testing.assert_allclose(js[-1].position, np.radians([90.0, -45.0]))
     assert got["/viewer/imu/u1/0"][3].linear_acceleration.z == 9.8
     assert got["/viewer/mag/u1/0"][0].magnetic_field.z == pytest.approx(-40e-6)
@@ -281,8 +281,8 @@ def test_rerun_checks_and_converts_the_viewer_channels(tmp_path):
             scal = last.column("Scalars:scalars").to_pylist()[0]
             np.testing.assert_allclose(scal, np.radians([90.0, -45.0]))
             assert last.column("SeriesLines:names").to_pylist()[0] == [
-                "right_elbow_flexion_deg",
-                "right_forearm_pronation_deg",
+                "right_elbow_flexion",
+                "right_forearm_pronation",
             ]
     # FrameTransform -> transforms with frame names
     seg = comps["/viewer/segment/right_forearm"]

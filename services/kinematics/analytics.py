@@ -1,0 +1,315 @@
+"""Exercise analytics per joint motion (pure): ROM, repetitions with hysteresis, peak velocity.
+
+Each motion column (e.g. `right_elbow_flexion_deg`) gets a `MotionTracker`: running min/max,
+angular velocity (a difference over `velocity_span_s`, deg/s) and a repetition detector:
+
+- excursion (flexion-like motions): a repetition leaves rest (below `low_deg`), passes
+  `high_deg` and comes back below `low_deg`. The elbow's repetitions are labelled by their peak:
+  `flexion_90` below `max_split_deg`, `flexion_max` above (the paper's Table 4 items 1a/1b).
+- cycle (pronation-supination, rotations): leaves neutral (|angle| < `low_deg`), reaches both
+  +`high_deg` and -`high_deg` (either order) and comes back to neutral.
+
+A repetition longer than `max_rep_s` is a held posture (e.g. the elbow kept at 90° for the
+pronation block), not counted. Hysteresis (two thresholds) keeps noise around one threshold
+from counting twice. The detectors run on runs of threshold zones, so per-sample Python work is
+avoided: cost is a few numpy passes per batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from schemas.joints import JOINTS, Joint
+from schemas.messages import Analytics, MotionAnalytics, Repetition
+
+
+@dataclass(frozen=True)
+class Detector:
+    """Repetition detector of one motion: `kind` "excursion" or "cycle"; thresholds in degrees."""
+
+    kind: str = "excursion"
+    low_deg: float = 10.0
+    high_deg: float = 30.0
+    exercise: str = ""  # label; "" = the motion name
+    max_split_deg: float | None = None  # excursion: peak above -> f"{exercise}_max" style label
+    labels: tuple[str, str] = ("", "")  # (below split, above split)
+    max_rep_s: float = 10.0
+
+
+# Per (joint, motion) detectors; any other motion gets DEFAULT_DETECTOR (an excursion).
+DETECTORS: dict[tuple[str, str], Detector] = {
+    ("elbow", "flexion"): Detector(
+        "excursion",
+        low_deg=20.0,
+        high_deg=45.0,
+        max_split_deg=115.0,
+        labels=("flexion_90", "flexion_max"),
+    ),
+    ("elbow", "pronation"): Detector("cycle", low_deg=10.0, high_deg=30.0, exercise="pronation"),
+    ("shoulder", "rotation"): Detector("cycle", low_deg=10.0, high_deg=25.0),
+    ("hip", "rotation"): Detector("cycle", low_deg=10.0, high_deg=25.0),
+    ("knee", "rotation"): Detector("cycle", low_deg=5.0, high_deg=15.0),
+    ("ankle", "rotation"): Detector("cycle", low_deg=5.0, high_deg=15.0),
+    ("wrist", "deviation"): Detector("cycle", low_deg=5.0, high_deg=15.0),
+    ("ankle", "inversion"): Detector("cycle", low_deg=5.0, high_deg=15.0),
+}
+DEFAULT_DETECTOR = Detector("excursion", low_deg=10.0, high_deg=30.0)
+
+# Detector states besides the zones +1/-1 (excursion active / cycle's first extreme).
+REST, BOTH, VOID = 0, 2, 9
+DIGEST_SAMPLES = 256  # JointAnalytics runs its trackers on chunks this large
+REST_MARGIN_DEG = 2.0  # a repetition starts where the angle last sat this close to its rest level
+
+
+@dataclass
+class _Buffer:
+    """Samples since the current candidate repetition started: t ns, angle and velocity deg(/s)."""
+
+    t: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    a: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    w: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def extend(self, t: np.ndarray, a: np.ndarray, w: np.ndarray) -> None:
+        self.t = np.concatenate([self.t, t])
+        self.a = np.concatenate([self.a, a])
+        self.w = np.concatenate([self.w, w])
+
+    def drop_first(self, n: int) -> None:
+        self.t, self.a, self.w = self.t[n:], self.a[n:], self.w[n:]
+
+
+class MotionTracker:
+    """ROM, peak velocity and repetitions of one motion column (degrees, session time ns).
+
+    `column` e.g. "right_elbow_flexion_deg"; `name` the motion name (default exercise label);
+    `detector` thresholds; `velocity_span_s` time base of the velocity difference, s.
+    """
+
+    def __init__(
+        self, *, column: str, name: str, detector: Detector, velocity_span_s: float = 0.05
+    ) -> None:
+        self.column = column
+        self.detector = detector
+        self.exercise = detector.exercise or name
+        self.span_ns = int(velocity_span_s * 1e9)
+        self.min_deg = np.inf
+        self.max_deg = -np.inf
+        self.peak_velocity = 0.0
+        self.repetitions: list[Repetition] = []
+        self.counts: dict[str, int] = {}
+        self._hist_t = np.zeros(0, np.int64)  # recent samples for the velocity difference
+        self._hist_a = np.zeros(0)
+        self._buf = _Buffer()
+        self._state = REST  # excursion: 1 active; cycle: +1/-1 one extreme seen, BOTH
+        self._start = 0  # index in _buf of the last rest sample before the candidate
+        self._rest_first = 0  # index in _buf where the rest before the candidate began
+
+    # --- input -----------------------------------------------------------------------------
+    def push(self, t_ns: np.ndarray, deg: np.ndarray) -> list[Repetition]:
+        """Add samples: times (N,) int64 ns, angles (N,) degrees (NaN ignored). New reps out."""
+        t_ns = np.asarray(t_ns, dtype=np.int64)
+        deg = np.asarray(deg, dtype=np.float64)
+        ok = np.isfinite(deg)
+        t_ns, deg = t_ns[ok], deg[ok]
+        if len(t_ns) == 0:
+            return []
+        w = self._velocity(t_ns, deg)
+        self.min_deg = min(self.min_deg, float(deg.min()))
+        self.max_deg = max(self.max_deg, float(deg.max()))
+        finite_w = w[np.isfinite(w)]
+        if len(finite_w):
+            self.peak_velocity = max(self.peak_velocity, float(np.abs(finite_w).max()))
+        base = len(self._buf.t)
+        self._buf.extend(t_ns, deg, w)
+        new = self._detect(base)
+        self._trim()
+        return new
+
+    def _velocity(self, t: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """deg/s at each new sample: backward difference over ~span (NaN across long gaps)."""
+        ht = np.concatenate([self._hist_t, t])
+        ha = np.concatenate([self._hist_a, a])
+        n_hist = len(self._hist_t)
+        idx = np.arange(n_hist, len(ht))
+        j = np.searchsorted(ht, ht[idx] - self.span_ns, side="right") - 1
+        j = np.clip(j, 0, None)
+        dt = (ht[idx] - ht[j]) * 1e-9
+        ok = (dt > 0) & (dt <= 4 * self.span_ns * 1e-9)
+        w = np.full(len(idx), np.nan)
+        w[ok] = (ha[idx][ok] - ha[j][ok]) / dt[ok]
+        keep = ht >= ht[-1] - 2 * self.span_ns
+        self._hist_t, self._hist_a = ht[keep], ha[keep]
+        return w
+
+    # --- repetitions -----------------------------------------------------------------------
+    def _zones(self, a: np.ndarray) -> np.ndarray:
+        d = self.detector
+        z = np.full(len(a), 9, np.int8)  # 9 = between thresholds: does not change state
+        if d.kind == "cycle":
+            z[np.abs(a) < d.low_deg] = 0
+            z[a > d.high_deg] = 1
+            z[a < -d.high_deg] = -1
+        else:
+            z[a < d.low_deg] = 0
+            z[a > d.high_deg] = 1
+        return z
+
+    def _detect(self, base: int) -> list[Repetition]:
+        """Run the state machine over the zone runs of the samples from `base` on."""
+        z = self._zones(self._buf.a[base:])
+        idx = np.flatnonzero(z != 9)
+        if len(idx) == 0:
+            return []
+        zz = z[idx]
+        starts = np.flatnonzero(np.concatenate([[True], zz[1:] != zz[:-1]]))
+        ends = np.concatenate([starts[1:], [len(zz)]]) - 1
+        cycle = self.detector.kind == "cycle"
+        new: list[Repetition] = []
+        for s, e in zip(starts, ends, strict=True):
+            zone, first, last = int(zz[s]), base + int(idx[s]), base + int(idx[e])
+            st = self._state
+            if zone == 0:
+                if st == BOTH or (st == 1 and not cycle):
+                    rep = self._finish(first)
+                    if rep is not None:
+                        new.append(rep)
+                    st = REST
+                elif st == VOID:
+                    st = REST
+                if st == REST:
+                    if self._state != REST:
+                        self._rest_first = first  # a new rest run begins
+                    self._start = last  # the last rest sample before leaving rest
+            elif st == REST:
+                st = zone  # excursion: 1 = active; cycle: the first extreme seen (+1/-1)
+            elif cycle and st == -zone:
+                st = BOTH
+            self._state = st
+        return new
+
+    def _finish(self, end: int) -> Repetition | None:
+        """Close the candidate at buffer index `end` (first sample back at rest)."""
+        b, d = self._buf, self.detector
+        # The movement starts where the angle last sat at its rest level (within REST_MARGIN),
+        # so the repetition's ROM includes the extension it started from.
+        rest = b.a[self._rest_first : self._start + 1]
+        level = np.abs(rest) if d.kind == "cycle" else rest
+        i0 = self._rest_first + int(np.flatnonzero(level <= level.min() + REST_MARGIN_DEG)[-1])
+        t0, t1 = int(b.t[i0]), int(b.t[end])
+        if (t1 - t0) * 1e-9 > d.max_rep_s:
+            return None  # a held posture, not a repetition
+        # ROM over the rest it started from and the movement; velocity over the movement.
+        a, w = b.a[self._rest_first : end + 1], b.w[i0 : end + 1]
+        peak = float(np.nanmax(np.abs(w))) if np.any(np.isfinite(w)) else 0.0
+        hi = float(a.max())
+        if d.max_split_deg is not None:
+            label = d.labels[1] if hi > d.max_split_deg else d.labels[0]
+        else:
+            label = self.exercise
+        self.counts[label] = self.counts.get(label, 0) + 1
+        rep = Repetition(
+            index=len(self.repetitions) + 1,
+            exercise=label,
+            t_start_ns=t0,
+            t_end_ns=t1,
+            min_deg=float(a.min()),
+            max_deg=hi,
+            peak_velocity_deg_s=peak,
+        )
+        self.repetitions.append(rep)
+        return rep
+
+    def _trim(self) -> None:
+        """Drop samples before the rest run (at most max_rep_s kept); abandon held postures."""
+        b = self._buf
+        if len(b.t) == 0:
+            return
+        max_ns = int(self.detector.max_rep_s * 1e9)
+        if self._state not in (REST, VOID) and b.t[-1] - b.t[self._start] > max_ns:
+            self._state = VOID  # a held posture: wait for rest again, count nothing
+        if self._state == VOID:
+            cut = len(b.t) - 1
+            self._start = self._rest_first = cut
+        else:
+            old = int(np.searchsorted(b.t, b.t[-1] - max_ns))
+            self._rest_first = min(max(self._rest_first, old), self._start)
+            cut = self._rest_first
+        if cut > 0:
+            b.drop_first(cut)
+            self._start -= cut
+            self._rest_first -= cut
+
+    # --- output ----------------------------------------------------------------------------
+    def snapshot(self) -> MotionAnalytics:
+        has = np.isfinite(self.min_deg)
+        return MotionAnalytics(
+            column=self.column,
+            min_deg=float(self.min_deg) if has else 0.0,
+            max_deg=float(self.max_deg) if has else 0.0,
+            peak_velocity_deg_s=self.peak_velocity,
+            repetitions=list(self.repetitions),
+            counts=dict(self.counts),
+        )
+
+
+class JointAnalytics:
+    """Analytics of one joint of one side: a `MotionTracker` per motion (`schemas.joints`)."""
+
+    def __init__(self, *, side: str, joint: Joint | str, velocity_span_s: float = 0.05) -> None:
+        self.side = side
+        self.joint = JOINTS[joint] if isinstance(joint, str) else joint
+        self.joint_id = f"{side}_{self.joint.name}"
+        self.samples = 0
+        self.last_t_ns = 0
+        self._pending_t: list[np.ndarray] = []
+        self._pending_a: list[np.ndarray] = []
+        self._pending_n = 0
+        self.trackers = [
+            MotionTracker(
+                column=col,
+                name=m.name,
+                detector=DETECTORS.get((self.joint.name, m.name), DEFAULT_DETECTOR),
+                velocity_span_s=velocity_span_s,
+            )
+            for m, col in zip(self.joint.motions, self.joint.columns(side), strict=True)
+        ]
+
+    def push(self, t_ns: np.ndarray, angles_rad: np.ndarray) -> list[Repetition]:
+        """Add a joint batch: times (N,) ns, angles (N, 3) rad (motion order).
+
+        Queued and run in chunks of `DIGEST_SAMPLES` (the hot path sees small batches; the
+        result does not depend on the chunking); returns the repetitions completed now.
+        """
+        if len(t_ns) == 0:
+            return []
+        self.samples += len(t_ns)
+        self.last_t_ns = int(t_ns[-1])
+        self._pending_t.append(np.asarray(t_ns, dtype=np.int64))
+        self._pending_a.append(np.asarray(angles_rad, dtype=np.float64))
+        self._pending_n += len(t_ns)
+        return self.digest() if self._pending_n >= DIGEST_SAMPLES else []
+
+    def digest(self) -> list[Repetition]:
+        """Run the trackers on everything queued; returns the repetitions completed."""
+        if not self._pending_n:
+            return []
+        t = np.concatenate(self._pending_t)
+        deg = np.rad2deg(np.concatenate(self._pending_a))
+        self._pending_t, self._pending_a, self._pending_n = [], [], 0
+        new: list[Repetition] = []
+        for k, tr in enumerate(self.trackers):
+            new += tr.push(t, deg[:, k])
+        return new
+
+    def snapshot(self, *, site: str, bed: str, t_ns: int | None = None) -> Analytics:
+        """`schemas.messages.Analytics` of everything pushed so far."""
+        self.digest()
+        return Analytics(
+            site=site,
+            bed=bed,
+            t_ns=self.last_t_ns if t_ns is None else int(t_ns),
+            joint=self.joint_id,
+            motions=[tr.snapshot() for tr in self.trackers],
+        )

@@ -1,0 +1,60 @@
+"""`kinestream kinematics`: joint angles, functional calibration and exercise analytics per bed."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+
+from schemas.cliargs import add_common_arguments, flags, setup_logging, zenoh_settings
+from schemas.settings import load_settings
+from schemas.transport import zenoh_config
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_common_arguments(p)
+    g = p.add_argument_group("kinematics (env KINESTREAM_KINEMATICS_*)")
+    g.add_argument("--site", help="site id (default: the clinic file's)")
+    g.add_argument("--instance", help="this process's id (health key)")
+    g.add_argument("--bed", dest="beds", action="append", help="only this bed (repeatable)")
+    g.add_argument("--workers", type=int, help="beds are shared by this many processes")
+    g.add_argument("--worker", type=int, help="this process's share, 0 .. workers-1")
+    g.add_argument("--stale-ms", type=float, help="a segment older than this is stale (100)")
+    g.add_argument("--max-wait-ms", type=float, help="wait for the other segment (250)")
+    g.add_argument(
+        "--functional",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="functional calibration of the elbow frame (default on)",
+    )
+    g.add_argument("--analytics-period-s", type=float, help="live analytics period (1 s)")
+    g.add_argument("--idle-summary-s", type=float, help="idle time that ends a session (10 s)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from services.kinematics.service import main
+    from services.kinematics.settings import KinematicsSettings
+
+    setup_logging(args)
+    settings = load_settings(
+        KinematicsSettings,
+        config=args.config,
+        **flags(
+            args,
+            "site",
+            "instance",
+            "beds",
+            "workers",
+            "worker",
+            "stale_ms",
+            "max_wait_ms",
+            "functional",
+            "analytics_period_s",
+            "idle_summary_s",
+        ),
+    )
+    conf = zenoh_config(zenoh_settings(args))
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    return main(conf, settings, stop=stop)

@@ -1,0 +1,168 @@
+"""The kinematics service's logic without Zenoh: (key, payload) in, (key, payload) out.
+
+`Engine` routes segment batches to one `BedKinematics` per bed of this worker, and on `tick`
+decides samples that waited too long, publishes live analytics, attempts the functional
+calibration, reports health and closes idle sessions. The edge (`service.py`) only subscribes,
+calls these methods and puts what they return.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from schemas import keys
+from schemas.batches import JOINT, SEGMENT, decode, encode
+from schemas.errors import KinestreamError
+from schemas.messages import Calibration, KinematicsHealth, SessionCommand, from_bytes
+from services.kinematics.functional import FunctionalParams
+from services.kinematics.pipeline import BedKinematics, Params, worker_of
+from services.kinematics.settings import KinematicsSettings
+
+log = logging.getLogger("kinestream.kinematics")
+
+Out = list[tuple[str, bytes]]
+MAX_ROUTES = 100_000  # parsed segment keys remembered (a key is parsed once, not per message)
+
+
+class Engine:
+    """All beds of one kinematics process. `settings` the service settings."""
+
+    def __init__(self, settings: KinematicsSettings) -> None:
+        self.settings = settings
+        self.site = settings.site
+        self.params = Params(
+            stale_ms=settings.stale_ms,
+            tolerance_ms=settings.tolerance_ms,
+            max_wait_ms=settings.max_wait_ms,
+            functional=settings.functional,
+            functional_params=FunctionalParams(),
+        )
+        self.beds: dict[str, BedKinematics] = {}
+        self.decode_errors = 0
+        self._open: set[str] = set()  # beds with data since their last summary
+        self._dirty: set[str] = set()  # beds with samples since the last live analytics
+        self._next = {"analytics": 0, "functional": 0, "health": 0}
+        self._routes: dict[str, tuple[str, str, bool]] = {}  # key -> (bed, segment, mine)
+
+    def accepts(self, bed: str) -> bool:
+        s = self.settings
+        if s.beds and bed not in s.beds:
+            return False
+        return worker_of(bed, s.workers) == s.worker
+
+    def _bed(self, bed: str) -> BedKinematics:
+        b = self.beds.get(bed)
+        if b is None:
+            b = self.beds[bed] = BedKinematics(site=self.site, bed=bed, params=self.params)
+        return b
+
+    # --- inputs ----------------------------------------------------------------------------
+    def on_segment(self, key: str, payload: bytes, *, now_ns: int) -> None:
+        """A segment batch on `keys.bed_segment(site, bed, segment)` (queued: see `process`)."""
+        try:
+            route = self._routes.get(key)
+            if route is None:
+                parts = keys.parse(key)
+                route = (parts["bed"], parts["name"], self.accepts(parts["bed"]))
+                if len(self._routes) < MAX_ROUTES:
+                    self._routes[key] = route
+            bed, segment, mine = route
+            if not mine:
+                return
+            _, batch = decode(payload, expect=SEGMENT)
+        except (KinestreamError, ValueError, KeyError) as err:
+            self.decode_errors += 1
+            log.debug("bad segment message on %s: %s", key, err)
+            return
+        self._open.add(bed)
+        self._dirty.add(bed)
+        self._bed(bed).push(segment, batch, now_ns=now_ns)
+
+    def process(self, *, now_ns: int) -> Out:
+        """Joint-angle batches of everything pushed since the last call (and timeouts)."""
+        out: Out = []
+        for bed, b in self.beds.items():
+            out += self._joints(bed, b.process(now_ns=now_ns))
+        return out
+
+    def on_calibration(self, key: str, payload: bytes) -> None:
+        """A calibration result: a new static one resets the bed's functional estimate."""
+        try:
+            bed = keys.parse(key)["bed"]
+            cal = from_bytes(Calibration, payload)
+        except (KinestreamError, ValueError, KeyError):
+            self.decode_errors += 1
+            return
+        if self.accepts(bed) and cal.method == "static" and cal.ok:
+            self._bed(bed).on_calibration(cal)
+
+    def on_command(self, key: str, payload: bytes, *, now_ns: int) -> Out:
+        """A `SessionCommand`: stop publishes the analytics summary; start resets analytics."""
+        try:
+            bed = keys.parse(key)["bed"]
+            cmd = from_bytes(SessionCommand, payload)
+        except (KinestreamError, ValueError, KeyError):
+            self.decode_errors += 1
+            return []
+        if not self.accepts(bed) or bed not in self.beds:
+            return []
+        if cmd.action == "stop":
+            return self._summary(bed, now_ns=now_ns)
+        self.beds[bed].reset_session()
+        return []
+
+    # --- periodic --------------------------------------------------------------------------
+    def tick(self, *, now_ns: int) -> Out:
+        """Timeouts, live analytics, functional calibration, idle sessions and health."""
+        s = self.settings
+        out = self.process(now_ns=now_ns)
+        if now_ns >= self._next["functional"]:
+            self._next["functional"] = now_ns + int(s.functional_period_s * 1e9)
+            for bed, b in self.beds.items():
+                for cal in b.try_functional():
+                    log.info("bed %s: functional calibration accepted", bed)
+                    out.append((keys.bed_calibration(self.site, bed), cal.to_bytes()))
+        if now_ns >= self._next["analytics"]:
+            self._next["analytics"] = now_ns + int(s.analytics_period_s * 1e9)
+            for bed in sorted(self._dirty):
+                out += self._analytics(bed)
+            self._dirty.clear()
+        idle_ns = int(s.idle_summary_s * 1e9)
+        for bed in sorted(self._open):
+            if now_ns - self.beds[bed].last_data_ns > idle_ns:
+                out += self._summary(bed, now_ns=now_ns)
+        if now_ns >= self._next["health"]:
+            self._next["health"] = now_ns + int(s.health_interval_s * 1e9)
+            out.append((keys.health(self.site, "kinematics", s.instance), self.health(now_ns)))
+        return out
+
+    def health(self, now_ns: int) -> bytes:
+        beds = self.beds.values()
+        return KinematicsHealth(
+            site=self.site,
+            instance=self.settings.instance,
+            t_ns=now_ns,
+            segments_in=sum(b.segments_in for b in beds),
+            angles_out=sum(b.angles_out for b in beds),
+            stale_skipped=sum(b.stale_skipped for b in beds),
+            decode_errors=self.decode_errors,
+        ).to_bytes()
+
+    # --- outputs ---------------------------------------------------------------------------
+    def _joints(self, bed: str, batches: list) -> Out:
+        return [(keys.bed_joint(self.site, bed, jid), encode(JOINT, x)) for jid, x in batches]
+
+    def _analytics(self, bed: str) -> Out:
+        key = keys.bed_analytics(self.site, bed)
+        return [(key, a.to_bytes()) for a in self.beds[bed].analytics()]
+
+    def _summary(self, bed: str, *, now_ns: int) -> Out:
+        """End of a session: everything pending decided, final analytics out, analytics reset."""
+        b = self.beds[bed]
+        out = self._joints(bed, b.process(now_ns=now_ns, flush=True))
+        out += self._analytics(bed)
+        b.reset_session()
+        self._open.discard(bed)
+        self._dirty.discard(bed)
+        log.info("bed %s: session summary published", bed)
+        return out

@@ -1,0 +1,281 @@
+"""Per-bed kinematics (pure): segment batches in, joint-angle batches, analytics and the
+functional calibration out. The Zenoh edge (`service.py`) only moves bytes.
+
+A `BedKinematics` learns the bed's segments from the data; each joint of `schemas.joints`
+whose two segments have both been seen gets a `JointAligner` (align.py), a `JointAnalytics`
+(analytics.py) and, for the elbow, a `FunctionalCalibrator` (functional.py). Until the
+functional estimate is accepted the angles use the static calibration alone; from then on the
+corrected joint frame. The estimate is refined from all the movement so far at every attempt
+and replaces the applied one when it moved by more than `REPUBLISH_DEG`; a new static
+calibration (or a segment's frame changing, FLAG_CALIBRATED) starts it over.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from schemas.batches import FLAG_CALIBRATED
+from schemas.joints import joints_for, split_joint_id
+from schemas.messages import Analytics, Calibration, SensorCalibration
+from services.kinematics.align import MS, JointAligner
+from services.kinematics.analytics import JointAnalytics
+from services.kinematics.angles import (
+    euler,
+    joint_batch,
+    joint_frame_quat,
+    motions_from_euler,
+    relative_quat,
+)
+from services.kinematics.functional import FunctionalCalibrator, FunctionalParams, FunctionalResult
+from services.kinematics.quatmath import qangle, qconj, qmirror, qmul
+
+FUNCTIONAL_JOINTS = ("elbow",)  # joints with a functional calibration (flexion + long axis)
+# A joint whose second segment appears late starts from the first one's last second of data.
+RECENT_NS = 1_000_000_000
+RECENT_BATCHES = 64
+REPUBLISH_DEG = 0.25  # a refined estimate replaces the applied one when it moved this much
+
+
+def _moved_deg(a: FunctionalResult, b: FunctionalResult) -> float:
+    """Largest angle between the corrections of two estimates, degrees."""
+    d = [qangle(qmul(qconj(x), y)) for x, y in ((a.k_prox, b.k_prox), (a.k_dist, b.k_dist))]
+    return float(np.rad2deg(max(d)))
+
+
+def worker_of(bed: str, workers: int) -> int:
+    """Stable bed -> worker partition (CRC-32 of the bed id, as fusion shares beds)."""
+    return zlib.crc32(bed.encode()) % workers
+
+
+@dataclass(frozen=True)
+class Params:
+    """Per-bed tuning: `stale_ms`, `tolerance_ms`, `max_wait_ms` (align.py), `functional` on/off,
+    `functional_params` (functional.py), `velocity_span_s` (analytics.py)."""
+
+    stale_ms: float = 100.0
+    tolerance_ms: float = 10.0
+    max_wait_ms: float = 250.0
+    functional: bool = True
+    functional_params: FunctionalParams = field(default_factory=FunctionalParams)
+    velocity_span_s: float = 0.05
+
+
+class JointState:
+    """Everything kept for one joint of one bed."""
+
+    def __init__(self, jid: str, p: Params) -> None:
+        self.jid = jid
+        self.side, self.joint = split_joint_id(jid)
+        self.proximal, self.distal = self.joint.segments(self.side)
+        self.aligner = JointAligner(
+            stale_ns=int(p.stale_ms * MS),
+            tolerance_ns=int(p.tolerance_ms * MS),
+            max_wait_ns=int(p.max_wait_ms * MS),
+        )
+        self.analytics = JointAnalytics(
+            side=self.side, joint=self.joint, velocity_span_s=p.velocity_span_s
+        )
+        use = p.functional and self.joint.name in FUNCTIONAL_JOINTS
+        self.functional = FunctionalCalibrator(params=p.functional_params) if use else None
+        self.result: FunctionalResult | None = None  # the accepted estimate, if any
+        self.last_reason: str | None = None  # why the latest attempt was refused
+
+    @property
+    def correction(self) -> tuple[np.ndarray, np.ndarray] | None:
+        return self.result.correction if self.result is not None else None
+
+
+class BedKinematics:
+    """Kinematics of one bed. `site`, `bed` ids; `params` tuning (`Params`)."""
+
+    def __init__(self, *, site: str, bed: str, params: Params | None = None) -> None:
+        self.site = site
+        self.bed = bed
+        self.params = params or Params()
+        self.segments: set[str] = set()
+        self._recent: dict[str, deque[np.ndarray]] = {}  # segment -> its latest batches
+        self.calibrated: dict[str, bool] = {}  # segment -> its latest batch had FLAG_CALIBRATED
+        self.joints: dict[str, JointState] = {}
+        self.static: Calibration | None = None  # the latest accepted static calibration
+        self.segments_in = 0
+        self.angles_out = 0
+        self.last_data_ns = 0  # wall clock of the latest segment batch
+
+    # --- input -----------------------------------------------------------------------------
+    def push(self, segment: str, batch: np.ndarray, *, now_ns: int) -> None:
+        """A `SEGMENT` batch of `segment` in (queued: `process` computes the joints)."""
+        if len(batch) == 0:
+            return
+        self.segments_in += len(batch)
+        self.last_data_ns = now_ns
+        if segment not in self.segments:
+            self.segments.add(segment)
+            for jid in joints_for(self.segments):
+                if jid not in self.joints:
+                    self.joints[jid] = js = JointState(jid, self.params)
+                    # The other segment came first: its recent samples start the new joint.
+                    other = js.proximal if segment == js.distal else js.distal
+                    push = (
+                        js.aligner.push_proximal if other == js.proximal else js.aligner.push_distal
+                    )
+                    recent = list(self._recent.get(other, []))
+                    newest = int(recent[-1]["t_ns"][-1]) if recent else 0
+                    for x in recent:
+                        if int(x["t_ns"][-1]) >= newest - RECENT_NS:
+                            push(x["t_ns"], x["quat"], now_ns=now_ns)
+        self._remember(segment, batch)
+        t, q = batch["t_ns"], batch["quat"]
+        f = batch["flags"]  # calibrated or not per batch (a calibration applies between them)
+        cal = bool(int(f[0]) & int(f[-1]) & FLAG_CALIBRATED)
+        if self.calibrated.get(segment) != cal:
+            # The segment's frame changed (static calibration applied or dropped): movement
+            # gathered in the old frame does not describe the new one.
+            self.calibrated[segment] = cal
+            self._reset_functional({segment})
+        for js in self.joints.values():
+            if segment == js.proximal:
+                js.aligner.push_proximal(t, q, now_ns=now_ns)
+            elif segment == js.distal:
+                js.aligner.push_distal(t, q, now_ns=now_ns)
+
+    def _remember(self, segment: str, batch: np.ndarray) -> None:
+        """Keep the latest batches of each segment, to start joints that appear later."""
+        q = self._recent.get(segment)
+        if q is None:
+            q = self._recent[segment] = deque(maxlen=RECENT_BATCHES)
+        q.append(batch)
+
+    def process(self, *, now_ns: int, flush: bool = False) -> list[tuple[str, np.ndarray]]:
+        """Align what was pushed, decide samples that waited too long (or all, `flush`);
+        returns (joint id, `JOINT` batch) pairs. Called once per round of messages, so under
+        load many small batches go through together (the cost is mostly per call)."""
+        out = []
+        for js in self.joints.values():
+            if flush or js.aligner.has_input or js.aligner.pending:
+                out += self._pull(js, now_ns=now_ns, flush=flush)
+        return out
+
+    def _pull(self, js: JointState, *, now_ns: int, flush: bool = False) -> list:
+        a = js.aligner.pull(now_ns=now_ns, flush=flush)
+        if len(a) == 0:
+            return []
+        q_rel = joint_frame_quat(js.side, relative_quat(a.q_prox, a.q_dist))
+        if js.functional is not None and self._calibrated(js):
+            js.functional.push(a.t_ns, q_rel)
+        if js.correction is not None:
+            kp, kd = js.correction
+            q_rel = qmul(qmul(qconj(kp), q_rel), kd)
+        angles = motions_from_euler(js.joint, euler(js.joint, q_rel))
+        js.analytics.push(a.t_ns, angles)
+        self.angles_out += len(a)
+        return [(js.jid, joint_batch(a.t_ns, angles))]
+
+    @property
+    def stale_skipped(self) -> int:
+        return sum(js.aligner.stale for js in self.joints.values())
+
+    # --- functional calibration ------------------------------------------------------------
+    def try_functional(self) -> list[Calibration]:
+        """Estimate again from all the movement so far; returns a `Calibration` per joint whose
+        accepted estimate is new or moved by more than `REPUBLISH_DEG` (then applied)."""
+        out = []
+        for js in self.joints.values():
+            if js.functional is None:
+                continue
+            res = js.functional.estimate()
+            if not res.ok:
+                js.last_reason = res.reason
+                continue
+            js.last_reason = None
+            if js.result is not None and _moved_deg(js.result, res) <= REPUBLISH_DEG:
+                continue
+            js.result = res
+            out.append(self.functional_message(js))
+        return out
+
+    def functional_message(self, js: JointState) -> Calibration:
+        """The accepted estimate as `Calibration(method="functional")`.
+
+        `t_ns` is the session time from which the angles use it. The corrections are joint-
+        frame rotations K (the joint's segment frame in the static one; real space, i.e.
+        P K P for the left side), so the equivalent mount is R_AS' = K⁻¹ R_AS: each sensor
+        entry of the static calibration is repeated with sensor_to_segment = R_AS' and
+        correction_deg = the angle between R_AS' and the nominal mount (the field's meaning).
+        The window and reference are the static calibration's: the calibration pose still
+        defines the zero (functional.py); without a static calibration seen, the window is
+        the movement used and there are no sensor entries.
+        """
+        assert js.result is not None and js.functional is not None
+        ks = {js.proximal: js.result.k_prox, js.distal: js.result.k_dist}
+        if js.side == "left":
+            ks = {seg: qmirror(k) for seg, k in ks.items()}
+        sensors: list[SensorCalibration] = []
+        static = self.static
+        for s in static.sensors if static is not None else []:
+            k = ks.get(s.segment)
+            if k is None:
+                continue
+            q_as = qmul(qconj(k), np.asarray(s.sensor_to_segment))
+            q_as = -q_as if q_as[0] < 0 else q_as
+            off = qmul(q_as, qconj(np.asarray(s.mount_nominal)))
+            sensors.append(
+                s.model_copy(
+                    update={
+                        "sensor_to_segment": tuple(float(x) for x in q_as),
+                        "correction_deg": float(np.rad2deg(qangle(off))),
+                    }
+                )
+            )
+        start, end = js.functional.span_ns
+        if static is not None:
+            start, end = static.window_start_ns, static.window_end_ns
+        return Calibration(
+            site=self.site,
+            bed=self.bed,
+            t_ns=js.analytics.last_t_ns,
+            ok=True,
+            method="functional",
+            trigger="auto",
+            window_start_ns=start,
+            window_end_ns=end,
+            reference=static.reference if static is not None else None,
+            sensors=sensors,
+        )
+
+    def on_calibration(self, cal: Calibration) -> None:
+        """A static calibration was applied upstream: the frames changed, start over."""
+        if cal.method != "static" or not cal.ok:
+            return
+        self.static = cal
+        self._reset_functional({s.segment for s in cal.sensors} or set(self.segments))
+
+    def _reset_functional(self, segments: set[str]) -> None:
+        for js in self.joints.values():
+            if js.proximal in segments or js.distal in segments:
+                js.result = None
+                if js.functional is not None:
+                    js.functional = FunctionalCalibrator(params=self.params.functional_params)
+
+    def _calibrated(self, js: JointState) -> bool:
+        """Both segments in static-calibrated frames (functional estimates need stable ones)."""
+        return self.calibrated.get(js.proximal, False) and self.calibrated.get(js.distal, False)
+
+    # --- analytics -------------------------------------------------------------------------
+    def analytics(self) -> list[Analytics]:
+        """Current analytics of every joint that produced samples."""
+        return [
+            js.analytics.snapshot(site=self.site, bed=self.bed)
+            for js in self.joints.values()
+            if js.analytics.samples
+        ]
+
+    def reset_session(self) -> None:
+        """New session: analytics start over (alignment and calibration carry on)."""
+        for js in self.joints.values():
+            js.analytics = JointAnalytics(
+                side=js.side, joint=js.joint, velocity_span_s=self.params.velocity_span_s
+            )

@@ -1,0 +1,214 @@
+"""A real `kinestream kinematics` process: segment batches in over Zenoh, joint angles out."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import defaultdict
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from schemas import keys
+from schemas.batches import FLAG_CALIBRATED, JOINT, SEGMENT, decode, encode
+from schemas.messages import (
+    Analytics,
+    Calibration,
+    KinematicsHealth,
+    SensorCalibration,
+    SessionCommand,
+    from_bytes,
+)
+from schemas.quat import from_rotation, to_rotation
+from services.kinematics.angles import joint_angles
+from services.simulator.core import simulate_session
+from tests.conftest import kinestream, service_env, stop, wait_for
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
+
+SITE = "ktest"
+BED = "bed-1"
+T0_NS = 1_700_000_000_000_000_000
+BATCH = 6
+
+
+class Collector:
+    """Everything the kinematics process publishes for the site."""
+
+    def __init__(self, session) -> None:
+        self.lock = threading.Lock()
+        self.joints: dict[str, list[np.ndarray]] = defaultdict(list)
+        self.analytics: list[Analytics] = []
+        self.calibrations: list[Calibration] = []
+        self.health: list[KinematicsHealth] = []
+        self.subs = [
+            session.declare_subscriber(keys.bed_leaf_any(SITE, "joint", named=True), self._joint),
+            session.declare_subscriber(keys.bed_leaf_any(SITE, "analytics"), self._analytics),
+            session.declare_subscriber(keys.bed_leaf_any(SITE, "calibration"), self._calibration),
+            session.declare_subscriber(keys.health(SITE, "kinematics", "0"), self._health),
+        ]
+
+    def _joint(self, s) -> None:
+        _, x = decode(s.payload.to_bytes(), expect=JOINT)
+        with self.lock:
+            self.joints[str(s.key_expr)].append(x.copy())
+
+    def _analytics(self, s) -> None:
+        with self.lock:
+            self.analytics.append(from_bytes(Analytics, s.payload.to_bytes()))
+
+    def _calibration(self, s) -> None:
+        with self.lock:
+            self.calibrations.append(from_bytes(Calibration, s.payload.to_bytes()))
+
+    def _health(self, s) -> None:
+        with self.lock:
+            self.health.append(from_bytes(KinematicsHealth, s.payload.to_bytes()))
+
+    def joint(self, jid: str) -> np.ndarray:
+        with self.lock:
+            parts = list(self.joints.get(keys.bed_joint(SITE, BED, jid), []))
+        return np.concatenate(parts) if parts else JOINT.empty(0)
+
+
+@pytest.fixture
+def service(anchor, zsession):
+    def start(*flags: str):
+        col = Collector(zsession)
+        proc = kinestream(["kinematics", "--site", SITE, *flags], env=service_env(anchor))
+        procs.append(proc)
+        assert wait_for(lambda: bool(col.health), timeout=30), stop(proc)
+        time.sleep(0.5)  # let the routes towards the service settle too
+        return proc, col
+
+    procs: list = []
+    yield start
+    for p in procs:
+        out = stop(p)
+        assert "Traceback" not in out, out
+
+
+def segment_batches(t_ns: np.ndarray, q: np.ndarray, flags: int = 0) -> list[np.ndarray]:
+    x = SEGMENT.empty(len(t_ns))
+    x["t_ns"], x["quat"], x["flags"] = t_ns, q, flags
+    return [x[k : k + BATCH] for k in range(0, len(x), BATCH)]
+
+
+def publish(
+    zsession, s, quats: dict[str, np.ndarray], *, flags: int = 0, skip=None, t0_ns: int = T0_NS
+) -> None:
+    """Both segments' batches interleaved, as fusion sends them; `skip(segment, batch)`."""
+    t_ns = t0_ns + (s.t_s * 1e9).astype(np.int64)
+    pubs = {seg: zsession.declare_publisher(keys.bed_segment(SITE, BED, seg)) for seg in quats}
+    feeds = {seg: segment_batches(t_ns, q, flags) for seg, q in quats.items()}
+    for k in range(len(feeds[s.segments[0]])):
+        for seg in s.segments:
+            b = feeds[seg][k]
+            if skip is None or not skip(seg, b):
+                pubs[seg].put(encode(SEGMENT, b))
+        if k % 50 == 0:
+            time.sleep(0.005)  # a gentle pace: 50 batches per 5 ms
+
+
+def test_joint_angles_stale_segment_and_summary(service, zsession) -> None:
+    _, col = service("--no-functional", "--max-wait-ms", "5000", "--analytics-period-s", "600")
+    s = simulate_session(arm="right", seed=2, misalign_deg=0.0)
+    up = s.segments[0]
+    gap = (T0_NS + 20_000_000_000, T0_NS + 20_500_000_000)  # the upper arm falls silent
+
+    def skip(seg: str, b: np.ndarray) -> bool:
+        return seg == up and bool(np.any((b["t_ns"] > gap[0]) & (b["t_ns"] < gap[1])))
+
+    publish(zsession, s, s.segment_quat, skip=skip)
+    t_ns = T0_NS + (s.t_s * 1e9).astype(np.int64)
+    # Which forearm samples can be emitted: the upper arm's published samples bracket them
+    # at most 100 ms apart (or one is within 10 ms).
+    up_t = np.concatenate([b["t_ns"] for b in segment_batches(t_ns, s.segment_quat[up])
+                           if not skip(up, b)])  # fmt: skip
+    i = np.searchsorted(up_t, t_ns)
+    lo, hi = up_t[np.clip(i - 1, 0, len(up_t) - 1)], up_t[np.clip(i, 0, len(up_t) - 1)]
+    ok = ((i > 0) & (i < len(up_t)) & (hi - lo <= 100_000_000)) | (t_ns == hi) | (t_ns == lo)
+    n_stale = int((~ok).sum())
+    assert 25 < n_stale < 45  # ~0.5 s at 60 Hz (whole batches skipped), minus the ends
+    # The last distal sample waits for a proximal one after it: stop flushes it.
+    assert wait_for(lambda: len(col.joint("right_elbow")) >= ok.sum() - 1, timeout=20)
+    zsession.put(keys.session_command(SITE, BED), SessionCommand(action="stop").to_bytes())
+    assert wait_for(lambda: len(col.joint("right_elbow")) == ok.sum(), timeout=10)
+    j = col.joint("right_elbow")
+    np.testing.assert_array_equal(j["t_ns"], t_ns[ok])  # nothing for the stale stretch
+    deg = np.rad2deg(j["angles"])
+    np.testing.assert_allclose(
+        deg[:, 0], s.angles[f"{up.split('_')[0]}_elbow_flexion_deg"][ok], atol=1e-6
+    )
+    np.testing.assert_allclose(deg[:, 1], s.angles["right_forearm_pronation_deg"][ok], atol=1e-6)
+    assert np.all(np.isnan(deg[:, 2]))
+    # The summary after stop: the protocol's repetitions, exactly.
+    assert wait_for(lambda: any(a.joint == "right_elbow" for a in col.analytics), timeout=10)
+    a = next(a for a in col.analytics if a.joint == "right_elbow")
+    counts = {k: v for m in a.motions for k, v in m.counts.items()}
+    assert counts == {"flexion_90": 5, "flexion_max": 5, "pronation": 5}
+    assert a.motions[0].max_deg == pytest.approx(
+        s.angles["right_elbow_flexion_deg"].max(), abs=1e-6
+    )
+    # Health counts what came in, went out and was skipped.
+    assert wait_for(lambda: col.health[-1].angles_out == ok.sum(), timeout=5)
+    h = col.health[-1]
+    assert h.stale_skipped == n_stale and h.decode_errors == 0
+    n_up = sum(len(b) for b in segment_batches(t_ns, s.segment_quat[up]) if not skip(up, b))
+    assert h.segments_in == s.n + n_up
+
+
+def test_functional_calibration_is_published(service, zsession) -> None:
+    _, col = service("--max-wait-ms", "5000", "--analytics-period-s", "600")
+    s = simulate_session(arm="left", seed=4, misalign_deg=0.0)
+    # Both segment frames off by 4° about the vertical: what fusion's static calibration
+    # leaves from a forearm mount error about the long axis.
+    err = Rotation.from_euler("y", 4.0, degrees=True)
+    quats = {seg: from_rotation(to_rotation(q) * err) for seg, q in s.segment_quat.items()}
+    static = Calibration(
+        site=SITE,
+        bed=BED,
+        t_ns=T0_NS,
+        ok=True,
+        method="static",
+        sensors=[
+            SensorCalibration(
+                unit="imocap-sim00", sensor=i, segment=seg, mount_nominal=(1, 0, 0, 0),
+                sensor_to_segment=(1, 0, 0, 0), correction_deg=0.0, acc_mean=(0, 9.8, 0),
+                mag_mean=(20, 0, -40), basis=((1, 0, 0), (0, 1, 0), (0, 0, 1)),
+                m_matrix=((1, 0, 0), (0, 1, 0), (0, 0, 1)), gyr_norm_max=0.01, acc_std_max=0.01,
+            )
+            for i, seg in enumerate(s.segments)
+        ],
+    )  # fmt: skip
+    zsession.put(keys.bed_calibration(SITE, BED), static.to_bytes())
+    time.sleep(0.2)
+    publish(zsession, s, quats, flags=FLAG_CALIBRATED)
+    got = lambda: [c for c in col.calibrations if c.method == "functional"]  # noqa: E731
+    assert wait_for(lambda: bool(got()), timeout=20)
+    cal = got()[0]
+    assert cal.ok and cal.bed == BED and cal.trigger == "auto"
+    assert {x.segment for x in cal.sensors} == set(s.segments)
+    for x in cal.sensors:
+        assert x.correction_deg == pytest.approx(4.0, abs=0.3)
+        # sensor_to_segment = K⁻¹ R_AS with R_AS = identity here and K = err⁻¹ (the joint frame
+        # in the erroneous one): the new mount takes the error up, R_EA = R_ES R_AS⁻¹ is right.
+        q_as = to_rotation(np.array(x.sensor_to_segment))
+        assert np.rad2deg((q_as.inv() * err).magnitude()) < 0.3
+    # Once applied, the left pronation reads the truth again (within the estimate's accuracy):
+    # the same session once more, later on the timeline.
+    j0 = len(col.joint("left_elbow"))
+    t1 = T0_NS + int(s.t_s[-1] * 1e9) + 1_000_000_000
+    assert cal.t_ns < t1
+    publish(zsession, s, quats, flags=FLAG_CALIBRATED, t0_ns=t1)
+    zsession.put(keys.session_command(SITE, BED), SessionCommand(action="stop").to_bytes())
+    assert wait_for(lambda: len(col.joint("left_elbow")) >= j0 + s.n, timeout=20)
+    j = col.joint("left_elbow")
+    j = j[j["t_ns"] >= t1]
+    truth = np.interp((j["t_ns"] - t1) * 1e-9, s.t_s, s.angles["left_forearm_pronation_deg"])
+    rms = np.sqrt(np.mean((np.rad2deg(j["angles"][:, 1]) - truth) ** 2))
+    # Without the correction (the static frames as published) the same data reads:
+    static = np.rad2deg(joint_angles("elbow", "left", *(quats[seg] for seg in s.segments)))
+    static_rms = np.sqrt(np.mean((static[:, 1] - s.angles["left_forearm_pronation_deg"]) ** 2))
+    assert rms < 0.2 and static_rms > 1.0

@@ -1,0 +1,254 @@
+"""Alignment of two segment streams: SLERP to the distal times, staleness, waiting, flushing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from schemas.quat import from_rotation, to_rotation
+from services.kinematics.align import MS, JointAligner
+
+RATE_NS = 16_666_667  # 60 Hz
+W = np.deg2rad(90.0)  # the proximal segment turns at 90 °/s about its X axis
+
+
+def prox_quat(t_ns: np.ndarray) -> np.ndarray:
+    return from_rotation(Rotation.from_rotvec(np.outer(t_ns * 1e-9 * W, [1.0, 0.0, 0.0])))
+
+
+def dist_quat(t_ns: np.ndarray) -> np.ndarray:
+    return from_rotation(Rotation.from_rotvec(np.outer(t_ns * 1e-9 * 0.5, [0.0, 0.0, 1.0])))
+
+
+def grid(n: int, offset_ns: int = 0) -> np.ndarray:
+    return offset_ns + np.arange(n, dtype=np.int64) * RATE_NS
+
+
+def angle_deg(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
+    return np.rad2deg((to_rotation(qa).inv() * to_rotation(qb)).magnitude())
+
+
+def test_slerp_to_distal_times_is_exact_for_a_constant_rate_turn() -> None:
+    tp, td = grid(120, offset_ns=7 * MS), grid(120)
+    al = JointAligner()
+    al.push_proximal(tp, prox_quat(tp))
+    al.push_distal(td, dist_quat(td))
+    out = al.pull(now_ns=0)
+    # Emitted on every distal timestamp: 119 are bracketed by the proximal stream, the first
+    # lies 7 ms before the first proximal sample and is held (within the 10 ms tolerance).
+    np.testing.assert_array_equal(out.t_ns, td)
+    np.testing.assert_allclose(angle_deg(out.q_prox[1:], prox_quat(out.t_ns[1:])), 0, atol=1e-6)
+    np.testing.assert_allclose(angle_deg(out.q_dist, dist_quat(out.t_ns)), 0, atol=1e-9)
+    # The held first sample is the proximal one 7 ms later: 0.63° away, not extrapolated.
+    assert angle_deg(out.q_prox[:1], prox_quat(tp[:1]))[0] == pytest.approx(0, abs=1e-9)
+    assert out.stale == 0 and al.stale == 0
+
+
+def test_distal_waits_for_the_proximal_stream() -> None:
+    tp, td = grid(60), grid(60, offset_ns=5 * MS)
+    al = JointAligner()
+    al.push_distal(td, dist_quat(td), now_ns=0)
+    assert len(al.pull(now_ns=100 * MS)) == 0  # nothing to pair with yet, still waiting
+    assert al.pending == 60
+    al.push_proximal(tp[:30], prox_quat(tp[:30]), now_ns=100 * MS)
+    out = al.pull(now_ns=100 * MS)
+    assert len(out) == 29  # td[k] = tp[k] + 5 ms: bracketed for k < 29
+    al.push_proximal(tp[30:], prox_quat(tp[30:]), now_ns=120 * MS)
+    out2 = al.pull(now_ns=120 * MS)
+    out3 = al.pull(now_ns=0, flush=True)
+    assert len(out) + len(out2) + len(out3) == 60  # the last one is held (5 ms < tolerance)
+    assert al.stale == 0
+
+
+@pytest.mark.parametrize("gap_ms", [150, 400])
+def test_stale_proximal_emits_nothing_and_counts(gap_ms: int) -> None:
+    td = grid(180)
+    tp = grid(180, offset_ns=3 * MS)
+    hole = (tp > 1_000 * MS) & (tp < (1_000 + gap_ms) * MS)
+    tp = tp[~hole]
+    al = JointAligner(stale_ns=100 * MS, tolerance_ns=10 * MS)
+    al.push_proximal(tp, prox_quat(tp))
+    al.push_distal(td, dist_quat(td))
+    out = al.pull(now_ns=0, flush=True)
+    # Independent expectation: a distal sample is emitted when the proximal samples around it
+    # are at most 100 ms apart, or one of them is within 10 ms.
+    i = np.searchsorted(tp, td)
+    lo = tp[np.clip(i - 1, 0, len(tp) - 1)]
+    hi = tp[np.clip(i, 0, len(tp) - 1)]
+    inside = (i > 0) & (i < len(tp))
+    near = (np.abs(td - lo) <= 10 * MS) | (np.abs(hi - td) <= 10 * MS)
+    ok = (inside & (hi - lo <= 100 * MS)) | near
+    assert (~ok).sum() > 0
+    np.testing.assert_array_equal(out.t_ns, td[ok])
+    assert out.stale == al.stale == int((~ok).sum())
+    np.testing.assert_allclose(angle_deg(out.q_prox, prox_quat(out.t_ns)), 0, atol=0.9)
+
+
+def test_lost_samples_shorter_than_stale_are_interpolated() -> None:
+    td = grid(120)
+    tp = np.delete(grid(120, offset_ns=2 * MS), [40, 41, 42, 43])  # 83 ms hole < 100 ms
+    al = JointAligner()
+    al.push_proximal(tp, prox_quat(tp))
+    al.push_distal(td, dist_quat(td))
+    out = al.pull(flush=True)
+    assert len(out) == 120 and al.stale == 0
+    # (the first distal sample precedes the proximal stream by 2 ms: held, not interpolated)
+    np.testing.assert_allclose(angle_deg(out.q_prox[1:], prox_quat(out.t_ns[1:])), 0, atol=1e-6)
+
+
+def test_proximal_stops_then_distal_times_out_as_stale() -> None:
+    td = grid(120)
+    tp = grid(60)
+    al = JointAligner(max_wait_ns=250 * MS)
+    al.push_proximal(tp, prox_quat(tp), now_ns=0)
+    al.push_distal(td, dist_quat(td), now_ns=0)
+    first = al.pull(now_ns=0)
+    assert len(first) == 60 and al.pending == 60  # the rest waits for the proximal segment
+    assert len(al.pull(now_ns=200 * MS)) == 0 and al.pending == 60
+    late = al.pull(now_ns=300 * MS)  # waited longer than max_wait: decided, all stale
+    assert len(late) == 0 and late.stale == 60 and al.stale == 60 and al.pending == 0
+
+
+def test_stale_distal_counts_the_proximal_samples_it_misses() -> None:
+    tp = grid(240)
+    td = grid(240, offset_ns=4 * MS)
+    td = td[(td < 1_000 * MS) | (td > 2_000 * MS)]  # the distal segment is silent for 1 s
+    al = JointAligner()
+    al.push_proximal(tp, prox_quat(tp))
+    al.push_distal(td, dist_quat(td))
+    out = al.pull(flush=True)
+    assert len(out) == len(td)  # every distal sample pairs up
+    missed = int(((tp > td[td < 1_000 * MS][-1]) & (tp < td[td > 2_000 * MS][0])).sum())
+    assert missed > 55 and al.stale == missed
+
+
+def test_distal_that_stops_while_proximal_goes_on_is_counted() -> None:
+    tp, td = grid(200), grid(100, offset_ns=4 * MS)
+    al = JointAligner(max_wait_ns=250 * MS)
+    al.push_distal(td, dist_quat(td), now_ns=0)
+    al.push_proximal(tp, prox_quat(tp), now_ns=0)
+    assert len(al.pull(now_ns=0)) == 100
+    assert al.pull(now_ns=100 * MS).stale == 0  # too early to tell
+    later = al.pull(now_ns=1_000 * MS)
+    assert later.stale == int((tp > td[-1]).sum()) == 100
+
+
+def test_never_extrapolates_beyond_the_tolerance() -> None:
+    tp = grid(30)
+    td = grid(40, offset_ns=1 * MS)  # 10 samples past the proximal stream's end
+    al = JointAligner(tolerance_ns=10 * MS)
+    al.push_proximal(tp, prox_quat(tp))
+    al.push_distal(td, dist_quat(td))
+    out = al.pull(flush=True)
+    # td[29] = tp[29] + 1 ms is held; td[30:] are 17.7 ms or more past it: not emitted.
+    assert len(out) == 30 and al.stale == 10
+    np.testing.assert_allclose(angle_deg(out.q_prox[-1:], prox_quat(tp[-1:])), 0, atol=1e-9)
+
+
+def test_chunked_input_gives_the_same_output_as_one_batch() -> None:
+    rng = np.random.default_rng(0)
+    tp = np.sort(rng.choice(grid(600, offset_ns=5 * MS), 520, replace=False))  # losses
+    td = np.sort(rng.choice(grid(600), 560, replace=False))
+    whole = JointAligner()
+    whole.push_proximal(tp, prox_quat(tp))
+    whole.push_distal(td, dist_quat(td))
+    ref = whole.pull(flush=True)
+    al = JointAligner()
+    got_t, got_q = [], []
+    ip = id_ = 0
+    while ip < len(tp) or id_ < len(td):
+        n1, n2 = rng.integers(0, 9, size=2)
+        al.push_proximal(tp[ip : ip + n1], prox_quat(tp[ip : ip + n1]))
+        al.push_distal(td[id_ : id_ + n2], dist_quat(td[id_ : id_ + n2]))
+        ip, id_ = ip + n1, id_ + n2
+        out = al.pull(now_ns=0)
+        got_t.append(out.t_ns)
+        got_q.append(out.q_prox)
+    out = al.pull(flush=True)
+    got_t.append(out.t_ns)
+    got_q.append(out.q_prox)
+    np.testing.assert_array_equal(np.concatenate(got_t), ref.t_ns)
+    np.testing.assert_allclose(np.concatenate(got_q), ref.q_prox, atol=1e-12)
+    assert al.stale == whole.stale
+
+
+def test_duplicates_and_out_of_order_samples_are_dropped() -> None:
+    t = grid(10)
+    al = JointAligner()
+    al.push_distal(t[:6], dist_quat(t[:6]))
+    al.push_distal(t[3:], dist_quat(t[3:]))  # 3 repeats
+    al.push_proximal(
+        t[[1, 0, 2, 2, 3, 4, 5, 6, 7, 8, 9]], prox_quat(t[[1, 0, 2, 2, 3, 4, 5, 6, 7, 8, 9]])
+    )
+    out = al.pull(flush=True)
+    np.testing.assert_array_equal(out.t_ns, t)
+    assert al.dropped == 4
+
+
+# --- the bed pipeline and the engine (pure, bytes in/out) -------------------------------------
+def segment_batch(t_ns: np.ndarray, q: np.ndarray, flags: int = 0) -> np.ndarray:
+    from schemas.batches import SEGMENT
+
+    x = SEGMENT.empty(len(t_ns))
+    x["t_ns"], x["quat"], x["flags"] = t_ns, q, flags
+    return x
+
+
+def test_bed_creates_joints_from_the_segments_it_sees() -> None:
+    from services.kinematics.pipeline import BedKinematics
+
+    bed = BedKinematics(site="s", bed="b")
+    t = grid(30)
+    q = prox_quat(t)
+    bed.push("thorax", segment_batch(t, q), now_ns=0)
+    assert bed.process(now_ns=0) == []  # no joint yet
+    bed.push("right_upper_arm", segment_batch(t, q), now_ns=0)
+    out = bed.process(now_ns=0)
+    # The shoulder starts at once from the thorax samples already seen.
+    assert [jid for jid, _ in out] == ["right_shoulder"] and len(out[0][1]) == 30
+    bed.push("right_forearm", segment_batch(t, q), now_ns=0)
+    assert [(jid, len(x)) for jid, x in bed.process(now_ns=0)] == [("right_elbow", 30)]
+    assert set(bed.joints) == {"right_shoulder", "right_elbow"}
+    assert bed.segments_in == 90 and bed.angles_out == 60 and bed.stale_skipped == 0
+
+
+def test_engine_routes_bytes_and_counts_bad_input() -> None:
+    from schemas import keys
+    from schemas.batches import JOINT, SEGMENT, decode, encode
+    from schemas.messages import KinematicsHealth, from_bytes
+    from services.kinematics.engine import Engine
+    from services.kinematics.settings import KinematicsSettings
+
+    eng = Engine(KinematicsSettings(site="s", beds=["b1"]))
+    t = grid(12)
+    payload = encode(SEGMENT, segment_batch(t, prox_quat(t)))
+
+    def put(bed: str, seg: str, data: bytes = payload) -> list:
+        eng.on_segment(keys.bed_segment("s", bed, seg), data, now_ns=0)
+        return eng.process(now_ns=0)
+
+    assert put("b1", "right_upper_arm") == []
+    out = put("b1", "right_forearm")
+    assert [k for k, _ in out] == [keys.bed_joint("s", "b1", "right_elbow")]
+    np.testing.assert_allclose(decode(out[0][1], expect=JOINT)[1]["angles"][:, :2], 0, atol=1e-12)
+    # Another bed is not this process's; garbage is counted, not fatal.
+    assert put("b2", "right_forearm") == []
+    assert put("b1", "right_forearm", b"junk") == []
+    health = [p for k, p in eng.tick(now_ns=1) if k == keys.health("s", "kinematics", "0")]
+    h = from_bytes(KinematicsHealth, health[0])
+    assert (h.segments_in, h.angles_out, h.decode_errors) == (24, 12, 1)
+
+
+def test_workers_share_beds_by_a_stable_hash() -> None:
+    from services.kinematics.engine import Engine
+    from services.kinematics.settings import KinematicsSettings
+
+    beds = [f"bed-{i}" for i in range(40)]
+    owners = [
+        [b for b in beds if Engine(KinematicsSettings(workers=3, worker=w)).accepts(b)]
+        for w in range(3)
+    ]
+    assert sorted(b for o in owners for b in o) == sorted(beds) and all(owners)
+    with pytest.raises(ValueError):
+        KinematicsSettings(workers=2, worker=2)

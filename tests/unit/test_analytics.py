@@ -1,0 +1,166 @@
+"""Exercise analytics: repetitions (5 + 5 + 5 on the simulator's protocol), ROM, peak velocity."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.kinematics.analytics import DEFAULT_DETECTOR, Detector, JointAnalytics, MotionTracker
+from services.simulator.core import simulate_session
+
+
+def feed(ja: JointAnalytics, t_ns: np.ndarray, deg: np.ndarray, chunk: int) -> None:
+    rad = np.deg2rad(deg)
+    for i in range(0, len(t_ns), chunk):
+        ja.push(t_ns[i : i + chunk], rad[i : i + chunk])
+
+
+@pytest.mark.parametrize(
+    ("arm", "rate", "seed", "chunk"),
+    [
+        ("right", 30.0, 0, 1),
+        ("left", 60.0, 1, 7),
+        ("right", 120.0, 2, 50),
+        ("left", 60.0, 5, 1000),
+    ],
+)
+def test_protocol_counts_exactly_5_5_5(arm: str, rate: float, seed: int, chunk: int) -> None:
+    s = simulate_session(arm=arm, rate_hz=rate, seed=seed)
+    t = (s.t_s * 1e9).astype(np.int64)
+    flex, pron = s.angles[f"{arm}_elbow_flexion_deg"], s.angles[f"{arm}_forearm_pronation_deg"]
+    # Some measurement noise on top of the truth (as the fused angles have).
+    rng = np.random.default_rng(seed)
+    deg = np.column_stack([flex, pron, np.full(len(t), np.nan)])
+    deg[:, :2] += rng.normal(scale=0.5, size=(len(t), 2))
+    ja = JointAnalytics(side=arm, joint="elbow")
+    feed(ja, t, deg, chunk)
+    snap = ja.snapshot(site="clinic", bed="bed-1")
+    fl, pr = snap.motions
+    assert fl.column == f"{arm}_elbow_flexion_deg" and pr.column == f"{arm}_forearm_pronation_deg"
+    assert fl.counts == {"flexion_90": 5, "flexion_max": 5}
+    assert pr.counts == {"pronation": 5}
+    # Each detected repetition overlaps the simulator's own repetition of the same exercise.
+    truth = {
+        ex: [(a, b) for e, a, b in s.reps if e == ex]
+        for ex in ("flexion_90", "flexion_max", "pronation")
+    }
+    for reps in (fl.repetitions, pr.repetitions):
+        for r in reps:
+            t0, t1 = r.t_start_ns * 1e-9, r.t_end_ns * 1e-9
+            assert any(a - 0.3 < t0 < b and a < t1 < b + 0.3 for a, b in truth[r.exercise]), r
+    # ROM per repetition against the truth peaks (noise 0.5°).
+    for r, (_, a, b) in zip(
+        fl.repetitions, [x for x in s.reps if x[0] != "pronation"], strict=True
+    ):
+        m = (s.t_s >= a) & (s.t_s <= b)
+        assert r.max_deg == pytest.approx(flex[m].max(), abs=2.0)
+        assert r.min_deg == pytest.approx(0.0, abs=2.5)
+    for r, (_, a, b) in zip(
+        pr.repetitions, [x for x in s.reps if x[0] == "pronation"], strict=True
+    ):
+        m = (s.t_s >= a) & (s.t_s <= b)
+        assert r.max_deg == pytest.approx(pron[m].max(), abs=2.0)
+        assert r.min_deg == pytest.approx(pron[m].min(), abs=2.0)
+    # Peak velocity against the truth's (finite differences of the noiseless angles).
+    w_true = np.abs(np.gradient(flex, s.t_s)).max()
+    assert fl.peak_velocity_deg_s == pytest.approx(w_true, rel=0.15)
+
+
+def test_peak_velocity_and_range_of_a_sinusoid() -> None:
+    rate, amp, f = 100.0, 40.0, 0.5
+    t_s = np.arange(0, 10, 1 / rate)
+    a = 50.0 + amp * np.sin(2 * np.pi * f * t_s)
+    tr = MotionTracker(column="c", name="flexion", detector=DEFAULT_DETECTOR, velocity_span_s=0.02)
+    tr.push((t_s * 1e9).astype(np.int64), a)
+    snap = tr.snapshot()
+    assert snap.min_deg == pytest.approx(10.0, abs=0.01)
+    assert snap.max_deg == pytest.approx(90.0, abs=0.01)
+    assert snap.peak_velocity_deg_s == pytest.approx(amp * 2 * np.pi * f, rel=0.01)
+
+
+def test_hysteresis_ignores_noise_around_one_threshold() -> None:
+    # Hovering around the upper threshold (45°) never returns to rest: one repetition, not ten.
+    t_s = np.arange(0, 8, 0.01)
+    a = np.where(t_s < 1, 0.0, 45.0 + 3.0 * np.sin(2 * np.pi * 3 * t_s))
+    a = np.where(t_s > 7, 0.0, a)
+    tr = MotionTracker(
+        column="c", name="flexion", detector=Detector("excursion", low_deg=20, high_deg=45)
+    )
+    tr.push((t_s * 1e9).astype(np.int64), a)
+    assert len(tr.repetitions) == 1
+
+
+def test_a_held_posture_is_not_a_repetition() -> None:
+    t_s = np.arange(0, 30, 0.02)
+    a = np.interp(t_s, [0, 2, 3, 25, 26, 30], [0, 0, 90, 90, 0, 0])
+    tr = MotionTracker(column="c", name="flexion", detector=Detector(max_rep_s=10.0))
+    tr.push((t_s * 1e9).astype(np.int64), a)
+    assert tr.counts == {} and tr.max_deg == pytest.approx(90.0)
+
+
+@pytest.mark.parametrize("first", [+1, -1])
+def test_cycle_counts_either_order(first: int) -> None:
+    t_s = np.arange(0, 16, 0.01)
+    # Three cycles neutral -> ±70 -> ∓70 -> neutral (passing neutral in between), then rest.
+    a = np.where(t_s < 12, first * 70.0 * np.sin(2 * np.pi * t_s / 4.0), 0.0)
+    tr = MotionTracker(column="c", name="pronation", detector=Detector("cycle", 10.0, 30.0))
+    tr.push((t_s * 1e9).astype(np.int64), a)
+    assert tr.counts == {"pronation": 3}
+    assert all(r.min_deg == pytest.approx(-70, abs=0.1) for r in tr.repetitions)
+    assert all(r.max_deg == pytest.approx(70, abs=0.1) for r in tr.repetitions)
+
+
+def test_half_cycles_are_not_counted() -> None:
+    t_s = np.arange(0, 10, 0.01)
+    a = 60.0 * np.clip(np.sin(2 * np.pi * t_s / 2.0), 0, None)  # pronation only, never supination
+    tr = MotionTracker(column="c", name="pronation", detector=Detector("cycle", 10.0, 30.0))
+    tr.push((t_s * 1e9).astype(np.int64), a)
+    assert tr.counts == {}
+
+
+def test_nan_samples_are_ignored() -> None:
+    ja = JointAnalytics(side="right", joint="knee")
+    t = np.arange(10, dtype=np.int64) * 10**7
+    a = np.full((10, 3), np.nan)
+    ja.push(t, a)
+    snap = ja.snapshot(site="s", bed="b")
+    assert snap.joint == "right_knee" and [m.counts for m in snap.motions] == [{}, {}]
+    assert snap.motions[0].min_deg == 0.0 and snap.motions[0].peak_velocity_deg_s == 0.0
+
+
+def test_engine_publishes_the_summary_on_stop_and_when_idle() -> None:
+    from schemas import keys
+    from schemas.batches import SEGMENT, encode
+    from schemas.messages import Analytics, SessionCommand, from_bytes
+    from services.kinematics.engine import Engine
+    from services.kinematics.settings import KinematicsSettings
+
+    s = simulate_session(arm="right", seed=1, noise=0.0)
+    t_ns = (s.t_s * 1e9).astype(np.int64)
+    eng = Engine(KinematicsSettings(site="s", analytics_period_s=600, idle_summary_s=5))
+
+    def send(now: int) -> None:
+        t = t_ns + now  # the session timeline moves on with the wall clock here
+        for k in range(0, s.n, 60):
+            for seg in s.segments:
+                x = SEGMENT.empty(len(t[k : k + 60]))
+                x["t_ns"], x["quat"] = t[k : k + 60], s.segment_quat[seg][k : k + 60]
+                eng.on_segment(keys.bed_segment("s", "b", seg), encode(SEGMENT, x), now_ns=now)
+
+    def analytics(out) -> list[Analytics]:
+        return [from_bytes(Analytics, p) for k, p in out if k == keys.bed_analytics("s", "b")]
+
+    send(now=0)
+    eng.tick(now_ns=1)  # the first live analytics (period 600 s: the only one for a while)
+    assert analytics(eng.tick(now_ns=2)) == []
+    stop = SessionCommand(action="stop").to_bytes()
+    out = eng.on_command(keys.session_command("s", "b"), stop, now_ns=3)
+    (a,) = analytics(out)
+    assert a.joint == "right_elbow"
+    assert [m.counts for m in a.motions] == [{"flexion_90": 5, "flexion_max": 5}, {"pronation": 5}]
+    # A second session, not stopped: the summary comes once the bed has been idle 5 s.
+    send(now=10**11)
+    assert analytics(eng.tick(now_ns=10**11 + 10**9)) == []
+    (b,) = analytics(eng.tick(now_ns=10**11 + 6 * 10**9))
+    assert [m.counts for m in b.motions] == [m.counts for m in a.motions]  # started afresh
+    assert analytics(eng.tick(now_ns=10**11 + 9 * 10**9)) == []  # once
