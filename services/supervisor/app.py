@@ -42,6 +42,7 @@ def run(args: argparse.Namespace) -> int:
         zenoh=zenoh_settings(args),
         fusion_workers=args.fusion_workers,
         kinematics_workers=args.kinematics_workers,
+        log_level=args.log_level,
     )
     stop = install_stop_handlers()
     pipeline.start()

@@ -71,8 +71,9 @@ class Progress:
                 _, arr = batches.decode(payload, expect=batches.JOINT)
                 if len(arr):
                     last = np.degrees(arr["angles"][-1])
-                    for m, cols in zip(joint.motions, joint.columns(side), strict=True):
-                        self.angles.setdefault(parts["bed"], {})[cols] = float(last[m.index])
+                    # Batch angles are in the joint's motion order.
+                    for k, col in enumerate(joint.columns(side)):
+                        self.angles.setdefault(parts["bed"], {})[col] = float(last[k])
             elif parts.get("leaf") == "analytics":
                 msg = from_bytes(Analytics, payload)
                 for m in msg.motions:

@@ -42,6 +42,7 @@ class Pipeline:
         fusion_workers: int = 1,
         kinematics_workers: int = 1,
         host_anchor: bool | None = None,
+        log_level: str = "INFO",
     ) -> None:
         self.config, self.data, self.zenoh = Path(config), Path(data), zenoh
         if host_anchor is None:
@@ -56,7 +57,7 @@ class Pipeline:
         self.anchor_endpoint = zenoh.connect[0] if zenoh.connect else DEFAULT_ANCHOR
         self._anchor = None
         env = _env(zenoh, {})
-        cfg = ["--config", str(self.config)]
+        cfg = ["--config", str(self.config), "--log-level", log_level]
         self.children = [Child("ingest", ["ingest", *cfg], env)]
         for w in range(fusion_workers):
             wenv = {
@@ -72,7 +73,9 @@ class Pipeline:
                 "KINESTREAM_KINEMATICS_INSTANCE": str(w),
             }
             self.children.append(Child(f"kinematics-{w}", ["kinematics", *cfg], _env(zenoh, wenv)))
-        self.children.append(Child("recorder", ["recorder", *cfg, "--data", str(self.data)], env))
+        self.children.append(
+            Child("recorder", ["recorder", *cfg, "--data-dir", str(self.data)], env)
+        )
 
     def start(self) -> None:
         if self.host_anchor:
