@@ -1,0 +1,311 @@
+"""Session clock: one unit's microsecond clock mapped onto the host clock (docs/clock.md).
+
+Every sample carries the unit time `t_us` and the host receive time `t_host_ns`. The receive
+time is the sample time plus a one-sided network delay (never negative), and the unit clock
+drifts against the host clock (crystal tolerance, up to ~100 ppm). With
+`y = t_host_ns - 1000 * t_us` (ns), the points lie on or above the line
+`y = c + s * t_us` (offset c, drift s in ns/µs); the delay only pushes points up. So the
+estimate is the lower envelope: the minimum `y` per bucket of unit time (default 1 s) over a
+sliding window (default 60 s), and the line supporting the lower convex hull of those minima at
+their mean time (the classic convex-hull skew estimator). Arrival order does not matter (minima
+per bucket), so reordering is harmless, and a delayed sample cannot drag the estimate.
+
+The output mapping is piecewise linear and continuous: a model update never moves the mapping of
+times already issued, it starts a new piece at the newest issued time whose rate slews onto the
+new model over `slew_s`. So the output is monotonic in `t_us`, and two sensors of one unit (same
+`t_us`) always get the same session time, whatever order their batches come in. Only a reboot
+(t_us back by more than `reboot_back_s`) or an error beyond `step_s` restarts the mapping.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+_NS_PER_US = 1000.0
+
+
+def _minmax(t: np.ndarray) -> tuple[int, int]:
+    """min, max as ints; via a list for small arrays (a numpy reduction costs ~1 µs each)."""
+    if len(t) <= 64:
+        v = t.tolist()
+        return min(v), max(v)
+    return int(t.min()), int(t.max())
+
+
+def _lower_hull(t_arr: np.ndarray, y_arr: np.ndarray) -> list[int]:
+    """Indices of the lower convex hull of points sorted by t (Andrew's monotone chain)."""
+    t, y = t_arr.tolist(), y_arr.tolist()  # Python floats: 10x faster to index than numpy
+    hull: list[int] = []
+    for i in range(len(t)):
+        while len(hull) >= 2:
+            a, b = hull[-2], hull[-1]
+            # Drop b if it lies on or above the chord a -> i (not a lower-hull vertex).
+            if (y[b] - y[a]) * (t[i] - t[a]) >= (y[i] - y[a]) * (t[b] - t[a]):
+                hull.pop()
+            else:
+                break
+        hull.append(i)
+    return hull
+
+
+def fit_lower_envelope(
+    t_us: np.ndarray, y_ns: np.ndarray, *, max_slope: float, min_span_us: float
+) -> tuple[float, float]:
+    """Line `y = c + s * t` under all points, supporting their lower hull at the mean time.
+
+    t_us: (K,) bucket times, µs (any origin); y_ns: (K,) bucket minima of host - unit time, ns.
+    max_slope: |s| bound, ns/µs (1e-3 * ppm); min_span_us: below this span s = 0.
+    Returns (c, s) with c in ns at t = 0 of `t_us`'s origin.
+    """
+    order = np.argsort(t_us, kind="stable")
+    t, y = t_us[order].astype(np.float64), y_ns[order].astype(np.float64)
+    s = 0.0
+    if len(t) >= 2 and t[-1] - t[0] >= min_span_us:
+        hull = _lower_hull(t, y)
+        tm = float(np.mean(t))
+        for a, b in itertools.pairwise(hull):
+            if t[a] <= tm <= t[b]:
+                s = (y[b] - y[a]) / (t[b] - t[a])
+                break
+        s = float(np.clip(s, -max_slope, max_slope))
+    # The line must stay under every point: it touches the lowest one for this slope.
+    c = float(np.min(y - s * t))
+    return c, s
+
+
+class SessionClock:
+    """Maps one unit's `t_us` to session time (host clock, ns since the Unix epoch).
+
+    Keyword arguments:
+      window_s: drift fit window, s of unit time; bucket_s: minimum-per-bucket length, s;
+      slew_s: model corrections are spread over this, s; max_drift_ppm: drift bound, ppm;
+      min_drift_span_s: shorter fits assume no drift; step_s: larger mapping errors restart the
+      mapping (host clock stepped, unit clock jumped); reboot_back_s: t_us going back by more
+      than this is a unit reboot; history_s: how far back late samples map on the same pieces.
+    """
+
+    def __init__(
+        self,
+        *,
+        window_s: float = 60.0,
+        bucket_s: float = 1.0,
+        slew_s: float = 2.0,
+        max_drift_ppm: float = 500.0,
+        min_drift_span_s: float = 2.0,
+        step_s: float = 1.0,
+        reboot_back_s: float = 1.0,
+        history_s: float = 10.0,
+    ) -> None:
+        self.bucket_us = int(bucket_s * 1e6)
+        self.window_buckets = max(2, round(window_s / bucket_s))
+        self.slew_us = slew_s * 1e6
+        self.max_slope = max_drift_ppm * 1e-6 * _NS_PER_US
+        self.min_span_us = min_drift_span_s * 1e6
+        self.step_ns = step_s * 1e9
+        self.reboot_back_us = int(reboot_back_s * 1e6)
+        self.history_us = history_s * 1e6
+        self.resets = 0  # reboots and steps
+        self.reset()
+        self.resets = 0
+
+    def reset(self) -> None:
+        """Forget everything (unit reboot): the next observation starts a new mapping."""
+        self._buckets: dict[int, tuple[int, int]] = {}  # bucket -> (min y ns, t_us at min)
+        self._t_origin: int | None = None  # µs; fit times are relative to it (float precision)
+        self._c = 0.0  # model offset at t_origin, ns
+        self._s = 0.0  # model drift, ns/µs
+        self._max_obs: int | None = None
+        self._max_issued: int | None = None
+        self._last_bucket: int | None = None
+        # Mapping pieces: start t_us, session ns at start, rate ns/µs.
+        self._p_start = np.zeros(0, dtype=np.int64)
+        self._p_ns = np.zeros(0, dtype=np.int64)
+        self._p_rate = np.zeros(0, dtype=np.float64)
+        self._l_start: int | None = None  # the newest piece as Python scalars (fast path)
+        self._l_ns = 0
+        self._l_rate = 1000.0
+        self.resets += 1
+
+    # --- model ---------------------------------------------------------------------------------
+    @property
+    def drift_ppm(self) -> float:
+        """Estimated unit-clock drift against the host clock, ppm (host runs faster if > 0)."""
+        return self._s / _NS_PER_US * 1e6
+
+    def model_ns(self, t_us: np.ndarray | int) -> np.ndarray:
+        """The current estimate (not slewed): host time at which unit time t_us happened + the
+        minimum network delay, ns."""
+        t = np.asarray(t_us, dtype=np.int64)
+        dt = (t - (self._t_origin or 0)).astype(np.float64)
+        return t * 1000 + np.rint(self._c + self._s * dt).astype(np.int64)
+
+    def restarts_with(self, t_us: np.ndarray, t_host_ns: np.ndarray) -> bool:
+        """Would `observe(t_us, t_host_ns)` restart the clock? True for a reboot (t_us back by
+        more than `reboot_back_s`) or a forward jump of the unit clock against the host clock
+        by more than `step_s` (another boot, or a clock set). Callers map what they still hold
+        of the old epoch before observing."""
+        if self._max_obs is None or len(t_us) == 0:
+            return False
+        tmin, tmax = _minmax(np.asarray(t_us))
+        if tmin < self._max_obs - self.reboot_back_us:
+            return True
+        if tmax <= self._max_obs + self.reboot_back_us:
+            return False  # the common case: a short step forward
+        y = np.asarray(t_host_ns, dtype=np.int64) - np.asarray(t_us, dtype=np.int64) * 1000
+        i = int(y.argmin())
+        expect = self._c + self._s * float(int(t_us[i]) - (self._t_origin or 0))
+        return float(y[i]) < expect - self.step_ns
+
+    def observe(
+        self, t_us: np.ndarray, t_host_ns: np.ndarray, *, jumped: bool | None = None
+    ) -> bool:
+        """Add (unit time µs, host receive time ns) pairs, shape (N,), any order.
+
+        jumped: the caller's `restarts_with` answer for these arrays (None: find out here).
+        Returns True if this observation restarted the clock (unit reboot or a step).
+        """
+        t = np.asarray(t_us, dtype=np.int64)
+        h = np.asarray(t_host_ns, dtype=np.int64)
+        if len(t) == 0:
+            return False
+        tmin, tmax = _minmax(t)
+        restarted = False
+        if self._max_obs is not None:
+            if tmin < self._max_obs - self.reboot_back_us:
+                # Reboot: keep only the samples from the first one that went back.
+                first = int(np.argmax(t < self._max_obs - self.reboot_back_us))
+                t, h = t[first:], h[first:]
+                tmin, tmax = _minmax(t)
+                self.reset()
+                restarted = True
+            elif self.restarts_with(t, h) if jumped is None else jumped:
+                # The unit clock jumped forward against the host clock: a new epoch.
+                new = t > self._max_obs
+                t, h = t[new], h[new]
+                tmin, tmax = _minmax(t)
+                self.reset()
+                restarted = True
+            elif tmax <= self._max_obs:
+                # Nothing new: the other sensors of a unit repeat the same (t_us, host) pairs,
+                # and a late (reordered) sample was delayed, so it cannot lower the envelope.
+                return False
+            elif tmin <= self._max_obs:
+                new = t > self._max_obs
+                t, h = t[new], h[new]
+                tmin = int(t.min())
+        if self._t_origin is None:
+            self._t_origin = tmin
+        y = h - t * 1000
+        b0, b1 = tmin // self.bucket_us, tmax // self.bucket_us
+        if b0 == b1:
+            changed = self._add(b0, y, t)
+        else:
+            b = t // self.bucket_us
+            changed = False
+            for bi in np.unique(b):
+                m = b == bi
+                changed |= self._add(int(bi), y[m], t[m])
+        self._max_obs = tmax if self._max_obs is None else max(self._max_obs, tmax)
+        if self._last_bucket is None or b1 > self._last_bucket:
+            self._last_bucket = b1
+            for old in [k for k in self._buckets if k <= b1 - self.window_buckets]:
+                del self._buckets[old]
+            changed = True
+        if changed:
+            restarted |= self._refit()
+        return restarted
+
+    def _add(self, bucket: int, y: np.ndarray, t: np.ndarray) -> bool:
+        i = int(y.argmin())
+        ymin, tmin = int(y[i]), int(t[i])
+        cur = self._buckets.get(bucket)
+        if cur is None:
+            self._buckets[bucket] = (ymin, tmin)
+            return len(self._buckets) == 1
+        if ymin < cur[0]:
+            self._buckets[bucket] = (ymin, tmin)
+            # Refit only for a notable improvement (a refit costs ~50 µs).
+            return cur[0] - ymin > 500_000
+        return False
+
+    def _refit(self) -> bool:
+        origin = self._t_origin or 0
+        pts = np.array(list(self._buckets.values()), dtype=np.int64)
+        c, s = fit_lower_envelope(
+            (pts[:, 1] - origin).astype(np.float64),
+            pts[:, 0].astype(np.float64),
+            max_slope=self.max_slope,
+            min_span_us=self.min_span_us,
+        )
+        self._c, self._s = c, s
+        return self._replan()
+
+    def _replan(self) -> bool:
+        """Start a new mapping piece at the newest issued time, slewing onto the model."""
+        if self._max_issued is None or len(self._p_start) == 0:
+            start = int(min(v[1] for v in self._buckets.values()))
+            self._set_pieces([start], [int(self.model_ns(start))], [1000.0 + self._s])
+            return False
+        tb = self._max_issued
+        nb = int(self.map(np.array([tb], dtype=np.int64), _issue=False)[0])
+        err = float(self.model_ns(tb)) - nb
+        if abs(err) > self.step_ns:
+            # Far off (host clock stepped, unit clock jumped): restart the mapping there.
+            self._set_pieces([tb], [int(self.model_ns(tb))], [1000.0 + self._s])
+            self.resets += 1
+            return True
+        target = float(self.model_ns(int(tb + self.slew_us)))
+        rate = float(np.clip((target - nb) / self.slew_us, 500.0, 2000.0))
+        keep = self._p_start >= tb - self.history_us
+        keep[-1] = True  # the piece in force at tb stays, so tb maps continuously
+        self._set_pieces(
+            [*self._p_start[keep].tolist(), tb],
+            [*self._p_ns[keep].tolist(), nb],
+            [*self._p_rate[keep].tolist(), rate],
+        )
+        return False
+
+    def _set_pieces(self, start: list[int], ns: list[int], rate: list[float]) -> None:
+        self._p_start = np.asarray(start, dtype=np.int64)
+        self._p_ns = np.asarray(ns, dtype=np.int64)
+        self._p_rate = np.asarray(rate, dtype=np.float64)
+        self._l_start, self._l_ns, self._l_rate = int(start[-1]), int(ns[-1]), float(rate[-1])
+
+    # --- mapping ---------------------------------------------------------------------------------
+    def newest_piece(self, t0_us: int) -> tuple[int, int, float] | None:
+        """(start µs, session ns at start, rate ns/µs) of the newest mapping piece if every
+        time from `t0_us` on maps on it (the caller's vectorised fast path), else None.
+        Whoever maps with it must `issue` the largest time mapped."""
+        if self._l_start is None or t0_us < self._l_start:
+            return None
+        return self._l_start, self._l_ns, self._l_rate
+
+    def issue(self, t_max_us: int) -> None:
+        """Record that times up to `t_max_us` have been mapped (they never move again)."""
+        if self._max_issued is None or t_max_us > self._max_issued:
+            self._max_issued = t_max_us
+
+    def map(self, t_us: np.ndarray, *, _issue: bool = True) -> np.ndarray:
+        """Session time (ns since the Unix epoch), shape (N,) int64, for unit times t_us (N,) µs.
+
+        Monotonic in t_us; the same t_us always maps to the same value until a restart.
+        Call `observe` with at least one sample first.
+        """
+        t = np.asarray(t_us, dtype=np.int64)
+        if self._l_start is None:
+            raise RuntimeError("SessionClock.map called before any observation")
+        if len(t) == 0:
+            return np.zeros(0, dtype=np.int64)
+        tmin, tmax = _minmax(t)
+        if tmin >= self._l_start:
+            # The newest piece (the common case), with Python scalars.
+            out = np.rint((t - self._l_start) * self._l_rate).astype(np.int64)
+            out += self._l_ns
+        else:
+            i = np.clip(np.searchsorted(self._p_start, t, side="right") - 1, 0, None)
+            out = self._p_ns[i] + np.rint((t - self._p_start[i]) * self._p_rate[i]).astype(np.int64)
+        if _issue and (self._max_issued is None or tmax > self._max_issued):
+            self._max_issued = tmax
+        return out

@@ -1,0 +1,226 @@
+"""The fusion edge: Zenoh in and out around the pure `FusionEngine` (services/fusion/engine.py).
+
+Zenoh callbacks only enqueue; one thread decodes, runs the engine every `process_interval_s`
+(under load a pass takes longer, so the next one sees larger batches), publishes, answers
+queries and reports health. Subscriptions follow the assignment: with one worker, one site-wide
+subscription per stream kind (so samples of units no bed claims are counted and dropped); with
+several workers, only the units of this worker's beds.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import queue
+import threading
+import time
+from typing import Any
+
+import zenoh
+
+from schemas import keys
+from schemas.batches import ORIENTATION, SEGMENT, decode, encode
+from schemas.config import ClinicConfig, load_clinic_config, parse_clinic_config
+from schemas.errors import KinestreamError
+from schemas.messages import AssignmentReply, CalibrateRequest, SessionCommand, from_bytes
+from services.fusion.engine import (
+    CalibrationOut,
+    EventOut,
+    FusionEngine,
+    OrientationOut,
+    SegmentOut,
+)
+from services.fusion.settings import FusionSettings
+
+log = logging.getLogger("kinestream.fusion")
+_LEAVES = ("imu", "quat", "euler")
+
+
+def initial_config(settings: FusionSettings) -> ClinicConfig:
+    """The clinic file, or an empty assignment (set later with `kinestream assign --set`)."""
+    if settings.config is not None:
+        return load_clinic_config(settings.config)
+    return ClinicConfig(site=settings.site)
+
+
+class FusionEdge:
+    def __init__(self, session: zenoh.Session, settings: FusionSettings) -> None:
+        self.session, self.settings, self.site = session, settings, settings.site
+        self.engine = FusionEngine(initial_config(settings), settings)
+        self.q: queue.SimpleQueue = queue.SimpleQueue()
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._subs: dict[str, list[Any]] = {}  # unit (or "*") -> subscribers
+        self._bed_decls: dict[str, list[Any]] = {}  # bed -> calibrate queryable, command sub
+        self._assign_q = session.declare_queryable(
+            keys.assignment(self.site), lambda q: self.q.put(("assign", q))
+        )
+        self._follow_assignment()
+
+    # --- declarations following the assignment ----------------------------------------------
+    def _follow_assignment(self) -> None:
+        a = self.engine.assignment
+        units = {"*"} if self.settings.workers == 1 else a.units()
+        for u in set(self._subs) - units:
+            for s in self._subs.pop(u):
+                s.undeclare()
+        for u in units - set(self._subs):
+            self._subs[u] = [
+                self.session.declare_subscriber(
+                    keys.unit_any(self.site, u, "*", leaf), self._on_data
+                )
+                for leaf in _LEAVES
+            ]
+        for b in set(self._bed_decls) - set(a.beds):
+            for d in self._bed_decls.pop(b):
+                d.undeclare()
+        for b in set(a.beds) - set(self._bed_decls):
+            self._bed_decls[b] = [
+                self.session.declare_queryable(
+                    keys.bed_calibrate(self.site, b), lambda q, b=b: self.q.put(("cal", b, q))
+                ),
+                self.session.declare_subscriber(
+                    keys.session_command(self.site, b),
+                    lambda s, b=b: self.q.put(("cmd", b, s.payload.to_bytes())),
+                ),
+            ]
+
+    def _on_data(self, sample: zenoh.Sample) -> None:
+        self.q.put(("data", str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+
+    # --- handling ----------------------------------------------------------------------------
+    def handle(self, item: tuple) -> None:
+        what = item[0]
+        if what == "data":
+            _, key, payload, t_rx = item
+            try:
+                parts = keys.parse(key)
+                kind, data = decode(payload)
+                self.engine.handle(parts["unit"], int(parts["sensor"]), kind, data, now_ns=t_rx)
+            except (KinestreamError, ValueError, KeyError) as err:
+                self.engine.decode_errors += 1
+                log.debug("dropped %s: %s", key, err)
+        elif what == "cal":
+            _, bed, query = item
+            try:
+                p = query.payload
+                req = (
+                    CalibrateRequest() if p is None else from_bytes(CalibrateRequest, p.to_bytes())
+                )
+            except KinestreamError as err:
+                query.reply_err(str(err))
+                query.drop()
+                return
+            self.engine.request_calibration(bed, req, now_ns=time.time_ns(), token=(bed, query))
+        elif what == "cmd":
+            _, bed, payload = item
+            try:
+                cmd = from_bytes(SessionCommand, payload)
+            except KinestreamError as err:
+                log.warning("bad session command for %s: %s", bed, err)
+                return
+            self.engine.session_command(bed, cmd.action, now_ns=time.time_ns())
+        elif what == "assign":
+            self._assign(item[1])
+
+    def _assign(self, query: zenoh.Query) -> None:
+        key = keys.assignment(self.site)
+        reply = AssignmentReply(ok=True, config=self.engine.config)
+        p = query.payload
+        if p is not None and len(p.to_bytes()):
+            try:
+                config = parse_clinic_config(json.loads(p.to_bytes()), source="assignment request")
+                changed = self.engine.set_config(config, now_ns=time.time_ns())
+                self._follow_assignment()
+                log.info("assignment replaced; beds changed: %s", sorted(changed) or "none")
+                reply = AssignmentReply(ok=True, config=config)
+            except Exception as err:  # a bad request must not stop the service
+                reply = AssignmentReply(ok=False, reason=str(err), config=self.engine.config)
+        query.reply(key, reply.to_bytes())
+        query.drop()
+
+    # --- output ----------------------------------------------------------------------------------
+    def put(self, key: str, payload: bytes) -> None:
+        try:
+            pub = self._pubs.get(key)
+            if pub is None:
+                pub = self._pubs[key] = self.session.declare_publisher(key)
+            pub.put(payload)
+        except Exception as err:
+            log.warning("publish on %s failed: %s", key, err)
+
+    def publish(self) -> None:
+        site = self.site
+        for o in self.engine.drain():
+            if isinstance(o, OrientationOut):
+                self.put(keys.unit_orientation(site, o.unit, o.sensor), encode(ORIENTATION, o.data))
+            elif isinstance(o, SegmentOut):
+                self.put(keys.bed_segment(site, o.bed, o.segment), encode(SEGMENT, o.data))
+            elif isinstance(o, CalibrationOut):
+                payload = o.msg.to_bytes()
+                self.put(keys.bed_calibration(site, o.msg.bed), payload)
+                if o.token is not None:
+                    bed, query = o.token
+                    with contextlib.suppress(Exception):  # the asker may have gone
+                        query.reply(keys.bed_calibrate(site, bed), payload)
+                        query.drop()
+                log.info(
+                    "bed %s: calibration %s%s",
+                    o.msg.bed,
+                    "ok" if o.msg.ok else "refused: ",
+                    "" if o.msg.ok else o.msg.reason,
+                )
+            elif isinstance(o, EventOut):
+                self.put(keys.bed_event(site, o.msg.bed), o.msg.to_bytes())
+
+    def report(self) -> None:
+        h = self.engine.health(time.time_ns())
+        self.put(keys.health(self.site, "fusion", self.settings.instance), h.to_bytes())
+
+    def close(self) -> None:
+        for decls in [*self._subs.values(), *self._bed_decls.values(), [self._assign_q]]:
+            for d in decls:
+                with contextlib.suppress(Exception):
+                    d.undeclare()
+        for pub in self._pubs.values():
+            with contextlib.suppress(Exception):
+                pub.undeclare()
+
+
+def main(conf: zenoh.Config, settings: FusionSettings, *, stop: threading.Event) -> int:
+    """Fuse, calibrate and publish until `stop` is set."""
+    with zenoh.open(conf) as session:
+        edge = FusionEdge(session, settings)
+        a = edge.engine.assignment
+        print(
+            f"fusion: site {settings.site}, worker {settings.worker}/{settings.workers}, "
+            f"{len(a.beds)} beds, {len(a.slots)} sensors, filter {settings.mode}, "
+            f"auto-calibrate {edge.engine.auto}",
+            flush=True,
+        )
+        interval = settings.process_interval_s
+        next_tick = next_health = time.monotonic()
+        while not stop.is_set():
+            now = time.monotonic()
+            if now < next_tick:
+                try:
+                    item = edge.q.get(timeout=min(next_tick - now, 0.25))
+                except queue.Empty:
+                    continue
+                try:
+                    edge.handle(item)
+                except Exception:  # input must never stop the service
+                    log.exception("error handling input; continuing")
+                continue
+            next_tick = now + interval
+            try:
+                edge.engine.tick(time.time_ns())
+            except Exception:
+                log.exception("error in the processing pass; continuing")
+            edge.publish()
+            if now >= next_health:
+                next_health = now + settings.health_interval_s
+                edge.report()
+        edge.report()
+        edge.close()
+    return 0

@@ -1,0 +1,240 @@
+"""Real `kinestream fusion` processes on loopback: simulator -> ingest -> fusion for two beds,
+calibrate/assign commands, and load sharing between two workers."""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from schemas import keys
+from schemas.batches import FLAG_CALIBRATED, IMU, SEGMENT, decode, encode
+from schemas.messages import AssignmentReply, Calibration, FusionHealth, SessionEvent, from_bytes
+from services.simulator.core import simulate_session
+from tests.conftest import free_port, kinestream, service_env, stop, wait_for
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
+
+SITE = "ftest"
+
+
+class Collector:
+    """Everything fusion publishes for the site."""
+
+    def __init__(self, session) -> None:
+        self.lock = threading.Lock()
+        self.segments: dict[tuple[str, str], list[np.ndarray]] = defaultdict(list)
+        self.first_segment_at: float | None = None
+        self.calibrations: list[Calibration] = []
+        self.events: list[SessionEvent] = []
+        self.health: dict[str, FusionHealth] = {}
+        self.ingest_health = 0
+        self.sub = session.declare_subscriber(keys.site_all(SITE), self._on)
+
+    def _on(self, s) -> None:
+        key = str(s.key_expr)
+        parts = keys.parse(key)
+        payload = s.payload.to_bytes()
+        with self.lock:
+            if parts["scope"] == "bed" and parts["leaf"] == "segment":
+                _, x = decode(payload, expect=SEGMENT)
+                self.segments[(parts["bed"], parts["name"])].append(x.copy())
+                if self.first_segment_at is None:
+                    self.first_segment_at = time.monotonic()
+            elif parts["scope"] == "bed" and parts["leaf"] == "calibration":
+                self.calibrations.append(from_bytes(Calibration, payload))
+            elif parts["scope"] == "bed" and parts["leaf"] == "event":
+                self.events.append(from_bytes(SessionEvent, payload))
+            elif parts["scope"] == "health" and parts["service"] == "fusion":
+                self.health[parts["instance"]] = from_bytes(FusionHealth, payload)
+            elif parts["scope"] == "health" and parts["service"] == "ingest":
+                self.ingest_health += 1
+
+    def segment(self, bed: str, seg: str) -> np.ndarray:
+        with self.lock:
+            parts = list(self.segments.get((bed, seg), []))
+        return np.concatenate(parts) if parts else SEGMENT.empty(0)
+
+    def ok_calibrations(self) -> list[Calibration]:
+        with self.lock:
+            return [c for c in self.calibrations if c.ok]
+
+
+@pytest.fixture
+def procs():
+    started: list = []
+    yield started
+    for p in started:
+        out = stop(p)
+        assert "Traceback" not in out, out
+
+
+def write_config(tmp_path: Path, port: int) -> Path:
+    cfg = tmp_path / "clinic.toml"
+    p = kinestream(
+        ["simulate", "--dry-run", "--units", "2", "--port", str(port), "--site", SITE,
+         "--write-config", str(cfg)]
+    )  # fmt: skip
+    out, _ = p.communicate(timeout=30)
+    assert p.returncode == 0 and cfg.exists(), out
+    return cfg
+
+
+def test_simulator_ingest_fusion_two_beds_calibrated_and_a_refusal(
+    anchor, zsession, tmp_path, procs
+) -> None:
+    port = free_port(socket.SOCK_DGRAM)
+    cfg = write_config(tmp_path, port)
+    col = Collector(zsession)
+    env = service_env(anchor)
+    procs.append(kinestream(["ingest", "-c", str(cfg)], env=env))
+    procs.append(kinestream(["fusion", "-c", str(cfg)], env=env))
+    assert wait_for(lambda: "0" in col.health and col.ingest_health > 0, timeout=30)
+    time.sleep(0.5)  # routes towards the services settle
+    sim = kinestream(
+        ["simulate", "--port", str(port), "--units", "2", "--duration", "12", "--seed", "4"],
+        env=env,
+    )
+    procs.append(sim)
+    # Auto-calibration: both beds, in the 5 s static pose.
+    assert wait_for(lambda: len(col.ok_calibrations()) >= 2, timeout=20), col.calibrations
+    beds = {c.bed: c for c in col.ok_calibrations()}
+    assert set(beds) == {"bed-1", "bed-2"}
+    assert all(c.trigger == "auto" and len(c.sensors) == 2 for c in beds.values())
+    assert beds["bed-1"].reference == "right_forearm"
+    assert beds["bed-2"].reference == "left_forearm"
+    # During the flexions (the protocol moves from 5 s on): a command is refused, with why.
+    t_moving = col.first_segment_at + 7.0
+    time.sleep(max(0.0, t_moving - time.monotonic()))
+    cal = kinestream(
+        ["calibrate", "-c", str(cfg), "--bed", "bed-1", "--duration", "1", "--timeout", "8"],
+        env=env,
+    )
+    out, _ = cal.communicate(timeout=20)
+    assert cal.returncode == 1, out
+    assert "calibration refused: moved:" in out and "right_" in out and "°/s" in out, out
+    sim_out, _ = sim.communicate(timeout=30)
+    assert "simulate: sent" in sim_out
+    refused = [c for c in col.calibrations if not c.ok]
+    assert refused and refused[0].bed == "bed-1" and refused[0].reason.startswith("moved")
+    assert {e.kind for e in col.events if e.bed == "bed-1"} >= {"calibrated", "calibration_refused"}
+    # Segment orientations for both beds, every sample, calibrated from the calibration on.
+    time.sleep(1.0)
+    for bed, arm in (("bed-1", "right"), ("bed-2", "left")):
+        t_cal = beds[bed].t_ns
+        for seg in (f"{arm}_upper_arm", f"{arm}_forearm"):
+            x = col.segment(bed, seg)
+            assert 0.95 * 12 * 60 <= len(x) <= 12 * 60 + 1, (bed, seg, len(x))
+            assert np.all(np.diff(x["t_ns"]) > 0)
+            calibrated = (x["flags"] & FLAG_CALIBRATED) > 0
+            assert calibrated[x["t_ns"] > t_cal + 200_000_000].all(), (bed, seg)
+            assert not calibrated[x["t_ns"] < t_cal - 2_000_000_000].any(), (bed, seg)
+            assert np.allclose(np.linalg.norm(x["quat"], axis=1), 1.0)
+    h = col.health["0"]
+    assert h.samples_out >= 4 * 0.95 * 12 * 60 and h.unassigned == 0 and h.decode_errors == 0
+
+
+def imu_batches(sim, sensor: int, batch: int = 6) -> list[np.ndarray]:
+    x = IMU.empty(sim.n)
+    x["t_us"], x["seq"] = sim.t_us, np.arange(sim.n)
+    x["acc"], x["gyr"], x["mag"] = sim.acc[sensor], sim.gyr[sensor], sim.mag[sensor]
+    return [x[k : k + batch] for k in range(0, sim.n, batch)]
+
+
+def play(zsession, units: dict[str, object], seconds: float) -> None:
+    """Publish IMU batches as ingest would (receive time stamped now), at about real time."""
+    feeds = {(u, s): imu_batches(sim, s) for u, sim in units.items() for s in (0, 1)}
+    pubs = {k: zsession.declare_publisher(keys.unit_imu(SITE, *k)) for k in feeds}
+    n = min(len(f) for f in feeds.values())
+    t0 = time.monotonic()
+    for k in range(min(n, int(seconds * 10))):
+        for key, f in feeds.items():
+            b = f[k].copy()
+            b["t_host_ns"] = time.time_ns()
+            pubs[key].put(encode(IMU, b))
+        time.sleep(max(0.0, t0 + (k + 1) * 0.1 - time.monotonic()))  # 6 samples per 100 ms
+
+
+def test_assignment_changes_at_run_time(anchor, zsession, tmp_path, procs) -> None:
+    cfg = write_config(tmp_path, 7700)
+    col = Collector(zsession)
+    env = service_env(anchor)
+    procs.append(kinestream(["fusion", "-c", str(cfg), "--no-auto-calibrate"], env=env))
+    assert wait_for(lambda: "0" in col.health, timeout=30)
+    time.sleep(0.5)
+    get = kinestream(["assign", "-c", str(cfg)], env=env)
+    out, _ = get.communicate(timeout=20)
+    assert get.returncode == 0 and "bed-1" in out and "imocap-sim01/1 -> left_forearm" in out, out
+    # bed-2 leaves, bed-3 takes its unit as a right arm.
+    new = tmp_path / "new.toml"
+    text = cfg.read_text().replace('"bed-2"', '"bed-3"').replace("left_", "right_")
+    new.write_text(text)
+    put = kinestream(["assign", "--set", str(new)], env=env)
+    out, _ = put.communicate(timeout=20)
+    assert put.returncode == 0 and "bed-3" in out and "bed-2" not in out, out
+    assert wait_for(lambda: any(e.kind == "assignment" for e in col.events), timeout=5)
+    # A bad replacement is refused with the field named, and changes nothing.
+    bad = {"site": SITE, "beds": [{"id": "bed-x", "patient": "Jane Doe"}]}
+    replies = list(zsession.get(keys.assignment(SITE), payload=json.dumps(bad), timeout=5))
+    r = from_bytes(AssignmentReply, replies[0].ok.payload.to_bytes())
+    assert not r.ok and "beds[0].patient" in r.reason
+    assert [b.id for b in r.config.beds] == ["bed-1", "bed-3"]
+    sims = {
+        "imocap-sim01": simulate_session(seed=8, duration_s=3.0),
+        "nobody": simulate_session(seed=9, duration_s=3.0),
+    }
+    play(zsession, sims, 2.5)
+    assert wait_for(lambda: len(col.segment("bed-3", "right_forearm")) >= 100, timeout=10)
+    assert len(col.segment("bed-2", "left_forearm")) == 0
+    # The unclaimed unit's samples were counted, not published.
+    assert wait_for(lambda: col.health["0"].unassigned >= 2 * 100, timeout=5)
+    with col.lock:
+        assert not [k for k in col.segments if k[0] not in ("bed-1", "bed-3")]
+    # The removed bed has no calibrate queryable any more.
+    cal = kinestream(["calibrate", "--site", SITE, "--bed", "bed-2", "--timeout", "2"], env=env)
+    out, _ = cal.communicate(timeout=20)
+    assert cal.returncode == 1 and "no fusion worker answered" in out, out
+
+
+def test_two_workers_share_the_beds(anchor, zsession, tmp_path, procs) -> None:
+    from services.fusion.assignment import worker_of
+
+    beds = [f"bed-{i}" for i in range(1, 7)]
+    lines = [f'site = "{SITE}"', "auto_calibrate = false"]
+    for i, b in enumerate(beds):
+        lines += [
+            "[[beds]]", f'id = "{b}"', f'patient = "p-{i}"',
+            "[[beds.sensors]]", f'unit = "u{i}"', "sensor = 0", 'segment = "right_upper_arm"',
+            "[[beds.sensors]]", f'unit = "u{i}"', "sensor = 1", 'segment = "right_forearm"',
+        ]  # fmt: skip
+    cfg = tmp_path / "six.toml"
+    cfg.write_text("\n".join(lines) + "\n")
+    col = Collector(zsession)
+    env = service_env(anchor)
+    for w in ("0", "1"):
+        procs.append(
+            kinestream(
+                ["fusion", "-c", str(cfg), "--workers", "2", "--worker", w, "--instance", w],
+                env=env,
+            )
+        )
+    assert wait_for(lambda: {"0", "1"} <= set(col.health), timeout=30)
+    time.sleep(0.5)
+    sims = {f"u{i}": simulate_session(seed=40 + i, duration_s=2.0) for i in range(6)}
+    play(zsession, sims, 1.5)
+    assert wait_for(lambda: all(len(col.segment(b, "right_forearm")) >= 60 for b in beds), 10)
+    owners = {b: worker_of(b, 2) for b in beds}
+    assert set(owners.values()) == {0, 1}
+    time.sleep(1.2)  # one more health report each
+    for w in (0, 1):
+        mine = sum(1 for b in beds if owners[b] == w)
+        h = col.health[str(w)]
+        # Each worker subscribed to its own beds' units only: no foreign sample reached it.
+        assert h.sensors == 2 * mine and h.unassigned == 0, h
+        assert h.samples_in == 2 * mine * 15 * 6, h
