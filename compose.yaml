@@ -60,7 +60,7 @@ services:
     volumes:
       - ./docs/clinic.example.toml:/etc/kinestream/clinic.toml:ro
       - kinestream-data:/var/lib/kinestream
-    command: ["recorder", "--config", "/etc/kinestream/clinic.toml", "--data", "/var/lib/kinestream"]
+    command: ["recorder", "--config", "/etc/kinestream/clinic.toml", "--data-dir", "/var/lib/kinestream"]
 
 volumes:
   kinestream-data:
