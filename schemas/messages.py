@@ -161,6 +161,19 @@ class KinematicsHealth(Message):
     decode_errors: int
 
 
+class RecorderHealth(Message):
+    site: str
+    instance: str
+    t_ns: int
+    received: int  # messages received from Zenoh
+    unrouted: int  # messages no bed claims
+    decode_errors: int
+    open_sessions: int
+    closed_files: int
+    write_errors: int
+    queue: int  # messages waiting to be written
+
+
 # --- sessions ----------------------------------------------------------------------------------
 class SessionCommand(Message):
     action: Literal["start", "stop"]
@@ -207,6 +220,7 @@ MESSAGES: tuple[type[Message], ...] = (
     MotionAnalytics,
     Analytics,
     KinematicsHealth,
+    RecorderHealth,
     SessionCommand,
     SessionEvent,
     SessionSummary,

@@ -39,6 +39,7 @@ from schemas.messages import (
     IngestHealth,
     KinematicsHealth,
     Message,
+    RecorderHealth,
     SessionCommand,
     SessionEvent,
     SessionSummary,
@@ -78,6 +79,7 @@ _HEALTH: dict[str, type[Message]] = {
     "ingest": IngestHealth,
     "fusion": FusionHealth,
     "kinematics": KinematicsHealth,
+    "recorder": RecorderHealth,
 }
 
 

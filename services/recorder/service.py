@@ -14,13 +14,14 @@ from collections import deque
 
 from schemas import keys
 from schemas.config import ClinicConfig, load_clinic_config
-from schemas.messages import AssignmentReply
+from schemas.messages import AssignmentReply, RecorderHealth
 from services.recorder.recorder import Recorder
 from services.recorder.settings import RecorderSettings
 
 log = logging.getLogger("kinestream.recorder")
 _TICK_S = 0.05  # flush/idle check period; chunk_period_s is the guarantee, this the resolution
 _DRAIN = 4096  # samples handled between two tick checks
+_HEALTH_S = 1.0
 
 
 def _query_assignment(session, site: str) -> ClinicConfig | None:
@@ -40,6 +41,21 @@ def _query_assignment(session, site: str) -> ClinicConfig | None:
             if rep.config is not None:
                 return rep.config
     return None
+
+
+def _health(rec: Recorder, settings: RecorderSettings, queued: int) -> RecorderHealth:
+    return RecorderHealth(
+        site=settings.site,
+        instance=settings.instance,
+        t_ns=time.time_ns(),
+        received=rec.received,
+        unrouted=rec.unrouted,
+        decode_errors=rec.decode_errors,
+        open_sessions=len(rec.sessions),
+        closed_files=len(rec.closed_files),
+        write_errors=len(rec.errors),
+        queue=queued,
+    )
 
 
 def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = None) -> int:
@@ -88,7 +104,8 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
             settings.data_dir,
         )
         print(f"recorder ready: site {settings.site} -> {settings.data_dir}", flush=True)
-        last_tick = 0.0
+        last_tick = last_health = 0.0
+        health_key = keys.health(settings.site, "recorder", settings.instance)
         while not stop.is_set():
             n = min(len(queue), _DRAIN)  # bounded, so chunks still close on time under load
             for _ in range(n):
@@ -100,6 +117,9 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
             if now - last_tick >= _TICK_S:
                 rec.tick()
                 last_tick = now
+            if now - last_health >= _HEALTH_S:
+                last_health = now
+                rec.publish(health_key, _health(rec, settings, len(queue)).to_bytes())
             if not n:
                 stop.wait(0.005)
         sub.undeclare()

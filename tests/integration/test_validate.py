@@ -139,13 +139,6 @@ _PIPELINE = ("services.fusion.app", "services.kinematics.app", "services.recorde
     any(importlib.util.find_spec(m) is None for m in _PIPELINE),
     reason="the full pipeline (ingest, fusion, kinematics, recorder, run) is not assembled yet",
 )
-@pytest.mark.xfail(
-    strict=True,
-    reason="fusion's angles lead the simulator's truth by ~9 ms (about dt/2 at 60 Hz: a gyro "
-    "sample integrated over the following interval). The direct RMSE carries that lead, "
-    "validate's clock alignment removes it (calibrated flexion 0.83° direct vs 0.19° "
-    "printed). Remove this mark when fusion or the simulator fixes the half-sample convention.",
-)
 @pytest.mark.timeout(120)
 def test_validate_a_recorded_pipeline_session(tmp_path):
     """`kinestream run` records a simulated right arm; validate it against the Motive file.
@@ -162,7 +155,8 @@ def test_validate_a_recorded_pipeline_session(tmp_path):
         "--write-config", str(cfg), "--site", "clinic-e2e",
     )  # fmt: skip
     assert res.returncode == 0, res.stderr
-    run = kinestream(["run", "--config", str(cfg), "--data", str(data)])
+    anchor = f"tcp/127.0.0.1:{free_port()}"  # never the default 7447 of a real clinic
+    run = kinestream(["run", "--config", str(cfg), "--data", str(data), "--connect", anchor])
     try:
         sim = _cli(
             "simulate", "--units", "1", "--arms", "right", "--port", str(port), "--seed", "5",

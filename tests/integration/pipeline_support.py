@@ -1,0 +1,85 @@
+"""Helpers for whole-pipeline tests: a simulated clinic, `kinestream run`, and taps on Zenoh."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from schemas import keys
+from schemas.config import load_clinic_config
+from tests.conftest import ROOT, free_port, kinestream
+
+SERVICES = ("ingest", "fusion", "kinematics", "recorder")
+
+
+def cli(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
+
+
+class Tap:
+    """Every (key, payload) published on a key expression, in arrival order."""
+
+    def __init__(self, session, key_expr: str) -> None:
+        self.items: list[tuple[str, bytes]] = []
+        self._lock = threading.Lock()
+        self._sub = session.declare_subscriber(key_expr, self._on)
+
+    def _on(self, sample) -> None:
+        with self._lock:
+            self.items.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def snapshot(self) -> list[tuple[str, bytes]]:
+        with self._lock:
+            return list(self.items)
+
+    def services(self) -> set[str]:
+        return {keys.parse(k)["service"] for k, _ in self.snapshot() if "/health/" in k}
+
+
+class Clinic:
+    """A simulated clinic (clinic file from the simulator) and its `kinestream run`."""
+
+    def __init__(self, tmp: Path, *, site: str, units: int = 2, seed: int = 3) -> None:
+        self.tmp, self.site, self.units, self.seed = tmp, site, units, seed
+        self.udp = free_port(kind=2)  # SOCK_DGRAM
+        self.config = tmp / f"{site}.toml"
+        self.data = tmp / "data"
+        res = cli(*self.sim_args(), "--write-config", str(self.config), "--dry-run")
+        assert res.returncode == 0, res.stdout + res.stderr
+        self.clinic = load_clinic_config(self.config)
+        self.run: subprocess.Popen | None = None
+
+    def sim_args(self, *extra: str) -> list[str]:
+        return [
+            "simulate", "--units", str(self.units), "--seed", str(self.seed),
+            "--port", str(self.udp), "--site", self.site, *extra,
+        ]  # fmt: skip
+
+    def start(self, anchor: str, *extra: str) -> subprocess.Popen:
+        self.run = kinestream(
+            ["run", "--config", str(self.config), "--data", str(self.data),
+             "--connect", anchor, "--log-level", "WARNING", *extra],
+        )  # fmt: skip
+        return self.run
+
+    def wait_ready(self, health: Tap, timeout: float = 40.0) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if set(SERVICES) <= health.services():
+                return
+            assert self.run is None or self.run.poll() is None, self.run.communicate()[0]
+            time.sleep(0.1)
+        raise AssertionError(f"services not up: {sorted(health.services())}")
+
+    def recordings(self) -> list[Path]:
+        return sorted(self.data.glob(f"{self.site}/*/*.mcap"))
