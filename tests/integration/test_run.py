@@ -1,0 +1,163 @@
+"""`kinestream run` and `kinestream demo` as real processes (issue 6)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from schemas import batches, keys
+from schemas.recording import open_session
+from schemas.transport import ZenohSettings
+from schemas.transport import open_session as open_zenoh
+from tests.conftest import ROOT, free_port, stop
+from tests.integration.pipeline_support import Clinic, Tap
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
+
+
+def children_of(pid: int) -> dict[int, str]:
+    """pid -> command line of every live process whose parent is `pid`."""
+    out = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            ppid = int(stat.rsplit(")", 1)[1].split()[1])
+            if ppid == pid:
+                cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+                out[int(entry.name)] = cmd
+        except (OSError, ValueError, IndexError):
+            continue
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie is not a running process.
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+class Arrivals:
+    """Monotonic arrival times of samples on a key expression."""
+
+    def __init__(self, session, key_expr: str) -> None:
+        self.times: list[float] = []
+        self._lock = threading.Lock()
+        self._sub = session.declare_subscriber(key_expr, self._on)
+
+    def _on(self, _sample) -> None:
+        with self._lock:
+            self.times.append(time.monotonic())
+
+    def after(self, t: float) -> list[float]:
+        with self._lock:
+            return [x for x in self.times if x > t]
+
+
+def test_run_restarts_a_killed_fusion_and_sigint_leaves_no_process(tmp_path) -> None:
+    clinic = Clinic(tmp_path, site="runtest", units=1)
+    anchor = f"tcp/127.0.0.1:{free_port()}"
+    host = open_zenoh(ZenohSettings(listen=[anchor], connect=[]))
+    watch = open_zenoh(ZenohSettings(connect=[anchor]))
+    sim = None
+    try:
+        health = Tap(watch, keys.health_any(clinic.site))
+        segments = Arrivals(watch, keys.bed_leaf_any(clinic.site, "segment", named=True))
+        run = clinic.start(anchor)
+        clinic.wait_ready(health)
+        kids = children_of(run.pid)
+        names = sorted(c.split("services.cli ")[1].split()[0] for c in kids.values())
+        assert names == ["fusion", "ingest", "kinematics", "recorder"]
+
+        sim = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", *clinic.sim_args("--duration", "20")],
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+        )
+        assert wait_until(lambda: len(segments.after(0)) > 50, 20), "no segment data"
+        time.sleep(2.0)
+        fusion = next(p for p, c in kids.items() if " fusion " in f"{c} ")
+        t_kill = time.monotonic()
+        os.kill(fusion, signal.SIGKILL)
+        # Data flows again: segments from the restarted fusion process (past in-flight ones).
+        assert wait_until(lambda: segments.after(t_kill + 0.1), 10), "fusion never came back"
+        back_after_s = segments.after(t_kill + 0.1)[0] - t_kill
+        print(f"fusion killed; segment data again after {back_after_s:.2f} s")
+        assert back_after_s < 2.0
+        new = children_of(run.pid)
+        assert fusion not in new and len(new) == 4
+        sim.wait(timeout=60)
+
+        everyone = set(children_of(run.pid))
+        run.send_signal(signal.SIGINT)
+        run.wait(timeout=40)
+        assert run.returncode == 0
+        assert not [p for p in everyone if alive(p)], "a child survived SIGINT"
+        # The recorder closed its file on the way out: it is whole (has a summary section).
+        files = clinic.recordings()
+        assert files and not open_session(files[-1]).torn
+    finally:
+        if sim is not None and sim.poll() is None:
+            sim.kill()
+        if clinic.run is not None:
+            stop(clinic.run)
+        watch.close()
+        host.close()
+
+
+def wait_until(cond, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return bool(cond())
+
+
+@pytest.mark.timeout(300)
+def test_demo_records_both_patients_and_writes_exports_and_reports(tmp_path) -> None:
+    out = tmp_path / "demo"
+    res = subprocess.run(
+        [sys.executable, "-m", "services.cli", "demo", "--out", str(out), "--duration", "30"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=280,
+    )
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    assert "[5/5]" in res.stdout
+    files = sorted((out / "data").rglob("*.mcap"))
+    assert [f.parent.name for f in files] == ["bed-1", "bed-2"]
+    sides = {}
+    for f in files:
+        t_ns, angles = open_session(f).joint_angles()
+        side = "right" if "right_elbow_flexion_deg" in angles else "left"
+        flexion = angles[f"{side}_elbow_flexion_deg"]
+        assert len(t_ns) > 900  # 30 s at 60 Hz, after calibration
+        assert np.nanmax(flexion) > 80  # the flexions to ~90°
+        sides[f.parent.name] = side
+        topic = next(iter(open_session(f).batch_arrays(batches.JOINT)))
+        assert keys.parse(topic)["bed"] == f.parent.name
+    assert sides == {"bed-1": "right", "bed-2": "left"}
+    for bed in ("bed-1", "bed-2"):
+        csv = (out / "exports" / f"{bed}.csv").read_text().splitlines()
+        assert csv[0].startswith("t_s,") and len(csv) > 900
+        pngs = list((out / "reports" / bed).glob("*.png"))
+        assert pngs and pngs[0].stat().st_size > 20_000
+        assert list((out / "reports" / bed).glob("*.html"))
+    assert "Elbow flexion-extension" in res.stdout  # the validation table
