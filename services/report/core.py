@@ -317,7 +317,7 @@ def plot_session(path: str | Path | io.BytesIO, data: ReportData, *, dpi: int = 
             fig.legend(
                 handles=handles,
                 loc="outside lower center",
-                ncol=min(5, len(handles)),
+                ncol=min(3, len(handles)),  # two rows rather than clipped at the edges
                 frameon=False,
             )
         fig.savefig(path, dpi=dpi, format="png")
