@@ -155,5 +155,16 @@ def joints_for(segments: set[str] | list[str]) -> list[str]:
     return out
 
 
+def parse_column(column: str) -> tuple[str, Joint, Motion] | None:
+    """`right_elbow_flexion_deg` -> (side, joint, motion); None for a name outside the catalog."""
+    side, _, rest = column.removesuffix("_deg").partition("_")
+    if side in SIDES:
+        for joint in JOINTS.values():
+            for m in joint.motions:
+                if rest == f"{m.label}_{m.name}":
+                    return side, joint, m
+    return None
+
+
 def all_columns() -> list[str]:
     return [c for side in SIDES for j in JOINTS.values() for c in j.columns(side)]

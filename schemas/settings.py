@@ -7,13 +7,16 @@ its clinic-file section (`[ingest]`, ...). `load_settings` fills `site` from the
 from __future__ import annotations
 
 import contextvars
+import json
+import zlib
 from pathlib import Path
-from typing import Any, ClassVar, TypeVar
+from typing import Annotated, Any, ClassVar, TypeVar
 
-from pydantic import ValidationError
+from pydantic import BeforeValidator, Field, ValidationError, model_validator
 from pydantic_settings import (
     BaseSettings,
     InitSettingsSource,
+    NoDecode,
     PydanticBaseSettingsSource,
     SettingsConfigDict,
 )
@@ -46,12 +49,47 @@ class LayeredSettings(BaseSettings):
         return init_settings, env_settings, file_source
 
 
+def split_list(v: Any) -> Any:
+    """An environment value for a list: a JSON list or comma-separated items ("" = none)."""
+    if isinstance(v, str):
+        v = v.strip()
+        if v.startswith("["):
+            return json.loads(v)
+        return [e.strip() for e in v.split(",") if e.strip()]
+    return v
+
+
+# A list[str] setting that the environment may give as "a,b" or '["a", "b"]'.
+EnvList = Annotated[list[str], NoDecode, BeforeValidator(split_list)]
+
+
+def worker_of(bed: str, workers: int) -> int:
+    """Which of `workers` processes owns `bed`: a stable hash, the same in every process."""
+    return zlib.crc32(bed.encode()) % workers
+
+
 class ServiceSettings(LayeredSettings):
     """Base of every service's settings."""
 
     site: str = "clinic"
     config: Path | None = None  # the clinic TOML file
     instance: str = "0"  # this process's id within its service (health keys, load sharing)
+
+
+class ShardedSettings(ServiceSettings):
+    """A service whose beds are shared by `workers` processes (fusion, kinematics)."""
+
+    workers: int = Field(1, ge=1)
+    worker: int = Field(0, ge=0)
+
+    @model_validator(mode="after")
+    def _worker_in_range(self) -> ShardedSettings:
+        if self.worker >= self.workers:
+            raise ValueError(f"worker {self.worker} must be < workers {self.workers}")
+        return self
+
+    def owns(self, bed: str) -> bool:
+        return worker_of(bed, self.workers) == self.worker
 
 
 S = TypeVar("S", bound=BaseSettings)

@@ -11,12 +11,11 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, Literal
+from typing import ClassVar, Literal
 
-from pydantic import field_validator
-from pydantic_settings import NoDecode, SettingsConfigDict
+from pydantic_settings import SettingsConfigDict
 
-from schemas.settings import LayeredSettings
+from schemas.settings import EnvList, LayeredSettings
 
 DEFAULT_ANCHOR = "tcp/127.0.0.1:7447"
 
@@ -26,22 +25,11 @@ class ZenohSettings(LayeredSettings):
     section: ClassVar[str] = "zenoh"
 
     mode: Literal["peer", "client", "router"] = "peer"
-    connect: Annotated[list[str], NoDecode] = [DEFAULT_ANCHOR]
-    listen: Annotated[list[str], NoDecode] = ["tcp/127.0.0.1:0"]
+    connect: EnvList = [DEFAULT_ANCHOR]
+    listen: EnvList = ["tcp/127.0.0.1:0"]
     multicast_scouting: bool = False
     # A Zenoh JSON5 file (TLS, access control, ...): the base onto which the fields above go.
     config_file: Path | None = None
-
-    @field_validator("connect", "listen", mode="before")
-    @classmethod
-    def _split(cls, v: Any) -> Any:
-        # Environment values: a JSON list or comma-separated endpoints ("" means none).
-        if isinstance(v, str):
-            v = v.strip()
-            if v.startswith("["):
-                return json.loads(v)
-            return [e.strip() for e in v.split(",") if e.strip()]
-        return v
 
 
 def zenoh_config(settings: ZenohSettings):  # -> zenoh.Config

@@ -76,6 +76,18 @@ def kinestream(args: list[str], *, env: dict[str, str] | None = None, **kw) -> s
     )
 
 
+def cli(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    """Run `kinestream <args>` to completion, capturing its output."""
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
+
+
 def stop(proc: subprocess.Popen, timeout: float = 10.0) -> str:
     """SIGINT then wait; returns the output. Kills if it does not stop in time."""
     import signal

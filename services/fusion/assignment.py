@@ -7,18 +7,13 @@ same in every process and run), so all sensors of a bed land in one worker. Samp
 
 from __future__ import annotations
 
-import zlib
 from dataclasses import dataclass
 
 import numpy as np
 
 from schemas.config import Bed, ClinicConfig, SensorAssignment
+from schemas.settings import worker_of
 from services.fusion.segments import mount_quat
-
-
-def worker_of(bed_id: str, workers: int) -> int:
-    """The worker (0 .. workers-1) that owns a bed: CRC-32 of its id modulo `workers`."""
-    return zlib.crc32(bed_id.encode()) % workers
 
 
 @dataclass(frozen=True)

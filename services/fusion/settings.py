@@ -7,10 +7,10 @@ from typing import ClassVar, Literal
 from pydantic import Field, model_validator
 from pydantic_settings import SettingsConfigDict
 
-from schemas.settings import ServiceSettings
+from schemas.settings import ShardedSettings
 
 
-class FusionSettings(ServiceSettings):
+class FusionSettings(ShardedSettings):
     model_config = SettingsConfigDict(env_prefix="KINESTREAM_FUSION_", extra="forbid", frozen=True)
     section: ClassVar[str] = "fusion"
 
@@ -21,9 +21,7 @@ class FusionSettings(ServiceSettings):
     # Inboxes are processed this often; under load a pass takes longer and batches grow.
     process_interval_s: float = Field(0.02, gt=0)
     stale_flush_s: float = Field(0.25, gt=0)  # a sensor silent this long: release its buffer
-    # --- load sharing: beds are split over `workers` processes by a stable hash of the bed id
-    workers: int = Field(1, ge=1)
-    worker: int = Field(0, ge=0)
+    # Load sharing (`workers`, `worker`): beds split by schemas.settings.worker_of.
     # --- clock ---------------------------------------------------------------------------------
     clock_window_s: float = Field(60.0, gt=1)  # drift fit window
     clock_slew_s: float = Field(2.0, gt=0)  # model corrections are slewed over this, not stepped

@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any, ClassVar
+from typing import ClassVar
 
-from pydantic import Field, field_validator, model_validator
-from pydantic_settings import NoDecode, SettingsConfigDict
+from pydantic import Field
+from pydantic_settings import SettingsConfigDict
 
-from schemas.settings import ServiceSettings
+from schemas.settings import EnvList, ShardedSettings
 
 
-class KinematicsSettings(ServiceSettings):
+class KinematicsSettings(ShardedSettings):
     model_config = SettingsConfigDict(
         env_prefix="KINESTREAM_KINEMATICS_", extra="forbid", frozen=True
     )
@@ -28,19 +28,4 @@ class KinematicsSettings(ServiceSettings):
     idle_summary_s: float = Field(10.0, gt=0)  # no data this long ends the session (summary)
     health_interval_s: float = Field(1.0, gt=0)
     # --- which beds: a list (empty = all), and/or a share of `workers` by a stable hash ------
-    beds: Annotated[list[str], NoDecode] = []
-    workers: int = Field(1, ge=1)
-    worker: int = Field(0, ge=0)
-
-    @field_validator("beds", mode="before")
-    @classmethod
-    def _split(cls, v: Any) -> Any:
-        if isinstance(v, str):  # environment: comma-separated
-            return [b.strip() for b in v.split(",") if b.strip()]
-        return v
-
-    @model_validator(mode="after")
-    def _worker_in_range(self) -> KinematicsSettings:
-        if self.worker >= self.workers:
-            raise ValueError(f"worker {self.worker} must be < workers {self.workers}")
-        return self
+    beds: EnvList = []  # plus `workers`/`worker` (ShardedSettings)

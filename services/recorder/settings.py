@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, Literal
+from typing import Annotated, ClassVar, Literal
 
-from pydantic import Field, field_validator
-from pydantic_settings import NoDecode, SettingsConfigDict
+from pydantic import Field
+from pydantic_settings import SettingsConfigDict
 
-from schemas.settings import ServiceSettings
+from schemas.settings import EnvList, ServiceSettings
 
 
 class RecorderSettings(ServiceSettings):
@@ -21,7 +20,7 @@ class RecorderSettings(ServiceSettings):
     # Files go to <data_dir>/<site>/<bed>/<session-id>.mcap.
     data_dir: Path = Path("data")
     # Record only these beds (empty: every bed of the site).
-    beds: Annotated[list[str], NoDecode] = []
+    beds: EnvList = []
     # A session ends after this long without any data of its bed (s).
     idle_timeout_s: Annotated[float, Field(gt=0)] = 10.0
     # After a stop command, wait this long for kinematics' session summary (s).
@@ -36,13 +35,3 @@ class RecorderSettings(ServiceSettings):
     # Keep one raw sample in N on the Imu/MagneticField viewer channels (the lossless
     # channels always keep every sample).
     imu_viewer_decimation: Annotated[int, Field(ge=1, le=1000)] = 1
-
-    @field_validator("beds", mode="before")
-    @classmethod
-    def _split(cls, v: Any) -> Any:
-        if isinstance(v, str):
-            v = v.strip()
-            if v.startswith("["):
-                return json.loads(v)
-            return [b.strip() for b in v.split(",") if b.strip()]
-        return v

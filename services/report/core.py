@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.joints import JOINTS, SIDES
+from schemas.joints import parse_column
 from schemas.messages import Analytics, Calibration, MotionAnalytics, Repetition
 
 # Clinical names of the exercises kinematics recognises (paper Table 4); others are prettified.
@@ -47,14 +47,8 @@ def exercise_name(ex: str) -> str:
 
 def _motion(column: str):
     """column -> (side, Motion) or None."""
-    stem = column.removesuffix("_deg")
-    side, _, rest = stem.partition("_")
-    if side in SIDES:
-        for joint in JOINTS.values():
-            for m in joint.motions:
-                if rest == f"{m.label}_{m.name}":
-                    return side, m
-    return None
+    found = parse_column(column)
+    return (found[0], found[2]) if found else None
 
 
 def motion_title(column: str) -> str:

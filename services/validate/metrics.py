@@ -7,20 +7,16 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from schemas.joints import JOINTS, SIDES
+from schemas.joints import parse_column
 
 
 def motion_title(column: str) -> str:
     """`right_elbow_flexion_deg` -> "Elbow flexion-extension" (the clinical name of the pair)."""
-    stem = column.removesuffix("_deg")
-    side, _, rest = stem.partition("_")
-    if side in SIDES:
-        for joint in JOINTS.values():
-            for m in joint.motions:
-                if rest == f"{m.label}_{m.name}":
-                    neg = m.negative.split(" (")[0]
-                    return f"{m.label.capitalize()} {m.positive}-{neg}"
-    return stem.replace("_", " ").capitalize()
+    found = parse_column(column)
+    if found is None:
+        return column.removesuffix("_deg").replace("_", " ").capitalize()
+    m = found[2]
+    return f"{m.label.capitalize()} {m.positive}-{m.negative.split(' (')[0]}"
 
 
 @dataclass(frozen=True)

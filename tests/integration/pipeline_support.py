@@ -3,27 +3,15 @@
 from __future__ import annotations
 
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
 from schemas import keys
 from schemas.config import load_clinic_config
-from tests.conftest import ROOT, free_port, kinestream
+from tests.conftest import cli, free_port, kinestream
 
 SERVICES = ("ingest", "fusion", "kinematics", "recorder")
-
-
-def cli(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        check=False,
-    )
 
 
 class Tap:

@@ -19,8 +19,8 @@ from schemas.recording import open_session
 from schemas.transport import ZenohSettings
 from schemas.transport import open_session as open_zenoh
 from services.recorder.export_csv import read_csv
-from tests.conftest import free_port, stop
-from tests.integration.pipeline_support import Clinic, Tap, cli
+from tests.conftest import cli, free_port, stop
+from tests.integration.pipeline_support import Clinic, Tap
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 DURATION_S = "22"  # static pose, auto-calibration and the first flexions

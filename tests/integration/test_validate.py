@@ -10,8 +10,6 @@ from __future__ import annotations
 import importlib.util
 import json
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,22 +17,11 @@ import pytest
 
 from schemas.recording import META_ASSIGNMENT, META_SESSION
 from services.validate.metrics import rmse
-from tests.conftest import ROOT, free_port, kinestream, stop
+from tests.conftest import cli, free_port, kinestream, stop
 from tests.unit.test_report import _png_checks, write_recording
 
 pytestmark = pytest.mark.integration
 T0 = 1_765_520_000_000_000_000
-
-
-def _cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        check=False,
-    )
 
 
 def _printed_rmse(out: str) -> dict[str, float]:
@@ -51,7 +38,7 @@ def _printed_rmse(out: str) -> dict[str, float]:
 def simulated(tmp_path_factory) -> tuple[Path, Path, dict]:
     d = tmp_path_factory.mktemp("sim")
     truth, take = d / "truth.npz", d / "take.csv"
-    res = _cli(
+    res = cli(
         "simulate", "--dry-run", "--units", "2", "--seed", "4",
         "--truth", str(truth), "--motive", str(take),
     )  # fmt: skip
@@ -91,7 +78,7 @@ def test_validate_rmse_matches_the_truth(simulated, tmp_path, unit):
         },
     )
     out_dir = tmp_path / "validation"
-    res = _cli("validate", str(rec), "--reference", str(take), "--out", str(out_dir))
+    res = cli("validate", str(rec), "--reference", str(take), "--out", str(out_dir))
     assert res.returncode == 0, res.stdout + res.stderr
     # The unit's own rigid bodies were picked out of the two patients' take.
     assert f"arm '{unit}:upper_arm', forearm '{unit}:forearm'" in res.stdout
@@ -126,7 +113,7 @@ def test_validate_reports_a_bad_reference_cleanly(simulated, tmp_path):
         },
         joint="right_elbow",
     )
-    res = _cli("validate", str(rec), "--reference", str(bad))
+    res = cli("validate", str(rec), "--reference", str(bad))
     assert res.returncode == 2
     assert "bad.csv:1: not a Motive CSV export" in res.stderr
 
@@ -150,7 +137,7 @@ def test_validate_a_recorded_pipeline_session(tmp_path):
 
     port = free_port(kind=2)  # SOCK_DGRAM
     cfg, truth, take, data = (tmp_path / n for n in ("clinic.toml", "t.npz", "m.csv", "data"))
-    res = _cli(
+    res = cli(
         "simulate", "--dry-run", "--units", "1", "--arms", "right", "--port", str(port),
         "--write-config", str(cfg), "--site", "clinic-e2e",
     )  # fmt: skip
@@ -158,7 +145,7 @@ def test_validate_a_recorded_pipeline_session(tmp_path):
     anchor = f"tcp/127.0.0.1:{free_port()}"  # never the default 7447 of a real clinic
     run = kinestream(["run", "--config", str(cfg), "--data", str(data), "--connect", anchor])
     try:
-        sim = _cli(
+        sim = cli(
             "simulate", "--units", "1", "--arms", "right", "--port", str(port), "--seed", "5",
             "--duration", "32", "--truth", str(truth), "--motive", str(take),
             timeout=90,
@@ -180,7 +167,7 @@ def test_validate_a_recorded_pipeline_session(tmp_path):
     order = np.argsort(o["t_ns"])
     us = np.interp(t_ns, o["t_ns"][order], o["t_us"][order].astype(np.float64))
     ts = np.interp(us, t_us.astype(np.float64), t_s)
-    res = _cli("validate", str(recs[-1]), "--reference", str(take), "--out", str(tmp_path))
+    res = cli("validate", str(recs[-1]), "--reference", str(take), "--out", str(tmp_path))
     assert res.returncode == 0, res.stdout + res.stderr
     printed = _printed_rmse(res.stdout)
     pairs = (

@@ -11,8 +11,8 @@ from schemas.config import parse_clinic_config
 from schemas.errors import ConfigError
 from schemas.messages import CalibrateRequest
 from schemas.quat import to_rotation
-from schemas.settings import load_settings
-from services.fusion.assignment import Assignment, worker_of
+from schemas.settings import load_settings, worker_of
+from services.fusion.assignment import Assignment
 from services.fusion.engine import (
     CalibrationOut,
     EventOut,
