@@ -10,10 +10,13 @@ For each mounting misalignment (deg, random axis per seed) the simulator's sessi
    clock, VQF 9D, auto static calibration on the first still window, segment orientations),
    then kinematics' pipeline (alignment, angles, the live functional calibration).
 RMSE (deg) against the simulator's truth for elbow flexion and forearm pronation, over every
-sample after the static calibration, for the static frames alone and with the functional
-calibration estimated from the session (applied to the whole session, offline). The paper's
-figures against optical capture were 3.82° (flexion) and 3.46° (pronation). The baseline row
-of each block is the static-only method, so the ratio column is functional / static.
+sample after the static calibration, for the static frames alone ("static"), with the
+functional calibration estimated from the whole session and applied to all of it, offline
+("functional"), and, for the fusion path, what the live pipeline published ("live": static
+frames until its functional estimate is accepted, after the third flexion, the estimate from
+then on, refined as repetitions come in). The paper's figures against optical capture were
+3.82° (flexion) and 3.46° (pronation). The baseline row of each block is the static-only
+method, so the ratio column is functional / static (live / static).
 
 The functions are also the regression test's (tests/unit/test_accuracy.py).
 """
@@ -60,6 +63,7 @@ class Result:
     live_accepted: bool = False  # the pipeline's own live estimate was accepted
     live: tuple[float, float] = (np.nan, np.nan)  # RMSE of what the live pipeline published
     live_counts: dict[str, int] = field(default_factory=dict)  # its repetitions per exercise
+    live_accepted_s: float = np.nan  # session time (true s) the live estimate was first applied
 
 
 def _rms(a: np.ndarray) -> float:
@@ -106,7 +110,8 @@ def ideal(s: SimSession, *, window_s: tuple[float, float] = (2.5, 4.5)) -> Resul
     ref = mean[1] * nominal[1].inv()
     y = ref.apply([0.0, 1.0, 0.0])
     axis = np.cross(y, [0.0, 0.0, 1.0])
-    g = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.arctan2(np.linalg.norm(axis), y[2]))
+    sin = np.linalg.norm(axis)  # 0 when the nominal frame is upright already
+    g = Rotation.from_rotvec(axis / max(sin, 1e-300) * np.arctan2(sin, y[2]))
     body = g * ref
     mounts = [body.inv() * mean[i] for i in range(2)]  # R_AS: segment = body at calibration
     seg = [sens[i] * mounts[i].inv() for i in range(2)]
@@ -131,7 +136,8 @@ def through_fusion(s: SimSession, *, batch: int = 6, seed: int = 0) -> Result:
 
     The static-only and offline functional figures come from the calibrated segment batches
     aligned by `JointAligner` (as the pipeline does); the live pipeline (`BedKinematics`, with
-    its own functional estimate applied once accepted) runs alongside for `live_accepted`.
+    its own functional estimate applied once accepted, attempted as the engine does) runs
+    alongside for `live`, `live_accepted`, `live_accepted_s` and `live_counts`.
     """
     from schemas.config import parse_clinic_config
     from services.fusion.engine import CalibrationOut, FusionEngine, SegmentOut
@@ -158,6 +164,7 @@ def through_fusion(s: SimSession, *, batch: int = 6, seed: int = 0) -> Result:
     cal_end: int | None = None
     published: list[np.ndarray] = []
     next_try = 0
+    accepted_ns: int | None = None
     for k in range(len(feeds[0])):
         now = int(max(feeds[i][k]["t_host_ns"].max() for i in range(2)))
         for i in range(2):
@@ -175,9 +182,12 @@ def through_fusion(s: SimSession, *, batch: int = 6, seed: int = 0) -> Result:
                     push = aligner.push_proximal if first else aligner.push_distal
                     push(out.data["t_ns"], out.data["quat"], now_ns=now)
         published += [x for _, x in live.process(now_ns=now)]
-        if now >= next_try:  # as the service does (functional_period_s)
-            live.try_functional()
+        # As the engine does: at once after a repetition, everything every functional_period_s.
+        every = now >= next_try
+        if every:
             next_try = now + 2_000_000_000
+        if live.try_functional(news_only=not every) and accepted_ns is None:
+            accepted_ns = now
     published += [x for _, x in live.process(now_ns=0, flush=True)]
     if cal_end is None:
         raise RuntimeError("fusion never calibrated the simulated session")
@@ -189,6 +199,8 @@ def through_fusion(s: SimSession, *, batch: int = 6, seed: int = 0) -> Result:
     j = j[j["t_ns"] > cal_end]
     err = np.rad2deg(j["angles"][:, :2]) - truth_at(s, (j["t_ns"] - T0_NS - LATENCY_NS) * 1e-9)
     res.live = (_rms(err[:, 0]), _rms(err[:, 1]))
+    if accepted_ns is not None:
+        res.live_accepted_s = (accepted_ns - T0_NS - LATENCY_NS) * 1e-9
     for an in live.analytics():
         for m in an.motions:
             res.live_counts.update(m.counts)
@@ -227,7 +239,13 @@ def main() -> int:
             )
             if path == "fusion":
                 ratio = f"{lv[0] / st[0]:.2f}/{lv[1] / st[1]:.2f}"
-                print(f"{path:7} {mis:8.1f} {'live':11} {lv[0]:8.2f} {lv[1]:9.2f} {ratio:>10}")
+                n_live = sum(r.live_accepted for r in rs)
+                at = [r.live_accepted_s for r in rs if np.isfinite(r.live_accepted_s)]
+                when = f", first applied at {np.median(at):.1f} s (median)" if at else ""
+                print(
+                    f"{path:7} {mis:8.1f} {'live':11} {lv[0]:8.2f} {lv[1]:9.2f} {ratio:>10}"
+                    f"  accepted {n_live}/{len(rs)}{when}"
+                )
     return 0
 
 

@@ -15,7 +15,7 @@ from schemas.batches import JOINT, SEGMENT, decode, encode
 from schemas.errors import KinestreamError
 from schemas.messages import Calibration, KinematicsHealth, SessionCommand, from_bytes
 from services.kinematics.functional import FunctionalParams
-from services.kinematics.pipeline import BedKinematics, Params, worker_of
+from services.kinematics.pipeline import BedKinematics, Params
 from services.kinematics.settings import KinematicsSettings
 
 log = logging.getLogger("kinestream.kinematics")
@@ -48,7 +48,7 @@ class Engine:
         s = self.settings
         if s.beds and bed not in s.beds:
             return False
-        return worker_of(bed, s.workers) == s.worker
+        return s.owns(bed)
 
     def _bed(self, bed: str) -> BedKinematics:
         b = self.beds.get(bed)
@@ -116,12 +116,7 @@ class Engine:
         """Timeouts, live analytics, functional calibration, idle sessions and health."""
         s = self.settings
         out = self.process(now_ns=now_ns)
-        if now_ns >= self._next["functional"]:
-            self._next["functional"] = now_ns + int(s.functional_period_s * 1e9)
-            for bed, b in self.beds.items():
-                for cal in b.try_functional():
-                    log.info("bed %s: functional calibration accepted", bed)
-                    out.append((keys.bed_calibration(self.site, bed), cal.to_bytes()))
+        out += self._functional(now_ns=now_ns)
         if now_ns >= self._next["analytics"]:
             self._next["analytics"] = now_ns + int(s.analytics_period_s * 1e9)
             for bed in sorted(self._dirty):
@@ -134,6 +129,23 @@ class Engine:
         if now_ns >= self._next["health"]:
             self._next["health"] = now_ns + int(s.health_interval_s * 1e9)
             out.append((keys.health(self.site, "kinematics", s.instance), self.health(now_ns)))
+        return out
+
+    def _functional(self, *, now_ns: int) -> Out:
+        """Functional calibration attempts: every tick for joints that completed a repetition
+        (an accepted estimate goes out at once), every `functional_period_s` for all (which
+        also digests what is still queued). Refusals are logged at debug level only."""
+        every = now_ns >= self._next["functional"]
+        if every:
+            self._next["functional"] = now_ns + int(self.settings.functional_period_s * 1e9)
+        out: Out = []
+        for bed, b in self.beds.items():
+            for cal in b.try_functional(news_only=not every):
+                what = "accepted" if cal.ok else "withdrawn (the static frames apply again)"
+                log.info("bed %s: functional calibration %s", bed, what)
+                out.append((keys.bed_calibration(self.site, bed), cal.to_bytes()))
+            for jid, reason in b.refusals:
+                log.debug("bed %s: functional calibration of %s refused: %s", bed, jid, reason)
         return out
 
     def health(self, now_ns: int) -> bytes:

@@ -1,40 +1,69 @@
 """Functional calibration of the elbow joint frame from the movements themselves (pure).
 
-The static pose (paper eq. 1-13) fixes the segment frames in one posture; a few degrees of
-mounting error remain in them and reach the angles (worst in pronation, where flexion leaks
-in). The movements reveal the joint's own axes: during flexion the forearm turns relative to
-the upper arm about the flexion axis, fixed in the upper-arm frame; during pronation-supination
-it turns about its long axis, fixed in the forearm frame. With R = R_rel' (static-calibrated,
-mirrored for the left side, see `angles.joint_frame_quat`) sampled at times t_k:
+The static pose (paper eq. 1-13) fixes each segment frame's tilt from gravity, but not its
+rotation about the segment's long (vertical) axis: fusion takes that heading from the reference
+forearm's nominal mount, so a mounting error about the long axis survives, and the two sensors'
+headings at the calibration instant differ by the orientation filter's error. Both reach the
+angles, worst in pronation, where flexion leaks in. The elbow's flexion axis is perpendicular to
+both long axes, so observing it in each segment's frame fixes exactly those two rotations.
+
+With R = R_rel' (static-calibrated, mirrored for the left side, see `angles.joint_frame_quat`)
+sampled at keyframes t_k (`lag_s` apart):
 
     spatial increment  ω_p Δt = rotvec(R_{k+1} R_k⁻¹)   in the upper-arm (proximal) frame
     body increment     ω_d Δt = rotvec(R_k⁻¹ R_{k+1})   in the forearm (distal) frame
 
-Increments near the prior axis (Z for flexion in the proximal frame, Y for pronation in the
-distal frame, within `cone_deg`) are collected, and each axis is the principal right-singular
-vector of the stacked increments (SVD, no centring: the axis passes through the origin), signed
-to point like its prior (positive flexion about +Z, positive pronation about +Y).
+The flexion axis is fixed in both frames during flexion (at a constant forearm rotation), the
+pronation axis (the forearm's long axis) in the forearm frame. The stream is cut into
+repetitions by the static-frame reading: a flexion repetition is an excursion of flexion above
+`flexion_low_deg` rising `min_flexion_range_deg` above the rest before it, within `max_rep_s`;
+a pronation stroke likewise of |pronation| above `pronation_low_deg` (a pronation-supination
+cycle is two strokes). Each repetition keeps the scatter matrix Σ v vᵀ of its increments near
+the prior axis (Z for flexion, Y for pronation, within `cone_deg`, faster than `min_speed_dps`);
+an axis is the principal eigenvector of the pooled scatter (= SVD of the stacked increments, no
+centring), signed like its prior, and each repetition's own axis measures its repeatability.
 
-The joint frames are then, in the static-calibrated segment frames:
-  proximal K_p: Z = flexion axis (primary), X ⟂ Y_static, Y = Z × X;
-  distal   K_d: Y = pronation axis (primary), X ⟂ Z_static, Z = X × Y;
-and their remaining rotation about those axes is fixed by the calibration pose, where flexion
-and pronation read 0 by convention: with S0 = R in the calibration pose (identity after a
-static calibration) and e = euler_ZXY(K_p⁻¹ S0 K_d), K_p ← K_p Rz(e0), K_d ← K_d Ry(-e2).
-Angles are then read from K_p⁻¹ R K_d (`angles.joint_frame_quat(correction=...)`).
+Stage 1, flexion (accepted after `min_flexion_reps` repetitions, i.e. early in the protocol):
+the joint frames keep the static Y (long axes) and take Z from the flexion axis, projected
+perpendicular to Y, in each segment: K_p = Ry(α_p), K_d = Ry(α_d), α = atan2(a_x, a_z) of the
+upper-arm (spatial) and forearm (body) flexion axis. The pronation zero is thus where both
+segments' flexion axes coincide; the calibration pose then reads the pronation of
+K_p⁻¹ S0 K_d (α_d - α_p after a static calibration, S0 = identity: the two sensors' heading
+disagreement there), bounded by `max_zero_shift_deg` (more means the forearm was turned during
+the flexions, or a wrong estimate). The forearm's α_d comes from its own gyroscope (body
+increments) and is the sharper one; α_p goes through the filter's relative orientation.
 
-Guard (otherwise the static-only frames stay): each axis needs `min_excitation_deg` of rotation
-in its cone, a dominant axis (second/first singular value <= `max_axis_ratio`), estimates from
-the first and second halves of the data agreeing within `max_spread_deg`, and a correction no
-larger than `max_correction_deg` (a bigger one means a wrong assignment, not a mounting error).
-A correction smaller than `min_correction_deg` on both segments is not applied either: that is
-within the orientation filter's own accuracy (VQF: ~0.5-1° between two sensors, varying over a
-session), where the estimate fits filter error rather than mounting error and could make a
-well-mounted session worse; the static frames are kept.
+Stage 2, pronation (after `min_pronation_reps` strokes): the forearm's Y becomes the pronation
+axis a_y and X = a_y × a_d (Z the forearm's flexion axis made perpendicular to it; with a_y = Y
+this is stage 1's K_d); then the upper arm turns about its Z so that flexion still reads 0 in
+the calibration pose: K_p ← K_p Rz(e0), e = euler_ZXY(K_p⁻¹ S0 K_d). It is applied only if the
+tilt of a_y off the static Y is significant (below) and makes the movement consistent: the
+summed off-axis (cross-talk) energy fraction of the pronation strokes about K_d Y and of the
+forearm's flexions about K_d Z drops by `min_consistency_gain`. The upper arm's tilt is not
+estimated (it reaches flexion and pronation only to second order).
+
+Angles are read from K_p⁻¹ R K_d (`angles.joint_frame_quat(correction=...)`).
+
+Guard (otherwise the static frames stay): per axis a dominant direction (second/first singular
+value <= `max_axis_ratio`), repetitions whose own axis is more than `max_spread_deg` off the
+pooled one left out (an odd movement), but no more than `max_outlier_fraction` of them,
+the axis within `max_correction_deg` of the static one (a bigger one means a wrong assignment,
+not a mounting error). Significance instead of a fixed floor: a rotation x (α_p, α_d or the tilt)
+is applied only if |x| >= `significance` · σ, σ² = s²/n + σ_f², with s the repetition-to-
+repetition standard deviation of x over n repetitions and σ_f the accuracy of what it is
+measured with: `heading_noise_deg` for α_d (one gyroscope), `upper_heading_noise_deg` for α_p
+(the filter's relative heading, which also wanders over a session), `tilt_noise_deg` for the
+tilt (the static Y carries the filter's tilt error in the calibration window). An
+insignificant α is left at 0 (that segment keeps its static frame); if nothing is significant
+the estimate is refused and the static frames stay, so a well-mounted session is not made
+worse.
 """
 
 from __future__ import annotations
 
+import itertools
+import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -51,7 +80,7 @@ from services.kinematics.quatmath import (
 
 X_AXIS, Y_AXIS, Z_AXIS = np.eye(3)
 IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
-MAX_INCREMENTS = 20_000  # per axis: ~15 min of movement; older increments are forgotten
+MAX_REPS = 200  # per kind: the newest repetitions are kept (5-10 minutes of exercise)
 DIGEST_SAMPLES = 256  # queued samples are turned into increments in chunks this large
 
 
@@ -59,22 +88,38 @@ DIGEST_SAMPLES = 256  # queued samples are turned into increments in chunks this
 class FunctionalParams:
     """Tuning of the estimate (defaults suit the Table 4 protocol at 30-120 Hz).
 
-    `lag_s` spacing of the orientation pairs an increment is taken over, s; `min_speed_dps`
-    increments slower than this are ignored, °/s; `cone_deg` half-angle of the cone around the
-    prior axis; `min_excitation_deg` total rotation needed per axis; `max_axis_ratio`,
-    `max_spread_deg`, `max_correction_deg`, `min_correction_deg` the guard (module docstring);
-    `max_gap_s` pairs further apart (a hole in the stream) are skipped.
+    `lag_s` spacing of the keyframes an increment is taken over, s; `min_speed_dps` increments
+    slower than this are ignored, °/s; `cone_deg` half-angle of the cone around the prior axis;
+    `max_gap_s` keyframes further apart (a hole in the stream) end a repetition unused.
+    Repetitions: `flexion_low_deg`, `min_flexion_range_deg`, `pronation_low_deg`,
+    `min_pronation_range_deg`, `max_rep_s`, `min_flexion_reps`, `min_pronation_reps` (module
+    docstring). Guard: `max_axis_ratio`, `max_spread_deg`, `max_outlier_fraction`,
+    `max_correction_deg`,
+    `max_zero_shift_deg`, `significance`, `heading_noise_deg`, `upper_heading_noise_deg`,
+    `tilt_noise_deg` (degrees); `min_consistency_gain` the cross-talk drop stage 2 needs.
     """
 
     lag_s: float = 0.05
     min_speed_dps: float = 20.0
     cone_deg: float = 30.0
-    min_excitation_deg: float = 600.0
+    max_gap_s: float = 0.2
+    flexion_low_deg: float = 20.0
+    min_flexion_range_deg: float = 60.0
+    pronation_low_deg: float = 10.0
+    min_pronation_range_deg: float = 40.0
+    max_rep_s: float = 10.0
+    min_flexion_reps: int = 3
+    min_pronation_reps: int = 4
     max_axis_ratio: float = 0.25
     max_spread_deg: float = 2.0
+    max_outlier_fraction: float = 0.25
     max_correction_deg: float = 15.0
-    min_correction_deg: float = 1.0
-    max_gap_s: float = 0.2
+    max_zero_shift_deg: float = 1.5
+    significance: float = 3.0
+    heading_noise_deg: float = 0.1
+    upper_heading_noise_deg: float = 0.15
+    tilt_noise_deg: float = 0.25
+    min_consistency_gain: float = 0.25
 
 
 @dataclass(frozen=True)
@@ -82,30 +127,57 @@ class AxisEstimate:
     """One functional axis: `axis` (3,) unit in its segment frame and the evidence for it."""
 
     axis: np.ndarray
+    rep_axes: np.ndarray  # (n, 3) each repetition's own axis, signed like `axis`
     excitation_deg: float  # total rotation of the increments used
     increments: int
     axis_ratio: float  # second / first singular value (0 = a perfect hinge)
-    spread_deg: float  # first-half vs second-half estimate
+    spread_deg: float  # largest angle between a kept repetition's axis and the pooled one
     from_prior_deg: float  # angle to the static-calibrated axis
+    outliers: int = 0  # repetitions left out: their axis was > max_spread_deg off
+
+    @property
+    def reps(self) -> int:
+        """Repetitions used (outliers not counted)."""
+        return len(self.rep_axes)
 
     def problems(self, name: str, p: FunctionalParams) -> list[str]:
         out = []
-        if self.excitation_deg < p.min_excitation_deg:
-            out.append(
-                f"{name}: {self.excitation_deg:.0f}° of movement, need {p.min_excitation_deg:.0f}°"
-            )
         if self.axis_ratio > p.max_axis_ratio:
             out.append(f"{name}: no dominant axis (ratio {self.axis_ratio:.2f})")
-        if self.spread_deg > p.max_spread_deg:
-            out.append(f"{name}: axis not repeatable ({self.spread_deg:.1f}° between halves)")
+        if self.outliers > p.max_outlier_fraction * (self.reps + self.outliers):
+            out.append(
+                f"{name}: axis not repeatable ({self.outliers} of {self.reps + self.outliers} "
+                f"repetitions more than {p.max_spread_deg:g}° off)"
+            )
         if self.from_prior_deg > p.max_correction_deg:
             out.append(f"{name}: axis {self.from_prior_deg:.1f}° from the static frame")
         return out
 
 
 @dataclass(frozen=True)
+class Significance:
+    """A rotation estimate `value_deg`, its uncertainty `sigma_deg` and z = |value| / sigma."""
+
+    value_deg: float
+    sigma_deg: float
+
+    @property
+    def z(self) -> float:
+        return abs(self.value_deg) / self.sigma_deg if self.sigma_deg > 0 else np.inf
+
+    def __str__(self) -> str:
+        return f"{self.value_deg:+.2f}° ± {self.sigma_deg:.2f}° (z {self.z:.1f})"
+
+
+@dataclass(frozen=True)
 class FunctionalResult:
-    """Outcome: `ok` with the corrections (K_p, K_d) (4,) wxyz, or the `reason` it was refused."""
+    """Outcome: `ok` with the corrections (K_p, K_d) (4,) wxyz, or the `reason` it was refused.
+
+    `stage` "flexion" (long-axis rotations only) or "pronation" (refined with the forearm's
+    long axis); `refine_reason` why the refinement was not applied (None if it was, or if
+    there is no pronation movement yet). The axes: `flexion` in the forearm frame, `upper` the
+    flexion axis in the upper-arm frame, `pronation` in the forearm frame.
+    """
 
     ok: bool
     reason: str | None = None
@@ -113,6 +185,13 @@ class FunctionalResult:
     k_dist: np.ndarray = field(default_factory=lambda: IDENTITY.copy())
     flexion: AxisEstimate | None = None
     pronation: AxisEstimate | None = None
+    upper: AxisEstimate | None = None
+    stage: str | None = None
+    heading_upper: Significance | None = None
+    heading_fore: Significance | None = None
+    tilt: Significance | None = None
+    refine_reason: str | None = None
+    not_significant: bool = False  # refused because no rotation is significant (enough data)
 
     @property
     def correction(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -125,75 +204,172 @@ class FunctionalResult:
         return float(np.rad2deg(qangle(self.k_prox))), float(np.rad2deg(qangle(self.k_dist)))
 
 
-def increments(
-    t_ns: np.ndarray,
-    q: np.ndarray,
-    *,
-    lag_s: float,
-    max_gap_s: float,
-    origin_ns: int | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Spatial and body rotation increments of a relative-orientation stream.
-
-    `t_ns` (N,) int64, `q` (N, 4) wxyz. Keyframes are the first sample in each `lag_s` bin
-    counted from `origin_ns` (default the first sample); returns (t_ns (M,) of each pair's
-    end, spatial rotvecs (M, 3), body rotvecs (M, 3)) rad.
-    """
-    t_ns = np.asarray(t_ns, dtype=np.int64)
-    if len(t_ns) < 2:
-        z = np.zeros((0, 3))
-        return np.zeros(0, np.int64), z, z
+# --- increments and repetitions ---------------------------------------------------------------
+def keyframes(t_ns: np.ndarray, *, lag_s: float, origin_ns: int) -> np.ndarray:
+    """Indices (K,) of the first sample in each `lag_s` bin counted from `origin_ns`."""
     lag_ns = max(int(lag_s * 1e9), 1)
-    b = (t_ns - (t_ns[0] if origin_ns is None else origin_ns)) // lag_ns
-    key = np.flatnonzero(np.concatenate([[True], np.diff(b) > 0]))
-    tk, qk = t_ns[key], np.asarray(q, dtype=np.float64)[key]
-    ok = np.diff(tk) <= max_gap_s * 1e9
-    q0, q1 = qk[:-1][ok], qk[1:][ok]
-    spatial = qrotvec(qmul(q1, qconj(q0)))
-    body = qrotvec(qmul(qconj(q0), q1))
-    return tk[1:][ok], spatial, body
+    b = (np.asarray(t_ns, dtype=np.int64) - origin_ns) // lag_ns
+    return np.flatnonzero(np.concatenate([[True], np.diff(b) > 0]))
 
 
-def principal_axis(
-    v: np.ndarray, prior: np.ndarray
-) -> tuple[np.ndarray, float] | tuple[None, float]:
-    """Principal direction (3,) of rotvecs `v` (M, 3), signed like `prior`; and s2/s1."""
-    if len(v) < 3:
-        return None, 1.0
-    _, s, wt = np.linalg.svd(v, full_matrices=False)
-    axis = wt[0] if wt[0] @ prior >= 0 else -wt[0]
-    return axis, float(s[1] / s[0]) if s[0] > 0 else 1.0
+def _cone(
+    v: np.ndarray, norm: np.ndarray, fast: np.ndarray, prior: np.ndarray, cos_cone: float
+) -> np.ndarray:
+    """Mask (M,) of increments `v` (M, 3) (norms (M,)) that are `fast` and within the cone of
+    half-angle acos(`cos_cone`) around `prior` (3,)."""
+    return fast & (np.abs(v @ prior) >= cos_cone * norm)
+
+
+@dataclass(frozen=True)
+class Repetition:
+    """One repetition's evidence: per increment stream k, scatter Σ v vᵀ (k, 3, 3) rad², total
+    rotation (k,) rad and count (k,); `t_end_ns` when it ended; `peak_deg` its peak reading."""
+
+    scatter: np.ndarray
+    excitation: np.ndarray
+    count: np.ndarray
+    t_end_ns: int
+    peak_deg: float
+
+
+class Repetitions:
+    """Cuts a reading (deg) into excursions above `low_deg` and keeps those that rise at least
+    `min_range_deg` above the rest before them within `max_ns`, each with the scatter of
+    `streams` increment streams (streaming: state carries over between `feed` calls)."""
+
+    def __init__(self, *, low_deg: float, min_range_deg: float, max_ns: int, streams: int) -> None:
+        self.low = low_deg
+        self.min_range = min_range_deg
+        self.max_ns = max_ns
+        self.streams = streams
+        self.done: deque[Repetition] = deque(maxlen=MAX_REPS)
+        self.completed = 0  # ever, including forgotten ones
+        self.open = False
+        self._rest = np.inf  # lowest reading since the last excursion
+        self._last_ns = 0
+        self._reset_run()
+
+    def _reset_run(self) -> None:
+        self._start_ns = 0
+        self._peak = -np.inf
+        self._s = np.zeros((self.streams, 3, 3))
+        self._exc = np.zeros(self.streams)
+        self._n = np.zeros(self.streams, dtype=np.int64)
+
+    def feed(
+        self,
+        t_ns: np.ndarray,
+        value: np.ndarray,
+        ok: np.ndarray,
+        vecs: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    ) -> None:
+        """Pairs (M,): end time ns, reading at the end deg, no gap before it; per stream the
+        increments (M, 3) rad, their norms (M,) rad and which to use (M,) bool."""
+        if len(t_ns) == 0:
+            return
+        inside = ok & (value > self.low)
+        if not self.open and not inside.any():  # the common case: resting, or other movement
+            if ok.any():
+                self._rest = min(self._rest, float(value[ok].min()))
+            self._last_ns = int(t_ns[-1])
+            return
+        flips = np.flatnonzero(inside[1:] != inside[:-1]) + 1
+        bounds = np.concatenate([[0], flips, [len(t_ns)]])
+        for a, b in itertools.pairwise(bounds.tolist()):
+            if not inside[a]:
+                if self.open:  # the run ended at a: below the threshold, or a gap (unusable)
+                    self._close(int(t_ns[a - 1]) if a > 0 else self._last_ns, bool(ok[a]))
+                good = ok[a:b]
+                if good.any():
+                    self._rest = min(self._rest, float(value[a:b][good].min()))
+                continue
+            if not self.open:
+                self.open = True
+                self._reset_run()
+                self._start_ns = int(t_ns[a])
+            self._peak = max(self._peak, float(value[a:b].max()))
+            for k, (v, norm, m) in enumerate(vecs):
+                use = m[a:b]
+                u = v[a:b][use]
+                self._s[k] += u.T @ u
+                self._exc[k] += norm[a:b][use].sum()
+                self._n[k] += len(u)
+        self._last_ns = int(t_ns[-1])
+
+    def _close(self, t_end_ns: int, clean: bool) -> None:
+        self.open = False
+        rest = self._rest if np.isfinite(self._rest) else self.low
+        self._rest = np.inf
+        if (
+            clean
+            and t_end_ns - self._start_ns <= self.max_ns
+            and self._peak - rest >= self.min_range
+            and self._n.min() >= 3
+        ):
+            self.done.append(
+                Repetition(self._s.copy(), self._exc.copy(), self._n.copy(), t_end_ns, self._peak)
+            )
+            self.completed += 1
+
+
+# --- axes, headings, frames -------------------------------------------------------------------
+def _principal(s: np.ndarray, prior: np.ndarray) -> tuple[np.ndarray, float]:
+    """Principal axis (3,) of a scatter matrix (3, 3), signed like `prior`; and s2/s1."""
+    w, v = np.linalg.eigh(s)
+    axis = v[:, 2] if v[:, 2] @ prior >= 0 else -v[:, 2]
+    ratio = float(np.sqrt(max(w[1], 0.0) / w[2])) if w[2] > 0 else 1.0
+    return axis, ratio
 
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.rad2deg(np.arccos(np.clip(abs(a @ b), -1.0, 1.0))))
 
 
-def estimate_axis(v: np.ndarray, prior: np.ndarray) -> AxisEstimate | None:
-    """`AxisEstimate` from the time-ordered increments `v` (M, 3) rad near `prior` (3,)."""
-    axis, ratio = principal_axis(v, prior)
-    if axis is None:
-        return None
-    half = len(v) // 2
-    a1, _ = principal_axis(v[:half], prior)
-    a2, _ = principal_axis(v[half:], prior)
-    spread = _angle_deg(a1, a2) if a1 is not None and a2 is not None else 180.0
+def axis_estimate(
+    reps: list[Repetition], stream: int, prior: np.ndarray, *, max_spread_deg: float
+) -> AxisEstimate:
+    """Pooled and per-repetition axes of increment stream `stream` of `reps` (non-empty).
+
+    Repetitions whose own axis is more than `max_spread_deg` off the pooled one (an odd
+    movement) are left out and the rest pooled again, so one of them does not spoil a session.
+    """
+    s = np.stack([r.scatter[stream] for r in reps])
+    rep_axes = np.linalg.eigh(s)[1][:, :, 2]  # each repetition's principal axis, (n, 3)
+    keep = np.ones(len(reps), dtype=bool)
+    for _ in range(2):  # pool, drop the repetitions far off it, pool the rest
+        axis, ratio = _principal(s[keep].sum(axis=0), prior)
+        off = np.rad2deg(np.arccos(np.clip(np.abs(rep_axes @ axis), -1.0, 1.0)))
+        keep = off <= max_spread_deg
+        if not keep.any():
+            keep = off <= off.min()
+    rep_axes = rep_axes * np.where(rep_axes @ axis < 0, -1.0, 1.0)[:, None]
+    used = [r for r, k in zip(reps, keep, strict=True) if k]
     return AxisEstimate(
         axis=axis,
-        excitation_deg=float(np.rad2deg(np.linalg.norm(v, axis=1).sum())),
-        increments=len(v),
+        rep_axes=rep_axes[keep],
+        excitation_deg=float(np.rad2deg(sum(r.excitation[stream] for r in used))),
+        increments=int(sum(r.count[stream] for r in used)),
         axis_ratio=ratio,
-        spread_deg=spread,
+        spread_deg=float(off[keep].max()),
         from_prior_deg=_angle_deg(axis, prior),
+        outliers=int((~keep).sum()),
     )
 
 
-def select(v: np.ndarray, dt_s: np.ndarray, prior: np.ndarray, p: FunctionalParams) -> np.ndarray:
-    """Mask (M,) of increments `v` (M, 3) rad over `dt_s` (M,) s moving about `prior`."""
-    norm = np.linalg.norm(v, axis=1)
-    fast = norm >= np.deg2rad(p.min_speed_dps) * dt_s
-    cosang = np.abs(v @ prior) / np.maximum(norm, 1e-12)
-    return fast & (cosang >= np.cos(np.deg2rad(p.cone_deg)))
+def heading(a: np.ndarray) -> np.ndarray:
+    """Rotation angle(s) about Y, rad, taking Z onto the XZ projection of axis/axes (..., 3)."""
+    a = np.asarray(a, dtype=np.float64)
+    return np.arctan2(a[..., 0], a[..., 2])
+
+
+def _significance(value: float, per_rep: np.ndarray, noise_deg: float) -> Significance:
+    """`value` rad with per-repetition values (n,) or vectors (n, d) rad: σ² = s²/n + noise²,
+    s² the per-component sample variance (module docstring)."""
+    x = np.asarray(per_rep, dtype=np.float64).reshape(len(per_rep), -1)
+    n, d = x.shape
+    var = float(np.sum((x - x.mean(axis=0)) ** 2) / (d * (n - 1))) if n > 1 else np.inf
+    sigma = float(np.sqrt(np.rad2deg(np.sqrt(var)) ** 2 / n + noise_deg**2))
+    return Significance(float(np.rad2deg(value)), sigma)
 
 
 def _frame(primary: np.ndarray, which: int, reference: np.ndarray) -> np.ndarray:
@@ -211,62 +387,137 @@ def _frame(primary: np.ndarray, which: int, reference: np.ndarray) -> np.ndarray
     return np.column_stack([x, y, z])
 
 
-def corrections(
-    flexion_axis: np.ndarray, pronation_axis: np.ndarray, *, s0: np.ndarray = IDENTITY
-) -> tuple[np.ndarray, np.ndarray]:
-    """(K_p, K_d) (4,) wxyz from the two axes and the calibration-pose orientation `s0` (4,)."""
-    kp = from_matrix(_frame(flexion_axis, 2, Y_AXIS))
-    kd = from_matrix(_frame(pronation_axis, 1, Z_AXIS))
+def _flexion_zero(kp: np.ndarray, kd: np.ndarray, s0: np.ndarray) -> np.ndarray:
+    """K_p turned about its Z so that flexion reads 0 in the calibration pose `s0`."""
     s = qmul(qmul(qconj(kp), s0), kd)
     e = Rotation.from_quat(s[[1, 2, 3, 0]]).as_euler("ZXY")
-    kp = qmul(kp, from_axis_angle(Z_AXIS, e[0]))
-    kd = qmul(kd, from_axis_angle(Y_AXIS, -e[2]))
-    return kp, kd
+    return qmul(kp, from_axis_angle(Z_AXIS, e[0]))
 
 
+def _pose_pronation_deg(kp: np.ndarray, kd: np.ndarray, s0: np.ndarray) -> float:
+    """Pronation (deg) read in the calibration pose `s0` through the corrections."""
+    s = qmul(qmul(qconj(kp), s0), kd)
+    return float(np.rad2deg(Rotation.from_quat(s[[1, 2, 3, 0]]).as_euler("ZXY")[2]))
+
+
+def corrections(
+    upper_axis: np.ndarray,
+    fore_axis: np.ndarray,
+    pronation_axis: np.ndarray | None = None,
+    *,
+    s0: np.ndarray = IDENTITY,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(K_p, K_d) (4,) wxyz from the flexion axis (3,) in the upper-arm and forearm frames.
+
+    Stage 1: each frame turns about its Y (`heading`) so its Z lies along the axis' XZ
+    projection. Stage 2, with the forearm's `pronation_axis` (3,): the forearm's Y is that axis
+    and its X = Y × `fore_axis` (Z in the plane of the two axes). Either way K_p then turns
+    about its Z so that flexion reads 0 in the calibration pose `s0` (4,). Pass Z_AXIS for a
+    segment whose rotation is not applied.
+    """
+    kp = from_axis_angle(Y_AXIS, heading(upper_axis))
+    if pronation_axis is None:
+        kd = from_axis_angle(Y_AXIS, heading(fore_axis))
+    else:
+        kd = from_matrix(_frame(pronation_axis, 1, fore_axis))
+    return _flexion_zero(kp, kd, np.asarray(s0, dtype=np.float64)), kd
+
+
+def _readings_deg(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flexion and pronation (deg) of quaternions (..., 4) wxyz: the first and third intrinsic
+    ZXY angles, atan2(-R01, R11) and atan2(-R20, R22) (as `angles.euler`, without scipy)."""
+    w, x, y, z = (q[..., k] for k in range(4))
+    f = np.arctan2(-2.0 * (x * y - w * z), 1.0 - 2.0 * (x * x + z * z))
+    pr = np.arctan2(-2.0 * (x * z - w * y), 1.0 - 2.0 * (x * x + y * y))
+    return np.rad2deg(f), np.rad2deg(pr)
+
+
+def _reading_deg(q: np.ndarray) -> tuple[float, float]:
+    """`_readings_deg` of one quaternion (4,), in plain floats (cheap per batch)."""
+    w, x, y, z = (float(v) for v in q)
+    f = math.atan2(-2.0 * (x * y - w * z), 1.0 - 2.0 * (x * x + z * z))
+    pr = math.atan2(-2.0 * (x * z - w * y), 1.0 - 2.0 * (x * x + y * y))
+    return math.degrees(f), math.degrees(pr)
+
+
+def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    return Rotation.from_quat(q[[1, 2, 3, 0]]).apply(v)
+
+
+def _off_axis(s: np.ndarray, u: np.ndarray) -> float:
+    """Fraction of a scatter's (3, 3) energy off the direction `u` (3,): the cross-talk."""
+    return float(1.0 - (u @ s @ u) / np.trace(s)) if np.trace(s) > 0 else 0.0
+
+
+# --- the calibrator ---------------------------------------------------------------------------
 class FunctionalCalibrator:
     """Accumulates a joint's relative orientation stream and estimates the elbow frame.
 
-    Only the selected increments are kept (a few kB per minute), so it can run for a session.
+    Only per-repetition scatter matrices are kept (bounded), so it can run for a session.
     `params` the tuning; `s0` (4,) the relative orientation in the calibration pose.
     """
 
     def __init__(
         self, *, params: FunctionalParams | None = None, s0: np.ndarray = IDENTITY
     ) -> None:
-        self.params = params or FunctionalParams()
+        self.params = p = params or FunctionalParams()
         self.s0 = np.asarray(s0, dtype=np.float64)
-        self._flex = np.zeros((0, 3))
-        self._pron = np.zeros((0, 3))
+        max_ns = int(p.max_rep_s * 1e9)
+        # Flexion: streams 0 = forearm (body), 1 = upper arm (spatial); pronation: 0 = forearm.
+        flex_range, pron_range = p.min_flexion_range_deg, p.min_pronation_range_deg
+        self.flexion = Repetitions(
+            low_deg=p.flexion_low_deg, min_range_deg=flex_range, max_ns=max_ns, streams=2
+        )
+        self.pronation = Repetitions(
+            low_deg=p.pronation_low_deg, min_range_deg=pron_range, max_ns=max_ns, streams=1
+        )
         self._pending_t: list[np.ndarray] = []  # pushed, not yet turned into increments
         self._pending_q: list[np.ndarray] = []
         self._pending_n = 0
         self._tail_t = np.zeros(0, np.int64)
         self._tail_q = np.zeros((0, 4))
         self._origin: int | None = None
+        self._digest_at: int | None = None  # digest once the stream reaches this time (ns)
+        self._above = (False, False)  # latest batch's flexion, |pronation| above their `low`
         self._last_t = 0
+        self._seen = (0, 0)  # repetitions completed at the latest estimate
 
     def push(self, t_ns: np.ndarray, q_rel: np.ndarray) -> None:
         """Add relative orientations (N, 4) wxyz (mirrored space) at times (N,) ns.
 
-        Cheap: samples are queued and turned into increments in chunks of `DIGEST_SAMPLES`
-        (the hot path sees small batches; the result does not depend on the chunking).
+        Cheap: samples are queued and turned into increments in chunks of `DIGEST_SAMPLES`,
+        and as soon as a repetition may have ended (the batch's last reading fell below a
+        repetition threshold: digested one keyframe later, when the pair that ends it is in),
+        so `has_news` is prompt. The result does not depend on the chunking.
         """
         if len(t_ns) == 0:
             return
+        p = self.params
+        f, pr = _reading_deg(q_rel[-1])
+        above = (f > p.flexion_low_deg, abs(pr) > p.pronation_low_deg)
+        fell = (self._above[0] and not above[0]) or (self._above[1] and not above[1])
+        if fell and self._digest_at is None:
+            self._digest_at = int(t_ns[-1]) + max(int(p.lag_s * 1e9), 1)
+        self._above = above
         self._pending_t.append(np.asarray(t_ns, dtype=np.int64))
         self._pending_q.append(np.asarray(q_rel, dtype=np.float64))
         self._pending_n += len(t_ns)
         self._last_t = int(t_ns[-1])
         if self._origin is None:
             self._origin = int(t_ns[0])
-        if self._pending_n >= DIGEST_SAMPLES:
+        due = self._digest_at is not None and self._last_t >= self._digest_at
+        if self._pending_n >= DIGEST_SAMPLES or due:
             self._digest()
 
     @property
     def span_ns(self) -> tuple[int, int]:
         """Session times (ns) of the first and the latest sample pushed (0, 0 before any)."""
         return (self._origin or 0, self._last_t)
+
+    @property
+    def has_news(self) -> bool:
+        """A repetition completed (in what was digested) since the latest `estimate`."""
+        return (self.flexion.completed, self.pronation.completed) != self._seen
 
     def _digest(self) -> None:
         if not self._pending_n:
@@ -275,54 +526,121 @@ class FunctionalCalibrator:
         t = np.concatenate([self._tail_t, *self._pending_t])
         q = np.concatenate([self._tail_q, *self._pending_q])
         self._pending_t, self._pending_q, self._pending_n = [], [], 0
-        if self._origin is None:
-            self._origin = int(t[0])
-        # Bins are anchored at the first sample ever seen, so chunks chain exactly; the tail
-        # is the newest keyframe, the start of the next increment.
-        tk, sp, bo = increments(t, q, lag_s=p.lag_s, max_gap_s=p.max_gap_s, origin_ns=self._origin)
-        lag_ns = max(int(p.lag_s * 1e9), 1)
-        bins = (t - self._origin) // lag_ns
-        last_key = int(np.flatnonzero(bins == bins[-1])[0])
-        self._tail_t, self._tail_q = t[last_key : last_key + 1], q[last_key : last_key + 1]
-        if len(tk):
-            dt = np.full(len(tk), p.lag_s)
-            # Bounded memory: the newest MAX_INCREMENTS per axis.
-            self._flex = np.concatenate([self._flex, sp[select(sp, dt, Z_AXIS, p)]])
-            self._flex = self._flex[-MAX_INCREMENTS:]
-            self._pron = np.concatenate([self._pron, bo[select(bo, dt, Y_AXIS, p)]])
-            self._pron = self._pron[-MAX_INCREMENTS:]
+        self._digest_at = None
+        assert self._origin is not None
+        # Keyframe bins are anchored at the first sample ever seen, so chunks chain exactly;
+        # the tail is the newest keyframe, the start of the next increment.
+        key = keyframes(t, lag_s=p.lag_s, origin_ns=self._origin)
+        self._tail_t, self._tail_q = t[key[-1:]], q[key[-1:]]
+        if len(key) < 2:
+            return
+        tk, qk = t[key], q[key]
+        dt = np.diff(tk)
+        ok = dt <= p.max_gap_s * 1e9
+        q0i, q1 = qconj(qk[:-1]), qk[1:]
+        spatial = qrotvec(qmul(q1, q0i))
+        body = qrotvec(qmul(q0i, q1))
+        n_s, n_b = np.linalg.norm(spatial, axis=1), np.linalg.norm(body, axis=1)
+        slow = np.deg2rad(p.min_speed_dps) * 1e-9 * dt  # rad: slower increments are ignored
+        fast_s, fast_b = ok & (n_s >= slow), ok & (n_b >= slow)
+        cos_cone = float(np.cos(np.deg2rad(p.cone_deg)))
+        flex, pron = _readings_deg(q1)
+        self.flexion.feed(
+            tk[1:],
+            flex,
+            ok,
+            [
+                (body, n_b, _cone(body, n_b, fast_b, Z_AXIS, cos_cone)),
+                (spatial, n_s, _cone(spatial, n_s, fast_s, Z_AXIS, cos_cone)),
+            ],
+        )
+        pron_use = _cone(body, n_b, fast_b, Y_AXIS, cos_cone)
+        self.pronation.feed(tk[1:], np.abs(pron), ok, [(body, n_b, pron_use)])
 
     def estimate(self) -> FunctionalResult:
-        """Estimate now from everything pushed (cheap: two small SVDs)."""
+        """Estimate now from every repetition so far (cheap: a few 3×3 eigenproblems)."""
         p = self.params
         self._digest()
-        flex = estimate_axis(self._flex, Z_AXIS)
-        pron = estimate_axis(self._pron, Y_AXIS)
-        problems: list[str] = []
-        if flex is None:
-            problems.append("flexion: no flexion movement")
-        else:
-            problems += flex.problems("flexion", p)
-        if pron is None:
-            problems.append("pronation: no pronation-supination movement")
-        else:
-            problems += pron.problems("pronation", p)
-        if problems:
-            return FunctionalResult(False, "; ".join(problems), flexion=flex, pronation=pron)
-        kp, kd = corrections(flex.axis, pron.axis, s0=self.s0)
-        result = FunctionalResult(True, None, kp, kd, flex, pron)
-        big = max(result.correction_deg)
-        if big > p.max_correction_deg:
-            reason = f"correction {big:.1f}° too large (max {p.max_correction_deg:g}°)"
-        elif big < p.min_correction_deg:
-            reason = (
-                f"correction {big:.2f}° below {p.min_correction_deg:g}° (the filter's accuracy): "
-                "the static frames are kept"
+        self._seen = (self.flexion.completed, self.pronation.completed)
+        flex = list(self.flexion.done)
+        if len(flex) < p.min_flexion_reps:
+            return FunctionalResult(
+                False,
+                f"flexion: {len(flex)} repetition(s) of >= {p.min_flexion_range_deg:g}° so "
+                f"far, need {p.min_flexion_reps} (flexion movement)",
             )
-        else:
-            return result
-        # Refused, but the estimate is kept for reporting (`correction` is None).
-        return FunctionalResult(False, reason, kp, kd, flex, pron)
+        fore = axis_estimate(flex, 0, Z_AXIS, max_spread_deg=p.max_spread_deg)
+        upper = axis_estimate(flex, 1, Z_AXIS, max_spread_deg=p.max_spread_deg)
+        problems = fore.problems("flexion (forearm)", p) + upper.problems("flexion (upper arm)", p)
+        a_d, a_p = float(heading(fore.axis)), float(heading(upper.axis))
+        sig_d = _significance(a_d, heading(fore.rep_axes), p.heading_noise_deg)
+        sig_p = _significance(a_p, heading(upper.rep_axes), p.upper_heading_noise_deg)
+        # An insignificant rotation is not applied: that segment keeps its static frame.
+        use_d, use_p = sig_d.z >= p.significance, sig_p.z >= p.significance
+        z_d = fore.axis if use_d else Z_AXIS
+        z_p = upper.axis if use_p else Z_AXIS
+        kp, kd = corrections(z_p, z_d, s0=self.s0)
+        # The pronation the calibration pose would read (it reads 0 in the static frames).
+        shift = abs(_pose_pronation_deg(kp, kd, self.s0))
+        if shift > p.max_zero_shift_deg:
+            problems.append(
+                f"flexion axes of forearm and upper arm {shift:.1f}° apart (max "
+                f"{p.max_zero_shift_deg:g}°): forearm turned during the flexions?"
+            )
+        info = {"flexion": fore, "upper": upper, "heading_upper": sig_p, "heading_fore": sig_d}
+        if problems:
+            return FunctionalResult(False, "; ".join(problems), **info)
+        stage, refine_reason, tilt, pron = "flexion", None, None, None
+        pron_reps = list(self.pronation.done)
+        if len(pron_reps) >= p.min_pronation_reps:
+            pron = axis_estimate(pron_reps, 0, Y_AXIS, max_spread_deg=p.max_spread_deg)
+            tilt_vec = pron.axis[[0, 2]]  # small-angle tilt of the pronation axis off static Y
+            tilt = _significance(
+                float(np.linalg.norm(tilt_vec)), pron.rep_axes[:, [0, 2]], p.tilt_noise_deg
+            )
+            _, kd2 = corrections(z_p, z_d, pron.axis)
+            refine_reason = _refine_problem(pron, tilt, kd, kd2, flex, pron_reps, p)
+            if refine_reason is None:
+                kp, kd = corrections(z_p, z_d, pron.axis, s0=self.s0)
+                stage = "pronation"
+        info |= {"pronation": pron, "tilt": tilt, "refine_reason": refine_reason, "stage": stage}
+        if not (use_d or use_p or stage == "pronation"):
+            reason = (
+                f"correction not significant (upper arm {sig_p}, forearm {sig_d}, need z >= "
+                f"{p.significance:g}): the static frames are kept"
+            )
+            return FunctionalResult(False, reason, kp, kd, not_significant=True, **info)
+        return FunctionalResult(True, None, kp, kd, **info)
+
+
+def _refine_problem(
+    pron: AxisEstimate,
+    tilt: Significance,
+    kd1: np.ndarray,
+    kd2: np.ndarray,
+    flex: list[Repetition],
+    pron_reps: list[Repetition],
+    p: FunctionalParams,
+) -> str | None:
+    """Why the pronation refinement K_d1 -> K_d2 is not applied, or None (module docstring)."""
+    problems = pron.problems("pronation", p)
+    if problems:
+        return "; ".join(problems)
+    if tilt.z < p.significance:
+        return f"pronation axis tilt {tilt} not significant"
+    s_flex = sum(r.scatter[0] for r in flex)
+    s_pron = sum(r.scatter[0] for r in pron_reps)
+
+    def crosstalk(kd: np.ndarray) -> float:
+        return _off_axis(s_pron, _rotate(kd, Y_AXIS)) + _off_axis(s_flex, _rotate(kd, Z_AXIS))
+
+    before, after = crosstalk(kd1), crosstalk(kd2)
+    if after > (1.0 - p.min_consistency_gain) * before:
+        return (
+            f"pronation axis does not make the movement consistent enough (cross-talk "
+            f"{before:.2e} -> {after:.2e}, need -{p.min_consistency_gain:.0%})"
+        )
+    return None
 
 
 def estimate_elbow(

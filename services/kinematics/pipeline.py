@@ -4,15 +4,15 @@ functional calibration out. The Zenoh edge (`service.py`) only moves bytes.
 A `BedKinematics` learns the bed's segments from the data; each joint of `schemas.joints`
 whose two segments have both been seen gets a `JointAligner` (align.py), a `JointAnalytics`
 (analytics.py) and, for the elbow, a `FunctionalCalibrator` (functional.py). Until the
-functional estimate is accepted the angles use the static calibration alone; from then on the
-corrected joint frame. The estimate is refined from all the movement so far at every attempt
-and replaces the applied one when it moved by more than `REPUBLISH_DEG`; a new static
-calibration (or a segment's frame changing, FLAG_CALIBRATED) starts it over.
+functional estimate is accepted (after the first flexion repetitions) the angles use the static
+calibration alone; from then on the corrected joint frame. The estimate is refined from all
+the movement so far whenever a repetition completes and replaces the applied one when it moved
+by more than `REPUBLISH_DEG`; it is withdrawn if more movement makes it insignificant; a new
+static calibration (or a segment's frame changing, FLAG_CALIBRATED) starts it over.
 """
 
 from __future__ import annotations
 
-import zlib
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -30,7 +30,12 @@ from services.kinematics.angles import (
     motions_from_euler,
     relative_quat,
 )
-from services.kinematics.functional import FunctionalCalibrator, FunctionalParams, FunctionalResult
+from services.kinematics.functional import (
+    IDENTITY,
+    FunctionalCalibrator,
+    FunctionalParams,
+    FunctionalResult,
+)
 from services.kinematics.quatmath import qangle, qconj, qmirror, qmul
 
 FUNCTIONAL_JOINTS = ("elbow",)  # joints with a functional calibration (flexion + long axis)
@@ -44,11 +49,6 @@ def _moved_deg(a: FunctionalResult, b: FunctionalResult) -> float:
     """Largest angle between the corrections of two estimates, degrees."""
     d = [qangle(qmul(qconj(x), y)) for x, y in ((a.k_prox, b.k_prox), (a.k_dist, b.k_dist))]
     return float(np.rad2deg(max(d)))
-
-
-def worker_of(bed: str, workers: int) -> int:
-    """Stable bed -> worker partition (CRC-32 of the bed id, as fusion shares beds)."""
-    return zlib.crc32(bed.encode()) % workers
 
 
 @dataclass(frozen=True)
@@ -101,6 +101,7 @@ class BedKinematics:
         self.calibrated: dict[str, bool] = {}  # segment -> its latest batch had FLAG_CALIBRATED
         self.joints: dict[str, JointState] = {}
         self.static: Calibration | None = None  # the latest accepted static calibration
+        self.refusals: list[tuple[str, str]] = []  # (joint id, reason) of the latest attempt
         self.segments_in = 0
         self.angles_out = 0
         self.last_data_ns = 0  # wall clock of the latest segment batch
@@ -179,16 +180,31 @@ class BedKinematics:
         return sum(js.aligner.stale for js in self.joints.values())
 
     # --- functional calibration ------------------------------------------------------------
-    def try_functional(self) -> list[Calibration]:
+    def try_functional(self, *, news_only: bool = False) -> list[Calibration]:
         """Estimate again from all the movement so far; returns a `Calibration` per joint whose
-        accepted estimate is new or moved by more than `REPUBLISH_DEG` (then applied)."""
-        out = []
+        accepted estimate is new or moved by more than `REPUBLISH_DEG` (then applied).
+
+        `news_only`: only joints whose calibrator saw a repetition complete since its latest
+        estimate (cheap to call often: the early estimate is published as soon as the
+        repetition that makes it acceptable is in). Refusals whose reason changed are listed
+        in `refusals` (joint id, reason) until the next call.
+        """
+        out: list[Calibration] = []
+        self.refusals = []
         for js in self.joints.values():
-            if js.functional is None:
+            if js.functional is None or (news_only and not js.functional.has_news):
                 continue
             res = js.functional.estimate()
             if not res.ok:
+                if res.reason != js.last_reason:
+                    self.refusals.append((js.jid, res.reason or ""))
                 js.last_reason = res.reason
+                if res.not_significant and js.result is not None:
+                    # More movement no longer supports the applied correction: back to the
+                    # static frames, and say so. Other refusals (e.g. one odd repetition)
+                    # leave the estimate accepted earlier applied.
+                    js.result = None
+                    out.append(self.functional_message(js, withdrawn=res.reason))
                 continue
             js.last_reason = None
             if js.result is not None and _moved_deg(js.result, res) <= REPUBLISH_DEG:
@@ -197,8 +213,9 @@ class BedKinematics:
             out.append(self.functional_message(js))
         return out
 
-    def functional_message(self, js: JointState) -> Calibration:
-        """The accepted estimate as `Calibration(method="functional")`.
+    def functional_message(self, js: JointState, *, withdrawn: str | None = None) -> Calibration:
+        """The accepted estimate as `Calibration(method="functional")`; with `withdrawn` (the
+        reason) the static frames apply again: `ok=False`, the static mounts.
 
         `t_ns` is the session time from which the angles use it. The corrections are joint-
         frame rotations K (the joint's segment frame in the static one; real space, i.e.
@@ -209,8 +226,12 @@ class BedKinematics:
         defines the zero (functional.py); without a static calibration seen, the window is
         the movement used and there are no sensor entries.
         """
-        assert js.result is not None and js.functional is not None
-        ks = {js.proximal: js.result.k_prox, js.distal: js.result.k_dist}
+        assert js.functional is not None
+        assert js.result is not None or withdrawn is not None
+        if js.result is None:
+            ks = {js.proximal: IDENTITY, js.distal: IDENTITY}
+        else:
+            ks = {js.proximal: js.result.k_prox, js.distal: js.result.k_dist}
         if js.side == "left":
             ks = {seg: qmirror(k) for seg, k in ks.items()}
         sensors: list[SensorCalibration] = []
@@ -237,7 +258,8 @@ class BedKinematics:
             site=self.site,
             bed=self.bed,
             t_ns=js.analytics.last_t_ns,
-            ok=True,
+            ok=withdrawn is None,
+            reason=withdrawn,
             method="functional",
             trigger="auto",
             window_start_ns=start,

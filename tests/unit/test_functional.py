@@ -53,36 +53,77 @@ def rms(a: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(a))))
 
 
-@pytest.mark.parametrize("deg", [3.0, 6.0])
-def test_recovers_the_joint_frame_exactly_without_noise(deg: float) -> None:
-    t, r, flex, pron = protocol()
-    # Fusion's static calibration leaves both frames turned about the vertical (long) axis by
-    # the reference's heading error; a tilt too, for generality.
-    c = Rotation.from_rotvec(
-        np.deg2rad(deg) * np.array([0.2, 0.9, 0.35]) / np.linalg.norm([0.2, 0.9, 0.35])
+def turned(psi_p: float, psi_d: float, tilt=(0.0, 0.0)) -> tuple[Rotation, Rotation]:
+    """Static-frame errors C_p, C_d (deg): each segment turned about its long axis by ψ, the
+    forearm tilted about its X and Z by `tilt` as well."""
+    cp = Rotation.from_euler("y", psi_p, degrees=True)
+    cd = Rotation.from_euler("y", psi_d, degrees=True) * Rotation.from_euler(
+        "xz", tilt, degrees=True
     )
-    q = measured(r, c, c)
+    return cp, cd
+
+
+@pytest.mark.parametrize("deg", [3.0, 6.0])
+def test_flexion_alone_recovers_both_long_axis_rotations_exactly(deg: float) -> None:
+    t, r, flex, pron = protocol(n_pron=0)
+    # Upper arm and forearm turned about their long axes by different amounts (mount error and
+    # the filter's relative heading); the calibration pose reads s0 = C_p⁻¹ C_d.
+    cp, cd = turned(deg, 0.6 * deg)
+    q = measured(r, cp, cd)
     static = read(q)
     assert rms(static[:, 1] - pron) > 0.3 * deg  # the error the static frames leave
-    res = estimate_elbow(t, q)
-    assert res.ok, res.reason
-    # The axes are the true ones seen through the error: C⁻¹ z and C⁻¹ y.
-    np.testing.assert_allclose(res.flexion.axis, c.inv().apply([0, 0, 1]), atol=1e-9)
-    np.testing.assert_allclose(res.pronation.axis, c.inv().apply([0, 1, 0]), atol=1e-9)
+    res = estimate_elbow(t, q, s0=from_rotation(cp.inv() * cd))
+    assert res.ok and res.stage == "flexion", res.reason
+    assert res.pronation is None and res.refine_reason is None
+    # The flexion axis as each segment sees it: C⁻¹ z.
+    np.testing.assert_allclose(res.upper.axis, cp.inv().apply([0, 0, 1]), atol=1e-9)
+    np.testing.assert_allclose(res.flexion.axis, cd.inv().apply([0, 0, 1]), atol=1e-9)
     got = read(q, res.correction)
     np.testing.assert_allclose(got[:, 0], flex, atol=1e-6)
     np.testing.assert_allclose(got[:, 1], pron, atol=1e-6)
-    assert res.correction_deg == pytest.approx((deg, deg), abs=1e-6)
+    assert res.correction_deg == pytest.approx((deg, 0.6 * deg), abs=1e-6)
 
 
-def test_different_errors_on_the_two_segments() -> None:
+@pytest.mark.parametrize("tilt", [(2.0, 0.0), (0.0, 2.0), (1.5, -1.5)])
+def test_pronation_refines_the_forearm_tilt_exactly(tilt) -> None:
     t, r, flex, pron = protocol()
-    cp = Rotation.from_euler("y", 5, degrees=True)
-    cd = Rotation.from_euler("y", 5, degrees=True) * Rotation.from_euler("x", 2, degrees=True)
-    res = estimate_elbow(t, measured(r, cp, cd), s0=from_rotation(cp.inv() * cd))
-    assert res.ok
-    got = read(measured(r, cp, cd), res.correction)
+    cp, cd = turned(5.0, 5.0, tilt)
+    q = measured(r, cp, cd)
+    s0 = from_rotation(cp.inv() * cd)
+    early = estimate_elbow(t[: int(t.searchsorted(t[0] + 20 * 10**9))], q, s0=s0)
+    assert early.ok and early.stage == "flexion"  # 6 flexions, no pronation yet
+    res = estimate_elbow(t, q, s0=s0)
+    assert res.ok and res.stage == "pronation", res.refine_reason
+    np.testing.assert_allclose(res.pronation.axis, cd.inv().apply([0, 1, 0]), atol=1e-9)
+    got = read(q, res.correction)
     np.testing.assert_allclose(got[:, :2], np.column_stack([flex, pron]), atol=1e-6)
+    # The early frames, without the tilt, leave an error the refinement removes.
+    e = read(q, early.correction)[:, :2] - np.column_stack([flex, pron])
+    assert rms(e) > 0.05
+
+
+def test_refinement_needs_a_significant_tilt() -> None:
+    # Pure heading error plus the filter's noise: the pronation axis tilt is noise, and the
+    # refinement is not applied (stage 1 stays).
+    t, r, *_ = protocol(noise_deg=0.3, seed=7)
+    cp, cd = turned(4.0, 4.0)
+    res = estimate_elbow(t, measured(r, cp, cd))
+    assert res.ok and res.stage == "flexion"
+    assert res.tilt is not None and res.tilt.z < 3 and "not significant" in res.refine_reason
+
+
+def test_refinement_only_if_it_makes_the_movement_more_consistent() -> None:
+    # The pronation movement turns about an axis leaning 3° (about X) in the forearm frame, the
+    # flexions about the frame's Z: a significant tilt, but turning the frame onto it would
+    # make the flexions cross-talk as much as it removes from the pronation, so it is refused.
+    t, r, _, pron = protocol()
+    lean = Rotation.from_euler("x", 3.0, degrees=True)
+    block = (pron != 0)[:, None]
+    r = Rotation.from_quat(np.where(block, (r * lean).as_quat(), r.as_quat()))
+    res = estimate_elbow(t, from_rotation(r))
+    assert res.pronation.from_prior_deg == pytest.approx(3.0, abs=1e-6)
+    assert res.tilt.z >= 3 and res.stage != "pronation"
+    assert "consistent" in res.refine_reason
 
 
 def test_calibration_pose_still_reads_zero() -> None:
@@ -91,6 +132,11 @@ def test_calibration_pose_still_reads_zero() -> None:
     res = estimate_elbow(t, measured(r, c, c))
     assert res.ok
     zero = read(from_rotation(Rotation.identity())[None], res.correction)
+    # Flexion exactly (by construction); pronation within the two axes' disagreement (noise).
+    assert zero[0, 0] == pytest.approx(0.0, abs=1e-9)
+    assert zero[0, 1] == pytest.approx(0.0, abs=0.1)
+    exact = estimate_elbow(*protocol()[:1], measured(protocol()[1], c, c))
+    zero = read(from_rotation(Rotation.identity())[None], exact.correction)
     np.testing.assert_allclose(zero[0, :2], 0.0, atol=1e-9)
 
 
@@ -98,39 +144,64 @@ def test_a_well_mounted_session_keeps_its_static_frames() -> None:
     t, r, flex, pron = protocol(noise_deg=0.3, seed=2)
     q = from_rotation(r)
     res = estimate_elbow(t, q)
-    # The axes are found (movement is plenty), the estimate is tiny: below the 1° floor.
-    assert res.flexion.excitation_deg > 1000 and res.pronation.excitation_deg > 1000
-    assert max(res.correction_deg) < 0.3
+    # The axes are found (movement is plenty), the estimate is tiny: not significant.
+    assert res.flexion.reps == 6 and res.pronation.reps == 8
+    assert res.heading_fore.z < 3 and res.heading_upper.z < 3
     assert not res.ok and res.correction is None and "static frames are kept" in res.reason
-    # Forced on (no floor), the tiny correction changes the angles by less than 0.1° rms.
-    forced = estimate_elbow(t, q, params=FunctionalParams(min_correction_deg=0.0))
-    assert forced.ok
+    assert res.not_significant
+    # Forced on (no significance needed), the tiny correction changes the angles < 0.1° rms.
+    forced = estimate_elbow(t, q, params=FunctionalParams(significance=0.0))
+    assert forced.ok and max(forced.correction_deg) < 0.3
     static, func = read(q), read(q, forced.correction)
     for k, truth in ((0, flex), (1, pron)):
         assert abs(rms(func[:, k] - truth) - rms(static[:, k] - truth)) < 0.1
 
 
-def test_small_misalignment_above_the_floor_is_corrected() -> None:
+@pytest.mark.parametrize("deg", [0.7, 1.5])
+def test_small_misalignment_is_corrected_when_significant(deg: float) -> None:
+    # Below the old fixed 1° floor too: the test is against the estimate's own uncertainty.
     t, r, _, pron = protocol(noise_deg=0.3, seed=5)
-    c = Rotation.from_euler("y", 1.5, degrees=True)
+    c = Rotation.from_euler("y", deg, degrees=True)
     q = measured(r, c, c)
     res = estimate_elbow(t, q)
     assert res.ok, res.reason
+    h = res.heading_fore
+    assert h.z >= 3 and abs(h.value_deg + deg) < 2 * h.sigma_deg  # within its uncertainty
     static, func = read(q), read(q, res.correction)
     assert rms(func[:, 1] - pron) < 0.6 * rms(static[:, 1] - pron)
 
 
 def test_corrections_from_perfect_axes_are_identity() -> None:
-    kp, kd = corrections(np.array([0.0, 0, 1]), np.array([0.0, 1, 0]))
-    np.testing.assert_allclose(kp, [1, 0, 0, 0], atol=1e-12)
-    np.testing.assert_allclose(kd, [1, 0, 0, 0], atol=1e-12)
+    z, y = np.array([0.0, 0, 1]), np.array([0.0, 1, 0])
+    for kp, kd in (corrections(z, z), corrections(z, z, y)):
+        np.testing.assert_allclose(kp, [1, 0, 0, 0], atol=1e-12)
+        np.testing.assert_allclose(kd, [1, 0, 0, 0], atol=1e-12)
 
 
-def test_refuses_without_pronation_movement() -> None:
+def test_accepts_after_three_flexion_repetitions() -> None:
     t, r, *_ = protocol(n_pron=0)
+    c = Rotation.from_euler("y", 3, degrees=True)
+    q = measured(r, c, c)
+    ends = [int(t.searchsorted(t[0] + int((2.0 + 3.0 * k + 2.9) * 1e9))) for k in range(6)]
+    cal = FunctionalCalibrator()
+    seen = []
+    i = 0
+    for n in ends:  # feed up to just after the end of each repetition (rest below 20°)
+        cal.push(t[i:n], q[i:n])
+        i = n
+        res = cal.estimate()
+        seen.append((cal.flexion.completed, res.ok))
+    assert seen[:4] == [(1, False), (2, False), (3, True), (4, True)]
+    assert "2 repetition(s)" in estimate_elbow(t[: ends[1]], q[: ends[1]]).reason
+
+
+def test_refuses_a_forearm_turned_during_the_flexions() -> None:
+    # Flexions done with the forearm pronated 5°: its flexion axis is turned, the upper arm's
+    # is not; taking it would move the pronation zero by 5°.
+    t, r, *_ = protocol(n_pron=0)
+    r = r * Rotation.from_euler("y", 5, degrees=True)
     res = estimate_elbow(t, from_rotation(r))
-    assert not res.ok and res.correction is None
-    assert "pronation" in res.reason and "flexion" not in res.reason
+    assert not res.ok and "apart" in res.reason and not res.not_significant
 
 
 def test_refuses_too_little_movement() -> None:
@@ -170,6 +241,7 @@ def test_streaming_equals_one_shot() -> None:
         i += n
     got = cal.estimate()
     assert got.ok and ref.ok
+    assert (cal.flexion.completed, cal.pronation.completed) == (6, 8)
     np.testing.assert_allclose(got.k_prox, ref.k_prox, atol=1e-9)
     np.testing.assert_allclose(got.k_dist, ref.k_dist, atol=1e-9)
 
@@ -179,12 +251,19 @@ def test_simulated_session_ideal_orientations(arm: str) -> None:
     from services.simulator.core import simulate_session
 
     s = simulate_session(arm=arm, misalign_deg=5.0, seed=3, noise=0.0)
-    # Ideal sensor orientations; static calibration: every frame = the forearm's nominal frame
-    # in the calibration pose (its misalignment left in, as the static method does).
+    # Ideal sensor orientations; static calibration as fusion's (eq. 10): every frame = the
+    # forearm's nominal frame in the calibration pose with its tilt removed (gravity), so the
+    # forearm mount's error about the vertical is left in both frames.
     sens = [to_rotation(s.sensor_quat[i]) for i in range(2)]
     nominal = Rotation.from_euler("XYZ", s.mount_nominal_deg, degrees=True)
     k0 = int(np.searchsorted(s.t_s, 3.0))
-    body = sens[1][k0] * nominal[1].inv()
+    ref = sens[1][k0] * nominal[1].inv()
+    y = ref.apply([0.0, 1.0, 0.0])
+    axis = np.cross(y, [0.0, 0.0, 1.0])
+    body = Rotation.from_rotvec(
+        axis / np.linalg.norm(axis) * np.arctan2(np.linalg.norm(axis), y[2])
+    )
+    body = body * ref
     seg = [from_rotation(sens[i] * sens[i][k0].inv() * body) for i in range(2)]
     q = joint_frame_quat(arm, from_rotation(to_rotation(seg[0]).inv() * to_rotation(seg[1])))
     t = (s.t_s * 1e9).astype(np.int64)
@@ -197,6 +276,7 @@ def test_simulated_session_ideal_orientations(arm: str) -> None:
     func = read(q, res.correction)[:, :2]
     assert rms(static[:, 1] - truth[:, 1]) > 0.3  # the static method leaves an error ...
     np.testing.assert_allclose(func, truth, atol=1e-6)  # ... which the functional one removes
+    assert res.stage == "flexion" and "not significant" in res.refine_reason  # no tilt left
 
 
 def test_pipeline_learns_only_from_calibrated_frames_and_applies_the_estimate() -> None:
@@ -224,7 +304,8 @@ def test_pipeline_learns_only_from_calibrated_frames_and_applies_the_estimate() 
 
     bed = BedKinematics(site="s", bed="b")
     feed(bed, 0, 0)  # nominal mounts (not calibrated): nothing to learn from
-    assert bed.try_functional() == [] and "no flexion" in bed.joints["right_elbow"].last_reason
+    assert bed.try_functional() == []
+    assert "flexion movement" in bed.joints["right_elbow"].last_reason
     t0 = int(t[-1]) + 10**9
     feed(bed, FLAG_CALIBRATED, t0)
     (cal,) = bed.try_functional()
@@ -235,3 +316,99 @@ def test_pipeline_learns_only_from_calibrated_frames_and_applies_the_estimate() 
     np.testing.assert_allclose(np.rad2deg(out["angles"][:, 1]), pron, atol=1e-6)
     feed(bed, 0, 3 * t0)  # the calibration was dropped upstream: the estimate goes
     assert bed.joints["right_elbow"].result is None
+
+
+def segment_feed(t: np.ndarray, q_rel: np.ndarray, *, flags: int, n: int = 6):
+    """Upper-arm and forearm `SEGMENT` batches of `n` samples (any heading) giving R_rel."""
+    from schemas.batches import SEGMENT
+
+    up = Rotation.from_euler("z", 30, degrees=True)
+    segs = {
+        "right_upper_arm": np.tile(from_rotation(up), (len(t), 1)),
+        "right_forearm": from_rotation(up * to_rotation(q_rel)),
+    }
+    for k in range(0, len(t), n):
+        out = []
+        for name, q in segs.items():
+            x = SEGMENT.empty(len(t[k : k + n]))
+            x["t_ns"], x["quat"], x["flags"] = t[k : k + n], q[k : k + n], flags
+            out.append((name, x))
+        yield out
+
+
+def test_engine_publishes_the_early_estimate_at_once_and_refusals_only_at_debug(caplog) -> None:
+    import logging
+
+    from schemas import keys
+    from schemas.batches import FLAG_CALIBRATED, SEGMENT, encode
+    from schemas.messages import Calibration, from_bytes
+    from services.kinematics.engine import Engine
+    from services.kinematics.settings import KinematicsSettings
+
+    t, r, *_ = protocol(n_pron=0)
+    c = Rotation.from_euler("y", 4, degrees=True)
+    q = measured(r, c, c)
+    # The periodic attempt is far away: only a completed repetition triggers one.
+    eng = Engine(KinematicsSettings(site="s", functional_period_s=600.0))
+    cals: list[tuple[int, Calibration]] = []
+    caplog.set_level(logging.DEBUG, logger="kinestream.kinematics")
+    for batches in segment_feed(t, q, flags=FLAG_CALIBRATED):
+        now = int(batches[0][1]["t_ns"][-1])
+        for name, x in batches:
+            eng.on_segment(keys.bed_segment("s", "b", name), encode(SEGMENT, x), now_ns=now)
+        for key, payload in eng.tick(now_ns=now):
+            if key == keys.bed_calibration("s", "b"):
+                cals.append((now, from_bytes(Calibration, payload)))
+    # Published once, as soon as the third flexion is back below 20° (at 10.6 s: 2 s rest,
+    # 3 s per flexion) and digested (0.5 s at most).
+    ((when, cal),) = cals
+    assert cal.ok and cal.method == "functional"
+    assert 10.6e9 <= when - t[0] <= 11.2e9
+    refused = [x for x in caplog.records if "refused" in x.getMessage()]
+    assert refused and all(x.levelno == logging.DEBUG for x in refused)
+    assert "2 repetition(s)" in refused[-1].getMessage()
+    infos = [x for x in caplog.records if x.levelno >= logging.INFO]
+    assert [x.getMessage() for x in infos] == ["bed b: functional calibration accepted"]
+
+
+def test_pipeline_withdraws_an_estimate_more_movement_does_not_support() -> None:
+    from schemas.batches import FLAG_CALIBRATED
+    from services.kinematics.pipeline import BedKinematics
+
+    # The first three flexions see a 0.8° heading error, the next twelve none: early on the
+    # correction is significant, pooled over all fifteen it is not.
+    t, r, *_ = protocol(n_flex=15, n_pron=0)
+    c = Rotation.from_euler("y", 0.8, degrees=True)
+    early = t - t[0] < 11e9
+    q = np.where(early[:, None], measured(r, c, c), from_rotation(r))
+    bed = BedKinematics(site="s", bed="b")
+    cals = []
+    for batches in segment_feed(t, q, flags=FLAG_CALIBRATED):
+        for name, x in batches:
+            bed.push(name, x, now_ns=0)
+        bed.process(now_ns=0)
+        cals += bed.try_functional(news_only=True)
+    assert [c.ok for c in cals] == [True, False]
+    assert "not significant" in cals[1].reason
+    assert bed.joints["right_elbow"].result is None  # the static frames again
+
+
+def test_one_odd_repetition_is_left_out_many_refuse() -> None:
+    t, r, _, pron = protocol(n_pron=0)
+    c = Rotation.from_euler("y", 3, degrees=True)
+    odd = Rotation.from_euler("x", 5, degrees=True)  # that flexion about an axis 5° off
+
+    def with_odd(reps: list[int]) -> np.ndarray:
+        rep = ((t - t[0]) * 1e-9 - 2.0) // 3.0  # repetition index of each sample (3 s each)
+        m = np.isin(rep, reps)[:, None]
+        return measured(
+            Rotation.from_quat(np.where(m, (odd.inv() * r * odd).as_quat(), r.as_quat())), c, c
+        )
+
+    res = estimate_elbow(t, with_odd([1]))
+    assert res.ok and res.flexion.outliers == 1 and res.flexion.reps == 5
+    got = read(with_odd([1]), res.correction)
+    ok = ~np.isin(((t - t[0]) * 1e-9 - 2.0) // 3.0, [1])
+    np.testing.assert_allclose(got[ok, 1], pron[ok], atol=1e-6)  # the others, exactly
+    res = estimate_elbow(t, with_odd([1, 3, 4]))
+    assert not res.ok and "not repeatable" in res.reason
