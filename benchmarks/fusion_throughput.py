@@ -1,136 +1,228 @@
-"""Fusion throughput: samples/s through the service's pipeline for 1, 100 and 1,000 sensors.
+"""Fusion throughput: samples/s through the fusion engine for 1, 100 and 1,000 sensors.
 
-    python benchmarks/fusion_throughput.py [--seconds 10] [--batch 6] [--sensors 1,100,1000]
+    python benchmarks/fusion_throughput.py [--seconds 3] [--warmup 0.5] [--rate 200000]
+                                           [--sensors 1,100,1000] [--clinic 1000x60] [--repeat 3]
 
-Per sensor, synthetic kind-R data at 60 Hz (a slow tumble) is cut into batches of `--batch`
-samples (6 = one ingest batch per 100 ms) and encoded as `schemas.batches.IMU` payloads. The
-"service" row runs what `kinestream fusion` does per message minus the Zenoh hop: decode,
-assignment lookup, session clock, reorder buffer, VQF, segment orientation, calibration ring,
-encode of the ORIENTATION and SEGMENT outputs, one processing pass (`FusionEngine.tick`) per
-round of batches. The baseline row is bare
-`vqf.VQF(1/60).updateBatch(gyr, acc, mag)` on the same batches (the filter alone). The target
-is >= 200k samples/s in one process.
+Offered load: `--rate` samples/s in total, split evenly over the sensors, processed in passes of
+`process_interval_s` (20 ms) as `kinestream fusion` does. So per pass every sensor brings
+ceil(rate x 0.02 / sensors) samples (1 sensor: 4000, 100: 40, 1000: 4) in one ingest message,
+and its unit time runs at that rate (200 kHz, 2 kHz, 200 Hz), so the reorder window, the stale
+flush and the session clock see the timeline the service would. The last row is a realistic
+clinic (`--clinic`, 1,000 sensors at 60 Hz = 60k samples/s: 1 or 2 samples per sensor and pass,
+sensors out of phase).
+
+Data: two sensors per unit (same frames), a slow tumble with gravity and a 47 µT field plus
+noise; each unit's clock has its own offset and a drift of up to ±60 ppm; the host receive time
+is the sample time + 0.5 ms + exponential network jitter (mean 1 ms).
+
+"service" column: the whole engine path per pass, what the Zenoh edge runs minus the Zenoh
+hop: for every ingest payload `FusionEngine.handle_payload` (key lookup, batch header check,
+assignment, inbox), then `FusionEngine.tick` (session clock, reorder buffer, VQF, segment
+orientation, calibration ring, ORIENTATION and SEGMENT batch encoding), then the encoded
+payloads of `drain_batches()`; with the service's GC settings (`service.tune_gc`). "bare VQF"
+column: `vqf.VQF(period).updateBatch(gyr, acc, mag)` on the same per-(sensor, pass) arrays,
+made contiguous beforehand (the filter alone: the floor). Printed: samples/s of both (best of
+--repeat runs each: the machine is shared), their ratio, and the time per (sensor, pass)
+beyond VQF; sustained: the first --warmup seconds (filters measuring their period, buffers
+filling) run untimed. The target is >= 200k samples/s in one process.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import vqf
 
-from schemas import batches
+from schemas import batches, keys
 from schemas.batches import IMU
 from schemas.config import parse_clinic_config
-from services.fusion.engine import FusionEngine, OrientationOut, SegmentOut
+from services.fusion.engine import BatchesOut, FusionEngine
+from services.fusion.service import tune_gc
 from services.fusion.settings import FusionSettings
 
-RATE_HZ = 60.0
+SITE = "bench"
+HOST0 = 1_700_000_000_000_000_000
+PASS_S = FusionSettings(site=SITE).process_interval_s  # 0.02 s
 
 
-def make_stream(n: int, seed: int) -> np.ndarray:
-    """(n,) IMU samples: a sensor tumbling slowly, gravity and a 47 µT field, small noise."""
-    rng = np.random.default_rng(seed)
-    x = IMU.empty(n)
-    t = np.arange(n) / RATE_HZ
-    x["t_us"] = 10_000_000 + (t * 1e6).astype(np.int64)
-    x["t_host_ns"] = 1_700_000_000_000_000_000 + (t * 1e9).astype(np.int64) + 500_000
-    x["seq"] = np.arange(n)
-    x["gyr"] = 0.3 * np.sin(t[:, None] * [0.7, 1.1, 1.3]) + 0.01 * rng.standard_normal((n, 3))
-    x["acc"] = [0.0, 0.0, 9.81] + 0.02 * rng.standard_normal((n, 3))
-    x["mag"] = [0.0, 25.0, -40.0] + 0.3 * rng.standard_normal((n, 3))
-    return x
+@dataclass
+class Load:
+    """One row: `sensors` sensors sampling at `fs` Hz for `passes` passes."""
+
+    name: str
+    sensors: int
+    fs: float
+    passes: int
+    # pass -> [(key, payload)] and pass -> [(sensor, gyr, acc, mag)] for the baseline
+    msgs: list[list[tuple[str, bytes]]]
+    arrays: list[list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]]
+    samples: int  # in the timed passes
+    warm: int  # passes run before the clock starts (filters start, buffers fill)
 
 
-def config(units: int) -> dict:
+def unit_of(s: int) -> tuple[str, int]:
+    return f"u{s // 2}", s % 2
+
+
+def config(sensors: int) -> dict:
+    """Two sensors per unit, one unit per bed (upper arm and forearm of one patient)."""
     beds = []
-    for u in range(units):
+    for u in range((sensors + 1) // 2):
+        seg = [("right_upper_arm", [0, 0, 90]), ("right_forearm", [180, 0, 90])]
+        n = min(2, sensors - 2 * u)
         beds.append(
             {
                 "id": f"bed-{u}",
                 "patient": f"p-{u:04d}",
                 "sensors": [
-                    {
-                        "unit": f"u{u}",
-                        "sensor": 0,
-                        "segment": "right_upper_arm",
-                        "mount_deg": [0, 0, 90],
-                    },
-                    {
-                        "unit": f"u{u}",
-                        "sensor": 1,
-                        "segment": "right_forearm",
-                        "mount_deg": [180, 0, 90],
-                    },
+                    {"unit": f"u{u}", "sensor": k, "segment": seg[k][0], "mount_deg": seg[k][1]}
+                    for k in range(n)
                 ],
             }
         )
-    return {"site": "bench", "auto_calibrate": False, "beds": beds}
+    return {"site": SITE, "auto_calibrate": False, "beds": beds}
 
 
-def messages(sensors: int, n: int, batch: int) -> list[tuple[str, int, bytes]]:
-    """Payloads in arrival order: every sensor's k-th batch, then the (k+1)-th, ..."""
-    streams = [make_stream(n, s) for s in range(sensors)]
-    out = []
-    for k in range(0, n, batch):
-        for s in range(sensors):
-            out.append((f"u{s // 2}", s % 2, batches.encode(IMU, streams[s][k : k + batch])))
-    return out
-
-
-def run_baseline(msgs: list[tuple[str, int, bytes]], sensors: int) -> float:
-    filters = {(f"u{s // 2}", s % 2): vqf.VQF(1 / RATE_HZ) for s in range(sensors)}
-    arrays = [(u, s, batches.decode(p, IMU)[1]) for u, s, p in msgs]
-    t0 = time.perf_counter()
-    for u, s, x in arrays:
-        filters[(u, s)].updateBatch(
-            np.ascontiguousarray(x["gyr"]),
-            np.ascontiguousarray(x["acc"]),
-            np.ascontiguousarray(x["mag"]),
-        )
-    return time.perf_counter() - t0
-
-
-def run_service(msgs: list[tuple[str, int, bytes]], sensors: int) -> float:
+def make_load(
+    name: str, sensors: int, fs: float, seconds: float, *, warmup: float = 0.5, seed: int = 1
+) -> Load:
+    """Per unit one frame stream at `fs` (t_us with clock offset and drift, host receive times
+    with jitter), both sensors with their own motion and noise; cut into passes of PASS_S by
+    sample time, each sensor out of phase by a random fraction of a sample."""
+    rng = np.random.default_rng(seed)
+    warm = round(warmup / PASS_S)
+    passes = warm + max(1, round(seconds / PASS_S))
+    per_pass = fs * PASS_S
+    n = math.ceil(passes * per_pass) + 1
     units = (sensors + 1) // 2
-    eng = FusionEngine(
-        parse_clinic_config(config(units)), FusionSettings(site="bench", auto_calibrate=False)
-    )
-    t0 = time.perf_counter()
-    for i, (u, s, payload) in enumerate(msgs):
-        kind, x = batches.decode(payload)
-        now = int(x["t_host_ns"][-1])
-        eng.handle(u, s, kind, x, now_ns=now)
-        if (i + 1) % sensors == 0:
-            # One processing pass per round: every sensor's batch goes through at once.
-            eng.tick(now)
-            for o in eng.drain():
-                if isinstance(o, OrientationOut):
-                    batches.encode(batches.ORIENTATION, o.data)
-                elif isinstance(o, SegmentOut):
-                    batches.encode(batches.SEGMENT, o.data)
+    msgs: list[list[tuple[str, bytes]]] = [[] for _ in range(passes)]
+    arrays: list[list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]] = [[] for _ in range(passes)]
+    total = 0
+    t = np.arange(n) / fs  # true sample time, s
+    for u in range(units):
+        drift = rng.uniform(-60e-6, 60e-6)
+        phase = rng.random()
+        t_us = 5_000_000 * (u + 1) + np.rint(t * 1e6 * (1 + drift)).astype(np.int64)
+        delay = 500_000 + rng.exponential(1e6, n).astype(np.int64)
+        t_host = HOST0 + np.rint((t + phase / fs) * 1e9).astype(np.int64) + delay
+        # Sample k goes with the pass its sample time falls in (phase: sensors out of step).
+        cut = np.searchsorted(t + phase / fs, np.arange(passes + 1) * PASS_S)
+        for k in range(min(2, sensors - 2 * u)):
+            x = IMU.empty(n)
+            x["t_us"], x["t_host_ns"] = t_us, t_host
+            x["seq"] = np.arange(n) % (1 << 32)
+            w = 0.3 + 0.05 * k
+            x["gyr"] = w * np.sin(t[:, None] * [0.7, 1.1, 1.3] + k) + 0.01 * rng.standard_normal(
+                (n, 3)
+            )
+            x["acc"] = [0.0, 0.0, 9.81] + 0.02 * rng.standard_normal((n, 3))
+            x["mag"] = [0.0, 25.0, -40.0] + 0.3 * rng.standard_normal((n, 3))
+            key = keys.unit_imu(SITE, f"u{u}", k)
+            s = 2 * u + k
+            for p in range(passes):
+                a, b = int(cut[p]), int(cut[p + 1])
+                if b <= a:
+                    continue
+                part = x[a:b]
+                msgs[p].append((key, batches.encode(IMU, part)))
+                arrays[p].append(
+                    (
+                        s,
+                        np.ascontiguousarray(part["gyr"]),
+                        np.ascontiguousarray(part["acc"]),
+                        np.ascontiguousarray(part["mag"]),
+                    )
+                )
+                total += (b - a) * (p >= warm)
+    return Load(name, sensors, fs, passes, msgs, arrays, total, warm)
+
+
+def pass_end_ns(p: int) -> int:
+    """Host time at the end of pass p (the latest receive times of its samples are ~5 ms)."""
+    return HOST0 + int((p + 1) * PASS_S * 1e9) + 10_000_000
+
+
+def run_baseline(load: Load) -> float:
+    filters = [vqf.VQF(1.0 / load.fs) for _ in range(load.sensors)]
+    t0 = 0.0
+    for p, items in enumerate(load.arrays):
+        if p == load.warm:
+            t0 = time.perf_counter()
+        for s, gyr, acc, mag in items:
+            filters[s].updateBatch(gyr, acc, mag)
     return time.perf_counter() - t0
+
+
+def run_service(load: Load) -> tuple[float, int, int]:
+    """Seconds, output samples, output payload bytes of the timed passes."""
+    eng = FusionEngine(
+        parse_clinic_config(config(load.sensors)),
+        FusionSettings(site=SITE, auto_calibrate=False),
+    )
+    handle = eng.handle_payload
+    out_bytes = out0 = 0
+    t0 = 0.0
+    for p, items in enumerate(load.msgs):
+        if p == load.warm:
+            t0, out0, out_bytes = time.perf_counter(), eng.samples_out, 0
+        now = pass_end_ns(p)
+        for key, payload in items:
+            handle(key, payload, now_ns=now)
+        eng.tick(now)
+        for o in eng.drain_batches():  # what the edge publishes
+            if isinstance(o, BatchesOut):
+                out_bytes += sum(map(len, o.orientation)) + sum(map(len, o.segment))
+    dt = time.perf_counter() - t0
+    if eng.decode_errors or eng.unassigned:
+        raise SystemExit(f"{load.name}: {eng.decode_errors} decode errors, {eng.unassigned} lost")
+    return dt, eng.samples_out - out0, out_bytes
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--seconds", type=float, default=10.0, help="data per sensor, s")
-    p.add_argument("--batch", type=int, default=6, help="samples per batch")
-    p.add_argument("--sensors", default="1,100,1000")
+    p.add_argument("--seconds", type=float, default=3.0, help="offered load timed per row, s")
+    p.add_argument("--warmup", type=float, default=0.5, help="offered load before timing, s")
+    p.add_argument("--rate", type=float, default=200_000.0, help="offered samples/s in total")
+    p.add_argument("--sensors", default="1,100,1000", help="sensor counts at --rate")
+    p.add_argument("--clinic", default="1000x60", help="SENSORSxHZ realistic row ('' = none)")
+    p.add_argument("--repeat", type=int, default=3, help="runs per row; the best is printed")
     a = p.parse_args()
-    n = int(a.seconds * RATE_HZ)
-    print(f"fusion throughput: {a.seconds:g} s at {RATE_HZ:g} Hz per sensor, batches of {a.batch}")
-    print(f"{'sensors':>8} {'samples':>9} {'bare VQF k/s':>13} {'service k/s':>12} {'ratio':>6}")
-    for sensors in [int(v) for v in a.sensors.split(",")]:
-        msgs = messages(sensors, n, a.batch)
-        total = sensors * n
-        tb = run_baseline(msgs, sensors)
-        ts = run_service(msgs, sensors)
+    loads = []
+    for n in [int(v) for v in a.sensors.split(",") if v]:
+        per = max(1, math.ceil(a.rate * PASS_S / n))
+        loads.append((f"{n} x {per}/pass", n, per / PASS_S))
+    if a.clinic:
+        n, hz = a.clinic.lower().split("x")
+        loads.append((f"clinic {n} x {float(hz):g} Hz", int(n), float(hz)))
+    print(
+        f"fusion throughput: {a.seconds:g} s of offered load per row (after {a.warmup:g} s of "
+        f"warm-up), passes of {PASS_S * 1e3:g} ms; k samples/s"
+    )
+    print(
+        f"{'load (sensors x samples)':<26} {'samples':>9} {'bare VQF':>9} {'service':>9} "
+        f"{'ratio':>6} {'µs/(sensor,pass)':>17} {'out':>6}"
+    )
+    for name, n, fs in loads:
+        load = make_load(name, n, fs, a.seconds, warmup=a.warmup)
+        tune_gc()  # as `kinestream fusion` does once it is set up
+        # Best of --repeat (timeit's rule: slower runs measure the machine's other load).
+        tb = min(run_baseline(load) for _ in range(a.repeat))
+        runs = [run_service(load) for _ in range(a.repeat)]
+        ts, out, _ = min(runs)
+        over = (ts - tb) / sum(len(m) for m in load.msgs[load.warm :]) * 1e6
         print(
-            f"{sensors:>8} {total:>9} {total / tb / 1e3:>13.0f} {total / ts / 1e3:>12.0f} "
-            f"{tb / ts:>6.2f}"
+            f"{name:<26} {load.samples:>9} {load.samples / tb / 1e3:>9.0f} "
+            f"{load.samples / ts / 1e3:>9.0f} {tb / ts:>6.2f} {over:>17.1f} "
+            f"{out / load.samples:>6.3f}"
         )
+    print(
+        "ratio = service / bare VQF throughput; µs/(sensor,pass) = service minus VQF time per "
+        "ingest message; out = output samples / input"
+    )
 
 
 if __name__ == "__main__":

@@ -179,6 +179,42 @@ def decode(
     return kind, np.frombuffer(mv, dtype=kind.dtype, count=n, offset=HEADER_SIZE)
 
 
+def peek(payload: bytes | bytearray | memoryview) -> tuple[BatchKind, int]:
+    """The kind and sample count of a batch payload, checked as `decode` checks it, without
+    building the array (~0.3 µs instead of ~2 µs: for receivers that join many payloads'
+    records, `payload[HEADER_SIZE:]`, into one array first). Raises BatchDecodeError."""
+    if len(payload) < HEADER_SIZE:
+        raise BatchDecodeError(f"batch too short: {len(payload)} bytes")
+    magic, version, code, n = _HEADER.unpack_from(payload)
+    kind = KINDS.get(code)
+    if (
+        kind is None
+        or magic != MAGIC
+        or version != VERSION
+        or len(payload) != HEADER_SIZE + n * kind.dtype.itemsize
+    ):
+        decode(payload)  # raises with the precise reason
+        raise BatchDecodeError("bad batch")  # not reached
+    return kind, n
+
+
+def encode_split(kind: BatchKind, samples: np.ndarray, ends: list[int]) -> list[bytes]:
+    """`encode` of samples[0:ends[0]], samples[ends[0]:ends[1]], ... (ascending `ends`, the last
+    = len(samples)): one copy of the array, then only bytes per payload (~0.2 µs instead of
+    ~0.5 µs), for a sender that builds many streams' batches in one array."""
+    if samples.dtype != kind.dtype:
+        samples = samples.astype(kind.dtype)
+    raw = samples.tobytes()
+    size = kind.dtype.itemsize
+    pack, code = _HEADER.pack, kind.code
+    out = []
+    a = 0
+    for e in ends:
+        out.append(pack(MAGIC, VERSION, code, e - a) + raw[a * size : e * size])
+        a = e
+    return out
+
+
 def concat(kind: BatchKind, parts: list[np.ndarray]) -> np.ndarray:
     """Join batches of one kind (empty list gives an empty array)."""
     return np.concatenate(parts) if parts else kind.empty(0)

@@ -16,6 +16,15 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared"
 
 
+def rerun_cli() -> str | None:
+    """The `rerun` command shipped with rerun-sdk: on PATH, or beside this interpreter (CI runs
+    `.venv/bin/python` without the venv on PATH)."""
+    import shutil
+
+    beside = Path(sys.executable).parent / "rerun"
+    return shutil.which("rerun") or (str(beside) if beside.exists() else None)
+
+
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))

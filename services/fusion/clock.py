@@ -86,6 +86,12 @@ class SessionClock:
       than this is a unit reboot; history_s: how far back late samples map on the same pieces.
     """
 
+    __slots__ = (
+        "_buckets", "_c", "_l_ns", "_l_rate", "_l_start", "_last_bucket", "_max_issued", "_max_obs",
+        "_p_ns", "_p_rate", "_p_start", "_s", "_t_origin", "bucket_us", "history_us", "max_slope",
+        "min_span_us", "reboot_back_us", "resets", "slew_us", "step_ns", "window_buckets",
+    )  # fmt: skip
+
     def __init__(
         self,
         *,
@@ -158,6 +164,31 @@ class SessionClock:
         expect = self._c + self._s * float(int(t_us[i]) - (self._t_origin or 0))
         return float(y[i]) < expect - self.step_ns
 
+    def observe_row(self, tmin: int, tmax: int, ymin: int, t_ymin: int) -> int | None:
+        """`restarts_with` then `observe(..., jumped=False)` for a batch in t_us order given by
+        its first and last t_us (µs), its lowest host - 1000 t_us (ns) and the t_us where that
+        occurs first (a `filters.PassBlock` row), on Python scalars.
+
+        Returns 0: observed; 1: not a restart, but `observe(t_us, t_host_ns, jumped=False)`
+        must still be called with the arrays; None: a restart, or `restarts_with` needs the
+        arrays (nothing changed: use `restarts_with` and `observe`).
+        """
+        m = self._max_obs
+        if m is not None:
+            if tmin < m - self.reboot_back_us or tmax > m + self.reboot_back_us:
+                return None
+            if tmax <= m:
+                return 0  # nothing new (see `observe`)
+            if tmin <= m:
+                return 1
+        b1 = tmax // self.bucket_us
+        if tmin // self.bucket_us != b1:
+            return 1
+        if self._t_origin is None:
+            self._t_origin = tmin
+        self._observed(tmax, b1, self._add_min(b1, ymin, t_ymin), False)
+        return 0
+
     def observe(
         self, t_us: np.ndarray, t_host_ns: np.ndarray, *, jumped: bool | None = None
     ) -> bool:
@@ -207,6 +238,10 @@ class SessionClock:
             for bi in np.unique(b):
                 m = b == bi
                 changed |= self._add(int(bi), y[m], t[m])
+        return self._observed(tmax, b1, changed, restarted)
+
+    def _observed(self, tmax: int, b1: int, changed: bool, restarted: bool) -> bool:
+        """The end of `observe`: newest time and bucket, window expiry, refit if needed."""
         self._max_obs = tmax if self._max_obs is None else max(self._max_obs, tmax)
         if self._last_bucket is None or b1 > self._last_bucket:
             self._last_bucket = b1
@@ -219,7 +254,10 @@ class SessionClock:
 
     def _add(self, bucket: int, y: np.ndarray, t: np.ndarray) -> bool:
         i = int(y.argmin())
-        ymin, tmin = int(y[i]), int(t[i])
+        return self._add_min(bucket, int(y[i]), int(t[i]))
+
+    def _add_min(self, bucket: int, ymin: int, tmin: int) -> bool:
+        """A bucket's candidate minimum y (ns) at t_us `tmin`; True if the fit should change."""
         cur = self._buckets.get(bucket)
         if cur is None:
             self._buckets[bucket] = (ymin, tmin)
@@ -281,6 +319,16 @@ class SessionClock:
         if self._l_start is None or t0_us < self._l_start:
             return None
         return self._l_start, self._l_ns, self._l_rate
+
+    def newest_piece_issued(self, t0_us: int, t1_us: int) -> tuple[int, int, float] | None:
+        """`newest_piece(t0_us)` for times t0_us..t1_us, and `issue(t1_us)` if it is not None
+        (one call per sensor and pass)."""
+        ls = self._l_start
+        if ls is None or t0_us < ls:
+            return None
+        if self._max_issued is None or t1_us > self._max_issued:
+            self._max_issued = t1_us
+        return ls, self._l_ns, self._l_rate
 
     def issue(self, t_max_us: int) -> None:
         """Record that times up to `t_max_us` have been mapped (they never move again)."""

@@ -1,42 +1,81 @@
 """The fusion pipeline without I/O: batches in, orientation/segment batches and messages out.
 
-`FusionEngine.handle` takes one decoded batch of one (unit, sensor); `tick` runs the timers
-(stale reorder buffers, pending calibrations, auto-calibration); `request_calibration` starts a
-command; `set_config` swaps the assignment at run time. Everything produced is appended to
-`outbox` (drain it with `drain()`), which the Zenoh edge (service.py) publishes.
+`FusionEngine.handle_payload` takes one ingest payload as published, `handle` one decoded batch,
+of one (unit, sensor); `tick` runs a processing pass and the timers (stale reorder buffers,
+pending calibrations, auto-calibration); `request_calibration` starts a command; `set_config`
+swaps the assignment at run time. Everything produced is appended to `outbox`: `drain()` gives
+it as one OrientationOut/SegmentOut per sensor and pass (with the encoded payload; `.data`
+decodes it), `drain_batches()` as the Zenoh edge (service.py) publishes it, one `BatchesOut`
+per pass.
+
+A pass costs per sensor what Python does per (sensor, pass), so the common case is vectorised
+over all sensors of the pass: `filters.PassBlock` joins the kind-R data of every sensor, the
+clock and the reorder buffer decide on Python scalars, VQF runs on row slices of the block, and
+`_emit_all` computes session times, segment orientations and output arrays for all sensors at
+once. Anything else (device data, reordering, reboots, gaps, a filter starting) takes the
+per-sensor path, which gives the same numbers.
 """
 
 from __future__ import annotations
 
+from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from schemas.batches import FLAG_CALIBRATED, ORIENTATION, SEGMENT, BatchKind
+from schemas import keys
+from schemas.batches import (
+    DEVICE_EULER,
+    DEVICE_QUAT,
+    FLAG_CALIBRATED,
+    FLAG_MAG_DIST,
+    FLAG_REST,
+    HEADER_SIZE,
+    IMU,
+    ORIENTATION,
+    SEGMENT,
+    BatchKind,
+    decode,
+    encode_split,
+    peek,
+)
 from schemas.config import ClinicConfig
+from schemas.errors import KinestreamError
 from schemas.messages import CalibrateRequest, Calibration, FusionHealth, SessionEvent
 from services.fusion.assignment import Assignment, Slot, reference_segment
 from services.fusion.calibration import SensorWindow, Thresholds, calibrate_bed
 from services.fusion.clock import SessionClock
-from services.fusion.filters import FilterBank, ImuFilter, Orientations, cat_records
-from services.fusion.segments import right_conj
+from services.fusion.filters import FilterBank, ImuFilter, PassBlock, SensorStream, cat_records
+from services.fusion.segments import quat_conj, segment_quats
 from services.fusion.settings import FusionSettings
+
+INPUT_KINDS = (IMU, DEVICE_QUAT, DEVICE_EULER)
 
 
 # --- outputs ---------------------------------------------------------------------------------
-@dataclass
+@dataclass(slots=True)
 class OrientationOut:
     unit: str
     sensor: int
-    data: np.ndarray  # schemas.batches.ORIENTATION
+    payload: bytes  # the encoded schemas.batches.ORIENTATION batch, as published
+
+    @property
+    def data(self) -> np.ndarray:
+        """The batch as a (read-only) structured array."""
+        return decode(self.payload, ORIENTATION)[1]
 
 
-@dataclass
+@dataclass(slots=True)
 class SegmentOut:
     bed: str
     segment: str
-    data: np.ndarray  # schemas.batches.SEGMENT
+    payload: bytes  # the encoded schemas.batches.SEGMENT batch, as published
+
+    @property
+    def data(self) -> np.ndarray:
+        return decode(self.payload, SEGMENT)[1]
 
 
 @dataclass
@@ -53,39 +92,70 @@ class EventOut:
 Out = OrientationOut | SegmentOut | CalibrationOut | EventOut
 
 
-# --- per-sensor recent data (calibration windows) ---------------------------------------------
-@dataclass
-class Ring:
-    """The recent orientation output of one sensor (chunks, trimmed by session time)."""
+@dataclass(slots=True)
+class BatchesOut:
+    """The orientation and segment batches of every sensor of one pass: for routes[k] (its
+    unit, sensor, bed, segment) the payloads orientation[k] and segment[k]."""
 
-    chunks: list[tuple[np.ndarray, Orientations]] = field(default_factory=list)
+    routes: list[Route]
+    orientation: list[bytes]  # encoded schemas.batches.ORIENTATION
+    segment: list[bytes]  # encoded schemas.batches.SEGMENT
+
+    def expand(self) -> list[OrientationOut | SegmentOut]:
+        """As OrientationOut and SegmentOut, sensor by sensor."""
+        out: list[OrientationOut | SegmentOut] = []
+        for r, op, sp in zip(self.routes, self.orientation, self.segment, strict=True):
+            out.append(OrientationOut(r.unit, r.sensor, op))
+            out.append(SegmentOut(r.bed_id, r.segment, sp))
+        return out
+
+
+# --- per-sensor recent data (calibration windows) ---------------------------------------------
+# One emitted batch: (newest t_ns, lo, hi, (t_ns, quat, bias), (acc, gyr, mag), off): rows
+# lo..hi-1 of a pass's t_ns (N,) ns, quat (N, 4), bias (N, 3); the raw readings (., 3) of those
+# samples from row `off` on (the pass block's, or the sensor's own arrays).
+Chunk = tuple[int, int, int, tuple, tuple, int]
+
+
+@dataclass(slots=True)
+class Ring:
+    """The recent orientation output of one sensor (chunks, trimmed by session time).
+
+    Chunks are views of a pass's arrays (no copy per sensor and pass); `FusionEngine._trim`
+    bounds how long they keep a pass alive."""
+
+    chunks: deque[Chunk] = field(default_factory=deque)
     last_resync_ns: int = 0  # session time of the newest FLAG_RESYNC sample
     latest_ns: int | None = None
 
-    def add(self, t_ns: np.ndarray, o: Orientations) -> None:
-        last = int(t_ns[-1])
+    def add(self, chunk: Chunk, resync_ns: int | None) -> None:
+        last = chunk[0]
         if self.latest_ns is not None and last < self.latest_ns - 1_000_000_000:
             self.chunks.clear()  # the session time went back (clock restarted): a new epoch
-        self.chunks.append((t_ns, o))
-        if o.resync_at >= 0:
-            self.last_resync_ns = int(t_ns[o.resync_at])
+        self.chunks.append(chunk)
+        if resync_ns is not None:
+            self.last_resync_ns = resync_ns
         self.latest_ns = last  # the newest chunk, not the maximum ever seen
 
     def trim(self, keep_from_ns: int) -> None:
-        while self.chunks and int(self.chunks[0][0][-1]) < keep_from_ns:
-            self.chunks.pop(0)
+        while self.chunks and self.chunks[0][0] < keep_from_ns:
+            self.chunks.popleft()
+
+    def times(self) -> list[np.ndarray]:
+        """Session times (ns) of the chunks, oldest first."""
+        return [c[3][0][c[1] : c[2]] for c in self.chunks]
 
     def window(self, slot: Slot, start_ns: int, end_ns: int, period_s: float) -> SensorWindow:
-        parts = [(t, o) for t, o in self.chunks if t[-1] >= start_ns and t[0] <= end_ns]
+        parts = [c for c in self.chunks if c[0] >= start_ns and c[3][0][c[1]] <= end_ns]
         if parts:
-            t = np.concatenate([p[0] for p in parts])
+            t = np.concatenate([c[3][0][c[1] : c[2]] for c in parts])
             m = (t >= start_ns) & (t <= end_ns)
-
-            def cat(name: str) -> np.ndarray:
-                return np.concatenate([getattr(p[1], name) for p in parts])[m]
-
+            quat, bias = (np.concatenate([c[3][i][c[1] : c[2]] for c in parts])[m] for i in (1, 2))
+            acc, gyr, mag = (
+                np.concatenate([c[4][i][c[5] : c[5] + c[2] - c[1]] for c in parts])[m]
+                for i in (0, 1, 2)
+            )
             t = t[m]
-            quat, acc, gyr, mag, bias = (cat(n) for n in ("quat", "acc", "gyr", "mag", "bias"))
         else:
             t = np.zeros(0, dtype=np.int64)
             quat = np.zeros((0, 4))
@@ -106,9 +176,11 @@ class Pending:
     token: Any
 
 
-@dataclass
+@dataclass(slots=True)
 class BedState:
     mounts: dict[tuple[str, int], np.ndarray] = field(default_factory=dict)  # calibrated R_AS
+    # The same, conjugated (R_AS⁻¹, w x y z), as the segment product wants them (`_conj`).
+    conj: dict[tuple[str, int], bytes] = field(default_factory=dict)
     calibration: Calibration | None = None
     session_start_ns: int = 0
     last_data_ns: int | None = None
@@ -116,6 +188,51 @@ class BedState:
     auto_refusal_sent: bool = False
     next_auto_ns: int = 0
     pending: list[Pending] = field(default_factory=list)
+
+
+def _conj(q: np.ndarray) -> bytes:
+    """R_AS⁻¹ (w x y z) of a mount R_AS (4,) as float64 bytes: a pass joins one per sensor."""
+    return np.ascontiguousarray(quat_conj(q), dtype=np.float64).tobytes()
+
+
+class Route:
+    """One assigned (unit, sensor): its slot and what a pass needs of it, looked up once per
+    assignment (routes hash by identity: cheaper than (unit, sensor) tuples, per message).
+
+    conj: R_AS⁻¹ of the nominal mount (w x y z); ring, stream, clock: the sensor's calibration
+    ring, filter stream and its unit's session clock, None until they exist; arrival: host ns
+    of its newest input."""
+
+    __slots__ = (
+        "arrival", "bed", "bed_id", "clock", "conj", "key", "ring", "segment", "sensor", "slot",
+        "stream", "unit",
+    )  # fmt: skip
+
+    def __init__(
+        self,
+        slot: Slot,
+        bed: BedState,
+        ring: Ring | None,
+        stream: SensorStream | None,
+        clock: SessionClock | None,
+    ) -> None:
+        self.key = (slot.unit, slot.sensor)
+        self.unit, self.sensor, self.slot = slot.unit, slot.sensor, slot
+        self.bed_id, self.segment, self.bed = slot.bed, slot.segment, bed
+        self.conj = _conj(slot.mount)
+        self.ring, self.stream, self.clock = ring, stream, clock
+        self.arrival = 0
+
+
+def _arrays(parts: list[tuple[BatchKind, Any, int]]) -> list[tuple[BatchKind, np.ndarray]]:
+    """An inbox's parts (kind, records buffer, count) as (kind, structured array)."""
+    return [
+        (k, b if isinstance(b, np.ndarray) else np.frombuffer(b, dtype=k.dtype))
+        for k, b, _ in parts
+    ]
+
+
+_UNKNOWN = object()  # not in the key cache
 
 
 class FusionEngine:
@@ -129,6 +246,8 @@ class FusionEngine:
             resync_gap_s=settings.resync_gap_s,
             reorder_window_s=settings.reorder_window_s,
         )
+        self._window_us = int(settings.reorder_window_s * 1e6)  # as the reorder buffers have it
+        self._qkey = "quat9D" if self.bank.mode9d else "quat6D"
         self.th = Thresholds(
             gyr_rad_s=settings.still_gyr_rad_s,
             acc_std=settings.still_acc_std,
@@ -139,13 +258,15 @@ class FusionEngine:
         self.clocks: dict[str, SessionClock] = {}
         self.rings: dict[tuple[str, int], Ring] = {}
         self.beds: dict[str, BedState] = {}
-        self.outbox: list[Out] = []
+        self.outbox: list[Out | BatchesOut] = []
         self.samples_in = 0
         self.samples_out = 0
         self.unassigned = 0
         self.decode_errors = 0
-        self._inbox: dict[tuple[str, int], list[tuple[BatchKind, np.ndarray]]] = {}
-        self._arrival: dict[tuple[str, int], int] = {}
+        # Per sensor: the parts (kind, records buffer, count) waiting for the pass.
+        self._inbox: dict[Route, list[tuple[BatchKind, Any, int]]] = {}
+        self._routes: dict[tuple[str, int], Route] = {}
+        self._keys: dict[str, Route | None] = {}  # key expression -> route, None: unassigned
         self._next_trim_ns = 0
         self._apply_config(config)
 
@@ -165,6 +286,26 @@ class FusionEngine:
             self.beds.pop(bid, None)
         for bid in new.beds:
             self.beds.setdefault(bid, BedState(auto_armed=self.auto))
+        self._routes = {
+            key: Route(
+                slot,
+                self.beds[slot.bed],
+                self.rings.get(key),
+                self.bank.streams.get(key),
+                self.clocks.get(slot.unit),
+            )
+            for key, slot in new.slots.items()
+        }
+        self._keys.clear()
+        # What waits for the next pass follows the new assignment (or is counted unassigned).
+        inbox, self._inbox = self._inbox, {}
+        for r, parts in inbox.items():
+            nr = self._routes.get(r.key)
+            if nr is None:
+                self.unassigned += sum(p[2] for p in parts)
+            else:
+                nr.arrival = r.arrival
+                self._inbox[nr] = parts
         return changed
 
     def set_config(self, config: ClinicConfig, *, now_ns: int) -> set[str]:
@@ -179,6 +320,45 @@ class FusionEngine:
         return changed
 
     # --- data ------------------------------------------------------------------------------------
+    def handle_payload(self, key: str, payload: bytes, *, now_ns: int) -> None:
+        """One ingest payload (`schemas.batches` IMU, DEVICE_QUAT or DEVICE_EULER) published on
+        `key` (`schemas.keys.unit_imu` and siblings), host receive time `now_ns`.
+
+        A bad key or payload is counted in `decode_errors`, never raised. Only the header is
+        read here; the records join the pass block as they are (no array per message).
+        """
+        r = self._keys.get(key, _UNKNOWN)
+        if r is _UNKNOWN:
+            try:
+                parts = keys.parse(key)
+                r = self._routes.get((parts["unit"], int(parts["sensor"])))
+            except (ValueError, KeyError):
+                self.decode_errors += 1
+                return
+            if len(self._keys) >= 100_000:  # bounded: keys come from the network
+                self._keys.clear()
+            self._keys[key] = r
+        try:
+            kind, n = peek(payload)
+        except KinestreamError:
+            self.decode_errors += 1
+            return
+        if kind is not IMU and kind is not DEVICE_QUAT and kind is not DEVICE_EULER:
+            self.decode_errors += 1
+            return
+        if r is None:
+            self.unassigned += n
+            return
+        if n:
+            self.samples_in += n
+            box = self._inbox.get(r)
+            part = (kind, payload[HEADER_SIZE:], n)  # a copy, cheaper than a view when small
+            if box is None:
+                self._inbox[r] = [part]
+            else:
+                box.append(part)
+            r.arrival = now_ns
+
     def handle(
         self, unit: str, sensor: int, kind: BatchKind, data: np.ndarray, *, now_ns: int
     ) -> None:
@@ -187,57 +367,123 @@ class FusionEngine:
         Cheap: the batch waits in the sensor's inbox until `process`, which runs every sensor's
         pipeline once per call on everything that arrived (fewer, larger VQF batches under load).
         """
-        key = (unit, sensor)
-        if key not in self.assignment.slots:
+        if kind not in INPUT_KINDS:
+            raise ValueError(f"fusion does not take {kind.name} batches")
+        r = self._routes.get((unit, sensor))
+        if r is None:
             self.unassigned += len(data)
             return
-        if len(data) == 0:
-            return
-        self.samples_in += len(data)
-        box = self._inbox.get(key)
-        if box is None:
-            self._inbox[key] = [(kind, data)]
-        else:
-            box.append((kind, data))
-        self._arrival[key] = now_ns
+        if len(data):
+            if data.dtype != kind.dtype or not data.flags.c_contiguous:
+                data = np.ascontiguousarray(data, dtype=kind.dtype)
+            self.samples_in += len(data)
+            self._inbox.setdefault(r, []).append((kind, data, len(data)))
+            r.arrival = now_ns
 
     def process(self, now_ns: int) -> None:
         """Run the pipeline of every sensor with data waiting (see `handle`)."""
         inbox, self._inbox = self._inbox, {}
-        results: list[tuple[Slot, Orientations]] = []
-        for key, parts in inbox.items():
-            slot = self.assignment.slots.get(key)
-            if slot is None:  # unassigned meanwhile
-                self.unassigned += sum(len(p[1]) for p in parts)
+        if not inbox:
+            return
+        # The common case of every sensor at once: its held and new kind-R samples in a block.
+        chunks: list[Any] = []
+        n_held: list[int] = []
+        n_new: list[int] = []
+        in_block: list[Route] = []
+        for r, parts in inbox.items():
+            st = r.stream
+            if st is None or not st.fast():
                 continue
-            arrival = self._arrival.get(key, now_ns)
+            if len(parts) == 1:
+                kind, buf, n = parts[0]
+                if kind is not IMU:
+                    continue
+                held = st.buffer
+                if held._held_n:
+                    chunks.append(held._held)
+                chunks.append(buf)
+            else:
+                if any(p[0] is not IMU for p in parts):
+                    continue
+                held = st.buffer
+                if held._held_n:
+                    chunks.append(held._held)
+                chunks.extend(p[1] for p in parts)
+                n = sum(p[2] for p in parts)
+            n_held.append(held._held_n)
+            n_new.append(n)
+            in_block.append(r)
+        block = None
+        rows: Iterator[tuple] = iter(())
+        if in_block:
+            block = PassBlock(chunks, n_held, n_new, window_us=self._window_us)
+            rows = iter(block.rows)
+        routes_in_block = iter([*in_block, None])  # in inbox order
+        nxt = next(routes_in_block)
+        results: list[tuple[Route, Any]] = []
+        dirty: set[str] = set()  # units whose buffers a reboot flushed: their rows are stale
+        for r, parts in inbox.items():
+            now = r.arrival
+            row = None
+            if r is nxt:
+                row = next(rows)
+                nxt = next(routes_in_block)
+            st, clock = r.stream, r.clock
+            if (
+                row is not None
+                and row[0]
+                and block is not None
+                and st is not None
+                and clock is not None
+                and not (dirty and r.unit in dirty)
+            ):
+                c = clock.observe_row(row[1], row[2], row[4], row[5])
+                if c is not None:  # not a reboot or a clock jump (`_run` maps those)
+                    na, e = row[7], row[8]
+                    if c:
+                        clock.observe(block.t[na:e], block.rec["t_host_ns"][na:e], jumped=False)
+                    o = st.push_block(block, row, now_ns=now)
+                    if o is False:  # not the common case after all: the per-sensor push
+                        reboots = st.buffer.reboots
+                        for o in st.push(block.rec[na:e], now_ns=now):
+                            results.append((r, o))
+                        if st.buffer.reboots > reboots:
+                            self._event(
+                                r.bed_id, "reset", now, f"unit {r.unit} sensor {r.sensor} restarted"
+                            )
+                    elif o is not None:
+                        results.append((r, o))
+                    continue
+            arrays = _arrays(parts)
             i = 0
-            while i < len(parts):
+            while i < len(arrays):
                 # Consecutive parts of one kind go through together, unless the unit rebooted
                 # between them (each epoch must meet its own clock).
-                kind = parts[i][0]
+                kind = arrays[i][0]
                 j = i + 1
                 while (
-                    j < len(parts)
-                    and parts[j][0] is kind
-                    and int(parts[j][1]["t_us"][0]) >= int(parts[j - 1][1]["t_us"][-1]) - 1_000_000
+                    j < len(arrays)
+                    and arrays[j][0] is kind
+                    and int(arrays[j][1]["t_us"][0])
+                    >= int(arrays[j - 1][1]["t_us"][-1]) - 1_000_000
                 ):
                     j += 1
-                data = cat_records([p[1] for p in parts[i:j]])
-                self._run(slot, kind, data, arrival, results)
+                data = cat_records([a[1] for a in arrays[i:j]])
+                self._run(r, kind, data, now, results, dirty)
                 i = j
         self._emit_all(results, now_ns)
 
     def _run(
         self,
-        slot: Slot,
+        r: Route,
         kind: BatchKind,
         data: np.ndarray,
         now_ns: int,
-        results: list[tuple[Slot, Orientations]],
+        results: list[tuple[Route, Any]],
+        dirty: set[str],
     ) -> None:
         """One sensor's new data through clock and filter; outputs appended to `results`."""
-        unit, sensor = slot.unit, slot.sensor
+        unit, sensor = r.unit, r.sensor
         clock = self.clocks.get(unit)
         if clock is None:
             clock = self.clocks[unit] = SessionClock(
@@ -247,101 +493,216 @@ class FusionEngine:
         if jumped:
             # A new clock epoch (reboot): everything of the old one, what this pass produced so
             # far and what the unit's buffers still hold, is mapped with the old clock first.
+            dirty.add(unit)
             for key in [k for k in self.bank.streams if k[0] == unit]:
-                s = self.assignment.slots.get(key)
+                s = self._routes.get(key)
                 if s is not None:
                     results += [(s, o) for o in self.bank.flush(*key)]
             self._emit_all(results, now_ns)
             results.clear()
         clock.observe(data["t_us"], data["t_host_ns"], jumped=jumped)
+        r.clock = clock
         stream = self.bank.streams.get((unit, sensor))
         reboots = stream.buffer.reboots if stream is not None else 0
         outs = self.bank.push(unit, sensor, kind, data, now_ns=now_ns)
-        if self.bank.streams[(unit, sensor)].buffer.reboots > reboots:
-            self._event(slot.bed, "reset", now_ns, f"unit {unit} sensor {sensor} restarted")
-        results += [(slot, o) for o in outs]
+        r.stream = self.bank.streams[(unit, sensor)]  # new, or replaced for another kind
+        if r.stream.buffer.reboots > reboots:
+            self._event(r.bed_id, "reset", now_ns, f"unit {unit} sensor {sensor} restarted")
+        results += [(r, o) for o in outs]
 
-    def _emit_all(self, results: list[tuple[Slot, Orientations]], now_ns: int) -> None:
+    def _emit_all(self, results: list[tuple[Route, Any]], now_ns: int) -> None:
         """Session time, ORIENTATION and SEGMENT batches for every sensor of a pass at once.
 
-        One vectorised pass over all sensors' samples (clock pieces, quaternion products and
-        the structured arrays), then per sensor only slicing: the per-sensor numpy call
-        overhead, not the arithmetic, dominates small batches.
+        `results`: (route, `filters.Fed` or `Orientations`). One vectorised pass over all
+        sensors' samples (rows gathered from the pass block, clock pieces, quaternion products,
+        the structured arrays and their encoding); per sensor only list building and
+        bookkeeping: the per-sensor numpy call overhead, not the arithmetic, dominates small
+        batches.
         """
         if not results:
             return
-        sizes = [len(o) for _, o in results]
-        n = sum(sizes)
-        t_us = np.concatenate([o.t_us for _, o in results]).astype(np.int64, copy=False)
-        quat = np.concatenate([o.quat for _, o in results])
-        flags = np.concatenate([o.flags for _, o in results])
-        # Session time: most sensors map on their clock's newest piece (Python scalars here).
-        p_start, p_ns, p_rate = [], [], []
-        slow: list[int] = []
-        mounts: list[np.ndarray] = []
-        calibrated: list[bool] = []
-        for k, (slot, o) in enumerate(results):
-            clock = self.clocks[slot.unit]
-            piece = clock.newest_piece(int(o.t_us[0]))
-            if piece is None:
-                slow.append(k)
-                piece = (0, 0, 0.0)
-            else:
-                clock.issue(int(o.t_us[-1]))
-            p_start.append(piece[0])
-            p_ns.append(piece[1])
-            p_rate.append(piece[2])
-            bed = self.beds[slot.bed]
-            cal = bed.mounts.get((slot.unit, slot.sensor))
-            mounts.append(slot.mount if cal is None else cal)
-            calibrated.append(cal is not None)
+        first = results[0][1]
+        block = first[0] if first.__class__ is tuple else None
+        if block is not None and all(o.__class__ is tuple and o[0] is block for _, o in results):
+            cols = self._columns_of_block(results, block)
+        else:
+            cols = self._columns(results)
+        sizes, t_us, quat, bias, flags, pieces, srcs, offs, resync = cols
+        routes = [r for r, _ in results]
+        clocks = self.clocks
         rep = np.repeat
         sz = np.asarray(sizes)
-        t_ns = rep(np.asarray(p_ns, dtype=np.int64), sz) + np.rint(
-            (t_us - rep(np.asarray(p_start, dtype=np.int64), sz)) * rep(np.asarray(p_rate), sz)
-        ).astype(np.int64)
-        ends = np.cumsum(sizes).tolist()
-        starts = [e - z for e, z in zip(ends, sizes, strict=True)]
+        ends_a = np.cumsum(sz)
+        n = int(ends_a[-1])
+        ends = ends_a.tolist()
+        starts = (ends_a - sz).tolist()
+        # Session time: most sensors map on their clock's newest piece, the rest piece-wise.
+        if None in pieces:
+            slow = [k for k, p in enumerate(pieces) if p is None]
+            pieces = [(0, 0, 0.0) if p is None else p for p in pieces]
+        else:
+            slow = []
+        p_start = np.array([p[0] for p in pieces], dtype=np.int64)
+        p_ns = np.array([p[1] for p in pieces], dtype=np.int64)
+        p_rate = np.array([p[2] for p in pieces])
+        t_ns = rep(p_ns, sz) + np.rint((t_us - rep(p_start, sz)) * rep(p_rate, sz)).astype(np.int64)
         for k in slow:
-            slot, o = results[k]
-            t_ns[starts[k] : ends[k]] = self.clocks[slot.unit].map(o.t_us)
+            a, b = starts[k], ends[k]
+            t_ns[a:b] = clocks[results[k][0].unit].map(t_us[a:b])
         ori = np.empty(n, dtype=ORIENTATION.dtype)
         ori["t_us"] = t_us
         ori["t_ns"] = t_ns
         ori["quat"] = quat
-        ori["bias"] = np.concatenate([o.bias for _, o in results])
+        ori["bias"] = bias
         ori["flags"] = flags
-        # Segment: R_EA = R_ES * R_AS⁻¹, one batched 4x4 product per sample.
-        right = np.stack([right_conj(m) for m in mounts])  # (R, 4, 4)
-        q_ea = np.matmul(quat[:, None, :], rep(right, sz, axis=0))[:, 0, :]
-        np.negative(q_ea, out=q_ea, where=q_ea[:, :1] < 0)
+        # Segment: R_EA = R_ES * R_AS⁻¹ (calibrated mount if there is one), per sample.
+        mounts = [r.bed.conj.get(r.key) if r.bed.conj else None for r in routes]
+        if any(m is not None for m in mounts):
+            cal = np.array([0 if m is None else FLAG_CALIBRATED for m in mounts], dtype=np.uint8)
+            conj = [r.conj if m is None else m for r, m in zip(routes, mounts, strict=True)]
+        else:
+            cal = None
+            conj = [r.conj for r in routes]
         seg = np.empty(n, dtype=SEGMENT.dtype)
         seg["t_ns"] = t_ns
-        seg["quat"] = q_ea
-        seg["flags"] = flags | rep(np.where(calibrated, FLAG_CALIBRATED, 0).astype(np.uint8), sz)
-        out = self.outbox
-        for k, (slot, o) in enumerate(results):
-            a, b = starts[k], ends[k]
-            out.append(OrientationOut(slot.unit, slot.sensor, ori[a:b]))
-            out.append(SegmentOut(slot.bed, slot.segment, seg[a:b]))
-            self._touch(slot.bed, self.beds[slot.bed], now_ns)
-            key = (slot.unit, slot.sensor)
-            ring = self.rings.get(key)
+        q_sa = np.frombuffer(b"".join(conj), dtype=np.float64).reshape(-1, 4)
+        seg["quat"] = segment_quats(quat, rep(q_sa, sz, axis=0))
+        seg["flags"] = flags if cal is None else flags | rep(cal, sz)
+        o_pay = encode_split(ORIENTATION, ori, ends)
+        s_pay = encode_split(SEGMENT, seg, ends)
+        self.outbox.append(BatchesOut(routes, o_pay, s_pay))
+        # Sessions: data after a pause starts a new one (per bed, once).
+        idle = self.settings.session_idle_s * 1e9
+        for bid, bed in {r.bed_id: r.bed for r in routes}.items():
+            if bed.last_data_ns is None or now_ns - bed.last_data_ns > idle:
+                self._new_session(bid, bed, now_ns)
+            bed.last_data_ns = now_ns
+        # Calibration rings: views of this pass's arrays (`Ring.add`, inline: once per sensor).
+        pass_arrays = (t_ns, quat, bias)
+        for r, a, b, last, src, off in zip(
+            routes, starts, ends, t_ns[ends_a - 1].tolist(), srcs, offs, strict=True
+        ):
+            ring = r.ring
             if ring is None:
-                ring = self.rings[key] = Ring()
-            ring.add(t_ns[a:b], o)
+                ring = r.ring = self.rings.setdefault(r.key, Ring())
+            latest = ring.latest_ns
+            if latest is not None and last < latest - 1_000_000_000:
+                ring.chunks.clear()  # the session time went back (clock restarted): a new epoch
+            ring.chunks.append((last, a, b, pass_arrays, src, off))
+            ring.latest_ns = last
+        for k, at in resync:
+            self.rings[results[k][0].key].last_resync_ns = int(t_ns[starts[k] + at])
         self.samples_out += n
 
-    def _touch(self, bed_id: str, bed: BedState, now_ns: int) -> None:
-        idle = self.settings.session_idle_s * 1e9
-        if bed.last_data_ns is None or now_ns - bed.last_data_ns > idle:
-            self._new_session(bed_id, bed, now_ns)
-        bed.last_data_ns = now_ns
+    def _columns_of_block(self, results: list[tuple[Route, Any]], block: PassBlock) -> tuple:
+        """`_columns` when every result is `Fed` from one pass block: list comprehensions, one
+        gather, and VQF's outputs joined as bytes (4x cheaper than np.concatenate for a
+        thousand small arrays; the same values)."""
+        outs = [o[3] for _, o in results]
+        a = np.array([o[1] for _, o in results])
+        sz = np.array([o[2] for _, o in results]) - a
+        ends = np.cumsum(sz)
+        t_us = block.t[np.arange(int(ends[-1])) + np.repeat(a - (ends - sz), sz)]
+
+        def cat(name: str, dtype: type, width: int = 0) -> np.ndarray:
+            x = np.frombuffer(b"".join([d[name] for d in outs]), dtype=dtype)
+            return x.reshape(-1, width) if width else x
+
+        flags = cat("restDetected", np.uint8) * np.uint8(FLAG_REST)
+        if self.bank.mode9d:
+            flags |= cat("magDistDetected", np.uint8) * np.uint8(FLAG_MAG_DIST)
+        resync = [(k, o[4]) for k, (_, o) in enumerate(results) if o[4]]
+        if resync:
+            starts = (ends - sz).tolist()
+            for k, f in resync:
+                flags[starts[k]] |= f
+        src = (block.acc, block.gyr, block.mag)
+        return (
+            sz,
+            t_us,
+            cat(self._qkey, np.float64, 4),
+            cat("bias", np.float64, 3),
+            flags,
+            [r.clock.newest_piece_issued(o[5], o[6]) for r, o in results],
+            [src] * len(results),
+            a.tolist(),
+            [(k, 0) for k, _ in resync],
+        )
+
+    def _columns(self, results: list[tuple[Route, Any]]) -> tuple:
+        """Per result: sample counts; the pass's t_us (N,), quat (N, 4), bias (N, 3), flags (N,);
+        per result its clock piece (None: map piece-wise), its raw readings (acc, gyr, mag)
+        and their row of its first sample; (result, index of its FLAG_RESYNC sample) where
+        one has it."""
+        qkey, m9 = self._qkey, self.bank.mode9d
+        t_parts: list[np.ndarray] = []
+        q_parts: list[np.ndarray] = []
+        b_parts: list[np.ndarray] = []
+        rest_parts: list[np.ndarray] = []
+        mag_parts: list[np.ndarray] = []
+        sizes: list[int] = []
+        pieces: list[tuple[int, int, float] | None] = []
+        srcs: list[tuple] = []
+        offs: list[int] = []
+        resync: list[tuple[int, int]] = []
+        own_flags: list[tuple[int, np.ndarray]] = []
+        first_flags: list[tuple[int, int]] = []
+        for k, (r, o) in enumerate(results):
+            if o.__class__ is tuple:
+                bl, a, b, out, f0, t0, t1 = o
+                t_parts.append(bl.t[a:b])
+                q_parts.append(out[qkey])
+                b_parts.append(out["bias"])
+                rest_parts.append(out["restDetected"])
+                if m9:
+                    mag_parts.append(out["magDistDetected"])
+                sizes.append(b - a)
+                srcs.append((bl.acc, bl.gyr, bl.mag))
+                offs.append(a)
+                if f0:
+                    first_flags.append((k, f0))
+                    resync.append((k, 0))
+            else:
+                t_parts.append(o.t_us)
+                q_parts.append(o.quat)
+                b_parts.append(o.bias)
+                z = np.zeros(len(o), dtype=bool)
+                rest_parts.append(z)
+                if m9:
+                    mag_parts.append(z)
+                sizes.append(len(o))
+                srcs.append((o.acc, o.gyr, o.mag))
+                offs.append(0)
+                own_flags.append((k, o.flags))
+                if o.resync_at >= 0:
+                    resync.append((k, o.resync_at))
+                t0, t1 = int(o.t_us[0]), int(o.t_us[-1])
+            pieces.append(r.clock.newest_piece_issued(t0, t1))
+        flags = np.concatenate(rest_parts).view(np.uint8) * np.uint8(FLAG_REST)
+        if m9:
+            flags |= np.concatenate(mag_parts).view(np.uint8) * np.uint8(FLAG_MAG_DIST)
+        ends = np.cumsum(sizes).tolist()
+        for k, f in own_flags:
+            flags[ends[k] - sizes[k] : ends[k]] = f
+        for k, f in first_flags:
+            flags[ends[k] - sizes[k]] |= f
+        return (
+            sizes,
+            np.concatenate(t_parts).astype(np.int64, copy=False),
+            np.concatenate(q_parts),
+            np.concatenate(b_parts),
+            flags,
+            pieces,
+            srcs,
+            offs,
+            resync,
+        )
 
     def _new_session(self, bed_id: str, bed: BedState, now_ns: int) -> None:
         """Data (re)starts after a pause, or a start command: sensors may have been re-strapped,
         so the old calibration is dropped and auto-calibration re-armed."""
         bed.mounts.clear()
+        bed.conj.clear()
         bed.calibration = None
         bed.session_start_ns = now_ns
         bed.auto_armed = self.auto
@@ -358,12 +719,12 @@ class FusionEngine:
         auto-calibration."""
         self.process(now_ns)
         stale = int(max(self.settings.reorder_window_s, self.settings.stale_flush_s) * 1e9)
-        for (unit, sensor), outs in self.bank.flush_stale(now_ns, after_ns=stale).items():
-            slot = self.assignment.lookup(unit, sensor)
-            if slot is not None:
-                self._emit_all([(slot, o) for o in outs], now_ns)
+        for key, outs in self.bank.flush_stale(now_ns, after_ns=stale).items():
+            r = self._routes.get(key)
+            if r is not None:
+                self._emit_all([(r, o) for o in outs], now_ns)
         for bid, bed in self.beds.items():
-            for p in list(bed.pending):
+            for p in list(bed.pending) if bed.pending else ():
                 if self._capture_complete(bid, p) or now_ns >= p.deadline_ns:
                     bed.pending.remove(p)
                     self._finish(bid, bed, p.start_ns, p.end_ns, p.trigger, p.token, now_ns)
@@ -379,10 +740,13 @@ class FusionEngine:
         oldest_pending = {
             bid: min(p.start_ns for p in b.pending) for bid, b in self.beds.items() if b.pending
         }
+        keep_ns = int(keep_s * 1e9)
         for key, ring in self.rings.items():
             if ring.latest_ns is None:
                 continue
-            keep = ring.latest_ns - int(keep_s * 1e9)
+            # A sensor that stopped keeps nothing older than 2 x keep_s ago: no window can use
+            # it (the others' data of then is trimmed), and its chunks hold whole pass arrays.
+            keep = max(ring.latest_ns - keep_ns, now_ns - 2 * keep_ns)
             slot = self.assignment.lookup(*key)
             if slot is not None and slot.bed in oldest_pending:
                 keep = min(keep, oldest_pending[slot.bed])
@@ -493,7 +857,7 @@ class FusionEngine:
         s = self.bank.streams.get((slot.unit, slot.sensor))
         if s is not None and isinstance(s.filt, ImuFilter) and s.filt.period_s:
             return s.filt.period_s
-        ts = [t for t, _ in ring.chunks]
+        ts = ring.times()
         if ts:
             t = np.concatenate(ts)
             if len(t) > 2:
@@ -506,6 +870,7 @@ class FusionEngine:
                 (s.unit, s.sensor): np.array(s.sensor_to_segment, dtype=np.float64)
                 for s in msg.sensors
             }
+            bed.conj = {k: _conj(m) for k, m in bed.mounts.items()}
             bed.calibration = msg
             bed.auto_armed = False
             detail = ", ".join(f"{s.segment} {s.correction_deg:.1f}°" for s in msg.sensors)
@@ -521,6 +886,18 @@ class FusionEngine:
 
     # --- output -----------------------------------------------------------------------------
     def drain(self) -> list[Out]:
+        """Everything produced since the last drain, in order (`BatchesOut` expanded)."""
+        out = []
+        for o in self.drain_batches():
+            if o.__class__ is BatchesOut:
+                out += o.expand()  # type: ignore[union-attr]
+            else:
+                out.append(o)
+        return out
+
+    def drain_batches(self) -> list[Out | BatchesOut]:
+        """`drain` for the publisher: orientation and segment outputs stay `BatchesOut`, one
+        per pass (no object per output)."""
         out, self.outbox = self.outbox, []
         return out
 

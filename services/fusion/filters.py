@@ -12,6 +12,14 @@ Per sensor, samples go through
    samples (up to `resync_gap_s`) is filled by linear interpolation so the filter always steps
    by its period (the filled steps are not published); a longer hole re-synchronises the filter
    (`resetState`, then the bias estimate is restored) instead of feeding one wrong, long step.
+
+`FilterBank.push` runs one sensor's batch through these steps. The fusion engine runs a whole
+processing pass at once: `PassBlock` joins every sensor's held and new samples into one array
+and computes, vectorised over all sensors, what the common case needs (order, clock minima,
+how many samples the reorder window releases); `SensorStream.push_block` then does per sensor
+only scalar bookkeeping and one `updateBatch` on row slices of the block, and returns `Fed`
+(rows of the block plus VQF's output) instead of building `Orientations`. Whatever is not the
+common case goes through `push`, so both give the same numbers bit for bit.
 """
 
 from __future__ import annotations
@@ -93,6 +101,12 @@ class ReorderBuffer:
     counter restart (a reboot too).
     """
 
+    # Slots: a pass touches this state for every sensor; compact objects stay in cache.
+    __slots__ = (
+        "_held", "_held_last", "_held_n", "_last_seq", "_last_t", "duplicates", "last_arrival_ns",
+        "late_dropped", "period_us", "reboot_back_us", "reboots", "seq_restart", "window_us",
+    )  # fmt: skip
+
     def __init__(
         self, *, window_us: int, reboot_back_us: int = 1_000_000, seq_restart: int = 8
     ) -> None:
@@ -100,8 +114,11 @@ class ReorderBuffer:
         self.reboot_back_us = int(reboot_back_us)
         self.seq_restart = int(seq_restart)
         self.period_us: float | None = None  # set by the filter once known (seq check)
-        self._pending: np.ndarray | None = None  # held samples, t_us ascending
-        self._pending_t: list[int] = []  # their t_us (bisect without numpy overhead)
+        # Held samples, t_us ascending: an array, or (from a pass block) a memoryview of their
+        # IMU records, made an array only when needed; their count and newest t_us.
+        self._held: Any = None
+        self._held_n = 0
+        self._held_last: int | None = None
         self._last_t: int | None = None  # newest released t_us
         self._last_seq: int | None = None
         self.last_arrival_ns = 0
@@ -112,7 +129,19 @@ class ReorderBuffer:
     @property
     def _newest(self) -> int | None:
         """Newest t_us seen in this epoch (held or released)."""
-        return self._pending_t[-1] if self._pending_t else self._last_t
+        return self._held_last if self._held_n else self._last_t
+
+    @property
+    def _pending(self) -> np.ndarray | None:
+        """The held samples as an array (None or empty: nothing held)."""
+        h = self._held
+        if h is not None and not isinstance(h, np.ndarray):
+            h = self._held = np.frombuffer(h, dtype=IMU.dtype)
+        return h
+
+    def hold(self, records: Any, n: int, newest: int | None) -> None:
+        """Replace what is held: `n` samples (array or IMU records' buffer), newest t_us."""
+        self._held, self._held_n, self._held_last = records, n, newest
 
     def _is_reboot(self, t0: int, seq0: int) -> bool:
         newest = self._newest
@@ -142,8 +171,9 @@ class ReorderBuffer:
             out: list[Released] = []
             if self._is_reboot(tv[0], int(x["seq"][0])):
                 out += self._restart()
-            if self._pending_t:
-                merged, mt = cat_records([self._pending, x]), self._pending_t + tv
+            if self._held_n:
+                p = self._pending
+                merged, mt = cat_records([p, x]), p["t_us"].tolist() + tv
             else:
                 merged, mt = x, tv
             return out + self._release_upto(merged, mt)
@@ -167,7 +197,7 @@ class ReorderBuffer:
                 x = x[~late]
                 if len(x) == 0:
                     return out
-        merged = cat_records([self._pending, x]) if self._pending_t else x
+        merged = cat_records([self._pending, x]) if self._held_n else x
         merged = merged[np.argsort(merged["t_us"], kind="stable")]
         mt = merged["t_us"]
         dup = np.flatnonzero(mt[1:] == mt[:-1])
@@ -178,15 +208,16 @@ class ReorderBuffer:
 
     def _restart(self) -> list[Released]:
         out = self.flush()
-        self._pending, self._pending_t, self._last_t, self._last_seq = None, [], None, None
+        self.hold(None, 0, None)
+        self._last_t, self._last_seq = None, None
         self.reboots += 1
         return [*out, Released(_EMPTY_IMU, reset=True)]
 
     def _release_upto(self, merged: np.ndarray, mt: list[int]) -> list[Released]:
         """Release the samples older than newest - window; hold the rest."""
         n_out = len(mt) if self.window_us == 0 else bisect.bisect_right(mt, mt[-1] - self.window_us)
-        self._pending = merged[n_out:]
-        self._pending_t = mt[n_out:]
+        held = len(mt) - n_out
+        self.hold(merged[n_out:], held, mt[-1] if held else None)
         if n_out == 0:
             return []
         r = merged[:n_out] if n_out < len(mt) else merged
@@ -196,17 +227,18 @@ class ReorderBuffer:
 
     def flush(self) -> list[Released]:
         """Release everything held (end of stream, or a stale buffer)."""
-        if not self._pending_t:
+        if not self._held_n:
             return []
         r = self._pending
-        self._last_t = self._pending_t[-1]
+        assert r is not None
+        self._last_t = self._held_last
         self._last_seq = int(r["seq"][-1])
-        self._pending, self._pending_t = None, []
+        self.hold(None, 0, None)
         return [Released(r)]
 
     @property
     def pending(self) -> int:
-        return len(self._pending_t)
+        return self._held_n
 
 
 @dataclass
@@ -235,12 +267,102 @@ def _contig(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float64)
 
 
+_I64_MAX = np.iinfo(np.int64).max
+_IMU_SIZE = IMU.dtype.itemsize  # bytes per record
+
+
+class PassBlock:
+    """The raw (kind R) samples of many sensors for one processing pass, in one array.
+
+    Sensor i owns rows [start, end) of `rec` (`schemas.batches.IMU`): first the n_held[i]
+    samples its reorder buffer held, from row `new` on the n_new[i] that arrived in this pass.
+    `chunks`: all those records' buffers (arrays, or bytes like `payload[HEADER_SIZE:]`) in that
+    order; `window_us`: the reorder window, µs.
+
+    Copied out once for all sensors: t (M,) int64 µs; acc, gyr, mag (M, 3) C-contiguous float64
+    (row slices go to VQF without a copy); raw, the records' bytes. `rows[i]`, Python scalars
+    computed vectorised for all sensors: (in_order, t0, tl, seq0, ymin, t_ymin, start, new,
+    end, n_rel, t_rel0, t_rel1, seq_rel1): the new rows strictly increasing in t_us; first and
+    last new t_us, first new seq; the lowest host - 1000 t_us (ns) of the new rows and the t_us
+    of its first occurrence (session clock); the row range; how many rows have t_us <= tl -
+    window_us (what the reorder buffer releases, if all rows are sorted); t_us of the first and
+    of the last released row, seq of the last.
+    """
+
+    def __init__(
+        self, chunks: list[Any], n_held: list[int], n_new: list[int], *, window_us: int
+    ) -> None:
+        self.raw = memoryview(b"".join(chunks))
+        self.rec = rec = np.frombuffer(self.raw, dtype=IMU.dtype)
+        t = self.t = np.ascontiguousarray(rec["t_us"])
+        self.acc = np.ascontiguousarray(rec["acc"])
+        self.gyr = np.ascontiguousarray(rec["gyr"])
+        self.mag = np.ascontiguousarray(rec["mag"])
+        nh = np.asarray(n_held, dtype=np.intp)
+        sizes = nh + np.asarray(n_new, dtype=np.intp)
+        en = np.cumsum(sizes)
+        st = en - sizes
+        nw = st + nh
+        seq = rec["seq"]
+        last = en - 1
+        # In order: no step <= 0 among rows new .. end-1 (cumulative count of bad steps).
+        bad = np.zeros(len(t), dtype=np.intp)
+        np.cumsum(t[1:] <= t[:-1], out=bad[1:])
+        in_order = bad[last] == bad[nw]
+        # Clock: the lowest y = host - unit time over the new rows only (held rows masked).
+        y = rec["t_host_ns"] - t * 1000
+        if nh.any():
+            runs = np.stack([nh, sizes - nh], axis=1).ravel()
+            y[np.repeat(np.tile(np.array([True, False]), len(st)), runs)] = _I64_MAX
+        ymin = np.minimum.reduceat(y, st)
+        hit = np.flatnonzero(y == np.repeat(ymin, sizes))
+        # Reorder window: rows at or before newest - window go out.
+        if window_us > 0:
+            n_rel = np.add.reduceat(t <= np.repeat(t[last] - window_us, sizes), st)
+        else:
+            n_rel = sizes
+        i1 = st + np.maximum(n_rel - 1, 0)
+        self.rows = list(
+            zip(
+                in_order.tolist(),
+                t[nw].tolist(),
+                t[last].tolist(),
+                seq[nw].tolist(),
+                ymin.tolist(),
+                t[hit[np.searchsorted(hit, st)]].tolist(),
+                st.tolist(),
+                nw.tolist(),
+                en.tolist(),
+                n_rel.tolist(),
+                t[st].tolist(),
+                t[i1].tolist(),
+                seq[i1].tolist(),
+                strict=True,
+            )
+        )
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+
+# Orientation output of one sensor straight from a pass block (`SensorStream.push_block`):
+# (block, a, b, out, flag0, t0, t1): rows a..b-1 of the block went through VQF, `out` is
+# updateBatch's result, `flag0` is OR-ed into the first sample's flags (FLAG_RESYNC or 0),
+# t0/t1 the first and last t_us. A plain tuple: it is made once per sensor and pass.
+Fed = tuple
+
+
 class ImuFilter:
     """One VQF state for one sensor (kind R).
 
     mode9d: use the magnetometer (9D) or not (6D); resync_gap_us: longer holes resync, µs;
     vqf_params: VQF parameter overrides (None: VQF's defaults).
     """
+
+    __slots__ = (
+        "_f", "_flag_next", "_last_i", "_last_rec", "_last_t", "_period_us", "_startup", "filled",
+        "mode9d", "period_s", "resets", "resync_gap_us", "resyncs", "too_close", "vqf_params",
+    )  # fmt: skip
 
     def __init__(
         self, *, mode9d: bool = True, resync_gap_us: int = 500_000, vqf_params: dict | None = None
@@ -255,7 +377,9 @@ class ImuFilter:
         self.too_close = 0  # samples < half a period after the previous one (dropped)
         self._f: vqf.VQF | None = None
         self._startup: list[np.ndarray] = []  # samples held until the period is known
-        self._last: np.ndarray | None = None  # last sample fed (t_us, acc, gyr, mag)
+        # The last sample fed (t_us, acc, gyr, mag): row _last_i of _last_rec.
+        self._last_rec: np.ndarray | None = None
+        self._last_i = 0
         self._last_t: int | None = None
         self._period_us = 0.0
         self._flag_next = FLAG_RESYNC
@@ -266,7 +390,7 @@ class ImuFilter:
         self.period_s = None
         self._period_us = 0.0
         self._startup = []
-        self._last = None
+        self._last_rec = None
         self._last_t = None
         self._flag_next = FLAG_RESYNC
         self.resets += 1
@@ -320,7 +444,7 @@ class ImuFilter:
                 flags[0] |= self._flag_next
                 self._flag_next = 0
                 resync_at = 0
-            self._last = samples[-1]
+            self._last_rec, self._last_i = samples, n - 1
             self._last_t = int(t[-1])
             return Orientations(t, quat, out["bias"], flags, acc, gyr, mag, resync_at)
         dt = np.empty(n, dtype=np.int64)
@@ -364,8 +488,8 @@ class ImuFilter:
             if resync[a]:
                 st[0] = 1  # a fresh start: nothing to interpolate from
             self._run(samples[a:b], st, resync[a], quat[a:b], bias[a:b], flags[a:b])
-            self._last = samples[b - 1]
-            self._last_t = int(self._last["t_us"])
+            self._last_rec, self._last_i = samples, b - 1
+            self._last_t = int(samples["t_us"][b - 1])
         return Orientations(
             t_us=samples["t_us"],
             quat=quat,
@@ -426,7 +550,7 @@ class ImuFilter:
         for name, cur in (("acc", acc), ("gyr", gyr), ("mag", mag)):
             prev = np.empty_like(cur)
             prev[1:] = cur[:-1]
-            prev[0] = cur[0] if self._last is None else self._last[name]
+            prev[0] = cur[0] if self._last_rec is None else self._last_rec[name][self._last_i]
             out.append(_contig(prev[i] + frac[:, None] * (cur[i] - prev[i])))
         return out[0], out[1], out[2], pos
 
@@ -462,7 +586,7 @@ class DeviceConverter:
         return Orientations(t, q, np.zeros((len(q), 3)), flags, acc, gyr, mag, resync_at)
 
 
-@dataclass
+@dataclass(slots=True)
 class SensorStream:
     """Reorder buffer + filter (or device converter) of one (unit, sensor)."""
 
@@ -490,6 +614,66 @@ class SensorStream:
                 if o is not None and len(o):
                     outs.append(o)
         return outs
+
+    def fast(self) -> bool:
+        """Can `push_block` take this sensor's next data (kind R, filter running)?"""
+        return self.kind is IMU and self.filt._f is not None  # type: ignore[union-attr]
+
+    def push_block(self, b: PassBlock, row: tuple, *, now_ns: int) -> Any:
+        """`push` of one sensor's new rows of a pass block (`row`: one of `b.rows`) for the
+        common case: in order, after everything held, no reboot. Returns the one output (`Fed`
+        where one filter period per sample, else `Orientations`), None if the reorder window
+        released nothing, or False, having changed nothing, when the batch is not the common
+        case: then call `push`. The block must hold this buffer's current held samples.
+        """
+        ok, t0, tl, seq0, _, _, s, na, e, n, tr0, t1, seq1 = row
+        buf = self.buffer
+        newest = buf._held_last if buf._held_n else buf._last_t
+        if not ok or (newest is not None and t0 <= newest):
+            return False
+        last_seq = buf._last_seq
+        if last_seq is not None and buf.period_us and buf._last_t is not None:
+            # ReorderBuffer._is_reboot's counter check (t0 is after everything, see above).
+            steps = (t0 - buf._last_t) / buf.period_us
+            dseq = (seq0 - last_seq) % (1 << 32)
+            if dseq >= 1 << 31:
+                dseq -= 1 << 32
+            if abs(dseq - steps) > max(buf.seq_restart, 0.1 * steps):
+                return False
+        self.samples_in += e - na
+        buf.last_arrival_ns = now_ns
+        # ReorderBuffer._release_upto on the merged rows (sorted here).
+        if not buf.window_us:
+            n = e - s
+        c = s + n
+        if c < e:
+            buf._held, buf._held_n, buf._held_last = b.raw[c * _IMU_SIZE : e * _IMU_SIZE], e - c, tl
+        else:
+            buf._held, buf._held_n, buf._held_last = None, 0, None
+        if n == 0:
+            return None
+        buf._last_t = t1
+        buf._last_seq = seq1
+        # ImuFilter.feed's regular case, on row slices of the block.
+        f: ImuFilter = self.filt  # type: ignore[assignment]
+        p = f._period_us
+        last_t = f._last_t
+        if last_t is None:
+            span, expect = t1 - tr0, n - 1
+        else:
+            span, expect = t1 - last_t, n
+            if not 0.5 * p < tr0 - last_t < 1.5 * p:
+                expect = -1
+        if expect >= 0 and abs(span - expect * p) < 0.5 * p:
+            out = f._f.updateBatch(  # type: ignore[union-attr]
+                b.gyr[s:c], b.acc[s:c], b.mag[s:c] if f.mode9d else None
+            )
+            flag0 = f._flag_next
+            f._flag_next = 0
+            f._last_rec, f._last_i, f._last_t = b.rec, c - 1, t1
+            return (b, s, c, out, flag0, tr0, t1)
+        o = f.feed(b.rec[s:c])
+        return o if o is not None and len(o) else None
 
 
 @dataclass
@@ -537,7 +721,8 @@ class FilterBank:
         after = int(self.reorder_window_s * 1e9) if after_ns is None else after_ns
         out: dict[tuple[str, int], list[Orientations]] = {}
         for key, s in self.streams.items():
-            if s.buffer.pending and now_ns - s.buffer.last_arrival_ns > after:
+            buf = s.buffer
+            if buf._held_n and now_ns - buf.last_arrival_ns > after:
                 o = s.flush()
                 if o:
                     out[key] = o

@@ -71,6 +71,15 @@ def segment_quat(q_es: np.ndarray, q_as: np.ndarray) -> np.ndarray:
     return q
 
 
+def segment_quats(q_es: np.ndarray, q_sa: np.ndarray) -> np.ndarray:
+    """R_EA = R_ES * R_AS⁻¹ row by row, for many sensors' samples at once: q_es (N, 4) sensor
+    -> ENU, q_sa (N, 4) each row's R_AS⁻¹ (the conjugated mount, repeated per sample); returns
+    (N, 4) segment -> ENU with w >= 0. Equal to `segment_quat` to rounding (~1e-16)."""
+    q = quat_mul(q_es, q_sa)
+    np.negative(q, out=q, where=q[:, :1] < 0)
+    return q
+
+
 def segment_batch(
     t_ns: np.ndarray,
     q_es: np.ndarray,

@@ -10,6 +10,7 @@ several workers, only the units of this worker's beds.
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import logging
 import queue
@@ -20,21 +21,30 @@ from typing import Any
 import zenoh
 
 from schemas import keys
-from schemas.batches import ORIENTATION, SEGMENT, decode, encode
 from schemas.config import ClinicConfig, load_clinic_config, parse_clinic_config
 from schemas.errors import KinestreamError
 from schemas.messages import AssignmentReply, CalibrateRequest, SessionCommand, from_bytes
 from services.fusion.engine import (
+    BatchesOut,
     CalibrationOut,
     EventOut,
     FusionEngine,
-    OrientationOut,
-    SegmentOut,
+    Route,
 )
 from services.fusion.settings import FusionSettings
 
 log = logging.getLogger("kinestream.fusion")
 _LEAVES = ("imu", "quat", "euler")
+
+
+def tune_gc() -> None:
+    """Process-wide GC settings for a fusion process, once set up: every full collection
+    rescans all long-lived objects (the imported libraries alone: ~30 ms here), and a pass
+    allocates thousands of short-lived containers; so freeze the start-up heap out of the
+    collector and collect the young generation less often."""
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(50_000, 20, 10)
 
 
 def initial_config(settings: FusionSettings) -> ClinicConfig:
@@ -50,6 +60,7 @@ class FusionEdge:
         self.engine = FusionEngine(initial_config(settings), settings)
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self._pubs: dict[str, zenoh.Publisher] = {}
+        self._route_pubs: dict[Route, tuple[zenoh.Publisher, zenoh.Publisher]] = {}
         self._subs: dict[str, list[Any]] = {}  # unit (or "*") -> subscribers
         self._bed_decls: dict[str, list[Any]] = {}  # bed -> calibrate queryable, command sub
         self._assign_q = session.declare_queryable(
@@ -93,13 +104,7 @@ class FusionEdge:
         what = item[0]
         if what == "data":
             _, key, payload, t_rx = item
-            try:
-                parts = keys.parse(key)
-                kind, data = decode(payload)
-                self.engine.handle(parts["unit"], int(parts["sensor"]), kind, data, now_ns=t_rx)
-            except (KinestreamError, ValueError, KeyError) as err:
-                self.engine.decode_errors += 1
-                log.debug("dropped %s: %s", key, err)
+            self.engine.handle_payload(key, payload, now_ns=t_rx)  # counts what it drops
         elif what == "cal":
             _, bed, query = item
             try:
@@ -131,6 +136,7 @@ class FusionEdge:
             try:
                 config = parse_clinic_config(json.loads(p.to_bytes()), source="assignment request")
                 changed = self.engine.set_config(config, now_ns=time.time_ns())
+                self._route_pubs.clear()  # new routes
                 self._follow_assignment()
                 log.info("assignment replaced; beds changed: %s", sorted(changed) or "none")
                 reply = AssignmentReply(ok=True, config=config)
@@ -140,22 +146,39 @@ class FusionEdge:
         query.drop()
 
     # --- output ----------------------------------------------------------------------------------
+    def publisher(self, key: str) -> zenoh.Publisher:
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = self.session.declare_publisher(key)
+        return pub
+
     def put(self, key: str, payload: bytes) -> None:
         try:
-            pub = self._pubs.get(key)
-            if pub is None:
-                pub = self._pubs[key] = self.session.declare_publisher(key)
-            pub.put(payload)
+            self.publisher(key).put(payload)
         except Exception as err:
             log.warning("publish on %s failed: %s", key, err)
 
+    def _put_batches(self, o: BatchesOut) -> None:
+        """One pass's orientation and segment batches, on publishers looked up per route."""
+        site, pubs = self.site, self._route_pubs
+        for r, op, sp in zip(o.routes, o.orientation, o.segment, strict=True):
+            try:
+                p = pubs.get(r)
+                if p is None:
+                    p = pubs[r] = (
+                        self.publisher(keys.unit_orientation(site, r.unit, r.sensor)),
+                        self.publisher(keys.bed_segment(site, r.bed_id, r.segment)),
+                    )
+                p[0].put(op)
+                p[1].put(sp)
+            except Exception as err:
+                log.warning("publish for %s/%s failed: %s", r.unit, r.sensor, err)
+
     def publish(self) -> None:
         site = self.site
-        for o in self.engine.drain():
-            if isinstance(o, OrientationOut):
-                self.put(keys.unit_orientation(site, o.unit, o.sensor), encode(ORIENTATION, o.data))
-            elif isinstance(o, SegmentOut):
-                self.put(keys.bed_segment(site, o.bed, o.segment), encode(SEGMENT, o.data))
+        for o in self.engine.drain_batches():
+            if isinstance(o, BatchesOut):
+                self._put_batches(o)
             elif isinstance(o, CalibrationOut):
                 payload = o.msg.to_bytes()
                 self.put(keys.bed_calibration(site, o.msg.bed), payload)
@@ -191,6 +214,7 @@ def main(conf: zenoh.Config, settings: FusionSettings, *, stop: threading.Event)
     """Fuse, calibrate and publish until `stop` is set."""
     with zenoh.open(conf) as session:
         edge = FusionEdge(session, settings)
+        tune_gc()
         a = edge.engine.assignment
         print(
             f"fusion: site {settings.site}, worker {settings.worker}/{settings.workers}, "

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import shutil
 import signal
 import subprocess
 import sys
@@ -24,7 +23,7 @@ from schemas.messages import (
     UnitStatus,
 )
 from schemas.recording import BATCH_ENCODING, JSON_ENCODING, open_session, scan
-from tests.conftest import ROOT, kinestream, service_env, stop, wait_for
+from tests.conftest import ROOT, kinestream, rerun_cli, service_env, stop, wait_for
 
 pytestmark = pytest.mark.integration
 SITE = "clinic-a"
@@ -277,7 +276,7 @@ def test_kill_9_then_recover_loses_at_most_one_second(tmp_path, anchor, zsession
     lost_s = sent[-1][0] - sent[len(got) - 1][0] if got else float("inf")
     print(f"kill -9: {len(got)}/{len(sent)} batches recovered, {lost_s:.2f} s lost")
     assert lost_s <= 1.0
-    rerun = shutil.which("rerun")
+    rerun = rerun_cli()
     if rerun is not None:  # the recovered file is whole for viewers too
         chk = subprocess.run(
             [rerun, "mcap", "check", str(path)], capture_output=True, text=True, timeout=60

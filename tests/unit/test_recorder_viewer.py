@@ -3,7 +3,6 @@ and what rerun 0.41 makes of a recorded file."""
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 
 import numpy as np
@@ -19,6 +18,7 @@ from schemas.quat import from_rotation
 from services.recorder import viewer_channels as vc
 from services.recorder.recorder import Recorder
 from services.recorder.settings import RecorderSettings
+from tests.conftest import rerun_cli
 
 RNG = np.random.default_rng(7)
 T0 = 1_765_000_000_000_000_000
@@ -253,7 +253,7 @@ def test_recorded_viewer_channels_decode_with_the_mcap_decoders(tmp_path):
     assert np.hypot(ft.translation.x, ft.translation.y) > 0.1
 
 
-RERUN = shutil.which("rerun")
+RERUN = rerun_cli()
 
 
 @pytest.mark.skipif(RERUN is None, reason="rerun CLI not installed")

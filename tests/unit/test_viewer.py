@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import re
-import shutil
 import subprocess
 from pathlib import Path
 
@@ -15,6 +14,7 @@ from schemas.messages import Analytics, MotionAnalytics
 from schemas.quat import from_rotation
 from services.simulator.core import SimSession, simulate_session
 from services.viewer.core import SEGMENT_LENGTH_M, BedPose, bed_origin, body_turn, heading_from
+from tests.conftest import rerun_cli
 
 T0 = 1_600_000_000_000_000_000  # 2020-09-13: far from the wall clock of any test run
 T0_DATE = "2020-09-13"
@@ -103,7 +103,7 @@ def _entities(stats: str) -> dict[str, int]:
 
 def rrd_stats(path: Path) -> dict[str, int]:
     """Run the rerun CLI on an .rrd file; asserts it is valid; returns entity -> chunks."""
-    rerun = shutil.which("rerun")
+    rerun = rerun_cli()
     assert rerun, "the rerun CLI is installed with rerun-sdk"
     for cmd in (["rrd", "verify"], ["rrd", "stats"]):
         out = subprocess.run(
@@ -167,7 +167,7 @@ def test_scene_writes_a_valid_rrd_on_the_session_clock(sims, tmp_path):
             assert ents.get(e, 0) >= 1, (e, sorted(ents))
     assert not any("/right_" in e for e in ents if e.startswith("/clinic/bed-2/limbs"))
     # Data times are the session clock (2020 here), not the wall clock.
-    rerun = shutil.which("rerun")
+    rerun = rerun_cli()
     dump = subprocess.run(
         [rerun, "rrd", "print", "-vvv", str(path)], capture_output=True, text=True, timeout=60
     ).stdout

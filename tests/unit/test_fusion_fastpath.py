@@ -1,0 +1,304 @@
+"""The engine's vectorised pass locked against the simple per-sensor path it replaces.
+
+A simulated clinic (three units: raw data with reordering, loss, a resync hole, a duplicate and a
+late sample; raw data with a unit reboot and one sensor pausing; device quaternions) goes through
+`FusionEngine` as Zenoh payloads, and through `Reference` beside it: per sensor and batch the
+session clock, `FilterBank.push` and `segment_quat`, exactly the pre-optimisation engine's
+sequence (checked, when this test was written, against the pre-optimisation `FusionEngine`
+itself: the same outputs bit for bit, the same calibrations and events). Orientation outputs
+must be identical, segment quaternions within 1e-12, and every published payload the
+`schemas.batches.encode` of its data; in 9D and 6D.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+import numpy as np
+import pytest
+
+from schemas import keys
+from schemas.batches import (
+    DEVICE_QUAT,
+    FLAG_CALIBRATED,
+    IMU,
+    ORIENTATION,
+    SEGMENT,
+    BatchKind,
+    encode,
+)
+from schemas.config import parse_clinic_config
+from services.fusion.assignment import Assignment, Slot
+from services.fusion.clock import SessionClock
+from services.fusion.engine import CalibrationOut, FusionEngine, OrientationOut, SegmentOut
+from services.fusion.filters import FilterBank, Orientations, cat_records
+from services.fusion.segments import segment_quat
+from services.fusion.settings import FusionSettings
+from services.simulator.core import SimSession, simulate_session
+
+HOST0 = 1_700_000_000_000_000_000
+PASS_NS = 20_000_000
+SITE = "t"
+
+
+class Reference:
+    """The simple path: one sensor at a time, one numpy call chain per batch."""
+
+    def __init__(self, config, settings: FusionSettings) -> None:
+        self.s = settings
+        self.assignment = Assignment(config)
+        self.bank = FilterBank(
+            mode9d=settings.mode == "9d",
+            resync_gap_s=settings.resync_gap_s,
+            reorder_window_s=settings.reorder_window_s,
+        )
+        self.clocks: dict[str, SessionClock] = {}
+        self.mounts: dict[tuple[str, int], np.ndarray] = {}  # calibrated R_AS
+        self.inbox: dict[tuple[str, int], list[tuple[BatchKind, np.ndarray]]] = {}
+        self.arrival: dict[tuple[str, int], int] = {}
+        self.ori: dict[tuple[str, int], list[np.ndarray]] = defaultdict(list)
+        self.seg: dict[tuple[str, str], list[np.ndarray]] = defaultdict(list)
+
+    def handle(self, unit: str, sensor: int, kind: BatchKind, data: np.ndarray, now: int) -> None:
+        if (unit, sensor) in self.assignment.slots:
+            self.inbox.setdefault((unit, sensor), []).append((kind, data))
+            self.arrival[(unit, sensor)] = now
+
+    def tick(self, now: int) -> None:
+        inbox, self.inbox = self.inbox, {}
+        results: list[tuple[Slot, Orientations]] = []
+        for key, parts in inbox.items():
+            slot = self.assignment.slots[key]
+            i = 0
+            while i < len(parts):
+                j = i + 1
+                while (
+                    j < len(parts)
+                    and parts[j][0] is parts[i][0]
+                    and parts[j][1]["t_us"][0] >= parts[j - 1][1]["t_us"][-1] - 1_000_000
+                ):
+                    j += 1
+                data = cat_records([p[1] for p in parts[i:j]])
+                self.run(slot, parts[i][0], data, self.arrival[key], results)
+                i = j
+        self.emit(results)
+        stale = int(max(self.s.reorder_window_s, self.s.stale_flush_s) * 1e9)
+        for key, outs in self.bank.flush_stale(now, after_ns=stale).items():
+            self.emit([(self.assignment.slots[key], o) for o in outs])
+
+    def run(self, slot: Slot, kind: BatchKind, data: np.ndarray, now: int, results: list) -> None:
+        clock = self.clocks.setdefault(
+            slot.unit, SessionClock(window_s=self.s.clock_window_s, slew_s=self.s.clock_slew_s)
+        )
+        jumped = clock.restarts_with(data["t_us"], data["t_host_ns"])
+        if jumped:  # the old epoch is mapped with the old clock first
+            for key in [k for k in self.bank.streams if k[0] == slot.unit]:
+                results += [(self.assignment.slots[key], o) for o in self.bank.flush(*key)]
+            self.emit(results)
+            results.clear()
+        clock.observe(data["t_us"], data["t_host_ns"], jumped=jumped)
+        outs = self.bank.push(slot.unit, slot.sensor, kind, data, now_ns=now)
+        results += [(slot, o) for o in outs]
+
+    def emit(self, results: list[tuple[Slot, Orientations]]) -> None:
+        for slot, o in results:
+            key = (slot.unit, slot.sensor)
+            t_ns = self.clocks[slot.unit].map(o.t_us)
+            ori = np.zeros(len(o), dtype=ORIENTATION.dtype)
+            ori["t_us"], ori["t_ns"], ori["quat"] = o.t_us, t_ns, o.quat
+            ori["bias"], ori["flags"] = o.bias, o.flags
+            self.ori[key].append(ori)
+            cal = self.mounts.get(key)
+            seg = np.zeros(len(o), dtype=SEGMENT.dtype)
+            seg["t_ns"] = t_ns
+            seg["quat"] = segment_quat(o.quat, slot.mount if cal is None else cal)
+            seg["flags"] = o.flags | (FLAG_CALIBRATED if cal is not None else 0)
+            self.seg[(slot.bed, slot.segment)].append(seg)
+
+
+def frames(sim: SimSession, rng: np.random.Generator, *, impair: bool) -> list[int]:
+    """Frame indices in send order: neighbours swapped, holes, a duplicate, a late frame."""
+    order = list(range(sim.n))
+    if impair:
+        for i in rng.choice(np.arange(20, sim.n - 2), size=sim.n // 30, replace=False):
+            order[i], order[i + 1] = order[i + 1], order[i]
+        lost = set(range(300, 303)) | set(range(600, 641))  # filled; a resync (0.68 s)
+        order = [k for k in order if k not in lost]
+        at = order.index(800)
+        order.insert(at + 1, 800)  # a duplicate
+        late = order.index(900)
+        order.insert(late + 10, order.pop(late))  # 10 frames late: older than the window
+    return order
+
+
+def messages(sim, unit: str, *, kind: BatchKind, rng, impair=False, reboot_at=None, pause=None):
+    """[(arrival ns, unit, sensor, kind, batch)] like ingest publishes them."""
+    t_us = sim.t_us.copy()
+    seq = np.arange(sim.n, dtype=np.int64)
+    if reboot_at is not None:  # the unit restarts: clock near zero, seq from 0
+        t_us[reboot_at:] = t_us[reboot_at:] - t_us[reboot_at] + 250_000
+        seq[reboot_at:] -= reboot_at
+    host = HOST0 + (sim.t_s * 1e9).astype(np.int64) + 400_000
+    host += rng.exponential(2e6, sim.n).astype(np.int64)
+    order = frames(sim, rng, impair=impair)
+    out = []
+    k = 0
+    while k < len(order):
+        idx = np.array(order[k : k + int(rng.integers(1, 9))])
+        k += len(idx)
+        arrival = int(host[idx].max())
+        for s in (0, 1):
+            if pause is not None and s == pause[0] and pause[1] <= idx[0] < pause[2]:
+                continue
+            x = kind.empty(len(idx))
+            x["t_us"], x["t_host_ns"], x["seq"] = t_us[idx], arrival, seq[idx] % (1 << 32)
+            if kind is IMU:
+                x["acc"], x["gyr"], x["mag"] = sim.acc[s, idx], sim.gyr[s, idx], sim.mag[s, idx]
+            else:
+                x["quat"] = sim.sensor_quat[s, idx]
+            out.append((arrival, unit, s, kind, x))
+    return out
+
+
+def bed(i: int, unit: str, arm: str) -> dict:
+    return {
+        "id": f"bed-{i}",
+        "patient": f"p-{i}",
+        "sensors": [
+            {"unit": unit, "sensor": 0, "segment": f"{arm}_upper_arm", "mount_deg": [0, 0, 90]},
+            {"unit": unit, "sensor": 1, "segment": f"{arm}_forearm", "mount_deg": [180, 0, 90]},
+        ],
+    }
+
+
+@pytest.fixture(scope="module", params=["9d", "6d"])
+def run(request):
+    rng = np.random.default_rng(5)
+    sims = [
+        simulate_session(seed=61, duration_s=16.0, clock_drift_ppm=80.0),
+        simulate_session(seed=62, duration_s=16.0, clock_drift_ppm=-60.0, arm="left"),
+        simulate_session(seed=63, duration_s=16.0),
+    ]
+    msgs = sorted(
+        messages(sims[0], "ua", kind=IMU, rng=rng, impair=True)
+        + messages(sims[1], "ub", kind=IMU, rng=rng, reboot_at=420, pause=(1, 500, 550))
+        + messages(sims[2], "uc", kind=DEVICE_QUAT, rng=rng),
+        key=lambda m: m[0],
+    )
+    cfg = parse_clinic_config(
+        {"site": SITE, "beds": [bed(1, "ua", "right"), bed(2, "ub", "left"), bed(3, "uc", "right")]}
+    )
+    settings = FusionSettings(site=SITE, mode=request.param)
+    eng, ref = FusionEngine(cfg, settings), Reference(cfg, settings)
+    outs: list = []
+    k = 0
+    for p in range((msgs[-1][0] - HOST0) // PASS_NS + 2):
+        end = HOST0 + (p + 1) * PASS_NS
+        while k < len(msgs) and msgs[k][0] < end:
+            arrival, unit, s, kind, x = msgs[k]
+            key = (keys.unit_imu if kind is IMU else keys.unit_device_quat)(SITE, unit, s)
+            eng.handle_payload(key, encode(kind, x), now_ns=arrival)
+            ref.handle(unit, s, kind, x, arrival)
+            k += 1
+        eng.tick(end)
+        ref.tick(end)
+        drained = eng.drain()
+        outs += drained
+        for o in drained:
+            if isinstance(o, CalibrationOut) and o.msg.ok:
+                for c in o.msg.sensors:
+                    ref.mounts[(c.unit, c.sensor)] = np.array(c.sensor_to_segment)
+    return eng, ref, outs
+
+
+def test_orientation_outputs_are_identical_to_the_simple_path(run) -> None:
+    eng, ref, outs = run
+    got: dict = defaultdict(list)
+    for o in outs:
+        if isinstance(o, OrientationOut):
+            got[(o.unit, o.sensor)].append(o.data)
+    assert set(got) == set(ref.ori) and len(got) == 6
+    for key in got:
+        a, b = np.concatenate(got[key]), np.concatenate(ref.ori[key])
+        assert len(a) > 800, key
+        assert a.tobytes() == b.tobytes(), key  # bit for bit, every field
+    c = eng.bank.counters()
+    # The impairments took the careful paths: late drops, resync, filled steps, the reboot.
+    assert c["late_dropped"] >= 1 and c["resyncs"] >= 2 and c["resets"] >= 2
+    assert eng.bank.streams[("ua", 0)].filt.filled == 3 + 1  # the 3 lost and the late one
+    assert eng.bank.streams[("ua", 0)].buffer.duplicates == 1
+
+
+def test_segment_outputs_match_the_simple_path(run) -> None:
+    _, ref, outs = run
+    got: dict = defaultdict(list)
+    for o in outs:
+        if isinstance(o, SegmentOut):
+            got[(o.bed, o.segment)].append(o.data)
+    assert set(got) == set(ref.seg) and len(got) == 6
+    for key in got:
+        a, b = np.concatenate(got[key]), np.concatenate(ref.seg[key])
+        assert np.array_equal(a["t_ns"], b["t_ns"]) and np.array_equal(a["flags"], b["flags"])
+        assert np.abs(a["quat"] - b["quat"]).max() <= 1e-12, key
+    # Every bed calibrated itself (auto) and its segments say so from then on.
+    cals = [o.msg for o in outs if isinstance(o, CalibrationOut)]
+    assert {c.bed for c in cals if c.ok} == {"bed-1", "bed-2", "bed-3"}
+    for key in got:
+        assert np.concatenate(got[key])["flags"][-50:].min() & FLAG_CALIBRATED, key
+
+
+def test_payloads_are_the_encoded_batches(run) -> None:
+    _, _, outs = run
+    n = 0
+    for o in outs:
+        if isinstance(o, OrientationOut):
+            assert o.payload == encode(ORIENTATION, o.data)
+            n += 1
+        elif isinstance(o, SegmentOut):
+            assert o.payload == encode(SEGMENT, o.data)
+    assert n > 1000
+
+
+def test_payload_input_errors_are_counted_not_raised() -> None:
+    cfg = parse_clinic_config({"site": SITE, "beds": [bed(1, "ua", "right")]})
+    eng = FusionEngine(cfg, FusionSettings(site=SITE))
+    x = IMU.empty(3)
+    good = encode(IMU, x)
+    eng.handle_payload("kinestream/t/unit/ua/0/imu", good[:-1], now_ns=0)  # truncated
+    eng.handle_payload("kinestream/t/unit/ua/x/imu", good, now_ns=0)  # bad sensor chunk
+    eng.handle_payload("not/a/key", good, now_ns=0)
+    wrong_kind = encode(ORIENTATION, ORIENTATION.empty(2))
+    eng.handle_payload("kinestream/t/unit/ua/0/imu", wrong_kind, now_ns=0)
+    assert eng.decode_errors == 4 and eng.samples_in == 0
+    eng.handle_payload("kinestream/t/unit/ua/0/imu", good, now_ns=0)
+    eng.handle_payload("kinestream/t/unit/zz/0/imu", good, now_ns=0)
+    assert eng.samples_in == 3 and eng.unassigned == 3 and eng.decode_errors == 4
+
+
+def test_clock_scalar_observation_equals_the_array_path() -> None:
+    """`observe_row` (with its array fallback) maps exactly like restarts_with + observe, over
+    drift, jitter, two sensors per unit, bucket boundaries and a forward jump."""
+    rng = np.random.default_rng(3)
+    t_us = 7_000_000 + np.rint(np.arange(4000) * 1e6 / 120 * (1 + 90e-6)).astype(np.int64)
+    t_us[3000:] += 3_600_000_000  # the unit clock jumps an hour: `observe_row` declines
+    host = HOST0 + np.arange(4000) * 8_333_333 + 300_000 + rng.exponential(2e6, 4000).astype(int)
+    fast, slow = SessionClock(), SessionClock()
+    paths = {0: 0, 1: 0, None: 0}
+    k = 0
+    while k < len(t_us):
+        j = min(k + int(rng.integers(1, 12)), len(t_us))
+        t, h = t_us[k:j], host[k:j]
+        for _ in (0, 1):  # both sensors of the unit: the same frames
+            y = h - t * 1000
+            i = int(np.argmin(y))
+            c = fast.observe_row(int(t[0]), int(t[-1]), int(y[i]), int(t[i]))
+            paths[c] += 1
+            if c is None:
+                fast.observe(t, h, jumped=fast.restarts_with(t, h))
+            elif c:
+                fast.observe(t, h, jumped=False)
+            slow.observe(t, h, jumped=slow.restarts_with(t, h))
+            assert np.array_equal(fast.map(t), slow.map(t))
+        k = j
+    assert paths[0] > 500 and paths[1] > 5 and paths[None] >= 1
+    assert fast.drift_ppm == slow.drift_ppm
