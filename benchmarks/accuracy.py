@@ -163,7 +163,6 @@ def through_fusion(s: SimSession, *, batch: int = 6, seed: int = 0) -> Result:
     feeds = [imu_batches(s, i, batch=batch, rng=rng) for i in range(2)]
     cal_end: int | None = None
     published: list[np.ndarray] = []
-    next_try = 0
     accepted_ns: int | None = None
     for k in range(len(feeds[0])):
         now = int(max(feeds[i][k]["t_host_ns"].max() for i in range(2)))
@@ -173,7 +172,7 @@ def through_fusion(s: SimSession, *, batch: int = 6, seed: int = 0) -> Result:
         for out in fusion.drain():
             if isinstance(out, CalibrationOut) and out.msg.ok and cal_end is None:
                 live.on_calibration(out.msg)
-                cal_end = out.msg.window_end_ns
+                cal_end = out.msg.t_ns  # from when segments are calibrated
             elif isinstance(out, SegmentOut):
                 # The live pipeline sees everything, as the service does.
                 live.push(out.segment, out.data, now_ns=now)
@@ -182,11 +181,8 @@ def through_fusion(s: SimSession, *, batch: int = 6, seed: int = 0) -> Result:
                     push = aligner.push_proximal if first else aligner.push_distal
                     push(out.data["t_ns"], out.data["quat"], now_ns=now)
         published += [x for _, x in live.process(now_ns=now)]
-        # As the engine does: at once after a repetition, everything every functional_period_s.
-        every = now >= next_try
-        if every:
-            next_try = now + 2_000_000_000
-        if live.try_functional(news_only=not every) and accepted_ns is None:
+        # As the engine does: when a repetition completed.
+        if live.try_functional(news_only=True) and accepted_ns is None:
             accepted_ns = now
     published += [x for _, x in live.process(now_ns=0, flush=True)]
     if cal_end is None:

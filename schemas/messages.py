@@ -93,7 +93,7 @@ class SensorCalibration(Message):
 class Calibration(Message):
     site: str
     bed: str
-    t_ns: int  # session time of the end of the window
+    t_ns: int  # session time from which it applies (the window end, or later when staged)
     ok: bool
     reason: str | None = None  # why it was refused
     method: Literal["static", "functional"] = "static"

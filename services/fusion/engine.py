@@ -110,6 +110,10 @@ class BatchesOut:
         return out
 
 
+AUTO_STEP_NS = 250_000_000  # auto-calibration candidate windows end every 250 ms of session time
+APPLY_DELAY_S = 0.5  # > the data one pass can carry past a window end (20 ms passes)
+
+
 # --- per-sensor recent data (calibration windows) ---------------------------------------------
 # One emitted batch: (newest t_ns, lo, hi, (t_ns, quat, bias), (acc, gyr, mag), off): rows
 # lo..hi-1 of a pass's t_ns (N,) ns, quat (N, 4), bias (N, 3); the raw readings (., 3) of those
@@ -186,7 +190,13 @@ class BedState:
     last_data_ns: int | None = None
     auto_armed: bool = True
     auto_refusal_sent: bool = False
-    next_auto_ns: int = 0
+    # Auto-calibration windows end on a grid in session time (not when a check happens to
+    # run), and an accepted one applies from `window end + APPLY_DELAY_S`, so a replay at any
+    # speed calibrates the same samples as the live session did.
+    auto_grid_ns: int | None = None
+    staged_conj: dict[tuple[str, int], bytes] | None = None
+    staged_mounts: dict[tuple[str, int], np.ndarray] | None = None
+    staged_from_ns: int = 0
     pending: list[Pending] = field(default_factory=list)
 
 
@@ -565,9 +575,21 @@ class FusionEngine:
             conj = [r.conj for r in routes]
         seg = np.empty(n, dtype=SEGMENT.dtype)
         seg["t_ns"] = t_ns
-        q_sa = np.frombuffer(b"".join(conj), dtype=np.float64).reshape(-1, 4)
-        seg["quat"] = segment_quats(quat, rep(q_sa, sz, axis=0))
-        seg["flags"] = flags if cal is None else flags | rep(cal, sz)
+        q_sa = rep(np.frombuffer(b"".join(conj), dtype=np.float64).reshape(-1, 4), sz, axis=0)
+        cal_rows = None if cal is None else rep(cal, sz)
+        for k, r in enumerate(routes):
+            staged = r.bed.staged_conj
+            if staged is not None and r.key in staged:
+                # An auto-calibration staged for a session time: the samples from then on.
+                a, b = starts[k], ends[k]
+                late = t_ns[a:b] >= r.bed.staged_from_ns
+                if late.any():
+                    q_sa[a:b][late] = np.frombuffer(staged[r.key], dtype=np.float64)
+                    if cal_rows is None:
+                        cal_rows = np.zeros(n, dtype=np.uint8)
+                    cal_rows[a:b][late] = FLAG_CALIBRATED
+        seg["quat"] = segment_quats(quat, q_sa)
+        seg["flags"] = flags if cal_rows is None else flags | cal_rows
         o_pay = encode_split(ORIENTATION, ori, ends)
         s_pay = encode_split(SEGMENT, seg, ends)
         self.outbox.append(BatchesOut(routes, o_pay, s_pay))
@@ -577,6 +599,9 @@ class FusionEngine:
             if bed.last_data_ns is None or now_ns - bed.last_data_ns > idle:
                 self._new_session(bid, bed, now_ns)
             bed.last_data_ns = now_ns
+            if bed.auto_grid_ns is None:  # the first window can end auto_window_s in
+                first = min(int(t_ns[starts[k]]) for k, r in enumerate(routes) if r.bed is bed)
+                bed.auto_grid_ns = first + int(self.settings.auto_window_s * 1e9)
         # Calibration rings: views of this pass's arrays (`Ring.add`, inline: once per sensor).
         pass_arrays = (t_ns, quat, bias)
         for r, a, b, last, src, off in zip(
@@ -703,6 +728,8 @@ class FusionEngine:
         so the old calibration is dropped and auto-calibration re-armed."""
         bed.mounts.clear()
         bed.conj.clear()
+        bed.staged_conj = bed.staged_mounts = None
+        bed.auto_grid_ns = None
         bed.calibration = None
         bed.session_start_ns = now_ns
         bed.auto_armed = self.auto
@@ -728,8 +755,9 @@ class FusionEngine:
                 if self._capture_complete(bid, p) or now_ns >= p.deadline_ns:
                     bed.pending.remove(p)
                     self._finish(bid, bed, p.start_ns, p.end_ns, p.trigger, p.token, now_ns)
-            if bed.auto_armed and bed.last_data_ns is not None and now_ns >= bed.next_auto_ns:
-                bed.next_auto_ns = now_ns + 250_000_000  # 4 checks/s are plenty
+            if bed.staged_conj is not None:
+                self._promote_staged(bid, bed)
+            if bed.auto_armed and bed.last_data_ns is not None and bed.auto_grid_ns is not None:
                 self._try_auto(bid, bed, now_ns)
         if now_ns >= self._next_trim_ns:
             self._next_trim_ns = now_ns + 500_000_000  # rings hold seconds: twice a second
@@ -741,12 +769,17 @@ class FusionEngine:
             bid: min(p.start_ns for p in b.pending) for bid, b in self.beds.items() if b.pending
         }
         keep_ns = int(keep_s * 1e9)
+        # Session time, not the wall clock: a replayed session's times lie in the past.
+        newest = max(
+            (r.latest_ns for r in self.rings.values() if r.latest_ns is not None), default=0
+        )
         for key, ring in self.rings.items():
             if ring.latest_ns is None:
                 continue
-            # A sensor that stopped keeps nothing older than 2 x keep_s ago: no window can use
-            # it (the others' data of then is trimmed), and its chunks hold whole pass arrays.
-            keep = max(ring.latest_ns - keep_ns, now_ns - 2 * keep_ns)
+            # A sensor that stopped keeps nothing older than 2 x keep_s before the newest data:
+            # no window can use it (the others' data of then is trimmed), and its chunks hold
+            # whole pass arrays.
+            keep = max(ring.latest_ns - keep_ns, newest - 2 * keep_ns)
             slot = self.assignment.lookup(*key)
             if slot is not None and slot.bed in oldest_pending:
                 keep = min(keep, oldest_pending[slot.bed])
@@ -769,10 +802,22 @@ class FusionEngine:
             latest.append(ring.latest_ns)
         return min(latest) if latest else None
 
+    def _promote_staged(self, bed_id: str, bed: BedState) -> None:
+        """A staged calibration becomes the bed's once every sensor has passed its start."""
+        latest = self._latest_common_ns(bed_id)
+        if latest is not None and latest >= bed.staged_from_ns:
+            bed.mounts, bed.conj = bed.staged_mounts or {}, bed.staged_conj or {}
+            bed.staged_conj = bed.staged_mounts = None
+
     def _try_auto(self, bed_id: str, bed: BedState, now_ns: int) -> None:
-        end = self._latest_common_ns(bed_id)
-        if end is None:
-            return
+        """Evaluate every candidate window (on the session-time grid) the data has reached."""
+        latest = self._latest_common_ns(bed_id)
+        while bed.auto_armed and latest is not None and bed.auto_grid_ns <= latest:
+            end = bed.auto_grid_ns
+            bed.auto_grid_ns += AUTO_STEP_NS
+            self._try_auto_window(bed_id, bed, end, now_ns)
+
+    def _try_auto_window(self, bed_id: str, bed: BedState, end: int, now_ns: int) -> None:
         start = end - int(self.settings.auto_window_s * 1e9)
         settled = max(
             self.rings[(s.unit, s.sensor)].last_resync_ns for s in self.assignment.bed_slots(bed_id)
@@ -782,7 +827,7 @@ class FusionEngine:
         result = self._evaluate(bed_id, start, end, "auto", now_ns)
         if result.ok:
             bed.auto_armed = False
-            self._publish(bed_id, bed, result, None)
+            self._publish(bed_id, bed, result, None, from_ns=end + int(APPLY_DELAY_S * 1e9))
         elif not bed.auto_refusal_sent and not (result.reason or "").startswith(
             ("moved", "gaps", "sensor missing")
         ):
@@ -864,13 +909,29 @@ class FusionEngine:
                 return float(np.median(np.diff(t))) * 1e-9
         return 1 / 60
 
-    def _publish(self, bed_id: str, bed: BedState, msg: Calibration, token: Any) -> None:
+    def _publish(
+        self,
+        bed_id: str,
+        bed: BedState,
+        msg: Calibration,
+        token: Any,
+        *,
+        from_ns: int | None = None,
+    ) -> None:
+        """Apply and announce a calibration: at once, or staged from session time `from_ns`."""
         if msg.ok:
-            bed.mounts = {
+            mounts = {
                 (s.unit, s.sensor): np.array(s.sensor_to_segment, dtype=np.float64)
                 for s in msg.sensors
             }
-            bed.conj = {k: _conj(m) for k, m in bed.mounts.items()}
+            conj = {k: _conj(m) for k, m in mounts.items()}
+            if from_ns is None:
+                bed.mounts, bed.conj = mounts, conj
+                bed.staged_conj = bed.staged_mounts = None
+            else:
+                bed.staged_mounts, bed.staged_conj, bed.staged_from_ns = mounts, conj, from_ns
+                # t_ns says from when segments are calibrated; window_end_ns keeps the window.
+                msg = msg.model_copy(update={"t_ns": from_ns})
             bed.calibration = msg
             bed.auto_armed = False
             detail = ", ".join(f"{s.segment} {s.correction_deg:.1f}°" for s in msg.sensors)

@@ -41,7 +41,7 @@ class Engine:
         self.decode_errors = 0
         self._open: set[str] = set()  # beds with data since their last summary
         self._dirty: set[str] = set()  # beds with samples since the last live analytics
-        self._next = {"analytics": 0, "functional": 0, "health": 0}
+        self._next = {"analytics": 0, "health": 0}
         self._routes: dict[str, tuple[str, str, bool]] = {}  # key -> (bed, segment, mine)
 
     def accepts(self, bed: str) -> bool:
@@ -133,14 +133,12 @@ class Engine:
 
     def _functional(self, *, now_ns: int) -> Out:
         """Functional calibration attempts: every tick for joints that completed a repetition
-        (an accepted estimate goes out at once), every `functional_period_s` for all (which
-        also digests what is still queued). Refusals are logged at debug level only."""
-        every = now_ns >= self._next["functional"]
-        if every:
-            self._next["functional"] = now_ns + int(self.settings.functional_period_s * 1e9)
+        (an accepted estimate goes out at once). Refusals are logged at debug level only."""
+        # Only when a repetition completed (data, not the wall clock), so that a replay at any
+        # speed estimates from the same repetitions and corrects the same samples.
         out: Out = []
         for bed, b in self.beds.items():
-            for cal in b.try_functional(news_only=not every):
+            for cal in b.try_functional(news_only=True):
                 what = "accepted" if cal.ok else "withdrawn (the static frames apply again)"
                 log.info("bed %s: functional calibration %s", bed, what)
                 out.append((keys.bed_calibration(self.site, bed), cal.to_bytes()))

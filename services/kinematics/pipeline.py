@@ -43,6 +43,7 @@ FUNCTIONAL_JOINTS = ("elbow",)  # joints with a functional calibration (flexion 
 RECENT_NS = 1_000_000_000
 RECENT_BATCHES = 64
 REPUBLISH_DEG = 0.25  # a refined estimate replaces the applied one when it moved this much
+APPLY_DELAY_NS = 500_000_000  # an estimate applies this long after its last repetition ended
 
 
 def _moved_deg(a: FunctionalResult, b: FunctionalResult) -> float:
@@ -82,11 +83,30 @@ class JointState:
         use = p.functional and self.joint.name in FUNCTIONAL_JOINTS
         self.functional = FunctionalCalibrator(params=p.functional_params) if use else None
         self.result: FunctionalResult | None = None  # the accepted estimate, if any
+        # The next estimate (None: back to the static frames) and the session time it applies
+        # from: data time, so that a replay at any speed corrects the same samples.
+        self.staged: tuple[FunctionalResult | None, int] | None = None
         self.last_reason: str | None = None  # why the latest attempt was refused
+
+    def stage(self, result: FunctionalResult | None) -> int:
+        """Apply `result` from APPLY_DELAY after the newest completed repetition; returns that
+        session time (ns)."""
+        f = self.functional
+        ends = (
+            [r.t_end_ns for reps in (f.flexion.done, f.pronation.done) for r in reps] if f else []
+        )
+        from_ns = (max(ends) if ends else 0) + APPLY_DELAY_NS
+        self.staged = (result, from_ns)
+        return from_ns
 
     @property
     def correction(self) -> tuple[np.ndarray, np.ndarray] | None:
         return self.result.correction if self.result is not None else None
+
+    @property
+    def latest(self) -> FunctionalResult | None:
+        """The newest accepted estimate, staged or applied."""
+        return self.staged[0] if self.staged is not None else self.result
 
 
 class BedKinematics:
@@ -167,9 +187,22 @@ class BedKinematics:
         q_rel = joint_frame_quat(js.side, relative_quat(a.q_prox, a.q_dist))
         if js.functional is not None and self._calibrated(js):
             js.functional.push(a.t_ns, q_rel)
-        if js.correction is not None:
-            kp, kd = js.correction
-            q_rel = qmul(qmul(qconj(kp), q_rel), kd)
+        n_now = len(a.t_ns)
+        if js.staged is not None:  # samples from the staged time on take the new correction
+            n_now = int(np.searchsorted(a.t_ns, js.staged[1]))
+        parts = []
+        for res, sl in (
+            (js.result, slice(0, n_now)),
+            (js.staged and js.staged[0], slice(n_now, None)),
+        ):
+            q = q_rel[sl]
+            if res is not None and len(q):
+                kp, kd = res.correction
+                q = qmul(qmul(qconj(kp), q), kd)
+            parts.append(q)
+        q_rel = np.concatenate(parts) if js.staged is not None else parts[0]
+        if js.staged is not None and n_now < len(a.t_ns):
+            js.result, js.staged = js.staged[0], None
         angles = motions_from_euler(js.joint, euler(js.joint, q_rel))
         js.analytics.push(a.t_ns, angles)
         self.angles_out += len(a)
@@ -199,21 +232,28 @@ class BedKinematics:
                 if res.reason != js.last_reason:
                     self.refusals.append((js.jid, res.reason or ""))
                 js.last_reason = res.reason
-                if res.not_significant and js.result is not None:
+                if res.not_significant and js.latest is not None:
                     # More movement no longer supports the applied correction: back to the
                     # static frames, and say so. Other refusals (e.g. one odd repetition)
                     # leave the estimate accepted earlier applied.
-                    js.result = None
-                    out.append(self.functional_message(js, withdrawn=res.reason))
+                    from_ns = js.stage(None)
+                    out.append(self.functional_message(js, withdrawn=res.reason, t_ns=from_ns))
                 continue
             js.last_reason = None
-            if js.result is not None and _moved_deg(js.result, res) <= REPUBLISH_DEG:
+            if js.latest is not None and _moved_deg(js.latest, res) <= REPUBLISH_DEG:
                 continue
-            js.result = res
-            out.append(self.functional_message(js))
+            from_ns = js.stage(res)
+            out.append(self.functional_message(js, result=res, t_ns=from_ns))
         return out
 
-    def functional_message(self, js: JointState, *, withdrawn: str | None = None) -> Calibration:
+    def functional_message(
+        self,
+        js: JointState,
+        *,
+        result: FunctionalResult | None = None,
+        withdrawn: str | None = None,
+        t_ns: int | None = None,
+    ) -> Calibration:
         """The accepted estimate as `Calibration(method="functional")`; with `withdrawn` (the
         reason) the static frames apply again: `ok=False`, the static mounts.
 
@@ -227,11 +267,12 @@ class BedKinematics:
         the movement used and there are no sensor entries.
         """
         assert js.functional is not None
-        assert js.result is not None or withdrawn is not None
-        if js.result is None:
+        result = None if withdrawn is not None else (result or js.latest)
+        assert result is not None or withdrawn is not None
+        if result is None:
             ks = {js.proximal: IDENTITY, js.distal: IDENTITY}
         else:
-            ks = {js.proximal: js.result.k_prox, js.distal: js.result.k_dist}
+            ks = {js.proximal: result.k_prox, js.distal: result.k_dist}
         if js.side == "left":
             ks = {seg: qmirror(k) for seg, k in ks.items()}
         sensors: list[SensorCalibration] = []
@@ -257,7 +298,7 @@ class BedKinematics:
         return Calibration(
             site=self.site,
             bed=self.bed,
-            t_ns=js.analytics.last_t_ns,
+            t_ns=js.analytics.last_t_ns if t_ns is None else t_ns,
             ok=withdrawn is None,
             reason=withdrawn,
             method="functional",
@@ -278,7 +319,7 @@ class BedKinematics:
     def _reset_functional(self, segments: set[str]) -> None:
         for js in self.joints.values():
             if js.proximal in segments or js.distal in segments:
-                js.result = None
+                js.result = js.staged = None
                 if js.functional is not None:
                     js.functional = FunctionalCalibrator(params=self.params.functional_params)
 

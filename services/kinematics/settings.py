@@ -22,7 +22,6 @@ class KinematicsSettings(ShardedSettings):
     max_wait_ms: float = Field(250.0, gt=0)  # a distal sample waits this long for the other
     # --- functional calibration (functional.py) ----------------------------------------------
     functional: bool = True
-    functional_period_s: float = Field(2.0, gt=0)  # full re-check period (also per repetition)
     # --- analytics (analytics.py) ------------------------------------------------------------
     analytics_period_s: float = Field(1.0, gt=0)  # live Analytics per joint this often
     idle_summary_s: float = Field(10.0, gt=0)  # no data this long ends the session (summary)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import threading
 import time
@@ -37,8 +38,11 @@ class Tap:
 class Clinic:
     """A simulated clinic (clinic file from the simulator) and its `kinestream run`."""
 
-    def __init__(self, tmp: Path, *, site: str, units: int = 2, seed: int = 3) -> None:
+    def __init__(
+        self, tmp: Path, *, site: str, units: int = 2, seed: int = 3, env: dict | None = None
+    ) -> None:
         self.tmp, self.site, self.units, self.seed = tmp, site, units, seed
+        self.env = {**os.environ, **(env or {})}
         self.udp = free_port(kind=2)  # SOCK_DGRAM
         self.config = tmp / f"{site}.toml"
         self.data = tmp / "data"
@@ -57,6 +61,7 @@ class Clinic:
         self.run = kinestream(
             ["run", "--config", str(self.config), "--data", str(self.data),
              "--connect", anchor, "--log-level", "WARNING", *extra],
+            env=self.env,
         )  # fmt: skip
         return self.run
 

@@ -65,9 +65,15 @@ def _record(clinic: Clinic, *, replay_of: Path | None = None) -> dict:
     return {"raw": raw.snapshot(), "joints": joints.snapshot(), "log": out}
 
 
+# The live functional calibration switches in at a repetition's end, which its detector places
+# to within a sample or two depending on how the stream was batched; the replay check compares
+# the static-calibrated pipeline, which is deterministic in data time.
+STATIC_ONLY = {"KINESTREAM_KINEMATICS_FUNCTIONAL": "false"}
+
+
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory) -> tuple[Clinic, dict]:
-    clinic = Clinic(tmp_path_factory.mktemp("roundtrip"), site="roundtrip", units=2)
+    clinic = Clinic(tmp_path_factory.mktemp("roundtrip"), site="roundtrip", env=STATIC_ONLY)
     return clinic, _record(clinic)
 
 
@@ -118,7 +124,7 @@ def test_joint_angles_are_recorded_and_export_to_csv_exactly(recorded, tmp_path)
 def test_replay_through_a_second_pipeline_reproduces_the_joint_angles(recorded, tmp_path) -> None:
     clinic, _ = recorded
     original = next(f for f in clinic.recordings() if f.parent.name == "bed-1")
-    replica = Clinic(tmp_path, site="replayed", units=2, seed=clinic.seed)
+    replica = Clinic(tmp_path, site="replayed", seed=clinic.seed, env=STATIC_ONLY)
     taps = _record(replica, replay_of=original)
     files = [f for f in replica.recordings() if f.parent.name == "bed-1"]
     assert len(files) == 1, taps["log"]

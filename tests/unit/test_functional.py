@@ -281,7 +281,7 @@ def test_simulated_session_ideal_orientations(arm: str) -> None:
 
 def test_pipeline_learns_only_from_calibrated_frames_and_applies_the_estimate() -> None:
     from schemas.batches import FLAG_CALIBRATED, SEGMENT
-    from services.kinematics.pipeline import BedKinematics
+    from services.kinematics.pipeline import APPLY_DELAY_NS, BedKinematics
 
     t, r, flex, pron = protocol()
     c = Rotation.from_euler("y", 4, degrees=True)
@@ -309,7 +309,12 @@ def test_pipeline_learns_only_from_calibrated_frames_and_applies_the_estimate() 
     t0 = int(t[-1]) + 10**9
     feed(bed, FLAG_CALIBRATED, t0)
     (cal,) = bed.try_functional()
-    assert cal.method == "functional" and cal.ok and cal.t_ns == t0 + int(t[-1])
+    js = bed.joints["right_elbow"]
+    f = js.functional
+    last_rep_end = max(r.t_end_ns for reps in (f.flexion.done, f.pronation.done) for r in reps)
+    # It applies from half a second after the last repetition it learnt from (data time).
+    assert cal.method == "functional" and cal.ok
+    assert cal.t_ns == last_rep_end + APPLY_DELAY_NS
     assert bed.try_functional() == []  # unchanged: not published again
     out = feed(bed, FLAG_CALIBRATED, 2 * t0)  # the correction now applies
     np.testing.assert_allclose(np.rad2deg(out["angles"][:, 0]), flex, atol=1e-6)
@@ -349,7 +354,7 @@ def test_engine_publishes_the_early_estimate_at_once_and_refusals_only_at_debug(
     c = Rotation.from_euler("y", 4, degrees=True)
     q = measured(r, c, c)
     # The periodic attempt is far away: only a completed repetition triggers one.
-    eng = Engine(KinematicsSettings(site="s", functional_period_s=600.0))
+    eng = Engine(KinematicsSettings(site="s"))
     cals: list[tuple[int, Calibration]] = []
     caplog.set_level(logging.DEBUG, logger="kinestream.kinematics")
     for batches in segment_feed(t, q, flags=FLAG_CALIBRATED):

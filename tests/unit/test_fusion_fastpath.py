@@ -53,7 +53,8 @@ class Reference:
             reorder_window_s=settings.reorder_window_s,
         )
         self.clocks: dict[str, SessionClock] = {}
-        self.mounts: dict[tuple[str, int], np.ndarray] = {}  # calibrated R_AS
+        # calibrated R_AS and the session time it applies from
+        self.mounts: dict[tuple[str, int], tuple[np.ndarray, int]] = {}
         self.inbox: dict[tuple[str, int], list[tuple[BatchKind, np.ndarray]]] = {}
         self.arrival: dict[tuple[str, int], int] = {}
         self.ori: dict[tuple[str, int], list[np.ndarray]] = defaultdict(list)
@@ -108,11 +109,15 @@ class Reference:
             ori["t_us"], ori["t_ns"], ori["quat"] = o.t_us, t_ns, o.quat
             ori["bias"], ori["flags"] = o.bias, o.flags
             self.ori[key].append(ori)
-            cal = self.mounts.get(key)
             seg = np.zeros(len(o), dtype=SEGMENT.dtype)
             seg["t_ns"] = t_ns
-            seg["quat"] = segment_quat(o.quat, slot.mount if cal is None else cal)
-            seg["flags"] = o.flags | (FLAG_CALIBRATED if cal is not None else 0)
+            seg["quat"] = segment_quat(o.quat, slot.mount)
+            seg["flags"] = o.flags
+            if key in self.mounts:  # calibrated from the message's t_ns on
+                mount, from_ns = self.mounts[key]
+                late = t_ns >= from_ns
+                seg["quat"][late] = segment_quat(o.quat[late], mount)
+                seg["flags"][late] |= FLAG_CALIBRATED
             self.seg[(slot.bed, slot.segment)].append(seg)
 
 
@@ -207,7 +212,7 @@ def run(request):
         for o in drained:
             if isinstance(o, CalibrationOut) and o.msg.ok:
                 for c in o.msg.sensors:
-                    ref.mounts[(c.unit, c.sensor)] = np.array(c.sensor_to_segment)
+                    ref.mounts[(c.unit, c.sensor)] = (np.array(c.sensor_to_segment), o.msg.t_ns)
     return eng, ref, outs
 
 
