@@ -114,7 +114,11 @@ def run(args: argparse.Namespace) -> int:
 
     print(f"[2/5] starting ingest, fusion, kinematics and recorder (Zenoh peers via {anchor})")
     pipeline = Pipeline(
-        config=cfg, data=out / "data", zenoh=ZenohSettings(connect=[anchor]), host_anchor=True
+        config=cfg,
+        data=out / "data",
+        zenoh=ZenohSettings(connect=[anchor]),
+        host_anchor=True,
+        log_level=args.log_level,  # the services' INFO lines would drown the progress
     )
     stop = install_stop_handlers()
     pipeline.start()
