@@ -802,6 +802,23 @@ class FusionEngine:
             latest.append(ring.latest_ns)
         return min(latest) if latest else None
 
+    def restore(self, calibration: Calibration, *, last_data_ns: int) -> bool:
+        """Re-apply a calibration saved by a previous process of this session (state.py);
+        refused unless every sensor still sits where the calibration says, with that mount."""
+        bed = self.beds.get(calibration.bed)
+        slots = {(s.unit, s.sensor): s for s in self.assignment.bed_slots(calibration.bed)}
+        if bed is None or not calibration.ok or len(slots) != len(calibration.sensors):
+            return False
+        for c in calibration.sensors:
+            slot = slots.get((c.unit, c.sensor))
+            if slot is None or slot.segment != c.segment:
+                return False
+            if np.abs(np.abs(np.dot(slot.mount, c.mount_nominal)) - 1.0) > 1e-9:
+                return False
+        self._publish(calibration.bed, bed, calibration, None)
+        bed.last_data_ns = last_data_ns  # the session goes on: its next data is no new session
+        return True
+
     def _promote_staged(self, bed_id: str, bed: BedState) -> None:
         """A staged calibration becomes the bed's once every sensor has passed its start."""
         latest = self._latest_common_ns(bed_id)

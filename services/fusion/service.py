@@ -24,6 +24,7 @@ from schemas import keys
 from schemas.config import ClinicConfig, load_clinic_config, parse_clinic_config
 from schemas.errors import KinestreamError
 from schemas.messages import AssignmentReply, CalibrateRequest, SessionCommand, from_bytes
+from services.fusion import state
 from services.fusion.engine import (
     BatchesOut,
     CalibrationOut,
@@ -196,6 +197,32 @@ class FusionEdge:
             elif isinstance(o, EventOut):
                 self.put(keys.bed_event(site, o.msg.bed), o.msg.to_bytes())
 
+    def restore_state(self) -> None:
+        d = self.settings.state_dir
+        if d is None:
+            return
+        for bed in list(self.engine.beds):
+            saved = state.load(
+                d, site=self.site, bed=bed, now_ns=time.time_ns(),
+                max_pause_s=self.settings.session_idle_s,
+            )  # fmt: skip
+            if saved is not None and self.engine.restore(saved[0], last_data_ns=saved[1]):
+                log.info("bed %s: calibration restored from %s", bed, d)
+
+    def save_state(self) -> None:
+        d = self.settings.state_dir
+        if d is None:
+            return
+        for bed_id, bed in self.engine.beds.items():
+            if bed.calibration is not None and bed.calibration.ok and bed.last_data_ns:
+                try:
+                    state.save(
+                        d, site=self.site, bed=bed_id, calibration=bed.calibration,
+                        last_data_ns=bed.last_data_ns,
+                    )  # fmt: skip
+                except OSError as err:
+                    log.warning("cannot save calibration state in %s: %s", d, err)
+
     def report(self) -> None:
         h = self.engine.health(time.time_ns())
         self.put(keys.health(self.site, "fusion", self.settings.instance), h.to_bytes())
@@ -214,6 +241,7 @@ def main(conf: zenoh.Config, settings: FusionSettings, *, stop: threading.Event)
     """Fuse, calibrate and publish until `stop` is set."""
     with zenoh.open(conf) as session:
         edge = FusionEdge(session, settings)
+        edge.restore_state()
         tune_gc()
         a = edge.engine.assignment
         print(
@@ -245,6 +273,7 @@ def main(conf: zenoh.Config, settings: FusionSettings, *, stop: threading.Event)
             if now >= next_health:
                 next_health = now + settings.health_interval_s
                 edge.report()
+                edge.save_state()
         edge.report()
         edge.close()
     return 0

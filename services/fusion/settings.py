@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import ClassVar, Literal
 
 from pydantic import Field, model_validator
@@ -36,6 +37,8 @@ class FusionSettings(ShardedSettings):
     max_tilt_deg: float = Field(45.0, gt=0, le=90)  # reference segment's Y axis vs. vertical
     recent_s: float = Field(1.0, ge=0)  # a command may use a still window ending this recently
     session_idle_s: float = Field(5.0, gt=0)  # no data this long: the next data is a new session
+    # Calibrations kept here survive a restart of this process within a session (state.py).
+    state_dir: Path | None = None
     health_interval_s: float = Field(1.0, gt=0)
 
     @model_validator(mode="after")

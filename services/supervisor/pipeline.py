@@ -65,6 +65,8 @@ class Pipeline:
                 "KINESTREAM_FUSION_WORKER": str(w),
             }
             wenv["KINESTREAM_FUSION_INSTANCE"] = str(w)
+            # A restarted fusion picks its beds' calibrations back up (services/fusion/state.py).
+            wenv["KINESTREAM_FUSION_STATE_DIR"] = str(self.data / ".state")
             self.children.append(Child(f"fusion-{w}", ["fusion", *cfg], _env(zenoh, wenv)))
         for w in range(kinematics_workers):
             wenv = {

@@ -57,16 +57,23 @@ class Arrivals:
 
     def __init__(self, session, key_expr: str) -> None:
         self.times: list[float] = []
+        self.calibrated: list[bool] = []  # every sample of the batch carries FLAG_CALIBRATED
         self._lock = threading.Lock()
         self._sub = session.declare_subscriber(key_expr, self._on)
 
-    def _on(self, _sample) -> None:
+    def _on(self, sample) -> None:
+        _, seg = batches.decode(sample.payload.to_bytes(), expect=batches.SEGMENT)
         with self._lock:
             self.times.append(time.monotonic())
+            self.calibrated.append(bool(np.all(seg["flags"] & batches.FLAG_CALIBRATED)))
 
     def after(self, t: float) -> list[float]:
         with self._lock:
             return [x for x in self.times if x > t]
+
+    def calibrated_after(self, t: float) -> list[bool]:
+        with self._lock:
+            return [c for x, c in zip(self.times, self.calibrated, strict=True) if x > t]
 
 
 def test_run_restarts_a_killed_fusion_and_sigint_leaves_no_process(tmp_path) -> None:
@@ -90,6 +97,8 @@ def test_run_restarts_a_killed_fusion_and_sigint_leaves_no_process(tmp_path) -> 
             stdout=subprocess.DEVNULL,
         )
         assert wait_until(lambda: len(segments.after(0)) > 50, 20), "no segment data"
+        # Killed after the auto-calibration (5 s static pose) and a state save (every second).
+        assert wait_until(lambda: any(segments.calibrated_after(0)), 20), "never calibrated"
         time.sleep(2.0)
         fusion = next(p for p, c in kids.items() if " fusion " in f"{c} ")
         t_kill = time.monotonic()
@@ -99,6 +108,8 @@ def test_run_restarts_a_killed_fusion_and_sigint_leaves_no_process(tmp_path) -> 
         back_after_s = segments.after(t_kill + 0.1)[0] - t_kill
         print(f"fusion killed; segment data again after {back_after_s:.2f} s")
         assert back_after_s < 2.0
+        # The restarted fusion kept the session's calibration (no new still pose needed).
+        assert all(segments.calibrated_after(t_kill + 0.1)[:20])
         new = children_of(run.pid)
         assert fusion not in new and len(new) == 4
         sim.wait(timeout=60)

@@ -1,0 +1,72 @@
+"""A restarted fusion keeps a running session's calibration, and only then."""
+
+from __future__ import annotations
+
+import time
+
+from schemas.config import parse_clinic_config
+from schemas.messages import Calibration, SensorCalibration
+from services.fusion import state
+from services.fusion.engine import FusionEngine
+from services.fusion.segments import mount_quat
+from services.fusion.settings import FusionSettings
+
+CONFIG = {
+    "site": "s",
+    "beds": [
+        {
+            "id": "bed-1",
+            "patient": "p-1",
+            "sensors": [
+                {"unit": "u", "sensor": 0, "segment": "right_upper_arm", "mount_deg": [0, 0, 90]},
+                {"unit": "u", "sensor": 1, "segment": "right_forearm", "mount_deg": [180, 0, 90]},
+            ],
+        }
+    ],
+}
+
+
+def _calibration(mounts: tuple = ((0, 0, 90), (180, 0, 90))) -> Calibration:
+    eye = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    sensors = [
+        SensorCalibration(
+            unit="u",
+            sensor=i,
+            segment=seg,
+            mount_nominal=tuple(mount_quat(m)),
+            sensor_to_segment=(1.0, 0.0, 0.0, 0.0),
+            correction_deg=3.0,
+            acc_mean=(0.0, 9.8, 0.0),
+            mag_mean=(0.0, 20.0, -40.0),
+            basis=eye,
+            m_matrix=eye,
+            gyr_norm_max=0.01,
+            acc_std_max=0.01,
+        )
+        for i, (seg, m) in enumerate(zip(("right_upper_arm", "right_forearm"), mounts, strict=True))
+    ]
+    return Calibration(site="s", bed="bed-1", t_ns=5, ok=True, sensors=sensors)
+
+
+def test_saved_calibration_comes_back_only_while_the_session_goes_on(tmp_path) -> None:
+    now = time.time_ns()
+    state.save(tmp_path, site="s", bed="bed-1", calibration=_calibration(), last_data_ns=now)
+    got = state.load(tmp_path, site="s", bed="bed-1", now_ns=now + 2 * 10**9, max_pause_s=5.0)
+    assert got is not None and got[0] == _calibration() and got[1] == now
+    # A pause longer than a session's idle time: a new session, the sensors may have moved.
+    assert (
+        state.load(tmp_path, site="s", bed="bed-1", now_ns=now + 6 * 10**9, max_pause_s=5) is None
+    )
+    assert state.load(tmp_path, site="s", bed="bed-2", now_ns=now, max_pause_s=5) is None
+    (tmp_path / "s" / "bed-1.json").write_text("{not json")
+    assert state.load(tmp_path, site="s", bed="bed-1", now_ns=now, max_pause_s=5) is None
+
+
+def test_engine_restores_only_a_calibration_that_matches_the_assignment() -> None:
+    engine = FusionEngine(parse_clinic_config(CONFIG), FusionSettings(site="s"))
+    assert not engine.restore(_calibration(mounts=((0, 0, 0), (180, 0, 90))), last_data_ns=1)
+    assert engine.beds["bed-1"].calibration is None
+    assert engine.restore(_calibration(), last_data_ns=1)
+    bed = engine.beds["bed-1"]
+    assert bed.calibration is not None and set(bed.mounts) == {("u", 0), ("u", 1)}
+    assert bed.last_data_ns == 1
