@@ -46,6 +46,14 @@ REPUBLISH_DEG = 0.25  # a refined estimate replaces the applied one when it move
 APPLY_DELAY_NS = 500_000_000  # an estimate applies this long after its last repetition ended
 
 
+def _corrected(q_rel: np.ndarray, result: FunctionalResult | None) -> np.ndarray:
+    """Relative orientations (N, 4) in the functional joint frame K_p⁻¹ q K_d (or as they are)."""
+    if result is None or not len(q_rel):
+        return q_rel
+    kp, kd = result.correction
+    return qmul(qmul(qconj(kp), q_rel), kd)
+
+
 def _moved_deg(a: FunctionalResult, b: FunctionalResult) -> float:
     """Largest angle between the corrections of two estimates, degrees."""
     d = [qangle(qmul(qconj(x), y)) for x, y in ((a.k_prox, b.k_prox), (a.k_dist, b.k_dist))]
@@ -98,10 +106,6 @@ class JointState:
         from_ns = (max(ends) if ends else 0) + APPLY_DELAY_NS
         self.staged = (result, from_ns)
         return from_ns
-
-    @property
-    def correction(self) -> tuple[np.ndarray, np.ndarray] | None:
-        return self.result.correction if self.result is not None else None
 
     @property
     def latest(self) -> FunctionalResult | None:
@@ -187,22 +191,16 @@ class BedKinematics:
         q_rel = joint_frame_quat(js.side, relative_quat(a.q_prox, a.q_dist))
         if js.functional is not None and self._calibrated(js):
             js.functional.push(a.t_ns, q_rel)
-        n_now = len(a.t_ns)
-        if js.staged is not None:  # samples from the staged time on take the new correction
-            n_now = int(np.searchsorted(a.t_ns, js.staged[1]))
-        parts = []
-        for res, sl in (
-            (js.result, slice(0, n_now)),
-            (js.staged and js.staged[0], slice(n_now, None)),
-        ):
-            q = q_rel[sl]
-            if res is not None and len(q):
-                kp, kd = res.correction
-                q = qmul(qmul(qconj(kp), q), kd)
-            parts.append(q)
-        q_rel = np.concatenate(parts) if js.staged is not None else parts[0]
-        if js.staged is not None and n_now < len(a.t_ns):
-            js.result, js.staged = js.staged[0], None
+        if js.staged is None:
+            q_rel = _corrected(q_rel, js.result)
+        else:  # samples from the staged time on take the new correction
+            new, from_ns = js.staged
+            cut = int(np.searchsorted(a.t_ns, from_ns))
+            q_rel = np.concatenate(
+                [_corrected(q_rel[:cut], js.result), _corrected(q_rel[cut:], new)]
+            )
+            if cut < len(a.t_ns):
+                js.result, js.staged = new, None
         angles = motions_from_euler(js.joint, euler(js.joint, q_rel))
         js.analytics.push(a.t_ns, angles)
         self.angles_out += len(a)

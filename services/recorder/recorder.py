@@ -554,16 +554,14 @@ class Recorder:
         except SessionWriteError as err:
             self._failed(s, err)
             return
-        ev = SessionEvent(
-            site=self.site,
-            bed=a.bed,
-            t_ns=start_ns,
-            kind="start",
-            session_id=a.session_id,
-            detail=f"trigger={a.trigger}",
-        )
-        self._announce(s, keys.bed_event(self.site, a.bed), ev)
+        self._announce_event(s, "start", start_ns, f"trigger={a.trigger}")
         log.info("bed %s: session %s started (%s) -> %s", a.bed, a.session_id, a.trigger, path)
+
+    def _announce_event(self, s: Session, kind: str, t_ns: int, detail: str) -> None:
+        ev = SessionEvent(
+            site=self.site, bed=s.bed, t_ns=t_ns, kind=kind, session_id=s.session_id, detail=detail
+        )
+        self._announce(s, keys.bed_event(self.site, s.bed), ev)
 
     def _announce(self, s: Session, key: str, msg: Message) -> None:
         """Write one of the recorder's own messages into the session and publish it."""
@@ -646,15 +644,7 @@ class Recorder:
             return
         source = "kinematics" if s.summary_seen else "recorder"
         try:
-            ev = SessionEvent(
-                site=self.site,
-                bed=s.bed,
-                t_ns=end_ns,
-                kind="stop",
-                session_id=s.session_id,
-                detail=f"reason={a.reason}",
-            )
-            self._announce(s, keys.bed_event(self.site, s.bed), ev)
+            self._announce_event(s, "stop", end_ns, f"reason={a.reason}")
             if not s.summary_seen:
                 self._announce(s, keys.bed_summary(self.site, s.bed), self._summary(s, end_ns))
             w.metadata(
