@@ -113,7 +113,9 @@ def test_joint_angles_are_recorded_and_export_to_csv_exactly(recorded, tmp_path)
         header, table = read_csv(out.read_text())
         side, joint = split_joint_id(keys.parse(topic)["name"])
         assert header[0] == "t_s"
-        t0 = int(session.start_ns())
+        # The session start: the recorder's, or the first sample if that is earlier (a sample's
+        # session time is its estimated sampling instant, before it reached the recorder).
+        t0 = min(int(session.start_ns()), int(arr["t_ns"][0]))
         np.testing.assert_allclose(table[:, 0], (arr["t_ns"] - t0) * 1e-9, atol=1e-6)
         for k, column in enumerate(joint.columns(side)):
             np.testing.assert_allclose(
