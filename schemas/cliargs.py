@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
+import signal
+import threading
 from typing import Any
 
 from schemas.settings import load_settings
@@ -42,3 +45,24 @@ def setup_logging(args: argparse.Namespace) -> None:
 def flags(args: argparse.Namespace, *names: str) -> dict[str, Any]:
     """The given argparse values as settings keyword arguments (dashes to underscores)."""
     return {n: getattr(args, n, None) for n in names}
+
+
+def stop_on_signals(*, grace_s: float = 5.0) -> threading.Event:
+    """An event that SIGINT and SIGTERM set; call from the main thread before any work.
+
+    From the first signal the process has `grace_s` to finish: past that, every thread's
+    traceback goes to stderr and the process exits with 1. A shutdown must never hang (a
+    Zenoh close that did not return was seen once in CI); the traceback says where it was.
+    SIGUSR1 dumps the tracebacks at any time, even with the interpreter stuck in native code.
+    """
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        if not stop.is_set():
+            faulthandler.dump_traceback_later(grace_s, exit=True)
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+    return stop

@@ -97,7 +97,7 @@ def cli(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
     )
 
 
-def stop(proc: subprocess.Popen, timeout: float = 10.0) -> str:
+def stop(proc: subprocess.Popen, timeout: float = 30.0) -> str:
     """SIGINT then wait; returns the output. Kills if it does not stop in time."""
     import signal
 
@@ -107,7 +107,9 @@ def stop(proc: subprocess.Popen, timeout: float = 10.0) -> str:
         out, _ = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
         proc.kill()
-        out, _ = proc.communicate()
+        # Its children hold the pipe until they exit too (they get SIGTERM when it dies).
+        out, _ = proc.communicate(timeout=30)
+        raise AssertionError(f"did not stop within {timeout:.0f} s of SIGINT:\n{out}") from None
     return out or ""
 
 

@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import signal
-import threading
 
-from schemas.cliargs import add_common_arguments, flags, setup_logging, zenoh_settings
+from schemas.cliargs import (
+    add_common_arguments,
+    flags,
+    setup_logging,
+    stop_on_signals,
+    zenoh_settings,
+)
 from schemas.settings import load_settings
 from schemas.transport import zenoh_config
 from services.fusion.service import main
@@ -48,7 +52,5 @@ def run(args: argparse.Namespace) -> int:
         **flags(args, "site", "instance", "workers", "worker", "auto_calibrate", "resync_gap_s"),
     )
     conf = zenoh_config(zenoh_settings(args))
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals(grace_s=5.0)
     return main(conf, settings, stop=stop)

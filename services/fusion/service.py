@@ -275,5 +275,6 @@ def main(conf: zenoh.Config, settings: FusionSettings, *, stop: threading.Event)
                 edge.report()
                 edge.save_state()
         edge.report()
+        edge.save_state()  # a restart right after a stop keeps the beds' calibrations
         edge.close()
     return 0

@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import argparse
 
-from schemas.cliargs import add_common_arguments, flags, setup_logging, zenoh_settings
+from schemas.cliargs import (
+    add_common_arguments,
+    flags,
+    setup_logging,
+    stop_on_signals,
+    zenoh_settings,
+)
 from schemas.settings import load_settings
 from schemas.transport import zenoh_config
 from services.recorder.settings import RecorderSettings
@@ -48,4 +54,6 @@ def run(args: argparse.Namespace) -> int:
             "imu_viewer_decimation",
         ),
     )
-    return main(zenoh_config(zenoh_settings(args)), settings)
+    # Closing files takes well under a second; the grace covers a large last chunk on a slow disk.
+    stop = stop_on_signals(grace_s=20.0)
+    return main(zenoh_config(zenoh_settings(args)), settings, stop=stop)

@@ -7,7 +7,6 @@ Zenoh callbacks only append (key, payload, receive time) to a deque; the loop dr
 from __future__ import annotations
 
 import logging
-import signal
 import threading
 import time
 from collections import deque
@@ -71,9 +70,6 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
     def on_sample(sample) -> None:
         queue.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
     with zenoh.open(conf) as session:
         sub = session.declare_subscriber(keys.site_all(settings.site), on_sample)
         remote = zenoh.Locality.REMOTE  # not back into our own subscriber
@@ -122,10 +118,11 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
                 rec.publish(health_key, _health(rec, settings, len(queue)).to_bytes())
             if not n:
                 stop.wait(0.005)
-        sub.undeclare()
+        # Files first: whatever happens to the session afterwards, they are complete.
         while queue:
             rec.handle(*queue.popleft())
         rec.close("shutdown")
+        sub.undeclare()
     for path, n, reason in rec.closed_files:
         print(f"recorded {n} messages -> {path} ({reason})", flush=True)
     for err in rec.errors[:20]:

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
-import signal
-import threading
 from pathlib import Path
 
-from schemas.cliargs import add_common_arguments, setup_logging, zenoh_settings
+from schemas.cliargs import add_common_arguments, setup_logging, stop_on_signals, zenoh_settings
 from schemas.config import load_clinic_config
-from services.supervisor.pipeline import Pipeline
+from services.supervisor.pipeline import STOP_GRACE_S, Pipeline
 
 log = logging.getLogger("kinestream.run")
 
@@ -22,13 +21,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--fusion-workers", type=int, default=1, help="fusion processes sharing the beds"
     )
     p.add_argument("--kinematics-workers", type=int, default=1, help="kinematics processes")
-
-
-def install_stop_handlers() -> threading.Event:
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    return stop
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
         kinematics_workers=args.kinematics_workers,
         log_level=args.log_level,
     )
-    stop = install_stop_handlers()
+    stop = stop_on_signals(grace_s=STOP_GRACE_S)
     pipeline.start()
     log.info(
         "site %s: %d bed(s); recording to %s; Ctrl-C stops",
@@ -57,5 +49,6 @@ def run(args: argparse.Namespace) -> int:
             pipeline.poll()
     finally:
         pipeline.stop()
+        faulthandler.cancel_dump_traceback_later()
         log.info("stopped; recordings are under %s", Path(args.data) / clinic.site)
     return 0

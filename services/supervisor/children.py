@@ -82,13 +82,17 @@ class Child:
             return False
 
 
-def stop_all(children: list[Child], *, timeout_s: float = 10.0) -> None:
-    """SIGINT each child in order (data sources first, recorder last), then SIGKILL stragglers."""
+def stop_stage(children: list[Child], *, timeout_s: float) -> None:
+    """SIGINT the children together; SIGKILL any still running after `timeout_s`."""
     for c in children:
         c.restart_at = None
         c.gave_up = True
         c.signal(signal.SIGINT)
-        if not c.wait(timeout_s):
-            log.warning("%s did not stop in %.0f s; killing it", c.name, timeout_s)
+    deadline = time.monotonic() + timeout_s
+    for c in children:
+        if not c.wait(deadline - time.monotonic()):
+            log.warning("%s did not stop in %.0f s; its threads, then kill", c.name, timeout_s)
+            c.signal(signal.SIGUSR1)  # schemas.cliargs.stop_on_signals: tracebacks to stderr
+            time.sleep(0.3)
             c.signal(signal.SIGKILL)
             c.wait(2.0)

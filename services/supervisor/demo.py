@@ -8,6 +8,7 @@ disturbs a real `kinestream run` on the same machine.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 import socket
 import subprocess
@@ -19,12 +20,12 @@ from pathlib import Path
 import numpy as np
 
 from schemas import batches, keys
+from schemas.cliargs import stop_on_signals
 from schemas.config import load_clinic_config
 from schemas.joints import split_joint_id
 from schemas.messages import Analytics, SessionCommand, from_bytes
 from schemas.transport import ZenohSettings, open_session
-from services.supervisor.app import install_stop_handlers
-from services.supervisor.pipeline import Pipeline
+from services.supervisor.pipeline import STOP_GRACE_S, Pipeline
 
 log = logging.getLogger("kinestream.demo")
 SERVICES = ("ingest", "fusion", "kinematics")
@@ -120,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
         host_anchor=True,
         log_level=args.log_level,  # the services' INFO lines would drown the progress
     )
-    stop = install_stop_handlers()
+    stop = stop_on_signals(grace_s=STOP_GRACE_S)
     pipeline.start()
     progress = Progress()
     watcher = open_session(ZenohSettings(connect=[anchor]))
@@ -157,6 +158,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         watcher.close()
         pipeline.stop()
+        faulthandler.cancel_dump_traceback_later()  # the exports and reports take their time
 
     files = sorted((out / "data").rglob("*.mcap"))
     print(f"[4/5] {len(files)} recording(s); exporting CSV and writing reports", flush=True)

@@ -8,9 +8,13 @@ import time
 from pathlib import Path
 
 from schemas.transport import DEFAULT_ANCHOR, ZenohSettings, open_session
-from services.supervisor.children import Child, stop_all
+from services.supervisor.children import Child, stop_stage
 
 log = logging.getLogger("kinestream.run")
+# (service, s): the order and backstop timeouts of `Pipeline.stop`.
+STOP_STAGES = (("ingest", 8.0), ("fusion", 8.0), ("kinematics", 8.0), ("recorder", 25.0))
+# What a supervisor allows itself to stop, all stages included.
+STOP_GRACE_S = sum(t + 2.0 for _, t in STOP_STAGES) + 5.0
 
 
 def _env(zenoh: ZenohSettings, extra: dict[str, str]) -> dict[str, str]:
@@ -99,9 +103,14 @@ class Pipeline:
     def child(self, name: str) -> Child:
         return next(c for c in self.children if c.name == name)
 
-    def stop(self, *, timeout_s: float = 15.0) -> None:
-        # Sources first so that the recorder sees the last data before it closes its files.
-        stop_all(self.children, timeout_s=timeout_s)
+    def stop(self) -> None:
+        # Stage by stage, sources first, so that the recorder sees the last data before it
+        # closes its files. Each service exits by itself within its grace (5 s, recorder 20 s:
+        # schemas.cliargs.stop_on_signals); the stage timeouts are a backstop above those.
+        for prefix, timeout_s in STOP_STAGES:
+            stop_stage(
+                [c for c in self.children if c.name.split("-")[0] == prefix], timeout_s=timeout_s
+            )
         if self._anchor is not None:
             self._anchor.close()
             self._anchor = None

@@ -9,11 +9,15 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
-import threading
 
-from schemas.cliargs import add_common_arguments, flags, setup_logging, zenoh_settings
+from schemas.cliargs import (
+    add_common_arguments,
+    flags,
+    setup_logging,
+    stop_on_signals,
+    zenoh_settings,
+)
 from schemas.config import load_clinic_config
 from schemas.settings import load_settings
 from schemas.transport import zenoh_config
@@ -99,9 +103,7 @@ def run(args: argparse.Namespace) -> int:
     scene = Scene(rec, patients=patients, single=settings.bed is not None)
     for b in beds:
         scene.bed(b)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals(grace_s=15.0)  # rerun flushes for up to 10 s after
     for line in info:
         print(f"view: {line}", flush=True)
     try:

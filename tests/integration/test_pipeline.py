@@ -58,7 +58,7 @@ def _record(clinic: Clinic, *, replay_of: Path | None = None) -> dict:
             watch.put(keys.session_command(clinic.site, bed.id), cmd)
         time.sleep(3.0)  # the recorder waits up to 2 s for the session summary
     finally:
-        out = stop(clinic.run, timeout=30) if clinic.run else ""
+        out = stop(clinic.run, timeout=60) if clinic.run else ""
         watch.close()
         host.close()
     assert clinic.run.returncode == 0, out

@@ -126,7 +126,7 @@ def test_run_restarts_a_killed_fusion_and_sigint_leaves_no_process(tmp_path) -> 
         if sim is not None and sim.poll() is None:
             sim.kill()
         if clinic.run is not None:
-            stop(clinic.run)
+            stop(clinic.run, timeout=60)
         watch.close()
         host.close()
 

@@ -152,7 +152,7 @@ def test_validate_a_recorded_pipeline_session(tmp_path):
         )  # fmt: skip
         assert sim.returncode == 0, sim.stderr
     finally:
-        stop(run, timeout=30)
+        stop(run, timeout=60)
     recs = sorted(data.glob("clinic-e2e/bed-1/*.mcap"))
     assert recs, f"no recording under {data}"
     session = open_session(recs[-1])
