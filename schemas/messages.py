@@ -116,6 +116,7 @@ class FusionHealth(Message):
     samples_in: int
     samples_out: int
     unassigned: int  # samples from units no bed claims: counted and dropped
+    unassigned_units: list[str] = []  # those units (a unit switched on at the wrong site?)
     resyncs: int
     resets: int
     late_dropped: int

@@ -43,7 +43,13 @@ from schemas.batches import (
 )
 from schemas.config import ClinicConfig
 from schemas.errors import KinestreamError
-from schemas.messages import CalibrateRequest, Calibration, FusionHealth, SessionEvent
+from schemas.messages import (
+    CalibrateRequest,
+    Calibration,
+    FusionHealth,
+    IngestHealth,
+    SessionEvent,
+)
 from services.fusion.assignment import Assignment, Slot, reference_segment
 from services.fusion.calibration import SensorWindow, Thresholds, calibrate_bed
 from services.fusion.clock import SessionClock
@@ -272,6 +278,9 @@ class FusionEngine:
         self.samples_in = 0
         self.samples_out = 0
         self.unassigned = 0
+        self.unassigned_units: set[str] = set()
+        # ingest instance -> (unit, sensor) -> records received, at its last health report
+        self._ingest_seen: dict[str, dict[tuple[str, int], int]] = {}
         self.decode_errors = 0
         # Per sensor: the parts (kind, records buffer, count) waiting for the pass.
         self._inbox: dict[Route, list[tuple[BatchKind, Any, int]]] = {}
@@ -307,12 +316,14 @@ class FusionEngine:
             for key, slot in new.slots.items()
         }
         self._keys.clear()
+        self.unassigned_units.clear()  # refilled by what still arrives unclaimed
         # What waits for the next pass follows the new assignment (or is counted unassigned).
         inbox, self._inbox = self._inbox, {}
         for r, parts in inbox.items():
             nr = self._routes.get(r.key)
             if nr is None:
                 self.unassigned += sum(p[2] for p in parts)
+                self.unassigned_units.add(r.unit)
             else:
                 nr.arrival = r.arrival
                 self._inbox[nr] = parts
@@ -348,6 +359,8 @@ class FusionEngine:
             if len(self._keys) >= 100_000:  # bounded: keys come from the network
                 self._keys.clear()
             self._keys[key] = r
+            if r is None and len(self.unassigned_units) < 1000:
+                self.unassigned_units.add(parts["unit"])
         try:
             kind, n = peek(payload)
         except KinestreamError:
@@ -382,6 +395,7 @@ class FusionEngine:
         r = self._routes.get((unit, sensor))
         if r is None:
             self.unassigned += len(data)
+            self.unassigned_units.add(unit)
             return
         if len(data):
             if data.dtype != kind.dtype or not data.flags.c_contiguous:
@@ -973,6 +987,26 @@ class FusionEngine:
                 out.append(o)
         return out
 
+    def note_ingest_health(self, h: IngestHealth) -> None:
+        """Count unclaimed units from ingest's per-sensor counters (worker 0 of several).
+
+        With several workers each subscribes to its own beds' units only, so no worker sees
+        the samples of a unit that no bed claims; ingest counts every sensor it receives. The
+        count runs from the first report seen (as a single worker's runs from its start); a
+        counter that went down is an ingest restart.
+        """
+        claimed = {(s.unit, s.sensor) for b in self.config.beds for s in b.sensors}
+        seen = self._ingest_seen.setdefault(h.instance, {})
+        first = not seen
+        for s in h.sensors:
+            k = (s.unit, s.sensor)
+            before = seen.get(k, 0 if not first else s.received)
+            seen[k] = s.received
+            if k not in claimed:
+                self.unassigned += s.received - before if s.received >= before else s.received
+                if len(self.unassigned_units) < 1000:
+                    self.unassigned_units.add(s.unit)
+
     def drain_batches(self) -> list[Out | BatchesOut]:
         """`drain` for the publisher: orientation and segment outputs stay `BatchesOut`, one
         per pass (no object per output)."""
@@ -988,6 +1022,7 @@ class FusionEngine:
             samples_in=self.samples_in,
             samples_out=self.samples_out,
             unassigned=self.unassigned,
+            unassigned_units=sorted(self.unassigned_units),
             resyncs=c["resyncs"],
             resets=c["resets"],
             late_dropped=c["late_dropped"],

@@ -23,7 +23,13 @@ import zenoh
 from schemas import keys
 from schemas.config import ClinicConfig, load_clinic_config, parse_clinic_config
 from schemas.errors import KinestreamError
-from schemas.messages import AssignmentReply, CalibrateRequest, SessionCommand, from_bytes
+from schemas.messages import (
+    AssignmentReply,
+    CalibrateRequest,
+    IngestHealth,
+    SessionCommand,
+    from_bytes,
+)
 from services.fusion import state
 from services.fusion.engine import (
     BatchesOut,
@@ -66,6 +72,16 @@ class FusionEdge:
         self._bed_decls: dict[str, list[Any]] = {}  # bed -> calibrate queryable, command sub
         self._assign_q = session.declare_queryable(
             keys.assignment(self.site), lambda q: self.q.put(("assign", q))
+        )
+        # Several workers: none subscribes to units no bed claims, so worker 0 counts those
+        # from ingest's per-sensor counters (FusionEngine.note_ingest_health).
+        self._ingest_health = (
+            session.declare_subscriber(
+                keys.health_of(self.site, "ingest"),
+                lambda s: self.q.put(("ingest", s.payload.to_bytes())),
+            )
+            if settings.workers > 1 and settings.worker == 0
+            else None
         )
         self._follow_assignment()
 
@@ -128,6 +144,11 @@ class FusionEdge:
             self.engine.session_command(bed, cmd.action, now_ns=time.time_ns())
         elif what == "assign":
             self._assign(item[1])
+        elif what == "ingest":
+            try:
+                self.engine.note_ingest_health(from_bytes(IngestHealth, item[1]))
+            except KinestreamError as err:
+                log.warning("bad ingest health report: %s", err)
 
     def _assign(self, query: zenoh.Query) -> None:
         key = keys.assignment(self.site)
@@ -228,7 +249,10 @@ class FusionEdge:
         self.put(keys.health(self.site, "fusion", self.settings.instance), h.to_bytes())
 
     def close(self) -> None:
-        for decls in [*self._subs.values(), *self._bed_decls.values(), [self._assign_q]]:
+        decls_all = [*self._subs.values(), *self._bed_decls.values(), [self._assign_q]]
+        if self._ingest_health is not None:
+            decls_all.append([self._ingest_health])
+        for decls in decls_all:
             for d in decls:
                 with contextlib.suppress(Exception):
                     d.undeclare()

@@ -15,7 +15,15 @@ import pytest
 
 from schemas import keys
 from schemas.batches import FLAG_CALIBRATED, IMU, SEGMENT, decode, encode
-from schemas.messages import AssignmentReply, Calibration, FusionHealth, SessionEvent, from_bytes
+from schemas.messages import (
+    AssignmentReply,
+    Calibration,
+    FusionHealth,
+    IngestHealth,
+    SensorCounters,
+    SessionEvent,
+    from_bytes,
+)
 from services.simulator.core import simulate_session
 from tests.conftest import free_port, kinestream, service_env, stop, wait_for
 
@@ -238,3 +246,17 @@ def test_two_workers_share_the_beds(anchor, zsession, tmp_path, procs) -> None:
         # Each worker subscribed to its own beds' units only: no foreign sample reached it.
         assert h.sensors == 2 * mine and h.unassigned == 0, h
         assert h.samples_in == 2 * mine * 15 * 6, h
+    # A unit no bed claims reaches no worker; worker 0 counts it from ingest's counters.
+    for n in (100, 160):
+        report = IngestHealth(
+            site=SITE, instance="0", t_ns=time.time_ns(), uptime_s=1.0, datagrams=n, records=n,
+            rejected={}, oversize_datagrams=0,
+            sensors=[SensorCounters(unit="stray", sensor=0, kind="R", received=n),
+                     SensorCounters(unit="u0", sensor=0, kind="R", received=n)],
+        )  # fmt: skip
+        zsession.put(keys.health(SITE, "ingest", "0"), report.to_bytes())
+        time.sleep(0.3)
+    assert wait_for(lambda: col.health["0"].unassigned == 60, timeout=5), col.health["0"]
+    assert col.health["0"].unassigned_units == ["stray"]
+    time.sleep(1.2)
+    assert col.health["1"].unassigned == 0 and col.health["1"].unassigned_units == []

@@ -9,7 +9,7 @@ import pytest
 from schemas.batches import DEVICE_QUAT, FLAG_CALIBRATED, FLAG_DEVICE, IMU
 from schemas.config import parse_clinic_config
 from schemas.errors import ConfigError
-from schemas.messages import CalibrateRequest
+from schemas.messages import CalibrateRequest, IngestHealth, SensorCounters
 from schemas.quat import to_rotation
 from schemas.settings import load_settings, worker_of
 from services.fusion.assignment import Assignment
@@ -158,6 +158,39 @@ def test_unassigned_units_are_counted_and_dropped(sim) -> None:
     assert not f.of(OrientationOut) and not f.of(SegmentOut)
     h = eng.health(f.now())
     assert h.unassigned == 2 * f.k and h.samples_in == 0 and h.sensors == 0
+    assert h.unassigned_units == ["stranger"]
+
+
+def _ingest_health(instance: str, **received: int) -> IngestHealth:
+    """An ingest report with `unit_sensor=records` counters."""
+    sensors = []
+    for k, n in received.items():
+        unit, sensor = k.rsplit("_", 1)
+        sensors.append(SensorCounters(unit=unit, sensor=int(sensor), kind="R", received=n))
+    return IngestHealth(
+        site="t", instance=instance, t_ns=HOST0, uptime_s=1.0, datagrams=0, records=0,
+        rejected={}, oversize_datagrams=0, sensors=sensors,
+    )  # fmt: skip
+
+
+def test_worker_0_of_several_counts_unclaimed_units_from_ingest_counters() -> None:
+    beds = [bed(i, f"u{i}") for i in range(1, 5)]
+    eng = engine(*beds, workers=2, worker=0)
+    # The first report is the baseline; claimed sensors, even another worker's, never count.
+    eng.note_ingest_health(_ingest_health("0", u1_0=500, u2_1=400, stray_0=300, u1_2=7))
+    assert eng.health(HOST0).unassigned == 0
+    eng.note_ingest_health(_ingest_health("0", u1_0=560, u2_1=460, stray_0=360, u1_2=9))
+    h = eng.health(HOST0)
+    assert h.unassigned == 60 + 2  # stray's 60 and u1's unassigned sensor 2
+    assert h.unassigned_units == ["stray", "u1"]
+    # A second ingest process counts on its own; a sensor new to a known ingest counts whole.
+    eng.note_ingest_health(_ingest_health("1", other_0=1000))
+    eng.note_ingest_health(_ingest_health("1", other_0=1030))
+    eng.note_ingest_health(_ingest_health("0", u1_0=600, stray_0=400, u1_2=9, late_0=25))
+    assert eng.health(HOST0).unassigned == 62 + 30 + 40 + 25
+    # Ingest restarted: its counters start again from zero.
+    eng.note_ingest_health(_ingest_health("0", stray_0=12))
+    assert eng.health(HOST0).unassigned == 157 + 12
 
 
 def test_assignment_change_at_run_time(sim) -> None:
