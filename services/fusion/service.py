@@ -55,7 +55,16 @@ def tune_gc() -> None:
 
 
 def initial_config(settings: FusionSettings) -> ClinicConfig:
-    """The clinic file, or an empty assignment (set later with `kinestream assign --set`)."""
+    """The clinic file, or an empty assignment (set later with `kinestream assign --set`);
+    a run-time assignment saved in `state_dir` replaces either while the file is unchanged."""
+    if settings.state_dir is not None:
+        saved = state.load_assignment(
+            settings.state_dir, site=settings.site, instance=settings.instance,
+            base=state.file_digest(settings.config),
+        )  # fmt: skip
+        if saved is not None:
+            log.info("assignment restored from %s (set at run time)", settings.state_dir)
+            return saved
     if settings.config is not None:
         return load_clinic_config(settings.config)
     return ClinicConfig(site=settings.site)
@@ -64,6 +73,7 @@ def initial_config(settings: FusionSettings) -> ClinicConfig:
 class FusionEdge:
     def __init__(self, session: zenoh.Session, settings: FusionSettings) -> None:
         self.session, self.settings, self.site = session, settings, settings.site
+        self._config_digest = state.file_digest(settings.config)  # before anything reads it
         self.engine = FusionEngine(initial_config(settings), settings)
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self._pubs: dict[str, zenoh.Publisher] = {}
@@ -160,12 +170,25 @@ class FusionEdge:
                 changed = self.engine.set_config(config, now_ns=time.time_ns())
                 self._route_pubs.clear()  # new routes
                 self._follow_assignment()
+                self._save_assignment(config)
                 log.info("assignment replaced; beds changed: %s", sorted(changed) or "none")
                 reply = AssignmentReply(ok=True, config=config)
             except Exception as err:  # a bad request must not stop the service
                 reply = AssignmentReply(ok=False, reason=str(err), config=self.engine.config)
         query.reply(key, reply.to_bytes())
         query.drop()
+
+    def _save_assignment(self, config: ClinicConfig) -> None:
+        d = self.settings.state_dir
+        if d is None:
+            return
+        try:
+            state.save_assignment(
+                d, site=self.site, instance=self.settings.instance, config=config,
+                base=self._config_digest,
+            )  # fmt: skip
+        except OSError as err:
+            log.warning("cannot save the assignment in %s (a restart reverts it): %s", d, err)
 
     # --- output ----------------------------------------------------------------------------------
     def publisher(self, key: str) -> zenoh.Publisher:

@@ -1,20 +1,27 @@
-"""Calibrations that outlive a fusion process (edge: file I/O, no Zenoh).
+"""What outlives a fusion process: calibrations and the run-time assignment (edge: file I/O).
 
 A crashed and restarted fusion must not leave a patient uncalibrated until they hold still
 again: every second the edge writes each calibrated bed's calibration and the host time of its
 latest data to `<state_dir>/<site>/<bed>.json`. At start-up a saved calibration is restored
 only if that bed's data paused for less than `session_idle_s` (the same session goes on; a
 longer pause is a new session, where the sensors may have been re-strapped).
+
+Nor must a restart undo `kinestream assign --set`: an accepted assignment is written to
+`<state_dir>/<site>/assignment.<instance>.json` (bed ids have no dots, so names never clash)
+with the SHA-256 of the clinic file it replaced. At start-up it wins over the clinic file only
+while that file is unchanged; an edited clinic file is newer news and wins.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
 from pathlib import Path
 
-from schemas.errors import MessageDecodeError
+from schemas.config import ClinicConfig, parse_clinic_config
+from schemas.errors import KinestreamError, MessageDecodeError
 from schemas.messages import Calibration, from_bytes
 
 log = logging.getLogger("kinestream.fusion")
@@ -24,16 +31,19 @@ def _path(state_dir: Path, site: str, bed: str) -> Path:
     return Path(state_dir) / site / f"{bed}.json"
 
 
+def _write(p: Path, body: dict) -> None:
+    """Atomically (temp file + rename), so a kill -9 never leaves half a file."""
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_suffix(".tmp")
+    tmp.write_text(json.dumps(body), encoding="utf-8")
+    os.replace(tmp, p)
+
+
 def save(
     state_dir: Path, *, site: str, bed: str, calibration: Calibration, last_data_ns: int
 ) -> None:
-    """Write atomically (temp file + rename), so a kill -9 never leaves half a file."""
-    p = _path(state_dir, site, bed)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_suffix(".tmp")
     body = {"last_data_ns": int(last_data_ns), "calibration": json.loads(calibration.to_bytes())}
-    tmp.write_text(json.dumps(body), encoding="utf-8")
-    os.replace(tmp, p)
+    _write(_path(state_dir, site, bed), body)
 
 
 def load(
@@ -53,3 +63,48 @@ def load(
     if not cal.ok or now_ns - last > max_pause_s * 1e9:
         return None
     return cal, last
+
+
+# --- the run-time assignment -----------------------------------------------------------------
+def file_digest(path: Path | None) -> str | None:
+    """SHA-256 of a clinic file's bytes (None: no file, or unreadable)."""
+    if path is None:
+        return None
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+def _assignment_path(state_dir: Path, site: str, instance: str) -> Path:
+    return Path(state_dir) / site / f"assignment.{instance}.json"
+
+
+def save_assignment(
+    state_dir: Path, *, site: str, instance: str, config: ClinicConfig, base: str | None
+) -> None:
+    """`config` replaced the clinic file whose digest is `base` (None: started without one)."""
+    body = {"base": base, "config": json.loads(config.model_dump_json())}
+    _write(_assignment_path(state_dir, site, instance), body)
+
+
+def load_assignment(
+    state_dir: Path, *, site: str, instance: str, base: str | None
+) -> ClinicConfig | None:
+    """The saved run-time assignment if it replaced this very clinic file, else None."""
+    p = _assignment_path(state_dir, site, instance)
+    try:
+        body = json.loads(p.read_text(encoding="utf-8"))
+        config = parse_clinic_config(body["config"], source=str(p))
+        saved_base = body["base"]
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, KeyError, TypeError, KinestreamError) as err:
+        log.warning("ignoring unreadable assignment state %s: %s", p, err)
+        return None
+    if saved_base != base:
+        log.info("the clinic file changed after `kinestream assign --set`: the file applies")
+        return None
+    if config.site != site:
+        return None
+    return config

@@ -172,7 +172,7 @@ def play(zsession, units: dict[str, object], seconds: float) -> None:
 def test_assignment_changes_at_run_time(anchor, zsession, tmp_path, procs) -> None:
     cfg = write_config(tmp_path, 7700)
     col = Collector(zsession)
-    env = service_env(anchor)
+    env = service_env(anchor, KINESTREAM_FUSION_STATE_DIR=str(tmp_path / "state"))
     procs.append(kinestream(["fusion", "-c", str(cfg), "--no-auto-calibrate"], env=env))
     assert wait_for(lambda: "0" in col.health, timeout=30)
     time.sleep(0.5)
@@ -208,6 +208,17 @@ def test_assignment_changes_at_run_time(anchor, zsession, tmp_path, procs) -> No
     cal = kinestream(["calibrate", "--site", SITE, "--bed", "bed-2", "--timeout", "2"], env=env)
     out, _ = cal.communicate(timeout=20)
     assert cal.returncode == 1 and "no fusion worker answered" in out, out
+    # A restarted fusion (same clinic file, same state directory) keeps the new assignment.
+    assert "Traceback" not in stop(procs[0])
+    time.sleep(0.3)  # its last health report, in flight
+    with col.lock:
+        col.health.pop("0", None)
+    procs.append(kinestream(["fusion", "-c", str(cfg), "--no-auto-calibrate"], env=env))
+    assert wait_for(lambda: "0" in col.health, timeout=30)
+    time.sleep(0.5)
+    get = kinestream(["assign", "-c", str(cfg)], env=env)
+    out, _ = get.communicate(timeout=20)
+    assert get.returncode == 0 and "bed-3" in out and "bed-2" not in out, out
 
 
 def test_two_workers_share_the_beds(anchor, zsession, tmp_path, procs) -> None:

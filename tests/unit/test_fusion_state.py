@@ -70,3 +70,36 @@ def test_engine_restores_only_a_calibration_that_matches_the_assignment() -> Non
     bed = engine.beds["bed-1"]
     assert bed.calibration is not None and set(bed.mounts) == {("u", 0), ("u", 1)}
     assert bed.last_data_ns == 1
+
+
+def _toml(path, bed: str) -> None:
+    path.write_text(
+        f'site = "s"\n[[beds]]\nid = "{bed}"\npatient = "p-1"\n'
+        '[[beds.sensors]]\nunit = "u"\nsensor = 0\nsegment = "right_upper_arm"\n'
+    )
+
+
+def test_a_run_time_assignment_outlives_a_restart_while_the_clinic_file_is_unchanged(
+    tmp_path,
+) -> None:
+    from services.fusion.service import initial_config
+
+    clinic, d = tmp_path / "clinic.toml", tmp_path / "state"
+    _toml(clinic, "bed-1")
+    settings = FusionSettings(site="s", config=clinic, state_dir=d)
+    assert [b.id for b in initial_config(settings).beds] == ["bed-1"]
+    # `kinestream assign --set` moved the unit to bed-7; the worker saved it.
+    moved = parse_clinic_config({**CONFIG, "beds": [{**CONFIG["beds"][0], "id": "bed-7"}]})
+    state.save_assignment(d, site="s", instance="0", config=moved, base=state.file_digest(clinic))
+    assert initial_config(settings) == moved
+    # Another worker instance has its own file; a different site never takes it.
+    assert [b.id for b in initial_config(settings.model_copy(update={"instance": "1"})).beds] == [
+        "bed-1"
+    ]
+    assert state.load_assignment(d, site="x", instance="0", base=state.file_digest(clinic)) is None
+    # The clinic file was edited since: the file is the newer decision.
+    _toml(clinic, "bed-2")
+    assert [b.id for b in initial_config(settings).beds] == ["bed-2"]
+    # A torn or foreign file is ignored, never fatal.
+    (d / "s" / "assignment.0.json").write_text('{"base": null, "config": {"beds": 3}}')
+    assert state.load_assignment(d, site="s", instance="0", base=None) is None
