@@ -186,7 +186,25 @@ class SessionClock:
             return 1
         if self._t_origin is None:
             self._t_origin = tmin
-        self._observed(tmax, b1, self._add_min(b1, ymin, t_ymin), False)
+        # `_add_min` and `_observed`, inline (once per unit and pass); tmax > _max_obs here.
+        buckets = self._buckets
+        cur = buckets.get(b1)
+        if cur is None:
+            buckets[b1] = (ymin, t_ymin)
+            changed = len(buckets) == 1
+        elif ymin < cur[0]:
+            buckets[b1] = (ymin, t_ymin)
+            changed = cur[0] - ymin > 500_000
+        else:
+            changed = False
+        self._max_obs = tmax
+        if self._last_bucket is None or b1 > self._last_bucket:
+            self._last_bucket = b1
+            for old in [k for k in buckets if k <= b1 - self.window_buckets]:
+                del buckets[old]
+            changed = True
+        if changed:
+            self._refit()
         return 0
 
     def observe(

@@ -18,9 +18,11 @@ per-sensor path, which gives the same numbers.
 
 from __future__ import annotations
 
+import struct
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from operator import attrgetter
 from typing import Any
 
 import numpy as np
@@ -38,6 +40,7 @@ from schemas.batches import (
     SEGMENT,
     BatchKind,
     decode,
+    encode,
     encode_split,
     peek,
 )
@@ -249,6 +252,11 @@ def _arrays(parts: list[tuple[BatchKind, Any, int]]) -> list[tuple[BatchKind, np
 
 
 _UNKNOWN = object()  # not in the key cache
+_unpack_head = struct.Struct("<4sI").unpack_from  # a batch header: magic, version, kind; count
+_IMU_HEAD = encode(IMU, IMU.empty(0))[:4]
+_IMU_SIZE = IMU.dtype.itemsize
+_clock_of = attrgetter("clock")  # Route -> its SessionClock, for map() over a pass's routes
+_newest_piece_issued = SessionClock.newest_piece_issued
 
 
 class FusionEngine:
@@ -263,7 +271,6 @@ class FusionEngine:
             reorder_window_s=settings.reorder_window_s,
         )
         self._window_us = int(settings.reorder_window_s * 1e6)  # as the reorder buffers have it
-        self._qkey = "quat9D" if self.bank.mode9d else "quat6D"
         self.th = Thresholds(
             gyr_rad_s=settings.still_gyr_rad_s,
             acc_std=settings.still_acc_std,
@@ -361,11 +368,17 @@ class FusionEngine:
             self._keys[key] = r
             if r is None and len(self.unassigned_units) < 1000:
                 self.unassigned_units.add(parts["unit"])
-        try:
-            kind, n = peek(payload)
-        except KinestreamError:
-            self.decode_errors += 1
-            return
+        # `peek`'s checks, inline for the usual IMU batch; anything else goes through `peek`.
+        size = len(payload)
+        head, n = _unpack_head(payload) if size >= HEADER_SIZE else (None, 0)
+        if head == _IMU_HEAD and size == HEADER_SIZE + _IMU_SIZE * n:
+            kind = IMU
+        else:
+            try:
+                kind, n = peek(payload)
+            except KinestreamError:
+                self.decode_errors += 1
+                return
         if kind is not IMU and kind is not DEVICE_QUAT and kind is not DEVICE_EULER:
             self.decode_errors += 1
             return
@@ -416,7 +429,8 @@ class FusionEngine:
         in_block: list[Route] = []
         for r, parts in inbox.items():
             st = r.stream
-            if st is None or not st.fast():
+            # SensorStream.fast(), inline (once per sensor and pass)
+            if st is None or st.kind is not IMU or st.filt._f is None:  # type: ignore[union-attr]
                 continue
             if len(parts) == 1:
                 kind, buf, n = parts[0]
@@ -539,21 +553,20 @@ class FusionEngine:
 
         `results`: (route, `filters.Fed` or `Orientations`). One vectorised pass over all
         sensors' samples (rows gathered from the pass block, clock pieces, quaternion products,
-        the structured arrays and their encoding); per sensor only list building and
-        bookkeeping: the per-sensor numpy call overhead, not the arithmetic, dominates small
-        batches.
+        the structured arrays and their encoding); per sensor only one loop of bookkeeping and
+        C-level transposes (zip, map): the per-sensor numpy call overhead, not the arithmetic,
+        dominates small batches.
         """
         if not results:
             return
-        first = results[0][1]
-        block = first[0] if first.__class__ is tuple else None
-        if block is not None and all(o.__class__ is tuple and o[0] is block for _, o in results):
-            cols = self._columns_of_block(results, block)
-        else:
+        routes_t, outs = zip(*results, strict=True)
+        routes = list(routes_t)
+        cols = None
+        if set(map(type, outs)) == {tuple}:
+            cols = self._columns_of_block(routes, outs)
+        if cols is None:
             cols = self._columns(results)
         sizes, t_us, quat, bias, flags, pieces, srcs, offs, resync = cols
-        routes = [r for r, _ in results]
-        clocks = self.clocks
         rep = np.repeat
         sz = np.asarray(sizes)
         ends_a = np.cumsum(sz)
@@ -566,39 +579,75 @@ class FusionEngine:
             pieces = [(0, 0, 0.0) if p is None else p for p in pieces]
         else:
             slow = []
-        p_start = np.array([p[0] for p in pieces], dtype=np.int64)
-        p_ns = np.array([p[1] for p in pieces], dtype=np.int64)
-        p_rate = np.array([p[2] for p in pieces])
+        ps, pn, pr = zip(*pieces, strict=True)
+        p_start = np.array(ps, dtype=np.int64)
+        p_ns = np.array(pn, dtype=np.int64)
+        p_rate = np.array(pr, dtype=np.float64)
         t_ns = rep(p_ns, sz) + np.rint((t_us - rep(p_start, sz)) * rep(p_rate, sz)).astype(np.int64)
         for k in slow:
             a, b = starts[k], ends[k]
-            t_ns[a:b] = clocks[results[k][0].unit].map(t_us[a:b])
+            t_ns[a:b] = self.clocks[routes[k].unit].map(t_us[a:b])
         ori = np.empty(n, dtype=ORIENTATION.dtype)
         ori["t_us"] = t_us
         ori["t_ns"] = t_ns
         ori["quat"] = quat
         ori["bias"] = bias
         ori["flags"] = flags
-        # Segment: R_EA = R_ES * R_AS⁻¹ (calibrated mount if there is one), per sample.
-        mounts = [r.bed.conj.get(r.key) if r.bed.conj else None for r in routes]
-        if any(m is not None for m in mounts):
-            cal = np.array([0 if m is None else FLAG_CALIBRATED for m in mounts], dtype=np.uint8)
-            conj = [r.conj if m is None else m for r, m in zip(routes, mounts, strict=True)]
-        else:
-            cal = None
-            conj = [r.conj for r in routes]
+        # One loop per sensor: its mount (calibrated if there is one), calibration ring
+        # (`Ring.add`, inline), and whether its bed's session needs a look (below).
+        pass_arrays = (t_ns, quat, bias)
+        conj: list[bytes] = []
+        calibrated: list[int] = []  # sensors with a calibrated mount
+        staged: list[int] = []  # sensors of beds with a staged calibration
+        beds_new: list[int] = []  # sensors of beds whose session starts or has no auto grid
+        rings = self.rings
+        idle = self.settings.session_idle_s * 1e9
+        for k, (r, a, b, last, src, off) in enumerate(
+            zip(routes, starts, ends, t_ns[ends_a - 1].tolist(), srcs, offs, strict=True)
+        ):
+            bed = r.bed
+            if bed.conj and (m := bed.conj.get(r.key)) is not None:
+                conj.append(m)
+                calibrated.append(k)
+            else:
+                conj.append(r.conj)
+            if bed.staged_conj is not None:
+                staged.append(k)
+            # A bed seen at this time already (with its auto grid set) needs nothing more; else
+            # the common case, data going on within the session, just notes the time. What
+            # starts a session waits for the end of the loop: mounts are read first.
+            ld = bed.last_data_ns
+            if ld != now_ns or bed.auto_grid_ns is None:
+                if ld is None or now_ns - ld > idle or bed.auto_grid_ns is None:
+                    beds_new.append(k)
+                else:
+                    bed.last_data_ns = now_ns
+            ring = r.ring
+            if ring is None:
+                ring = r.ring = rings.setdefault(r.key, Ring())
+            latest = ring.latest_ns
+            if latest is not None and last < latest - 1_000_000_000:
+                ring.chunks.clear()  # the session time went back (clock restarted): a new epoch
+            ring.chunks.append((last, a, b, pass_arrays, src, off))
+            ring.latest_ns = last
+        # Segment: R_EA = R_ES * R_AS⁻¹, per sample.
         seg = np.empty(n, dtype=SEGMENT.dtype)
         seg["t_ns"] = t_ns
         q_sa = rep(np.frombuffer(b"".join(conj), dtype=np.float64).reshape(-1, 4), sz, axis=0)
-        cal_rows = None if cal is None else rep(cal, sz)
-        for k, r in enumerate(routes):
-            staged = r.bed.staged_conj
-            if staged is not None and r.key in staged:
+        cal_rows = None
+        if calibrated:
+            cal = np.zeros(len(routes), dtype=np.uint8)
+            cal[calibrated] = FLAG_CALIBRATED
+            cal_rows = rep(cal, sz)
+        for k in staged:
+            r = routes[k]
+            st = r.bed.staged_conj
+            if st is not None and r.key in st:
                 # An auto-calibration staged for a session time: the samples from then on.
                 a, b = starts[k], ends[k]
                 late = t_ns[a:b] >= r.bed.staged_from_ns
                 if late.any():
-                    q_sa[a:b][late] = np.frombuffer(staged[r.key], dtype=np.float64)
+                    q_sa[a:b][late] = np.frombuffer(st[r.key], dtype=np.float64)
                     if cal_rows is None:
                         cal_rows = np.zeros(n, dtype=np.uint8)
                     cal_rows[a:b][late] = FLAG_CALIBRATED
@@ -608,64 +657,57 @@ class FusionEngine:
         s_pay = encode_split(SEGMENT, seg, ends)
         self.outbox.append(BatchesOut(routes, o_pay, s_pay))
         # Sessions: data after a pause starts a new one (per bed, once).
-        idle = self.settings.session_idle_s * 1e9
-        for bid, bed in {r.bed_id: r.bed for r in routes}.items():
-            if bed.last_data_ns is None or now_ns - bed.last_data_ns > idle:
-                self._new_session(bid, bed, now_ns)
-            bed.last_data_ns = now_ns
-            if bed.auto_grid_ns is None:  # the first window can end auto_window_s in
-                first = min(int(t_ns[starts[k]]) for k, r in enumerate(routes) if r.bed is bed)
-                bed.auto_grid_ns = first + int(self.settings.auto_window_s * 1e9)
-        # Calibration rings: views of this pass's arrays (`Ring.add`, inline: once per sensor).
-        pass_arrays = (t_ns, quat, bias)
-        for r, a, b, last, src, off in zip(
-            routes, starts, ends, t_ns[ends_a - 1].tolist(), srcs, offs, strict=True
-        ):
-            ring = r.ring
-            if ring is None:
-                ring = r.ring = self.rings.setdefault(r.key, Ring())
-            latest = ring.latest_ns
-            if latest is not None and last < latest - 1_000_000_000:
-                ring.chunks.clear()  # the session time went back (clock restarted): a new epoch
-            ring.chunks.append((last, a, b, pass_arrays, src, off))
-            ring.latest_ns = last
+        if beds_new:
+            first: dict[int, int] | None = None
+            for bid, bed in {routes[k].bed_id: routes[k].bed for k in beds_new}.items():
+                if bed.last_data_ns is None or now_ns - bed.last_data_ns > idle:
+                    self._new_session(bid, bed, now_ns)
+                bed.last_data_ns = now_ns
+                if bed.auto_grid_ns is None:  # the first window can end auto_window_s in
+                    if first is None:  # each bed's earliest sample of the pass, in one loop
+                        first = {}
+                        for r, t in zip(routes, t_ns[ends_a - sz].tolist(), strict=True):
+                            if t < first.get(id(r.bed), t + 1):
+                                first[id(r.bed)] = t
+                    bed.auto_grid_ns = first[id(bed)] + int(self.settings.auto_window_s * 1e9)
         for k, at in resync:
-            self.rings[results[k][0].key].last_resync_ns = int(t_ns[starts[k] + at])
+            rings[routes[k].key].last_resync_ns = int(t_ns[starts[k] + at])
         self.samples_out += n
 
-    def _columns_of_block(self, results: list[tuple[Route, Any]], block: PassBlock) -> tuple:
-        """`_columns` when every result is `Fed` from one pass block: list comprehensions, one
-        gather, and VQF's outputs joined as bytes (4x cheaper than np.concatenate for a
-        thousand small arrays; the same values)."""
-        outs = [o[3] for _, o in results]
-        a = np.array([o[1] for _, o in results])
-        sz = np.array([o[2] for _, o in results]) - a
+    def _columns_of_block(self, routes: list[Route], outs: tuple) -> tuple | None:
+        """`_columns` when every result is `Fed` from one pass block (None if not): C-level
+        transposes (zip, map), one gather, and VQF's outputs joined as bytes (4x cheaper than
+        np.concatenate for a thousand small arrays; the same values)."""
+        blocks, a_t, c_t, res, flag0, t0, t1 = zip(*outs, strict=True)
+        block = blocks[0]
+        if blocks.count(block) != len(blocks):
+            return None
+        a = np.array(a_t)
+        sz = np.array(c_t) - a
         ends = np.cumsum(sz)
         t_us = block.t[np.arange(int(ends[-1])) + np.repeat(a - (ends - sz), sz)]
-
-        def cat(name: str, dtype: type, width: int = 0) -> np.ndarray:
-            x = np.frombuffer(b"".join([d[name] for d in outs]), dtype=dtype)
-            return x.reshape(-1, width) if width else x
-
-        flags = cat("restDetected", np.uint8) * np.uint8(FLAG_REST)
+        q, bi, rest, mag = zip(*res, strict=True)
+        flags = np.frombuffer(b"".join(rest), dtype=np.uint8) * np.uint8(FLAG_REST)
         if self.bank.mode9d:
-            flags |= cat("magDistDetected", np.uint8) * np.uint8(FLAG_MAG_DIST)
-        resync = [(k, o[4]) for k, (_, o) in enumerate(results) if o[4]]
-        if resync:
+            flags |= np.frombuffer(b"".join(mag), dtype=np.uint8) * np.uint8(FLAG_MAG_DIST)
+        resync: list[tuple[int, int]] = []
+        if any(flag0):
             starts = (ends - sz).tolist()
-            for k, f in resync:
-                flags[starts[k]] |= f
+            for k, f in enumerate(flag0):
+                if f:
+                    flags[starts[k]] |= f
+                    resync.append((k, 0))
         src = (block.acc, block.gyr, block.mag)
         return (
             sz,
             t_us,
-            cat(self._qkey, np.float64, 4),
-            cat("bias", np.float64, 3),
+            np.frombuffer(b"".join(q), dtype=np.float64).reshape(-1, 4),
+            np.frombuffer(b"".join(bi), dtype=np.float64).reshape(-1, 3),
             flags,
-            [r.clock.newest_piece_issued(o[5], o[6]) for r, o in results],
-            [src] * len(results),
-            a.tolist(),
-            [(k, 0) for k, _ in resync],
+            list(map(_newest_piece_issued, map(_clock_of, routes), t0, t1)),
+            [src] * len(outs),
+            a_t,
+            resync,
         )
 
     def _columns(self, results: list[tuple[Route, Any]]) -> tuple:
@@ -673,7 +715,7 @@ class FusionEngine:
         per result its clock piece (None: map piece-wise), its raw readings (acc, gyr, mag)
         and their row of its first sample; (result, index of its FLAG_RESYNC sample) where
         one has it."""
-        qkey, m9 = self._qkey, self.bank.mode9d
+        m9 = self.bank.mode9d
         t_parts: list[np.ndarray] = []
         q_parts: list[np.ndarray] = []
         b_parts: list[np.ndarray] = []
@@ -690,11 +732,11 @@ class FusionEngine:
             if o.__class__ is tuple:
                 bl, a, b, out, f0, t0, t1 = o
                 t_parts.append(bl.t[a:b])
-                q_parts.append(out[qkey])
-                b_parts.append(out["bias"])
-                rest_parts.append(out["restDetected"])
+                q_parts.append(np.frombuffer(out[0], dtype=np.float64).reshape(-1, 4))
+                b_parts.append(np.frombuffer(out[1], dtype=np.float64).reshape(-1, 3))
+                rest_parts.append(np.frombuffer(out[2], dtype=bool))
                 if m9:
-                    mag_parts.append(out["magDistDetected"])
+                    mag_parts.append(np.frombuffer(out[3], dtype=bool))
                 sizes.append(b - a)
                 srcs.append((bl.acc, bl.gyr, bl.mag))
                 offs.append(a)

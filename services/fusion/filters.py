@@ -347,8 +347,10 @@ class PassBlock:
 
 # Orientation output of one sensor straight from a pass block (`SensorStream.push_block`):
 # (block, a, b, out, flag0, t0, t1): rows a..b-1 of the block went through VQF, `out` is
-# updateBatch's result, `flag0` is OR-ed into the first sample's flags (FLAG_RESYNC or 0),
-# t0/t1 the first and last t_us. A plain tuple: it is made once per sensor and pass.
+# updateBatch's result as bytes (quat (M, 4) and bias (M, 3) float64, restDetected and
+# magDistDetected (M,) bool; the last b"" in 6D), `flag0` is OR-ed into the first sample's
+# flags (FLAG_RESYNC or 0), t0/t1 the first and last t_us. A plain tuple: it is made once per
+# sensor and pass.
 Fed = tuple
 
 
@@ -638,7 +640,8 @@ class SensorStream:
             dseq = (seq0 - last_seq) % (1 << 32)
             if dseq >= 1 << 31:
                 dseq -= 1 << 32
-            if abs(dseq - steps) > max(buf.seq_restart, 0.1 * steps):
+            d = abs(dseq - steps)
+            if d > buf.seq_restart and d > 0.1 * steps:  # > max(seq_restart, 0.1 * steps)
                 return False
         self.samples_in += e - na
         buf.last_arrival_ns = now_ns
@@ -665,13 +668,29 @@ class SensorStream:
             if not 0.5 * p < tr0 - last_t < 1.5 * p:
                 expect = -1
         if expect >= 0 and abs(span - expect * p) < 0.5 * p:
-            out = f._f.updateBatch(  # type: ignore[union-attr]
-                b.gyr[s:c], b.acc[s:c], b.mag[s:c] if f.mode9d else None
-            )
+            # VQF's output arrays become bytes at once (the pass joins them as bytes anyway): a
+            # thousand sensors' output dicts alive until the end of the pass cost ~3 µs per
+            # sensor more in allocation than arrays freed right away (numpy's small-array cache).
+            if f.mode9d:
+                out = f._f.updateBatch(b.gyr[s:c], b.acc[s:c], b.mag[s:c])  # type: ignore[union-attr]
+                res = (
+                    out["quat9D"].tobytes(),
+                    out["bias"].tobytes(),
+                    out["restDetected"].tobytes(),
+                    out["magDistDetected"].tobytes(),
+                )
+            else:
+                out = f._f.updateBatch(b.gyr[s:c], b.acc[s:c], None)  # type: ignore[union-attr]
+                res = (
+                    out["quat6D"].tobytes(),
+                    out["bias"].tobytes(),
+                    out["restDetected"].tobytes(),
+                    b"",
+                )
             flag0 = f._flag_next
             f._flag_next = 0
             f._last_rec, f._last_i, f._last_t = b.rec, c - 1, t1
-            return (b, s, c, out, flag0, tr0, t1)
+            return (b, s, c, res, flag0, tr0, t1)
         o = f.feed(b.rec[s:c])
         return o if o is not None and len(o) else None
 
