@@ -2,6 +2,7 @@
 
     python benchmarks/fusion_throughput.py [--seconds 3] [--warmup 0.5] [--rate 200000]
                                            [--sensors 1,100,1000] [--clinic 1000x60] [--repeat 3]
+                                           [--pass-ms 20]
 
 Offered load: `--rate` samples/s in total, split evenly over the sensors, processed in passes of
 `process_interval_s` (20 ms) as `kinestream fusion` does. So per pass every sensor brings
@@ -9,7 +10,9 @@ ceil(rate x 0.02 / sensors) samples (1 sensor: 4000, 100: 40, 1000: 4) in one in
 and its unit time runs at that rate (200 kHz, 2 kHz, 200 Hz), so the reorder window, the stale
 flush and the session clock see the timeline the service would. The last row is a realistic
 clinic (`--clinic`, 1,000 sensors at 60 Hz = 60k samples/s: 1 or 2 samples per sensor and pass,
-sensors out of phase).
+sensors out of phase). `--pass-ms` sets the pass length: the service's passes are 20 ms
+while it keeps up and grow with its load (a pass gathers what arrived during the previous one),
+so `--clinic 1000x60 --pass-ms 50` is the same clinic on a busy process.
 
 Data: two sensors per unit (same frames), a slow tumble with gravity and a 47 µT field plus
 noise; each unit's clock has its own offset and a drift of up to ±60 ppm; the host receive time
@@ -190,7 +193,11 @@ def main() -> None:
     p.add_argument("--sensors", default="1,100,1000", help="sensor counts at --rate")
     p.add_argument("--clinic", default="1000x60", help="SENSORSxHZ realistic row ('' = none)")
     p.add_argument("--repeat", type=int, default=3, help="runs per row; the best is printed")
+    p.add_argument("--pass-ms", type=float, help="pass length, ms (default: the service's 20)")
     a = p.parse_args()
+    if a.pass_ms:
+        global PASS_S
+        PASS_S = a.pass_ms / 1000.0
     loads = []
     for n in [int(v) for v in a.sensors.split(",") if v]:
         per = max(1, math.ceil(a.rate * PASS_S / n))
