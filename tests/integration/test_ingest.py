@@ -175,6 +175,55 @@ def test_known_records_arrive_exactly_in_si(ingest) -> None:
     assert (c["unit-B", 4].kind, c["unit-B", 5].kind, c["unit-B", 5].received) == ("Q", "E", 40)
 
 
+# --- (1b) hostile input: nothing stops the process, nothing good is lost ------------------------
+def test_hostile_datagrams_never_stop_ingest_and_every_good_record_arrives(ingest) -> None:
+    proc, port, col = ingest
+    rng = np.random.default_rng(11)
+    values = "0.01,0.02,1.0,0.5,-0.5,0.25,20,-5,40"
+    good = [f"IMC1,good-1,0,{k},{1_000_000 + k * 16_667},R,{values}".encode() for k in range(400)]
+    valid = f"IMC1,mutant,0,7,1234,R,{values}".encode()
+    hostile: list[bytes] = [b"", b"\n\n\r\n", b"\x00" * 100, b"IMC1," * 300, b"x" * 65_000]
+    for _ in range(600):  # random bytes, random lengths
+        hostile.append(rng.integers(0, 256, int(rng.integers(1, 1400)), dtype=np.uint8).tobytes())
+    for _ in range(900):  # valid records of another unit with bytes flipped, cut or doubled
+        b = bytearray(valid * int(rng.integers(1, 4)))
+        for i in rng.integers(0, len(b), int(rng.integers(1, 6))):
+            b[i] = int(rng.integers(0, 256))
+        hostile.append(bytes(b[: int(rng.integers(1, len(b) + 1))]))
+    for _ in range(300):  # printable junk shaped like records
+        fields = [
+            "IMC1",
+            "u",
+            str(rng.integers(-5, 300)),
+            str(rng.integers(-9, 2**33)),
+            "1",
+            str(rng.choice(list("RQESX"))),
+            *(f"{rng.normal():.3g}" for _ in range(9)),
+        ]
+        hostile.append(",".join(fields[: int(rng.integers(1, len(fields) + 1))]).encode())
+    # The good datagrams in order, the hostile ones between them.
+    order = np.sort(rng.integers(0, len(hostile) + 1, len(good)))
+    datagrams, h_i = [], 0
+    for k, pos in enumerate(order):
+        datagrams += [*hostile[h_i:pos], good[k]]
+        h_i = pos
+    datagrams += hostile[h_i:]
+    send(port, datagrams)
+
+    key = keys.unit_imu(SITE, "good-1", 0)
+    assert wait_for(lambda: len(col.samples(key)) >= 400, timeout=20), len(col.samples(key))
+    h = health_when(col, lambda h: h.datagrams == len(datagrams))
+    assert proc.poll() is None  # still running
+    got = col.samples(key)
+    assert got["seq"].tolist() == list(range(400))
+    np.testing.assert_array_equal(got["acc"][:, 2], np.full(400, 1.0 * G))
+    c = sensors_of(h)[("good-1", 0)]
+    assert (c.received, c.lost, c.duplicate, c.late) == (400, 0, 0, 0)
+    assert sum(h.rejected.values()) > 1000 and h.oversize_datagrams >= 1
+    assert h.publish_errors == 0
+    print(f"{len(datagrams)} datagrams, rejected: {h.rejected}")
+
+
 # --- (2) injected loss, duplication, reordering, reboot: exact counters -------------------------
 def reference_counts(wire: list[int]) -> dict[str, int]:
     """Counters of a stream given as unwrapped positions in wire order (no reboot)."""
