@@ -121,6 +121,7 @@ class FusionHealth(Message):
     resets: int
     late_dropped: int
     decode_errors: int
+    nonfinite: int = 0  # records with NaN or infinity (never from ingest): dropped
     sensors: int
 
 

@@ -18,6 +18,7 @@ per-sensor path, which gives the same numbers.
 
 from __future__ import annotations
 
+import logging
 import struct
 from collections import deque
 from collections.abc import Iterator
@@ -61,6 +62,7 @@ from services.fusion.segments import quat_conj, segment_quats
 from services.fusion.settings import FusionSettings
 
 INPUT_KINDS = (IMU, DEVICE_QUAT, DEVICE_EULER)
+log = logging.getLogger("kinestream.fusion")
 
 
 # --- outputs ---------------------------------------------------------------------------------
@@ -251,6 +253,17 @@ def _arrays(parts: list[tuple[BatchKind, Any, int]]) -> list[tuple[BatchKind, np
     ]
 
 
+_VALUES = {IMU: ("acc", "gyr", "mag"), DEVICE_QUAT: ("quat",), DEVICE_EULER: ("euler",)}
+
+
+def _finite_rows(kind: BatchKind, a: np.ndarray) -> np.ndarray | None:
+    """Mask of the records whose values are all finite; None if all are (the usual case)."""
+    ok = np.ones(len(a), dtype=bool)
+    for name in _VALUES[kind]:
+        ok &= np.isfinite(a[name]).all(axis=1)
+    return None if ok.all() else ok
+
+
 _UNKNOWN = object()  # not in the key cache
 _unpack_head = struct.Struct("<4sI").unpack_from  # a batch header: magic, version, kind; count
 _IMU_HEAD = encode(IMU, IMU.empty(0))[:4]
@@ -289,6 +302,8 @@ class FusionEngine:
         # ingest instance -> (unit, sensor) -> records received, at its last health report
         self._ingest_seen: dict[str, dict[tuple[str, int], int]] = {}
         self.decode_errors = 0
+        self.nonfinite = 0  # records with a NaN or infinite value: dropped before any filter
+        self._nonfinite_warned: set[tuple[str, int]] = set()
         # Per sensor: the parts (kind, records buffer, count) waiting for the pass.
         self._inbox: dict[Route, list[tuple[BatchKind, Any, int]]] = {}
         self._routes: dict[tuple[str, int], Route] = {}
@@ -422,40 +437,13 @@ class FusionEngine:
         inbox, self._inbox = self._inbox, {}
         if not inbox:
             return
-        # The common case of every sensor at once: its held and new kind-R samples in a block.
-        chunks: list[Any] = []
-        n_held: list[int] = []
-        n_new: list[int] = []
-        in_block: list[Route] = []
-        for r, parts in inbox.items():
-            st = r.stream
-            # SensorStream.fast(), inline (once per sensor and pass)
-            if st is None or st.kind is not IMU or st.filt._f is None:  # type: ignore[union-attr]
-                continue
-            if len(parts) == 1:
-                kind, buf, n = parts[0]
-                if kind is not IMU:
-                    continue
-                held = st.buffer
-                if held._held_n:
-                    chunks.append(held._held)
-                chunks.append(buf)
-            else:
-                if any(p[0] is not IMU for p in parts):
-                    continue
-                held = st.buffer
-                if held._held_n:
-                    chunks.append(held._held)
-                chunks.extend(p[1] for p in parts)
-                n = sum(p[2] for p in parts)
-            n_held.append(held._held_n)
-            n_new.append(n)
-            in_block.append(r)
-        block = None
-        rows: Iterator[tuple] = iter(())
-        if in_block:
-            block = PassBlock(chunks, n_held, n_new, window_us=self._window_us)
-            rows = iter(block.rows)
+        block, in_block = self._block(inbox)
+        if block is not None and not block.finite:
+            # Ingest never publishes NaN or infinity, but anyone on the site's bus can, and one
+            # such sample would corrupt a filter's state for good: drop those records first.
+            self._drop_nonfinite(inbox)
+            block, in_block = self._block(inbox)
+        rows: Iterator[tuple] = iter(block.rows) if block is not None else iter(())
         routes_in_block = iter([*in_block, None])  # in inbox order
         nxt = next(routes_in_block)
         results: list[tuple[Route, Any]] = []
@@ -511,6 +499,66 @@ class FusionEngine:
                 i = j
         self._emit_all(results, now_ns)
 
+    def _count_nonfinite(self, r: Route, n: int) -> None:
+        self.nonfinite += n
+        if r.key not in self._nonfinite_warned:  # once per sensor: a flood must not fill the log
+            self._nonfinite_warned.add(r.key)
+            log.warning(
+                "unit %s sensor %s: %d record(s) with NaN or infinity dropped (not from ingest, "
+                "which rejects them: another publisher on the site?)",
+                r.unit, r.sensor, n,
+            )  # fmt: skip
+
+    def _block(
+        self, inbox: dict[Route, list[tuple[BatchKind, Any, int]]]
+    ) -> tuple[PassBlock | None, list[Route]]:
+        """The common case of every sensor at once: its held and new kind-R samples in one
+        block; and the routes in it, in inbox order."""
+        chunks: list[Any] = []
+        n_held: list[int] = []
+        n_new: list[int] = []
+        in_block: list[Route] = []
+        for r, parts in inbox.items():
+            st = r.stream
+            # SensorStream.fast(), inline (once per sensor and pass)
+            if not parts or st is None or st.kind is not IMU or st.filt._f is None:  # type: ignore[union-attr]
+                continue
+            if len(parts) == 1:
+                kind, buf, n = parts[0]
+                if kind is not IMU:
+                    continue
+                held = st.buffer
+                if held._held_n:
+                    chunks.append(held._held)
+                chunks.append(buf)
+            else:
+                if any(p[0] is not IMU for p in parts):
+                    continue
+                held = st.buffer
+                if held._held_n:
+                    chunks.append(held._held)
+                chunks.extend(p[1] for p in parts)
+                n = sum(p[2] for p in parts)
+            n_held.append(held._held_n)
+            n_new.append(n)
+            in_block.append(r)
+        if not in_block:
+            return None, in_block
+        return PassBlock(chunks, n_held, n_new, window_us=self._window_us), in_block
+
+    def _drop_nonfinite(self, inbox: dict[Route, list[tuple[BatchKind, Any, int]]]) -> None:
+        """Remove the records with a non-finite value from the inbox's parts; count them."""
+        for r, parts in inbox.items():
+            kept = []
+            for kind, a in _arrays(parts):
+                ok = _finite_rows(kind, a)
+                if ok is not None:
+                    self._count_nonfinite(r, len(a) - int(ok.sum()))
+                    a = a[ok]
+                if len(a):
+                    kept.append((kind, a, len(a)))
+            parts[:] = kept
+
     def _run(
         self,
         r: Route,
@@ -521,6 +569,12 @@ class FusionEngine:
         dirty: set[str],
     ) -> None:
         """One sensor's new data through clock and filter; outputs appended to `results`."""
+        ok = _finite_rows(kind, data)
+        if ok is not None:  # see `process`
+            self._count_nonfinite(r, len(data) - int(ok.sum()))
+            data = data[ok]
+            if not len(data):
+                return
         unit, sensor = r.unit, r.sensor
         clock = self.clocks.get(unit)
         if clock is None:
@@ -1069,5 +1123,6 @@ class FusionEngine:
             resets=c["resets"],
             late_dropped=c["late_dropped"],
             decode_errors=self.decode_errors,
+            nonfinite=self.nonfinite,
             sensors=len(self.bank.streams),
         )

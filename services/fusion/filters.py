@@ -298,6 +298,11 @@ class PassBlock:
         self.acc = np.ascontiguousarray(rec["acc"])
         self.gyr = np.ascontiguousarray(rec["gyr"])
         self.mag = np.ascontiguousarray(rec["mag"])
+        # One NaN would corrupt a filter's state for good (the engine drops such records).
+        self.finite = bool(
+            np.isfinite(self.acc).all() and np.isfinite(self.gyr).all()
+            and np.isfinite(self.mag).all()
+        )  # fmt: skip
         nh = np.asarray(n_held, dtype=np.intp)
         sizes = nh + np.asarray(n_new, dtype=np.intp)
         en = np.cumsum(sizes)

@@ -307,3 +307,68 @@ def test_clock_scalar_observation_equals_the_array_path() -> None:
         k = j
     assert paths[0] > 500 and paths[1] > 5 and paths[None] >= 1
     assert fast.drift_ppm == slow.drift_ppm
+
+
+def test_nan_and_infinity_are_dropped_as_if_never_sent() -> None:
+    """A record with NaN or infinity (never from ingest; anyone on the bus can publish) would
+    corrupt a filter for good. The engine drops it before the clock and the filter see it:
+    the outputs equal those of the same stream without those records, bit for bit."""
+    rng = np.random.default_rng(9)
+    msgs = sorted(
+        messages(simulate_session(seed=71, duration_s=6.0), "ua", kind=IMU, rng=rng)
+        + messages(simulate_session(seed=72, duration_s=6.0), "uc", kind=DEVICE_QUAT, rng=rng),
+        key=lambda m: m[0],
+    )
+    poisoned, clean, n_bad = [], [], 0
+    for i, (arrival, unit, s, kind, x) in enumerate(msgs):
+        bad = np.zeros(len(x), dtype=bool)
+        if i < 2 or i % 17 == 5:  # the very first batches too: the per-sensor path
+            bad[rng.integers(0, len(x))] = True
+        if i % 101 == 50:
+            bad[:] = True  # a whole batch
+        y = x.copy()
+        for j in np.flatnonzero(bad):
+            if kind is IMU:
+                y[j][str(rng.choice(["acc", "gyr", "mag"]))][int(rng.integers(3))] = rng.choice(
+                    [np.nan, np.inf, -np.inf]
+                )
+            else:
+                y[j]["quat"][int(rng.integers(4))] = np.nan
+        n_bad += int(bad.sum())
+        poisoned.append((arrival, unit, s, kind, y))
+        if (~bad).any():
+            clean.append((arrival, unit, s, kind, x[~bad]))
+    cfg = parse_clinic_config(
+        {"site": SITE, "beds": [bed(1, "ua", "right"), bed(3, "uc", "right")]}
+    )
+
+    def outputs(stream) -> dict:
+        eng = FusionEngine(cfg, FusionSettings(site=SITE))
+        got: dict = defaultdict(list)
+        k = 0
+        for p in range((stream[-1][0] - HOST0) // PASS_NS + 2):
+            end = HOST0 + (p + 1) * PASS_NS
+            while k < len(stream) and stream[k][0] < end:
+                arrival, unit, s, kind, x = stream[k]
+                key = (keys.unit_imu if kind is IMU else keys.unit_device_quat)(SITE, unit, s)
+                eng.handle_payload(key, encode(kind, x), now_ns=arrival)
+                k += 1
+            eng.tick(end)
+            for o in eng.drain():
+                if isinstance(o, OrientationOut):
+                    got["orientation", o.unit, o.sensor].append(o.data)
+                elif isinstance(o, SegmentOut):
+                    got["segment", o.bed, o.segment].append(o.data)
+        got["nonfinite"] = eng.nonfinite
+        got["health"] = eng.health(end).nonfinite
+        return got
+
+    a, b = outputs(poisoned), outputs(clean)
+    assert n_bad > 30 and a["nonfinite"] == a["health"] == n_bad and b["nonfinite"] == 0
+    assert set(a) == set(b)
+    for key in a:
+        if key in ("nonfinite", "health"):
+            continue
+        x, y = np.concatenate(a[key]), np.concatenate(b[key])
+        assert len(x) > 300 and np.isfinite(x["quat"]).all(), key
+        assert x.tobytes() == y.tobytes(), key
