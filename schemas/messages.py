@@ -161,6 +161,7 @@ class KinematicsHealth(Message):
     angles_out: int
     stale_skipped: int  # samples not emitted because a segment was stale
     decode_errors: int
+    invalid: int = 0  # segment samples that are no rotation (NaN, infinity, norm far from 1)
 
 
 class RecorderHealth(Message):

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import logging
 
+import numpy as np
+
 from schemas import keys
 from schemas.batches import JOINT, SEGMENT, decode, encode
 from schemas.errors import KinestreamError
@@ -39,6 +41,7 @@ class Engine:
         )
         self.beds: dict[str, BedKinematics] = {}
         self.decode_errors = 0
+        self.invalid = 0
         self._open: set[str] = set()  # beds with data since their last summary
         self._dirty: set[str] = set()  # beds with samples since the last live analytics
         self._next = {"analytics": 0, "health": 0}
@@ -74,6 +77,16 @@ class Engine:
             self.decode_errors += 1
             log.debug("bad segment message on %s: %s", key, err)
             return
+        q = batch["quat"]
+        n2 = np.einsum("ij,ij->i", q, q)  # NaN for NaN or infinity: compares False below
+        if not ((n2 > 0.81) & (n2 < 1.21)).all():
+            # Fusion publishes unit quaternions; anything else (from anyone else on the bus)
+            # is no rotation and would poison the alignment and the functional calibration.
+            ok = (n2 > 0.81) & (n2 < 1.21)
+            self.invalid += int((~ok).sum())
+            batch = batch[ok]
+            if not len(batch):
+                return
         self._open.add(bed)
         self._dirty.add(bed)
         self._bed(bed).push(segment, batch, now_ns=now_ns)
@@ -156,6 +169,7 @@ class Engine:
             angles_out=sum(b.angles_out for b in beds),
             stale_skipped=sum(b.stale_skipped for b in beds),
             decode_errors=self.decode_errors,
+            invalid=self.invalid,
         ).to_bytes()
 
     # --- outputs ---------------------------------------------------------------------------

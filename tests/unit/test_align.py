@@ -252,3 +252,35 @@ def test_workers_share_beds_by_a_stable_hash() -> None:
     assert sorted(b for o in owners for b in o) == sorted(beds) and all(owners)
     with pytest.raises(ValueError):
         KinematicsSettings(workers=2, worker=2)
+
+
+def test_engine_drops_segment_samples_that_are_no_rotation() -> None:
+    from schemas import keys
+    from schemas.batches import JOINT, SEGMENT, decode, encode
+    from services.kinematics.engine import Engine
+    from services.kinematics.settings import KinematicsSettings
+
+    t = grid(12)
+    good = segment_batch(t, prox_quat(t))
+    bad = good.copy()
+    bad["quat"][3] = np.nan
+    bad["quat"][5] = 0.0
+    bad["quat"][7] *= 3.0
+    bad["quat"][8, 0] = np.inf
+    results = {}
+    for name, forearm in (("clean", good), ("poisoned", bad)):
+        eng = Engine(KinematicsSettings(site="s", beds=["b1"]))
+        eng.on_segment(
+            keys.bed_segment("s", "b1", "right_upper_arm"), encode(SEGMENT, good), now_ns=0
+        )
+        eng.on_segment(
+            keys.bed_segment("s", "b1", "right_forearm"), encode(SEGMENT, forearm), now_ns=0
+        )
+        (out,) = eng.process(now_ns=0)
+        results[name] = (decode(out[1], expect=JOINT)[1], eng.invalid)
+    (clean, n_clean), (poisoned, n_bad) = results["clean"], results["poisoned"]
+    assert (n_clean, n_bad) == (0, 4)
+    assert np.isfinite(poisoned["angles"][:, :2]).all() and len(poisoned) >= 8
+    # What is left equals the clean session's angles at the same times.
+    same = np.isin(clean["t_ns"], poisoned["t_ns"])
+    np.testing.assert_allclose(poisoned["angles"][:, :2], clean["angles"][same, :2], atol=1e-9)
