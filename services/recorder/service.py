@@ -77,10 +77,13 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
         pending: list = []
 
         def refresher() -> None:
-            last = 0.0
+            # Fusion holds the assignment in force, which may differ from the clinic file (a
+            # run-time one, restored after a restart: services/fusion/state.py). Ask it on an
+            # assignment event, every 2 s until it first answers, then every 30 s anyway (a
+            # fusion that restarted with a restored assignment announces nothing).
+            last, answered = -1e9, False
             while not stop.is_set():
-                # on an assignment event, and every 5 s while no assignment is known
-                due = rec.config is None and time.monotonic() - last > 5.0
+                due = time.monotonic() - last > (30.0 if answered else 2.0)
                 if refresh.wait(0.2) or due:
                     refresh.clear()
                     last = time.monotonic()
@@ -89,7 +92,8 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
                     except Exception as err:  # a failed query must not stop recording
                         log.warning("assignment query failed: %s", err)
                         continue
-                    if cfg is not None:
+                    answered = answered or cfg is not None
+                    if cfg is not None and cfg != rec.config:
                         pending.append(cfg)
 
         threading.Thread(target=refresher, name="assignment", daemon=True).start()

@@ -433,19 +433,25 @@ def test_assignment_change_at_run_time_reroutes_unit_data(tmp_path, anchor, zses
         }
     )
     queried = threading.Event()
+    current = [cfg]  # what "fusion" answers: the clinic file's assignment, then the moved one
 
     def on_query(q) -> None:
+        q.reply(keys.assignment(SITE), AssignmentReply(ok=True, config=current[0]).to_bytes())
         queried.set()
-        q.reply(keys.assignment(SITE), AssignmentReply(ok=True, config=moved).to_bytes())
 
     qbl = zsession.declare_queryable(keys.assignment(SITE), on_query)
     proc = _recorder(tmp_path, anchor)
+    # At start the recorder asks fusion for the assignment in force.
+    assert queried.wait(20), "the recorder did not ask for the assignment at start"
+    time.sleep(0.3)
+    queried.clear()
     k9 = keys.unit_imu(SITE, "u9", 0)
     ev_key = keys.bed_event(SITE, "bed-2")
     pubs = _publishers(zsession, [k9, ev_key])
     t0 = time.time_ns()
     pubs[k9].put(encode(IMU, _batch(IMU, 0, 2, t0)))  # nobody claims u9 yet: not recorded
     time.sleep(0.3)
+    current[0] = moved
     ev = SessionEvent(site=SITE, bed="bed-2", t_ns=t0, kind="assignment", detail="changed")
     pubs[ev_key].put(ev.to_bytes())  # fusion announces a change: the recorder asks for it
     assert queried.wait(10), "the recorder did not query the assignment"
@@ -459,6 +465,24 @@ def test_assignment_change_at_run_time_reroutes_unit_data(tmp_path, anchor, zses
         timeout=20,
     )
     stop(proc)
-    qbl.undeclare()
     rs = open_session(_session_file(data, "bed-2"))
     assert [r.data for r in rs.records(topic=lambda t: t == k9)] == later
+    # Restarted with the same (old) clinic file, the recorder takes fusion's assignment at
+    # start: u9 goes to bed-2 from its first batch, no announcement needed.
+    queried.clear()
+    proc = _recorder(tmp_path, anchor)
+    assert queried.wait(20), "the restarted recorder did not ask for the assignment"
+    time.sleep(0.5)
+    again = [encode(IMU, _batch(IMU, 20 + 2 * i, 2, t0)) for i in range(3)]
+    for p in again:
+        pubs[k9].put(p)
+
+    def second() -> Path | None:
+        files = sorted((data / SITE / "bed-2").glob("*.mcap"))
+        return files[-1] if len(files) >= 2 and _count_on_disk(files[-1]) >= 3 else None
+
+    assert wait_for(lambda: second() is not None, timeout=20)
+    stop(proc)
+    qbl.undeclare()
+    rs = open_session(second())
+    assert [r.data for r in rs.records(topic=lambda t: t == k9)] == again
