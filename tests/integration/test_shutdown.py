@@ -90,3 +90,24 @@ def test_a_supervisor_stage_kills_a_child_that_ignores_sigint() -> None:
     assert polite.proc.returncode != 0 and polite.proc.returncode != -signal.SIGKILL  # SIGINT
     assert 1.4 <= took < 8.0  # one deadline for the stage, not one per child
     assert stubborn.gave_up and polite.gave_up  # neither is restarted afterwards
+
+
+@pytest.mark.timeout(60)
+def test_sigusr1_makes_a_running_service_write_its_threads_and_go_on(anchor) -> None:
+    from tests.conftest import free_port, kinestream, service_env, stop
+
+    proc = kinestream(
+        ["ingest", "--host", "127.0.0.1", "--port", str(free_port(2)), "--site", "usr1"],
+        env=service_env(anchor),
+    )
+    assert proc.stdout is not None
+    seen = [proc.stdout.readline() for _ in range(1)]
+    while "ingest: listening" not in seen[-1] and seen[-1] and len(seen) < 50:
+        seen.append(proc.stdout.readline())  # log lines may come first
+    assert "ingest: listening" in seen[-1], seen
+    proc.send_signal(signal.SIGUSR1)
+    time.sleep(1.0)
+    assert proc.poll() is None  # still running
+    out = stop(proc)
+    assert proc.returncode == 0
+    assert "most recent call first" in out and "services/ingest/service.py" in out
