@@ -175,6 +175,7 @@ class RecorderHealth(Message):
     closed_files: int
     write_errors: int
     queue: int  # messages waiting to be written
+    recovered_files: int = 0  # torn files of a killed recorder made whole by this one
 
 
 # --- sessions ----------------------------------------------------------------------------------

@@ -4,12 +4,19 @@ A recorder killed with `kill -9` (or a power cut) leaves a file without summary 
 possibly ending inside a chunk. This reads it linearly (the non-seeking reader), keeps every
 whole chunk, drops the torn tail and writes a complete file with summary and indexes.
 Without --out the file is rewritten in place and the damaged original kept as FILE.torn.
+
+`sweep` does that by itself for a running recorder: every torn file of its bed directories
+that no process holds open (a recorder locks each file it writes) and that has not changed for
+a while is recovered in place.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import os
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -75,6 +82,58 @@ def recover(src: str | Path, dst: str | Path, *, compression: str = "zstd") -> R
     return stats
 
 
+_MAGIC = b"\x89MCAP0\r\n"
+
+
+def is_complete(path: Path) -> bool:
+    """A whole MCAP file ends with the magic after its footer; a torn one does not."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            if f.tell() < 2 * len(_MAGIC):
+                return False
+            f.seek(-len(_MAGIC), os.SEEK_END)
+            return f.read() == _MAGIC
+    except OSError:
+        return False
+
+
+def recover_in_place(src: Path) -> tuple[RecoverStats, Path]:
+    """Rewrite `src` whole; the damaged original is kept as `src`.torn (returned)."""
+    dst = src.with_name(src.name + ".recovering")
+    stats = recover(src, dst)
+    backup = src.with_name(src.name + ".torn")
+    os.replace(src, backup)
+    os.replace(dst, src)
+    return stats, backup
+
+
+def sweep(
+    dirs: list[Path], *, older_than_s: float, now: float | None = None
+) -> list[tuple[Path, RecoverStats]]:
+    """Recover, in place, every torn `*.mcap` in `dirs` that nobody writes: not changed for
+    `older_than_s` and not locked by a live recorder (we hold its lock while recovering)."""
+    now = time.time() if now is None else now
+    done = []
+    for d in dirs:
+        for path in sorted(Path(d).glob("*.mcap")):
+            try:
+                if now - path.stat().st_mtime < older_than_s or is_complete(path):
+                    continue
+                with open(path, "rb") as f:
+                    try:
+                        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    except OSError:
+                        continue  # a live recorder writes it
+                    stats, _ = recover_in_place(path)
+            except OSError:
+                with contextlib.suppress(OSError):
+                    path.with_name(path.name + ".recovering").unlink()
+                continue
+            done.append((path, stats))
+    return done
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", help="the truncated .mcap file")
     p.add_argument("--out", "-o", help="write the whole file here (default: rewrite in place)")
@@ -85,19 +144,16 @@ def run(args: argparse.Namespace) -> int:
     src = Path(args.file)
     if not src.is_file():
         raise RecordingError(f"no such file: {src}")
-    dst = Path(args.out) if args.out else src.with_name(src.name + ".recovering")
-    stats = recover(src, dst)
-    if not stats.torn and not args.force and not args.out:
-        dst.unlink()
-        print(f"{src}: complete ({stats.messages} messages); nothing to recover")
+    kept = None
+    if args.out:
+        dst = Path(args.out)
+        stats = recover(src, dst)
+    elif is_complete(src) and not args.force:
+        print(f"{src}: complete; nothing to recover")
         return 0
-    if not args.out:
-        backup = src.with_name(src.name + ".torn")
-        os.replace(src, backup)
-        os.replace(dst, src)
-        dst, kept = src, backup
     else:
-        kept = None
+        stats, kept = recover_in_place(src)
+        dst = src
     lost = stats.size - stats.good_bytes
     print(
         f"recovered {stats.messages} messages on {stats.channels} channels "

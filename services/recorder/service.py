@@ -10,11 +10,13 @@ import logging
 import threading
 import time
 from collections import deque
+from pathlib import Path
 
 from schemas import keys
 from schemas.config import ClinicConfig, load_clinic_config
 from schemas.messages import AssignmentReply, RecorderHealth
 from services.recorder.recorder import Recorder
+from services.recorder.recover import sweep
 from services.recorder.settings import RecorderSettings
 
 log = logging.getLogger("kinestream.recorder")
@@ -42,7 +44,27 @@ def _query_assignment(session, site: str) -> ClinicConfig | None:
     return None
 
 
-def _health(rec: Recorder, settings: RecorderSettings, queued: int) -> RecorderHealth:
+def _sweeper(settings: RecorderSettings, stop: threading.Event, done: list[Path]) -> None:
+    """Make the torn files of a killed recorder whole (`recover.sweep`), off the write path."""
+    site_dir = Path(settings.data_dir) / settings.site
+    while not stop.wait(settings.recover_every_s):
+        try:
+            dirs = [d for d in site_dir.iterdir() if d.is_dir()] if site_dir.is_dir() else []
+            if settings.beds:
+                dirs = [d for d in dirs if d.name in settings.beds]
+            for path, stats in sweep(dirs, older_than_s=settings.recover_after_s):
+                done.append(path)
+                log.warning(
+                    "recovered %s: %d messages kept, torn tail dropped (original: %s.torn)",
+                    path, stats.messages, path.name,
+                )  # fmt: skip
+        except Exception:  # a sweep must never stop recording
+            log.exception("recovery sweep failed; trying again later")
+
+
+def _health(
+    rec: Recorder, settings: RecorderSettings, queued: int, recovered: int
+) -> RecorderHealth:
     return RecorderHealth(
         site=settings.site,
         instance=settings.instance,
@@ -54,6 +76,7 @@ def _health(rec: Recorder, settings: RecorderSettings, queued: int) -> RecorderH
         closed_files=len(rec.closed_files),
         write_errors=len(rec.errors),
         queue=queued,
+        recovered_files=recovered,
     )
 
 
@@ -97,6 +120,11 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
                         pending.append(cfg)
 
         threading.Thread(target=refresher, name="assignment", daemon=True).start()
+        recovered: list[Path] = []
+        if settings.recover_after_s > 0:
+            threading.Thread(
+                target=_sweeper, args=(settings, stop, recovered), name="recover", daemon=True
+            ).start()
         log.info(
             "recording site %s (beds: %s) into %s",
             settings.site,
@@ -119,7 +147,8 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
                 last_tick = now
             if now - last_health >= _HEALTH_S:
                 last_health = now
-                rec.publish(health_key, _health(rec, settings, len(queue)).to_bytes())
+                health = _health(rec, settings, len(queue), len(recovered))
+                rec.publish(health_key, health.to_bytes())
             if not n:
                 stop.wait(0.005)
         # Files first: whatever happens to the session afterwards, they are complete.

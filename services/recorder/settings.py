@@ -28,6 +28,10 @@ class RecorderSettings(ServiceSettings):
     # Close the open chunk at least this often (s): the most a kill -9 can lose.
     chunk_period_s: Annotated[float, Field(gt=0, le=1.0)] = 0.5
     compression: Literal["zstd", "lz4", "none"] = "zstd"
+    # Recover torn files (a recorder killed mid-session) in the beds' directories once they
+    # have not changed for this long and no recorder holds them (s; 0: never).
+    recover_after_s: Annotated[float, Field(ge=0)] = 10.0
+    recover_every_s: Annotated[float, Field(gt=0)] = 30.0
     # fsync at every chunk: survives a power cut, not only a process crash.
     fsync: bool = False
     # Write the Foxglove/rerun viewer channels (FrameTransform, JointState, Imu).

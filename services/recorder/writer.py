@@ -11,6 +11,8 @@ the writer is then `failed` and ignores further writes, so one bed's failure nev
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
 import struct
@@ -140,6 +142,10 @@ class SessionWriter:
                 self._file = opener(self.path)
             else:
                 self._file = open(self.path, "xb", buffering=1 << 20)  # noqa: SIM115
+                # Marks the file live: the recovery sweep (recover.sweep) leaves it alone. The
+                # kernel drops the lock when the process dies, even by kill -9.
+                with contextlib.suppress(OSError):  # a filesystem without locks: no sweep
+                    fcntl.flock(self._file.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as err:
             self.failed = True
             raise SessionWriteError(

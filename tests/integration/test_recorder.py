@@ -284,6 +284,34 @@ def test_kill_9_then_recover_loses_at_most_one_second(tmp_path, anchor, zsession
         assert chk.returncode == 0, chk.stdout + chk.stderr
 
 
+def test_a_restarted_recorder_recovers_the_torn_file_of_the_killed_one(tmp_path, anchor, zsession):
+    from services.recorder.recover import is_complete
+
+    proc = _recorder(tmp_path, anchor)
+    key = keys.bed_joint(SITE, "bed-1", "right_elbow")
+    pub = _publishers(zsession, [key])[key]
+    sent = []
+    for i in range(150):
+        sent.append(encode(JOINT, _batch(JOINT, i, 1, time.time_ns())))
+        pub.put(sent[-1])
+        time.sleep(0.01)
+    time.sleep(1.5)  # past a chunk period (0.5 s): everything sent is in whole chunks
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    path = _session_file(tmp_path / "data", "bed-1")
+    assert path is not None and not is_complete(path)
+    env = {"KINESTREAM_RECORDER_RECOVER_AFTER_S": "1", "KINESTREAM_RECORDER_RECOVER_EVERY_S": "0.5"}
+    args = ["recorder", "--config", str(_clinic(tmp_path)), "--data-dir", str(tmp_path / "data")]
+    proc = kinestream(args, env=service_env(anchor, **env))
+    _STARTED.append(proc)
+    assert wait_for(lambda: is_complete(path), timeout=20), "the torn file was not recovered"
+    out = stop(proc)
+    assert "recovered" in out and f"{path.name}.torn" in out, out
+    rs = open_session(path)
+    assert not rs.torn
+    assert [r.data for r in rs.records(topic=lambda t: t == key)] == sent
+
+
 def test_unwritable_bed_directory_is_reported_and_the_other_bed_records(tmp_path, anchor, zsession):
     blocked = tmp_path / "data" / SITE / "bed-2"
     blocked.parent.mkdir(parents=True)

@@ -294,6 +294,43 @@ def test_recover_cli_rewrites_in_place_and_keeps_the_original(tmp_path, capsys):
     assert "nothing to recover" in capsys.readouterr().out
 
 
+def test_the_sweep_recovers_only_torn_files_nobody_writes(tmp_path):
+    import fcntl
+    import os
+    import shutil
+
+    from services.recorder.recover import is_complete, sweep
+
+    clock = Clock()
+    torn, sent, whole = _torn_copy(tmp_path, clock)
+    bed = tmp_path / "site" / "bed-1"
+    bed.mkdir(parents=True)
+    old, fresh, live = (bed / f"{n}.mcap" for n in ("old", "fresh", "live"))
+    for p in (old, fresh, live):
+        shutil.copy(torn, p)
+    complete = next((tmp_path / "rec" / SITE / "bed-1").glob("*.mcap"))  # closed normally
+    shutil.copy(complete, bed / "whole.mcap")
+    now = 1_000_000.0
+    for p in (old, live, bed / "whole.mcap"):
+        os.utime(p, (now - 60, now - 60))
+    os.utime(fresh, (now - 2, now - 2))  # changed 2 s ago: maybe still being written
+    assert is_complete(bed / "whole.mcap") and not is_complete(old)
+    key = keys.bed_joint(SITE, "bed-1", "right_elbow")
+    with open(live, "ab") as writer:  # a live recorder holds its file locked
+        fcntl.flock(writer.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        done = sweep([bed], older_than_s=10.0, now=now)
+        assert [p for p, _ in done] == [old]
+        assert done[0][1].torn and done[0][1].per_topic[key] == whole
+        assert is_complete(old) and (bed / "old.mcap.torn").read_bytes() == torn.read_bytes()
+        got = [r.data for r in open_session(old).records(topic=lambda t: t == key)]
+        assert got == sent[key][:whole]
+        assert not is_complete(fresh) and not is_complete(live)
+        assert sweep([bed], older_than_s=10.0, now=now) == []  # the rest: live or fresh
+    # The writer gone (its lock with it) and the fresh file quiet for long enough:
+    assert [p for p, _ in sweep([bed], older_than_s=10.0, now=now + 60)] == [fresh, live]
+    assert is_complete(fresh) and is_complete(live)
+
+
 def test_not_an_mcap_file_is_a_clear_error(tmp_path):
     p = tmp_path / "x.mcap"
     p.write_bytes(b"hello world, not mcap")
