@@ -29,6 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("services.report.app", "PNG + HTML report of a session"),
     "validate": ("services.validate.app", "compare a session with an OptiTrack Motive export"),
     "view": ("services.viewer.app", "live view in rerun"),
+    "status": ("services.status.app", "is every service of a site running? (exit 0 / 1)"),
     "router": ("services.router", "a Zenoh router or anchor peer in Python (no zenohd needed)"),
 }
 

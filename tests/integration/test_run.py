@@ -97,6 +97,16 @@ def test_run_restarts_a_killed_fusion_and_sigint_leaves_no_process(tmp_path) -> 
             stdout=subprocess.DEVNULL,
         )
         assert wait_until(lambda: len(segments.after(0)) > 50, 20), "no segment data"
+        # `kinestream status` sees every service report, and nothing wrong.
+        st = subprocess.run(
+            [sys.executable, "-m", "services.cli", "status", "--site", clinic.site,
+             "--connect", anchor, "--wait", "2.5"],
+            cwd=ROOT, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert st.returncode == 0, st.stdout + st.stderr
+        listed = [ln.split()[0] for ln in st.stdout.splitlines() if ln.startswith("  ")]
+        assert listed == ["ingest", "fusion", "kinematics", "recorder"], st.stdout
+        assert st.stdout.rstrip().endswith("ok")
         # Killed after the auto-calibration (5 s static pose) and a state save (every second).
         assert wait_until(lambda: any(segments.calibrated_after(0)), 20), "never calibrated"
         time.sleep(2.0)
@@ -119,6 +129,12 @@ def test_run_restarts_a_killed_fusion_and_sigint_leaves_no_process(tmp_path) -> 
         run.wait(timeout=40)
         assert run.returncode == 0
         assert not [p for p in everyone if alive(p)], "a child survived SIGINT"
+        st = subprocess.run(
+            [sys.executable, "-m", "services.cli", "status", "--site", clinic.site,
+             "--connect", anchor, "--wait", "1.5"],
+            cwd=ROOT, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert st.returncode == 1 and "no fusion is running" in st.stdout, st.stdout
         # The recorder closed its file on the way out: it is whole (has a summary section).
         files = clinic.recordings()
         assert files and not open_session(files[-1]).torn

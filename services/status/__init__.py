@@ -1,0 +1,1 @@
+"""`kinestream status`: is every service of a site running, and is anything wrong?"""

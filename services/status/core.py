@@ -1,0 +1,104 @@
+"""Health reports in, a table and the site's problems out (pure: no Zenoh)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from schemas.messages import (
+    FusionHealth,
+    IngestHealth,
+    KinematicsHealth,
+    Message,
+    RecorderHealth,
+)
+
+SERVICES: dict[str, type[Message]] = {
+    "ingest": IngestHealth,
+    "fusion": FusionHealth,
+    "kinematics": KinematicsHealth,
+    "recorder": RecorderHealth,
+}
+STALE_S = 5.0  # health comes every second: older than this, the process is gone or stuck
+RECORDER_BACKLOG = 50_000  # messages waiting to be written: the disk cannot keep up
+
+
+@dataclass
+class Status:
+    lines: list[str] = field(default_factory=list)  # one per service instance
+    problems: list[str] = field(default_factory=list)  # exit code 1
+    warnings: list[str] = field(default_factory=list)  # worth a look; exit code 0
+
+
+def _line(service: str, h: Message) -> tuple[str, list[str], list[str]]:
+    """What one report says, and what is wrong in it."""
+    problems: list[str] = []
+    warnings: list[str] = []
+    if isinstance(h, IngestHealth):
+        lost = sum(s.lost for s in h.sensors)
+        rejected = sum(h.rejected.values())
+        text = (
+            f"{len(h.sensors)} sensors, {h.records} records, {lost} lost, {rejected} rejected, "
+            f"up {h.uptime_s:.0f} s"
+        )
+        if h.publish_errors:
+            problems.append(f"ingest {h.instance}: {h.publish_errors} publish errors")
+        if rejected:
+            top = max(h.rejected, key=h.rejected.__getitem__)
+            warnings.append(f"ingest {h.instance}: {rejected} records rejected (mostly {top})")
+    elif isinstance(h, FusionHealth):
+        text = (
+            f"{h.sensors} sensors, {h.samples_in} samples in, {h.samples_out} out, "
+            f"{h.resyncs} resyncs, {h.resets} resets"
+        )
+        if h.unassigned_units:
+            warnings.append(
+                f"fusion {h.instance}: {h.unassigned} samples from units no bed claims: "
+                + ", ".join(h.unassigned_units)
+            )
+        if h.nonfinite or h.decode_errors:
+            warnings.append(
+                f"fusion {h.instance}: {h.decode_errors} undecodable messages, {h.nonfinite} "
+                "records with NaN or infinity (not from ingest)"
+            )
+    elif isinstance(h, KinematicsHealth):
+        text = f"{h.segments_in} segment samples in, {h.angles_out} angles out"
+        if h.decode_errors or h.invalid:
+            warnings.append(
+                f"kinematics {h.instance}: {h.decode_errors} undecodable messages, "
+                f"{h.invalid} segment samples that are no rotation"
+            )
+    elif isinstance(h, RecorderHealth):
+        text = (
+            f"{h.open_sessions} open sessions, {h.closed_files} files closed, "
+            f"{h.received} messages, queue {h.queue}"
+        )
+        if h.write_errors:
+            problems.append(f"recorder {h.instance}: {h.write_errors} write errors")
+        if h.queue > RECORDER_BACKLOG:
+            problems.append(f"recorder {h.instance}: {h.queue} messages waiting (disk too slow?)")
+        if h.recovered_files:
+            warnings.append(f"recorder {h.instance}: recovered {h.recovered_files} torn files")
+    else:  # pragma: no cover - SERVICES lists every kind
+        text = ""
+    return f"{service:<11} {h.instance:<4} {text}", problems, warnings
+
+
+def site_status(reports: dict[tuple[str, str], Message], *, now_ns: int) -> Status:
+    """The latest report per (service, instance) -> the table and what is wrong."""
+    st = Status()
+    for service in SERVICES:
+        mine = {i: h for (s, i), h in sorted(reports.items()) if s == service}
+        if not mine:
+            st.problems.append(f"no {service} is running (no health report)")
+            st.lines.append(f"{service:<11} -    not running")
+            continue
+        for instance, h in mine.items():
+            age_s = (now_ns - h.t_ns) / 1e9  # type: ignore[attr-defined]
+            line, problems, warnings = _line(service, h)
+            if age_s > STALE_S:
+                problems.append(f"{service} {instance}: last report {age_s:.0f} s old")
+                line += f"  (last report {age_s:.0f} s old)"
+            st.lines.append(line)
+            st.problems += problems
+            st.warnings += warnings
+    return st

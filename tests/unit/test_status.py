@@ -1,0 +1,78 @@
+"""`kinestream status`: health reports in, the site's problems out."""
+
+from __future__ import annotations
+
+from schemas.messages import (
+    FusionHealth,
+    IngestHealth,
+    KinematicsHealth,
+    RecorderHealth,
+    SensorCounters,
+)
+from services.status.core import site_status
+
+NOW = 1_700_000_000_000_000_000
+
+
+def _reports(changes: dict | None = None, *, t_ns: int = NOW - 500_000_000) -> dict:
+    ingest = IngestHealth(
+        site="s", instance="0", t_ns=t_ns, uptime_s=60.0, datagrams=3600, records=7200,
+        rejected={}, oversize_datagrams=0,
+        sensors=[SensorCounters(unit="u1", sensor=k, kind="R", received=3600, lost=k)
+                 for k in (0, 1)],
+    )  # fmt: skip
+    fusion = FusionHealth(
+        site="s", instance="0", t_ns=t_ns, samples_in=7200, samples_out=7190, unassigned=0,
+        resyncs=0, resets=0, late_dropped=0, decode_errors=0, sensors=2,
+    )  # fmt: skip
+    kin = KinematicsHealth(
+        site="s", instance="0", t_ns=t_ns, segments_in=7190, angles_out=3595, stale_skipped=0,
+        decode_errors=0,
+    )  # fmt: skip
+    rec = RecorderHealth(
+        site="s", instance="0", t_ns=t_ns, received=20000, unrouted=0, decode_errors=0,
+        open_sessions=1, closed_files=0, write_errors=0, queue=12,
+    )  # fmt: skip
+    out = {("ingest", "0"): ingest, ("fusion", "0"): fusion, ("kinematics", "0"): kin,
+           ("recorder", "0"): rec}  # fmt: skip
+    for (service, instance), update in (changes or {}).items():
+        key = (service, instance)
+        if update is None:
+            del out[key]
+        else:
+            out[key] = out.get(key, out[(service, "0")]).model_copy(update=update)
+    return out
+
+
+def test_a_healthy_site_has_one_line_per_process_and_no_problem() -> None:
+    st = site_status(_reports(), now_ns=NOW)
+    assert st.problems == [] and st.warnings == []
+    assert [line.split()[0] for line in st.lines] == ["ingest", "fusion", "kinematics", "recorder"]
+    assert "2 sensors, 7200 records, 1 lost, 0 rejected" in st.lines[0]
+    assert "7200 samples in, 7190 out" in st.lines[1]
+
+
+def test_a_missing_or_silent_service_is_a_problem() -> None:
+    st = site_status(_reports({("recorder", "0"): None}), now_ns=NOW)
+    assert st.problems == ["no recorder is running (no health report)"]
+    st = site_status(_reports(t_ns=NOW - 12 * 10**9), now_ns=NOW)
+    assert len(st.problems) == 4 and all("12 s old" in p for p in st.problems)
+
+
+def test_what_is_wrong_is_named() -> None:
+    st = site_status(
+        _reports({
+            ("recorder", "0"): {"write_errors": 2},
+            ("fusion", "1"): {"instance": "1", "unassigned": 300, "unassigned_units": ["u7"]},
+            ("ingest", "0"): {"rejected": {"bad_number": 3, "non_ascii": 9}},
+            ("kinematics", "0"): {"invalid": 4},
+        }),
+        now_ns=NOW,
+    )  # fmt: skip
+    assert st.problems == ["recorder 0: 2 write errors"]
+    assert st.warnings == [
+        "ingest 0: 12 records rejected (mostly non_ascii)",
+        "fusion 1: 300 samples from units no bed claims: u7",
+        "kinematics 0: 0 undecodable messages, 4 segment samples that are no rotation",
+    ]
+    assert [line.split()[:2] for line in st.lines][1:3] == [["fusion", "0"], ["fusion", "1"]]
