@@ -8,10 +8,8 @@ a real router for a multi-host clinic (`--mode router --listen tcp/0.0.0.0:7447`
 from __future__ import annotations
 
 import argparse
-import signal
-import threading
 
-from schemas.cliargs import add_common_arguments, setup_logging, zenoh_settings
+from schemas.cliargs import add_common_arguments, setup_logging, stop_on_signals, zenoh_settings
 from schemas.transport import DEFAULT_ANCHOR, open_session
 
 
@@ -28,9 +26,7 @@ def run(args: argparse.Namespace) -> int:
     if args.mode is None:
         args.mode = "router"
     settings = zenoh_settings(args)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals(grace_s=5.0)
     with open_session(settings) as session:
         print(
             f"zenoh {settings.mode} {session.info.zid()} listening on {settings.listen}", flush=True
