@@ -61,6 +61,8 @@ services:
       - ./docs/clinic.example.toml:/etc/kinestream/clinic.toml:ro
       - kinestream-data:/var/lib/kinestream
     command: ["recorder", "--config", "/etc/kinestream/clinic.toml", "--data-dir", "/var/lib/kinestream"]
+    # Above the recorder's own 20 s grace (it closes its files first): Docker's default is 10 s.
+    stop_grace_period: 30s
 
 volumes:
   kinestream-data:

@@ -178,6 +178,15 @@ class RecorderHealth(Message):
     recovered_files: int = 0  # torn files of a killed recorder made whole by this one
 
 
+# The health message of each service: `keys.health(site, <service>, instance)` carries one.
+HEALTH_MESSAGES: dict[str, type[Message]] = {
+    "ingest": IngestHealth,
+    "fusion": FusionHealth,
+    "kinematics": KinematicsHealth,
+    "recorder": RecorderHealth,
+}
+
+
 # --- sessions ----------------------------------------------------------------------------------
 class SessionCommand(Message):
     action: Literal["start", "stop"]

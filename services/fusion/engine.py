@@ -520,7 +520,7 @@ class FusionEngine:
         in_block: list[Route] = []
         for r, parts in inbox.items():
             st = r.stream
-            # SensorStream.fast(), inline (once per sensor and pass)
+            # Can `push_block` take this sensor's data (kind R, filter running)?
             if not parts or st is None or st.kind is not IMU or st.filt._f is None:  # type: ignore[union-attr]
                 continue
             if len(parts) == 1:
@@ -1087,19 +1087,30 @@ class FusionEngine:
         """Count unclaimed units from ingest's per-sensor counters (worker 0 of several).
 
         With several workers each subscribes to its own beds' units only, so no worker sees
-        the samples of a unit that no bed claims; ingest counts every sensor it receives. The
-        count runs from the first report seen (as a single worker's runs from its start); a
-        counter that went down is an ingest restart.
+        the samples of a unit that no bed claims; ingest counts every sensor it receives. (A
+        unit with one claimed sensor reaches its bed's worker, which counts the others itself.)
+        The count runs from the first report seen, as a single worker's runs from its start;
+        a counter that went down is an ingest restart.
         """
-        claimed = {(s.unit, s.sensor) for b in self.config.beds for s in b.sensors}
-        seen = self._ingest_seen.setdefault(h.instance, {})
-        first = not seen
+        claimed = {s.unit for b in self.config.beds for s in b.sensors}
+        seen = self._ingest_seen.get(h.instance)
+        if seen is None:
+            if len(self._ingest_seen) >= 64:  # instances come from the network: bounded
+                return
+            seen = self._ingest_seen[h.instance] = {}
+            first = True
+        else:
+            first = False
         for s in h.sensors:
+            if s.unit in claimed:
+                continue
             k = (s.unit, s.sensor)
-            before = seen.get(k, 0 if not first else s.received)
-            seen[k] = s.received
-            if k not in claimed:
-                self.unassigned += s.received - before if s.received >= before else s.received
+            before = seen.get(k, s.received if first else 0)
+            if len(seen) < 10_000:
+                seen[k] = s.received
+            n = s.received - before if s.received >= before else s.received
+            if n > 0:
+                self.unassigned += n
                 if len(self.unassigned_units) < 1000:
                     self.unassigned_units.add(s.unit)
 

@@ -622,10 +622,6 @@ class SensorStream:
                     outs.append(o)
         return outs
 
-    def fast(self) -> bool:
-        """Can `push_block` take this sensor's next data (kind R, filter running)?"""
-        return self.kind is IMU and self.filt._f is not None  # type: ignore[union-attr]
-
     def push_block(self, b: PassBlock, row: tuple, *, now_ns: int) -> Any:
         """`push` of one sensor's new rows of a pass block (`row`: one of `b.rows`) for the
         common case: in order, after everything held, no reboot. Returns the one output (`Fed`

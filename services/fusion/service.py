@@ -54,13 +54,14 @@ def tune_gc() -> None:
     gc.set_threshold(50_000, 20, 10)
 
 
-def initial_config(settings: FusionSettings) -> ClinicConfig:
+def initial_config(settings: FusionSettings, *, digest: str | None = None) -> ClinicConfig:
     """The clinic file, or an empty assignment (set later with `kinestream assign --set`);
-    a run-time assignment saved in `state_dir` replaces either while the file is unchanged."""
+    a run-time assignment saved in `state_dir` replaces either while the file is unchanged
+    (`digest`: `state.file_digest` of the clinic file, computed once by the caller)."""
     if settings.state_dir is not None:
+        base = digest if digest is not None else state.file_digest(settings.config)
         saved = state.load_assignment(
-            settings.state_dir, site=settings.site, instance=settings.instance,
-            base=state.file_digest(settings.config),
+            settings.state_dir, site=settings.site, instance=settings.instance, base=base,
         )  # fmt: skip
         if saved is not None:
             log.info("assignment restored from %s (set at run time)", settings.state_dir)
@@ -74,7 +75,7 @@ class FusionEdge:
     def __init__(self, session: zenoh.Session, settings: FusionSettings) -> None:
         self.session, self.settings, self.site = session, settings, settings.site
         self._config_digest = state.file_digest(settings.config)  # before anything reads it
-        self.engine = FusionEngine(initial_config(settings), settings)
+        self.engine = FusionEngine(initial_config(settings, digest=self._config_digest), settings)
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._route_pubs: dict[Route, tuple[zenoh.Publisher, zenoh.Publisher]] = {}

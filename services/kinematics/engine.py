@@ -79,10 +79,10 @@ class Engine:
             return
         q = batch["quat"]
         n2 = np.einsum("ij,ij->i", q, q)  # NaN for NaN or infinity: compares False below
-        if not ((n2 > 0.81) & (n2 < 1.21)).all():
+        ok = (n2 > 0.81) & (n2 < 1.21)
+        if not ok.all():
             # Fusion publishes unit quaternions; anything else (from anyone else on the bus)
             # is no rotation and would poison the alignment and the functional calibration.
-            ok = (n2 > 0.81) & (n2 < 1.21)
             self.invalid += int((~ok).sum())
             batch = batch[ok]
             if not len(batch):

@@ -33,13 +33,11 @@ from schemas.config import ClinicConfig
 from schemas.errors import BatchDecodeError, MessageDecodeError
 from schemas.joints import split_joint_id
 from schemas.messages import (
+    HEALTH_MESSAGES,
     Analytics,
     Calibration,
-    FusionHealth,
     IngestHealth,
-    KinematicsHealth,
     Message,
-    RecorderHealth,
     SessionCommand,
     SessionEvent,
     SessionSummary,
@@ -74,12 +72,6 @@ _BED_JSON: dict[str, type[Message]] = {
     "event": SessionEvent,
     "summary": SessionSummary,
     "command": SessionCommand,
-}
-_HEALTH: dict[str, type[Message]] = {
-    "ingest": IngestHealth,
-    "fusion": FusionHealth,
-    "kinematics": KinematicsHealth,
-    "recorder": RecorderHealth,
 }
 
 
@@ -161,7 +153,7 @@ def classify(key: str, beds: tuple[str, ...]) -> Route:
             return Route(beds, "json", model=model)
         return Route((), "skip")
     if scope == "health":
-        return Route(beds, "json", model=_HEALTH.get(p.get("service", "")))
+        return Route(beds, "json", model=HEALTH_MESSAGES.get(p.get("service", "")))
     return Route((), "skip")
 
 

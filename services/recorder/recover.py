@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import fcntl
+import logging
 import os
 import time
 from dataclasses import dataclass, field
@@ -24,6 +25,8 @@ from mcap.records import Attachment, Channel, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from schemas.recording import RecordingError, ScanResult, scan
+
+log = logging.getLogger("kinestream.recorder")
 
 
 @dataclass
@@ -109,16 +112,30 @@ def recover_in_place(src: Path) -> tuple[RecoverStats, Path]:
 
 
 def sweep(
-    dirs: list[Path], *, older_than_s: float, now: float | None = None
+    dirs: list[Path],
+    *,
+    older_than_s: float,
+    now: float | None = None,
+    known: dict[Path, float] | None = None,
 ) -> list[tuple[Path, RecoverStats]]:
     """Recover, in place, every torn `*.mcap` in `dirs` that nobody writes: not changed for
-    `older_than_s` and not locked by a live recorder (we hold its lock while recovering)."""
+    `older_than_s` and not locked by a live recorder (we hold its lock while recovering).
+
+    `known`: path -> mtime of files already judged (complete, recovered or unrecoverable),
+    kept by the caller between sweeps so that each file is read once, not every sweep. A file
+    that cannot be recovered (not MCAP at all) is logged once and left as it is.
+    """
     now = time.time() if now is None else now
+    known = {} if known is None else known
     done = []
     for d in dirs:
         for path in sorted(Path(d).glob("*.mcap")):
             try:
-                if now - path.stat().st_mtime < older_than_s or is_complete(path):
+                mtime = path.stat().st_mtime
+                if known.get(path) == mtime or now - mtime < older_than_s:
+                    continue
+                if is_complete(path):
+                    known[path] = mtime
                     continue
                 with open(path, "rb") as f:
                     try:
@@ -126,10 +143,18 @@ def sweep(
                     except OSError:
                         continue  # a live recorder writes it
                     stats, _ = recover_in_place(path)
-            except OSError:
+                known[path] = path.stat().st_mtime
+            except Exception as err:  # one bad file must not stop the sweep of the others
                 with contextlib.suppress(OSError):
                     path.with_name(path.name + ".recovering").unlink()
+                with contextlib.suppress(OSError):
+                    known[path] = path.stat().st_mtime
+                log.warning("cannot recover %s: %s", path, err)
                 continue
+            log.warning(
+                "recovered %s: %d messages kept, torn tail dropped (original: %s.torn)",
+                path, stats.messages, path.name,
+            )  # fmt: skip
             done.append((path, stats))
     return done
 

@@ -11,6 +11,7 @@ import threading
 import time
 from collections import deque
 from pathlib import Path
+from queue import SimpleQueue
 
 from schemas import keys
 from schemas.config import ClinicConfig, load_clinic_config
@@ -45,19 +46,15 @@ def _query_assignment(session, site: str) -> ClinicConfig | None:
 
 
 def _sweeper(settings: RecorderSettings, stop: threading.Event, done: list[Path]) -> None:
-    """Make the torn files of a killed recorder whole (`recover.sweep`), off the write path."""
+    """Make the torn files of a killed recorder whole (`recover.sweep`), off the loop thread."""
     site_dir = Path(settings.data_dir) / settings.site
+    known: dict[Path, float] = {}  # files already judged: read once, not every sweep
     while not stop.wait(settings.recover_every_s):
         try:
             dirs = [d for d in site_dir.iterdir() if d.is_dir()] if site_dir.is_dir() else []
             if settings.beds:
                 dirs = [d for d in dirs if d.name in settings.beds]
-            for path, stats in sweep(dirs, older_than_s=settings.recover_after_s):
-                done.append(path)
-                log.warning(
-                    "recovered %s: %d messages kept, torn tail dropped (original: %s.torn)",
-                    path, stats.messages, path.name,
-                )  # fmt: skip
+            done += [p for p, _ in sweep(dirs, older_than_s=settings.recover_after_s, known=known)]
         except Exception:  # a sweep must never stop recording
             log.exception("recovery sweep failed; trying again later")
 
@@ -90,14 +87,17 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
     refresh = threading.Event()
     rec.on_assignment_event = refresh.set
 
+    closing = threading.Event()  # set on the way out: what arrives after is not drained
+
     def on_sample(sample) -> None:
-        queue.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        if not closing.is_set():
+            queue.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 
     with zenoh.open(conf) as session:
         sub = session.declare_subscriber(keys.site_all(settings.site), on_sample)
         remote = zenoh.Locality.REMOTE  # not back into our own subscriber
         rec.publish = lambda key, payload: session.put(key, payload, allowed_destination=remote)
-        pending: list = []
+        pending: SimpleQueue = SimpleQueue()  # assignments from the refresher thread
 
         def refresher() -> None:
             # Fusion holds the assignment in force, which may differ from the clinic file (a
@@ -116,8 +116,11 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
                         log.warning("assignment query failed: %s", err)
                         continue
                     answered = answered or cfg is not None
-                    if cfg is not None and cfg != rec.config:
-                        pending.append(cfg)
+                    # Another site's, or an empty one (a fusion started without a clinic
+                    # file, waiting for `assign --set`), would route nothing: keep ours.
+                    ours = cfg is not None and cfg.site == settings.site and bool(cfg.beds)
+                    if ours and cfg != rec.config:
+                        pending.put(cfg)
 
         threading.Thread(target=refresher, name="assignment", daemon=True).start()
         recovered: list[Path] = []
@@ -138,9 +141,11 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
             n = min(len(queue), _DRAIN)  # bounded, so chunks still close on time under load
             for _ in range(n):
                 rec.handle(*queue.popleft())
-            if pending:
-                rec.set_config(pending.pop())
-                pending.clear()
+            if not pending.empty():
+                cfg = None
+                while not pending.empty():  # the newest wins
+                    cfg = pending.get_nowait()
+                rec.set_config(cfg)
             now = time.monotonic()
             if now - last_tick >= _TICK_S:
                 rec.tick()
@@ -151,7 +156,9 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
                 rec.publish(health_key, health.to_bytes())
             if not n:
                 stop.wait(0.005)
-        # Files first: whatever happens to the session afterwards, they are complete.
+        # Files first: whatever happens to the session afterwards, they are complete. What is
+        # queued is written; what still arrives is not (the drain must end, data flowing or not).
+        closing.set()
         while queue:
             rec.handle(*queue.popleft())
         rec.close("shutdown")

@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         for (service, _), h in sorted(got.items()):
             print(json.dumps({"service": service, **json.loads(h.to_bytes())}))
-    st = site_status(got, now_ns=time.time_ns())
+    st = site_status(got)
     print(f"site {site}:")
     for line in st.lines:
         print("  " + line)

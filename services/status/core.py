@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from schemas.messages import (
+    HEALTH_MESSAGES,
     FusionHealth,
     IngestHealth,
     KinematicsHealth,
@@ -12,13 +13,7 @@ from schemas.messages import (
     RecorderHealth,
 )
 
-SERVICES: dict[str, type[Message]] = {
-    "ingest": IngestHealth,
-    "fusion": FusionHealth,
-    "kinematics": KinematicsHealth,
-    "recorder": RecorderHealth,
-}
-STALE_S = 5.0  # health comes every second: older than this, the process is gone or stuck
+SERVICES = HEALTH_MESSAGES  # the services a site must run, and what each reports
 RECORDER_BACKLOG = 50_000  # messages waiting to be written: the disk cannot keep up
 
 
@@ -83,8 +78,10 @@ def _line(service: str, h: Message) -> tuple[str, list[str], list[str]]:
     return f"{service:<11} {h.instance:<4} {text}", problems, warnings
 
 
-def site_status(reports: dict[tuple[str, str], Message], *, now_ns: int) -> Status:
-    """The latest report per (service, instance) -> the table and what is wrong."""
+def site_status(reports: dict[tuple[str, str], Message]) -> Status:
+    """The latest report per (service, instance), each heard live (every process reports once
+    a second, so a silent one is simply absent) -> the table and what is wrong. The reports'
+    own `t_ns` are not compared with this host's clock: another host's clock may be off."""
     st = Status()
     for service in SERVICES:
         mine = {i: h for (s, i), h in sorted(reports.items()) if s == service}
@@ -92,12 +89,8 @@ def site_status(reports: dict[tuple[str, str], Message], *, now_ns: int) -> Stat
             st.problems.append(f"no {service} is running (no health report)")
             st.lines.append(f"{service:<11} -    not running")
             continue
-        for instance, h in mine.items():
-            age_s = (now_ns - h.t_ns) / 1e9  # type: ignore[attr-defined]
+        for h in mine.values():
             line, problems, warnings = _line(service, h)
-            if age_s > STALE_S:
-                problems.append(f"{service} {instance}: last report {age_s:.0f} s old")
-                line += f"  (last report {age_s:.0f} s old)"
             st.lines.append(line)
             st.problems += problems
             st.warnings += warnings

@@ -89,10 +89,15 @@ def stop_stage(children: list[Child], *, timeout_s: float) -> None:
         c.gave_up = True
         c.signal(signal.SIGINT)
     deadline = time.monotonic() + timeout_s
-    for c in children:
-        if not c.wait(deadline - time.monotonic()):
-            log.warning("%s did not stop in %.0f s; its threads, then kill", c.name, timeout_s)
-            c.signal(signal.SIGUSR1)  # schemas.cliargs.stop_on_signals: tracebacks to stderr
-            time.sleep(0.3)
-            c.signal(signal.SIGKILL)
-            c.wait(2.0)
+    late = [c for c in children if not c.wait(deadline - time.monotonic())]
+    if not late:
+        return
+    for c in late:  # all at once: the stage's budget must not grow with the stragglers
+        log.warning("%s did not stop in %.0f s; its threads, then kill", c.name, timeout_s)
+        c.signal(signal.SIGUSR1)  # schemas.cliargs.stop_on_signals: tracebacks to stderr
+    time.sleep(0.3)
+    for c in late:
+        c.signal(signal.SIGKILL)
+    end = time.monotonic() + 2.0
+    for c in late:
+        c.wait(end - time.monotonic())

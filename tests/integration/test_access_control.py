@@ -124,16 +124,29 @@ def test_each_site_uses_only_its_own_keys_and_the_cloud_reads_all(router, tmp_pa
         a_sees_b = Inbox(a, keys.site_all("clinic-b"))  # denied at the router
         b_sees_a = Inbox(b, keys.site_all("clinic-a"))
         a_own = Inbox(a, keys.site_all("clinic-a"))
-        time.sleep(1.0)  # the declarations reach the router
+        # The declarations have reached the router once a probe from a reaches the cloud.
+        probe = keys.unit_imu("clinic-a", "probe", 0)
+
+        def probed() -> bool:
+            a.put(probe, b"probe")
+            return b"probe" in everything.payloads()
+
+        assert wait_for(probed, timeout=20, interval=0.2)
+        time.sleep(0.5)  # b's and the denied subscriptions went out at the same time
         a.put(keys.unit_imu("clinic-a", "u1", 0), b"a: own site")
         b.put(keys.unit_imu("clinic-a", "u1", 0), b"b: forged into a")
         b.put(keys.bed_joint("clinic-b", "bed-1", "right_elbow"), b"b: own site")
         a.put(keys.health("clinic-b", "ingest", "0"), b"a: forged into b")
-        cloud.put(keys.session_command("clinic-a", "bed-1"), b"cloud: to a")
-        assert wait_for(lambda: len(everything.payloads()) >= 3, timeout=10)
+        cloud.put(keys.session_command("clinic-a", "bed-1"), b"cloud: to a")  # reads only
+        assert wait_for(lambda: len(everything.payloads() - {b"probe"}) >= 3, timeout=10)
         time.sleep(1.0)  # anything forged would have arrived by now
-        assert everything.payloads() == {b"a: own site", b"b: own site", b"cloud: to a"}
-        assert a_own.payloads() == {b"a: own site", b"cloud: to a"}
+        # The cloud's own put comes back only inside its own session; clinic-a never gets it.
+        assert everything.payloads() - {b"probe"} == {
+            b"a: own site",
+            b"b: own site",
+            b"cloud: to a",
+        }
+        assert a_own.payloads() - {b"probe"} == {b"a: own site"}
         # Of the other site, each clinic sees only its own forgery, delivered inside its own
         # session (it never left it: the cloud did not get it), nothing from the other clinic.
         assert a_sees_b.payloads() == {b"a: forged into b"}
@@ -175,24 +188,30 @@ def test_a_whole_clinic_runs_as_clients_of_the_router(router, tmp_path) -> None:
         )
     )
     zargs = ["--mode", "client", "--connect", router, "--zenoh-config", str(conf)]
+    cloud = tmp_path / "cloud.json5"
+    cloud.write_text(
+        text.replace('"clinic-a"', '"cloud"')
+        .replace("change-me", USERS["cloud"])
+        .replace("/etc/kinestream/tls/ca.pem", str(tmp_path / "ca.pem"))
+    )
+
+    def status() -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [sys.executable, "-m", "services.cli", "status", "--site", "clinic-a", "--mode",
+             "client", "--connect", router, "--zenoh-config", str(cloud)],
+            cwd=ROOT, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+
     run = kinestream(["run", "--config", str(cfg), "--data", str(data), *zargs])
     try:
+        # The cloud sees all four services of clinic-a report before any data is sent.
+        assert wait_for(lambda: status().returncode == 0, timeout=60, interval=0.5)
         done = subprocess.run(
             [sys.executable, "-m", "services.cli", *sim, "--duration", "12"],
             cwd=ROOT, capture_output=True, text=True, timeout=90,
         )  # fmt: skip
         assert done.returncode == 0, done.stderr
-        cloud = tmp_path / "cloud.json5"
-        cloud.write_text(
-            text.replace('"clinic-a"', '"cloud"')
-            .replace("change-me", USERS["cloud"])
-            .replace("/etc/kinestream/tls/ca.pem", str(tmp_path / "ca.pem"))
-        )
-        st = subprocess.run(
-            [sys.executable, "-m", "services.cli", "status", "--site", "clinic-a", "--mode",
-             "client", "--connect", router, "--zenoh-config", str(cloud)],
-            cwd=ROOT, capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
+        st = status()
         assert st.returncode == 0, st.stdout + st.stderr
         m = re.search(r"(\d+) open sessions, (\d+) files closed", st.stdout)
         assert m and int(m[1]) + int(m[2]) >= 1, st.stdout  # the recorder has the session

@@ -295,7 +295,7 @@ def test_a_restarted_recorder_recovers_the_torn_file_of_the_killed_one(tmp_path,
         sent.append(encode(JOINT, _batch(JOINT, i, 1, time.time_ns())))
         pub.put(sent[-1])
         time.sleep(0.01)
-    time.sleep(1.5)  # past a chunk period (0.5 s): everything sent is in whole chunks
+    time.sleep(2.5)  # well past a chunk period (0.5 s): everything sent is in whole chunks
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=10)
     path = _session_file(tmp_path / "data", "bed-1")
@@ -305,6 +305,7 @@ def test_a_restarted_recorder_recovers_the_torn_file_of_the_killed_one(tmp_path,
     proc = kinestream(args, env=service_env(anchor, **env))
     _STARTED.append(proc)
     assert wait_for(lambda: is_complete(path), timeout=20), "the torn file was not recovered"
+    time.sleep(0.5)  # its log line follows the rename
     out = stop(proc)
     assert "recovered" in out and f"{path.name}.torn" in out, out
     rs = open_session(path)
@@ -500,7 +501,7 @@ def test_assignment_change_at_run_time_reroutes_unit_data(tmp_path, anchor, zses
     queried.clear()
     proc = _recorder(tmp_path, anchor)
     assert queried.wait(20), "the restarted recorder did not ask for the assignment"
-    time.sleep(0.5)
+    time.sleep(1.5)  # the reply reaches its main loop
     again = [encode(IMU, _batch(IMU, 20 + 2 * i, 2, t0)) for i in range(3)]
     for p in again:
         pubs[k9].put(p)

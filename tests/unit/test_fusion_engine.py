@@ -181,16 +181,17 @@ def test_worker_0_of_several_counts_unclaimed_units_from_ingest_counters() -> No
     assert eng.health(HOST0).unassigned == 0
     eng.note_ingest_health(_ingest_health("0", u1_0=560, u2_1=460, stray_0=360, u1_2=9))
     h = eng.health(HOST0)
-    assert h.unassigned == 60 + 2  # stray's 60 and u1's unassigned sensor 2
-    assert h.unassigned_units == ["stray", "u1"]
+    # stray's 60; u1's unassigned sensor 2 reaches bed-1's worker, which counts it itself
+    assert h.unassigned == 60 and h.unassigned_units == ["stray"]
     # A second ingest process counts on its own; a sensor new to a known ingest counts whole.
     eng.note_ingest_health(_ingest_health("1", other_0=1000))
     eng.note_ingest_health(_ingest_health("1", other_0=1030))
     eng.note_ingest_health(_ingest_health("0", u1_0=600, stray_0=400, u1_2=9, late_0=25))
-    assert eng.health(HOST0).unassigned == 62 + 30 + 40 + 25
+    h = eng.health(HOST0)
+    assert h.unassigned == 60 + 30 + 40 + 25 and h.unassigned_units == ["late", "other", "stray"]
     # Ingest restarted: its counters start again from zero.
     eng.note_ingest_health(_ingest_health("0", stray_0=12))
-    assert eng.health(HOST0).unassigned == 157 + 12
+    assert eng.health(HOST0).unassigned == 155 + 12
 
 
 def test_assignment_change_at_run_time(sim) -> None:

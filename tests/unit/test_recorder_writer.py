@@ -314,6 +314,9 @@ def test_the_sweep_recovers_only_torn_files_nobody_writes(tmp_path):
     for p in (old, live, bed / "whole.mcap"):
         os.utime(p, (now - 60, now - 60))
     os.utime(fresh, (now - 2, now - 2))  # changed 2 s ago: maybe still being written
+    junk = bed / "bad.mcap"  # not MCAP at all: logged, left alone, the sweep goes on
+    junk.write_bytes(b"not an mcap file at all" * 10)
+    os.utime(junk, (now - 60, now - 60))
     assert is_complete(bed / "whole.mcap") and not is_complete(old)
     key = keys.bed_joint(SITE, "bed-1", "right_elbow")
     with open(live, "ab") as writer:  # a live recorder holds its file locked
@@ -326,8 +329,14 @@ def test_the_sweep_recovers_only_torn_files_nobody_writes(tmp_path):
         assert got == sent[key][:whole]
         assert not is_complete(fresh) and not is_complete(live)
         assert sweep([bed], older_than_s=10.0, now=now) == []  # the rest: live or fresh
+    assert junk.read_bytes().startswith(b"not an mcap") and not list(bed.glob("*.recovering"))
     # The writer gone (its lock with it) and the fresh file quiet for long enough:
-    assert [p for p, _ in sweep([bed], older_than_s=10.0, now=now + 60)] == [fresh, live]
+    known: dict = {}
+    assert [p for p, _ in sweep([bed], older_than_s=10.0, now=now + 60, known=known)] == [
+        fresh,
+        live,
+    ]
+    assert {junk, fresh, live, bed / "whole.mcap"} <= set(known)  # judged: not read again
     assert is_complete(fresh) and is_complete(live)
 
 

@@ -45,18 +45,19 @@ def _reports(changes: dict | None = None, *, t_ns: int = NOW - 500_000_000) -> d
 
 
 def test_a_healthy_site_has_one_line_per_process_and_no_problem() -> None:
-    st = site_status(_reports(), now_ns=NOW)
+    st = site_status(_reports())
     assert st.problems == [] and st.warnings == []
     assert [line.split()[0] for line in st.lines] == ["ingest", "fusion", "kinematics", "recorder"]
     assert "2 sensors, 7200 records, 1 lost, 0 rejected" in st.lines[0]
     assert "7200 samples in, 7190 out" in st.lines[1]
 
 
-def test_a_missing_or_silent_service_is_a_problem() -> None:
-    st = site_status(_reports({("recorder", "0"): None}), now_ns=NOW)
+def test_a_missing_service_is_a_problem() -> None:
+    st = site_status(_reports({("recorder", "0"): None}))
     assert st.problems == ["no recorder is running (no health report)"]
-    st = site_status(_reports(t_ns=NOW - 12 * 10**9), now_ns=NOW)
-    assert len(st.problems) == 4 and all("12 s old" in p for p in st.problems)
+    assert st.lines[-1].split() == ["recorder", "-", "not", "running"]
+    # Another host's clock 12 s off is no problem: the reports were heard live.
+    assert site_status(_reports(t_ns=NOW - 12 * 10**9)).problems == []
 
 
 def test_what_is_wrong_is_named() -> None:
@@ -67,7 +68,6 @@ def test_what_is_wrong_is_named() -> None:
             ("ingest", "0"): {"rejected": {"bad_number": 3, "non_ascii": 9}},
             ("kinematics", "0"): {"invalid": 4},
         }),
-        now_ns=NOW,
     )  # fmt: skip
     assert st.problems == ["recorder 0: 2 write errors"]
     assert st.warnings == [
