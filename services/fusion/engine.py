@@ -253,15 +253,28 @@ def _arrays(parts: list[tuple[BatchKind, Any, int]]) -> list[tuple[BatchKind, np
     ]
 
 
-_VALUES = {IMU: ("acc", "gyr", "mag"), DEVICE_QUAT: ("quat",), DEVICE_EULER: ("euler",)}
+def _values_block(kind: BatchKind) -> tuple[int, int]:
+    """(byte offset, count) of a record's float64 values, which are adjacent (acc, gyr, mag;
+    quat; euler): one strided view checks them all at once."""
+    names = {IMU: ("acc", "gyr", "mag"), DEVICE_QUAT: ("quat",), DEVICE_EULER: ("euler",)}[kind]
+    fields = kind.dtype.fields
+    assert fields is not None
+    offset, end = fields[names[0]][1], fields[names[-1]][1] + fields[names[-1]][0].itemsize
+    return offset, (end - offset) // 8
+
+
+_VALUES = {k: _values_block(k) for k in (IMU, DEVICE_QUAT, DEVICE_EULER)}
 
 
 def _finite_rows(kind: BatchKind, a: np.ndarray) -> np.ndarray | None:
     """Mask of the records whose values are all finite; None if all are (the usual case)."""
-    ok = np.ones(len(a), dtype=bool)
-    for name in _VALUES[kind]:
-        ok &= np.isfinite(a[name]).all(axis=1)
-    return None if ok.all() else ok
+    offset, k = _VALUES[kind]
+    if not a.flags.c_contiguous:
+        a = np.ascontiguousarray(a)
+    v = np.ndarray((len(a), k), dtype="<f8", buffer=a, offset=offset, strides=(a.itemsize, 8))
+    if np.isfinite(v).all():
+        return None
+    return np.isfinite(v).all(axis=1)
 
 
 _UNKNOWN = object()  # not in the key cache
