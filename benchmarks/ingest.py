@@ -27,14 +27,14 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from _local import ROOT, free_port
+
 sys.path.insert(0, str(ROOT))
 
-from schemas import keys  # noqa: E402
-from schemas.messages import IngestHealth, from_bytes  # noqa: E402
-from schemas.transport import ZenohSettings, open_session  # noqa: E402
+from schemas import keys
+from schemas.messages import IngestHealth, from_bytes
+from schemas.transport import ZenohSettings, open_session
 
 SITE = "bench"
 
@@ -188,9 +188,9 @@ def main() -> int:
     args = ap.parse_args()
     cases = [int(x) for x in args.sensors.split(",")]
 
-    anchor_port = _free_port(socket.SOCK_STREAM)
+    anchor_port = free_port(socket.SOCK_STREAM)
     anchor = f"tcp/127.0.0.1:{anchor_port}"
-    udp_port = _free_port(socket.SOCK_DGRAM)
+    udp_port = free_port(socket.SOCK_DGRAM)
     session = open_session(ZenohSettings(listen=[anchor], connect=[]))
     counter = Counter()
     session.declare_subscriber(keys.unit_any(SITE, leaf="imu"), counter.on_batch)
@@ -239,12 +239,6 @@ def main() -> int:
     print(f"\ntarget >= 100,000 samples/s published by one ingest: best {best:,.0f} "
           f"({'met' if best >= 100_000 else 'NOT met'})")  # fmt: skip
     return 0
-
-
-def _free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 if __name__ == "__main__":

@@ -24,26 +24,14 @@ import threading
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from _local import ROOT, cli, free_port
+
 sys.path.insert(0, str(ROOT))
 
-from schemas import keys  # noqa: E402
-from schemas.transport import ZenohSettings, open_session  # noqa: E402
+from schemas import keys
+from schemas.transport import ZenohSettings, open_session
 
 SITE = "soak"
-
-
-def _free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _cli(*args: str) -> None:
-    subprocess.run(
-        [sys.executable, "-m", "services.cli", *args],
-        cwd=ROOT, check=True, capture_output=True, text=True,
-    )  # fmt: skip
 
 
 def _children(pid: int) -> dict[int, str]:
@@ -97,11 +85,11 @@ def main() -> None:
     a = p.parse_args()
     with tempfile.TemporaryDirectory(prefix="kinestream-soak-") as tmp:
         d = Path(tmp)
-        udp = _free_port(socket.SOCK_DGRAM)
+        udp = free_port(socket.SOCK_DGRAM)
         cfg = d / "clinic.toml"
-        _cli("simulate", "--dry-run", "--units", str(a.units), "--port", str(udp),
+        cli("simulate", "--dry-run", "--units", str(a.units), "--port", str(udp),
              "--write-config", str(cfg), "--site", SITE)  # fmt: skip
-        anchor = f"tcp/127.0.0.1:{_free_port()}"
+        anchor = f"tcp/127.0.0.1:{free_port()}"
         run = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "run", "--config", str(cfg),
              "--data", str(d / "data"), "--connect", anchor, "--log-level", "WARNING"],

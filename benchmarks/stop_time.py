@@ -23,20 +23,7 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _cli(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args],
-        cwd=ROOT, capture_output=True, text=True, timeout=timeout, check=True,
-    )  # fmt: skip
+from _local import ROOT, cli, free_port
 
 
 def _start(args: list[str], log: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
@@ -54,21 +41,21 @@ def _stop(proc: subprocess.Popen) -> float:
 
 
 def one_run(d: Path, duration: float) -> tuple[float, float, str]:
-    udp = _free_port(socket.SOCK_DGRAM)
+    udp = free_port(socket.SOCK_DGRAM)
     cfg = d / "clinic.toml"
-    _cli("simulate", "--dry-run", "--units", "1", "--arms", "right", "--port", str(udp),
+    cli("simulate", "--dry-run", "--units", "1", "--arms", "right", "--port", str(udp),
          "--write-config", str(cfg), "--site", "bench-stop")  # fmt: skip
     # Baseline: one ingest process, alone on its own anchor.
-    env = dict(os.environ, KINESTREAM_ZENOH_CONNECT=f"tcp/127.0.0.1:{_free_port()}",
+    env = dict(os.environ, KINESTREAM_ZENOH_CONNECT=f"tcp/127.0.0.1:{free_port()}",
                KINESTREAM_ZENOH_LISTEN="tcp/127.0.0.1:0")  # fmt: skip
-    ingest = _start(["ingest", "--config", str(cfg), "--port", str(_free_port(2))],
+    ingest = _start(["ingest", "--config", str(cfg), "--port", str(free_port(2))],
                     d / "ingest.log", env)  # fmt: skip
     time.sleep(2.0)
     t_ingest = _stop(ingest)
-    anchor = f"tcp/127.0.0.1:{_free_port()}"
+    anchor = f"tcp/127.0.0.1:{free_port()}"
     run = _start(["run", "--config", str(cfg), "--data", str(d / "data"), "--connect", anchor],
                  d / "run.log")  # fmt: skip
-    _cli("simulate", "--units", "1", "--arms", "right", "--port", str(udp), "--seed", "5",
+    cli("simulate", "--units", "1", "--arms", "right", "--port", str(udp), "--seed", "5",
          "--duration", str(duration))  # fmt: skip
     t_run = _stop(run)
     log = (d / "run.log").read_text()

@@ -179,6 +179,16 @@ def decode(
     return kind, np.frombuffer(mv, dtype=kind.dtype, count=n, offset=HEADER_SIZE)
 
 
+# The header as (magic + version + kind code: 4 bytes, count), for a receiver that checks one
+# expected kind with a single compare: `unpack_prefix(payload) == (prefix(kind), n)`.
+unpack_prefix = struct.Struct("<4sI").unpack_from
+
+
+def prefix(kind: BatchKind) -> bytes:
+    """The first 4 header bytes of every `kind` batch (see `unpack_prefix`)."""
+    return _HEADER.pack(MAGIC, VERSION, kind.code, 0)[:4]
+
+
 def peek(payload: bytes | bytearray | memoryview) -> tuple[BatchKind, int]:
     """The kind and sample count of a batch payload, checked as `decode` checks it, without
     building the array (~0.3 µs instead of ~2 µs: for receivers that join many payloads'

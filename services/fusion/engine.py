@@ -19,7 +19,6 @@ per-sensor path, which gives the same numbers.
 from __future__ import annotations
 
 import logging
-import struct
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -41,9 +40,10 @@ from schemas.batches import (
     SEGMENT,
     BatchKind,
     decode,
-    encode,
     encode_split,
     peek,
+    prefix,
+    unpack_prefix,
 )
 from schemas.config import ClinicConfig
 from schemas.errors import KinestreamError
@@ -278,8 +278,7 @@ def _finite_rows(kind: BatchKind, a: np.ndarray) -> np.ndarray | None:
 
 
 _UNKNOWN = object()  # not in the key cache
-_unpack_head = struct.Struct("<4sI").unpack_from  # a batch header: magic, version, kind; count
-_IMU_HEAD = encode(IMU, IMU.empty(0))[:4]
+_IMU_HEAD = prefix(IMU)
 _IMU_SIZE = IMU.dtype.itemsize
 _clock_of = attrgetter("clock")  # Route -> its SessionClock, for map() over a pass's routes
 _newest_piece_issued = SessionClock.newest_piece_issued
@@ -398,7 +397,7 @@ class FusionEngine:
                 self.unassigned_units.add(parts["unit"])
         # `peek`'s checks, inline for the usual IMU batch; anything else goes through `peek`.
         size = len(payload)
-        head, n = _unpack_head(payload) if size >= HEADER_SIZE else (None, 0)
+        head, n = unpack_prefix(payload) if size >= HEADER_SIZE else (None, 0)
         if head == _IMU_HEAD and size == HEADER_SIZE + _IMU_SIZE * n:
             kind = IMU
         else:

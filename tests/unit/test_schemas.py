@@ -65,6 +65,14 @@ def test_imu_layout_is_packed_little_endian() -> None:
     assert raw[8 + 16 : 8 + 20] == b"\x04\x03\x02\x01"
 
 
+def test_batch_prefix_identifies_the_kind_and_count_in_one_compare() -> None:
+    for kind in batches.KINDS.values():
+        x = batches.encode(kind, kind.empty(3))
+        assert batches.unpack_prefix(x) == (batches.prefix(kind), 3)
+        assert batches.peek(x) == (kind, 3)
+    assert batches.prefix(batches.IMU) != batches.prefix(batches.DEVICE_QUAT)
+
+
 @pytest.mark.parametrize(
     ("payload", "message"),
     [
