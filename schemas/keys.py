@@ -28,7 +28,28 @@ def _site(site: str) -> str:
     return f"{ROOT}/{check_id(site, what='site')}"
 
 
-# --- per-unit (physical source) keys, published by ingest ------------------------------------
+# --- live data: bundles (schemas.bundles), one message per drain or pass ---------------------
+STAGES = ("raw", "orientation", "segment", "joint")  # publishers: ingest, fusion x2, kinematics
+
+
+def data(site: str, stage: str, instance: str) -> str:
+    """Bundles of one stage from one process instance: `raw` (ingest: imu, device_quat and
+    device_euler streams of units), `orientation` (fusion, per unit sensor), `segment`
+    (fusion, per bed segment), `joint` (kinematics, per bed joint)."""
+    if stage not in STAGES:
+        raise ValueError(f"unknown data stage {stage!r} (one of {', '.join(STAGES)})")
+    return f"{_site(site)}/data/{stage}/{check_id(instance, what='instance')}"
+
+
+def data_any(site: str, stage: str = "*") -> str:
+    """Every instance's bundles of one stage (or of all stages)."""
+    return f"{_site(site)}/data/{stage}/*"
+
+
+# --- stream names: the MCAP topic of each stream of a bundle, and the per-unit keys -------------
+# The recorder files every stream of a bundle under these names (one MCAP channel per stream),
+# so a recording lists its sensors, segments and joints as before; only JSON status goes on
+# Zenoh under a unit's key (`unit_status`).
 def unit_imu(site: str, unit: str, sensor: int | str) -> str:
     """Raw 9-DOF batches (kind R) in SI units: `schemas.batches.IMU`."""
     return f"{_site(site)}/unit/{unit}/{sensor}/imu"
@@ -64,7 +85,18 @@ def unit_raw_all(site: str) -> list[str]:
     return [unit_any(site, leaf=leaf) for leaf in ("imu", "quat", "euler")]
 
 
-# --- per-bed keys, published once data is assigned to a patient -------------------------------
+def raw_stream_topic(site: str, kind_name: str, unit: str, sensor: int | str) -> str:
+    """The topic of a raw stream (batch kind name imu, device_quat or device_euler)."""
+    leaf = _RAW_LEAF.get(kind_name)
+    if leaf is None:
+        raise ValueError(f"not a raw stream kind: {kind_name!r}")
+    return f"{_site(site)}/unit/{unit}/{sensor}/{leaf}"
+
+
+_RAW_LEAF = {"imu": "imu", "device_quat": "quat", "device_euler": "euler"}
+
+
+# --- per-bed keys and topics, once data is assigned to a patient ------------------------------
 def bed_root(site: str, bed: str) -> str:
     return f"{_site(site)}/bed/{check_id(bed, what='bed')}"
 
@@ -164,6 +196,8 @@ def parse(key: str) -> dict[str, str]:
         out["bed"], out["leaf"] = rest[0], rest[1]
         if len(rest) >= 3:
             out["name"] = rest[2]
+    elif parts[2] == "data" and len(rest) == 2:
+        out["stage"], out["instance"] = rest
     elif parts[2] == "health" and len(rest) == 2:
         out["service"], out["instance"] = rest
     elif parts[2] == "control" and rest:

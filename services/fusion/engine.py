@@ -1,6 +1,6 @@
 """The fusion pipeline without I/O: batches in, orientation/segment batches and messages out.
 
-`FusionEngine.handle_payload` takes one ingest payload as published, `handle` one decoded batch,
+`FusionEngine.handle_bundle` takes one ingest bundle as published, `handle` one decoded batch,
 of one (unit, sensor); `tick` runs a processing pass and the timers (stale reorder buffers,
 pending calibrations, auto-calibration); `request_calibration` starts a command; `set_config`
 swaps the assignment at run time. Everything produced is appended to `outbox`: `drain()` gives
@@ -27,31 +27,26 @@ from typing import Any
 
 import numpy as np
 
-from schemas import keys
 from schemas.batches import (
     DEVICE_EULER,
     DEVICE_QUAT,
     FLAG_CALIBRATED,
     FLAG_MAG_DIST,
     FLAG_REST,
-    HEADER_SIZE,
     IMU,
     ORIENTATION,
     SEGMENT,
     BatchKind,
     decode,
     encode_split,
-    peek,
-    prefix,
-    unpack_prefix,
 )
+from schemas.bundles import BundleWriter, RawStream, iter_raw
 from schemas.config import ClinicConfig
 from schemas.errors import KinestreamError
 from schemas.messages import (
     CalibrateRequest,
     Calibration,
     FusionHealth,
-    IngestHealth,
     SessionEvent,
 )
 from services.fusion.assignment import Assignment, Slot, reference_segment
@@ -105,17 +100,34 @@ Out = OrientationOut | SegmentOut | CalibrationOut | EventOut
 
 @dataclass(slots=True)
 class BatchesOut:
-    """The orientation and segment batches of every sensor of one pass: for routes[k] (its
-    unit, sensor, bed, segment) the payloads orientation[k] and segment[k]."""
+    """The orientation and segment samples of every sensor of one pass: routes[k] (its unit,
+    sensor, bed, segment) owns rows ends[k-1]:ends[k] of `orientation` and of `segment`."""
 
     routes: list[Route]
-    orientation: list[bytes]  # encoded schemas.batches.ORIENTATION
-    segment: list[bytes]  # encoded schemas.batches.SEGMENT
+    orientation: np.ndarray  # (N,) schemas.batches.ORIENTATION
+    segment: np.ndarray  # (N,) schemas.batches.SEGMENT
+    ends: list[int]
+
+    def bundles(self) -> tuple[bytes, bytes]:
+        """The orientation and the segment bundle (`schemas.bundles`), as published."""
+        ori, seg = BundleWriter(), BundleWriter()
+        o_raw, s_raw = self.orientation.tobytes(), self.segment.tobytes()
+        o_size, s_size = ORIENTATION.dtype.itemsize, SEGMENT.dtype.itemsize
+        a = 0
+        for r, e in zip(self.routes, self.ends, strict=True):
+            ori.add_records(
+                ORIENTATION, r.unit, r.sensor_name, o_raw[a * o_size : e * o_size], e - a
+            )
+            seg.add_records(SEGMENT, r.bed_id, r.segment, s_raw[a * s_size : e * s_size], e - a)
+            a = e
+        return ori.finish(), seg.finish()
 
     def expand(self) -> list[OrientationOut | SegmentOut]:
         """As OrientationOut and SegmentOut, sensor by sensor."""
+        o_pay = encode_split(ORIENTATION, self.orientation, self.ends)
+        s_pay = encode_split(SEGMENT, self.segment, self.ends)
         out: list[OrientationOut | SegmentOut] = []
-        for r, op, sp in zip(self.routes, self.orientation, self.segment, strict=True):
+        for r, op, sp in zip(self.routes, o_pay, s_pay, strict=True):
             out.append(OrientationOut(r.unit, r.sensor, op))
             out.append(SegmentOut(r.bed_id, r.segment, sp))
         return out
@@ -225,8 +237,8 @@ class Route:
     of its newest input."""
 
     __slots__ = (
-        "arrival", "bed", "bed_id", "clock", "conj", "key", "ring", "segment", "sensor", "slot",
-        "stream", "unit",
+        "arrival", "bed", "bed_id", "clock", "conj", "key", "ring", "segment", "sensor",
+        "sensor_name", "slot", "stream", "unit",
     )  # fmt: skip
 
     def __init__(
@@ -239,6 +251,7 @@ class Route:
     ) -> None:
         self.key = (slot.unit, slot.sensor)
         self.unit, self.sensor, self.slot = slot.unit, slot.sensor, slot
+        self.sensor_name = str(slot.sensor)  # its stream name in bundles
         self.bed_id, self.segment, self.bed = slot.bed, slot.segment, bed
         self.conj = _conj(slot.mount)
         self.ring, self.stream, self.clock = ring, stream, clock
@@ -277,9 +290,8 @@ def _finite_rows(kind: BatchKind, a: np.ndarray) -> np.ndarray | None:
     return np.isfinite(v).all(axis=1)
 
 
-_UNKNOWN = object()  # not in the key cache
-_IMU_HEAD = prefix(IMU)
-_IMU_SIZE = IMU.dtype.itemsize
+_UNKNOWN = object()  # not in the route cache
+_OTHER = object()  # a sensor of another worker's bed
 _clock_of = attrgetter("clock")  # Route -> its SessionClock, for map() over a pass's routes
 _newest_piece_issued = SessionClock.newest_piece_issued
 
@@ -311,15 +323,14 @@ class FusionEngine:
         self.samples_out = 0
         self.unassigned = 0
         self.unassigned_units: set[str] = set()
-        # ingest instance -> (unit, sensor) -> records received, at its last health report
-        self._ingest_seen: dict[str, dict[tuple[str, int], int]] = {}
         self.decode_errors = 0
         self.nonfinite = 0  # records with a NaN or infinite value: dropped before any filter
         self._nonfinite_warned: set[tuple[str, int]] = set()
         # Per sensor: the parts (kind, records buffer, count) waiting for the pass.
         self._inbox: dict[Route, list[tuple[BatchKind, Any, int]]] = {}
         self._routes: dict[tuple[str, int], Route] = {}
-        self._keys: dict[str, Route | None] = {}  # key expression -> route, None: unassigned
+        # (unit, sensor name) -> route; None: no bed claims it; _OTHER: another worker's
+        self._keys: dict[tuple[str, str], Any] = {}
         self._next_trim_ns = 0
         self._apply_config(config)
 
@@ -349,6 +360,7 @@ class FusionEngine:
             )
             for key, slot in new.slots.items()
         }
+        self._claimed = {(s.unit, s.sensor) for b in config.beds for s in b.sensors}
         self._keys.clear()
         self.unassigned_units.clear()  # refilled by what still arrives unclaimed
         # What waits for the next pass follows the new assignment (or is counted unassigned).
@@ -375,52 +387,58 @@ class FusionEngine:
         return changed
 
     # --- data ------------------------------------------------------------------------------------
-    def handle_payload(self, key: str, payload: bytes, *, now_ns: int) -> None:
-        """One ingest payload (`schemas.batches` IMU, DEVICE_QUAT or DEVICE_EULER) published on
-        `key` (`schemas.keys.unit_imu` and siblings), host receive time `now_ns`.
+    def handle_bundle(self, payload: bytes, *, now_ns: int) -> None:
+        """One ingest bundle (`schemas.bundles`: imu, device_quat and device_euler streams of
+        units), host receive time `now_ns`.
 
-        A bad key or payload is counted in `decode_errors`, never raised. Only the header is
-        read here; the records join the pass block as they are (no array per message).
+        A bad bundle is counted in `decode_errors`, never raised (the streams before the fault
+        are kept: each is whole). Streams of another worker's beds are skipped; of no bed,
+        counted as unassigned (by worker 0 only: every worker sees every unit). The records
+        join the pass block as they are (no array per stream).
         """
-        r = self._keys.get(key, _UNKNOWN)
-        if r is _UNKNOWN:
-            try:
-                parts = keys.parse(key)
-                r = self._routes.get((parts["unit"], int(parts["sensor"])))
-            except (ValueError, KeyError):
-                self.decode_errors += 1
-                return
-            if len(self._keys) >= 100_000:  # bounded: keys come from the network
-                self._keys.clear()
-            self._keys[key] = r
-            if r is None and len(self.unassigned_units) < 1000:
-                self.unassigned_units.add(parts["unit"])
-        # `peek`'s checks, inline for the usual IMU batch; anything else goes through `peek`.
-        size = len(payload)
-        head, n = unpack_prefix(payload) if size >= HEADER_SIZE else (None, 0)
-        if head == _IMU_HEAD and size == HEADER_SIZE + _IMU_SIZE * n:
-            kind = IMU
-        else:
-            try:
-                kind, n = peek(payload)
-            except KinestreamError:
-                self.decode_errors += 1
-                return
+        try:
+            for s in iter_raw(payload):
+                self._intake(s, now_ns)
+        except KinestreamError:
+            self.decode_errors += 1
+
+    def _intake(self, s: RawStream, now_ns: int) -> None:
+        kind = s.kind
         if kind is not IMU and kind is not DEVICE_QUAT and kind is not DEVICE_EULER:
             self.decode_errors += 1
             return
-        if r is None:
-            self.unassigned += n
+        rk = (s.owner, s.name)
+        r = self._keys.get(rk, _UNKNOWN)
+        if r is _UNKNOWN:
+            r = self._route_of(s.owner, s.name)
+            if len(self._keys) >= 100_000:  # bounded: names come from the network
+                self._keys.clear()
+            self._keys[rk] = r
+        if r is None or r is _OTHER:
+            if r is None and self.settings.worker == 0:
+                self.unassigned += s.n
+                if len(self.unassigned_units) < 1000:
+                    self.unassigned_units.add(s.owner)
             return
-        if n:
-            self.samples_in += n
-            box = self._inbox.get(r)
-            part = (kind, payload[HEADER_SIZE:], n)  # a copy, cheaper than a view when small
-            if box is None:
-                self._inbox[r] = [part]
-            else:
-                box.append(part)
-            r.arrival = now_ns
+        n = s.n
+        self.samples_in += n
+        box = self._inbox.get(r)
+        part = (kind, s.records, n)
+        if box is None:
+            self._inbox[r] = [part]
+        else:
+            box.append(part)
+        r.arrival = now_ns
+
+    def _route_of(self, unit: str, name: str) -> Route | object | None:
+        """This worker's route of a stream; _OTHER for another worker's bed; None: no bed."""
+        if not name.isdigit():
+            return None
+        key = (unit, int(name))
+        r = self._routes.get(key)
+        if r is None and key in self._claimed:
+            return _OTHER
+        return r
 
     def handle(
         self, unit: str, sensor: int, kind: BatchKind, data: np.ndarray, *, now_ns: int
@@ -719,9 +737,7 @@ class FusionEngine:
                     cal_rows[a:b][late] = FLAG_CALIBRATED
         seg["quat"] = segment_quats(quat, q_sa)
         seg["flags"] = flags if cal_rows is None else flags | cal_rows
-        o_pay = encode_split(ORIENTATION, ori, ends)
-        s_pay = encode_split(SEGMENT, seg, ends)
-        self.outbox.append(BatchesOut(routes, o_pay, s_pay))
+        self.outbox.append(BatchesOut(routes, ori, seg, ends))
         # Sessions: data after a pause starts a new one (per bed, once).
         if beds_new:
             first: dict[int, int] | None = None
@@ -1094,37 +1110,6 @@ class FusionEngine:
             else:
                 out.append(o)
         return out
-
-    def note_ingest_health(self, h: IngestHealth) -> None:
-        """Count unclaimed units from ingest's per-sensor counters (worker 0 of several).
-
-        With several workers each subscribes to its own beds' units only, so no worker sees
-        the samples of a unit that no bed claims; ingest counts every sensor it receives. (A
-        unit with one claimed sensor reaches its bed's worker, which counts the others itself.)
-        The count runs from the first report seen, as a single worker's runs from its start;
-        a counter that went down is an ingest restart.
-        """
-        claimed = {s.unit for b in self.config.beds for s in b.sensors}
-        seen = self._ingest_seen.get(h.instance)
-        if seen is None:
-            if len(self._ingest_seen) >= 64:  # instances come from the network: bounded
-                return
-            seen = self._ingest_seen[h.instance] = {}
-            first = True
-        else:
-            first = False
-        for s in h.sensors:
-            if s.unit in claimed:
-                continue
-            k = (s.unit, s.sensor)
-            before = seen.get(k, s.received if first else 0)
-            if len(seen) < 10_000:
-                seen[k] = s.received
-            n = s.received - before if s.received >= before else s.received
-            if n > 0:
-                self.unassigned += n
-                if len(self.unassigned_units) < 1000:
-                    self.unassigned_units.add(s.unit)
 
     def drain_batches(self) -> list[Out | BatchesOut]:
         """`drain` for the publisher: orientation and segment outputs stay `BatchesOut`, one

@@ -26,7 +26,6 @@ from schemas.errors import KinestreamError
 from schemas.messages import (
     AssignmentReply,
     CalibrateRequest,
-    IngestHealth,
     SessionCommand,
     from_bytes,
 )
@@ -36,11 +35,11 @@ from services.fusion.engine import (
     CalibrationOut,
     EventOut,
     FusionEngine,
-    Route,
 )
 from services.fusion.settings import FusionSettings
 
 log = logging.getLogger("kinestream.fusion")
+_DRAIN_MAX = 5000  # queue items handled before a pass at the latest
 _LEAVES = ("imu", "quat", "euler")
 
 
@@ -78,38 +77,22 @@ class FusionEdge:
         self.engine = FusionEngine(initial_config(settings, digest=self._config_digest), settings)
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self._pubs: dict[str, zenoh.Publisher] = {}
-        self._route_pubs: dict[Route, tuple[zenoh.Publisher, zenoh.Publisher]] = {}
-        self._subs: dict[str, list[Any]] = {}  # unit (or "*") -> subscribers
         self._bed_decls: dict[str, list[Any]] = {}  # bed -> calibrate queryable, command sub
+        self._cal_bytes: dict[str, tuple[Any, bytes]] = {}  # bed -> (calibration, its JSON)
         self._assign_q = session.declare_queryable(
             keys.assignment(self.site), lambda q: self.q.put(("assign", q))
         )
-        # Several workers: none subscribes to units no bed claims, so worker 0 counts those
-        # from ingest's per-sensor counters (FusionEngine.note_ingest_health).
-        self._ingest_health = (
-            session.declare_subscriber(
-                keys.health_of(self.site, "ingest"),
-                lambda s: self.q.put(("ingest", s.payload.to_bytes())),
-            )
-            if settings.workers > 1 and settings.worker == 0
-            else None
+        # Every worker hears every unit (one bundle per ingest drain) and keeps its beds'.
+        self._data_sub = session.declare_subscriber(keys.data_any(self.site, "raw"), self._on_data)
+        self._out_keys = (
+            keys.data(self.site, "orientation", settings.instance),
+            keys.data(self.site, "segment", settings.instance),
         )
         self._follow_assignment()
 
     # --- declarations following the assignment ----------------------------------------------
     def _follow_assignment(self) -> None:
         a = self.engine.assignment
-        units = {"*"} if self.settings.workers == 1 else a.units()
-        for u in set(self._subs) - units:
-            for s in self._subs.pop(u):
-                s.undeclare()
-        for u in units - set(self._subs):
-            self._subs[u] = [
-                self.session.declare_subscriber(
-                    keys.unit_any(self.site, u, "*", leaf), self._on_data
-                )
-                for leaf in _LEAVES
-            ]
         for b in set(self._bed_decls) - set(a.beds):
             for d in self._bed_decls.pop(b):
                 d.undeclare()
@@ -125,14 +108,13 @@ class FusionEdge:
             ]
 
     def _on_data(self, sample: zenoh.Sample) -> None:
-        self.q.put(("data", str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        self.q.put(("data", sample.payload.to_bytes(), time.time_ns()))
 
     # --- handling ----------------------------------------------------------------------------
     def handle(self, item: tuple) -> None:
         what = item[0]
         if what == "data":
-            _, key, payload, t_rx = item
-            self.engine.handle_payload(key, payload, now_ns=t_rx)  # counts what it drops
+            self.engine.handle_bundle(item[1], now_ns=item[2])  # counts what it drops
         elif what == "cal":
             _, bed, query = item
             try:
@@ -155,11 +137,6 @@ class FusionEdge:
             self.engine.session_command(bed, cmd.action, now_ns=time.time_ns())
         elif what == "assign":
             self._assign(item[1])
-        elif what == "ingest":
-            try:
-                self.engine.note_ingest_health(from_bytes(IngestHealth, item[1]))
-            except KinestreamError as err:
-                log.warning("bad ingest health report: %s", err)
 
     def _assign(self, query: zenoh.Query) -> None:
         key = keys.assignment(self.site)
@@ -169,7 +146,6 @@ class FusionEdge:
             try:
                 config = parse_clinic_config(json.loads(p.to_bytes()), source="assignment request")
                 changed = self.engine.set_config(config, now_ns=time.time_ns())
-                self._route_pubs.clear()  # new routes
                 self._follow_assignment()
                 self._save_assignment(config)
                 log.info("assignment replaced; beds changed: %s", sorted(changed) or "none")
@@ -205,20 +181,10 @@ class FusionEdge:
             log.warning("publish on %s failed: %s", key, err)
 
     def _put_batches(self, o: BatchesOut) -> None:
-        """One pass's orientation and segment batches, on publishers looked up per route."""
-        site, pubs = self.site, self._route_pubs
-        for r, op, sp in zip(o.routes, o.orientation, o.segment, strict=True):
-            try:
-                p = pubs.get(r)
-                if p is None:
-                    p = pubs[r] = (
-                        self.publisher(keys.unit_orientation(site, r.unit, r.sensor)),
-                        self.publisher(keys.bed_segment(site, r.bed_id, r.segment)),
-                    )
-                p[0].put(op)
-                p[1].put(sp)
-            except Exception as err:
-                log.warning("publish for %s/%s failed: %s", r.unit, r.sensor, err)
+        """One pass's orientation and segment batches as two bundles."""
+        ori, seg = o.bundles()
+        self.put(self._out_keys[0], ori)
+        self.put(self._out_keys[1], seg)
 
     def publish(self) -> None:
         site = self.site
@@ -259,10 +225,14 @@ class FusionEdge:
         if d is None:
             return
         for bed_id, bed in self.engine.beds.items():
-            if bed.calibration is not None and bed.calibration.ok and bed.last_data_ns:
+            cal = bed.calibration
+            if cal is not None and cal.ok and bed.last_data_ns:
+                text = self._cal_bytes.get(bed_id)
+                if text is None or text[0] is not cal:  # serialised once per calibration
+                    text = self._cal_bytes[bed_id] = (cal, cal.to_bytes())
                 try:
                     state.save(
-                        d, site=self.site, bed=bed_id, calibration=bed.calibration,
+                        d, site=self.site, bed=bed_id, calibration=text[1],
                         last_data_ns=bed.last_data_ns,
                     )  # fmt: skip
                 except OSError as err:
@@ -273,9 +243,7 @@ class FusionEdge:
         self.put(keys.health(self.site, "fusion", self.settings.instance), h.to_bytes())
 
     def close(self) -> None:
-        decls_all = [*self._subs.values(), *self._bed_decls.values(), [self._assign_q]]
-        if self._ingest_health is not None:
-            decls_all.append([self._ingest_health])
+        decls_all = [*self._bed_decls.values(), [self._assign_q, self._data_sub]]
         for decls in decls_all:
             for d in decls:
                 with contextlib.suppress(Exception):
@@ -301,20 +269,30 @@ def main(conf: zenoh.Config, settings: FusionSettings, *, stop: threading.Event)
         interval = settings.process_interval_s
         next_tick = next_health = time.monotonic()
         while not stop.is_set():
-            now = time.monotonic()
-            if now < next_tick:
-                try:
-                    item = edge.q.get(timeout=min(next_tick - now, 0.25))
-                except queue.Empty:
-                    continue
+            # Event-driven: a pass as soon as the queue is empty, over everything that came
+            # (one message at a low rate; under load passes take longer and grow larger).
+            try:
+                item = edge.q.get(timeout=max(0.0, min(next_tick - time.monotonic(), 0.25)))
+            except queue.Empty:
+                item = None
+            n = 0
+            while item is not None:
                 try:
                     edge.handle(item)
                 except Exception:  # input must never stop the service
                     log.exception("error handling input; continuing")
-                continue
-            next_tick = now + interval
+                n += 1
+                try:
+                    item = edge.q.get_nowait() if n < _DRAIN_MAX else None
+                except queue.Empty:
+                    item = None
+            now = time.monotonic()
             try:
-                edge.engine.tick(time.time_ns())
+                if now >= next_tick:  # timers: stale buffers, calibrations, auto-calibration
+                    next_tick = now + interval
+                    edge.engine.tick(time.time_ns())
+                elif n:
+                    edge.engine.process(time.time_ns())
             except Exception:
                 log.exception("error in the processing pass; continuing")
             edge.publish()

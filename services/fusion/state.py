@@ -31,19 +31,22 @@ def _path(state_dir: Path, site: str, bed: str) -> Path:
     return Path(state_dir) / site / f"{bed}.json"
 
 
-def _write(p: Path, body: dict) -> None:
+def _write(p: Path, text: str) -> None:
     """Atomically (temp file + rename), so a kill -9 never leaves half a file."""
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_suffix(".tmp")
-    tmp.write_text(json.dumps(body), encoding="utf-8")
+    tmp.write_text(text, encoding="utf-8")
     os.replace(tmp, p)
 
 
 def save(
-    state_dir: Path, *, site: str, bed: str, calibration: Calibration, last_data_ns: int
+    state_dir: Path, *, site: str, bed: str, calibration: Calibration | bytes, last_data_ns: int
 ) -> None:
-    body = {"last_data_ns": int(last_data_ns), "calibration": json.loads(calibration.to_bytes())}
-    _write(_path(state_dir, site, bed), body)
+    """`calibration`: the message, or its `to_bytes()` (a caller saving every second keeps
+    those: serialising is most of the cost)."""
+    cal = calibration if isinstance(calibration, bytes) else calibration.to_bytes()
+    text = f'{{"last_data_ns": {int(last_data_ns)}, "calibration": {cal.decode()}}}'
+    _write(_path(state_dir, site, bed), text)
 
 
 def load(
@@ -85,7 +88,7 @@ def save_assignment(
 ) -> None:
     """`config` replaced the clinic file whose digest is `base` (None: started without one)."""
     body = {"base": base, "config": json.loads(config.model_dump_json())}
-    _write(_assignment_path(state_dir, site, instance), body)
+    _write(_assignment_path(state_dir, site, instance), json.dumps(body))
 
 
 def load_assignment(

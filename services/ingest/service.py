@@ -8,12 +8,11 @@ import select
 import socket
 import threading
 import time
-from collections.abc import Callable
 
 import zenoh
 
 from schemas import keys
-from schemas.batches import encode
+from schemas.bundles import BundleWriter
 from schemas.messages import UnitStatus
 from services.ingest.batcher import Batcher, DrainPolicy
 from services.ingest.health import IngestStats, RejectLog
@@ -22,12 +21,6 @@ from services.ingest.settings import IngestSettings
 from services.ingest.tracker import TrackerSet
 
 log = logging.getLogger("kinestream.ingest")
-
-_LEAF: dict[str, Callable[[str, str, int], str]] = {
-    "R": keys.unit_imu,
-    "Q": keys.unit_device_quat,
-    "E": keys.unit_device_euler,
-}
 
 
 def open_socket(settings: IngestSettings) -> tuple[socket.socket, int]:
@@ -66,6 +59,7 @@ class Ingest:
             else zenoh.CongestionControl.DROP
         )
         self._pubs: dict[str, zenoh.Publisher] = {}
+        self._data_key = keys.data(self.site, "raw", settings.instance)
         self.started = time.monotonic()
 
     def put(self, key: str, payload: bytes) -> None:
@@ -114,8 +108,11 @@ class Ingest:
         if parsed.rejected:
             self.rejects.add(parsed, sources=[f"{a[0]}:{a[1]}" for a in sources])
         self.batcher.add_all(parsed.batches)
-        for (unit, sensor, letter), kind, samples in self.batcher.take():
-            self.put(_LEAF[letter](self.site, unit, sensor), encode(kind, samples))
+        bundle = BundleWriter()  # every stream of the drain in one message
+        for (unit, sensor, _), kind, samples in self.batcher.take():
+            bundle.add(kind, unit, str(sensor), samples)
+        if len(bundle):
+            self.put(self._data_key, bundle.finish())
         for r in parsed.status:
             msg = UnitStatus(
                 site=self.site,

@@ -12,8 +12,9 @@ import logging
 
 import numpy as np
 
-from schemas import keys
-from schemas.batches import JOINT, SEGMENT, decode, encode
+from schemas import bundles, keys
+from schemas.batches import JOINT, SEGMENT
+from schemas.bundles import BundleWriter
 from schemas.errors import KinestreamError
 from schemas.messages import Calibration, KinematicsHealth, SessionCommand, from_bytes
 from services.kinematics.functional import FunctionalParams
@@ -23,7 +24,7 @@ from services.kinematics.settings import KinematicsSettings
 log = logging.getLogger("kinestream.kinematics")
 
 Out = list[tuple[str, bytes]]
-MAX_ROUTES = 100_000  # parsed segment keys remembered (a key is parsed once, not per message)
+MAX_ROUTES = 100_000  # beds remembered as this worker's or not (ids come from the network)
 
 
 class Engine:
@@ -45,7 +46,8 @@ class Engine:
         self._open: set[str] = set()  # beds with data since their last summary
         self._dirty: set[str] = set()  # beds with samples since the last live analytics
         self._next = {"analytics": 0, "health": 0}
-        self._routes: dict[str, tuple[str, str, bool]] = {}  # key -> (bed, segment, mine)
+        self._mine: dict[str, bool] = {}  # bed -> whether this worker computes it
+        self._joint_key = keys.data(self.site, "joint", settings.instance)
 
     def accepts(self, bed: str) -> bool:
         s = self.settings
@@ -60,23 +62,28 @@ class Engine:
         return b
 
     # --- inputs ----------------------------------------------------------------------------
-    def on_segment(self, key: str, payload: bytes, *, now_ns: int) -> None:
-        """A segment batch on `keys.bed_segment(site, bed, segment)` (queued: see `process`)."""
+    def on_segments(self, payload: bytes, *, now_ns: int) -> None:
+        """A fusion bundle of segment streams (`keys.data(site, "segment", ...)`), queued until
+        `process`. A bad bundle is counted and dropped whole; other beds' streams skipped."""
         try:
-            route = self._routes.get(key)
-            if route is None:
-                parts = keys.parse(key)
-                route = (parts["bed"], parts["name"], self.accepts(parts["bed"]))
-                if len(self._routes) < MAX_ROUTES:
-                    self._routes[key] = route
-            bed, segment, mine = route
-            if not mine:
-                return
-            _, batch = decode(payload, expect=SEGMENT)
-        except (KinestreamError, ValueError, KeyError) as err:
+            streams = bundles.decode(payload)
+        except KinestreamError as err:
             self.decode_errors += 1
-            log.debug("bad segment message on %s: %s", key, err)
+            log.debug("bad segment bundle: %s", err)
             return
+        for s in streams:
+            if s.kind is not SEGMENT:
+                self.decode_errors += 1
+                continue
+            mine = self._mine.get(s.owner)
+            if mine is None:
+                mine = self.accepts(s.owner)
+                if len(self._mine) < MAX_ROUTES:
+                    self._mine[s.owner] = mine
+            if mine:
+                self._push(s.owner, s.name, s.samples, now_ns)
+
+    def _push(self, bed: str, segment: str, batch: np.ndarray, now_ns: int) -> None:
         q = batch["quat"]
         n2 = np.einsum("ij,ij->i", q, q)  # NaN for NaN or infinity: compares False below
         ok = (n2 > 0.81) & (n2 < 1.21)
@@ -93,10 +100,11 @@ class Engine:
 
     def process(self, *, now_ns: int) -> Out:
         """Joint-angle batches of everything pushed since the last call (and timeouts)."""
-        out: Out = []
+        w = BundleWriter()
         for bed, b in self.beds.items():
-            out += self._joints(bed, b.process(now_ns=now_ns))
-        return out
+            for jid, x in b.process(now_ns=now_ns):
+                w.add(JOINT, bed, jid, x)
+        return [(self._joint_key, w.finish())] if len(w) else []
 
     def on_calibration(self, key: str, payload: bytes) -> None:
         """A calibration result: a new static one resets the bed's functional estimate."""
@@ -174,7 +182,10 @@ class Engine:
 
     # --- outputs ---------------------------------------------------------------------------
     def _joints(self, bed: str, batches: list) -> Out:
-        return [(keys.bed_joint(self.site, bed, jid), encode(JOINT, x)) for jid, x in batches]
+        w = BundleWriter()
+        for jid, x in batches:
+            w.add(JOINT, bed, jid, x)
+        return [(self._joint_key, w.finish())] if len(w) else []
 
     def _analytics(self, bed: str) -> Out:
         key = keys.bed_analytics(self.site, bed)

@@ -1,7 +1,8 @@
 """Zenoh edge of `kinestream kinematics`: subscribe, hand bytes to the `Engine`, publish.
 
-Subscriptions (site-wide; beds outside this worker's share are ignored by the engine), with
-`keys.bed_leaf_any`: every bed's segment batches (`keys.bed_segment`), calibrations
+Subscriptions (site-wide; beds outside this worker's share are ignored by the engine): every
+fusion worker's segment bundles (`keys.data_any(site, "segment")`), with `keys.bed_leaf_any`
+every bed's calibrations
 (`keys.bed_calibration`: a new static calibration resets the functional estimate) and session
 commands (`keys.session_command`: stop publishes the analytics summary). Zenoh callbacks
 only enqueue; one thread runs the engine, so the pure core needs no locks.
@@ -40,9 +41,7 @@ def main(
 
     with zenoh.open(conf) as session:
         subs = [
-            session.declare_subscriber(
-                keys.bed_leaf_any(site, "segment", named=True), enqueue("segment")
-            ),
+            session.declare_subscriber(keys.data_any(site, "segment"), enqueue("segment")),
             session.declare_subscriber(
                 keys.bed_leaf_any(site, "calibration"), enqueue("calibration")
             ),
@@ -74,7 +73,7 @@ def main(
                 kind = None
             now = time.time_ns()
             if kind == "segment":
-                engine.on_segment(key, payload, now_ns=now)
+                engine.on_segments(payload, now_ns=now)
                 # Compute once the inbox is drained (or every PROCESS_S under load): a backlog
                 # goes through as a few large batches instead of many small ones.
                 if inbox.empty() or time.monotonic() - last_process >= PROCESS_S:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas import keys
+from schemas import bundles, keys
 from schemas.batches import (
     DEVICE_EULER,
     DEVICE_QUAT,
@@ -62,6 +62,14 @@ from services.recorder.settings import RecorderSettings
 from services.recorder.writer import SessionWriteError, SessionWriter
 
 log = logging.getLogger("kinestream.recorder")
+_MAX_ROUTES = 100_000  # topics remembered (keys and stream names come from the network)
+# The topic each stream of a bundle is recorded under, per stage (schemas.keys.data).
+_TOPICS: dict[str, Callable[[str, bundles.Stream], str]] = {
+    "raw": lambda site, s: keys.raw_stream_topic(site, s.kind.name, s.owner, s.name),
+    "orientation": lambda site, s: keys.unit_orientation(site, s.owner, s.name),
+    "segment": lambda site, s: keys.bed_segment(site, s.owner, s.name),
+    "joint": lambda site, s: keys.bed_joint(site, s.owner, s.name),
+}
 _VIEWER_BLOCK = 4096  # samples pending before the viewer channels are derived anyway
 
 _UNIT_BATCHES = {"imu": IMU, "quat": DEVICE_QUAT, "euler": DEVICE_EULER, "orientation": ORIENTATION}
@@ -242,8 +250,40 @@ class Recorder:
     def _route(self, key: str) -> Route:
         r = self._routes.get(key)
         if r is None:
+            if len(self._routes) >= _MAX_ROUTES:  # bounded: keys come from the network
+                self._routes.clear()
             r = self._routes[key] = classify(key, self.router.beds_for(key))
         return r
+
+    def handle_bundle(self, stage: str, payload: bytes, recv_ns: int) -> None:
+        """One bundle of `keys.data(site, stage, ...)`: each stream is recorded as one batch on
+        its own topic (`keys.raw_stream_topic`, `unit_orientation`, `bed_segment`,
+        `bed_joint`), exactly as if it had come alone."""
+        self.received += 1
+        try:
+            streams = bundles.decode(payload)
+        except BatchDecodeError as err:
+            self.decode_errors += 1
+            if self.decode_errors <= 10 or self.decode_errors % 1000 == 0:
+                log.warning("not recorded: invalid %s bundle: %s", stage, err)
+            return
+        topic_of = _TOPICS.get(stage)
+        if topic_of is None:
+            self.unrouted += 1
+            return
+        for st in streams:
+            try:
+                key = topic_of(self.site, st)
+            except ValueError:
+                self.decode_errors += 1
+                continue
+            r = self._route(key)
+            if not r.beds:
+                self.unrouted += 1
+            elif r.what == "batch" and r.kind is st.kind:
+                self._batch_of(key, r, st.batch(), st.samples, recv_ns)
+            else:
+                self.decode_errors += 1  # a stream of a kind its topic does not carry
 
     # --- input ---------------------------------------------------------------------------------
     def handle(self, key: str, payload: bytes, recv_ns: int) -> None:
@@ -268,6 +308,9 @@ class Recorder:
             if self.decode_errors <= 10 or self.decode_errors % 1000 == 0:
                 log.warning("not recorded: invalid batch on %s: %s", key, err)
             return
+        self._batch_of(key, r, payload, arr, recv_ns)
+
+    def _batch_of(self, key: str, r: Route, payload: bytes, arr: np.ndarray, recv_ns: int) -> None:
         log_time = int(arr[r.time_field][0]) if len(arr) else recv_ns
         now = self._mono()
         for bed in r.beds:

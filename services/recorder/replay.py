@@ -24,6 +24,7 @@ from services.recorder.replay_core import (
     retarget,
     schedule,
     selects,
+    to_wire,
 )
 
 
@@ -66,6 +67,10 @@ def run(args: argparse.Namespace, *, stop: threading.Event | None = None) -> int
         targets = [retarget(r.topic, args.site) for r in recs]
     except ValueError as err:
         raise KinestreamError(f"--site {args.site!r}: {err}") from None
+    try:
+        wire = [to_wire(t, r.data) for t, r in zip(targets, recs, strict=True)]
+    except KinestreamError as err:
+        raise KinestreamError(f"{args.file}: {err}") from None
     times = [r.publish_time or r.log_time for r in recs]
     offsets = schedule(times, speed=speed)
     span = float(offsets[-1]) if len(offsets) else 0.0
@@ -75,7 +80,7 @@ def run(args: argparse.Namespace, *, stop: threading.Event | None = None) -> int
     with open_zenoh(zenoh_settings(args)) as session:
         pubs = {
             key: session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-            for key in dict.fromkeys(targets)
+            for key in dict.fromkeys(k for k, _ in wire)
         }
         # A new peer needs a moment to learn who subscribes; wait (a little) for someone.
         deadline = time.monotonic() + args.wait_s
@@ -86,16 +91,16 @@ def run(args: argparse.Namespace, *, stop: threading.Event | None = None) -> int
         time.sleep(0.1)
         t_start = time.monotonic()
         last_draw = 0.0
-        for r, key, off in zip(recs, targets, offsets.tolist(), strict=True):
+        for (key, data), off in zip(wire, offsets.tolist(), strict=True):
             if stop.is_set():
                 break
             pub = pubs[key]
             wait = off - (time.monotonic() - t_start)
             if wait > 0:
                 time.sleep(wait)
-            pub.put(r.data)
+            pub.put(data)
             sent += 1
-            sent_bytes += len(r.data)
+            sent_bytes += len(data)
             now = time.monotonic()
             if show and now - last_draw > 0.2:
                 last_draw = now

@@ -12,7 +12,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from schemas import keys
+from schemas import batches, bundles, keys
 
 SOURCES = ("raw", "orientation")
 _RAW_LEAVES = {"imu", "quat", "euler"}
@@ -72,6 +72,22 @@ def retarget(topic: str, site: str | None) -> str:
     elif scope == "health":
         return keys.health(site, p["service"], p["instance"])
     raise ValueError(f"cannot retarget key {topic!r}")
+
+
+def to_wire(topic: str, data: bytes) -> tuple[str, bytes]:
+    """Where and how a recorded message goes back on the bus: a stream's batch as a one-stream
+    bundle on its stage's data key (instance `replay`, `schemas.keys.data`), JSON as recorded.
+    Raises BatchDecodeError for a batch that does not decode."""
+    p = keys.parse(topic)
+    if p["scope"] == "unit" and "sensor" in p and p["leaf"] in _RAW_LEAVES:
+        stage, owner, name = "raw", p["unit"], p["sensor"]
+    elif p["scope"] == "bed" and p.get("leaf") == "segment" and "name" in p:
+        stage, owner, name = "segment", p["bed"], p["name"]
+    else:
+        return topic, data
+    kind, arr = batches.decode(data)
+    bundle = bundles.encode_streams([bundles.Stream(kind, owner, name, arr)])
+    return keys.data(p["site"], stage, "replay"), bundle
 
 
 def parse_speed(text: str) -> float | None:

@@ -59,6 +59,15 @@ def _sweeper(settings: RecorderSettings, stop: threading.Event, done: list[Path]
             log.exception("recovery sweep failed; trying again later")
 
 
+def _dispatch(rec: Recorder, key: str, payload: bytes, recv_ns: int) -> None:
+    """A bundle of live data, or any other message of the site."""
+    parts = key.split("/")  # kinestream/<site>/data/<stage>/<instance>: schemas.keys.data
+    if len(parts) == 5 and parts[2] == "data":
+        rec.handle_bundle(parts[3], payload, recv_ns)
+    else:
+        rec.handle(key, payload, recv_ns)
+
+
 def _health(
     rec: Recorder, settings: RecorderSettings, queued: int, recovered: int
 ) -> RecorderHealth:
@@ -140,7 +149,7 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
         while not stop.is_set():
             n = min(len(queue), _DRAIN)  # bounded, so chunks still close on time under load
             for _ in range(n):
-                rec.handle(*queue.popleft())
+                _dispatch(rec, *queue.popleft())
             if not pending.empty():
                 cfg = None
                 while not pending.empty():  # the newest wins
@@ -160,7 +169,7 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
         # queued is written; what still arrives is not (the drain must end, data flowing or not).
         closing.set()
         while queue:
-            rec.handle(*queue.popleft())
+            _dispatch(rec, *queue.popleft())
         rec.close("shutdown")
         sub.undeclare()
     for path, n, reason in rec.closed_files:

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas import batches, keys
+from schemas import bundles, keys
 from schemas.cliargs import stop_on_signals
 from schemas.config import load_clinic_config
 from schemas.joints import split_joint_id
@@ -67,14 +67,13 @@ class Progress:
         with self.lock:
             if parts["scope"] == "health":
                 self.health.add(parts["service"])
-            elif parts.get("leaf") == "joint":
-                side, joint = split_joint_id(parts["name"])
-                _, arr = batches.decode(payload, expect=batches.JOINT)
-                if len(arr):
-                    last = np.degrees(arr["angles"][-1])
+            elif parts["scope"] == "data" and parts["stage"] == "joint":
+                for s in bundles.decode(payload):
+                    side, joint = split_joint_id(s.name)
+                    last = np.degrees(s.samples["angles"][-1])
                     # Batch angles are in the joint's motion order.
                     for k, col in enumerate(joint.columns(side)):
-                        self.angles.setdefault(parts["bed"], {})[col] = float(last[k])
+                        self.angles.setdefault(s.owner, {})[col] = float(last[k])
             elif parts.get("leaf") == "analytics":
                 msg = from_bytes(Analytics, payload)
                 for m in msg.motions:

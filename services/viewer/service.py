@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from schemas import keys
+from schemas import bundles, keys
 from schemas.batches import JOINT, SEGMENT, decode
 from schemas.errors import KinestreamError
 from schemas.messages import Analytics, Calibration, SessionEvent, from_bytes
@@ -34,12 +34,15 @@ def dispatch(scene: Scene, key: str, payload: bytes) -> bool:
     return process(scene, [(key, payload)])["shown"] == 1
 
 
-def process(scene: Scene, items: list[tuple[str, bytes]]) -> dict[str, int]:
-    """Show a list of samples. Batches of one key are joined first, so a backlog costs one
-    rerun call per key instead of one per batch (rerun's per-call overhead dominates).
+def process(
+    scene: Scene, items: list[tuple[str, bytes]], *, only: str | None = None
+) -> dict[str, int]:
+    """Show a list of samples: segment and joint bundles (`keys.data`; of bed `only`, or all),
+    a bed's JSON messages. Batches of one stream are joined first, so a backlog costs one
+    rerun call per stream instead of one per batch (rerun's per-call overhead dominates).
     Returns counts: shown, ignored (keys the viewer does not show), errors."""
     out = {"shown": 0, "ignored": 0, "errors": 0}
-    batches: dict[str, tuple[str, str, str, list[np.ndarray]]] = {}
+    batches: dict[object, tuple[str, str, str, list[np.ndarray]]] = {}
 
     def failed(key: str, err: Exception) -> None:
         out["errors"] += 1
@@ -50,7 +53,14 @@ def process(scene: Scene, items: list[tuple[str, bytes]]) -> dict[str, int]:
         try:
             parts = keys.parse(key)
             bed, leaf, name = parts.get("bed"), parts.get("leaf"), parts.get("name", "")
-            if bed is None:
+            if parts["scope"] == "data" and parts["stage"] in _BATCH_LEAVES:
+                leaf, kind = parts["stage"], _BATCH_LEAVES[parts["stage"]]
+                for s in bundles.decode(payload):
+                    if s.kind is kind and (only is None or s.owner == only):
+                        k = (s.owner, leaf, s.name)
+                        batches.setdefault(k, (s.owner, leaf, s.name, []))[3].append(s.samples)
+                out["shown"] += 1
+            elif bed is None:
                 out["ignored"] += 1
             elif leaf in _BATCH_LEAVES and name:
                 arr = decode(payload, expect=_BATCH_LEAVES[leaf])[1]
@@ -82,25 +92,34 @@ def main(conf, settings: ViewerSettings, *, scene: Scene, stop: threading.Event)
 
     q: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
     bed = keys.check_id(settings.bed, what="bed") if settings.bed else "*"
-    selector = keys.bed_any(settings.site, bed)
+    selectors = [
+        keys.bed_any(settings.site, bed),
+        keys.data_any(settings.site, "segment"),
+        keys.data_any(settings.site, "joint"),
+    ]
     stats = {"samples": 0, "shown": 0, "errors": 0}
     deadline = None if settings.duration_s is None else time.monotonic() + settings.duration_s
     with zenoh.open(conf) as session:
-        session.declare_subscriber(
-            selector, lambda s: q.put((str(s.key_expr), s.payload.to_bytes()))
-        )
-        log.info("viewer subscribed to %s", selector)
+        for selector in selectors:
+            session.declare_subscriber(
+                selector, lambda s: q.put((str(s.key_expr), s.payload.to_bytes()))
+            )
+        log.info("viewer subscribed to %s", ", ".join(selectors))
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
             try:
                 key, payload = q.get(timeout=0.05)
             except queue.Empty:
                 continue
-            _drain(scene, q, stats, first=(key, payload))
-        _drain(scene, q, stats)  # what already arrived when asked to stop is still shown
+            _drain(scene, q, stats, first=(key, payload), only=settings.bed)
+        _drain(
+            scene, q, stats, only=settings.bed
+        )  # what already arrived when asked to stop is still shown
     return stats
 
 
-def _drain(scene: Scene, q: queue.SimpleQueue, stats: dict, *, first=None, most: int = 500) -> None:
+def _drain(
+    scene: Scene, q: queue.SimpleQueue, stats: dict, *, first=None, most: int = 500, only=None
+) -> None:
     """Show everything queued (up to `most` samples at a time), joined per key."""
     while True:
         items = [first] if first is not None else []
@@ -112,7 +131,7 @@ def _drain(scene: Scene, q: queue.SimpleQueue, stats: dict, *, first=None, most:
                 break
         if not items:
             return
-        res = process(scene, items)
+        res = process(scene, items, only=only)
         stats["samples"] += len(items)
         stats["shown"] += res["shown"]
         stats["errors"] += res["errors"]
