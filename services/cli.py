@@ -31,6 +31,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "view": ("services.viewer.app", "live view in rerun"),
     "status": ("services.status.app", "is every service of a site running? (exit 0 / 1)"),
     "router": ("services.router", "a Zenoh router or anchor peer in Python (no zenohd needed)"),
+    "sessions": ("services.catalogue.sessions_app", "list the cloud catalogue's sessions"),
+    "progress": ("services.catalogue.progress", "a patient's ROM across sessions, sites"),
 }
 
 
