@@ -231,6 +231,22 @@ class Catalogue:
             )
         ).scalar()
 
+    def find(self, key: tuple[str, str, str, str]) -> Stored | None:
+        """The catalogued session with this (site, bed, session_id, sha256), or None."""
+        site, bed, session_id, sha = key
+        c = sessions.c
+        q = sa.select(sessions).where(
+            c.site == site, c.bed == bed, c.session_id == session_id, c.sha256 == sha
+        )
+        with self.engine.connect() as conn:
+            r = conn.execute(q).first()
+            if r is None:
+                return None
+            ms = conn.execute(
+                sa.select(motions).where(motions.c.session == r.id).order_by(motions.c.id)
+            )
+            return self._stored(r, [_motion_row(m) for m in ms])
+
     def has(self, key: tuple[str, str, str, str]) -> bool:
         with self.engine.connect() as conn:
             return self._find(conn, key) is not None

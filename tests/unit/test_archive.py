@@ -1,0 +1,239 @@
+"""The archive's pure parts: which clinic files are closed and whole, serving and confirming
+them, retention, and the cloud's resumable, verified, exactly-once transfer (no Zenoh: the
+cloud fetches straight from the clinic object)."""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+
+import pytest
+
+from benchmarks.cloud import write_session
+from services.archive.clinic import ClinicArchive, sidecar
+from services.archive.cloud import CloudArchive
+from services.archive.protocol import (
+    ArchiveError,
+    Offer,
+    any_site,
+    confirm_key,
+    file_key,
+    offer_key,
+    parse_file_key,
+)
+from services.catalogue.db import Catalogue
+from services.catalogue.query import parse_time_ns
+
+T0 = parse_time_ns("2026-12-01T08:00")
+DAY_NS = 86_400 * 10**9
+
+
+def _sha(path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_keys():
+    assert file_key("clinic-a", "bed-1", "s1") == "kinestream/clinic-a/archive/file/bed-1/s1"
+    assert parse_file_key(confirm_key("clinic-a", "bed-1", "s1")) == ("clinic-a", "bed-1", "s1")
+    assert any_site(offer_key) == "kinestream/*/archive/offer"
+    with pytest.raises(ArchiveError):
+        parse_file_key("kinestream/clinic-a/archive/file/bed-1/..")
+    with pytest.raises(ValueError):
+        file_key("clinic-a", "bed/1", "s1")
+
+
+@pytest.fixture
+def clinic(tmp_path):
+    data = tmp_path / "clinic"
+    files = [
+        write_session(data, site="clinic-a", bed=f"bed-{i}", patient=f"p-{i}", start_ns=T0, seed=i)
+        for i in (1, 2)
+    ]
+    now = [T0 + 3600 * 10**9]
+    c = ClinicArchive(data, site="clinic-a", settle_s=10.0, wall_ns=lambda: now[0])
+    return c, files, now
+
+
+def test_closed_whole_files_are_offered_once(clinic):
+    c, files, _ = clinic
+    new = c.scan()
+    assert [(o.bed, o.session_id, o.size, o.sha256) for o in new] == [
+        (f.parent.name, f.stem, f.stat().st_size, _sha(f)) for f in files
+    ]
+    assert c.scan() == []  # unchanged: not judged again
+    assert c.pending() == new
+
+
+def test_a_live_file_is_not_offered(clinic):
+    c, files, _ = clinic
+    with open(files[0], "rb") as f:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)  # as the recorder holds it
+        assert [o.bed for o in c.scan()] == ["bed-2"]
+    assert [o.bed for o in c.scan()] == ["bed-1"]  # closed now
+
+
+def test_a_torn_file_is_recovered_first_then_offered(clinic, tmp_path):
+    c, _, now = clinic
+    torn = write_session(
+        tmp_path / "clinic", site="clinic-a", bed="bed-3", patient="p-3", start_ns=T0, seed=3,
+        torn=True,
+    )  # fmt: skip
+    original = torn.read_bytes()
+    mtime_s = torn.stat().st_mtime
+    now[0] = int((mtime_s + 5) * 1e9)  # changed 5 s ago: maybe still being written
+    assert [o.bed for o in c.scan()] == ["bed-1", "bed-2"]
+    assert c.recovered == []
+    now[0] = int((mtime_s + 11) * 1e9)
+    [o] = c.scan()  # kinestream recover, as a process
+    assert c.recovered == [torn]
+    kept = torn.with_name(torn.name + ".torn")
+    assert kept.read_bytes() == original  # the damaged original is kept, and never offered
+    assert (o.bed, o.sha256, o.size) == ("bed-3", _sha(torn), torn.stat().st_size)
+    assert torn.read_bytes() != original
+
+
+def test_a_file_of_another_site_or_not_mcap_is_not_offered(clinic, tmp_path):
+    c, _, _ = clinic
+    other = write_session(tmp_path / "x", site="clinic-b", bed="bed-9", patient="p", start_ns=T0)
+    moved = tmp_path / "clinic" / "clinic-a" / "bed-9" / other.name
+    moved.parent.mkdir()
+    other.rename(moved)
+    junk = tmp_path / "clinic" / "clinic-a" / "bed-1" / "junk.mcap"
+    junk.write_bytes(b"not an mcap file at all" * 10)
+    assert sorted(o.bed for o in c.scan()) == ["bed-1", "bed-2"]
+
+
+def test_read_serves_ranges_of_the_offered_bytes_only(clinic):
+    c, files, _ = clinic
+    [o1, _] = c.scan()
+    data = files[0].read_bytes()
+    assert c.read("bed-1", o1.session_id, offset=100, size=50, sha256=o1.sha256) == data[100:150]
+    assert (
+        c.read("bed-1", o1.session_id, offset=o1.size - 10, size=999, sha256=o1.sha256)
+        == (data[-10:])
+    )
+    with pytest.raises(ArchiveError, match="changed"):
+        c.read("bed-1", o1.session_id, offset=0, size=10, sha256="0" * 64)
+    with pytest.raises(ArchiveError, match="not offered"):
+        c.read("bed-1", "20261201T080000Z-ffffff", offset=0, size=10, sha256=o1.sha256)
+
+
+def _cloud(tmp_path, name="cloud"):
+    cat = Catalogue(f"sqlite:///{tmp_path / name / 'catalogue.sqlite'}")
+    return CloudArchive(tmp_path / name, cat, wall_ns=lambda: T0 + 7200 * 10**9)
+
+
+def test_transfer_verifies_catalogues_and_is_exactly_once(clinic, tmp_path):
+    c, files, _ = clinic
+    cloud = _cloud(tmp_path)
+    calls = []
+
+    def fetch(o: Offer, offset: int, size: int) -> bytes:
+        calls.append(offset)
+        return c.read(o.bed, o.session_id, offset=offset, size=size, sha256=o.sha256)
+
+    offers = c.scan()
+    receipts = [cloud.transfer(o, fetch, chunk_bytes=4096) for o in offers]
+    for f, o, r in zip(files, offers, receipts, strict=True):
+        dest = tmp_path / "cloud" / "clinic-a" / f.parent.name / f.name
+        assert dest.read_bytes() == f.read_bytes()
+        assert r.archive_path == f"clinic-a/{f.parent.name}/{f.name}"
+        assert (r.sha256, r.size) == (o.sha256, o.size)
+    assert len(calls) == sum(-(-o.size // 4096) for o in offers)
+    assert cloud.catalogue.count() == 2 and cloud.archived == 2
+    # a clinic that never heard the confirmation offers again: same receipt, nothing fetched
+    calls.clear()
+    assert cloud.transfer(offers[0], fetch) == receipts[0]
+    assert calls == [] and cloud.repeated == 1 and cloud.catalogue.count() == 2
+    # confirming marks the file archived: never offered again
+    ok, why = c.confirm(receipts[0])
+    assert ok, why
+    doc = json.loads(sidecar(files[0]).read_text())
+    assert doc["sha256"] == offers[0].sha256 and doc["catalogue_id"] == receipts[0].catalogue_id
+    assert [o.bed for o in c.pending()] == ["bed-2"]
+    assert c.scan() == [] and [o.bed for o in c.pending()] == ["bed-2"]
+    assert c.confirm(receipts[0]) == (True, "")  # idempotent
+    bad = receipts[1].model_copy(update={"sha256": "1" * 64})
+    assert c.confirm(bad)[0] is False and not sidecar(files[1]).exists()
+
+
+def test_a_cut_transfer_resumes_where_it_stopped_even_after_a_cloud_restart(clinic, tmp_path):
+    c, files, _ = clinic
+    [o, _] = c.scan()
+    calls: list[int] = []
+    budget = [3]
+
+    def flaky(o: Offer, offset: int, size: int) -> bytes:
+        if budget[0] == 0:
+            raise ArchiveError("link down")
+        budget[0] -= 1
+        calls.append(offset)
+        return c.read(o.bed, o.session_id, offset=offset, size=size, sha256=o.sha256)
+
+    cloud = _cloud(tmp_path)
+    with pytest.raises(ArchiveError, match="link down"):
+        cloud.transfer(o, flaky, chunk_bytes=1000)
+    part = cloud.part_path(o)
+    assert part.stat().st_size == 3000 and calls == [0, 1000, 2000]
+    cloud.catalogue.close()
+    restarted = _cloud(tmp_path)  # a new process on the same archive
+    budget[0] = 10**6
+    r = restarted.transfer(o, flaky, chunk_bytes=1000)
+    assert calls[3] == 3000 and restarted.resumed == 1  # not from the start
+    assert (tmp_path / "cloud" / r.archive_path).read_bytes() == files[0].read_bytes()
+    assert not part.exists() and restarted.catalogue.count() == 1
+
+
+def test_corrupt_bytes_are_refused_and_fetched_anew(clinic, tmp_path):
+    c, files, _ = clinic
+    [o, _] = c.scan()
+    flip = [True]
+
+    def fetch(o: Offer, offset: int, size: int) -> bytes:
+        data = bytearray(c.read(o.bed, o.session_id, offset=offset, size=size, sha256=o.sha256))
+        if flip[0] and offset == 0:
+            data[20] ^= 0xFF
+        return bytes(data)
+
+    cloud = _cloud(tmp_path)
+    with pytest.raises(ArchiveError, match="does not match"):
+        cloud.transfer(o, fetch, chunk_bytes=8192)
+    assert not cloud.part_path(o).exists() and cloud.catalogue.count() == 0
+    assert not cloud.final_path(o).exists()
+    flip[0] = False
+    cloud.transfer(o, fetch, chunk_bytes=8192)
+    assert cloud.final_path(o).read_bytes() == files[0].read_bytes()
+
+
+def test_other_bytes_under_the_same_session_id_never_overwrite(clinic, tmp_path):
+    c, files, _ = clinic
+    [o, _] = c.scan()
+    cloud = _cloud(tmp_path)
+    final = cloud.final_path(o)
+    final.parent.mkdir(parents=True)
+    final.write_bytes(b"something else")
+    r = cloud.transfer(
+        o, lambda o, off, n: c.read(o.bed, o.session_id, offset=off, size=n, sha256=o.sha256)
+    )
+    assert final.read_bytes() == b"something else"
+    assert r.archive_path.endswith(f"{o.session_id}.{o.sha256[:12]}.mcap")
+    assert (tmp_path / "cloud" / r.archive_path).read_bytes() == files[0].read_bytes()
+
+
+def test_retention_is_off_by_default_and_keeps_the_sidecar(clinic, tmp_path):
+    c, files, now = clinic
+    cloud = _cloud(tmp_path)
+    for o in c.scan():
+        r = cloud.transfer(
+            o, lambda o, off, n: c.read(o.bed, o.session_id, offset=off, size=n, sha256=o.sha256)
+        )
+        assert c.confirm(r)[0]
+    assert c.expire(retention_days=0) == []
+    now[0] += 29 * DAY_NS
+    assert c.expire(retention_days=30) == []
+    now[0] += 2 * DAY_NS
+    assert c.expire(retention_days=30) == files
+    assert not any(f.exists() for f in files)
+    assert all(sidecar(f).exists() for f in files)
+    assert c.scan() == []
