@@ -30,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "validate": ("services.validate.app", "compare a session with an OptiTrack Motive export"),
     "view": ("services.viewer.app", "live view in rerun"),
     "status": ("services.status.app", "is every service of a site running? (exit 0 / 1)"),
+    "console": ("services.console.app", "the clinic console: a web page for the beds"),
     "router": ("services.router", "a Zenoh router or anchor peer in Python (no zenohd needed)"),
     "sessions": ("services.catalogue.sessions_app", "list the cloud catalogue's sessions"),
     "progress": ("services.catalogue.progress", "a patient's ROM across sessions, sites"),

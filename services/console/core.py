@@ -1,0 +1,464 @@
+"""The state of the clinic from its messages (pure: no Zenoh, no web): what the page shows.
+
+`ClinicState` takes decoded messages with the console's monotonic time `now_s` and gives a
+JSON-ready `snapshot(now_s)`: every bed with its patient, session state, current angles in
+degrees (clinical sign: flexion +), repetitions and range of motion, calibration, and per
+sensor last seen, loss, rate and battery; and the units the site's ingest sees. A bed whose
+sensors send nothing for `stale_s`, or fewer samples than their rate, is marked for red.
+
+Live joint and segment data (site-wide bundles, `schemas.bundles`) are decoded in one place,
+`live_streams`, from the keys `live_selectors` gives.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from schemas import batches, bundles, keys
+from schemas.bundles import Stream
+from schemas.config import ClinicConfig, SensorAssignment, parse_clinic_config
+from schemas.errors import KinestreamError
+from schemas.joints import parse_column, split_joint_id
+from schemas.messages import (
+    Analytics,
+    Calibration,
+    FusionHealth,
+    IngestHealth,
+    SessionEvent,
+    UnitStatus,
+)
+
+# Below this share of the expected samples in the last second a sensor is "losing data".
+MIN_RATE_SHARE = 0.8
+RATE_WINDOW_S = 1.0
+SERVICE_SILENT_S = 3.0  # a service whose health has not come for this long is missing
+MAX_SEEN_S = 600.0  # ingest's per-sensor counters older than this: the unit is gone
+
+
+# --- the one decode of live joint / segment data ----------------------------------------------
+_LIVE_STAGES = ("segment", "joint")  # fusion's segment bundles, kinematics' joint bundles
+_LIVE_KINDS = (batches.SEGMENT, batches.JOINT)
+
+
+def live_selectors(site: str) -> list[str]:
+    """The key expressions carrying the site's live segment and joint data."""
+    return [keys.data_any(site, stage) for stage in _LIVE_STAGES]
+
+
+def live_streams(key: str, payload: bytes) -> list[Stream]:
+    """Decode one live message into its segment and joint streams (`owner` = the bed).
+    Raises KinestreamError for a payload that is no bundle."""
+    return [s for s in bundles.decode(payload) if s.kind in _LIVE_KINDS]
+
+
+# --- names a clinician reads -------------------------------------------------------------------
+def segment_label(segment: str) -> str:
+    """`right_forearm` -> `Right forearm`."""
+    return segment.replace("_", " ").capitalize()
+
+
+def column_label(column: str) -> str:
+    """`right_elbow_flexion_deg` -> `Right elbow flexion`; the positive direction is the name."""
+    parsed = parse_column(column)
+    if parsed is None:
+        return column.removesuffix("_deg").replace("_", " ").capitalize()
+    side, _joint, motion = parsed
+    return f"{side.capitalize()} {motion.label} {motion.positive}"
+
+
+def column_signs(column: str) -> tuple[str, str]:
+    """What + and - mean for a column: ("flexion", "extension (hyperextension)")."""
+    parsed = parse_column(column)
+    return (parsed[2].positive, parsed[2].negative) if parsed else ("+", "-")
+
+
+def exercise_label(exercise: str) -> str:
+    return {
+        "flexion_90": "flexions to 90°",
+        "flexion_max": "full flexions",
+        "pronation": "pronation-supination cycles",
+    }.get(exercise, exercise.replace("_", " "))
+
+
+# --- state -------------------------------------------------------------------------------------
+@dataclass
+class _Sensor:
+    assignment: SensorAssignment
+    seen: deque = field(default_factory=lambda: deque(maxlen=512))  # (now_s, samples)
+    last_s: float | None = None
+
+
+@dataclass
+class _Bed:
+    id: str
+    patient: str
+    sensors: dict[str, _Sensor]  # segment -> sensor
+    angles: dict[str, float] = field(default_factory=dict)  # column -> degrees
+    data_t_ns: int = 0  # session time of the newest joint sample
+    joint_last_s: float | None = None
+    quats: dict[str, list[float]] = field(default_factory=dict)  # segment -> w, x, y, z
+    analytics: dict[str, Analytics] = field(default_factory=dict)  # joint -> newest
+    calibration: Calibration | None = None
+    recording: bool = False
+    session_id: str | None = None
+    calibrating: bool = False
+    last_event: str = ""
+    calibrated_flags: dict[str, bool] = field(default_factory=dict)  # segment -> FLAG_CALIBRATED
+
+
+class ClinicState:
+    """Everything the console shows, updated from Zenoh callbacks (thread-safe)."""
+
+    def __init__(self, *, site: str, config: ClinicConfig | None, stale_s: float = 0.5) -> None:
+        self.site = site
+        self.stale_s = stale_s
+        self.config: ClinicConfig | None = None
+        self._lock = threading.Lock()
+        self._beds: dict[str, _Bed] = {}
+        self._status: dict[str, tuple[float, UnitStatus]] = {}  # unit -> (now_s, status)
+        # (unit, sensor) -> (now_s, received, lost, rate_hz from the last two reports)
+        self._counters: dict[tuple[str, int], tuple[float, int, int, float | None]] = {}
+        self._health: dict[tuple[str, str], float] = {}  # (service, instance) -> now_s
+        self._unassigned_units: set[str] = set()
+        self.decode_errors = 0
+        self.set_config(config)
+
+    # --- configuration ---
+    def set_config(self, config: ClinicConfig | None) -> None:
+        """The assignment in force (from the clinic file, then from fusion)."""
+        with self._lock:
+            self.config = config
+            old = self._beds
+            self._beds = {}
+            for b in config.beds if config is not None else ():
+                prev = old.get(b.id)
+                sensors = {}
+                for s in b.sensors:
+                    keep = prev.sensors.get(s.segment) if prev else None
+                    same = keep is not None and (keep.assignment.unit, keep.assignment.sensor) == (
+                        s.unit,
+                        s.sensor,
+                    )
+                    sensors[s.segment] = _Sensor(s, keep.seen, keep.last_s) if same else _Sensor(s)
+                bed = _Bed(b.id, b.patient, sensors)
+                if prev is not None:
+                    for name in (
+                        "angles", "data_t_ns", "joint_last_s", "quats", "analytics",
+                        "calibration", "recording", "session_id", "calibrating", "last_event",
+                        "calibrated_flags",
+                    ):  # fmt: skip
+                        setattr(bed, name, getattr(prev, name))
+                self._beds[b.id] = bed
+
+    def beds(self) -> list[str]:
+        with self._lock:
+            return list(self._beds)
+
+    # --- live data ---
+    def on_live(self, key: str, payload: bytes, *, now_s: float) -> None:
+        try:
+            streams = live_streams(key, payload)
+        except (KinestreamError, ValueError):  # hostile input: count it and go on
+            self.decode_errors += 1
+            return
+        with self._lock:
+            for st in streams:
+                bed = self._beds.get(st.owner)
+                if bed is None or not len(st.samples):
+                    continue
+                if st.kind is batches.SEGMENT:
+                    self._segment(bed, st.name, st.samples, now_s)
+                else:
+                    self._joint(bed, st.name, st.samples, now_s)
+
+    def _segment(self, bed: _Bed, segment: str, arr: np.ndarray, now_s: float) -> None:
+        q = arr["quat"][-1]
+        bed.calibrated_flags[segment] = bool(arr["flags"][-1] & batches.FLAG_CALIBRATED)
+        if np.all(np.isfinite(q)):
+            bed.quats[segment] = [round(float(v), 4) for v in q]
+        s = bed.sensors.get(segment)
+        if s is not None:
+            s.last_s = now_s
+            s.seen.append((now_s, len(arr)))
+
+    def _joint(self, bed: _Bed, joint_id: str, arr: np.ndarray, now_s: float) -> None:
+        try:
+            side, joint = split_joint_id(joint_id)
+        except ValueError:
+            self.decode_errors += 1
+            return
+        last = np.degrees(arr["angles"][-1])
+        for k, col in enumerate(joint.columns(side)):
+            v = float(last[k])
+            if math.isfinite(v):
+                bed.angles[col] = round(v, 1)
+        bed.data_t_ns = max(bed.data_t_ns, int(arr["t_ns"][-1]))
+        bed.joint_last_s = now_s
+
+    # --- control and status messages ---
+    def on_analytics(self, msg: Analytics) -> None:
+        with self._lock:
+            bed = self._beds.get(msg.bed)
+            if bed is not None:
+                bed.analytics[msg.joint] = msg
+
+    def on_calibration(self, msg: Calibration) -> None:
+        with self._lock:
+            bed = self._beds.get(msg.bed)
+            if bed is not None:
+                bed.calibration = msg
+
+    def on_event(self, msg: SessionEvent) -> None:
+        with self._lock:
+            bed = self._beds.get(msg.bed)
+            if bed is None:
+                return
+            if msg.kind == "start":
+                bed.recording, bed.session_id = True, msg.session_id
+                bed.analytics.clear()  # kinematics starts its counts again
+            elif msg.kind == "stop":
+                bed.recording = False
+            bed.last_event = msg.kind
+
+    def on_open_sessions(self, sessions: dict[str, str | None]) -> None:
+        """What the recorder is writing (from its file locks): the session state of a bed
+        whose start or stop the console has not heard (it started after them)."""
+        with self._lock:
+            for bed_id, sid in sessions.items():
+                bed = self._beds.get(bed_id)
+                if bed is not None and not bed.last_event:
+                    bed.recording, bed.session_id = sid is not None, sid
+
+    def set_calibrating(self, bed_id: str, on: bool) -> None:
+        with self._lock:
+            bed = self._beds.get(bed_id)
+            if bed is not None:
+                bed.calibrating = on
+
+    def on_unit_status(self, msg: UnitStatus, *, now_s: float) -> None:
+        with self._lock:
+            self._status[msg.unit] = (now_s, msg)
+
+    def on_health(self, service: str, instance: str, msg: object, *, now_s: float) -> None:
+        with self._lock:
+            self._health[(service, instance)] = now_s
+            if isinstance(msg, IngestHealth):
+                for c in msg.sensors:
+                    k = (c.unit, c.sensor)
+                    prev = self._counters.get(k)
+                    rate = None
+                    if prev is not None and now_s - prev[0] > 0.2:
+                        rate = (c.received - prev[1]) / (now_s - prev[0])
+                    elif prev is not None:
+                        rate = prev[3]
+                    if prev is None or c.received != prev[1] or c.lost != prev[2]:
+                        self._counters[k] = (now_s, c.received, c.lost, rate)
+            elif isinstance(msg, FusionHealth):
+                self._unassigned_units = set(msg.unassigned_units)
+
+    # --- output ---
+    def snapshot(self, *, now_s: float) -> dict:
+        """The whole clinic as plain JSON-able data."""
+        with self._lock:
+            beds = [self._bed_view(b, now_s) for b in self._beds.values()]
+            services = sorted(
+                {s for (s, _), t in self._health.items() if now_s - t < SERVICE_SILENT_S}
+            )
+            units = self._units_view(now_s)
+        return {"site": self.site, "services": services, "beds": beds, "units": units}
+
+    def _battery(self, unit: str, now_s: float) -> dict:
+        got = self._status.get(unit)
+        if got is None:
+            return {}
+        t, st = got
+        out: dict = {"status_age_s": round(now_s - t, 1)}
+        bat = st.fields.get("battery")
+        if bat is not None:
+            try:
+                out["battery_pct"] = int(float(bat))
+            except ValueError:
+                out["battery"] = bat
+        if "rate" in st.fields:
+            with contextlib.suppress(ValueError):
+                out["nominal_rate_hz"] = float(st.fields["rate"])
+        return out
+
+    def _sensor_view(self, s: _Sensor, now_s: float) -> dict:
+        a = s.assignment
+        recent = sum(n for t, n in s.seen if now_s - t < RATE_WINDOW_S)
+        counters = self._counters.get((a.unit, a.sensor))
+        view = {
+            "unit": a.unit,
+            "sensor": a.sensor,
+            "segment": a.segment,
+            "segment_label": segment_label(a.segment),
+            "last_seen_s": None if s.last_s is None else round(now_s - s.last_s, 2),
+            "rate_hz": round(recent / RATE_WINDOW_S, 1),
+            "received": counters[1] if counters else 0,
+            "lost": counters[2] if counters else 0,
+            **self._battery(a.unit, now_s),
+        }
+        total = view["received"] + view["lost"]
+        view["loss_pct"] = round(100.0 * view["lost"] / total, 2) if total else 0.0
+        problem = None
+        if s.last_s is None:
+            problem = "no data yet"
+        elif now_s - s.last_s > self.stale_s:
+            problem = f"no data for {now_s - s.last_s:.1f} s"
+        else:
+            nominal = view.get("nominal_rate_hz")
+            # Judge the rate only once a full window of data is there.
+            full = s.seen and now_s - s.seen[0][0] >= RATE_WINDOW_S
+            if nominal and full and view["rate_hz"] < MIN_RATE_SHARE * nominal:
+                problem = f"losing data: {view['rate_hz']:.0f} of {nominal:.0f} samples/s"
+        view["problem"] = problem
+        return view
+
+    def _bed_view(self, b: _Bed, now_s: float) -> dict:
+        sensors = [self._sensor_view(s, now_s) for s in b.sensors.values()]
+        ever = any(s.last_s is not None for s in b.sensors.values())
+        problems = [f"{v['segment_label']}: {v['problem']}" for v in sensors if v["problem"]]
+        if not b.sensors:
+            status = "unassigned"
+        elif not ever:
+            status = "waiting"
+        elif problems:
+            status = "alarm"
+        else:
+            status = "ok"
+        state = "calibrating" if b.calibrating else ("recording" if b.recording else "idle")
+        angles = [
+            {
+                "column": c,
+                "label": column_label(c),
+                "deg": v,
+                "positive": column_signs(c)[0],
+                "negative": column_signs(c)[1],
+            }
+            for c, v in sorted(b.angles.items(), key=lambda kv: _column_order(kv[0]))
+        ]
+        return {
+            "id": b.id,
+            "patient": b.patient,
+            "state": state,
+            "session_id": b.session_id,
+            "status": status,
+            "problems": problems,
+            "angles": angles,
+            "data_t_ms": b.data_t_ns // 1_000_000 if b.data_t_ns else None,
+            "data_age_s": None if b.joint_last_s is None else round(now_s - b.joint_last_s, 2),
+            "exercise": self._exercise_view(b),
+            "calibration": _calibration_view(b.calibration, b.calibrated_flags),
+            "sensors": sensors,
+            "segments": dict(b.quats),
+        }
+
+    @staticmethod
+    def _exercise_view(b: _Bed) -> list[dict]:
+        out = []
+        for a in b.analytics.values():
+            for m in a.motions:
+                out.append(
+                    {
+                        "column": m.column,
+                        "label": column_label(m.column),
+                        "min_deg": round(m.min_deg, 1),
+                        "max_deg": round(m.max_deg, 1),
+                        "rom_deg": round(m.max_deg - m.min_deg, 1),
+                        "reps": [
+                            {"exercise": exercise_label(e), "count": n}
+                            for e, n in sorted(m.counts.items())
+                        ],
+                    }
+                )
+        return sorted(out, key=lambda v: _column_order(v["column"]))
+
+    def _units_view(self, now_s: float) -> list[dict]:
+        """Every unit/sensor the site's ingest counts (recently) or that sends status."""
+        assigned: dict[tuple[str, int], str] = {}
+        if self.config is not None:
+            for b in self.config.beds:
+                for s in b.sensors:
+                    assigned[(s.unit, s.sensor)] = b.id
+        units: dict[str, dict] = {}
+        for (unit, sensor), (t, received, lost, rate) in self._counters.items():
+            if now_s - t > MAX_SEEN_S:
+                continue
+            u = units.setdefault(unit, {"unit": unit, "sensors": [], **self._battery(unit, now_s)})
+            u["sensors"].append(
+                {
+                    "sensor": sensor,
+                    "bed": assigned.get((unit, sensor)),
+                    "received": received,
+                    "lost": lost,
+                    "rate_hz": None if rate is None else round(rate, 1),
+                }
+            )
+        for unit in set(self._status) | self._unassigned_units:
+            units.setdefault(unit, {"unit": unit, "sensors": [], **self._battery(unit, now_s)})
+        for u in units.values():
+            u["sensors"].sort(key=lambda s: s["sensor"])
+            u["unassigned"] = not any(s["bed"] for s in u["sensors"])
+        return sorted(units.values(), key=lambda u: u["unit"])
+
+
+def _column_order(column: str) -> tuple:
+    parsed = parse_column(column)
+    if parsed is None:
+        return (9, column)
+    side, joint, motion = parsed
+    return (0 if side == "right" else 1, joint.name, joint.motions.index(motion))
+
+
+def _calibration_view(c: Calibration | None, flags: dict[str, bool]) -> dict | None:
+    if c is None:
+        if flags and all(flags.values()):  # calibrated before the console started
+            return {"ok": True, "reason": None, "method": None, "trigger": None}
+        return None
+    out: dict = {"ok": c.ok, "reason": c.reason, "method": c.method, "trigger": c.trigger}
+    if c.ok and c.sensors:
+        out["correction_max_deg"] = round(max(s.correction_deg for s in c.sensors), 1)
+        out["gyro_max_deg_s"] = round(math.degrees(max(s.gyr_norm_max for s in c.sensors)), 2)
+        out["reference"] = segment_label(c.reference) if c.reference else None
+        out["window_s"] = round((c.window_end_ns - c.window_start_ns) * 1e-9, 1)
+    return out
+
+
+# Sensor placements staff choose from instead of typing angles (mount_deg: the sensor's
+# orientation in the segment frame, intrinsic X-Y'-Z'' degrees; paper Table 2). Upper arm,
+# lateral and forearm, dorsal: the unit's X axis down the arm, as in docs/clinic.example.toml;
+# turned over: 180° about the unit's X axis.
+MOUNT_PRESETS: tuple[dict, ...] = (
+    {"name": "Upper arm, lateral", "mount_deg": [0.0, 0.0, 90.0]},
+    {"name": "Forearm, dorsal", "mount_deg": [180.0, 0.0, 90.0]},
+    {"name": "Aligned with the segment", "mount_deg": [0.0, 0.0, 0.0]},
+    {"name": "Aligned, turned over", "mount_deg": [180.0, 0.0, 0.0]},
+)
+
+
+def with_patient(config: ClinicConfig, *, bed: str, patient: str) -> ClinicConfig:
+    """The configuration with a bed's patient pseudonym replaced, validated like the clinic
+    file (raises ConfigError naming the field)."""
+    data = config.model_dump(mode="json")
+    for b in data["beds"]:
+        if b["id"] == bed:
+            b["patient"] = patient
+            break
+    else:
+        raise KeyError(bed)
+    return parse_clinic_config(data, source="the patient pseudonym")
+
+
+def with_beds(config: ClinicConfig, *, beds: list) -> ClinicConfig:
+    """The configuration with its beds (and their sensors) replaced by `beds` as edited on the
+    assignment page, validated like the clinic file (raises ConfigError naming the field)."""
+    data = config.model_dump(mode="json")
+    data["beds"] = beds
+    return parse_clinic_config(data, source="the assignment")

@@ -1,0 +1,181 @@
+"""Zenoh edge of the console: subscriptions feeding `ClinicState`, and the operator actions
+(calibrate, session start/stop, assignment) as the CLI tools do them, through `schemas`.
+
+Zenoh callbacks only decode and update the state (a few µs); queries block, so the web layer
+runs them in a worker thread.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+from schemas import keys
+from schemas.config import ClinicConfig
+from schemas.errors import KinestreamError
+from schemas.messages import (
+    HEALTH_MESSAGES,
+    Analytics,
+    AssignmentReply,
+    CalibrateRequest,
+    Calibration,
+    SessionCommand,
+    SessionEvent,
+    UnitStatus,
+    from_bytes,
+)
+from services.console.core import ClinicState, live_selectors
+
+log = logging.getLogger("kinestream.console")
+REFRESH_S = 10.0  # ask fusion for the assignment in force this often
+
+
+class Bus:
+    """The console's Zenoh session: what it hears goes into `state`; what staff do goes out."""
+
+    def __init__(self, session, *, site: str, state: ClinicState) -> None:
+        self.session, self.site, self.state = session, site, state
+        self._subs: list = []
+        self._stop = threading.Event()
+        self._refresh = threading.Thread(target=self._refresh_loop, daemon=True)
+
+    def start(self) -> None:
+        now = time.monotonic
+        st, site = self.state, self.site
+        for sel in live_selectors(site):
+            self._subs.append(
+                self.session.declare_subscriber(
+                    sel, lambda s: st.on_live(str(s.key_expr), s.payload.to_bytes(), now_s=now())
+                )
+            )
+        messages = {"analytics": Analytics, "calibration": Calibration, "event": SessionEvent}
+        for leaf, model in messages.items():
+            self._subs.append(
+                self.session.declare_subscriber(
+                    keys.bed_leaf_any(site, leaf), lambda s, m=model: self._message(s, m)
+                )
+            )
+        self._subs.append(
+            self.session.declare_subscriber(keys.unit_status(site, "*"), self._status)
+        )
+        self._subs.append(self.session.declare_subscriber(keys.health_any(site), self._health))
+        self._refresh.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        for s in self._subs:
+            s.undeclare()
+        self._subs.clear()
+
+    # --- what comes in ---
+    def _message(self, sample, model) -> None:
+        try:
+            msg = from_bytes(model, sample.payload.to_bytes())
+        except KinestreamError:
+            self.state.decode_errors += 1
+            return
+        if isinstance(msg, Analytics):
+            self.state.on_analytics(msg)
+        elif isinstance(msg, Calibration):
+            self.state.on_calibration(msg)
+        else:
+            self.state.on_event(msg)
+            if msg.kind == "assignment":
+                threading.Thread(target=self.refresh_assignment, daemon=True).start()
+
+    def _status(self, sample) -> None:
+        try:
+            msg = from_bytes(UnitStatus, sample.payload.to_bytes())
+        except KinestreamError:
+            self.state.decode_errors += 1
+            return
+        self.state.on_unit_status(msg, now_s=time.monotonic())
+
+    def _health(self, sample) -> None:
+        try:
+            parts = keys.parse(str(sample.key_expr))
+            model = HEALTH_MESSAGES.get(parts["service"])
+            msg = from_bytes(model, sample.payload.to_bytes()) if model else None
+        except (KinestreamError, KeyError, ValueError):
+            self.state.decode_errors += 1
+            return
+        self.state.on_health(parts["service"], parts["instance"], msg, now_s=time.monotonic())
+
+    def _refresh_loop(self) -> None:
+        while not self._stop.wait(0.0 if self.state.config is None else REFRESH_S):
+            self.refresh_assignment()
+            if self.state.config is None:
+                self._stop.wait(1.0)
+
+    def refresh_assignment(self) -> None:
+        replies = self.assignment(timeout_s=3.0)
+        for r in replies:
+            if r.ok and r.config is not None and r.config.site == self.site:
+                if r.config != self.state.config:
+                    self.state.set_config(r.config)
+                return
+
+    # --- what staff do ---
+    def calibrate(self, bed: str, *, duration_s: float = 2.0, timeout_s: float = 10.0) -> dict:
+        """As `kinestream calibrate --bed`: the Calibration, or why there is none."""
+        req = CalibrateRequest(duration_s=duration_s, timeout_s=timeout_s)
+        deadline = time.monotonic() + timeout_s + 2.0
+        self.state.set_calibrating(bed, True)
+        try:
+            # A get that finds no queryable returns at once: ask again until one answers.
+            while time.monotonic() < deadline:
+                for reply in self.session.get(
+                    keys.bed_calibrate(self.site, bed),
+                    payload=req.to_bytes(),
+                    timeout=max(0.1, deadline - time.monotonic()),
+                ):
+                    if reply.ok is None:
+                        return {"ok": False, "reason": reply.err.payload.to_string()}
+                    msg = from_bytes(Calibration, reply.ok.payload.to_bytes())
+                    self.state.on_calibration(msg)
+                    return msg.model_dump(mode="json")
+                time.sleep(0.2)
+        finally:
+            self.state.set_calibrating(bed, False)
+        return {
+            "ok": False,
+            "reason": f"no fusion worker answered within {timeout_s:g} s "
+            "(is fusion running and the bed assigned?)",
+        }
+
+    def command(self, bed: str, action: str) -> None:
+        """Start or stop the bed's session (the recorder and kinematics listen)."""
+        self.session.put(
+            keys.session_command(self.site, bed), SessionCommand(action=action).to_bytes()
+        )
+
+    def assignment(
+        self, config: ClinicConfig | None = None, *, timeout_s: float = 5.0
+    ) -> list[AssignmentReply]:
+        """As `kinestream assign [--set]`: every fusion worker's reply (empty: nobody)."""
+        import zenoh
+
+        payload = config.model_dump_json().encode() if config is not None else None
+        replies: list[AssignmentReply] = []
+        deadline = time.monotonic() + timeout_s
+        while not replies and time.monotonic() < deadline and not self._stop.is_set():
+            for reply in self.session.get(
+                keys.assignment(self.site),
+                payload=payload,
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=max(0.1, deadline - time.monotonic()),
+            ):
+                if reply.ok is None:
+                    replies.append(AssignmentReply(ok=False, reason=reply.err.payload.to_string()))
+                    continue
+                try:
+                    replies.append(from_bytes(AssignmentReply, reply.ok.payload.to_bytes()))
+                except KinestreamError as err:
+                    replies.append(AssignmentReply(ok=False, reason=str(err)))
+            if not replies:
+                time.sleep(0.2)
+        if config is not None and replies and all(r.ok for r in replies):
+            self.state.set_config(next((r.config for r in replies if r.config), config))
+        return replies

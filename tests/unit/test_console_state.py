@@ -1,0 +1,263 @@
+"""The console's model of the clinic (services.console.core): messages in, what the page
+shows out: angles in degrees with the clinical sign, staleness and loss within a second,
+battery, repetitions and ROM, calibration, session state, unassigned units."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from schemas import batches, bundles, keys
+from schemas.config import parse_clinic_config
+from schemas.errors import ConfigError
+from schemas.messages import (
+    Analytics,
+    Calibration,
+    FusionHealth,
+    IngestHealth,
+    MotionAnalytics,
+    SensorCounters,
+    SessionEvent,
+    UnitStatus,
+)
+from services.console.core import (
+    ClinicState,
+    column_label,
+    live_selectors,
+    live_streams,
+    with_beds,
+    with_patient,
+)
+
+SITE = "clinic-t"
+CONFIG = parse_clinic_config(
+    {
+        "site": SITE,
+        "beds": [
+            {
+                "id": "bed-1",
+                "patient": "p-001",
+                "sensors": [
+                    {"unit": "u1", "sensor": 0, "segment": "right_upper_arm"},
+                    {"unit": "u1", "sensor": 1, "segment": "right_forearm"},
+                ],
+            },
+            {"id": "bed-2", "patient": "p-002", "sensors": []},
+        ],
+    }
+)
+
+
+def _segment(n: int, t0_ns: int, *, calibrated: bool = True) -> np.ndarray:
+    arr = batches.SEGMENT.empty(n)
+    arr["t_ns"] = t0_ns + np.arange(n) * 16_666_667
+    arr["quat"] = [1.0, 0.0, 0.0, 0.0]
+    arr["flags"] = batches.FLAG_CALIBRATED if calibrated else 0
+    return arr
+
+
+def _joint(n: int, t0_ns: int, flexion_rad: float, pronation_rad: float) -> np.ndarray:
+    arr = batches.JOINT.empty(n)
+    arr["t_ns"] = t0_ns + np.arange(n) * 16_666_667
+    arr["angles"] = [flexion_rad, pronation_rad, np.nan]
+    return arr
+
+
+def _bundle(*streams: tuple) -> bytes:
+    return bundles.encode_streams([bundles.Stream(*s) for s in streams])
+
+
+def _feed(state: ClinicState, now_s: float, n: int = 6, t0_ns: int = 10**18, **joint) -> None:
+    seg = _bundle(
+        (batches.SEGMENT, "bed-1", "right_upper_arm", _segment(n, t0_ns)),
+        (batches.SEGMENT, "bed-1", "right_forearm", _segment(n, t0_ns)),
+    )
+    state.on_live(keys.data(SITE, "segment", "0"), seg, now_s=now_s)
+    if joint:
+        j = _bundle((batches.JOINT, "bed-1", "right_elbow", _joint(n, t0_ns, **joint)))
+        state.on_live(keys.data(SITE, "joint", "0"), j, now_s=now_s)
+
+
+def _bed(snap: dict, bed: str = "bed-1") -> dict:
+    return next(b for b in snap["beds"] if b["id"] == bed)
+
+
+def test_live_data_comes_from_the_segment_and_joint_bundles_only() -> None:
+    assert live_selectors(SITE) == [keys.data_any(SITE, "segment"), keys.data_any(SITE, "joint")]
+    payload = _bundle(
+        (batches.JOINT, "bed-1", "right_elbow", _joint(2, 0, 0.1, 0.2)),
+        (batches.IMU, "u1", "0", batches.IMU.empty(3)),
+    )
+    (s,) = live_streams(keys.data(SITE, "joint", "0"), payload)
+    assert (s.kind, s.owner, s.name, len(s.samples)) == (batches.JOINT, "bed-1", "right_elbow", 2)
+
+
+def test_angles_in_degrees_with_clinical_names_and_signs() -> None:
+    st = ClinicState(site=SITE, config=CONFIG)
+    _feed(st, 1.0, flexion_rad=math.radians(87.26), pronation_rad=math.radians(-31.0))
+    b = _bed(st.snapshot(now_s=1.05))
+    assert [(a["column"], a["deg"]) for a in b["angles"]] == [
+        ("right_elbow_flexion_deg", 87.3),
+        ("right_forearm_pronation_deg", -31.0),
+    ]
+    assert b["angles"][0]["label"] == "Right elbow flexion"
+    assert (b["angles"][1]["positive"], b["angles"][1]["negative"]) == ("pronation", "supination")
+    assert b["data_t_ms"] == (10**18 + 5 * 16_666_667) // 1_000_000
+    assert b["status"] == "ok" and b["problems"] == []
+    assert column_label("left_knee_flexion_deg") == "Left knee flexion"
+
+
+def test_a_bed_goes_red_when_its_data_stops_for_stale_s() -> None:
+    st = ClinicState(site=SITE, config=CONFIG, stale_s=0.5)
+    assert _bed(st.snapshot(now_s=0.0))["status"] == "waiting"
+    assert _bed(st.snapshot(now_s=0.0), "bed-2")["status"] == "unassigned"
+    _feed(st, 10.0, flexion_rad=0.0, pronation_rad=0.0)
+    assert _bed(st.snapshot(now_s=10.4))["status"] == "ok"
+    b = _bed(st.snapshot(now_s=10.6))
+    assert b["status"] == "alarm"
+    assert b["problems"] == [
+        "Right upper arm: no data for 0.6 s",
+        "Right forearm: no data for 0.6 s",
+    ]
+    assert b["sensors"][0]["last_seen_s"] == 0.6
+
+
+def test_a_sensor_sending_less_than_its_rate_is_losing_data() -> None:
+    st = ClinicState(site=SITE, config=CONFIG, stale_s=0.5)
+    st.on_unit_status(
+        UnitStatus(site=SITE, unit="u1", t_host_ns=0, t_us=0, seq=1,
+                   fields={"battery": "64", "rate": "60", "mode": "STA"}),
+        now_s=0.0,
+    )  # fmt: skip
+    # 60 samples/s in batches of 15 every 0.25 s for 1.25 s: fine.
+    for k in range(6):
+        _feed(st, 0.25 * k, n=15)
+    b = _bed(st.snapshot(now_s=1.25))
+    assert b["status"] == "ok"
+    s = b["sensors"][0]
+    assert (s["rate_hz"], s["battery_pct"], s["nominal_rate_hz"]) == (60.0, 64, 60.0)
+    # Then more than half the samples go missing: within the next second the bed is red.
+    for k in range(6, 10):
+        _feed(st, 0.25 * k, n=7)
+    b = _bed(st.snapshot(now_s=2.25))
+    assert b["status"] == "alarm"
+    assert b["problems"][0] == "Right upper arm: losing data: 28 of 60 samples/s"
+
+
+def test_loss_and_units_from_ingest_and_fusion_health() -> None:
+    st = ClinicState(site=SITE, config=CONFIG)
+
+    def health(received: int, lost: int) -> IngestHealth:
+        sensors = [
+            SensorCounters(unit="u1", sensor=0, kind="R", received=received, lost=lost),
+            SensorCounters(unit="u9", sensor=0, kind="R", received=received, lost=0),
+        ]
+        return IngestHealth(
+            site=SITE, instance="0", t_ns=0, uptime_s=1.0, datagrams=1, records=1, rejected={},
+            oversize_datagrams=0, sensors=sensors,
+        )  # fmt: skip
+
+    st.on_health("ingest", "0", health(1000, 0), now_s=1.0)
+    st.on_health("ingest", "0", health(1060, 20), now_s=2.0)
+    st.on_health(
+        "fusion", "0",
+        FusionHealth(site=SITE, instance="0", t_ns=0, samples_in=1, samples_out=1, unassigned=5,
+                     unassigned_units=["u9", "u7"], resyncs=0, resets=0, late_dropped=0,
+                     decode_errors=0, sensors=2),
+        now_s=2.0,
+    )  # fmt: skip
+    snap = st.snapshot(now_s=2.1)
+    assert snap["services"] == ["fusion", "ingest"]
+    s = _bed(snap)["sensors"][0]
+    assert (s["received"], s["lost"], s["loss_pct"]) == (1060, 20, round(100 * 20 / 1080, 2))
+    units = {u["unit"]: u for u in snap["units"]}
+    assert set(units) == {"u1", "u7", "u9"}
+    assert units["u1"]["sensors"][0]["bed"] == "bed-1" and not units["u1"]["unassigned"]
+    assert units["u1"]["sensors"][0]["rate_hz"] == 60.0
+    assert units["u9"]["unassigned"] and units["u7"]["unassigned"]
+    assert st.snapshot(now_s=10.0)["services"] == []  # silent for 3 s: not running
+
+
+def test_analytics_calibration_and_session_state() -> None:
+    st = ClinicState(site=SITE, config=CONFIG)
+    st.on_analytics(
+        Analytics(site=SITE, bed="bed-1", t_ns=0, joint="right_elbow", motions=[
+            MotionAnalytics(column="right_elbow_flexion_deg", min_deg=-3.2, max_deg=141.04,
+                            peak_velocity_deg_s=200.0, counts={"flexion_90": 5, "flexion_max": 2}),
+        ])
+    )  # fmt: skip
+    ex = _bed(st.snapshot(now_s=0.0))["exercise"][0]
+    assert (ex["rom_deg"], ex["min_deg"], ex["max_deg"]) == (144.2, -3.2, 141.0)
+    assert ex["reps"] == [
+        {"exercise": "flexions to 90°", "count": 5},
+        {"exercise": "full flexions", "count": 2},
+    ]
+    assert _bed(st.snapshot(now_s=0.0))["calibration"] is None
+    st.on_calibration(
+        Calibration(site=SITE, bed="bed-1", t_ns=0, ok=False, reason="moving: gyro 0.9 rad/s")
+    )
+    cal = _bed(st.snapshot(now_s=0.0))["calibration"]
+    assert (cal["ok"], cal["reason"]) == (False, "moving: gyro 0.9 rad/s")
+    assert _bed(st.snapshot(now_s=0.0))["state"] == "idle"
+    st.set_calibrating("bed-1", True)
+    assert _bed(st.snapshot(now_s=0.0))["state"] == "calibrating"
+    st.set_calibrating("bed-1", False)
+    ev = SessionEvent(site=SITE, bed="bed-1", t_ns=0, kind="start", session_id="s-1")
+    st.on_event(ev)
+    b = _bed(st.snapshot(now_s=0.0))
+    assert (b["state"], b["session_id"], b["exercise"]) == ("recording", "s-1", [])
+    st.on_open_sessions({"bed-1": None})  # the events are newer than a file scan
+    assert _bed(st.snapshot(now_s=0.0))["state"] == "recording"
+    st.on_event(ev.model_copy(update={"kind": "stop"}))
+    assert _bed(st.snapshot(now_s=0.0))["state"] == "idle"
+    # A bed whose start the console did not hear: the recorder's open file says it.
+    st.on_open_sessions({"bed-2": "s-9"})
+    b2 = _bed(st.snapshot(now_s=0.0), "bed-2")
+    assert (b2["state"], b2["session_id"]) == ("recording", "s-9")
+
+
+def test_calibrated_segments_before_the_console_started_count_as_calibrated() -> None:
+    st = ClinicState(site=SITE, config=CONFIG)
+    _feed(st, 1.0)
+    assert _bed(st.snapshot(now_s=1.0))["calibration"]["ok"] is True
+
+
+def test_a_new_assignment_keeps_the_history_of_sensors_that_stayed() -> None:
+    st = ClinicState(site=SITE, config=CONFIG)
+    _feed(st, 1.0, flexion_rad=0.5, pronation_rad=0.0)
+    beds = CONFIG.model_dump(mode="json")["beds"]
+    beds[0]["sensors"][1]["unit"] = "u2"  # the forearm sensor is swapped
+    st.set_config(with_beds(CONFIG, beds=beds))
+    b = _bed(st.snapshot(now_s=1.1))
+    assert b["sensors"][0]["last_seen_s"] == 0.1 and b["sensors"][1]["last_seen_s"] is None
+    assert b["sensors"][1]["unit"] == "u2"
+    assert b["angles"][0]["deg"] == round(math.degrees(0.5), 1)
+
+
+def test_edits_are_validated_like_the_clinic_file() -> None:
+    beds = CONFIG.model_dump(mode="json")["beds"]
+    beds[0]["sensors"][1]["segment"] = "right_elbo"
+    with pytest.raises(ConfigError) as err:
+        with_beds(CONFIG, beds=beds)
+    assert "beds[0].sensors[1].segment: Value error, unknown segment 'right_elbo'" in str(err.value)
+    beds = CONFIG.model_dump(mode="json")["beds"]
+    beds[1]["sensors"] = [{"unit": "u1", "sensor": 0, "segment": "left_forearm"}]
+    with pytest.raises(ConfigError, match=r"beds\[1\].sensors\[0\]: unit u1 sensor 0 is already"):
+        with_beds(CONFIG, beds=beds)
+    assert with_patient(CONFIG, bed="bed-2", patient="p-777").bed("bed-2").patient == "p-777"
+    with pytest.raises(ConfigError, match=r"beds\.1\.patient|beds\[1\]\.patient"):
+        with_patient(CONFIG, bed="bed-2", patient="Jane Doe")
+    with pytest.raises(KeyError):
+        with_patient(CONFIG, bed="bed-9", patient="p-1")
+
+
+def test_hostile_live_payloads_are_counted_not_raised() -> None:
+    st = ClinicState(site=SITE, config=CONFIG)
+    st.on_live(keys.data(SITE, "joint", "0"), b"KS\x01\x10junk", now_s=0.0)
+    st.on_live(keys.data(SITE, "joint", "0"), b"", now_s=0.0)
+    assert st.decode_errors == 2
+    unknown = _bundle((batches.JOINT, "bed-1", "right_elbo", _joint(1, 0, 0.0, 0.0)))
+    st.on_live(keys.data(SITE, "joint", "0"), unknown, now_s=0.0)
+    assert st.decode_errors == 3 and _bed(st.snapshot(now_s=0.0))["angles"] == []

@@ -1,0 +1,199 @@
+"""The console's web layer (services.console.web) through Starlette's test client: login and
+its cookie, roles, JSON-only same-origin actions, the live websocket, the sessions' files.
+The Zenoh side is a recording stand-in with the Bus interface; the real one is exercised by
+tests/integration/test_console_browser.py."""
+
+from __future__ import annotations
+
+import pytest
+from starlette.testclient import TestClient
+
+from schemas.config import ClinicConfig
+from schemas.messages import AssignmentReply
+from services.console.auth import ADMIN, PHYSIO, Sessions, UserStore
+from services.console.core import ClinicState
+from services.console.recordings import Recordings
+from services.console.web import COOKIE, Console, create_app
+from tests.unit.test_console_state import CONFIG, SITE, _feed
+
+HOST = "http://testserver"
+JSON = {"Origin": HOST}
+
+
+class RecordingBus:
+    """What the web layer asked of the Zenoh side; fusion's answers as given."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple] = []
+        self.accept = True
+
+    def calibrate(self, bed: str, *, duration_s: float, timeout_s: float) -> dict:
+        self.calls.append(("calibrate", bed, duration_s))
+        return {"ok": False, "reason": "moving: the patient must hold still"}
+
+    def command(self, bed: str, action: str) -> None:
+        self.calls.append(("command", bed, action))
+
+    def assignment(self, config: ClinicConfig | None = None, *, timeout_s: float = 5.0):
+        self.calls.append(("assignment", config))
+        if self.accept:
+            return [AssignmentReply(ok=True, config=config)]
+        return [AssignmentReply(ok=False, reason="refused by fusion")]
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+@pytest.fixture
+def env(tmp_path):
+    users = UserStore(tmp_path / "users.json")
+    users.add("anna", "physio-pass-1", role=PHYSIO)
+    users.add("bob", "admin-pass-12", role=ADMIN)
+    clock = Clock()
+    state = ClinicState(site=SITE, config=CONFIG)
+    bus = RecordingBus()
+    rec = Recordings(data_dir=tmp_path / "data", cache_dir=tmp_path / "cache", site=SITE)
+    console = Console(
+        state=state, bus=bus, users=users, sessions=Sessions(idle_s=60.0, max_s=600.0),
+        recordings=rec, clock=clock,
+    )  # fmt: skip
+    client = TestClient(create_app(console), base_url=HOST)
+    return client, bus, clock, state, tmp_path
+
+
+def login(client: TestClient, name: str, password: str) -> None:
+    r = client.post("/api/login", json={"name": name, "password": password}, headers=JSON)
+    assert r.status_code == 200, r.text
+
+
+def test_everything_but_the_login_needs_a_login(env) -> None:
+    client, bus, *_ = env
+    assert client.get("/", follow_redirects=False).headers["location"] == "/login"
+    assert client.get("/api/me").status_code == 401
+    assert client.post("/api/beds/bed-1/session", json={"action": "stop"}).status_code == 401
+    assert client.get("/files/bed-1/s/recording.mcap", follow_redirects=False).status_code == 303
+    with pytest.raises(Exception), client.websocket_connect("/ws") as ws:  # noqa: B017
+        ws.receive_text()
+    assert client.get("/login").status_code == 200
+    assert bus.calls == []
+
+
+def test_login_sets_an_httponly_strict_cookie_and_wrong_passwords_are_throttled(env) -> None:
+    client, *_ = env
+    r = client.post("/api/login", json={"name": "anna", "password": "nope"}, headers=JSON)
+    assert (r.status_code, r.json()["error"]) == (401, "wrong user name or password")
+    r = client.post("/api/login", json={"name": "anna", "password": "physio-pass-1"}, headers=JSON)
+    assert r.json() == {"name": "anna", "role": PHYSIO}
+    cookie = r.headers["set-cookie"]
+    assert cookie.startswith(f"{COOKIE}=") and "HttpOnly" in cookie and "SameSite=strict" in cookie
+    assert "Secure" not in cookie  # plain HTTP on loopback; HTTPS sets it
+    me = client.get("/api/me").json()
+    assert me == {"name": "anna", "role": "physiotherapist",
+                  "may": ["calibrate", "patient", "session"], "site": SITE}  # fmt: skip
+    client.post("/api/logout", headers=JSON)
+    assert client.get("/api/me").status_code == 401
+    for _ in range(5):
+        client.post("/api/login", json={"name": "bob", "password": "x"}, headers=JSON)
+    r = client.post("/api/login", json={"name": "bob", "password": "admin-pass-12"}, headers=JSON)
+    assert r.status_code == 429
+
+
+def test_a_login_expires(env) -> None:
+    client, _, clock, *_ = env
+    login(client, "anna", "physio-pass-1")
+    clock.t += 59.0
+    assert client.get("/api/me").status_code == 200
+    clock.t += 61.0
+    assert client.get("/api/me").status_code == 401
+
+
+def test_actions_reach_the_bus_only_as_same_origin_json_and_by_role(env) -> None:
+    client, bus, *_ = env
+    login(client, "anna", "physio-pass-1")
+    # A cross-site form post carries no JSON type; a script on another origin has its Origin.
+    r = client.post("/api/beds/bed-1/session", data={"action": "stop"}, headers=JSON)
+    assert r.status_code == 403
+    r = client.post(
+        "/api/beds/bed-1/session", json={"action": "stop"}, headers={"Origin": "http://evil"}
+    )
+    assert r.status_code == 403
+    assert bus.calls == []
+    r = client.post("/api/beds/bed-1/session", json={"action": "start"}, headers=JSON)
+    assert r.json() == {"ok": True, "action": "start"}
+    assert client.post("/api/beds/bed-1/session", json={"action": "go"}).status_code == 400
+    assert client.post("/api/beds/bed-9/session", json={"action": "stop"}).status_code == 404
+    r = client.post("/api/beds/bed-1/calibrate", json={"duration_s": 3})
+    assert r.json() == {"ok": False, "reason": "moving: the patient must hold still"}
+    assert bus.calls == [("command", "bed-1", "start"), ("calibrate", "bed-1", 3.0)]
+    # A physiotherapist sees the assignment but may not change it.
+    got = client.get("/api/assignment").json()
+    assert got["config"]["beds"][0]["patient"] == "p-001" and not got["editable"]
+    assert {"name": "Forearm, dorsal", "mount_deg": [180.0, 0.0, 90.0]} in got["presets"]
+    r = client.post("/api/assignment", json={"beds": []})
+    assert r.status_code == 403 and "physiotherapist may not" in r.json()["error"]
+
+
+def test_assignment_and_patient_changes_are_validated_then_sent_to_fusion(env) -> None:
+    client, bus, *_ = env
+    login(client, "bob", "admin-pass-12")
+    beds = CONFIG.model_dump(mode="json")["beds"]
+    beds[0]["sensors"][1]["segment"] = "right_elbo"
+    r = client.post("/api/assignment", json={"beds": beds})
+    assert r.status_code == 400
+    assert (
+        "beds[0].sensors[1].segment: Value error, unknown segment 'right_elbo'" in r.json()["error"]
+    )
+    assert bus.calls == []
+    beds[0]["sensors"][1].update(segment="right_hand", mount_deg=[0, 0, 0])
+    r = client.post("/api/assignment", json={"beds": beds})
+    assert r.json() == {"ok": True, "workers": 1}
+    (_, sent), = bus.calls  # fmt: skip
+    assert sent.bed("bed-1").sensors[1].segment == "right_hand" and sent.site == SITE
+    r = client.post("/api/beds/bed-2/patient", json={"patient": "Jane Doe"})
+    assert r.status_code == 400 and "beds[1].patient" in r.json()["error"]
+    r = client.post("/api/beds/bed-2/patient", json={"patient": "p-042"})
+    assert r.json()["ok"] and bus.calls[-1][1].bed("bed-2").patient == "p-042"
+    bus.accept = False
+    r = client.post("/api/beds/bed-2/patient", json={"patient": "p-043"})
+    assert (r.status_code, r.json()["error"]) == (400, "refused by fusion")
+
+
+def test_the_websocket_sends_the_clinic_at_its_rate(env) -> None:
+    client, _, clock, state, _ = env
+    login(client, "anna", "physio-pass-1")
+    _feed(state, clock.t, flexion_rad=1.0, pronation_rad=0.0)
+    with client.websocket_connect("/ws") as ws:
+        import json
+
+        frame = json.loads(ws.receive_text())
+    assert frame["site"] == SITE and [b["id"] for b in frame["beds"]] == ["bed-1", "bed-2"]
+    assert frame["beds"][0]["angles"][0]["deg"] == 57.3
+    assert frame["t_ms"] > 1_700_000_000_000
+
+
+def test_sessions_list_and_files_stay_inside_the_bed_directory(env) -> None:
+    client, _, _, _, tmp = env
+    login(client, "anna", "physio-pass-1")
+    d = tmp / "data" / SITE / "bed-1"
+    d.mkdir(parents=True)
+    (d / "20261217T101500Z-abc123.mcap").write_bytes(b"\x89MCAP0\r\n" + b"x" * 100)
+    (tmp / "data" / SITE / "secret.mcap").write_bytes(b"no")
+    got = client.get("/api/beds/bed-1/sessions").json()["sessions"]
+    assert [(s["session"], s["started"], s["size_bytes"], s["report"]) for s in got] == [
+        ("20261217T101500Z-abc123", "2026-12-17T10:15:00Z", 108, False)
+    ]
+    r = client.get("/files/bed-1/20261217T101500Z-abc123/recording.mcap")
+    assert r.status_code == 200 and r.content.startswith(b"\x89MCAP0")
+    assert client.get("/files/bed-1/..%2Fsecret/recording.mcap").status_code in (400, 404)
+    assert client.get("/files/bed-1/nosuch/recording.mcap").status_code == 404
+    assert client.get("/api/beds/..%2F..%2Fetc/sessions").status_code in (400, 404)
+    # Not a real recording: the report says what it could read (real ones: the browser test).
+    r = client.get("/files/bed-1/20261217T101500Z-abc123/report.html")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+    assert "20261217T101500Z-abc123" in r.text
+    assert client.get("/api/beds/bed-1/sessions").json()["sessions"][0]["report"] is True
