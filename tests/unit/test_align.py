@@ -214,30 +214,77 @@ def test_bed_creates_joints_from_the_segments_it_sees() -> None:
 
 
 def test_engine_routes_bytes_and_counts_bad_input() -> None:
-    from schemas import keys
-    from schemas.batches import JOINT, SEGMENT, decode, encode
+    from schemas import bundles, keys
+    from schemas.batches import IMU, JOINT, SEGMENT
     from schemas.messages import KinematicsHealth, from_bytes
     from services.kinematics.engine import Engine
     from services.kinematics.settings import KinematicsSettings
+    from tests.bundles_support import bundle, one, streams
 
     eng = Engine(KinematicsSettings(site="s", beds=["b1"]))
     t = grid(12)
-    payload = encode(SEGMENT, segment_batch(t, prox_quat(t)))
+    batch = segment_batch(t, prox_quat(t))
 
-    def put(bed: str, seg: str, data: bytes = payload) -> list:
-        eng.on_segment(keys.bed_segment("s", bed, seg), data, now_ns=0)
+    def put(bed: str, seg: str, data: bytes | None = None) -> list:
+        eng.on_segments(one(SEGMENT, bed, seg, batch) if data is None else data, now_ns=0)
         return eng.process(now_ns=0)
 
     assert put("b1", "right_upper_arm") == []
     out = put("b1", "right_forearm")
-    assert [k for k, _ in out] == [keys.bed_joint("s", "b1", "right_elbow")]
-    np.testing.assert_allclose(decode(out[0][1], expect=JOINT)[1]["angles"][:, :2], 0, atol=1e-12)
+    # One joint bundle per pass, on this instance's data key.
+    assert [k for k, _ in out] == [keys.data("s", "joint", "0")]
+    ((kind, bed, jid, angles),) = streams(out[0][1])
+    assert (kind, bed, jid, len(angles)) == (JOINT, "b1", "right_elbow", 12)
+    np.testing.assert_allclose(angles["angles"][:, :2], 0, atol=1e-12)
     # Another bed is not this process's; garbage is counted, not fatal.
     assert put("b2", "right_forearm") == []
     assert put("b1", "right_forearm", b"junk") == []
+    # A stream of another kind is counted, the bundle's segment streams still go in.
+    t2 = grid(12, offset_ns=int(t[-1]) + RATE_NS)
+    later = segment_batch(t2, prox_quat(t2))
+    mixed = bundle(
+        [
+            (SEGMENT, "b1", "right_upper_arm", later),
+            (IMU, "b1", "right_forearm", IMU.empty(2)),
+            (SEGMENT, "b1", "right_forearm", later),
+        ]
+    )
+    (out,) = put("b1", "right_forearm", mixed)
+    assert [(s.owner, s.name, len(s.samples)) for s in bundles.decode(out[1])] == [
+        ("b1", "right_elbow", 12)
+    ]
     health = [p for k, p in eng.tick(now_ns=1) if k == keys.health("s", "kinematics", "0")]
     h = from_bytes(KinematicsHealth, health[0])
-    assert (h.segments_in, h.angles_out, h.decode_errors) == (24, 12, 1)
+    assert (h.segments_in, h.angles_out, h.decode_errors) == (48, 24, 2)
+
+
+def test_engine_takes_every_bed_of_a_bundle_and_answers_in_one_bundle() -> None:
+    """One fusion bundle holds many beds' segments: each bed of this worker gets its own, the
+    pass answers with one joint bundle holding every bed's joints."""
+    from schemas import keys
+    from schemas.batches import JOINT, SEGMENT
+    from services.kinematics.engine import Engine
+    from services.kinematics.settings import KinematicsSettings
+    from tests.bundles_support import bundle, streams
+
+    eng = Engine(KinematicsSettings(site="s", beds=["b1", "b2"], instance="k7"))
+    t = grid(12)
+    up, fore = segment_batch(t, prox_quat(t)), segment_batch(t, dist_quat(t))
+    payload = bundle(
+        [(SEGMENT, b, "right_upper_arm", up) for b in ("b1", "b2", "b3")]
+        + [(SEGMENT, b, "right_forearm", fore) for b in ("b3", "b2", "b1")]
+    )
+    eng.on_segments(payload, now_ns=0)
+    (out,) = eng.process(now_ns=0)
+    assert out[0] == keys.data("s", "joint", "k7")
+    got = streams(out[1])
+    assert [(k, b, j, len(x)) for k, b, j, x in got] == [
+        (JOINT, "b1", "right_elbow", 12),
+        (JOINT, "b2", "right_elbow", 12),
+    ]  # b3 is not this worker's
+    assert got[0][3].tobytes() == got[1][3].tobytes()  # the same input, the same angles
+    assert np.abs(got[0][3]["angles"][:, 0]).max() > 0.05  # radians: the forearm turns
+    assert eng.process(now_ns=0) == []  # nothing new: no empty bundle
 
 
 def test_workers_share_beds_by_a_stable_hash() -> None:
@@ -255,10 +302,10 @@ def test_workers_share_beds_by_a_stable_hash() -> None:
 
 
 def test_engine_drops_segment_samples_that_are_no_rotation() -> None:
-    from schemas import keys
-    from schemas.batches import JOINT, SEGMENT, decode, encode
+    from schemas.batches import JOINT, SEGMENT
     from services.kinematics.engine import Engine
     from services.kinematics.settings import KinematicsSettings
+    from tests.bundles_support import one, streams
 
     t = grid(12)
     good = segment_batch(t, prox_quat(t))
@@ -270,14 +317,12 @@ def test_engine_drops_segment_samples_that_are_no_rotation() -> None:
     results = {}
     for name, forearm in (("clean", good), ("poisoned", bad)):
         eng = Engine(KinematicsSettings(site="s", beds=["b1"]))
-        eng.on_segment(
-            keys.bed_segment("s", "b1", "right_upper_arm"), encode(SEGMENT, good), now_ns=0
-        )
-        eng.on_segment(
-            keys.bed_segment("s", "b1", "right_forearm"), encode(SEGMENT, forearm), now_ns=0
-        )
+        eng.on_segments(one(SEGMENT, "b1", "right_upper_arm", good), now_ns=0)
+        eng.on_segments(one(SEGMENT, "b1", "right_forearm", forearm), now_ns=0)
         (out,) = eng.process(now_ns=0)
-        results[name] = (decode(out[1], expect=JOINT)[1], eng.invalid)
+        ((kind, _, jid, angles),) = streams(out[1])
+        assert (kind, jid) == (JOINT, "right_elbow")
+        results[name] = (angles, eng.invalid)
     (clean, n_clean), (poisoned, n_bad) = results["clean"], results["poisoned"]
     assert (n_clean, n_bad) == (0, 4)
     assert np.isfinite(poisoned["angles"][:, :2]).all() and len(poisoned) >= 8

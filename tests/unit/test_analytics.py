@@ -130,10 +130,11 @@ def test_nan_samples_are_ignored() -> None:
 
 def test_engine_publishes_the_summary_on_stop_and_when_idle() -> None:
     from schemas import keys
-    from schemas.batches import SEGMENT, encode
+    from schemas.batches import SEGMENT
     from schemas.messages import Analytics, SessionCommand, from_bytes
     from services.kinematics.engine import Engine
     from services.kinematics.settings import KinematicsSettings
+    from tests.bundles_support import bundle
 
     s = simulate_session(arm="right", seed=1, noise=0.0)
     t_ns = (s.t_s * 1e9).astype(np.int64)
@@ -142,10 +143,12 @@ def test_engine_publishes_the_summary_on_stop_and_when_idle() -> None:
     def send(now: int) -> None:
         t = t_ns + now  # the session timeline moves on with the wall clock here
         for k in range(0, s.n, 60):
+            streams = []
             for seg in s.segments:
                 x = SEGMENT.empty(len(t[k : k + 60]))
                 x["t_ns"], x["quat"] = t[k : k + 60], s.segment_quat[seg][k : k + 60]
-                eng.on_segment(keys.bed_segment("s", "b", seg), encode(SEGMENT, x), now_ns=now)
+                streams.append((SEGMENT, "b", seg, x))
+            eng.on_segments(bundle(streams), now_ns=now)  # one fusion pass: every segment
 
     def analytics(out) -> list[Analytics]:
         return [from_bytes(Analytics, p) for k, p in out if k == keys.bed_analytics("s", "b")]

@@ -345,10 +345,11 @@ def test_engine_publishes_the_early_estimate_at_once_and_refusals_only_at_debug(
     import logging
 
     from schemas import keys
-    from schemas.batches import FLAG_CALIBRATED, SEGMENT, encode
+    from schemas.batches import FLAG_CALIBRATED, SEGMENT
     from schemas.messages import Calibration, from_bytes
     from services.kinematics.engine import Engine
     from services.kinematics.settings import KinematicsSettings
+    from tests.bundles_support import bundle
 
     t, r, *_ = protocol(n_pron=0)
     c = Rotation.from_euler("y", 4, degrees=True)
@@ -359,8 +360,7 @@ def test_engine_publishes_the_early_estimate_at_once_and_refusals_only_at_debug(
     caplog.set_level(logging.DEBUG, logger="kinestream.kinematics")
     for batches in segment_feed(t, q, flags=FLAG_CALIBRATED):
         now = int(batches[0][1]["t_ns"][-1])
-        for name, x in batches:
-            eng.on_segment(keys.bed_segment("s", "b", name), encode(SEGMENT, x), now_ns=now)
+        eng.on_segments(bundle((SEGMENT, "b", name, x) for name, x in batches), now_ns=now)
         for key, payload in eng.tick(now_ns=now):
             if key == keys.bed_calibration("s", "b"):
                 cals.append((now, from_bytes(Calibration, payload)))

@@ -9,7 +9,7 @@ import pytest
 from schemas.batches import DEVICE_QUAT, FLAG_CALIBRATED, FLAG_DEVICE, IMU
 from schemas.config import parse_clinic_config
 from schemas.errors import ConfigError
-from schemas.messages import CalibrateRequest, IngestHealth, SensorCounters
+from schemas.messages import CalibrateRequest
 from schemas.quat import to_rotation
 from schemas.settings import load_settings, worker_of
 from services.fusion.assignment import Assignment
@@ -22,6 +22,7 @@ from services.fusion.engine import (
 )
 from services.fusion.settings import FusionSettings
 from services.simulator.core import SimSession, simulate_session
+from tests.bundles_support import bundle
 
 HOST0 = 1_700_000_000_000_000_000
 
@@ -161,37 +162,55 @@ def test_unassigned_units_are_counted_and_dropped(sim) -> None:
     assert h.unassigned_units == ["stranger"]
 
 
-def _ingest_health(instance: str, **received: int) -> IngestHealth:
-    """An ingest report with `unit_sensor=records` counters."""
-    sensors = []
-    for k, n in received.items():
-        unit, sensor = k.rsplit("_", 1)
-        sensors.append(SensorCounters(unit=unit, sensor=int(sensor), kind="R", received=n))
-    return IngestHealth(
-        site="t", instance=instance, t_ns=HOST0, uptime_s=1.0, datagrams=0, records=0,
-        rejected={}, oversize_datagrams=0, sensors=sensors,
-    )  # fmt: skip
-
-
-def test_worker_0_of_several_counts_unclaimed_units_from_ingest_counters() -> None:
+def test_every_worker_hears_every_unit_and_only_worker_0_counts_unclaimed_ones(sim) -> None:
+    """Two workers of two fed the same ingest bundles (every unit's streams in each): each keeps
+    its own beds' sensors and skips the other's without counting them; worker 0 alone counts
+    what no bed claims (a stray unit, and a claimed unit's unclaimed sensor 2), worker 1 none."""
     beds = [bed(i, f"u{i}") for i in range(1, 5)]
-    eng = engine(*beds, workers=2, worker=0)
-    # The first report is the baseline; claimed sensors, even another worker's, never count.
-    eng.note_ingest_health(_ingest_health("0", u1_0=500, u2_1=400, stray_0=300, u1_2=7))
-    assert eng.health(HOST0).unassigned == 0
-    eng.note_ingest_health(_ingest_health("0", u1_0=560, u2_1=460, stray_0=360, u1_2=9))
-    h = eng.health(HOST0)
-    # stray's 60; u1's unassigned sensor 2 reaches bed-1's worker, which counts it itself
-    assert h.unassigned == 60 and h.unassigned_units == ["stray"]
-    # A second ingest process counts on its own; a sensor new to a known ingest counts whole.
-    eng.note_ingest_health(_ingest_health("1", other_0=1000))
-    eng.note_ingest_health(_ingest_health("1", other_0=1030))
-    eng.note_ingest_health(_ingest_health("0", u1_0=600, stray_0=400, u1_2=9, late_0=25))
-    h = eng.health(HOST0)
-    assert h.unassigned == 60 + 30 + 40 + 25 and h.unassigned_units == ["late", "other", "stray"]
-    # Ingest restarted: its counters start again from zero.
-    eng.note_ingest_health(_ingest_health("0", stray_0=12))
-    assert eng.health(HOST0).unassigned == 155 + 12
+    mine = {w: {f"bed-{i}" for i in range(1, 5) if worker_of(f"bed-{i}", 2) == w} for w in (0, 1)}
+    assert mine[0] and mine[1]  # both workers have beds
+    engines = [engine(*beds, workers=2, worker=w) for w in (0, 1)]
+    host = HOST0 + (sim.t_s * 1e9).astype(np.int64) + 2_000_000
+    sent: dict = {}
+    outs: list[list] = [[], []]
+    for k in range(0, 600, 4):
+        sl = slice(k, k + 4)
+        x = IMU.empty(4)
+        x["t_us"], x["t_host_ns"], x["seq"] = sim.t_us[sl], host[sl], np.arange(k, k + 4)
+        streams = []
+        for unit, sensor in [(f"u{i}", s) for i in range(1, 5) for s in (0, 1)] + [
+            ("u1", 2),
+            ("stray", 0),
+        ]:
+            y = x.copy()
+            s = sensor % 2
+            y["acc"], y["gyr"], y["mag"] = sim.acc[s, sl], sim.gyr[s, sl], sim.mag[s, sl]
+            streams.append((IMU, unit, sensor, y))
+            sent[(unit, sensor)] = sent.get((unit, sensor), 0) + 4
+        payload = bundle(streams)
+        for w, eng in enumerate(engines):
+            eng.handle_bundle(payload, now_ns=int(host[k + 3]))
+            eng.tick(int(host[k + 3]) + 1_000_000)
+            outs[w] += eng.drain()
+    for w, eng in enumerate(engines):  # later: what the reorder buffers still hold goes out
+        eng.tick(int(host[600]) + 3_000_000_000)
+        outs[w] += eng.drain()
+    per_bed = {f"bed-{i}": sent[(f"u{i}", 0)] + sent[(f"u{i}", 1)] for i in range(1, 5)}
+    h0, h1 = (eng.health(int(host[600])) for eng in engines)
+    assert h0.unassigned == sent[("stray", 0)] + sent[("u1", 2)] == 2 * 600
+    assert h0.unassigned_units == ["stray", "u1"]
+    assert h1.unassigned == 0 and h1.unassigned_units == []
+    for w, h in enumerate((h0, h1)):
+        assert h.samples_in == sum(per_bed[b] for b in mine[w]), w
+        assert h.sensors == 2 * len(mine[w]) and h.decode_errors == 0
+        segs = [o for o in outs[w] if isinstance(o, SegmentOut)]
+        assert {o.bed for o in segs} == mine[w]
+        assert {o.unit for o in outs[w] if isinstance(o, OrientationOut)} == {
+            f"u{b[-1]}" for b in mine[w]
+        }
+        # Everything that came in for its beds came out, sample for sample.
+        for b in mine[w]:
+            assert sum(len(o.data) for o in segs if o.bed == b) == per_bed[b], (w, b)
 
 
 def test_assignment_change_at_run_time(sim) -> None:

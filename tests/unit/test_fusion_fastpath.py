@@ -2,12 +2,13 @@
 
 A simulated clinic (three units: raw data with reordering, loss, a resync hole, a duplicate and a
 late sample; raw data with a unit reboot and one sensor pausing; device quaternions) goes through
-`FusionEngine` as Zenoh payloads, and through `Reference` beside it: per sensor and batch the
+`FusionEngine` as ingest bundles (one per arrival, holding every stream that arrived then), and
+through `Reference` beside it: per sensor and batch the
 session clock, `FilterBank.push` and `segment_quat`, exactly the pre-optimisation engine's
 sequence (checked, when this test was written, against the pre-optimisation `FusionEngine`
 itself: the same outputs bit for bit, the same calibrations and events). Orientation outputs
-must be identical, segment quaternions within 1e-12, and every published payload the
-`schemas.batches.encode` of its data; in 9D and 6D.
+must be identical, segment quaternions within 1e-12, and each pass's published orientation and
+segment bundles exactly its outputs, stream for stream; in 9D and 6D.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from collections import defaultdict
 import numpy as np
 import pytest
 
-from schemas import keys
+from schemas import bundles
 from schemas.batches import (
     DEVICE_QUAT,
     FLAG_CALIBRATED,
@@ -30,11 +31,18 @@ from schemas.batches import (
 from schemas.config import parse_clinic_config
 from services.fusion.assignment import Assignment, Slot
 from services.fusion.clock import SessionClock
-from services.fusion.engine import CalibrationOut, FusionEngine, OrientationOut, SegmentOut
+from services.fusion.engine import (
+    BatchesOut,
+    CalibrationOut,
+    FusionEngine,
+    OrientationOut,
+    SegmentOut,
+)
 from services.fusion.filters import FilterBank, Orientations, cat_records
 from services.fusion.segments import segment_quat
 from services.fusion.settings import FusionSettings
 from services.simulator.core import SimSession, simulate_session
+from tests.bundles_support import bundle, one
 
 HOST0 = 1_700_000_000_000_000_000
 PASS_NS = 20_000_000
@@ -196,28 +204,40 @@ def run(request):
     settings = FusionSettings(site=SITE, mode=request.param)
     eng, ref = FusionEngine(cfg, settings), Reference(cfg, settings)
     outs: list = []
+    published: list = []  # per pass: (its outputs, its orientation bundle, its segment bundle)
     k = 0
     for p in range((msgs[-1][0] - HOST0) // PASS_NS + 2):
         end = HOST0 + (p + 1) * PASS_NS
         while k < len(msgs) and msgs[k][0] < end:
-            arrival, unit, s, kind, x = msgs[k]
-            key = (keys.unit_imu if kind is IMU else keys.unit_device_quat)(SITE, unit, s)
-            eng.handle_payload(key, encode(kind, x), now_ns=arrival)
-            ref.handle(unit, s, kind, x, arrival)
-            k += 1
+            # What arrived together goes in one bundle, as one ingest drain publishes it.
+            arrival, group = msgs[k][0], []
+            while k < len(msgs) and msgs[k][0] == arrival:
+                _, unit, s, kind, x = msgs[k]
+                group.append((kind, unit, s, x))
+                ref.handle(unit, s, kind, x, arrival)
+                k += 1
+            eng.handle_bundle(bundle(group), now_ns=arrival)
         eng.tick(end)
         ref.tick(end)
-        drained = eng.drain()
+        drained: list = []
+        for o in eng.drain_batches():
+            if isinstance(o, BatchesOut):
+                expanded = o.expand()
+                published.append((expanded, *o.bundles()))
+                drained += expanded
+            else:
+                drained.append(o)
         outs += drained
         for o in drained:
             if isinstance(o, CalibrationOut) and o.msg.ok:
                 for c in o.msg.sensors:
                     ref.mounts[(c.unit, c.sensor)] = (np.array(c.sensor_to_segment), o.msg.t_ns)
-    return eng, ref, outs
+    assert eng.decode_errors == 0 and eng.unassigned == 0
+    return eng, ref, outs, published
 
 
 def test_orientation_outputs_are_identical_to_the_simple_path(run) -> None:
-    eng, ref, outs = run
+    eng, ref, outs, _ = run
     got: dict = defaultdict(list)
     for o in outs:
         if isinstance(o, OrientationOut):
@@ -235,7 +255,7 @@ def test_orientation_outputs_are_identical_to_the_simple_path(run) -> None:
 
 
 def test_segment_outputs_match_the_simple_path(run) -> None:
-    _, ref, outs = run
+    _, ref, outs, _ = run
     got: dict = defaultdict(list)
     for o in outs:
         if isinstance(o, SegmentOut):
@@ -252,32 +272,74 @@ def test_segment_outputs_match_the_simple_path(run) -> None:
         assert np.concatenate(got[key])["flags"][-50:].min() & FLAG_CALIBRATED, key
 
 
-def test_payloads_are_the_encoded_batches(run) -> None:
-    _, _, outs = run
+def test_published_bundles_are_the_outputs(run) -> None:
+    """Each pass publishes one orientation and one segment bundle (`BatchesOut.bundles`): their
+    streams are that pass's outputs, in order, sample for sample; and each output's batch
+    payload is the `schemas.batches.encode` of its data."""
+    _, _, outs, published = run
     n = 0
+    for expanded, ori, seg in published:
+        o_outs = [o for o in expanded if isinstance(o, OrientationOut) and len(o.data)]
+        s_outs = [o for o in expanded if isinstance(o, SegmentOut) and len(o.data)]
+        got_o, got_s = bundles.decode(ori), bundles.decode(seg)
+        assert [(s.kind, s.owner, s.name) for s in got_o] == [
+            (ORIENTATION, o.unit, str(o.sensor)) for o in o_outs
+        ]
+        assert [(s.kind, s.owner, s.name) for s in got_s] == [
+            (SEGMENT, o.bed, o.segment) for o in s_outs
+        ]
+        for st, o in zip(got_o + got_s, o_outs + s_outs, strict=True):
+            assert st.samples.tobytes() == o.data.tobytes()
+        n += len(o_outs)
+    assert n > 1000 and len(published) > 300
     for o in outs:
         if isinstance(o, OrientationOut):
             assert o.payload == encode(ORIENTATION, o.data)
-            n += 1
         elif isinstance(o, SegmentOut):
             assert o.payload == encode(SEGMENT, o.data)
-    assert n > 1000
 
 
-def test_payload_input_errors_are_counted_not_raised() -> None:
+def test_bundle_input_errors_are_counted_not_raised() -> None:
     cfg = parse_clinic_config({"site": SITE, "beds": [bed(1, "ua", "right")]})
     eng = FusionEngine(cfg, FusionSettings(site=SITE))
     x = IMU.empty(3)
-    good = encode(IMU, x)
-    eng.handle_payload("kinestream/t/unit/ua/0/imu", good[:-1], now_ns=0)  # truncated
-    eng.handle_payload("kinestream/t/unit/ua/x/imu", good, now_ns=0)  # bad sensor chunk
-    eng.handle_payload("not/a/key", good, now_ns=0)
-    wrong_kind = encode(ORIENTATION, ORIENTATION.empty(2))
-    eng.handle_payload("kinestream/t/unit/ua/0/imu", wrong_kind, now_ns=0)
-    assert eng.decode_errors == 4 and eng.samples_in == 0
-    eng.handle_payload("kinestream/t/unit/ua/0/imu", good, now_ns=0)
-    eng.handle_payload("kinestream/t/unit/zz/0/imu", good, now_ns=0)
+    x["acc"], x["gyr"], x["mag"] = (0, 0, 9.81), 0.0, (20.0, 0, -40.0)
+    good = one(IMU, "ua", 0, x)
+    eng.handle_bundle(good[:-1], now_ns=0)  # truncated
+    eng.handle_bundle(encode(IMU, x), now_ns=0)  # a plain batch, not a bundle
+    bad_id = bundles.BundleWriter()
+    bad_id.add(IMU, "ua/0", "0", x)  # an owner the key grammar refuses
+    eng.handle_bundle(bad_id.finish(), now_ns=0)
+    wrong_kind = one(ORIENTATION, "ua", 0, ORIENTATION.empty(2))
+    eng.handle_bundle(wrong_kind, now_ns=0)
+    assert eng.decode_errors == 4 and eng.samples_in == 0 and eng.unassigned == 0
+    eng.handle_bundle(good, now_ns=0)
+    eng.handle_bundle(one(IMU, "zz", 0, x), now_ns=0)
     assert eng.samples_in == 3 and eng.unassigned == 3 and eng.decode_errors == 4
+    assert eng.unassigned_units == {"zz"}
+    # A fault part-way: the whole streams before it are kept, the bundle counts one error.
+    tail = bundle([(IMU, "ua", 1, x), (IMU, "ua", 0, x)])
+    eng.handle_bundle(tail[:-5], now_ns=0)
+    assert eng.samples_in == 6 and eng.decode_errors == 5
+    eng.handle_bundle(good + b"\0", now_ns=0)  # a byte after the last stream
+    assert eng.samples_in == 9 and eng.decode_errors == 6
+    # A wrong-kind stream among good ones is counted and the others still go in.
+    eng.handle_bundle(
+        bundle([(ORIENTATION, "ua", 0, ORIENTATION.empty(1)), (IMU, "ua", 0, x)]), now_ns=0
+    )
+    assert eng.samples_in == 12 and eng.decode_errors == 7
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="bugs-from-tests.md: a raw stream named 'x' (no sensor number) is counted as an "
+    "unassigned sample of its unit, not as a decode error",
+)
+def test_a_raw_stream_without_a_sensor_number_is_a_decode_error() -> None:
+    cfg = parse_clinic_config({"site": SITE, "beds": [bed(1, "ua", "right")]})
+    eng = FusionEngine(cfg, FusionSettings(site=SITE))
+    eng.handle_bundle(one(IMU, "ua", "x", IMU.empty(3)), now_ns=0)
+    assert eng.decode_errors == 1 and eng.unassigned == 0 and not eng.unassigned_units
 
 
 def test_clock_scalar_observation_equals_the_array_path() -> None:
@@ -350,8 +412,7 @@ def test_nan_and_infinity_are_dropped_as_if_never_sent() -> None:
             end = HOST0 + (p + 1) * PASS_NS
             while k < len(stream) and stream[k][0] < end:
                 arrival, unit, s, kind, x = stream[k]
-                key = (keys.unit_imu if kind is IMU else keys.unit_device_quat)(SITE, unit, s)
-                eng.handle_payload(key, encode(kind, x), now_ns=arrival)
+                eng.handle_bundle(one(kind, unit, s, x), now_ns=arrival)
                 k += 1
             eng.tick(end)
             for o in eng.drain():

@@ -15,7 +15,7 @@ import pytest
 from mcap.reader import make_reader
 
 from schemas import keys
-from schemas.batches import IMU, JOINT, SEGMENT, BatchKind, encode
+from schemas.batches import HEADER_SIZE, IMU, JOINT, SEGMENT, BatchKind, encode
 from schemas.config import parse_clinic_config
 from schemas.messages import (
     Analytics,
@@ -41,6 +41,7 @@ from services.recorder.recorder import Recorder
 from services.recorder.recover import recover
 from services.recorder.settings import RecorderSettings
 from services.recorder.writer import SessionWriteError, SessionWriter
+from tests.bundles_support import bundle, one
 
 SITE = "clinic-a"
 T0 = 1_765_000_000_000_000_000
@@ -206,6 +207,79 @@ def test_every_batch_is_recorded_unchanged_in_order_one_file_per_bed(tmp_path):
     assert [t for t, _ in rs1.batches(SEGMENT, leaf="right_forearm")][:1] == [
         keys.bed_segment(SITE, "bed-1", "right_forearm")
     ]
+
+
+_STAGE_OF = {IMU: "raw", SEGMENT: "segment", JOINT: "joint"}
+
+
+def _records(payloads: list[bytes]) -> bytes:
+    """The samples of a topic's batch payloads, joined (their headers dropped)."""
+    return b"".join(p[HEADER_SIZE:] for p in payloads)
+
+
+def _feed_bundles(rec: Recorder, *, batches: int = 12, n: int = 4) -> dict[str, list[bytes]]:
+    """`_feed`'s streams and samples as the services publish them: per batch round one bundle
+    per stage (`keys.data`), every stream of that stage in it; returns topic -> the batch
+    payloads the recorder should file."""
+    sent: dict[str, list[bytes]] = {}
+    for b in range(batches):
+        by_stage: dict[str, list] = {}
+        for key, (kind, _) in _streams().items():
+            arr = _batch(kind, b * n, n, seed=hash(key) % 1000)
+            p = keys.parse(key)
+            owner = p.get("unit") or p["bed"]
+            name = p.get("sensor") or p["name"]
+            by_stage.setdefault(_STAGE_OF[kind], []).append((kind, owner, name, arr))
+            sent.setdefault(key, []).append(encode(kind, arr))
+        for stage, streams in by_stage.items():
+            rec.handle_bundle(stage, bundle(streams), T0 + b * n * DT + 2_000_000)
+    return sent
+
+
+def test_bundles_are_recorded_as_one_batch_per_stream_on_its_own_topic(tmp_path):
+    """The live data arrives as bundles; each stream is filed exactly as a batch of its own
+    would have been: the same topics and bytes as `_feed`'s per-stream messages."""
+    rec = _recorder(tmp_path)
+    sent = _feed_bundles(rec)
+    assert len(sent) == len(_streams())
+    # Nothing of these is recorded, each counted once.
+    rec.handle_bundle("raw", one(IMU, "u9", 0, _batch(IMU, 0, 2)), T0)  # unassigned unit
+    rec.handle_bundle("raw", one(IMU, "u1", 0, _batch(IMU, 0, 2))[:-1], T0)  # truncated
+    rec.handle_bundle("joint", one(SEGMENT, "bed-1", "right_elbow", _batch(SEGMENT, 0, 2)), T0)
+    rec.handle_bundle("raw", one(SEGMENT, "u1", 0, _batch(SEGMENT, 0, 2)), T0)  # no raw kind
+    assert (rec.unrouted, rec.decode_errors) == (1, 3)
+    rec.close()
+    assert rec.errors == []
+    files = _files(rec)
+    assert sorted(files) == ["bed-1", "bed-2"]
+    for bed, path in files.items():
+        rs = open_session(path)
+        got: dict[str, list[bytes]] = {}
+        for r in rs.records():
+            if r.encoding == BATCH_ENCODING:
+                got.setdefault(r.topic, []).append(r.data)
+        want = {k: v for k, v in sent.items() if _streams()[k][1] == bed}
+        # Every stream's samples, byte for byte, in order, on its own topic (however the
+        # recorder groups them into messages).
+        assert {k: _records(v) for k, v in got.items()} == {k: _records(v) for k, v in want.items()}
+        summary = rs.summary()
+        assert summary is not None
+        for k in want:
+            assert summary.samples[k] == 12 * 4, k
+    # The same data fed as single batches gives the same recording.
+    plain = _recorder(tmp_path / "plain")
+    assert _feed(plain) == sent
+    plain.close()
+    for bed, path in _files(plain).items():
+        a = [
+            (r.topic, r.data) for r in open_session(path).records() if r.encoding == BATCH_ENCODING
+        ]
+        b = [
+            (r.topic, r.data)
+            for r in open_session(files[bed]).records()
+            if r.encoding == BATCH_ENCODING
+        ]
+        assert a == b, bed
 
 
 def test_chunks_reach_the_disk_within_the_chunk_period(tmp_path):
