@@ -148,7 +148,12 @@ def encode(kind: BatchKind, samples: np.ndarray) -> bytes:
     """Serialise a structured array of `kind.dtype` (shape (N,)) into one batch payload."""
     if samples.dtype != kind.dtype:
         samples = samples.astype(kind.dtype)
-    return _HEADER.pack(MAGIC, VERSION, kind.code, len(samples)) + samples.tobytes()
+    return header(kind, len(samples)) + samples.tobytes()
+
+
+def header(kind: BatchKind, n: int) -> bytes:
+    """The 8 bytes before `n` samples' packed records in a batch payload."""
+    return _HEADER.pack(MAGIC, VERSION, kind.code, n)
 
 
 def decode(

@@ -62,6 +62,9 @@ class IngestHealth(Message):
     rejected: dict[str, int]  # reason -> count
     oversize_datagrams: int
     publish_errors: int = 0
+    # Datagrams the host dropped before ingest read them (its socket buffer was full: the
+    # host is overloaded), since this process started; -1 where the system does not say.
+    rx_dropped: int = 0
     sensors: list[SensorCounters]
 
 
@@ -123,6 +126,7 @@ class FusionHealth(Message):
     decode_errors: int
     nonfinite: int = 0  # records with NaN or infinity (never from ingest): dropped
     sensors: int
+    queue_dropped: int = 0  # input messages lost because the queue was full (a problem)
 
 
 # --- kinematics and analytics ------------------------------------------------------------------
@@ -162,6 +166,8 @@ class KinematicsHealth(Message):
     stale_skipped: int  # samples not emitted because a segment was stale
     decode_errors: int
     invalid: int = 0  # segment samples that are no rotation (NaN, infinity, norm far from 1)
+    queue_dropped: int = 0  # input messages lost because the queue was full (a problem)
+    analytics_shed: int = 0  # live analytics updates skipped while behind (derived work)
 
 
 class RecorderHealth(Message):
@@ -176,6 +182,8 @@ class RecorderHealth(Message):
     write_errors: int
     queue: int  # messages waiting to be written
     recovered_files: int = 0  # torn files of a killed recorder made whole by this one
+    queue_dropped: int = 0  # messages lost because the queue was full (raw loss: a problem)
+    viewer_shed: int = 0  # samples left off the viewer channels (by their rate, or load)
 
 
 # The health message of each service: `keys.health(site, <service>, instance)` carries one.

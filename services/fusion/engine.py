@@ -547,6 +547,7 @@ class FusionEngine:
         chunks: list[Any] = []
         n_held: list[int] = []
         n_new: list[int] = []
+        next_seq: list[int] = []
         in_block: list[Route] = []
         for r, parts in inbox.items():
             st = r.stream
@@ -571,10 +572,11 @@ class FusionEngine:
                 n = sum(p[2] for p in parts)
             n_held.append(held._held_n)
             n_new.append(n)
+            next_seq.append(held.next_seq)
             in_block.append(r)
         if not in_block:
             return None, in_block
-        return PassBlock(chunks, n_held, n_new, window_us=self._window_us), in_block
+        return PassBlock(chunks, n_held, n_new, next_seq, window_us=self._window_us), in_block
 
     def _drop_nonfinite(self, inbox: dict[Route, list[tuple[BatchKind, Any, int]]]) -> None:
         """Remove the records with a non-finite value from the inbox's parts; count them."""
@@ -1117,7 +1119,7 @@ class FusionEngine:
         out, self.outbox = self.outbox, []
         return out
 
-    def health(self, now_ns: int) -> FusionHealth:
+    def health(self, now_ns: int, *, queue_dropped: int = 0) -> FusionHealth:
         c = self.bank.counters()
         return FusionHealth(
             site=self.site,
@@ -1133,4 +1135,5 @@ class FusionEngine:
             decode_errors=self.decode_errors,
             nonfinite=self.nonfinite,
             sensors=len(self.bank.streams),
+            queue_dropped=queue_dropped,
         )

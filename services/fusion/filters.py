@@ -83,6 +83,17 @@ def estimate_period(
 
 
 _EMPTY_IMU = IMU.empty(0)
+_SEQ_MASK = (1 << 32) - 1  # record counters wrap at 2^32
+
+
+def consecutive_run(seq: np.ndarray, first: int) -> int:
+    """How many leading samples have consecutive record counters (mod 2^32), the first equal to
+    `first` (-1: any first). seq: (N,) uint32."""
+    if not len(seq) or (first >= 0 and int(seq[0]) != first):
+        return 0
+    s = seq.astype(np.int64)
+    bad = np.flatnonzero((s[1:] - s[:-1]) & _SEQ_MASK != 1)
+    return int(bad[0]) + 1 if len(bad) else len(s)
 
 
 @dataclass
@@ -213,9 +224,18 @@ class ReorderBuffer:
         self.reboots += 1
         return [*out, Released(_EMPTY_IMU, reset=True)]
 
+    @property
+    def next_seq(self) -> int:
+        """The record counter that continues the stream (-1: none released yet)."""
+        return -1 if self._last_seq is None else (self._last_seq + 1) & _SEQ_MASK
+
     def _release_upto(self, merged: np.ndarray, mt: list[int]) -> list[Released]:
-        """Release the samples older than newest - window; hold the rest."""
+        """Release the samples older than newest - window, and the run of consecutive record
+        counters that continues the stream (nothing is missing before them, so waiting could
+        sort nothing in); hold the rest."""
         n_out = len(mt) if self.window_us == 0 else bisect.bisect_right(mt, mt[-1] - self.window_us)
+        if n_out < len(mt):
+            n_out = max(n_out, consecutive_run(merged["seq"], self.next_seq))
         held = len(mt) - n_out
         self.hold(merged[n_out:], held, mt[-1] if held else None)
         if n_out == 0:
@@ -290,7 +310,13 @@ class PassBlock:
     """
 
     def __init__(
-        self, chunks: list[Any], n_held: list[int], n_new: list[int], *, window_us: int
+        self,
+        chunks: list[Any],
+        n_held: list[int],
+        n_new: list[int],
+        next_seq: list[int],
+        *,
+        window_us: int,
     ) -> None:
         self.raw = memoryview(b"".join(chunks))
         self.rec = rec = np.frombuffer(self.raw, dtype=IMU.dtype)
@@ -321,9 +347,17 @@ class PassBlock:
             y[np.repeat(np.tile(np.array([True, False]), len(st)), runs)] = _I64_MAX
         ymin = np.minimum.reduceat(y, st)
         hit = np.flatnonzero(y == np.repeat(ymin, sizes))
-        # Reorder window: rows at or before newest - window go out.
+        # Reorder window: rows at or before newest - window go out, and (as in
+        # ReorderBuffer._release_upto) the leading run of consecutive record counters.
         if window_us > 0:
             n_rel = np.add.reduceat(t <= np.repeat(t[last] - window_us, sizes), st)
+            s64 = seq.astype(np.int64)
+            step = np.empty(len(t), dtype=bool)
+            step[1:] = (s64[1:] - s64[:-1]) & _SEQ_MASK == 1
+            ns = np.asarray(next_seq, dtype=np.int64)
+            step[st] = (ns < 0) | (s64[st] == ns)
+            first_bad = np.minimum.reduceat(np.where(step, _I64_MAX, np.arange(len(t))), st)
+            n_rel = np.maximum(n_rel, np.minimum(first_bad, en) - st)
         else:
             n_rel = sizes
         i1 = st + np.maximum(n_rel - 1, 0)

@@ -76,6 +76,7 @@ class FusionEdge:
         self._config_digest = state.file_digest(settings.config)  # before anything reads it
         self.engine = FusionEngine(initial_config(settings, digest=self._config_digest), settings)
         self.q: queue.SimpleQueue = queue.SimpleQueue()
+        self.queue_dropped = 0  # bundles refused because the queue was full
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._bed_decls: dict[str, list[Any]] = {}  # bed -> calibrate queryable, command sub
         self._cal_bytes: dict[str, tuple[Any, bytes]] = {}  # bed -> (calibration, its JSON)
@@ -108,6 +109,9 @@ class FusionEdge:
             ]
 
     def _on_data(self, sample: zenoh.Sample) -> None:
+        if self.q.qsize() >= self.settings.max_queue:  # bounded; counted, a problem in status
+            self.queue_dropped += 1
+            return
         self.q.put(("data", sample.payload.to_bytes(), time.time_ns()))
 
     # --- handling ----------------------------------------------------------------------------
@@ -239,7 +243,7 @@ class FusionEdge:
                     log.warning("cannot save calibration state in %s: %s", d, err)
 
     def report(self) -> None:
-        h = self.engine.health(time.time_ns())
+        h = self.engine.health(time.time_ns(), queue_dropped=self.queue_dropped)
         self.put(keys.health(self.site, "fusion", self.settings.instance), h.to_bytes())
 
     def close(self) -> None:

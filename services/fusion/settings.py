@@ -21,6 +21,7 @@ class FusionSettings(ShardedSettings):
     reorder_window_s: float = Field(0.05, ge=0)  # late samples within this are sorted in
     # Inboxes are processed this often; under load a pass takes longer and batches grow.
     process_interval_s: float = Field(0.02, gt=0)
+    max_queue: int = Field(20_000, ge=100)  # input messages waiting at most (more: lost)
     stale_flush_s: float = Field(0.25, gt=0)  # a sensor silent this long: release its buffer
     # Load sharing (`workers`, `worker`): beds split by schemas.settings.worker_of.
     # --- clock ---------------------------------------------------------------------------------

@@ -28,7 +28,14 @@ class IngestStats:
         self.oversize_datagrams += parsed.oversize_datagrams
 
     def report(
-        self, *, site: str, instance: str, t_ns: int, uptime_s: float, trackers: TrackerSet
+        self,
+        *,
+        site: str,
+        instance: str,
+        t_ns: int,
+        uptime_s: float,
+        trackers: TrackerSet,
+        rx_dropped: int = 0,
     ) -> IngestHealth:
         return IngestHealth(
             site=site,
@@ -40,6 +47,7 @@ class IngestStats:
             rejected=dict(sorted(self.rejected.items())),
             oversize_datagrams=self.oversize_datagrams,
             publish_errors=self.publish_errors,
+            rx_dropped=rx_dropped,
             sensors=trackers.counters(),
         )
 
@@ -78,3 +86,18 @@ class RejectLog:
             out.append(f"rejected {n} record(s) [{reason}]{since}, e.g. from {source}: {text!r}")
             self._last[reason] = now_s
         return out
+
+
+def socket_drops(inode: int, *, table: str = "/proc/net/udp") -> int:
+    """The kernel's count of datagrams dropped on the UDP socket with this inode (its receive
+    buffer was full), from `table` (Linux); -1 if the table does not list it."""
+    try:
+        with open(table, encoding="ascii") as f:
+            next(f)  # header
+            for line in f:
+                cols = line.split()
+                if len(cols) >= 13 and cols[9] == str(inode):
+                    return int(cols[-1])
+    except (OSError, ValueError, StopIteration):
+        pass
+    return -1

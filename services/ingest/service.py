@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import select
 import socket
 import threading
@@ -15,7 +16,7 @@ from schemas import keys
 from schemas.bundles import BundleWriter
 from schemas.messages import UnitStatus
 from services.ingest.batcher import Batcher, DrainPolicy
-from services.ingest.health import IngestStats, RejectLog
+from services.ingest.health import IngestStats, RejectLog, socket_drops
 from services.ingest.protocol import IngestError, parse_datagrams
 from services.ingest.settings import IngestSettings
 from services.ingest.tracker import TrackerSet
@@ -46,7 +47,7 @@ def open_socket(settings: IngestSettings) -> tuple[socket.socket, int]:
 class Ingest:
     """Receive state of one process: trackers, statistics, cached publishers."""
 
-    def __init__(self, session: zenoh.Session, settings: IngestSettings) -> None:
+    def __init__(self, session: zenoh.Session, settings: IngestSettings, *, inode: int = 0) -> None:
         self.session, self.settings, self.site = session, settings, settings.site
         self.policy = DrainPolicy(flush_ms=settings.flush_ms, max_datagrams=settings.max_drain)
         self.trackers = TrackerSet(window=settings.window, max_sensors=settings.max_sensors)
@@ -60,6 +61,9 @@ class Ingest:
         )
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._data_key = keys.data(self.site, "raw", settings.instance)
+        self.inode = inode  # of the UDP socket, for the kernel's drop counter (0: none)
+        self._drops_base = socket_drops(inode) if inode else -1
+        self._drops_logged = 0
         self.started = time.monotonic()
 
     def put(self, key: str, payload: bytes) -> None:
@@ -128,12 +132,20 @@ class Ingest:
         """Publish the health message and the rejection log lines that are due."""
         for line in self.rejects.lines(now):
             log.warning(line)
+        dropped = socket_drops(self.inode) - self._drops_base if self._drops_base >= 0 else -1
+        if dropped > self._drops_logged:
+            log.warning(
+                "the host dropped %d datagrams: ingest cannot keep up (too much load, or too "
+                "few cores for this clinic)", dropped - self._drops_logged,
+            )  # fmt: skip
+            self._drops_logged = dropped
         health = self.stats.report(
             site=self.site,
             instance=self.settings.instance,
             t_ns=time.time_ns(),
             uptime_s=now - self.started,
             trackers=self.trackers,
+            rx_dropped=dropped,
         )
         self.put(keys.health(self.site, "ingest", self.settings.instance), health.to_bytes())
 
@@ -154,7 +166,7 @@ def main(conf: zenoh.Config, settings: IngestSettings, *, stop: threading.Event)
         )
     period = settings.health_period_s
     with contextlib.closing(sock), zenoh.open(conf) as session:
-        ingest = Ingest(session, settings)
+        ingest = Ingest(session, settings, inode=os.fstat(sock.fileno()).st_ino)
         print(
             f"ingest: listening on udp {host}:{port} (SO_RCVBUF {rcvbuf} bytes), "
             f"site {settings.site}",

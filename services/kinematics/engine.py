@@ -43,6 +43,8 @@ class Engine:
         self.beds: dict[str, BedKinematics] = {}
         self.decode_errors = 0
         self.invalid = 0
+        self.queue_dropped = 0  # the edge's count of input it could not queue
+        self.analytics_shed = 0
         self._open: set[str] = set()  # beds with data since their last summary
         self._dirty: set[str] = set()  # beds with samples since the last live analytics
         self._next = {"analytics": 0, "health": 0}
@@ -133,15 +135,19 @@ class Engine:
         return []
 
     # --- periodic --------------------------------------------------------------------------
-    def tick(self, *, now_ns: int) -> Out:
-        """Timeouts, live analytics, functional calibration, idle sessions and health."""
+    def tick(self, *, now_ns: int, behind: bool = False) -> Out:
+        """Timeouts, live analytics, functional calibration, idle sessions and health.
+        `behind`: the input queue is backing up, so live analytics wait (counted as shed)."""
         s = self.settings
         out = self.process(now_ns=now_ns)
         out += self._functional(now_ns=now_ns)
         if now_ns >= self._next["analytics"]:
             self._next["analytics"] = now_ns + int(s.analytics_period_s * 1e9)
-            for bed in sorted(self._dirty):
-                out += self._analytics(bed)
+            if behind:
+                self.analytics_shed += len(self._dirty)
+            else:
+                for bed in sorted(self._dirty):
+                    out += self._analytics(bed)
             self._dirty.clear()
         idle_ns = int(s.idle_summary_s * 1e9)
         for bed in sorted(self._open):
@@ -178,6 +184,8 @@ class Engine:
             stale_skipped=sum(b.stale_skipped for b in beds),
             decode_errors=self.decode_errors,
             invalid=self.invalid,
+            queue_dropped=self.queue_dropped,
+            analytics_shed=self.analytics_shed,
         ).to_bytes()
 
     # --- outputs ---------------------------------------------------------------------------

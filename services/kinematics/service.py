@@ -36,8 +36,16 @@ def main(
     engine = Engine(settings)
     inbox: queue.SimpleQueue = queue.SimpleQueue()
 
+    dropped = [0]
+
     def enqueue(kind: str):
-        return lambda s: inbox.put((kind, str(s.key_expr), s.payload.to_bytes()))
+        def put(s) -> None:
+            if inbox.qsize() >= settings.max_queue:  # bounded; counted, a problem in status
+                dropped[0] += 1
+                return
+            inbox.put((kind, str(s.key_expr), s.payload.to_bytes()))
+
+        return put
 
     with zenoh.open(conf) as session:
         subs = [
@@ -85,7 +93,8 @@ def main(
                 put(engine.on_command(key, payload, now_ns=now))
             if time.monotonic() >= next_tick:
                 next_tick = time.monotonic() + TICK_S
-                put(engine.tick(now_ns=now))
+                engine.queue_dropped = dropped[0]
+                put(engine.tick(now_ns=now, behind=inbox.qsize() > settings.shed_analytics_above))
         for sub in subs:
             sub.undeclare()
     return 0

@@ -26,5 +26,9 @@ class KinematicsSettings(ShardedSettings):
     analytics_period_s: float = Field(1.0, gt=0)  # live Analytics per joint this often
     idle_summary_s: float = Field(10.0, gt=0)  # no data this long ends the session (summary)
     health_interval_s: float = Field(1.0, gt=0)
+    # --- load: input messages waiting at most (more are lost, counted), and the backlog above
+    # which live analytics (derived) are skipped until the joint angles have caught up.
+    max_queue: int = Field(20_000, ge=100)
+    shed_analytics_above: int = Field(200, ge=1)
     # --- which beds: a list (empty = all), and/or a share of `workers` by a stable hash ------
     beds: EnvList = []  # plus `workers`/`worker` (ShardedSettings)

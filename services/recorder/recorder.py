@@ -22,12 +22,14 @@ from schemas import bundles, keys
 from schemas.batches import (
     DEVICE_EULER,
     DEVICE_QUAT,
+    HEADER_SIZE,
     IMU,
     JOINT,
     ORIENTATION,
     SEGMENT,
     BatchKind,
     decode,
+    header,
 )
 from schemas.config import ClinicConfig
 from schemas.errors import BatchDecodeError, MessageDecodeError
@@ -70,6 +72,7 @@ _TOPICS: dict[str, Callable[[str, bundles.Stream], str]] = {
     "segment": lambda site, s: keys.bed_segment(site, s.owner, s.name),
     "joint": lambda site, s: keys.bed_joint(site, s.owner, s.name),
 }
+_HELD_BLOCK = 65_536  # samples held per session before the batches are written anyway
 _VIEWER_BLOCK = 4096  # samples pending before the viewer channels are derived anyway
 
 _UNIT_BATCHES = {"imu": IMU, "quat": DEVICE_QUAT, "euler": DEVICE_EULER, "orientation": ORIENTATION}
@@ -173,6 +176,17 @@ class TopicStats:
     last_ns: int = 0
 
 
+@dataclass(slots=True)
+class HeldBatch:
+    """Samples of one topic waiting to be written as one batch message."""
+
+    kind: BatchKind
+    log_time: int  # ns, of the first sample
+    publish_time: int  # ns, receive time of the first part
+    parts: list[bytes] = field(default_factory=list)  # records (batch payloads less headers)
+    n: int = 0
+
+
 @dataclass
 class Session:
     """One open bed session: its writer and what the summary needs."""
@@ -196,6 +210,10 @@ class Session:
     trigger: str = ""  # what opened the session: "data" or "command"
     pending: dict[str, tuple[Route, list, list]] = field(default_factory=dict)  # viewer blocks
     pending_n: int = 0
+    held: dict[str, HeldBatch] = field(default_factory=dict)  # lossless batches, per topic
+    held_n: int = 0
+    last_held_flush: float = 0.0  # monotonic s
+    viewer_next: dict[str, int] = field(default_factory=dict)  # topic -> next t_ns bucket
     dropped: int = 0  # messages not written because the file failed
 
     @property
@@ -236,6 +254,10 @@ class Recorder:
         self.received = 0
         self.unrouted = 0
         self.decode_errors = 0
+        self.viewer_shed = 0  # samples left off the viewer channels (rate, or load)
+        self.shed_viewer = False  # set by the edge while it is behind
+        rate = settings.viewer_rate_hz
+        self._viewer_period_ns = int(1e9 / rate) if rate else 0
         self.errors: list[str] = []
         self.closed_files: list[tuple[Path, int, str]] = []  # path, messages, reason
         self.failed_files: list[Path] = []  # files that hit a write error (partial content)
@@ -261,7 +283,7 @@ class Recorder:
         `bed_joint`), exactly as if it had come alone."""
         self.received += 1
         try:
-            streams = bundles.decode(payload)
+            streams = list(bundles.iter_raw(payload))
         except BatchDecodeError as err:
             self.decode_errors += 1
             if self.decode_errors <= 10 or self.decode_errors % 1000 == 0:
@@ -281,7 +303,8 @@ class Recorder:
             if not r.beds:
                 self.unrouted += 1
             elif r.what == "batch" and r.kind is st.kind:
-                self._batch_of(key, r, st.batch(), st.samples, recv_ns)
+                arr = np.frombuffer(st.records, dtype=st.kind.dtype, count=st.n)
+                self._batch_of(key, r, st.records, arr, recv_ns)
             else:
                 self.decode_errors += 1  # a stream of a kind its topic does not carry
 
@@ -308,9 +331,10 @@ class Recorder:
             if self.decode_errors <= 10 or self.decode_errors % 1000 == 0:
                 log.warning("not recorded: invalid batch on %s: %s", key, err)
             return
-        self._batch_of(key, r, payload, arr, recv_ns)
+        self._batch_of(key, r, payload[HEADER_SIZE:], arr, recv_ns)
 
-    def _batch_of(self, key: str, r: Route, payload: bytes, arr: np.ndarray, recv_ns: int) -> None:
+    def _batch_of(self, key: str, r: Route, records: bytes, arr: np.ndarray, recv_ns: int) -> None:
+        """`arr` (N,) of `r.kind`, `records` its packed bytes."""
         log_time = int(arr[r.time_field][0]) if len(arr) else recv_ns
         now = self._mono()
         for bed in r.beds:
@@ -322,7 +346,7 @@ class Recorder:
                 self._trigger_ns = None
             s = self.sessions.get(bed)
             if s is not None:
-                self._write_batch(s, key, r, payload, arr, log_time, recv_ns)
+                self._write_batch(s, key, r, records, arr, log_time, recv_ns)
 
     def _json(self, key: str, r: Route, payload: bytes, recv_ns: int) -> None:
         msg: Message | None = None
@@ -383,7 +407,7 @@ class Recorder:
         s: Session,
         key: str,
         r: Route,
-        payload: bytes,
+        records: bytes,
         arr: np.ndarray,
         log_time: int,
         recv_ns: int,
@@ -398,16 +422,37 @@ class Recorder:
         if not s.ok:
             s.dropped += 1
             return
-        w = s.writer
+        # Held and written as one message per topic every `batch_period_s`: a batch per
+        # stream and pass would be one MCAP message per sample at clinic scale.
+        h = s.held.get(key)
+        if h is None:
+            h = s.held[key] = HeldBatch(kind=r.kind, log_time=log_time, publish_time=recv_ns)
+        h.parts.append(records)
+        h.n += len(arr)
+        s.held_n += len(arr)
         try:
-            cid = s.channels.get(key)
-            if cid is None:
-                cid = s.channels[key] = w.batch_channel(key, r.kind)
-            w.write(key, cid, log_time=log_time, publish_time=recv_ns, data=payload)
+            if s.held_n >= _HELD_BLOCK:
+                self._flush_held(s)
             if s.viewer and r.viewer and len(arr):
-                self._queue_viewer(s, r, arr, recv_ns)
+                if self.shed_viewer:
+                    self.viewer_shed += len(arr)
+                else:
+                    self._queue_viewer(s, r, arr, recv_ns)
         except SessionWriteError as err:
             self._failed(s, err)
+
+    def _flush_held(self, s: Session) -> None:
+        """Write every held batch, one message per topic (raises SessionWriteError)."""
+        held, s.held, s.held_n = s.held, {}, 0
+        if not s.ok:
+            return
+        w = s.writer
+        for key, h in held.items():
+            cid = s.channels.get(key)
+            if cid is None:
+                cid = s.channels[key] = w.batch_channel(key, h.kind)
+            data = header(h.kind, h.n) + b"".join(h.parts)
+            w.write(key, cid, log_time=h.log_time, publish_time=h.publish_time, data=data)
 
     def _queue_viewer(self, s: Session, r: Route, arr: np.ndarray, recv_ns: int) -> None:
         """Viewer messages are derived in blocks (one numpy pass per topic for many batches);
@@ -421,17 +466,36 @@ class Recorder:
         if s.pending_n >= _VIEWER_BLOCK:
             self._flush_viewer(s)
 
+    def _flush_all(self, s: Session) -> None:
+        """Everything held of a session into its file (before a chunk closes, or the file)."""
+        try:
+            self._flush_held(s)
+        except SessionWriteError as err:
+            self._failed(s, err)
+        self._flush_viewer(s)
+
     def _flush_viewer(self, s: Session) -> None:
         if not s.pending or not s.ok:
             s.pending.clear()
             s.pending_n = 0
             return
         pending, s.pending, s.pending_n = s.pending, {}, 0
+        period = self._viewer_period_ns
         try:
             segs = {}
-            for r, arrs, recvs in pending.values():
+            for key, (r, arrs, recvs) in pending.items():
                 arr = _concat(arrs)
                 recv = np.concatenate(recvs) if len(recvs) > 1 else recvs[0]
+                if period:  # derived data first to go: at most viewer_rate_hz per channel
+                    t = arr["t_host_ns"] if r.viewer == "imu" else arr["t_ns"]
+                    keep, s.viewer_next[key] = vc.rate_mask(
+                        t, period_ns=period, last_bucket=s.viewer_next.get(key, -1)
+                    )
+                    if not keep.all():
+                        self.viewer_shed += int((~keep).sum())
+                        arr, recv = arr[keep], recv[keep]
+                    if not len(arr):
+                        continue
                 if r.viewer == "segment":
                     segs[r.name] = (arr, recv)
                 else:
@@ -671,7 +735,7 @@ class Recorder:
         w = s.writer
         if w is None:
             return
-        self._flush_viewer(s)
+        self._flush_all(s)
         if w.failed:
             with contextlib.suppress(SessionWriteError):
                 w.close()
@@ -714,8 +778,11 @@ class Recorder:
     # --- time ----------------------------------------------------------------------------------
     def tick(self) -> None:
         """Flush chunks older than the chunk period; end idle and stopped sessions."""
+        now = self._mono()
         for s in list(self.sessions.values()):
-            self._flush_viewer(s)
+            if now - s.last_held_flush >= self.settings.batch_period_s:
+                s.last_held_flush = now
+                self._flush_all(s)
             if s.ok:
                 try:
                     s.writer.maybe_flush()

@@ -69,7 +69,7 @@ def _dispatch(rec: Recorder, key: str, payload: bytes, recv_ns: int) -> None:
 
 
 def _health(
-    rec: Recorder, settings: RecorderSettings, queued: int, recovered: int
+    rec: Recorder, settings: RecorderSettings, queued: int, recovered: int, dropped: int
 ) -> RecorderHealth:
     return RecorderHealth(
         site=settings.site,
@@ -83,6 +83,8 @@ def _health(
         write_errors=len(rec.errors),
         queue=queued,
         recovered_files=recovered,
+        queue_dropped=dropped,
+        viewer_shed=rec.viewer_shed,
     )
 
 
@@ -98,9 +100,16 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
 
     closing = threading.Event()  # set on the way out: what arrives after is not drained
 
+    dropped = [0]  # messages refused because the queue was full (raw loss)
+    limit = settings.max_queue
+
     def on_sample(sample) -> None:
-        if not closing.is_set():
-            queue.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        if closing.is_set():
+            return
+        if len(queue) >= limit:  # bounded: a stalled disk must not exhaust memory
+            dropped[0] += 1
+            return
+        queue.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 
     with zenoh.open(conf) as session:
         sub = session.declare_subscriber(keys.site_all(settings.site), on_sample)
@@ -148,6 +157,8 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
         health_key = keys.health(settings.site, "recorder", settings.instance)
         while not stop.is_set():
             n = min(len(queue), _DRAIN)  # bounded, so chunks still close on time under load
+            # Behind: the derived viewer channels give way first, the lossless ones go on.
+            rec.shed_viewer = len(queue) > settings.shed_viewer_above
             for _ in range(n):
                 _dispatch(rec, *queue.popleft())
             if not pending.empty():
@@ -161,7 +172,7 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
                 last_tick = now
             if now - last_health >= _HEALTH_S:
                 last_health = now
-                health = _health(rec, settings, len(queue), len(recovered))
+                health = _health(rec, settings, len(queue), len(recovered), dropped[0])
                 rec.publish(health_key, health.to_bytes())
             if not n:
                 stop.wait(0.005)

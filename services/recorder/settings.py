@@ -25,8 +25,10 @@ class RecorderSettings(ServiceSettings):
     idle_timeout_s: Annotated[float, Field(gt=0)] = 10.0
     # After a stop command, wait this long for kinematics' session summary (s).
     summary_grace_s: Annotated[float, Field(ge=0, le=30)] = 2.0
-    # Close the open chunk at least this often (s): the most a kill -9 can lose.
+    # Close the open chunk at least this often (s): the most a kill -9 can lose, with
+    # batch_period_s: a stream's samples are written as one message this often (s).
     chunk_period_s: Annotated[float, Field(gt=0, le=1.0)] = 0.5
+    batch_period_s: Annotated[float, Field(ge=0, le=0.5)] = 0.2
     compression: Literal["zstd", "lz4", "none"] = "zstd"
     # Recover torn files (a recorder killed mid-session) in the beds' directories once they
     # have not changed for this long and no recorder holds them (s; 0: never).
@@ -36,6 +38,13 @@ class RecorderSettings(ServiceSettings):
     fsync: bool = False
     # Write the Foxglove/rerun viewer channels (FrameTransform, JointState, Imu).
     viewer_channels: bool = True
+    # Messages waiting to be written at most (more are lost, counted: a problem in status),
+    # and the backlog above which the viewer channels are not derived (counted as shed).
+    max_queue: Annotated[int, Field(ge=100)] = 50_000
+    shed_viewer_above: Annotated[int, Field(ge=1)] = 500
+    # At most this many samples a second per viewer channel (0: every sample): derived data,
+    # so it is what gives way first under load; the lossless channels keep every sample.
+    viewer_rate_hz: Annotated[float, Field(ge=0, le=1000)] = 30.0
     # Keep one raw sample in N on the Imu/MagneticField viewer channels (the lossless
     # channels always keep every sample).
     imu_viewer_decimation: Annotated[int, Field(ge=1, le=1000)] = 1

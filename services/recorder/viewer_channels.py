@@ -493,3 +493,13 @@ def decimate_mask(n: int, *, start: int, every: int) -> np.ndarray:
     if every <= 1:
         return np.ones(n, dtype=bool)
     return (start + np.arange(n)) % every == 0
+
+
+def rate_mask(t_ns: np.ndarray, *, period_ns: int, last_bucket: int) -> tuple[np.ndarray, int]:
+    """Keep the first sample of each `period_ns` time bucket (t_ns (N,) ns) that is newer than
+    every bucket kept before (`last_bucket`, -1 at first); returns the mask and the newest
+    bucket. Buckets of the session clock, so every segment of a bed keeps the same instants."""
+    b = np.asarray(t_ns, dtype=np.int64) // period_ns
+    before = np.maximum.accumulate(np.concatenate([[last_bucket], b]))[:-1]
+    keep = b > before
+    return keep, int(max(last_bucket, int(b.max()) if len(b) else last_bucket))

@@ -37,6 +37,11 @@ def _line(service: str, h: Message) -> tuple[str, list[str], list[str]]:
         )
         if h.publish_errors:
             problems.append(f"ingest {h.instance}: {h.publish_errors} publish errors")
+        if h.rx_dropped > 0:  # raw data lost on this host: the recordings have holes
+            problems.append(
+                f"ingest {h.instance}: the host dropped {h.rx_dropped} datagrams before ingest "
+                "read them (overloaded: fewer beds per host, or more cores)"
+            )
         if rejected:
             top = max(h.rejected, key=h.rejected.__getitem__)
             warnings.append(f"ingest {h.instance}: {rejected} records rejected (mostly {top})")
@@ -50,6 +55,10 @@ def _line(service: str, h: Message) -> tuple[str, list[str], list[str]]:
                 f"fusion {h.instance}: {h.unassigned} samples from units no bed claims: "
                 + ", ".join(h.unassigned_units)
             )
+        if h.queue_dropped:
+            problems.append(
+                f"fusion {h.instance}: {h.queue_dropped} input messages lost (overloaded)"
+            )
         if h.nonfinite or h.decode_errors:
             warnings.append(
                 f"fusion {h.instance}: {h.decode_errors} undecodable messages, {h.nonfinite} "
@@ -57,6 +66,10 @@ def _line(service: str, h: Message) -> tuple[str, list[str], list[str]]:
             )
     elif isinstance(h, KinematicsHealth):
         text = f"{h.segments_in} segment samples in, {h.angles_out} angles out"
+        if h.queue_dropped:
+            problems.append(
+                f"kinematics {h.instance}: {h.queue_dropped} input messages lost (overloaded)"
+            )
         if h.decode_errors or h.invalid:
             warnings.append(
                 f"kinematics {h.instance}: {h.decode_errors} undecodable messages, "
@@ -69,6 +82,10 @@ def _line(service: str, h: Message) -> tuple[str, list[str], list[str]]:
         )
         if h.write_errors:
             problems.append(f"recorder {h.instance}: {h.write_errors} write errors")
+        if h.queue_dropped:
+            problems.append(
+                f"recorder {h.instance}: {h.queue_dropped} messages lost unrecorded (overloaded)"
+            )
         if h.queue > RECORDER_BACKLOG:
             problems.append(f"recorder {h.instance}: {h.queue} messages waiting (disk too slow?)")
         if h.recovered_files:

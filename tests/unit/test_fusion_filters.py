@@ -75,14 +75,19 @@ def test_reorder_buffer_sorts_late_samples_in_and_drops_later_ones() -> None:
     got = np.concatenate(released)["t_us"]
     assert np.array_equal(got, x["t_us"][:20])
     assert rb.late_dropped == 0
+    # Consecutive record counters continue the stream: released at once, nothing held.
+    (r,) = rb.push(x[20:25])
+    assert np.array_equal(r.samples["t_us"], x["t_us"][20:25]) and rb.pending == 0
     # A sample older than what went out already is dropped and counted.
-    rb.push(x[20:25])
     assert rb.push(x[2:3]) == []
     assert rb.late_dropped == 1
-    rb.push(x[24:25])  # duplicate of a held sample
-    out = np.concatenate([r.samples for r in rb.flush()])["t_us"]
-    assert np.array_equal(out, x["t_us"][22:25])  # 20, 21 went out when 24 arrived
+    # After a hole (26 missing) samples wait for the window, so 26 can still sort in ...
+    assert rb.push(x[27:29]) == [] and rb.pending == 2
+    rb.push(x[28:29])  # duplicate of a held sample
     assert rb.duplicates == 1
+    # ... and when it comes, the run is consecutive again: all of it goes on at once.
+    out = np.concatenate([r.samples for r in rb.push(x[25:27])])["t_us"]
+    assert np.array_equal(out, x["t_us"][25:29]) and rb.pending == 0
 
 
 def test_reorder_buffer_detects_reboots_by_time_and_by_seq() -> None:
