@@ -86,7 +86,7 @@ def test_writer_leaves_out_empty_streams_and_converts_dtypes() -> None:
     for n in SEGMENT.dtype.names:
         other[n] = x[n]
     w.add(SEGMENT, "b", "thorax", other)
-    ((s,),) = [decode(w.finish())]
+    (s,) = decode(w.finish())
     assert (s.owner, s.name) == ("b", "thorax") and s.samples.tobytes() == x.tobytes()
     with pytest.raises(ValueError, match="need"):
         BundleWriter().add_records(IMU, "u1", "0", b"\0" * (IMU.dtype.itemsize - 1), 1)

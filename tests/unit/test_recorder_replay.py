@@ -74,3 +74,40 @@ def test_progress_bar():
     assert bar.startswith("[#####...............]  25%")
     assert "1.2/5.0 s" in bar and "50/200 msgs" in bar
     assert progress_bar(0, 0, elapsed_s=0, span_s=0).startswith("[" + "#" * 30 + "] 100%")
+
+
+def test_to_wire_sends_a_recorded_batch_as_a_one_stream_bundle_on_its_data_key():
+    from schemas import bundles
+    from schemas.batches import DEVICE_EULER, DEVICE_QUAT, IMU, JOINT, SEGMENT, encode
+    from schemas.errors import BatchDecodeError
+    from services.recorder.replay_core import to_wire
+
+    rng = np.random.default_rng(1)
+    cases = [
+        (keys.unit_imu(S, "u1", 0), IMU, "raw", "u1", "0"),
+        (keys.unit_device_quat(S, "u1", 2), DEVICE_QUAT, "raw", "u1", "2"),
+        (keys.unit_device_euler(S, "u2", 3), DEVICE_EULER, "raw", "u2", "3"),
+        (
+            keys.bed_segment(S, "bed-1", "right_forearm"),
+            SEGMENT,
+            "segment",
+            "bed-1",
+            "right_forearm",
+        ),
+    ]
+    for topic, kind, stage, owner, name in cases:
+        x = kind.empty(5)
+        x.view(np.uint8)[:] = rng.integers(0, 256, size=x.nbytes, dtype=np.uint8)
+        key, payload = to_wire(topic, encode(kind, x))
+        assert key == keys.data(S, stage, "replay")
+        (s,) = bundles.decode(payload)
+        assert (s.kind, s.owner, s.name) == (kind, owner, name)
+        assert s.samples.tobytes() == x.tobytes()
+    # JSON goes back as recorded, on its own key; so does what nobody replays as a bundle.
+    status = b'{"site": "clinic-a"}'
+    assert to_wire(keys.unit_status(S, "u1"), status) == (keys.unit_status(S, "u1"), status)
+    joint = encode(JOINT, JOINT.empty(2))
+    k = keys.bed_joint(S, "bed-1", "right_elbow")
+    assert to_wire(k, joint) == (k, joint)
+    with pytest.raises(BatchDecodeError):
+        to_wire(keys.unit_imu(S, "u1", 0), encode(IMU, IMU.empty(2))[:-1])
