@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from schemas import keys
-from schemas.batches import decode
 from schemas.messages import IngestHealth, UnitStatus, from_bytes
+from tests.bundles_support import per_stream
 from tests.conftest import ROOT, free_port, kinestream, service_env, stop, wait_for
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
@@ -29,11 +29,13 @@ SEQ_MOD = 2**32
 
 
 class Collector:
-    """Every sample of the site, by key, in arrival order."""
+    """Every sample of the site, by stream (its per-stream topic), in arrival order."""
 
     def __init__(self, session) -> None:
         self.lock = threading.Lock()
         self.batches: dict[str, list[np.ndarray]] = defaultdict(list)
+        self.bundles: dict[str, list[int]] = defaultdict(list)  # data key -> streams per bundle
+        self.other: list[str] = []  # keys that are none of the above
         self.status: list[UnitStatus] = []
         self.health: list[IngestHealth] = []
         self.sub = session.declare_subscriber(keys.site_all(SITE), self._on)
@@ -46,8 +48,13 @@ class Collector:
                 self.health.append(from_bytes(IngestHealth, payload))
             elif leaf == "status":
                 self.status.append(from_bytes(UnitStatus, payload))
+            elif "/data/" in key:  # one bundle per drain: every stream of it
+                streams = per_stream(key, payload)
+                self.bundles[key].append(len(streams))
+                for topic, arr in streams:
+                    self.batches[topic].append(arr.copy())
             else:
-                self.batches[key].append(decode(payload)[1].copy())
+                self.other.append(key)
 
     def samples(self, key: str) -> np.ndarray:
         with self.lock:
@@ -153,6 +160,10 @@ def test_known_records_arrive_exactly_in_si(ingest) -> None:
     time.sleep(0.3)  # nothing more may come
     assert col.count() == n_samples
     assert set(col.batches) == set(expected)
+    # All of it in bundles on ingest's one data key; a drain's streams share a bundle.
+    assert list(col.bundles) == [keys.data(SITE, "raw", "0")] and col.other == []
+    sizes = col.bundles[keys.data(SITE, "raw", "0")]
+    assert max(sizes) >= 2 and len(sizes) < sum(sizes)  # fewer messages than streams
     for key, e in expected.items():
         got = col.samples(key)
         assert got["seq"].tolist() == e["seq"], key
