@@ -40,7 +40,8 @@ function deg(v) {
 }
 function ago(s) {
   if (s === null || s === undefined) return "never";
-  if (s < 1) return "now";
+  if (s < 0.3) return "now";
+  if (s < 10) return `${s.toFixed(1)} s ago`;
   if (s < 90) return `${s.toFixed(0)} s ago`;
   return `${(s / 60).toFixed(0)} min ago`;
 }
@@ -235,6 +236,7 @@ function overview() {
         }
         ac.label.textContent = `${a.label} (+ = ${a.positive})`;
         ac.value.textContent = deg(a.deg);
+        ac.value.classList.toggle("old", b.status === "alarm");
         drawTrace(ac.canvas, traces[b.id] && traces[b.id][a.column], frame.t_ms, OVERVIEW_TRACE_S);
       }
       const facts = [];
@@ -326,6 +328,7 @@ function bedPage(id) {
     panel.className = `panel ${b.status === "alarm" ? "alarm" : ""}`;
     stateBox.textContent = stateLabel(b.state) + (b.state === "recording" && b.session_id ? ` · ${b.session_id}` : "");
     stateBox.className = `state ${b.state}`;
+    stateBox.dataset.session = b.state === "recording" && b.session_id ? b.session_id : "";
     if (!patientSet) { patientIn.value = b.patient; patientSet = true; }
     problem.textContent = b.status === "waiting" ? "waiting for the sensors" : b.problems.join("; ");
     startBtn.disabled = !may("session") || b.state === "recording";
@@ -338,6 +341,7 @@ function bedPage(id) {
         plots.append(el("div", {}, el("div", { class: "muted", text: `${a.label}, last ${TRACE_S} s` }), canv[a.column]));
       }
       bigs[a.column].textContent = deg(a.deg);
+      bigs[a.column].classList.toggle("old", b.status === "alarm");
       drawTrace(canv[a.column], traces[id] && traces[id][a.column], frame.t_ms, TRACE_S, { axes: true });
     }
     drawLimb(limb, b);
