@@ -26,18 +26,23 @@ Printed per step, every stage COUNTED:
   of the machine count too);
 - recorded raw: IMU samples per bed in the bed's MCAP file(s) after the stop;
 - joint: joint samples with t_ns at or after the bed's first static calibration, received live
-  by a Zenoh subscriber and recorded, against every frame sent after that calibration (each
-  sent frame's t_us mapped to the session clock by the recorded orientation pairs) x joints of
-  the bed; an uncalibrated bed is counted from its first frame;
+  by a Zenoh subscriber and recorded, against every frame sent after that calibration, for
+  every joint of the bed (a joint sample has its distal segment's time: each sent frame's t_us
+  is mapped to the session clock by that sensor's recorded orientation (t_us, t_ns) pairs); an
+  uncalibrated bed is counted from its first frame;
 - latency UDP in -> joint angles on Zenoh: receive wall time - the newest t_ns of each joint
   message, p50/p90/p99 over every message of the step;
-- CPU ms per 1,000 samples sent (= µs per sample) of each child of `kinestream run` (utime +
-  stime from /proc/<pid>/stat) from the start of sending until the pipeline has drained;
+- CPU ms per 1,000 samples received by ingest (= µs per sample; per 1,000 sent in the JSON too)
+  of each child of `kinestream run` (utime + stime from /proc/<pid>/stat) from the start of
+  sending until the pipeline has drained, and each one's CPU use (% of a core, mean and max
+  over 1 s) while sending: the stage near 100 % is the bottleneck;
 - in-process ceiling, same run: the first `--inproc-seconds` of the step's datagrams through
-  the same cores in one process without Zenoh (ingest's `Ingest.process` publishing into a list,
-  `FusionEngine`, the kinematics `Engine`, the `Recorder` with viewer channels), CPU time per
-  sample; ratio = pipeline capacity / in-process capacity = in-process CPU per sample /
-  pipeline CPU per sample (all services; capacity on given cores is the inverse of the cost).
+  one process on one core without Zenoh (ingest's `Ingest.process` publishing into a list,
+  `FusionEngine`, the kinematics `Engine`, the `Recorder` with viewer channels), on a virtual
+  clock that advances by the CPU time each round took (rounds grow under load as the services'
+  do); CPU per sample, per stage too; ratio = pipeline capacity / in-process capacity =
+  in-process CPU per sample / the services' CPU per sample (capacity on given cores is the
+  inverse of the cost). Latency is also given from `--warmup-s` after the first datagram on.
 
 The last line is one JSON object with every figure. Every process started here is stopped at
 the end of its step (SIGINT, then SIGKILL of its process group), also on errors and Ctrl-C.
@@ -82,29 +87,19 @@ ARM_SEGMENTS = (("right_upper_arm", 0), ("right_forearm", 1))  # (segment, simul
 
 
 # --- the live key space and the recordings: the only two places that know them ------------------
-def joint_selectors(site: str) -> list[str]:
-    """The Zenoh selectors of every joint-angle message of a site."""
+def joint_selector(site: str) -> str:
+    """The Zenoh selector of every joint-angle message of a site: kinematics' bundles."""
     from schemas import keys
 
-    out = [keys.bed_leaf_any(site, "joint", named=True)]  # one JOINT batch per key
-    if hasattr(keys, "data_any"):  # site-wide bundles (keys.data), as they land
-        out.append(keys.data_any(site, "joint"))
-    return out
+    return keys.data_any(site, "joint")
 
 
 def joint_streams(key: str, payload: bytes) -> list[tuple[str, str, np.ndarray]]:
-    """One joint message -> [(bed, joint id, t_ns (N,) int64)]: a JOINT batch on
-    `keys.bed_joint(site, bed, joint)`, or a bundle on `keys.data(site, "joint", instance)`
-    (`schemas.bundles.decode`; the per-key branch goes once bundles are the only form)."""
-    parts = key.split("/")
-    if parts[2] == "data":
-        from schemas import bundles
+    """One joint message -> [(bed, joint id, t_ns (N,) int64)]: a bundle of JOINT streams on
+    `keys.data(site, "joint", instance)` (`schemas.bundles`)."""
+    from schemas import bundles
 
-        return [(s.owner, s.name, s.samples["t_ns"]) for s in bundles.decode(payload)]
-    from schemas import batches
-
-    _, arr = batches.decode(payload, expect=batches.JOINT)
-    return [(parts[3], parts[-1], arr["t_ns"])]
+    return [(s.owner, s.name, s.samples["t_ns"]) for s in bundles.decode(payload)]
 
 
 @dataclass
@@ -455,11 +450,18 @@ class _Sink:
 
 
 class InProcess:
-    """The pipeline's work in one process, messages handed over as the service edges do.
+    """The pipeline's work in one process on one core, without Zenoh: each message handed to
+    the next stage as its service edge would (`Ingest.process` publishing into a list,
+    `FusionEngine.handle_bundle` and passes, the kinematics `Engine`, the `Recorder`).
 
-    Works with the per-key messages and with the site-wide bundles (`keys.data`): which one
-    each engine speaks is read from its methods (drop the per-key branches once bundles are
-    the only form)."""
+    Timing as a dedicated core would see it: a virtual clock advances by the CPU time each
+    round of work took (at least `ROUND_NS`, the idle wake-up), so data arriving meanwhile
+    waits for the next round, and rounds grow under load exactly as the services' do."""
+
+    ROUND_NS = 5_000_000  # ingest's flush_ms: the shortest period any stage wakes at
+    FUSION_TICK_NS = 20_000_000  # fusion's process_interval_s (timers, auto-calibration)
+    TICK_NS = 50_000_000  # kinematics' and the recorder's timers
+    MAX_DRAIN = 512  # ingest's max_drain: datagrams per `Ingest.process`
 
     def __init__(self, clinic: Path, data_dir: Path) -> None:
         from schemas import keys
@@ -480,37 +482,29 @@ class InProcess:
         self.fusion = FusionEngine(cfg, FusionSettings(site=SITE))
         self.kin = Engine(KinematicsSettings(site=SITE))
         self.rec = Recorder(RecorderSettings(site=SITE, data_dir=data_dir), config=cfg)
-        self.bundled = hasattr(self.fusion, "handle_bundle")
+        self.rec_ns = self.kin_ns = 0  # CPU ns in the recorder, in kinematics' input
 
     def record(self, key: str, payload: bytes, now: int) -> None:
-        parts = key.split("/")
+        t = time.thread_time_ns()
+        parts = key.split("/")  # the recorder edge's dispatch (services/recorder/service.py)
         if len(parts) == 5 and parts[2] == "data":
             self.rec.handle_bundle(parts[3], payload, now)
         else:
             self.rec.handle(key, payload, now)
+        self.rec_ns += time.thread_time_ns() - t
 
-    def to_kinematics(self, out: list[tuple[str, bytes]], now: int) -> None:
-        for key, payload in out:
-            self.record(key, payload, now)
-
-    def fusion_pass(self, now: int, *, tick: bool) -> None:
+    def fusion_out(self, now: int) -> None:
         from services.fusion.engine import BatchesOut, CalibrationOut, EventOut
 
         k = self.keys
-        (self.fusion.tick if tick or not self.bundled else self.fusion.process)(now)
         for o in self.fusion.drain_batches():
             if isinstance(o, BatchesOut):
-                if hasattr(o, "bundles"):
-                    ori, seg = o.bundles()
-                    self.record(k.data(SITE, "orientation", "0"), ori, now)
-                    self.record(k.data(SITE, "segment", "0"), seg, now)
-                    self.kin.on_segments(seg, now_ns=now)
-                else:
-                    for r, op, sp in zip(o.routes, o.orientation, o.segment, strict=True):
-                        self.record(k.unit_orientation(SITE, r.unit, r.sensor), op, now)
-                        key = k.bed_segment(SITE, r.bed_id, r.segment)
-                        self.record(key, sp, now)
-                        self.kin.on_segment(key, sp, now_ns=now)
+                ori, seg = o.bundles()
+                self.record(k.data(SITE, "orientation", "0"), ori, now)
+                self.record(k.data(SITE, "segment", "0"), seg, now)
+                t = time.thread_time_ns()
+                self.kin.on_segments(seg, now_ns=now)
+                self.kin_ns += time.thread_time_ns() - t
             elif isinstance(o, CalibrationOut):
                 key, payload = k.bed_calibration(SITE, o.msg.bed), o.msg.to_bytes()
                 self.record(key, payload, now)
@@ -519,47 +513,72 @@ class InProcess:
                 self.record(k.bed_event(SITE, o.msg.bed), o.msg.to_bytes(), now)
 
     def run(self, datagrams: list[bytes], due_s: np.ndarray, *, t0_ns: int) -> dict:
-        """Everything through, in data time: ingest drains of 5 ms, fusion passes and
-        kinematics every 20 ms, kinematics and recorder timers every 50 ms; then 1 s of data
-        time without data (stale buffers flushed), and the recorder closes its files."""
+        """Every datagram through, then 1 s of virtual time without data (stale buffers
+        flushed); then, untimed, the recorder closes its files. Returns CPU s, per stage too,
+        and counts; `lag_s`: how long after its arrival the last datagram was through ingest
+        (beyond a few rounds: one core did not keep up)."""
         t_host = (t0_ns + np.rint(due_s * 1e9)).astype(np.int64).tolist()
-        src = [("127.0.0.1", 7700)] * len(datagrams)
-        step = 5_000_000
-        end = t_host[-1] + 1_000_000_000 if t_host else t0_ns
-        i, n = 0, len(datagrams)
-        next_pass = next_tick = t0_ns
+        src = [("127.0.0.1", 7700)] * self.MAX_DRAIN
+        n = len(datagrams)
+        end = (t_host[-1] if n else t0_ns) + 1_000_000_000
+        i = 0
+        now = t0_ns
+        next_fusion = next_tick = now
+        lag = None
+        clock = time.thread_time_ns
         gc.collect()
         cpu0 = time.process_time()
-        now = t0_ns
+        spent = dict.fromkeys(("ingest", "fusion", "kinematics", "recorder"), 0)
         while now <= end:
-            now += step
+            c0 = clock()
             j = bisect.bisect_right(t_host, now, i, n)
-            if j > i:
-                self.ingest.process(datagrams[i:j], t_host[i:j], src[i:j])
-                for key, payload in self.sink.out:
-                    if self.bundled:
-                        self.fusion.handle_bundle(payload, now_ns=now)
-                    else:
-                        self.fusion.handle_payload(key, payload, now_ns=now)
+            for a in range(i, j, self.MAX_DRAIN):
+                b = min(a + self.MAX_DRAIN, j)
+                self.ingest.process(datagrams[a:b], t_host[a:b], src[: b - a])
+            i = j
+            c1 = clock()
+            spent["ingest"] += c1 - c0
+            r0 = self.rec_ns
+            for _, payload in self.sink.out:
+                self.fusion.handle_bundle(payload, now_ns=now)
+            for key, payload in self.sink.out:
+                self.record(key, payload, now)
+            got = bool(self.sink.out)
+            self.sink.out.clear()
+            if now >= next_fusion:
+                self.fusion.tick(now)
+                next_fusion = now + self.FUSION_TICK_NS
+            elif got:
+                self.fusion.process(now)
+            self.fusion_out(now)
+            c3 = clock()
+            spent["fusion"] += c3 - c1 - (self.rec_ns - r0) - self.kin_ns
+            spent["kinematics"] += self.kin_ns
+            r0, self.kin_ns = self.rec_ns, 0
+            for key, payload in self.kin.process(now_ns=now):
+                self.record(key, payload, now)
+            if now >= next_tick:
+                for key, payload in self.kin.tick(now_ns=now):
                     self.record(key, payload, now)
-                self.sink.out.clear()
-                i = j
-            if now >= next_pass:
-                tick = now >= next_tick
-                self.fusion_pass(now, tick=True)
-                self.to_kinematics(self.kin.process(now_ns=now), now)
-                next_pass = now + 20_000_000
-                if tick:
-                    self.to_kinematics(self.kin.tick(now_ns=now), now)
-                    self.rec.tick()
-                    next_tick = now + 50_000_000
-        self.rec.close("shutdown")
+                t = clock()
+                self.rec.tick()
+                self.rec_ns += clock() - t
+                next_tick = now + self.TICK_NS
+            c4 = clock()
+            spent["kinematics"] += c4 - c3 - (self.rec_ns - r0)
+            now += max(c4 - c0, self.ROUND_NS)
+            if lag is None and i == n:  # the round that took the last datagram is done
+                lag = (now - t_host[-1]) / 1e9 if n else 0.0
+        spent["recorder"] = self.rec_ns
         cpu = time.process_time() - cpu0
+        self.rec.close("shutdown")  # not timed: the pipeline's window ends before its stop
         return {
             "cpu_s": cpu,
             "samples": sum(len(p.split(b"\n")) for p in datagrams),
             "joint_samples": sum(b.angles_out for b in self.kin.beds.values()),
             "write_errors": len(self.rec.errors),
+            "lag_s": lag,
+            "stage_cpu_s": {k: v / 1e9 for k, v in spent.items()},
         }
 
 
@@ -612,6 +631,36 @@ def udp_rcvbuf_errors() -> int:
 def kill_group(pid: int, sig: int = signal.SIGKILL) -> None:
     with contextlib.suppress(ProcessLookupError, PermissionError):
         os.killpg(pid, sig)
+
+
+class CpuSampler(threading.Thread):
+    """Each service's CPU use, % of one core, every `period_s` while the step runs: which one
+    saturates (the bottleneck) shows as a service near 100 %."""
+
+    def __init__(self, kids: dict[int, str], period_s: float = 1.0) -> None:
+        super().__init__(daemon=True, name="cpu-sampler")
+        self.kids, self.period_s = kids, period_s
+        self.done = threading.Event()
+        self.use: dict[str, list[float]] = {n: [] for n in kids.values()}
+
+    def run(self) -> None:
+        last = {p: cpu_s(p) for p in self.kids}
+        t = time.monotonic()
+        while not self.done.wait(self.period_s):
+            now = {p: cpu_s(p) for p in self.kids}
+            dt, t = time.monotonic() - t, time.monotonic()
+            for p, name in self.kids.items():
+                self.use[name].append(100.0 * (now[p] - last[p]) / dt)
+            last = now
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        self.done.set()
+        self.join(timeout=5)
+        return {
+            n: {"mean": float(np.mean(u)), "max": float(np.max(u))}
+            for n, u in self.use.items()
+            if u
+        }
 
 
 class Pipeline:
@@ -702,7 +751,7 @@ class Live:
         self.calibrations: dict[str, int] = {}  # bed -> t_ns of its first static calibration
         self.changed = threading.Condition(self.lock)
         self.subs = [
-            *(self.session.declare_subscriber(k, self._on_joint) for k in joint_selectors(SITE)),
+            self.session.declare_subscriber(joint_selector(SITE), self._on_joint),
             self.session.declare_subscriber(keys.health_any(SITE), self._on_health),
             self.session.declare_subscriber(
                 keys.bed_leaf_any(SITE, "calibration"), self._on_calibration
@@ -763,7 +812,7 @@ def frames_after(t_us: np.ndarray, clock: tuple[np.ndarray, np.ndarray] | None, 
 
 
 def run_step(a, shape: Shape, beds: int, root: Path) -> dict:
-    from schemas.joints import joints_for
+    from schemas.joints import joints_for, split_joint_id
 
     root.mkdir(parents=True)
     udp, anchor_port = free_port(socket.SOCK_DGRAM), free_port()
@@ -774,7 +823,12 @@ def run_step(a, shape: Shape, beds: int, root: Path) -> dict:
     wire = build_wire(shape, beds, cycle_s=a.cycle_s, n_patterns=a.patterns, seed=beds)
     save_wire(wire, root / "wire.npz")
     t_build = time.monotonic() - t_build
-    n_joints = len(joints_for([s for s, _ in shape.sensors]))
+    sensor_of = {seg: i for i, (seg, _) in enumerate(shape.sensors)}
+    joint_ids = joints_for(list(sensor_of))
+    distal = {}  # joint id -> the unit sensor on its distal segment
+    for j in joint_ids:
+        side, joint = split_joint_id(j)
+        distal[j] = sensor_of[joint.segments(side)[1]]
     offered = beds * len(shape.sensors) * RATE_HZ
     print(
         f"\n== {shape.name}: {beds} beds x 1 unit x {len(shape.sensors)} sensors x {RATE_HZ} Hz"
@@ -794,10 +848,15 @@ def run_step(a, shape: Shape, beds: int, root: Path) -> dict:
         kids = pipe.refresh()
         cpu0 = {p: cpu_s(p) for p in kids} | {pipe.proc.pid: cpu_s(pipe.proc.pid)}
         me0, drops0 = time.process_time(), udp_rcvbuf_errors()
+        load0 = os.getloadavg()[0]
+        sampler = CpuSampler(kids)
+        sampler.start()
         t_go = time.monotonic()
         sender.go()
         sent = sender.result(a.seconds + 60.0)
         t_sent_ns = time.time_ns()
+        use = sampler.summary()  # while sending
+        load1 = os.getloadavg()[0]
         # Drained: no joint message for 1 s and the recorder's queue empty in a report after.
         deadline = time.monotonic() + a.drain_s
         last = -1
@@ -837,11 +896,14 @@ def run_step(a, shape: Shape, beds: int, root: Path) -> dict:
     lat = []
     for t_rx, key, payload in joints_live:
         streams = joint_streams(key, payload)
-        newest = max((int(t[-1]) for _, _, t in streams if len(t)), default=None)
+        newest = max((int(t.max()) for _, _, t in streams if len(t)), default=None)
         if newest is not None:
-            lat.append(t_rx - newest)
+            lat.append((t_rx, t_rx - newest))
         for bed, _, t in streams:
             live_t.setdefault(bed, []).append(t)
+    lat_a = np.array(lat, dtype=np.int64).reshape(-1, 2)
+    np.save(root / "latency_ns.npy", lat_a)  # (receive ns, latency ns) per joint message
+    steady = lat_a[lat_a[:, 0] >= sent["t0_wall_ns"] + int(a.warmup_s * 1e9), 1]
     per_bed = []
     k_us = np.round(np.arange(max(sent["frames_per_unit"], default=0)) * (1e6 / RATE_HZ))
     for b in range(beds):
@@ -849,8 +911,10 @@ def run_step(a, shape: Shape, beds: int, root: Path) -> dict:
         cal = calibrations.get(bed_id(b), r.calibration_ns)
         n_frames = sent["frames_per_unit"][b]
         t_us = wire.t_us0[b] + k_us[:n_frames].astype(np.int64)
-        clock = max(r.clock.values(), key=lambda c: len(c[0]), default=None)
-        expected = frames_after(t_us, clock, cal) * n_joints
+        # A joint sample carries its distal segment's time: map through that sensor's clock.
+        expected = sum(
+            frames_after(t_us, r.clock.get((unit_id(b), distal[j])), cal) for j in joint_ids
+        )
         lt = np.concatenate(live_t.get(bed_id(b), [np.zeros(0, np.int64)]))
         rt = np.concatenate([*r.joints.values(), np.zeros(0, np.int64)])
         since = cal if cal is not None else np.iinfo(np.int64).min
@@ -872,7 +936,11 @@ def run_step(a, shape: Shape, beds: int, root: Path) -> dict:
         name = "run" if p == pipe.proc.pid else kids.get(p, pipe.kids.get(p, "?"))
         names[name] = names.get(name, 0.0) + c
     total = sent["records"]
-    per_k = {n: 1e3 * c / total * 1e3 for n, c in sorted(names.items())} if total else {}
+    # Cost per sample the pipeline actually took in (what ingest received; = sent when nothing
+    # is lost), so that loss does not make it look cheap.
+    took = received or total
+    per_k = {n: 1e6 * c / took for n, c in sorted(names.items())} if took else {}
+    per_k_sent = {n: 1e6 * c / total for n, c in sorted(names.items())} if total else {}
     services_cpu = sum(c for n, c in names.items() if n != "run")
 
     # --- the in-process ceiling on the same datagrams ----------------------------------------
@@ -882,7 +950,7 @@ def run_step(a, shape: Shape, beds: int, root: Path) -> dict:
     ip["recorded_raw"] = sum(sum(r.raw.values()) for r in ip_rec)
     ip["recorded_joint"] = sum(sum(map(len, r.joints.values())) for r in ip_rec)
     ip_us = 1e6 * ip["cpu_s"] / ip["samples"]
-    pipe_us = 1e6 * services_cpu / total if total else float("nan")
+    pipe_us = 1e6 * services_cpu / took if took else float("nan")
 
     def share(key: str) -> float:
         return sum(x[key] for x in per_bed)
@@ -893,6 +961,7 @@ def run_step(a, shape: Shape, beds: int, root: Path) -> dict:
         "sensors_per_unit": len(shape.sensors),
         "rate_hz": RATE_HZ,
         "seconds": a.seconds,
+        "warmup_s": a.warmup_s,
         "offered_samples_s": offered,
         "datagrams_s": len(wire.due) / a.cycle_s,
         "sent": total,
@@ -913,9 +982,13 @@ def run_step(a, shape: Shape, beds: int, root: Path) -> dict:
         "worst_bed_joint": min(
             (x["joint_recorded"] / max(x["joint_expected"], 1) for x in per_bed), default=0
         ),
-        "latency_ms": {k: v / 1e6 for k, v in percentiles(np.array(lat, dtype=np.int64)).items()},
+        "latency_ms": {k: v / 1e6 for k, v in percentiles(lat_a[:, 1]).items()},
+        "latency_steady_ms": {k: v / 1e6 for k, v in percentiles(steady).items()},
         "joint_messages": len(joints_live),
-        "cpu_ms_per_1k": per_k,
+        "cpu_ms_per_1k": per_k,  # per 1,000 samples received by ingest
+        "cpu_ms_per_1k_sent": per_k_sent,
+        "cpu_use_pct": use,
+        "loadavg_1min": [load0, load1],
         "pipeline_us_per_sample": pipe_us,
         "window_s": window_s,
         "drained": drained,
@@ -927,6 +1000,8 @@ def run_step(a, shape: Shape, beds: int, root: Path) -> dict:
         "torn_files": share("torn"),
         "log_tracebacks": log.count("Traceback"),
         "inproc_samples": ip["samples"],
+        "inproc_lag_s": ip["lag_s"],
+        "inproc_ms_per_1k": {k: 1e6 * v / ip["samples"] for k, v in ip["stage_cpu_s"].items()},
         "inproc_recorded_raw": ip["recorded_raw"],
         "inproc_joint_samples": ip["joint_samples"],
         "inproc_recorded_joint": ip["recorded_joint"],
@@ -980,19 +1055,34 @@ def print_step(s: dict) -> None:
         f"  latency UDP -> joint on Zenoh: p50 {la['p50']:.1f} ms, p90 {la['p90']:.1f} ms, "
         f"p99 {la['p99']:.1f} ms, max {la['max']:.1f} ms ({s['joint_messages']:,} messages)"
     )
+    la = s["latency_steady_ms"]
+    print(
+        f"  the same from {s['warmup_s']:g} s after the first datagram on: p50 {la['p50']:.1f} ms, "
+        f"p90 {la['p90']:.1f} ms, p99 {la['p99']:.1f} ms, max {la['max']:.1f} ms"
+    )
     cpu = "  ".join(f"{n} {v:.1f}" for n, v in s["cpu_ms_per_1k"].items())
     print(
-        f"  CPU ms per 1k samples: {cpu}  | services {s['pipeline_us_per_sample']:.1f} "
+        f"  CPU ms per 1k samples received: {cpu}  | services {s['pipeline_us_per_sample']:.1f} "
         f"(window {s['window_s']:.1f} s{'' if s['drained'] else ', NOT drained'})"
     )
     print(
         f"  in-process (one process, no Zenoh, {s['inproc_samples']:,} samples): "
         f"{s['inproc_us_per_sample']:.1f} ms per 1k samples = "
         f"{s['inproc_samples_s_per_core']:,.0f} samples/s per core (recorded "
-        f"{s['inproc_recorded_raw']:,} raw, {s['inproc_recorded_joint']:,} joint); pipeline "
+        f"{s['inproc_recorded_raw']:,} raw, {s['inproc_recorded_joint']:,} joint; last datagram "
+        f"done {1e3 * s['inproc_lag_s']:.0f} ms after it came); pipeline "
         f"{s['pipeline_samples_s_per_core']:,.0f}; ratio pipeline/in-process "
         f"{s['capacity_ratio']:.2f}"
     )
+    use = "  ".join(
+        f"{n} {u['mean']:.0f}/{u['max']:.0f}" for n, u in sorted(s["cpu_use_pct"].items())
+    )
+    print(
+        f"  CPU use while sending, % of a core (mean/max over 1 s): {use}; host load average "
+        f"{s['loadavg_1min'][0]:.1f} -> {s['loadavg_1min'][1]:.1f} ({os.cpu_count()} CPUs)"
+    )
+    stages = "  ".join(f"{n} {v:.1f}" for n, v in s["inproc_ms_per_1k"].items())
+    print(f"  in-process CPU ms per 1k samples: {stages}")
     notes = []
     if s["log_tracebacks"]:
         notes.append(f"{s['log_tracebacks']} traceback(s) in run.log")
@@ -1031,6 +1121,7 @@ def main() -> int:
     p.add_argument("--seconds", type=float, default=20.0, help="sending time per step (20)")
     p.add_argument("--cycle-s", type=int, default=10, help="motion loop per unit, s (10)")
     p.add_argument("--patterns", type=int, default=8, help="distinct simulated sessions (8)")
+    p.add_argument("--warmup-s", type=float, default=5.0, help="steady latency from (5)")
     p.add_argument("--inproc-seconds", type=float, default=5.0, help="in-process data, s (5)")
     p.add_argument("--drain-s", type=float, default=60.0, help="longest drain wait, s (60)")
     p.add_argument("--stop-s", type=float, default=90.0, help="longest stop wait, s (90)")

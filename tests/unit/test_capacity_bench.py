@@ -92,12 +92,18 @@ def test_frames_after_maps_unit_time_through_the_recorded_clock():
     assert capacity.frames_after(t_us, None, 9_000_000) == 0
 
 
-def test_joint_streams_decodes_a_per_key_joint_batch():
-    j = batches.JOINT.empty(3)
-    j["t_ns"] = [10, 20, 30]
-    key = keys.bed_joint("capacity", "bed-7", "right_elbow")
-    [(bed, joint, t)] = capacity.joint_streams(key, batches.encode(batches.JOINT, j))
-    assert (bed, joint, t.tolist()) == ("bed-7", "right_elbow", [10, 20, 30])
+def test_joint_streams_decodes_every_joint_stream_of_a_bundle():
+    from schemas.bundles import BundleWriter
+
+    w = BundleWriter()
+    for bed, jid, t in (("bed-7", "right_elbow", [10, 20, 30]), ("bed-8", "left_knee", [15])):
+        j = batches.JOINT.empty(len(t))
+        j["t_ns"] = t
+        w.add(batches.JOINT, bed, jid, j)
+    key = keys.data("capacity", "joint", "0")
+    assert capacity.joint_selector("capacity") == keys.data_any("capacity", "joint")
+    got = [(b, j, t.tolist()) for b, j, t in capacity.joint_streams(key, w.finish())]
+    assert got == [("bed-7", "right_elbow", [10, 20, 30]), ("bed-8", "left_knee", [15])]
 
 
 def test_percentiles():
