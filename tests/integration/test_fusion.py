@@ -13,18 +13,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from schemas import keys
-from schemas.batches import FLAG_CALIBRATED, IMU, SEGMENT, decode, encode
+from schemas import bundles, keys
+from schemas.batches import FLAG_CALIBRATED, IMU, ORIENTATION, SEGMENT
 from schemas.messages import (
     AssignmentReply,
     Calibration,
     FusionHealth,
-    IngestHealth,
-    SensorCounters,
     SessionEvent,
     from_bytes,
 )
 from services.simulator.core import simulate_session
+from tests.bundles_support import bundle
 from tests.conftest import free_port, kinestream, service_env, stop, wait_for
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
@@ -38,6 +37,9 @@ class Collector:
     def __init__(self, session) -> None:
         self.lock = threading.Lock()
         self.segments: dict[tuple[str, str], list[np.ndarray]] = defaultdict(list)
+        self.orientations: dict[tuple[str, str], list[np.ndarray]] = defaultdict(list)
+        # (stage, owner, name) -> the fusion instances whose bundles carried that stream
+        self.publishers: dict[tuple[str, str, str], set[str]] = defaultdict(set)
         self.first_segment_at: float | None = None
         self.calibrations: list[Calibration] = []
         self.events: list[SessionEvent] = []
@@ -50,10 +52,14 @@ class Collector:
         parts = keys.parse(key)
         payload = s.payload.to_bytes()
         with self.lock:
-            if parts["scope"] == "bed" and parts["leaf"] == "segment":
-                _, x = decode(payload, expect=SEGMENT)
-                self.segments[(parts["bed"], parts["name"])].append(x.copy())
-                if self.first_segment_at is None:
+            if parts["scope"] == "data" and parts["stage"] in ("segment", "orientation"):
+                stage = parts["stage"]
+                to = self.segments if stage == "segment" else self.orientations
+                for st in bundles.decode(payload):
+                    assert st.kind is (SEGMENT if stage == "segment" else ORIENTATION)
+                    to[(st.owner, st.name)].append(st.samples.copy())
+                    self.publishers[(stage, st.owner, st.name)].add(parts["instance"])
+                if stage == "segment" and self.first_segment_at is None:
                     self.first_segment_at = time.monotonic()
             elif parts["scope"] == "bed" and parts["leaf"] == "calibration":
                 self.calibrations.append(from_bytes(Calibration, payload))
@@ -146,6 +152,13 @@ def test_simulator_ingest_fusion_two_beds_calibrated_and_a_refusal(
             assert np.allclose(np.linalg.norm(x["quat"], axis=1), 1.0)
     h = col.health["0"]
     assert h.samples_out >= 4 * 0.95 * 12 * 60 and h.unassigned == 0 and h.decode_errors == 0
+    # Each sensor's orientation stream beside its segment's, sample for sample.
+    with col.lock:
+        ori = {k: np.concatenate(v) for k, v in col.orientations.items()}
+        seg = {k: np.concatenate(v) for k, v in col.segments.items()}
+    assert len(ori) == len(seg) == 4
+    assert sorted(len(x) for x in ori.values()) == sorted(len(x) for x in seg.values())
+    assert {t for k in ori for t in col.publishers[("orientation", *k)]} == {"0"}
 
 
 def imu_batches(sim, sensor: int, batch: int = 6) -> list[np.ndarray]:
@@ -155,18 +168,22 @@ def imu_batches(sim, sensor: int, batch: int = 6) -> list[np.ndarray]:
     return [x[k : k + batch] for k in range(0, sim.n, batch)]
 
 
-def play(zsession, units: dict[str, object], seconds: float) -> None:
-    """Publish IMU batches as ingest would (receive time stamped now), at about real time."""
+def play(zsession, units: dict[str, object], seconds: float) -> int:
+    """Publish IMU batches as ingest would (receive time stamped now, every unit's streams of a
+    drain in one bundle on its data key), at about real time; returns the batches per stream."""
     feeds = {(u, s): imu_batches(sim, s) for u, sim in units.items() for s in (0, 1)}
-    pubs = {k: zsession.declare_publisher(keys.unit_imu(SITE, *k)) for k in feeds}
-    n = min(len(f) for f in feeds.values())
+    pub = zsession.declare_publisher(keys.data(SITE, "raw", "0"))
+    n = min(min(len(f) for f in feeds.values()), int(seconds * 10))
     t0 = time.monotonic()
-    for k in range(min(n, int(seconds * 10))):
-        for key, f in feeds.items():
+    for k in range(n):
+        streams = []
+        for (unit, sensor), f in feeds.items():
             b = f[k].copy()
             b["t_host_ns"] = time.time_ns()
-            pubs[key].put(encode(IMU, b))
+            streams.append((IMU, unit, sensor, b))
+        pub.put(bundle(streams))
         time.sleep(max(0.0, t0 + (k + 1) * 0.1 - time.monotonic()))  # 6 samples per 100 ms
+    return n
 
 
 def test_assignment_changes_at_run_time(anchor, zsession, tmp_path, procs) -> None:
@@ -197,11 +214,12 @@ def test_assignment_changes_at_run_time(anchor, zsession, tmp_path, procs) -> No
         "imocap-sim01": simulate_session(seed=8, duration_s=3.0),
         "nobody": simulate_session(seed=9, duration_s=3.0),
     }
-    play(zsession, sims, 2.5)
+    n = play(zsession, sims, 2.5)
     assert wait_for(lambda: len(col.segment("bed-3", "right_forearm")) >= 100, timeout=10)
     assert len(col.segment("bed-2", "left_forearm")) == 0
-    # The unclaimed unit's samples were counted, not published.
-    assert wait_for(lambda: col.health["0"].unassigned >= 2 * 100, timeout=5)
+    # The unclaimed unit's samples were counted, every one, and not published.
+    assert wait_for(lambda: col.health["0"].unassigned == 2 * 6 * n, timeout=5), col.health["0"]
+    assert col.health["0"].unassigned_units == ["nobody"]
     with col.lock:
         assert not [k for k in col.segments if k[0] not in ("bed-1", "bed-3")]
     # The removed bed has no calibrate queryable any more.
@@ -246,7 +264,9 @@ def test_two_workers_share_the_beds(anchor, zsession, tmp_path, procs) -> None:
     assert wait_for(lambda: {"0", "1"} <= set(col.health), timeout=30)
     time.sleep(0.5)
     sims = {f"u{i}": simulate_session(seed=40 + i, duration_s=2.0) for i in range(6)}
-    play(zsession, sims, 1.5)
+    sims["stray"] = simulate_session(seed=39, duration_s=2.0)  # no bed claims it
+    n = play(zsession, sims, 1.5)
+    assert n == 15
     assert wait_for(lambda: all(len(col.segment(b, "right_forearm")) >= 60 for b in beds), 10)
     owners = {b: worker_of(b, 2) for b in beds}
     assert set(owners.values()) == {0, 1}
@@ -254,20 +274,18 @@ def test_two_workers_share_the_beds(anchor, zsession, tmp_path, procs) -> None:
     for w in (0, 1):
         mine = sum(1 for b in beds if owners[b] == w)
         h = col.health[str(w)]
-        # Each worker subscribed to its own beds' units only: no foreign sample reached it.
-        assert h.sensors == 2 * mine and h.unassigned == 0, h
-        assert h.samples_in == 2 * mine * 15 * 6, h
-    # A unit no bed claims reaches no worker; worker 0 counts it from ingest's counters.
-    for n in (100, 160):
-        report = IngestHealth(
-            site=SITE, instance="0", t_ns=time.time_ns(), uptime_s=1.0, datagrams=n, records=n,
-            rejected={}, oversize_datagrams=0,
-            sensors=[SensorCounters(unit="stray", sensor=0, kind="R", received=n),
-                     SensorCounters(unit="u0", sensor=0, kind="R", received=n)],
-        )  # fmt: skip
-        zsession.put(keys.health(SITE, "ingest", "0"), report.to_bytes())
-        time.sleep(0.3)
-    assert wait_for(lambda: col.health["0"].unassigned == 60, timeout=5), col.health["0"]
-    assert col.health["0"].unassigned_units == ["stray"]
-    time.sleep(1.2)
+        # Each worker heard every unit and kept its own beds' sensors, every sample of them.
+        assert h.sensors == 2 * mine and h.samples_in == 2 * mine * n * 6, h
+        assert h.decode_errors == 0, h
+    # Worker 0 alone counts the unit no bed claims (every worker hears it): none twice.
+    assert col.health["0"].unassigned == 2 * n * 6 and col.health["0"].unassigned_units == ["stray"]
     assert col.health["1"].unassigned == 0 and col.health["1"].unassigned_units == []
+    # Each bed's segments and its units' orientations come from its own worker only.
+    with col.lock:
+        pubs = dict(col.publishers)
+    for i, b in enumerate(beds):
+        for seg in ("right_upper_arm", "right_forearm"):
+            assert pubs[("segment", b, seg)] == {str(owners[b])}, (b, seg)
+        for sensor in ("0", "1"):
+            assert pubs[("orientation", f"u{i}", sensor)] == {str(owners[b])}, (b, sensor)
+    assert not [k for k in pubs if k[1] == "stray"]
