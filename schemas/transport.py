@@ -28,21 +28,38 @@ class ZenohSettings(LayeredSettings):
     connect: EnvList = [DEFAULT_ANCHOR]
     listen: EnvList = ["tcp/127.0.0.1:0"]
     multicast_scouting: bool = False
-    # A Zenoh JSON5 file (TLS, access control, ...): the base onto which the fields above go.
+    # A Zenoh JSON5 file (TLS, access control, ...): what it sets wins; the fields above fill
+    # only what it leaves unset.
     config_file: Path | None = None
 
 
 def zenoh_config(settings: ZenohSettings):  # -> zenoh.Config
+    """The session's zenoh.Config: the JSON5 file if any, then the settings for each of mode,
+    endpoints and multicast scouting that the file leaves at Zenoh's default (a file that says
+    `mode: "client"` or lists its endpoints is not overwritten by a flag or a default)."""
     import zenoh
 
+    default = zenoh.Config()
     if settings.config_file is not None:
         conf = zenoh.Config.from_file(str(settings.config_file))
     else:
         conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(settings.mode))
-    conf.insert_json5("connect/endpoints", json.dumps(settings.connect))
-    conf.insert_json5("listen/endpoints", json.dumps(settings.listen))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+
+    def unset(path: str) -> bool:
+        # Unset reads back as Zenoh's default (null, [] or the per-mode table).
+        return json.loads(conf.get_json(path)) == json.loads(default.get_json(path))
+
+    if unset("mode"):
+        conf.insert_json5("mode", json.dumps(settings.mode))
+    mode = json.loads(conf.get_json("mode"))
+    if unset("connect/endpoints"):
+        conf.insert_json5("connect/endpoints", json.dumps(settings.connect))
+    if unset("listen/endpoints"):
+        # A client accepts no connections: the peer default (a loopback port) is not for it.
+        listen = [] if mode == "client" else settings.listen
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    if unset("scouting/multicast/enabled"):
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
     return conf
 
 

@@ -241,3 +241,45 @@ def test_joint_catalog_columns() -> None:
     ]
     assert "left_knee_flexion_deg" in all_columns()
     assert joints_for(["left_upper_arm", "left_forearm"]) == ["left_elbow"]
+
+
+def test_a_zenoh_file_wins_for_what_it_sets_and_flags_fill_the_rest(tmp_path) -> None:
+    import json
+
+    from schemas.transport import zenoh_config
+
+    def get(conf, path: str):
+        return json.loads(conf.get_json(path))
+
+    full = tmp_path / "full.json5"
+    full.write_text(
+        '{ mode: "client", connect: { endpoints: ["tls/router.clinic.local:7447"] },\n'
+        '  listen: { endpoints: ["tcp/127.0.0.1:7999"] },\n'
+        "  scouting: { multicast: { enabled: true } } }"
+    )
+    flags = dict(mode="peer", connect=["tcp/127.0.0.1:7447"], listen=["tcp/127.0.0.1:0"])
+    conf = zenoh_config(ZenohSettings(config_file=full, multicast_scouting=False, **flags))
+    assert get(conf, "mode") == "client"
+    assert get(conf, "connect/endpoints") == ["tls/router.clinic.local:7447"]
+    assert get(conf, "listen/endpoints") == ["tcp/127.0.0.1:7999"]
+    assert get(conf, "scouting/multicast/enabled") is True
+    # A file that sets only TLS: every one of the four comes from the settings.
+    tls = tmp_path / "tls.json5"
+    tls.write_text('{ transport: { link: { tls: { root_ca_certificate: "/x/ca.pem" } } } }')
+    conf = zenoh_config(
+        ZenohSettings(config_file=tls, mode="client", connect=["tls/r:1"], listen=[])
+    )
+    assert get(conf, "mode") == "client"
+    assert get(conf, "connect/endpoints") == ["tls/r:1"]
+    assert get(conf, "listen/endpoints") == []
+    assert get(conf, "scouting/multicast/enabled") is False
+    assert get(conf, "transport/link/tls/root_ca_certificate") == "/x/ca.pem"
+    # A client listens nowhere unless told to (the peer default is a loopback port).
+    conf = zenoh_config(ZenohSettings(config_file=tls, mode="client", connect=["tls/r:1"]))
+    assert get(conf, "listen/endpoints") == []
+    client = tmp_path / "client.json5"
+    client.write_text('{ mode: "client" }')
+    assert get(zenoh_config(ZenohSettings(config_file=client)), "listen/endpoints") == []
+    # No file: the settings, as before.
+    conf = zenoh_config(ZenohSettings())
+    assert get(conf, "mode") == "peer" and get(conf, "connect/endpoints") == ["tcp/127.0.0.1:7447"]
