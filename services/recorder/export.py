@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from schemas import keys
 from schemas.batches import SEGMENT
 from schemas.errors import KinestreamError
 from schemas.recording import RecordedSession, open_session
@@ -36,9 +37,20 @@ def export_csv(rs: RecordedSession, out: Path) -> tuple[int, int]:
     return rows, len(header) - 1
 
 
-def export_opensim(rs: RecordedSession, out_dir: Path) -> list[Path]:
-    out_dir.mkdir(parents=True, exist_ok=True)
+def output_name(rs: RecordedSession) -> str:
+    """The files' base name: the session id, else the file's stem. Either comes from a file
+    that may have been crafted: only the key grammar's characters, so nothing can name a path
+    outside the output directory (`../../x`)."""
     name = rs.metadata.get("kinestream.session", {}).get("session_id") or rs.path.stem
+    try:
+        return keys.check_id(name, what="session id")
+    except ValueError as err:
+        raise KinestreamError(f"{rs.path}: refusing to export: {err}") from None
+
+
+def export_opensim(rs: RecordedSession, out_dir: Path) -> list[Path]:
+    name = output_name(rs)
+    out_dir.mkdir(parents=True, exist_ok=True)
     written = []
     t_ns, cols = rs.joint_angles()
     segs = rs.batch_arrays(SEGMENT)

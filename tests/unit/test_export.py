@@ -198,3 +198,63 @@ def test_export_needs_an_output(tmp_path):
 def test_export_missing_file_is_a_clear_error(tmp_path, bad, capsys):
     assert cli(["export", str(tmp_path / bad), "--csv", str(tmp_path / "o.csv")]) == 2
     assert "cannot open recording" in capsys.readouterr().err
+
+
+def _with_session_id(src, dst, session_id: str):
+    """A copy of a recording whose `kinestream.session` metadata names another session id (what
+    a crafted file would carry)."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(src, "rb") as f:
+        reader = make_reader(f)
+        metadata = list(reader.iter_metadata())
+        messages = list(reader.iter_messages())
+    with open(dst, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="test")
+        schemas, channels = {}, {}
+        for schema, channel, msg in messages:
+            if schema is not None and schema.id not in schemas:
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = w.register_channel(
+                    channel.topic,
+                    channel.message_encoding,
+                    schemas.get(channel.schema_id, 0),
+                    dict(channel.metadata),
+                )
+            w.add_message(channels[channel.id], msg.log_time, msg.data, msg.publish_time)
+        for m in metadata:
+            data = dict(m.metadata)
+            if m.name == "kinestream.session":
+                data["session_id"] = session_id
+            w.add_metadata(m.name, data)
+        w.finish()
+    return dst
+
+
+@pytest.mark.parametrize("session_id", ["../../x", "/tmp/x", "a/b", "..", "x" * 65])
+def test_opensim_export_refuses_a_session_id_that_would_leave_the_output_dir(
+    tmp_path, session_id, capsys
+):
+    path, *_ = _session(tmp_path)
+    crafted = _with_session_id(path, tmp_path / "crafted.mcap", session_id)
+    out = tmp_path / "a" / "b" / "osim"
+    assert cli(["export", str(crafted), "--opensim", str(out)]) == 2
+    assert "refusing to export" in capsys.readouterr().err
+    # Nothing written anywhere under tmp_path but the two recordings (not even the out dir).
+    written = sorted(p.name for p in tmp_path.rglob("*") if p.is_file() and p.suffix != ".mcap")
+    assert written == [], written
+    assert not out.exists()
+
+
+def test_opensim_export_names_the_files_by_a_good_session_id(tmp_path):
+    path, *_ = _session(tmp_path)
+    crafted = _with_session_id(path, tmp_path / "renamed.mcap", "20261217T120000Z-abc123")
+    out = tmp_path / "osim"
+    assert cli(["export", str(crafted), "--opensim", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == [
+        "20261217T120000Z-abc123.mot",
+        "20261217T120000Z-abc123.sto",
+    ]
