@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from schemas import keys
-from schemas.batches import FLAG_CALIBRATED, JOINT, SEGMENT, decode, encode
+from schemas.batches import FLAG_CALIBRATED, JOINT, SEGMENT
 from schemas.messages import (
     Analytics,
     Calibration,
@@ -23,6 +23,7 @@ from schemas.messages import (
 from schemas.quat import from_rotation, to_rotation
 from services.kinematics.angles import joint_angles
 from services.simulator.core import simulate_session
+from tests.bundles_support import bundle, per_stream
 from tests.conftest import kinestream, service_env, stop, wait_for
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
@@ -38,21 +39,25 @@ class Collector:
 
     def __init__(self, session) -> None:
         self.lock = threading.Lock()
-        self.joints: dict[str, list[np.ndarray]] = defaultdict(list)
+        self.joints: dict[str, list[np.ndarray]] = defaultdict(list)  # per-stream topic
+        self.joint_keys: set[str] = set()  # the data keys the joint bundles came on
         self.analytics: list[Analytics] = []
         self.calibrations: list[Calibration] = []
         self.health: list[KinematicsHealth] = []
         self.subs = [
-            session.declare_subscriber(keys.bed_leaf_any(SITE, "joint", named=True), self._joint),
+            session.declare_subscriber(keys.data_any(SITE, "joint"), self._joint),
             session.declare_subscriber(keys.bed_leaf_any(SITE, "analytics"), self._analytics),
             session.declare_subscriber(keys.bed_leaf_any(SITE, "calibration"), self._calibration),
             session.declare_subscriber(keys.health(SITE, "kinematics", "0"), self._health),
         ]
 
     def _joint(self, s) -> None:
-        _, x = decode(s.payload.to_bytes(), expect=JOINT)
+        """One joint bundle per pass: each stream under its per-stream topic."""
+        streams = per_stream(str(s.key_expr), s.payload.to_bytes())
         with self.lock:
-            self.joints[str(s.key_expr)].append(x.copy())
+            self.joint_keys.add(str(s.key_expr))
+            for topic, x in streams:
+                self.joints[topic].append(x.copy())
 
     def _analytics(self, s) -> None:
         with self.lock:
@@ -98,15 +103,19 @@ def segment_batches(t_ns: np.ndarray, q: np.ndarray, flags: int = 0) -> list[np.
 def publish(
     zsession, s, quats: dict[str, np.ndarray], *, flags: int = 0, skip=None, t0_ns: int = T0_NS
 ) -> None:
-    """Both segments' batches interleaved, as fusion sends them; `skip(segment, batch)`."""
+    """Both segments' batches of a pass in one bundle, as fusion sends them;
+    `skip(segment, batch)` leaves a stream out."""
     t_ns = t0_ns + (s.t_s * 1e9).astype(np.int64)
-    pubs = {seg: zsession.declare_publisher(keys.bed_segment(SITE, BED, seg)) for seg in quats}
+    pub = zsession.declare_publisher(keys.data(SITE, "segment", "0"))
     feeds = {seg: segment_batches(t_ns, q, flags) for seg, q in quats.items()}
     for k in range(len(feeds[s.segments[0]])):
-        for seg in s.segments:
-            b = feeds[seg][k]
-            if skip is None or not skip(seg, b):
-                pubs[seg].put(encode(SEGMENT, b))
+        streams = [
+            (SEGMENT, BED, seg, feeds[seg][k])
+            for seg in s.segments
+            if skip is None or not skip(seg, feeds[seg][k])
+        ]
+        if streams:
+            pub.put(bundle(streams))
         if k % 50 == 0:
             time.sleep(0.005)  # a gentle pace: 50 batches per 5 ms
 
@@ -137,6 +146,7 @@ def test_joint_angles_stale_segment_and_summary(service, zsession) -> None:
     assert wait_for(lambda: len(col.joint("right_elbow")) == ok.sum(), timeout=10)
     j = col.joint("right_elbow")
     np.testing.assert_array_equal(j["t_ns"], t_ns[ok])  # nothing for the stale stretch
+    assert col.joint_keys == {keys.data(SITE, "joint", "0")} and j.dtype == JOINT.dtype
     deg = np.rad2deg(j["angles"])
     np.testing.assert_allclose(
         deg[:, 0], s.angles[f"{up.split('_')[0]}_elbow_flexion_deg"][ok], atol=1e-6
