@@ -628,6 +628,16 @@ def udp_rcvbuf_errors() -> int:
     return int(vals[head.index("RcvbufErrors")])
 
 
+def start_time(pid: int) -> int | None:
+    """The process's start time (clock ticks after boot; None once gone): with the pid, an
+    identity that a recycled pid does not share."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return int(stat[stat.rindex(")") + 2 :].split()[19])  # field 22 of proc(5)
+
+
 def kill_group(pid: int, sig: int = signal.SIGKILL) -> None:
     with contextlib.suppress(ProcessLookupError, PermissionError):
         os.killpg(pid, sig)
@@ -673,9 +683,12 @@ class Pipeline:
             cwd=ROOT, stdout=log.open("w"), stderr=subprocess.STDOUT, start_new_session=True,
         )  # fmt: skip
         self.kids: dict[int, str] = {}  # every child seen, so none is left behind
+        self.started: dict[int, int | None] = {}  # child pid -> its start time
 
     def refresh(self) -> dict[int, str]:
-        self.kids.update(children(self.proc.pid))
+        for p, name in children(self.proc.pid).items():
+            if p not in self.kids:
+                self.kids[p], self.started[p] = name, start_time(p)
         return {p: n for p, n in self.kids.items() if Path(f"/proc/{p}").exists()}
 
     def stop(self, timeout_s: float) -> float:
@@ -688,9 +701,11 @@ class Pipeline:
                 self.proc.send_signal(signal.SIGINT)
             with contextlib.suppress(subprocess.TimeoutExpired):
                 self.proc.wait(timeout=timeout_s)
-        kill_group(self.proc.pid)
-        for p in self.kids:
-            kill_group(p)
+        if self.proc.poll() is None:
+            kill_group(self.proc.pid)
+        for p in self.kids:  # each its own session leader; only if the pid is still ours
+            if self.started[p] is not None and start_time(p) == self.started[p]:
+                kill_group(p)
         with contextlib.suppress(subprocess.TimeoutExpired):
             self.proc.wait(timeout=5)
         return time.monotonic() - t0
@@ -1111,6 +1126,10 @@ def print_summary(steps: list[dict]) -> None:
         )
 
 
+def _interrupt(*_) -> None:
+    raise KeyboardInterrupt
+
+
 def main() -> int:
     if len(sys.argv) > 1 and sys.argv[1] == "--sender":
         w, port, seconds, out = sys.argv[2:6]
@@ -1134,12 +1153,14 @@ def main() -> int:
     shape = make_shape(a.shape)
     root = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="kinestream-capacity-"))
     root.mkdir(parents=True, exist_ok=True)
-    # SIGTERM ends the run like Ctrl-C: every step's finally stops what it started.
-    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    signal.signal(signal.SIGTERM, _interrupt)  # like Ctrl-C: each step stops what it started
     steps = []
     try:
         for i, n in enumerate(beds):
             steps.append(run_step(a, shape, n, root / f"step-{i}-{a.shape}-{n}"))
+    except KeyboardInterrupt:
+        print("interrupted: every process of the step stopped", file=sys.stderr)
+        return 130
     finally:
         if not a.keep:
             shutil.rmtree(root, ignore_errors=True)
