@@ -95,6 +95,16 @@ def _line(service: str, h: Message) -> tuple[str, list[str], list[str]]:
     return f"{service:<11} {h.instance:<4} {text}", problems, warnings
 
 
+def printable(text: str) -> str:
+    """`text` with every character a terminal would act on (ESC and the other C0/C1 controls,
+    DEL, bidirectional overrides, line separators) written as its escape: unit ids, instance
+    names and reasons come from the bus, and a forged one must not drive the operator's
+    terminal."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode() for c in text)
+
+
 def site_status(reports: dict[tuple[str, str], Message]) -> Status:
     """The latest report per (service, instance), each heard live (every process reports once
     a second, so a silent one is simply absent) -> the table and what is wrong. The reports'
@@ -108,7 +118,7 @@ def site_status(reports: dict[tuple[str, str], Message]) -> Status:
             continue
         for h in mine.values():
             line, problems, warnings = _line(service, h)
-            st.lines.append(line)
-            st.problems += problems
-            st.warnings += warnings
+            st.lines.append(printable(line))
+            st.problems += map(printable, problems)
+            st.warnings += map(printable, warnings)
     return st

@@ -76,3 +76,23 @@ def test_what_is_wrong_is_named() -> None:
         "kinematics 0: 0 undecodable messages, 4 segment samples that are no rotation",
     ]
     assert [line.split()[:2] for line in st.lines][1:3] == [["fusion", "0"], ["fusion", "1"]]
+
+
+def test_names_from_the_bus_reach_the_terminal_escaped() -> None:
+    """A unit id, an instance or a reject reason from a forged report cannot send escape
+    sequences to the operator's terminal (clear screen, retitle, recolour, reorder text)."""
+    evil = "u\x1b[2J\x1b]0;owned\x07\u202e\x9b31m\n"
+    st = site_status(
+        _reports({
+            ("fusion", "0"): {"instance": "0\x1b[1A", "unassigned": 5, "unassigned_units": [evil]},
+            ("ingest", "0"): {"rejected": {"bad\x1b[31m": 2}},
+        }),
+    )  # fmt: skip
+    text = "\n".join(st.lines + st.warnings + st.problems)
+    assert all(c.isprintable() for c in text.replace("\n", ""))
+    assert st.warnings == [
+        "ingest 0: 2 records rejected (mostly bad\\x1b[31m)",
+        "fusion 0\\x1b[1A: 5 samples from units no bed claims: "
+        "u\\x1b[2J\\x1b]0;owned\\x07\\u202e\\x9b31m\\n",
+    ]
+    assert st.lines[1].startswith("fusion      0\\x1b[1A ")
