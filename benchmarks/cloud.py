@@ -185,3 +185,104 @@ def write_session(
     with contextlib.suppress(OSError):
         Path(path).touch()  # a closed file's mtime is the wall clock, like a real one
     return Path(path)
+
+
+# --- an emulated WAN link ----------------------------------------------------------------------
+class Link:
+    """A TCP proxy on loopback between two routers that a test or benchmark controls: `cut()`
+    drops every connection and refuses new ones until `restore()`; `rate_bytes_s` caps each
+    direction (a slow WAN), `delay_s` holds every piece that long (latency)."""
+
+    def __init__(
+        self, *, target_port: int, rate_bytes_s: float | None = None, delay_s: float = 0.0
+    ):
+        import socket
+        import threading
+
+        self.target = ("127.0.0.1", target_port)
+        self.rate = rate_bytes_s
+        self.delay_s = delay_s
+        self.up = threading.Event()
+        self.up.set()
+        self.forwarded = 0
+        self.connections = 0
+        self._lock = threading.Lock()
+        self._socks: set = set()
+        self._server = socket.create_server(("127.0.0.1", 0))
+        self.port = self._server.getsockname()[1]
+        self._closed = False
+        threading.Thread(target=self._accept, daemon=True, name=f"link-{self.port}").start()
+
+    @property
+    def endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.port}"
+
+    def _accept(self) -> None:
+        import socket
+        import threading
+
+        while not self._closed:
+            try:
+                c, _ = self._server.accept()
+            except OSError:
+                return
+            if not self.up.is_set():
+                c.close()  # the link is down: nothing gets through
+                continue
+            try:
+                u = socket.create_connection(self.target, timeout=5)
+            except OSError:
+                c.close()
+                continue
+            with self._lock:
+                self._socks |= {c, u}
+                self.connections += 1
+            for a, b in ((c, u), (u, c)):
+                threading.Thread(target=self._pump, args=(a, b), daemon=True).start()
+
+    def _pump(self, src, dst) -> None:
+        try:
+            while self.up.is_set():
+                data = src.recv(16384)
+                if not data:
+                    break
+                if self.delay_s:
+                    time.sleep(self.delay_s)
+                if self.rate:
+                    time.sleep(len(data) / self.rate)
+                if not self.up.is_set():
+                    break
+                dst.sendall(data)
+                with self._lock:
+                    self.forwarded += len(data)
+        except OSError:
+            pass
+        finally:
+            self._drop(src)
+            self._drop(dst)
+
+    def _drop(self, s) -> None:
+        import socket
+
+        with self._lock:
+            self._socks.discard(s)
+        with contextlib.suppress(OSError):
+            s.shutdown(socket.SHUT_RDWR)
+        with contextlib.suppress(OSError):
+            s.close()
+
+    def cut(self) -> None:
+        self.up.clear()
+        with self._lock:
+            socks = list(self._socks)
+        for s in socks:
+            self._drop(s)
+
+    def restore(self) -> None:
+        self.up.set()
+
+    def close(self) -> None:
+        self._closed = True
+        self.cut()
+        with contextlib.suppress(OSError):
+            self._server.close()

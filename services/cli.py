@@ -32,6 +32,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "status": ("services.status.app", "is every service of a site running? (exit 0 / 1)"),
     "console": ("services.console.app", "the clinic console: a web page for the beds"),
     "router": ("services.router", "a Zenoh router or anchor peer in Python (no zenohd needed)"),
+    "archive": ("services.archive.app", "send the clinic's closed sessions to the cloud archive"),
+    "cloud": (
+        "services.archive.cloud_app",
+        "cloud side: archive and catalogue every site's sessions",
+    ),
     "sessions": ("services.catalogue.sessions_app", "list the cloud catalogue's sessions"),
     "progress": ("services.catalogue.progress", "a patient's ROM across sessions, sites"),
 }

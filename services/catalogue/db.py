@@ -9,6 +9,7 @@ no-op that returns the existing row's id. Queries by site, patient and start tim
 from __future__ import annotations
 
 import json
+import logging
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -102,7 +103,7 @@ def _engine(url: str) -> sa.Engine:
         path = url.split("///", 1)[-1]
         if path and path != ":memory:":
             Path(path).parent.mkdir(parents=True, exist_ok=True)
-        eng = sa.create_engine(url, connect_args={"timeout": 30})
+        eng = sa.create_engine(url, connect_args={"timeout": 30, "check_same_thread": False})
 
         @sa.event.listens_for(eng, "connect")
         def _pragmas(dbapi_conn, _record) -> None:
@@ -130,9 +131,18 @@ def migrate(engine: sa.Engine, *, revision: str = "head") -> None:
 
     cfg = Config()
     cfg.set_main_option("script_location", str(MIGRATIONS))
+    quiet = logging.getLogger("alembic")
+    if quiet.level == logging.NOTSET:  # one line per migration step is enough (the cloud logs it)
+        quiet.setLevel(logging.WARNING)
     with engine.begin() as conn:
         cfg.attributes["connection"] = conn
+        before = _revision(conn)
         command.upgrade(cfg, revision)
+        after = _revision(conn)
+    if before != after:
+        logging.getLogger("kinestream.catalogue").info(
+            "catalogue %s migrated from %s to %s", engine.url.render_as_string(), before, after
+        )
 
 
 def _motion_row(m) -> MotionRow:

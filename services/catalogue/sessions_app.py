@@ -51,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
             with_motions=True,
         )
     sys.stdout.write(render(found, args.format))
+    sys.stdout.flush()
     if args.format == "table":
         more = " (the newest; --limit 0 for all)" if args.limit and len(found) == args.limit else ""
         print(f"{len(found)} session(s){more}", file=sys.stderr)

@@ -1,0 +1,42 @@
+"""`kinestream cloud`: the cloud receiver: archive every site's closed sessions, catalogue them."""
+
+from __future__ import annotations
+
+import argparse
+
+from schemas.cliargs import (
+    add_common_arguments,
+    flags,
+    setup_logging,
+    stop_on_signals,
+    zenoh_settings,
+)
+from schemas.settings import load_settings
+from schemas.transport import zenoh_config
+from services.archive.settings import CloudSettings
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_common_arguments(p, config=False)
+    g = p.add_argument_group("cloud (env KINESTREAM_CLOUD_*)")
+    g.add_argument("--archive", dest="archive_dir", help="archive directory (default ./archive)")
+    g.add_argument("--catalogue", dest="catalogue_url", help="sqlite:///FILE or postgresql://...")
+    g.add_argument("--site", dest="sites", action="append", help="only this site (repeatable)")
+    g.add_argument("--instance", help="this receiver's name in receipts (default cloud)")
+    g.add_argument("--poll-every", dest="poll_every_s", type=float, help="seconds")
+    g.add_argument("--chunk-bytes", dest="chunk_bytes", type=int, help="bytes per query")
+    g.add_argument("--query-timeout", dest="query_timeout_s", type=float, help="seconds")
+    g.add_argument("--workers", type=int, help="files transferred at once")
+
+
+def run(args: argparse.Namespace) -> int:
+    from services.archive.receiver import main
+
+    setup_logging(args)
+    settings = load_settings(
+        CloudSettings,
+        **flags(args, "archive_dir", "catalogue_url", "sites", "instance", "poll_every_s",
+                "chunk_bytes", "query_timeout_s", "workers"),
+    )  # fmt: skip
+    stop = stop_on_signals(grace_s=20.0)
+    return main(zenoh_config(zenoh_settings(args)), settings, stop=stop)

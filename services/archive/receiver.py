@@ -1,0 +1,179 @@
+"""The cloud's archive receiver on Zenoh: hears offers, asks every site for what waits, pulls
+each file in ranges (resuming), verifies, files away, catalogues, then confirms to the clinic."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import zenoh
+
+from schemas.messages import MessageDecodeError, from_bytes
+from services.archive.cloud import CloudArchive
+from services.archive.edge import open_when_reachable
+from services.archive.protocol import (
+    ArchiveError,
+    ConfirmReply,
+    Offer,
+    OfferList,
+    Receipt,
+    any_site,
+    confirm_key,
+    file_key,
+    offer_key,
+    pending_key,
+)
+from services.archive.settings import CloudSettings
+from services.catalogue.rows import CatalogueError
+
+log = logging.getLogger("kinestream.cloud")
+
+
+class Receiver:
+    def __init__(self, session: zenoh.Session, archive: CloudArchive, settings: CloudSettings):
+        self.session = session
+        self.archive = archive
+        self.settings = settings
+        self.sites = set(settings.sites)
+        self._cond = threading.Condition()
+        self._queue: dict[tuple, Offer] = {}
+        self._busy: set[tuple] = set()
+        self._stop = threading.Event()
+        self.confirmed = 0
+        self._sub = session.declare_subscriber(any_site(offer_key), self._on_offers)
+        self._workers = [
+            threading.Thread(target=self._work, name=f"cloud-transfer-{i}", daemon=True)
+            for i in range(settings.workers)
+        ]
+        for w in self._workers:
+            w.start()
+
+    # --- offers --------------------------------------------------------------------------------
+    def _take(self, payload: bytes) -> None:
+        try:
+            lst = from_bytes(OfferList, payload)
+        except MessageDecodeError as err:
+            log.warning("cloud: invalid offer list: %s", err)
+            return
+        with self._cond:
+            for o in lst.offers:
+                if o.site != lst.site or (self.sites and o.site not in self.sites):
+                    continue  # a site offers only its own files
+                if o.key not in self._busy:
+                    self._queue[o.key] = o
+            self._cond.notify_all()
+
+    def _on_offers(self, sample: zenoh.Sample) -> None:
+        self._take(sample.payload.to_bytes())
+
+    def poll(self) -> int:
+        """Ask every site for its waiting files; returns how many sites answered."""
+        n = 0
+        for reply in self.session.get(
+            any_site(pending_key),
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=self.settings.query_timeout_s,
+        ):
+            if reply.ok is not None:
+                n += 1
+                self._take(reply.ok.payload.to_bytes())
+        return n
+
+    # --- transfers -----------------------------------------------------------------------------
+    def fetch(self, o: Offer, offset: int, size: int) -> bytes:
+        sel = (
+            f"{file_key(o.site, o.bed, o.session_id)}?offset={offset};size={size};sha256={o.sha256}"
+        )
+        for reply in self.session.get(sel, timeout=self.settings.query_timeout_s):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+            raise ArchiveError(f"{o.site}: {reply.err.payload.to_string()}")
+        raise ArchiveError(f"{o.site}/{o.bed}/{o.session_id}: no answer at offset {offset}")
+
+    def confirm(self, o: Offer, receipt: Receipt) -> bool:
+        key = confirm_key(o.site, o.bed, o.session_id)
+        for reply in self.session.get(
+            key, payload=receipt.to_bytes(), timeout=self.settings.query_timeout_s
+        ):
+            if reply.ok is not None:
+                r = from_bytes(ConfirmReply, reply.ok.payload.to_bytes())
+                if not r.ok:
+                    log.warning("cloud: %s refused the receipt of %s: %s", o.site, key, r.reason)
+                return r.ok
+        return False
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            with self._cond:
+                while not self._queue and not self._stop.is_set():
+                    self._cond.wait(0.5)
+                if self._stop.is_set():
+                    return
+                k, o = next(iter(self._queue.items()))
+                del self._queue[k]
+                self._busy.add(k)
+            try:
+                t0 = time.monotonic()
+                receipt = self.archive.transfer(
+                    o, self.fetch, chunk_bytes=self.settings.chunk_bytes
+                )
+                dt = time.monotonic() - t0
+                if self.confirm(o, receipt):
+                    with self._cond:
+                        self.confirmed += 1
+                    log.info(
+                        "cloud: %s/%s/%s archived and confirmed (%d bytes, %.2f s)",
+                        o.site, o.bed, o.session_id, o.size, dt,
+                    )  # fmt: skip
+                else:
+                    log.info("cloud: %s/%s/%s held; not confirmed yet", o.site, o.bed, o.session_id)
+            except (ArchiveError, CatalogueError) as err:
+                # The next offer or poll brings it back; a part file keeps what came.
+                log.warning("cloud: not yet: %s", err)
+            except Exception:
+                log.exception("cloud: %s/%s/%s failed", o.site, o.bed, o.session_id)
+            finally:
+                with self._cond:
+                    self._busy.discard(k)
+
+    def idle(self) -> bool:
+        with self._cond:
+            return not self._queue and not self._busy
+
+    def close(self) -> None:
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        for w in self._workers:
+            w.join(timeout=self.settings.query_timeout_s + 5)
+        self._sub.undeclare()
+
+
+def main(conf: zenoh.Config, settings: CloudSettings, *, stop: threading.Event) -> int:
+    from services.catalogue.db import Catalogue, default_url
+
+    catalogue = Catalogue(settings.catalogue_url or default_url(settings.archive_dir))
+    archive = CloudArchive(settings.archive_dir, catalogue, instance=settings.instance)
+    session = open_when_reachable(conf, stop=stop, log=log)
+    if session is None:
+        catalogue.close()
+        return 0
+    with session:
+        rx = Receiver(session, archive, settings)
+        log.info("cloud: archiving into %s, catalogue %s", settings.archive_dir, catalogue.safe_url)
+        while not stop.is_set():
+            try:
+                rx.poll()
+            except Exception:
+                log.exception("cloud: poll failed")
+            stop.wait(settings.poll_every_s)
+        rx.close()
+    catalogue.close()
+    log.info(
+        "cloud: stopped; %d archived, %d repeated offers, %d resumed, %d bytes, %d failures",
+        archive.archived, archive.repeated, archive.resumed, archive.bytes_fetched,
+        archive.failures,
+    )  # fmt: skip
+    return 0

@@ -1,0 +1,124 @@
+"""The clinic's archive sender on Zenoh: queryables for the pending list, file ranges and the
+cloud's confirmation, and an offer put whenever a file becomes ready (docs/cloud.md)."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import zenoh
+
+from schemas.messages import from_bytes
+from services.archive.clinic import ClinicArchive
+from services.archive.edge import open_when_reachable
+from services.archive.protocol import (
+    ArchiveError,
+    ConfirmReply,
+    OfferList,
+    Receipt,
+    confirm_any,
+    file_any,
+    offer_key,
+    parse_file_key,
+    pending_key,
+)
+from services.archive.settings import ArchiveSettings
+
+log = logging.getLogger("kinestream.archive")
+
+
+class Sender:
+    def __init__(self, session: zenoh.Session, clinic: ClinicArchive, settings: ArchiveSettings):
+        self.session = session
+        self.clinic = clinic
+        self.settings = settings
+        self.site = settings.site
+        self.served_bytes = 0
+        self._lock = threading.Lock()
+        self._decls = [
+            session.declare_queryable(pending_key(self.site), self._on_pending),
+            session.declare_queryable(file_any(self.site), self._on_file),
+            session.declare_queryable(confirm_any(self.site), self._on_confirm),
+        ]
+        self._offers = session.declare_publisher(offer_key(self.site))
+
+    def _list(self, offers) -> bytes:
+        return OfferList(
+            site=self.site, instance=self.settings.instance, t_ns=time.time_ns(), offers=offers
+        ).to_bytes()
+
+    def _on_pending(self, q: zenoh.Query) -> None:
+        try:
+            q.reply(pending_key(self.site), self._list(self.clinic.pending()[:1000]))
+        finally:
+            q.drop()
+
+    def _on_file(self, q: zenoh.Query) -> None:
+        try:
+            _, bed, session_id = parse_file_key(str(q.key_expr))
+            p = q.parameters
+            size = min(int(p.get("size") or 0), self.settings.max_chunk_bytes)
+            data = self.clinic.read(
+                bed, session_id, offset=int(p.get("offset") or 0), size=size,
+                sha256=p.get("sha256") or "",
+            )  # fmt: skip
+            q.reply(q.key_expr, data)
+            with self._lock:
+                self.served_bytes += len(data)
+        except (ArchiveError, ValueError) as err:
+            q.reply_err(str(err))
+        finally:
+            q.drop()
+
+    def _on_confirm(self, q: zenoh.Query) -> None:
+        try:
+            receipt = from_bytes(Receipt, q.payload.to_bytes() if q.payload else b"")
+            ok, why = self.clinic.confirm(receipt)
+            q.reply(q.key_expr, ConfirmReply(ok=ok, reason=why).to_bytes())
+        except Exception as err:  # a bad receipt is refused, the sender goes on
+            q.reply(q.key_expr, ConfirmReply(ok=False, reason=str(err)).to_bytes())
+        finally:
+            q.drop()
+
+    def announce(self, offers) -> None:
+        if offers:
+            self._offers.put(self._list(offers))
+
+    def close(self) -> None:
+        for d in self._decls:
+            d.undeclare()
+        self._offers.undeclare()
+
+
+def main(conf: zenoh.Config, settings: ArchiveSettings, *, stop: threading.Event) -> int:
+    clinic = ClinicArchive(settings.data_dir, site=settings.site, settle_s=settings.settle_s)
+    session = open_when_reachable(conf, stop=stop, log=log)
+    if session is None:
+        return 0
+    with session:
+        sender = Sender(session, clinic, settings)
+        log.info("archive: offering the closed sessions of %s", clinic.root)
+        last_offer = 0.0
+        while not stop.is_set():
+            try:
+                new = clinic.scan()
+                if new:
+                    log.info("archive: %d new file(s) ready for the cloud", len(new))
+                    sender.announce(new)
+                if time.monotonic() - last_offer >= settings.offer_every_s:
+                    last_offer = time.monotonic()
+                    sender.announce(clinic.pending()[:1000])
+                for gone in clinic.expire(retention_days=settings.retention_days):
+                    log.info(
+                        "archive: %s deleted (retention %g days)", gone, settings.retention_days
+                    )
+            except Exception:  # the next scan tries again
+                log.exception("archive: scan failed")
+            stop.wait(settings.scan_every_s)
+        sender.close()
+    log.info(
+        "archive: stopped; %d file(s) confirmed, %d bytes served, %d waiting",
+        clinic.confirmed, sender.served_bytes, len(clinic.pending()),
+    )  # fmt: skip
+    return 0
