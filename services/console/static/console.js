@@ -16,7 +16,7 @@ const banner = document.getElementById("banner");
 const linkBadge = document.getElementById("link");
 let render = () => {};
 let calResult = {}; // bed -> last calibration answer shown on the bed page
-window.consoleStats = { frames: 0, lagMs: [] }; // for the browser tests and the load check
+window.consoleStats = { frames: 0, lagMs: [], serverLagMs: [], renderMs: [] }; // for the browser tests and the load check
 
 // --- helpers ---------------------------------------------------------------------------------
 function el(tag, attrs = {}, ...children) {
@@ -75,11 +75,29 @@ function onFrame(f) {
       while (tr.length && f.t_ms - tr[0][0] > TRACE_S * 1000) tr.shift();
     }
     if (b.data_t_ms && b.data_age_s !== null && b.data_age_s < 1) {
-      stats.lagMs.push(f.t_ms - b.data_t_ms);
-      if (stats.lagMs.length > 5000) stats.lagMs.splice(0, 1000);
+      // How old the newest sample is when the page has it (one host clock: the console's).
+      stats.lagMs.push(Date.now() - b.data_t_ms);
+      stats.serverLagMs.push(f.t_ms - b.data_t_ms); // of which, before the console sent it
+      if (stats.lagMs.length > 20000) { stats.lagMs.splice(0, 5000); stats.serverLagMs.splice(0, 5000); }
     }
   }
-  render();
+  schedule();
+}
+
+// Draw at most once per display frame, always the newest snapshot: a page that draws slower
+// than frames come skips frames instead of queueing them, so it never falls behind the data.
+let scheduled = false;
+function schedule() {
+  if (scheduled) return;
+  scheduled = true;
+  requestAnimationFrame(() => {
+    scheduled = false;
+    const t0 = performance.now();
+    render();
+    const stats = window.consoleStats;
+    stats.renderMs.push(performance.now() - t0);
+    if (stats.renderMs.length > 5000) stats.renderMs.splice(0, 1000);
+  });
 }
 
 function connect() {
@@ -104,14 +122,34 @@ setInterval(() => { // the console itself gone quiet is a red page, not a frozen
 }, 250);
 
 // --- drawing ---------------------------------------------------------------------------------
+// Canvas sizes come from a ResizeObserver, never from measuring while drawing: a measurement
+// after the text of the cards changed would force a layout per canvas per frame.
+const sizes = new WeakMap();
+const resizer = new ResizeObserver((entries) => {
+  for (const e of entries) sizes.set(e.target, [e.contentRect.width, e.contentRect.height]);
+  schedule();
+});
+function canvas(attrs) {
+  const c = el("canvas", attrs);
+  resizer.observe(c);
+  return c;
+}
 function fitCanvas(c) {
-  const r = c.getBoundingClientRect();
+  const [cw, ch] = sizes.get(c) || [0, 0];
   const dpr = window.devicePixelRatio || 1;
-  const w = Math.max(1, Math.round(r.width * dpr)), h = Math.max(1, Math.round(r.height * dpr));
+  const w = Math.max(1, Math.round(cw * dpr)), h = Math.max(1, Math.round(ch * dpr));
   if (c.width !== w || c.height !== h) { c.width = w; c.height = h; }
   const g = c.getContext("2d");
   g.setTransform(dpr, 0, 0, dpr, 0, 0);
-  return [g, r.width, r.height];
+  return [g, cw, ch];
+}
+function setText(e, text) { if (e.textContent !== text) e.textContent = text; }
+function setClass(e, cls) { if (e.className !== cls) e.className = cls; }
+// Replace an element's children only when what they show changed (`key`).
+function setChildren(e, key, make) {
+  if (e._key === key) return;
+  e._key = key;
+  e.replaceChildren(...make());
 }
 
 function drawTrace(c, tr, nowMs, spanS, { axes = false } = {}) {
@@ -206,6 +244,7 @@ function overview() {
   const cards = {};
   render = () => {
     if (!frame) return;
+    const draws = [];
     for (const b of frame.beds) {
       let c = cards[b.id];
       if (!c) {
@@ -223,22 +262,23 @@ function overview() {
         c.root.append(el("div", { class: "top" }, el("span", {}, c.name, " ", c.patient), c.state), c.problem, c.anglesBox, c.facts, c.sensors);
         grid.append(c.root);
       }
-      c.root.className = `bed ${b.status}`;
-      c.patient.textContent = `patient ${b.patient}`;
-      c.state.textContent = stateLabel(b.state);
-      c.state.className = `state ${b.state}`;
-      c.problem.textContent = b.status === "waiting" ? "waiting for the sensors" : b.status === "unassigned" ? "no sensors assigned" : b.problems.join("; ");
+      setClass(c.root, `bed ${b.status}`);
+      setText(c.patient, `patient ${b.patient}`);
+      setText(c.state, stateLabel(b.state));
+      setClass(c.state, `state ${b.state}`);
+      setText(c.problem, b.status === "waiting" ? "waiting for the sensors" : b.status === "unassigned" ? "no sensors assigned" : b.problems.join("; "));
       for (const a of b.angles) {
         let ac = c.angles[a.column];
         if (!ac) {
-          ac = c.angles[a.column] = { label: el("span", { class: "label" }), value: el("span", { class: "value" }), canvas: el("canvas") };
+          ac = c.angles[a.column] = { label: el("span", { class: "label" }), value: el("span", { class: "value" }), canvas: canvas() };
           c.anglesBox.append(el("div", { class: "angle", "data-column": a.column }, ac.label, ac.value, ac.canvas));
         }
-        ac.label.textContent = `${a.label} (+ = ${a.positive})`;
-        ac.value.textContent = deg(a.deg);
-        ac.value.classList.toggle("old", b.status === "alarm");
-        drawTrace(ac.canvas, traces[b.id] && traces[b.id][a.column], frame.t_ms, OVERVIEW_TRACE_S);
+        setText(ac.label, `${a.label} (+ = ${a.positive})`);
+        setText(ac.value, deg(a.deg));
+        setClass(ac.value, b.status === "alarm" ? "value old" : "value");
+        draws.push([ac.canvas, traces[b.id] && traces[b.id][a.column]]);
       }
+      setChildren(c.facts, JSON.stringify([b.exercise, b.calibration]), () => {
       const facts = [];
       for (const m of b.exercise) {
         const reps = m.reps.map((r) => `${r.count} ${r.exercise}`).join(", ");
@@ -246,11 +286,15 @@ function overview() {
       }
       const cal = b.calibration;
       facts.push(el("span", {}, "calibration: ", el("b", { text: !cal ? "not yet" : cal.ok ? `ok${cal.correction_max_deg !== undefined ? ` (mount ±${cal.correction_max_deg}°)` : ""}` : "refused" })));
-      c.facts.replaceChildren(...facts);
-      c.sensors.replaceChildren(...b.sensors.map((s) => el("div", { class: s.problem ? "bad" : "" },
-        el("span", { text: s.segment_label }),
-        el("span", { text: `${s.rate_hz.toFixed(0)}/s · loss ${s.loss_pct.toFixed(1)}% · ${s.battery_pct !== undefined ? `battery ${s.battery_pct}%` : "battery ?"} · ${ago(s.last_seen_s)}` }))));
+      return facts;
+      });
+      const lines = b.sensors.map((s) => [s.problem ? "bad" : "", s.segment_label,
+        `${s.rate_hz.toFixed(0)}/s · loss ${s.loss_pct.toFixed(1)}% · ${s.battery_pct !== undefined ? `battery ${s.battery_pct}%` : "battery ?"} · ${ago(s.last_seen_s)}`]);
+      setChildren(c.sensors, JSON.stringify(lines), () => lines.map(([cls, name, text]) =>
+        el("div", { class: cls }, el("span", { text: name }), el("span", { text }))));
     }
+    // All text first, then all drawing: no layout between canvases.
+    for (const [cv, tr] of draws) drawTrace(cv, tr, frame.t_ms, OVERVIEW_TRACE_S);
   };
   render();
 }
@@ -269,7 +313,7 @@ function bedPage(id) {
   const calBox = el("div", { id: "cal-result" });
   const bigBox = el("div", { id: "big" });
   const plots = el("div");
-  const limb = el("canvas", { class: "limb", id: "limb" });
+  const limb = canvas({ class: "limb", id: "limb" });
   const facts = el("div", { id: "bed-facts" });
   const sensorTable = el("table", { id: "bed-sensors" });
   const panel = el("div", { class: "panel" }, el("div", { class: "row" }, title, stateBox), problem,
@@ -336,7 +380,7 @@ function bedPage(id) {
     for (const a of b.angles) {
       if (!bigs[a.column]) {
         bigs[a.column] = el("div", { class: "big" });
-        canv[a.column] = el("canvas", { class: "plot" });
+        canv[a.column] = canvas({ class: "plot" });
         bigBox.append(el("div", { "data-column": a.column }, el("div", { class: "muted", text: `${a.label} (+ ${a.positive}, − ${a.negative})` }), bigs[a.column]));
         plots.append(el("div", {}, el("div", { class: "muted", text: `${a.label}, last ${TRACE_S} s` }), canv[a.column]));
       }
