@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from schemas import keys
-from schemas.batches import DEVICE_QUAT, IMU, JOINT, SEGMENT, BatchKind, encode
+from schemas import bundles, keys
+from schemas.batches import DEVICE_QUAT, HEADER_SIZE, IMU, JOINT, SEGMENT, BatchKind, encode
 from schemas.messages import (
     Analytics,
     Calibration,
@@ -23,6 +23,7 @@ from schemas.messages import (
     UnitStatus,
 )
 from schemas.recording import BATCH_ENCODING, JSON_ENCODING, open_session, scan
+from tests.bundles_support import bundle, per_stream
 from tests.conftest import ROOT, kinestream, rerun_cli, service_env, stop, wait_for
 
 pytestmark = pytest.mark.integration
@@ -85,6 +86,32 @@ STREAMS: dict[str, tuple[BatchKind, str]] = {
 }
 
 
+# The live data travels as bundles, one per stage and publisher (schemas.keys.data).
+RAW, SEG, JNT = (keys.data(SITE, stage, "0") for stage in ("raw", "segment", "joint"))
+_STAGE_KEY = {IMU: RAW, DEVICE_QUAT: RAW, SEGMENT: SEG, JOINT: JNT}
+
+
+def _stream_id(topic: str) -> tuple[str, str]:
+    """The (owner, name) of the stream recorded under `topic`."""
+    p = keys.parse(topic)
+    return p.get("unit") or p["bed"], p.get("sensor") or p["name"]
+
+
+def _put_bundles(pubs: dict, items: list[tuple[str, BatchKind, np.ndarray]]) -> None:
+    """(topic, kind, samples) of one round as the services publish them: one bundle per stage
+    with every stream of that stage."""
+    by_key: dict[str, list] = {}
+    for topic, kind, arr in items:
+        by_key.setdefault(_STAGE_KEY[kind], []).append((kind, *_stream_id(topic), arr))
+    for key, streams in by_key.items():
+        pubs[key].put(bundle(streams))
+
+
+def _records(payloads: list[bytes]) -> bytes:
+    """Batch payloads' samples joined: what a topic holds, however it is cut into messages."""
+    return b"".join(p[HEADER_SIZE:] for p in payloads)
+
+
 def _publishers(zsession, topics) -> dict:
     pubs = {k: zsession.declare_publisher(k) for k in topics}
     assert wait_for(lambda: all(p.matching_status.matching for p in pubs.values()), timeout=20), (
@@ -93,9 +120,14 @@ def _publishers(zsession, topics) -> dict:
     return pubs
 
 
-def _count_on_disk(path: Path, encoding: str = BATCH_ENCODING) -> int:
+def _count_on_disk(path: Path) -> int:
+    """Samples in the batch messages on disk so far (-1: not readable yet)."""
     try:
-        return sum(1 for _, ch, _ in scan(path) if ch.message_encoding == encoding)
+        return sum(
+            int.from_bytes(m.data[4:8], "little")
+            for _, ch, m in scan(path)
+            if ch.message_encoding == BATCH_ENCODING
+        )
     except Exception:
         return -1
 
@@ -174,21 +206,22 @@ def test_two_beds_every_sample_in_order_one_file_per_bed(tmp_path, anchor, zsess
     proc = _recorder(tmp_path, anchor)
     t0 = time.time_ns()
     json_msgs = _json_messages(t0)
-    pubs = _publishers(zsession, list(STREAMS) + list(json_msgs))
+    pubs = _publishers(zsession, [RAW, SEG, JNT, *json_msgs])
     sent: dict[str, list[bytes]] = {}
     nb, n = 40, 3
     for b in range(nb):
-        for key, (kind, _) in STREAMS.items():
-            payload = encode(kind, _batch(kind, b * n, n, t0))
-            pubs[key].put(payload)
-            sent.setdefault(key, []).append(payload)
+        items = [(key, kind, _batch(kind, b * n, n, t0)) for key, (kind, _) in STREAMS.items()]
+        _put_bundles(pubs, items)
+        for key, kind, arr in items:
+            sent.setdefault(key, []).append(encode(kind, arr))
         if b == 5:  # control messages once the sessions run
             for key, msgs in json_msgs.items():
                 pubs[key].put(msgs[0])
         time.sleep(0.002)
     data = tmp_path / "data"
     per_bed = {
-        b: sum(len(v) for k, v in sent.items() if STREAMS[k][1] == b) for b in ("bed-1", "bed-2")
+        b: n * sum(len(v) for k, v in sent.items() if STREAMS[k][1] == b)
+        for b in ("bed-1", "bed-2")
     }
     for bed, count in per_bed.items():
         assert wait_for(
@@ -205,17 +238,24 @@ def test_two_beds_every_sample_in_order_one_file_per_bed(tmp_path, anchor, zsess
         rs = open_session(path)
         assert not rs.torn
         got: dict[str, list[bytes]] = {}
+        got_json: dict[str, list[bytes]] = {}
         for r in rs.records():
-            if r.encoding not in (BATCH_ENCODING, JSON_ENCODING) or r.topic.endswith("/summary"):
+            if r.encoding == BATCH_ENCODING:
+                got.setdefault(r.topic, []).append(r.data)
+            if r.encoding != JSON_ENCODING or r.topic.endswith("/summary"):
                 continue
             if r.topic.endswith("/event") and f'"session_id":"{path.stem}"' in r.data.decode():
                 continue  # the recorder's own start/stop events
-            got.setdefault(r.topic, []).append(r.data)
+            got_json.setdefault(r.topic, []).append(r.data)
         want = {k: v for k, v in sent.items() if STREAMS[k][1] == bed}
         mine = {k: v for k, v in json_msgs.items() if bed in k or "/health/" in k}
         if bed == "bed-1":
             mine[keys.unit_status(SITE, "u1")] = json_msgs[keys.unit_status(SITE, "u1")]
-        assert got == {**want, **mine}, f"{bed}: recorded != published"
+        # Each stream of the bundles on its own topic, every sample byte for byte in order.
+        assert {k: _records(v) for k, v in got.items()} == {
+            k: _records(v) for k, v in want.items()
+        }, f"{bed}: recorded != published"
+        assert got_json == mine, f"{bed}: recorded != published"
         assert rs.metadata["kinestream.session"]["patient"] == (
             "p-001" if bed == "bed-1" else "p-002"
         )
@@ -241,14 +281,14 @@ def test_two_beds_every_sample_in_order_one_file_per_bed(tmp_path, anchor, zsess
 def test_kill_9_then_recover_loses_at_most_one_second(tmp_path, anchor, zsession):
     proc = _recorder(tmp_path, anchor, "--chunk-period", "0.5")
     key = keys.bed_joint(SITE, "bed-1", "right_elbow")
-    pub = _publishers(zsession, [key])[key]
-    sent: list[tuple[float, bytes]] = []
+    pub = _publishers(zsession, [JNT])[JNT]
+    sent: list[tuple[float, bytes]] = []  # (when, the one sample's record bytes)
     i = 0
     t_start = time.monotonic()
     while time.monotonic() - t_start < 3.0:
-        payload = encode(JOINT, _batch(JOINT, i, 1, time.time_ns()))
-        pub.put(payload)
-        sent.append((time.monotonic(), payload))
+        x = _batch(JOINT, i, 1, time.time_ns())
+        pub.put(bundle([(JOINT, "bed-1", "right_elbow", x)]))
+        sent.append((time.monotonic(), x.tobytes()))
         i += 1
         time.sleep(0.01)
     t_kill = time.monotonic()
@@ -268,13 +308,13 @@ def test_kill_9_then_recover_loses_at_most_one_second(tmp_path, anchor, zsession
     assert "recovered" in rec.stdout
     rs = open_session(path)
     assert not rs.torn
-    got = [r.data for r in rs.records(topic=lambda t: t == key)]
-    payloads = [p for _, p in sent]
-    assert got == payloads[: len(got)]  # in order, no gaps
+    got = _records([r.data for r in rs.records(topic=lambda t: t == key)])
+    n_got = len(got) // JOINT.dtype.itemsize  # one sample per batch sent
+    assert got == b"".join(p for _, p in sent[:n_got])  # in order, no gaps
     must = sum(1 for t, _ in sent if t < t_kill - 1.0)
-    assert len(got) >= must, f"lost {len(sent) - len(got)} of {len(sent)} batches"
-    lost_s = sent[-1][0] - sent[len(got) - 1][0] if got else float("inf")
-    print(f"kill -9: {len(got)}/{len(sent)} batches recovered, {lost_s:.2f} s lost")
+    assert n_got >= must, f"lost {len(sent) - n_got} of {len(sent)} batches"
+    lost_s = sent[-1][0] - sent[n_got - 1][0] if n_got else float("inf")
+    print(f"kill -9: {n_got}/{len(sent)} batches recovered, {lost_s:.2f} s lost")
     assert lost_s <= 1.0
     rerun = rerun_cli()
     if rerun is not None:  # the recovered file is whole for viewers too
@@ -289,11 +329,12 @@ def test_a_restarted_recorder_recovers_the_torn_file_of_the_killed_one(tmp_path,
 
     proc = _recorder(tmp_path, anchor)
     key = keys.bed_joint(SITE, "bed-1", "right_elbow")
-    pub = _publishers(zsession, [key])[key]
+    pub = _publishers(zsession, [JNT])[JNT]
     sent = []
     for i in range(150):
-        sent.append(encode(JOINT, _batch(JOINT, i, 1, time.time_ns())))
-        pub.put(sent[-1])
+        x = _batch(JOINT, i, 1, time.time_ns())
+        sent.append(encode(JOINT, x))
+        pub.put(bundle([(JOINT, "bed-1", "right_elbow", x)]))
         time.sleep(0.01)
     time.sleep(2.5)  # well past a chunk period (0.5 s): everything sent is in whole chunks
     proc.send_signal(signal.SIGKILL)
@@ -310,7 +351,7 @@ def test_a_restarted_recorder_recovers_the_torn_file_of_the_killed_one(tmp_path,
     assert "recovered" in out and f"{path.name}.torn" in out, out
     rs = open_session(path)
     assert not rs.torn
-    assert [r.data for r in rs.records(topic=lambda t: t == key)] == sent
+    assert _records([r.data for r in rs.records(topic=lambda t: t == key)]) == _records(sent)
 
 
 def test_unwritable_bed_directory_is_reported_and_the_other_bed_records(tmp_path, anchor, zsession):
@@ -319,38 +360,39 @@ def test_unwritable_bed_directory_is_reported_and_the_other_bed_records(tmp_path
     blocked.write_text("not a directory")
     proc = _recorder(tmp_path, anchor)
     k1 = keys.bed_joint(SITE, "bed-1", "right_elbow")
-    k2 = keys.bed_joint(SITE, "bed-2", "left_elbow")
-    pubs = _publishers(zsession, [k1, k2])
+    pub = _publishers(zsession, [JNT])[JNT]
     t0 = time.time_ns()
     sent = []
-    for b in range(20):
-        p1 = encode(JOINT, _batch(JOINT, b * 2, 2, t0))
-        pubs[k1].put(p1)
-        pubs[k2].put(encode(JOINT, _batch(JOINT, b * 2, 2, t0)))
-        sent.append(p1)
+    for b in range(20):  # both beds' joints in each bundle, as one kinematics pass has them
+        x1, x2 = _batch(JOINT, b * 2, 2, t0), _batch(JOINT, b * 2 + 1, 2, t0)
+        pub.put(bundle([(JOINT, "bed-1", "right_elbow", x1), (JOINT, "bed-2", "left_elbow", x2)]))
+        sent.append(encode(JOINT, x1))
         time.sleep(0.005)
     data = tmp_path / "data"
     assert wait_for(
-        lambda: (f := _session_file(data, "bed-1")) is not None and _count_on_disk(f) >= 20,
+        lambda: (f := _session_file(data, "bed-1")) is not None and _count_on_disk(f) >= 40,
         timeout=20,
     )
     out = stop(proc)
     assert proc.returncode == 1, out  # it ran, but reports the failed bed
     assert "bed-2" in out and str(blocked) in out and "error" in out.lower(), out
     rs = open_session(_session_file(data, "bed-1"))
-    assert [r.data for r in rs.records(topic=lambda t: t == k1)] == sent
+    assert _records([r.data for r in rs.records(topic=lambda t: t == k1)]) == _records(sent)
 
 
-def _recorded_raw(tmp_path: Path) -> tuple[Path, dict[str, list[bytes]], float]:
-    """A recording made in-process: raw streams (imu, quat, status) and segments, 1.2 s of
-    receive times. Returns the file, what it holds per key, and its span in seconds."""
+def _recorded_raw(tmp_path: Path) -> tuple[Path, dict[str, list[bytes]]]:
+    """A recording made in-process from bundles as ingest and fusion publish them: raw streams
+    (imu, quat) and status, and segments, 1.2 s of receive times. Returns the file and the
+    batches (and statuses) fed per topic."""
     from schemas.config import load_clinic_config
     from services.recorder.recorder import Recorder
     from services.recorder.settings import RecorderSettings
 
+    mono = [100.0]  # the recorder's clock follows the receive times
     rec = Recorder(
         RecorderSettings(site=SITE, data_dir=tmp_path / "rec"),
         config=load_clinic_config(_clinic(tmp_path)),
+        mono=lambda: mono[0],
     )
     t0 = time.time_ns()
     held: dict[str, list[bytes]] = {}
@@ -362,18 +404,60 @@ def _recorded_raw(tmp_path: Path) -> tuple[Path, dict[str, list[bytes]], float]:
     }
     steps = 60
     for b in range(steps):
-        recv = t0 + b * 20_000_000  # one batch per stream every 20 ms
+        recv = t0 + b * 20_000_000  # one bundle per stage every 20 ms
+        mono[0] = 100.0 + b * 0.020
+        by_stage: dict[str, list] = {}
         for key, kind in streams.items():
-            payload = encode(kind, _batch(kind, b * 2, 2, t0))
-            rec.handle(key, payload, recv)
-            held.setdefault(key, []).append(payload)
+            x = _batch(kind, b * 2, 2, t0)
+            stage = "segment" if kind is SEGMENT else "raw"
+            by_stage.setdefault(stage, []).append((kind, *_stream_id(key), x))
+            held.setdefault(key, []).append(encode(kind, x))
+        for stage, items in by_stage.items():
+            rec.handle_bundle(stage, bundle(items), recv)
         if b % 20 == 0:
             st = UnitStatus(site=SITE, unit="u1", t_host_ns=recv, t_us=b, seq=b, fields={})
             rec.handle(keys.unit_status(SITE, "u1"), st.to_bytes(), recv)
             held.setdefault(keys.unit_status(SITE, "u1"), []).append(st.to_bytes())
     rec.close()
+    assert rec.decode_errors == 0 and rec.unrouted == 0
     paths = [p for p, _, _ in rec.closed_files if p.parent.name == "bed-1"]
-    return paths[0], held, (steps - 1) * 0.020
+    return paths[0], held
+
+
+def _span_s(path: Path, source: str) -> float:
+    """From the first to the last message replay sends, in recorded time (s)."""
+    from services.recorder.replay_core import selects
+
+    t = [
+        r.publish_time or r.log_time
+        for r in open_session(path).records()
+        if selects(r.topic, source)
+    ]
+    return (max(t) - min(t)) / 1e9
+
+
+def _recorded(path: Path, source: str) -> dict[str, list[bytes]]:
+    """The messages of a recording that `kinestream replay --from source` sends, per topic."""
+    from services.recorder.replay_core import selects
+
+    out: dict[str, list[bytes]] = {}
+    for r in open_session(path).records():
+        if selects(r.topic, source):
+            out.setdefault(r.topic, []).append(r.data)
+    return out
+
+
+def _unbundled(got: list[tuple[str, bytes]], data_key: str) -> dict[str, list[bytes]]:
+    """Replayed messages per topic: each bundle on `data_key` must hold one stream, taken as
+    its batch under its recorded topic; anything else as it came."""
+    per: dict[str, list[bytes]] = {}
+    for key, payload in got:
+        if key == data_key:
+            ((topic, _),) = per_stream(key, payload)
+            (st,) = bundles.decode(payload)
+            key, payload = topic, st.batch()
+        per.setdefault(key, []).append(payload)
+    return per
 
 
 def _replay(anchor: str, path: Path, *args: str) -> tuple[subprocess.CompletedProcess, float]:
@@ -392,8 +476,17 @@ def _replay(anchor: str, path: Path, *args: str) -> tuple[subprocess.CompletedPr
 def test_replay_republishes_exactly_the_recorded_batches_with_scaled_timing(
     tmp_path, anchor, zsession
 ):
-    path, held, span = _recorded_raw(tmp_path)
-    raw = {k: v for k, v in held.items() if "/unit/" in k}
+    path, held = _recorded_raw(tmp_path)
+    span = _span_s(path, "raw")
+    assert span >= 0.5  # long enough to tell 1x from 4x (however the recorder groups batches)
+    status = keys.unit_status(SITE, "u1")
+    recorded = _recorded(path, "raw")
+    # The recording holds every raw sample fed, and every status (the segments are not raw).
+    assert set(recorded) == {k for k in held if "/unit/" in k}
+    assert recorded[status] == held[status]
+    for k, v in recorded.items():
+        if k != status:
+            assert _records(v) == _records(held[k]), k
     lock = threading.Lock()
     got: list[tuple[str, bytes, float]] = []
 
@@ -403,22 +496,27 @@ def test_replay_republishes_exactly_the_recorded_batches_with_scaled_timing(
 
     sub = zsession.declare_subscriber(keys.site_all(SITE), on_sample)
     spans = {}
+    total = sum(len(v) for v in recorded.values())
+    # On the wire a batch is a one-stream bundle: 7 bytes and its ids more than the batch.
+    nbytes = sum(
+        len(p) + (0 if k == status else 7 + sum(map(len, _stream_id(k))))
+        for k, v in recorded.items()
+        for p in v
+    )
     for speed in ("1", "4"):
         got.clear()
         cp, _ = _replay(anchor, path, "--speed", speed, "--from", "raw")
         assert cp.returncode == 0, cp.stderr
-        total = sum(len(v) for v in raw.values())
-        nbytes = sum(len(p) for v in raw.values() for p in v)
         assert f"replayed {total} messages ({nbytes} bytes) from raw" in cp.stdout
         assert "100%" in cp.stderr and "msgs" in cp.stderr  # the progress bar
-        assert wait_for(lambda total=total: len(got) >= total, timeout=10)
+        assert wait_for(lambda: len(got) >= total, timeout=10)
         time.sleep(0.2)
         with lock:
-            per: dict[str, list[bytes]] = {}
-            for k, d, _ in got:
-                per.setdefault(k, []).append(d)
+            items = [(k, d) for k, d, _ in got]
             times = [t for *_, t in got]
-        assert per == raw  # exactly the raw batches and statuses, bytes and order
+        assert {k for k, _ in items} == {keys.data(SITE, "raw", "replay"), status}
+        # exactly the recorded raw batches and statuses, bytes and order
+        assert _unbundled(items, keys.data(SITE, "raw", "replay")) == recorded
         spans[speed] = max(times) - min(times)
     print(f"replay: recorded span {span:.2f} s, at 1x {spans['1']:.2f} s, at 4x {spans['4']:.2f} s")
     assert 0.85 * span <= spans["1"] <= span + 0.5
@@ -432,10 +530,15 @@ def test_replay_republishes_exactly_the_recorded_batches_with_scaled_timing(
     cp, _ = _replay(anchor, path, "--speed", "max", "--from", "orientation", "--site", "replay-lab")
     assert cp.returncode == 0, cp.stderr
     seg = keys.bed_segment(SITE, "bed-1", "right_forearm")
-    assert wait_for(lambda: len(other) >= len(held[seg]), timeout=10)
-    assert other == [
-        (keys.bed_segment("replay-lab", "bed-1", "right_forearm"), p) for p in held[seg]
-    ]
+    want = _recorded(path, "orientation")
+    assert list(want) == [seg] and _records(want[seg]) == _records(held[seg])
+    assert wait_for(lambda: len(other) >= len(want[seg]), timeout=10)
+    time.sleep(0.2)
+    data_key = keys.data("replay-lab", "segment", "replay")
+    assert {k for k, _ in other} == {data_key}
+    assert _unbundled(other, data_key) == {
+        keys.bed_segment("replay-lab", "bed-1", "right_forearm"): want[seg]
+    }
     sub2.undeclare()
 
 
@@ -476,42 +579,43 @@ def test_assignment_change_at_run_time_reroutes_unit_data(tmp_path, anchor, zses
     queried.clear()
     k9 = keys.unit_imu(SITE, "u9", 0)
     ev_key = keys.bed_event(SITE, "bed-2")
-    pubs = _publishers(zsession, [k9, ev_key])
+    pubs = _publishers(zsession, [RAW, ev_key])
+
+    def put_u9(x: np.ndarray) -> bytes:
+        pubs[RAW].put(bundle([(IMU, "u9", 0, x)]))
+        return encode(IMU, x)
+
     t0 = time.time_ns()
-    pubs[k9].put(encode(IMU, _batch(IMU, 0, 2, t0)))  # nobody claims u9 yet: not recorded
+    put_u9(_batch(IMU, 0, 2, t0))  # nobody claims u9 yet: not recorded
     time.sleep(0.3)
     current[0] = moved
     ev = SessionEvent(site=SITE, bed="bed-2", t_ns=t0, kind="assignment", detail="changed")
     pubs[ev_key].put(ev.to_bytes())  # fusion announces a change: the recorder asks for it
     assert queried.wait(10), "the recorder did not query the assignment"
     time.sleep(0.5)
-    later = [encode(IMU, _batch(IMU, 2 + 2 * i, 2, t0)) for i in range(5)]
-    for p in later:
-        pubs[k9].put(p)
+    later = [put_u9(_batch(IMU, 2 + 2 * i, 2, t0)) for i in range(5)]
     data = tmp_path / "data"
     assert wait_for(
-        lambda: (f := _session_file(data, "bed-2")) is not None and _count_on_disk(f) >= 5,
+        lambda: (f := _session_file(data, "bed-2")) is not None and _count_on_disk(f) >= 10,
         timeout=20,
     )
     stop(proc)
     rs = open_session(_session_file(data, "bed-2"))
-    assert [r.data for r in rs.records(topic=lambda t: t == k9)] == later
+    assert _records([r.data for r in rs.records(topic=lambda t: t == k9)]) == _records(later)
     # Restarted with the same (old) clinic file, the recorder takes fusion's assignment at
     # start: u9 goes to bed-2 from its first batch, no announcement needed.
     queried.clear()
     proc = _recorder(tmp_path, anchor)
     assert queried.wait(20), "the restarted recorder did not ask for the assignment"
     time.sleep(1.5)  # the reply reaches its main loop
-    again = [encode(IMU, _batch(IMU, 20 + 2 * i, 2, t0)) for i in range(3)]
-    for p in again:
-        pubs[k9].put(p)
+    again = [put_u9(_batch(IMU, 20 + 2 * i, 2, t0)) for i in range(3)]
 
     def second() -> Path | None:
         files = sorted((data / SITE / "bed-2").glob("*.mcap"))
-        return files[-1] if len(files) >= 2 and _count_on_disk(files[-1]) >= 3 else None
+        return files[-1] if len(files) >= 2 and _count_on_disk(files[-1]) >= 6 else None
 
     assert wait_for(lambda: second() is not None, timeout=20)
     stop(proc)
     qbl.undeclare()
     rs = open_session(second())
-    assert [r.data for r in rs.records(topic=lambda t: t == k9)] == again
+    assert _records([r.data for r in rs.records(topic=lambda t: t == k9)]) == _records(again)
