@@ -1,6 +1,6 @@
 """The sessions page: a bed's recordings under `<data>/<site>/<bed>/<session>.mcap`, and their
-report and CSV export, made on demand by the `kinestream report` / `export` commands (run as
-subprocesses: the console never imports another service)."""
+report, CSV and OpenSim exports, made on demand by the `kinestream report` / `export` commands
+(run as subprocesses: the console never imports another service)."""
 
 from __future__ import annotations
 
@@ -101,6 +101,18 @@ class Recordings:
         if not _fresh(out, src):
             out.parent.mkdir(parents=True, exist_ok=True)
             await _kinestream("export", str(src), "--csv", str(out))
+        return out
+
+    async def opensim(self, bed: str, session: str, ext: str) -> Path:
+        """The OpenSim joint angles (.mot) or segment orientations (.sto) of a session."""
+        src = self.file(bed, session)
+        d = self.out_dir(bed) / "opensim"
+        out = d / f"{session}.{ext}"
+        if not _fresh(out, src):
+            d.mkdir(parents=True, exist_ok=True)
+            await _kinestream("export", str(src), "--opensim", str(d))
+        if not out.is_file():
+            raise RecordingError(f"session {session} has no OpenSim .{ext} (no data for it)")
         return out
 
 

@@ -291,6 +291,10 @@ def create_app(console: Console) -> Starlette:
                 return FileResponse(html if what == "report.html" else png)
             if what == "export.csv":
                 return FileResponse(await c.recordings.csv(bed, sid), filename=f"{bed}-{sid}.csv")
+            if what in ("export.mot", "export.sto"):
+                ext = what.split(".")[1]
+                path = await c.recordings.opensim(bed, sid, ext)
+                return FileResponse(path, filename=f"{bed}-{sid}.{ext}")
         except ValueError as err:
             return _error(400, str(err))
         except RecordingError as err:

@@ -2,9 +2,9 @@
 a real `kinestream run` with two simulated patients and a real `kinestream console`.
 
 Log in, see both beds move, calibrate one (the stillness check's result on the page), reassign
-a sensor (an invalid edit first: the clinic file's error), stop and start a session, open its
-report; a bed whose sensors stop turns red. Screenshots of each page at tablet size go to
-tests/artifacts/console/ (kept out of git).
+a sensor and change a patient pseudonym (an invalid edit first: the clinic file's error), stop
+and start a session, open its report and exports; a bed whose sensors stop turns red.
+Screenshots of each page at tablet size go to tests/artifacts/console/ (kept out of git).
 """
 
 from __future__ import annotations
@@ -189,6 +189,18 @@ def test_console_in_a_real_browser(clinic_console) -> None:
             )  # fmt: skip
             assert forearm["mount_deg"] == [0.0, 0.0, 0.0]
 
+            # The patient pseudonym of bed-2: a name is refused as in the clinic file.
+            page.goto(url + "/#/bed/bed-2")
+            expect(page.locator("#patient")).to_have_value(clinic.clinic.bed("bed-2").patient)
+            page.fill("#patient", "Jane Doe")
+            page.click("#save-patient")
+            expect(page.locator("#patient-msg")).to_contain_text(
+                "beds[1].patient: String should match pattern"
+            )
+            page.fill("#patient", "p-201")
+            page.click("#save-patient")
+            expect(page.locator("#patient-msg")).to_have_text("saved")
+
             # Stop bed-1's session, start a new one, stop it; then open its report.
             page.goto(url + "/#/bed/bed-1")
             state = page.locator("h1 + .state")
@@ -217,12 +229,15 @@ def test_console_in_a_real_browser(clinic_console) -> None:
             assert png.ok and png.body()[:8] == b"\x89PNG\r\n\x1a\n"
             csv = ctx.request.get(f"{url}/files/bed-1/{session}/export.csv")
             assert csv.ok and csv.text().startswith("t_s,right_elbow_flexion_deg")
+            mot = ctx.request.get(f"{url}/files/bed-1/{session}/export.mot")
+            assert mot.ok and "right_elbow_flexion_deg" in mot.text()
             mcap = ctx.request.get(f"{url}/files/bed-1/{session}/recording.mcap")
             assert mcap.ok and mcap.body()[:8] == b"\x89MCAP0\r\n"
             report.close()
 
             # The sensors stop: the beds turn red.
             page.click("#nav-overview")
+            expect(page.locator('a.bed[data-bed="bed-2"] .patient')).to_have_text("patient p-201")
             expect(page.locator('a.bed[data-bed="bed-2"]')).to_have_class(re.compile(r"\bok\b"))
             sim.terminate()
             t0 = time.monotonic()

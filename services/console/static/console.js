@@ -473,7 +473,9 @@ async function sessionsPage(id) {
       el("td", { class: "num", text: `${(s.size_bytes / 1e6).toFixed(1)} MB${s.torn ? " (recovered)" : ""}` }),
       el("td", {}, el("a", { class: "button", href: `${base(s)}/report.html`, target: "_blank", "data-link": "report" }, "Report"), " ",
         el("a", { class: "button", href: `${base(s)}/report.png`, target: "_blank", "data-link": "png" }, "PNG")),
-      el("td", {}, el("a", { class: "button", href: `${base(s)}/export.csv`, "data-link": "csv" }, "CSV")),
+      el("td", {}, el("a", { class: "button", href: `${base(s)}/export.csv`, "data-link": "csv" }, "CSV"), " ",
+        el("a", { class: "button", href: `${base(s)}/export.mot`, "data-link": "mot", title: "OpenSim joint angles" }, "OpenSim .mot"), " ",
+        el("a", { class: "button", href: `${base(s)}/export.sto`, "data-link": "sto", title: "OpenSim segment orientations" }, ".sto")),
       el("td", {}, el("a", { class: "button", href: `${base(s)}/recording.mcap`, "data-link": "mcap" }, "MCAP")))));
 }
 
