@@ -184,7 +184,7 @@ def create_app(console: Console) -> Starlette:
                 # Always the newest state: a slow client skips frames, never falls behind.
                 await websocket.send_text(c.frame())
                 await asyncio.sleep(max(0.0, period - (c.clock() - t0)))
-        except (WebSocketDisconnect, RuntimeError):
+        except (WebSocketDisconnect, RuntimeError, OSError):  # the client went away
             return
 
     # --- bed actions ---

@@ -197,3 +197,30 @@ def test_sessions_list_and_files_stay_inside_the_bed_directory(env) -> None:
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
     assert "20261217T101500Z-abc123" in r.text
     assert client.get("/api/beds/bed-1/sessions").json()["sessions"][0]["report"] is True
+
+
+def test_the_bed_recording_now_is_the_one_whose_file_the_recorder_holds_locked(tmp_path) -> None:
+    import fcntl
+
+    rec = Recordings(data_dir=tmp_path, cache_dir=tmp_path / "cache", site=SITE)
+    d = tmp_path / SITE / "bed-1"
+    d.mkdir(parents=True)
+    (d / "20261217T090000Z-aaaaaa.mcap").write_bytes(b"old")
+    live = d / "20261217T100000Z-bbbbbb.mcap"
+    live.write_bytes(b"live")
+    assert rec.open_sessions(["bed-1", "bed-2"]) == {"bed-1": None, "bed-2": None}
+    with open(live, "rb") as f:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)  # as the recorder's writer does
+        assert rec.open_sessions(["bed-1"]) == {"bed-1": "20261217T100000Z-bbbbbb"}
+    assert rec.open_sessions(["bed-1"]) == {"bed-1": None}
+
+
+def test_https_needs_both_certificate_and_key(tmp_path) -> None:
+    from schemas.errors import ConfigError
+    from schemas.settings import load_settings
+    from services.console.settings import ConsoleSettings
+
+    with pytest.raises(ConfigError, match="HTTPS needs both cert and key"):
+        load_settings(ConsoleSettings, cert=tmp_path / "c.pem")
+    s = load_settings(ConsoleSettings, data_dir=tmp_path)
+    assert (s.port, s.bind, s.users_file) == (8080, "127.0.0.1", tmp_path / "console-users.json")
