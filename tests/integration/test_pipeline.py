@@ -19,6 +19,7 @@ from schemas.recording import open_session
 from schemas.transport import ZenohSettings
 from schemas.transport import open_session as open_zenoh
 from services.recorder.export_csv import read_csv
+from tests.bundles_support import per_stream
 from tests.conftest import cli, free_port, stop
 from tests.integration.pipeline_support import Clinic, Tap
 
@@ -27,9 +28,12 @@ DURATION_S = "22"  # static pose, auto-calibration and the first flexions
 
 
 def _by_topic(items: list[tuple[str, bytes]], kind: batches.BatchKind) -> dict[str, np.ndarray]:
+    """The `kind` streams of the bundles tapped (data keys), per stream topic (as recorded)."""
     parts: dict[str, list[np.ndarray]] = {}
     for key, payload in items:
-        parts.setdefault(key, []).append(batches.decode(payload, expect=kind)[1])
+        for topic, arr in per_stream(key, payload):
+            if arr.dtype == kind.dtype:
+                parts.setdefault(topic, []).append(arr)
     return {k: np.concatenate(v) for k, v in parts.items()}
 
 
@@ -39,8 +43,8 @@ def _record(clinic: Clinic, *, replay_of: Path | None = None) -> dict:
     host = open_zenoh(ZenohSettings(listen=[anchor], connect=[]))
     watch = open_zenoh(ZenohSettings(connect=[anchor]))
     try:
-        raw = Tap(watch, keys.unit_any(clinic.site, leaf="imu"))
-        joints = Tap(watch, keys.bed_leaf_any(clinic.site, "joint", named=True))
+        raw = Tap(watch, keys.data_any(clinic.site, "raw"))
+        joints = Tap(watch, keys.data_any(clinic.site, "joint"))
         health = Tap(watch, keys.health_any(clinic.site))
         clinic.start(anchor)
         clinic.wait_ready(health)
