@@ -21,6 +21,6 @@ class ViewerSettings(ServiceSettings):
     web: bool = False  # serve rerun's web viewer
     web_port: int = 9090
     grpc_port: int = 9876
-    bind: str = "127.0.0.1"  # where the gRPC server listens with --web
+    bind: str = "127.0.0.1"  # where the web viewer and the gRPC server listen (loopback)
     spawn: bool | None = None  # native viewer: None = where a display exists
     duration_s: float | None = None  # stop after this many seconds of running

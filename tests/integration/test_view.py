@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import shutil
+import subprocess
+import urllib.request
+
 import numpy as np
 import pytest
 
@@ -9,7 +13,7 @@ from schemas import keys
 from schemas.batches import JOINT, SEGMENT, encode
 from schemas.messages import Analytics, MotionAnalytics
 from services.simulator.core import simulate_session
-from tests.conftest import kinestream, service_env, stop, wait_for
+from tests.conftest import free_port, kinestream, service_env, stop, wait_for
 from tests.unit.test_viewer import rrd_stats
 
 pytestmark = pytest.mark.integration
@@ -83,3 +87,49 @@ def test_view_save_records_every_bed(anchor, zsession, tmp_path):
         assert ents.get(f"/clinic/{bed}/limbs/{side}_arm", 0) >= 1, sorted(ents)
         assert ents.get(f"/clinic/{bed}/angles/{side}_elbow_flexion_deg", 0) >= 1
         assert ents.get(f"/clinic/{bed}/analytics", 0) >= 1
+
+
+def _listeners(port: int) -> list[str]:
+    """Local addresses with a TCP socket listening on `port` (from `ss`)."""
+    out = subprocess.run(["ss", "-ltnH"], capture_output=True, text=True, timeout=10).stdout
+    return [
+        f.rsplit(":", 1)[0]
+        for line in out.splitlines()
+        for f in line.split()[3:4]
+        if f.rsplit(":", 1)[-1] == str(port)
+    ]
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("bind", [None, "0.0.0.0"])
+def test_view_web_serves_on_loopback_unless_told_and_sends_no_analytics(anchor, tmp_path, bind):
+    if shutil.which("ss") is None:
+        pytest.skip("ss (iproute2) is needed to see where the viewer listens")
+    web, grpc = free_port(), free_port()
+    home = tmp_path / "home"
+    env = service_env(anchor, HOME=str(home), FORCE_RERUN_ANALYTICS="1")
+    env["XDG_CONFIG_HOME"], env["XDG_DATA_HOME"] = str(home / ".config"), str(home / ".local")
+    env.pop("CI", None)  # rerun's analytics would be on: it is the viewer that turns them off
+    args = ["view", "--site", SITE, "--web", "--web-port", str(web), "--grpc-port", str(grpc)]
+    proc = kinestream([*args, *(["--bind", bind] if bind else []), "--duration", "60"], env=env)
+    try:
+
+        def page() -> bool:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=2) as r:
+                    return r.status == 200
+            except OSError:
+                return False
+
+        assert wait_for(page, timeout=60, interval=0.25)
+        assert wait_for(lambda: _listeners(grpc), timeout=30)
+        want = {"127.0.0.1"} if bind is None else {"0.0.0.0"}
+        assert set(_listeners(web)) == want and set(_listeners(grpc)) == want
+    finally:
+        out = stop(proc, timeout=40)
+    assert proc.returncode == 0, out
+    assert "Welcome to Rerun" not in out
+    # rerun keeps an analytics id and pending events under the user's directories when its
+    # analytics are on; with them off it writes nothing there.
+    assert [p for p in home.rglob("*") if "rerun" in p.parts] == []
+    assert wait_for(lambda: not _listeners(web), timeout=10)  # its rerun process stopped too

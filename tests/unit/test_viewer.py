@@ -175,3 +175,11 @@ def test_scene_writes_a_valid_rrd_on_the_session_clock(sims, tmp_path):
     timed = [b for b in chunks if "Scalars:scalars" in b]
     assert len(timed) >= 5
     assert all(T0_DATE in b and "session_time" in b for b in timed)
+
+
+def test_every_rerun_the_viewer_starts_has_analytics_off():
+    from services.viewer.app import rerun_environment
+
+    env = rerun_environment({"PATH": "/bin", "FORCE_RERUN_ANALYTICS": "1"})
+    assert env == {"PATH": "/bin", "CI": "1"}  # rerun 0.41: no analytics where CI is set
+    assert rerun_environment({"CI": "true"}) == {"CI": "true"}
