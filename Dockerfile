@@ -4,7 +4,9 @@ WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY schemas ./schemas
 COPY services ./services
-RUN pip install --no-cache-dir . && useradd --system --home /var/lib/kinestream kinestream \
+# A fixed uid, so that a deployment can give it the private key of its role (compose.yaml).
+RUN pip install --no-cache-dir . \
+    && useradd --system --uid 10001 --home /var/lib/kinestream kinestream \
     && mkdir -p /var/lib/kinestream && chown kinestream /var/lib/kinestream
 USER kinestream
 ENTRYPOINT ["kinestream"]
