@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from schemas import batches, keys
+from schemas import batches, bundles, keys
 from schemas.recording import open_session
 from schemas.transport import ZenohSettings
 from schemas.transport import open_session as open_zenoh
@@ -53,7 +53,8 @@ def alive(pid: int) -> bool:
 
 
 class Arrivals:
-    """Monotonic arrival times of samples on a key expression."""
+    """Monotonic arrival times of segment batches: the streams of the bundles on a key
+    expression, each stream of a bundle one batch."""
 
     def __init__(self, session, key_expr: str) -> None:
         self.times: list[float] = []
@@ -62,10 +63,14 @@ class Arrivals:
         self._sub = session.declare_subscriber(key_expr, self._on)
 
     def _on(self, sample) -> None:
-        _, seg = batches.decode(sample.payload.to_bytes(), expect=batches.SEGMENT)
+        streams = bundles.decode(sample.payload.to_bytes())
         with self._lock:
-            self.times.append(time.monotonic())
-            self.calibrated.append(bool(np.all(seg["flags"] & batches.FLAG_CALIBRATED)))
+            for st in streams:
+                self.times.append(time.monotonic())
+                self.calibrated.append(
+                    st.kind is batches.SEGMENT
+                    and bool(np.all(st.samples["flags"] & batches.FLAG_CALIBRATED))
+                )
 
     def after(self, t: float) -> list[float]:
         with self._lock:
@@ -84,7 +89,7 @@ def test_run_restarts_a_killed_fusion_and_sigint_leaves_no_process(tmp_path) -> 
     sim = None
     try:
         health = Tap(watch, keys.health_any(clinic.site))
-        segments = Arrivals(watch, keys.bed_leaf_any(clinic.site, "segment", named=True))
+        segments = Arrivals(watch, keys.data_any(clinic.site, "segment"))
         run = clinic.start(anchor)
         clinic.wait_ready(health)
         kids = children_of(run.pid)
