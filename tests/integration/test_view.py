@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 from schemas import keys
-from schemas.batches import JOINT, SEGMENT, encode
+from schemas.batches import JOINT, SEGMENT
 from schemas.messages import Analytics, MotionAnalytics
 from services.simulator.core import simulate_session
+from tests.bundles_support import bundle
 from tests.conftest import free_port, kinestream, service_env, stop, wait_for
 from tests.unit.test_viewer import rrd_stats
 
@@ -21,47 +22,54 @@ SITE = "clinic-v"
 T0 = 1_600_000_000_000_000_000
 
 
-def test_view_save_records_every_bed(anchor, zsession, tmp_path):
+@pytest.mark.parametrize("only", [None, "bed-1"])
+def test_view_save_records_every_bed(anchor, zsession, tmp_path, only):
     rrd = tmp_path / "live.rrd"
-    proc = kinestream(
-        ["view", "--site", SITE, "--save", str(rrd), "--duration", "45"], env=service_env(anchor)
-    )
+    args = ["view", "--site", SITE, "--save", str(rrd), "--duration", "45"]
+    proc = kinestream([*args, *(["--bed", only] if only else [])], env=service_env(anchor))
     try:
         beds = {
             "bed-1": simulate_session(arm="right", seed=41, duration_s=8.0),
             "bed-2": simulate_session(arm="left", seed=42, duration_s=8.0),
         }
-        pubs = {}
-        for bed, s in beds.items():
-            for seg in s.segments:
-                pubs[(bed, seg)] = zsession.declare_publisher(keys.bed_segment(SITE, bed, seg))
-            pubs[(bed, "joint")] = zsession.declare_publisher(
-                keys.bed_joint(SITE, bed, f"{s.arm}_elbow")
-            )
+        # As the services publish them: one segment bundle per fusion pass, one joint bundle
+        # per kinematics pass, each with every bed's streams; JSON per bed.
+        pubs = {
+            "segment": zsession.declare_publisher(keys.data(SITE, "segment", "0")),
+            "joint": zsession.declare_publisher(keys.data(SITE, "joint", "0")),
+        }
+        for bed in beds:
             pubs[(bed, "analytics")] = zsession.declare_publisher(keys.bed_analytics(SITE, bed))
-        # The viewer's subscriber is up once every publisher sees it.
-        assert wait_for(lambda: all(p.matching_status.matching for p in pubs.values()), 30)
+        # The viewer's subscribers are up once every publisher sees them.
+        watched = [p for k, p in pubs.items() if only is None or isinstance(k, str) or k[0] == only]
+        assert wait_for(lambda: all(p.matching_status.matching for p in watched), 30)
         sent = 0
-        for bed, s in beds.items():
-            t = T0 + np.round(s.t_s * 1e9).astype(np.int64)
-            for k in range(0, s.n, 30):
-                sl = slice(k, k + 30)
+        n = min(s.n for s in beds.values())
+        times = {bed: T0 + np.round(s.t_s * 1e9).astype(np.int64) for bed, s in beds.items()}
+        for k in range(0, n, 30):
+            sl = slice(k, k + 30)
+            segs, joints = [], []
+            for bed, s in beds.items():
+                t = times[bed]
                 for seg in s.segments:
                     arr = SEGMENT.empty(len(t[sl]))
                     arr["t_ns"], arr["quat"] = t[sl], s.segment_quat[seg][sl]
-                    pubs[(bed, seg)].put(encode(SEGMENT, arr))
+                    segs.append((SEGMENT, bed, seg, arr))
                 arr = JOINT.empty(len(t[sl]))
                 arr["t_ns"] = t[sl]
                 arr["angles"][:] = np.nan
                 for i, v in enumerate(s.angles.values()):
                     arr["angles"][:, i] = np.radians(v[sl])
-                pubs[(bed, "joint")].put(encode(JOINT, arr))
-                sent += 3
+                joints.append((JOINT, bed, f"{s.arm}_elbow", arr))
+            pubs["segment"].put(bundle(segs))
+            pubs["joint"].put(bundle(joints))
+            sent += 2
+        for bed, s in beds.items():
             col = f"{s.arm}_elbow_flexion_deg"
             a = Analytics(
                 site=SITE,
                 bed=bed,
-                t_ns=int(t[-1]),
+                t_ns=int(times[bed][-1]),
                 joint=f"{s.arm}_elbow",
                 motions=[
                     MotionAnalytics(
@@ -74,16 +82,19 @@ def test_view_save_records_every_bed(anchor, zsession, tmp_path):
                 ],
             )
             pubs[(bed, "analytics")].put(a.to_bytes())
-            sent += 1
+            sent += only is None or bed == only  # another bed's JSON is not even subscribed
         # Reliable loopback delivery: wait until the viewer has had time to drain, then stop.
         wait_for(lambda: proc.poll() is not None, 2.0)
     finally:
         out = stop(proc, timeout=30)
     assert proc.returncode == 0, out
     assert f"view: {sent} samples shown ({sent} received, 0 undecodable)" in out, out
-    assert "beds: bed-1, bed-2" in out
+    assert ("beds: bed-1, bed-2" if only is None else "beds: bed-1\n") in out, out
     ents = rrd_stats(rrd)
     for bed, side in (("bed-1", "right"), ("bed-2", "left")):
+        if only is not None and bed != only:  # nothing of another bed, though bundled with it
+            assert not [e for e in ents if e.startswith(f"/clinic/{bed}/")], sorted(ents)
+            continue
         assert ents.get(f"/clinic/{bed}/limbs/{side}_arm", 0) >= 1, sorted(ents)
         assert ents.get(f"/clinic/{bed}/angles/{side}_elbow_flexion_deg", 0) >= 1
         assert ents.get(f"/clinic/{bed}/analytics", 0) >= 1
