@@ -13,12 +13,13 @@ import time
 import zenoh
 
 from schemas import keys
-from schemas.bundles import BundleWriter
+from schemas.config import ClinicConfig, load_clinic_config
 from schemas.messages import UnitStatus
-from services.ingest.batcher import Batcher, DrainPolicy
+from services.ingest.batcher import DrainPolicy, bundle
 from services.ingest.health import IngestStats, RejectLog, socket_drops
 from services.ingest.protocol import IngestError, parse_datagrams
 from services.ingest.settings import IngestSettings
+from services.ingest.sources import SourceFilter, allowed_units
 from services.ingest.tracker import TrackerSet
 
 log = logging.getLogger("kinestream.ingest")
@@ -29,6 +30,8 @@ def open_socket(settings: IngestSettings) -> tuple[socket.socket, int]:
     (Linux reports twice the usable size and caps requests at net.core.rmem_max)."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    if settings.reuse_port:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, settings.rcvbuf)
     force = getattr(socket, "SO_RCVBUFFORCE", None)
@@ -47,11 +50,29 @@ def open_socket(settings: IngestSettings) -> tuple[socket.socket, int]:
 class Ingest:
     """Receive state of one process: trackers, statistics, cached publishers."""
 
-    def __init__(self, session: zenoh.Session, settings: IngestSettings, *, inode: int = 0) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        settings: IngestSettings,
+        *,
+        inode: int = 0,
+        clinic: ClinicConfig | None = None,
+    ) -> None:
         self.session, self.settings, self.site = session, settings, settings.site
-        self.policy = DrainPolicy(flush_ms=settings.flush_ms, max_datagrams=settings.max_drain)
-        self.trackers = TrackerSet(window=settings.window, max_sensors=settings.max_sensors)
-        self.batcher = Batcher(max_batch=settings.max_batch)
+        self.policy = DrainPolicy(
+            flush_ms=settings.flush_ms, batch_ms=settings.batch_ms, max_datagrams=settings.max_drain
+        )
+        if clinic is None and settings.allow_units == "assigned" and settings.config is not None:
+            clinic = load_clinic_config(settings.config)
+        self.trackers = TrackerSet(
+            window=settings.window,
+            max_sensors=settings.max_sensors,
+            evict_idle_s=settings.evict_idle_s,
+            allow_units=allowed_units(settings.allow_units, clinic=clinic),
+        )
+        self.sources = (
+            SourceFilter(settings.allow_sources) if settings.allow_sources is not None else None
+        )
         self.stats = IngestStats()
         self.rejects = RejectLog(period_s=settings.reject_log_period_s)
         self._cc = (
@@ -64,6 +85,7 @@ class Ingest:
         self.inode = inode  # of the UDP socket, for the kernel's drop counter (0: none)
         self._drops_base = socket_drops(inode) if inode else -1
         self._drops_logged = 0
+        self._evicted_logged = self._resyncs_logged = 0
         self.started = time.monotonic()
 
     def put(self, key: str, payload: bytes) -> None:
@@ -80,19 +102,24 @@ class Ingest:
             log.warning("publish on %s failed: %s", key, err)
 
     def drain(self, sock: socket.socket) -> tuple[list[bytes], list[int], list[tuple]]:
-        """Every datagram waiting (bounded by the drain policy), each with its receive time."""
+        """The datagrams waiting, and those that come within `batch_ms` of the first (bounded
+        by the drain policy), each with its receive time."""
         datagrams: list[bytes] = []
         t_host: list[int] = []
         sources: list[tuple] = []
-        # The policy's test (DrainPolicy.done) inlined: this loop runs once per datagram.
+        # The policy's tests (DrainPolicy.done, .wait_ns) inlined: this runs once per datagram.
         limit, flush_ns = self.policy.max_datagrams, int(self.policy.flush_ms * 1e6)
-        recv, now_ns = sock.recvfrom, time.time_ns
+        batch_ns = int(min(self.policy.batch_ms, self.policy.flush_ms) * 1e6)
+        recv, now_ns, wait = sock.recvfrom, time.time_ns, select.select
         t0 = now_ns()
         while len(datagrams) < limit:
             try:
                 data, addr = recv(65536)  # any UDP datagram fits: oversize ones are seen whole
             except (BlockingIOError, InterruptedError):
-                break
+                left = batch_ns - (now_ns() - t0) if datagrams else 0
+                if left <= 0 or not wait([sock], [], [], left / 1e9)[0]:
+                    break
+                continue
             except OSError as err:  # e.g. an ICMP error surfacing: never fatal
                 log.debug("recvfrom: %s", err)
                 break
@@ -105,18 +132,19 @@ class Ingest:
         return datagrams, t_host, sources
 
     def process(self, datagrams: list[bytes], t_host: list[int], sources: list[tuple]) -> None:
-        """One drain: parse, drop duplicates, publish one batch per stream, then status."""
-        parsed = parse_datagrams(datagrams, t_host_ns=t_host)
-        duplicates = self.trackers.apply(parsed)
+        """One drain: parse, drop duplicates, publish one bundle of every stream, then status."""
+        blocked: set[int] = set()
+        if self.sources is not None:
+            ok = self.sources.allowed
+            blocked = {d for d, a in enumerate(sources) if not ok(a[0])}
+        parsed = parse_datagrams(datagrams, t_host_ns=t_host, blocked=blocked)
+        duplicates = self.trackers.apply(parsed, now_s=time.monotonic())
         self.stats.add(parsed, valid=parsed.accepted + duplicates)
         if parsed.rejected:
             self.rejects.add(parsed, sources=[f"{a[0]}:{a[1]}" for a in sources])
-        self.batcher.add_all(parsed.batches)
-        bundle = BundleWriter()  # every stream of the drain in one message
-        for (unit, sensor, _), kind, samples in self.batcher.take():
-            bundle.add(kind, unit, str(sensor), samples)
-        if len(bundle):
-            self.put(self._data_key, bundle.finish())
+        out = bundle(parsed, max_batch=self.settings.max_batch)  # the drain in one message
+        if len(out):
+            self.put(self._data_key, out.finish())
         for r in parsed.status:
             msg = UnitStatus(
                 site=self.site,
@@ -139,6 +167,20 @@ class Ingest:
                 "few cores for this clinic)", dropped - self._drops_logged,
             )  # fmt: skip
             self._drops_logged = dropped
+        tr = self.trackers
+        if tr.evicted > self._evicted_logged:
+            log.warning(
+                "forgot %d idle sensor(s) to make room in the sensor table (max_sensors %d)",
+                tr.evicted - self._evicted_logged, tr.max_sensors,
+            )  # fmt: skip
+            self._evicted_logged = tr.evicted
+        resyncs = tr.resyncs()
+        if resyncs > self._resyncs_logged:
+            log.warning(
+                "%d seq jump(s) too large to be loss: counted as resyncs, not lost samples",
+                resyncs - self._resyncs_logged,
+            )
+        self._resyncs_logged = resyncs
         health = self.stats.report(
             site=self.site,
             instance=self.settings.instance,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -64,6 +65,7 @@ from services.recorder.settings import RecorderSettings
 from services.recorder.writer import SessionWriteError, SessionWriter
 
 log = logging.getLogger("kinestream.recorder")
+_I64 = struct.Struct("<q")
 _MAX_ROUTES = 100_000  # topics remembered (keys and stream names come from the network)
 # The topic each stream of a bundle is recorded under, per stage (schemas.keys.data).
 _TOPICS: dict[str, Callable[[str, bundles.Stream], str]] = {
@@ -93,13 +95,6 @@ def software_version() -> str:
         return "0+unknown"
 
 
-def _concat(arrs: list[np.ndarray]) -> np.ndarray:
-    """Join batches of one dtype (np.concatenate re-derives structured dtypes: 10x slower)."""
-    if len(arrs) == 1:
-        return arrs[0]
-    return np.frombuffer(b"".join(a.tobytes() for a in arrs), dtype=arrs[0].dtype)
-
-
 @dataclass
 class Route:
     """What to do with one key (computed once per key)."""
@@ -113,6 +108,11 @@ class Route:
     frame_id: str = ""  # unit/sensor, for the Imu viewer channel
     name: str = ""  # segment or joint id
     names: tuple[str, ...] = ()  # joint motion columns
+
+    @property
+    def time_offset(self) -> int:
+        """Byte offset of `time_field` in one packed record of `kind`."""
+        return self.kind.dtype.fields[self.time_field][1]  # type: ignore[union-attr,index]
 
 
 def classify(key: str, beds: tuple[str, ...]) -> Route:
@@ -177,6 +177,16 @@ class TopicStats:
 
 
 @dataclass(slots=True)
+class ViewerBlock:
+    """Samples of one topic waiting for their viewer messages (derived in one numpy pass)."""
+
+    route: Route
+    parts: list[bytes] = field(default_factory=list)  # packed records
+    counts: list[int] = field(default_factory=list)  # samples per part
+    recv: list[int] = field(default_factory=list)  # receive time per part, ns
+
+
+@dataclass(slots=True)
 class HeldBatch:
     """Samples of one topic waiting to be written as one batch message."""
 
@@ -208,11 +218,10 @@ class Session:
     lost_last: dict[str, int] = field(default_factory=dict)
     summary_seen: bool = False
     trigger: str = ""  # what opened the session: "data" or "command"
-    pending: dict[str, tuple[Route, list, list]] = field(default_factory=dict)  # viewer blocks
+    pending: dict[str, ViewerBlock] = field(default_factory=dict)  # topic -> viewer input
     pending_n: int = 0
     held: dict[str, HeldBatch] = field(default_factory=dict)  # lossless batches, per topic
     held_n: int = 0
-    last_held_flush: float = 0.0  # monotonic s
     viewer_next: dict[str, int] = field(default_factory=dict)  # topic -> next t_ns bucket
     dropped: int = 0  # messages not written because the file failed
 
@@ -235,12 +244,15 @@ class Recorder:
         self.settings = settings
         self.site = settings.site
         self.config = config
-        self.router = BedRouter(site=self.site, config=config, beds=settings.beds)
+        self.router = BedRouter(
+            site=self.site, config=config, beds=settings.beds, owns=settings.owns
+        )
         self.manager = SessionManager(
             idle_timeout_s=settings.idle_timeout_s, summary_grace_s=settings.summary_grace_s
         )
         self.sessions: dict[str, Session] = {}
         self._routes: dict[str, Route] = {}
+        self._streams: dict[tuple, tuple[str, Route] | None] = {}  # bundle stream -> topic
         self._schemas: dict[type[Message], dict] = {}
         self._mono = mono
         self._wall_ns = wall_ns
@@ -268,6 +280,7 @@ class Recorder:
         self.config = config
         self.router.set_config(config)
         self._routes.clear()
+        self._streams.clear()
 
     def _route(self, key: str) -> Route:
         r = self._routes.get(key)
@@ -280,8 +293,13 @@ class Recorder:
     def handle_bundle(self, stage: str, payload: bytes, recv_ns: int) -> None:
         """One bundle of `keys.data(site, stage, ...)`: each stream is recorded as one batch on
         its own topic (`keys.raw_stream_topic`, `unit_orientation`, `bed_segment`,
-        `bed_joint`), exactly as if it had come alone."""
+        `bed_joint`), exactly as if it had come alone. The common path does per stream only
+        dictionary lookups and byte joins: arrays are built per topic when written."""
         self.received += 1
+        topic_of = _TOPICS.get(stage)
+        if topic_of is None:
+            self.unrouted += 1
+            return
         try:
             streams = list(bundles.iter_raw(payload))
         except BatchDecodeError as err:
@@ -289,26 +307,34 @@ class Recorder:
             if self.decode_errors <= 10 or self.decode_errors % 1000 == 0:
                 log.warning("not recorded: invalid %s bundle: %s", stage, err)
             return
-        topic_of = _TOPICS.get(stage)
-        if topic_of is None:
-            self.unrouted += 1
-            return
+        cache, seen = self._streams, set()
         for st in streams:
-            try:
-                key = topic_of(self.site, st)
-            except ValueError:
-                self.decode_errors += 1
+            ck = (stage, st.owner, st.name, st.kind)
+            hit = cache.get(ck)
+            if hit is None:
+                hit = self._stream_route(topic_of, st)
+                if len(cache) >= _MAX_ROUTES:  # bounded: names come from the network
+                    cache.clear()
+                cache[ck] = hit
+            if hit is None:
+                self.decode_errors += 1  # a stream of a kind its topic does not carry
                 continue
-            r = self._route(key)
+            key, r = hit
             if not r.beds:
                 self.unrouted += 1
-            elif r.what == "batch" and r.kind is st.kind:
-                arr = np.frombuffer(st.records, dtype=st.kind.dtype, count=st.n)
-                self._batch_of(key, r, st.records, arr, recv_ns)
-            else:
-                self.decode_errors += 1  # a stream of a kind its topic does not carry
+                continue
+            self._batch_of(key, r, st.records, st.n, recv_ns, seen)
 
-    # --- input ---------------------------------------------------------------------------------
+    def _stream_route(self, topic_of, st: bundles.RawStream) -> tuple[str, Route] | None:
+        try:
+            key = topic_of(self.site, st)
+        except ValueError:
+            return None
+        r = self._route(key)
+        if r.beds and (r.what != "batch" or r.kind is not st.kind):
+            return None
+        return key, r
+
     def handle(self, key: str, payload: bytes, recv_ns: int) -> None:
         """One Zenoh sample: key, payload bytes exactly as received, receive time (ns)."""
         self.received += 1
@@ -331,22 +357,31 @@ class Recorder:
             if self.decode_errors <= 10 or self.decode_errors % 1000 == 0:
                 log.warning("not recorded: invalid batch on %s: %s", key, err)
             return
-        self._batch_of(key, r, payload[HEADER_SIZE:], arr, recv_ns)
+        self._batch_of(key, r, payload[HEADER_SIZE:], len(arr), recv_ns, set())
 
-    def _batch_of(self, key: str, r: Route, records: bytes, arr: np.ndarray, recv_ns: int) -> None:
-        """`arr` (N,) of `r.kind`, `records` its packed bytes."""
-        log_time = int(arr[r.time_field][0]) if len(arr) else recv_ns
-        now = self._mono()
+    def _batch_of(
+        self, key: str, r: Route, records: bytes, n: int, recv_ns: int, seen: set[str]
+    ) -> None:
+        """`n` samples of `r.kind` as their packed `records`; `seen`: the beds whose session
+        state this message already updated."""
+        if n:
+            size = r.kind.dtype.itemsize  # type: ignore[union-attr]
+            t0 = _I64.unpack_from(records, r.time_offset)[0]
+            t1 = _I64.unpack_from(records, (n - 1) * size + r.time_offset)[0]
+        else:
+            t0 = t1 = recv_ns
         for bed in r.beds:
-            actions = self.manager.on_data(bed, now)
-            if actions:
-                self._trigger_ns = log_time  # the session starts at its first sample
-                for action in actions:
-                    self._apply(action)
-                self._trigger_ns = None
+            if bed not in seen:
+                seen.add(bed)
+                actions = self.manager.on_data(bed, self._mono())
+                if actions:
+                    self._trigger_ns = t0  # the session starts at its first sample
+                    for action in actions:
+                        self._apply(action)
+                    self._trigger_ns = None
             s = self.sessions.get(bed)
             if s is not None:
-                self._write_batch(s, key, r, records, arr, log_time, recv_ns)
+                self._write_batch(s, key, r, records, n, t0, t1, recv_ns)
 
     def _json(self, key: str, r: Route, payload: bytes, recv_ns: int) -> None:
         msg: Message | None = None
@@ -408,36 +443,46 @@ class Recorder:
         key: str,
         r: Route,
         records: bytes,
-        arr: np.ndarray,
-        log_time: int,
+        n: int,
+        t0: int,
+        t1: int,
         recv_ns: int,
     ) -> None:
+        """Hold `n` samples (first and last time t0, t1 ns) for the topic's next message."""
         st = s.topics.get(key)
         if st is None:
-            st = s.topics[key] = TopicStats(first_ns=log_time)
+            st = s.topics[key] = TopicStats(first_ns=t0)
         st.messages += 1
-        st.samples += len(arr)
-        if len(arr):
-            st.last_ns = int(arr[r.time_field][-1])
+        st.samples += n
+        if n:
+            st.last_ns = t1
         if not s.ok:
             s.dropped += 1
             return
-        # Held and written as one message per topic every `batch_period_s`: a batch per
+        # Held and written as one message per topic per chunk (`chunk_period_s`): a batch per
         # stream and pass would be one MCAP message per sample at clinic scale.
         h = s.held.get(key)
         if h is None:
-            h = s.held[key] = HeldBatch(kind=r.kind, log_time=log_time, publish_time=recv_ns)
+            h = s.held[key] = HeldBatch(kind=r.kind, log_time=t0, publish_time=recv_ns)
         h.parts.append(records)
-        h.n += len(arr)
-        s.held_n += len(arr)
+        h.n += n
+        s.held_n += n
+        if s.viewer and r.viewer and n:
+            if self.shed_viewer:
+                self.viewer_shed += n
+            else:
+                q = s.pending.get(key)
+                if q is None:
+                    q = s.pending[key] = ViewerBlock(r)
+                q.parts.append(records)
+                q.counts.append(n)
+                q.recv.append(recv_ns)
+                s.pending_n += n
         try:
             if s.held_n >= _HELD_BLOCK:
                 self._flush_held(s)
-            if s.viewer and r.viewer and len(arr):
-                if self.shed_viewer:
-                    self.viewer_shed += len(arr)
-                else:
-                    self._queue_viewer(s, r, arr, recv_ns)
+            if s.pending_n >= _VIEWER_BLOCK:
+                self._flush_viewer(s)
         except SessionWriteError as err:
             self._failed(s, err)
 
@@ -453,18 +498,6 @@ class Recorder:
                 cid = s.channels[key] = w.batch_channel(key, h.kind)
             data = header(h.kind, h.n) + b"".join(h.parts)
             w.write(key, cid, log_time=h.log_time, publish_time=h.publish_time, data=data)
-
-    def _queue_viewer(self, s: Session, r: Route, arr: np.ndarray, recv_ns: int) -> None:
-        """Viewer messages are derived in blocks (one numpy pass per topic for many batches);
-        `tick` and `close` flush them before the chunk closes, so crash safety is unchanged."""
-        q = s.pending.get(r.frame_id or r.name)
-        if q is None:
-            q = s.pending[r.frame_id or r.name] = (r, [], [])
-        q[1].append(arr)
-        q[2].append(np.full(len(arr), recv_ns, dtype=np.int64))
-        s.pending_n += len(arr)
-        if s.pending_n >= _VIEWER_BLOCK:
-            self._flush_viewer(s)
 
     def _flush_all(self, s: Session) -> None:
         """Everything held of a session into its file (before a chunk closes, or the file)."""
@@ -483,9 +516,10 @@ class Recorder:
         period = self._viewer_period_ns
         try:
             segs = {}
-            for key, (r, arrs, recvs) in pending.items():
-                arr = _concat(arrs)
-                recv = np.concatenate(recvs) if len(recvs) > 1 else recvs[0]
+            for key, q in pending.items():
+                r = q.route
+                arr = np.frombuffer(b"".join(q.parts), dtype=r.kind.dtype)  # type: ignore[union-attr]
+                recv = np.repeat(np.asarray(q.recv, dtype=np.int64), q.counts)
                 if period:  # derived data first to go: at most viewer_rate_hz per channel
                     t = arr["t_host_ns"] if r.viewer == "imu" else arr["t_ns"]
                     keep, s.viewer_next[key] = vc.rate_mask(
@@ -778,10 +812,8 @@ class Recorder:
     # --- time ----------------------------------------------------------------------------------
     def tick(self) -> None:
         """Flush chunks older than the chunk period; end idle and stopped sessions."""
-        now = self._mono()
         for s in list(self.sessions.values()):
-            if now - s.last_held_flush >= self.settings.batch_period_s:
-                s.last_held_flush = now
+            if s.ok and s.writer.due:  # what is held goes into the chunk about to close
                 self._flush_all(s)
             if s.ok:
                 try:

@@ -43,6 +43,9 @@ def valid_session_id(value: str | None) -> bool:
 
 
 # --- routing -----------------------------------------------------------------------------------
+_MAX_CACHED = 100_000
+
+
 class BedRouter:
     """Maps a concrete Zenoh key to the beds whose session records it (cached per key).
 
@@ -51,10 +54,17 @@ class BedRouter:
     unclaimed unit data goes nowhere (fusion drops it too)."""
 
     def __init__(
-        self, *, site: str, config: ClinicConfig | None, beds: list[str] | tuple[str, ...] = ()
+        self,
+        *,
+        site: str,
+        config: ClinicConfig | None,
+        beds: list[str] | tuple[str, ...] = (),
+        owns: Callable[[str], bool] | None = None,
     ) -> None:
+        """beds: record only these (empty: all); owns: this worker's share of the beds."""
         self.site = site
         self.subset = frozenset(beds)
+        self._owns = owns
         self._cache: dict[str, tuple[str, ...]] = {}
         self.set_config(config)
 
@@ -71,11 +81,13 @@ class BedRouter:
         self._cache.clear()
 
     def _wanted(self, bed: str) -> bool:
-        return not self.subset or bed in self.subset
+        return (not self.subset or bed in self.subset) and (self._owns is None or self._owns(bed))
 
     def beds_for(self, key: str) -> tuple[str, ...]:
         hit = self._cache.get(key)
         if hit is None:
+            if len(self._cache) >= _MAX_CACHED:  # bounded: keys come from the network
+                self._cache.clear()
             hit = self._cache[key] = self._route(key)
         return hit
 

@@ -8,10 +8,10 @@ from typing import Annotated, ClassVar, Literal
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from schemas.settings import EnvList, ServiceSettings
+from schemas.settings import EnvList, ShardedSettings
 
 
-class RecorderSettings(ServiceSettings):
+class RecorderSettings(ShardedSettings):
     model_config = SettingsConfigDict(
         env_prefix="KINESTREAM_RECORDER_", extra="forbid", frozen=True
     )
@@ -19,16 +19,16 @@ class RecorderSettings(ServiceSettings):
 
     # Files go to <data_dir>/<site>/<bed>/<session-id>.mcap.
     data_dir: Path = Path("data")
-    # Record only these beds (empty: every bed of the site).
+    # Record only these beds (empty: every bed of the site), of this worker's share
+    # (`workers`/`worker`: the beds partitioned by a stable hash, as fusion's).
     beds: EnvList = []
     # A session ends after this long without any data of its bed (s).
     idle_timeout_s: Annotated[float, Field(gt=0)] = 10.0
     # After a stop command, wait this long for kinematics' session summary (s).
     summary_grace_s: Annotated[float, Field(ge=0, le=30)] = 2.0
-    # Close the open chunk at least this often (s): the most a kill -9 can lose, with
-    # batch_period_s: a stream's samples are written as one message this often (s).
+    # Close the open chunk at least this often (s): the most a kill -9 can lose. Each stream's
+    # samples of a chunk are written as one message just before it closes.
     chunk_period_s: Annotated[float, Field(gt=0, le=1.0)] = 0.5
-    batch_period_s: Annotated[float, Field(ge=0, le=0.5)] = 0.2
     compression: Literal["zstd", "lz4", "none"] = "zstd"
     # Recover torn files (a recorder killed mid-session) in the beds' directories once they
     # have not changed for this long and no recorder holds them (s; 0: never).

@@ -335,6 +335,11 @@ class SessionWriter:
         self._guard(_do)
         self._last_flush = self._clock()
 
+    @property
+    def due(self) -> bool:
+        """The open chunk is older than `chunk_period_s` (`maybe_flush` would close it)."""
+        return not (self.failed or self.closed) and self._clock() - self._last_flush >= self._period
+
     def maybe_flush(self) -> bool:
         """Flush if the open chunk is older than `chunk_period_s`; True if it flushed."""
         if self.failed or self.closed or self._clock() - self._last_flush < self._period:

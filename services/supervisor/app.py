@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import faulthandler
 import logging
 from pathlib import Path
 
 from schemas.cliargs import add_common_arguments, setup_logging, stop_on_signals, zenoh_settings
 from schemas.config import load_clinic_config
-from services.supervisor.pipeline import STOP_GRACE_S, Pipeline
+from schemas.errors import KinestreamError
+from services.supervisor.pipeline import STOP_GRACE_S, Pipeline, Workers
 
 log = logging.getLogger("kinestream.run")
 
@@ -18,9 +20,38 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common_arguments(p)
     p.add_argument("--data", default="data", help="recording directory (default ./data)")
     p.add_argument(
-        "--fusion-workers", type=int, default=1, help="fusion processes sharing the beds"
+        "--workers",
+        default="1",
+        help="processes per stage: a number, or auto (by the host's cores)",
     )
-    p.add_argument("--kinematics-workers", type=int, default=1, help="kinematics processes")
+    for stage in ("ingest", "fusion", "kinematics", "recorder"):
+        p.add_argument(
+            f"--{stage}-workers", type=int, default=None, help=f"{stage} processes (over --workers)"
+        )
+
+
+def workers_of(args: argparse.Namespace) -> Workers:
+    """--workers (N or auto), then any --<stage>-workers."""
+    if args.workers == "auto":
+        base = Workers.auto()
+    else:
+        try:
+            n = int(args.workers)
+        except ValueError:
+            raise KinestreamError(
+                f"--workers must be a number or auto, not {args.workers!r}"
+            ) from None
+        if n < 1:
+            raise KinestreamError("--workers must be at least 1")
+        base = Workers(ingest=n, fusion=n, kinematics=n, recorder=n)
+    picked = {}
+    for stage in ("ingest", "fusion", "kinematics", "recorder"):
+        v = getattr(args, f"{stage}_workers")
+        if v is not None:
+            if v < 1:
+                raise KinestreamError(f"--{stage}-workers must be at least 1")
+            picked[stage] = v
+    return dataclasses.replace(base, **picked)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -32,8 +63,7 @@ def run(args: argparse.Namespace) -> int:
         config=Path(args.config),
         data=Path(args.data),
         zenoh=zenoh_settings(args),
-        fusion_workers=args.fusion_workers,
-        kinematics_workers=args.kinematics_workers,
+        workers=workers_of(args),
         log_level=args.log_level,
     )
     stop = stop_on_signals(grace_s=STOP_GRACE_S)

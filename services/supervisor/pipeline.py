@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from schemas.transport import DEFAULT_ANCHOR, ZenohSettings, open_session
@@ -29,12 +30,30 @@ def _env(zenoh: ZenohSettings, extra: dict[str, str]) -> dict[str, str]:
     return env
 
 
+@dataclass(frozen=True)
+class Workers:
+    """Processes per stage: each shares its stage's work (ingest: senders, by SO_REUSEPORT;
+    the others: beds, by `schemas.settings.worker_of`)."""
+
+    ingest: int = 1
+    fusion: int = 1
+    kinematics: int = 1
+    recorder: int = 1
+
+    @classmethod
+    def auto(cls, cores: int | None = None) -> Workers:
+        """One worker of each stage per two cores: every stage is busy under load (measured:
+        docs/benchmarks.md) and each worker is one Python thread of work."""
+        n = max(1, (cores or os.cpu_count() or 1) // 2)
+        return cls(ingest=n, fusion=n, kinematics=n, recorder=n)
+
+
 class Pipeline:
     """Starts every service as its own process and keeps them running until `stop()`.
 
     config: clinic TOML; data: recording directory; zenoh: how the children reach each other
-    (default: this process hosts the anchor peer on tcp/127.0.0.1:7447); fusion_workers /
-    kinematics_workers: processes sharing the beds of the site.
+    (default: this process hosts the anchor peer on tcp/127.0.0.1:7447); workers: processes per
+    stage.
     """
 
     def __init__(
@@ -43,8 +62,7 @@ class Pipeline:
         config: Path,
         data: Path,
         zenoh: ZenohSettings,
-        fusion_workers: int = 1,
-        kinematics_workers: int = 1,
+        workers: Workers = Workers(),
         host_anchor: bool | None = None,
         log_level: str = "INFO",
     ) -> None:
@@ -60,28 +78,30 @@ class Pipeline:
         self.host_anchor = host_anchor
         self.anchor_endpoint = zenoh.connect[0] if zenoh.connect else DEFAULT_ANCHOR
         self._anchor = None
-        env = _env(zenoh, {})
         cfg = ["--config", str(self.config), "--log-level", log_level]
-        self.children = [Child("ingest", ["ingest", *cfg], env)]
-        for w in range(fusion_workers):
-            wenv = {
-                "KINESTREAM_FUSION_WORKERS": str(fusion_workers),
-                "KINESTREAM_FUSION_WORKER": str(w),
-            }
-            wenv["KINESTREAM_FUSION_INSTANCE"] = str(w)
-            # A restarted fusion picks its beds' calibrations back up (services/fusion/state.py).
-            wenv["KINESTREAM_FUSION_STATE_DIR"] = str(self.data / ".state")
-            self.children.append(Child(f"fusion-{w}", ["fusion", *cfg], _env(zenoh, wenv)))
-        for w in range(kinematics_workers):
-            wenv = {
-                "KINESTREAM_KINEMATICS_WORKERS": str(kinematics_workers),
-                "KINESTREAM_KINEMATICS_WORKER": str(w),
-                "KINESTREAM_KINEMATICS_INSTANCE": str(w),
-            }
-            self.children.append(Child(f"kinematics-{w}", ["kinematics", *cfg], _env(zenoh, wenv)))
-        self.children.append(
-            Child("recorder", ["recorder", *cfg, "--data-dir", str(self.data)], env)
+        self.children: list[Child] = []
+
+        def add(service: str, n: int, argv: list[str], extra: dict[str, str]) -> None:
+            prefix = f"KINESTREAM_{service.upper()}_"
+            for w in range(n):
+                wenv = {f"{prefix}INSTANCE": str(w), **extra}
+                if service != "ingest":
+                    wenv |= {f"{prefix}WORKERS": str(n), f"{prefix}WORKER": str(w)}
+                elif n > 1:
+                    wenv[f"{prefix}REUSE_PORT"] = "1"
+                name = f"{service}-{w}" if n > 1 or service in ("fusion", "kinematics") else service
+                self.children.append(Child(name, [service, *argv], _env(zenoh, wenv)))
+
+        add("ingest", workers.ingest, cfg, {})
+        # A restarted fusion picks its beds' calibrations back up (services/fusion/state.py).
+        add(
+            "fusion",
+            workers.fusion,
+            cfg,
+            {"KINESTREAM_FUSION_STATE_DIR": str(self.data / ".state")},
         )
+        add("kinematics", workers.kinematics, cfg, {})
+        add("recorder", workers.recorder, [*cfg, "--data-dir", str(self.data)], {})
 
     def start(self) -> None:
         if self.host_anchor:

@@ -12,9 +12,10 @@ from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
 from scipy.spatial.transform import Rotation
 
 from schemas import keys
-from schemas.batches import IMU, JOINT, SEGMENT, encode
+from schemas.batches import IMU, JOINT, SEGMENT, decode, encode
 from schemas.config import parse_clinic_config
 from schemas.quat import from_rotation
+from schemas.recording import BATCH_ENCODING
 from services.recorder import viewer_channels as vc
 from services.recorder.recorder import Recorder
 from services.recorder.settings import RecorderSettings
@@ -182,7 +183,7 @@ def test_decimation_keeps_phase_across_batches():
 
 
 # --- a recorder-made file through the mcap decoders and through rerun -----------------------------
-def _record(tmp_path) -> str:
+def _record(tmp_path, *, viewer_rate_hz: float = 0.0) -> str:
     cfg = parse_clinic_config(
         {
             "site": "clinic-a",
@@ -198,7 +199,8 @@ def _record(tmp_path) -> str:
             ],
         }
     )
-    rec = Recorder(RecorderSettings(site="clinic-a", data_dir=tmp_path), config=cfg)
+    st = RecorderSettings(site="clinic-a", data_dir=tmp_path, viewer_rate_hz=viewer_rate_hz)
+    rec = Recorder(st, config=cfg)
     n = 20
     t = T0 + np.arange(n, dtype=np.int64) * 16_666_667
     imu = IMU.empty(n)
@@ -295,3 +297,21 @@ def test_rerun_checks_and_converts_the_viewer_channels(tmp_path):
     assert "Arrows3D:vectors" in comps["/viewer/mag/u1/0"]
     # the lossless batch channels stay raw blobs (rerun does not know the encoding)
     assert comps["/kinestream/clinic-a/bed/bed-1/joint/right_elbow"] == {"McapMessage:data"}
+
+
+def test_viewer_channels_keep_their_rate_and_the_lossless_channels_every_sample(tmp_path):
+    from mcap.reader import make_reader
+
+    path = _record(tmp_path, viewer_rate_hz=20.0)  # 20 samples at 60 Hz: 1/3 of a second
+    counts: dict[str, int] = {}
+    samples: dict[str, int] = {}
+    with open(path, "rb") as f:
+        for _, ch, msg in make_reader(f).iter_messages():
+            counts[ch.topic] = counts.get(ch.topic, 0) + 1
+            if ch.message_encoding == BATCH_ENCODING:
+                samples[ch.topic] = samples.get(ch.topic, 0) + len(decode(msg.data)[1])
+    # One message per 50 ms bucket of the session clock: the buckets 0..6 that 20 samples
+    # 16.7 ms apart span (T0 is on a bucket boundary), for every viewer channel alike.
+    viewer = {k: v for k, v in counts.items() if k.startswith("/viewer/")}
+    assert viewer and set(viewer.values()) == {7}, viewer
+    assert set(samples.values()) == {20}, samples  # the lossless channels lose nothing

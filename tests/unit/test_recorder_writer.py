@@ -15,7 +15,7 @@ import pytest
 from mcap.reader import make_reader
 
 from schemas import keys
-from schemas.batches import HEADER_SIZE, IMU, JOINT, SEGMENT, BatchKind, encode
+from schemas.batches import HEADER_SIZE, IMU, JOINT, SEGMENT, BatchKind, decode, encode
 from schemas.config import parse_clinic_config
 from schemas.messages import (
     Analytics,
@@ -133,6 +133,11 @@ def _feed(rec: Recorder, *, batches: int = 12, n: int = 4, clock: Clock | None =
     return sent
 
 
+def _records(payloads: list[bytes]) -> bytes:
+    """The samples of a list of batch payloads, joined (headers checked and dropped)."""
+    return b"".join(decode(p)[1].tobytes() for p in payloads)
+
+
 def _files(rec: Recorder) -> dict[str, Path]:
     return {p.parent.name: p for p, _, _ in rec.closed_files}
 
@@ -168,7 +173,10 @@ def test_every_batch_is_recorded_unchanged_in_order_one_file_per_bed(tmp_path):
             if r.encoding == BATCH_ENCODING:
                 got.setdefault(r.topic, []).append(r.data)
         want = {k: v for k, v in sent.items() if _streams()[k][1] == bed}
-        assert got == want  # every payload, byte for byte, in order, and nothing of the other bed
+        # Every sample, byte for byte, in order, and nothing of the other bed; a topic's
+        # samples of one chunk are written as one message, so fewer messages than were sent.
+        assert {k: _records(v) for k, v in got.items()} == {k: _records(v) for k, v in want.items()}
+        assert all(len(got[k]) < len(want[k]) for k in want)
         meta = rs.metadata[META_SESSION]
         assert (meta["site"], meta["bed"], meta["session_id"]) == (SITE, bed, path.stem)
         assert meta["patient"] == CFG.bed(bed).patient and meta["software_version"]
@@ -307,7 +315,7 @@ def test_chunks_reach_the_disk_within_the_chunk_period(tmp_path):
 def _torn_copy(tmp_path: Path, clock: Clock) -> tuple[Path, dict[str, list[bytes]], int]:
     """A session flushed every batch, copied before close (no footer) and cut inside its last
     chunk. Returns the copy, what was sent, and the messages in whole chunks."""
-    rec = _recorder(tmp_path / "rec", clock, chunk_period_s=0.1)
+    rec = _recorder(tmp_path / "rec", clock, chunk_period_s=0.1, viewer_rate_hz=0)
     sent: dict[str, list[bytes]] = {}
     key = keys.bed_joint(SITE, "bed-1", "right_elbow")
     sizes = []
@@ -436,7 +444,7 @@ def test_unwritable_bed_directory_is_a_clear_error_other_beds_keep_recording(tmp
     assert list(files) == ["bed-1"]
     rs = open_session(files["bed-1"])
     key = keys.bed_joint(SITE, "bed-1", "right_elbow")
-    assert [r.data for r in rs.records(topic=lambda t: t == key)] == sent[key]
+    assert _records([r.data for r in rs.records(topic=lambda t: t == key)]) == _records(sent[key])
 
 
 class _Disk(io.RawIOBase):
@@ -503,7 +511,7 @@ def test_full_disk_on_one_bed_does_not_stop_the_other(tmp_path, monkeypatch):
     assert list(files) == ["bed-1"]
     rs = open_session(files["bed-1"])
     key = keys.unit_imu(SITE, "u1", 1)
-    assert [r.data for r in rs.records(topic=lambda t: t == key)] == sent[key]
+    assert _records([r.data for r in rs.records(topic=lambda t: t == key)]) == _records(sent[key])
 
 
 def test_stop_command_then_this_sessions_summary_closes_it(tmp_path):
