@@ -286,3 +286,302 @@ class Link:
         self.cut()
         with contextlib.suppress(OSError):
             self._server.close()
+
+
+# --- the benchmark -----------------------------------------------------------------------------
+def _proc(args: list[str], log: Path):
+    import os
+    import subprocess
+    import sys
+
+    from benchmarks._local import ROOT
+
+    f = open(log, "a")  # noqa: SIM115 - the child keeps it
+    return subprocess.Popen(
+        [sys.executable, "-m", "services.cli", *args],
+        cwd=ROOT, stdout=f, stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )  # fmt: skip
+
+
+def _wait(cond, timeout: float, what: str) -> float:
+    """Seconds until cond() holds (polled every 20 ms); raises if it does not within timeout."""
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout:
+            raise SystemExit(f"timed out after {timeout:.0f} s waiting for {what}")
+        time.sleep(0.02)
+    return time.monotonic() - t0
+
+
+def _stop(procs) -> None:
+    import signal
+
+    for p in reversed(procs):
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    for p in reversed(procs):
+        try:
+            p.wait(timeout=40)
+        except Exception:
+            p.kill()
+
+
+def _pct(xs, q: float) -> float:
+    return float(np.percentile(np.asarray(xs), q)) if len(xs) else float("nan")
+
+
+def query_benchmark(*, rows: int, repeat: int, work: Path) -> dict[str, float]:
+    """Median seconds of `Catalogue.query` over `rows` catalogued sessions, and the same query
+    without the indexes (a same-run baseline)."""
+    import sqlalchemy as sa
+
+    from services.catalogue.db import Catalogue, sessions
+
+    url = f"sqlite:///{work / 'query.sqlite'}"
+    cat = Catalogue(url)
+    rng = np.random.default_rng(1)
+    t0 = 1_780_000_000 * 10**9
+    sites = [f"clinic-{i:02d}" for i in range(40)]
+    starts = np.sort(rng.integers(t0, t0 + 365 * 86_400 * 10**9, rows))
+    recs = [
+        {
+            "site": sites[i % 40], "bed": f"bed-{i % 12}", "session_id": f"s{i:07d}",
+            "sha256": f"{i:064x}", "patient": f"p-{rng.integers(0, rows // 20):05d}",
+            "start_ns": int(starts[i]), "end_ns": int(starts[i]) + 1_800 * 10**9,
+            "duration_s": 1800.0, "protocol": "flexion_90,flexion_max",
+            "calibration_method": "static",
+            "calibration_ok": True, "calibration_correction_deg": 3.0,
+            "calibration_still_rad_s": 0.02, "samples": 10**6, "lost": 10, "loss_ratio": 1e-5,
+            "dropped": 0, "file_size": 20 * 10**6, "end_reason": "stop",
+            "summary_source": "kinematics", "software_version": "0.1.0",
+            "archive_path": f"{sites[i % 40]}/bed-{i % 12}/s{i:07d}.mcap",
+            "archived_ns": int(starts[i]),
+        }
+        for i in range(rows)
+    ]  # fmt: skip
+    with cat.engine.begin() as conn:
+        conn.execute(sessions.insert(), recs)
+    patient = recs[rows // 2]["patient"]
+    mid = int(starts[rows // 2])
+    week = 7 * 86_400 * 10**9
+    cases = {
+        "site + one week": dict(site="clinic-07", since_ns=mid, until_ns=mid + week),
+        "patient (all time)": dict(patient=patient),
+        "one day, every site": dict(since_ns=mid, until_ns=mid + 86_400 * 10**9),
+        "newest 1000 (default listing)": dict(limit=1000),
+    }
+
+    def timed(kw) -> tuple[float, int]:
+        ts, n = [], 0
+        for _ in range(repeat):
+            t = time.perf_counter()
+            n = len(cat.query(with_motions=True, **kw))
+            ts.append(time.perf_counter() - t)
+        return float(np.median(ts)), n
+
+    out: dict[str, float] = {}
+    for name, kw in cases.items():
+        out[name], out[f"{name} rows"] = timed(kw)
+    with cat.engine.begin() as conn:  # the baseline: the same queries, no index
+        for ix in ("ix_sessions_start", "ix_sessions_site_start", "ix_sessions_patient_start"):
+            conn.execute(sa.text(f"DROP INDEX {ix}"))
+    for name, kw in cases.items():
+        out[f"{name} no index"], _ = timed(kw)
+    cat.close()
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+    import shutil
+    import tempfile
+
+    from benchmarks._local import free_port
+    from services.archive.protocol import sha256_file as sha256_of
+    from services.catalogue.db import Catalogue
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--clinics", type=int, default=2)
+    p.add_argument("--beds", type=int, default=4)
+    p.add_argument("--sessions", type=int, default=2, help="sessions per bed in the backlog")
+    p.add_argument("--seconds", type=float, default=30.0, help="length of each session")
+    p.add_argument("--outage-s", type=float, default=10.0, help="link outage (the issue: 60)")
+    p.add_argument("--rate", type=float, default=0, help="WAN bytes/s per clinic (0: no cap)")
+    p.add_argument("--rows", type=int, default=100_000, help="catalogue rows for the queries")
+    p.add_argument("--scan-every", type=float, default=1.0)
+    p.add_argument("--poll-every", type=float, default=1.0)
+    args = p.parse_args(argv)
+
+    work = Path(tempfile.mkdtemp(prefix="kinestream-cloud-bench-"))
+    archive = work / "archive"
+    logs = work / "logs"
+    logs.mkdir()
+    procs, links = [], []
+    sites = [f"clinic-{chr(ord('a') + i)}" for i in range(args.clinics)]
+    data = {s: work / s for s in sites}
+    t_base = 1_797_000_000 * 10**9
+    n_written = [0]
+
+    def round_of_sessions(k: int) -> list[Path]:
+        out = []
+        for si, site in enumerate(sites):
+            for b in range(args.beds):
+                n_written[0] += 1
+                out.append(
+                    write_session(
+                        data[site], site=site, bed=f"bed-{b + 1}", patient=f"p-{si}-{b}",
+                        start_ns=t_base + n_written[0] * 10**12, seconds=args.seconds,
+                        seed=n_written[0] + 1000 * k,
+                    )
+                )  # fmt: skip
+        return out
+
+    try:
+        t = time.perf_counter()
+        backlog = [f for k in range(args.sessions) for f in round_of_sessions(k)]
+        gen_s = time.perf_counter() - t
+        size = sum(f.stat().st_size for f in backlog)
+        # baseline: what the disk and the hash do with the same bytes, no network
+        t = time.perf_counter()
+        for f in backlog:
+            shutil.copyfile(f, work / "copy.tmp")
+            sha256_of(work / "copy.tmp")
+        copy_s = time.perf_counter() - t
+
+        cloud_port = free_port()
+        procs.append(
+            _proc(
+                ["router", "--mode", "router", "--listen", f"tcp/127.0.0.1:{cloud_port}"],
+                logs / "cloud-router.log",
+            )
+        )
+        for site in sites:
+            link = Link(target_port=cloud_port, rate_bytes_s=args.rate or None)
+            links.append(link)
+            port = free_port()
+            procs.append(
+                _proc(
+                    [
+                        "router",
+                        "--mode",
+                        "router",
+                        "--listen",
+                        f"tcp/127.0.0.1:{port}",
+                        "--connect",
+                        link.endpoint,
+                    ],
+                    logs / f"{site}-router.log",
+                )
+            )
+            procs.append(
+                _proc(
+                    [
+                        "archive",
+                        "--site",
+                        site,
+                        "--data-dir",
+                        str(data[site]),
+                        "--mode",
+                        "client",
+                        "--connect",
+                        f"tcp/127.0.0.1:{port}",
+                        "--scan-every",
+                        str(args.scan_every),
+                    ],
+                    logs / f"{site}-archive.log",
+                )
+            )
+        t_start = time.perf_counter()
+        procs.append(_proc(["cloud", "--archive", str(archive), "--mode", "client",
+                            "--connect", f"tcp/127.0.0.1:{cloud_port}",
+                            "--poll-every", str(args.poll_every)], logs / "cloud.log"))  # fmt: skip
+        cat_path = archive / "catalogue.sqlite"
+
+        def catalogued() -> int:
+            if not cat_path.exists():
+                return 0
+            try:
+                with Catalogue(f"sqlite:///{cat_path}", create=False) as c:
+                    return c.count()
+            except Exception:
+                return 0
+
+        def confirmed(files) -> bool:
+            return all(Path(f"{f}.archived").exists() for f in files)
+
+        _wait(lambda: catalogued() >= len(backlog) and confirmed(backlog), 600, "the backlog")
+        backlog_s = time.perf_counter() - t_start
+        with Catalogue(f"sqlite:///{cat_path}", create=False) as c:
+            t_arch = sorted(s.archived_ns for s in c.query())
+        steady_s = (t_arch[-1] - t_arch[0]) * 1e-9  # first to last catalogued: no start-up
+
+        # live: every bed closes a session at once; lag from close (mtime) to catalogued
+        live = round_of_sessions(100)
+        _wait(lambda: confirmed(live), 300, "the live round")
+
+        def lags(files) -> list[float]:
+            with Catalogue(f"sqlite:///{cat_path}", create=False) as c:
+                got = {s.row.session_id: s.archived_ns for s in c.query()}
+            return [(got[f.stem] - f.stat().st_mtime_ns) * 1e-9 for f in files]
+
+        live_lag = lags(live)
+
+        # a link outage of every clinic; sessions keep closing during it
+        for link in links:
+            link.cut()
+        t_cut = time.perf_counter()
+        during = round_of_sessions(200)
+        time.sleep(max(0.0, args.outage_s - (time.perf_counter() - t_cut)))
+        lost_during = sum(Path(f"{f}.archived").exists() for f in during)
+        for link in links:
+            link.restore()
+        catch_up_s = _wait(lambda: confirmed(during), 600, "catching up after the outage")
+        outage_lag = lags(during)
+        total = catalogued()
+        expected = len(backlog) + len(live) + len(during)
+        q = query_benchmark(rows=args.rows, repeat=7, work=work)
+    finally:
+        _stop(procs)
+        for link in links:
+            link.close()
+
+    print(f"clinics {args.clinics} x beds {args.beds}; sessions of {args.seconds:g} s "
+          f"({size / len(backlog) / 1e3:.0f} kB each); WAN cap "
+          f"{'none' if not args.rate else f'{args.rate / 1e3:g} kB/s'}; scan every "
+          f"{args.scan_every:g} s, poll every {args.poll_every:g} s")  # fmt: skip
+    print(f"generated {len(backlog)} backlog sessions in {gen_s:.1f} s")
+    print(f"backlog: {len(backlog)} sessions, {size / 1e6:.1f} MB archived in {backlog_s:.1f} s "
+          "from the cloud's start: "
+          f"{len(backlog) / backlog_s:.1f} sessions/s, {size / backlog_s / 1e6:.2f} MB/s "
+          f"(copy + sha256 on this disk alone: {size / copy_s / 1e6:.0f} MB/s, ratio "
+          f"{(size / backlog_s) / (size / copy_s):.3f})")  # fmt: skip
+    n1 = len(backlog) - 1
+    print(f"  steady (first to last catalogued): {n1 / steady_s:.1f} sessions/s, "
+          f"{size * n1 / len(backlog) / steady_s / 1e6:.2f} MB/s")  # fmt: skip
+    print(
+        f"lag close -> catalogued, {len(live)} sessions closing at once: median "
+        f"{_pct(live_lag, 50):.2f} s, p95 {_pct(live_lag, 95):.2f} s, max {max(live_lag):.2f} s"
+    )
+    print(f"outage of {args.outage_s:g} s with {len(during)} sessions closed during it: "
+          f"{lost_during} archived during the outage, all {len(during)} catalogued "
+          f"{catch_up_s:.1f} s after the link came back; lag median {_pct(outage_lag, 50):.1f} s, "
+          f"max {max(outage_lag):.1f} s")  # fmt: skip
+    print(
+        f"catalogue: {total} rows, expected {expected}: "
+        + ("nothing lost, no duplicate" if total == expected else "MISMATCH")
+    )
+    print(f"queries over {args.rows} sessions (SQLite, median of 7, with motions):")
+    for name in ("site + one week", "patient (all time)", "one day, every site",
+                 "newest 1000 (default listing)"):  # fmt: skip
+        print(
+            f"  {name:32s} {q[name] * 1e3:7.2f} ms ({int(q[name + ' rows'])} rows); "
+            f"without indexes {q[name + ' no index'] * 1e3:7.2f} ms"
+        )
+    shutil.rmtree(work, ignore_errors=True)
+    return 0 if total == expected else 1
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

@@ -80,6 +80,7 @@ motions = sa.Table(
 )
 
 SESSION_COLUMNS = [c.name for c in sessions.columns if c.name != "id"]
+_NAMES = tuple(c.name for c in sessions.columns)  # the order of `select(sessions)` rows
 
 
 @dataclass(frozen=True)
@@ -296,12 +297,12 @@ class Catalogue:
                 rows.reverse()
             by_session: dict[int, list[MotionRow]] = {}
             if with_motions and rows:
-                ids = [r.id for r in rows]
-                for part in range(0, len(ids), 5000):
-                    mq = sa.select(motions).where(motions.c.session.in_(ids[part : part + 5000]))
-                    for m in conn.execute(mq.order_by(motions.c.id)):
-                        by_session.setdefault(m.session, []).append(_motion_row(m))
-        return [self._stored(r, by_session.get(r.id, [])) for r in rows]
+                # The same selection as a subquery (no list of ids to bind and compile).
+                ids = q.with_only_columns(c.id).subquery()
+                mq = sa.select(motions).join(ids, motions.c.session == ids.c.id)
+                for m in conn.execute(mq.order_by(motions.c.id)):
+                    by_session.setdefault(m.session, []).append(_motion_row(m))
+        return [self._stored(r, by_session.get(r[0], [])) for r in rows]
 
     def count(self) -> int:
         with self.engine.connect() as conn:
@@ -309,10 +310,12 @@ class Catalogue:
 
     @staticmethod
     def _stored(r, motion_rows: Sequence[MotionRow]) -> Stored:
-        fields = {k: getattr(r, k) for k in SESSION_COLUMNS}
+        # Positional, not getattr per column: a Row's attribute access costs ~1 µs each.
+        fields = dict(zip(_NAMES, r, strict=True))
+        sid = fields.pop("id")
         archive_path, archived_ns = fields.pop("archive_path"), fields.pop("archived_ns")
         return Stored(
-            id=r.id,
+            id=sid,
             row=SessionRow(**fields, motions=tuple(motion_rows)),
             archive_path=archive_path,
             archived_ns=archived_ns,

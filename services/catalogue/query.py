@@ -6,6 +6,7 @@ import csv
 import io
 import json
 from collections.abc import Sequence
+from dataclasses import asdict, fields
 from datetime import UTC, datetime
 
 from services.catalogue.db import Stored
@@ -76,11 +77,11 @@ def record(s: Stored) -> dict:
 def full_record(s: Stored) -> dict:
     """Everything the catalogue holds of a session (JSON output)."""
     r = s.row
-    out = {k: v for k, v in r.__dict__.items() if k != "motions"}
+    out = {f.name: getattr(r, f.name) for f in fields(r) if f.name != "motions"}
     out["start"] = iso(r.start_ns)
     out["archive_path"] = s.archive_path
     out["archived"] = iso(s.archived_ns)
-    out["motions"] = [dict(m.__dict__) for m in r.motions]
+    out["motions"] = [asdict(m) for m in r.motions]
     return out
 
 

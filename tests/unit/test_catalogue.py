@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import glob
 import hashlib
 import io
@@ -285,7 +286,7 @@ def test_add_is_exactly_once_and_round_trips(catalogue, recordings):
     assert stored.row == row  # every field and every motion, through the database
     assert (stored.archive_path, stored.archived_ns) == ("clinic-a/bed-1/x.mcap", T0 + 5)
     # the same session with other bytes is another archived file, not a duplicate
-    other = type(row)(**{**row.__dict__, "sha256": "0" * 64})
+    other = dataclasses.replace(row, sha256="0" * 64)
     assert catalogue.add(other, archive_path="y", archived_ns=T0)[1]
     assert catalogue.count() == 2
     assert catalogue.has(row.key) and catalogue.has(other.key)
