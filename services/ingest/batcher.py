@@ -1,73 +1,62 @@
-"""Accumulation of accepted records into one batch per stream, and the drain/flush policy; pure.
+"""The drain policy and one bundle per drain; pure.
 
-Adaptive batching: the receive loop drains every datagram already waiting in the socket, then
-publishes one batch per (unit, sensor, kind). At a low rate a drain holds one datagram and is
-published at once; under load datagrams queue up while a drain is processed, so the next
-drain (and its batches) is larger and the per-message cost is amortised. `DrainPolicy` bounds a
-drain by time (`flush_ms`: the latency cap) and size, `Batcher` splits at `max_batch` samples.
+Adaptive batching: the receive loop takes the datagrams already waiting in the socket, and
+after the first one keeps receiving for up to `batch_ms` (a short window: at a low rate a drain
+then holds several datagrams instead of one, and the per-drain cost of parsing, accounting and
+publishing is shared), then publishes every stream of the drain in one bundle. Under load
+datagrams queue up while a drain is processed, so the next drain is larger still. `DrainPolicy`
+bounds a drain by time (`flush_ms`: the latency cap) and size; `bundle` splits a stream at
+`max_batch` samples.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-
-from schemas.batches import BatchKind, concat
-from services.ingest.protocol import KIND_BATCH, IngestError
-
-StreamKey = tuple[str, int, str]  # (unit, sensor, kind R/Q/E)
+from schemas.bundles import BundleWriter
+from services.ingest.protocol import KIND_BATCH, IngestError, Parsed
 
 
 @dataclass(frozen=True)
 class DrainPolicy:
     """When to stop draining the socket and publish.
 
-    `flush_ms`: longest time a drain may run (ms), i.e. the most a record waits for its batch
-    besides parsing; `max_datagrams`: largest drain (datagrams), which bounds parsing time.
+    `flush_ms`: longest time a drain may run (ms), i.e. the most a record waits for its bundle
+    besides parsing; `batch_ms`: how long after its first datagram a drain waits for more when
+    the socket is empty (0: publish what is there at once); `max_datagrams`: largest drain
+    (datagrams), which bounds parsing time.
     """
 
     flush_ms: float = 5.0
+    batch_ms: float = 2.0
     max_datagrams: int = 512
 
+    def __post_init__(self) -> None:
+        if self.max_datagrams < 1 or self.flush_ms <= 0 or self.batch_ms < 0:
+            raise IngestError("max_datagrams >= 1, flush_ms > 0 and batch_ms >= 0 please")
+
     def done(self, *, datagrams: int, elapsed_ns: int) -> bool:
+        """The drain is full or has run `flush_ms`."""
         return datagrams >= self.max_datagrams or elapsed_ns >= self.flush_ms * 1e6
 
+    def wait_ns(self, *, elapsed_ns: int) -> int:
+        """How long to wait for another datagram when the socket is empty (<= 0: stop)."""
+        return int(min(self.batch_ms, self.flush_ms) * 1e6) - elapsed_ns
 
-class Batcher:
-    """Accepted samples per stream until `take()`; `max_batch` samples at most per batch."""
 
-    def __init__(self, *, max_batch: int = 4096) -> None:
-        if max_batch < 1:
-            raise IngestError("max_batch must be >= 1")
-        self.max_batch = max_batch
-        self._parts: dict[StreamKey, list[np.ndarray]] = {}
-        self._count = 0
-
-    @property
-    def pending(self) -> int:
-        """Samples waiting."""
-        return self._count
-
-    def add(self, key: StreamKey, samples: np.ndarray) -> None:
-        """Queue `samples` (N,) of the kind's batch dtype for stream `key`."""
-        if len(samples):
-            self._parts.setdefault(key, []).append(samples)
-            self._count += len(samples)
-
-    def add_all(self, batches: dict[StreamKey, np.ndarray]) -> None:
-        for key, arr in batches.items():
-            self.add(key, arr)
-
-    def take(self) -> list[tuple[StreamKey, BatchKind, np.ndarray]]:
-        """Everything queued: one (key, kind, samples) per stream, split at `max_batch`;
-        samples stay in arrival order."""
-        out: list[tuple[StreamKey, BatchKind, np.ndarray]] = []
-        for key, parts in self._parts.items():
-            kind = KIND_BATCH[key[2]]
-            arr = parts[0] if len(parts) == 1 else concat(kind, parts)
-            for start in range(0, len(arr), self.max_batch):
-                out.append((key, kind, arr[start : start + self.max_batch]))
-        self._parts.clear()
-        self._count = 0
-        return out
+def bundle(parsed: Parsed, *, max_batch: int = 4096) -> BundleWriter:
+    """Every accepted sample of a drain, one stream per (unit, sensor, kind), a stream with
+    more than `max_batch` samples split into several; samples stay in arrival order."""
+    if max_batch < 1:
+        raise IngestError("max_batch must be >= 1")
+    out = BundleWriter()
+    for (unit, sensor, kind), arr, _ in parsed.groups():
+        k = KIND_BATCH[kind]
+        name = str(sensor)
+        if len(arr) <= max_batch:
+            out.add_records(k, unit, name, arr.tobytes(), len(arr))
+            continue
+        for start in range(0, len(arr), max_batch):
+            part = arr[start : start + max_batch]
+            out.add_records(k, unit, name, part.tobytes(), len(part))
+    return out

@@ -15,8 +15,8 @@ from __future__ import annotations
 import math
 import re
 from collections import Counter
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections.abc import Collection, Iterator, Sequence
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -28,7 +28,12 @@ G = 9.80665  # m/s² per g (standard gravity)
 DEG = math.pi / 180.0
 MAGIC = "IMC1"
 SEQ_MAX = 2**32 - 1
-T_US_MAX = 2**63 - 1
+T_US_WIRE_MAX = 2**63 - 1  # the datasheet's range of t_us
+# ... but ingest accepts t_us up to 2^53 µs only (285 years of uptime, so no real unit gets
+# near it): beyond, downstream clock arithmetic breaks (fusion works in int64 ns, and
+# t_us * 1000 overflows from ~9.2e15 µs), and float64 (2^53) no longer holds every µs. Checked
+# here, once, at the boundary: such records are rejected as `bad_t_us`.
+T_US_MAX = 2**53
 SENSOR_MAX = 15
 
 # Physically plausible ranges (MPU-9250 full scale), inclusive, in the wire units.
@@ -50,13 +55,16 @@ REASONS: tuple[str, ...] = (
     "bad_unit",  # not 1-32 of A-Z a-z 0-9 _ -
     "bad_sensor",  # not an integer 0..15
     "bad_seq",  # not an integer 0..2^32-1
-    "bad_t_us",  # not an integer 0..2^63-1
+    "bad_t_us",  # not an integer 0..2^53 (the wire allows up to 2^63-1: see T_US_MAX)
     "bad_kind",  # not one of R Q E S
     "bad_number",  # not a finite decimal number (nan, inf, empty, hex, _, spaces, overflow)
     "bad_status",  # an S value that is not key=value
     "out_of_range",  # R beyond full scale, E beyond its angle range
     "quat_norm",  # Q with |norm - 1| > 1e-3
 )
+
+
+SOURCE_REASON = "source_not_allowed"  # a datagram from outside `allow_sources`: all its records
 
 
 class IngestError(KinestreamError, ValueError):
@@ -108,21 +116,35 @@ class StatusRecord:
     t_host_ns: int
     fields: dict[str, str]
     index: int  # arrival position in the drain (see `Parsed.order`)
+    stream: int = -1  # index of (unit, sensor) in `Parsed.streams`
+
+
+@dataclass(frozen=True)
+class Column:
+    """The accepted samples of one data kind in a drain, in arrival order: `samples` (N,) of
+    the kind's batch dtype, `stream` (N,) int64 index into `Parsed.streams`, `pos` (N,) int64
+    arrival position."""
+
+    samples: np.ndarray
+    stream: np.ndarray
+    pos: np.ndarray
+
+    def select(self, mask: np.ndarray) -> Column:
+        return Column(self.samples[mask], self.stream[mask], self.pos[mask])
 
 
 @dataclass
 class Parsed:
     """The outcome of parsing one drain of datagrams.
 
-    `batches`: (unit, sensor, kind R/Q/E) -> structured array (N,) of `KIND_BATCH[kind].dtype`,
-    SI units, arrival order. `order`: same keys -> (N,) int64 arrival position of each sample
-    in the drain (status records share the numbering), so that one sensor's records of several
-    kinds can be put back in wire order. `records`: records seen (accepted + rejected);
+    `streams`: the (unit, sensor) pairs with accepted records, first-seen order; `columns`:
+    kind R/Q/E -> `Column` (SI units, arrival order); `status`: the S records. `batches` and
+    `order` give the same per stream. `records`: records seen (accepted + rejected);
     `rejected`: reason -> count; `examples`: reason -> (datagram index, first offending record).
     """
 
-    batches: dict[tuple[str, int, str], np.ndarray] = field(default_factory=dict)
-    order: dict[tuple[str, int, str], np.ndarray] = field(default_factory=dict)
+    streams: list[tuple[str, int]] = field(default_factory=list)
+    columns: dict[str, Column] = field(default_factory=dict)
     status: list[StatusRecord] = field(default_factory=list)
     datagrams: int = 0
     oversize_datagrams: int = 0
@@ -132,7 +154,42 @@ class Parsed:
 
     @property
     def accepted(self) -> int:
-        return sum(len(b) for b in self.batches.values()) + len(self.status)
+        return sum(len(c.stream) for c in self.columns.values()) + len(self.status)
+
+    def groups(self) -> Iterator[tuple[tuple[str, int, str], np.ndarray, np.ndarray]]:
+        """((unit, sensor, kind), samples, arrival positions) per stream and data kind, in
+        arrival order within each; streams in first-seen order within each kind."""
+        for kind, col in self.columns.items():
+            n = len(col.stream)
+            if not n:
+                continue
+            code = col.stream
+            if n == 1 or (code[0] == code).all():
+                yield (*self.streams[int(code[0])], kind), col.samples, col.pos
+                continue
+            order = np.argsort(code, kind="stable")  # stable: arrival order within a stream
+            sc = code[order]
+            cut = np.flatnonzero(sc[1:] != sc[:-1]) + 1
+            bounds = [0, *cut.tolist(), n]
+            firsts = sc[bounds[:-1]]
+            # First-seen order of the streams = order of their first arrival position.
+            seen = np.argsort(col.pos[order][bounds[:-1]], kind="stable")
+            samples, pos = col.samples[order], col.pos[order]
+            for g in seen.tolist():
+                a, b = bounds[g], bounds[g + 1]
+                yield (*self.streams[int(firsts[g])], kind), samples[a:b], pos[a:b]
+
+    @property
+    def batches(self) -> dict[tuple[str, int, str], np.ndarray]:
+        """(unit, sensor, kind) -> structured array (N,) of `KIND_BATCH[kind].dtype`."""
+        return {key: arr for key, arr, _ in self.groups()}
+
+    @property
+    def order(self) -> dict[tuple[str, int, str], np.ndarray]:
+        """(unit, sensor, kind) -> (N,) int64 arrival position of each sample in the drain
+        (status records share the numbering): one sensor's kinds can be put back in wire
+        order."""
+        return {key: pos for key, _, pos in self.groups()}
 
     def reject(self, reason: str, example: str | bytes, *, datagram: int, n: int = 1) -> None:
         self.rejected[reason] += n
@@ -140,6 +197,23 @@ class Parsed:
             if isinstance(example, bytes):
                 example = example[:120].decode("ascii", "backslashreplace")
             self.examples[reason] = (datagram, example[:120])
+
+    def refuse_streams(self, reasons: dict[int, str]) -> None:
+        """Reject every record of the streams `reasons` names (index -> reason)."""
+        for kind, col in list(self.columns.items()):
+            hit = np.isin(col.stream, list(reasons))
+            if not hit.any():
+                continue
+            for i in np.unique(col.stream[hit]).tolist():
+                unit, sensor = self.streams[i]
+                n = int((col.stream == i).sum())
+                self.reject(reasons[i], f"unit {unit} sensor {sensor}", datagram=-1, n=n)
+            self.columns[kind] = col.select(~hit)
+        if any(r.stream in reasons for r in self.status):
+            for r in self.status:
+                if r.stream in reasons:
+                    self.reject(reasons[r.stream], f"unit {r.unit} sensor {r.sensor}", datagram=-1)
+            self.status = [r for r in self.status if r.stream not in reasons]
 
 
 # A record that passed the grammar: (unit, sensor, seq, t_us, r, q, e, s) strings, as findall
@@ -210,11 +284,14 @@ def parse_datagram(data: bytes, *, t_host_ns: int = 0) -> Parsed:
     return parse_datagrams([data], t_host_ns=[t_host_ns])
 
 
-def parse_datagrams(datagrams: Sequence[bytes], *, t_host_ns: Sequence[int]) -> Parsed:
+def parse_datagrams(
+    datagrams: Sequence[bytes], *, t_host_ns: Sequence[int], blocked: Collection[int] = ()
+) -> Parsed:
     """Parse the datagrams of one drain, in arrival order.
 
     `t_host_ns` (len(datagrams),): host receive time of each datagram, ns since the Unix epoch;
-    every record of a datagram carries it.
+    every record of a datagram carries it. `blocked`: indices of datagrams from senders outside
+    the allowed networks: rejected whole (every record counted) as `source_not_allowed`.
     """
     if len(t_host_ns) != len(datagrams):
         raise IngestError("one t_host_ns per datagram")
@@ -224,6 +301,9 @@ def parse_datagrams(datagrams: Sequence[bytes], *, t_host_ns: Sequence[int]) -> 
     for d, data in enumerate(datagrams):
         n_lines = count_records(data)
         out.records += n_lines
+        if blocked and d in blocked:
+            out.reject(SOURCE_REASON, data, datagram=d, n=n_lines)
+            continue
         if len(data) > MAX_DATAGRAM:
             out.oversize_datagrams += 1
             out.reject("oversize", data, datagram=d, n=n_lines)
@@ -242,6 +322,22 @@ def parse_datagrams(datagrams: Sequence[bytes], *, t_host_ns: Sequence[int]) -> 
     if rows:
         _convert(rows, dg, t_host_ns, out)
     return out
+
+
+def _compact(out: Parsed) -> None:
+    """Keep in `out.streams` only the streams with accepted records (renumbered)."""
+    used = [c.stream for c in out.columns.values()]
+    if out.status:
+        used.append(np.array([r.stream for r in out.status], dtype=np.int64))
+    present = np.unique(np.concatenate(used)) if used else np.zeros(0, np.int64)
+    if len(present) == len(out.streams):
+        return
+    remap = np.full(len(out.streams), -1, dtype=np.int64)
+    remap[present] = np.arange(len(present))
+    out.streams = [out.streams[i] for i in present.tolist()]
+    for kind, col in out.columns.items():
+        out.columns[kind] = Column(col.samples, remap[col.stream], col.pos)
+    out.status = [replace(r, stream=int(remap[r.stream])) for r in out.status]
 
 
 # Per-value limits in wire units (|v| <= limit), one row per data kind.
@@ -284,6 +380,10 @@ def _convert(rows: list[_Row], dg: list[int], t_host_ns: Sequence[int], out: Par
         if rows:
             _convert(rows, dg, t_host_ns, out)  # now clean; arrival order is kept
         return
+    index: dict[tuple[str, int], int] = {}
+    setdefault = index.setdefault
+    code = [setdefault(k, len(index)) for k in zip(units, sensor, strict=True)]
+    out.streams = list(index)
     if all(r_s):
         by_kind = {"R": list(range(len(rows)))}
     else:
@@ -303,6 +403,7 @@ def _convert(rows: list[_Row], dg: list[int], t_host_ns: Sequence[int], out: Par
                         t_host_ns=int(t_host_ns[dg[i]]),
                         fields=dict(p.split("=", 1) for p in rows[i][7].split(",")),
                         index=i,
+                        stream=code[i],
                     )
                 )
             continue
@@ -318,7 +419,8 @@ def _convert(rows: list[_Row], dg: list[int], t_host_ns: Sequence[int], out: Par
         t_host = (
             [t_host_ns[d] for d in dg] if len(sel) == len(rows) else [t_host_ns[dg[i]] for i in sel]
         )
-        _emit(kind, sel, v, units, sensor, seq, t_us, t_host, out)
+        _emit(kind, sel, v, code, seq, t_us, t_host, out)
+    _compact(out)
 
 
 LOADTXT_MIN_ROWS = 16  # numpy's C text reader beats split + float() from here on (~20%)
@@ -374,16 +476,15 @@ def _emit(
     kind: str,
     sel: list[int],
     v: np.ndarray,
-    units: Sequence[str],
-    sensor: list[int],
+    code: list[int],
     seq: list[int],
     t_us: list[int],
     t_host: list[int],
     out: Parsed,
 ) -> None:
     """Accepted rows `sel` (arrival positions) of one data kind with values `v` (len(sel), n)
-    in wire units and host times `t_host` (len(sel),) -> one SI array per (unit, sensor)."""
-    every = len(sel) == len(units)  # the common case: no gathering needed
+    in wire units and host times `t_host` (len(sel),) -> the kind's column (SI units)."""
+    every = len(sel) == len(code)  # the common case: no gathering needed
     arr = np.empty(len(sel), dtype=KIND_BATCH[kind].dtype)
     arr["t_us"] = t_us if every else [t_us[i] for i in sel]
     arr["t_host_ns"] = t_host
@@ -396,18 +497,5 @@ def _emit(
         arr["quat"] = v
     else:
         arr["euler"] = v * DEG
-    keys = list(zip(units, sensor, strict=True)) if every else [(units[i], sensor[i]) for i in sel]
-    pos = np.array(sel, dtype=np.int64)
-    streams = dict.fromkeys(keys)  # first-seen order
-    if len(streams) == 1:
-        out.batches[(*keys[0], kind)] = arr
-        out.order[(*keys[0], kind)] = pos
-        return
-    index = {k: c for c, k in enumerate(streams)}
-    code = np.fromiter(map(index.__getitem__, keys), dtype=np.int64, count=len(keys))
-    order = np.argsort(code, kind="stable")  # stable: arrival order within each stream
-    bounds = np.searchsorted(code[order], np.arange(len(index) + 1))
-    for (u, s), c in index.items():
-        idx = order[bounds[c] : bounds[c + 1]]
-        out.batches[(u, s, kind)] = arr[idx]
-        out.order[(u, s, kind)] = pos[idx]
+    stream = np.array(code if every else [code[i] for i in sel], dtype=np.int64)
+    out.columns[kind] = Column(arr, stream, np.array(sel, dtype=np.int64))

@@ -1,4 +1,4 @@
-"""Per-sensor `seq` accounting, pure: received, lost, duplicate, late and reboots.
+"""Per-sensor `seq` accounting, pure: received, lost, duplicate, late, reboots and resyncs.
 
 The datasheet's `seq` counts every record of a (unit, sensor) (status records included) and
 wraps at 2^32. A tracker keeps, per epoch (power cycle), the first and newest position on an
@@ -7,13 +7,19 @@ unwrapped axis and a ring of the last `window` positions seen with their `t_us`,
     lost = (newest - origin + 1) - distinct records received          (exact at any time)
 
 - forward by 1..2^31-1 with `t_us` not going back: normal; a gap of k counts k-1 lost;
+- ... unless the gap is more records than the unit can have sent in the time that passed
+  (`max_gap`): that is not loss but a resync (a spoofed or corrupted seq, a firmware jump): a
+  new epoch starts there, so one bad record cannot add millions to `lost`;
 - a position seen in the window with the same `t_us`: duplicate (dropped, not published);
 - behind the newest, not seen, within the window, and its `t_us` fits between its seen
   neighbours: late (published; un-counted from lost, or extends the epoch backwards);
 - anything else (forward with `t_us` going back, a seen position with another `t_us`, behind
   by `window` or more, a `t_us` that does not fit): the unit restarted: a reboot, new epoch.
 
-Records are processed in arrival order; runs of in-order records take a vectorised path.
+Records are processed in arrival order. `TrackerSet` holds every sensor's state in shared
+arrays and accounts a whole drain at once: each sensor whose records in the drain all step
+plainly forward from its newest (the normal case) is updated in a few numpy operations for
+all such sensors together; only the others go record by record (`SeqTracker`).
 """
 
 from __future__ import annotations
@@ -25,10 +31,27 @@ import numpy as np
 from schemas.messages import SensorCounters
 from services.ingest.protocol import IngestError, Parsed
 
+# Until schemas.messages.SensorCounters carries `resyncs`, they are counted here only.
+_REPORT_RESYNCS = "resyncs" in SensorCounters.model_fields
+
 SEQ_MOD = 2**32
 HALF = 2**31
 EMPTY = np.iinfo(np.int64).min
 DEFAULT_WINDOW = 1024  # records (8.5 s at 120 Hz): reordering and duplicates are recognised within
+# A forward gap is loss only if the missing records fit in the time that passed: at most one
+# record per GAP_US_PER_RECORD µs (the datasheet's fastest rate is 120 Hz, 8,333 µs; 1 ms leaves
+# room for status records, which share the counter, and for clock jitter), plus GAP_SLACK.
+GAP_US_PER_RECORD = 1_000
+GAP_SLACK = 64
+
+_COUNTS = ("received", "lost", "duplicate", "late", "reboots", "resyncs")
+_KIND_CODE = {"R": 0, "Q": 1, "E": 2}
+_KIND_NAME = ("R", "Q", "E")
+
+
+def max_gap(dt_us: int) -> int:
+    """The largest forward seq step that `dt_us` µs between two records can explain."""
+    return max(dt_us, 0) // GAP_US_PER_RECORD + GAP_SLACK
 
 
 @dataclass
@@ -38,24 +61,84 @@ class Counts:
     duplicate: int = 0
     late: int = 0
     reboots: int = 0
+    resyncs: int = 0  # forward jumps too large to be loss: a new epoch, nothing counted lost
     last_t_us: int = 0
 
 
-class SeqTracker:
-    """Sequence accounting of one (unit, sensor) stream; `window` records of memory."""
+class _Store:
+    """The state of up to `capacity` trackers (rows), grown on demand."""
 
-    def __init__(self, *, window: int = DEFAULT_WINDOW) -> None:
+    def __init__(self, *, window: int, capacity: int) -> None:
+        self.window = window
+        self.capacity = 0
+        self.newest = np.zeros(0, dtype=np.int64)  # unwrapped positions
+        self.newest_t = np.zeros(0, dtype=np.int64)
+        self.origin = np.zeros(0, dtype=np.int64)
+        self.origin_t = np.zeros(0, dtype=np.int64)
+        self.started = np.zeros(0, dtype=bool)
+        self.counts = np.zeros((0, len(_COUNTS)), dtype=np.int64)
+        self.ring_pos = np.zeros((0, window), dtype=np.int64)
+        self.ring_t = np.zeros((0, window), dtype=np.int64)
+        self.grow(capacity)
+
+    def grow(self, capacity: int) -> None:
+        extra = capacity - self.capacity
+        if extra <= 0:
+            return
+        for name in ("newest", "newest_t", "origin", "origin_t", "started", "counts"):
+            old = getattr(self, name)
+            pad = np.zeros((extra, *old.shape[1:]), dtype=old.dtype)
+            setattr(self, name, np.concatenate([old, pad]))
+        self.ring_pos = np.concatenate(
+            [self.ring_pos, np.full((extra, self.window), EMPTY, dtype=np.int64)]
+        )
+        self.ring_t = np.concatenate([self.ring_t, np.zeros((extra, self.window), np.int64)])
+        self.capacity = capacity
+
+    def reset(self, row: int) -> None:
+        self.newest[row] = self.newest_t[row] = self.origin[row] = self.origin_t[row] = 0
+        self.started[row] = False
+        self.counts[row] = 0
+        self.ring_pos[row] = EMPTY
+
+
+class SeqTracker:
+    """Sequence accounting of one (unit, sensor) stream; `window` records of memory.
+
+    Standalone it owns its state; `TrackerSet` makes one per sensor over row `row` of its
+    shared store (for the records its vectorised path does not take)."""
+
+    def __init__(
+        self, *, window: int = DEFAULT_WINDOW, store: _Store | None = None, row: int = 0
+    ) -> None:
         if window < 1:
             raise IngestError("window must be >= 1")
         self.window = window
-        self.counts = Counts()
-        self._started = False
-        # Unwrapped position held by each slot (positions may be negative: EMPTY is not one).
-        self._ring_pos = np.full(window, EMPTY, dtype=np.int64)
-        self._ring_t = np.zeros(window, dtype=np.int64)
-        self._new_epoch(0, 0)
+        self._store = store if store is not None else _Store(window=window, capacity=1)
+        self._row = row
+
+    @property
+    def counts(self) -> Counts:
+        """A snapshot of the counters."""
+        st, r = self._store, self._row
+        return Counts(*st.counts[r].tolist(), last_t_us=int(st.newest_t[r]))
 
     # --- state ------------------------------------------------------------------------------
+    def _load(self) -> None:
+        st, r = self._store, self._row
+        self._started = bool(st.started[r])
+        self._origin, self._newest = int(st.origin[r]), int(st.newest[r])
+        self._origin_t, self._newest_t = int(st.origin_t[r]), int(st.newest_t[r])
+        self._c = dict(zip(_COUNTS, st.counts[r].tolist(), strict=True))
+        self._ring_pos, self._ring_t = st.ring_pos[r], st.ring_t[r]  # views
+
+    def _save(self) -> None:
+        st, r = self._store, self._row
+        st.started[r] = self._started
+        st.origin[r], st.newest[r] = self._origin, self._newest
+        st.origin_t[r], st.newest_t[r] = self._origin_t, self._newest_t
+        st.counts[r] = [self._c[k] for k in _COUNTS]
+
     def _new_epoch(self, seq: int, t_us: int) -> None:
         self._origin = self._newest = seq  # unwrapped positions; epoch starts at the wire seq
         self._origin_t = self._newest_t = t_us
@@ -78,9 +161,12 @@ class SeqTracker:
         keep = np.ones(n, dtype=bool)
         if n == 0:
             return keep
-        # Pairs (j-1, j) that are a plain step forward: seq +1..2^31-1, t_us not going back.
+        self._load()
+        # Pairs (j-1, j) that are a plain step forward: seq +1..max_gap, t_us not going back.
         step = (s[1:] - s[:-1]) % SEQ_MOD
-        plain = (step >= 1) & (step < HALF) & (t[1:] >= t[:-1])
+        dt = t[1:] - t[:-1]
+        plain = (step >= 1) & (step < HALF) & (dt >= 0)
+        plain &= step <= dt // GAP_US_PER_RECORD + GAP_SLACK
         breaks = np.flatnonzero(~plain) + 1  # records that start a new run
         i = 0
         while i < n:
@@ -93,15 +179,15 @@ class SeqTracker:
                 if k > i:
                     self._run(step[i - 1 : k - 1], t[i:k])
                     i = k
-        self.counts.last_t_us = self._newest_t
+        self._save()
         return keep
 
     def _run(self, steps: np.ndarray, t: np.ndarray) -> None:
-        """Records that each step forward of the previous one (vectorised)."""
+        """Records that each step plainly forward of the previous one (vectorised)."""
         pos = self._newest + np.cumsum(steps)
         n = len(pos)
-        self.counts.received += n
-        self.counts.lost += int(pos[-1] - self._newest) - n
+        self._c["received"] += n
+        self._c["lost"] += int(pos[-1] - self._newest) - n
         self._newest = int(pos[-1])
         self._newest_t = int(t[-1])
         tail = slice(max(0, n - self.window), n)  # distinct slots: the last `window` only
@@ -110,41 +196,43 @@ class SeqTracker:
         self._ring_t[slots] = t[tail]
 
     def _one(self, seq: int, t: int) -> bool:
-        c = self.counts
+        c = self._c
         if not self._started:
             self._started = True
             self._new_epoch(seq, t)
             self._mark(seq, t)
-            c.received += 1
+            c["received"] += 1
             return True
         d = (seq - self._newest) % SEQ_MOD
         if 0 < d < HALF:
             if t < self._newest_t:
-                return self._reboot(seq, t)
-            c.received += 1
-            c.lost += d - 1
+                return self._restart(seq, t, "reboots")
+            if d > max_gap(t - self._newest_t):
+                return self._restart(seq, t, "resyncs")
+            c["received"] += 1
+            c["lost"] += d - 1
             self._newest += d
             self._newest_t = t
             self._mark(self._newest, t)
             return True
         back = (SEQ_MOD - d) % SEQ_MOD
         if back >= self.window:
-            return self._reboot(seq, t)
+            return self._restart(seq, t, "reboots")
         pos = self._newest - back
         slot = pos % self.window
         if self._ring_pos[slot] == pos:
             if self._ring_t[slot] == t:
-                c.duplicate += 1
+                c["duplicate"] += 1
                 return False
-            return self._reboot(seq, t)
+            return self._restart(seq, t, "reboots")
         if not self._fits(pos, t):
-            return self._reboot(seq, t)
-        c.received += 1
-        c.late += 1
+            return self._restart(seq, t, "reboots")
+        c["received"] += 1
+        c["late"] += 1
         if pos > self._origin:
-            c.lost -= 1
+            c["lost"] -= 1
         else:
-            c.lost += self._origin - pos - 1
+            c["lost"] += self._origin - pos - 1
             self._origin, self._origin_t = pos, t
         self._mark(pos, t)
         return True
@@ -171,140 +259,251 @@ class SeqTracker:
         period = (self._newest_t - self._origin_t) / span
         return t_hi - t <= 2.0 * period * (hi - pos) + 1000
 
-    def _reboot(self, seq: int, t: int) -> bool:
-        self.counts.reboots += 1
-        self.counts.received += 1
+    def _restart(self, seq: int, t: int, why: str) -> bool:
+        """A reboot or a resync: the record is published and a new epoch starts at it."""
+        self._c[why] += 1
+        self._c["received"] += 1
         self._new_epoch(seq, t)
         self._mark(seq, t)
         return True
 
 
 LIMIT_REASON = "sensor_limit"  # rejection reason: a new sensor beyond `max_sensors`
+UNIT_REASON = "unit_not_allowed"  # rejection reason: a unit outside the allowlist
 DEFAULT_MAX_SENSORS = 1024
+DEFAULT_EVICT_IDLE_S = 30.0
 
 
 class TrackerSet:
-    """One `SeqTracker` per (unit, sensor); filters duplicates out of a `Parsed` drain.
+    """One tracker per (unit, sensor); filters duplicates out of a `Parsed` drain.
 
     At most `max_sensors` sensors are tracked, so memory stays bounded whatever ids arrive
-    (each tracker holds `window` positions); records of further sensors are rejected as
-    `sensor_limit`.
+    (each holds `window` positions). A new sensor when the table is full takes the place of
+    the least recently seen one idle for `evict_idle_s` or more (`evicted` counts them: its
+    counters are forgotten); if none is that idle its records are rejected as `sensor_limit`.
+    `allow_units` (None: any): records of other units are rejected as `unit_not_allowed`.
     """
 
     def __init__(
-        self, *, window: int = DEFAULT_WINDOW, max_sensors: int = DEFAULT_MAX_SENSORS
+        self,
+        *,
+        window: int = DEFAULT_WINDOW,
+        max_sensors: int = DEFAULT_MAX_SENSORS,
+        evict_idle_s: float = DEFAULT_EVICT_IDLE_S,
+        allow_units: frozenset[str] | None = None,
     ) -> None:
+        if window < 1 or max_sensors < 1:
+            raise IngestError("window and max_sensors must be >= 1")
         self.window = window
         self.max_sensors = max_sensors
-        self.trackers: dict[tuple[str, int], SeqTracker] = {}
-        self.kinds: dict[tuple[str, int], str] = {}
+        self.evict_idle_s = evict_idle_s
+        self.allow_units = allow_units
+        self.evicted = 0
+        self._store = _Store(window=window, capacity=min(64, max_sensors))
+        self._rows: dict[tuple[str, int], int] = {}  # (unit, sensor) -> row
+        self._free: list[int] = list(range(self._store.capacity - 1, -1, -1))
+        self._seen = np.zeros(self._store.capacity)  # row -> last time seen, s
+        self._kind = np.zeros(self._store.capacity, dtype=np.int8)  # row -> _KIND_CODE
 
-    def _refuse_beyond_limit(self, parsed: Parsed) -> None:
-        known = self.trackers
-        new = dict.fromkeys(
-            k
-            for k in [
-                *(b[:2] for b in parsed.batches),
-                *((r.unit, r.sensor) for r in parsed.status),
-            ]
-            if k not in known
-        )
-        room = self.max_sensors - len(known)
-        if len(new) <= room:
-            return
-        refused = set(list(new)[max(room, 0) :])
-        for key in [k for k in parsed.batches if k[:2] in refused]:
-            n = len(parsed.batches.pop(key))
-            del parsed.order[key]
-            parsed.reject(LIMIT_REASON, f"unit {key[0]} sensor {key[1]}", datagram=-1, n=n)
-        kept = [r for r in parsed.status if (r.unit, r.sensor) not in refused]
-        for r in parsed.status:
-            if (r.unit, r.sensor) in refused:
-                parsed.reject(LIMIT_REASON, f"unit {r.unit} sensor {r.sensor}", datagram=-1)
-        parsed.status = kept
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def __contains__(self, key: tuple[str, int]) -> bool:
+        return key in self._rows
 
     def tracker(self, unit: str, sensor: int) -> SeqTracker:
-        key = (unit, sensor)
-        tr = self.trackers.get(key)
-        if tr is None:
-            tr = self.trackers[key] = SeqTracker(window=self.window)
-        return tr
+        """The tracker of a sensor (which must be tracked)."""
+        return SeqTracker(window=self.window, store=self._store, row=self._rows[(unit, sensor)])
 
-    def apply(self, parsed: Parsed) -> int:
+    # --- the table ----------------------------------------------------------------------------
+    def _row_for(self, key: tuple[str, int], now_s: float) -> int:
+        """A row for a new sensor, or -1 if the table is full of sensors seen lately."""
+        if not self._free and self._store.capacity < self.max_sensors:
+            old = self._store.capacity
+            new = min(2 * old, self.max_sensors)
+            self._store.grow(new)
+            self._seen = np.concatenate([self._seen, np.zeros(new - old)])
+            self._kind = np.concatenate([self._kind, np.zeros(new - old, dtype=np.int8)])
+            self._free = list(range(new - 1, old - 1, -1))
+        if not self._free:
+            self._evict(now_s)
+        if not self._free:
+            return -1
+        row = self._free.pop()
+        self._store.reset(row)
+        self._kind[row] = 0
+        self._rows[key] = row
+        return row
+
+    def _evict(self, now_s: float) -> None:
+        """Free the least recently seen rows idle for `evict_idle_s` (a few at once, so that a
+        burst of new sensors does not scan the table for each)."""
+        rows = np.fromiter(self._rows.values(), dtype=np.int64, count=len(self._rows))
+        seen = self._seen[rows]
+        idle = rows[seen <= now_s - self.evict_idle_s]
+        if not len(idle):
+            return
+        idle = idle[np.argsort(self._seen[idle], kind="stable")][:16]
+        gone = set(idle.tolist())
+        for key in [k for k, r in self._rows.items() if r in gone]:
+            del self._rows[key]
+        self._free.extend(sorted(gone, reverse=True))
+        self.evicted += len(gone)
+
+    def _rows_of(self, parsed: Parsed, now_s: float) -> np.ndarray:
+        """Row of each of `parsed.streams` (-1: refused, its records rejected)."""
+        rows = np.empty(len(parsed.streams), dtype=np.int64)
+        allow = self.allow_units
+        refused: dict[int, str] = {}
+        for i, key in enumerate(parsed.streams):
+            row = self._rows.get(key)
+            if row is not None:
+                self._seen[row] = now_s  # before any eviction below: never this drain's
+            else:
+                if allow is not None and key[0] not in allow:
+                    refused[i] = UNIT_REASON
+                    row = -1
+                else:
+                    row = self._row_for(key, now_s)
+                    if row < 0:
+                        refused[i] = LIMIT_REASON
+                    else:
+                        self._seen[row] = now_s
+            rows[i] = row
+        if refused:
+            parsed.refuse_streams(refused)
+        return rows
+
+    # --- a drain ------------------------------------------------------------------------------
+    def apply(self, parsed: Parsed, *, now_s: float = 0.0) -> int:
         """Account every accepted record of `parsed` and remove the duplicates from it, in
-        place (batches and status). Returns the number of duplicates removed."""
-        self._refuse_beyond_limit(parsed)
-        streams: dict[tuple[str, int], list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]] = {}
-        for (unit, sensor, kind), arr in parsed.batches.items():
-            order = parsed.order[(unit, sensor, kind)]
-            streams.setdefault((unit, sensor), []).append((kind, arr["seq"], arr["t_us"], order))
-            self.kinds[(unit, sensor)] = kind
-        by: dict[tuple[str, int], list[int]] = {}
+        place (samples and status); `now_s` (monotonic s) dates the sensors seen, for
+        eviction. Returns the number of duplicates removed."""
+        if not parsed.streams:
+            return 0
+        rows_of = self._rows_of(parsed, now_s)
+        # Every accepted record of the drain: (kind tag, index in its column), stream, seq, t.
+        parts_code, parts_seq, parts_t, parts_pos, tags = [], [], [], [], []
+        for kind, col in parsed.columns.items():
+            if len(col.stream):
+                parts_code.append(col.stream)
+                parts_seq.append(col.samples["seq"])
+                parts_t.append(col.samples["t_us"])
+                parts_pos.append(col.pos)
+                tags.append((kind, len(col.stream)))
+                self._kind[rows_of[col.stream]] = _KIND_CODE[kind]
         if parsed.status:
             st = parsed.status
-            for j, rec in enumerate(st):
-                by.setdefault((rec.unit, rec.sensor), []).append(j)
-            for key, js in by.items():
-                streams.setdefault(key, []).append(
-                    (
-                        "S",
-                        np.array([st[j].seq for j in js], dtype=np.int64),
-                        np.array([st[j].t_us for j in js], dtype=np.int64),
-                        np.array([st[j].index for j in js], dtype=np.int64),
-                    )
-                )
-                self.kinds.setdefault(key, "R")
-        removed = 0
-        drop_status: set[int] = set()
-        for (unit, sensor), parts in streams.items():
-            tr = self.tracker(unit, sensor)
-            if len(parts) == 1:
-                kind, seq, t_us, _ = parts[0]
-                keeps = [tr.update(seq, t_us)]
+            parts_code.append(np.array([r.stream for r in st], dtype=np.int64))
+            parts_seq.append(np.array([r.seq for r in st], dtype=np.int64))
+            parts_t.append(np.array([r.t_us for r in st], dtype=np.int64))
+            parts_pos.append(np.array([r.index for r in st], dtype=np.int64))
+            tags.append(("S", len(st)))
+        if not tags:
+            return 0
+        one = len(tags) == 1
+        row = rows_of[parts_code[0] if one else np.concatenate(parts_code)]
+        seq = (parts_seq[0] if one else np.concatenate(parts_seq)).astype(np.int64)
+        t = (parts_t[0] if one else np.concatenate(parts_t)).astype(np.int64)
+        pos = parts_pos[0] if one else np.concatenate(parts_pos)
+        keep = self._account(row, seq, t, pos)
+        if keep.all():
+            return 0
+        removed = int(len(keep) - keep.sum())
+        start = 0
+        for kind, n in tags:
+            k = keep[start : start + n]
+            start += n
+            if k.all():
+                continue
+            if kind == "S":
+                parsed.status = [r for r, kk in zip(parsed.status, k.tolist(), strict=True) if kk]
             else:
-                order = np.concatenate([p[3] for p in parts])
-                arrival = np.argsort(order, kind="stable")
-                keep_sorted = tr.update(
-                    np.concatenate([p[1] for p in parts])[arrival],
-                    np.concatenate([p[2] for p in parts])[arrival],
-                )
-                keep = np.empty_like(keep_sorted)
-                keep[arrival] = keep_sorted
-                bounds = np.cumsum([0] + [len(p[1]) for p in parts])
-                keeps = [keep[bounds[i] : bounds[i + 1]] for i in range(len(parts))]
-            for (kind, *_), k in zip(parts, keeps, strict=True):
-                if k.all():
-                    continue
-                removed += int((~k).sum())
-                if kind == "S":
-                    idx = by[(unit, sensor)]
-                    drop_status.update(j for j, kk in zip(idx, k.tolist(), strict=True) if not kk)
-                else:
-                    key = (unit, sensor, kind)
-                    parsed.batches[key] = parsed.batches[key][k]
-                    parsed.order[key] = parsed.order[key][k]
-                    if not len(parsed.batches[key]):
-                        del parsed.batches[key], parsed.order[key]
-        if drop_status:
-            parsed.status = [r for j, r in enumerate(parsed.status) if j not in drop_status]
+                parsed.columns[kind] = parsed.columns[kind].select(k)
         return removed
+
+    def _account(self, row: np.ndarray, seq: np.ndarray, t: np.ndarray, pos: np.ndarray):
+        """Records (N,) with their tracker rows, in any order but with arrival positions `pos`
+        -> keep (N,) bool. Sensors whose every record steps plainly forward go together."""
+        n = len(row)
+        st = self._store
+        order = np.lexsort((pos, row))  # by sensor, then arrival
+        r, s, tt = row[order], seq[order], t[order]
+        first = np.empty(n, dtype=bool)
+        first[0] = True
+        np.not_equal(r[1:], r[:-1], out=first[1:])
+        starts = np.flatnonzero(first)
+        gr = r[starts]  # the rows of the drain, one per group
+        prev_s = np.empty(n, dtype=np.int64)
+        prev_s[1:] = s[:-1]
+        prev_s[starts] = st.newest[gr] % SEQ_MOD
+        prev_t = np.empty(n, dtype=np.int64)
+        prev_t[1:] = tt[:-1]
+        prev_t[starts] = st.newest_t[gr]
+        step = (s - prev_s) % SEQ_MOD
+        dt = tt - prev_t
+        plain = (step >= 1) & (step < HALF) & (dt >= 0)
+        plain &= step <= np.maximum(dt, 0) // GAP_US_PER_RECORD + GAP_SLACK
+        ends = np.append(starts[1:], n)
+        sizes = ends - starts
+        # A group is plain if the sensor has started and every record is a plain step; more
+        # than `window` records would write ring slots twice: those take the scalar path.
+        bad = np.add.reduceat(~plain, starts) > 0
+        bad |= ~st.started[gr]
+        bad |= sizes > self.window
+        keep = np.ones(n, dtype=bool)
+        if not bad.all():
+            fast = ~np.repeat(bad, sizes)
+            cum = np.cumsum(np.where(fast, step, 0))
+            base = cum[starts] - np.where(bad, 0, step[starts])  # cumulated before each group
+            p = st.newest[np.repeat(gr, sizes)] + cum - np.repeat(base, sizes)
+            good = ~bad
+            g_rows, g_last = gr[good], ends[good] - 1
+            total = p[g_last] - st.newest[g_rows]
+            st.counts[g_rows, 0] += sizes[good]
+            st.counts[g_rows, 1] += total - sizes[good]
+            st.newest[g_rows] = p[g_last]
+            st.newest_t[g_rows] = tt[g_last]
+            fr, fp = r[fast], p[fast]
+            slots = fp % self.window
+            st.ring_pos[fr, slots] = fp
+            st.ring_t[fr, slots] = tt[fast]
+        for g in np.flatnonzero(bad).tolist():
+            a, b = int(starts[g]), int(ends[g])
+            tr = SeqTracker(window=self.window, store=st, row=int(gr[g]))
+            keep[a:b] = tr.update(s[a:b], tt[a:b])
+        out = np.empty(n, dtype=bool)
+        out[order] = keep
+        return out
+
+    # --- reports --------------------------------------------------------------------------------
+    def counts(self, unit: str, sensor: int) -> Counts:
+        """The counters of a tracked sensor."""
+        return self.tracker(unit, sensor).counts
+
+    def resyncs(self) -> int:
+        """Resyncs of the sensors tracked now, in total."""
+        return int(self._store.counts[list(self._rows.values()), 5].sum()) if self._rows else 0
 
     def counters(self) -> list[SensorCounters]:
         """Current counters of every sensor, sorted by (unit, sensor)."""
+        st = self._store
         out = []
-        for (unit, sensor), tr in sorted(self.trackers.items()):
-            c = tr.counts
+        for (unit, sensor), row in sorted(self._rows.items()):
+            received, lost, duplicate, late, reboots, resyncs = st.counts[row].tolist()
+            extra = {"resyncs": resyncs} if _REPORT_RESYNCS else {}
             out.append(
                 SensorCounters(
                     unit=unit,
                     sensor=sensor,
-                    kind=self.kinds.get((unit, sensor), "R"),  # type: ignore[arg-type]
-                    received=c.received,
-                    lost=c.lost,
-                    duplicate=c.duplicate,
-                    late=c.late,
-                    reboots=c.reboots,
-                    last_t_us=c.last_t_us,
+                    kind=_KIND_NAME[self._kind[row]],  # type: ignore[arg-type]
+                    received=received,
+                    lost=lost,
+                    duplicate=duplicate,
+                    late=late,
+                    reboots=reboots,
+                    last_t_us=int(st.newest_t[row]),
+                    **extra,
                 )
             )
         return out

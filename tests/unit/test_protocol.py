@@ -29,7 +29,7 @@ FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthChe
 units = st.from_regex(r"\A[A-Za-z0-9_-]{1,32}\Z", fullmatch=True)
 sensors = st.integers(0, 15)
 seqs = st.integers(0, 2**32 - 1)
-t_uss = st.integers(0, 2**63 - 1)
+t_uss = st.integers(0, 2**53)  # ingest accepts 0..2^53 (docs/ingest.md: bad_t_us)
 LIMITS = {"R": [16.0] * 3 + [2000.0] * 3 + [4900.0] * 3, "E": [360.0, 90.0, 360.0]}
 
 
@@ -207,7 +207,8 @@ def test_status_record() -> None:
         ("sensor", "", False), ("sensor", "a", False), ("sensor", "000007", False),
         ("seq", "0", True), ("seq", "4294967295", True), ("seq", "4294967296", False),
         ("seq", "-1", False), ("seq", "1e3", False), ("seq", "99999999999", False),
-        ("t_us", "0", True), ("t_us", str(2**63 - 1), True), ("t_us", str(2**63), False),
+        ("t_us", "0", True), ("t_us", str(2**53), True), ("t_us", str(2**53 + 1), False),
+        ("t_us", str(2**63 - 1), False), ("t_us", str(2**63), False),
         ("t_us", "9999999999999999999", False), ("t_us", "-5", False), ("t_us", " 5", False),
     ],
 )  # fmt: skip
@@ -221,7 +222,7 @@ def test_integer_fields(field: str, value: str, ok: bool) -> None:
         assert p.rejected == {f"bad_{field}": 1}
 
 
-@given(st.integers(16, 10**5), st.integers(2**32, 10**10 - 1), st.integers(2**63, 10**19 - 1))
+@given(st.integers(16, 10**5), st.integers(2**32, 10**10 - 1), st.integers(2**53 + 1, 10**19 - 1))
 def test_integer_ranges_property(sensor: int, seq: int, t_us: int) -> None:
     assert single_reason(line_of(sensor=sensor)) == "bad_sensor"
     assert single_reason(line_of(seq=seq)) == "bad_seq"

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.ingest.batcher import Batcher, DrainPolicy
+from services.ingest.batcher import DrainPolicy, bundle
 from services.ingest.health import IngestStats, RejectLog
 from services.ingest.protocol import parse_datagram, parse_datagrams
 from services.ingest.tracker import SEQ_MOD, SeqTracker, TrackerSet
@@ -220,27 +220,37 @@ def test_trackerset_counts_across_drains() -> None:
 
 
 # --- batching -----------------------------------------------------------------------------------
-def test_batcher_concatenates_and_splits() -> None:
-    b = Batcher(max_batch=4)
-    for seqs in ([1, 2, 3], [4, 5, 6]):
-        p = parse_datagram("\n".join(rec("u", 0, s) for s in seqs).encode())
-        b.add_all(p.batches)
-    assert b.pending == 6
-    out = b.take()
-    assert [(k, kind.name, a["seq"].tolist()) for k, kind, a in out] == [
-        (("u", 0, "R"), "imu", [1, 2, 3, 4]),
-        (("u", 0, "R"), "imu", [5, 6]),
+def test_bundle_groups_streams_and_splits() -> None:
+    from schemas.bundles import decode
+
+    lines = (
+        [rec("u", 0, s) for s in (1, 2, 3)] + [rec("v", 1, 9)] + [rec("u", 0, s) for s in (4, 5, 6)]
+    )
+    p = parse_datagram("\n".join(lines).encode())
+    out = decode(bundle(p, max_batch=4).finish())
+    assert [(s.kind.name, s.owner, s.name, s.samples["seq"].tolist()) for s in out] == [
+        ("imu", "u", "0", [1, 2, 3, 4]),
+        ("imu", "u", "0", [5, 6]),
+        ("imu", "v", "1", [9]),
     ]
-    assert b.pending == 0 and b.take() == []
+    np.testing.assert_array_equal(out[0].samples, p.batches[("u", 0, "R")][:4])
+    assert len(bundle(parse_datagram(b"junk"))) == 0
     with pytest.raises(ValueError):
-        Batcher(max_batch=0)
+        bundle(p, max_batch=0)
 
 
 def test_drain_policy() -> None:
-    pol = DrainPolicy(flush_ms=5.0, max_datagrams=10)
+    pol = DrainPolicy(flush_ms=5.0, batch_ms=2.0, max_datagrams=10)
     assert not pol.done(datagrams=9, elapsed_ns=4_999_999)
     assert pol.done(datagrams=10, elapsed_ns=0)
     assert pol.done(datagrams=1, elapsed_ns=5_000_000)
+    # After the first datagram, wait for more up to batch_ms (capped by flush_ms).
+    assert pol.wait_ns(elapsed_ns=500_000) == 1_500_000
+    assert pol.wait_ns(elapsed_ns=2_000_000) <= 0
+    assert DrainPolicy(flush_ms=1.0, batch_ms=2.0).wait_ns(elapsed_ns=0) == 1_000_000
+    assert DrainPolicy(batch_ms=0).wait_ns(elapsed_ns=0) == 0
+    with pytest.raises(ValueError):
+        DrainPolicy(batch_ms=-1)
 
 
 # --- statistics and the rate-limited log --------------------------------------------------------
@@ -279,7 +289,7 @@ def test_sensor_limit_bounds_memory() -> None:
     assert ts.apply(p) == 0
     assert set(p.batches) == {("a", 0, "R"), ("b", 0, "R")} and p.status == []
     assert p.rejected == {"sensor_limit": 2}
-    assert p.accepted == 3 and len(ts.trackers) == 2
+    assert p.accepted == 3 and len(ts) == 2
     p = parse_datagram(rec("a", 0, 3).encode())  # known sensors keep working
     ts.apply(p)
     assert p.accepted == 1 and ts.tracker("a", 0).counts.received == 3
