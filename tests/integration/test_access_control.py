@@ -417,3 +417,63 @@ def test_a_whole_clinic_runs_as_clients_of_the_router(router, pki, tmp_path) -> 
 
     rs = open_recording(files[0])
     assert not rs.torn and len(rs.joint_angles()[0]) > 300
+
+
+@pytest.mark.timeout(180)
+def test_each_service_runs_under_its_own_role(router, pki, tmp_path) -> None:
+    """The four services as separate processes, each with its own role's certificate, as on
+    separate hosts: the rules of the example file are enough for a real session to be
+    recorded; the operator may read the assignment, a reader may not (no answer reaches it)."""
+    udp = free_port(2)
+    cfg, data = tmp_path / "clinic-a.toml", tmp_path / "data"
+    sim = ["simulate", "--units", "1", "--arms", "right", "--port", str(udp), "--site", SITE]
+    done = subprocess.run(
+        [sys.executable, "-m", "services.cli", *sim, "--dry-run", "--write-config", str(cfg)],
+        cwd=ROOT, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+
+    def zargs(role: str) -> list[str]:
+        conf = client_file(tmp_path, pki, role)
+        return ["--mode", "client", "--connect", router, "--zenoh-config", str(conf)]
+
+    def cli(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [sys.executable, "-m", "services.cli", *args],
+            cwd=ROOT, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+
+    def status() -> subprocess.CompletedProcess:
+        return cli("status", "--site", SITE, *zargs("reader"))
+
+    extra = {"recorder": ["--data-dir", str(data)]}
+    services = ("ingest", "fusion", "kinematics", "recorder")  # each runs as its own role
+    logs = {svc: open(tmp_path / f"{svc}.log", "w") for svc in services}  # noqa: SIM115
+    procs = {
+        svc: kinestream([svc, "--config", str(cfg), *extra.get(svc, []), *zargs(svc)], stdout=log)
+        for svc, log in logs.items()
+    }
+    try:
+        ok = wait_for(lambda: status().returncode == 0, timeout=60, interval=0.5)
+        st = status()
+        assert ok, st.stdout + st.stderr
+        own = cli("assign", "--site", SITE, "--timeout", "3", *zargs("operator"))
+        assert own.returncode == 0 and "bed-1" in own.stdout, own.stdout + own.stderr
+        denied = cli("assign", "--site", SITE, "--timeout", "3", *zargs("reader"))
+        assert denied.returncode == 1 and "no fusion worker answered" in denied.stdout
+        done = cli(*sim, "--duration", "12")
+        assert done.returncode == 0, done.stderr
+        st = status()
+        assert st.returncode == 0, st.stdout + st.stderr
+    finally:
+        outs = {svc: stop(p, timeout=60) for svc, p in procs.items()}
+        for log in logs.values():
+            log.close()
+    texts = {svc: (tmp_path / f"{svc}.log").read_text() for svc in procs}
+    assert all(p.returncode == 0 for p in procs.values()), {**outs, **texts}
+    files = sorted(data.rglob("*.mcap"))
+    assert files, texts
+    from schemas.recording import open_session as open_recording
+
+    rs = open_recording(files[0])
+    assert not rs.torn and len(rs.joint_angles()[0]) > 300
