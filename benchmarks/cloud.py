@@ -556,8 +556,10 @@ def main(argv: list[str] | None = None) -> int:
           f"(copy + sha256 on this disk alone: {size / copy_s / 1e6:.0f} MB/s, ratio "
           f"{(size / backlog_s) / (size / copy_s):.3f})")  # fmt: skip
     n1 = len(backlog) - 1
+    steady_bytes_s = size * n1 / len(backlog) / steady_s
     print(f"  steady (first to last catalogued): {n1 / steady_s:.1f} sessions/s, "
-          f"{size * n1 / len(backlog) / steady_s / 1e6:.2f} MB/s")  # fmt: skip
+          f"{steady_bytes_s / 1e6:.2f} MB/s, ratio to copy + sha256 "
+          f"{steady_bytes_s / (size / copy_s):.3f}")  # fmt: skip
     print(
         f"lag close -> catalogued, {len(live)} sessions closing at once: median "
         f"{_pct(live_lag, 50):.2f} s, p95 {_pct(live_lag, 95):.2f} s, max {max(live_lag):.2f} s"

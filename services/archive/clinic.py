@@ -116,8 +116,9 @@ class ClinicArchive:
         keys.check_id(session_id, what="session")
         return self.root / bed / f"{session_id}.mcap"
 
-    def scan(self) -> list[Offer]:
-        """Look at every session file once more; returns the offers that are new."""
+    def scan(self, *, on_new: Callable[[Offer], None] | None = None) -> list[Offer]:
+        """Look at every session file once more; returns the offers that are new (`on_new`
+        hears each as soon as it is judged: a long first scan need not finish first)."""
         new: list[Offer] = []
         if not self.root.is_dir():
             return new
@@ -132,6 +133,8 @@ class ClinicArchive:
                 continue
             if offer is not None:
                 new.append(offer)
+                if on_new is not None:
+                    on_new(offer)
         with self._lock:
             for gone in set(self._known) - seen:
                 del self._known[gone]

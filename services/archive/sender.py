@@ -102,10 +102,9 @@ def main(conf: zenoh.Config, settings: ArchiveSettings, *, stop: threading.Event
         last_offer = 0.0
         while not stop.is_set():
             try:
-                new = clinic.scan()
+                new = clinic.scan(on_new=lambda o: sender.announce([o]))
                 if new:
-                    log.info("archive: %d new file(s) ready for the cloud", len(new))
-                    sender.announce(new)
+                    log.info("archive: %d new file(s) offered to the cloud", len(new))
                 if time.monotonic() - last_offer >= settings.offer_every_s:
                     last_offer = time.monotonic()
                     sender.announce(clinic.pending()[:1000])
