@@ -34,6 +34,7 @@ from scipy.spatial.transform import Rotation
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from schemas.batches import FLAG_CALIBRATED, IMU
+from schemas.bundles import BundleWriter
 from schemas.joints import JOINTS
 from schemas.quat import from_rotation, to_rotation
 from services.kinematics.align import JointAligner
@@ -166,8 +167,10 @@ def through_fusion(s: SimSession, *, batch: int = 6, seed: int = 0) -> Result:
     accepted_ns: int | None = None
     for k in range(len(feeds[0])):
         now = int(max(feeds[i][k]["t_host_ns"].max() for i in range(2)))
+        w = BundleWriter()  # both sensors of a drain in one bundle, as ingest publishes them
         for i in range(2):
-            fusion.handle(unit, i, IMU, feeds[i][k], now_ns=now)
+            w.add(IMU, unit, str(i), feeds[i][k])
+        fusion.handle_bundle(w.finish(), now_ns=now)
         fusion.tick(now)
         for out in fusion.drain():
             if isinstance(out, CalibrationOut) and out.msg.ok and cal_end is None:

@@ -2,27 +2,31 @@
 
     python benchmarks/fusion_throughput.py [--seconds 3] [--warmup 0.5] [--rate 200000]
                                            [--sensors 1,100,1000] [--clinic 1000x60] [--repeat 3]
-                                           [--pass-ms 20]
+                                           [--pass-ms 20] [--drains 4]
 
 Offered load: `--rate` samples/s in total, split evenly over the sensors, processed in passes of
 `process_interval_s` (20 ms) as `kinestream fusion` does. So per pass every sensor brings
-ceil(rate x 0.02 / sensors) samples (1 sensor: 4000, 100: 40, 1000: 4) in one ingest message,
-and its unit time runs at that rate (200 kHz, 2 kHz, 200 Hz), so the reorder window, the stale
+ceil(rate x 0.02 / sensors) samples (1 sensor: 4000, 100: 40, 1000: 4), and its unit time runs
+at that rate (200 kHz, 2 kHz, 200 Hz), so the reorder window, the stale
 flush and the session clock see the timeline the service would. The last row is a realistic
 clinic (`--clinic`, 1,000 sensors at 60 Hz = 60k samples/s: 1 or 2 samples per sensor and pass,
 sensors out of phase). `--pass-ms` sets the pass length: the service's passes are 20 ms
 while it keeps up and grow with its load (a pass gathers what arrived during the previous one),
-so `--clinic 1000x60 --pass-ms 50` is the same clinic on a busy process.
+so `--clinic 1000x60 --pass-ms 50` is the same clinic on a busy process. The samples reach
+fusion as ingest publishes them: one bundle per ingest drain (`schemas.bundles`, every sensor's
+samples of the drain in it), `--drains` drains per pass (ingest drains at most 5 ms: 4 per
+20 ms pass).
 
 Data: two sensors per unit (same frames), a slow tumble with gravity and a 47 µT field plus
 noise; each unit's clock has its own offset and a drift of up to ±60 ppm; the host receive time
 is the sample time + 0.5 ms + exponential network jitter (mean 1 ms).
 
 "service" column: the whole engine path per pass, what the Zenoh edge runs minus the Zenoh
-hop: for every ingest payload `FusionEngine.handle_payload` (key lookup, batch header check,
-assignment, inbox), then `FusionEngine.tick` (session clock, reorder buffer, VQF, segment
-orientation, calibration ring, ORIENTATION and SEGMENT batch encoding), then the encoded
-payloads of `drain_batches()`; with the service's GC settings (`service.tune_gc`). "bare VQF"
+hop: for every ingest bundle `FusionEngine.handle_bundle` (bundle walk, identity check, route
+lookup, inbox), then `FusionEngine.tick` (session clock, reorder buffer, VQF, segment
+orientation, calibration ring), then the orientation and segment bundles of each
+`drain_batches()` pass (`BatchesOut.bundles()`); with the service's GC settings
+(`service.tune_gc`). "bare VQF"
 column: `vqf.VQF(period).updateBatch(gyr, acc, mag)` on the same per-(sensor, pass) arrays,
 made contiguous beforehand (the filter alone: the floor). Printed: samples/s of both (best of
 --repeat runs each: the machine is shared), their ratio, and the time per (sensor, pass)
@@ -40,8 +44,8 @@ from dataclasses import dataclass
 import numpy as np
 import vqf
 
-from schemas import batches, keys
 from schemas.batches import IMU
+from schemas.bundles import BundleWriter
 from schemas.config import parse_clinic_config
 from services.fusion.engine import BatchesOut, FusionEngine
 from services.fusion.service import tune_gc
@@ -60,8 +64,8 @@ class Load:
     sensors: int
     fs: float
     passes: int
-    # pass -> [(key, payload)] and pass -> [(sensor, gyr, acc, mag)] for the baseline
-    msgs: list[list[tuple[str, bytes]]]
+    # pass -> its ingest bundles, and pass -> [(sensor, gyr, acc, mag)] for the baseline
+    msgs: list[list[bytes]]
     arrays: list[list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]]
     samples: int  # in the timed passes
     warm: int  # passes run before the clock starts (filters start, buffers fill)
@@ -91,18 +95,26 @@ def config(sensors: int) -> dict:
 
 
 def make_load(
-    name: str, sensors: int, fs: float, seconds: float, *, warmup: float = 0.5, seed: int = 1
+    name: str,
+    sensors: int,
+    fs: float,
+    seconds: float,
+    *,
+    warmup: float = 0.5,
+    drains: int = 4,
+    seed: int = 1,
 ) -> Load:
     """Per unit one frame stream at `fs` (t_us with clock offset and drift, host receive times
     with jitter), both sensors with their own motion and noise; cut into passes of PASS_S by
-    sample time, each sensor out of phase by a random fraction of a sample."""
+    sample time, each sensor out of phase by a random fraction of a sample; each pass into
+    `drains` ingest bundles by sample time."""
     rng = np.random.default_rng(seed)
     warm = round(warmup / PASS_S)
     passes = warm + max(1, round(seconds / PASS_S))
     per_pass = fs * PASS_S
     n = math.ceil(passes * per_pass) + 1
     units = (sensors + 1) // 2
-    msgs: list[list[tuple[str, bytes]]] = [[] for _ in range(passes)]
+    writers = [[BundleWriter() for _ in range(drains)] for _ in range(passes)]
     arrays: list[list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]] = [[] for _ in range(passes)]
     total = 0
     t = np.arange(n) / fs  # true sample time, s
@@ -114,6 +126,7 @@ def make_load(
         t_host = HOST0 + np.rint((t + phase / fs) * 1e9).astype(np.int64) + delay
         # Sample k goes with the pass its sample time falls in (phase: sensors out of step).
         cut = np.searchsorted(t + phase / fs, np.arange(passes + 1) * PASS_S)
+        d_cut = np.searchsorted(t + phase / fs, np.arange(passes * drains + 1) * PASS_S / drains)
         for k in range(min(2, sensors - 2 * u)):
             x = IMU.empty(n)
             x["t_us"], x["t_host_ns"] = t_us, t_host
@@ -124,14 +137,16 @@ def make_load(
             )
             x["acc"] = [0.0, 0.0, 9.81] + 0.02 * rng.standard_normal((n, 3))
             x["mag"] = [0.0, 25.0, -40.0] + 0.3 * rng.standard_normal((n, 3))
-            key = keys.unit_imu(SITE, f"u{u}", k)
             s = 2 * u + k
+            for j in range(passes * drains):
+                writers[j // drains][j % drains].add(
+                    IMU, f"u{u}", str(k), x[d_cut[j] : d_cut[j + 1]]
+                )
             for p in range(passes):
                 a, b = int(cut[p]), int(cut[p + 1])
                 if b <= a:
                     continue
                 part = x[a:b]
-                msgs[p].append((key, batches.encode(IMU, part)))
                 arrays[p].append(
                     (
                         s,
@@ -141,6 +156,7 @@ def make_load(
                     )
                 )
                 total += (b - a) * (p >= warm)
+    msgs = [[w.finish() for w in ws if len(w)] for ws in writers]
     return Load(name, sensors, fs, passes, msgs, arrays, total, warm)
 
 
@@ -161,24 +177,25 @@ def run_baseline(load: Load) -> float:
 
 
 def run_service(load: Load) -> tuple[float, int, int]:
-    """Seconds, output samples, output payload bytes of the timed passes."""
+    """Seconds, output samples, output bundle bytes of the timed passes."""
     eng = FusionEngine(
         parse_clinic_config(config(load.sensors)),
         FusionSettings(site=SITE, auto_calibrate=False),
     )
-    handle = eng.handle_payload
+    handle = eng.handle_bundle
     out_bytes = out0 = 0
     t0 = 0.0
     for p, items in enumerate(load.msgs):
         if p == load.warm:
             t0, out0, out_bytes = time.perf_counter(), eng.samples_out, 0
         now = pass_end_ns(p)
-        for key, payload in items:
-            handle(key, payload, now_ns=now)
+        for payload in items:
+            handle(payload, now_ns=now)
         eng.tick(now)
-        for o in eng.drain_batches():  # what the edge publishes
+        for o in eng.drain_batches():  # what the edge publishes: two bundles per pass
             if isinstance(o, BatchesOut):
-                out_bytes += sum(map(len, o.orientation)) + sum(map(len, o.segment))
+                ori, seg = o.bundles()
+                out_bytes += len(ori) + len(seg)
     dt = time.perf_counter() - t0
     if eng.decode_errors or eng.unassigned:
         raise SystemExit(f"{load.name}: {eng.decode_errors} decode errors, {eng.unassigned} lost")
@@ -194,6 +211,7 @@ def main() -> None:
     p.add_argument("--clinic", default="1000x60", help="SENSORSxHZ realistic row ('' = none)")
     p.add_argument("--repeat", type=int, default=3, help="runs per row; the best is printed")
     p.add_argument("--pass-ms", type=float, help="pass length, ms (default: the service's 20)")
+    p.add_argument("--drains", type=int, default=4, help="ingest bundles per pass")
     a = p.parse_args()
     if a.pass_ms:
         global PASS_S
@@ -207,20 +225,20 @@ def main() -> None:
         loads.append((f"clinic {n} x {float(hz):g} Hz", int(n), float(hz)))
     print(
         f"fusion throughput: {a.seconds:g} s of offered load per row (after {a.warmup:g} s of "
-        f"warm-up), passes of {PASS_S * 1e3:g} ms; k samples/s"
+        f"warm-up), passes of {PASS_S * 1e3:g} ms of {a.drains} ingest bundles; k samples/s"
     )
     print(
         f"{'load (sensors x samples)':<26} {'samples':>9} {'bare VQF':>9} {'service':>9} "
         f"{'ratio':>6} {'µs/(sensor,pass)':>17} {'out':>6}"
     )
     for name, n, fs in loads:
-        load = make_load(name, n, fs, a.seconds, warmup=a.warmup)
+        load = make_load(name, n, fs, a.seconds, warmup=a.warmup, drains=a.drains)
         tune_gc()  # as `kinestream fusion` does once it is set up
         # Best of --repeat (timeit's rule: slower runs measure the machine's other load).
         tb = min(run_baseline(load) for _ in range(a.repeat))
         runs = [run_service(load) for _ in range(a.repeat)]
         ts, out, _ = min(runs)
-        over = (ts - tb) / sum(len(m) for m in load.msgs[load.warm :]) * 1e6
+        over = (ts - tb) / sum(len(x) for x in load.arrays[load.warm :]) * 1e6
         print(
             f"{name:<26} {load.samples:>9} {load.samples / tb / 1e3:>9.0f} "
             f"{load.samples / ts / 1e3:>9.0f} {tb / ts:>6.2f} {over:>17.1f} "
@@ -228,7 +246,7 @@ def main() -> None:
         )
     print(
         "ratio = service / bare VQF throughput; µs/(sensor,pass) = service minus VQF time per "
-        "ingest message; out = output samples / input"
+        "sensor and pass; out = output samples / input"
     )
 
 

@@ -9,8 +9,9 @@ other, in the same run:
 
 - baseline: a bare Python loop in a subprocess, `recvfrom` + `split` into records and fields
   (no validation, no conversion, no publishing);
-- ingest: a real `kinestream ingest` process publishing to Zenoh, and a counting subscriber
-  here (it reads the sample count from each batch header).
+- ingest: a real `kinestream ingest` process publishing to Zenoh (one bundle per drain on
+  `keys.data(site, "raw", instance)`), and a counting subscriber here (it walks each bundle's
+  stream headers, `schemas.bundles.iter_raw`).
 
 Rates are counted between the first and last record received. The sender runs flat out, so
 whatever a receiver cannot keep up with is dropped by the kernel; "delivered" is the share of
@@ -33,6 +34,7 @@ from _local import ROOT, free_port
 sys.path.insert(0, str(ROOT))
 
 from schemas import keys
+from schemas.bundles import iter_raw
 from schemas.messages import IngestHealth, from_bytes
 from schemas.transport import ZenohSettings, open_session
 
@@ -132,21 +134,23 @@ def bare_loop(n_sensors: int, seconds: float) -> dict:
 
 
 class Counter:
-    """Counts samples (batch header field N) and messages of the unit keys."""
+    """Counts samples, streams (a sensor's batch in a bundle) and messages (bundles) of
+    ingest's data key."""
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
-        self.samples = self.messages = 0
+        self.samples = self.streams = self.messages = 0
         self.first = self.last = 0.0
         self.health: IngestHealth | None = None
 
-    def on_batch(self, sample) -> None:
-        n = int.from_bytes(sample.payload.to_bytes()[4:8], "little")
+    def on_bundle(self, sample) -> None:
+        ns = [s.n for s in iter_raw(sample.payload.to_bytes())]
         now = time.perf_counter()
         with self.lock:
             if not self.samples:
                 self.first = now
-            self.samples += n
+            self.samples += sum(ns)
+            self.streams += len(ns)
             self.messages += 1
             self.last = now
 
@@ -155,7 +159,7 @@ class Counter:
 
     def reset(self) -> None:
         with self.lock:
-            self.samples = self.messages = 0
+            self.samples = self.streams = self.messages = 0
 
 
 def wait_quiet(counter: Counter, quiet_s: float = 1.0, timeout: float = 60.0) -> None:
@@ -177,8 +181,9 @@ def through_ingest(counter: Counter, port: int, n_sensors: int, seconds: float) 
     wait_quiet(counter)
     with counter.lock:
         n, msgs, span = counter.samples, counter.messages, counter.last - counter.first
+        streams = counter.streams
     return {"sent": sent, "send_rate": sent / send_s, "out": n, "rate": n / span if span else 0.0,
-            "per_batch": n / max(msgs, 1)}  # fmt: skip
+            "per_batch": n / max(streams, 1), "per_msg": n / max(msgs, 1)}  # fmt: skip
 
 
 def main() -> int:
@@ -193,7 +198,7 @@ def main() -> int:
     udp_port = free_port(socket.SOCK_DGRAM)
     session = open_session(ZenohSettings(listen=[anchor], connect=[]))
     counter = Counter()
-    session.declare_subscriber(keys.unit_any(SITE, leaf="imu"), counter.on_batch)
+    session.declare_subscriber(keys.data(SITE, "raw", "0"), counter.on_bundle)
     session.declare_subscriber(keys.health(SITE, "ingest", "0"), counter.on_health)
     env = dict(
         os.environ, KINESTREAM_ZENOH_CONNECT=anchor, KINESTREAM_ZENOH_LISTEN="tcp/127.0.0.1:0"
@@ -224,7 +229,7 @@ def main() -> int:
         f"\ningest throughput, UDP loopback -> Zenoh ({args.seconds:g} s per case, sender flat out)"
     )
     cols = ["sensors/dgram", "sent rec/s", "bare loop rec/s", "delivered", "ingest samples/s",
-            "delivered", "samples/batch", "ingest/bare"]  # fmt: skip
+            "delivered", "samples/batch", "samples/msg", "ingest/bare"]  # fmt: skip
     head = " | ".join(f"{c:>{max(len(c), 9)}}" for c in cols)
     print(head)
     print("-" * len(head))
@@ -233,7 +238,7 @@ def main() -> int:
             f"{n:>13} | {ing['send_rate']:>10,.0f} | {bare['rate']:>15,.0f} | "
             f"{bare['out'] / bare['sent']:>9.1%} | {ing['rate']:>16,.0f} | "
             f"{ing['out'] / ing['sent']:>9.1%} | {ing['per_batch']:>13.1f} | "
-            f"{ing['rate'] / bare['rate']:>11.2f}"
+            f"{ing['per_msg']:>11.1f} | {ing['rate'] / bare['rate']:>11.2f}"
         )
     best = max(r[2]["rate"] for r in rows)
     print(f"\ntarget >= 100,000 samples/s published by one ingest: best {best:,.0f} "

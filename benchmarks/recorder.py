@@ -1,9 +1,11 @@
 """Recorder throughput: samples/s into MCAP in one process, against a bare mcap writer loop.
 
 Workload: a clinic of `--beds` beds, each with two raw IMU streams (120 Hz), two segment
-streams and one elbow joint (120 Hz), in batches of `--batch` samples, as the Zenoh callback
-hands them over (key, payload bytes, receive time). The recorder routes, opens one file per
-bed, writes every batch losslessly and derives the viewer channels (Imu + MagneticField per
+streams and one elbow joint (120 Hz), in batches of `--batch` samples, as the services publish
+them: per round one raw, one segment and one joint bundle (`schemas.bundles`) holding every
+bed's streams, handed over as the Zenoh callback does (data key, payload bytes, receive time;
+`Recorder.handle_bundle`). The recorder routes each stream, opens one file per bed, writes
+every sample losslessly and derives the viewer channels (Imu + MagneticField per
 raw sample, FrameTransform per segment sample, JointState per joint sample).
 
 Baseline (same run, same disk): a bare `mcap.writer.Writer` loop writing exactly the messages
@@ -24,7 +26,8 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from schemas import keys
-from schemas.batches import IMU, JOINT, SEGMENT, encode
+from schemas.batches import IMU, JOINT, SEGMENT
+from schemas.bundles import BundleWriter
 from schemas.config import parse_clinic_config
 from schemas.recording import scan
 from services.recorder.recorder import Recorder
@@ -34,16 +37,20 @@ SITE = "bench"
 RATE = 120.0
 
 
-def workload(beds: int, seconds: float, batch: int) -> tuple[list[tuple[str, bytes, int]], int]:
-    """Pre-encoded samples in arrival order; returns them and the sample count."""
+def workload(
+    beds: int, seconds: float, batch: int
+) -> tuple[list[tuple[str, bytes, int]], int, int]:
+    """Pre-encoded bundles in arrival order; returns them, the sample and the stream-batch
+    counts."""
     rng = np.random.default_rng(0)
     t0 = time.time_ns()
     dt = int(1e9 / RATE)
     n_batches = int(seconds * RATE / batch)
     out: list[tuple[str, bytes, int]] = []
-    samples = 0
+    samples = streams = 0
     for b in range(n_batches):
         t = t0 + (b * batch + np.arange(batch, dtype=np.int64)) * dt
+        raw, segs, joints = BundleWriter(), BundleWriter(), BundleWriter()
         for bed in range(beds):
             unit = f"u{bed}"
             for sensor in (0, 1):
@@ -51,19 +58,21 @@ def workload(beds: int, seconds: float, batch: int) -> tuple[list[tuple[str, byt
                 a["t_us"], a["t_host_ns"], a["seq"] = (t - t0) // 1000, t, b * batch
                 a["acc"], a["gyr"] = rng.normal(size=(batch, 3)), rng.normal(size=(batch, 3))
                 a["mag"] = rng.normal(scale=30, size=(batch, 3))
-                out.append((keys.unit_imu(SITE, unit, sensor), encode(IMU, a), int(t[-1])))
+                raw.add(IMU, unit, str(sensor), a)
             for seg in ("right_upper_arm", "right_forearm"):
                 s = SEGMENT.empty(batch)
                 s["t_ns"] = t
                 q = rng.normal(size=(batch, 4))
                 s["quat"] = q / np.linalg.norm(q, axis=1, keepdims=True)
-                key = keys.bed_segment(SITE, f"bed-{bed}", seg)
-                out.append((key, encode(SEGMENT, s), int(t[-1])))
+                segs.add(SEGMENT, f"bed-{bed}", seg, s)
             j = JOINT.empty(batch)
             j["t_ns"], j["angles"] = t, rng.normal(size=(batch, 3))
-            out.append((keys.bed_joint(SITE, f"bed-{bed}", "right_elbow"), encode(JOINT, j), 0))
+            joints.add(JOINT, f"bed-{bed}", "right_elbow", j)
             samples += 5 * batch
-    return out, samples
+            streams += 5
+        for stage, w in (("raw", raw), ("segment", segs), ("joint", joints)):
+            out.append((keys.data(SITE, stage, "0"), w.finish(), int(t[-1])))
+    return out, samples, streams
 
 
 def clinic(beds: int):
@@ -93,7 +102,7 @@ def run_recorder(msgs, cfg, data: Path, *, viewer: bool, decimation: int = 1) ->
     c = time.process_time()
     last = time.perf_counter()
     for i, (k, p, r) in enumerate(msgs):
-        rec.handle(k, p, r)
+        rec.handle_bundle(k.split("/")[3], p, r)  # kinestream/<site>/data/<stage>/<instance>
         if i % 64 == 0 and (now := time.perf_counter()) - last >= 0.05:
             rec.tick()  # as the service loop: every 50 ms
             last = now
@@ -133,7 +142,7 @@ def bare_loop(files: list[Path], out: Path) -> tuple[float, int]:
 def zenoh_run(msgs, beds: int, root: Path, *, publish: bool) -> tuple[float, int]:
     """A real `kinestream recorder` process fed over loopback Zenoh by this process.
 
-    Returns (the recorder's CPU seconds from its rusage, lossless batches it recorded)."""
+    Returns (the recorder's CPU seconds from its rusage, lossless samples it recorded)."""
     import os
     import signal
     import socket
@@ -195,7 +204,11 @@ def zenoh_run(msgs, beds: int, root: Path, *, publish: bool) -> tuple[float, int
         proc.returncode = 0
     recorded = 0
     for f in data.rglob("*.mcap"):
-        recorded += sum(1 for _, ch, _ in scan(f) if ch.message_encoding == "kinestream.batch.v1")
+        recorded += sum(
+            int.from_bytes(m.data[4:8], "little")  # the batch header's sample count
+            for _, ch, m in scan(f)
+            if ch.message_encoding == "kinestream.batch.v1"
+        )
     return usage.ru_utime + usage.ru_stime, recorded
 
 
@@ -207,11 +220,14 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="best of N runs (CPU time)")
     ap.add_argument("--zenoh", action="store_true", help="also: a real recorder process via Zenoh")
     a = ap.parse_args()
-    msgs, samples = workload(a.beds, a.seconds, a.batch)
+    msgs, samples, streams = workload(a.beds, a.seconds, a.batch)
     cfg = clinic(a.beds)
     root = Path(tempfile.mkdtemp(prefix="ks-bench-"))
     try:
-        print(f"workload: {a.beds} beds, {len(msgs)} batches of {a.batch}, {samples} samples")
+        print(
+            f"workload: {a.beds} beds, {len(msgs)} bundles holding {streams} batches of "
+            f"{a.batch}, {samples} samples"
+        )
         rows = []
         for label, viewer, dec in (
             ("recorder, lossless only", False, 1),
@@ -236,7 +252,7 @@ def main() -> None:
             idle, _ = zenoh_run(msgs, a.beds, root, publish=False)
             busy, recorded = zenoh_run(msgs, a.beds, root, publish=True)
             print(
-                f"kinestream recorder process via Zenoh: {recorded}/{len(msgs)} batches recorded,"
+                f"kinestream recorder process via Zenoh: {recorded}/{samples} samples recorded,"
                 f" {samples / (busy - idle):,.0f} samples/s of recorder CPU"
                 f" ({busy:.2f} s CPU, of which {idle:.2f} s start-up and idle)"
             )

@@ -146,7 +146,7 @@ def main() -> None:
           f"late dropped {f('late_dropped')}, resyncs {f('resyncs')}")  # fmt: skip
     print(f"  kinematics angles out {kin.get('angles_out')}, stale skipped "
           f"{kin.get('stale_skipped')}")  # fmt: skip
-    print(f"  recorder received {rec.get('received')} messages, decode errors "
+    print(f"  recorder received {rec.get('received')} messages (bundles and JSON), decode errors "
           f"{rec.get('decode_errors')}, write errors {rec.get('write_errors')}; "
           f"{len(files)} file(s), {size_mb:.1f} MB; run exit {run.returncode}")  # fmt: skip
 

@@ -9,8 +9,8 @@ Every figure is a ratio against a baseline measured in the same run:
 - validation of a simulated Table 4 session (reference angles, alignment, resampling, metrics)
   vs the session's own length (real time);
 - report (PNG + HTML) vs the session's length;
-- live view: rerun logging of segment and joint batches (stick figure, transforms, scalars) to
-  an .rrd file vs the decode of the same batches alone, and the sustainable samples per second
+- live view: rerun logging of segment and joint bundles (stick figure, transforms, scalars) to
+  an .rrd file vs the decode of the same bundles alone, and the sustainable samples per second
   vs what `--beds` beds at 60 Hz (2 segments + 1 joint each) need.
 """
 
@@ -29,8 +29,9 @@ from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from schemas import keys
-from schemas.batches import JOINT, SEGMENT, decode, encode
+from schemas import bundles, keys
+from schemas.batches import JOINT, SEGMENT
+from schemas.bundles import BundleWriter
 from schemas.quat import from_rotation
 from services.simulator.core import simulate_session
 from services.validate.core import validate_arrays
@@ -134,23 +135,29 @@ def bench_view(beds: int) -> None:
     t = 1_765_000_000_000_000_000 + np.round(s.t_s * 1e9).astype(np.int64)
     site = "bench"
     items = []
-    for k in range(0, s.n, 6):  # 100 ms batches, as fusion publishes them at 60 Hz
+    # 100 ms batches, as fusion and kinematics publish them at 60 Hz: per pass one segment
+    # bundle (both segments) and one joint bundle, on their data keys.
+    for k in range(0, s.n, 6):
         sl = slice(k, k + 6)
+        segs = BundleWriter()
         for seg in s.segments:
             arr = SEGMENT.empty(len(t[sl]))
             arr["t_ns"], arr["quat"] = t[sl], s.segment_quat[seg][sl]
-            items.append((keys.bed_segment(site, "bed-1", seg), encode(SEGMENT, arr)))
+            segs.add(SEGMENT, "bed-1", seg, arr)
+        items.append((keys.data(site, "segment", "0"), segs.finish()))
         arr = JOINT.empty(len(t[sl]))
         arr["t_ns"] = t[sl]
         arr["angles"][:] = np.nan
         for i, v in enumerate(s.angles.values()):
             arr["angles"][:, i] = np.radians(v[sl])
-        items.append((keys.bed_joint(site, "bed-1", "right_elbow"), encode(JOINT, arr)))
-    samples = sum(len(decode(p)[1]) for _, p in items)
+        joints = BundleWriter()
+        joints.add(JOINT, "bed-1", "right_elbow", arr)
+        items.append((keys.data(site, "joint", "0"), joints.finish()))
+    samples = sum(len(st.samples) for _, p in items for st in bundles.decode(p))
 
     def decode_only() -> None:
         for _, p in items:
-            decode(p)
+            bundles.decode(p)
 
     def log_all(group: int) -> None:
         with tempfile.TemporaryDirectory() as d:
@@ -164,9 +171,11 @@ def bench_view(beds: int) -> None:
 
     base = _best(decode_only)
     need = beds * 60 * 3
-    print(f"Live view, {len(items)} batches of 6 samples ({samples} samples, 30 s of one bed):")
+    print(
+        f"Live view, {len(items)} bundles of 6-sample batches ({samples} samples, 30 s of one bed):"
+    )
     print(f"  decode only (baseline)      {base * 1e3:8.1f} ms")
-    for group, what in ((1, "one batch at a time"), (30, "1 s backlog joined per key")):
+    for group, what in ((1, "one bundle at a time"), (30, "1 s backlog joined per key")):
         t_log = _best(lambda g=group: log_all(g), repeat=2)
         rate = samples / t_log
         print(f"  rerun logging, {what:27s} {t_log * 1e3:7.1f} ms = {t_log / base:5.0f}x "
