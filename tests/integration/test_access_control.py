@@ -311,8 +311,8 @@ def test_a_certificate_of_the_clinic_ca_with_no_role_can_do_nothing(router, pki,
     def ssl(*args: str) -> None:
         subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True, timeout=60)
 
-    ssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "client-key.pem", "-out", "v.csr",
-        "-subj", f"/CN={SITE}-visitor")  # fmt: skip
+    ssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
+        "-keyout", "client-key.pem", "-out", "v.csr", "-subj", f"/CN={SITE}-visitor")  # fmt: skip
     (d / "v.ext").write_text("extendedKeyUsage=clientAuth\nbasicConstraints=CA:FALSE\n")
     ssl("x509", "-req", "-in", "v.csr", "-CA", str(pki / "ca.pem"), "-CAkey",
         str(pki / "ca-key.pem"), "-CAcreateserial", "-out", "client.pem", "-days", "2",
