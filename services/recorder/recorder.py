@@ -108,11 +108,14 @@ class Route:
     frame_id: str = ""  # unit/sensor, for the Imu viewer channel
     name: str = ""  # segment or joint id
     names: tuple[str, ...] = ()  # joint motion columns
+    # Batches: the byte offset of `time_field` in one packed record, and the record size.
+    time_offset: int = field(init=False, default=0)
+    itemsize: int = field(init=False, default=0)
 
-    @property
-    def time_offset(self) -> int:
-        """Byte offset of `time_field` in one packed record of `kind`."""
-        return self.kind.dtype.fields[self.time_field][1]  # type: ignore[union-attr,index]
+    def __post_init__(self) -> None:
+        if self.kind is not None:
+            self.time_offset = self.kind.dtype.fields[self.time_field][1]  # type: ignore[index]
+            self.itemsize = self.kind.dtype.itemsize
 
 
 def classify(key: str, beds: tuple[str, ...]) -> Route:
@@ -365,9 +368,9 @@ class Recorder:
         """`n` samples of `r.kind` as their packed `records`; `seen`: the beds whose session
         state this message already updated."""
         if n:
-            size = r.kind.dtype.itemsize  # type: ignore[union-attr]
-            t0 = _I64.unpack_from(records, r.time_offset)[0]
-            t1 = _I64.unpack_from(records, (n - 1) * size + r.time_offset)[0]
+            off = r.time_offset
+            t0 = _I64.unpack_from(records, off)[0]
+            t1 = _I64.unpack_from(records, (n - 1) * r.itemsize + off)[0] if n > 1 else t0
         else:
             t0 = t1 = recv_ns
         for bed in r.beds:
