@@ -39,7 +39,9 @@ from schemas.messages import (
     HEALTH_MESSAGES,
     Analytics,
     Calibration,
+    FusionHealth,
     IngestHealth,
+    KinematicsHealth,
     Message,
     SessionCommand,
     SessionEvent,
@@ -179,6 +181,29 @@ class TopicStats:
     last_ns: int = 0
 
 
+@dataclass
+class Counters:
+    """Monotonic counters heard during a session (name -> first and last value): their growth.
+    A counter that went down restarted (its process did): what it counted since is added."""
+
+    first: dict[str, int] = field(default_factory=dict)
+    last: dict[str, int] = field(default_factory=dict)
+    carried: dict[str, int] = field(default_factory=dict)
+
+    def note(self, name: str, value: int) -> None:
+        if name not in self.first:
+            if len(self.first) >= 256:  # names come from health reports: bounded
+                return
+            self.first[name] = value
+        elif value < self.last[name]:  # a restart
+            self.carried[name] = self.deltas().get(name, 0)
+            self.first[name] = 0
+        self.last[name] = value
+
+    def deltas(self) -> dict[str, int]:
+        return {k: self.last[k] - self.first[k] + self.carried.get(k, 0) for k in self.last}
+
+
 @dataclass(slots=True)
 class ViewerBlock:
     """Samples of one topic waiting for their viewer messages (derived in one numpy pass)."""
@@ -227,6 +252,8 @@ class Session:
     held_n: int = 0
     viewer_next: dict[str, int] = field(default_factory=dict)  # topic -> next t_ns bucket
     dropped: int = 0  # messages not written because the file failed
+    drops: Counters = field(default_factory=lambda: Counters())  # services' drop counters
+    queue_dropped_at_open: int = 0  # the recorder's queue_dropped when the session opened
 
     @property
     def ok(self) -> bool:
@@ -271,6 +298,7 @@ class Recorder:
         self.decode_errors = 0
         self.viewer_shed = 0  # samples left off the viewer channels (rate, or load)
         self.shed_viewer = False  # set by the edge while it is behind
+        self.queue_dropped = 0  # the edge's count of messages its full queue refused
         rate = settings.viewer_rate_hz
         self._viewer_period_ns = int(1e9 / rate) if rate else 0
         self.errors: list[str] = []
@@ -432,6 +460,11 @@ class Recorder:
                     k = f"{c.unit}/{c.sensor}"
                     s.lost_first.setdefault(k, c.lost)
                     s.lost_last[k] = c.lost
+            if msg.rx_dropped >= 0:
+                s.drops.note(f"host_dropped_datagrams/ingest-{msg.instance}", msg.rx_dropped)
+        if isinstance(msg, FusionHealth | KinematicsHealth):
+            service = "fusion" if isinstance(msg, FusionHealth) else "kinematics"
+            s.drops.note(f"queue_dropped/{service}-{msg.instance}", msg.queue_dropped)
 
     def _bed_sensors(self, bed: str) -> list:
         try:
@@ -680,6 +713,7 @@ class Recorder:
             viewer=st.viewer_channels,
             imu_decimation=st.imu_viewer_decimation,
             trigger=a.trigger,
+            queue_dropped_at_open=self.queue_dropped,
         )
         self.sessions[a.bed] = s
         if writer is None:
@@ -744,6 +778,15 @@ class Recorder:
                     out[topic] = round((st.samples - 1) / ((st.last_ns - st.first_ns) * 1e-9), 3)
         return out
 
+    def _loss(self, s: Session) -> dict[str, int]:
+        """Counted losses during the session: sensors' lost records (seq gaps), the host's and
+        the services' drops, the recorder's own (queue full, file failed). Zero ones left out."""
+        out = {f"lost_records/{k}": s.lost_last[k] - s.lost_first.get(k, 0) for k in s.lost_last}
+        out |= s.drops.deltas()
+        out["queue_dropped/recorder"] = self.queue_dropped - s.queue_dropped_at_open
+        out["not_written/recorder"] = s.dropped
+        return {k: v for k, v in sorted(out.items()) if v > 0}
+
     def _summary(self, s: Session, end_ns: int) -> SessionSummary:
         firsts = [st.first_ns for st in s.topics.values() if st.first_ns]
         lasts = [st.last_ns for st in s.topics.values() if st.last_ns]
@@ -792,6 +835,9 @@ class Recorder:
                     "summary_source": source,
                     "samples": json.dumps({t: st.samples for t, st in s.topics.items()}),
                     "dropped": str(s.dropped),
+                    # Raw data the site lost while this session was open (any bed: the host's
+                    # socket and the services' queues are shared), and by this bed's sensors.
+                    "loss": json.dumps(self._loss(s)),
                 },
             )
             w.close()

@@ -159,6 +159,7 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
             n = min(len(queue), _DRAIN)  # bounded, so chunks still close on time under load
             # Behind: the derived viewer channels give way first, the lossless ones go on.
             rec.shed_viewer = len(queue) > settings.shed_viewer_above
+            rec.queue_dropped = dropped[0]
             for _ in range(n):
                 _dispatch(rec, *queue.popleft())
             if not pending.empty():

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 from schemas.messages import Analytics, IngestHealth
-from schemas.recording import META_ASSIGNMENT, RecordedSession, open_session
+from schemas.recording import META_ASSIGNMENT, META_SESSION_END, RecordedSession, open_session
 from services.report.core import ReportData, build_report, latest_analytics, sensor_counters
 
 
@@ -26,6 +26,33 @@ def _bed_units(session: RecordedSession) -> set[str] | None:
         return None
     units = {str(s["unit"]) for s in sensors if isinstance(s, dict) and "unit" in s}
     return units or None
+
+
+_LOSS_WHAT = {
+    "host_dropped_datagrams": "datagrams the clinic computer dropped unread (overloaded)",
+    "queue_dropped": "messages a service could not keep up with",
+    "not_written": "messages that could not be written to the file",
+}
+
+
+def loss_notes(raw: str) -> list[str]:
+    """The recorder's session-end loss figures (metadata `loss`) as sentences for the report;
+    sensors' own gaps (`lost_records/...`) are in the quality table already."""
+    try:
+        loss = json.loads(raw) if raw else {}
+    except ValueError:
+        return []
+    if not isinstance(loss, dict):
+        return []
+    by_what: dict[str, int] = {}
+    for name, n in loss.items():
+        what = str(name).split("/", 1)[0]
+        if what in _LOSS_WHAT and isinstance(n, int) and n > 0:
+            by_what[what] = by_what.get(what, 0) + n
+    if not by_what:
+        return []
+    detail = "; ".join(f"{n} {_LOSS_WHAT[w]}" for w, n in sorted(by_what.items()))
+    return [f"Data is missing from this session: {detail}. Angles around those moments have gaps."]
 
 
 def load_report_data(path: str | Path) -> ReportData:
@@ -59,6 +86,7 @@ def load_report_data(path: str | Path) -> ReportData:
             f"The recording ends abruptly ({session.error or 'torn file'}); shown up to "
             "the last complete data."
         )
+    notes += loss_notes(session.metadata.get(META_SESSION_END, {}).get("loss", ""))
     start = info.get("start_ns")
     return ReportData(
         t_ns=t_ns,
