@@ -36,6 +36,7 @@ class Receiver:
         self.archive = archive
         self.settings = settings
         self.sites = set(settings.sites)
+        self.known_sites: set[str] = set(settings.sites)  # and every site heard offering
         self._cond = threading.Condition()
         self._queue: dict[tuple, Offer] = {}
         self._busy: set[tuple] = set()
@@ -57,6 +58,8 @@ class Receiver:
             log.warning("cloud: invalid offer list: %s", err)
             return
         with self._cond:
+            if not self.sites or lst.site in self.sites:
+                self.known_sites.add(lst.site)
             for o in lst.offers:
                 if o.site != lst.site or (self.sites and o.site not in self.sites):
                     continue  # a site offers only its own files
@@ -68,17 +71,26 @@ class Receiver:
         self._take(sample.payload.to_bytes())
 
     def poll(self) -> int:
-        """Ask every site for its waiting files; returns how many sites answered."""
+        """Ask every site for its waiting files; returns how many answers came.
+
+        Each known site (configured, or heard offering) is asked by its own key: a clinic
+        router's ACL grants the cloud `kinestream/<site>/archive/**` per site, and a query on
+        `kinestream/*/...` is wider than that and reaches nobody there. Without a configured
+        list, a query on every site also finds clinics on an open link."""
+        selectors = [pending_key(s) for s in sorted(self.known_sites)]
+        if not self.sites:
+            selectors.append(any_site(pending_key))
         n = 0
-        for reply in self.session.get(
-            any_site(pending_key),
-            target=zenoh.QueryTarget.ALL,
-            consolidation=zenoh.ConsolidationMode.NONE,
-            timeout=self.settings.query_timeout_s,
-        ):
-            if reply.ok is not None:
-                n += 1
-                self._take(reply.ok.payload.to_bytes())
+        for sel in selectors:
+            for reply in self.session.get(
+                sel,
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=self.settings.query_timeout_s,
+            ):
+                if reply.ok is not None:
+                    n += 1
+                    self._take(reply.ok.payload.to_bytes())
         return n
 
     # --- transfers -----------------------------------------------------------------------------

@@ -41,7 +41,10 @@ class Sender:
             session.declare_queryable(file_any(self.site), self._on_file),
             session.declare_queryable(confirm_any(self.site), self._on_confirm),
         ]
-        self._offers = session.declare_publisher(offer_key(self.site))
+        # session.put, not a declared publisher: behind the role ACL the archive's session never
+        # hears the cloud's subscription (declare_subscriber does not reach it), and a
+        # publisher that sees no subscriber drops its puts.
+        self._offer_key = offer_key(self.site)
 
     def _list(self, offers) -> bytes:
         return OfferList(
@@ -83,12 +86,11 @@ class Sender:
 
     def announce(self, offers) -> None:
         if offers:
-            self._offers.put(self._list(offers))
+            self.session.put(self._offer_key, self._list(offers))
 
     def close(self) -> None:
         for d in self._decls:
             d.undeclare()
-        self._offers.undeclare()
 
 
 def main(conf: zenoh.Config, settings: ArchiveSettings, *, stop: threading.Event) -> int:

@@ -127,14 +127,14 @@ def _revision(conn: sa.Connection) -> str | None:
 
 def migrate(engine: sa.Engine, *, revision: str = "head") -> None:
     """Bring the catalogue to `revision` with Alembic (creates it when empty)."""
+    quiet = logging.getLogger("alembic")
+    if quiet.level == logging.NOTSET:  # it logs its plugins at import; one line of ours is enough
+        quiet.setLevel(logging.WARNING)
     from alembic import command
     from alembic.config import Config
 
     cfg = Config()
     cfg.set_main_option("script_location", str(MIGRATIONS))
-    quiet = logging.getLogger("alembic")
-    if quiet.level == logging.NOTSET:  # one line per migration step is enough (the cloud logs it)
-        quiet.setLevel(logging.WARNING)
     with engine.begin() as conn:
         cfg.attributes["connection"] = conn
         before = _revision(conn)
