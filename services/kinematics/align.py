@@ -158,8 +158,11 @@ class JointAligner:
     def pull(self, *, now_ns: int = 0, flush: bool = False) -> Aligned:
         """Decide what can be decided; returns the aligned samples and the newly stale count.
 
-        `now_ns` wall clock (same clock as the pushes' `now_ns`); `flush` decides everything.
+        `now_ns` the clock of the pushes' `now_ns`; `flush` decides everything.
         """
+        fast = self._pull_shared_times()
+        if fast is not None:
+            return fast
         self.dropped += self._prox.merge() + self._dist.merge()
         stale = self._count_dead_distal(now_ns, flush)
         d, p = self._dist, self._prox
@@ -188,6 +191,46 @@ class JointAligner:
         return out
 
     # --- internals -------------------------------------------------------------------------
+    def _pull_shared_times(self) -> Aligned | None:
+        """The common case in a few Python steps: both segments on one unit, so one batch each
+        since the last pull with the same times, newer than anything seen, no distal sample
+        waiting and no gap beyond `stale_ns`. Then every distal sample pairs with the
+        proximal sample of its own time, which is what the general path computes too (its
+        `exact` case, bit for bit); anything else (None) takes the general path."""
+        p, d = self._prox, self._dist
+        if len(d) or len(p._queue) != 1 or len(d._queue) != 1:
+            return None
+        (tp, qp, ap), (td, qd, _) = p._queue[0], d._queue[0]
+        n = len(td)
+        if len(tp) != n:
+            return None
+        if n == 1:
+            first = last = int(td[0])
+            if int(tp[0]) != first:
+                return None
+        else:
+            if not np.array_equal(tp, td):
+                return None
+            step = np.diff(td)
+            if step.min() <= 0 or step.max() > self.stale_ns:
+                return None
+            first, last = int(td[0]), int(td[-1])
+        if (p.last_t is not None and first <= p.last_t) or (
+            d.last_t is not None and first <= d.last_t
+        ):
+            return None
+        if self._last_decided is not None and first - self._last_decided > self.stale_ns:
+            return None
+        t = np.asarray(td, dtype=np.int64)
+        q_prox = np.asarray(qp, dtype=np.float64).reshape(-1, 4)
+        q_dist = np.asarray(qd, dtype=np.float64).reshape(-1, 4)
+        p._queue, d._queue = [], []
+        # What the general path leaves: the newest proximal sample (the one at the decided
+        # time) for the next interpolation, no distal sample.
+        p.t, p.q, p.arrival = t[-1:], q_prox[-1:], np.full(1, ap, np.int64)
+        p.last_t = d.last_t = self._last_decided = last
+        return Aligned(t.copy(), q_prox.copy(), q_dist.copy(), 0)
+
     def _interpolate(self, td: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Proximal orientation at distal times `td` (M,): (valid (M,) bool, quats (M, 4))."""
         p = self._prox

@@ -9,6 +9,9 @@ calls these methods and puts what they return.
 from __future__ import annotations
 
 import logging
+import time
+from collections import Counter, OrderedDict
+from collections.abc import Callable
 
 import numpy as np
 
@@ -16,23 +19,31 @@ from schemas import bundles, keys
 from schemas.batches import JOINT, SEGMENT
 from schemas.bundles import BundleWriter
 from schemas.errors import KinestreamError
+from schemas.joints import SEGMENTS
 from schemas.messages import Calibration, KinematicsHealth, SessionCommand, from_bytes
 from services.kinematics.functional import FunctionalParams
-from services.kinematics.pipeline import BedKinematics, Params
+from services.kinematics.pipeline import BedKinematics, Params, joint_batches
 from services.kinematics.settings import KinematicsSettings
 
 log = logging.getLogger("kinestream.kinematics")
 
 Out = list[tuple[str, bytes]]
 MAX_ROUTES = 100_000  # beds remembered as this worker's or not (ids come from the network)
+KNOWN_SEGMENTS = frozenset(SEGMENTS)  # a stream of any other name is refused (counted)
 
 
 class Engine:
-    """All beds of one kinematics process. `settings` the service settings."""
+    """All beds of one kinematics process. `settings` the service settings; `wall_ns` the
+    wall clock, only for the health report's timestamp (every `now_ns` given to the methods
+    is the service's monotonic clock: an NTP step must not end a session or time samples
+    out)."""
 
-    def __init__(self, settings: KinematicsSettings) -> None:
+    def __init__(
+        self, settings: KinematicsSettings, *, wall_ns: Callable[[], int] = time.time_ns
+    ) -> None:
         self.settings = settings
         self.site = settings.site
+        self.wall_ns = wall_ns
         self.params = Params(
             stale_ms=settings.stale_ms,
             tolerance_ms=settings.tolerance_ms,
@@ -40,13 +51,19 @@ class Engine:
             functional=settings.functional,
             functional_params=FunctionalParams(),
         )
-        self.beds: dict[str, BedKinematics] = {}
+        # Least recently fed first: at `max_beds` the longest idle bed makes room (counted).
+        self.beds: OrderedDict[str, BedKinematics] = OrderedDict()
         self.decode_errors = 0
         self.invalid = 0
         self.queue_dropped = 0  # the edge's count of input it could not queue
         self.analytics_shed = 0
+        self.beds_evicted = 0
+        self.rejected: Counter[str] = Counter()  # reason -> input refused (see `refuse`)
+        self._gone: Counter[str] = Counter()  # the counters of evicted beds
         self._open: set[str] = set()  # beds with data since their last summary
         self._dirty: set[str] = set()  # beds with samples since the last live analytics
+        self._pushed: dict[str, BedKinematics] = {}  # beds fed since the last `process`
+        self._waiting: dict[str, BedKinematics] = {}  # beds with samples left to decide
         self._next = {"analytics": 0, "health": 0}
         self._mine: dict[str, bool] = {}  # bed -> whether this worker computes it
         self._joint_key = keys.data(self.site, "joint", settings.instance)
@@ -57,75 +74,145 @@ class Engine:
             return False
         return s.owns(bed)
 
-    def _bed(self, bed: str) -> BedKinematics:
+    def refuse(self, reason: str, n: int = 1) -> None:
+        """Count input refused for `reason` (health's `rejected`): a bundle that does not
+        decode (`bundle`), a stream of another kind (`kind`) or an unknown segment
+        (`segment`), samples that are no rotation (`invalid`), a key outside the grammar
+        (`key`), a control message that does not parse (`calibration`, `command`), a
+        handler that failed on its input (`error`, the edge)."""
+        self.rejected[reason] += n
+
+    def _bed(self, bed: str, now_ns: int) -> BedKinematics:
         b = self.beds.get(bed)
         if b is None:
+            if len(self.beds) >= self.settings.max_beds:
+                self._evict(next(iter(self.beds)))
             b = self.beds[bed] = BedKinematics(site=self.site, bed=bed, params=self.params)
+            b.last_data_ns = now_ns
         return b
+
+    def _evict(self, bed: str) -> None:
+        """Forget a bed (the table is full and it was fed longest ago): ids come from the
+        network, so a flood of made-up beds must not grow the tables without bound."""
+        b = self.beds.pop(bed)
+        self._gone.update(
+            segments_in=b.segments_in, angles_out=b.angles_out, stale_skipped=b.stale_skipped
+        )
+        for table in (self._pushed, self._waiting):
+            table.pop(bed, None)
+        self._open.discard(bed)
+        self._dirty.discard(bed)
+        self.beds_evicted += 1
+        log.warning("bed %s forgotten: the bed table is full (max_beds)", bed)
 
     # --- inputs ----------------------------------------------------------------------------
     def on_segments(self, payload: bytes, *, now_ns: int) -> None:
         """A fusion bundle of segment streams (`keys.data(site, "segment", ...)`), queued until
-        `process`. A bad bundle is counted and dropped whole; other beds' streams skipped."""
+        `process`. A bad bundle is counted and dropped whole; other beds' streams skipped,
+        streams of another kind or an unknown segment counted and skipped."""
         try:
-            streams = bundles.decode(payload)
+            raws = list(bundles.iter_raw(payload))
         except KinestreamError as err:
             self.decode_errors += 1
+            self.refuse("bundle")
             log.debug("bad segment bundle: %s", err)
             return
-        for s in streams:
+        mine: list[bundles.RawStream] = []
+        for s in raws:
             if s.kind is not SEGMENT:
                 self.decode_errors += 1
+                self.refuse("kind")
                 continue
-            mine = self._mine.get(s.owner)
-            if mine is None:
-                mine = self.accepts(s.owner)
+            if s.name not in KNOWN_SEGMENTS:
+                self.refuse("segment")
+                continue
+            ours = self._mine.get(s.owner)
+            if ours is None:
+                ours = self.accepts(s.owner)
                 if len(self._mine) < MAX_ROUTES:
-                    self._mine[s.owner] = mine
-            if mine:
-                self._push(s.owner, s.name, s.samples, now_ns)
-
-    def _push(self, bed: str, segment: str, batch: np.ndarray, now_ns: int) -> None:
-        q = batch["quat"]
+                    self._mine[s.owner] = ours
+            if ours:
+                mine.append(s)
+        if not mine:
+            return
+        # One array for the bundle's streams of this worker: one validity check, then views.
+        x = np.frombuffer(b"".join(s.records for s in mine), dtype=SEGMENT.dtype)
+        q = x["quat"]
         n2 = np.einsum("ij,ij->i", q, q)  # NaN for NaN or infinity: compares False below
         ok = (n2 > 0.81) & (n2 < 1.21)
-        if not ok.all():
-            # Fusion publishes unit quaternions; anything else (from anyone else on the bus)
-            # is no rotation and would poison the alignment and the functional calibration.
-            self.invalid += int((~ok).sum())
-            batch = batch[ok]
-            if not len(batch):
-                return
+        clean = bool(ok.all())
+        lo = 0
+        for s in mine:
+            hi = lo + s.n
+            batch = x[lo:hi]
+            if not clean:
+                keep = ok[lo:hi]
+                if not keep.all():
+                    # Fusion publishes unit quaternions; anything else (from anyone else on
+                    # the bus) is no rotation and would poison the alignment and the
+                    # functional calibration.
+                    bad = int((~keep).sum())
+                    self.invalid += bad
+                    self.refuse("invalid", bad)
+                    batch = batch[keep]
+            lo = hi
+            if len(batch):
+                self._push(s.owner, s.name, batch, now_ns)
+
+    def _push(self, bed: str, segment: str, batch: np.ndarray, now_ns: int) -> None:
+        b = self._bed(bed, now_ns)
+        self.beds.move_to_end(bed)
         self._open.add(bed)
         self._dirty.add(bed)
-        self._bed(bed).push(segment, batch, now_ns=now_ns)
+        self._pushed[bed] = b
+        b.push(segment, batch, now_ns=now_ns)
 
     def process(self, *, now_ns: int) -> Out:
-        """Joint-angle batches of everything pushed since the last call (and timeouts)."""
-        w = BundleWriter()
-        for bed, b in self.beds.items():
-            for jid, x in b.process(now_ns=now_ns):
-                w.add(JOINT, bed, jid, x)
-        return [(self._joint_key, w.finish())] if len(w) else []
+        """Joint-angle batches of everything pushed since the last call: only the beds fed
+        since then (samples left waiting are decided by `tick`), all joints of a kind at once
+        (`pipeline.joint_batches`); one bundle."""
+        beds, self._pushed = self._pushed, {}
+        return self._decide(beds, now_ns=now_ns)
 
-    def on_calibration(self, key: str, payload: bytes) -> None:
+    def _decide(self, beds: dict[str, BedKinematics], *, now_ns: int) -> Out:
+        pulled = []
+        for bed, b in beds.items():
+            pulled += b.pull(now_ns=now_ns)
+            if b.waiting:
+                self._waiting[bed] = b
+            else:
+                self._waiting.pop(bed, None)
+        if not pulled:
+            return []
+        w = BundleWriter()
+        for b, js, x in joint_batches(pulled):
+            w.add(JOINT, b.bed, js.jid, x)
+        return [(self._joint_key, w.finish())]
+
+    def on_calibration(self, key: str, payload: bytes, *, now_ns: int = 0) -> None:
         """A calibration result: a new static one resets the bed's functional estimate."""
+        bed = self._key_bed(key)
+        if bed is None:
+            return
         try:
-            bed = keys.parse(key)["bed"]
             cal = from_bytes(Calibration, payload)
-        except (KinestreamError, ValueError, KeyError):
+        except KinestreamError:
             self.decode_errors += 1
+            self.refuse("calibration")
             return
         if self.accepts(bed) and cal.method == "static" and cal.ok:
-            self._bed(bed).on_calibration(cal)
+            self._bed(bed, now_ns).on_calibration(cal)
 
     def on_command(self, key: str, payload: bytes, *, now_ns: int) -> Out:
         """A `SessionCommand`: stop publishes the analytics summary; start resets analytics."""
+        bed = self._key_bed(key)
+        if bed is None:
+            return []
         try:
-            bed = keys.parse(key)["bed"]
             cmd = from_bytes(SessionCommand, payload)
-        except (KinestreamError, ValueError, KeyError):
+        except KinestreamError:
             self.decode_errors += 1
+            self.refuse("command")
             return []
         if not self.accepts(bed) or bed not in self.beds:
             return []
@@ -134,12 +221,24 @@ class Engine:
         self.beds[bed].reset_session()
         return []
 
+    def _key_bed(self, key: str) -> str | None:
+        """The bed of a `bed/<bed>/...` key, or None (counted) outside the key grammar: Zenoh
+        carries ids (`a.b`, 70 characters) that no key of ours can be built from."""
+        try:
+            bed = keys.parse(key)["bed"]
+            return keys.check_id(bed, what="bed")
+        except (KeyError, ValueError):
+            self.decode_errors += 1
+            self.refuse("key")
+            return None
+
     # --- periodic --------------------------------------------------------------------------
     def tick(self, *, now_ns: int, behind: bool = False) -> Out:
         """Timeouts, live analytics, functional calibration, idle sessions and health.
         `behind`: the input queue is backing up, so live analytics wait (counted as shed)."""
         s = self.settings
-        out = self.process(now_ns=now_ns)
+        beds, self._pushed = {**self._waiting, **self._pushed}, {}
+        out = self._decide(beds, now_ns=now_ns)
         out += self._functional(now_ns=now_ns)
         if now_ns >= self._next["analytics"]:
             self._next["analytics"] = now_ns + int(s.analytics_period_s * 1e9)
@@ -178,14 +277,17 @@ class Engine:
         return KinematicsHealth(
             site=self.site,
             instance=self.settings.instance,
-            t_ns=now_ns,
-            segments_in=sum(b.segments_in for b in beds),
-            angles_out=sum(b.angles_out for b in beds),
-            stale_skipped=sum(b.stale_skipped for b in beds),
+            t_ns=self.wall_ns(),
+            segments_in=self._gone["segments_in"] + sum(b.segments_in for b in beds),
+            angles_out=self._gone["angles_out"] + sum(b.angles_out for b in beds),
+            stale_skipped=self._gone["stale_skipped"] + sum(b.stale_skipped for b in beds),
             decode_errors=self.decode_errors,
             invalid=self.invalid,
             queue_dropped=self.queue_dropped,
             analytics_shed=self.analytics_shed,
+            rejected=dict(self.rejected),
+            beds=len(self.beds),
+            beds_evicted=self.beds_evicted,
         ).to_bytes()
 
     # --- outputs ---------------------------------------------------------------------------

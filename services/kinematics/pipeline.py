@@ -21,7 +21,7 @@ import numpy as np
 from schemas.batches import FLAG_CALIBRATED
 from schemas.joints import joints_for, split_joint_id
 from schemas.messages import Analytics, Calibration, SensorCalibration
-from services.kinematics.align import MS, JointAligner
+from services.kinematics.align import MS, Aligned, JointAligner
 from services.kinematics.analytics import JointAnalytics
 from services.kinematics.angles import (
     euler,
@@ -58,6 +58,68 @@ def _moved_deg(a: FunctionalResult, b: FunctionalResult) -> float:
     """Largest angle between the corrections of two estimates, degrees."""
     d = [qangle(qmul(qconj(x), y)) for x, y in ((a.k_prox, b.k_prox), (a.k_dist, b.k_dist))]
     return float(np.rad2deg(max(d)))
+
+
+Pulled = tuple["BedKinematics", "JointState", Aligned]
+
+
+def joint_batches(pulled: list[Pulled]) -> list[tuple[BedKinematics, JointState, np.ndarray]]:
+    """Joint angles of aligned samples, every joint of a kind and side at once: (bed, joint,
+    `JOINT` batch) in the order of `pulled`. Relative orientation, mirroring, the functional
+    correction and the Euler decomposition are row by row, so one call over many beds' rows
+    gives each row exactly what a call per joint gives (bit for bit), at the cost of one.
+    Feeds each joint's functional calibrator and analytics on the way."""
+    groups: dict[tuple[str, str], list[int]] = {}
+    for i, (_, js, _) in enumerate(pulled):
+        groups.setdefault((js.joint.name, js.side), []).append(i)
+    out: list = [None] * len(pulled)
+    for idx in groups.values():
+        items = [pulled[i] for i in idx]
+        js0 = items[0][1]
+        if len(items) == 1:
+            _, _, a = items[0]
+            qp, qd, t = a.q_prox, a.q_dist, a.t_ns
+        else:
+            qp = np.concatenate([a.q_prox for _, _, a in items])
+            qd = np.concatenate([a.q_dist for _, _, a in items])
+            t = np.concatenate([a.t_ns for _, _, a in items])
+        q_rel = joint_frame_quat(js0.side, relative_quat(qp, qd))
+        bounds = np.cumsum([0] + [len(a) for _, _, a in items]).tolist()
+        q = q_rel
+        fixed: list[tuple[int, int, FunctionalResult]] = []  # rows with a steady correction
+        for k, (bed, js, a) in enumerate(items):
+            lo, hi = bounds[k], bounds[k + 1]
+            if js.functional is not None and bed._calibrated(js):
+                js.functional.push(a.t_ns, q_rel[lo:hi])
+            if js.staged is not None:  # samples from the staged time on take the new one
+                if q is q_rel:
+                    q = q_rel.copy()
+                new, from_ns = js.staged
+                cut = int(np.searchsorted(a.t_ns, from_ns))
+                part = q_rel[lo:hi]
+                q[lo:hi] = np.concatenate(
+                    [_corrected(part[:cut], js.result), _corrected(part[cut:], new)]
+                )
+                if cut < len(a.t_ns):
+                    js.result, js.staged = new, None
+            elif js.result is not None:
+                fixed.append((lo, hi, js.result))
+        if fixed:
+            if q is q_rel:
+                q = q_rel.copy()
+            rows = np.concatenate([np.arange(lo, hi) for lo, hi, _ in fixed])
+            reps = [hi - lo for lo, hi, _ in fixed]
+            kp = np.repeat(np.stack([r.correction[0] for *_, r in fixed]), reps, axis=0)
+            kd = np.repeat(np.stack([r.correction[1] for *_, r in fixed]), reps, axis=0)
+            q[rows] = qmul(qmul(qconj(kp), q[rows]), kd)
+        angles = motions_from_euler(js0.joint, euler(js0.joint, q))
+        batch = joint_batch(t, angles)
+        for k, (bed, js, a) in enumerate(items):
+            lo, hi = bounds[k], bounds[k + 1]
+            js.analytics.push(a.t_ns, angles[lo:hi])
+            bed.angles_out += hi - lo
+            out[idx[k]] = (bed, js, batch[lo:hi])
+    return out
 
 
 @dataclass(frozen=True)
@@ -177,34 +239,26 @@ class BedKinematics:
     def process(self, *, now_ns: int, flush: bool = False) -> list[tuple[str, np.ndarray]]:
         """Align what was pushed, decide samples that waited too long (or all, `flush`);
         returns (joint id, `JOINT` batch) pairs. Called once per round of messages, so under
-        load many small batches go through together (the cost is mostly per call)."""
+        load many small batches go through together (the cost is mostly per call; the engine
+        goes further and computes every bed's joints of a round together, `joint_batches`)."""
+        done = joint_batches(self.pull(now_ns=now_ns, flush=flush))
+        return [(js.jid, x) for _, js, x in done]
+
+    def pull(self, *, now_ns: int, flush: bool = False) -> list[Pulled]:
+        """The aligned samples of every joint with something to decide (`process`'s first
+        half): (this bed, joint, `Aligned`) for `joint_batches`."""
         out = []
         for js in self.joints.values():
             if flush or js.aligner.has_input or js.aligner.pending:
-                out += self._pull(js, now_ns=now_ns, flush=flush)
+                a = js.aligner.pull(now_ns=now_ns, flush=flush)
+                if len(a):
+                    out.append((self, js, a))
         return out
 
-    def _pull(self, js: JointState, *, now_ns: int, flush: bool = False) -> list:
-        a = js.aligner.pull(now_ns=now_ns, flush=flush)
-        if len(a) == 0:
-            return []
-        q_rel = joint_frame_quat(js.side, relative_quat(a.q_prox, a.q_dist))
-        if js.functional is not None and self._calibrated(js):
-            js.functional.push(a.t_ns, q_rel)
-        if js.staged is None:
-            q_rel = _corrected(q_rel, js.result)
-        else:  # samples from the staged time on take the new correction
-            new, from_ns = js.staged
-            cut = int(np.searchsorted(a.t_ns, from_ns))
-            q_rel = np.concatenate(
-                [_corrected(q_rel[:cut], js.result), _corrected(q_rel[cut:], new)]
-            )
-            if cut < len(a.t_ns):
-                js.result, js.staged = new, None
-        angles = motions_from_euler(js.joint, euler(js.joint, q_rel))
-        js.analytics.push(a.t_ns, angles)
-        self.angles_out += len(a)
-        return [(js.jid, joint_batch(a.t_ns, angles))]
+    @property
+    def waiting(self) -> bool:
+        """Distal samples wait for their proximal ones (a later `process` decides them)."""
+        return any(js.aligner.pending for js in self.joints.values())
 
     @property
     def stale_skipped(self) -> int:

@@ -5,7 +5,11 @@ fusion worker's segment bundles (`keys.data_any(site, "segment")`), with `keys.b
 every bed's calibrations
 (`keys.bed_calibration`: a new static calibration resets the functional estimate) and session
 commands (`keys.session_command`: stop publishes the analytics summary). Zenoh callbacks
-only enqueue; one thread runs the engine, so the pure core needs no locks.
+only enqueue; one thread runs the engine (`Loop`), so the pure core needs no locks.
+
+Anyone on the bus can put anything on those keys: each handler is guarded, so no payload
+stops the loop; what a handler could not take is counted (health `rejected`, reason
+`error`) and the next message goes on as if it had never been sent.
 """
 
 from __future__ import annotations
@@ -14,17 +18,86 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 
 import zenoh
 
 from schemas import keys
-from services.kinematics.engine import Engine
+from services.kinematics.engine import Engine, Out
 from services.kinematics.settings import KinematicsSettings
 
 log = logging.getLogger("kinestream.kinematics")
 
 TICK_S = 0.05  # timeouts and periodic work run at least this often
 PROCESS_S = 0.02  # under load, joint angles are computed at least this often
+
+
+class Loop:
+    """The service's loop without Zenoh: messages (kind, key, payload) from `inbox`, outputs
+    to `put`. Joint angles are computed as soon as the inbox is empty (event-driven: an idle
+    service answers each fusion bundle at once), under load at least every `PROCESS_S`, so a
+    backlog goes through as a few large rounds; `tick` work every `TICK_S`.
+
+    `mono_ns` the monotonic clock of every timeout and idle time (injected: tests never
+    sleep; a wall clock step must not end a session)."""
+
+    def __init__(
+        self,
+        engine: Engine,
+        inbox: queue.SimpleQueue,
+        put: Callable[[Out], None],
+        *,
+        mono_ns: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        self.engine = engine
+        self.inbox = inbox
+        self.put = put
+        self.mono_ns = mono_ns
+        self.dropped = 0  # the subscriber callbacks' count of messages the queue refused
+        self._fresh = False  # segments in since the last `process`
+        self._last_process = self._next_tick = mono_ns()
+        self._logged: set[str] = set()
+
+    def step(self, timeout_s: float = TICK_S) -> None:
+        """Take the next message (waiting at most `timeout_s`), compute and tick when due."""
+        try:
+            msg = self.inbox.get(timeout=timeout_s)
+        except queue.Empty:
+            msg = None
+        now = self.mono_ns()
+        if msg is not None:
+            self.handle(*msg, now_ns=now)
+        if self._fresh and (self.inbox.empty() or now - self._last_process >= PROCESS_S * 1e9):
+            self._fresh = False
+            self._last_process = now
+            self._guarded("process", lambda: self.put(self.engine.process(now_ns=now)))
+        if now >= self._next_tick:
+            self._next_tick = now + int(TICK_S * 1e9)
+            e = self.engine
+            e.queue_dropped = self.dropped
+            behind = self.inbox.qsize() > e.settings.shed_analytics_above
+            self._guarded("tick", lambda: self.put(e.tick(now_ns=now, behind=behind)))
+
+    def handle(self, kind: str, key: str, payload: bytes, *, now_ns: int) -> None:
+        e = self.engine
+        if kind == "segment":
+            self._fresh = True
+            self._guarded("segment", lambda: e.on_segments(payload, now_ns=now_ns))
+        elif kind == "calibration":
+            self._guarded("calibration", lambda: e.on_calibration(key, payload, now_ns=now_ns))
+        elif kind == "command":
+            self._guarded("command", lambda: self.put(e.on_command(key, payload, now_ns=now_ns)))
+
+    def _guarded(self, what: str, fn: Callable[[], object]) -> None:
+        """Run one handler; an exception is counted (`rejected["error"]`) and logged once per
+        handler with its traceback, never fatal."""
+        try:
+            fn()
+        except Exception:
+            self.engine.refuse("error")
+            if what not in self._logged:
+                self._logged.add(what)
+                log.exception("kinematics %s handler failed (counted; the loop goes on)", what)
 
 
 def main(
@@ -36,18 +109,27 @@ def main(
     engine = Engine(settings)
     inbox: queue.SimpleQueue = queue.SimpleQueue()
 
-    dropped = [0]
-
-    def enqueue(kind: str):
-        def put(s) -> None:
-            if inbox.qsize() >= settings.max_queue:  # bounded; counted, a problem in status
-                dropped[0] += 1
-                return
-            inbox.put((kind, str(s.key_expr), s.payload.to_bytes()))
-
-        return put
-
     with zenoh.open(conf) as session:
+        pubs: dict[str, zenoh.Publisher] = {}
+
+        def put(out: Out) -> None:
+            for key, payload in out:
+                pub = pubs.get(key)
+                if pub is None:
+                    pub = pubs[key] = session.declare_publisher(key)
+                pub.put(payload)
+
+        loop = Loop(engine, inbox, put)
+
+        def enqueue(kind: str):
+            def on_sample(s) -> None:
+                if inbox.qsize() >= settings.max_queue:  # bounded; counted, a problem in status
+                    loop.dropped += 1
+                    return
+                inbox.put((kind, str(s.key_expr), s.payload.to_bytes()))
+
+            return on_sample
+
         subs = [
             session.declare_subscriber(keys.data_any(site, "segment"), enqueue("segment")),
             session.declare_subscriber(
@@ -55,15 +137,6 @@ def main(
             ),
             session.declare_subscriber(keys.bed_leaf_any(site, "command"), enqueue("command")),
         ]
-        pubs: dict[str, zenoh.Publisher] = {}
-
-        def put(out: list[tuple[str, bytes]]) -> None:
-            for key, payload in out:
-                pub = pubs.get(key)
-                if pub is None:
-                    pub = pubs[key] = session.declare_publisher(key)
-                pub.put(payload)
-
         log.info(
             "kinematics %s on site %s (worker %d/%d, beds %s)",
             settings.instance,
@@ -73,28 +146,8 @@ def main(
             ",".join(settings.beds) or "all",
         )
         print(f"kinematics ready on site {site}", flush=True)
-        next_tick = last_process = time.monotonic()
         while not stop.is_set():
-            try:
-                kind, key, payload = inbox.get(timeout=TICK_S)
-            except queue.Empty:
-                kind = None
-            now = time.time_ns()
-            if kind == "segment":
-                engine.on_segments(payload, now_ns=now)
-                # Compute once the inbox is drained (or every PROCESS_S under load): a backlog
-                # goes through as a few large batches instead of many small ones.
-                if inbox.empty() or time.monotonic() - last_process >= PROCESS_S:
-                    put(engine.process(now_ns=now))
-                    last_process = time.monotonic()
-            elif kind == "calibration":
-                engine.on_calibration(key, payload)
-            elif kind == "command":
-                put(engine.on_command(key, payload, now_ns=now))
-            if time.monotonic() >= next_tick:
-                next_tick = time.monotonic() + TICK_S
-                engine.queue_dropped = dropped[0]
-                put(engine.tick(now_ns=now, behind=inbox.qsize() > settings.shed_analytics_above))
+            loop.step()
         for sub in subs:
             sub.undeclare()
     return 0

@@ -30,5 +30,8 @@ class KinematicsSettings(ShardedSettings):
     # which live analytics (derived) are skipped until the joint angles have caught up.
     max_queue: int = Field(20_000, ge=100)
     shed_analytics_above: int = Field(200, ge=1)
+    # --- bed tables: ids come from the network; past this many beds the one fed longest ago
+    # is forgotten (counted in health), so made-up bed ids cannot exhaust memory.
+    max_beds: int = Field(1_000, ge=1)
     # --- which beds: a list (empty = all), and/or a share of `workers` by a stable hash ------
     beds: EnvList = []  # plus `workers`/`worker` (ShardedSettings)
