@@ -55,8 +55,10 @@ def zenoh_config(settings: ZenohSettings):  # -> zenoh.Config
     if unset("connect/endpoints"):
         conf.insert_json5("connect/endpoints", json.dumps(settings.connect))
     if unset("listen/endpoints"):
-        # A client accepts no connections: the peer default (a loopback port) is not for it.
-        listen = [] if mode == "client" else settings.listen
+        # A client accepts no connections unless told to: the peer default (a loopback port)
+        # is not for it.
+        told = "listen" in settings.model_fields_set
+        listen = [] if mode == "client" and not told else settings.listen
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     if unset("scouting/multicast/enabled"):
         conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))

@@ -283,3 +283,24 @@ def test_a_zenoh_file_wins_for_what_it_sets_and_flags_fill_the_rest(tmp_path) ->
     # No file: the settings, as before.
     conf = zenoh_config(ZenohSettings())
     assert get(conf, "mode") == "peer" and get(conf, "connect/endpoints") == ["tcp/127.0.0.1:7447"]
+
+
+def test_zenoh_flags_fill_only_what_the_zenoh_config_file_leaves_unset(tmp_path) -> None:
+    import argparse
+    import json
+
+    from schemas.cliargs import add_common_arguments, zenoh_settings
+    from schemas.transport import zenoh_config
+
+    f = tmp_path / "client.json5"
+    f.write_text('{ mode: "client", connect: { endpoints: ["tls/router.clinic.local:7447"] } }')
+    p = argparse.ArgumentParser()
+    add_common_arguments(p)
+    args = p.parse_args(
+        ["--zenoh-config", str(f), "--mode", "peer", "--connect", "tcp/127.0.0.1:1",
+         "--listen", "tcp/127.0.0.1:2"]
+    )  # fmt: skip
+    conf = zenoh_config(zenoh_settings(args))
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tls/router.clinic.local:7447"]
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:2"]  # unset: flag
