@@ -1,34 +1,44 @@
-"""Ingest throughput: samples/s from UDP into Zenoh at 1, 2 and 17 sensors per datagram.
+"""Ingest cost and throughput: CPU per sample in-process and in a real process, samples/s flat out.
 
-    python benchmarks/ingest.py [--seconds 3] [--sensors 1,2,17]
+    python benchmarks/ingest.py [--seconds 3] [--sensors 1,2,17] [--paced-units 20]
+                                [--drains 1,5,12,60,512] [--compare DIR] [--skip-flat]
 
-A sender subprocess blasts pre-built IMC1 kind-R datagrams (distinct seq per sensor, values
-with 3-4 significant digits so that 17 records fit in 1472 bytes; 17 sensors = one unit's
-16 + another unit's first) over loopback for `--seconds` at most. Two receivers, one after the
-other, in the same run:
+Three measurements, each for this tree and (with `--compare DIR`, e.g. a `git archive` of an
+older commit) for another tree's ingest in the same run, so that the ratios are fair on a
+shared machine:
 
-- baseline: a bare Python loop in a subprocess, `recvfrom` + `split` into records and fields
-  (no validation, no conversion, no publishing);
-- ingest: a real `kinestream ingest` process publishing to Zenoh (one bundle per drain on
-  `keys.data(site, "raw", instance)`), and a counting subscriber here (it walks each bundle's
-  stream headers, `schemas.bundles.iter_raw`).
+- in-process: `Ingest.process` publishing into a list, fed pre-built datagrams (20 units x 2
+  sensors, kind R, 6 decimals, one datagram per unit frame) in drains of `--drains` datagrams;
+  CPU µs per sample (process time). A drain of 1 is what a receive loop that publishes every
+  datagram at once does at low load; larger drains are what a batching window or load gives.
+- paced: a real `kinestream ingest` process fed `--paced-units` units x 2 sensors x 120 Hz
+  (one datagram per unit frame, paced to real time in 1 ms bursts) for `--seconds`; its CPU
+  seconds (/proc) per sample delivered, samples per bundle, and the hold time: subscriber
+  receive time minus the newest sample's `t_host_ns` (ingest's batching window + processing +
+  Zenoh, p50/p99).
+- flat out: a sender blasts pre-built datagrams of 1, 2 and 17 records over loopback for
+  `--seconds`; a bare Python `recvfrom` + `split` loop, then the real ingest; samples/s counted
+  from the bundles between the first and last received. Whatever a receiver cannot keep up
+  with the kernel drops; "delivered" is the share of sent records that came out. Target:
+  >= 100k samples/s by one ingest process.
 
-Rates are counted between the first and last record received. The sender runs flat out, so
-whatever a receiver cannot keep up with is dropped by the kernel; "delivered" is the share of
-sent records that came out. Target: >= 100k samples/s published by one ingest process. The
-machine's cores are shared by sender, receiver and subscriber, so figures are lower bounds.
+The machine's cores are shared by sender, receiver and subscriber (and other users): absolute
+figures are lower bounds; compare ratios within one run.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import socket
 import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
+import numpy as np
 from _local import ROOT, free_port
 
 sys.path.insert(0, str(ROOT))
@@ -40,6 +50,60 @@ from schemas.transport import ZenohSettings, open_session
 
 SITE = "bench"
 
+# --- in-process -------------------------------------------------------------------------------
+INPROC = r"""
+import json, random, sys, time
+from services.ingest.service import Ingest
+from services.ingest.settings import IngestSettings
+
+class Sink:
+    def declare_publisher(self, key, **_):
+        class P:
+            def put(self, payload): pass
+            def undeclare(self): pass
+        return P()
+
+units, frames, drains = int(sys.argv[1]), int(sys.argv[2]), json.loads(sys.argv[3])
+rng = random.Random(1)
+dg = []
+for k in range(frames):
+    for u in range(units):
+        lines = []
+        for s in range(2):
+            v = ",".join(f"{rng.uniform(-1, 1) * m:.6f}" for m in (1,) * 3 + (200,) * 3 + (40,) * 3)
+            lines.append(f"IMC1,imocap-{u:04d},{s},{1000 + k},{10**11 + u * 1000 + k * 8333},R,{v}")
+        dg.append("\n".join(lines).encode())
+out = {}
+for d in drains:
+    best = None
+    for _ in range(2):
+        ing = Ingest(Sink(), IngestSettings(site="bench"))
+        src = [("127.0.0.1", 7700)] * d
+        t_host = list(range(len(dg)))
+        c0 = time.process_time()
+        for a in range(0, len(dg), d):
+            b = min(a + d, len(dg))
+            ing.process(dg[a:b], t_host[a:b], src[: b - a])
+        c = time.process_time() - c0
+        n = sum(x.received for x in ing.trackers.counters())
+        assert n == 2 * len(dg), n
+        best = c / n if best is None else min(best, c / n)
+    out[d] = best * 1e6
+print(json.dumps(out))
+"""
+
+
+def in_process(root: Path, drains: list[int], *, units: int = 20, frames: int = 300) -> dict:
+    """CPU µs per sample of `Ingest.process` of the tree at `root`, per drain size."""
+    env = dict(os.environ, PYTHONPATH=str(root))
+    p = subprocess.run(
+        [sys.executable, "-c", INPROC, str(units), str(frames), json.dumps(drains)],
+        cwd=root, env=env, capture_output=True, text=True, check=True, timeout=600,
+    )  # fmt: skip
+    return {int(k): v for k, v in json.loads(p.stdout).items()}
+
+
+# --- senders ----------------------------------------------------------------------------------
 SENDER = r"""
 import random, socket, sys, time
 port, n_sensors, seconds = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])
@@ -73,6 +137,54 @@ for d in dgrams:
 print(sent, sent * n_sensors, time.perf_counter() - t0, flush=True)
 """
 
+# Units x 2 sensors x 120 Hz, one datagram per unit frame, sent in 1 ms bursts at real time.
+PACED = r"""
+import random, socket, sys, time
+port, units, seconds, prefix = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3]), sys.argv[4]
+rng = random.Random(units)
+frames = int(seconds * 120)
+due, dgrams = [], []
+for k in range(frames):
+    for u in range(units):
+        lines = []
+        for s in range(2):
+            v = ",".join(f"{rng.uniform(-1, 1) * m:.6f}" for m in (1,) * 3 + (200,) * 3 + (40,) * 3)
+            lines.append(f"IMC1,{prefix}{u:04d},{s},{k},{10**9 + u * 977 + k * 8333},R,{v}")
+        dgrams.append("\n".join(lines).encode())
+        due.append(k / 120 + u / (120 * units))
+sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+print("ready", flush=True)
+sys.stdin.readline()
+addr, sent, i, t0 = ("127.0.0.1", port), 0, 0, time.perf_counter()
+while i < len(dgrams):
+    now = time.perf_counter() - t0
+    while i < len(dgrams) and due[i] <= now:
+        sock.sendto(dgrams[i], addr)
+        sent += 1
+        i += 1
+    time.sleep(0.001)
+print(sent, sent * 2, time.perf_counter() - t0, flush=True)
+"""
+
+
+def start(script: str, *args: str) -> subprocess.Popen:
+    p = subprocess.Popen(
+        [sys.executable, "-c", script, *args],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    assert p.stdout is not None and p.stdout.readline().strip() == "ready"
+    return p
+
+
+def go(sender: subprocess.Popen) -> tuple[int, int, float]:
+    assert sender.stdin is not None and sender.stdout is not None
+    sender.stdin.write("\n")
+    sender.stdin.flush()
+    dgrams, records, elapsed = sender.stdout.readline().split()
+    sender.wait()
+    return int(dgrams), int(records), float(elapsed)
+
+
 BARE = r"""
 import socket, sys, time
 sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -99,31 +211,11 @@ print(records, last - first, flush=True)
 """
 
 
-def start_sender(port: int, n_sensors: int, seconds: float, prefix: str) -> subprocess.Popen:
-    p = subprocess.Popen(
-        [sys.executable, "-c", SENDER, str(port), str(n_sensors), str(seconds), prefix],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        text=True,
-    )
-    assert p.stdout is not None and p.stdout.readline().strip() == "ready"
-    return p
-
-
-def go(sender: subprocess.Popen) -> tuple[int, int, float]:
-    assert sender.stdin is not None and sender.stdout is not None
-    sender.stdin.write("\n")
-    sender.stdin.flush()
-    dgrams, records, elapsed = sender.stdout.readline().split()
-    sender.wait()
-    return int(dgrams), int(records), float(elapsed)
-
-
 def bare_loop(n_sensors: int, seconds: float) -> dict:
     rx = subprocess.Popen([sys.executable, "-c", BARE], stdout=subprocess.PIPE, text=True)
     assert rx.stdout is not None
     port = int(rx.stdout.readline())
-    sender = start_sender(port, n_sensors, seconds, "bare")
+    sender = start(SENDER, str(port), str(n_sensors), str(seconds), "bare")
     _, sent, send_s = go(sender)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.sendto(b"stop", ("127.0.0.1", port))
@@ -133,33 +225,42 @@ def bare_loop(n_sensors: int, seconds: float) -> dict:
             "rate": int(records) / float(span)}  # fmt: skip
 
 
+# --- a real ingest ----------------------------------------------------------------------------
 class Counter:
-    """Counts samples, streams (a sensor's batch in a bundle) and messages (bundles) of
-    ingest's data key."""
+    """Counts samples and bundles on ingest's data key; the hold time of each bundle."""
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
-        self.samples = self.streams = self.messages = 0
+        self.samples = self.messages = 0
         self.first = self.last = 0.0
+        self.hold_ms: list[float] = []
         self.health: IngestHealth | None = None
 
     def on_bundle(self, sample) -> None:
-        ns = [s.n for s in iter_raw(sample.payload.to_bytes())]
+        now_ns = time.time_ns()
+        payload = sample.payload.to_bytes()
+        n, newest = 0, 0
+        for s in iter_raw(payload):
+            n += s.n
+            if s.n:  # t_host_ns of the stream's last sample (field at its dtype offset)
+                arr = np.frombuffer(s.records, dtype=s.kind.dtype, count=s.n)
+                newest = max(newest, int(arr["t_host_ns"][-1]))
         now = time.perf_counter()
         with self.lock:
             if not self.samples:
                 self.first = now
-            self.samples += sum(ns)
-            self.streams += len(ns)
+            self.samples += n
             self.messages += 1
             self.last = now
+            self.hold_ms.append((now_ns - newest) / 1e6)
 
     def on_health(self, sample) -> None:
         self.health = from_bytes(IngestHealth, sample.payload.to_bytes())
 
     def reset(self) -> None:
         with self.lock:
-            self.samples = self.streams = self.messages = 0
+            self.samples = self.messages = 0
+            self.hold_ms = []
 
 
 def wait_quiet(counter: Counter, quiet_s: float = 1.0, timeout: float = 60.0) -> None:
@@ -174,75 +275,141 @@ def wait_quiet(counter: Counter, quiet_s: float = 1.0, timeout: float = 60.0) ->
         last = n
 
 
-def through_ingest(counter: Counter, port: int, n_sensors: int, seconds: float) -> dict:
-    counter.reset()
-    sender = start_sender(port, n_sensors, seconds, f"s{n_sensors}")
-    _, sent, send_s = go(sender)
-    wait_quiet(counter)
-    with counter.lock:
-        n, msgs, span = counter.samples, counter.messages, counter.last - counter.first
-        streams = counter.streams
-    return {"sent": sent, "send_rate": sent / send_s, "out": n, "rate": n / span if span else 0.0,
-            "per_batch": n / max(streams, 1), "per_msg": n / max(msgs, 1)}  # fmt: skip
+def cpu_s(pid: int) -> float:
+    """utime + stime of a process, s (/proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class RealIngest:
+    """A `kinestream ingest` of the tree at `root` publishing to `anchor`."""
+
+    def __init__(self, root: Path, anchor: str, counter: Counter) -> None:
+        self.port = free_port(socket.SOCK_DGRAM)
+        self.counter = counter
+        env = dict(
+            os.environ, PYTHONPATH=str(root), KINESTREAM_ZENOH_CONNECT=anchor,
+            KINESTREAM_ZENOH_LISTEN="tcp/127.0.0.1:0",
+        )  # fmt: skip
+        counter.health = None
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "ingest", "--host", "127.0.0.1", "--port",
+             str(self.port), "--site", SITE, "--log-level", "ERROR"],
+            cwd=root, env=env, stdout=subprocess.DEVNULL,
+        )  # fmt: skip
+        t0 = time.monotonic()
+        while counter.health is None and time.monotonic() - t0 < 30:
+            time.sleep(0.1)
+        if counter.health is None:
+            self.close()
+            raise RuntimeError(f"ingest of {root} did not come up")
+
+    def close(self) -> None:
+        self.proc.send_signal(2)
+        try:
+            self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+    def flat_out(self, n_sensors: int, seconds: float) -> dict:
+        c = self.counter
+        c.reset()
+        sender = start(SENDER, str(self.port), str(n_sensors), str(seconds), f"s{n_sensors}")
+        _, sent, send_s = go(sender)
+        wait_quiet(c)
+        with c.lock:
+            n, msgs, span = c.samples, c.messages, c.last - c.first
+        return {"sent": sent, "send_rate": sent / send_s, "out": n,
+                "rate": n / span if span else 0.0, "per_bundle": n / max(msgs, 1)}  # fmt: skip
+
+    def paced(self, units: int, seconds: float, prefix: str) -> dict:
+        c = self.counter
+        c.reset()
+        sender = start(PACED, str(self.port), str(units), str(seconds), prefix)
+        cpu0 = cpu_s(self.proc.pid)
+        _, sent, _ = go(sender)
+        wait_quiet(c, quiet_s=0.5)
+        cpu = cpu_s(self.proc.pid) - cpu0
+        with c.lock:
+            n, msgs, hold = c.samples, c.messages, np.array(c.hold_ms)
+        return {"sent": sent, "out": n, "cpu_us": cpu / max(n, 1) * 1e6,
+                "per_bundle": n / max(msgs, 1),
+                "hold_p50": float(np.percentile(hold, 50)) if len(hold) else np.nan,
+                "hold_p99": float(np.percentile(hold, 99)) if len(hold) else np.nan}  # fmt: skip
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=3.0, help="sending time per case, s")
-    ap.add_argument("--sensors", default="1,2,17", help="sensors (records) per datagram")
+    ap.add_argument("--sensors", default="1,2,17", help="records per datagram, flat out")
+    ap.add_argument("--paced-units", type=int, default=20, help="units x 2 sensors x 120 Hz")
+    ap.add_argument("--drains", default="1,5,12,60,512", help="datagrams per drain, in-process")
+    ap.add_argument("--compare", type=Path, help="another tree's ingest, measured alongside")
+    ap.add_argument("--skip-flat", action="store_true", help="no flat-out cases")
     args = ap.parse_args()
     cases = [int(x) for x in args.sensors.split(",")]
+    drains = [int(x) for x in args.drains.split(",")]
+    trees = {"this": ROOT}
+    if args.compare is not None:
+        trees = {"other": args.compare.resolve(), "this": ROOT}
 
-    anchor_port = free_port(socket.SOCK_STREAM)
-    anchor = f"tcp/127.0.0.1:{anchor_port}"
-    udp_port = free_port(socket.SOCK_DGRAM)
+    inproc = {name: in_process(root, drains) for name, root in trees.items()}
+
+    anchor = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     session = open_session(ZenohSettings(listen=[anchor], connect=[]))
     counter = Counter()
-    session.declare_subscriber(keys.data(SITE, "raw", "0"), counter.on_bundle)
+    session.declare_subscriber(keys.data_any(SITE, "raw"), counter.on_bundle)
     session.declare_subscriber(keys.health(SITE, "ingest", "0"), counter.on_health)
-    env = dict(
-        os.environ, KINESTREAM_ZENOH_CONNECT=anchor, KINESTREAM_ZENOH_LISTEN="tcp/127.0.0.1:0"
-    )
-    ingest = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "ingest", "--host", "127.0.0.1", "--port",
-         str(udp_port), "--site", SITE, "--log-level", "WARNING"],
-        cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-    )  # fmt: skip
+    paced: dict[str, dict] = {}
+    flat: dict[str, list] = {}
     try:
-        t0 = time.monotonic()
-        while counter.health is None and time.monotonic() - t0 < 30:
-            time.sleep(0.1)
-        if counter.health is None:
-            print("ingest did not come up", file=sys.stderr)
-            return 1
-        rows = []
-        for n in cases:
-            bare = bare_loop(n, args.seconds)
-            ing = through_ingest(counter, udp_port, n, args.seconds)
-            rows.append((n, bare, ing))
+        for name, root in trees.items():
+            ing = RealIngest(root, anchor, counter)
+            try:
+                paced[name] = ing.paced(args.paced_units, args.seconds, f"p{name}")
+                if not args.skip_flat:
+                    flat[name] = [(n, bare_loop(n, args.seconds), ing.flat_out(n, args.seconds))
+                                  for n in cases]  # fmt: skip
+            finally:
+                ing.close()
     finally:
-        ingest.send_signal(2)
-        ingest.wait(timeout=10)
         session.close()
 
-    print(
-        f"\ningest throughput, UDP loopback -> Zenoh ({args.seconds:g} s per case, sender flat out)"
-    )
-    cols = ["sensors/dgram", "sent rec/s", "bare loop rec/s", "delivered", "ingest samples/s",
-            "delivered", "samples/batch", "samples/msg", "ingest/bare"]  # fmt: skip
-    head = " | ".join(f"{c:>{max(len(c), 9)}}" for c in cols)
-    print(head)
-    print("-" * len(head))
-    for n, bare, ing in rows:
-        print(
-            f"{n:>13} | {ing['send_rate']:>10,.0f} | {bare['rate']:>15,.0f} | "
-            f"{bare['out'] / bare['sent']:>9.1%} | {ing['rate']:>16,.0f} | "
-            f"{ing['out'] / ing['sent']:>9.1%} | {ing['per_batch']:>13.1f} | "
-            f"{ing['per_msg']:>11.1f} | {ing['rate'] / bare['rate']:>11.2f}"
-        )
-    best = max(r[2]["rate"] for r in rows)
-    print(f"\ntarget >= 100,000 samples/s published by one ingest: best {best:,.0f} "
-          f"({'met' if best >= 100_000 else 'NOT met'})")  # fmt: skip
+    names = list(trees)
+    rate = args.paced_units * 2 * 120
+    print("\nin-process: Ingest.process, CPU µs per sample (20 units x 2 sensors, 1 datagram "
+          "per unit frame)")  # fmt: skip
+    print(f"{'datagrams/drain':>15} | " + " | ".join(f"{n:>8}" for n in names)
+          + (" | other/this" if len(names) == 2 else ""))  # fmt: skip
+    for d in drains:
+        row = [inproc[n][d] for n in names]
+        ratio = f" | {row[0] / row[1]:>9.2f}x" if len(names) == 2 else ""
+        print(f"{d:>15} | " + " | ".join(f"{v:>8.2f}" for v in row) + ratio)
+    print(f"\npaced: a real ingest at {rate:,} samples/s ({args.paced_units} units x 2 x 120 Hz, "
+          f"{args.seconds:g} s)")  # fmt: skip
+    for n in names:
+        p = paced[n]
+        print(f"  {n:>5}: CPU {p['cpu_us']:6.2f} µs/sample, delivered {p['out']:,}/{p['sent']:,}, "
+              f"{p['per_bundle']:.1f} samples/bundle, hold p50 {p['hold_p50']:.2f} ms "
+              f"p99 {p['hold_p99']:.2f} ms")  # fmt: skip
+    if len(names) == 2:
+        ratio = paced["other"]["cpu_us"] / paced["this"]["cpu_us"]
+        print(f"  CPU per sample, other/this: {ratio:.2f}x")
+    for n in names if flat else []:
+        print(f"\nflat out ({n}), UDP loopback -> Zenoh ({args.seconds:g} s per case)")
+        cols = ["sensors/dgram", "sent rec/s", "bare loop rec/s", "delivered",
+                "ingest samples/s", "delivered", "samples/bundle", "ingest/bare"]  # fmt: skip
+        head = " | ".join(f"{c:>{max(len(c), 9)}}" for c in cols)
+        print(head)
+        print("-" * len(head))
+        for k, bare, ing in flat[n]:
+            print(
+                f"{k:>13} | {ing['send_rate']:>10,.0f} | {bare['rate']:>15,.0f} | "
+                f"{bare['out'] / bare['sent']:>9.1%} | {ing['rate']:>16,.0f} | "
+                f"{ing['out'] / ing['sent']:>9.1%} | {ing['per_bundle']:>14.1f} | "
+                f"{ing['rate'] / bare['rate']:>11.2f}"
+            )
     return 0
 
 

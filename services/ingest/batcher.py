@@ -50,13 +50,15 @@ def bundle(parsed: Parsed, *, max_batch: int = 4096) -> BundleWriter:
     if max_batch < 1:
         raise IngestError("max_batch must be >= 1")
     out = BundleWriter()
-    for (unit, sensor, kind), arr, _ in parsed.groups():
+    add = out.add_records
+    for unit, sensor, kind, records, n in parsed.stream_records():
         k = KIND_BATCH[kind]
         name = str(sensor)
-        if len(arr) <= max_batch:
-            out.add_records(k, unit, name, arr.tobytes(), len(arr))
+        if n <= max_batch:
+            add(k, unit, name, records, n)
             continue
-        for start in range(0, len(arr), max_batch):
-            part = arr[start : start + max_batch]
-            out.add_records(k, unit, name, part.tobytes(), len(part))
+        size = k.dtype.itemsize
+        for start in range(0, n, max_batch):
+            m = min(max_batch, n - start)
+            add(k, unit, name, records[start * size : (start + m) * size], m)
     return out

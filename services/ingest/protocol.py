@@ -179,6 +179,31 @@ class Parsed:
                 a, b = bounds[g], bounds[g + 1]
                 yield (*self.streams[int(firsts[g])], kind), samples[a:b], pos[a:b]
 
+    def stream_records(self) -> Iterator[tuple[str, int, str, bytes, int]]:
+        """(unit, sensor, kind, packed samples, count) per stream and kind, as `groups()`
+        orders them (for the bundle: one sort and one copy per kind, not per stream)."""
+        for kind, col in self.columns.items():
+            n = len(col.stream)
+            if not n:
+                continue
+            code = col.stream
+            size = col.samples.dtype.itemsize
+            if n == 1 or (code[0] == code).all():
+                yield (*self.streams[int(code[0])], kind, col.samples.tobytes(), n)
+                continue
+            order = np.argsort(code, kind="stable")
+            sc = code[order]
+            cut = np.flatnonzero(sc[1:] != sc[:-1]) + 1
+            bounds = [0, *cut.tolist(), n]
+            firsts = sc[bounds[:-1]].tolist()
+            raw = col.samples[order].tobytes()
+            # Streams in first-seen order = the order of their first arrival.
+            seen = np.argsort(col.pos[order][bounds[:-1]], kind="stable").tolist()
+            streams = self.streams
+            for g in seen:
+                a, b = bounds[g], bounds[g + 1]
+                yield (*streams[firsts[g]], kind, raw[a * size : b * size], b - a)
+
     @property
     def batches(self) -> dict[tuple[str, int, str], np.ndarray]:
         """(unit, sensor, kind) -> structured array (N,) of `KIND_BATCH[kind].dtype`."""
@@ -384,6 +409,7 @@ def _convert(rows: list[_Row], dg: list[int], t_host_ns: Sequence[int], out: Par
     setdefault = index.setdefault
     code = [setdefault(k, len(index)) for k in zip(units, sensor, strict=True)]
     out.streams = list(index)
+    dropped = False
     if all(r_s):
         by_kind = {"R": list(range(len(rows)))}
     else:
@@ -412,6 +438,7 @@ def _convert(rows: list[_Row], dg: list[int], t_host_ns: Sequence[int], out: Par
         v = _floats(values, N_VALUES[kind])
         keep = _value_faults(kind, v, values, dg, sel, out)
         if keep is not None:
+            dropped = True
             sel = [sel[i] for i in keep.tolist()]
             if not sel:
                 continue
@@ -420,7 +447,8 @@ def _convert(rows: list[_Row], dg: list[int], t_host_ns: Sequence[int], out: Par
             [t_host_ns[d] for d in dg] if len(sel) == len(rows) else [t_host_ns[dg[i]] for i in sel]
         )
         _emit(kind, sel, v, code, seq, t_us, t_host, out)
-    _compact(out)
+    if dropped:  # a stream may have lost all its records
+        _compact(out)
 
 
 LOADTXT_MIN_ROWS = 16  # numpy's C text reader beats split + float() from here on (~20%)

@@ -66,17 +66,19 @@ class Counts:
 
 
 class _Store:
-    """The state of up to `capacity` trackers (rows), grown on demand."""
+    """The state of up to `capacity` trackers (rows), grown on demand. Scalars live in Python
+    lists (a drain touches a few rows: list indexing is cheaper than numpy's), the rings of
+    `window` positions in 2-D arrays (written in bulk)."""
 
     def __init__(self, *, window: int, capacity: int) -> None:
         self.window = window
         self.capacity = 0
-        self.newest = np.zeros(0, dtype=np.int64)  # unwrapped positions
-        self.newest_t = np.zeros(0, dtype=np.int64)
-        self.origin = np.zeros(0, dtype=np.int64)
-        self.origin_t = np.zeros(0, dtype=np.int64)
-        self.started = np.zeros(0, dtype=bool)
-        self.counts = np.zeros((0, len(_COUNTS)), dtype=np.int64)
+        self.newest: list[int] = []  # unwrapped positions
+        self.newest_t: list[int] = []
+        self.origin: list[int] = []
+        self.origin_t: list[int] = []
+        self.started: list[bool] = []
+        self.counts: list[list[int]] = []  # row -> [received, lost, ...] (_COUNTS)
         self.ring_pos = np.zeros((0, window), dtype=np.int64)
         self.ring_t = np.zeros((0, window), dtype=np.int64)
         self.grow(capacity)
@@ -85,10 +87,10 @@ class _Store:
         extra = capacity - self.capacity
         if extra <= 0:
             return
-        for name in ("newest", "newest_t", "origin", "origin_t", "started", "counts"):
-            old = getattr(self, name)
-            pad = np.zeros((extra, *old.shape[1:]), dtype=old.dtype)
-            setattr(self, name, np.concatenate([old, pad]))
+        for name in ("newest", "newest_t", "origin", "origin_t"):
+            getattr(self, name).extend([0] * extra)
+        self.started.extend([False] * extra)
+        self.counts.extend([0] * len(_COUNTS) for _ in range(extra))
         self.ring_pos = np.concatenate(
             [self.ring_pos, np.full((extra, self.window), EMPTY, dtype=np.int64)]
         )
@@ -98,8 +100,11 @@ class _Store:
     def reset(self, row: int) -> None:
         self.newest[row] = self.newest_t[row] = self.origin[row] = self.origin_t[row] = 0
         self.started[row] = False
-        self.counts[row] = 0
+        self.counts[row] = [0] * len(_COUNTS)
         self.ring_pos[row] = EMPTY
+
+    def snapshot(self, row: int) -> Counts:
+        return Counts(*self.counts[row], last_t_us=self.newest_t[row])
 
 
 class SeqTracker:
@@ -120,16 +125,15 @@ class SeqTracker:
     @property
     def counts(self) -> Counts:
         """A snapshot of the counters."""
-        st, r = self._store, self._row
-        return Counts(*st.counts[r].tolist(), last_t_us=int(st.newest_t[r]))
+        return self._store.snapshot(self._row)
 
     # --- state ------------------------------------------------------------------------------
     def _load(self) -> None:
         st, r = self._store, self._row
-        self._started = bool(st.started[r])
-        self._origin, self._newest = int(st.origin[r]), int(st.newest[r])
-        self._origin_t, self._newest_t = int(st.origin_t[r]), int(st.newest_t[r])
-        self._c = dict(zip(_COUNTS, st.counts[r].tolist(), strict=True))
+        self._started = st.started[r]
+        self._origin, self._newest = st.origin[r], st.newest[r]
+        self._origin_t, self._newest_t = st.origin_t[r], st.newest_t[r]
+        self._c = dict(zip(_COUNTS, st.counts[r], strict=True))
         self._ring_pos, self._ring_t = st.ring_pos[r], st.ring_t[r]  # views
 
     def _save(self) -> None:
@@ -282,6 +286,9 @@ class TrackerSet:
     the least recently seen one idle for `evict_idle_s` or more (`evicted` counts them: its
     counters are forgotten); if none is that idle its records are rejected as `sensor_limit`.
     `allow_units` (None: any): records of other units are rejected as `unit_not_allowed`.
+
+    A drain of `vector_from` records or more is accounted with numpy, a smaller one in plain
+    Python (cheaper for a few records); both give the same result, `SeqTracker`'s.
     """
 
     def __init__(
@@ -291,6 +298,7 @@ class TrackerSet:
         max_sensors: int = DEFAULT_MAX_SENSORS,
         evict_idle_s: float = DEFAULT_EVICT_IDLE_S,
         allow_units: frozenset[str] | None = None,
+        vector_from: int = 64,
     ) -> None:
         if window < 1 or max_sensors < 1:
             raise IngestError("window and max_sensors must be >= 1")
@@ -298,12 +306,13 @@ class TrackerSet:
         self.max_sensors = max_sensors
         self.evict_idle_s = evict_idle_s
         self.allow_units = allow_units
+        self.vector_from = vector_from
         self.evicted = 0
         self._store = _Store(window=window, capacity=min(64, max_sensors))
         self._rows: dict[tuple[str, int], int] = {}  # (unit, sensor) -> row
         self._free: list[int] = list(range(self._store.capacity - 1, -1, -1))
-        self._seen = np.zeros(self._store.capacity)  # row -> last time seen, s
-        self._kind = np.zeros(self._store.capacity, dtype=np.int8)  # row -> _KIND_CODE
+        self._seen: list[float] = [0.0] * self._store.capacity  # row -> last time seen, s
+        self._kind: list[int] = [0] * self._store.capacity  # row -> _KIND_CODE
 
     def __len__(self) -> int:
         return len(self._rows)
@@ -318,58 +327,55 @@ class TrackerSet:
     # --- the table ----------------------------------------------------------------------------
     def _row_for(self, key: tuple[str, int], now_s: float) -> int:
         """A row for a new sensor, or -1 if the table is full of sensors seen lately."""
-        if not self._free and self._store.capacity < self.max_sensors:
-            old = self._store.capacity
+        st = self._store
+        if not self._free and st.capacity < self.max_sensors:
+            old = st.capacity
             new = min(2 * old, self.max_sensors)
-            self._store.grow(new)
-            self._seen = np.concatenate([self._seen, np.zeros(new - old)])
-            self._kind = np.concatenate([self._kind, np.zeros(new - old, dtype=np.int8)])
+            st.grow(new)
+            self._seen.extend([0.0] * (new - old))
+            self._kind.extend([0] * (new - old))
             self._free = list(range(new - 1, old - 1, -1))
         if not self._free:
             self._evict(now_s)
         if not self._free:
             return -1
         row = self._free.pop()
-        self._store.reset(row)
+        st.reset(row)
         self._kind[row] = 0
+        self._seen[row] = now_s
         self._rows[key] = row
         return row
 
     def _evict(self, now_s: float) -> None:
-        """Free the least recently seen rows idle for `evict_idle_s` (a few at once, so that a
-        burst of new sensors does not scan the table for each)."""
-        rows = np.fromiter(self._rows.values(), dtype=np.int64, count=len(self._rows))
-        seen = self._seen[rows]
-        idle = rows[seen <= now_s - self.evict_idle_s]
-        if not len(idle):
+        """Free the least recently seen rows idle for `evict_idle_s` (up to 16 at once, so
+        that a burst of new sensors does not scan the table for each)."""
+        seen, limit = self._seen, now_s - self.evict_idle_s
+        idle = sorted((seen[r], r) for r in self._rows.values() if seen[r] <= limit)[:16]
+        if not idle:
             return
-        idle = idle[np.argsort(self._seen[idle], kind="stable")][:16]
-        gone = set(idle.tolist())
+        gone = {r for _, r in idle}
         for key in [k for k, r in self._rows.items() if r in gone]:
             del self._rows[key]
         self._free.extend(sorted(gone, reverse=True))
         self.evicted += len(gone)
 
-    def _rows_of(self, parsed: Parsed, now_s: float) -> np.ndarray:
+    def _rows_of(self, parsed: Parsed, now_s: float) -> list[int]:
         """Row of each of `parsed.streams` (-1: refused, its records rejected)."""
-        rows = np.empty(len(parsed.streams), dtype=np.int64)
+        rows, seen, known = [], self._seen, self._rows
         allow = self.allow_units
         refused: dict[int, str] = {}
         for i, key in enumerate(parsed.streams):
-            row = self._rows.get(key)
+            row = known.get(key)
             if row is not None:
-                self._seen[row] = now_s  # before any eviction below: never this drain's
+                seen[row] = now_s  # before any eviction below: never one of this drain's
+            elif allow is not None and key[0] not in allow:
+                refused[i] = UNIT_REASON
+                row = -1
             else:
-                if allow is not None and key[0] not in allow:
-                    refused[i] = UNIT_REASON
-                    row = -1
-                else:
-                    row = self._row_for(key, now_s)
-                    if row < 0:
-                        refused[i] = LIMIT_REASON
-                    else:
-                        self._seen[row] = now_s
-            rows[i] = row
+                row = self._row_for(key, now_s)
+                if row < 0:
+                    refused[i] = LIMIT_REASON
+            rows.append(row)
         if refused:
             parsed.refuse_streams(refused)
         return rows
@@ -382,32 +388,43 @@ class TrackerSet:
         if not parsed.streams:
             return 0
         rows_of = self._rows_of(parsed, now_s)
-        # Every accepted record of the drain: (kind tag, index in its column), stream, seq, t.
-        parts_code, parts_seq, parts_t, parts_pos, tags = [], [], [], [], []
+        kinds = self._kind
+        # Every accepted record of the drain: stream, seq, t_us, arrival position.
+        code: list[np.ndarray] = []
+        seq: list[np.ndarray] = []
+        t: list[np.ndarray] = []
+        pos: list[np.ndarray] = []
+        tags: list[tuple[str, int]] = []
         for kind, col in parsed.columns.items():
             if len(col.stream):
-                parts_code.append(col.stream)
-                parts_seq.append(col.samples["seq"])
-                parts_t.append(col.samples["t_us"])
-                parts_pos.append(col.pos)
+                code.append(col.stream)
+                seq.append(col.samples["seq"])
+                t.append(col.samples["t_us"])
+                pos.append(col.pos)
                 tags.append((kind, len(col.stream)))
-                self._kind[rows_of[col.stream]] = _KIND_CODE[kind]
+                kc = _KIND_CODE[kind]
+                for c in set(col.stream.tolist()):
+                    kinds[rows_of[c]] = kc
         if parsed.status:
             st = parsed.status
-            parts_code.append(np.array([r.stream for r in st], dtype=np.int64))
-            parts_seq.append(np.array([r.seq for r in st], dtype=np.int64))
-            parts_t.append(np.array([r.t_us for r in st], dtype=np.int64))
-            parts_pos.append(np.array([r.index for r in st], dtype=np.int64))
+            code.append(np.array([r.stream for r in st], dtype=np.int64))
+            seq.append(np.array([r.seq for r in st], dtype=np.int64))
+            t.append(np.array([r.t_us for r in st], dtype=np.int64))
+            pos.append(np.array([r.index for r in st], dtype=np.int64))
             tags.append(("S", len(st)))
         if not tags:
             return 0
         one = len(tags) == 1
-        row = rows_of[parts_code[0] if one else np.concatenate(parts_code)]
-        seq = (parts_seq[0] if one else np.concatenate(parts_seq)).astype(np.int64)
-        t = (parts_t[0] if one else np.concatenate(parts_t)).astype(np.int64)
-        pos = parts_pos[0] if one else np.concatenate(parts_pos)
-        keep = self._account(row, seq, t, pos)
-        if keep.all():
+        c_all = code[0] if one else np.concatenate(code)
+        s_all = seq[0] if one else np.concatenate(seq)
+        t_all = t[0] if one else np.concatenate(t)
+        p_all = pos[0] if one else np.concatenate(pos)
+        if len(c_all) >= self.vector_from:
+            row = np.asarray(rows_of, dtype=np.int64)[c_all]
+            keep = self._account_vector(row, s_all.astype(np.int64), t_all.astype(np.int64), p_all)
+        else:
+            keep = self._account_small(rows_of, c_all, s_all, t_all, p_all)
+        if keep is None:
             return 0
         removed = int(len(keep) - keep.sum())
         start = 0
@@ -422,9 +439,68 @@ class TrackerSet:
                 parsed.columns[kind] = parsed.columns[kind].select(k)
         return removed
 
-    def _account(self, row: np.ndarray, seq: np.ndarray, t: np.ndarray, pos: np.ndarray):
+    def _account_small(self, rows_of, code, seq, t, pos) -> np.ndarray | None:
+        """`_account_vector` in plain Python, for a few records; None if all are kept."""
+        rows = [rows_of[c] for c in code.tolist()]
+        ss, ts, ps = seq.tolist(), t.tolist(), pos.tolist()
+        groups: dict[int, list[int]] = {}
+        for i, r in enumerate(rows):
+            g = groups.get(r)
+            if g is None:
+                groups[r] = [i]
+            else:
+                g.append(i)
+        st, window = self._store, self.window
+        newest, newest_t, started, counts = st.newest, st.newest_t, st.started, st.counts
+        w_row: list[int] = []
+        w_pos: list[int] = []
+        w_t: list[int] = []
+        keep = None
+        for r, idx in groups.items():
+            if len(idx) > 1:
+                idx.sort(key=ps.__getitem__)  # kinds were concatenated: back to arrival order
+            plain = started[r] and len(idx) <= window
+            if plain:
+                p, t_prev = newest[r], newest_t[r]
+                s_prev = p % SEQ_MOD
+                ps_new = []
+                for i in idx:
+                    d = (ss[i] - s_prev) % SEQ_MOD
+                    dt = ts[i] - t_prev
+                    if not (0 < d < HALF and dt >= 0 and d <= dt // GAP_US_PER_RECORD + GAP_SLACK):
+                        plain = False
+                        break
+                    p += d
+                    ps_new.append(p)
+                    s_prev, t_prev = ss[i], ts[i]
+            if plain:
+                c = counts[r]
+                c[0] += len(idx)
+                c[1] += p - newest[r] - len(idx)
+                newest[r], newest_t[r] = p, t_prev
+                w_row += [r] * len(idx)
+                w_pos += ps_new
+                w_t += [ts[i] for i in idx]
+                continue
+            tr = SeqTracker(window=window, store=st, row=r)
+            k = tr.update(np.array([ss[i] for i in idx]), np.array([ts[i] for i in idx]))
+            if not k.all():
+                if keep is None:
+                    keep = np.ones(len(rows), dtype=bool)
+                keep[np.array(idx)[~k]] = False
+        if w_row:
+            wp = np.array(w_pos, dtype=np.int64)
+            slots = wp % window
+            st.ring_pos[w_row, slots] = wp
+            st.ring_t[w_row, slots] = w_t
+        return keep
+
+    def _account_vector(
+        self, row: np.ndarray, seq: np.ndarray, t: np.ndarray, pos: np.ndarray
+    ) -> np.ndarray | None:
         """Records (N,) with their tracker rows, in any order but with arrival positions `pos`
-        -> keep (N,) bool. Sensors whose every record steps plainly forward go together."""
+        -> keep (N,) bool (None: all kept). Sensors whose every record steps plainly forward
+        are updated together; the others record by record (`SeqTracker`)."""
         n = len(row)
         st = self._store
         order = np.lexsort((pos, row))  # by sensor, then arrival
@@ -433,13 +509,14 @@ class TrackerSet:
         first[0] = True
         np.not_equal(r[1:], r[:-1], out=first[1:])
         starts = np.flatnonzero(first)
-        gr = r[starts]  # the rows of the drain, one per group
+        gr_list = r[starts].tolist()  # the rows of the drain, one per group
+        newest0 = np.array([st.newest[g] for g in gr_list], dtype=np.int64)
         prev_s = np.empty(n, dtype=np.int64)
         prev_s[1:] = s[:-1]
-        prev_s[starts] = st.newest[gr] % SEQ_MOD
+        prev_s[starts] = newest0 % SEQ_MOD
         prev_t = np.empty(n, dtype=np.int64)
         prev_t[1:] = tt[:-1]
-        prev_t[starts] = st.newest_t[gr]
+        prev_t[starts] = [st.newest_t[g] for g in gr_list]
         step = (s - prev_s) % SEQ_MOD
         dt = tt - prev_t
         plain = (step >= 1) & (step < HALF) & (dt >= 0)
@@ -449,48 +526,50 @@ class TrackerSet:
         # A group is plain if the sensor has started and every record is a plain step; more
         # than `window` records would write ring slots twice: those take the scalar path.
         bad = np.add.reduceat(~plain, starts) > 0
-        bad |= ~st.started[gr]
+        bad |= ~np.array([st.started[g] for g in gr_list], dtype=bool)
         bad |= sizes > self.window
-        keep = np.ones(n, dtype=bool)
+        keep = None
         if not bad.all():
             fast = ~np.repeat(bad, sizes)
             cum = np.cumsum(np.where(fast, step, 0))
-            base = cum[starts] - np.where(bad, 0, step[starts])  # cumulated before each group
-            p = st.newest[np.repeat(gr, sizes)] + cum - np.repeat(base, sizes)
-            good = ~bad
-            g_rows, g_last = gr[good], ends[good] - 1
-            total = p[g_last] - st.newest[g_rows]
-            st.counts[g_rows, 0] += sizes[good]
-            st.counts[g_rows, 1] += total - sizes[good]
-            st.newest[g_rows] = p[g_last]
-            st.newest_t[g_rows] = tt[g_last]
+            base = cum[starts] - step[starts]  # cumulated before each group
+            p = np.repeat(newest0 - base, sizes) + cum
+            last_p, last_t = p[ends - 1].tolist(), tt[ends - 1].tolist()
+            for g in np.flatnonzero(~bad).tolist():
+                rr, k = gr_list[g], int(sizes[g])
+                c = st.counts[rr]
+                c[0] += k
+                c[1] += last_p[g] - st.newest[rr] - k
+                st.newest[rr], st.newest_t[rr] = last_p[g], last_t[g]
             fr, fp = r[fast], p[fast]
             slots = fp % self.window
             st.ring_pos[fr, slots] = fp
             st.ring_t[fr, slots] = tt[fast]
         for g in np.flatnonzero(bad).tolist():
             a, b = int(starts[g]), int(ends[g])
-            tr = SeqTracker(window=self.window, store=st, row=int(gr[g]))
-            keep[a:b] = tr.update(s[a:b], tt[a:b])
-        out = np.empty(n, dtype=bool)
-        out[order] = keep
-        return out
+            tr = SeqTracker(window=self.window, store=st, row=gr_list[g])
+            k = tr.update(s[a:b], tt[a:b])
+            if not k.all():
+                if keep is None:
+                    keep = np.ones(n, dtype=bool)
+                keep[order[a:b][~k]] = False
+        return keep
 
     # --- reports --------------------------------------------------------------------------------
     def counts(self, unit: str, sensor: int) -> Counts:
         """The counters of a tracked sensor."""
-        return self.tracker(unit, sensor).counts
+        return self._store.snapshot(self._rows[(unit, sensor)])
 
     def resyncs(self) -> int:
         """Resyncs of the sensors tracked now, in total."""
-        return int(self._store.counts[list(self._rows.values()), 5].sum()) if self._rows else 0
+        return sum(self._store.counts[r][5] for r in self._rows.values())
 
     def counters(self) -> list[SensorCounters]:
         """Current counters of every sensor, sorted by (unit, sensor)."""
         st = self._store
         out = []
         for (unit, sensor), row in sorted(self._rows.items()):
-            received, lost, duplicate, late, reboots, resyncs = st.counts[row].tolist()
+            received, lost, duplicate, late, reboots, resyncs = st.counts[row]
             extra = {"resyncs": resyncs} if _REPORT_RESYNCS else {}
             out.append(
                 SensorCounters(
@@ -502,7 +581,7 @@ class TrackerSet:
                     duplicate=duplicate,
                     late=late,
                     reboots=reboots,
-                    last_t_us=int(st.newest_t[row]),
+                    last_t_us=st.newest_t[row],
                     **extra,
                 )
             )

@@ -320,3 +320,191 @@ def test_settings_layering(tmp_path, monkeypatch) -> None:
     clinic.write_text('site = "clinic-a"\n[ingest]\nport = 70000\n')
     with pytest.raises(ConfigError, match="port"):
         load_settings(IngestSettings, config=clinic)
+
+
+# --- hostile input (issue 11): resync, eviction, allowlists ---------------------------------------
+def test_far_ahead_seq_is_a_resync_not_millions_lost() -> None:
+    # The reproduced attack: a spoofed record with a seq far ahead of the unit's, at a normal
+    # time; then the real unit goes on. Before: lost = 2,038,184 after 600 records.
+    tr = SeqTracker()
+    feed(tr, range(300), np.arange(300) * 8_333 + 1_000_000)
+    feed(tr, [300 + 2_038_000], [1_000_000 + 300 * 8_333])  # 8 ms later, 2 million ahead
+    feed(tr, range(300, 600), np.arange(300, 600) * 8_333 + 1_000_000)
+    c = tr.counts
+    assert c.lost == 0 and c.resyncs == 1 and c.reboots == 1  # back behind the window: a reboot
+    assert c.received == 601 and c.duplicate == 0
+    # A real gap of 2 s at 120 Hz (239 records lost) is still loss, not a resync.
+    tr = SeqTracker()
+    feed(tr, [0, 1, 241], [0, 8_333, 241 * 8_333])
+    assert (tr.counts.lost, tr.counts.resyncs) == (239, 0)
+    # The bound: one record per ms of elapsed time plus a slack of 64.
+    tr = SeqTracker()
+    feed(tr, [0, 10 + 64], [0, 10_000])  # 10 ms: at most 74 steps
+    assert (tr.counts.lost, tr.counts.resyncs) == (73, 0)
+    feed(tr, [74 + 10 + 64 + 1], [20_000])  # one step more than 10 ms allows
+    assert (tr.counts.lost, tr.counts.resyncs, tr.counts.received) == (73, 1, 3)
+
+
+def drains_of(rng: np.random.Generator, n_units: int = 6, n: int = 400) -> list[list[bytes]]:
+    """Datagrams of several units with loss, duplicates, swaps, reboots and far jumps, split
+    into drains of random sizes."""
+    lines: list[tuple[int, str]] = []
+    state = {u: [int(rng.integers(0, SEQ_MOD)), 1_000_000] for u in range(n_units)}
+    for _ in range(n):
+        u = int(rng.integers(0, n_units))
+        seq, t = state[u]
+        r = rng.random()
+        if r < 0.05:
+            seq += int(rng.integers(2, 30))  # loss
+        elif r < 0.07:
+            seq, t = int(rng.integers(0, 100)), int(rng.integers(0, 1000))  # reboot
+        elif r < 0.09:
+            seq += 5_000_000  # far ahead: a resync
+        seq %= SEQ_MOD
+        kind = "S" if rng.random() < 0.05 else "R"
+        vals = "battery=80" if kind == "S" else "0,0,1,0,0,0,20,0,-40"
+        lines.append((u, f"IMC1,u{u},{u % 3},{seq},{t},{kind},{vals}"))
+        if rng.random() < 0.05:
+            lines.append(lines[-1])  # duplicate
+        state[u] = [seq + 1, t + 8_333]
+    for i in range(len(lines) - 1):  # a few swaps: late records
+        if rng.random() < 0.05:
+            lines[i], lines[i + 1] = lines[i + 1], lines[i]
+    dgrams = [ln.encode() for _, ln in lines]
+    out, i = [], 0
+    while i < len(dgrams):
+        k = int(rng.integers(1, 90))
+        out.append(dgrams[i : i + k])
+        i += k
+    return out
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31))
+def test_vector_and_small_paths_agree_with_one_tracker_per_sensor(seed: int) -> None:
+    """TrackerSet's numpy path, its plain-Python path and a SeqTracker fed record by record
+    give the same counters and drop the same duplicates."""
+    rng = np.random.default_rng(seed)
+    drains = drains_of(rng)
+    sets = [TrackerSet(vector_from=1), TrackerSet(vector_from=10**9)]
+    kept: list[list[tuple]] = [[], []]
+    for drain in drains:
+        for ts, out in zip(sets, kept, strict=True):
+            p = parse_datagrams(drain, t_host_ns=[0] * len(drain))
+            ts.apply(p)
+            out += sorted((k, int(s)) for k, a in p.batches.items() for s in a["seq"])
+            out += sorted(("S", r.unit, r.seq) for r in p.status)
+    ref: dict[tuple[str, int], SeqTracker] = {}
+    ref_kept = []
+    for drain in drains:
+        got = []
+        for d in drain:
+            f = d.decode().split(",")
+            tr = ref.setdefault((f[1], int(f[2])), SeqTracker())
+            if tr.update(np.array([int(f[3])]), np.array([int(f[4])]))[0]:
+                got.append(((f[1], int(f[2]), "R"), int(f[3])) if f[5] == "R" else
+                           ("S", f[1], int(f[3])))  # fmt: skip
+        ref_kept += sorted(x for x in got if x[0] != "S") + sorted(x for x in got if x[0] == "S")
+    assert kept[0] == kept[1] == ref_kept
+    want = {k: tr.counts for k, tr in ref.items()}
+    for ts in sets:
+        got = {(u, s): ts.counts(u, s) for u, s in want}
+        assert got == want
+    assert sum(c.resyncs for c in want.values()) > 0  # the case is exercised
+
+
+def test_sensor_table_evicts_idle_sensors() -> None:
+    # Finding 5: made-up unit ids fill the table; a real unit switched on later got
+    # sensor_limit until a restart. Now the idle ones make room.
+    ts = TrackerSet(max_sensors=64, evict_idle_s=10.0)
+    junk = [rec(f"fake{i}", i % 16, 1) for i in range(64)]
+    p = parse_datagrams([ln.encode() for ln in junk], t_host_ns=[0] * 64)
+    ts.apply(p, now_s=100.0)
+    assert len(ts) == 64 and p.accepted == 64
+    real = parse_datagram(rec("imocap-real", 0, 5).encode())
+    ts.apply(real, now_s=105.0)  # the junk is only 5 s idle: still refused
+    assert real.rejected == {"sensor_limit": 1} and ts.evicted == 0
+    p = parse_datagram(rec("fake3", 3, 2).encode())
+    ts.apply(p, now_s=108.0)  # fake3 is seen again: most recently seen now
+    for k in range(3):
+        real = parse_datagram(rec("imocap-real", 0, 6 + k).encode())
+        ts.apply(real, now_s=111.0 + k)
+        assert real.rejected == {} and real.accepted == 1
+    assert ("imocap-real", 0) in ts and ("fake3", 3) in ts
+    assert ts.evicted == 16 and len(ts) == 64 - 16 + 1  # a batch of the oldest idle ones
+    c = ts.counts("imocap-real", 0)
+    assert (c.received, c.lost) == (3, 0)  # starts afresh
+    # A sensor that comes back after eviction is a new sensor: its counters restart.
+    back = parse_datagram(rec("fake0", 0, 9).encode())
+    ts.apply(back, now_s=112.0)
+    assert back.accepted == 1 and ts.counts("fake0", 0).received == 1
+
+
+def test_unit_allowlist_rejects_others_and_counts() -> None:
+    ts = TrackerSet(allow_units=frozenset({"imocap-a"}))
+    lines = [rec("imocap-a", 0, 1), rec("intruder", 0, 1), rec("intruder", 1, 7, "S"),
+             rec("imocap-a", 1, 1), rec("intruder", 0, 2)]  # fmt: skip
+    p = parse_datagram("\n".join(lines).encode())
+    ts.apply(p)
+    assert set(p.batches) == {("imocap-a", 0, "R"), ("imocap-a", 1, "R")} and p.status == []
+    assert p.rejected == {"unit_not_allowed": 3}
+    assert p.examples["unit_not_allowed"][1] == "unit intruder sensor 0"
+    assert len(ts) == 2 and ("intruder", 0) not in ts
+
+
+def test_allowed_units_setting() -> None:
+    import tomllib
+
+    from schemas.config import parse_clinic_config
+    from schemas.errors import ConfigError
+    from services.ingest.sources import allowed_units
+
+    cfg = parse_clinic_config(
+        tomllib.loads(
+            'site = "s"\n[[beds]]\nid = "bed-1"\npatient = "p1"\n'
+            '[[beds.sensors]]\nunit = "imocap-1"\nsensor = 0\nsegment = "right_upper_arm"\n'
+            '[[beds.sensors]]\nunit = "imocap-1"\nsensor = 1\nsegment = "right_forearm"\n'
+        )
+    )
+    assert allowed_units("assigned", clinic=cfg) == {"imocap-1"}
+    assert allowed_units(["a", "b"], clinic=None) == {"a", "b"}
+    assert allowed_units(None, clinic=cfg) is None
+    with pytest.raises(ConfigError, match="clinic file"):
+        allowed_units("assigned", clinic=None)
+
+
+def test_source_filter_and_blocked_datagrams() -> None:
+    from ipaddress import ip_network
+
+    from services.ingest.sources import SourceFilter
+
+    f = SourceFilter([ip_network("10.0.0.0/8"), ip_network("192.168.1.0/24")])
+    assert f.allowed("10.1.2.3") and f.allowed("192.168.1.200")
+    assert not f.allowed("192.168.2.1") and not f.allowed("127.0.0.1")
+    assert not f.allowed("not an address")
+    dgrams = [rec("u", 0, 1).encode(), "\n".join([rec("u", 0, 2), rec("u", 0, 3)]).encode()]
+    p = parse_datagrams(dgrams, t_host_ns=[0, 0], blocked={1})
+    assert p.batches[("u", 0, "R")]["seq"].tolist() == [1]
+    assert p.rejected == {"source_not_allowed": 2} and p.records == 3
+    assert p.examples["source_not_allowed"][0] == 1  # names the datagram (its sender)
+
+
+def test_settings_allowlists(tmp_path) -> None:
+    from schemas.errors import ConfigError
+    from schemas.settings import load_settings
+    from services.ingest.settings import IngestSettings
+
+    clinic = tmp_path / "clinic.toml"
+    clinic.write_text(
+        'site = "c"\n[ingest]\nallow_units = "assigned"\n'
+        'allow_sources = ["10.0.0.0/8", "fd00::/8"]\nevict_idle_s = 5\n'
+    )
+    s = load_settings(IngestSettings, config=clinic)
+    assert s.allow_units == "assigned" and s.evict_idle_s == 5 and s.batch_ms == 2.0
+    assert [str(n) for n in s.allow_sources] == ["10.0.0.0/8", "fd00::/8"]
+    clinic.write_text('site = "c"\n[ingest]\nallow_units = ["imocap-1", "bad unit!"]\n')
+    with pytest.raises(ConfigError, match="allow_units"):
+        load_settings(IngestSettings, config=clinic)
+    clinic.write_text('site = "c"\n[ingest]\nallow_sources = ["10.0.0.300/8"]\n')
+    with pytest.raises(ConfigError, match="allow_sources"):
+        load_settings(IngestSettings, config=clinic)
