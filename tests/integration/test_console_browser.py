@@ -86,15 +86,16 @@ def clinic_console(tmp_path, anchor, zsession):
         url = f"http://127.0.0.1:{port}"
         assert wait_for(lambda: _up(url) or console.poll() is not None, timeout=30)
         assert console.poll() is None, console.communicate()[0]
-        # Still for 14 s (calibration pose), then the paper's protocol.
-        sim = kinestream(clinic.sim_args("--duration", "70", "--static-s", "14"))
+        # Still for 20 s (calibration pose: time to log in and calibrate), then the protocol.
+        sim = kinestream(clinic.sim_args("--duration", "75", "--static-s", "20"))
         procs.append(sim)
         yield clinic, url, sim, anchor
     finally:
-        for p in reversed(procs):
-            if p.poll() is None:
-                stop(p, timeout=20)
+        for name, p in zip(("console", "simulator"), procs, strict=False):
+            text = stop(p, timeout=20) if p.poll() is None else p.communicate()[0]
+            print(f"--- {name} ---\n{text}")
         out = stop(clinic.run, timeout=60) if clinic.run else ""
+        print(f"--- kinestream run ---\n{out}")  # shown when the test fails
         assert clinic.run.returncode == 0, out
 
 
@@ -129,7 +130,11 @@ def test_console_in_a_real_browser(clinic_console) -> None:
                 "patient " + clinic.clinic.bed("bed-2").patient
             )
 
-            # Calibrate bed-1 while the patient holds the calibration pose.
+            # Calibrate bed-1 while the patient holds the calibration pose, once its sensors are
+            # heard (the simulator computes its whole session before it sends).
+            expect(page.locator('a.bed[data-bed="bed-1"]')).to_have_class(
+                re.compile(r"\bok\b"), timeout=30_000
+            )
             page.click('a.bed[data-bed="bed-1"]')
             expect(page.locator("#calibrate")).to_be_enabled()
             page.click("#calibrate")
