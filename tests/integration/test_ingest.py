@@ -31,7 +31,8 @@ SEQ_MOD = 2**32
 class Collector:
     """Every sample of the site, by stream (its per-stream topic), in arrival order."""
 
-    def __init__(self, session) -> None:
+    def __init__(self, session, instance: str = "0") -> None:
+        self.instance = instance  # the ingest heard: its data key and health only
         self.lock = threading.Lock()
         self.batches: dict[str, list[np.ndarray]] = defaultdict(list)
         self.bundles: dict[str, list[int]] = defaultdict(list)  # data key -> streams per bundle
@@ -43,6 +44,8 @@ class Collector:
     def _on(self, sample) -> None:
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
         leaf = key.rsplit("/", 1)[1]
+        if ("/health/" in key or "/data/" in key) and not key.endswith(f"/{self.instance}"):
+            return
         with self.lock:
             if "/health/" in key:
                 self.health.append(from_bytes(IngestHealth, payload))
@@ -71,20 +74,35 @@ class Collector:
 
 
 @pytest.fixture
-def ingest(anchor, zsession):
-    """A running ingest on a free UDP port, and a collector that has heard its health."""
-    port = free_port(socket.SOCK_DGRAM)
-    env = service_env(anchor, KINESTREAM_INGEST_HEALTH_PERIOD_S="0.2")
-    col = Collector(zsession)
-    proc = kinestream(
-        ["ingest", "--host", "127.0.0.1", "--port", str(port), "--site", SITE], env=env
-    )
-    try:
+def start_ingest(anchor, zsession):
+    """Starts ingests (extra KINESTREAM_INGEST_* settings as keyword arguments) on free UDP
+    ports, each with a collector that has heard its health; stops them all at the end."""
+    procs = []
+
+    def start(**settings: str):
+        port = free_port(socket.SOCK_DGRAM)
+        extra = {f"KINESTREAM_INGEST_{k.upper()}": v for k, v in settings.items()}
+        env = service_env(anchor, KINESTREAM_INGEST_HEALTH_PERIOD_S="0.2", **extra)
+        instance = str(len(procs))
+        col = Collector(zsession, instance)
+        proc = kinestream(
+            ["ingest", "--host", "127.0.0.1", "--port", str(port), "--site", SITE,
+             "--instance", instance], env=env,
+        )  # fmt: skip
+        procs.append(proc)
         assert wait_for(lambda: col.last_health() is not None, timeout=30), stop(proc)
-        yield proc, port, col
-    finally:
+        return proc, port, col
+
+    yield start
+    for proc in procs:
         out = stop(proc)
         assert "Traceback" not in out, out
+
+
+@pytest.fixture
+def ingest(start_ingest):
+    """A running ingest on a free UDP port, and a collector that has heard its health."""
+    return start_ingest()
 
 
 def send(port: int, datagrams: list[bytes]) -> tuple[int, int]:
@@ -351,3 +369,88 @@ def test_simulator_into_ingest(ingest, tmp_path: Path) -> None:
             np.testing.assert_array_equal(row["mag"], f[6:])
     status_sent = {(ln.split(",")[1], int(ln.split(",")[3])) for ln in lines if ",S," in ln}
     assert sorted((x.unit, x.seq) for x in col.status) == sorted(status_sent)
+
+
+# --- (4) hostile senders (issue 11): table exhaustion, far-ahead seq, huge t_us, allowlists -------
+VALUES = "0.01,0.02,1.0,0.5,-0.5,0.25,20,-5,40"
+
+
+def good(unit: str, sensor: int, k: int) -> bytes:
+    return f"IMC1,{unit},{sensor},{k},{1_000_000 + k * 8_333},R,{VALUES}".encode()
+
+
+def test_made_up_units_no_longer_lock_real_units_out(start_ingest) -> None:
+    # Finding 5: datagrams with made-up unit ids filled the sensor table and every real unit
+    # switched on afterwards was rejected (sensor_limit) until a restart.
+    proc, port, col = start_ingest(max_sensors="64", evict_idle_s="1")
+    junk = ["\n".join(f"IMC1,fake{u},{s},1,5,R,{VALUES}" for s in range(16)).encode()
+            for u in range(4)]  # fmt: skip
+    send(port, junk)
+    h = health_when(col, lambda h: h.datagrams == 4)
+    assert len(h.sensors) == 64 and h.rejected == {}
+    send(port, [good("imocap-real", 0, 0)])  # at once: the junk is not idle yet
+    h = health_when(col, lambda h: h.datagrams == 5)
+    assert h.rejected == {"sensor_limit": 1}
+    k = 1
+    # Once the junk has been idle for evict_idle_s, the real unit gets in (and stays).
+    while not wait_for(lambda: len(col.samples(keys.unit_imu(SITE, "imocap-real", 0))), 0.2):
+        send(port, [good("imocap-real", 0, k)])
+        k += 1
+        assert k < 100, col.last_health()
+    first = k - 1  # the first record accepted
+    send(port, [good("imocap-real", 0, j) for j in range(k, k + 20)])
+    h = health_when(col, lambda h: h.datagrams == 4 + k + 20)
+    c = sensors_of(h)[("imocap-real", 0)]
+    assert (c.received, c.lost) == (21, 0)
+    got = col.samples(keys.unit_imu(SITE, "imocap-real", 0))["seq"].tolist()
+    assert got == list(range(first, k + 20))
+    assert h.rejected == {"sensor_limit": first}  # only while the junk was fresh
+    assert proc.poll() is None
+
+
+def test_spoofed_far_ahead_seq_does_not_report_millions_lost(ingest) -> None:
+    # Finding 10: a spoofed record with a far-ahead seq set lost to 2,038,184 after 600 records.
+    _, port, col = ingest
+    dgrams = [good("imocap-v", 0, k) for k in range(300)]
+    dgrams.append(
+        f"IMC1,imocap-v,0,{300 + 2_038_000},{1_000_000 + 300 * 8_333},R,{VALUES}".encode()
+    )
+    dgrams += [good("imocap-v", 0, k) for k in range(300, 600)]
+    send(port, dgrams)
+    h = health_when(col, lambda h: h.datagrams == 601)
+    c = sensors_of(h)[("imocap-v", 0)]
+    assert c.lost == 0 and c.received == 601 and c.duplicate == 0
+    got = col.samples(keys.unit_imu(SITE, "imocap-v", 0))["seq"].tolist()
+    assert got == [*range(300), 300 + 2_038_000, *range(300, 600)]  # every good record
+
+
+def test_t_us_beyond_2_53_is_refused_at_the_boundary(ingest) -> None:
+    # Finding 1: t_us near 2^63 (legal on the wire) overflowed fusion's clock arithmetic and
+    # stopped the recorder. Ingest refuses t_us > 2^53 (285 years of uptime) as bad_t_us.
+    _, port, col = ingest
+    dgrams = [good("imocap-t", 0, k) for k in range(20)]
+    dgrams.insert(10, f"IMC1,imocap-t,1,0,9223372036000000000,R,{VALUES}".encode())
+    dgrams.insert(11, f"IMC1,imocap-t,1,1,{2**53 + 1},R,{VALUES}".encode())
+    dgrams.append(f"IMC1,imocap-t,1,2,{2**53},R,{VALUES}".encode())  # the largest accepted
+    send(port, dgrams)
+    h = health_when(col, lambda h: h.datagrams == 23)
+    assert h.rejected == {"bad_t_us": 2}
+    assert col.samples(keys.unit_imu(SITE, "imocap-t", 0))["seq"].tolist() == list(range(20))
+    assert col.samples(keys.unit_imu(SITE, "imocap-t", 1))["t_us"].tolist() == [2**53]
+
+
+def test_unit_allowlist_and_source_networks(start_ingest) -> None:
+    _, port, col = start_ingest(allow_units='["imocap-ok"]')
+    send(port, [good("imocap-ok", 0, 0), good("stranger", 0, 0), good("imocap-ok", 0, 1)])
+    h = health_when(col, lambda h: h.datagrams == 3)
+    assert h.rejected == {"unit_not_allowed": 1} and [s.unit for s in h.sensors] == ["imocap-ok"]
+    assert col.samples(keys.unit_imu(SITE, "imocap-ok", 0))["seq"].tolist() == [0, 1]
+    # Loopback is not in 10.0.0.0/8: everything refused, counted per record.
+    _, port, col = start_ingest(allow_sources='["10.0.0.0/8"]')
+    send(port, [good("imocap-ok", 0, 0), good("imocap-ok", 0, 1) + b"\n" + good("x", 1, 0)])
+    h = health_when(col, lambda h: h.datagrams == 2)
+    assert h.rejected == {"source_not_allowed": 3} and h.sensors == [] and col.count() == 0
+    _, port, col = start_ingest(allow_sources='["10.0.0.0/8", "127.0.0.0/8"]')
+    send(port, [good("imocap-ok", 0, 0)])
+    h = health_when(col, lambda h: h.datagrams == 1)
+    assert h.rejected == {} and col.count() == 1
