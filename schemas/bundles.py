@@ -10,7 +10,7 @@ sensor: at clinic scale that is a few hundred messages a second instead of tens 
     3       1     kind code 16 (bundle)
     4       4     S, stream count, uint32 little-endian
     then S times:
-            4     N, sample count, uint32 little-endian
+            4     N, sample count, uint32 little-endian (at least 1)
             1     the stream's batch kind code (schemas.batches.KINDS)
             1     owner length, bytes (1-64)
             1     name length, bytes (1-64)
@@ -125,7 +125,8 @@ def _ids(raw: bytes, lo: int, hi: int, split: int) -> tuple[str, str]:
 
 def iter_raw(payload: bytes) -> Iterator[RawStream]:
     """The streams of a bundle as records' bytes; raises BatchDecodeError on the first fault
-    (a truncated, oversized or unknown-kind stream: the whole bundle is refused)."""
+    (a truncated, oversized, empty or unknown-kind stream). Receivers take a bundle whole or
+    not at all: `list(iter_raw(...))` before using any stream."""
     raw = bytes(payload)
     size = len(raw)
     if size < HEADER_SIZE:
@@ -147,8 +148,8 @@ def iter_raw(payload: bytes) -> Iterator[RawStream]:
         a = off + 7
         b = a + lo + ln
         end = b + n * kind.dtype.itemsize
-        if end > size or not lo or not ln:
-            raise BatchDecodeError("bundle truncated or a stream without owner/name")
+        if end > size or not lo or not ln or not n:
+            raise BatchDecodeError("bundle truncated, or a stream without owner, name or samples")
         owner, name = _ids(raw, a, b, lo)
         yield RawStream(kind, owner, name, raw[b:end], n)
         off = end

@@ -292,6 +292,7 @@ def _finite_rows(kind: BatchKind, a: np.ndarray) -> np.ndarray | None:
 
 _UNKNOWN = object()  # not in the route cache
 _OTHER = object()  # a sensor of another worker's bed
+_BAD = object()  # a raw stream name that is no sensor number
 _clock_of = attrgetter("clock")  # Route -> its SessionClock, for map() over a pass's routes
 _newest_piece_issued = SessionClock.newest_piece_issued
 
@@ -391,16 +392,19 @@ class FusionEngine:
         """One ingest bundle (`schemas.bundles`: imu, device_quat and device_euler streams of
         units), host receive time `now_ns`.
 
-        A bad bundle is counted in `decode_errors`, never raised (the streams before the fault
-        are kept: each is whole). Streams of another worker's beds are skipped; of no bed,
-        counted as unassigned (by worker 0 only: every worker sees every unit). The records
+        A bad bundle is counted in `decode_errors` and dropped whole, never raised; a raw
+        stream whose name is no sensor number is counted there too. Streams of another worker's
+        beds are skipped; of no bed, counted as unassigned (by worker 0 only: every worker sees
+        every unit). The records
         join the pass block as they are (no array per stream).
         """
         try:
-            for s in iter_raw(payload):
-                self._intake(s, now_ns)
+            streams = list(iter_raw(payload))  # all or nothing, as every receiver has it
         except KinestreamError:
             self.decode_errors += 1
+            return
+        for s in streams:
+            self._intake(s, now_ns)
 
     def _intake(self, s: RawStream, now_ns: int) -> None:
         kind = s.kind
@@ -414,8 +418,10 @@ class FusionEngine:
             if len(self._keys) >= 100_000:  # bounded: names come from the network
                 self._keys.clear()
             self._keys[rk] = r
-        if r is None or r is _OTHER:
-            if r is None and self.settings.worker == 0:
+        if r is None or r is _OTHER or r is _BAD:
+            if r is _BAD:
+                self.decode_errors += 1
+            elif r is None and self.settings.worker == 0:
                 self.unassigned += s.n
                 if len(self.unassigned_units) < 1000:
                     self.unassigned_units.add(s.owner)
@@ -431,9 +437,10 @@ class FusionEngine:
         r.arrival = now_ns
 
     def _route_of(self, unit: str, name: str) -> Route | object | None:
-        """This worker's route of a stream; _OTHER for another worker's bed; None: no bed."""
-        if not name.isdigit():
-            return None
+        """This worker's route of a stream; _OTHER for another worker's bed; None: no bed;
+        _BAD: the name is no sensor number in its one spelling (0-15, no leading zero)."""
+        if not name.isdigit() or str(int(name)) != name:
+            return _BAD
         key = (unit, int(name))
         r = self._routes.get(key)
         if r is None and key in self._claimed:
@@ -552,25 +559,25 @@ class FusionEngine:
         for r, parts in inbox.items():
             st = r.stream
             # Can `push_block` take this sensor's data (kind R, filter running)?
-            if not parts or st is None or st.kind is not IMU or st.filt._f is None:  # type: ignore[union-attr]
+            if not parts or st is None or st.kind is not IMU or not st.filt.running:  # type: ignore[union-attr]
                 continue
             if len(parts) == 1:
                 kind, buf, n = parts[0]
                 if kind is not IMU:
                     continue
                 held = st.buffer
-                if held._held_n:
-                    chunks.append(held._held)
+                if held.pending:
+                    chunks.append(held.held_records)
                 chunks.append(buf)
             else:
                 if any(p[0] is not IMU for p in parts):
                     continue
                 held = st.buffer
-                if held._held_n:
-                    chunks.append(held._held)
+                if held.pending:
+                    chunks.append(held.held_records)
                 chunks.extend(p[1] for p in parts)
                 n = sum(p[2] for p in parts)
-            n_held.append(held._held_n)
+            n_held.append(held.pending)
             n_new.append(n)
             next_seq.append(held.next_seq)
             in_block.append(r)

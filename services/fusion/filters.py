@@ -258,7 +258,13 @@ class ReorderBuffer:
 
     @property
     def pending(self) -> int:
+        """Samples held."""
         return self._held_n
+
+    @property
+    def held_records(self) -> Any:
+        """The held samples as they are kept: an array, or their IMU records' buffer."""
+        return self._held
 
 
 @dataclass
@@ -424,6 +430,11 @@ class ImuFilter:
         self._last_t: int | None = None
         self._period_us = 0.0
         self._flag_next = FLAG_RESYNC
+
+    @property
+    def running(self) -> bool:
+        """The period is known and the filter runs (samples go straight to VQF)."""
+        return self._f is not None
 
     def reset(self) -> None:
         """Unit reboot: forget the filter and the period (re-measured from the new stream)."""

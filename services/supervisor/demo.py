@@ -19,9 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas import bundles, keys
+from schemas import batches, bundles, keys
 from schemas.cliargs import stop_on_signals
 from schemas.config import load_clinic_config
+from schemas.errors import KinestreamError
 from schemas.joints import split_joint_id
 from schemas.messages import Analytics, SessionCommand, from_bytes
 from schemas.transport import ZenohSettings, open_session
@@ -61,14 +62,20 @@ class Progress:
         self.health: set[str] = set()
 
     def on_sample(self, sample) -> None:
-        key = str(sample.key_expr)
+        try:
+            self._on_sample(str(sample.key_expr), sample.payload.to_bytes())
+        except (KinestreamError, ValueError) as err:  # what the demo cannot show, it skips
+            log.debug("demo progress: %s", err)
+
+    def _on_sample(self, key: str, payload: bytes) -> None:
         parts = keys.parse(key)
-        payload = sample.payload.to_bytes()
         with self.lock:
             if parts["scope"] == "health":
                 self.health.add(parts["service"])
             elif parts["scope"] == "data" and parts["stage"] == "joint":
                 for s in bundles.decode(payload):
+                    if s.kind is not batches.JOINT:
+                        continue
                     side, joint = split_joint_id(s.name)
                     last = np.degrees(s.samples["angles"][-1])
                     # Batch angles are in the joint's motion order.

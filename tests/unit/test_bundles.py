@@ -216,3 +216,12 @@ def test_data_keys() -> None:
     )
     with pytest.raises(ValueError, match="raw stream kind"):
         keys.raw_stream_topic("s", SEGMENT.name, "u1", 0)
+
+
+def test_a_stream_without_samples_is_refused() -> None:
+    import struct
+
+    # The writer never writes one; anyone else on the bus could: N = 0 is not a stream.
+    empty = b"KS\x01\x10" + struct.pack("<I", 1) + struct.pack("<IBBB", 0, IMU.code, 2, 1) + b"u10"
+    with pytest.raises(BatchDecodeError, match="without owner, name or samples"):
+        list(iter_raw(empty))

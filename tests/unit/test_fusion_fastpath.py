@@ -317,29 +317,26 @@ def test_bundle_input_errors_are_counted_not_raised() -> None:
     eng.handle_bundle(one(IMU, "zz", 0, x), now_ns=0)
     assert eng.samples_in == 3 and eng.unassigned == 3 and eng.decode_errors == 4
     assert eng.unassigned_units == {"zz"}
-    # A fault part-way: the whole streams before it are kept, the bundle counts one error.
+    # A fault part-way: the bundle is refused whole (as the recorder and kinematics refuse
+    # it: what fusion processes is what gets recorded), one error.
     tail = bundle([(IMU, "ua", 1, x), (IMU, "ua", 0, x)])
     eng.handle_bundle(tail[:-5], now_ns=0)
-    assert eng.samples_in == 6 and eng.decode_errors == 5
+    assert eng.samples_in == 3 and eng.decode_errors == 5
     eng.handle_bundle(good + b"\0", now_ns=0)  # a byte after the last stream
-    assert eng.samples_in == 9 and eng.decode_errors == 6
+    assert eng.samples_in == 3 and eng.decode_errors == 6
     # A wrong-kind stream among good ones is counted and the others still go in.
     eng.handle_bundle(
         bundle([(ORIENTATION, "ua", 0, ORIENTATION.empty(1)), (IMU, "ua", 0, x)]), now_ns=0
     )
-    assert eng.samples_in == 12 and eng.decode_errors == 7
+    assert eng.samples_in == 6 and eng.decode_errors == 7
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bugs-from-tests.md: a raw stream named 'x' (no sensor number) is counted as an "
-    "unassigned sample of its unit, not as a decode error",
-)
 def test_a_raw_stream_without_a_sensor_number_is_a_decode_error() -> None:
     cfg = parse_clinic_config({"site": SITE, "beds": [bed(1, "ua", "right")]})
     eng = FusionEngine(cfg, FusionSettings(site=SITE))
     eng.handle_bundle(one(IMU, "ua", "x", IMU.empty(3)), now_ns=0)
-    assert eng.decode_errors == 1 and eng.unassigned == 0 and not eng.unassigned_units
+    eng.handle_bundle(one(IMU, "ua", "01", IMU.empty(3)), now_ns=0)  # one spelling per sensor
+    assert eng.decode_errors == 2 and eng.unassigned == 0 and not eng.unassigned_units
 
 
 def test_clock_scalar_observation_equals_the_array_path() -> None:
