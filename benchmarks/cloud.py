@@ -188,6 +188,15 @@ def write_session(
 
 
 # --- an emulated WAN link ----------------------------------------------------------------------
+def no_shm_config(directory: str | Path) -> Path:
+    """A Zenoh JSON5 file turning shared memory off: Zenoh moves payloads over 3 kB through
+    /dev/shm when both ends of a link run on one machine (network namespaces included), which
+    would carry the files around an emulated WAN link; separate hosts have no such path."""
+    p = Path(directory) / "no-shm.json5"
+    p.write_text("{transport: {shared_memory: {enabled: false}}}\n")
+    return p
+
+
 class Link:
     """A TCP proxy on loopback between two routers that a test or benchmark controls: `cut()`
     drops every connection and refuses new ones until `restore()`; `rate_bytes_s` caps each
@@ -449,9 +458,18 @@ def main(argv: list[str] | None = None) -> int:
         copy_s = time.perf_counter() - t
 
         cloud_port = free_port()
+        no_shm = no_shm_config(work)  # the routers' link is the WAN: no shared memory across it
         procs.append(
             _proc(
-                ["router", "--mode", "router", "--listen", f"tcp/127.0.0.1:{cloud_port}"],
+                [
+                    "router",
+                    "--mode",
+                    "router",
+                    "--listen",
+                    f"tcp/127.0.0.1:{cloud_port}",
+                    "--zenoh-config",
+                    str(no_shm),
+                ],
                 logs / "cloud-router.log",
             )
         )
@@ -469,6 +487,8 @@ def main(argv: list[str] | None = None) -> int:
                         f"tcp/127.0.0.1:{port}",
                         "--connect",
                         link.endpoint,
+                        "--zenoh-config",
+                        str(no_shm),
                     ],
                     logs / f"{site}-router.log",
                 )

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.cloud import Link, write_session
+from benchmarks.cloud import Link, no_shm_config, write_session
 from services.catalogue.db import Catalogue
 from services.catalogue.query import parse_time_ns
 from tests.conftest import cli, free_port, kinestream, stop, wait_for
@@ -82,9 +82,11 @@ def test_two_clinics_a_cut_link_and_a_cloud_restart(tmp_path):
     logs.mkdir()
     hosts: list[Host] = []
     links: dict[str, Link] = {}
+    no_shm = no_shm_config(tmp_path)
 
     def router(name: str, port: int, connect: list[str]) -> Host:
         args = ["router", "--mode", "router", "--listen", f"tcp/127.0.0.1:{port}"]
+        args += ["--zenoh-config", str(no_shm)]  # the routers' link is the WAN: the proxy
         for c in connect:
             args += ["--connect", c]
         h = Host(logs / f"{name}.log", args)

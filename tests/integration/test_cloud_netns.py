@@ -1,0 +1,167 @@
+"""The archive between real separate hosts: the cloud and two clinics each in its own network
+namespace, every clinic's router linked to the cloud's router by its own veth pair (the WAN,
+shaped to 100 kB/s with tbf: this kernel has no netem). Each host runs what a deployment runs,
+with the same command lines: its router on port 7447 and its service as a client of it.
+Clinic-a's WAN link is taken down in the middle of a transfer and brought up again."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from benchmarks.cloud import no_shm_config, write_session
+from services.catalogue.db import Catalogue
+from services.catalogue.query import parse_time_ns
+from tests.conftest import ROOT, wait_for
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
+SITES = ("clinic-a", "clinic-b")
+T0 = parse_time_ns("2026-12-01T08:00")
+
+
+def _ip(*args: str) -> None:
+    subprocess.run(["ip", *args], check=True, capture_output=True, text=True, timeout=30)
+
+
+@pytest.fixture
+def hosts():
+    """{name: namespace} for cloud, clinic-a, clinic-b; clinic i reaches the cloud at
+    10.237.i.1 over veth pair i (its own end 10.237.i.2)."""
+    if shutil.which("ip") is None or shutil.which("tc") is None:
+        pytest.skip("iproute2 (ip, tc) is needed for network namespaces")
+    tag = f"ks{os.getpid() % 100000}"
+    ns = {h: f"{tag}-{h}" for h in ("cloud", *SITES)}
+    made: list[str] = []
+    try:
+        for n in ns.values():
+            try:
+                _ip("netns", "add", n)
+            except subprocess.CalledProcessError as err:
+                pytest.skip(f"cannot create a network namespace (root needed): {err.stderr}")
+            made.append(n)
+            _ip("-n", n, "link", "set", "lo", "up")
+        for i, site in enumerate(SITES, 1):
+            c, s = f"{tag}c{i}", f"{tag}s{i}"
+            _ip("link", "add", c, "type", "veth", "peer", "name", s)
+            _ip("link", "set", c, "netns", ns["cloud"])
+            _ip("link", "set", s, "netns", ns[site])
+            _ip("-n", ns["cloud"], "addr", "add", f"10.237.{i}.1/24", "dev", c)
+            _ip("-n", ns[site], "addr", "add", f"10.237.{i}.2/24", "dev", s)
+            _ip("-n", ns["cloud"], "link", "set", c, "up")
+            _ip("-n", ns[site], "link", "set", s, "up")
+            for n, dev in ((ns["cloud"], c), (ns[site], s)):  # a slow WAN, both ways
+                subprocess.run(
+                    ["ip", "netns", "exec", n, "tc", "qdisc", "add", "dev", dev, "root", "tbf",
+                     "rate", "800kbit", "burst", "16kb", "latency", "400ms"],
+                    check=True, capture_output=True, timeout=30,
+                )  # fmt: skip
+        yield {**ns, "tag": tag}
+    finally:
+        for n in made:
+            subprocess.run(["ip", "netns", "del", n], capture_output=True, timeout=30)
+
+
+class Proc:
+    def __init__(self, ns: str, log: Path, args: list[str]):
+        self.log_path = log
+        with open(log, "a") as f:
+            self.proc = subprocess.Popen(
+                ["ip", "netns", "exec", ns, sys.executable, "-m", "services.cli", *args],
+                cwd=ROOT, stdout=f, stderr=subprocess.STDOUT,
+                env=dict(os.environ, PYTHONUNBUFFERED="1"),
+            )  # fmt: skip
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+
+def test_clinics_and_cloud_on_separate_hosts_with_a_link_down(hosts, tmp_path):
+    data = {s: tmp_path / s for s in SITES}
+    files = [
+        write_session(data[site], site=site, bed=f"bed-{b}", patient=f"p-{b}",
+                      start_ns=T0 + (i * 3 + b) * 3600 * 10**9, seconds=40, seed=i * 10 + b)
+        for i, site in enumerate(SITES) for b in (1, 2, 3)
+    ]  # fmt: skip
+    archive = tmp_path / "archive"
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    procs: list[Proc] = []
+    # Zenoh moves payloads over 3 kB through shared memory when both ends are on one machine,
+    # namespaces or not (/dev/shm is shared): separate hosts have none.
+    shm = ["--zenoh-config", str(no_shm_config(tmp_path))]
+    zen = ["--mode", "client", "--connect", "tcp/127.0.0.1:7447", *shm]
+    try:
+        cloud_router = Proc(hosts["cloud"], logs / "cloud-router.log",
+                            ["router", "--listen", "tcp/0.0.0.0:7447", *shm])  # fmt: skip
+        procs.append(cloud_router)
+        for i, site in enumerate(SITES, 1):
+            procs.append(Proc(hosts[site], logs / f"{site}-router.log", [
+                "router", "--listen", "tcp/127.0.0.1:7447", "--connect", f"tcp/10.237.{i}.1:7447",
+                *shm,
+            ]))  # fmt: skip
+        for p in procs:
+            assert wait_for(lambda p=p: "listening on" in p.log(), timeout=30), p.log()
+        for site in SITES:
+            procs.append(Proc(hosts[site], logs / f"{site}-archive.log", [
+                "archive", "--site", site, "--data-dir", str(data[site]), *zen,
+                "--scan-every", "0.5", "--offer-every", "2",
+            ]))  # fmt: skip
+        cloud = Proc(hosts["cloud"], logs / "cloud.log", [
+            "cloud", "--archive", str(archive), *zen, "--poll-every", "0.5",
+            "--chunk-bytes", "8192", "--query-timeout", "3",
+        ])  # fmt: skip
+        procs.append(cloud)
+
+        part_dir = archive / ".partial" / "clinic-a"
+        assert wait_for(
+            lambda: any(p.stat().st_size > 0 for p in part_dir.glob("*/*.part")), timeout=90
+        ), cloud.log()
+        _ip("-n", hosts["cloud"], "link", "set", f"{hosts['tag']}c1", "down")  # the WAN drops
+        b_files = [f for f in files if f.parent.parent.name == "clinic-b"]
+        a_files = [f for f in files if f.parent.parent.name == "clinic-a"]
+        assert wait_for(
+            lambda: all(Path(f"{f}.archived").exists() for f in b_files), timeout=120
+        ), cloud.log()
+        assert not all(Path(f"{f}.archived").exists() for f in a_files)
+        # down for longer than a chunk may take: the cloud gives that transfer up (the part stays)
+        assert wait_for(lambda: "not yet: clinic-a" in cloud.log(), timeout=60), cloud.log()
+        _ip("-n", hosts["cloud"], "link", "set", f"{hosts['tag']}c1", "up")
+        assert wait_for(
+            lambda: all(Path(f"{f}.archived").exists() for f in a_files), timeout=150
+        ), cloud.log()
+    finally:
+        for p in reversed(procs):
+            if p.proc.poll() is None:
+                p.proc.send_signal(signal.SIGINT)
+        for p in reversed(procs):
+            try:
+                p.proc.wait(timeout=40)
+            except subprocess.TimeoutExpired:
+                p.proc.kill()
+
+    # the bytes crossed clinic-b's own WAN link (its end's egress), not some shortcut
+    stats = subprocess.run(
+        ["ip", "netns", "exec", hosts["clinic-b"], "tc", "-s", "qdisc", "show", "dev",
+         f"{hosts['tag']}s2"],
+        check=True, capture_output=True, text=True, timeout=30,
+    ).stdout  # fmt: skip
+    sent = int(stats.split("Sent ", 1)[1].split(" bytes", 1)[0])
+    b_bytes = sum(f.stat().st_size for f in files if f.parent.parent.name == "clinic-b")
+    assert sent > b_bytes, stats
+    assert "resuming at" in cloud.log(), cloud.log()
+    with Catalogue(f"sqlite:///{archive / 'catalogue.sqlite'}") as cat:
+        stored = {s.row.session_id: s for s in cat.query()}
+    assert sorted(stored) == sorted(f.stem for f in files)
+    for f in files:
+        s = stored[f.stem]
+        assert (archive / s.archive_path).read_bytes() == f.read_bytes()
+        sha = hashlib.sha256(f.read_bytes()).hexdigest()
+        assert s.row.sha256 == sha == json.loads(Path(f"{f}.archived").read_text())["sha256"]
