@@ -14,6 +14,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared"
+# Every `kinestream run` a test starts runs its clinic console on a free port, not on 8080
+# (tests run side by side).
+os.environ.setdefault("KINESTREAM_CONSOLE_PORT", "0")
 
 
 def rerun_cli() -> str | None:

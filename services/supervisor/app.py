@@ -28,6 +28,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         p.add_argument(
             f"--{stage}-workers", type=int, default=None, help=f"{stage} processes (over --workers)"
         )
+    p.add_argument("--console-port", type=int, help="the clinic console's port (default 8080)")
+    p.add_argument("--no-console", action="store_true", help="do not run the clinic console")
 
 
 def workers_of(args: argparse.Namespace) -> Workers:
@@ -64,6 +66,8 @@ def run(args: argparse.Namespace) -> int:
         data=Path(args.data),
         zenoh=zenoh_settings(args),
         workers=workers_of(args),
+        console=not args.no_console,
+        console_port=args.console_port,
         log_level=args.log_level,
     )
     stop = stop_on_signals(grace_s=STOP_GRACE_S)

@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import faulthandler
 import logging
+import os
+import secrets
 import socket
 import subprocess
 import sys
@@ -45,10 +47,12 @@ def _free_port(kind: int) -> int:
         return s.getsockname()[1]
 
 
-def _kinestream(*args: str, check: bool = True, quiet: bool = False) -> subprocess.CompletedProcess:
+def _kinestream(
+    *args: str, check: bool = True, quiet: bool = False, env: dict[str, str] | None = None
+) -> subprocess.CompletedProcess:
     out = subprocess.PIPE if quiet else None
     return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args], check=check, stdout=out, text=True
+        [sys.executable, "-m", "services.cli", *args], check=check, stdout=out, text=True, env=env
     )
 
 
@@ -120,10 +124,17 @@ def run(args: argparse.Namespace) -> int:
     clinic = load_clinic_config(cfg)
 
     print(f"[2/5] starting ingest, fusion, kinematics and recorder (Zenoh peers via {anchor})")
+    # The clinic console on a free loopback port, with a one-time password for this demo.
+    console_port, password = _free_port(socket.SOCK_STREAM), secrets.token_urlsafe(12)
+    _kinestream(
+        "console", "--data", str(out / "data"), "--add-user", "demo", "--role", "admin",
+        quiet=True, env={**os.environ, "KINESTREAM_CONSOLE_PASSWORD": password},
+    )  # fmt: skip
     pipeline = Pipeline(
         config=cfg,
         data=out / "data",
         zenoh=ZenohSettings(connect=[anchor]),
+        console_port=console_port,
         host_anchor=True,
         log_level=args.log_level,  # the services' INFO lines would drown the progress
     )
@@ -138,6 +149,11 @@ def run(args: argparse.Namespace) -> int:
             pipeline.poll()
             time.sleep(0.1)
         print(f"      services up: {', '.join(sorted(progress.health))}", flush=True)
+        print(
+            f"      clinic console: http://127.0.0.1:{console_port}/ (user demo, password "
+            f"{password})",
+            flush=True,
+        )
 
         print("[3/5] two patients do the paper's Table 4 protocol (static pose, 5 + 5 flexions,")
         print("      5 pronation-supination cycles); live angles:", flush=True)

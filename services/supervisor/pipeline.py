@@ -13,7 +13,9 @@ from services.supervisor.children import Child, stop_stage
 
 log = logging.getLogger("kinestream.run")
 # (service, s): the order and backstop timeouts of `Pipeline.stop`.
-STOP_STAGES = (("ingest", 8.0), ("fusion", 8.0), ("kinematics", 8.0), ("recorder", 25.0))
+STOP_STAGES = (
+    ("console", 5.0), ("ingest", 8.0), ("fusion", 8.0), ("kinematics", 8.0), ("recorder", 25.0),
+)  # fmt: skip
 # What a supervisor allows itself to stop, all stages included.
 STOP_GRACE_S = sum(t + 2.0 for _, t in STOP_STAGES) + 5.0
 
@@ -53,7 +55,7 @@ class Pipeline:
 
     config: clinic TOML; data: recording directory; zenoh: how the children reach each other
     (default: this process hosts the anchor peer on tcp/127.0.0.1:7447); workers: processes per
-    stage.
+    stage; console: also run the clinic console (`kinestream console`, on `console_port`).
     """
 
     def __init__(
@@ -63,6 +65,8 @@ class Pipeline:
         data: Path,
         zenoh: ZenohSettings,
         workers: Workers = Workers(),
+        console: bool = True,
+        console_port: int | None = None,
         host_anchor: bool | None = None,
         log_level: str = "INFO",
     ) -> None:
@@ -102,6 +106,9 @@ class Pipeline:
         )
         add("kinematics", workers.kinematics, cfg, {})
         add("recorder", workers.recorder, [*cfg, "--data-dir", str(self.data)], {})
+        if console:  # the clinic console's port: its own setting unless given here
+            port = [] if console_port is None else ["--port", str(console_port)]
+            add("console", 1, [*cfg, "--data", str(self.data), *port], {})
 
     def start(self) -> None:
         if self.host_anchor:
