@@ -103,7 +103,9 @@ class Engine:
         self._open.discard(bed)
         self._dirty.discard(bed)
         self.beds_evicted += 1
-        log.warning("bed %s forgotten: the bed table is full (max_beds)", bed)
+        # Once at warning level (a flood would fill the log), then at debug.
+        level = logging.WARNING if self.beds_evicted == 1 else logging.DEBUG
+        log.log(level, "bed %s forgotten: the bed table is full (max_beds; counted)", bed)
 
     # --- inputs ----------------------------------------------------------------------------
     def on_segments(self, payload: bytes, *, now_ns: int) -> None:

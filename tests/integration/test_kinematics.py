@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from schemas import keys
 from schemas.batches import FLAG_CALIBRATED, JOINT, SEGMENT
+from schemas.errors import MessageDecodeError
 from schemas.messages import (
     Analytics,
     Calibration,
@@ -64,8 +65,12 @@ class Collector:
             self.analytics.append(from_bytes(Analytics, s.payload.to_bytes()))
 
     def _calibration(self, s) -> None:
+        try:  # the hostile-input test puts garbage on these keys too
+            cal = from_bytes(Calibration, s.payload.to_bytes())
+        except MessageDecodeError:
+            return
         with self.lock:
-            self.calibrations.append(from_bytes(Calibration, s.payload.to_bytes()))
+            self.calibrations.append(cal)
 
     def _health(self, s) -> None:
         with self.lock:
@@ -222,3 +227,78 @@ def test_functional_calibration_is_published(service, zsession) -> None:
     static = np.rad2deg(joint_angles("elbow", "left", *(quats[seg] for seg in s.segments)))
     static_rms = np.sqrt(np.mean((static[:, 1] - s.angles["left_forearm_pronation_deg"]) ** 2))
     assert rms < 0.2 and static_rms > 1.0
+
+
+def test_any_payload_on_any_key_leaves_the_good_data_exact(service, zsession) -> None:
+    """Random bytes, truncated bundles, other kinds, unknown segments on the segment data key;
+    JSON garbage and bed ids outside the key grammar on the calibration and command keys, all
+    interleaved with a session's good bundles: the process lives on, counts each refusal by
+    reason, and the joint angles equal a clean run's (the same bundles through the engine in
+    this process) bit for bit."""
+    from schemas.batches import IMU
+    from services.kinematics.engine import Engine
+    from services.kinematics.settings import KinematicsSettings
+
+    proc, col = service("--no-functional", "--max-wait-ms", "5000", "--analytics-period-s", "600")
+    s = simulate_session(arm="right", seed=5, misalign_deg=0.0, duration_s=20.0)
+    t_ns = T0_NS + (s.t_s * 1e9).astype(np.int64)
+    feeds = {seg: segment_batches(t_ns, s.segment_quat[seg]) for seg in s.segments}
+    good = [
+        bundle([(SEGMENT, BED, seg, feeds[seg][k]) for seg in s.segments])
+        for k in range(len(feeds[s.segments[0]]))
+    ]
+    rng = np.random.default_rng(11)
+    x = feeds[s.segments[0]][0]
+    seg_junk = [
+        rng.bytes(64),
+        b"",
+        good[0][:-3],
+        good[0] + b"!",
+        bundle([(IMU, BED, "right_forearm", IMU.empty(2))]),
+        bundle([(SEGMENT, BED, "tail", x)]),
+        b"KS\x01\x10\xff\xff\xff\x7f",
+    ]
+    ctl_junk = [b"{", b"\xff\x00", b"[]", b'{"action":"start"', b'{"method":"static","ok":1}']
+    forged = ["a.b", "x" * 70, "..x", "b%20"]  # Zenoh carries them, the key grammar does not
+    seg_pub = zsession.declare_publisher(keys.data(SITE, "segment", "0"))
+    for k, payload in enumerate(good):
+        seg_pub.put(seg_junk[k % len(seg_junk)])
+        j = ctl_junk[k % len(ctl_junk)]
+        zsession.put(keys.bed_calibration(SITE, BED), j)
+        zsession.put(keys.session_command(SITE, BED), j)
+        bad = forged[k % len(forged)]
+        zsession.put(
+            f"kinestream/{SITE}/bed/{bad}/command", SessionCommand(action="start").to_bytes()
+        )
+        zsession.put(f"kinestream/{SITE}/bed/{bad}/calibration", b'{"method":"static"}')
+        seg_pub.put(payload)
+        if k % 20 == 0:
+            time.sleep(0.005)
+    assert wait_for(lambda: len(col.joint("right_elbow")) >= s.n, timeout=20)
+    zsession.put(keys.session_command(SITE, BED), SessionCommand(action="stop").to_bytes())
+    # The clean run: the same good bundles alone through the engine.
+    eng = Engine(KinematicsSettings(site=SITE, functional=False, max_wait_ms=5000))
+    parts = []
+    for payload in good:
+        eng.on_segments(payload, now_ns=0)
+        parts += [st for _, p in eng.process(now_ns=0) for st in per_stream(
+            keys.data(SITE, "joint", "0"), p)]  # fmt: skip
+    clean = np.concatenate([x for _, x in parts])
+    assert len(clean) == s.n
+    assert col.joint("right_elbow").tobytes() == clean.tobytes()
+
+    n = len(good)
+
+    def counted() -> bool:
+        h = col.health[-1] if col.health else None
+        return h is not None and h.angles_out == s.n and sum(h.rejected.values()) >= 5 * n
+
+    assert wait_for(counted, timeout=10), (n, col.health[-1])
+    r = col.health[-1].rejected
+    times = [len(range(i, n, len(seg_junk))) for i in range(len(seg_junk))]  # each junk's puts
+    assert r["bundle"] == sum(times) - times[4] - times[5]
+    assert r["kind"] == times[4] and r["segment"] == times[5]
+    assert r["key"] == 2 * n  # every forged bed id, command and calibration
+    assert r["calibration"] == n and r["command"] == n  # each junk message, counted once
+    assert "error" not in r  # nothing reached a handler it could break
+    assert proc.poll() is None

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -329,3 +331,273 @@ def test_engine_drops_segment_samples_that_are_no_rotation() -> None:
     # What is left equals the clean session's angles at the same times.
     same = np.isin(clean["t_ns"], poisoned["t_ns"])
     np.testing.assert_allclose(poisoned["angles"][:, :2], clean["angles"][same, :2], atol=1e-9)
+
+
+# --- the engine: any split of the input, hostile input, bounded tables, clocks -------------------
+def _arm_beds(n_beds: int, seconds: float, *, two_units: bool = False) -> dict:
+    """Per bed (upper arm, forearm) SEGMENT arrays at 120 Hz of a simulated session, each bed
+    its own seed; `two_units`: the upper arm on another unit, its times 3 ms later."""
+    from schemas.batches import SEGMENT
+    from services.simulator.core import simulate_session
+
+    beds = {}
+    for b in range(n_beds):
+        s = simulate_session(arm="right", seed=b, rate_hz=120.0, noise=0.0, duration_s=seconds)
+        t = 1_700_000_000_000_000_000 + (s.t_s * 1e9).astype(np.int64) + b * 1_000
+        pair = []
+        for seg in s.segments:
+            x = SEGMENT.empty(s.n)
+            shift = 3_000_000 if two_units and seg == s.segments[0] else 0
+            x["t_ns"], x["quat"] = t + shift, s.segment_quat[seg]
+            pair.append((seg, x))
+        beds[f"bed-{b}"] = pair
+    return beds
+
+
+def _run_engine(bundles_in: list[bytes], *, eng=None, settings=None) -> dict:
+    """Feed bundles (process after each, as an idle service does), flush; joint samples per
+    (bed, joint), concatenated."""
+    from schemas import bundles
+    from services.kinematics.engine import Engine
+    from services.kinematics.settings import KinematicsSettings
+
+    eng = eng or Engine(settings or KinematicsSettings(site="s", functional=False))
+    out = []
+    for k, payload in enumerate(bundles_in):
+        eng.on_segments(payload, now_ns=k)
+        out += eng.process(now_ns=k)
+    for bed in list(eng.beds):
+        out += eng._summary(bed, now_ns=len(bundles_in) + 1)
+    got: dict = {}
+    for key, p in out:
+        if "/data/joint/" in key:
+            for st in bundles.decode(p):
+                got.setdefault((st.owner, st.name), []).append(st.samples)
+    return {k: np.concatenate(v) for k, v in got.items()}
+
+
+def _split(beds: dict, cuts: list[int]) -> list[bytes]:
+    """One bundle per stretch between `cuts` (sample indices), every bed's segments in it."""
+    from schemas.batches import SEGMENT
+    from tests.bundles_support import bundle
+
+    n = len(next(iter(beds.values()))[0][1])
+    edges = [0, *[c for c in cuts if 0 < c < n], n]
+    return [
+        bundle([(SEGMENT, bed, seg, x[a:b]) for bed, pair in beds.items() for seg, x in pair])
+        for a, b in itertools.pairwise(edges)
+    ]
+
+
+@pytest.mark.parametrize("two_units", [False, True])
+def test_any_split_of_the_segment_bundles_gives_the_same_joint_angles(two_units: bool) -> None:
+    """Per sample, all at once, or cut anywhere: the same joint samples, bit for bit (the
+    shared-timestamp path and the general one agree, beds computed together or apart)."""
+    beds = _arm_beds(4, 8.0, two_units=two_units)
+    n = len(beds["bed-0"][0][1])
+    rng = np.random.default_rng(7)
+    runs = {
+        "per sample": _split(beds, list(range(1, n))),
+        "all at once": _split(beds, []),
+        "random": _split(beds, sorted(rng.choice(n, 200, replace=False).tolist())),
+    }
+    # And each bed on its own, one sample per bundle, beds interleaved as fusion passes do.
+    from schemas.batches import SEGMENT
+    from tests.bundles_support import bundle
+
+    runs["one bed per bundle"] = [
+        bundle([(SEGMENT, bed, seg, x[k : k + 1]) for seg, x in beds[bed]])
+        for k in range(n)
+        for bed in beds
+    ]
+    got = {name: _run_engine(b) for name, b in runs.items()}
+    ref = got.pop("all at once")
+    assert sorted(ref) == [(f"bed-{b}", "right_elbow") for b in range(4)]
+    for (bed, _), x in ref.items():
+        assert len(x) == n  # every forearm sample (the last waits for the flush when offset)
+        np.testing.assert_array_equal(x["t_ns"], beds[bed][1][1]["t_ns"])
+    for name, other in got.items():
+        assert sorted(other) == sorted(ref), name
+        for k in ref:
+            assert other[k].tobytes() == ref[k].tobytes(), (name, k)
+
+
+def test_hostile_segment_bundles_are_counted_and_the_good_data_comes_out_bit_for_bit() -> None:
+    from schemas import bundles as B
+    from schemas.batches import IMU, SEGMENT
+    from schemas.messages import KinematicsHealth, from_bytes
+    from services.kinematics.engine import Engine
+    from services.kinematics.settings import KinematicsSettings
+    from tests.bundles_support import bundle
+
+    beds = _arm_beds(2, 4.0)
+    good = _split(beds, list(range(0, 480, 6)))
+    clean = _run_engine(good)
+    rng = np.random.default_rng(3)
+    x = beds["bed-0"][0][1][:3]
+    hostile = [
+        b"",
+        b"KS",
+        rng.bytes(200),
+        good[3][:-5],  # truncated
+        good[3] + b"\x00",  # trailing bytes
+        bundle([(IMU, "bed-0", "right_forearm", IMU.empty(3))]),  # another kind
+        bundle([(SEGMENT, "bed-0", "left_tail", x), (SEGMENT, "bed-0", "x" * 64, x)]),
+        B.BundleWriter().finish()[:4] + (2**31).to_bytes(4, "little"),  # claims 2^31 streams
+    ]
+    mixed = []
+    for k, p in enumerate(good):
+        mixed += [hostile[k % len(hostile)], p]
+    eng = Engine(KinematicsSettings(site="s", functional=False))
+    got = _run_engine(mixed, eng=eng)
+    assert sorted(got) == sorted(clean)
+    for k in clean:
+        assert got[k].tobytes() == clean[k].tobytes()
+    (h,) = [from_bytes(KinematicsHealth, p) for k, p in eng.tick(now_ns=10**12) if "health" in k]
+    per = len(good) // len(hostile)  # each hostile payload went in this often (at least)
+    assert h.rejected["bundle"] >= 6 * per and h.rejected["kind"] >= per
+    assert h.rejected["segment"] >= 2 * per  # unknown segment names: counted, ignored
+    assert set(eng.beds) == {"bed-0", "bed-1"}
+    assert eng.beds["bed-0"].segments == {"right_upper_arm", "right_forearm"}
+
+
+def test_control_messages_outside_the_grammar_or_garbage_are_counted() -> None:
+    """A bed id Zenoh carries but the key grammar refuses (`a.b`, 70 characters), JSON garbage
+    or the wrong message: counted by reason, nothing created, nothing raised later."""
+    from schemas import keys
+    from schemas.messages import KinematicsHealth, SessionCommand, from_bytes
+    from services.kinematics.engine import Engine
+    from services.kinematics.settings import KinematicsSettings
+
+    eng = Engine(KinematicsSettings(site="s", analytics_period_s=0.001))
+    stop = SessionCommand(action="stop").to_bytes()
+    for bed in ("a.b", "..", "x" * 70, "a b"):
+        eng.on_command(f"kinestream/s/bed/{bed}/command", stop, now_ns=1)
+        eng.on_calibration(f"kinestream/s/bed/{bed}/calibration", b'{"method":"static"}')
+    eng.on_command("kinestream/s/bed", stop, now_ns=1)  # too short to hold a bed
+    eng.on_command(keys.session_command("s", "b1"), b'{"action":"start"', now_ns=1)
+    eng.on_command(keys.session_command("s", "b1"), b'{"action":"explode"}', now_ns=1)
+    eng.on_calibration(keys.bed_calibration("s", "b1"), b"\xff\xfe")
+    eng.on_calibration(keys.bed_calibration("s", "b1"), stop)  # a command, not a calibration
+    assert eng.beds == {}
+    out = eng.tick(now_ns=2)
+    (h,) = [from_bytes(KinematicsHealth, p) for k, p in out if "health" in k]
+    assert h.rejected == {"key": 9, "command": 2, "calibration": 2}
+    assert h.decode_errors == 13 and h.beds == 0
+
+
+def test_bed_table_is_bounded_and_the_longest_idle_bed_goes_first() -> None:
+    """Made-up bed ids fill the table at most to max_beds; a real bed fed all along keeps its
+    place and its angles come out exactly as without the flood."""
+    from schemas.batches import SEGMENT
+    from schemas.messages import KinematicsHealth, from_bytes
+    from services.kinematics.engine import Engine
+    from services.kinematics.settings import KinematicsSettings
+    from tests.bundles_support import bundle
+
+    beds = _arm_beds(1, 4.0)
+    good = _split(beds, list(range(0, 480, 4)))
+    settings = KinematicsSettings(site="s", functional=False, max_beds=8)
+    clean = _run_engine(good, settings=settings)
+    x = beds["bed-0"][0][1][:2]
+    mixed = []
+    for k, p in enumerate(good):
+        forged = [(SEGMENT, f"forged-{k}-{i}", "right_forearm", x) for i in range(5)]
+        mixed += [bundle(forged), p]
+    eng = Engine(settings)
+    got = _run_engine(mixed, eng=eng)
+    assert got[("bed-0", "right_elbow")].tobytes() == clean[("bed-0", "right_elbow")].tobytes()
+    assert len(eng.beds) <= 8 and len(eng._open) <= 8 and len(eng._dirty) <= 8
+    (h,) = [from_bytes(KinematicsHealth, p) for k, p in eng.tick(now_ns=10**12) if "health" in k]
+    assert h.beds == len(eng.beds) and h.beds_evicted == 5 * len(good) + 1 - 8
+    # The evicted beds' counters stay in the totals: every forged sample and the real ones.
+    n = len(beds["bed-0"][0][1])
+    assert h.segments_in == 5 * len(good) * 2 + 2 * n and h.angles_out == n
+
+
+def test_idle_sessions_are_timed_by_the_monotonic_clock(monkeypatch) -> None:
+    """The loop times idleness with its monotonic clock (injected here): the wall clock
+    stepping an hour ahead (NTP) ends no session; 10 s of monotonic silence does."""
+    import queue
+    import time
+
+    from schemas import keys
+    from schemas.messages import Analytics, KinematicsHealth, from_bytes
+    from services.kinematics.engine import Engine
+    from services.kinematics.service import Loop
+    from services.kinematics.settings import KinematicsSettings
+
+    beds = _arm_beds(1, 3.0)
+    mono = [5 * 10**9]
+    wall = [1_700_000_000 * 10**9]
+    monkeypatch.setattr(time, "time_ns", lambda: wall[0])
+    settings = KinematicsSettings(site="s", analytics_period_s=600, idle_summary_s=10)
+    eng = Engine(settings, wall_ns=lambda: wall[0])
+    out: list = []
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    loop = Loop(eng, inbox, out.extend, mono_ns=lambda: mono[0])
+    for p in _split(beds, list(range(0, 360, 12))):
+        inbox.put(("segment", keys.data("s", "segment", "0"), p))
+        loop.step(timeout_s=0)
+        mono[0] += 10**8
+    summaries = lambda: [k for k, _ in out if k == keys.bed_analytics("s", "bed-0")]  # noqa: E731
+    joints = [p for k, p in out if k == keys.data("s", "joint", "0")]
+    assert joints and len(summaries()) == 1  # the first live analytics
+    for _ in range(20):  # the wall clock jumps an hour ahead, then on; 2 s monotonic pass
+        wall[0] += 3600 * 10**9
+        mono[0] += 10**8
+        loop.step(timeout_s=0)
+    assert len(summaries()) == 1 and "bed-0" in eng._open
+    mono[0] += 9 * 10**9  # now idle for more than 10 s of the monotonic clock
+    loop.step(timeout_s=0)
+    assert len(summaries()) == 2 and "bed-0" not in eng._open
+    last = [from_bytes(Analytics, p) for k, p in out if k == keys.bed_analytics("s", "bed-0")]
+    assert last[-1].t_ns == int(beds["bed-0"][1][1]["t_ns"][-1])  # data time, as before
+    health = [from_bytes(KinematicsHealth, p) for k, p in out if "/health/" in k]
+    assert health[-1].t_ns == wall[0]  # the report's stamp alone is wall-clock time
+
+
+def test_a_failing_handler_is_counted_and_the_loop_goes_on(monkeypatch) -> None:
+    """Whatever a handler raises on some payload, the loop counts it (`rejected["error"]`)
+    and the data before and after comes out as in a clean run."""
+    import queue
+
+    from schemas import keys
+    from schemas.messages import KinematicsHealth, from_bytes
+    from services.kinematics.engine import Engine
+    from services.kinematics.service import Loop
+    from services.kinematics.settings import KinematicsSettings
+
+    beds = _arm_beds(1, 2.0)
+    good = _split(beds, list(range(0, 240, 6)))
+    clean = _run_engine(good)
+    settings = KinematicsSettings(site="s", functional=False)
+    eng = Engine(settings)
+    real = eng.on_segments
+
+    def fragile(payload: bytes, *, now_ns: int) -> None:
+        if payload == b"boom":
+            raise RuntimeError("a bug some payload finds")
+        real(payload, now_ns=now_ns)
+
+    monkeypatch.setattr(eng, "on_segments", fragile)
+    out: list = []
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    now = [0]
+    loop = Loop(eng, inbox, out.extend, mono_ns=lambda: now[0])
+    for p in good:
+        for payload in (b"boom", p):
+            inbox.put(("segment", keys.data("s", "segment", "0"), payload))
+        inbox.put(("command", keys.session_command("s", "bed-0"), b"{"))
+        for _ in range(3):
+            loop.step(timeout_s=0)
+        now[0] += 10**6
+    out += eng._summary("bed-0", now_ns=now[0])
+    from schemas import bundles
+
+    joint = np.concatenate(
+        [s.samples for k, p in out if "/data/joint/" in k for s in bundles.decode(p)]
+    )
+    assert joint.tobytes() == clean[("bed-0", "right_elbow")].tobytes()
+    (h,) = [from_bytes(KinematicsHealth, p) for k, p in eng.tick(now_ns=10**12) if "health" in k]
+    assert h.rejected == {"error": len(good), "command": len(good)}
