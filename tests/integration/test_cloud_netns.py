@@ -165,3 +165,108 @@ def test_clinics_and_cloud_on_separate_hosts_with_a_link_down(hosts, tmp_path):
         assert (archive / s.archive_path).read_bytes() == f.read_bytes()
         sha = hashlib.sha256(f.read_bytes()).hexdigest()
         assert s.row.sha256 == sha == json.loads(Path(f"{f}.archived").read_text())["sha256"]
+
+
+# --- the live mirror: what a clinic's router lets through to the cloud, and how often -------------
+PUBLISH = """
+import json, sys, time
+import zenoh
+from schemas import keys
+from schemas.transport import ZenohSettings, open_session
+site, hz, seconds = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
+s = open_session(ZenohSettings(mode="client", connect=["tcp/127.0.0.1:7447"], listen=[]))
+joint = s.declare_publisher(keys.data(site, "joint", "0"))
+raw = s.declare_publisher(keys.data(site, "raw", "0"))
+local = []
+sub = s.declare_subscriber(keys.data_any(site, "joint"), lambda x: local.append(1))
+deadline = time.monotonic() + 60
+while not joint.matching_status.matching and time.monotonic() < deadline:
+    time.sleep(0.05)  # until the cloud's subscription has crossed the WAN
+time.sleep(0.5)
+n = int(hz * seconds)
+t0 = time.monotonic()
+for i in range(n):
+    joint.put(b"J" * 400)
+    raw.put(b"R" * 400)
+    if i % int(hz) == 0:
+        s.put(keys.bed_analytics(site, "bed-1"), json.dumps({"i": i}).encode())
+    time.sleep(max(0.0, t0 + (i + 1) / hz - time.monotonic()))
+time.sleep(1.0)
+print(json.dumps({"published": n, "analytics": (n + int(hz) - 1) // int(hz), "local": len(local)}))
+s.close()
+"""
+
+LISTEN = """
+import json, sys, time, collections
+from schemas.transport import ZenohSettings, open_session
+s = open_session(ZenohSettings(mode="client", connect=["tcp/127.0.0.1:7447"], listen=[]))
+got = collections.Counter()
+subs = [s.declare_subscriber(k, lambda x: got.update([str(x.key_expr)]))
+        for k in ("kinestream/*/data/joint/*", "kinestream/*/bed/*/analytics")]
+print("ready", flush=True)
+sys.stdin.readline()
+print(json.dumps(dict(got)), flush=True)
+s.close()
+"""
+
+
+def test_live_mirror_is_downsampled_on_the_wan_only(hosts, tmp_path):
+    """Each clinic's router downsamples joint bundles to 5 Hz on its WAN interface only (Zenoh's
+    downsampling interceptor): the cloud sees both sites' joint angles at 5 Hz and every
+    analytics message; the clinic's own subscribers keep the full 50 Hz."""
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    shm = ["--zenoh-config", str(no_shm_config(tmp_path))]
+    procs: list[Proc] = []
+    listener = None
+    try:
+        procs.append(Proc(hosts["cloud"], logs / "cloud-router.log",
+                          ["router", "--listen", "tcp/0.0.0.0:7447", *shm]))  # fmt: skip
+        for i, site in enumerate(SITES, 1):
+            cfg = tmp_path / f"{site}-router.json5"
+            cfg.write_text(json.dumps({
+                "transport": {"shared_memory": {"enabled": False}},
+                "downsampling": [{
+                    "id": "wan", "interfaces": [f"{hosts['tag']}s{i}"], "flows": ["egress"],
+                    "messages": ["put"],
+                    "rules": [{"key_expr": "kinestream/*/data/joint/*", "freq": 5.0}],
+                }],
+            }))  # fmt: skip
+            procs.append(Proc(hosts[site], logs / f"{site}-router.log", [
+                "router", "--listen", "tcp/127.0.0.1:7447", "--connect", f"tcp/10.237.{i}.1:7447",
+                "--zenoh-config", str(cfg),
+            ]))  # fmt: skip
+        for p in procs:
+            assert wait_for(lambda p=p: "listening on" in p.log(), timeout=30), p.log()
+        listener = subprocess.Popen(
+            ["ip", "netns", "exec", hosts["cloud"], sys.executable, "-c", LISTEN], cwd=ROOT,
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        assert listener.stdout.readline().strip() == "ready"
+        pubs = [
+            subprocess.Popen(
+                ["ip", "netns", "exec", hosts[site], sys.executable, "-c", PUBLISH,
+                 site, "50", "4"],
+                cwd=ROOT, stdout=subprocess.PIPE, text=True,
+            )
+            for site in SITES
+        ]  # fmt: skip
+        sent = [json.loads(p.communicate(timeout=120)[0].strip().splitlines()[-1]) for p in pubs]
+        out, _ = listener.communicate("done\n", timeout=60)
+        got = json.loads(out.strip().splitlines()[-1])
+    finally:
+        if listener is not None and listener.poll() is None:
+            listener.kill()
+        for p in reversed(procs):
+            if p.proc.poll() is None:
+                p.proc.send_signal(signal.SIGINT)
+        for p in reversed(procs):
+            try:
+                p.proc.wait(timeout=40)
+            except subprocess.TimeoutExpired:
+                p.proc.kill()
+    for site, s in zip(SITES, sent, strict=True):
+        assert s["published"] == 200 and s["local"] == 200  # the clinic keeps the full rate
+        mirrored = got.get(f"kinestream/{site}/data/joint/0", 0)
+        assert 10 <= mirrored <= 5 * 4 + 3, (site, mirrored)  # 5 Hz for 4 s, not 50 Hz
+        assert got.get(f"kinestream/{site}/bed/bed-1/analytics", 0) == s["analytics"] == 4
