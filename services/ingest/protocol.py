@@ -191,6 +191,11 @@ class Parsed:
             if n == 1 or (code[0] == code).all():
                 yield (*self.streams[int(code[0])], kind, col.samples.tobytes(), n)
                 continue
+            if (code[1:] > code[:-1]).all():  # one record per stream (a small drain): as is
+                raw, streams = col.samples.tobytes(), self.streams
+                for i, c in enumerate(code.tolist()):
+                    yield (*streams[c], kind, raw[i * size : (i + 1) * size], 1)
+                continue
             order = np.argsort(code, kind="stable")
             sc = code[order]
             cut = np.flatnonzero(sc[1:] != sc[:-1]) + 1

@@ -234,6 +234,17 @@ def test_bundle_groups_streams_and_splits() -> None:
         ("imu", "v", "1", [9]),
     ]
     np.testing.assert_array_equal(out[0].samples, p.batches[("u", 0, "R")][:4])
+    # One record per stream (a small drain's usual shape): the same streams, in arrival order.
+    lines = [rec(u, s, 7) for u in ("a", "b") for s in (0, 1)] + [rec("c", 0, 1, "Q")]
+    p = parse_datagram("\n".join(lines).encode())
+    out = decode(bundle(p).finish())
+    assert [(s.kind.name, s.owner, s.name) for s in out] == [
+        ("imu", "a", "0"), ("imu", "a", "1"), ("imu", "b", "0"), ("imu", "b", "1"),
+        ("device_quat", "c", "0"),
+    ]  # fmt: skip
+    for s in out:
+        key = (s.owner, int(s.name), "Q" if s.kind.name == "device_quat" else "R")
+        np.testing.assert_array_equal(s.samples, p.batches[key])
     assert len(bundle(parse_datagram(b"junk"))) == 0
     with pytest.raises(ValueError):
         bundle(p, max_batch=0)
