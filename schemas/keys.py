@@ -179,10 +179,13 @@ def site_all(site: str) -> str:
 def parse(key: str) -> dict[str, str]:
     """Split a concrete key into its parts, e.g. {'site':..., 'unit':..., 'sensor':..., 'leaf':...}.
 
-    Raises ValueError for a key outside the kinestream key space.
+    Raises ValueError for a key outside the kinestream key space, or with a chunk that is no
+    identifier of the grammar (`ID_PATTERN`).
     """
     parts = key.split("/")
-    if len(parts) < 3 or parts[0] != ROOT:
+    if len(parts) < 3 or parts[0] != ROOT or not all(map(_ID_RE.fullmatch, parts[1:])):
+        # Every chunk of a key is an identifier of the grammar: checked here, once, for every
+        # receiver (Zenoh carries chunks such as `a.b` or `..` that no service must act on).
         raise ValueError(f"not a kinestream key: {key!r}")
     out = {"site": parts[1], "scope": parts[2]}
     rest = parts[3:]

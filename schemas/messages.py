@@ -13,7 +13,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from schemas.config import ClinicConfig
 from schemas.errors import MessageDecodeError
+from schemas.keys import ID_PATTERN
 
+# An identifier that becomes a key chunk or a file name (schemas.keys' grammar).
+Id = Annotated[str, Field(pattern=f"^{ID_PATTERN}$")]
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]  # w, x, y, z
 Mat3 = tuple[Vec3, Vec3, Vec3]
@@ -201,7 +204,7 @@ HEALTH_MESSAGES: dict[str, type[Message]] = {
 # --- sessions ----------------------------------------------------------------------------------
 class SessionCommand(Message):
     action: Literal["start", "stop"]
-    session_id: str | None = None
+    session_id: Id | None = None  # the recording's file name: nothing else gets in
 
 
 class SessionEvent(Message):

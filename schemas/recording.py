@@ -116,6 +116,7 @@ def session_path(data_dir: str | Path, *, site: str, bed: str, session_id: str) 
     """`<data>/<site>/<bed>/<session-id>.mcap` (ids checked as key chunks)."""
     keys.check_id(site, what="site")
     keys.check_id(bed, what="bed")
+    keys.check_id(session_id, what="session id")
     return Path(data_dir) / site / bed / f"{session_id}.mcap"
 
 

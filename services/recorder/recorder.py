@@ -62,12 +62,20 @@ from schemas.recording import (
     viewer_segment_topic,
 )
 from services.recorder import viewer_channels as vc
-from services.recorder.sessions import ALL_ACTIVE, BedRouter, Close, Open, SessionManager
+from services.recorder.sessions import (
+    ALL_ACTIVE,
+    BedRouter,
+    Close,
+    Open,
+    SessionManager,
+    new_session_id,
+)
 from services.recorder.settings import RecorderSettings
 from services.recorder.writer import SessionWriteError, SessionWriter
 
 log = logging.getLogger("kinestream.recorder")
 _I64 = struct.Struct("<q")
+_T_MAX = 1 << 63  # MCAP times are unsigned 64-bit; ours are int64 ns
 _MAX_ROUTES = 100_000  # topics remembered (keys and stream names come from the network)
 # The topic each stream of a bundle is recorded under, per stage (schemas.keys.data).
 _TOPICS: dict[str, Callable[[str, bundles.Stream], str]] = {
@@ -299,6 +307,8 @@ class Recorder:
         self.viewer_shed = 0  # samples left off the viewer channels (rate, or load)
         self.shed_viewer = False  # set by the edge while it is behind
         self.queue_dropped = 0  # the edge's count of messages its full queue refused
+        self.bad_times = 0  # batches whose sample times no recording can hold (logged at receipt)
+        self.refused_sessions = 0  # sessions not opened: max_sessions open already
         rate = settings.viewer_rate_hz
         self._viewer_period_ns = int(1e9 / rate) if rate else 0
         self.errors: list[str] = []
@@ -399,6 +409,9 @@ class Recorder:
             off = r.time_offset
             t0 = _I64.unpack_from(records, off)[0]
             t1 = _I64.unpack_from(records, (n - 1) * r.itemsize + off)[0] if n > 1 else t0
+            if t0 < 0 or t1 < 0:  # not a time MCAP can hold (from another publisher)
+                self.bad_times += 1
+                t0 = t1 = recv_ns
         else:
             t0 = t1 = recv_ns
         for bed in r.beds:
@@ -423,7 +436,7 @@ class Recorder:
                 self.decode_errors += 1
                 log.warning("recording %s without schema: %s", key, err)
         t = getattr(msg, "t_ns", None) or getattr(msg, "t_host_ns", None)
-        log_time = int(t) if isinstance(t, int) and t > 0 else recv_ns
+        log_time = int(t) if isinstance(t, int) and 0 < t < _T_MAX else recv_ns
         beds = tuple(self.manager.active_beds()) if r.beds == (ALL_ACTIVE,) else r.beds
         now = self._mono()
         for bed in beds:
@@ -688,6 +701,18 @@ class Recorder:
     def _open(self, a: Open) -> None:
         st = self.settings
         path = session_path(st.data_dir, site=self.site, bed=a.bed, session_id=a.session_id)
+        if path.exists():  # a start naming a recorded session (or forged): never lose that file
+            sid = new_session_id()
+            log.warning("bed %s: session %s is recorded already; recording as %s",
+                        a.bed, a.session_id, sid)  # fmt: skip
+            a = Open(a.bed, sid, a.trigger)
+            path = session_path(st.data_dir, site=self.site, bed=a.bed, session_id=sid)
+        if len(self.sessions) >= st.max_sessions:  # bounded: one open file per session
+            self.refused_sessions += 1
+            if self.refused_sessions <= 10 or self.refused_sessions % 1000 == 0:
+                log.error("bed %s: not recorded, %d sessions open already (max_sessions)",
+                          a.bed, len(self.sessions))  # fmt: skip
+            return
         start_ns = self._wall_ns()
         if self._trigger_ns is not None:
             start_ns = min(start_ns, self._trigger_ns)

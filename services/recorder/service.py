@@ -154,6 +154,7 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
         )
         print(f"recorder ready: site {settings.site} -> {settings.data_dir}", flush=True)
         last_tick = last_health = 0.0
+        failures = 0  # messages whose handling raised (a bug: logged, counted, skipped)
         health_key = keys.health(settings.site, "recorder", settings.instance)
         while not stop.is_set():
             n = min(len(queue), _DRAIN)  # bounded, so chunks still close on time under load
@@ -161,7 +162,13 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
             rec.shed_viewer = len(queue) > settings.shed_viewer_above
             rec.queue_dropped = dropped[0]
             for _ in range(n):
-                _dispatch(rec, *queue.popleft())
+                item = queue.popleft()
+                try:
+                    _dispatch(rec, *item)
+                except Exception:  # no payload on any key may stop the recording
+                    failures += 1
+                    if failures <= 10 or failures % 1000 == 0:
+                        log.exception("message on %s not recorded (%d so far)", item[0], failures)
             if not pending.empty():
                 cfg = None
                 while not pending.empty():  # the newest wins
@@ -169,7 +176,10 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
                 rec.set_config(cfg)
             now = time.monotonic()
             if now - last_tick >= _TICK_S:
-                rec.tick()
+                try:
+                    rec.tick()
+                except Exception:  # a bug in one session's flush must not stop the others
+                    log.exception("recorder tick failed; continuing")
                 last_tick = now
             if now - last_health >= _HEALTH_S:
                 last_health = now
@@ -181,7 +191,11 @@ def main(conf, settings: RecorderSettings, *, stop: threading.Event | None = Non
         # queued is written; what still arrives is not (the drain must end, data flowing or not).
         closing.set()
         while queue:
-            _dispatch(rec, *queue.popleft())
+            item = queue.popleft()
+            try:
+                _dispatch(rec, *item)
+            except Exception:
+                log.exception("message on %s not recorded", item[0])
         rec.close("shutdown")
         sub.undeclare()
     for path, n, reason in rec.closed_files:

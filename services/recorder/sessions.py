@@ -72,6 +72,7 @@ class BedRouter:
         self.config = config
         self._sensor: dict[tuple[str, str], str] = {}
         self._unit: dict[str, list[str]] = {}
+        self._beds = {b.id for b in config.beds} if config is not None else set()
         for bed in config.beds if config is not None else ():
             for s in bed.sensors:
                 self._sensor[(s.unit, str(s.sensor))] = bed.id
@@ -100,7 +101,11 @@ class BedRouter:
             return ()
         scope = parts["scope"]
         if scope == "bed":
-            return (parts["bed"],) if self._wanted(parts["bed"]) else ()
+            bed = parts["bed"]
+            # With a clinic file, only its beds: a bed id anyone can put on the bus must not
+            # open a file (and a file descriptor) of its own.
+            known = self.config is None or bed in self._beds
+            return (bed,) if known and self._wanted(bed) else ()
         if scope == "unit":
             if "sensor" in parts:
                 bed = self._sensor.get((parts["unit"], parts["sensor"]))

@@ -41,6 +41,8 @@ class RecorderSettings(ShardedSettings):
     # Messages waiting to be written at most (more are lost, counted: a problem in status),
     # and the backlog above which the viewer channels are not derived (counted as shed).
     max_queue: Annotated[int, Field(ge=100)] = 50_000
+    # Bed sessions open at once at most (each holds a file); more are refused, counted.
+    max_sessions: Annotated[int, Field(ge=1, le=100_000)] = 512
     shed_viewer_above: Annotated[int, Field(ge=1)] = 500
     # At most this many samples a second per viewer channel (0: every sample): derived data,
     # so it is what gives way first under load; the lossless channels keep every sample.

@@ -5,6 +5,9 @@ from __future__ import annotations
 import itertools
 import re
 
+import pytest
+from pydantic import ValidationError
+
 from schemas import keys
 from schemas.config import parse_clinic_config
 from schemas.messages import SessionCommand
@@ -101,9 +104,13 @@ def test_start_command_with_id_and_restart():
         Close("bed-1", "visit-7", "restart"),
         Open("bed-1", "s1", "command"),
     ]
-    # an id that cannot be a file name is replaced
-    acts = m.on_command("bed-1", SessionCommand(action="start", session_id="a/../b"), 3.0)
+    # an id that cannot be a file name is replaced (a command carrying one does not even
+    # decode: schemas.messages.Id; built past validation here, as a caller in-process could)
+    forged = SessionCommand.model_construct(action="start", session_id="a/../b")
+    acts = m.on_command("bed-1", forged, 3.0)
     assert acts[-1] == Open("bed-1", "s2", "command")
+    with pytest.raises(ValidationError):
+        SessionCommand(action="start", session_id="a/../b")
 
 
 def test_start_command_releases_a_held_bed():
@@ -165,7 +172,12 @@ def test_router_maps_units_and_beds():
     # a unit's status goes to every bed that uses one of its sensors
     assert r.beds_for(keys.unit_status("clinic-a", "u1")) == ("bed-1", "bed-2")
     assert r.beds_for(keys.bed_joint("clinic-a", "bed-2", "left_elbow")) == ("bed-2",)
-    assert r.beds_for(keys.bed_segment("clinic-a", "bed-9", "thorax")) == ("bed-9",)
+    # a bed the clinic file does not have: nothing (anyone can put a bed id on the bus) ...
+    assert r.beds_for(keys.bed_segment("clinic-a", "bed-9", "thorax")) == ()
+    assert r.beds_for("kinestream/clinic-a/bed/a.b/command") == ()  # ... nor a bad one
+    # without a clinic file every well-formed bed id is recorded
+    anyone = BedRouter(site="clinic-a", config=None)
+    assert anyone.beds_for(keys.bed_segment("clinic-a", "bed-9", "thorax")) == ("bed-9",)
     assert r.beds_for(keys.health("clinic-a", "ingest", "0")) == (ALL_ACTIVE,)
     assert r.beds_for(keys.unit_imu("clinic-b", "u1", 0)) == ()  # another site
     assert r.beds_for(keys.assignment("clinic-a")) == ()
