@@ -391,6 +391,25 @@ def query_benchmark(*, rows: int, repeat: int, work: Path) -> dict[str, float]:
     out: dict[str, float] = {}
     for name, kw in cases.items():
         out[name], out[f"{name} rows"] = timed(kw)
+    # The whole command, process start included, against `kinestream --help` (the same start).
+    import subprocess
+    import sys
+
+    from benchmarks._local import ROOT
+
+    def wall(*a: str) -> float:
+        ts = []
+        for _ in range(5):
+            t = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "services.cli", *a], cwd=ROOT, check=True,
+                           capture_output=True, timeout=120)  # fmt: skip
+            ts.append(time.perf_counter() - t)
+        return min(ts)
+
+    since = time.strftime("%Y-%m-%d", time.gmtime(mid / 1e9))
+    out["command"] = wall("sessions", "--catalogue", url, "--site", "clinic-07", "--since", since,
+                          "--format", "csv")  # fmt: skip
+    out["command baseline"] = wall("sessions", "--help")
     with cat.engine.begin() as conn:  # the baseline: the same queries, no index
         for ix in ("ix_sessions_start", "ix_sessions_site_start", "ix_sessions_patient_start"):
             conn.execute(sa.text(f"DROP INDEX {ix}"))
@@ -592,6 +611,9 @@ def main(argv: list[str] | None = None) -> int:
         f"catalogue: {total} rows, expected {expected}: "
         + ("nothing lost, no duplicate" if total == expected else "MISMATCH")
     )
+    print(f"kinestream sessions --site --since --format csv over {args.rows} sessions: "
+          f"{q['command'] * 1e3:.0f} ms for the whole process (kinestream sessions --help: "
+          f"{q['command baseline'] * 1e3:.0f} ms; best of 5)")  # fmt: skip
     print(f"queries over {args.rows} sessions (SQLite, median of 7, with motions):")
     for name in ("site + one week", "patient (all time)", "one day, every site",
                  "newest 1000 (default listing)"):  # fmt: skip
