@@ -94,7 +94,7 @@ def test_run_restarts_a_killed_fusion_and_sigint_leaves_no_process(tmp_path) -> 
         clinic.wait_ready(health)
         kids = children_of(run.pid)
         names = sorted(c.split("services.cli ")[1].split()[0] for c in kids.values())
-        assert names == ["fusion", "ingest", "kinematics", "recorder"]
+        assert names == ["console", "fusion", "ingest", "kinematics", "recorder"]
 
         sim = subprocess.Popen(
             [sys.executable, "-m", "services.cli", *clinic.sim_args("--duration", "20")],
@@ -126,7 +126,7 @@ def test_run_restarts_a_killed_fusion_and_sigint_leaves_no_process(tmp_path) -> 
         # The restarted fusion kept the session's calibration (no new still pose needed).
         assert all(segments.calibrated_after(t_kill + 0.1)[:20])
         new = children_of(run.pid)
-        assert fusion not in new and len(new) == 4
+        assert fusion not in new and len(new) == 5
         sim.wait(timeout=60)
 
         everyone = set(children_of(run.pid))
