@@ -29,6 +29,11 @@ VERSION = 1
 _HEADER = struct.Struct("<2sBBI")
 HEADER_SIZE = _HEADER.size  # 8
 
+# The unit-clock and host-time range every stage can compute in (int64 ns: t_us * 1000 must
+# not overflow): 2^53 µs is 285 years of uptime; host times are ns since the Unix epoch.
+T_US_MAX = 1 << 53
+T_HOST_NS_MAX = 1 << 62  # the year 2116
+
 # Orientation/segment flag bits.
 FLAG_REST = 1  # the filter detected rest
 FLAG_MAG_DIST = 2  # magnetic disturbance detected (heading held on gyro)

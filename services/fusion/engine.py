@@ -36,6 +36,8 @@ from schemas.batches import (
     IMU,
     ORIENTATION,
     SEGMENT,
+    T_HOST_NS_MAX,
+    T_US_MAX,
     BatchKind,
     decode,
     encode_split,
@@ -280,14 +282,22 @@ _VALUES = {k: _values_block(k) for k in (IMU, DEVICE_QUAT, DEVICE_EULER)}
 
 
 def _finite_rows(kind: BatchKind, a: np.ndarray) -> np.ndarray | None:
-    """Mask of the records whose values are all finite; None if all are (the usual case)."""
+    """Mask of the records whose values are all finite and whose times are in range
+    (`schemas.batches.T_US_MAX`, `T_HOST_NS_MAX`); None if all are (the usual case)."""
     offset, k = _VALUES[kind]
     if not a.flags.c_contiguous:
         a = np.ascontiguousarray(a)
     v = np.ndarray((len(a), k), dtype="<f8", buffer=a, offset=offset, strides=(a.itemsize, 8))
-    if np.isfinite(v).all():
+    t, h = a["t_us"], a["t_host_ns"]
+    times_ok = bool(
+        (t >= 0).all() and (t < T_US_MAX).all() and (h > 0).all() and (h < T_HOST_NS_MAX).all()
+    )
+    if times_ok and np.isfinite(v).all():
         return None
-    return np.isfinite(v).all(axis=1)
+    ok = np.isfinite(v).all(axis=1)
+    if not times_ok:
+        ok &= (t >= 0) & (t < T_US_MAX) & (h > 0) & (h < T_HOST_NS_MAX)
+    return ok
 
 
 _UNKNOWN = object()  # not in the route cache
@@ -325,7 +335,9 @@ class FusionEngine:
         self.unassigned = 0
         self.unassigned_units: set[str] = set()
         self.decode_errors = 0
-        self.nonfinite = 0  # records with a NaN or infinite value: dropped before any filter
+        # Records with a NaN or infinite value, or a time out of range: dropped before any
+        # filter or clock sees them.
+        self.nonfinite = 0
         self._nonfinite_warned: set[tuple[str, int]] = set()
         # Per sensor: the parts (kind, records buffer, count) waiting for the pass.
         self._inbox: dict[Route, list[tuple[BatchKind, Any, int]]] = {}
@@ -541,8 +553,8 @@ class FusionEngine:
         if r.key not in self._nonfinite_warned:  # once per sensor: a flood must not fill the log
             self._nonfinite_warned.add(r.key)
             log.warning(
-                "unit %s sensor %s: %d record(s) with NaN or infinity dropped (not from ingest, "
-                "which rejects them: another publisher on the site?)",
+                "unit %s sensor %s: %d record(s) with NaN, infinity or an impossible time "
+                "dropped (not from ingest, which rejects them: another publisher on the site?)",
                 r.unit, r.sensor, n,
             )  # fmt: skip
 

@@ -40,6 +40,8 @@ from schemas.batches import (
     FLAG_REST,
     FLAG_RESYNC,
     IMU,
+    T_HOST_NS_MAX,
+    T_US_MAX,
     BatchKind,
 )
 from services.fusion.device import euler_to_quat, normalize_quat, pseudo_imu
@@ -331,9 +333,11 @@ class PassBlock:
         self.gyr = np.ascontiguousarray(rec["gyr"])
         self.mag = np.ascontiguousarray(rec["mag"])
         # One NaN would corrupt a filter's state for good (the engine drops such records).
-        self.finite = bool(
+        h = rec["t_host_ns"]
+        self.finite = bool(  # and times in range: the engine drops the records otherwise
             np.isfinite(self.acc).all() and np.isfinite(self.gyr).all()
-            and np.isfinite(self.mag).all()
+            and np.isfinite(self.mag).all() and (t >= 0).all() and (t < T_US_MAX).all()
+            and (h > 0).all() and (h < T_HOST_NS_MAX).all()
         )  # fmt: skip
         nh = np.asarray(n_held, dtype=np.intp)
         sizes = nh + np.asarray(n_new, dtype=np.intp)
