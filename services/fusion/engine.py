@@ -135,6 +135,7 @@ class BatchesOut:
         return out
 
 
+MAX_PENDING_CALIBRATIONS = 4  # per bed: more requests while those capture are refused
 AUTO_STEP_NS = 250_000_000  # auto-calibration candidate windows end every 250 ms of session time
 APPLY_DELAY_S = 0.5  # > the data one pass can carry past a window end (20 ms passes)
 
@@ -1026,6 +1027,16 @@ class FusionEngine:
                 t_ns=now_ns,
                 ok=False,
                 reason=f"unknown bed {bed_id!r} (not in this fusion worker's assignment)",
+            )
+            self.outbox.append(CalibrationOut(msg, token))
+            return
+        if len(bed.pending) >= MAX_PENDING_CALIBRATIONS:  # a flood of requests: bounded
+            msg = Calibration(
+                site=self.site,
+                bed=bed_id,
+                t_ns=now_ns,
+                ok=False,
+                reason=f"{len(bed.pending)} calibrations of this bed are running already",
             )
             self.outbox.append(CalibrationOut(msg, token))
             return

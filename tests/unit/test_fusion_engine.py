@@ -322,3 +322,20 @@ def test_unit_reboot_mid_session_keeps_session_times_right(sim) -> None:
         err_ms = (o["t_ns"] - HOST0 - t_true * 1e9) / 1e6
         assert np.all(np.abs(err_ms - 2.0) < 1.0), (s, np.abs(err_ms - 2.0).max())
         assert o["flags"][np.argmax(new)] & FLAG_RESYNC
+
+
+def test_a_flood_of_calibrate_requests_is_refused_past_a_few(sim) -> None:
+    from services.fusion.engine import MAX_PENDING_CALIBRATIONS
+
+    eng = engine(bed(1, "u0"), auto=False)
+    f = Feeder(eng, sim, "u0")
+    f.until(6.0)  # moving: each request captures the next second
+    for k in range(50):
+        eng.request_calibration("bed-1", CalibrateRequest(duration_s=1), now_ns=f.now(), token=k)
+    at_once = [o for o in eng.drain() if isinstance(o, CalibrationOut)]
+    assert len(at_once) == 50 - MAX_PENDING_CALIBRATIONS
+    assert all(not o.msg.ok and "running already" in o.msg.reason for o in at_once)
+    assert len(eng.beds["bed-1"].pending) == MAX_PENDING_CALIBRATIONS
+    f.until(9.0)  # the captured ones are answered with their own result
+    later = {o.token for o in f.of(CalibrationOut)}
+    assert later == set(range(MAX_PENDING_CALIBRATIONS)) and not eng.beds["bed-1"].pending
