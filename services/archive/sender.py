@@ -101,7 +101,7 @@ def main(conf: zenoh.Config, settings: ArchiveSettings, *, stop: threading.Event
     with session:
         sender = Sender(session, clinic, settings)
         log.info("archive: offering the closed sessions of %s", clinic.root)
-        last_offer = 0.0
+        last_offer = last_expire = -1e9  # both at once on start
         while not stop.is_set():
             try:
                 new = clinic.scan(on_new=lambda o: sender.announce([o]))
@@ -110,10 +110,12 @@ def main(conf: zenoh.Config, settings: ArchiveSettings, *, stop: threading.Event
                 if time.monotonic() - last_offer >= settings.offer_every_s:
                     last_offer = time.monotonic()
                     sender.announce(clinic.pending()[:1000])
-                for gone in clinic.expire(retention_days=settings.retention_days):
-                    log.info(
-                        "archive: %s deleted (retention %g days)", gone, settings.retention_days
-                    )
+                if time.monotonic() - last_expire >= 60.0:  # days matter, not seconds
+                    last_expire = time.monotonic()
+                    for gone in clinic.expire(retention_days=settings.retention_days):
+                        log.info(
+                            "archive: %s deleted (retention %g days)", gone, settings.retention_days
+                        )
             except Exception:  # the next scan tries again
                 log.exception("archive: scan failed")
             stop.wait(settings.scan_every_s)
