@@ -482,11 +482,17 @@ class FusionEngine:
             self._inbox.setdefault(r, []).append((kind, data, len(data)))
             r.arrival = now_ns
 
-    def process(self, now_ns: int) -> None:
-        """Run the pipeline of every sensor with data waiting (see `handle`)."""
+    @property
+    def has_input(self) -> bool:
+        """Data waits for a pass."""
+        return bool(self._inbox)
+
+    def process(self, now_ns: int) -> int:
+        """Run the pipeline of every sensor with data waiting (see `handle`); returns how many
+        sensors the pass had."""
         inbox, self._inbox = self._inbox, {}
         if not inbox:
-            return
+            return 0
         block, in_block = self._block(inbox)
         if block is not None and not block.finite:
             # Ingest never publishes NaN or infinity, but anyone on the site's bus can, and one
@@ -548,6 +554,7 @@ class FusionEngine:
                 self._run(r, kind, data, now, results, dirty)
                 i = j
         self._emit_all(results, now_ns)
+        return len(inbox)
 
     def _count_nonfinite(self, r: Route, n: int) -> None:
         self.nonfinite += n
@@ -901,10 +908,10 @@ class FusionEngine:
             self._new_session(bed_id, bed, now_ns)
 
     # --- timers ----------------------------------------------------------------------------------
-    def tick(self, now_ns: int) -> None:
+    def tick(self, now_ns: int) -> int:
         """Process the inboxes, flush stale reorder buffers, answer pending calibrations, try
-        auto-calibration."""
-        self.process(now_ns)
+        auto-calibration; returns how many sensors the pass had."""
+        sensors = self.process(now_ns)
         stale = int(max(self.settings.reorder_window_s, self.settings.stale_flush_s) * 1e9)
         for key, outs in self.bank.flush_stale(now_ns, after_ns=stale).items():
             r = self._routes.get(key)
@@ -922,6 +929,7 @@ class FusionEngine:
         if now_ns >= self._next_trim_ns:
             self._next_trim_ns = now_ns + 500_000_000  # rings hold seconds: twice a second
             self._trim(now_ns)
+        return sensors
 
     def _trim(self, now_ns: int) -> None:
         keep_s = max(self.settings.auto_window_s + self.settings.settle_s, 3.0)

@@ -1,10 +1,10 @@
 """The fusion edge: Zenoh in and out around the pure `FusionEngine` (services/fusion/engine.py).
 
-Zenoh callbacks only enqueue; one thread decodes, runs the engine every `process_interval_s`
-(under load a pass takes longer, so the next one sees larger batches), publishes, answers
-queries and reports health. Subscriptions follow the assignment: with one worker, one site-wide
-subscription per stream kind (so samples of units no bed claims are counted and dropped); with
-several workers, only the units of this worker's beds.
+Zenoh callbacks only enqueue (bounded, drops counted); one thread hands every ingest bundle to
+the engine, runs a pass as soon as its queue is empty (a big clinic's passes are spaced by
+`pass_wait_per_sensor_s`), runs the timers every `process_interval_s`, publishes two bundles
+per pass, answers queries and reports health. Every worker subscribes to every ingest bundle
+of the site and keeps its own beds' sensors.
 """
 
 from __future__ import annotations
@@ -271,12 +271,15 @@ def main(conf: zenoh.Config, settings: FusionSettings, *, stop: threading.Event)
             flush=True,
         )
         interval = settings.process_interval_s
-        next_tick = next_health = time.monotonic()
+        next_tick = next_health = next_pass = time.monotonic()
         while not stop.is_set():
-            # Event-driven: a pass as soon as the queue is empty, over everything that came
-            # (one message at a low rate; under load passes take longer and grow larger).
+            # Event-driven: a pass once the queue is empty, over everything that came; after a
+            # pass over many sensors the next waits a little (pass_wait_per_sensor_s each, at
+            # most max_pass_wait_s), so that a big clinic's passes carry several samples per
+            # sensor: the cost of a pass is mostly per sensor, not per sample.
+            due = next_tick if not edge.engine.has_input else min(next_tick, next_pass)
             try:
-                item = edge.q.get(timeout=max(0.0, min(next_tick - time.monotonic(), 0.25)))
+                item = edge.q.get(timeout=max(0.0, min(due - time.monotonic(), 0.25)))
             except queue.Empty:
                 item = None
             n = 0
@@ -294,9 +297,14 @@ def main(conf: zenoh.Config, settings: FusionSettings, *, stop: threading.Event)
             try:
                 if now >= next_tick:  # timers: stale buffers, calibrations, auto-calibration
                     next_tick = now + interval
-                    edge.engine.tick(time.time_ns())
-                elif n:
-                    edge.engine.process(time.time_ns())
+                    sensors = edge.engine.tick(time.time_ns())
+                elif edge.engine.has_input and now >= next_pass:
+                    sensors = edge.engine.process(time.time_ns())
+                else:
+                    sensors = 0
+                if sensors:
+                    wait = min(sensors * settings.pass_wait_per_sensor_s, settings.max_pass_wait_s)
+                    next_pass = now + wait
             except Exception:
                 log.exception("error in the processing pass; continuing")
             edge.publish()

@@ -20,7 +20,11 @@ class FusionSettings(ShardedSettings):
     resync_gap_s: float = Field(0.5, gt=0)  # longer gaps re-synchronise the filter
     reorder_window_s: float = Field(0.05, ge=0)  # late samples within this are sorted in
     # Inboxes are processed this often; under load a pass takes longer and batches grow.
-    process_interval_s: float = Field(0.02, gt=0)
+    process_interval_s: float = Field(0.02, gt=0)  # timers (stale buffers, calibrations)
+    # After a pass over N sensors the next waits N x this, at most max_pass_wait_s: passes of
+    # a big clinic carry several samples per sensor (a pass costs mostly per sensor).
+    pass_wait_per_sensor_s: float = Field(40e-6, ge=0, le=0.01)
+    max_pass_wait_s: float = Field(0.025, ge=0, le=1.0)
     max_queue: int = Field(20_000, ge=100)  # input messages waiting at most (more: lost)
     stale_flush_s: float = Field(0.25, gt=0)  # a sensor silent this long: release its buffer
     # Load sharing (`workers`, `worker`): beds split by schemas.settings.worker_of.
