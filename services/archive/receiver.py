@@ -51,11 +51,15 @@ class Receiver:
             w.start()
 
     # --- offers --------------------------------------------------------------------------------
-    def _take(self, payload: bytes) -> None:
+    def _take(self, key: str, payload: bytes) -> None:
         try:
             lst = from_bytes(OfferList, payload)
         except MessageDecodeError as err:
-            log.warning("cloud: invalid offer list: %s", err)
+            log.warning("cloud: invalid offer list on %s: %s", key, err)
+            return
+        if key.split("/")[1:2] != [lst.site]:
+            # The ACL lets a clinic write under its own site only: the key is the proof.
+            log.warning("cloud: offer list of site %r on %s ignored", lst.site, key)
             return
         with self._cond:
             if not self.sites or lst.site in self.sites:
@@ -68,7 +72,7 @@ class Receiver:
             self._cond.notify_all()
 
     def _on_offers(self, sample: zenoh.Sample) -> None:
-        self._take(sample.payload.to_bytes())
+        self._take(str(sample.key_expr), sample.payload.to_bytes())
 
     def poll(self) -> int:
         """Ask every site for its waiting files; returns how many answers came.
@@ -90,7 +94,7 @@ class Receiver:
             ):
                 if reply.ok is not None:
                     n += 1
-                    self._take(reply.ok.payload.to_bytes())
+                    self._take(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
         return n
 
     # --- transfers -----------------------------------------------------------------------------

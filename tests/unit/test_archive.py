@@ -237,3 +237,23 @@ def test_retention_is_off_by_default_and_keeps_the_sidecar(clinic, tmp_path):
     assert not any(f.exists() for f in files)
     assert all(sidecar(f).exists() for f in files)
     assert c.scan() == []
+
+
+def test_the_cloud_takes_offers_only_under_the_key_of_their_own_site(zsession, tmp_path):
+    from services.archive.protocol import OfferList, pending_key
+    from services.archive.receiver import Receiver
+    from services.archive.settings import CloudSettings
+
+    settings = CloudSettings(archive_dir=tmp_path / "cloud", workers=1, query_timeout_s=0.2)
+    rx = Receiver(zsession, _cloud(tmp_path), settings)
+    try:
+        offer = Offer(
+            site="clinic-b", bed="bed-1", session_id="s1", sha256="a" * 64, size=1, closed_ns=0
+        )
+        forged = OfferList(site="clinic-b", instance="0", t_ns=0, offers=[offer]).to_bytes()
+        rx._take(pending_key("clinic-a"), forged)  # clinic-a speaking for clinic-b
+        assert rx.known_sites == set() and rx.idle()
+        rx._take(pending_key("clinic-b"), forged)
+        assert rx.known_sites == {"clinic-b"}
+    finally:
+        rx.close()
