@@ -270,3 +270,115 @@ def test_live_mirror_is_downsampled_on_the_wan_only(hosts, tmp_path):
         mirrored = got.get(f"kinestream/{site}/data/joint/0", 0)
         assert 10 <= mirrored <= 5 * 4 + 3, (site, mirrored)  # 5 Hz for 4 s, not 50 Hz
         assert got.get(f"kinestream/{site}/bed/bed-1/analytics", 0) == s["analytics"] == 4
+
+
+# --- TLS on the WAN links -----------------------------------------------------------------------
+# What a clinic router must also grant the cloud when the cloud's router (not a client) links to
+# it: its archive queryables are announced to the cloud router, else no query is routed there.
+CLOUD_ROUTED_RULE = """      {
+        id: "cloud-archive-routed",
+        permission: "allow",
+        flows: ["egress"],
+        messages: ["declare_queryable"],
+        key_exprs: ["kinestream/*/archive/**"],
+      },
+"""
+
+
+def _clinic_router_config(tmp_path: Path, pki: Path, site: str) -> Path:
+    """docs/zenoh/router-acl.example.json5 for `site` (its rules renamed, as the file says),
+    this site's certificates, shared memory off, and the cloud router's queryable rule."""
+    from tests.integration.test_access_control import EXAMPLES
+
+    text = (EXAMPLES / "router-acl.example.json5").read_text()
+    anchor = '      {\n        id: "cloud-read",'
+    assert anchor in text and "transport: {\n" in text
+    text = text.replace(anchor, CLOUD_ROUTED_RULE + anchor, 1)
+    text = text.replace('rules: ["cloud-read",', 'rules: ["cloud-archive-routed", "cloud-read",', 1)
+    text = text.replace(
+        "transport: {\n", "transport: {\n    shared_memory: { enabled: false },\n", 1
+    )
+    text = text.replace("/etc/kinestream/tls/", f"{pki}/").replace("clinic-a", site)
+    cfg = tmp_path / f"{site}-router.json5"
+    cfg.write_text(text)
+    return cfg
+
+
+def test_archive_over_tls_wan_links_between_routers(hosts, tmp_path):
+    """Each clinic's router is the example one (mutual TLS, the per-role ACL) on its own host;
+    the cloud's router links to every clinic's router over TLS with that clinic's `cloud`
+    certificate (one per clinic CA, given per endpoint); the clinic's sender logs in with its
+    `archive` certificate. Every file arrives whole, catalogued and confirmed."""
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is needed to make the test certificates")
+    from tests.integration.test_access_control import EXAMPLES, client_file
+
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    archive = tmp_path / "archive"
+    files, connect = [], []
+    cfgs: dict[str, Path] = {}
+    pkis: dict[str, Path] = {}
+    for i, site in enumerate(SITES, 1):
+        pki = pkis[site] = tmp_path / f"pki-{site}"
+        done = subprocess.run(
+            ["sh", str(EXAMPLES / "make-certs.sh"), str(pki), site, "localhost", f"10.237.{i}.2"],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        cfgs[site] = _clinic_router_config(tmp_path, pki, site)
+        c = pki / "cloud"
+        connect.append(
+            f"tls/10.237.{i}.2:7447#root_ca_certificate_file={c}/ca.pem;"
+            f"connect_certificate_file={c}/client.pem;connect_private_key_file={c}/client-key.pem;"
+            "enable_mtls=true"
+        )
+        for b in (1, 2):
+            files.append(write_session(tmp_path / site, site=site, bed=f"bed-{b}",
+                                       patient=f"p-{b}", start_ns=T0 + (i * 2 + b) * 10**12,
+                                       seconds=20, seed=i * 10 + b))  # fmt: skip
+    cloud_cfg = tmp_path / "cloud-router.json5"
+    cloud_cfg.write_text(json.dumps({
+        "mode": "router",
+        "listen": {"endpoints": ["tcp/127.0.0.1:7447"]},
+        "connect": {"endpoints": connect},
+        "transport": {"shared_memory": {"enabled": False}},
+    }))  # fmt: skip
+    procs: list[Proc] = []
+    try:
+        for site in SITES:
+            procs.append(Proc(hosts[site], logs / f"{site}-router.log",
+                              ["router", "--zenoh-config", str(cfgs[site])]))  # fmt: skip
+        procs.append(Proc(hosts["cloud"], logs / "cloud-router.log",
+                          ["router", "--zenoh-config", str(cloud_cfg)]))  # fmt: skip
+        for p in procs:
+            assert wait_for(lambda p=p: "listening on" in p.log(), timeout=30), p.log()
+        for site in SITES:
+            procs.append(Proc(hosts[site], logs / f"{site}-archive.log", [
+                "archive", "--site", site, "--data-dir", str(tmp_path / site), "--mode", "client",
+                "--connect", "tls/localhost:7447",
+                "--zenoh-config", str(client_file(tmp_path, pkis[site], "archive")),
+                "--scan-every", "0.5",
+            ]))  # fmt: skip
+        cloud = Proc(hosts["cloud"], logs / "cloud.log", [
+            "cloud", "--archive", str(archive), "--mode", "client",
+            "--connect", "tcp/127.0.0.1:7447", "--poll-every", "0.5",
+            "--site", "clinic-a", "--site", "clinic-b",
+        ])  # fmt: skip
+        procs.append(cloud)
+        ok = wait_for(lambda: all(Path(f"{f}.archived").exists() for f in files), timeout=120)
+        assert ok, "\n".join(p.log() for p in procs)
+    finally:
+        for p in reversed(procs):
+            if p.proc.poll() is None:
+                p.proc.send_signal(signal.SIGINT)
+        for p in reversed(procs):
+            try:
+                p.proc.wait(timeout=40)
+            except subprocess.TimeoutExpired:
+                p.proc.kill()
+    with Catalogue(f"sqlite:///{archive / 'catalogue.sqlite'}") as cat:
+        stored = {s.row.session_id: s for s in cat.query()}
+    assert sorted(stored) == sorted(f.stem for f in files)
+    for f in files:
+        assert (archive / stored[f.stem].archive_path).read_bytes() == f.read_bytes()
