@@ -14,11 +14,10 @@ from __future__ import annotations
 
 import contextlib
 import math
+import struct
 import threading
 from collections import deque
 from dataclasses import dataclass, field
-
-import numpy as np
 
 from schemas import batches, bundles, keys
 from schemas.bundles import Stream
@@ -55,6 +54,42 @@ def live_streams(key: str, payload: bytes) -> list[Stream]:
     """Decode one live message into its segment and joint streams (`owner` = the bed).
     Raises KinestreamError for a payload that is no bundle."""
     return [s for s in bundles.decode(payload) if s.kind in _LIVE_KINDS]
+
+
+@dataclass(frozen=True, slots=True)
+class Latest:
+    """The newest sample of one live stream, and how many the message carried."""
+
+    kind: batches.BatchKind
+    owner: str
+    name: str
+    n: int
+    t_ns: int
+    values: tuple[float, ...]  # segment: w x y z; joint: the angles (rad)
+    flags: int = 0
+
+
+_LAST = {  # the fields a page shows, from a stream's last packed record
+    batches.SEGMENT: struct.Struct("<q4dB"),
+    batches.JOINT: struct.Struct("<q3d"),
+}
+
+
+def live_latest(payload: bytes) -> list[Latest]:
+    """The newest sample of each segment and joint stream of one live bundle: a page shows the
+    latest value, so no array per stream (the console hears every bundle of the site).
+    Raises KinestreamError for a payload that is no bundle."""
+    out = []
+    for s in bundles.iter_raw(payload):
+        fmt = _LAST.get(s.kind)
+        if fmt is None:
+            continue
+        v = fmt.unpack_from(s.records, (s.n - 1) * s.kind.dtype.itemsize)
+        if s.kind is batches.SEGMENT:
+            out.append(Latest(s.kind, s.owner, s.name, s.n, v[0], v[1:5], v[5]))
+        else:
+            out.append(Latest(s.kind, s.owner, s.name, s.n, v[0], v[1:4]))
+    return out
 
 
 # --- names a clinician reads -------------------------------------------------------------------
@@ -163,42 +198,40 @@ class ClinicState:
     # --- live data ---
     def on_live(self, key: str, payload: bytes, *, now_s: float) -> None:
         try:
-            streams = live_streams(key, payload)
+            latest = live_latest(payload)
         except (KinestreamError, ValueError):  # hostile input: count it and go on
             self.decode_errors += 1
             return
         with self._lock:
-            for st in streams:
+            for st in latest:
                 bed = self._beds.get(st.owner)
-                if bed is None or not len(st.samples):
+                if bed is None:
                     continue
                 if st.kind is batches.SEGMENT:
-                    self._segment(bed, st.name, st.samples, now_s)
+                    self._segment(bed, st, now_s)
                 else:
-                    self._joint(bed, st.name, st.samples, now_s)
+                    self._joint(bed, st, now_s)
 
-    def _segment(self, bed: _Bed, segment: str, arr: np.ndarray, now_s: float) -> None:
-        q = arr["quat"][-1]
-        bed.calibrated_flags[segment] = bool(arr["flags"][-1] & batches.FLAG_CALIBRATED)
-        if np.all(np.isfinite(q)):
-            bed.quats[segment] = [round(float(v), 4) for v in q]
-        s = bed.sensors.get(segment)
+    def _segment(self, bed: _Bed, st: Latest, now_s: float) -> None:
+        bed.calibrated_flags[st.name] = bool(st.flags & batches.FLAG_CALIBRATED)
+        if all(map(math.isfinite, st.values)):
+            bed.quats[st.name] = [round(v, 4) for v in st.values]
+        s = bed.sensors.get(st.name)
         if s is not None:
             s.last_s = now_s
-            s.seen.append((now_s, len(arr)))
+            s.seen.append((now_s, st.n))
 
-    def _joint(self, bed: _Bed, joint_id: str, arr: np.ndarray, now_s: float) -> None:
+    def _joint(self, bed: _Bed, st: Latest, now_s: float) -> None:
         try:
-            side, joint = split_joint_id(joint_id)
+            side, joint = split_joint_id(st.name)
         except ValueError:
             self.decode_errors += 1
             return
-        last = np.degrees(arr["angles"][-1])
         for k, col in enumerate(joint.columns(side)):
-            v = float(last[k])
+            v = math.degrees(st.values[k])
             if math.isfinite(v):
                 bed.angles[col] = round(v, 1)
-        bed.data_t_ns = max(bed.data_t_ns, int(arr["t_ns"][-1]))
+        bed.data_t_ns = max(bed.data_t_ns, st.t_ns)
         bed.joint_last_s = now_s
 
     # --- control and status messages ---

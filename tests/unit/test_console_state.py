@@ -25,6 +25,7 @@ from schemas.messages import (
 from services.console.core import (
     ClinicState,
     column_label,
+    live_latest,
     live_selectors,
     live_streams,
     with_beds,
@@ -92,6 +93,11 @@ def test_live_data_comes_from_the_segment_and_joint_bundles_only() -> None:
     )
     (s,) = live_streams(keys.data(SITE, "joint", "0"), payload)
     assert (s.kind, s.owner, s.name, len(s.samples)) == (batches.JOINT, "bed-1", "right_elbow", 2)
+    # What the page shows: each stream's newest sample, read without an array per stream.
+    (last,) = live_latest(payload)
+    assert (last.kind, last.owner, last.name, last.n) == (batches.JOINT, "bed-1", "right_elbow", 2)
+    assert last.t_ns == int(s.samples["t_ns"][-1])
+    np.testing.assert_array_equal(last.values, s.samples["angles"][-1])  # NaN padding too
 
 
 def test_angles_in_degrees_with_clinical_names_and_signs() -> None:

@@ -215,12 +215,13 @@ def test_the_bed_recording_now_is_the_one_whose_file_the_recorder_holds_locked(t
     assert rec.open_sessions(["bed-1"]) == {"bed-1": None}
 
 
-def test_https_needs_both_certificate_and_key(tmp_path) -> None:
+def test_https_needs_both_certificate_and_key(tmp_path, monkeypatch) -> None:
     from schemas.errors import ConfigError
     from schemas.settings import load_settings
     from services.console.settings import ConsoleSettings
 
     with pytest.raises(ConfigError, match="HTTPS needs both cert and key"):
         load_settings(ConsoleSettings, cert=tmp_path / "c.pem")
+    monkeypatch.delenv("KINESTREAM_CONSOLE_PORT", raising=False)  # tests/conftest.py sets it
     s = load_settings(ConsoleSettings, data_dir=tmp_path)
     assert (s.port, s.bind, s.users_file) == (8080, "127.0.0.1", tmp_path / "console-users.json")
