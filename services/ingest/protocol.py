@@ -17,6 +17,7 @@ import re
 from collections import Counter
 from collections.abc import Collection, Iterator, Sequence
 from dataclasses import dataclass, field, replace
+from itertools import pairwise
 
 import numpy as np
 
@@ -188,12 +189,19 @@ class Parsed:
                 continue
             code = col.stream
             size = col.samples.dtype.itemsize
-            if n == 1 or (code[0] == code).all():
+            cl = code.tolist() if n <= 64 else None  # small: plain Python tests are cheaper
+            if cl is not None:
+                one = cl.count(cl[0]) == n
+                each = not one and all(a < b for a, b in pairwise(cl))
+            else:
+                one = bool((code[0] == code).all())
+                each = not one and bool((code[1:] > code[:-1]).all())
+            if one:
                 yield (*self.streams[int(code[0])], kind, col.samples.tobytes(), n)
                 continue
-            if (code[1:] > code[:-1]).all():  # one record per stream (a small drain): as is
+            if each:  # one record per stream (a small drain's usual shape): as is
                 raw, streams = col.samples.tobytes(), self.streams
-                for i, c in enumerate(code.tolist()):
+                for i, c in enumerate(code.tolist() if cl is None else cl):
                     yield (*streams[c], kind, raw[i * size : (i + 1) * size], 1)
                 continue
             order = np.argsort(code, kind="stable")
@@ -485,6 +493,9 @@ def _value_faults(
 ) -> np.ndarray | None:
     """Check (N, n) wire values of rows `sel` of one kind (`dg[row]`: their datagrams); None if
     all are good, else the indices into `sel` to keep."""
+    limits = _LIMITS.get(kind)
+    if limits is not None and (np.abs(v) <= limits).all():  # the usual case: all good (NaN fails)
+        return None
     with np.errstate(invalid="ignore"):
         if kind == "Q":
             dev = np.abs(np.sqrt(np.einsum("ij,ij->i", v, v)) - 1.0)
