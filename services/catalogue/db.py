@@ -20,7 +20,7 @@ from services.catalogue.rows import CatalogueError, MotionRow, SessionRow
 
 # The newest migration (services/catalogue/migrations/versions): a catalogue at this revision
 # is opened without loading Alembic at all (it costs ~0.2 s per command).
-SCHEMA_REVISION = "0001"
+SCHEMA_REVISION = "0002"
 MIGRATIONS = Path(__file__).with_name("migrations")
 
 metadata = sa.MetaData()
@@ -46,6 +46,7 @@ sessions = sa.Table(
     sa.Column("lost", sa.BigInteger, nullable=False),
     sa.Column("loss_ratio", sa.Float),  # None: no raw sample channel recorded
     sa.Column("dropped", sa.BigInteger, nullable=False),
+    sa.Column("loss_detail", sa.Text, nullable=False, server_default="{}"),  # JSON (0002)
     sa.Column("file_size", sa.BigInteger, nullable=False),
     sa.Column("end_reason", sa.String(64), nullable=False),
     sa.Column("summary_source", sa.String(32), nullable=False),
@@ -199,6 +200,7 @@ class Catalogue:
         """Catalogue a session once: returns (id, True) if added, (existing id, False) if it was
         already there (same site, bed, session and checksum)."""
         values = {c: getattr(row, c) for c in SESSION_COLUMNS if hasattr(row, c)}
+        values["loss_detail"] = json.dumps(row.loss_detail, sort_keys=True)
         values.update(archive_path=archive_path, archived_ns=archived_ns)
         with self.engine.begin() as conn:
             found = self._find(conn, row.key)
@@ -314,6 +316,7 @@ class Catalogue:
         fields = dict(zip(_NAMES, r, strict=True))
         sid = fields.pop("id")
         archive_path, archived_ns = fields.pop("archive_path"), fields.pop("archived_ns")
+        fields["loss_detail"] = json.loads(fields["loss_detail"] or "{}")
         return Stored(
             id=sid,
             row=SessionRow(**fields, motions=tuple(motion_rows)),

@@ -55,6 +55,9 @@ class SessionRow:
     lost: int  # samples lost on the bed's sensors during the session (ingest counters)
     loss_ratio: float | None  # lost / (lost + received raw samples); None: no raw channel
     dropped: int  # messages the recorder could not write
+    # The recorder's session-end loss figures: lost_records/<unit>/<sensor>,
+    # host_dropped_datagrams/..., queue_dropped/<service>, not_written/recorder (zero ones out).
+    loss_detail: dict[str, int]
     file_size: int
     end_reason: str
     summary_source: str
@@ -143,7 +146,14 @@ def session_row(
     samples_by_channel = _json(end.get("samples"), {}) or (dict(summary.samples) if summary else {})
     samples = sum(int(v) for v in samples_by_channel.values() if isinstance(v, int | float))
     raw = sum(int(v) for k, v in samples_by_channel.items() if _is_raw(k))
+    loss_detail = {
+        str(k): int(v)
+        for k, v in _json(end.get("loss"), {}).items()
+        if isinstance(v, int) and not isinstance(v, bool)
+    }
     lost = sum(int(v) for v in (summary.loss.values() if summary else ()))
+    if not lost:  # a summary without loss: the sensors' gaps from the session-end figures
+        lost = sum(v for k, v in loss_detail.items() if k.startswith("lost_records/"))
     motions = tuple(motion_rows(analytics))
     protocol = ",".join(sorted({e for m in motions for e, n in m.counts.items() if n > 0}))
     return SessionRow(
@@ -168,6 +178,7 @@ def session_row(
         lost=lost,
         loss_ratio=lost / (lost + raw) if raw > 0 else None,
         dropped=int(end.get("dropped") or 0),
+        loss_detail=loss_detail,
         file_size=int(file_size),
         end_reason=end.get("reason", "") or "",
         summary_source=end.get("summary_source", "") or "",

@@ -109,6 +109,26 @@ def test_row_from_messages_without_summary_takes_the_last_analytics_per_joint():
     assert (row.lost, row.loss_ratio) == (0, 0.0)
 
 
+def test_row_keeps_the_recorders_session_end_loss_figures():
+    end = dict(META["kinestream.session_end"])
+    end["loss"] = json.dumps(
+        {"lost_records/u1/0": 7, "queue_dropped/fusion-0": 3, "host_dropped_datagrams/ingest-0": 2}
+    )
+    row = session_row(
+        metadata={**META, "kinestream.session_end": end},
+        summary=None,
+        analytics=[],
+        calibrations=[],
+        sha256="ef" * 32,
+        file_size=1,
+    )
+    assert row.loss_detail == {
+        "lost_records/u1/0": 7, "queue_dropped/fusion-0": 3, "host_dropped_datagrams/ingest-0": 2
+    }  # fmt: skip
+    assert row.lost == 7  # the sensors' own gaps; the services' drops stay in the detail
+    assert row.loss_ratio == pytest.approx(7 / (7 + 900 + 890))
+
+
 def test_row_prefers_the_summary_and_counts_its_loss():
     summary = SessionSummary(
         site="clinic-a",
@@ -161,6 +181,7 @@ def test_read_row_of_a_real_recording(tmp_path):
     flex = next(m for m in row.motions if m.column == "right_elbow_flexion_deg")
     assert (flex.rom_deg, flex.repetitions) == (75.0, 4)
     assert row.lost == 12  # 6 on each of the bed's two sensors
+    assert row.loss_detail == {"lost_records/u-bed-2/0": 6, "lost_records/u-bed-2/1": 6}
     assert row.loss_ratio == pytest.approx(12 / (12 + 400))  # 2 sensors x 200 raw samples
     assert (row.end_reason, row.summary_source) == ("stop", "recorder")
 
@@ -273,6 +294,32 @@ def test_the_migrated_schema_is_the_declared_one(catalogue):
     cfg = Config()
     cfg.set_main_option("script_location", str(MIGRATIONS))
     assert rev == SCHEMA_REVISION == ScriptDirectory.from_config(cfg).get_current_head()
+
+
+def test_a_catalogue_of_the_first_schema_is_migrated_with_its_rows(tmp_path):
+    """0001 -> head keeps every row (SQLite here; PostgreSQL runs the same scripts in the tests
+    that open a fresh catalogue there)."""
+    import sqlalchemy as sa
+
+    from services.catalogue.db import _engine, migrate
+
+    url = f"sqlite:///{tmp_path / 'old.sqlite'}"
+    eng = _engine(url)
+    migrate(eng, revision="0001")
+    with eng.begin() as conn:
+        conn.execute(sa.text(
+            "INSERT INTO sessions (site, bed, session_id, sha256, patient, start_ns, end_ns,"
+            " duration_s, protocol, samples, lost, loss_ratio, dropped, file_size, end_reason,"
+            " summary_source, software_version, archive_path, archived_ns) VALUES ('clinic-a',"
+            " 'bed-1', 's1', :sha, 'p-1', 1, 2, 1.0, '', 10, 0, 0.0, 0, 5, 'stop', 'recorder',"
+            " '0.1.0', 'clinic-a/bed-1/s1.mcap', 3)"
+        ), {"sha": "a" * 64})  # fmt: skip
+    eng.dispose()
+    with Catalogue(url) as cat:  # opening migrates to the newest revision
+        [s] = cat.query()
+    assert (s.row.session_id, s.row.loss_detail, s.archive_path) == (
+        "s1", {}, "clinic-a/bed-1/s1.mcap",
+    )  # fmt: skip
 
 
 def test_add_is_exactly_once_and_round_trips(catalogue, recordings):
