@@ -7,6 +7,8 @@ import logging
 import os
 import select
 import socket
+import struct
+import sys
 import threading
 import time
 
@@ -23,6 +25,24 @@ from services.ingest.sources import SourceFilter, allowed_units
 from services.ingest.tracker import TrackerSet
 
 log = logging.getLogger("kinestream.ingest")
+
+# Kernel receive timestamps (Linux SO_TIMESTAMPNS, also its SCM type; Python does not name
+# it): a datagram's t_host_ns is when it reached the host, not when the loop read it, so the
+# batching window and scheduling delays do not blur the host clock fusion aligns units to.
+SO_TIMESTAMPNS = 35 if sys.platform == "linux" else None
+_TIMESPEC = struct.Struct("qq")
+_CMSG_SPACE = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 0
+
+
+def enable_timestamps(sock: socket.socket) -> bool:
+    """Ask the kernel to timestamp every datagram received on `sock`; whether it will."""
+    if SO_TIMESTAMPNS is None or not _CMSG_SPACE:
+        return False
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+    except OSError:
+        return False
+    return True
 
 
 def open_socket(settings: IngestSettings) -> tuple[socket.socket, int]:
@@ -57,8 +77,10 @@ class Ingest:
         *,
         inode: int = 0,
         clinic: ClinicConfig | None = None,
+        kernel_timestamps: bool = False,
     ) -> None:
         self.session, self.settings, self.site = session, settings, settings.site
+        self.kernel_timestamps = kernel_timestamps  # the socket's datagrams carry SO_TIMESTAMPNS
         self.policy = DrainPolicy(
             flush_ms=settings.flush_ms, batch_ms=settings.batch_ms, max_datagrams=settings.max_drain
         )
@@ -102,32 +124,50 @@ class Ingest:
             log.warning("publish on %s failed: %s", key, err)
 
     def drain(self, sock: socket.socket) -> tuple[list[bytes], list[int], list[tuple]]:
-        """The datagrams waiting, and those that come within `batch_ms` of the first (bounded
-        by the drain policy), each with its receive time."""
+        """The datagrams waiting and, once the socket is empty, those that came within
+        `batch_ms` of the first (bounded by the drain policy), each with its receive time.
+
+        The loop sleeps at most once per drain (the rest of the window) rather than waking for
+        each datagram: a wake-up costs more than reading a few queued datagrams."""
         datagrams: list[bytes] = []
         t_host: list[int] = []
         sources: list[tuple] = []
         # The policy's tests (DrainPolicy.done, .wait_ns) inlined: this runs once per datagram.
         limit, flush_ns = self.policy.max_datagrams, int(self.policy.flush_ms * 1e6)
         batch_ns = int(min(self.policy.batch_ms, self.policy.flush_ms) * 1e6)
-        recv, now_ns, wait = sock.recvfrom, time.time_ns, select.select
+        now_ns = time.time_ns
+        stamped = self.kernel_timestamps
+        recv, recvmsg, unpack = sock.recvfrom, sock.recvmsg, _TIMESPEC.unpack
         t0 = now_ns()
+        slept = False
         while len(datagrams) < limit:
             try:
-                data, addr = recv(65536)  # any UDP datagram fits: oversize ones are seen whole
+                # Any UDP datagram fits in 64 KiB: oversize ones are seen whole.
+                if stamped:
+                    data, anc, _, addr = recvmsg(65536, _CMSG_SPACE)
+                else:
+                    data, addr = recv(65536)
+                    anc = None
             except (BlockingIOError, InterruptedError):
-                left = batch_ns - (now_ns() - t0) if datagrams else 0
-                if left <= 0 or not wait([sock], [], [], left / 1e9)[0]:
+                left = batch_ns - (now_ns() - t0)
+                if slept or not datagrams or left <= 0:
                     break
+                time.sleep(left / 1e9)
+                slept = True
                 continue
             except OSError as err:  # e.g. an ICMP error surfacing: never fatal
-                log.debug("recvfrom: %s", err)
+                log.debug("recv: %s", err)
                 break
             t = now_ns()
+            if anc:
+                _, kind, raw = anc[0]
+                if kind == SO_TIMESTAMPNS and len(raw) == _TIMESPEC.size:
+                    sec, nsec = unpack(raw)
+                    t = sec * 1_000_000_000 + nsec
             t_host.append(t)
             datagrams.append(data)
             sources.append(addr)
-            if t - t0 >= flush_ns:
+            if now_ns() - t0 >= flush_ns:
                 break
         return datagrams, t_host, sources
 
@@ -208,7 +248,12 @@ def main(conf: zenoh.Config, settings: IngestSettings, *, stop: threading.Event)
         )
     period = settings.health_period_s
     with contextlib.closing(sock), zenoh.open(conf) as session:
-        ingest = Ingest(session, settings, inode=os.fstat(sock.fileno()).st_ino)
+        ingest = Ingest(
+            session,
+            settings,
+            inode=os.fstat(sock.fileno()).st_ino,
+            kernel_timestamps=enable_timestamps(sock),
+        )
         print(
             f"ingest: listening on udp {host}:{port} (SO_RCVBUF {rcvbuf} bytes), "
             f"site {settings.site}",

@@ -14,6 +14,7 @@ from services.ingest.protocol import parse_datagram, parse_datagrams
 from services.ingest.tracker import SEQ_MOD, SeqTracker, TrackerSet
 
 PERIOD_US = 16_667  # 60 Hz
+VALUES = "0,0,1,0,0,0,20,0,-40"
 
 
 def feed(tr: SeqTracker, seq, t_us=None, *, chunks=None) -> np.ndarray:
@@ -519,3 +520,39 @@ def test_settings_allowlists(tmp_path) -> None:
     clinic.write_text('site = "c"\n[ingest]\nallow_sources = ["10.0.0.300/8"]\n')
     with pytest.raises(ConfigError, match="allow_sources"):
         load_settings(IngestSettings, config=clinic)
+
+
+def test_drain_reads_queued_datagrams_with_kernel_receive_times() -> None:
+    import select
+    import socket
+    import sys
+    import time
+
+    from services.ingest.service import Ingest, enable_timestamps, open_socket
+    from services.ingest.settings import IngestSettings
+
+    settings = IngestSettings(host="127.0.0.1", port=0, batch_ms=1.0)
+    sock, _ = open_socket(settings)
+    with sock, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        stamped = enable_timestamps(sock)
+        assert stamped == (sys.platform == "linux")
+        ing = Ingest(None, settings, kernel_timestamps=stamped)  # type: ignore[arg-type]
+        for attempt in range(2):  # the kernel may stamp the very first one late: try again
+            sent = [f"IMC1,u,0,{k},{k * 8_333},R,{VALUES}".encode() for k in range(5)]
+            t_send = time.time_ns()
+            for d in sent:
+                tx.sendto(d, sock.getsockname())
+            deadline = time.monotonic() + 5
+            while len(select.select([sock], [], [], 0.05)[0]) == 0:
+                assert time.monotonic() < deadline
+            t_read = time.time_ns()
+            got, t_host, sources = ing.drain(sock)
+            while len(got) < len(sent):  # all five queued: the next drain has the rest
+                more = ing.drain(sock)
+                got, t_host = got + more[0], t_host + more[1]
+            assert got == sent and all(s[0] == "127.0.0.1" for s in sources)
+            assert t_host == sorted(t_host) and t_send <= t_host[0]
+            if not stamped or t_host[0] <= t_read or attempt:
+                break
+        if stamped:  # stamped on arrival, before the loop read them
+            assert t_host[0] <= t_read
