@@ -231,7 +231,7 @@ class Counter:
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
-        self.samples = self.messages = 0
+        self.samples = self.streams = self.messages = 0
         self.first = self.last = 0.0
         self.hold_ms: list[float] = []
         self.health: IngestHealth | None = None
@@ -239,9 +239,10 @@ class Counter:
     def on_bundle(self, sample) -> None:
         now_ns = time.time_ns()
         payload = sample.payload.to_bytes()
-        n, newest = 0, 0
+        n, newest, k = 0, 0, 0
         for s in iter_raw(payload):
             n += s.n
+            k += 1
             if s.n:  # t_host_ns of the stream's last sample (field at its dtype offset)
                 arr = np.frombuffer(s.records, dtype=s.kind.dtype, count=s.n)
                 newest = max(newest, int(arr["t_host_ns"][-1]))
@@ -250,6 +251,7 @@ class Counter:
             if not self.samples:
                 self.first = now
             self.samples += n
+            self.streams += k
             self.messages += 1
             self.last = now
             self.hold_ms.append((now_ns - newest) / 1e6)
@@ -259,7 +261,7 @@ class Counter:
 
     def reset(self) -> None:
         with self.lock:
-            self.samples = self.messages = 0
+            self.samples = self.streams = self.messages = 0
             self.hold_ms = []
 
 
@@ -319,9 +321,10 @@ class RealIngest:
         _, sent, send_s = go(sender)
         wait_quiet(c)
         with c.lock:
-            n, msgs, span = c.samples, c.messages, c.last - c.first
+            n, msgs, span, streams = c.samples, c.messages, c.last - c.first, c.streams
         return {"sent": sent, "send_rate": sent / send_s, "out": n,
-                "rate": n / span if span else 0.0, "per_bundle": n / max(msgs, 1)}  # fmt: skip
+                "rate": n / span if span else 0.0, "per_bundle": n / max(msgs, 1),
+                "per_stream": n / max(streams, 1)}  # fmt: skip
 
     def paced(self, units: int, seconds: float, prefix: str) -> dict:
         c = self.counter
@@ -399,7 +402,8 @@ def main() -> int:
     for n in names if flat else []:
         print(f"\nflat out ({n}), UDP loopback -> Zenoh ({args.seconds:g} s per case)")
         cols = ["sensors/dgram", "sent rec/s", "bare loop rec/s", "delivered",
-                "ingest samples/s", "delivered", "samples/bundle", "ingest/bare"]  # fmt: skip
+                "ingest samples/s", "delivered", "samples/bundle", "samples/stream",
+                "ingest/bare"]  # fmt: skip
         head = " | ".join(f"{c:>{max(len(c), 9)}}" for c in cols)
         print(head)
         print("-" * len(head))
@@ -408,7 +412,7 @@ def main() -> int:
                 f"{k:>13} | {ing['send_rate']:>10,.0f} | {bare['rate']:>15,.0f} | "
                 f"{bare['out'] / bare['sent']:>9.1%} | {ing['rate']:>16,.0f} | "
                 f"{ing['out'] / ing['sent']:>9.1%} | {ing['per_bundle']:>14.1f} | "
-                f"{ing['rate'] / bare['rate']:>11.2f}"
+                f"{ing['per_stream']:>14.1f} | {ing['rate'] / bare['rate']:>11.2f}"
             )
     return 0
 
