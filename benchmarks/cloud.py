@@ -322,6 +322,12 @@ def _wait(cond, timeout: float, what: str) -> float:
     return time.monotonic() - t0
 
 
+def listening(log: Path) -> None:
+    """Wait until the router writing `log` listens (its clients and peers then connect at once
+    instead of backing off)."""
+    _wait(lambda: log.exists() and "listening on" in log.read_text(), 30, f"{log.stem} to listen")
+
+
 def _stop(procs) -> None:
     import signal
 
@@ -492,6 +498,7 @@ def main(argv: list[str] | None = None) -> int:
                 logs / "cloud-router.log",
             )
         )
+        listening(logs / "cloud-router.log")
         for site in sites:
             link = Link(target_port=cloud_port, rate_bytes_s=args.rate or None)
             links.append(link)
@@ -512,6 +519,7 @@ def main(argv: list[str] | None = None) -> int:
                     logs / f"{site}-router.log",
                 )
             )
+            listening(logs / f"{site}-router.log")
             procs.append(
                 _proc(
                     [
