@@ -46,6 +46,13 @@ def _empty_aligned(stale: int = 0) -> Aligned:
     return Aligned(np.zeros(0, np.int64), np.zeros((0, 4)), np.zeros((0, 4)), stale)
 
 
+def _joined(parts: list[tuple[np.ndarray, np.ndarray, int]]) -> tuple[np.ndarray, np.ndarray]:
+    """Times (N,) and quaternions (N, 4) of queued parts, in queue order."""
+    t = np.concatenate([np.asarray(x[0], dtype=np.int64) for x in parts])
+    q = np.concatenate([np.asarray(x[1], dtype=np.float64).reshape(-1, 4) for x in parts])
+    return t, q
+
+
 class _Stream:
     """Time-sorted buffer of one segment: t (K,) ns, q (K, 4), arrival (K,) wall-clock ns.
 
@@ -65,7 +72,7 @@ class _Stream:
 
     @property
     def queued(self) -> int:
-        return sum(len(x[0]) for x in self._queue)
+        return sum(len(x[0]) for x in self._queue) if self._queue else 0
 
     def merge(self) -> int:
         """Sort the queued samples in; returns how many were dropped (not newer than the
@@ -192,15 +199,20 @@ class JointAligner:
 
     # --- internals -------------------------------------------------------------------------
     def _pull_shared_times(self) -> Aligned | None:
-        """The common case in a few Python steps: both segments on one unit, so one batch each
-        since the last pull with the same times, newer than anything seen, no distal sample
-        waiting and no gap beyond `stale_ns`. Then every distal sample pairs with the
+        """The common case in a few Python steps: both segments on one unit, so the batches
+        since the last pull have the same times on both sides, newer than anything seen, no
+        distal sample waiting and no gap beyond `stale_ns`. Then every distal sample pairs with the
         proximal sample of its own time, which is what the general path computes too (its
         `exact` case, bit for bit); anything else (None) takes the general path."""
         p, d = self._prox, self._dist
-        if len(d) or len(p._queue) != 1 or len(d._queue) != 1:
+        if len(d) or not p._queue or not d._queue:
             return None
-        (tp, qp, ap), (td, qd, _) = p._queue[0], d._queue[0]
+        if len(p._queue) == 1 and len(d._queue) == 1:
+            (tp, qp, ap), (td, qd, _) = p._queue[0], d._queue[0]
+        else:  # several rounds queued (a backlog): the same, over their concatenation
+            tp, qp = _joined(p._queue)
+            td, qd = _joined(d._queue)
+            ap = p._queue[-1][2]  # the newest proximal sample's arrival (times increase)
         n = len(td)
         if len(tp) != n:
             return None
@@ -227,9 +239,11 @@ class JointAligner:
         p._queue, d._queue = [], []
         # What the general path leaves: the newest proximal sample (the one at the decided
         # time) for the next interpolation, no distal sample.
-        p.t, p.q, p.arrival = t[-1:], q_prox[-1:], np.full(1, ap, np.int64)
+        p.t, p.q, p.arrival = t[-1:], q_prox[-1:], np.array((ap,), np.int64)
         p.last_t = d.last_t = self._last_decided = last
-        return Aligned(t.copy(), q_prox.copy(), q_dist.copy(), 0)
+        # The inputs are not copied: nothing downstream writes into them (the engine's are
+        # read-only views of the received bundle).
+        return Aligned(t, q_prox, q_dist, 0)
 
     def _interpolate(self, td: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Proximal orientation at distal times `td` (M,): (valid (M,) bool, quats (M, 4))."""

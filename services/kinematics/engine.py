@@ -16,7 +16,7 @@ from collections.abc import Callable
 import numpy as np
 
 from schemas import bundles, keys
-from schemas.batches import JOINT, SEGMENT
+from schemas.batches import FLAG_CALIBRATED, JOINT, SEGMENT
 from schemas.bundles import BundleWriter
 from schemas.errors import KinestreamError
 from schemas.joints import SEGMENTS
@@ -137,16 +137,20 @@ class Engine:
                 mine.append(s)
         if not mine:
             return
-        # One array for the bundle's streams of this worker: one validity check, then views.
+        # One array for the bundle's streams of this worker: its columns and one validity
+        # check, then each stream's views.
         x = np.frombuffer(b"".join(s.records for s in mine), dtype=SEGMENT.dtype)
-        q = x["quat"]
+        t, q, f = x["t_ns"], x["quat"], x["flags"]
         n2 = np.einsum("ij,ij->i", q, q)  # NaN for NaN or infinity: compares False below
         ok = (n2 > 0.81) & (n2 < 1.21)
         clean = bool(ok.all())
+        flags = f.tolist()
         lo = 0
         for s in mine:
             hi = lo + s.n
-            batch = x[lo:hi]
+            # Calibrated or not per batch (a calibration applies between batches).
+            cal = bool(flags[lo] & flags[hi - 1] & FLAG_CALIBRATED)
+            ts, qs = t[lo:hi], q[lo:hi]
             if not clean:
                 keep = ok[lo:hi]
                 if not keep.all():
@@ -156,18 +160,23 @@ class Engine:
                     bad = int((~keep).sum())
                     self.invalid += bad
                     self.refuse("invalid", bad)
-                    batch = batch[keep]
+                    ts, qs = ts[keep], qs[keep]
+                    if len(ts):
+                        kept = f[lo:hi][keep]
+                        cal = bool(int(kept[0]) & int(kept[-1]) & FLAG_CALIBRATED)
             lo = hi
-            if len(batch):
-                self._push(s.owner, s.name, batch, now_ns)
+            if len(ts):
+                self._push(s.owner, s.name, ts, qs, cal, now_ns)
 
-    def _push(self, bed: str, segment: str, batch: np.ndarray, now_ns: int) -> None:
+    def _push(
+        self, bed: str, segment: str, t: np.ndarray, q: np.ndarray, cal: bool, now_ns: int
+    ) -> None:
         b = self._bed(bed, now_ns)
         self.beds.move_to_end(bed)
         self._open.add(bed)
         self._dirty.add(bed)
         self._pushed[bed] = b
-        b.push(segment, batch, now_ns=now_ns)
+        b.push_columns(segment, t, q, calibrated=cal, now_ns=now_ns)
 
     def process(self, *, now_ns: int) -> Out:
         """Joint-angle batches of everything pushed since the last call: only the beds fed

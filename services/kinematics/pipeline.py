@@ -183,58 +183,63 @@ class BedKinematics:
         self.bed = bed
         self.params = params or Params()
         self.segments: set[str] = set()
-        self._recent: dict[str, deque[np.ndarray]] = {}  # segment -> its latest batches
         self.calibrated: dict[str, bool] = {}  # segment -> its latest batch had FLAG_CALIBRATED
         self.joints: dict[str, JointState] = {}
         self.static: Calibration | None = None  # the latest accepted static calibration
         self.refusals: list[tuple[str, str]] = []  # (joint id, reason) of the latest attempt
         self.segments_in = 0
         self.angles_out = 0
-        self.last_data_ns = 0  # wall clock of the latest segment batch
+        self.last_data_ns = 0  # the service's (monotonic) clock at the latest segment batch
+        self._routes: dict[str, list] = {}  # segment -> the aligner inputs it feeds
+        self._recent: dict[str, deque[tuple[np.ndarray, np.ndarray]]] = {}  # (t, q) batches
 
     # --- input -----------------------------------------------------------------------------
     def push(self, segment: str, batch: np.ndarray, *, now_ns: int) -> None:
         """A `SEGMENT` batch of `segment` in (queued: `process` computes the joints)."""
         if len(batch) == 0:
             return
-        self.segments_in += len(batch)
-        self.last_data_ns = now_ns
-        if segment not in self.segments:
-            self.segments.add(segment)
-            for jid in joints_for(self.segments):
-                if jid not in self.joints:
-                    self.joints[jid] = js = JointState(jid, self.params)
-                    # The other segment came first: its recent samples start the new joint.
-                    other = js.proximal if segment == js.distal else js.distal
-                    push = (
-                        js.aligner.push_proximal if other == js.proximal else js.aligner.push_distal
-                    )
-                    recent = list(self._recent.get(other, []))
-                    newest = int(recent[-1]["t_ns"][-1]) if recent else 0
-                    for x in recent:
-                        if int(x["t_ns"][-1]) >= newest - RECENT_NS:
-                            push(x["t_ns"], x["quat"], now_ns=now_ns)
-        self._remember(segment, batch)
-        t, q = batch["t_ns"], batch["quat"]
         f = batch["flags"]  # calibrated or not per batch (a calibration applies between them)
         cal = bool(int(f[0]) & int(f[-1]) & FLAG_CALIBRATED)
-        if self.calibrated.get(segment) != cal:
+        self.push_columns(segment, batch["t_ns"], batch["quat"], calibrated=cal, now_ns=now_ns)
+
+    def push_columns(
+        self, segment: str, t: np.ndarray, q: np.ndarray, *, calibrated: bool, now_ns: int
+    ) -> None:
+        """`push` of a batch given as its columns, times (N,) ns and quaternions (N, 4), N > 0,
+        `calibrated` its FLAG_CALIBRATED (the engine takes a bundle's columns once)."""
+        self.segments_in += len(t)
+        self.last_data_ns = now_ns
+        if segment not in self.segments:
+            self._new_segment(segment, now_ns=now_ns)
+        recent = self._recent.get(segment)
+        if recent is None:
+            recent = self._recent[segment] = deque(maxlen=RECENT_BATCHES)
+        recent.append((t, q))  # the latest batches, to start joints that appear later
+        if self.calibrated.get(segment) != calibrated:
             # The segment's frame changed (static calibration applied or dropped): movement
             # gathered in the old frame does not describe the new one.
-            self.calibrated[segment] = cal
+            self.calibrated[segment] = calibrated
             self._reset_functional({segment})
-        for js in self.joints.values():
-            if segment == js.proximal:
-                js.aligner.push_proximal(t, q, now_ns=now_ns)
-            elif segment == js.distal:
-                js.aligner.push_distal(t, q, now_ns=now_ns)
+        for push in self._routes.get(segment, ()):
+            push(t, q, now_ns=now_ns)
 
-    def _remember(self, segment: str, batch: np.ndarray) -> None:
-        """Keep the latest batches of each segment, to start joints that appear later."""
-        q = self._recent.get(segment)
-        if q is None:
-            q = self._recent[segment] = deque(maxlen=RECENT_BATCHES)
-        q.append(batch)
+    def _new_segment(self, segment: str, *, now_ns: int) -> None:
+        self.segments.add(segment)
+        for jid in joints_for(self.segments):
+            if jid not in self.joints:
+                self.joints[jid] = js = JointState(jid, self.params)
+                # The other segment came first: its recent samples start the new joint.
+                other = js.proximal if segment == js.distal else js.distal
+                push = js.aligner.push_proximal if other == js.proximal else js.aligner.push_distal
+                recent = list(self._recent.get(other, []))
+                newest = int(recent[-1][0][-1]) if recent else 0
+                for t, q in recent:
+                    if int(t[-1]) >= newest - RECENT_NS:
+                        push(t, q, now_ns=now_ns)
+        self._routes = {}
+        for js in self.joints.values():
+            self._routes.setdefault(js.proximal, []).append(js.aligner.push_proximal)
+            self._routes.setdefault(js.distal, []).append(js.aligner.push_distal)
 
     def process(self, *, now_ns: int, flush: bool = False) -> list[tuple[str, np.ndarray]]:
         """Align what was pushed, decide samples that waited too long (or all, `flush`);

@@ -354,9 +354,9 @@ def _arm_beds(n_beds: int, seconds: float, *, two_units: bool = False) -> dict:
     return beds
 
 
-def _run_engine(bundles_in: list[bytes], *, eng=None, settings=None) -> dict:
-    """Feed bundles (process after each, as an idle service does), flush; joint samples per
-    (bed, joint), concatenated."""
+def _run_engine(bundles_in: list[bytes], *, eng=None, settings=None, every: int = 1) -> dict:
+    """Feed bundles (process after each, as an idle service does, or after `every`: a
+    backlog), flush; joint samples per (bed, joint), concatenated."""
     from schemas import bundles
     from services.kinematics.engine import Engine
     from services.kinematics.settings import KinematicsSettings
@@ -365,7 +365,8 @@ def _run_engine(bundles_in: list[bytes], *, eng=None, settings=None) -> dict:
     out = []
     for k, payload in enumerate(bundles_in):
         eng.on_segments(payload, now_ns=k)
-        out += eng.process(now_ns=k)
+        if k % every == every - 1:
+            out += eng.process(now_ns=k)
     for bed in list(eng.beds):
         out += eng._summary(bed, now_ns=len(bundles_in) + 1)
     got: dict = {}
@@ -411,6 +412,7 @@ def test_any_split_of_the_segment_bundles_gives_the_same_joint_angles(two_units:
         for bed in beds
     ]
     got = {name: _run_engine(b) for name, b in runs.items()}
+    got["per sample, computed every 7 bundles"] = _run_engine(runs["per sample"], every=7)
     ref = got.pop("all at once")
     assert sorted(ref) == [(f"bed-{b}", "right_elbow") for b in range(4)]
     for (bed, _), x in ref.items():
