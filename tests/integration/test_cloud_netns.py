@@ -382,3 +382,77 @@ def test_archive_over_tls_wan_links_between_routers(hosts, tmp_path):
     assert sorted(stored) == sorted(f.stem for f in files)
     for f in files:
         assert (archive / stored[f.stem].archive_path).read_bytes() == f.read_bytes()
+
+
+def test_a_whole_clinic_on_its_host_and_the_cloud_on_another(hosts, tmp_path):
+    """The whole chain on separate hosts: clinic-a's host runs its router, `kinestream run`
+    (all services, clients of the router), a simulated patient and `kinestream archive`; the
+    cloud's host runs its router and `kinestream cloud`. From the cloud's host
+    `kinestream status --site clinic-a` sees the clinic's services (health crosses the WAN), and
+    the recorded session ends up archived and catalogued with its analytics."""
+    site, udp = "clinic-a", "7700"
+    cfg, data, archive = tmp_path / "clinic-a.toml", tmp_path / "data", tmp_path / "archive"
+    sim = ["simulate", "--units", "1", "--arms", "right", "--port", udp, "--site", site]
+    done = subprocess.run(
+        [sys.executable, "-m", "services.cli", *sim, "--dry-run", "--write-config", str(cfg)],
+        cwd=ROOT, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    shm = ["--zenoh-config", str(no_shm_config(tmp_path))]
+    zen = ["--mode", "client", "--connect", "tcp/127.0.0.1:7447"]
+    procs: list[Proc] = []
+
+    def in_ns(host: str, *args: str, timeout: float = 90) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            ["ip", "netns", "exec", hosts[host], sys.executable, "-m", "services.cli", *args],
+            cwd=ROOT, capture_output=True, text=True, timeout=timeout,
+        )  # fmt: skip
+
+    def status() -> subprocess.CompletedProcess:
+        return in_ns("cloud", "status", "--site", site, *zen)
+
+    try:
+        procs.append(Proc(hosts["cloud"], logs / "cloud-router.log",
+                          ["router", "--listen", "tcp/0.0.0.0:7447", *shm]))  # fmt: skip
+        procs.append(Proc(hosts[site], logs / "clinic-router.log", [
+            "router", "--listen", "tcp/127.0.0.1:7447", "--connect", "tcp/10.237.1.1:7447", *shm,
+        ]))  # fmt: skip
+        for p in procs:
+            assert wait_for(lambda p=p: "listening on" in p.log(), timeout=30), p.log()
+        procs.append(Proc(hosts[site], logs / "run.log",
+                          ["run", "--config", str(cfg), "--data", str(data), *zen]))  # fmt: skip
+        procs.append(Proc(hosts[site], logs / "archive.log", [
+            "archive", "--config", str(cfg), "--data-dir", str(data), *zen, "--scan-every", "1",
+        ]))  # fmt: skip
+        cloud = Proc(hosts["cloud"], logs / "cloud.log",
+                     ["cloud", "--archive", str(archive), *zen, "--poll-every", "1"])  # fmt: skip
+        procs.append(cloud)
+        assert wait_for(lambda: status().returncode == 0, timeout=90, interval=1.0), (
+            status().stdout + procs[2].log()
+        )
+        done = in_ns(site, *sim, "--duration", "15", timeout=120)
+        assert done.returncode == 0, done.stderr
+        # the session closes when its data stops (idle timeout), then travels
+        assert wait_for(lambda: list(data.rglob("*.mcap.archived")), timeout=120), (
+            cloud.log() + procs[3].log()
+        )
+    finally:
+        for p in reversed(procs):
+            if p.proc.poll() is None:
+                p.proc.send_signal(signal.SIGINT)
+        for p in reversed(procs):
+            try:
+                p.proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                p.proc.kill()
+    [side] = list(data.rglob("*.mcap.archived"))
+    f = side.with_name(side.name.removesuffix(".archived"))
+    with Catalogue(f"sqlite:///{archive / 'catalogue.sqlite'}") as cat:
+        [s] = cat.query(with_motions=True)
+    assert (s.row.site, s.row.session_id) == (site, f.stem)
+    assert (archive / s.archive_path).read_bytes() == f.read_bytes()
+    assert s.row.duration_s > 10 and s.row.samples > 0
+    assert s.row.motions and max(m.rom_deg for m in s.row.motions) > 10  # the patient moved
+    assert s.row.protocol and sum(m.repetitions for m in s.row.motions) >= 1
