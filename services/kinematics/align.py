@@ -48,8 +48,11 @@ def _empty_aligned(stale: int = 0) -> Aligned:
 
 def _joined(parts: list[tuple[np.ndarray, np.ndarray, int]]) -> tuple[np.ndarray, np.ndarray]:
     """Times (N,) and quaternions (N, 4) of queued parts, in queue order."""
-    t = np.concatenate([np.asarray(x[0], dtype=np.int64) for x in parts])
-    q = np.concatenate([np.asarray(x[1], dtype=np.float64).reshape(-1, 4) for x in parts])
+    t = np.concatenate([x[0] for x in parts])
+    q = np.concatenate([x[1] for x in parts])
+    if t.dtype != np.int64 or q.dtype != np.float64 or q.ndim != 2:  # not the engine's columns
+        t = np.concatenate([np.asarray(x[0], dtype=np.int64) for x in parts])
+        q = np.concatenate([np.asarray(x[1], dtype=np.float64).reshape(-1, 4) for x in parts])
     return t, q
 
 
@@ -221,9 +224,9 @@ class JointAligner:
             if int(tp[0]) != first:
                 return None
         else:
-            if not np.array_equal(tp, td):
+            if not (tp == td).all():
                 return None
-            step = np.diff(td)
+            step = td[1:] - td[:-1]
             if step.min() <= 0 or step.max() > self.stale_ns:
                 return None
             first, last = int(td[0]), int(td[-1])

@@ -171,7 +171,7 @@ class Engine:
     def _push(
         self, bed: str, segment: str, t: np.ndarray, q: np.ndarray, cal: bool, now_ns: int
     ) -> None:
-        b = self._bed(bed, now_ns)
+        b = self.beds.get(bed) or self._bed(bed, now_ns)
         self.beds.move_to_end(bed)
         self._open.add(bed)
         self._dirty.add(bed)
