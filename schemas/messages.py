@@ -52,6 +52,7 @@ class SensorCounters(Message):
     duplicate: int = 0
     late: int = 0  # arrived behind the newest seq (reordered), still published
     reboots: int = 0  # seq/t_us restarted: the unit rebooted
+    resyncs: int = 0  # seq jumps too large to be loss: a new count, not lost samples
     last_t_us: int = 0
 
 
@@ -68,6 +69,7 @@ class IngestHealth(Message):
     # Datagrams the host dropped before ingest read them (its socket buffer was full: the
     # host is overloaded), since this process started; -1 where the system does not say.
     rx_dropped: int = 0
+    evicted: int = 0  # idle sensors dropped from a full sensor table (their counts forgotten)
     sensors: list[SensorCounters]
 
 

@@ -9,9 +9,6 @@ from schemas.messages import IngestHealth
 from services.ingest.protocol import Parsed
 from services.ingest.tracker import TrackerSet
 
-# Until schemas.messages.IngestHealth carries `evicted`, evictions are logged only.
-_REPORT_EVICTED = "evicted" in IngestHealth.model_fields
-
 
 @dataclass
 class IngestStats:
@@ -40,7 +37,6 @@ class IngestStats:
         trackers: TrackerSet,
         rx_dropped: int = 0,
     ) -> IngestHealth:
-        extra = {"evicted": trackers.evicted} if _REPORT_EVICTED else {}
         return IngestHealth(
             site=site,
             instance=instance,
@@ -53,7 +49,7 @@ class IngestStats:
             publish_errors=self.publish_errors,
             rx_dropped=rx_dropped,
             sensors=trackers.counters(),
-            **extra,
+            evicted=trackers.evicted,
         )
 
 

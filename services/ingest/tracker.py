@@ -31,9 +31,6 @@ import numpy as np
 from schemas.messages import SensorCounters
 from services.ingest.protocol import IngestError, Parsed
 
-# Until schemas.messages.SensorCounters carries `resyncs`, they are counted here only.
-_REPORT_RESYNCS = "resyncs" in SensorCounters.model_fields
-
 SEQ_MOD = 2**32
 HALF = 2**31
 EMPTY = np.iinfo(np.int64).min
@@ -570,7 +567,6 @@ class TrackerSet:
         out = []
         for (unit, sensor), row in sorted(self._rows.items()):
             received, lost, duplicate, late, reboots, resyncs = st.counts[row]
-            extra = {"resyncs": resyncs} if _REPORT_RESYNCS else {}
             out.append(
                 SensorCounters(
                     unit=unit,
@@ -581,8 +577,8 @@ class TrackerSet:
                     duplicate=duplicate,
                     late=late,
                     reboots=reboots,
+                    resyncs=resyncs,
                     last_t_us=st.newest_t[row],
-                    **extra,
                 )
             )
         return out

@@ -450,6 +450,11 @@ def test_sensor_table_evicts_idle_sensors() -> None:
     back = parse_datagram(rec("fake0", 0, 9).encode())
     ts.apply(back, now_s=112.0)
     assert back.accepted == 1 and ts.counts("fake0", 0).received == 1
+    # The health report says so (kinestream status, the recorder).
+    from services.ingest.health import IngestStats
+
+    h = IngestStats().report(site="s", instance="0", t_ns=1, uptime_s=1.0, trackers=ts)
+    assert h.evicted == 16 and len(h.sensors) == len(ts)
 
 
 def test_unit_allowlist_rejects_others_and_counts() -> None:
