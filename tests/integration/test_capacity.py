@@ -3,7 +3,7 @@
 The sender and its pre-encoded datagrams are `benchmarks/capacity.py`'s (the benchmark ramps
 the same load far higher and times it; here only counts are checked): every datagram sent is
 received by ingest, every raw sample is in its bed's MCAP file, every frame after the bed's
-calibration has its joint angles, live on Zenoh and recorded.
+calibration has its joint angles, live on Zenoh and recorded (so does every frame before).
 """
 
 from __future__ import annotations
@@ -126,12 +126,12 @@ def test_a_high_rate_burst_loses_nothing(tmp_path: Path) -> None:
         if rec.calibration_ns is None:
             continue
         calibrated += 1
+        # Every frame sent has its joint angles (kinematics computes them before the
+        # calibration too, with the nominal mounts), live on Zenoh and recorded, each once.
         n_frames = sent["frames_per_unit"][b]
-        t_us = wire.t_us0[b] + np.round(np.arange(n_frames) * (1e6 / cap.RATE_HZ)).astype(np.int64)
-        # A joint sample carries its distal segment's (the forearm's, sensor 1) time.
-        want = cap.frames_after(t_us, rec.clock.get((unit, 1)), rec.calibration_ns)
-        got_rec = rec.joints["right_elbow"]
-        got_live = live.joint_t(bed, "right_elbow")
-        assert np.count_nonzero(got_rec >= rec.calibration_ns) == want, bed
-        assert np.count_nonzero(got_live >= rec.calibration_ns) == want, bed
+        got_rec = np.sort(rec.joints["right_elbow"])
+        got_live = np.sort(live.joint_t(bed, "right_elbow"))
+        assert len(got_rec) == n_frames == per_sensor, bed
+        assert np.array_equal(got_rec, got_live), bed
+        assert len(np.unique(got_rec)) == n_frames, bed
     assert calibrated == BEDS  # the still pose calibrates every bed
