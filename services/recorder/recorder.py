@@ -258,6 +258,7 @@ class Session:
     pending_n: int = 0
     held: dict[str, HeldBatch] = field(default_factory=dict)  # lossless batches, per topic
     held_n: int = 0
+    viewer_flushed_s: float = 0.0  # monotonic s of the last viewer flush
     viewer_next: dict[str, int] = field(default_factory=dict)  # topic -> next t_ns bucket
     dropped: int = 0  # messages not written because the file failed
     drops: Counters = field(default_factory=lambda: Counters())  # services' drop counters
@@ -548,13 +549,15 @@ class Recorder:
             data = header(h.kind, h.n) + b"".join(h.parts)
             w.write(key, cid, log_time=h.log_time, publish_time=h.publish_time, data=data)
 
-    def _flush_all(self, s: Session) -> None:
-        """Everything held of a session into its file (before a chunk closes, or the file)."""
+    def _flush_all(self, s: Session, *, viewer: bool = True) -> None:
+        """Everything held of a session into its file (before a chunk closes, or the file);
+        the viewer channels too unless `viewer` is False."""
         try:
             self._flush_held(s)
         except SessionWriteError as err:
             self._failed(s, err)
-        self._flush_viewer(s)
+        if viewer:
+            self._flush_viewer(s)
 
     def _flush_viewer(self, s: Session) -> None:
         if not s.pending or not s.ok:
@@ -886,9 +889,14 @@ class Recorder:
     # --- time ----------------------------------------------------------------------------------
     def tick(self) -> None:
         """Flush chunks older than the chunk period; end idle and stopped sessions."""
+        now = self._mono()
         for s in list(self.sessions.values()):
             if s.ok and s.writer.due:  # what is held goes into the chunk about to close
-                self._flush_all(s)
+                # The viewer channels (derived, a fixed cost per call) less often.
+                viewer = now - s.viewer_flushed_s >= self.settings.viewer_period_s
+                if viewer:
+                    s.viewer_flushed_s = now
+                self._flush_all(s, viewer=viewer)
             if s.ok:
                 try:
                     s.writer.maybe_flush()

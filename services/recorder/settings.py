@@ -47,6 +47,9 @@ class RecorderSettings(ShardedSettings):
     # At most this many samples a second per viewer channel (0: every sample): derived data,
     # so it is what gives way first under load; the lossless channels keep every sample.
     viewer_rate_hz: Annotated[float, Field(ge=0, le=1000)] = 30.0
+    # Derive the viewer channels this often (s; a chunk holds them then): deriving costs
+    # mostly per call, and a crash loses at most this much of the (derived) viewer data.
+    viewer_period_s: Annotated[float, Field(ge=0, le=10)] = 2.0
     # Keep one raw sample in N on the Imu/MagneticField viewer channels (the lossless
     # channels always keep every sample).
     imu_viewer_decimation: Annotated[int, Field(ge=1, le=1000)] = 1

@@ -315,7 +315,9 @@ def test_chunks_reach_the_disk_within_the_chunk_period(tmp_path):
 def _torn_copy(tmp_path: Path, clock: Clock) -> tuple[Path, dict[str, list[bytes]], int]:
     """A session flushed every batch, copied before close (no footer) and cut inside its last
     chunk. Returns the copy, what was sent, and the messages in whole chunks."""
-    rec = _recorder(tmp_path / "rec", clock, chunk_period_s=0.1, viewer_rate_hz=0)
+    rec = _recorder(
+        tmp_path / "rec", clock, chunk_period_s=0.1, viewer_rate_hz=0, viewer_period_s=0
+    )
     sent: dict[str, list[bytes]] = {}
     key = keys.bed_joint(SITE, "bed-1", "right_elbow")
     sizes = []
