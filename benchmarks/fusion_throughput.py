@@ -2,7 +2,7 @@
 
     python benchmarks/fusion_throughput.py [--seconds 3] [--warmup 0.5] [--rate 200000]
                                            [--sensors 1,100,1000] [--clinic 1000x60] [--repeat 3]
-                                           [--pass-ms 20] [--drains 4]
+                                           [--pass-ms 20] [--drains 1]
 
 Offered load: `--rate` samples/s in total, split evenly over the sensors, processed in passes of
 `process_interval_s` (20 ms) as `kinestream fusion` does. So per pass every sensor brings
@@ -14,8 +14,10 @@ sensors out of phase). `--pass-ms` sets the pass length: the service's passes ar
 while it keeps up and grow with its load (a pass gathers what arrived during the previous one),
 so `--clinic 1000x60 --pass-ms 50` is the same clinic on a busy process. The samples reach
 fusion as ingest publishes them: one bundle per ingest drain (`schemas.bundles`, every sensor's
-samples of the drain in it), `--drains` drains per pass (ingest drains at most 5 ms: 4 per
-20 ms pass).
+samples of the drain in it), `--drains` drains per pass. 1 (the default) compares with the
+figures of one message per sensor and pass in docs/benchmarks.md; ingest drains for at most
+5 ms, so a 20 ms pass of a busy fusion gathers up to 4 (`--drains 4`: each sensor's samples
+come in 4 pieces, about 11 µs more per sensor and pass).
 
 Data: two sensors per unit (same frames), a slow tumble with gravity and a 47 µT field plus
 noise; each unit's clock has its own offset and a drift of up to ±60 ppm; the host receive time
@@ -101,7 +103,7 @@ def make_load(
     seconds: float,
     *,
     warmup: float = 0.5,
-    drains: int = 4,
+    drains: int = 1,
     seed: int = 1,
 ) -> Load:
     """Per unit one frame stream at `fs` (t_us with clock offset and drift, host receive times
@@ -211,7 +213,7 @@ def main() -> None:
     p.add_argument("--clinic", default="1000x60", help="SENSORSxHZ realistic row ('' = none)")
     p.add_argument("--repeat", type=int, default=3, help="runs per row; the best is printed")
     p.add_argument("--pass-ms", type=float, help="pass length, ms (default: the service's 20)")
-    p.add_argument("--drains", type=int, default=4, help="ingest bundles per pass")
+    p.add_argument("--drains", type=int, default=1, help="ingest bundles per pass")
     a = p.parse_args()
     if a.pass_ms:
         global PASS_S
