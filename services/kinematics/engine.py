@@ -112,13 +112,66 @@ class Engine:
         """A fusion bundle of segment streams (`keys.data(site, "segment", ...)`), queued until
         `process`. A bad bundle is counted and dropped whole; other beds' streams skipped,
         streams of another kind or an unknown segment counted and skipped."""
+        self.on_segment_bundles([payload], now_ns=now_ns)
+
+    def on_segment_bundles(self, payloads: list[bytes], *, now_ns: int) -> None:
+        """Several bundles in arrival order (a backlog), as `on_segments` one after the other
+        would take them, but each bed's segment handed over once: the streams of one
+        (bed, segment) are joined first, so the cost per stream is a few dictionary steps."""
+        mine: list[bundles.RawStream] = []
+        for payload in payloads:
+            mine += self._streams(payload)
+        if not mine:
+            return
+        # One array for the streams of this worker: its columns and one validity check, then
+        # each (bed, segment)'s samples.
+        x = np.frombuffer(b"".join(s.records for s in mine), dtype=SEGMENT.dtype)
+        t, q, f = x["t_ns"], x["quat"], x["flags"]
+        n2 = np.einsum("ij,ij->i", q, q)  # NaN for NaN or infinity: compares False below
+        ok = (n2 > 0.81) & (n2 < 1.21)
+        clean = bool(ok.all())
+        flags = f.tolist()
+        spans: dict[tuple[str, str], list[tuple[int, int]]] = {}
+        lo = 0
+        for s in mine:
+            spans.setdefault((s.owner, s.name), []).append((lo, lo + s.n))
+            lo += s.n
+        for (bed, segment), parts in spans.items():
+            # Calibrated or not per batch (a calibration applies between batches): batches
+            # join only while that stays the same.
+            cals = [bool(flags[a] & flags[b - 1] & FLAG_CALIBRATED) for a, b in parts]
+            if clean and len(parts) > 1 and len(set(cals)) == 1:
+                ts = np.concatenate([t[a:b] for a, b in parts])
+                qs = np.concatenate([q[a:b] for a, b in parts])
+                self._push(bed, segment, ts, qs, cals[0], now_ns)
+                continue
+            for (a, b), cal in zip(parts, cals, strict=True):
+                ts, qs = t[a:b], q[a:b]
+                if not clean:
+                    keep = ok[a:b]
+                    if not keep.all():
+                        # Fusion publishes unit quaternions; anything else (from anyone else
+                        # on the bus) is no rotation and would poison the alignment and the
+                        # functional calibration.
+                        bad = int((~keep).sum())
+                        self.invalid += bad
+                        self.refuse("invalid", bad)
+                        ts, qs = ts[keep], qs[keep]
+                        if len(ts):
+                            kept = f[a:b][keep]
+                            cal = bool(int(kept[0]) & int(kept[-1]) & FLAG_CALIBRATED)
+                if len(ts):
+                    self._push(bed, segment, ts, qs, cal, now_ns)
+
+    def _streams(self, payload: bytes) -> list[bundles.RawStream]:
+        """This worker's segment streams of a bundle; refusals counted."""
         try:
             raws = list(bundles.iter_raw(payload))
         except KinestreamError as err:
             self.decode_errors += 1
             self.refuse("bundle")
             log.debug("bad segment bundle: %s", err)
-            return
+            return []
         mine: list[bundles.RawStream] = []
         for s in raws:
             if s.kind is not SEGMENT:
@@ -135,38 +188,7 @@ class Engine:
                     self._mine[s.owner] = ours
             if ours:
                 mine.append(s)
-        if not mine:
-            return
-        # One array for the bundle's streams of this worker: its columns and one validity
-        # check, then each stream's views.
-        x = np.frombuffer(b"".join(s.records for s in mine), dtype=SEGMENT.dtype)
-        t, q, f = x["t_ns"], x["quat"], x["flags"]
-        n2 = np.einsum("ij,ij->i", q, q)  # NaN for NaN or infinity: compares False below
-        ok = (n2 > 0.81) & (n2 < 1.21)
-        clean = bool(ok.all())
-        flags = f.tolist()
-        lo = 0
-        for s in mine:
-            hi = lo + s.n
-            # Calibrated or not per batch (a calibration applies between batches).
-            cal = bool(flags[lo] & flags[hi - 1] & FLAG_CALIBRATED)
-            ts, qs = t[lo:hi], q[lo:hi]
-            if not clean:
-                keep = ok[lo:hi]
-                if not keep.all():
-                    # Fusion publishes unit quaternions; anything else (from anyone else on
-                    # the bus) is no rotation and would poison the alignment and the
-                    # functional calibration.
-                    bad = int((~keep).sum())
-                    self.invalid += bad
-                    self.refuse("invalid", bad)
-                    ts, qs = ts[keep], qs[keep]
-                    if len(ts):
-                        kept = f[lo:hi][keep]
-                        cal = bool(int(kept[0]) & int(kept[-1]) & FLAG_CALIBRATED)
-            lo = hi
-            if len(ts):
-                self._push(s.owner, s.name, ts, qs, cal, now_ns)
+        return mine
 
     def _push(
         self, bed: str, segment: str, t: np.ndarray, q: np.ndarray, cal: bool, now_ns: int

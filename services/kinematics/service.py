@@ -30,6 +30,7 @@ log = logging.getLogger("kinestream.kinematics")
 
 TICK_S = 0.05  # timeouts and periodic work run at least this often
 PROCESS_S = 0.02  # under load, joint angles are computed at least this often
+MAX_DRAIN = 256  # messages taken per step at most (ticks stay timely under a backlog)
 
 
 class Loop:
@@ -59,14 +60,28 @@ class Loop:
         self._logged: set[str] = set()
 
     def step(self, timeout_s: float = TICK_S) -> None:
-        """Take the next message (waiting at most `timeout_s`), compute and tick when due."""
+        """Take what is queued (waiting at most `timeout_s` for a first message; at most
+        `MAX_DRAIN`), compute and tick when due. A run of segment bundles goes to the engine
+        at once (each bed's samples joined: a backlog costs less per bundle)."""
         try:
-            msg = self.inbox.get(timeout=timeout_s)
+            msgs = [self.inbox.get(timeout=timeout_s)]
         except queue.Empty:
-            msg = None
+            msgs = []
+        while msgs and len(msgs) < MAX_DRAIN:
+            try:
+                msgs.append(self.inbox.get_nowait())
+            except queue.Empty:
+                break
         now = self.mono_ns()
-        if msg is not None:
-            self.handle(*msg, now_ns=now)
+        run: list[bytes] = []
+        for kind, key, payload in msgs:
+            if kind == "segment":
+                run.append(payload)
+                continue
+            self._segments(run, now_ns=now)
+            run = []
+            self.handle(kind, key, payload, now_ns=now)
+        self._segments(run, now_ns=now)
         if self._fresh and (self.inbox.empty() or now - self._last_process >= PROCESS_S * 1e9):
             self._fresh = False
             self._last_process = now
@@ -78,11 +93,24 @@ class Loop:
             behind = self.inbox.qsize() > e.settings.shed_analytics_above
             self._guarded("tick", lambda: self.put(e.tick(now_ns=now, behind=behind)))
 
+    def _segments(self, payloads: list[bytes], *, now_ns: int) -> None:
+        if not payloads:
+            return
+        self._fresh = True
+        e = self.engine
+        if len(payloads) > 1:
+            try:
+                e.on_segment_bundles(payloads, now_ns=now_ns)
+                return
+            except Exception:  # one of them: each on its own below, guarded and counted
+                pass  # (a sample taken twice is not newer: the aligner drops it)
+        for p in payloads:
+            self._guarded("segment", lambda p=p: e.on_segments(p, now_ns=now_ns))
+
     def handle(self, kind: str, key: str, payload: bytes, *, now_ns: int) -> None:
         e = self.engine
         if kind == "segment":
-            self._fresh = True
-            self._guarded("segment", lambda: e.on_segments(payload, now_ns=now_ns))
+            self._segments([payload], now_ns=now_ns)
         elif kind == "calibration":
             self._guarded("calibration", lambda: e.on_calibration(key, payload, now_ns=now_ns))
         elif kind == "command":

@@ -354,18 +354,24 @@ def _arm_beds(n_beds: int, seconds: float, *, two_units: bool = False) -> dict:
     return beds
 
 
-def _run_engine(bundles_in: list[bytes], *, eng=None, settings=None, every: int = 1) -> dict:
+def _run_engine(
+    bundles_in: list[bytes], *, eng=None, settings=None, every: int = 1, joined: bool = False
+) -> dict:
     """Feed bundles (process after each, as an idle service does, or after `every`: a
-    backlog), flush; joint samples per (bed, joint), concatenated."""
+    backlog, `joined` handed over together as the service loop does), flush; joint samples
+    per (bed, joint), concatenated."""
     from schemas import bundles
     from services.kinematics.engine import Engine
     from services.kinematics.settings import KinematicsSettings
 
     eng = eng or Engine(settings or KinematicsSettings(site="s", functional=False))
     out = []
-    for k, payload in enumerate(bundles_in):
-        eng.on_segments(payload, now_ns=k)
-        if k % every == every - 1:
+    for k in range(0, len(bundles_in), every if joined else 1):
+        if joined:
+            eng.on_segment_bundles(bundles_in[k : k + every], now_ns=k)
+        else:
+            eng.on_segments(bundles_in[k], now_ns=k)
+        if joined or k % every == every - 1:
             out += eng.process(now_ns=k)
     for bed in list(eng.beds):
         out += eng._summary(bed, now_ns=len(bundles_in) + 1)
@@ -413,6 +419,9 @@ def test_any_split_of_the_segment_bundles_gives_the_same_joint_angles(two_units:
     ]
     got = {name: _run_engine(b) for name, b in runs.items()}
     got["per sample, computed every 7 bundles"] = _run_engine(runs["per sample"], every=7)
+    got["per sample, 7 bundles handed over together"] = _run_engine(
+        runs["one bed per bundle"], every=7, joined=True
+    )
     ref = got.pop("all at once")
     assert sorted(ref) == [(f"bed-{b}", "right_elbow") for b in range(4)]
     for (bed, _), x in ref.items():
@@ -575,14 +584,14 @@ def test_a_failing_handler_is_counted_and_the_loop_goes_on(monkeypatch) -> None:
     clean = _run_engine(good)
     settings = KinematicsSettings(site="s", functional=False)
     eng = Engine(settings)
-    real = eng.on_segments
+    real = eng._streams
 
-    def fragile(payload: bytes, *, now_ns: int) -> None:
+    def fragile(payload: bytes) -> list:
         if payload == b"boom":
             raise RuntimeError("a bug some payload finds")
-        real(payload, now_ns=now_ns)
+        return real(payload)
 
-    monkeypatch.setattr(eng, "on_segments", fragile)
+    monkeypatch.setattr(eng, "_streams", fragile)
     out: list = []
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     now = [0]
