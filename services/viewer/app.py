@@ -162,16 +162,19 @@ def run(args: argparse.Namespace) -> int:
         clinic = load_clinic_config(settings.config)
         patients = {b.id: b.patient for b in clinic.beds}
         beds = [b.id for b in clinic.beds if settings.bed in (None, b.id)]
+    # Before any rerun process starts: a Ctrl-C from then on stops them too (an interrupt
+    # while starting left a rerun server behind, holding the caller's stdout).
+    stop = stop_on_signals(grace_s=15.0)  # rerun flushes for up to 10 s after
     rec = rr.RecordingStream("kinestream", send_properties=False)
     sinks, info, procs = _sinks(settings)
-    rec.set_sinks(*sinks)
-    scene = Scene(rec, patients=patients, single=settings.bed is not None)
-    for b in beds:
-        scene.bed(b)
-    stop = stop_on_signals(grace_s=15.0)  # rerun flushes for up to 10 s after
-    for line in info:
-        print(f"view: {line}", flush=True)
+    stats = {"shown": 0, "samples": 0, "errors": 0}
     try:
+        rec.set_sinks(*sinks)
+        scene = Scene(rec, patients=patients, single=settings.bed is not None)
+        for b in beds:
+            scene.bed(b)
+        for line in info:
+            print(f"view: {line}", flush=True)
         stats = service.main(zenoh_config(zenoh_settings(args)), settings, scene=scene, stop=stop)
     finally:
         try:

@@ -8,6 +8,7 @@ import urllib.request
 
 import numpy as np
 import pytest
+import zenoh
 
 from schemas import keys
 from schemas.batches import JOINT, SEGMENT
@@ -16,6 +17,9 @@ from services.simulator.core import simulate_session
 from tests.bundles_support import bundle
 from tests.conftest import free_port, kinestream, service_env, stop, wait_for
 from tests.unit.test_viewer import rrd_stats
+
+# A burst of puts on a busy machine: wait for room rather than drop (the counts are exact).
+BLOCK = {"congestion_control": zenoh.CongestionControl.BLOCK}
 
 pytestmark = pytest.mark.integration
 SITE = "clinic-v"
@@ -35,11 +39,13 @@ def test_view_save_records_every_bed(anchor, zsession, tmp_path, only):
         # As the services publish them: one segment bundle per fusion pass, one joint bundle
         # per kinematics pass, each with every bed's streams; JSON per bed.
         pubs = {
-            "segment": zsession.declare_publisher(keys.data(SITE, "segment", "0")),
-            "joint": zsession.declare_publisher(keys.data(SITE, "joint", "0")),
+            "segment": zsession.declare_publisher(keys.data(SITE, "segment", "0"), **BLOCK),
+            "joint": zsession.declare_publisher(keys.data(SITE, "joint", "0"), **BLOCK),
         }
         for bed in beds:
-            pubs[(bed, "analytics")] = zsession.declare_publisher(keys.bed_analytics(SITE, bed))
+            pubs[(bed, "analytics")] = zsession.declare_publisher(
+                keys.bed_analytics(SITE, bed), **BLOCK
+            )
         # The viewer's subscribers are up once every publisher sees them.
         watched = [p for k, p in pubs.items() if only is None or isinstance(k, str) or k[0] == only]
         assert wait_for(lambda: all(p.matching_status.matching for p in watched), 30)
