@@ -24,7 +24,7 @@ from services.recorder.replay_core import (
     retarget,
     schedule,
     selects,
-    to_wire,
+    to_wire_all,
 )
 
 
@@ -68,11 +68,12 @@ def run(args: argparse.Namespace, *, stop: threading.Event | None = None) -> int
     except ValueError as err:
         raise KinestreamError(f"--site {args.site!r}: {err}") from None
     try:
-        wire = [to_wire(t, r.data) for t, r in zip(targets, recs, strict=True)]
+        wire = to_wire_all(
+            targets, [r.data for r in recs], [r.publish_time or r.log_time for r in recs]
+        )
     except KinestreamError as err:
         raise KinestreamError(f"{args.file}: {err}") from None
-    times = [r.publish_time or r.log_time for r in recs]
-    offsets = schedule(times, speed=speed)
+    offsets = schedule([m.time_ns for m in wire], speed=speed)
     span = float(offsets[-1]) if len(offsets) else 0.0
     show = not args.no_progress
     stop = stop or threading.Event()
@@ -80,7 +81,7 @@ def run(args: argparse.Namespace, *, stop: threading.Event | None = None) -> int
     with open_zenoh(zenoh_settings(args)) as session:
         pubs = {
             key: session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-            for key in dict.fromkeys(k for k, _ in wire)
+            for key in dict.fromkeys(m.key for m in wire)
         }
         # A new peer needs a moment to learn who subscribes; wait (a little) for someone.
         deadline = time.monotonic() + args.wait_s
@@ -91,10 +92,10 @@ def run(args: argparse.Namespace, *, stop: threading.Event | None = None) -> int
         time.sleep(0.1)
         t_start = time.monotonic()
         last_draw = 0.0
-        for (key, data), off in zip(wire, offsets.tolist(), strict=True):
+        for m, off in zip(wire, offsets.tolist(), strict=True):
             if stop.is_set():
                 break
-            pub = pubs[key]
+            pub, data = pubs[m.key], m.payload
             wait = off - (time.monotonic() - t_start)
             if wait > 0:
                 time.sleep(wait)
@@ -104,11 +105,11 @@ def run(args: argparse.Namespace, *, stop: threading.Event | None = None) -> int
             now = time.monotonic()
             if show and now - last_draw > 0.2:
                 last_draw = now
-                bar = progress_bar(sent, len(recs), elapsed_s=now - t_start, span_s=span)
+                bar = progress_bar(sent, len(wire), elapsed_s=now - t_start, span_s=span)
                 print("\r" + bar, end="", file=sys.stderr, flush=True)
         elapsed = time.monotonic() - t_start
         if show:
-            bar = progress_bar(sent, len(recs), elapsed_s=elapsed, span_s=span)
+            bar = progress_bar(sent, len(wire), elapsed_s=elapsed, span_s=span)
             print("\r" + bar, file=sys.stderr, flush=True)
         time.sleep(0.2)  # let the last puts leave before the session closes
     print(

@@ -9,6 +9,7 @@ of the original session, divided by `speed`.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -78,16 +79,49 @@ def to_wire(topic: str, data: bytes) -> tuple[str, bytes]:
     """Where and how a recorded message goes back on the bus: a stream's batch as a one-stream
     bundle on its stage's data key (instance `replay`, `schemas.keys.data`), JSON as recorded.
     Raises BatchDecodeError for a batch that does not decode."""
-    p = keys.parse(topic)
-    if p["scope"] == "unit" and "sensor" in p and p["leaf"] in _RAW_LEAVES:
-        stage, owner, name = "raw", p["unit"], p["sensor"]
-    elif p["scope"] == "bed" and p.get("leaf") == "segment" and "name" in p:
-        stage, owner, name = "segment", p["bed"], p["name"]
-    else:
-        return topic, data
-    kind, arr = batches.decode(data)
-    bundle = bundles.encode_streams([bundles.Stream(kind, owner, name, arr)])
-    return keys.data(p["site"], stage, "replay"), bundle
+    (m,) = to_wire_all([topic], [data], [0])
+    return m.key, m.payload
+
+
+@dataclass(frozen=True)
+class WireMessage:
+    key: str
+    payload: bytes
+    time_ns: int  # when it was received in the original session (the send schedule)
+
+
+def to_wire_all(topics: list[str], datas: list[bytes], times_ns: list[int]) -> list[WireMessage]:
+    """`to_wire` of a recording's messages in file order; consecutive stream batches of one
+    stage received at the same time travel as one bundle, as they did in the session (the
+    recorder writes each stream of a chunk with the receive time of its first part: a unit's
+    sensors, which came in one bundle, stay together and reach kinematics together)."""
+    out: list[WireMessage] = []
+    group: list = []  # key, time, streams
+
+    def flush() -> None:
+        if group:
+            out.append(WireMessage(group[0], bundles.encode_streams(group[2]), group[1]))
+            group.clear()
+
+    for topic, data, t in zip(topics, datas, times_ns, strict=True):
+        p = keys.parse(topic)
+        if p["scope"] == "unit" and "sensor" in p and p["leaf"] in _RAW_LEAVES:
+            stage, owner, name = "raw", p["unit"], p["sensor"]
+        elif p["scope"] == "bed" and p.get("leaf") == "segment" and "name" in p:
+            stage, owner, name = "segment", p["bed"], p["name"]
+        else:
+            flush()
+            out.append(WireMessage(topic, data, t))
+            continue
+        kind, arr = batches.decode(data)
+        key = keys.data(p["site"], stage, "replay")
+        if group and (group[0], group[1]) != (key, t):
+            flush()
+        if not group:
+            group.extend([key, t, []])
+        group[2].append(bundles.Stream(kind, owner, name, arr))
+    flush()
+    return out
 
 
 def parse_speed(text: str) -> float | None:

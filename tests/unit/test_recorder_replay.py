@@ -111,3 +111,25 @@ def test_to_wire_sends_a_recorded_batch_as_a_one_stream_bundle_on_its_data_key()
     assert to_wire(k, joint) == (k, joint)
     with pytest.raises(BatchDecodeError):
         to_wire(keys.unit_imu(S, "u1", 0), encode(IMU, IMU.empty(2))[:-1])
+
+
+def test_batches_received_together_are_replayed_as_one_bundle():
+    """A unit's sensors came in one bundle; the recorder wrote them with that receive time: they
+    go back together (else kinematics waits for one segment's partner), the order kept."""
+    from schemas import bundles
+    from schemas.batches import IMU, encode
+    from services.recorder.replay_core import to_wire_all
+
+    a, b, c = (encode(IMU, IMU.empty(n)) for n in (2, 3, 4))
+    t0, t1 = keys.unit_imu(S, "u1", 0), keys.unit_imu(S, "u1", 1)
+    status = keys.unit_status(S, "u1")
+    wire = to_wire_all([t0, t1, status, t0, t1], [a, b, b"{}", c, a], [10, 10, 10, 20, 30])
+    assert [(m.key, m.time_ns) for m in wire] == [
+        (keys.data(S, "raw", "replay"), 10),
+        (status, 10),
+        (keys.data(S, "raw", "replay"), 20),
+        (keys.data(S, "raw", "replay"), 30),
+    ]
+    first = bundles.decode(wire[0].payload)
+    assert [(s.name, len(s.samples)) for s in first] == [("0", 2), ("1", 3)]
+    assert [len(bundles.decode(m.payload)) for m in (wire[2], wire[3])] == [1, 1]
