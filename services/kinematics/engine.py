@@ -64,6 +64,7 @@ class Engine:
         self._dirty: set[str] = set()  # beds with samples since the last live analytics
         self._pushed: dict[str, BedKinematics] = {}  # beds fed since the last `process`
         self._waiting: dict[str, BedKinematics] = {}  # beds with samples left to decide
+        self._computed: dict[str, BedKinematics] = {}  # beds computed since the last tick
         self._next = {"analytics": 0, "health": 0}
         self._mine: dict[str, bool] = {}  # bed -> whether this worker computes it
         self._joint_key = keys.data(self.site, "joint", settings.instance)
@@ -209,6 +210,7 @@ class Engine:
 
     def _decide(self, beds: dict[str, BedKinematics], *, now_ns: int) -> Out:
         pulled = []
+        self._computed.update(beds)
         for bed, b in beds.items():
             pulled += b.pull(now_ns=now_ns)
             if b.waiting:
@@ -296,7 +298,11 @@ class Engine:
         # Only when a repetition completed (data, not the wall clock), so that a replay at any
         # speed estimates from the same repetitions and corrects the same samples.
         out: Out = []
-        for bed, b in self.beds.items():
+        # Only beds that took samples since the last tick can have completed a repetition.
+        beds, self._computed = self._computed, {}
+        for bed, b in beds.items():
+            if self.beds.get(bed) is not b:
+                continue  # forgotten meanwhile
             for cal in b.try_functional(news_only=True):
                 what = "accepted" if cal.ok else "withdrawn (the static frames apply again)"
                 log.info("bed %s: functional calibration %s", bed, what)
@@ -337,6 +343,7 @@ class Engine:
     def _summary(self, bed: str, *, now_ns: int) -> Out:
         """End of a session: everything pending decided, final analytics out, analytics reset."""
         b = self.beds[bed]
+        self._computed[bed] = b
         out = self._joints(bed, b.process(now_ns=now_ns, flush=True))
         out += self._analytics(bed)
         b.reset_session()
