@@ -13,6 +13,7 @@ static calibration (or a segment's frame changing, FLAG_CALIBRATED) starts it ov
 
 from __future__ import annotations
 
+import itertools
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -84,7 +85,7 @@ def joint_batches(pulled: list[Pulled]) -> list[tuple[BedKinematics, JointState,
             qd = np.concatenate([a.q_dist for _, _, a in items])
             t = np.concatenate([a.t_ns for _, _, a in items])
         q_rel = joint_frame_quat(js0.side, relative_quat(qp, qd))
-        bounds = np.cumsum([0] + [len(a) for _, _, a in items]).tolist()
+        bounds = list(itertools.accumulate((len(a) for _, _, a in items), initial=0))
         q = q_rel
         fixed: list[tuple[int, int, FunctionalResult]] = []  # rows with a steady correction
         for k, (bed, js, a) in enumerate(items):
