@@ -75,14 +75,6 @@ def retarget(topic: str, site: str | None) -> str:
     raise ValueError(f"cannot retarget key {topic!r}")
 
 
-def to_wire(topic: str, data: bytes) -> tuple[str, bytes]:
-    """Where and how a recorded message goes back on the bus: a stream's batch as a one-stream
-    bundle on its stage's data key (instance `replay`, `schemas.keys.data`), JSON as recorded.
-    Raises BatchDecodeError for a batch that does not decode."""
-    (m,) = to_wire_all([topic], [data], [0])
-    return m.key, m.payload
-
-
 @dataclass(frozen=True)
 class WireMessage:
     key: str
@@ -91,37 +83,37 @@ class WireMessage:
 
 
 def to_wire_all(topics: list[str], datas: list[bytes], times_ns: list[int]) -> list[WireMessage]:
-    """`to_wire` of a recording's messages in file order; consecutive stream batches of one
-    stage received at the same time travel as one bundle, as they did in the session (the
-    recorder writes each stream of a chunk with the receive time of its first part: a unit's
-    sensors, which came in one bundle, stay together and reach kinematics together)."""
-    out: list[WireMessage] = []
-    group: list = []  # key, time, streams
-
-    def flush() -> None:
-        if group:
-            out.append(WireMessage(group[0], bundles.encode_streams(group[2]), group[1]))
-            group.clear()
-
-    for topic, data, t in zip(topics, datas, times_ns, strict=True):
+    """Where, how and when a recording's messages go back on the bus: a stream's samples in
+    bundles on their stage's data key (instance `replay`, `schemas.keys.data`), in the order and
+    at the times they first came: a
+    recorded stream batch (one message per topic and chunk) is split back by each sample's
+    arrival time (raw: its host receive time `t_host_ns`; segments: `t_ns`), and the samples of
+    every stream that arrived at one instant travel as one bundle, as in the session (a unit's
+    sensors, which came in one datagram, reach fusion and kinematics together). JSON goes as
+    recorded, at its receive time. The result is sorted by time, file order among equals.
+    Raises BatchDecodeError for a batch that does not decode."""
+    out: list[tuple[int, int, WireMessage]] = []
+    groups: dict[tuple[str, int], list] = {}  # (key, arrival ns) -> [order, streams]
+    for order, (topic, data, t) in enumerate(zip(topics, datas, times_ns, strict=True)):
         p = keys.parse(topic)
         if p["scope"] == "unit" and "sensor" in p and p["leaf"] in _RAW_LEAVES:
-            stage, owner, name = "raw", p["unit"], p["sensor"]
+            stage, owner, name, field = "raw", p["unit"], p["sensor"], "t_host_ns"
         elif p["scope"] == "bed" and p.get("leaf") == "segment" and "name" in p:
-            stage, owner, name = "segment", p["bed"], p["name"]
+            stage, owner, name, field = "segment", p["bed"], p["name"], "t_ns"
         else:
-            flush()
-            out.append(WireMessage(topic, data, t))
+            out.append((t, order, WireMessage(topic, data, t)))
             continue
         kind, arr = batches.decode(data)
         key = keys.data(p["site"], stage, "replay")
-        if group and (group[0], group[1]) != (key, t):
-            flush()
-        if not group:
-            group.extend([key, t, []])
-        group[2].append(bundles.Stream(kind, owner, name, arr))
-    flush()
-    return out
+        arrival = arr[field]
+        cuts = np.flatnonzero(arrival[1:] != arrival[:-1]) + 1
+        for part in np.split(arr, cuts) if len(arr) else ():
+            g = groups.setdefault((key, int(part[field][0])), [order, []])
+            g[1].append(bundles.Stream(kind, owner, name, part))
+    for (key, t), (order, streams) in groups.items():
+        out.append((t, order, WireMessage(key, bundles.encode_streams(streams), t)))
+    out.sort(key=lambda x: (x[0], x[1]))
+    return [m for _, _, m in out]
 
 
 def parse_speed(text: str) -> float | None:

@@ -76,60 +76,73 @@ def test_progress_bar():
     assert progress_bar(0, 0, elapsed_s=0, span_s=0).startswith("[" + "#" * 30 + "] 100%")
 
 
-def test_to_wire_sends_a_recorded_batch_as_a_one_stream_bundle_on_its_data_key():
+def test_a_recorded_batch_goes_back_as_bundles_on_its_data_key():
     from schemas import bundles
     from schemas.batches import DEVICE_EULER, DEVICE_QUAT, IMU, JOINT, SEGMENT, encode
     from schemas.errors import BatchDecodeError
-    from services.recorder.replay_core import to_wire
+    from services.recorder.replay_core import to_wire_all
 
     rng = np.random.default_rng(1)
     cases = [
-        (keys.unit_imu(S, "u1", 0), IMU, "raw", "u1", "0"),
-        (keys.unit_device_quat(S, "u1", 2), DEVICE_QUAT, "raw", "u1", "2"),
-        (keys.unit_device_euler(S, "u2", 3), DEVICE_EULER, "raw", "u2", "3"),
+        (keys.unit_imu(S, "u1", 0), IMU, "raw", "u1", "0", "t_host_ns"),
+        (keys.unit_device_quat(S, "u1", 2), DEVICE_QUAT, "raw", "u1", "2", "t_host_ns"),
+        (keys.unit_device_euler(S, "u2", 3), DEVICE_EULER, "raw", "u2", "3", "t_host_ns"),
         (
             keys.bed_segment(S, "bed-1", "right_forearm"),
             SEGMENT,
             "segment",
             "bed-1",
             "right_forearm",
+            "t_ns",
         ),
     ]
-    for topic, kind, stage, owner, name in cases:
+    for topic, kind, stage, owner, name, arrival in cases:
         x = kind.empty(5)
         x.view(np.uint8)[:] = rng.integers(0, 256, size=x.nbytes, dtype=np.uint8)
-        key, payload = to_wire(topic, encode(kind, x))
-        assert key == keys.data(S, stage, "replay")
-        (s,) = bundles.decode(payload)
-        assert (s.kind, s.owner, s.name) == (kind, owner, name)
-        assert s.samples.tobytes() == x.tobytes()
+        x[arrival] = [100, 100, 100, 250, 250]  # two arrivals: two bundles, at those times
+        wire = to_wire_all([topic], [encode(kind, x)], [100])
+        assert [(m.key, m.time_ns) for m in wire] == [(keys.data(S, stage, "replay"), t)
+                                                      for t in (100, 250)]  # fmt: skip
+        got = [bundles.decode(m.payload) for m in wire]
+        assert [[(s.kind, s.owner, s.name) for s in g] for g in got] == [[(kind, owner, name)]] * 2
+        assert b"".join(g[0].samples.tobytes() for g in got) == x.tobytes()
     # JSON goes back as recorded, on its own key; so does what nobody replays as a bundle.
     status = b'{"site": "clinic-a"}'
-    assert to_wire(keys.unit_status(S, "u1"), status) == (keys.unit_status(S, "u1"), status)
     joint = encode(JOINT, JOINT.empty(2))
     k = keys.bed_joint(S, "bed-1", "right_elbow")
-    assert to_wire(k, joint) == (k, joint)
+    wire = to_wire_all([keys.unit_status(S, "u1"), k], [status, joint], [5, 6])
+    assert [(m.key, m.payload, m.time_ns) for m in wire] == [
+        (keys.unit_status(S, "u1"), status, 5),
+        (k, joint, 6),
+    ]
     with pytest.raises(BatchDecodeError):
-        to_wire(keys.unit_imu(S, "u1", 0), encode(IMU, IMU.empty(2))[:-1])
+        to_wire_all([keys.unit_imu(S, "u1", 0)], [encode(IMU, IMU.empty(2))[:-1]], [0])
 
 
-def test_batches_received_together_are_replayed_as_one_bundle():
-    """A unit's sensors came in one bundle; the recorder wrote them with that receive time: they
-    go back together (else kinematics waits for one segment's partner), the order kept."""
+def test_samples_that_arrived_together_are_replayed_as_one_bundle():
+    """A unit's sensors came in one datagram; the recorder wrote each sensor's chunk as one
+    message: they go back split by arrival and together (else kinematics waits for one
+    segment's partner), in time order."""
     from schemas import bundles
     from schemas.batches import IMU, encode
     from services.recorder.replay_core import to_wire_all
 
-    a, b, c = (encode(IMU, IMU.empty(n)) for n in (2, 3, 4))
+    def imu(arrivals):
+        x = IMU.empty(len(arrivals))
+        x["t_host_ns"] = arrivals
+        x["seq"] = np.arange(len(arrivals))
+        return encode(IMU, x)
+
     t0, t1 = keys.unit_imu(S, "u1", 0), keys.unit_imu(S, "u1", 1)
     status = keys.unit_status(S, "u1")
-    wire = to_wire_all([t0, t1, status, t0, t1], [a, b, b"{}", c, a], [10, 10, 10, 20, 30])
+    wire = to_wire_all(
+        [t0, t1, status], [imu([10, 20, 30]), imu([10, 20]), b"{}"], [10, 10, 15]
+    )  # fmt: skip
+    raw = keys.data(S, "raw", "replay")
     assert [(m.key, m.time_ns) for m in wire] == [
-        (keys.data(S, "raw", "replay"), 10),
-        (status, 10),
-        (keys.data(S, "raw", "replay"), 20),
-        (keys.data(S, "raw", "replay"), 30),
+        (raw, 10), (status, 15), (raw, 20), (raw, 30)
+    ]  # fmt: skip
+    per = [
+        [(s.name, len(s.samples)) for s in bundles.decode(m.payload)] for m in wire if m.key == raw
     ]
-    first = bundles.decode(wire[0].payload)
-    assert [(s.name, len(s.samples)) for s in first] == [("0", 2), ("1", 3)]
-    assert [len(bundles.decode(m.payload)) for m in (wire[2], wire[3])] == [1, 1]
+    assert per == [[("0", 1), ("1", 1)], [("0", 1), ("1", 1)], [("0", 1)]]
