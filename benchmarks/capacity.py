@@ -676,10 +676,12 @@ class CpuSampler(threading.Thread):
 class Pipeline:
     """`kinestream run` on its own anchor; stopped with SIGINT, killed if it does not stop."""
 
-    def __init__(self, clinic: Path, data: Path, anchor: str, log: Path) -> None:
+    def __init__(
+        self, clinic: Path, data: Path, anchor: str, log: Path, extra: tuple[str, ...] = ()
+    ) -> None:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "run", "--config", str(clinic),
-             "--data", str(data), "--connect", anchor, "--log-level", "WARNING"],
+             "--data", str(data), "--connect", anchor, "--log-level", "WARNING", *extra],
             cwd=ROOT, stdout=log.open("w"), stderr=subprocess.STDOUT, start_new_session=True,
         )  # fmt: skip
         self.kids: dict[int, str] = {}  # every child seen, so none is left behind
@@ -853,7 +855,7 @@ def run_step(a, shape: Shape, beds: int, root: Path) -> dict:
     )
     pipe = live = sender = None
     try:
-        pipe = Pipeline(clinic, root / "data", anchor, root / "run.log")
+        pipe = Pipeline(clinic, root / "data", anchor, root / "run.log", tuple(a.run_args))
         wait_port(anchor_port, 30.0)
         live = Live(anchor)
         services = ("ingest/0", "fusion/0", "kinematics/0", "recorder/0")
@@ -1080,12 +1082,14 @@ def print_step(s: dict) -> None:
         f"  CPU ms per 1k samples received: {cpu}  | services {s['pipeline_us_per_sample']:.1f} "
         f"(window {s['window_s']:.1f} s{'' if s['drained'] else ', NOT drained'})"
     )
+    lag = s["inproc_lag_s"]  # None: the one core never caught up with the last datagram
+    lag_text = "never caught up" if lag is None else f"done {1e3 * lag:.0f} ms after it came"
     print(
         f"  in-process (one process, no Zenoh, {s['inproc_samples']:,} samples): "
         f"{s['inproc_us_per_sample']:.1f} ms per 1k samples = "
         f"{s['inproc_samples_s_per_core']:,.0f} samples/s per core (recorded "
         f"{s['inproc_recorded_raw']:,} raw, {s['inproc_recorded_joint']:,} joint; last datagram "
-        f"done {1e3 * s['inproc_lag_s']:.0f} ms after it came); pipeline "
+        f"{lag_text}); pipeline "
         f"{s['pipeline_samples_s_per_core']:,.0f}; ratio pipeline/in-process "
         f"{s['capacity_ratio']:.2f}"
     )
@@ -1145,6 +1149,10 @@ def main() -> int:
     p.add_argument("--drain-s", type=float, default=60.0, help="longest drain wait, s (60)")
     p.add_argument("--stop-s", type=float, default=90.0, help="longest stop wait, s (90)")
     p.add_argument("--keep", help="keep every step's files (clinic, logs, MCAP) under this dir")
+    p.add_argument(
+        "--run-arg", dest="run_args", action="append", default=[],
+        help="one more argument for `kinestream run` (repeatable), e.g. --run-arg=--workers=2",
+    )  # fmt: skip
     a = p.parse_args()
     if a.cycle_s < 8:
         p.error("--cycle-s must be >= 8 (5 s still pose, then movement)")
