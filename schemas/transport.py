@@ -71,3 +71,16 @@ def open_session(settings: ZenohSettings | None = None):  # -> zenoh.Session
 
     zenoh.try_init_log_from_env()
     return zenoh.open(zenoh_config(settings or ZenohSettings()))
+
+
+def declare_publisher(session, key: str):  # -> zenoh.Publisher
+    """A publisher with its stream kind's congestion policy: live data and control messages
+    wait for room (the recorder must get every sample it records; a slow consumer slows its
+    producer, and overload shows as counted queue drops upstream), health reports are dropped
+    when a link is full (the next one comes within a second)."""
+    import zenoh
+
+    parts = key.split("/")
+    drop = len(parts) > 2 and parts[2] == "health"
+    cc = zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK
+    return session.declare_publisher(key, congestion_control=cc)

@@ -29,6 +29,7 @@ from schemas.messages import (
     SessionCommand,
     from_bytes,
 )
+from schemas.transport import declare_publisher
 from services.fusion import state
 from services.fusion.engine import (
     BatchesOut,
@@ -175,7 +176,7 @@ class FusionEdge:
     def publisher(self, key: str) -> zenoh.Publisher:
         pub = self._pubs.get(key)
         if pub is None:
-            pub = self._pubs[key] = self.session.declare_publisher(key)
+            pub = self._pubs[key] = declare_publisher(self.session, key)
         return pub
 
     def put(self, key: str, payload: bytes) -> None:

@@ -23,6 +23,7 @@ from collections.abc import Callable
 import zenoh
 
 from schemas import keys
+from schemas.transport import declare_publisher
 from services.kinematics.engine import Engine, Out
 from services.kinematics.settings import KinematicsSettings
 
@@ -144,7 +145,7 @@ def main(
             for key, payload in out:
                 pub = pubs.get(key)
                 if pub is None:
-                    pub = pubs[key] = session.declare_publisher(key)
+                    pub = pubs[key] = declare_publisher(session, key)
                 pub.put(payload)
 
         loop = Loop(engine, inbox, put)
