@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import os
 import re
 import sys
@@ -64,6 +65,7 @@ class Recordings:
                     "report": (o / f"{sid}.report.html").is_file(),
                     "csv": (o / f"{sid}.csv").is_file(),
                     "torn": (d / f"{sid}.mcap.torn").exists(),
+                    "validation": validation_of(d / f"{sid}.validation.json"),
                 }
             )
         return out
@@ -114,6 +116,20 @@ class Recordings:
         if not out.is_file():
             raise RecordingError(f"session {session} has no OpenSim .{ext} (no data for it)")
         return out
+
+
+def validation_of(path: Path) -> list[dict] | None:
+    """RMSE against optical capture per motion, from `kinestream validate`'s JSON beside the
+    recording (None: the session was not validated, or the file is unreadable)."""
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        return [
+            {"motion": str(a["motion"]), "rmse_deg": float(a["rmse_deg"]), "n": int(a["n"])}
+            for a in doc["agreement"]
+            if a.get("rmse_deg") is not None
+        ]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def _write_locked() -> set[tuple[int, int, int]]:

@@ -225,3 +225,30 @@ def test_https_needs_both_certificate_and_key(tmp_path, monkeypatch) -> None:
     monkeypatch.delenv("KINESTREAM_CONSOLE_PORT", raising=False)  # tests/conftest.py sets it
     s = load_settings(ConsoleSettings, data_dir=tmp_path)
     assert (s.port, s.bind, s.users_file) == (8080, "127.0.0.1", tmp_path / "console-users.json")
+
+
+def test_a_validated_session_shows_its_agreement_with_optical_capture(tmp_path) -> None:
+    import json
+
+    rec = Recordings(data_dir=tmp_path, cache_dir=tmp_path / "cache", site=SITE)
+    d = tmp_path / SITE / "bed-1"
+    d.mkdir(parents=True)
+    for sid in ("20261217T090000Z-aaaaaa", "20261217T100000Z-bbbbbb"):
+        (d / f"{sid}.mcap").write_bytes(b"\x89MCAP0\r\n")
+    # What `kinestream validate` writes beside the recording (services/validate/app.py).
+    (d / "20261217T090000Z-aaaaaa.validation.json").write_text(
+        json.dumps(
+            {"agreement": [
+                {"column": "right_elbow_flexion_deg", "motion": "flexion", "n": 3000,
+                 "rmse_deg": 0.52},
+                {"column": "right_forearm_pronation_deg", "motion": "pronation", "n": 3000,
+                 "rmse_deg": None},
+            ]}
+        )
+    )  # fmt: skip
+    (d / "20261217T100000Z-bbbbbb.validation.json").write_text("{not json")
+    got = {s["session"]: s["validation"] for s in rec.list("bed-1")}
+    assert got == {
+        "20261217T090000Z-aaaaaa": [{"motion": "flexion", "rmse_deg": 0.52, "n": 3000}],
+        "20261217T100000Z-bbbbbb": None,  # unreadable: shown as not validated
+    }

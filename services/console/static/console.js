@@ -467,7 +467,10 @@ async function sessionsPage(id) {
   try { data = await api(`/api/beds/${encodeURIComponent(id)}/sessions`); } catch (e) { list.replaceWith(el("p", { class: "error", text: e.message })); return; }
   if (!data.sessions.length) { list.replaceWith(el("p", { text: "No recorded sessions for this bed yet." })); return; }
   const base = (s) => `/files/${encodeURIComponent(id)}/${encodeURIComponent(s.session)}`;
-  list.replaceChildren(el("tr", {}, ...["Started (UTC)", "Size", "Report", "Export", "Recording"].map((t) => el("th", { text: t }))),
+  const validation = (s) => s.validation && s.validation.length
+    ? s.validation.map((v) => `${v.motion} ${v.rmse_deg.toFixed(1)}° RMSE`).join(", ")
+    : "not validated";
+  list.replaceChildren(el("tr", {}, ...["Started (UTC)", "Size", "Report", "Export", "Recording", "Against optical capture"].map((t) => el("th", { text: t }))),
     ...data.sessions.map((s) => el("tr", { "data-session": s.session },
       el("td", { text: s.started ? s.started.replace("T", " ").replace("Z", "") : s.session }),
       el("td", { class: "num", text: `${(s.size_bytes / 1e6).toFixed(1)} MB${s.torn ? " (recovered)" : ""}` }),
@@ -476,7 +479,8 @@ async function sessionsPage(id) {
       el("td", {}, el("a", { class: "button", href: `${base(s)}/export.csv`, "data-link": "csv" }, "CSV"), " ",
         el("a", { class: "button", href: `${base(s)}/export.mot`, "data-link": "mot", title: "OpenSim joint angles" }, "OpenSim .mot"), " ",
         el("a", { class: "button", href: `${base(s)}/export.sto`, "data-link": "sto", title: "OpenSim segment orientations" }, ".sto")),
-      el("td", {}, el("a", { class: "button", href: `${base(s)}/recording.mcap`, "data-link": "mcap" }, "MCAP")))));
+      el("td", {}, el("a", { class: "button", href: `${base(s)}/recording.mcap`, "data-link": "mcap" }, "MCAP")),
+      el("td", { "data-validation": "", text: validation(s) }))));
 }
 
 // --- routing ---------------------------------------------------------------------------------
