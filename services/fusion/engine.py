@@ -1028,24 +1028,13 @@ class FusionEngine:
         else capture the next `duration_s`; the answer goes to the outbox with `token`."""
         bed = self.beds.get(bed_id)
         dur = int(req.duration_s * 1e9)
+        refusal = None
         if bed is None:
-            msg = Calibration(
-                site=self.site,
-                bed=bed_id,
-                t_ns=now_ns,
-                ok=False,
-                reason=f"unknown bed {bed_id!r} (not in this fusion worker's assignment)",
-            )
-            self.outbox.append(CalibrationOut(msg, token))
-            return
-        if len(bed.pending) >= MAX_PENDING_CALIBRATIONS:  # a flood of requests: bounded
-            msg = Calibration(
-                site=self.site,
-                bed=bed_id,
-                t_ns=now_ns,
-                ok=False,
-                reason=f"{len(bed.pending)} calibrations of this bed are running already",
-            )
+            refusal = f"unknown bed {bed_id!r} (not in this fusion worker's assignment)"
+        elif len(bed.pending) >= MAX_PENDING_CALIBRATIONS:  # a flood of requests: bounded
+            refusal = f"{len(bed.pending)} calibrations of this bed are running already"
+        if refusal is not None:
+            msg = Calibration(site=self.site, bed=bed_id, t_ns=now_ns, ok=False, reason=refusal)
             self.outbox.append(CalibrationOut(msg, token))
             return
         end = self._latest_common_ns(bed_id)

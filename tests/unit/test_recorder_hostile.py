@@ -14,21 +14,7 @@ from schemas.recording import BATCH_ENCODING, open_session
 from services.recorder.recorder import Recorder
 from services.recorder.settings import RecorderSettings
 from tests.bundles_support import one
-
-SITE = "clinic-a"
-T0 = 1_765_000_000_000_000_000
-CFG = parse_clinic_config(
-    {
-        "site": SITE,
-        "beds": [
-            {
-                "id": "bed-1",
-                "patient": "p-001",
-                "sensors": [{"unit": "u1", "sensor": 0, "segment": "right_forearm"}],
-            }
-        ],
-    }
-)
+from tests.unit.test_recorder_loss import CFG, SITE, T0
 
 
 def _imu(i0: int, n: int, *, t0: int = T0) -> np.ndarray:
