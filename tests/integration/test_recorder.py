@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import signal
 import subprocess
 import sys
@@ -496,27 +497,38 @@ def test_replay_republishes_exactly_the_recorded_batches_with_scaled_timing(
 
     sub = zsession.declare_subscriber(keys.site_all(SITE), on_sample)
     spans = {}
-    total = sum(len(v) for v in recorded.values())
-    # On the wire a batch is a one-stream bundle: 7 bytes and its ids more than the batch.
-    nbytes = sum(
-        len(p) + (0 if k == status else 7 + sum(map(len, _stream_id(k))))
-        for k, v in recorded.items()
-        for p in v
-    )
+    data_key = keys.data(SITE, "raw", "replay")
     for speed in ("1", "4"):
         got.clear()
         cp, _ = _replay(anchor, path, "--speed", speed, "--from", "raw")
         assert cp.returncode == 0, cp.stderr
-        assert f"replayed {total} messages ({nbytes} bytes) from raw" in cp.stdout
+        said = re.search(r"replayed (\d+) messages \((\d+) bytes\) from raw", cp.stdout)
+        assert said, cp.stdout
+        n_msgs, n_bytes = int(said[1]), int(said[2])
         assert "100%" in cp.stderr and "msgs" in cp.stderr  # the progress bar
-        assert wait_for(lambda: len(got) >= total, timeout=10)
+        assert wait_for(lambda: len(got) >= n_msgs, timeout=10)  # noqa: B023
         time.sleep(0.2)
         with lock:
             items = [(k, d) for k, d, _ in got]
             times = [t for *_, t in got]
-        assert {k for k, _ in items} == {keys.data(SITE, "raw", "replay"), status}
-        # exactly the recorded raw batches and statuses, bytes and order
-        assert _unbundled(items, keys.data(SITE, "raw", "replay")) == recorded
+        assert len(items) == n_msgs and sum(len(d) for _, d in items) == n_bytes
+        assert {k for k, _ in items} == {data_key, status}
+        # Every recorded raw sample, per stream and in order, sent at the instant it first
+        # arrived: one arrival time per bundle, bundles in time order; statuses as recorded.
+        samples: dict[str, list[bytes]] = {}
+        arrivals = []
+        for k, d in items:
+            if k == data_key:
+                streams = per_stream(k, d)
+                t = {int(t) for _, arr in streams for t in arr["t_host_ns"]}
+                assert len(t) == 1, t
+                arrivals.append(t.pop())
+                for topic, arr in streams:
+                    samples.setdefault(topic, []).append(arr.tobytes())
+        assert arrivals == sorted(arrivals) and len(arrivals) < n_msgs
+        want = {k: _records(v) for k, v in recorded.items() if k != status}
+        assert {k: b"".join(v) for k, v in samples.items()} == want
+        assert [d for k, d in items if k == status] == recorded[status]
         spans[speed] = max(times) - min(times)
     print(f"replay: recorded span {span:.2f} s, at 1x {spans['1']:.2f} s, at 4x {spans['4']:.2f} s")
     assert 0.85 * span <= spans["1"] <= span + 0.5
@@ -536,8 +548,9 @@ def test_replay_republishes_exactly_the_recorded_batches_with_scaled_timing(
     time.sleep(0.2)
     data_key = keys.data("replay-lab", "segment", "replay")
     assert {k for k, _ in other} == {data_key}
-    assert _unbundled(other, data_key) == {
-        keys.bed_segment("replay-lab", "bed-1", "right_forearm"): want[seg]
+    got_seg = _unbundled(other, data_key)  # one stream per bundle: only one segment recorded
+    assert {k: _records(v) for k, v in got_seg.items()} == {
+        keys.bed_segment("replay-lab", "bed-1", "right_forearm"): _records(want[seg])
     }
     sub2.undeclare()
 
