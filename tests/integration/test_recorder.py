@@ -544,7 +544,11 @@ def test_replay_republishes_exactly_the_recorded_batches_with_scaled_timing(
     seg = keys.bed_segment(SITE, "bed-1", "right_forearm")
     want = _recorded(path, "orientation")
     assert list(want) == [seg] and _records(want[seg]) == _records(held[seg])
-    assert wait_for(lambda: len(other) >= len(want[seg]), timeout=10)
+    n_seg = len(_records(want[seg])) // SEGMENT.dtype.itemsize
+    assert wait_for(
+        lambda: sum(len(a) for k, d in list(other) for _, a in per_stream(k, d)) >= n_seg,
+        timeout=10,
+    )
     time.sleep(0.2)
     data_key = keys.data("replay-lab", "segment", "replay")
     assert {k for k, _ in other} == {data_key}
