@@ -210,3 +210,23 @@ def test_router_bed_subset_and_reassignment():
     assert (
         BedRouter(site="clinic-a", config=None).beds_for(keys.unit_imu("clinic-a", "u1", 0)) == ()
     )
+
+
+def test_recorder_workers_share_the_beds_by_hash():
+    from schemas.settings import worker_of
+    from services.recorder.settings import RecorderSettings
+
+    beds = [b.id for b in CFG.beds]
+    got = {}
+    for k in range(2):
+        st = RecorderSettings(site="clinic-a", workers=2, worker=k)
+        r = BedRouter(site="clinic-a", config=CFG, owns=st.owns)
+        got[k] = {
+            b for b in beds if r.beds_for(keys.bed_joint("clinic-a", b, "right_elbow")) == (b,)
+        }
+        # a unit's data goes to the worker of the bed that claims it, nowhere else
+        assert r.beds_for(keys.unit_imu("clinic-a", "u1", 1)) == (
+            ("bed-1",) if worker_of("bed-1", 2) == k else ()
+        )
+    assert got[0] | got[1] == set(beds) and not got[0] & got[1]
+    assert all(worker_of(b, 2) == k for k, bs in got.items() for b in bs)
