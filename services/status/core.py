@@ -45,6 +45,10 @@ def _line(service: str, h: Message) -> tuple[str, list[str], list[str]]:
         if rejected:
             top = max(h.rejected, key=h.rejected.__getitem__)
             warnings.append(f"ingest {h.instance}: {rejected} records rejected (mostly {top})")
+        if h.evicted:
+            warnings.append(
+                f"ingest {h.instance}: {h.evicted} idle sensors dropped from a full sensor table"
+            )
     elif isinstance(h, FusionHealth):
         text = (
             f"{h.sensors} sensors, {h.samples_in} samples in, {h.samples_out} out, "
@@ -74,6 +78,13 @@ def _line(service: str, h: Message) -> tuple[str, list[str], list[str]]:
             warnings.append(
                 f"kinematics {h.instance}: {h.decode_errors} undecodable messages, "
                 f"{h.invalid} segment samples that are no rotation"
+            )
+        refused = {k: v for k, v in h.rejected.items() if v and k != "invalid"}
+        if refused or h.beds_evicted:
+            detail = ", ".join(f"{k} {v}" for k, v in sorted(refused.items()))
+            warnings.append(
+                f"kinematics {h.instance}: input refused ({detail or 'none'}), "
+                f"{h.beds_evicted} beds forgotten to make room"
             )
     elif isinstance(h, RecorderHealth):
         text = (

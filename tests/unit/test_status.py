@@ -96,3 +96,30 @@ def test_names_from_the_bus_reach_the_terminal_escaped() -> None:
         "u\\x1b[2J\\x1b]0;owned\\x07\\u202e\\x9b31m\\n",
     ]
     assert st.lines[1].startswith("fusion      0\\x1b[1A ")
+
+
+def test_raw_data_lost_at_any_stage_is_a_problem() -> None:
+    """Issue 9: loss the host or a service caused (not the sensors' radio) exits 1."""
+    st = site_status(
+        _reports({
+            ("ingest", "0"): {"rx_dropped": 45_215, "evicted": 16},
+            ("fusion", "0"): {"queue_dropped": 3},
+            ("kinematics", "0"): {"queue_dropped": 2, "rejected": {"bundle": 1, "invalid": 4},
+                                  "beds_evicted": 5},
+            ("recorder", "0"): {"queue_dropped": 7},
+        }),
+    )  # fmt: skip
+    assert st.problems == [
+        "ingest 0: the host dropped 45215 datagrams before ingest read them (overloaded: fewer "
+        "beds per host, or more cores)",
+        "fusion 0: 3 input messages lost (overloaded)",
+        "kinematics 0: 2 input messages lost (overloaded)",
+        "recorder 0: 7 messages lost unrecorded (overloaded)",
+    ]
+    assert st.warnings == [
+        "ingest 0: 16 idle sensors dropped from a full sensor table",
+        "kinematics 0: input refused (bundle 1), 5 beds forgotten to make room",
+    ]
+    # The sensors' own gaps (radio) and viewer channels left off are not problems.
+    calm = site_status(_reports({("recorder", "0"): {"viewer_shed": 900}}))
+    assert calm.problems == [] and calm.warnings == []
