@@ -36,6 +36,7 @@ was torn by a crash: everything up to the last whole chunk comes back and `torn`
 from __future__ import annotations
 
 import json
+import os
 import struct
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -121,6 +122,19 @@ def session_path(data_dir: str | Path, *, site: str, bed: str, session_id: str) 
 
 
 _MAGIC = b"\x89MCAP0\r\n"
+
+
+def is_complete(path: str | Path) -> bool:
+    """A whole MCAP file ends with the magic after its footer; a torn one does not."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            if f.tell() < 2 * len(_MAGIC):
+                return False
+            f.seek(-len(_MAGIC), os.SEEK_END)
+            return f.read() == _MAGIC
+    except OSError:
+        return False
 
 
 class RecordingError(KinestreamError):
@@ -367,6 +381,7 @@ __all__ = [
     "ScanResult",
     "batch_schema_data",
     "batch_schema_name",
+    "is_complete",
     "json_schema_name",
     "open_session",
     "scan",

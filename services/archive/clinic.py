@@ -27,30 +27,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from schemas import keys
-from schemas.recording import META_SESSION, RecordingError, ScanResult, scan
+from schemas.recording import META_SESSION, RecordingError, ScanResult, is_complete, scan
 from services.archive.protocol import ArchiveError, Offer, Receipt, sha256_file
 
 log = logging.getLogger("kinestream.archive")
 
 SIDECAR = ".archived"
-_MAGIC = b"\x89MCAP0\r\n"
 
 
 def sidecar(path: Path) -> Path:
     return path.with_name(path.name + SIDECAR)
-
-
-def ends_with_footer(path: Path) -> bool:
-    """A whole MCAP file ends with the magic after its footer; a torn one does not."""
-    try:
-        with open(path, "rb") as f:
-            f.seek(0, os.SEEK_END)
-            if f.tell() < 2 * len(_MAGIC):
-                return False
-            f.seek(-len(_MAGIC), os.SEEK_END)
-            return f.read() == _MAGIC
-    except OSError:
-        return False
 
 
 @contextlib.contextmanager
@@ -150,7 +136,7 @@ class ClinicArchive:
             k = self._known.get(path)
         if k is not None and (k.mtime_ns, k.size) == (st.st_mtime_ns, st.st_size):
             return None  # judged already, unchanged
-        if not ends_with_footer(path):
+        if not is_complete(path):
             if now_s - st.st_mtime_ns * 1e-9 < self.settle_s:
                 return None  # maybe just created, or a live file: look again later
             with try_lock(path, exclusive=True) as held:
@@ -164,7 +150,7 @@ class ClinicArchive:
         with try_lock(path) as held:
             if held is None:
                 return None  # live
-            if not ends_with_footer(path):
+            if not is_complete(path):
                 return None  # recovered meanwhile, or being written: next scan
             res = ScanResult()
             try:

@@ -24,7 +24,7 @@ from pathlib import Path
 from mcap.records import Attachment, Channel, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
-from schemas.recording import RecordingError, ScanResult, scan
+from schemas.recording import RecordingError, ScanResult, is_complete, scan
 
 log = logging.getLogger("kinestream.recorder")
 
@@ -83,22 +83,6 @@ def recover(src: str | Path, dst: str | Path, *, compression: str = "zstd") -> R
         w.finish()
     stats.torn, stats.error, stats.good_bytes = res.torn, res.error, res.good_bytes
     return stats
-
-
-_MAGIC = b"\x89MCAP0\r\n"
-
-
-def is_complete(path: Path) -> bool:
-    """A whole MCAP file ends with the magic after its footer; a torn one does not."""
-    try:
-        with open(path, "rb") as f:
-            f.seek(0, os.SEEK_END)
-            if f.tell() < 2 * len(_MAGIC):
-                return False
-            f.seek(-len(_MAGIC), os.SEEK_END)
-            return f.read() == _MAGIC
-    except OSError:
-        return False
 
 
 def recover_in_place(src: Path) -> tuple[RecoverStats, Path]:
