@@ -75,25 +75,16 @@ def unit_orientation(site: str, unit: str, sensor: int | str) -> str:
     return f"{_site(site)}/unit/{unit}/{sensor}/orientation"
 
 
-def unit_any(site: str, unit: str = "*", sensor: str = "*", leaf: str = "*") -> str:
-    """Selector over unit data; `leaf` is imu, quat, euler or orientation."""
-    return f"{_site(site)}/unit/{unit}/{sensor}/{leaf}"
-
-
-def unit_raw_all(site: str) -> list[str]:
-    """The three ingest sample streams of every unit of a site."""
-    return [unit_any(site, leaf=leaf) for leaf in ("imu", "quat", "euler")]
-
-
 def raw_stream_topic(site: str, kind_name: str, unit: str, sensor: int | str) -> str:
-    """The topic of a raw stream (batch kind name imu, device_quat or device_euler)."""
-    leaf = _RAW_LEAF.get(kind_name)
-    if leaf is None:
+    """The topic of a raw stream by its batch kind name: `unit_imu`, `unit_device_quat` or
+    `unit_device_euler`."""
+    topic = _RAW_TOPICS.get(kind_name)
+    if topic is None:
         raise ValueError(f"not a raw stream kind: {kind_name!r}")
-    return f"{_site(site)}/unit/{unit}/{sensor}/{leaf}"
+    return topic(site, unit, sensor)
 
 
-_RAW_LEAF = {"imu": "imu", "device_quat": "quat", "device_euler": "euler"}
+_RAW_TOPICS = {"imu": unit_imu, "device_quat": unit_device_quat, "device_euler": unit_device_euler}
 
 
 # --- per-bed keys and topics, once data is assigned to a patient ------------------------------

@@ -250,8 +250,7 @@ class Session:
     imu_seen: dict[str, int] = field(default_factory=dict)
     analytics: dict[str, Analytics] = field(default_factory=dict)
     calibration: Calibration | None = None
-    lost_first: dict[str, int] = field(default_factory=dict)
-    lost_last: dict[str, int] = field(default_factory=dict)
+    lost: Counters = field(default_factory=lambda: Counters())  # unit/sensor -> seq gaps
     summary_seen: bool = False
     trigger: str = ""  # what opened the session: "data" or "command"
     pending: dict[str, ViewerBlock] = field(default_factory=dict)  # topic -> viewer input
@@ -472,8 +471,7 @@ class Recorder:
             for c in msg.sensors:
                 if (c.unit, c.sensor) in mine:
                     k = f"{c.unit}/{c.sensor}"
-                    s.lost_first.setdefault(k, c.lost)
-                    s.lost_last[k] = c.lost
+                    s.lost.note(k, c.lost)
             if msg.rx_dropped >= 0:
                 s.drops.note(f"host_dropped_datagrams/ingest-{msg.instance}", msg.rx_dropped)
         if isinstance(msg, FusionHealth | KinematicsHealth):
@@ -809,7 +807,7 @@ class Recorder:
     def _loss(self, s: Session) -> dict[str, int]:
         """Counted losses during the session: sensors' lost records (seq gaps), the host's and
         the services' drops, the recorder's own (queue full, file failed). Zero ones left out."""
-        out = {f"lost_records/{k}": s.lost_last[k] - s.lost_first.get(k, 0) for k in s.lost_last}
+        out = {f"lost_records/{k}": n for k, n in s.lost.deltas().items()}
         out |= s.drops.deltas()
         out["queue_dropped/recorder"] = self.queue_dropped - s.queue_dropped_at_open
         out["not_written/recorder"] = s.dropped
@@ -830,7 +828,7 @@ class Recorder:
             t_start_ns=min(firsts) if firsts else s.start_ns,
             t_end_ns=max(lasts) if lasts else end_ns,
             samples=samples,
-            loss={k: s.lost_last[k] - s.lost_first.get(k, 0) for k in s.lost_last},
+            loss=s.lost.deltas(),
             analytics=list(s.analytics.values()),
             calibration=s.calibration,
         )
