@@ -14,7 +14,9 @@ from schemas.messages import (
 )
 
 SERVICES = HEALTH_MESSAGES  # the services a site must run, and what each reports
-RECORDER_BACKLOG = 50_000  # messages waiting to be written: the disk cannot keep up
+# Messages waiting to be written: the recorder cannot keep up (a fifth of its default
+# max_queue, past which messages are lost: that is a problem of its own, queue_dropped).
+RECORDER_BACKLOG = 10_000
 
 
 @dataclass

@@ -106,7 +106,7 @@ def test_raw_data_lost_at_any_stage_is_a_problem() -> None:
             ("fusion", "0"): {"queue_dropped": 3},
             ("kinematics", "0"): {"queue_dropped": 2, "rejected": {"bundle": 1, "invalid": 4},
                                   "beds_evicted": 5},
-            ("recorder", "0"): {"queue_dropped": 7},
+            ("recorder", "0"): {"queue_dropped": 7, "queue": 12_000},
         }),
     )  # fmt: skip
     assert st.problems == [
@@ -115,6 +115,7 @@ def test_raw_data_lost_at_any_stage_is_a_problem() -> None:
         "fusion 0: 3 input messages lost (overloaded)",
         "kinematics 0: 2 input messages lost (overloaded)",
         "recorder 0: 7 messages lost unrecorded (overloaded)",
+        "recorder 0: 12000 messages waiting (disk too slow?)",
     ]
     assert st.warnings == [
         "ingest 0: 16 idle sensors dropped from a full sensor table",
