@@ -137,6 +137,50 @@ def bed_leaf_any(site: str, leaf: str, *, named: bool = False, bed: str = "*") -
     return f"{_site(site)}/bed/{bed}/{leaf}" + ("/*" if named else "")
 
 
+# --- the archive: a clinic's closed session files on their way to the cloud ------------------
+# (services/archive, docs/cloud.md): the clinic puts an offer and answers queries for the
+# pending list, a file's bytes and the cloud's receipt.
+def _archive(site: str) -> str:
+    return f"{_site(site)}/archive"
+
+
+def archive_offer(site: str) -> str:
+    """Put by the clinic: an `OfferList` of newly closed files."""
+    return f"{_archive(site)}/offer"
+
+
+def archive_pending(site: str) -> str:
+    """Queryable (clinic): the `OfferList` of every file not yet confirmed."""
+    return f"{_archive(site)}/pending"
+
+
+def _archived(bed: str, session_id: str) -> str:
+    return f"{check_id(bed, what='bed')}/{check_id(session_id, what='session')}"
+
+
+def archive_file(site: str, bed: str, session_id: str) -> str:
+    """Queryable (clinic): a byte range of one session file."""
+    return f"{_archive(site)}/file/{_archived(bed, session_id)}"
+
+
+def archive_confirm(site: str, bed: str, session_id: str) -> str:
+    """Queryable (clinic): takes the cloud's `Receipt` for one file."""
+    return f"{_archive(site)}/confirm/{_archived(bed, session_id)}"
+
+
+def archive_file_any(site: str) -> str:
+    return f"{_archive(site)}/file/*/*"
+
+
+def archive_confirm_any(site: str) -> str:
+    return f"{_archive(site)}/confirm/*/*"
+
+
+def any_site(key_of, sites: str = "*") -> str:
+    """A selector over every site (`*`) of a per-site key: `any_site(archive_offer)`."""
+    return key_of("SITE").replace("/SITE/", f"/{sites}/", 1)
+
+
 # --- control and health ------------------------------------------------------------------------
 def assignment(site: str) -> str:
     """Queryable on fusion: GET returns the current `ClinicConfig`; a query with a `ClinicConfig`

@@ -14,7 +14,7 @@ the cloud subscribes and queries every site and never publishes into one.
 
 Exactly once: a file is identified by (site, bed, session, sha256); the cloud keeps one copy
 and one catalogue row per identity, and answers a repeated offer with the same receipt.
-(These keys would move into `schemas.keys` when the lead takes them in.)
+The keys are `schemas.keys.archive_*`.
 """
 
 from __future__ import annotations
@@ -34,49 +34,12 @@ class ArchiveError(KinestreamError):
     """A transfer step failed (file unknown or changed, link down, checksum mismatch)."""
 
 
-def _root(site: str) -> str:
-    return f"{keys.ROOT}/{keys.check_id(site, what='site')}/{SCOPE}"
-
-
-def offer_key(site: str) -> str:
-    return f"{_root(site)}/offer"
-
-
-def pending_key(site: str) -> str:
-    return f"{_root(site)}/pending"
-
-
-def _file(bed: str, session_id: str) -> str:
-    return f"{keys.check_id(bed, what='bed')}/{keys.check_id(session_id, what='session')}"
-
-
-def file_key(site: str, bed: str, session_id: str) -> str:
-    return f"{_root(site)}/file/{_file(bed, session_id)}"
-
-
-def confirm_key(site: str, bed: str, session_id: str) -> str:
-    return f"{_root(site)}/confirm/{_file(bed, session_id)}"
-
-
 def sha256_file(path, *, block: int = 1 << 20) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         while chunk := f.read(block):
             h.update(chunk)
     return h.hexdigest()
-
-
-def any_site(key_of, sites: str = "*") -> str:
-    """A selector over every site (`*`) of one of the per-site keys above: `any_site(offer_key)`."""
-    return key_of("SITE").replace("/SITE/", f"/{sites}/", 1)
-
-
-def file_any(site: str) -> str:
-    return f"{_root(site)}/file/*/*"
-
-
-def confirm_any(site: str) -> str:
-    return f"{_root(site)}/confirm/*/*"
 
 
 def parse_file_key(key: str) -> tuple[str, str, str]:

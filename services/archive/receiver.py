@@ -9,6 +9,7 @@ import time
 
 import zenoh
 
+from schemas import keys
 from schemas.messages import MessageDecodeError, from_bytes
 from services.archive.cloud import CloudArchive
 from services.archive.edge import open_when_reachable
@@ -18,11 +19,6 @@ from services.archive.protocol import (
     Offer,
     OfferList,
     Receipt,
-    any_site,
-    confirm_key,
-    file_key,
-    offer_key,
-    pending_key,
 )
 from services.archive.settings import CloudSettings
 from services.catalogue.rows import CatalogueError
@@ -42,7 +38,7 @@ class Receiver:
         self._busy: set[tuple] = set()
         self._stop = threading.Event()
         self.confirmed = 0
-        self._sub = session.declare_subscriber(any_site(offer_key), self._on_offers)
+        self._sub = session.declare_subscriber(keys.any_site(keys.archive_offer), self._on_offers)
         self._workers = [
             threading.Thread(target=self._work, name=f"cloud-transfer-{i}", daemon=True)
             for i in range(settings.workers)
@@ -81,9 +77,9 @@ class Receiver:
         router's ACL grants the cloud `kinestream/<site>/archive/**` per site, and a query on
         `kinestream/*/...` is wider than that and reaches nobody there. Without a configured
         list, a query on every site also finds clinics on an open link."""
-        selectors = [pending_key(s) for s in sorted(self.known_sites)]
+        selectors = [keys.archive_pending(s) for s in sorted(self.known_sites)]
         if not self.sites:
-            selectors.append(any_site(pending_key))
+            selectors.append(keys.any_site(keys.archive_pending))
         n = 0
         for sel in selectors:
             for reply in self.session.get(
@@ -99,9 +95,8 @@ class Receiver:
 
     # --- transfers -----------------------------------------------------------------------------
     def fetch(self, o: Offer, offset: int, size: int) -> bytes:
-        sel = (
-            f"{file_key(o.site, o.bed, o.session_id)}?offset={offset};size={size};sha256={o.sha256}"
-        )
+        key = keys.archive_file(o.site, o.bed, o.session_id)
+        sel = f"{key}?offset={offset};size={size};sha256={o.sha256}"
         for reply in self.session.get(sel, timeout=self.settings.query_timeout_s):
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()
@@ -109,7 +104,7 @@ class Receiver:
         raise ArchiveError(f"{o.site}/{o.bed}/{o.session_id}: no answer at offset {offset}")
 
     def confirm(self, o: Offer, receipt: Receipt) -> bool:
-        key = confirm_key(o.site, o.bed, o.session_id)
+        key = keys.archive_confirm(o.site, o.bed, o.session_id)
         for reply in self.session.get(
             key, payload=receipt.to_bytes(), timeout=self.settings.query_timeout_s
         ):

@@ -9,6 +9,7 @@ import time
 
 import zenoh
 
+from schemas import keys
 from schemas.messages import from_bytes
 from services.archive.clinic import ClinicArchive
 from services.archive.edge import open_when_reachable
@@ -17,11 +18,7 @@ from services.archive.protocol import (
     ConfirmReply,
     OfferList,
     Receipt,
-    confirm_any,
-    file_any,
-    offer_key,
     parse_file_key,
-    pending_key,
 )
 from services.archive.settings import ArchiveSettings
 
@@ -37,14 +34,14 @@ class Sender:
         self.served_bytes = 0
         self._lock = threading.Lock()
         self._decls = [
-            session.declare_queryable(pending_key(self.site), self._on_pending),
-            session.declare_queryable(file_any(self.site), self._on_file),
-            session.declare_queryable(confirm_any(self.site), self._on_confirm),
+            session.declare_queryable(keys.archive_pending(self.site), self._on_pending),
+            session.declare_queryable(keys.archive_file_any(self.site), self._on_file),
+            session.declare_queryable(keys.archive_confirm_any(self.site), self._on_confirm),
         ]
         # session.put, not a declared publisher: behind the role ACL the archive's session never
         # hears the cloud's subscription (declare_subscriber does not reach it), and a
         # publisher that sees no subscriber drops its puts.
-        self._offer_key = offer_key(self.site)
+        self._offer_key = keys.archive_offer(self.site)
 
     def _list(self, offers) -> bytes:
         return OfferList(
@@ -53,7 +50,7 @@ class Sender:
 
     def _on_pending(self, q: zenoh.Query) -> None:
         try:
-            q.reply(pending_key(self.site), self._list(self.clinic.pending()[:1000]))
+            q.reply(keys.archive_pending(self.site), self._list(self.clinic.pending()[:1000]))
         finally:
             q.drop()
 

@@ -11,15 +11,12 @@ import json
 import pytest
 
 from benchmarks.cloud import write_session
+from schemas import keys
 from services.archive.clinic import ClinicArchive, sidecar
 from services.archive.cloud import CloudArchive
 from services.archive.protocol import (
     ArchiveError,
     Offer,
-    any_site,
-    confirm_key,
-    file_key,
-    offer_key,
     parse_file_key,
 )
 from services.catalogue.db import Catalogue
@@ -34,13 +31,19 @@ def _sha(path) -> str:
 
 
 def test_keys():
-    assert file_key("clinic-a", "bed-1", "s1") == "kinestream/clinic-a/archive/file/bed-1/s1"
-    assert parse_file_key(confirm_key("clinic-a", "bed-1", "s1")) == ("clinic-a", "bed-1", "s1")
-    assert any_site(offer_key) == "kinestream/*/archive/offer"
+    assert (
+        keys.archive_file("clinic-a", "bed-1", "s1") == "kinestream/clinic-a/archive/file/bed-1/s1"
+    )
+    assert parse_file_key(keys.archive_confirm("clinic-a", "bed-1", "s1")) == (
+        "clinic-a",
+        "bed-1",
+        "s1",
+    )
+    assert keys.any_site(keys.archive_offer) == "kinestream/*/archive/offer"
     with pytest.raises(ArchiveError):
         parse_file_key("kinestream/clinic-a/archive/file/bed-1/..")
     with pytest.raises(ValueError):
-        file_key("clinic-a", "bed/1", "s1")
+        keys.archive_file("clinic-a", "bed/1", "s1")
 
 
 @pytest.fixture
@@ -240,7 +243,7 @@ def test_retention_is_off_by_default_and_keeps_the_sidecar(clinic, tmp_path):
 
 
 def test_the_cloud_takes_offers_only_under_the_key_of_their_own_site(zsession, tmp_path):
-    from services.archive.protocol import OfferList, pending_key
+    from services.archive.protocol import OfferList
     from services.archive.receiver import Receiver
     from services.archive.settings import CloudSettings
 
@@ -251,9 +254,9 @@ def test_the_cloud_takes_offers_only_under_the_key_of_their_own_site(zsession, t
             site="clinic-b", bed="bed-1", session_id="s1", sha256="a" * 64, size=1, closed_ns=0
         )
         forged = OfferList(site="clinic-b", instance="0", t_ns=0, offers=[offer]).to_bytes()
-        rx._take(pending_key("clinic-a"), forged)  # clinic-a speaking for clinic-b
+        rx._take(keys.archive_pending("clinic-a"), forged)  # clinic-a speaking for clinic-b
         assert rx.known_sites == set() and rx.idle()
-        rx._take(pending_key("clinic-b"), forged)
+        rx._take(keys.archive_pending("clinic-b"), forged)
         assert rx.known_sites == {"clinic-b"}
     finally:
         rx.close()
