@@ -3,6 +3,8 @@ FROM python:3.11-slim
 WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY schemas ./schemas
+COPY runtime ./runtime
+COPY recording ./recording
 COPY services ./services
 # A fixed uid, so that a deployment can give it the private key of its role (compose.yaml).
 RUN pip install --no-cache-dir . \

@@ -117,10 +117,11 @@ class Recorded:
 
 def read_recordings(bed_dir: Path) -> Recorded:
     """Count raw IMU samples per sensor, joint samples and the calibration in every MCAP file of
-    a bed (one linear scan per file, schemas.recording's reader)."""
+    a bed (one linear scan per file, recording.reader)."""
+    from recording.format import BATCH_ENCODING
+    from recording.reader import ScanResult, scan
     from schemas import batches, keys
     from schemas.messages import Calibration, from_bytes
-    from schemas.recording import BATCH_ENCODING, ScanResult, scan
 
     out = Recorded()
     clock: dict[tuple[str, int], list[np.ndarray]] = {}
@@ -758,8 +759,8 @@ class Live:
     reports and calibrations. The callbacks only append: the step's CPU goes to the pipeline."""
 
     def __init__(self, anchor: str) -> None:
+        from runtime.transport import ZenohSettings, open_session
         from schemas import keys
-        from schemas.transport import ZenohSettings, open_session
 
         self.session = open_session(ZenohSettings(connect=[anchor], listen=["tcp/127.0.0.1:0"]))
         self.lock = threading.Lock()

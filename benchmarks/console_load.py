@@ -30,8 +30,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks._local import ROOT, free_port
+from runtime.transport import ZenohSettings, open_session
 from schemas import batches, bundles, keys
-from schemas.transport import ZenohSettings, open_session
 
 SITE = "load"
 ARGS = [

@@ -43,10 +43,10 @@ from _local import ROOT, free_port
 
 sys.path.insert(0, str(ROOT))
 
+from runtime.transport import ZenohSettings, open_session
 from schemas import keys
 from schemas.bundles import iter_raw
 from schemas.messages import IngestHealth, from_bytes
-from schemas.transport import ZenohSettings, open_session
 
 SITE = "bench"
 

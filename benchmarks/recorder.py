@@ -25,11 +25,11 @@ from pathlib import Path
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from recording.reader import scan
 from schemas import keys
 from schemas.batches import IMU, JOINT, SEGMENT
 from schemas.bundles import BundleWriter
 from schemas.config import parse_clinic_config
-from schemas.recording import scan
 from services.recorder.recorder import Recorder
 from services.recorder.settings import RecorderSettings
 
@@ -151,7 +151,7 @@ def zenoh_run(msgs, beds: int, root: Path, *, publish: bool) -> tuple[float, int
 
     import zenoh
 
-    from schemas.transport import ZenohSettings, open_session
+    from runtime.transport import ZenohSettings, open_session
 
     with socket.socket() as sock:  # a free loopback port for the anchor
         sock.bind(("127.0.0.1", 0))

@@ -28,8 +28,8 @@ from _local import ROOT, cli, free_port
 
 sys.path.insert(0, str(ROOT))
 
+from runtime.transport import ZenohSettings, open_session
 from schemas import keys
-from schemas.transport import ZenohSettings, open_session
 
 SITE = "soak"
 

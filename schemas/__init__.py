@@ -1,7 +1,8 @@
-"""kinestream's shared library: every message, key expression and setting the services exchange.
+"""kinestream's contracts: every message, key expression, batch layout and joint the services
+exchange, and the clinic file. Pure: nothing here opens a socket or a file for writing.
 
-Services import this package and never each other. Nothing here opens a socket except
-`schemas.transport.open_session`, the one place that turns settings into a Zenoh session.
+Services import this package, `runtime` (Zenoh sessions, flags, settings) and `recording` (the
+session-file format and reader), and never each other.
 """
 
 from schemas.errors import BatchDecodeError, ConfigError, KinestreamError

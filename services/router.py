@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import argparse
 
-from schemas.cliargs import add_common_arguments, setup_logging, stop_on_signals, zenoh_settings
-from schemas.transport import DEFAULT_ANCHOR, open_session
+from runtime.cli import add_common_arguments, setup_logging, stop_on_signals, zenoh_settings
+from runtime.transport import DEFAULT_ANCHOR, open_session
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

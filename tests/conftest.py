@@ -44,7 +44,7 @@ def shared() -> Path:
 @pytest.fixture
 def anchor() -> Iterator[str]:
     """A Zenoh peer listening on a free loopback port; yields its endpoint."""
-    from schemas.transport import ZenohSettings, open_session
+    from runtime.transport import ZenohSettings, open_session
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     session = open_session(ZenohSettings(listen=[endpoint], connect=[]))
@@ -57,7 +57,7 @@ def anchor() -> Iterator[str]:
 @pytest.fixture
 def zsession(anchor: str):
     """A peer session on loopback that meets the services at `anchor`."""
-    from schemas.transport import ZenohSettings, open_session
+    from runtime.transport import ZenohSettings, open_session
 
     session = open_session(ZenohSettings(connect=[anchor]))
     try:

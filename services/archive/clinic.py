@@ -2,7 +2,7 @@
 what to offer, the bytes of a file, the cloud's confirmation and retention.
 
 A file is closed when no process holds its lock (the recorder flock()s every file it writes)
-and it ends with an MCAP footer; it is offered only once `schemas.recording` reads it whole and
+and it ends with an MCAP footer; it is offered only once `recording` reads it whole and
 it carries the recorder's session metadata. A torn file (a recorder killed mid-session) that has
 not changed for `settle_s` is first made whole by the recorder's own recovery, run as
 `kinestream recover FILE` (the damaged original stays as FILE.torn and is never offered).
@@ -26,8 +26,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from recording.format import META_SESSION
+from recording.reader import RecordingError, ScanResult, is_complete, scan
 from schemas import keys
-from schemas.recording import META_SESSION, RecordingError, ScanResult, is_complete, scan
 from services.archive.protocol import ArchiveError, Offer, Receipt, sha256_file
 
 log = logging.getLogger("kinestream.archive")

@@ -9,7 +9,7 @@ from typing import Annotated
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from schemas.settings import EnvList, LayeredSettings, ServiceSettings
+from runtime.settings import EnvList, LayeredSettings, ServiceSettings
 
 
 class ArchiveSettings(ServiceSettings):

@@ -166,7 +166,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from schemas.settings import load_settings
+    from runtime.settings import load_settings
     from services.catalogue.db import Catalogue
     from services.catalogue.query import parse_time_ns
     from services.catalogue.settings import CatalogueSettings

@@ -1,13 +1,14 @@
-"""Read the catalogue row of one recording: one linear scan of the file (`schemas.recording`)."""
+"""Read the catalogue row of one recording: one linear scan of the file (`recording`)."""
 
 from __future__ import annotations
 
 import hashlib
 from pathlib import Path
 
+from recording.format import JSON_ENCODING, json_schema_name
+from recording.reader import ScanResult, scan
 from schemas.errors import MessageDecodeError
 from schemas.messages import Analytics, Calibration, SessionSummary, from_bytes
-from schemas.recording import JSON_ENCODING, ScanResult, json_schema_name, scan
 from services.catalogue.rows import CatalogueError, SessionRow, session_row
 
 _WANTED = {json_schema_name(m): m for m in (Analytics, Calibration, SessionSummary)}

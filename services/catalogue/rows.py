@@ -3,7 +3,7 @@
 A session row: site, bed, patient pseudonym, start, duration, protocol (the exercises
 kinematics recognised, sorted), calibration method and quality, loss, file size and checksum;
 one motion row per recorded motion column: range of motion and repetitions. Everything comes
-from what the recorder writes into the file (`schemas.recording`): the `kinestream.session` /
+from what the recorder writes into the file (`recording`): the `kinestream.session` /
 `kinestream.session_end` metadata and the session summary (its analytics, calibration and
 loss); without a summary, the last Analytics per joint and the last calibration recorded.
 """

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from schemas.settings import load_settings
+from runtime.settings import load_settings
 from services.catalogue.settings import CatalogueSettings
 
 

@@ -7,7 +7,7 @@ from typing import ClassVar
 
 from pydantic_settings import SettingsConfigDict
 
-from schemas.settings import LayeredSettings
+from runtime.settings import LayeredSettings
 from services.catalogue.db import default_url
 
 

@@ -14,15 +14,15 @@ import logging
 import os
 import threading
 
-from schemas.cliargs import (
+from runtime.cli import (
     add_common_arguments,
     flags,
     setup_logging,
     stop_on_signals,
     zenoh_settings,
 )
+from runtime.settings import load_settings
 from schemas.config import load_clinic_config
-from schemas.settings import load_settings
 from services.console.auth import ROLES, UserStore
 from services.console.settings import ConsoleError, ConsoleSettings
 
@@ -81,7 +81,7 @@ def _watch_recorder(console, stop: threading.Event) -> None:
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from schemas.transport import open_session
+    from runtime.transport import open_session
     from services.console.auth import Sessions
     from services.console.core import ClinicState
     from services.console.recordings import Recordings

@@ -8,8 +8,8 @@ from typing import ClassVar
 from pydantic import Field, model_validator
 from pydantic_settings import SettingsConfigDict
 
+from runtime.settings import ServiceSettings
 from schemas.errors import KinestreamError
-from schemas.settings import ServiceSettings
 
 
 class ConsoleError(KinestreamError):

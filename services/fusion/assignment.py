@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from runtime.settings import worker_of
 from schemas.config import Bed, ClinicConfig, SensorAssignment
-from schemas.settings import worker_of
 from services.fusion.segments import mount_quat
 
 

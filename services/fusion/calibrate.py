@@ -12,11 +12,11 @@ import argparse
 import math
 import time
 
+from runtime.cli import add_common_arguments, setup_logging, zenoh_settings
+from runtime.settings import load_settings
+from runtime.transport import open_session
 from schemas import keys
-from schemas.cliargs import add_common_arguments, setup_logging, zenoh_settings
 from schemas.messages import CalibrateRequest, Calibration, from_bytes
-from schemas.settings import load_settings
-from schemas.transport import open_session
 from services.fusion.settings import FusionSettings
 
 

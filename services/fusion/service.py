@@ -20,6 +20,7 @@ from typing import Any
 
 import zenoh
 
+from runtime.transport import declare_publisher
 from schemas import keys
 from schemas.config import ClinicConfig, load_clinic_config, parse_clinic_config
 from schemas.errors import KinestreamError
@@ -29,7 +30,6 @@ from schemas.messages import (
     SessionCommand,
     from_bytes,
 )
-from schemas.transport import declare_publisher
 from services.fusion import state
 from services.fusion.engine import (
     BatchesOut,

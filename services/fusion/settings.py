@@ -8,7 +8,7 @@ from typing import ClassVar, Literal
 from pydantic import Field, model_validator
 from pydantic_settings import SettingsConfigDict
 
-from schemas.settings import ShardedSettings
+from runtime.settings import ShardedSettings
 
 
 class FusionSettings(ShardedSettings):
@@ -27,7 +27,7 @@ class FusionSettings(ShardedSettings):
     max_pass_wait_s: float = Field(0.025, ge=0, le=1.0)
     max_queue: int = Field(20_000, ge=100)  # input messages waiting at most (more: lost)
     stale_flush_s: float = Field(0.25, gt=0)  # a sensor silent this long: release its buffer
-    # Load sharing (`workers`, `worker`): beds split by schemas.settings.worker_of.
+    # Load sharing (`workers`, `worker`): beds split by runtime.settings.worker_of.
     # --- clock ---------------------------------------------------------------------------------
     clock_window_s: float = Field(60.0, gt=1)  # drift fit window
     clock_slew_s: float = Field(2.0, gt=0)  # model corrections are slewed over this, not stepped

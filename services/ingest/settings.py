@@ -8,8 +8,8 @@ from typing import Annotated, ClassVar, Literal
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
+from runtime.settings import ServiceSettings
 from schemas.config import UnitId
-from schemas.settings import ServiceSettings
 from services.ingest.tracker import DEFAULT_EVICT_IDLE_S, DEFAULT_MAX_SENSORS, DEFAULT_WINDOW
 
 

@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import argparse
 
-from schemas.cliargs import (
+from runtime.cli import (
     add_common_arguments,
     flags,
     setup_logging,
     stop_on_signals,
     zenoh_settings,
 )
-from schemas.settings import load_settings
-from schemas.transport import zenoh_config
+from runtime.settings import load_settings
+from runtime.transport import zenoh_config
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -22,8 +22,8 @@ from collections.abc import Callable
 
 import zenoh
 
+from runtime.transport import declare_publisher
 from schemas import keys
-from schemas.transport import declare_publisher
 from services.kinematics.engine import Engine, Out
 from services.kinematics.settings import KinematicsSettings
 

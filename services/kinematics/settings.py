@@ -7,7 +7,7 @@ from typing import ClassVar
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from schemas.settings import EnvList, ShardedSettings
+from runtime.settings import EnvList, ShardedSettings
 
 
 class KinematicsSettings(ShardedSettings):

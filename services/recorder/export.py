@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
+from recording.reader import RecordedSession, open_recording
 from schemas import keys
 from schemas.batches import SEGMENT
 from schemas.errors import KinestreamError
-from schemas.recording import RecordedSession, open_session
 from services.recorder.export_csv import joint_table, write_csv
 from services.recorder.opensim import common_grid, write_mot, write_sto
 
@@ -91,7 +91,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if not args.csv and not args.opensim:
         raise KinestreamError("nothing to do: give --csv OUT.csv and/or --opensim DIR")
-    rs = open_session(args.file)
+    rs = open_recording(args.file)
     if rs.torn:
         print(
             f"warning: {args.file} is truncated ({rs.error or 'no footer'}); "

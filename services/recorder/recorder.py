@@ -19,6 +19,18 @@ from pathlib import Path
 
 import numpy as np
 
+from recording.format import (
+    META_ASSIGNMENT,
+    META_SESSION,
+    META_SESSION_END,
+    VIEWER_WORLD_FRAME,
+    json_schema_name,
+    session_path,
+    viewer_imu_topic,
+    viewer_joint_topic,
+    viewer_mag_topic,
+    viewer_segment_topic,
+)
 from schemas import bundles, keys
 from schemas.batches import (
     DEVICE_EULER,
@@ -48,18 +60,6 @@ from schemas.messages import (
     SessionSummary,
     UnitStatus,
     from_bytes,
-)
-from schemas.recording import (
-    META_ASSIGNMENT,
-    META_SESSION,
-    META_SESSION_END,
-    VIEWER_WORLD_FRAME,
-    json_schema_name,
-    session_path,
-    viewer_imu_topic,
-    viewer_joint_topic,
-    viewer_mag_topic,
-    viewer_segment_topic,
 )
 from services.recorder import viewer_channels as vc
 from services.recorder.sessions import (

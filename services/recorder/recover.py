@@ -24,7 +24,7 @@ from pathlib import Path
 from mcap.records import Attachment, Channel, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
-from schemas.recording import RecordingError, ScanResult, is_complete, scan
+from recording.reader import RecordingError, ScanResult, is_complete, scan
 
 log = logging.getLogger("kinestream.recorder")
 

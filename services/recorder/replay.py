@@ -13,10 +13,10 @@ import sys
 import threading
 import time
 
-from schemas.cliargs import add_common_arguments, setup_logging, zenoh_settings
+from recording.reader import open_recording
+from runtime.cli import add_common_arguments, setup_logging, zenoh_settings
+from runtime.transport import open_session as open_zenoh
 from schemas.errors import KinestreamError
-from schemas.recording import open_session
-from schemas.transport import open_session as open_zenoh
 from services.recorder.replay_core import (
     SOURCES,
     parse_speed,
@@ -58,7 +58,7 @@ def run(args: argparse.Namespace, *, stop: threading.Event | None = None) -> int
         speed = parse_speed(args.speed)
     except ValueError as err:
         raise KinestreamError(str(err)) from None
-    rs = open_session(args.file)
+    rs = open_recording(args.file)
     source = args.source
     recs = [r for r in rs.records(topic=lambda t: selects(t, source))]
     if not recs:

@@ -8,7 +8,7 @@ from typing import Annotated, ClassVar, Literal
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from schemas.settings import EnvList, ShardedSettings
+from runtime.settings import EnvList, ShardedSettings
 
 
 class RecorderSettings(ShardedSettings):

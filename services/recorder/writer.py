@@ -26,9 +26,7 @@ from mcap.opcode import Opcode
 from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
-from schemas.batches import BatchKind
-from schemas.errors import KinestreamError
-from schemas.recording import (
+from recording.format import (
     BATCH_ENCODING,
     BATCH_SCHEMA_ENCODING,
     JSON_ENCODING,
@@ -36,6 +34,8 @@ from schemas.recording import (
     batch_schema_data,
     batch_schema_name,
 )
+from schemas.batches import BatchKind
+from schemas.errors import KinestreamError
 from services.recorder import viewer_channels as vc
 
 COMPRESSION = {

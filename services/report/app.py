@@ -6,8 +6,9 @@ import argparse
 import json
 from pathlib import Path
 
+from recording.format import META_ASSIGNMENT, META_SESSION_END
+from recording.reader import RecordedSession, open_recording
 from schemas.messages import Analytics, IngestHealth
-from schemas.recording import META_ASSIGNMENT, META_SESSION_END, RecordedSession, open_session
 from services.report.core import ReportData, build_report, latest_analytics, sensor_counters
 
 
@@ -56,8 +57,8 @@ def loss_notes(raw: str) -> list[str]:
 
 
 def load_report_data(path: str | Path) -> ReportData:
-    """Everything a report shows, read from one recording through `schemas.recording`."""
-    session = open_session(path)
+    """Everything a report shows, read from one recording through `recording`."""
+    session = open_recording(path)
     t_ns, angles = session.joint_angles()
     info = session.session_info()
     summary = session.summary()

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.cliargs import flags
+from runtime.cli import flags
+from runtime.settings import load_settings
 from schemas.errors import KinestreamError
-from schemas.settings import load_settings
 from services.simulator.core import simulate_session
 from services.simulator.impair import plan_impairments
 from services.simulator.motive import PATIENT_SPACING_M, MotiveSubject, write_motive_csv

@@ -11,7 +11,7 @@ from typing import Annotated, Literal
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
-from schemas.settings import ServiceSettings
+from runtime.settings import ServiceSettings
 
 Probability = Annotated[float, Field(ge=0.0, le=1.0)]
 

@@ -12,12 +12,12 @@ import json
 import threading
 import time
 
+from runtime.cli import add_common_arguments, setup_logging, zenoh_settings
+from runtime.settings import ServiceSettings, load_settings
+from runtime.transport import open_session
 from schemas import keys
-from schemas.cliargs import add_common_arguments, setup_logging, zenoh_settings
 from schemas.errors import KinestreamError
 from schemas.messages import Message, from_bytes
-from schemas.settings import ServiceSettings, load_settings
-from schemas.transport import open_session
 from services.status.core import SERVICES, site_status
 
 

@@ -8,7 +8,7 @@ import faulthandler
 import logging
 from pathlib import Path
 
-from schemas.cliargs import add_common_arguments, setup_logging, stop_on_signals, zenoh_settings
+from runtime.cli import add_common_arguments, setup_logging, stop_on_signals, zenoh_settings
 from schemas.config import load_clinic_config
 from schemas.errors import KinestreamError
 from services.supervisor.pipeline import STOP_GRACE_S, Pipeline, Workers

@@ -94,7 +94,7 @@ def stop_stage(children: list[Child], *, timeout_s: float) -> None:
         return
     for c in late:  # all at once: the stage's budget must not grow with the stragglers
         log.warning("%s did not stop in %.0f s; its threads, then kill", c.name, timeout_s)
-        c.signal(signal.SIGUSR1)  # schemas.cliargs.stop_on_signals: tracebacks to stderr
+        c.signal(signal.SIGUSR1)  # runtime.cli.stop_on_signals: tracebacks to stderr
     time.sleep(0.3)
     for c in late:
         c.signal(signal.SIGKILL)

@@ -21,13 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.cli import stop_on_signals
+from runtime.transport import ZenohSettings, open_session
 from schemas import batches, bundles, keys
-from schemas.cliargs import stop_on_signals
 from schemas.config import load_clinic_config
 from schemas.errors import KinestreamError
 from schemas.joints import split_joint_id
 from schemas.messages import Analytics, SessionCommand, from_bytes
-from schemas.transport import ZenohSettings, open_session
 from services.supervisor.pipeline import STOP_GRACE_S, Pipeline
 
 log = logging.getLogger("kinestream.demo")

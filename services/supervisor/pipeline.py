@@ -8,7 +8,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from schemas.transport import DEFAULT_ANCHOR, ZenohSettings, open_session
+from runtime.transport import DEFAULT_ANCHOR, ZenohSettings, open_session
 from services.supervisor.children import Child, stop_stage
 
 log = logging.getLogger("kinestream.run")
@@ -35,7 +35,7 @@ def _env(zenoh: ZenohSettings, extra: dict[str, str]) -> dict[str, str]:
 @dataclass(frozen=True)
 class Workers:
     """Processes per stage: each shares its stage's work (ingest: senders, by SO_REUSEPORT;
-    the others: beds, by `schemas.settings.worker_of`)."""
+    the others: beds, by `runtime.settings.worker_of`)."""
 
     ingest: int = 1
     fusion: int = 1
@@ -133,7 +133,7 @@ class Pipeline:
     def stop(self) -> None:
         # Stage by stage, sources first, so that the recorder sees the last data before it
         # closes its files. Each service exits by itself within its grace (5 s, recorder 20 s:
-        # schemas.cliargs.stop_on_signals); the stage timeouts are a backstop above those.
+        # runtime.cli.stop_on_signals); the stage timeouts are a backstop above those.
         for prefix, timeout_s in STOP_STAGES:
             stop_stage(
                 [c for c in self.children if c.name.split("-")[0] == prefix], timeout_s=timeout_s

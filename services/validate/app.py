@@ -13,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.recording import META_ASSIGNMENT, RecordedSession, open_session
+from recording.format import META_ASSIGNMENT
+from recording.reader import RecordedSession, open_recording
 from services.validate.core import (
     ValidationResult,
     infer_side,
@@ -102,7 +103,7 @@ def write_outputs(result: ValidationResult, *, out_dir: Path, stem: str) -> list
 
 def run(args: argparse.Namespace) -> int:
     rec = Path(args.recording)
-    session = open_session(rec)
+    session = open_recording(rec)
     t_ns, angles = session.joint_angles()
     calibrated_from = None if args.include_uncalibrated else first_calibration_ns(session)
     if calibrated_from is not None:

@@ -15,16 +15,16 @@ import sys
 from collections.abc import Mapping
 from pathlib import Path
 
-from schemas.cliargs import (
+from runtime.cli import (
     add_common_arguments,
     flags,
     setup_logging,
     stop_on_signals,
     zenoh_settings,
 )
+from runtime.settings import load_settings
+from runtime.transport import zenoh_config
 from schemas.config import load_clinic_config
-from schemas.settings import load_settings
-from schemas.transport import zenoh_config
 from services.viewer.settings import ViewerSettings
 
 

@@ -7,7 +7,7 @@ from typing import ClassVar
 
 from pydantic_settings import SettingsConfigDict
 
-from schemas.settings import ServiceSettings
+from runtime.settings import ServiceSettings
 
 
 class ViewerSettings(ServiceSettings):

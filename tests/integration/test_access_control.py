@@ -21,8 +21,8 @@ from pathlib import Path
 
 import pytest
 
+from runtime.transport import ZenohSettings, open_session
 from schemas import keys
-from schemas.transport import ZenohSettings, open_session
 from tests.conftest import ROOT, free_port, kinestream, stop, wait_for
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
@@ -413,7 +413,7 @@ def test_a_whole_clinic_runs_as_clients_of_the_router(router, pki, tmp_path) -> 
     assert run.returncode == 0, out
     files = sorted(data.rglob("*.mcap"))
     assert files, out
-    from schemas.recording import open_session as open_recording
+    from recording.reader import open_recording
 
     rs = open_recording(files[0])
     assert not rs.torn and len(rs.joint_angles()[0]) > 300
@@ -473,7 +473,7 @@ def test_each_service_runs_under_its_own_role(router, pki, tmp_path) -> None:
     assert all(p.returncode == 0 for p in procs.values()), {**outs, **texts}
     files = sorted(data.rglob("*.mcap"))
     assert files, texts
-    from schemas.recording import open_session as open_recording
+    from recording.reader import open_recording
 
     rs = open_recording(files[0])
     assert not rs.torn and len(rs.joint_angles()[0]) > 300

@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from runtime.transport import ZenohSettings
+from runtime.transport import open_session as open_zenoh
 from schemas import bundles, keys
 from schemas.messages import IngestHealth, from_bytes
-from schemas.transport import ZenohSettings
-from schemas.transport import open_session as open_zenoh
 from tests.conftest import ROOT, free_port, kinestream, stop, wait_for
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]

@@ -172,7 +172,7 @@ PUBLISH = """
 import json, sys, time
 import zenoh
 from schemas import keys
-from schemas.transport import ZenohSettings, open_session
+from runtime.transport import ZenohSettings, open_session
 site, hz, seconds = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
 s = open_session(ZenohSettings(mode="client", connect=["tcp/127.0.0.1:7447"], listen=[]))
 joint = s.declare_publisher(keys.data(site, "joint", "0"))
@@ -198,7 +198,7 @@ s.close()
 
 LISTEN = """
 import json, sys, time, collections
-from schemas.transport import ZenohSettings, open_session
+from runtime.transport import ZenohSettings, open_session
 s = open_session(ZenohSettings(mode="client", connect=["tcp/127.0.0.1:7447"], listen=[]))
 got = collections.Counter()
 subs = [s.declare_subscriber(k, lambda x: got.update([str(x.key_expr)]))

@@ -240,7 +240,7 @@ def test_assignment_changes_at_run_time(anchor, zsession, tmp_path, procs) -> No
 
 
 def test_two_workers_share_the_beds(anchor, zsession, tmp_path, procs) -> None:
-    from schemas.settings import worker_of
+    from runtime.settings import worker_of
 
     beds = [f"bed-{i}" for i in range(1, 7)]
     lines = [f'site = "{SITE}"', "auto_calibrate = false"]

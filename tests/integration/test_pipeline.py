@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from recording.reader import open_recording
+from runtime.transport import ZenohSettings
+from runtime.transport import open_session as open_zenoh
 from schemas import batches, keys
 from schemas.joints import split_joint_id
 from schemas.messages import SessionCommand
-from schemas.recording import open_session
-from schemas.transport import ZenohSettings
-from schemas.transport import open_session as open_zenoh
 from services.recorder.export_csv import read_csv
 from tests.bundles_support import per_stream
 from tests.conftest import cli, free_port, stop
@@ -89,7 +89,7 @@ def test_one_recording_per_bed_holds_every_sample_ingest_published(recorded) -> 
     assert len(published) == 4  # 2 units x 2 sensors
     in_files: dict[str, np.ndarray] = {}
     for f in files:
-        in_files.update(open_session(f).batch_arrays(batches.IMU))
+        in_files.update(open_recording(f).batch_arrays(batches.IMU))
     assert set(in_files) == set(published)
     for topic, sent in published.items():
         got = in_files[topic]
@@ -103,7 +103,7 @@ def test_joint_angles_are_recorded_and_export_to_csv_exactly(recorded, tmp_path)
     published = _by_topic(taps["joints"], batches.JOINT)
     assert {keys.parse(k)["name"] for k in published} == {"right_elbow", "left_elbow"}
     for f in clinic.recordings():
-        session = open_session(f)
+        session = open_recording(f)
         recorded_joints = session.batch_arrays(batches.JOINT)
         assert len(recorded_joints) == 1
         (topic, arr), = recorded_joints.items()  # fmt: skip
@@ -134,8 +134,8 @@ def test_replay_through_a_second_pipeline_reproduces_the_joint_angles(recorded, 
     taps = _record(replica, replay_of=original)
     files = [f for f in replica.recordings() if f.parent.name == "bed-1"]
     assert len(files) == 1, taps["log"]
-    (_, before), = open_session(original).batch_arrays(batches.JOINT).items()  # fmt: skip
-    (_, after), = open_session(files[0]).batch_arrays(batches.JOINT).items()  # fmt: skip
+    (_, before), = open_recording(original).batch_arrays(batches.JOINT).items()  # fmt: skip
+    (_, after), = open_recording(files[0]).batch_arrays(batches.JOINT).items()  # fmt: skip
     # Same samples on the same session timeline (the clock is re-estimated from the recorded
     # receive times, so sub-millisecond differences are allowed), same angles.
     assert len(after) == len(before)

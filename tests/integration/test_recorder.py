@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from recording.format import BATCH_ENCODING, JSON_ENCODING
+from recording.reader import open_recording, scan
 from schemas import bundles, keys
 from schemas.batches import DEVICE_QUAT, HEADER_SIZE, IMU, JOINT, SEGMENT, BatchKind, encode
 from schemas.messages import (
@@ -23,7 +25,6 @@ from schemas.messages import (
     SessionEvent,
     UnitStatus,
 )
-from schemas.recording import BATCH_ENCODING, JSON_ENCODING, open_session, scan
 from tests.bundles_support import bundle, per_stream
 from tests.conftest import ROOT, kinestream, rerun_cli, service_env, stop, wait_for
 
@@ -236,7 +237,7 @@ def test_two_beds_every_sample_in_order_one_file_per_bed(tmp_path, anchor, zsess
     files = {bed: sorted((data / SITE / bed).glob("*.mcap")) for bed in ("bed-1", "bed-2")}
     assert {b: len(f) for b, f in files.items()} == {"bed-1": 1, "bed-2": 1}, out
     for bed, (path,) in files.items():
-        rs = open_session(path)
+        rs = open_recording(path)
         assert not rs.torn
         got: dict[str, list[bytes]] = {}
         got_json: dict[str, list[bytes]] = {}
@@ -272,9 +273,9 @@ def test_two_beds_every_sample_in_order_one_file_per_bed(tmp_path, anchor, zsess
         ]
         mine = [(e.kind, e.session_id) for e in evs if e.session_id == path.stem]
         assert mine == [("start", path.stem), ("stop", path.stem)]
-    assert open_session(files["bed-1"][0]).calibrations()[0].reason == "patient moved"
+    assert open_recording(files["bed-1"][0]).calibrations()[0].reason == "patient moved"
     assert (
-        open_session(files["bed-2"][0]).messages(Analytics, leaf="analytics")[0].joint
+        open_recording(files["bed-2"][0]).messages(Analytics, leaf="analytics")[0].joint
         == "left_elbow"
     )
 
@@ -297,7 +298,7 @@ def test_kill_9_then_recover_loses_at_most_one_second(tmp_path, anchor, zsession
     proc.wait(timeout=10)
     path = _session_file(tmp_path / "data", "bed-1")
     assert path is not None
-    assert open_session(path).torn  # no footer: the recorder died
+    assert open_recording(path).torn  # no footer: the recorder died
     rec = subprocess.run(
         [sys.executable, "-m", "services.cli", "recover", str(path)],
         cwd=ROOT,
@@ -307,7 +308,7 @@ def test_kill_9_then_recover_loses_at_most_one_second(tmp_path, anchor, zsession
     )
     assert rec.returncode == 0, rec.stderr
     assert "recovered" in rec.stdout
-    rs = open_session(path)
+    rs = open_recording(path)
     assert not rs.torn
     got = _records([r.data for r in rs.records(topic=lambda t: t == key)])
     n_got = len(got) // JOINT.dtype.itemsize  # one sample per batch sent
@@ -350,7 +351,7 @@ def test_a_restarted_recorder_recovers_the_torn_file_of_the_killed_one(tmp_path,
     time.sleep(0.5)  # its log line follows the rename
     out = stop(proc)
     assert "recovered" in out and f"{path.name}.torn" in out, out
-    rs = open_session(path)
+    rs = open_recording(path)
     assert not rs.torn
     assert _records([r.data for r in rs.records(topic=lambda t: t == key)]) == _records(sent)
 
@@ -377,7 +378,7 @@ def test_unwritable_bed_directory_is_reported_and_the_other_bed_records(tmp_path
     out = stop(proc)
     assert proc.returncode == 1, out  # it ran, but reports the failed bed
     assert "bed-2" in out and str(blocked) in out and "error" in out.lower(), out
-    rs = open_session(_session_file(data, "bed-1"))
+    rs = open_recording(_session_file(data, "bed-1"))
     assert _records([r.data for r in rs.records(topic=lambda t: t == k1)]) == _records(sent)
 
 
@@ -431,7 +432,7 @@ def _span_s(path: Path, source: str) -> float:
 
     t = [
         r.publish_time or r.log_time
-        for r in open_session(path).records()
+        for r in open_recording(path).records()
         if selects(r.topic, source)
     ]
     return (max(t) - min(t)) / 1e9
@@ -442,7 +443,7 @@ def _recorded(path: Path, source: str) -> dict[str, list[bytes]]:
     from services.recorder.replay_core import selects
 
     out: dict[str, list[bytes]] = {}
-    for r in open_session(path).records():
+    for r in open_recording(path).records():
         if selects(r.topic, source):
             out.setdefault(r.topic, []).append(r.data)
     return out
@@ -617,7 +618,7 @@ def test_assignment_change_at_run_time_reroutes_unit_data(tmp_path, anchor, zses
         timeout=20,
     )
     stop(proc)
-    rs = open_session(_session_file(data, "bed-2"))
+    rs = open_recording(_session_file(data, "bed-2"))
     assert _records([r.data for r in rs.records(topic=lambda t: t == k9)]) == _records(later)
     # Restarted with the same (old) clinic file, the recorder takes fusion's assignment at
     # start: u9 goes to bed-2 from its first batch, no announcement needed.
@@ -634,5 +635,5 @@ def test_assignment_change_at_run_time_reroutes_unit_data(tmp_path, anchor, zses
     assert wait_for(lambda: second() is not None, timeout=20)
     stop(proc)
     qbl.undeclare()
-    rs = open_session(second())
+    rs = open_recording(second())
     assert _records([r.data for r in rs.records(topic=lambda t: t == k9)]) == _records(again)

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from recording.reader import open_recording
+from runtime.transport import ZenohSettings
+from runtime.transport import open_session as open_zenoh
 from schemas import batches, bundles, keys
-from schemas.recording import open_session
-from schemas.transport import ZenohSettings
-from schemas.transport import open_session as open_zenoh
 from tests.conftest import ROOT, free_port, stop
 from tests.integration.pipeline_support import Clinic, Tap
 
@@ -142,7 +142,7 @@ def test_run_restarts_a_killed_fusion_and_sigint_leaves_no_process(tmp_path) -> 
         assert st.returncode == 1 and "no fusion is running" in st.stdout, st.stdout
         # The recorder closed its file on the way out: it is whole (has a summary section).
         files = clinic.recordings()
-        assert files and not open_session(files[-1]).torn
+        assert files and not open_recording(files[-1]).torn
     finally:
         if sim is not None and sim.poll() is None:
             sim.kill()
@@ -177,13 +177,13 @@ def test_demo_records_both_patients_and_writes_exports_and_reports(tmp_path) -> 
     assert [f.parent.name for f in files] == ["bed-1", "bed-2"]
     sides = {}
     for f in files:
-        t_ns, angles = open_session(f).joint_angles()
+        t_ns, angles = open_recording(f).joint_angles()
         side = "right" if "right_elbow_flexion_deg" in angles else "left"
         flexion = angles[f"{side}_elbow_flexion_deg"]
         assert len(t_ns) > 900  # 30 s at 60 Hz, after calibration
         assert np.nanmax(flexion) > 80  # the flexions to ~90°
         sides[f.parent.name] = side
-        topic = next(iter(open_session(f).batch_arrays(batches.JOINT)))
+        topic = next(iter(open_recording(f).batch_arrays(batches.JOINT)))
         assert keys.parse(topic)["bed"] == f.parent.name
     assert sides == {"bed-1": "right", "bed-2": "left"}
     for bed in ("bed-1", "bed-2"):

@@ -17,7 +17,7 @@ from tests.conftest import ROOT
 _SCRIPT = textwrap.dedent(
     """
     import sys, time
-    from schemas.cliargs import stop_on_signals
+    from runtime.cli import stop_on_signals
 
     stop = stop_on_signals(grace_s=float(sys.argv[1]))
     print("ready", flush=True)

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from schemas.recording import META_ASSIGNMENT, META_SESSION
+from recording.format import META_ASSIGNMENT, META_SESSION
 from services.validate.metrics import rmse
 from tests.conftest import cli, free_port, kinestream, stop
 from tests.unit.test_report import _png_checks, write_recording
@@ -132,8 +132,8 @@ def test_validate_a_recorded_pipeline_session(tmp_path):
 
     The truth RMSE maps each recorded joint sample to the simulator's truth through the
     recorded orientation batches (unit clock t_us -> session clock t_ns)."""
+    from recording.reader import open_recording
     from schemas.batches import ORIENTATION
-    from schemas.recording import open_session
 
     port = free_port(kind=2)  # SOCK_DGRAM
     cfg, truth, take, data = (tmp_path / n for n in ("clinic.toml", "t.npz", "m.csv", "data"))
@@ -155,7 +155,7 @@ def test_validate_a_recorded_pipeline_session(tmp_path):
         stop(run, timeout=60)
     recs = sorted(data.glob("clinic-e2e/bed-1/*.mcap"))
     assert recs, f"no recording under {data}"
-    session = open_session(recs[-1])
+    session = open_recording(recs[-1])
     orient = session.batch_arrays(ORIENTATION)
     if not orient:
         pytest.skip("the recording holds no orientation batches to map times to the truth")

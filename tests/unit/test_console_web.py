@@ -216,8 +216,8 @@ def test_the_bed_recording_now_is_the_one_whose_file_the_recorder_holds_locked(t
 
 
 def test_https_needs_both_certificate_and_key(tmp_path, monkeypatch) -> None:
+    from runtime.settings import load_settings
     from schemas.errors import ConfigError
-    from schemas.settings import load_settings
     from services.console.settings import ConsoleSettings
 
     with pytest.raises(ConfigError, match="HTTPS needs both cert and key"):

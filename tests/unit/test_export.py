@@ -82,9 +82,9 @@ def test_csv_export_equals_the_joint_angle_batches(tmp_path):
     # one row per distinct sample time, in time order
     t_all = np.unique(np.concatenate([el["t_ns"], kn["t_ns"]]))
     assert len(table) == len(t_all) == 50
-    from schemas.recording import open_session
+    from recording.reader import open_recording
 
-    start = open_session(path).start_ns()
+    start = open_recording(path).start_ns()
     assert start <= t_all[0]
     np.testing.assert_allclose(table[:, 0], (t_all - start) * 1e-9, atol=1e-6)
     assert table[0, 0] >= 0

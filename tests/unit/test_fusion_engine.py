@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from runtime.settings import load_settings, worker_of
 from schemas.batches import DEVICE_QUAT, FLAG_CALIBRATED, FLAG_DEVICE, IMU
 from schemas.config import parse_clinic_config
 from schemas.errors import ConfigError
 from schemas.messages import CalibrateRequest
 from schemas.quat import to_rotation
-from schemas.settings import load_settings, worker_of
 from services.fusion.assignment import Assignment
 from services.fusion.engine import (
     CalibrationOut,

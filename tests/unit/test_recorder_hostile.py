@@ -6,11 +6,12 @@ import json
 
 import numpy as np
 
+from recording.format import BATCH_ENCODING
+from recording.reader import open_recording
 from schemas import keys
 from schemas.batches import IMU, JOINT
 from schemas.config import parse_clinic_config
 from schemas.messages import SessionCommand
-from schemas.recording import BATCH_ENCODING, open_session
 from services.recorder.recorder import Recorder
 from services.recorder.settings import RecorderSettings
 from tests.bundles_support import one
@@ -74,7 +75,7 @@ def test_hostile_messages_are_refused_and_good_data_is_recorded(tmp_path):
     topic = keys.unit_imu(SITE, "u1", 0)
     got = []
     for p in files:
-        rs = open_session(p)
+        rs = open_recording(p)
         assert not rs.torn
         for r in rs.records(topic=lambda t: t == topic):
             if r.encoding == BATCH_ENCODING:

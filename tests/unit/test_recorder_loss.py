@@ -7,11 +7,12 @@ import json
 
 import numpy as np
 
+from recording.format import META_SESSION_END
+from recording.reader import open_recording
 from schemas import keys
 from schemas.batches import IMU
 from schemas.config import parse_clinic_config
 from schemas.messages import FusionHealth, IngestHealth, KinematicsHealth, SensorCounters
-from schemas.recording import META_SESSION_END, open_session
 from services.recorder.recorder import Counters, Recorder
 from services.recorder.settings import RecorderSettings
 from tests.bundles_support import one
@@ -71,7 +72,7 @@ def test_the_session_end_metadata_counts_what_was_lost_while_it_was_open(tmp_pat
     rec.queue_dropped = 4  # the edge's queue refused 4 messages meanwhile
     rec.close()
     ((path, _, _),) = rec.closed_files
-    loss = json.loads(open_session(path).metadata[META_SESSION_END]["loss"])
+    loss = json.loads(open_recording(path).metadata[META_SESSION_END]["loss"])
     assert loss == {
         "host_dropped_datagrams/ingest-0": 12,
         "lost_records/u1/0": 7,

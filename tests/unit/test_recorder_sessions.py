@@ -213,7 +213,7 @@ def test_router_bed_subset_and_reassignment():
 
 
 def test_recorder_workers_share_the_beds_by_hash():
-    from schemas.settings import worker_of
+    from runtime.settings import worker_of
     from services.recorder.settings import RecorderSettings
 
     beds = [b.id for b in CFG.beds]

@@ -11,11 +11,11 @@ from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
 from scipy.spatial.transform import Rotation
 
+from recording.format import BATCH_ENCODING
 from schemas import keys
 from schemas.batches import IMU, JOINT, SEGMENT, decode, encode
 from schemas.config import parse_clinic_config
 from schemas.quat import from_rotation
-from schemas.recording import BATCH_ENCODING
 from services.recorder import viewer_channels as vc
 from services.recorder.recorder import Recorder
 from services.recorder.settings import RecorderSettings

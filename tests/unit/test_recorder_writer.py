@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from recording.format import BATCH_ENCODING, META_ASSIGNMENT, META_SESSION, META_SESSION_END
+from recording.reader import RecordingError, open_recording, scan
 from schemas import keys
 from schemas.batches import HEADER_SIZE, IMU, JOINT, SEGMENT, BatchKind, decode, encode
 from schemas.config import parse_clinic_config
@@ -26,15 +28,6 @@ from schemas.messages import (
     SessionCommand,
     SessionEvent,
     SessionSummary,
-)
-from schemas.recording import (
-    BATCH_ENCODING,
-    META_ASSIGNMENT,
-    META_SESSION,
-    META_SESSION_END,
-    RecordingError,
-    open_session,
-    scan,
 )
 from services.recorder import recorder as recorder_mod
 from services.recorder.recorder import Recorder
@@ -166,7 +159,7 @@ def test_every_batch_is_recorded_unchanged_in_order_one_file_per_bed(tmp_path):
     assert sorted(files) == ["bed-1", "bed-2"]
     for bed, path in files.items():
         assert path.parent.parent.name == SITE and path.suffix == ".mcap"
-        rs = open_session(path)
+        rs = open_recording(path)
         assert not rs.torn
         got: dict[str, list[bytes]] = {}
         for r in rs.records():
@@ -195,12 +188,12 @@ def test_every_batch_is_recorded_unchanged_in_order_one_file_per_bed(tmp_path):
         summary = rs.summary()
         assert summary is not None and summary.session_id == path.stem
         assert summary.samples[keys.unit_imu(SITE, "u2", 0)] if bed == "bed-2" else True
-    rs1 = open_session(files["bed-1"])
+    rs1 = open_recording(files["bed-1"])
     assert rs1.calibrations() == [cal]
     s1 = rs1.summary()
     assert s1.calibration == cal and s1.loss == {"u1/0": 0}
     assert s1.samples[keys.unit_imu(SITE, "u1", 0)] == 12 * 4
-    assert open_session(files["bed-2"]).calibrations() == []
+    assert open_recording(files["bed-2"]).calibrations() == []
     # batches() and joint_angles() give the samples back
     arrs = rs1.batch_arrays(JOINT)
     joint_key = keys.bed_joint(SITE, "bed-1", "right_elbow")
@@ -261,7 +254,7 @@ def test_bundles_are_recorded_as_one_batch_per_stream_on_its_own_topic(tmp_path)
     files = _files(rec)
     assert sorted(files) == ["bed-1", "bed-2"]
     for bed, path in files.items():
-        rs = open_session(path)
+        rs = open_recording(path)
         got: dict[str, list[bytes]] = {}
         for r in rs.records():
             if r.encoding == BATCH_ENCODING:
@@ -280,11 +273,13 @@ def test_bundles_are_recorded_as_one_batch_per_stream_on_its_own_topic(tmp_path)
     plain.close()
     for bed, path in _files(plain).items():
         a = [
-            (r.topic, r.data) for r in open_session(path).records() if r.encoding == BATCH_ENCODING
+            (r.topic, r.data)
+            for r in open_recording(path).records()
+            if r.encoding == BATCH_ENCODING
         ]
         b = [
             (r.topic, r.data)
-            for r in open_session(files[bed]).records()
+            for r in open_recording(files[bed]).records()
             if r.encoding == BATCH_ENCODING
         ]
         assert a == b, bed
@@ -305,11 +300,11 @@ def test_chunks_reach_the_disk_within_the_chunk_period(tmp_path):
     clock.t += 0.02
     rec.tick()
     assert on_disk() == 1  # the chunk was closed and written: a kill -9 now loses nothing
-    rs = open_session(path)
+    rs = open_recording(path)
     assert rs.torn  # no footer yet
     assert rs.metadata[META_SESSION]["bed"] == "bed-1"
     rec.close()
-    assert not open_session(path).torn
+    assert not open_recording(path).torn
 
 
 def _torn_copy(tmp_path: Path, clock: Clock) -> tuple[Path, dict[str, list[bytes]], int]:
@@ -342,7 +337,7 @@ def test_reader_and_recover_handle_a_torn_file(tmp_path):
     clock = Clock()
     torn, sent, whole = _torn_copy(tmp_path, clock)
     key = keys.bed_joint(SITE, "bed-1", "right_elbow")
-    rs = open_session(torn)
+    rs = open_recording(torn)
     assert rs.torn and rs.error
     got = [r.data for r in rs.records(topic=lambda t: t == key)]
     assert got == sent[key][:whole]
@@ -356,7 +351,7 @@ def test_reader_and_recover_handle_a_torn_file(tmp_path):
     with open(out, "rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics.message_count == stats.messages
-    rs2 = open_session(out)
+    rs2 = open_recording(out)
     assert not rs2.torn
     assert [r.data for r in rs2.records(topic=lambda t: t == key)] == sent[key][:whole]
     assert rs2.metadata[META_SESSION]["bed"] == "bed-1"
@@ -373,7 +368,7 @@ def test_recover_cli_rewrites_in_place_and_keeps_the_original(tmp_path, capsys):
     # the whole chunks: 9 batches, 45 JointState viewer messages and the start event
     assert f"recovered {whole + 45 + 1} messages" in out and "torn tail" in out
     assert (tmp_path / "torn.mcap.torn").read_bytes() == original
-    assert not open_session(torn).torn
+    assert not open_recording(torn).torn
     assert main(["recover", str(torn)]) == 0
     assert "nothing to recover" in capsys.readouterr().out
 
@@ -409,7 +404,7 @@ def test_the_sweep_recovers_only_torn_files_nobody_writes(tmp_path):
         assert [p for p, _ in done] == [old]
         assert done[0][1].torn and done[0][1].per_topic[key] == whole
         assert is_complete(old) and (bed / "old.mcap.torn").read_bytes() == torn.read_bytes()
-        got = [r.data for r in open_session(old).records(topic=lambda t: t == key)]
+        got = [r.data for r in open_recording(old).records(topic=lambda t: t == key)]
         assert got == sent[key][:whole]
         assert not is_complete(fresh) and not is_complete(live)
         assert sweep([bed], older_than_s=10.0, now=now) == []  # the rest: live or fresh
@@ -428,9 +423,9 @@ def test_not_an_mcap_file_is_a_clear_error(tmp_path):
     p = tmp_path / "x.mcap"
     p.write_bytes(b"hello world, not mcap")
     with pytest.raises(RecordingError, match="not an MCAP file"):
-        open_session(p)
+        open_recording(p)
     with pytest.raises(RecordingError, match="cannot open"):
-        open_session(tmp_path / "missing.mcap")
+        open_recording(tmp_path / "missing.mcap")
 
 
 def test_unwritable_bed_directory_is_a_clear_error_other_beds_keep_recording(tmp_path, caplog):
@@ -444,7 +439,7 @@ def test_unwritable_bed_directory_is_a_clear_error_other_beds_keep_recording(tmp
     assert "bed-2" in caplog.text and str(tmp_path / SITE / "bed-2") in caplog.text
     files = _files(rec)
     assert list(files) == ["bed-1"]
-    rs = open_session(files["bed-1"])
+    rs = open_recording(files["bed-1"])
     key = keys.bed_joint(SITE, "bed-1", "right_elbow")
     assert _records([r.data for r in rs.records(topic=lambda t: t == key)]) == _records(sent[key])
 
@@ -511,7 +506,7 @@ def test_full_disk_on_one_bed_does_not_stop_the_other(tmp_path, monkeypatch):
     assert rec.errors and all("bed-2" in e and "No space left on device" in e for e in rec.errors)
     files = _files(rec)
     assert list(files) == ["bed-1"]
-    rs = open_session(files["bed-1"])
+    rs = open_recording(files["bed-1"])
     key = keys.unit_imu(SITE, "u1", 1)
     assert _records([r.data for r in rs.records(topic=lambda t: t == key)]) == _records(sent[key])
 
@@ -552,7 +547,7 @@ def test_stop_command_then_this_sessions_summary_closes_it(tmp_path):
     rec.close()
     files = [p for p, _, _ in rec.closed_files]
     assert len(files) == 1
-    rs = open_session(files[0])
+    rs = open_recording(files[0])
     assert rs.summary() == summ
     assert rs.messages(SessionSummary, leaf="summary") == [other, summ]
     assert rs.metadata[META_SESSION_END]["summary_source"] == "kinematics"
@@ -577,7 +572,7 @@ def test_the_recorders_own_summary_is_written_and_published(tmp_path):
     assert sorted(s.bed for s in summaries) == ["bed-1", "bed-2"]
     for s in summaries:
         f = _files(rec)[s.bed]
-        assert open_session(f).summary() == s and s.session_id == f.stem
+        assert open_recording(f).summary() == s and s.session_id == f.stem
 
 
 def test_start_command_names_the_session_and_idle_ends_it(tmp_path):
@@ -591,7 +586,7 @@ def test_start_command_names_the_session_and_idle_ends_it(tmp_path):
     rec.tick()
     assert rec.closed_files and rec.closed_files[0][0].name == "visit-42.mcap"
     assert rec.closed_files[0][2] == "idle"
-    rs = open_session(rec.closed_files[0][0])
+    rs = open_recording(rec.closed_files[0][0])
     assert rs.metadata[META_SESSION]["session_id"] == "visit-42"
     assert rs.metadata[META_SESSION_END]["summary_source"] == "recorder"
 
@@ -606,7 +601,7 @@ def test_invalid_input_is_counted_and_good_data_kept(tmp_path):
     rec.handle(keys.bed_calibration(SITE, "bed-1"), b'{"site": 1}', T0)  # not a Calibration
     rec.close()
     assert rec.decode_errors == 3
-    rs = open_session(rec.closed_files[0][0])
+    rs = open_recording(rec.closed_files[0][0])
     assert [r.data for r in rs.records(topic=lambda t: t == key)] == [good]
     assert rs.calibrations() == []  # recorded without schema, not returned as a Calibration
     raw = [r for r in rs.records(topic=lambda t: t.endswith("/calibration"))]
@@ -617,7 +612,7 @@ def test_lz4_and_no_viewer_channels(tmp_path):
     rec = _recorder(tmp_path, compression="lz4", viewer_channels=False)
     _feed(rec, batches=2)
     rec.close()
-    rs = open_session(_files(rec)["bed-1"])
+    rs = open_recording(_files(rec)["bed-1"])
     assert not any(t.startswith("/viewer") for t in rs.topics())
     with open(rs.path, "rb") as f:
         idx = make_reader(f).get_summary().chunk_indexes
@@ -634,9 +629,9 @@ def test_recorded_file_copies_are_independent(tmp_path):
     live = next((tmp_path / SITE / "bed-1").glob("*.mcap"))
     snap = tmp_path / "snap.mcap"
     shutil.copy(live, snap)
-    assert open_session(snap).torn
+    assert open_recording(snap).torn
     rec.close()
-    assert not open_session(live).torn
+    assert not open_recording(live).torn
 
 
 @pytest.mark.parametrize("bulk", [True, False])

@@ -10,6 +10,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from recording.format import (
+    BATCH_ENCODING,
+    BATCH_SCHEMA_ENCODING,
+    JSON_ENCODING,
+    JSON_SCHEMA_ENCODING,
+    META_ASSIGNMENT,
+    META_SESSION,
+    batch_schema_data,
+    batch_schema_name,
+    json_schema_name,
+)
 from schemas import keys
 from schemas.batches import JOINT, encode
 from schemas.messages import (
@@ -21,17 +32,6 @@ from schemas.messages import (
     SensorCalibration,
     SensorCounters,
     SessionSummary,
-)
-from schemas.recording import (
-    BATCH_ENCODING,
-    BATCH_SCHEMA_ENCODING,
-    JSON_ENCODING,
-    JSON_SCHEMA_ENCODING,
-    META_ASSIGNMENT,
-    META_SESSION,
-    batch_schema_data,
-    batch_schema_name,
-    json_schema_name,
 )
 from services.report.core import ReportData, build_report, rom_rows
 from services.simulator.core import SimSession, simulate_session
@@ -50,7 +50,7 @@ def write_recording(
     metadata: dict[str, dict[str, str]] | None = None,
     batch: int = 30,
 ) -> Path:
-    """A bed-session MCAP laid out as `schemas.recording` documents: the joint's angle batches
+    """A bed-session MCAP laid out as `recording` documents: the joint's angle batches
     (radians) on its key and JSON messages (topic, pydantic model)."""
     from mcap.writer import Writer
 

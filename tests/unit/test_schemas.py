@@ -7,13 +7,13 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from runtime.settings import ServiceSettings, load_settings
+from runtime.transport import ZenohSettings
 from schemas import batches, keys
 from schemas.config import load_clinic_config, parse_clinic_config
 from schemas.errors import BatchDecodeError, ConfigError, MessageDecodeError
 from schemas.joints import JOINTS, all_columns, joints_for
 from schemas.messages import CalibrateRequest, IngestHealth, from_bytes, json_schemas
-from schemas.settings import ServiceSettings, load_settings
-from schemas.transport import ZenohSettings
 
 EXAMPLE = """
 site = "clinic-a"
@@ -246,7 +246,7 @@ def test_joint_catalog_columns() -> None:
 def test_a_zenoh_file_wins_for_what_it_sets_and_flags_fill_the_rest(tmp_path) -> None:
     import json
 
-    from schemas.transport import zenoh_config
+    from runtime.transport import zenoh_config
 
     def get(conf, path: str):
         return json.loads(conf.get_json(path))
@@ -289,8 +289,8 @@ def test_zenoh_flags_fill_only_what_the_zenoh_config_file_leaves_unset(tmp_path)
     import argparse
     import json
 
-    from schemas.cliargs import add_common_arguments, zenoh_settings
-    from schemas.transport import zenoh_config
+    from runtime.cli import add_common_arguments, zenoh_settings
+    from runtime.transport import zenoh_config
 
     f = tmp_path / "client.json5"
     f.write_text('{ mode: "client", connect: { endpoints: ["tls/router.clinic.local:7447"] } }')

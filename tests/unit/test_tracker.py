@@ -309,8 +309,8 @@ def test_sensor_limit_bounds_memory() -> None:
 
 # --- settings -----------------------------------------------------------------------------------
 def test_settings_layering(tmp_path, monkeypatch) -> None:
+    from runtime.settings import load_settings
     from schemas.errors import ConfigError
-    from schemas.settings import load_settings
     from services.ingest.settings import IngestSettings
 
     clinic = tmp_path / "clinic.toml"
@@ -507,8 +507,8 @@ def test_source_filter_and_blocked_datagrams() -> None:
 
 
 def test_settings_allowlists(tmp_path) -> None:
+    from runtime.settings import load_settings
     from schemas.errors import ConfigError
-    from schemas.settings import load_settings
     from services.ingest.settings import IngestSettings
 
     clinic = tmp_path / "clinic.toml"

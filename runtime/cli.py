@@ -9,8 +9,8 @@ import signal
 import threading
 from typing import Any
 
-from schemas.settings import load_settings
-from schemas.transport import ZenohSettings
+from runtime.settings import load_settings
+from runtime.transport import ZenohSettings
 
 
 def add_common_arguments(p: argparse.ArgumentParser, *, config: bool = True) -> None:

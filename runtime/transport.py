@@ -15,7 +15,7 @@ from typing import ClassVar, Literal
 
 from pydantic_settings import SettingsConfigDict
 
-from schemas.settings import EnvList, LayeredSettings
+from runtime.settings import EnvList, LayeredSettings
 
 DEFAULT_ANCHOR = "tcp/127.0.0.1:7447"
 

@@ -1,0 +1,1 @@
+"""Session recordings (MCAP): their format and the one reader."""

@@ -1,0 +1,1 @@
+"""Process plumbing shared by every service: Zenoh sessions, command-line flags, settings."""
