@@ -431,8 +431,8 @@ def main(argv: list[str] | None = None) -> int:
     import tempfile
 
     from benchmarks._local import free_port
-    from services.archive.protocol import sha256_file as sha256_of
     from services.catalogue.db import Catalogue
+    from services.catalogue.read import sha256_file as sha256_of
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--clinics", type=int, default=2)

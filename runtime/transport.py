@@ -84,3 +84,22 @@ def declare_publisher(session, key: str):  # -> zenoh.Publisher
     drop = len(parts) > 2 and parts[2] == "health"
     cc = zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK
     return session.declare_publisher(key, congestion_control=cc)
+
+
+def open_when_reachable(conf, *, stop, log, retry_s: float = 1.0):  # -> zenoh.Session | None
+    """`zenoh.open`, again every `retry_s` while the router cannot be reached (a client that
+    starts before its router, or a WAN down at start); None if `stop` (an Event) is set first."""
+    import zenoh
+
+    warned = False
+    while not stop.is_set():
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as err:
+            if not warned:
+                log.warning(
+                    "cannot reach the Zenoh router yet (%s); trying every %g s", err, retry_s
+                )
+                warned = True
+        stop.wait(retry_s)
+    return None

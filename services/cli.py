@@ -34,7 +34,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "router": ("services.router", "a Zenoh router or anchor peer in Python (no zenohd needed)"),
     "archive": ("services.archive.app", "send the clinic's closed sessions to the cloud archive"),
     "cloud": (
-        "services.archive.cloud_app",
+        "services.catalogue.cloud_app",
         "cloud side: archive and catalogue every site's sessions",
     ),
     "sessions": ("services.catalogue.sessions_app", "list the cloud catalogue's sessions"),

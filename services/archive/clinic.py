@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import hashlib
 import json
 import logging
 import os
@@ -29,7 +30,7 @@ from pathlib import Path
 from recording.format import META_SESSION
 from recording.reader import RecordingError, ScanResult, is_complete, scan
 from schemas import keys
-from services.archive.protocol import ArchiveError, Offer, Receipt, sha256_file
+from schemas.archive import ArchiveError, Offer, Receipt
 
 log = logging.getLogger("kinestream.archive")
 
@@ -167,7 +168,8 @@ class ClinicArchive:
             elif got != want:
                 log.warning("archive: %s holds session %s, not %s; not sent", path, got, want)
             else:
-                sha = sha256_file(path)
+                with open(path, "rb") as f:
+                    sha = hashlib.file_digest(f, "sha256").hexdigest()
                 st2 = path.stat()
                 if (st2.st_mtime_ns, st2.st_size) == (st.st_mtime_ns, st.st_size):
                     offer = Offer(

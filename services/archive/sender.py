@@ -9,17 +9,11 @@ import time
 
 import zenoh
 
+from runtime.transport import open_when_reachable
 from schemas import keys
+from schemas.archive import ArchiveError, ConfirmReply, OfferList, Receipt, parse_file_key
 from schemas.messages import from_bytes
 from services.archive.clinic import ClinicArchive
-from services.archive.edge import open_when_reachable
-from services.archive.protocol import (
-    ArchiveError,
-    ConfirmReply,
-    OfferList,
-    Receipt,
-    parse_file_key,
-)
 from services.archive.settings import ArchiveSettings
 
 log = logging.getLogger("kinestream.archive")

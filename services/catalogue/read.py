@@ -6,7 +6,7 @@ import hashlib
 from pathlib import Path
 
 from recording.format import JSON_ENCODING, json_schema_name
-from recording.reader import ScanResult, scan
+from recording.reader import ScanResult, is_complete, scan
 from schemas.errors import MessageDecodeError
 from schemas.messages import Analytics, Calibration, SessionSummary, from_bytes
 from services.catalogue.rows import CatalogueError, SessionRow, session_row
@@ -14,12 +14,9 @@ from services.catalogue.rows import CatalogueError, SessionRow, session_row
 _WANTED = {json_schema_name(m): m for m in (Analytics, Calibration, SessionSummary)}
 
 
-def sha256_file(path: str | Path, *, block: int = 1 << 20) -> str:
-    h = hashlib.sha256()
+def sha256_file(path: str | Path) -> str:
     with open(path, "rb") as f:
-        while chunk := f.read(block):
-            h.update(chunk)
-    return h.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def _indexed(p: Path) -> tuple[dict, list, list, list] | None:
@@ -79,20 +76,11 @@ def _linear(p: Path) -> tuple[dict, list, list, list]:
     return res.metadata, found[SessionSummary], found[Analytics], found[Calibration]
 
 
-def _complete(p: Path) -> bool:
-    with open(p, "rb") as f:
-        f.seek(0, 2)
-        if f.tell() < 16:
-            return False
-        f.seek(-8, 2)
-        return f.read() == b"\x89MCAP0\r\n"
-
-
 def read_row(path: str | Path, *, sha256: str | None = None) -> SessionRow:
     """The catalogue row of a whole recording. Raises CatalogueError if it is torn or is no
     kinestream session."""
     p = Path(path)
-    if not _complete(p):
+    if not is_complete(p):
         raise CatalogueError(f"{p} is torn (no footer): recover it first")
     got = _indexed(p)
     metadata, summaries, analytics, calibrations = got if got is not None else _linear(p)

@@ -12,13 +12,13 @@ import pytest
 
 from benchmarks.cloud import write_session
 from schemas import keys
-from services.archive.clinic import ClinicArchive, sidecar
-from services.archive.cloud import CloudArchive
-from services.archive.protocol import (
+from schemas.archive import (
     ArchiveError,
     Offer,
     parse_file_key,
 )
+from services.archive.clinic import ClinicArchive, sidecar
+from services.catalogue.archive import CloudArchive
 from services.catalogue.db import Catalogue
 from services.catalogue.query import parse_time_ns
 
@@ -243,9 +243,9 @@ def test_retention_is_off_by_default_and_keeps_the_sidecar(clinic, tmp_path):
 
 
 def test_the_cloud_takes_offers_only_under_the_key_of_their_own_site(zsession, tmp_path):
-    from services.archive.protocol import OfferList
-    from services.archive.receiver import Receiver
-    from services.archive.settings import CloudSettings
+    from schemas.archive import OfferList
+    from services.catalogue.receiver import Receiver
+    from services.catalogue.settings import CloudSettings
 
     settings = CloudSettings(archive_dir=tmp_path / "cloud", workers=1, query_timeout_s=0.2)
     rx = Receiver(zsession, _cloud(tmp_path), settings)
@@ -260,3 +260,25 @@ def test_the_cloud_takes_offers_only_under_the_key_of_their_own_site(zsession, t
         assert rx.known_sites == {"clinic-b"}
     finally:
         rx.close()
+
+
+def test_the_archive_and_the_cloud_side_import_no_other_service():
+    """Services never import each other: the clinic's sender (services/archive) and the cloud
+    side (services/catalogue: receiver and catalogue) share only schemas.archive, runtime and
+    recording."""
+    import ast
+
+    from tests.conftest import ROOT
+
+    for service in ("archive", "catalogue"):
+        for path in sorted((ROOT / "services" / service).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text())):
+                names = []
+                if isinstance(node, ast.Import):
+                    names = [a.name for a in node.names]
+                elif isinstance(node, ast.ImportFrom) and node.module:
+                    names = [node.module]
+                for name in names:
+                    parts = name.split(".")
+                    if parts[0] == "services" and len(parts) > 1:
+                        assert parts[1] == service, f"{path.relative_to(ROOT)} imports {name}"

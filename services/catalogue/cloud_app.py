@@ -13,7 +13,7 @@ from runtime.cli import (
 )
 from runtime.settings import load_settings
 from runtime.transport import zenoh_config
-from services.archive.settings import CloudSettings
+from services.catalogue.settings import CloudSettings
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.archive.receiver import main
+    from services.catalogue.receiver import main
 
     setup_logging(args)
     settings = load_settings(

@@ -9,19 +9,13 @@ import time
 
 import zenoh
 
+from runtime.transport import open_when_reachable
 from schemas import keys
+from schemas.archive import ArchiveError, ConfirmReply, Offer, OfferList, Receipt
 from schemas.messages import MessageDecodeError, from_bytes
-from services.archive.cloud import CloudArchive
-from services.archive.edge import open_when_reachable
-from services.archive.protocol import (
-    ArchiveError,
-    ConfirmReply,
-    Offer,
-    OfferList,
-    Receipt,
-)
-from services.archive.settings import CloudSettings
+from services.catalogue.archive import CloudArchive
 from services.catalogue.rows import CatalogueError
+from services.catalogue.settings import CloudSettings
 
 log = logging.getLogger("kinestream.cloud")
 

@@ -18,9 +18,9 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from services.archive.protocol import ArchiveError, Offer, Receipt, sha256_file
+from schemas.archive import ArchiveError, Offer, Receipt
 from services.catalogue.db import Catalogue, Stored
-from services.catalogue.read import read_row
+from services.catalogue.read import read_row, sha256_file
 
 log = logging.getLogger("kinestream.cloud")
 
