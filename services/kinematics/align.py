@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.kinematics.quatmath import qslerp
+from schemas.quat import qslerp
 
 MS = 1_000_000  # ns
 KEEP_NS = 5_000 * MS  # proximal history kept at most (ns)

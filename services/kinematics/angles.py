@@ -21,7 +21,7 @@ from scipy.spatial.transform import Rotation
 
 from schemas.batches import JOINT
 from schemas.joints import JOINTS, Joint
-from services.kinematics.quatmath import qconj, qmirror, qmul
+from schemas.quat import qconj, qmirror, qmul, to_rotation, wxyz
 
 MAX_MOTIONS = JOINT.dtype["angles"].shape[0]  # 3: JOINT batches are NaN-padded to this
 
@@ -58,7 +58,7 @@ def euler(joint: Joint, q: np.ndarray) -> np.ndarray:
         # Gimbal lock (middle angle ±90°) is documented per joint; scipy still returns a
         # valid decomposition there (third angle set to 0), so the warning is noise here.
         warnings.simplefilter("ignore", UserWarning)
-        return Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_euler(joint.sequence)
+        return to_rotation(q).as_euler(joint.sequence)
 
 
 def motions_from_euler(joint: Joint, e: np.ndarray) -> np.ndarray:
@@ -96,7 +96,7 @@ def relative_from_motions(joint: Joint | str, side: str, angles: dict[str, float
     e = np.zeros(3)
     for m in j.motions:
         e[m.index] = m.sign * angles.get(m.name, 0.0)
-    q = Rotation.from_euler(j.sequence, e).as_quat()[[3, 0, 1, 2]]
+    q = wxyz(Rotation.from_euler(j.sequence, e).as_quat())
     return qmirror(q) if side == "left" else q
 
 

@@ -67,15 +67,15 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from services.kinematics.quatmath import (
+from schemas.quat import (
     from_axis_angle,
     from_matrix,
     qangle,
     qconj,
     qmul,
     qrotvec,
+    to_rotation,
 )
 
 X_AXIS, Y_AXIS, Z_AXIS = np.eye(3)
@@ -390,14 +390,14 @@ def _frame(primary: np.ndarray, which: int, reference: np.ndarray) -> np.ndarray
 def _flexion_zero(kp: np.ndarray, kd: np.ndarray, s0: np.ndarray) -> np.ndarray:
     """K_p turned about its Z so that flexion reads 0 in the calibration pose `s0`."""
     s = qmul(qmul(qconj(kp), s0), kd)
-    e = Rotation.from_quat(s[[1, 2, 3, 0]]).as_euler("ZXY")
+    e = to_rotation(s).as_euler("ZXY")
     return qmul(kp, from_axis_angle(Z_AXIS, e[0]))
 
 
 def _pose_pronation_deg(kp: np.ndarray, kd: np.ndarray, s0: np.ndarray) -> float:
     """Pronation (deg) read in the calibration pose `s0` through the corrections."""
     s = qmul(qmul(qconj(kp), s0), kd)
-    return float(np.rad2deg(Rotation.from_quat(s[[1, 2, 3, 0]]).as_euler("ZXY")[2]))
+    return float(np.rad2deg(to_rotation(s).as_euler("ZXY")[2]))
 
 
 def corrections(
@@ -441,7 +441,7 @@ def _reading_deg(q: np.ndarray) -> tuple[float, float]:
 
 
 def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    return Rotation.from_quat(q[[1, 2, 3, 0]]).apply(v)
+    return to_rotation(q).apply(v)
 
 
 def _off_axis(s: np.ndarray, u: np.ndarray) -> float:

@@ -22,6 +22,7 @@ import numpy as np
 from schemas.batches import FLAG_CALIBRATED
 from schemas.joints import joints_for, split_joint_id
 from schemas.messages import Analytics, Calibration, SensorCalibration
+from schemas.quat import qangle, qconj, qmirror, qmul
 from services.kinematics.align import MS, Aligned, JointAligner
 from services.kinematics.analytics import JointAnalytics
 from services.kinematics.angles import (
@@ -37,7 +38,6 @@ from services.kinematics.functional import (
     FunctionalParams,
     FunctionalResult,
 )
-from services.kinematics.quatmath import qangle, qconj, qmirror, qmul
 
 FUNCTIONAL_JOINTS = ("elbow",)  # joints with a functional calibration (flexion + long axis)
 # A joint whose second segment appears late starts from the first one's last second of data.

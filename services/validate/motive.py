@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from schemas.quat import from_rotation
+from schemas.quat import from_rotation, wxyz
 from services.validate.errors import MotiveFormatError
 
 MIN_VERSION = (1, 21)
@@ -195,7 +195,7 @@ def _rotation_to_quat(rot: np.ndarray, rotation_type: str) -> np.ndarray:
     out = np.full((len(rot), 4), np.nan)
     ok = np.all(np.isfinite(rot), axis=1)
     if rotation_type == "Quaternion":
-        out[ok] = rot[ok][:, [3, 0, 1, 2]]
+        out[ok] = wxyz(rot[ok])
         return out
     if ok.any():
         # Angles are stored by axis (X, Y, Z columns); reorder them to the rotation order.
