@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from schemas.batches import FLAG_CALIBRATED, SEGMENT
 from schemas.bundles import BundleWriter
-from schemas.quat import from_rotation
+from schemas.quat import from_rotation, xyzw
 from services.kinematics.angles import joint_angles
 from services.kinematics.engine import Engine
 from services.kinematics.pipeline import BedKinematics
@@ -55,7 +55,7 @@ def make_data(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 
 def baseline(qp: np.ndarray, qd: np.ndarray) -> float:
     t0 = time.perf_counter()
-    for a, b in zip(qp[:, [1, 2, 3, 0]], qd[:, [1, 2, 3, 0]], strict=True):
+    for a, b in zip(xyzw(qp), xyzw(qd), strict=True):
         (Rotation.from_quat(a).inv() * Rotation.from_quat(b)).as_euler("ZXY")
     return len(qp) / (time.perf_counter() - t0)
 
