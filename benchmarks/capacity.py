@@ -432,22 +432,10 @@ def sender_main(wire_path: str, port: int, seconds: float, out_path: str) -> int
 
 # --- the in-process ceiling ----------------------------------------------------------------------
 class _Sink:
-    """A stand-in Zenoh session for `Ingest`: what it publishes goes into a list."""
+    """What `Ingest` gives to publish, until the next stage takes it."""
 
     def __init__(self) -> None:
         self.out: list[tuple[str, bytes]] = []
-
-    def declare_publisher(self, key: str, **_):
-        out = self.out
-
-        class _Pub:
-            def put(self, payload: bytes) -> None:
-                out.append((key, payload))
-
-            def undeclare(self) -> None:
-                pass
-
-        return _Pub()
 
 
 class InProcess:
@@ -469,7 +457,7 @@ class InProcess:
         from schemas.config import load_clinic_config
         from services.fusion.engine import FusionEngine
         from services.fusion.settings import FusionSettings
-        from services.ingest.service import Ingest
+        from services.ingest.core import Ingest
         from services.ingest.settings import IngestSettings
         from services.kinematics.engine import Engine
         from services.kinematics.settings import KinematicsSettings
@@ -479,7 +467,7 @@ class InProcess:
         cfg = load_clinic_config(clinic)
         self.keys = keys
         self.sink = _Sink()
-        self.ingest = Ingest(self.sink, IngestSettings(site=SITE))
+        self.ingest = Ingest(IngestSettings(site=SITE))
         self.fusion = FusionEngine(cfg, FusionSettings(site=SITE))
         self.kin = Engine(KinematicsSettings(site=SITE))
         self.rec = Recorder(RecorderSettings(site=SITE, data_dir=data_dir), config=cfg)
@@ -535,7 +523,7 @@ class InProcess:
             j = bisect.bisect_right(t_host, now, i, n)
             for a in range(i, j, self.MAX_DRAIN):
                 b = min(a + self.MAX_DRAIN, j)
-                self.ingest.process(datagrams[a:b], t_host[a:b], src[: b - a])
+                self.sink.out += self.ingest.process(datagrams[a:b], t_host[a:b], src[: b - a])
             i = j
             c1 = clock()
             spent["ingest"] += c1 - c0

@@ -53,15 +53,20 @@ SITE = "bench"
 # --- in-process -------------------------------------------------------------------------------
 INPROC = r"""
 import json, random, sys, time
-from services.ingest.service import Ingest
 from services.ingest.settings import IngestSettings
+try:  # the pure core (since issue 10); before, the edge's class with a session
+    from services.ingest.core import Ingest
+    make = lambda s: Ingest(s)
+except ImportError:
+    from services.ingest.service import Ingest
 
-class Sink:
-    def declare_publisher(self, key, **_):
-        class P:
-            def put(self, payload): pass
-            def undeclare(self): pass
-        return P()
+    class Sink:
+        def declare_publisher(self, key, **_):
+            class P:
+                def put(self, payload): pass
+                def undeclare(self): pass
+            return P()
+    make = lambda s: Ingest(Sink(), s)
 
 units, frames, drains = int(sys.argv[1]), int(sys.argv[2]), json.loads(sys.argv[3])
 rng = random.Random(1)
@@ -77,7 +82,7 @@ out = {}
 for d in drains:
     best = None
     for _ in range(2):
-        ing = Ingest(Sink(), IngestSettings(site="bench"))
+        ing = make(IngestSettings(site="bench"))
         src = [("127.0.0.1", 7700)] * d
         t_host = list(range(len(dg)))
         c0 = time.process_time()

@@ -4,17 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from runtime.cli import (
-    add_common_arguments,
-    flags,
-    setup_logging,
-    stop_on_signals,
-    zenoh_settings,
-)
-from runtime.settings import load_settings
-from runtime.transport import zenoh_config
-from services.ingest.service import main
-from services.ingest.settings import IngestSettings
+from runtime.cli import add_common_arguments
+from runtime.service import run_service
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -26,10 +17,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    setup_logging(args)
-    settings = load_settings(
-        IngestSettings, config=args.config, **flags(args, "host", "port", "site", "instance")
-    )
-    conf = zenoh_config(zenoh_settings(args))
-    stop = stop_on_signals(grace_s=5.0)
-    return main(conf, settings, stop=stop)
+    from services.ingest.service import main
+    from services.ingest.settings import IngestSettings
+
+    return run_service(args, IngestSettings, main, names=("host", "port", "site", "instance"))

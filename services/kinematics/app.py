@@ -4,15 +4,14 @@ from __future__ import annotations
 
 import argparse
 
-from runtime.cli import (
-    add_common_arguments,
-    flags,
-    setup_logging,
-    stop_on_signals,
-    zenoh_settings,
-)
-from runtime.settings import load_settings
-from runtime.transport import zenoh_config
+from runtime.cli import add_common_arguments
+from runtime.service import run_service
+
+# Settings fields set by flags of the same name.
+_FLAGS = (
+    "site", "instance", "beds", "workers", "worker", "stale_ms", "max_wait_ms", "functional",
+    "analytics_period_s", "idle_summary_s",
+)  # fmt: skip
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -39,24 +38,4 @@ def run(args: argparse.Namespace) -> int:
     from services.kinematics.service import main
     from services.kinematics.settings import KinematicsSettings
 
-    setup_logging(args)
-    settings = load_settings(
-        KinematicsSettings,
-        config=args.config,
-        **flags(
-            args,
-            "site",
-            "instance",
-            "beds",
-            "workers",
-            "worker",
-            "stale_ms",
-            "max_wait_ms",
-            "functional",
-            "analytics_period_s",
-            "idle_summary_s",
-        ),
-    )
-    conf = zenoh_config(zenoh_settings(args))
-    stop = stop_on_signals(grace_s=5.0)
-    return main(conf, settings, stop=stop)
+    return run_service(args, KinematicsSettings, main, names=_FLAGS)

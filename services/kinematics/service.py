@@ -1,170 +1,43 @@
-"""Zenoh edge of `kinestream kinematics`: subscribe, hand bytes to the `Engine`, publish.
+"""Zenoh edge of `kinestream kinematics`: subscribe, run the `Loop`, publish.
 
 Subscriptions (site-wide; beds outside this worker's share are ignored by the engine): every
-fusion worker's segment bundles (`keys.data_any(site, "segment")`), with `keys.bed_leaf_any`
-every bed's calibrations
+fusion worker's segment bundles (`keys.data_any(site, "segment")`), every bed's calibrations
 (`keys.bed_calibration`: a new static calibration resets the functional estimate) and session
-commands (`keys.session_command`: stop publishes the analytics summary). Zenoh callbacks
-only enqueue; one thread runs the engine (`Loop`), so the pure core needs no locks.
-
-Anyone on the bus can put anything on those keys: each handler is guarded, so no payload
-stops the loop; what a handler could not take is counted (health `rejected`, reason
-`error`) and the next message goes on as if it had never been sent.
+commands (`keys.session_command`: stop publishes the analytics summary). Zenoh callbacks only
+enqueue; one thread runs the loop, so the pure core needs no locks.
 """
 
 from __future__ import annotations
 
 import logging
-import queue
 import threading
-import time
-from collections.abc import Callable
 
 import zenoh
 
-from runtime.transport import declare_publisher
+from runtime.service import Inbox, Publishers
 from schemas import keys
-from services.kinematics.engine import Engine, Out
+from services.kinematics.engine import Engine
+from services.kinematics.loop import Loop
 from services.kinematics.settings import KinematicsSettings
 
 log = logging.getLogger("kinestream.kinematics")
 
-TICK_S = 0.05  # timeouts and periodic work run at least this often
-PROCESS_S = 0.02  # under load, joint angles are computed at least this often
-MAX_DRAIN = 256  # messages taken per step at most (ticks stay timely under a backlog)
 
-
-class Loop:
-    """The service's loop without Zenoh: messages (kind, key, payload) from `inbox`, outputs
-    to `put`. Joint angles are computed as soon as the inbox is empty (event-driven: an idle
-    service answers each fusion bundle at once), under load at least every `PROCESS_S`, so a
-    backlog goes through as a few large rounds; `tick` work every `TICK_S`.
-
-    `mono_ns` the monotonic clock of every timeout and idle time (injected: tests never
-    sleep; a wall clock step must not end a session)."""
-
-    def __init__(
-        self,
-        engine: Engine,
-        inbox: queue.SimpleQueue,
-        put: Callable[[Out], None],
-        *,
-        mono_ns: Callable[[], int] = time.monotonic_ns,
-    ) -> None:
-        self.engine = engine
-        self.inbox = inbox
-        self.put = put
-        self.mono_ns = mono_ns
-        self.dropped = 0  # the subscriber callbacks' count of messages the queue refused
-        self._fresh = False  # segments in since the last `process`
-        self._last_process = self._next_tick = mono_ns()
-        self._logged: set[str] = set()
-
-    def step(self, timeout_s: float = TICK_S) -> None:
-        """Take what is queued (waiting at most `timeout_s` for a first message; at most
-        `MAX_DRAIN`), compute and tick when due. A run of segment bundles goes to the engine
-        at once (each bed's samples joined: a backlog costs less per bundle)."""
-        try:
-            msgs = [self.inbox.get(timeout=timeout_s)]
-        except queue.Empty:
-            msgs = []
-        while msgs and len(msgs) < MAX_DRAIN:
-            try:
-                msgs.append(self.inbox.get_nowait())
-            except queue.Empty:
-                break
-        now = self.mono_ns()
-        run: list[bytes] = []
-        for kind, key, payload in msgs:
-            if kind == "segment":
-                run.append(payload)
-                continue
-            self._segments(run, now_ns=now)
-            run = []
-            self.handle(kind, key, payload, now_ns=now)
-        self._segments(run, now_ns=now)
-        if self._fresh and (self.inbox.empty() or now - self._last_process >= PROCESS_S * 1e9):
-            self._fresh = False
-            self._last_process = now
-            self._guarded("process", lambda: self.put(self.engine.process(now_ns=now)))
-        if now >= self._next_tick:
-            self._next_tick = now + int(TICK_S * 1e9)
-            e = self.engine
-            e.queue_dropped = self.dropped
-            behind = self.inbox.qsize() > e.settings.shed_analytics_above
-            self._guarded("tick", lambda: self.put(e.tick(now_ns=now, behind=behind)))
-
-    def _segments(self, payloads: list[bytes], *, now_ns: int) -> None:
-        if not payloads:
-            return
-        self._fresh = True
-        e = self.engine
-        if len(payloads) > 1:
-            try:
-                e.on_segment_bundles(payloads, now_ns=now_ns)
-                return
-            except Exception:  # one of them: each on its own below, guarded and counted
-                pass  # (a sample taken twice is not newer: the aligner drops it)
-        for p in payloads:
-            self._guarded("segment", lambda p=p: e.on_segments(p, now_ns=now_ns))
-
-    def handle(self, kind: str, key: str, payload: bytes, *, now_ns: int) -> None:
-        e = self.engine
-        if kind == "segment":
-            self._segments([payload], now_ns=now_ns)
-        elif kind == "calibration":
-            self._guarded("calibration", lambda: e.on_calibration(key, payload, now_ns=now_ns))
-        elif kind == "command":
-            self._guarded("command", lambda: self.put(e.on_command(key, payload, now_ns=now_ns)))
-
-    def _guarded(self, what: str, fn: Callable[[], object]) -> None:
-        """Run one handler; an exception is counted (`rejected["error"]`) and logged once per
-        handler with its traceback, never fatal."""
-        try:
-            fn()
-        except Exception:
-            self.engine.refuse("error")
-            if what not in self._logged:
-                self._logged.add(what)
-                log.exception("kinematics %s handler failed (counted; the loop goes on)", what)
-
-
-def main(
-    conf: zenoh.Config, settings: KinematicsSettings, *, stop: threading.Event | None = None
-) -> int:
+def main(conf: zenoh.Config, settings: KinematicsSettings, *, stop: threading.Event) -> int:
     """Run until `stop` is set (SIGINT/SIGTERM in `app.run`)."""
-    stop = stop or threading.Event()
     site = settings.site
-    engine = Engine(settings)
-    inbox: queue.SimpleQueue = queue.SimpleQueue()
-
+    inbox = Inbox(settings.max_queue)  # bounded; what it refuses is a problem in status
     with zenoh.open(conf) as session:
-        pubs: dict[str, zenoh.Publisher] = {}
-
-        def put(out: Out) -> None:
-            for key, payload in out:
-                pub = pubs.get(key)
-                if pub is None:
-                    pub = pubs[key] = declare_publisher(session, key)
-                pub.put(payload)
-
-        loop = Loop(engine, inbox, put)
-
-        def enqueue(kind: str):
-            def on_sample(s) -> None:
-                if inbox.qsize() >= settings.max_queue:  # bounded; counted, a problem in status
-                    loop.dropped += 1
-                    return
-                inbox.put((kind, str(s.key_expr), s.payload.to_bytes()))
-
-            return on_sample
-
+        pubs = Publishers(session, log=log)
+        loop = Loop(Engine(settings), inbox, pubs.put_all)
         subs = [
-            session.declare_subscriber(keys.data_any(site, "segment"), enqueue("segment")),
+            session.declare_subscriber(keys.data_any(site, "segment"), inbox.callback("segment")),
             session.declare_subscriber(
-                keys.bed_leaf_any(site, "calibration"), enqueue("calibration")
+                keys.bed_leaf_any(site, "calibration"), inbox.callback("calibration")
             ),
-            session.declare_subscriber(keys.bed_leaf_any(site, "command"), enqueue("command")),
+            session.declare_subscriber(
+                keys.bed_leaf_any(site, "command"), inbox.callback("command")
+            ),
         ]
         log.info(
             "kinematics %s on site %s (worker %d/%d, beds %s)",
@@ -176,7 +49,9 @@ def main(
         )
         print(f"kinematics ready on site {site}", flush=True)
         while not stop.is_set():
+            loop.dropped = inbox.dropped
             loop.step()
         for sub in subs:
             sub.undeclare()
+        pubs.close()
     return 0

@@ -4,16 +4,15 @@ from __future__ import annotations
 
 import argparse
 
-from runtime.cli import (
-    add_common_arguments,
-    flags,
-    setup_logging,
-    stop_on_signals,
-    zenoh_settings,
-)
-from runtime.settings import load_settings
-from runtime.transport import zenoh_config
+from runtime.cli import add_common_arguments
+from runtime.service import run_service
 from services.recorder.settings import RecorderSettings
+
+# Settings fields set by flags of the same name.
+_FLAGS = (
+    "site", "data_dir", "beds", "idle_timeout_s", "chunk_period_s", "compression",
+    "viewer_channels", "imu_viewer_decimation",
+)  # fmt: skip
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -38,22 +37,5 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from services.recorder.service import main
 
-    setup_logging(args)
-    settings = load_settings(
-        RecorderSettings,
-        config=args.config,
-        **flags(
-            args,
-            "site",
-            "data_dir",
-            "beds",
-            "idle_timeout_s",
-            "chunk_period_s",
-            "compression",
-            "viewer_channels",
-            "imu_viewer_decimation",
-        ),
-    )
     # Closing files takes well under a second; the grace covers a large last chunk on a slow disk.
-    stop = stop_on_signals(grace_s=20.0)
-    return main(zenoh_config(zenoh_settings(args)), settings, stop=stop)
+    return run_service(args, RecorderSettings, main, names=_FLAGS, grace_s=20.0)

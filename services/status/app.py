@@ -10,11 +10,10 @@ from __future__ import annotations
 import argparse
 import json
 import threading
-import time
 
-from runtime.cli import add_common_arguments, setup_logging, zenoh_settings
-from runtime.settings import ServiceSettings, load_settings
-from runtime.transport import open_session
+from runtime.cli import add_common_arguments
+from runtime.service import run_service
+from runtime.settings import ServiceSettings
 from schemas import keys
 from schemas.errors import KinestreamError
 from schemas.messages import Message, from_bytes
@@ -29,8 +28,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    setup_logging(args)
-    site = load_settings(ServiceSettings, config=args.config, site=args.site).site
+    def main(conf, settings: ServiceSettings, *, stop: threading.Event) -> int:
+        return status(conf, settings.site, wait_s=args.wait, as_json=args.json, stop=stop)
+
+    return run_service(args, ServiceSettings, main, names=("site",))
+
+
+def status(conf, site: str, *, wait_s: float, as_json: bool, stop: threading.Event) -> int:
+    """Listen `wait_s` (or until `stop`), print the site's processes and problems; exit code."""
+    import zenoh
+
     reports: dict[tuple[str, str], Message] = {}
     lock = threading.Lock()
 
@@ -44,12 +51,12 @@ def run(args: argparse.Namespace) -> int:
         with lock:
             reports[(parts["service"], parts["instance"])] = h
 
-    with open_session(zenoh_settings(args)) as session:
+    with zenoh.open(conf) as session:
         session.declare_subscriber(keys.health_any(site), on_health)
-        time.sleep(max(args.wait, 0.0))
+        stop.wait(max(wait_s, 0.0))  # a Ctrl-C shows what came so far
     with lock:
         got = dict(reports)
-    if args.json:
+    if as_json:
         for (service, _), h in sorted(got.items()):
             print(json.dumps({"service": service, **json.loads(h.to_bytes())}))
     st = site_status(got)

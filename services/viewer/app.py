@@ -12,18 +12,12 @@ import argparse
 import os
 import subprocess
 import sys
+import threading
 from collections.abc import Mapping
 from pathlib import Path
 
-from runtime.cli import (
-    add_common_arguments,
-    flags,
-    setup_logging,
-    stop_on_signals,
-    zenoh_settings,
-)
-from runtime.settings import load_settings
-from runtime.transport import zenoh_config
+from runtime.cli import add_common_arguments
+from runtime.service import run_service
 from schemas.config import load_clinic_config
 from services.viewer.settings import ViewerSettings
 
@@ -145,26 +139,27 @@ def _sinks(settings: ViewerSettings) -> tuple[list, list[str], list[subprocess.P
 
 def run(args: argparse.Namespace) -> int:
     analytics_off()
+    flags = ("site", "bed", "web", "web_port", "grpc_port", "bind", "save", "spawn")
+    # The stop event is set up before any rerun process starts: a Ctrl-C from then on stops
+    # them too (an interrupt while starting left a rerun server behind, holding the caller's
+    # stdout). rerun flushes for up to 10 s after.
+    return run_service(
+        args, ViewerSettings, view, names=flags, grace_s=15.0, duration_s=args.duration_s
+    )
+
+
+def view(conf, settings: ViewerSettings, *, stop: threading.Event) -> int:
+    """The rerun recording and its sinks around `service.main`, then the counts printed."""
     import rerun as rr
 
     from services.viewer import service
     from services.viewer.scene import Scene
 
-    setup_logging(args)
-    settings = load_settings(
-        ViewerSettings,
-        config=args.config,
-        **flags(args, "site", "bed", "web", "web_port", "grpc_port", "bind", "save", "spawn"),
-        duration_s=args.duration_s,
-    )
     patients, beds = {}, []
     if settings.config is not None:
         clinic = load_clinic_config(settings.config)
         patients = {b.id: b.patient for b in clinic.beds}
         beds = [b.id for b in clinic.beds if settings.bed in (None, b.id)]
-    # Before any rerun process starts: a Ctrl-C from then on stops them too (an interrupt
-    # while starting left a rerun server behind, holding the caller's stdout).
-    stop = stop_on_signals(grace_s=15.0)  # rerun flushes for up to 10 s after
     rec = rr.RecordingStream("kinestream", send_properties=False)
     sinks, info, procs = _sinks(settings)
     stats = {"shown": 0, "samples": 0, "errors": 0}
@@ -175,7 +170,7 @@ def run(args: argparse.Namespace) -> int:
             scene.bed(b)
         for line in info:
             print(f"view: {line}", flush=True)
-        stats = service.main(zenoh_config(zenoh_settings(args)), settings, scene=scene, stop=stop)
+        stats = service.main(conf, settings, scene=scene, stop=stop)
     finally:
         try:
             rec.flush(timeout_sec=10.0)

@@ -29,11 +29,6 @@ _MESSAGES = {
 }
 
 
-def dispatch(scene: Scene, key: str, payload: bytes) -> bool:
-    """Route one Zenoh sample to the scene; False if the key is not one the viewer shows."""
-    return process(scene, [(key, payload)])["shown"] == 1
-
-
 def process(
     scene: Scene, items: list[tuple[str, bytes]], *, only: str | None = None
 ) -> dict[str, int]:

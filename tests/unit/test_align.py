@@ -535,7 +535,7 @@ def test_idle_sessions_are_timed_by_the_monotonic_clock(monkeypatch) -> None:
     from schemas import keys
     from schemas.messages import Analytics, KinematicsHealth, from_bytes
     from services.kinematics.engine import Engine
-    from services.kinematics.service import Loop
+    from services.kinematics.loop import Loop
     from services.kinematics.settings import KinematicsSettings
 
     beds = _arm_beds(1, 3.0)
@@ -576,7 +576,7 @@ def test_a_failing_handler_is_counted_and_the_loop_goes_on(monkeypatch) -> None:
     from schemas import keys
     from schemas.messages import KinematicsHealth, from_bytes
     from services.kinematics.engine import Engine
-    from services.kinematics.service import Loop
+    from services.kinematics.loop import Loop
     from services.kinematics.settings import KinematicsSettings
 
     beds = _arm_beds(1, 2.0)

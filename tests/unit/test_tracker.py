@@ -533,15 +533,16 @@ def test_drain_reads_queued_datagrams_with_kernel_receive_times() -> None:
     import sys
     import time
 
-    from services.ingest.service import Ingest, enable_timestamps, open_socket
+    from services.ingest.batcher import DrainPolicy
     from services.ingest.settings import IngestSettings
+    from services.ingest.udp import drain, enable_timestamps, open_socket
 
     settings = IngestSettings(host="127.0.0.1", port=0, batch_ms=1.0)
     sock, _ = open_socket(settings)
     with sock, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
         stamped = enable_timestamps(sock)
         assert stamped == (sys.platform == "linux")
-        ing = Ingest(None, settings, kernel_timestamps=stamped)  # type: ignore[arg-type]
+        policy = DrainPolicy(flush_ms=settings.flush_ms, batch_ms=settings.batch_ms)
         for attempt in range(2):  # the kernel may stamp the very first one late: try again
             sent = [f"IMC1,u,0,{k},{k * 8_333},R,{VALUES}".encode() for k in range(5)]
             t_send = time.time_ns()
@@ -551,9 +552,9 @@ def test_drain_reads_queued_datagrams_with_kernel_receive_times() -> None:
             while len(select.select([sock], [], [], 0.05)[0]) == 0:
                 assert time.monotonic() < deadline
             t_read = time.time_ns()
-            got, t_host, sources = ing.drain(sock)
+            got, t_host, sources = drain(sock, policy, stamped=stamped)
             while len(got) < len(sent):  # all five queued: the next drain has the rest
-                more = ing.drain(sock)
+                more = drain(sock, policy, stamped=stamped)
                 got, t_host = got + more[0], t_host + more[1]
             assert got == sent and all(s[0] == "127.0.0.1" for s in sources)
             assert t_host == sorted(t_host) and t_send <= t_host[0]
