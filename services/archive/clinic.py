@@ -97,6 +97,8 @@ class ClinicArchive:
         self._known: dict[Path, _Known] = {}
         self.recovered: list[Path] = []
         self.confirmed = 0
+        self.last_confirmed_ns: int | None = None
+        self.refused = 0  # files judged not offerable (unreadable whole, another session's)
 
     # --- finding closed files ------------------------------------------------------------------
     def _path(self, bed: str, session_id: str) -> Path:
@@ -164,8 +166,10 @@ class ClinicArchive:
             want = (self.site, path.parent.name, path.stem)
             got = (info.get("site"), info.get("bed"), info.get("session_id"))
             if res.torn:
+                self.refused += 1
                 log.warning("archive: %s is not readable whole (%s); not sent", path, res.error)
             elif got != want:
+                self.refused += 1
                 log.warning("archive: %s holds session %s, not %s; not sent", path, got, want)
             else:
                 with open(path, "rb") as f:
@@ -239,6 +243,7 @@ class ClinicArchive:
         with self._lock:
             self._known.pop(path, None)
             self.confirmed += 1
+            self.last_confirmed_ns = doc["confirmed_ns"]
         log.info(
             "archive: %s/%s confirmed by the cloud (%s)",
             receipt.bed,

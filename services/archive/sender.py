@@ -11,7 +11,14 @@ import zenoh
 
 from runtime.transport import open_when_reachable
 from schemas import keys
-from schemas.archive import ArchiveError, ConfirmReply, OfferList, Receipt, parse_file_key
+from schemas.archive import (
+    ArchiveError,
+    ArchiveHealth,
+    ConfirmReply,
+    OfferList,
+    Receipt,
+    parse_file_key,
+)
 from schemas.messages import from_bytes
 from services.archive.clinic import ClinicArchive
 from services.archive.settings import ArchiveSettings
@@ -26,6 +33,9 @@ class Sender:
         self.settings = settings
         self.site = settings.site
         self.served_bytes = 0
+        self.last_served_ns: int | None = None
+        self.errors = 0  # failed scans
+        self.last_error = ""
         self._lock = threading.Lock()
         self._decls = [
             session.declare_queryable(keys.archive_pending(self.site), self._on_pending),
@@ -60,6 +70,7 @@ class Sender:
             q.reply(q.key_expr, data)
             with self._lock:
                 self.served_bytes += len(data)
+                self.last_served_ns = time.time_ns()
         except (ArchiveError, ValueError) as err:
             q.reply_err(str(err))
         finally:
@@ -79,6 +90,39 @@ class Sender:
         if offers:
             self.session.put(self._offer_key, self._list(offers))
 
+    def health(self) -> ArchiveHealth:
+        pending = self.clinic.pending()
+        with self._lock:
+            served, last_served = self.served_bytes, self.last_served_ns
+        return ArchiveHealth(
+            site=self.site,
+            instance=self.settings.instance,
+            t_ns=time.time_ns(),
+            pending_files=len(pending),
+            pending_bytes=sum(o.size for o in pending),
+            oldest_pending_ns=min((o.closed_ns for o in pending), default=None),
+            confirmed=self.clinic.confirmed,
+            served_bytes=served,
+            last_served_ns=last_served,
+            last_confirmed_ns=self.clinic.last_confirmed_ns,
+            recovered=len(self.clinic.recovered),
+            refused=self.clinic.refused,
+            errors=self.errors,
+            last_error=self.last_error,
+        )
+
+    def report(self, stop: threading.Event, *, every_s: float = 1.0) -> None:
+        """Put this sender's health every `every_s` until `stop` (a session put, as the offers:
+        `kinestream status` of the site, here or on the cloud, shows it)."""
+        key = keys.health(self.site, "archive", self.settings.instance)
+        while not stop.wait(every_s):
+            try:
+                self.session.put(
+                    key, self.health().to_bytes(), congestion_control=zenoh.CongestionControl.DROP
+                )
+            except Exception as err:  # a closing session: the next report, or the end
+                log.debug("archive: health not sent: %s", err)
+
     def close(self) -> None:
         for d in self._decls:
             d.undeclare()
@@ -92,6 +136,9 @@ def main(conf: zenoh.Config, settings: ArchiveSettings, *, stop: threading.Event
     with session:
         sender = Sender(session, clinic, settings)
         log.info("archive: offering the closed sessions of %s", clinic.root)
+        done = threading.Event()
+        reporter = threading.Thread(target=sender.report, args=(done,), daemon=True)
+        reporter.start()
         last_offer = last_expire = -1e9  # both at once on start
         while not stop.is_set():
             try:
@@ -107,9 +154,13 @@ def main(conf: zenoh.Config, settings: ArchiveSettings, *, stop: threading.Event
                         log.info(
                             "archive: %s deleted (retention %g days)", gone, settings.retention_days
                         )
-            except Exception:  # the next scan tries again
+            except Exception as err:  # the next scan tries again
+                sender.errors += 1
+                sender.last_error = str(err)[:200]
                 log.exception("archive: scan failed")
             stop.wait(settings.scan_every_s)
+        done.set()
+        reporter.join(timeout=5)
         sender.close()
     log.info(
         "archive: stopped; %d file(s) confirmed, %d bytes served, %d waiting",

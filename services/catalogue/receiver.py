@@ -11,7 +11,15 @@ import zenoh
 
 from runtime.transport import open_when_reachable
 from schemas import keys
-from schemas.archive import ArchiveError, ConfirmReply, Offer, OfferList, Receipt
+from schemas.archive import (
+    ArchiveError,
+    CloudHealth,
+    CloudSite,
+    ConfirmReply,
+    Offer,
+    OfferList,
+    Receipt,
+)
 from schemas.messages import MessageDecodeError, from_bytes
 from services.catalogue.archive import CloudArchive
 from services.catalogue.rows import CatalogueError
@@ -32,6 +40,9 @@ class Receiver:
         self._busy: set[tuple] = set()
         self._stop = threading.Event()
         self.confirmed = 0
+        # per site, for health: archived, failures, last offer / archived (wall ns), last error
+        self._site_stats: dict[str, dict] = {}
+        self.catalogue_errors = 0
         self._sub = session.declare_subscriber(keys.any_site(keys.archive_offer), self._on_offers)
         self._workers = [
             threading.Thread(target=self._work, name=f"cloud-transfer-{i}", daemon=True)
@@ -54,6 +65,7 @@ class Receiver:
         with self._cond:
             if not self.sites or lst.site in self.sites:
                 self.known_sites.add(lst.site)
+                self._stat(lst.site)["last_offer_ns"] = time.time_ns()
             for o in lst.offers:
                 if o.site != lst.site or (self.sites and o.site not in self.sites):
                     continue  # a site offers only its own files
@@ -128,6 +140,9 @@ class Receiver:
                 if self.confirm(o, receipt):
                     with self._cond:
                         self.confirmed += 1
+                        st = self._stat(o.site)
+                        st["archived"] += 1
+                        st["last_archived_ns"] = time.time_ns()
                     log.info(
                         "cloud: %s/%s/%s archived and confirmed (%d bytes, %.2f s)",
                         o.site, o.bed, o.session_id, o.size, dt,
@@ -137,11 +152,83 @@ class Receiver:
             except (ArchiveError, CatalogueError) as err:
                 # The next offer or poll brings it back; a part file keeps what came.
                 log.warning("cloud: not yet: %s", err)
-            except Exception:
+                self._failed(o.site, err, catalogue=isinstance(err, CatalogueError))
+            except Exception as err:
                 log.exception("cloud: %s/%s/%s failed", o.site, o.bed, o.session_id)
+                self._failed(o.site, err)
             finally:
                 with self._cond:
                     self._busy.discard(k)
+
+    def _stat(self, site: str) -> dict:
+        # under self._cond
+        return self._site_stats.setdefault(
+            site, {"archived": 0, "failures": 0, "last_offer_ns": None, "last_archived_ns": None,
+                   "last_error": ""},
+        )  # fmt: skip
+
+    def _failed(self, site: str, err: Exception, *, catalogue: bool = False) -> None:
+        with self._cond:
+            st = self._stat(site)
+            st["failures"] += 1
+            st["last_error"] = str(err)[:200]
+            if catalogue:
+                self.catalogue_errors += 1
+
+    def health(self, *, catalogue_sessions: int | None) -> CloudHealth:
+        a = self.archive
+        partial = self.archive.root / ".partial"
+        parts = sum(1 for _ in partial.glob("*/*/*.part")) if partial.is_dir() else 0
+        with self._cond:
+            queued: dict[str, int] = {}
+            busy: dict[str, int] = {}
+            for o in self._queue.values():
+                queued[o.site] = queued.get(o.site, 0) + 1
+            for k in self._busy:
+                busy[k[0]] = busy.get(k[0], 0) + 1
+            names = sorted(self.known_sites | set(self._site_stats) | set(queued) | set(busy))
+            sites = [
+                CloudSite(site=s, queued=queued.get(s, 0), busy=busy.get(s, 0), **self._stat(s))
+                for s in names
+            ]
+            cat_errors = self.catalogue_errors
+        return CloudHealth(
+            site=self.settings.site,
+            instance=self.settings.instance,
+            t_ns=time.time_ns(),
+            archived=a.archived,
+            repeated=a.repeated,
+            resumed=a.resumed,
+            bytes_fetched=a.bytes_fetched,
+            failures=a.failures,
+            partial_files=parts,
+            catalogue_sessions=catalogue_sessions,
+            catalogue_errors=cat_errors,
+            sites=sites,
+        )
+
+    def report(self, stop: threading.Event, *, every_s: float = 1.0) -> None:
+        """Put the receiver's health every `every_s` until `stop`, under the cloud's own site
+        (`kinestream status --site cloud` on the cloud); the catalogue is counted every 10 s."""
+        key = keys.health(self.settings.site, "cloud", self.settings.instance)
+        counted, last_count = None, -1e9
+        while not stop.wait(every_s):
+            try:
+                if time.monotonic() - last_count >= 10.0:
+                    last_count = time.monotonic()
+                    counted = self.archive.catalogue.count()
+            except Exception as err:
+                log.warning("cloud: cannot count the catalogue: %s", err)
+                with self._cond:
+                    self.catalogue_errors += 1
+            try:
+                self.session.put(
+                    key,
+                    self.health(catalogue_sessions=counted).to_bytes(),
+                    congestion_control=zenoh.CongestionControl.DROP,
+                )
+            except Exception as err:  # a closing session
+                log.debug("cloud: health not sent: %s", err)
 
     def idle(self) -> bool:
         with self._cond:
@@ -168,12 +255,17 @@ def main(conf: zenoh.Config, settings: CloudSettings, *, stop: threading.Event) 
     with session:
         rx = Receiver(session, archive, settings)
         log.info("cloud: archiving into %s, catalogue %s", settings.archive_dir, catalogue.safe_url)
+        done = threading.Event()
+        reporter = threading.Thread(target=rx.report, args=(done,), daemon=True)
+        reporter.start()
         while not stop.is_set():
             try:
                 rx.poll()
             except Exception:
                 log.exception("cloud: poll failed")
             stop.wait(settings.poll_every_s)
+        done.set()
+        reporter.join(timeout=15)
         rx.close()
     catalogue.close()
     log.info(

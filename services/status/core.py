@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from schemas import keys
+from schemas.archive import ARCHIVE_HEALTH, ArchiveHealth, CloudHealth
+from schemas.errors import KinestreamError
 from schemas.messages import (
     HEALTH_MESSAGES,
     FusionHealth,
@@ -11,6 +14,7 @@ from schemas.messages import (
     KinematicsHealth,
     Message,
     RecorderHealth,
+    from_bytes,
 )
 
 SERVICES = HEALTH_MESSAGES  # the services a site must run, and what each reports
@@ -28,6 +32,8 @@ class Status:
 
 def _line(service: str, h: Message) -> tuple[str, list[str], list[str]]:
     """What one report says, and what is wrong in it."""
+    if isinstance(h, ArchiveHealth | CloudHealth):
+        return _archive_line(service, h)
     problems: list[str] = []
     warnings: list[str] = []
     if isinstance(h, IngestHealth):
@@ -123,6 +129,9 @@ def site_status(reports: dict[tuple[str, str], Message]) -> Status:
     a second, so a silent one is simply absent) -> the table and what is wrong. The reports'
     own `t_ns` are not compared with this host's clock: another host's clock may be off."""
     st = Status()
+    if _is_cloud_site(reports):  # the cloud's own site: its receiver only
+        _optional_status(st, reports)
+        return st
     for service in SERVICES:
         mine = {i: h for (s, i), h in sorted(reports.items()) if s == service}
         if not mine:
@@ -134,4 +143,130 @@ def site_status(reports: dict[tuple[str, str], Message]) -> Status:
             st.lines.append(printable(line))
             st.problems += map(printable, problems)
             st.warnings += map(printable, warnings)
+    _optional_status(st, reports)
     return st
+
+
+# --- the archive and the cloud (schemas.archive): optional services, and sites across the WAN ----
+KNOWN = {**SERVICES, **ARCHIVE_HEALTH}  # every health report this tool reads, by service
+# Files waiting for the cloud longer than this: the link or the cloud is down (a warning); a
+# day: a problem (the clinic's disk keeps every file until the cloud confirms it).
+ARCHIVE_LAG_S = 3600.0
+ARCHIVE_STUCK_S = 86_400.0
+
+
+def _ago(t_ns: int | None, now_ns: int) -> str:
+    """`now_ns - t_ns` for people (both from one report, so one host's clock)."""
+    if t_ns is None:
+        return "never"
+    s = max(0.0, (now_ns - t_ns) * 1e-9)
+    if s < 120:
+        return f"{s:.0f} s ago"
+    return f"{s / 60:.0f} min ago" if s < 7200 else f"{s / 3600:.1f} h ago"
+
+
+def _archive_line(service: str, h: ArchiveHealth | CloudHealth) -> tuple[str, list, list]:
+    problems: list[str] = []
+    warnings: list[str] = []
+    if isinstance(h, ArchiveHealth):
+        age_s = (h.t_ns - h.oldest_pending_ns) * 1e-9 if h.oldest_pending_ns else 0.0
+        text = (
+            f"{h.pending_files} files waiting for the cloud ({h.pending_bytes / 1e6:.1f} MB"
+            + (f", oldest closed {_ago(h.oldest_pending_ns, h.t_ns)}" if h.pending_files else "")
+            + f"), {h.confirmed} confirmed, last transfer {_ago(h.last_served_ns, h.t_ns)}"
+        )
+        if h.pending_files and age_s > ARCHIVE_STUCK_S:
+            problems.append(
+                f"archive {h.instance}: {h.pending_files} files waiting for the cloud for "
+                f"{age_s / 3600:.0f} h (the clinic keeps them until it confirms: disk space)"
+            )
+        elif h.pending_files and age_s > ARCHIVE_LAG_S:
+            warnings.append(
+                f"archive {h.instance}: {h.pending_files} files waiting for the cloud for "
+                f"{age_s / 60:.0f} min (is the link or the cloud down?)"
+            )
+        if h.errors:
+            warnings.append(f"archive {h.instance}: {h.errors} failed scans ({h.last_error})")
+        if h.refused:
+            warnings.append(
+                f"archive {h.instance}: {h.refused} files not sent (unreadable or not this "
+                "site's sessions; see its log)"
+            )
+    else:
+        cat = "?" if h.catalogue_sessions is None else str(h.catalogue_sessions)
+        text = (
+            f"{h.archived} archived, {h.repeated} repeated, {h.resumed} resumed, "
+            f"{h.bytes_fetched / 1e6:.1f} MB, {h.partial_files} partial, {cat} catalogued, "
+            f"{len(h.sites)} sites"
+        )
+        if h.catalogue_errors:
+            problems.append(f"cloud {h.instance}: {h.catalogue_errors} catalogue errors")
+        for s in h.sites:
+            if s.failures:
+                warnings.append(
+                    f"cloud {h.instance}: {s.site}: {s.failures} transfers given up for now"
+                    + (f" ({s.last_error})" if s.last_error else "")
+                )
+    return f"{service:<11} {h.instance:<4} {text}", problems, warnings
+
+
+def cloud_site_lines(h: CloudHealth) -> list[str]:
+    """One line per clinic the cloud's receiver knows."""
+    return [
+        printable(
+            f"  {s.site:<16} {s.queued} queued, {s.busy} busy, {s.archived} archived, "
+            f"last offer {_ago(s.last_offer_ns, h.t_ns)}, "
+            f"last archived {_ago(s.last_archived_ns, h.t_ns)}"
+        )
+        for s in h.sites
+    ]
+
+
+def _is_cloud_site(reports: dict[tuple[str, str], Message]) -> bool:
+    """A site whose only reports are the cloud's receiver: it runs no clinic services."""
+    return bool(reports) and all(s == "cloud" for s, _ in reports)
+
+
+def _optional_status(st: Status, reports: dict[tuple[str, str], Message]) -> None:
+    """The archive's and the cloud's lines, where they run (neither is required)."""
+    for service in ARCHIVE_HEALTH:
+        for (s, _), h in sorted(reports.items()):
+            if s != service:
+                continue
+            line, problems, warnings = _archive_line(service, h)
+            st.lines.append(printable(line))
+            if isinstance(h, CloudHealth):
+                st.lines += cloud_site_lines(h)
+            st.problems += map(printable, problems)
+            st.warnings += map(printable, warnings)
+
+
+def decode_health(key: str, payload: bytes) -> tuple[str, str, str, Message] | None:
+    """(site, service, instance, report) of one health sample; None for a service this tool
+    does not know or a bad report."""
+    try:
+        parts = keys.parse(key)
+        h = from_bytes(KNOWN[parts["service"]], payload)
+    except (KinestreamError, KeyError, ValueError):
+        return None
+    return parts["site"], parts["service"], parts["instance"], h
+
+
+def health_selectors(sites: list[str], *, all_sites: bool) -> list[str]:
+    """What to subscribe to: each site's health, or every site's (`kinestream/*/health/**`:
+    behind a clinic router's ACL only the cloud's role may ask that wide)."""
+    if all_sites:
+        return [keys.any_site(keys.health_any)]
+    return [keys.health_any(s) for s in sites]
+
+
+def sites_status(
+    reports: dict[str, dict[tuple[str, str], Message]], *, sites: list[str], all_sites: bool
+) -> list[tuple[str, Status]]:
+    """Each site's Status: the sites asked for (a silent one has every service missing), and
+    with `all_sites` every site heard (none heard: a problem)."""
+    names = sorted(set(sites) | (set(reports) if all_sites else set()))
+    out = [(s, site_status(reports.get(s, {}))) for s in names]
+    if not out:
+        out = [("*", Status(problems=["no site reports health (is the link to the sites up?)"]))]
+    return out

@@ -21,6 +21,7 @@ from services.archive.clinic import ClinicArchive, sidecar
 from services.catalogue.archive import CloudArchive
 from services.catalogue.db import Catalogue
 from services.catalogue.query import parse_time_ns
+from tests.conftest import wait_for
 
 T0 = parse_time_ns("2026-12-01T08:00")
 DAY_NS = 86_400 * 10**9
@@ -282,3 +283,114 @@ def test_the_archive_and_the_cloud_side_import_no_other_service():
                     parts = name.split(".")
                     if parts[0] == "services" and len(parts) > 1:
                         assert parts[1] == service, f"{path.relative_to(ROOT)} imports {name}"
+
+
+def test_status_shows_the_archive_and_the_cloud_and_sites_across_the_wan():
+    """`kinestream status`: the clinic's sender and the cloud's receiver are optional services
+    with their own lines and warnings; the cloud's own site needs no clinic service; several
+    sites at once, each its own status."""
+    from schemas.archive import ArchiveHealth, CloudHealth, CloudSite
+    from services.status.core import decode_health, health_selectors, site_status, sites_status
+
+    now = T0 + 10 * 3600 * 10**9
+    arch = ArchiveHealth(
+        site="clinic-a", instance="0", t_ns=now, pending_files=3, pending_bytes=2_500_000,
+        oldest_pending_ns=now - 2 * 3600 * 10**9, confirmed=7, served_bytes=9_000_000,
+        last_served_ns=now - 30 * 10**9, errors=1, last_error="disk",
+    )  # fmt: skip
+    [(site, service, instance, h)] = [
+        decode_health(keys.health("clinic-a", "archive", "0"), arch.to_bytes())
+    ]
+    assert (site, service, instance, h) == ("clinic-a", "archive", "0", arch)
+    assert decode_health(keys.health("clinic-a", "nobody", "0"), b"{}") is None
+    st = site_status({("archive", "0"): arch})
+    assert [line.split()[0] for line in st.lines] == [
+        "ingest", "fusion", "kinematics", "recorder", "archive",
+    ]  # fmt: skip
+    assert (
+        "3 files waiting for the cloud (2.5 MB, oldest closed 2.0 h ago), 7 confirmed"
+        in (st.lines[-1])
+    )
+    assert "last transfer 30 s ago" in st.lines[-1]
+    assert st.warnings == [
+        "archive 0: 3 files waiting for the cloud for 120 min (is the link or the cloud down?)",
+        "archive 0: 1 failed scans (disk)",
+    ]
+    stuck = arch.model_copy(update={"oldest_pending_ns": now - 25 * 3600 * 10**9, "errors": 0})
+    assert (
+        site_status({("archive", "0"): stuck})
+        .problems[-1]
+        .startswith("archive 0: 3 files waiting for the cloud for 25 h")
+    )
+    cloud = CloudHealth(
+        site="cloud", instance="cloud", t_ns=now, archived=12, repeated=1, resumed=2,
+        bytes_fetched=4_000_000, failures=1, partial_files=1, catalogue_sessions=40,
+        sites=[CloudSite(site="clinic-a", archived=5, failures=1, last_error="link down",
+                         last_offer_ns=now - 5 * 10**9),
+               CloudSite(site="clinic-b", queued=2, busy=1, archived=7)],
+    )  # fmt: skip
+    st = site_status({("cloud", "cloud"): cloud})
+    assert st.problems == []  # the cloud's site runs no clinic service
+    assert st.lines[0].split()[:4] == ["cloud", "cloud", "12", "archived,"]
+    assert "40 catalogued, 2 sites" in st.lines[0]
+    assert st.lines[1].split() == [
+        "clinic-a", "0", "queued,", "0", "busy,", "5", "archived,", "last", "offer", "5", "s",
+        "ago,", "last", "archived", "never",
+    ]  # fmt: skip
+    assert st.warnings == ["cloud cloud: clinic-a: 1 transfers given up for now (link down)"]
+
+    assert health_selectors(["clinic-a", "clinic-b"], all_sites=False) == [
+        "kinestream/clinic-a/health/**", "kinestream/clinic-b/health/**",
+    ]  # fmt: skip
+    assert health_selectors([], all_sites=True) == ["kinestream/*/health/**"]
+    heard = {"clinic-a": {("archive", "0"): arch}, "cloud": {("cloud", "cloud"): cloud}}
+    named = sites_status(heard, sites=["clinic-a", "clinic-c"], all_sites=False)
+    assert [s for s, _ in named] == ["clinic-a", "clinic-c"]
+    assert "no ingest is running (no health report)" in named[1][1].problems
+    every = sites_status(heard, sites=[], all_sites=True)
+    assert [s for s, _ in every] == ["clinic-a", "cloud"] and every[1][1].problems == []
+    assert sites_status({}, sites=[], all_sites=True)[0][1].problems == [
+        "no site reports health (is the link to the sites up?)"
+    ]
+
+
+def test_the_sender_and_the_receiver_report_their_health(clinic, zsession, tmp_path):
+    """The figures `kinestream status` shows: files and bytes waiting, the oldest, confirmed,
+    served bytes; the cloud's archived files and bytes per site."""
+    from schemas.archive import OfferList
+    from services.archive.sender import Sender
+    from services.archive.settings import ArchiveSettings
+    from services.catalogue.receiver import Receiver
+    from services.catalogue.settings import CloudSettings
+
+    c, files, _ = clinic
+    offers = c.scan()
+    tx = Sender(zsession, c, ArchiveSettings(site="clinic-a", data_dir=tmp_path / "clinic"))
+    try:
+        h = tx.health()
+        assert (h.site, h.pending_files, h.pending_bytes) == (
+            "clinic-a", 2, sum(f.stat().st_size for f in files),
+        )  # fmt: skip
+        assert h.oldest_pending_ns == min(f.stat().st_mtime_ns for f in files)
+        assert (h.confirmed, h.served_bytes, h.last_served_ns) == (0, 0, None)
+        cloud = _cloud(tmp_path)
+        settings = CloudSettings(archive_dir=tmp_path / "cloud", workers=1)
+        rx = Receiver(zsession, cloud, settings)
+        try:
+            rx._take(keys.archive_pending("clinic-a"), OfferList(
+                site="clinic-a", instance="0", t_ns=0, offers=offers).to_bytes())  # fmt: skip
+            assert wait_for(lambda: rx.confirmed == 2, timeout=30)
+            ch = rx.health(catalogue_sessions=cloud.catalogue.count())
+        finally:
+            rx.close()
+        assert (ch.site, ch.archived, ch.catalogue_sessions, ch.partial_files) == (
+            "cloud", 2, 2, 0,
+        )  # fmt: skip
+        assert ch.bytes_fetched == sum(f.stat().st_size for f in files)
+        [s] = ch.sites
+        assert (s.site, s.archived, s.queued, s.busy, s.failures) == ("clinic-a", 2, 0, 0, 0)
+        h = tx.health()
+        assert (h.pending_files, h.confirmed, h.served_bytes) == (0, 2, ch.bytes_fetched)
+        assert h.last_served_ns is not None and h.last_confirmed_ns is not None
+    finally:
+        tx.close()
