@@ -168,3 +168,29 @@ def parse_column(column: str) -> tuple[str, Joint, Motion] | None:
 
 def all_columns() -> list[str]:
     return [c for side in SIDES for j in JOINTS.values() for c in j.columns(side)]
+
+
+# Clinical names of the exercises kinematics recognises (paper Table 4); others are prettified.
+EXERCISE_NAMES = {
+    "flexion_90": "Elbow flexion to 90°",
+    "flexion_max": "Elbow flexion to maximum",
+    "pronation": "Forearm pronation-supination",
+    "pronation_supination": "Forearm pronation-supination",
+}
+
+
+def exercise_name(exercise: str) -> str:
+    """`flexion_90` -> "Elbow flexion to 90°"; an unknown label prettified ("Abduction")."""
+    return EXERCISE_NAMES.get(exercise, exercise.replace("_", " ").capitalize())
+
+
+def motion_title(column: str, *, side: bool = True) -> str:
+    """`right_elbow_flexion_deg` -> "Right elbow flexion-extension" (`side=False`: "Elbow
+    flexion-extension", the clinical name of the pair); a column outside the catalog
+    prettified."""
+    found = parse_column(column)
+    if found is None:
+        return column.removesuffix("_deg").replace("_", " ").capitalize()
+    s, _, m = found
+    pair = f"{m.positive}-{m.negative.split(' (')[0]}"
+    return f"{s.capitalize()} {m.label} {pair}" if side else f"{m.label.capitalize()} {pair}"

@@ -18,16 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.joints import parse_column
+from schemas.joints import exercise_name, motion_title, parse_column
 from schemas.messages import Analytics, Calibration, MotionAnalytics, Repetition
 
-# Clinical names of the exercises kinematics recognises (paper Table 4); others are prettified.
-EXERCISE_NAMES = {
-    "flexion_90": "Elbow flexion to 90°",
-    "flexion_max": "Elbow flexion to maximum",
-    "pronation": "Forearm pronation-supination",
-    "pronation_supination": "Forearm pronation-supination",
-}
 EXERCISE_COLORS = ("#4c9be8", "#f4a259", "#8cc084", "#c490d1", "#f7d488", "#7fd1c7")
 LINE_COLOR = "#1f3b73"
 PRE_CAL_COLOR = "#8a8f99"
@@ -41,31 +34,12 @@ FONT = {
 }
 
 
-def exercise_name(ex: str) -> str:
-    return EXERCISE_NAMES.get(ex, ex.replace("_", " ").capitalize())
-
-
-def _motion(column: str):
-    """column -> (side, Motion) or None."""
-    found = parse_column(column)
-    return (found[0], found[2]) if found else None
-
-
-def motion_title(column: str) -> str:
-    """`right_elbow_flexion_deg` -> "Right elbow flexion-extension"."""
-    found = _motion(column)
-    if found is None:
-        return column.removesuffix("_deg").replace("_", " ").capitalize()
-    side, m = found
-    return f"{side.capitalize()} {m.label} {m.positive}-{m.negative.split(' (')[0]}"
-
-
 def direction_note(column: str) -> str:
     """What the sign means, for the axis: "+ flexion / − extension"."""
-    found = _motion(column)
+    found = parse_column(column)
     if found is None:
         return ""
-    _, m = found
+    m = found[2]
     return f"+ {m.positive}  /  − {m.negative.split(' (')[0]}"
 
 

@@ -7,16 +7,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from schemas.joints import parse_column
-
-
-def motion_title(column: str) -> str:
-    """`right_elbow_flexion_deg` -> "Elbow flexion-extension" (the clinical name of the pair)."""
-    found = parse_column(column)
-    if found is None:
-        return column.removesuffix("_deg").replace("_", " ").capitalize()
-    m = found[2]
-    return f"{m.label.capitalize()} {m.positive}-{m.negative.split(' (')[0]}"
+from schemas.joints import motion_title
 
 
 @dataclass(frozen=True)
@@ -53,7 +44,9 @@ def agreement(imu: np.ndarray, ref: np.ndarray, *, column: str) -> Agreement:
     n = int(ok.sum())
     nan = float("nan")
     if n == 0:
-        return Agreement(column, motion_title(column), 0, nan, nan, nan, nan, nan, nan, nan)
+        return Agreement(
+            column, motion_title(column, side=False), 0, nan, nan, nan, nan, nan, nan, nan
+        )
     bias = float(np.mean(d))
     sd = float(np.std(d, ddof=1)) if n > 1 else 0.0
     r = nan
@@ -61,7 +54,7 @@ def agreement(imu: np.ndarray, ref: np.ndarray, *, column: str) -> Agreement:
         r = float(np.corrcoef(a[ok], b[ok])[0, 1])
     return Agreement(
         column=column,
-        motion=motion_title(column),
+        motion=motion_title(column, side=False),
         n=n,
         rmse_deg=float(np.sqrt(np.mean(d * d))),
         bias_deg=bias,

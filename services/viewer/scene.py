@@ -22,7 +22,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from schemas.joints import split_joint_id
+from schemas.joints import exercise_name, split_joint_id
 from schemas.messages import Analytics, Calibration, SessionEvent
 from services.viewer.core import BedPose, bed_origin
 
@@ -30,11 +30,6 @@ TIMELINE = "session_time"
 ROOT = "clinic"
 LIMB_COLORS = {"right": (214, 69, 65), "left": (52, 120, 198)}
 TORSO_COLOR = (150, 150, 150)
-EXERCISE_NAMES = {
-    "flexion_90": "Elbow flexion to 90°",
-    "flexion_max": "Elbow flexion to maximum",
-    "pronation": "Forearm pronation-supination",
-}
 
 
 def _time(t_ns: np.ndarray) -> rr.TimeColumn:
@@ -52,7 +47,7 @@ def analytics_markdown(bed: str, patient: str, msgs: dict[str, Analytics]) -> st
     lines = [title, "", "| Motion | Min | Max | ROM | Repetitions |", "|---|---:|---:|---:|---|"]
     for joint in sorted(msgs):
         for m in msgs[joint].motions:
-            counts = ", ".join(f"{EXERCISE_NAMES.get(k, k)}: {v}" for k, v in m.counts.items())
+            counts = ", ".join(f"{exercise_name(k)}: {v}" for k, v in m.counts.items())
             lines.append(
                 f"| {motion_label(m.column)} | {m.min_deg:.0f}° | {m.max_deg:.0f}° | "
                 f"{m.max_deg - m.min_deg:.0f}° | {counts or '–'} |"

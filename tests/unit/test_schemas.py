@@ -12,7 +12,7 @@ from runtime.transport import ZenohSettings
 from schemas import batches, keys
 from schemas.config import load_clinic_config, parse_clinic_config
 from schemas.errors import BatchDecodeError, ConfigError, MessageDecodeError
-from schemas.joints import JOINTS, all_columns, joints_for
+from schemas.joints import JOINTS, all_columns, exercise_name, joints_for, motion_title
 from schemas.messages import CalibrateRequest, IngestHealth, from_bytes, json_schemas
 
 EXAMPLE = """
@@ -241,6 +241,16 @@ def test_joint_catalog_columns() -> None:
     ]
     assert "left_knee_flexion_deg" in all_columns()
     assert joints_for(["left_upper_arm", "left_forearm"]) == ["left_elbow"]
+
+
+def test_motion_titles_and_exercise_names() -> None:
+    assert motion_title("left_knee_flexion_deg") == "Left knee flexion-extension"
+    assert motion_title("left_knee_flexion_deg", side=False) == "Knee flexion-extension"
+    assert motion_title("right_forearm_pronation_deg") == "Right forearm pronation-supination"
+    assert motion_title("right_tail_wag_deg") == "Right tail wag"  # outside the catalog
+    assert exercise_name("flexion_90") == "Elbow flexion to 90°"
+    assert exercise_name("pronation") == exercise_name("pronation_supination")
+    assert exercise_name("wrist_deviation") == "Wrist deviation"
 
 
 def test_a_zenoh_file_wins_for_what_it_sets_and_flags_fill_the_rest(tmp_path) -> None:

@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from schemas.joints import motion_title
 from schemas.quat import from_rotation
 from services.simulator.core import SimSession, simulate_session
 from services.validate.align import align, coarse_lag, resample
 from services.validate.core import infer_side, resolve_rigid_bodies, validate_arrays
 from services.validate.errors import ValidateError
-from services.validate.metrics import agreement, format_table, motion_title, rmse
+from services.validate.metrics import agreement, format_table, rmse
 from services.validate.motive import MotiveTake, RigidBody
 from services.validate.reference import reference_angles
 
@@ -226,8 +227,10 @@ def test_format_table_and_titles():
     text = format_table([a])
     assert "Elbow flexion-extension" in text
     assert f"{a.rmse_deg:.2f}" in text and "0.82" in text  # sqrt(2/3)
-    assert motion_title("right_forearm_pronation_deg") == "Forearm pronation-supination"
-    assert motion_title("right_shoulder_abduction_deg") == "Shoulder abduction-adduction"
+    assert motion_title("right_forearm_pronation_deg", side=False) == "Forearm pronation-supination"
+    assert (
+        motion_title("right_shoulder_abduction_deg", side=False) == "Shoulder abduction-adduction"
+    )
 
 
 def test_side_and_rigid_body_resolution(right):
