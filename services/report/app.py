@@ -9,7 +9,7 @@ from pathlib import Path
 from recording.format import META_ASSIGNMENT, META_SESSION_END
 from recording.reader import RecordedSession, open_recording
 from schemas.messages import Analytics, IngestHealth
-from services.report.core import ReportData, build_report, latest_analytics, sensor_counters
+from services.report.core import ReportData, latest_analytics, render_report, sensor_counters
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -108,11 +108,23 @@ def load_report_data(path: str | Path) -> ReportData:
     )
 
 
+def write_report(data: ReportData, *, out_dir: str | Path, stem: str) -> tuple[Path, Path]:
+    """Write `<stem>.report.png` and `<stem>.report.html` into `out_dir`; returns both paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    png, html = render_report(data)
+    png_path = out / f"{stem}.report.png"
+    png_path.write_bytes(png)
+    html_path = out / f"{stem}.report.html"
+    html_path.write_text(html, encoding="utf-8")
+    return png_path, html_path
+
+
 def run(args: argparse.Namespace) -> int:
     for rec in args.recordings:
         p = Path(rec)
         data = load_report_data(p)
-        png, html = build_report(
+        png, html = write_report(
             data, out_dir=Path(args.out) if args.out else p.parent, stem=p.stem
         )
         print(f"report: {p} -> {png}, {html}")

@@ -33,7 +33,8 @@ from schemas.messages import (
     SensorCounters,
     SessionSummary,
 )
-from services.report.core import ReportData, build_report, rom_rows
+from services.report.app import write_report
+from services.report.core import ReportData, rom_rows
 from services.simulator.core import SimSession, simulate_session
 
 T0 = 1_765_520_000_000_000_000
@@ -208,7 +209,7 @@ def test_report_files_and_table_values(sim, tmp_path):
         rejected={"bad_field": 2, "unknown_kind": 1},
         sensors=[{"unit": "imocap-sim00", "sensor": 0, "received": 3988, "lost": 12}],
     )
-    png_path, html_path = build_report(data, out_dir=tmp_path, stem="sess")
+    png_path, html_path = write_report(data, out_dir=tmp_path, stem="sess")
     png = png_path.read_bytes()
     _png_checks(png)
     html = html_path.read_text(encoding="utf-8")
@@ -244,7 +245,7 @@ def test_report_without_analytics_uses_the_angles(sim, tmp_path):
     flex = angles["right_elbow_flexion_deg"]
     assert rows[0].max_deg == pytest.approx(np.nanmax(flex))
     assert rows[0].peak_velocity_deg_s > 50
-    png_path, html_path = build_report(data, out_dir=tmp_path, stem="bare")
+    png_path, html_path = write_report(data, out_dir=tmp_path, stem="bare")
     _png_checks(png_path.read_bytes())
     html = html_path.read_text(encoding="utf-8")
     assert f"{np.nanmax(flex):.1f}°" in html
