@@ -24,7 +24,7 @@ from recording.format import (
     json_schema_name,
 )
 from schemas import keys
-from schemas.batches import JOINT, BatchKind, decode
+from schemas.batches import JOINT, BatchKind, concat, decode
 from schemas.errors import KinestreamError
 from schemas.joints import split_joint_id
 from schemas.messages import Calibration, Message, SessionSummary, from_bytes
@@ -214,7 +214,7 @@ class RecordedSession:
         parts: dict[str, list[np.ndarray]] = {}
         for topic, arr in self.batches(kind, leaf=leaf):
             parts.setdefault(topic, []).append(arr)
-        return {t: np.concatenate(p) for t, p in parts.items()}
+        return {t: concat(kind, p) for t, p in parts.items()}
 
     def joint_angles(self) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Common time axis `t_ns` (N,) int64 (sorted union of every joint sample time) and

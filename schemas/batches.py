@@ -18,6 +18,7 @@ Units are SI: m/s², rad/s, µT, radians, nanoseconds. Quaternions are `w, x, y,
 from __future__ import annotations
 
 import struct
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -235,6 +236,20 @@ def encode_split(kind: BatchKind, samples: np.ndarray, ends: list[int]) -> list[
     return out
 
 
-def concat(kind: BatchKind, parts: list[np.ndarray]) -> np.ndarray:
-    """Join batches of one kind (empty list gives an empty array)."""
-    return np.concatenate(parts) if parts else kind.empty(0)
+def concat(kind: BatchKind, parts: Sequence[np.ndarray | bytes]) -> np.ndarray:
+    """Join batches of one kind, structured arrays or their packed records (`RawStream.records`),
+    into one new writable array (an empty list gives an empty array).
+
+    The records are joined as bytes, one copy: `np.concatenate` of structured arrays copies
+    field by field and costs far more per batch (docs/benchmarks.md)."""
+    if not parts:
+        return kind.empty(0)
+    dt = kind.dtype
+    bufs = [p.astype(dt) if isinstance(p, np.ndarray) and p.dtype != dt else p for p in parts]
+    try:
+        raw = bytearray().join(bufs)
+    except TypeError:  # a strided view has no contiguous buffer to join
+        raw = bytearray().join(
+            [np.ascontiguousarray(p) if isinstance(p, np.ndarray) else p for p in bufs]
+        )
+    return np.frombuffer(raw, dtype=dt)

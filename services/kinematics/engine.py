@@ -16,7 +16,7 @@ from collections.abc import Callable
 import numpy as np
 
 from schemas import bundles, keys
-from schemas.batches import FLAG_CALIBRATED, JOINT, SEGMENT
+from schemas.batches import FLAG_CALIBRATED, JOINT, SEGMENT, concat
 from schemas.bundles import BundleWriter
 from schemas.errors import KinestreamError
 from schemas.joints import SEGMENTS
@@ -126,7 +126,7 @@ class Engine:
             return
         # One array for the streams of this worker: its columns and one validity check, then
         # each (bed, segment)'s samples.
-        x = np.frombuffer(b"".join(s.records for s in mine), dtype=SEGMENT.dtype)
+        x = concat(SEGMENT, [s.records for s in mine])
         t, q, f = x["t_ns"], x["quat"], x["flags"]
         n2 = np.einsum("ij,ij->i", q, q)  # NaN for NaN or infinity: compares False below
         ok = (n2 > 0.81) & (n2 < 1.21)

@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from schemas import keys
-from schemas.batches import FLAG_CALIBRATED, JOINT, SEGMENT
+from schemas.batches import FLAG_CALIBRATED, JOINT, SEGMENT, concat
 from schemas.errors import MessageDecodeError
 from schemas.messages import (
     Analytics,
@@ -79,7 +79,7 @@ class Collector:
     def joint(self, jid: str) -> np.ndarray:
         with self.lock:
             parts = list(self.joints.get(keys.bed_joint(SITE, BED, jid), []))
-        return np.concatenate(parts) if parts else JOINT.empty(0)
+        return concat(JOINT, parts)
 
 
 @pytest.fixture

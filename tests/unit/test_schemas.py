@@ -53,6 +53,13 @@ def test_batch_round_trip_every_kind(kind: batches.BatchKind) -> None:
     got_kind, got = batches.decode(payload, expect=kind)
     assert got_kind is kind
     assert got.tobytes() == a.tobytes()
+    # concat: arrays, packed records, strided views and empty parts, as np.concatenate joins them
+    parts = [a[:5], a[5:].tobytes(), a[::3], a[:0], got]
+    joined = batches.concat(kind, parts)
+    assert joined.dtype == kind.dtype and joined.flags.writeable
+    want = np.concatenate([a[:5], a[5:], a[::3], a[:0], got])
+    assert joined.tobytes() == want.tobytes() and len(joined) == 5 + 12 + 6 + 17
+    assert len(batches.concat(kind, [])) == 0
 
 
 def test_imu_layout_is_packed_little_endian() -> None:
