@@ -24,7 +24,14 @@ from services.viewer.settings import ViewerSettings
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common_arguments(p)
-    p.add_argument("--site", help="site id (default: from the clinic file)")
+    p.add_argument(
+        "--site", action="append",
+        help="site id, repeatable: several sites in one view (default: from the clinic file)",
+    )  # fmt: skip
+    p.add_argument(
+        "--all-sites", action="store_true", default=None,
+        help="every site heard (the cloud's view across its clinics)",
+    )  # fmt: skip
     p.add_argument("--bed", help="show only this bed")
     p.add_argument("--web", action="store_true", default=None, help="serve the web viewer")
     p.add_argument("--web-port", type=int, help="web viewer HTTP port (default 9090)")
@@ -139,13 +146,15 @@ def _sinks(settings: ViewerSettings) -> tuple[list, list[str], list[subprocess.P
 
 def run(args: argparse.Namespace) -> int:
     analytics_off()
-    flags = ("site", "bed", "web", "web_port", "grpc_port", "bind", "save", "spawn")
+    flags = ("bed", "all_sites", "web", "web_port", "grpc_port", "bind", "save", "spawn")
+    sites = args.site or []
     # The stop event is set up before any rerun process starts: a Ctrl-C from then on stops
     # them too (an interrupt while starting left a rerun server behind, holding the caller's
     # stdout). rerun flushes for up to 10 s after.
     return run_service(
-        args, ViewerSettings, view, names=flags, grace_s=15.0, duration_s=args.duration_s
-    )
+        args, ViewerSettings, view, names=flags, grace_s=15.0, duration_s=args.duration_s,
+        site=sites[0] if sites else None, sites=sites if len(sites) > 1 else None,
+    )  # fmt: skip
 
 
 def view(conf, settings: ViewerSettings, *, stop: threading.Event) -> int:

@@ -30,12 +30,14 @@ _MESSAGES = {
 
 
 def process(
-    scene: Scene, items: list[tuple[str, bytes]], *, only: str | None = None
+    scene: Scene, items: list[tuple[str, bytes]], *, only: str | None = None, sites: bool = False
 ) -> dict[str, int]:
     """Show a list of samples: segment and joint bundles (`keys.data`; of bed `only`, or all),
     a bed's JSON messages. Batches of one stream are joined first, so a backlog costs one
     rerun call per stream instead of one per batch (rerun's per-call overhead dominates).
-    Returns counts: shown, ignored (keys the viewer does not show), errors."""
+    `sites`: several sites in one view (the cloud), each bed shown as `<site>/<bed>` (bed ids
+    repeat across sites). Returns counts: shown, ignored (keys the viewer does not show),
+    errors."""
     out = {"shown": 0, "ignored": 0, "errors": 0}
     batches: dict[object, tuple[str, str, str, list[np.ndarray]]] = {}
 
@@ -48,12 +50,14 @@ def process(
         try:
             parts = keys.parse(key)
             bed, leaf, name = parts.get("bed"), parts.get("leaf"), parts.get("name", "")
+            at = f"{parts['site']}/" if sites else ""
+            bed = at + bed if bed is not None else None
             if parts["scope"] == "data" and parts["stage"] in _BATCH_LEAVES:
                 leaf, kind = parts["stage"], _BATCH_LEAVES[parts["stage"]]
                 for s in bundles.decode(payload):
                     if s.kind is kind and (only is None or s.owner == only):
-                        k = (s.owner, leaf, s.name)
-                        batches.setdefault(k, (s.owner, leaf, s.name, []))[3].append(s.samples)
+                        k = (at + s.owner, leaf, s.name)
+                        batches.setdefault(k, (*k, []))[3].append(s.samples)
                 out["shown"] += 1
             elif bed is None:
                 out["ignored"] += 1
@@ -87,10 +91,19 @@ def main(conf, settings: ViewerSettings, *, scene: Scene, stop: threading.Event)
 
     q: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
     bed = keys.check_id(settings.bed, what="bed") if settings.bed else "*"
+    if settings.all_sites:
+        sites = ["*"]  # the cloud: every site its router hears
+    else:
+        sites = [keys.check_id(s, what="site") for s in settings.sites or [settings.site]]
+    many = settings.all_sites or len(sites) > 1
     selectors = [
-        keys.bed_any(settings.site, bed),
-        keys.data_any(settings.site, "segment"),
-        keys.data_any(settings.site, "joint"),
+        keys.any_site(key_of, site)
+        for site in sites
+        for key_of in (
+            lambda s: keys.bed_any(s, bed),
+            lambda s: keys.data_any(s, "segment"),
+            lambda s: keys.data_any(s, "joint"),
+        )
     ]
     stats = {"samples": 0, "shown": 0, "errors": 0}
     deadline = None if settings.duration_s is None else time.monotonic() + settings.duration_s
@@ -105,15 +118,21 @@ def main(conf, settings: ViewerSettings, *, scene: Scene, stop: threading.Event)
                 key, payload = q.get(timeout=0.05)
             except queue.Empty:
                 continue
-            _drain(scene, q, stats, first=(key, payload), only=settings.bed)
-        _drain(
-            scene, q, stats, only=settings.bed
-        )  # what already arrived when asked to stop is still shown
+            _drain(scene, q, stats, first=(key, payload), only=settings.bed, sites=many)
+        # what already arrived when asked to stop is still shown
+        _drain(scene, q, stats, only=settings.bed, sites=many)
     return stats
 
 
 def _drain(
-    scene: Scene, q: queue.SimpleQueue, stats: dict, *, first=None, most: int = 500, only=None
+    scene: Scene,
+    q: queue.SimpleQueue,
+    stats: dict,
+    *,
+    first=None,
+    most: int = 500,
+    only=None,
+    sites: bool = False,
 ) -> None:
     """Show everything queued (up to `most` samples at a time), joined per key."""
     while True:
@@ -126,7 +145,7 @@ def _drain(
                 break
         if not items:
             return
-        res = process(scene, items, only=only)
+        res = process(scene, items, only=only, sites=sites)
         stats["samples"] += len(items)
         stats["shown"] += res["shown"]
         stats["errors"] += res["errors"]

@@ -7,7 +7,7 @@ from typing import ClassVar
 
 from pydantic_settings import SettingsConfigDict
 
-from runtime.settings import ServiceSettings
+from runtime.settings import EnvList, ServiceSettings
 
 
 class ViewerSettings(ServiceSettings):
@@ -17,6 +17,10 @@ class ViewerSettings(ServiceSettings):
     section: ClassVar[str] = ""
 
     bed: str | None = None  # show only this bed
+    # Several sites in one view (the cloud across its clinics): these, or every site heard;
+    # beds are shown as <site>/<bed>. Empty and False: `site` only.
+    sites: EnvList = []
+    all_sites: bool = False
     save: Path | None = None  # record to this .rrd file
     web: bool = False  # serve rerun's web viewer
     web_port: int = 9090
