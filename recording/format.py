@@ -1,6 +1,10 @@
 """The recording format (one MCAP file per bed session): names shared by writer and readers.
 
 Layout: `<data>/<site>/<bed>/<session-id>.mcap`, session id like `20261212T071755Z-1a2b3c`.
+A session whose file hit a write error (disk full, too many open files) goes on in parts:
+`<session-id>-p2.mcap`, `-p3`, ... (`part_id`), each a whole recording of its own (its
+`kinestream.session` metadata has the part's id as `session_id`, plus `part` and `part_of`: the
+session's id); the file before the error is cut back to its last whole chunk and kept.
 
 Lossless channels carry every Zenoh payload exactly as received:
 
@@ -100,6 +104,13 @@ def batch_schema_data(kind: BatchKind) -> bytes:
 
 def json_schema_name(model: type[Message]) -> str:
     return f"{JSON_SCHEMA_PREFIX}{model.__name__}"
+
+
+def part_id(session_id: str, part: int) -> str:
+    """The id of part `part` (2, 3, ...) of a session: `<session-id>-p<part>`, the session id
+    shortened if need be to stay a valid id (64 characters)."""
+    suffix = f"-p{part}"
+    return keys.check_id(f"{session_id[: 64 - len(suffix)]}{suffix}", what="session part id")
 
 
 def session_path(data_dir: str | Path, *, site: str, bed: str, session_id: str) -> Path:

@@ -192,6 +192,12 @@ class RecorderHealth(Message):
     recovered_files: int = 0  # torn files of a killed recorder made whole by this one
     queue_dropped: int = 0  # messages lost because the queue was full (raw loss: a problem)
     viewer_shed: int = 0  # samples left off the viewer channels (by their rate, or load)
+    # Write errors (disk full, too many open files): the beds without a writable file right
+    # now (their data waits in memory, retried), the bytes waiting, and the messages lost to
+    # them (memory bound, or a session that ended first). write_errors counts every error.
+    failing_beds: list[str] = []
+    held_bytes: int = 0
+    not_written: int = 0
 
 
 # The health message of each service: `keys.health(site, <service>, instance)` carries one.

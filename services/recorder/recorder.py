@@ -3,11 +3,18 @@
 `Recorder.handle(key, payload, recv_ns)` takes one Zenoh sample exactly as received; `tick()`
 flushes chunks and applies idle timeouts; `close()` ends every session. No Zenoh here, so the
 benchmark and the tests drive it directly.
+
+A write error (disk full, too many open files) does not end a bed's recording: the file is cut
+back to its last whole chunk and closed (`SessionWriter.abandon`), what it may not hold (the
+messages since its last flush) and what arrives meanwhile wait in memory (at most
+`retry_buffer_mb` over all beds; more is dropped, counted as `not_written`), and every
+`retry_every_s` a new part file of the same session (`recording.format.part_id`) is tried; the
+first that opens gets the waiting messages, in order. Health counts `write_errors`, the beds
+`failing` right now and `not_written`.
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import struct
@@ -25,6 +32,7 @@ from recording.format import (
     META_SESSION_END,
     VIEWER_WORLD_FRAME,
     json_schema_name,
+    part_id,
     session_path,
     viewer_imu_topic,
     viewer_joint_topic,
@@ -84,6 +92,7 @@ _TOPICS: dict[str, Callable[[str, bundles.Stream], str]] = {
     "segment": lambda site, s: keys.bed_segment(site, s.owner, s.name),
     "joint": lambda site, s: keys.bed_joint(site, s.owner, s.name),
 }
+_MAX_ERRORS = 100  # error texts kept (the count goes on)
 _HELD_BLOCK = 65_536  # samples held per session before the batches are written anyway
 _VIEWER_BLOCK = 4096  # samples pending before the viewer channels are derived anyway
 
@@ -233,13 +242,26 @@ class HeldBatch:
     n: int = 0
 
 
+@dataclass(slots=True)
+class Unwritten:
+    """One lossless message not yet safe in a file: a batch (`kind`) or JSON (`model`, None
+    for one that did not validate)."""
+
+    key: str
+    kind: BatchKind | None
+    model: type[Message] | None
+    log_time: int
+    publish_time: int
+    data: bytes
+
+
 @dataclass
 class Session:
     """One open bed session: its writer and what the summary needs."""
 
     bed: str
     session_id: str
-    writer: SessionWriter | None  # None: the file could not be created
+    writer: SessionWriter | None  # None: no writable file right now (retried)
     patient: str
     start_ns: int
     viewer: bool
@@ -260,6 +282,14 @@ class Session:
     viewer_flushed_s: float = 0.0  # monotonic s of the last viewer flush
     viewer_next: dict[str, int] = field(default_factory=dict)  # topic -> next t_ns bucket
     dropped: int = 0  # messages not written because the file failed
+    files: list[Path] = field(default_factory=list)  # the session's parts so far
+    unflushed: list[Unwritten] = field(default_factory=list)  # written since the last flush
+    backlog: list[Unwritten] = field(default_factory=list)  # waiting for a writable file
+    backlog_bytes: int = 0
+    retry_at: float = 0.0  # monotonic s of the next attempt at a file
+    failing_since: float | None = None  # monotonic s; None while the file is fine
+    write_errors: int = 0
+    closing: bool = False
     drops: Counters = field(default_factory=lambda: Counters())  # services' drop counters
     queue_dropped_at_open: int = 0  # the recorder's queue_dropped when the session opened
 
@@ -278,7 +308,10 @@ class Recorder:
         config: ClinicConfig | None = None,
         mono: Callable[[], float] = time.monotonic,
         wall_ns: Callable[[], int] = time.time_ns,
+        open_writer: Callable[[Path], SessionWriter] | None = None,
     ) -> None:
+        """open_writer(path): a session file's writer, raising SessionWriteError if the file
+        cannot be made (default: `SessionWriter` with the settings, on the `mono` clock)."""
         self.settings = settings
         self.site = settings.site
         self.config = config
@@ -294,6 +327,15 @@ class Recorder:
         self._schemas: dict[type[Message], dict] = {}
         self._mono = mono
         self._wall_ns = wall_ns
+        self._open_writer = open_writer or (
+            lambda path: SessionWriter(
+                path,
+                compression=settings.compression,
+                chunk_period_s=settings.chunk_period_s,
+                fsync=settings.fsync,
+                clock=mono,
+            )
+        )
         self.version = software_version()
         self.on_assignment_event: Callable[[], None] | None = None
         # Publishes the recorder's own session events and summaries (set by the Zenoh edge,
@@ -309,6 +351,10 @@ class Recorder:
         self.queue_dropped = 0  # the edge's count of messages its full queue refused
         self.bad_times = 0  # batches whose sample times no recording can hold (logged at receipt)
         self.refused_sessions = 0  # sessions not opened: max_sessions open already
+        self.write_errors = 0  # write errors (each one, retries included)
+        self.not_written = 0  # messages lost to write errors (memory bound, or session end)
+        self.held_bytes = 0  # bytes waiting in memory for a writable file, all beds
+        self._held_max = int(settings.retry_buffer_mb * 1e6)
         rate = settings.viewer_rate_hz
         self._viewer_period_ns = int(1e9 / rate) if rate else 0
         self.errors: list[str] = []
@@ -504,9 +550,6 @@ class Recorder:
         st.samples += n
         if n:
             st.last_ns = t1
-        if not s.ok:
-            s.dropped += 1
-            return
         # Held and written as one message per topic per chunk (`chunk_period_s`): a batch per
         # stream and pass would be one MCAP message per sample at clinic scale.
         h = s.held.get(key)
@@ -516,7 +559,7 @@ class Recorder:
         h.n += n
         s.held_n += n
         if s.viewer and r.viewer and n:
-            if self.shed_viewer:
+            if self.shed_viewer or not s.ok:  # no file: the derived data gives way
                 self.viewer_shed += n
             else:
                 q = s.pending.get(key)
@@ -526,39 +569,60 @@ class Recorder:
                 q.counts.append(n)
                 q.recv.append(recv_ns)
                 s.pending_n += n
-        try:
-            if s.held_n >= _HELD_BLOCK:
-                self._flush_held(s)
-            if s.pending_n >= _VIEWER_BLOCK:
-                self._flush_viewer(s)
-        except SessionWriteError as err:
-            self._failed(s, err)
+        if s.held_n >= _HELD_BLOCK:
+            self._flush_held(s)
+        if s.pending_n >= _VIEWER_BLOCK:
+            self._flush_viewer(s)
 
     def _flush_held(self, s: Session) -> None:
-        """Write every held batch, one message per topic (raises SessionWriteError)."""
+        """Write every held batch, one message per topic (into memory while the file fails)."""
         held, s.held, s.held_n = s.held, {}, 0
+        for key, h in held.items():
+            data = header(h.kind, h.n) + b"".join(h.parts)
+            self._put(s, Unwritten(key, h.kind, None, h.log_time, h.publish_time, data))
+
+    def _put(self, s: Session, u: Unwritten) -> None:
+        """One lossless message into the session's file, or into memory while it has none."""
         if not s.ok:
+            self._hold(s, u)
             return
         w = s.writer
-        for key, h in held.items():
-            cid = s.channels.get(key)
+        try:
+            cid = s.channels.get(u.key)
             if cid is None:
-                cid = s.channels[key] = w.batch_channel(key, h.kind)
-            data = header(h.kind, h.n) + b"".join(h.parts)
-            w.write(key, cid, log_time=h.log_time, publish_time=h.publish_time, data=data)
+                if u.kind is not None:
+                    cid = w.batch_channel(u.key, u.kind)
+                elif u.model is None:
+                    cid = w.json_channel(u.key, None, None)
+                else:
+                    cid = w.json_channel(u.key, json_schema_name(u.model), self._schema(u.model))
+                s.channels[u.key] = cid
+            w.write(u.key, cid, log_time=u.log_time, publish_time=u.publish_time, data=u.data)
+        except SessionWriteError as err:
+            self._failed(s, err, pending=[u])
+            return
+        s.unflushed.append(u)  # until the chunk holding it has reached the file
+
+    def _hold(self, s: Session, u: Unwritten) -> None:
+        if s.closing or self.held_bytes + len(u.data) > self._held_max:  # bounded: counted
+            s.dropped += 1
+            self.not_written += 1
+            return
+        s.backlog.append(u)
+        s.backlog_bytes += len(u.data)
+        self.held_bytes += len(u.data)
 
     def _flush_all(self, s: Session, *, viewer: bool = True) -> None:
         """Everything held of a session into its file (before a chunk closes, or the file);
         the viewer channels too unless `viewer` is False."""
-        try:
-            self._flush_held(s)
-        except SessionWriteError as err:
-            self._failed(s, err)
+        self._flush_held(s)
         if viewer:
             self._flush_viewer(s)
 
     def _flush_viewer(self, s: Session) -> None:
         if not s.pending or not s.ok:
+            if not s.ok:
+                self.viewer_shed += s.pending_n
             s.pending.clear()
             s.pending_n = 0
             return
@@ -664,27 +728,90 @@ class Recorder:
             st = s.topics[key] = TopicStats(first_ns=log_time)
         st.messages += 1
         st.last_ns = log_time
-        if not s.ok:
-            s.dropped += 1
-            return
-        w = s.writer
+        self._put(s, Unwritten(key, None, model, log_time, recv_ns, payload))
+
+    def _failed(
+        self, s: Session, err: SessionWriteError, pending: list[Unwritten] | tuple = ()
+    ) -> None:
+        """A write error: the file keeps what it had flushed, everything after waits in memory
+        for the session's next part (`_reopen`, every `retry_every_s`)."""
+        self.write_errors += 1
+        s.write_errors += 1
+        now = self._mono()
+        w, s.writer = s.writer, None
+        if w is not None:
+            try:
+                w.abandon()
+            except Exception:  # the file is cut and closed at best effort; never stop here
+                log.exception("bed %s: could not close %s after a write error", s.bed, w.path)
+        redo, s.unflushed = [*s.unflushed, *pending], []
+        for u in redo:  # may not be in the file: kept, in order, before what comes next
+            self._hold(s, u)
+        s.retry_at = now + self.settings.retry_every_s
+        if s.failing_since is None:
+            s.failing_since = now
+            msg = (
+                f"bed {s.bed}: {err}; held in memory and retried every "
+                f"{self.settings.retry_every_s:g} s, other beds keep recording"
+            )
+            if len(self.errors) < _MAX_ERRORS:
+                self.errors.append(msg)
+            log.error("%s", msg)
+        elif s.write_errors <= 10 or s.write_errors % 100 == 0:
+            log.warning("bed %s: still cannot write (%d errors): %s", s.bed, s.write_errors, err)
+
+    def _reopen(self, s: Session) -> None:
+        """Try the session's next file: its first (`<session-id>.mcap`) or, after a write
+        error, the next part (`<session-id>-pN.mcap`); it gets what waits in memory."""
+        st = self.settings
+        s.retry_at = self._mono() + st.retry_every_s
+        part = len(s.files) + 1
+        fid = s.session_id if part == 1 else part_id(s.session_id, part)
+        path = session_path(st.data_dir, site=self.site, bed=s.bed, session_id=fid)
+        while part > 1 and path.exists():  # a name taken (an earlier run's): the next one
+            part += 1
+            fid = part_id(s.session_id, part)
+            path = session_path(st.data_dir, site=self.site, bed=s.bed, session_id=fid)
         try:
-            cid = s.channels.get(key)
-            if cid is None:
-                if model is None:
-                    cid = w.json_channel(key, None, None)
-                else:
-                    cid = w.json_channel(key, json_schema_name(model), self._schema(model))
-                s.channels[key] = cid
-            w.write(key, cid, log_time=log_time, publish_time=recv_ns, data=payload)
+            w = self._open_writer(path)
         except SessionWriteError as err:
             self._failed(s, err)
+            return
+        s.files.append(path)
+        s.writer, s.channels, s.unflushed = w, {}, []
+        meta = self._session_meta(s, trigger=s.trigger)
+        if part > 1:
+            meta |= {"session_id": fid, "part": str(part), "part_of": s.session_id}
+        try:
+            w.metadata(META_SESSION, meta)
+            w.metadata(META_ASSIGNMENT, self._assignment_meta(s.bed))
+            w.flush()
+        except SessionWriteError as err:
+            self._failed(s, err)
+            return
+        backlog, s.backlog = s.backlog, []
+        self.held_bytes -= s.backlog_bytes
+        s.backlog_bytes = 0
+        for u in backlog:
+            self._put(s, u)
+        if s.ok and backlog:
+            try:
+                w.flush()
+                s.unflushed.clear()
+            except SessionWriteError as err:
+                self._failed(s, err)
+        if s.ok and s.failing_since is not None:
+            log.warning(
+                "bed %s: recording again into %s after %.1f s (%d write errors; %d messages "
+                "from memory)", s.bed, path, self._mono() - s.failing_since, s.write_errors,
+                len(backlog),
+            )  # fmt: skip
+            s.failing_since = None
 
-    def _failed(self, s: Session, err: SessionWriteError) -> None:
-        s.dropped += 1
-        msg = f"bed {s.bed}: {err}; this session's data is dropped, other beds keep recording"
-        self.errors.append(msg)
-        log.error("%s", msg)
+    @property
+    def failing(self) -> list[str]:
+        """The beds whose session has no writable file right now (retried)."""
+        return [b for b, s in self.sessions.items() if not s.ok]
 
     # --- sessions ------------------------------------------------------------------------------
     def _apply(self, action: Open | Close) -> None:
@@ -717,23 +844,10 @@ class Recorder:
         start_ns = self._wall_ns()
         if self._trigger_ns is not None:
             start_ns = min(start_ns, self._trigger_ns)
-        writer: SessionWriter | None = None
-        try:
-            writer = SessionWriter(
-                path,
-                compression=st.compression,
-                chunk_period_s=st.chunk_period_s,
-                fsync=st.fsync,
-                clock=self._mono,
-            )
-        except SessionWriteError as err:
-            msg = f"bed {a.bed}: {err}; not recording this bed, other beds keep recording"
-            self.errors.append(msg)
-            log.error("%s", msg)
         s = Session(
             bed=a.bed,
             session_id=a.session_id,
-            writer=writer,
+            writer=None,
             patient=self._patient(a.bed),
             start_ns=start_ns,
             viewer=st.viewer_channels,
@@ -742,14 +856,7 @@ class Recorder:
             queue_dropped_at_open=self.queue_dropped,
         )
         self.sessions[a.bed] = s
-        if writer is None:
-            return
-        try:
-            writer.metadata(META_SESSION, self._session_meta(s, trigger=a.trigger))
-            writer.metadata(META_ASSIGNMENT, self._assignment_meta(a.bed))
-        except SessionWriteError as err:
-            self._failed(s, err)
-            return
+        self._reopen(s)  # no file (yet): what arrives waits in memory, retried
         self._announce_event(s, "start", start_ns, f"trigger={a.trigger}")
         log.info("bed %s: session %s started (%s) -> %s", a.bed, a.session_id, a.trigger, path)
 
@@ -838,41 +945,30 @@ class Recorder:
         if s is None:
             return
         end_ns = self._wall_ns()
-        w = s.writer
-        if w is None:
-            return
         self._flush_all(s)
-        if w.failed:
-            with contextlib.suppress(SessionWriteError):
-                w.close()
-            self.failed_files.append(w.path)
+        self._announce_event(s, "stop", end_ns, f"reason={a.reason}")
+        if not s.summary_seen:
+            self._announce(s, keys.bed_summary(self.site, s.bed), self._summary(s, end_ns))
+        for _ in range(2):  # a last attempt at a file for what waits, or a failed close
+            if not s.ok:
+                self._reopen(s)
+            if s.ok and self._finish(s, end_ns, a.reason):
+                break
+        s.closing = True
+        if s.backlog:  # no file could take it: lost, counted
+            s.dropped += len(s.backlog)
+            self.not_written += len(s.backlog)
+            self.held_bytes -= s.backlog_bytes
+            s.backlog, s.backlog_bytes = [], 0
+        *before, last = s.files or [None]
+        self.failed_files += [p for p in before if p is not None]
+        if s.writer is None or not s.writer.closed or s.writer.failed:
+            if last is not None:
+                self.failed_files.append(last)
+            log.error("bed %s: session %s ended without a writable file; %d messages lost",
+                      s.bed, s.session_id, s.dropped)  # fmt: skip
             return
-        source = "kinematics" if s.summary_seen else "recorder"
-        try:
-            self._announce_event(s, "stop", end_ns, f"reason={a.reason}")
-            if not s.summary_seen:
-                self._announce(s, keys.bed_summary(self.site, s.bed), self._summary(s, end_ns))
-            w.metadata(
-                META_SESSION_END,
-                {
-                    "sample_rates": json.dumps(self._rates(s)),
-                    "end_ns": str(end_ns),
-                    "reason": a.reason,
-                    "summary_source": source,
-                    "samples": json.dumps({t: st.samples for t, st in s.topics.items()}),
-                    "dropped": str(s.dropped),
-                    # Raw data the site lost while this session was open (any bed: the host's
-                    # socket and the services' queues are shared), and by this bed's sensors.
-                    "loss": json.dumps(self._loss(s)),
-                },
-            )
-            w.close()
-        except SessionWriteError as err:
-            self._failed(s, err)
-            with contextlib.suppress(SessionWriteError):
-                w.close()
-            self.failed_files.append(w.path)
-            return
+        w = s.writer
         n = sum(w.messages.values())
         self.closed_files.append((w.path, n, a.reason))
         log.info(
@@ -883,6 +979,35 @@ class Recorder:
             n,
             w.path,
         )
+
+    def _finish(self, s: Session, end_ns: int, reason: str) -> bool:
+        """The session-end metadata and the footer into the session's file; False on a write
+        error (what it held waits in memory again)."""
+        w = s.writer
+        source = "kinematics" if s.summary_seen else "recorder"
+        try:
+            w.metadata(
+                META_SESSION_END,
+                {
+                    "sample_rates": json.dumps(self._rates(s)),
+                    "end_ns": str(end_ns),
+                    "reason": reason,
+                    "summary_source": source,
+                    "samples": json.dumps({t: st.samples for t, st in s.topics.items()}),
+                    "dropped": str(s.dropped),
+                    "parts": json.dumps([p.name for p in s.files]),
+                    "write_errors": str(s.write_errors),
+                    # Raw data the site lost while this session was open (any bed: the host's
+                    # socket and the services' queues are shared), and by this bed's sensors.
+                    "loss": json.dumps(self._loss(s)),
+                },
+            )
+            w.close()
+        except SessionWriteError as err:
+            self._failed(s, err)
+            return False
+        s.unflushed.clear()
+        return True
 
     # --- time ----------------------------------------------------------------------------------
     def tick(self) -> None:
@@ -897,9 +1022,13 @@ class Recorder:
                 self._flush_all(s, viewer=viewer)
             if s.ok:
                 try:
-                    s.writer.maybe_flush()
+                    if s.writer.maybe_flush():
+                        s.unflushed.clear()  # in the file now: no longer needed in memory
                 except SessionWriteError as err:
                     self._failed(s, err)
+            elif now >= s.retry_at:
+                self._flush_held(s)  # into the (bounded) backlog: memory counted, in order
+                self._reopen(s)
         for action in self.manager.tick(self._mono()):
             self._apply(action)
 

@@ -131,8 +131,9 @@ def sweep(
             except Exception as err:  # one bad file must not stop the sweep of the others
                 with contextlib.suppress(OSError):
                     path.with_name(path.name + ".recovering").unlink()
-                with contextlib.suppress(OSError):
-                    known[path] = path.stat().st_mtime
+                if not isinstance(err, OSError):  # a disk full now may have room later
+                    with contextlib.suppress(OSError):
+                        known[path] = path.stat().st_mtime
                 log.warning("cannot recover %s: %s", path, err)
                 continue
             log.warning(

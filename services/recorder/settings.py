@@ -34,6 +34,11 @@ class RecorderSettings(ShardedSettings):
     # have not changed for this long and no recorder holds them (s; 0: never).
     recover_after_s: Annotated[float, Field(ge=0)] = 10.0
     recover_every_s: Annotated[float, Field(gt=0)] = 30.0
+    # After a write error (disk full, too many open files) a bed's messages wait in memory, at
+    # most this much over all beds (MB; more are lost, counted), while a new part file of its
+    # session is tried this often (s).
+    retry_buffer_mb: Annotated[float, Field(ge=0)] = 256.0
+    retry_every_s: Annotated[float, Field(gt=0, le=60)] = 1.0
     # fsync at every chunk: survives a power cut, not only a process crash.
     fsync: bool = False
     # Write the Foxglove/rerun viewer channels (FrameTransform, JointState, Imu).

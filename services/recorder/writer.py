@@ -5,8 +5,12 @@ hands the bytes to the OS) at least every `chunk_period_s`; after `kill -9` only
 lost, and `kinestream recover` rebuilds the missing summary. No fsync by default: the OS keeps
 written pages across a process crash; `fsync=True` also survives a power cut, at a cost.
 
-Every OSError (unwritable directory, full disk) becomes a `SessionWriteError` naming the file;
-the writer is then `failed` and ignores further writes, so one bed's failure never stops others.
+Every OSError (unwritable directory, full disk, too many open files) becomes a
+`SessionWriteError` naming the file; the writer is then `failed` and ignores further writes, so
+one bed's failure never stops others. `abandon()` then cuts the file back to `good_bytes` (the
+end of its last successful flush: whole chunks and their indexes only) and closes it without
+writing more, so it stays readable (`recording.reader`) and the recovery sweep completes it; the
+recorder writes what came after into the session's next part (`recording.format.part_id`).
 """
 
 from __future__ import annotations
@@ -123,6 +127,7 @@ class SessionWriter:
         self.failed = False
         self.error = ""
         self.closed = False
+        self.good_bytes = 0  # file offset at the end of the last successful flush
         self._fsync = fsync
         self._clock = clock
         self._period = chunk_period_s
@@ -161,8 +166,11 @@ class SessionWriter:
         try:
             self._guard(lambda: self._mcap.start(profile="", library="kinestream-recorder"))
             self._guard(self._file.flush)
+            self.good_bytes = int(self._guard(self._file.tell))
         except SessionWriteError:
-            self._close_file()
+            self._discard()
+            with contextlib.suppress(OSError):  # at most a header: no session's name taken
+                self.path.unlink()
             raise
         # Bulk appends go straight into the mcap writer's open chunk (3-5x cheaper than one
         # add_message per sample); they fall back to add_message if its internals change.
@@ -333,6 +341,7 @@ class SessionWriter:
                 os.fsync(self._file.fileno())
 
         self._guard(_do)
+        self.good_bytes = int(self._guard(self._file.tell))
         self._last_flush = self._clock()
 
     @property
@@ -348,26 +357,53 @@ class SessionWriter:
         return True
 
     def close(self) -> None:
-        """Write the summary and footer and close the file (once). Raises SessionWriteError."""
+        """Write the summary and footer and close the file (once). Raises SessionWriteError,
+        the file then cut back as by `abandon`. A failed writer is abandoned."""
         if self.closed:
             return
-        self.closed = True
-        try:
-            if not self.failed:
+        if not self.failed:
+            try:
                 self._guard(self._mcap.finish)
                 if self._fsync:
                     self._guard(lambda: os.fsync(self._file.fileno()))
-        finally:
-            self._close_file()
+            except SessionWriteError:
+                self.abandon()
+                raise
+        if self.failed:
+            self.abandon()
+            return
+        self._close_file()
+
+    def abandon(self) -> None:
+        """After a write error: cut the file back to `good_bytes` (what is past it is a torn
+        chunk at best) and close it without writing its buffers. The file keeps everything
+        flushed before the error, readable; it has no footer until recovered (the sweep)."""
+        if self.closed:
+            return
+        raw = getattr(self._file, "raw", self._file)
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            raw.truncate(self.good_bytes)
+        self._discard()
+
+    def _discard(self) -> None:
+        """Close the file, dropping what its buffer holds (unwritable, or past the cut)."""
+        self.closed = True
+        raw = getattr(self._file, "raw", None)
+        # Closing the raw file first makes the buffered one's close a no-op (no flush).
+        with contextlib.suppress(OSError, ValueError):
+            if raw is not None:
+                raw.close()
+        with contextlib.suppress(OSError, ValueError):
+            self._file.close()
 
     def _close_file(self) -> None:
         self.closed = True
         try:
-            self._file.close()
+            self._file.close()  # writes what the buffer holds: the summary and footer
         except OSError as err:
-            if not self.failed:
-                self.failed = True
-                raise SessionWriteError(
-                    f"cannot write session file {self.path}: {_why(err)}"
-                ) from None
-            # a failed file's buffered bytes cannot be written: drop them
+            self.failed = True
+            self.error = f"cannot write session file {self.path}: {_why(err)}"
+            with contextlib.suppress(OSError):  # a torn footer: back to the last whole chunk
+                os.truncate(self.path, self.good_bytes)
+            self._discard()
+            raise SessionWriteError(self.error) from None

@@ -99,8 +99,18 @@ def _line(service: str, h: Message) -> tuple[str, list[str], list[str]]:
             f"{h.open_sessions} open sessions, {h.closed_files} files closed, "
             f"{h.received} messages, queue {h.queue}"
         )
-        if h.write_errors:
-            problems.append(f"recorder {h.instance}: {h.write_errors} write errors")
+        if h.failing_beds:  # while it lasts: the data waits in memory, a new file is tried
+            beds = ", ".join(h.failing_beds[:10]) + (" ..." if len(h.failing_beds) > 10 else "")
+            problems.append(
+                f"recorder {h.instance}: cannot write the files of {len(h.failing_beds)} beds "
+                f"({beds}; disk full?), {h.held_bytes / 1e6:.1f} MB held in memory, retrying"
+            )
+        elif h.write_errors:  # over: every sample was kept unless not_written says otherwise
+            warnings.append(f"recorder {h.instance}: {h.write_errors} write errors (recovered)")
+        if h.not_written:
+            problems.append(
+                f"recorder {h.instance}: {h.not_written} messages lost to write errors"
+            )
         if h.queue_dropped:
             problems.append(
                 f"recorder {h.instance}: {h.queue_dropped} messages lost unrecorded (overloaded)"

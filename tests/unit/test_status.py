@@ -63,19 +63,30 @@ def test_a_missing_service_is_a_problem() -> None:
 def test_what_is_wrong_is_named() -> None:
     st = site_status(
         _reports({
-            ("recorder", "0"): {"write_errors": 2},
+            ("recorder", "0"): {"write_errors": 2, "failing_beds": ["bed-3"],
+                                "held_bytes": 1_500_000},
             ("fusion", "1"): {"instance": "1", "unassigned": 300, "unassigned_units": ["u7"]},
             ("ingest", "0"): {"rejected": {"bad_number": 3, "non_ascii": 9}},
             ("kinematics", "0"): {"invalid": 4},
         }),
     )  # fmt: skip
-    assert st.problems == ["recorder 0: 2 write errors"]
+    assert st.problems == [
+        "recorder 0: cannot write the files of 1 beds (bed-3; disk full?), 1.5 MB held in "
+        "memory, retrying"
+    ]
     assert st.warnings == [
         "ingest 0: 12 records rejected (mostly non_ascii)",
         "fusion 1: 300 samples from units no bed claims: u7",
         "kinematics 0: 0 undecodable messages, 4 segment samples that are no rotation",
     ]
     assert [line.split()[:2] for line in st.lines][1:3] == [["fusion", "0"], ["fusion", "1"]]
+
+
+def test_write_errors_are_a_problem_while_they_last_and_a_loss_for_good() -> None:
+    over = site_status(_reports({("recorder", "0"): {"write_errors": 7}}))
+    assert over.problems == [] and over.warnings == ["recorder 0: 7 write errors (recovered)"]
+    lost = site_status(_reports({("recorder", "0"): {"write_errors": 7, "not_written": 40}}))
+    assert lost.problems == ["recorder 0: 40 messages lost to write errors"]
 
 
 def test_names_from_the_bus_reach_the_terminal_escaped() -> None:
