@@ -14,10 +14,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from schemas.errors import ConfigError
 from schemas.joints import SEGMENTS
-from schemas.keys import ID_PATTERN
+from schemas.keys import ID_PATTERN, UNIT_PATTERN
 
 Id = Annotated[str, Field(pattern=f"^{ID_PATTERN}$")]
-UnitId = Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,32}$")]
+UnitId = Annotated[str, Field(pattern=f"^{UNIT_PATTERN}$")]
 
 
 class _Frozen(BaseModel):

@@ -9,12 +9,17 @@ keyed by `bed/<bed>`.
 from __future__ import annotations
 
 import re
+from collections.abc import Callable, Hashable
+from typing import Generic, TypeVar
 
 ROOT = "kinestream"
 
 # Identifiers that become key chunks: no '/', '*', '$', '?', '#' or spaces can get in.
 ID_PATTERN = r"[A-Za-z0-9_-]{1,64}"
 _ID_RE = re.compile(ID_PATTERN)
+# A sensor unit's id: the same characters, at most 32 (the IMC1 wire grammar, docs/protocol.md);
+# the clinic file and ingest's parser both take it from here.
+UNIT_PATTERN = r"[A-Za-z0-9_-]{1,32}"
 
 
 def check_id(value: str, *, what: str = "id") -> str:
@@ -243,3 +248,38 @@ def parse(key: str) -> dict[str, str]:
     else:
         raise ValueError(f"not a kinestream key: {key!r}")
     return out
+
+
+# --- receivers: what a key means to one service, remembered ------------------------------------
+MAX_ROUTES = 100_000  # keys (or stream names) a RouteCache remembers
+K = TypeVar("K", bound=Hashable)
+V = TypeVar("V")
+_MISSING = object()
+
+
+class RouteCache(Generic[K, V]):
+    """`get(key)` is `route(key)` (parse a key or a stream name, look up what it means here),
+    computed once per distinct key. At most `max_keys` are kept: keys come from the network,
+    so a flood of new ones empties the cache instead of growing it (routes are recomputed, never
+    wrong). `clear()` when what the routes depend on changes (a new assignment)."""
+
+    __slots__ = ("_hits", "max_keys", "route")
+
+    def __init__(self, route: Callable[[K], V], *, max_keys: int = MAX_ROUTES) -> None:
+        self.route = route
+        self.max_keys = max_keys
+        self._hits: dict[K, V] = {}
+
+    def get(self, key: K) -> V:
+        hit = self._hits.get(key, _MISSING)
+        if hit is _MISSING:
+            if len(self._hits) >= self.max_keys:
+                self._hits.clear()
+            hit = self._hits[key] = self.route(key)
+        return hit  # type: ignore[return-value]
+
+    def clear(self) -> None:
+        self._hits.clear()
+
+    def __len__(self) -> int:
+        return len(self._hits)

@@ -23,6 +23,7 @@ import numpy as np
 
 from schemas.batches import DEVICE_EULER, DEVICE_QUAT, IMU, BatchKind
 from schemas.errors import KinestreamError
+from schemas.keys import UNIT_PATTERN
 
 MAX_DATAGRAM = 1472  # bytes: one Ethernet frame
 G = 9.80665  # m/s² per g (standard gravity)
@@ -53,7 +54,7 @@ REASONS: tuple[str, ...] = (
     "empty",  # nothing between two separators
     "bad_magic",  # first field is not IMC1
     "field_count",  # too few header fields, or wrong number of values for the kind
-    "bad_unit",  # not 1-32 of A-Z a-z 0-9 _ -
+    "bad_unit",  # not 1-32 of A-Z a-z 0-9 _ - (schemas.keys.UNIT_PATTERN)
     "bad_sensor",  # not an integer 0..15
     "bad_seq",  # not an integer 0..2^32-1
     "bad_t_us",  # not an integer 0..2^53 (the wire allows up to 2^63-1: see T_US_MAX)
@@ -76,7 +77,7 @@ KIND_BATCH: dict[str, BatchKind] = {"R": IMU, "Q": DEVICE_QUAT, "E": DEVICE_EULE
 N_VALUES: dict[str, int] = {"R": 9, "Q": 4, "E": 3}
 
 # --- the record grammar ---------------------------------------------------------------------
-_UNIT = r"[A-Za-z0-9_-]{1,32}"
+_UNIT = UNIT_PATTERN
 _SENSOR = r"[0-9]{1,5}"  # range-checked after conversion
 _SEQ = r"[0-9]{1,10}"  # fits int64; range-checked after conversion
 _T_US = r"[0-9]{1,19}"  # fits uint64; range-checked after conversion

@@ -7,8 +7,7 @@ from ipaddress import IPv4Network, IPv6Network, ip_address
 
 from schemas.config import ClinicConfig
 from schemas.errors import ConfigError
-
-_CACHE_MAX = 65_536  # addresses remembered (the network chooses them: bounded)
+from schemas.keys import RouteCache
 
 
 class SourceFilter:
@@ -16,21 +15,17 @@ class SourceFilter:
 
     def __init__(self, networks: Iterable[IPv4Network | IPv6Network]) -> None:
         self.networks = tuple(networks)
-        self._cache: dict[str, bool] = {}
+        self._cache: RouteCache[str, bool] = RouteCache(self._allowed)  # the network names hosts
 
     def allowed(self, host: str) -> bool:
-        ok = self._cache.get(host)
-        if ok is None:
-            try:
-                addr = ip_address(host)
-            except ValueError:
-                ok = False
-            else:
-                ok = any(addr in net for net in self.networks)
-            if len(self._cache) >= _CACHE_MAX:
-                self._cache.clear()
-            self._cache[host] = ok
-        return ok
+        return self._cache.get(host)
+
+    def _allowed(self, host: str) -> bool:
+        try:
+            addr = ip_address(host)
+        except ValueError:
+            return False
+        return any(addr in net for net in self.networks)
 
 
 def allowed_units(

@@ -28,7 +28,6 @@ from services.kinematics.settings import KinematicsSettings
 log = logging.getLogger("kinestream.kinematics")
 
 Out = list[tuple[str, bytes]]
-MAX_ROUTES = 100_000  # beds remembered as this worker's or not (ids come from the network)
 KNOWN_SEGMENTS = frozenset(SEGMENTS)  # a stream of any other name is refused (counted)
 
 
@@ -66,7 +65,8 @@ class Engine:
         self._waiting: dict[str, BedKinematics] = {}  # beds with samples left to decide
         self._computed: dict[str, BedKinematics] = {}  # beds computed since the last tick
         self._next = {"analytics": 0, "health": 0}
-        self._mine: dict[str, bool] = {}  # bed -> whether this worker computes it
+        # bed -> whether this worker computes it (bed ids come from the network: bounded)
+        self._mine: keys.RouteCache[str, bool] = keys.RouteCache(self.accepts)
         self._joint_key = keys.data(self.site, "joint", settings.instance)
 
     def accepts(self, bed: str) -> bool:
@@ -182,12 +182,7 @@ class Engine:
             if s.name not in KNOWN_SEGMENTS:
                 self.refuse("segment")
                 continue
-            ours = self._mine.get(s.owner)
-            if ours is None:
-                ours = self.accepts(s.owner)
-                if len(self._mine) < MAX_ROUTES:
-                    self._mine[s.owner] = ours
-            if ours:
+            if self._mine.get(s.owner):
                 mine.append(s)
         return mine
 

@@ -130,6 +130,45 @@ def test_keys_carry_site_unit_sensor_and_bed() -> None:
         keys.parse("other/clinic-a/unit/u/0/imu")
 
 
+def test_route_cache_computes_once_per_key_and_stays_bounded() -> None:
+    calls: list[str] = []
+
+    def route(key: str) -> str | None:
+        calls.append(key)
+        return keys.parse(key).get("bed") if key.startswith("kinestream/") else None
+
+    cache = keys.RouteCache(route, max_keys=3)
+    j = keys.bed_joint("clinic-a", "bed-1", "right_elbow")
+    assert cache.get(j) == "bed-1" and cache.get(j) == "bed-1"
+    assert cache.get("junk") is None and cache.get("junk") is None  # None is remembered too
+    assert calls == [j, "junk"]
+    for i in range(5):  # a flood of new keys: the cache empties rather than grows
+        cache.get(keys.bed_joint("clinic-a", f"bed-{i + 2}", "right_elbow"))
+        assert len(cache) <= 3
+    assert cache.get(j) == "bed-1" and calls.count(j) == 2  # computed again, the same route
+
+
+def test_one_unit_id_grammar_for_the_clinic_file_and_the_wire() -> None:
+    import re
+
+    from services.ingest.protocol import parse_datagram
+
+    unit = "u" * 32
+    assert re.fullmatch(keys.UNIT_PATTERN, unit) and not re.fullmatch(keys.UNIT_PATTERN, unit + "u")
+    bed = {
+        "id": "bed-1",
+        "patient": "p-1",
+        "sensors": [{"unit": unit, "sensor": 0, "segment": "thorax"}],
+    }
+    assert parse_clinic_config({"site": "s", "beds": [bed]}).beds[0].sensors[0].unit == unit
+    bed["sensors"][0]["unit"] = unit + "u"
+    with pytest.raises(ConfigError, match="unit"):
+        parse_clinic_config({"site": "s", "beds": [bed]})
+    ok = parse_datagram(f"IMC1,{unit},0,1,2,R,0,0,0,0,0,0,0,0,0".encode())
+    long = parse_datagram(f"IMC1,{unit}u,0,1,2,R,0,0,0,0,0,0,0,0,0".encode())
+    assert ok.accepted == 1 and long.accepted == 0 and list(long.rejected) == ["bad_unit"]
+
+
 def test_example_config_loads(tmp_path) -> None:
     p = tmp_path / "clinic.toml"
     p.write_text(EXAMPLE)
