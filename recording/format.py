@@ -33,6 +33,13 @@ closes cleanly, `kinestream.session_end` (end_ns, reason, summary_source, sample
 topic -> Hz, samples: JSON topic -> samples, dropped). The reader also shows `sample_rates`
 under `kinestream.session` (measured rates are only known at the end).
 
+Reprocessed sessions (`kinestream reprocess`, services/supervisor/reprocess.py) are new files
+`<session-id>.reprocessed.mcap` beside the original, same layout, plus `kinestream.reprocessed`
+(method: JSON of how, source: the original's file name, source_sha256, source_bytes,
+created_ns, static_window_ns: JSON [start, end], clock: JSON unit -> drift per epoch,
+calibration_quality: JSON joint -> quality figure, notes: JSON list). Their calibrations have
+`trigger = "replay"` and apply from the session's first sample.
+
 The reader is `recording.reader`.
 """
 
@@ -55,6 +62,9 @@ JSON_SCHEMA_PREFIX = "kinestream."
 META_SESSION = "kinestream.session"
 META_ASSIGNMENT = "kinestream.assignment"
 META_SESSION_END = "kinestream.session_end"
+META_REPROCESSED = "kinestream.reprocessed"
+REPROCESS_METHOD = "offline-v1"  # offline VQF + whole-session calibration (reprocess.py)
+REPROCESSED_SUFFIX = ".reprocessed.mcap"
 
 VIEWER_PREFIX = "/viewer"
 VIEWER_WORLD_FRAME = "world"  # ENU
@@ -119,3 +129,9 @@ def session_path(data_dir: str | Path, *, site: str, bed: str, session_id: str) 
     keys.check_id(bed, what="bed")
     keys.check_id(session_id, what="session id")
     return Path(data_dir) / site / bed / f"{session_id}.mcap"
+
+
+def reprocessed_path(original: str | Path) -> Path:
+    """`<dir>/<stem>.reprocessed.mcap` beside a recording (the default reprocess output)."""
+    p = Path(original)
+    return p.with_name(p.name.removesuffix(".mcap") + REPROCESSED_SUFFIX)

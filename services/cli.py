@@ -25,6 +25,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "assign": ("services.fusion.assign", "show or change the sensor assignment at run time"),
     "export": ("services.recorder.export", "MCAP session to CSV / OpenSim"),
     "replay": ("services.recorder.replay", "publish a recorded session back onto Zenoh"),
+    "reprocess": (
+        "services.supervisor.reprocess",
+        "recompute a recorded session offline (offline VQF, whole-session calibration)",
+    ),
     "recover": ("services.recorder.recover", "make a truncated MCAP file whole again"),
     "report": ("services.report.app", "PNG + HTML report of a session"),
     "validate": ("services.validate.app", "compare a session with an OptiTrack Motive export"),

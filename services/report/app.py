@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from recording.format import META_ASSIGNMENT, META_SESSION_END
+from recording.format import META_ASSIGNMENT, META_REPROCESSED, META_SESSION_END
 from recording.reader import RecordedSession, open_recording
 from schemas.messages import Analytics, IngestHealth
 from services.report.core import ReportData, latest_analytics, render_report, sensor_counters
@@ -56,6 +56,37 @@ def loss_notes(raw: str) -> list[str]:
     return [f"Data is missing from this session: {detail}. Angles around those moments have gaps."]
 
 
+def reprocessed_notes(meta: dict[str, str] | None) -> list[str]:
+    """A reprocessed recording (`kinestream reprocess`) says so, with its calibration quality
+    per joint (services/kinematics/quality.py)."""
+    if not meta:
+        return []
+    try:
+        quality = json.loads(meta.get("calibration_quality") or "{}")
+        method = json.loads(meta.get("method") or "{}")
+    except ValueError:
+        quality, method = {}, {}
+    src = meta.get("source", "?")
+    out = [
+        f"Reprocessed offline from {src} (SHA-256 {meta.get('source_sha256', '?')[:12]}): "
+        f"{method.get('orientation', 'offline VQF')}, calibration over the whole session."
+    ]
+    for joint, q in sorted(quality.items() if isinstance(quality, dict) else []):
+        if not isinstance(q, dict):
+            continue
+        func = q.get("functional_deg")
+        axes = "not checked" if func is None else f"{func:.2f}°"
+        line = (
+            f"Calibration quality, {joint}: {q.get('grade', '?')}, "
+            f"±{q.get('uncertainty_deg', 0):.2f}° (stillness "
+            f"{q.get('stillness_deg', 0):.2f}°, gravity residual "
+            f"{q.get('gravity_deg', 0):.2f}°, long axes {axes})."
+        )
+        notes = [str(n) for n in q.get("notes", [])]
+        out.append(line + (" " + "; ".join(notes) + "." if notes else ""))
+    return out
+
+
 def load_report_data(path: str | Path) -> ReportData:
     """Everything a report shows, read from one recording through `recording`."""
     session = open_recording(path)
@@ -88,6 +119,7 @@ def load_report_data(path: str | Path) -> ReportData:
             "the last complete data."
         )
     notes += loss_notes(session.metadata.get(META_SESSION_END, {}).get("loss", ""))
+    notes += reprocessed_notes(session.metadata.get(META_REPROCESSED))
     start = info.get("start_ns")
     return ReportData(
         t_ns=t_ns,

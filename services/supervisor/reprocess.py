@@ -1,0 +1,598 @@
+"""`kinestream reprocess SESSION.mcap [--out PATH]`: a recorded session recomputed from its raw
+data with everything the future allows, written to a new recording beside the original.
+
+The original is only read (its SHA-256 goes into the new file). The stages are the services'
+own pure functions: `services.fusion.offline` (offline VQF, a whole-session clock fit, the
+static calibration from the whole calibration pose), `services.kinematics.offline` (alignment,
+angles, the elbow's functional calibration estimated from every repetition of the session and
+applied to all of it, analytics) and `services.kinematics.quality` (a calibration quality
+figure per joint). This module only reads, calls and writes (the supervisor may import across
+services).
+
+The new file (`<session>.reprocessed.mcap` by default) is an ordinary recording
+(`recording.format`): the original's raw data, status, health and session start/stop records are
+copied unchanged (so it can itself be reprocessed), the derived streams are the new ones
+(orientation, segment and joint batches, the calibrations with `trigger="replay"`, analytics, a
+session summary), and the metadata `kinestream.reprocessed` says how it was made. Viewer
+channels are not regenerated.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from recording.format import (
+    BATCH_ENCODING,
+    JSON_ENCODING,
+    META_ASSIGNMENT,
+    META_REPROCESSED,
+    META_SESSION,
+    META_SESSION_END,
+    REPROCESS_METHOD,
+    batch_schema_name,
+    json_schema_name,
+    reprocessed_path,
+)
+from recording.reader import RecordingError, ScanResult, scan
+from schemas import keys
+from schemas.batches import (
+    BY_NAME,
+    FLAG_CALIBRATED,
+    IMU,
+    JOINT,
+    ORIENTATION,
+    SEGMENT,
+    BatchKind,
+    decode,
+    encode,
+)
+from schemas.config import Bed, SensorAssignment
+from schemas.errors import KinestreamError
+from schemas.joints import joints_for, split_joint_id
+from schemas.messages import (
+    Analytics,
+    Calibration,
+    SensorCalibration,
+    SessionEvent,
+    SessionSummary,
+    from_bytes,
+)
+from schemas.quat import qconj, qmirror, qmul
+from services.fusion.assignment import mount_quat, reference_segment
+from services.fusion.calibration import BedCalibration
+from services.fusion.offline import (
+    ClockFit,
+    OfflineParams,
+    SensorSeries,
+    SessionCalibration,
+    calibrate_session,
+    epoch_ids,
+    fit_clock,
+    offline_orientations,
+    period_s,
+    sort_unique,
+)
+from services.kinematics.offline import OfflineJoint, joint_analytics, offline_joint
+from services.kinematics.pipeline import Params as KinematicsParams
+from services.kinematics.quality import JointQuality, joint_quality, sensor_evidence
+from services.recorder.writer import SessionWriter
+
+BATCH_SAMPLES = 64  # samples per written batch (the reader joins them per topic)
+# Live fusion's derived outputs, replaced by the reprocessed ones (not copied).
+_DERIVED_BED = {"segment", "joint", "calibration", "analytics", "summary"}
+_LIVE_EVENTS = {"calibrated", "calibration_refused"}
+
+
+class ReprocessError(KinestreamError):
+    """A recording cannot be reprocessed (no assignment, no raw data); names the file."""
+
+
+# --- the pure core ------------------------------------------------------------------------------
+@dataclass
+class Reprocessed:
+    """A bed session recomputed: per (unit, sensor) the ORIENTATION array; per segment the
+    SEGMENT array; per joint id the OfflineJoint; the static calibration (message and the
+    window's choice), the functional Calibration messages, analytics, quality per joint, the
+    clock fit per (unit, epoch) and notes (what could not be done)."""
+
+    orientations: dict[tuple[str, int], np.ndarray]
+    segments: dict[str, np.ndarray]
+    joints: dict[str, OfflineJoint]
+    static: Calibration
+    session_calibration: SessionCalibration | None
+    functional: list[Calibration]
+    analytics: list[Analytics]
+    quality: dict[str, JointQuality]
+    clocks: dict[str, list[ClockFit]]
+    notes: list[str] = field(default_factory=list)
+
+
+def _unit_series(
+    unit: str, raw: dict[int, np.ndarray], p: OfflineParams
+) -> tuple[dict[int, list[tuple[np.ndarray, np.ndarray, object, float]]], list[ClockFit]]:
+    """Per sensor of one unit: [(session t_ns, records, Orientations, period)] per epoch."""
+    sensors = sorted(raw)
+    if not sensors:
+        return {}, []
+    allrec = np.concatenate([raw[s] for s in sensors])
+    which = np.concatenate([np.full(len(raw[s]), s) for s in sensors])
+    order = np.argsort(allrec["t_host_ns"], kind="stable")  # the arrival order of the unit
+    allrec, which = allrec[order], which[order]
+    ep = epoch_ids(allrec["t_us"], reboot_back_s=p.reboot_back_s)
+    out: dict[int, list] = {s: [] for s in sensors}
+    fits = []
+    for e in np.unique(ep):
+        m = ep == e
+        fit = fit_clock(allrec["t_us"][m], allrec["t_host_ns"][m], p=p)
+        fits.append(fit)
+        for s in sensors:
+            rec = sort_unique(allrec[m & (which == s)])
+            per = period_s(rec["t_us"], p) if len(rec) else None
+            if per is None:
+                continue  # too few samples to tell the period: nothing to filter
+            o = offline_orientations(rec, period=per, p=p)
+            out[s].append((fit.map(o.t_us), rec, o, per))
+    return out, fits
+
+
+def _calibration_message(
+    res: BedCalibration, sc: SessionCalibration | None, *, site: str, bed: str, t_ns: int
+) -> Calibration:
+    return Calibration(
+        site=site,
+        bed=bed,
+        t_ns=t_ns,
+        ok=res.ok,
+        reason=res.reason,
+        method="static",
+        trigger="replay",
+        window_start_ns=sc.start_ns if sc else 0,
+        window_end_ns=sc.end_ns if sc else 0,
+        reference=res.reference,
+        sensors=res.sensors,
+    )
+
+
+def _functional_message(
+    j: OfflineJoint, static: Calibration, *, site: str, bed: str, t_ns: int
+) -> Calibration:
+    """As kinematics publishes an accepted estimate: each static sensor entry of the joint's
+    segments with R_AS' = K⁻¹ R_AS (K in real space: P K P on the left side)."""
+    side, joint = split_joint_id(j.jid)
+    prox, dist = joint.segments(side)
+    f = j.functional
+    assert f is not None and f.ok
+    ks = {prox: f.k_prox, dist: f.k_dist}
+    if side == "left":
+        ks = {s: qmirror(k) for s, k in ks.items()}
+    sensors: list[SensorCalibration] = []
+    for s in static.sensors:
+        k = ks.get(s.segment)
+        if k is None:
+            continue
+        q_as = qmul(qconj(k), np.asarray(s.sensor_to_segment))
+        q_as = -q_as if q_as[0] < 0 else q_as
+        off = qmul(q_as, qconj(np.asarray(s.mount_nominal)))
+        deg = float(np.degrees(2 * np.arccos(np.clip(abs(off[0]), 0.0, 1.0))))
+        sensors.append(
+            s.model_copy(
+                update={"sensor_to_segment": tuple(float(x) for x in q_as), "correction_deg": deg}
+            )
+        )
+    return static.model_copy(
+        update={"t_ns": t_ns, "method": "functional", "sensors": sensors, "reason": None}
+    )
+
+
+def reprocess_bed(
+    raw: dict[tuple[str, int], np.ndarray],
+    bed: Bed,
+    *,
+    site: str,
+    params: OfflineParams | None = None,
+    kinematics: KinematicsParams | None = None,
+    functional: bool = True,
+) -> Reprocessed:
+    """Recompute one bed session from its raw IMU records (per (unit, sensor), arrival order)
+    and the bed's assignment (module docstring)."""
+    p = params or OfflineParams()
+    kp = kinematics or KinematicsParams()
+    notes: list[str] = []
+    by_unit: dict[str, dict[int, np.ndarray]] = {}
+    for s in bed.sensors:
+        x = raw.get((s.unit, s.sensor))
+        if x is not None and len(x):
+            by_unit.setdefault(s.unit, {})[s.sensor] = x
+    per_sensor: dict[tuple[str, int], list] = {}
+    clocks: dict[str, list[ClockFit]] = {}
+    for unit, sensors in by_unit.items():
+        series, fits = _unit_series(unit, sensors, p)
+        clocks[unit] = fits
+        for s, parts in series.items():
+            per_sensor[(unit, s)] = parts
+    orientations: dict[tuple[str, int], np.ndarray] = {}
+    whole: list[SensorSeries | None] = []
+    names = []
+    for s in bed.sensors:
+        names.append(f"{s.segment} ({s.unit}/{s.sensor})")
+        parts = per_sensor.get((s.unit, s.sensor), [])
+        if not parts:
+            whole.append(None)
+            continue
+        arr = ORIENTATION.empty(sum(len(o) for _, _, o, _ in parts))
+        arr["t_us"] = np.concatenate([o.t_us for _, _, o, _ in parts])
+        arr["t_ns"] = np.concatenate([t for t, _, _, _ in parts])
+        arr["quat"] = np.concatenate([o.quat for _, _, o, _ in parts])
+        arr["bias"] = np.concatenate([o.bias for _, _, o, _ in parts])
+        arr["flags"] = np.concatenate([o.flags for _, _, o, _ in parts])
+        orientations[(s.unit, s.sensor)] = arr
+        cat = [np.concatenate([getattr(o, k) for _, _, o, _ in parts]) for k in ("acc", "gyr")]
+        mag = np.concatenate([o.mag for _, _, o, _ in parts])
+        whole.append(
+            SensorSeries(
+                s.unit, s.sensor, s.segment, mount_quat(s.mount_deg), arr["t_ns"], arr["quat"],
+                arr["bias"], cat[0], cat[1], mag, parts[-1][3],
+            )
+        )  # fmt: skip
+    if not orientations:
+        raise ReprocessError(f"bed {bed.id}: no raw IMU data of its sensors in the recording")
+    reference = reference_segment(bed) or bed.sensors[0].segment
+    sc = calibrate_session(whole, names, reference=reference, p=p)
+    t_first = min(int(a["t_ns"][0]) for a in orientations.values())
+    static = _calibration_message(sc.result, sc, site=site, bed=bed.id, t_ns=t_first)
+    if not sc.result.ok:
+        notes.append(f"static calibration refused: {sc.result.reason}")
+    # Segments: the whole session in the calibrated frames (or the nominal mounts if refused).
+    segments: dict[str, np.ndarray] = {}
+    for s, w in zip(bed.sensors, whole, strict=True):
+        if w is None:
+            continue
+        q_as = sc.result.applied.get((s.unit, s.sensor), w.mount)
+        seg = SEGMENT.empty(len(w.t_ns))
+        seg["t_ns"] = w.t_ns
+        q = qmul(w.quat, qconj(q_as))  # R_EA = R_ES ⊗ R_AS⁻¹ (docs/calibration.md), w >= 0
+        seg["quat"] = np.where(q[:, :1] < 0, -q, q)
+        seg["flags"] = orientations[(s.unit, s.sensor)]["flags"] | (
+            FLAG_CALIBRATED if sc.result.ok else 0
+        )
+        segments[s.segment] = seg
+    joints: dict[str, OfflineJoint] = {}
+    func_msgs: list[Calibration] = []
+    analytics: list[Analytics] = []
+    quality: dict[str, JointQuality] = {}
+    ev = {}
+    if sc.result.ok:
+        for w in whole:
+            if w is not None:
+                win = w.window(sc.start_ns, sc.end_ns)
+                ev[w.segment] = sensor_evidence(
+                    w.segment, quat=win.quat, acc=win.acc, gyr=win.gyr, bias=win.bias
+                )
+    for jid in joints_for(set(segments)):
+        side, joint = split_joint_id(jid)
+        prox, dist = joint.segments(side)
+        a, b = segments[prox], segments[dist]
+        j = offline_joint(
+            jid, a["t_ns"], a["quat"], b["t_ns"], b["quat"], params=kp,
+            functional=functional and sc.result.ok,
+        )  # fmt: skip
+        joints[jid] = j
+        if j.corrected:
+            func_msgs.append(_functional_message(j, static, site=site, bed=bed.id, t_ns=t_first))
+        elif j.functional is not None:
+            notes.append(f"{jid}: functional calibration not applied: {j.functional.reason}")
+        an = joint_analytics(j, site=site, bed=bed.id, velocity_span_s=kp.velocity_span_s)
+        if an is not None:
+            analytics.append(an)
+        if prox in ev and dist in ev:
+            th = p.thresholds
+            quality[jid] = joint_quality(
+                jid, ev[prox], ev[dist], functional=j.functional,
+                gyr_limit_rad_s=th.gyr_rad_s, acc_std_limit=th.acc_std,
+                spread_limit_deg=th.spread_deg,
+            )  # fmt: skip
+    return Reprocessed(
+        orientations, segments, joints, static, sc, func_msgs, analytics, quality, clocks, notes
+    )
+
+
+# --- reading and writing ------------------------------------------------------------------------
+def sha256_of(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _bed_of(meta: dict[str, dict[str, str]], path: Path) -> Bed:
+    am = meta.get(META_ASSIGNMENT, {})
+    info = meta.get(META_SESSION, {})
+    try:
+        if am.get("bed"):
+            return Bed.model_validate_json(am["bed"])
+        sensors = [SensorAssignment.model_validate(s) for s in json.loads(am.get("sensors", "[]"))]
+        return Bed(id=info.get("bed", "bed"), patient=info.get("patient") or "unknown",
+                   sensors=sensors)  # fmt: skip
+    except ValueError as err:
+        raise ReprocessError(f"{path}: unreadable assignment metadata: {err}") from None
+
+
+def _copied(topic: str, encoding: str, data: bytes) -> bool:
+    """Whether an original record goes into the new file unchanged (module docstring)."""
+    try:
+        p = keys.parse(topic)
+    except ValueError:
+        return False  # viewer channels (derived) and anything unknown
+    if p["scope"] == "unit":
+        return p.get("leaf") != "orientation"
+    if p["scope"] == "bed":
+        if p.get("leaf") in _DERIVED_BED:
+            return False
+        if p.get("leaf") == "event" and encoding == JSON_ENCODING:
+            try:
+                return from_bytes(SessionEvent, data).kind not in _LIVE_EVENTS
+            except ValueError:
+                return True
+    return True
+
+
+class _Out:
+    """The new file through the recorder's writer (its channels and encodings)."""
+
+    def __init__(self, path: Path) -> None:
+        self.w = SessionWriter(path, chunk_period_s=1e9)
+        self.samples: dict[str, int] = {}
+        self.span: dict[str, tuple[int, int]] = {}
+
+    def batches(self, topic: str, kind: BatchKind, arr: np.ndarray) -> None:
+        cid = self.w.batch_channel(topic, kind)
+        t = arr["t_ns"] if "t_ns" in (arr.dtype.names or ()) else arr["t_host_ns"]
+        for k in range(0, len(arr), BATCH_SAMPLES):
+            part = arr[k : k + BATCH_SAMPLES]
+            t0 = int(t[k])
+            self.w.write(topic, cid, log_time=t0, publish_time=t0, data=encode(kind, part))
+        if len(arr):
+            self.samples[topic] = self.samples.get(topic, 0) + len(arr)
+            self.span[topic] = (int(t[0]), int(t[-1]))
+
+    def message(self, topic: str, msg) -> None:
+        model = type(msg)
+        cid = self.w.json_channel(topic, json_schema_name(model), model.model_json_schema())
+        t = int(getattr(msg, "t_ns", 0) or getattr(msg, "t_end_ns", 0))
+        self.w.write(topic, cid, log_time=t, publish_time=t, data=msg.to_bytes())
+
+
+def reprocess_file(
+    src: str | Path,
+    out: str | Path | None = None,
+    *,
+    params: OfflineParams | None = None,
+    functional: bool = True,
+    force: bool = False,
+) -> tuple[Path, Reprocessed]:
+    """Read `src`, recompute it (`reprocess_bed`), write the new recording (default
+    `reprocessed_path(src)`); returns its path and the result. The original is never written."""
+    src = Path(src)
+    dst = Path(out) if out is not None else reprocessed_path(src)
+    if dst.resolve() == src.resolve():
+        raise ReprocessError(f"{dst}: the output would replace the original recording")
+    if dst.exists() and not force:
+        raise ReprocessError(f"{dst} exists (--force replaces it)")
+    p = params or OfflineParams()
+    digest = sha256_of(src)
+    res = ScanResult()
+    imu_schema = batch_schema_name(IMU)
+    raw: dict[tuple[str, int], list[np.ndarray]] = {}
+    sites: set[str] = set()
+    for schema, ch, msg in scan(src, result=res):
+        if ch.message_encoding != BATCH_ENCODING or schema is None or schema.name != imu_schema:
+            continue
+        pk = keys.parse(ch.topic)
+        sites.add(pk["site"])
+        _, arr = decode(msg.data, expect=IMU)
+        raw.setdefault((pk["unit"], int(pk["sensor"])), []).append(arr)
+    meta = res.metadata
+    if META_ASSIGNMENT not in meta:
+        raise ReprocessError(f"{src}: no assignment metadata (not a kinestream recording?)")
+    bed = _bed_of(meta, src)
+    info = meta.get(META_SESSION, {})
+    site = info.get("site") or (min(sites) if sites else "")
+    if not site:
+        raise ReprocessError(f"{src}: no raw IMU data (nothing to reprocess)")
+    rp = reprocess_bed(
+        {k: np.concatenate(v) for k, v in raw.items()}, bed, site=site, params=p,
+        functional=functional,
+    )  # fmt: skip
+    if res.torn:
+        rp.notes.append(f"the original recording is torn ({res.error or 'no footer'}): "
+                        "reprocessed up to its last complete data")  # fmt: skip
+    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
+    tmp.unlink(missing_ok=True)
+    o = _Out(tmp)
+    try:
+        _write(o, src, rp, meta=meta, site=site, bed=bed, digest=digest, params=p,
+               functional=functional)  # fmt: skip
+        o.w.close()
+        os.replace(tmp, dst)
+    except BaseException:
+        if not o.w.closed:
+            o.w.close()
+        tmp.unlink(missing_ok=True)
+        raise
+    return dst, rp
+
+
+def _write(
+    o: _Out,
+    src: Path,
+    rp: Reprocessed,
+    *,
+    meta: dict[str, dict[str, str]],
+    site: str,
+    bed: Bed,
+    digest: str,
+    params: OfflineParams,
+    functional: bool,
+) -> None:
+    w = o.w
+    for name in (META_SESSION, META_ASSIGNMENT):
+        if name in meta:
+            w.metadata(name, meta[name])
+    summary_in: SessionSummary | None = None
+    for schema, ch, msg in scan(src):
+        if ch.topic.endswith("/summary") and ch.message_encoding == JSON_ENCODING:
+            with contextlib.suppress(ValueError):
+                summary_in = from_bytes(SessionSummary, msg.data)
+        if not _copied(ch.topic, ch.message_encoding, msg.data):
+            continue
+        if ch.message_encoding == BATCH_ENCODING and schema is not None:
+            kind = BY_NAME.get(schema.name.rsplit(".", 1)[-1])
+            if kind is None:
+                continue
+            cid = w.batch_channel(ch.topic, kind)
+        elif ch.message_encoding == JSON_ENCODING:
+            if schema is not None and schema.data:
+                cid = w.json_channel(ch.topic, schema.name, json.loads(schema.data))
+            else:
+                cid = w.json_channel(ch.topic, None, None)
+        else:
+            continue
+        w.write(ch.topic, cid, log_time=msg.log_time, publish_time=msg.publish_time, data=msg.data)
+    for (unit, sensor), arr in sorted(rp.orientations.items()):
+        o.batches(keys.unit_orientation(site, unit, sensor), ORIENTATION, arr)
+    for seg, arr in sorted(rp.segments.items()):
+        o.batches(keys.bed_segment(site, bed.id, seg), SEGMENT, arr)
+    for jid, j in sorted(rp.joints.items()):
+        arr = JOINT.empty(len(j.t_ns))
+        arr["t_ns"], arr["angles"] = j.t_ns, j.angles
+        o.batches(keys.bed_joint(site, bed.id, jid), JOINT, arr)
+    cal_key = keys.bed_calibration(site, bed.id)
+    o.message(cal_key, rp.static)
+    for c in rp.functional:
+        o.message(cal_key, c)
+    for an in rp.analytics:
+        o.message(keys.bed_analytics(site, bed.id), an)
+    spans = [s for s in o.span.values()]
+    t0 = min(a for a, _ in spans) if spans else 0
+    t1 = max(b for _, b in spans) if spans else 0
+    info = meta.get(META_SESSION, {})
+    applied = rp.functional[-1] if rp.functional else rp.static
+    summary = SessionSummary(
+        site=site,
+        bed=bed.id,
+        patient=info.get("patient") or bed.patient,
+        session_id=info.get("session_id") or (summary_in.session_id if summary_in else src.stem),
+        t_start_ns=summary_in.t_start_ns if summary_in else t0,
+        t_end_ns=summary_in.t_end_ns if summary_in else t1,
+        samples=dict(o.samples),
+        loss=dict(summary_in.loss) if summary_in else {},
+        analytics=rp.analytics,
+        calibration=applied,
+    )
+    o.message(keys.bed_summary(site, bed.id), summary)
+    w.metadata(
+        META_REPROCESSED,
+        {
+            "method": json.dumps(method(params, functional=functional)),
+            "source": src.name,
+            "source_sha256": digest,
+            "source_bytes": str(src.stat().st_size),
+            "created_ns": str(time.time_ns()),
+            "static_window_ns": json.dumps(
+                [rp.static.window_start_ns, rp.static.window_end_ns] if rp.static.ok else []
+            ),
+            "clock": json.dumps(
+                {
+                    u: [{"drift_ppm": round(f.drift_ppm, 3)} for f in fits]
+                    for u, fits in rp.clocks.items()
+                }
+            ),
+            "calibration_quality": json.dumps({j: q.to_dict() for j, q in rp.quality.items()}),
+            "notes": json.dumps(rp.notes),
+        },
+    )
+    end = dict(meta.get(META_SESSION_END, {}))
+    rates = {}
+    for topic, (a, b) in o.span.items():
+        n = o.samples[topic]
+        if n > 1 and b > a:
+            rates[topic] = round((n - 1) / ((b - a) * 1e-9), 3)
+    end.update(
+        {
+            "samples": json.dumps(o.samples),
+            "sample_rates": json.dumps(rates),
+            "summary_source": "reprocess",
+            "dropped": "0",
+        }
+    )
+    end.setdefault("end_ns", str(t1))
+    end.setdefault("reason", "reprocess")
+    w.metadata(META_SESSION_END, end)
+
+
+def method(p: OfflineParams, *, functional: bool) -> dict:
+    """What `kinestream.reprocessed`'s `method` records (JSON)."""
+    return {
+        "name": REPROCESS_METHOD,
+        "orientation": "vqf.offlineVQF " + ("9D" if p.mode9d else "6D"),
+        "vqf_params": p.vqf_params or {},
+        "clock": "lower envelope, one line per epoch",
+        "static_calibration": "first still run in the calibration pose, whole",
+        "functional_calibration": "whole session" if functional else "off",
+        "nominal_rates_hz": list(p.nominal_rates_hz),
+        "resync_gap_s": p.resync_gap_s,
+    }
+
+
+# --- the command --------------------------------------------------------------------------------
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("recording", metavar="SESSION.mcap", help="a recorded bed session")
+    p.add_argument("--out", help="the new recording (default: SESSION.reprocessed.mcap beside it)")
+    p.add_argument("--force", action="store_true", help="replace --out if it exists")
+    p.add_argument(
+        "--rate",
+        default=",".join(f"{r:g}" for r in OfflineParams().nominal_rates_hz),
+        help="the units' nominal sample rates, Hz, comma-separated (periods snap to them)",
+    )
+    p.add_argument("--6d", dest="mode6d", action="store_true", help="ignore the magnetometer")
+    p.add_argument(
+        "--no-functional", action="store_true", help="static calibration only (no functional)"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        rates = tuple(float(x) for x in str(args.rate).split(",") if x.strip())
+    except ValueError:
+        raise KinestreamError(f"--rate must be numbers in Hz, not {args.rate!r}") from None
+    params = OfflineParams(mode9d=not args.mode6d, nominal_rates_hz=rates)
+    try:
+        dst, rp = reprocess_file(
+            args.recording, args.out, params=params, functional=not args.no_functional,
+            force=args.force,
+        )  # fmt: skip
+    except RecordingError as err:
+        raise ReprocessError(str(err)) from None
+    print(f"reprocessed: {args.recording} -> {dst}")
+    s = rp.static
+    if s.ok:
+        print(f"static calibration: {(s.window_end_ns - s.window_start_ns) * 1e-9:.2f} s window")
+    for jid, j in sorted(rp.joints.items()):
+        f = j.functional
+        state = "none" if f is None else ("applied" if f.ok else "not applied")
+        print(f"{jid}: {len(j.t_ns)} samples, functional calibration {state}")
+    for q in rp.quality.values():
+        print(f"calibration quality {q.sentence()}")
+    for n in rp.notes:
+        print(f"note: {n}")
+    return 0
