@@ -273,31 +273,34 @@ def test_live_mirror_is_downsampled_on_the_wan_only(hosts, tmp_path):
 
 
 # --- TLS on the WAN links -----------------------------------------------------------------------
-# What a clinic router must also grant the cloud when the cloud's router (not a client) links to
-# it: its archive queryables are announced to the cloud router, else no query is routed there.
-CLOUD_ROUTED_RULE = """      {
-        id: "cloud-archive-routed",
-        permission: "allow",
-        flows: ["egress"],
-        messages: ["declare_queryable"],
-        key_exprs: ["kinestream/*/archive/**"],
-      },
-"""
-
-
-def _clinic_router_config(tmp_path: Path, pki: Path, site: str) -> Path:
+def _clinic_router_config(
+    tmp_path: Path, pki: Path, site: str, *, wan_dev: str | None = None, raw: bool = False
+) -> Path:
     """docs/zenoh/router-acl.example.json5 for `site` (its rules renamed, as the file says),
-    this site's certificates, shared memory off, and the cloud router's queryable rule."""
+    this site's certificates and shared memory off; with `wan_dev` the live mirror's
+    downsampling (docs/cloud.md) on that interface; with `raw` the example's setting that sends
+    the cloud raw unit data too (`cloud-deliver-raw` in the cloud's policy)."""
     from tests.integration.test_access_control import EXAMPLES
 
     text = (EXAMPLES / "router-acl.example.json5").read_text()
-    anchor = '      {\n        id: "cloud-read",'
-    assert anchor in text and "transport: {\n" in text
-    text = text.replace(anchor, CLOUD_ROUTED_RULE + anchor, 1)
-    text = text.replace('rules: ["cloud-read",', 'rules: ["cloud-archive-routed", "cloud-read",', 1)
+    assert "transport: {\n" in text and '  mode: "router",\n' in text
     text = text.replace(
         "transport: {\n", "transport: {\n    shared_memory: { enabled: false },\n", 1
     )
+    if wan_dev is not None:
+        rules = [
+            {"key_expr": k, "freq": 5.0}
+            for k in ("kinestream/*/data/joint/*", "kinestream/*/data/segment/*")
+        ]
+        mirror = [{"id": "wan", "interfaces": [wan_dev], "flows": ["egress"],
+                   "messages": ["put"], "rules": rules}]  # fmt: skip
+        text = text.replace(
+            '  mode: "router",\n', f'  mode: "router",\n  downsampling: {json.dumps(mirror)},\n', 1
+        )
+    if raw:
+        anchor = '        rules: [\n          "cloud-read",\n'
+        assert text.count(anchor) == 1
+        text = text.replace(anchor, anchor + '          "cloud-deliver-raw",\n')
     text = text.replace("/etc/kinestream/tls/", f"{pki}/").replace("clinic-a", site)
     cfg = tmp_path / f"{site}-router.json5"
     cfg.write_text(text)
@@ -456,3 +459,255 @@ def test_a_whole_clinic_on_its_host_and_the_cloud_on_another(hosts, tmp_path):
     assert s.row.duration_s > 10 and s.row.samples > 0
     assert s.row.motions and max(m.rom_deg for m in s.row.motions) > 10  # the patient moved
     assert s.row.protocol and sum(m.repetitions for m in s.row.motions) >= 1
+
+
+# --- the cloud sees every site live; raw unit data stays in the clinic ---------------------------
+CLINIC = """
+import json, sys, threading, time
+import numpy as np
+import zenoh
+from runtime.transport import ZenohSettings, open_session
+from schemas import keys
+from schemas.batches import JOINT
+from schemas.messages import (Analytics, FusionHealth, IngestHealth, KinematicsHealth,
+                              MotionAnalytics, RecorderHealth, SensorCounters)
+from tests.bundles_support import bundle
+site, cfg, hz, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3]), float(sys.argv[4])
+s = open_session(ZenohSettings(mode="client", connect=["tls/localhost:7447"], listen=[],
+                               config_file=cfg))
+BLOCK = zenoh.CongestionControl.BLOCK
+go, done = threading.Event(), threading.Event()
+def commands():
+    for line in sys.stdin:
+        go.set()
+    done.set()
+threading.Thread(target=commands, daemon=True).start()
+def health():  # the four services of the site, healthy, as `kinestream run` reports them
+    t = time.time_ns()
+    for name, h in (
+        ("ingest", IngestHealth(site=site, instance="0", t_ns=t, uptime_s=60.0, datagrams=3600,
+            records=7200, rejected={}, oversize_datagrams=0,
+            sensors=[SensorCounters(unit="u1", sensor=0, kind="R", received=3600)])),
+        ("fusion", FusionHealth(site=site, instance="0", t_ns=t, samples_in=7200,
+            samples_out=7200, unassigned=0, resyncs=0, resets=0, late_dropped=0,
+            decode_errors=0, sensors=1)),
+        ("kinematics", KinematicsHealth(site=site, instance="0", t_ns=t, segments_in=7200,
+            angles_out=3600, stale_skipped=0, decode_errors=0)),
+        ("recorder", RecorderHealth(site=site, instance="0", t_ns=t, received=20000, unrouted=0,
+            decode_errors=0, open_sessions=1, closed_files=0, write_errors=0, queue=0)),
+    ):
+        s.put(keys.health(site, name, "0"), h.to_bytes())
+while not go.is_set():
+    health()
+    go.wait(0.25)
+n = int(hz * seconds)
+sent = {"joint": 0, "raw": 0, "unit": 0, "analytics": 0}
+t0 = time.monotonic()
+for i in range(n):
+    arr = JOINT.empty(1)
+    arr["t_ns"] = 1_600_000_000_000_000_000 + i * int(1e9 / hz)
+    arr["angles"][:] = np.nan
+    arr["angles"][0, 0] = np.radians(90.0 * (i % int(hz)) / hz)
+    s.put(keys.data(site, "joint", "0"), bundle([(JOINT, "bed-1", "right_elbow", arr)]),
+          congestion_control=BLOCK)
+    s.put(keys.data(site, "raw", "0"), b"R" * 400, congestion_control=BLOCK)
+    sent["joint"] += 1
+    sent["raw"] += 1
+    if i % int(hz) == 0:
+        a = Analytics(site=site, bed="bed-1", t_ns=int(arr["t_ns"][0]), joint="right_elbow",
+                      motions=[MotionAnalytics(column="right_elbow_flexion_deg", min_deg=0.0,
+                               max_deg=90.0, peak_velocity_deg_s=90.0,
+                               counts={"flexion_90": i // int(hz)})])
+        s.put(keys.bed_analytics(site, "bed-1"), a.to_bytes(), congestion_control=BLOCK)
+        s.put(keys.unit_status(site, "u1"), b"{}", congestion_control=BLOCK)
+        sent["analytics"] += 1
+        sent["unit"] += 1
+        health()
+    time.sleep(max(0.0, t0 + (i + 1) / hz - time.monotonic()))
+print(json.dumps(sent), flush=True)
+while not done.is_set():  # still a healthy site for `kinestream status`
+    health()
+    done.wait(0.5)
+s.close()
+"""
+
+CLOUD_LISTEN = """
+import collections, json, sys
+from runtime.transport import ZenohSettings, open_session
+s = open_session(ZenohSettings(mode="client", connect=["tcp/127.0.0.1:7447"], listen=[]))
+got = collections.Counter()
+seen = set()
+def on(x):
+    k = str(x.key_expr)
+    site, scope = k.split("/")[1:3]
+    if scope == "health":
+        if site not in seen:
+            seen.add(site)
+            print("seen", site, flush=True)
+        return
+    got.update([k.rsplit("/", 1)[0] if scope == "unit" else k])
+subs = [s.declare_subscriber(k, on) for k in (
+    "kinestream/*/data/joint/*", "kinestream/*/data/raw/*", "kinestream/*/unit/**",
+    "kinestream/*/bed/*/analytics", "kinestream/*/health/**")]
+print("ready", flush=True)
+sys.stdin.readline()
+print(json.dumps(dict(got)), flush=True)
+s.close()
+"""
+
+
+def test_the_cloud_sees_every_site_live_and_raw_data_stays_in_the_clinic(hosts, tmp_path):
+    """Both clinics' routers are the example one (mutual TLS, the per-role ACL) with the live
+    mirror's downsampling on their WAN interface; clinic-b's also has the setting that sends
+    raw data. From the cloud's host: `kinestream view --all-sites` shows both sites' beds
+    (the same bed id at each), `kinestream status --all-sites` every site's services, each
+    clinic's archive sender and the cloud's receiver; a cloud subscriber to everything gets
+    each site's joint angles at 5 Hz and every analytics message, clinic-b's raw data whole,
+    and not one raw sample or unit status of clinic-a."""
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is needed to make the test certificates")
+    from tests.integration.test_access_control import EXAMPLES, client_file
+
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    archive = tmp_path / "archive"
+    connect, cfgs, pkis, files = [], {}, {}, []
+    for i, site in enumerate(SITES, 1):
+        pki = pkis[site] = tmp_path / f"pki-{site}"
+        done = subprocess.run(
+            ["sh", str(EXAMPLES / "make-certs.sh"), str(pki), site, "localhost", f"10.237.{i}.2"],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        cfgs[site] = _clinic_router_config(
+            tmp_path, pki, site, wan_dev=f"{hosts['tag']}s{i}", raw=site == "clinic-b"
+        )
+        c = pki / "cloud"
+        connect.append(
+            f"tls/10.237.{i}.2:7447#root_ca_certificate_file={c}/ca.pem;"
+            f"connect_certificate_file={c}/client.pem;connect_private_key_file={c}/client-key.pem;"
+            "enable_mtls=true"
+        )
+        files.append(write_session(tmp_path / site, site=site, bed="bed-1", patient=f"p-{i}",
+                                   start_ns=T0 + i * 10**12, seconds=10, seed=i))  # fmt: skip
+    cloud_cfg = tmp_path / "cloud-router.json5"
+    cloud_cfg.write_text(json.dumps({
+        "mode": "router",
+        "listen": {"endpoints": ["tcp/127.0.0.1:7447"]},
+        "connect": {"endpoints": connect},
+        "transport": {"shared_memory": {"enabled": False}},
+    }))  # fmt: skip
+    zen = ["--mode", "client", "--connect", "tcp/127.0.0.1:7447"]
+    rrd = tmp_path / "cloud.rrd"
+    procs: list[Proc] = []
+    listener = None
+    clinics: list[subprocess.Popen] = []
+
+    def in_cloud(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            ["ip", "netns", "exec", hosts["cloud"], sys.executable, "-m", "services.cli", *args],
+            cwd=ROOT, capture_output=True, text=True, timeout=90,
+        )  # fmt: skip
+
+    try:
+        for site in SITES:
+            procs.append(Proc(hosts[site], logs / f"{site}-router.log",
+                              ["router", "--zenoh-config", str(cfgs[site])]))  # fmt: skip
+        procs.append(Proc(hosts["cloud"], logs / "cloud-router.log",
+                          ["router", "--zenoh-config", str(cloud_cfg)]))  # fmt: skip
+        for p in procs:
+            assert wait_for(lambda p=p: "listening on" in p.log(), timeout=30), p.log()
+        for site in SITES:
+            procs.append(Proc(hosts[site], logs / f"{site}-archive.log", [
+                "archive", "--site", site, "--data-dir", str(tmp_path / site), "--mode", "client",
+                "--connect", "tls/localhost:7447",
+                "--zenoh-config", str(client_file(tmp_path, pkis[site], "archive")),
+                "--scan-every", "0.5",
+            ]))  # fmt: skip
+        procs.append(Proc(hosts["cloud"], logs / "cloud.log", [
+            "cloud", "--archive", str(archive), *zen, "--poll-every", "0.5",
+            "--site", "clinic-a", "--site", "clinic-b",
+        ]))  # fmt: skip
+        viewer = Proc(hosts["cloud"], logs / "view.log",
+                      ["view", "--all-sites", "--save", str(rrd), *zen])  # fmt: skip
+        procs.append(viewer)
+        listener = subprocess.Popen(
+            ["ip", "netns", "exec", hosts["cloud"], sys.executable, "-c", CLOUD_LISTEN],
+            cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        assert listener.stdout.readline().strip() == "ready"
+        assert wait_for(lambda: "viewer subscribed" in viewer.log(), timeout=60), viewer.log()
+        for site in SITES:
+            clinics.append(subprocess.Popen(
+                ["ip", "netns", "exec", hosts[site], sys.executable, "-c", CLINIC, site,
+                 str(client_file(tmp_path, pkis[site], "host")), "50", "4"],
+                cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+            ))  # fmt: skip
+        # Each clinic's health has crossed its WAN link: the cloud's subscriptions are in place.
+        seen = {listener.stdout.readline().split()[-1] for _ in (*SITES, "cloud")}
+        assert set(SITES) <= seen, seen
+        for c in clinics:
+            c.stdin.write("go\n")
+            c.stdin.flush()
+        sent = {
+            site: json.loads(c.stdout.readline()) for site, c in zip(SITES, clinics, strict=True)
+        }
+
+        # Every site at once from the cloud: the clinics' services, their archive senders
+        # (each file confirmed) and the cloud's own receiver.
+        def status() -> subprocess.CompletedProcess:
+            return in_cloud("status", "--all-sites", *zen)
+
+        def all_well() -> bool:
+            out = status()
+            return (
+                out.returncode == 0
+                and out.stdout.count("0 files waiting") == 2
+                and (out.stdout.count("1 confirmed") == 2)
+            )
+
+        assert wait_for(all_well, timeout=90, interval=0.5), status().stdout + procs[-3].log()
+        shown = status().stdout
+        out, _ = listener.communicate("done\n", timeout=60)
+        got = json.loads(out.strip().splitlines()[-1])
+        viewer.proc.send_signal(signal.SIGINT)
+        viewer.proc.wait(timeout=60)
+    finally:
+        for c in [*clinics, listener]:
+            if c is not None and c.poll() is None:
+                c.kill()
+        for p in reversed(procs):
+            if p.proc.poll() is None:
+                p.proc.send_signal(signal.SIGINT)
+        for p in reversed(procs):
+            try:
+                p.proc.wait(timeout=40)
+            except subprocess.TimeoutExpired:
+                p.proc.kill()
+
+    for site in SITES:
+        assert sent[site] == {"joint": 200, "raw": 200, "unit": 4, "analytics": 4}
+        mirrored = got.get(f"kinestream/{site}/data/joint/0", 0)
+        assert 10 <= mirrored <= 5 * 4 + 3, (site, mirrored)  # 5 Hz on the WAN, not 50 Hz
+        assert got.get(f"kinestream/{site}/bed/bed-1/analytics", 0) == 4
+    # Raw unit data: none of clinic-a's crossed; clinic-b's router was told to send it.
+    assert got.get("kinestream/clinic-a/data/raw/0", 0) == 0, got
+    assert got.get("kinestream/clinic-a/unit/u1", 0) == 0, got
+    assert got.get("kinestream/clinic-b/data/raw/0", 0) == 200, got
+    assert got.get("kinestream/clinic-b/unit/u1", 0) == 4, got
+    # `kinestream status --all-sites` on the cloud
+    for site in (*SITES, "cloud"):
+        assert f"site {site}:" in shown, shown
+    assert shown.count("archive     0    0 files waiting for the cloud (0.0 MB), 1 confirmed") == 2
+    assert "cloud       cloud 2 archived" in shown, shown
+    assert shown.strip().endswith("ok"), shown
+    # `kinestream view --all-sites` on the cloud: both sites' bed-1, their angles and ROM
+    assert "beds: clinic-a/bed-1, clinic-b/bed-1" in viewer.log() or (
+        "beds: clinic-b/bed-1, clinic-a/bed-1" in viewer.log()
+    ), viewer.log()
+    from tests.unit.test_viewer import rrd_stats
+
+    ents = rrd_stats(rrd)
+    for site in SITES:
+        assert ents.get(f"/clinic/{site}/bed-1/angles/right_elbow_flexion_deg", 0) >= 1, ents
+        assert ents.get(f"/clinic/{site}/bed-1/analytics", 0) >= 1, ents
