@@ -10,8 +10,9 @@ structured array, little-endian, packed (no padding), behind an 8-byte header:
     4       4     N, sample count, uint32 little-endian
     8       N*itemsize  the structured array's bytes
 
-Per-sample pydantic objects cost 1.5-2 µs each way; a batch costs one header check plus a
-zero-copy `np.frombuffer`, so the pipeline carries batches and only control messages are JSON.
+A per-sample pydantic object costs far more each way than a batch, which is one header check
+plus a zero-copy `np.frombuffer` (docs/encoding.md), so the pipeline carries batches and only
+control messages are JSON.
 Units are SI: m/s², rad/s, µT, radians, nanoseconds. Quaternions are `w, x, y, z`.
 """
 
@@ -202,8 +203,8 @@ def prefix(kind: BatchKind) -> bytes:
 
 def peek(payload: bytes | bytearray | memoryview) -> tuple[BatchKind, int]:
     """The kind and sample count of a batch payload, checked as `decode` checks it, without
-    building the array (~0.3 µs instead of ~2 µs: for receivers that join many payloads'
-    records, `payload[HEADER_SIZE:]`, into one array first). Raises BatchDecodeError."""
+    building the array (for receivers that join many payloads' records,
+    `payload[HEADER_SIZE:]`, into one array first). Raises BatchDecodeError."""
     if len(payload) < HEADER_SIZE:
         raise BatchDecodeError(f"batch too short: {len(payload)} bytes")
     magic, version, code, n = _HEADER.unpack_from(payload)
@@ -221,8 +222,8 @@ def peek(payload: bytes | bytearray | memoryview) -> tuple[BatchKind, int]:
 
 def encode_split(kind: BatchKind, samples: np.ndarray, ends: list[int]) -> list[bytes]:
     """`encode` of samples[0:ends[0]], samples[ends[0]:ends[1]], ... (ascending `ends`, the last
-    = len(samples)): one copy of the array, then only bytes per payload (~0.2 µs instead of
-    ~0.5 µs), for a sender that builds many streams' batches in one array."""
+    = len(samples)): one copy of the array, then only bytes per payload, for a sender that
+    builds many streams' batches in one array."""
     if samples.dtype != kind.dtype:
         samples = samples.astype(kind.dtype)
     raw = samples.tobytes()

@@ -129,10 +129,3 @@ def load_clinic_config(path: str | Path) -> ClinicConfig:
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{p}: not valid TOML: {err}") from None
     return parse_clinic_config(data, source=str(p))
-
-
-def config_section(path: str | Path | None, section: str) -> dict[str, Any]:
-    """The `[section]` table of a clinic file (empty without a file); for service settings."""
-    if path is None:
-        return {}
-    return dict(getattr(load_clinic_config(path), section))

@@ -203,11 +203,6 @@ def health(site: str, service: str, instance: str) -> str:
     return f"{_site(site)}/health/{service}/{check_id(instance, what='instance')}"
 
 
-def health_of(site: str, service: str) -> str:
-    """Every instance's health of one service, e.g. all ingest processes of a site."""
-    return f"{_site(site)}/health/{check_id(service, what='service')}/*"
-
-
 def health_any(site: str) -> str:
     return f"{_site(site)}/health/**"
 

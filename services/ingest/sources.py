@@ -38,5 +38,5 @@ def allowed_units(
     if allow == "assigned":
         if clinic is None:
             raise ConfigError('allow_units = "assigned" needs the clinic file (--config)')
-        return frozenset(s.unit for bed in clinic.beds for s in bed.sensors)
+        return frozenset(unit for unit, _ in clinic.sensor_map())
     return frozenset(allow)

@@ -17,11 +17,10 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from schemas.batches import JOINT
 from schemas.joints import JOINTS, Joint
-from schemas.quat import qconj, qmirror, qmul, to_rotation, wxyz
+from schemas.quat import qconj, qmirror, qmul, to_rotation
 
 MAX_MOTIONS = JOINT.dtype["angles"].shape[0]  # 3: JOINT batches are NaN-padded to this
 
@@ -85,19 +84,6 @@ def joint_angles(
     j = JOINTS[joint] if isinstance(joint, str) else joint
     q = joint_frame_quat(side, relative_quat(q_prox, q_dist), correction=correction)
     return motions_from_euler(j, euler(j, q))
-
-
-def relative_from_motions(joint: Joint | str, side: str, angles: dict[str, float]) -> np.ndarray:
-    """Inverse for tests and tools: R_rel (4,) wxyz giving the named motions (rad), others 0.
-
-    `angles` maps motion name (e.g. "flexion", "pronation") to radians.
-    """
-    j = JOINTS[joint] if isinstance(joint, str) else joint
-    e = np.zeros(3)
-    for m in j.motions:
-        e[m.index] = m.sign * angles.get(m.name, 0.0)
-    q = wxyz(Rotation.from_euler(j.sequence, e).as_quat())
-    return qmirror(q) if side == "left" else q
 
 
 def joint_batch(t_ns: np.ndarray, angles: np.ndarray) -> np.ndarray:

@@ -71,7 +71,6 @@ ROS2_MSGDEFS: dict[str, str] = {
     IMU: IMU_MSGDEF,
     MAGNETIC_FIELD: MAGNETIC_FIELD_MSGDEF,
 }
-FRAME_TRANSFORM = "foxglove.FrameTransform"
 
 
 class _CdrLayout:
@@ -358,22 +357,6 @@ def split_packed(flat: np.ndarray, sizes: np.ndarray) -> list[bytes]:
     buf = flat.tobytes()
     ends = np.cumsum(sizes).tolist()
     return [buf[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
-
-
-def frame_transforms(
-    *,
-    t_ns: np.ndarray,
-    quat_wxyz: np.ndarray,
-    translation_m: np.ndarray,
-    parent: str,
-    child: str,
-) -> list[bytes]:
-    """`frame_transforms_packed` as one byte string per sample."""
-    return split_packed(
-        *frame_transforms_packed(
-            t_ns=t_ns, quat_wxyz=quat_wxyz, translation_m=translation_m, parent=parent, child=child
-        )
-    )
 
 
 # --- nominal body layout for the 3D view ----------------------------------------------------------

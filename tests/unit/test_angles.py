@@ -7,16 +7,25 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from schemas.batches import JOINT, decode, encode
-from schemas.joints import JOINTS, SIDES
-from schemas.quat import from_rotation, to_rotation
-from services.kinematics.angles import (
-    joint_angles,
-    joint_batch,
-    relative_from_motions,
-    relative_quat,
-)
+from schemas.joints import JOINTS, SIDES, Joint
+from schemas.quat import from_rotation, qmirror, to_rotation, wxyz
+from services.kinematics.angles import joint_angles, joint_batch, relative_quat
 
 X, Y, Z = np.eye(3)
+
+
+def relative_from_motions(joint: Joint | str, side: str, angles: dict[str, float]) -> np.ndarray:
+    """The inverse of `joint_angles`: R_rel (4,) wxyz giving the named motions (rad), others 0.
+
+    `angles` maps motion name (e.g. "flexion", "pronation") to radians.
+    """
+    j = JOINTS[joint] if isinstance(joint, str) else joint
+    e = np.zeros(3)
+    for m in j.motions:
+        e[m.index] = m.sign * angles.get(m.name, 0.0)
+    q = wxyz(Rotation.from_euler(j.sequence, e).as_quat())
+    return qmirror(q) if side == "left" else q
+
 
 # Physical description of each motion, segment frames X anterior, Y up (proximal), Z right:
 # (joint, motion) -> (axis of the distal segment's rotation in the proximal frame, sign for the

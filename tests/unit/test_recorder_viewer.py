@@ -123,7 +123,10 @@ def test_frame_transform_protobuf_round_trip():
     t = _times(5)
     q = from_rotation(Rotation.random(5, random_state=3))
     tr = RNG.normal(size=(5, 3))
-    out = vc.frame_transforms(t_ns=t, quat_wxyz=q, translation_m=tr, parent="world", child="seg")
+    packed = vc.frame_transforms_packed(
+        t_ns=t, quat_wxyz=q, translation_m=tr, parent="world", child="seg"
+    )
+    out = vc.split_packed(*packed)
     assert len(out) == 5
     for i, data in enumerate(out):
         m = FrameTransform.FromString(data)
