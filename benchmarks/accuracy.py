@@ -141,7 +141,7 @@ def through_fusion(s: SimSession, *, batch: int = 6, seed: int = 0) -> Result:
     alongside for `live`, `live_accepted`, `live_accepted_s` and `live_counts`.
     """
     from schemas.config import parse_clinic_config
-    from services.fusion.engine import CalibrationOut, FusionEngine, SegmentOut
+    from services.fusion.engine import CalibrationOut, FusionEngine, SegmentOut, expand
     from services.fusion.settings import FusionSettings
 
     unit = "imocap-sim00"
@@ -172,7 +172,7 @@ def through_fusion(s: SimSession, *, batch: int = 6, seed: int = 0) -> Result:
             w.add(IMU, unit, str(i), feeds[i][k])
         fusion.handle_bundle(w.finish(), now_ns=now)
         fusion.tick(now)
-        for out in fusion.drain():
+        for out in expand(fusion.drain_batches()):
             if isinstance(out, CalibrationOut) and out.msg.ok and cal_end is None:
                 live.on_calibration(out.msg)
                 cal_end = out.msg.t_ns  # from when segments are calibrated

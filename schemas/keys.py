@@ -188,9 +188,21 @@ def any_site(key_of, sites: str = "*") -> str:
 
 # --- control and health ------------------------------------------------------------------------
 def assignment(site: str) -> str:
-    """Queryable on fusion: GET returns the current `ClinicConfig`; a query with a `ClinicConfig`
-    payload replaces the sensor assignment at run time."""
+    """Queryable on fusion, read-only: GET returns an `AssignmentReply` with the current
+    `ClinicConfig` (a query payload changes nothing: the ACL cannot see payloads)."""
     return f"{_site(site)}/control/assignment"
+
+
+def assignment_set(site: str) -> str:
+    """Queryable on fusion: a `ClinicConfig` payload replaces the sensor assignment at run time
+    (reply `AssignmentReply`); its own key so that the ACL can give it to operators only."""
+    return f"{assignment(site)}/set"
+
+
+def assignment_current(site: str) -> str:
+    """Put by every fusion worker at start and after each change: `AssignmentReply` (ok, the
+    `ClinicConfig` in force), for services that follow the assignment."""
+    return f"{assignment(site)}/current"
 
 
 def session_command(site: str, bed: str) -> str:
@@ -240,6 +252,8 @@ def parse(key: str) -> dict[str, str]:
         out["service"], out["instance"] = rest
     elif parts[2] == "control" and rest:
         out["leaf"] = rest[0]
+        if len(rest) >= 2:
+            out["name"] = rest[1]  # control/assignment/set, .../current
     else:
         raise ValueError(f"not a kinestream key: {key!r}")
     return out

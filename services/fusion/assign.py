@@ -1,9 +1,10 @@
 """`kinestream assign [--set clinic.toml]`: show or replace the sensor assignment at run time.
 
-A Zenoh query on `keys.assignment(site)` reaching every fusion worker of the site: without a
-payload each answers with its current configuration; with a `ClinicConfig` payload each applies
-it (no restart) and answers with an `AssignmentReply`. Exit code 0 if at least one worker
-answered and all accepted.
+A Zenoh query reaching every fusion worker of the site: on `keys.assignment(site)` (read-only)
+each answers with its current configuration; `--set` asks `keys.assignment_set(site)` with a
+`ClinicConfig` payload, which each applies (no restart), answering with an `AssignmentReply`
+(only the operator role may ask that key: docs/zenoh/router-acl.example.json5). Exit code 0 if
+at least one worker answered and all accepted.
 """
 
 from __future__ import annotations
@@ -52,8 +53,10 @@ def run(args: argparse.Namespace) -> int:
         new = load_clinic_config(args.set_path)
         site = args.site or new.site
         payload = new.model_dump_json().encode()
+        key = keys.assignment_set(site)
     else:
         site = load_settings(FusionSettings, config=args.config, site=args.site).site
+        key = keys.assignment(site)
     replies: list[AssignmentReply] = []
     deadline = time.monotonic() + args.timeout
     with open_session(zenoh_settings(args)) as session:
@@ -62,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
         time.sleep(min(0.5, args.timeout / 4))
         while not replies and time.monotonic() < deadline:
             for reply in session.get(
-                keys.assignment(site),
+                key,
                 payload=payload,
                 target=zenoh.QueryTarget.ALL,
                 consolidation=zenoh.ConsolidationMode.NONE,

@@ -10,10 +10,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from runtime.settings import worker_of
 from schemas.config import Bed, ClinicConfig, SensorAssignment
-from services.fusion.segments import mount_quat
+from schemas.quat import from_rotation
+
+
+def mount_quat(mount_deg: tuple[float, float, float] | np.ndarray) -> np.ndarray:
+    """R_AS from the configuration's `mount_deg` (intrinsic X-Y'-Z'', degrees) -> (4,) wxyz."""
+    return from_rotation(Rotation.from_euler("XYZ", np.asarray(mount_deg), degrees=True))
 
 
 @dataclass(frozen=True)

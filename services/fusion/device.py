@@ -1,4 +1,5 @@
-"""Kinds Q and E: the unit's on-board orientation, converted to the same arrays as VQF's output.
+"""Kinds Q and E: the unit's on-board orientation, converted to the same arrays as VQF's output
+(`DeviceConverter`, the device counterpart of `imu_filter.ImuFilter`).
 
 Both describe the rotation sensor -> ENU. Q is `w, x, y, z`; E is yaw, pitch, roll in radians
 (ingest converts the wire's degrees), intrinsic z-y'-x'': `R = Rz(yaw) Ry'(pitch) Rx''(roll)`,
@@ -10,7 +11,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from schemas.batches import DEVICE_QUAT, FLAG_DEVICE, FLAG_RESYNC, BatchKind
 from schemas.quat import from_rotation, to_rotation
+from services.fusion.imu_filter import Orientations
 
 GRAVITY = 9.80665  # m/s², for the pseudo accelerometer of device data
 
@@ -69,3 +72,34 @@ def pseudo_imu(
         rel = to_rotation(q_prev).inv() * r
         gyr = rel.as_rotvec() / np.maximum(dt, 1e-6)[:, None]
     return acc.reshape(n, 3), gyr, mag.reshape(n, 3)
+
+
+class DeviceConverter:
+    """Kinds Q/E of one sensor: the unit's orientation as `Orientations` (FLAG_DEVICE)."""
+
+    def __init__(self, kind: BatchKind) -> None:
+        self.kind = kind
+        self.resets = 0
+        self._prev: np.ndarray | None = None
+        self._flag_next = FLAG_RESYNC
+
+    def reset(self) -> None:
+        self._prev = None
+        self._flag_next = FLAG_RESYNC
+        self.resets += 1
+
+    def feed(self, samples: np.ndarray) -> Orientations | None:
+        if len(samples) == 0:
+            return None
+        if self.kind is DEVICE_QUAT:
+            q = normalize_quat(samples["quat"])
+        else:
+            q = euler_to_quat(samples["euler"])
+        t = samples["t_us"].astype(np.int64)
+        acc, gyr, mag = pseudo_imu(q, t, prev_quat=self._prev)
+        flags = np.full(len(q), FLAG_DEVICE, dtype=np.uint8)
+        resync_at = 0 if self._flag_next else -1
+        flags[0] |= self._flag_next
+        self._flag_next = 0
+        self._prev = q[-1]
+        return Orientations(t, q, np.zeros((len(q), 3)), flags, acc, gyr, mag, resync_at)

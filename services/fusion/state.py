@@ -19,10 +19,15 @@ import json
 import logging
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from schemas.config import ClinicConfig, parse_clinic_config
+from schemas.config import ClinicConfig, load_clinic_config, parse_clinic_config
 from schemas.errors import KinestreamError, MessageDecodeError
 from schemas.messages import Calibration, from_bytes
+
+if TYPE_CHECKING:
+    from services.fusion.engine import FusionEngine
+    from services.fusion.settings import FusionSettings
 
 log = logging.getLogger("kinestream.fusion")
 
@@ -111,3 +116,76 @@ def load_assignment(
     if config.site != site:
         return None
     return config
+
+
+def initial_config(settings: FusionSettings, *, digest: str | None = None) -> ClinicConfig:
+    """The clinic file, or an empty assignment (set later with `kinestream assign --set`);
+    a run-time assignment saved in `state_dir` replaces either while the file is unchanged
+    (`digest`: `file_digest` of the clinic file, computed once by the caller)."""
+    if settings.state_dir is not None:
+        base = digest if digest is not None else file_digest(settings.config)
+        saved = load_assignment(
+            settings.state_dir, site=settings.site, instance=settings.instance, base=base
+        )
+        if saved is not None:
+            log.info("assignment restored from %s (set at run time)", settings.state_dir)
+            return saved
+    if settings.config is not None:
+        return load_clinic_config(settings.config)
+    return ClinicConfig(site=settings.site)
+
+
+class Store:
+    """One worker's state directory (`settings.state_dir`; None: nothing is kept): what its
+    engine restores at start and saves while it runs. Write errors are logged, never raised."""
+
+    def __init__(self, settings: FusionSettings) -> None:
+        self.dir, self.site, self.settings = settings.state_dir, settings.site, settings
+        self.digest = file_digest(settings.config)  # before anything reads the file
+        self._cal_bytes: dict[str, tuple[Calibration, bytes]] = {}  # bed -> (calibration, JSON)
+
+    def config(self) -> ClinicConfig:
+        return initial_config(self.settings, digest=self.digest)
+
+    def save_assignment(self, config: ClinicConfig) -> None:
+        if self.dir is None:
+            return
+        try:
+            save_assignment(
+                self.dir, site=self.site, instance=self.settings.instance, config=config,
+                base=self.digest,
+            )  # fmt: skip
+        except OSError as err:
+            log.warning(
+                "cannot save the assignment in %s (a restart reverts it): %s", self.dir, err
+            )
+
+    def restore(self, engine: FusionEngine, *, now_ns: int) -> None:
+        """Saved calibrations of the engine's beds whose session goes on."""
+        if self.dir is None:
+            return
+        for bed in list(engine.beds):
+            saved = load(
+                self.dir, site=self.site, bed=bed, now_ns=now_ns,
+                max_pause_s=self.settings.session_idle_s,
+            )  # fmt: skip
+            if saved is not None and engine.restore(saved[0], last_data_ns=saved[1]):
+                log.info("bed %s: calibration restored from %s", bed, self.dir)
+
+    def save(self, engine: FusionEngine) -> None:
+        """Every calibrated bed's calibration and the time of its latest data."""
+        if self.dir is None:
+            return
+        for bed_id, bed in engine.beds.items():
+            cal = bed.calibration
+            if cal is not None and cal.ok and bed.last_data_ns:
+                text = self._cal_bytes.get(bed_id)
+                if text is None or text[0] is not cal:  # serialised once per calibration
+                    text = self._cal_bytes[bed_id] = (cal, cal.to_bytes())
+                try:
+                    save(
+                        self.dir, site=self.site, bed=bed_id, calibration=text[1],
+                        last_data_ns=bed.last_data_ns,
+                    )  # fmt: skip
+                except OSError as err:
+                    log.warning("cannot save calibration state in %s: %s", self.dir, err)

@@ -15,6 +15,7 @@ import pytest
 
 from schemas import bundles, keys
 from schemas.batches import FLAG_CALIBRATED, IMU, ORIENTATION, SEGMENT
+from schemas.config import parse_clinic_config
 from schemas.messages import (
     AssignmentReply,
     Calibration,
@@ -44,6 +45,7 @@ class Collector:
         self.calibrations: list[Calibration] = []
         self.events: list[SessionEvent] = []
         self.health: dict[str, FusionHealth] = {}
+        self.assignments: list[AssignmentReply] = []  # published on control/assignment/current
         self.ingest_health = 0
         self.sub = session.declare_subscriber(keys.site_all(SITE), self._on)
 
@@ -69,11 +71,18 @@ class Collector:
                 self.health[parts["instance"]] = from_bytes(FusionHealth, payload)
             elif parts["scope"] == "health" and parts["service"] == "ingest":
                 self.ingest_health += 1
+            elif key == keys.assignment_current(SITE):
+                self.assignments.append(from_bytes(AssignmentReply, payload))
 
     def segment(self, bed: str, seg: str) -> np.ndarray:
         with self.lock:
             parts = list(self.segments.get((bed, seg), []))
         return np.concatenate(parts) if parts else SEGMENT.empty(0)
+
+    def assigned_beds(self) -> list[list[str]]:
+        """The bed ids of every assignment fusion published, in order."""
+        with self.lock:
+            return [[b.id for b in a.config.beds] for a in self.assignments]
 
     def ok_calibrations(self) -> list[Calibration]:
         with self.lock:
@@ -192,6 +201,8 @@ def test_assignment_changes_at_run_time(anchor, zsession, tmp_path, procs) -> No
     env = service_env(anchor, KINESTREAM_FUSION_STATE_DIR=str(tmp_path / "state"))
     procs.append(kinestream(["fusion", "-c", str(cfg), "--no-auto-calibrate"], env=env))
     assert wait_for(lambda: "0" in col.health, timeout=30)
+    # Published at start: the assignment in force, for services that follow it.
+    assert wait_for(lambda: ["bed-1", "bed-2"] in col.assigned_beds(), timeout=10)
     time.sleep(0.5)
     get = kinestream(["assign", "-c", str(cfg)], env=env)
     out, _ = get.communicate(timeout=20)
@@ -204,12 +215,21 @@ def test_assignment_changes_at_run_time(anchor, zsession, tmp_path, procs) -> No
     out, _ = put.communicate(timeout=20)
     assert put.returncode == 0 and "bed-3" in out and "bed-2" not in out, out
     assert wait_for(lambda: any(e.kind == "assignment" for e in col.events), timeout=5)
+    # The change is published: a subscriber learns it without asking.
+    assert wait_for(lambda: col.assigned_beds()[-1:] == [["bed-1", "bed-3"]], timeout=5)
     # A bad replacement is refused with the field named, and changes nothing.
     bad = {"site": SITE, "beds": [{"id": "bed-x", "patient": "Jane Doe"}]}
-    replies = list(zsession.get(keys.assignment(SITE), payload=json.dumps(bad), timeout=5))
+    replies = list(zsession.get(keys.assignment_set(SITE), payload=json.dumps(bad), timeout=5))
     r = from_bytes(AssignmentReply, replies[0].ok.payload.to_bytes())
     assert not r.ok and "beds[0].patient" in r.reason
     assert [b.id for b in r.config.beds] == ["bed-1", "bed-3"]
+    # The read key is read-only: a good configuration sent there changes nothing either.
+    other = parse_clinic_config({"site": SITE, "beds": [{"id": "bed-4", "patient": "p-004"}]})
+    replies = list(zsession.get(keys.assignment(SITE), payload=other.model_dump_json(), timeout=5))
+    r = from_bytes(AssignmentReply, replies[0].ok.payload.to_bytes())
+    assert not r.ok and "read-only" in r.reason and keys.assignment_set(SITE) in r.reason
+    assert [b.id for b in r.config.beds] == ["bed-1", "bed-3"]
+    assert col.assigned_beds()[-1] == ["bed-1", "bed-3"]
     sims = {
         "imocap-sim01": simulate_session(seed=8, duration_s=3.0),
         "nobody": simulate_session(seed=9, duration_s=3.0),
@@ -231,8 +251,11 @@ def test_assignment_changes_at_run_time(anchor, zsession, tmp_path, procs) -> No
     time.sleep(0.3)  # its last health report, in flight
     with col.lock:
         col.health.pop("0", None)
+    with col.lock:
+        col.assignments.clear()
     procs.append(kinestream(["fusion", "-c", str(cfg), "--no-auto-calibrate"], env=env))
     assert wait_for(lambda: "0" in col.health, timeout=30)
+    assert wait_for(lambda: col.assigned_beds() == [["bed-1", "bed-3"]], timeout=10)
     time.sleep(0.5)
     get = kinestream(["assign", "-c", str(cfg)], env=env)
     out, _ = get.communicate(timeout=20)

@@ -8,6 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from schemas.batches import IMU
 from schemas.quat import from_rotation, to_rotation
+from services.fusion.assignment import mount_quat
 from services.fusion.calibration import (
     SensorWindow,
     Thresholds,
@@ -19,7 +20,6 @@ from services.fusion.calibration import (
     triad_mount,
 )
 from services.fusion.filters import FilterBank
-from services.fusion.segments import mount_quat
 
 G_E = np.array([0.0, 0.0, 9.81])  # specific force at rest, ENU
 B_E = np.array([0.0, 25.0, -40.0])  # Earth field, ENU, µT

@@ -19,10 +19,11 @@ from services.fusion.engine import (
     FusionEngine,
     OrientationOut,
     SegmentOut,
+    expand,
 )
 from services.fusion.settings import FusionSettings
 from services.simulator.core import SimSession, simulate_session
-from tests.bundles_support import bundle
+from tests.bundles_support import bundle, one
 
 HOST0 = 1_700_000_000_000_000_000
 
@@ -65,11 +66,11 @@ class Feeder:
                     x["quat"] = sim.sensor_quat[s, sl]
                 x["t_us"], x["t_host_ns"] = sim.t_us[sl], self.host[sl]
                 x["seq"] = np.arange(sl.start, sl.stop)
-                self.eng.handle(self.unit, s, IMU if kind == "R" else DEVICE_QUAT, x,
-                                now_ns=int(self.host[sl.stop - 1]))  # fmt: skip
+                self.eng.handle_bundle(one(IMU if kind == "R" else DEVICE_QUAT, self.unit, s, x),
+                                       now_ns=int(self.host[sl.stop - 1]))  # fmt: skip
             self.k = sl.stop
             self.eng.tick(int(self.host[sl.stop - 1]) + 1_000_000)
-            self.out += self.eng.drain()
+            self.out += expand(self.eng.drain_batches())
 
     def now(self) -> int:
         return int(self.host[min(self.k, self.sim.n - 1)])
@@ -130,7 +131,7 @@ def test_calibrate_command_recent_still_window_moving_and_missing(sim) -> None:
     f.until(4.5)
     assert not f.of(CalibrationOut)  # auto is off
     eng.request_calibration("bed-1", CalibrateRequest(duration_s=2), now_ns=f.now(), token="A")
-    ok = [o for o in eng.drain() if isinstance(o, CalibrationOut)]
+    ok = [o for o in expand(eng.drain_batches()) if isinstance(o, CalibrationOut)]
     assert ok and ok[0].token == "A" and ok[0].msg.ok and ok[0].msg.trigger == "command"
     # During the flexions: captures the next second, then refuses with the reason.
     f.until(8.0)
@@ -149,7 +150,7 @@ def test_calibrate_command_recent_still_window_moving_and_missing(sim) -> None:
     assert "right_upper_arm" in missing[0].msg.reason
     # An unknown bed is answered at once.
     eng.request_calibration("bed-9", CalibrateRequest(), now_ns=f.now(), token="D")
-    assert "unknown bed" in eng.drain()[-1].msg.reason
+    assert "unknown bed" in expand(eng.drain_batches())[-1].msg.reason
 
 
 def test_unassigned_units_are_counted_and_dropped(sim) -> None:
@@ -191,10 +192,10 @@ def test_every_worker_hears_every_unit_and_only_worker_0_counts_unclaimed_ones(s
         for w, eng in enumerate(engines):
             eng.handle_bundle(payload, now_ns=int(host[k + 3]))
             eng.tick(int(host[k + 3]) + 1_000_000)
-            outs[w] += eng.drain()
+            outs[w] += expand(eng.drain_batches())
     for w, eng in enumerate(engines):  # later: what the reorder buffers still hold goes out
         eng.tick(int(host[600]) + 3_000_000_000)
-        outs[w] += eng.drain()
+        outs[w] += expand(eng.drain_batches())
     per_bed = {f"bed-{i}": sent[(f"u{i}", 0)] + sent[(f"u{i}", 1)] for i in range(1, 5)}
     h0, h1 = (eng.health(int(host[600])) for eng in engines)
     assert h0.unassigned == sent[("stray", 0)] + sent[("u1", 2)] == 2 * 600
@@ -221,7 +222,10 @@ def test_assignment_change_at_run_time(sim) -> None:
     new = parse_clinic_config({"site": "t", "beds": [bed(1, "u7"), bed(2, "u0", "left")]})
     changed = eng.set_config(new, now_ns=f.now())
     assert changed == {"bed-1", "bed-2"}
-    kinds = [(e.msg.bed, e.msg.kind) for e in [o for o in eng.drain() if isinstance(o, EventOut)]]
+    kinds = [
+        (e.msg.bed, e.msg.kind)
+        for e in [o for o in expand(eng.drain_batches()) if isinstance(o, EventOut)]
+    ]
     assert kinds == [("bed-1", "assignment"), ("bed-2", "assignment")]
     f.out.clear()
     f.until(6.5)
@@ -332,7 +336,7 @@ def test_a_flood_of_calibrate_requests_is_refused_past_a_few(sim) -> None:
     f.until(6.0)  # moving: each request captures the next second
     for k in range(50):
         eng.request_calibration("bed-1", CalibrateRequest(duration_s=1), now_ns=f.now(), token=k)
-    at_once = [o for o in eng.drain() if isinstance(o, CalibrationOut)]
+    at_once = [o for o in expand(eng.drain_batches()) if isinstance(o, CalibrationOut)]
     assert len(at_once) == 50 - MAX_PENDING_CALIBRATIONS
     assert all(not o.msg.ok and "running already" in o.msg.reason for o in at_once)
     assert len(eng.beds["bed-1"].pending) == MAX_PENDING_CALIBRATIONS

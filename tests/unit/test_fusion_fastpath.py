@@ -29,6 +29,7 @@ from schemas.batches import (
     encode,
 )
 from schemas.config import parse_clinic_config
+from schemas.quat import qconj, qmul
 from services.fusion.assignment import Assignment, Slot
 from services.fusion.clock import SessionClock
 from services.fusion.engine import (
@@ -37,9 +38,10 @@ from services.fusion.engine import (
     FusionEngine,
     OrientationOut,
     SegmentOut,
+    expand,
 )
-from services.fusion.filters import FilterBank, Orientations, cat_records
-from services.fusion.segments import segment_quat
+from services.fusion.filters import FilterBank, Orientations
+from services.fusion.reorder import cat_records
 from services.fusion.settings import FusionSettings
 from services.simulator.core import SimSession, simulate_session
 from tests.bundles_support import bundle, one
@@ -47,6 +49,15 @@ from tests.bundles_support import bundle, one
 HOST0 = 1_700_000_000_000_000_000
 PASS_NS = 20_000_000
 SITE = "t"
+
+
+def segment_quat(q_es: np.ndarray, q_as: np.ndarray) -> np.ndarray:
+    """R_EA = R_ES * R_AS⁻¹ for one mount, as the pre-optimisation engine had it (one matrix
+    product: the rows of the (4, 4) right-multiplication matrix of R_AS⁻¹); the engine
+    multiplies row by row. q_es (N, 4) sensor -> ENU, q_as (4,) sensor -> segment; w >= 0."""
+    q = np.asarray(q_es, dtype=np.float64) @ qmul(np.eye(4), qconj(q_as))
+    np.negative(q, out=q, where=q[:, :1] < 0)
+    return q
 
 
 class Reference:
@@ -412,7 +423,7 @@ def test_nan_and_infinity_are_dropped_as_if_never_sent() -> None:
                 eng.handle_bundle(one(kind, unit, s, x), now_ns=arrival)
                 k += 1
             eng.tick(end)
-            for o in eng.drain():
+            for o in expand(eng.drain_batches()):
                 if isinstance(o, OrientationOut):
                     got["orientation", o.unit, o.sensor].append(o.data)
                 elif isinstance(o, SegmentOut):

@@ -9,12 +9,9 @@ import vqf
 
 from schemas.batches import FLAG_RESYNC, IMU
 from schemas.quat import to_rotation
-from services.fusion.filters import (
-    FilterBank,
-    ImuFilter,
-    ReorderBuffer,
-    estimate_period,
-)
+from services.fusion.filters import FilterBank
+from services.fusion.imu_filter import ImuFilter, estimate_period
+from services.fusion.reorder import ReorderBuffer
 
 HOST0 = 1_700_000_000_000_000_000
 

@@ -11,7 +11,7 @@ import numpy as np
 
 from schemas.batches import DEVICE_QUAT, IMU
 from schemas.config import parse_clinic_config
-from services.fusion.engine import FusionEngine, OrientationOut, SegmentOut
+from services.fusion.engine import FusionEngine, OrientationOut, SegmentOut, expand
 from services.fusion.settings import FusionSettings
 from services.simulator.core import simulate_session
 from tests.bundles_support import bundle
@@ -59,7 +59,7 @@ def test_impossible_times_are_dropped_and_no_other_bed_loses_anything() -> None:
             if parts:
                 eng.handle_bundle(bundle(parts), now_ns=end - 1)
             eng.tick(end)  # raises nothing
-            for o in eng.drain():
+            for o in expand(eng.drain_batches()):
                 if isinstance(o, OrientationOut):
                     got["orientation", o.unit, o.sensor].append(o.data)
                 elif isinstance(o, SegmentOut):

@@ -7,8 +7,8 @@ import time
 from schemas.config import parse_clinic_config
 from schemas.messages import Calibration, SensorCalibration
 from services.fusion import state
+from services.fusion.assignment import mount_quat
 from services.fusion.engine import FusionEngine
-from services.fusion.segments import mount_quat
 from services.fusion.settings import FusionSettings
 
 CONFIG = {
@@ -82,7 +82,7 @@ def _toml(path, bed: str) -> None:
 def test_a_run_time_assignment_outlives_a_restart_while_the_clinic_file_is_unchanged(
     tmp_path,
 ) -> None:
-    from services.fusion.service import initial_config
+    from services.fusion.state import initial_config
 
     clinic, d = tmp_path / "clinic.toml", tmp_path / "state"
     _toml(clinic, "bed-1")

@@ -1,0 +1,327 @@
+"""Per sensor of kind R: the sample period from t_us, then VQF, with lost samples filled.
+
+The period is the median interval of the first samples, snapped to 30/60/120 Hz if within 5 %,
+else the measured mean interval. VQF is fed with `updateBatch` (far cheaper per sample than
+`update`). A hole of a few samples (up to `resync_gap_s`) is filled by linear interpolation so
+the filter always steps by its period (the filled steps are not published); a longer hole
+re-synchronises the filter (`resetState`, then the bias estimate is restored) instead of
+feeding one wrong, long step.
+
+`ImuFilter.feed` takes samples as an array; a pass block takes the common case (one period per
+sample, `regular`) straight to `update_rows` on row slices of its arrays. Both go through
+`update_rows`, so they give the same numbers bit for bit.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import vqf
+
+from schemas.batches import FLAG_MAG_DIST, FLAG_REST, FLAG_RESYNC
+from services.fusion.reorder import cat_records
+
+NOMINAL_RATES_HZ = (30.0, 60.0, 120.0)
+
+
+def estimate_period(
+    t_us: np.ndarray, *, snap_hz: tuple[float, ...] = NOMINAL_RATES_HZ, snap_tol: float = 0.05
+) -> float | None:
+    """Sample period in seconds from unit times (N,) µs, or None if they do not tell yet.
+
+    The median interval rejects lost samples; the mean of the intervals within 20 % of it is the
+    measured period (precise for rates such as BROAD's 285.714 Hz). Snapped to a nominal rate
+    within `snap_tol` (relative).
+    """
+    dt = np.diff(np.asarray(t_us, dtype=np.float64))
+    dt = dt[dt > 0]
+    if len(dt) < 4:
+        return None
+    med = float(np.median(dt))
+    good = dt[np.abs(dt - med) <= 0.2 * med]
+    if len(good) < 4:
+        return None
+    period = float(np.mean(good)) * 1e-6
+    for f in snap_hz:
+        if abs(1.0 / period - f) <= snap_tol * f:
+            return 1.0 / f
+    return period
+
+
+@dataclass
+class Orientations:
+    """Orientation output of one sensor for the samples released, in t_us order.
+
+    t_us (M,) µs; quat (M, 4) `w, x, y, z` sensor -> ENU; bias (M, 3) rad/s; flags (M,) FLAG_*;
+    acc, gyr, mag (M, 3): the raw (kind R) or pseudo (Q/E, see device.pseudo_imu) readings in
+    the sensor frame (m/s², rad/s, µT or unit), for the calibration window.
+    """
+
+    t_us: np.ndarray
+    quat: np.ndarray
+    bias: np.ndarray
+    flags: np.ndarray
+    acc: np.ndarray
+    gyr: np.ndarray
+    mag: np.ndarray
+    resync_at: int = -1  # index of the last FLAG_RESYNC sample, -1 if none
+
+    def __len__(self) -> int:
+        return len(self.t_us)
+
+
+class VqfOut(NamedTuple):
+    """VQF's output for M samples as bytes (a pass joins them as bytes: a thousand sensors'
+    output arrays alive until the end of a pass cost more in allocation than bytes)."""
+
+    quat: bytes  # (M, 4) float64, w x y z
+    bias: bytes  # (M, 3) float64, rad/s
+    rest: bytes  # (M,) bool, restDetected
+    mag_dist: bytes  # (M,) bool, magDistDetected (b"" in 6D)
+    flag0: int  # OR-ed into the first sample's flags (FLAG_RESYNC after a start, else 0)
+
+
+def _contig(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+class ImuFilter:
+    """One VQF state for one sensor (kind R).
+
+    mode9d: use the magnetometer (9D) or not (6D); resync_gap_us: longer holes resync, µs;
+    vqf_params: VQF parameter overrides (None: VQF's defaults).
+    """
+
+    __slots__ = (
+        "_f", "_flag_next", "_last_i", "_last_rec", "_last_t", "_period_us", "_startup", "filled",
+        "mode9d", "period_s", "resets", "resync_gap_us", "resyncs", "too_close", "vqf_params",
+    )  # fmt: skip
+
+    def __init__(
+        self, *, mode9d: bool = True, resync_gap_us: int = 500_000, vqf_params: dict | None = None
+    ) -> None:
+        self.mode9d = mode9d
+        self.resync_gap_us = int(resync_gap_us)
+        self.vqf_params = dict(vqf_params or {})
+        self.period_s: float | None = None
+        self.resyncs = 0
+        self.resets = 0
+        self.filled = 0  # interpolated steps fed for lost samples
+        self.too_close = 0  # samples < half a period after the previous one (dropped)
+        self._f: vqf.VQF | None = None
+        self._startup: list[np.ndarray] = []  # samples held until the period is known
+        # The last sample fed (t_us, acc, gyr, mag): row _last_i of _last_rec.
+        self._last_rec: np.ndarray | None = None
+        self._last_i = 0
+        self._last_t: int | None = None
+        self._period_us = 0.0
+        self._flag_next = FLAG_RESYNC
+
+    @property
+    def running(self) -> bool:
+        """The period is known and the filter runs (samples go straight to VQF)."""
+        return self._f is not None
+
+    def reset(self) -> None:
+        """Unit reboot: forget the filter and the period (re-measured from the new stream)."""
+        self._f = None
+        self.period_s = None
+        self._period_us = 0.0
+        self._startup = []
+        self._last_rec = None
+        self._last_t = None
+        self._flag_next = FLAG_RESYNC
+        self.resets += 1
+
+    def regular(self, n: int, t_first: int, t_last: int) -> bool:
+        """Are n samples from t_first to t_last (µs) one period apart, continuing the last one
+        fed? Then nothing was lost and VQF takes them as they are (`update_rows`). Duplicates
+        are gone (reorder buffer), so a span of one period per sample means nothing is missing.
+        The filter must be running."""
+        p = self._period_us
+        last_t = self._last_t
+        if last_t is None:
+            span, expect = t_last - t_first, n - 1
+        else:
+            if not 0.5 * p < t_first - last_t < 1.5 * p:
+                return False
+            span, expect = t_last - last_t, n
+        return abs(span - expect * p) < 0.5 * p
+
+    def update_rows(
+        self,
+        gyr: np.ndarray,
+        acc: np.ndarray,
+        mag: np.ndarray,
+        rec: np.ndarray,
+        last_i: int,
+        t_last: int,
+    ) -> VqfOut:
+        """VQF on samples that `regular` accepted: gyr, acc, mag (M, 3) C-contiguous float64;
+        row `last_i` of `rec` (IMU records) is the last of them, at t_us `t_last` (the
+        interpolation of a later hole starts from it)."""
+        f = self._f
+        assert f is not None
+        if self.mode9d:
+            out = f.updateBatch(gyr, acc, mag)
+            res = VqfOut(
+                out["quat9D"].tobytes(),
+                out["bias"].tobytes(),
+                out["restDetected"].tobytes(),
+                out["magDistDetected"].tobytes(),
+                self._flag_next,
+            )
+        else:
+            out = f.updateBatch(gyr, acc, None)
+            res = VqfOut(
+                out["quat6D"].tobytes(),
+                out["bias"].tobytes(),
+                out["restDetected"].tobytes(),
+                b"",
+                self._flag_next,
+            )
+        self._flag_next = 0
+        self._last_rec, self._last_i, self._last_t = rec, last_i, t_last
+        return res
+
+    def feed(self, samples: np.ndarray) -> Orientations | None:
+        """Filter IMU samples (structured `schemas.batches.IMU`, t_us ascending, newer than any
+        fed before); returns their orientations (None while the period is being measured)."""
+        if self._f is None:
+            self._startup.append(samples)
+            held = cat_records(self._startup)
+            period = estimate_period(held["t_us"])
+            if period is None:
+                return None
+            self.period_s = period
+            self._period_us = period * 1e6
+            self._f = vqf.VQF(period, **self.vqf_params)
+            self._startup = []
+            samples = held
+        n = len(samples)
+        if n == 0:
+            return None
+        t = samples["t_us"]
+        if self.regular(n, int(t[0]), int(t[-1])):
+            acc, gyr, mag = samples["acc"], samples["gyr"], samples["mag"]
+            out = self.update_rows(
+                _contig(gyr), _contig(acc), _contig(mag), samples, n - 1, int(t[-1])
+            )
+            flags = np.frombuffer(out.rest, dtype=np.uint8) * np.uint8(FLAG_REST)
+            if self.mode9d:
+                flags |= np.frombuffer(out.mag_dist, dtype=np.uint8) * np.uint8(FLAG_MAG_DIST)
+            resync_at = -1
+            if out.flag0:
+                flags[0] |= out.flag0
+                resync_at = 0
+            quat = np.frombuffer(out.quat, dtype=np.float64).reshape(-1, 4)
+            bias = np.frombuffer(out.bias, dtype=np.float64).reshape(-1, 3)
+            return Orientations(t, quat, bias, flags, acc, gyr, mag, resync_at)
+        dt = np.empty(n, dtype=np.int64)
+        dt[1:] = t[1:] - t[:-1]
+        dt[0] = int(self._period_us) if self._last_t is None else int(t[0]) - self._last_t
+        return self._feed_irregular(samples, dt)
+
+    def _feed_irregular(self, samples: np.ndarray, dt: np.ndarray) -> Orientations | None:
+        """Lost samples (fill), long holes (resync) or too-close samples (drop)."""
+        p = self._period_us
+        steps = np.rint(dt / p).astype(np.int64)
+        keep = steps >= 1
+        if not keep.all():
+            # Closer than half a period to the previous sample: not a real frame step.
+            self.too_close += int((~keep).sum())
+            samples = samples[keep]
+            if len(samples) == 0:
+                return None
+            t = samples["t_us"]
+            dt = np.empty(len(t), dtype=np.int64)
+            dt[1:] = t[1:] - t[:-1]
+            dt[0] = int(p) if self._last_t is None else int(t[0]) - self._last_t
+            steps = np.maximum(np.rint(dt / p).astype(np.int64), 1)
+        resync = dt > self.resync_gap_us
+        n = len(samples)
+        quat = np.empty((n, 4))
+        bias = np.empty((n, 3))
+        flags = np.zeros(n, dtype=np.uint8)
+        cuts = [0, *np.flatnonzero(resync).tolist(), n]
+        resync_at = -1
+        for a, b in itertools.pairwise(cuts):
+            if a == b:
+                continue
+            if resync[a]:
+                self._resync()
+            if self._flag_next:
+                resync_at = a
+            flags[a] |= self._flag_next
+            self._flag_next = 0
+            st = steps[a:b].copy()
+            if resync[a]:
+                st[0] = 1  # a fresh start: nothing to interpolate from
+            self._run(samples[a:b], st, quat[a:b], bias[a:b], flags[a:b])
+            self._last_rec, self._last_i = samples, b - 1
+            self._last_t = int(samples["t_us"][b - 1])
+        return Orientations(
+            t_us=samples["t_us"],
+            quat=quat,
+            bias=bias,
+            flags=flags,
+            acc=samples["acc"],
+            gyr=samples["gyr"],
+            mag=samples["mag"],
+            resync_at=resync_at,
+        )
+
+    def _resync(self) -> None:
+        assert self._f is not None
+        b, sigma = self._f.getBiasEstimate()
+        self._f.resetState()
+        self._f.setBiasEstimate(b, sigma)
+        self._flag_next = FLAG_RESYNC
+        self.resyncs += 1
+
+    def _run(
+        self,
+        s: np.ndarray,
+        steps: np.ndarray,
+        quat: np.ndarray,
+        bias: np.ndarray,
+        flags: np.ndarray,
+    ) -> None:
+        """Feed VQF; `steps` (M,) filter steps per sample (lost samples in between: > 1)."""
+        assert self._f is not None
+        acc, gyr, mag = _contig(s["acc"]), _contig(s["gyr"]), _contig(s["mag"])
+        real = None
+        if (steps > 1).any():
+            acc, gyr, mag, real = self._fill(s, steps, acc, gyr, mag)
+            self.filled += int(steps.sum() - len(steps))
+        out = self._f.updateBatch(gyr, acc, mag if self.mode9d else None)
+        q = out["quat9D"] if self.mode9d else out["quat6D"]
+        fl = out["restDetected"].astype(np.uint8) * np.uint8(FLAG_REST)
+        if self.mode9d:
+            fl |= out["magDistDetected"].astype(np.uint8) * np.uint8(FLAG_MAG_DIST)
+        b = out["bias"]
+        if real is not None:
+            q, fl, b = q[real], fl[real], b[real]
+        quat[:] = q
+        bias[:] = b
+        flags |= fl
+
+    def _fill(
+        self, s: np.ndarray, steps: np.ndarray, acc: np.ndarray, gyr: np.ndarray, mag: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Expand to one row per filter step, interpolating lost samples linearly."""
+        pos = np.cumsum(steps) - 1  # index of each real sample in the expanded arrays
+        total = int(pos[-1]) + 1
+        j = np.arange(total)
+        i = np.searchsorted(pos, j)  # the real sample at or after each step
+        frac = 1.0 - (pos[i] - j) / steps[i]
+        out = []
+        for name, cur in (("acc", acc), ("gyr", gyr), ("mag", mag)):
+            prev = np.empty_like(cur)
+            prev[1:] = cur[:-1]
+            prev[0] = cur[0] if self._last_rec is None else self._last_rec[name][self._last_i]
+            out.append(_contig(prev[i] + frac[:, None] * (cur[i] - prev[i])))
+        return out[0], out[1], out[2], pos
