@@ -224,7 +224,8 @@ def test_refuses_a_movement_without_a_dominant_axis() -> None:
     rv = np.cumsum(np.deg2rad(3.0) * rng.standard_normal((3000, 3)), axis=0)
     t = (np.arange(3000) / RATE * 1e9).astype(np.int64)
     res = estimate_elbow(t, from_rotation(Rotation.from_rotvec(rv)))
-    assert not res.ok
+    assert not res.ok and res.correction is None
+    assert res.reason.startswith("flexion (forearm): no dominant axis")
 
 
 def test_streaming_equals_one_shot() -> None:
