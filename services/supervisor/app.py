@@ -30,6 +30,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         )
     p.add_argument("--console-port", type=int, help="the clinic console's port (default 8080)")
     p.add_argument("--no-console", action="store_true", help="do not run the clinic console")
+    p.add_argument(
+        "--standby",
+        action="store_true",
+        help="keep a warm spare of each service (services/supervisor/standby.py): a killed one "
+        "is replaced without a Python start",
+    )
 
 
 def workers_of(args: argparse.Namespace) -> Workers:
@@ -69,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
         console=not args.no_console,
         console_port=args.console_port,
         log_level=args.log_level,
+        standby=args.standby,
     )
     stop = stop_on_signals(grace_s=STOP_GRACE_S)
     pipeline.start()

@@ -69,6 +69,7 @@ class Pipeline:
         console_port: int | None = None,
         host_anchor: bool | None = None,
         log_level: str = "INFO",
+        standby: bool = False,
     ) -> None:
         self.config, self.data, self.zenoh = Path(config), Path(data), zenoh
         if host_anchor is None:
@@ -94,7 +95,8 @@ class Pipeline:
                 elif n > 1:
                     wenv[f"{prefix}REUSE_PORT"] = "1"
                 name = f"{service}-{w}" if n > 1 or service in ("fusion", "kinematics") else service
-                self.children.append(Child(name, [service, *argv], _env(zenoh, wenv)))
+                child = Child(name, [service, *argv], _env(zenoh, wenv), standby=standby)
+                self.children.append(child)
 
         add("ingest", workers.ingest, cfg, {})
         # A restarted fusion picks its beds' calibrations back up (services/fusion/state.py).
