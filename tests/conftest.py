@@ -123,3 +123,15 @@ def wait_for(cond, timeout: float = 10.0, interval: float = 0.05) -> bool:
             return True
         time.sleep(interval)
     return bool(cond())
+
+
+def routed(session, *keys_: str, timeout: float = 10.0) -> bool:
+    """Whether a subscriber somewhere matches each of `keys_`, as seen by `session` (Zenoh's
+    matching status of a publisher): the routes towards a service's subscriptions are in place,
+    so what the test puts next reaches it."""
+    pubs = [session.declare_publisher(k) for k in keys_]
+    try:
+        return wait_for(lambda: all(p.matching_status.matching for p in pubs), timeout=timeout)
+    finally:
+        for p in pubs:
+            p.undeclare()

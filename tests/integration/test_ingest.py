@@ -175,7 +175,11 @@ def test_known_records_arrive_exactly_in_si(ingest) -> None:
 
     n_samples = sum(len(e["seq"]) for e in expected.values())
     assert wait_for(lambda: col.count() >= n_samples and col.status, timeout=20), col.count()
-    time.sleep(0.3)  # nothing more may come
+    # Nothing more may come: once ingest has counted every datagram, the health report after
+    # that one follows whatever it published of them.
+    health_when(col, lambda h: h.datagrams == len(datagrams))
+    reports = len(col.health)
+    assert wait_for(lambda: len(col.health) > reports, timeout=10)
     assert col.count() == n_samples
     assert set(col.batches) == set(expected)
     # All of it in bundles on ingest's one data key; a drain's streams share a bundle.
@@ -307,16 +311,12 @@ def test_loss_dup_reorder_counters_are_exact(ingest) -> None:
 
 
 # --- (3) the simulator into ingest ---------------------------------------------------------------
-SIMULATOR = ROOT / "services" / "simulator" / "app.py"
-
-
 def unwrap_span(seqs: list[int]) -> int:
     """Positions from first to last sent, across the 2^32 wrap (seqs in wire order)."""
     p = [((s - seqs[0] + 2**31) % SEQ_MOD) - 2**31 for s in seqs]
     return max(p) - min(p) + 1
 
 
-@pytest.mark.skipif(not SIMULATOR.exists(), reason="the simulator is not there yet")
 def test_simulator_into_ingest(ingest, tmp_path: Path) -> None:
     _, port, col = ingest
     summary, sent_log = tmp_path / "summary.json", tmp_path / "sent.txt"

@@ -25,7 +25,7 @@ from schemas.quat import from_rotation, to_rotation
 from services.kinematics.angles import joint_angles
 from services.simulator.core import simulate_session
 from tests.bundles_support import bundle, per_stream
-from tests.conftest import kinestream, service_env, stop, wait_for
+from tests.conftest import kinestream, routed, service_env, stop, wait_for
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
 
@@ -89,7 +89,13 @@ def service(anchor, zsession):
         proc = kinestream(["kinematics", "--site", SITE, *flags], env=service_env(anchor))
         procs.append(proc)
         assert wait_for(lambda: bool(col.health), timeout=30), stop(proc)
-        time.sleep(0.5)  # let the routes towards the service settle too
+        # The routes towards the service's subscriptions, so that what the test puts reaches it.
+        assert routed(
+            zsession,
+            keys.data(SITE, "segment", "0"),
+            keys.bed_calibration(SITE, BED),
+            keys.session_command(SITE, BED),
+        ), stop(proc)
         return proc, col
 
     procs: list = []
@@ -198,7 +204,8 @@ def test_functional_calibration_is_published(service, zsession) -> None:
         ],
     )  # fmt: skip
     zsession.put(keys.bed_calibration(SITE, BED), static.to_bytes())
-    time.sleep(0.2)
+    # Applied before the data comes: the calibration alone makes the bed (health's `beds`).
+    assert wait_for(lambda: bool(col.health) and col.health[-1].beds == 1, timeout=10)
     publish(zsession, s, quats, flags=FLAG_CALIBRATED)
     got = lambda: [c for c in col.calibrations if c.method == "functional"]  # noqa: E731
     assert wait_for(lambda: bool(got()), timeout=20)
