@@ -1,0 +1,158 @@
+"""Joint-angle accuracy of `kinestream reprocess` against the live pipeline, simulated sessions.
+
+    python benchmarks/reprocess.py [--seeds 0,1,2,3] [--misalign 0,3,6,10] [--mag both]
+
+For each seed, mounting error (deg) and magnetic disturbance (off, on: the simulator's 20 µT
+local field during part of the session), the same raw IMU records (accuracy.imu_batches: unit
+clock, host times with 2 ms + 0-1 ms delay) go
+1. live: through fusion's engine and kinematics' pipeline as `kinestream run` does (auto static
+   calibration, live functional calibration), the published joint angles;
+2. reprocess: `services.supervisor.reprocess.reprocess_bed` (offline VQF, whole-session clock,
+   static calibration from the whole pose, functional calibration from every repetition).
+RMSE (deg) of elbow flexion and forearm pronation against the simulator's truth over the same
+samples: those after the live static calibration applies. Mean over the seeds, and the worst
+seed's reprocess / live ratio (>1: reprocessing was worse on that seed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from accuracy import LATENCY_NS, T0_NS, imu_batches, truth_at
+
+from schemas.batches import IMU
+from schemas.bundles import BundleWriter
+from schemas.config import Bed, SensorAssignment, parse_clinic_config
+from services.simulator.core import SimSession, simulate_session
+from services.supervisor.reprocess import reprocess_bed
+
+UNIT = "imocap-sim00"
+
+
+def _rms(a: np.ndarray) -> tuple[float, float]:
+    return float(np.sqrt(np.mean(a[:, 0] ** 2))), float(np.sqrt(np.mean(a[:, 1] ** 2)))
+
+
+def live(s: SimSession, feeds: list[list[np.ndarray]]) -> tuple[np.ndarray, np.ndarray, int]:
+    """The live pipeline on the feeds: joint times (M,) ns, angles (M, 2) rad and the session
+    time its static calibration applies from."""
+    from services.fusion import engine
+    from services.fusion.engine import CalibrationOut, FusionEngine, SegmentOut
+    from services.fusion.settings import FusionSettings
+
+    # The engine's output API is being reworked (drain -> expand(drain_batches())): take either.
+    expand = getattr(engine, "expand", None)
+    from services.kinematics.pipeline import BedKinematics
+
+    sensors = [
+        {
+            "unit": UNIT,
+            "sensor": i,
+            "segment": s.segments[i],
+            "mount_deg": list(s.mount_nominal_deg[i]),
+        }
+        for i in range(2)
+    ]
+    config = parse_clinic_config(
+        {"site": "bench", "beds": [{"id": "bed-1", "patient": "p-001", "sensors": sensors}]}
+    )
+    fusion = FusionEngine(config, FusionSettings(site="bench"))
+    kin = BedKinematics(site="bench", bed="bed-1")
+    cal_ns = None
+    out = []
+    for k in range(len(feeds[0])):
+        now = int(max(feeds[i][k]["t_host_ns"].max() for i in range(2)))
+        w = BundleWriter()
+        for i in range(2):
+            w.add(IMU, UNIT, str(i), feeds[i][k])
+        fusion.handle_bundle(w.finish(), now_ns=now)
+        fusion.tick(now)
+        for o in expand(fusion.drain_batches()) if expand else fusion.drain():
+            if isinstance(o, CalibrationOut) and o.msg.ok and cal_ns is None:
+                kin.on_calibration(o.msg)
+                cal_ns = o.msg.t_ns
+            elif isinstance(o, SegmentOut):
+                kin.push(o.segment, o.data, now_ns=now)
+        out += [x for _, x in kin.process(now_ns=now)]
+        kin.try_functional(news_only=True)
+    out += [x for _, x in kin.process(now_ns=0, flush=True)]
+    if cal_ns is None:
+        raise RuntimeError("the live pipeline never calibrated")
+    j = np.concatenate(out)
+    return j["t_ns"], j["angles"][:, :2], cal_ns
+
+
+def compare(s: SimSession, *, seed: int) -> tuple[tuple[float, float], tuple[float, float]]:
+    """(live, reprocess) RMSE (flexion, pronation) in degrees on the same samples."""
+    rng = np.random.default_rng(seed)
+    feeds = [imu_batches(s, i, batch=6, rng=rng) for i in range(2)]
+    t_live, a_live, cal_ns = live(s, feeds)
+    bed = Bed(
+        id="bed-1",
+        patient="p-001",
+        sensors=[
+            SensorAssignment(
+                unit=UNIT, sensor=i, segment=s.segments[i], mount_deg=tuple(s.mount_nominal_deg[i])
+            )
+            for i in range(2)
+        ],
+    )
+    raw = {(UNIT, i): np.concatenate(feeds[i]) for i in range(2)}
+    rp = reprocess_bed(raw, bed, site="bench")
+    j = rp.joints[f"{s.arm}_elbow"]
+    o = rp.orientations[(UNIT, 1)]
+    # Reprocessed session times back to true time through the unit clock (its own mapping).
+    us = np.interp(j.t_ns, o["t_ns"], o["t_us"].astype(np.float64))
+    t_true = s.unit_time_to_true(np.rint(us).astype(np.int64))
+    m_live = t_live > cal_ns
+    t_live_true = (t_live[m_live] - T0_NS - LATENCY_NS) * 1e-9
+    t0 = float(t_live_true.min())
+    m_rep = t_true >= t0
+    e_live = np.rad2deg(a_live[m_live]) - truth_at(s, t_live_true)
+    e_rep = np.rad2deg(j.angles[m_rep, :2]) - truth_at(s, t_true[m_rep])
+    return _rms(e_live), _rms(e_rep)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", default="0,1,2,3")
+    p.add_argument("--misalign", default="0,3,6,10")
+    p.add_argument("--mag", choices=["off", "on", "both"], default="both")
+    p.add_argument("--rate", type=float, default=60.0)
+    a = p.parse_args()
+    seeds = [int(x) for x in a.seeds.split(",")]
+    mags = {"off": [False], "on": [True], "both": [False, True]}[a.mag]
+    print(f"elbow RMSE vs simulator truth, deg (right arm, {a.rate:g} Hz, seeds {a.seeds})")
+    print(
+        f"{'mag. dist.':10} {'misalign':>8} {'live flex':>9} {'pron':>6} {'reproc flex':>11} "
+        f"{'pron':>6} {'ratio flex':>10} {'pron':>6} {'worst seed f/p':>15}"
+    )
+    for mag in mags:
+        for mis in (float(x) for x in a.misalign.split(",")):
+            lv, rp = [], []
+            for k in seeds:
+                s = simulate_session(
+                    arm="right", rate_hz=a.rate, seed=k, misalign_deg=mis, mag_disturbance=mag
+                )
+                x, y = compare(s, seed=k)
+                lv.append(x)
+                rp.append(y)
+            lv_m, rp_m = np.mean(lv, axis=0), np.mean(rp, axis=0)
+            worst = np.max(np.array(rp) / np.array(lv), axis=0)
+            print(
+                f"{'on' if mag else 'off':10} {mis:8.1f} {lv_m[0]:9.2f} {lv_m[1]:6.2f} "
+                f"{rp_m[0]:11.2f} {rp_m[1]:6.2f} {rp_m[0] / lv_m[0]:10.2f} "
+                f"{rp_m[1] / lv_m[1]:6.2f} {worst[0]:8.2f}/{worst[1]:.2f}"
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
