@@ -18,6 +18,9 @@ class ArchiveSettings(ServiceSettings):
 
     model_config = SettingsConfigDict(env_prefix="KINESTREAM_ARCHIVE_", extra="forbid", frozen=True)
 
+    # `kinestream run` starts the sender too (also `run --archive`). Off by default: a clinic
+    # without a cloud sends nothing.
+    enabled: bool = False
     # The recorder's data directory (<data>/<site>/<bed>/<session>.mcap).
     data_dir: Path = Path("data")
     # Look for newly closed files this often (s).

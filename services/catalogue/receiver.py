@@ -209,13 +209,14 @@ class Receiver:
 
     def report(self, stop: threading.Event, *, every_s: float = 1.0) -> None:
         """Put the receiver's health every `every_s` until `stop`, under the cloud's own site
-        (`kinestream status --site cloud` on the cloud); the catalogue is counted every 10 s."""
+        (`kinestream status --site cloud` on the cloud); the catalogue is counted every 10 s
+        and after each file archived."""
         key = keys.health(self.settings.site, "cloud", self.settings.instance)
-        counted, last_count = None, -1e9
+        counted, last_count, archived = None, -1e9, -1
         while not stop.wait(every_s):
             try:
-                if time.monotonic() - last_count >= 10.0:
-                    last_count = time.monotonic()
+                if time.monotonic() - last_count >= 10.0 or self.archive.archived != archived:
+                    last_count, archived = time.monotonic(), self.archive.archived
                     counted = self.archive.catalogue.count()
             except Exception as err:
                 log.warning("cloud: cannot count the catalogue: %s", err)

@@ -36,6 +36,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="keep a warm spare of each service (services/supervisor/standby.py): a killed one "
         "is replaced without a Python start",
     )
+    p.add_argument(
+        "--archive", action=argparse.BooleanOptionalAction, default=None,
+        help="also send closed sessions to the cloud archive (kinestream archive; default off, "
+        "or KINESTREAM_ARCHIVE_ENABLED)",
+    )  # fmt: skip
 
 
 def workers_of(args: argparse.Namespace) -> Workers:
@@ -62,6 +67,16 @@ def workers_of(args: argparse.Namespace) -> Workers:
     return dataclasses.replace(base, **picked)
 
 
+def archive_enabled(args: argparse.Namespace) -> bool:
+    """--archive / --no-archive, else the archive's own setting (KINESTREAM_ARCHIVE_ENABLED)."""
+    if args.archive is not None:
+        return bool(args.archive)
+    from runtime.settings import load_settings
+    from services.archive.settings import ArchiveSettings
+
+    return load_settings(ArchiveSettings).enabled
+
+
 def run(args: argparse.Namespace) -> int:
     setup_logging(args)
     if not args.config:
@@ -74,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
         workers=workers_of(args),
         console=not args.no_console,
         console_port=args.console_port,
+        archive=archive_enabled(args),
         log_level=args.log_level,
         standby=args.standby,
     )

@@ -14,7 +14,8 @@ from services.supervisor.children import Child, stop_stage
 log = logging.getLogger("kinestream.run")
 # (service, s): the order and backstop timeouts of `Pipeline.stop`.
 STOP_STAGES = (
-    ("console", 5.0), ("ingest", 8.0), ("fusion", 8.0), ("kinematics", 8.0), ("recorder", 25.0),
+    ("archive", 12.0), ("console", 5.0), ("ingest", 8.0), ("fusion", 8.0), ("kinematics", 8.0),
+    ("recorder", 25.0),
 )  # fmt: skip
 # What a supervisor allows itself to stop, all stages included.
 STOP_GRACE_S = sum(t + 2.0 for _, t in STOP_STAGES) + 5.0
@@ -55,7 +56,8 @@ class Pipeline:
 
     config: clinic TOML; data: recording directory; zenoh: how the children reach each other
     (default: this process hosts the anchor peer on tcp/127.0.0.1:7447); workers: processes per
-    stage; console: also run the clinic console (`kinestream console`, on `console_port`).
+    stage; console: also run the clinic console (`kinestream console`, on `console_port`);
+    archive: also run the archive's sender (`kinestream archive` on `data`, docs/cloud.md).
     """
 
     def __init__(
@@ -67,6 +69,7 @@ class Pipeline:
         workers: Workers = Workers(),
         console: bool = True,
         console_port: int | None = None,
+        archive: bool = False,
         host_anchor: bool | None = None,
         log_level: str = "INFO",
         standby: bool = False,
@@ -111,6 +114,8 @@ class Pipeline:
         if console:  # the clinic console's port: its own setting unless given here
             port = [] if console_port is None else ["--port", str(console_port)]
             add("console", 1, [*cfg, "--data", str(self.data), *port], {})
+        if archive:  # closed sessions to the cloud; its own KINESTREAM_ARCHIVE_* settings
+            add("archive", 1, [*cfg, "--data-dir", str(self.data)], {})
 
     def start(self) -> None:
         if self.host_anchor:
