@@ -445,18 +445,18 @@ class InProcess:
 
     Timing as a dedicated core would see it: a virtual clock advances by the CPU time each
     round of work took (at least `ROUND_NS`, the idle wake-up), so data arriving meanwhile
-    waits for the next round, and rounds grow under load exactly as the services' do."""
+    waits for the next round, and rounds grow under load exactly as the services' do; the
+    shortest round is ingest's batching window for the clinic's sensors (at least 5 ms)."""
 
-    ROUND_NS = 5_000_000  # ingest's flush_ms: the shortest period any stage wakes at
     FUSION_TICK_NS = 20_000_000  # fusion's process_interval_s (timers, auto-calibration)
     TICK_NS = 50_000_000  # kinematics' and the recorder's timers
-    MAX_DRAIN = 512  # ingest's max_drain: datagrams per `Ingest.process`
 
     def __init__(self, clinic: Path, data_dir: Path) -> None:
         from schemas import keys
         from schemas.config import load_clinic_config
         from services.fusion.engine import FusionEngine
         from services.fusion.settings import FusionSettings
+        from services.ingest.batcher import DrainPolicy
         from services.ingest.core import Ingest
         from services.ingest.settings import IngestSettings
         from services.kinematics.engine import Engine
@@ -467,7 +467,16 @@ class InProcess:
         cfg = load_clinic_config(clinic)
         self.keys = keys
         self.sink = _Sink()
-        self.ingest = Ingest(IngestSettings(site=SITE))
+        ingest = IngestSettings(site=SITE)
+        self.ingest = Ingest(ingest)
+        self.max_drain = ingest.max_drain  # datagrams per `Ingest.process`
+        policy = DrainPolicy(
+            flush_ms=ingest.flush_ms,
+            batch_ms=ingest.batch_ms,
+            batch_per_sensor_ms=ingest.batch_per_sensor_ms,
+        )
+        sensors = sum(len(b.sensors) for b in cfg.beds)
+        self.round_ns = max(5_000_000, policy.window_ns(sensors=sensors))
         self.fusion = FusionEngine(cfg, FusionSettings(site=SITE))
         self.kin = Engine(KinematicsSettings(site=SITE))
         self.rec = Recorder(RecorderSettings(site=SITE, data_dir=data_dir), config=cfg)
@@ -483,7 +492,7 @@ class InProcess:
         self.rec_ns += time.thread_time_ns() - t
 
     def fusion_out(self, now: int) -> None:
-        from services.fusion.engine import BatchesOut, CalibrationOut, EventOut
+        from services.fusion.outputs import BatchesOut, CalibrationOut, EventOut
 
         k = self.keys
         for o in self.fusion.drain_batches():
@@ -507,7 +516,7 @@ class InProcess:
         and counts; `lag_s`: how long after its arrival the last datagram was through ingest
         (beyond a few rounds: one core did not keep up)."""
         t_host = (t0_ns + np.rint(due_s * 1e9)).astype(np.int64).tolist()
-        src = [("127.0.0.1", 7700)] * self.MAX_DRAIN
+        src = [("127.0.0.1", 7700)] * self.max_drain
         n = len(datagrams)
         end = (t_host[-1] if n else t0_ns) + 1_000_000_000
         i = 0
@@ -521,8 +530,8 @@ class InProcess:
         while now <= end:
             c0 = clock()
             j = bisect.bisect_right(t_host, now, i, n)
-            for a in range(i, j, self.MAX_DRAIN):
-                b = min(a + self.MAX_DRAIN, j)
+            for a in range(i, j, self.max_drain):
+                b = min(a + self.max_drain, j)
                 self.sink.out += self.ingest.process(datagrams[a:b], t_host[a:b], src[: b - a])
             i = j
             c1 = clock()
@@ -555,7 +564,7 @@ class InProcess:
                 next_tick = now + self.TICK_NS
             c4 = clock()
             spent["kinematics"] += c4 - c3 - (self.rec_ns - r0)
-            now += max(c4 - c0, self.ROUND_NS)
+            now += max(c4 - c0, self.round_ns)
             if lag is None and i == n:  # the round that took the last datagram is done
                 lag = (now - t_host[-1]) / 1e9 if n else 0.0
         spent["recorder"] = self.rec_ns

@@ -50,7 +50,7 @@ def main(conf: zenoh.Config, settings: IngestSettings, *, stop: threading.Event)
         health = Periodic(settings.health_period_s, start=ingest.started)
         while not stop.is_set():
             if select.select([udp], [], [], health.wait_s(time.monotonic(), most=0.25))[0]:
-                batch = udp.drain()
+                batch = udp.drain(sensors=len(ingest.trackers))
                 faults.call("processing a drain", lambda b=batch: pubs.put_all(ingest.process(*b)))
             if health.due(time.monotonic()):
                 faults.call("health report", report)

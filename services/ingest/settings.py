@@ -19,12 +19,14 @@ class IngestSettings(ServiceSettings):
 
     host: str = "0.0.0.0"  # address to bind: 0.0.0.0 receives unicast and broadcast
     port: Annotated[int, Field(ge=0, le=65535)] = 7700  # 0: any free port (printed)
-    rcvbuf: Annotated[int, Field(ge=65536)] = 4 * 1024 * 1024  # SO_RCVBUF request, bytes
-    flush_ms: Annotated[float, Field(gt=0, le=1000)] = 5.0  # longest drain before publishing
-    # After a drain's first datagram, keep receiving for up to batch_ms (unless max_drain or
-    # flush_ms come first): one parse and one message for several datagrams at low load.
+    rcvbuf: Annotated[int, Field(ge=65536)] = 16 * 1024 * 1024  # SO_RCVBUF request, bytes
+    flush_ms: Annotated[float, Field(gt=0, le=1000)] = 25.0  # longest drain before publishing
+    # After a drain's first datagram, keep receiving for batch_ms, or batch_per_sensor_ms per
+    # sensor streaming if longer (unless max_drain or flush_ms come first): one parse and one
+    # message for several datagrams, and a few samples per stream in a big clinic's bundles.
     batch_ms: Annotated[float, Field(ge=0, le=100)] = 2.0
-    max_drain: Annotated[int, Field(ge=1, le=65536)] = 512  # datagrams per drain at most
+    batch_per_sensor_ms: Annotated[float, Field(ge=0, le=10)] = 0.04
+    max_drain: Annotated[int, Field(ge=1, le=65536)] = 2048  # datagrams per drain at most
     max_batch: Annotated[int, Field(ge=1, le=1_000_000)] = 4096  # samples per batch message
     window: Annotated[int, Field(ge=16, le=1 << 20)] = DEFAULT_WINDOW  # dup/late memory, records
     max_sensors: Annotated[int, Field(ge=1, le=1 << 20)] = DEFAULT_MAX_SENSORS  # tracked at most

@@ -60,10 +60,12 @@ def open_socket(settings: IngestSettings) -> tuple[socket.socket, int]:
     return sock, sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
 
 
-def drain(sock: socket.socket, policy: DrainPolicy, *, stamped: bool = False) -> Drained:
-    """The datagrams waiting and, once the socket is empty, those that came within
-    `batch_ms` of the first (bounded by the drain policy), each with its receive time (the
-    kernel's if `stamped`, see `enable_timestamps`) and sender.
+def drain(
+    sock: socket.socket, policy: DrainPolicy, *, sensors: int = 0, stamped: bool = False
+) -> Drained:
+    """The datagrams waiting and, once the socket is empty, those that came within the
+    policy's window of the first (for `sensors` streaming; bounded by the drain policy), each
+    with its receive time (the kernel's if `stamped`, see `enable_timestamps`) and sender.
 
     The loop sleeps at most once per drain (the rest of the window) rather than waking for
     each datagram: a wake-up costs more than reading a few queued datagrams."""
@@ -72,7 +74,7 @@ def drain(sock: socket.socket, policy: DrainPolicy, *, stamped: bool = False) ->
     sources: list[tuple] = []
     # The policy's tests (DrainPolicy.done, .wait_ns) inlined: this runs once per datagram.
     limit, flush_ns = policy.max_datagrams, int(policy.flush_ms * 1e6)
-    batch_ns = int(min(policy.batch_ms, policy.flush_ms) * 1e6)
+    batch_ns = policy.window_ns(sensors=sensors)
     now_ns = time.time_ns
     recv, recvmsg, unpack = sock.recvfrom, sock.recvmsg, _TIMESPEC.unpack
     t0 = now_ns()
@@ -116,7 +118,10 @@ class UdpSource:
         self.sock, self.rcvbuf = open_socket(settings)
         self.stamped = enable_timestamps(self.sock)
         self.policy = DrainPolicy(
-            flush_ms=settings.flush_ms, batch_ms=settings.batch_ms, max_datagrams=settings.max_drain
+            flush_ms=settings.flush_ms,
+            batch_ms=settings.batch_ms,
+            batch_per_sensor_ms=settings.batch_per_sensor_ms,
+            max_datagrams=settings.max_drain,
         )
         self.inode = os.fstat(self.sock.fileno()).st_ino
         self._drops_base = socket_drops(self.inode)
@@ -124,8 +129,9 @@ class UdpSource:
     def fileno(self) -> int:
         return self.sock.fileno()
 
-    def drain(self) -> Drained:
-        return drain(self.sock, self.policy, stamped=self.stamped)
+    def drain(self, *, sensors: int = 0) -> Drained:
+        """One drain; `sensors`: how many the site streams (sizes the batching window)."""
+        return drain(self.sock, self.policy, sensors=sensors, stamped=self.stamped)
 
     def dropped(self) -> int:
         """Datagrams the host dropped unread since the socket opened (-1: unknown)."""

@@ -358,6 +358,7 @@ class Recorder:
         rate = settings.viewer_rate_hz
         self._viewer_period_ns = int(1e9 / rate) if rate else 0
         self.errors: list[str] = []
+        self._lost_index: tuple[IngestHealth | None, dict] = (None, {})
         self.closed_files: list[tuple[Path, int, str]] = []  # path, messages, reason
         self.failed_files: list[Path] = []  # files that hit a write error (partial content)
 
@@ -513,16 +514,23 @@ class Recorder:
             if msg.ok or s.calibration is None or not s.calibration.ok:
                 s.calibration = msg
         elif isinstance(msg, IngestHealth) and self.config is not None:
-            mine = {(a.unit, a.sensor) for a in self._bed_sensors(s.bed)}
-            for c in msg.sensors:
-                if (c.unit, c.sensor) in mine:
-                    k = f"{c.unit}/{c.sensor}"
-                    s.lost.note(k, c.lost)
+            lost = self._lost_of(msg)
+            for a in self._bed_sensors(s.bed):
+                n = lost.get((a.unit, a.sensor))
+                if n is not None:
+                    s.lost.note(f"{a.unit}/{a.sensor}", n)
             if msg.rx_dropped >= 0:
                 s.drops.note(f"host_dropped_datagrams/ingest-{msg.instance}", msg.rx_dropped)
         if isinstance(msg, FusionHealth | KinematicsHealth):
             service = "fusion" if isinstance(msg, FusionHealth) else "kinematics"
             s.drops.note(f"queue_dropped/{service}-{msg.instance}", msg.queue_dropped)
+
+    def _lost_of(self, msg: IngestHealth) -> dict[tuple[str, int], int]:
+        """(unit, sensor) -> lost of one health report, indexed once for all the beds it feeds
+        (a report lists every sensor of the site; each bed reads its own)."""
+        if self._lost_index[0] is not msg:
+            self._lost_index = (msg, {(c.unit, c.sensor): c.lost for c in msg.sensors})
+        return self._lost_index[1]
 
     def _bed_sensors(self, bed: str) -> list:
         try:

@@ -263,6 +263,20 @@ def test_drain_policy() -> None:
     assert DrainPolicy(batch_ms=0).wait_ns(elapsed_ns=0) == 0
     with pytest.raises(ValueError):
         DrainPolicy(batch_ms=-1)
+    with pytest.raises(ValueError):
+        DrainPolicy(batch_per_sensor_ms=-0.01)
+
+
+def test_drain_window_grows_with_the_sensors_streaming() -> None:
+    pol = DrainPolicy(flush_ms=25.0, batch_ms=2.0, batch_per_sensor_ms=0.04)
+    # A small clinic keeps the short window (its latency); 500 sensors at 120 Hz get 20 ms,
+    # about 2.4 samples per stream per bundle; the latency cap bounds it.
+    assert pol.window_ns(sensors=0) == 2_000_000
+    assert pol.window_ns(sensors=40) == 2_000_000
+    assert pol.window_ns(sensors=500) == 20_000_000
+    assert pol.window_ns(sensors=10_000) == 25_000_000
+    assert pol.wait_ns(elapsed_ns=5_000_000, sensors=500) == 15_000_000
+    assert DrainPolicy(batch_ms=0, batch_per_sensor_ms=0.04).window_ns(sensors=500) == 0
 
 
 # --- statistics and the rate-limited log --------------------------------------------------------
@@ -323,7 +337,7 @@ def test_settings_layering(tmp_path, monkeypatch) -> None:
         "127.0.0.1",
         7711,
         2,
-        4 << 20,
+        16 << 20,
     )
     monkeypatch.setenv("KINESTREAM_INGEST_PORT", "7722")
     assert load_settings(IngestSettings, config=clinic).port == 7722
