@@ -200,6 +200,23 @@ class RecorderHealth(Message):
     not_written: int = 0
 
 
+class ConsoleHealth(Message):
+    site: str
+    instance: str
+    t_ns: int
+    uptime_s: float
+    clients: int  # live pages connected now (websockets)
+    frames_sent: int  # snapshots sent to pages
+    frames_late: int  # sends that took longer than a frame period (a slow page skips frames)
+    frame_rate_hz: float  # snapshots built per second since the last report
+    live_messages: int  # segment and joint bundles heard
+    live_rate_hz: float  # of those, per second since the last report
+    decode_errors: int  # messages from the bus it could not read
+    action_errors: int  # staff actions that failed on the console's side (no fusion answered)
+    zenoh_routers: int  # Zenoh routers and peers this process is connected to now
+    zenoh_peers: int
+
+
 # The health message of each service: `keys.health(site, <service>, instance)` carries one.
 HEALTH_MESSAGES: dict[str, type[Message]] = {
     "ingest": IngestHealth,
@@ -207,6 +224,8 @@ HEALTH_MESSAGES: dict[str, type[Message]] = {
     "kinematics": KinematicsHealth,
     "recorder": RecorderHealth,
 }
+# Services a site may run (a missing one is no problem), by the same rule.
+OPTIONAL_HEALTH_MESSAGES: dict[str, type[Message]] = {"console": ConsoleHealth}
 
 
 # --- sessions ----------------------------------------------------------------------------------
@@ -256,6 +275,7 @@ MESSAGES: tuple[type[Message], ...] = (
     Analytics,
     KinematicsHealth,
     RecorderHealth,
+    ConsoleHealth,
     SessionCommand,
     SessionEvent,
     SessionSummary,

@@ -14,24 +14,21 @@ import logging
 import os
 import threading
 
-from runtime.cli import (
-    add_common_arguments,
-    flags,
-    setup_logging,
-    stop_on_signals,
-    zenoh_settings,
-)
-from runtime.settings import load_settings
+from runtime.cli import add_common_arguments
+from runtime.service import run_service
 from schemas.config import load_clinic_config
 from services.console.auth import ROLES, UserStore
 from services.console.settings import ConsoleError, ConsoleSettings
 
 log = logging.getLogger("kinestream.console")
+# Settings fields set by flags of the same name.
+_FLAGS = ("site", "instance", "port", "bind", "data_dir", "users", "cert", "key", "rate_hz")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common_arguments(p)
     p.add_argument("--site", help="site id (default: the clinic file's, else 'clinic')")
+    p.add_argument("--instance", help="this process's id in health keys (default 0)")
     p.add_argument("--port", type=int, help="HTTP(S) port (default 8080)")
     p.add_argument("--bind", help="address to listen on (default 127.0.0.1)")
     p.add_argument("--data", dest="data_dir", help="the recorder's directory (default ./data)")
@@ -78,25 +75,53 @@ def _watch_recorder(console, stop: threading.Event) -> None:
             return
 
 
-def run(args: argparse.Namespace) -> int:
-    import uvicorn
+def _report_health(console, session, *, site: str, instance: str, stop, period_s: float) -> None:
+    """The console's health once a period, like every service's (`kinestream status`)."""
+    import time
 
-    from runtime.transport import open_session
+    from runtime.transport import declare_publisher
+    from schemas import keys
+
+    pub = declare_publisher(session, keys.health(site, "console", instance))
+    try:
+        while not stop.wait(period_s):
+            info = session.info
+            h = console.stats.health(
+                console.state,
+                instance=instance,
+                now_s=time.monotonic(),
+                t_ns=time.time_ns(),
+                zenoh_routers=len(list(info.routers_zid())),
+                zenoh_peers=len(list(info.peers_zid())),
+            )
+            pub.put(h.to_bytes())
+    except Exception:  # the session closing under it at exit
+        if not stop.is_set():
+            raise
+    finally:
+        pub.undeclare()
+
+
+def run(args: argparse.Namespace) -> int:
+    def main(conf, settings: ConsoleSettings, *, stop: threading.Event) -> int:
+        done = _users(args, settings)  # the user commands need no Zenoh
+        return done if done is not None else serve(conf, settings, stop=stop)
+
+    return run_service(args, ConsoleSettings, main, names=_FLAGS, grace_s=5.0)
+
+
+def serve(conf, settings: ConsoleSettings, *, stop: threading.Event) -> int:
+    """The console until `stop`: the Zenoh edge, the web server in a thread, the recorder
+    watch and the health report."""
+    import uvicorn
+    import zenoh
+
     from services.console.auth import Sessions
     from services.console.core import ClinicState
     from services.console.recordings import Recordings
     from services.console.service import Bus
     from services.console.web import Console, create_app
 
-    setup_logging(args)
-    settings = load_settings(
-        ConsoleSettings,
-        config=args.config,
-        **flags(args, "site", "port", "bind", "data_dir", "users", "cert", "key", "rate_hz"),
-    )
-    done = _users(args, settings)
-    if done is not None:
-        return done
     users = UserStore(settings.users_file)
     if not len(users):
         log.warning(
@@ -106,8 +131,7 @@ def run(args: argparse.Namespace) -> int:
         )
     config = load_clinic_config(settings.config) if settings.config else None
     state = ClinicState(site=settings.site, config=config, stale_s=settings.stale_s)
-    stop = stop_on_signals(grace_s=5.0)
-    with open_session(zenoh_settings(args)) as session:
+    with zenoh.open(conf) as session:
         bus = Bus(session, site=settings.site, state=state)
         bus.start()
         console = Console(
@@ -144,6 +168,19 @@ def run(args: argparse.Namespace) -> int:
         threading.Thread(
             target=_watch_recorder, args=(console, stop), name="recordings", daemon=True
         ).start()
+        health = threading.Thread(
+            target=_report_health,
+            args=(console, session),
+            kwargs={
+                "site": settings.site,
+                "instance": settings.instance,
+                "stop": stop,
+                "period_s": settings.health_interval_s,
+            },
+            name="health",
+            daemon=True,
+        )
+        health.start()
         scheme = "https" if settings.cert else "http"
         port = server.servers[0].sockets[0].getsockname()[1] if server.servers else settings.port
         print(f"console for site {settings.site} at {scheme}://{settings.bind}:{port}/", flush=True)
@@ -155,5 +192,6 @@ def run(args: argparse.Namespace) -> int:
         finally:
             server.should_exit = True
             thread.join(timeout=3.0)
+            health.join(timeout=2.0)
             bus.close()
     return 0

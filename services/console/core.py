@@ -27,6 +27,7 @@ from schemas.joints import parse_column, split_joint_id
 from schemas.messages import (
     Analytics,
     Calibration,
+    ConsoleHealth,
     FusionHealth,
     IngestHealth,
     SessionEvent,
@@ -92,6 +93,61 @@ def live_latest(payload: bytes) -> list[Latest]:
     return out
 
 
+# --- the console's own health ----------------------------------------------------------------
+class ConsoleStats:
+    """The web side's counters (pages connected, frames, failed actions) and the health report
+    made from them and the state's, with rates over the time since the previous report."""
+
+    def __init__(self, *, start_s: float) -> None:
+        self._lock = threading.Lock()
+        self.start_s = start_s
+        self.clients = 0
+        self.frames_built = 0
+        self.frames_sent = 0
+        self.frames_late = 0
+        self.action_errors = 0
+        self._prev: tuple[float, int, int] | None = None  # now_s, frames_built, live_messages
+
+    def add(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            setattr(self, name, getattr(self, name) + n)
+
+    def health(
+        self,
+        state: ClinicState,
+        *,
+        instance: str,
+        now_s: float,
+        t_ns: int,
+        zenoh_routers: int,
+        zenoh_peers: int,
+    ) -> ConsoleHealth:
+        with self._lock:
+            live = state.live_messages
+            frame_rate = live_rate = 0.0
+            if self._prev is not None and now_s > self._prev[0]:
+                dt = now_s - self._prev[0]
+                frame_rate = (self.frames_built - self._prev[1]) / dt
+                live_rate = (live - self._prev[2]) / dt
+            self._prev = (now_s, self.frames_built, live)
+            return ConsoleHealth(
+                site=state.site,
+                instance=instance,
+                t_ns=t_ns,
+                uptime_s=round(now_s - self.start_s, 1),
+                clients=self.clients,
+                frames_sent=self.frames_sent,
+                frames_late=self.frames_late,
+                frame_rate_hz=round(frame_rate, 1),
+                live_messages=live,
+                live_rate_hz=round(live_rate, 1),
+                decode_errors=state.decode_errors,
+                action_errors=self.action_errors,
+                zenoh_routers=zenoh_routers,
+                zenoh_peers=zenoh_peers,
+            )
+
+
 # --- names a clinician reads -------------------------------------------------------------------
 def segment_label(segment: str) -> str:
     """`right_forearm` -> `Right forearm`."""
@@ -142,9 +198,12 @@ class _Bed:
     calibration: Calibration | None = None
     recording: bool = False
     session_id: str | None = None
-    calibrating: bool = False
-    last_event: str = ""
+    calibrating: bool = False  # the console asked fusion for a calibration and waits
+    last_event: str = ""  # the last session start/stop heard
     calibrated_flags: dict[str, bool] = field(default_factory=dict)  # segment -> FLAG_CALIBRATED
+    segment_t_ns: int = 0  # session time of the newest segment sample
+    refusal: Calibration | None = None  # the newest refused attempt since the last success
+    functional: Calibration | None = None  # kinematics' functional calibration (elbow axes)
 
 
 class ClinicState:
@@ -162,6 +221,7 @@ class ClinicState:
         self._health: dict[tuple[str, str], float] = {}  # (service, instance) -> now_s
         self._unassigned_units: set[str] = set()
         self.decode_errors = 0
+        self.live_messages = 0  # segment and joint bundles heard (the console's health)
         self.set_config(config)
 
     # --- configuration ---
@@ -186,7 +246,7 @@ class ClinicState:
                     for name in (
                         "angles", "data_t_ns", "joint_last_s", "quats", "analytics",
                         "calibration", "recording", "session_id", "calibrating", "last_event",
-                        "calibrated_flags",
+                        "calibrated_flags", "segment_t_ns", "refusal", "functional",
                     ):  # fmt: skip
                         setattr(bed, name, getattr(prev, name))
                 self._beds[b.id] = bed
@@ -197,6 +257,7 @@ class ClinicState:
 
     # --- live data ---
     def on_live(self, key: str, payload: bytes, *, now_s: float) -> None:
+        self.live_messages += 1
         try:
             latest = live_latest(payload)
         except (KinestreamError, ValueError):  # hostile input: count it and go on
@@ -214,6 +275,7 @@ class ClinicState:
 
     def _segment(self, bed: _Bed, st: Latest, now_s: float) -> None:
         bed.calibrated_flags[st.name] = bool(st.flags & batches.FLAG_CALIBRATED)
+        bed.segment_t_ns = max(bed.segment_t_ns, st.t_ns)
         if all(map(math.isfinite, st.values)):
             bed.quats[st.name] = [round(v, 4) for v in st.values]
         s = bed.sensors.get(st.name)
@@ -244,8 +306,14 @@ class ClinicState:
     def on_calibration(self, msg: Calibration) -> None:
         with self._lock:
             bed = self._beds.get(msg.bed)
-            if bed is not None:
-                bed.calibration = msg
+            if bed is None:
+                return
+            if msg.method == "functional":  # kinematics' elbow axes: beside the static one
+                bed.functional = msg
+            elif msg.ok:
+                bed.calibration, bed.refusal = msg, None
+            else:  # fusion keeps the calibration in force (if any) and says why not
+                bed.refusal = msg
 
     def on_event(self, msg: SessionEvent) -> None:
         with self._lock:
@@ -257,6 +325,8 @@ class ClinicState:
                 bed.analytics.clear()  # kinematics starts its counts again
             elif msg.kind == "stop":
                 bed.recording = False
+            else:  # calibrated, refused, assignment, reset: not the session's state
+                return
             bed.last_event = msg.kind
 
     def on_open_sessions(self, sessions: dict[str, str | None]) -> None:
@@ -321,6 +391,8 @@ class ClinicState:
         if "rate" in st.fields:
             with contextlib.suppress(ValueError):
                 out["nominal_rate_hz"] = float(st.fields["rate"])
+        if "mode" in st.fields:
+            out["unit_mode"] = st.fields["mode"]
         return out
 
     def _sensor_view(self, s: _Sensor, now_s: float) -> dict:
@@ -366,7 +438,12 @@ class ClinicState:
             status = "alarm"
         else:
             status = "ok"
-        state = "calibrating" if b.calibrating else ("recording" if b.recording else "idle")
+        calibration = _calibration_view(b)
+        fresh = any(
+            s.last_s is not None and now_s - s.last_s <= self.stale_s for s in b.sensors.values()
+        )
+        calibrating = self._calibrating(b, calibration, fresh=fresh)
+        state = "calibrating" if calibrating else ("recording" if b.recording else "idle")
         angles = [
             {
                 "column": c,
@@ -381,6 +458,8 @@ class ClinicState:
             "id": b.id,
             "patient": b.patient,
             "state": state,
+            "recording": b.recording,
+            "calibrating": calibrating,
             "session_id": b.session_id,
             "status": status,
             "problems": problems,
@@ -388,10 +467,34 @@ class ClinicState:
             "data_t_ms": b.data_t_ns // 1_000_000 if b.data_t_ns else None,
             "data_age_s": None if b.joint_last_s is None else round(now_s - b.joint_last_s, 2),
             "exercise": self._exercise_view(b),
-            "calibration": _calibration_view(b.calibration, b.calibrated_flags),
+            "calibration": calibration,
             "sensors": sensors,
             "segments": dict(b.quats),
         }
+
+    def _calibrating(self, b: _Bed, cal: dict | None, *, fresh: bool) -> dict | None:
+        """Whether the bed is being calibrated now, by whom and how far (None: it is not).
+
+        Fusion announces a calibration only with its result (`bed/<bed>/calibration` and a
+        `calibrated` / `calibration_refused` event); an automatic one is staged for a session
+        time after its window and applies when the segment data reaches it. So: the console's
+        own request until fusion answers; an announced calibration the data has not reached yet;
+        and with `auto_calibrate` on, a bed whose live segments are not calibrated: fusion is
+        looking for the calibration pose (armed at every new session)."""
+        status = cal["status"] if cal else "not_calibrated"
+        if b.calibrating:
+            return {"trigger": "command", "phase": "capturing",
+                    "text": "on request: hold still in the calibration pose"}  # fmt: skip
+        if status == "applying":
+            return {"trigger": cal["trigger"], "phase": "applying",
+                    "text": f"{_TRIGGER.get(cal['trigger'], '')}pose found, applying"}  # fmt: skip
+        auto = self.config is not None and self.config.auto_calibrate
+        if auto and fresh and b.calibrated_flags and status != "calibrated":
+            text = "automatic: waiting for the patient to hold still in the calibration pose"
+            if b.refusal is not None and b.refusal.trigger == "auto":
+                text += f" (last try refused: {b.refusal.reason})"
+            return {"trigger": "auto", "phase": "waiting", "text": text}
+        return None
 
     @staticmethod
     def _exercise_view(b: _Bed) -> list[dict]:
@@ -450,17 +553,44 @@ def _column_order(column: str) -> tuple:
     return (0 if side == "right" else 1, joint.name, joint.motions.index(motion))
 
 
-def _calibration_view(c: Calibration | None, flags: dict[str, bool]) -> dict | None:
-    if c is None:
-        if flags and all(flags.values()):  # calibrated before the console started
-            return {"ok": True, "reason": None, "method": None, "trigger": None}
+_TRIGGER = {"auto": "automatic: ", "command": "on request: ", "replay": "replayed: "}
+
+
+def _calibration_view(b: _Bed) -> dict | None:
+    """The calibration in force and the newest attempt. `status`: calibrated (the live segments
+    say so), applying (announced, the data has not reached its start), dropped (a new session:
+    fusion re-calibrates), refused (and none in force), not_calibrated."""
+    c, r, flags = b.calibration, b.refusal, b.calibrated_flags
+    in_force = bool(flags) and all(flags.values())
+    if in_force:
+        status = "calibrated"
+    elif c is not None and b.segment_t_ns < c.t_ns:
+        status = "applying"
+    elif c is not None and not flags:  # no live segments yet: the announcement is all
+        status = "calibrated"
+    elif r is not None:
+        status = "refused"
+    elif c is not None:
+        status = "dropped"
+    else:
         return None
-    out: dict = {"ok": c.ok, "reason": c.reason, "method": c.method, "trigger": c.trigger}
-    if c.ok and c.sensors:
+    out: dict = {
+        "status": status,
+        "ok": status in ("calibrated", "applying"),
+        "reason": r.reason if r is not None else None,  # the newest refusal's
+        "method": None,  # None with status calibrated: from before the console started
+        "trigger": None,
+    }
+    if b.functional is not None:
+        out["functional"] = {"ok": b.functional.ok, "reason": b.functional.reason}
+    if c is None:
+        return out
+    out["method"], out["trigger"] = c.method, c.trigger
+    out["window_s"] = round((c.window_end_ns - c.window_start_ns) * 1e-9, 1)
+    if c.sensors:
         out["correction_max_deg"] = round(max(s.correction_deg for s in c.sensors), 1)
         out["gyro_max_deg_s"] = round(math.degrees(max(s.gyr_norm_max for s in c.sensors)), 2)
         out["reference"] = segment_label(c.reference) if c.reference else None
-        out["window_s"] = round((c.window_end_ns - c.window_start_ns) * 1e-9, 1)
     return out
 
 

@@ -28,7 +28,6 @@ from schemas.messages import (
 from services.console.core import ClinicState, live_selectors
 
 log = logging.getLogger("kinestream.console")
-REFRESH_S = 10.0  # ask fusion for the assignment in force this often
 
 
 class Bus:
@@ -60,6 +59,11 @@ class Bus:
             self.session.declare_subscriber(keys.unit_status(site, "*"), self._status)
         )
         self._subs.append(self.session.declare_subscriber(keys.health_any(site), self._health))
+        # The assignment in force: fusion publishes it at start and after every change; one
+        # read for what was published before the console subscribed.
+        self._subs.append(
+            self.session.declare_subscriber(keys.assignment_current(site), self._current)
+        )
         self._refresh.start()
 
     def close(self) -> None:
@@ -81,8 +85,6 @@ class Bus:
             self.state.on_calibration(msg)
         else:
             self.state.on_event(msg)
-            if msg.kind == "assignment":
-                threading.Thread(target=self.refresh_assignment, daemon=True).start()
 
     def _status(self, sample) -> None:
         try:
@@ -102,19 +104,32 @@ class Bus:
             return
         self.state.on_health(parts["service"], parts["instance"], msg, now_s=time.monotonic())
 
-    def _refresh_loop(self) -> None:
-        while not self._stop.wait(0.0 if self.state.config is None else REFRESH_S):
-            self.refresh_assignment()
-            if self.state.config is None:
-                self._stop.wait(1.0)
+    def _current(self, sample) -> None:
+        try:
+            reply = from_bytes(AssignmentReply, sample.payload.to_bytes())
+        except KinestreamError:
+            self.state.decode_errors += 1
+            return
+        self._follow(reply)
+        self._heard_current = True
 
-    def refresh_assignment(self) -> None:
-        replies = self.assignment(timeout_s=3.0)
-        for r in replies:
-            if r.ok and r.config is not None and r.config.site == self.site:
-                if r.config != self.state.config:
-                    self.state.set_config(r.config)
+    def _follow(self, reply: AssignmentReply) -> bool:
+        """Take the assignment in force from a reply or a publication of fusion's."""
+        c = reply.config
+        if not reply.ok or c is None or c.site != self.site:
+            return False
+        if c != self.state.config:
+            self.state.set_config(c)
+        return True
+
+    _heard_current = False
+
+    def _refresh_loop(self) -> None:
+        """Read the assignment once fusion answers (it may start after the console)."""
+        while not self._stop.is_set() and not self._heard_current:
+            if any(self._follow(r) for r in self.assignment(timeout_s=3.0)):
                 return
+            self._stop.wait(1.0)
 
     # --- what staff do ---
     def calibrate(self, bed: str, *, duration_s: float = 2.0, timeout_s: float = 10.0) -> dict:
@@ -140,6 +155,7 @@ class Bus:
             self.state.set_calibrating(bed, False)
         return {
             "ok": False,
+            "unanswered": True,
             "reason": f"no fusion worker answered within {timeout_s:g} s "
             "(is fusion running and the bed assigned?)",
         }
@@ -153,15 +169,18 @@ class Bus:
     def assignment(
         self, config: ClinicConfig | None = None, *, timeout_s: float = 5.0
     ) -> list[AssignmentReply]:
-        """As `kinestream assign [--set]`: every fusion worker's reply (empty: nobody)."""
+        """As `kinestream assign [--set]`: every fusion worker's reply (empty: nobody). A new
+        assignment goes to the set queryable (operators only, by the ACL), a read to the
+        read-only one."""
         import zenoh
 
         payload = config.model_dump_json().encode() if config is not None else None
+        key = keys.assignment(self.site) if config is None else keys.assignment_set(self.site)
         replies: list[AssignmentReply] = []
         deadline = time.monotonic() + timeout_s
         while not replies and time.monotonic() < deadline and not self._stop.is_set():
             for reply in self.session.get(
-                keys.assignment(self.site),
+                key,
                 payload=payload,
                 target=zenoh.QueryTarget.ALL,
                 consolidation=zenoh.ConsolidationMode.NONE,

@@ -32,6 +32,7 @@ class ConsoleSettings(ServiceSettings):
     stale_s: float = Field(0.5, gt=0.0)  # no data for this long: the bed turns red
     session_idle_s: float = Field(30 * 60.0, gt=0.0)  # a login expires after this idle time
     session_max_s: float = Field(12 * 3600.0, gt=0.0)  # ... and after this long at the most
+    health_interval_s: float = Field(1.0, gt=0.0)  # its health report, like every service's
 
     @model_validator(mode="after")
     def _cert_and_key(self) -> ConsoleSettings:

@@ -29,7 +29,14 @@ from schemas import keys
 from schemas.errors import ConfigError
 from schemas.joints import SEGMENTS
 from services.console.auth import ROLE_LABELS, Sessions, Throttle, User, UserStore
-from services.console.core import MOUNT_PRESETS, ClinicState, segment_label, with_beds, with_patient
+from services.console.core import (
+    MOUNT_PRESETS,
+    ClinicState,
+    ConsoleStats,
+    segment_label,
+    with_beds,
+    with_patient,
+)
 from services.console.recordings import RecordingError, Recordings
 
 STATIC = Path(__file__).parent / "static"
@@ -61,6 +68,7 @@ class Console:
         self.state, self.bus, self.users, self.sessions = state, bus, users, sessions
         self.recordings, self.rate_hz, self.secure, self.clock = recordings, rate_hz, secure, clock
         self.throttle = Throttle()
+        self.stats = ConsoleStats(start_s=clock())
         self._frame: tuple[float, str] = (-1.0, "")
 
     def user(self, conn: Request | WebSocket) -> User | None:
@@ -75,6 +83,7 @@ class Console:
             snap["t_ms"] = time.time_ns() // 1_000_000
             text = json.dumps(snap, separators=(",", ":"))
             self._frame = (now, text)
+            self.stats.add("frames_built")
         return text
 
 
@@ -173,6 +182,7 @@ def create_app(console: Console) -> Starlette:
         await websocket.accept()
         period = 1.0 / c.rate_hz
         checked = c.clock()
+        c.stats.add("clients")
         try:
             while True:
                 t0 = c.clock()
@@ -183,9 +193,15 @@ def create_app(console: Console) -> Starlette:
                     checked = t0
                 # Always the newest state: a slow client skips frames, never falls behind.
                 await websocket.send_text(c.frame())
-                await asyncio.sleep(max(0.0, period - (c.clock() - t0)))
+                spent = c.clock() - t0
+                c.stats.add("frames_sent")
+                if spent > period:
+                    c.stats.add("frames_late")
+                await asyncio.sleep(max(0.0, period - spent))
         except (WebSocketDisconnect, RuntimeError, OSError):  # the client went away
             return
+        finally:
+            c.stats.add("clients", -1)
 
     # --- bed actions ---
     def known_bed(bed: str) -> bool:
@@ -204,6 +220,8 @@ def create_app(console: Console) -> Starlette:
         result = await anyio.to_thread.run_sync(
             lambda: c.bus.calibrate(bed, duration_s=duration, timeout_s=duration + 8.0)
         )
+        if result.get("unanswered"):
+            c.stats.add("action_errors")
         return JSONResponse(result)
 
     @guard("session", json_post=True)
@@ -220,6 +238,7 @@ def create_app(console: Console) -> Starlette:
     async def _apply(config) -> Response:
         replies = await anyio.to_thread.run_sync(lambda: c.bus.assignment(config, timeout_s=5.0))
         if not replies:
+            c.stats.add("action_errors")
             return _error(504, "no fusion worker answered (is fusion running?)")
         refused = [r.reason for r in replies if not r.ok]
         if refused:
@@ -318,4 +337,6 @@ def create_app(console: Console) -> Starlette:
         WebSocketRoute("/ws", ws),
         Mount("/static", StaticFiles(directory=STATIC), name="static"),
     ]
-    return Starlette(routes=routes)
+    app = Starlette(routes=routes)
+    app.state.console = c
+    return app

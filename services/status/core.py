@@ -9,6 +9,8 @@ from schemas.archive import ARCHIVE_HEALTH, ArchiveHealth, CloudHealth
 from schemas.errors import KinestreamError
 from schemas.messages import (
     HEALTH_MESSAGES,
+    OPTIONAL_HEALTH_MESSAGES,
+    ConsoleHealth,
     FusionHealth,
     IngestHealth,
     KinematicsHealth,
@@ -17,7 +19,8 @@ from schemas.messages import (
     from_bytes,
 )
 
-SERVICES = HEALTH_MESSAGES  # the services a site must run, and what each reports
+REQUIRED = HEALTH_MESSAGES  # the services a site must run
+SERVICES = {**HEALTH_MESSAGES, **OPTIONAL_HEALTH_MESSAGES}  # what each service reports
 # Messages waiting to be written: the recorder cannot keep up (a fifth of its default
 # max_queue, past which messages are lost: that is a problem of its own, queue_dropped).
 RECORDER_BACKLOG = 10_000
@@ -119,6 +122,16 @@ def _line(service: str, h: Message) -> tuple[str, list[str], list[str]]:
             problems.append(f"recorder {h.instance}: {h.queue} messages waiting (disk too slow?)")
         if h.recovered_files:
             warnings.append(f"recorder {h.instance}: recovered {h.recovered_files} torn files")
+    elif isinstance(h, ConsoleHealth):
+        text = (
+            f"{h.clients} pages, {h.frame_rate_hz:.0f} frames/s, {h.live_rate_hz:.0f} live "
+            f"messages/s, zenoh {h.zenoh_routers} routers {h.zenoh_peers} peers"
+        )
+        if h.decode_errors or h.action_errors:
+            warnings.append(
+                f"console {h.instance}: {h.decode_errors} unreadable messages, "
+                f"{h.action_errors} actions that failed (no fusion answered)"
+            )
     else:  # pragma: no cover - SERVICES lists every kind
         text = ""
     return f"{service:<11} {h.instance:<4} {text}", problems, warnings
@@ -144,6 +157,8 @@ def site_status(reports: dict[tuple[str, str], Message]) -> Status:
         return st
     for service in SERVICES:
         mine = {i: h for (s, i), h in sorted(reports.items()) if s == service}
+        if not mine and service not in REQUIRED:
+            continue  # an optional service (the console) that is not running
         if not mine:
             st.problems.append(f"no {service} is running (no health report)")
             st.lines.append(f"{service:<11} -    not running")

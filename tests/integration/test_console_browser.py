@@ -19,9 +19,11 @@ import time
 import urllib.request
 from pathlib import Path
 
+import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
-from schemas import keys
+from schemas import bundles, keys
 from tests.conftest import ROOT, free_port, kinestream, stop, wait_for
 from tests.integration.pipeline_support import Clinic, Tap
 
@@ -62,6 +64,98 @@ def _up(url: str) -> bool:
         return False
 
 
+# The WebGL canvas read back (preserveDrawingBuffer): how many pixels show sensor data (the
+# segments' blues) in each cell of a 16 x 12 grid.
+_PIXELS = """() => {
+  const c = document.getElementById("limb"), gl = c.getContext("webgl");
+  const w = c.width, h = c.height, px = new Uint8Array(w * h * 4);
+  gl.readPixels(0, 0, w, h, gl.RGBA, gl.UNSIGNED_BYTE, px);
+  const grid = new Array(16 * 12).fill(0);
+  let blue = 0;
+  for (let y = 0; y < h; y++) for (let x = 0; x < w; x++) {
+    const i = 4 * (y * w + x), r = px[i], g = px[i + 1], b = px[i + 2];
+    if (b > r + 40 && b > g + 20) {
+      blue++;
+      grid[Math.floor(y * 12 / h) * 16 + Math.floor(x * 16 / w)]++;
+    }
+  }
+  return { w, h, blue, grid };
+}"""
+
+
+def _published(tap: Tap, bed: str, segment: str) -> np.ndarray:
+    """Every orientation fusion published for one segment of a bed (w, x, y, z rows)."""
+    out = [
+        s.samples["quat"]
+        for _, payload in tap.snapshot()
+        for s in bundles.decode(payload)
+        if s.owner == bed and s.name == segment
+    ]
+    return np.concatenate(out) if out else np.empty((0, 4))
+
+
+def _turn_deg(q1, q2) -> float:
+    return float(np.degrees(2 * np.arccos(min(1.0, abs(float(np.dot(q1, q2)))))))
+
+
+def check_3d_view(page, segments: Tap) -> None:
+    """The bed page's WebGL avatar draws the segment orientations fusion publishes, chained at
+    the joints, renders pixels that follow the arm, and turns when dragged."""
+    page.wait_for_function(
+        "() => window.limb3d && window.limb3d.drawn && window.limb3d.drawn.right_forearm"
+    )
+    assert page.evaluate("window.limb3d.mode") == "webgl"
+    # One drawing: the orientations it used and where it put the joints.
+    drawn, joints = page.evaluate("[window.limb3d.drawn, window.limb3d.joints]")
+    assert {"right_upper_arm", "right_forearm"} <= set(drawn)
+
+    def published(seg: str) -> bool:  # exactly one that fusion published (rounded to 1e-4)
+        pub = _published(segments, "bed-1", seg)
+        return bool(len(pub)) and float(np.min(np.max(np.abs(pub - drawn[seg]), axis=1))) < 2e-4
+
+    for seg in ("right_upper_arm", "right_forearm"):
+        assert wait_for(lambda s=seg: published(s), timeout=5), seg
+    # The forearm hangs from the end of the upper arm, turned by its own quaternion.
+    assert joints["right_forearm"][0] == joints["right_upper_arm"][1]
+    w, x, y, z = drawn["right_forearm"]
+    end = np.array(joints["right_forearm"][0]) + Rotation.from_quat([x, y, z, w]).apply(
+        [0.0, -0.26, 0.0]
+    )
+    np.testing.assert_allclose(joints["right_forearm"][1], end, atol=2e-4)
+
+    # It renders: the segments' blue, and the picture follows the arm as it moves.
+    page.locator("#limb").scroll_into_view_if_needed()
+    page.screenshot(path=str(_artifacts() / "bed-3d.png"))
+    first = page.evaluate(_PIXELS)
+    assert first["w"] >= 300 and first["h"] >= 300, first
+    assert first["blue"] > 1500, first["blue"]
+    q0 = page.evaluate("window.limb3d.drawn.right_forearm")
+    page.wait_for_function(
+        """(q0) => { const q = window.limb3d.drawn.right_forearm;
+            const d = Math.abs(q[0]*q0[0] + q[1]*q0[1] + q[2]*q0[2] + q[3]*q0[3]);
+            return 2 * Math.acos(Math.min(1, d)) > 0.5; }""",
+        arg=q0,
+        timeout=30_000,
+    )
+    q1 = page.evaluate("window.limb3d.drawn.right_forearm")
+    moved = page.evaluate(_PIXELS)
+    assert _turn_deg(q0, q1) > 28.0
+    changed = sum(abs(a - b) for a, b in zip(first["grid"], moved["grid"], strict=True))
+    assert changed > 150, (changed, first["grid"], moved["grid"])
+
+    # Dragging 120 px turns the camera by one radian about the patient.
+    yaw0 = page.evaluate("window.limb3d.view.yaw")
+    box = page.locator("#limb").bounding_box()
+    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    page.mouse.move(cx, cy)
+    page.mouse.down()
+    page.mouse.move(cx + 120, cy, steps=6)
+    page.mouse.up()
+    assert page.evaluate("window.limb3d.view.yaw") == pytest.approx(yaw0 - 1.0, abs=1e-6)
+    frames = page.evaluate("window.limb3d.frames")
+    page.wait_for_function("(n) => window.limb3d.frames > n", arg=frames)
+
+
 def _angle(page, bed: str) -> str:
     return page.inner_text(f'a.bed[data-bed="{bed}"] [data-column$="elbow_flexion_deg"] .value')
 
@@ -87,9 +181,10 @@ def clinic_console(tmp_path, anchor, zsession):
         assert wait_for(lambda: _up(url) or console.poll() is not None, timeout=30)
         assert console.poll() is None, console.communicate()[0]
         # Still for 20 s (calibration pose: time to log in and calibrate), then the protocol.
+        segments = Tap(zsession, keys.data_any(clinic.site, "segment"))
         sim = kinestream(clinic.sim_args("--duration", "75", "--static-s", "20"))
         procs.append(sim)
-        yield clinic, url, sim, anchor
+        yield clinic, url, sim, anchor, segments
     finally:
         for name, p in zip(("console", "simulator"), procs, strict=False):
             text = stop(p, timeout=20) if p.poll() is None else p.communicate()[0]
@@ -102,7 +197,7 @@ def clinic_console(tmp_path, anchor, zsession):
 def test_console_in_a_real_browser(clinic_console) -> None:
     from playwright.sync_api import expect, sync_playwright
 
-    clinic, url, sim, anchor = clinic_console
+    clinic, url, sim, anchor, segments = clinic_console
     shots = _artifacts()
     with sync_playwright() as pw:
         ctx = pw.chromium.launch_persistent_context(
@@ -162,8 +257,19 @@ def test_console_in_a_real_browser(clinic_console) -> None:
             expect(page.locator('a.bed[data-bed="bed-1"]')).to_have_class(re.compile(r"\bok\b"))
             expect(page.locator('a.bed[data-bed="bed-2"] .sensors div')).to_have_count(2)
             expect(page.locator('a.bed[data-bed="bed-2"] .sensors')).to_contain_text("Left forearm")
-            expect(page.locator('a.bed[data-bed="bed-2"] .sensors')).to_contain_text("battery")
+            # Battery from the units' S records, per sensor (the simulator's: 60-100 %).
+            batteries = page.locator('a.bed[data-bed="bed-2"] .sensors div')
+            for k in range(2):
+                expect(batteries.nth(k)).to_contain_text(re.compile(r"battery (6\d|[7-9]\d|100)%"))
             page.screenshot(path=str(shots / "overview.png"))
+
+            # The bed page's 3D view while the patient exercises.
+            page.click('a.bed[data-bed="bed-1"]')
+            check_3d_view(page, segments)
+            # Fusion calibrated bed-2 by itself in the calibration pose (nobody asked).
+            page.goto(url + "/#/bed/bed-2")
+            expect(page.locator("#cal-state")).to_contain_text("calibrated, automatic")
+            expect(page.locator("#calibrating")).to_be_hidden()
 
             # Reassign a sensor: an invalid edit gets the clinic file's error, a valid one the
             # fusion's acknowledgement, and fusion then runs with it.
@@ -197,6 +303,9 @@ def test_console_in_a_real_browser(clinic_console) -> None:
             # The patient pseudonym of bed-2: a name is refused as in the clinic file.
             page.goto(url + "/#/bed/bed-2")
             expect(page.locator("#patient")).to_have_value(clinic.clinic.bed("bed-2").patient)
+            # Its new mount dropped its calibration: fusion looks for the pose again.
+            expect(page.locator("#cal-state")).to_contain_text("not calibrated now")
+            expect(page.locator("#calibrating")).to_contain_text("automatic: waiting")
             page.fill("#patient", "Jane Doe")
             page.click("#save-patient")
             expect(page.locator("#patient-msg")).to_contain_text(
@@ -216,7 +325,24 @@ def test_console_in_a_real_browser(clinic_console) -> None:
             expect(state).to_contain_text("recording · ")
             session = state.get_attribute("data-session")
             assert re.fullmatch(r"\d{8}T\d{6}Z-[0-9a-f]{6}", session), session
+            # A new session: fusion drops the calibration and calibrates again by itself once
+            # the patient holds the pose; meanwhile (exercising) the bed is "calibrating".
+            cal = page.locator("#calibrating")
+            expect(cal).to_be_visible()
+            expect(cal).to_contain_text("automatic: waiting for the patient to hold still")
+            assert cal.get_attribute("data-trigger") == "auto"
+            expect(page.locator("#cal-state")).to_contain_text("not calibrated now")
             page.screenshot(path=str(shots / "bed-recording.png"))
+            page.click("#nav-overview")
+            expect(page.locator('a.bed[data-bed="bed-1"] .state')).to_have_text(
+                "calibrating · recording"
+            )
+            expect(page.locator('a.bed[data-bed="bed-1"] .calfact')).to_contain_text(
+                "calibration: automatic: waiting for the patient"
+            )
+            page.goto(url + "/#/bed/bed-1")
+            expect(state).to_have_attribute("data-session", session)
+            expect(state).to_contain_text(re.compile(r"recording · since \d\d:\d\d:\d\d"))
             time.sleep(3.0)  # a few seconds of exercise in the new session
             page.click("#stop")
             expect(state).to_have_text("idle")
@@ -244,15 +370,34 @@ def test_console_in_a_real_browser(clinic_console) -> None:
             page.click("#nav-overview")
             expect(page.locator('a.bed[data-bed="bed-2"] .patient')).to_have_text("patient p-201")
             expect(page.locator('a.bed[data-bed="bed-2"]')).to_have_class(re.compile(r"\bok\b"))
+            # When the card first turns red: how old the bed's newest sample is (its session
+            # time against the console's clock at that frame: one host clock) and why.
+            page.evaluate(
+                """() => {
+                  const card = document.querySelector('a.bed[data-bed="bed-2"]');
+                  window.firstRed = null;
+                  new MutationObserver(() => {
+                    if (window.firstRed || !card.classList.contains("alarm")) return;
+                    const b = frame.beds.find((x) => x.id === "bed-2");
+                    window.firstRed = { ageMs: frame.t_ms - b.data_t_ms,
+                      why: card.querySelector(".problem").textContent };
+                  }).observe(card, { attributes: true, attributeFilter: ["class"] });
+                }"""
+            )
             sim.terminate()
             t0 = time.monotonic()
             expect(page.locator('a.bed[data-bed="bed-2"]')).to_have_class(
                 re.compile(r"\balarm\b"), timeout=5_000
             )
             red_after_s = time.monotonic() - t0
+            first_red = page.evaluate("window.firstRed")
+            assert re.search(
+                r"Left (upper arm|forearm): (losing data|no data for)", first_red["why"]
+            )
+            assert 0 < first_red["ageMs"] < 1000, first_red  # red within a second of the data
             expect(page.locator('a.bed[data-bed="bed-2"] .problem')).to_contain_text("no data for")
             page.screenshot(path=str(shots / "overview-stale.png"))
-            print(f"bed red {red_after_s:.2f} s after its simulator was stopped")
+            print(f"bed red {red_after_s:.2f} s after its simulator was stopped, {first_red}")
             assert errors == []
         finally:
             ctx.close()

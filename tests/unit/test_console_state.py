@@ -267,3 +267,70 @@ def test_hostile_live_payloads_are_counted_not_raised() -> None:
     unknown = _bundle((batches.JOINT, "bed-1", "right_elbo", _joint(1, 0, 0.0, 0.0)))
     st.on_live(keys.data(SITE, "joint", "0"), unknown, now_s=0.0)
     assert st.decode_errors == 3 and _bed(st.snapshot(now_s=0.0))["angles"] == []
+
+
+def _segments(st: ClinicState, now_s: float, t0_ns: int, *, calibrated: bool) -> None:
+    seg = _bundle(
+        (batches.SEGMENT, "bed-1", "right_upper_arm", _segment(6, t0_ns, calibrated=calibrated)),
+        (batches.SEGMENT, "bed-1", "right_forearm", _segment(6, t0_ns, calibrated=calibrated)),
+    )
+    st.on_live(keys.data(SITE, "segment", "0"), seg, now_s=now_s)
+
+
+def test_fusions_automatic_calibration_shows_as_calibrating() -> None:
+    """Fusion says nothing before an automatic calibration succeeds: the console reads it from
+    the live segments' FLAG_CALIBRATED (auto_calibrate on), then the announced calibration
+    until the data reaches the session time it applies from."""
+    assert CONFIG.auto_calibrate
+    st = ClinicState(site=SITE, config=CONFIG, stale_s=0.5)
+    t0 = 10**18
+    _segments(st, 1.0, t0, calibrated=False)
+    b = _bed(st.snapshot(now_s=1.1))
+    assert b["state"] == "calibrating" and b["recording"] is False
+    assert (b["calibrating"]["trigger"], b["calibrating"]["phase"]) == ("auto", "waiting")
+    assert b["calibration"] is None
+    # A still patient in an impossible pose: fusion refuses once and keeps looking.
+    refusal = Calibration(
+        site=SITE, bed="bed-1", t_ns=t0, ok=False, trigger="auto", reason="pose: arm raised"
+    )
+    st.on_calibration(refusal)
+    b = _bed(st.snapshot(now_s=1.1))
+    assert b["calibrating"]["text"].endswith("(last try refused: pose: arm raised)")
+    assert (b["calibration"]["status"], b["calibration"]["ok"]) == ("refused", False)
+    # The pose is found: staged 0.5 s after its window; the data has not got there yet.
+    window_end = t0 + 2 * 10**9
+    st.on_calibration(
+        Calibration(site=SITE, bed="bed-1", t_ns=window_end + 500_000_000, ok=True,
+                    trigger="auto", window_start_ns=t0, window_end_ns=window_end)
+    )  # fmt: skip
+    _segments(st, 1.2, window_end, calibrated=False)
+    b = _bed(st.snapshot(now_s=1.25))
+    assert b["state"] == "calibrating"
+    assert (b["calibrating"]["phase"], b["calibration"]["status"]) == ("applying", "applying")
+    assert b["calibration"]["window_s"] == 2.0 and b["calibration"]["reason"] is None
+    # The data passes it, calibrated: done.
+    _segments(st, 1.9, window_end + 600_000_000, calibrated=True)
+    b = _bed(st.snapshot(now_s=2.0))
+    assert (b["state"], b["calibrating"], b["calibration"]["status"]) == (
+        "idle", None, "calibrated",
+    )  # fmt: skip
+    assert b["calibration"]["trigger"] == "auto"
+    # A new session: fusion drops the calibration and looks again, while recording.
+    st.on_event(SessionEvent(site=SITE, bed="bed-1", t_ns=0, kind="start", session_id="s-2"))
+    st.on_event(SessionEvent(site=SITE, bed="bed-1", t_ns=0, kind="calibrated", detail="x"))
+    _segments(st, 2.5, window_end + 2 * 10**9, calibrated=False)
+    b = _bed(st.snapshot(now_s=2.6))
+    assert (b["state"], b["recording"], b["session_id"]) == ("calibrating", True, "s-2")
+    assert b["calibration"]["status"] == "dropped" and not b["calibration"]["ok"]
+    # No data: nothing is being calibrated (and the bed is red instead).
+    b = _bed(st.snapshot(now_s=3.5))
+    assert (b["state"], b["calibrating"], b["status"]) == ("recording", None, "alarm")
+
+
+def test_without_auto_calibration_an_uncalibrated_bed_is_not_calibrating() -> None:
+    st = ClinicState(site=SITE, config=CONFIG.model_copy(update={"auto_calibrate": False}))
+    _segments(st, 1.0, 10**18, calibrated=False)
+    assert _bed(st.snapshot(now_s=1.1))["state"] == "idle"
+    st.set_calibrating("bed-1", True)  # the console's own request
+    b = _bed(st.snapshot(now_s=1.1))
+    assert (b["state"], b["calibrating"]["trigger"]) == ("calibrating", "command")

@@ -59,6 +59,37 @@ async function api(path, body) {
   if (!r.ok) throw new Error(data.error || `${r.status} ${r.statusText}`);
   return data;
 }
+// The calibration as a clinician reads it: in force (how good), being done, or why not.
+function calibrationText(b) {
+  const cal = b.calibration;
+  const how = (c) => (c.trigger === "auto" ? "automatic" : c.trigger === "command" ? "on request" : c.trigger || "");
+  let text;
+  if (!cal) text = "not calibrated";
+  else if (cal.status === "calibrated") {
+    text = !cal.method ? "calibrated (before the console started)"
+      : `calibrated, ${how(cal)}${cal.correction_max_deg !== undefined ? `: mount corrected by up to ${cal.correction_max_deg}°, gyro ≤ ${cal.gyro_max_deg_s} °/s` : ""}`;
+    if (cal.reason) text += `; last request refused: ${cal.reason}`;
+  } else if (cal.status === "applying") text = `calibration found (${how(cal)}), applying`;
+  else if (cal.status === "refused") text = `refused: ${cal.reason}`;
+  else if (cal.status === "dropped") text = "not calibrated now (a new session or new sensors)";
+  else text = "not calibrated";
+  if (cal && cal.status === "calibrated" && cal.functional && cal.functional.ok) text += "; elbow axes: functional calibration done";
+  return text;
+}
+// A session as staff know it: when it started ("20261218T010310Z-…" -> local clock time).
+function sessionLabel(sid) {
+  const m = /^(\d{4})(\d\d)(\d\d)T(\d\d)(\d\d)(\d\d)Z/.exec(sid || "");
+  if (!m) return sid || "";
+  const t = new Date(Date.UTC(+m[1], +m[2] - 1, +m[3], +m[4], +m[5], +m[6]));
+  return `since ${t.toLocaleTimeString([], { hour: "2-digit", minute: "2-digit", second: "2-digit", hour12: false })}`;
+}
+// The unit's battery and status (its S records; one unit carries several sensors).
+function batteryText(s) {
+  if (s.battery_pct === undefined) return s.battery !== undefined ? `battery ${s.battery}` : "battery ?";
+  const old = s.status_age_s !== undefined && s.status_age_s > 60 ? ` (${ago(s.status_age_s)})` : "";
+  return `battery ${s.battery_pct}%${old}`;
+}
+const BATTERY_LOW_PCT = 15;
 function findBed(id) { return frame ? frame.beds.find((b) => b.id === id) : null; }
 
 // --- live data -------------------------------------------------------------------------------
@@ -234,7 +265,6 @@ function drawLimb(c, bed) {
       }
     }
   }
-  g.fillStyle = "#5b6675"; g.font = "13px system-ui"; g.fillText("drag to turn", 10, h - 10);
 }
 
 // --- overview --------------------------------------------------------------------------------
@@ -264,8 +294,9 @@ function overview() {
       }
       setClass(c.root, `bed ${b.status}`);
       setText(c.patient, `patient ${b.patient}`);
-      setText(c.state, stateLabel(b.state));
+      setText(c.state, stateLabel(b.state) + (b.state === "calibrating" && b.recording ? " · recording" : ""));
       setClass(c.state, `state ${b.state}`);
+      c.state.title = b.calibrating ? `calibrating ${b.calibrating.text}` : "";
       setText(c.problem, b.status === "waiting" ? "waiting for the sensors" : b.status === "unassigned" ? "no sensors assigned" : b.problems.join("; "));
       for (const a of b.angles) {
         let ac = c.angles[a.column];
@@ -278,18 +309,21 @@ function overview() {
         setClass(ac.value, b.status === "alarm" ? "value old" : "value");
         draws.push([ac.canvas, traces[b.id] && traces[b.id][a.column]]);
       }
-      setChildren(c.facts, JSON.stringify([b.exercise, b.calibration]), () => {
+      setChildren(c.facts, JSON.stringify([b.exercise, b.calibration, b.calibrating]), () => {
       const facts = [];
       for (const m of b.exercise) {
         const reps = m.reps.map((r) => `${r.count} ${r.exercise}`).join(", ");
         facts.push(el("span", {}, `${m.label.split(" ").slice(1).join(" ")}: ROM `, el("b", { text: `${m.rom_deg.toFixed(0)}°` }), reps ? ` · ${reps}` : ""));
       }
       const cal = b.calibration;
-      facts.push(el("span", {}, "calibration: ", el("b", { text: !cal ? "not yet" : cal.ok ? `ok${cal.correction_max_deg !== undefined ? ` (mount ±${cal.correction_max_deg}°)` : ""}` : "refused" })));
+      const calShort = b.calibrating ? b.calibrating.text : !cal ? "not calibrated"
+        : cal.status === "calibrated" ? `ok${cal.correction_max_deg !== undefined ? ` (mount ±${cal.correction_max_deg}°)` : ""}`
+          : cal.status === "refused" ? `refused: ${cal.reason}` : calibrationText(b);
+      facts.push(el("span", { class: "calfact" }, "calibration: ", el("b", { text: calShort })));
       return facts;
       });
-      const lines = b.sensors.map((s) => [s.problem ? "bad" : "", s.segment_label,
-        `${s.rate_hz.toFixed(0)}/s · loss ${s.loss_pct.toFixed(1)}% · ${s.battery_pct !== undefined ? `battery ${s.battery_pct}%` : "battery ?"} · ${ago(s.last_seen_s)}`]);
+      const lines = b.sensors.map((s) => [s.problem ? "bad" : s.battery_pct !== undefined && s.battery_pct <= BATTERY_LOW_PCT ? "low" : "", s.segment_label,
+        `${s.rate_hz.toFixed(0)}/s · loss ${s.loss_pct.toFixed(1)}% · ${batteryText(s)} · ${ago(s.last_seen_s)}`]);
       setChildren(c.sensors, JSON.stringify(lines), () => lines.map(([cls, name, text]) =>
         el("div", { class: cls }, el("span", { text: name }), el("span", { text }))));
     }
@@ -304,6 +338,7 @@ function bedPage(id) {
   const may = (a) => me.may.includes(a);
   const title = el("h1", { text: bedName(id) });
   const stateBox = el("span", { class: "state" });
+  const calPill = el("div", { class: "calnote", id: "calibrating", role: "status", hidden: true });
   const problem = el("div", { class: "problem", role: "status" });
   const patientIn = el("input", { id: "patient", value: "", "aria-label": "patient pseudonym", size: 14 });
   const patientMsg = el("span", { class: "muted", id: "patient-msg" });
@@ -313,23 +348,37 @@ function bedPage(id) {
   const calBox = el("div", { id: "cal-result" });
   const bigBox = el("div", { id: "big" });
   const plots = el("div");
-  const limb = canvas({ class: "limb", id: "limb" });
+  // The limb in 3D (WebGL, limb3d.js); the 2D drawing where WebGL is not available.
+  const limb = el("canvas", { class: "limb", id: "limb", "aria-label": "3D view of the patient's limbs" });
+  resizer.observe(limb);
+  let limb3d = null;
+  try { limb3d = typeof Limb3D === "undefined" ? null : Limb3D.create(limb); }
+  catch (e) { console.warn("no 3D view:", e); limb3d = null; }
+  window.limb3d = limb3d || { mode: "2d" }; // what the browser test reads
+  if (limb3d) limb3d.onchange = schedule;
+  const viewBtn = (label, yaw) => el("button", { class: "small", onclick: () => {
+    if (limb3d) limb3d.reset(yaw);
+    else { limbView.yaw = typeof yaw === "number" ? yaw : yaw === "side" ? -Math.PI / 2 : 0.5; limbView.facing = null; schedule(); } } }, label);
   const facts = el("div", { id: "bed-facts" });
   const sensorTable = el("table", { id: "bed-sensors" });
-  const panel = el("div", { class: "panel" }, el("div", { class: "row" }, title, stateBox), problem,
+  const panel = el("div", { class: "panel" }, el("div", { class: "row" }, title, stateBox), calPill, problem,
     el("div", { class: "row" }, el("label", { for: "patient", text: "Patient pseudonym" }), patientIn,
       el("button", { class: "small", id: "save-patient", disabled: !may("patient"), onclick: savePatient }, "Save"), patientMsg),
     el("div", { class: "actions" }, calBtn, startBtn, stopBtn, el("a", { class: "button", href: `#/sessions/${encodeURIComponent(id)}` }, "Recorded sessions")),
     calBox, bigBox, plots);
   view.replaceChildren(el("div", { class: "bedpage" }, panel,
-    el("div", {}, el("div", { class: "panel" }, el("h2", { text: "Limb" }), limb), el("div", { class: "panel" }, el("h2", { text: "Exercise and calibration" }), facts),
+    el("div", {}, el("div", { class: "panel" }, el("div", { class: "row" }, el("h2", { text: "Limb" }),
+        viewBtn("Front", 0), viewBtn("Side", "side"), viewBtn("Oblique", null)), limb,
+      el("div", { class: "muted small", text: limb3d ? "drag to turn, pinch or scroll to zoom; blue: sensor data, grey: no sensor" : "drag to turn (2D drawing: this browser has no WebGL)" })), el("div", { class: "panel" }, el("h2", { text: "Exercise and calibration" }), facts),
       el("div", { class: "panel" }, el("h2", { text: "Sensors" }), sensorTable))));
   let patientSet = false;
   limbView.facing = null;
   let drag = null;
-  limb.addEventListener("pointerdown", (e) => { drag = e.clientX; limb.setPointerCapture(e.pointerId); });
-  limb.addEventListener("pointermove", (e) => { if (drag !== null) { limbView.yaw += (e.clientX - drag) / 120; drag = e.clientX; } });
-  limb.addEventListener("pointerup", () => { drag = null; });
+  if (!limb3d) {
+    limb.addEventListener("pointerdown", (e) => { drag = e.clientX; limb.setPointerCapture(e.pointerId); });
+    limb.addEventListener("pointermove", (e) => { if (drag !== null) { limbView.yaw += (e.clientX - drag) / 120; drag = e.clientX; schedule(); } });
+    limb.addEventListener("pointerup", () => { drag = null; });
+  }
 
   async function savePatient() {
     patientMsg.textContent = "saving…";
@@ -370,13 +419,21 @@ function bedPage(id) {
     const b = findBed(id);
     if (!b) { problem.textContent = frame ? `no bed ${id} in the clinic` : "waiting for data…"; return; }
     panel.className = `panel ${b.status === "alarm" ? "alarm" : ""}`;
-    stateBox.textContent = stateLabel(b.state) + (b.state === "recording" && b.session_id ? ` · ${b.session_id}` : "");
-    stateBox.className = `state ${b.state}`;
-    stateBox.dataset.session = b.state === "recording" && b.session_id ? b.session_id : "";
+    // The session (recording or not) and, beside it, a calibration under way.
+    const session = b.recording ? "recording" : "idle";
+    setText(stateBox, session + (b.recording && b.session_id ? ` · ${sessionLabel(b.session_id)}` : ""));
+    stateBox.title = b.recording && b.session_id ? `session ${b.session_id}` : "";
+    setClass(stateBox, `state ${session}`);
+    stateBox.dataset.session = b.recording && b.session_id ? b.session_id : "";
+    calPill.hidden = !b.calibrating;
+    setText(calPill, b.calibrating ? `Calibrating — ${b.calibrating.text}` : "");
+    // The answer to a request shown here is over once that calibration is no longer in force.
+    if (calResult[id] && calResult[id].ok && b.calibration && !b.calibration.ok) { calResult[id] = null; showCal(null); }
+    calPill.dataset.trigger = b.calibrating ? b.calibrating.trigger : "";
     if (!patientSet) { patientIn.value = b.patient; patientSet = true; }
     problem.textContent = b.status === "waiting" ? "waiting for the sensors" : b.problems.join("; ");
-    startBtn.disabled = !may("session") || b.state === "recording";
-    stopBtn.disabled = !may("session") || b.state !== "recording";
+    startBtn.disabled = !may("session") || b.recording;
+    stopBtn.disabled = !may("session") || !b.recording;
     for (const a of b.angles) {
       if (!bigs[a.column]) {
         bigs[a.column] = el("div", { class: "big" });
@@ -388,19 +445,18 @@ function bedPage(id) {
       bigs[a.column].classList.toggle("old", b.status === "alarm");
       drawTrace(canv[a.column], traces[id] && traces[id][a.column], frame.t_ms, TRACE_S, { axes: true });
     }
-    drawLimb(limb, b);
+    if (limb3d) limb3d.render(b, sizes.get(limb) || [0, 0]);
+    else drawLimb(limb, b);
     const cal = b.calibration;
     const rows = b.exercise.map((m) => el("p", {}, el("b", { text: m.label }), `: range ${deg(m.min_deg)} to ${deg(m.max_deg)} (ROM ${m.rom_deg.toFixed(0)}°)`,
       ...m.reps.map((r) => el("div", { text: `${r.count} ${r.exercise}` }))));
-    rows.push(el("p", {}, el("b", { text: "Calibration: " }), !cal ? "not yet calibrated" : !cal.ok ? `refused: ${cal.reason}`
-      : !cal.method ? "calibrated (before the console started)"
-        : `${cal.method}, ${cal.trigger === "auto" ? "automatic" : "on request"}; mount corrected by up to ${cal.correction_max_deg ?? "?"}°, gyro ≤ ${cal.gyro_max_deg_s ?? "?"} °/s`));
+    rows.push(el("p", { id: "cal-state" }, el("b", { text: "Calibration: " }), calibrationText(b)));
     if (b.data_t_ms) rows.push(el("p", { class: "muted", text: `data ${Math.max(0, frame.t_ms - b.data_t_ms)} ms old when sent` }));
     facts.replaceChildren(...rows);
     sensorTable.replaceChildren(el("tr", {}, ...["Segment", "Last seen", "Rate", "Loss", "Battery"].map((t) => el("th", { text: t }))),
       ...b.sensors.map((s) => el("tr", { class: s.problem ? "problem" : "" }, el("td", {}, s.segment_label, el("div", { class: "muted small", text: `${s.unit} · sensor ${s.sensor}` })),
         el("td", { text: s.problem || ago(s.last_seen_s) }), el("td", { class: "num", text: `${s.rate_hz.toFixed(0)}/s` }),
-        el("td", { class: "num", text: `${s.loss_pct.toFixed(1)}% (${s.lost})` }), el("td", { class: "num", text: s.battery_pct !== undefined ? `${s.battery_pct}%` : "?" }))));
+        el("td", { class: "num", text: `${s.loss_pct.toFixed(1)}% (${s.lost})` }), el("td", { class: "num", text: batteryText(s).replace("battery ", "") }))));
   };
   render();
 }
