@@ -20,8 +20,11 @@ from outside, per kill:
 - flows: kill -> the end of the longest gap in the joint angles received live (a Zenoh
   subscriber on every bed's joint bundles), the worst bed; `live hole` is that gap;
 - recorded hole: the longest gap in every bed's recorded joint samples (t_ns, every file of
-  the bed merged) in the 2 s before to 10 s after the kill, the worst bed; `lost` = that hole
-  less one sample period (what a clinician finds missing);
+  the bed merged) from halfway since the previous kill (at most 6 s before) to the next kill
+  (at most 10 s after), the worst bed and the median; `lost` = that hole less one sample period
+  (what a clinician finds missing); `rec queue` the messages the recorder had not written yet
+  in its last report before the kill (a recorder killed while behind loses them: they are
+  older than the kill);
 - files: every MCAP file opened with recording.reader after the stop (torn ones count; the
   restarted recorder's sweep makes a killed recorder's files whole: `recover_every_s` is set
   to 5 s here, 30 s by default).
@@ -84,22 +87,23 @@ class Router:
 
 def _pid_of(pipe: cap.Pipeline, name: str, *, not_pid: int | None = None) -> int | None:
     """The live (not zombie) child of `run` running `name`, other than `not_pid`."""
-    for p, n in pipe.refresh().items():
-        if _name(p, n) == name and p != not_pid and _running(p):
+    for p in pipe.refresh():
+        if p != not_pid and _running(p) and _name(p) == name:
             return p
     return None
 
 
-def _name(pid: int, argv_name: str) -> str:
+def _name(pid: int) -> str:
     """What a child runs: a standby that took over says so in its comm (`ks-<service>`), an
-    idle one is `ks-standby`; a cold start's command line names it."""
+    idle one is `ks-standby`; a cold start's command line names it (read now: a child seen
+    between fork and exec still has the supervisor's)."""
     try:
         comm = Path(f"/proc/{pid}/comm").read_text().strip()
     except OSError:
         return "?"
     if comm.startswith("ks-"):
         return "" if comm == "ks-standby" else comm[3:]
-    return argv_name
+    return cap._service_name(pid)
 
 
 def _running(pid: int) -> bool:
@@ -195,6 +199,7 @@ def run(a) -> dict:
             pid = router.proc.pid if target == "router" else _pid_of(pipe, target)
             if pid is None:
                 raise RuntimeError(f"no {target} process to kill")
+            rec_before = live.health.get("recorder/0", (0, {}))[1]
             t_kill_ns, t_kill = time.time_ns(), time.monotonic()
             os.kill(pid, signal.SIGKILL)
             if target == "router":
@@ -221,6 +226,8 @@ def run(a) -> dict:
                     "t_kill_ns": t_kill_ns,
                     "process_s": t_up - t_kill,
                     "health_s": None if t_health is None else t_health - t_kill,
+                    # What the recorder had not written yet (its last report before the kill).
+                    "recorder_queue_before": rec_before.get("queue"),
                 }
             )
             print(f"killed {target} (pid {pid}); new pid {new_pid}", flush=True)
@@ -246,13 +253,17 @@ def run(a) -> dict:
         router.stop()
 
     arrivals = _live_arrivals(joints_live)
+    np.savez(root / "live.npz", **{b: t for b, t in arrivals.items()})
     recorded, files = _read_files(data)
     beds = [cap.bed_id(b) for b in range(a.beds)]
     dt_s = 1.0 / RATE_HZ
     for i, k in enumerate(kills):
         t0 = k["t_kill_ns"]
         nxt = kills[i + 1]["t_kill_ns"] if i + 1 < len(kills) else t0 + 10_000_000_000
-        lo, hi = t0 - 1_000_000_000, min(nxt, t0 + 10_000_000_000)  # up to the next kill
+        prev = kills[i - 1]["t_kill_ns"] if i else t0 - 6_000_000_000
+        # From halfway since the previous kill to the next one: a recorder that was behind
+        # loses what it had queued, samples from well before its kill.
+        lo, hi = max(t0 - 6_000_000_000, (prev + t0) // 2), min(nxt, t0 + 10_000_000_000)
         empty = np.zeros(0, np.int64)
         live_gaps = [_longest_gap(arrivals.get(b, empty), lo, hi) for b in beds]
         rec_gaps = [_longest_gap(recorded.get(b, empty), lo, hi) for b in beds]
@@ -266,6 +277,7 @@ def run(a) -> dict:
         k["recorded_hole_median_s"] = float(np.median([g for g, _ in rec_gaps]))
         k["lost_s"] = max(k["recorded_hole_s"] - dt_s, 0.0)
         k["beds_losing_over_1s"] = sum(g - dt_s > 1.0 for g, _ in rec_gaps)
+        k["recorded_hole_starts_s"] = min((end - t0) * 1e-9 - g for g, end in rec_gaps)
     out = {
         "benchmark": "faults",
         "argv": sys.argv[1:],
@@ -295,7 +307,7 @@ def print_table(r: dict) -> None:
         f"run {'--standby' if r['standby'] else 'cold restarts'}\n"
         f"{'killed':<11} {'restarted by':<13} {'process s':>9} {'health s':>8} "
         f"{'flows s':>7} {'live hole s':>11} {'rec hole s':>10} {'median':>6} {'lost s':>6} "
-        f"{'beds >1s':>8}"
+        f"{'beds >1s':>8} {'rec queue':>9}"
     )
     for k in r["kills"]:
         by = "benchmark" if k["target"] == "router" else "run"
@@ -304,7 +316,7 @@ def print_table(r: dict) -> None:
             f"{k['target']:<11} {by:<13} {k['process_s']:>9.2f} {hs:>8} {k['flows_s']:>7.2f} "
             f"{k['live_hole_s']:>11.2f} {k['recorded_hole_s']:>10.2f} "
             f"{k['recorded_hole_median_s']:>6.2f} {k['lost_s']:>6.2f} "
-            f"{k['beds_losing_over_1s']:>8}"
+            f"{k['beds_losing_over_1s']:>8} {k['recorder_queue_before'] or 0:>9}"
         )
     f = r["files"]
     print(
