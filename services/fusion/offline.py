@@ -265,7 +265,16 @@ def calibrate_session(
     first_refusal = None
     passed = 0
     prev_ok = False
+    # The gyro figure of the stillness check, once per sample: a window it refuses is skipped
+    # without the whole check (most windows of a session are movement).
+    gyr = [np.linalg.norm(s.gyr - s.bias, axis=1) for s in present]
     for a, b in candidate_windows(present, p):
+        if first_refusal is not None and prev_ok is False:
+            lo_hi = [np.searchsorted(s.t_ns, [a, b], side="left") for s in present]
+            if any(
+                g[i:j].max(initial=0.0) > th.gyr_rad_s for g, (i, j) in zip(gyr, lo_hi, strict=True)
+            ):
+                continue
         ws = [s.window(a, b) for s in present]
         res = calibrate_bed(ws, names, reference=reference, start_ns=a, end_ns=b, th=th)
         if res.ok:

@@ -190,14 +190,7 @@ def test_reprocessed_recording_reads_like_any_other(tmp_path):
     from services.simulator.core import simulate_session
 
     s = simulate_session(arm="right", rate_hz=60.0, seed=1, misalign_deg=3.0)
-    streams = {}
-    for i in range(2):
-        x = IMU.empty(s.n)
-        x["t_us"] = s.t_us
-        x["t_host_ns"] = T_HOST0 + (s.t_s * 1e9).astype(np.int64) + 2_000_000
-        x["seq"] = np.arange(s.n)
-        x["acc"], x["gyr"], x["mag"] = s.acc[i], s.gyr[i], s.mag[i]
-        streams[i] = x
+    streams = {i: x for (_, i), x in sim_raw(s).items()}
     src = write_source(tmp_path / "sim.mcap", streams, list(s.segments), s.mount_nominal_deg)
     dst, _ = reprocess_file(src)
     rec = open_recording(dst)
@@ -221,3 +214,74 @@ def test_reprocessed_recording_reads_like_any_other(tmp_path):
     assert data.calibration is not None and data.calibration.method == "functional"
     assert any(n.startswith("Calibration quality, right_elbow: good") for n in data.notes)
     assert any(n.startswith("Reprocessed offline from sim.mcap") for n in data.notes)
+
+
+def sim_raw(s) -> dict[tuple[str, int], np.ndarray]:
+    """The simulator's raw samples of both sensors as recorded IMU records (2 ms delay)."""
+    out = {}
+    for i in range(2):
+        x = IMU.empty(s.n)
+        x["t_us"] = s.t_us
+        x["t_host_ns"] = T_HOST0 + (s.t_s * 1e9).astype(np.int64) + 2_000_000
+        x["seq"] = np.arange(s.n)
+        x["acc"], x["gyr"], x["mag"] = s.acc[i], s.gyr[i], s.mag[i]
+        out[(UNIT, i)] = x
+    return out
+
+
+def test_functional_calibration_message_reproduces_the_reprocessed_angles_left_arm():
+    """The recorded functional Calibration's mounts (R_AS' = K⁻¹ R_AS, K mirrored back for the
+    left side) applied to the recorded orientations give the recorded angles, and they are close
+    to the truth."""
+    from schemas.quat import qconj, qmul
+    from services.kinematics.angles import joint_angles
+    from services.kinematics.offline import align_segments
+    from services.simulator.core import simulate_session
+    from services.supervisor.reprocess import reprocess_bed
+
+    s = simulate_session(arm="left", rate_hz=60.0, seed=1, misalign_deg=6.0)
+    bed = Bed(
+        id=BED,
+        patient="p-1",
+        sensors=[
+            SensorAssignment(
+                unit=UNIT, sensor=i, segment=s.segments[i], mount_deg=tuple(s.mount_nominal_deg[i])
+            )
+            for i in range(2)
+        ],
+    )
+    rp = reprocess_bed(sim_raw(s), bed, site=SITE)
+    (f,) = rp.functional
+    assert f.ok and f.method == "functional" and len(f.sensors) == 2
+    q = {}
+    for c in f.sensors:
+        o = rp.orientations[(c.unit, c.sensor)]
+        q[c.segment] = (o["t_ns"], qmul(o["quat"], qconj(np.asarray(c.sensor_to_segment))))
+    t, qp, qd = align_segments(*q[s.segments[0]], *q[s.segments[1]])
+    j = rp.joints["left_elbow"]
+    assert np.array_equal(t, j.t_ns)
+    a = joint_angles("elbow", "left", qp, qd)
+    assert np.degrees(np.max(np.abs(a[:, :2] - j.angles[:, :2]))) < 1e-9
+    # Against the truth (unit clock -> true time): well inside the live figures.
+    us = np.interp(j.t_ns, rp.orientations[(UNIT, 1)]["t_ns"], s.t_us.astype(np.float64))
+    tt = s.unit_time_to_true(np.rint(us).astype(np.int64))
+    for k, col in enumerate(("left_elbow_flexion_deg", "left_forearm_pronation_deg")):
+        err = np.degrees(j.angles[:, k]) - np.interp(tt, s.t_s, s.angles[col])
+        assert np.sqrt(np.mean(err**2)) < 0.4, col
+
+
+def test_the_original_is_never_the_output(tmp_path):
+    from services.supervisor.reprocess import ReprocessError
+
+    gyr, acc, mag, fs = broad_trial()
+    x = records(gyr[:3000], acc[:3000], mag[:3000], fs)
+    src = write_source(tmp_path / "s2.mcap", {0: x}, ["right_forearm"])
+    before = sha(src)
+    with pytest.raises(ReprocessError, match="replace the original"):
+        reprocess_file(src, src)
+    (tmp_path / "s2.reprocessed.mcap").write_bytes(b"x")
+    with pytest.raises(ReprocessError, match="exists"):
+        reprocess_file(src)
+    dst, _ = reprocess_file(src, force=True, params=OfflineParams(nominal_rates_hz=(fs,)))
+    assert open_recording(dst).metadata[META_REPROCESSED]["source_sha256"] == before == sha(src)
+    assert not list(tmp_path.glob(".*.tmp"))  # the temporary file went
