@@ -10,9 +10,23 @@ from pathlib import Path
 
 from schemas import keys
 from schemas.config import load_clinic_config
+from schemas.messages import (
+    FusionHealth,
+    IngestHealth,
+    KinematicsHealth,
+    RecorderHealth,
+    from_bytes,
+)
 from tests.conftest import cli, free_port, kinestream
 
 SERVICES = ("ingest", "fusion", "kinematics", "recorder")
+# What moves while data flows through a stage (its health counters); the recorder's queue.
+FLOW = {
+    "ingest": (IngestHealth, ("datagrams", "records")),
+    "fusion": (FusionHealth, ("samples_in", "samples_out")),
+    "kinematics": (KinematicsHealth, ("segments_in", "angles_out")),
+    "recorder": (RecorderHealth, ("queue",)),  # `received` counts the others' health too
+}
 
 
 class Tap:
@@ -33,6 +47,15 @@ class Tap:
 
     def services(self) -> set[str]:
         return {keys.parse(k)["service"] for k, _ in self.snapshot() if "/health/" in k}
+
+    def reports(self, service: str, model, *, since: int = 0) -> dict[str, list]:
+        """instance -> `service`'s health reports (decoded), from tapped item `since` on."""
+        out: dict[str, list] = {}
+        for k, payload in self.snapshot()[since:]:
+            p = keys.parse(k)
+            if p.get("service") == service:
+                out.setdefault(p["instance"], []).append(from_bytes(model, payload))
+        return out
 
 
 class Clinic:
@@ -73,6 +96,41 @@ class Clinic:
             assert self.run is None or self.run.poll() is None, self.run.communicate()[0]
             time.sleep(0.1)
         raise AssertionError(f"services not up: {sorted(health.services())}")
+
+    def wait_drained(self, health: Tap, timeout: float = 60.0) -> None:
+        """Once the input has stopped: until every ingest, fusion, kinematics and recorder
+        process has reported the same flow counters twice running, the recorder's queue empty
+        (nothing is in flight between them any more)."""
+
+        def still(service: str) -> bool:
+            model, fields = FLOW[service]
+            by_instance = health.reports(service, model, since=start)
+            return bool(by_instance) and all(
+                len(r) >= 2
+                and [getattr(r[-1], f) for f in fields] == [getattr(r[-2], f) for f in fields]
+                and getattr(r[-1], "queue", 0) == 0
+                for r in by_instance.values()
+            )
+
+        start = len(health.snapshot())
+        deadline = time.monotonic() + timeout
+        while not all(still(s) for s in FLOW):
+            assert time.monotonic() < deadline, "the pipeline did not drain"
+            assert self.run is None or self.run.poll() is None, self.run.communicate()[0]
+            time.sleep(0.1)
+
+    def wait_closed(self, health: Tap, *, since: int, timeout: float = 30.0) -> None:
+        """Until every recorder reports, after tapped item `since`, no open session (the
+        files of the sessions stopped before are closed)."""
+
+        def closed() -> bool:
+            by_instance = health.reports("recorder", RecorderHealth, since=since)
+            return bool(by_instance) and all(r[-1].open_sessions == 0 for r in by_instance.values())
+
+        deadline = time.monotonic() + timeout
+        while not closed():
+            assert time.monotonic() < deadline, "the recorder did not close its sessions"
+            time.sleep(0.1)
 
     def recordings(self) -> list[Path]:
         return sorted(self.data.glob(f"{self.site}/*/*.mcap"))

@@ -6,7 +6,6 @@ joint-angle messages; replay of a recording through a second pipeline reproduces
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -56,11 +55,12 @@ def _record(clinic: Clinic, *, replay_of: Path | None = None) -> dict:
                 "--site", clinic.site, "--no-progress", "--connect", anchor, timeout=90,
             )  # fmt: skip
         assert res.returncode == 0, res.stdout + res.stderr
-        time.sleep(1.0)
+        clinic.wait_drained(health)
+        stopped = len(health.snapshot())
         for bed in clinic.clinic.beds:
             cmd = SessionCommand(action="stop").to_bytes()
             watch.put(keys.session_command(clinic.site, bed.id), cmd)
-        time.sleep(3.0)  # the recorder waits up to 2 s for the session summary
+        clinic.wait_closed(health, since=stopped)  # after the summary, up to 2 s later
     finally:
         out = stop(clinic.run, timeout=60) if clinic.run else ""
         watch.close()
