@@ -63,7 +63,7 @@ def write_source(
             for i, (s, m) in enumerate(zip(segments, mounts, strict=True))
         ],
     )
-    w = SessionWriter(path)
+    w = SessionWriter(path, chunk_size=64 * 1024)
     w.metadata(
         META_SESSION,
         {"site": SITE, "bed": BED, "patient": "p-1", "session_id": path.stem, "start_ns": "0"},
@@ -285,3 +285,22 @@ def test_the_original_is_never_the_output(tmp_path):
     dst, _ = reprocess_file(src, force=True, params=OfflineParams(nominal_rates_hz=(fs,)))
     assert open_recording(dst).metadata[META_REPROCESSED]["source_sha256"] == before == sha(src)
     assert not list(tmp_path.glob(".*.tmp"))  # the temporary file went
+
+
+def test_a_torn_original_is_reprocessed_up_to_its_last_whole_chunk(tmp_path):
+    gyr, acc, mag, fs = broad_trial()
+    n = 20_000
+    src = write_source(tmp_path / "w.mcap", {0: records(gyr[:n], acc[:n], mag[:n], fs)}, ["head"])
+    data = src.read_bytes()
+    torn = tmp_path / "torn.mcap"
+    torn.write_bytes(data[: len(data) // 2])  # a crash mid-session
+    dst, rp = reprocess_file(torn, params=OfflineParams(nominal_rates_hz=(fs,)))
+    assert any("torn" in note for note in rp.notes)
+    rec = open_recording(dst)
+    assert not rec.torn
+    (o,) = rec.batch_arrays(ORIENTATION).values()
+    (raw,) = rec.batch_arrays(IMU).values()
+    assert 0.3 * n < len(o) == len(raw) < 0.6 * n  # what the torn file still holds
+    ref = vqf.offlineVQF(gyr[: len(o)].copy(), acc[: len(o)].copy(), mag[: len(o)].copy(), 1 / fs)
+    assert np.array_equal(o["quat"], ref["quat9D"])
+    assert json.loads(rec.metadata[META_REPROCESSED]["notes"]) == rp.notes
