@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import re
 import struct
 import threading
 from collections import deque
@@ -23,7 +24,7 @@ from schemas import batches, bundles, keys
 from schemas.bundles import Stream
 from schemas.config import ClinicConfig, SensorAssignment, parse_clinic_config
 from schemas.errors import KinestreamError
-from schemas.joints import parse_column, split_joint_id
+from schemas.joints import SEGMENTS, parse_column, split_joint_id
 from schemas.messages import (
     Analytics,
     Calibration,
@@ -152,6 +153,23 @@ class ConsoleStats:
 def segment_label(segment: str) -> str:
     """`right_forearm` -> `Right forearm`."""
     return segment.replace("_", " ").capitalize()
+
+
+_SENSOR_IN_TEXT = re.compile(r"\b([a-z]+(?:_[a-z]+)+) \(([A-Za-z0-9_-]+)/(\d+)\)")
+
+
+def readable(text: str | None) -> str | None:
+    """Fusion's reasons as staff read them: `right_forearm (u1/1)` -> `right forearm (unit u1,
+    sensor 1)` (the segment by its name; the unit, which has no other name, said so)."""
+    if not text:
+        return text
+
+    def one(m: re.Match) -> str:
+        seg = m[1]
+        name = seg.replace("_", " ") if seg in SEGMENTS else seg
+        return f"{name} (unit {m[2]}, sensor {m[3]})"
+
+    return _SENSOR_IN_TEXT.sub(one, text)
 
 
 def column_label(column: str) -> str:
@@ -492,7 +510,7 @@ class ClinicState:
         if auto and fresh and b.calibrated_flags and status != "calibrated":
             text = "automatic: waiting for the patient to hold still in the calibration pose"
             if b.refusal is not None and b.refusal.trigger == "auto":
-                text += f" (last try refused: {b.refusal.reason})"
+                text += f" (last try refused: {readable(b.refusal.reason)})"
             return {"trigger": "auto", "phase": "waiting", "text": text}
         return None
 
@@ -577,7 +595,7 @@ def _calibration_view(b: _Bed) -> dict | None:
     out: dict = {
         "status": status,
         "ok": status in ("calibrated", "applying"),
-        "reason": r.reason if r is not None else None,  # the newest refusal's
+        "reason": readable(r.reason) if r is not None else None,  # the newest refusal's
         "method": None,  # None with status calibrated: from before the console started
         "trigger": None,
     }

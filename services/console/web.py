@@ -33,6 +33,7 @@ from services.console.core import (
     MOUNT_PRESETS,
     ClinicState,
     ConsoleStats,
+    readable,
     segment_label,
     with_beds,
     with_patient,
@@ -222,6 +223,7 @@ def create_app(console: Console) -> Starlette:
         )
         if result.get("unanswered"):
             c.stats.add("action_errors")
+        result["reason"] = readable(result.get("reason"))
         return JSONResponse(result)
 
     @guard("session", json_post=True)

@@ -156,6 +156,37 @@ def check_3d_view(page, segments: Tap) -> None:
     page.wait_for_function("(n) => window.limb3d.frames > n", arg=frames)
 
 
+def check_2d_fallback(pw, url: str) -> None:
+    """A browser without WebGL gets the 2D drawing of the limb instead, from the same data."""
+    ctx = pw.chromium.launch_persistent_context(
+        tempfile.mkdtemp(prefix="console-chromium-nogl-"),
+        executable_path=str(CHROMIUM), headless=True, viewport=TABLET,
+        args=[*ARGS, "--disable-webgl", "--disable-3d-apis"],
+    )  # fmt: skip
+    try:
+        page = ctx.new_page()
+        page.goto(url + "/login")
+        page.fill("#name", ADMIN)
+        page.fill("#password", ADMIN_PASSWORD)
+        page.click("button[type=submit]")
+        page.wait_for_selector("a.bed")
+        page.goto(url + "/#/bed/bed-1")
+        page.wait_for_function("() => window.limb3d && window.limb3d.mode === '2d'")
+        page.wait_for_function(
+            """() => {
+              const c = document.getElementById("limb");
+              const d = c.getContext("2d").getImageData(0, 0, c.width, c.height).data;
+              let blue = 0;
+              for (let i = 0; i < d.length; i += 4)
+                if (d[i + 2] > d[i] + 40 && d[i + 2] > d[i + 1] + 20) blue++;
+              return blue > 300;
+            }"""
+        )
+        page.screenshot(path=str(_artifacts() / "bed-2d-fallback.png"))
+    finally:
+        ctx.close()
+
+
 def _angle(page, bed: str) -> str:
     return page.inner_text(f'a.bed[data-bed="{bed}"] [data-column$="elbow_flexion_deg"] .value')
 
@@ -266,6 +297,7 @@ def test_console_in_a_real_browser(clinic_console) -> None:
             # The bed page's 3D view while the patient exercises.
             page.click('a.bed[data-bed="bed-1"]')
             check_3d_view(page, segments)
+            check_2d_fallback(pw, url)
             # Fusion calibrated bed-2 by itself in the calibration pose (nobody asked).
             page.goto(url + "/#/bed/bed-2")
             expect(page.locator("#cal-state")).to_contain_text("calibrated, automatic")

@@ -28,6 +28,7 @@ from services.console.core import (
     live_latest,
     live_selectors,
     live_streams,
+    readable,
     with_beds,
     with_patient,
 )
@@ -334,3 +335,15 @@ def test_without_auto_calibration_an_uncalibrated_bed_is_not_calibrating() -> No
     st.set_calibrating("bed-1", True)  # the console's own request
     b = _bed(st.snapshot(now_s=1.1))
     assert (b["state"], b["calibrating"]["trigger"]) == ("calibrating", "command")
+
+
+def test_fusions_reasons_name_segments_and_units_as_staff_read_them() -> None:
+    reason = (
+        "moved: right_forearm (u1/1): gyro 12.3 °/s > 5.0; "
+        "gaps: left_upper_arm (imu-07/0) has a 0.40 s hole (max 0.2 s)"
+    )
+    assert readable(reason) == (
+        "moved: right forearm (unit u1, sensor 1): gyro 12.3 °/s > 5.0; "
+        "gaps: left upper arm (unit imu-07, sensor 0) has a 0.40 s hole (max 0.2 s)"
+    )
+    assert readable(None) is None and readable("pose: arm raised") == "pose: arm raised"
