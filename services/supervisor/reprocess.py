@@ -389,7 +389,10 @@ def reprocess_file(
     if dst.exists() and not force:
         raise ReprocessError(f"{dst} exists (--force replaces it)")
     p = params or OfflineParams()
-    digest = sha256_of(src)
+    try:
+        digest = sha256_of(src)
+    except OSError as err:
+        raise ReprocessError(f"cannot read recording {src}: {err.strerror or err}") from None
     res = ScanResult()
     imu_schema = batch_schema_name(IMU)
     raw: dict[tuple[str, int], list[np.ndarray]] = {}

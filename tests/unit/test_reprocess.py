@@ -279,6 +279,8 @@ def test_the_original_is_never_the_output(tmp_path):
     before = sha(src)
     with pytest.raises(ReprocessError, match="replace the original"):
         reprocess_file(src, src)
+    with pytest.raises(ReprocessError, match="cannot read recording"):
+        reprocess_file(tmp_path / "missing.mcap")
     (tmp_path / "s2.reprocessed.mcap").write_bytes(b"x")
     with pytest.raises(ReprocessError, match="exists"):
         reprocess_file(src)
