@@ -190,14 +190,16 @@ class Faults:
         self.first = first
         self.counts: dict[str, int] = {}
 
-    def call(self, what: str, fn: Callable[..., Any], *args: Any, **kw: Any) -> bool:
-        """`fn(*args, **kw)`; False if it raised."""
+    def call(self, what: str, fn: Callable[..., Any], *args: Any, about: str = "") -> bool:
+        """`fn(*args)`; False if it raised. `what` names the handler (a few, fixed: they are
+        counted apart), `about` what it was given (logged only, e.g. the key)."""
         try:
-            fn(*args, **kw)
+            fn(*args)
         except Exception:
             n = self.counts[what] = self.counts.get(what, 0) + 1
             if n <= self.first or n % 1000 == 0:
-                self.log.exception("%s failed (%d so far; the service goes on)", what, n)
+                on = f" on {about}" if about else ""
+                self.log.exception("%s%s failed (%d so far; the service goes on)", what, on, n)
             return False
         return True
 

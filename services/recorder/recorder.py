@@ -337,7 +337,6 @@ class Recorder:
             )
         )
         self.version = software_version()
-        self.on_assignment_event: Callable[[], None] | None = None
         # Publishes the recorder's own session events and summaries (set by the Zenoh edge,
         # which must not deliver them back to this process).
         self.publish: Callable[[str, bytes], None] | None = None
@@ -503,8 +502,6 @@ class Recorder:
                 s.summary_seen = True
                 for action in self.manager.on_summary(bed, now):
                     self._apply(action)
-        if isinstance(msg, SessionEvent) and msg.kind == "assignment" and self.on_assignment_event:
-            self.on_assignment_event()
 
     def _note(self, s: Session, msg: Message | None) -> None:
         """Keep what the recorder's own summary needs."""

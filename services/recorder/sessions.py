@@ -24,8 +24,9 @@ from enum import Enum
 
 from schemas import keys
 from schemas.config import ClinicConfig
+from schemas.errors import MessageDecodeError
 from schemas.keys import ID_PATTERN
-from schemas.messages import SessionCommand
+from schemas.messages import AssignmentReply, SessionCommand, from_bytes
 
 ALL_ACTIVE = "*"  # route marker: a site-wide message (health) goes to every active session
 _SESSION_ID_RE = re.compile(ID_PATTERN)
@@ -114,6 +115,20 @@ class BedRouter:
         if scope == "health":
             return (ALL_ACTIVE,)
         return ()
+
+
+def assignment_from(payload: bytes, *, site: str) -> ClinicConfig | None:
+    """The sensor assignment in force that fusion's `AssignmentReply` carries (published on
+    `keys.assignment_current`, or its reply to a get of `keys.assignment`), if this recorder
+    can route by it: None for another site's, or an empty one (a fusion started without a
+    clinic file, waiting for `assign --set`, would route nothing: keep ours), or a bad payload."""
+    try:
+        config = from_bytes(AssignmentReply, payload).config
+    except MessageDecodeError:
+        return None
+    if config is None or config.site != site or not config.beds:
+        return None
+    return config
 
 
 # --- session state machine ---------------------------------------------------------------------

@@ -560,28 +560,36 @@ def test_replay_republishes_exactly_the_recorded_batches_with_scaled_timing(
     sub2.undeclare()
 
 
+def _wait_line(proc: subprocess.Popen, text: str, timeout: float = 20.0) -> bool:
+    """Read the process's output until a line contains `text` (the rest stays for `stop`)."""
+    seen = threading.Event()
+
+    def read() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            if text in line:
+                seen.set()
+                return
+
+    threading.Thread(target=read, daemon=True).start()
+    return seen.wait(timeout)
+
+
+def _moved(cfg):
+    """The clinic with unit u9 added to bed-2 (its left upper arm)."""
+    bed2 = cfg.beds[1]
+    u9 = bed2.sensors[0].model_copy(update={"unit": "u9", "segment": "left_upper_arm"})
+    return cfg.model_copy(
+        update={"beds": [cfg.beds[0], bed2.model_copy(update={"sensors": [*bed2.sensors, u9]})]}
+    )
+
+
 def test_assignment_change_at_run_time_reroutes_unit_data(tmp_path, anchor, zsession):
     from schemas.config import load_clinic_config
-    from schemas.messages import AssignmentReply
+    from schemas.messages import AssignmentReply, RecorderHealth, from_bytes
 
     cfg = load_clinic_config(_clinic(tmp_path))
-    moved = cfg.model_copy(
-        update={
-            "beds": [
-                cfg.beds[0],
-                cfg.beds[1].model_copy(
-                    update={
-                        "sensors": [
-                            *cfg.beds[1].sensors,
-                            cfg.beds[1]
-                            .sensors[0]
-                            .model_copy(update={"unit": "u9", "segment": "left_upper_arm"}),
-                        ]
-                    }
-                ),
-            ]
-        }
-    )
+    moved = _moved(cfg)
     queried = threading.Event()
     current = [cfg]  # what "fusion" answers: the clinic file's assignment, then the moved one
 
@@ -593,24 +601,27 @@ def test_assignment_change_at_run_time_reroutes_unit_data(tmp_path, anchor, zses
     proc = _recorder(tmp_path, anchor)
     # At start the recorder asks fusion for the assignment in force.
     assert queried.wait(20), "the recorder did not ask for the assignment at start"
-    time.sleep(0.3)
     queried.clear()
     k9 = keys.unit_imu(SITE, "u9", 0)
-    ev_key = keys.bed_event(SITE, "bed-2")
-    pubs = _publishers(zsession, [RAW, ev_key])
+    pubs = _publishers(zsession, [RAW, keys.assignment_current(SITE)])
 
     def put_u9(x: np.ndarray) -> bytes:
         pubs[RAW].put(bundle([(IMU, "u9", 0, x)]))
         return encode(IMU, x)
 
+    health: list[RecorderHealth] = []
+    hsub = zsession.declare_subscriber(
+        keys.health(SITE, "recorder", "0"),
+        lambda s: health.append(from_bytes(RecorderHealth, s.payload.to_bytes())),
+    )
     t0 = time.time_ns()
     put_u9(_batch(IMU, 0, 2, t0))  # nobody claims u9 yet: not recorded
-    time.sleep(0.3)
+    assert wait_for(lambda: any(h.unrouted >= 1 for h in health), timeout=20)
+    hsub.undeclare()
     current[0] = moved
-    ev = SessionEvent(site=SITE, bed="bed-2", t_ns=t0, kind="assignment", detail="changed")
-    pubs[ev_key].put(ev.to_bytes())  # fusion announces a change: the recorder asks for it
-    assert queried.wait(10), "the recorder did not query the assignment"
-    time.sleep(0.5)
+    # Fusion publishes the change (no query follows: the publication carries it).
+    pubs[keys.assignment_current(SITE)].put(AssignmentReply(ok=True, config=moved).to_bytes())
+    assert _wait_line(proc, "sensor assignment from fusion"), "the publication was not taken"
     later = [put_u9(_batch(IMU, 2 + 2 * i, 2, t0)) for i in range(5)]
     data = tmp_path / "data"
     assert wait_for(
@@ -618,14 +629,17 @@ def test_assignment_change_at_run_time_reroutes_unit_data(tmp_path, anchor, zses
         timeout=20,
     )
     stop(proc)
+    assert not queried.is_set()  # the change came by the publication
     rs = open_recording(_session_file(data, "bed-2"))
     assert _records([r.data for r in rs.records(topic=lambda t: t == k9)]) == _records(later)
     # Restarted with the same (old) clinic file, the recorder takes fusion's assignment at
     # start: u9 goes to bed-2 from its first batch, no announcement needed.
-    queried.clear()
     proc = _recorder(tmp_path, anchor)
     assert queried.wait(20), "the restarted recorder did not ask for the assignment"
-    time.sleep(1.5)  # the reply reaches its main loop
+    # The reply may take another path than the data (through the anchor): wait until it is in.
+    assert _wait_line(proc, "sensor assignment from fusion"), "the reply was not taken"
+    pubs[RAW].undeclare()
+    pubs = _publishers(zsession, [RAW])  # matched by the new recorder's subscriber
     again = [put_u9(_batch(IMU, 20 + 2 * i, 2, t0)) for i in range(3)]
 
     def second() -> Path | None:
@@ -637,3 +651,54 @@ def test_assignment_change_at_run_time_reroutes_unit_data(tmp_path, anchor, zses
     qbl.undeclare()
     rs = open_recording(second())
     assert _records([r.data for r in rs.records(topic=lambda t: t == k9)]) == _records(again)
+
+
+def test_an_assignment_changed_mid_session_is_the_next_sessions_metadata(
+    tmp_path, anchor, zsession
+):
+    """Nobody answers the start query (the clinic file's assignment holds); fusion then
+    publishes a new one: the open session keeps the metadata it started with, the next one
+    (a start command) records the new assignment in `kinestream.assignment`."""
+    import json
+
+    from recording.format import META_ASSIGNMENT
+    from schemas.config import load_clinic_config
+    from schemas.messages import AssignmentReply, SessionCommand
+
+    moved = _moved(load_clinic_config(_clinic(tmp_path)))
+    proc = _recorder(tmp_path, anchor)
+    cmd = keys.session_command(SITE, "bed-2")
+    pubs = _publishers(zsession, [RAW, cmd, keys.assignment_current(SITE)])
+    t0 = time.time_ns()
+    pubs[RAW].put(bundle([(IMU, "u2", 0, _batch(IMU, 0, 2, t0))]))  # opens bed-2's session
+    data = tmp_path / "data"
+    assert wait_for(
+        lambda: (f := _session_file(data, "bed-2")) is not None and _count_on_disk(f) >= 2,
+        timeout=20,
+    )
+    first_file = _session_file(data, "bed-2")
+    pubs[keys.assignment_current(SITE)].put(AssignmentReply(ok=True, config=moved).to_bytes())
+    assert _wait_line(proc, "sensor assignment from fusion"), "the publication was not taken"
+
+    def files() -> list[Path]:
+        return sorted((data / SITE / "bed-2").glob("*.mcap"))
+
+    pubs[cmd].put(SessionCommand(action="start").to_bytes())  # the next session begins
+    assert wait_for(lambda: len(files()) == 2, timeout=20), "no second session"
+    pubs[RAW].put(bundle([(IMU, "u9", 0, _batch(IMU, 2, 3, t0))]))
+    second_file = next(f for f in files() if f != first_file)
+    assert wait_for(lambda: _count_on_disk(second_file) >= 3, timeout=20)
+    stop(proc)
+    first, second = open_recording(first_file), open_recording(second_file)
+
+    def units(rs) -> list[tuple[str, str]]:
+        sensors = json.loads(rs.metadata[META_ASSIGNMENT]["sensors"])
+        return [(s["unit"], s["segment"]) for s in sensors]
+
+    assert units(first) == [("u2", "left_forearm")]
+    assert units(second) == [("u2", "left_forearm"), ("u9", "left_upper_arm")]
+    assert json.loads(second.metadata[META_ASSIGNMENT]["bed"])["sensors"][1]["unit"] == "u9"
+    assert second.session_info()["trigger"] == "command"
+    k9 = keys.unit_imu(SITE, "u9", 0)
+    got = _records([r.data for r in second.records(topic=lambda t: t == k9)])
+    assert got == encode(IMU, _batch(IMU, 2, 3, t0))[HEADER_SIZE:]
