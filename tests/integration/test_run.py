@@ -112,9 +112,12 @@ def test_run_restarts_a_killed_fusion_and_sigint_leaves_no_process(tmp_path) -> 
         listed = [ln.split()[0] for ln in st.stdout.splitlines() if ln.startswith("  ")]
         assert listed == ["ingest", "fusion", "kinematics", "recorder"], st.stdout
         assert st.stdout.rstrip().endswith("ok")
-        # Killed after the auto-calibration (5 s static pose) and a state save (every second).
+        # Killed after the auto-calibration (5 s static pose) and a state save (every second):
+        # each bed's calibration in fusion's state directory (`kinestream run`: <data>/.state).
         assert wait_until(lambda: any(segments.calibrated_after(0)), 20), "never calibrated"
-        time.sleep(2.0)
+        state = clinic.data / ".state" / clinic.site
+        saved = [state / f"{b.id}.json" for b in clinic.clinic.beds]
+        assert wait_until(lambda: all(p.exists() for p in saved), 10), "calibrations not saved"
         fusion = next(p for p, c in kids.items() if " fusion " in f"{c} ")
         t_kill = time.monotonic()
         os.kill(fusion, signal.SIGKILL)
