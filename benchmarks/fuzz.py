@@ -224,11 +224,18 @@ class WireFuzzer:
     """Seeded hostile datagrams (see the module doc). `good_units`: the good stream's unit
     ids, named by refused boundary records; `datagram(i)` the i-th hostile datagram."""
 
-    MIX = (("boundary", 0.25), ("random", 0.2), ("text", 0.1), ("mutated", 0.45))
+    MIX = (
+        ("boundary", 0.25),
+        ("random", 0.2),
+        ("text", 0.1),
+        ("mutated", 0.41),
+        ("new_unit", 0.04),
+    )
 
-    def __init__(self, seed: int, good_units: list[str]) -> None:
+    def __init__(self, seed: int, good_units: list[str], victim: str | None = None) -> None:
         self.rng = random.Random(seed)
         self.good_units = good_units
+        self.victim = victim  # a good unit that also gets spoofed valid records (`victim`)
         self.seq = 0
         self._cases = [self._instantiate(c) for c in BOUNDARY]
         self._cases += self._size_cases()
@@ -345,7 +352,32 @@ class WireFuzzer:
         n = r.choice((1, 20, 80, 400, 1400))
         return Hostile("text", "".join(r.choices(alphabet, k=n)).encode(), None)
 
+    def _new_unit(self) -> Hostile:
+        """Valid records of ever new made-up units: they fill the sensor table (1,024), then
+        new sensors are refused (`sensor_limit`) while the tracked ones go on."""
+        self.seq += 1
+        unit = f"fzn-{self.seq}"
+        recs = [_rec(unit=unit, sensor=str(s), seq="5", t_us="7") for s in range(4)]
+        return Hostile("new_unit", "\n".join(recs).encode(), None)
+
+    def _victim(self) -> Hostile:
+        """Valid records that name the victim unit with boundary values (t_us 0 and 2^53, seq
+        2^32-1, full-scale values): accepted and published (ingest cannot tell them from the
+        unit's), so fusion's clock and filters meet them on an assigned sensor."""
+        r = self.rng
+        t_us = r.choice(["0", "1", str(2**53), str(2**53 - 1), str(2**52)])
+        seq = r.choice(["0", str(2**32 - 1), str(2**31)])
+        vals = r.choice(
+            [R_VALUES, "16,-16,16,2000,-2000,2000,4900,-4900,4900", "0,0,0,0,0,0,0,0,0"]
+        )
+        recs = [
+            _rec(unit=self.victim, sensor=str(s), seq=seq, t_us=t_us, values=vals) for s in (0, 1)
+        ]
+        return Hostile("victim", "\n".join(recs).encode(), None)
+
     def datagram(self) -> Hostile:
+        if self.victim is not None and self.rng.random() < 0.02:
+            return self._victim()
         kind = self.rng.choices(self._names, self._weights)[0]
         return getattr(self, f"_{kind}")()
 
@@ -441,11 +473,15 @@ def recorded_joints(bed_dir: Path, joint: str = "right_elbow") -> tuple[np.ndarr
     return (np.concatenate(parts) if parts else np.zeros(0, np.int64)), calibrated
 
 
-def compare_good(expected: GoodSamples, data_dir: Path, beds: int) -> dict:
-    """Good samples recorded exactly (bits of every field, each once) per good sensor."""
+def compare_good(
+    expected: GoodSamples, data_dir: Path, beds: int, *, victim: str | None = None
+) -> dict:
+    """Good samples recorded exactly (bits of every field, each once) per good sensor. The
+    victim unit's recording also holds the spoofed records that named it (`spoofed`): its good
+    samples must all be there too, exactly."""
     cap = _capacity()
     want = expected.arrays()
-    exact = mismatched = missing = extra = 0
+    exact = mismatched = missing = extra = spoofed = repeated = 0
     problems: list[str] = []
     for b in range(beds):
         got_all = recorded_imu(data_dir / SITE / cap.bed_id(b))
@@ -456,6 +492,16 @@ def compare_good(expected: GoodSamples, data_dir: Path, beds: int) -> dict:
                 missing += n
                 problems.append(f"{key}: nothing recorded")
                 continue
+            if key[0] == victim:
+                mine = np.isin(got["t_us"], w["t_us"])
+                spoofed += int((~mine).sum())
+                got = got[mine]
+                # Replays of its good records that came after a spoofed one had started a new
+                # count (ingest forgets the seq memory of an epoch: fuzz-findings.md) are
+                # published again: the first of each is the one that came first, the original.
+                _, first = np.unique(got["t_us"], return_index=True)
+                repeated += len(got) - len(first)
+                got = got[np.sort(first)]
             got = got[np.argsort(got["t_us"], kind="stable")]
             order = np.argsort(w["t_us"], kind="stable")
             same_len = len(got) == n
@@ -474,7 +520,7 @@ def compare_good(expected: GoodSamples, data_dir: Path, beds: int) -> dict:
                 mismatched += n
             problems.append(f"{key}: {len(got)} recorded, {n} sent")
     return {"exact": exact, "missing": missing, "extra": extra, "mismatched": mismatched,
-            "problems": problems[:10]}  # fmt: skip
+            "spoofed": spoofed, "repeated": repeated, "problems": problems[:10]}  # fmt: skip
 
 
 # --- the run: `kinestream run`, a watch on its health, the sender --------------------------------
@@ -769,7 +815,7 @@ class Result:
     kids_after: dict
     good: dict  # compare_good
     joints: dict  # bed -> (joint samples recorded for right_elbow, unique, frames sent)
-    calibrated: int
+    calibrated: dict  # bed -> its static calibration was accepted
     bus: dict = field(default_factory=dict)
     figures: dict = field(default_factory=dict)
 
@@ -796,8 +842,10 @@ def fuzz_run(
     hostile: int = 20_000,
     bus: int = 0,
     bus_rate: float = 2500.0,
+    victim: bool = False,
 ) -> Result:
-    """One `kinestream run`: the good stream, `hostile` wire datagrams, `bus` bus payloads."""
+    """One `kinestream run`: the good stream, `hostile` wire datagrams, `bus` bus payloads;
+    `victim`: the last bed's unit also gets spoofed valid records with boundary values."""
     from runtime.transport import ZenohSettings, open_session
 
     cap = _capacity()
@@ -823,7 +871,8 @@ def fuzz_run(
             raise RuntimeError(f"services did not report: {sorted(watch.health)}")
         kids_before = pipe.identities()
         good_units = [cap.unit_id(b) for b in range(beds)]
-        fuzzer = WireFuzzer(seed, good_units) if hostile else None
+        victim_unit = good_units[-1] if victim else None
+        fuzzer = WireFuzzer(seed, good_units, victim=victim_unit) if hostile else None
         sender = Sender(wire, udp, watch, fuzzer, seed)
         if bus:
             bus_fuzzer = BusFuzzer(session, seed=seed, beds=[cap.bed_id(b) for b in range(beds)],
@@ -847,12 +896,12 @@ def fuzz_run(
             session.close()
         pipe.stop(5.0)
     log = (root / "run.log").read_text(errors="replace")
-    good = compare_good(sent.good, data, beds)
-    joints, calibrated = {}, 0
+    good = compare_good(sent.good, data, beds, victim=good_units[-1] if victim else None)
+    joints, calibrated = {}, {}
     for b in range(beds):
         t, cal = recorded_joints(data / SITE / cap.bed_id(b))
         joints[cap.bed_id(b)] = (len(t), len(np.unique(t)), sent.frames_per_unit[cap.unit_id(b)])
-        calibrated += cal
+        calibrated[cap.bed_id(b)] = cal
     res = Result(sent, health, log, kids_before, kids_after, good, joints, calibrated)
     if bus_fuzzer is not None:
         res.bus = bus_fuzzer.summary()
@@ -1278,7 +1327,7 @@ def main() -> int:
     print(f"== good samples: {res.good['exact']:,} recorded exactly of {s.good.count:,} sent "
           f"(missing {res.good['missing']}, extra {res.good['extra']}, mismatched "
           f"{res.good['mismatched']}); joints every frame once: {joints_ok}; "
-          f"calibrated beds {res.calibrated}/{a.beds}")  # fmt: skip
+          f"calibrated beds {sum(res.calibrated.values())}/{a.beds}")  # fmt: skip
     if res.bus:
         b = res.bus
         print(f"== bus: {b['payloads']:,} payloads in {b['seconds']:.1f} s ({b['sent']})")

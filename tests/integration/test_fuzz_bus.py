@@ -35,7 +35,7 @@ def test_hostile_bus_payloads_cost_no_good_sample_and_are_counted(tmp_path: Path
     assert res.good["missing"] == res.good["extra"] == res.good["mismatched"] == 0
     for bed, (n, unique, frames) in res.joints.items():
         assert n == unique == frames > 0, bed
-    assert res.calibrated == BEDS
+    assert all(res.calibrated.values()) and len(res.calibrated) == BEDS
     fusion, kin, rec = (res.health[k] for k in ("fusion", "kinematics", "recorder"))
     # Nothing was lost to a full queue (the fuzzer is paced below what the services take).
     assert fusion.queue_dropped == kin.queue_dropped == rec.queue_dropped == 0

@@ -52,31 +52,43 @@ def test_the_boundary_cases_are_what_the_parser_says() -> None:
 
 def test_hostile_datagrams_cost_no_good_sample_and_are_counted_by_reason(tmp_path: Path) -> None:
     fz = fuzz_module()
-    res = fz.fuzz_run(tmp_path, beds=BEDS, seed=11, min_seconds=11.0, hostile=HOSTILE)
+    res = fz.fuzz_run(tmp_path, beds=BEDS, seed=11, min_seconds=11.0, hostile=HOSTILE, victim=True)
     s, h = res.sent, res.health["ingest"]
-    print({k: v for k, v in s.hostile.items()}, dict(h.rejected), res.good)
+    victim_unit, victim_bed = "imocap-0003", "bed-4"  # capacity.unit_id(3), bed_id(3)
+    print(dict(s.hostile), dict(h.rejected), res.good)
     assert res.crashes == [], res.log[-3000:]
     assert sum(s.hostile.values()) >= HOSTILE
-    assert min(s.hostile[c] for c in ("boundary", "random", "text", "mutated", "dup", "spoof")) > 0
+    categories = ("boundary", "random", "text", "mutated", "new_unit", "victim", "dup", "spoof")
+    assert min(s.hostile[c] for c in categories) > 0
     # Every datagram and record accounted for: rejected by reason, or valid.
     assert h.datagrams == s.datagrams and h.rx_dropped == 0
     assert sum(h.rejected.values()) + h.records == s.records
     # By reason: the boundary cases' written-down reasons plus the parser's verdict on the
-    # random and mutated ones (the oracle), each exactly.
+    # random and mutated ones (the oracle), each exactly; what the parser took and ingest did
+    # not, the full sensor table refused (made-up units fill it).
     for reason in REASONS:
         assert h.rejected.get(reason, 0) == s.expected[reason] + s.oracle[reason], reason
     assert s.expected["bad_t_us"] > 0 and s.expected["oversize"] > 0
-    assert set(h.rejected) - set(REASONS) <= {"sensor_limit"}
+    assert set(h.rejected) - set(REASONS) == {"sensor_limit"}
+    taken = s.good.count + s.expected_accepted + s.oracle_accepted
+    assert h.rejected["sensor_limit"] == taken - h.records > 0
     # Every good sample recorded exactly (every field's bits), each once; nothing lost,
-    # duplicates (sent again, or spoofed with other values) counted and dropped.
-    assert res.good["exact"] == s.good.count == BEDS * 2 * s.good_datagrams // BEDS
+    # duplicates (sent again, or spoofed with other values) counted and dropped. The victim's
+    # file also has the spoofed records that named it (ingest cannot tell them apart).
+    assert res.good["exact"] == s.good.count == 2 * s.good_datagrams
     assert res.good["missing"] == res.good["extra"] == res.good["mismatched"] == 0
+    assert res.good["spoofed"] > 0
     counters = {(c.unit, c.sensor): c for c in h.sensors}
     for (unit, sensor), rows in s.good.rows.items():
         c = counters[(unit, sensor)]
-        assert (c.received, c.lost, c.reboots, c.resyncs) == (len(rows), 0, 0, 0), c
-        assert c.duplicate == s.duplicates[(unit, sensor)] > 0, c
-    # Every frame has its joint angles, recorded once each; every bed calibrated.
+        if unit != victim_unit:  # its counts are the spoofer's too (docs/ingest.md)
+            assert c.duplicate == s.duplicates[(unit, sensor)] > 0, c
+            assert (c.received, c.lost, c.reboots, c.resyncs) == (len(rows), 0, 0, 0), c
+    # Fusion took every sample of the assigned units (the victim's spoofed and repeated too).
+    fusion = res.health["fusion"]
+    assert fusion.samples_in == s.good.count + res.good["spoofed"] + res.good["repeated"]
+    # Every frame of the other beds has its joint angles, recorded once each; calibrated.
     for bed, (n, unique, frames) in res.joints.items():
-        assert n == unique == frames > 0, bed
-    assert res.calibrated == BEDS
+        if bed != victim_bed:
+            assert n == unique == frames > 0, bed
+            assert res.calibrated[bed], bed
