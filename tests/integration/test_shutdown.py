@@ -13,6 +13,8 @@ import pytest
 from services.supervisor.children import Child, stop_stage
 from tests.conftest import ROOT
 
+pytestmark = pytest.mark.integration  # real processes and signals
+
 # A process that, once signalled, either finishes its work (`sleep_after` s) or hangs in it.
 _SCRIPT = textwrap.dedent(
     """
@@ -93,8 +95,20 @@ def test_a_supervisor_stage_kills_a_child_that_ignores_sigint() -> None:
 
 
 @pytest.mark.timeout(60)
-def test_sigusr1_makes_a_running_service_write_its_threads_and_go_on(anchor) -> None:
-    from tests.conftest import free_port, kinestream, service_env, stop
+def test_sigusr1_makes_a_running_service_write_its_threads_and_go_on(anchor, zsession) -> None:
+    import threading
+
+    from schemas import keys
+    from tests.conftest import free_port, kinestream, service_env, stop, wait_for
+
+    reports: list[float] = []  # when each of the ingest's health reports arrived
+    lock = threading.Lock()
+
+    def on_health(_sample) -> None:
+        with lock:
+            reports.append(time.monotonic())
+
+    sub = zsession.declare_subscriber(keys.health("usr1", "ingest", "0"), on_health)
 
     proc = kinestream(
         ["ingest", "--host", "127.0.0.1", "--port", str(free_port(2)), "--site", "usr1"],
@@ -106,8 +120,15 @@ def test_sigusr1_makes_a_running_service_write_its_threads_and_go_on(anchor) -> 
         seen.append(proc.stdout.readline())  # log lines may come first
     assert "ingest: listening" in seen[-1], seen
     proc.send_signal(signal.SIGUSR1)
-    time.sleep(1.0)
-    assert proc.poll() is None  # still running
-    out = stop(proc)
+    dump = [proc.stdout.readline()]
+    while "most recent call first" not in dump[-1] and dump[-1]:
+        dump.append(proc.stdout.readline())
+    assert "most recent call first" in dump[-1], dump
+    # ... and goes on: a health report after the dump.
+    t_dump = time.monotonic()
+    assert wait_for(lambda: any(t > t_dump for t in list(reports)), timeout=10)
+    assert proc.poll() is None
+    sub.undeclare()
+    out = "".join(dump) + stop(proc)
     assert proc.returncode == 0
-    assert "most recent call first" in out and "services/ingest/service.py" in out
+    assert "services/ingest/service.py" in out
