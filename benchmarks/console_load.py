@@ -6,9 +6,10 @@ and one joint bundle holding every bed's new samples (60 Hz per sensor, two segm
 elbow per bed), stamped with the host clock. The page records, per frame and bed, how old the
 newest sample is when the frame arrives (`window.consoleStats.lagMs`, same clock) and how long
 drawing the frame took. First the baseline (2 beds fed), then the clinic (`--beds` fed), in the
-same run with the same console and page.
+same run with the same console and page. With `--bed-page`, then bed-1's page with the clinic
+fed: its 3D view (WebGL) against the same page in a browser without WebGL (the 2D drawing).
 
-    .venv/bin/python benchmarks/console_load.py [--beds 30] [--seconds 20] [--rate 15]
+    .venv/bin/python benchmarks/console_load.py [--beds 30] [--seconds 20] [--rate 15] [--bed-page]
 """
 
 from __future__ import annotations
@@ -63,13 +64,15 @@ def publisher(session, *, beds: list[int], pass_s: float, stop: threading.Event)
             t_ns = time.time_ns() - (np.arange(n)[::-1] * 16_666_667)
             seg, joint = bundles.BundleWriter(), bundles.BundleWriter()
             for b in beds:
-                s = batches.SEGMENT.empty(n)
-                s["t_ns"], s["quat"], s["flags"] = t_ns, [1.0, 0.0, 0.0, 0.0], 0
-                for name in ("right_upper_arm", "right_forearm"):
+                phase = 2 * math.pi * 0.3 * (t_ns * 1e-9) + b
+                for name, amp in (("right_upper_arm", 0.3), ("right_forearm", 1.0)):
+                    s = batches.SEGMENT.empty(n)
+                    half = 0.5 * amp * (1.0 + np.sin(phase))  # about the segment's Z: flexion
+                    s["t_ns"], s["flags"] = t_ns, 0
+                    s["quat"] = np.stack([np.cos(half), 0 * half, 0 * half, np.sin(half)], axis=1)
                     seg.add(batches.SEGMENT, f"bed-{b + 1}", name, s)
                 j = batches.JOINT.empty(n)
                 j["t_ns"] = t_ns
-                phase = 2 * math.pi * 0.3 * (t_ns * 1e-9) + b
                 j["angles"][:, 0] = np.radians(60 + 55 * np.sin(phase))
                 j["angles"][:, 1] = np.radians(30 * np.cos(phase))
                 j["angles"][:, 2] = np.nan
@@ -111,6 +114,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--rate", type=float, default=15.0, help="console frames per second")
     ap.add_argument("--pass-ms", type=float, default=50.0, help="publish period, ms")
+    ap.add_argument("--bed-page", action="store_true", help="also bed-1's page: 3D against 2D")
     args = ap.parse_args()
     from playwright.sync_api import sync_playwright
 
@@ -139,30 +143,48 @@ def main() -> int:
             except OSError:
                 time.sleep(0.2)
         with sync_playwright() as pw:
-            ctx = pw.chromium.launch_persistent_context(
-                tempfile.mkdtemp(prefix="console-load-chromium-"),
-                executable_path="/usr/bin/chromium", headless=True, args=ARGS,
-                viewport={"width": 1280, "height": 800},
-            )  # fmt: skip
-            page = ctx.new_page()
-            page.goto(url + "/login")
-            page.fill("#name", "load")
-            page.fill("#password", "load-pass-123")
-            page.click("button[type=submit]")
-            page.wait_for_selector("a.bed")
+
+            def browser(*extra: str):
+                ctx = pw.chromium.launch_persistent_context(
+                    tempfile.mkdtemp(prefix="console-load-chromium-"),
+                    executable_path="/usr/bin/chromium", headless=True, args=[*ARGS, *extra],
+                    viewport={"width": 1280, "height": 800},
+                )  # fmt: skip
+                page = ctx.new_page()
+                page.goto(url + "/login")
+                page.fill("#name", "load")
+                page.fill("#password", "load-pass-123")
+                page.click("button[type=submit]")
+                page.wait_for_selector("a.bed")
+                return ctx, page
+
+            ctx, page = browser()
             pass_s = args.pass_ms / 1000
+            every = list(range(args.beds))
             rows = [
                 measure(page, session, beds=[0, 1], seconds=args.seconds, pass_s=pass_s),
-                measure(page, session, beds=list(range(args.beds)), seconds=args.seconds,
-                        pass_s=pass_s),
-            ]  # fmt: skip
+                measure(page, session, beds=every, seconds=args.seconds, pass_s=pass_s),
+            ]
             ctx.close()
+            if args.bed_page:
+                for view, extra in (
+                    ("webgl", ()),
+                    ("2d", ("--disable-webgl", "--disable-3d-apis")),
+                ):
+                    ctx, page = browser(*extra)
+                    page.goto(url + "/#/bed/bed-1")
+                    page.wait_for_function(
+                        "(m) => window.limb3d && window.limb3d.mode === m", arg=view
+                    )
+                    row = measure(page, session, beds=every, seconds=args.seconds, pass_s=pass_s)
+                    rows.append({"page": f"bed-1, {view}", **row})
+                    ctx.close()
     finally:
         console.terminate()
         console.wait(timeout=20)
         session.close()
         host.close()
-    base, load = rows
+    base, load = rows[:2]
     for r in rows:
         print(json.dumps(r))
     print(
@@ -170,6 +192,14 @@ def main() -> int:
         f"{base['lag_ms_p95']:.0f} ms (x{load['lag_ms_p95'] / max(base['lag_ms_p95'], 1):.2f}), "
         f"frames {load['frames_per_s']}/s vs {base['frames_per_s']}/s"
     )
+    if len(rows) == 4:
+        d3, d2 = rows[2:]
+        ratio = d3["render_ms_p95"] / max(d2["render_ms_p95"], 0.1)
+        print(
+            f"bed page with {load['beds']} beds fed: drawing p95 {d3['render_ms_p95']} ms in 3D vs "
+            f"{d2['render_ms_p95']} ms in 2D (x{ratio:.1f}), "
+            f"lag p95 {d3['lag_ms_p95']:.0f} vs {d2['lag_ms_p95']:.0f} ms"
+        )
     return 0
 
 
