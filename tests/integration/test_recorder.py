@@ -338,18 +338,25 @@ def test_a_restarted_recorder_recovers_the_torn_file_of_the_killed_one(tmp_path,
         sent.append(encode(JOINT, x))
         pub.put(bundle([(JOINT, "bed-1", "right_elbow", x)]))
         time.sleep(0.01)
-    time.sleep(2.5)  # well past a chunk period (0.5 s): everything sent is in whole chunks
+    # Killed once everything sent is on disk in whole chunks (one closes every 0.5 s).
+    data = tmp_path / "data"
+    assert wait_for(
+        lambda: (f := _session_file(data, "bed-1")) is not None and _count_on_disk(f) >= 150,
+        timeout=20,
+    )
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=10)
-    path = _session_file(tmp_path / "data", "bed-1")
+    path = _session_file(data, "bed-1")
     assert path is not None and not is_complete(path)
     env = {"KINESTREAM_RECORDER_RECOVER_AFTER_S": "1", "KINESTREAM_RECORDER_RECOVER_EVERY_S": "0.5"}
     args = ["recorder", "--config", str(_clinic(tmp_path)), "--data-dir", str(tmp_path / "data")]
     proc = kinestream(args, env=service_env(anchor, **env))
     _STARTED.append(proc)
     assert wait_for(lambda: is_complete(path), timeout=20), "the torn file was not recovered"
-    time.sleep(0.5)  # its log line follows the rename
-    out = stop(proc)
+    lines = [proc.stdout.readline()]  # its log line follows the rename
+    while "recovered" not in lines[-1] and lines[-1]:
+        lines.append(proc.stdout.readline())
+    out = "".join(lines) + stop(proc)
     assert "recovered" in out and f"{path.name}.torn" in out, out
     rs = open_recording(path)
     assert not rs.torn
