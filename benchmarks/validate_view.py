@@ -127,8 +127,8 @@ def bench_validate_and_report() -> None:
 def bench_view(beds: int) -> None:
     import rerun as rr
 
+    from services.viewer.feed import process
     from services.viewer.scene import Scene
-    from services.viewer.service import process
 
     s = simulate_session(seed=3, duration_s=30.0)
     t = 1_765_000_000_000_000_000 + np.round(s.t_s * 1e9).astype(np.int64)

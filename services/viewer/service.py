@@ -1,95 +1,30 @@
 """Zenoh edge of the viewer: subscribe to a site's bed keys and feed the rerun scene.
 
-Zenoh callbacks only queue `(key, payload)`; the main thread decodes and logs, so the scene
+Zenoh callbacks only queue; the main thread decodes and logs (`feed.process`), so the scene
 needs no locking and a slow viewer never blocks Zenoh.
 """
 
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 
-import numpy as np
-
-from schemas import bundles, keys
-from schemas.batches import JOINT, SEGMENT, decode
-from schemas.errors import KinestreamError
-from schemas.messages import Analytics, Calibration, SessionEvent, from_bytes
+from runtime.service import Inbox
+from schemas import keys
+from services.viewer.feed import process
 from services.viewer.scene import Scene
 from services.viewer.settings import ViewerSettings
 
 log = logging.getLogger("kinestream.viewer")
-_BATCH_LEAVES = {"segment": SEGMENT, "joint": JOINT}
-_MESSAGES = {
-    "analytics": (Analytics, "on_analytics"),
-    "calibration": (Calibration, "on_calibration"),
-    "event": (SessionEvent, "on_event"),
-}
-
-
-def process(
-    scene: Scene, items: list[tuple[str, bytes]], *, only: str | None = None, sites: bool = False
-) -> dict[str, int]:
-    """Show a list of samples: segment and joint bundles (`keys.data`; of bed `only`, or all),
-    a bed's JSON messages. Batches of one stream are joined first, so a backlog costs one
-    rerun call per stream instead of one per batch (rerun's per-call overhead dominates).
-    `sites`: several sites in one view (the cloud), each bed shown as `<site>/<bed>` (bed ids
-    repeat across sites). Returns counts: shown, ignored (keys the viewer does not show),
-    errors."""
-    out = {"shown": 0, "ignored": 0, "errors": 0}
-    batches: dict[object, tuple[str, str, str, list[np.ndarray]]] = {}
-
-    def failed(key: str, err: Exception) -> None:
-        out["errors"] += 1
-        if out["errors"] <= 3:  # a flood of bad samples must not flood the log
-            log.warning("cannot show %s: %s", key, err)
-
-    for key, payload in items:
-        try:
-            parts = keys.parse(key)
-            bed, leaf, name = parts.get("bed"), parts.get("leaf"), parts.get("name", "")
-            at = f"{parts['site']}/" if sites else ""
-            bed = at + bed if bed is not None else None
-            if parts["scope"] == "data" and parts["stage"] in _BATCH_LEAVES:
-                leaf, kind = parts["stage"], _BATCH_LEAVES[parts["stage"]]
-                for s in bundles.decode(payload):
-                    if s.kind is kind and (only is None or s.owner == only):
-                        k = (at + s.owner, leaf, s.name)
-                        batches.setdefault(k, (*k, []))[3].append(s.samples)
-                out["shown"] += 1
-            elif bed is None:
-                out["ignored"] += 1
-            elif leaf in _BATCH_LEAVES and name:
-                arr = decode(payload, expect=_BATCH_LEAVES[leaf])[1]
-                batches.setdefault(key, (bed, leaf, name, []))[3].append(arr)
-                out["shown"] += 1
-            elif leaf in _MESSAGES:
-                model, handler = _MESSAGES[leaf]
-                getattr(scene, handler)(bed, from_bytes(model, payload))
-                out["shown"] += 1
-            else:
-                out["ignored"] += 1
-        except (KinestreamError, ValueError) as err:
-            failed(key, err)
-    for key, (bed, leaf, name, arrs) in batches.items():
-        arr = np.concatenate(arrs) if len(arrs) > 1 else arrs[0]
-        try:
-            if leaf == "segment":
-                scene.on_segment(bed, name, arr["t_ns"], arr["quat"])
-            else:
-                scene.on_joint(bed, name, arr["t_ns"], arr["angles"])
-        except (KinestreamError, ValueError) as err:
-            failed(key, err)
-    return out
+_MAX_QUEUE = 200_000  # samples waiting at most (a view may lose some; memory is bounded)
 
 
 def main(conf, settings: ViewerSettings, *, scene: Scene, stop: threading.Event) -> dict:
     """Run until `stop` is set or `settings.duration_s` elapses; returns counters."""
     import zenoh
 
-    q: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+    inbox = Inbox(_MAX_QUEUE)
     bed = keys.check_id(settings.bed, what="bed") if settings.bed else "*"
     if settings.all_sites:
         sites = ["*"]  # the cloud: every site its router hears
@@ -109,43 +44,33 @@ def main(conf, settings: ViewerSettings, *, scene: Scene, stop: threading.Event)
     deadline = None if settings.duration_s is None else time.monotonic() + settings.duration_s
     with zenoh.open(conf) as session:
         for selector in selectors:
-            session.declare_subscriber(
-                selector, lambda s: q.put((str(s.key_expr), s.payload.to_bytes()))
-            )
+            session.declare_subscriber(selector, inbox.callback())
         log.info("viewer subscribed to %s", ", ".join(selectors))
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
-            try:
-                key, payload = q.get(timeout=0.05)
-            except queue.Empty:
-                continue
-            _drain(scene, q, stats, first=(key, payload), only=settings.bed, sites=many)
-        # what already arrived when asked to stop is still shown
-        _drain(scene, q, stats, only=settings.bed, sites=many)
+            _show(scene, inbox, stats, wait_s=0.05, only=settings.bed, sites=many)
+        inbox.close()  # what already arrived when asked to stop is still shown
+        _show(scene, inbox, stats, only=settings.bed, sites=many)
+    stats["dropped"] = inbox.dropped
     return stats
 
 
-def _drain(
+def _show(
     scene: Scene,
-    q: queue.SimpleQueue,
+    inbox: Inbox,
     stats: dict,
     *,
-    first=None,
+    wait_s: float = 0.0,
     most: int = 500,
-    only=None,
+    only: str | None = None,
     sites: bool = False,
 ) -> None:
-    """Show everything queued (up to `most` samples at a time), joined per key."""
-    while True:
-        items = [first] if first is not None else []
-        first = None
-        while len(items) < most:
-            try:
-                items.append(q.get_nowait())
-            except queue.Empty:
-                break
-        if not items:
-            return
-        res = process(scene, items, only=only, sites=sites)
+    """Show everything queued (up to `most` samples at a time, joined per key), waiting up to
+    `wait_s` for the first."""
+    while items := inbox.take(most, timeout_s=wait_s):
+        wait_s = 0.0
+        res = process(
+            scene, [(key, payload) for _, key, payload, _ in items], only=only, sites=sites
+        )
         stats["samples"] += len(items)
         stats["shown"] += res["shown"]
         stats["errors"] += res["errors"]

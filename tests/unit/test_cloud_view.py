@@ -25,8 +25,8 @@ def _joint(deg: float, n: int = 20) -> np.ndarray:
 def test_two_sites_with_the_same_bed_ids_are_two_beds_in_one_view(tmp_path):
     import rerun as rr
 
+    from services.viewer.feed import process
     from services.viewer.scene import Scene
-    from services.viewer.service import process
 
     path = tmp_path / "cloud.rrd"
     rec = rr.RecordingStream("kinestream-cloud-test", send_properties=False)
