@@ -187,6 +187,29 @@ def check_2d_fallback(pw, url: str) -> None:
         ctx.close()
 
 
+_LAYOUT = """(sel) => {
+  const px = (e, p) => parseFloat(getComputedStyle(e)[p]);
+  const big = [...document.querySelectorAll(sel)];
+  const buttons = [...document.querySelectorAll("main button:not(.small)")]
+    .filter((b) => b.offsetParent);
+  return { overflow: document.documentElement.scrollWidth - window.innerWidth, n: big.length,
+           fontPx: Math.min(...big.map((e) => px(e, "fontSize"))),
+           buttonPx: Math.min(...buttons.map((b) => b.getBoundingClientRect().height)) };
+}"""
+
+
+def check_tablet(page, big: str) -> None:
+    """Landscape and portrait tablet: nothing wider than the screen, the live numbers large
+    enough to read from the next bed (40 px and up), buttons a finger's size (44 px)."""
+    for size in (TABLET, {"width": TABLET["height"], "height": TABLET["width"]}):
+        page.set_viewport_size(size)
+        page.wait_for_function("(w) => window.innerWidth === w", arg=size["width"])
+        got = page.evaluate(_LAYOUT, big)
+        assert got["overflow"] <= 0 and got["n"] >= 1, (size, got)
+        assert got["fontPx"] >= 40 and got["buttonPx"] >= 44, (size, got)
+    page.set_viewport_size(TABLET)
+
+
 def _angle(page, bed: str) -> str:
     return page.inner_text(f'a.bed[data-bed="{bed}"] [data-column$="elbow_flexion_deg"] .value')
 
@@ -293,10 +316,12 @@ def test_console_in_a_real_browser(clinic_console) -> None:
             for k in range(2):
                 expect(batteries.nth(k)).to_contain_text(re.compile(r"battery (6\d|[7-9]\d|100)%"))
             page.screenshot(path=str(shots / "overview.png"))
+            check_tablet(page, "a.bed .angle .value")
 
             # The bed page's 3D view while the patient exercises.
             page.click('a.bed[data-bed="bed-1"]')
             check_3d_view(page, segments)
+            check_tablet(page, "#big .big")
             check_2d_fallback(pw, url)
             # Fusion calibrated bed-2 by itself in the calibration pose (nobody asked).
             page.goto(url + "/#/bed/bed-2")

@@ -153,13 +153,15 @@ const Limb3D = (() => {
     function box(R, size, centre, color) { const [m, n] = boxMatrices(R, size, centre); draw(meshes.cube, m, n, color); }
     function ball(p, d, color) { const I = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]; const [m, n] = boxMatrices(I, [d, d, d], p); draw(meshes.sphere, m, n, color); }
 
-    // Where the patient faces: the anterior axis of a segment with data, horizontal (in the
-    // calibration pose every segment frame is the body frame), fixed until the view is reset.
+    // Where the patient faces, fixed until the view is reset: up x the right (Z) axis of a
+    // segment with data, made horizontal. In the calibration pose every segment frame is the
+    // body frame, and flexion (the usual exercise) turns a segment about its Z axis, so Z keeps
+    // pointing to the patient's right while the arm moves.
     function facing(segs) {
-      for (const name of ["thorax", "pelvis", "right_upper_arm", "left_upper_arm", "right_forearm", "left_forearm", "right_thigh", "left_thigh"]) {
+      for (const name of ["thorax", "pelvis", "right_upper_arm", "left_upper_arm", "right_thigh", "left_thigh", "right_forearm", "left_forearm"]) {
         if (!segs[name]) continue;
-        const x = apply(quatMatrix(segs[name]), [1, 0, 0]);
-        if (Math.hypot(x[0], x[1]) > 0.2) return norm([x[0], x[1], 0]);
+        const z = apply(quatMatrix(segs[name]), [0, 0, 1]);
+        if (Math.hypot(z[0], z[1]) > 0.3) return norm(cross([0, 0, 1], [z[0], z[1], 0]));
       }
       return null;
     }
