@@ -181,35 +181,42 @@ def joint_state_cdr(
     """
     names = tuple(names)
     pos = np.asarray(positions_rad, dtype=np.float64).reshape(len(t_ns), len(names))
-    tpl = _joint_state_template(names)
-    raw, arr = tpl.fill(len(t_ns))
-    arr["sec"], arr["nsec"] = _stamp(t_ns)
-    arr["pos"] = pos
-    return raw.reshape(len(t_ns), tpl.dtype.itemsize)
+    return _stamped(_joint_state_template(names), t_ns, pos=pos)
 
 
-def _imu_template(frame_id: str) -> _Template:
-    key = ("imu", frame_id)
+def _sensor_template(
+    kind: str,
+    frame_id: str,
+    body_words: int,
+    fields: dict[str, tuple[int, tuple[int, ...]]],
+    constants: tuple[tuple[int, float], ...] = (),
+) -> _Template:
+    """The cached template of a ROS 2 sensor message: header (stamp, `frame_id`), then a body
+    of `body_words` float64s; `fields` name -> (word, shape) in the body, `constants` (word,
+    value) fixed in every message."""
+    key = (kind, frame_id)
     tpl = _FRAME_CACHE.get(key)
     if tpl is None:
         lay = _CdrLayout()
         stamp = lay.reserve(8, align=4)
         lay.string(frame_id)
-        body = lay.reserve(8 * 37, align=8)
-        # orientation (x y z w) = (0 0 0 1) and orientation_covariance[0] = -1: "no orientation".
-        lay.buf[body + 24 : body + 32] = struct.pack("<d", 1.0)
-        lay.buf[body + 32 : body + 40] = struct.pack("<d", -1.0)
-        tpl = _template(
-            lay,
-            {
-                "sec": (stamp, "<i4", ()),
-                "nsec": (stamp + 4, "<u4", ()),
-                "gyr": (body + 8 * 13, "<f8", (3,)),
-                "acc": (body + 8 * 25, "<f8", (3,)),
-            },
-        )
-        _FRAME_CACHE[key] = tpl
+        body = lay.reserve(8 * body_words, align=8)
+        for word, value in constants:
+            lay.buf[body + 8 * word : body + 8 * word + 8] = struct.pack("<d", value)
+        layout = {"sec": (stamp, "<i4", ()), "nsec": (stamp + 4, "<u4", ())}
+        layout |= {name: (body + 8 * w, "<f8", shape) for name, (w, shape) in fields.items()}
+        tpl = _FRAME_CACHE[key] = _template(lay, layout)
     return tpl
+
+
+def _stamped(tpl: _Template, t_ns: np.ndarray, **values: np.ndarray) -> np.ndarray:
+    """One message of `tpl` per sample (N, itemsize) uint8: header.stamp from `t_ns` (N,) ns,
+    the named fields from `values`."""
+    raw, arr = tpl.fill(len(t_ns))
+    arr["sec"], arr["nsec"] = _stamp(t_ns)
+    for name, v in values.items():
+        arr[name] = v
+    return raw.reshape(len(t_ns), tpl.dtype.itemsize)
 
 
 def imu_cdr(*, t_ns: np.ndarray, acc: np.ndarray, gyr: np.ndarray, frame_id: str) -> np.ndarray:
@@ -218,41 +225,18 @@ def imu_cdr(*, t_ns: np.ndarray, acc: np.ndarray, gyr: np.ndarray, frame_id: str
     t_ns: (N,) ns; acc: (N, 3) m/s² (linear_acceleration); gyr: (N, 3) rad/s (angular_velocity);
     covariances 0 (unknown), orientation flagged absent.
     """
-    tpl = _imu_template(frame_id)
-    raw, arr = tpl.fill(len(t_ns))
-    arr["sec"], arr["nsec"] = _stamp(t_ns)
-    arr["gyr"] = gyr
-    arr["acc"] = acc
-    return raw.reshape(len(t_ns), tpl.dtype.itemsize)
-
-
-def _mag_template(frame_id: str) -> _Template:
-    key = ("mag", frame_id)
-    tpl = _FRAME_CACHE.get(key)
-    if tpl is None:
-        lay = _CdrLayout()
-        stamp = lay.reserve(8, align=4)
-        lay.string(frame_id)
-        body = lay.reserve(8 * 12, align=8)
-        tpl = _template(
-            lay,
-            {
-                "sec": (stamp, "<i4", ()),
-                "nsec": (stamp + 4, "<u4", ()),
-                "mag": (body, "<f8", (3,)),
-            },
-        )
-        _FRAME_CACHE[key] = tpl
-    return tpl
+    # 37 float64s: orientation (x y z w) = (0 0 0 1) and orientation_covariance[0] = -1 ("no
+    # orientation"), angular_velocity at 13, linear_acceleration at 25.
+    tpl = _sensor_template(
+        "imu", frame_id, 37, {"gyr": (13, (3,)), "acc": (25, (3,))}, ((3, 1.0), (4, -1.0))
+    )
+    return _stamped(tpl, t_ns, gyr=gyr, acc=acc)
 
 
 def magnetic_field_cdr(*, t_ns: np.ndarray, mag_ut: np.ndarray, frame_id: str) -> np.ndarray:
     """One CDR `sensor_msgs/msg/MagneticField` per sample. mag_ut: (N, 3) µT -> tesla."""
-    tpl = _mag_template(frame_id)
-    raw, arr = tpl.fill(len(t_ns))
-    arr["sec"], arr["nsec"] = _stamp(t_ns)
-    arr["mag"] = np.asarray(mag_ut, dtype=np.float64) * 1e-6
-    return raw.reshape(len(t_ns), tpl.dtype.itemsize)
+    tpl = _sensor_template("mag", frame_id, 12, {"mag": (0, (3,))})
+    return _stamped(tpl, t_ns, mag=np.asarray(mag_ut, dtype=np.float64) * 1e-6)
 
 
 def _varint_len(v: np.ndarray) -> np.ndarray:
