@@ -7,7 +7,6 @@ within 0.1°.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import re
 from pathlib import Path
@@ -118,14 +117,6 @@ def test_validate_reports_a_bad_reference_cleanly(simulated, tmp_path):
     assert "bad.csv:1: not a Motive CSV export" in res.stderr
 
 
-_PIPELINE = ("services.fusion.app", "services.kinematics.app", "services.recorder.app",
-             "services.ingest.app", "services.supervisor.app")  # fmt: skip
-
-
-@pytest.mark.skipif(
-    any(importlib.util.find_spec(m) is None for m in _PIPELINE),
-    reason="the full pipeline (ingest, fusion, kinematics, recorder, run) is not assembled yet",
-)
 @pytest.mark.timeout(120)
 def test_validate_a_recorded_pipeline_session(tmp_path):
     """`kinestream run` records a simulated right arm; validate it against the Motive file.
@@ -157,8 +148,7 @@ def test_validate_a_recorded_pipeline_session(tmp_path):
     assert recs, f"no recording under {data}"
     session = open_recording(recs[-1])
     orient = session.batch_arrays(ORIENTATION)
-    if not orient:
-        pytest.skip("the recording holds no orientation batches to map times to the truth")
+    assert orient, "the recording holds no orientation batches to map times to the truth"
     o = np.concatenate(list(orient.values()))
     z = np.load(truth)
     t_us, t_s = z["imocap-sim00/t_us"], z["imocap-sim00/t_s"]
