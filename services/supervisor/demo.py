@@ -39,6 +39,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=7, help="simulator seed")
     p.add_argument("--duration", type=float, help="cut the protocol short, s (default: whole)")
     p.add_argument("--log-level", default="WARNING")
+    p.add_argument(
+        "--cloud", action="store_true",
+        help="also archive the sessions on loopback: the clinic's sender, kinestream cloud "
+        "and its catalogue (SQLite, under OUT/cloud)",
+    )  # fmt: skip
 
 
 def _free_port(kind: int) -> int:
@@ -109,6 +114,32 @@ class Progress:
             return " | ".join(out) or "waiting for joint angles..."
 
 
+def _start_cloud(out: Path, anchor: str, site: str, log_level: str) -> list[subprocess.Popen]:
+    """`kinestream cloud` on loopback, archiving into OUT/cloud (docs/cloud.md). It meets the
+    clinic's services at their anchor, as a peer: a deployment puts the clinic's router, the
+    WAN and the cloud's router between them (docs/deployment.md)."""
+    return [subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "cloud", "--archive", str(out / "cloud"),
+         "--connect", anchor, "--poll-every", "1", "--site", site, "--log-level", log_level],
+        stdout=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
+    )]  # fmt: skip
+
+
+def _wait_archived(out: Path, pipeline: Pipeline, stop: threading.Event, *, beds: int) -> None:
+    """Until every closed session file has the cloud's receipt (its .archived sidecar)."""
+    print("      the cloud archives and catalogues the sessions...", flush=True)
+    deadline = time.monotonic() + 120
+    while not stop.is_set() and time.monotonic() < deadline:
+        pipeline.poll()
+        files = list((out / "data").rglob("*.mcap"))
+        done = [f for f in files if f.with_name(f.name + ".archived").exists()]
+        if len(files) >= beds and len(done) == len(files):
+            print(f"      {len(done)} session(s) archived, confirmed to the clinic", flush=True)
+            return
+        time.sleep(0.2)
+    print("      the cloud has not confirmed every session (see OUT/cloud)", flush=True)
+
+
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.WARNING))
     out = Path(args.out).resolve()
@@ -130,16 +161,20 @@ def run(args: argparse.Namespace) -> int:
         "console", "--data", str(out / "data"), "--add-user", "demo", "--role", "admin",
         quiet=True, env={**os.environ, "KINESTREAM_CONSOLE_PASSWORD": password},
     )  # fmt: skip
+    if args.cloud:  # the sender looks for closed files every second (default 5 s)
+        os.environ.setdefault("KINESTREAM_ARCHIVE_SCAN_EVERY_S", "1")
     pipeline = Pipeline(
         config=cfg,
         data=out / "data",
         zenoh=ZenohSettings(connect=[anchor]),
         console_port=console_port,
+        archive=args.cloud,
         host_anchor=True,
         log_level=args.log_level,  # the services' INFO lines would drown the progress
     )
     stop = stop_on_signals(grace_s=STOP_GRACE_S)
     pipeline.start()
+    cloud = _start_cloud(out, anchor, clinic.site, args.log_level) if args.cloud else []
     progress = Progress()
     watcher = open_session(ZenohSettings(connect=[anchor]))
     try:
@@ -177,8 +212,17 @@ def run(args: argparse.Namespace) -> int:
                 keys.session_command(clinic.site, bed.id), SessionCommand(action="stop").to_bytes()
             )
         time.sleep(1.5)
+        if cloud:
+            _wait_archived(out, pipeline, stop, beds=len(clinic.beds))
     finally:
         watcher.close()
+        for proc in cloud:
+            proc.terminate()  # SIGTERM: each stops as on Ctrl-C
+        for proc in cloud:
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
         pipeline.stop()
         faulthandler.cancel_dump_traceback_later()  # the exports and reports take their time
 
@@ -207,4 +251,7 @@ def run(args: argparse.Namespace) -> int:
     print("Reports (PNG + HTML):", out / "reports")
     print("Validation plots:", out / "validation")
     print("Open a recording in Foxglove, or in rerun: rerun", files[0] if files else "<file.mcap>")
+    if args.cloud:
+        print("Cloud archive and catalogue:", out / "cloud", flush=True)
+        _kinestream("sessions", "--archive", str(out / "cloud"), check=False)
     return 0 if files else 1

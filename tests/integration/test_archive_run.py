@@ -91,3 +91,27 @@ def test_run_archive_sends_the_recorded_session_and_status_shows_both_sides(tmp_
     assert (s.row.site, s.row.session_id, s.id) == (clinic.site, f.stem, receipt["catalogue_id"])
     assert (archive / s.archive_path).read_bytes() == f.read_bytes()
     assert s.row.duration_s > 5 and s.row.samples > 0
+
+
+@pytest.mark.timeout(420)
+def test_demo_cloud_archives_and_catalogues_both_patients_sessions(tmp_path) -> None:
+    """`kinestream demo --cloud`: the whole chain on loopback, no database server: the clinic's
+    sender under `run`, `kinestream cloud`, its SQLite catalogue, and the listing at the end."""
+    out = tmp_path / "demo"
+    res = subprocess.run(
+        [sys.executable, "-m", "services.cli", "demo", "--cloud", "--out", str(out),
+         "--duration", "20"],
+        cwd=ROOT, capture_output=True, text=True, timeout=400,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    assert "2 session(s) archived, confirmed to the clinic" in res.stdout, res.stdout[-3000:]
+    files = sorted((out / "data").rglob("*.mcap"))
+    assert [f.parent.name for f in files] == ["bed-1", "bed-2"]
+    with Catalogue(f"sqlite:///{out / 'cloud' / 'catalogue.sqlite'}") as cat:
+        stored = {s.row.session_id: s for s in cat.query(with_motions=True)}
+    assert sorted(stored) == sorted(f.stem for f in files)
+    for f in files:
+        s = stored[f.stem]
+        assert (out / "cloud" / s.archive_path).read_bytes() == f.read_bytes()
+        assert s.row.patient in ("p-001", "p-002") and s.row.motions
+        assert s.row.session_id in res.stdout  # the `kinestream sessions` table at the end
