@@ -13,8 +13,8 @@ The new file (`<session>.reprocessed.mcap` by default) is an ordinary recording
 (`recording.format`): the original's raw data, status, health and session start/stop records are
 copied unchanged (so it can itself be reprocessed), the derived streams are the new ones
 (orientation, segment and joint batches, the calibrations with `trigger="replay"`, analytics, a
-session summary), and the metadata `kinestream.reprocessed` says how it was made. Viewer
-channels are not regenerated.
+session summary, the segment and joint viewer channels), and the metadata
+`kinestream.reprocessed` says how it was made.
 """
 
 from __future__ import annotations
@@ -38,9 +38,13 @@ from recording.format import (
     META_SESSION,
     META_SESSION_END,
     REPROCESS_METHOD,
+    VIEWER_PREFIX,
+    VIEWER_WORLD_FRAME,
     batch_schema_name,
     json_schema_name,
     reprocessed_path,
+    viewer_joint_topic,
+    viewer_segment_topic,
 )
 from recording.reader import RecordingError, ScanResult, scan
 from schemas import keys
@@ -84,6 +88,8 @@ from services.fusion.offline import (
 from services.kinematics.offline import OfflineJoint, joint_analytics, offline_joint
 from services.kinematics.pipeline import Params as KinematicsParams
 from services.kinematics.quality import JointQuality, joint_quality, sensor_evidence
+from services.recorder import viewer_channels as vc
+from services.recorder.settings import RecorderSettings
 from services.recorder.writer import SessionWriter
 
 BATCH_SAMPLES = 64  # samples per written batch (the reader joins them per topic)
@@ -329,10 +335,12 @@ def _bed_of(meta: dict[str, dict[str, str]], path: Path) -> Bed:
 
 def _copied(topic: str, encoding: str, data: bytes) -> bool:
     """Whether an original record goes into the new file unchanged (module docstring)."""
+    if topic.startswith((f"{VIEWER_PREFIX}/imu/", f"{VIEWER_PREFIX}/mag/")):
+        return True  # drawn from the raw data alone: unchanged
     try:
         p = keys.parse(topic)
     except ValueError:
-        return False  # viewer channels (derived) and anything unknown
+        return False  # the other viewer channels (recomputed) and anything unknown
     if p["scope"] == "unit":
         return p.get("leaf") != "orientation"
     if p["scope"] == "bed":
@@ -463,6 +471,8 @@ def _write(
             if kind is None:
                 continue
             cid = w.batch_channel(ch.topic, kind)
+        elif ch.message_encoding == "cdr" and schema is not None and schema.name in vc.ROS2_MSGDEFS:
+            cid = w.ros2_channel(ch.topic, schema.name)
         elif ch.message_encoding == JSON_ENCODING:
             if schema is not None and schema.data:
                 cid = w.json_channel(ch.topic, schema.name, json.loads(schema.data))
@@ -479,6 +489,7 @@ def _write(
         arr = JOINT.empty(len(j.t_ns))
         arr["t_ns"], arr["angles"] = j.t_ns, j.angles
         o.batches(keys.bed_joint(site, bed.id, jid), JOINT, arr)
+    _viewer(o, rp)
     cal_key = keys.bed_calibration(site, bed.id)
     o.message(cal_key, rp.static)
     for c in rp.functional:
@@ -541,6 +552,48 @@ def _write(
     end.setdefault("end_ns", str(t1))
     end.setdefault("reason", "reprocess")
     w.metadata(META_SESSION_END, end)
+
+
+def _viewer(o: _Out, rp: Reprocessed) -> None:
+    """The recomputed segments and joints on the viewer channels (Foxglove, rerun), at the
+    recorder's default viewer rate, as the recorder draws them."""
+    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+
+    rate = RecorderSettings.model_fields["viewer_rate_hz"].default
+    period = int(1e9 / rate) if rate else 0
+
+    def keep(t: np.ndarray) -> np.ndarray:
+        return (
+            vc.rate_mask(t, period_ns=period, last_bucket=-1)[0]
+            if period
+            else np.ones(len(t), dtype=bool)
+        )
+
+    w = o.w
+    segs = {k: a[keep(a["t_ns"])] for k, a in rp.segments.items()}
+    origins = vc.SegmentLayout().origins({k: (a["t_ns"], a["quat"]) for k, a in segs.items()})
+    for name, a in sorted(segs.items()):
+        if not len(a):
+            continue
+        topic = viewer_segment_topic(name)
+        cid = w.protobuf_channel(topic, FrameTransform)
+        payloads = vc.frame_transforms_packed(
+            t_ns=a["t_ns"], quat_wxyz=a["quat"], translation_m=origins[name],
+            parent=VIEWER_WORLD_FRAME, child=name,
+        )  # fmt: skip
+        w.write_many(topic, cid, log_times=a["t_ns"], publish_times=a["t_ns"], payloads=payloads)
+    for jid, j in sorted(rp.joints.items()):
+        m = keep(j.t_ns)
+        if not m.any():
+            continue
+        side, joint = split_joint_id(jid)
+        names = tuple(c.removesuffix("_deg") for c in joint.columns(side))
+        topic = viewer_joint_topic(jid)
+        cid = w.ros2_channel(topic, vc.JOINT_STATE)
+        payloads = vc.joint_state_cdr(
+            t_ns=j.t_ns[m], positions_rad=j.angles[m][:, : len(names)], names=names
+        )
+        w.write_many(topic, cid, log_times=j.t_ns[m], publish_times=j.t_ns[m], payloads=payloads)
 
 
 def method(p: OfflineParams, *, functional: bool) -> dict:

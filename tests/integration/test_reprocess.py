@@ -89,9 +89,23 @@ def test_reprocess_a_recorded_session_is_at_least_as_accurate_as_live(tmp_path):
     assert rf <= lf and rp <= lp, (lf, lp, rf, rp)
     assert rf < 0.3 and rp < 0.6
     # Before the live calibration the live angles used the nominal mounts; reprocessed ones are
-    # calibrated from the first sample: the whole session is within the same bound.
+    # calibrated from the first sample: the whole session, those first seconds included, still
+    # beats the live angles' calibrated part.
     af, ap = truth_rmse(new, z, from_true_s=0.0)
-    assert af < 0.3 and ap < 0.6, (af, ap)
+    print(f"reprocessed, the whole session: {af:.3f} {ap:.3f}")
+    assert af <= lf and ap <= lp, (af, ap)
+
+    # Viewer channels: IMU and magnetometer (raw data) copied, segments and joints redrawn.
+    def viewer(path) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for r in open_recording(path).records(topic=lambda t: t.startswith("/viewer/")):
+            out[r.topic] = out.get(r.topic, 0) + 1
+        return out
+
+    v_live, v_new = viewer(live), viewer(new)
+    raw_view = {t: n for t, n in v_live.items() if t.startswith(("/viewer/imu/", "/viewer/mag/"))}
+    assert raw_view and all(v_new[t] == n for t, n in raw_view.items()), (v_live, v_new)
+    assert v_new["/viewer/joint/right_elbow"] > 0.9 * v_live["/viewer/joint/right_elbow"]
 
     meta = open_recording(new).metadata[META_REPROCESSED]
     assert meta["source_sha256"] == digest and meta["source"] == live.name

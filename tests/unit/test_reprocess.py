@@ -210,6 +210,10 @@ def test_reprocessed_recording_reads_like_any_other(tmp_path):
     assert counts == {"flexion_90": 5, "flexion_max": 5, "pronation": 5}
     q = json.loads(rec.metadata[META_REPROCESSED]["calibration_quality"])["right_elbow"]
     assert q["functional"] == "applied" and q["grade"] == "good" and q["uncertainty_deg"] < 1.0
+    # The viewer channels are drawn again from the new segments and angles, at 30 Hz.
+    n_view = sum(1 for r in rec.records(topic=lambda t: t == "/viewer/joint/right_elbow"))
+    span_s = (t_ns[-1] - t_ns[0]) * 1e-9
+    assert 29.0 * span_s < n_view <= 30.0 * span_s + 2  # one per 1/30 s bucket
     data = load_report_data(dst)
     assert data.calibration is not None and data.calibration.method == "functional"
     assert any(n.startswith("Calibration quality, right_elbow: good") for n in data.notes)
