@@ -4,15 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from runtime.cli import (
-    add_common_arguments,
-    flags,
-    setup_logging,
-    stop_on_signals,
-    zenoh_settings,
-)
-from runtime.settings import load_settings
-from runtime.transport import zenoh_config
+from runtime.cli import add_common_arguments
+from runtime.service import run_service
 from services.archive.settings import ArchiveSettings
 
 
@@ -36,12 +29,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from services.archive.sender import main
 
-    setup_logging(args)
-    settings = load_settings(
-        ArchiveSettings,
-        config=args.config,
-        **flags(args, "site", "data_dir", "instance", "scan_every_s", "settle_s", "offer_every_s",
-                "retention_days"),
-    )  # fmt: skip
-    stop = stop_on_signals(grace_s=10.0)
-    return main(zenoh_config(zenoh_settings(args)), settings, stop=stop)
+    names = ("site", "data_dir", "instance", "scan_every_s", "settle_s", "offer_every_s",
+             "retention_days")  # fmt: skip
+    return run_service(args, ArchiveSettings, main, names=names, grace_s=10.0)

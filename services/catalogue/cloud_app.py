@@ -4,15 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from runtime.cli import (
-    add_common_arguments,
-    flags,
-    setup_logging,
-    stop_on_signals,
-    zenoh_settings,
-)
-from runtime.settings import load_settings
-from runtime.transport import zenoh_config
+from runtime.cli import add_common_arguments
+from runtime.service import run_service
 from services.catalogue.settings import CloudSettings
 
 
@@ -32,11 +25,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from services.catalogue.receiver import main
 
-    setup_logging(args)
-    settings = load_settings(
-        CloudSettings,
-        **flags(args, "archive_dir", "catalogue_url", "sites", "instance", "poll_every_s",
-                "chunk_bytes", "query_timeout_s", "workers"),
-    )  # fmt: skip
-    stop = stop_on_signals(grace_s=20.0)
-    return main(zenoh_config(zenoh_settings(args)), settings, stop=stop)
+    names = ("archive_dir", "catalogue_url", "sites", "instance", "poll_every_s", "chunk_bytes",
+             "query_timeout_s", "workers")  # fmt: skip
+    return run_service(args, CloudSettings, main, names=names, grace_s=20.0)
