@@ -31,8 +31,8 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
+from schemas.quat import to_rotation
 from services.kinematics.functional import FunctionalResult
 
 GOOD_DEG = 1.0
@@ -55,7 +55,7 @@ class SensorEvidence:
 def gravity_residual_deg(quat: np.ndarray, acc: np.ndarray) -> float:
     """Angle (deg) between the vertical and the mean accelerometer reading rotated into ENU by
     the fused orientations: quat (M, 4) wxyz sensor -> ENU, acc (M, 3) sensor frame."""
-    up = Rotation.from_quat(np.asarray(quat)[:, [1, 2, 3, 0]]).apply(np.asarray(acc)).mean(axis=0)
+    up = to_rotation(quat).apply(np.asarray(acc)).mean(axis=0)
     c = float(up[2] / np.linalg.norm(up))
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
@@ -65,7 +65,7 @@ def sensor_evidence(
 ) -> SensorEvidence:
     """The evidence of one sensor's calibration window: quat (M, 4) wxyz sensor -> ENU as the
     calibration used it, acc (M, 3) m/s², gyr and bias (M, 3) rad/s."""
-    r = Rotation.from_quat(np.asarray(quat)[:, [1, 2, 3, 0]])
+    r = to_rotation(quat)
     dev = np.degrees((r.mean().inv() * r).magnitude())
     w = np.linalg.norm(np.asarray(gyr) - np.asarray(bias), axis=1)
     return SensorEvidence(

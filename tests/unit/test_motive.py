@@ -7,6 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from schemas.errors import KinestreamError
+from schemas.quat import to_rotation, wxyz
 from services.validate.errors import MotiveFormatError
 from services.validate.motive import parse_motive, read_motive
 
@@ -93,7 +94,7 @@ def _write_123(
 def test_motive_123_with_parent_rows_and_shuffled_columns_parses_the_same(sample, tmp_path):
     rb = sample.rigid_body("Rigid Body 1")
     rng = np.random.default_rng(4)
-    other_q = Rotation.random(sample.n, random_state=3).as_quat()[:, [3, 0, 1, 2]]
+    other_q = wxyz(Rotation.random(sample.n, random_state=3).as_quat())
     other_p = rng.normal(0.0, 1.0, (sample.n, 3))
     other_q[10] = np.nan  # an occluded frame: empty fields
     other_p[10] = np.nan
@@ -130,7 +131,7 @@ def test_euler_rotation_type_and_millimetres(tmp_path):
     )
     take = read_motive(tmp_path / "e.csv")
     rb = take.rigid_body("RB")
-    got = Rotation.from_quat(rb.quat[:, [1, 2, 3, 0]])
+    got = to_rotation(rb.quat)
     assert np.degrees((got.inv() * r).magnitude()).max() < 1e-3
     np.testing.assert_allclose(rb.position, np.round(pos_mm, 6) / 1000.0, atol=1e-9)
 

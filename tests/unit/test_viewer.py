@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from schemas.messages import Analytics, MotionAnalytics
-from schemas.quat import from_rotation
+from schemas.quat import from_rotation, to_rotation
 from services.simulator.core import SimSession, simulate_session
 from services.viewer.core import SEGMENT_LENGTH_M, BedPose, bed_origin, body_turn, heading_from
 from tests.conftest import rerun_cli
@@ -66,7 +66,7 @@ def test_arm_geometry_follows_the_segments(sims, arm):
 def test_display_does_not_depend_on_the_compass_heading(sims):
     s = sims["bed-1"]
     turn = Rotation.from_euler("z", 123.0, degrees=True)  # same motion, patient facing elsewhere
-    turned = {k: from_rotation(turn * Rotation.from_quat(q[:, [1, 2, 3, 0]])) for k, q in
+    turned = {k: from_rotation(turn * to_rotation(q)) for k, q in
               s.segment_quat.items()}  # fmt: skip
     a = _pose(s)
     s2 = SimSession(**{**s.__dict__, "segment_quat": turned})
