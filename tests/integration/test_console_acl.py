@@ -122,11 +122,19 @@ def test_the_console_works_under_the_operator_role_and_no_further(
             with site.lock:
                 return list(site.got)
 
+        # The console's identity answering fusion's queries (a forged calibration or a
+        # forged assignment): the router never asks it.
         impostor_asked: list[str] = []
-        impostor = as_console.declare_queryable(
-            keys.bed_leaf_any(SITE, "calibrate"),
-            lambda q: (impostor_asked.append(str(q.key_expr)), q.reply(q.key_expr, b"{}")),
-        )
+        impostors = [
+            as_console.declare_queryable(
+                key, lambda q: (impostor_asked.append(str(q.key_expr)), q.reply(q.key_expr, b"{}"))
+            )
+            for key in (
+                keys.bed_leaf_any(SITE, "calibrate"),
+                keys.assignment(SITE),
+                keys.assignment_set(SITE),
+            )
+        ]
 
         def status(*extra: str) -> subprocess.CompletedProcess:
             return _cli("status", "--site", SITE, *extra, *zargs("reader"))
@@ -233,7 +241,8 @@ def test_the_console_works_under_the_operator_role_and_no_further(
         assert b"forged by the operator role" not in site.payloads()
         assert impostor_asked == []
         live.close()
-        impostor.undeclare()
+        for q in impostors:
+            q.undeclare()
     finally:
         if simulator is not None:
             stop(simulator, timeout=20)

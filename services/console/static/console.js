@@ -1,7 +1,8 @@
 "use strict";
 // The clinic console page: one websocket of clinic snapshots (10-30 per second) and four views
 // chosen by the URL hash: #/ (all beds), #/bed/<id>, #/assignment, #/sessions/<id>.
-// No framework and no build step: plain DOM, canvas plots and a canvas drawing of the limb.
+// No framework and no build step: plain DOM, canvas plots, and the limb in 3D (limb3d.js, WebGL)
+// or, without WebGL, a canvas drawing.
 
 const TRACE_S = 20; // seconds of angle history kept per motion (the overview shows the last 8)
 const OVERVIEW_TRACE_S = 8;
@@ -447,7 +448,6 @@ function bedPage(id) {
     }
     if (limb3d) limb3d.render(b, sizes.get(limb) || [0, 0]);
     else drawLimb(limb, b);
-    const cal = b.calibration;
     const rows = b.exercise.map((m) => el("p", {}, el("b", { text: m.label }), `: range ${deg(m.min_deg)} to ${deg(m.max_deg)} (ROM ${m.rom_deg.toFixed(0)}°)`,
       ...m.reps.map((r) => el("div", { text: `${r.count} ${r.exercise}` }))));
     rows.push(el("p", { id: "cal-state" }, el("b", { text: "Calibration: " }), calibrationText(b)));
