@@ -21,7 +21,7 @@ from itertools import pairwise
 
 import numpy as np
 
-from schemas.batches import DEVICE_EULER, DEVICE_QUAT, IMU, BatchKind
+from schemas.batches import DEVICE_EULER, DEVICE_QUAT, IMU, T_US_MAX, BatchKind
 from schemas.errors import KinestreamError
 from schemas.keys import UNIT_PATTERN
 
@@ -31,11 +31,10 @@ DEG = math.pi / 180.0
 MAGIC = "IMC1"
 SEQ_MAX = 2**32 - 1
 T_US_WIRE_MAX = 2**63 - 1  # the datasheet's range of t_us
-# ... but ingest accepts t_us up to 2^53 µs only (285 years of uptime, so no real unit gets
-# near it): beyond, downstream clock arithmetic breaks (fusion works in int64 ns, and
-# t_us * 1000 overflows from ~9.2e15 µs), and float64 (2^53) no longer holds every µs. Checked
-# here, once, at the boundary: such records are rejected as `bad_t_us`.
-T_US_MAX = 2**53
+# ... but ingest accepts t_us up to `schemas.batches.T_US_MAX` = 2^53 µs only (285 years of
+# uptime, so no real unit gets near it): beyond, downstream clock arithmetic breaks (fusion
+# works in int64 ns, and t_us * 1000 overflows from ~9.2e15 µs), and float64 (2^53) no longer
+# holds every µs. Checked here, once, at the boundary: such records are rejected as `bad_t_us`.
 SENSOR_MAX = 15
 
 # Physically plausible ranges (MPU-9250 full scale), inclusive, in the wire units.
