@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import vqf
 
-from schemas.batches import FLAG_MAG_DIST, FLAG_REST, FLAG_RESYNC
+from schemas.batches import DEVICE_QUAT, FLAG_DEVICE, FLAG_MAG_DIST, FLAG_REST, FLAG_RESYNC
 from services.fusion.calibration import (
     BedCalibration,
     SensorWindow,
@@ -41,6 +41,7 @@ from services.fusion.calibration import (
     check_bed,
 )
 from services.fusion.clock import fit_lower_envelope
+from services.fusion.device import euler_to_quat, normalize_quat, pseudo_imu
 from services.fusion.filters import NOMINAL_RATES_HZ, Orientations, estimate_period
 
 
@@ -156,6 +157,25 @@ def offline_orientations(
         quat[a:b], bias[a:b], flags[a:b] = q, bi, fl
         flags[a] |= FLAG_RESYNC
     return Orientations(t, quat, bias, flags, acc, gyr, mag, resync_at=int(starts[-1]))
+
+
+def device_orientations(samples: np.ndarray) -> Orientations:
+    """Kinds Q/E (the unit's on-board orientation, no raw data to filter again): one epoch of
+    one sensor (sorted, no duplicates) as `Orientations` with FLAG_DEVICE, the pseudo readings
+    of `device.pseudo_imu` for the calibration checks, as live."""
+    names = samples.dtype.names or ()
+    q = normalize_quat(samples["quat"]) if "quat" in names else euler_to_quat(samples["euler"])
+    t = samples["t_us"].astype(np.int64)
+    acc, gyr, mag = pseudo_imu(q, t)
+    flags = np.full(len(q), FLAG_DEVICE, dtype=np.uint8)
+    flags[:1] |= FLAG_RESYNC
+    return Orientations(t, q, np.zeros((len(q), 3)), flags, acc, gyr, mag, resync_at=0)
+
+
+def is_device(samples: np.ndarray) -> bool:
+    """Records of kind Q or E (on-board orientation) rather than R (raw)."""
+    names = samples.dtype.names or ()
+    return "quat" in names or "euler" in names or samples.dtype == DEVICE_QUAT.dtype
 
 
 # --- session clock ------------------------------------------------------------------------------

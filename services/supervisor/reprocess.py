@@ -50,6 +50,8 @@ from recording.reader import RecordingError, ScanResult, scan
 from schemas import keys
 from schemas.batches import (
     BY_NAME,
+    DEVICE_EULER,
+    DEVICE_QUAT,
     FLAG_CALIBRATED,
     IMU,
     JOINT,
@@ -79,8 +81,10 @@ from services.fusion.offline import (
     SensorSeries,
     SessionCalibration,
     calibrate_session,
+    device_orientations,
     epoch_ids,
     fit_clock,
+    is_device,
     offline_orientations,
     period_s,
     sort_unique,
@@ -125,27 +129,35 @@ class Reprocessed:
 def _unit_series(
     unit: str, raw: dict[int, np.ndarray], p: OfflineParams
 ) -> tuple[dict[int, list[tuple[np.ndarray, np.ndarray, object, float]]], list[ClockFit]]:
-    """Per sensor of one unit: [(session t_ns, records, Orientations, period)] per epoch."""
+    """Per sensor of one unit: [(session t_ns, records, Orientations, period)] per epoch.
+    Kind-R records go through the offline filter, kinds Q/E are taken as the unit computed
+    them (`device_orientations`)."""
     sensors = sorted(raw)
     if not sensors:
         return {}, []
-    allrec = np.concatenate([raw[s] for s in sensors])
+    # The unit's arrival order over all its sensors (any kind): epochs and the clock.
+    t_us = np.concatenate([raw[s]["t_us"] for s in sensors]).astype(np.int64)
+    t_host = np.concatenate([raw[s]["t_host_ns"] for s in sensors]).astype(np.int64)
     which = np.concatenate([np.full(len(raw[s]), s) for s in sensors])
-    order = np.argsort(allrec["t_host_ns"], kind="stable")  # the arrival order of the unit
-    allrec, which = allrec[order], which[order]
-    ep = epoch_ids(allrec["t_us"], reboot_back_s=p.reboot_back_s)
+    row = np.concatenate([np.arange(len(raw[s])) for s in sensors])
+    order = np.argsort(t_host, kind="stable")
+    t_us, t_host, which, row = t_us[order], t_host[order], which[order], row[order]
+    ep = epoch_ids(t_us, reboot_back_s=p.reboot_back_s)
     out: dict[int, list] = {s: [] for s in sensors}
     fits = []
     for e in np.unique(ep):
         m = ep == e
-        fit = fit_clock(allrec["t_us"][m], allrec["t_host_ns"][m], p=p)
+        fit = fit_clock(t_us[m], t_host[m], p=p)
         fits.append(fit)
         for s in sensors:
-            rec = sort_unique(allrec[m & (which == s)])
+            rec = sort_unique(raw[s][np.sort(row[m & (which == s)])])
             per = period_s(rec["t_us"], p) if len(rec) else None
             if per is None:
                 continue  # too few samples to tell the period: nothing to filter
-            o = offline_orientations(rec, period=per, p=p)
+            if is_device(rec):
+                o = device_orientations(rec)
+            else:
+                o = offline_orientations(rec, period=per, p=p)
             out[s].append((fit.map(o.t_us), rec, o, per))
     return out, fits
 
@@ -250,7 +262,7 @@ def reprocess_bed(
             )
         )  # fmt: skip
     if not orientations:
-        raise ReprocessError(f"bed {bed.id}: no raw IMU data of its sensors in the recording")
+        raise ReprocessError(f"bed {bed.id}: no data of its sensors in the recording")
     reference = reference_segment(bed) or bed.sensors[0].segment
     sc = calibrate_session(whole, names, reference=reference, p=p)
     t_first = min(int(a["t_ns"][0]) for a in orientations.values())
@@ -402,16 +414,17 @@ def reprocess_file(
     except OSError as err:
         raise ReprocessError(f"cannot read recording {src}: {err.strerror or err}") from None
     res = ScanResult()
-    imu_schema = batch_schema_name(IMU)
-    raw: dict[tuple[str, int], list[np.ndarray]] = {}
+    raw_kinds = {batch_schema_name(k): k for k in (IMU, DEVICE_QUAT, DEVICE_EULER)}
+    raw: dict[tuple[str, int, str], list[np.ndarray]] = {}
     sites: set[str] = set()
     for schema, ch, msg in scan(src, result=res):
-        if ch.message_encoding != BATCH_ENCODING or schema is None or schema.name != imu_schema:
+        kind = raw_kinds.get(schema.name) if schema is not None else None
+        if ch.message_encoding != BATCH_ENCODING or kind is None:
             continue
         pk = keys.parse(ch.topic)
         sites.add(pk["site"])
-        _, arr = decode(msg.data, expect=IMU)
-        raw.setdefault((pk["unit"], int(pk["sensor"])), []).append(arr)
+        _, arr = decode(msg.data, expect=kind)
+        raw.setdefault((pk["unit"], int(pk["sensor"]), kind.name), []).append(arr)
     meta = res.metadata
     if META_ASSIGNMENT not in meta:
         raise ReprocessError(f"{src}: no assignment metadata (not a kinestream recording?)")
@@ -419,9 +432,13 @@ def reprocess_file(
     info = meta.get(META_SESSION, {})
     site = info.get("site") or (min(sites) if sites else "")
     if not site:
-        raise ReprocessError(f"{src}: no raw IMU data (nothing to reprocess)")
+        raise ReprocessError(f"{src}: no raw sensor data (nothing to reprocess)")
+    # A sensor whose firmware switched kind mid-session: the kind with the most samples.
+    streams: dict[tuple[str, int], np.ndarray] = {}
+    for (unit, sensor, _), parts in sorted(raw.items(), key=lambda kv: sum(map(len, kv[1]))):
+        streams[(unit, sensor)] = np.concatenate(parts)
     rp = reprocess_bed(
-        {k: np.concatenate(v) for k, v in raw.items()}, bed, site=site, params=p,
+        streams, bed, site=site, params=p,
         functional=functional,
     )  # fmt: skip
     if res.torn:

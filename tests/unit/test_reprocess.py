@@ -310,3 +310,49 @@ def test_a_torn_original_is_reprocessed_up_to_its_last_whole_chunk(tmp_path):
     ref = vqf.offlineVQF(gyr[: len(o)].copy(), acc[: len(o)].copy(), mag[: len(o)].copy(), 1 / fs)
     assert np.array_equal(o["quat"], ref["quat9D"])
     assert json.loads(rec.metadata[META_REPROCESSED]["notes"]) == rp.notes
+
+
+def test_device_orientation_sessions_are_recalibrated_over_the_whole_session(tmp_path):
+    """Kind Q (the unit's on-board orientation, here the simulator's true sensor orientation):
+    nothing to filter again, but the calibration over the whole session still applies; the
+    orientation batches are the device's own, flagged FLAG_DEVICE."""
+    from schemas.batches import DEVICE_QUAT, FLAG_DEVICE
+    from services.simulator.core import simulate_session
+
+    s = simulate_session(arm="right", rate_hz=60.0, seed=4, misalign_deg=6.0)
+    path = tmp_path / "q.mcap"
+    bed = Bed(
+        id=BED,
+        patient="p-1",
+        sensors=[
+            SensorAssignment(
+                unit=UNIT, sensor=i, segment=s.segments[i], mount_deg=tuple(s.mount_nominal_deg[i])
+            )
+            for i in range(2)
+        ],
+    )
+    w = SessionWriter(path)
+    w.metadata(META_SESSION, {"site": SITE, "bed": BED, "session_id": "q"})
+    w.metadata(META_ASSIGNMENT, {"bed": bed.model_dump_json()})
+    for i in range(2):
+        x = DEVICE_QUAT.empty(s.n)
+        x["t_us"] = s.t_us
+        x["t_host_ns"] = T_HOST0 + (s.t_s * 1e9).astype(np.int64) + 2_000_000
+        x["seq"] = np.arange(s.n)
+        x["quat"] = s.sensor_quat[i]
+        topic = keys.unit_device_quat(SITE, UNIT, i)
+        cid = w.batch_channel(topic, DEVICE_QUAT)
+        for k in range(0, s.n, 60):
+            t = int(x["t_host_ns"][k])
+            w.write(topic, cid, log_time=t, publish_time=t, data=encode(DEVICE_QUAT, x[k : k + 60]))
+    w.close()
+    dst, rp = reprocess_file(path)
+    rec = open_recording(dst)
+    o = rec.batch_arrays(ORIENTATION)[keys.unit_orientation(SITE, UNIT, 1)]
+    assert np.all(o["flags"] & FLAG_DEVICE) and np.allclose(o["quat"], s.sensor_quat[1])
+    assert [c.method for c in rec.calibrations()] == ["static", "functional"]
+    j = rp.joints["right_elbow"]
+    tt = s.unit_time_to_true(np.rint(np.interp(j.t_ns, o["t_ns"], o["t_us"])).astype(np.int64))
+    for k, col in enumerate(("right_elbow_flexion_deg", "right_forearm_pronation_deg")):
+        err = np.degrees(j.angles[:, k]) - np.interp(tt, s.t_s, s.angles[col])
+        assert np.sqrt(np.mean(err**2)) < 0.01, col  # exact orientations, 6° mounting error
