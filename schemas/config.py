@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from schemas.errors import ConfigError
 from schemas.joints import SEGMENTS
-from schemas.keys import ID_PATTERN, UNIT_PATTERN
+from schemas.keys import ID_PATTERN, SENSOR_MAX, UNIT_PATTERN
 
 Id = Annotated[str, Field(pattern=f"^{ID_PATTERN}$")]
 UnitId = Annotated[str, Field(pattern=f"^{UNIT_PATTERN}$")]
@@ -26,7 +26,7 @@ class _Frozen(BaseModel):
 
 class SensorAssignment(_Frozen):
     unit: UnitId
-    sensor: Annotated[int, Field(ge=0, le=15)]
+    sensor: Annotated[int, Field(ge=0, le=SENSOR_MAX)]
     segment: str
     # Sensor orientation in the segment frame, intrinsic X-Y'-Z'' degrees (paper Table 2, R_i).
     mount_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)

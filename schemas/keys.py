@@ -20,6 +20,7 @@ _ID_RE = re.compile(ID_PATTERN)
 # A sensor unit's id: the same characters, at most 32 (the IMC1 wire grammar, docs/protocol.md);
 # the clinic file and ingest's parser both take it from here.
 UNIT_PATTERN = r"[A-Za-z0-9_-]{1,32}"
+SENSOR_MAX = 15  # a unit's sensors are numbered 0..15 (IMC1)
 
 
 def check_id(value: str, *, what: str = "id") -> str:

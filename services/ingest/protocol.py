@@ -23,7 +23,7 @@ import numpy as np
 
 from schemas.batches import DEVICE_EULER, DEVICE_QUAT, IMU, T_US_MAX, BatchKind
 from schemas.errors import KinestreamError
-from schemas.keys import UNIT_PATTERN
+from schemas.keys import SENSOR_MAX, UNIT_PATTERN
 
 MAX_DATAGRAM = 1472  # bytes: one Ethernet frame
 G = 9.80665  # m/s² per g (standard gravity)
@@ -35,7 +35,6 @@ T_US_WIRE_MAX = 2**63 - 1  # the datasheet's range of t_us
 # uptime, so no real unit gets near it): beyond, downstream clock arithmetic breaks (fusion
 # works in int64 ns, and t_us * 1000 overflows from ~9.2e15 µs), and float64 (2^53) no longer
 # holds every µs. Checked here, once, at the boundary: such records are rejected as `bad_t_us`.
-SENSOR_MAX = 15
 
 # Physically plausible ranges (MPU-9250 full scale), inclusive, in the wire units.
 ACC_MAX_G = 16.0
