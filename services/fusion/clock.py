@@ -27,7 +27,7 @@ _NS_PER_US = 1000.0
 
 
 def _minmax(t: np.ndarray) -> tuple[int, int]:
-    """min, max as ints; via a list for small arrays (a numpy reduction costs ~1 µs each)."""
+    """min, max as ints; via a list for small arrays (cheaper than two numpy reductions)."""
     if len(t) <= 64:
         v = t.tolist()
         return min(v), max(v)
@@ -36,7 +36,7 @@ def _minmax(t: np.ndarray) -> tuple[int, int]:
 
 def _lower_hull(t_arr: np.ndarray, y_arr: np.ndarray) -> list[int]:
     """Indices of the lower convex hull of points sorted by t (Andrew's monotone chain)."""
-    t, y = t_arr.tolist(), y_arr.tolist()  # Python floats: 10x faster to index than numpy
+    t, y = t_arr.tolist(), y_arr.tolist()  # Python floats: cheaper to index than numpy
     hull: list[int] = []
     for i in range(len(t)):
         while len(hull) >= 2:
@@ -282,7 +282,7 @@ class SessionClock:
             return len(self._buckets) == 1
         if ymin < cur[0]:
             self._buckets[bucket] = (ymin, tmin)
-            # Refit only for a notable improvement (a refit costs ~50 µs).
+            # Refit only for a notable improvement (a refit costs far more than this check).
             return cur[0] - ymin > 500_000
         return False
 

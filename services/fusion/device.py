@@ -35,12 +35,6 @@ def euler_to_quat(euler: np.ndarray) -> np.ndarray:
     return from_rotation(Rotation.from_euler("ZYX", e))
 
 
-def quat_to_euler(quat: np.ndarray) -> np.ndarray:
-    """(N, 4) `w, x, y, z` -> (N, 3) yaw, pitch, roll (rad, intrinsic z-y'-x''); the inverse of
-    `euler_to_quat` for pitch within (-90°, 90°)."""
-    return to_rotation(np.asarray(quat).reshape(-1, 4)).as_euler("ZYX")
-
-
 def pseudo_imu(
     quat: np.ndarray, t_us: np.ndarray, *, prev_quat: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

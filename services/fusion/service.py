@@ -1,11 +1,9 @@
 """The fusion edge: Zenoh in and out around the pure `FusionEngine` (engine.py).
 
 Callbacks only enqueue (bounded, drops counted). One thread hands every ingest bundle to the
-engine and runs a pass as soon as the queue is empty (after a pass over N sensors the next
-waits N x `pass_wait_per_sensor_s`, at most `max_pass_wait_s`: a big clinic's passes then carry
-several samples per sensor), the timers every `process_interval_s`; it publishes two bundles
-per pass, answers queries (control.py), reports health and saves state (state.py). Every
-worker hears every ingest bundle of the site and keeps its own beds' sensors.
+engine, runs a pass once the queue is empty (spaced by `pass_wait_per_sensor_s` per sensor of
+the last one) and the timers every `process_interval_s`, publishes, answers queries
+(control.py), reports health and saves state (state.py).
 """
 
 from __future__ import annotations
@@ -32,8 +30,7 @@ _DRAIN_MAX = 5000  # queue items handled before a pass at the latest
 
 
 def tune_gc() -> None:
-    """Once set up: freeze the start-up heap out of the collector (every full collection would
-    rescan the imported libraries) and collect the young generation less often (a pass
+    """Freeze the start-up heap out of the collector, collect young objects less often (a pass
     allocates thousands of short-lived containers)."""
     gc.collect()
     gc.freeze()

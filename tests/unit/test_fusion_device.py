@@ -8,14 +8,14 @@ from scipy.spatial.transform import Rotation
 
 from schemas.batches import DEVICE_EULER, DEVICE_QUAT, FLAG_DEVICE, FLAG_RESYNC
 from schemas.quat import from_rotation, to_rotation
-from services.fusion.device import (
-    GRAVITY,
-    euler_to_quat,
-    normalize_quat,
-    pseudo_imu,
-    quat_to_euler,
-)
+from services.fusion.device import GRAVITY, euler_to_quat, normalize_quat, pseudo_imu
 from services.fusion.filters import FilterBank
+
+
+def quat_to_euler(quat: np.ndarray) -> np.ndarray:
+    """(N, 4) `w, x, y, z` -> (N, 3) yaw, pitch, roll (rad, intrinsic z-y'-x''): the inverse of
+    `euler_to_quat` for pitch within (-90°, 90°), to check it by round trips."""
+    return to_rotation(np.asarray(quat).reshape(-1, 4)).as_euler("ZYX")
 
 
 def test_euler_is_intrinsic_zyx_in_enu() -> None:
