@@ -236,7 +236,7 @@ def clinic_console(tmp_path, anchor, zsession):
         assert console.poll() is None, console.communicate()[0]
         # Still for 20 s (calibration pose: time to log in and calibrate), then the protocol.
         segments = Tap(zsession, keys.data_any(clinic.site, "segment"))
-        sim = kinestream(clinic.sim_args("--duration", "75", "--static-s", "20"))
+        sim = kinestream(clinic.sim_args("--duration", "140", "--static-s", "20"))
         procs.append(sim)
         yield clinic, url, sim, anchor, segments
     finally:
