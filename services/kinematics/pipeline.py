@@ -55,6 +55,34 @@ def _corrected(q_rel: np.ndarray, result: FunctionalResult | None) -> np.ndarray
     return qmul(qmul(qconj(kp), q_rel), kd)
 
 
+def corrected_sensors(
+    sensors: list[SensorCalibration], corrections: dict[str, np.ndarray], side: str
+) -> list[SensorCalibration]:
+    """The sensor entries of a static calibration on the segments `corrections` names (segment
+    -> K (4,) wxyz, as `FunctionalResult.k_prox`/`k_dist`, in the mirrored space for the left
+    `side`), as a functional calibration publishes them: the equivalent mount R_AS' = K⁻¹ R_AS
+    (K in real space, P K P on the left) with w >= 0, and `correction_deg` the angle between
+    R_AS' and the nominal mount."""
+    ks = {seg: qmirror(k) for seg, k in corrections.items()} if side == "left" else corrections
+    out = []
+    for s in sensors:
+        k = ks.get(s.segment)
+        if k is None:
+            continue
+        q_as = qmul(qconj(k), np.asarray(s.sensor_to_segment))
+        q_as = -q_as if q_as[0] < 0 else q_as
+        off = qmul(q_as, qconj(np.asarray(s.mount_nominal)))
+        out.append(
+            s.model_copy(
+                update={
+                    "sensor_to_segment": tuple(float(x) for x in q_as),
+                    "correction_deg": float(np.rad2deg(qangle(off))),
+                }
+            )
+        )
+    return out
+
+
 def _moved_deg(a: FunctionalResult, b: FunctionalResult) -> float:
     """Largest angle between the corrections of two estimates, degrees."""
     d = [qangle(qmul(qconj(x), y)) for x, y in ((a.k_prox, b.k_prox), (a.k_dist, b.k_dist))]
@@ -331,25 +359,8 @@ class BedKinematics:
             ks = {js.proximal: IDENTITY, js.distal: IDENTITY}
         else:
             ks = {js.proximal: result.k_prox, js.distal: result.k_dist}
-        if js.side == "left":
-            ks = {seg: qmirror(k) for seg, k in ks.items()}
-        sensors: list[SensorCalibration] = []
         static = self.static
-        for s in static.sensors if static is not None else []:
-            k = ks.get(s.segment)
-            if k is None:
-                continue
-            q_as = qmul(qconj(k), np.asarray(s.sensor_to_segment))
-            q_as = -q_as if q_as[0] < 0 else q_as
-            off = qmul(q_as, qconj(np.asarray(s.mount_nominal)))
-            sensors.append(
-                s.model_copy(
-                    update={
-                        "sensor_to_segment": tuple(float(x) for x in q_as),
-                        "correction_deg": float(np.rad2deg(qangle(off))),
-                    }
-                )
-            )
+        sensors = corrected_sensors(static.sensors if static is not None else [], ks, js.side)
         start, end = js.functional.span_ns
         if static is not None:
             start, end = static.window_start_ns, static.window_end_ns
