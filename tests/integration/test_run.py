@@ -110,7 +110,8 @@ def test_run_restarts_a_killed_fusion_and_sigint_leaves_no_process(tmp_path) -> 
         )  # fmt: skip
         assert st.returncode == 0, st.stdout + st.stderr
         listed = [ln.split()[0] for ln in st.stdout.splitlines() if ln.startswith("  ")]
-        assert listed == ["ingest", "fusion", "kinematics", "recorder"], st.stdout
+        # The console `kinestream run` starts reports too (optional in status: listed last).
+        assert listed == ["ingest", "fusion", "kinematics", "recorder", "console"], st.stdout
         assert st.stdout.rstrip().endswith("ok")
         # Killed after the auto-calibration (5 s static pose) and a state save (every second):
         # each bed's calibration in fusion's state directory (`kinestream run`: <data>/.state).
