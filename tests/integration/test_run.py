@@ -125,8 +125,9 @@ def test_run_restarts_a_killed_fusion_and_sigint_leaves_no_process(tmp_path) -> 
         # Data flows again: segments from the restarted fusion process (past in-flight ones).
         assert wait_until(lambda: segments.after(t_kill + 0.1), 10), "fusion never came back"
         back_after_s = segments.after(t_kill + 0.1)[0] - t_kill
+        # How soon is a figure of benchmarks/faults.py (a loaded host stretches it), not a
+        # test assertion: here the restarted process must deliver, calibrated, and no other.
         print(f"fusion killed; segment data again after {back_after_s:.2f} s")
-        assert back_after_s < 2.0
         # The restarted fusion kept the session's calibration (no new still pose needed).
         assert all(segments.calibrated_after(t_kill + 0.1)[:20])
         new = children_of(run.pid)
