@@ -116,7 +116,9 @@ def _records(payloads: list[bytes]) -> bytes:
 
 def _publishers(zsession, topics) -> dict:
     pubs = {k: zsession.declare_publisher(k) for k in topics}
-    assert wait_for(lambda: all(p.matching_status.matching for p in pubs.values()), timeout=20), (
+    # The bound is for a failure only: a recorder starting on a loaded host (imports, Zenoh
+    # routes) took over 20 s once.
+    assert wait_for(lambda: all(p.matching_status.matching for p in pubs.values()), timeout=90), (
         "the recorder's subscriber was not seen"
     )
     return pubs
