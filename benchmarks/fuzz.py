@@ -496,9 +496,9 @@ def compare_good(
                 mine = np.isin(got["t_us"], w["t_us"])
                 spoofed += int((~mine).sum())
                 got = got[mine]
-                # Replays of its good records that came after a spoofed one had started a new
-                # count (ingest forgets the seq memory of an epoch: fuzz-findings.md) are
-                # published again: the first of each is the one that came first, the original.
+                # A replay of its good records that lands as a plain step forward of a spoofed
+                # record (seq 0, t_us 0: any later record "fits") is published again: the first
+                # of each is the one that came first, the original.
                 _, first = np.unique(got["t_us"], return_index=True)
                 repeated += len(got) - len(first)
                 got = got[np.sort(first)]
@@ -657,6 +657,8 @@ class Sender:
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
         self.recent: list[bytes] = []
         self.error: BaseException | None = None
+        self.progress_s = 0.0  # print progress this often (0: never)
+        self._last_progress = 0.0
 
     def _send(self, data: bytes) -> None:
         while True:
@@ -755,6 +757,13 @@ class Sender:
                     s.hostile["preamble"] += 1
                     s.hostile_records += count_records(d)
                     self._send(d)
+            if self.progress_s and now - self._last_progress >= self.progress_s:
+                self._last_progress = now
+                print(
+                    f"  {now:6.0f} s: {sum(s.hostile.values()):,} hostile, {s.good_datagrams:,}"
+                    f" good datagrams sent; ingest counted {self.watch.acked:,}",
+                    flush=True,
+                )
             slice_end = min(next_due, now + 0.002)
             sent_any = False
             while (
@@ -843,6 +852,7 @@ def fuzz_run(
     bus: int = 0,
     bus_rate: float = 2500.0,
     victim: bool = False,
+    progress_s: float = 0.0,
 ) -> Result:
     """One `kinestream run`: the good stream, `hostile` wire datagrams, `bus` bus payloads;
     `victim`: the last bed's unit also gets spoofed valid records with boundary values."""
@@ -874,6 +884,7 @@ def fuzz_run(
         victim_unit = good_units[-1] if victim else None
         fuzzer = WireFuzzer(seed, good_units, victim=victim_unit) if hostile else None
         sender = Sender(wire, udp, watch, fuzzer, seed)
+        sender.progress_s = progress_s
         if bus:
             bus_fuzzer = BusFuzzer(session, seed=seed, beds=[cap.bed_id(b) for b in range(beds)],
                                    units=good_units, count=bus, rate_hz=bus_rate)  # fmt: skip
@@ -1292,13 +1303,19 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--min-seconds", type=float, default=20.0, help="good stream at least (20)")
     p.add_argument("--keep", type=Path, help="keep the run's files here")
+    p.add_argument(
+        "--victim",
+        action="store_true",
+        help="the last bed's unit also gets spoofed valid records (its counts too)",
+    )
     a = p.parse_args()
     from services.ingest.protocol import REASONS
 
     root = a.keep or Path(tempfile.mkdtemp(prefix="kinestream-fuzz-"))
     t0 = time.monotonic()
     res = fuzz_run(root, beds=a.beds, seed=a.seed, min_seconds=a.min_seconds,
-                   hostile=a.datagrams, bus=a.bus, bus_rate=a.bus_rate)  # fmt: skip
+                   hostile=a.datagrams, bus=a.bus, bus_rate=a.bus_rate, victim=a.victim,
+                   progress_s=10.0)  # fmt: skip
     wall = time.monotonic() - t0
     s, h = res.sent, res.health["ingest"]
     fusion, kin, rec = (res.health[k] for k in ("fusion", "kinematics", "recorder"))

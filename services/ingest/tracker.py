@@ -78,6 +78,12 @@ class _Store:
         self.counts: list[list[int]] = []  # row -> [received, lost, ...] (_COUNTS)
         self.ring_pos = np.zeros((0, window), dtype=np.int64)
         self.ring_t = np.zeros((0, window), dtype=np.int64)
+        # The records of earlier epochs (their ring when the epoch ended), in slots of their wire
+        # seq % window: a record equal to one of them (seq and t_us) is a duplicate in whatever
+        # epoch it lands (a spoofed record starts a new epoch: replays of the records before it
+        # are no news). Written only when an epoch ends, never on the hot path.
+        self.wire_pos = np.zeros((0, window), dtype=np.int64)  # unwrapped; wire seq = pos % 2^32
+        self.wire_t = np.zeros((0, window), dtype=np.int64)
         self.grow(capacity)
 
     def grow(self, capacity: int) -> None:
@@ -92,6 +98,10 @@ class _Store:
             [self.ring_pos, np.full((extra, self.window), EMPTY, dtype=np.int64)]
         )
         self.ring_t = np.concatenate([self.ring_t, np.zeros((extra, self.window), np.int64)])
+        self.wire_pos = np.concatenate(
+            [self.wire_pos, np.full((extra, self.window), EMPTY, dtype=np.int64)]
+        )
+        self.wire_t = np.concatenate([self.wire_t, np.zeros((extra, self.window), np.int64)])
         self.capacity = capacity
 
     def reset(self, row: int) -> None:
@@ -99,6 +109,18 @@ class _Store:
         self.started[row] = False
         self.counts[row] = [0] * len(_COUNTS)
         self.ring_pos[row] = EMPTY
+        self.wire_pos[row] = EMPTY
+
+    def end_epoch(self, row: int) -> None:
+        """Keep the ring of an epoch that ends in the earlier epochs' memory, then clear it."""
+        ring = self.ring_pos[row]
+        seen = ring != EMPTY
+        if seen.any():
+            pos = ring[seen]
+            slots = (pos % SEQ_MOD) % self.window
+            self.wire_pos[row, slots] = pos
+            self.wire_t[row, slots] = self.ring_t[row][seen]
+        ring.fill(EMPTY)
 
     def snapshot(self, row: int) -> Counts:
         return Counts(*self.counts[row], last_t_us=self.newest_t[row])
@@ -132,6 +154,7 @@ class SeqTracker:
         self._origin_t, self._newest_t = st.origin_t[r], st.newest_t[r]
         self._c = dict(zip(_COUNTS, st.counts[r], strict=True))
         self._ring_pos, self._ring_t = st.ring_pos[r], st.ring_t[r]  # views
+        self._wire_pos, self._wire_t = st.wire_pos[r], st.wire_t[r]
 
     def _save(self) -> None:
         st, r = self._store, self._row
@@ -143,7 +166,7 @@ class SeqTracker:
     def _new_epoch(self, seq: int, t_us: int) -> None:
         self._origin = self._newest = seq  # unwrapped positions; epoch starts at the wire seq
         self._origin_t = self._newest_t = t_us
-        self._ring_pos.fill(EMPTY)
+        self._store.end_epoch(self._row)
 
     def _mark(self, pos: int, t_us: int) -> None:
         slot = pos % self.window
@@ -205,6 +228,13 @@ class SeqTracker:
             c["received"] += 1
             return True
         d = (seq - self._newest) % SEQ_MOD
+        plain = 0 < d < HALF and t >= self._newest_t and d <= max_gap(t - self._newest_t)
+        if not plain:
+            slot = seq % self.window
+            wp = int(self._wire_pos[slot])
+            if wp != EMPTY and wp % SEQ_MOD == seq and self._wire_t[slot] == t:
+                c["duplicate"] += 1  # seen in an earlier epoch
+                return False
         if 0 < d < HALF:
             if t < self._newest_t:
                 return self._restart(seq, t, "reboots")
