@@ -13,6 +13,7 @@ import sys
 from datetime import UTC, datetime
 from pathlib import Path
 
+from recording.format import REPROCESSED_SUFFIX
 from schemas import keys
 from schemas.errors import KinestreamError
 
@@ -47,7 +48,7 @@ class Recordings:
         """Newest first: id, start (UTC, from the id), size, whether report/CSV exist."""
         d = self._bed_dir(bed)
         out = []
-        for p in sorted(d.glob("*.mcap"), reverse=True) if d.is_dir() else ():
+        for p in _recordings(d):
             sid = p.stem
             m = _STAMP_RE.match(sid)
             started = None
@@ -65,6 +66,8 @@ class Recordings:
                     "report": (o / f"{sid}.report.html").is_file(),
                     "csv": (o / f"{sid}.csv").is_file(),
                     "torn": (d / f"{sid}.mcap.torn").exists(),
+                    # `kinestream reprocess` wrote a recomputed copy beside it (listed with it).
+                    "reprocessed": (d / f"{sid}{REPROCESSED_SUFFIX}").is_file(),
                     "validation": validation_of(d / f"{sid}.validation.json"),
                 }
             )
@@ -77,7 +80,7 @@ class Recordings:
         for bed in beds:
             out[bed] = None
             d = self._bed_dir(bed)
-            for p in sorted(d.glob("*.mcap"), reverse=True) if d.is_dir() else ():
+            for p in _recordings(d):
                 with contextlib.suppress(OSError):
                     st = p.stat()
                     if (os.major(st.st_dev), os.minor(st.st_dev), st.st_ino) in locked:
@@ -116,6 +119,16 @@ class Recordings:
         if not out.is_file():
             raise RecordingError(f"session {session} has no OpenSim .{ext} (no data for it)")
         return out
+
+
+def _recordings(d: Path) -> list[Path]:
+    """A bed directory's session files, newest first; a reprocessed copy belongs to its
+    original's entry, not one of its own (its name is no session id)."""
+    if not d.is_dir():
+        return []
+    return sorted(
+        (p for p in d.glob("*.mcap") if not p.name.endswith(REPROCESSED_SUFFIX)), reverse=True
+    )
 
 
 def validation_of(path: Path) -> list[dict] | None:

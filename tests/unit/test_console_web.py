@@ -215,6 +215,19 @@ def test_the_bed_recording_now_is_the_one_whose_file_the_recorder_holds_locked(t
     assert rec.open_sessions(["bed-1"]) == {"bed-1": None}
 
 
+def test_a_reprocessed_copy_is_listed_with_its_original_not_as_a_session(tmp_path) -> None:
+    from recording.format import reprocessed_path
+
+    rec = Recordings(data_dir=tmp_path, cache_dir=tmp_path / "cache", site=SITE)
+    d = tmp_path / SITE / "bed-1"
+    d.mkdir(parents=True)
+    (d / "20261217T090000Z-aaaaaa.mcap").write_bytes(b"\x89MCAP0\r\n")
+    (d / "20261217T100000Z-bbbbbb.mcap").write_bytes(b"\x89MCAP0\r\n")
+    reprocessed_path(d / "20261217T090000Z-aaaaaa.mcap").write_bytes(b"\x89MCAP0\r\nxx")
+    got = [(s["session"], s["reprocessed"]) for s in rec.list("bed-1")]
+    assert got == [("20261217T100000Z-bbbbbb", False), ("20261217T090000Z-aaaaaa", True)]
+
+
 def test_https_needs_both_certificate_and_key(tmp_path, monkeypatch) -> None:
     from runtime.settings import load_settings
     from schemas.errors import ConfigError

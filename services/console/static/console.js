@@ -529,7 +529,7 @@ async function sessionsPage(id) {
   list.replaceChildren(el("tr", {}, ...["Started (UTC)", "Size", "Report", "Export", "Recording", "Against optical capture"].map((t) => el("th", { text: t }))),
     ...data.sessions.map((s) => el("tr", { "data-session": s.session },
       el("td", { text: s.started ? s.started.replace("T", " ").replace("Z", "") : s.session }),
-      el("td", { class: "num", text: `${(s.size_bytes / 1e6).toFixed(1)} MB${s.torn ? " (recovered)" : ""}` }),
+      el("td", { class: "num", text: `${(s.size_bytes / 1e6).toFixed(1)} MB${s.torn ? " (recovered)" : ""}${s.reprocessed ? " · reprocessed copy beside it" : ""}` }),
       el("td", {}, el("a", { class: "button", href: `${base(s)}/report.html`, target: "_blank", "data-link": "report" }, "Report"), " ",
         el("a", { class: "button", href: `${base(s)}/report.png`, target: "_blank", "data-link": "png" }, "PNG")),
       el("td", {}, el("a", { class: "button", href: `${base(s)}/export.csv`, "data-link": "csv" }, "CSV"), " ",
