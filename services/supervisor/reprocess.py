@@ -67,12 +67,11 @@ from schemas.joints import joints_for, split_joint_id
 from schemas.messages import (
     Analytics,
     Calibration,
-    SensorCalibration,
     SessionEvent,
     SessionSummary,
     from_bytes,
 )
-from schemas.quat import qconj, qmirror, qmul
+from schemas.quat import qconj, qmul
 from services.fusion.assignment import mount_quat, reference_segment
 from services.fusion.calibration import BedCalibration
 from services.fusion.offline import (
@@ -91,6 +90,7 @@ from services.fusion.offline import (
 )
 from services.kinematics.offline import OfflineJoint, joint_analytics, offline_joint
 from services.kinematics.pipeline import Params as KinematicsParams
+from services.kinematics.pipeline import corrected_sensors
 from services.kinematics.quality import JointQuality, joint_quality, sensor_evidence
 from services.recorder import viewer_channels as vc
 from services.recorder.settings import RecorderSettings
@@ -189,23 +189,7 @@ def _functional_message(
     prox, dist = joint.segments(side)
     f = j.functional
     assert f is not None and f.ok
-    ks = {prox: f.k_prox, dist: f.k_dist}
-    if side == "left":
-        ks = {s: qmirror(k) for s, k in ks.items()}
-    sensors: list[SensorCalibration] = []
-    for s in static.sensors:
-        k = ks.get(s.segment)
-        if k is None:
-            continue
-        q_as = qmul(qconj(k), np.asarray(s.sensor_to_segment))
-        q_as = -q_as if q_as[0] < 0 else q_as
-        off = qmul(q_as, qconj(np.asarray(s.mount_nominal)))
-        deg = float(np.degrees(2 * np.arccos(np.clip(abs(off[0]), 0.0, 1.0))))
-        sensors.append(
-            s.model_copy(
-                update={"sensor_to_segment": tuple(float(x) for x in q_as), "correction_deg": deg}
-            )
-        )
+    sensors = corrected_sensors(static.sensors, {prox: f.k_prox, dist: f.k_dist}, side)
     return static.model_copy(
         update={"t_ns": t_ns, "method": "functional", "sensors": sensors, "reason": None}
     )
