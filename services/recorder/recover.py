@@ -17,6 +17,7 @@ import contextlib
 import fcntl
 import logging
 import os
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -121,6 +122,8 @@ def sweep(
                 if is_complete(path):
                     known[path] = mtime
                     continue
+                if shutil.disk_usage(path.parent).free < 2 * path.stat().st_size:
+                    continue  # no room for the copy (a full disk): the next sweep looks again
                 with open(path, "rb") as f:
                     try:
                         fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)

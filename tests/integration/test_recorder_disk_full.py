@@ -20,7 +20,7 @@ from schemas import keys
 from schemas.batches import HEADER_SIZE, JOINT
 from schemas.messages import RecorderHealth
 from tests.bundles_support import bundle
-from tests.conftest import kinestream, service_env, stop, wait_for
+from tests.conftest import cli, kinestream, service_env, stop, wait_for
 from tests.integration.test_recorder import JNT, SITE, _batch, _clinic, _publishers
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
@@ -128,9 +128,17 @@ def test_a_disk_that_fills_then_frees_keeps_every_sample(tmp_path, small_disk, a
         # Full: both beds fail, the data waits in memory, health says so while it lasts.
         h = health.wait(lambda h: sorted(h.failing_beds) == ["bed-1", "bed-2"], 20)
         assert h.write_errors >= 2 and h.open_sessions == 2
-        sent_when_full = phase["i"]
-        h = health.wait(lambda h: h.write_errors >= 6 and h.held_bytes > 0, 20)  # retried
-        assert phase["i"] > sent_when_full
+        errors_full, sent_when_full = h.write_errors, phase["i"]
+        # Retried (each bed every 0.3 s), while a second of data more waits in memory.
+        assert wait_for(lambda: phase["i"] > sent_when_full + 100, 20)
+        h = health.wait(lambda h: h.write_errors >= errors_full + 4 and h.held_bytes > 0, 20)
+        assert sorted(h.failing_beds) == ["bed-1", "bed-2"]
+        # `kinestream status` names it as a problem while it lasts.
+        st = cli("status", "--site", SITE, "--connect", anchor, "--wait", "2.5", timeout=60)
+        assert st.returncode == 1, st.stdout
+        assert "recorder 0: cannot write the files of 2 beds (bed-1, bed-2; disk full?)" in (
+            st.stdout
+        ), st.stdout
         filler.unlink()
         h = health.wait(lambda h: h.failing_beds == [] and h.held_bytes == 0, 20)
         errors = h.write_errors
