@@ -128,8 +128,10 @@ ALLOWED = {
     ],
     "recorder": [keys.bed_event(S, B), keys.bed_summary(S, B), keys.health(S, "recorder", "0")],
     "operator": [keys.session_command(S, B)],
-    "archive": [f"kinestream/{S}/archive/offer"],
+    "archive": [f"kinestream/{S}/archive/offer", keys.health(S, "archive", "0")],
 }
+# Raw unit data stays in the clinic: the cloud is not sent these (cloud-deliver-raw allows it).
+KEPT_IN_CLINIC = {data_key(S, "raw"), data_key(S, "orientation"), keys.unit_status(S, "u1")}
 FORBIDDEN = {
     "ingest": [
         data_key(S, "segment"),
@@ -263,11 +265,12 @@ def test_each_role_publishes_and_asks_only_what_its_role_does(router, pki, tmp_p
         got = {name: fn() for name, fn in pending.items()}
 
         allowed = {_msg(r, k) for r, ks in ALLOWED.items() for k in ks}
+        to_cloud = {_msg(r, k) for r, ks in ALLOWED.items() for k in ks if k not in KEPT_IN_CLINIC}
         assert wait_for(lambda: allowed <= site.payloads(), timeout=10)
-        assert wait_for(lambda: allowed <= cloud.payloads(), timeout=10)
+        assert wait_for(lambda: to_cloud <= cloud.payloads(), timeout=10)
         time.sleep(0.5)  # the forbidden puts went out first; any let through would be here
         assert site.payloads() - {b"probe"} == allowed
-        assert cloud.payloads() - {b"probe"} == allowed
+        assert cloud.payloads() - {b"probe"} == to_cloud
         assert too_wide.payloads() == set()
 
         fusion_cal = f"fusion answers {cal}".encode()
