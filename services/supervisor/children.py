@@ -131,6 +131,9 @@ class Child:
             self.gave_up = True
             log.error("%s keeps dying (exit %s); not restarting it again", self.name, rc)
             return
+        ready = self.spare is not None and self.spare.poll() is None
+        if ready and delay <= self.policy.base_s:  # the first death after a good run: the
+            delay = 0.0  # spare costs no Python start, so no back-off (a loop still gets one)
         log.warning("%s exited with %s; restarting in %.1f s", self.name, rc, delay)
         self.restart_at = now + delay
 

@@ -249,7 +249,7 @@ def test_a_child_with_a_standby_is_replaced_by_it(tmp_path, monkeypatch) -> None
         wait_until(lambda: comm(spare) == "ks-standby", 60, "the spare imported and waiting")
         os.kill(first, signal.SIGKILL)
         wait_until(lambda: c.proc.poll() is not None, 10, "the child's death noticed")
-        c.poll(time.monotonic())  # schedules the restart (0.2 s back-off)
+        c.poll(time.monotonic())  # schedules the restart (at once: a spare is ready)
         wait_until(lambda: (c.poll(time.monotonic()), c.proc.pid == spare)[1], 10, "restart")
         assert c.restarts == 1
         wait_until(lambda: comm(spare) == "ks-router", 10, "the spare running the service")
