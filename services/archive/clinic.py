@@ -27,7 +27,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from recording.format import META_SESSION
+from recording.format import META_SESSION, REPROCESSED_SUFFIX
 from recording.reader import RecordingError, ScanResult, is_complete, scan
 from schemas import keys
 from schemas.archive import ArchiveError, Offer, Receipt
@@ -115,6 +115,8 @@ class ClinicArchive:
         now_s = self._wall_ns() * 1e-9
         seen: set[Path] = set()
         for path in sorted(self.root.glob("*/*.mcap")):
+            if path.name.endswith(REPROCESSED_SUFFIX):
+                continue  # derived from its original's raw data (which is archived): not a session
             seen.add(path)
             try:
                 offer = self._judge(path, now_s)

@@ -108,6 +108,16 @@ def test_a_file_of_another_site_or_not_mcap_is_not_offered(clinic, tmp_path):
     assert sorted(o.bed for o in c.scan()) == ["bed-1", "bed-2"]
 
 
+def test_a_reprocessed_copy_is_not_offered_nor_refused(clinic):
+    from recording.format import reprocessed_path
+
+    c, files, _ = clinic
+    copy = reprocessed_path(files[0])
+    copy.write_bytes(files[0].read_bytes())  # what kinestream reprocess writes: a whole MCAP
+    assert [o.session_id for o in c.scan()] == [f.stem for f in files]
+    assert c.refused == 0
+
+
 def test_read_serves_ranges_of_the_offered_bytes_only(clinic):
     c, files, _ = clinic
     [o1, _] = c.scan()
