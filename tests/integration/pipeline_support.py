@@ -8,7 +8,11 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
+from recording.reader import RecordedSession
 from schemas import keys
+from schemas.batches import ORIENTATION
 from schemas.config import load_clinic_config
 from schemas.messages import (
     FusionHealth,
@@ -17,7 +21,7 @@ from schemas.messages import (
     RecorderHealth,
     from_bytes,
 )
-from tests.conftest import cli, free_port, kinestream
+from tests.conftest import cli, free_port, kinestream, stop
 
 SERVICES = ("ingest", "fusion", "kinematics", "recorder")
 # What moves while data flows through a stage (its health counters); the recorder's queue.
@@ -134,3 +138,44 @@ class Clinic:
 
     def recordings(self) -> list[Path]:
         return sorted(self.data.glob(f"{self.site}/*/*.mcap"))
+
+
+def record_simulated_session(
+    tmp: Path, *, site: str, seed: int, duration_s: float, timeout_s: float, extra=()
+) -> tuple[list[Path], Path, Path]:
+    """One simulated right arm (unit `imocap-sim00`, bed-1) sent for `duration_s` through
+    `kinestream run` on loopback until the simulator ends (`extra`: more simulator flags), then
+    the run stopped; returns bed-1's recordings, the simulator's truth (.npz) and its Motive
+    take (.csv)."""
+    port = free_port(kind=2)  # SOCK_DGRAM
+    cfg, truth, take, data = (tmp / n for n in ("clinic.toml", "t.npz", "m.csv", "data"))
+    res = cli(
+        "simulate", "--dry-run", "--units", "1", "--arms", "right", "--port", str(port),
+        "--write-config", str(cfg), "--site", site,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    anchor = f"tcp/127.0.0.1:{free_port()}"  # never the default 7447 of a real clinic
+    run = kinestream(["run", "--config", str(cfg), "--data", str(data), "--connect", anchor])
+    try:
+        sim = cli(
+            "simulate", "--units", "1", "--arms", "right", "--port", str(port),
+            "--seed", str(seed), "--duration", f"{duration_s:g}", "--truth", str(truth),
+            "--motive", str(take), *extra,
+            timeout=timeout_s,
+        )  # fmt: skip
+        assert sim.returncode == 0, sim.stderr
+    finally:
+        stop(run, timeout=60)
+    return sorted(data.glob(f"{site}/bed-1/*.mcap")), truth, take
+
+
+def true_seconds(rec: RecordedSession, t_ns, z, *, unit: str = "imocap-sim00") -> np.ndarray:
+    """Session times `t_ns` of a recording as the simulator's true seconds: back to the unit
+    clock through the file's own orientation batches (t_ns -> t_us), then the truth's
+    (t_us -> t_s) of `unit` in `z` (the loaded truth file)."""
+    orient = rec.batch_arrays(ORIENTATION)
+    assert orient, "the recording holds no orientation batches to map times to the truth"
+    o = np.concatenate(list(orient.values()))
+    order = np.argsort(o["t_ns"], kind="stable")
+    us = np.interp(t_ns, o["t_ns"][order], o["t_us"][order].astype(np.float64))
+    return np.interp(us, z[f"{unit}/t_us"].astype(np.float64), z[f"{unit}/t_s"])

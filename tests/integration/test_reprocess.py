@@ -13,8 +13,8 @@ import pytest
 
 from recording.format import META_REPROCESSED, reprocessed_path
 from recording.reader import open_recording
-from schemas.batches import ORIENTATION
-from tests.conftest import cli, free_port, kinestream, stop
+from tests.conftest import cli
+from tests.integration.pipeline_support import record_simulated_session, true_seconds
 
 pytestmark = pytest.mark.integration
 UNIT = "imocap-sim00"
@@ -26,11 +26,8 @@ def truth_rmse(path, z, *, from_true_s: float) -> tuple[float, float]:
     `from_true_s` (true session seconds): each recorded sample's session time goes back to the
     unit clock through the file's own orientation batches (t_ns -> t_us), then to true time."""
     rec = open_recording(path)
-    o = np.concatenate(list(rec.batch_arrays(ORIENTATION).values()))
-    order = np.argsort(o["t_ns"], kind="stable")
     t_ns, angles = rec.joint_angles()
-    us = np.interp(t_ns, o["t_ns"][order], o["t_us"][order].astype(np.float64))
-    ts = np.interp(us, z[f"{UNIT}/t_us"].astype(np.float64), z[f"{UNIT}/t_s"])
+    ts = true_seconds(rec, t_ns, z, unit=UNIT)
     keep = ts > from_true_s
     out = []
     for col in COLS:
@@ -43,34 +40,15 @@ def live_calibrated_from_s(path, z) -> float:
     """True session time (s) from which the live recording's angles are calibrated."""
     rec = open_recording(path)
     cal = min(c.t_ns for c in rec.calibrations() if c.ok and c.method == "static")
-    o = np.concatenate(list(rec.batch_arrays(ORIENTATION).values()))
-    order = np.argsort(o["t_ns"], kind="stable")
-    us = np.interp(cal, o["t_ns"][order], o["t_us"][order].astype(np.float64))
-    return float(np.interp(us, z[f"{UNIT}/t_us"].astype(np.float64), z[f"{UNIT}/t_s"]))
+    return float(true_seconds(rec, cal, z, unit=UNIT))
 
 
 @pytest.mark.timeout(240)
 def test_reprocess_a_recorded_session_is_at_least_as_accurate_as_live(tmp_path):
-    port = free_port(kind=2)  # SOCK_DGRAM
-    cfg, truth, take, data = (tmp_path / n for n in ("clinic.toml", "t.npz", "m.csv", "data"))
-    res = cli(
-        "simulate", "--dry-run", "--units", "1", "--arms", "right", "--port", str(port),
-        "--write-config", str(cfg), "--site", "clinic-rp",
+    recs, truth, take = record_simulated_session(
+        tmp_path, site="clinic-rp", seed=0, duration_s=45, timeout_s=150,
+        extra=("--misalign-deg", "6"),
     )  # fmt: skip
-    assert res.returncode == 0, res.stderr
-    anchor = f"tcp/127.0.0.1:{free_port()}"  # never the default 7447 of a real clinic
-    run = kinestream(["run", "--config", str(cfg), "--data", str(data), "--connect", anchor])
-    try:
-        sim = cli(
-            "simulate", "--units", "1", "--arms", "right", "--port", str(port), "--seed", "0",
-            "--misalign-deg", "6", "--duration", "45", "--truth", str(truth),
-            "--motive", str(take),
-            timeout=150,
-        )  # fmt: skip
-        assert sim.returncode == 0, sim.stderr
-    finally:
-        stop(run, timeout=60)
-    recs = sorted(p for p in data.glob("clinic-rp/bed-1/*.mcap"))
     assert len(recs) == 1, recs
     live = recs[0]
     digest = hashlib.sha256(live.read_bytes()).hexdigest()

@@ -16,7 +16,8 @@ import pytest
 
 from recording.format import META_ASSIGNMENT, META_SESSION
 from services.validate.metrics import rmse
-from tests.conftest import cli, free_port, kinestream, stop
+from tests.conftest import cli
+from tests.integration.pipeline_support import record_simulated_session, true_seconds
 from tests.unit.test_report import _png_checks, write_recording
 
 pytestmark = pytest.mark.integration
@@ -124,39 +125,16 @@ def test_validate_a_recorded_pipeline_session(tmp_path):
     The truth RMSE maps each recorded joint sample to the simulator's truth through the
     recorded orientation batches (unit clock t_us -> session clock t_ns)."""
     from recording.reader import open_recording
-    from schemas.batches import ORIENTATION
 
-    port = free_port(kind=2)  # SOCK_DGRAM
-    cfg, truth, take, data = (tmp_path / n for n in ("clinic.toml", "t.npz", "m.csv", "data"))
-    res = cli(
-        "simulate", "--dry-run", "--units", "1", "--arms", "right", "--port", str(port),
-        "--write-config", str(cfg), "--site", "clinic-e2e",
-    )  # fmt: skip
-    assert res.returncode == 0, res.stderr
-    anchor = f"tcp/127.0.0.1:{free_port()}"  # never the default 7447 of a real clinic
-    run = kinestream(["run", "--config", str(cfg), "--data", str(data), "--connect", anchor])
-    try:
-        sim = cli(
-            "simulate", "--units", "1", "--arms", "right", "--port", str(port), "--seed", "5",
-            "--duration", "32", "--truth", str(truth), "--motive", str(take),
-            timeout=90,
-        )  # fmt: skip
-        assert sim.returncode == 0, sim.stderr
-    finally:
-        stop(run, timeout=60)
-    recs = sorted(data.glob("clinic-e2e/bed-1/*.mcap"))
-    assert recs, f"no recording under {data}"
+    recs, truth, take = record_simulated_session(
+        tmp_path, site="clinic-e2e", seed=5, duration_s=32, timeout_s=90
+    )
+    assert recs, f"no recording under {tmp_path / 'data'}"
     session = open_recording(recs[-1])
-    orient = session.batch_arrays(ORIENTATION)
-    assert orient, "the recording holds no orientation batches to map times to the truth"
-    o = np.concatenate(list(orient.values()))
     z = np.load(truth)
-    t_us, t_s = z["imocap-sim00/t_us"], z["imocap-sim00/t_s"]
+    t_s = z["imocap-sim00/t_s"]
     t_ns, angles = session.joint_angles()
-    # t_ns -> t_us (from the recorded pairs) -> truth seconds.
-    order = np.argsort(o["t_ns"])
-    us = np.interp(t_ns, o["t_ns"][order], o["t_us"][order].astype(np.float64))
-    ts = np.interp(us, t_us.astype(np.float64), t_s)
+    ts = true_seconds(session, t_ns, z)
     res = cli("validate", str(recs[-1]), "--reference", str(take), "--out", str(tmp_path))
     assert res.returncode == 0, res.stdout + res.stderr
     printed = _printed_rmse(res.stdout)
