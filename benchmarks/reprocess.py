@@ -1,6 +1,7 @@
 """Joint-angle accuracy of `kinestream reprocess` against the live pipeline, simulated sessions.
 
     python benchmarks/reprocess.py [--seeds 0,1,2,3] [--misalign 0,3,6,10] [--mag both]
+        [--heading magnetometer,joint,auto] [--6d]
 
 For each seed, mounting error (deg) and magnetic disturbance (off, on: the simulator's 20 µT
 local field during part of the session), the same raw IMU records (accuracy.imu_batches: unit
@@ -9,9 +10,12 @@ clock, host times with 2 ms + 0-1 ms delay) go
    calibration, live functional calibration), the published joint angles;
 2. reprocess: `services.supervisor.reprocess.reprocess_bed` (offline VQF, whole-session clock,
    static calibration from the whole pose, functional calibration from every repetition).
+   With `--heading`, once per heading mode (`reprocess_bed(heading=...)`: the elbow's relative
+   heading from the filter, from the joint constraint, or auto); `--6d`: offline VQF without
+   the magnetometer.
 RMSE (deg) of elbow flexion and forearm pronation against the simulator's truth over the same
-samples: those after the live static calibration applies. Mean over the seeds, and the worst
-seed's reprocess / live ratio (>1: reprocessing was worse on that seed).
+samples: those after the live static calibration applies. Mean over the seeds, and per mode
+the worst seed's reprocess / live pronation ratio (>1: reprocessing was worse on that seed).
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from accuracy import LATENCY_NS, T0_NS, imu_batches, truth_at
 from schemas.batches import IMU
 from schemas.bundles import BundleWriter
 from schemas.config import Bed, SensorAssignment, parse_clinic_config
+from services.fusion.offline import OfflineParams
 from services.simulator.core import SimSession, simulate_session
 from services.supervisor.reprocess import reprocess_bed
 
@@ -89,8 +94,11 @@ def live(s: SimSession, feeds: list[list[np.ndarray]]) -> tuple[np.ndarray, np.n
     return j["t_ns"], j["angles"][:, :2], cal_ns
 
 
-def compare(s: SimSession, *, seed: int) -> tuple[tuple[float, float], tuple[float, float]]:
-    """(live, reprocess) RMSE (flexion, pronation) in degrees on the same samples."""
+def compare(
+    s: SimSession, *, seed: int, headings: tuple[str, ...] = ("magnetometer",), mode9d: bool = True
+) -> tuple[tuple[float, float], list[tuple[float, float]]]:
+    """(live, [reprocess per heading mode]) RMSE (flexion, pronation) in degrees on the same
+    samples."""
     rng = np.random.default_rng(seed)
     feeds = [imu_batches(s, i, batch=6, rng=rng) for i in range(2)]
     t_live, a_live, cal_ns = live(s, feeds)
@@ -105,19 +113,21 @@ def compare(s: SimSession, *, seed: int) -> tuple[tuple[float, float], tuple[flo
         ],
     )
     raw = {(UNIT, i): np.concatenate(feeds[i]) for i in range(2)}
-    rp = reprocess_bed(raw, bed, site="bench")
-    j = rp.joints[f"{s.arm}_elbow"]
-    o = rp.orientations[(UNIT, 1)]
-    # Reprocessed session times back to true time through the unit clock (its own mapping).
-    us = np.interp(j.t_ns, o["t_ns"], o["t_us"].astype(np.float64))
-    t_true = s.unit_time_to_true(np.rint(us).astype(np.int64))
     m_live = t_live > cal_ns
     t_live_true = (t_live[m_live] - T0_NS - LATENCY_NS) * 1e-9
     t0 = float(t_live_true.min())
-    m_rep = t_true >= t0
     e_live = np.rad2deg(a_live[m_live]) - truth_at(s, t_live_true)
-    e_rep = np.rad2deg(j.angles[m_rep, :2]) - truth_at(s, t_true[m_rep])
-    return _rms(e_live), _rms(e_rep)
+    reps = []
+    for h in headings:
+        rp = reprocess_bed(raw, bed, site="bench", heading=h, params=OfflineParams(mode9d=mode9d))
+        j = rp.joints[f"{s.arm}_elbow"]
+        o = rp.orientations[(UNIT, 1)]
+        # Reprocessed session times back to true time through the unit clock (its own mapping).
+        us = np.interp(j.t_ns, o["t_ns"], o["t_us"].astype(np.float64))
+        t_true = s.unit_time_to_true(np.rint(us).astype(np.int64))
+        m_rep = t_true >= t0
+        reps.append(_rms(np.rad2deg(j.angles[m_rep, :2]) - truth_at(s, t_true[m_rep])))
+    return _rms(e_live), reps
 
 
 def main() -> int:
@@ -126,14 +136,21 @@ def main() -> int:
     p.add_argument("--misalign", default="0,3,6,10")
     p.add_argument("--mag", choices=["off", "on", "both"], default="both")
     p.add_argument("--rate", type=float, default=60.0)
+    p.add_argument(
+        "--heading",
+        default="magnetometer",
+        help="reprocess heading modes, comma-separated (magnetometer, joint, auto)",
+    )
+    p.add_argument("--6d", dest="mode6d", action="store_true", help="reprocess with 6D VQF")
     a = p.parse_args()
     seeds = [int(x) for x in a.seeds.split(",")]
     mags = {"off": [False], "on": [True], "both": [False, True]}[a.mag]
+    heads = tuple(h.strip() for h in a.heading.split(",") if h.strip())
+    vqf = "6D" if a.mode6d else "9D"
     print(f"elbow RMSE vs simulator truth, deg (right arm, {a.rate:g} Hz, seeds {a.seeds})")
-    print(
-        f"{'mag. dist.':10} {'misalign':>8} {'live flex':>9} {'pron':>6} {'reproc flex':>11} "
-        f"{'pron':>6} {'ratio flex':>10} {'pron':>6} {'worst seed f/p':>15}"
-    )
+    print(f"reprocess: offline VQF {vqf}, heading modes {', '.join(heads)}")
+    cols = "".join(f" {h[:11] + ' flex':>16} {'pron':>6} {'worst p':>7}" for h in heads)
+    print(f"{'mag. dist.':10} {'misalign':>8} {'live flex':>9} {'pron':>6}{cols}")
     for mag in mags:
         for mis in (float(x) for x in a.misalign.split(",")):
             lv, rp = [], []
@@ -141,16 +158,18 @@ def main() -> int:
                 s = simulate_session(
                     arm="right", rate_hz=a.rate, seed=k, misalign_deg=mis, mag_disturbance=mag
                 )
-                x, y = compare(s, seed=k)
+                x, y = compare(s, seed=k, headings=heads, mode9d=not a.mode6d)
                 lv.append(x)
                 rp.append(y)
-            lv_m, rp_m = np.mean(lv, axis=0), np.mean(rp, axis=0)
-            worst = np.max(np.array(rp) / np.array(lv), axis=0)
-            print(
-                f"{'on' if mag else 'off':10} {mis:8.1f} {lv_m[0]:9.2f} {lv_m[1]:6.2f} "
-                f"{rp_m[0]:11.2f} {rp_m[1]:6.2f} {rp_m[0] / lv_m[0]:10.2f} "
-                f"{rp_m[1] / lv_m[1]:6.2f} {worst[0]:8.2f}/{worst[1]:.2f}"
+            lv_m = np.mean(lv, axis=0)
+            rp_a = np.array(rp)  # (seeds, modes, 2)
+            rp_m = rp_a.mean(axis=0)
+            # The worst seed's reprocess / live ratio of pronation (>1: worse than live).
+            worst = np.max(rp_a[:, :, 1] / np.array(lv)[:, None, 1], axis=0)
+            row = "".join(
+                f" {rp_m[i, 0]:16.2f} {rp_m[i, 1]:6.2f} {worst[i]:7.2f}" for i in range(len(heads))
             )
+            print(f"{'on' if mag else 'off':10} {mis:8.1f} {lv_m[0]:9.2f} {lv_m[1]:6.2f}{row}")
     return 0
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -44,6 +44,10 @@ class Bed(_Frozen):
     # A pseudonym, never a name: no spaces, so "Jane Doe" is refused.
     patient: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")]
     sensors: list[SensorAssignment] = Field(default_factory=list)
+    # Hinge-like joints' relative heading (elbow, knee): the filter's (magnetometer), the joint
+    # constraint's (joint) or the constraint's where the filter reports a magnetic
+    # disturbance (auto); services/kinematics/heading.py, docs/joints.md.
+    heading: Literal["magnetometer", "joint", "auto"] = "magnetometer"
 
     @model_validator(mode="after")
     def _one_sensor_per_segment(self) -> Bed:

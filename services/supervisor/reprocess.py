@@ -53,6 +53,7 @@ from schemas.batches import (
     DEVICE_EULER,
     DEVICE_QUAT,
     FLAG_CALIBRATED,
+    FLAG_MAG_DIST,
     IMU,
     JOINT,
     ORIENTATION,
@@ -87,6 +88,13 @@ from services.fusion.offline import (
     offline_orientations,
     period_s,
     sort_unique,
+)
+from services.kinematics.heading import (
+    HEADING_JOINTS,
+    HEADING_MODES,
+    HeadingParams,
+    HeadingResult,
+    joint_heading,
 )
 from services.kinematics.offline import OfflineJoint, joint_analytics, offline_joint
 from services.kinematics.pipeline import Params as KinematicsParams
@@ -124,6 +132,7 @@ class Reprocessed:
     quality: dict[str, JointQuality]
     clocks: dict[str, list[ClockFit]]
     notes: list[str] = field(default_factory=list)
+    headings: dict[str, HeadingResult] = field(default_factory=dict)  # joint id -> δ(t)
 
 
 def _unit_series(
@@ -203,9 +212,18 @@ def reprocess_bed(
     params: OfflineParams | None = None,
     kinematics: KinematicsParams | None = None,
     functional: bool = True,
+    heading: str = "magnetometer",
+    heading_params: HeadingParams | None = None,
 ) -> Reprocessed:
     """Recompute one bed session from its raw IMU records (per (unit, sensor), arrival order)
-    and the bed's assignment (module docstring)."""
+    and the bed's assignment (module docstring). `heading` (`heading.HEADING_MODES`): the
+    hinge-like joints' relative heading as the filter gives it ("magnetometer"), from the
+    joint constraint ("joint"), or from the constraint where either segment's filter reported
+    a magnetic disturbance ("auto", per segment pair); `Reprocessed.headings` keeps the
+    estimates."""
+    if heading not in HEADING_MODES:
+        raise ReprocessError(f"heading must be one of {', '.join(HEADING_MODES)}, not {heading!r}")
+    headings: dict[str, HeadingResult] = {}
     p = params or OfflineParams()
     kp = kinematics or KinematicsParams()
     notes: list[str] = []
@@ -287,6 +305,15 @@ def reprocess_bed(
             jid, a["t_ns"], a["quat"], b["t_ns"], b["quat"], params=kp,
             functional=functional and sc.result.ok,
         )  # fmt: skip
+        if _joint_heading(heading, joint.name, a, b, p):
+            # The distal heading from the joint constraint (in the functional frames just
+            # estimated), then the angles and the functional estimate again on it.
+            t, qa, qb, hd = joint_heading(
+                jid, a["t_ns"], a["quat"], b["t_ns"], b["quat"], functional=j.functional,
+                anchor_ns=sc.end_ns if sc.result.ok else None, align=kp, params=heading_params,
+            )  # fmt: skip
+            j = offline_joint(jid, t, qa, t, qb, params=kp, functional=functional and sc.result.ok)
+            headings[jid] = hd
         joints[jid] = j
         if j.corrected:
             func_msgs.append(_functional_message(j, static, site=site, bed=bed.id, t_ns=t_first))
@@ -303,8 +330,25 @@ def reprocess_bed(
                 spread_limit_deg=th.spread_deg,
             )  # fmt: skip
     return Reprocessed(
-        orientations, segments, joints, static, sc, func_msgs, analytics, quality, clocks, notes
-    )
+        orientations, segments, joints, static, sc, func_msgs, analytics, quality, clocks, notes,
+        headings,
+    )  # fmt: skip
+
+
+MAG_DIST_MIN_S = 1.0  # "auto": a pair whose filters reported this much disturbance
+
+
+def _joint_heading(mode: str, joint: str, a: np.ndarray, b: np.ndarray, p: OfflineParams) -> bool:
+    """Whether a joint's heading comes from its constraint (`reprocess_bed`'s `heading`)."""
+    if mode == "magnetometer" or joint not in HEADING_JOINTS:
+        return False
+    if mode == "joint" or not p.mode9d:
+        return True
+    for seg in (a, b):  # auto: FLAG_MAG_DIST for MAG_DIST_MIN_S on either segment
+        dist = (seg["flags"] & FLAG_MAG_DIST) != 0
+        if len(seg) > 1 and dist.sum() * np.median(np.diff(seg["t_ns"])) * 1e-9 >= MAG_DIST_MIN_S:
+            return True
+    return False
 
 
 # --- reading and writing ------------------------------------------------------------------------
@@ -383,9 +427,11 @@ def reprocess_file(
     params: OfflineParams | None = None,
     functional: bool = True,
     force: bool = False,
+    heading: str | None = None,
 ) -> tuple[Path, Reprocessed]:
     """Read `src`, recompute it (`reprocess_bed`), write the new recording (default
-    `reprocessed_path(src)`); returns its path and the result. The original is never written."""
+    `reprocessed_path(src)`); returns its path and the result. The original is never written.
+    `heading` None: the recorded bed's setting (`Bed.heading`)."""
     src = Path(src)
     dst = Path(out) if out is not None else reprocessed_path(src)
     if dst.resolve() == src.resolve():
@@ -421,9 +467,10 @@ def reprocess_file(
     streams: dict[tuple[str, int], np.ndarray] = {}
     for (unit, sensor, _), parts in sorted(raw.items(), key=lambda kv: sum(map(len, kv[1]))):
         streams[(unit, sensor)] = np.concatenate(parts)
+    heading = heading or bed.heading
     rp = reprocess_bed(
         streams, bed, site=site, params=p,
-        functional=functional,
+        functional=functional, heading=heading,
     )  # fmt: skip
     if res.torn:
         rp.notes.append(f"the original recording is torn ({res.error or 'no footer'}): "
@@ -433,7 +480,7 @@ def reprocess_file(
     o = _Out(tmp)
     try:
         _write(o, src, rp, meta=meta, site=site, bed=bed, digest=digest, params=p,
-               functional=functional)  # fmt: skip
+               functional=functional, heading=heading)  # fmt: skip
         o.w.close()
         os.replace(tmp, dst)
     except BaseException:
@@ -455,6 +502,7 @@ def _write(
     digest: str,
     params: OfflineParams,
     functional: bool,
+    heading: str = "magnetometer",
 ) -> None:
     w = o.w
     for name in (META_SESSION, META_ASSIGNMENT):
@@ -518,7 +566,9 @@ def _write(
     w.metadata(
         META_REPROCESSED,
         {
-            "method": json.dumps(method(params, functional=functional)),
+            "method": json.dumps(
+                method(params, functional=functional, heading=heading, joints=sorted(rp.headings))
+            ),
             "source": src.name,
             "source_sha256": digest,
             "source_bytes": str(src.stat().st_size),
@@ -597,9 +647,14 @@ def _viewer(o: _Out, rp: Reprocessed) -> None:
         w.write_many(topic, cid, log_times=j.t_ns[m], publish_times=j.t_ns[m], payloads=payloads)
 
 
-def method(p: OfflineParams, *, functional: bool) -> dict:
-    """What `kinestream.reprocessed`'s `method` records (JSON)."""
+def method(
+    p: OfflineParams, *, functional: bool, heading: str = "magnetometer", joints: list | None = None
+) -> dict:
+    """What `kinestream.reprocessed`'s `method` records (JSON); `joints`: those whose heading
+    came from the joint constraint."""
     return {
+        "heading": heading,
+        "heading_from_joint_constraint": list(joints or []),
         "name": REPROCESS_METHOD,
         "orientation": "vqf.offlineVQF " + ("9D" if p.mode9d else "6D"),
         "vqf_params": p.vqf_params or {},
@@ -625,6 +680,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--no-functional", action="store_true", help="static calibration only (no functional)"
     )
+    p.add_argument(
+        "--heading",
+        choices=HEADING_MODES,
+        help="elbow/knee relative heading: the filter's, the joint constraint's, or the "
+        "constraint's where a magnetic disturbance was reported (default: the bed's setting)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -636,7 +697,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         dst, rp = reprocess_file(
             args.recording, args.out, params=params, functional=not args.no_functional,
-            force=args.force,
+            force=args.force, heading=args.heading,
         )  # fmt: skip
     except RecordingError as err:
         raise ReprocessError(str(err)) from None
@@ -647,7 +708,12 @@ def run(args: argparse.Namespace) -> int:
     for jid, j in sorted(rp.joints.items()):
         f = j.functional
         state = "none" if f is None else ("applied" if f.ok else "not applied")
-        print(f"{jid}: {len(j.t_ns)} samples, functional calibration {state}")
+        hd = rp.headings.get(jid)
+        extra = ""
+        if hd is not None:
+            d = np.rad2deg(hd.delta_rad)
+            extra = f", heading from the joint constraint (|δ| up to {np.abs(d).max():.1f}°)"
+        print(f"{jid}: {len(j.t_ns)} samples, functional calibration {state}{extra}")
     for q in rp.quality.values():
         print(f"calibration quality {q.sentence()}")
     for n in rp.notes:

@@ -1,0 +1,197 @@
+"""Heading without the magnetometer (pure): the relative heading of a joint's two segments from
+the joint constraint itself (Laidig et al., magnetometer-free tracking with joint constraints).
+
+With 6D orientations (gravity and gyroscope only) each segment's heading drifts on its own, and
+near a steel bed a 9D heading follows the disturbed field. Either way the distal segment's
+orientation is off by a rotation δ(t) about the vertical: R_rel = R_EA(p)⁻¹ Rz(δ) R_EA(d). A
+hinge-like joint cannot take every relative orientation, so δ is observable from the movement:
+
+- **elbow** (upper arm -> forearm): flexion about the upper arm's Z, pronation about the
+  forearm's Y; in `R_rel = Rz(flexion) Rx(carrying) Ry(pronation)` the two axes stay
+  perpendicular (the carrying angle stays at its calibration-pose value, 0), i.e.
+  j1ᴱ · Rz(δ) j2ᴱ = 0 with j1ᴱ the flexion axis and j2ᴱ the forearm's long axis in ENU.
+  A heading error shows up in it whenever the forearm is not vertical; with the arm hanging
+  δ turns about both long axes and is not observable (the estimate then holds).
+- **knee** (thigh -> shank): the same constraint, flexion about the thigh's Z and tibial
+  rotation about the shank's Y (varus/valgus, the middle angle, stays at 0).
+
+The axes must be the joint's own: in the static frames a mounting error tilts them and biases
+δ, so the caller passes the orientations in the functional joint frames (R_EA K) when it has
+them. δ(t) is piecewise linear (knots every `knot_s`), fitted to the whole series at once with a
+smoothness prior and δ ≈ 0 at an anchor (the calibration pose), so stretches without
+information (the arm hanging, stillness) carry the estimate over from both sides.
+
+Why not `qmt.headingCorrection` (MIT, by the VQF authors; its 2D `euler` constraint is the
+same equation): its start-up tries δ and δ + π and keeps the lower cost, and with the upper arm
+vertical a pure flexion fits both, so on the simulator's Table 4 sessions it settled on
+δ ≈ 157-179° (seed 0); and its slope-tracking filter drifted 6° (seed 1, ±6° mounting). Here the
+fit starts at 0 and moves smoothly, which keeps it on the right branch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+from scipy.optimize import least_squares
+
+from schemas.errors import KinestreamError
+from schemas.joints import split_joint_id
+from schemas.quat import from_axis_angle, qmirror, qmul, to_rotation
+from services.kinematics.functional import FunctionalResult
+from services.kinematics.pipeline import Params
+
+# Joints whose heading the constraint fixes: (axis in the proximal frame, axis in the distal
+# frame), in the segment (joint) frames of docs/joints.md.
+HEADING_JOINTS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
+    "elbow": ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0)),
+    "knee": ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0)),
+}
+HEADING_MODES = ("magnetometer", "joint", "auto")
+
+
+class HeadingError(KinestreamError):
+    """A joint-constraint heading cannot be estimated (too few samples, an unknown joint)."""
+
+
+@dataclass(frozen=True)
+class HeadingParams:
+    """sample_hz: the constraint is evaluated on the samples thinned to this rate; knot_s: δ(t)
+    is piecewise linear between knots this far apart; noise_deg: the constraint's error per
+    sample (filter tilt noise, soft tissue); drift_deg_s: how fast δ may change (6D gyro drift,
+    a disturbance coming in), the smoothness prior between knots; anchor_deg: the prior's width
+    at the anchor (the calibration pose, where both frames agree by construction)."""
+
+    sample_hz: float = 10.0
+    knot_s: float = 2.0
+    noise_deg: float = 0.5
+    drift_deg_s: float = 0.3
+    anchor_deg: float = 0.1
+
+
+@dataclass
+class HeadingResult:
+    """δ (N,) rad about ENU Z at each sample (apply as Rz(δ) ⊗ R_EA(distal)) and the
+    information per sample (N,): |∂constraint/∂δ| (0: not observable there, the arm hanging;
+    1: both axes horizontal and perpendicular)."""
+
+    delta_rad: np.ndarray
+    information: np.ndarray
+
+
+def constraint_terms(
+    q_prox: np.ndarray, q_dist: np.ndarray, *, joint: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The constraint j1ᴱ · Rz(δ) j2ᴱ = a cos δ + b sin δ + c (0 for perpendicular axes), per
+    sample: (a, b, c) (N,) each, from segment -> ENU orientations (N, 4) wxyz."""
+    ax1, ax2 = (np.asarray(a) for a in HEADING_JOINTS[joint])
+    j1 = to_rotation(q_prox).apply(ax1)
+    j2 = to_rotation(q_dist).apply(ax2)
+    a = j1[:, 0] * j2[:, 0] + j1[:, 1] * j2[:, 1]
+    b = j1[:, 1] * j2[:, 0] - j1[:, 0] * j2[:, 1]
+    return a, b, j1[:, 2] * j2[:, 2]
+
+
+def _interp_matrix(knots: np.ndarray, t: np.ndarray) -> sparse.csr_matrix:
+    """(M, K) matrix of linear interpolation from knot values to times t (M,)."""
+    n = len(knots)
+    k = np.clip(np.searchsorted(knots, t, side="right") - 1, 0, n - 2)
+    f = (t - knots[k]) / np.maximum(knots[k + 1] - knots[k], 1e-12)
+    rows = np.arange(len(t))
+    return sparse.csr_matrix(
+        (np.concatenate([1 - f, f]), (np.concatenate([rows, rows]), np.concatenate([k, k + 1]))),
+        shape=(len(t), n),
+    )
+
+
+def estimate_heading(
+    t_ns: np.ndarray,
+    q_prox: np.ndarray,
+    q_dist: np.ndarray,
+    *,
+    joint: str,
+    anchor_ns: int | None = None,
+    params: HeadingParams | None = None,
+) -> HeadingResult:
+    """δ(t) for a joint (`elbow`, `knee`) from its two segments' orientations (N, 4) wxyz,
+    segment -> ENU in the joint's frames (flexion axis Z proximal, long axis Y distal), paired
+    on times `t_ns` (N,) ascending; δ(anchor_ns) ≈ 0 (default: the first sample).
+
+    The knots δ_k minimise Σ (constraint_i / noise)² + Σ ((δ_k+1 - δ_k) / (drift knot_s))² +
+    (δ(anchor) / anchor)² (scipy least_squares, sparse), started from δ = 0."""
+    p = params or HeadingParams()
+    if joint not in HEADING_JOINTS:
+        raise HeadingError(f"no joint-constraint heading for {joint!r} ({sorted(HEADING_JOINTS)})")
+    t = np.asarray(t_ns, dtype=np.int64)
+    if len(t) < 2:
+        raise HeadingError(f"{joint}: {len(t)} samples, the heading needs at least 2")
+    ts = (t - t[0]) * 1e-9
+    span = float(ts[-1])
+    a, b, c = constraint_terms(np.asarray(q_prox), np.asarray(q_dist), joint=joint)
+    # Thinned to sample_hz (neighbouring samples carry the same information).
+    keep = np.unique(np.searchsorted(ts, np.arange(0.0, span + 1e-9, 1.0 / p.sample_hz)))
+    keep = keep[keep < len(ts)]
+    tk, ak, bk, ck = ts[keep], a[keep], b[keep], c[keep]
+    n_knots = max(int(np.ceil(span / p.knot_s)), 1) + 1
+    knots = np.linspace(0.0, span, n_knots)
+    interp = _interp_matrix(knots, tk)
+    t_anchor = 0.0 if anchor_ns is None else float(np.clip((anchor_ns - t[0]) * 1e-9, 0, span))
+    anchor = _interp_matrix(knots, np.array([t_anchor]))
+    diff = sparse.diags(
+        [-np.ones(n_knots - 1), np.ones(n_knots - 1)], [0, 1], shape=(n_knots - 1, n_knots)
+    )
+    w_meas = 1.0 / np.deg2rad(p.noise_deg)
+    w_smooth = 1.0 / (np.deg2rad(p.drift_deg_s) * max(knots[1] - knots[0], 1e-9))
+    w_anchor = 1.0 / np.deg2rad(p.anchor_deg)
+
+    def residuals(d: np.ndarray) -> np.ndarray:
+        di = interp @ d
+        r = ak * np.cos(di) + bk * np.sin(di) + ck
+        return np.concatenate([w_meas * r, w_smooth * (diff @ d), w_anchor * (anchor @ d)])
+
+    def jacobian(d: np.ndarray) -> sparse.csr_matrix:
+        di = interp @ d
+        g = w_meas * (bk * np.cos(di) - ak * np.sin(di))
+        return sparse.vstack([sparse.diags(g) @ interp, w_smooth * diff, w_anchor * anchor]).tocsr()
+
+    fit = least_squares(residuals, np.zeros(n_knots), jac=jacobian, tr_solver="lsmr")
+    return HeadingResult(delta_rad=np.interp(ts, knots, fit.x), information=np.hypot(a, b))
+
+
+def correct_heading(q_dist: np.ndarray, delta_rad: np.ndarray) -> np.ndarray:
+    """The distal orientations (N, 4) turned by δ (N,) about ENU Z: Rz(δ) ⊗ R_EA(distal)."""
+    return qmul(from_axis_angle(np.array([0.0, 0.0, 1.0]), np.asarray(delta_rad)), q_dist)
+
+
+def joint_heading(
+    jid: str,
+    t_prox: np.ndarray,
+    q_prox: np.ndarray,
+    t_dist: np.ndarray,
+    q_dist: np.ndarray,
+    *,
+    functional: FunctionalResult | None = None,
+    anchor_ns: int | None = None,
+    align: Params | None = None,
+    params: HeadingParams | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, HeadingResult]:
+    """A joint's two segment streams (segment -> ENU, static frames) paired on the distal times
+    as the angles pair them (`offline.align_segments`), the distal one heading-corrected:
+    (t_ns (M,), q_prox (M, 4), q_dist corrected (M, 4), the estimate). The constraint is
+    evaluated in the functional joint frames R_EA K when `functional` is an accepted estimate
+    (K in the mirrored space for the left side, as `FunctionalResult` keeps it)."""
+    from services.kinematics.offline import align_segments  # offline's pairing, no cycle
+
+    side, joint = split_joint_id(jid)
+    t, qp, qd = align_segments(t_prox, q_prox, t_dist, q_dist, params=align)
+    kp = kd = None
+    if functional is not None and functional.ok:
+        kp, kd = functional.k_prox, functional.k_dist
+        if side == "left":
+            kp, kd = qmirror(kp), qmirror(kd)
+    res = estimate_heading(
+        t, qp if kp is None else qmul(qp, kp), qd if kd is None else qmul(qd, kd),
+        joint=joint.name, anchor_ns=anchor_ns, params=params,
+    )  # fmt: skip
+    return t, qp, correct_heading(qd, res.delta_rad), res
