@@ -96,6 +96,14 @@ class SensorCalibration(Message):
     m_matrix: Mat3  # M_i of eq. 10 (identity for the reference sensor)
     gyr_norm_max: float  # rad/s, stillness evidence
     acc_std_max: float  # m/s²
+    # The window's evidence for the quality figure (docs/calibration.md; None: not computed,
+    # e.g. recorded before it existed): fused orientations' max and rms angle from their mean,
+    # the angle between the vertical and the accelerometer rotated into ENU by them, and the
+    # largest fraction of a stillness limit used (1 = at the limit).
+    spread_deg: float | None = None
+    spread_rms_deg: float | None = None
+    gravity_residual_deg: float | None = None
+    stillness_margin: float | None = None
 
 
 class Calibration(Message):
@@ -154,12 +162,29 @@ class MotionAnalytics(Message):
     counts: dict[str, int] = Field(default_factory=dict)  # exercise -> repetitions
 
 
+class CalibrationQuality(Message):
+    """A joint's calibration quality figure (services/kinematics/quality.py, docs/calibration.md):
+    how far its angle zero and axes may be off, degrees, and a grade."""
+
+    joint: str  # right_elbow
+    grade: Literal["good", "fair", "poor"]
+    uncertainty_deg: float
+    stillness_deg: float
+    stillness_margin: float
+    gravity_deg: float
+    functional_deg: float | None = None  # None: the long-axis rotation was not checked
+    functional: Literal["applied", "not significant", "refused", "none"] = "none"
+    notes: list[str] = Field(default_factory=list)
+    calibration_t_ns: int = 0  # the static calibration it judges (its t_ns)
+
+
 class Analytics(Message):
     site: str
     bed: str
     t_ns: int
     joint: str  # right_elbow
     motions: list[MotionAnalytics]
+    calibration_quality: CalibrationQuality | None = None  # None: no evidence (yet)
 
 
 class KinematicsHealth(Message):
@@ -176,6 +201,9 @@ class KinematicsHealth(Message):
     rejected: dict[str, int] = Field(default_factory=dict)  # reason -> input refused
     beds: int = 0  # beds in the tables now (at most the max_beds setting)
     beds_evicted: int = 0  # beds forgotten to make room (the longest idle first)
+    # "<bed>/<joint>" -> grade of the calibration in force, for joints whose calibration
+    # carried the evidence (CalibrationQuality); a "poor" one should be recalibrated.
+    calibration_grades: dict[str, str] = Field(default_factory=dict)
 
 
 class RecorderHealth(Message):
@@ -238,7 +266,15 @@ class SessionEvent(Message):
     site: str
     bed: str
     t_ns: int
-    kind: Literal["start", "stop", "calibrated", "calibration_refused", "assignment", "reset"]
+    kind: Literal[
+        "start",
+        "stop",
+        "calibrated",
+        "calibration_refused",
+        "assignment",
+        "reset",
+        "calibration_poor",  # kinematics: a joint's calibration quality is poor (detail: why)
+    ]
     session_id: str | None = None
     detail: str = ""
 
@@ -272,6 +308,7 @@ MESSAGES: tuple[type[Message], ...] = (
     FusionHealth,
     Repetition,
     MotionAnalytics,
+    CalibrationQuality,
     Analytics,
     KinematicsHealth,
     RecorderHealth,

@@ -82,6 +82,19 @@ class Stillness:
     gyr_norm_max: float  # rad/s
     acc_std_max: float  # m/s²
     spread_deg: float
+    # The quality figure's evidence (kinematics.quality): rms angle from the mean orientation,
+    # deg, and the angle between the vertical and the mean accelerometer reading rotated into
+    # ENU by the fused orientations, deg (what filter tilt and gravity disagree on).
+    spread_rms_deg: float = 0.0
+    gravity_residual_deg: float = 0.0
+
+    def margin(self, th: Thresholds) -> float:
+        """The largest fraction of a stillness limit used (1 = at the limit)."""
+        return max(
+            self.gyr_norm_max / th.gyr_rad_s,
+            self.acc_std_max / th.acc_std,
+            self.spread_deg / th.spread_deg,
+        )
 
 
 @dataclass
@@ -170,10 +183,18 @@ def stillness(w: SensorWindow) -> Stillness:
     gyr = np.asarray(w.gyr) - np.asarray(w.bias)
     gmax = float(np.max(np.linalg.norm(gyr, axis=1))) if len(gyr) else 0.0
     astd = float(np.max(np.std(np.asarray(w.acc), axis=0))) if len(w.acc) > 1 else 0.0
+    if not len(w.quat):
+        return Stillness(gmax, astd, 0.0)
     r = to_rotation(w.quat)
-    mean = r.mean()
-    spread = float(np.degrees(np.max((mean.inv() * r).magnitude()))) if len(w.quat) else 0.0
-    return Stillness(gmax, astd, spread)
+    dev = np.degrees((r.mean().inv() * r).magnitude())
+    grav = 0.0
+    if len(w.acc) == len(w.quat):
+        up = r.apply(np.asarray(w.acc, dtype=np.float64)).mean(axis=0)
+        norm = float(np.linalg.norm(up))
+        if norm > 0:
+            grav = float(np.degrees(np.arccos(np.clip(up[2] / norm, -1.0, 1.0))))
+    rms = float(np.sqrt(np.mean(dev**2)))
+    return Stillness(gmax, astd, float(dev.max()), rms, grav)
 
 
 def window_problem(
@@ -304,6 +325,10 @@ def calibrate_bed(
                 m_matrix=_m(m),
                 gyr_norm_max=st.gyr_norm_max,
                 acc_std_max=st.acc_std_max,
+                spread_deg=st.spread_deg,
+                spread_rms_deg=st.spread_rms_deg,
+                gravity_residual_deg=st.gravity_residual_deg,
+                stillness_margin=st.margin(th),
             )
         )
     return BedCalibration(True, None, reference, out, applied)

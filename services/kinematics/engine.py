@@ -2,8 +2,11 @@
 
 `Engine` routes segment batches to one `BedKinematics` per bed of this worker, and on `tick`
 decides samples that waited too long, publishes live analytics, attempts the functional
-calibration, reports health and closes idle sessions. The edge (`service.py`) only subscribes,
-calls these methods and puts what they return.
+calibration, reports health and closes idle sessions. When a calibration arrives (fusion's
+static one, or a functional estimate accepted or withdrawn here) each joint's calibration
+quality figure is computed; a joint whose grade becomes "poor" is said at once, before the
+exercise is recorded: a warning in the log and a `SessionEvent(kind="calibration_poor")`.
+The edge (`service.py`) only subscribes, calls these methods and puts what they return.
 """
 
 from __future__ import annotations
@@ -20,7 +23,13 @@ from schemas.batches import FLAG_CALIBRATED, JOINT, SEGMENT, concat
 from schemas.bundles import BundleWriter
 from schemas.errors import KinestreamError
 from schemas.joints import SEGMENTS
-from schemas.messages import Calibration, KinematicsHealth, SessionCommand, from_bytes
+from schemas.messages import (
+    Calibration,
+    KinematicsHealth,
+    SessionCommand,
+    SessionEvent,
+    from_bytes,
+)
 from services.kinematics.functional import FunctionalParams
 from services.kinematics.pipeline import BedKinematics, Params, joint_batches
 from services.kinematics.settings import KinematicsSettings
@@ -65,6 +74,7 @@ class Engine:
         self._waiting: dict[str, BedKinematics] = {}  # beds with samples left to decide
         self._computed: dict[str, BedKinematics] = {}  # beds computed since the last tick
         self._next = {"analytics": 0, "health": 0}
+        self._queued: Out = []  # outputs of input handlers, sent with the next tick
         # bed -> whether this worker computes it (bed ids come from the network: bounded)
         self._mine: keys.RouteCache[str, bool] = keys.RouteCache(self.accepts)
         self._joint_key = keys.data(self.site, "joint", settings.instance)
@@ -231,7 +241,35 @@ class Engine:
             self.refuse("calibration")
             return
         if self.accepts(bed) and cal.method == "static" and cal.ok:
-            self._bed(bed, now_ns).on_calibration(cal)
+            b = self._bed(bed, now_ns)
+            b.on_calibration(cal)
+            self._queued += self._quality_warnings(b)
+            if b.static is not None and any(x.spread_rms_deg is not None for x in cal.sensors):
+                self._dirty.add(bed)  # the quality goes out with the next analytics
+                self._next["analytics"] = 0
+
+    def _quality_warnings(self, b: BedKinematics) -> Out:
+        """A warning (log, `SessionEvent` "calibration_poor") for each joint of the bed whose
+        calibration quality grade became poor since the last warning."""
+        out: Out = []
+        for js in b.joints.values():
+            q = b.joint_quality(js)
+            if q is None or q.grade == js.warned:
+                continue
+            js.warned = q.grade
+            if q.grade != "poor":
+                continue
+            text = q.sentence()
+            log.warning("bed %s: calibration quality poor, recalibrate: %s", b.bed, text)
+            ev = SessionEvent(
+                site=self.site,
+                bed=b.bed,
+                t_ns=self.wall_ns(),
+                kind="calibration_poor",
+                detail=text,
+            )
+            out.append((keys.bed_event(self.site, b.bed), ev.to_bytes()))
+        return out
 
     def on_command(self, key: str, payload: bytes, *, now_ns: int) -> Out:
         """A `SessionCommand`: stop publishes the analytics summary; start resets analytics."""
@@ -270,6 +308,7 @@ class Engine:
         beds, self._pushed = {**self._waiting, **self._pushed}, {}
         out = self._decide(beds, now_ns=now_ns)
         out += self._functional(now_ns=now_ns)
+        out, self._queued = self._queued + out, []
         if now_ns >= self._next["analytics"]:
             self._next["analytics"] = now_ns + int(s.analytics_period_s * 1e9)
             if behind:
@@ -298,10 +337,13 @@ class Engine:
         for bed, b in beds.items():
             if self.beds.get(bed) is not b:
                 continue  # forgotten meanwhile
-            for cal in b.try_functional(news_only=True):
+            cals = b.try_functional(news_only=True)
+            for cal in cals:
                 what = "accepted" if cal.ok else "withdrawn (the static frames apply again)"
                 log.info("bed %s: functional calibration %s", bed, what)
                 out.append((keys.bed_calibration(self.site, bed), cal.to_bytes()))
+            if cals:
+                out += self._quality_warnings(b)
             for jid, reason in b.refusals:
                 log.debug("bed %s: functional calibration of %s refused: %s", bed, jid, reason)
         return out
@@ -322,7 +364,18 @@ class Engine:
             rejected=dict(self.rejected),
             beds=len(self.beds),
             beds_evicted=self.beds_evicted,
+            calibration_grades=self.grades(),
         ).to_bytes()
+
+    def grades(self) -> dict[str, str]:
+        """`<bed>/<joint>` -> the grade of its calibration quality figure (joints with one)."""
+        out = {}
+        for bed, b in self.beds.items():
+            for jid, js in b.joints.items():
+                q = b.joint_quality(js)
+                if q is not None:
+                    out[f"{bed}/{jid}"] = q.grade
+        return out
 
     # --- outputs ---------------------------------------------------------------------------
     def _joints(self, bed: str, batches: list) -> Out:

@@ -1,4 +1,14 @@
-"""Functional calibration of the elbow joint frame from the movements themselves (pure).
+"""Functional calibration of a joint frame from the movements themselves (pure).
+
+One implementation for every joint with a functional movement; `JOINT_SPECS` holds what differs
+per joint (the hinge axis and the reading that cuts repetitions, whether the distal segment's
+long-axis rotation is observed, the movement thresholds, the names in reasons): the elbow
+(flexion about Z, pronation about the forearm's Y), the knee (flexion about Z read negative,
+tibial rotation about the shank's Y), the wrist (palmar flexion about X; hinge only) and the
+shoulder (a pendulum swing, flexion-extension about Z, fixes the rotation about the humerus'
+and the thorax's long axes; hinge only). The text below is written for the elbow; for another
+joint read its hinge for "flexion", its segments for "upper arm" and "forearm", and for the
+wrist X for Z (its heading α turns X, not Z, onto the axis' XZ projection).
 
 The static pose (paper eq. 1-13) fixes each segment frame's tilt from gravity, but not its
 rotation about the segment's long (vertical) axis: fusion takes that heading from the reference
@@ -64,7 +74,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -120,6 +130,78 @@ class FunctionalParams:
     upper_heading_noise_deg: float = 0.15
     tilt_noise_deg: float = 0.25
     min_consistency_gain: float = 0.25
+
+
+@dataclass(frozen=True)
+class JointSpec:
+    """What one joint's functional calibration observes (a row of `JOINT_SPECS`).
+
+    `sequence` the joint's Euler sequence (`schemas.joints`): its first angle turns about
+    `hinge_axis` (X or Z of the static joint frame) and is the hinge reading times
+    `hinge_sign` (positive = the clinical flexion); its third turns about the distal Y (every
+    sequence here ends in Y). `axial`: the distal segment's rotation about its long axis (the
+    third angle, |reading|) is observed too (stage 2; a Z hinge only). `params` the movement
+    thresholds of `FunctionalParams` that differ from the elbow's. The names go into reasons.
+    """
+
+    sequence: str
+    hinge_axis: tuple[float, float, float]
+    hinge_sign: int
+    axial: bool
+    proximal_name: str
+    distal_name: str
+    hinge_name: str = "flexion"
+    axial_name: str = "pronation"
+    params: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def hinge(self) -> np.ndarray:
+        return np.asarray(self.hinge_axis, dtype=np.float64)
+
+
+JOINT_SPECS: dict[str, JointSpec] = {
+    "elbow": JointSpec("ZXY", (0.0, 0.0, 1.0), +1, True, "upper arm", "forearm"),
+    # Knee flexion turns the shank backwards (negative about Z); tibial rotation at ~90° knee
+    # flexion spans ~50°, so its strokes are shorter than the forearm's.
+    "knee": JointSpec(
+        "ZXY",
+        (0.0, 0.0, 1.0),
+        -1,
+        True,
+        "thigh",
+        "shank",
+        axial_name="tibial rotation",
+        params={"pronation_low_deg": 8.0, "min_pronation_range_deg": 20.0},
+    ),
+    # Palmar flexion about X (the palm faces the body); deviation is no long-axis rotation and
+    # the hand's long-axis rotation is the forearm's pronation: hinge only.
+    "wrist": JointSpec(
+        "XZY",
+        (1.0, 0.0, 0.0),
+        +1,
+        False,
+        "forearm",
+        "hand",
+        params={"flexion_low_deg": 15.0, "min_flexion_range_deg": 40.0},
+    ),
+    # A pendulum swing (forward ~35°, back ~25°) about the mediolateral axis; abduction or
+    # humeral rotation are not used.
+    "shoulder": JointSpec(
+        "ZXY",
+        (0.0, 0.0, 1.0),
+        +1,
+        False,
+        "thorax",
+        "upper arm",
+        hinge_name="swing",
+        params={"flexion_low_deg": 10.0, "min_flexion_range_deg": 25.0},
+    ),
+}
+
+
+def joint_params(joint: str, params: FunctionalParams | None = None) -> FunctionalParams:
+    """`params` (default tuning) with `joint`'s movement thresholds (`JointSpec.params`)."""
+    return replace(params or FunctionalParams(), **JOINT_SPECS[joint].params)
 
 
 @dataclass(frozen=True)
@@ -356,10 +438,12 @@ def axis_estimate(
     )
 
 
-def heading(a: np.ndarray) -> np.ndarray:
-    """Rotation angle(s) about Y, rad, taking Z onto the XZ projection of axis/axes (..., 3)."""
+def heading(a: np.ndarray, prior: np.ndarray = Z_AXIS) -> np.ndarray:
+    """Rotation angle(s) about Y, rad, taking `prior` (Z or X) onto the XZ projection of
+    axis/axes (..., 3): atan2(a_x, a_z) for Z."""
     a = np.asarray(a, dtype=np.float64)
-    return np.arctan2(a[..., 0], a[..., 2])
+    px, pz = float(prior[0]), float(prior[2])
+    return np.arctan2(pz * a[..., 0] - px * a[..., 2], px * a[..., 0] + pz * a[..., 2])
 
 
 def _significance(value: float, per_rep: np.ndarray, noise_deg: float) -> Significance:
@@ -387,17 +471,22 @@ def _frame(primary: np.ndarray, which: int, reference: np.ndarray) -> np.ndarray
     return np.column_stack([x, y, z])
 
 
-def _flexion_zero(kp: np.ndarray, kd: np.ndarray, s0: np.ndarray) -> np.ndarray:
-    """K_p turned about its Z so that flexion reads 0 in the calibration pose `s0`."""
+def _flexion_zero(
+    kp: np.ndarray, kd: np.ndarray, s0: np.ndarray, spec: JointSpec = JOINT_SPECS["elbow"]
+) -> np.ndarray:
+    """K_p turned about the hinge axis so that the hinge reads 0 in the calibration pose `s0`."""
     s = qmul(qmul(qconj(kp), s0), kd)
-    e = to_rotation(s).as_euler("ZXY")
-    return qmul(kp, from_axis_angle(Z_AXIS, e[0]))
+    e = to_rotation(s).as_euler(spec.sequence)
+    return qmul(kp, from_axis_angle(spec.hinge, e[0]))
 
 
-def _pose_pronation_deg(kp: np.ndarray, kd: np.ndarray, s0: np.ndarray) -> float:
-    """Pronation (deg) read in the calibration pose `s0` through the corrections."""
+def _pose_pronation_deg(
+    kp: np.ndarray, kd: np.ndarray, s0: np.ndarray, spec: JointSpec = JOINT_SPECS["elbow"]
+) -> float:
+    """The long-axis angle (deg; the elbow's pronation) read in the calibration pose `s0`
+    through the corrections."""
     s = qmul(qmul(qconj(kp), s0), kd)
-    return float(np.rad2deg(to_rotation(s).as_euler("ZXY")[2]))
+    return float(np.rad2deg(to_rotation(s).as_euler(spec.sequence)[2]))
 
 
 def corrections(
@@ -406,21 +495,23 @@ def corrections(
     pronation_axis: np.ndarray | None = None,
     *,
     s0: np.ndarray = IDENTITY,
+    spec: JointSpec = JOINT_SPECS["elbow"],
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(K_p, K_d) (4,) wxyz from the flexion axis (3,) in the upper-arm and forearm frames.
+    """(K_p, K_d) (4,) wxyz from the flexion axis (3,) in the upper-arm and forearm frames
+    (another joint: its hinge axis in its segments, `spec`; the pronation stage needs a Z one).
 
     Stage 1: each frame turns about its Y (`heading`) so its Z lies along the axis' XZ
     projection. Stage 2, with the forearm's `pronation_axis` (3,): the forearm's Y is that axis
     and its X = Y × `fore_axis` (Z in the plane of the two axes). Either way K_p then turns
     about its Z so that flexion reads 0 in the calibration pose `s0` (4,). Pass Z_AXIS for a
-    segment whose rotation is not applied.
+    segment whose rotation is not applied (the hinge axis for another joint).
     """
-    kp = from_axis_angle(Y_AXIS, heading(upper_axis))
+    kp = from_axis_angle(Y_AXIS, heading(upper_axis, spec.hinge))
     if pronation_axis is None:
-        kd = from_axis_angle(Y_AXIS, heading(fore_axis))
+        kd = from_axis_angle(Y_AXIS, heading(fore_axis, spec.hinge))
     else:
         kd = from_matrix(_frame(pronation_axis, 1, fore_axis))
-    return _flexion_zero(kp, kd, np.asarray(s0, dtype=np.float64)), kd
+    return _flexion_zero(kp, kd, np.asarray(s0, dtype=np.float64), spec), kd
 
 
 def _readings_deg(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -440,6 +531,25 @@ def _reading_deg(q: np.ndarray) -> tuple[float, float]:
     return math.degrees(f), math.degrees(pr)
 
 
+def _joint_readings_deg(spec: JointSpec, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Hinge reading (sign applied) and long-axis angle (deg) of quaternions (N, 4) wxyz."""
+    if spec.sequence == "ZXY":
+        f, pr = _readings_deg(q)
+    else:
+        e = np.rad2deg(to_rotation(q).as_euler(spec.sequence))
+        f, pr = e[:, 0], e[:, 2]
+    return spec.hinge_sign * f, pr
+
+
+def _joint_reading_deg(spec: JointSpec, q: np.ndarray) -> tuple[float, float]:
+    """`_joint_readings_deg` of one quaternion (4,), in plain floats."""
+    if spec.sequence == "ZXY":
+        f, pr = _reading_deg(q)
+        return spec.hinge_sign * f, pr
+    fs, prs = _joint_readings_deg(spec, np.asarray(q, dtype=np.float64)[None])
+    return float(fs[0]), float(prs[0])
+
+
 def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     return to_rotation(q).apply(v)
 
@@ -451,16 +561,27 @@ def _off_axis(s: np.ndarray, u: np.ndarray) -> float:
 
 # --- the calibrator ---------------------------------------------------------------------------
 class FunctionalCalibrator:
-    """Accumulates a joint's relative orientation stream and estimates the elbow frame.
+    """Accumulates a joint's relative orientation stream and estimates its joint frame.
 
     Only per-repetition scatter matrices are kept (bounded), so it can run for a session.
-    `params` the tuning; `s0` (4,) the relative orientation in the calibration pose.
+    `joint` a key of `JOINT_SPECS`; `params` the tuning (another joint than the elbow takes
+    its own movement thresholds over them, `joint_params`); `s0` (4,) the relative
+    orientation in the calibration pose. The `flexion` repetitions are the hinge's, the
+    `pronation` ones the distal long axis' (none for a hinge-only joint).
     """
 
     def __init__(
-        self, *, params: FunctionalParams | None = None, s0: np.ndarray = IDENTITY
+        self,
+        *,
+        params: FunctionalParams | None = None,
+        s0: np.ndarray = IDENTITY,
+        joint: str = "elbow",
     ) -> None:
+        self.joint = joint
+        self.spec = JOINT_SPECS[joint]
         self.params = p = params or FunctionalParams()
+        if joint != "elbow":
+            self.params = p = joint_params(joint, p)
         self.s0 = np.asarray(s0, dtype=np.float64)
         max_ns = int(p.max_rep_s * 1e9)
         # Flexion: streams 0 = forearm (body), 1 = upper arm (spatial); pronation: 0 = forearm.
@@ -493,7 +614,7 @@ class FunctionalCalibrator:
         if len(t_ns) == 0:
             return
         p = self.params
-        f, pr = _reading_deg(q_rel[-1])
+        f, pr = _joint_reading_deg(self.spec, q_rel[-1])
         above = (f > p.flexion_low_deg, abs(pr) > p.pronation_low_deg)
         fell = (self._above[0] and not above[0]) or (self._above[1] and not above[1])
         if fell and self._digest_at is None:
@@ -544,69 +665,72 @@ class FunctionalCalibrator:
         slow = np.deg2rad(p.min_speed_dps) * 1e-9 * dt  # rad: slower increments are ignored
         fast_s, fast_b = ok & (n_s >= slow), ok & (n_b >= slow)
         cos_cone = float(np.cos(np.deg2rad(p.cone_deg)))
-        flex, pron = _readings_deg(q1)
+        flex, pron = _joint_readings_deg(self.spec, q1)
+        hinge = self.spec.hinge
         self.flexion.feed(
             tk[1:],
             flex,
             ok,
             [
-                (body, n_b, _cone(body, n_b, fast_b, Z_AXIS, cos_cone)),
-                (spatial, n_s, _cone(spatial, n_s, fast_s, Z_AXIS, cos_cone)),
+                (body, n_b, _cone(body, n_b, fast_b, hinge, cos_cone)),
+                (spatial, n_s, _cone(spatial, n_s, fast_s, hinge, cos_cone)),
             ],
         )
-        pron_use = _cone(body, n_b, fast_b, Y_AXIS, cos_cone)
-        self.pronation.feed(tk[1:], np.abs(pron), ok, [(body, n_b, pron_use)])
+        if self.spec.axial:
+            pron_use = _cone(body, n_b, fast_b, Y_AXIS, cos_cone)
+            self.pronation.feed(tk[1:], np.abs(pron), ok, [(body, n_b, pron_use)])
 
     def estimate(self) -> FunctionalResult:
         """Estimate now from every repetition so far (cheap: a few 3×3 eigenproblems)."""
-        p = self.params
+        p, spec = self.params, self.spec
+        hinge, hn, pn, dn = spec.hinge, spec.hinge_name, spec.proximal_name, spec.distal_name
         self._digest()
         self._seen = (self.flexion.completed, self.pronation.completed)
         flex = list(self.flexion.done)
         if len(flex) < p.min_flexion_reps:
             return FunctionalResult(
                 False,
-                f"flexion: {len(flex)} repetition(s) of >= {p.min_flexion_range_deg:g}° so "
-                f"far, need {p.min_flexion_reps} (flexion movement)",
+                f"{hn}: {len(flex)} repetition(s) of >= {p.min_flexion_range_deg:g}° so "
+                f"far, need {p.min_flexion_reps} ({hn} movement)",
             )
-        fore = axis_estimate(flex, 0, Z_AXIS, max_spread_deg=p.max_spread_deg)
-        upper = axis_estimate(flex, 1, Z_AXIS, max_spread_deg=p.max_spread_deg)
-        problems = fore.problems("flexion (forearm)", p) + upper.problems("flexion (upper arm)", p)
-        a_d, a_p = float(heading(fore.axis)), float(heading(upper.axis))
-        sig_d = _significance(a_d, heading(fore.rep_axes), p.heading_noise_deg)
-        sig_p = _significance(a_p, heading(upper.rep_axes), p.upper_heading_noise_deg)
+        fore = axis_estimate(flex, 0, hinge, max_spread_deg=p.max_spread_deg)
+        upper = axis_estimate(flex, 1, hinge, max_spread_deg=p.max_spread_deg)
+        problems = fore.problems(f"{hn} ({dn})", p) + upper.problems(f"{hn} ({pn})", p)
+        a_d, a_p = float(heading(fore.axis, hinge)), float(heading(upper.axis, hinge))
+        sig_d = _significance(a_d, heading(fore.rep_axes, hinge), p.heading_noise_deg)
+        sig_p = _significance(a_p, heading(upper.rep_axes, hinge), p.upper_heading_noise_deg)
         # An insignificant rotation is not applied: that segment keeps its static frame.
         use_d, use_p = sig_d.z >= p.significance, sig_p.z >= p.significance
-        z_d = fore.axis if use_d else Z_AXIS
-        z_p = upper.axis if use_p else Z_AXIS
-        kp, kd = corrections(z_p, z_d, s0=self.s0)
-        # The pronation the calibration pose would read (it reads 0 in the static frames).
-        shift = abs(_pose_pronation_deg(kp, kd, self.s0))
+        z_d = fore.axis if use_d else hinge
+        z_p = upper.axis if use_p else hinge
+        kp, kd = corrections(z_p, z_d, s0=self.s0, spec=spec)
+        # The long-axis angle the calibration pose would read (0 in the static frames).
+        shift = abs(_pose_pronation_deg(kp, kd, self.s0, spec))
         if shift > p.max_zero_shift_deg:
             problems.append(
-                f"flexion axes of forearm and upper arm {shift:.1f}° apart (max "
-                f"{p.max_zero_shift_deg:g}°): forearm turned during the flexions?"
+                f"{hn} axes of {dn} and {pn} {shift:.1f}° apart (max "
+                f"{p.max_zero_shift_deg:g}°): {dn} turned during the {hn}s?"
             )
         info = {"flexion": fore, "upper": upper, "heading_upper": sig_p, "heading_fore": sig_d}
         if problems:
             return FunctionalResult(False, "; ".join(problems), **info)
         stage, refine_reason, tilt, pron = "flexion", None, None, None
         pron_reps = list(self.pronation.done)
-        if len(pron_reps) >= p.min_pronation_reps:
+        if spec.axial and len(pron_reps) >= p.min_pronation_reps:
             pron = axis_estimate(pron_reps, 0, Y_AXIS, max_spread_deg=p.max_spread_deg)
             tilt_vec = pron.axis[[0, 2]]  # small-angle tilt of the pronation axis off static Y
             tilt = _significance(
                 float(np.linalg.norm(tilt_vec)), pron.rep_axes[:, [0, 2]], p.tilt_noise_deg
             )
             _, kd2 = corrections(z_p, z_d, pron.axis)
-            refine_reason = _refine_problem(pron, tilt, kd, kd2, flex, pron_reps, p)
+            refine_reason = _refine_problem(pron, tilt, kd, kd2, flex, pron_reps, p, spec)
             if refine_reason is None:
                 kp, kd = corrections(z_p, z_d, pron.axis, s0=self.s0)
                 stage = "pronation"
         info |= {"pronation": pron, "tilt": tilt, "refine_reason": refine_reason, "stage": stage}
         if not (use_d or use_p or stage == "pronation"):
             reason = (
-                f"correction not significant (upper arm {sig_p}, forearm {sig_d}, need z >= "
+                f"correction not significant ({pn} {sig_p}, {dn} {sig_d}, need z >= "
                 f"{p.significance:g}): the static frames are kept"
             )
             return FunctionalResult(False, reason, kp, kd, not_significant=True, **info)
@@ -621,13 +745,15 @@ def _refine_problem(
     flex: list[Repetition],
     pron_reps: list[Repetition],
     p: FunctionalParams,
+    spec: JointSpec = JOINT_SPECS["elbow"],
 ) -> str | None:
     """Why the pronation refinement K_d1 -> K_d2 is not applied, or None (module docstring)."""
-    problems = pron.problems("pronation", p)
+    an = spec.axial_name
+    problems = pron.problems(an, p)
     if problems:
         return "; ".join(problems)
     if tilt.z < p.significance:
-        return f"pronation axis tilt {tilt} not significant"
+        return f"{an} axis tilt {tilt} not significant"
     s_flex = sum(r.scatter[0] for r in flex)
     s_pron = sum(r.scatter[0] for r in pron_reps)
 
@@ -637,10 +763,25 @@ def _refine_problem(
     before, after = crosstalk(kd1), crosstalk(kd2)
     if after > (1.0 - p.min_consistency_gain) * before:
         return (
-            f"pronation axis does not make the movement consistent enough (cross-talk "
+            f"{an} axis does not make the movement consistent enough (cross-talk "
             f"{before:.2e} -> {after:.2e}, need -{p.min_consistency_gain:.0%})"
         )
     return None
+
+
+def estimate_joint(
+    joint: str,
+    t_ns: np.ndarray,
+    q_rel: np.ndarray,
+    *,
+    params: FunctionalParams | None = None,
+    s0: np.ndarray = IDENTITY,
+) -> FunctionalResult:
+    """One-shot estimate of `joint` (a key of `JOINT_SPECS`) from a whole recording: times
+    (N,) ns, R_rel' (N, 4) wxyz (mirrored)."""
+    cal = FunctionalCalibrator(params=params, s0=s0, joint=joint)
+    cal.push(t_ns, q_rel)
+    return cal.estimate()
 
 
 def estimate_elbow(
@@ -650,7 +791,5 @@ def estimate_elbow(
     params: FunctionalParams | None = None,
     s0: np.ndarray = IDENTITY,
 ) -> FunctionalResult:
-    """One-shot estimate from a whole recording: times (N,) ns, R_rel' (N, 4) wxyz (mirrored)."""
-    cal = FunctionalCalibrator(params=params, s0=s0)
-    cal.push(t_ns, q_rel)
-    return cal.estimate()
+    """`estimate_joint("elbow", ...)`."""
+    return estimate_joint("elbow", t_ns, q_rel, params=params, s0=s0)

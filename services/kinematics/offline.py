@@ -2,7 +2,7 @@
 
 Live, a joint's functional calibration is accepted after the first repetitions and refined as
 more come in; the samples before it use the static frames alone. Offline, the whole session's
-movement is known: the functional estimate (`functional.estimate_elbow`, the same estimator,
+movement is known: the functional estimate (`functional.estimate_joint`, the same estimator,
 significance test and withdrawal rule) is computed once from every repetition of the session
 and applied to every sample of it. The angles, alignment and analytics are the live ones
 (`angles`, `align.JointAligner`, `analytics.JointAnalytics`).
@@ -24,7 +24,7 @@ from services.kinematics.angles import (
     motions_from_euler,
     relative_quat,
 )
-from services.kinematics.functional import FunctionalParams, FunctionalResult, estimate_elbow
+from services.kinematics.functional import FunctionalParams, FunctionalResult, estimate_joint
 from services.kinematics.pipeline import FUNCTIONAL_JOINTS, Params
 
 
@@ -87,7 +87,7 @@ def offline_joint(
     q = joint_frame_quat(side, relative_quat(qp, qd))
     est = None
     if functional and p.functional and joint.name in FUNCTIONAL_JOINTS and len(t):
-        est = estimate_elbow(t, q, params=functional_params or p.functional_params)
+        est = estimate_joint(joint.name, t, q, params=functional_params or p.functional_params)
     qc = q
     if est is not None and est.ok:
         kp, kd = est.correction

@@ -3,12 +3,17 @@ functional calibration out. The Zenoh edge (`service.py`) only moves bytes.
 
 A `BedKinematics` learns the bed's segments from the data; each joint of `schemas.joints`
 whose two segments have both been seen gets a `JointAligner` (align.py), a `JointAnalytics`
-(analytics.py) and, for the elbow, a `FunctionalCalibrator` (functional.py). Until the
+(analytics.py) and, for a joint with a functional movement (`functional.JOINT_SPECS`: elbow,
+knee, wrist, shoulder), a `FunctionalCalibrator` (functional.py). Until the
 functional estimate is accepted (after the first flexion repetitions) the angles use the static
 calibration alone; from then on the corrected joint frame. The estimate is refined from all
 the movement so far whenever a repetition completes and replaces the applied one when it moved
 by more than `REPUBLISH_DEG`; it is withdrawn if more movement makes it insignificant; a new
 static calibration (or a segment's frame changing, FLAG_CALIBRATED) starts it over.
+
+Each joint's calibration quality figure (quality.py) is computed from the static calibration's
+window evidence and the functional estimate in force (`joint_quality`), and goes out with the
+joint's analytics (`Analytics.calibration_quality`).
 """
 
 from __future__ import annotations
@@ -34,12 +39,14 @@ from services.kinematics.angles import (
 )
 from services.kinematics.functional import (
     IDENTITY,
+    JOINT_SPECS,
     FunctionalCalibrator,
     FunctionalParams,
     FunctionalResult,
 )
+from services.kinematics.quality import JointQuality, evidence_from_calibration, joint_quality
 
-FUNCTIONAL_JOINTS = ("elbow",)  # joints with a functional calibration (flexion + long axis)
+FUNCTIONAL_JOINTS = tuple(JOINT_SPECS)  # joints with a functional calibration
 # A joint whose second segment appears late starts from the first one's last second of data.
 RECENT_NS = 1_000_000_000
 RECENT_BATCHES = 64
@@ -180,12 +187,17 @@ class JointState:
             side=self.side, joint=self.joint, velocity_span_s=p.velocity_span_s
         )
         use = p.functional and self.joint.name in FUNCTIONAL_JOINTS
-        self.functional = FunctionalCalibrator(params=p.functional_params) if use else None
+        self.functional = (
+            FunctionalCalibrator(params=p.functional_params, joint=self.joint.name) if use else None
+        )
         self.result: FunctionalResult | None = None  # the accepted estimate, if any
         # The next estimate (None: back to the static frames) and the session time it applies
         # from: data time, so that a replay at any speed corrects the same samples.
         self.staged: tuple[FunctionalResult | None, int] | None = None
         self.last_reason: str | None = None  # why the latest attempt was refused
+        self.estimate: FunctionalResult | None = None  # the latest attempt's result
+        self.warned: str | None = None  # the grade a warning was last raised for
+        self.quality: tuple[tuple, JointQuality | None] = ((), None)  # (inputs, figure)
 
     def stage(self, result: FunctionalResult | None) -> int:
         """Apply `result` from APPLY_DELAY after the newest completed repetition; returns that
@@ -313,7 +325,7 @@ class BedKinematics:
         for js in self.joints.values():
             if js.functional is None or (news_only and not js.functional.has_news):
                 continue
-            res = js.functional.estimate()
+            res = js.estimate = js.functional.estimate()
             if not res.ok:
                 if res.reason != js.last_reason:
                     self.refusals.append((js.jid, res.reason or ""))
@@ -378,19 +390,47 @@ class BedKinematics:
             sensors=sensors,
         )
 
+    def joint_quality(self, js: JointState) -> JointQuality | None:
+        """The calibration quality figure of a joint now (quality.py): the static calibration's
+        window evidence of its two sensors, and the functional estimate in force (or the latest
+        one found not significant); None without a static calibration carrying the evidence.
+        Recomputed only when one of those changed (health asks for every joint each second)."""
+        if self.static is None:
+            return None
+        func = None
+        if js.functional is not None:
+            func = js.latest
+            if func is None and js.estimate is not None and js.estimate.not_significant:
+                func = js.estimate
+        inputs = (self.static, func)
+        seen = js.quality[0]
+        if len(seen) == 2 and seen[0] is inputs[0] and seen[1] is inputs[1]:
+            return js.quality[1]
+        ev = {s.segment: evidence_from_calibration(s) for s in self.static.sensors}
+        prox, dist = ev.get(js.proximal), ev.get(js.distal)
+        q = None
+        if prox is not None and dist is not None:
+            q = joint_quality(js.jid, prox, dist, functional=func)
+        js.quality = (inputs, q)
+        return q
+
     def on_calibration(self, cal: Calibration) -> None:
         """A static calibration was applied upstream: the frames changed, start over."""
         if cal.method != "static" or not cal.ok:
             return
         self.static = cal
+        for js in self.joints.values():
+            js.warned = None
         self._reset_functional({s.segment for s in cal.sensors} or set(self.segments))
 
     def _reset_functional(self, segments: set[str]) -> None:
         for js in self.joints.values():
             if js.proximal in segments or js.distal in segments:
-                js.result = js.staged = None
+                js.result = js.staged = js.estimate = None
                 if js.functional is not None:
-                    js.functional = FunctionalCalibrator(params=self.params.functional_params)
+                    js.functional = FunctionalCalibrator(
+                        params=self.params.functional_params, joint=js.joint.name
+                    )
 
     def _calibrated(self, js: JointState) -> bool:
         """Both segments in static-calibrated frames (functional estimates need stable ones)."""
@@ -399,11 +439,17 @@ class BedKinematics:
     # --- analytics -------------------------------------------------------------------------
     def analytics(self) -> list[Analytics]:
         """Current analytics of every joint that produced samples."""
-        return [
-            js.analytics.snapshot(site=self.site, bed=self.bed)
-            for js in self.joints.values()
-            if js.analytics.samples
-        ]
+        out = []
+        t_cal = self.static.t_ns if self.static is not None else 0
+        for js in self.joints.values():
+            if not js.analytics.samples:
+                continue
+            a = js.analytics.snapshot(site=self.site, bed=self.bed)
+            q = self.joint_quality(js)
+            if q is not None:
+                a = a.model_copy(update={"calibration_quality": q.message(calibration_t_ns=t_cal)})
+            out.append(a)
+        return out
 
     def reset_session(self) -> None:
         """New session: analytics start over (alignment and calibration carry on)."""

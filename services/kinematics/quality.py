@@ -19,6 +19,11 @@ axes may be off because of the calibration, from three pieces of evidence:
   estimate the rotation about the segments' long axes is **not checked** (a static pose cannot
   see it): the figure then leaves it out and the grade is at best "fair", and says why.
 
+Live, the evidence comes with fusion's static calibration (`SensorCalibration.spread_rms_deg`,
+`gravity_residual_deg`, `stillness_margin`: `evidence_from_calibration`); kinematics computes
+the figure when a calibration (static or functional) arrives and publishes it with the
+analytics (`Analytics.calibration_quality`, `quality_message`).
+
 uncertainty_deg = √(stillness² + gravity² + functional²); grade "good" ≤ `GOOD_DEG`, "fair" ≤
 `FAIR_DEG`, else "poor". Why these numbers: the simulator's sessions through the pipeline read
 0.3-0.7° RMSE with the functional calibration (docs/benchmarks.md), and 2-3° are the paper's
@@ -32,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from schemas.messages import CalibrationQuality, SensorCalibration
 from schemas.quat import to_rotation
 from services.kinematics.functional import FunctionalResult
 
@@ -50,6 +56,7 @@ class SensorEvidence:
     spread_deg: float  # max angle from the mean orientation (the refusal check's figure)
     spread_rms_deg: float
     gravity_residual_deg: float
+    margin: float | None = None  # the stillness margin as fusion computed it (its own limits)
 
 
 def gravity_residual_deg(quat: np.ndarray, acc: np.ndarray) -> float:
@@ -79,6 +86,23 @@ def sensor_evidence(
     )
 
 
+def evidence_from_calibration(s: SensorCalibration) -> SensorEvidence | None:
+    """The evidence a calibration message carries for one sensor, None if it carries none
+    (a calibration recorded before the fields existed)."""
+    if s.spread_rms_deg is None or s.gravity_residual_deg is None:
+        return None
+    return SensorEvidence(
+        segment=s.segment,
+        samples=0,
+        gyr_norm_max_rad_s=s.gyr_norm_max,
+        acc_std_max=s.acc_std_max,
+        spread_deg=s.spread_deg if s.spread_deg is not None else 0.0,
+        spread_rms_deg=s.spread_rms_deg,
+        gravity_residual_deg=s.gravity_residual_deg,
+        margin=s.stillness_margin,
+    )
+
+
 @dataclass(frozen=True)
 class JointQuality:
     """The verdict for one joint (module docstring); `to_dict` for JSON."""
@@ -95,6 +119,10 @@ class JointQuality:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    def message(self, *, calibration_t_ns: int = 0) -> CalibrationQuality:
+        """As the contract's `CalibrationQuality` (published with the joint's analytics)."""
+        return CalibrationQuality(**self.to_dict(), calibration_t_ns=calibration_t_ns)
 
     def sentence(self) -> str:
         """One line for a report: `right_elbow: good, ±0.4° (stillness 0.1°, ...)`."""
@@ -132,17 +160,19 @@ def joint_quality(
     distal: SensorEvidence,
     *,
     functional: FunctionalResult | None,
-    gyr_limit_rad_s: float,
-    acc_std_limit: float,
-    spread_limit_deg: float,
+    gyr_limit_rad_s: float = 0.1,
+    acc_std_limit: float = 0.15,
+    spread_limit_deg: float = 3.0,
 ) -> JointQuality:
     """The quality figure of joint `joint` from its two sensors' calibration-window evidence and
-    its functional estimate (None: the joint has no functional calibration). The limits are the
-    static calibration's refusal thresholds (fusion's `Thresholds`)."""
+    its functional estimate (None: the joint has no functional calibration, or none yet). The
+    limits are the static calibration's refusal thresholds (fusion's `Thresholds`; defaults
+    its defaults), used for evidence without fusion's own `margin`."""
     ev = (proximal, distal)
     still = _hyp(*(e.spread_rms_deg for e in ev))
     grav = _hyp(*(e.gravity_residual_deg for e in ev))
     margin = max(
+        e.margin if e.margin is not None else
         max(e.gyr_norm_max_rad_s / gyr_limit_rad_s, e.acc_std_max / acc_std_limit,
             e.spread_deg / spread_limit_deg)
         for e in ev

@@ -13,10 +13,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from schemas.joints import JOINTS
 from schemas.quat import from_rotation
-from services.simulator.body import ArmModel, body_frame
+from services.simulator.body import SECOND_MOTION, ArmModel, body_frame
 from services.simulator.impair import ImpairPlan, plan_impairments
 from services.simulator.imu import EARTH_FIELD_UT, G, synthesize
+from services.simulator.protocol_joints import build_joint_protocol
 from services.simulator.protocol_table4 import EXERCISES, PHASES, Protocol, build_protocol, min_jerk
 from services.simulator.wire import format_frames, format_status
 
@@ -115,6 +117,8 @@ def simulate_session(
     end_static_s: float = 3.0,
     sway_deg: float = 1.5,
     heading_deg: float | None = None,
+    joint: str = "elbow",
+    movements: str = "all",
 ) -> SimSession:
     """Simulate one unit on `arm` ("right"/"left") doing the Table 4 protocol.
 
@@ -128,16 +132,28 @@ def simulate_session(
     hour of uptime);
     `clock_drift_ppm` unit clock rate error (random within ±100 ppm); `sway_deg` rms-ish
     amplitude of the upper arm's slight shoulder sway (never during the static poses);
-    `heading_deg` body facing direction in ENU (random).
+    `heading_deg` body facing direction in ENU (random); `joint` "elbow" (the Table 4
+    protocol) or "knee", "wrist", "shoulder" (their functional movements,
+    `protocol_joints`: sensor 0 on the joint's proximal segment, 1 on the distal one, `arm`
+    the side), `movements` which of those ("all", "hinge", "axial", "none").
     """
     if arm not in ("right", "left"):
         raise ValueError(f"arm must be 'right' or 'left', not {arm!r}")
     if rate_hz <= 0:
         raise ValueError(f"rate_hz must be positive, not {rate_hz}")
     proto_seed, param_seed, noise_seed = np.random.SeedSequence(seed).spawn(3)
-    protocol = build_protocol(
-        rng=np.random.default_rng(proto_seed), static_s=static_s, end_static_s=end_static_s
-    )
+    if joint == "elbow":
+        protocol = build_protocol(
+            rng=np.random.default_rng(proto_seed), static_s=static_s, end_static_s=end_static_s
+        )
+    else:
+        protocol = build_joint_protocol(
+            joint,
+            rng=np.random.default_rng(proto_seed),
+            static_s=static_s,
+            end_static_s=end_static_s,
+            movements=movements,
+        )
 
     # Fixed draw order so each parameter is reproducible whatever the caller overrides.
     prng = np.random.default_rng(param_seed)
@@ -169,6 +185,7 @@ def simulate_session(
         sway_rad=np.deg2rad(sway_deg) * np.array([1.0, 0.5, 1.0]),
         sway_hz=sway_hz,
         sway_phase=sway_phase,
+        joint=joint,
     )
     r_nominal = Rotation.from_euler("XYZ", MOUNT_NOMINAL_DEG, degrees=True)
     r_mis = Rotation.from_rotvec(np.deg2rad(misalign_deg) * mis_axes)
@@ -188,7 +205,11 @@ def simulate_session(
     )
     r_upper, r_fore = model.segment_rotations(t_s)
     flex, pron = protocol.angles(t_s)
-    segments = (f"{arm}_upper_arm", f"{arm}_forearm")
+    jd = JOINTS[joint]
+    segments = jd.segments(arm)
+    columns = jd.columns(arm)
+    angles = {c: np.zeros_like(flex) for c in columns}
+    angles[columns[0]], angles[columns[SECOND_MOTION[joint]]] = flex, pron
     return SimSession(
         arm=arm,
         rate_hz=float(rate_hz),
@@ -202,7 +223,7 @@ def simulate_session(
         mag=sig.mag,
         mount_nominal_deg=MOUNT_NOMINAL_DEG.copy(),
         mount_true=np.stack([from_rotation(m) for m in mounts]),
-        angles={f"{arm}_elbow_flexion_deg": flex, f"{arm}_forearm_pronation_deg": pron},
+        angles=angles,
         phase=protocol.phase(t_s),
         reps=[r for r in protocol.reps if r[2] <= t_s[-1]],
         gyro_bias=gyro_bias,

@@ -1,0 +1,197 @@
+"""Functional calibration of the knee, wrist and shoulder (functional.JOINT_SPECS).
+
+Exact recovery from hand-made rotations, the simulator's sessions through fusion and the live
+pipeline (the figures of benchmarks/functional_joints.py, same code), refusals without the
+movement and the withdrawal of an estimate more movement does not support.
+"""
+
+from __future__ import annotations
+
+from functools import cache
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from benchmarks.functional_joints import JointResult, session, through_fusion
+from schemas.batches import FLAG_CALIBRATED, SEGMENT
+from schemas.joints import JOINTS
+from schemas.quat import from_rotation, qangle, qconj, qmul, to_rotation
+from services.kinematics.angles import euler, joint_frame_quat, motions_from_euler
+from services.kinematics.functional import JOINT_SPECS, estimate_joint
+from services.kinematics.pipeline import FUNCTIONAL_JOINTS, BedKinematics
+
+RATE = 60.0
+
+
+def hinge_protocol(joint: str, n: int = 6, amp: float = 50.0) -> tuple[np.ndarray, Rotation]:
+    """Times (N,) ns and the truth R_rel (N,) of `n` hinge cycles (reading 0 -> 2·amp -> 0)
+    after 2 s at rest, placed into the joint's sequence with its catalogue sign."""
+    j = JOINTS[joint]
+    tc = np.arange(0, n * 3.0, 1 / RATE)
+    hinge = np.concatenate([np.zeros(120), amp * (1 - np.cos(2 * np.pi * tc / 3.0))])
+    e = np.zeros((len(hinge), 3))
+    e[:, 0] = j.motions[0].sign * np.deg2rad(hinge)
+    t = (np.arange(len(hinge)) / RATE * 1e9).astype(np.int64)
+    return t, Rotation.from_euler(j.sequence, e)
+
+
+def read(joint: str, q: np.ndarray, correction=None) -> np.ndarray:
+    j = JOINTS[joint]
+    return np.rad2deg(
+        motions_from_euler(j, euler(j, joint_frame_quat("right", q, correction=correction)))
+    )
+
+
+def test_every_joint_with_a_functional_movement_has_a_calibrator() -> None:
+    assert set(FUNCTIONAL_JOINTS) == {"elbow", "knee", "wrist", "shoulder"}
+    # The hinge is the first angle of the joint's sequence, about the axis the table names.
+    for name, spec in JOINT_SPECS.items():
+        assert spec.sequence == JOINTS[name].sequence
+        assert "XYZ"[int(np.argmax(spec.hinge))] == spec.sequence[0]
+        assert spec.hinge_sign == JOINTS[name].motions[0].sign
+
+
+@pytest.mark.parametrize("joint", ["knee", "wrist", "shoulder"])
+@pytest.mark.parametrize("deg", [3.0, 8.0])
+def test_hinge_recovers_both_long_axis_rotations_exactly(joint: str, deg: float) -> None:
+    t, r = hinge_protocol(joint)
+    # Both segments turned about their long axes (Y) by different amounts.
+    cp = Rotation.from_euler("y", deg, degrees=True)
+    cd = Rotation.from_euler("y", -0.7 * deg, degrees=True)
+    q = from_rotation(cp.inv() * r * cd)
+    s0 = from_rotation(cp.inv() * cd)
+    truth = read(joint, from_rotation(r))
+    static = read(joint, q)
+    assert np.sqrt(np.mean((static[:, 1] - truth[:, 1]) ** 2)) > 0.2 * deg  # cross-talk
+    res = estimate_joint(joint, t, q, s0=s0)
+    assert res.ok and res.stage == "flexion", res.reason
+    hinge = JOINT_SPECS[joint].hinge
+    np.testing.assert_allclose(res.upper.axis, cp.inv().apply(hinge), atol=1e-9)
+    np.testing.assert_allclose(res.flexion.axis, cd.inv().apply(hinge), atol=1e-9)
+    got = read(joint, q, res.correction)
+    np.testing.assert_allclose(got[:, :2], truth[:, :2], atol=1e-6)
+    assert res.correction_deg == pytest.approx((deg, 0.7 * deg), abs=1e-6)
+
+
+@pytest.mark.parametrize("joint", ["knee", "wrist", "shoulder"])
+def test_a_well_mounted_joint_keeps_its_static_frames(joint: str) -> None:
+    t, r = hinge_protocol(joint)
+    rng = np.random.default_rng(1)
+    noisy = r * Rotation.from_rotvec(np.deg2rad(0.3) * rng.standard_normal((len(r), 3)))
+    res = estimate_joint(joint, t, from_rotation(noisy))
+    assert not res.ok and res.not_significant
+    assert "not significant" in res.reason and "static frames are kept" in res.reason
+
+
+def test_the_knee_flexes_negative_about_z_and_the_wrist_about_x() -> None:
+    """Knee flexion read with its sign (-1): a knee flexing the other way (hyperextension
+    strokes) makes no repetition; the wrist's hinge reading is the first angle of X-Z'-Y''."""
+    t, r = hinge_protocol("knee")
+    assert estimate_joint("knee", t, from_rotation(r)).flexion is not None
+    wrong = Rotation.from_rotvec(-r.as_rotvec())  # the same strokes, the other way
+    res = estimate_joint("knee", t, from_rotation(wrong))
+    assert not res.ok and res.reason.startswith("flexion: 0 repetition(s)")
+    t, r = hinge_protocol("wrist")
+    assert estimate_joint("elbow", t, from_rotation(r)).reason.startswith("flexion: 0 rep")
+    assert estimate_joint("wrist", t, from_rotation(r)).flexion.reps == 6
+
+
+# --- the simulator's sessions through fusion ---------------------------------------------------
+@cache
+def fused(joint: str, misalign: float, movements: str = "all", seed: int = 1) -> JointResult:
+    s = session(joint, misalign=misalign, seed=seed, movements=movements)
+    return through_fusion(s, joint)
+
+
+def mount_errors_deg(joint: str, mounts) -> list[float]:
+    """Angle (deg) between each sensor entry's sensor_to_segment and the simulator's true
+    mount (`seed` 1, as `fused`)."""
+    s = session(joint, misalign=6.0, seed=1, duration_s=1.0)
+    out = []
+    for m in mounts:
+        true = s.mount_true[s.segments.index(m.segment)]
+        out.append(float(np.rad2deg(qangle(qmul(np.asarray(m.sensor_to_segment), qconj(true))))))
+    return out
+
+
+# Whole-session functional RMSE limits (deg) of the hinge and the second angle at 6° mounting
+# error (measured 0.26/0.44, 0.29/0.20, 0.17/0.24: docs/benchmarks.md).
+LIMITS = {"knee": (0.6, 0.6), "wrist": (0.4, 0.4), "shoulder": (0.4, 0.4)}
+
+
+@pytest.mark.parametrize("joint", ["knee", "wrist", "shoulder"])
+def test_simulated_mounting_error_is_recovered(joint: str) -> None:
+    r = fused(joint, 6.0)
+    assert r.estimate.ok, r.estimate.reason
+    assert r.functional[0] <= LIMITS[joint][0] and r.functional[1] <= LIMITS[joint][1]
+    # The static frames alone leave the long-axis error in (the pendulum's small swings make
+    # less cross-talk of it).
+    assert r.static[1] > (0.5 if joint == "shoulder" else 1.5)
+    assert r.functional[1] < 0.5 * r.static[1]
+    # Live: the estimate is accepted and published, and better than static-only overall.
+    assert r.live_accepted
+    assert r.live[1] < 0.8 * r.static[1]
+    # The recovered mounts: the published functional calibration's sensor_to_segment against
+    # the simulator's true R_AS; the static calibration's are off by the mounting error.
+    func = [m for m in r.messages if m.method == "functional" and m.ok][-1]
+    assert {m.segment for m in func.sensors} == set(
+        session(joint, misalign=0, seed=1, duration_s=1.0).segments
+    )
+    static_err = mount_errors_deg(joint, r.static_cal.sensors)
+    func_err = mount_errors_deg(joint, func.sensors)
+    assert min(static_err) > 4.0
+    assert max(func_err) < 1.0, func_err
+
+
+@pytest.mark.parametrize("joint", ["knee", "wrist", "shoulder"])
+def test_without_the_movement_nothing_is_corrected(joint: str) -> None:
+    r = fused(joint, 6.0, "none")
+    assert not r.estimate.ok
+    assert "0 repetition(s)" in r.estimate.reason
+    assert r.messages == []  # nothing accepted, nothing withdrawn: the static frames stay
+    assert r.live == pytest.approx(r.static, abs=0.02)
+
+
+def test_knee_rotation_refines_only_when_significant_and_the_knee_meets_the_elbow() -> None:
+    """The knee at 6°: both angles within 0.6° of truth with the whole-session estimate (the
+    elbow's figure); without the tibial rotation cycles the hinge stage alone still is."""
+    r = fused("knee", 6.0)
+    assert max(r.functional) <= 0.6
+    assert r.estimate.pronation is not None  # the rotation strokes were seen
+    hinge_only = fused("knee", 6.0, "hinge")
+    assert hinge_only.estimate.ok and hinge_only.estimate.pronation is None
+    assert max(hinge_only.functional) <= 0.6
+
+
+def _knee_feed(t: np.ndarray, q_rel: np.ndarray, n: int = 6):
+    thigh = Rotation.from_euler("z", 30, degrees=True)
+    segs = {
+        "right_thigh": np.tile(from_rotation(thigh), (len(t), 1)),
+        "right_shank": from_rotation(thigh * to_rotation(q_rel)),
+    }
+    for k in range(0, len(t), n):
+        out = []
+        for name, q in segs.items():
+            x = SEGMENT.empty(len(t[k : k + n]))
+            x["t_ns"], x["quat"], x["flags"] = t[k : k + n], q[k : k + n], FLAG_CALIBRATED
+            out.append((name, x))
+        yield out
+
+
+def test_pipeline_withdraws_a_knee_estimate_more_movement_does_not_support() -> None:
+    # The first three knee flexions see a 0.8° heading error, the next twelve none.
+    t, r = hinge_protocol("knee", n=15)
+    c = Rotation.from_euler("y", 0.8, degrees=True)
+    early = t - t[0] < 11e9
+    q = np.where(early[:, None], from_rotation(c.inv() * r * c), from_rotation(r))
+    bed = BedKinematics(site="s", bed="b")
+    cals = []
+    for batches in _knee_feed(t, q):
+        for name, x in batches:
+            bed.push(name, x, now_ns=0)
+        bed.process(now_ns=0)
+        cals += bed.try_functional(news_only=True)
+    assert [c.ok for c in cals] == [True, False]
+    assert "not significant" in cals[1].reason and "thigh" in cals[1].reason
+    assert bed.joints["right_knee"].result is None
