@@ -71,6 +71,7 @@ class ClinicConfig(_Frozen):
     fusion: dict[str, Any] = Field(default_factory=dict)
     kinematics: dict[str, Any] = Field(default_factory=dict)
     recorder: dict[str, Any] = Field(default_factory=dict)
+    archive: dict[str, Any] = Field(default_factory=dict)
     zenoh: dict[str, Any] = Field(default_factory=dict)
 
     @model_validator(mode="after")

@@ -1,11 +1,11 @@
-"""Settings of the clinic's archive sender: env prefix KINESTREAM_ARCHIVE_ (no clinic-file
-section: `ClinicConfig` has none; the site comes from the file). The cloud's receiver has its
-own (services/catalogue/settings.py)."""
+"""Settings of the clinic's archive sender: env prefix KINESTREAM_ARCHIVE_, clinic-file section
+[archive] (the site comes from the file). The cloud's receiver has its own
+(services/catalogue/settings.py)."""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, ClassVar
 
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
@@ -17,6 +17,7 @@ class ArchiveSettings(ServiceSettings):
     """`kinestream archive`: the clinic's sender."""
 
     model_config = SettingsConfigDict(env_prefix="KINESTREAM_ARCHIVE_", extra="forbid", frozen=True)
+    section: ClassVar[str] = "archive"
 
     # `kinestream run` starts the sender too (also `run --archive`). Off by default: a clinic
     # without a cloud sends nothing.

@@ -68,13 +68,14 @@ def workers_of(args: argparse.Namespace) -> Workers:
 
 
 def archive_enabled(args: argparse.Namespace) -> bool:
-    """--archive / --no-archive, else the archive's own setting (KINESTREAM_ARCHIVE_ENABLED)."""
+    """--archive / --no-archive, else the archive's own setting (KINESTREAM_ARCHIVE_ENABLED,
+    then the clinic file's [archive] enabled)."""
     if args.archive is not None:
         return bool(args.archive)
     from runtime.settings import load_settings
     from services.archive.settings import ArchiveSettings
 
-    return load_settings(ArchiveSettings).enabled
+    return load_settings(ArchiveSettings, config=getattr(args, "config", None)).enabled
 
 
 def run(args: argparse.Namespace) -> int:
