@@ -80,3 +80,28 @@ def test_an_unknown_heading_mode_is_refused() -> None:
     _, raw, bed = _session(0)
     with pytest.raises(ReprocessError, match="heading must be one of"):
         reprocess_bed(raw, bed, site="t", heading="compass")
+
+
+def test_reprocess_file_records_the_heading_mode(tmp_path) -> None:
+    """`kinestream reprocess --heading joint` (reprocess_file): the new recording's method
+    metadata names the mode and the joints it was applied to; the angles are the joint
+    mode's."""
+    import json
+
+    from recording.format import META_REPROCESSED
+    from recording.reader import open_recording
+    from services.supervisor.reprocess import reprocess_file
+    from tests.unit.test_reprocess import sim_raw, write_source
+
+    s = simulate_session(arm="right", rate_hz=60.0, seed=1, misalign_deg=3.0)
+    streams = {i: x for (_, i), x in sim_raw(s).items()}
+    src = write_source(tmp_path / "sim.mcap", streams, list(s.segments), s.mount_nominal_deg)
+    dst, rp = reprocess_file(src, heading="joint")
+    method = json.loads(open_recording(dst).metadata[META_REPROCESSED]["method"])
+    assert method["heading"] == "joint"
+    assert method["heading_from_joint_constraint"] == ["right_elbow"]
+    dst2, rp2 = reprocess_file(src, tmp_path / "mag.mcap")  # the recorded bed's: magnetometer
+    method2 = json.loads(open_recording(dst2).metadata[META_REPROCESSED]["method"])
+    assert method2["heading"] == "magnetometer" and method2["heading_from_joint_constraint"] == []
+    a, b = rp.joints["right_elbow"].angles, rp2.joints["right_elbow"].angles
+    assert np.rad2deg(np.abs(a[:, 1] - b[:, 1])).max() > 0.2  # pronation differs
