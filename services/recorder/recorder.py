@@ -84,13 +84,13 @@ from services.recorder.writer import SessionWriteError, SessionWriter
 log = logging.getLogger("kinestream.recorder")
 _I64 = struct.Struct("<q")
 _T_MAX = 1 << 63  # MCAP times are unsigned 64-bit; ours are int64 ns
-_MAX_ROUTES = 100_000  # topics remembered (keys and stream names come from the network)
-# The topic each stream of a bundle is recorded under, per stage (schemas.keys.data).
-_TOPICS: dict[str, Callable[[str, bundles.Stream], str]] = {
-    "raw": lambda site, s: keys.raw_stream_topic(site, s.kind.name, s.owner, s.name),
-    "orientation": lambda site, s: keys.unit_orientation(site, s.owner, s.name),
-    "segment": lambda site, s: keys.bed_segment(site, s.owner, s.name),
-    "joint": lambda site, s: keys.bed_joint(site, s.owner, s.name),
+# The topic each stream of a bundle is recorded under, per stage (schemas.keys.data), from the
+# stream's (kind, owner, name).
+_TOPICS: dict[str, Callable[[str, BatchKind, str, str], str]] = {
+    "raw": lambda site, kind, owner, name: keys.raw_stream_topic(site, kind.name, owner, name),
+    "orientation": lambda site, _, owner, name: keys.unit_orientation(site, owner, name),
+    "segment": lambda site, _, owner, name: keys.bed_segment(site, owner, name),
+    "joint": lambda site, _, owner, name: keys.bed_joint(site, owner, name),
 }
 _MAX_ERRORS = 100  # error texts kept (the count goes on)
 _HELD_BLOCK = 65_536  # samples held per session before the batches are written anyway
@@ -322,8 +322,11 @@ class Recorder:
             idle_timeout_s=settings.idle_timeout_s, summary_grace_s=settings.summary_grace_s
         )
         self.sessions: dict[str, Session] = {}
-        self._routes: dict[str, Route] = {}
-        self._streams: dict[tuple, tuple[str, Route] | None] = {}  # bundle stream -> topic
+        self._routes: keys.RouteCache[str, Route] = keys.RouteCache(self._classify)
+        # a bundle's stream (stage, owner, name, kind) -> its topic and route
+        self._streams: keys.RouteCache[tuple, tuple[str, Route] | None] = keys.RouteCache(
+            self._stream_route
+        )
         self._schemas: dict[type[Message], dict] = {}
         self._mono = mono
         self._wall_ns = wall_ns
@@ -369,13 +372,8 @@ class Recorder:
         self._routes.clear()
         self._streams.clear()
 
-    def _route(self, key: str) -> Route:
-        r = self._routes.get(key)
-        if r is None:
-            if len(self._routes) >= _MAX_ROUTES:  # bounded: keys come from the network
-                self._routes.clear()
-            r = self._routes[key] = classify(key, self.router.beds_for(key))
-        return r
+    def _classify(self, key: str) -> Route:
+        return classify(key, self.router.beds_for(key))
 
     def handle_bundle(self, stage: str, payload: bytes, recv_ns: int) -> None:
         """One bundle of `keys.data(site, stage, ...)`: each stream is recorded as one batch on
@@ -383,8 +381,7 @@ class Recorder:
         `bed_joint`), exactly as if it had come alone. The common path does per stream only
         dictionary lookups and byte joins: arrays are built per topic when written."""
         self.received += 1
-        topic_of = _TOPICS.get(stage)
-        if topic_of is None:
+        if stage not in _TOPICS:
             self.unrouted += 1
             return
         try:
@@ -394,15 +391,9 @@ class Recorder:
             if self.decode_errors <= 10 or self.decode_errors % 1000 == 0:
                 log.warning("not recorded: invalid %s bundle: %s", stage, err)
             return
-        cache, seen = self._streams, set()
+        route, seen = self._streams.get, set()
         for st in streams:
-            ck = (stage, st.owner, st.name, st.kind)
-            hit = cache.get(ck)
-            if hit is None:
-                hit = self._stream_route(topic_of, st)
-                if len(cache) >= _MAX_ROUTES:  # bounded: names come from the network
-                    cache.clear()
-                cache[ck] = hit
+            hit = route((stage, st.owner, st.name, st.kind))
             if hit is None:
                 self.decode_errors += 1  # a stream of a kind its topic does not carry
                 continue
@@ -412,20 +403,21 @@ class Recorder:
                 continue
             self._batch_of(key, r, st.records, st.n, recv_ns, seen)
 
-    def _stream_route(self, topic_of, st: bundles.RawStream) -> tuple[str, Route] | None:
+    def _stream_route(self, stream: tuple) -> tuple[str, Route] | None:
+        stage, owner, name, kind = stream
         try:
-            key = topic_of(self.site, st)
+            key = _TOPICS[stage](self.site, kind, owner, name)
         except ValueError:
             return None
-        r = self._route(key)
-        if r.beds and (r.what != "batch" or r.kind is not st.kind):
+        r = self._routes.get(key)
+        if r.beds and (r.what != "batch" or r.kind is not kind):
             return None
         return key, r
 
     def handle(self, key: str, payload: bytes, recv_ns: int) -> None:
         """One Zenoh sample: key, payload bytes exactly as received, receive time (ns)."""
         self.received += 1
-        r = self._route(key)
+        r = self._routes.get(key)
         if not r.beds:
             self.unrouted += 1
             return
@@ -911,7 +903,7 @@ class Recorder:
         out = {}
         for topic, st in s.topics.items():
             if st.samples > 1 and st.last_ns > st.first_ns:
-                r = self._route(topic)
+                r = self._routes.get(topic)
                 if r.what == "batch":
                     out[topic] = round((st.samples - 1) / ((st.last_ns - st.first_ns) * 1e-9), 3)
         return out
@@ -929,7 +921,7 @@ class Recorder:
         firsts = [st.first_ns for st in s.topics.values() if st.first_ns]
         lasts = [st.last_ns for st in s.topics.values() if st.last_ns]
         samples = {
-            t: (st.samples if self._route(t).what == "batch" else st.messages)
+            t: (st.samples if self._routes.get(t).what == "batch" else st.messages)
             for t, st in s.topics.items()
         }
         return SessionSummary(

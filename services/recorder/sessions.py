@@ -25,7 +25,7 @@ from enum import Enum
 from schemas import keys
 from schemas.config import ClinicConfig
 from schemas.errors import MessageDecodeError
-from schemas.keys import ID_PATTERN
+from schemas.keys import ID_PATTERN, RouteCache
 from schemas.messages import AssignmentReply, SessionCommand, from_bytes
 
 ALL_ACTIVE = "*"  # route marker: a site-wide message (health) goes to every active session
@@ -44,9 +44,6 @@ def valid_session_id(value: str | None) -> bool:
 
 
 # --- routing -----------------------------------------------------------------------------------
-_MAX_CACHED = 100_000
-
-
 class BedRouter:
     """Maps a concrete Zenoh key to the beds whose session records it (cached per key).
 
@@ -66,32 +63,27 @@ class BedRouter:
         self.site = site
         self.subset = frozenset(beds)
         self._owns = owns
-        self._cache: dict[str, tuple[str, ...]] = {}
+        self._cache: RouteCache[str, tuple[str, ...]] = RouteCache(self._route)
         self.set_config(config)
 
     def set_config(self, config: ClinicConfig | None) -> None:
         self.config = config
-        self._sensor: dict[tuple[str, str], str] = {}
+        sensors = config.sensor_map() if config is not None else {}
+        # Keyed by the sensor as a key spells it (the parsed key's text).
+        self._sensor = {(unit, str(sensor)): bed.id for (unit, sensor), (bed, _) in sensors.items()}
         self._unit: dict[str, list[str]] = {}
+        for (unit, _), (bed, _) in sensors.items():
+            beds = self._unit.setdefault(unit, [])
+            if bed.id not in beds:
+                beds.append(bed.id)
         self._beds = {b.id for b in config.beds} if config is not None else set()
-        for bed in config.beds if config is not None else ():
-            for s in bed.sensors:
-                self._sensor[(s.unit, str(s.sensor))] = bed.id
-                self._unit.setdefault(s.unit, [])
-                if bed.id not in self._unit[s.unit]:
-                    self._unit[s.unit].append(bed.id)
         self._cache.clear()
 
     def _wanted(self, bed: str) -> bool:
         return (not self.subset or bed in self.subset) and (self._owns is None or self._owns(bed))
 
     def beds_for(self, key: str) -> tuple[str, ...]:
-        hit = self._cache.get(key)
-        if hit is None:
-            if len(self._cache) >= _MAX_CACHED:  # bounded: keys come from the network
-                self._cache.clear()
-            hit = self._cache[key] = self._route(key)
-        return hit
+        return self._cache.get(key)
 
     def _route(self, key: str) -> tuple[str, ...]:
         try:
