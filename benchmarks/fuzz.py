@@ -829,16 +829,42 @@ class Result:
     figures: dict = field(default_factory=dict)
 
     @property
+    def tracebacks(self) -> str:
+        """The tracebacks in the run's output (the first ten), to say what a crash was."""
+        lines, out, keep = self.log.splitlines(), [], 0
+        for ln in lines:
+            if ln.startswith("Traceback") or "restarting" in ln or "exited with" in ln:
+                keep = 40
+            if keep:
+                out.append(ln)
+                keep -= 1
+        return "\n".join(out[:400])
+
+    @property
     def crashes(self) -> list[str]:
-        """Services that exited or were restarted, and tracebacks in the run's output."""
+        """Services that exited or were restarted."""
         out = [f"{n} (pid {p})" for p, n in self.kids_before.items() if p not in self.kids_after]
         out += [
             f"new {v[0]} (pid {p})" for p, v in self.kids_after.items() if p not in self.kids_before
         ]
-        if "Traceback" in self.log:
-            out.append("a traceback in the output")
         if "restarting" in self.log or "exited with" in self.log:
             out.append("a service exited")
+        return out
+
+    def handler_errors(self, known: tuple[str, ...] = ()) -> list[str]:
+        """The last line (the exception) of every traceback in the run's output that a
+        service's guard caught (the service went on: no crash, but a bug), less those that
+        contain one of `known` (findings written down, not yet fixed)."""
+        out, lines = [], self.log.splitlines()
+        for i, ln in enumerate(lines):
+            if not ln.startswith("Traceback"):
+                continue
+            j = i + 1
+            while j < len(lines) and (lines[j].startswith(" ") or not lines[j].strip()):
+                j += 1
+            last = lines[j] if j < len(lines) else "?"
+            if not any(k in last for k in known):
+                out.append(last)
         return out
 
 
@@ -969,6 +995,8 @@ class BusFuzzer:
         self.expect: Counter = Counter()  # "service:reason" -> count
         self.replies: Counter = Counter()  # "calibrate:err", "assign:refused", ...
         self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._outstanding = 0  # queries whose replies are not all in
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
         self._good_bundles: dict[str, bytes] = {}
@@ -1210,8 +1238,9 @@ class BusFuzzer:
         self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def _query(self) -> None:
+        """One query with a hostile payload; its replies are counted as they come (the
+        thread does not wait for them: a busy service answers late, not never)."""
         from schemas import keys
-        from schemas.messages import AssignmentReply, CalibrateRequest
 
         r = self.rng
         if r.random() < 0.5:
@@ -1222,36 +1251,61 @@ class BusFuzzer:
                 b'{"x": 1}', b"[" * 50_000, r.randbytes(40), b"null",
             ])  # fmt: skip
             self.expect["calibrate:err"] += 1
-            for rep in self.session.get(
-                keys.bed_calibrate(SITE, bed), payload=payload, timeout=10.0
-            ):
-                self.replies["calibrate:err" if rep.ok is None else "calibrate:ok"] += 1
-            _ = CalibrateRequest
+            self._get(keys.bed_calibrate(SITE, bed), payload, self._on_calibrate_reply)
         else:
             payload = r.choice([
                 r.randbytes(50), b"{}", b'{"site": "a.b"}', b'{"site": "capacity", "beds": 1}',
                 json.dumps(_random_json(r)).encode(), b"[" * 50_000,
                 b'{"site":"capacity","beds":[{"id":"../x"}]}',
             ])  # fmt: skip
-            # Refused (ok false) or ignored (the assignment in force): never a new one.
+            # Refused (ok false) or ignored (the assignment in force): never a new one; and the
+            # operators' key (where the service has it): the same payloads, refused.
             self.expect["assign:replies"] += 1
             key = keys.assignment(SITE)
-            for rep in self.session.get(key, payload=payload, timeout=10.0):
-                self.replies["assign:replies"] += 1
-                if rep.ok is None:
-                    self.replies["assign:error"] += 1
-                    continue
-                msg = AssignmentReply.model_validate_json(rep.ok.payload.to_bytes())
-                unchanged = msg.config is not None and self._same_assignment(msg.config)
-                self.replies["assign:refused" if not msg.ok else "assign:unchanged"] += 1
-                if msg.ok and not unchanged:
-                    self.replies["assign:CHANGED"] += 1
-            # The operators' key (where the service has it): the same payloads, refused.
-            for rep in self.session.get(f"{key}/set", payload=payload, timeout=10.0):
-                if rep.ok is not None:
-                    msg = AssignmentReply.model_validate_json(rep.ok.payload.to_bytes())
-                    if msg.ok:
-                        self.replies["assign:CHANGED"] += 1
+            self._get(key, payload, self._on_assign_reply)
+            self._get(f"{key}/set", payload, self._on_assign_set_reply)
+
+    def _get(self, key: str, payload: bytes, on_reply) -> None:
+        import zenoh
+
+        with self._lock:
+            self._outstanding += 1
+
+        def done() -> None:
+            with self._lock:
+                self._outstanding -= 1
+
+        self.session.get(
+            key, zenoh.handlers.Callback(on_reply, done), payload=payload, timeout=30.0
+        )
+
+    def _on_calibrate_reply(self, rep) -> None:
+        with self._lock:
+            self.replies["calibrate:err" if rep.ok is None else "calibrate:ok"] += 1
+
+    def _on_assign_reply(self, rep) -> None:
+        from schemas.messages import AssignmentReply
+
+        with self._lock:
+            self.replies["assign:replies"] += 1
+            if rep.ok is None:
+                self.replies["assign:error"] += 1
+                return
+            msg = AssignmentReply.model_validate_json(rep.ok.payload.to_bytes())
+            unchanged = msg.config is not None and self._same_assignment(msg.config)
+            self.replies["assign:refused" if not msg.ok else "assign:unchanged"] += 1
+            if msg.ok and not unchanged:
+                self.replies["assign:CHANGED"] += 1
+
+    def _on_assign_set_reply(self, rep) -> None:
+        from schemas.messages import AssignmentReply
+
+        if rep.ok is None:
+            return
+        msg = AssignmentReply.model_validate_json(rep.ok.payload.to_bytes())
+        if msg.ok:
+            with self._lock:
+                self.replies["assign:CHANGED"] += 1
 
     def _same_assignment(self, config) -> bool:
         return sorted(b.id for b in config.beds) == sorted(self.beds)
@@ -1279,8 +1333,12 @@ class BusFuzzer:
             raise
 
     def join(self, timeout_s: float) -> None:
+        """Wait for the payloads to be sent and every query's replies to be in."""
+        deadline = time.monotonic() + timeout_s
         if self._thread is not None:
             self._thread.join(timeout_s)
+        while self._outstanding and time.monotonic() < deadline:
+            time.sleep(0.05)
         if self.error is not None:
             raise self.error
 
@@ -1355,13 +1413,15 @@ def main() -> int:
               f"queue_dropped {kin.queue_dropped}; recorder decode_errors {rec.decode_errors} "
               f"unrouted {rec.unrouted} write_errors {rec.write_errors} queue_dropped "
               f"{rec.queue_dropped}")  # fmt: skip
-    print(f"== crashes: {len(res.crashes)} {res.crashes}; wall {wall:.0f} s; files in {root}")
+    errors = Counter(res.handler_errors())
+    print(f"== crashes: {len(res.crashes)} {res.crashes}; exceptions a service's guard caught "
+          f"(it went on): {dict(errors)}; wall {wall:.0f} s; files in {root}")  # fmt: skip
     figures = {
         "hostile_datagrams": hostile, "hostile_seconds": s.hostile_seconds,
         "datagrams_per_s": hostile / max(s.hostile_seconds, 1e-9), "good_sent": s.good.count,
         "good_exact": res.good["exact"], "rejected": by_reason, "expected": expected,
         "reasons_ok": reasons_ok, "dups_ok": dups_ok, "joints_ok": joints_ok,
-        "crashes": res.crashes, "bus": res.bus,
+        "crashes": res.crashes, "handler_errors": dict(errors), "bus": res.bus,
         "fusion": fusion.model_dump(exclude={"unassigned_units"}),
         "kinematics": kin.model_dump(), "recorder": rec.model_dump(),
     }  # fmt: skip

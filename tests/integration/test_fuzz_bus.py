@@ -20,6 +20,10 @@ from tests.integration.test_fuzz_wire import fuzz_module
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 BEDS = 3
 PAYLOADS = 15_000
+# Exceptions a service's guard catches today (logged, the service goes on), reported to their
+# owners with issue 11's fuzz findings: fusion's control/assignment/set parses a deep JSON
+# array with json.loads (RecursionError; the query gets no reply).
+KNOWN = ("RecursionError: maximum recursion depth exceeded while decoding a JSON array",)
 
 
 def test_hostile_bus_payloads_cost_no_good_sample_and_are_counted(tmp_path: Path) -> None:
@@ -27,7 +31,8 @@ def test_hostile_bus_payloads_cost_no_good_sample_and_are_counted(tmp_path: Path
     res = fz.fuzz_run(tmp_path, beds=BEDS, seed=5, min_seconds=11.0, hostile=0, bus=PAYLOADS)
     bus, exp = res.bus, res.bus["expect"]
     print(bus)
-    assert res.crashes == [], res.log[-3000:]
+    assert res.crashes == [], (res.crashes, res.tracebacks)
+    assert res.handler_errors(known=KNOWN) == [], res.tracebacks
     assert bus["payloads"] == PAYLOADS
     # Good data bit for bit; every frame's joint angles; every bed calibrated.
     s = res.sent

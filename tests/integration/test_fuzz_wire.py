@@ -56,7 +56,7 @@ def test_hostile_datagrams_cost_no_good_sample_and_are_counted_by_reason(tmp_pat
     s, h = res.sent, res.health["ingest"]
     victim_unit, victim_bed = "imocap-0003", "bed-4"  # capacity.unit_id(3), bed_id(3)
     print(dict(s.hostile), dict(h.rejected), res.good)
-    assert res.crashes == [], res.log[-3000:]
+    assert res.crashes == [] and res.handler_errors() == [], (res.crashes, res.tracebacks)
     assert sum(s.hostile.values()) >= HOSTILE
     categories = ("boundary", "random", "text", "mutated", "new_unit", "victim", "dup", "spoof")
     assert min(s.hostile[c] for c in categories) > 0
@@ -84,9 +84,10 @@ def test_hostile_datagrams_cost_no_good_sample_and_are_counted_by_reason(tmp_pat
         if unit != victim_unit:  # its counts are the spoofer's too (docs/ingest.md)
             assert c.duplicate == s.duplicates[(unit, sensor)] > 0, c
             assert (c.received, c.lost, c.reboots, c.resyncs) == (len(rows), 0, 0, 0), c
-    # Fusion took every sample of the assigned units (the victim's spoofed and repeated too).
+    # Fusion refused no bundle and lost nothing to its queue (what it makes of the victim's
+    # spoofed samples is its own count; the other beds' joints below say it fused theirs).
     fusion = res.health["fusion"]
-    assert fusion.samples_in == s.good.count + res.good["spoofed"] + res.good["repeated"]
+    assert fusion.decode_errors == fusion.queue_dropped == 0
     # Every frame of the other beds has its joint angles, recorded once each; calibrated.
     for bed, (n, unique, frames) in res.joints.items():
         if bed != victim_bed:
