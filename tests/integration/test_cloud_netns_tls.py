@@ -201,6 +201,7 @@ def test_tls_wan_link_down_proxy_drop_and_cloud_restart(hosts, tmp_path):
         ), cloud.log()
         proxy_do("cut")
         netns._ip("-n", hosts["cloud"], "link", "set", f"{hosts['tag']}c1", "down")
+        t_down = time.monotonic()
         # until the cloud gives clinic-b's transfer up (the part stays), then the proxy is back
         assert wait_for(lambda: "not yet: clinic-b" in cloud.log(), timeout=60), cloud.log()
         b_cut = _parts(archive, "clinic-b")
@@ -228,6 +229,7 @@ def test_tls_wan_link_down_proxy_drop_and_cloud_restart(hosts, tmp_path):
         # 3. the link comes back: the cloud's router makes its TLS session to clinic-a anew
         netns._ip("-n", hosts["cloud"], "link", "set", f"{hosts['tag']}c1", "up")
         t_up = time.monotonic()
+        down_s = t_up - t_down
         # ... and is made anew (another connection: a new local end)
         assert wait_for(lambda: zid["clinic-a"] in sessions(), timeout=60), sessions()
         relinked_s = time.monotonic() - t_up
@@ -257,7 +259,8 @@ def test_tls_wan_link_down_proxy_drop_and_cloud_restart(hosts, tmp_path):
 
     left_kb = sum(size_of[p.name.split(".")[0]] - n for p, n in a_cut.items()) / 1e3
     print(
-        f"\nclinic-a link up -> TLS session between the routers again in {relinked_s:.1f} s, "
+        f"\nclinic-a link down {down_s:.1f} s; up -> TLS session between the routers again "
+        f"in {relinked_s:.1f} s, "
         f"every clinic-a session archived in {catch_up_s:.1f} s ({left_kb:.0f} kB were left, "
         f"receiver restarted meanwhile); clinic-b through the proxy: "
         f"{proxied['forwarded'] / 1e3:.0f} kB forwarded over {proxied['connections']} TLS "
