@@ -1,8 +1,8 @@
 """Control, health and result messages: pydantic v2 models, frozen, `extra="forbid"`, JSON.
 
 These are low-rate (one per second, per session or per event). Per-sample data travels as
-batches (`schemas.batches`). `to_bytes`/`from_bytes` are the wire form; `json_schemas()` gives
-the JSON Schema of every message for the recorder to register.
+batches (`schemas.batches`). `to_bytes`/`from_bytes` are the wire form; the recorder registers
+each model's JSON Schema (`model_json_schema()`) with the channel that records it.
 """
 
 from __future__ import annotations
@@ -118,6 +118,9 @@ class Calibration(Message):
     window_end_ns: int = 0
     reference: str | None = None  # segment used as reference frame (paper: the forearm)
     sensors: list[SensorCalibration] = Field(default_factory=list)
+    # The bed's `heading` setting (schemas.config.Bed.heading), for kinematics' live
+    # joint-constraint heading (services/kinematics/heading.py).
+    heading: Literal["magnetometer", "joint", "auto"] = "magnetometer"
 
 
 class CalibrateRequest(Message):
@@ -296,30 +299,3 @@ class AssignmentReply(Message):
     ok: bool
     reason: str | None = None
     config: ClinicConfig | None = None
-
-
-MESSAGES: tuple[type[Message], ...] = (
-    SensorCounters,
-    IngestHealth,
-    UnitStatus,
-    SensorCalibration,
-    Calibration,
-    CalibrateRequest,
-    FusionHealth,
-    Repetition,
-    MotionAnalytics,
-    CalibrationQuality,
-    Analytics,
-    KinematicsHealth,
-    RecorderHealth,
-    ConsoleHealth,
-    SessionCommand,
-    SessionEvent,
-    SessionSummary,
-    AssignmentReply,
-)
-
-
-def json_schemas() -> dict[str, dict]:
-    """JSON Schema of every message, by model name."""
-    return {m.__name__: m.model_json_schema() for m in MESSAGES}

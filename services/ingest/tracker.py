@@ -347,10 +347,6 @@ class TrackerSet:
     def __contains__(self, key: tuple[str, int]) -> bool:
         return key in self._rows
 
-    def tracker(self, unit: str, sensor: int) -> SeqTracker:
-        """The tracker of a sensor (which must be tracked)."""
-        return SeqTracker(window=self.window, store=self._store, row=self._rows[(unit, sensor)])
-
     # --- the table ----------------------------------------------------------------------------
     def _row_for(self, key: tuple[str, int], now_s: float) -> int:
         """A row for a new sensor, or -1 if the table is full of sensors seen lately."""

@@ -43,11 +43,3 @@ def write_csv(out: TextIO, header: list[str], table: np.ndarray, *, decimals: in
     for row in table.tolist():
         out.write(",".join("" if v != v else fmt.format(v) for v in row) + "\n")
     return len(table)
-
-
-def read_csv(text: str) -> tuple[list[str], np.ndarray]:
-    """Parse what write_csv wrote (for tests and tools): header, (N, 1+M) with NaN for empty."""
-    lines = text.strip("\n").split("\n")
-    header = lines[0].split(",")
-    rows = [[float(c) if c else np.nan for c in ln.split(",")] for ln in lines[1:]]
-    return header, np.array(rows, dtype=np.float64).reshape(len(rows), len(header))

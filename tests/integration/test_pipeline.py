@@ -17,10 +17,10 @@ from runtime.transport import open_session as open_zenoh
 from schemas import batches, keys
 from schemas.joints import split_joint_id
 from schemas.messages import SessionCommand
-from services.recorder.export_csv import read_csv
 from tests.bundles_support import per_stream
 from tests.conftest import cli, free_port, stop
 from tests.integration.pipeline_support import Clinic, Tap
+from tests.unit.test_export import read_csv
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 DURATION_S = "22"  # static pose, auto-calibration and the first flexions

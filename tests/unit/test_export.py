@@ -14,7 +14,7 @@ from schemas.config import parse_clinic_config
 from schemas.joints import JOINTS
 from schemas.quat import from_rotation, to_rotation
 from services.cli import main as cli
-from services.recorder.export_csv import column_order, joint_table, read_csv, write_csv
+from services.recorder.export_csv import column_order, joint_table, write_csv
 from services.recorder.opensim import common_grid, imu_column, write_mot, write_sto
 from services.recorder.recorder import Recorder
 from services.recorder.settings import RecorderSettings
@@ -22,6 +22,14 @@ from services.recorder.settings import RecorderSettings
 SITE = "clinic-a"
 T0 = 1_765_000_000_000_000_000
 CFG = parse_clinic_config({"site": SITE, "beds": [{"id": "bed-1", "patient": "p-001"}]})
+
+
+def read_csv(text: str) -> tuple[list[str], np.ndarray]:
+    """Parse what write_csv wrote: header, (N, 1+M) with NaN for empty."""
+    lines = text.strip("\n").split("\n")
+    header = lines[0].split(",")
+    rows = [[float(c) if c else np.nan for c in ln.split(",")] for ln in lines[1:]]
+    return header, np.array(rows, dtype=np.float64).reshape(len(rows), len(header))
 
 
 def _joint(t: np.ndarray, angles: np.ndarray) -> np.ndarray:

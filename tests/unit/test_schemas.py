@@ -9,11 +9,11 @@ from hypothesis import strategies as st
 
 from runtime.settings import ServiceSettings, load_settings
 from runtime.transport import ZenohSettings
-from schemas import batches, keys
+from schemas import batches, keys, messages
 from schemas.config import load_clinic_config, parse_clinic_config
 from schemas.errors import BatchDecodeError, ConfigError, MessageDecodeError
 from schemas.joints import JOINTS, all_columns, exercise_name, joints_for, motion_title
-from schemas.messages import CalibrateRequest, IngestHealth, from_bytes, json_schemas
+from schemas.messages import CalibrateRequest, IngestHealth, Message, from_bytes
 
 EXAMPLE = """
 site = "clinic-a"
@@ -275,8 +275,13 @@ def test_messages_round_trip_and_schemas() -> None:
     assert from_bytes(IngestHealth, h.to_bytes()) == h
     with pytest.raises(MessageDecodeError, match="CalibrateRequest"):
         from_bytes(CalibrateRequest, b'{"duration_s": -1}')
-    schemas = json_schemas()
-    assert "Calibration" in schemas
+    # Every message has a JSON Schema (the recorder registers it with the message's channel).
+    models = [
+        m for m in vars(messages).values()
+        if isinstance(m, type) and issubclass(m, Message) and m is not Message
+    ]  # fmt: skip
+    schemas = {m.__name__: m.model_json_schema() for m in models}
+    assert {"Calibration", "IngestHealth", "SessionSummary", "AssignmentReply"} <= set(schemas)
     assert schemas["Calibration"]["properties"]["ok"]["type"] == "boolean"
 
 

@@ -318,7 +318,7 @@ def test_sensor_limit_bounds_memory() -> None:
     assert p.accepted == 3 and len(ts) == 2
     p = parse_datagram(rec("a", 0, 3).encode())  # known sensors keep working
     ts.apply(p)
-    assert p.accepted == 1 and ts.tracker("a", 0).counts.received == 3
+    assert p.accepted == 1 and ts.counts("a", 0).received == 3
 
 
 # --- settings -----------------------------------------------------------------------------------
