@@ -342,7 +342,8 @@ class Engine:
                 what = "accepted" if cal.ok else "withdrawn (the static frames apply again)"
                 log.info("bed %s: functional calibration %s", bed, what)
                 out.append((keys.bed_calibration(self.site, bed), cal.to_bytes()))
-            if cals:
+            # Also for joints that appeared after the calibration (figures are cached: cheap).
+            if b.static is not None:
                 out += self._quality_warnings(b)
             for jid, reason in b.refusals:
                 log.debug("bed %s: functional calibration of %s refused: %s", bed, jid, reason)

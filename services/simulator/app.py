@@ -37,7 +37,7 @@ class SimulateError(KinestreamError):
 _FLAGS = (
     "host", "port", "broadcast", "units", "unit_prefix", "arms", "kind", "rate", "speed",
     "duration", "seed", "misalign_deg", "gyro_bias_dps", "noise", "mag_disturbance", "static_s",
-    "status_every", "loss", "dup", "reorder", "site",
+    "status_every", "loss", "dup", "reorder", "site", "joint",
 )  # fmt: skip
 
 
@@ -53,6 +53,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     u.add_argument("--unit-prefix", help="unit ids are <prefix><NN> (default imocap-sim)")
     u.add_argument("--arms", choices=["alternate", "right", "left"], help="default alternate")
     u.add_argument("--kind", choices=["R", "Q", "E"], help="record kind sent (default R)")
+    u.add_argument(
+        "--joint",
+        choices=["elbow", "knee", "wrist", "shoulder"],
+        help="the joint the two sensors span, with its functional movement (default elbow)",
+    )
     u.add_argument("--rate", type=int, choices=[30, 60, 120], help="Hz (default 60)")
     u.add_argument("--duration", type=float, help="session length, s (default: whole protocol)")
     u.add_argument("--seed", type=int, help="random seed (default 0)")
@@ -105,6 +110,7 @@ def build_runs(cfg: SimulatorSettings) -> list[UnitRun]:
             mag_disturbance=cfg.mag_disturbance,
             static_s=cfg.static_s,
             duration_s=cfg.duration,
+            joint=cfg.joint,
         )
         # Random seq starts placed so that seq wraps during the session (receivers must cope).
         n_rec = session.n + int(np.ceil(session.n / session.rate_hz)) + 1

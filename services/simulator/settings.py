@@ -27,6 +27,9 @@ class SimulatorSettings(ServiceSettings):
     units: Annotated[int, Field(ge=1, le=100)] = 2
     unit_prefix: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,30}$")] = "imocap-sim"
     arms: Literal["alternate", "right", "left"] = "alternate"
+    # The joint each unit's two sensors span (elbow: the Table 4 protocol; the others their
+    # functional movements, services/simulator/protocol_joints.py).
+    joint: Literal["elbow", "knee", "wrist", "shoulder"] = "elbow"
     kind: Literal["R", "Q", "E"] = "R"
     rate: Literal[30, 60, 120] = 60
     speed: str = "realtime"  # realtime, max or a positive factor of real time
