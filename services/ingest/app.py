@@ -10,10 +10,10 @@ from runtime.service import run_service
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common_arguments(p)
-    p.add_argument("--host", help="address to bind (default 0.0.0.0: unicast and broadcast)")
-    p.add_argument("--port", type=int, help="UDP port (default 7700; 0 = any free port)")
-    p.add_argument("--site", help="site id (default: the clinic file's, else 'clinic')")
-    p.add_argument("--instance", help="this process's id in health keys (default 0)")
+    p.add_argument("--host", help="address to bind (0.0.0.0: unicast and broadcast)")
+    p.add_argument("--port", type=int, help="UDP port (0 = any free port)")
+    p.add_argument("--site", help="site id (default: the clinic file's)")
+    p.add_argument("--instance", help="this process's id in health keys")
 
 
 def run(args: argparse.Namespace) -> int:

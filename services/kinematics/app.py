@@ -22,16 +22,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--bed", dest="beds", action="append", help="only this bed (repeatable)")
     g.add_argument("--workers", type=int, help="beds are shared by this many processes")
     g.add_argument("--worker", type=int, help="this process's share, 0 .. workers-1")
-    g.add_argument("--stale-ms", type=float, help="a segment older than this is stale (100)")
-    g.add_argument("--max-wait-ms", type=float, help="wait for the other segment (250)")
+    g.add_argument("--stale-ms", type=float, help="a segment older than this is stale")
+    g.add_argument("--max-wait-ms", type=float, help="wait for the other segment")
     g.add_argument(
         "--functional",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="functional calibration of the elbow frame (default on)",
+        help="functional calibration of the elbow frame",
     )
-    g.add_argument("--analytics-period-s", type=float, help="live analytics period (1 s)")
-    g.add_argument("--idle-summary-s", type=float, help="idle time that ends a session (10 s)")
+    g.add_argument("--analytics-period-s", type=float, help="live analytics period")
+    g.add_argument("--idle-summary-s", type=float, help="idle time that ends a session")
 
 
 def run(args: argparse.Namespace) -> int:

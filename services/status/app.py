@@ -25,13 +25,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common_arguments(p)
     p.add_argument(
         "--site", action="append",
-        help="site id, repeatable (default: the clinic file's, else 'clinic')",
+        help="site id, repeatable (default: the clinic file's)",
     )  # fmt: skip
     p.add_argument(
         "--all-sites", action="store_true",
         help="every site heard (the cloud: kinestream/*/health/**)",
     )  # fmt: skip
-    p.add_argument("--wait", type=float, default=2.5, help="listen this long, s (default 2.5)")
+    p.add_argument(
+        "--wait", type=float, default=2.5, help="listen this long, s (default %(default)s)"
+    )
     p.add_argument("--json", action="store_true", help="print the reports as JSON lines")
 
 

@@ -18,7 +18,7 @@ log = logging.getLogger("kinestream.run")
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common_arguments(p)
-    p.add_argument("--data", default="data", help="recording directory (default ./data)")
+    p.add_argument("--data", default="data", help="recording directory (default: %(default)s)")
     p.add_argument(
         "--workers",
         default="1",
@@ -28,7 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         p.add_argument(
             f"--{stage}-workers", type=int, default=None, help=f"{stage} processes (over --workers)"
         )
-    p.add_argument("--console-port", type=int, help="the clinic console's port (default 8080)")
+    p.add_argument("--console-port", type=int, help="the clinic console's port")
     p.add_argument("--no-console", action="store_true", help="do not run the clinic console")
     p.add_argument(
         "--standby",
@@ -38,8 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--archive", action=argparse.BooleanOptionalAction, default=None,
-        help="also send closed sessions to the cloud archive (kinestream archive; default off, "
-        "or KINESTREAM_ARCHIVE_ENABLED)",
+        help="also send closed sessions to the cloud archive (kinestream archive; without the "
+        "flag: the archive's own setting, KINESTREAM_ARCHIVE_ENABLED or [archive] enabled)",
     )  # fmt: skip
 
 

@@ -34,12 +34,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     p.add_argument("--bed", help="show only this bed")
     p.add_argument("--web", action="store_true", default=None, help="serve the web viewer")
-    p.add_argument("--web-port", type=int, help="web viewer HTTP port (default 9090)")
-    p.add_argument("--grpc-port", type=int, help="rerun gRPC port (default 9876)")
+    p.add_argument("--web-port", type=int, help="web viewer HTTP port")
+    p.add_argument("--grpc-port", type=int, help="rerun gRPC port")
     p.add_argument(
         "--bind",
-        help="address the web viewer and the gRPC server listen on (default 127.0.0.1; "
-        "0.0.0.0 serves every network the host is on)",
+        help="address the web viewer and the gRPC server listen on (0.0.0.0: every network "
+        "the host is on)",
     )
     p.add_argument("--save", metavar="FILE.rrd", help="record to an .rrd file")
     p.add_argument(
