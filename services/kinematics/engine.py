@@ -19,7 +19,7 @@ from collections.abc import Callable
 import numpy as np
 
 from schemas import bundles, keys
-from schemas.batches import FLAG_CALIBRATED, JOINT, SEGMENT, concat
+from schemas.batches import FLAG_CALIBRATED, JOINT, SEGMENT, T_HOST_NS_MAX, concat
 from schemas.bundles import BundleWriter
 from schemas.errors import KinestreamError
 from schemas.joints import SEGMENTS
@@ -38,6 +38,27 @@ log = logging.getLogger("kinestream.kinematics")
 
 Out = list[tuple[str, bytes]]
 KNOWN_SEGMENTS = frozenset(SEGMENTS)  # a stream of any other name is refused (counted)
+
+# A bed's timeline (see `Engine._in_time`): a sample further than this from the bed's newest
+# accepted one (ahead: plus the time that passed since, by the service's monotonic clock) is
+# refused ("time"): one forged far-future sample must not make every real sample "older" (the
+# aligner would drop them all). Bounded by the bed's own data, not by the wall clock (an NTP
+# step must not refuse real samples).
+AHEAD_NS = 10_000_000_000
+BEHIND_NS = 10_000_000_000
+# ... unless nothing else was accepted for the bed for this long (the service's monotonic
+# clock) while samples off its timeline kept coming: a real step of fusion's clock; the bed
+# takes the new timeline (a step back starts its kinematics over, the static calibration kept).
+REANCHOR_NS = 2_000_000_000
+
+
+class _Timeline:
+    __slots__ = ("at_ns", "newest_ns", "off_since_ns")
+
+    def __init__(self, newest_ns: int, at_ns: int) -> None:
+        self.newest_ns = newest_ns
+        self.at_ns = at_ns  # the service's clock when a sample last moved `newest_ns` on
+        self.off_since_ns: int | None = None  # first refusal since the last accepted sample
 
 
 class Engine:
@@ -77,6 +98,7 @@ class Engine:
         self._queued: Out = []  # outputs of input handlers, sent with the next tick
         # bed -> whether this worker computes it (bed ids come from the network: bounded)
         self._mine: keys.RouteCache[str, bool] = keys.RouteCache(self.accepts)
+        self._timelines: dict[str, _Timeline] = {}  # bed -> its newest accepted sample time
         self._joint_key = keys.data(self.site, "joint", settings.instance)
 
     def accepts(self, bed: str) -> bool:
@@ -88,7 +110,8 @@ class Engine:
     def refuse(self, reason: str, n: int = 1) -> None:
         """Count input refused for `reason` (health's `rejected`): a bundle that does not
         decode (`bundle`), a stream of another kind (`kind`) or an unknown segment
-        (`segment`), samples that are no rotation (`invalid`), a key outside the grammar
+        (`segment`), samples that are no rotation (`invalid`), samples off the bed's timeline
+        or outside [0, T_HOST_NS_MAX) (`time`, see `_in_time`), a key outside the grammar
         (`key`), a control message that does not parse (`calibration`, `command`), a
         handler that failed on its input (`error`, the edge)."""
         self.rejected[reason] += n
@@ -113,6 +136,7 @@ class Engine:
             table.pop(bed, None)
         self._open.discard(bed)
         self._dirty.discard(bed)
+        self._timelines.pop(bed, None)
         self.beds_evicted += 1
         # Once at warning level (a flood would fill the log), then at debug.
         level = logging.WARNING if self.beds_evicted == 1 else logging.DEBUG
@@ -139,7 +163,11 @@ class Engine:
         x = concat(SEGMENT, [s.records for s in mine])
         t, q, f = x["t_ns"], x["quat"], x["flags"]
         n2 = np.einsum("ij,ij->i", q, q)  # NaN for NaN or infinity: compares False below
-        ok = (n2 > 0.81) & (n2 < 1.21)
+        ok = rotation = (n2 > 0.81) & (n2 < 1.21)
+        t_ok = (t >= 0) & (t < T_HOST_NS_MAX)  # int64 differences of these cannot overflow
+        if not t_ok.all():
+            self.refuse("time", int((rotation & ~t_ok).sum()))
+            ok = rotation & t_ok
         clean = bool(ok.all())
         flags = f.tolist()
         spans: dict[tuple[str, str], list[tuple[int, int]]] = {}
@@ -154,7 +182,7 @@ class Engine:
             if clean and len(parts) > 1 and len(set(cals)) == 1:
                 ts = np.concatenate([t[a:b] for a, b in parts])
                 qs = np.concatenate([q[a:b] for a, b in parts])
-                self._push(bed, segment, ts, qs, cals[0], now_ns)
+                self._push_timed(bed, segment, ts, qs, cals[0], now_ns)
                 continue
             for (a, b), cal in zip(parts, cals, strict=True):
                 ts, qs = t[a:b], q[a:b]
@@ -164,15 +192,16 @@ class Engine:
                         # Fusion publishes unit quaternions; anything else (from anyone else
                         # on the bus) is no rotation and would poison the alignment and the
                         # functional calibration.
-                        bad = int((~keep).sum())
-                        self.invalid += bad
-                        self.refuse("invalid", bad)
+                        bad = int((~rotation[a:b]).sum())
+                        if bad:
+                            self.invalid += bad
+                            self.refuse("invalid", bad)
                         ts, qs = ts[keep], qs[keep]
                         if len(ts):
                             kept = f[a:b][keep]
                             cal = bool(int(kept[0]) & int(kept[-1]) & FLAG_CALIBRATED)
                 if len(ts):
-                    self._push(bed, segment, ts, qs, cal, now_ns)
+                    self._push_timed(bed, segment, ts, qs, cal, now_ns)
 
     def _streams(self, payload: bytes) -> list[bundles.RawStream]:
         """This worker's segment streams of a bundle; refusals counted."""
@@ -195,6 +224,72 @@ class Engine:
             if self._mine.get(s.owner):
                 mine.append(s)
         return mine
+
+    def _push_timed(
+        self, bed: str, segment: str, t: np.ndarray, q: np.ndarray, cal: bool, now_ns: int
+    ) -> None:
+        """`_push` of the samples on the bed's timeline (the others counted, "time")."""
+        keep = self._in_time(bed, t, now_ns)
+        if keep is not None:
+            t, q = t[keep], q[keep]
+            if not len(t):
+                return
+        self._push(bed, segment, t, q, cal, now_ns)
+
+    def _in_time(self, bed: str, t: np.ndarray, now_ns: int) -> np.ndarray | None:
+        """The bed's timeline check of samples `t` (N > 0): None if all are on it (the usual
+        case), else the mask of those that are; the others are counted ("time"). On it: within
+        BEHIND_NS before the bed's newest accepted sample (its first sets it) and AHEAD_NS
+        after it plus the time passed since it came (the service's clock).
+        After REANCHOR_NS with samples off the timeline and none on it, the bed re-anchors."""
+        hi = int(t.max())
+        tl = self._timelines.get(bed)
+        if tl is None:
+            self._timelines[bed] = _Timeline(hi, now_ns)
+            return None
+        lo_ns = tl.newest_ns - BEHIND_NS
+        hi_ns = tl.newest_ns + AHEAD_NS + max(0, now_ns - tl.at_ns)
+        if hi <= hi_ns and int(t.min()) >= lo_ns:
+            tl.off_since_ns = None
+            if hi > tl.newest_ns:
+                tl.newest_ns, tl.at_ns = hi, now_ns
+            return None
+        keep = (t >= lo_ns) & (t <= hi_ns)
+        if keep.any():
+            tl.off_since_ns = None
+            top = int(t[keep].max())
+            if top > tl.newest_ns:
+                tl.newest_ns, tl.at_ns = top, now_ns
+            self.refuse("time", int((~keep).sum()))
+            return keep
+        if tl.off_since_ns is None:
+            tl.off_since_ns = now_ns
+        if now_ns - tl.off_since_ns < REANCHOR_NS:
+            self.refuse("time", len(t))
+            return keep
+        # Only samples off the timeline for REANCHOR_NS: fusion's clock stepped.
+        back = hi < tl.newest_ns
+        log.warning(
+            "bed %s: segment times stepped by %+.1f s; re-anchored",
+            bed,
+            (hi - tl.newest_ns) / 1e9,
+        )
+        self._timelines[bed] = _Timeline(hi, now_ns)
+        old = self.beds.get(bed)
+        if back and old is not None:
+            # The aligner holds the old (later) times: every new sample would be "late".
+            self.beds.pop(bed)
+            self._gone.update(
+                segments_in=old.segments_in,
+                angles_out=old.angles_out,
+                stale_skipped=old.stale_skipped,
+            )
+            for table in (self._pushed, self._waiting, self._computed):
+                table.pop(bed, None)
+            b = self._bed(bed, now_ns)
+            if old.static is not None:
+                b.on_calibration(old.static)
+        return None
 
     def _push(
         self, bed: str, segment: str, t: np.ndarray, q: np.ndarray, cal: bool, now_ns: int
