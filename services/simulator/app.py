@@ -44,29 +44,35 @@ _FLAGS = (
 def add_arguments(p: argparse.ArgumentParser) -> None:
     # Defaults live in SimulatorSettings (flags > KINESTREAM_SIMULATE_* > defaults).
     t = p.add_argument_group("transport")
-    t.add_argument("--host", help="destination (default 127.0.0.1; broadcast 255.255.255.255)")
-    t.add_argument("--port", type=int, help="destination UDP port (default 7700)")
+    t.add_argument(
+        "--host", help="destination (unset: 127.0.0.1, or 255.255.255.255 with --broadcast)"
+    )
+    t.add_argument("--port", type=int, help="destination UDP port")
     t.add_argument("--broadcast", action="store_true", default=None, help="enable SO_BROADCAST")
-    t.add_argument("--speed", help="realtime (default), max or a factor of real time")
+    t.add_argument("--speed", help="realtime, max or a factor of real time")
     u = p.add_argument_group("units and session")
-    u.add_argument("--units", type=int, help="number of simulated units (default 2)")
-    u.add_argument("--unit-prefix", help="unit ids are <prefix><NN> (default imocap-sim)")
-    u.add_argument("--arms", choices=["alternate", "right", "left"], help="default alternate")
-    u.add_argument("--kind", choices=["R", "Q", "E"], help="record kind sent (default R)")
+    u.add_argument("--units", type=int, help="number of simulated units")
+    u.add_argument("--unit-prefix", help="unit ids are <prefix><NN>")
+    u.add_argument(
+        "--arms",
+        choices=["alternate", "right", "left"],
+        help="each unit's arm (alternate: right, left, right, ...)",
+    )
+    u.add_argument("--kind", choices=["R", "Q", "E"], help="record kind sent")
     u.add_argument(
         "--joint",
         choices=["elbow", "knee", "wrist", "shoulder"],
-        help="the joint the two sensors span, with its functional movement (default elbow)",
+        help="the joint the two sensors span, with its functional movement",
     )
-    u.add_argument("--rate", type=int, choices=[30, 60, 120], help="Hz (default 60)")
+    u.add_argument("--rate", type=int, choices=[30, 60, 120], help="sample rate, Hz")
     u.add_argument("--duration", type=float, help="session length, s (default: whole protocol)")
-    u.add_argument("--seed", type=int, help="random seed (default 0)")
-    u.add_argument("--static-s", type=float, help="initial calibration pose, s (default 5)")
-    u.add_argument("--status-every", type=float, help="S record period, s (default 1; 0 off)")
+    u.add_argument("--seed", type=int, help="random seed")
+    u.add_argument("--static-s", type=float, help="initial calibration pose, s")
+    u.add_argument("--status-every", type=float, help="S record period, s (0: none)")
     s = p.add_argument_group("sensor errors")
-    s.add_argument("--misalign-deg", type=float, help="mounting error magnitude (default 3)")
-    s.add_argument("--gyro-bias-dps", type=float, help="gyroscope bias magnitude (default 0.5)")
-    s.add_argument("--noise", type=float, help="sensor noise scale, 0 = none (default 1)")
+    s.add_argument("--misalign-deg", type=float, help="mounting error magnitude")
+    s.add_argument("--gyro-bias-dps", type=float, help="gyroscope bias magnitude")
+    s.add_argument("--noise", type=float, help="sensor noise scale, 0 = none")
     s.add_argument("--mag-disturbance", action="store_true", default=None)
     n = p.add_argument_group("network impairments (probabilities per datagram)")
     n.add_argument("--loss", type=float, help="drop")
@@ -78,7 +84,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     o.add_argument("--sent-log", help="every record line sent, in wire order")
     o.add_argument("--summary-json", help="per-sensor counts")
     o.add_argument("--write-config", help="a matching clinic TOML")
-    o.add_argument("--site", help="site name for --write-config (default clinic)")
+    o.add_argument("--site", help="site name for --write-config")
     o.add_argument("--dry-run", action="store_true", help="write the files, send nothing")
 
 
