@@ -47,7 +47,9 @@ def _rigid_bodies(
     p_upper, _, p_fore = model.positions(r_upper, r_fore)
     r_me = R_MB * model.r_eb.inv()
     out = []
-    for seg, r_ea, p in (("upper_arm", r_upper, p_upper), ("forearm", r_fore, p_fore)):
+    # The segments without their side: upper_arm and forearm for the elbow (the joint's pair).
+    names = [g.removeprefix("right_").removeprefix("left_") for g in subj.session.segments]
+    for seg, r_ea, p in zip(names, (r_upper, r_fore), (p_upper, p_fore), strict=True):
         r_ma = r_me * r_ea
         r_ml = r_ma * r_ma[0].inv()  # local frame = world frame at the first frame
         err = Rotation.from_rotvec(np.deg2rad(noise_deg) * rng.standard_normal((len(tau), 3)))

@@ -195,3 +195,42 @@ def test_pipeline_withdraws_a_knee_estimate_more_movement_does_not_support() -> 
     assert [c.ok for c in cals] == [True, False]
     assert "not significant" in cals[1].reason and "thigh" in cals[1].reason
     assert bed.joints["right_knee"].result is None
+
+
+# --- the simulator's other joints ---------------------------------------------------------------
+@pytest.mark.parametrize("arm", ["right", "left"])
+@pytest.mark.parametrize("joint", ["knee", "wrist", "shoulder"])
+def test_simulator_segments_read_the_truth_angles(joint: str, arm: str) -> None:
+    """The simulator's segment orientations read its truth columns through the catalogue (both
+    sides), its sensors sit where the true mounts say and the still pose reads 0."""
+    from services.kinematics.angles import joint_angles
+
+    s = session(joint, misalign=3.0, seed=2, arm=arm)
+    assert s.segments == JOINTS[joint].segments(arm)
+    got = np.rad2deg(joint_angles(joint, arm, *(s.segment_quat[g] for g in s.segments)))
+    for k, col in enumerate(JOINTS[joint].columns(arm)):
+        np.testing.assert_allclose(got[:, k], s.angles[col], atol=1e-6)
+    hinge = s.angles[JOINTS[joint].columns(arm)[0]]
+    assert hinge.max() > 30.0 and np.all(np.abs(hinge[s.t_s < 4.0]) < 1e-9)
+    # R_ES = R_EA R_AS (the true mount), and the accelerometer reads +1 g up while still.
+    for i, g in enumerate(s.segments):
+        r_es = to_rotation(s.segment_quat[g]) * to_rotation(s.mount_true[i])
+        d = (r_es.inv() * to_rotation(s.sensor_quat[i])).magnitude()
+        assert np.rad2deg(d.max()) < 1e-6
+        still = s.t_s < 4.0
+        up = r_es[still].apply(s.acc[i][still]).mean(axis=0)
+        np.testing.assert_allclose(up, [0.0, 0.0, 9.80665], atol=0.01)
+
+
+def test_simulator_movements_leave_the_parts_out() -> None:
+    full = session("knee", misalign=0.0, seed=0)
+    hinge = session("knee", misalign=0.0, seed=0, movements="hinge")
+    axial = session("knee", misalign=0.0, seed=0, movements="axial")
+    none = session("knee", misalign=0.0, seed=0, movements="none")
+    ex = lambda s: sorted({r[0] for r in s.reps})  # noqa: E731
+    assert ex(full) == ["knee_flex", "knee_rot"] and len(full.reps) == 10
+    assert ex(hinge) == ["knee_flex"] and ex(axial) == ["knee_rot"] and none.reps == []
+    assert np.abs(none.angles["right_knee_flexion_deg"]).max() == 0.0
+    assert np.abs(hinge.angles["right_knee_rotation_deg"]).max() == 0.0
+    with pytest.raises(ValueError, match="movements"):
+        session("knee", misalign=0.0, seed=0, movements="some")
