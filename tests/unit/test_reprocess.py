@@ -49,13 +49,10 @@ def records(gyr, acc, mag, fs: float, *, unit_t0_us: int = 7_000_000) -> np.ndar
     return x
 
 
-def write_source(
-    path: Path, streams: dict[int, np.ndarray], segments: list[str], mounts=None
-) -> Path:
-    """A recording as the recorder lays it out: raw IMU batches, session and assignment
-    metadata (through the recorder's writer); `mounts` the sensors' mount_deg."""
+def bed_of(segments, mounts=None) -> Bed:
+    """The bed: UNIT's sensor i on segments[i], mounted at mounts[i] (mount_deg; default 0)."""
     mounts = mounts if mounts is not None else [(0.0, 0.0, 0.0)] * len(segments)
-    bed = Bed(
+    return Bed(
         id=BED,
         patient="p-1",
         sensors=[
@@ -63,6 +60,14 @@ def write_source(
             for i, (s, m) in enumerate(zip(segments, mounts, strict=True))
         ],
     )
+
+
+def write_source(
+    path: Path, streams: dict[int, np.ndarray], segments: list[str], mounts=None
+) -> Path:
+    """A recording as the recorder lays it out: raw IMU batches, session and assignment
+    metadata (through the recorder's writer); `mounts` the sensors' mount_deg."""
+    bed = bed_of(segments, mounts)
     w = SessionWriter(path, chunk_size=64 * 1024)
     w.metadata(
         META_SESSION,
@@ -220,14 +225,20 @@ def test_reprocessed_recording_reads_like_any_other(tmp_path):
     assert any(n.startswith("Reprocessed offline from sim.mcap") for n in data.notes)
 
 
+def sim_records(s, kind) -> np.ndarray:
+    """Empty `kind` records stamped at the simulated session's samples (arrival 2 ms later)."""
+    x = kind.empty(s.n)
+    x["t_us"] = s.t_us
+    x["t_host_ns"] = T_HOST0 + (s.t_s * 1e9).astype(np.int64) + 2_000_000
+    x["seq"] = np.arange(s.n)
+    return x
+
+
 def sim_raw(s) -> dict[tuple[str, int], np.ndarray]:
     """The simulator's raw samples of both sensors as recorded IMU records (2 ms delay)."""
     out = {}
     for i in range(2):
-        x = IMU.empty(s.n)
-        x["t_us"] = s.t_us
-        x["t_host_ns"] = T_HOST0 + (s.t_s * 1e9).astype(np.int64) + 2_000_000
-        x["seq"] = np.arange(s.n)
+        x = sim_records(s, IMU)
         x["acc"], x["gyr"], x["mag"] = s.acc[i], s.gyr[i], s.mag[i]
         out[(UNIT, i)] = x
     return out
@@ -244,17 +255,7 @@ def test_functional_calibration_message_reproduces_the_reprocessed_angles_left_a
     from services.supervisor.reprocess import reprocess_bed
 
     s = simulate_session(arm="left", rate_hz=60.0, seed=1, misalign_deg=6.0)
-    bed = Bed(
-        id=BED,
-        patient="p-1",
-        sensors=[
-            SensorAssignment(
-                unit=UNIT, sensor=i, segment=s.segments[i], mount_deg=tuple(s.mount_nominal_deg[i])
-            )
-            for i in range(2)
-        ],
-    )
-    rp = reprocess_bed(sim_raw(s), bed, site=SITE)
+    rp = reprocess_bed(sim_raw(s), bed_of(s.segments, s.mount_nominal_deg), site=SITE)
     (f,) = rp.functional
     assert f.ok and f.method == "functional" and len(f.sensors) == 2
     q = {}
@@ -321,24 +322,12 @@ def test_device_orientation_sessions_are_recalibrated_over_the_whole_session(tmp
 
     s = simulate_session(arm="right", rate_hz=60.0, seed=4, misalign_deg=6.0)
     path = tmp_path / "q.mcap"
-    bed = Bed(
-        id=BED,
-        patient="p-1",
-        sensors=[
-            SensorAssignment(
-                unit=UNIT, sensor=i, segment=s.segments[i], mount_deg=tuple(s.mount_nominal_deg[i])
-            )
-            for i in range(2)
-        ],
-    )
+    bed = bed_of(s.segments, s.mount_nominal_deg)
     w = SessionWriter(path)
     w.metadata(META_SESSION, {"site": SITE, "bed": BED, "session_id": "q"})
     w.metadata(META_ASSIGNMENT, {"bed": bed.model_dump_json()})
     for i in range(2):
-        x = DEVICE_QUAT.empty(s.n)
-        x["t_us"] = s.t_us
-        x["t_host_ns"] = T_HOST0 + (s.t_s * 1e9).astype(np.int64) + 2_000_000
-        x["seq"] = np.arange(s.n)
+        x = sim_records(s, DEVICE_QUAT)
         x["quat"] = s.sensor_quat[i]
         topic = keys.unit_device_quat(SITE, UNIT, i)
         cid = w.batch_channel(topic, DEVICE_QUAT)
