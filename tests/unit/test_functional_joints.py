@@ -234,3 +234,18 @@ def test_simulator_movements_leave_the_parts_out() -> None:
     assert np.abs(hinge.angles["right_knee_rotation_deg"]).max() == 0.0
     with pytest.raises(ValueError, match="movements"):
         session("knee", misalign=0.0, seed=0, movements="some")
+
+
+@pytest.mark.parametrize("joint", ["knee", "wrist", "shoulder"])
+def test_left_side_is_recovered_too(joint: str) -> None:
+    """Left joints are read mirrored (docs/joints.md): the same estimator, the mounts published
+    in real space (P K P)."""
+    s = session(joint, misalign=6.0, seed=1, arm="left")
+    r = through_fusion(s, joint)
+    assert r.estimate.ok, r.estimate.reason
+    assert max(r.functional) <= LIMITS[joint][0] and r.functional[1] < 0.5 * r.static[1]
+    func = [m for m in r.messages if m.method == "functional" and m.ok][-1]
+    for m in func.sensors:
+        true = s.mount_true[s.segments.index(m.segment)]
+        off = np.rad2deg(qangle(qmul(np.asarray(m.sensor_to_segment), qconj(true))))
+        assert off < 1.0, (m.segment, off)
