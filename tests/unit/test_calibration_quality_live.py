@@ -224,3 +224,41 @@ def test_sensor_calibration_fields_are_optional() -> None:
         acc_std_max=0.0,
     )
     assert s.spread_rms_deg is None and s.gravity_residual_deg is None
+
+
+def test_the_recorded_figure_reaches_the_report(tmp_path) -> None:
+    """The analytics kinematics publishes (the recorder records them as they come) carry the
+    figure; `kinestream report` of such a recording prints it per joint."""
+    from recording.format import META_SESSION
+    from services.cli import main
+    from tests.unit.test_report import BED as RBED
+    from tests.unit.test_report import SITE as RSITE
+    from tests.unit.test_report import T0, write_recording
+
+    e = Engine(KinematicsSettings(site=RSITE, instance="k1"))
+    _feed_still(e, RBED)
+    bad = static_calibration(tilt_deg=2.5).model_copy(update={"site": RSITE, "bed": RBED})
+    e.on_calibration(keys.bed_calibration(RSITE, RBED), bad.to_bytes(), now_ns=2)
+    out = e.tick(now_ns=3)
+    an = [from_bytes(Analytics, p) for k, p in out if k == keys.bed_analytics(RSITE, RBED)]
+    assert len(an) == 1 and an[0].calibration_quality.grade == "poor"
+    t_ns = T0 + np.arange(600) * 16_666_667
+    flex = 45.0 * (1 - np.cos(np.arange(600) / 60.0))
+    rec = write_recording(
+        tmp_path / "20261218T010000Z-abcdef.mcap",
+        t_ns=t_ns,
+        angles={"right_elbow_flexion_deg": flex, "right_forearm_pronation_deg": 0 * flex},
+        joint="right_elbow",
+        messages=[
+            (keys.bed_calibration(RSITE, RBED), bad),
+            (keys.bed_analytics(RSITE, RBED), an[0]),
+        ],
+        metadata={
+            META_SESSION: {"site": RSITE, "bed": RBED, "patient": "p-1", "start_ns": str(T0)}
+        },
+    )
+    assert main(["report", str(rec), "--out", str(tmp_path / "out")]) == 0
+    html = (tmp_path / "out" / f"{rec.stem}.report.html").read_text(encoding="utf-8")
+    q = an[0].calibration_quality
+    assert f"Calibration quality of the right elbow: poor, ±{q.uncertainty_deg:.2f}°" in html
+    assert "Recalibrate before relying on these angles." in html
