@@ -15,7 +15,8 @@ Lossless channels carry every Zenoh payload exactly as received:
 - JSON control messages (calibration, analytics, events, health, summary, status, commands):
   topic = the Zenoh key, encoding `json`, schema `kinestream.<Model>` encoded `jsonschema`;
   log_time = the message's own time (`t_ns`/`t_host_ns`) or, without one, the receive time.
-  A message that does not validate as its model is kept, on a channel without schema.
+  A payload that does not validate as its key's model is not recorded (counted, recorder
+  health `rejected["model"]`); JSON on a key with no model is recorded without schema.
 - The recorder's own messages, also published: a `SessionEvent` start (first) and stop (last)
   on the bed's event key with the session id, and a `SessionSummary` on the summary key when no
   summary for this session id arrived (samples per channel, loss from ingest health, the last

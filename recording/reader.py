@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import struct
+from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -172,6 +173,9 @@ class RecordedSession:
             self.metadata[META_SESSION].setdefault("sample_rates", end["sample_rates"])
         self.torn: bool = res.torn
         self.error: str = res.error
+        # topic -> messages skipped because they did not parse as their channel's schema (a
+        # file written before the recorder refused such payloads may hold junk from the bus).
+        self.skipped: Counter[str] = Counter()
 
     # generic access
     def records(self, *, topic: Callable[[str], bool] | None = None) -> Iterator[Record]:
@@ -206,7 +210,11 @@ class RecordedSession:
                 continue
             if not _leaf_matches(ch.topic, leaf):
                 continue
-            _, arr = decode(msg.data, expect=kind)
+            try:
+                _, arr = decode(msg.data, expect=kind)
+            except KinestreamError:
+                self.skipped[ch.topic] += 1
+                continue
             yield ch.topic, arr
 
     def batch_arrays(self, kind: BatchKind, *, leaf: str | None = None) -> dict[str, np.ndarray]:
@@ -242,7 +250,8 @@ class RecordedSession:
 
     # JSON messages
     def messages(self, model: type[M], *, leaf: str) -> list[M]:
-        """Every recorded `model` message on topics matching `leaf`, in file order."""
+        """Every recorded `model` message on topics matching `leaf`, in file order; one that
+        does not parse as a `model` is skipped and counted (`skipped`)."""
         want = json_schema_name(model)
         out: list[M] = []
         for schema, ch, msg in scan(self.path):
@@ -250,7 +259,10 @@ class RecordedSession:
                 continue
             if schema is None or schema.name != want:
                 continue  # recorded without a schema: it did not validate as a `model`
-            out.append(from_bytes(model, msg.data))
+            try:
+                out.append(from_bytes(model, msg.data))
+            except KinestreamError:
+                self.skipped[ch.topic] += 1
         return out
 
     def summary(self) -> SessionSummary | None:

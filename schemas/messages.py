@@ -229,6 +229,9 @@ class RecorderHealth(Message):
     failing_beds: list[str] = []
     held_bytes: int = 0
     not_written: int = 0
+    # reason -> input refused, not recorded (services/recorder/recorder.py `Recorder.refuse`):
+    # bundle, batch, kind, model, time (recorded at receive time), session, error
+    rejected: dict[str, int] = Field(default_factory=dict)
 
 
 class ConsoleHealth(Message):

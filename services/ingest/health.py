@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 
+from runtime.rejects import RejectLog as _RejectLog
 from schemas.messages import IngestHealth
 from services.ingest.protocol import Parsed
 from services.ingest.tracker import TrackerSet
@@ -53,40 +54,18 @@ class IngestStats:
         )
 
 
-class RejectLog:
-    """At most one log line per rejection reason per `period_s`.
-
-    The first rejection of a reason is reported at once; later ones are summed and reported
-    (with one example and its sender) once the period since that reason's last line is over.
-    """
+class RejectLog(_RejectLog):
+    """`runtime.rejects.RejectLog` of a drain's rejected records, each example with its sender."""
 
     def __init__(self, *, period_s: float = 10.0) -> None:
-        self.period_s = period_s
-        self._pending: Counter[str] = Counter()
-        self._example: dict[str, tuple[str, str]] = {}  # reason -> (source, record)
-        self._last: dict[str, float] = {}  # reason -> time of its last line, s
+        super().__init__(period_s=period_s, noun="record(s)")
 
     def add(self, parsed: Parsed, *, sources: list[str]) -> None:
         """Note a drain's rejections; `sources[d]` names the sender of datagram d."""
         for reason, n in parsed.rejected.items():
-            self._pending[reason] += n
-            if reason not in self._example:
-                d, text = parsed.examples[reason]
-                self._example[reason] = (sources[d] if 0 <= d < len(sources) else "?", text)
-
-    def lines(self, now_s: float) -> list[str]:
-        """The log lines due at `now_s` (monotonic seconds)."""
-        out = []
-        for reason in sorted(self._pending):
-            last = self._last.get(reason)
-            if last is not None and now_s - last < self.period_s:
-                continue
-            n = self._pending.pop(reason)
-            source, text = self._example.pop(reason)
-            since = "" if last is None else f" in the last {now_s - last:.0f} s"
-            out.append(f"rejected {n} record(s) [{reason}]{since}, e.g. from {source}: {text!r}")
-            self._last[reason] = now_s
-        return out
+            d, text = parsed.examples[reason]
+            source = sources[d] if 0 <= d < len(sources) else "?"
+            self.note(reason, n, example=f"from {source}: {text!r}")
 
 
 def socket_drops(inode: int, *, table: str = "/proc/net/udp") -> int:

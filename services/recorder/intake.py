@@ -51,10 +51,14 @@ class Intake:
 
 def health(
     rec: Recorder, settings: RecorderSettings, *, t_ns: int, queued: int, recovered: int,
-    dropped: int,
+    dropped: int, failures: int = 0,
 ) -> RecorderHealth:  # fmt: skip
     """The recorder's health report: `queued` messages waiting in the edge's inbox,
-    `dropped` the inbox refused, `recovered` files the sweep made whole."""
+    `dropped` the inbox refused, `recovered` files the sweep made whole, `failures` the
+    edge's handler calls that raised (`rejected["error"]`)."""
+    rejected = dict(rec.rejected)
+    if failures:
+        rejected["error"] = failures
     return RecorderHealth(
         site=settings.site,
         instance=settings.instance,
@@ -72,4 +76,5 @@ def health(
         recovered_files=recovered,
         queue_dropped=dropped,
         viewer_shed=rec.viewer_shed,
+        rejected=dict(sorted(rejected.items())),
     )

@@ -19,6 +19,7 @@ import json
 import logging
 import struct
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
@@ -39,6 +40,7 @@ from recording.format import (
     viewer_mag_topic,
     viewer_segment_topic,
 )
+from runtime.rejects import Refusals
 from schemas import bundles, keys
 from schemas.batches import (
     DEVICE_EULER,
@@ -353,6 +355,9 @@ class Recorder:
         self.queue_dropped = 0  # the edge's count of messages its full queue refused
         self.bad_times = 0  # batches whose sample times no recording can hold (logged at receipt)
         self.refused_sessions = 0  # sessions not opened: max_sessions open already
+        # reason -> messages (or streams) refused, for health's `rejected`; logged at most once
+        # per reason per 10 s (a flood from the bus must not fill the log). See `refuse`.
+        self.refusals = Refusals(log, clock=mono)
         self.write_errors = 0  # write errors (each one, retries included)
         self.not_written = 0  # messages lost to write errors (memory bound, or session end)
         self.held_bytes = 0  # bytes waiting in memory for a writable file, all beds
@@ -363,6 +368,19 @@ class Recorder:
         self._lost_index: tuple[IngestHealth | None, dict] = (None, {})
         self.closed_files: list[tuple[Path, int, str]] = []  # path, messages, reason
         self.failed_files: list[Path] = []  # files that hit a write error (partial content)
+
+    @property
+    def rejected(self) -> Counter[str]:
+        return self.refusals.counts
+
+    def refuse(self, reason: str, n: int = 1, *, example: str = "") -> None:
+        """Count input refused (not recorded) for `reason`: `bundle` (a bundle that does not
+        decode), `batch` (a batch that does not), `kind` (a stream of a kind its topic does
+        not carry), `model` (JSON that fails its model: never written, see recording.format),
+        `time` (a batch whose sample times no recording can hold: recorded at receive time),
+        `session` (a session not opened: max_sessions); the edge adds `error` (a handler
+        that raised)."""
+        self.refusals.refuse(reason, n, example=example)
 
     # --- configuration -------------------------------------------------------------------------
     def set_config(self, config: ClinicConfig | None) -> None:
@@ -388,14 +406,17 @@ class Recorder:
             streams = list(bundles.iter_raw(payload))
         except BatchDecodeError as err:
             self.decode_errors += 1
-            if self.decode_errors <= 10 or self.decode_errors % 1000 == 0:
-                log.warning("not recorded: invalid %s bundle: %s", stage, err)
+            self.refuse("bundle", example=f"{stage}: {err}")
             return
         route, seen = self._streams.get, set()
         for st in streams:
             hit = route((stage, st.owner, st.name, st.kind))
             if hit is None:
                 self.decode_errors += 1  # a stream of a kind its topic does not carry
+                self.refuse(
+                    "kind",
+                    example=f"{stage} {st.owner}/{st.name} ({getattr(st.kind, 'name', st.kind)})",
+                )
                 continue
             key, r = hit
             if not r.beds:
@@ -433,8 +454,7 @@ class Recorder:
             _, arr = decode(payload, expect=r.kind)
         except BatchDecodeError as err:
             self.decode_errors += 1
-            if self.decode_errors <= 10 or self.decode_errors % 1000 == 0:
-                log.warning("not recorded: invalid batch on %s: %s", key, err)
+            self.refuse("batch", example=f"on {key}: {err}")
             return
         self._batch_of(key, r, payload[HEADER_SIZE:], len(arr), recv_ns, set())
 
@@ -449,6 +469,7 @@ class Recorder:
             t1 = _I64.unpack_from(records, (n - 1) * r.itemsize + off)[0] if n > 1 else t0
             if t0 < 0 or t1 < 0:  # not a time MCAP can hold (from another publisher)
                 self.bad_times += 1
+                self.refuse("time", example=f"on {key}: t_ns {t0}..{t1}")
                 t0 = t1 = recv_ns
         else:
             t0 = t1 = recv_ns
@@ -471,8 +492,11 @@ class Recorder:
             try:
                 msg = from_bytes(r.model, payload)
             except MessageDecodeError as err:
+                # Not recorded: anyone on the bus could otherwise write arbitrary bytes into a
+                # patient's file (and on the model's channel, which readers parse).
                 self.decode_errors += 1
-                log.warning("recording %s without schema: %s", key, err)
+                self.refuse("model", example=f"on {key}: {str(err).splitlines()[0]}")
+                return
         t = getattr(msg, "t_ns", None) or getattr(msg, "t_host_ns", None)
         log_time = int(t) if isinstance(t, int) and 0 < t < _T_MAX else recv_ns
         beds = tuple(self.manager.active_beds()) if r.beds == (ALL_ACTIVE,) else r.beds
@@ -834,9 +858,8 @@ class Recorder:
             path = session_path(st.data_dir, site=self.site, bed=a.bed, session_id=sid)
         if len(self.sessions) >= st.max_sessions:  # bounded: one open file per session
             self.refused_sessions += 1
-            if self.refused_sessions <= 10 or self.refused_sessions % 1000 == 0:
-                log.error("bed %s: not recorded, %d sessions open already (max_sessions)",
-                          a.bed, len(self.sessions))  # fmt: skip
+            self.refuse("session", example=f"bed {a.bed}: {len(self.sessions)} sessions open "
+                        "already (max_sessions)")  # fmt: skip
             return
         start_ns = self._wall_ns()
         if self._trigger_ns is not None:

@@ -91,9 +91,11 @@ def main(conf: zenoh.Config, settings: RecorderSettings, *, stop: threading.Even
             now = time.monotonic()
             if tick.due(now):  # a bug in one session's flush must not stop the others
                 faults.call("recorder tick", rec.tick)
+                rec.refusals.flush()  # refusals summed since their reason's last log line
             if report.due(now):
                 h = health(rec, settings, t_ns=time.time_ns(), queued=inbox.qsize(),
-                           recovered=len(recovered), dropped=inbox.dropped)  # fmt: skip
+                           recovered=len(recovered), dropped=inbox.dropped,
+                           failures=faults.total)  # fmt: skip
                 rec.publish(health_key, h.to_bytes())
         # Files first: whatever happens to the session afterwards, they are complete. What is
         # queued is written; what still arrives is not (the drain must end, data flowing or not).

@@ -600,12 +600,12 @@ def test_invalid_input_is_counted_and_good_data_kept(tmp_path):
     rec.handle(key, encode(SEGMENT, _batch(SEGMENT, 0, 2)), T0)  # wrong kind for a joint key
     rec.handle(keys.bed_calibration(SITE, "bed-1"), b'{"site": 1}', T0)  # not a Calibration
     rec.close()
-    assert rec.decode_errors == 3
+    assert rec.decode_errors == 3 and dict(rec.rejected) == {"batch": 2, "model": 1}
     rs = open_recording(rec.closed_files[0][0])
     assert [r.data for r in rs.records(topic=lambda t: t == key)] == [good]
-    assert rs.calibrations() == []  # recorded without schema, not returned as a Calibration
-    raw = [r for r in rs.records(topic=lambda t: t.endswith("/calibration"))]
-    assert [r.data for r in raw] == [b'{"site": 1}'] and raw[0].schema_name == ""
+    assert rs.calibrations() == []
+    # JSON failing its model is not recorded (anyone on the bus could write into the file).
+    assert [r for r in rs.records(topic=lambda t: t.endswith("/calibration"))] == []
 
 
 def test_lz4_and_no_viewer_channels(tmp_path):
