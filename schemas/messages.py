@@ -143,6 +143,9 @@ class FusionHealth(Message):
     nonfinite: int = 0  # records with NaN or infinity (never from ingest): dropped
     sensors: int
     queue_dropped: int = 0  # input messages lost because the queue was full (a problem)
+    # reason -> input refused (services/fusion/health.py): command, calibrate_request,
+    # assignment (control plane), bundle (= decode_errors), nonfinite, error (a handler raised)
+    rejected: dict[str, int] = Field(default_factory=dict)
 
 
 # --- kinematics and analytics ------------------------------------------------------------------

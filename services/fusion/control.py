@@ -22,6 +22,11 @@ from services.fusion.engine import FusionEngine
 log = logging.getLogger("kinestream.fusion")
 
 
+def _first_line(err: Exception) -> str:
+    """An error's first line (pydantic's are many lines long: one per field)."""
+    return str(err).splitlines()[0] if str(err) else type(err).__name__
+
+
 class Answer(NamedTuple):
     """A reply to an assignment query: its key, the reply, the beds it changed (None: none)."""
 
@@ -41,6 +46,7 @@ def read(engine: FusionEngine, payload: bytes) -> AssignmentReply:
         reason = f"{keys.assignment(engine.site)} is read-only: set the assignment on " + (
             keys.assignment_set(engine.site)
         )
+        engine.refusals.refuse("assignment", example="a payload on the read-only key")
         return AssignmentReply(ok=False, reason=reason, config=engine.config)
     return current(engine)
 
@@ -52,11 +58,13 @@ def set_assignment(
     the reason. Returns the reply and the beds it changed (None: nothing was applied)."""
     if not payload:
         reason = "no assignment in the request (a ClinicConfig as JSON)"
+        engine.refusals.refuse("assignment", example=reason)
         return AssignmentReply(ok=False, reason=reason, config=engine.config), None
     try:
         config = parse_clinic_config(json.loads(payload), source="assignment request")
         changed = engine.set_config(config, now_ns=now_ns)
     except (ValueError, KinestreamError) as err:  # bad JSON, fields, or another site
+        engine.refusals.refuse("assignment", example=_first_line(err))
         return AssignmentReply(ok=False, reason=str(err), config=engine.config), None
     return AssignmentReply(ok=True, config=config), changed
 
@@ -67,11 +75,12 @@ def calibrate_request(payload: bytes) -> CalibrateRequest:
 
 
 def session_command(engine: FusionEngine, bed: str, payload: bytes, *, now_ns: int) -> None:
-    """A `SessionCommand` for `bed` (a start begins a new session); a bad one is logged."""
+    """A `SessionCommand` for `bed` (a start begins a new session); a bad one is counted
+    (`command`) and logged at most once per 10 s."""
     try:
         action = from_bytes(SessionCommand, payload).action
     except KinestreamError as err:
-        log.warning("bad session command for %s: %s", bed, err)
+        engine.refusals.refuse("command", example=f"for {bed}: {_first_line(err)}")
         return
     engine.session_command(bed, action, now_ns=now_ns)
 
@@ -90,6 +99,7 @@ def calibrate(engine: FusionEngine, bed: str, payload: bytes, *, now_ns: int, to
     try:
         req = calibrate_request(payload)
     except KinestreamError as err:
+        engine.refusals.refuse("calibrate_request", example=f"for {bed}: {_first_line(err)}")
         return str(err) or "bad calibrate request"
     engine.request_calibration(bed, req, now_ns=now_ns, token=token)
     return ""

@@ -16,8 +16,11 @@ publishes it, one `BatchesOut` per pass (`outputs.expand` for one output per sen
 
 from __future__ import annotations
 
+import logging
+import time
 from typing import Any
 
+from runtime.rejects import Refusals
 from schemas.config import ClinicConfig
 from schemas.messages import CalibrateRequest, Calibration, FusionHealth
 from services.fusion.assignment import Assignment
@@ -65,6 +68,9 @@ class FusionEngine:
         self.bed_sessions = Beds(settings, self.bank, self.outbox)
         self.fusion_pass = FusionPass(settings, self.bank, self.bed_sessions, self.outbox)
         self.assignment: Assignment | None = None
+        # Control-plane input refused, by reason (health's `rejected`; logged at most once per
+        # reason per 10 s): `command`, `calibrate_request`, `assignment` (control.py).
+        self.refusals = Refusals(logging.getLogger("kinestream.fusion"), clock=time.monotonic)
         self._apply_config(config)
 
     # --- what the parts hold, by the names callers use ------------------------------------------
@@ -176,5 +182,5 @@ class FusionEngine:
         self.outbox.clear()  # the parts hold this list: emptied in place
         return out
 
-    def health(self, now_ns: int, *, queue_dropped: int = 0) -> FusionHealth:
-        return fusion_health(self, now_ns, queue_dropped=queue_dropped)
+    def health(self, now_ns: int, *, queue_dropped: int = 0, failures: int = 0) -> FusionHealth:
+        return fusion_health(self, now_ns, queue_dropped=queue_dropped, failures=failures)

@@ -94,7 +94,8 @@ def main(conf: zenoh.Config, settings: FusionSettings, *, stop: threading.Event)
                         q.drop()
 
         def report() -> None:
-            h = engine.health(time.time_ns(), queue_dropped=inbox.dropped)
+            h = engine.health(time.time_ns(), queue_dropped=inbox.dropped, failures=faults.total)
+            engine.refusals.flush()  # refusals summed since their reason's last log line
             pubs.put(keys.health(site, "fusion", settings.instance), h.to_bytes())
             store.save(engine)
 
