@@ -33,6 +33,11 @@ class Status:
     warnings: list[str] = field(default_factory=list)  # worth a look; exit code 0
 
 
+def _by_reason(counts: dict[str, int]) -> str:
+    """`{"model": 3, "bundle": 1}` as "bundle 1, model 3"."""
+    return ", ".join(f"{k} {v}" for k, v in sorted(counts.items()) if v)
+
+
 def _line(service: str, h: Message) -> tuple[str, list[str], list[str]]:
     """What one report says, and what is wrong in it."""
     if isinstance(h, ArchiveHealth | CloudHealth):
@@ -74,7 +79,9 @@ def _line(service: str, h: Message) -> tuple[str, list[str], list[str]]:
             problems.append(
                 f"fusion {h.instance}: {h.queue_dropped} input messages lost (overloaded)"
             )
-        if h.nonfinite or h.decode_errors:
+        if h.rejected:
+            warnings.append(f"fusion {h.instance}: input refused ({_by_reason(h.rejected)})")
+        elif h.nonfinite or h.decode_errors:  # a fusion from before `rejected`
             warnings.append(
                 f"fusion {h.instance}: {h.decode_errors} undecodable messages, {h.nonfinite} "
                 "records with NaN or infinity (not from ingest)"
@@ -111,9 +118,7 @@ def _line(service: str, h: Message) -> tuple[str, list[str], list[str]]:
         elif h.write_errors:  # over: every sample was kept unless not_written says otherwise
             warnings.append(f"recorder {h.instance}: {h.write_errors} write errors (recovered)")
         if h.not_written:
-            problems.append(
-                f"recorder {h.instance}: {h.not_written} messages lost to write errors"
-            )
+            problems.append(f"recorder {h.instance}: {h.not_written} messages lost to write errors")
         if h.queue_dropped:
             problems.append(
                 f"recorder {h.instance}: {h.queue_dropped} messages lost unrecorded (overloaded)"
@@ -122,6 +127,10 @@ def _line(service: str, h: Message) -> tuple[str, list[str], list[str]]:
             problems.append(f"recorder {h.instance}: {h.queue} messages waiting (disk too slow?)")
         if h.recovered_files:
             warnings.append(f"recorder {h.instance}: recovered {h.recovered_files} torn files")
+        if h.rejected:
+            warnings.append(
+                f"recorder {h.instance}: input refused, not recorded ({_by_reason(h.rejected)})"
+            )
     elif isinstance(h, ConsoleHealth):
         text = (
             f"{h.clients} pages, {h.frame_rate_hz:.0f} frames/s, {h.live_rate_hz:.0f} live "

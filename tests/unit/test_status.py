@@ -135,3 +135,18 @@ def test_raw_data_lost_at_any_stage_is_a_problem() -> None:
     # The sensors' own gaps (radio) and viewer channels left off are not problems.
     calm = site_status(_reports({("recorder", "0"): {"viewer_shed": 900}}))
     assert calm.problems == [] and calm.warnings == []
+
+
+def test_refusals_by_reason_are_warnings() -> None:
+    """Fusion's and the recorder's `rejected` (fuzz findings 4, 5) show as warnings."""
+    st = site_status(
+        _reports({
+            ("fusion", "0"): {"rejected": {"command": 167, "bundle": 2}},
+            ("recorder", "0"): {"rejected": {"model": 918, "kind": 0, "time": 1}},
+        }),
+    )  # fmt: skip
+    assert st.problems == []
+    assert st.warnings == [
+        "fusion 0: input refused (bundle 2, command 167)",
+        "recorder 0: input refused, not recorded (model 918, time 1)",
+    ]
