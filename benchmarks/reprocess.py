@@ -10,6 +10,7 @@ clock, host times with 2 ms + 0-1 ms delay) go
    calibration, live functional calibration), the published joint angles;
 2. reprocess: `services.supervisor.reprocess.reprocess_bed` (offline VQF, whole-session clock,
    static calibration from the whole pose, functional calibration from every repetition).
+   With `--live-heading`, the live bed's `heading` setting (kinematics' live filter).
    With `--heading`, once per heading mode (`reprocess_bed(heading=...)`: the elbow's relative
    heading from the filter, from the joint constraint, or auto); `--6d`: offline VQF without
    the magnetometer.
@@ -45,9 +46,11 @@ def _rms(a: np.ndarray) -> tuple[float, float]:
     return float(np.sqrt(np.mean(a[:, 0] ** 2))), float(np.sqrt(np.mean(a[:, 1] ** 2)))
 
 
-def live(s: SimSession, feeds: list[list[np.ndarray]]) -> tuple[np.ndarray, np.ndarray, int]:
-    """The live pipeline on the feeds: joint times (M,) ns, angles (M, 2) rad and the session
-    time its static calibration applies from."""
+def live(
+    s: SimSession, feeds: list[list[np.ndarray]], *, heading: str = "magnetometer"
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """The live pipeline on the feeds (the bed's `heading` setting): joint times (M,) ns,
+    angles (M, 2) rad and the session time its static calibration applies from."""
     from services.fusion import engine
     from services.fusion.engine import CalibrationOut, FusionEngine, SegmentOut
     from services.fusion.settings import FusionSettings
@@ -66,7 +69,10 @@ def live(s: SimSession, feeds: list[list[np.ndarray]]) -> tuple[np.ndarray, np.n
         for i in range(2)
     ]
     config = parse_clinic_config(
-        {"site": "bench", "beds": [{"id": "bed-1", "patient": "p-001", "sensors": sensors}]}
+        {
+            "site": "bench",
+            "beds": [{"id": "bed-1", "patient": "p-001", "sensors": sensors, "heading": heading}],
+        }
     )
     fusion = FusionEngine(config, FusionSettings(site="bench"))
     kin = BedKinematics(site="bench", bed="bed-1")
@@ -95,13 +101,18 @@ def live(s: SimSession, feeds: list[list[np.ndarray]]) -> tuple[np.ndarray, np.n
 
 
 def compare(
-    s: SimSession, *, seed: int, headings: tuple[str, ...] = ("magnetometer",), mode9d: bool = True
+    s: SimSession,
+    *,
+    seed: int,
+    headings: tuple[str, ...] = ("magnetometer",),
+    mode9d: bool = True,
+    live_heading: str = "magnetometer",
 ) -> tuple[tuple[float, float], list[tuple[float, float]]]:
     """(live, [reprocess per heading mode]) RMSE (flexion, pronation) in degrees on the same
-    samples."""
+    samples; the live bed's `heading` is `live_heading`."""
     rng = np.random.default_rng(seed)
     feeds = [imu_batches(s, i, batch=6, rng=rng) for i in range(2)]
-    t_live, a_live, cal_ns = live(s, feeds)
+    t_live, a_live, cal_ns = live(s, feeds, heading=live_heading)
     bed = Bed(
         id="bed-1",
         patient="p-001",
@@ -142,13 +153,20 @@ def main() -> int:
         help="reprocess heading modes, comma-separated (magnetometer, joint, auto)",
     )
     p.add_argument("--6d", dest="mode6d", action="store_true", help="reprocess with 6D VQF")
+    p.add_argument(
+        "--live-heading",
+        default="magnetometer",
+        choices=["magnetometer", "joint", "auto"],
+        help="the live bed's heading setting",
+    )
     a = p.parse_args()
     seeds = [int(x) for x in a.seeds.split(",")]
     mags = {"off": [False], "on": [True], "both": [False, True]}[a.mag]
     heads = tuple(h.strip() for h in a.heading.split(",") if h.strip())
     vqf = "6D" if a.mode6d else "9D"
     print(f"elbow RMSE vs simulator truth, deg (right arm, {a.rate:g} Hz, seeds {a.seeds})")
-    print(f"reprocess: offline VQF {vqf}, heading modes {', '.join(heads)}")
+    print(f"live heading: {a.live_heading}; reprocess: offline VQF {vqf}, heading modes "
+          f"{', '.join(heads)}")  # fmt: skip
     cols = "".join(f" {h[:11] + ' flex':>16} {'pron':>6} {'worst p':>7}" for h in heads)
     print(f"{'mag. dist.':10} {'misalign':>8} {'live flex':>9} {'pron':>6}{cols}")
     for mag in mags:
@@ -158,7 +176,9 @@ def main() -> int:
                 s = simulate_session(
                     arm="right", rate_hz=a.rate, seed=k, misalign_deg=mis, mag_disturbance=mag
                 )
-                x, y = compare(s, seed=k, headings=heads, mode9d=not a.mode6d)
+                x, y = compare(
+                    s, seed=k, headings=heads, mode9d=not a.mode6d, live_heading=a.live_heading
+                )
                 lv.append(x)
                 rp.append(y)
             lv_m = np.mean(lv, axis=0)

@@ -334,6 +334,7 @@ class Beds:
             window_end_ns=end,
             reference=res.reference,
             sensors=res.sensors,
+            heading=self.assignment.beds[bed_id].heading,
         )
 
     def _period(self, slot: Slot, ring: Ring) -> float:

@@ -31,6 +31,7 @@ fit starts at 0 and moves smoothly, which keeps it on the right branch.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy import sparse
@@ -40,7 +41,9 @@ from schemas.errors import KinestreamError
 from schemas.joints import split_joint_id
 from schemas.quat import from_axis_angle, qmirror, qmul, to_rotation
 from services.kinematics.functional import FunctionalResult
-from services.kinematics.pipeline import Params
+
+if TYPE_CHECKING:  # pipeline imports this module (the live filter)
+    from services.kinematics.pipeline import Params
 
 # Joints whose heading the constraint fixes: (axis in the proximal frame, axis in the distal
 # frame), in the segment (joint) frames of docs/joints.md.
@@ -195,3 +198,80 @@ def joint_heading(
         joint=joint.name, anchor_ns=anchor_ns, params=params,
     )  # fmt: skip
     return t, qp, correct_heading(qd, res.delta_rad), res
+
+
+# --- live -----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LiveHeadingParams:
+    """The live filter: δ is a random walk (`walk_deg_sqrt_s`, °/√s: the 6D drift, a
+    disturbance coming in), each sample's constraint has `noise_deg` of error at `sample_hz`
+    (denser samples count proportionally less: neighbours carry the same information), and δ
+    starts at 0 ± `start_deg` at the static calibration (both frames agree there)."""
+
+    walk_deg_sqrt_s: float = 0.4
+    noise_deg: float = 0.5
+    sample_hz: float = 10.0
+    start_deg: float = 0.1
+
+
+class LiveHeading:
+    """The joint-constraint heading of one joint, causal (kinematics): a scalar Gauss-Newton /
+    Kalman update of δ per batch of aligned samples, O(batch) numpy, no history kept. The
+    batch's samples are corrected with the δ that includes them."""
+
+    __slots__ = ("delta_rad", "joint", "p", "t_ns", "var")
+
+    def __init__(self, joint: str, *, params: LiveHeadingParams | None = None) -> None:
+        if joint not in HEADING_JOINTS:
+            raise HeadingError(f"no joint-constraint heading for {joint!r}")
+        self.joint = joint
+        self.p = params or LiveHeadingParams()
+        self.delta_rad = 0.0
+        self.var = np.deg2rad(self.p.start_deg) ** 2
+        self.t_ns: int | None = None
+
+    def update(
+        self,
+        t_ns: np.ndarray,
+        q_prox: np.ndarray,
+        q_dist: np.ndarray,
+        *,
+        k_prox: np.ndarray | None = None,
+        k_dist: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """The distal orientations (M, 4) heading-corrected, after updating δ with this batch
+        (times (M,) ns ascending, segment -> ENU; K: the joint frames in real space, if any)."""
+        if len(t_ns) == 0:
+            return q_dist
+        p = self.p
+        t_last = int(t_ns[-1])
+        if self.t_ns is not None:
+            dt = max(t_last - self.t_ns, 0) * 1e-9
+            self.var += np.deg2rad(p.walk_deg_sqrt_s) ** 2 * dt
+        self.t_ns = t_last
+        qp = q_prox if k_prox is None else qmul(q_prox, k_prox)
+        qd = q_dist if k_dist is None else qmul(q_dist, k_dist)
+        a, b, c = constraint_terms(qp, qd, joint=self.joint)
+        rate = (
+            len(t_ns) / max((t_last - int(t_ns[0])) * 1e-9, 1e-3) if len(t_ns) > 1 else p.sample_hz
+        )
+        w = min(p.sample_hz / rate, 1.0) / np.deg2rad(p.noise_deg) ** 2
+        d = self.delta_rad
+        for _ in range(2):  # Gauss-Newton about the prior; the second step is a refinement
+            r = a * np.cos(d) + b * np.sin(d) + c
+            h = b * np.cos(d) - a * np.sin(d)
+            info = w * float(h @ h) + 1.0 / self.var
+            d = d - (w * float(h @ r) + (d - self.delta_rad) / self.var) / info
+        self.delta_rad, self.var = float(d), 1.0 / info
+        return correct_heading(q_dist, np.full(len(t_ns), self.delta_rad))
+
+
+def live_heading(joint: str, mode: str, *, t_ns: int | None = None) -> LiveHeading | None:
+    """A joint's live heading filter for a bed's `heading` mode (None: the filter's heading),
+    δ = 0 at `t_ns` (the static calibration; None: its first batch). Live, `auto` is `joint`:
+    the aligned samples do not carry the segments' disturbance flags."""
+    if mode == "magnetometer" or joint not in HEADING_JOINTS:
+        return None
+    h = LiveHeading(joint)
+    h.t_ns = t_ns
+    return h

@@ -44,6 +44,7 @@ from services.kinematics.functional import (
     FunctionalParams,
     FunctionalResult,
 )
+from services.kinematics.heading import LiveHeading, live_heading
 from services.kinematics.quality import JointQuality, evidence_from_calibration, joint_quality
 
 FUNCTIONAL_JOINTS = tuple(JOINT_SPECS)  # joints with a functional calibration
@@ -99,6 +100,27 @@ def _moved_deg(a: FunctionalResult, b: FunctionalResult) -> float:
 Pulled = tuple["BedKinematics", "JointState", Aligned]
 
 
+def _heading_corrected(bed: BedKinematics, js: JointState, a: Aligned) -> Pulled:
+    """The distal samples heading-corrected by the joint's live filter (heading.LiveHeading:
+    the bed's `heading` setting, from its static calibration) in the applied functional joint
+    frames; as they are before the calibration and, for a joint with a functional calibration,
+    until it is accepted or found not significant (the static frames are the joint's then): in
+    the static frames a mounting error biases δ, and a biased δ would keep the functional
+    estimate from being accepted."""
+    if js.heading is None or not len(a) or not bed._calibrated(js):
+        return bed, js, a
+    static_is_joint = js.estimate is not None and js.estimate.not_significant
+    if js.result is None and js.functional is not None and not static_is_joint:
+        return bed, js, a
+    kp = kd = None
+    if js.result is not None:
+        kp, kd = js.result.correction
+        if js.side == "left":
+            kp, kd = qmirror(kp), qmirror(kd)
+    qd = js.heading.update(a.t_ns, a.q_prox, a.q_dist, k_prox=kp, k_dist=kd)
+    return bed, js, Aligned(a.t_ns, a.q_prox, qd, a.stale)
+
+
 def joint_batches(pulled: list[Pulled]) -> list[tuple[BedKinematics, JointState, np.ndarray]]:
     """Joint angles of aligned samples, every joint of a kind and side at once: (bed, joint,
     `JOINT` batch) in the order of `pulled`. Relative orientation, mirroring, the functional
@@ -110,7 +132,7 @@ def joint_batches(pulled: list[Pulled]) -> list[tuple[BedKinematics, JointState,
         groups.setdefault((js.joint.name, js.side), []).append(i)
     out: list = [None] * len(pulled)
     for idx in groups.values():
-        items = [pulled[i] for i in idx]
+        items = [_heading_corrected(*pulled[i]) for i in idx]
         js0 = items[0][1]
         if len(items) == 1:
             _, _, a = items[0]
@@ -198,6 +220,7 @@ class JointState:
         self.estimate: FunctionalResult | None = None  # the latest attempt's result
         self.warned: str | None = None  # the grade a warning was last raised for
         self.quality: tuple[tuple, JointQuality | None] = ((), None)  # (inputs, figure)
+        self.heading: LiveHeading | None = None  # the joint-constraint heading, if the bed's
 
     def stage(self, result: FunctionalResult | None) -> int:
         """Apply `result` from APPLY_DELAY after the newest completed repetition; returns that
@@ -227,6 +250,7 @@ class BedKinematics:
         self.calibrated: dict[str, bool] = {}  # segment -> its latest batch had FLAG_CALIBRATED
         self.joints: dict[str, JointState] = {}
         self.static: Calibration | None = None  # the latest accepted static calibration
+        self.heading_mode = "magnetometer"  # the bed's `heading`, from its static calibration
         self.refusals: list[tuple[str, str]] = []  # (joint id, reason) of the latest attempt
         self.segments_in = 0
         self.angles_out = 0
@@ -269,6 +293,7 @@ class BedKinematics:
         for jid in joints_for(self.segments):
             if jid not in self.joints:
                 self.joints[jid] = js = JointState(jid, self.params)
+                js.heading = live_heading(js.joint.name, self.heading_mode)
                 # The other segment came first: its recent samples start the new joint.
                 other = js.proximal if segment == js.distal else js.distal
                 push = js.aligner.push_proximal if other == js.proximal else js.aligner.push_distal
@@ -419,8 +444,10 @@ class BedKinematics:
         if cal.method != "static" or not cal.ok:
             return
         self.static = cal
+        self.heading_mode = cal.heading
         for js in self.joints.values():
             js.warned = None
+            js.heading = live_heading(js.joint.name, cal.heading, t_ns=cal.t_ns)  # δ = 0 there
         self._reset_functional({s.segment for s in cal.sensors} or set(self.segments))
 
     def _reset_functional(self, segments: set[str]) -> None:

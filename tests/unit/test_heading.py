@@ -18,6 +18,7 @@ from services.kinematics.heading import (
 
 RATE_HZ = 60.0
 MOVE_S = 10.0  # the first 10 s are the calibration pose (arm hanging): δ not observable
+LIVE_RMS_DEG, LIVE_MAX_DEG = 0.25, 0.8  # the live filter (measured 0.15°, 0.54°)
 
 
 def _z(angle: np.ndarray) -> Rotation:
@@ -102,3 +103,21 @@ def test_an_unknown_joint_or_too_little_data_is_refused() -> None:
         estimate_heading(t, qp, qd, joint="shoulder")
     with pytest.raises(HeadingError, match="at least 2"):
         estimate_heading(t[:1], qp[:1], qd[:1], joint="elbow")
+
+
+def test_the_live_filter_follows_the_drift_causally() -> None:
+    """LiveHeading, batches of 6 samples as kinematics gets them: after the movement starts it
+    tracks δ (a causal filter: it lags the truth a little) and leaves the hanging arm at 0."""
+    from services.kinematics.heading import LiveHeading
+
+    t, qp, qd, delta, _ = hinge_session()
+    h = LiveHeading("elbow")
+    h.t_ns = int(t[0])  # δ = 0 at the calibration
+    out = np.empty(len(t))
+    for k in range(0, len(t), 6):
+        h.update(t[k : k + 6], qp[k : k + 6], qd[k : k + 6])
+        out[k : k + 6] = h.delta_rad
+    e = _err_deg(out, delta, t)
+    assert np.sqrt(np.mean(e**2)) < LIVE_RMS_DEG
+    assert np.abs(e).max() < LIVE_MAX_DEG
+    assert np.abs(np.rad2deg(out[: int(MOVE_S * RATE_HZ)])).max() < 0.05

@@ -10,7 +10,7 @@ from functools import cache
 import numpy as np
 import pytest
 
-from benchmarks.accuracy import imu_batches, truth_at
+from benchmarks.accuracy import LATENCY_NS, T0_NS, imu_batches, truth_at
 from schemas.config import Bed, SensorAssignment
 from services.fusion.offline import OfflineParams
 from services.simulator.core import simulate_session
@@ -105,3 +105,25 @@ def test_reprocess_file_records_the_heading_mode(tmp_path) -> None:
     assert method2["heading"] == "magnetometer" and method2["heading_from_joint_constraint"] == []
     a, b = rp.joints["right_elbow"].angles, rp2.joints["right_elbow"].angles
     assert np.rad2deg(np.abs(a[:, 1] - b[:, 1])).max() > 0.2  # pronation differs
+
+
+def test_live_joint_heading_improves_pronation_on_a_disturbed_session() -> None:
+    """The live pipeline (fusion's engine, kinematics' pipeline, as benchmarks/reprocess.py
+    runs them) with the bed's `heading = "joint"`: the static calibration carries the setting
+    to kinematics, whose filter corrects the forearm's heading once the functional calibration
+    is accepted."""
+    from benchmarks.reprocess import live
+
+    s, _, _ = _session(0)
+    out = {}
+    for h in ("magnetometer", "joint"):
+        rng = np.random.default_rng(0)
+        feeds = [imu_batches(s, i, batch=6, rng=rng) for i in range(2)]
+        t, a, cal_ns = live(s, feeds, heading=h)
+        m = t > cal_ns
+        t_true = (t[m] - T0_NS - LATENCY_NS) * 1e-9
+        e = np.rad2deg(a[m]) - truth_at(s, t_true)
+        out[h] = np.sqrt(np.mean(e**2, axis=0))
+    assert out["magnetometer"][1] == pytest.approx(2.17, abs=0.1)
+    assert out["joint"][1] == pytest.approx(0.51, abs=0.1)
+    assert out["joint"][0] == pytest.approx(out["magnetometer"][0], abs=0.03)  # flexion 0.35°
