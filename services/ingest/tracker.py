@@ -9,7 +9,10 @@ unwrapped axis and a ring of the last `window` positions seen with their `t_us`,
 - forward by 1..2^31-1 with `t_us` not going back: normal; a gap of k counts k-1 lost;
 - ... unless the gap is more records than the unit can have sent in the time that passed
   (`max_gap`): that is not loss but a resync (a spoofed or corrupted seq, a firmware jump): a
-  new epoch starts there, so one bad record cannot add millions to `lost`;
+  new epoch starts there, so one bad record cannot add millions to `lost`. The time that
+  passed is the unit's (`t_us`), but never more than the host's between the two records'
+  receipts (`t_host_ns`, plus 1 % drift and 1 s of slack: `claimable_us`): a unit clock cannot
+  run faster than real time, so a spoofed `t_us` cannot explain a spoofed `seq` jump;
 - a position seen in the window with the same `t_us`: duplicate (dropped, not published);
 - behind the newest, not seen, within the window, and its `t_us` fits between its seen
   neighbours: late (published; un-counted from lost, or extends the epoch backwards);
@@ -40,6 +43,11 @@ DEFAULT_WINDOW = 1024  # records (8.5 s at 120 Hz): reordering and duplicates ar
 # room for status records, which share the counter, and for clock jitter), plus GAP_SLACK.
 GAP_US_PER_RECORD = 1_000
 GAP_SLACK = 64
+# The unit time a step may claim is bounded by the host time between the two records' receipts:
+# plus 1/HOST_DRIFT (a unit clock running fast) and HOST_SLACK_US (delivery delay of the earlier
+# record, which may have arrived late).
+HOST_DRIFT = 100
+HOST_SLACK_US = 1_000_000
 
 _COUNTS = ("received", "lost", "duplicate", "late", "reboots", "resyncs")
 _KIND_CODE = {"R": 0, "Q": 1, "E": 2}
@@ -49,6 +57,19 @@ _KIND_NAME = ("R", "Q", "E")
 def max_gap(dt_us: int) -> int:
     """The largest forward seq step that `dt_us` µs between two records can explain."""
     return max(dt_us, 0) // GAP_US_PER_RECORD + GAP_SLACK
+
+
+def claimable_us(dt_us: int, dh_ns: int) -> int:
+    """The unit time `dt_us` between two records, but at most the host time `dh_ns` between
+    their receipts allows (`max_gap` of it bounds a forward step)."""
+    h = max(dh_ns, 0) // 1000
+    return min(dt_us, h + h // HOST_DRIFT + HOST_SLACK_US)
+
+
+def _claimable(dt: np.ndarray, dh: np.ndarray) -> np.ndarray:
+    """`claimable_us` of arrays."""
+    h = np.maximum(dh, 0) // 1000
+    return np.minimum(dt, h + h // HOST_DRIFT + HOST_SLACK_US)
 
 
 @dataclass
@@ -72,6 +93,7 @@ class _Store:
         self.capacity = 0
         self.newest: list[int] = []  # unwrapped positions
         self.newest_t: list[int] = []
+        self.newest_h: list[int] = []  # the newest record's host receive time, ns
         self.origin: list[int] = []
         self.origin_t: list[int] = []
         self.started: list[bool] = []
@@ -90,7 +112,7 @@ class _Store:
         extra = capacity - self.capacity
         if extra <= 0:
             return
-        for name in ("newest", "newest_t", "origin", "origin_t"):
+        for name in ("newest", "newest_t", "newest_h", "origin", "origin_t"):
             getattr(self, name).extend([0] * extra)
         self.started.extend([False] * extra)
         self.counts.extend([0] * len(_COUNTS) for _ in range(extra))
@@ -106,6 +128,7 @@ class _Store:
 
     def reset(self, row: int) -> None:
         self.newest[row] = self.newest_t[row] = self.origin[row] = self.origin_t[row] = 0
+        self.newest_h[row] = 0
         self.started[row] = False
         self.counts[row] = [0] * len(_COUNTS)
         self.ring_pos[row] = EMPTY
@@ -152,6 +175,7 @@ class SeqTracker:
         self._started = st.started[r]
         self._origin, self._newest = st.origin[r], st.newest[r]
         self._origin_t, self._newest_t = st.origin_t[r], st.newest_t[r]
+        self._newest_h = st.newest_h[r]
         self._c = dict(zip(_COUNTS, st.counts[r], strict=True))
         self._ring_pos, self._ring_t = st.ring_pos[r], st.ring_t[r]  # views
         self._wire_pos, self._wire_t = st.wire_pos[r], st.wire_t[r]
@@ -161,11 +185,13 @@ class SeqTracker:
         st.started[r] = self._started
         st.origin[r], st.newest[r] = self._origin, self._newest
         st.origin_t[r], st.newest_t[r] = self._origin_t, self._newest_t
+        st.newest_h[r] = self._newest_h
         st.counts[r] = [self._c[k] for k in _COUNTS]
 
-    def _new_epoch(self, seq: int, t_us: int) -> None:
+    def _new_epoch(self, seq: int, t_us: int, h: int) -> None:
         self._origin = self._newest = seq  # unwrapped positions; epoch starts at the wire seq
         self._origin_t = self._newest_t = t_us
+        self._newest_h = h
         self._store.end_epoch(self._row)
 
     def _mark(self, pos: int, t_us: int) -> None:
@@ -174,13 +200,18 @@ class SeqTracker:
         self._ring_t[slot] = t_us
 
     # --- public -----------------------------------------------------------------------------
-    def update(self, seq: np.ndarray, t_us: np.ndarray) -> np.ndarray:
-        """Account records in arrival order; `seq` (N,) 0..2^32-1, `t_us` (N,) µs.
+    def update(
+        self, seq: np.ndarray, t_us: np.ndarray, t_host_ns: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Account records in arrival order; `seq` (N,) 0..2^32-1, `t_us` (N,) µs (< 2^53),
+        `t_host_ns` (N,) their host receive times (None: as if the host clock ran with the
+        unit's, i.e. no host bound on the time a step may claim).
 
         Returns keep (N,) bool: False for duplicates (not to be published).
         """
         s = np.asarray(seq, dtype=np.int64)
         t = np.asarray(t_us, dtype=np.int64)
+        h = t * 1000 if t_host_ns is None else np.asarray(t_host_ns, dtype=np.int64)
         n = len(s)
         keep = np.ones(n, dtype=bool)
         if n == 0:
@@ -190,45 +221,53 @@ class SeqTracker:
         step = (s[1:] - s[:-1]) % SEQ_MOD
         dt = t[1:] - t[:-1]
         plain = (step >= 1) & (step < HALF) & (dt >= 0)
-        plain &= step <= dt // GAP_US_PER_RECORD + GAP_SLACK
+        plain &= step <= _claimable(dt, h[1:] - h[:-1]) // GAP_US_PER_RECORD + GAP_SLACK
         breaks = np.flatnonzero(~plain) + 1  # records that start a new run
         i = 0
         while i < n:
-            keep[i] = self._one(int(s[i]), int(t[i]))
+            keep[i] = self._one(int(s[i]), int(t[i]), int(h[i]))
             i += 1
             # If record i-1 became the newest, the plain run after it needs no scalar checks.
-            if i < n and self._newest % SEQ_MOD == s[i - 1] and self._newest_t == t[i - 1]:
+            if (
+                i < n
+                and self._newest % SEQ_MOD == s[i - 1]
+                and self._newest_t == t[i - 1]
+                and self._newest_h == h[i - 1]
+            ):
                 b = int(np.searchsorted(breaks, i))  # the first break at or after i ends it
                 k = int(breaks[b]) if b < len(breaks) else n
                 if k > i:
-                    self._run(step[i - 1 : k - 1], t[i:k])
+                    self._run(step[i - 1 : k - 1], t[i:k], h[k - 1])
                     i = k
         self._save()
         return keep
 
-    def _run(self, steps: np.ndarray, t: np.ndarray) -> None:
-        """Records that each step plainly forward of the previous one (vectorised)."""
+    def _run(self, steps: np.ndarray, t: np.ndarray, h_last: int) -> None:
+        """Records that each step plainly forward of the previous one (vectorised); `h_last`
+        the last one's host time."""
         pos = self._newest + np.cumsum(steps)
         n = len(pos)
         self._c["received"] += n
         self._c["lost"] += int(pos[-1] - self._newest) - n
         self._newest = int(pos[-1])
         self._newest_t = int(t[-1])
+        self._newest_h = int(h_last)
         tail = slice(max(0, n - self.window), n)  # distinct slots: the last `window` only
         slots = pos[tail] % self.window
         self._ring_pos[slots] = pos[tail]
         self._ring_t[slots] = t[tail]
 
-    def _one(self, seq: int, t: int) -> bool:
+    def _one(self, seq: int, t: int, h: int) -> bool:
         c = self._c
         if not self._started:
             self._started = True
-            self._new_epoch(seq, t)
+            self._new_epoch(seq, t, h)
             self._mark(seq, t)
             c["received"] += 1
             return True
         d = (seq - self._newest) % SEQ_MOD
-        plain = 0 < d < HALF and t >= self._newest_t and d <= max_gap(t - self._newest_t)
+        gap = max_gap(claimable_us(t - self._newest_t, h - self._newest_h))
+        plain = 0 < d < HALF and t >= self._newest_t and d <= gap
         if not plain:
             slot = seq % self.window
             wp = int(self._wire_pos[slot])
@@ -237,27 +276,27 @@ class SeqTracker:
                 return False
         if 0 < d < HALF:
             if t < self._newest_t:
-                return self._restart(seq, t, "reboots")
-            if d > max_gap(t - self._newest_t):
-                return self._restart(seq, t, "resyncs")
+                return self._restart(seq, t, h, "reboots")
+            if d > gap:
+                return self._restart(seq, t, h, "resyncs")
             c["received"] += 1
             c["lost"] += d - 1
             self._newest += d
-            self._newest_t = t
+            self._newest_t, self._newest_h = t, h
             self._mark(self._newest, t)
             return True
         back = (SEQ_MOD - d) % SEQ_MOD
         if back >= self.window:
-            return self._restart(seq, t, "reboots")
+            return self._restart(seq, t, h, "reboots")
         pos = self._newest - back
         slot = pos % self.window
         if self._ring_pos[slot] == pos:
             if self._ring_t[slot] == t:
                 c["duplicate"] += 1
                 return False
-            return self._restart(seq, t, "reboots")
+            return self._restart(seq, t, h, "reboots")
         if not self._fits(pos, t):
-            return self._restart(seq, t, "reboots")
+            return self._restart(seq, t, h, "reboots")
         c["received"] += 1
         c["late"] += 1
         if pos > self._origin:
@@ -290,11 +329,11 @@ class SeqTracker:
         period = (self._newest_t - self._origin_t) / span
         return t_hi - t <= 2.0 * period * (hi - pos) + 1000
 
-    def _restart(self, seq: int, t: int, why: str) -> bool:
+    def _restart(self, seq: int, t: int, h: int, why: str) -> bool:
         """A reboot or a resync: the record is published and a new epoch starts at it."""
         self._c[why] += 1
         self._c["received"] += 1
-        self._new_epoch(seq, t)
+        self._new_epoch(seq, t, h)
         self._mark(seq, t)
         return True
 
@@ -416,6 +455,7 @@ class TrackerSet:
         code: list[np.ndarray] = []
         seq: list[np.ndarray] = []
         t: list[np.ndarray] = []
+        host: list[np.ndarray] = []
         pos: list[np.ndarray] = []
         tags: list[tuple[str, int]] = []
         for kind, col in parsed.columns.items():
@@ -423,6 +463,7 @@ class TrackerSet:
                 code.append(col.stream)
                 seq.append(col.samples["seq"])
                 t.append(col.samples["t_us"])
+                host.append(col.samples["t_host_ns"])
                 pos.append(col.pos)
                 tags.append((kind, len(col.stream)))
                 kc = _KIND_CODE[kind]
@@ -433,6 +474,7 @@ class TrackerSet:
             code.append(np.array([r.stream for r in st], dtype=np.int64))
             seq.append(np.array([r.seq for r in st], dtype=np.int64))
             t.append(np.array([r.t_us for r in st], dtype=np.int64))
+            host.append(np.array([r.t_host_ns for r in st], dtype=np.int64))
             pos.append(np.array([r.index for r in st], dtype=np.int64))
             tags.append(("S", len(st)))
         if not tags:
@@ -441,12 +483,14 @@ class TrackerSet:
         c_all = code[0] if one else np.concatenate(code)
         s_all = seq[0] if one else np.concatenate(seq)
         t_all = t[0] if one else np.concatenate(t)
+        h_all = (host[0] if one else np.concatenate(host)).astype(np.int64)
         p_all = pos[0] if one else np.concatenate(pos)
         if len(c_all) >= self.vector_from:
             row = np.asarray(rows_of, dtype=np.int64)[c_all]
-            keep = self._account_vector(row, s_all.astype(np.int64), t_all.astype(np.int64), p_all)
+            s64, t64 = s_all.astype(np.int64), t_all.astype(np.int64)
+            keep = self._account_vector(row, s64, t64, h_all, p_all)
         else:
-            keep = self._account_small(rows_of, c_all, s_all, t_all, p_all)
+            keep = self._account_small(rows_of, c_all, s_all, t_all, h_all, p_all)
         if keep is None:
             return 0
         removed = int(len(keep) - keep.sum())
@@ -462,10 +506,10 @@ class TrackerSet:
                 parsed.columns[kind] = parsed.columns[kind].select(k)
         return removed
 
-    def _account_small(self, rows_of, code, seq, t, pos) -> np.ndarray | None:
+    def _account_small(self, rows_of, code, seq, t, host, pos) -> np.ndarray | None:
         """`_account_vector` in plain Python, for a few records; None if all are kept."""
         rows = [rows_of[c] for c in code.tolist()]
-        ss, ts, ps = seq.tolist(), t.tolist(), pos.tolist()
+        ss, ts, hs, ps = seq.tolist(), t.tolist(), host.tolist(), pos.tolist()
         groups: dict[int, list[int]] = {}
         for i, r in enumerate(rows):
             g = groups.get(r)
@@ -475,6 +519,7 @@ class TrackerSet:
                 g.append(i)
         st, window = self._store, self.window
         newest, newest_t, started, counts = st.newest, st.newest_t, st.started, st.counts
+        newest_h = st.newest_h
         w_row: list[int] = []
         w_pos: list[int] = []
         w_t: list[int] = []
@@ -484,29 +529,35 @@ class TrackerSet:
                 idx.sort(key=ps.__getitem__)  # kinds were concatenated: back to arrival order
             plain = started[r] and len(idx) <= window
             if plain:
-                p, t_prev = newest[r], newest_t[r]
+                p, t_prev, h_prev = newest[r], newest_t[r], newest_h[r]
                 s_prev = p % SEQ_MOD
                 ps_new = []
                 for i in idx:
                     d = (ss[i] - s_prev) % SEQ_MOD
                     dt = ts[i] - t_prev
-                    if not (0 < d < HALF and dt >= 0 and d <= dt // GAP_US_PER_RECORD + GAP_SLACK):
+                    if not (
+                        0 < d < HALF and dt >= 0 and d <= max_gap(claimable_us(dt, hs[i] - h_prev))
+                    ):
                         plain = False
                         break
                     p += d
                     ps_new.append(p)
-                    s_prev, t_prev = ss[i], ts[i]
+                    s_prev, t_prev, h_prev = ss[i], ts[i], hs[i]
             if plain:
                 c = counts[r]
                 c[0] += len(idx)
                 c[1] += p - newest[r] - len(idx)
-                newest[r], newest_t[r] = p, t_prev
+                newest[r], newest_t[r], newest_h[r] = p, t_prev, h_prev
                 w_row += [r] * len(idx)
                 w_pos += ps_new
                 w_t += [ts[i] for i in idx]
                 continue
             tr = SeqTracker(window=window, store=st, row=r)
-            k = tr.update(np.array([ss[i] for i in idx]), np.array([ts[i] for i in idx]))
+            k = tr.update(
+                np.array([ss[i] for i in idx]),
+                np.array([ts[i] for i in idx]),
+                np.array([hs[i] for i in idx]),
+            )
             if not k.all():
                 if keep is None:
                     keep = np.ones(len(rows), dtype=bool)
@@ -519,7 +570,7 @@ class TrackerSet:
         return keep
 
     def _account_vector(
-        self, row: np.ndarray, seq: np.ndarray, t: np.ndarray, pos: np.ndarray
+        self, row: np.ndarray, seq: np.ndarray, t: np.ndarray, host: np.ndarray, pos: np.ndarray
     ) -> np.ndarray | None:
         """Records (N,) with their tracker rows, in any order but with arrival positions `pos`
         -> keep (N,) bool (None: all kept). Sensors whose every record steps plainly forward
@@ -527,7 +578,7 @@ class TrackerSet:
         n = len(row)
         st = self._store
         order = np.lexsort((pos, row))  # by sensor, then arrival
-        r, s, tt = row[order], seq[order], t[order]
+        r, s, tt, hh = row[order], seq[order], t[order], host[order]
         first = np.empty(n, dtype=bool)
         first[0] = True
         np.not_equal(r[1:], r[:-1], out=first[1:])
@@ -540,10 +591,14 @@ class TrackerSet:
         prev_t = np.empty(n, dtype=np.int64)
         prev_t[1:] = tt[:-1]
         prev_t[starts] = [st.newest_t[g] for g in gr_list]
+        prev_h = np.empty(n, dtype=np.int64)
+        prev_h[1:] = hh[:-1]
+        prev_h[starts] = [st.newest_h[g] for g in gr_list]
         step = (s - prev_s) % SEQ_MOD
         dt = tt - prev_t
         plain = (step >= 1) & (step < HALF) & (dt >= 0)
-        plain &= step <= np.maximum(dt, 0) // GAP_US_PER_RECORD + GAP_SLACK
+        claim = _claimable(np.maximum(dt, 0), hh - prev_h)
+        plain &= step <= claim // GAP_US_PER_RECORD + GAP_SLACK
         ends = np.append(starts[1:], n)
         sizes = ends - starts
         # A group is plain if the sensor has started and every record is a plain step; more
@@ -558,12 +613,14 @@ class TrackerSet:
             base = cum[starts] - step[starts]  # cumulated before each group
             p = np.repeat(newest0 - base, sizes) + cum
             last_p, last_t = p[ends - 1].tolist(), tt[ends - 1].tolist()
+            last_h = hh[ends - 1].tolist()
             for g in np.flatnonzero(~bad).tolist():
                 rr, k = gr_list[g], int(sizes[g])
                 c = st.counts[rr]
                 c[0] += k
                 c[1] += last_p[g] - st.newest[rr] - k
                 st.newest[rr], st.newest_t[rr] = last_p[g], last_t[g]
+                st.newest_h[rr] = last_h[g]
             fr, fp = r[fast], p[fast]
             slots = fp % self.window
             st.ring_pos[fr, slots] = fp
@@ -571,7 +628,7 @@ class TrackerSet:
         for g in np.flatnonzero(bad).tolist():
             a, b = int(starts[g]), int(ends[g])
             tr = SeqTracker(window=self.window, store=st, row=gr_list[g])
-            k = tr.update(s[a:b], tt[a:b])
+            k = tr.update(s[a:b], tt[a:b], hh[a:b])
             if not k.all():
                 if keep is None:
                     keep = np.ones(n, dtype=bool)

@@ -371,9 +371,16 @@ def test_far_ahead_seq_is_a_resync_not_millions_lost() -> None:
     assert (tr.counts.lost, tr.counts.resyncs, tr.counts.received) == (73, 1, 3)
 
 
-def drains_of(rng: np.random.Generator, n_units: int = 6, n: int = 400) -> list[list[bytes]]:
-    """Datagrams of several units with loss, duplicates, swaps, reboots and far jumps, split
-    into drains of random sizes."""
+HOST0 = 1_765_000_000_000_000_000
+HOST_STEP_NS = 2_000_000  # one datagram every 2 ms on the host
+
+
+def drains_of(
+    rng: np.random.Generator, n_units: int = 6, n: int = 400
+) -> tuple[list[list[bytes]], list[list[int]]]:
+    """Datagrams of several units with loss, duplicates, swaps, reboots, far jumps and spoofed
+    records (seq and t_us both far ahead, the real unit going on), split into drains of random
+    sizes; and their host receive times (one datagram every 2 ms)."""
     lines: list[tuple[int, str]] = []
     state = {u: [int(rng.integers(0, SEQ_MOD)), 1_000_000] for u in range(n_units)}
     for _ in range(n):
@@ -386,6 +393,9 @@ def drains_of(rng: np.random.Generator, n_units: int = 6, n: int = 400) -> list[
             seq, t = int(rng.integers(0, 100)), int(rng.integers(0, 1000))  # reboot
         elif r < 0.09:
             seq += 5_000_000  # far ahead: a resync
+        elif r < 0.11:  # a spoof whose t_us "explains" its seq: no loss (fuzz finding 2)
+            spoof = (seq + 2_000_000_000) % SEQ_MOD, t + 2**50
+            lines.append((u, f"IMC1,u{u},{u % 3},{spoof[0]},{spoof[1]},R,{VALUES}"))
         seq %= SEQ_MOD
         kind = "S" if rng.random() < 0.05 else "R"
         vals = "battery=80" if kind == "S" else "0,0,1,0,0,0,20,0,-40"
@@ -397,12 +407,14 @@ def drains_of(rng: np.random.Generator, n_units: int = 6, n: int = 400) -> list[
         if rng.random() < 0.05:
             lines[i], lines[i + 1] = lines[i + 1], lines[i]
     dgrams = [ln.encode() for _, ln in lines]
-    out, i = [], 0
+    hosts = [HOST0 + i * HOST_STEP_NS for i in range(len(dgrams))]
+    out, out_h, i = [], [], 0
     while i < len(dgrams):
         k = int(rng.integers(1, 90))
         out.append(dgrams[i : i + k])
+        out_h.append(hosts[i : i + k])
         i += k
-    return out
+    return out, out_h
 
 
 @settings(max_examples=25, deadline=None)
@@ -411,23 +423,23 @@ def test_vector_and_small_paths_agree_with_one_tracker_per_sensor(seed: int) -> 
     """TrackerSet's numpy path, its plain-Python path and a SeqTracker fed record by record
     give the same counters and drop the same duplicates."""
     rng = np.random.default_rng(seed)
-    drains = drains_of(rng)
+    drains, hosts = drains_of(rng)
     sets = [TrackerSet(vector_from=1), TrackerSet(vector_from=10**9)]
     kept: list[list[tuple]] = [[], []]
-    for drain in drains:
+    for drain, host in zip(drains, hosts, strict=True):
         for ts, out in zip(sets, kept, strict=True):
-            p = parse_datagrams(drain, t_host_ns=[0] * len(drain))
+            p = parse_datagrams(drain, t_host_ns=host)
             ts.apply(p)
             out += sorted((k, int(s)) for k, a in p.batches.items() for s in a["seq"])
             out += sorted(("S", r.unit, r.seq) for r in p.status)
     ref: dict[tuple[str, int], SeqTracker] = {}
     ref_kept = []
-    for drain in drains:
+    for drain, host in zip(drains, hosts, strict=True):
         got = []
-        for d in drain:
+        for d, h in zip(drain, host, strict=True):
             f = d.decode().split(",")
             tr = ref.setdefault((f[1], int(f[2])), SeqTracker())
-            if tr.update(np.array([int(f[3])]), np.array([int(f[4])]))[0]:
+            if tr.update(np.array([int(f[3])]), np.array([int(f[4])]), np.array([h]))[0]:
                 got.append(((f[1], int(f[2]), "R"), int(f[3])) if f[5] == "R" else
                            ("S", f[1], int(f[3])))  # fmt: skip
         ref_kept += sorted(x for x in got if x[0] != "S") + sorted(x for x in got if x[0] == "S")
@@ -437,6 +449,8 @@ def test_vector_and_small_paths_agree_with_one_tracker_per_sensor(seed: int) -> 
         got = {(u, s): ts.counts(u, s) for u, s in want}
         assert got == want
     assert sum(c.resyncs for c in want.values()) > 0  # the case is exercised
+    # Spoofed seq and t_us jumps are resyncs: loss stays what the real gaps lost (< 30 each).
+    assert all(c.lost < 30 * 400 for c in want.values())
 
 
 def test_sensor_table_evicts_idle_sensors() -> None:
@@ -576,3 +590,53 @@ def test_drain_reads_queued_datagrams_with_kernel_receive_times() -> None:
                 break
         if stamped:  # stamped on arrival, before the loop read them
             assert t_host[0] <= t_read
+
+
+def test_spoofed_seq_and_t_us_jump_is_a_resync_bounded_by_host_time() -> None:
+    """Fuzz finding 2: a spoofed record for a real unit with `seq` AND `t_us` far ahead (t_us
+    "explaining" the gap) added ~2^31 to `lost` each time (live: 53,701,235,275 after ~600
+    spoofs). A step may claim no more unit time than the host time that passed (+1 %, +1 s)."""
+    tr = SeqTracker()
+    seq, t, h = [], [], []
+    for k in range(600):
+        seq.append(k)
+        t.append(1_000_000 + k * 8_333)
+        h.append(HOST0 + k * 8_333_000)
+        if k % 6 == 3:  # 100 spoofs, each right after a real record
+            seq.append((k + 2**31 - 1) % SEQ_MOD)
+            t.append(2**53 - 1)
+            h.append(HOST0 + k * 8_333_000 + 1_000)
+    for i in range(0, len(seq), 7):  # in drains of a few records
+        tr.update(np.array(seq[i : i + 7]), np.array(t[i : i + 7]), np.array(h[i : i + 7]))
+    c = tr.counts
+    assert (c.lost, c.resyncs, c.reboots, c.received, c.duplicate) == (0, 100, 100, 700, 0)
+    # A real gap is still loss: 3 s without records (359 lost at 120 Hz), 3 s of host time.
+    tr = SeqTracker()
+    tr.update(np.array([0, 1, 361]), np.array([0, 8_333, 361 * 8_333]),
+              np.array([HOST0, HOST0 + 8_333_000, HOST0 + 361 * 8_333_000]))  # fmt: skip
+    assert (tr.counts.lost, tr.counts.resyncs) == (359, 0)
+    # ... but not if the host saw only 0.5 s of it (the unit's clock cannot run 6x fast):
+    # the step may claim 0.5 s * 1.01 + 1 s, 1,569 records at most.
+    tr = SeqTracker()
+    tr.update(np.array([0, 1, 1600, 1601]), np.array([0, 8_333, 10**7, 10**7 + 8_333]),
+              np.array([HOST0, HOST0 + 1, HOST0 + 5 * 10**8, HOST0 + 5 * 10**8 + 1]))  # fmt: skip
+    assert (tr.counts.lost, tr.counts.resyncs) == (0, 1)
+
+
+@pytest.mark.parametrize("vector_from", [1, 10**9])
+def test_trackerset_spoofed_jumps_add_no_loss(vector_from: int) -> None:
+    """The same through TrackerSet (numpy and plain-Python paths) on parsed datagrams."""
+    ts = TrackerSet(vector_from=vector_from)
+    drain, host = [], []
+    for k in range(600):
+        drain.append(f"IMC1,victim,0,{k},{1_000_000 + k * 8_333},R,{VALUES}".encode())
+        host.append(HOST0 + k * 8_333_000)
+        if k % 6 == 3:
+            drain.append(f"IMC1,victim,0,{k + 2**31 - 1},{2**53 - 1},R,{VALUES}".encode())
+            host.append(HOST0 + k * 8_333_000 + 1_000)
+        if len(drain) >= 50:
+            ts.apply(parse_datagrams(drain, t_host_ns=host))
+            drain, host = [], []
+    ts.apply(parse_datagrams(drain, t_host_ns=host))
+    c = ts.counts("victim", 0)
+    assert (c.lost, c.resyncs, c.reboots, c.received) == (0, 100, 100, 700)
