@@ -39,7 +39,7 @@ from scipy.optimize import least_squares
 
 from schemas.errors import KinestreamError
 from schemas.joints import split_joint_id
-from schemas.quat import from_axis_angle, qmirror, qmul, to_rotation
+from schemas.quat import from_axis_angle, qmirror, qmul
 from services.kinematics.functional import FunctionalResult
 
 if TYPE_CHECKING:  # pipeline imports this module (the live filter)
@@ -89,11 +89,23 @@ def constraint_terms(
     """The constraint j1ᴱ · Rz(δ) j2ᴱ = a cos δ + b sin δ + c (0 for perpendicular axes), per
     sample: (a, b, c) (N,) each, from segment -> ENU orientations (N, 4) wxyz."""
     ax1, ax2 = (np.asarray(a) for a in HEADING_JOINTS[joint])
-    j1 = to_rotation(q_prox).apply(ax1)
-    j2 = to_rotation(q_dist).apply(ax2)
+    j1, j2 = _rotate(q_prox, ax1), _rotate(q_dist, ax2)
     a = j1[:, 0] * j2[:, 0] + j1[:, 1] * j2[:, 1]
     b = j1[:, 1] * j2[:, 0] - j1[:, 0] * j2[:, 1]
     return a, b, j1[:, 2] * j2[:, 2]
+
+
+def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """One vector (3,) rotated by unit quaternions (N, 4) wxyz: (N, 3). Plain numpy (scipy's
+    Rotation costs ~0.2 ms per call, too much per live batch): v + 2w (u × v) + 2u × (u × v)."""
+    q = np.asarray(q, dtype=np.float64)
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    cx, cy, cz = y * v[2] - z * v[1], z * v[0] - x * v[2], x * v[1] - y * v[0]  # u × v
+    return np.column_stack([
+        v[0] + 2.0 * (w * cx + y * cz - z * cy),
+        v[1] + 2.0 * (w * cy + z * cx - x * cz),
+        v[2] + 2.0 * (w * cz + x * cy - y * cx),
+    ])  # fmt: skip
 
 
 def _interp_matrix(knots: np.ndarray, t: np.ndarray) -> sparse.csr_matrix:
