@@ -4,13 +4,20 @@ period, not once per message with pydantic's many lines (fuzz finding 4)."""
 from __future__ import annotations
 
 import logging
+from collections import defaultdict
 
+import numpy as np
+import pytest
+
+from schemas.batches import IMU
 from schemas.config import parse_clinic_config
 from schemas.messages import FusionHealth, SessionCommand, from_bytes
 from services.fusion import control
-from services.fusion.engine import FusionEngine
+from services.fusion.engine import FusionEngine, SegmentOut, expand
 from services.fusion.settings import FusionSettings
-from tests.unit.test_fusion_fastpath import SITE, bed
+from services.simulator.core import simulate_session
+from tests.bundles_support import bundle
+from tests.unit.test_fusion_fastpath import HOST0, PASS_NS, SITE, bed, messages
 
 
 def test_control_plane_refusals_are_counted_by_reason_and_logged_once(caplog) -> None:
@@ -41,3 +48,42 @@ def test_control_plane_refusals_are_counted_by_reason_and_logged_once(caplog) ->
     assert all("\n" not in r.getMessage() for r in warnings)
     assert warnings[0].getMessage().startswith("rejected 1 message(s) [command], e.g. for bed-1")
     assert eng.assignment is not None and sorted(eng.assignment.beds) == ["bed-1"]
+
+
+@pytest.mark.parametrize("t_host_ns", [HOST0 + 3600 * 10**9, (1 << 62) - 1, 1])
+def test_one_forged_host_time_changes_no_output(t_host_ns: int) -> None:
+    """Kinematics' finding 1 checked on fusion's raw intake: one record of a real unit with a
+    far-off `t_host_ns` (in range, so not refused) changes no segment sample, bit for bit (the
+    clock takes the lower envelope of host - unit time per second of unit time)."""
+    rng = np.random.default_rng(4)
+    msgs = sorted(
+        messages(simulate_session(seed=81, duration_s=6.0), "ua", kind=IMU, rng=rng),
+        key=lambda m: m[0],
+    )
+    cfg = parse_clinic_config({"site": SITE, "beds": [bed(1, "ua", "right")]})
+
+    def segments(stream) -> dict:
+        eng = FusionEngine(cfg, FusionSettings(site=SITE))
+        got: dict = defaultdict(list)
+        k = 0
+        for p in range((stream[-1][0] - HOST0) // PASS_NS + 2):
+            end = HOST0 + (p + 1) * PASS_NS
+            parts = []
+            while k < len(stream) and stream[k][0] < end:
+                _, unit, s, kind, x = stream[k]
+                parts.append((kind, unit, s, x))
+                k += 1
+            if parts:
+                eng.handle_bundle(bundle(parts), now_ns=end - 1)
+            eng.tick(end)
+            for o in expand(eng.drain_batches()):
+                if isinstance(o, SegmentOut):
+                    got[o.segment].append(o.data)
+        return {s: np.concatenate(v).tobytes() for s, v in got.items()}
+
+    forged = [list(m) for m in msgs]
+    x = forged[len(forged) // 2][4].copy()
+    x[0]["t_host_ns"] = t_host_ns
+    forged[len(forged) // 2][4] = x
+    clean = segments(msgs)
+    assert len(clean) == 2 and segments(forged) == clean
