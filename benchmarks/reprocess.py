@@ -1,7 +1,7 @@
 """Joint-angle accuracy of `kinestream reprocess` against the live pipeline, simulated sessions.
 
     python benchmarks/reprocess.py [--seeds 0,1,2,3] [--misalign 0,3,6,10] [--mag both]
-        [--heading magnetometer,joint,auto] [--6d]
+        [--joint elbow|knee] [--heading magnetometer,joint,auto] [--6d] [--live-heading joint]
 
 For each seed, mounting error (deg) and magnetic disturbance (off, on: the simulator's 20 µT
 local field during part of the session), the same raw IMU records (accuracy.imu_batches: unit
@@ -14,8 +14,9 @@ clock, host times with 2 ms + 0-1 ms delay) go
    With `--heading`, once per heading mode (`reprocess_bed(heading=...)`: the elbow's relative
    heading from the filter, from the joint constraint, or auto); `--6d`: offline VQF without
    the magnetometer.
-RMSE (deg) of elbow flexion and forearm pronation against the simulator's truth over the same
-samples: those after the live static calibration applies. Mean over the seeds, and per mode
+RMSE (deg) of elbow flexion and forearm pronation (`--joint knee`: knee flexion and rotation)
+against the simulator's truth over the same samples: those after the live static calibration
+applies. Mean over the seeds, and per mode
 the worst seed's reprocess / live pronation ratio (>1: reprocessing was worse on that seed).
 """
 
@@ -30,7 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from accuracy import LATENCY_NS, T0_NS, imu_batches, truth_at
+from accuracy import LATENCY_NS, T0_NS, imu_batches
 
 from schemas.batches import IMU
 from schemas.bundles import BundleWriter
@@ -40,6 +41,13 @@ from services.simulator.core import SimSession, simulate_session
 from services.supervisor.reprocess import reprocess_bed
 
 UNIT = "imocap-sim00"
+
+
+def truth_at(s: SimSession, t_true_s: np.ndarray) -> np.ndarray:
+    """(M, 2) the truth of the session's joint (elbow flexion, pronation; knee flexion,
+    rotation; ...: its first two columns), deg, at true times (M,) s."""
+    cols = list(s.angles)[:2]
+    return np.column_stack([np.interp(t_true_s, s.t_s, s.angles[c]) for c in cols])
 
 
 def _rms(a: np.ndarray) -> tuple[float, float]:
@@ -131,7 +139,7 @@ def compare(
     reps = []
     for h in headings:
         rp = reprocess_bed(raw, bed, site="bench", heading=h, params=OfflineParams(mode9d=mode9d))
-        j = rp.joints[f"{s.arm}_elbow"]
+        (j,) = rp.joints.values()  # the session's one joint
         o = rp.orientations[(UNIT, 1)]
         # Reprocessed session times back to true time through the unit clock (its own mapping).
         us = np.interp(j.t_ns, o["t_ns"], o["t_us"].astype(np.float64))
@@ -147,6 +155,7 @@ def main() -> int:
     p.add_argument("--misalign", default="0,3,6,10")
     p.add_argument("--mag", choices=["off", "on", "both"], default="both")
     p.add_argument("--rate", type=float, default=60.0)
+    p.add_argument("--joint", default="elbow", help="the simulated joint: elbow, knee, ...")
     p.add_argument(
         "--heading",
         default="magnetometer",
@@ -164,7 +173,7 @@ def main() -> int:
     mags = {"off": [False], "on": [True], "both": [False, True]}[a.mag]
     heads = tuple(h.strip() for h in a.heading.split(",") if h.strip())
     vqf = "6D" if a.mode6d else "9D"
-    print(f"elbow RMSE vs simulator truth, deg (right arm, {a.rate:g} Hz, seeds {a.seeds})")
+    print(f"{a.joint} RMSE vs simulator truth, deg (right side, {a.rate:g} Hz, seeds {a.seeds})")
     print(f"live heading: {a.live_heading}; reprocess: offline VQF {vqf}, heading modes "
           f"{', '.join(heads)}")  # fmt: skip
     cols = "".join(f" {h[:11] + ' flex':>16} {'pron':>6} {'worst p':>7}" for h in heads)
@@ -174,7 +183,12 @@ def main() -> int:
             lv, rp = [], []
             for k in seeds:
                 s = simulate_session(
-                    arm="right", rate_hz=a.rate, seed=k, misalign_deg=mis, mag_disturbance=mag
+                    arm="right",
+                    rate_hz=a.rate,
+                    seed=k,
+                    misalign_deg=mis,
+                    mag_disturbance=mag,
+                    joint=a.joint,
                 )
                 x, y = compare(
                     s, seed=k, headings=heads, mode9d=not a.mode6d, live_heading=a.live_heading
