@@ -48,10 +48,15 @@ def test_hostile_bus_payloads_cost_no_good_sample_and_are_counted(tmp_path: Path
     assert fusion.decode_errors == exp["fusion:decode"] > 0
     assert fusion.unassigned == exp["fusion:unassigned"] > 0
     assert fusion.samples_in == fusion.samples_out == s.good.count
-    # Kinematics: refusals by reason, exactly; no handler failed ("error").
+    # Kinematics: refusals by reason, exactly; no handler failed ("error"). Samples off a
+    # bed's timeline ("time": the fuzzer's boundary times, judged against each bed's own
+    # newest samples) are counted too; a good bed's are not among them (its joints above).
     want = {k.split(":")[1]: v for k, v in exp.items() if k.startswith("kinematics:")}
-    assert kin.rejected == want
+    got = dict(kin.rejected)
+    time_refused = got.pop("time", 0)
+    assert got == want
     assert {"bundle", "invalid", "key", "command", "calibration"} <= set(want)
+    assert time_refused > 0
     # The recorder: every bundle that does not decode (and JSON no model takes on the beds'
     # keys it records) counted; no write error.
     assert rec.decode_errors >= exp["recorder:decode"] > 0

@@ -55,7 +55,7 @@ def test_hostile_datagrams_cost_no_good_sample_and_are_counted_by_reason(tmp_pat
     res = fz.fuzz_run(tmp_path, beds=BEDS, seed=11, min_seconds=11.0, hostile=HOSTILE, victim=True)
     s, h = res.sent, res.health["ingest"]
     victim_unit, victim_bed = "imocap-0003", "bed-4"  # capacity.unit_id(3), bed_id(3)
-    print(dict(s.hostile), dict(h.rejected), res.good)
+    print(dict(s.hostile), dict(h.rejected), res.good, res.joints, res.health["kinematics"])
     assert res.crashes == [] and res.handler_errors() == [], (res.crashes, res.tracebacks)
     assert sum(s.hostile.values()) >= HOSTILE
     categories = ("boundary", "random", "text", "mutated", "new_unit", "victim", "dup", "spoof")
