@@ -70,9 +70,14 @@ def test_a_poor_knee_calibration_is_said_before_the_exercise(service, zsession) 
     assert ev.bed == BED and ev.detail.startswith("right_knee: poor, ±2.")
     assert "long axes not checked" in ev.detail
     assert not col.calibrations or all(c.method == "static" for c in col.calibrations)
-    # Then the knee curls and rotations.
-    tail = SimpleNamespace(t_s=s.t_s[k:], segments=s.segments)
-    publish(zsession, tail, {g: q[k:] for g, q in quats.items()}, flags=FLAG_CALIBRATED)
+    # Then the knee curls and rotations, 5 s of data at a time once the angles caught up (a
+    # burst far ahead of a bed's newest samples may be refused as off its timeline).
+    step = 300  # 5 s at 60 Hz
+    for a in range(k, len(s.t_s), step):
+        b = min(a + step, len(s.t_s))
+        part = SimpleNamespace(t_s=s.t_s[a:b], segments=s.segments)
+        publish(zsession, part, {g: q[a:b] for g, q in quats.items()}, flags=FLAG_CALIBRATED)
+        assert wait_for(lambda b=b: len(col.joint("right_knee")) >= b - 1, timeout=20)
     # The figure in the analytics and the health: gravity 2.0° in both sensors, in quadrature.
     assert wait_for(lambda: any(a.calibration_quality for a in col.analytics), timeout=20)
     first = next(a.calibration_quality for a in col.analytics if a.calibration_quality)
