@@ -99,6 +99,7 @@ class Engine:
         # bed -> whether this worker computes it (bed ids come from the network: bounded)
         self._mine: keys.RouteCache[str, bool] = keys.RouteCache(self.accepts)
         self._timelines: dict[str, _Timeline] = {}  # bed -> its newest accepted sample time
+        self._round_newest: dict[str, int] = {}  # bed -> its newest before this round
         self._joint_key = keys.data(self.site, "joint", settings.instance)
 
     def accepts(self, bed: str) -> bool:
@@ -158,6 +159,7 @@ class Engine:
             mine += self._streams(payload)
         if not mine:
             return
+        self._round_newest.clear()  # each bed's timeline as this round found it (`_in_time`)
         # One array for the streams of this worker: its columns and one validity check, then
         # each (bed, segment)'s samples.
         x = concat(SEGMENT, [s.records for s in mine])
@@ -237,29 +239,38 @@ class Engine:
         self._push(bed, segment, t, q, cal, now_ns)
 
     def _in_time(self, bed: str, t: np.ndarray, now_ns: int) -> np.ndarray | None:
-        """The bed's timeline check of samples `t` (N > 0): None if all are on it (the usual
-        case), else the mask of those that are; the others are counted ("time"). On it: within
-        BEHIND_NS before the bed's newest accepted sample (its first sets it) and AHEAD_NS
-        after it plus the time passed since it came (the service's clock).
-        After REANCHOR_NS with samples off the timeline and none on it, the bed re-anchors."""
-        hi = int(t.max())
+        """The bed's timeline check of samples `t` (N > 0, arrival order): None if all are on
+        it (the usual case), else the mask of those that are; the others are counted ("time").
+        On it: within BEHIND_NS before the newest sample accepted before it in this stream or
+        the bed's newest before this round (its first sample sets it), and AHEAD_NS after it
+        plus the time passed since the bed's newest came (the service's clock): a backlog of
+        any length follows its own samples, each segment of the round from where the bed
+        was, while a jump is refused. After REANCHOR_NS with samples off the timeline and none
+        on it, the bed re-anchors."""
         tl = self._timelines.get(bed)
         if tl is None:
-            self._timelines[bed] = _Timeline(hi, now_ns)
-            return None
-        lo_ns = tl.newest_ns - BEHIND_NS
-        hi_ns = tl.newest_ns + AHEAD_NS + max(0, now_ns - tl.at_ns)
-        if hi <= hi_ns and int(t.min()) >= lo_ns:
+            tl = self._timelines[bed] = _Timeline(int(t[0]), now_ns)
+        ahead_ns = AHEAD_NS + max(0, now_ns - tl.at_ns)
+        base = self._round_newest.setdefault(bed, tl.newest_ns)
+        # Every sample's reference as if all before it were accepted: one pass of numpy.
+        ref = np.maximum.accumulate(np.concatenate(([base], t[:-1])))
+        if bool(((t >= ref - BEHIND_NS) & (t <= ref + ahead_ns)).all()):
             tl.off_since_ns = None
+            hi = int(t.max())
             if hi > tl.newest_ns:
                 tl.newest_ns, tl.at_ns = hi, now_ns
             return None
-        keep = (t >= lo_ns) & (t <= hi_ns)
+        # A jump: only the samples accepted move the reference (rare, so one at a time).
+        keep = np.zeros(len(t), dtype=bool)
+        newest = base
+        for i, ti in enumerate(t.tolist()):
+            if newest - BEHIND_NS <= ti <= newest + ahead_ns:
+                keep[i] = True
+                newest = max(newest, ti)
         if keep.any():
             tl.off_since_ns = None
-            top = int(t[keep].max())
-            if top > tl.newest_ns:
-                tl.newest_ns, tl.at_ns = top, now_ns
+            if newest > tl.newest_ns:
+                tl.newest_ns, tl.at_ns = newest, now_ns
             self.refuse("time", int((~keep).sum()))
             return keep
         if tl.off_since_ns is None:
@@ -268,6 +279,7 @@ class Engine:
             self.refuse("time", len(t))
             return keep
         # Only samples off the timeline for REANCHOR_NS: fusion's clock stepped.
+        hi = int(t.max())
         back = hi < tl.newest_ns
         log.warning(
             "bed %s: segment times stepped by %+.1f s; re-anchored",
@@ -275,6 +287,7 @@ class Engine:
             (hi - tl.newest_ns) / 1e9,
         )
         self._timelines[bed] = _Timeline(hi, now_ns)
+        self._round_newest[bed] = hi
         old = self.beds.get(bed)
         if back and old is not None:
             # The aligner holds the old (later) times: every new sample would be "late".

@@ -90,3 +90,32 @@ def test_real_clock_step_is_followed(step_s: int) -> None:
     assert 2 * steps <= refused <= 2 * steps + 4
     assert len(angles) >= 600 - refused // 2 - 2
     assert np.allclose(angles[-100:], angles[0], atol=1e-6)
+
+
+def test_a_backlog_longer_than_the_bounds_is_taken_whole_and_a_jump_inside_it_refused() -> None:
+    """A round that holds more than AHEAD_NS of a bed's data (kinematics was behind) follows
+    its own samples; a forged sample inside it is refused alone, the real ones after it kept."""
+    n = 3000  # 25 s at 120 Hz, in one call
+    t = T0 + np.arange(n, dtype=np.int64) * DT
+    forged = t.copy()
+    forged[1000] = T0 + 3600 * 10**9
+
+    def bundle_of(times: np.ndarray) -> list[bytes]:
+        out = []
+        for name, q in (("right_upper_arm", (1.0, 0.0, 0.0, 0.0)), ("right_forearm", BENT)):
+            a = np.zeros(n, dtype=batches.SEGMENT.dtype)
+            a["t_ns"], a["quat"] = times, q
+            w = BundleWriter()
+            w.add(batches.SEGMENT, "bed-1", name, a)
+            out.append(w.finish())
+        return out
+
+    for times, rejected in ((t, {}), (forged, {"time": 2})):
+        e = Engine(KinematicsSettings(site="s"))
+        e.on_segment_bundles([seg("bed-1", "right_upper_arm", T0 - DT)], now_ns=10**9)
+        e.on_segment_bundles(bundle_of(times), now_ns=10**9 + DT)
+        got = sum(
+            len(s.samples) for _, p in e.process(now_ns=10**9 + DT) for s in bundles.decode(p)
+        )
+        assert dict(e.rejected) == rejected
+        assert got >= n - 2  # every frame but the forged one (the newest waits for a later one)
