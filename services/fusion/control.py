@@ -63,7 +63,8 @@ def set_assignment(
     try:
         config = parse_clinic_config(json.loads(payload), source="assignment request")
         changed = engine.set_config(config, now_ns=now_ns)
-    except (ValueError, KinestreamError) as err:  # bad JSON, fields, or another site
+    # RecursionError: JSON nested deeper than the parser goes (a hostile payload).
+    except (ValueError, RecursionError, KinestreamError) as err:  # bad JSON, fields, site
         engine.refusals.refuse("assignment", example=_first_line(err))
         return AssignmentReply(ok=False, reason=str(err), config=engine.config), None
     return AssignmentReply(ok=True, config=config), changed

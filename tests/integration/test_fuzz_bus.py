@@ -20,10 +20,9 @@ from tests.integration.test_fuzz_wire import fuzz_module
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 BEDS = 3
 PAYLOADS = 15_000
-# Exceptions a service's guard catches today (logged, the service goes on), reported to their
-# owners with issue 11's fuzz findings: fusion's control/assignment/set parses a deep JSON
-# array with json.loads (RecursionError; the query gets no reply).
-KNOWN = ("RecursionError: maximum recursion depth exceeded while decoding a JSON array",)
+# Exceptions a service's guard may catch (logged, the service goes on): none any more (fusion's
+# RecursionError on a deep JSON array at control/assignment/set is a refusal now).
+KNOWN: tuple[str, ...] = ()
 
 
 def test_hostile_bus_payloads_cost_no_good_sample_and_are_counted(tmp_path: Path) -> None:

@@ -87,3 +87,15 @@ def test_one_forged_host_time_changes_no_output(t_host_ns: int) -> None:
     forged[len(forged) // 2][4] = x
     clean = segments(msgs)
     assert len(clean) == 2 and segments(forged) == clean
+
+
+def test_a_deeply_nested_assignment_request_is_refused_not_raised() -> None:
+    """Fuzz finding 7: `[` x 100,000 on control/assignment/set made json.loads raise
+    RecursionError, so the query was never answered and a traceback was logged each time."""
+    cfg = parse_clinic_config({"site": SITE, "beds": [bed(1, "ua", "right")]})
+    eng = FusionEngine(cfg, FusionSettings(site=SITE))
+    for deep in (b"[" * 100_000, b'{"a":' * 100_000):
+        a = control.answer(eng, "set", deep, now_ns=1)
+        assert not a.reply.ok and a.changed is None and a.reply.reason
+    assert eng.refusals.counts["assignment"] == 2
+    assert eng.assignment is not None and sorted(eng.assignment.beds) == ["bed-1"]
