@@ -124,6 +124,7 @@ ALLOWED = {
         keys.bed_analytics(S, B),
         keys.bed_summary(S, B),
         keys.bed_calibration(S, B),
+        keys.bed_event(S, B),  # calibration_poor: a poor calibration says so before recording
         keys.health(S, "kinematics", "0"),
     ],
     "recorder": [keys.bed_event(S, B), keys.bed_summary(S, B), keys.health(S, "recorder", "0")],
@@ -148,7 +149,6 @@ FORBIDDEN = {
     ],
     "kinematics": [
         data_key(S, "segment"),
-        keys.bed_event(S, B),
         keys.session_command(S, B),
         keys.health(S, "ingest", "0"),
     ],
