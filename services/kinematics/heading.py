@@ -19,13 +19,17 @@ The axes must be the joint's own: in the static frames a mounting error tilts th
 δ, so the caller passes the orientations in the functional joint frames (R_EA K) when it has
 them. δ(t) is piecewise linear (knots every `knot_s`), fitted to the whole series at once with a
 smoothness prior and δ ≈ 0 at an anchor (the calibration pose), so stretches without
-information (the arm hanging, stillness) carry the estimate over from both sides.
+information (the arm hanging, stillness) carry the estimate over from both sides
+(`estimate_heading`, reprocessing). Live, `LiveHeading` is the causal counterpart: δ a random
+walk, one scalar Gauss-Newton (Kalman) update per batch of aligned samples.
 
 Why not `qmt.headingCorrection` (MIT, by the VQF authors; its 2D `euler` constraint is the
 same equation): its start-up tries δ and δ + π and keeps the lower cost, and with the upper arm
-vertical a pure flexion fits both, so on the simulator's Table 4 sessions it settled on
-δ ≈ 157-179° (seed 0); and its slope-tracking filter drifted 6° (seed 1, ±6° mounting). Here the
-fit starts at 0 and moves smoothly, which keeps it on the right branch.
+vertical a pure flexion fits both, so on the simulator's Table 4 sessions (qmt 0.2.4) it
+settled on δ ≈ 157-179° (seed 0); on seed 1 it drifted to -6° (static-frame axes, ±6°
+mounting; not retried in the functional frames). It also brings aiohttp, pyzmq, qasync and
+transplant into the install. Here the fit starts at 0 and moves smoothly, which keeps it on
+the right branch.
 """
 
 from __future__ import annotations

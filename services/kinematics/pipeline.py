@@ -413,6 +413,7 @@ class BedKinematics:
             window_end_ns=end,
             reference=static.reference if static is not None else None,
             sensors=sensors,
+            heading=self.heading_mode,
         )
 
     def joint_quality(self, js: JointState) -> JointQuality | None:
