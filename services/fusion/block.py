@@ -42,7 +42,7 @@ class BlockRow(NamedTuple):
 
 class BlockRows(NamedTuple):
     """Orientation output of one sensor straight from a pass block: rows a:b went through VQF
-    (`ImuFilter.update_rows`), t_us t0 .. t1."""
+    (`ImuFilter.update_regular`), t_us t0 .. t1."""
 
     block: PassBlock
     a: int
@@ -143,7 +143,3 @@ class PassBlock:
 
     def __len__(self) -> int:
         return len(self.rows)
-
-    def tail(self, c: int, e: int) -> memoryview:
-        """The records of rows c:e as bytes (what a reorder buffer holds on)."""
-        return self.raw[c * IMU_SIZE : e * IMU_SIZE]

@@ -11,15 +11,18 @@ leaves them to `push`. Both end in the same methods of the buffer and of the fil
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
 
 import numpy as np
 
 from schemas.batches import DEVICE_EULER, DEVICE_QUAT, IMU, BatchKind
-from services.fusion.block import BlockRow, BlockRows, PassBlock
+from services.fusion.block import IMU_SIZE, BlockRow, BlockRows, PassBlock
 from services.fusion.device import DeviceConverter
 from services.fusion.imu_filter import NOMINAL_RATES_HZ, ImuFilter, Orientations, estimate_period
 from services.fusion.reorder import Released, ReorderBuffer
+
+new_rows = partial(tuple.__new__, BlockRows)  # as passes.new_chunk
 
 # Re-exported: what the offline path (services/fusion/offline.py) takes from here.
 __all__ = [
@@ -39,11 +42,6 @@ class SensorStream:
     buffer: ReorderBuffer
     filt: ImuFilter | DeviceConverter
     samples_in: int = 0
-
-    @property
-    def block_ready(self) -> bool:
-        """Can a pass block take this sensor's data (`push_block`): kind R, filter running?"""
-        return self.kind is IMU and self.filt.running  # type: ignore[union-attr]
 
     def push(self, x: np.ndarray, *, now_ns: int | None = None) -> list[Orientations]:
         self.samples_in += len(x)
@@ -71,29 +69,24 @@ class SensorStream:
         (`BlockRows` where one filter period per sample, else `Orientations`), None if the
         reorder window released nothing, or False, having changed nothing, when the rows are
         not the common case: then call `push`. The block must hold this buffer's current held
-        samples first (`ReorderBuffer.held_records`) and `block_ready` must hold.
+        samples first (`ReorderBuffer.held_records`); the stream is of kind R, filter running.
         """
         buf = self.buffer
         if not row.in_order or not buf.continues(row.t0, row.seq0):
             return False
-        s, e, n = row.start, row.end, row.n_rel
+        s, e, n, t1 = row.start, row.end, row.n_rel, row.t_rel1
         self.samples_in += e - row.new
         c = s + n
-        released = n > 0
-        buf.advance(
-            b.tail(c, e) if c < e else None,
-            e - c,
-            row.t_last,
-            row.t_rel1 if released else None,
-            row.seq_rel1,
-            now_ns=now_ns,
-        )
-        if not released:
+        tail = b.raw[c * IMU_SIZE : e * IMU_SIZE] if c < e else None
+        if not n:
+            buf.advance(tail, e - c, row.t_last, None, None, now_ns)
             return None
+        buf.advance(tail, e - c, row.t_last, t1, row.seq_rel1, now_ns)
         f: ImuFilter = self.filt  # type: ignore[assignment]
-        if f.regular(n, row.t_rel0, row.t_rel1):
-            out = f.update_rows(b.gyr[s:c], b.acc[s:c], b.mag[s:c], b.rec, c - 1, row.t_rel1)
-            return BlockRows(b, s, c, out, row.t_rel0, row.t_rel1)
+        t0 = row.t_rel0
+        out = f.update_regular(n, t0, t1, b.gyr[s:c], b.acc[s:c], b.mag[s:c], b.rec, c - 1)
+        if out is not None:
+            return new_rows((b, s, c, out, t0, t1))
         o = f.feed(b.rec[s:c])
         return o if o is not None and len(o) else None
 

@@ -8,14 +8,15 @@ re-synchronises the filter (`resetState`, then the bias estimate is restored) in
 feeding one wrong, long step.
 
 `ImuFilter.feed` takes samples as an array; a pass block takes the common case (one period per
-sample, `regular`) straight to `update_rows` on row slices of its arrays. Both go through
-`update_rows`, so they give the same numbers bit for bit.
+sample) straight to `update_regular` on row slices of its arrays. `feed` tries
+`update_regular` first too, so both give the same numbers bit for bit.
 """
 
 from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+from functools import partial
 from typing import NamedTuple
 
 import numpy as np
@@ -84,6 +85,9 @@ class VqfOut(NamedTuple):
     flag0: int  # OR-ed into the first sample's flags (FLAG_RESYNC after a start, else 0)
 
 
+_new_out = partial(tuple.__new__, VqfOut)  # made once per sensor and pass (passes.new_chunk)
+
+
 def _contig(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float64)
 
@@ -136,52 +140,56 @@ class ImuFilter:
         self._flag_next = FLAG_RESYNC
         self.resets += 1
 
-    def regular(self, n: int, t_first: int, t_last: int) -> bool:
-        """Are n samples from t_first to t_last (µs) one period apart, continuing the last one
-        fed? Then nothing was lost and VQF takes them as they are (`update_rows`). Duplicates
-        are gone (reorder buffer), so a span of one period per sample means nothing is missing.
-        The filter must be running."""
+    def update_regular(
+        self,
+        n: int,
+        t_first: int,
+        t_last: int,
+        gyr: np.ndarray,
+        acc: np.ndarray,
+        mag: np.ndarray,
+        rec: np.ndarray,
+        last_i: int,
+    ) -> VqfOut | None:
+        """VQF on n samples from t_first to t_last (µs) if they are one period apart each,
+        continuing the last one fed: then nothing was lost and VQF takes them as they are
+        (duplicates are gone: reorder buffer). Else None, nothing changed (`feed` fills or
+        resyncs). gyr, acc, mag (n, 3) C-contiguous float64; row `last_i` of `rec` (IMU
+        records) is the last sample (a later hole is interpolated from it). The filter must
+        be running."""
         p = self._period_us
         last_t = self._last_t
         if last_t is None:
             span, expect = t_last - t_first, n - 1
         else:
             if not 0.5 * p < t_first - last_t < 1.5 * p:
-                return False
+                return None
             span, expect = t_last - last_t, n
-        return abs(span - expect * p) < 0.5 * p
-
-    def update_rows(
-        self,
-        gyr: np.ndarray,
-        acc: np.ndarray,
-        mag: np.ndarray,
-        rec: np.ndarray,
-        last_i: int,
-        t_last: int,
-    ) -> VqfOut:
-        """VQF on samples that `regular` accepted: gyr, acc, mag (M, 3) C-contiguous float64;
-        row `last_i` of `rec` (IMU records) is the last of them, at t_us `t_last` (the
-        interpolation of a later hole starts from it)."""
+        if not abs(span - expect * p) < 0.5 * p:
+            return None
         f = self._f
         assert f is not None
         if self.mode9d:
             out = f.updateBatch(gyr, acc, mag)
-            res = VqfOut(
-                out["quat9D"].tobytes(),
-                out["bias"].tobytes(),
-                out["restDetected"].tobytes(),
-                out["magDistDetected"].tobytes(),
-                self._flag_next,
+            res = _new_out(
+                (
+                    out["quat9D"].tobytes(),
+                    out["bias"].tobytes(),
+                    out["restDetected"].tobytes(),
+                    out["magDistDetected"].tobytes(),
+                    self._flag_next,
+                )
             )
         else:
             out = f.updateBatch(gyr, acc, None)
-            res = VqfOut(
-                out["quat6D"].tobytes(),
-                out["bias"].tobytes(),
-                out["restDetected"].tobytes(),
-                b"",
-                self._flag_next,
+            res = _new_out(
+                (
+                    out["quat6D"].tobytes(),
+                    out["bias"].tobytes(),
+                    out["restDetected"].tobytes(),
+                    b"",
+                    self._flag_next,
+                )
             )
         self._flag_next = 0
         self._last_rec, self._last_i, self._last_t = rec, last_i, t_last
@@ -205,11 +213,11 @@ class ImuFilter:
         if n == 0:
             return None
         t = samples["t_us"]
-        if self.regular(n, int(t[0]), int(t[-1])):
-            acc, gyr, mag = samples["acc"], samples["gyr"], samples["mag"]
-            out = self.update_rows(
-                _contig(gyr), _contig(acc), _contig(mag), samples, n - 1, int(t[-1])
-            )
+        acc, gyr, mag = samples["acc"], samples["gyr"], samples["mag"]
+        out = self.update_regular(
+            n, int(t[0]), int(t[-1]), _contig(gyr), _contig(acc), _contig(mag), samples, n - 1
+        )
+        if out is not None:
             flags = np.frombuffer(out.rest, dtype=np.uint8) * np.uint8(FLAG_REST)
             if self.mode9d:
                 flags |= np.frombuffer(out.mag_dist, dtype=np.uint8) * np.uint8(FLAG_MAG_DIST)

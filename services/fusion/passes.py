@@ -12,6 +12,7 @@ per-sensor path (`_run`), which gives the same numbers.
 from __future__ import annotations
 
 import logging
+from functools import partial
 from operator import attrgetter
 from typing import Any
 
@@ -40,6 +41,9 @@ from services.fusion.settings import FusionSettings
 log = logging.getLogger("kinestream.fusion")
 _clock_of = attrgetter("clock")  # Route -> its SessionClock, for map() over a pass's routes
 _newest_piece_issued = SessionClock.newest_piece_issued
+# Records made once per sensor and pass are built with tuple.__new__: a NamedTuple's own
+# __new__ is a Python-level call (docs/benchmarks.md, "Fusion split").
+new_chunk = partial(tuple.__new__, Chunk)
 Result = tuple[Route, "BlockRows | Orientations"]
 
 
@@ -169,7 +173,8 @@ class FusionPass:
         in_block: list[Route] = []
         for r, parts in inbox.items():
             st = r.stream
-            if not parts or st is None or not st.block_ready:
+            # Can `push_block` take this sensor's data: kind R, its filter running?
+            if not parts or st is None or st.kind is not IMU or not st.filt.running:  # type: ignore[union-attr]
                 continue
             if len(parts) == 1:
                 kind, buf, n = parts[0]
@@ -328,7 +333,7 @@ class FusionPass:
             ring = r.ring
             if ring is None:
                 ring = r.ring = rings.setdefault(r.key, Ring())
-            ring.add(Chunk(last, a, b, pass_arrays, src, off))
+            ring.add(new_chunk((last, a, b, pass_arrays, src, off)))
         # Segment: R_EA = R_ES * R_AS⁻¹, per sample.
         seg = np.empty(n, dtype=SEGMENT.dtype)
         seg["t_ns"] = t_ns

@@ -119,10 +119,9 @@ class ReorderBuffer:
         return bool(self._held_n) and now_ns - self.last_arrival_ns > after_ns
 
     # --- decisions -------------------------------------------------------------------------
-    def is_reboot(self, t0: int, seq0: int) -> bool:
-        """Would a sample (t_us t0, seq0) start a new epoch: t_us far back, or a counter that
-        disagrees with t_us?"""
-        newest = self.newest
+    def is_reboot(self, t0: int, seq0: int, newest: int | None) -> bool:
+        """Would a sample (t_us t0, seq0) start a new epoch: t_us far back from `newest`
+        (`self.newest`), or a counter that disagrees with t_us?"""
         if newest is not None and t0 < newest - self.reboot_back_us:
             return True
         if self._last_t is None or self._last_seq is None or not self.period_us:
@@ -138,8 +137,8 @@ class ReorderBuffer:
     def continues(self, t0: int, seq0: int) -> bool:
         """Do in-order samples from (t0, seq0) on simply continue the stream: after everything
         held or released, and no reboot? (The common case: `advance` may take them.)"""
-        newest = self.newest
-        return (newest is None or t0 > newest) and not self.is_reboot(t0, seq0)
+        newest = self._held_last if self._held_n else self._last_t
+        return (newest is None or t0 > newest) and not self.is_reboot(t0, seq0, newest)
 
     def _release_count(self, merged: np.ndarray, mt: list[int]) -> int:
         """How many of the sorted samples go on: those older than newest - window, and the run
@@ -158,7 +157,6 @@ class ReorderBuffer:
         tail_last: int | None,
         last_t: int | None,
         last_seq: int | None,
-        *,
         now_ns: int,
     ) -> None:
         """Hold `tail` (`n_tail` records, array or IMU records' buffer, newest t_us
@@ -187,7 +185,7 @@ class ReorderBuffer:
         if in_order and (newest is None or tv[0] > newest):
             # The common case: the batch continues the stream, after everything held.
             out: list[Released] = []
-            if self.is_reboot(tv[0], int(x["seq"][0])):
+            if self.is_reboot(tv[0], int(x["seq"][0]), newest):
                 out += self._restart()
             if self._held_n:
                 p = self._pending()
@@ -209,7 +207,7 @@ class ReorderBuffer:
                 return out + self.push(x[i:], now_ns=now_ns)
         self.last_arrival_ns = now
         i0 = int(np.argmin(x["t_us"]))
-        if self.is_reboot(tv[i0], int(x["seq"][i0])):
+        if self.is_reboot(tv[i0], int(x["seq"][i0]), self.newest):
             out += self._restart()
         if self._last_t is not None:
             late = x["t_us"] <= self._last_t
@@ -232,10 +230,10 @@ class ReorderBuffer:
         n_out = self._release_count(merged, mt)
         held = len(mt) - n_out
         if n_out == 0:
-            self.advance(merged, held, mt[-1], None, None, now_ns=now_ns)
+            self.advance(merged, held, mt[-1], None, None, now_ns)
             return []
         r = merged[:n_out] if n_out < len(mt) else merged
-        self.advance(merged[n_out:], held, mt[-1], mt[n_out - 1], int(r["seq"][-1]), now_ns=now_ns)
+        self.advance(merged[n_out:], held, mt[-1], mt[n_out - 1], int(r["seq"][-1]), now_ns)
         return [Released(r)]
 
     def _restart(self) -> list[Released]:
