@@ -104,6 +104,13 @@ def _line(service: str, h: Message) -> tuple[str, list[str], list[str]]:
                 f"kinematics {h.instance}: input refused ({detail or 'none'}), "
                 f"{h.beds_evicted} beds forgotten to make room"
             )
+        for bed_joint, grade in sorted(h.calibration_grades.items()):
+            if grade == "poor":  # docs/calibration.md: said before the session is recorded
+                bed, _, joint = bed_joint.rpartition("/")
+                warnings.append(
+                    f"bed {bed}, {joint.replace('_', ' ')}: calibration quality poor "
+                    f"(kinematics {h.instance}): recalibrate before recording"
+                )
     elif isinstance(h, RecorderHealth):
         text = (
             f"{h.open_sessions} open sessions, {h.closed_files} files closed, "

@@ -150,3 +150,20 @@ def test_refusals_by_reason_are_warnings() -> None:
         "fusion 0: input refused (bundle 2, command 167)",
         "recorder 0: input refused, not recorded (model 918, time 1)",
     ]
+
+
+def test_a_poor_calibration_grade_is_a_warning_naming_bed_and_joint() -> None:
+    """Kinematics' `calibration_grades` (docs/calibration.md): a poor one is a warning per bed
+    and joint; good and fair grades say nothing."""
+    grades = {"bed-1/right_elbow": "poor", "bed-2/left_elbow": "fair", "bed-3/right_knee": "good",
+              "bed-4/left_knee": "poor"}  # fmt: skip
+    st = site_status(_reports({("kinematics", "0"): {"calibration_grades": grades}}))
+    assert st.problems == []
+    assert st.warnings == [
+        "bed bed-1, right elbow: calibration quality poor (kinematics 0): recalibrate before "
+        "recording",
+        "bed bed-4, left knee: calibration quality poor (kinematics 0): recalibrate before "
+        "recording",
+    ]
+    fine = {"bed-1/right_elbow": "fair"}
+    assert site_status(_reports({("kinematics", "0"): {"calibration_grades": fine}})).warnings == []
