@@ -7,8 +7,11 @@ Entity paths (one subtree per bed, so the overview shows every bed and `--bed` o
     clinic/<bed>/limbs/<side>_<limb> LineStrips3D: attach point, elbow, wrist, ... per sample
     clinic/<bed>/segments/<segment>  Transform3D + TransformAxes3D: the segment frame
     clinic/<bed>/angles/<column>     Scalars, degrees
-    clinic/<bed>/analytics           TextDocument (markdown): current ROM and repetition counts
-    clinic/<bed>/events              TextLog: calibration results and session events
+    clinic/<bed>/analytics           TextDocument (markdown): current ROM and repetition counts,
+                                     and each joint's calibration quality grade
+    clinic/<bed>/calibration_quality/<joint>  Scalars, degrees: kinematics' ± figure
+    clinic/<bed>/events              TextLog: calibration results, quality grades (a poor one
+                                     WARN), session events
 
 Every timed value goes through `send_columns` on the `session_time` timeline with the samples'
 own session-clock `t_ns` (never the wall clock), so no per-thread time state is involved.
@@ -23,7 +26,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from schemas.joints import exercise_name, split_joint_id
-from schemas.messages import Analytics, Calibration, SessionEvent
+from schemas.messages import Analytics, Calibration, CalibrationQuality, SessionEvent
 from services.viewer.core import BedPose, bed_origin
 
 TIMELINE = "session_time"
@@ -52,7 +55,26 @@ def analytics_markdown(bed: str, patient: str, msgs: dict[str, Analytics]) -> st
                 f"| {motion_label(m.column)} | {m.min_deg:.0f}° | {m.max_deg:.0f}° | "
                 f"{m.max_deg - m.min_deg:.0f}° | {counts or '–'} |"
             )
+    for joint in sorted(msgs):
+        q = msgs[joint].calibration_quality
+        if q is not None:
+            name = joint.replace("_", " ")
+            line = f"**Calibration quality, {name}: {q.grade}**, ±{q.uncertainty_deg:.2f}°"
+            lines += ["", line + (" — recalibrate" if q.grade == "poor" else "")]
     return "\n".join(lines)
+
+
+def quality_text(joint: str, q: CalibrationQuality) -> tuple[str, str]:
+    """Kinematics' calibration quality figure of a joint as one log line and its level
+    (docs/calibration.md): a poor grade is a warning that asks for a recalibration."""
+    func = "not checked" if q.functional_deg is None else f"{q.functional_deg:.2f}°"
+    text = (
+        f"calibration quality {joint.replace('_', ' ')}: {q.grade}, ±{q.uncertainty_deg:.2f}° "
+        f"(stillness {q.stillness_deg:.2f}°, gravity {q.gravity_deg:.2f}°, long axes {func})"
+    )
+    if q.grade == "poor":
+        return text + ": recalibrate before recording", "WARN"
+    return text, "INFO"
 
 
 @dataclass
@@ -62,6 +84,7 @@ class BedView:
     pose: BedPose
     analytics: dict[str, Analytics] = field(default_factory=dict)
     torso_drawn: bool = False
+    quality_logged: dict[str, CalibrationQuality] = field(default_factory=dict)  # joint -> last
 
 
 class Scene:
@@ -186,6 +209,19 @@ class Scene:
             indexes=[_time(np.array([msg.t_ns]))],
             columns=rr.TextDocument.columns(text=[md], media_type=["text/markdown"]),
         )
+        q = msg.calibration_quality
+        if q is not None:
+            path = f"{ROOT}/{bed}/calibration_quality/{msg.joint}"
+            name = f"{msg.joint.replace('_', ' ')} calibration ± (°)"
+            self._once(path, rr.SeriesLines(names=[name], widths=[2.0]))
+            self.rec.send_columns(
+                path,
+                indexes=[_time(np.array([msg.t_ns]))],
+                columns=rr.Scalars.columns(scalars=[q.uncertainty_deg]),
+            )
+            if view.quality_logged.get(msg.joint) != q:  # once per new figure, not per tick
+                view.quality_logged[msg.joint] = q
+                self._event(bed, msg.t_ns, *quality_text(msg.joint, q))
 
     def _event(self, bed: str, t_ns: int, text: str, level: str) -> None:
         self.bed(bed)
@@ -204,4 +240,4 @@ class Scene:
 
     def on_event(self, bed: str, msg: SessionEvent) -> None:
         text = f"session {msg.kind}" + (f": {msg.detail}" if msg.detail else "")
-        self._event(bed, msg.t_ns, text, "INFO")
+        self._event(bed, msg.t_ns, text, "WARN" if msg.kind == "calibration_poor" else "INFO")

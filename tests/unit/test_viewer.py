@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from schemas.messages import Analytics, MotionAnalytics
+from schemas.messages import Analytics, CalibrationQuality, MotionAnalytics
 from schemas.quat import from_rotation, to_rotation
 from services.simulator.core import SimSession, simulate_session
 from services.viewer.core import SEGMENT_LENGTH_M, BedPose, bed_origin, body_turn, heading_from
@@ -145,10 +145,13 @@ def test_scene_writes_a_valid_rrd_on_the_session_clock(sims, tmp_path):
                     counts={"flexion_90": 3},
                 )
             ],
+            calibration_quality=POOR.model_copy(update={"joint": f"{s.arm}_elbow"}),
         )  # fmt: skip
         scene.on_analytics(bed, a)
+        scene.on_analytics(bed, a.model_copy(update={"t_ns": int(t[-1]) + 10**9}))
         md = analytics_markdown(bed, "p-001", {a.joint: a})
         assert "92°" in md and "Elbow flexion to 90°: 3" in md
+        assert md.endswith(f"**Calibration quality, {s.arm} elbow: poor**, ±3.46° — recalibrate")
     rec.flush()
     rec.disconnect()
     ents = rrd_stats(path)
@@ -161,6 +164,8 @@ def test_scene_writes_a_valid_rrd_on_the_session_clock(sims, tmp_path):
             f"/clinic/{bed}/angles/{side}_elbow_flexion_deg",
             f"/clinic/{bed}/angles/{side}_forearm_pronation_deg",
             f"/clinic/{bed}/analytics",
+            f"/clinic/{bed}/calibration_quality/{side}_elbow",
+            f"/clinic/{bed}/events",
             f"/clinic/{bed}/torso",
             f"/clinic/{bed}/label",
         ):
@@ -175,6 +180,42 @@ def test_scene_writes_a_valid_rrd_on_the_session_clock(sims, tmp_path):
     timed = [b for b in chunks if "Scalars:scalars" in b]
     assert len(timed) >= 5
     assert all(T0_DATE in b and "session_time" in b for b in timed)
+    # The ± figure per joint: a scalar series on the analytics' session time, 3.46° twice.
+    quality = [
+        b for b in dump.split("Chunk(")
+        if "calibration_quality/right_elbow -" in b and "Scalars:scalars" in b
+    ]  # fmt: skip
+    assert quality and all(T0_DATE in b and "session_time" in b for b in quality)
+    assert sum(b.count("3.46") for b in quality) == 2, quality
+    # The grade logged once (not at every analytics tick), as a warning for a poor one.
+    events = [b for b in dump.split("Chunk(") if "/clinic/bed-1/events -" in b]
+    assert sum(b.count("calibration quality right elbow: poor") for b in events) == 1, events
+
+
+POOR = CalibrationQuality(
+    joint="right_elbow", grade="poor", uncertainty_deg=3.46, stillness_deg=3.2,
+    stillness_margin=0.9, gravity_deg=1.3, calibration_t_ns=T0,
+)  # fmt: skip
+
+
+def test_calibration_quality_log_line_and_level():
+    from services.viewer.scene import quality_text
+
+    text, level = quality_text("right_elbow", POOR)
+    assert level == "WARN"
+    assert text == (
+        "calibration quality right elbow: poor, ±3.46° (stillness 3.20°, gravity 1.30°, "
+        "long axes not checked): recalibrate before recording"
+    )
+    good = POOR.model_copy(
+        update={"grade": "good", "uncertainty_deg": 0.42, "stillness_deg": 0.3,
+                "gravity_deg": 0.2, "functional_deg": 0.19, "functional": "applied"}
+    )  # fmt: skip
+    assert quality_text("right_elbow", good) == (
+        "calibration quality right elbow: good, ±0.42° (stillness 0.30°, gravity 0.20°, "
+        "long axes 0.19°)",
+        "INFO",
+    )
 
 
 def test_every_rerun_the_viewer_starts_has_analytics_off():
