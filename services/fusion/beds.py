@@ -59,6 +59,9 @@ class Ring:
     long they keep a pass alive."""
 
     chunks: deque[Chunk] = field(default_factory=deque)
+    # Beside each chunk: its max |ω - bias| (rad/s), computed the first time a still check
+    # needs it (`moved`), so a moving patient's candidate windows cost a chunk each.
+    gyr_max: deque[float | None] = field(default_factory=deque)
     last_resync_ns: int = 0  # session time of the newest FLAG_RESYNC sample
     latest_ns: int | None = None
 
@@ -66,12 +69,34 @@ class Ring:
         last = chunk.last_ns
         if self.latest_ns is not None and last < self.latest_ns - 1_000_000_000:
             self.chunks.clear()  # the session time went back (clock restarted): a new epoch
+            self.gyr_max.clear()
         self.chunks.append(chunk)
+        self.gyr_max.append(None)
         self.latest_ns = last  # the newest chunk, not the maximum ever seen
 
     def trim(self, keep_from_ns: int) -> None:
         while self.chunks and self.chunks[0].last_ns < keep_from_ns:
             self.chunks.popleft()
+            self.gyr_max.popleft()
+
+    def moved(self, start_ns: int, end_ns: int, limit_rad_s: float) -> bool:
+        """Whether a chunk wholly inside [start_ns, end_ns] turned faster than `limit_rad_s`
+        (max |ω - bias|, as `calibration.stillness` computes it per sample): then the
+        window's stillness check refuses it ("moved") whatever else it finds. Newest first."""
+        for i in range(len(self.chunks) - 1, -1, -1):
+            c = self.chunks[i]
+            if c.last_ns < start_ns:
+                break
+            if c.last_ns > end_ns or c.arrays[0][c.lo] < start_ns:
+                continue
+            g = self.gyr_max[i]
+            if g is None:
+                gyr = c.raw[1][c.raw_row : c.raw_row + c.hi - c.lo] - c.arrays[2][c.lo : c.hi]
+                g = float(np.max(np.linalg.norm(gyr, axis=1))) if len(gyr) else 0.0
+                self.gyr_max[i] = g
+            if g > limit_rad_s:
+                return True
+        return False
 
     def times(self) -> list[np.ndarray]:
         """Session times (ns) of the chunks, oldest first."""
@@ -268,6 +293,13 @@ class Beds:
             self.rings[(s.unit, s.sensor)].last_resync_ns for s in self._slots(bed_id)
         ) + int(self.settings.settle_s * 1e9)
         if start < settled:
+            return
+        # A sensor that turned within the window: the full check would refuse it as moved, a
+        # refusal auto-calibration keeps to itself, so the window need not be built.
+        if any(
+            self.rings[(s.unit, s.sensor)].moved(start, end, self.th.gyr_rad_s)
+            for s in self._slots(bed_id)
+        ):
             return
         result = self._evaluate(bed_id, start, end, "auto")
         if result.ok:

@@ -343,3 +343,35 @@ def test_a_flood_of_calibrate_requests_is_refused_past_a_few(sim) -> None:
     f.until(9.0)  # the captured ones are answered with their own result
     later = {o.token for o in f.of(CalibrationOut)}
     assert later == set(range(MAX_PENDING_CALIBRATIONS)) and not eng.beds["bed-1"].pending
+
+
+def test_a_moving_patients_auto_windows_are_refused_without_being_built(sim, monkeypatch) -> None:
+    """Auto-calibration looks at a candidate window every 250 ms while a bed is uncalibrated: a
+    sensor that turned within it is refused ("moved", kept to itself) from the chunks' cached
+    gyro maxima, before the window is built; the outputs are the same bit for bit."""
+    from services.fusion import beds as beds_mod
+
+    def run(precheck: bool) -> tuple[list, int, list]:
+        if not precheck:
+            monkeypatch.setattr(beds_mod.Ring, "moved", lambda self, *a: False)
+        evaluated = []
+        real = beds_mod.Beds._evaluate
+
+        def counting(self, *a, **k):
+            evaluated.append(a[1:3])
+            return real(self, *a, **k)
+
+        monkeypatch.setattr(beds_mod.Beds, "_evaluate", counting)
+        eng = engine(bed(1, "u0"))
+        f = Feeder(eng, sim, "u0")
+        f.k = int(np.searchsorted(sim.t_s, 6.0))  # the exercises, after the still pose
+        f.until(24.0)
+        monkeypatch.undo()
+        return f.out, len(evaluated), [o.msg for o in f.of(CalibrationOut)]
+
+    out, n_eval, cals = run(precheck=True)
+    out_ref, n_ref, cals_ref = run(precheck=False)
+    assert cals == cals_ref == []  # never still: no calibration either way, nothing said
+    seg = [o.data.tobytes() for o in out if isinstance(o, SegmentOut)]
+    assert seg == [o.data.tobytes() for o in out_ref if isinstance(o, SegmentOut)] and seg
+    assert n_ref > 50 and n_eval < n_ref / 4
