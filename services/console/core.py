@@ -28,6 +28,7 @@ from schemas.joints import SEGMENTS, parse_column, split_joint_id
 from schemas.messages import (
     Analytics,
     Calibration,
+    CalibrationQuality,
     ConsoleHealth,
     FusionHealth,
     IngestHealth,
@@ -222,6 +223,10 @@ class _Bed:
     segment_t_ns: int = 0  # session time of the newest segment sample
     refusal: Calibration | None = None  # the newest refused attempt since the last success
     functional: Calibration | None = None  # kinematics' functional calibration (elbow axes)
+    # joint -> (arrival order, kinematics' calibration quality figure) from its analytics, and
+    # joint -> (arrival order, the sentence) of its `calibration_poor` event (it comes first)
+    quality: dict[str, tuple[int, CalibrationQuality]] = field(default_factory=dict)
+    poor: dict[str, tuple[int, str]] = field(default_factory=dict)
 
 
 class ClinicState:
@@ -240,6 +245,7 @@ class ClinicState:
         self._unassigned_units: set[str] = set()
         self.decode_errors = 0
         self.live_messages = 0  # segment and joint bundles heard (the console's health)
+        self._seq = 0  # arrival order of quality figures and poor-calibration warnings
         self.set_config(config)
 
     # --- configuration ---
@@ -264,7 +270,8 @@ class ClinicState:
                     for name in (
                         "angles", "data_t_ns", "joint_last_s", "quats", "analytics",
                         "calibration", "recording", "session_id", "calibrating", "last_event",
-                        "calibrated_flags", "segment_t_ns", "refusal", "functional",
+                        "calibrated_flags", "segment_t_ns", "refusal", "functional", "quality",
+                        "poor",
                     ):  # fmt: skip
                         setattr(bed, name, getattr(prev, name))
                 self._beds[b.id] = bed
@@ -320,6 +327,9 @@ class ClinicState:
             bed = self._beds.get(msg.bed)
             if bed is not None:
                 bed.analytics[msg.joint] = msg
+                if msg.calibration_quality is not None:
+                    self._seq += 1
+                    bed.quality[msg.joint] = (self._seq, msg.calibration_quality)
 
     def on_calibration(self, msg: Calibration) -> None:
         with self._lock:
@@ -330,6 +340,7 @@ class ClinicState:
                 bed.functional = msg
             elif msg.ok:
                 bed.calibration, bed.refusal = msg, None
+                bed.poor.clear()  # kinematics judges the new one (its warning comes after this)
             else:  # fusion keeps the calibration in force (if any) and says why not
                 bed.refusal = msg
 
@@ -343,6 +354,13 @@ class ClinicState:
                 bed.analytics.clear()  # kinematics starts its counts again
             elif msg.kind == "stop":
                 bed.recording = False
+            elif msg.kind == "calibration_poor":  # kinematics, before the session is recorded
+                joint = msg.detail.split(":", 1)[0]  # JointQuality.sentence(): "<joint>: ..."
+                with contextlib.suppress(ValueError):  # a joint id only (bounded, from the bus)
+                    split_joint_id(joint)
+                    self._seq += 1
+                    bed.poor[joint] = (self._seq, msg.detail)
+                return
             else:  # calibrated, refused, assignment, reset: not the session's state
                 return
             bed.last_event = msg.kind
@@ -486,6 +504,7 @@ class ClinicState:
             "data_age_s": None if b.joint_last_s is None else round(now_s - b.joint_last_s, 2),
             "exercise": self._exercise_view(b),
             "calibration": calibration,
+            "calibration_quality": _quality_view(b, calibration),
             "sensors": sensors,
             "segments": dict(b.quats),
         }
@@ -610,6 +629,80 @@ def _calibration_view(b: _Bed) -> dict | None:
         out["gyro_max_deg_s"] = round(math.degrees(max(s.gyr_norm_max for s in c.sensors)), 2)
         out["reference"] = segment_label(c.reference) if c.reference else None
     return out
+
+
+def quality_advice(q: CalibrationQuality) -> str | None:
+    """What a clinician should do about a poor grade, in plain words (None: nothing): the
+    largest part of the figure says what went wrong (docs/calibration.md)."""
+    if q.grade != "poor":
+        return None
+    parts = {
+        "stillness": q.stillness_deg,
+        "gravity": q.gravity_deg,
+        "functional": q.functional_deg or 0.0,
+    }
+    worst = max(parts, key=parts.__getitem__)
+    if worst == "stillness":
+        why = (
+            f"the patient moved during the calibration pose ({q.stillness_deg:.1f}°); hold it still"
+        )
+    elif worst == "gravity":
+        why = (
+            f"a sensor's tilt disagrees with gravity ({q.gravity_deg:.1f}°); check that the "
+            "sensors sit firmly and hold the pose still"
+        )
+    else:
+        why = (
+            f"the functional movement gave unclear axes ({q.functional_deg:.1f}°); repeat the "
+            "movement slowly and fully"
+        )
+    return f"Recalibrate: {why}."
+
+
+_UNCERTAINTY = re.compile(r"±(\d+(?:\.\d+)?)°")
+
+
+def _quality_view(b: _Bed, calibration: dict | None) -> list[dict]:
+    """Per joint the calibration quality grade in force (kinematics' figure; its poor warning
+    before the figure's analytics come), for a calibration in force only: a figure of an older
+    calibration (its `calibration_t_ns`) is not shown."""
+    if calibration is None or calibration["status"] not in ("calibrated", "applying"):
+        return []
+    c = b.calibration
+    out: dict[str, dict] = {}
+    for joint, (seq, q) in b.quality.items():
+        if c is not None and q.calibration_t_ns and q.calibration_t_ns != c.t_ns:
+            continue
+        out[joint] = {
+            "seq": seq,
+            "grade": q.grade,
+            "uncertainty_deg": round(q.uncertainty_deg, 2),
+            "functional": q.functional,
+            "notes": list(q.notes),
+            "advice": quality_advice(q),
+        }
+    for joint, (seq, text) in b.poor.items():
+        if joint in out and out[joint]["seq"] > seq:
+            continue  # the figure came after the warning
+        m = _UNCERTAINTY.search(text)
+        out[joint] = {
+            "seq": seq,
+            "grade": "poor",
+            "uncertainty_deg": float(m.group(1)) if m else None,
+            "functional": None,
+            "notes": [],
+            "advice": f"Recalibrate: {text}",
+        }
+    views = []
+    for joint, v in sorted(out.items()):
+        del v["seq"]
+        try:
+            side, j = split_joint_id(joint)
+            label = f"{side.capitalize()} {j.name.replace('_', ' ')}"
+        except ValueError:
+            label = joint.replace("_", " ")
+        views.append({"joint": joint, "label": label, **v})
+    return views
 
 
 # Sensor placements staff choose from instead of typing angles (mount_deg: the sensor's

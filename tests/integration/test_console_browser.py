@@ -24,6 +24,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from schemas import bundles, keys
+from schemas.messages import Analytics, from_bytes
 from tests.conftest import ROOT, free_port, kinestream, stop, wait_for
 from tests.integration.pipeline_support import Clinic, Tap
 
@@ -156,6 +157,51 @@ def check_3d_view(page, segments: Tap) -> None:
     page.wait_for_function("(n) => window.limb3d.frames > n", arg=frames)
 
 
+def _published_grades(tap: Tap, bed: str, joint: str) -> set[str]:
+    """Kinematics' calibration quality figures for a bed's joint as the page writes them."""
+    out = set()
+    for _, payload in tap.snapshot():
+        a = from_bytes(Analytics, payload)
+        q = a.calibration_quality
+        if a.bed == bed and a.joint == joint and q is not None:
+            out.add(f"{q.grade} ±{q.uncertainty_deg:.2f}°")
+    return out
+
+
+def check_calibration_quality(page, analytics: Tap, where: str) -> str:
+    """The grade and ± figure the page shows for bed-1's elbow (`where`: its element) is one
+    kinematics published for it."""
+    loc = page.locator(where)
+    loc.wait_for(timeout=20_000)
+
+    def shown_is_published() -> bool:
+        text = loc.inner_text().strip()
+        return text.startswith("Right elbow: ") and text.removeprefix("Right elbow: ") in (
+            _published_grades(analytics, "bed-1", "right_elbow")
+        )
+
+    assert wait_for(shown_is_published, timeout=10), (
+        loc.inner_text(), _published_grades(analytics, "bed-1", "right_elbow"),
+    )  # fmt: skip
+    return loc.inner_text()
+
+
+# A poor grade on the bed page, drawn from the newest frame with bed-1's elbow made poor (the
+# simulated patients calibrate well): red, the advice at the top; the next frame redraws it.
+_POOR = """() => {
+  frame = structuredClone(frame);
+  const b = frame.beds.find((x) => x.id === "bed-1");
+  b.calibration_quality = [{ joint: "right_elbow", label: "Right elbow", grade: "poor",
+    uncertainty_deg: 3.46, functional: "none", notes: [],
+    advice: "Recalibrate: the patient moved during the calibration pose (3.2°); hold it still." }];
+  render();
+  const top = document.getElementById("cal-poor");
+  const q = document.querySelector("#cal-quality .quality");
+  return { hidden: top.hidden, top: top.textContent, text: q.textContent,
+           bg: getComputedStyle(q).backgroundColor, color: getComputedStyle(top).color };
+}"""
+
+
 def check_2d_fallback(pw, url: str) -> None:
     """A browser without WebGL gets the 2D drawing of the limb instead, from the same data."""
     ctx = pw.chromium.launch_persistent_context(
@@ -236,9 +282,10 @@ def clinic_console(tmp_path, anchor, zsession):
         assert console.poll() is None, console.communicate()[0]
         # Still for 20 s (calibration pose: time to log in and calibrate), then the protocol.
         segments = Tap(zsession, keys.data_any(clinic.site, "segment"))
+        analytics = Tap(zsession, keys.bed_leaf_any(clinic.site, "analytics"))
         sim = kinestream(clinic.sim_args("--duration", "140", "--static-s", "20"))
         procs.append(sim)
-        yield clinic, url, sim, anchor, segments
+        yield clinic, url, sim, anchor, segments, analytics
     finally:
         for name, p in zip(("console", "simulator"), procs, strict=False):
             text = stop(p, timeout=20) if p.poll() is None else p.communicate()[0]
@@ -251,7 +298,7 @@ def clinic_console(tmp_path, anchor, zsession):
 def test_console_in_a_real_browser(clinic_console) -> None:
     from playwright.sync_api import expect, sync_playwright
 
-    clinic, url, sim, anchor, segments = clinic_console
+    clinic, url, sim, anchor, segments, analytics = clinic_console
     shots = _artifacts()
     with sync_playwright() as pw:
         ctx = pw.chromium.launch_persistent_context(
@@ -292,6 +339,17 @@ def test_console_in_a_real_browser(clinic_console) -> None:
             )
             expect(page.locator("#cal-ok li")).to_have_count(2)
             expect(page.locator("#cal-ok")).to_contain_text("right upper arm: mount corrected by")
+            # Kinematics' calibration quality figure of the elbow, beside the calibration state.
+            check_calibration_quality(
+                page, analytics, '#cal-quality [data-joint="right_elbow"] .quality'
+            )
+            poor = page.evaluate(_POOR)
+            assert not poor["hidden"] and poor["text"] == "Right elbow: poor ±3.46°", poor
+            assert poor["top"] == (
+                "Right elbow: calibration poor (±3.46°). Recalibrate: the patient moved during "
+                "the calibration pose (3.2°); hold it still."
+            )
+            assert poor["bg"] == "rgb(198, 40, 40)" and poor["color"] == "rgb(198, 40, 40)", poor
             page.screenshot(path=str(shots / "bed-calibrated.png"))
 
             # Both beds move: their elbow flexion rises well above the calibration pose.
@@ -315,6 +373,9 @@ def test_console_in_a_real_browser(clinic_console) -> None:
             batteries = page.locator('a.bed[data-bed="bed-2"] .sensors div')
             for k in range(2):
                 expect(batteries.nth(k)).to_contain_text(re.compile(r"battery (6\d|[7-9]\d|100)%"))
+            check_calibration_quality(
+                page, analytics, 'a.bed[data-bed="bed-1"] .quality[data-joint="right_elbow"]'
+            )
             page.screenshot(path=str(shots / "overview.png"))
             check_tablet(page, "a.bed .angle .value")
 

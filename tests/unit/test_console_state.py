@@ -347,3 +347,87 @@ def test_fusions_reasons_name_segments_and_units_as_staff_read_them() -> None:
         "gaps: left upper arm (unit imu-07, sensor 0) has a 0.40 s hole (max 0.2 s)"
     )
     assert readable(None) is None and readable("pose: arm raised") == "pose: arm raised"
+
+
+def _quality(grade: str, total: float, still: float, grav: float, func: float | None = None):
+    from services.kinematics.quality import JointQuality
+
+    return JointQuality(
+        joint="right_elbow", uncertainty_deg=total, grade=grade, stillness_deg=still,
+        stillness_margin=0.4, gravity_deg=grav, functional_deg=func,
+        functional="none" if func is None else "applied",
+        notes=[] if func is not None else ["static calibration only: the rotation about the "
+                                           "long axes is not checked"],
+    )  # fmt: skip
+
+
+def test_calibration_quality_per_joint_from_kinematics_before_the_session() -> None:
+    """Kinematics' poor warning shows at once (idle, before any session), then its figure from
+    the analytics; a new calibration hides the old figure until its own comes."""
+    st = ClinicState(site=SITE, config=CONFIG)
+    t_cal = 10**18 - 1
+    st.on_calibration(Calibration(site=SITE, bed="bed-1", t_ns=t_cal, ok=True, trigger="command"))
+    _feed(st, 1.0)
+    assert _bed(st.snapshot(now_s=1.0))["calibration_quality"] == []
+    forged = SessionEvent(site=SITE, bed="bed-1", t_ns=4, kind="calibration_poor", detail="x: y")
+    st.on_event(forged)  # not a joint's sentence: nothing shown (nor kept)
+    assert _bed(st.snapshot(now_s=1.0))["calibration_quality"] == []
+    poor = _quality("poor", 3.46, 3.2, 1.3)
+    st.on_event(
+        SessionEvent(
+            site=SITE, bed="bed-1", t_ns=5, kind="calibration_poor", detail=poor.sentence()
+        )
+    )
+    b = _bed(st.snapshot(now_s=1.0))
+    assert b["state"] == "idle" and not b["recording"]
+    (q,) = b["calibration_quality"]
+    assert (q["joint"], q["label"], q["grade"], q["uncertainty_deg"]) == (
+        "right_elbow", "Right elbow", "poor", 3.46,
+    )  # fmt: skip
+    assert q["advice"] == "Recalibrate: " + poor.sentence()
+    # The analytics at kinematics' next tick carry the figure: its parts give the advice.
+    motions = [MotionAnalytics(column="right_elbow_flexion_deg", min_deg=0.0, max_deg=10.0,
+                               peak_velocity_deg_s=5.0, counts={})]  # fmt: skip
+    st.on_analytics(
+        Analytics(site=SITE, bed="bed-1", t_ns=6, joint="right_elbow", motions=motions,
+                  calibration_quality=poor.message(calibration_t_ns=t_cal))
+    )  # fmt: skip
+    (q,) = _bed(st.snapshot(now_s=1.0))["calibration_quality"]
+    assert (q["grade"], q["uncertainty_deg"], q["functional"]) == ("poor", 3.46, "none")
+    assert q["advice"] == (
+        "Recalibrate: the patient moved during the calibration pose (3.2°); hold it still."
+    )
+    assert q["notes"] == [poor.notes[0]]
+    # A new calibration: the old figure is not shown; kinematics' figure of the new one is.
+    t_new = t_cal - 10
+    st.on_calibration(Calibration(site=SITE, bed="bed-1", t_ns=t_new, ok=True, trigger="auto"))
+    assert _bed(st.snapshot(now_s=1.0))["calibration_quality"] == []
+    good = _quality("good", 0.42, 0.3, 0.2, 0.19)
+    st.on_analytics(
+        Analytics(site=SITE, bed="bed-1", t_ns=7, joint="right_elbow", motions=motions,
+                  calibration_quality=good.message(calibration_t_ns=t_new))
+    )  # fmt: skip
+    (q,) = _bed(st.snapshot(now_s=1.0))["calibration_quality"]
+    assert (q["grade"], q["uncertainty_deg"], q["advice"], q["notes"]) == ("good", 0.42, None, [])
+    # A session start clears the counts, not the calibration's figure.
+    st.on_event(SessionEvent(site=SITE, bed="bed-1", t_ns=8, kind="start", session_id="s-2"))
+    b = _bed(st.snapshot(now_s=1.0))
+    assert b["exercise"] == [] and b["calibration_quality"][0]["grade"] == "good"
+    # A later poor warning (a functional change) wins over the older figure until the next one.
+    worse = _quality("poor", 2.9, 0.3, 0.2, 2.87)
+    st.on_event(
+        SessionEvent(
+            site=SITE, bed="bed-1", t_ns=9, kind="calibration_poor", detail=worse.sentence()
+        )
+    )
+    (q,) = _bed(st.snapshot(now_s=1.0))["calibration_quality"]
+    assert (q["grade"], q["uncertainty_deg"]) == ("poor", 2.9)
+    st.on_analytics(
+        Analytics(site=SITE, bed="bed-1", t_ns=10, joint="right_elbow", motions=motions,
+                  calibration_quality=worse.message(calibration_t_ns=t_new))
+    )  # fmt: skip
+    (q,) = _bed(st.snapshot(now_s=1.0))["calibration_quality"]
+    assert q["advice"] == (
+        "Recalibrate: the functional movement gave unclear axes (2.9°); repeat the movement "
+        "slowly and fully."
+    )

@@ -77,6 +77,17 @@ function calibrationText(b) {
   if (cal && cal.status === "calibrated" && cal.functional && cal.functional.ok) text += "; elbow axes: functional calibration done";
   return text;
 }
+// Kinematics' calibration quality figure per joint: grade and how far the angles may be off.
+function plusMinus(q) { return q.uncertainty_deg === null ? "" : `±${q.uncertainty_deg.toFixed(2)}°`; }
+function qualityText(q) { return `${q.label}: ${q.grade} ${plusMinus(q)}`.trim(); }
+function qualityFacts(b) { // the overview card: a span per joint, a poor one's advice beneath
+  const out = [];
+  for (const q of b.calibration_quality || []) {
+    out.push(el("span", { class: `quality ${q.grade}`, "data-joint": q.joint, "data-grade": q.grade, title: q.notes.join("; ") }, qualityText(q)));
+    if (q.advice) out.push(el("div", { class: "qadvice", "data-joint": q.joint, text: `${q.label}: ${q.advice}` }));
+  }
+  return out;
+}
 // A session as staff know it: when it started ("20261218T010310Z-…" -> local clock time).
 function sessionLabel(sid) {
   const m = /^(\d{4})(\d\d)(\d\d)T(\d\d)(\d\d)(\d\d)Z/.exec(sid || "");
@@ -310,7 +321,7 @@ function overview() {
         setClass(ac.value, b.status === "alarm" ? "value old" : "value");
         draws.push([ac.canvas, traces[b.id] && traces[b.id][a.column]]);
       }
-      setChildren(c.facts, JSON.stringify([b.exercise, b.calibration, b.calibrating]), () => {
+      setChildren(c.facts, JSON.stringify([b.exercise, b.calibration, b.calibrating, b.calibration_quality]), () => {
       const facts = [];
       for (const m of b.exercise) {
         const reps = m.reps.map((r) => `${r.count} ${r.exercise}`).join(", ");
@@ -321,6 +332,7 @@ function overview() {
         : cal.status === "calibrated" ? `ok${cal.correction_max_deg !== undefined ? ` (mount ±${cal.correction_max_deg}°)` : ""}`
           : cal.status === "refused" ? `refused: ${cal.reason}` : calibrationText(b);
       facts.push(el("span", { class: "calfact" }, "calibration: ", el("b", { text: calShort })));
+      facts.push(...qualityFacts(b));
       return facts;
       });
       const lines = b.sensors.map((s) => [s.problem ? "bad" : s.battery_pct !== undefined && s.battery_pct <= BATTERY_LOW_PCT ? "low" : "", s.segment_label,
@@ -340,6 +352,7 @@ function bedPage(id) {
   const title = el("h1", { text: bedName(id) });
   const stateBox = el("span", { class: "state" });
   const calPill = el("div", { class: "calnote", id: "calibrating", role: "status", hidden: true });
+  const poorBox = el("div", { class: "qadvice", id: "cal-poor", role: "alert", hidden: true });
   const problem = el("div", { class: "problem", role: "status" });
   const patientIn = el("input", { id: "patient", value: "", "aria-label": "patient pseudonym", size: 14 });
   const patientMsg = el("span", { class: "muted", id: "patient-msg" });
@@ -362,7 +375,7 @@ function bedPage(id) {
     else { limbView.yaw = typeof yaw === "number" ? yaw : yaw === "side" ? -Math.PI / 2 : 0.5; limbView.facing = null; schedule(); } } }, label);
   const facts = el("div", { id: "bed-facts" });
   const sensorTable = el("table", { id: "bed-sensors" });
-  const panel = el("div", { class: "panel" }, el("div", { class: "row" }, title, stateBox), calPill, problem,
+  const panel = el("div", { class: "panel" }, el("div", { class: "row" }, title, stateBox), calPill, poorBox, problem,
     el("div", { class: "row" }, el("label", { for: "patient", text: "Patient pseudonym" }), patientIn,
       el("button", { class: "small", id: "save-patient", disabled: !may("patient"), onclick: savePatient }, "Save"), patientMsg),
     el("div", { class: "actions" }, calBtn, startBtn, stopBtn, el("a", { class: "button", href: `#/sessions/${encodeURIComponent(id)}` }, "Recorded sessions")),
@@ -431,6 +444,10 @@ function bedPage(id) {
     // The answer to a request shown here is over once that calibration is no longer in force.
     if (calResult[id] && calResult[id].ok && b.calibration && !b.calibration.ok) { calResult[id] = null; showCal(null); }
     calPill.dataset.trigger = b.calibrating ? b.calibrating.trigger : "";
+    // A poor calibration says so at the top of the page, before a session is recorded.
+    const poor = (b.calibration_quality || []).filter((q) => q.advice);
+    poorBox.hidden = !poor.length;
+    setChildren(poorBox, JSON.stringify(poor), () => poor.map((q) => el("div", { "data-joint": q.joint, text: `${q.label}: calibration poor${plusMinus(q) ? ` (${plusMinus(q)})` : ""}. ${q.advice}` })));
     if (!patientSet) { patientIn.value = b.patient; patientSet = true; }
     problem.textContent = b.status === "waiting" ? "waiting for the sensors" : b.problems.join("; ");
     startBtn.disabled = !may("session") || b.recording;
@@ -451,6 +468,10 @@ function bedPage(id) {
     const rows = b.exercise.map((m) => el("p", {}, el("b", { text: m.label }), `: range ${deg(m.min_deg)} to ${deg(m.max_deg)} (ROM ${m.rom_deg.toFixed(0)}°)`,
       ...m.reps.map((r) => el("div", { text: `${r.count} ${r.exercise}` }))));
     rows.push(el("p", { id: "cal-state" }, el("b", { text: "Calibration: " }), calibrationText(b)));
+    rows.push(el("div", { id: "cal-quality" }, ...(b.calibration_quality || []).map((q) => el("p", { "data-joint": q.joint, "data-grade": q.grade },
+      el("b", { text: "Calibration quality: " }), el("span", { class: `quality ${q.grade}`, text: qualityText(q) }),
+      q.notes.length ? el("div", { class: "muted small", text: q.notes.join("; ") }) : null,
+      q.advice ? el("div", { class: "qadvice", text: q.advice }) : null))));
     if (b.data_t_ms) rows.push(el("p", { class: "muted", text: `data ${Math.max(0, frame.t_ms - b.data_t_ms)} ms old when sent` }));
     facts.replaceChildren(...rows);
     sensorTable.replaceChildren(el("tr", {}, ...["Segment", "Last seen", "Rate", "Loss", "Battery"].map((t) => el("th", { text: t }))),
