@@ -2,7 +2,7 @@
 
     python benchmarks/fusion_throughput.py [--seconds 3] [--warmup 0.5] [--rate 200000]
                                            [--sensors 1,100,1000] [--clinic 1000x60] [--repeat 3]
-                                           [--pass-ms 20] [--drains 1]
+                                           [--pass-ms 20] [--drains 1] [--cpu]
 
 Offered load: `--rate` samples/s in total, split evenly over the sensors, processed in passes of
 `process_interval_s` (20 ms) as `kinestream fusion` does. So per pass every sensor brings
@@ -162,6 +162,9 @@ def make_load(
     return Load(name, sensors, fs, passes, msgs, arrays, total, warm)
 
 
+clock = time.perf_counter  # --cpu: time.process_time
+
+
 def pass_end_ns(p: int) -> int:
     """Host time at the end of pass p (the latest receive times of its samples are ~5 ms)."""
     return HOST0 + int((p + 1) * PASS_S * 1e9) + 10_000_000
@@ -172,10 +175,10 @@ def run_baseline(load: Load) -> float:
     t0 = 0.0
     for p, items in enumerate(load.arrays):
         if p == load.warm:
-            t0 = time.perf_counter()
+            t0 = clock()
         for s, gyr, acc, mag in items:
             filters[s].updateBatch(gyr, acc, mag)
-    return time.perf_counter() - t0
+    return clock() - t0
 
 
 def run_service(load: Load) -> tuple[float, int, int]:
@@ -189,7 +192,7 @@ def run_service(load: Load) -> tuple[float, int, int]:
     t0 = 0.0
     for p, items in enumerate(load.msgs):
         if p == load.warm:
-            t0, out0, out_bytes = time.perf_counter(), eng.samples_out, 0
+            t0, out0, out_bytes = clock(), eng.samples_out, 0
         now = pass_end_ns(p)
         for payload in items:
             handle(payload, now_ns=now)
@@ -198,7 +201,7 @@ def run_service(load: Load) -> tuple[float, int, int]:
             if isinstance(o, BatchesOut):
                 ori, seg = o.bundles()
                 out_bytes += len(ori) + len(seg)
-    dt = time.perf_counter() - t0
+    dt = clock() - t0
     if eng.decode_errors or eng.unassigned:
         raise SystemExit(f"{load.name}: {eng.decode_errors} decode errors, {eng.unassigned} lost")
     return dt, eng.samples_out - out0, out_bytes
@@ -214,7 +217,15 @@ def main() -> None:
     p.add_argument("--repeat", type=int, default=3, help="runs per row; the best is printed")
     p.add_argument("--pass-ms", type=float, help="pass length, ms (default: the service's 20)")
     p.add_argument("--drains", type=int, default=1, help="ingest bundles per pass")
+    p.add_argument(
+        "--cpu",
+        action="store_true",
+        help="time by this process's CPU time, not the wall clock (a loaded, shared machine)",
+    )
     a = p.parse_args()
+    if a.cpu:
+        global clock
+        clock = time.process_time
     if a.pass_ms:
         global PASS_S
         PASS_S = a.pass_ms / 1000.0

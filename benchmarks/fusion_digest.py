@@ -1,0 +1,79 @@
+"""Fingerprint of everything the fusion engine publishes, to show a refactor bit-identical.
+
+    python benchmarks/fusion_digest.py
+    # against another commit: git archive <commit> | tar -x -C /tmp/old
+    #   PYTHONPATH=/tmp/old python /tmp/old/benchmarks/fusion_digest.py   (if it has this file)
+
+The fast-path test's clinic (tests/unit/test_fusion_fastpath.py: three units, raw data with
+reordering, loss, a resync hole, a duplicate and a late sample; raw data with a reboot and a
+pausing sensor; device quaternions; auto-calibration) goes through `FusionEngine` as ingest
+bundles, passes of 20 ms, in 9D and 6D. Printed per mode: passes, calibrations, events, samples
+in and out, and the SHA-256 of every published orientation and segment bundle, calibration and
+event, in order, and of the final health report (its time zeroed). Equal digests: equal bytes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the tests' helpers
+
+from schemas.batches import DEVICE_QUAT, IMU
+from schemas.config import parse_clinic_config
+from services.fusion.engine import BatchesOut, CalibrationOut, EventOut, FusionEngine
+from services.fusion.settings import FusionSettings
+from services.simulator.core import simulate_session
+from tests.bundles_support import bundle
+from tests.unit.test_fusion_fastpath import HOST0, PASS_NS, SITE, bed, messages
+
+
+def digest(mode: str) -> str:
+    rng = np.random.default_rng(5)
+    sims = [
+        simulate_session(seed=61, duration_s=16.0, clock_drift_ppm=80.0),
+        simulate_session(seed=62, duration_s=16.0, clock_drift_ppm=-60.0, arm="left"),
+        simulate_session(seed=63, duration_s=16.0),
+    ]
+    msgs = sorted(
+        messages(sims[0], "ua", kind=IMU, rng=rng, impair=True)
+        + messages(sims[1], "ub", kind=IMU, rng=rng, reboot_at=420, pause=(1, 500, 550))
+        + messages(sims[2], "uc", kind=DEVICE_QUAT, rng=rng),
+        key=lambda m: m[0],
+    )
+    beds = [bed(1, "ua", "right"), bed(2, "ub", "left"), bed(3, "uc", "right")]
+    eng = FusionEngine(
+        parse_clinic_config({"site": SITE, "beds": beds}), FusionSettings(site=SITE, mode=mode)
+    )
+    h = hashlib.sha256()
+    n = {"passes": 0, "calibrations": 0, "events": 0}
+    k = end = 0
+    for p in range((msgs[-1][0] - HOST0) // PASS_NS + 200):
+        end = HOST0 + (p + 1) * PASS_NS
+        while k < len(msgs) and msgs[k][0] < end:
+            arrival, group = msgs[k][0], []
+            while k < len(msgs) and msgs[k][0] == arrival:  # one ingest drain, one bundle
+                _, unit, s, kind, x = msgs[k]
+                group.append((kind, unit, s, x))
+                k += 1
+            eng.handle_bundle(bundle(group), now_ns=arrival)
+        eng.tick(end)
+        for o in eng.drain_batches():
+            if isinstance(o, BatchesOut):
+                for b in o.bundles():
+                    h.update(b)
+                n["passes"] += 1
+            elif isinstance(o, CalibrationOut | EventOut):
+                h.update(o.msg.to_bytes())
+                n["calibrations" if isinstance(o, CalibrationOut) else "events"] += 1
+    health = eng.health(end)
+    h.update(health.model_copy(update={"t_ns": 0}).to_bytes())
+    return f"{mode} {n} in {health.samples_in} out {health.samples_out} sha256 {h.hexdigest()}"
+
+
+if __name__ == "__main__":
+    for mode in ("9d", "6d"):
+        print(digest(mode))
