@@ -241,22 +241,28 @@ class Engine:
     def _in_time(self, bed: str, t: np.ndarray, now_ns: int) -> np.ndarray | None:
         """The bed's timeline check of samples `t` (N > 0, arrival order): None if all are on
         it (the usual case), else the mask of those that are; the others are counted ("time").
-        On it: within BEHIND_NS before the newest sample accepted before it in this stream or
-        the bed's newest before this round (its first sample sets it), and AHEAD_NS after it
-        plus the time passed since the bed's newest came (the service's clock): a backlog of
-        any length follows its own samples, each segment of the round from where the bed
-        was, while a jump is refused. After REANCHOR_NS with samples off the timeline and none
-        on it, the bed re-anchors."""
+        On it: within BEHIND_NS before and AHEAD_NS after (plus the time passed since the
+        bed's newest came, by the service's clock) the bed's newest sample before this round
+        (its first sample sets it) or, in a longer backlog, the newest accepted before it in
+        this stream: a backlog of any length follows its own samples, each segment of the
+        round from where the bed was, while a jump is refused. After REANCHOR_NS with samples
+        off the timeline and none on it, the bed re-anchors."""
         tl = self._timelines.get(bed)
         if tl is None:
             tl = self._timelines[bed] = _Timeline(int(t[0]), now_ns)
         ahead_ns = AHEAD_NS + max(0, now_ns - tl.at_ns)
         base = self._round_newest.setdefault(bed, tl.newest_ns)
-        # Every sample's reference as if all before it were accepted: one pass of numpy.
-        ref = np.maximum.accumulate(np.concatenate(([base], t[:-1])))
-        if bool(((t >= ref - BEHIND_NS) & (t <= ref + ahead_ns)).all()):
+        hi = int(t.max())
+        # The usual case, two reductions: all within the bounds of where the bed was. Else
+        # (a backlog longer than the bounds, or a jump) each sample's reference as if all
+        # before it were accepted: one pass of numpy.
+        if (int(t.min()) >= base - BEHIND_NS and hi <= base + ahead_ns) or bool(
+            (
+                (t >= (ref := np.maximum.accumulate(np.concatenate(([base], t[:-1])))) - BEHIND_NS)
+                & (t <= ref + ahead_ns)
+            ).all()
+        ):
             tl.off_since_ns = None
-            hi = int(t.max())
             if hi > tl.newest_ns:
                 tl.newest_ns, tl.at_ns = hi, now_ns
             return None
@@ -279,7 +285,6 @@ class Engine:
             self.refuse("time", len(t))
             return keep
         # Only samples off the timeline for REANCHOR_NS: fusion's clock stepped.
-        hi = int(t.max())
         back = hi < tl.newest_ns
         log.warning(
             "bed %s: segment times stepped by %+.1f s; re-anchored",
