@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from schemas.joints import parse_column
+from schemas.joints import motion_title
 from services.catalogue.db import Stored
 from services.catalogue.query import iso
 from services.catalogue.rows import CatalogueError
@@ -32,15 +32,6 @@ class Point:
     min_deg: float
     max_deg: float
     repetitions: int
-
-
-def motion_title(column: str) -> str:
-    """`right_elbow_flexion_deg` -> "Right elbow flexion-extension"."""
-    found = parse_column(column)
-    if found is None:
-        return column.removesuffix("_deg").replace("_", " ").capitalize()
-    side, _, m = found
-    return f"{side.capitalize()} {m.label} {m.positive}-{m.negative.split(' (')[0]}"
 
 
 def series(stored: Sequence[Stored]) -> dict[str, list[Point]]:
