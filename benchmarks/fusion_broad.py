@@ -50,6 +50,20 @@ def broad_errors(q_est: np.ndarray, q_opt: np.ndarray, movement: np.ndarray) -> 
     return np.degrees([np.sqrt(np.mean(x**2)) for x in (total, heading, incl)])
 
 
+def load_trial(
+    path: Path,
+) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One BROAD .mat trial: rate (Hz), gyr (N, 3) rad/s, acc (N, 3) m/s², mag (N, 3),
+    optical truth quaternions (N, 4) w x y z, movement mask (N,)."""
+    d = scipy.io.loadmat(path)
+    gyr, acc, mag = (
+        np.ascontiguousarray(d[k], dtype=np.float64) for k in ("imu_gyr", "imu_acc", "imu_mag")
+    )
+    q_opt = np.asarray(d["opt_quat"], dtype=np.float64)
+    movement = np.asarray(d["movement"]).ravel().astype(bool)
+    return float(np.squeeze(d["sampling_rate"])), gyr, acc, mag, q_opt, movement
+
+
 def service_path(
     gyr: np.ndarray, acc: np.ndarray, mag: np.ndarray, fs: float, *, batch: int
 ) -> tuple[np.ndarray, float]:
@@ -117,13 +131,7 @@ def main_offline(files: list[Path]) -> int:
     equal = True
     t_ref = t_rep = 0.0
     for f in files:
-        d = scipy.io.loadmat(f)
-        fs = float(np.squeeze(d["sampling_rate"]))
-        gyr, acc, mag = (
-            np.ascontiguousarray(d[k], dtype=np.float64) for k in ("imu_gyr", "imu_acc", "imu_mag")
-        )
-        q_opt = np.asarray(d["opt_quat"], dtype=np.float64)
-        movement = np.asarray(d["movement"]).ravel().astype(bool)
+        fs, gyr, acc, mag, q_opt, movement = load_trial(f)
         t0 = time.perf_counter()
         q_ref = vqf.offlineVQF(gyr, acc, mag, 1.0 / fs)["quat9D"]
         t1 = time.perf_counter()
@@ -179,13 +187,7 @@ def main() -> int:
     ref_all, svc_all = [], []
     t_ref = t_svc = 0.0
     for f in files:
-        d = scipy.io.loadmat(f)
-        fs = float(np.squeeze(d["sampling_rate"]))
-        gyr, acc, mag = (
-            np.ascontiguousarray(d[k], dtype=np.float64) for k in ("imu_gyr", "imu_acc", "imu_mag")
-        )
-        q_opt = np.asarray(d["opt_quat"], dtype=np.float64)
-        movement = np.asarray(d["movement"]).ravel().astype(bool)
+        fs, gyr, acc, mag, q_opt, movement = load_trial(f)
         t0 = time.perf_counter()
         q_ref = vqf.VQF(1.0 / fs).updateBatch(gyr, acc, mag)["quat9D"]
         t1 = time.perf_counter()
