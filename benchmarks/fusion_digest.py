@@ -18,33 +18,17 @@ import hashlib
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the tests' helpers
 
-from schemas.batches import DEVICE_QUAT, IMU
 from schemas.config import parse_clinic_config
 from services.fusion.engine import BatchesOut, CalibrationOut, EventOut, FusionEngine
 from services.fusion.settings import FusionSettings
-from services.simulator.core import simulate_session
 from tests.bundles_support import bundle
-from tests.unit.test_fusion_fastpath import HOST0, PASS_NS, SITE, bed, messages
+from tests.unit.test_fusion_fastpath import HOST0, PASS_NS, SITE, three_beds
 
 
 def digest(mode: str) -> str:
-    rng = np.random.default_rng(5)
-    sims = [
-        simulate_session(seed=61, duration_s=16.0, clock_drift_ppm=80.0),
-        simulate_session(seed=62, duration_s=16.0, clock_drift_ppm=-60.0, arm="left"),
-        simulate_session(seed=63, duration_s=16.0),
-    ]
-    msgs = sorted(
-        messages(sims[0], "ua", kind=IMU, rng=rng, impair=True)
-        + messages(sims[1], "ub", kind=IMU, rng=rng, reboot_at=420, pause=(1, 500, 550))
-        + messages(sims[2], "uc", kind=DEVICE_QUAT, rng=rng),
-        key=lambda m: m[0],
-    )
-    beds = [bed(1, "ua", "right"), bed(2, "ub", "left"), bed(3, "uc", "right")]
+    msgs, beds = three_beds()
     eng = FusionEngine(
         parse_clinic_config({"site": SITE, "beds": beds}), FusionSettings(site=SITE, mode=mode)
     )

@@ -195,8 +195,9 @@ def bed(i: int, unit: str, arm: str) -> dict:
     }
 
 
-@pytest.fixture(scope="module", params=["9d", "6d"])
-def run(request):
+def three_beds() -> tuple[list, list[dict]]:
+    """Three beds' messages in arrival order (clock drift, loss and reordering, a reboot and a
+    pause, a device-quaternion unit) and the beds; also benchmarks/fusion_digest.py's input."""
     rng = np.random.default_rng(5)
     sims = [
         simulate_session(seed=61, duration_s=16.0, clock_drift_ppm=80.0),
@@ -209,9 +210,13 @@ def run(request):
         + messages(sims[2], "uc", kind=DEVICE_QUAT, rng=rng),
         key=lambda m: m[0],
     )
-    cfg = parse_clinic_config(
-        {"site": SITE, "beds": [bed(1, "ua", "right"), bed(2, "ub", "left"), bed(3, "uc", "right")]}
-    )
+    return msgs, [bed(1, "ua", "right"), bed(2, "ub", "left"), bed(3, "uc", "right")]
+
+
+@pytest.fixture(scope="module", params=["9d", "6d"])
+def run(request):
+    msgs, beds = three_beds()
+    cfg = parse_clinic_config({"site": SITE, "beds": beds})
     settings = FusionSettings(site=SITE, mode=request.param)
     eng, ref = FusionEngine(cfg, settings), Reference(cfg, settings)
     outs: list = []
