@@ -101,7 +101,9 @@ class ClinicConfig(_Frozen):
         raise KeyError(bed_id)
 
     def sensor_map(self) -> dict[tuple[str, int], tuple[Bed, SensorAssignment]]:
-        """(unit, sensor) -> (bed, assignment) for every assigned sensor."""
+        """(unit, sensor) -> (bed, assignment) for every assigned sensor, in file order: the one
+        derivation of the sensor map (fusion's assignment, ingest's allowlist, the recorder's
+        routes)."""
         return {(s.unit, s.sensor): (b, s) for b in self.beds for s in b.sensors}
 
 

@@ -54,10 +54,9 @@ class Assignment:
         self.beds: dict[str, Bed] = {
             b.id: b for b in config.beds if worker_of(b.id, workers) == worker
         }
-        self.slots: dict[tuple[str, int], Slot] = {}
-        for b in self.beds.values():
-            for s in b.sensors:
-                self.slots[(s.unit, s.sensor)] = _slot(b, s)
+        self.slots: dict[tuple[str, int], Slot] = {
+            key: _slot(b, s) for key, (b, s) in config.sensor_map().items() if b.id in self.beds
+        }
 
     def lookup(self, unit: str, sensor: int) -> Slot | None:
         return self.slots.get((unit, sensor))
@@ -73,12 +72,8 @@ class Assignment:
 
     def diff(self, other: Assignment) -> set[str]:
         """Bed ids whose sensors, patient or mounts differ between self and other."""
-        changed = set()
-        for bid in set(self.beds) | set(other.beds):
-            a, b = self.beds.get(bid), other.beds.get(bid)
-            if a != b:
-                changed.add(bid)
-        return changed
+        every = set(self.beds) | set(other.beds)
+        return {b for b in every if self.beds.get(b) != other.beds.get(b)}
 
 
 def _slot(bed: Bed, s: SensorAssignment) -> Slot:

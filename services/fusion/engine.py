@@ -128,7 +128,7 @@ class FusionEngine:
             for key, slot in new.slots.items()
         }
         self.fusion_pass.routes = routes
-        self.intake.reroute(routes, {(s.unit, s.sensor) for b in config.beds for s in b.sensors})
+        self.intake.reroute(routes, set(config.sensor_map()))
         return changed
 
     def set_config(self, config: ClinicConfig, *, now_ns: int) -> set[str]:
