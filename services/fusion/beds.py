@@ -234,26 +234,34 @@ class Beds:
     def trim(self) -> None:
         """Drop ring chunks that no calibration window can use any more."""
         assert self.assignment is not None
-        keep_s = max(self.settings.auto_window_s + self.settings.settle_s, 3.0)
         oldest_pending = {
             bid: min(p.start_ns for p in b.pending) for bid, b in self.beds.items() if b.pending
         }
-        keep_ns = int(keep_s * 1e9)
-        # Session time, not the wall clock: a replayed session's times lie in the past.
-        newest = max(
-            (r.latest_ns for r in self.rings.values() if r.latest_ns is not None), default=0
-        )
-        for key, ring in self.rings.items():
+        keep_ns = self._keep_ns()
+        # Session time, not the wall clock: a replayed session's times lie in the past. Per
+        # bed: a window holds one bed's sensors, and one sensor's (maybe spoofed) times must
+        # not trim another bed's rings.
+        slots = [(key, ring, self.assignment.lookup(*key)) for key, ring in self.rings.items()]
+        newest: dict[str, int] = {}
+        for _, ring, slot in slots:
+            if ring.latest_ns is not None and slot is not None:
+                newest[slot.bed] = max(newest.get(slot.bed, ring.latest_ns), ring.latest_ns)
+        for _, ring, slot in slots:
             if ring.latest_ns is None:
                 continue
-            # A sensor that stopped keeps nothing older than 2 x keep_s before the newest data:
-            # no window can use it (the others' data of then is trimmed), and its chunks hold
-            # whole pass arrays.
-            keep = max(ring.latest_ns - keep_ns, newest - 2 * keep_ns)
-            slot = self.assignment.lookup(*key)
-            if slot is not None and slot.bed in oldest_pending:
-                keep = min(keep, oldest_pending[slot.bed])
+            # A sensor that stopped keeps nothing older than 2 x keep_s before its bed's newest
+            # data: no window can use it (the others' data of then is trimmed), and its chunks
+            # hold whole pass arrays.
+            keep = ring.latest_ns - keep_ns
+            if slot is not None:
+                keep = max(keep, newest[slot.bed] - 2 * keep_ns)
+                if slot.bed in oldest_pending:
+                    keep = min(keep, oldest_pending[slot.bed])
             ring.trim(keep)
+
+    def _keep_ns(self) -> int:
+        """How much session time the rings keep (ns): what a candidate window needs."""
+        return int(max(self.settings.auto_window_s + self.settings.settle_s, 3.0) * 1e9)
 
     def _capture_complete(self, bed_id: str, p: Pending) -> bool:
         for slot in self._slots(bed_id):
@@ -282,7 +290,18 @@ class Beds:
     def _try_auto(self, bed_id: str, bed: BedState) -> None:
         """Evaluate every candidate window (on the session-time grid) the data has reached."""
         latest = self._latest_common_ns(bed_id)
-        while bed.auto_armed and latest is not None and bed.auto_grid_ns <= latest:  # type: ignore[operator]
+        if latest is None or bed.auto_grid_ns is None:
+            return
+        # The rings hold no window older than `_keep_ns`: a grid further behind (the session
+        # time jumped forward: a unit's clock, or a spoofed time) skips to what they hold, and
+        # one ahead of the data by more (the time went back) follows it. So a pass costs at
+        # most `_keep_ns / AUTO_STEP_NS` windows per bed, whatever times arrive.
+        keep = self._keep_ns()
+        if latest - bed.auto_grid_ns > keep:
+            bed.auto_grid_ns += (latest - keep - bed.auto_grid_ns) // AUTO_STEP_NS * AUTO_STEP_NS
+        elif bed.auto_grid_ns - latest > keep:
+            bed.auto_grid_ns = latest + int(self.settings.auto_window_s * 1e9)
+        while bed.auto_armed and bed.auto_grid_ns <= latest:
             end = bed.auto_grid_ns
             bed.auto_grid_ns += AUTO_STEP_NS  # type: ignore[operator]
             self._try_auto_window(bed_id, bed, end)  # type: ignore[arg-type]

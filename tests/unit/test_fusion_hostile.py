@@ -76,3 +76,77 @@ def test_impossible_times_are_dropped_and_no_other_bed_loses_anything() -> None:
         x, y = np.concatenate(a[key]), np.concatenate(b[key])
         assert len(x) > 300 and (x["t_ns"] > HOST0 - 10**10).all(), key  # no overflowed times
         assert x.tobytes() == y.tobytes(), key
+
+
+def test_spoofed_unit_times_cost_no_other_bed_anything_and_do_not_stall_the_pass(
+    monkeypatch,
+) -> None:
+    """Valid records that name a real unit with times far from its own (t_us 0, 2^52, 2^53-1,
+    as the wire fuzzer's victim sends): the bed's session time jumps by years, and fusion once
+    stepped its auto-calibration grid through every 250 ms of them (all beds stalled) and
+    trimmed every bed's rings to the spoofed time. Now the other bed's outputs are bit for bit
+    those without the spoofing, it calibrates, and the pass evaluates a bounded number of
+    candidate windows."""
+    from services.fusion import beds as beds_mod
+
+    windows = [0]
+    try_window = beds_mod.Beds._try_auto_window
+
+    def counted(self, *args):
+        windows[0] += 1
+        return try_window(self, *args)
+
+    monkeypatch.setattr(beds_mod.Beds, "_try_auto_window", counted)
+    rng = np.random.default_rng(5)
+    duration_s = 10.0
+    msgs = sorted(
+        messages(simulate_session(seed=81, duration_s=duration_s), "ua", kind=IMU, rng=rng)
+        + messages(simulate_session(seed=82, duration_s=duration_s), "ub", kind=IMU, rng=rng),
+        key=lambda m: m[0],
+    )
+    cfg = parse_clinic_config({"site": SITE, "beds": [bed(1, "ua", "right"), bed(2, "ub", "left")]})
+
+    spoofed_n = [0]
+
+    def run(spoof: bool) -> tuple[dict, FusionEngine]:
+        eng = FusionEngine(cfg, FusionSettings(site=SITE))
+        got: dict = defaultdict(list)
+        k, spoofs = 0, np.random.default_rng(2)
+        for p in range((msgs[-1][0] - HOST0) // PASS_NS + 2):
+            end = HOST0 + (p + 1) * PASS_NS
+            parts = []
+            while k < len(msgs) and msgs[k][0] < end:
+                _, unit, s, kind, x = msgs[k]
+                parts.append((kind, unit, s, x))
+                k += 1
+            if spoof and p % 5 == 2:
+                t_us = int(spoofs.choice([0, 1, 2**53 - 1, 2**52]))
+                seq = int(spoofs.choice([0, 2**32 - 1, 2**31]))
+                spoofed_n[0] += 1
+                for s in (0, 1):
+                    y = msgs[0][4][:1].copy()
+                    y["t_us"], y["seq"], y["t_host_ns"] = t_us, seq, end - 5
+                    parts.append((IMU, "ua", s, y))
+            if parts:
+                eng.handle_bundle(bundle(parts), now_ns=end - 1)
+            eng.tick(end)
+            for o in expand(eng.drain_batches()):
+                if isinstance(o, SegmentOut) and o.bed == "bed-2":
+                    got[o.segment].append(o.data)
+        return got, eng
+
+    clean, _ = run(False)
+    windows[0] = 0
+    spoofed, eng = run(True)
+    assert set(spoofed) == set(clean) == {"left_upper_arm", "left_forearm"}
+    for seg in clean:
+        x, y = np.concatenate(spoofed[seg]), np.concatenate(clean[seg])
+        assert len(x) > 500 and x.tobytes() == y.tobytes(), seg
+    assert eng.bed_sessions.beds["bed-2"].calibration is not None
+    # A bed evaluates one window per 250 ms of its data; each spoofed jump of its session time
+    # adds at most the rings' span (`keep_s`) of windows. (Before: 7,608 windows here, from
+    # the first spoofed t_us = 0 mapped half an hour back, and without end for 2^52.)
+    st = FusionSettings(site=SITE)
+    keep_s = max(st.auto_window_s + st.settle_s, 3.0)
+    bound = 2 * duration_s / 0.25 + 2 * spoofed_n[0] * (keep_s / 0.25 + 1)
+    assert 0 < windows[0] <= bound < 7608, (windows[0], bound)
