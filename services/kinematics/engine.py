@@ -177,6 +177,11 @@ class Engine:
         for s in mine:
             spans.setdefault((s.owner, s.name), []).append((lo, lo + s.n))
             lo += s.n
+        for (bed, segment), parts in spans.items():  # heading `auto`: the disturbance flags
+            b = self.beds.get(bed)
+            if b is not None and b.heading_mode == "auto":
+                for a, e in parts:
+                    b.mag.push(segment, t[a:e], f[a:e])
         for (bed, segment), parts in spans.items():
             # Calibrated or not per batch (a calibration applies between batches): batches
             # join only while that stays the same.

@@ -21,7 +21,10 @@ them. δ(t) is piecewise linear (knots every `knot_s`), fitted to the whole seri
 smoothness prior and δ ≈ 0 at an anchor (the calibration pose), so stretches without
 information (the arm hanging, stillness) carry the estimate over from both sides
 (`estimate_heading`, reprocessing). Live, `LiveHeading` is the causal counterpart: δ a random
-walk, one scalar Gauss-Newton (Kalman) update per batch of aligned samples.
+walk, one scalar Gauss-Newton (Kalman) update per batch of aligned samples. A bed's `auto`
+setting switches per joint on fusion's FLAG_MAG_DIST (`MagDisturbance`): the constraint while
+either segment's filter reports a disturbance (and `MAG_HOLD_S` after), the magnetometer's
+heading otherwise (δ decays back to 0).
 
 Why not `qmt.headingCorrection` (MIT, by the VQF authors; its 2D `euler` constraint is the
 same equation): its start-up tries δ and δ + π and keeps the lower cost, and with the upper arm
@@ -34,6 +37,7 @@ the right branch.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -41,6 +45,7 @@ import numpy as np
 from scipy import sparse
 from scipy.optimize import least_squares
 
+from schemas.batches import FLAG_MAG_DIST
 from schemas.errors import KinestreamError
 from schemas.joints import split_joint_id
 from schemas.quat import from_axis_angle, qmirror, qmul
@@ -217,34 +222,124 @@ def joint_heading(
 
 
 # --- live -----------------------------------------------------------------------------------
+MAG_HOLD_S = 2.0  # `auto`: a segment counts as disturbed this long after its last flagged sample
+MAG_KEEP_S = 10.0  # the flagged intervals kept per segment (the aligned samples lag far less)
+MAG_TAU_S = 1.0  # `auto`, no disturbance: δ returns to the magnetometer's heading this fast
+
+
+class MagDisturbance:
+    """Which segments' orientation filters report a magnetic disturbance, and when (`auto`).
+
+    Fusion sets `FLAG_MAG_DIST` on each segment sample whose filter held the heading on the
+    gyroscope (VQF's `magDistDetected`). A segment is disturbed at time t when any of its
+    samples in [t - hold, t] was flagged: a disturbance starts at once and ends only after
+    `hold_s` of clean samples, so a flag that flickers does not make the heading switch back
+    and forth. Kept as the flagged samples' intervals, merged across gaps up to `hold_s` (the
+    same answer, a few intervals per segment), the newest `keep_s` of them."""
+
+    __slots__ = ("hold_ns", "keep_ns", "runs")
+
+    def __init__(self, *, hold_s: float = MAG_HOLD_S, keep_s: float = MAG_KEEP_S) -> None:
+        self.hold_ns = int(hold_s * 1e9)
+        self.keep_ns = int(keep_s * 1e9)
+        self.runs: dict[str, tuple[list[int], list[int]]] = {}  # segment -> (starts, ends)
+
+    def push(self, segment: str, t_ns: np.ndarray, flags: np.ndarray) -> None:
+        """A segment's samples: times (N,) ns ascending, their `SEGMENT` flags (N,)."""
+        hit = np.flatnonzero(np.asarray(flags) & FLAG_MAG_DIST)
+        if not len(hit):
+            return
+        ft = np.asarray(t_ns, dtype=np.int64)[hit]
+        cut = np.flatnonzero(np.diff(ft) > self.hold_ns)
+        starts = ft[np.concatenate([[0], cut + 1])].tolist()
+        ends = ft[np.concatenate([cut, [len(ft) - 1]])].tolist()
+        s, e = self.runs.setdefault(segment, ([], []))
+        if e and s[-1] <= starts[0] and starts[0] - e[-1] <= self.hold_ns:
+            e[-1] = max(e[-1], ends[0])  # the newest interval goes on
+            starts, ends = starts[1:], ends[1:]
+        s += starts
+        e += ends
+        if len(s) > 1 and any(b < a for a, b in itertools.pairwise(s)):  # late samples
+            order = sorted(range(len(s)), key=s.__getitem__)
+            s[:], e[:] = [s[i] for i in order], [e[i] for i in order]
+        old = max(e) - self.keep_ns
+        while len(s) > 1 and e[0] < old:
+            del s[0], e[0]
+
+    def disturbed(self, segments: tuple[str, ...], t_ns: np.ndarray) -> np.ndarray:
+        """(M,) bool: any of `segments` disturbed at times `t_ns` (M,) ns (class docstring).
+        The intervals are more than `hold` apart, so the last one starting by t decides."""
+        t = np.asarray(t_ns, dtype=np.int64)
+        out = np.zeros(len(t), dtype=bool)
+        for seg in segments:
+            run = self.runs.get(seg)
+            if not run or not run[0]:
+                continue
+            s, e = np.asarray(run[0]), np.asarray(run[1])
+            k = np.searchsorted(s, t, side="right") - 1
+            out |= (k >= 0) & (e[np.maximum(k, 0)] >= t - self.hold_ns)
+        return out
+
+
 @dataclass(frozen=True)
 class LiveHeadingParams:
     """The live filter: δ is a random walk (`walk_deg_sqrt_s`, °/√s: the 6D drift, a
     disturbance coming in), each sample's constraint has `noise_deg` of error at `sample_hz`
     (denser samples count proportionally less: neighbours carry the same information), and δ
-    starts at 0 ± `start_deg` at the static calibration (both frames agree there)."""
+    starts at 0 ± `start_deg` at the static calibration (both frames agree there). `auto`
+    without a disturbance: δ decays to 0 with `mag_tau_s` (the magnetometer's heading)."""
 
     walk_deg_sqrt_s: float = 0.4
     noise_deg: float = 0.5
     sample_hz: float = 10.0
     start_deg: float = 0.1
+    mag_tau_s: float = MAG_TAU_S
 
 
 class LiveHeading:
     """The joint-constraint heading of one joint, causal (kinematics): a scalar Gauss-Newton /
     Kalman update of δ per batch of aligned samples, O(batch) numpy, no history kept. The
-    batch's samples are corrected with the δ that includes them."""
+    batch's samples are corrected with the δ that includes them.
 
-    __slots__ = ("delta_rad", "joint", "p", "t_ns", "var")
+    With `mag` (the bed's `MagDisturbance`, `auto`) and the joint's two `segments`, only a
+    batch during which either segment is disturbed updates δ from the constraint; otherwise
+    the magnetometer's heading is trusted: δ returns to 0 (time constant `mag_tau_s`, no jump)
+    and its uncertainty to `start_deg`, as at the calibration. `constrained` counts the
+    samples corrected from the constraint, `magnetic` the others."""
 
-    def __init__(self, joint: str, *, params: LiveHeadingParams | None = None) -> None:
+    __slots__ = (
+        "constrained",
+        "delta_rad",
+        "joint",
+        "mag",
+        "magnetic",
+        "p",
+        "segments",
+        "t_ns",
+        "var",
+    )
+
+    def __init__(
+        self,
+        joint: str,
+        *,
+        params: LiveHeadingParams | None = None,
+        mag: MagDisturbance | None = None,
+        segments: tuple[str, str] | None = None,
+    ) -> None:
         if joint not in HEADING_JOINTS:
             raise HeadingError(f"no joint-constraint heading for {joint!r}")
+        if mag is not None and segments is None:
+            raise HeadingError(f"{joint}: auto heading needs the joint's two segments")
         self.joint = joint
         self.p = params or LiveHeadingParams()
         self.delta_rad = 0.0
         self.var = np.deg2rad(self.p.start_deg) ** 2
         self.t_ns: int | None = None
+        self.mag = mag
+        self.segments = segments or ("", "")
+        self.constrained = 0
+        self.magnetic = 0
 
     def update(
         self,
@@ -261,10 +356,17 @@ class LiveHeading:
             return q_dist
         p = self.p
         t_last = int(t_ns[-1])
-        if self.t_ns is not None:
-            dt = max(t_last - self.t_ns, 0) * 1e-9
-            self.var += np.deg2rad(p.walk_deg_sqrt_s) ** 2 * dt
+        dt = max(t_last - self.t_ns, 0) * 1e-9 if self.t_ns is not None else 0.0
         self.t_ns = t_last
+        if self.mag is not None and not self.mag.disturbed(self.segments, t_ns).any():
+            self.magnetic += len(t_ns)
+            self.delta_rad *= float(np.exp(-dt / p.mag_tau_s))
+            self.var = np.deg2rad(p.start_deg) ** 2
+            if self.delta_rad == 0.0:
+                return q_dist
+            return correct_heading(q_dist, np.full(len(t_ns), self.delta_rad))
+        self.constrained += len(t_ns)
+        self.var += np.deg2rad(p.walk_deg_sqrt_s) ** 2 * dt
         qp = q_prox if k_prox is None else qmul(q_prox, k_prox)
         qd = q_dist if k_dist is None else qmul(q_dist, k_dist)
         a, b, c = constraint_terms(qp, qd, joint=self.joint)
@@ -282,12 +384,20 @@ class LiveHeading:
         return correct_heading(q_dist, np.full(len(t_ns), self.delta_rad))
 
 
-def live_heading(joint: str, mode: str, *, t_ns: int | None = None) -> LiveHeading | None:
+def live_heading(
+    joint: str,
+    mode: str,
+    *,
+    t_ns: int | None = None,
+    mag: MagDisturbance | None = None,
+    segments: tuple[str, str] | None = None,
+) -> LiveHeading | None:
     """A joint's live heading filter for a bed's `heading` mode (None: the filter's heading),
-    δ = 0 at `t_ns` (the static calibration; None: its first batch). Live, `auto` is `joint`:
-    the aligned samples do not carry the segments' disturbance flags."""
+    δ = 0 at `t_ns` (the static calibration; None: its first batch). `auto` switches on the
+    segments' disturbance flags in `mag` (the bed's `MagDisturbance`; without it `auto` is
+    `joint`)."""
     if mode == "magnetometer" or joint not in HEADING_JOINTS:
         return None
-    h = LiveHeading(joint)
+    h = LiveHeading(joint, mag=mag if mode == "auto" else None, segments=segments)
     h.t_ns = t_ns
     return h

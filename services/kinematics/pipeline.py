@@ -44,7 +44,7 @@ from services.kinematics.functional import (
     FunctionalParams,
     FunctionalResult,
 )
-from services.kinematics.heading import LiveHeading, live_heading
+from services.kinematics.heading import LiveHeading, MagDisturbance, live_heading
 from services.kinematics.quality import JointQuality, evidence_from_calibration, joint_quality
 
 FUNCTIONAL_JOINTS = tuple(JOINT_SPECS)  # joints with a functional calibration
@@ -251,6 +251,7 @@ class BedKinematics:
         self.joints: dict[str, JointState] = {}
         self.static: Calibration | None = None  # the latest accepted static calibration
         self.heading_mode = "magnetometer"  # the bed's `heading`, from its static calibration
+        self.mag = MagDisturbance()  # `auto`: the segments' FLAG_MAG_DIST over time
         self.refusals: list[tuple[str, str]] = []  # (joint id, reason) of the latest attempt
         self.segments_in = 0
         self.angles_out = 0
@@ -265,13 +266,25 @@ class BedKinematics:
             return
         f = batch["flags"]  # calibrated or not per batch (a calibration applies between them)
         cal = bool(int(f[0]) & int(f[-1]) & FLAG_CALIBRATED)
-        self.push_columns(segment, batch["t_ns"], batch["quat"], calibrated=cal, now_ns=now_ns)
+        self.push_columns(
+            segment, batch["t_ns"], batch["quat"], calibrated=cal, now_ns=now_ns, flags=f
+        )
 
     def push_columns(
-        self, segment: str, t: np.ndarray, q: np.ndarray, *, calibrated: bool, now_ns: int
+        self,
+        segment: str,
+        t: np.ndarray,
+        q: np.ndarray,
+        *,
+        calibrated: bool,
+        now_ns: int,
+        flags: np.ndarray | None = None,
     ) -> None:
         """`push` of a batch given as its columns, times (N,) ns and quaternions (N, 4), N > 0,
-        `calibrated` its FLAG_CALIBRATED (the engine takes a bundle's columns once)."""
+        `calibrated` its FLAG_CALIBRATED (the engine takes a bundle's columns once), `flags`
+        (N,) its flags (heading `auto` reads FLAG_MAG_DIST from them)."""
+        if flags is not None and self.heading_mode == "auto":
+            self.mag.push(segment, t, flags)
         self.segments_in += len(t)
         self.last_data_ns = now_ns
         if segment not in self.segments:
@@ -293,7 +306,8 @@ class BedKinematics:
         for jid in joints_for(self.segments):
             if jid not in self.joints:
                 self.joints[jid] = js = JointState(jid, self.params)
-                js.heading = live_heading(js.joint.name, self.heading_mode)
+                js.heading = live_heading(js.joint.name, self.heading_mode, mag=self.mag,
+                                          segments=(js.proximal, js.distal))  # fmt: skip
                 # The other segment came first: its recent samples start the new joint.
                 other = js.proximal if segment == js.distal else js.distal
                 push = js.aligner.push_proximal if other == js.proximal else js.aligner.push_distal
@@ -448,7 +462,8 @@ class BedKinematics:
         self.heading_mode = cal.heading
         for js in self.joints.values():
             js.warned = None
-            js.heading = live_heading(js.joint.name, cal.heading, t_ns=cal.t_ns)  # δ = 0 there
+            js.heading = live_heading(js.joint.name, cal.heading, t_ns=cal.t_ns,  # δ = 0 there
+                                      mag=self.mag, segments=(js.proximal, js.distal))  # fmt: skip
         self._reset_functional({s.segment for s in cal.sensors} or set(self.segments))
 
     def _reset_functional(self, segments: set[str]) -> None:
