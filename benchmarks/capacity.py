@@ -16,10 +16,11 @@ datagrams to ingest's UDP port for `--seconds`, paced to real time in 1 ms burst
 The sender costs little: the motion (`--cycle-s` of the simulator's Table 4 session per unit,
 starting with its still pose, from a pool of `--patterns` sessions) is encoded into datagrams up
 front; the replay loops over that buffer with fresh seq and t_us (fixed-width fields patched in
-place, vectorised, a block at a time), so sending is a bare `sendto` loop in its own process.
+place, vectorised, a block at a time), so sending is one `sendmmsg` call per burst in its own
+process.
 
 Printed per step, every stage COUNTED:
-- sent: the sender's successful `sendto` records;
+- sent: the records of the datagrams the sender's system calls took;
 - ingest received: the sum of `received` over its sensors in ingest's last health report
   (`kinestream/<site>/health/ingest/0`, schemas.messages.IngestHealth), with its `lost` and
   rejects, and the host-wide kernel UDP RcvbufErrors over the step (/proc/net/snmp: other users
@@ -53,6 +54,8 @@ from __future__ import annotations
 import argparse
 import bisect
 import contextlib
+import ctypes
+import ctypes.util
 import gc
 import itertools
 import json
@@ -354,6 +357,68 @@ def load_wire(path: Path) -> Wire:
 
 
 # --- the sender process --------------------------------------------------------------------------
+class _iovec(ctypes.Structure):
+    _fields_ = [("base", ctypes.c_void_p), ("len", ctypes.c_size_t)]
+
+
+class _msghdr(ctypes.Structure):
+    _fields_ = [
+        ("name", ctypes.c_void_p),
+        ("namelen", ctypes.c_uint32),
+        ("iov", ctypes.c_void_p),
+        ("iovlen", ctypes.c_size_t),
+        ("control", ctypes.c_void_p),
+        ("controllen", ctypes.c_size_t),
+        ("flags", ctypes.c_int),
+    ]
+
+
+class _mmsghdr(ctypes.Structure):
+    _fields_ = [("hdr", _msghdr), ("len", ctypes.c_uint)]
+
+
+class BatchSend:
+    """Datagrams d of the wire's buffer sent by index ranges, with Linux `sendmmsg` (one
+    system call per burst: on two shared cores the sender's per-call cost is CPU the pipeline
+    under test would otherwise have) on a connected socket; `send` per datagram elsewhere.
+    The buffer is patched in place between cycles, so the headers point into it once."""
+
+    def __init__(self, sock: socket.socket, buf: np.ndarray, off: list[int]) -> None:
+        self.sock, self.off, self.mv = sock, off, memoryview(buf)
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        self._mmsg = getattr(libc, "sendmmsg", None)
+        if self._mmsg is None:
+            return
+        self._mmsg.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_uint, ctypes.c_int]
+        n = len(off) - 1
+        self._iov = (_iovec * n)()
+        self._msgs = (_mmsghdr * n)()
+        base, iov0, size = buf.ctypes.data, ctypes.addressof(self._iov), ctypes.sizeof(_iovec)
+        for d in range(n):
+            self._iov[d].base, self._iov[d].len = base + off[d], off[d + 1] - off[d]
+            self._msgs[d].hdr.iov, self._msgs[d].hdr.iovlen = iov0 + d * size, 1
+        self._m0, self._msize = ctypes.addressof(self._msgs), ctypes.sizeof(_mmsghdr)
+
+    def send(self, lo: int, hi: int) -> list[int]:
+        """Send datagrams lo..hi-1; returns those that failed."""
+        failed = []
+        if self._mmsg is None:
+            for d in range(lo, hi):
+                try:
+                    self.sock.send(self.mv[self.off[d] : self.off[d + 1]])
+                except OSError:
+                    failed.append(d)
+            return failed
+        fd, d = self.sock.fileno(), lo
+        while d < hi:
+            k = self._mmsg(fd, self._m0 + d * self._msize, min(hi - d, 1024), 0)
+            if k < 0:  # the datagram at d failed (errno): count it, go on with the next
+                failed.append(d)
+                k = 1
+            d += k
+        return failed
+
+
 def sender_main(wire_path: str, port: int, seconds: float, out_path: str) -> int:
     """Replay the wire to 127.0.0.1:port for `seconds` in real time; write the counts."""
     w = load_wire(Path(wire_path))
@@ -366,9 +431,8 @@ def sender_main(wire_path: str, port: int, seconds: float, out_path: str) -> int
         blocks.append((edges[-1], n_d))
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
-    addr = ("127.0.0.1", port)
-    send = sock.sendto
-    mv = memoryview(w.buf)
+    sock.connect(("127.0.0.1", port))
+    sender = BatchSend(sock, w.buf, off)
     failed: list[tuple[int, int]] = []  # (cycle, datagram)
     n_cycles = math.ceil(seconds / w.cycle_s)
     print("ready", flush=True)
@@ -397,11 +461,7 @@ def sender_main(wire_path: str, port: int, seconds: float, out_path: str) -> int
                     continue
                 j = bisect.bisect_right(due, now, i, hi)
                 late_max = max(late_max, now - due[i])
-                for d in range(i, j):
-                    try:
-                        send(mv[off[d] : off[d + 1]], addr)
-                    except OSError:
-                        failed.append((c, d))
+                failed += [(c, d) for d in sender.send(i, j)]
                 sent += j - i
                 i = j
             last_c, last_d = c, hi
@@ -1038,7 +1098,7 @@ def print_step(s: dict) -> None:
     sent = s["sent"]
     print(
         f"sent {sent:,} samples in {s['sent_datagrams']:,} datagrams ({s['send_failed']} "
-        f"sendto errors; sender at most {s['sender_late_max_ms']:.1f} ms late, "
+        f"send errors; sender at most {s['sender_late_max_ms']:.1f} ms late, "
         f"{s['sender_cpu_s']:.2f} s CPU)"
     )
     print(f"  {'stage':<24} {'samples':>12} {'of sent/expected':>16}   notes")
