@@ -11,11 +11,13 @@
 from __future__ import annotations
 
 import contextlib
+import os
 import time
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks._local import best_s, cli, free_port, start, stop_all, wait_until
 from schemas import batches, keys
 from schemas.batches import IMU, JOINT
 from schemas.config import ClinicConfig
@@ -299,46 +301,17 @@ class Link:
 
 # --- the benchmark -----------------------------------------------------------------------------
 def _proc(args: list[str], log: Path):
-    import os
-    import subprocess
-    import sys
-
-    from benchmarks._local import ROOT
-
-    f = open(log, "a")  # noqa: SIM115 - the child keeps it
-    return subprocess.Popen(
-        [sys.executable, "-m", "services.cli", *args],
-        cwd=ROOT, stdout=f, stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"),
-    )  # fmt: skip
+    return start(args, log, env=dict(os.environ, PYTHONUNBUFFERED="1"))
 
 
-def _wait(cond, timeout: float, what: str) -> float:
-    """Seconds until cond() holds (polled every 20 ms); raises if it does not within timeout."""
-    t0 = time.monotonic()
-    while not cond():
-        if time.monotonic() - t0 > timeout:
-            raise SystemExit(f"timed out after {timeout:.0f} s waiting for {what}")
-        time.sleep(0.02)
-    return time.monotonic() - t0
-
-
-def listening(log: Path) -> None:
-    """Wait until the router writing `log` listens (its clients and peers then connect at once
-    instead of backing off)."""
-    _wait(lambda: log.exists() and "listening on" in log.read_text(), 30, f"{log.stem} to listen")
-
-
-def _stop(procs) -> None:
-    import signal
-
-    for p in reversed(procs):
-        if p.poll() is None:
-            p.send_signal(signal.SIGINT)
-    for p in reversed(procs):
-        try:
-            p.wait(timeout=40)
-        except Exception:
-            p.kill()
+def _router(log: Path, port: int, *more: str):
+    """A router listening on loopback `port` (`more`: more flags, e.g. its links), started;
+    returned once it listens (its clients and peers then connect at once, not backing off)."""
+    p = _proc(["router", "--mode", "router", "--listen", f"tcp/127.0.0.1:{port}", *more], log)
+    wait_until(
+        lambda: log.exists() and "listening on" in log.read_text(), 30, f"{log.stem} to listen"
+    )
+    return p
 
 
 def _pct(xs, q: float) -> float:
@@ -397,20 +370,10 @@ def query_benchmark(*, rows: int, repeat: int, work: Path) -> dict[str, float]:
     out: dict[str, float] = {}
     for name, kw in cases.items():
         out[name], out[f"{name} rows"] = timed(kw)
+
     # The whole command, process start included, against `kinestream --help` (the same start).
-    import subprocess
-    import sys
-
-    from benchmarks._local import ROOT
-
     def wall(*a: str) -> float:
-        ts = []
-        for _ in range(5):
-            t = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "services.cli", *a], cwd=ROOT, check=True,
-                           capture_output=True, timeout=120)  # fmt: skip
-            ts.append(time.perf_counter() - t)
-        return min(ts)
+        return best_s(lambda: cli(*a, timeout=120), repeat=5)
 
     since = time.strftime("%Y-%m-%d", time.gmtime(mid / 1e9))
     out["command"] = wall("sessions", "--catalogue", url, "--site", "clinic-07", "--since", since,
@@ -430,7 +393,6 @@ def main(argv: list[str] | None = None) -> int:
     import shutil
     import tempfile
 
-    from benchmarks._local import free_port
     from services.catalogue.db import Catalogue
     from services.catalogue.read import sha256_file as sha256_of
 
@@ -483,61 +445,20 @@ def main(argv: list[str] | None = None) -> int:
         copy_s = time.perf_counter() - t
 
         cloud_port = free_port()
-        no_shm = no_shm_config(work)  # the routers' link is the WAN: no shared memory across it
-        procs.append(
-            _proc(
-                [
-                    "router",
-                    "--mode",
-                    "router",
-                    "--listen",
-                    f"tcp/127.0.0.1:{cloud_port}",
-                    "--zenoh-config",
-                    str(no_shm),
-                ],
-                logs / "cloud-router.log",
-            )
-        )
-        listening(logs / "cloud-router.log")
+        # the routers' link is the WAN: no shared memory across it
+        no_shm = ["--zenoh-config", str(no_shm_config(work))]
+        procs.append(_router(logs / "cloud-router.log", cloud_port, *no_shm))
         for site in sites:
             link = Link(target_port=cloud_port, rate_bytes_s=args.rate or None)
             links.append(link)
             port = free_port()
             procs.append(
-                _proc(
-                    [
-                        "router",
-                        "--mode",
-                        "router",
-                        "--listen",
-                        f"tcp/127.0.0.1:{port}",
-                        "--connect",
-                        link.endpoint,
-                        "--zenoh-config",
-                        str(no_shm),
-                    ],
-                    logs / f"{site}-router.log",
-                )
+                _router(logs / f"{site}-router.log", port, "--connect", link.endpoint, *no_shm)
             )
-            listening(logs / f"{site}-router.log")
-            procs.append(
-                _proc(
-                    [
-                        "archive",
-                        "--site",
-                        site,
-                        "--data-dir",
-                        str(data[site]),
-                        "--mode",
-                        "client",
-                        "--connect",
-                        f"tcp/127.0.0.1:{port}",
-                        "--scan-every",
-                        str(args.scan_every),
-                    ],
-                    logs / f"{site}-archive.log",
-                )
-            )
+            procs.append(_proc(["archive", "--site", site, "--data-dir", str(data[site]),
+                                "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}",
+                                "--scan-every", str(args.scan_every)],
+                               logs / f"{site}-archive.log"))  # fmt: skip
         t_start = time.perf_counter()
         procs.append(_proc(["cloud", "--archive", str(archive), "--mode", "client",
                             "--connect", f"tcp/127.0.0.1:{cloud_port}",
@@ -556,7 +477,7 @@ def main(argv: list[str] | None = None) -> int:
         def confirmed(files) -> bool:
             return all(Path(f"{f}.archived").exists() for f in files)
 
-        _wait(lambda: catalogued() >= len(backlog) and confirmed(backlog), 600, "the backlog")
+        wait_until(lambda: catalogued() >= len(backlog) and confirmed(backlog), 600, "the backlog")
         backlog_s = time.perf_counter() - t_start
         with Catalogue(f"sqlite:///{cat_path}", create=False) as c:
             t_arch = sorted(s.archived_ns for s in c.query())
@@ -564,7 +485,7 @@ def main(argv: list[str] | None = None) -> int:
 
         # live: every bed closes a session at once; lag from close (mtime) to catalogued
         live = round_of_sessions(100)
-        _wait(lambda: confirmed(live), 300, "the live round")
+        wait_until(lambda: confirmed(live), 300, "the live round")
 
         def lags(files) -> list[float]:
             with Catalogue(f"sqlite:///{cat_path}", create=False) as c:
@@ -582,13 +503,13 @@ def main(argv: list[str] | None = None) -> int:
         lost_during = sum(Path(f"{f}.archived").exists() for f in during)
         for link in links:
             link.restore()
-        catch_up_s = _wait(lambda: confirmed(during), 600, "catching up after the outage")
+        catch_up_s = wait_until(lambda: confirmed(during), 600, "catching up after the outage")
         outage_lag = lags(during)
         total = catalogued()
         expected = len(backlog) + len(live) + len(during)
         q = query_benchmark(rows=args.rows, repeat=7, work=work)
     finally:
-        _stop(procs)
+        stop_all(procs)
         for link in links:
             link.close()
 

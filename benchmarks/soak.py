@@ -24,7 +24,7 @@ import threading
 import time
 from pathlib import Path
 
-from _local import ROOT, cli, free_port
+from _local import ROOT, cli, free_port, start
 
 sys.path.insert(0, str(ROOT))
 
@@ -90,11 +90,8 @@ def main() -> None:
         cli("simulate", "--dry-run", "--units", str(a.units), "--port", str(udp),
              "--write-config", str(cfg), "--site", SITE)  # fmt: skip
         anchor = f"tcp/127.0.0.1:{free_port()}"
-        run = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", "run", "--config", str(cfg),
-             "--data", str(d / "data"), "--connect", anchor, "--log-level", "WARNING"],
-            cwd=ROOT, stdout=(d / "run.log").open("w"), stderr=subprocess.STDOUT,
-        )  # fmt: skip
+        run = start(["run", "--config", str(cfg), "--data", str(d / "data"), "--connect", anchor,
+                     "--log-level", "WARNING"], d / "run.log")  # fmt: skip
         time.sleep(3.0)  # the anchor is up
         watch = open_session(ZenohSettings(connect=[anchor]))
         health = Health(watch)

@@ -18,19 +18,11 @@ import signal
 import socket
 import statistics
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-from _local import ROOT, cli, free_port
-
-
-def _start(args: list[str], log: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "services.cli", *args],
-        cwd=ROOT, env=env, stdout=log.open("w"), stderr=subprocess.STDOUT,
-    )  # fmt: skip
+from _local import cli, free_port, start
 
 
 def _stop(proc: subprocess.Popen) -> float:
@@ -48,13 +40,13 @@ def one_run(d: Path, duration: float) -> tuple[float, float, str]:
     # Baseline: one ingest process, alone on its own anchor.
     env = dict(os.environ, KINESTREAM_ZENOH_CONNECT=f"tcp/127.0.0.1:{free_port()}",
                KINESTREAM_ZENOH_LISTEN="tcp/127.0.0.1:0")  # fmt: skip
-    ingest = _start(["ingest", "--config", str(cfg), "--port", str(free_port(2))],
-                    d / "ingest.log", env)  # fmt: skip
+    ingest = start(["ingest", "--config", str(cfg), "--port", str(free_port(2))],
+                   d / "ingest.log", env=env)  # fmt: skip
     time.sleep(2.0)
     t_ingest = _stop(ingest)
     anchor = f"tcp/127.0.0.1:{free_port()}"
-    run = _start(["run", "--config", str(cfg), "--data", str(d / "data"), "--connect", anchor],
-                 d / "run.log")  # fmt: skip
+    run = start(["run", "--config", str(cfg), "--data", str(d / "data"), "--connect", anchor],
+                d / "run.log")  # fmt: skip
     cli("simulate", "--units", "1", "--arms", "right", "--port", str(udp), "--seed", "5",
          "--duration", str(duration))  # fmt: skip
     t_run = _stop(run)

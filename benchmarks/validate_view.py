@@ -21,7 +21,6 @@ import csv
 import io
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +28,7 @@ from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks._local import best_s
 from schemas import bundles, keys
 from schemas.batches import JOINT, SEGMENT
 from schemas.bundles import BundleWriter
@@ -36,15 +36,6 @@ from schemas.quat import from_rotation
 from services.simulator.core import simulate_session
 from services.validate.core import validate_arrays
 from services.validate.motive import MotiveTake, RigidBody, parse_motive
-
-
-def _best(fn, repeat: int = 3) -> float:
-    best = float("inf")
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
-    return best
 
 
 def motive_text(minutes: float) -> str:
@@ -82,8 +73,8 @@ def motive_text(minutes: float) -> str:
 
 def bench_motive(minutes: float) -> None:
     text = motive_text(minutes)
-    base = _best(lambda: sum(1 for _ in csv.reader(io.StringIO(text))))
-    t = _best(lambda: parse_motive(text, source="bench"))
+    base = best_s(lambda: sum(1 for _ in csv.reader(io.StringIO(text))))
+    t = best_s(lambda: parse_motive(text, source="bench"))
     rows = text.count("\n")
     print(f"Motive import, {minutes:g} min take ({rows} rows, {len(text) / 1e6:.1f} MB):")
     print(f"  csv.reader pass (baseline)  {base * 1e3:8.1f} ms")
@@ -111,10 +102,10 @@ def bench_validate_and_report() -> None:
     rng = np.random.default_rng(2)
     imu = {c: v + rng.normal(0, 1, s.n) for c, v in s.angles.items()}
     length = float(s.t_s[-1])
-    t_val = _best(lambda: validate_arrays(
+    t_val = best_s(lambda: validate_arrays(
         t_ns=t_ns, angles=imu, take=take, arm="u:upper_arm", forearm="u:forearm"))  # fmt: skip
     data = ReportData(t_ns=t_ns, angles=imu, bed="bed-1")
-    t_rep = _best(lambda: render_report(data), repeat=2)  # the two files' writes are noise
+    t_rep = best_s(lambda: render_report(data), repeat=2)  # the two files' writes are noise
     print(f"Validation and report of a {length:.0f} s session ({s.n} samples at 60 Hz):")
     print(
         f"  validate_arrays             {t_val * 1e3:8.1f} ms   = {t_val / length:.4f}x real time"
@@ -168,14 +159,14 @@ def bench_view(beds: int) -> None:
             rec.flush()
             rec.disconnect()
 
-    base = _best(decode_only)
+    base = best_s(decode_only)
     need = beds * 60 * 3
     print(
         f"Live view, {len(items)} bundles of 6-sample batches ({samples} samples, 30 s of one bed):"
     )
     print(f"  decode only (baseline)      {base * 1e3:8.1f} ms")
     for group, what in ((1, "one bundle at a time"), (30, "1 s backlog joined per key")):
-        t_log = _best(lambda g=group: log_all(g), repeat=2)
+        t_log = best_s(lambda g=group: log_all(g), repeat=2)
         rate = samples / t_log
         print(f"  rerun logging, {what:27s} {t_log * 1e3:7.1f} ms = {t_log / base:5.0f}x "
               f"baseline, {rate / 1e3:5.1f} k samples/s = {rate / need:4.1f}x what {beds} beds "

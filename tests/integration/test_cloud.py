@@ -6,56 +6,28 @@ byte, catalogued, and confirmed to its clinic; a torn file is recovered before i
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-import signal
 from pathlib import Path
 
 import pytest
 
 from benchmarks.cloud import Link, no_shm_config, write_session
-from services.catalogue.db import Catalogue
-from services.catalogue.query import parse_time_ns
-from tests.conftest import cli, free_port, kinestream, stop, wait_for
+from tests.conftest import cli, free_port, wait_for
+from tests.integration.cloud_support import (
+    SITES,
+    T0,
+    Proc,
+    catalogued,
+    confirmed,
+    parts,
+    resumed,
+    resumes,
+    sha256_of,
+    stop_all,
+)
 
 pytestmark = pytest.mark.integration
-T0 = parse_time_ns("2026-12-01T08:00")
-SITES = ("clinic-a", "clinic-b")
-
-
-def _sha(p: Path) -> str:
-    return hashlib.sha256(p.read_bytes()).hexdigest()
-
-
-class Host:
-    """One `kinestream` process with its log in a file (no pipe to fill)."""
-
-    def __init__(self, log: Path, args: list[str]):
-        self.log_path = log
-        self.args = args
-        self.proc = None
-        self.start()
-
-    def start(self) -> None:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        with open(self.log_path, "a") as f:
-            self.proc = kinestream(self.args, env=env, stdout=f, stderr=f)
-
-    def log(self) -> str:
-        return self.log_path.read_text(errors="replace")
-
-    def kill(self) -> None:
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(timeout=30)
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            stop(self.proc, timeout=40)
-
-
-def _parts(archive: Path, site: str) -> list[Path]:
-    return [p for p in (archive / ".partial" / site).glob("*/*.part") if p.stat().st_size > 0]
 
 
 def test_two_clinics_a_cut_link_and_a_cloud_restart(tmp_path):
@@ -80,16 +52,16 @@ def test_two_clinics_a_cut_link_and_a_cloud_restart(tmp_path):
     cloud_port = free_port()
     logs = tmp_path / "logs"
     logs.mkdir()
-    hosts: list[Host] = []
+    hosts: list[Proc] = []
     links: dict[str, Link] = {}
     no_shm = no_shm_config(tmp_path)
 
-    def router(name: str, port: int, connect: list[str]) -> Host:
+    def router(name: str, port: int, connect: list[str]) -> Proc:
         args = ["router", "--mode", "router", "--listen", f"tcp/127.0.0.1:{port}"]
         args += ["--zenoh-config", str(no_shm)]  # the routers' link is the WAN: the proxy
         for c in connect:
             args += ["--connect", c]
-        h = Host(logs / f"{name}.log", args)
+        h = Proc(logs / f"{name}.log", args)
         hosts.append(h)
         assert wait_for(lambda: "listening on" in h.log(), timeout=30), h.log()
         return h
@@ -107,7 +79,7 @@ def test_two_clinics_a_cut_link_and_a_cloud_restart(tmp_path):
             links[site] = Link(target_port=cloud_port, rate_bytes_s=60_000, delay_s=0.005)
             port = free_port()
             router(f"{site}-router", port, [links[site].endpoint])
-            senders[site] = Host(
+            senders[site] = Proc(
                 logs / f"{site}-archive.log",
                 [
                     "archive", "--site", site, "--data-dir", str(data[site]), "--mode", "client",
@@ -116,69 +88,51 @@ def test_two_clinics_a_cut_link_and_a_cloud_restart(tmp_path):
                 ],
             )  # fmt: skip
             hosts.append(senders[site])
-        cloud = Host(logs / "cloud.log", cloud_args)
+        cloud = Proc(logs / "cloud.log", cloud_args)
         hosts.append(cloud)
 
         # 1. clinic-a's link goes down in the middle of one of its transfers
-        assert wait_for(lambda: _parts(archive, "clinic-a"), timeout=90), cloud.log()
+        assert wait_for(lambda: parts(archive, "clinic-a"), timeout=90), cloud.log()
         links["clinic-a"].cut()
         # ... and clinic-a's sender restarts while it is down
         senders["clinic-a"].stop()
         senders["clinic-a"].start()
         # clinic-b goes on meanwhile: all of it arrives, the torn file recovered first
         b_files = [*files["clinic-b"], torn]
-        assert wait_for(
-            lambda: all(Path(f"{f}.archived").exists() for f in b_files), timeout=120
-        ), cloud.log()
+        assert wait_for(lambda: confirmed(b_files), timeout=120), cloud.log()
         assert torn.with_name(torn.name + ".torn").exists()
         assert not any(Path(f"{f}.archived").exists() for f in files["clinic-a"])
-        cut_at = {p: p.stat().st_size for p in _parts(archive, "clinic-a")}
+        cut_at = parts(archive, "clinic-a")
         size_of = {f.stem: f.stat().st_size for f in files["clinic-a"]}
         assert any(0 < n < size_of[p.name.split(".")[0]] for p, n in cut_at.items()), cut_at
 
         # 2. the link comes back; the cloud is killed in the middle of a transfer, restarted
         links["clinic-a"].restore()
         assert wait_for(
-            lambda: any(p.stat().st_size > cut_at.get(p, 0) for p in _parts(archive, "clinic-a")),
+            lambda: any(n > cut_at.get(p, 0) for p, n in parts(archive, "clinic-a").items()),
             timeout=60,
         ), cloud.log()
         cloud.kill()
         cloud_router.kill()
-        left = {p: p.stat().st_size for p in _parts(archive, "clinic-a")}
+        left = parts(archive, "clinic-a")
         assert left, "the cloud was to be killed in the middle of a transfer"
         cloud_router.start()
         cloud.start()
         every = [f for s in SITES for f in files[s]] + [torn]
-        assert wait_for(lambda: all(Path(f"{f}.archived").exists() for f in every), timeout=180), (
-            cloud.log()
-        )
+        assert wait_for(lambda: confirmed(every), timeout=180), cloud.log()
     finally:
-        for h in reversed(hosts):
-            if h.proc.poll() is None:
-                h.proc.send_signal(signal.SIGINT)
-        for h in reversed(hosts):
-            try:
-                h.proc.wait(timeout=40)
-            except Exception:
-                h.proc.kill()
+        stop_all(hosts)
         for link in links.values():
             link.close()
 
     log = cloud.log()
     # resumed, not started over: after the cut and after the restart, at the part's length
-    resumes = [ln for ln in log.splitlines() if "resuming at" in ln]
+    lines = resumes(log)
     for p, n in left.items():
-        assert any(f"{p.name.split('.')[0]}: resuming at {n} of" in ln for ln in resumes), (
-            p, n, resumes,
-        )  # fmt: skip
-    assert any(
-        f"{p.name.split('.')[0]}: resuming at {n} of" in ln
-        for p, n in cut_at.items()
-        for ln in resumes
-    ), (cut_at, resumes)
+        assert resumed(lines, p, n), (p, n, lines)
+    assert any(resumed(lines, p, n) for p, n in cut_at.items()), (cut_at, lines)
     # every session once, byte for byte, catalogued, confirmed with its checksum
-    with Catalogue(f"sqlite:///{archive / 'catalogue.sqlite'}") as cat:
-        stored = cat.query(with_motions=True)
+    stored = catalogued(archive, with_motions=True)
     assert len(stored) == len(every) == 7
     assert len({s.row.key for s in stored}) == 7
     by_id = {s.row.session_id: s for s in stored}
@@ -187,7 +141,7 @@ def test_two_clinics_a_cut_link_and_a_cloud_restart(tmp_path):
         site, bed = f.parent.parent.name, f.parent.name
         assert s.archive_path == f"{site}/{bed}/{f.name}"
         assert (archive / s.archive_path).read_bytes() == f.read_bytes()
-        assert s.row.sha256 == _sha(f) and s.row.file_size == f.stat().st_size
+        assert s.row.sha256 == sha256_of(f) and s.row.file_size == f.stat().st_size
         assert json.loads(Path(f"{f}.archived").read_text())["sha256"] == s.row.sha256
     assert sorted(p.name for p in (archive / "clinic-b" / "bed-9").iterdir()) == [torn.name]
     assert not list((archive / ".partial").rglob("*.part"))

@@ -1,86 +1,43 @@
 """The archive between real separate hosts: the cloud and two clinics each in its own network
 namespace, every clinic's router linked to the cloud's router by its own veth pair (the WAN,
-shaped to 100 kB/s with tbf: this kernel has no netem). Each host runs what a deployment runs,
-with the same command lines: its router on port 7447 and its service as a client of it.
-Clinic-a's WAN link is taken down in the middle of a transfer and brought up again."""
+shaped to 100 kB/s with tbf: this kernel has no netem; `cloud_support.hosts`). Each host runs
+what a deployment runs, with the same command lines: its router on port 7447 and its service as
+a client of it. Clinic-a's WAN link is taken down in the middle of a transfer and brought up
+again."""
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
 import shutil
 import signal
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from benchmarks.cloud import no_shm_config, write_session
-from services.catalogue.db import Catalogue
-from services.catalogue.query import parse_time_ns
-from tests.conftest import ROOT, wait_for
+from tests.conftest import cli, wait_for
+from tests.integration import cloud_support as cs
+from tests.integration.cloud_support import SITES, T0, Proc, confirmed
+from tests.integration.test_access_control import client_file
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
-SITES = ("clinic-a", "clinic-b")
-T0 = parse_time_ns("2026-12-01T08:00")
+hosts = cs.hosts  # the namespaces fixture: cloud, clinic-a, clinic-b and their veth links
 
 
-def _ip(*args: str) -> None:
-    subprocess.run(["ip", *args], check=True, capture_output=True, text=True, timeout=30)
-
-
-@pytest.fixture
-def hosts():
-    """{name: namespace} for cloud, clinic-a, clinic-b; clinic i reaches the cloud at
-    10.237.i.1 over veth pair i (its own end 10.237.i.2)."""
-    if shutil.which("ip") is None or shutil.which("tc") is None:
-        pytest.skip("iproute2 (ip, tc) is needed for network namespaces")
-    tag = f"ks{os.getpid() % 100000}"
-    ns = {h: f"{tag}-{h}" for h in ("cloud", *SITES)}
-    made: list[str] = []
-    try:
-        for n in ns.values():
-            try:
-                _ip("netns", "add", n)
-            except subprocess.CalledProcessError as err:
-                pytest.skip(f"cannot create a network namespace (root needed): {err.stderr}")
-            made.append(n)
-            _ip("-n", n, "link", "set", "lo", "up")
-        for i, site in enumerate(SITES, 1):
-            c, s = f"{tag}c{i}", f"{tag}s{i}"
-            _ip("link", "add", c, "type", "veth", "peer", "name", s)
-            _ip("link", "set", c, "netns", ns["cloud"])
-            _ip("link", "set", s, "netns", ns[site])
-            _ip("-n", ns["cloud"], "addr", "add", f"10.237.{i}.1/24", "dev", c)
-            _ip("-n", ns[site], "addr", "add", f"10.237.{i}.2/24", "dev", s)
-            _ip("-n", ns["cloud"], "link", "set", c, "up")
-            _ip("-n", ns[site], "link", "set", s, "up")
-            for n, dev in ((ns["cloud"], c), (ns[site], s)):  # a slow WAN, both ways
-                subprocess.run(
-                    ["ip", "netns", "exec", n, "tc", "qdisc", "add", "dev", dev, "root", "tbf",
-                     "rate", "800kbit", "burst", "16kb", "latency", "400ms"],
-                    check=True, capture_output=True, timeout=30,
-                )  # fmt: skip
-        yield {**ns, "tag": tag}
-    finally:
-        for n in made:
-            subprocess.run(["ip", "netns", "del", n], capture_output=True, timeout=30)
-
-
-class Proc:
-    def __init__(self, ns: str, log: Path, args: list[str]):
-        self.log_path = log
-        with open(log, "a") as f:
-            self.proc = subprocess.Popen(
-                ["ip", "netns", "exec", ns, sys.executable, "-m", "services.cli", *args],
-                cwd=ROOT, stdout=f, stderr=subprocess.STDOUT,
-                env=dict(os.environ, PYTHONUNBUFFERED="1"),
-            )  # fmt: skip
-
-    def log(self) -> str:
-        return self.log_path.read_text(errors="replace")
+def _routers(procs: list[Proc], hosts, logs: Path, cloud: Path, clinics: dict[str, Path]) -> None:
+    """The cloud's router (on every interface of its host) and the router of each site of
+    `clinics` (on its host's loopback, linked to the cloud's over its WAN link), each with its
+    Zenoh file, appended to `procs` (the cloud's first); returns once all listen."""
+    start = len(procs)
+    procs.append(Proc(logs / "cloud-router.log", ["router", "--listen", "tcp/0.0.0.0:7447",
+                      "--zenoh-config", str(cloud)], ns=hosts["cloud"]))  # fmt: skip
+    for site, cfg in clinics.items():
+        procs.append(Proc(logs / f"{site}-router.log", [
+            "router", "--listen", "tcp/127.0.0.1:7447", "--connect",
+            f"tcp/{cs.cloud_addr(SITES.index(site) + 1)}:7447", "--zenoh-config", str(cfg),
+        ], ns=hosts[site]))  # fmt: skip
+    cs.wait_listening(procs[start:])
 
 
 def test_clinics_and_cloud_on_separate_hosts_with_a_link_down(hosts, tmp_path):
@@ -96,56 +53,33 @@ def test_clinics_and_cloud_on_separate_hosts_with_a_link_down(hosts, tmp_path):
     procs: list[Proc] = []
     # Zenoh moves payloads over 3 kB through shared memory when both ends are on one machine,
     # namespaces or not (/dev/shm is shared): separate hosts have none.
-    shm = ["--zenoh-config", str(no_shm_config(tmp_path))]
-    zen = ["--mode", "client", "--connect", "tcp/127.0.0.1:7447", *shm]
+    no_shm = no_shm_config(tmp_path)
+    zen = ["--mode", "client", "--connect", "tcp/127.0.0.1:7447", "--zenoh-config", str(no_shm)]
     try:
-        cloud_router = Proc(hosts["cloud"], logs / "cloud-router.log",
-                            ["router", "--listen", "tcp/0.0.0.0:7447", *shm])  # fmt: skip
-        procs.append(cloud_router)
-        for i, site in enumerate(SITES, 1):
-            procs.append(Proc(hosts[site], logs / f"{site}-router.log", [
-                "router", "--listen", "tcp/127.0.0.1:7447", "--connect", f"tcp/10.237.{i}.1:7447",
-                *shm,
-            ]))  # fmt: skip
-        for p in procs:
-            assert wait_for(lambda p=p: "listening on" in p.log(), timeout=30), p.log()
+        _routers(procs, hosts, logs, no_shm, {site: no_shm for site in SITES})
         for site in SITES:
-            procs.append(Proc(hosts[site], logs / f"{site}-archive.log", [
+            procs.append(Proc(logs / f"{site}-archive.log", [
                 "archive", "--site", site, "--data-dir", str(data[site]), *zen,
                 "--scan-every", "0.5", "--offer-every", "2",
-            ]))  # fmt: skip
-        cloud = Proc(hosts["cloud"], logs / "cloud.log", [
+            ], ns=hosts[site]))  # fmt: skip
+        cloud = Proc(logs / "cloud.log", [
             "cloud", "--archive", str(archive), *zen, "--poll-every", "0.5",
             "--chunk-bytes", "8192", "--query-timeout", "3",
-        ])  # fmt: skip
+        ], ns=hosts["cloud"])  # fmt: skip
         procs.append(cloud)
 
-        part_dir = archive / ".partial" / "clinic-a"
-        assert wait_for(
-            lambda: any(p.stat().st_size > 0 for p in part_dir.glob("*/*.part")), timeout=90
-        ), cloud.log()
-        _ip("-n", hosts["cloud"], "link", "set", f"{hosts['tag']}c1", "down")  # the WAN drops
+        assert wait_for(lambda: cs.parts(archive, "clinic-a"), timeout=90), cloud.log()
+        cs.set_wan(hosts, 1, "down")  # the WAN drops
         b_files = [f for f in files if f.parent.parent.name == "clinic-b"]
         a_files = [f for f in files if f.parent.parent.name == "clinic-a"]
-        assert wait_for(
-            lambda: all(Path(f"{f}.archived").exists() for f in b_files), timeout=120
-        ), cloud.log()
-        assert not all(Path(f"{f}.archived").exists() for f in a_files)
+        assert wait_for(lambda: confirmed(b_files), timeout=120), cloud.log()
+        assert not confirmed(a_files)
         # down for longer than a chunk may take: the cloud gives that transfer up (the part stays)
         assert wait_for(lambda: "not yet: clinic-a" in cloud.log(), timeout=60), cloud.log()
-        _ip("-n", hosts["cloud"], "link", "set", f"{hosts['tag']}c1", "up")
-        assert wait_for(
-            lambda: all(Path(f"{f}.archived").exists() for f in a_files), timeout=150
-        ), cloud.log()
+        cs.set_wan(hosts, 1, "up")
+        assert wait_for(lambda: confirmed(a_files), timeout=150), cloud.log()
     finally:
-        for p in reversed(procs):
-            if p.proc.poll() is None:
-                p.proc.send_signal(signal.SIGINT)
-        for p in reversed(procs):
-            try:
-                p.proc.wait(timeout=40)
-            except subprocess.TimeoutExpired:
-                p.proc.kill()
+        cs.stop_all(procs)
 
     # the bytes crossed clinic-b's own WAN link (its end's egress), not some shortcut
     stats = subprocess.run(
@@ -157,14 +91,7 @@ def test_clinics_and_cloud_on_separate_hosts_with_a_link_down(hosts, tmp_path):
     b_bytes = sum(f.stat().st_size for f in files if f.parent.parent.name == "clinic-b")
     assert sent > b_bytes, stats
     assert "resuming at" in cloud.log(), cloud.log()
-    with Catalogue(f"sqlite:///{archive / 'catalogue.sqlite'}") as cat:
-        stored = {s.row.session_id: s for s in cat.query()}
-    assert sorted(stored) == sorted(f.stem for f in files)
-    for f in files:
-        s = stored[f.stem]
-        assert (archive / s.archive_path).read_bytes() == f.read_bytes()
-        sha = hashlib.sha256(f.read_bytes()).hexdigest()
-        assert s.row.sha256 == sha == json.loads(Path(f"{f}.archived").read_text())["sha256"]
+    cs.assert_archived_whole(archive, files)
 
 
 # --- the live mirror: what a clinic's router lets through to the cloud, and how often -------------
@@ -195,7 +122,6 @@ time.sleep(1.0)
 print(json.dumps({"published": n, "analytics": (n + int(hz) - 1) // int(hz), "local": len(local)}))
 s.close()
 """
-
 LISTEN = """
 import json, sys, time, collections
 from runtime.transport import ZenohSettings, open_session
@@ -216,14 +142,12 @@ def test_live_mirror_is_downsampled_on_the_wan_only(hosts, tmp_path):
     analytics message; the clinic's own subscribers keep the full 50 Hz."""
     logs = tmp_path / "logs"
     logs.mkdir()
-    shm = ["--zenoh-config", str(no_shm_config(tmp_path))]
     procs: list[Proc] = []
     listener = None
+    cfgs = {}
     try:
-        procs.append(Proc(hosts["cloud"], logs / "cloud-router.log",
-                          ["router", "--listen", "tcp/0.0.0.0:7447", *shm]))  # fmt: skip
         for i, site in enumerate(SITES, 1):
-            cfg = tmp_path / f"{site}-router.json5"
+            cfg = cfgs[site] = tmp_path / f"{site}-router.json5"
             cfg.write_text(json.dumps({
                 "transport": {"shared_memory": {"enabled": False}},
                 "downsampling": [{
@@ -232,39 +156,17 @@ def test_live_mirror_is_downsampled_on_the_wan_only(hosts, tmp_path):
                     "rules": [{"key_expr": "kinestream/*/data/joint/*", "freq": 5.0}],
                 }],
             }))  # fmt: skip
-            procs.append(Proc(hosts[site], logs / f"{site}-router.log", [
-                "router", "--listen", "tcp/127.0.0.1:7447", "--connect", f"tcp/10.237.{i}.1:7447",
-                "--zenoh-config", str(cfg),
-            ]))  # fmt: skip
-        for p in procs:
-            assert wait_for(lambda p=p: "listening on" in p.log(), timeout=30), p.log()
-        listener = subprocess.Popen(
-            ["ip", "netns", "exec", hosts["cloud"], sys.executable, "-c", LISTEN], cwd=ROOT,
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-        )  # fmt: skip
+        _routers(procs, hosts, logs, no_shm_config(tmp_path), cfgs)
+        listener = cs.script_in(hosts["cloud"], LISTEN, stdin=True)
         assert listener.stdout.readline().strip() == "ready"
-        pubs = [
-            subprocess.Popen(
-                ["ip", "netns", "exec", hosts[site], sys.executable, "-c", PUBLISH,
-                 site, "50", "4"],
-                cwd=ROOT, stdout=subprocess.PIPE, text=True,
-            )
-            for site in SITES
-        ]  # fmt: skip
+        pubs = [cs.script_in(hosts[site], PUBLISH, site, "50", "4") for site in SITES]
         sent = [json.loads(p.communicate(timeout=120)[0].strip().splitlines()[-1]) for p in pubs]
         out, _ = listener.communicate("done\n", timeout=60)
         got = json.loads(out.strip().splitlines()[-1])
     finally:
         if listener is not None and listener.poll() is None:
             listener.kill()
-        for p in reversed(procs):
-            if p.proc.poll() is None:
-                p.proc.send_signal(signal.SIGINT)
-        for p in reversed(procs):
-            try:
-                p.proc.wait(timeout=40)
-            except subprocess.TimeoutExpired:
-                p.proc.kill()
+        cs.stop_all(procs)
     for site, s in zip(SITES, sent, strict=True):
         assert s["published"] == 200 and s["local"] == 200  # the clinic keeps the full rate
         mirrored = got.get(f"kinestream/{site}/data/joint/0", 0)
@@ -273,38 +175,18 @@ def test_live_mirror_is_downsampled_on_the_wan_only(hosts, tmp_path):
 
 
 # --- TLS on the WAN links -----------------------------------------------------------------------
-def _clinic_router_config(
-    tmp_path: Path, pki: Path, site: str, *, wan_dev: str | None = None, raw: bool = False
-) -> Path:
-    """docs/zenoh/router-acl.example.json5 for `site` (its rules renamed, as the file says),
-    this site's certificates and shared memory off; with `wan_dev` the live mirror's
-    downsampling (docs/cloud.md) on that interface; with `raw` the example's setting that sends
-    the cloud raw unit data too (`cloud-deliver-raw` in the cloud's policy)."""
-    from tests.integration.test_access_control import EXAMPLES
-
-    text = (EXAMPLES / "router-acl.example.json5").read_text()
-    assert "transport: {\n" in text and '  mode: "router",\n' in text
-    text = text.replace(
-        "transport: {\n", "transport: {\n    shared_memory: { enabled: false },\n", 1
-    )
-    if wan_dev is not None:
-        rules = [
-            {"key_expr": k, "freq": 5.0}
-            for k in ("kinestream/*/data/joint/*", "kinestream/*/data/segment/*")
-        ]
-        mirror = [{"id": "wan", "interfaces": [wan_dev], "flows": ["egress"],
-                   "messages": ["put"], "rules": rules}]  # fmt: skip
-        text = text.replace(
-            '  mode: "router",\n', f'  mode: "router",\n  downsampling: {json.dumps(mirror)},\n', 1
-        )
-    if raw:
-        anchor = '        rules: [\n          "cloud-read",\n'
-        assert text.count(anchor) == 1
-        text = text.replace(anchor, anchor + '          "cloud-deliver-raw",\n')
-    text = text.replace("/etc/kinestream/tls/", f"{pki}/").replace("clinic-a", site)
-    cfg = tmp_path / f"{site}-router.json5"
-    cfg.write_text(text)
-    return cfg
+def _tls_clinics(
+    tmp_path: Path, hosts, *, live: bool = False
+) -> tuple[dict[str, Path], dict[str, Path], list[str]]:
+    """Each clinic's certificates and router file, and the cloud router's TLS endpoints towards
+    them; `live`: the live mirror on each WAN interface, clinic-b's sending raw data too."""
+    pkis, cfgs, connect = {}, {}, []
+    for i, site in enumerate(SITES, 1):
+        pki = pkis[site] = cs.clinic_pki(tmp_path, i, site)
+        mirror = {"wan_dev": f"{hosts['tag']}s{i}", "raw": site == "clinic-b"} if live else {}
+        cfgs[site] = cs.clinic_router_config(tmp_path, pki, site, **mirror)
+        connect.append(cs.tls_endpoint(pki, f"{cs.clinic_addr(i)}:7447"))
+    return pkis, cfgs, connect
 
 
 def test_archive_over_tls_wan_links_between_routers(hosts, tmp_path):
@@ -314,74 +196,33 @@ def test_archive_over_tls_wan_links_between_routers(hosts, tmp_path):
     `archive` certificate. Every file arrives whole, catalogued and confirmed."""
     if shutil.which("openssl") is None:
         pytest.skip("openssl is needed to make the test certificates")
-    from tests.integration.test_access_control import EXAMPLES, client_file
-
     logs = tmp_path / "logs"
     logs.mkdir()
     archive = tmp_path / "archive"
-    files, connect = [], []
-    cfgs: dict[str, Path] = {}
-    pkis: dict[str, Path] = {}
-    for i, site in enumerate(SITES, 1):
-        pki = pkis[site] = tmp_path / f"pki-{site}"
-        done = subprocess.run(
-            ["sh", str(EXAMPLES / "make-certs.sh"), str(pki), site, "localhost", f"10.237.{i}.2"],
-            capture_output=True, text=True, timeout=120,
-        )  # fmt: skip
-        assert done.returncode == 0, done.stderr
-        cfgs[site] = _clinic_router_config(tmp_path, pki, site)
-        c = pki / "cloud"
-        connect.append(
-            f"tls/10.237.{i}.2:7447#root_ca_certificate_file={c}/ca.pem;"
-            f"connect_certificate_file={c}/client.pem;connect_private_key_file={c}/client-key.pem;"
-            "enable_mtls=true"
-        )
-        for b in (1, 2):
-            files.append(write_session(tmp_path / site, site=site, bed=f"bed-{b}",
-                                       patient=f"p-{b}", start_ns=T0 + (i * 2 + b) * 10**12,
-                                       seconds=20, seed=i * 10 + b))  # fmt: skip
-    cloud_cfg = tmp_path / "cloud-router.json5"
-    cloud_cfg.write_text(json.dumps({
-        "mode": "router",
-        "listen": {"endpoints": ["tcp/127.0.0.1:7447"]},
-        "connect": {"endpoints": connect},
-        "transport": {"shared_memory": {"enabled": False}},
-    }))  # fmt: skip
+    pkis, cfgs, connect = _tls_clinics(tmp_path, hosts)
+    files = [
+        write_session(tmp_path / site, site=site, bed=f"bed-{b}", patient=f"p-{b}",
+                      start_ns=T0 + (i * 2 + b) * 10**12, seconds=20, seed=i * 10 + b)
+        for i, site in enumerate(SITES, 1) for b in (1, 2)
+    ]  # fmt: skip
+    cloud_cfg = cs.cloud_router_config(tmp_path, connect)
     procs: list[Proc] = []
     try:
+        cs.tls_routers(procs, hosts, logs, cfgs, cloud_cfg)
         for site in SITES:
-            procs.append(Proc(hosts[site], logs / f"{site}-router.log",
-                              ["router", "--zenoh-config", str(cfgs[site])]))  # fmt: skip
-        procs.append(Proc(hosts["cloud"], logs / "cloud-router.log",
-                          ["router", "--zenoh-config", str(cloud_cfg)]))  # fmt: skip
-        for p in procs:
-            assert wait_for(lambda p=p: "listening on" in p.log(), timeout=30), p.log()
-        for site in SITES:
-            procs.append(Proc(hosts[site], logs / f"{site}-archive.log", [
-                "archive", "--site", site, "--data-dir", str(tmp_path / site), "--mode", "client",
-                "--connect", "tls/localhost:7447",
-                "--zenoh-config", str(client_file(tmp_path, pkis[site], "archive")),
-                "--scan-every", "0.5",
-            ]))  # fmt: skip
-        cloud = Proc(hosts["cloud"], logs / "cloud.log", [
+            client = client_file(tmp_path, pkis[site], "archive")
+            procs.append(cs.tls_sender(hosts, logs, site, tmp_path / site, client))
+        cloud = Proc(logs / "cloud.log", [
             "cloud", "--archive", str(archive), "--mode", "client",
             "--connect", "tcp/127.0.0.1:7447", "--poll-every", "0.5",
             "--site", "clinic-a", "--site", "clinic-b",
-        ])  # fmt: skip
+        ], ns=hosts["cloud"])  # fmt: skip
         procs.append(cloud)
-        ok = wait_for(lambda: all(Path(f"{f}.archived").exists() for f in files), timeout=120)
+        ok = wait_for(lambda: confirmed(files), timeout=120)
         assert ok, "\n".join(p.log() for p in procs)
     finally:
-        for p in reversed(procs):
-            if p.proc.poll() is None:
-                p.proc.send_signal(signal.SIGINT)
-        for p in reversed(procs):
-            try:
-                p.proc.wait(timeout=40)
-            except subprocess.TimeoutExpired:
-                p.proc.kill()
-    with Catalogue(f"sqlite:///{archive / 'catalogue.sqlite'}") as cat:
-        stored = {s.row.session_id: s for s in cat.query()}
+        cs.stop_all(procs)
+    stored = {s.row.session_id: s for s in cs.catalogued(archive)}
     assert sorted(stored) == sorted(f.stem for f in files)
     for f in files:
         assert (archive / stored[f.stem].archive_path).read_bytes() == f.read_bytes()
@@ -396,64 +237,41 @@ def test_a_whole_clinic_on_its_host_and_the_cloud_on_another(hosts, tmp_path):
     site, udp = "clinic-a", "7700"
     cfg, data, archive = tmp_path / "clinic-a.toml", tmp_path / "data", tmp_path / "archive"
     sim = ["simulate", "--units", "1", "--arms", "right", "--port", udp, "--site", site]
-    done = subprocess.run(
-        [sys.executable, "-m", "services.cli", *sim, "--dry-run", "--write-config", str(cfg)],
-        cwd=ROOT, capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+    done = cli(*sim, "--dry-run", "--write-config", str(cfg), timeout=60)
     assert done.returncode == 0, done.stderr
     logs = tmp_path / "logs"
     logs.mkdir()
-    shm = ["--zenoh-config", str(no_shm_config(tmp_path))]
     zen = ["--mode", "client", "--connect", "tcp/127.0.0.1:7447"]
     procs: list[Proc] = []
 
-    def in_ns(host: str, *args: str, timeout: float = 90) -> subprocess.CompletedProcess:
-        return subprocess.run(
-            ["ip", "netns", "exec", hosts[host], sys.executable, "-m", "services.cli", *args],
-            cwd=ROOT, capture_output=True, text=True, timeout=timeout,
-        )  # fmt: skip
-
     def status() -> subprocess.CompletedProcess:
-        return in_ns("cloud", "status", "--site", site, *zen)
+        return cs.cli_in(hosts["cloud"], "status", "--site", site, *zen)
 
     try:
-        procs.append(Proc(hosts["cloud"], logs / "cloud-router.log",
-                          ["router", "--listen", "tcp/0.0.0.0:7447", *shm]))  # fmt: skip
-        procs.append(Proc(hosts[site], logs / "clinic-router.log", [
-            "router", "--listen", "tcp/127.0.0.1:7447", "--connect", "tcp/10.237.1.1:7447", *shm,
-        ]))  # fmt: skip
-        for p in procs:
-            assert wait_for(lambda p=p: "listening on" in p.log(), timeout=30), p.log()
-        procs.append(Proc(hosts[site], logs / "run.log",
-                          ["run", "--config", str(cfg), "--data", str(data), *zen]))  # fmt: skip
-        procs.append(Proc(hosts[site], logs / "archive.log", [
+        no_shm = no_shm_config(tmp_path)
+        _routers(procs, hosts, logs, no_shm, {site: no_shm})
+        procs.append(Proc(logs / "run.log", ["run", "--config", str(cfg), "--data", str(data),
+                          *zen], ns=hosts[site]))  # fmt: skip
+        procs.append(Proc(logs / "archive.log", [
             "archive", "--config", str(cfg), "--data-dir", str(data), *zen, "--scan-every", "1",
-        ]))  # fmt: skip
-        cloud = Proc(hosts["cloud"], logs / "cloud.log",
-                     ["cloud", "--archive", str(archive), *zen, "--poll-every", "1"])  # fmt: skip
+        ], ns=hosts[site]))  # fmt: skip
+        cloud = Proc(logs / "cloud.log", ["cloud", "--archive", str(archive), *zen,
+                     "--poll-every", "1"], ns=hosts["cloud"])  # fmt: skip
         procs.append(cloud)
         assert wait_for(lambda: status().returncode == 0, timeout=90, interval=1.0), (
             status().stdout + procs[2].log()
         )
-        done = in_ns(site, *sim, "--duration", "15", timeout=120)
+        done = cs.cli_in(hosts[site], *sim, "--duration", "15", timeout=120)
         assert done.returncode == 0, done.stderr
         # the session closes when its data stops (idle timeout), then travels
         assert wait_for(lambda: list(data.rglob("*.mcap.archived")), timeout=120), (
             cloud.log() + procs[3].log()
         )
     finally:
-        for p in reversed(procs):
-            if p.proc.poll() is None:
-                p.proc.send_signal(signal.SIGINT)
-        for p in reversed(procs):
-            try:
-                p.proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                p.proc.kill()
+        cs.stop_all(procs, timeout=60)
     [side] = list(data.rglob("*.mcap.archived"))
     f = side.with_name(side.name.removesuffix(".archived"))
-    with Catalogue(f"sqlite:///{archive / 'catalogue.sqlite'}") as cat:
-        [s] = cat.query(with_motions=True)
+    [s] = cs.catalogued(archive, with_motions=True)
     assert (s.row.site, s.row.session_id) == (site, f.stem)
     assert (archive / s.archive_path).read_bytes() == f.read_bytes()
     assert s.row.duration_s > 10 and s.row.samples > 0
@@ -530,7 +348,6 @@ while not done.is_set():  # still a healthy site for `kinestream status`
     done.wait(0.5)
 s.close()
 """
-
 CLOUD_LISTEN = """
 import collections, json, sys
 from runtime.transport import ZenohSettings, open_session
@@ -566,83 +383,37 @@ def test_the_cloud_sees_every_site_live_and_raw_data_stays_in_the_clinic(hosts, 
     and not one raw sample or unit status of clinic-a."""
     if shutil.which("openssl") is None:
         pytest.skip("openssl is needed to make the test certificates")
-    from tests.integration.test_access_control import EXAMPLES, client_file
-
     logs = tmp_path / "logs"
     logs.mkdir()
     archive = tmp_path / "archive"
-    connect, cfgs, pkis, files = [], {}, {}, []
+    pkis, cfgs, connect = _tls_clinics(tmp_path, hosts, live=True)
     for i, site in enumerate(SITES, 1):
-        pki = pkis[site] = tmp_path / f"pki-{site}"
-        done = subprocess.run(
-            ["sh", str(EXAMPLES / "make-certs.sh"), str(pki), site, "localhost", f"10.237.{i}.2"],
-            capture_output=True, text=True, timeout=120,
-        )  # fmt: skip
-        assert done.returncode == 0, done.stderr
-        cfgs[site] = _clinic_router_config(
-            tmp_path, pki, site, wan_dev=f"{hosts['tag']}s{i}", raw=site == "clinic-b"
-        )
-        c = pki / "cloud"
-        connect.append(
-            f"tls/10.237.{i}.2:7447#root_ca_certificate_file={c}/ca.pem;"
-            f"connect_certificate_file={c}/client.pem;connect_private_key_file={c}/client-key.pem;"
-            "enable_mtls=true"
-        )
-        files.append(write_session(tmp_path / site, site=site, bed="bed-1", patient=f"p-{i}",
-                                   start_ns=T0 + i * 10**12, seconds=10, seed=i))  # fmt: skip
-    cloud_cfg = tmp_path / "cloud-router.json5"
-    cloud_cfg.write_text(json.dumps({
-        "mode": "router",
-        "listen": {"endpoints": ["tcp/127.0.0.1:7447"]},
-        "connect": {"endpoints": connect},
-        "transport": {"shared_memory": {"enabled": False}},
-    }))  # fmt: skip
+        write_session(tmp_path / site, site=site, bed="bed-1", patient=f"p-{i}",
+                      start_ns=T0 + i * 10**12, seconds=10, seed=i)  # fmt: skip
+    cloud_cfg = cs.cloud_router_config(tmp_path, connect)
     zen = ["--mode", "client", "--connect", "tcp/127.0.0.1:7447"]
     rrd = tmp_path / "cloud.rrd"
     procs: list[Proc] = []
     listener = None
     clinics: list[subprocess.Popen] = []
-
-    def in_cloud(*args: str) -> subprocess.CompletedProcess:
-        return subprocess.run(
-            ["ip", "netns", "exec", hosts["cloud"], sys.executable, "-m", "services.cli", *args],
-            cwd=ROOT, capture_output=True, text=True, timeout=90,
-        )  # fmt: skip
-
     try:
+        cs.tls_routers(procs, hosts, logs, cfgs, cloud_cfg)
         for site in SITES:
-            procs.append(Proc(hosts[site], logs / f"{site}-router.log",
-                              ["router", "--zenoh-config", str(cfgs[site])]))  # fmt: skip
-        procs.append(Proc(hosts["cloud"], logs / "cloud-router.log",
-                          ["router", "--zenoh-config", str(cloud_cfg)]))  # fmt: skip
-        for p in procs:
-            assert wait_for(lambda p=p: "listening on" in p.log(), timeout=30), p.log()
-        for site in SITES:
-            procs.append(Proc(hosts[site], logs / f"{site}-archive.log", [
-                "archive", "--site", site, "--data-dir", str(tmp_path / site), "--mode", "client",
-                "--connect", "tls/localhost:7447",
-                "--zenoh-config", str(client_file(tmp_path, pkis[site], "archive")),
-                "--scan-every", "0.5",
-            ]))  # fmt: skip
-        procs.append(Proc(hosts["cloud"], logs / "cloud.log", [
+            client = client_file(tmp_path, pkis[site], "archive")
+            procs.append(cs.tls_sender(hosts, logs, site, tmp_path / site, client))
+        procs.append(Proc(logs / "cloud.log", [
             "cloud", "--archive", str(archive), *zen, "--poll-every", "0.5",
             "--site", "clinic-a", "--site", "clinic-b",
-        ]))  # fmt: skip
-        viewer = Proc(hosts["cloud"], logs / "view.log",
-                      ["view", "--all-sites", "--save", str(rrd), *zen])  # fmt: skip
+        ], ns=hosts["cloud"]))  # fmt: skip
+        viewer = Proc(logs / "view.log", ["view", "--all-sites", "--save", str(rrd), *zen],
+                      ns=hosts["cloud"])  # fmt: skip
         procs.append(viewer)
-        listener = subprocess.Popen(
-            ["ip", "netns", "exec", hosts["cloud"], sys.executable, "-c", CLOUD_LISTEN],
-            cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-        )  # fmt: skip
+        listener = cs.script_in(hosts["cloud"], CLOUD_LISTEN, stdin=True)
         assert listener.stdout.readline().strip() == "ready"
         assert wait_for(lambda: "viewer subscribed" in viewer.log(), timeout=60), viewer.log()
         for site in SITES:
-            clinics.append(subprocess.Popen(
-                ["ip", "netns", "exec", hosts[site], sys.executable, "-c", CLINIC, site,
-                 str(client_file(tmp_path, pkis[site], "host")), "50", "4"],
-                cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-            ))  # fmt: skip
+            host_cfg = str(client_file(tmp_path, pkis[site], "host"))
+            clinics.append(cs.script_in(hosts[site], CLINIC, site, host_cfg, "50", "4", stdin=True))
         # Each clinic's health has crossed its WAN link: the cloud's subscriptions are in place.
         seen = {listener.stdout.readline().split()[-1] for _ in (*SITES, "cloud")}
         assert set(SITES) <= seen, seen
@@ -656,7 +427,7 @@ def test_the_cloud_sees_every_site_live_and_raw_data_stays_in_the_clinic(hosts, 
         # Every site at once from the cloud: the clinics' services, their archive senders
         # (each file confirmed) and the cloud's own receiver.
         def status() -> subprocess.CompletedProcess:
-            return in_cloud("status", "--all-sites", *zen)
+            return cs.cli_in(hosts["cloud"], "status", "--all-sites", *zen)
 
         def all_well() -> bool:
             out = status()
@@ -676,14 +447,7 @@ def test_the_cloud_sees_every_site_live_and_raw_data_stays_in_the_clinic(hosts, 
         for c in [*clinics, listener]:
             if c is not None and c.poll() is None:
                 c.kill()
-        for p in reversed(procs):
-            if p.proc.poll() is None:
-                p.proc.send_signal(signal.SIGINT)
-        for p in reversed(procs):
-            try:
-                p.proc.wait(timeout=40)
-            except subprocess.TimeoutExpired:
-                p.proc.kill()
+        cs.stop_all(procs)
 
     for site in SITES:
         assert sent[site] == {"joint": 200, "raw": 200, "unit": 4, "analytics": 4}

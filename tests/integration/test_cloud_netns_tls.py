@@ -13,25 +13,22 @@ catalogued and confirmed, and the TLS sessions between the routers were made ane
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
-import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
 from benchmarks.cloud import write_session
-from services.catalogue.db import Catalogue
-from tests.conftest import ROOT, wait_for
-from tests.integration import test_cloud_netns as netns
+from tests.conftest import wait_for
+from tests.integration import cloud_support as cs
+from tests.integration.cloud_support import SITES, T0, Proc, confirmed, parts, sha256_of
+from tests.integration.test_access_control import client_file
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
-hosts = netns.hosts  # the namespaces fixture: cloud, clinic-a, clinic-b and their veth links
-SITES = netns.SITES
+hosts = cs.hosts  # the namespaces fixture: cloud, clinic-a, clinic-b and their veth links
 
 # The emulated WAN of clinic-b: a TCP proxy on the cloud's host in front of clinic-b's router
 # (another host), every piece held `delay` s; stdin: "cut" drops its connections and refuses
@@ -70,27 +67,9 @@ s.close()
 """
 
 
-def _sha(p: Path) -> str:
-    return hashlib.sha256(p.read_bytes()).hexdigest()
-
-
-def _parts(archive: Path, site: str) -> dict[Path, int]:
-    out = {}
-    for p in (archive / ".partial" / site).glob("*/*.part"):
-        try:
-            n = p.stat().st_size
-        except FileNotFoundError:  # filed away meanwhile
-            continue
-        if n > 0:
-            out[p] = n
-    return out
-
-
 def test_tls_wan_link_down_proxy_drop_and_cloud_restart(hosts, tmp_path):
     if shutil.which("openssl") is None:
         pytest.skip("openssl is needed to make the test certificates")
-    from tests.integration.test_access_control import EXAMPLES, client_file
-
     logs = tmp_path / "logs"
     logs.mkdir()
     archive = tmp_path / "archive"
@@ -99,41 +78,24 @@ def test_tls_wan_link_down_proxy_drop_and_cloud_restart(hosts, tmp_path):
     pkis: dict[str, Path] = {}
     cfgs: dict[str, Path] = {}
     for i, site in enumerate(SITES, 1):
-        pki = pkis[site] = tmp_path / f"pki-{site}"
         # the router's names: its host for its own clients, its WAN address, and 127.0.0.1
         # for the cloud's end of clinic-b's proxy
-        done = subprocess.run(
-            ["sh", str(EXAMPLES / "make-certs.sh"), str(pki), site, "localhost",
-             f"10.237.{i}.2", "127.0.0.1"],
-            capture_output=True, text=True, timeout=120,
-        )  # fmt: skip
-        assert done.returncode == 0, done.stderr
-        cfgs[site] = netns._clinic_router_config(tmp_path, pki, site)
+        pki = pkis[site] = cs.clinic_pki(tmp_path, i, site, "127.0.0.1")
+        cfgs[site] = cs.clinic_router_config(tmp_path, pki, site)
         for b in (1, 2, 3):
             files[site].append(write_session(
                 data[site], site=site, bed=f"bed-{b}", patient=f"p-{i}{b}",
-                start_ns=netns.T0 + (i * 3 + b) * 3600 * 10**9, seconds=40, rom_deg=50 + 10 * b,
+                start_ns=T0 + (i * 3 + b) * 3600 * 10**9, seconds=40, rom_deg=50 + 10 * b,
                 seed=i * 10 + b,
             ))  # fmt: skip
     every = [f for s in SITES for f in files[s]]
-
-    def tls_endpoint(site: str, addr: str) -> str:
-        c = pkis[site] / "cloud"
-        return (
-            f"tls/{addr}#root_ca_certificate_file={c}/ca.pem;"
-            f"connect_certificate_file={c}/client.pem;connect_private_key_file={c}/client-key.pem;"
-            "enable_mtls=true"
-        )
-
-    procs: list[netns.Proc] = []
+    procs: list[Proc] = []
     proxy = admin = None
     t_up = None
     try:
-        proxy = subprocess.Popen(
-            ["ip", "netns", "exec", hosts["cloud"], sys.executable, "-c", PROXY,
-             "10.237.2.2", "7447", "0.02", "200000"],
-            cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-        )  # fmt: skip
+        proxy = cs.script_in(
+            hosts["cloud"], PROXY, cs.clinic_addr(2), "7447", "0.02", "200000", stdin=True
+        )
         proxy_port = int(proxy.stdout.readline())
 
         def proxy_do(cmd: str) -> dict:
@@ -141,32 +103,20 @@ def test_tls_wan_link_down_proxy_drop_and_cloud_restart(hosts, tmp_path):
             proxy.stdin.flush()
             return json.loads(proxy.stdout.readline())
 
-        cloud_cfg = tmp_path / "cloud-router.json5"
-        cloud_cfg.write_text(json.dumps({
-            "mode": "router",
-            "listen": {"endpoints": ["tcp/127.0.0.1:7447"]},
-            "connect": {"endpoints": [
-                tls_endpoint("clinic-a", "10.237.1.2:7447"),
-                tls_endpoint("clinic-b", f"127.0.0.1:{proxy_port}"),
-            ]},
-            "transport": {"shared_memory": {"enabled": False}},
-            "adminspace": {"enabled": True, "permissions": {"read": True, "write": False}},
-        }))  # fmt: skip
-        for site in SITES:
-            procs.append(netns.Proc(hosts[site], logs / f"{site}-router.log",
-                                    ["router", "--zenoh-config", str(cfgs[site])]))  # fmt: skip
-        procs.append(netns.Proc(hosts["cloud"], logs / "cloud-router.log",
-                                ["router", "--zenoh-config", str(cloud_cfg)]))  # fmt: skip
-        for p in procs:
-            assert wait_for(lambda p=p: "listening on" in p.log(), timeout=30), p.log()
+        cloud_cfg = cs.cloud_router_config(
+            tmp_path,
+            [
+                cs.tls_endpoint(pkis["clinic-a"], f"{cs.clinic_addr(1)}:7447"),
+                cs.tls_endpoint(pkis["clinic-b"], f"127.0.0.1:{proxy_port}"),
+            ],
+            adminspace={"enabled": True, "permissions": {"read": True, "write": False}},
+        )
+        cs.tls_routers(procs, hosts, logs, cfgs, cloud_cfg)
         zid = {
             name: p.log().split("zenoh router ", 1)[1].split()[0]
             for name, p in zip((*SITES, "cloud"), procs, strict=True)
         }
-        admin = subprocess.Popen(
-            ["ip", "netns", "exec", hosts["cloud"], sys.executable, "-c", ADMIN, zid["cloud"]],
-            cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-        )  # fmt: skip
+        admin = cs.script_in(hosts["cloud"], ADMIN, zid["cloud"], stdin=True)
 
         def sessions() -> dict[str, list[str]]:
             admin.stdin.write("?\n")
@@ -180,54 +130,47 @@ def test_tls_wan_link_down_proxy_drop_and_cloud_restart(hosts, tmp_path):
         assert first[zid["clinic-a"]][0].endswith("-> tls/10.237.1.2:7447"), first
         assert first[zid["clinic-b"]][0].endswith(f"-> tls/127.0.0.1:{proxy_port}"), first
         for site in SITES:
-            procs.append(netns.Proc(hosts[site], logs / f"{site}-archive.log", [
-                "archive", "--site", site, "--data-dir", str(data[site]), "--mode", "client",
-                "--connect", "tls/localhost:7447",
-                "--zenoh-config", str(client_file(tmp_path, pkis[site], "archive")),
-                "--scan-every", "0.5", "--offer-every", "2",
-            ]))  # fmt: skip
+            client = client_file(tmp_path, pkis[site], "archive")
+            procs.append(cs.tls_sender(hosts, logs, site, data[site], client, "--offer-every", "2"))
         cloud_args = [
             "cloud", "--archive", str(archive), "--mode", "client",
             "--connect", "tcp/127.0.0.1:7447", "--poll-every", "0.5", "--chunk-bytes", "8192",
             "--query-timeout", "3", "--site", "clinic-a", "--site", "clinic-b",
         ]  # fmt: skip
-        cloud = netns.Proc(hosts["cloud"], logs / "cloud.log", cloud_args)
+        cloud = Proc(logs / "cloud.log", cloud_args, ns=hosts["cloud"])
         procs.append(cloud)
 
         # 1. both WANs fail in the middle of a transfer: clinic-a's link goes down, clinic-b's
         # proxy drops its connection and refuses new ones for a while
         assert wait_for(
-            lambda: _parts(archive, "clinic-a") and _parts(archive, "clinic-b"), timeout=120
+            lambda: parts(archive, "clinic-a") and parts(archive, "clinic-b"), timeout=120
         ), cloud.log()
         proxy_do("cut")
-        netns._ip("-n", hosts["cloud"], "link", "set", f"{hosts['tag']}c1", "down")
+        cs.set_wan(hosts, 1, "down")
         t_down = time.monotonic()
         # until the cloud gives clinic-b's transfer up (the part stays), then the proxy is back
         assert wait_for(lambda: "not yet: clinic-b" in cloud.log(), timeout=60), cloud.log()
-        b_cut = _parts(archive, "clinic-b")
+        b_cut = parts(archive, "clinic-b")
         proxy_do("restore")
-        assert wait_for(
-            lambda: all(Path(f"{f}.archived").exists() for f in files["clinic-b"]), timeout=150
-        ), cloud.log()
-        assert not all(Path(f"{f}.archived").exists() for f in files["clinic-a"])
+        assert wait_for(lambda: confirmed(files["clinic-b"]), timeout=150), cloud.log()
+        assert not confirmed(files["clinic-a"])
 
         # 2. clinic-a is still cut off: the cloud gives up its transfer, and its receiver is
         # killed and started again
         assert wait_for(lambda: "not yet: clinic-a" in cloud.log(), timeout=60), cloud.log()
-        cloud.proc.send_signal(signal.SIGKILL)
-        cloud.proc.wait(timeout=30)
-        a_cut = _parts(archive, "clinic-a")
+        cloud.kill()
+        a_cut = parts(archive, "clinic-a")
         assert a_cut, "clinic-a's transfer was to be cut in the middle"
         size_of = {f.stem: f.stat().st_size for f in every}
         assert any(0 < n < size_of[p.name.split(".")[0]] for p, n in a_cut.items()), a_cut
-        cloud = netns.Proc(hosts["cloud"], logs / "cloud-2.log", cloud_args)
+        cloud = Proc(logs / "cloud-2.log", cloud_args, ns=hosts["cloud"])
         procs.append(cloud)
         assert wait_for(lambda: "archiving into" in cloud.log(), timeout=60), cloud.log()
         # down longer than Zenoh's lease: the routers' TLS session to clinic-a is gone
         assert wait_for(lambda: zid["clinic-a"] not in sessions(), timeout=60), sessions()
 
         # 3. the link comes back: the cloud's router makes its TLS session to clinic-a anew
-        netns._ip("-n", hosts["cloud"], "link", "set", f"{hosts['tag']}c1", "up")
+        cs.set_wan(hosts, 1, "up")
         t_up = time.monotonic()
         down_s = t_up - t_down
         # ... and is made anew (another connection: a new local end)
@@ -235,20 +178,11 @@ def test_tls_wan_link_down_proxy_drop_and_cloud_restart(hosts, tmp_path):
         relinked_s = time.monotonic() - t_up
         again = sessions()[zid["clinic-a"]]
         assert again[0].endswith("-> tls/10.237.1.2:7447") and again != first[zid["clinic-a"]]
-        assert wait_for(
-            lambda: all(Path(f"{f}.archived").exists() for f in files["clinic-a"]), timeout=150
-        ), cloud.log()
+        assert wait_for(lambda: confirmed(files["clinic-a"]), timeout=150), cloud.log()
         catch_up_s = time.monotonic() - t_up
         proxied = proxy_do("stats")
     finally:
-        for p in reversed(procs):
-            if p.proc.poll() is None:
-                p.proc.send_signal(signal.SIGINT)
-        for p in reversed(procs):
-            try:
-                p.proc.wait(timeout=40)
-            except subprocess.TimeoutExpired:
-                p.proc.kill()
+        cs.stop_all(procs)
         for helper in (admin, proxy):
             if helper is not None and helper.poll() is None:
                 helper.stdin.close()
@@ -273,16 +207,11 @@ def test_tls_wan_link_down_proxy_drop_and_cloud_restart(hosts, tmp_path):
     assert proxied["forwarded"] > b_bytes, (proxied, b_bytes)
     # resumed, not started over: each cut transfer went on at its part's length
     log = (logs / "cloud.log").read_text() + (logs / "cloud-2.log").read_text()
-    resumes = [ln for ln in log.splitlines() if "resuming at" in ln]
+    lines = cs.resumes(log)
     for cut in (a_cut, b_cut):
-        assert any(
-            f"{p.name.split('.')[0]}: resuming at {n} of" in ln
-            for p, n in cut.items()
-            for ln in resumes
-        ), (cut, resumes)
+        assert any(cs.resumed(lines, p, n) for p, n in cut.items()), (cut, lines)
     # every session once, byte for byte (SHA-256), catalogued and confirmed
-    with Catalogue(f"sqlite:///{archive / 'catalogue.sqlite'}") as cat:
-        stored = cat.query(with_motions=True)
+    stored = cs.catalogued(archive, with_motions=True)
     assert len(stored) == len({s.row.key for s in stored}) == len(every) == 6
     by_id = {s.row.session_id: s for s in stored}
     assert sorted(by_id) == sorted(f.stem for f in every)
@@ -292,7 +221,7 @@ def test_tls_wan_link_down_proxy_drop_and_cloud_restart(hosts, tmp_path):
         assert (s.row.site, s.row.bed) == (site, bed)
         assert s.archive_path == f"{site}/{bed}/{f.name}"
         assert sorted(p.name for p in (archive / site / bed).iterdir()) == [f.name]
-        assert _sha(archive / s.archive_path) == _sha(f) == s.row.sha256
+        assert sha256_of(archive / s.archive_path) == sha256_of(f) == s.row.sha256
         assert s.row.file_size == f.stat().st_size
         assert json.loads(Path(f"{f}.archived").read_text())["sha256"] == s.row.sha256
         flex = next(m.rom_deg for m in s.row.motions if m.column.endswith("flexion_deg"))

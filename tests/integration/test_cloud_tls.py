@@ -6,17 +6,13 @@ answer there)."""
 
 from __future__ import annotations
 
-import hashlib
-import json
 import shutil
-from pathlib import Path
 
 import pytest
 
 from benchmarks.cloud import write_session
-from services.catalogue.db import Catalogue
-from services.catalogue.query import parse_time_ns
 from tests.conftest import free_port, kinestream, stop, wait_for
+from tests.integration.cloud_support import T0, assert_archived_whole, confirmed
 from tests.integration.test_access_control import EXAMPLES, SITE, client_file, make_pki
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
@@ -30,10 +26,9 @@ def test_archive_over_mutual_tls_and_the_role_acl(tmp_path):
     text = (EXAMPLES / "router-acl.example.json5").read_text()
     text = text.replace("/etc/kinestream/tls/", f"{pki}/").replace("tls/0.0.0.0:7447", endpoint)
     (tmp_path / "router.json5").write_text(text)
-    t0 = parse_time_ns("2026-12-01T08:00")
     files = [
         write_session(tmp_path / "data", site=SITE, bed=f"bed-{i}", patient=f"p-{i}",
-                      start_ns=t0 + i * 10**12, seconds=20, seed=i)
+                      start_ns=T0 + i * 10**12, seconds=20, seed=i)
         for i in (1, 2, 3)
     ]  # fmt: skip
     archive = tmp_path / "archive"
@@ -53,15 +48,8 @@ def test_archive_over_mutual_tls_and_the_role_acl(tmp_path):
             "--zenoh-config", str(client_file(tmp_path, pki, "cloud")), "--poll-every", "0.5",
             "--chunk-bytes", "16384", "--site", SITE,
         ]))  # fmt: skip
-        done = wait_for(lambda: all(Path(f"{f}.archived").exists() for f in files), timeout=90)
+        done = wait_for(lambda: confirmed(files), timeout=90)
     finally:
         outs = [stop(p, timeout=40) for p in reversed(procs)]
     assert done, "\n".join(outs)
-    with Catalogue(f"sqlite:///{archive / 'catalogue.sqlite'}") as cat:
-        stored = {s.row.session_id: s for s in cat.query()}
-    assert sorted(stored) == sorted(f.stem for f in files)
-    for f in files:
-        s = stored[f.stem]
-        assert (archive / s.archive_path).read_bytes() == f.read_bytes()
-        sha = hashlib.sha256(f.read_bytes()).hexdigest()
-        assert s.row.sha256 == sha == json.loads(Path(f"{f}.archived").read_text())["sha256"]
+    assert_archived_whole(archive, files)
