@@ -1,6 +1,7 @@
 """Kinematics throughput: joint-angle samples/s in one process, against a per-sample scipy loop.
 
     python benchmarks/kinematics.py [--samples 120000] [--baseline-samples 10000]
+    python benchmarks/kinematics.py --mix [--beds 250] [--pass-ms 20] [--seconds 20] [--profile]
 
 Data: one right elbow at 60 Hz, the upper arm and forearm on two units (timestamps 7 ms
 apart), smoothly turning. Rows:
@@ -16,11 +17,24 @@ apart), smoothly turning. Rows:
   bundle per round holding both segments' batches (bundle decode, the bed's worker lookup, the
   joint bundle of each `process`): everything but the Zenoh hop.
 The target is >= 200k joint-angle samples/s in one process.
+
+`--mix`: the pipeline's message mix through the service's `loop.Loop` (everything but the
+Zenoh hop, on a virtual monotonic clock): `--beds` beds of one unit of 2 sensors (right upper
+arm, forearm) at 120 Hz doing elbow flexion and pronation repetitions, each bed's static
+calibration first, then one segment bundle per fusion pass (`--pass-ms`: every bed's samples of
+the pass in one message), the loop stepped at each arrival (joint angles, and its 50 ms tick:
+timeouts, functional calibration, live analytics, health). Prints the CPU per raw (segment)
+sample, what each output kind cost in messages and bytes, the same work without the ticks
+(joints only: what the tick adds), and the per-sample scipy loop as the same-run baseline.
+`--profile` adds cProfile's top functions of the mix.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
+import hashlib
+import inspect
 import sys
 import time
 from pathlib import Path
@@ -151,11 +165,202 @@ def clinic(n_frames: int, beds: int, per_bundle: int) -> float:
     return sum(b.angles_out for b in eng.beds.values()) / dt
 
 
+MIX_RATE_HZ = 120.0
+
+
+def static_calibration(bed: str, t_ns: int):
+    """A good static calibration of the bed's two sensors (fusion's message, with the window
+    evidence kinematics grades), built once by fusion's own code."""
+    from schemas.messages import Calibration
+    from services.fusion.calibration import SensorWindow, calibrate_bed
+
+    n, g = 120, 9.80665
+    t = t_ns - 2_000_000_000 + (np.arange(n) / 60 * 1e9).astype(np.int64)
+    true = Rotation.from_euler("x", 90, degrees=True)
+    ws = [
+        SensorWindow(
+            unit="u1",
+            sensor=k,
+            segment=seg,
+            mount=from_rotation(Rotation.identity()),
+            t_ns=t,
+            quat=from_rotation(true * Rotation.identity()) * np.ones((n, 1)),
+            acc=true.inv().apply(np.tile([0.0, 0.0, g], (n, 1))),
+            gyr=np.zeros((n, 3)),
+            mag=true.inv().apply(np.tile([0.0, 25.0, -40.0], (n, 1))),
+            bias=np.zeros((n, 3)),
+            period_s=1 / 60,
+        )
+        for k, seg in enumerate((UP, FORE))
+    ]
+    res = calibrate_bed(ws, [w.name for w in ws], reference=FORE, start_ns=int(t[0]),
+                        end_ns=int(t[-1]))  # fmt: skip
+    assert res.ok, res.reason
+    return Calibration(site="bench", bed=bed, t_ns=int(t[-1]), ok=True, method="static",
+                       trigger="auto", sensors=res.sensors, reference=res.reference)  # fmt: skip
+
+
+def mix_messages(beds: int, pass_ms: float, seconds: float) -> tuple[list, int]:
+    """The inbox of `--mix` in arrival order: (now_ns, (kind, key, payload)); and the number
+    of raw (segment) samples. Each bed's elbow flexes 0-120 degrees every 3 s and pronates
+    +-60 degrees every 4 s (repetitions accumulate as in a session), phases spread over beds;
+    the beds' frames are staggered within a period, a pass takes the frames of its window."""
+    from schemas import keys
+
+    n = int(seconds * MIX_RATE_HZ)
+    t_s = np.arange(n) / MIX_RATE_HZ
+    t0 = 1_700_000_000_000_000_000
+    period_ns = int(1e9 / MIX_RATE_HZ)
+    cal = static_calibration("bed-0", t0)
+    out: list = []
+    qs = []
+    for bed in range(beds):
+        ph = bed * 0.37
+        up = Rotation.from_rotvec(
+            0.3 * np.column_stack([np.sin(0.3 * t_s + ph), np.sin(0.2 * t_s), 0 * t_s])
+        )
+        flex = np.deg2rad(60.0) * (1 - np.cos(2 * np.pi * t_s / 3.0 + ph))
+        pron = np.deg2rad(60.0) * np.sin(2 * np.pi * t_s / 4.0 + ph)
+        rel = Rotation.from_euler("ZXY", np.column_stack([flex, 0 * t_s, pron]))
+        qs.append((from_rotation(up), from_rotation(up * rel)))
+        b = f"bed-{bed}"
+        c = cal.model_copy(update={"bed": b})
+        out.append((t0, ("calibration", keys.bed_calibration("bench", b), c.to_bytes())))
+    t_ns = t0 + (t_s * 1e9).astype(np.int64)
+    stagger = [bed * period_ns // beds for bed in range(beds)]
+    pass_ns = int(pass_ms * 1e6)
+    key = keys.data("bench", "segment", "0")
+    lo = np.zeros(beds, dtype=np.int64)
+    now = t0 + pass_ns
+    while now <= t_ns[-1] + pass_ns:
+        w = BundleWriter()
+        for bed in range(beds):
+            hi = int(np.searchsorted(t_ns + stagger[bed], now, side="right"))
+            if hi <= lo[bed]:
+                continue
+            for seg, q in zip((UP, FORE), qs[bed], strict=True):
+                x = SEGMENT.empty(hi - lo[bed])
+                x["t_ns"] = t_ns[lo[bed] : hi] + stagger[bed]
+                x["quat"], x["flags"] = q[lo[bed] : hi], FLAG_CALIBRATED
+                w.add(SEGMENT, f"bed-{bed}", seg, x)
+            lo[bed] = hi
+        if len(w):
+            out.append((now, ("segment", key, w.finish())))
+        now += pass_ns
+    return out, 2 * n * beds
+
+
+class _Sink:
+    """The edge's `Publishers.put_all`: counts messages and bytes per output kind."""
+
+    def __init__(self) -> None:
+        self.msgs: dict[str, list[int]] = {}
+        self.joints = hashlib.sha256()  # of every joint bundle, in order (the same code or not)
+
+    def __call__(self, out) -> None:
+        for key, payload in out:
+            parts = key.split("/")
+            kind = parts[2] if parts[2] in ("data", "health") else parts[-1]
+            m = self.msgs.setdefault(kind, [0, 0])
+            m[0] += 1
+            m[1] += len(payload)
+            if kind == "data":
+                self.joints.update(payload)
+
+
+def mix(
+    msgs: list, *, ticks: bool = True, shed: bool = False, profile: bool = False
+) -> tuple[float, _Sink, object]:
+    """CPU s of the `--mix` inbox through `Loop` (stepped at each arrival, ticks when due;
+    `ticks=False`: the engine's `process` only; `shed`: every message as if it had waited
+    past `shed_analytics_after_ms`, so live analytics are shed), the sink, and the loop."""
+    import cProfile
+    import pstats
+    import queue
+
+    from services.kinematics.loop import Loop
+
+    clock = [msgs[0][0]]
+    sink = _Sink()
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    late_ns = 10**12 if shed else 0  # the receive time the edge stamps, this long ago
+    clocks = {"mono_ns": lambda: clock[0]}
+    if "wall_ns" in inspect.signature(Loop).parameters:  # (not in a version before it)
+        clocks["wall_ns"] = lambda: clock[0] + late_ns
+    loop = Loop(Engine(KinematicsSettings(site="bench")), inbox, sink, **clocks)
+    prof = cProfile.Profile() if profile else None
+    gc.collect()
+    t0 = time.process_time()
+    if prof:
+        prof.enable()
+    for now, item in msgs:
+        clock[0] = now
+        inbox.put((*item, now))
+        if ticks:
+            loop.step(timeout_s=0)
+        else:
+            loop._segments([item[2]], now_ns=now) if item[0] == "segment" else loop.handle(
+                *item, now_ns=now
+            )
+            sink(loop.engine.process(now_ns=now))
+    if prof:
+        prof.disable()
+    cpu = time.process_time() - t0
+    if prof:
+        pstats.Stats(prof).sort_stats("tottime").print_stats(25)
+    return cpu, sink, loop
+
+
+def mix_main(a) -> int:
+    msgs, raw = mix_messages(a.beds, a.pass_ms, a.seconds)
+    data = make_data(a.baseline_samples)
+    base = max(baseline(data[1], data[3]) for _ in range(a.repeat))
+    segs = sum(1 for _, m in msgs if m[0] == "segment")
+    print(
+        f"kinematics, pipeline mix: {a.beds} beds x 2 sensors x {MIX_RATE_HZ:.0f} Hz, one segment"
+        f" bundle per {a.pass_ms:g} ms pass ({segs} bundles), {a.seconds:g} s of data,"
+        f" {raw:,} raw samples"
+    )
+    modes = (
+        ("joints only (no ticks)", {"ticks": False}),
+        ("loop, analytics shed", {"shed": True}),
+        ("loop with ticks", {"profile": a.profile}),
+    )
+    best: dict[str, tuple] = {}
+    for _ in range(a.repeat):  # interleaved; the least CPU of each (the least disturbed)
+        for name, kw in modes:
+            cpu, sink, loop = mix(msgs, **kw)
+            if name not in best or cpu < best[name][0]:
+                best[name] = (cpu, sink, loop.engine)
+    print(f"{'row':26} {'CPU s':>7} {'us/raw sample':>14} {'/ scipy loop':>13} {'angles':>9}")
+    for name, (cpu, _, e) in best.items():
+        angles = sum(b.angles_out for b in e.beds.values())
+        us = cpu / raw * 1e6
+        print(f"{name:26} {cpu:7.2f} {us:14.2f} {us * base / 1e6:13.3f} {angles:9,}")
+    print(f"baseline: per-sample scipy loop {base:,.0f} samples/s ({1e6 / base:.1f} us/sample)")
+    print(f"analytics shed in the shed row: {best['loop, analytics shed'][2].analytics_shed}")
+    cpu, sink, e = best["loop with ticks"]
+    print("outputs of the loop:", ", ".join(
+        f"{k} {n:,} msgs {b / 1e6:.1f} MB" for k, (n, b) in sorted(sink.msgs.items())))  # fmt: skip
+    print(
+        f"analytics shed: {e.analytics_shed}; joint bundles sha256 {sink.joints.hexdigest()[:16]}"
+    )
+    return 0
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--samples", type=int, default=120_000, help="joint samples per row")
     p.add_argument("--baseline-samples", type=int, default=10_000)
+    p.add_argument("--mix", action="store_true", help="the pipeline's message mix (see above)")
+    p.add_argument("--beds", type=int, default=250)
+    p.add_argument("--pass-ms", type=float, default=20.0, help="fusion's pass period")
+    p.add_argument("--seconds", type=float, default=20.0, help="seconds of data")
+    p.add_argument("--profile", action="store_true")
+    p.add_argument("--repeat", type=int, default=1, help="runs of each mix row (least CPU)")
     a = p.parse_args()
+    if a.mix:
+        return mix_main(a)
     data = make_data(a.samples)
     base = baseline(data[1][: a.baseline_samples], data[3][: a.baseline_samples])
     rows = [("baseline: per-sample scipy loop", base)]

@@ -57,6 +57,8 @@ DETECTORS: dict[tuple[str, str], Detector] = {
 }
 DEFAULT_DETECTOR = Detector("excursion", low_deg=10.0, high_deg=30.0)
 
+_MIN, _MAX = np.minimum.reduce, np.maximum.reduce  # array.min()/max() without the wrapper
+
 # Detector states besides the zones +1/-1 (excursion active / cycle's first extreme).
 REST, BOTH, VOID = 0, 2, 9
 DIGEST_SAMPLES = 256  # JointAnalytics runs its trackers on chunks this large
@@ -109,18 +111,23 @@ class MotionTracker:
     # --- input -----------------------------------------------------------------------------
     def push(self, t_ns: np.ndarray, deg: np.ndarray) -> list[Repetition]:
         """Add samples: times (N,) int64 ns, angles (N,) degrees (NaN ignored). New reps out."""
+        # (Per call a few dozen numpy calls on ~100 samples: their overhead is the cost, so
+        # the cheapest equivalent forms: count_nonzero rather than all, slices not indices.)
         t_ns = np.asarray(t_ns, dtype=np.int64)
         deg = np.asarray(deg, dtype=np.float64)
         ok = np.isfinite(deg)
-        t_ns, deg = t_ns[ok], deg[ok]
+        if np.count_nonzero(ok) != len(ok):
+            t_ns, deg = t_ns[ok], deg[ok]
         if len(t_ns) == 0:
             return []
         w = self._velocity(t_ns, deg)
-        self.min_deg = min(self.min_deg, float(deg.min()))
-        self.max_deg = max(self.max_deg, float(deg.max()))
-        finite_w = w[np.isfinite(w)]
-        if len(finite_w):
-            self.peak_velocity = max(self.peak_velocity, float(np.abs(finite_w).max()))
+        self.min_deg = min(self.min_deg, float(_MIN(deg)))
+        self.max_deg = max(self.max_deg, float(_MAX(deg)))
+        fin = np.isfinite(w)
+        n_fin = np.count_nonzero(fin)
+        if n_fin:
+            aw = np.abs(w if n_fin == len(w) else w[fin])
+            self.peak_velocity = max(self.peak_velocity, float(_MAX(aw)))
         base = len(self._buf.t)
         self._buf.extend(t_ns, deg, w)
         new = self._detect(base)
@@ -129,18 +136,19 @@ class MotionTracker:
 
     def _velocity(self, t: np.ndarray, a: np.ndarray) -> np.ndarray:
         """deg/s at each new sample: backward difference over ~span (NaN across long gaps)."""
+        n_hist = len(self._hist_t)
         ht = np.concatenate([self._hist_t, t])
         ha = np.concatenate([self._hist_a, a])
-        n_hist = len(self._hist_t)
-        idx = np.arange(n_hist, len(ht))
-        j = np.searchsorted(ht, ht[idx] - self.span_ns, side="right") - 1
-        j = np.clip(j, 0, None)
-        dt = (ht[idx] - ht[j]) * 1e-9
+        tn = ht[n_hist:]  # the new samples
+        j = ht.searchsorted(tn - self.span_ns, side="right") - 1
+        np.maximum(j, 0, out=j)
+        dt = (tn - ht[j]) * 1e-9
         ok = (dt > 0) & (dt <= 4 * self.span_ns * 1e-9)
-        w = np.full(len(idx), np.nan)
-        w[ok] = (ha[idx][ok] - ha[j][ok]) / dt[ok]
-        keep = ht >= ht[-1] - 2 * self.span_ns
-        self._hist_t, self._hist_a = ht[keep], ha[keep]
+        w = np.full(len(tn), np.nan)
+        np.divide(ha[n_hist:] - ha[j], dt, out=w, where=ok)
+        # The history: samples within 2 spans of the newest (times increase: a suffix).
+        cut = int(ht.searchsorted(ht[-1] - 2 * self.span_ns, side="left"))
+        self._hist_t, self._hist_a = ht[cut:], ha[cut:]
         return w
 
     # --- repetitions -----------------------------------------------------------------------
@@ -159,16 +167,19 @@ class MotionTracker:
     def _detect(self, base: int) -> list[Repetition]:
         """Run the state machine over the zone runs of the samples from `base` on."""
         z = self._zones(self._buf.a[base:])
-        idx = np.flatnonzero(z != 9)
+        idx = (z != 9).nonzero()[0]
         if len(idx) == 0:
             return []
         zz = z[idx]
-        starts = np.flatnonzero(np.concatenate([[True], zz[1:] != zz[:-1]]))
+        starts = np.concatenate(([0], (zz[1:] != zz[:-1]).nonzero()[0] + 1))
         ends = np.concatenate([starts[1:], [len(zz)]]) - 1
         cycle = self.detector.kind == "cycle"
         new: list[Repetition] = []
-        for s, e in zip(starts, ends, strict=True):
-            zone, first, last = int(zz[s]), base + int(idx[s]), base + int(idx[e])
+        runs = zip(
+            zz[starts].tolist(), (idx[starts] + base).tolist(), (idx[ends] + base).tolist(),
+            strict=True,
+        )  # fmt: skip
+        for zone, first, last in runs:
             st = self._state
             if zone == 0:
                 if st == BOTH or (st == 1 and not cycle):
@@ -233,7 +244,7 @@ class MotionTracker:
             cut = len(b.t) - 1
             self._start = self._rest_first = cut
         else:
-            old = int(np.searchsorted(b.t, b.t[-1] - max_ns))
+            old = int(b.t.searchsorted(b.t[-1] - max_ns))
             self._rest_first = min(max(self._rest_first, old), self._start)
             cut = self._rest_first
         if cut > 0:

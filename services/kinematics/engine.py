@@ -182,9 +182,33 @@ class Engine:
             if b is not None and b.heading_mode == "auto":
                 for a, e in parts:
                     b.mag.push(segment, t[a:e], f[a:e])
+        lens = [s.n for s in mine]
+        if clean and min(lens) > 0:
+            # Each stream's first and last time in two numpy calls for the round (the
+            # timeline check's usual case needs only those), not two per stream.
+            starts = np.cumsum([0, *lens[:-1]])
+            t_min = dict(zip(starts.tolist(), np.minimum.reduceat(t, starts).tolist(), strict=True))
+            t_max = dict(zip(starts.tolist(), np.maximum.reduceat(t, starts).tolist(), strict=True))
+            for (bed, segment), parts in spans.items():
+                # Calibrated or not per batch (a calibration applies between batches): batches
+                # join only while that stays the same.
+                cals = [flags[a] & flags[b - 1] & FLAG_CALIBRATED for a, b in parts]
+                if len(parts) == 1:
+                    a, b = parts[0]
+                    bounds = (t_min[a], t_max[a])
+                    self._push_timed(bed, segment, t[a:b], q[a:b], bool(cals[0]), now_ns, bounds)
+                    continue
+                bounds = (min(t_min[a] for a, _ in parts), max(t_max[a] for a, _ in parts))
+                if len(set(cals)) == 1:
+                    ts = np.concatenate([t[a:b] for a, b in parts])
+                    qs = np.concatenate([q[a:b] for a, b in parts])
+                    self._push_timed(bed, segment, ts, qs, bool(cals[0]), now_ns, bounds)
+                    continue
+                for (a, b), cal in zip(parts, cals, strict=True):
+                    bounds = (t_min[a], t_max[a])
+                    self._push_timed(bed, segment, t[a:b], q[a:b], bool(cal), now_ns, bounds)
+            return
         for (bed, segment), parts in spans.items():
-            # Calibrated or not per batch (a calibration applies between batches): batches
-            # join only while that stays the same.
             cals = [bool(flags[a] & flags[b - 1] & FLAG_CALIBRATED) for a, b in parts]
             if clean and len(parts) > 1 and len(set(cals)) == 1:
                 ts = np.concatenate([t[a:b] for a, b in parts])
@@ -233,17 +257,27 @@ class Engine:
         return mine
 
     def _push_timed(
-        self, bed: str, segment: str, t: np.ndarray, q: np.ndarray, cal: bool, now_ns: int
+        self,
+        bed: str,
+        segment: str,
+        t: np.ndarray,
+        q: np.ndarray,
+        cal: bool,
+        now_ns: int,
+        bounds: tuple[int, int] | None = None,
     ) -> None:
-        """`_push` of the samples on the bed's timeline (the others counted, "time")."""
-        keep = self._in_time(bed, t, now_ns)
+        """`_push` of the samples on the bed's timeline (the others counted, "time");
+        `bounds` the samples' (min, max) time if known."""
+        keep = self._in_time(bed, t, now_ns, bounds)
         if keep is not None:
             t, q = t[keep], q[keep]
             if not len(t):
                 return
         self._push(bed, segment, t, q, cal, now_ns)
 
-    def _in_time(self, bed: str, t: np.ndarray, now_ns: int) -> np.ndarray | None:
+    def _in_time(
+        self, bed: str, t: np.ndarray, now_ns: int, bounds: tuple[int, int] | None = None
+    ) -> np.ndarray | None:
         """The bed's timeline check of samples `t` (N > 0, arrival order): None if all are on
         it (the usual case), else the mask of those that are; the others are counted ("time").
         On it: within BEHIND_NS before and AHEAD_NS after (plus the time passed since the
@@ -257,11 +291,11 @@ class Engine:
             tl = self._timelines[bed] = _Timeline(int(t[0]), now_ns)
         ahead_ns = AHEAD_NS + max(0, now_ns - tl.at_ns)
         base = self._round_newest.setdefault(bed, tl.newest_ns)
-        hi = int(t.max())
+        t_lo, hi = bounds if bounds is not None else (int(t.min()), int(t.max()))
         # The usual case, two reductions: all within the bounds of where the bed was. Else
         # (a backlog longer than the bounds, or a jump) each sample's reference as if all
         # before it were accepted: one pass of numpy.
-        if (int(t.min()) >= base - BEHIND_NS and hi <= base + ahead_ns) or bool(
+        if (t_lo >= base - BEHIND_NS and hi <= base + ahead_ns) or bool(
             (
                 (t >= (ref := np.maximum.accumulate(np.concatenate(([base], t[:-1])))) - BEHIND_NS)
                 & (t <= ref + ahead_ns)
@@ -429,8 +463,11 @@ class Engine:
         out, self._queued = self._queued + out, []
         if now_ns >= self._next["analytics"]:
             self._next["analytics"] = now_ns + int(s.analytics_period_s * 1e9)
-            if behind:
-                self.analytics_shed += len(self._dirty)
+            if behind:  # counted as the messages not sent (one per joint with samples)
+                self.analytics_shed += sum(
+                    1 for bed in self._dirty for js in self.beds[bed].joints.values()
+                    if js.analytics.samples
+                )  # fmt: skip
             else:
                 for bed in sorted(self._dirty):
                     out += self._analytics(bed)

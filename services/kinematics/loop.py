@@ -28,7 +28,9 @@ class Loop:
     backlog goes through as a few large rounds; `tick` work every `TICK_S`.
 
     `mono_ns` the monotonic clock of every timeout and idle time (injected: tests never
-    sleep; a wall clock step must not end a session)."""
+    sleep; a wall clock step must not end a session); `wall_ns` the clock of the edge's
+    receive times (the `Inbox` stamps each message): how long the oldest message of a step
+    waited is the backlog that sheds live analytics (`behind`)."""
 
     def __init__(
         self,
@@ -37,12 +39,15 @@ class Loop:
         put: Callable[[Out], None],
         *,
         mono_ns: Callable[[], int] = time.monotonic_ns,
+        wall_ns: Callable[[], int] = time.time_ns,
     ) -> None:
         self.engine = engine
         self.inbox = inbox
         self.put = put
         self.mono_ns = mono_ns
+        self.wall_ns = wall_ns
         self.dropped = 0  # messages the edge's bounded inbox refused (set by the edge)
+        self.waited_ns = 0  # the longest wait in the inbox of a message taken since the tick
         self._fresh = False  # segments in since the last `process`
         self._last_process = self._next_tick = mono_ns()
         self._logged: set[str] = set()
@@ -61,6 +66,9 @@ class Loop:
             except queue.Empty:
                 break
         now = self.mono_ns()
+        if msgs and len(msgs[0]) > 3:  # the edge's receive time: the oldest taken is first
+            # (a clock step makes one wrong figure, bounded below by 0: at worst one shed)
+            self.waited_ns = max(self.waited_ns, self.wall_ns() - msgs[0][3])
         run: list[bytes] = []
         for kind, key, payload, *_ in msgs:  # (the edge's Inbox adds a receive time)
             if kind == "segment":
@@ -78,7 +86,15 @@ class Loop:
             self._next_tick = now + int(TICK_S * 1e9)
             e = self.engine
             e.queue_dropped = self.dropped
-            behind = self.inbox.qsize() > e.settings.shed_analytics_above
+            s = e.settings
+            # Behind: messages waiting (a backlog in count) or the oldest taken since the last
+            # tick waited too long (fusion sends one bundle per pass, so a backlog of seconds
+            # is a few hundred messages): live analytics (derived) wait, counted as shed.
+            behind = (
+                self.inbox.qsize() > s.shed_analytics_above
+                or self.waited_ns > s.shed_analytics_after_ms * 1e6
+            )
+            self.waited_ns = 0
             self._guarded("tick", lambda: self.put(e.tick(now_ns=now, behind=behind)))
 
     def _segments(self, payloads: list[bytes], *, now_ns: int) -> None:

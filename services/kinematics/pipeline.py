@@ -220,6 +220,7 @@ class JointState:
         self.estimate: FunctionalResult | None = None  # the latest attempt's result
         self.warned: str | None = None  # the grade a warning was last raised for
         self.quality: tuple[tuple, JointQuality | None] = ((), None)  # (inputs, figure)
+        self.quality_message: tuple = (None, 0, None)  # (figure, calibration t, its message)
         self.heading: LiveHeading | None = None  # the joint-constraint heading, if the bed's
 
     def stage(self, result: FunctionalResult | None) -> int:
@@ -490,7 +491,13 @@ class BedKinematics:
             a = js.analytics.snapshot(site=self.site, bed=self.bed)
             q = self.joint_quality(js)
             if q is not None:
-                a = a.model_copy(update={"calibration_quality": q.message(calibration_t_ns=t_cal)})
+                # The message of a figure is built once (the figure changes with a calibration
+                # or an estimate, the analytics every period).
+                seen, t_seen, msg = js.quality_message
+                if seen is not q or t_seen != t_cal:
+                    msg = q.message(calibration_t_ns=t_cal)
+                    js.quality_message = (q, t_cal, msg)
+                a = a.model_copy(update={"calibration_quality": msg})
             out.append(a)
         return out
 

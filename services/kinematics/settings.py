@@ -27,9 +27,12 @@ class KinematicsSettings(ShardedSettings):
     idle_summary_s: float = Field(10.0, gt=0)  # no data this long ends the session (summary)
     health_interval_s: float = Field(1.0, gt=0)
     # --- load: input messages waiting at most (more are lost, counted), and the backlog above
-    # which live analytics (derived) are skipped until the joint angles have caught up.
+    # which live analytics (derived) are skipped until the joint angles have caught up: more
+    # messages waiting than `shed_analytics_above`, or a message taken after waiting longer
+    # than `shed_analytics_after_ms` (the backlog in time: one bundle per fusion pass).
     max_queue: int = Field(20_000, ge=100)
     shed_analytics_above: int = Field(200, ge=1)
+    shed_analytics_after_ms: float = Field(100.0, gt=0)
     # --- bed tables: ids come from the network; past this many beds the one fed longest ago
     # is forgotten (counted in health), so made-up bed ids cannot exhaust memory.
     max_beds: int = Field(1_000, ge=1)

@@ -1,0 +1,99 @@
+"""Past capacity kinematics sheds live analytics (derived work) first, counts what it shed and
+keeps the joint angles exact (issue 9 item 3). Behind = the inbox holds a backlog in count
+(`shed_analytics_above`) or in time: a message taken after waiting longer than
+`shed_analytics_after_ms` (the edge stamps each message's receive time; fusion sends one
+bundle per pass, so seconds of backlog are only a few hundred messages)."""
+
+from __future__ import annotations
+
+import queue
+from functools import cache
+
+import pytest
+
+from benchmarks.kinematics import mix_messages
+from schemas import keys
+from schemas.messages import Analytics, KinematicsHealth, SessionCommand, from_bytes
+from services.kinematics.engine import Engine
+from services.kinematics.loop import Loop
+from services.kinematics.settings import KinematicsSettings
+
+BEDS = 3
+JOINT_KEY = keys.data("bench", "joint", "0")
+
+
+@cache
+def _messages() -> tuple:
+    """3 beds x 2 segments at 120 Hz for 4 s, one bundle per 20 ms pass, static calibrations
+    first; then a stop command for each bed (its session summary)."""
+    msgs, _ = mix_messages(BEDS, 20.0, 4.0)
+    end = msgs[-1][0] + 1
+    stop = SessionCommand(action="stop").to_bytes()
+    msgs += [
+        (end, ("command", keys.session_command("bench", f"bed-{b}"), stop)) for b in range(BEDS)
+    ]
+    return tuple(msgs)
+
+
+def _run(late_ms, **settings) -> tuple[list, Engine]:
+    """Every message through the loop, each taken `late_ms(i)` ms after the edge stamped it
+    (i its index); returns what the loop put and the engine."""
+    msgs = _messages()
+    clock = [msgs[0][0]]
+    late = [0]
+    out: list = []
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    eng = Engine(KinematicsSettings(site="bench", **settings))
+    loop = Loop(
+        eng, inbox, out.extend, mono_ns=lambda: clock[0], wall_ns=lambda: clock[0] + late[0]
+    )
+    for i, (now, item) in enumerate(msgs):
+        clock[0] = now
+        late[0] = int(late_ms(i) * 1e6)
+        inbox.put((*item, now))
+        loop.step(timeout_s=0)
+    return out, eng
+
+
+def _live(out: list) -> list[Analytics]:
+    """The analytics messages put (the last BEDS are the stop summaries)."""
+    return [from_bytes(Analytics, p) for k, p in out if k.endswith("/analytics")]
+
+
+def _joints(out: list) -> bytes:
+    return b"".join(p for k, p in out if k == JOINT_KEY)
+
+
+def test_analytics_are_shed_while_behind_and_the_angles_are_exact() -> None:
+    on_time, e0 = _run(lambda i: 0)
+    behind, e1 = _run(lambda i: 500)  # every message waited 0.5 s (> 100 ms)
+    live0, live1 = _live(on_time)[:-BEDS], _live(behind)[:-BEDS]
+    assert len(live0) == 4 * BEDS  # one per bed each second of the 4 s
+    assert e0.analytics_shed == 0
+    assert live1 == []  # nothing live while behind ...
+    assert e1.analytics_shed == len(live0)  # ... and each snapshot not sent is counted
+    h = from_bytes(KinematicsHealth, e1.health(0))
+    assert h.analytics_shed == len(live0)
+    # The lossless work is the same: every joint angle, bit for bit, and the session summary
+    # (analytics kept up to date, only not published live).
+    assert _joints(behind) == _joints(on_time) and len(_joints(on_time)) > 0
+    assert sum(b.angles_out for b in e1.beds.values()) == BEDS * 4 * 120
+    assert _live(behind)[-BEDS:] == _live(on_time)[-BEDS:]
+    assert all(a.motions[0].repetitions for a in _live(behind)[-BEDS:])
+
+
+@pytest.mark.parametrize("late_ms", [0, 50, 99])
+def test_a_short_wait_sheds_nothing(late_ms: float) -> None:
+    out, eng = _run(lambda i: late_ms)
+    assert eng.analytics_shed == 0 and len(_live(out)) == 5 * BEDS
+
+
+def test_analytics_resume_once_caught_up_and_the_threshold_is_a_setting() -> None:
+    n = len(_messages())
+    out, eng = _run(lambda i: 300 if i < n // 2 else 0)
+    live = _live(out)[:-BEDS]
+    assert eng.analytics_shed > 0 and live  # shed in the first half, published in the second
+    assert min(a.t_ns for a in live) > _messages()[n // 2][0] - 10**9
+    # A larger threshold: the same waits shed nothing.
+    out, eng = _run(lambda i: 300 if i < n // 2 else 0, shed_analytics_after_ms=1000)
+    assert eng.analytics_shed == 0 and len(_live(out)) == 5 * BEDS
