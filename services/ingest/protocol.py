@@ -5,9 +5,12 @@ grouped per (unit, sensor, kind) as structured arrays of the `schemas.batches` d
 units (m/s², rad/s, µT, rad), plus rejections counted by reason (`REASONS`). A bad record never
 spoils the good ones beside it; a datagram over 1472 bytes is rejected whole.
 
-Speed: a datagram whose every record matches one compiled regex is handled in C (`findall`),
-then all records of the drain are converted at once (numpy); only a datagram holding a bad or
-non-ASCII record falls back to the line-by-line path, which names each record's fault.
+Speed: a large drain of good kind-R records (a busy clinic's) is checked and converted as one
+byte buffer with numpy (`_bulk`); any other drain goes datagram by datagram (`parse_lines`,
+the reference): a datagram whose every record matches one compiled regex is handled in C
+(`findall`), then all records of the drain are converted at once (numpy); only a datagram
+holding a bad or non-ASCII record falls back to the line-by-line path, which names each
+record's fault.
 """
 
 from __future__ import annotations
@@ -332,6 +335,17 @@ def parse_datagrams(
     """
     if len(t_host_ns) != len(datagrams):
         raise IngestError("one t_host_ns per datagram")
+    if not blocked and len(datagrams) >= BULK_MIN_DATAGRAMS:  # a large drain: see _bulk
+        bulk = _bulk(datagrams, t_host_ns)
+        if bulk is not None:
+            return bulk
+    return parse_lines(datagrams, t_host_ns=t_host_ns, blocked=blocked)
+
+
+def parse_lines(
+    datagrams: Sequence[bytes], *, t_host_ns: Sequence[int], blocked: Collection[int] = ()
+) -> Parsed:
+    """`parse_datagrams` datagram by datagram (the reference the bulk path must equal)."""
     out = Parsed(datagrams=len(datagrams))
     rows: list[_Row] = []
     dg: list[int] = []
@@ -542,3 +556,229 @@ def _emit(
         arr["euler"] = v * DEG
     stream = np.array(code if every else [code[i] for i in sel], dtype=np.int64)
     out.columns[kind] = Column(arr, stream, np.array(sel, dtype=np.int64))
+
+
+# --- the bulk path: a drain of kind-R records as one byte buffer ---------------------------
+# At clinic load a drain holds hundreds of datagrams of R records. The bulk path joins them by
+# newlines, finds the fields from the separator positions, checks them against the grammar
+# above (for kind R: 15 comma-separated fields, each of its character class and length) and
+# converts every number with numpy on the bytes themselves. Anything it does not cover exactly
+# (another kind, \r, a bad field, a value out of range) sends the drain to the path above,
+# which is the reference: the bulk path gives its output or none (tests/unit/test_ingest_bulk).
+# Below, the per-datagram path is cheaper (the bulk path's ~60 numpy calls cost the same for
+# any size): measured by benchmarks/ingest.py --arm.
+BULK_MIN_DATAGRAMS = 64
+_R_FIELDS = 6 + N_VALUES["R"]
+_MAX_TOKEN = 40  # a longer number token: the reference path (bounds the char matrix)
+# Clinger's fast path: a decimal m / 10^k with m <= 2^53 and k <= 22 is one correctly rounded
+# IEEE division of two exact doubles, hence float()'s exact result.
+_P10 = 10.0 ** np.arange(23)
+_MANT_MAX = 2**53
+_CH_0, _CH_PLUS, _CH_MINUS, _CH_DOT, _CH_COMMA, _CH_NL = 48, 43, 45, 46, 44, 10
+_NUM_RE = re.compile(_NUM.encode(), re.ASCII)
+
+
+def _longest(pattern: str, char: str) -> int:
+    """The longest run of `char` that `pattern` matches whole (a field's length limit)."""
+    return max(n for n in range(1, 65) if re.fullmatch(pattern, char * n, re.ASCII))
+
+
+# The grammar's character classes and lengths, read off the patterns above (one home).
+_UNIT_CHARS = np.array([re.fullmatch(_UNIT, chr(i), re.ASCII) is not None for i in range(256)])
+_UNIT_MAX = _longest(_UNIT, "A")
+_DIGITS_MAX = tuple(_longest(p, "0") for p in (_SENSOR, _SEQ, _T_US))
+
+
+def _columns(b: np.ndarray, start: np.ndarray, width: int) -> np.ndarray:
+    """(width, M) uint8: bytes start[i] .. start[i] + width - 1 of `b` in column i (`b` padded
+    with `width` zeros); column-major, so that each step over the characters is one vector
+    operation over all tokens. Bytes past a token's end are the ones after it in `b`: mask
+    them with the token's length."""
+    return b.take(start + np.arange(width)[:, None])
+
+
+def _uints(b: np.ndarray, start: np.ndarray, length: np.ndarray) -> np.ndarray | None:
+    """Tokens of 1-18 digits -> int64; None if a token is empty, longer or not all digits."""
+    width = int(length.max())
+    if width > 18 or length.min() < 1:
+        return None
+    inside = np.arange(width)[:, None] < length
+    d = _columns(b, start, width) - np.uint8(_CH_0)  # uint8: non-digits wrap to >= 10
+    if (inside & (d > 9)).any():
+        return None
+    # Horner over the columns; past a token's end: times 1 plus 0. (Arithmetic, not np.where:
+    # a data-dependent choice per byte costs a branch each.)
+    mul, add = inside * np.uint8(9) + np.uint8(1), d * inside
+    v = add[0].astype(np.int64)
+    for j in range(1, width):
+        v *= mul[j]
+        v += add[j]
+    return v
+
+
+def _numbers(
+    data: bytes, b: np.ndarray, start: np.ndarray, length: np.ndarray
+) -> np.ndarray | None:
+    """`_numbers_of` in chunks of `_CHUNK` tokens (their char matrices stay in the cache)."""
+    if len(start) <= _CHUNK:
+        return _numbers_of(data, b, start, length)
+    out = np.empty(len(start))
+    for a in range(0, len(start), _CHUNK):
+        v = _numbers_of(data, b, start[a : a + _CHUNK], length[a : a + _CHUNK])
+        if v is None:
+            return None
+        out[a : a + _CHUNK] = v
+    return out
+
+
+_CHUNK = 4096
+
+
+def _numbers_of(
+    data: bytes, b: np.ndarray, start: np.ndarray, length: np.ndarray
+) -> np.ndarray | None:
+    """Number tokens -> float64, each exactly float()'s value; None if a token is not of the
+    grammar's characters (`_NUM`), not one number (float() would raise) or too long.
+
+    Plain decimals ([sign] digits [. digits], at most 18 digits) are converted here, in a few
+    operations over all tokens; the rest (exponents, long mantissas) by float() one by one.
+    Arithmetic on masks rather than np.where: a data-dependent choice per byte costs a
+    mispredicted branch each."""
+    width = int(length.max())
+    if width > _MAX_TOKEN:
+        return None
+    j = np.arange(width, dtype=np.uint8)[:, None]
+    c = _columns(b, start, width) * (j < length)  # 0 past a token's end
+    d = c - np.uint8(_CH_0)  # uint8: non-digits wrap to >= 10
+    digit = d < 10
+    is_dot = c == _CH_DOT
+    nd = digit.sum(axis=0, dtype=np.uint8)
+    n_dot = is_dot.sum(axis=0, dtype=np.uint8)
+    dot_at = (is_dot * j).sum(axis=0, dtype=np.uint8)  # where the dot is, if one
+    c0 = c[0]
+    signed = (c0 == _CH_PLUS) | (c0 == _CH_MINUS)
+    # Plain iff every byte is a digit or the one dot, but a leading sign; then the digits
+    # after the dot are the bytes after it.
+    plain = (nd + n_dot + signed == length) & (n_dot <= 1) & (nd >= 1) & (nd <= 18)
+    frac = n_dot * (length - 1 - dot_at)
+    # Horner over the columns; a non-digit: times 1 plus 0.
+    mul, add = digit * np.uint8(9) + np.uint8(1), d * digit
+    m = add[0].astype(np.int64)
+    for k in range(1, width):
+        m *= mul[k]
+        m += add[k]
+    plain &= (m <= _MANT_MAX) & (frac <= 22)
+    # Exact inputs, one division: correctly rounded. (Clipped: a token of several dots has
+    # a meaningless `frac`, and float() decides it below.)
+    v = m.astype(np.float64) / _P10[np.clip(frac, 0, 22)]
+    v *= 1.0 - 2.0 * (c0 == _CH_MINUS)  # exact: times 1 or -1
+    for i in np.flatnonzero(~plain).tolist():  # rare: an exponent, many digits, not a number
+        a = int(start[i])
+        token = data[a : a + int(length[i])]
+        if not _NUM_RE.fullmatch(token):
+            return None
+        try:
+            v[i] = float(token)
+        except ValueError:
+            return None
+    return v
+
+
+def _bulk(datagrams: Sequence[bytes], t_host_ns: Sequence[int]) -> Parsed | None:
+    """`parse_datagrams` of a drain whose datagrams all fit and hold only good kind-R records
+    (the usual drain); None when the drain is anything else."""
+    lens = list(map(len, datagrams))
+    if max(lens) > MAX_DATAGRAM or min(lens) == 0:
+        return None
+    data = b"\n".join(datagrams)
+    if not data.isascii() or b"\r" in data:
+        return None
+    # Padded so that a window of _MAX_TOKEN bytes from any field start stays inside.
+    b = np.frombuffer(data + bytes(_MAX_TOKEN + 1), dtype=np.uint8)
+    size = np.asarray(lens, dtype=np.int64)
+    off = np.zeros(len(lens), dtype=np.int64)  # each datagram's first byte in `data`
+    np.cumsum(size[:-1] + 1, out=off[1:])
+    if (b[off + size - 1] == _CH_NL).any():
+        return None  # a trailing newline: the reference path counts its records
+    body = b[: len(data)]
+    sep = np.flatnonzero((body == _CH_COMMA) | (body == _CH_NL))
+    n = int(np.count_nonzero(body[sep] == _CH_NL)) + 1
+    # Every line has exactly 15 fields iff there are 15 per record and every 15th separator
+    # is a newline (there are n - 1 newlines, so then no other separator is one).
+    if len(sep) + 1 != n * _R_FIELDS or (body[sep[_R_FIELDS - 1 :: _R_FIELDS]] != _CH_NL).any():
+        return None
+    start = np.empty(len(sep) + 1, dtype=np.int64)
+    start[0] = 0
+    start[1:] = sep + 1
+    end = np.empty_like(start)
+    end[:-1] = sep
+    end[-1] = len(data)
+    start, end = start.reshape(n, _R_FIELDS), end.reshape(n, _R_FIELDS)
+    length = end - start
+    # IMC1, then kind R.
+    magic = _columns(b, start[:, 0], 4)
+    if (
+        (length[:, 0] != 4).any()
+        or (magic != np.frombuffer(MAGIC.encode(), np.uint8)[:, None]).any()
+        or (length[:, 5] != 1).any()
+        or (b[start[:, 5]] != ord("R")).any()
+    ):
+        return None
+    # The unit: 1-32 of its characters.
+    u0, ul = start[:, 1], length[:, 1]
+    uw = int(ul.max())
+    if uw > _UNIT_MAX or ul.min() < 1:
+        return None
+    ucols = _columns(b, u0, uw)
+    inside = np.arange(uw)[:, None] < ul
+    if not (_UNIT_CHARS[ucols] | ~inside).all():
+        return None
+    if (length[:, 2:5] > _DIGITS_MAX).any():
+        return None
+    heads = _uints(b, start[:, 2:5].ravel(), length[:, 2:5].ravel())
+    if heads is None:
+        return None
+    heads = heads.reshape(n, 3)
+    sensor, seq, t_us = heads[:, 0], heads[:, 1], heads[:, 2]
+    if sensor.max() > SENSOR_MAX or seq.max() > SEQ_MAX or t_us.max() > T_US_MAX:
+        return None
+    v = _numbers(data, b, start[:, 6:].ravel(), length[:, 6:].ravel())
+    if v is None:
+        return None
+    v = v.reshape(n, N_VALUES["R"])
+    if not (np.abs(v) <= _LIMITS["R"]).all():  # inf fails here
+        return None
+    out = Parsed(datagrams=len(datagrams), records=n)
+    # Streams (unit, sensor) in first-seen order: the unit's bytes and the sensor number as
+    # one fixed-width key per record.
+    u0, ul = start[:, 1], length[:, 1]
+    uw = int(ul.max())
+    key = np.zeros((n, uw + 1), dtype=np.uint8)
+    key[:, :uw] = (ucols * inside).T
+    key[:, uw] = sensor
+    _, first, inverse = np.unique(
+        np.ascontiguousarray(key).view(np.dtype((np.void, uw + 1))).ravel(),
+        return_index=True,
+        return_inverse=True,
+    )
+    seen = np.argsort(first, kind="stable")
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[seen] = np.arange(len(first))
+    code = rank[inverse.ravel()]
+    firsts = first[seen].tolist()
+    sensors = sensor[first[seen]].tolist()
+    text = data.decode("ascii")
+    out.streams = [
+        (text[a : a + k], s)
+        for a, k, s in zip(u0[firsts].tolist(), ul[firsts].tolist(), sensors, strict=True)
+    ]
+    dg = np.searchsorted(off, start[:, 0], side="right") - 1
+    arr = np.empty(n, dtype=IMU.dtype)
+    arr["t_us"] = t_us
+    arr["t_host_ns"] = np.asarray(t_host_ns, dtype=np.int64)[dg]
+    arr["seq"] = seq
+    arr["acc"] = v[:, 0:3] * G
+    arr["gyr"] = v[:, 3:6] * DEG
+    arr["mag"] = v[:, 6:9]
+    out.columns["R"] = Column(arr, code, np.arange(n, dtype=np.int64))
+    return out
