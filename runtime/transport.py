@@ -10,6 +10,7 @@ Client/router modes and a full Zenoh JSON5 file (TLS, access control) are settin
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 from typing import ClassVar, Literal
 
@@ -103,3 +104,26 @@ def open_when_reachable(conf, *, stop, log, retry_s: float = 1.0):  # -> zenoh.S
                 warned = True
         stop.wait(retry_s)
     return None
+
+
+def ask(
+    session, key: str, *, payload: bytes | None = None, timeout_s: float, every: bool = False
+) -> list:  # -> list[zenoh.Reply]
+    """The replies to a query on `key`, asked again every 0.2 s until some come or `timeout_s`
+    is up (a fresh session learns the queryables' routes shortly after it opens, and a get that
+    finds none returns at once). `every`: each queryable answers (QueryTarget.ALL, no
+    consolidation), not only the nearest."""
+    import zenoh
+
+    kw = (
+        {"target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE}
+        if every
+        else {}
+    )
+    deadline = time.monotonic() + timeout_s
+    while True:
+        left = deadline - time.monotonic()
+        replies = list(session.get(key, payload=payload, timeout=max(0.1, left), **kw))
+        if replies or time.monotonic() >= deadline:
+            return replies
+        time.sleep(0.2)

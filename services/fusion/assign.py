@@ -12,11 +12,9 @@ from __future__ import annotations
 import argparse
 import time
 
-import zenoh
-
 from runtime.cli import add_common_arguments, setup_logging, zenoh_settings
 from runtime.settings import load_settings
-from runtime.transport import open_session
+from runtime.transport import ask, open_session
 from schemas import keys
 from schemas.config import ClinicConfig, load_clinic_config
 from schemas.messages import AssignmentReply, from_bytes
@@ -58,25 +56,17 @@ def run(args: argparse.Namespace) -> int:
         site = load_settings(FusionSettings, config=args.config, site=args.site).site
         key = keys.assignment(site)
     replies: list[AssignmentReply] = []
-    deadline = time.monotonic() + args.timeout
     with open_session(zenoh_settings(args)) as session:
-        # Let the new peer learn every worker's queryable (target ALL) before asking; a get that
-        # finds none returns at once, so ask again until someone answers or time is up.
-        time.sleep(min(0.5, args.timeout / 4))
-        while not replies and time.monotonic() < deadline:
-            for reply in session.get(
-                key,
-                payload=payload,
-                target=zenoh.QueryTarget.ALL,
-                consolidation=zenoh.ConsolidationMode.NONE,
-                timeout=max(0.1, deadline - time.monotonic()),
-            ):
-                if reply.ok is None:
-                    print(f"error: {reply.err.payload.to_string()}")
-                    continue
-                replies.append(from_bytes(AssignmentReply, reply.ok.payload.to_bytes()))
-            if not replies:
-                time.sleep(0.2)
+        # Let the new peer learn every worker's queryable (each answers) before asking.
+        wait_s = min(0.5, args.timeout / 4)
+        time.sleep(wait_s)
+        for reply in ask(
+            session, key, payload=payload, timeout_s=args.timeout - wait_s, every=True
+        ):
+            if reply.ok is None:
+                print(f"error: {reply.err.payload.to_string()}")
+                continue
+            replies.append(from_bytes(AssignmentReply, reply.ok.payload.to_bytes()))
     if not replies:
         print(f"no fusion worker answered within {args.timeout:g} s (site {site})")
         return 1

@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import argparse
 import math
-import time
 
 from runtime.cli import add_common_arguments, setup_logging, zenoh_settings
 from runtime.settings import load_settings
-from runtime.transport import open_session
+from runtime.transport import ask, open_session
 from schemas import keys
 from schemas.messages import CalibrateRequest, Calibration, from_bytes
 from services.fusion.settings import FusionSettings
@@ -50,29 +49,18 @@ def run(args: argparse.Namespace) -> int:
     setup_logging(args)
     site = load_settings(FusionSettings, config=args.config, site=args.site).site
     req = CalibrateRequest(duration_s=args.duration, timeout_s=args.timeout)
-    answered = False
     ok = False
-    deadline = time.monotonic() + args.timeout
     with open_session(zenoh_settings(args)) as session:
-        # A fresh peer learns the queryables' routes shortly after it opens; a get that finds
-        # none returns at once without replies, so ask again until one answers or time is up.
-        while not answered and time.monotonic() < deadline:
-            replies = session.get(
-                keys.bed_calibrate(site, args.bed),
-                payload=req.to_bytes(),
-                timeout=max(0.1, deadline - time.monotonic()),
-            )
-            for reply in replies:
-                answered = True
-                if reply.ok is None:
-                    print(f"bed {args.bed}: error: {reply.err.payload.to_string()}")
-                    continue
-                msg = from_bytes(Calibration, reply.ok.payload.to_bytes())
-                ok = ok or msg.ok
-                print(msg.model_dump_json(indent=2) if args.json else describe(msg), flush=True)
-            if not answered:
-                time.sleep(0.2)
-    if not answered:
+        key = keys.bed_calibrate(site, args.bed)
+        replies = ask(session, key, payload=req.to_bytes(), timeout_s=args.timeout)
+        for reply in replies:
+            if reply.ok is None:
+                print(f"bed {args.bed}: error: {reply.err.payload.to_string()}")
+                continue
+            msg = from_bytes(Calibration, reply.ok.payload.to_bytes())
+            ok = ok or msg.ok
+            print(msg.model_dump_json(indent=2) if args.json else describe(msg), flush=True)
+    if not replies:
         print(
             f"bed {args.bed}: no fusion worker answered within {args.timeout:g} s "
             f"(site {site}; is `kinestream fusion` running and the bed assigned?)"
