@@ -12,6 +12,17 @@ Baseline (same run, same disk): a bare `mcap.writer.Writer` loop writing exactly
 the recorder wrote (read back from its files), pre-encoded, one add_message each, one file.
 
     python benchmarks/recorder.py [--beds 10] [--seconds 6] [--batch 8]
+
+`--pipeline`: the message mix of `kinestream run` at clinic scale instead (issue 9; default 250
+beds x 2 sensors x 120 Hz = 60,000 raw samples/s): every 20 ms one raw, one orientation, one
+segment and one joint bundle holding every bed's streams with 2 or 3 samples each (2.4 on
+average, as ingest's 20 ms window gives), and every second each service's health (ingest's
+listing every sensor, so every bed's file gets it) and one Analytics per bed. The recorder runs
+on a simulated clock (ticks every 50 ms of session time, chunks every 0.5 s, viewer channels at
+30 Hz as by default); printed: CPU µs per raw sample and the ratio to the bare loop writing the
+same messages.
+
+    python benchmarks/recorder.py --pipeline [--beds 250] [--seconds 4] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -26,8 +37,8 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from recording.reader import scan
-from schemas import keys
-from schemas.batches import IMU, JOINT, SEGMENT
+from schemas import bundles, keys
+from schemas.batches import IMU, JOINT, ORIENTATION, SEGMENT
 from schemas.bundles import BundleWriter
 from schemas.config import parse_clinic_config
 from services.recorder.recorder import Recorder
@@ -92,6 +103,184 @@ def clinic(beds: int):
             ],
         }
     )
+
+
+def pipeline_workload(
+    beds: int, seconds: float, *, t0_ns: int | None = None
+) -> tuple[list[tuple[str, bytes, int]], int]:
+    """The pipeline's mix (see the module doc) in arrival order, with the simulated receive
+    time in ns, from `t0_ns` (default: now); returns it and the raw sample count."""
+    from schemas.messages import (
+        Analytics,
+        FusionHealth,
+        IngestHealth,
+        KinematicsHealth,
+        MotionAnalytics,
+        SensorCounters,
+    )
+
+    rng = np.random.default_rng(0)
+    t0 = time.time_ns() if t0_ns is None else t0_ns
+    dt = int(1e9 / RATE)
+    out: list[tuple[str, bytes, int]] = []
+    raw_samples = 0
+    k = 0  # samples so far per stream
+    segs = ("right_upper_arm", "right_forearm")
+    for p in range(int(seconds / 0.02)):
+        n = 3 if p % 5 in (1, 3) else 2  # 2.4 per 20 ms on average: 120 Hz
+        t = t0 + (k + np.arange(n, dtype=np.int64)) * dt
+        recv = int(t[-1]) + 2_000_000
+        w = {st: BundleWriter() for st in ("raw", "orientation", "segment", "joint")}
+        for bed in range(beds):
+            for sensor in (0, 1):
+                a = IMU.empty(n)
+                a["t_us"], a["t_host_ns"], a["seq"] = (t - t0) // 1000, t, k + np.arange(n)
+                a["acc"], a["gyr"] = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+                a["mag"] = rng.normal(scale=30, size=(n, 3))
+                w["raw"].add(IMU, f"u{bed}", str(sensor), a)
+                o = ORIENTATION.empty(n)
+                o["t_us"], o["t_ns"] = (t - t0) // 1000, t
+                q = rng.normal(size=(n, 4))
+                o["quat"] = q / np.linalg.norm(q, axis=1, keepdims=True)
+                w["orientation"].add(ORIENTATION, f"u{bed}", str(sensor), o)
+                s = SEGMENT.empty(n)
+                s["t_ns"], s["quat"] = t, o["quat"]
+                w["segment"].add(SEGMENT, f"bed-{bed}", segs[sensor], s)
+            j = JOINT.empty(n)
+            j["t_ns"], j["angles"] = t, rng.normal(size=(n, 3))
+            w["joint"].add(JOINT, f"bed-{bed}", "right_elbow", j)
+        raw_samples += 2 * beds * n
+        k += n
+        for i, (stage, bw) in enumerate(w.items()):
+            out.append((keys.data(SITE, stage, "0"), bw.finish(), recv + i * 1_000_000))
+        if p % 50 == 25:  # once a second: health of every service, analytics of every bed
+            now = int(t[-1])
+            sensors = [
+                SensorCounters(unit=f"u{b}", sensor=s, kind="R", received=k, last_t_us=k * 8333)
+                for b in range(beds)
+                for s in (0, 1)
+            ]
+            msgs = [
+                (
+                    keys.health(SITE, "ingest", "0"),
+                    IngestHealth(
+                        site=SITE,
+                        instance="0",
+                        t_ns=now,
+                        uptime_s=p * 0.02,
+                        datagrams=k * beds,
+                        records=2 * k * beds,
+                        rejected={},
+                        oversize_datagrams=0,
+                        sensors=sensors,
+                    ),
+                ),
+                (
+                    keys.health(SITE, "fusion", "0"),
+                    FusionHealth(
+                        site=SITE,
+                        instance="0",
+                        t_ns=now,
+                        samples_in=2 * k * beds,
+                        samples_out=2 * k * beds,
+                        unassigned=0,
+                        resyncs=0,
+                        resets=0,
+                        late_dropped=0,
+                        decode_errors=0,
+                        sensors=2 * beds,
+                    ),
+                ),
+                (
+                    keys.health(SITE, "kinematics", "0"),
+                    KinematicsHealth(
+                        site=SITE,
+                        instance="0",
+                        t_ns=now,
+                        segments_in=2 * k * beds,
+                        angles_out=k * beds,
+                        stale_skipped=0,
+                        decode_errors=0,
+                        beds=beds,
+                        calibration_grades={f"bed-{b}/right_elbow": "good" for b in range(beds)},
+                    ),
+                ),
+            ]
+            for b in range(beds):
+                motions = [
+                    MotionAnalytics(
+                        column=f"right_elbow_{c}_deg",
+                        min_deg=-10.0 - i,
+                        max_deg=120.0 + i,
+                        peak_velocity_deg_s=200.0 + i,
+                    )
+                    for i, c in enumerate(("flexion", "pronation"))
+                ]
+                a = Analytics(site=SITE, bed=f"bed-{b}", t_ns=now, joint="right_elbow",
+                              motions=motions)  # fmt: skip
+                msgs.append((keys.bed_analytics(SITE, f"bed-{b}"), a))
+            out += [(key, m.to_bytes(), recv + 5_000_000) for key, m in msgs]
+    return out, raw_samples
+
+
+def run_pipeline(msgs, cfg, data: Path, *, warm_s: float = 1.0) -> tuple[float, int, list]:
+    """The recorder on a simulated clock: each message at its receive time, a tick every 50 ms
+    of it (as the service loop). Returns the CPU seconds of the steady state (after the first
+    `warm_s` of session time, which opens every bed's file, up to the last message: the
+    shutdown's closing of every file is left out), the raw samples in it, and the files."""
+    clock = [msgs[0][2] * 1e-9]
+    rec = Recorder(RecorderSettings(site=SITE, data_dir=data), config=cfg, mono=lambda: clock[0])
+    warm_until = clock[0] + warm_s
+    c = None
+    samples = 0
+    next_tick = clock[0]
+    for k, p, r in msgs:
+        clock[0] = r * 1e-9
+        if c is None and clock[0] >= warm_until:
+            c = time.process_time()
+        parts = k.split("/")  # kinestream/<site>/data/<stage>/<instance>, as intake.py
+        if len(parts) == 5 and parts[2] == "data":
+            rec.handle_bundle(parts[3], p, r)
+            if c is not None and parts[3] == "raw":
+                samples += sum(s.n for s in bundles.iter_raw(p))
+        else:
+            rec.handle(k, p, r)
+        if clock[0] >= next_tick:
+            rec.tick()
+            next_tick = clock[0] + 0.05
+    cpu = time.process_time() - (c or 0.0)
+    rec.close()
+    assert not rec.errors, rec.errors
+    return cpu, samples, [p for p, _, _ in rec.closed_files]
+
+
+def pipeline_main(a) -> None:
+    msgs, samples = pipeline_workload(a.beds, a.seconds)
+    cfg = clinic(a.beds)
+    root = Path(tempfile.mkdtemp(prefix="ks-bench-"))
+    try:
+        print(
+            f"pipeline mix: {a.beds} beds x 2 sensors x {RATE:g} Hz for {a.seconds:g} s: "
+            f"{len(msgs)} messages, {samples} raw samples"
+        )
+        best = base = float("inf")
+        for rep in range(a.repeat):
+            data = root / f"run-{rep}"
+            dt, n, files = run_pipeline(msgs, cfg, data)
+            base_dt, n_msgs = bare_loop(files, root / f"bare-{rep}.mcap")
+            us, base_us = dt / n * 1e6, base_dt / samples * 1e6
+            best, base = min(best, us), min(base, base_us)
+            print(f"  run {rep}: {us:.2f} µs CPU per raw sample (steady state), bare loop"
+                  f" {base_us:.2f} µs")  # fmt: skip
+            shutil.rmtree(data, ignore_errors=True)
+            (root / f"bare-{rep}.mcap").unlink()
+        print(
+            f"recorder: {best:.2f} µs CPU per raw sample (best of {a.repeat}), "
+            f"{1e6 / best:,.0f} raw samples/s; {n_msgs:,d} MCAP messages; "
+            f"{best / base:.2f}x the bare loop writing them (per raw sample of the whole run)"
+        )
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
 
 
 def run_recorder(msgs, cfg, data: Path, *, viewer: bool, decimation: int = 1) -> tuple[float, list]:
@@ -214,12 +403,18 @@ def zenoh_run(msgs, beds: int, root: Path, *, publish: bool) -> tuple[float, int
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--beds", type=int, default=10)
-    ap.add_argument("--seconds", type=float, default=6.0, help="seconds of session per bed")
+    ap.add_argument("--beds", type=int, default=None, help="10 (--pipeline: 250)")
+    ap.add_argument("--seconds", type=float, default=None, help="per bed: 6 (--pipeline: 4)")
     ap.add_argument("--batch", type=int, default=8, help="samples per batch")
     ap.add_argument("--repeat", type=int, default=3, help="best of N runs (CPU time)")
     ap.add_argument("--zenoh", action="store_true", help="also: a real recorder process via Zenoh")
+    ap.add_argument("--pipeline", action="store_true", help="the pipeline's mix (issue 9)")
     a = ap.parse_args()
+    a.beds = a.beds or (250 if a.pipeline else 10)
+    a.seconds = a.seconds or (4.0 if a.pipeline else 6.0)
+    if a.pipeline:
+        pipeline_main(a)
+        return
     msgs, samples, streams = workload(a.beds, a.seconds, a.batch)
     cfg = clinic(a.beds)
     root = Path(tempfile.mkdtemp(prefix="ks-bench-"))

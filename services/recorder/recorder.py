@@ -48,6 +48,7 @@ from schemas.batches import (
     HEADER_SIZE,
     IMU,
     JOINT,
+    KINDS,
     ORIENTATION,
     SEGMENT,
     BatchKind,
@@ -229,19 +230,26 @@ class ViewerBlock:
 
     route: Route
     parts: list[bytes] = field(default_factory=list)  # packed records
-    counts: list[int] = field(default_factory=list)  # samples per part
-    recv: list[int] = field(default_factory=list)  # receive time per part, ns
+    counts: list[int] = field(default_factory=list)  # samples per received batch
+    recv: list[int] = field(default_factory=list)  # receive time per received batch, ns
 
 
-@dataclass(slots=True)
+@dataclass(slots=True, eq=False)
 class HeldBatch:
-    """Samples of one topic waiting to be written as one batch message."""
+    """Samples of one topic of one session waiting to be written as one batch message (and,
+    for a topic with viewer channels, handed to its ViewerBlock then: the same bytes). One per
+    session and topic for the session's life, emptied by each `_flush_held`."""
 
-    kind: BatchKind
-    log_time: int  # ns, of the first sample
-    publish_time: int  # ns, receive time of the first part
+    session: Session
+    route: Route
+    stats: TopicStats
+    key: str = ""  # the topic
+    log_time: int = 0  # ns, of the first sample held
+    publish_time: int = 0  # ns, receive time of the first part held
     parts: list[bytes] = field(default_factory=list)  # records (batch payloads less headers)
     n: int = 0
+    counts: list[int] | None = None  # samples per part (viewer topics only)
+    recv: list[int] | None = None  # receive time per part, ns (viewer topics only)
 
 
 @dataclass(slots=True)
@@ -281,6 +289,7 @@ class Session:
     pending_n: int = 0
     held: dict[str, HeldBatch] = field(default_factory=dict)  # lossless batches, per topic
     held_n: int = 0
+    touched: int = 0  # the recorder's message count when data of this session last came
     viewer_flushed_s: float = 0.0  # monotonic s of the last viewer flush
     viewer_next: dict[str, int] = field(default_factory=dict)  # topic -> next t_ns bucket
     dropped: int = 0  # messages not written because the file failed
@@ -329,6 +338,9 @@ class Recorder:
         self._streams: keys.RouteCache[tuple, tuple[str, Route] | None] = keys.RouteCache(
             self._stream_route
         )
+        # A bundle's stream -> the open sessions' HeldBatch of its topic (every bed it routes
+        # to has a session): the hot path. Emptied when sessions or routes change.
+        self._held: dict[tuple, tuple[HeldBatch, ...]] = {}
         self._schemas: dict[type[Message], dict] = {}
         self._mono = mono
         self._wall_ns = wall_ns
@@ -389,6 +401,7 @@ class Recorder:
         self.router.set_config(config)
         self._routes.clear()
         self._streams.clear()
+        self._held.clear()
 
     def _classify(self, key: str) -> Route:
         return classify(key, self.router.beds_for(key))
@@ -408,24 +421,80 @@ class Recorder:
             self.decode_errors += 1
             self.refuse("bundle", example=f"{stage}: {err}")
             return
-        route, seen = self._streams.get, set()
+        cached, unpack, stamp = self._held, _I64.unpack_from, self.received
+        touched: list[Session] = []
+        seen: set[str] = set()  # beds whose session state the slow path updated
         for st in streams:
-            hit = route((stage, st.owner, st.name, st.kind))
-            if hit is None:
-                self.decode_errors += 1  # a stream of a kind its topic does not carry
-                self.refuse(
-                    "kind",
-                    example=f"{stage} {st.owner}/{st.name} ({getattr(st.kind, 'name', st.kind)})",
-                )
+            sid = (stage, st.owner, st.name, st.kind.code)  # the code: cheaper to hash
+            hs = cached.get(sid)
+            if hs is None:  # the first of this stream, or no session for one of its beds
+                self._stream_slow(sid, st, recv_ns, seen)
                 continue
-            key, r = hit
-            if not r.beds:
-                self.unrouted += 1
-                continue
-            self._batch_of(key, r, st.records, st.n, recv_ns, seen)
+            records, n = st.records, st.n  # n >= 1 in a bundle
+            r = hs[0].route
+            off = r.time_offset
+            t0 = unpack(records, off)[0]
+            t1 = unpack(records, (n - 1) * r.itemsize + off)[0] if n > 1 else t0
+            if t0 < 0 or t1 < 0:  # not a time MCAP can hold (from another publisher)
+                self.bad_times += 1
+                self.refuse("time", example=f"on {hs[0].key}: t_ns {t0}..{t1}")
+                t0 = t1 = recv_ns
+            for h in hs:  # _hold_batch, inline
+                s = h.session
+                if s.touched != stamp:
+                    s.touched = stamp
+                    touched.append(s)
+                if not h.parts:
+                    h.log_time, h.publish_time = t0, recv_ns
+                h.parts.append(records)
+                h.n += n
+                tst = h.stats
+                tst.messages += 1
+                tst.samples += n
+                tst.last_ns = t1
+                if h.counts is not None:
+                    h.counts.append(n)
+                    h.recv.append(recv_ns)  # type: ignore[union-attr]
+                s.held_n += n
+                if s.held_n >= _HELD_BLOCK:
+                    self._flush_held(s)
+        if touched:  # open sessions: on_data only notes the time (no actions)
+            now = self._mono()
+            for s in touched:
+                if s.bed not in seen:
+                    self.manager.on_data(s.bed, now)
+
+    def _stream_slow(self, sid: tuple, st, recv_ns: int, seen: set[str]) -> None:
+        """One stream of a bundle by the general path; caches its HeldBatch objects for the
+        next ones when every bed it routes to has a session."""
+        stage = sid[0]
+        hit = self._streams.get(sid)
+        if hit is None:
+            self.decode_errors += 1  # a stream of a kind its topic does not carry
+            self.refuse(
+                "kind",
+                example=f"{stage} {st.owner}/{st.name} ({getattr(st.kind, 'name', st.kind)})",
+            )
+            return
+        key, r = hit
+        if not r.beds:
+            self.unrouted += 1
+            return
+        self._batch_of(key, r, st.records, st.n, recv_ns, seen)
+        hs = []
+        for bed in r.beds:
+            s = self.sessions.get(bed)
+            h = s.held.get(key) if s is not None else None
+            if h is None:
+                return
+            hs.append(h)
+        if len(self._held) >= keys.MAX_ROUTES:  # bounded: stream names come from the network
+            self._held.clear()
+        self._held[sid] = tuple(hs)
 
     def _stream_route(self, stream: tuple) -> tuple[str, Route] | None:
-        stage, owner, name, kind = stream
+        stage, owner, name, code = stream
+        kind = KINDS[code]
         try:
             key = _TOPICS[stage](self.site, kind, owner, name)
         except ValueError:
@@ -462,7 +531,7 @@ class Recorder:
         self, key: str, r: Route, records: bytes, n: int, recv_ns: int, seen: set[str]
     ) -> None:
         """`n` samples of `r.kind` as their packed `records`; `seen`: the beds whose session
-        state this message already updated."""
+        state this message already updated. (handle_bundle inlines the common case.)"""
         if n:
             off = r.time_offset
             t0 = _I64.unpack_from(records, off)[0]
@@ -483,8 +552,28 @@ class Recorder:
                         self._apply(action)
                     self._trigger_ns = None
             s = self.sessions.get(bed)
-            if s is not None:
-                self._write_batch(s, key, r, records, n, t0, t1, recv_ns)
+            if s is None:
+                continue
+            # Held and written as one message per topic per chunk (`chunk_period_s`): a batch
+            # per stream and pass would be one MCAP message per sample at clinic scale.
+            h = s.held.get(key)
+            if h is None:
+                h = self._new_held(s, key, r, t0)
+            if not h.parts:
+                h.log_time, h.publish_time = t0, recv_ns
+            h.parts.append(records)
+            h.n += n
+            st = h.stats
+            st.messages += 1
+            st.samples += n
+            if n:
+                st.last_ns = t1
+                if h.counts is not None:
+                    h.counts.append(n)
+                    h.recv.append(recv_ns)  # type: ignore[union-attr]
+            s.held_n += n
+            if s.held_n >= _HELD_BLOCK:
+                self._flush_held(s)
 
     def _json(self, key: str, r: Route, payload: bytes, recv_ns: int) -> None:
         msg: Message | None = None
@@ -552,77 +641,79 @@ class Recorder:
             return []
 
     # --- writing -------------------------------------------------------------------------------
-    def _write_batch(
-        self,
-        s: Session,
-        key: str,
-        r: Route,
-        records: bytes,
-        n: int,
-        t0: int,
-        t1: int,
-        recv_ns: int,
-    ) -> None:
-        """Hold `n` samples (first and last time t0, t1 ns) for the topic's next message."""
+    def _new_held(self, s: Session, key: str, r: Route, t0: int) -> HeldBatch:
         st = s.topics.get(key)
         if st is None:
             st = s.topics[key] = TopicStats(first_ns=t0)
-        st.messages += 1
-        st.samples += n
-        if n:
-            st.last_ns = t1
-        # Held and written as one message per topic per chunk (`chunk_period_s`): a batch per
-        # stream and pass would be one MCAP message per sample at clinic scale.
-        h = s.held.get(key)
-        if h is None:
-            h = s.held[key] = HeldBatch(kind=r.kind, log_time=t0, publish_time=recv_ns)
-        h.parts.append(records)
-        h.n += n
-        s.held_n += n
-        if s.viewer and r.viewer and n:
-            if self.shed_viewer or not s.ok:  # no file: the derived data gives way
-                self.viewer_shed += n
-            else:
+        h = s.held[key] = HeldBatch(session=s, route=r, stats=st, key=key)
+        if s.viewer and r.viewer:
+            h.counts, h.recv = [], []
+        return h
+
+    def _flush_held(self, s: Session) -> None:
+        """Write every held batch, one message per topic (into memory while the file fails);
+        the viewer topics' samples go on to their ViewerBlock (derived at `_flush_viewer`)."""
+        s.held_n = 0
+        out = []
+        for key, h in s.held.items():
+            if not h.parts:
+                continue
+            kind, n = h.route.kind, h.n
+            records = b"".join(h.parts)
+            out.append(Unwritten(key, kind, None, h.log_time, h.publish_time,
+                                 header(kind, n) + records))  # fmt: skip
+            h.parts, h.n = [], 0
+            if h.counts:
+                counts, recv, h.counts, h.recv = h.counts, h.recv, [], []
+                if self.shed_viewer or not s.ok:  # no file: the derived data gives way
+                    self.viewer_shed += n
+                    continue
                 q = s.pending.get(key)
                 if q is None:
-                    q = s.pending[key] = ViewerBlock(r)
+                    q = s.pending[key] = ViewerBlock(h.route)
                 q.parts.append(records)
-                q.counts.append(n)
-                q.recv.append(recv_ns)
+                q.counts += counts
+                q.recv += recv  # type: ignore[operator]
                 s.pending_n += n
-        if s.held_n >= _HELD_BLOCK:
-            self._flush_held(s)
+        self._put_many(s, out)
         if s.pending_n >= _VIEWER_BLOCK:
             self._flush_viewer(s)
 
-    def _flush_held(self, s: Session) -> None:
-        """Write every held batch, one message per topic (into memory while the file fails)."""
-        held, s.held, s.held_n = s.held, {}, 0
-        for key, h in held.items():
-            data = header(h.kind, h.n) + b"".join(h.parts)
-            self._put(s, Unwritten(key, h.kind, None, h.log_time, h.publish_time, data))
-
     def _put(self, s: Session, u: Unwritten) -> None:
         """One lossless message into the session's file, or into memory while it has none."""
+        self._put_many(s, [u])
+
+    def _put_many(self, s: Session, us: list[Unwritten]) -> None:
+        """Lossless messages, in order, into the session's file (one append), or into memory
+        while it has none."""
+        if not us:
+            return
         if not s.ok:
-            self._hold(s, u)
+            for u in us:
+                self._hold(s, u)
             return
         w = s.writer
+        channels = s.channels
         try:
-            cid = s.channels.get(u.key)
-            if cid is None:
-                if u.kind is not None:
-                    cid = w.batch_channel(u.key, u.kind)
-                elif u.model is None:
-                    cid = w.json_channel(u.key, None, None)
-                else:
-                    cid = w.json_channel(u.key, json_schema_name(u.model), self._schema(u.model))
-                s.channels[u.key] = cid
-            w.write(u.key, cid, log_time=u.log_time, publish_time=u.publish_time, data=u.data)
+            recs = []
+            for u in us:
+                cid = channels.get(u.key)
+                if cid is None:
+                    if u.kind is not None:
+                        cid = w.batch_channel(u.key, u.kind)
+                    elif u.model is None:
+                        cid = w.json_channel(u.key, None, None)
+                    else:
+                        cid = w.json_channel(
+                            u.key, json_schema_name(u.model), self._schema(u.model)
+                        )
+                    channels[u.key] = cid
+                recs.append((u.key, cid, u.log_time, u.publish_time, u.data))
+            w.write_records(recs)
         except SessionWriteError as err:
-            self._failed(s, err, pending=[u])
+            self._failed(s, err, pending=us)
             return
-        s.unflushed.append(u)  # until the chunk holding it has reached the file
+        s.unflushed += us  # until the chunk holding them has reached the file
 
     def _hold(self, s: Session, u: Unwritten) -> None:
         if s.closing or self.held_bytes + len(u.data) > self._held_max:  # bounded: counted
@@ -876,6 +967,7 @@ class Recorder:
             queue_dropped_at_open=self.queue_dropped,
         )
         self.sessions[a.bed] = s
+        self._held.clear()  # the streams of this bed: to this session from now on
         self._reopen(s)  # no file (yet): what arrives waits in memory, retried
         self._announce_event(s, "start", start_ns, f"trigger={a.trigger}")
         log.info("bed %s: session %s started (%s) -> %s", a.bed, a.session_id, a.trigger, path)
@@ -964,6 +1056,7 @@ class Recorder:
         s = self.sessions.pop(a.bed, None)
         if s is None:
             return
+        self._held.clear()  # no more data into this session
         end_ns = self._wall_ns()
         self._flush_all(s)
         self._announce_event(s, "stop", end_ns, f"reason={a.reason}")

@@ -49,6 +49,8 @@ COMPRESSION = {
 }
 _MESSAGE_OPCODE = 0x05
 _MESSAGE_HEADER = 2 + 4 + 8 + 8  # channel id, sequence, log time, publish time
+# A whole Message record's head: opcode, record length, then the fields above.
+_MESSAGE_RECORD = struct.Struct("<BQHIQQ")
 
 
 def _record_dtype(size: int) -> np.dtype:
@@ -245,6 +247,49 @@ class SessionWriter:
             return
         self._guard(lambda: self._mcap.add_message(channel_id, log_time, data, publish_time))
         self.messages[topic] += 1
+
+    def write_records(self, messages: Sequence[tuple[str, int, int, int, bytes]]) -> None:
+        """Messages of any channels, in order: (topic, channel id, log time, publish time,
+        data) each, times in ns. The same records as `write` one by one, appended in one go."""
+        if self.failed or not messages:
+            return
+        if not self._bulk:
+            for topic, cid, lt, pt, data in messages:
+                self.write(topic, cid, log_time=lt, publish_time=pt, data=data)
+            return
+        cb, st = self._chunk, self._stats
+        pack, head = _MESSAGE_RECORD.pack, _MESSAGE_RECORD.size
+        parts: list[bytes] = []
+        indices = cb.message_indices
+        counts = st.channel_message_counts
+        pos = cb.record_writer.count
+        t_min = t_max = messages[0][2]
+        for topic, cid, lt, pt, data in messages:
+            parts.append(pack(_MESSAGE_OPCODE, _MESSAGE_HEADER + len(data), cid, 0, lt, pt))
+            parts.append(data)
+            idx = indices.get(cid)
+            if idx is None:
+                idx = indices[cid] = MessageIndex(channel_id=cid, records=[])
+            idx.records.append((lt, pos))
+            pos += head + len(data)
+            counts[cid] += 1
+            self.messages[topic] += 1
+            t_min, t_max = min(t_min, lt), max(t_max, lt)
+        n = len(messages)
+        if cb.num_messages == 0:
+            cb.message_start_time = t_min
+        else:
+            cb.message_start_time = min(cb.message_start_time, t_min)
+        cb.message_end_time = max(cb.message_end_time, t_max)
+        cb.num_messages += n
+        cb.record_writer.write(b"".join(parts))
+        if st.message_count == 0:
+            st.message_start_time = t_min
+        else:
+            st.message_start_time = min(st.message_start_time, t_min)
+        st.message_end_time = max(st.message_end_time, t_max)
+        st.message_count += n
+        self._guard(self._maybe_finalize)
 
     def write_many(
         self,

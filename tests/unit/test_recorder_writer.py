@@ -676,3 +676,28 @@ def test_write_many_forms_read_back_the_same(tmp_path, bulk, form):
         assert [m.data for _, _, m in reader.iter_messages(log_time_order=True)] == [
             r for *_, r in sorted(want, key=lambda x: x[0])
         ]
+
+
+def test_write_records_makes_the_same_file_as_one_write_per_message(tmp_path):
+    """Messages of several channels appended in one go: the file is byte for byte the one
+    mcap's own add_message per message makes (chunks, message indexes, statistics; chunks
+    closed at the same points)."""
+    msgs = [(f"t{i % 3}", 1000 + 7 * ((i * 5) % 11), 2000 + i, bytes([i]) * (3 + i % 4))
+            for i in range(40)]  # fmt: skip
+    paths = []
+    for bulk in (True, False):
+        path = tmp_path / f"{bulk}.mcap"
+        w = SessionWriter(path)
+        w._bulk = w._bulk and bulk
+        assert w._bulk is bulk  # True: the mcap version in use takes the bulk path
+        cids = {t: w.json_channel(t, None, None) for t in ("t0", "t1", "t2")}
+        for part in (msgs[:3], msgs[3:4], msgs[4:25], msgs[25:]):
+            w.write_records([(t, cids[t], lt, pt, d) for t, lt, pt, d in part])
+            if len(part) > 1:
+                w.flush()  # several chunks
+        w.close()
+        assert w.messages == {"t0": 14, "t1": 13, "t2": 13}
+        paths.append(path)
+    assert paths[0].read_bytes() == paths[1].read_bytes()
+    got = [(ch.topic, m.log_time, m.publish_time, m.data) for _, ch, m in scan(paths[0])]
+    assert got == msgs
