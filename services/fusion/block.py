@@ -1,11 +1,13 @@
 """A processing pass's raw (kind R) samples of many sensors in one array, and what the common
 case needs of each sensor, computed vectorised for all of them.
 
-Sensor k owns rows `start:end` of the block: first the samples its reorder buffer held, from
-row `new` on those that arrived in this pass. `BlockRow` says, on Python scalars, whether they
-are in order, how the session clock sees them and how many the reorder window releases (the
-same rule as `ReorderBuffer._release_count`), so that per sensor only scalar bookkeeping and
-one VQF call on row slices remain (`filters.SensorStream.push_block`).
+Sensor k owns rows `start[k]:end[k]` of the block: first the samples its reorder buffer held,
+from row `new[k]` on those that arrived in this pass. The block's columns (one list of Python
+scalars per quantity, item k for sensor k) say whether they are in order, how the session
+clock sees them and how many the reorder window releases (the same rule as
+`ReorderBuffer._release_count`), so that per sensor only scalar bookkeeping and one VQF call
+on row slices remain (`filters.SensorStream.push_block`). Columns, not a record per sensor: a
+pass reads a few items of each, and a thousand records per pass cost more to build.
 """
 
 from __future__ import annotations
@@ -22,34 +24,13 @@ _I64_MAX = np.iinfo(np.int64).max
 IMU_SIZE = IMU.dtype.itemsize  # bytes per record
 
 
-class BlockRow(NamedTuple):
-    """One sensor of a pass block (µs of unit time, row numbers of the block)."""
-
-    in_order: bool  # the new rows strictly increase in t_us
-    t0: int  # first new t_us
-    t_last: int  # last new t_us
-    seq0: int  # first new record counter
-    y_min: int  # the lowest host ns - 1000 t_us of the new rows (session clock)
-    t_y_min: int  # the t_us where y_min first occurs
-    start: int  # first row (held rows first)
-    new: int  # first new row
-    end: int  # one past the last row
-    n_rel: int  # rows the reorder window releases, if all rows are in order
-    t_rel0: int  # t_us of the first released row
-    t_rel1: int  # t_us of the last released row
-    seq_rel1: int  # record counter of the last released row
-
-
 class BlockRows(NamedTuple):
-    """Orientation output of one sensor straight from a pass block: rows a:b went through VQF
-    (`ImuFilter.update_regular`), t_us t0 .. t1."""
+    """Orientation output of sensor k of a pass block: its rows start[k] .. start[k] + n_rel[k]
+    went through VQF (`ImuFilter.update_regular`)."""
 
     block: PassBlock
-    a: int
-    b: int
+    k: int
     out: VqfOut
-    t0: int
-    t1: int
 
 
 class PassBlock:
@@ -61,9 +42,25 @@ class PassBlock:
     (`ReorderBuffer.next_seq`); window_us: the reorder window, µs.
 
     Copied out once for all sensors: t (M,) int64 µs; acc, gyr, mag (M, 3) C-contiguous float64
-    (row slices go to VQF without a copy); raw, the records' bytes; `rows`, one `BlockRow` per
-    sensor; `finite`, no NaN, infinity or time out of range anywhere.
+    (row slices go to VQF without a copy); raw, the records' bytes; `finite`, no NaN, infinity
+    or time out of range anywhere. Per sensor (lists, µs of unit time and row numbers of the
+    block):
+
+    - in_order: its new rows strictly increase in t_us;
+    - t0, t_last, seq0: first and last new t_us, first new record counter;
+    - y_min, t_y_min: the lowest host ns - 1000 t_us of the new rows (session clock) and the
+      t_us where it first occurs;
+    - start, new, end: its first row (held rows first), first new row, one past its last row;
+    - n_rel: rows the reorder window releases (if all are in order), t_rel0 and t_rel1 the t_us
+      of the first and last released row, seq_rel1 the record counter of the last;
+    - starts, released_ends: start and start + n_rel as arrays.
     """
+
+    __slots__ = (
+        "acc", "end", "finite", "gyr", "in_order", "mag", "n_rel", "new", "raw", "rec",
+        "released_ends", "seq0", "seq_rel1", "start", "starts", "t", "t0", "t_last", "t_rel0",
+        "t_rel1", "t_y_min", "y_min",
+    )  # fmt: skip
 
     def __init__(
         self,
@@ -119,27 +116,21 @@ class PassBlock:
         else:
             n_rel = sizes
         i1 = st + np.maximum(n_rel - 1, 0)
-        self.rows: list[BlockRow] = list(
-            map(
-                BlockRow._make,
-                zip(
-                    in_order.tolist(),
-                    t[nw].tolist(),
-                    t[last].tolist(),
-                    seq[nw].tolist(),
-                    ymin.tolist(),
-                    t[hit[np.searchsorted(hit, st)]].tolist(),
-                    st.tolist(),
-                    nw.tolist(),
-                    en.tolist(),
-                    n_rel.tolist(),
-                    t[st].tolist(),
-                    t[i1].tolist(),
-                    seq[i1].tolist(),
-                    strict=True,
-                ),
-            )
-        )
+        self.in_order: list[bool] = in_order.tolist()
+        self.t0: list[int] = t[nw].tolist()
+        self.t_last: list[int] = t[last].tolist()
+        self.seq0: list[int] = seq[nw].tolist()
+        self.y_min: list[int] = ymin.tolist()
+        self.t_y_min: list[int] = t[hit[np.searchsorted(hit, st)]].tolist()
+        self.start: list[int] = st.tolist()
+        self.new: list[int] = nw.tolist()
+        self.end: list[int] = en.tolist()
+        self.n_rel: list[int] = n_rel.tolist()
+        self.t_rel0: list[int] = t[st].tolist()
+        self.t_rel1: list[int] = t[i1].tolist()
+        self.seq_rel1: list[int] = seq[i1].tolist()
+        self.starts = st
+        self.released_ends = st + n_rel
 
     def __len__(self) -> int:
-        return len(self.rows)
+        return len(self.start)

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from schemas.batches import DEVICE_EULER, DEVICE_QUAT, IMU, BatchKind
-from services.fusion.block import IMU_SIZE, BlockRow, BlockRows, PassBlock
+from services.fusion.block import IMU_SIZE, BlockRows, PassBlock
 from services.fusion.device import DeviceConverter
 from services.fusion.imu_filter import NOMINAL_RATES_HZ, ImuFilter, Orientations, estimate_period
 from services.fusion.reorder import Released, ReorderBuffer
@@ -63,30 +63,31 @@ class SensorStream:
                     outs.append(o)
         return outs
 
-    def push_block(self, b: PassBlock, row: BlockRow, *, now_ns: int) -> Any:
-        """`push` of one sensor's new rows of a pass block (`row`: one of `b.rows`) for the
-        common case: in order, after everything held, no reboot. Returns the one output
-        (`BlockRows` where one filter period per sample, else `Orientations`), None if the
-        reorder window released nothing, or False, having changed nothing, when the rows are
-        not the common case: then call `push`. The block must hold this buffer's current held
-        samples first (`ReorderBuffer.held_records`); the stream is of kind R, filter running.
+    def push_block(self, b: PassBlock, k: int, *, now_ns: int) -> Any:
+        """`push` of sensor k's new rows of a pass block for the common case: in order, after
+        everything held, no reboot. Returns the one output (`BlockRows` where one filter
+        period per sample, else `Orientations`), None if the reorder window released nothing,
+        or False, having changed nothing, when the rows are not the common case: then call
+        `push`. The block must hold this buffer's current held samples first
+        (`ReorderBuffer.held_records`); the stream is of kind R, filter running.
         """
-        buf = self.buffer
-        if not row.in_order or not buf.continues(row.t0, row.seq0):
+        if not b.in_order[k]:
             return False
-        s, e, n, t1 = row.start, row.end, row.n_rel, row.t_rel1
-        self.samples_in += e - row.new
+        s, e, n = b.start[k], b.end[k], b.n_rel[k]
         c = s + n
         tail = b.raw[c * IMU_SIZE : e * IMU_SIZE] if c < e else None
+        t1 = b.t_rel1[k] if n else None
+        if not self.buffer.take_block(
+            b.t0[k], b.seq0[k], tail, e - c, b.t_last[k], t1, b.seq_rel1[k], now_ns
+        ):
+            return False
+        self.samples_in += e - b.new[k]
         if not n:
-            buf.advance(tail, e - c, row.t_last, None, None, now_ns)
             return None
-        buf.advance(tail, e - c, row.t_last, t1, row.seq_rel1, now_ns)
         f: ImuFilter = self.filt  # type: ignore[assignment]
-        t0 = row.t_rel0
-        out = f.update_regular(n, t0, t1, b.gyr[s:c], b.acc[s:c], b.mag[s:c], b.rec, c - 1)
+        out = f.update_regular(n, b.t_rel0[k], t1, b.gyr[s:c], b.acc[s:c], b.mag[s:c], b.rec, c - 1)
         if out is not None:
-            return new_rows((b, s, c, out, t0, t1))
+            return new_rows((b, k, out))
         o = f.feed(b.rec[s:c])
         return o if o is not None and len(o) else None
 
@@ -121,7 +122,8 @@ class FilterBank:
                 filt = DeviceConverter(kind)
             else:
                 raise ValueError(f"fusion does not take {kind.name} batches")
-            s = SensorStream(kind, ReorderBuffer(window_us=int(self.reorder_window_s * 1e6)), filt)
+            buf = ReorderBuffer(window_us=int(self.reorder_window_s * 1e6), kind=kind)
+            s = SensorStream(kind, buf, filt)
             self.streams[key] = s
         return s
 

@@ -22,8 +22,7 @@ from typing import NamedTuple
 import numpy as np
 import vqf
 
-from schemas.batches import FLAG_MAG_DIST, FLAG_REST, FLAG_RESYNC
-from services.fusion.reorder import cat_records
+from schemas.batches import FLAG_MAG_DIST, FLAG_REST, FLAG_RESYNC, IMU, concat
 
 NOMINAL_RATES_HZ = (30.0, 60.0, 120.0)
 
@@ -97,11 +96,15 @@ class ImuFilter:
 
     mode9d: use the magnetometer (9D) or not (6D); resync_gap_us: longer holes resync, µs;
     vqf_params: VQF parameter overrides (None: VQF's defaults).
+
+    `running` (read-only): the period is known and the filter runs (samples go straight to
+    VQF); a plain attribute, as a pass reads it for every sensor.
     """
 
     __slots__ = (
         "_f", "_flag_next", "_last_i", "_last_rec", "_last_t", "_period_us", "_startup", "filled",
-        "mode9d", "period_s", "resets", "resync_gap_us", "resyncs", "too_close", "vqf_params",
+        "mode9d", "period_s", "resets", "resync_gap_us", "resyncs", "running", "too_close",
+        "vqf_params",
     )  # fmt: skip
 
     def __init__(
@@ -116,6 +119,7 @@ class ImuFilter:
         self.filled = 0  # interpolated steps fed for lost samples
         self.too_close = 0  # samples < half a period after the previous one (dropped)
         self._f: vqf.VQF | None = None
+        self.running = False
         self._startup: list[np.ndarray] = []  # samples held until the period is known
         # The last sample fed (t_us, acc, gyr, mag): row _last_i of _last_rec.
         self._last_rec: np.ndarray | None = None
@@ -124,14 +128,10 @@ class ImuFilter:
         self._period_us = 0.0
         self._flag_next = FLAG_RESYNC
 
-    @property
-    def running(self) -> bool:
-        """The period is known and the filter runs (samples go straight to VQF)."""
-        return self._f is not None
-
     def reset(self) -> None:
         """Unit reboot: forget the filter and the period (re-measured from the new stream)."""
         self._f = None
+        self.running = False
         self.period_s = None
         self._period_us = 0.0
         self._startup = []
@@ -200,13 +200,14 @@ class ImuFilter:
         fed before); returns their orientations (None while the period is being measured)."""
         if self._f is None:
             self._startup.append(samples)
-            held = cat_records(self._startup)
+            held = concat(IMU, self._startup)
             period = estimate_period(held["t_us"])
             if period is None:
                 return None
             self.period_s = period
             self._period_us = period * 1e6
             self._f = vqf.VQF(period, **self.vqf_params)
+            self.running = True
             self._startup = []
             samples = held
         n = len(samples)

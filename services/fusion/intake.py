@@ -10,6 +10,7 @@ counted, never raised.
 
 from __future__ import annotations
 
+from functools import partial
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
@@ -67,6 +68,9 @@ class Route:
 
 
 Inbox = dict[Route, list[Part]]
+# Made once per stream and bundle: tuple.__new__, as a NamedTuple's own __new__ is a
+# Python-level call (docs/benchmarks.md, "Fusion split").
+new_part = partial(tuple.__new__, Part)
 
 
 def _values_block(kind: BatchKind) -> tuple[int, int]:
@@ -193,7 +197,7 @@ class Intake:
         n = s.n
         self.samples_in += n
         box = self._inbox.get(r)
-        part = Part(kind, s.records, n)
+        part = new_part((kind, s.records, n))
         if box is None:
             self._inbox[r] = [part]
         else:

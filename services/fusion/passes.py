@@ -26,6 +26,7 @@ from schemas.batches import (
     ORIENTATION,
     SEGMENT,
     BatchKind,
+    concat,
 )
 from schemas.quat import qmul
 from services.fusion.beds import Beds, Chunk, Ring
@@ -35,7 +36,6 @@ from services.fusion.filters import FilterBank
 from services.fusion.imu_filter import Orientations
 from services.fusion.intake import Inbox, Part, Route, arrays, finite_rows
 from services.fusion.outputs import BatchesOut, Out
-from services.fusion.reorder import cat_records
 from services.fusion.settings import FusionSettings
 
 log = logging.getLogger("kinestream.fusion")
@@ -88,32 +88,34 @@ class FusionPass:
             # such sample would corrupt a filter's state for good: drop those records first.
             self._drop_nonfinite(inbox)
             block, in_block = self._block(inbox)
-        rows = iter(block.rows) if block is not None else iter(())
         routes_in_block = iter([*in_block, None])  # in inbox order
         nxt = next(routes_in_block)
+        k = -1  # the block's sensor of `nxt`
         results: list[Result] = []
         dirty: set[str] = set()  # units whose buffers a reboot flushed: their rows are stale
         for r, parts in inbox.items():
             now = r.arrival
-            row = None
-            if r is nxt:
-                row = next(rows)
+            of_block = r is nxt
+            if of_block:
+                k += 1
                 nxt = next(routes_in_block)
             st, clock = r.stream, r.clock
             if (
-                row is not None
-                and row.in_order
+                of_block
                 and block is not None
+                and block.in_order[k]
                 and st is not None
                 and clock is not None
                 and not (dirty and r.unit in dirty)
             ):
-                c = clock.observe_row(row.t0, row.t_last, row.y_min, row.t_y_min)
+                c = clock.observe_row(
+                    block.t0[k], block.t_last[k], block.y_min[k], block.t_y_min[k]
+                )
                 if c is not None:  # not a reboot or a clock jump (`_run` maps those)
-                    na, e = row.new, row.end
+                    na, e = block.new[k], block.end[k]
                     if c:
                         clock.observe(block.t[na:e], block.rec["t_host_ns"][na:e], jumped=False)
-                    o = st.push_block(block, row, now_ns=now)
+                    o = st.push_block(block, k, now_ns=now)
                     if o is False:  # not the common case after all: the per-sensor push
                         reboots = st.buffer.reboots
                         for o in st.push(block.rec[na:e], now_ns=now):
@@ -136,7 +138,7 @@ class FusionPass:
                     and int(arr[j][1]["t_us"][0]) >= int(arr[j - 1][1]["t_us"][-1]) - 1_000_000
                 ):
                     j += 1
-                data = cat_records([a[1] for a in arr[i:j]])
+                data = arr[i][1] if j == i + 1 else concat(kind, [a[1] for a in arr[i:j]])
                 self._run(r, kind, data, now, results, dirty)
                 i = j
         self._emit(results, now_ns)
@@ -380,12 +382,13 @@ class FusionPass:
         """`_columns` when every result is `BlockRows` of one pass block (None if not): C-level
         transposes (zip, map), one gather, and VQF's outputs joined as bytes (cheaper than
         np.concatenate for a thousand small arrays; the same values)."""
-        blocks, a_t, c_t, res, t0, t1 = zip(*outs, strict=True)
+        blocks, k_t, res = zip(*outs, strict=True)
         block = blocks[0]
         if blocks.count(block) != len(blocks):
             return None
-        a = np.array(a_t)
-        sz = np.array(c_t) - a
+        ks = np.array(k_t)
+        a = block.starts[ks]
+        sz = block.released_ends[ks] - a
         ends = np.cumsum(sz)
         t_us = block.t[np.arange(int(ends[-1])) + np.repeat(a - (ends - sz), sz)]
         q, bi, rest, mag, flag0 = zip(*res, strict=True)
@@ -406,9 +409,16 @@ class FusionPass:
             np.frombuffer(b"".join(q), dtype=np.float64).reshape(-1, 4),
             np.frombuffer(b"".join(bi), dtype=np.float64).reshape(-1, 3),
             flags,
-            list(map(_newest_piece_issued, map(_clock_of, routes), t0, t1)),
+            list(
+                map(
+                    _newest_piece_issued,
+                    map(_clock_of, routes),
+                    map(block.t_rel0.__getitem__, k_t),
+                    map(block.t_rel1.__getitem__, k_t),
+                )
+            ),
             [src] * len(outs),
-            a_t,
+            a.tolist(),
             resync,
         )
 
@@ -432,7 +442,9 @@ class FusionPass:
         first_flags: list[tuple[int, int]] = []
         for k, (r, o) in enumerate(results):
             if o.__class__ is BlockRows:
-                bl, a, b, out, t0, t1 = o  # type: ignore[misc]
+                bl, i, out = o.block, o.k, o.out  # type: ignore[union-attr]
+                a, b = bl.start[i], bl.start[i] + bl.n_rel[i]
+                t0, t1 = bl.t_rel0[i], bl.t_rel1[i]
                 t_parts.append(bl.t[a:b])
                 q_parts.append(np.frombuffer(out.quat, dtype=np.float64).reshape(-1, 4))
                 b_parts.append(np.frombuffer(out.bias, dtype=np.float64).reshape(-1, 3))

@@ -15,21 +15,10 @@ from typing import Any
 
 import numpy as np
 
-from schemas.batches import IMU
+from schemas.batches import IMU, BatchKind, concat
 
 _EMPTY_IMU = IMU.empty(0)
 SEQ_MASK = (1 << 32) - 1  # record counters wrap at 2^32
-
-
-def cat_records(parts: list[np.ndarray]) -> np.ndarray:
-    """Concatenate structured arrays of one dtype (read-only result).
-
-    Joins the raw bytes: np.concatenate on structured dtypes promotes fields per call, which
-    costs far more at one call per sensor per batch (docs/benchmarks.md).
-    """
-    if len(parts) == 1:
-        return parts[0]
-    return np.frombuffer(b"".join(p.tobytes() for p in parts), dtype=parts[0].dtype)
 
 
 def consecutive_run(seq: np.ndarray, first: int) -> int:
@@ -53,34 +42,47 @@ class Released:
 class ReorderBuffer:
     """Holds samples `window_us` of unit time so late ones sort in; detects unit reboots.
 
-    window_us: hold time, µs (0: release at once); reboot_back_us: t_us going back by more
-    than this is a reboot; seq_restart: |seq step - t_us step| above this many records is a
-    counter restart (a reboot too).
+    kind: the batches' kind (their records); window_us: hold time, µs (0: release at once);
+    reboot_back_us: t_us going back by more than this is a reboot; seq_restart: |seq step -
+    t_us step| above this many records is a counter restart (a reboot too).
 
     `push` takes a batch; a pass block (`block.PassBlock`) decides the common case for many
-    sensors at once and hands its decision to `advance`.
+    sensors at once and hands its decision to `take_block`, which checks that the samples
+    continue the stream.
+
+    Read-only outside (plain attributes: a pass reads them for every sensor): `pending`, how
+    many samples are held; `held_records`, those samples as they are kept (an array, or from a
+    pass block the buffer of their IMU records, made an array only when needed); `next_seq`,
+    the record counter that continues the stream (-1: none released yet).
     """
 
     # Slots: a pass touches this state for every sensor; compact objects stay in cache.
     __slots__ = (
-        "_held", "_held_last", "_held_n", "_last_seq", "_last_t", "duplicates", "last_arrival_ns",
-        "late_dropped", "period_us", "reboot_back_us", "reboots", "seq_restart", "window_us",
+        "_held_last", "_last_seq", "_last_t", "duplicates", "held_records", "kind",
+        "last_arrival_ns", "late_dropped", "next_seq", "pending", "period_us", "reboot_back_us",
+        "reboots", "seq_restart", "window_us",
     )  # fmt: skip
 
     def __init__(
-        self, *, window_us: int, reboot_back_us: int = 1_000_000, seq_restart: int = 8
+        self,
+        *,
+        window_us: int,
+        reboot_back_us: int = 1_000_000,
+        seq_restart: int = 8,
+        kind: BatchKind = IMU,
     ) -> None:
+        self.kind = kind
         self.window_us = int(window_us)
         self.reboot_back_us = int(reboot_back_us)
         self.seq_restart = int(seq_restart)
         self.period_us: float | None = None  # set by the filter once known (seq check)
-        # Held samples, t_us ascending: an array, or (from a pass block) a memoryview of their
-        # IMU records, made an array only when needed; their count and newest t_us.
-        self._held: Any = None
-        self._held_n = 0
+        # Held samples, t_us ascending (see the class), their count and newest t_us.
+        self.held_records: Any = None
+        self.pending = 0
         self._held_last: int | None = None
         self._last_t: int | None = None  # newest released t_us
         self._last_seq: int | None = None
+        self.next_seq = -1
         self.last_arrival_ns = 0
         self.late_dropped = 0
         self.duplicates = 0
@@ -90,33 +92,23 @@ class ReorderBuffer:
     @property
     def newest(self) -> int | None:
         """Newest t_us seen in this epoch (held or released)."""
-        return self._held_last if self._held_n else self._last_t
-
-    @property
-    def pending(self) -> int:
-        """Samples held."""
-        return self._held_n
-
-    @property
-    def held_records(self) -> Any:
-        """The held samples as they are kept: an array, or their IMU records' buffer."""
-        return self._held
-
-    @property
-    def next_seq(self) -> int:
-        """The record counter that continues the stream (-1: none released yet)."""
-        return -1 if self._last_seq is None else (self._last_seq + 1) & SEQ_MASK
+        return self._held_last if self.pending else self._last_t
 
     def _pending(self) -> np.ndarray | None:
         """The held samples as an array (None: nothing held)."""
-        h = self._held
+        h = self.held_records
         if h is not None and not isinstance(h, np.ndarray):
-            h = self._held = np.frombuffer(h, dtype=IMU.dtype)
+            h = self.held_records = np.frombuffer(h, dtype=self.kind.dtype)
         return h
+
+    def _released_to(self, last_t: int | None, last_seq: int | None) -> None:
+        """The newest released sample is (last_t, last_seq); None: none (a new epoch)."""
+        self._last_t, self._last_seq = last_t, last_seq
+        self.next_seq = -1 if last_seq is None else (last_seq + 1) & SEQ_MASK
 
     def is_stale(self, now_ns: int, after_ns: int) -> bool:
         """Samples are held and the last batch arrived more than `after_ns` before `now_ns`."""
-        return bool(self._held_n) and now_ns - self.last_arrival_ns > after_ns
+        return bool(self.pending) and now_ns - self.last_arrival_ns > after_ns
 
     # --- decisions -------------------------------------------------------------------------
     def is_reboot(self, t0: int, seq0: int, newest: int | None) -> bool:
@@ -124,21 +116,19 @@ class ReorderBuffer:
         (`self.newest`), or a counter that disagrees with t_us?"""
         if newest is not None and t0 < newest - self.reboot_back_us:
             return True
-        if self._last_t is None or self._last_seq is None or not self.period_us:
+        return self._seq_disagrees(t0, seq0)
+
+    def _seq_disagrees(self, t0: int, seq0: int) -> bool:
+        """The reboot check's second half: seq0 disagrees with t0 by more than loss explains."""
+        last_t, last_seq = self._last_t, self._last_seq
+        if last_t is None or last_seq is None or not self.period_us or t0 <= last_t:
             return False
-        if t0 <= self._last_t:
-            return False
-        steps = (t0 - self._last_t) / self.period_us
-        dseq = (seq0 - self._last_seq) % (1 << 32)
+        steps = (t0 - last_t) / self.period_us
+        dseq = (seq0 - last_seq) % (1 << 32)
         if dseq >= 1 << 31:
             dseq -= 1 << 32  # behind
-        return abs(dseq - steps) > max(self.seq_restart, 0.1 * steps)
-
-    def continues(self, t0: int, seq0: int) -> bool:
-        """Do in-order samples from (t0, seq0) on simply continue the stream: after everything
-        held or released, and no reboot? (The common case: `advance` may take them.)"""
-        newest = self._held_last if self._held_n else self._last_t
-        return (newest is None or t0 > newest) and not self.is_reboot(t0, seq0, newest)
+        d = abs(dseq - steps)
+        return d > self.seq_restart and d > 0.1 * steps  # > max(...): no call, per sensor
 
     def _release_count(self, merged: np.ndarray, mt: list[int]) -> int:
         """How many of the sorted samples go on: those older than newest - window, and the run
@@ -150,7 +140,40 @@ class ReorderBuffer:
             n_out = max(n_out, consecutive_run(merged["seq"], self.next_seq))
         return n_out
 
-    def advance(
+    def take_block(
+        self,
+        t0: int,
+        seq0: int,
+        tail: Any,
+        n_tail: int,
+        tail_last: int,
+        last_t: int | None,
+        last_seq: int,
+        now_ns: int,
+    ) -> bool:
+        """A pass block's decision for new in-order samples from (t_us t0, seq0) on, if they
+        simply continue the stream (after everything held or released, no reboot): hold `tail`
+        (`n_tail` records, array or IMU records' buffer, newest t_us `tail_last`), the
+        released ones end at (`last_t`, `last_seq`) (last_t None: none released). Else False,
+        nothing changed: they go to `push`."""
+        newest = self._held_last if self.pending else self._last_t
+        if newest is not None and t0 <= newest:
+            return False
+        # t0 is after everything: of `is_reboot` only the counter check can apply.
+        if self.period_us and self._last_seq is not None and self._seq_disagrees(t0, seq0):
+            return False
+        # `_advance`, inline: this runs for every sensor and pass.
+        self.last_arrival_ns = now_ns
+        if n_tail:
+            self.held_records, self.pending, self._held_last = tail, n_tail, tail_last
+        else:
+            self.held_records, self.pending, self._held_last = None, 0, None
+        if last_t is not None:
+            self._last_t, self._last_seq = last_t, last_seq
+            self.next_seq = (last_seq + 1) & SEQ_MASK
+        return True
+
+    def _advance(
         self,
         tail: Any,
         n_tail: int,
@@ -159,18 +182,16 @@ class ReorderBuffer:
         last_seq: int | None,
         now_ns: int,
     ) -> None:
-        """Hold `tail` (`n_tail` records, array or IMU records' buffer, newest t_us
-        `tail_last`); the released samples end at (`last_t`, `last_seq`), None: none."""
+        """Hold `tail` (`n_tail` records, newest t_us `tail_last`); the released samples end at
+        (`last_t`, `last_seq`), None: none."""
         self.last_arrival_ns = now_ns
-        self._hold(tail, n_tail, tail_last)
+        if n_tail:
+            self.held_records, self.pending, self._held_last = tail, n_tail, tail_last
+        else:
+            self.held_records, self.pending, self._held_last = None, 0, None
         if last_t is not None:
             self._last_t, self._last_seq = last_t, last_seq
-
-    def _hold(self, records: Any, n: int, newest: int | None) -> None:
-        if n:
-            self._held, self._held_n, self._held_last = records, n, newest
-        else:
-            self._held, self._held_n, self._held_last = None, 0, None
+            self.next_seq = (last_seq + 1) & SEQ_MASK  # type: ignore[operator]
 
     # --- batches ---------------------------------------------------------------------------
     def push(self, x: np.ndarray, *, now_ns: int | None = None) -> list[Released]:
@@ -187,9 +208,9 @@ class ReorderBuffer:
             out: list[Released] = []
             if self.is_reboot(tv[0], int(x["seq"][0]), newest):
                 out += self._restart()
-            if self._held_n:
+            if self.pending:
                 p = self._pending()
-                merged, mt = cat_records([p, x]), p["t_us"].tolist() + tv
+                merged, mt = concat(self.kind, [p, x]), p["t_us"].tolist() + tv
             else:
                 merged, mt = x, tv
             return out + self._release(merged, mt, now)
@@ -216,7 +237,7 @@ class ReorderBuffer:
                 x = x[~late]
                 if len(x) == 0:
                     return out
-        merged = cat_records([self._pending(), x]) if self._held_n else x
+        merged = concat(self.kind, [self._pending(), x]) if self.pending else x
         merged = merged[np.argsort(merged["t_us"], kind="stable")]
         mt = merged["t_us"]
         dup = np.flatnonzero(mt[1:] == mt[:-1])
@@ -230,26 +251,25 @@ class ReorderBuffer:
         n_out = self._release_count(merged, mt)
         held = len(mt) - n_out
         if n_out == 0:
-            self.advance(merged, held, mt[-1], None, None, now_ns)
+            self._advance(merged, held, mt[-1], None, None, now_ns)
             return []
         r = merged[:n_out] if n_out < len(mt) else merged
-        self.advance(merged[n_out:], held, mt[-1], mt[n_out - 1], int(r["seq"][-1]), now_ns)
+        self._advance(merged[n_out:], held, mt[-1], mt[n_out - 1], int(r["seq"][-1]), now_ns)
         return [Released(r)]
 
     def _restart(self) -> list[Released]:
         out = self.flush()
-        self._hold(None, 0, None)
-        self._last_t, self._last_seq = None, None
+        self.held_records, self.pending, self._held_last = None, 0, None
+        self._released_to(None, None)
         self.reboots += 1
         return [*out, Released(_EMPTY_IMU, reset=True)]
 
     def flush(self) -> list[Released]:
         """Release everything held (end of stream, or a stale buffer)."""
-        if not self._held_n:
+        if not self.pending:
             return []
         r = self._pending()
         assert r is not None
-        self._last_t = self._held_last
-        self._last_seq = int(r["seq"][-1])
-        self._hold(None, 0, None)
+        self._released_to(self._held_last, int(r["seq"][-1]))
+        self.held_records, self.pending, self._held_last = None, 0, None
         return [Released(r)]

@@ -26,6 +26,7 @@ from schemas.batches import (
     ORIENTATION,
     SEGMENT,
     BatchKind,
+    concat,
     encode,
 )
 from schemas.config import parse_clinic_config
@@ -41,7 +42,6 @@ from services.fusion.engine import (
     expand,
 )
 from services.fusion.filters import FilterBank, Orientations
-from services.fusion.reorder import cat_records
 from services.fusion.settings import FusionSettings
 from services.simulator.core import SimSession, simulate_session
 from tests.bundles_support import bundle, one
@@ -98,7 +98,7 @@ class Reference:
                     and parts[j][1]["t_us"][0] >= parts[j - 1][1]["t_us"][-1] - 1_000_000
                 ):
                     j += 1
-                data = cat_records([p[1] for p in parts[i:j]])
+                data = concat(parts[i][0], [p[1] for p in parts[i:j]])
                 self.run(slot, parts[i][0], data, self.arrival[key], results)
                 i = j
         self.emit(results)
