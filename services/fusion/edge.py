@@ -20,9 +20,10 @@ from services.fusion.state import Store
 
 
 class Edge:
-    """One worker's Zenoh side around its engine. Callbacks only enqueue into `inbox` (data
-    tagged "data", a session command ("cmd", bed), a query ((what, bed), None, query, 0));
-    `handle` takes one such item on the loop thread."""
+    """One worker's Zenoh side around its engine; made, it has declared the assignment's two
+    queryables and the raw-data subscriber (per bed: `follow_assignment`). Callbacks only
+    enqueue into `inbox` (data tagged "data", a session command ("cmd", bed), a query
+    ((what, bed), None, query, 0)); `handle` takes one such item on the loop thread."""
 
     def __init__(
         self,
