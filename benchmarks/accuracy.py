@@ -13,7 +13,7 @@ RMSE (deg) against the simulator's truth for elbow flexion and forearm pronation
 sample after the static calibration, for the static frames alone ("static"), with the
 functional calibration estimated from the whole session and applied to all of it, offline
 ("functional"), and, for the fusion path, what the live pipeline published ("live": static
-frames until its functional estimate is accepted, after the third flexion, the estimate from
+frames until its functional estimate is accepted, after the second flexion, the estimate from
 then on, refined as repetitions come in). The paper's figures against optical capture were
 3.82° (flexion) and 3.46° (pronation). The baseline row of each block is the static-only
 method, so the ratio column is functional / static (live / static).

@@ -12,10 +12,12 @@ engine attempts it). RMSE (deg) against the simulator's truth of the joint's two
 every sample after the static calibration: the static frames alone ("static"), the functional
 estimate from the whole session applied to all of it ("functional", as `kinestream reprocess`
 does), what the live pipeline published ("live": static frames until its estimate is accepted
-after the third hinge repetition) and the live angles from that acceptance on ("live_after",
-mean over the sessions where it was accepted). The ratio column is against the static
-row of the same block (same run). `movements="none"` sessions check that nothing is corrected
-without the movement (the tests, tests/unit/test_functional_joints.py, use the same code).
+after the second hinge repetition) and the live angles from that acceptance on ("live_after",
+mean over the sessions where it was accepted); `--bound`: the whole-session estimate applied
+from a moment on, static frames before (the best a live acceptance then could do). The ratio
+column is against the static row of the same block (same run). `movements="none"` sessions
+check that nothing is corrected without the movement (the tests,
+tests/unit/test_functional_joints.py, use the same code).
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ from schemas.messages import Calibration
 from services.kinematics.align import JointAligner
 from services.kinematics.angles import euler, joint_frame_quat, motions_from_euler, relative_quat
 from services.kinematics.functional import FunctionalResult, estimate_joint
-from services.kinematics.pipeline import BedKinematics
+from services.kinematics.pipeline import BedKinematics, Params
 from services.simulator.body import SECOND_MOTION
 from services.simulator.core import SimSession, simulate_session
 
@@ -56,6 +58,9 @@ class JointResult:
     messages: list[Calibration] = field(default_factory=list)
     static_cal: Calibration | None = None
     samples: int = 0
+    # The whole-session estimate applied from a moment of the session on, the static frames
+    # before it (what the best live acceptance at that moment could give): name -> RMSE.
+    applied_from: dict[str, tuple[float, float]] = field(default_factory=dict)
 
     @property
     def live_accepted(self) -> bool:
@@ -92,8 +97,11 @@ def session(
     )
 
 
-def through_fusion(s: SimSession, joint: str, *, batch: int = 6, seed: int = 0) -> JointResult:
-    """Raw IMU -> fusion engine -> segments -> kinematics (module docstring)."""
+def through_fusion(
+    s: SimSession, joint: str, *, batch: int = 6, seed: int = 0, params: Params | None = None
+) -> JointResult:
+    """Raw IMU -> fusion engine -> segments -> kinematics (module docstring; `params` the
+    live pipeline's tuning)."""
     from schemas.config import parse_clinic_config
     from services.fusion.engine import CalibrationOut, FusionEngine, SegmentOut, expand
     from services.fusion.settings import FusionSettings
@@ -112,7 +120,7 @@ def through_fusion(s: SimSession, joint: str, *, batch: int = 6, seed: int = 0) 
         {"site": "bench", "beds": [{"id": "bed-1", "patient": "p-001", "sensors": sensors}]}
     )
     fusion = FusionEngine(config, FusionSettings(site="bench"))
-    live = BedKinematics(site="bench", bed="bed-1")
+    live = BedKinematics(site="bench", bed="bed-1", params=params)
     aligner = JointAligner()
     rng = np.random.default_rng(seed)
     feeds = [imu_batches(s, i, batch=batch, rng=rng) for i in range(2)]
@@ -149,6 +157,16 @@ def through_fusion(s: SimSession, joint: str, *, batch: int = 6, seed: int = 0) 
     est = estimate_joint(joint, a.t_ns, q)
     err_s = _motions(joint, q) - truth
     err_f = (_motions(joint, q, est.correction) if est.ok else _motions(joint, q)) - truth
+    hinge = [r for r in s.reps if r[0] == s.reps[0][0]] if s.reps else []
+    moments = {"start": -np.inf}
+    if hinge:
+        # The simulator's hinge strokes are symmetric: the peak is halfway.
+        moments["rep 1 peak"] = (hinge[0][1] + hinge[0][2]) / 2
+        moments |= {f"rep {k + 1} end": hinge[k][2] for k in range(min(3, len(hinge)))}
+    applied_from = {}
+    for name, t_from in moments.items():
+        e = np.where((t_true < t_from)[:, None], err_s, err_f)
+        applied_from[name] = (_rms(e[:, 0]), _rms(e[:, 1]))
     j = np.concatenate(published)
     j = j[j["t_ns"] > static.t_ns]
     got = np.rad2deg(j["angles"][:, [0, SECOND_MOTION[joint]]])
@@ -168,6 +186,7 @@ def through_fusion(s: SimSession, joint: str, *, batch: int = 6, seed: int = 0) 
         messages=messages,
         static_cal=static,
         samples=len(t_true),
+        applied_from=applied_from,
     )
 
 
@@ -178,6 +197,12 @@ def main() -> int:
     p.add_argument("--misalign", default="0,3,6,10")
     p.add_argument("--rate", type=float, default=60.0)
     p.add_argument("--arm", default="right")
+    p.add_argument(
+        "--bound",
+        action="store_true",
+        help="also the whole-session estimate applied from the start, the first hinge "
+        "repetition's peak, the end of repetitions 1-3 (the best a live acceptance then gives)",
+    )
     a = p.parse_args()
     seeds = [int(x) for x in a.seeds.split(",")]
     print(
@@ -211,6 +236,13 @@ def main() -> int:
                     f"{joint:8} {names:28} {mis:4.0f} {method:10} {v[0]:6.2f} {v[1]:6.2f} "
                     f"{ratio:>10}{extra}"
                 )
+            if a.bound:
+                for name in rs[0].applied_from:
+                    v = np.mean([r.applied_from[name] for r in rs], axis=0)
+                    print(
+                        f"{joint:8} {names:28} {mis:4.0f} {'from ' + name:10} {v[0]:6.2f} "
+                        f"{v[1]:6.2f}  (the whole-session estimate applied from then on)"
+                    )
     return 0
 
 

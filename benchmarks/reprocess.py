@@ -2,10 +2,12 @@
 
     python benchmarks/reprocess.py [--seeds 0,1,2,3] [--misalign 0,3,6,10] [--mag both]
         [--joint elbow|knee] [--heading magnetometer,joint,auto] [--6d] [--live-heading joint]
+        [--rate 60] [--loss 0.05]
 
 For each seed, mounting error (deg) and magnetic disturbance (off, on: the simulator's 20 µT
 local field during part of the session), the same raw IMU records (accuracy.imu_batches: unit
-clock, host times with 2 ms + 0-1 ms delay) go
+clock, host times with 2 ms + 0-1 ms delay; `--loss`: that fraction of the datagrams lost at
+random, a seeded draw of its own; a datagram is one frame, both sensors' records) go
 1. live: through fusion's engine and kinematics' pipeline as `kinestream run` does (auto static
    calibration, live functional calibration), the published joint angles;
 2. reprocess: `services.supervisor.reprocess.reprocess_bed` (offline VQF, whole-session clock,
@@ -115,11 +117,17 @@ def compare(
     headings: tuple[str, ...] = ("magnetometer",),
     mode9d: bool = True,
     live_heading: str = "magnetometer",
+    loss: float = 0.0,
 ) -> tuple[tuple[float, float], list[tuple[float, float]]]:
     """(live, [reprocess per heading mode]) RMSE (flexion, pronation) in degrees on the same
-    samples; the live bed's `heading` is `live_heading`."""
+    samples; the live bed's `heading` is `live_heading`; `loss` the fraction of datagrams lost
+    (neither live nor the recording has them)."""
     rng = np.random.default_rng(seed)
     feeds = [imu_batches(s, i, batch=6, rng=rng) for i in range(2)]
+    if loss > 0:  # frames lost: both sensors' records of a frame travel in one datagram
+        kept = np.random.default_rng(10_000 + seed).random(s.n) >= loss
+        parts = np.split(kept, np.cumsum([len(b) for b in feeds[0]])[:-1])
+        feeds = [[b[m] for b, m in zip(f, parts, strict=True) if m.any()] for f in feeds]
     t_live, a_live, cal_ns = live(s, feeds, heading=live_heading)
     bed = Bed(
         id="bed-1",
@@ -156,6 +164,7 @@ def main() -> int:
     p.add_argument("--mag", choices=["off", "on", "both"], default="both")
     p.add_argument("--rate", type=float, default=60.0)
     p.add_argument("--joint", default="elbow", help="the simulated joint: elbow, knee, ...")
+    p.add_argument("--loss", type=float, default=0.0, help="fraction of datagrams lost")
     p.add_argument(
         "--heading",
         default="magnetometer",
@@ -173,7 +182,8 @@ def main() -> int:
     mags = {"off": [False], "on": [True], "both": [False, True]}[a.mag]
     heads = tuple(h.strip() for h in a.heading.split(",") if h.strip())
     vqf = "6D" if a.mode6d else "9D"
-    print(f"{a.joint} RMSE vs simulator truth, deg (right side, {a.rate:g} Hz, seeds {a.seeds})")
+    print(f"{a.joint} RMSE vs simulator truth, deg (right side, {a.rate:g} Hz, seeds {a.seeds}"
+          f", {a.loss:.0%} datagram loss)")  # fmt: skip
     print(f"live heading: {a.live_heading}; reprocess: offline VQF {vqf}, heading modes "
           f"{', '.join(heads)}")  # fmt: skip
     cols = "".join(f" {h[:11] + ' flex':>16} {'pron':>6} {'worst p':>7}" for h in heads)
@@ -191,8 +201,9 @@ def main() -> int:
                     joint=a.joint,
                 )
                 x, y = compare(
-                    s, seed=k, headings=heads, mode9d=not a.mode6d, live_heading=a.live_heading
-                )
+                    s, seed=k, headings=heads, mode9d=not a.mode6d, live_heading=a.live_heading,
+                    loss=a.loss,
+                )  # fmt: skip
                 lv.append(x)
                 rp.append(y)
             lv_m = np.mean(lv, axis=0)

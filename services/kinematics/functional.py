@@ -118,7 +118,9 @@ class FunctionalParams:
     pronation_low_deg: float = 10.0
     min_pronation_range_deg: float = 40.0
     max_rep_s: float = 10.0
-    min_flexion_reps: int = 3
+    # 2: the first count with a repetition-to-repetition scatter (the significance's s); 3 kept
+    # the first ~3 s of movement longer in the static frames and was no safer at 0° mounting.
+    min_flexion_reps: int = 2
     min_pronation_reps: int = 4
     max_axis_ratio: float = 0.25
     max_spread_deg: float = 2.0

@@ -178,7 +178,7 @@ def test_corrections_from_perfect_axes_are_identity() -> None:
         np.testing.assert_allclose(kd, [1, 0, 0, 0], atol=1e-12)
 
 
-def test_accepts_after_three_flexion_repetitions() -> None:
+def test_accepts_after_two_flexion_repetitions() -> None:
     t, r, *_ = protocol(n_pron=0)
     c = Rotation.from_euler("y", 3, degrees=True)
     q = measured(r, c, c)
@@ -191,8 +191,8 @@ def test_accepts_after_three_flexion_repetitions() -> None:
         i = n
         res = cal.estimate()
         seen.append((cal.flexion.completed, res.ok))
-    assert seen[:4] == [(1, False), (2, False), (3, True), (4, True)]
-    assert "2 repetition(s)" in estimate_elbow(t[: ends[1]], q[: ends[1]]).reason
+    assert seen[:4] == [(1, False), (2, True), (3, True), (4, True)]
+    assert "1 repetition(s)" in estimate_elbow(t[: ends[0]], q[: ends[0]]).reason
 
 
 def test_refuses_a_forearm_turned_during_the_flexions() -> None:
@@ -365,14 +365,14 @@ def test_engine_publishes_the_early_estimate_at_once_and_refusals_only_at_debug(
         for key, payload in eng.tick(now_ns=now):
             if key == keys.bed_calibration("s", "b"):
                 cals.append((now, from_bytes(Calibration, payload)))
-    # Published once, as soon as the third flexion is back below 20° (at 10.6 s: 2 s rest,
+    # Published once, as soon as the second flexion is back below 20° (at 7.6 s: 2 s rest,
     # 3 s per flexion) and digested (0.5 s at most).
     ((when, cal),) = cals
     assert cal.ok and cal.method == "functional"
-    assert 10.6e9 <= when - t[0] <= 11.2e9
+    assert 7.6e9 <= when - t[0] <= 8.2e9
     refused = [x for x in caplog.records if "refused" in x.getMessage()]
     assert refused and all(x.levelno == logging.DEBUG for x in refused)
-    assert "2 repetition(s)" in refused[-1].getMessage()
+    assert "1 repetition(s)" in refused[-1].getMessage()
     infos = [x for x in caplog.records if x.levelno >= logging.INFO]
     assert [x.getMessage() for x in infos] == ["bed b: functional calibration accepted"]
 
