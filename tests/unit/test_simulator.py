@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import json
 import re
 import socket
@@ -266,19 +268,21 @@ def test_impairment_plan_counts() -> None:
 
 @pytest.fixture(scope="module")
 def dry_run(tmp_path_factory) -> tuple[Path, str]:
+    """One dry run's files (each test may run alone) and what it printed."""
     d = tmp_path_factory.mktemp("sim")
     args = ["simulate", "--dry-run", "--units", "2", "--rate", "60", "--duration", "20"]
     args += ["--loss", "0.05", "--dup", "0.05", "--reorder", "0.05", "--seed", "4"]
     args += ["--truth", str(d / "truth.npz"), "--motive", str(d / "take.csv")]
     args += ["--sent-log", str(d / "sent.txt"), "--summary-json", str(d / "summary.json")]
     args += ["--write-config", str(d / "clinic.toml"), "--site", "clinic-sim", "--port", "7711"]
-    return d, args
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert cli_main(args) == 0
+    return d, out.getvalue()
 
 
-def test_summary_matches_sent_log(dry_run, capsys) -> None:
-    d, args = dry_run
-    assert cli_main(args) == 0
-    out = capsys.readouterr().out
+def test_summary_matches_sent_log(dry_run) -> None:
+    d, out = dry_run
     summary = json.loads((d / "summary.json").read_text())
     lines = (d / "sent.txt").read_text().splitlines()
     assert f"{summary['datagrams']} datagrams, {summary['records']} records" in out
