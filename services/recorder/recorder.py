@@ -811,7 +811,7 @@ class Recorder:
                 s, topic, lambda topic=topic: w.protobuf_channel(topic, FrameTransform)
             )
             t = arr["t_ns"]
-            payloads = vc.frame_transforms_packed(
+            payloads = vc.frame_transforms_rows(
                 t_ns=t,
                 quat_wxyz=arr["quat"],
                 translation_m=origins[name],

@@ -239,17 +239,22 @@ def magnetic_field_cdr(*, t_ns: np.ndarray, mag_ut: np.ndarray, frame_id: str) -
     return _stamped(tpl, t_ns, mag=np.asarray(mag_ut, dtype=np.float64) * 1e-6)
 
 
+_VARINT_STEPS = np.array([1 << (7 * k) for k in range(1, 9)], dtype=np.int64)
+
+
 def _varint_len(v: np.ndarray) -> np.ndarray:
-    n = np.ones(len(v), dtype=np.int64)
-    for k in range(1, 10):
-        n += v >= (1 << (7 * k))
-    return n
+    """(N,) int64 -> the length of each one's base-128 varint (1 for negatives, as written)."""
+    return np.searchsorted(_VARINT_STEPS, v, side="right") + 1
 
 
-def _varint(v: np.ndarray, k: int) -> np.ndarray:
-    """(N,) non-negative ints -> (N, k) uint8, the canonical k-byte base-128 varints."""
+def _varint(v: np.ndarray, k: int, lengths: np.ndarray | None = None) -> np.ndarray:
+    """(N,) non-negative ints -> (N, k) uint8, the canonical k-byte base-128 varints; with
+    `lengths` (N,) each row's varint is its first lengths[i] bytes (the rest are padding)."""
     b = ((v[:, None] >> (7 * np.arange(k, dtype=np.int64))) & 0x7F).astype(np.uint8)
-    b[:, :-1] |= 0x80
+    if lengths is None:
+        b[:, :-1] |= 0x80
+    else:
+        b |= np.where(np.arange(k) < (lengths[:, None] - 1), 0x80, 0).astype(np.uint8)
     return b
 
 
@@ -310,30 +315,45 @@ def frame_transforms_packed(
     t_ns: (N,) ns; quat_wxyz: (N, 4) child -> parent rotation, w x y z; translation_m: (N, 3)
     or (3,) metres, child origin in the parent frame. Returns (bytes of all messages
     concatenated in sample order, (N,) uint8, and their sizes (N,) int64)."""
+    rows, keep = frame_transforms_rows(
+        t_ns=t_ns, quat_wxyz=quat_wxyz, translation_m=translation_m, parent=parent, child=child
+    )
+    return rows[keep], keep.sum(axis=1)
+
+
+def frame_transforms_rows(
+    *,
+    t_ns: np.ndarray,
+    quat_wxyz: np.ndarray,
+    translation_m: np.ndarray,
+    parent: str,
+    child: str,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The messages of `frame_transforms_packed` as (rows (N, L) uint8, keep (N, L) bool):
+    message i is the bytes of rows[i] where keep[i] (what `SessionWriter.write_many` takes
+    without a copy of its own)."""
     n = len(t_ns)
     t = np.asarray(t_ns, dtype=np.int64)
     sec, nsec = t // 1_000_000_000, t % 1_000_000_000
     q = np.asarray(quat_wxyz, dtype=np.float64).reshape(n, 4)
     tr = np.broadcast_to(np.asarray(translation_m, dtype=np.float64), (n, 3))
     ks, kn = _varint_len(sec), _varint_len(nsec)
-    sizes = np.empty(n, dtype=np.int64)
-    groups = []
-    code = ks * 16 + kn
-    for c in np.unique(code).tolist():
-        a, b = divmod(c, 16)
-        idx = np.flatnonzero(code == c)
-        tpl = _ft_template(parent, child, a, b)
-        raw, arr = tpl.fill(len(idx))
-        arr["sec"], arr["nsec"] = _varint(sec[idx], a), _varint(nsec[idx], b)
-        arr["tx"], arr["ty"], arr["tz"] = tr[idx, 0], tr[idx, 1], tr[idx, 2]
-        arr["qw"], arr["qx"], arr["qy"], arr["qz"] = q[idx, 0], q[idx, 1], q[idx, 2], q[idx, 3]
-        sizes[idx] = tpl.dtype.itemsize
-        groups.append((idx, raw.reshape(len(idx), tpl.dtype.itemsize)))
-    starts = np.concatenate(([0], np.cumsum(sizes)[:-1])) if n else sizes
-    out = np.empty(int(sizes.sum()), dtype=np.uint8)
-    for idx, rows in groups:  # scatter each group back into sample order
-        out[starts[idx][:, None] + np.arange(rows.shape[1])] = rows
-    return out, sizes
+    # Every message is the head [0x0A, len, 0x08, seconds varint, 0x10, nanos varint] and a
+    # tail of fixed size (frame ids, translation, rotation): rows of the longest head plus the
+    # tail, of which each message keeps its own varints' bytes (one boolean mask, row order).
+    tpl = _ft_template(parent, child, 5, 5)  # the tail at the end of the 5+5-byte layout
+    raw, arr = tpl.fill(n)
+    arr["tx"], arr["ty"], arr["tz"] = tr[:, 0], tr[:, 1], tr[:, 2]
+    arr["qw"], arr["qx"], arr["qy"], arr["qz"] = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    rows = raw.reshape(n, tpl.dtype.itemsize)
+    rows[:, 1] = 2 + ks + kn
+    rows[:, 3:8] = _varint(sec, 5, ks)
+    rows[:, 9:14] = _varint(nsec, 5, kn)
+    keep = np.ones(rows.shape, dtype=bool)
+    j = np.arange(5)
+    keep[:, 3:8] = j < ks[:, None]
+    keep[:, 9:14] = j < kn[:, None]
+    return rows, keep
 
 
 def split_packed(flat: np.ndarray, sizes: np.ndarray) -> list[bytes]:

@@ -51,18 +51,13 @@ _MESSAGE_OPCODE = 0x05
 _MESSAGE_HEADER = 2 + 4 + 8 + 8  # channel id, sequence, log time, publish time
 # A whole Message record's head: opcode, record length, then the fields above.
 _MESSAGE_RECORD = struct.Struct("<BQHIQQ")
-
-
-def _record_dtype(size: int) -> np.dtype:
-    """An MCAP Message record (opcode, length, channel, sequence, log/publish time, data)."""
-    fields = [("op", "u1"), ("len", "<u8"), ("ch", "<u2"), ("seq", "<u4"), ("log", "<u8")]
-    fields.append(("pub", "<u8"))
-    if size:
-        fields.append(("data", "u1", (size,)))
-    return np.dtype(fields)
+_RECORD_HEAD = _MESSAGE_RECORD.size  # 31 bytes
 
 
 def _as_packed(payloads) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(payloads, tuple) and np.ndim(payloads[0]) == 2:  # (rows, keep)
+        rows, keep = payloads
+        return np.asarray(rows, dtype=np.uint8)[keep], keep.sum(axis=1)
     if isinstance(payloads, tuple):
         flat, sizes = payloads
         return np.asarray(flat, dtype=np.uint8), np.asarray(sizes, dtype=np.int64)
@@ -301,7 +296,8 @@ class SessionWriter:
         payloads: np.ndarray | tuple[np.ndarray, np.ndarray] | Sequence[bytes],
     ) -> None:
         """N messages of one channel, in order. log_times: (N,) ns; publish_times: (N,) or one
-        ns value; payloads: (N, L) uint8 (fixed size), (concatenated uint8, (N,) sizes), or N
+        ns value; payloads: (N, L) uint8 (fixed size), (concatenated uint8, (N,) sizes),
+        ((N, L) uint8, (N, L) bool: each message the bytes of its row that are True), or N
         byte strings."""
         n = len(log_times)
         if self.failed or n == 0:
@@ -312,37 +308,53 @@ class SessionWriter:
             for t, p, d in zip(lt.tolist(), pt.tolist(), _as_list(payloads), strict=True):
                 self.write(topic, channel_id, log_time=t, publish_time=p, data=d)
             return
-        if isinstance(payloads, np.ndarray):
-            size = payloads.shape[1]
-            rec = np.empty(n, dtype=_record_dtype(size))
-            rec["op"] = _MESSAGE_OPCODE
-            rec["len"] = _MESSAGE_HEADER + size
-            rec["ch"] = channel_id
-            rec["seq"] = 0
-            rec["log"] = lt
-            rec["pub"] = pt
-            rec["data"] = payloads
-            blob = rec.tobytes()
-            rel = np.arange(n, dtype=np.int64) * rec.dtype.itemsize
+        if isinstance(payloads, tuple) and np.ndim(payloads[0]) == 2:  # (rows, keep)
+            rows, keep = payloads
+            sizes = keep.sum(axis=1)
+            full = self._records(channel_id, lt, pt, rows, sizes)
+            mask = np.empty(full.shape, dtype=bool)
+            mask[:, :_RECORD_HEAD] = True
+            mask[:, _RECORD_HEAD:] = keep
+            blob = full[mask].tobytes()  # row by row: each record's head and kept bytes
+            total = _RECORD_HEAD + sizes
+            rel = np.concatenate(([0], np.cumsum(total)[:-1]))
+        elif isinstance(payloads, np.ndarray):  # (N, L): one message per row
+            full = self._records(channel_id, lt, pt, payloads, payloads.shape[1])
+            blob = full.tobytes()
+            rel = np.arange(n, dtype=np.int64) * full.shape[1]
         else:
             flat, sizes = _as_packed(payloads)
-            head = np.empty(n, dtype=_record_dtype(0))
-            head["op"] = _MESSAGE_OPCODE
-            head["len"] = _MESSAGE_HEADER + sizes
-            head["ch"] = channel_id
-            head["seq"] = 0
-            head["log"] = lt
-            head["pub"] = pt
-            hs = head.dtype.itemsize
+            head = self._records(channel_id, lt, pt, None, sizes)
+            hs = _RECORD_HEAD
             total = hs + sizes
             rel = np.concatenate(([0], np.cumsum(total)[:-1]))
             out = np.empty(int(total.sum()), dtype=np.uint8)
-            out[rel[:, None] + np.arange(hs)] = head.view(np.uint8).reshape(n, hs)
+            out[rel[:, None] + np.arange(hs)] = head
             src = np.concatenate(([0], np.cumsum(sizes)[:-1]))
             out[np.repeat(rel + hs - src, sizes) + np.arange(len(flat))] = flat
             blob = out.tobytes()
         self._append_records(channel_id, lt, rel, blob)
         self.messages[topic] += n
+
+    @staticmethod
+    def _records(channel_id: int, lt: np.ndarray, pt: np.ndarray, data, sizes) -> np.ndarray:
+        """(N, 31 + L) uint8: each row a Message record's head (opcode, length from `sizes`
+        (N,) or one size, channel, sequence 0, log and publish time) then `data` (N, L) (None:
+        the heads alone)."""
+        n = len(lt)
+        width = _RECORD_HEAD + (0 if data is None else data.shape[1])
+        full = np.empty((n, width), dtype=np.uint8)
+        full[:, 0] = _MESSAGE_OPCODE
+        full[:, 1:9] = (
+            (np.asarray(sizes, dtype="<u8") + _MESSAGE_HEADER).reshape(-1, 1).view(np.uint8)
+        )
+        full[:, 9:11] = np.frombuffer(struct.pack("<H", channel_id), dtype=np.uint8)
+        full[:, 11:15] = 0
+        full[:, 15:23] = lt.astype("<u8").reshape(n, 1).view(np.uint8)
+        full[:, 23:31] = pt.astype("<u8").reshape(n, 1).view(np.uint8)
+        if data is not None:
+            full[:, _RECORD_HEAD:] = data
+        return full
 
     def _append_records(self, channel_id: int, lt: np.ndarray, rel: np.ndarray, blob: bytes):
         """Add ready-made Message records to the open chunk, with their index and statistics

@@ -635,7 +635,7 @@ def test_recorded_file_copies_are_independent(tmp_path):
 
 
 @pytest.mark.parametrize("bulk", [True, False])
-@pytest.mark.parametrize("form", ["fixed", "packed", "list"])
+@pytest.mark.parametrize("form", ["fixed", "packed", "rows", "list"])
 def test_write_many_forms_read_back_the_same(tmp_path, bulk, form):
     w = SessionWriter(tmp_path / "m.mcap")
     w._bulk = w._bulk and bulk  # False: the per-message fallback (other mcap versions)
@@ -644,6 +644,13 @@ def test_write_many_forms_read_back_the_same(tmp_path, bulk, form):
     lt = np.arange(7, dtype=np.int64) * 10 + 1000
     if form == "fixed":
         payloads = np.frombuffer(b"".join(rows), dtype=np.uint8).reshape(7, 5)
+    elif form == "rows":  # each row's kept bytes, here in two runs with padding between
+        grid = np.full((7, 12), 0xEE, dtype=np.uint8)
+        keep = np.zeros((7, 12), dtype=bool)
+        for i, r in enumerate(rows):
+            grid[i, :2], grid[i, 4 : 4 + len(r) - 2] = list(r[:2]), list(r[2:])
+            keep[i, :2], keep[i, 4 : 4 + len(r) - 2] = True, True
+        payloads = (grid, keep)
     elif form == "packed":
         payloads = (np.frombuffer(b"".join(rows), np.uint8), np.array([len(r) for r in rows]))
     else:
@@ -653,13 +660,17 @@ def test_write_many_forms_read_back_the_same(tmp_path, bulk, form):
         cid,
         log_times=lt[:4],
         publish_times=lt[:4] + 1,
-        payloads=payloads[:4]
+        payloads=(grid[:4], keep[:4])
+        if form == "rows"
+        else payloads[:4]
         if form != "packed"
         else (payloads[0][: sum(len(r) for r in rows[:4])], payloads[1][:4]),
     )
     w.write("t", cid, log_time=1040, publish_time=7, data=b"single")
     rest = (
-        payloads[4:]
+        (grid[4:], keep[4:])
+        if form == "rows"
+        else payloads[4:]
         if form != "packed"
         else (payloads[0][sum(len(r) for r in rows[:4]) :], payloads[1][4:])
     )
