@@ -19,6 +19,7 @@ Times are int64 ns (session clock); quaternions (N, 4) w, x, y, z, segment -> EN
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import pairwise
 
 import numpy as np
 
@@ -223,6 +224,16 @@ class JointAligner:
             first = last = int(td[0])
             if int(tp[0]) != first:
                 return None
+        elif n <= 32 and tp.dtype == td.dtype == np.int64:
+            # A few samples (a pass of a live stream): plain Python costs less than numpy's
+            # calls; equal int64 arrays are equal bytes.
+            if tp.tobytes() != td.tobytes():
+                return None
+            ts = td.tolist()
+            stale = self.stale_ns
+            if not all(0 < b - a <= stale for a, b in pairwise(ts)):
+                return None
+            first, last = ts[0], ts[-1]
         else:
             if not (tp == td).all():
                 return None

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import time
+import zlib
 from collections import Counter, OrderedDict
 from collections.abc import Callable
 
@@ -94,7 +95,14 @@ class Engine:
         self._pushed: dict[str, BedKinematics] = {}  # beds fed since the last `process`
         self._waiting: dict[str, BedKinematics] = {}  # beds with samples left to decide
         self._computed: dict[str, BedKinematics] = {}  # beds computed since the last tick
-        self._next = {"analytics": 0, "health": 0}
+        self._next = {"health": 0}
+        # bed -> when its next live analytics are due (absent: at once). Each bed on its own
+        # phase of the period (`_phase`), so that 250 beds that started together
+        # are not 250 snapshots in one tick (a pause of the joint angles) every period.
+        self._due: dict[str, int] = {}
+        self._phased: set[str] = set()  # beds whose schedule took their phase
+        self._start_ns: int | None = None  # the first tick: a new bed's analytics are due at
+        # a period boundary from there (at once at the first tick), as when they were global
         self._queued: Out = []  # outputs of input handlers, sent with the next tick
         # bed -> whether this worker computes it (bed ids come from the network: bounded)
         self._mine: keys.RouteCache[str, bool] = keys.RouteCache(self.accepts)
@@ -137,6 +145,8 @@ class Engine:
             table.pop(bed, None)
         self._open.discard(bed)
         self._dirty.discard(bed)
+        self._due.pop(bed, None)
+        self._phased.discard(bed)
         self._timelines.pop(bed, None)
         self.beds_evicted += 1
         # Once at warning level (a flood would fill the log), then at debug.
@@ -398,7 +408,7 @@ class Engine:
             self._queued += self._quality_warnings(b)
             if b.static is not None and any(x.spread_rms_deg is not None for x in cal.sensors):
                 self._dirty.add(bed)  # the quality goes out with the next analytics
-                self._next["analytics"] = 0
+                self._due[bed] = 0  # at once
 
     def _quality_warnings(self, b: BedKinematics) -> Out:
         """A warning (log, `SessionEvent` "calibration_poor") for each joint of the bed whose
@@ -461,17 +471,33 @@ class Engine:
         out = self._decide(beds, now_ns=now_ns)
         out += self._functional(now_ns=now_ns)
         out, self._queued = self._queued + out, []
-        if now_ns >= self._next["analytics"]:
-            self._next["analytics"] = now_ns + int(s.analytics_period_s * 1e9)
-            if behind:  # counted as the messages not sent (one per joint with samples)
-                self.analytics_shed += sum(
-                    1 for bed in self._dirty for js in self.beds[bed].joints.values()
-                    if js.analytics.samples
-                )  # fmt: skip
-            else:
-                for bed in sorted(self._dirty):
+        period_ns = int(s.analytics_period_s * 1e9)
+        if self._start_ns is None:
+            self._start_ns = now_ns
+        due = []
+        for bed in self._dirty:
+            at = self._due.get(bed)
+            if at is None:  # the next period boundary
+                k = -(-(now_ns - self._start_ns) // period_ns)
+                at = self._due[bed] = self._start_ns + k * period_ns
+            if now_ns >= at:
+                due.append(bed)
+        if due:
+            for bed in sorted(due):
+                self._dirty.discard(bed)
+                # One period later; the first time plus the bed's phase (a stable fraction of
+                # the period from its id), so beds that started together spread over it.
+                phase = 0
+                if bed not in self._phased:
+                    self._phased.add(bed)
+                    phase = self._phase(bed, period_ns)
+                self._due[bed] = now_ns + period_ns + phase
+                if behind:  # counted as the messages not sent (one per joint with samples)
+                    self.analytics_shed += sum(
+                        1 for js in self.beds[bed].joints.values() if js.analytics.samples
+                    )
+                else:
                     out += self._analytics(bed)
-            self._dirty.clear()
         idle_ns = int(s.idle_summary_s * 1e9)
         for bed in sorted(self._open):
             if now_ns - self.beds[bed].last_data_ns > idle_ns:
@@ -480,6 +506,11 @@ class Engine:
             self._next["health"] = now_ns + int(s.health_interval_s * 1e9)
             out.append((keys.health(self.site, "kinematics", s.instance), self.health(now_ns)))
         return out
+
+    @staticmethod
+    def _phase(bed: str, period_ns: int) -> int:
+        """The bed's offset within the analytics period, ns: the same in every run."""
+        return zlib.crc32(bed.encode()) * period_ns >> 32
 
     def _functional(self, *, now_ns: int) -> Out:
         """Functional calibration attempts: every tick for joints that completed a repetition

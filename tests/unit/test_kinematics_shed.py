@@ -6,9 +6,11 @@ bundle per pass, so seconds of backlog are only a few hundred messages)."""
 
 from __future__ import annotations
 
+import itertools
 import queue
 from functools import cache
 
+import numpy as np
 import pytest
 
 from benchmarks.kinematics import mix_messages
@@ -68,7 +70,9 @@ def test_analytics_are_shed_while_behind_and_the_angles_are_exact() -> None:
     on_time, e0 = _run(lambda i: 0)
     behind, e1 = _run(lambda i: 500)  # every message waited 0.5 s (> 100 ms)
     live0, live1 = _live(on_time)[:-BEDS], _live(behind)[:-BEDS]
-    assert len(live0) == 4 * BEDS  # one per bed each second of the 4 s
+    per_bed = {b: [a.t_ns for a in live0 if a.bed == b] for b in {a.bed for a in live0}}
+    assert len(per_bed) == BEDS and all(len(t) in (3, 4) for t in per_bed.values())  # 4 s
+    assert all(min(np.diff(t)) >= 0.95e9 for t in per_bed.values())  # one a period at most
     assert e0.analytics_shed == 0
     assert live1 == []  # nothing live while behind ...
     assert e1.analytics_shed == len(live0)  # ... and each snapshot not sent is counted
@@ -82,10 +86,29 @@ def test_analytics_are_shed_while_behind_and_the_angles_are_exact() -> None:
     assert all(a.motions[0].repetitions for a in _live(behind)[-BEDS:])
 
 
-@pytest.mark.parametrize("late_ms", [0, 50, 99])
+@cache
+def _on_time_live() -> int:
+    return len(_live(_run(lambda i: 0)[0]))
+
+
+@pytest.mark.parametrize("late_ms", [50, 99])
 def test_a_short_wait_sheds_nothing(late_ms: float) -> None:
     out, eng = _run(lambda i: late_ms)
-    assert eng.analytics_shed == 0 and len(_live(out)) == 5 * BEDS
+    assert eng.analytics_shed == 0 and len(_live(out)) == _on_time_live() > 3 * BEDS
+
+
+def test_beds_that_start_together_spread_their_analytics_over_the_period() -> None:
+    """After the first (at once), each bed's live analytics come on its own phase of the
+    period: 250 beds are at most 19 snapshots in a 50 ms tick, not 250 in one."""
+    period_ns = 10**9
+    phases = np.array([Engine._phase(f"bed-{i}", period_ns) for i in range(250)])
+    assert phases.min() >= 0 and phases.max() < period_ns
+    assert np.bincount(phases // (period_ns // 20), minlength=20).max() == 19
+    # Through the engine: the second snapshots of the beds in different ticks.
+    out, _ = _run(lambda i: 0)
+    second = [[a.t_ns for a in _live(out) if a.bed == f"bed-{b}"][1] for b in range(BEDS)]
+    # (their phases 375, 90 and 555 ms: without them, all three within the 8 ms of a frame)
+    assert min(abs(a - b) for a, b in itertools.combinations(second, 2)) > 100e6
 
 
 def test_analytics_resume_once_caught_up_and_the_threshold_is_a_setting() -> None:
@@ -96,4 +119,4 @@ def test_analytics_resume_once_caught_up_and_the_threshold_is_a_setting() -> Non
     assert min(a.t_ns for a in live) > _messages()[n // 2][0] - 10**9
     # A larger threshold: the same waits shed nothing.
     out, eng = _run(lambda i: 300 if i < n // 2 else 0, shed_analytics_after_ms=1000)
-    assert eng.analytics_shed == 0 and len(_live(out)) == 5 * BEDS
+    assert eng.analytics_shed == 0 and len(_live(out)) == _on_time_live()
