@@ -1,16 +1,23 @@
 """Ingest cost and throughput: CPU per sample in-process and in a real process, samples/s flat out.
 
     python benchmarks/ingest.py [--seconds 3] [--sensors 1,2,17] [--paced-units 20]
-                                [--drains 1,5,12,60,512] [--compare DIR] [--skip-flat]
+                                [--drains 1,5,12,60,512] [--units 20] [--frames 300]
+                                [--compare DIR] [--skip-flat] [--skip-paced] [--rounds 1]
+
+    # issue 9's arm shape (250 beds x 1 unit x 2 sensors x 120 Hz, drains of ~600 datagrams
+    # at its 20 ms batching window), in-process only, against an older tree:
+    python benchmarks/ingest.py --units 250 --frames 120 --drains 150,300,600,1200 \
+        --skip-paced --skip-flat --rounds 3 --compare /tmp/before
 
 Three measurements, each for this tree and (with `--compare DIR`, e.g. a `git archive` of an
 older commit) for another tree's ingest in the same run, so that the ratios are fair on a
 shared machine:
 
-- in-process: `Ingest.process` publishing into a list, fed pre-built datagrams (20 units x 2
-  sensors, kind R, 6 decimals, one datagram per unit frame) in drains of `--drains` datagrams;
-  CPU µs per sample (process time). A drain of 1 is what a receive loop that publishes every
-  datagram at once does at low load; larger drains are what a batching window or load gives.
+- in-process: `Ingest.process` publishing into a list, fed pre-built datagrams (`--units`
+  units x 2 sensors, kind R, 6 decimals, one datagram per unit frame, `--frames` frames) in
+  drains of `--drains` datagrams; CPU µs per sample (process time, best of two). A drain of 1
+  is what a receive loop that publishes every datagram at once does at low load; larger drains
+  are what a batching window or load gives. `--rounds` repeats it, alternating the trees.
 - paced: a real `kinestream ingest` process fed `--paced-units` units x 2 sensors x 120 Hz
   (one datagram per unit frame, paced to real time in 1 ms bursts) for `--seconds`; its CPU
   seconds (/proc) per sample delivered, samples per bundle, and the hold time: subscriber
@@ -353,8 +360,12 @@ def main() -> int:
     ap.add_argument("--sensors", default="1,2,17", help="records per datagram, flat out")
     ap.add_argument("--paced-units", type=int, default=20, help="units x 2 sensors x 120 Hz")
     ap.add_argument("--drains", default="1,5,12,60,512", help="datagrams per drain, in-process")
+    ap.add_argument("--units", type=int, default=20, help="units x 2 sensors, in-process")
+    ap.add_argument("--frames", type=int, default=300, help="frames per unit, in-process")
+    ap.add_argument("--rounds", type=int, default=1, help="in-process rounds, trees alternating")
     ap.add_argument("--compare", type=Path, help="another tree's ingest, measured alongside")
     ap.add_argument("--skip-flat", action="store_true", help="no flat-out cases")
+    ap.add_argument("--skip-paced", action="store_true", help="no real ingest process at all")
     args = ap.parse_args()
     cases = [int(x) for x in args.sensors.split(",")]
     drains = [int(x) for x in args.drains.split(",")]
@@ -362,7 +373,23 @@ def main() -> int:
     if args.compare is not None:
         trees = {"other": args.compare.resolve(), "this": ROOT}
 
-    inproc = {name: in_process(root, drains) for name, root in trees.items()}
+    inproc: dict[str, dict[int, float]] = {name: {} for name in trees}
+    for r in range(args.rounds):  # alternate which tree goes first: fair on a shared host
+        for name, root in list(trees.items())[:: 1 if r % 2 == 0 else -1]:
+            got = in_process(root, drains, units=args.units, frames=args.frames)
+            for d, v in got.items():
+                inproc[name][d] = min(v, inproc[name].get(d, v))
+    names = list(trees)
+    print(f"\nin-process: Ingest.process, CPU µs per sample ({args.units} units x 2 sensors, 1 "
+          f"datagram per unit frame, best of {2 * args.rounds})")  # fmt: skip
+    print(f"{'datagrams/drain':>15} | " + " | ".join(f"{n:>8}" for n in names)
+          + (" | other/this" if len(names) == 2 else ""))  # fmt: skip
+    for d in drains:
+        row = [inproc[n][d] for n in names]
+        ratio = f" | {row[0] / row[1]:>9.2f}x" if len(names) == 2 else ""
+        print(f"{d:>15} | " + " | ".join(f"{v:>8.2f}" for v in row) + ratio)
+    if args.skip_paced:
+        return 0
 
     anchor = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     session = open_session(ZenohSettings(listen=[anchor], connect=[]))
@@ -384,16 +411,7 @@ def main() -> int:
     finally:
         session.close()
 
-    names = list(trees)
     rate = args.paced_units * 2 * 120
-    print("\nin-process: Ingest.process, CPU µs per sample (20 units x 2 sensors, 1 datagram "
-          "per unit frame)")  # fmt: skip
-    print(f"{'datagrams/drain':>15} | " + " | ".join(f"{n:>8}" for n in names)
-          + (" | other/this" if len(names) == 2 else ""))  # fmt: skip
-    for d in drains:
-        row = [inproc[n][d] for n in names]
-        ratio = f" | {row[0] / row[1]:>9.2f}x" if len(names) == 2 else ""
-        print(f"{d:>15} | " + " | ".join(f"{v:>8.2f}" for v in row) + ratio)
     print(f"\npaced: a real ingest at {rate:,} samples/s ({args.paced_units} units x 2 x 120 Hz, "
           f"{args.seconds:g} s)")  # fmt: skip
     for n in names:

@@ -660,7 +660,7 @@ def _numbers_of(
     # Plain iff every byte is a digit or the one dot, but a leading sign; then the digits
     # after the dot are the bytes after it.
     plain = (nd + n_dot + signed == length) & (n_dot <= 1) & (nd >= 1) & (nd <= 18)
-    frac = n_dot * (length - 1 - dot_at)
+    frac = (n_dot == 1) * (length - 1 - dot_at)  # >= 0
     # Horner over the columns; a non-digit: times 1 plus 0.
     mul, add = digit * np.uint8(9) + np.uint8(1), d * digit
     m = add[0].astype(np.int64)
@@ -668,9 +668,7 @@ def _numbers_of(
         m *= mul[k]
         m += add[k]
     plain &= (m <= _MANT_MAX) & (frac <= 22)
-    # Exact inputs, one division: correctly rounded. (Clipped: a token of several dots has
-    # a meaningless `frac`, and float() decides it below.)
-    v = m.astype(np.float64) / _P10[np.clip(frac, 0, 22)]
+    v = m.astype(np.float64) / _P10[np.minimum(frac, 22)]  # exact inputs: correctly rounded
     v *= 1.0 - 2.0 * (c0 == _CH_MINUS)  # exact: times 1 or -1
     for i in np.flatnonzero(~plain).tolist():  # rare: an exponent, many digits, not a number
         a = int(start[i])

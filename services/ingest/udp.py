@@ -3,12 +3,17 @@
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
+import errno
 import logging
 import os
 import socket
 import struct
 import sys
 import time
+
+import numpy as np
 
 from services.ingest.batcher import DrainPolicy
 from services.ingest.health import socket_drops
@@ -58,6 +63,167 @@ def open_socket(settings: IngestSettings) -> tuple[socket.socket, int]:
         raise IngestError(f"cannot bind udp {settings.host}:{settings.port}: {err}") from None
     sock.setblocking(False)
     return sock, sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+
+
+# --- recvmmsg: many datagrams per system call (Linux) ---------------------------------------
+# Python's socket has no recvmmsg; one recvmsg per datagram costs a system call and ~2 µs of
+# interpreter work (ancillary tuples, the address tuple, a 64 KiB buffer) per datagram. Through
+# ctypes, one call fills up to `slots` preallocated buffers; lengths and kernel times are read
+# for all of them at once with numpy.
+class _Iovec(ctypes.Structure):
+    _fields_ = [("base", ctypes.c_void_p), ("len", ctypes.c_size_t)]
+
+
+class _Msghdr(ctypes.Structure):
+    _fields_ = [
+        ("name", ctypes.c_void_p),
+        ("namelen", ctypes.c_uint32),
+        ("iov", ctypes.c_void_p),
+        ("iovlen", ctypes.c_size_t),
+        ("control", ctypes.c_void_p),
+        ("controllen", ctypes.c_size_t),
+        ("flags", ctypes.c_int),
+    ]
+
+
+class _Mmsghdr(ctypes.Structure):
+    _fields_ = [("hdr", _Msghdr), ("len", ctypes.c_uint)]
+
+
+class _Cmsghdr(ctypes.Structure):  # followed by the timespec
+    _fields_ = [("len", ctypes.c_size_t), ("level", ctypes.c_int), ("type", ctypes.c_int)]
+
+
+class _SockaddrIn(ctypes.Structure):
+    _fields_ = [
+        ("family", ctypes.c_ushort),
+        ("port", ctypes.c_ubyte * 2),  # network order
+        ("addr", ctypes.c_ubyte * 4),
+        ("zero", ctypes.c_ubyte * 8),
+    ]
+
+
+def _libc_recvmmsg():
+    if sys.platform != "linux":
+        return None
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        f = libc.recvmmsg
+    except (OSError, AttributeError):
+        return None
+    f.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_uint, ctypes.c_int, ctypes.c_void_p]
+    f.restype = ctypes.c_int
+    return f
+
+
+_RECVMMSG = _libc_recvmmsg()
+MSG_DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0x40)
+SLOT_BYTES = 65536  # any UDP datagram fits: oversize ones are seen whole, as with recvfrom
+
+
+class MultiReceiver:
+    """Preallocated buffers for `slots` datagrams per recvmmsg call on one AF_INET socket."""
+
+    def __init__(self, sock: socket.socket, *, slots: int = 64) -> None:
+        if _RECVMMSG is None or sock.family != socket.AF_INET:
+            raise IngestError("recvmmsg needs Linux and an AF_INET socket")
+        self.fd, self.slots = sock.fileno(), slots
+        self._data = ctypes.create_string_buffer(slots * SLOT_BYTES)
+        self._view = memoryview(self._data).cast("B")
+        self._names = (_SockaddrIn * slots)()
+        cspace = _CMSG_SPACE or 32
+        self._cspace = cspace
+        self._control = ctypes.create_string_buffer(slots * cspace)
+        self._iov = (_Iovec * slots)()
+        self._msgs = (_Mmsghdr * slots)()
+        base = ctypes.addressof(self._data)
+        for i in range(slots):
+            self._iov[i].base, self._iov[i].len = base + i * SLOT_BYTES, SLOT_BYTES
+        for i in range(slots):
+            h = self._msgs[i].hdr
+            h.name = ctypes.addressof(self._names[i])
+            h.namelen = ctypes.sizeof(_SockaddrIn)
+            h.iov, h.iovlen = ctypes.addressof(self._iov[i]), 1
+            h.control = ctypes.addressof(self._control) + i * cspace
+            h.controllen = cspace
+        self._reset = bytes(self._msgs)  # each call gets fresh headers (the kernel writes them)
+        stride = ctypes.sizeof(_Mmsghdr)
+        self._len = np.frombuffer(self._msgs, dtype=np.uint32)[
+            _Mmsghdr.len.offset // 4 :: stride // 4
+        ]
+        self._ctl_len = np.frombuffer(self._msgs, dtype=np.uint64)[
+            (_Mmsghdr.hdr.offset + _Msghdr.controllen.offset) // 8 :: stride // 8
+        ]
+        self._ctl = np.frombuffer(self._control, dtype=np.uint8).reshape(slots, cspace)
+        self._addr = np.frombuffer(self._names, dtype=np.uint8).reshape(slots, -1)
+        self._sources: dict[int, tuple[str, int]] = {}
+        self._level_type = np.array([socket.SOL_SOCKET, SO_TIMESTAMPNS or 0], dtype=np.int32)
+
+    def receive(self, n: int) -> tuple[list[bytes], list[int] | None, list[tuple]] | None:
+        """Up to `n` (<= slots) waiting datagrams, their kernel receive times (None if not
+        stamped) and senders; None if none is waiting (EAGAIN)."""
+        ctypes.memmove(self._msgs, self._reset, len(self._reset))
+        got = _RECVMMSG(self.fd, self._msgs, min(n, self.slots), MSG_DONTWAIT, None)
+        if got < 0:
+            err = ctypes.get_errno()
+            if err in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR):
+                return None
+            raise OSError(err, os.strerror(err))
+        lens = self._len[:got].tolist()
+        view = self._view
+        data = [bytes(view[i * SLOT_BYTES : i * SLOT_BYTES + k]) for i, k in enumerate(lens)]
+        ctl = self._ctl[:got]
+        t_host = None
+        lt = ctl[:, 8:16].view(np.int32)  # cmsg_level, cmsg_type after the size_t cmsg_len
+        stamped = (self._ctl_len[:got] >= _TIMESPEC.size + 16).all()  # CMSG_LEN(timespec)
+        if SO_TIMESTAMPNS is not None and stamped and (lt == self._level_type).all():
+            ts = ctl[:, 16:32].view(np.int64)  # the timespec: seconds, nanoseconds
+            t_host = (ts[:, 0] * 1_000_000_000 + ts[:, 1]).tolist()
+        a = self._addr[:got]
+        keys = (a[:, 4:8].view(np.uint32)[:, 0].astype(np.int64) << 16) | a[:, 2:4].view(">u2")[
+            :, 0
+        ].astype(np.int64)
+        sources, cache = [], self._sources
+        for k in keys.tolist():
+            src = cache.get(k)
+            if src is None:
+                if len(cache) > 4096:  # bounded: senders come from the network
+                    cache.clear()
+                src = cache[k] = (socket.inet_ntoa(struct.pack("<I", k >> 16)), k & 0xFFFF)
+            sources.append(src)
+        return data, t_host, sources
+
+
+def drain_many(rx: MultiReceiver, policy: DrainPolicy, *, sensors: int = 0) -> Drained:
+    """`drain` with recvmmsg: the same policy, up to `rx.slots` datagrams per call."""
+    datagrams: list[bytes] = []
+    t_host: list[int] = []
+    sources: list[tuple] = []
+    limit, flush_ns = policy.max_datagrams, int(policy.flush_ms * 1e6)
+    batch_ns = policy.window_ns(sensors=sensors)
+    now_ns = time.time_ns
+    t0 = now_ns()
+    slept = False
+    while len(datagrams) < limit:
+        try:
+            got = rx.receive(limit - len(datagrams))
+        except OSError as err:  # e.g. an ICMP error surfacing: never fatal
+            log.debug("recvmmsg: %s", err)
+            break
+        if got is None:
+            left = batch_ns - (now_ns() - t0)
+            if slept or not datagrams or left <= 0:
+                break
+            time.sleep(left / 1e9)
+            slept = True
+            continue
+        data, times, addrs = got
+        datagrams += data
+        t_host += times if times is not None else [now_ns()] * len(data)
+        sources += addrs
+        if now_ns() - t0 >= flush_ns:
+            break
+    return datagrams, t_host, sources
 
 
 def drain(
@@ -125,12 +291,17 @@ class UdpSource:
         )
         self.inode = os.fstat(self.sock.fileno()).st_ino
         self._drops_base = socket_drops(self.inode)
+        self.multi: MultiReceiver | None = None
+        if _RECVMMSG is not None and self.stamped:
+            self.multi = MultiReceiver(self.sock)
 
     def fileno(self) -> int:
         return self.sock.fileno()
 
     def drain(self, *, sensors: int = 0) -> Drained:
         """One drain; `sensors`: how many the site streams (sizes the batching window)."""
+        if self.multi is not None:
+            return drain_many(self.multi, self.policy, sensors=sensors)
         return drain(self.sock, self.policy, sensors=sensors, stamped=self.stamped)
 
     def dropped(self) -> int:
