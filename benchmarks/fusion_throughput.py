@@ -2,7 +2,7 @@
 
     python benchmarks/fusion_throughput.py [--seconds 3] [--warmup 0.5] [--rate 200000]
                                            [--sensors 1,100,1000] [--clinic 1000x60] [--repeat 3]
-                                           [--pass-ms 20] [--drains 1] [--cpu]
+                                           [--pass-ms 20] [--drains 1] [--loss 0] [--cpu]
 
 Offered load: `--rate` samples/s in total, split evenly over the sensors, processed in passes of
 `process_interval_s` (20 ms) as `kinestream fusion` does. So per pass every sensor brings
@@ -104,13 +104,16 @@ def make_load(
     *,
     warmup: float = 0.5,
     drains: int = 1,
+    loss: float = 0.0,
     seed: int = 1,
 ) -> Load:
     """Per unit one frame stream at `fs` (t_us with clock offset and drift, host receive times
     with jitter), both sensors with their own motion and noise; cut into passes of PASS_S by
     sample time, each sensor out of phase by a random fraction of a sample; each pass into
-    `drains` ingest bundles by sample time."""
+    `drains` ingest bundles by sample time; each sample of each sensor lost with probability
+    `loss` (the filter fills the holes: its irregular path)."""
     rng = np.random.default_rng(seed)
+    loss_rng = np.random.default_rng(seed + 1)  # its own: loss 0 leaves the data as it was
     warm = round(warmup / PASS_S)
     passes = warm + max(1, round(seconds / PASS_S))
     per_pass = fs * PASS_S
@@ -140,15 +143,16 @@ def make_load(
             x["acc"] = [0.0, 0.0, 9.81] + 0.02 * rng.standard_normal((n, 3))
             x["mag"] = [0.0, 25.0, -40.0] + 0.3 * rng.standard_normal((n, 3))
             s = 2 * u + k
+            kept = loss_rng.random(n) >= loss if loss else np.ones(n, dtype=bool)
             for j in range(passes * drains):
-                writers[j // drains][j % drains].add(
-                    IMU, f"u{u}", str(k), x[d_cut[j] : d_cut[j + 1]]
-                )
+                a, b = d_cut[j], d_cut[j + 1]
+                if kept[a:b].any():
+                    writers[j // drains][j % drains].add(IMU, f"u{u}", str(k), x[a:b][kept[a:b]])
             for p in range(passes):
                 a, b = int(cut[p]), int(cut[p + 1])
-                if b <= a:
+                if not kept[a:b].any():
                     continue
-                part = x[a:b]
+                part = x[a:b][kept[a:b]]
                 arrays[p].append(
                     (
                         s,
@@ -157,7 +161,7 @@ def make_load(
                         np.ascontiguousarray(part["mag"]),
                     )
                 )
-                total += (b - a) * (p >= warm)
+                total += len(part) * (p >= warm)
     msgs = [[w.finish() for w in ws if len(w)] for ws in writers]
     return Load(name, sensors, fs, passes, msgs, arrays, total, warm)
 
@@ -217,6 +221,7 @@ def main() -> None:
     p.add_argument("--repeat", type=int, default=3, help="runs per row; the best is printed")
     p.add_argument("--pass-ms", type=float, help="pass length, ms (default: the service's 20)")
     p.add_argument("--drains", type=int, default=1, help="ingest bundles per pass")
+    p.add_argument("--loss", type=float, default=0.0, help="fraction of samples lost (random)")
     p.add_argument(
         "--cpu",
         action="store_true",
@@ -245,7 +250,7 @@ def main() -> None:
         f"{'ratio':>6} {'µs/(sensor,pass)':>17} {'out':>6}"
     )
     for name, n, fs in loads:
-        load = make_load(name, n, fs, a.seconds, warmup=a.warmup, drains=a.drains)
+        load = make_load(name, n, fs, a.seconds, warmup=a.warmup, drains=a.drains, loss=a.loss)
         tune_gc()  # as `kinestream fusion` does once it is set up
         # Best of --repeat (timeit's rule: slower runs measure the machine's other load).
         tb = min(run_baseline(load) for _ in range(a.repeat))

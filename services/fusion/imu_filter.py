@@ -91,6 +91,22 @@ def _contig(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float64)
 
 
+_fields = IMU.dtype.fields
+assert _fields is not None
+_ACC_OFFSET = _fields["acc"][1]
+assert _fields["gyr"][1] == _ACC_OFFSET + 24 and _fields["mag"][1] == _ACC_OFFSET + 48
+
+
+def raw_values(rec: np.ndarray) -> np.ndarray:
+    """acc | gyr | mag of IMU records (adjacent in the record) as one (N, 9) float64 view: the
+    irregular path interpolates them in one go (element by element, the same numbers)."""
+    if not rec.flags.c_contiguous:
+        rec = np.ascontiguousarray(rec)
+    return np.ndarray(
+        (len(rec), 9), dtype="<f8", buffer=rec, offset=_ACC_OFFSET, strides=(rec.itemsize, 8)
+    )
+
+
 class ImuFilter:
     """One VQF state for one sensor (kind R).
 
@@ -229,49 +245,49 @@ class ImuFilter:
             quat = np.frombuffer(out.quat, dtype=np.float64).reshape(-1, 4)
             bias = np.frombuffer(out.bias, dtype=np.float64).reshape(-1, 3)
             return Orientations(t, quat, bias, flags, acc, gyr, mag, resync_at)
-        dt = np.empty(n, dtype=np.int64)
-        dt[1:] = t[1:] - t[:-1]
-        dt[0] = int(self._period_us) if self._last_t is None else int(t[0]) - self._last_t
-        return self._feed_irregular(samples, dt)
+        return self._feed_irregular(samples)
 
-    def _feed_irregular(self, samples: np.ndarray, dt: np.ndarray) -> Orientations | None:
-        """Lost samples (fill), long holes (resync) or too-close samples (drop)."""
+    def _feed_irregular(self, samples: np.ndarray) -> Orientations | None:
+        """Lost samples (fill), long holes (resync) or too-close samples (drop). Batches are a
+        few samples: the steps are reckoned on Python scalars (`round` is `np.rint`'s
+        half-to-even on the same float quotient), the readings interpolated in one array."""
         p = self._period_us
-        steps = np.rint(dt / p).astype(np.int64)
-        keep = steps >= 1
-        if not keep.all():
+        tv: list[int] = samples["t_us"].tolist()
+        dt = self._intervals(tv, p)
+        steps = [round(d / p) for d in dt]
+        if min(steps) < 1:
             # Closer than half a period to the previous sample: not a real frame step.
-            self.too_close += int((~keep).sum())
-            samples = samples[keep]
+            keep = [st >= 1 for st in steps]
+            self.too_close += keep.count(False)
+            samples = samples[np.array(keep)]
             if len(samples) == 0:
                 return None
-            t = samples["t_us"]
-            dt = np.empty(len(t), dtype=np.int64)
-            dt[1:] = t[1:] - t[:-1]
-            dt[0] = int(p) if self._last_t is None else int(t[0]) - self._last_t
-            steps = np.maximum(np.rint(dt / p).astype(np.int64), 1)
-        resync = dt > self.resync_gap_us
+            tv = samples["t_us"].tolist()
+            dt = self._intervals(tv, p)
+            steps = [max(round(d / p), 1) for d in dt]
+        gap = self.resync_gap_us
         n = len(samples)
         quat = np.empty((n, 4))
         bias = np.empty((n, 3))
         flags = np.zeros(n, dtype=np.uint8)
-        cuts = [0, *np.flatnonzero(resync).tolist(), n]
+        cuts = [0, *[i for i, d in enumerate(dt) if d > gap], n]
         resync_at = -1
         for a, b in itertools.pairwise(cuts):
             if a == b:
                 continue
-            if resync[a]:
+            resync = dt[a] > gap
+            if resync:
                 self._resync()
             if self._flag_next:
                 resync_at = a
             flags[a] |= self._flag_next
             self._flag_next = 0
-            st = steps[a:b].copy()
-            if resync[a]:
+            st = steps[a:b]
+            if resync:
                 st[0] = 1  # a fresh start: nothing to interpolate from
             self._run(samples[a:b], st, quat[a:b], bias[a:b], flags[a:b])
             self._last_rec, self._last_i = samples, b - 1
-            self._last_t = int(samples["t_us"][b - 1])
+            self._last_t = tv[b - 1]
         return Orientations(
             t_us=samples["t_us"],
             quat=quat,
@@ -282,6 +298,12 @@ class ImuFilter:
             mag=samples["mag"],
             resync_at=resync_at,
         )
+
+    def _intervals(self, tv: list[int], period_us: float) -> list[int]:
+        """µs from each sample to the one before (the first: to the last fed, or one period
+        if none was)."""
+        first = int(period_us) if self._last_t is None else tv[0] - self._last_t
+        return [first, *[b - a for a, b in itertools.pairwise(tv)]]
 
     def _resync(self) -> None:
         assert self._f is not None
@@ -294,18 +316,19 @@ class ImuFilter:
     def _run(
         self,
         s: np.ndarray,
-        steps: np.ndarray,
+        steps: list[int],
         quat: np.ndarray,
         bias: np.ndarray,
         flags: np.ndarray,
     ) -> None:
         """Feed VQF; `steps` (M,) filter steps per sample (lost samples in between: > 1)."""
         assert self._f is not None
-        acc, gyr, mag = _contig(s["acc"]), _contig(s["gyr"]), _contig(s["mag"])
+        v = raw_values(s)
         real = None
-        if (steps > 1).any():
-            acc, gyr, mag, real = self._fill(s, steps, acc, gyr, mag)
-            self.filled += int(steps.sum() - len(steps))
+        if max(steps) > 1:
+            v, real = self._fill(v, steps)
+            self.filled += sum(steps) - len(steps)
+        acc, gyr, mag = _contig(v[:, 0:3]), _contig(v[:, 3:6]), _contig(v[:, 6:9])
         out = self._f.updateBatch(gyr, acc, mag if self.mode9d else None)
         q = out["quat9D"] if self.mode9d else out["quat6D"]
         fl = out["restDetected"].astype(np.uint8) * np.uint8(FLAG_REST)
@@ -318,19 +341,15 @@ class ImuFilter:
         bias[:] = b
         flags |= fl
 
-    def _fill(
-        self, s: np.ndarray, steps: np.ndarray, acc: np.ndarray, gyr: np.ndarray, mag: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Expand to one row per filter step, interpolating lost samples linearly."""
-        pos = np.cumsum(steps) - 1  # index of each real sample in the expanded arrays
-        total = int(pos[-1]) + 1
-        j = np.arange(total)
+    def _fill(self, cur: np.ndarray, steps: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """Expand readings (M, 9) to one row per filter step, interpolating lost samples
+        linearly from the previous sample; and the row of each real sample."""
+        st = np.array(steps, dtype=np.int64)
+        pos = np.cumsum(st) - 1  # index of each real sample in the expanded arrays
+        j = np.arange(int(pos[-1]) + 1)
         i = np.searchsorted(pos, j)  # the real sample at or after each step
-        frac = 1.0 - (pos[i] - j) / steps[i]
-        out = []
-        for name, cur in (("acc", acc), ("gyr", gyr), ("mag", mag)):
-            prev = np.empty_like(cur)
-            prev[1:] = cur[:-1]
-            prev[0] = cur[0] if self._last_rec is None else self._last_rec[name][self._last_i]
-            out.append(_contig(prev[i] + frac[:, None] * (cur[i] - prev[i])))
-        return out[0], out[1], out[2], pos
+        frac = 1.0 - (pos[i] - j) / st[i]
+        prev = np.empty_like(cur)
+        prev[1:] = cur[:-1]
+        prev[0] = cur[0] if self._last_rec is None else raw_values(self._last_rec)[self._last_i]
+        return prev[i] + frac[:, None] * (cur[i] - prev[i]), pos

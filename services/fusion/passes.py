@@ -426,13 +426,15 @@ class FusionPass:
         """Per result: sample counts; the pass's t_us (N,), quat (N, 4), bias (N, 3), flags (N,);
         per result its clock piece (None: map piece-wise), its raw readings (acc, gyr, mag)
         and their row of its first sample; (result, index of its FLAG_RESYNC sample) where
-        one has it."""
+        one has it. Any mix of `BlockRows` and `Orientations` (one lossy sensor makes a pass
+        mixed): every result's values as bytes, joined once (no numpy call per result for
+        the block's)."""
         m9 = self.bank.mode9d
-        t_parts: list[np.ndarray] = []
-        q_parts: list[np.ndarray] = []
-        b_parts: list[np.ndarray] = []
-        rest_parts: list[np.ndarray] = []
-        mag_parts: list[np.ndarray] = []
+        t_parts: list[bytes] = []
+        q_parts: list[bytes] = []
+        b_parts: list[bytes] = []
+        rest_parts: list[bytes] = []
+        mag_parts: list[bytes] = []
         sizes: list[int] = []
         pieces: list[tuple[int, int, float] | None] = []
         srcs: list[tuple] = []
@@ -440,42 +442,46 @@ class FusionPass:
         resync: list[tuple[int, int]] = []
         own_flags: list[tuple[int, np.ndarray]] = []
         first_flags: list[tuple[int, int]] = []
+        t_bytes: dict[int, bytes] = {}  # id(block) -> its t_us as bytes
         for k, (r, o) in enumerate(results):
             if o.__class__ is BlockRows:
                 bl, i, out = o.block, o.k, o.out  # type: ignore[union-attr]
-                a, b = bl.start[i], bl.start[i] + bl.n_rel[i]
-                t0, t1 = bl.t_rel0[i], bl.t_rel1[i]
-                t_parts.append(bl.t[a:b])
-                q_parts.append(np.frombuffer(out.quat, dtype=np.float64).reshape(-1, 4))
-                b_parts.append(np.frombuffer(out.bias, dtype=np.float64).reshape(-1, 3))
-                rest_parts.append(np.frombuffer(out.rest, dtype=bool))
+                a, n = bl.start[i], bl.n_rel[i]
+                tb = t_bytes.get(id(bl))
+                if tb is None:
+                    tb = t_bytes[id(bl)] = bl.t.tobytes()
+                t_parts.append(tb[a * 8 : (a + n) * 8])
+                q_parts.append(out.quat)
+                b_parts.append(out.bias)
+                rest_parts.append(out.rest)
                 if m9:
-                    mag_parts.append(np.frombuffer(out.mag_dist, dtype=bool))
-                sizes.append(b - a)
+                    mag_parts.append(out.mag_dist)
                 srcs.append((bl.acc, bl.gyr, bl.mag))
                 offs.append(a)
                 if out.flag0:
                     first_flags.append((k, out.flag0))
                     resync.append((k, 0))
+                t0, t1 = bl.t_rel0[i], bl.t_rel1[i]
             else:
-                t_parts.append(o.t_us)
-                q_parts.append(o.quat)
-                b_parts.append(o.bias)
-                z = np.zeros(len(o), dtype=bool)
+                n = len(o)
+                t_parts.append(o.t_us.astype(np.int64, copy=False).tobytes())  # type: ignore[union-attr]
+                q_parts.append(np.asarray(o.quat, dtype=np.float64).tobytes())  # type: ignore[union-attr]
+                b_parts.append(np.asarray(o.bias, dtype=np.float64).tobytes())  # type: ignore[union-attr]
+                z = bytes(n)
                 rest_parts.append(z)
                 if m9:
                     mag_parts.append(z)
-                sizes.append(len(o))
-                srcs.append((o.acc, o.gyr, o.mag))
+                srcs.append((o.acc, o.gyr, o.mag))  # type: ignore[union-attr]
                 offs.append(0)
-                own_flags.append((k, o.flags))
-                if o.resync_at >= 0:
-                    resync.append((k, o.resync_at))
-                t0, t1 = int(o.t_us[0]), int(o.t_us[-1])
+                own_flags.append((k, o.flags))  # type: ignore[union-attr]
+                if o.resync_at >= 0:  # type: ignore[union-attr]
+                    resync.append((k, o.resync_at))  # type: ignore[union-attr]
+                t0, t1 = int(o.t_us[0]), int(o.t_us[-1])  # type: ignore[union-attr]
+            sizes.append(n)
             pieces.append(r.clock.newest_piece_issued(t0, t1))
-        flags = np.concatenate(rest_parts).view(np.uint8) * np.uint8(FLAG_REST)
+        flags = np.frombuffer(b"".join(rest_parts), dtype=np.uint8) * np.uint8(FLAG_REST)
         if m9:
-            flags |= np.concatenate(mag_parts).view(np.uint8) * np.uint8(FLAG_MAG_DIST)
+            flags |= np.frombuffer(b"".join(mag_parts), dtype=np.uint8) * np.uint8(FLAG_MAG_DIST)
         ends = np.cumsum(sizes).tolist()
         for k, f in own_flags:
             flags[ends[k] - sizes[k] : ends[k]] = f
@@ -483,9 +489,9 @@ class FusionPass:
             flags[ends[k] - sizes[k]] |= f
         return (
             sizes,
-            np.concatenate(t_parts).astype(np.int64, copy=False),
-            np.concatenate(q_parts),
-            np.concatenate(b_parts),
+            np.frombuffer(b"".join(t_parts), dtype=np.int64),
+            np.frombuffer(b"".join(q_parts), dtype=np.float64).reshape(-1, 4),
+            np.frombuffer(b"".join(b_parts), dtype=np.float64).reshape(-1, 3),
             flags,
             pieces,
             srcs,
