@@ -46,6 +46,7 @@ The reader is `recording.reader`.
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
@@ -95,6 +96,7 @@ def batch_schema_name(kind: BatchKind) -> str:
     return f"{BATCH_SCHEMA_PREFIX}{kind.name}"
 
 
+@functools.cache  # the same bytes for every session's channels of this kind
 def batch_schema_data(kind: BatchKind) -> bytes:
     """JSON description of a batch kind: header layout, kind code and the numpy dtype fields."""
     fields = []

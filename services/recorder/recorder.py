@@ -242,13 +242,13 @@ class HeldBatch:
 
     session: Session
     route: Route
-    stats: TopicStats
+    stats: TopicStats  # brought up to date at each flush (it counts what was held)
     key: str = ""  # the topic
     log_time: int = 0  # ns, of the first sample held
     publish_time: int = 0  # ns, receive time of the first part held
+    last_ns: int | None = None  # ns, of the last sample held (None: none held)
     parts: list[bytes] = field(default_factory=list)  # records (batch payloads less headers)
     n: int = 0
-    counts: list[int] | None = None  # samples per part (viewer topics only)
     recv: list[int] | None = None  # receive time per part, ns (viewer topics only)
 
 
@@ -341,7 +341,7 @@ class Recorder:
         # A bundle's stream -> the open sessions' HeldBatch of its topic (every bed it routes
         # to has a session): the hot path. Emptied when sessions or routes change.
         self._held: dict[tuple, tuple[HeldBatch, ...]] = {}
-        self._schemas: dict[type[Message], dict] = {}
+        self._schemas: dict[type[Message], bytes] = {}
         self._mono = mono
         self._wall_ns = wall_ns
         self._open_writer = open_writer or (
@@ -448,13 +448,9 @@ class Recorder:
                     h.log_time, h.publish_time = t0, recv_ns
                 h.parts.append(records)
                 h.n += n
-                tst = h.stats
-                tst.messages += 1
-                tst.samples += n
-                tst.last_ns = t1
-                if h.counts is not None:
-                    h.counts.append(n)
-                    h.recv.append(recv_ns)  # type: ignore[union-attr]
+                h.last_ns = t1
+                if h.recv is not None:
+                    h.recv.append(recv_ns)
                 s.held_n += n
                 if s.held_n >= _HELD_BLOCK:
                     self._flush_held(s)
@@ -563,14 +559,10 @@ class Recorder:
                 h.log_time, h.publish_time = t0, recv_ns
             h.parts.append(records)
             h.n += n
-            st = h.stats
-            st.messages += 1
-            st.samples += n
             if n:
-                st.last_ns = t1
-                if h.counts is not None:
-                    h.counts.append(n)
-                    h.recv.append(recv_ns)  # type: ignore[union-attr]
+                h.last_ns = t1
+            if h.recv is not None:
+                h.recv.append(recv_ns)
             s.held_n += n
             if s.held_n >= _HELD_BLOCK:
                 self._flush_held(s)
@@ -647,7 +639,7 @@ class Recorder:
             st = s.topics[key] = TopicStats(first_ns=t0)
         h = s.held[key] = HeldBatch(session=s, route=r, stats=st, key=key)
         if s.viewer and r.viewer:
-            h.counts, h.recv = [], []
+            h.recv = []
         return h
 
     def _flush_held(self, s: Session) -> None:
@@ -658,13 +650,20 @@ class Recorder:
         for key, h in s.held.items():
             if not h.parts:
                 continue
-            kind, n = h.route.kind, h.n
-            records = b"".join(h.parts)
+            kind, n, parts = h.route.kind, h.n, h.parts
+            records = b"".join(parts)
             out.append(Unwritten(key, kind, None, h.log_time, h.publish_time,
                                  header(kind, n) + records))  # fmt: skip
-            h.parts, h.n = [], 0
-            if h.counts:
-                counts, recv, h.counts, h.recv = h.counts, h.recv, [], []
+            st = h.stats
+            st.messages += len(parts)
+            st.samples += n
+            if h.last_ns is not None:
+                st.last_ns = h.last_ns
+            h.parts, h.n, h.last_ns = [], 0, None
+            if h.recv is not None:
+                recv, h.recv = h.recv, []
+                if not n:
+                    continue
                 if self.shed_viewer or not s.ok:  # no file: the derived data gives way
                     self.viewer_shed += n
                     continue
@@ -672,8 +671,9 @@ class Recorder:
                 if q is None:
                     q = s.pending[key] = ViewerBlock(h.route)
                 q.parts.append(records)
-                q.counts += counts
-                q.recv += recv  # type: ignore[operator]
+                size = kind.dtype.itemsize  # type: ignore[union-attr]
+                q.counts += [len(p) // size for p in parts]
+                q.recv += recv
                 s.pending_n += n
         self._put_many(s, out)
         if s.pending_n >= _VIEWER_BLOCK:
@@ -820,10 +820,12 @@ class Recorder:
             )
             w.write_many(topic, cid, log_times=t, publish_times=recv, payloads=payloads)
 
-    def _schema(self, model: type[Message]) -> dict:
+    def _schema(self, model: type[Message]) -> bytes:
+        """The model's JSON Schema as the channels record it (encoded once per model: every
+        session registers it)."""
         sch = self._schemas.get(model)
         if sch is None:
-            sch = self._schemas[model] = model.model_json_schema()
+            sch = self._schemas[model] = json.dumps(model.model_json_schema()).encode()
         return sch
 
     def _write_json(

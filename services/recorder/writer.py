@@ -54,6 +54,9 @@ _MESSAGE_RECORD = struct.Struct("<BQHIQQ")
 _RECORD_HEAD = _MESSAGE_RECORD.size  # 31 bytes
 
 
+_FILE_DESCRIPTOR_SETS: dict[str, bytes] = {}  # protobuf message name -> its schema data
+
+
 def _as_packed(payloads) -> tuple[np.ndarray, np.ndarray]:
     if isinstance(payloads, tuple) and np.ndim(payloads[0]) == 2:  # (rows, keep)
         rows, keep = payloads
@@ -214,11 +217,13 @@ class SessionWriter:
         sid = self._schema(batch_schema_name(kind), BATCH_SCHEMA_ENCODING, batch_schema_data(kind))
         return self._channel(topic, BATCH_ENCODING, sid)
 
-    def json_channel(self, topic: str, schema_name: str | None, schema: dict | None) -> int:
-        """JSON channel; without a schema (an unknown or invalid message) schema id 0."""
+    def json_channel(self, topic: str, schema_name: str | None, schema: dict | bytes | None) -> int:
+        """JSON channel; without a schema (an unknown or invalid message) schema id 0. schema:
+        the JSON Schema, or its `json.dumps` already encoded."""
         sid = 0
         if schema_name is not None and schema is not None:
-            sid = self._schema(schema_name, JSON_SCHEMA_ENCODING, json.dumps(schema).encode())
+            data = schema if isinstance(schema, bytes) else json.dumps(schema).encode()
+            sid = self._schema(schema_name, JSON_SCHEMA_ENCODING, data)
         return self._channel(topic, JSON_ENCODING, sid)
 
     def ros2_channel(self, topic: str, type_name: str) -> int:
@@ -231,7 +236,10 @@ class SessionWriter:
         name = message_class.DESCRIPTOR.full_name
         sid = self._schemas.get((name, "protobuf"))
         if sid is None:
-            fds = build_file_descriptor_set(message_class).SerializeToString()
+            fds = _FILE_DESCRIPTOR_SETS.get(name)
+            if fds is None:  # the same for every session's file: built once
+                fds = build_file_descriptor_set(message_class).SerializeToString()
+                _FILE_DESCRIPTOR_SETS[name] = fds
             sid = self._schema(name, "protobuf", fds)
         return self._channel(topic, "protobuf", sid)
 
