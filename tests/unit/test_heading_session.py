@@ -127,3 +127,28 @@ def test_live_joint_heading_improves_pronation_on_a_disturbed_session() -> None:
     assert out["magnetometer"][1] == pytest.approx(2.17, abs=0.1)
     assert out["joint"][1] == pytest.approx(0.51, abs=0.1)
     assert out["joint"][0] == pytest.approx(out["magnetometer"][0], abs=0.03)  # flexion 0.35°
+
+
+def test_live_auto_takes_the_constraint_where_fusion_flags_the_field() -> None:
+    """`heading = "auto"` live: fusion's VQF flags every upper-arm sample FLAG_MAG_DIST on the
+    simulator (it never turns enough to accept a reference), so kinematics' auto switches the
+    elbow to the constraint for the whole session: the angles equal `joint`'s bit for bit, far
+    from `magnetometer`'s under the disturbance."""
+    from benchmarks.reprocess import live
+
+    s, _, _ = _session(0)
+    got = {}
+    for h in ("magnetometer", "joint", "auto"):
+        rng = np.random.default_rng(0)
+        feeds = [imu_batches(s, i, batch=6, rng=rng) for i in range(2)]
+        got[h] = live(s, feeds, heading=h)
+    (t_a, a_auto, _), (t_j, a_joint, _) = got["auto"], got["joint"]
+    assert np.array_equal(t_a, t_j) and np.array_equal(a_auto, a_joint)
+    t, a, cal_ns = got["magnetometer"]
+    assert np.array_equal(t, t_a)  # the same samples; only the heading differs
+    m = t > cal_ns
+    e = np.rad2deg(a[m]) - truth_at(s, (t[m] - T0_NS - LATENCY_NS) * 1e-9)
+    e_auto = np.rad2deg(a_auto[m]) - truth_at(s, (t[m] - T0_NS - LATENCY_NS) * 1e-9)
+    p_mag, p_auto = (float(np.sqrt(np.mean(x[:, 1] ** 2))) for x in (e, e_auto))
+    assert p_mag == pytest.approx(2.17, abs=0.1)
+    assert p_auto == pytest.approx(0.51, abs=0.1)
