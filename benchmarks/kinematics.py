@@ -293,11 +293,15 @@ def mix(
     t0 = time.process_time()
     if prof:
         prof.enable()
+    steps = []  # CPU ns of each step: the longest is how long the joint angles can pause
     for now, item in msgs:
         clock[0] = now
         inbox.put((*item, now))
         if ticks:
+            c = time.thread_time_ns()
             loop.step(timeout_s=0)
+            if item[0] == "segment":
+                steps.append(time.thread_time_ns() - c)
         else:
             loop._segments([item[2]], now_ns=now) if item[0] == "segment" else loop.handle(
                 *item, now_ns=now
@@ -306,6 +310,7 @@ def mix(
     if prof:
         prof.disable()
     cpu = time.process_time() - t0
+    loop.steps_ms = np.array(steps) / 1e6 if steps else np.zeros(1)
     if prof:
         pstats.Stats(prof).sort_stats("tottime").print_stats(25)
     return cpu, sink, loop
@@ -331,15 +336,20 @@ def mix_main(a) -> int:
         for name, kw in modes:
             cpu, sink, loop = mix(msgs, **kw)
             if name not in best or cpu < best[name][0]:
-                best[name] = (cpu, sink, loop.engine)
+                best[name] = (cpu, sink, loop.engine, loop)
     print(f"{'row':26} {'CPU s':>7} {'us/raw sample':>14} {'/ scipy loop':>13} {'angles':>9}")
-    for name, (cpu, _, e) in best.items():
+    for name, (cpu, _, e, _) in best.items():
         angles = sum(b.angles_out for b in e.beds.values())
         us = cpu / raw * 1e6
         print(f"{name:26} {cpu:7.2f} {us:14.2f} {us * base / 1e6:13.3f} {angles:9,}")
     print(f"baseline: per-sample scipy loop {base:,.0f} samples/s ({1e6 / base:.1f} us/sample)")
     print(f"analytics shed in the shed row: {best['loop, analytics shed'][2].analytics_shed}")
-    cpu, sink, e = best["loop with ticks"]
+    steps = best["loop with ticks"][3].steps_ms
+    print(
+        f"loop with ticks, CPU per step taking a bundle (ms): median {np.median(steps):.1f},"
+        f" p99 {np.percentile(steps, 99):.1f}, max {steps.max():.1f}"
+    )
+    cpu, sink, e, _ = best["loop with ticks"]
     print("outputs of the loop:", ", ".join(
         f"{k} {n:,} msgs {b / 1e6:.1f} MB" for k, (n, b) in sorted(sink.msgs.items())))  # fmt: skip
     print(
