@@ -147,13 +147,11 @@ class MultiReceiver:
             h.control = ctypes.addressof(self._control) + i * cspace
             h.controllen = cspace
         self._reset = bytes(self._msgs)  # each call gets fresh headers (the kernel writes them)
+        self._dirty = 0
+        self._msgs_at = ctypes.addressof(self._msgs)
         stride = ctypes.sizeof(_Mmsghdr)
-        self._len = np.frombuffer(self._msgs, dtype=np.uint32)[
-            _Mmsghdr.len.offset // 4 :: stride // 4
-        ]
-        self._ctl_len = np.frombuffer(self._msgs, dtype=np.uint64)[
-            (_Mmsghdr.hdr.offset + _Msghdr.controllen.offset) // 8 :: stride // 8
-        ]
+        self._len = np.frombuffer(self._msgs, dtype=np.uint32)[_LEN_OFF // 4 :: stride // 4]
+        self._ctl_len = np.frombuffer(self._msgs, dtype=np.uint64)[_CTL_LEN_OFF // 8 :: stride // 8]
         self._ctl = np.frombuffer(self._control, dtype=np.uint8).reshape(slots, cspace)
         self._addr = np.frombuffer(self._names, dtype=np.uint8).reshape(slots, -1)
         self._sources: dict[int, tuple[str, int]] = {}
@@ -162,36 +160,74 @@ class MultiReceiver:
     def receive(self, n: int) -> tuple[list[bytes], list[int] | None, list[tuple]] | None:
         """Up to `n` (<= slots) waiting datagrams, their kernel receive times (None if not
         stamped) and senders; None if none is waiting (EAGAIN)."""
-        ctypes.memmove(self._msgs, self._reset, len(self._reset))
-        got = _RECVMMSG(self.fd, self._msgs, min(n, self.slots), MSG_DONTWAIT, None)
+        if self._dirty:  # the headers the last call filled: fresh lengths for the kernel
+            ctypes.memmove(self._msgs, self._reset, self._dirty * ctypes.sizeof(_Mmsghdr))
+        got = _RECVMMSG(self.fd, self._msgs_at, min(n, self.slots), MSG_DONTWAIT, None)
+        self._dirty = max(got, 0)
         if got < 0:
             err = ctypes.get_errno()
             if err in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR):
                 return None
             raise OSError(err, os.strerror(err))
+        if got < _FEW:
+            return self._few(got)
         lens = self._len[:got].tolist()
         view = self._view
         data = [bytes(view[i * SLOT_BYTES : i * SLOT_BYTES + k]) for i, k in enumerate(lens)]
         ctl = self._ctl[:got]
         t_host = None
         lt = ctl[:, 8:16].view(np.int32)  # cmsg_level, cmsg_type after the size_t cmsg_len
-        stamped = (self._ctl_len[:got] >= _TIMESPEC.size + 16).all()  # CMSG_LEN(timespec)
-        if SO_TIMESTAMPNS is not None and stamped and (lt == self._level_type).all():
+        stamped = (self._ctl_len[:got] >= _CMSG_TS_LEN).all()
+        if stamped and (lt == self._level_type).all():
             ts = ctl[:, 16:32].view(np.int64)  # the timespec: seconds, nanoseconds
             t_host = (ts[:, 0] * 1_000_000_000 + ts[:, 1]).tolist()
         a = self._addr[:got]
-        keys = (a[:, 4:8].view(np.uint32)[:, 0].astype(np.int64) << 16) | a[:, 2:4].view(">u2")[
-            :, 0
-        ].astype(np.int64)
+        ip = a[:, 4:8].view(np.uint32)[:, 0].astype(np.int64)
+        keys = (ip << 16) | a[:, 2:4].view(">u2")[:, 0].astype(np.int64)
         sources, cache = [], self._sources
         for k in keys.tolist():
             src = cache.get(k)
             if src is None:
-                if len(cache) > 4096:  # bounded: senders come from the network
-                    cache.clear()
-                src = cache[k] = (socket.inet_ntoa(struct.pack("<I", k >> 16)), k & 0xFFFF)
+                src = self._source(k, struct.pack("<I", k >> 16), k & 0xFFFF)
             sources.append(src)
         return data, t_host, sources
+
+    def _source(self, key: int, ip4: bytes, port: int) -> tuple[str, int]:
+        if len(self._sources) > 4096:  # bounded: senders come from the network
+            self._sources.clear()
+        src = self._sources[key] = (socket.inet_ntoa(ip4), port)
+        return src
+
+    def _few(self, got: int) -> tuple[list[bytes], list[int] | None, list[tuple]]:
+        """`receive`'s result for a few datagrams: struct per message (numpy's fixed cost
+        per call is more than that at a low rate)."""
+        msgs, ctl, names, view = self._msgs, self._control, self._names, self._view
+        stride, cspace = ctypes.sizeof(_Mmsghdr), self._cspace
+        data, t_host, sources = [], [], []
+        stamped = SO_TIMESTAMPNS is not None
+        for i in range(got):
+            (k,) = _U32.unpack_from(msgs, i * stride + _LEN_OFF)
+            data.append(bytes(view[i * SLOT_BYTES : i * SLOT_BYTES + k]))
+            (clen,) = _U64.unpack_from(msgs, i * stride + _CTL_LEN_OFF)
+            _, level, kind, sec, nsec = _CMSG_TS.unpack_from(ctl, i * cspace)
+            if clen >= _CMSG_TS_LEN and level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
+                t_host.append(sec * 1_000_000_000 + nsec)
+            else:
+                stamped = False
+            port, ip4 = _SIN.unpack_from(names, i * ctypes.sizeof(_SockaddrIn))
+            key = (int.from_bytes(ip4, "little") << 16) | port
+            src = self._sources.get(key)
+            sources.append(src if src is not None else self._source(key, ip4, port))
+        return data, t_host if stamped else None, sources
+
+
+_FEW = 16  # fewer datagrams in one call: `_few`
+_U32, _U64 = struct.Struct("=I"), struct.Struct("=Q")
+_LEN_OFF = _Mmsghdr.len.offset
+_CTL_LEN_OFF = _Mmsghdr.hdr.offset + _Msghdr.controllen.offset
+_CMSG_TS = struct.Struct("=Qiiqq")  # cmsghdr (len, level, type), then the timespec
+_CMSG_TS_LEN = _CMSG_TS.size  # CMSG_LEN(timespec) on 64-bit Linux: 32
+_SIN = struct.Struct("!2xH4s")  # sockaddr_in: family, port, address (network order)
 
 
 def drain_many(rx: MultiReceiver, policy: DrainPolicy, *, sensors: int = 0) -> Drained:

@@ -103,3 +103,27 @@ def test_recvmmsg_drain_keeps_the_policy_limit() -> None:
         assert [d for p in parts for d in p] == sent
     finally:
         src.close()
+
+
+def test_a_few_datagrams_per_call_read_the_same() -> None:
+    """Below 16 datagrams a call is read with struct instead of numpy: the same result."""
+    settings = IngestSettings(host="127.0.0.1", port=0, batch_ms=0.0, rcvbuf=8 << 20)
+    sock, _ = open_socket(settings)
+    try:
+        assert enable_timestamps(sock)
+        rx = MultiReceiver(sock)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            tx.bind(("127.0.0.1", 0))
+            for n in (1, 5, 15, 16, 17):
+                sent = traffic(n)
+                t_send = time.time_ns()
+                send_all(sock, [tx], sent)
+                got = rx.receive(64)
+                assert got is not None
+                data, t_host, sources = got
+                assert data == sent and sources == [tx.getsockname()] * n, n
+                assert t_host is not None and t_send <= t_host[0] <= t_host[-1] <= time.time_ns()
+                assert t_host == sorted(t_host)
+            assert rx.receive(64) is None  # nothing waiting
+    finally:
+        sock.close()
