@@ -555,11 +555,8 @@ class ClinicState:
 
     def _units_view(self, now_s: float) -> list[dict]:
         """Every unit/sensor the site's ingest counts (recently) or that sends status."""
-        assigned: dict[tuple[str, int], str] = {}
-        if self.config is not None:
-            for b in self.config.beds:
-                for s in b.sensors:
-                    assigned[(s.unit, s.sensor)] = b.id
+        sensor_map = self.config.sensor_map() if self.config is not None else {}
+        assigned = {us: b.id for us, (b, _) in sensor_map.items()}
         units: dict[str, dict] = {}
         for (unit, sensor), (t, received, lost, rate) in self._counters.items():
             if now_s - t > MAX_SEEN_S:
