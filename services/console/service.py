@@ -1,200 +1,96 @@
-"""Zenoh edge of the console: subscriptions feeding `ClinicState`, and the operator actions
-(calibrate, session start/stop, assignment) as the CLI tools do them, through `schemas`.
-
-Zenoh callbacks only decode and update the state (a few µs); queries block, so the web layer
-runs them in a worker thread.
-"""
+"""The console until `stop`: the Zenoh edge (edge.py's `Bus`), the web server (web.py) in a
+thread of its own, the recorder watch and the health report."""
 
 from __future__ import annotations
 
 import logging
 import threading
-import time
 
-from schemas import keys
-from schemas.config import ClinicConfig
-from schemas.errors import KinestreamError
-from schemas.messages import (
-    HEALTH_MESSAGES,
-    Analytics,
-    AssignmentReply,
-    CalibrateRequest,
-    Calibration,
-    SessionCommand,
-    SessionEvent,
-    UnitStatus,
-    from_bytes,
-)
-from services.console.core import ClinicState, live_selectors
+import uvicorn
+import zenoh
+
+from schemas.config import load_clinic_config
+from services.console.auth import Sessions, UserStore
+from services.console.core import ClinicState
+from services.console.edge import Bus, report_health, watch_recorder
+from services.console.recordings import Recordings
+from services.console.settings import ConsoleError, ConsoleSettings
+from services.console.web import Console, create_app
 
 log = logging.getLogger("kinestream.console")
 
 
-class Bus:
-    """The console's Zenoh session: what it hears goes into `state`; what staff do goes out."""
-
-    def __init__(self, session, *, site: str, state: ClinicState) -> None:
-        self.session, self.site, self.state = session, site, state
-        self._subs: list = []
-        self._stop = threading.Event()
-        self._refresh = threading.Thread(target=self._refresh_loop, daemon=True)
-
-    def start(self) -> None:
-        now = time.monotonic
-        st, site = self.state, self.site
-        for sel in live_selectors(site):
-            self._subs.append(
-                self.session.declare_subscriber(
-                    sel, lambda s: st.on_live(str(s.key_expr), s.payload.to_bytes(), now_s=now())
-                )
-            )
-        messages = {"analytics": Analytics, "calibration": Calibration, "event": SessionEvent}
-        for leaf, model in messages.items():
-            self._subs.append(
-                self.session.declare_subscriber(
-                    keys.bed_leaf_any(site, leaf), lambda s, m=model: self._message(s, m)
-                )
-            )
-        self._subs.append(
-            self.session.declare_subscriber(keys.unit_status(site, "*"), self._status)
+def _server(console: Console, settings: ConsoleSettings) -> uvicorn.Server:
+    return uvicorn.Server(
+        uvicorn.Config(
+            create_app(console),
+            host=settings.bind,
+            port=settings.port,
+            ssl_certfile=str(settings.cert) if settings.cert else None,
+            ssl_keyfile=str(settings.key) if settings.key else None,
+            log_level="warning",
+            ws="websockets-sansio",
+            lifespan="off",
         )
-        self._subs.append(self.session.declare_subscriber(keys.health_any(site), self._health))
-        # The assignment in force: fusion publishes it at start and after every change; one
-        # read for what was published before the console subscribed.
-        self._subs.append(
-            self.session.declare_subscriber(keys.assignment_current(site), self._current)
+    )
+
+
+def main(conf: zenoh.Config, settings: ConsoleSettings, *, stop: threading.Event) -> int:
+    """Serve the console until `stop` is set; 1 if the web server stopped on its own."""
+    users = UserStore(settings.users_file)
+    if not len(users):
+        log.warning(
+            "no console users in %s: add one with `kinestream console --add-user NAME --role "
+            "admin`",
+            settings.users_file,
         )
-        self._refresh.start()
-
-    def close(self) -> None:
-        self._stop.set()
-        for s in self._subs:
-            s.undeclare()
-        self._subs.clear()
-
-    # --- what comes in ---
-    def _message(self, sample, model) -> None:
+    config = load_clinic_config(settings.config) if settings.config else None
+    state = ClinicState(site=settings.site, config=config, stale_s=settings.stale_s)
+    with zenoh.open(conf) as session:
+        bus = Bus(session, site=settings.site, state=state)
+        bus.start()
+        console = Console(
+            state=state,
+            bus=bus,
+            users=users,
+            sessions=Sessions(idle_s=settings.session_idle_s, max_s=settings.session_max_s),
+            recordings=Recordings(
+                data_dir=settings.data_dir, cache_dir=settings.cache_dir, site=settings.site
+            ),
+            rate_hz=settings.rate_hz,
+            secure=settings.cert is not None,
+        )
+        server = _server(console, settings)
+        # uvicorn in a thread of its own (no signal handlers there): this process keeps the
+        # project's stop-on-signal behaviour.
+        thread = threading.Thread(target=server.run, name="http", daemon=True)
+        thread.start()
+        while not server.started and thread.is_alive() and not stop.wait(0.05):
+            pass
+        if not thread.is_alive():
+            raise ConsoleError(f"cannot serve on {settings.bind}:{settings.port} (in use?)")
+        threading.Thread(
+            target=watch_recorder, args=(console, stop), name="recordings", daemon=True
+        ).start()
+        health = threading.Thread(
+            target=report_health,
+            args=(console, session, settings),
+            kwargs={"stop": stop},
+            name="health",
+            daemon=True,
+        )
+        health.start()
+        scheme = "https" if settings.cert else "http"
+        port = server.servers[0].sockets[0].getsockname()[1] if server.servers else settings.port
+        print(f"console for site {settings.site} at {scheme}://{settings.bind}:{port}/", flush=True)
         try:
-            msg = from_bytes(model, sample.payload.to_bytes())
-        except KinestreamError:
-            self.state.decode_errors += 1
-            return
-        if isinstance(msg, Analytics):
-            self.state.on_analytics(msg)
-        elif isinstance(msg, Calibration):
-            self.state.on_calibration(msg)
-        else:
-            self.state.on_event(msg)
-
-    def _status(self, sample) -> None:
-        try:
-            msg = from_bytes(UnitStatus, sample.payload.to_bytes())
-        except KinestreamError:
-            self.state.decode_errors += 1
-            return
-        self.state.on_unit_status(msg, now_s=time.monotonic())
-
-    def _health(self, sample) -> None:
-        try:
-            parts = keys.parse(str(sample.key_expr))
-            model = HEALTH_MESSAGES.get(parts["service"])
-            msg = from_bytes(model, sample.payload.to_bytes()) if model else None
-        except (KinestreamError, KeyError, ValueError):
-            self.state.decode_errors += 1
-            return
-        self.state.on_health(parts["service"], parts["instance"], msg, now_s=time.monotonic())
-
-    def _current(self, sample) -> None:
-        try:
-            reply = from_bytes(AssignmentReply, sample.payload.to_bytes())
-        except KinestreamError:
-            self.state.decode_errors += 1
-            return
-        self._follow(reply)
-        self._heard_current = True
-
-    def _follow(self, reply: AssignmentReply) -> bool:
-        """Take the assignment in force from a reply or a publication of fusion's."""
-        c = reply.config
-        if not reply.ok or c is None or c.site != self.site:
-            return False
-        if c != self.state.config:
-            self.state.set_config(c)
-        return True
-
-    _heard_current = False
-
-    def _refresh_loop(self) -> None:
-        """Read the assignment once fusion answers (it may start after the console)."""
-        while not self._stop.is_set() and not self._heard_current:
-            if any(self._follow(r) for r in self.assignment(timeout_s=3.0)):
-                return
-            self._stop.wait(1.0)
-
-    # --- what staff do ---
-    def calibrate(self, bed: str, *, duration_s: float = 2.0, timeout_s: float = 10.0) -> dict:
-        """As `kinestream calibrate --bed`: the Calibration, or why there is none."""
-        req = CalibrateRequest(duration_s=duration_s, timeout_s=timeout_s)
-        deadline = time.monotonic() + timeout_s + 2.0
-        self.state.set_calibrating(bed, True)
-        try:
-            # A get that finds no queryable returns at once: ask again until one answers.
-            while time.monotonic() < deadline:
-                for reply in self.session.get(
-                    keys.bed_calibrate(self.site, bed),
-                    payload=req.to_bytes(),
-                    timeout=max(0.1, deadline - time.monotonic()),
-                ):
-                    if reply.ok is None:
-                        return {"ok": False, "reason": reply.err.payload.to_string()}
-                    msg = from_bytes(Calibration, reply.ok.payload.to_bytes())
-                    self.state.on_calibration(msg)
-                    return msg.model_dump(mode="json")
-                time.sleep(0.2)
+            while not stop.wait(0.2):
+                if not thread.is_alive():
+                    log.error("the web server stopped")
+                    return 1
         finally:
-            self.state.set_calibrating(bed, False)
-        return {
-            "ok": False,
-            "unanswered": True,
-            "reason": f"no fusion worker answered within {timeout_s:g} s "
-            "(is fusion running and the bed assigned?)",
-        }
-
-    def command(self, bed: str, action: str) -> None:
-        """Start or stop the bed's session (the recorder and kinematics listen)."""
-        self.session.put(
-            keys.session_command(self.site, bed), SessionCommand(action=action).to_bytes()
-        )
-
-    def assignment(
-        self, config: ClinicConfig | None = None, *, timeout_s: float = 5.0
-    ) -> list[AssignmentReply]:
-        """As `kinestream assign [--set]`: every fusion worker's reply (empty: nobody). A new
-        assignment goes to the set queryable (operators only, by the ACL), a read to the
-        read-only one."""
-        import zenoh
-
-        payload = config.model_dump_json().encode() if config is not None else None
-        key = keys.assignment(self.site) if config is None else keys.assignment_set(self.site)
-        replies: list[AssignmentReply] = []
-        deadline = time.monotonic() + timeout_s
-        while not replies and time.monotonic() < deadline and not self._stop.is_set():
-            for reply in self.session.get(
-                key,
-                payload=payload,
-                target=zenoh.QueryTarget.ALL,
-                consolidation=zenoh.ConsolidationMode.NONE,
-                timeout=max(0.1, deadline - time.monotonic()),
-            ):
-                if reply.ok is None:
-                    replies.append(AssignmentReply(ok=False, reason=reply.err.payload.to_string()))
-                    continue
-                try:
-                    replies.append(from_bytes(AssignmentReply, reply.ok.payload.to_bytes()))
-                except KinestreamError as err:
-                    replies.append(AssignmentReply(ok=False, reason=str(err)))
-            if not replies:
-                time.sleep(0.2)
-        if config is not None and replies and all(r.ok for r in replies):
-            self.state.set_config(next((r.config for r in replies if r.config), config))
-        return replies
+            server.should_exit = True
+            thread.join(timeout=3.0)
+            health.join(timeout=2.0)
+            bus.close()
+    return 0

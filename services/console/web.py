@@ -1,5 +1,5 @@
 """The console's web server (Starlette): login, the live websocket, the operator actions and the
-sessions' files. The Zenoh side is the `bus` (services.console.service.Bus, or a stand-in in
+sessions' files. The Zenoh side is the `bus` (services.console.edge.Bus, or a stand-in in
 tests): `calibrate(bed, duration_s=, timeout_s=)`, `command(bed, action)`,
 `assignment(config=None, timeout_s=)`.
 
