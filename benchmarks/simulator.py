@@ -11,27 +11,22 @@
 from __future__ import annotations
 
 import socket
-import time
+import sys
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script, too
+
+from benchmarks._local import best_s
 from services.simulator.core import format_frames, simulate_session
 from services.simulator.sender import send_datagrams
 
 
-def _best(fn, repeat: int = 3) -> float:
-    best = np.inf
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
 def bench_synthesis() -> None:
     s = simulate_session(rate_hz=120.0, duration_s=70.0)
-    t_vec = _best(lambda: simulate_session(rate_hz=120.0, duration_s=70.0))
+    t_vec = best_s(lambda: simulate_session(rate_hz=120.0, duration_s=70.0))
     n = s.n
 
     def naive(frames: int = 400) -> None:
@@ -43,7 +38,7 @@ def bench_synthesis() -> None:
                 model.positions(ru, rf)
             Rotation.from_rotvec([0.0, 0.0, 0.0]).apply([0.0, 0.0, 9.8])
 
-    t_naive = _best(naive, repeat=1) * n / 400
+    t_naive = best_s(naive, repeat=1) * n / 400
     print(
         f"synthesis: 70 s @120 Hz ({n} frames x 2 sensors) in {t_vec * 1e3:.1f} ms "
         f"= {2 * n / t_vec:,.0f} samples/s; per-frame loop {t_naive * 1e3:.0f} ms "
@@ -53,14 +48,14 @@ def bench_synthesis() -> None:
 
 def bench_wire() -> None:
     s = simulate_session(rate_hz=120.0, duration_s=70.0)
-    t_fmt = _best(lambda: format_frames(s, unit="imocap-sim00"))
+    t_fmt = best_s(lambda: format_frames(s, unit="imocap-sim00"))
     vals = np.concatenate([s.acc[0], s.gyr[0], s.mag[0]], axis=1).tolist()
 
     def bare() -> None:
         for _ in range(2):
             [f"IMC1,u,0,1,2,R,{','.join(f'{v:.6g}' for v in row)}" for row in vals]
 
-    t_bare = _best(bare)
+    t_bare = best_s(bare)
     n = 2 * s.n
     print(
         f"IMC1 text: {n / t_fmt:,.0f} records/s; bare f-string loop {n / t_bare:,.0f} records/s "
@@ -82,9 +77,9 @@ def bench_udp() -> None:
         for p in payloads:
             tx.sendto(p, addr)
 
-    t_bare = _best(bare)
-    t_paced = _best(lambda: send_datagrams(tx, addr, payloads, zero, speed=None), repeat=1)
-    t_free = _best(
+    t_bare = best_s(bare)
+    t_paced = best_s(lambda: send_datagrams(tx, addr, payloads, zero, speed=None), repeat=1)
+    t_free = best_s(
         lambda: send_datagrams(tx, addr, payloads, zero, speed=None, max_rate=1e12), repeat=2
     )
     m = len(payloads)
