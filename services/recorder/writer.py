@@ -84,8 +84,14 @@ class _ArrayIndex(MessageIndex):
         super().__init__(channel_id=channel_id, records=records)
         self.blocks: list[np.ndarray] = []
 
-    def add(self, log_times: np.ndarray, offsets: np.ndarray) -> None:
-        self.blocks.append(np.column_stack((log_times, offsets)).astype("<u8"))
+    def add(self, log_times: np.ndarray, offsets: np.ndarray, base: int = 0) -> None:
+        """Entries (log time, `base` + offset) of N messages."""
+        pairs = np.empty((len(log_times), 2), dtype="<u8")
+        pairs[:, 0] = log_times
+        pairs[:, 1] = offsets
+        if base:
+            pairs[:, 1] += np.uint64(base)
+        self.blocks.append(pairs)
 
     def write(self, stream) -> None:
         parts = list(self.blocks)
@@ -311,7 +317,10 @@ class SessionWriter:
         if self.failed or n == 0:
             return
         lt = np.asarray(log_times, dtype=np.uint64)
-        pt = np.broadcast_to(np.asarray(publish_times, dtype=np.uint64), (n,))
+        if np.ndim(publish_times):
+            pt = np.asarray(publish_times, dtype=np.uint64)
+        else:
+            pt = np.full(n, publish_times, dtype=np.uint64)
         if not self._bulk:
             for t, p, d in zip(lt.tolist(), pt.tolist(), _as_list(payloads), strict=True):
                 self.write(topic, channel_id, log_time=t, publish_time=p, data=d)
@@ -379,7 +388,7 @@ class SessionWriter:
         if idx is None:
             idx = cb.message_indices[channel_id] = _ArrayIndex(channel_id=channel_id, records=[])
         if isinstance(idx, _ArrayIndex):
-            idx.add(lt, rel.astype(np.uint64) + np.uint64(base))
+            idx.add(lt, rel, base)
         else:
             idx.records.extend(zip(lt.tolist(), (rel + base).tolist(), strict=True))
         cb.num_messages += len(lt)
