@@ -67,7 +67,7 @@ class Loop:
                 break
         now = self.mono_ns()
         if msgs and len(msgs[0]) > 3:  # the edge's receive time: the oldest taken is first
-            # (a clock step makes one wrong figure, bounded below by 0: at worst one shed)
+            # (a wall clock step forward reads as one long wait: one period shed at most)
             self.waited_ns = max(self.waited_ns, self.wall_ns() - msgs[0][3])
         run: list[bytes] = []
         for kind, key, payload, *_ in msgs:  # (the edge's Inbox adds a receive time)
