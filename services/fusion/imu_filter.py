@@ -161,18 +161,18 @@ class ImuFilter:
         n: int,
         t_first: int,
         t_last: int,
-        gyr: np.ndarray,
-        acc: np.ndarray,
-        mag: np.ndarray,
+        gyr: np.ndarray | None,
+        acc: np.ndarray | None,
+        mag: np.ndarray | None,
         rec: np.ndarray,
         last_i: int,
     ) -> VqfOut | None:
         """VQF on n samples from t_first to t_last (µs) if they are one period apart each,
         continuing the last one fed: then nothing was lost and VQF takes them as they are
         (duplicates are gone: reorder buffer). Else None, nothing changed (`feed` fills or
-        resyncs). gyr, acc, mag (n, 3) C-contiguous float64; row `last_i` of `rec` (IMU
-        records) is the last sample (a later hole is interpolated from it). The filter must
-        be running."""
+        resyncs). gyr, acc, mag (n, 3) C-contiguous float64, or None: copied from the rows of
+        `rec` (IMU records) that end at row `last_i`, the last sample (a later hole is
+        interpolated from it). The filter must be running."""
         p = self._period_us
         last_t = self._last_t
         if last_t is None:
@@ -185,6 +185,9 @@ class ImuFilter:
             return None
         f = self._f
         assert f is not None
+        if gyr is None:  # `feed`: made only now that they go to VQF as they are
+            v = raw_values(rec[last_i + 1 - n : last_i + 1])
+            acc, gyr, mag = _contig(v[:, 0:3]), _contig(v[:, 3:6]), _contig(v[:, 6:9])
         if self.mode9d:
             out = f.updateBatch(gyr, acc, mag)
             res = _new_out(
@@ -230,11 +233,9 @@ class ImuFilter:
         if n == 0:
             return None
         t = samples["t_us"]
-        acc, gyr, mag = samples["acc"], samples["gyr"], samples["mag"]
-        out = self.update_regular(
-            n, int(t[0]), int(t[-1]), _contig(gyr), _contig(acc), _contig(mag), samples, n - 1
-        )
+        out = self.update_regular(n, int(t[0]), int(t[-1]), None, None, None, samples, n - 1)
         if out is not None:
+            acc, gyr, mag = samples["acc"], samples["gyr"], samples["mag"]
             flags = np.frombuffer(out.rest, dtype=np.uint8) * np.uint8(FLAG_REST)
             if self.mode9d:
                 flags |= np.frombuffer(out.mag_dist, dtype=np.uint8) * np.uint8(FLAG_MAG_DIST)
@@ -280,8 +281,8 @@ class ImuFilter:
                 self._resync()
             if self._flag_next:
                 resync_at = a
-            flags[a] |= self._flag_next
-            self._flag_next = 0
+                flags[a] |= self._flag_next
+                self._flag_next = 0
             st = steps[a:b]
             if resync:
                 st[0] = 1  # a fresh start: nothing to interpolate from
@@ -344,12 +345,21 @@ class ImuFilter:
     def _fill(self, cur: np.ndarray, steps: list[int]) -> tuple[np.ndarray, np.ndarray]:
         """Expand readings (M, 9) to one row per filter step, interpolating lost samples
         linearly from the previous sample; and the row of each real sample."""
-        st = np.array(steps, dtype=np.int64)
-        pos = np.cumsum(st) - 1  # index of each real sample in the expanded arrays
-        j = np.arange(int(pos[-1]) + 1)
-        i = np.searchsorted(pos, j)  # the real sample at or after each step
-        frac = 1.0 - (pos[i] - j) / st[i]
+        # Per filter step: the real sample at or after it and how far it is from the previous
+        # one (1.0 at the sample); small ints, so m / s is numpy's quotient exactly.
+        rows: list[int] = []
+        frac: list[float] = []
+        for k, s in enumerate(steps):
+            if s == 1:
+                rows.append(k)
+                frac.append(1.0)
+            else:
+                rows += [k] * s
+                frac += [1.0 - m / s for m in range(s - 1, -1, -1)]
+        i = np.array(rows)
         prev = np.empty_like(cur)
         prev[1:] = cur[:-1]
         prev[0] = cur[0] if self._last_rec is None else raw_values(self._last_rec)[self._last_i]
-        return prev[i] + frac[:, None] * (cur[i] - prev[i]), pos
+        p = prev[i]
+        real = list(itertools.accumulate(steps, initial=-1))[1:]  # their rows when expanded
+        return p + np.array(frac)[:, None] * (cur[i] - p), np.array(real)
