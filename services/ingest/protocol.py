@@ -616,6 +616,9 @@ def _uints(b: np.ndarray, start: np.ndarray, length: np.ndarray) -> np.ndarray |
     return v
 
 
+_CHUNK = 4096
+
+
 def _numbers(
     data: bytes, b: np.ndarray, start: np.ndarray, length: np.ndarray
 ) -> np.ndarray | None:
@@ -629,9 +632,6 @@ def _numbers(
             return None
         out[a : a + _CHUNK] = v
     return out
-
-
-_CHUNK = 4096
 
 
 def _numbers_of(

@@ -90,10 +90,6 @@ class _Mmsghdr(ctypes.Structure):
     _fields_ = [("hdr", _Msghdr), ("len", ctypes.c_uint)]
 
 
-class _Cmsghdr(ctypes.Structure):  # followed by the timespec
-    _fields_ = [("len", ctypes.c_size_t), ("level", ctypes.c_int), ("type", ctypes.c_int)]
-
-
 class _SockaddrIn(ctypes.Structure):
     _fields_ = [
         ("family", ctypes.c_ushort),
@@ -119,6 +115,7 @@ def _libc_recvmmsg():
 _RECVMMSG = _libc_recvmmsg()
 MSG_DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0x40)
 SLOT_BYTES = 65536  # any UDP datagram fits: oversize ones are seen whole, as with recvfrom
+# (64 slots: 4 MiB of buffers, allocated once per socket)
 
 
 class MultiReceiver:
