@@ -776,11 +776,11 @@ class Recorder:
         if r.viewer == "imu":
             seen = s.imu_seen.get(r.frame_id, 0)
             s.imu_seen[r.frame_id] = seen + len(arr)
-            keep = vc.decimate_mask(len(arr), start=seen, every=s.imu_decimation)
-            if not keep.all():
+            if s.imu_decimation > 1:
+                keep = vc.decimate_mask(len(arr), start=seen, every=s.imu_decimation)
                 arr, recv = arr[keep], recv[keep]
-            if not len(arr):
-                return
+                if not len(arr):
+                    return
             t = arr["t_host_ns"]
             unit, _, sensor = r.frame_id.partition("/")
             topic = viewer_imu_topic(unit, sensor)
