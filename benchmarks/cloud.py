@@ -407,6 +407,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scan-every", type=float, default=1.0)
     p.add_argument("--poll-every", type=float, default=1.0)
     args = p.parse_args(argv)
+    for name in ("clinics", "beds", "sessions"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name} must be at least 1")
 
     work = Path(tempfile.mkdtemp(prefix="kinestream-cloud-bench-"))
     archive = work / "archive"
@@ -524,10 +527,15 @@ def main(argv: list[str] | None = None) -> int:
           f"(copy + sha256 on this disk alone: {size / copy_s / 1e6:.0f} MB/s, ratio "
           f"{(size / backlog_s) / (size / copy_s):.3f})")  # fmt: skip
     n1 = len(backlog) - 1
-    steady_bytes_s = size * n1 / len(backlog) / steady_s
-    print(f"  steady (first to last catalogued): {n1 / steady_s:.1f} sessions/s, "
-          f"{steady_bytes_s / 1e6:.2f} MB/s, ratio to copy + sha256 "
-          f"{steady_bytes_s / (size / copy_s):.3f}")  # fmt: skip
+    if steady_s > 0:
+        steady_bytes_s = size * n1 / len(backlog) / steady_s
+        print(f"  steady (first to last catalogued): {n1 / steady_s:.1f} sessions/s, "
+              f"{steady_bytes_s / 1e6:.2f} MB/s, ratio to copy + sha256 "
+              f"{steady_bytes_s / (size / copy_s):.3f}")  # fmt: skip
+    else:  # one backlog session (or all catalogued at one instant): no interval to rate
+        why = "one backlog session" if n1 < 1 else f"all {len(backlog)} catalogued at one instant"
+        print(f"  steady (first to last catalogued): n/a ({why}; a rate needs two at different "
+              "times)")  # fmt: skip
     print(
         f"lag close -> catalogued, {len(live)} sessions closing at once: median "
         f"{_pct(live_lag, 50):.2f} s, p95 {_pct(live_lag, 95):.2f} s, max {max(live_lag):.2f} s"
