@@ -612,15 +612,26 @@ class TrackerSet:
             cum = np.cumsum(np.where(fast, step, 0))
             base = cum[starts] - step[starts]  # cumulated before each group
             p = np.repeat(newest0 - base, sizes) + cum
-            last_p, last_t = p[ends - 1].tolist(), tt[ends - 1].tolist()
-            last_h = hh[ends - 1].tolist()
-            for g in np.flatnonzero(~bad).tolist():
-                rr, k = gr_list[g], int(sizes[g])
-                c = st.counts[rr]
+            ok = np.flatnonzero(~bad)
+            last = ends[ok] - 1
+            k_ok = sizes[ok]
+            p_last = p[last]
+            counts, newest, newest_t, newest_h = st.counts, st.newest, st.newest_t, st.newest_h
+            # One pass over the plain sensors, every value computed above (a sensor is one
+            # group: its row's newest is newest0).
+            for rr, k, lost, lp, lt, lh in zip(
+                r[starts[ok]].tolist(),
+                k_ok.tolist(),
+                (p_last - newest0[ok] - k_ok).tolist(),
+                p_last.tolist(),
+                tt[last].tolist(),
+                hh[last].tolist(),
+                strict=True,
+            ):
+                c = counts[rr]
                 c[0] += k
-                c[1] += last_p[g] - st.newest[rr] - k
-                st.newest[rr], st.newest_t[rr] = last_p[g], last_t[g]
-                st.newest_h[rr] = last_h[g]
+                c[1] += lost
+                newest[rr], newest_t[rr], newest_h[rr] = lp, lt, lh
             fr, fp = r[fast], p[fast]
             slots = fp % self.window
             st.ring_pos[fr, slots] = fp
