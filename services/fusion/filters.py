@@ -139,7 +139,8 @@ class FilterBank:
         after = int(self.reorder_window_s * 1e9) if after_ns is None else after_ns
         out: dict[tuple[str, int], list[Orientations]] = {}
         for key, s in self.streams.items():
-            if s.buffer.is_stale(now_ns, after):
+            # Most buffers hold nothing (no loss, nothing late): no call for those.
+            if s.buffer.pending and s.buffer.is_stale(now_ns, after):
                 o = s.flush()
                 if o:
                     out[key] = o

@@ -137,6 +137,39 @@ def test_lost_samples_are_filled_not_fed_as_one_long_step() -> None:
     assert angle_deg(naive[200:210], ref[keep][200:210]).max() > 1.0
 
 
+def test_a_batch_with_holes_feeds_vqf_the_interpolated_rows_bit_for_bit() -> None:
+    """The irregular path against a reference written out: every row of a batch with a hole
+    is prev + (1 - m / s) (cur - prev) for the step m before each real sample, s its steps
+    (so s = 1 gives prev + (cur - prev)); the first batch's last sample is the first prev, a
+    sample too close to the one before is dropped."""
+    x = tumble(300, rate=1.5)
+    lost = [100, 101, 150]  # a hole right after the first batch, and one inside
+    second = np.delete(x[100:200], [i - 100 for i in lost])
+    close = second[40:41].copy()
+    close["t_us"] += 1000  # 1 ms after a sample of a 60 Hz stream: not a frame step
+    second = np.concatenate([second[:41], close, second[41:]])
+    f = ImuFilter()
+    o1, o2 = f.feed(x[:100]), f.feed(second)
+    assert o1 is not None and o2 is not None
+    assert (f.filled, f.too_close) == (3, 1)
+    keep = np.delete(np.arange(200), lost)
+    assert np.array_equal(np.concatenate([o1.t_us, o2.t_us]), x["t_us"][keep])
+
+    v = np.concatenate([x["acc"], x["gyr"], x["mag"]], axis=1)[:200]
+    rows = [v[i] for i in range(100)]
+    for k in keep[keep >= 100]:
+        prev, s = v[keep[np.searchsorted(keep, k) - 1]], k - keep[np.searchsorted(keep, k) - 1]
+        rows += [prev + (1.0 - m / s) * (v[k] - prev) for m in range(s - 1, -1, -1)]
+    fed = np.array(rows)
+    ref = vqf.VQF(1 / 60).updateBatch(
+        np.ascontiguousarray(fed[:, 3:6]),
+        np.ascontiguousarray(fed[:, 0:3]),
+        np.ascontiguousarray(fed[:, 6:9]),
+    )
+    assert np.array_equal(np.concatenate([o1.quat, o2.quat]), ref["quat9D"][keep])
+    assert np.array_equal(np.concatenate([o1.bias, o2.bias]), ref["bias"][keep])
+
+
 def test_a_long_gap_resyncs_and_keeps_the_bias() -> None:
     x = tumble(900, rate=0.0)
     x["gyr"] += [0.01, -0.02, 0.005]  # a bias for VQF to learn at rest
