@@ -221,6 +221,9 @@ class _Bed:
     last_event: str = ""  # the last session start/stop heard
     calibrated_flags: dict[str, bool] = field(default_factory=dict)  # segment -> FLAG_CALIBRATED
     segment_t_ns: int = 0  # session time of the newest segment sample
+    # ... when the calibration in force was announced: a calibration from a past window applies
+    # to the segments fusion sends after it, not to those heard before (sent uncalibrated).
+    announced_t_ns: int = 0
     refusal: Calibration | None = None  # the newest refused attempt since the last success
     functional: Calibration | None = None  # kinematics' functional calibration (elbow axes)
     # joint -> (arrival order, kinematics' calibration quality figure) from its analytics, and
@@ -271,7 +274,7 @@ class ClinicState:
                         "angles", "data_t_ns", "joint_last_s", "quats", "analytics",
                         "calibration", "recording", "session_id", "calibrating", "last_event",
                         "calibrated_flags", "segment_t_ns", "refusal", "functional", "quality",
-                        "poor",
+                        "poor", "announced_t_ns",
                     ):  # fmt: skip
                         setattr(bed, name, getattr(prev, name))
                 self._beds[b.id] = bed
@@ -339,6 +342,8 @@ class ClinicState:
             if msg.method == "functional":  # kinematics' elbow axes: beside the static one
                 bed.functional = msg
             elif msg.ok:
+                if msg != bed.calibration:  # the reply and the publication: one announcement
+                    bed.announced_t_ns = bed.segment_t_ns
                 bed.calibration, bed.refusal = msg, None
                 bed.poor.clear()  # kinematics judges the new one (its warning comes after this)
             else:  # fusion keeps the calibration in force (if any) and says why not
@@ -592,13 +597,15 @@ _TRIGGER = {"auto": "automatic: ", "command": "on request: ", "replay": "replaye
 
 def _calibration_view(b: _Bed) -> dict | None:
     """The calibration in force and the newest attempt. `status`: calibrated (the live segments
-    say so), applying (announced, the data has not reached its start), dropped (a new session:
-    fusion re-calibrates), refused (and none in force), not_calibrated."""
+    say so), applying (announced, the segments heard since have not reached its start), dropped
+    (a new session: fusion re-calibrates), refused (and none in force), not_calibrated."""
     c, r, flags = b.calibration, b.refusal, b.calibrated_flags
     in_force = bool(flags) and all(flags.values())
     if in_force:
         status = "calibrated"
-    elif c is not None and b.segment_t_ns < c.t_ns:
+    elif c is not None and (
+        b.segment_t_ns < c.t_ns or (flags and b.segment_t_ns <= b.announced_t_ns)
+    ):
         status = "applying"
     elif c is not None and not flags:  # no live segments yet: the announcement is all
         status = "calibrated"

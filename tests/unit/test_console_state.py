@@ -328,6 +328,26 @@ def test_fusions_automatic_calibration_shows_as_calibrating() -> None:
     assert (b["state"], b["calibrating"], b["status"]) == ("recording", None, "alarm")
 
 
+def test_a_calibration_from_the_past_is_applying_until_segments_after_its_announcement() -> None:
+    """A requested calibration applies from its window's end, which the data heard has already
+    passed (uncalibrated, sent before fusion answered): applying, not dropped, until the next
+    segments (the page would take the answer back otherwise)."""
+    st = ClinicState(site=SITE, config=CONFIG)
+    t0 = 10**18
+    _segments(st, 1.0, t0, calibrated=False)  # newest sample t0 + 5 frames
+    st.on_calibration(Calibration(site=SITE, bed="bed-1", t_ns=t0 + 16_666_667, ok=True,
+                                  window_start_ns=t0 - 2 * 10**9, window_end_ns=t0))  # fmt: skip
+    cal = _bed(st.snapshot(now_s=1.05))["calibration"]
+    assert (cal["status"], cal["ok"]) == ("applying", True)
+    _segments(st, 1.1, t0 + 6 * 16_666_667, calibrated=True)
+    cal = _bed(st.snapshot(now_s=1.15))["calibration"]
+    assert (cal["status"], cal["ok"]) == ("calibrated", True)
+    # Segments after the announcement without the flag: fusion dropped it (a new session).
+    _segments(st, 1.2, t0 + 12 * 16_666_667, calibrated=False)
+    cal = _bed(st.snapshot(now_s=1.25))["calibration"]
+    assert (cal["status"], cal["ok"]) == ("dropped", False)
+
+
 def test_without_auto_calibration_an_uncalibrated_bed_is_not_calibrating() -> None:
     st = ClinicState(site=SITE, config=CONFIG.model_copy(update={"auto_calibrate": False}))
     _segments(st, 1.0, 10**18, calibrated=False)
