@@ -223,32 +223,43 @@ def pipeline_workload(
     return out, raw_samples
 
 
-def run_pipeline(msgs, cfg, data: Path, *, warm_s: float = 1.0) -> tuple[float, int, list]:
+def run_pipeline(
+    msgs, cfg, data: Path, *, warm_s: float = 1.0
+) -> tuple[dict[str, float], int, list]:
     """The recorder on a simulated clock: each message at its receive time, a tick every 50 ms
     of it (as the service loop). Returns the CPU seconds of the steady state (after the first
     `warm_s` of session time, which opens every bed's file, up to the last message: the
-    shutdown's closing of every file is left out), the raw samples in it, and the files."""
+    shutdown's closing of every file is left out) by what took them (bundles, JSON messages,
+    ticks: flushing chunks and deriving the viewer channels), the raw samples in it, and the
+    files."""
     clock = [msgs[0][2] * 1e-9]
     rec = Recorder(RecorderSettings(site=SITE, data_dir=data), config=cfg, mono=lambda: clock[0])
     warm_until = clock[0] + warm_s
-    c = None
+    cpu = {"bundles": 0.0, "json": 0.0, "ticks": 0.0}
     samples = 0
     next_tick = clock[0]
+    pc = time.process_time
     for k, p, r in msgs:
         clock[0] = r * 1e-9
-        if c is None and clock[0] >= warm_until:
-            c = time.process_time()
+        steady = clock[0] >= warm_until
         parts = k.split("/")  # kinestream/<site>/data/<stage>/<instance>, as intake.py
+        c = pc()
         if len(parts) == 5 and parts[2] == "data":
             rec.handle_bundle(parts[3], p, r)
-            if c is not None and parts[3] == "raw":
-                samples += sum(s.n for s in bundles.iter_raw(p))
+            what = "bundles"
         else:
             rec.handle(k, p, r)
+            what = "json"
+        if steady:
+            cpu[what] += pc() - c
+            if parts[-2] == "raw":
+                samples += sum(s.n for s in bundles.iter_raw(p))
         if clock[0] >= next_tick:
+            c = pc()
             rec.tick()
             next_tick = clock[0] + 0.05
-    cpu = time.process_time() - (c or 0.0)
+            if steady:
+                cpu["ticks"] += pc() - c
     rec.close()
     assert not rec.errors, rec.errors
     return cpu, samples, [p for p, _, _ in rec.closed_files]
@@ -266,12 +277,13 @@ def pipeline_main(a) -> None:
         best = base = float("inf")
         for rep in range(a.repeat):
             data = root / f"run-{rep}"
-            dt, n, files = run_pipeline(msgs, cfg, data)
+            cpu, n, files = run_pipeline(msgs, cfg, data)
             base_dt, n_msgs = bare_loop(files, root / f"bare-{rep}.mcap")
-            us, base_us = dt / n * 1e6, base_dt / samples * 1e6
+            us, base_us = sum(cpu.values()) / n * 1e6, base_dt / samples * 1e6
             best, base = min(best, us), min(base, base_us)
-            print(f"  run {rep}: {us:.2f} µs CPU per raw sample (steady state), bare loop"
-                  f" {base_us:.2f} µs")  # fmt: skip
+            split = ", ".join(f"{k} {v / n * 1e6:.2f}" for k, v in cpu.items())
+            print(f"  run {rep}: {us:.2f} µs CPU per raw sample (steady state: {split}), bare"
+                  f" loop {base_us:.2f} µs")  # fmt: skip
             shutil.rmtree(data, ignore_errors=True)
             (root / f"bare-{rep}.mcap").unlink()
         print(
