@@ -277,8 +277,8 @@ class SessionWriter:
             parts.append(pack(_MESSAGE_OPCODE, _MESSAGE_HEADER + len(data), cid, 0, lt, pt))
             parts.append(data)
             idx = indices.get(cid)
-            if idx is None:
-                idx = indices[cid] = MessageIndex(channel_id=cid, records=[])
+            if idx is None:  # written at the chunk's end in one go (the same bytes)
+                idx = indices[cid] = _ArrayIndex(channel_id=cid, records=[])
             idx.records.append((lt, pos))
             pos += head + len(data)
             counts[cid] += 1
