@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Iterator
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -41,8 +41,7 @@ MAX_STREAMS = 65_536  # a bundle claiming more is refused before anything is rea
 _NAMES_MAX = 100_000  # validated (owner, name) byte strings remembered
 
 
-@dataclass(frozen=True, slots=True)
-class Stream:
+class Stream(NamedTuple):
     """One stream of a bundle: its kind, owner (unit or bed id), name and samples (N,)."""
 
     kind: BatchKind
@@ -55,10 +54,10 @@ class Stream:
         return encode(self.kind, self.samples)
 
 
-@dataclass(frozen=True, slots=True)
-class RawStream:
+class RawStream(NamedTuple):
     """One stream as its records' bytes (no array yet): for receivers that join many
-    streams' records before building arrays (the fusion pass)."""
+    streams' records before building arrays (the fusion pass). Named tuples: one per stream
+    of every bundle, built at a third of a frozen dataclass's cost."""
 
     kind: BatchKind
     owner: str
