@@ -357,26 +357,6 @@ def load_wire(path: Path) -> Wire:
 
 
 # --- the sender process --------------------------------------------------------------------------
-class _iovec(ctypes.Structure):
-    _fields_ = [("base", ctypes.c_void_p), ("len", ctypes.c_size_t)]
-
-
-class _msghdr(ctypes.Structure):
-    _fields_ = [
-        ("name", ctypes.c_void_p),
-        ("namelen", ctypes.c_uint32),
-        ("iov", ctypes.c_void_p),
-        ("iovlen", ctypes.c_size_t),
-        ("control", ctypes.c_void_p),
-        ("controllen", ctypes.c_size_t),
-        ("flags", ctypes.c_int),
-    ]
-
-
-class _mmsghdr(ctypes.Structure):
-    _fields_ = [("hdr", _msghdr), ("len", ctypes.c_uint)]
-
-
 class BatchSend:
     """Datagrams d of the wire's buffer sent by index ranges, with Linux `sendmmsg` (one
     system call per burst: on two shared cores the sender's per-call cost is CPU the pipeline
@@ -384,6 +364,8 @@ class BatchSend:
     The buffer is patched in place between cycles, so the headers point into it once."""
 
     def __init__(self, sock: socket.socket, buf: np.ndarray, off: list[int]) -> None:
+        from services.ingest.udp import Iovec, Mmsghdr  # ingest's recvmmsg structures
+
         self.sock, self.off, self.mv = sock, off, memoryview(buf)
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
         self._mmsg = getattr(libc, "sendmmsg", None)
@@ -391,13 +373,13 @@ class BatchSend:
             return
         self._mmsg.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_uint, ctypes.c_int]
         n = len(off) - 1
-        self._iov = (_iovec * n)()
-        self._msgs = (_mmsghdr * n)()
-        base, iov0, size = buf.ctypes.data, ctypes.addressof(self._iov), ctypes.sizeof(_iovec)
+        self._iov = (Iovec * n)()
+        self._msgs = (Mmsghdr * n)()
+        base, iov0, size = buf.ctypes.data, ctypes.addressof(self._iov), ctypes.sizeof(Iovec)
         for d in range(n):
             self._iov[d].base, self._iov[d].len = base + off[d], off[d + 1] - off[d]
             self._msgs[d].hdr.iov, self._msgs[d].hdr.iovlen = iov0 + d * size, 1
-        self._m0, self._msize = ctypes.addressof(self._msgs), ctypes.sizeof(_mmsghdr)
+        self._m0, self._msize = ctypes.addressof(self._msgs), ctypes.sizeof(Mmsghdr)
 
     def send(self, lo: int, hi: int) -> list[int]:
         """Send datagrams lo..hi-1; returns those that failed."""

@@ -70,11 +70,11 @@ def open_socket(settings: IngestSettings) -> tuple[socket.socket, int]:
 # interpreter work (ancillary tuples, the address tuple, a 64 KiB buffer) per datagram. Through
 # ctypes, one call fills up to `slots` preallocated buffers; lengths and kernel times are read
 # for all of them at once with numpy.
-class _Iovec(ctypes.Structure):
+class Iovec(ctypes.Structure):
     _fields_ = [("base", ctypes.c_void_p), ("len", ctypes.c_size_t)]
 
 
-class _Msghdr(ctypes.Structure):
+class Msghdr(ctypes.Structure):
     _fields_ = [
         ("name", ctypes.c_void_p),
         ("namelen", ctypes.c_uint32),
@@ -86,8 +86,8 @@ class _Msghdr(ctypes.Structure):
     ]
 
 
-class _Mmsghdr(ctypes.Structure):
-    _fields_ = [("hdr", _Msghdr), ("len", ctypes.c_uint)]
+class Mmsghdr(ctypes.Structure):
+    _fields_ = [("hdr", Msghdr), ("len", ctypes.c_uint)]
 
 
 class _SockaddrIn(ctypes.Structure):
@@ -131,8 +131,8 @@ class MultiReceiver:
         cspace = _CMSG_SPACE or 32
         self._cspace = cspace
         self._control = ctypes.create_string_buffer(slots * cspace)
-        self._iov = (_Iovec * slots)()
-        self._msgs = (_Mmsghdr * slots)()
+        self._iov = (Iovec * slots)()
+        self._msgs = (Mmsghdr * slots)()
         base = ctypes.addressof(self._data)
         for i in range(slots):
             self._iov[i].base, self._iov[i].len = base + i * SLOT_BYTES, SLOT_BYTES
@@ -146,7 +146,7 @@ class MultiReceiver:
         self._reset = bytes(self._msgs)  # each call gets fresh headers (the kernel writes them)
         self._dirty = 0
         self._msgs_at = ctypes.addressof(self._msgs)
-        stride = ctypes.sizeof(_Mmsghdr)
+        stride = ctypes.sizeof(Mmsghdr)
         self._len = np.frombuffer(self._msgs, dtype=np.uint32)[_LEN_OFF // 4 :: stride // 4]
         self._ctl_len = np.frombuffer(self._msgs, dtype=np.uint64)[_CTL_LEN_OFF // 8 :: stride // 8]
         self._ctl = np.frombuffer(self._control, dtype=np.uint8).reshape(slots, cspace)
@@ -158,7 +158,7 @@ class MultiReceiver:
         """Up to `n` (<= slots) waiting datagrams, their kernel receive times (None if not
         stamped) and senders; None if none is waiting (EAGAIN)."""
         if self._dirty:  # the headers the last call filled: fresh lengths for the kernel
-            ctypes.memmove(self._msgs, self._reset, self._dirty * ctypes.sizeof(_Mmsghdr))
+            ctypes.memmove(self._msgs, self._reset, self._dirty * ctypes.sizeof(Mmsghdr))
         got = _RECVMMSG(self.fd, self._msgs_at, min(n, self.slots), MSG_DONTWAIT, None)
         self._dirty = max(got, 0)
         if got < 0:
@@ -199,7 +199,7 @@ class MultiReceiver:
         """`receive`'s result for a few datagrams: struct per message (numpy's fixed cost
         per call is more than that at a low rate)."""
         msgs, ctl, names, view = self._msgs, self._control, self._names, self._view
-        stride, cspace = ctypes.sizeof(_Mmsghdr), self._cspace
+        stride, cspace = ctypes.sizeof(Mmsghdr), self._cspace
         data, t_host, sources = [], [], []
         stamped = SO_TIMESTAMPNS is not None
         for i in range(got):
@@ -220,8 +220,8 @@ class MultiReceiver:
 
 _FEW = 16  # fewer datagrams in one call: `_few`
 _U32, _U64 = struct.Struct("=I"), struct.Struct("=Q")
-_LEN_OFF = _Mmsghdr.len.offset
-_CTL_LEN_OFF = _Mmsghdr.hdr.offset + _Msghdr.controllen.offset
+_LEN_OFF = Mmsghdr.len.offset
+_CTL_LEN_OFF = Mmsghdr.hdr.offset + Msghdr.controllen.offset
 _CMSG_TS = struct.Struct("=Qiiqq")  # cmsghdr (len, level, type), then the timespec
 _CMSG_TS_LEN = _CMSG_TS.size  # CMSG_LEN(timespec) on 64-bit Linux: 32
 _SIN = struct.Struct("!2xH4s")  # sockaddr_in: family, port, address (network order)
