@@ -162,15 +162,7 @@ class ReorderBuffer:
         # t0 is after everything: of `is_reboot` only the counter check can apply.
         if self.period_us and self._last_seq is not None and self._seq_disagrees(t0, seq0):
             return False
-        # `_advance`, inline: this runs for every sensor and pass.
-        self.last_arrival_ns = now_ns
-        if n_tail:
-            self.held_records, self.pending, self._held_last = tail, n_tail, tail_last
-        else:
-            self.held_records, self.pending, self._held_last = None, 0, None
-        if last_t is not None:
-            self._last_t, self._last_seq = last_t, last_seq
-            self.next_seq = (last_seq + 1) & SEQ_MASK
+        self._advance(tail, n_tail, tail_last, last_t, last_seq, now_ns)
         return True
 
     def _advance(
