@@ -251,6 +251,17 @@ class HeldBatch:
     n: int = 0
     recv: list[int] | None = None  # receive time per part, ns (viewer topics only)
 
+    def hold(self, records: bytes, n: int, t0: int, t1: int, recv_ns: int) -> None:
+        """`n` more samples (packed `records`), times t0..t1 ns, received at `recv_ns`."""
+        if not self.parts:
+            self.log_time, self.publish_time = t0, recv_ns
+        self.parts.append(records)
+        self.n += n
+        if n:
+            self.last_ns = t1
+        if self.recv is not None:
+            self.recv.append(recv_ns)
+
 
 @dataclass(slots=True)
 class Unwritten:
@@ -444,13 +455,7 @@ class Recorder:
                 if s.touched != stamp:
                     s.touched = stamp
                     touched.append(s)
-                if not h.parts:
-                    h.log_time, h.publish_time = t0, recv_ns
-                h.parts.append(records)
-                h.n += n
-                h.last_ns = t1
-                if h.recv is not None:
-                    h.recv.append(recv_ns)
+                h.hold(records, n, t0, t1, recv_ns)
                 s.held_n += n
                 if s.held_n >= _HELD_BLOCK:
                     self._flush_held(s)
@@ -555,14 +560,7 @@ class Recorder:
             h = s.held.get(key)
             if h is None:
                 h = self._new_held(s, key, r, t0)
-            if not h.parts:
-                h.log_time, h.publish_time = t0, recv_ns
-            h.parts.append(records)
-            h.n += n
-            if n:
-                h.last_ns = t1
-            if h.recv is not None:
-                h.recv.append(recv_ns)
+            h.hold(records, n, t0, t1, recv_ns)
             s.held_n += n
             if s.held_n >= _HELD_BLOCK:
                 self._flush_held(s)
