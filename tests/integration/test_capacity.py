@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from recording.reader import ScanResult, scan
 from runtime.transport import ZenohSettings
 from runtime.transport import open_session as open_zenoh
 from schemas import bundles, keys
@@ -119,7 +120,7 @@ def test_a_high_rate_burst_loses_nothing(tmp_path: Path) -> None:
     for b in range(BEDS):
         bed = cap.bed_id(b)
         rec = cap.read_recordings(data / cap.SITE / bed)
-        assert rec.torn == 0 and rec.files >= 1
+        assert rec.torn == 0 and rec.files >= 1, (bed, _why_torn(data / cap.SITE / bed), out)
         unit = cap.unit_id(b)
         per_sensor = sent["records_per_unit"][b] // 2
         assert rec.raw == {(unit, 0): per_sensor, (unit, 1): per_sensor}, bed
@@ -135,3 +136,15 @@ def test_a_high_rate_burst_loses_nothing(tmp_path: Path) -> None:
         assert np.array_equal(got_rec, got_live), bed
         assert len(np.unique(got_rec)) == n_frames, bed
     assert calibrated == BEDS  # the still pose calibrates every bed
+
+
+def _why_torn(bed_dir: Path) -> dict[str, tuple[str, int, int]]:
+    """Each torn file of a bed: why reading stopped, where, and the file's size."""
+    out = {}
+    for path in sorted(bed_dir.glob("*.mcap")):
+        res = ScanResult()
+        for _ in scan(path, result=res):
+            pass
+        if res.torn:
+            out[path.name] = (res.error, res.good_bytes, path.stat().st_size)
+    return out
