@@ -1381,13 +1381,19 @@ def main() -> int:
     by_reason = {r: h.rejected.get(r, 0) for r in sorted(h.rejected)}
     expected = {r: s.expected[r] + s.oracle[r] for r in REASONS if s.expected[r] + s.oracle[r]}
     reasons_ok = all(h.rejected.get(r, 0) == expected.get(r, 0) for r in REASONS)
+    # The victim's counts are the spoofer's too, and what its bed makes of spoofed valid
+    # records is its own (as in tests/integration/test_fuzz_wire.py): the others are checked.
+    victim_unit, victim_bed = (
+        (_capacity().unit_id(a.beds - 1), _capacity().bed_id(a.beds - 1)) if a.victim else ("", "")
+    )
     dups_ok = all(
         c.duplicate == s.duplicates[(c.unit, c.sensor)]
         and (c.received, c.lost) == (len(s.good.rows[(c.unit, c.sensor)]), 0)
         for c in h.sensors
-        if (c.unit, c.sensor) in s.good.rows
+        if (c.unit, c.sensor) in s.good.rows and c.unit != victim_unit
     )
-    joints_ok = all(n == u == f > 0 for n, u, f in res.joints.values())
+    joints_ok = all(n == u == f > 0 for b, (n, u, f) in res.joints.items() if b != victim_bed)
+    others = [b for b in res.calibrated if b != victim_bed]
     print(f"\n== wire: {hostile:,} hostile datagrams ({dict(s.hostile)}) in "
           f"{s.hostile_seconds:.1f} s = {hostile / max(s.hostile_seconds, 1e-9):,.0f} "
           f"datagrams/s, between {s.good_datagrams:,} good ones of {a.beds} patients")  # fmt: skip
@@ -1402,7 +1408,9 @@ def main() -> int:
     print(f"== good samples: {res.good['exact']:,} recorded exactly of {s.good.count:,} sent "
           f"(missing {res.good['missing']}, extra {res.good['extra']}, mismatched "
           f"{res.good['mismatched']}); joints every frame once: {joints_ok}; "
-          f"calibrated beds {sum(res.calibrated.values())}/{a.beds}")  # fmt: skip
+          f"calibrated beds {sum(res.calibrated[b] for b in others)}/{len(others)}"
+          + (f" (besides the victim's {victim_bed}: joints {res.joints.get(victim_bed)}, "
+             f"calibrated {res.calibrated.get(victim_bed)})" if a.victim else ""))  # fmt: skip
     if res.bus:
         b = res.bus
         print(f"== bus: {b['payloads']:,} payloads in {b['seconds']:.1f} s ({b['sent']})")
