@@ -8,6 +8,7 @@ for it once, with a get on `keys.assignment` after subscribing.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -16,6 +17,7 @@ from pathlib import Path
 import zenoh
 
 from runtime.service import Faults, Inbox, Periodic
+from runtime.transport import ask
 from schemas import keys
 from schemas.config import load_clinic_config
 from services.recorder.intake import REPLY, Intake, health
@@ -67,11 +69,16 @@ def main(conf: zenoh.Config, settings: RecorderSettings, *, stop: threading.Even
         rec.publish = lambda key, payload: session.put(key, payload, allowed_destination=remote)
         on_reply = inbox.callback(REPLY)
 
-        def replied(reply: zenoh.Reply) -> None:
-            if reply.ok is not None:
-                on_reply(reply.ok)
+        def ask_assignment() -> None:
+            # Asked again until fusion answers: a get right after opening may find no route
+            # to its queryable yet, and the next publication could be long after.
+            with contextlib.suppress(Exception):  # the session may close under it at a stop
+                for reply in ask(session, keys.assignment(site), timeout_s=10.0):
+                    if reply.ok is not None:
+                        on_reply(reply.ok)
 
-        session.get(keys.assignment(site), replied, timeout=10.0)  # after the subscription
+        # After the subscription, so no publication falls between the answer and it.
+        threading.Thread(target=ask_assignment, name="assignment", daemon=True).start()
         recovered: list[Path] = []
         if settings.recover_after_s > 0:
             args = (settings, stop, recovered)
