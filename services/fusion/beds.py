@@ -177,6 +177,8 @@ class Beds:
         self.assignment: Assignment | None = None
         self.auto = True
         self._next_trim_ns = 0
+        self._auto_budget = 0  # window evaluations left in this tick
+        self._auto_turn = 0  # the bed (index) whose auto-calibration goes first next tick
 
     def follow(self, assignment: Assignment, changed: set[str], *, auto: bool) -> None:
         """A new assignment: changed beds start afresh, new beds get a state."""
@@ -215,8 +217,15 @@ class Beds:
 
     # --- timers ------------------------------------------------------------------------------
     def tick(self, now_ns: int) -> None:
-        """Answer pending calibrations, promote staged ones, try auto-calibration, trim rings."""
-        for bid, bed in self.beds.items():
+        """Answer pending calibrations, promote staged ones, try auto-calibration, trim rings.
+
+        Auto-calibration evaluates at most `auto_calibrations_per_tick` windows per tick (a
+        window costs milliseconds: a clinic whose beds all start at once must not hold up every
+        bed's passes), the beds taking turns; a bed left waiting keeps its place on the grid."""
+        self._auto_budget = self.settings.auto_calibrations_per_tick
+        items = list(self.beds.items())
+        turn = self._auto_turn % len(items) if items else 0
+        for i, (bid, bed) in enumerate(items[turn:] + items[:turn]):
             for p in list(bed.pending) if bed.pending else ():
                 if self._capture_complete(bid, p) or now_ns >= p.deadline_ns:
                     bed.pending.remove(p)
@@ -226,7 +235,11 @@ class Beds:
             if bed.staged_conj is not None:
                 self._promote_staged(bid, bed)
             if bed.auto_armed and bed.last_data_ns is not None and bed.auto_grid_ns is not None:
+                if self._auto_budget <= 0:
+                    continue
                 self._try_auto(bid, bed)
+                if self._auto_budget <= 0:  # the next tick starts with the bed after this one
+                    self._auto_turn = (turn + i + 1) % len(items)
         if now_ns >= self._next_trim_ns:
             self._next_trim_ns = now_ns + 500_000_000  # rings hold seconds: twice a second
             self.trim()
@@ -238,6 +251,12 @@ class Beds:
             bid: min(p.start_ns for p in b.pending) for bid, b in self.beds.items() if b.pending
         }
         keep_ns = self._keep_ns()
+        window_ns = int(self.settings.auto_window_s * 1e9)
+        waiting = {
+            bid: b.auto_grid_ns - window_ns
+            for bid, b in self.beds.items()
+            if b.auto_armed and b.auto_grid_ns is not None
+        }
         # Session time, not the wall clock: a replayed session's times lie in the past. Per
         # bed: a window holds one bed's sensors, and one sensor's (maybe spoofed) times must
         # not trim another bed's rings.
@@ -257,6 +276,8 @@ class Beds:
                 keep = max(keep, newest[slot.bed] - 2 * keep_ns)
                 if slot.bed in oldest_pending:
                     keep = min(keep, oldest_pending[slot.bed])
+                if slot.bed in waiting:  # its next window, not yet evaluated (tick's budget)
+                    keep = min(keep, max(waiting[slot.bed], newest[slot.bed] - 2 * keep_ns))
             ring.trim(keep)
 
     def _keep_ns(self) -> int:
@@ -301,7 +322,7 @@ class Beds:
             bed.auto_grid_ns += (latest - keep - bed.auto_grid_ns) // AUTO_STEP_NS * AUTO_STEP_NS
         elif bed.auto_grid_ns - latest > keep:
             bed.auto_grid_ns = latest + int(self.settings.auto_window_s * 1e9)
-        while bed.auto_armed and bed.auto_grid_ns <= latest:
+        while bed.auto_armed and bed.auto_grid_ns <= latest and self._auto_budget > 0:
             end = bed.auto_grid_ns
             bed.auto_grid_ns += AUTO_STEP_NS  # type: ignore[operator]
             self._try_auto_window(bed_id, bed, end)  # type: ignore[arg-type]
@@ -320,6 +341,7 @@ class Beds:
             for s in self._slots(bed_id)
         ):
             return
+        self._auto_budget -= 1
         result = self._evaluate(bed_id, start, end, "auto")
         if result.ok:
             bed.auto_armed = False
