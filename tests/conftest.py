@@ -116,13 +116,18 @@ def stop(proc: subprocess.Popen, timeout: float = 30.0) -> str:
     return out or ""
 
 
-def wait_for(cond, timeout: float = 10.0, interval: float = 0.05) -> bool:
+def wait_for(cond, timeout: float = 10.0, interval: float = 0.05, *, what: str | None = None):
+    """Poll `cond()` until it is truthy; returns that value, or its last (falsy) one at the
+    deadline. With `what`, a deadline passed raises AssertionError naming what never came."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if cond():
-            return True
+        if got := cond():
+            return got
         time.sleep(interval)
-    return bool(cond())
+    got = cond()
+    if not got and what is not None:
+        raise AssertionError(f"{what}: not within {timeout:g} s")
+    return got
 
 
 def routed(session, *keys_: str, timeout: float = 10.0) -> bool:

@@ -25,7 +25,7 @@ from schemas.messages import (
 )
 from services.simulator.core import simulate_session
 from tests.bundles_support import bundle
-from tests.conftest import free_port, kinestream, service_env, stop, wait_for
+from tests.conftest import free_port, kinestream, routed, service_env, stop, wait_for
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
 
@@ -41,10 +41,10 @@ class Collector:
         self.orientations: dict[tuple[str, str], list[np.ndarray]] = defaultdict(list)
         # (stage, owner, name) -> the fusion instances whose bundles carried that stream
         self.publishers: dict[tuple[str, str, str], set[str]] = defaultdict(set)
-        self.first_segment_at: float | None = None
         self.calibrations: list[Calibration] = []
         self.events: list[SessionEvent] = []
-        self.health: dict[str, FusionHealth] = {}
+        self.health: dict[str, FusionHealth] = {}  # the newest report of each instance
+        self.reports: dict[str, list[FusionHealth]] = defaultdict(list)  # all, in order
         self.assignments: list[AssignmentReply] = []  # published on control/assignment/current
         self.ingest_health = 0
         self.sub = session.declare_subscriber(keys.site_all(SITE), self._on)
@@ -61,14 +61,13 @@ class Collector:
                     assert st.kind is (SEGMENT if stage == "segment" else ORIENTATION)
                     to[(st.owner, st.name)].append(st.samples.copy())
                     self.publishers[(stage, st.owner, st.name)].add(parts["instance"])
-                if stage == "segment" and self.first_segment_at is None:
-                    self.first_segment_at = time.monotonic()
             elif parts["scope"] == "bed" and parts["leaf"] == "calibration":
                 self.calibrations.append(from_bytes(Calibration, payload))
             elif parts["scope"] == "bed" and parts["leaf"] == "event":
                 self.events.append(from_bytes(SessionEvent, payload))
             elif parts["scope"] == "health" and parts["service"] == "fusion":
-                self.health[parts["instance"]] = from_bytes(FusionHealth, payload)
+                h = self.health[parts["instance"]] = from_bytes(FusionHealth, payload)
+                self.reports[parts["instance"]].append(h)
             elif parts["scope"] == "health" and parts["service"] == "ingest":
                 self.ingest_health += 1
             elif key == keys.assignment_current(SITE):
@@ -87,6 +86,27 @@ class Collector:
     def ok_calibrations(self) -> list[Calibration]:
         with self.lock:
             return [c for c in self.calibrations if c.ok]
+
+    def segment_samples(self) -> int:
+        with self.lock:
+            return sum(len(a) for parts in self.segments.values() for a in parts)
+
+    def settled(
+        self, instances, *, since_ns: int, timeout: float = 20.0
+    ) -> dict[str, FusionHealth]:
+        """Once the input has stopped (host time `since_ns`): each instance's newest report,
+        when its last two reports after `since_ns` count the same samples in and out (nothing
+        was left to fuse between them)."""
+
+        def still() -> dict[str, FusionHealth] | None:
+            with self.lock:
+                after = {i: [h for h in self.reports[i] if h.t_ns > since_ns] for i in instances}
+            flow = lambda h: (h.samples_in, h.samples_out)  # noqa: E731
+            if all(len(r) >= 2 and flow(r[-1]) == flow(r[-2]) for r in after.values()):
+                return {i: r[-1] for i, r in after.items()}
+            return None
+
+        return wait_for(still, timeout, what=f"fusion {sorted(instances)} settled after the input")
 
 
 @pytest.fixture
@@ -119,7 +139,19 @@ def test_simulator_ingest_fusion_two_beds_calibrated_and_a_refusal(
     procs.append(kinestream(["ingest", "-c", str(cfg)], env=env))
     procs.append(kinestream(["fusion", "-c", str(cfg)], env=env))
     assert wait_for(lambda: "0" in col.health and col.ingest_health > 0, timeout=30)
-    time.sleep(0.5)  # routes towards the services settle
+    # The route ingest -> fusion: a record of a unit no bed claims (a new one each time) until
+    # fusion's health counts one (one publisher in ingest: what the simulator sends follows it).
+    probes: list[str] = []
+
+    def probed() -> bool:
+        probes.append(f"probe-{len(probes)}")
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.sendto(
+                f"IMC1,{probes[-1]},0,0,1000,R,0,0,1,0,0,0,20,0,-40".encode(), ("127.0.0.1", port)
+            )
+        return bool(col.health["0"].unassigned_units)
+
+    assert wait_for(probed, timeout=20, interval=0.2), col.health["0"]
     sim = kinestream(
         ["simulate", "--port", str(port), "--units", "2", "--duration", "12", "--seed", "4"],
         env=env,
@@ -132,9 +164,13 @@ def test_simulator_ingest_fusion_two_beds_calibrated_and_a_refusal(
     assert all(c.trigger == "auto" and len(c.sensors) == 2 for c in beds.values())
     assert beds["bed-1"].reference == "right_forearm"
     assert beds["bed-2"].reference == "left_forearm"
+
     # During the flexions (the protocol moves from 5 s on): a command is refused, with why.
-    t_moving = col.first_segment_at + 7.0
-    time.sleep(max(0.0, t_moving - time.monotonic()))
+    def session_s() -> float:
+        t = col.segment("bed-1", "right_forearm")["t_ns"]
+        return (t[-1] - t[0]) / 1e9 if len(t) else 0.0
+
+    assert wait_for(lambda: session_s() >= 7.0, timeout=20), session_s()  # the flexions
     cal = kinestream(
         ["calibrate", "-c", str(cfg), "--bed", "bed-1", "--duration", "1", "--timeout", "8"],
         env=env,
@@ -144,11 +180,17 @@ def test_simulator_ingest_fusion_two_beds_calibrated_and_a_refusal(
     assert "calibration refused: moved:" in out and "right_" in out and "°/s" in out, out
     sim_out, _ = sim.communicate(timeout=30)
     assert "simulate: sent" in sim_out
+    t_sent = time.time_ns()
     refused = [c for c in col.calibrations if not c.ok]
     assert refused and refused[0].bed == "bed-1" and refused[0].reason.startswith("moved")
     assert {e.kind for e in col.events if e.bed == "bed-1"} >= {"calibrated", "calibration_refused"}
-    # Segment orientations for both beds, every sample, calibrated from the calibration on.
-    time.sleep(1.0)
+    # Segment orientations for both beds, every sample, calibrated from the calibration on:
+    # once fusion has fused all it got and everything it published is here.
+    h = col.settled(["0"], since_ns=t_sent)["0"]
+    assert wait_for(lambda: col.segment_samples() == h.samples_out, timeout=10), (
+        col.segment_samples(),
+        h,
+    )
     for bed, arm in (("bed-1", "right"), ("bed-2", "left")):
         t_cal = beds[bed].t_ns
         for seg in (f"{arm}_upper_arm", f"{arm}_forearm"):
@@ -159,8 +201,11 @@ def test_simulator_ingest_fusion_two_beds_calibrated_and_a_refusal(
             assert calibrated[x["t_ns"] > t_cal + 200_000_000].all(), (bed, seg)
             assert not calibrated[x["t_ns"] < t_cal - 2_000_000_000].any(), (bed, seg)
             assert np.allclose(np.linalg.norm(x["quat"], axis=1), 1.0)
-    h = col.health["0"]
-    assert h.samples_out >= 4 * 0.95 * 12 * 60 and h.unassigned == 0 and h.decode_errors == 0
+    assert h.samples_out >= 4 * 0.95 * 12 * 60 and h.decode_errors == 0
+    # Unassigned: one sample of each probe from the first that found the route to the last.
+    first = min(probes.index(u) for u in h.unassigned_units)
+    assert set(h.unassigned_units) == set(probes[first:]), (probes, h)
+    assert h.unassigned == len(probes) - first, (probes, h)
     # Each sensor's orientation stream beside its segment's, sample for sample.
     with col.lock:
         ori = {k: np.concatenate(v) for k, v in col.orientations.items()}
@@ -203,7 +248,7 @@ def test_assignment_changes_at_run_time(anchor, zsession, tmp_path, procs) -> No
     assert wait_for(lambda: "0" in col.health, timeout=30)
     # Published at start: the assignment in force, for services that follow it.
     assert wait_for(lambda: ["bed-1", "bed-2"] in col.assigned_beds(), timeout=10)
-    time.sleep(0.5)
+    # (`kinestream assign` asks until a worker answers: no wait for the queryable's route.)
     get = kinestream(["assign", "-c", str(cfg)], env=env)
     out, _ = get.communicate(timeout=20)
     assert get.returncode == 0 and "bed-1" in out and "imocap-sim01/1 -> left_forearm" in out, out
@@ -234,6 +279,7 @@ def test_assignment_changes_at_run_time(anchor, zsession, tmp_path, procs) -> No
         "imocap-sim01": simulate_session(seed=8, duration_s=3.0),
         "nobody": simulate_session(seed=9, duration_s=3.0),
     }
+    assert routed(zsession, keys.data(SITE, "raw", "0")), "fusion's raw-data subscription"
     n = play(zsession, sims, 2.5)
     assert wait_for(lambda: len(col.segment("bed-3", "right_forearm")) >= 100, timeout=10)
     assert len(col.segment("bed-2", "left_forearm")) == 0
@@ -248,15 +294,13 @@ def test_assignment_changes_at_run_time(anchor, zsession, tmp_path, procs) -> No
     assert cal.returncode == 1 and "no fusion worker answered" in out, out
     # A restarted fusion (same clinic file, same state directory) keeps the new assignment.
     assert "Traceback" not in stop(procs[0])
-    time.sleep(0.3)  # its last health report, in flight
-    with col.lock:
-        col.health.pop("0", None)
+    # The old process publishes the assignment only at start and on a change: none in flight.
     with col.lock:
         col.assignments.clear()
+    t_restart = time.time_ns()  # a report stamped later is the new process's
     procs.append(kinestream(["fusion", "-c", str(cfg), "--no-auto-calibrate"], env=env))
-    assert wait_for(lambda: "0" in col.health, timeout=30)
+    assert wait_for(lambda: col.health["0"].t_ns > t_restart, timeout=30), col.health["0"]
     assert wait_for(lambda: col.assigned_beds() == [["bed-1", "bed-3"]], timeout=10)
-    time.sleep(0.5)
     get = kinestream(["assign", "-c", str(cfg)], env=env)
     out, _ = get.communicate(timeout=20)
     assert get.returncode == 0 and "bed-3" in out and "bed-2" not in out, out
@@ -285,24 +329,29 @@ def test_two_workers_share_the_beds(anchor, zsession, tmp_path, procs) -> None:
             )
         )
     assert wait_for(lambda: {"0", "1"} <= set(col.health), timeout=30)
-    time.sleep(0.5)
+    # The routes to both workers: each bed's command subscriber lives on its owner only, and
+    # each worker declares it after its raw-data subscriber (in order, on the same links).
+    assert routed(
+        zsession, keys.data(SITE, "raw", "0"), *(keys.session_command(SITE, b) for b in beds)
+    ), "both workers' subscriptions"
     sims = {f"u{i}": simulate_session(seed=40 + i, duration_s=2.0) for i in range(6)}
     sims["stray"] = simulate_session(seed=39, duration_s=2.0)  # no bed claims it
     n = play(zsession, sims, 1.5)
+    t_sent = time.time_ns()
     assert n == 15
     assert wait_for(lambda: all(len(col.segment(b, "right_forearm")) >= 60 for b in beds), 10)
     owners = {b: worker_of(b, 2) for b in beds}
     assert set(owners.values()) == {0, 1}
-    time.sleep(1.2)  # one more health report each
+    final = col.settled(["0", "1"], since_ns=t_sent)
     for w in (0, 1):
         mine = sum(1 for b in beds if owners[b] == w)
-        h = col.health[str(w)]
+        h = final[str(w)]
         # Each worker heard every unit and kept its own beds' sensors, every sample of them.
         assert h.sensors == 2 * mine and h.samples_in == 2 * mine * n * 6, h
         assert h.decode_errors == 0, h
     # Worker 0 alone counts the unit no bed claims (every worker hears it): none twice.
-    assert col.health["0"].unassigned == 2 * n * 6 and col.health["0"].unassigned_units == ["stray"]
-    assert col.health["1"].unassigned == 0 and col.health["1"].unassigned_units == []
+    assert final["0"].unassigned == 2 * n * 6 and final["0"].unassigned_units == ["stray"]
+    assert final["1"].unassigned == 0 and final["1"].unassigned_units == []
     # Each bed's segments and its units' orientations come from its own worker only.
     with col.lock:
         pubs = dict(col.publishers)
