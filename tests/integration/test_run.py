@@ -17,7 +17,7 @@ from recording.reader import open_recording
 from runtime.transport import ZenohSettings
 from runtime.transport import open_session as open_zenoh
 from schemas import batches, bundles, keys
-from tests.conftest import ROOT, free_port, stop
+from tests.conftest import ROOT, free_port, stop, wait_for
 from tests.integration.pipeline_support import Clinic, Tap
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
@@ -101,7 +101,7 @@ def test_run_restarts_a_killed_fusion_and_sigint_leaves_no_process(tmp_path) -> 
             cwd=ROOT,
             stdout=subprocess.DEVNULL,
         )
-        assert wait_until(lambda: len(segments.after(0)) > 50, 20), "no segment data"
+        assert wait_for(lambda: len(segments.after(0)) > 50, 20), "no segment data"
         # `kinestream status` sees every service report, and nothing wrong.
         st = subprocess.run(
             [sys.executable, "-m", "services.cli", "status", "--site", clinic.site,
@@ -115,15 +115,15 @@ def test_run_restarts_a_killed_fusion_and_sigint_leaves_no_process(tmp_path) -> 
         assert st.stdout.rstrip().endswith("ok")
         # Killed after the auto-calibration (5 s static pose) and a state save (every second):
         # each bed's calibration in fusion's state directory (`kinestream run`: <data>/.state).
-        assert wait_until(lambda: any(segments.calibrated_after(0)), 20), "never calibrated"
+        assert wait_for(lambda: any(segments.calibrated_after(0)), 20), "never calibrated"
         state = clinic.data / ".state" / clinic.site
         saved = [state / f"{b.id}.json" for b in clinic.clinic.beds]
-        assert wait_until(lambda: all(p.exists() for p in saved), 10), "calibrations not saved"
+        assert wait_for(lambda: all(p.exists() for p in saved), 10), "calibrations not saved"
         fusion = next(p for p, c in kids.items() if " fusion " in f"{c} ")
         t_kill = time.monotonic()
         os.kill(fusion, signal.SIGKILL)
         # Data flows again: segments from the restarted fusion process (past in-flight ones).
-        assert wait_until(lambda: segments.after(t_kill + 0.1), 10), "fusion never came back"
+        assert wait_for(lambda: segments.after(t_kill + 0.1), 10), "fusion never came back"
         back_after_s = segments.after(t_kill + 0.1)[0] - t_kill
         # How soon is a figure of benchmarks/faults.py (a loaded host stretches it), not a
         # test assertion: here the restarted process must deliver, calibrated, and no other.
@@ -155,15 +155,6 @@ def test_run_restarts_a_killed_fusion_and_sigint_leaves_no_process(tmp_path) -> 
             stop(clinic.run, timeout=60)
         watch.close()
         host.close()
-
-
-def wait_until(cond, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return bool(cond())
 
 
 @pytest.mark.timeout(300)
