@@ -359,6 +359,7 @@ class Recorder:
             lambda path: SessionWriter(
                 path,
                 compression=settings.compression,
+                zstd_level=settings.zstd_level,
                 chunk_period_s=settings.chunk_period_s,
                 fsync=settings.fsync,
                 clock=mono,

@@ -55,6 +55,7 @@ def main(conf: zenoh.Config, settings: RecorderSettings, *, stop: threading.Even
         open_writer=lambda path: SessionWriter(
             path,
             compression=settings.compression,
+            zstd_level=settings.zstd_level,
             chunk_period_s=settings.chunk_period_s,
             fsync=settings.fsync,
             clock=time.monotonic,

@@ -30,6 +30,9 @@ class RecorderSettings(ShardedSettings):
     # samples of a chunk are written as one message just before it closes.
     chunk_period_s: Annotated[float, Field(gt=0, le=1.0)] = 0.5
     compression: Literal["zstd", "lz4", "none"] = "zstd"
+    # zstd's level for the chunks: 1 costs ~0.6x the CPU of mcap's default 3 for files ~1 %
+    # larger at the recorder's mix (docs/benchmarks.md); up to 22 for the smallest files.
+    zstd_level: Annotated[int, Field(ge=1, le=22)] = 1
     # Recover torn files (a recorder killed mid-session) in the beds' directories once they
     # have not changed for this long and no recorder holds them (s; 0: never).
     recover_after_s: Annotated[float, Field(ge=0)] = 10.0

@@ -20,15 +20,18 @@ import fcntl
 import json
 import os
 import struct
+import threading
 import time
+import zlib
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import BinaryIO
 
 import numpy as np
+import zstandard
 from mcap.opcode import Opcode
-from mcap.records import MessageIndex
-from mcap.writer import CompressionType, Writer
+from mcap.records import Chunk, ChunkIndex, MessageIndex
+from mcap.writer import CompressionType, IndexType, Writer
 
 from recording.format import (
     BATCH_ENCODING,
@@ -104,6 +107,77 @@ class _ArrayIndex(MessageIndex):
         stream.write(pairs)
 
 
+_ZSTD = threading.local()  # level -> this thread's zstd context (reused; never shared)
+
+
+def _zstd(level: int) -> zstandard.ZstdCompressor:
+    ctx = getattr(_ZSTD, "by_level", None)
+    if ctx is None:
+        ctx = _ZSTD.by_level = {}
+    c = ctx.get(level)
+    if c is None:
+        c = ctx[level] = zstandard.ZstdCompressor(level=level)
+    return c
+
+
+class _ZstdWriter(Writer):
+    """mcap's Writer with its zstd chunks compressed at `zstd_level` by a context reused across
+    chunks (mcap's makes a level-3 context per chunk: at the recorder's chunk mix, level 1 costs
+    ~0.6x the CPU for files ~1 % larger). The same Chunk, ChunkIndex and MessageIndex records
+    as mcap's `__finalize_chunk`, which this overrides (mcap calls it by its mangled name)."""
+
+    def __init__(self, stream: BinaryIO, *, zstd_level: int, **kwargs) -> None:
+        super().__init__(stream, **kwargs)
+        self._zstd_level = zstd_level
+
+    def _Writer__finalize_chunk(self) -> None:
+        cb = self._Writer__chunk_builder
+        if not cb or cb.num_messages == 0:
+            return
+        self._Writer__statistics.chunk_count += 1
+        data = cb.end()
+        packed = _zstd(self._zstd_level).compress(data)
+        chunk = Chunk(
+            compression="zstd",
+            data=packed,
+            message_start_time=cb.message_start_time,
+            message_end_time=cb.message_end_time,
+            uncompressed_crc=zlib.crc32(data) if self._Writer__enable_crcs else 0,
+            uncompressed_size=len(data),
+        )
+        rb, stream = self._Writer__record_builder, self._Writer__stream
+        self._Writer__flush()
+        start = stream.tell()
+        chunk.write(rb)
+        index = ChunkIndex(
+            message_start_time=chunk.message_start_time,
+            message_end_time=chunk.message_end_time,
+            chunk_start_offset=start,
+            chunk_length=rb.count,
+            message_index_offsets={},
+            message_index_length=0,
+            compression=chunk.compression,
+            compressed_size=len(packed),
+            uncompressed_size=chunk.uncompressed_size,
+        )
+        self._Writer__flush()
+        index_start = stream.tell()
+        if self._Writer__index_types & IndexType.MESSAGE:
+            for cid, idx in cb.message_indices.items():
+                index.message_index_offsets[cid] = index_start + rb.count
+                idx.write(rb)
+        index.message_index_length = rb.count
+        self._Writer__flush()
+        self._Writer__chunk_indices.append(index)
+        cb.reset()
+
+
+# mcap's internals `_ZstdWriter` relies on (else: mcap's own Writer, level 3).
+_OWN_CHUNKS = all(
+    hasattr(Writer, f"_Writer__{m}") for m in ("finalize_chunk", "flush", "maybe_finalize_chunk")
+)
+
+
 class SessionWriteError(KinestreamError):
     """A session file cannot be created or written; the message names the path."""
 
@@ -122,13 +196,15 @@ class SessionWriter:
         compression: str = "zstd",
         chunk_period_s: float = 0.5,
         chunk_size: int = 8 * 1024 * 1024,
+        zstd_level: int = 1,
         fsync: bool = False,
         clock: Callable[[], float] = time.monotonic,
         opener: Callable[[Path], BinaryIO] | None = None,
     ) -> None:
         """path: the file to create (parents made); compression: zstd, lz4 or none;
         chunk_period_s: close the open chunk at least this often (s); chunk_size: also close it
-        beyond this many uncompressed bytes; opener: opens the file instead of open(path, "xb")."""
+        beyond this many uncompressed bytes; zstd_level: zstd's level (1: fast, 3: mcap's
+        default, up to 22: smallest); opener: opens the file instead of open(path, "xb")."""
         self.path = Path(path)
         self.failed = False
         self.error = ""
@@ -162,11 +238,15 @@ class SessionWriter:
             raise SessionWriteError(
                 f"cannot create session file {self.path}: {_why(err)}"
             ) from None
-        self._mcap = Writer(
-            self._file,
-            chunk_size=chunk_size,
-            compression=COMPRESSION[compression],
-        )
+        if compression == "zstd" and _OWN_CHUNKS:
+            self._mcap: Writer = _ZstdWriter(
+                self._file, zstd_level=zstd_level, chunk_size=chunk_size,
+                compression=CompressionType.ZSTD,
+            )  # fmt: skip
+        else:
+            self._mcap = Writer(
+                self._file, chunk_size=chunk_size, compression=COMPRESSION[compression]
+            )
         # The magic and header reach the file at once: even a file killed before its first
         # chunk is recognisably MCAP.
         try:

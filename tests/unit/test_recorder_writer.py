@@ -712,3 +712,35 @@ def test_write_records_makes_the_same_file_as_one_write_per_message(tmp_path):
     assert paths[0].read_bytes() == paths[1].read_bytes()
     got = [(ch.topic, m.log_time, m.publish_time, m.data) for _, ch, m in scan(paths[0])]
     assert got == msgs
+
+
+def test_own_zstd_chunks_are_mcaps_at_its_level_and_level_1_reads_the_same(tmp_path, monkeypatch):
+    """The writer compresses chunks itself (a reused context at `zstd_level`): at mcap's level 3
+    the file is byte for byte mcap's own; at level 1 the same messages, in other bytes."""
+    rng = np.random.default_rng(1)
+    msgs = [(f"t{i % 3}", 1000 + i, 2000 + i, rng.integers(0, 4, 300, dtype=np.uint8).tobytes())
+            for i in range(60)]  # fmt: skip
+
+    def write(name: str, level: int) -> Path:
+        w = SessionWriter(tmp_path / name, zstd_level=level)
+        cids = {t: w.json_channel(t, None, None) for t in ("t0", "t1", "t2")}
+        for part in (msgs[:20], msgs[20:45], msgs[45:]):
+            w.write_records([(t, cids[t], lt, pt, d) for t, lt, pt, d in part])
+            w.flush()  # three chunks
+        w.close()
+        return w.path
+
+    own3, own1 = write("own3.mcap", 3), write("own1.mcap", 1)
+    monkeypatch.setattr("services.recorder.writer._OWN_CHUNKS", False)  # mcap's own chunks
+    theirs = write("mcap.mcap", 3)
+    assert own3.read_bytes() == theirs.read_bytes()
+    assert own1.read_bytes() != own3.read_bytes()
+    for path in (own1, own3):
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            assert summary.statistics.chunk_count == 3
+            assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
+            got = [(ch.topic, m.log_time, m.publish_time, m.data)
+                   for _, ch, m in reader.iter_messages(log_time_order=False)]  # fmt: skip
+        assert got == msgs
