@@ -22,9 +22,12 @@ smoothness prior and δ ≈ 0 at an anchor (the calibration pose), so stretches 
 information (the arm hanging, stillness) carry the estimate over from both sides
 (`estimate_heading`, reprocessing). Live, `LiveHeading` is the causal counterpart: δ a random
 walk, one scalar Gauss-Newton (Kalman) update per batch of aligned samples. A bed's `auto`
-setting switches per joint on fusion's FLAG_MAG_DIST (`MagDisturbance`): the constraint while
-either segment's filter reports a disturbance (and `MAG_HOLD_S` after), the magnetometer's
-heading otherwise (δ decays back to 0).
+setting switches per joint on fusion's FLAG_MAG_DIST (`MagDisturbance`): the constraint from
+when either segment's filter reports a disturbance (a flag after the filter had a reference
+field) until `MAG_HOLD_S` after it, or, if a segment's filter never had a reference (its
+heading followed the field in), until the magnetometer's heading agrees with the constraint
+again; the magnetometer's heading otherwise (δ decays back to 0), bit for bit where nothing was
+disturbed.
 
 Why not `qmt.headingCorrection` (MIT, by the VQF authors; its 2D `euler` constraint is the
 same equation): its start-up tries δ and δ + π and keeps the lower cost, and with the upper arm
@@ -225,31 +228,47 @@ def joint_heading(
 MAG_HOLD_S = 2.0  # `auto`: a segment counts as disturbed this long after its last flagged sample
 MAG_KEEP_S = 10.0  # the flagged intervals kept per segment (the aligned samples lag far less)
 MAG_TAU_S = 1.0  # `auto`, no disturbance: δ returns to the magnetometer's heading this fast
+MAG_RELEASE_DEG = 0.5  # `auto`: back to the magnetometer once it agrees with the constraint
 
 
 class MagDisturbance:
     """Which segments' orientation filters report a magnetic disturbance, and when (`auto`).
 
     Fusion sets `FLAG_MAG_DIST` on each segment sample whose filter held the heading on the
-    gyroscope (VQF's `magDistDetected`). A segment is disturbed at time t when any of its
-    samples in [t - hold, t] was flagged: a disturbance starts at once and ends only after
-    `hold_s` of clean samples, so a flag that flickers does not make the heading switch back
-    and forth. Kept as the flagged samples' intervals, merged across gaps up to `hold_s` (the
-    same answer, a few intervals per segment), the newest `keep_s` of them."""
+    gyroscope (VQF's `magDistDetected`). VQF also sets it from its start until it has accepted
+    a reference field (`magRefNorm == 0`: 5 s of turning at ≥ 20 °/s), which is no disturbance:
+    there it corrects the heading from the field all along (at half gain), as in
+    `magnetometer` mode, and it may never get there (the simulator's upper arm never does, clean
+    or not). So a segment's flags count only after its first clean sample (`referenced`: the
+    filter had a reference then, and a flag means the field left it). A segment is disturbed at
+    time t when any of its counted samples in [t - hold, t] was flagged: a disturbance starts at
+    once and ends only after `hold_s` of clean samples, so a flag that flickers does not make
+    the heading switch back and forth. Kept as the flagged samples' intervals, merged across
+    gaps up to `hold_s` (the same answer, a few intervals per segment), the newest `keep_s` of
+    them."""
 
-    __slots__ = ("hold_ns", "keep_ns", "runs")
+    __slots__ = ("hold_ns", "keep_ns", "referenced", "runs")
 
     def __init__(self, *, hold_s: float = MAG_HOLD_S, keep_s: float = MAG_KEEP_S) -> None:
         self.hold_ns = int(hold_s * 1e9)
         self.keep_ns = int(keep_s * 1e9)
         self.runs: dict[str, tuple[list[int], list[int]]] = {}  # segment -> (starts, ends)
+        self.referenced: dict[str, int] = {}  # segment -> time of its first clean sample
 
     def push(self, segment: str, t_ns: np.ndarray, flags: np.ndarray) -> None:
         """A segment's samples: times (N,) ns ascending, their `SEGMENT` flags (N,)."""
-        hit = np.flatnonzero(np.asarray(flags) & FLAG_MAG_DIST)
+        dist = (np.asarray(flags) & FLAG_MAG_DIST) != 0
+        t_all = np.asarray(t_ns, dtype=np.int64)
+        ref = self.referenced.get(segment)
+        clean = np.flatnonzero(~dist)
+        if len(clean) and (ref is None or int(t_all[clean[0]]) < ref):  # (< ref: late samples)
+            ref = self.referenced[segment] = int(t_all[clean[0]])
+        if ref is None:
+            return  # no reference field yet: nothing to be disturbed from
+        hit = np.flatnonzero(dist & (t_all > ref))
         if not len(hit):
             return
-        ft = np.asarray(t_ns, dtype=np.int64)[hit]
+        ft = t_all[hit]
         cut = np.flatnonzero(np.diff(ft) > self.hold_ns)
         starts = ft[np.concatenate([[0], cut + 1])].tolist()
         ends = ft[np.concatenate([cut, [len(ft) - 1]])].tolist()
@@ -287,13 +306,16 @@ class LiveHeadingParams:
     disturbance coming in), each sample's constraint has `noise_deg` of error at `sample_hz`
     (denser samples count proportionally less: neighbours carry the same information), and δ
     starts at 0 ± `start_deg` at the static calibration (both frames agree there). `auto`
-    without a disturbance: δ decays to 0 with `mag_tau_s` (the magnetometer's heading)."""
+    without a disturbance: δ decays to 0 with `mag_tau_s` (the magnetometer's heading); after
+    one, on a pair with a segment whose filter had no reference field, only once |δ| ≤
+    `release_deg` (the magnetometer's heading agrees with the constraint again)."""
 
     walk_deg_sqrt_s: float = 0.4
     noise_deg: float = 0.5
     sample_hz: float = 10.0
     start_deg: float = 0.1
     mag_tau_s: float = MAG_TAU_S
+    release_deg: float = MAG_RELEASE_DEG
 
 
 class LiveHeading:
@@ -301,15 +323,21 @@ class LiveHeading:
     Kalman update of δ per batch of aligned samples, O(batch) numpy, no history kept. The
     batch's samples are corrected with the δ that includes them.
 
-    With `mag` (the bed's `MagDisturbance`, `auto`) and the joint's two `segments`, only a
-    batch during which either segment is disturbed updates δ from the constraint; otherwise
-    the magnetometer's heading is trusted: δ returns to 0 (time constant `mag_tau_s`, no jump)
-    and its uncertainty to `start_deg`, as at the calibration. `constrained` counts the
-    samples corrected from the constraint, `magnetic` the others."""
+    With `mag` (the bed's `MagDisturbance`, `auto`) and the joint's two `segments`, a batch
+    during which either segment is disturbed engages the constraint (δ updated from it);
+    otherwise the magnetometer's heading is trusted: δ returns to 0 (time constant
+    `mag_tau_s`, no jump) and its uncertainty to `start_deg`, as at the calibration. The
+    constraint is released when the disturbance is over: at once if both segments' filters
+    had a reference field (VQF held their headings on the gyroscope meanwhile, so they are
+    right again), else only once |δ| ≤ `release_deg`: a filter without a reference corrects
+    from the field all along (at half gain), its heading followed the disturbance in and comes
+    back at that gain (on the simulator's upper arm ~30 s to within 1°). `constrained` counts
+    the samples corrected from the constraint, `magnetic` the others."""
 
     __slots__ = (
         "constrained",
         "delta_rad",
+        "engaged",
         "joint",
         "mag",
         "magnetic",
@@ -340,6 +368,7 @@ class LiveHeading:
         self.segments = segments or ("", "")
         self.constrained = 0
         self.magnetic = 0
+        self.engaged = False  # `auto`: the constraint in force (a disturbance, not yet over)
 
     def update(
         self,
@@ -358,7 +387,15 @@ class LiveHeading:
         t_last = int(t_ns[-1])
         dt = max(t_last - self.t_ns, 0) * 1e-9 if self.t_ns is not None else 0.0
         self.t_ns = t_last
-        if self.mag is not None and not self.mag.disturbed(self.segments, t_ns).any():
+        if self.mag is not None:
+            if self.mag.disturbed(self.segments, t_ns).any():
+                self.engaged = True
+            elif self.engaged and (
+                all(seg in self.mag.referenced for seg in self.segments)
+                or abs(self.delta_rad) <= np.deg2rad(p.release_deg)
+            ):
+                self.engaged = False
+        if self.mag is not None and not self.engaged:
             self.magnetic += len(t_ns)
             self.delta_rad *= float(np.exp(-dt / p.mag_tau_s))
             self.var = np.deg2rad(p.start_deg) ** 2

@@ -64,14 +64,22 @@ def _batch(t: np.ndarray, q: np.ndarray, flags: np.ndarray) -> np.ndarray:
     return b
 
 
-def run(heading: str, q_fore: np.ndarray, fore_flags: np.ndarray, t: np.ndarray, q_upper):
+def run(
+    heading: str,
+    q_fore: np.ndarray,
+    fore_flags: np.ndarray,
+    t: np.ndarray,
+    q_upper,
+    upper_flags: np.ndarray | None = None,
+):
     """The pipeline (functional calibration off: the heading filter runs from the static
     calibration at t = 0) on 6-sample batches: joint times (M,) ns, flexion and pronation
-    (M, 2) deg, the bed."""
+    (M, 2) deg, the bed. The upper arm's samples are clean unless `upper_flags` (N,)."""
     bed = BedKinematics(site="s", bed="b", params=Params(functional=False))
     cal = Calibration(site="s", bed="b", t_ns=int(t[0]), ok=True, heading=heading)
     bed.on_calibration(cal)
-    upper_flags = np.full(len(t), FLAG_CALIBRATED, np.uint8)
+    if upper_flags is None:
+        upper_flags = np.full(len(t), FLAG_CALIBRATED, np.uint8)
     out = []
     for k in range(0, len(t), 6):
         sl = slice(k, k + 6)
@@ -142,13 +150,100 @@ def test_the_disturbance_record_holds_off_a_flickering_flag() -> None:
     assert m.runs[FORE] == ([first], [last])
     assert not m.disturbed((UPPER,), t).any()  # the other segment never was
     # A second disturbance 30 s later: the first interval ages out of the record.
-    m.push(UPPER, np.array([60 * S]), np.array([FLAG_MAG_DIST | FLAG_CALIBRATED], np.uint8))
+    upper_flags = np.array([FLAG_CALIBRATED, FLAG_MAG_DIST | FLAG_CALIBRATED], np.uint8)
+    m.push(UPPER, np.array([59, 60]) * S, upper_flags)  # clean first: it has a reference
     m.push(FORE, np.array([61 * S]), np.array([FLAG_MAG_DIST], np.uint8))
     assert m.runs[FORE] == ([61 * S], [61 * S])
     assert m.disturbed((FORE,), np.array([60, 61, 63, 63.5]) * S).tolist() == [
         False, True, True, False,
     ]  # fmt: skip
     assert m.disturbed((UPPER, FORE), np.array([60 * S])).tolist() == [True]
+
+
+NO_REF_S = (
+    11.0  # the forearm's filter accepts a reference field this late (as VQF on the simulator)
+)
+
+
+def _no_reference_flags(t: np.ndarray, fore_flags: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(upper, forearm) flags as VQF sets them on the simulator: the upper arm's filter never
+    has a reference field (every sample flagged), the forearm's from NO_REF_S on (flagged
+    before it), plus `fore_flags`' disturbance."""
+    upper = np.full(len(t), FLAG_CALIBRATED | FLAG_MAG_DIST, np.uint8)
+    fore = fore_flags | ((t < NO_REF_S * S) * FLAG_MAG_DIST).astype(np.uint8)
+    return upper, fore
+
+
+def test_flags_before_a_reference_field_are_no_disturbance() -> None:
+    """VQF flags a filter's samples from its start until it accepts a reference field; only a
+    flag after a clean sample (the field left the reference) is a disturbance."""
+    m = MagDisturbance(hold_s=2.0, keep_s=10.0)
+    t = np.arange(0, 30 * S, S // 10)  # 10 Hz, 30 s
+    ts = t / S
+    upper = np.full(len(t), FLAG_MAG_DIST, np.uint8)  # never a reference
+    fore = (((ts < 5) | ((ts >= 15) & (ts < 20))) * FLAG_MAG_DIST).astype(np.uint8)
+    for k in range(0, len(t), 7):
+        m.push(UPPER, t[k : k + 7], upper[k : k + 7])
+        m.push(FORE, t[k : k + 7], fore[k : k + 7])
+    assert not m.disturbed((UPPER,), t).any()
+    assert UPPER not in m.referenced and m.referenced[FORE] == 5 * S
+    d = m.disturbed((UPPER, FORE), t)
+    last = int(t[fore.astype(bool)].max())
+    assert np.array_equal(d, (t >= 15 * S) & (t <= last + 2 * S))  # 15-22 s, not 0-5 s
+    # A late batch with an earlier clean sample moves the reference back; flags before the
+    # first clean sample never count, whenever they arrive.
+    m2 = MagDisturbance()
+    m2.push(FORE, np.array([10, 11]) * S, np.array([0, FLAG_MAG_DIST], np.uint8))
+    m2.push(FORE, np.array([8, 9]) * S, np.array([FLAG_MAG_DIST, 0], np.uint8))
+    assert m2.referenced[FORE] == 9 * S and m2.runs[FORE] == ([11 * S], [11 * S])
+
+
+def test_auto_equals_magnetometer_where_the_flags_are_only_a_missing_reference() -> None:
+    """The simulator's clean session in miniature: the upper arm flagged all along, the forearm
+    for its first 11 s, no disturbance: auto reads the magnetometer's angles bit for bit (it
+    took the constraint whenever either segment was flagged, i.e. the whole session, before)."""
+    t, qu, _, q_meas, flags, _ = elbow_session()
+    clean = flags & ~np.uint8(FLAG_MAG_DIST)
+    up, fore = _no_reference_flags(t, clean)
+    _, a_mag, _ = run("magnetometer", q_meas, fore, t, qu, up)
+    _, a_auto, bed = run("auto", q_meas, fore, t, qu, up)
+    assert np.array_equal(a_auto, a_mag)
+    h = bed.joints["right_elbow"].heading
+    assert h.constrained == 0 and h.magnetic == len(a_mag)
+
+
+def test_auto_keeps_the_constraint_until_a_heading_without_reference_is_back() -> None:
+    """The upper arm's filter has no reference field, so a disturbance pulls its heading in
+    (VQF corrects from the field all along, at half gain) and it comes back slowly after the
+    field has gone: the relative heading error rises to 8° during the forearm's flagged 30-60 s
+    and decays with 6 s after. auto stays on the constraint until the two agree within
+    `MAG_RELEASE_DEG` instead of returning 2 s after the flag (where the magnetometer's
+    heading was still ~6° off), then takes the magnetometer's again."""
+    t, qu, q_true, _, flags, _ = elbow_session()
+    ts = t / S
+    a, b = DIST_S
+    rise = np.clip((ts - a) / 10.0, 0.0, 1.0)
+    delta = np.deg2rad(8.0) * rise * np.exp(-np.clip(ts - b, 0.0, None) / 6.0)
+    q_meas = from_rotation(_z(-delta) * Rotation.from_quat(q_true[:, [1, 2, 3, 0]]))
+    up, fore = _no_reference_flags(t, flags)
+    clean = np.full(len(t), FLAG_CALIBRATED, np.uint8)
+    t_ref, ref, _ = run("magnetometer", q_true, clean, t, qu)
+    got = {h: run(h, q_meas, fore, t, qu, up) for h in ("magnetometer", "auto")}
+    err = {h: (x - ref)[:, 1] for h, (_, x, _) in got.items()}
+    tj = t_ref / S
+
+    def rms(e: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(e**2)))
+
+    after = (tj > b + MAG_HOLD_S) & (tj < b + 15.0)  # the flag is over, the heading not yet
+    assert rms(err["magnetometer"][after]) > 1.0
+    assert rms(err["auto"][after]) < 0.3 * rms(err["magnetometer"][after])
+    before = tj < a
+    assert np.array_equal(got["auto"][1][before], got["magnetometer"][1][before])
+    h = got["auto"][2].joints["right_elbow"].heading
+    assert not h.engaged and h.magnetic > 0  # released once they agree ...
+    end = tj > tj[-1] - 3.0
+    assert np.abs(got["auto"][1][end] - got["magnetometer"][1][end]).max() < 0.05  # ... and back
 
 
 def test_the_service_engine_reads_the_flags_from_fusions_bundles() -> None:

@@ -129,26 +129,51 @@ def test_live_joint_heading_improves_pronation_on_a_disturbed_session() -> None:
     assert out["joint"][0] == pytest.approx(out["magnetometer"][0], abs=0.03)  # flexion 0.35°
 
 
-def test_live_auto_takes_the_constraint_where_fusion_flags_the_field() -> None:
-    """`heading = "auto"` live: fusion's VQF flags every upper-arm sample FLAG_MAG_DIST on the
-    simulator (it never turns enough to accept a reference), so kinematics' auto switches the
-    elbow to the constraint for the whole session: the angles equal `joint`'s bit for bit, far
-    from `magnetometer`'s under the disturbance."""
+def _live_runs(s, headings: tuple[str, ...]) -> dict:
     from benchmarks.reprocess import live
 
-    s, _, _ = _session(0)
     got = {}
-    for h in ("magnetometer", "joint", "auto"):
+    for h in headings:
         rng = np.random.default_rng(0)
         feeds = [imu_batches(s, i, batch=6, rng=rng) for i in range(2)]
         got[h] = live(s, feeds, heading=h)
-    (t_a, a_auto, _), (t_j, a_joint, _) = got["auto"], got["joint"]
-    assert np.array_equal(t_a, t_j) and np.array_equal(a_auto, a_joint)
-    t, a, cal_ns = got["magnetometer"]
+    return got
+
+
+def test_live_auto_equals_magnetometer_on_a_clean_session() -> None:
+    """`heading = "auto"` live without a disturbance: fusion's VQF flags every upper-arm sample
+    FLAG_MAG_DIST on the simulator (it never turns enough to accept a reference field) and the
+    forearm's for its first ~11 s (until it has one); neither is a disturbance, so auto keeps
+    the magnetometer's angles bit for bit (before, it took the constraint for the whole
+    session and read +0.02° pronation on the clean 0° and 3° rows)."""
+    s = simulate_session(arm="right", rate_hz=60.0, seed=0, misalign_deg=6.0)
+    got = _live_runs(s, ("magnetometer", "auto", "joint"))
+    (t_m, a_m, _), (t_a, a_a, _), (t_j, a_j, _) = got["magnetometer"], got["auto"], got["joint"]
+    assert np.array_equal(t_a, t_m) and np.array_equal(a_a, a_m)
+    assert np.array_equal(t_j, t_m) and not np.array_equal(a_j, a_m)  # the constraint differs
+
+
+def test_live_auto_takes_the_constraint_where_fusion_flags_the_field() -> None:
+    """`heading = "auto"` live on the disturbed session: the magnetometer's angles exactly
+    until the forearm's filter flags the field (it had a reference by then), the constraint
+    from then on; the upper arm's filter never had a reference, its heading followed the field
+    in, so the constraint stays until the two headings agree again. Pronation as `joint`'s,
+    far from `magnetometer`'s."""
+    s, _, _ = _session(0)
+    got = _live_runs(s, ("magnetometer", "joint", "auto"))
+    (t, a_mag, cal_ns), (_, a_joint, _), (t_a, a_auto, _) = (got[h] for h in got)
     assert np.array_equal(t, t_a)  # the same samples; only the heading differs
+    t_true = (t - T0_NS - LATENCY_NS) * 1e-9
+    onset = s.t_s[s.mag_disturbed][0]  # the field comes in (flagged ~1 s later, at full size)
+    before = t_true < onset
+    assert before.sum() > 60 * 15
+    assert np.array_equal(a_auto[before], a_mag[before])
+    assert not np.array_equal(a_auto[~before], a_mag[~before])
     m = t > cal_ns
-    e = np.rad2deg(a[m]) - truth_at(s, (t[m] - T0_NS - LATENCY_NS) * 1e-9)
-    e_auto = np.rad2deg(a_auto[m]) - truth_at(s, (t[m] - T0_NS - LATENCY_NS) * 1e-9)
-    p_mag, p_auto = (float(np.sqrt(np.mean(x[:, 1] ** 2))) for x in (e, e_auto))
+    p_mag, p_joint, p_auto = (
+        float(np.sqrt(np.mean((np.rad2deg(x[m]) - truth_at(s, t_true[m]))[:, 1] ** 2)))
+        for x in (a_mag, a_joint, a_auto)
+    )
     assert p_mag == pytest.approx(2.17, abs=0.1)
-    assert p_auto == pytest.approx(0.51, abs=0.1)
+    assert p_auto == pytest.approx(p_joint, abs=0.05)  # measured 0.46° / 0.46°
+    assert p_auto < 0.3 * p_mag
