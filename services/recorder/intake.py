@@ -1,10 +1,10 @@
 """What the recorder's loop does with each message the site subscription brings, and the
-recorder's health report (pure: no Zenoh; the edge is service.py).
+recorder's health report (pure: no Zenoh; the edge is edge.py).
 
 The sensor assignment in force (which may differ from the clinic file: a run-time one, restored
 after a restart) is what fusion publishes on `keys.assignment_current` at start and on every
 change; that key is part of the site, so it arrives in order with the data it routes. A
-recorder started after fusion missed that publication: the edge asks once, and the reply comes
+recorder started after fusion missed that publication: the edge asks for it, and the reply comes
 in tagged `REPLY`; a publication, being newer, wins over it.
 """
 
