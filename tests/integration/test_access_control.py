@@ -239,7 +239,12 @@ def test_each_role_publishes_and_asks_only_what_its_role_does(router, pki, tmp_p
         assert wait_for(lambda: replies("operator", cal, timeout=1.0)(), timeout=20, interval=0.2)
         n_sync = len(asked["fusion"])
 
-        # Puts: first what is forbidden, then what is allowed, from every role.
+        # Puts: first what is forbidden, then what is allowed, from every role. A session's
+        # puts share one link to the router and one priority, so the router handles and
+        # forwards them in order: a role's allowed puts, once at the witnesses, are the
+        # sentinels after its forbidden ones. The reader and the cloud may put nothing (no
+        # sentinel of theirs can exist): theirs go out before the queries below, whose
+        # refused ones each run to their timeout before the witnesses are read.
         for role, ks in FORBIDDEN.items():
             for k in ks:
                 s[role].put(k, _msg(role, k))
@@ -266,9 +271,10 @@ def test_each_role_publishes_and_asks_only_what_its_role_does(router, pki, tmp_p
 
         allowed = {_msg(r, k) for r, ks in ALLOWED.items() for k in ks}
         to_cloud = {_msg(r, k) for r, ks in ALLOWED.items() for k in ks if k not in KEPT_IN_CLINIC}
-        assert wait_for(lambda: allowed <= site.payloads(), timeout=10)
-        assert wait_for(lambda: to_cloud <= cloud.payloads(), timeout=10)
-        time.sleep(0.5)  # the forbidden puts went out first; any let through would be here
+        assert wait_for(lambda: allowed <= site.payloads(), timeout=10), allowed - site.payloads()
+        assert wait_for(lambda: to_cloud <= cloud.payloads(), timeout=10), (
+            to_cloud - cloud.payloads()
+        )
         assert site.payloads() - {b"probe"} == allowed
         assert cloud.payloads() - {b"probe"} == to_cloud
         assert too_wide.payloads() == set()
@@ -331,11 +337,13 @@ def test_a_certificate_of_the_clinic_ca_with_no_role_can_do_nothing(router, pki,
             timeout=20,
             interval=0.2,
         )
+        # It may send nothing, so no sentinel of its own can follow its put: the put goes out
+        # before its query, refused too, which runs to its timeout; then a put of another
+        # role that gets through.
         visitor.put(keys.session_command(SITE, B), b'{"action":"stop"}')
         replies = list(visitor.get(keys.assignment(SITE), timeout=2.0))
         ingest.put(keys.health(SITE, "ingest", "0"), b"after")
         assert wait_for(lambda: b"after" in site.payloads(), timeout=10)
-        time.sleep(0.5)
         assert site.payloads() == {b"ingest", b"after"}
         assert replies == [] or all(r.ok is None for r in replies)
         # Its subscription was refused too: nothing from the site (its own put it gets only
