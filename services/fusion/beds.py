@@ -12,6 +12,7 @@ session: the old calibration is dropped, auto-calibration re-armed.
 from __future__ import annotations
 
 import logging
+import time
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -158,7 +159,10 @@ class BedState:
 class Beds:
     """The beds of one worker: their state, the sensors' rings, and the calibration timers.
 
-    Produces `CalibrationOut` and `EventOut` into `outbox` (shared with the engine)."""
+    Produces `CalibrationOut` and `EventOut` into `outbox` (shared with the engine).
+    `cpu_clock` (s) measures the timers' auto-calibration budget (a test replaces it)."""
+
+    cpu_clock = staticmethod(time.perf_counter)
 
     def __init__(self, settings: FusionSettings, bank: FilterBank, outbox: list[Out]) -> None:
         self.settings = settings
@@ -177,7 +181,8 @@ class Beds:
         self.assignment: Assignment | None = None
         self.auto = True
         self._next_trim_ns = 0
-        self._auto_budget = 0  # window evaluations left in this tick
+        self._auto_deadline = 0.0  # this tick's auto-calibration budget ends (cpu_clock, s)
+        self._auto_evaluated = 0  # windows evaluated in this tick
         self._auto_turn = 0  # the bed (index) whose auto-calibration goes first next tick
 
     def follow(self, assignment: Assignment, changed: set[str], *, auto: bool) -> None:
@@ -219,10 +224,14 @@ class Beds:
     def tick(self, now_ns: int) -> None:
         """Answer pending calibrations, promote staged ones, try auto-calibration, trim rings.
 
-        Auto-calibration evaluates at most `auto_calibrations_per_tick` windows per tick (a
-        window costs milliseconds: a clinic whose beds all start at once must not hold up every
-        bed's passes), the beds taking turns; a bed left waiting keeps its place on the grid."""
-        self._auto_budget = self.settings.auto_calibrations_per_tick
+        Auto-calibration spends at most `auto_calibration_ms_per_tick` of CPU per tick (one
+        window at least; a window costs milliseconds, and a clinic whose beds all hold still at
+        once must not hold up every bed's passes), the beds taking turns. A bed left waiting
+        keeps its place on the grid and its rings, and an accepted window applies from its end
+        + `APPLY_DELAY_S`, so the outputs do not depend on the wait."""
+        budget_s = self.settings.auto_calibration_ms_per_tick * 1e-3
+        self._auto_deadline = self.cpu_clock() + budget_s
+        self._auto_evaluated = 0
         items = list(self.beds.items())
         turn = self._auto_turn % len(items) if items else 0
         for i, (bid, bed) in enumerate(items[turn:] + items[:turn]):
@@ -235,10 +244,10 @@ class Beds:
             if bed.staged_conj is not None:
                 self._promote_staged(bid, bed)
             if bed.auto_armed and bed.last_data_ns is not None and bed.auto_grid_ns is not None:
-                if self._auto_budget <= 0:
+                if not self._auto_budget_left():
                     continue
                 self._try_auto(bid, bed)
-                if self._auto_budget <= 0:  # the next tick starts with the bed after this one
+                if not self._auto_budget_left():  # the next tick starts with the next bed
                     self._auto_turn = (turn + i + 1) % len(items)
         if now_ns >= self._next_trim_ns:
             self._next_trim_ns = now_ns + 500_000_000  # rings hold seconds: twice a second
@@ -279,6 +288,9 @@ class Beds:
                 if slot.bed in waiting:  # its next window, not yet evaluated (tick's budget)
                     keep = min(keep, max(waiting[slot.bed], newest[slot.bed] - 2 * keep_ns))
             ring.trim(keep)
+
+    def _auto_budget_left(self) -> bool:
+        return not self._auto_evaluated or self.cpu_clock() < self._auto_deadline
 
     def _keep_ns(self) -> int:
         """How much session time the rings keep (ns): what a candidate window needs."""
@@ -322,7 +334,7 @@ class Beds:
             bed.auto_grid_ns += (latest - keep - bed.auto_grid_ns) // AUTO_STEP_NS * AUTO_STEP_NS
         elif bed.auto_grid_ns - latest > keep:
             bed.auto_grid_ns = latest + int(self.settings.auto_window_s * 1e9)
-        while bed.auto_armed and bed.auto_grid_ns <= latest and self._auto_budget > 0:
+        while bed.auto_armed and bed.auto_grid_ns <= latest and self._auto_budget_left():
             end = bed.auto_grid_ns
             bed.auto_grid_ns += AUTO_STEP_NS  # type: ignore[operator]
             self._try_auto_window(bed_id, bed, end)  # type: ignore[arg-type]
@@ -341,7 +353,7 @@ class Beds:
             for s in self._slots(bed_id)
         ):
             return
-        self._auto_budget -= 1
+        self._auto_evaluated += 1
         result = self._evaluate(bed_id, start, end, "auto")
         if result.ok:
             bed.auto_armed = False

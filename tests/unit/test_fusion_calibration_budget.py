@@ -12,19 +12,18 @@ from services.fusion import beds as beds_mod
 from services.fusion.engine import CalibrationOut, FusionEngine
 from services.fusion.settings import FusionSettings
 from services.simulator.core import simulate_session
-from tests.bundles_support import bundle
-from tests.unit.test_fusion_fastpath import HOST0, PASS_NS, SITE, bed, messages
+from tests.fusion_support import SITE, bed, feed, messages
 
 BEDS = 6
 
 
-def _run(per_tick: int, monkeypatch) -> tuple[dict[str, object], list[int]]:
+def _run(budget_ms: float, monkeypatch) -> tuple[dict[str, object], list[int]]:
     """Every bed's first accepted calibration, and the windows evaluated per tick."""
     evaluate = beds_mod.Beds._evaluate
-    counts = [0]
+    evaluated = [0]  # since the last tick (evaluations happen in ticks only)
 
     def counted(self, *args):
-        counts[-1] += 1
+        evaluated[0] += 1
         return evaluate(self, *args)
 
     monkeypatch.setattr(beds_mod.Beds, "_evaluate", counted)
@@ -40,21 +39,13 @@ def _run(per_tick: int, monkeypatch) -> tuple[dict[str, object], list[int]]:
     cfg = parse_clinic_config(
         {"site": SITE, "beds": [bed(b + 1, f"u{b}", "right") for b in range(BEDS)]}
     )
-    eng = FusionEngine(cfg, FusionSettings(site=SITE, auto_calibrations_per_tick=per_tick))
+    eng = FusionEngine(cfg, FusionSettings(site=SITE, auto_calibration_ms_per_tick=budget_ms))
     first: dict[str, object] = {}
-    k = 0
-    for p in range((msgs[-1][0] - HOST0) // PASS_NS + 2):
-        end = HOST0 + (p + 1) * PASS_NS
-        parts = []
-        while k < len(msgs) and msgs[k][0] < end:
-            _, unit, s, kind, x = msgs[k]
-            parts.append((kind, unit, s, x))
-            k += 1
-        if parts:
-            eng.handle_bundle(bundle(parts), now_ns=end - 1)
-        counts.append(0)
-        eng.tick(end)
-        for o in eng.drain_batches():
+    counts: list[int] = []
+    for drained in feed(eng, msgs):
+        counts.append(evaluated[0])
+        evaluated[0] = 0
+        for o in drained:
             if isinstance(o, CalibrationOut) and o.msg.ok:
                 first.setdefault(o.msg.bed, o.msg)
     monkeypatch.setattr(beds_mod.Beds, "_evaluate", evaluate)
@@ -62,8 +53,8 @@ def _run(per_tick: int, monkeypatch) -> tuple[dict[str, object], list[int]]:
 
 
 def test_beds_still_at_once_take_turns_and_calibrate_on_the_same_windows(monkeypatch) -> None:
-    free, free_counts = _run(1000, monkeypatch)
-    budgeted, counts = _run(1, monkeypatch)
+    free, free_counts = _run(1000.0, monkeypatch)
+    budgeted, counts = _run(0.0, monkeypatch)  # one window per tick
     assert len(free) == len(budgeted) == BEDS  # every bed calibrated either way
     assert max(free_counts) >= BEDS  # unbudgeted: every bed's window in one tick
     assert max(counts) == 1  # budgeted: one evaluation per tick, the beds in turn
