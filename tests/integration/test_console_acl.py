@@ -13,7 +13,6 @@ import os
 import subprocess
 import sys
 import threading
-import time
 
 import httpx
 import pytest
@@ -114,9 +113,12 @@ def test_the_console_works_under_the_operator_role_and_no_further(
     # reads the whole site.
     as_console = connect(router, client_file(tmp_path, pki, "operator"))
     witness = connect(router, client_file(tmp_path, pki, "reader"))
+    # The reader's role reads only its site: the cloud's witnesses the other site's key too.
+    far_witness = connect(router, client_file(tmp_path, pki, "cloud"))
     simulator = None
     try:
         site = Inbox(witness, keys.site_all(SITE))
+        everywhere = Inbox(far_witness, "kinestream/**")
 
         def items() -> list[tuple[str, bytes]]:
             with site.lock:
@@ -234,11 +236,14 @@ def test_the_console_works_under_the_operator_role_and_no_further(
         ]
         for k in forbidden:
             as_console.put(k, b"forged by the operator role")
+        # Then an allowed put from the same session: one link to the router, one priority,
+        # so the router handles (and forwards) the puts in order; once it is at both
+        # witnesses, any forbidden one let through is there before it.
         probe = SessionCommand(action="start", session_id="probe-1").to_bytes()
         as_console.put(keys.session_command(SITE, "bed-none"), probe)
-        assert wait_for(lambda: probe in site.payloads(), timeout=10)
-        time.sleep(0.5)  # the forbidden puts went out first; any let through would be here
+        assert wait_for(lambda: probe in site.payloads() and probe in everywhere.payloads(), 10)
         assert b"forged by the operator role" not in site.payloads()
+        assert b"forged by the operator role" not in everywhere.payloads()
         assert impostor_asked == []
         live.close()
         for q in impostors:
@@ -251,5 +256,6 @@ def test_the_console_works_under_the_operator_role_and_no_further(
             print(f"--- {name} ---\n{out}")
         as_console.close()
         witness.close()
+        far_witness.close()
     assert procs["run"].returncode == 0
     assert procs["console"].returncode == 0
