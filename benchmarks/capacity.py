@@ -32,7 +32,9 @@ Printed per step, every stage COUNTED:
   is mapped to the session clock by that sensor's recorded orientation (t_us, t_ns) pairs); an
   uncalibrated bed is counted from its first frame;
 - latency UDP in -> joint angles on Zenoh: receive wall time - the newest t_ns of each joint
-  message, p50/p90/p99 over every message of the step;
+  message, p50/p90/p99 over every message of the step; with `--stages`, the same up to
+  ingest's raw bundles (the newest kernel receive stamp) and fusion's segment bundles, so a
+  step's latency splits by stage (each is one more subscriber: ingest and fusion send more);
 - CPU ms per 1,000 samples received by ingest (= µs per sample; per 1,000 sent in the JSON too)
   of each child of `kinestream run` (utime + stime from /proc/<pid>/stat) from the start of
   sending until the pipeline has drained, and each one's CPU use (% of a core, mean and max
@@ -797,7 +799,7 @@ class Live:
     """A Zenoh client of the site: joint messages (kept raw, decoded after the step), health
     reports and calibrations. The callbacks only append: the step's CPU goes to the pipeline."""
 
-    def __init__(self, anchor: str) -> None:
+    def __init__(self, anchor: str, *, stages: bool = False) -> None:
         from runtime.transport import ZenohSettings, open_session
         from schemas import keys
 
@@ -807,6 +809,8 @@ class Live:
         self.health: dict[str, tuple[int, dict]] = {}  # service/instance -> (recv ns, report)
         self.calibrations: dict[str, int] = {}  # bed -> t_ns of its first static calibration
         self.changed = threading.Condition(self.lock)
+        # With `stages`: every raw (ingest) and segment (fusion) bundle too, (recv ns, payload).
+        self.stage_msgs: dict[str, list[tuple[int, bytes]]] = {}
         self.subs = [
             self.session.declare_subscriber(joint_selector(SITE), self._on_joint),
             self.session.declare_subscriber(keys.health_any(SITE), self._on_health),
@@ -814,6 +818,14 @@ class Live:
                 keys.bed_leaf_any(SITE, "calibration"), self._on_calibration
             ),
         ]
+        for stage in ("raw", "segment") if stages else ():
+            got = self.stage_msgs.setdefault(stage, [])
+            self.subs.append(
+                self.session.declare_subscriber(
+                    keys.data_any(SITE, stage),
+                    lambda s, got=got: got.append((time.time_ns(), s.payload.to_bytes())),
+                )
+            )
 
     def _on_joint(self, sample) -> None:
         self.joints.append((time.time_ns(), str(sample.key_expr), sample.payload.to_bytes()))
@@ -858,6 +870,25 @@ def percentiles(values: np.ndarray) -> dict[str, float]:
     return {"p50": float(p50), "p90": float(p90), "p99": float(p99), "max": float(values.max())}
 
 
+def stage_latency(msgs: list[tuple[int, bytes]], since_ns: int) -> np.ndarray:
+    """Receive time - the newest sample time of each bundle received at or after `since_ns`
+    (ns): t_host_ns for raw streams (the kernel's receive stamp), t_ns (session clock) else."""
+    from schemas.bundles import iter_raw
+
+    out = []
+    for t_rx, payload in msgs:
+        if t_rx < since_ns:
+            continue
+        newest = None
+        for s in iter_raw(payload):
+            a = np.frombuffer(s.records, dtype=s.kind.dtype, count=s.n)
+            t = a["t_host_ns"] if "t_host_ns" in a.dtype.names else a["t_ns"]
+            newest = int(t.max()) if newest is None else max(newest, int(t.max()))
+        if newest is not None:
+            out.append(t_rx - newest)
+    return np.array(out, dtype=np.int64)
+
+
 def frames_after(t_us: np.ndarray, clock: tuple[np.ndarray, np.ndarray] | None, cal_ns: int | None):
     """How many of a unit's sent frames (unit clock `t_us`) fall at or after `cal_ns` on the
     session clock; `clock` the recorded (t_us, t_ns) pairs of one of its sensors."""
@@ -897,7 +928,7 @@ def run_step(a, shape: Shape, beds: int, root: Path) -> dict:
     try:
         pipe = Pipeline(clinic, root / "data", anchor, root / "run.log", tuple(a.run_args))
         wait_port(anchor_port, 30.0)
-        live = Live(anchor)
+        live = Live(anchor, stages=a.stages)
         services = ("ingest/0", "fusion/0", "kinematics/0", "recorder/0")
         if not live.wait(lambda h: all(s in h for s in services), 60.0):
             raise RuntimeError(f"services did not report: {sorted(live.health)}; see run.log")
@@ -935,6 +966,7 @@ def run_step(a, shape: Shape, beds: int, root: Path) -> dict:
         health = {k: v[1] for k, v in live.health.items()}
         stop_s = pipe.stop(a.stop_s)
         joints_live = list(live.joints)
+        stage_msgs = {k: list(v) for k, v in live.stage_msgs.items()}
         calibrations = dict(live.calibrations)
     finally:
         if sender is not None:
@@ -960,7 +992,12 @@ def run_step(a, shape: Shape, beds: int, root: Path) -> dict:
             live_t.setdefault(bed, []).append(t)
     lat_a = np.array(lat, dtype=np.int64).reshape(-1, 2)
     np.save(root / "latency_ns.npy", lat_a)  # (receive ns, latency ns) per joint message
-    steady = lat_a[lat_a[:, 0] >= sent["t0_wall_ns"] + int(a.warmup_s * 1e9), 1]
+    steady_from = sent["t0_wall_ns"] + int(a.warmup_s * 1e9)
+    steady = lat_a[lat_a[:, 0] >= steady_from, 1]
+    stage_ms = {
+        stage: {k: v / 1e6 for k, v in percentiles(stage_latency(msgs, steady_from)).items()}
+        for stage, msgs in stage_msgs.items()
+    }
     per_bed = []
     k_us = np.round(np.arange(max(sent["frames_per_unit"], default=0)) * (1e6 / RATE_HZ))
     for b in range(beds):
@@ -1041,6 +1078,7 @@ def run_step(a, shape: Shape, beds: int, root: Path) -> dict:
         ),
         "latency_ms": {k: v / 1e6 for k, v in percentiles(lat_a[:, 1]).items()},
         "latency_steady_ms": {k: v / 1e6 for k, v in percentiles(steady).items()},
+        "latency_stage_steady_ms": stage_ms,  # with --stages: UDP in -> raw / segment on Zenoh
         "joint_messages": len(joints_live),
         "cpu_ms_per_1k": per_k,  # per 1,000 samples received by ingest
         "cpu_ms_per_1k_sent": per_k_sent,
@@ -1117,6 +1155,11 @@ def print_step(s: dict) -> None:
         f"  the same from {s['warmup_s']:g} s after the first datagram on: p50 {la['p50']:.1f} ms, "
         f"p90 {la['p90']:.1f} ms, p99 {la['p99']:.1f} ms, max {la['max']:.1f} ms"
     )
+    for stage, la in s["latency_stage_steady_ms"].items():
+        print(
+            f"  UDP -> {stage} on Zenoh, the same span: p50 {la['p50']:.1f} ms, "
+            f"p90 {la['p90']:.1f} ms, p99 {la['p99']:.1f} ms, max {la['max']:.1f} ms"
+        )
     cpu = "  ".join(f"{n} {v:.1f}" for n, v in s["cpu_ms_per_1k"].items())
     print(
         f"  CPU ms per 1k samples received: {cpu}  | services {s['pipeline_us_per_sample']:.1f} "
@@ -1185,6 +1228,10 @@ def main() -> int:
     p.add_argument("--cycle-s", type=int, default=10, help="motion loop per unit, s (10)")
     p.add_argument("--patterns", type=int, default=8, help="distinct simulated sessions (8)")
     p.add_argument("--warmup-s", type=float, default=5.0, help="steady latency from (5)")
+    p.add_argument(
+        "--stages", action="store_true",
+        help="also the latency to ingest's and fusion's bundles (one more subscriber of each)",
+    )  # fmt: skip
     p.add_argument("--inproc-seconds", type=float, default=5.0, help="in-process data, s (5)")
     p.add_argument("--drain-s", type=float, default=60.0, help="longest drain wait, s (60)")
     p.add_argument("--stop-s", type=float, default=90.0, help="longest stop wait, s (90)")
