@@ -24,19 +24,7 @@ from services.fusion.engine import (
 from services.fusion.settings import FusionSettings
 from services.simulator.core import SimSession, simulate_session
 from tests.bundles_support import bundle, one
-
-HOST0 = 1_700_000_000_000_000_000
-
-
-def bed(i: int, unit: str, arm: str = "right") -> dict:
-    return {
-        "id": f"bed-{i}",
-        "patient": f"p-{i:03d}",
-        "sensors": [
-            {"unit": unit, "sensor": 0, "segment": f"{arm}_upper_arm", "mount_deg": [0, 0, 90]},
-            {"unit": unit, "sensor": 1, "segment": f"{arm}_forearm", "mount_deg": [180, 0, 90]},
-        ],
-    }
+from tests.fusion_support import HOST0, bed
 
 
 def engine(*beds: dict, auto: bool = True, **settings) -> FusionEngine:

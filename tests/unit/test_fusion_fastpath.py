@@ -14,6 +14,8 @@ segment bundles exactly its outputs, stream for stream; in 9D and 6D.
 from __future__ import annotations
 
 from collections import defaultdict
+from itertools import groupby
+from operator import itemgetter
 
 import numpy as np
 import pytest
@@ -43,12 +45,19 @@ from services.fusion.engine import (
 )
 from services.fusion.filters import FilterBank, Orientations
 from services.fusion.settings import FusionSettings
-from services.simulator.core import SimSession, simulate_session
+from services.simulator.core import simulate_session
 from tests.bundles_support import bundle, one
 
-HOST0 = 1_700_000_000_000_000_000
-PASS_NS = 20_000_000
-SITE = "t"
+# benchmarks/fusion_digest.py takes HOST0, PASS_NS, SITE and three_beds from here.
+from tests.fusion_support import (
+    HOST0,
+    PASS_NS,  # noqa: F401
+    SITE,
+    bed,
+    bundle_streams,
+    messages,
+    passes,
+)
 
 
 def segment_quat(q_es: np.ndarray, q_as: np.ndarray) -> np.ndarray:
@@ -140,61 +149,6 @@ class Reference:
             self.seg[(slot.bed, slot.segment)].append(seg)
 
 
-def frames(sim: SimSession, rng: np.random.Generator, *, impair: bool) -> list[int]:
-    """Frame indices in send order: neighbours swapped, holes, a duplicate, a late frame."""
-    order = list(range(sim.n))
-    if impair:
-        for i in rng.choice(np.arange(20, sim.n - 2), size=sim.n // 30, replace=False):
-            order[i], order[i + 1] = order[i + 1], order[i]
-        lost = set(range(300, 303)) | set(range(600, 641))  # filled; a resync (0.68 s)
-        order = [k for k in order if k not in lost]
-        at = order.index(800)
-        order.insert(at + 1, 800)  # a duplicate
-        late = order.index(900)
-        order.insert(late + 10, order.pop(late))  # 10 frames late: older than the window
-    return order
-
-
-def messages(sim, unit: str, *, kind: BatchKind, rng, impair=False, reboot_at=None, pause=None):
-    """[(arrival ns, unit, sensor, kind, batch)] like ingest publishes them."""
-    t_us = sim.t_us.copy()
-    seq = np.arange(sim.n, dtype=np.int64)
-    if reboot_at is not None:  # the unit restarts: clock near zero, seq from 0
-        t_us[reboot_at:] = t_us[reboot_at:] - t_us[reboot_at] + 250_000
-        seq[reboot_at:] -= reboot_at
-    host = HOST0 + (sim.t_s * 1e9).astype(np.int64) + 400_000
-    host += rng.exponential(2e6, sim.n).astype(np.int64)
-    order = frames(sim, rng, impair=impair)
-    out = []
-    k = 0
-    while k < len(order):
-        idx = np.array(order[k : k + int(rng.integers(1, 9))])
-        k += len(idx)
-        arrival = int(host[idx].max())
-        for s in (0, 1):
-            if pause is not None and s == pause[0] and pause[1] <= idx[0] < pause[2]:
-                continue
-            x = kind.empty(len(idx))
-            x["t_us"], x["t_host_ns"], x["seq"] = t_us[idx], arrival, seq[idx] % (1 << 32)
-            if kind is IMU:
-                x["acc"], x["gyr"], x["mag"] = sim.acc[s, idx], sim.gyr[s, idx], sim.mag[s, idx]
-            else:
-                x["quat"] = sim.sensor_quat[s, idx]
-            out.append((arrival, unit, s, kind, x))
-    return out
-
-
-def bed(i: int, unit: str, arm: str) -> dict:
-    return {
-        "id": f"bed-{i}",
-        "patient": f"p-{i}",
-        "sensors": [
-            {"unit": unit, "sensor": 0, "segment": f"{arm}_upper_arm", "mount_deg": [0, 0, 90]},
-            {"unit": unit, "sensor": 1, "segment": f"{arm}_forearm", "mount_deg": [180, 0, 90]},
-        ],
-    }
-
-
 def three_beds() -> tuple[list, list[dict]]:
     """Three beds' messages in arrival order (clock drift, loss and reordering, a reboot and a
     pause, a device-quaternion unit) and the beds; also benchmarks/fusion_digest.py's input."""
@@ -221,18 +175,13 @@ def run(request):
     eng, ref = FusionEngine(cfg, settings), Reference(cfg, settings)
     outs: list = []
     published: list = []  # per pass: (its outputs, its orientation bundle, its segment bundle)
-    k = 0
-    for p in range((msgs[-1][0] - HOST0) // PASS_NS + 2):
-        end = HOST0 + (p + 1) * PASS_NS
-        while k < len(msgs) and msgs[k][0] < end:
-            # What arrived together goes in one bundle, as one ingest drain publishes it.
-            arrival, group = msgs[k][0], []
-            while k < len(msgs) and msgs[k][0] == arrival:
-                _, unit, s, kind, x = msgs[k]
-                group.append((kind, unit, s, x))
+    for end, arrived in passes(msgs):
+        # What arrived together goes in one bundle, as one ingest drain publishes it.
+        for arrival, same in groupby(arrived, key=itemgetter(0)):
+            group = list(same)
+            for _, unit, s, kind, x in group:
                 ref.handle(unit, s, kind, x, arrival)
-                k += 1
-            eng.handle_bundle(bundle(group), now_ns=arrival)
+            eng.handle_bundle(bundle(bundle_streams(group)), now_ns=arrival)
         eng.tick(end)
         ref.tick(end)
         drained: list = []
@@ -420,13 +369,9 @@ def test_nan_and_infinity_are_dropped_as_if_never_sent() -> None:
     def outputs(stream) -> dict:
         eng = FusionEngine(cfg, FusionSettings(site=SITE))
         got: dict = defaultdict(list)
-        k = 0
-        for p in range((stream[-1][0] - HOST0) // PASS_NS + 2):
-            end = HOST0 + (p + 1) * PASS_NS
-            while k < len(stream) and stream[k][0] < end:
-                arrival, unit, s, kind, x = stream[k]
+        for end, arrived in passes(stream):
+            for arrival, unit, s, kind, x in arrived:  # one bundle per stream
                 eng.handle_bundle(one(kind, unit, s, x), now_ns=arrival)
-                k += 1
             eng.tick(end)
             for o in expand(eng.drain_batches()):
                 if isinstance(o, OrientationOut):

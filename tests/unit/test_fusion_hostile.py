@@ -14,8 +14,7 @@ from schemas.config import parse_clinic_config
 from services.fusion.engine import FusionEngine, OrientationOut, SegmentOut, expand
 from services.fusion.settings import FusionSettings
 from services.simulator.core import simulate_session
-from tests.bundles_support import bundle
-from tests.unit.test_fusion_fastpath import HOST0, PASS_NS, SITE, bed, messages
+from tests.fusion_support import HOST0, SITE, bed, feed, messages
 
 BAD_TIMES = {"t_us": [9_223_372_036_000_000_000, 2**62, -1], "t_host_ns": [-5, 0, 2**63 - 1]}
 
@@ -48,18 +47,8 @@ def test_impossible_times_are_dropped_and_no_other_bed_loses_anything() -> None:
     def outputs(stream) -> dict:
         eng = FusionEngine(cfg, FusionSettings(site=SITE))
         got: dict = defaultdict(list)
-        k = 0
-        for p in range((stream[-1][0] - HOST0) // PASS_NS + 2):
-            end = HOST0 + (p + 1) * PASS_NS
-            parts = []  # every sensor's batches of the pass in one bundle, as ingest sends
-            while k < len(stream) and stream[k][0] < end:
-                _, unit, s, kind, x = stream[k]
-                parts.append((kind, unit, s, x))
-                k += 1
-            if parts:
-                eng.handle_bundle(bundle(parts), now_ns=end - 1)
-            eng.tick(end)  # raises nothing
-            for o in expand(eng.drain_batches()):
+        for drained in feed(eng, stream):  # each tick raises nothing
+            for o in expand(drained):
                 if isinstance(o, OrientationOut):
                     got["orientation", o.unit, o.sensor].append(o.data)
                 elif isinstance(o, SegmentOut):
@@ -111,26 +100,24 @@ def test_spoofed_unit_times_cost_no_other_bed_anything_and_do_not_stall_the_pass
     def run(spoof: bool) -> tuple[dict, FusionEngine]:
         eng = FusionEngine(cfg, FusionSettings(site=SITE))
         got: dict = defaultdict(list)
-        k, spoofs = 0, np.random.default_rng(2)
-        for p in range((msgs[-1][0] - HOST0) // PASS_NS + 2):
-            end = HOST0 + (p + 1) * PASS_NS
-            parts = []
-            while k < len(msgs) and msgs[k][0] < end:
-                _, unit, s, kind, x = msgs[k]
-                parts.append((kind, unit, s, x))
-                k += 1
-            if spoof and p % 5 == 2:
-                t_us = int(spoofs.choice([0, 1, 2**53 - 1, 2**52]))
-                seq = int(spoofs.choice([0, 2**32 - 1, 2**31]))
-                spoofed_n[0] += 1
-                for s in (0, 1):
-                    y = msgs[0][4][:1].copy()
-                    y["t_us"], y["seq"], y["t_host_ns"] = t_us, seq, end - 5
-                    parts.append((IMU, "ua", s, y))
-            if parts:
-                eng.handle_bundle(bundle(parts), now_ns=end - 1)
-            eng.tick(end)
-            for o in expand(eng.drain_batches()):
+        spoofs = np.random.default_rng(2)
+
+        def spoofed(p: int, end: int) -> list:
+            """Every fifth pass: both of ua's sensors, one record each at a far-off time."""
+            if not spoof or p % 5 != 2:
+                return []
+            t_us = int(spoofs.choice([0, 1, 2**53 - 1, 2**52]))
+            seq = int(spoofs.choice([0, 2**32 - 1, 2**31]))
+            spoofed_n[0] += 1
+            out = []
+            for s in (0, 1):
+                y = msgs[0][4][:1].copy()
+                y["t_us"], y["seq"], y["t_host_ns"] = t_us, seq, end - 5
+                out.append((IMU, "ua", s, y))
+            return out
+
+        for drained in feed(eng, msgs, extra=spoofed):
+            for o in expand(drained):
                 if isinstance(o, SegmentOut) and o.bed == "bed-2":
                     got[o.segment].append(o.data)
         return got, eng

@@ -16,8 +16,7 @@ from services.fusion import control
 from services.fusion.engine import FusionEngine, SegmentOut, expand
 from services.fusion.settings import FusionSettings
 from services.simulator.core import simulate_session
-from tests.bundles_support import bundle
-from tests.unit.test_fusion_fastpath import HOST0, PASS_NS, SITE, bed, messages
+from tests.fusion_support import HOST0, SITE, bed, feed, messages
 
 
 def test_control_plane_refusals_are_counted_by_reason_and_logged_once(caplog) -> None:
@@ -65,18 +64,8 @@ def test_one_forged_host_time_changes_no_output(t_host_ns: int) -> None:
     def segments(stream) -> dict:
         eng = FusionEngine(cfg, FusionSettings(site=SITE))
         got: dict = defaultdict(list)
-        k = 0
-        for p in range((stream[-1][0] - HOST0) // PASS_NS + 2):
-            end = HOST0 + (p + 1) * PASS_NS
-            parts = []
-            while k < len(stream) and stream[k][0] < end:
-                _, unit, s, kind, x = stream[k]
-                parts.append((kind, unit, s, x))
-                k += 1
-            if parts:
-                eng.handle_bundle(bundle(parts), now_ns=end - 1)
-            eng.tick(end)
-            for o in expand(eng.drain_batches()):
+        for drained in feed(eng, stream):
+            for o in expand(drained):
                 if isinstance(o, SegmentOut):
                     got[o.segment].append(o.data)
         return {s: np.concatenate(v).tobytes() for s, v in got.items()}
