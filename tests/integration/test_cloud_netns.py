@@ -106,10 +106,14 @@ joint = s.declare_publisher(keys.data(site, "joint", "0"))
 raw = s.declare_publisher(keys.data(site, "raw", "0"))
 local = []
 sub = s.declare_subscriber(keys.data_any(site, "joint"), lambda x: local.append(1))
+# Until the cloud's subscriptions have crossed the WAN: a subscriber outside this session (the
+# local one matches at once) for the joint angles and for the analytics, the first one included.
+far = [s.declare_publisher(k, allowed_destination=zenoh.Locality.REMOTE)
+       for k in (keys.data(site, "joint", "0"), keys.bed_analytics(site, "bed-1"))]
 deadline = time.monotonic() + 60
-while not joint.matching_status.matching and time.monotonic() < deadline:
-    time.sleep(0.05)  # until the cloud's subscription has crossed the WAN
-time.sleep(0.5)
+while not all(p.matching_status.matching for p in far):
+    assert time.monotonic() < deadline, "the cloud's subscriptions never reached " + site
+    time.sleep(0.05)
 n = int(hz * seconds)
 t0 = time.monotonic()
 for i in range(n):
@@ -117,9 +121,11 @@ for i in range(n):
     raw.put(b"R" * 400)
     if i % int(hz) == 0:
         s.put(keys.bed_analytics(site, "bed-1"), json.dumps({"i": i}).encode())
-    time.sleep(max(0.0, t0 + (i + 1) / hz - time.monotonic()))
-time.sleep(1.0)
-print(json.dumps({"published": n, "analytics": (n + int(hz) - 1) // int(hz), "local": len(local)}))
+    time.sleep(max(0.0, t0 + (i + 1) / hz - time.monotonic()))  # the rate of a live bed
+s.put(keys.bed_event(site, "bed-1"), b"end")  # after every put above, on the same link
+print(json.dumps({"published": n, "analytics": (n + int(hz) - 1) // int(hz), "local": len(local)}),
+      flush=True)
+sys.stdin.readline()  # open until the cloud has had the end (a close may drop what is queued)
 s.close()
 """
 LISTEN = """
@@ -128,10 +134,13 @@ from runtime.transport import ZenohSettings, open_session
 s = open_session(ZenohSettings(mode="client", connect=["tcp/127.0.0.1:7447"], listen=[]))
 got = collections.Counter()
 subs = [s.declare_subscriber(k, lambda x: got.update([str(x.key_expr)]))
-        for k in ("kinestream/*/data/joint/*", "kinestream/*/bed/*/analytics")]
+        for k in ("kinestream/*/data/joint/*", "kinestream/*/bed/*/analytics",
+                  "kinestream/*/bed/*/event")]
 print("ready", flush=True)
-sys.stdin.readline()
-print(json.dumps(dict(got)), flush=True)
+for line in sys.stdin:  # each line: the counts so far; "done": the last ones
+    print(json.dumps(dict(got)), flush=True)
+    if line.strip() == "done":
+        break
 s.close()
 """
 
@@ -144,6 +153,7 @@ def test_live_mirror_is_downsampled_on_the_wan_only(hosts, tmp_path):
     logs.mkdir()
     procs: list[Proc] = []
     listener = None
+    pubs: list[subprocess.Popen] = []
     cfgs = {}
     try:
         for i, site in enumerate(SITES, 1):
@@ -159,13 +169,27 @@ def test_live_mirror_is_downsampled_on_the_wan_only(hosts, tmp_path):
         _routers(procs, hosts, logs, no_shm_config(tmp_path), cfgs)
         listener = cs.script_in(hosts["cloud"], LISTEN, stdin=True)
         assert listener.stdout.readline().strip() == "ready"
-        pubs = [cs.script_in(hosts[site], PUBLISH, site, "50", "4") for site in SITES]
-        sent = [json.loads(p.communicate(timeout=120)[0].strip().splitlines()[-1]) for p in pubs]
+        pubs = [cs.script_in(hosts[site], PUBLISH, site, "50", "4", stdin=True) for site in SITES]
+        lines = [p.stdout.readline() for p in pubs]
+        assert all(lines), [p.communicate(timeout=60) for p in pubs]
+        sent = [json.loads(line) for line in lines]
+
+        def counts() -> dict[str, int]:
+            listener.stdin.write("count\n")
+            listener.stdin.flush()
+            return json.loads(listener.stdout.readline())
+
+        # Each site's end (put after all its data, on the same link) reached the cloud.
+        ends = [f"kinestream/{site}/bed/bed-1/event" for site in SITES]
+        assert wait_for(lambda: all(k in counts() for k in ends), 30), counts()
+        for p in pubs:
+            p.communicate("done\n", timeout=60)
         out, _ = listener.communicate("done\n", timeout=60)
         got = json.loads(out.strip().splitlines()[-1])
     finally:
-        if listener is not None and listener.poll() is None:
-            listener.kill()
+        for p in [*pubs, listener]:
+            if p is not None and p.poll() is None:
+                p.kill()
         cs.stop_all(procs)
     for site, s in zip(SITES, sent, strict=True):
         assert s["published"] == 200 and s["local"] == 200  # the clinic keeps the full rate
