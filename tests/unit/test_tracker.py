@@ -12,6 +12,7 @@ from services.ingest.batcher import DrainPolicy, bundle
 from services.ingest.health import IngestStats, RejectLog
 from services.ingest.protocol import parse_datagram, parse_datagrams
 from services.ingest.tracker import SEQ_MOD, SeqTracker, TrackerSet
+from tests.seq_support import reference_counts
 
 PERIOD_US = 16_667  # 60 Hz
 VALUES = "0,0,1,0,0,0,20,0,-40"
@@ -151,19 +152,8 @@ def impaired_streams(draw):
     wire = []
     for k in sent:
         wire += [k, k] if flags[k] == 2 else [k]  # 2: duplicated
-    # Reference on the unwrapped axis: no wrap, no window, no clocks.
-    seen: set[int] = set()
-    newest, dup, late = None, 0, 0
-    for k in wire:
-        if k in seen:
-            dup += 1
-            continue
-        if newest is not None and k < newest:
-            late += 1
-        seen.add(k)
-        newest = k if newest is None else max(newest, k)
-    lost = (max(seen) - min(seen) + 1 - len(seen)) if seen else 0
-    expect = (len(seen), lost, dup, late, 0)
+    want = reference_counts(wire)  # on the unwrapped axis
+    expect = (want["received"], want["lost"], want["duplicate"], want["late"], 0)
     seq = [(start + k) % SEQ_MOD for k in wire]
     t = [1_000_000 + k * PERIOD_US for k in wire]
     return seq, t, expect, draw(st.lists(st.integers(0, 40), max_size=8))
