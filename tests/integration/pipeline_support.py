@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import subprocess
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +20,7 @@ from schemas.messages import (
     RecorderHealth,
     from_bytes,
 )
-from tests.conftest import cli, free_port, kinestream, stop
+from tests.conftest import cli, free_port, kinestream, stop, wait_for
 
 SERVICES = ("ingest", "fusion", "kinematics", "recorder")
 # What moves while data flows through a stage (its health counters); the recorder's queue.
@@ -92,14 +91,17 @@ class Clinic:
         )  # fmt: skip
         return self.run
 
+    def alive(self) -> bool:
+        """True while the run goes on (or was not started); once it has exited, an assertion
+        that shows its output (a wait stops at once rather than at its deadline)."""
+        assert self.run is None or self.run.poll() is None, self.run.communicate()[0]
+        return True
+
     def wait_ready(self, health: Tap, timeout: float = 40.0) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if set(SERVICES) <= health.services():
-                return
-            assert self.run is None or self.run.poll() is None, self.run.communicate()[0]
-            time.sleep(0.1)
-        raise AssertionError(f"services not up: {sorted(health.services())}")
+        def up() -> bool:
+            return self.alive() and set(SERVICES) <= health.services()
+
+        assert wait_for(up, timeout, 0.1), f"services not up: {sorted(health.services())}"
 
     def wait_drained(self, health: Tap, timeout: float = 60.0) -> None:
         """Once the input has stopped: until every ingest, fusion, kinematics and recorder
@@ -117,11 +119,12 @@ class Clinic:
             )
 
         start = len(health.snapshot())
-        deadline = time.monotonic() + timeout
-        while not all(still(s) for s in FLOW):
-            assert time.monotonic() < deadline, "the pipeline did not drain"
-            assert self.run is None or self.run.poll() is None, self.run.communicate()[0]
-            time.sleep(0.1)
+        wait_for(
+            lambda: self.alive() and all(still(s) for s in FLOW),
+            timeout,
+            0.1,
+            what="the pipeline drained",
+        )
 
     def wait_closed(self, health: Tap, *, since: int, timeout: float = 30.0) -> None:
         """Until every recorder reports, after tapped item `since`, no open session (the
@@ -131,10 +134,7 @@ class Clinic:
             by_instance = health.reports("recorder", RecorderHealth, since=since)
             return bool(by_instance) and all(r[-1].open_sessions == 0 for r in by_instance.values())
 
-        deadline = time.monotonic() + timeout
-        while not closed():
-            assert time.monotonic() < deadline, "the recorder did not close its sessions"
-            time.sleep(0.1)
+        wait_for(closed, timeout, 0.1, what="the recorder closed its sessions")
 
     def recordings(self) -> list[Path]:
         return sorted(self.data.glob(f"{self.site}/*/*.mcap"))
