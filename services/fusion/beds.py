@@ -1,6 +1,6 @@
 """Beds: sessions and static calibrations (docs/calibration.md), per fusion worker.
 
-Every sensor keeps its recent orientation output in a `Ring` (chunks of a pass's arrays, no
+Every sensor keeps its recent orientation output in a `Ring` (views of a pass's arrays, no
 copy). From them `Beds` evaluates calibration windows: on command (`request`: the newest still
 window if recent, else the next `duration_s`), and automatically on a grid of session time
 (every `AUTO_STEP_NS`, the first still `auto_window_s` after `settle_s`). An accepted
@@ -15,7 +15,7 @@ import logging
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
@@ -39,81 +39,109 @@ def conj_bytes(q: np.ndarray) -> bytes:
     return np.ascontiguousarray(qconj(q), dtype=np.float64).tobytes()
 
 
-class Chunk(NamedTuple):
-    """One pass's output of one sensor, as views: rows lo:hi of the pass's `arrays` (t_ns (N,)
-    session ns, quat (N, 4), bias (N, 3)); its raw readings `raw` (acc, gyr, mag (., 3)) from
-    row `raw_row` on (the pass block's, or the sensor's own arrays)."""
+class PassOutput:
+    """One pass's output of all its sensors, as the pass made it (no copy per sensor): t_ns (N,)
+    session ns, quat (N, 4), bias (N, 3); per sensor k of the pass its rows lo[k]:hi[k] of those,
+    the session time last[k] of its newest sample, and its raw readings raw[k] (acc, gyr, mag
+    (., 3): the pass block's, or the sensor's own arrays) from row raw_row[k] on. A sensor's
+    `Ring` keeps (pass output, k) per pass: one object per pass, none per sensor."""
 
-    last_ns: int  # session time of its newest sample
-    lo: int
-    hi: int
-    arrays: tuple[np.ndarray, np.ndarray, np.ndarray]
-    raw: tuple[np.ndarray, np.ndarray, np.ndarray]
-    raw_row: int
+    __slots__ = ("bias", "gyr_max", "hi", "last", "lo", "quat", "raw", "raw_row", "t_ns")
+
+    def __init__(
+        self,
+        t_ns: np.ndarray,
+        quat: np.ndarray,
+        bias: np.ndarray,
+        lo: list[int],
+        hi: list[int],
+        last: list[int],
+        raw: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+        raw_row: list[int],
+    ) -> None:
+        self.t_ns, self.quat, self.bias = t_ns, quat, bias
+        self.lo, self.hi, self.last, self.raw, self.raw_row = lo, hi, last, raw, raw_row
+        # Per sensor: its max |ω - bias| (rad/s), computed the first time a still check needs
+        # it (`Ring.moved`), so a moving patient's candidate windows cost a pass each.
+        self.gyr_max: list[float | None] = [None] * len(lo)
+
+    def times(self, k: int) -> np.ndarray:
+        """Sensor k's session times, ns."""
+        return self.t_ns[self.lo[k] : self.hi[k]]
+
+    def values(self, k: int, i: int) -> np.ndarray:
+        """Sensor k's rows of quat (i = 1) or bias (2), or of its raw acc, gyr, mag (3, 4, 5)."""
+        lo, hi = self.lo[k], self.hi[k]
+        if i < 3:
+            return (self.quat, self.bias)[i - 1][lo:hi]
+        r = self.raw_row[k]
+        return self.raw[k][i - 3][r : r + hi - lo]
 
 
 @dataclass(slots=True)
 class Ring:
-    """The recent orientation output of one sensor (chunks, trimmed by session time).
+    """The recent orientation output of one sensor: per pass (oldest first) the pass's output
+    `outputs[i]` and the sensor's index `rows[i]` in it (trimmed by session time).
 
-    Chunks are views of a pass's arrays (no copy per sensor and pass); `Beds.trim` bounds how
-    long they keep a pass alive."""
+    The pass outputs are the pass's arrays (no copy per sensor and pass); `Beds.trim` bounds
+    how long they keep a pass alive."""
 
-    chunks: deque[Chunk] = field(default_factory=deque)
-    # Beside each chunk: its max |ω - bias| (rad/s), computed the first time a still check
-    # needs it (`moved`), so a moving patient's candidate windows cost a chunk each.
-    gyr_max: deque[float | None] = field(default_factory=deque)
+    outputs: deque[PassOutput] = field(default_factory=deque)
+    rows: deque[int] = field(default_factory=deque)
     last_resync_ns: int = 0  # session time of the newest FLAG_RESYNC sample
     latest_ns: int | None = None
 
-    def add(self, chunk: Chunk) -> None:
-        last = chunk.last_ns
-        if self.latest_ns is not None and last < self.latest_ns - 1_000_000_000:
-            self.chunks.clear()  # the session time went back (clock restarted): a new epoch
-            self.gyr_max.clear()
-        self.chunks.append(chunk)
-        self.gyr_max.append(None)
-        self.latest_ns = last  # the newest chunk, not the maximum ever seen
+    def add(self, out: PassOutput, k: int, last_ns: int) -> None:
+        """Sensor k of a pass's output, its newest sample at session time `last_ns`."""
+        if self.latest_ns is not None and last_ns < self.latest_ns - 1_000_000_000:
+            self.outputs.clear()  # the session time went back (clock restarted): a new epoch
+            self.rows.clear()
+        self.outputs.append(out)
+        self.rows.append(k)
+        self.latest_ns = last_ns  # the newest pass, not the maximum ever seen
 
     def trim(self, keep_from_ns: int) -> None:
-        while self.chunks and self.chunks[0].last_ns < keep_from_ns:
-            self.chunks.popleft()
-            self.gyr_max.popleft()
+        outputs, rows = self.outputs, self.rows
+        while outputs and outputs[0].last[rows[0]] < keep_from_ns:
+            outputs.popleft()
+            rows.popleft()
 
     def moved(self, start_ns: int, end_ns: int, limit_rad_s: float) -> bool:
-        """Whether a chunk wholly inside [start_ns, end_ns] turned faster than `limit_rad_s`
-        (max |ω - bias|, as `calibration.stillness` computes it per sample): then the
-        window's stillness check refuses it ("moved") whatever else it finds. Newest first."""
-        for i in range(len(self.chunks) - 1, -1, -1):
-            c = self.chunks[i]
-            if c.last_ns < start_ns:
+        """Whether a pass's output wholly inside [start_ns, end_ns] turned faster than
+        `limit_rad_s` (max |ω - bias|, as `calibration.stillness` computes it per sample): then
+        the window's stillness check refuses it ("moved") whatever else it finds. Newest
+        first."""
+        for i in range(len(self.outputs) - 1, -1, -1):
+            o, k = self.outputs[i], self.rows[i]
+            last = o.last[k]
+            if last < start_ns:
                 break
-            if c.last_ns > end_ns or c.arrays[0][c.lo] < start_ns:
+            if last > end_ns or o.t_ns[o.lo[k]] < start_ns:
                 continue
-            g = self.gyr_max[i]
+            g = o.gyr_max[k]
             if g is None:
-                gyr = c.raw[1][c.raw_row : c.raw_row + c.hi - c.lo] - c.arrays[2][c.lo : c.hi]
+                gyr = o.values(k, 4) - o.values(k, 2)
                 g = float(np.max(np.linalg.norm(gyr, axis=1))) if len(gyr) else 0.0
-                self.gyr_max[i] = g
+                o.gyr_max[k] = g
             if g > limit_rad_s:
                 return True
         return False
 
     def times(self) -> list[np.ndarray]:
-        """Session times (ns) of the chunks, oldest first."""
-        return [c.arrays[0][c.lo : c.hi] for c in self.chunks]
+        """Session times (ns) of the passes, oldest first."""
+        return [o.times(k) for o, k in zip(self.outputs, self.rows, strict=True)]
 
     def window(self, slot: Slot, start_ns: int, end_ns: int, period_s: float) -> SensorWindow:
-        parts = [c for c in self.chunks if c.last_ns >= start_ns and c.arrays[0][c.lo] <= end_ns]
+        parts = [
+            (o, k)
+            for o, k in zip(self.outputs, self.rows, strict=True)
+            if o.last[k] >= start_ns and o.t_ns[o.lo[k]] <= end_ns
+        ]
         if parts:
-            t = np.concatenate([c.arrays[0][c.lo : c.hi] for c in parts])
+            t = np.concatenate([o.times(k) for o, k in parts])
             m = (t >= start_ns) & (t <= end_ns)
-            quat, bias = (
-                np.concatenate([c.arrays[i][c.lo : c.hi] for c in parts])[m] for i in (1, 2)
-            )
-            acc, gyr, mag = (
-                np.concatenate([c.raw[i][c.raw_row : c.raw_row + c.hi - c.lo] for c in parts])[m]
-                for i in (0, 1, 2)
+            quat, bias, acc, gyr, mag = (
+                np.concatenate([o.values(k, i) for o, k in parts])[m] for i in (1, 2, 3, 4, 5)
             )
             t = t[m]
         else:

@@ -12,25 +12,16 @@ pass reads a few items of each, and a thousand records per pass cost more to bui
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
 from schemas.batches import IMU, T_HOST_NS_MAX, T_US_MAX
-from services.fusion.imu_filter import VqfOut
+from services.fusion.imu_filter import VqfColumns
 from services.fusion.reorder import SEQ_MASK
 
 _I64_MAX = np.iinfo(np.int64).max
 IMU_SIZE = IMU.dtype.itemsize  # bytes per record
-
-
-class BlockRows(NamedTuple):
-    """Orientation output of sensor k of a pass block: its rows start[k] .. start[k] + n_rel[k]
-    went through VQF (`ImuFilter.update_regular`)."""
-
-    block: PassBlock
-    k: int
-    out: VqfOut
 
 
 class PassBlock:
@@ -53,13 +44,15 @@ class PassBlock:
     - start, new, end: its first row (held rows first), first new row, one past its last row;
     - n_rel: rows the reorder window releases (if all are in order), t_rel0 and t_rel1 the t_us
       of the first and last released row, seq_rel1 the record counter of the last;
-    - starts, released_ends: start and start + n_rel as arrays.
+    - starts, released_ends: start and start + n_rel as arrays;
+    - vqf: VQF's output of the sensors whose released rows went through VQF as they are
+      (`ImuFilter.update_regular`, item k for sensor k).
     """
 
     __slots__ = (
         "acc", "end", "finite", "gyr", "in_order", "mag", "n_rel", "new", "raw", "rec",
         "released_ends", "seq0", "seq_rel1", "start", "starts", "t", "t0", "t_last", "t_rel0",
-        "t_rel1", "t_y_min", "y_min",
+        "t_rel1", "t_y_min", "vqf", "y_min",
     )  # fmt: skip
 
     def __init__(
@@ -131,6 +124,7 @@ class PassBlock:
         self.seq_rel1: list[int] = seq[i1].tolist()
         self.starts = st
         self.released_ends = st + n_rel
+        self.vqf = VqfColumns(len(st))
 
     def __len__(self) -> int:
         return len(self.start)

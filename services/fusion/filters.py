@@ -11,18 +11,15 @@ leaves them to `push`. Both end in the same methods of the buffer and of the fil
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import partial
 from typing import Any
 
 import numpy as np
 
 from schemas.batches import DEVICE_EULER, DEVICE_QUAT, IMU, BatchKind
-from services.fusion.block import IMU_SIZE, BlockRows, PassBlock
+from services.fusion.block import IMU_SIZE, PassBlock
 from services.fusion.device import DeviceConverter
 from services.fusion.imu_filter import NOMINAL_RATES_HZ, ImuFilter, Orientations, estimate_period
 from services.fusion.reorder import Released, ReorderBuffer
-
-new_rows = partial(tuple.__new__, BlockRows)  # as passes.new_chunk
 
 # Re-exported: what the offline path (services/fusion/offline.py) takes from here.
 __all__ = [
@@ -65,10 +62,10 @@ class SensorStream:
 
     def push_block(self, b: PassBlock, k: int, *, now_ns: int) -> Any:
         """`push` of sensor k's new rows of a pass block for the common case: in order, after
-        everything held, no reboot. Returns the one output (`BlockRows` where one filter
-        period per sample, else `Orientations`), None if the reorder window released nothing,
-        or False, having changed nothing, when the rows are not the common case: then call
-        `push`. The block must hold this buffer's current held samples first
+        everything held, no reboot. Returns the one output: True where one filter period per
+        sample (VQF's output is item k of `b.vqf`), else `Orientations`; None if the reorder
+        window released nothing, or False, having changed nothing, when the rows are not the
+        common case: then call `push`. The block must hold this buffer's current held samples first
         (`ReorderBuffer.held_records`); the stream is of kind R, filter running.
         """
         if not b.in_order[k]:
@@ -85,9 +82,10 @@ class SensorStream:
         if not n:
             return None
         f: ImuFilter = self.filt  # type: ignore[assignment]
-        out = f.update_regular(n, b.t_rel0[k], t1, b.gyr[s:c], b.acc[s:c], b.mag[s:c], b.rec, c - 1)
-        if out is not None:
-            return new_rows((b, k, out))
+        if f.update_regular(
+            n, b.t_rel0[k], t1, b.gyr[s:c], b.acc[s:c], b.mag[s:c], b.rec, c - 1, b.vqf, k
+        ):
+            return True
         o = f.feed(b.rec[s:c])
         return o if o is not None and len(o) else None
 

@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
-from functools import partial
-from typing import NamedTuple
 
 import numpy as np
 import vqf
@@ -73,18 +71,21 @@ class Orientations:
         return len(self.t_us)
 
 
-class VqfOut(NamedTuple):
-    """VQF's output for M samples as bytes (a pass joins them as bytes: a thousand sensors'
-    output arrays alive until the end of a pass cost more in allocation than bytes)."""
+class VqfColumns:
+    """VQF's output of many `ImuFilter.update_regular` calls as bytes, item `at` of each list
+    for the call given `at` (a pass block's sensor k; b"" and 0 where none was made): a pass
+    joins them as bytes, with no record per sensor (a thousand output arrays or records alive
+    until the end of a pass cost more in allocation than bytes in lists)."""
 
-    quat: bytes  # (M, 4) float64, w x y z
-    bias: bytes  # (M, 3) float64, rad/s
-    rest: bytes  # (M,) bool, restDetected
-    mag_dist: bytes  # (M,) bool, magDistDetected (b"" in 6D)
-    flag0: int  # OR-ed into the first sample's flags (FLAG_RESYNC after a start, else 0)
+    __slots__ = ("bias", "flag0", "mag_dist", "quat", "rest")
 
-
-_new_out = partial(tuple.__new__, VqfOut)  # made once per sensor and pass (passes.new_chunk)
+    def __init__(self, n: int) -> None:
+        self.quat: list[bytes] = [b""] * n  # (M, 4) float64, w x y z
+        self.bias: list[bytes] = [b""] * n  # (M, 3) float64, rad/s
+        self.rest: list[bytes] = [b""] * n  # (M,) bool, restDetected
+        self.mag_dist: list[bytes] = [b""] * n  # (M,) bool, magDistDetected (b"" in 6D)
+        # OR-ed into the first sample's flags (FLAG_RESYNC after a start, else 0)
+        self.flag0: list[int] = [0] * n
 
 
 def _contig(a: np.ndarray) -> np.ndarray:
@@ -166,23 +167,26 @@ class ImuFilter:
         mag: np.ndarray | None,
         rec: np.ndarray,
         last_i: int,
-    ) -> VqfOut | None:
+        into: VqfColumns,
+        at: int,
+    ) -> bool:
         """VQF on n samples from t_first to t_last (µs) if they are one period apart each,
         continuing the last one fed: then nothing was lost and VQF takes them as they are
-        (duplicates are gone: reorder buffer). Else None, nothing changed (`feed` fills or
-        resyncs). gyr, acc, mag (n, 3) C-contiguous float64, or None: copied from the rows of
-        `rec` (IMU records) that end at row `last_i`, the last sample (a later hole is
-        interpolated from it). The filter must be running."""
+        (duplicates are gone: reorder buffer), and its output is item `at` of `into`. Else
+        False, nothing changed (`feed` fills or resyncs). gyr, acc, mag (n, 3) C-contiguous
+        float64, or None: copied from the rows of `rec` (IMU records) that end at row
+        `last_i`, the last sample (a later hole is interpolated from it). The filter must be
+        running."""
         p = self._period_us
         last_t = self._last_t
         if last_t is None:
             span, expect = t_last - t_first, n - 1
         else:
             if not 0.5 * p < t_first - last_t < 1.5 * p:
-                return None
+                return False
             span, expect = t_last - last_t, n
         if not abs(span - expect * p) < 0.5 * p:
-            return None
+            return False
         f = self._f
         assert f is not None
         if gyr is None:  # `feed`: made only now that they go to VQF as they are
@@ -190,29 +194,17 @@ class ImuFilter:
             acc, gyr, mag = _contig(v[:, 0:3]), _contig(v[:, 3:6]), _contig(v[:, 6:9])
         if self.mode9d:
             out = f.updateBatch(gyr, acc, mag)
-            res = _new_out(
-                (
-                    out["quat9D"].tobytes(),
-                    out["bias"].tobytes(),
-                    out["restDetected"].tobytes(),
-                    out["magDistDetected"].tobytes(),
-                    self._flag_next,
-                )
-            )
+            into.quat[at] = out["quat9D"].tobytes()
+            into.mag_dist[at] = out["magDistDetected"].tobytes()
         else:
             out = f.updateBatch(gyr, acc, None)
-            res = _new_out(
-                (
-                    out["quat6D"].tobytes(),
-                    out["bias"].tobytes(),
-                    out["restDetected"].tobytes(),
-                    b"",
-                    self._flag_next,
-                )
-            )
+            into.quat[at] = out["quat6D"].tobytes()
+        into.bias[at] = out["bias"].tobytes()
+        into.rest[at] = out["restDetected"].tobytes()
+        into.flag0[at] = self._flag_next
         self._flag_next = 0
         self._last_rec, self._last_i, self._last_t = rec, last_i, t_last
-        return res
+        return True
 
     def feed(self, samples: np.ndarray) -> Orientations | None:
         """Filter IMU samples (structured `schemas.batches.IMU`, t_us ascending, newer than any
@@ -233,18 +225,18 @@ class ImuFilter:
         if n == 0:
             return None
         t = samples["t_us"]
-        out = self.update_regular(n, int(t[0]), int(t[-1]), None, None, None, samples, n - 1)
-        if out is not None:
+        out = VqfColumns(1)
+        if self.update_regular(n, int(t[0]), int(t[-1]), None, None, None, samples, n - 1, out, 0):
             acc, gyr, mag = samples["acc"], samples["gyr"], samples["mag"]
-            flags = np.frombuffer(out.rest, dtype=np.uint8) * np.uint8(FLAG_REST)
+            flags = np.frombuffer(out.rest[0], dtype=np.uint8) * np.uint8(FLAG_REST)
             if self.mode9d:
-                flags |= np.frombuffer(out.mag_dist, dtype=np.uint8) * np.uint8(FLAG_MAG_DIST)
+                flags |= np.frombuffer(out.mag_dist[0], dtype=np.uint8) * np.uint8(FLAG_MAG_DIST)
             resync_at = -1
-            if out.flag0:
-                flags[0] |= out.flag0
+            if out.flag0[0]:
+                flags[0] |= out.flag0[0]
                 resync_at = 0
-            quat = np.frombuffer(out.quat, dtype=np.float64).reshape(-1, 4)
-            bias = np.frombuffer(out.bias, dtype=np.float64).reshape(-1, 3)
+            quat = np.frombuffer(out.quat[0], dtype=np.float64).reshape(-1, 4)
+            bias = np.frombuffer(out.bias[0], dtype=np.float64).reshape(-1, 3)
             return Orientations(t, quat, bias, flags, acc, gyr, mag, resync_at)
         return self._feed_irregular(samples)
 

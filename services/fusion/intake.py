@@ -10,8 +10,7 @@ counted, never raised.
 
 from __future__ import annotations
 
-from functools import partial
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -29,12 +28,9 @@ if TYPE_CHECKING:
 MAX_ROUTE_KEYS = 100_000  # the route cache's bound: stream names come from the network
 
 
-class Part(NamedTuple):
-    """Samples of one sensor waiting for the pass: `n` records of `kind` (array or bytes)."""
-
-    kind: BatchKind
-    records: Any
-    n: int
+# Samples of one sensor waiting for the pass: `n` records of `kind` (`records`: the bundle's
+# bytes, or an array). The bundle's stream itself: no record of fusion's own per stream.
+Part = RawStream
 
 
 class Route:
@@ -68,9 +64,6 @@ class Route:
 
 
 Inbox = dict[Route, list[Part]]
-# Made once per stream and bundle: tuple.__new__, as a NamedTuple's own __new__ is a
-# Python-level call (docs/benchmarks.md, "Fusion split").
-new_part = partial(tuple.__new__, Part)
 
 
 def _values_block(kind: BatchKind) -> tuple[int, int]:
@@ -197,11 +190,10 @@ class Intake:
         n = s.n
         self.samples_in += n
         box = self._inbox.get(r)
-        part = new_part((kind, s.records, n))
         if box is None:
-            self._inbox[r] = [part]
+            self._inbox[r] = [s]
         else:
-            box.append(part)
+            box.append(s)
         r.arrival = now_ns
 
     def _route_of(self, unit: str, name: str) -> Route | object | None:

@@ -12,7 +12,6 @@ per-sensor path (`_run`), which gives the same numbers.
 from __future__ import annotations
 
 import logging
-from functools import partial
 from operator import attrgetter
 from typing import Any
 
@@ -29,8 +28,8 @@ from schemas.batches import (
     concat,
 )
 from schemas.quat import qmul
-from services.fusion.beds import Beds, Chunk, Ring
-from services.fusion.block import BlockRows, PassBlock
+from services.fusion.beds import Beds, PassOutput, Ring
+from services.fusion.block import PassBlock
 from services.fusion.clock import SessionClock
 from services.fusion.filters import FilterBank
 from services.fusion.imu_filter import Orientations
@@ -41,10 +40,9 @@ from services.fusion.settings import FusionSettings
 log = logging.getLogger("kinestream.fusion")
 _clock_of = attrgetter("clock")  # Route -> its SessionClock, for map() over a pass's routes
 _newest_piece_issued = SessionClock.newest_piece_issued
-# Records made once per sensor and pass are built with tuple.__new__: a NamedTuple's own
-# __new__ is a Python-level call (docs/benchmarks.md, "Fusion split").
-new_chunk = partial(tuple.__new__, Chunk)
-Result = tuple[Route, "BlockRows | Orientations"]
+# A sensor's output of a pass: its `Orientations`, or k: sensor k of the pass block, whose
+# released rows went through VQF as they are (its output in the block's `vqf` columns).
+Result = tuple[Route, "Orientations | int"]
 
 
 def segment_quats(q_es: np.ndarray, q_sa: np.ndarray) -> np.ndarray:
@@ -72,6 +70,7 @@ class FusionPass:
         self.routes: dict[tuple[str, int], Route] = {}
         self.window_us = int(settings.reorder_window_s * 1e6)  # as the reorder buffers have it
         self.samples_out = 0
+        self.block: PassBlock | None = None  # the running pass's (its sensors' results: k)
         # Records with a NaN or infinite value, or a time out of range: dropped before any
         # filter or clock sees them.
         self.nonfinite = 0
@@ -88,6 +87,7 @@ class FusionPass:
             # such sample would corrupt a filter's state for good: drop those records first.
             self._drop_nonfinite(inbox)
             block, in_block = self._block(inbox)
+        self.block = block
         routes_in_block = iter([*in_block, None])  # in inbox order
         nxt = next(routes_in_block)
         k = -1  # the block's sensor of `nxt`
@@ -116,7 +116,9 @@ class FusionPass:
                     if c:
                         clock.observe(block.t[na:e], block.rec["t_host_ns"][na:e], jumped=False)
                     o = st.push_block(block, k, now_ns=now)
-                    if o is False:  # not the common case after all: the per-sensor push
+                    if o is True:
+                        results.append((r, k))
+                    elif o is False:  # not the common case after all: the per-sensor push
                         reboots = st.buffer.reboots
                         for o in st.push(block.rec[na:e], now_ns=now):
                             results.append((r, o))
@@ -142,6 +144,7 @@ class FusionPass:
                 self._run(r, kind, data, now, results, dirty)
                 i = j
         self._emit(results, now_ns)
+        self.block = None
         return len(inbox)
 
     def flush_stale(self, now_ns: int) -> None:
@@ -179,13 +182,14 @@ class FusionPass:
             if not parts or st is None or st.kind is not IMU or not st.filt.running:  # type: ignore[union-attr]
                 continue
             if len(parts) == 1:
-                kind, buf, n = parts[0]
-                if kind is not IMU:
+                p = parts[0]
+                if p.kind is not IMU:
                     continue
                 held = st.buffer
                 if held.pending:
                     chunks.append(held.held_records)
-                chunks.append(buf)
+                chunks.append(p.records)
+                n = p.n
             else:
                 if any(p.kind is not IMU for p in parts):
                     continue
@@ -212,7 +216,7 @@ class FusionPass:
                     self._count_nonfinite(r, len(a) - int(ok.sum()))
                     a = a[ok]
                 if len(a):
-                    kept.append(Part(kind, a, len(a)))
+                    kept.append(Part(kind, r.unit, r.sensor_name, a, len(a)))
             parts[:] = kept
 
     def _run(
@@ -271,10 +275,9 @@ class FusionPass:
             return
         routes_t, outs = zip(*results, strict=True)
         routes = list(routes_t)
-        cols = None
-        if set(map(type, outs)) == {BlockRows}:
+        if set(map(type, outs)) == {int}:
             cols = self._columns_of_block(routes, outs)
-        if cols is None:
+        else:
             cols = self._columns(results)
         sizes, t_us, quat, bias, flags, pieces, srcs, offs, resync = cols
         rep = np.repeat
@@ -305,16 +308,15 @@ class FusionPass:
         ori["flags"] = flags
         # One loop per sensor: its mount (calibrated if there is one), calibration ring, and
         # whether its bed's session needs a look (below).
-        pass_arrays = (t_ns, quat, bias)
+        lasts = t_ns[ends_a - 1].tolist()
+        output = PassOutput(t_ns, quat, bias, starts, ends, lasts, srcs, offs)
         conj: list[bytes] = []
         calibrated: list[int] = []  # sensors with a calibrated mount
         staged: list[int] = []  # sensors of beds with a staged calibration
         beds_new: list[int] = []  # sensors of beds whose session starts or has no auto grid
         rings = self.beds.rings
         idle = self.settings.session_idle_s * 1e9
-        for k, (r, a, b, last, src, off) in enumerate(
-            zip(routes, starts, ends, t_ns[ends_a - 1].tolist(), srcs, offs, strict=True)
-        ):
+        for k, (r, last) in enumerate(zip(routes, lasts, strict=True)):
             bed = r.bed
             if bed.conj and (m := bed.conj.get(r.key)) is not None:
                 conj.append(m)
@@ -335,7 +337,7 @@ class FusionPass:
             ring = r.ring
             if ring is None:
                 ring = r.ring = rings.setdefault(r.key, Ring())
-            ring.add(new_chunk((last, a, b, pass_arrays, src, off)))
+            ring.add(output, k, last)
         # Segment: R_EA = R_ES * R_AS⁻¹, per sample.
         seg = np.empty(n, dtype=SEGMENT.dtype)
         seg["t_ns"] = t_ns
@@ -378,20 +380,26 @@ class FusionPass:
             rings[routes[k].key].last_resync_ns = int(t_ns[starts[k] + at])
         self.samples_out += n
 
-    def _columns_of_block(self, routes: list[Route], outs: tuple) -> tuple | None:
-        """`_columns` when every result is `BlockRows` of one pass block (None if not): C-level
-        transposes (zip, map), one gather, and VQF's outputs joined as bytes (cheaper than
+    def _columns_of_block(self, routes: list[Route], k_t: tuple[int, ...]) -> tuple:
+        """`_columns` when every result is a sensor of the running pass's block: C-level
+        transposes (map), one gather, and VQF's outputs joined as bytes (cheaper than
         np.concatenate for a thousand small arrays; the same values)."""
-        blocks, k_t, res = zip(*outs, strict=True)
-        block = blocks[0]
-        if blocks.count(block) != len(blocks):
-            return None
+        block = self.block
+        assert block is not None
         ks = np.array(k_t)
         a = block.starts[ks]
         sz = block.released_ends[ks] - a
         ends = np.cumsum(sz)
         t_us = block.t[np.arange(int(ends[-1])) + np.repeat(a - (ends - sz), sz)]
-        q, bi, rest, mag, flag0 = zip(*res, strict=True)
+        v = block.vqf
+        if len(k_t) == len(block):  # every sensor of the block: its columns as they are
+            q, bi, rest, mag, flag0 = v.quat, v.bias, v.rest, v.mag_dist, v.flag0
+            t0, t1 = block.t_rel0, block.t_rel1
+        else:
+            q, bi, rest, mag, flag0, t0, t1 = (
+                list(map(c.__getitem__, k_t))
+                for c in (v.quat, v.bias, v.rest, v.mag_dist, v.flag0, block.t_rel0, block.t_rel1)
+            )
         flags = np.frombuffer(b"".join(rest), dtype=np.uint8) * np.uint8(FLAG_REST)
         if self.bank.mode9d:
             flags |= np.frombuffer(b"".join(mag), dtype=np.uint8) * np.uint8(FLAG_MAG_DIST)
@@ -409,15 +417,8 @@ class FusionPass:
             np.frombuffer(b"".join(q), dtype=np.float64).reshape(-1, 4),
             np.frombuffer(b"".join(bi), dtype=np.float64).reshape(-1, 3),
             flags,
-            list(
-                map(
-                    _newest_piece_issued,
-                    map(_clock_of, routes),
-                    map(block.t_rel0.__getitem__, k_t),
-                    map(block.t_rel1.__getitem__, k_t),
-                )
-            ),
-            [src] * len(outs),
+            list(map(_newest_piece_issued, map(_clock_of, routes), t0, t1)),
+            [src] * len(k_t),
             a.tolist(),
             resync,
         )
@@ -426,7 +427,7 @@ class FusionPass:
         """Per result: sample counts; the pass's t_us (N,), quat (N, 4), bias (N, 3), flags (N,);
         per result its clock piece (None: map piece-wise), its raw readings (acc, gyr, mag)
         and their row of its first sample; (result, index of its FLAG_RESYNC sample) where
-        one has it. Any mix of `BlockRows` and `Orientations` (one lossy sensor makes a pass
+        one has it. Any mix of block sensors and `Orientations` (one lossy sensor makes a pass
         mixed): every result's values as bytes, joined once (no numpy call per result for
         the block's)."""
         m9 = self.bank.mode9d
@@ -442,24 +443,26 @@ class FusionPass:
         resync: list[tuple[int, int]] = []
         own_flags: list[tuple[int, np.ndarray]] = []
         first_flags: list[tuple[int, int]] = []
-        t_bytes: dict[int, bytes] = {}  # id(block) -> its t_us as bytes
+        bl = self.block
+        tb = b""  # the block's t_us as bytes, made at its first sensor
         for k, (r, o) in enumerate(results):
-            if o.__class__ is BlockRows:
-                bl, i, out = o.block, o.k, o.out  # type: ignore[union-attr]
+            if o.__class__ is int:
+                assert bl is not None
+                i: int = o  # type: ignore[assignment]
                 a, n = bl.start[i], bl.n_rel[i]
-                tb = t_bytes.get(id(bl))
-                if tb is None:
-                    tb = t_bytes[id(bl)] = bl.t.tobytes()
+                if not tb:
+                    tb = bl.t.tobytes()
                 t_parts.append(tb[a * 8 : (a + n) * 8])
-                q_parts.append(out.quat)
-                b_parts.append(out.bias)
-                rest_parts.append(out.rest)
+                v = bl.vqf
+                q_parts.append(v.quat[i])
+                b_parts.append(v.bias[i])
+                rest_parts.append(v.rest[i])
                 if m9:
-                    mag_parts.append(out.mag_dist)
+                    mag_parts.append(v.mag_dist[i])
                 srcs.append((bl.acc, bl.gyr, bl.mag))
                 offs.append(a)
-                if out.flag0:
-                    first_flags.append((k, out.flag0))
+                if v.flag0[i]:
+                    first_flags.append((k, v.flag0[i]))
                     resync.append((k, 0))
                 t0, t1 = bl.t_rel0[i], bl.t_rel1[i]
             else:
