@@ -10,6 +10,17 @@ same run with the same console and page. With `--bed-page`, then bed-1's page wi
 fed: its 3D view (WebGL) against the same page in a browser without WebGL (the 2D drawing).
 
     .venv/bin/python benchmarks/console_load.py [--beds 30] [--seconds 20] [--rate 15] [--bed-page]
+
+With `--cpu` (no browser): the console's CPU per live sample at the capacity benchmark's arm
+shape (`--beds` x 2 segments x `--hz`, a segment and a joint bundle of every bed every
+`--pass-ms`, pre-encoded so the sender costs little), read from the console process's own CPU
+time (/proc) over `--seconds`, with no page open and with `--watchers` websocket clients on the
+overview (every bed, the heaviest page), for each of `--trees` (e.g. the tree before a change,
+`git archive` into a folder) alternating over `--rounds`, and each as a ratio to the first tree
+in the same run:
+
+    .venv/bin/python benchmarks/console_load.py --cpu --beds 250 --seconds 10 \
+        --trees /tmp/old,. --rounds 2
 """
 
 from __future__ import annotations
@@ -82,6 +93,152 @@ def publisher(session, *, beds: list[int], pass_s: float, stop: threading.Event)
         stop.wait(max(0.0, pass_s - (time.monotonic() - now)))
 
 
+# --- --cpu: the console process's CPU per sample ------------------------------------------------
+def cpu_bundles(beds: int, n: int) -> tuple[bytes, bytes]:
+    """One pass's segment and joint bundles with `n` samples per stream (arm shape)."""
+    t_ns = time.time_ns() + np.arange(n) * 8_333_333
+    seg, joint = bundles.BundleWriter(), bundles.BundleWriter()
+    for b in range(beds):
+        for name in ("right_upper_arm", "right_forearm"):
+            s = batches.SEGMENT.empty(n)
+            s["t_ns"], s["flags"], s["quat"] = t_ns, batches.FLAG_CALIBRATED, [1.0, 0, 0, 0]
+            seg.add(batches.SEGMENT, f"bed-{b + 1}", name, s)
+        j = batches.JOINT.empty(n)
+        j["t_ns"], j["angles"] = t_ns, [0.5 + 0.01 * b, 0.1, np.nan]
+        joint.add(batches.JOINT, f"bed-{b + 1}", "right_elbow", j)
+    return seg.finish(), joint.finish()
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def watcher(url: str, cookie: str, stop: threading.Event, frames: list[int]) -> None:
+    """A page on the overview: reads every frame the console sends."""
+    from websockets.sync.client import connect
+
+    ws_url = url.replace("http://", "ws://") + "/ws"
+    with connect(ws_url, additional_headers={"Cookie": cookie}, max_size=None) as ws:
+        ws.send(json.dumps({"view": "all"}))
+        while not stop.is_set():
+            try:
+                ws.recv(timeout=0.5)
+            except TimeoutError:
+                continue
+            frames[0] += 1
+
+
+def login_cookie(url: str) -> str:
+    req = urllib.request.Request(
+        url + "/api/login", data=json.dumps({"name": "load", "password": "load-pass-123"}).encode(),
+        headers={"Content-Type": "application/json"}, method="POST",
+    )  # fmt: skip
+    with urllib.request.urlopen(req, timeout=10) as r:
+        return r.headers["Set-Cookie"].split(";", 1)[0]
+
+
+def cpu_step(tree: Path, args, session, anchor: str, *, watchers: int) -> dict:
+    """One fresh console of `tree` fed for `args.seconds`: its CPU per segment sample."""
+    tmp = Path(tempfile.mkdtemp(prefix="console-cpu-"))
+    (tmp / "clinic.toml").write_text(clinic_toml(args.beds))
+    env = {**os.environ, "KINESTREAM_CONSOLE_PASSWORD": "load-pass-123", "PYTHONPATH": str(tree)}
+    run = [sys.executable, "-m", "services.cli", "console", "--data", str(tmp / "data")]
+    subprocess.run([*run, "--add-user", "load", "--role", "admin"], env=env, check=True,
+                   cwd=tree, capture_output=True)  # fmt: skip
+    port = free_port()
+    console = subprocess.Popen(
+        [*run, "--config", str(tmp / "clinic.toml"), "--port", str(port), "--connect", anchor,
+         "--rate", str(args.rate), "--log-level", "WARNING"],
+        cwd=tree, env=env,
+    )  # fmt: skip
+    url = f"http://127.0.0.1:{port}"
+    stop = threading.Event()
+    frames = [0]
+    threads = []
+    pass_s = args.pass_ms / 1000
+    per_pass = args.hz * pass_s  # samples per stream per pass (2.4 at 120 Hz, 20 ms)
+    pool = {n: cpu_bundles(args.beds, n) for n in (int(per_pass), int(per_pass) + 1)}
+    seg_key, joint_key = keys.data(SITE, "segment", "0"), keys.data(SITE, "joint", "0")
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            try:
+                urllib.request.urlopen(url + "/login", timeout=1).close()
+                break
+            except OSError:
+                time.sleep(0.2)
+        cookie = login_cookie(url)
+        for _ in range(watchers):
+            th = threading.Thread(target=watcher, args=(url, cookie, stop, frames), daemon=True)
+            th.start()
+            threads.append(th)
+        sent = owed = 0.0
+        t_start = time.monotonic()
+        c0 = None
+        nxt = t_start
+        while True:
+            now = time.monotonic()
+            if c0 is None and now - t_start >= 2.0:  # warmed up: the count starts
+                c0, t0, sent, f0 = cpu_s(console.pid), now, 0.0, frames[0]
+            if c0 is not None and now - t0 >= args.seconds:
+                break
+            owed += per_pass
+            n = int(owed)
+            owed -= n
+            seg, joint = pool[n]
+            session.put(seg_key, seg)
+            session.put(joint_key, joint)
+            sent += n * 2 * args.beds  # segment samples: the raw samples they come from
+            nxt += pass_s
+            time.sleep(max(0.0, nxt - time.monotonic()))
+        cpu = cpu_s(console.pid) - c0
+        wall = time.monotonic() - t0
+        got = frames[0] - f0
+    finally:
+        stop.set()
+        for th in threads:
+            th.join(timeout=5)
+        console.terminate()
+        console.wait(timeout=20)
+    return {
+        "tree": str(tree), "watchers": watchers, "beds": args.beds,
+        "samples_per_s": round(sent / wall), "console_cpu_pct": round(100 * cpu / wall, 2),
+        "us_per_sample": round(1e6 * cpu / sent, 3), "frames_per_s": round(got / wall, 1),
+    }  # fmt: skip
+
+
+def cpu_main(args) -> int:
+    trees = [Path(t).resolve() for t in args.trees.split(",")]
+    anchor = f"tcp/127.0.0.1:{free_port()}"
+    host = open_session(ZenohSettings(listen=[anchor], connect=[]))
+    session = open_session(ZenohSettings(connect=[anchor]))
+    rows = []
+    try:
+        for _ in range(args.rounds):
+            for w in (0, args.watchers):
+                for tree in trees:  # alternating, so the host's load falls on each alike
+                    row = cpu_step(tree, args, session, anchor, watchers=w)
+                    print(json.dumps(row), flush=True)
+                    rows.append(row)
+    finally:
+        session.close()
+        host.close()
+    for w in (0, args.watchers):
+        base = [
+            r["us_per_sample"] for r in rows if r["watchers"] == w and r["tree"] == str(trees[0])
+        ]
+        for tree in trees:
+            got = [
+                r["us_per_sample"] for r in rows if r["watchers"] == w and r["tree"] == str(tree)
+            ]
+            ratio = sum(got) / max(sum(base), 1e-9)
+            print(f"{w} watching, {tree}: {', '.join(f'{g:.3f}' for g in got)} µs CPU per sample "
+                  f"(x{ratio:.3f} of {trees[0].name or trees[0]})")  # fmt: skip
+    return 0
+
+
 def measure(page, session, *, beds: list[int], seconds: float, pass_s: float) -> dict:
     stop = threading.Event()
     th = threading.Thread(
@@ -115,7 +272,16 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=15.0, help="console frames per second")
     ap.add_argument("--pass-ms", type=float, default=50.0, help="publish period, ms")
     ap.add_argument("--bed-page", action="store_true", help="also bed-1's page: 3D against 2D")
+    ap.add_argument("--cpu", action="store_true", help="the console's CPU per sample, no browser")
+    ap.add_argument("--hz", type=float, default=120.0, help="--cpu: samples/s per sensor")
+    ap.add_argument("--watchers", type=int, default=1, help="--cpu: pages on the overview")
+    ap.add_argument("--trees", default=str(ROOT), help="--cpu: source trees, comma-separated")
+    ap.add_argument("--rounds", type=int, default=1, help="--cpu: alternations of the trees")
     args = ap.parse_args()
+    if args.cpu:
+        if args.pass_ms == 50.0:
+            args.pass_ms = 20.0  # fusion's pass at clinic scale: ~2.4 samples per stream
+        return cpu_main(args)
     from playwright.sync_api import sync_playwright
 
     tmp = Path(tempfile.mkdtemp(prefix="console-load-"))

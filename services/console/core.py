@@ -7,21 +7,27 @@ sensor last seen, loss, rate and battery; and the units the site's ingest sees. 
 sensors send nothing for `stale_s`, or fewer samples than their rate, is marked for red.
 
 Live joint and segment data (site-wide bundles, `schemas.bundles`) are decoded in one place,
-`live_streams`, from the keys `live_selectors` gives.
+`live_streams`, from the keys `live_selectors` gives. The console hears every bundle of the site
+(hundreds a second at clinic scale) but a page shows 10-30 frames a second: `on_live` only keeps
+the payload, and the state reads what came since the last read when something asks for it
+(a snapshot, a calibration's announcement, the health report): each stream's sample count (the
+per-sensor rate and last seen) and, once per read, each stream's newest sample.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import re
 import struct
 import threading
 from collections import deque
+from collections.abc import Collection
 from dataclasses import dataclass, field
 
 from schemas import batches, bundles, keys
-from schemas.bundles import Stream
+from schemas.bundles import RawStream, Stream
 from schemas.config import ClinicConfig, SensorAssignment, parse_clinic_config
 from schemas.errors import KinestreamError
 from schemas.joints import SEGMENTS, parse_column, split_joint_id
@@ -41,6 +47,8 @@ MIN_RATE_SHARE = 0.8
 RATE_WINDOW_S = 1.0
 SERVICE_SILENT_S = 3.0  # a service whose health has not come for this long is missing
 MAX_SEEN_S = 600.0  # ingest's per-sensor counters older than this: the unit is gone
+# Live payloads kept unread at the most: read at once past this (nobody asked for a while).
+MAX_PENDING = 256
 
 
 # --- the one decode of live joint / segment data ----------------------------------------------
@@ -93,6 +101,17 @@ def live_latest(payload: bytes) -> list[Latest]:
         else:
             out.append(Latest(s.kind, s.owner, s.name, s.n, v[0], v[1:4]))
     return out
+
+
+@functools.lru_cache(maxsize=1024)
+def _joint_columns(joint_id: str) -> tuple[str, ...] | None:
+    """A joint stream's angle columns (`right_elbow` -> its motions' columns); None for a name
+    that is no joint."""
+    try:
+        side, joint = split_joint_id(joint_id)
+    except ValueError:
+        return None
+    return tuple(joint.columns(side))
 
 
 # --- the console's own health ----------------------------------------------------------------
@@ -173,6 +192,7 @@ def readable(text: str | None) -> str | None:
     return _SENSOR_IN_TEXT.sub(one, text)
 
 
+@functools.lru_cache(maxsize=1024)
 def column_label(column: str) -> str:
     """`right_elbow_flexion_deg` -> `Right elbow flexion`; the positive direction is the name."""
     parsed = parse_column(column)
@@ -182,6 +202,7 @@ def column_label(column: str) -> str:
     return f"{side.capitalize()} {motion.label} {motion.positive}"
 
 
+@functools.lru_cache(maxsize=1024)
 def column_signs(column: str) -> tuple[str, str]:
     """What + and - mean for a column: ("flexion", "extension (hyperextension)")."""
     parsed = parse_column(column)
@@ -200,7 +221,8 @@ def exercise_label(exercise: str) -> str:
 @dataclass
 class _Sensor:
     assignment: SensorAssignment
-    seen: deque = field(default_factory=lambda: deque(maxlen=512))  # (now_s, samples)
+    # (now_s, samples, the running total of samples) per stream heard
+    seen: deque = field(default_factory=lambda: deque(maxlen=512))
     last_s: float | None = None
 
 
@@ -246,15 +268,32 @@ class ClinicState:
         self._counters: dict[tuple[str, int], tuple[float, int, int, float | None]] = {}
         self._health: dict[tuple[str, str], float] = {}  # (service, instance) -> now_s
         self._unassigned_units: set[str] = set()
-        self.decode_errors = 0
+        self._decode_errors = 0
         self.live_messages = 0  # segment and joint bundles heard (the console's health)
         self._seq = 0  # arrival order of quality figures and poor-calibration warnings
+        self._pending: deque[tuple[float, bytes]] = deque()  # (now_s, payload) not read yet
+        self._sensor_of: dict[tuple[str, str], _Sensor] = {}  # (bed, segment) -> its sensor
+        # When the console last began to follow the live data (None: always followed): it
+        # does not listen while no page is open (services.console.edge.Bus.watch).
+        self.live_since: float | None = None
         self.set_config(config)
+
+    @property
+    def decode_errors(self) -> int:
+        """Unreadable messages so far (a live payload counts once it is read)."""
+        with self._lock:
+            self._read_live()
+            return self._decode_errors
+
+    def count_decode_error(self) -> None:
+        with self._lock:
+            self._decode_errors += 1
 
     # --- configuration ---
     def set_config(self, config: ClinicConfig | None) -> None:
         """The assignment in force (from the clinic file, then from fusion)."""
         with self._lock:
+            self._read_live()  # what came before applies to the sensors it came from
             self.config = config
             old = self._beds
             self._beds = {}
@@ -278,6 +317,11 @@ class ClinicState:
                     ):  # fmt: skip
                         setattr(bed, name, getattr(prev, name))
                 self._beds[b.id] = bed
+            self._sensor_of = {
+                (bed.id, seg): sensor
+                for bed in self._beds.values()
+                for seg, sensor in bed.sensors.items()
+            }
 
     def beds(self) -> list[str]:
         with self._lock:
@@ -285,43 +329,95 @@ class ClinicState:
 
     # --- live data ---
     def on_live(self, key: str, payload: bytes, *, now_s: float) -> None:
+        """A live bundle heard (a Zenoh callback): kept, read when something asks."""
         self.live_messages += 1
-        try:
-            latest = live_latest(payload)
-        except (KinestreamError, ValueError):  # hostile input: count it and go on
-            self.decode_errors += 1
-            return
+        self._pending.append((now_s, payload))
+        if len(self._pending) > MAX_PENDING:
+            with self._lock:
+                self._read_live()
+
+    def follow_live(self, on: bool, *, now_s: float) -> None:
+        """The console begins (or stops) listening to the live data. From a (re)start the rate
+        window starts again: a sensor's rate is judged once a full second was heard."""
         with self._lock:
-            for st in latest:
-                bed = self._beds.get(st.owner)
-                if bed is None:
-                    continue
-                if st.kind is batches.SEGMENT:
-                    self._segment(bed, st, now_s)
-                else:
-                    self._joint(bed, st, now_s)
+            self._read_live()
+            if on:
+                self.live_since = now_s
+                for s in self._sensor_of.values():
+                    s.seen.clear()
 
-    def _segment(self, bed: _Bed, st: Latest, now_s: float) -> None:
-        bed.calibrated_flags[st.name] = bool(st.flags & batches.FLAG_CALIBRATED)
-        bed.segment_t_ns = max(bed.segment_t_ns, st.t_ns)
-        if all(map(math.isfinite, st.values)):
-            bed.quats[st.name] = [round(v, 4) for v in st.values]
-        s = bed.sensors.get(st.name)
-        if s is not None:
-            s.last_s = now_s
-            s.seen.append((now_s, st.n))
+    def live_ready(self, *, now_s: float) -> bool:
+        """Whether what the state says of the live data is current: listened to all along, or
+        every assigned sensor heard since listening began, or `stale_s` since then (a sensor
+        still not heard is then truly silent)."""
+        with self._lock:
+            since = self.live_since
+            if since is None or now_s - since >= self.stale_s:
+                return True
+            self._read_live()
+            return all(s.last_s is not None and s.last_s >= since for s in self._sensor_of.values())
 
-    def _joint(self, bed: _Bed, st: Latest, now_s: float) -> None:
-        try:
-            side, joint = split_joint_id(st.name)
-        except ValueError:
-            self.decode_errors += 1
+    def _read_live(self) -> None:
+        """Fold the payloads heard since the last read into the state (the lock held): every
+        stream's sample count with the time it came (rate, last seen), then each stream's
+        newest sample once (angles, orientation, calibration flags)."""
+        pending = self._pending
+        if not pending:
             return
-        for k, col in enumerate(joint.columns(side)):
-            v = math.degrees(st.values[k])
-            if math.isfinite(v):
-                bed.angles[col] = round(v, 1)
-        bed.data_t_ns = max(bed.data_t_ns, st.t_ns)
+        sensor_of = self._sensor_of
+        # (bed, segment or joint) -> its newest stream and when it came
+        segments: dict[tuple[str, str], tuple[RawStream, float]] = {}
+        joints: dict[tuple[str, str], tuple[RawStream, float]] = {}
+        segment, joint = batches.SEGMENT, batches.JOINT
+        while pending:
+            now_s, payload = pending.popleft()
+            try:
+                streams = list(bundles.iter_raw(payload))  # a bundle whole or not at all
+            except (KinestreamError, ValueError):  # hostile input: count it and go on
+                self._decode_errors += 1
+                continue
+            for st in streams:
+                kind = st.kind
+                if kind is segment:
+                    ident = (st.owner, st.name)
+                    segments[ident] = (st, now_s)
+                    sensor = sensor_of.get(ident)
+                    if sensor is not None:
+                        seen = sensor.seen
+                        sensor.last_s = now_s
+                        seen.append((now_s, st.n, (seen[-1][2] if seen else 0) + st.n))
+                elif kind is joint:
+                    joints[(st.owner, st.name)] = (st, now_s)
+        beds = self._beds
+        seg_last, seg_size = _LAST[segment], segment.dtype.itemsize
+        for (owner, name), (st, _) in segments.items():
+            bed = beds.get(owner)
+            if bed is not None:
+                self._segment(bed, name, seg_last.unpack_from(st.records, (st.n - 1) * seg_size))
+        joint_last, joint_size = _LAST[joint], joint.dtype.itemsize
+        for (owner, name), (st, now_s) in joints.items():
+            bed = beds.get(owner)
+            if bed is not None:
+                v = joint_last.unpack_from(st.records, (st.n - 1) * joint_size)
+                self._joint(bed, name, v, now_s)
+
+    def _segment(self, bed: _Bed, name: str, v: tuple) -> None:
+        bed.calibrated_flags[name] = bool(v[5] & batches.FLAG_CALIBRATED)
+        bed.segment_t_ns = max(bed.segment_t_ns, v[0])
+        q = v[1:5]
+        if all(map(math.isfinite, q)):
+            bed.quats[name] = [round(x, 4) for x in q]
+
+    def _joint(self, bed: _Bed, name: str, v: tuple, now_s: float) -> None:
+        columns = _joint_columns(name)
+        if columns is None:
+            self._decode_errors += 1
+            return
+        for k, col in enumerate(columns):
+            d = math.degrees(v[1 + k])
+            if math.isfinite(d):
+                bed.angles[col] = round(d, 1)
+        bed.data_t_ns = max(bed.data_t_ns, v[0])
         bed.joint_last_s = now_s
 
     # --- control and status messages ---
@@ -336,6 +432,7 @@ class ClinicState:
 
     def on_calibration(self, msg: Calibration) -> None:
         with self._lock:
+            self._read_live()  # the segment time it is announced at
             bed = self._beds.get(msg.bed)
             if bed is None:
                 return
@@ -407,15 +504,19 @@ class ClinicState:
                 self._unassigned_units = set(msg.unassigned_units)
 
     # --- output ---
-    def snapshot(self, *, now_s: float) -> dict:
-        """The whole clinic as plain JSON-able data."""
+    def snapshot(self, *, now_s: float, beds: Collection[str] | None = None) -> dict:
+        """The whole clinic as plain JSON-able data (only `beds`, if given: what a page shows)."""
         with self._lock:
-            beds = [self._bed_view(b, now_s) for b in self._beds.values()]
+            self._read_live()
+            chosen = self._beds.values() if beds is None else [
+                self._beds[b] for b in beds if b in self._beds
+            ]  # fmt: skip
+            views = [self._bed_view(b, now_s) for b in chosen]
             services = sorted(
                 {s for (s, _), t in self._health.items() if now_s - t < SERVICE_SILENT_S}
             )
             units = self._units_view(now_s)
-        return {"site": self.site, "services": services, "beds": beds, "units": units}
+        return {"site": self.site, "services": services, "beds": views, "units": units}
 
     def _battery(self, unit: str, now_s: float) -> dict:
         got = self._status.get(unit)
@@ -438,7 +539,14 @@ class ClinicState:
 
     def _sensor_view(self, s: _Sensor, now_s: float) -> dict:
         a = s.assignment
-        recent = sum(n for t, n in s.seen if now_s - t < RATE_WINDOW_S)
+        seen = s.seen
+        # Entries of the window and the one before it (which says the window is full).
+        while len(seen) > 1 and now_s - seen[1][0] >= RATE_WINDOW_S:
+            seen.popleft()
+        recent = 0
+        if seen:  # running totals: the samples after the first entry, and its own if inside
+            t0, n0, total0 = seen[0]
+            recent = seen[-1][2] - total0 + (n0 if now_s - t0 < RATE_WINDOW_S else 0)
         counters = self._counters.get((a.unit, a.sensor))
         view = {
             "unit": a.unit,
@@ -584,6 +692,7 @@ class ClinicState:
         return sorted(units.values(), key=lambda u: u["unit"])
 
 
+@functools.lru_cache(maxsize=1024)
 def _column_order(column: str) -> tuple:
     parsed = parse_column(column)
     if parsed is None:

@@ -2,8 +2,11 @@
 actions (calibrate, session start/stop, assignment) as the CLI tools do them, through `schemas`;
 and the two background loops of service.py (the recorder watch, the health report).
 
-Zenoh callbacks only decode and update the state (a few µs); queries block, so the web layer
-runs them in a worker thread.
+Zenoh callbacks only decode and update the state (a few µs; a live bundle is only kept, read
+when a page asks); queries block, so the web layer runs them in a worker thread. The site's live
+data (hundreds of bundles a second at clinic scale) is subscribed only while a page watches
+(`watch` / `unwatch`, and `linger_s` after the last page left, for a reload): a console nobody
+looks at costs the pipeline nothing for it.
 """
 
 from __future__ import annotations
@@ -36,21 +39,67 @@ log = logging.getLogger("kinestream.console")
 class Bus:
     """The console's Zenoh session: what it hears goes into `state`; what staff do goes out."""
 
-    def __init__(self, session, *, site: str, state: ClinicState) -> None:
+    def __init__(self, session, *, site: str, state: ClinicState, linger_s: float = 10.0) -> None:
         self.session, self.site, self.state = session, site, state
+        self.linger_s = linger_s
         self._subs: list = []
+        self._live: list = []  # the live data's subscribers, while watched
+        self._watchers = 0
+        self._watch_lock = threading.Lock()
+        self._linger: threading.Timer | None = None
         self._stop = threading.Event()
         self._refresh = threading.Thread(target=self._refresh_loop, daemon=True)
 
-    def start(self) -> None:
-        now = time.monotonic
-        st, site = self.state, self.site
-        for sel in live_selectors(site):
-            self._subs.append(
-                self.session.declare_subscriber(
-                    sel, lambda s: st.on_live(str(s.key_expr), s.payload.to_bytes(), now_s=now())
+    # --- the live data, while a page watches ---
+    def watch(self) -> None:
+        """A page shows live data: follow it (subscribe if nobody did)."""
+        with self._watch_lock:
+            self._watchers += 1
+            if self._linger is not None:
+                self._linger.cancel()
+                self._linger = None
+            if self._live or self._stop.is_set():
+                return
+            now = time.monotonic
+            st = self.state
+            st.follow_live(True, now_s=now())
+            for sel in live_selectors(self.site):
+                self._live.append(
+                    self.session.declare_subscriber(
+                        sel,
+                        lambda s: st.on_live(str(s.key_expr), s.payload.to_bytes(), now_s=now()),
+                    )
                 )
-            )
+
+    def unwatch(self) -> None:
+        """A page left; `linger_s` after the last one the live data is no longer subscribed."""
+        with self._watch_lock:
+            self._watchers = max(0, self._watchers - 1)
+            if self._watchers or not self._live:
+                return
+            if self._linger is not None:
+                self._linger.cancel()
+            self._linger = threading.Timer(self.linger_s, self._drop_live)
+            self._linger.daemon = True
+            self._linger.start()
+
+    @property
+    def watched(self) -> bool:
+        """Whether the live data is subscribed now."""
+        return bool(self._live)
+
+    def _drop_live(self) -> None:
+        with self._watch_lock:
+            if self._watchers:
+                return
+            self._linger = None
+            live, self._live = self._live, []
+            for s in live:
+                s.undeclare()
+            self.state.follow_live(False, now_s=time.monotonic())
+
+    def start(self) -> None:
+        site = self.site
         messages = {"analytics": Analytics, "calibration": Calibration, "event": SessionEvent}
         for leaf, model in messages.items():
             self._subs.append(
@@ -71,6 +120,11 @@ class Bus:
 
     def close(self) -> None:
         self._stop.set()
+        with self._watch_lock:
+            if self._linger is not None:
+                self._linger.cancel()
+            self._subs += self._live
+            self._live = []
         for s in self._subs:
             s.undeclare()
         self._subs.clear()
@@ -80,7 +134,7 @@ class Bus:
         try:
             msg = from_bytes(model, sample.payload.to_bytes())
         except KinestreamError:
-            self.state.decode_errors += 1
+            self.state.count_decode_error()
             return
         if isinstance(msg, Analytics):
             self.state.on_analytics(msg)
@@ -93,7 +147,7 @@ class Bus:
         try:
             msg = from_bytes(UnitStatus, sample.payload.to_bytes())
         except KinestreamError:
-            self.state.decode_errors += 1
+            self.state.count_decode_error()
             return
         self.state.on_unit_status(msg, now_s=time.monotonic())
 
@@ -103,7 +157,7 @@ class Bus:
             model = HEALTH_MESSAGES.get(parts["service"])
             msg = from_bytes(model, sample.payload.to_bytes()) if model else None
         except (KinestreamError, KeyError, ValueError):
-            self.state.decode_errors += 1
+            self.state.count_decode_error()
             return
         self.state.on_health(parts["service"], parts["instance"], msg, now_s=time.monotonic())
 
@@ -111,7 +165,7 @@ class Bus:
         try:
             reply = from_bytes(AssignmentReply, sample.payload.to_bytes())
         except KinestreamError:
-            self.state.decode_errors += 1
+            self.state.count_decode_error()
             return
         self._follow(reply)
         self._heard_current = True

@@ -47,7 +47,7 @@ def main(conf: zenoh.Config, settings: ConsoleSettings, *, stop: threading.Event
     config = load_clinic_config(settings.config) if settings.config else None
     state = ClinicState(site=settings.site, config=config, stale_s=settings.stale_s)
     with zenoh.open(conf) as session:
-        bus = Bus(session, site=settings.site, state=state)
+        bus = Bus(session, site=settings.site, state=state, linger_s=settings.live_linger_s)
         bus.start()
         console = Console(
             state=state,

@@ -33,6 +33,9 @@ class ConsoleSettings(ServiceSettings):
     session_idle_s: float = Field(30 * 60.0, gt=0.0)  # a login expires after this idle time
     session_max_s: float = Field(12 * 3600.0, gt=0.0)  # ... and after this long at the most
     health_interval_s: float = Field(1.0, gt=0.0)  # its health report, like every service's
+    # The live data is subscribed while a page watches, and this long after the last one left
+    # (a reload, a page opened again): a console nobody looks at costs the pipeline nothing.
+    live_linger_s: float = Field(10.0, ge=0.0)
 
     @model_validator(mode="after")
     def _cert_and_key(self) -> ConsoleSettings:

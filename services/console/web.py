@@ -70,20 +70,46 @@ class Console:
         self.recordings, self.rate_hz, self.secure, self.clock = recordings, rate_hz, secure, clock
         self.throttle = Throttle()
         self.stats = ConsoleStats(start_s=clock())
-        self._frame: tuple[float, str] = (-1.0, "")
+        self._frames: dict[str | None, tuple[float, str]] = {}  # view -> (made at, JSON)
 
     def user(self, conn: Request | WebSocket) -> User | None:
         return self.sessions.get(conn.cookies.get(COOKIE), now_s=self.clock())
 
-    def frame(self) -> str:
-        """The clinic snapshot as JSON, made once per frame period for every client."""
+    def watch(self) -> None:
+        """A page shows live data (the bus follows it while one does)."""
+        if hasattr(self.bus, "watch"):
+            self.bus.watch()
+
+    def unwatch(self) -> None:
+        if hasattr(self.bus, "unwatch"):
+            self.bus.unwatch()
+
+    def view(self, message: str) -> str | None:
+        """What a page asks to be sent (`{"view": "all"}`, `{"view": "bed", "bed": ID}` or
+        `{"view": "none"}`): None for every bed, a bed id, or "" for no bed (unknown beds too:
+        the frames made are bounded by the clinic's beds)."""
+        try:
+            data = json.loads(message)
+        except ValueError:
+            return None
+        if not isinstance(data, dict) or data.get("view", "all") == "all":
+            return None
+        bed = data.get("bed")
+        if data.get("view") == "bed" and isinstance(bed, str) and bed in self.state.beds():
+            return bed
+        return ""
+
+    def frame(self, view: str | None = None) -> str:
+        """The clinic snapshot as JSON (every bed, one bed or none: `view`), made once per frame
+        period for every client of that view."""
         now = self.clock()
-        t, text = self._frame
+        t, text = self._frames.get(view, (-1.0, ""))
         if now - t >= 0.5 / self.rate_hz:
-            snap = self.state.snapshot(now_s=now)
+            beds = None if view is None else (view,) if view else ()
+            snap = self.state.snapshot(now_s=now, beds=beds)
             snap["t_ms"] = time.time_ns() // 1_000_000
             text = json.dumps(snap, separators=(",", ":"))
-            self._frame = (now, text)
+            self._frames[view] = (now, text)
             self.stats.add("frames_built")
         return text
 
@@ -184,8 +210,25 @@ def create_app(console: Console) -> Starlette:
         period = 1.0 / c.rate_hz
         checked = c.clock()
         c.stats.add("clients")
+        c.watch()
+        view: list[str | None] = [None]  # what the page shows (it says so on each route)
+
+        async def listen() -> None:
+            try:
+                while True:
+                    view[0] = c.view(await websocket.receive_text())
+            except (WebSocketDisconnect, RuntimeError, OSError, KeyError):  # it went away
+                return
+
+        listener = asyncio.create_task(listen())
         try:
-            while True:
+            # Live data just followed again: the first frame once it is current (a pass or
+            # two of fusion's, at most stale_s), not the state from before nobody watched.
+            for _ in range(int(c.state.stale_s / 0.02) + 1):
+                if c.state.live_ready(now_s=c.clock()):
+                    break
+                await asyncio.sleep(0.02)
+            while not listener.done():
                 t0 = c.clock()
                 if t0 - checked > 1.0:  # a login that expires ends its live view too
                     if c.user(websocket) is None:
@@ -193,7 +236,7 @@ def create_app(console: Console) -> Starlette:
                         return
                     checked = t0
                 # Always the newest state: a slow client skips frames, never falls behind.
-                await websocket.send_text(c.frame())
+                await websocket.send_text(c.frame(view[0]))
                 spent = c.clock() - t0
                 c.stats.add("frames_sent")
                 if spent > period:
@@ -202,6 +245,8 @@ def create_app(console: Console) -> Starlette:
         except (WebSocketDisconnect, RuntimeError, OSError):  # the client went away
             return
         finally:
+            listener.cancel()
+            c.unwatch()
             c.stats.add("clients", -1)
 
     # --- bed actions ---
@@ -270,7 +315,7 @@ def create_app(console: Console) -> Starlette:
                 "config": None if config is None else config.model_dump(mode="json"),
                 "segments": [{"name": s, "label": segment_label(s)} for s in SEGMENTS],
                 "presets": list(MOUNT_PRESETS),
-                "units": c.state.snapshot(now_s=c.clock())["units"],
+                "units": c.state.snapshot(now_s=c.clock(), beds=())["units"],
                 "editable": user.may("assign"),
             }
         )

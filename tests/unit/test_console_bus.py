@@ -9,7 +9,7 @@ import threading
 import pytest
 
 from runtime.transport import ZenohSettings, open_session
-from schemas import keys
+from schemas import batches, keys
 from schemas.config import ClinicConfig, parse_clinic_config
 from schemas.messages import (
     AssignmentReply,
@@ -21,7 +21,7 @@ from schemas.messages import (
 from services.console.core import ClinicState
 from services.console.edge import Bus
 from tests.conftest import routed, wait_for
-from tests.unit.test_console_state import CONFIG, SITE
+from tests.unit.test_console_state import CONFIG, SITE, _bundle, _joint
 
 pytestmark = pytest.mark.integration
 
@@ -169,3 +169,35 @@ def test_command_reaches_the_beds_subscribers(peers, bus) -> None:
         assert [c.action for c in got] == ["start"]
     finally:
         sub.undeclare()
+
+
+def test_the_live_data_is_subscribed_only_while_a_page_watches(peers, bus) -> None:
+    """Nobody watching: no subscriber for the site's segment and joint bundles (fusion's and
+    kinematics' puts go nowhere near the console); a page: subscribed, read; the last page
+    gone: unsubscribed after `linger_s`."""
+    bus.state.set_config(CONFIG)
+    bus.linger_s = 0.0
+    bus.start()
+    key = keys.data(SITE, "joint", "0")
+    pub = peers[1].declare_publisher(key)
+    try:
+        assert not bus.watched and not pub.matching_status.matching
+        bus.watch()
+        bus.watch()  # two pages
+        assert bus.watched and wait_for(lambda: pub.matching_status.matching)
+        payload = _bundle((batches.JOINT, "bed-1", "right_elbow", _joint(2, 10**18, 0.5, 0.0)))
+        pub.put(payload)
+        assert wait_for(lambda: bus.state.live_messages >= 1)
+        (angle, _) = _bed(bus, "bed-1")["angles"]
+        assert angle["deg"] == 28.6
+        bus.unwatch()  # one page left: still watched
+        assert bus.watched and pub.matching_status.matching
+        bus.unwatch()
+        assert wait_for(lambda: not bus.watched)
+        assert wait_for(lambda: not pub.matching_status.matching)
+        since = bus.state.live_since
+        bus.watch()  # followed again: a new rate window
+        assert bus.state.live_since > since and wait_for(lambda: pub.matching_status.matching)
+        bus.unwatch()
+    finally:
+        pub.undeclare()

@@ -451,3 +451,78 @@ def test_calibration_quality_per_joint_from_kinematics_before_the_session() -> N
         "Recalibrate: the functional movement gave unclear axes (2.9°); repeat the movement "
         "slowly and fully."
     )
+
+
+def test_live_bundles_are_read_when_asked_every_sample_counted_the_newest_shown() -> None:
+    """The console hears every bundle but reads them when a page asks: what came since the
+    last read gives each sensor's rate and last seen from every bundle, and the angles, the
+    orientation and the calibration flags from each stream's newest sample."""
+    st = ClinicState(site=SITE, config=CONFIG)
+    st.on_unit_status(
+        UnitStatus(site=SITE, unit="u1", t_host_ns=0, t_us=0, seq=1, fields={"rate": "60"}),
+        now_s=0.0,
+    )
+    t0 = 10**18
+    for k in range(9):  # 0.0 .. 1.2 s: 9 bundles of 10 segment samples, angles rising
+        seg = _bundle(
+            (batches.SEGMENT, "bed-1", "right_upper_arm",
+             _segment(10, t0 + k * 10**8, calibrated=k >= 8)),
+            (batches.SEGMENT, "bed-1", "right_forearm", _segment(10, t0 + k * 10**8)),
+        )  # fmt: skip
+        st.on_live(keys.data(SITE, "segment", "0"), seg, now_s=0.15 * k)
+        j = _bundle((batches.JOINT, "bed-1", "right_elbow", _joint(4, t0 + k * 10**8, 0.1 * k, 0)))
+        st.on_live(keys.data(SITE, "joint", "1"), j, now_s=0.15 * k)
+    assert st.live_messages == 18
+    b = _bed(st.snapshot(now_s=1.32))
+    # Samples of the last second: the bundles at 0.45 .. 1.2 s (6 of them), 10 samples each.
+    assert [s["rate_hz"] for s in b["sensors"]] == [60.0, 60.0]
+    assert [s["last_seen_s"] for s in b["sensors"]] == [0.12, 0.12]
+    assert b["angles"][0]["deg"] == round(math.degrees(0.8), 1)  # the newest bundle's
+    assert b["data_t_ms"] == (t0 + 8 * 10**8 + 3 * 16_666_667) // 1_000_000
+    assert b["data_age_s"] == 0.12
+    assert b["calibration"]["status"] == "calibrated"  # both segments' newest samples say so
+    assert b["status"] == "ok" and b["problems"] == []
+    # Nothing new: the same rate, half a second later only the bundles after 0.8 s count.
+    assert [s["rate_hz"] for s in _bed(st.snapshot(now_s=1.82))["sensors"]] == [30.0, 30.0]
+
+
+def test_following_the_live_data_again_starts_the_rate_window_again() -> None:
+    """While no page is open the console does not listen (services.console.edge.Bus): when it
+    listens again, it says nothing of the rate until a full second was heard, and a page waits
+    until every sensor was heard since (or `stale_s` passed)."""
+    st = ClinicState(site=SITE, config=CONFIG, stale_s=0.5)
+    st.on_unit_status(
+        UnitStatus(site=SITE, unit="u1", t_host_ns=0, t_us=0, seq=1, fields={"rate": "60"}),
+        now_s=0.0,
+    )
+    for k in range(6):
+        _feed(st, 0.25 * k, n=15)
+    assert st.live_ready(now_s=1.3)  # followed all along
+    st.follow_live(False, now_s=1.3)
+    st.follow_live(True, now_s=100.0)
+    assert not st.live_ready(now_s=100.0)
+    _feed(st, 100.02, n=3)  # one pass of fusion's: 3 samples, far below the rate
+    assert st.live_ready(now_s=100.03)
+    b = _bed(st.snapshot(now_s=100.03))
+    assert b["status"] == "ok" and [s["last_seen_s"] for s in b["sensors"]] == [0.01, 0.01]
+    assert b["sensors"][0]["rate_hz"] == 3.0  # shown, not judged: the window is not full
+    for k in range(1, 6):
+        _feed(st, 100.02 + 0.25 * k, n=5)
+    b = _bed(st.snapshot(now_s=101.3))
+    assert b["problems"][0] == "Right upper arm: losing data: 20 of 60 samples/s"
+    # A sensor not heard since listening began: the page waits stale_s, then it is red.
+    st.follow_live(True, now_s=200.0)
+    assert not st.live_ready(now_s=200.4) and st.live_ready(now_s=200.5)
+    assert _bed(st.snapshot(now_s=200.5))["status"] == "alarm"
+
+
+def test_a_snapshot_of_some_beds_only() -> None:
+    st = ClinicState(site=SITE, config=CONFIG)
+    _feed(st, 1.0, flexion_rad=0.5, pronation_rad=0.0)
+    assert [b["id"] for b in st.snapshot(now_s=1.0)["beds"]] == ["bed-1", "bed-2"]
+    assert [b["id"] for b in st.snapshot(now_s=1.0, beds=("bed-2",))["beds"]] == ["bed-2"]
+    one = st.snapshot(now_s=1.0, beds=["bed-1", "bed-9"])
+    assert [b["id"] for b in one["beds"]] == ["bed-1"] and one["beds"][0]["angles"][0][
+        "deg"
+    ] == 28.6
+    assert st.snapshot(now_s=1.0, beds=())["beds"] == []

@@ -26,6 +26,13 @@ class RecordingBus:
     def __init__(self) -> None:
         self.calls: list[tuple] = []
         self.accept = True
+        self.watchers = 0  # pages showing live data (the real bus subscribes while one does)
+
+    def watch(self) -> None:
+        self.watchers += 1
+
+    def unwatch(self) -> None:
+        self.watchers -= 1
 
     def calibrate(self, bed: str, *, duration_s: float, timeout_s: float) -> dict:
         self.calls.append(("calibrate", bed, duration_s))
@@ -174,6 +181,51 @@ def test_the_websocket_sends_the_clinic_at_its_rate(env) -> None:
     assert frame["site"] == SITE and [b["id"] for b in frame["beds"]] == ["bed-1", "bed-2"]
     assert frame["beds"][0]["angles"][0]["deg"] == 57.3
     assert frame["t_ms"] > 1_700_000_000_000
+
+
+def test_a_page_is_sent_what_it_shows_and_watches_while_open(env) -> None:
+    """The overview gets every bed, a bed page its bed, the other pages none (the services
+    still: the banner); the live data is watched while a page is connected."""
+    import json
+
+    client, bus, clock, state, _ = env
+    login(client, "anna", "physio-pass-1")
+    _feed(state, clock.t, flexion_rad=1.0, pronation_rad=0.0)
+
+    def beds_once(ws, want: list[str]) -> list[str]:
+        for _ in range(50):  # frames already on their way may be of the previous view
+            got = [b["id"] for b in json.loads(ws.receive_text())["beds"]]
+            if got == want:
+                return got
+        return got
+
+    with client.websocket_connect("/ws") as ws:
+        assert [b["id"] for b in json.loads(ws.receive_text())["beds"]] == ["bed-1", "bed-2"]
+        assert bus.watchers == 1
+        ws.send_text(json.dumps({"view": "bed", "bed": "bed-1"}))
+        assert beds_once(ws, ["bed-1"]) == ["bed-1"]
+        frame = json.loads(ws.receive_text())
+        assert frame["beds"][0]["angles"][0]["deg"] == 57.3 and "services" in frame
+        ws.send_text(json.dumps({"view": "none"}))
+        assert beds_once(ws, []) == []
+        ws.send_text(json.dumps({"view": "all"}))
+        assert beds_once(ws, ["bed-1", "bed-2"]) == ["bed-1", "bed-2"]
+        ws.send_text(json.dumps({"view": "bed", "bed": "bed-9"}))  # no such bed: none
+        assert beds_once(ws, []) == []
+        ws.send_text("not json")  # anything else: every bed, as before a page says
+        assert beds_once(ws, ["bed-1", "bed-2"]) == ["bed-1", "bed-2"]
+    console = client.app.state.console
+    assert wait_until(lambda: bus.watchers == 0 and console.stats.clients == 0)
+    assert set(console._frames) <= {None, "", "bed-1", "bed-2"}  # bounded by the clinic's beds
+
+
+def wait_until(cond, timeout_s: float = 5.0) -> bool:
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while not cond() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return bool(cond())
 
 
 def test_sessions_list_and_files_stay_inside_the_bed_directory(env) -> None:

@@ -110,6 +110,14 @@ function onFrame(f) {
   lastFrameAt = performance.now();
   const stats = window.consoleStats;
   stats.frames += 1;
+  const present = new Set(f.beds.map((b) => b.id));
+  for (const [id, t] of Object.entries(traces)) { // a bed this view is not sent: a gap
+    if (present.has(id)) continue;
+    for (const tr of Object.values(t)) {
+      if (tr.length && tr[tr.length - 1][1] !== null) tr.push([f.t_ms, null]);
+      while (tr.length && f.t_ms - tr[0][0] > TRACE_S * 1000) tr.shift();
+    }
+  }
   for (const b of f.beds) {
     const t = traces[b.id] || (traces[b.id] = {});
     for (const a of b.angles) {
@@ -143,8 +151,23 @@ function schedule() {
   });
 }
 
+// What this page shows, so that the console sends (and reads) only that: every bed on the
+// overview, one on a bed page, none on the assignment and sessions pages.
+let socket = null;
+function liveView() {
+  const h = location.hash || "#/";
+  const m = h.match(/^#\/bed\/(.+)$/);
+  if (m) return { view: "bed", bed: decodeURIComponent(m[1]) };
+  return h === "#/" ? { view: "all" } : { view: "none" };
+}
+function sendView() {
+  if (socket && socket.readyState === WebSocket.OPEN) socket.send(JSON.stringify(liveView()));
+}
+
 function connect() {
   const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`);
+  socket = ws;
+  ws.onopen = sendView;
   ws.onmessage = (ev) => onFrame(JSON.parse(ev.data));
   ws.onclose = (ev) => {
     if (ev.code === 4401) { location.href = "/login"; return; }
@@ -198,9 +221,9 @@ function setChildren(e, key, make) {
 function drawTrace(c, tr, nowMs, spanS, { axes = false } = {}) {
   const [g, w, h] = fitCanvas(c);
   g.clearRect(0, 0, w, h);
-  const pts = tr ? tr.filter((p) => nowMs - p[0] <= spanS * 1000 && p[1] !== null) : [];
+  const pts = tr ? tr.filter((p) => nowMs - p[0] <= spanS * 1000) : [];
   let lo = -10, hi = 40;
-  for (const p of pts) { lo = Math.min(lo, p[1]); hi = Math.max(hi, p[1]); }
+  for (const p of pts) if (p[1] !== null) { lo = Math.min(lo, p[1]); hi = Math.max(hi, p[1]); }
   const step = hi - lo > 120 ? 45 : 30;
   lo = Math.floor(lo / step) * step; hi = Math.ceil(hi / step) * step;
   const left = axes ? 44 : 0;
@@ -214,7 +237,12 @@ function drawTrace(c, tr, nowMs, spanS, { axes = false } = {}) {
     if (axes) g.fillText(`${v}°`, 2, y(v) + 4);
   }
   g.strokeStyle = "#1f5fa8"; g.lineWidth = 2.5; g.beginPath();
-  pts.forEach((p, i) => (i ? g.lineTo(x(p[0]), y(p[1])) : g.moveTo(x(p[0]), y(p[1]))));
+  let pen = false; // lifted at a gap (null: the bed was not sent while another page showed)
+  for (const p of pts) {
+    if (p[1] === null) { pen = false; continue; }
+    if (pen) g.lineTo(x(p[0]), y(p[1])); else g.moveTo(x(p[0]), y(p[1]));
+    pen = true;
+  }
   g.stroke();
 }
 
@@ -570,6 +598,7 @@ function route() {
   else if ((m = h.match(/^#\/sessions\/(.+)$/))) sessionsPage(decodeURIComponent(m[1]));
   else if (h === "#/assignment") assignmentPage();
   else overview();
+  sendView();
 }
 
 document.getElementById("logout").onclick = async () => {
