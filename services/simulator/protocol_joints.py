@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.simulator.protocol_table4 import Protocol
+from services.simulator.protocol_table4 import Knots, Protocol
 
 JOINT_EXERCISES = {
     "knee": ("knee_flex", "knee_rot"),
@@ -46,79 +46,57 @@ def build_joint_protocol(
         raise ValueError(f"movements must be one of {MOVEMENTS}, not {movements!r}")
     hinge_on = movements in ("all", "hinge")
     axial_on = movements in ("all", "axial")
-    t: list[float] = [0.0]
-    a: list[float] = [0.0]
-    b: list[float] = [0.0]
-    labels: list[str] = []
-    reps: list[tuple[str, float, float]] = []
-
-    def go(dt: float, x: float, y: float, label: str) -> None:
-        t.append(t[-1] + dt)
-        a.append(x)
-        b.append(y)
-        labels.append(label)
-
-    def hold(dt: float, label: str) -> None:
-        go(dt, a[-1], b[-1], label)
-
-    def jitter(x: float) -> float:
-        return x * float(rng.uniform(0.9, 1.1))
+    k = Knots(rng)
+    go, hold, jitter = k.go, k.hold, k.jitter
 
     def peak(x: float) -> float:
         return float(rng.normal(x, 1.5))
 
     hold(static_s, "static")
-    t_still_end = t[-1]
+    t_still_end = k.now
     if joint == "knee":
         if hinge_on:
             for _ in range(reps_per_exercise):
-                start = t[-1]
+                start = k.now
                 go(jitter(1.3), peak(90.0), 0.0, "knee_flex")
                 hold(jitter(0.25), "knee_flex")
                 go(jitter(1.3), 0.0, 0.0, "knee_flex")
-                reps.append(("knee_flex", start, t[-1]))
+                k.reps.append(("knee_flex", start, k.now))
                 hold(jitter(0.4), "knee_flex")
         if axial_on:
             bent = float(rng.uniform(85.0, 95.0))
             go(jitter(1.5), bent, 0.0, "transition")
             hold(0.8, "transition")
             for _ in range(reps_per_exercise):
-                start = t[-1]
+                start = k.now
                 go(jitter(0.9), bent, peak(25.0), "knee_rot")
                 hold(jitter(0.2), "knee_rot")
                 go(jitter(1.4), bent, peak(-30.0), "knee_rot")
                 hold(jitter(0.2), "knee_rot")
                 go(jitter(0.9), bent, 0.0, "knee_rot")
-                reps.append(("knee_rot", start, t[-1]))
+                k.reps.append(("knee_rot", start, k.now))
                 hold(jitter(0.3), "knee_rot")
             go(jitter(1.5), 0.0, 0.0, "transition")
     elif joint == "wrist" and hinge_on:
         for _ in range(reps_per_exercise):
-            start = t[-1]
+            start = k.now
             go(jitter(0.9), peak(60.0), 0.0, "wrist_flex")
             hold(jitter(0.2), "wrist_flex")
             go(jitter(1.3), peak(-45.0), 0.0, "wrist_flex")
             hold(jitter(0.2), "wrist_flex")
             go(jitter(0.8), 0.0, 0.0, "wrist_flex")
-            reps.append(("wrist_flex", start, t[-1]))
+            k.reps.append(("wrist_flex", start, k.now))
             hold(jitter(0.3), "wrist_flex")
     elif joint == "shoulder" and hinge_on:
         for _ in range(reps_per_exercise + 3):
-            start = t[-1]
+            start = k.now
             go(jitter(0.8), peak(35.0), 0.0, "pendulum")
             go(jitter(1.4), peak(-25.0), 0.0, "pendulum")
             go(jitter(0.7), 0.0, 0.0, "pendulum")
-            reps.append(("pendulum", start, t[-1]))
+            k.reps.append(("pendulum", start, k.now))
         hold(0.3, "transition")
-    if len(t) == 2:  # nothing but the pose: a while of (swaying) standing instead
+    if len(k.t) == 2:  # nothing but the pose: a while of (swaying) standing instead
         hold(20.0, "transition")
-    t_end_still = t[-1]
+    t_end_still = k.now
     hold(end_static_s, "static")
-    return Protocol(
-        t=np.asarray(t),
-        flexion_deg=np.asarray(a),
-        pronation_deg=np.asarray(b),
-        labels=np.asarray(labels, dtype="<U11"),
-        reps=reps,
-        still=[(-np.inf, t_still_end), (t_end_still, np.inf)],
-    )
+    return k.protocol(still_until=t_still_end, still_from=t_end_still)

@@ -77,6 +77,46 @@ class Protocol:
         return env
 
 
+class Knots:
+    """A protocol drawn knot by knot: `go` strokes to a rest point (both angles, degrees) in
+    `dt` s, `hold` stays; `jitter` draws a duration ±10 %; `protocol` the result, still before
+    `still_until` and from `still_from` on (the static poses)."""
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+        self.t: list[float] = [0.0]
+        self.a: list[float] = [0.0]
+        self.b: list[float] = [0.0]
+        self.labels: list[str] = []
+        self.reps: list[tuple[str, float, float]] = []
+
+    @property
+    def now(self) -> float:
+        return self.t[-1]
+
+    def go(self, dt: float, a: float, b: float, label: str) -> None:
+        self.t.append(self.t[-1] + dt)
+        self.a.append(a)
+        self.b.append(b)
+        self.labels.append(label)
+
+    def hold(self, dt: float, label: str) -> None:
+        self.go(dt, self.a[-1], self.b[-1], label)
+
+    def jitter(self, x: float) -> float:
+        return x * float(self.rng.uniform(0.9, 1.1))
+
+    def protocol(self, *, still_until: float, still_from: float) -> Protocol:
+        return Protocol(
+            t=np.asarray(self.t),
+            flexion_deg=np.asarray(self.a),
+            pronation_deg=np.asarray(self.b),
+            labels=np.asarray(self.labels, dtype="<U11"),
+            reps=self.reps,
+            still=[(-np.inf, still_until), (still_from, np.inf)],
+        )
+
+
 def build_protocol(
     *,
     rng: np.random.Generator,
@@ -89,46 +129,30 @@ def build_protocol(
     `rng` seeds durations (±10 %) and peak angles (90 ± 3°, 142 ± 3° capped at 145°,
     pronation 75 ± 3°, supination -80 ± 3°). Total about 65 s with the default static time.
     """
-    t: list[float] = [0.0]
-    flex: list[float] = [0.0]
-    pron: list[float] = [0.0]
-    labels: list[str] = []
-    reps: list[tuple[str, float, float]] = []
-
-    def go(dt: float, f: float, p: float, label: str) -> None:
-        t.append(t[-1] + dt)
-        flex.append(f)
-        pron.append(p)
-        labels.append(label)
-
-    def hold(dt: float, label: str) -> None:
-        go(dt, flex[-1], pron[-1], label)
-
-    def jitter(x: float) -> float:
-        return x * float(rng.uniform(0.9, 1.1))
-
+    k = Knots(rng)
+    go, hold, jitter = k.go, k.hold, k.jitter
     hold(static_s, "static")
-    t_still_end = t[-1]
+    t_still_end = k.now
 
     # Item 1a: 5 flexions 0 -> ~90 -> 0.
     for _ in range(reps_per_exercise):
-        start = t[-1]
+        start = k.now
         peak = float(rng.normal(90.0, 1.5))
         go(jitter(1.2), peak, 0.0, "flexion_90")
         hold(jitter(0.25), "flexion_90")
         go(jitter(1.2), 0.0, 0.0, "flexion_90")
-        reps.append(("flexion_90", start, t[-1]))
+        k.reps.append(("flexion_90", start, k.now))
         hold(jitter(0.4), "flexion_90")
     hold(0.6, "transition")
 
     # Item 1b: 5 flexions to the maximum possible.
     for _ in range(reps_per_exercise):
-        start = t[-1]
+        start = k.now
         peak = min(float(rng.normal(142.0, 1.5)), 145.0)
         go(jitter(1.5), peak, 0.0, "flexion_max")
         hold(jitter(0.3), "flexion_max")
         go(jitter(1.5), 0.0, 0.0, "flexion_max")
-        reps.append(("flexion_max", start, t[-1]))
+        k.reps.append(("flexion_max", start, k.now))
         hold(jitter(0.4), "flexion_max")
 
     # Item 2: elbow to ~90° with the thumb up (pronation 0), then 5 pronation-supination cycles.
@@ -136,23 +160,16 @@ def build_protocol(
     go(jitter(1.5), elbow, 0.0, "transition")
     hold(0.8, "transition")
     for _ in range(reps_per_exercise):
-        start = t[-1]
+        start = k.now
         go(jitter(0.9), elbow, float(rng.normal(75.0, 1.5)), "pronation")
         hold(jitter(0.2), "pronation")
         go(jitter(1.5), elbow, float(rng.normal(-80.0, 1.5)), "pronation")
         hold(jitter(0.2), "pronation")
         go(jitter(0.9), elbow, 0.0, "pronation")
-        reps.append(("pronation", start, t[-1]))
+        k.reps.append(("pronation", start, k.now))
         hold(jitter(0.3), "pronation")
     go(jitter(1.5), 0.0, 0.0, "transition")
-    t_end_still = t[-1]
+    t_end_still = k.now
     hold(end_static_s, "static")
 
-    return Protocol(
-        t=np.asarray(t),
-        flexion_deg=np.asarray(flex),
-        pronation_deg=np.asarray(pron),
-        labels=np.asarray(labels, dtype="<U11"),
-        reps=reps,
-        still=[(-np.inf, t_still_end), (t_end_still, np.inf)],
-    )
+    return k.protocol(still_until=t_still_end, still_from=t_end_still)
