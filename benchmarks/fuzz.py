@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.util
 import json
 import math
 import os
@@ -64,6 +63,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import capacity  # the good stream and the recordings' reader
 import numpy as np
 from _local import ROOT, free_port
 
@@ -76,18 +76,6 @@ MAX_DATAGRAM = 1472
 INFLIGHT_BYTES = 2_500_000  # datagram bytes (with a kernel overhead each) not yet acknowledged
 SKB_OVERHEAD = 1_024  # bytes the kernel charges a datagram beyond its payload, rounded up
 HEALTH_PERIOD_S = 0.2  # ingest's health period in a fuzz run: the sender's acknowledgements
-
-
-def _capacity():
-    """benchmarks/capacity.py as a module (the good stream and the recordings' reader)."""
-    if "capacity" in sys.modules:
-        return sys.modules["capacity"]
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    spec = importlib.util.spec_from_file_location("capacity", ROOT / "benchmarks" / "capacity.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["capacity"] = mod
-    spec.loader.exec_module(mod)
-    return mod
 
 
 # --- the wire fuzzer -------------------------------------------------------------------------
@@ -479,13 +467,12 @@ def compare_good(
     """Good samples recorded exactly (bits of every field, each once) per good sensor. The
     victim unit's recording also holds the spoofed records that named it (`spoofed`): its good
     samples must all be there too, exactly."""
-    cap = _capacity()
     want = expected.arrays()
     exact = mismatched = missing = extra = spoofed = repeated = 0
     problems: list[str] = []
     for b in range(beds):
-        got_all = recorded_imu(data_dir / SITE / cap.bed_id(b))
-        for key in [k for k in want if k[0] == cap.unit_id(b)]:
+        got_all = recorded_imu(data_dir / SITE / capacity.bed_id(b))
+        for key in [k for k in want if k[0] == capacity.unit_id(b)]:
             w, got = want[key], got_all.get(key)
             n = len(w["seq"])
             if got is None:
@@ -526,7 +513,7 @@ def compare_good(
 # --- the run: `kinestream run`, a watch on its health, the sender --------------------------------
 def children(pid: int) -> dict[int, str]:
     """pid -> service name of the direct children of `pid` (/proc)."""
-    return _capacity().children(pid)
+    return capacity.children(pid)
 
 
 class Watch:
@@ -721,7 +708,7 @@ class Sender:
         w, s = self.w, self.sent
         off, due = w.off.tolist(), w.due.tolist()
         n_d, mv = len(due), memoryview(w.buf)
-        units = [_capacity().unit_id(u) for u in w.unit.tolist()]
+        units = [capacity.unit_id(u) for u in w.unit.tolist()]
         i = c = 0
         t0 = time.perf_counter()
         t_hostile0 = None
@@ -789,8 +776,7 @@ class Pipeline:
     """`kinestream run` (capacity.Pipeline's stop and bookkeeping) with extra environment."""
 
     def __init__(self, clinic: Path, data: Path, anchor: str, log: Path, env: dict) -> None:
-        cap = _capacity()
-        self._p = cap.Pipeline.__new__(cap.Pipeline)
+        self._p = capacity.Pipeline.__new__(capacity.Pipeline)
         self._p.proc = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "run", "--config", str(clinic),
              "--data", str(data), "--connect", anchor, "--log-level", "WARNING"],
@@ -805,8 +791,7 @@ class Pipeline:
 
     def identities(self) -> dict[int, tuple[str, int | None]]:
         """pid -> (service, start time) of every child alive now."""
-        cap = _capacity()
-        return {p: (n, cap.start_time(p)) for p, n in self.refresh().items()}
+        return {p: (n, capacity.start_time(p)) for p, n in self.refresh().items()}
 
     def stop(self, timeout_s: float) -> float:
         return self._p.stop(timeout_s)
@@ -884,14 +869,13 @@ def fuzz_run(
     `victim`: the last bed's unit also gets spoofed valid records with boundary values."""
     from runtime.transport import ZenohSettings, open_session
 
-    cap = _capacity()
     root.mkdir(parents=True, exist_ok=True)
-    shape = cap.make_shape("arm")
+    shape = capacity.make_shape("arm")
     udp, anchor_port = free_port(socket.SOCK_DGRAM), free_port()
     anchor = f"tcp/127.0.0.1:{anchor_port}"
     clinic = root / "clinic.toml"
-    clinic.write_text(cap.clinic_toml(shape, beds, port=udp))
-    wire = cap.build_wire(shape, beds, cycle_s=12, n_patterns=1, seed=seed)  # one motion
+    clinic.write_text(capacity.clinic_toml(shape, beds, port=udp))
+    wire = capacity.build_wire(shape, beds, cycle_s=12, n_patterns=1, seed=seed)  # one motion
     data = root / "data"
     env = {
         "KINESTREAM_INGEST_HEALTH_PERIOD_S": str(HEALTH_PERIOD_S),
@@ -900,19 +884,20 @@ def fuzz_run(
     pipe = Pipeline(clinic, data, anchor, root / "run.log", env)
     session = watch = bus_fuzzer = None
     try:
-        cap.wait_port(anchor_port, 30.0)
+        capacity.wait_port(anchor_port, 30.0)
         session = open_session(ZenohSettings(connect=[anchor], listen=["tcp/127.0.0.1:0"]))
         watch = Watch(session)
         if not watch.wait(lambda h: set(SERVICES) <= set(h), 60.0):
             raise RuntimeError(f"services did not report: {sorted(watch.health)}")
         kids_before = pipe.identities()
-        good_units = [cap.unit_id(b) for b in range(beds)]
+        good_units = [capacity.unit_id(b) for b in range(beds)]
         victim_unit = good_units[-1] if victim else None
         fuzzer = WireFuzzer(seed, good_units, victim=victim_unit) if hostile else None
         sender = Sender(wire, udp, watch, fuzzer, seed)
         sender.progress_s = progress_s
         if bus:
-            bus_fuzzer = BusFuzzer(session, seed=seed, beds=[cap.bed_id(b) for b in range(beds)],
+            bus_fuzzer = BusFuzzer(session, seed=seed,
+                                   beds=[capacity.bed_id(b) for b in range(beds)],
                                    units=good_units, count=bus, rate_hz=bus_rate)  # fmt: skip
             bus_fuzzer.start(after_s=0.5)
         sent = sender.run(min_seconds=min_seconds, hostile=hostile)
@@ -936,9 +921,13 @@ def fuzz_run(
     good = compare_good(sent.good, data, beds, victim=good_units[-1] if victim else None)
     joints, calibrated = {}, {}
     for b in range(beds):
-        t, cal = recorded_joints(data / SITE / cap.bed_id(b))
-        joints[cap.bed_id(b)] = (len(t), len(np.unique(t)), sent.frames_per_unit[cap.unit_id(b)])
-        calibrated[cap.bed_id(b)] = cal
+        t, cal = recorded_joints(data / SITE / capacity.bed_id(b))
+        joints[capacity.bed_id(b)] = (
+            len(t),
+            len(np.unique(t)),
+            sent.frames_per_unit[capacity.unit_id(b)],
+        )
+        calibrated[capacity.bed_id(b)] = cal
     res = Result(sent, health, log, kids_before, kids_after, good, joints, calibrated)
     if bus_fuzzer is not None:
         res.bus = bus_fuzzer.summary()
@@ -1384,7 +1373,7 @@ def main() -> int:
     # The victim's counts are the spoofer's too, and what its bed makes of spoofed valid
     # records is its own (as in tests/integration/test_fuzz_wire.py): the others are checked.
     victim_unit, victim_bed = (
-        (_capacity().unit_id(a.beds - 1), _capacity().bed_id(a.beds - 1)) if a.victim else ("", "")
+        (capacity.unit_id(a.beds - 1), capacity.bed_id(a.beds - 1)) if a.victim else ("", "")
     )
     dups_ok = all(
         c.duplicate == s.duplicates[(c.unit, c.sensor)]

@@ -8,8 +8,6 @@ calibration has its joint angles, live on Zenoh and recorded (so does every fram
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 import threading
 from pathlib import Path
 
@@ -21,21 +19,12 @@ from runtime.transport import ZenohSettings
 from runtime.transport import open_session as open_zenoh
 from schemas import bundles, keys
 from schemas.messages import IngestHealth, from_bytes
-from tests.conftest import ROOT, free_port, kinestream, stop, wait_for
+from tests.benchmarks_support import benchmark
+from tests.conftest import free_port, kinestream, stop, wait_for
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
 BEDS = 24  # x 2 sensors x 120 Hz = 5,760 samples/s, 2,880 datagrams/s
 SECONDS = 12.0  # the 5 s still pose (calibration), then movement
-
-
-def _capacity():
-    """benchmarks/capacity.py as a module (it imports benchmarks/_local.py)."""
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    spec = importlib.util.spec_from_file_location("capacity", ROOT / "benchmarks" / "capacity.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["capacity"] = mod
-    spec.loader.exec_module(mod)
-    return mod
 
 
 class Live:
@@ -68,7 +57,7 @@ class Live:
 
 
 def test_a_high_rate_burst_loses_nothing(tmp_path: Path) -> None:
-    cap = _capacity()
+    cap = benchmark("capacity")
     shape = cap.make_shape("arm")
     udp = free_port(kind=2)
     clinic = tmp_path / "clinic.toml"

@@ -10,14 +10,12 @@ patients streaming in real time.
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import pytest
 
 from services.ingest.protocol import REASONS
-from tests.conftest import ROOT
+from tests.benchmarks_support import benchmark
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 BEDS = 4
@@ -25,15 +23,8 @@ HOSTILE = 30_000
 
 
 def fuzz_module():
-    """benchmarks/fuzz.py as a module (it imports benchmarks/_local.py and capacity.py)."""
-    if "fuzz" in sys.modules:
-        return sys.modules["fuzz"]
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    spec = importlib.util.spec_from_file_location("fuzz", ROOT / "benchmarks" / "fuzz.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["fuzz"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    """benchmarks/fuzz.py (test_fuzz_bus.py takes it from here too)."""
+    return benchmark("fuzz")
 
 
 def test_the_boundary_cases_are_what_the_parser_says() -> None:
