@@ -220,22 +220,9 @@ def fit_clock(
 
 # --- static calibration over the whole session --------------------------------------------------
 @dataclass
-class SensorSeries:
-    """One sensor's whole session after offline fusion: identity, nominal mount (4,), session
-    times (N,) ns, orientation (N, 4) sensor -> ENU, bias (N, 3), raw acc/gyr/mag (N, 3),
-    period s (`calibration.SensorWindow` fields, for all of the session)."""
-
-    unit: str
-    sensor: int
-    segment: str
-    mount: np.ndarray
-    t_ns: np.ndarray
-    quat: np.ndarray
-    bias: np.ndarray
-    acc: np.ndarray
-    gyr: np.ndarray
-    mag: np.ndarray
-    period_s: float
+class SensorSeries(SensorWindow):
+    """One sensor's whole session after offline fusion: a `calibration.SensorWindow` that
+    spans all of it, and cuts the calibration windows out of it."""
 
     def window(self, start_ns: int, end_ns: int) -> SensorWindow:
         a = int(np.searchsorted(self.t_ns, start_ns, side="left"))

@@ -259,8 +259,9 @@ def reprocess_bed(
         mag = np.concatenate([o.mag for _, _, o, _ in parts])
         whole.append(
             SensorSeries(
-                s.unit, s.sensor, s.segment, mount_quat(s.mount_deg), arr["t_ns"], arr["quat"],
-                arr["bias"], cat[0], cat[1], mag, parts[-1][3],
+                unit=s.unit, sensor=s.sensor, segment=s.segment, mount=mount_quat(s.mount_deg),
+                t_ns=arr["t_ns"], quat=arr["quat"], acc=cat[0], gyr=cat[1], mag=mag,
+                bias=arr["bias"], period_s=parts[-1][3],
             )
         )  # fmt: skip
     if not orientations:
