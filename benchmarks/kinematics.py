@@ -22,10 +22,12 @@ The target is >= 200k joint-angle samples/s in one process.
 Zenoh hop, on a virtual monotonic clock): `--beds` beds of one unit of 2 sensors (right upper
 arm, forearm) at 120 Hz doing elbow flexion and pronation repetitions, each bed's static
 calibration first, then one segment bundle per fusion pass (`--pass-ms`: every bed's samples of
-the pass in one message), the loop stepped at each arrival (joint angles, and its 50 ms tick:
-timeouts, functional calibration, live analytics, health). Prints the CPU per raw (segment)
-sample, what each output kind cost in messages and bytes, the same work without the ticks
-(joints only: what the tick adds), and the per-sample scipy loop as the same-run baseline.
+the pass in one message), the loop stepped at each arrival and at its own wake-ups (joint
+angles, a big clinic's rounds gathering `gather_ms` of passes, and its 50 ms tick: timeouts,
+functional calibration, live analytics, health). Prints the CPU per raw (segment) sample, what
+each output kind cost in messages and bytes, the same work without the ticks (joints only: what
+the tick adds), the loop with rounds not gathered (`gather_ms` 0: one round per bundle, the
+joint angles compared), and the per-sample scipy loop as the same-run baseline.
 `--profile` adds cProfile's top functions of the mix.
 """
 
@@ -44,6 +46,7 @@ from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from schemas import bundles
 from schemas.batches import FLAG_CALIBRATED, SEGMENT
 from schemas.bundles import BundleWriter
 from schemas.quat import from_rotation, xyzw
@@ -256,6 +259,7 @@ class _Sink:
     def __init__(self) -> None:
         self.msgs: dict[str, list[int]] = {}
         self.joints = hashlib.sha256()  # of every joint bundle, in order (the same code or not)
+        self.streams: dict[tuple[str, str], list[bytes]] = {}  # (bed, joint) -> its samples
 
     def __call__(self, out) -> None:
         for key, payload in out:
@@ -266,14 +270,32 @@ class _Sink:
             m[1] += len(payload)
             if kind == "data":
                 self.joints.update(payload)
+                for st in bundles.decode(payload):
+                    self.streams.setdefault((st.owner, st.name), []).append(st.samples.tobytes())
+
+    def angles_digest(self) -> str:
+        """sha256 of every joint stream's samples in order, whatever the bundles they came in
+        (rounds of several passes give other bundles, the same angles)."""
+        h = hashlib.sha256()
+        for k in sorted(self.streams):
+            h.update(repr(k).encode())
+            h.update(b"".join(self.streams[k]))
+        return h.hexdigest()[:16]
 
 
 def mix(
-    msgs: list, *, ticks: bool = True, shed: bool = False, profile: bool = False
+    msgs: list,
+    *,
+    ticks: bool = True,
+    shed: bool = False,
+    profile: bool = False,
+    settings: dict | None = None,
 ) -> tuple[float, _Sink, object]:
-    """CPU s of the `--mix` inbox through `Loop` (stepped at each arrival, ticks when due;
-    `ticks=False`: the engine's `process` only; `shed`: every message as if it had waited
-    past `shed_analytics_after_ms`, so live analytics are shed), the sink, and the loop."""
+    """CPU s of the `--mix` inbox through `Loop` (stepped at each arrival and at its own
+    wake-ups, `Loop.due_ns`: ticks, gathered rounds; `ticks=False`: the engine's `process`
+    per bundle only; `shed`: every message as if it had waited past
+    `shed_analytics_after_ms`, so live analytics are shed; `settings` more
+    KinematicsSettings), the sink, and the loop."""
     import cProfile
     import pstats
     import queue
@@ -287,26 +309,35 @@ def mix(
     clocks = {"mono_ns": lambda: clock[0]}
     if "wall_ns" in inspect.signature(Loop).parameters:  # (not in a version before it)
         clocks["wall_ns"] = lambda: clock[0] + late_ns
-    loop = Loop(Engine(KinematicsSettings(site="bench")), inbox, sink, **clocks)
+    loop = Loop(Engine(KinematicsSettings(site="bench", **(settings or {}))), inbox, sink, **clocks)
+    wakes = hasattr(loop, "due_ns")  # (not in a version before it: stepped at arrivals only)
     prof = cProfile.Profile() if profile else None
     gc.collect()
     t0 = time.process_time()
     if prof:
         prof.enable()
-    steps = []  # CPU ns of each step: the longest is how long the joint angles can pause
+    steps = []  # CPU ns of each step that computed: the longest is how long angles can pause
     for now, item in msgs:
+        while ticks and wakes and (due := loop.due_ns()) < now:  # its timeouts before this
+            clock[0] = max(clock[0], due)
+            c, r = time.thread_time_ns(), loop.rounds
+            loop.step(timeout_s=0)
+            if loop.rounds != r:
+                steps.append(time.thread_time_ns() - c)
         clock[0] = now
         inbox.put((*item, now))
         if ticks:
-            c = time.thread_time_ns()
+            c, r = time.thread_time_ns(), getattr(loop, "rounds", 0)
             loop.step(timeout_s=0)
-            if item[0] == "segment":
+            if item[0] == "segment" and (not wakes or loop.rounds != r):
                 steps.append(time.thread_time_ns() - c)
         else:
             loop._segments([item[2]], now_ns=now) if item[0] == "segment" else loop.handle(
                 *item, now_ns=now
             )
             sink(loop.engine.process(now_ns=now))
+    if ticks and wakes:
+        loop.flush()  # the round gathered last (as the service does when it stops)
     if prof:
         prof.disable()
     cpu = time.process_time() - t0
@@ -326,11 +357,13 @@ def mix_main(a) -> int:
         f" bundle per {a.pass_ms:g} ms pass ({segs} bundles), {a.seconds:g} s of data,"
         f" {raw:,} raw samples"
     )
-    modes = (
+    modes = [
         ("joints only (no ticks)", {"ticks": False}),
         ("loop, analytics shed", {"shed": True}),
         ("loop with ticks", {"profile": a.profile}),
-    )
+    ]
+    if "gather_ms" in KinematicsSettings.model_fields:  # (not in a version before it)
+        modes.append(("loop, rounds not gathered", {"settings": {"gather_ms": 0}}))
     best: dict[str, tuple] = {}
     for _ in range(a.repeat):  # interleaved; the least CPU of each (the least disturbed)
         for name, kw in modes:
@@ -354,7 +387,14 @@ def mix_main(a) -> int:
         f"{k} {n:,} msgs {b / 1e6:.1f} MB" for k, (n, b) in sorted(sink.msgs.items())))  # fmt: skip
     print(
         f"analytics shed: {e.analytics_shed}; joint bundles sha256 {sink.joints.hexdigest()[:16]}"
+        f"; joint angles (each stream's samples in order) sha256 {sink.angles_digest()}"
     )
+    loop = best["loop with ticks"][3]
+    print(f"rounds (joint-angle passes) of the loop with ticks: {getattr(loop, 'rounds', '-')}")
+    if "loop, rounds not gathered" in best:
+        _, s0, _, l0 = best["loop, rounds not gathered"]
+        same = "identical" if s0.angles_digest() == sink.angles_digest() else "DIFFERENT"
+        print(f"rounds not gathered: {l0.rounds} rounds, joint angles {same}")
     return 0
 
 

@@ -109,6 +109,7 @@ class Engine:
         self._timelines: dict[str, _Timeline] = {}  # bed -> its newest accepted sample time
         self._round_newest: dict[str, int] = {}  # bed -> its newest before this round
         self._joint_key = keys.data(self.site, "joint", settings.instance)
+        self.round_streams = 0  # (bed, segment) streams of the latest round (the loop's gather)
 
     def accepts(self, bed: str) -> bool:
         s = self.settings
@@ -187,6 +188,7 @@ class Engine:
         for s in mine:
             spans.setdefault((s.owner, s.name), []).append((lo, lo + s.n))
             lo += s.n
+        self.round_streams = len(spans)
         for (bed, segment), parts in spans.items():  # heading `auto`: the disturbance flags
             b = self.beds.get(bed)
             if b is not None and b.heading_mode == "auto":

@@ -27,6 +27,12 @@ class Loop:
     service answers each fusion bundle at once), under load at least every `PROCESS_S`, so a
     backlog goes through as a few large rounds; `tick` work every `TICK_S`.
 
+    A big clinic's round (more than `gather_above_streams` streams in the latest) waits for
+    the bundles that arrive within `gather_ms` of its first: a round's cost is mostly per
+    (bed, segment) stream, whatever its samples, so two or three fusion passes in one round
+    cost little more than one (the angles are the same, bit for bit; the oldest samples of a
+    round wait up to `gather_ms` longer).
+
     `mono_ns` the monotonic clock of every timeout and idle time (injected: tests never
     sleep; a wall clock step must not end a session); `wall_ns` the clock of the edge's
     receive times (the `Inbox` stamps each message): how long the oldest message of a step
@@ -48,16 +54,44 @@ class Loop:
         self.wall_ns = wall_ns
         self.dropped = 0  # messages the edge's bounded inbox refused (set by the edge)
         self.waited_ns = 0  # the longest wait in the inbox of a message taken since the tick
+        self.rounds = 0  # joint-angle rounds computed (`process` calls)
         self._fresh = False  # segments in since the last `process`
         self._last_process = self._next_tick = mono_ns()
         self._logged: set[str] = set()
+        s = engine.settings
+        self._gather_ns = int(s.gather_ms * 1e6)
+        self._held: list[bytes] = []  # segment bundles of the round being gathered
+        self._held_mono = self._held_wall = 0  # when its first was taken / stamped by the edge
+
+    @property
+    def gathering(self) -> bool:
+        """Rounds gather bundles (see the class): the latest round was a big clinic's."""
+        return self._gather_ns > 0 and (
+            self.engine.round_streams > self.engine.settings.gather_above_streams
+        )
+
+    def due_ns(self) -> int:
+        """The monotonic time of the next work due without input: the gathered round or the
+        tick (a driver on a virtual clock steps the loop then)."""
+        if not self._held:
+            return self._next_tick
+        return min(self._next_tick, self.mono_ns() + self._gather_left_ns(self.mono_ns()))
+
+    def _gather_left_ns(self, now_ns: int) -> int:
+        """How long the gathered round may still wait: its first bundle's age by either clock
+        (the edge's receive stamp or when it was taken), so neither clock's step holds it."""
+        age = max(now_ns - self._held_mono, self.wall_ns() - self._held_wall)
+        return min(self._gather_ns, max(0, self._gather_ns - age))
 
     def step(self, timeout_s: float = TICK_S) -> None:
-        """Take what is queued (waiting at most `timeout_s` for a first message; at most
-        `MAX_DRAIN`), compute and tick when due. A run of segment bundles goes to the engine
-        at once (each bed's samples joined: a backlog costs less per bundle)."""
+        """Take what is queued (waiting at most `timeout_s` for a first message, less while a
+        round is gathered; at most `MAX_DRAIN`), compute and tick when due. A run of segment
+        bundles goes to the engine at once (each bed's samples joined: a backlog costs less
+        per bundle)."""
+        if self._held:
+            timeout_s = min(timeout_s, self._gather_left_ns(self.mono_ns()) / 1e9)
         try:
-            msgs = [self.inbox.get(timeout=timeout_s)]
+            msgs = [self.inbox.get(timeout=timeout_s) if timeout_s > 0 else self.inbox.get_nowait()]
         except queue.Empty:
             msgs = []
         while msgs and len(msgs) < MAX_DRAIN:
@@ -69,19 +103,25 @@ class Loop:
         if msgs and len(msgs[0]) > 3:  # the edge's receive time: the oldest taken is first
             # (a wall clock step forward reads as one long wait: one period shed at most)
             self.waited_ns = max(self.waited_ns, self.wall_ns() - msgs[0][3])
-        run: list[bytes] = []
-        for kind, key, payload, *_ in msgs:  # (the edge's Inbox adds a receive time)
+        for kind, key, payload, *stamp in msgs:  # (the edge's Inbox adds a receive time)
             if kind == "segment":
-                run.append(payload)
+                if not self._held:
+                    self._held_mono = now
+                    self._held_wall = stamp[0] if stamp else self.wall_ns()
+                self._held.append(payload)
                 continue
-            self._segments(run, now_ns=now)
-            run = []
+            self._push_held(now)  # in arrival order
             self.handle(kind, key, payload, now_ns=now)
-        self._segments(run, now_ns=now)
-        if self._fresh and (self.inbox.empty() or now - self._last_process >= PROCESS_S * 1e9):
-            self._fresh = False
-            self._last_process = now
-            self._guarded("process", lambda: self.put(self.engine.process(now_ns=now)))
+        round_due = False
+        if self._held and (
+            not self.gathering or len(self._held) >= MAX_DRAIN or self._gather_left_ns(now) == 0
+        ):
+            round_due = self.gathering
+            self._push_held(now)
+        if self._fresh and (
+            round_due or self.inbox.empty() or now - self._last_process >= PROCESS_S * 1e9
+        ):
+            self._process(now)
         if now >= self._next_tick:
             self._next_tick = now + int(TICK_S * 1e9)
             e = self.engine
@@ -96,6 +136,24 @@ class Loop:
             )
             self.waited_ns = 0
             self._guarded("tick", lambda: self.put(e.tick(now_ns=now, behind=behind)))
+
+    def flush(self) -> None:
+        """Compute what is gathered or pushed now (the service stopping)."""
+        now = self.mono_ns()
+        self._push_held(now)
+        if self._fresh:
+            self._process(now)
+
+    def _push_held(self, now_ns: int) -> None:
+        if self._held:
+            held, self._held = self._held, []
+            self._segments(held, now_ns=now_ns)
+
+    def _process(self, now_ns: int) -> None:
+        self._fresh = False
+        self._last_process = now_ns
+        self.rounds += 1
+        self._guarded("process", lambda: self.put(self.engine.process(now_ns=now_ns)))
 
     def _segments(self, payloads: list[bytes], *, now_ns: int) -> None:
         if not payloads:

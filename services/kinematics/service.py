@@ -53,5 +53,6 @@ def main(conf: zenoh.Config, settings: KinematicsSettings, *, stop: threading.Ev
             loop.step()
         for sub in subs:
             sub.undeclare()
+        loop.flush()  # a gathered round goes out before the publishers close
         pubs.close()
     return 0

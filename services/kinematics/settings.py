@@ -33,6 +33,12 @@ class KinematicsSettings(ShardedSettings):
     max_queue: int = Field(20_000, ge=100)
     shed_analytics_above: int = Field(200, ge=1)
     shed_analytics_after_ms: float = Field(100.0, gt=0)
+    # --- rounds: an idle service computes each fusion bundle at once; once a round carried
+    # more than `gather_above_streams` (bed, segment) streams, a round gathers the bundles
+    # that arrive within `gather_ms` of its first (a round costs mostly per stream, so two
+    # or three passes of a big clinic cost little more than one). 0 ms: never gather.
+    gather_above_streams: int = Field(100, ge=0)
+    gather_ms: float = Field(30.0, ge=0, le=1000)
     # --- bed tables: ids come from the network; past this many beds the one fed longest ago
     # is forgotten (counted in health), so made-up bed ids cannot exhaust memory.
     max_beds: int = Field(1_000, ge=1)
