@@ -99,9 +99,8 @@ def _line(service: str, h: Message) -> tuple[str, list[str], list[str]]:
             )
         refused = {k: v for k, v in h.rejected.items() if v and k != "invalid"}
         if refused or h.beds_evicted:
-            detail = ", ".join(f"{k} {v}" for k, v in sorted(refused.items()))
             warnings.append(
-                f"kinematics {h.instance}: input refused ({detail or 'none'}), "
+                f"kinematics {h.instance}: input refused ({_by_reason(refused) or 'none'}), "
                 f"{h.beds_evicted} beds forgotten to make room"
             )
         for bed_joint, grade in sorted(h.calibration_grades.items()):
