@@ -33,7 +33,7 @@ the prior axis (Z for flexion, Y for pronation, within `cone_deg`, faster than `
 an axis is the principal eigenvector of the pooled scatter (= SVD of the stacked increments, no
 centring), signed like its prior, and each repetition's own axis measures its repeatability.
 
-Stage 1, flexion (accepted after `min_flexion_reps` repetitions, i.e. early in the protocol):
+Stage 1, flexion (accepted after `min_flexion_reps` repetitions, 1: at the end of the first):
 the joint frames keep the static Y (long axes) and take Z from the flexion axis, projected
 perpendicular to Y, in each segment: K_p = Ry(α_p), K_d = Ry(α_d), α = atan2(a_x, a_z) of the
 upper-arm (spatial) and forearm (body) flexion axis. The pronation zero is thus where both
@@ -60,13 +60,15 @@ pooled one left out (an odd movement), but no more than `max_outlier_fraction` o
 the axis within `max_correction_deg` of the static one (a bigger one means a wrong assignment,
 not a mounting error). Significance instead of a fixed floor: a rotation x (α_p, α_d or the tilt)
 is applied only if |x| >= `significance` · σ, σ² = s²/n + σ_f², with s the repetition-to-
-repetition standard deviation of x over n repetitions and σ_f the accuracy of what it is
-measured with: `heading_noise_deg` for α_d (one gyroscope), `upper_heading_noise_deg` for α_p
-(the filter's relative heading, which also wanders over a session), `tilt_noise_deg` for the
-tilt (the static Y carries the filter's tilt error in the calibration window). An
-insignificant α is left at 0 (that segment keeps its static frame); if nothing is significant
-the estimate is refused and the static frames stay, so a well-mounted session is not made
-worse.
+repetition standard deviation of x over n repetitions (for the first repetition alone, n = 2:
+its rising and falling halves, the scatter up to its peak and after it, two measurements of
+the axis, so the estimate can be accepted at the end of the first flexion) and σ_f the
+accuracy of what it is measured with: `heading_noise_deg` for α_d (one gyroscope),
+`upper_heading_noise_deg` for α_p (the filter's relative heading, which also wanders over a
+session), `tilt_noise_deg` for the tilt (the static Y carries the filter's tilt error in the
+calibration window). An insignificant α is left at 0 (that segment keeps its static frame);
+if nothing is significant the estimate is refused and the static frames stay, so a
+well-mounted session is not made worse.
 """
 
 from __future__ import annotations
@@ -118,9 +120,10 @@ class FunctionalParams:
     pronation_low_deg: float = 10.0
     min_pronation_range_deg: float = 40.0
     max_rep_s: float = 10.0
-    # 2: the first count with a repetition-to-repetition scatter (the significance's s); 3 kept
-    # the first ~3 s of movement longer in the static frames and was no safer at 0° mounting.
-    min_flexion_reps: int = 2
+    # 1: the first repetition's significance takes the scatter between its rising and falling
+    # halves (from the second on, repetition to repetition); 2 kept the first ~3 s of movement
+    # longer in the static frames, 3 another ~3 s, neither safer at 0° mounting.
+    min_flexion_reps: int = 1
     min_pronation_reps: int = 4
     max_axis_ratio: float = 0.25
     max_spread_deg: float = 2.0
@@ -314,6 +317,10 @@ class Repetition:
     count: np.ndarray
     t_end_ns: int
     peak_deg: float
+    # (2, k, 3, 3) the scatter up to the peak and after it (rising, falling): two measurements
+    # of the axis within one repetition, the first repetition's significance
+    halves: np.ndarray | None = None
+    half_count: np.ndarray | None = None  # (2, k)
 
 
 class Repetitions:
@@ -339,6 +346,8 @@ class Repetitions:
         self._s = np.zeros((self.streams, 3, 3))
         self._exc = np.zeros(self.streams)
         self._n = np.zeros(self.streams, dtype=np.int64)
+        self._halves = np.zeros((2, self.streams, 3, 3))  # up to the peak so far, after it
+        self._half_n = np.zeros((2, self.streams), dtype=np.int64)
 
     def feed(
         self,
@@ -371,13 +380,24 @@ class Repetitions:
                 self.open = True
                 self._reset_run()
                 self._start_ns = int(t_ns[a])
-            self._peak = max(self._peak, float(value[a:b].max()))
+            j = int(np.argmax(value[a:b]))
+            split = 0  # increments [a, a + split) rise to a new peak, the rest fall after it
+            if float(value[a + j]) > self._peak:
+                self._peak = float(value[a + j])
+                self._halves[0] += self._halves[1]
+                self._half_n[0] += self._half_n[1]
+                self._halves[1], self._half_n[1] = 0.0, 0
+                split = j + 1
             for k, (v, norm, m) in enumerate(vecs):
                 use = m[a:b]
                 u = v[a:b][use]
                 self._s[k] += u.T @ u
                 self._exc[k] += norm[a:b][use].sum()
                 self._n[k] += len(u)
+                for h, sl in ((0, slice(a, a + split)), (1, slice(a + split, b))):
+                    uh = v[sl][m[sl]]
+                    self._halves[h, k] += uh.T @ uh
+                    self._half_n[h, k] += len(uh)
         self._last_ns = int(t_ns[-1])
 
     def _close(self, t_end_ns: int, clean: bool) -> None:
@@ -391,7 +411,15 @@ class Repetitions:
             and self._n.min() >= 3
         ):
             self.done.append(
-                Repetition(self._s.copy(), self._exc.copy(), self._n.copy(), t_end_ns, self._peak)
+                Repetition(
+                    self._s.copy(),
+                    self._exc.copy(),
+                    self._n.copy(),
+                    t_end_ns,
+                    self._peak,
+                    self._halves.copy(),
+                    self._half_n.copy(),
+                )
             )
             self.completed += 1
 
@@ -438,6 +466,15 @@ def axis_estimate(
         from_prior_deg=_angle_deg(axis, prior),
         outliers=int((~keep).sum()),
     )
+
+
+def half_axes(rep: Repetition, stream: int, axis: np.ndarray) -> np.ndarray | None:
+    """(2, 3) the principal axes of a repetition's rising and falling halves of increment
+    stream `stream`, signed like `axis`; None when a half has fewer than 3 increments."""
+    if rep.halves is None or rep.half_count is None or rep.half_count[:, stream].min() < 3:
+        return None
+    ax = np.linalg.eigh(rep.halves[:, stream])[1][:, :, 2]
+    return ax * np.where(ax @ axis < 0, -1.0, 1.0)[:, None]
 
 
 def heading(a: np.ndarray, prior: np.ndarray = Z_AXIS) -> np.ndarray:
@@ -699,8 +736,12 @@ class FunctionalCalibrator:
         upper = axis_estimate(flex, 1, hinge, max_spread_deg=p.max_spread_deg)
         problems = fore.problems(f"{hn} ({dn})", p) + upper.problems(f"{hn} ({pn})", p)
         a_d, a_p = float(heading(fore.axis, hinge)), float(heading(upper.axis, hinge))
-        sig_d = _significance(a_d, heading(fore.rep_axes, hinge), p.heading_noise_deg)
-        sig_p = _significance(a_p, heading(upper.rep_axes, hinge), p.upper_heading_noise_deg)
+        per_d, per_p = fore.rep_axes, upper.rep_axes
+        if len(flex) == 1:  # the first repetition: its rising and falling halves (or none)
+            per_d = _or(half_axes(flex[0], 0, fore.axis), per_d)
+            per_p = _or(half_axes(flex[0], 1, upper.axis), per_p)
+        sig_d = _significance(a_d, heading(per_d, hinge), p.heading_noise_deg)
+        sig_p = _significance(a_p, heading(per_p, hinge), p.upper_heading_noise_deg)
         # An insignificant rotation is not applied: that segment keeps its static frame.
         use_d, use_p = sig_d.z >= p.significance, sig_p.z >= p.significance
         z_d = fore.axis if use_d else hinge
@@ -737,6 +778,10 @@ class FunctionalCalibrator:
             )
             return FunctionalResult(False, reason, kp, kd, not_significant=True, **info)
         return FunctionalResult(True, None, kp, kd, **info)
+
+
+def _or(a: np.ndarray | None, b: np.ndarray) -> np.ndarray:
+    return b if a is None else a
 
 
 def _refine_problem(

@@ -178,21 +178,40 @@ def test_corrections_from_perfect_axes_are_identity() -> None:
         np.testing.assert_allclose(kd, [1, 0, 0, 0], atol=1e-12)
 
 
-def test_accepts_after_two_flexion_repetitions() -> None:
-    t, r, *_ = protocol(n_pron=0)
-    c = Rotation.from_euler("y", 3, degrees=True)
-    q = measured(r, c, c)
-    ends = [int(t.searchsorted(t[0] + int((2.0 + 3.0 * k + 2.9) * 1e9))) for k in range(6)]
+def _after_each_repetition(q: np.ndarray, t: np.ndarray, n: int = 6) -> list:
+    """A calibrator fed up to just after the end of each flexion repetition (rest below 20°):
+    (completed repetitions, the estimate) after each."""
+    ends = [int(t.searchsorted(t[0] + int((2.0 + 3.0 * k + 2.9) * 1e9))) for k in range(n)]
     cal = FunctionalCalibrator()
     seen = []
     i = 0
-    for n in ends:  # feed up to just after the end of each repetition (rest below 20°)
-        cal.push(t[i:n], q[i:n])
-        i = n
-        res = cal.estimate()
-        seen.append((cal.flexion.completed, res.ok))
-    assert seen[:4] == [(1, False), (2, True), (3, True), (4, True)]
-    assert "1 repetition(s)" in estimate_elbow(t[: ends[0]], q[: ends[0]]).reason
+    for e in ends:
+        cal.push(t[i:e], q[i:e])
+        i = e
+        seen.append((cal.flexion.completed, cal.estimate()))
+    return seen
+
+
+def test_accepts_after_one_flexion_repetition() -> None:
+    """The first repetition's significance takes the scatter between its rising and falling
+    halves (two measurements of the axis): 3° is accepted at once, within its uncertainty."""
+    t, r, *_ = protocol(n_pron=0, noise_deg=0.3, seed=2)
+    c = Rotation.from_euler("y", 3, degrees=True)
+    seen = _after_each_repetition(measured(r, c, c), t)
+    assert seen[0][0] == 1 and all(res.ok for _, res in seen)
+    first = seen[0][1].heading_fore
+    assert np.isfinite(first.sigma_deg) and first.sigma_deg < 1.0
+    assert first.z >= 3 and abs(first.value_deg + 3.0) < 2 * first.sigma_deg
+    assert "0 repetition(s)" in estimate_elbow(t[:100], measured(r, c, c)[:100]).reason
+
+
+def test_one_repetition_of_a_well_mounted_session_corrects_nothing() -> None:
+    """0° mounting error: the first repetition's halves find nothing significant, nor do the
+    later repetitions (the static frames stay)."""
+    t, r, *_ = protocol(n_pron=0, noise_deg=0.3, seed=2)
+    ident = Rotation.identity()
+    for n, res in _after_each_repetition(measured(r, ident, ident), t):
+        assert not res.ok and res.not_significant, (n, res.reason)
 
 
 def test_refuses_a_forearm_turned_during_the_flexions() -> None:
@@ -205,7 +224,7 @@ def test_refuses_a_forearm_turned_during_the_flexions() -> None:
 
 
 def test_refuses_too_little_movement() -> None:
-    t, r, *_ = protocol(n_flex=1, n_pron=1)
+    t, r, *_ = protocol(n_flex=0, n_pron=1)
     res = estimate_elbow(t, from_rotation(r))
     assert not res.ok
     assert "flexion" in res.reason and "movement" in res.reason
@@ -365,14 +384,13 @@ def test_engine_publishes_the_early_estimate_at_once_and_refusals_only_at_debug(
         for key, payload in eng.tick(now_ns=now):
             if key == keys.bed_calibration("s", "b"):
                 cals.append((now, from_bytes(Calibration, payload)))
-    # Published once, as soon as the second flexion is back below 20° (at 7.6 s: 2 s rest,
+    # Published once, as soon as the first flexion is back below 20° (at 4.6 s: 2 s rest,
     # 3 s per flexion) and digested (0.5 s at most).
     ((when, cal),) = cals
     assert cal.ok and cal.method == "functional"
-    assert 7.6e9 <= when - t[0] <= 8.2e9
+    assert 4.6e9 <= when - t[0] <= 5.2e9
     refused = [x for x in caplog.records if "refused" in x.getMessage()]
-    assert refused and all(x.levelno == logging.DEBUG for x in refused)
-    assert "1 repetition(s)" in refused[-1].getMessage()
+    assert all(x.levelno == logging.DEBUG for x in refused)  # (none before the first flexion)
     infos = [x for x in caplog.records if x.levelno >= logging.INFO]
     assert [x.getMessage() for x in infos] == ["bed b: functional calibration accepted"]
 
