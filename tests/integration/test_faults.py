@@ -23,7 +23,7 @@ from runtime.transport import open_session as open_zenoh
 from schemas import batches, bundles, keys
 from services.supervisor import children as children_mod
 from services.supervisor.children import Child, stop_stage
-from tests.conftest import ROOT, free_port, kinestream, service_env, stop
+from tests.conftest import ROOT, free_port, kinestream, service_env, stop, wait_for
 from tests.integration.pipeline_support import Clinic, Tap
 from tests.integration.test_run import children_of
 
@@ -42,16 +42,6 @@ def running(pid: int) -> bool:
         return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
     except (OSError, IndexError):
         return False
-
-
-def wait_until(cond, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        got = cond()
-        if got:
-            return got
-        time.sleep(0.02)
-    raise AssertionError(f"{what}: not within {timeout:g} s")
 
 
 class Joints:
@@ -127,12 +117,12 @@ def test_kill_9_of_the_recorder_and_of_the_router_mid_session(tmp_path) -> None:
             cwd=ROOT,
             stdout=subprocess.DEVNULL,
         )
-        wait_until(lambda: joints.beds_after(0) >= set(beds), 40, "joint angles of every bed")
+        wait_for(lambda: joints.beds_after(0) >= set(beds), 40, what="joint angles of every bed")
         # Every service has its warm spare.
-        wait_until(
+        wait_for(
             lambda: sum(comm(p) == "ks-standby" for p in children_of(run.pid)) == 4,
             60,
-            "a standby per service",
+            what="a standby per service",
         )
 
         # The recorder has written a few seconds of every bed's joint angles.
@@ -146,15 +136,15 @@ def test_kill_9_of_the_recorder_and_of_the_router_mid_session(tmp_path) -> None:
                 spans.append((t[-1] - t[0]) * 1e-9 if len(t) else 0.0)
             return min(spans)
 
-        wait_until(lambda: on_disk_s() >= 3.0, 60, "3 s of every bed's joint angles on disk")
+        wait_for(lambda: on_disk_s() >= 3.0, 60, what="3 s of every bed's joint angles on disk")
 
         # --- the recorder ------------------------------------------------------------------
         old = _service_pid(run.pid, "recorder")
         assert old is not None
         t_kill_ns, t_kill = time.time_ns(), time.monotonic()
         os.kill(old, signal.SIGKILL)
-        new = wait_until(
-            lambda: _service_pid(run.pid, "recorder", not_pid=old), 20, "a new recorder"
+        new = wait_for(
+            lambda: _service_pid(run.pid, "recorder", not_pid=old), 20, what="a new recorder"
         )
         assert comm(new) == "ks-recorder"  # the standby took over
         n_health = len(health.snapshot())
@@ -162,7 +152,7 @@ def test_kill_9_of_the_recorder_and_of_the_router_mid_session(tmp_path) -> None:
         def recorder_reported() -> bool:
             return any("/health/recorder/" in k for k, _ in health.snapshot()[n_health:])
 
-        wait_until(recorder_reported, 20, "the new recorder's health report")
+        wait_for(recorder_reported, 20, what="the new recorder's health report")
 
         def recording_again() -> bool:  # every bed has samples recorded after the kill
             for bed in beds:
@@ -177,7 +167,7 @@ def test_kill_9_of_the_recorder_and_of_the_router_mid_session(tmp_path) -> None:
                     return False
             return True
 
-        wait_until(recording_again, 30, "every bed recorded again after the recorder's kill")
+        wait_for(recording_again, 30, what="every bed recorded again after the recorder's kill")
         print(f"recorder killed: a new one recording after {time.monotonic() - t_kill:.2f} s")
 
         # --- the router --------------------------------------------------------------------
@@ -186,13 +176,13 @@ def test_kill_9_of_the_recorder_and_of_the_router_mid_session(tmp_path) -> None:
         router.proc.wait(timeout=10)
         router.start()  # as systemd's Restart=always would
         # Live data flows on (the peers met through the router talk directly)...
-        wait_until(
+        wait_for(
             lambda: (
                 joints.beds_after(time.monotonic() - 0.2) >= set(beds)
                 and joints.beds_after(t_router + 0.5) >= set(beds)
             ),
             20,
-            "joint angles after the router's kill",
+            what="joint angles after the router's kill",
         )
 
         # ...and a tool that connects after the restart sees every service (they re-met it).
@@ -205,7 +195,7 @@ def test_kill_9_of_the_recorder_and_of_the_router_mid_session(tmp_path) -> None:
             listed = {ln.split()[0] for ln in st.stdout.splitlines() if ln.startswith("  ")}
             return {"ingest", "fusion", "kinematics", "recorder"} <= listed
 
-        wait_until(status_ok, 60, "kinestream status through the restarted router")
+        wait_for(status_ok, 60, what="kinestream status through the restarted router")
         sim.wait(timeout=90)
         out = stop(run, timeout=60)
         assert run.returncode == 0, out
@@ -246,13 +236,13 @@ def test_a_child_with_a_standby_is_replaced_by_it(tmp_path, monkeypatch) -> None
         first = c.proc.pid
         c.poll(time.monotonic())  # makes the spare
         spare = c.spare.pid
-        wait_until(lambda: comm(spare) == "ks-standby", 60, "the spare imported and waiting")
+        wait_for(lambda: comm(spare) == "ks-standby", 60, what="the spare imported and waiting")
         os.kill(first, signal.SIGKILL)
-        wait_until(lambda: c.proc.poll() is not None, 10, "the child's death noticed")
+        wait_for(lambda: c.proc.poll() is not None, 10, what="the child's death noticed")
         c.poll(time.monotonic())  # schedules the restart (at once: a spare is ready)
-        wait_until(lambda: (c.poll(time.monotonic()), c.proc.pid == spare)[1], 10, "restart")
+        wait_for(lambda: (c.poll(time.monotonic()), c.proc.pid == spare)[1], 10, what="restart")
         assert c.restarts == 1
-        wait_until(lambda: comm(spare) == "ks-router", 10, "the spare running the service")
+        wait_for(lambda: comm(spare) == "ks-router", 10, what="the spare running the service")
         host, port = endpoint.removeprefix("tcp/").split(":")
         import socket
 
@@ -260,8 +250,8 @@ def test_a_child_with_a_standby_is_replaced_by_it(tmp_path, monkeypatch) -> None
             with socket.socket() as s:
                 return s.connect_ex((host, int(port))) == 0
 
-        wait_until(listening, 20, "the replacement listening")
-        wait_until(lambda: (c.poll(time.monotonic()), c.spare is not None)[1], 10, "new spare")
+        wait_for(listening, 20, what="the replacement listening")
+        wait_for(lambda: (c.poll(time.monotonic()), c.spare is not None)[1], 10, what="new spare")
         next_spare = c.spare.pid
     finally:
         stop_stage([c], timeout_s=10)

@@ -151,7 +151,7 @@ def test_simulator_ingest_fusion_two_beds_calibrated_and_a_refusal(
             )
         return bool(col.health["0"].unassigned_units)
 
-    assert wait_for(probed, timeout=20, interval=0.2), col.health["0"]
+    assert wait_for(probed, timeout=20, interval=0.2), f"no probe reached fusion: {col.health}"
     sim = kinestream(
         ["simulate", "--port", str(port), "--units", "2", "--duration", "12", "--seed", "4"],
         env=env,
