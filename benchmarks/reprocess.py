@@ -37,7 +37,7 @@ from accuracy import LATENCY_NS, T0_NS, imu_batches
 
 from schemas.batches import IMU
 from schemas.bundles import BundleWriter
-from schemas.config import Bed, SensorAssignment, parse_clinic_config
+from schemas.config import Bed, ClinicConfig, SensorAssignment
 from services.fusion.offline import OfflineParams
 from services.simulator.core import SimSession, simulate_session
 from services.supervisor.reprocess import reprocess_bed
@@ -56,6 +56,21 @@ def _rms(a: np.ndarray) -> tuple[float, float]:
     return float(np.sqrt(np.mean(a[:, 0] ** 2))), float(np.sqrt(np.mean(a[:, 1] ** 2)))
 
 
+def sim_bed(s: SimSession, *, heading: str = "magnetometer") -> Bed:
+    """The simulated unit's bed: sensor i on the session's segment i at its nominal mount."""
+    return Bed(
+        id="bed-1",
+        patient="p-001",
+        heading=heading,
+        sensors=[
+            SensorAssignment(
+                unit=UNIT, sensor=i, segment=s.segments[i], mount_deg=tuple(s.mount_nominal_deg[i])
+            )
+            for i in range(2)
+        ],
+    )
+
+
 def live(
     s: SimSession, feeds: list[list[np.ndarray]], *, heading: str = "magnetometer"
 ) -> tuple[np.ndarray, np.ndarray, int]:
@@ -69,21 +84,7 @@ def live(
     expand = getattr(engine, "expand", None)
     from services.kinematics.pipeline import BedKinematics
 
-    sensors = [
-        {
-            "unit": UNIT,
-            "sensor": i,
-            "segment": s.segments[i],
-            "mount_deg": list(s.mount_nominal_deg[i]),
-        }
-        for i in range(2)
-    ]
-    config = parse_clinic_config(
-        {
-            "site": "bench",
-            "beds": [{"id": "bed-1", "patient": "p-001", "sensors": sensors, "heading": heading}],
-        }
-    )
+    config = ClinicConfig(site="bench", beds=[sim_bed(s, heading=heading)])
     fusion = FusionEngine(config, FusionSettings(site="bench"))
     kin = BedKinematics(site="bench", bed="bed-1")
     cal_ns = None
@@ -129,16 +130,7 @@ def compare(
         parts = np.split(kept, np.cumsum([len(b) for b in feeds[0]])[:-1])
         feeds = [[b[m] for b, m in zip(f, parts, strict=True) if m.any()] for f in feeds]
     t_live, a_live, cal_ns = live(s, feeds, heading=live_heading)
-    bed = Bed(
-        id="bed-1",
-        patient="p-001",
-        sensors=[
-            SensorAssignment(
-                unit=UNIT, sensor=i, segment=s.segments[i], mount_deg=tuple(s.mount_nominal_deg[i])
-            )
-            for i in range(2)
-        ],
-    )
+    bed = sim_bed(s)
     raw = {(UNIT, i): np.concatenate(feeds[i]) for i in range(2)}
     m_live = t_live > cal_ns
     t_live_true = (t_live[m_live] - T0_NS - LATENCY_NS) * 1e-9
