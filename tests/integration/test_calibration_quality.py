@@ -9,38 +9,16 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from schemas import keys
 from schemas.batches import FLAG_CALIBRATED
-from schemas.messages import Calibration, SensorCalibration, SessionEvent, from_bytes
-from schemas.quat import from_rotation, to_rotation
+from schemas.messages import SessionEvent, from_bytes
 from services.simulator.core import simulate_session
+from tests.calibration_support import identity_static, long_axis_residual
 from tests.conftest import wait_for
 from tests.integration.test_kinematics import BED, SITE, T0_NS, publish, service  # noqa: F401
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(90)]
-
-
-def _static(segments: tuple[str, str], *, gravity_deg: float) -> Calibration:
-    return Calibration(
-        site=SITE,
-        bed=BED,
-        t_ns=T0_NS,
-        ok=True,
-        method="static",
-        sensors=[
-            SensorCalibration(
-                unit="imocap-sim00", sensor=i, segment=seg, mount_nominal=(1, 0, 0, 0),
-                sensor_to_segment=(1, 0, 0, 0), correction_deg=0.0, acc_mean=(0, 9.8, 0),
-                mag_mean=(20, 0, -40), basis=((1, 0, 0), (0, 1, 0), (0, 0, 1)),
-                m_matrix=((1, 0, 0), (0, 1, 0), (0, 0, 1)), gyr_norm_max=0.01, acc_std_max=0.01,
-                spread_deg=0.5, spread_rms_deg=0.2, gravity_residual_deg=gravity_deg,
-                stillness_margin=0.17,
-            )
-            for i, seg in enumerate(segments)
-        ],
-    )  # fmt: skip
 
 
 def test_a_poor_knee_calibration_is_said_before_the_exercise(service, zsession) -> None:  # noqa: F811
@@ -54,11 +32,18 @@ def test_a_poor_knee_calibration_is_said_before_the_exercise(service, zsession) 
 
     sub = zsession.declare_subscriber(keys.bed_event(SITE, BED), on_event)
     s = simulate_session(joint="knee", seed=1, misalign_deg=0.0)
-    # Both segment frames 4° off about the vertical (what a static calibration leaves of a
-    # mounting error about the long axis): the knee's functional calibration corrects it.
-    err = Rotation.from_euler("y", 4.0, degrees=True)
-    quats = {seg: from_rotation(to_rotation(q) * err) for seg, q in s.segment_quat.items()}
-    zsession.put(keys.bed_calibration(SITE, BED), _static(s.segments, gravity_deg=2.0).to_bytes())
+    quats = long_axis_residual(s.segment_quat)  # the knee's functional calibration corrects it
+    static = identity_static(
+        site=SITE,
+        bed=BED,
+        t_ns=T0_NS,
+        segments=s.segments,
+        spread_deg=0.5,
+        spread_rms_deg=0.2,
+        gravity_residual_deg=2.0,
+        stillness_margin=0.17,
+    )
+    zsession.put(keys.bed_calibration(SITE, BED), static.to_bytes())
     assert wait_for(lambda: bool(col.health) and col.health[-1].beds == 1, timeout=10)
     # The calibration pose first (the session's first 4 s): the warning comes before the
     # exercise, from the static calibration alone.
