@@ -443,6 +443,7 @@ def test_console_in_a_real_browser(clinic_console) -> None:
             expect(state).to_contain_text("recording · ")
             session = state.get_attribute("data-session")
             assert re.fullmatch(r"\d{8}T\d{6}Z-[0-9a-f]{6}", session), session
+            since = len(segments.snapshot())
             # A new session: fusion drops the calibration and calibrates again by itself once
             # the patient holds the pose; meanwhile (exercising) the bed is "calibrating".
             cal = page.locator("#calibrating")
@@ -461,7 +462,20 @@ def test_console_in_a_real_browser(clinic_console) -> None:
             page.goto(url + "/#/bed/bed-1")
             expect(state).to_have_attribute("data-session", session)
             expect(state).to_contain_text(re.compile(r"recording · since \d\d:\d\d:\d\d"))
-            time.sleep(3.0)  # a few seconds of exercise in the new session
+
+            # A few seconds of exercise in the new session: 3 s of bed-1's segment samples
+            # published since it started.
+            def exercised_s() -> float:
+                t = [
+                    s.samples["t_ns"]
+                    for _, payload in segments.snapshot()[since:]
+                    for s in bundles.decode(payload)
+                    if s.owner == "bed-1"
+                ]
+                t_ns = np.concatenate(t) if t else np.empty(0, np.int64)
+                return (int(t_ns.max()) - int(t_ns.min())) / 1e9 if len(t_ns) else 0.0
+
+            assert wait_for(lambda: exercised_s() >= 3.0, 30, 0.2), exercised_s()
             page.click("#stop")
             expect(state).to_have_text("idle")
             page.click("text=Recorded sessions")
