@@ -100,6 +100,7 @@ import json, sys, time
 import zenoh
 from schemas import keys
 from runtime.transport import ZenohSettings, open_session
+from tests.conftest import wait_for
 site, hz, seconds = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
 s = open_session(ZenohSettings(mode="client", connect=["tcp/127.0.0.1:7447"], listen=[]))
 joint = s.declare_publisher(keys.data(site, "joint", "0"))
@@ -110,10 +111,8 @@ sub = s.declare_subscriber(keys.data_any(site, "joint"), lambda x: local.append(
 # local one matches at once) for the joint angles and for the analytics, the first one included.
 far = [s.declare_publisher(k, allowed_destination=zenoh.Locality.REMOTE)
        for k in (keys.data(site, "joint", "0"), keys.bed_analytics(site, "bed-1"))]
-deadline = time.monotonic() + 60
-while not all(p.matching_status.matching for p in far):
-    assert time.monotonic() < deadline, "the cloud's subscriptions never reached " + site
-    time.sleep(0.05)
+wait_for(lambda: all(p.matching_status.matching for p in far), 60,
+         what="the cloud's subscriptions at " + site)
 n = int(hz * seconds)
 t0 = time.monotonic()
 for i in range(n):
