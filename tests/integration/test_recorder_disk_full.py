@@ -117,7 +117,7 @@ def test_a_disk_that_fills_then_frees_keeps_every_sample(tmp_path, small_disk, a
                     sent[bed].append(x.tobytes())
                 pub.put(bundle(streams))
                 phase["i"] = i + 1
-                time.sleep(0.01)
+                time.sleep(0.01)  # the pace of a live clinic, not a wait for anything
 
         sender = threading.Thread(target=send, daemon=True)
         sender.start()
