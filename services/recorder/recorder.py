@@ -731,93 +731,159 @@ class Recorder:
             self._flush_viewer(s)
 
     def _flush_viewer(self, s: Session) -> None:
-        if not s.pending or not s.ok:
-            if not s.ok:
+        self._flush_viewers([s])
+
+    def _flush_viewers(self, sessions: list[Session]) -> None:
+        """Derive and write the viewer channels of what `sessions` hold for them: each kind
+        (Imu and MagneticField, JointState, FrameTransform) for every session in one numpy
+        pass (a pass costs mostly per call), then each session's messages in its order."""
+        work: list[tuple[Session, str, ViewerBlock]] = []
+        order: list[tuple[Session, list[str]]] = []  # each session's topics, as they were held
+        for s in sessions:
+            if s.pending and s.ok:
+                work += [(s, key, q) for key, q in s.pending.items()]
+                keys_ = [k for k, q in s.pending.items() if q.route.viewer != "segment"]
+                keys_ += [k for k, q in s.pending.items() if q.route.viewer == "segment"]
+                order.append((s, keys_))
+            elif not s.ok:  # no file: the derived data gives way
                 self.viewer_shed += s.pending_n
-            s.pending.clear()
-            s.pending_n = 0
+            s.pending, s.pending_n = {}, 0
+        if not work:
             return
-        pending, s.pending, s.pending_n = s.pending, {}, 0
+        kinds: dict[str, list[tuple[Session, str, ViewerBlock]]] = {}
+        for item in work:
+            kinds.setdefault(item[2].route.viewer, []).append(item)
+        # (session, key) -> that topic's viewer messages: (topic, maker, log times, publish
+        # times, payloads) each
+        out: dict[tuple[int, str], list[tuple]] = {}
+        for viewer, items in kinds.items():
+            kept = self._viewer_rows(items)
+            if not kept:
+                continue
+            if viewer == "imu":
+                self._viewer_imu(kept, out)
+            elif viewer == "joint":
+                self._viewer_joints(kept, out)
+            else:
+                self._viewer_segments(kept, out)
+        for s, topics in order:  # the segments' FrameTransforms after the other channels
+            msgs = [m for key in topics for m in out.get((id(s), key), ())]
+            if not msgs or not s.ok:
+                continue
+            w = s.writer
+            try:
+                for topic, make, lt, pt, payloads in msgs:
+                    cid = self._channel(s, topic, make)
+                    w.write_many(topic, cid, log_times=lt, publish_times=pt, payloads=payloads)
+            except SessionWriteError as err:
+                self._failed(s, err)
+
+    def _viewer_rows(self, items: list[tuple[Session, str, ViewerBlock]]) -> list[tuple]:
+        """The samples of `items` (one viewer kind) as one array, at most `viewer_rate_hz` per
+        stream: [(session, key, route, samples, receive times)] for the streams left any."""
+        dtype = items[0][2].route.kind.dtype  # type: ignore[union-attr]
+        arr = np.frombuffer(b"".join(p for _, _, q in items for p in q.parts), dtype=dtype)
+        recv = np.repeat(
+            np.fromiter((r for _, _, q in items for r in q.recv), dtype=np.int64),
+            [c for _, _, q in items for c in q.counts],
+        )
+        counts = [sum(q.counts) for _, _, q in items]
         period = self._viewer_period_ns
-        try:
-            segs = {}
-            for key, q in pending.items():
-                r = q.route
-                arr = np.frombuffer(b"".join(q.parts), dtype=r.kind.dtype)  # type: ignore[union-attr]
-                recv = np.repeat(np.asarray(q.recv, dtype=np.int64), q.counts)
-                if period:  # derived data first to go: at most viewer_rate_hz per channel
-                    t = arr["t_host_ns"] if r.viewer == "imu" else arr["t_ns"]
-                    keep, s.viewer_next[key] = vc.rate_mask(
-                        t, period_ns=period, last_bucket=s.viewer_next.get(key, -1)
-                    )
-                    if not keep.all():
-                        self.viewer_shed += int((~keep).sum())
-                        arr, recv = arr[keep], recv[keep]
-                    if not len(arr):
-                        continue
-                if r.viewer == "segment":
-                    segs[r.name] = (arr, recv)
-                else:
-                    self._viewer_block(s, r, arr, recv)
-            if segs:
-                self._viewer_segments(s, segs)
-        except SessionWriteError as err:
-            self._failed(s, err)
+        if period:  # derived data first to go: at most viewer_rate_hz per channel
+            field = "t_host_ns" if items[0][2].route.viewer == "imu" else "t_ns"
+            keep, newest = vc.rate_masks(
+                arr[field], counts, period_ns=period,
+                last_buckets=[s.viewer_next.get(key, -1) for s, key, _ in items],
+            )  # fmt: skip
+            for (s, key, _), b in zip(items, newest, strict=True):
+                s.viewer_next[key] = b
+            if not keep.all():
+                self.viewer_shed += int((~keep).sum())
+                arr, recv = arr[keep], recv[keep]
+                counts = np.add.reduceat(keep, np.cumsum(counts) - counts).tolist()
+        ends = np.cumsum(counts).tolist()
+        return [
+            (s, key, q.route, arr[e - n : e], recv[e - n : e])
+            for (s, key, q), n, e in zip(items, counts, ends, strict=True)
+            if n
+        ]
+
+    @staticmethod
+    def _concat(kept: list[tuple], field: str) -> np.ndarray:
+        return np.concatenate([k[3][field] for k in kept]) if len(kept) > 1 else kept[0][3][field]
+
+    def _viewer_imu(self, kept: list[tuple], out: dict) -> None:
+        """Imu and MagneticField messages per raw sample kept (one in `imu_viewer_decimation`
+        of each stream, counted across calls)."""
+        picked = []
+        for s, key, r, arr, recv in kept:
+            seen = s.imu_seen.get(r.frame_id, 0)
+            s.imu_seen[r.frame_id] = seen + len(arr)
+            if s.imu_decimation > 1:
+                keep = vc.decimate_mask(len(arr), start=seen, every=s.imu_decimation)
+                arr, recv = arr[keep], recv[keep]
+            if len(arr):
+                picked.append((s, key, r, arr, recv))
+        if not picked:
+            return
+        t = self._concat(picked, "t_host_ns")
+        frames, counts = [p[2].frame_id for p in picked], [len(p[3]) for p in picked]
+        imu = vc.imu_cdr_streams(t_ns=t, acc=self._concat(picked, "acc"),
+                                 gyr=self._concat(picked, "gyr"), frame_ids=frames,
+                                 counts=counts)  # fmt: skip
+        mag = vc.magnetic_field_cdr_streams(t_ns=t, mag_ut=self._concat(picked, "mag"),
+                                            frame_ids=frames, counts=counts)  # fmt: skip
+        for (s, key, r, arr, recv), i_rows, m_rows in zip(picked, imu, mag, strict=True):
+            unit, _, sensor = r.frame_id.partition("/")
+            t_i, w = arr["t_host_ns"], s.writer
+            topic, mtopic = viewer_imu_topic(unit, sensor), viewer_mag_topic(unit, sensor)
+            out[(id(s), key)] = [
+                (topic, lambda w=w, tp=topic: w.ros2_channel(tp, vc.IMU), t_i, recv, i_rows),
+                (mtopic, lambda w=w, tp=mtopic: w.ros2_channel(tp, vc.MAGNETIC_FIELD), t_i,
+                 recv, m_rows),
+            ]  # fmt: skip
+
+    def _viewer_joints(self, kept: list[tuple], out: dict) -> None:
+        """A JointState per joint sample kept (radians)."""
+        rows = vc.joint_state_cdr_streams(
+            t_ns=self._concat(kept, "t_ns"), angles=self._concat(kept, "angles"),
+            names=[k[2].names for k in kept], counts=[len(k[3]) for k in kept],
+        )  # fmt: skip
+        for (s, key, r, arr, recv), payloads in zip(kept, rows, strict=True):
+            topic, w = viewer_joint_topic(r.name), s.writer
+            make = lambda w=w, tp=topic: w.ros2_channel(tp, vc.JOINT_STATE)  # noqa: E731
+            out[(id(s), key)] = [(topic, make, arr["t_ns"], recv, payloads)]
+
+    def _viewer_segments(self, kept: list[tuple], out: dict) -> None:
+        """A FrameTransform per segment sample kept, placed by each session's layout."""
+        from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+
+        origins: list[np.ndarray] = []
+        by_session: dict[int, list[tuple]] = {}
+        for k in kept:
+            by_session.setdefault(id(k[0]), []).append(k)
+        placed: dict[tuple[int, str], np.ndarray] = {}
+        for ks in by_session.values():  # the chain of each session's segments together
+            s = ks[0][0]
+            got = s.layout.origins({k[2].name: (k[3]["t_ns"], k[3]["quat"]) for k in ks})
+            placed |= {(id(s), k[2].name): got[k[2].name] for k in ks}
+        origins = [placed[(id(k[0]), k[2].name)] for k in kept]
+        rows = vc.frame_transforms_streams(
+            t_ns=self._concat(kept, "t_ns"), quat_wxyz=self._concat(kept, "quat"),
+            translation_m=np.concatenate(origins) if len(origins) > 1 else origins[0],
+            parent=VIEWER_WORLD_FRAME, children=[k[2].name for k in kept],
+            counts=[len(k[3]) for k in kept],
+        )  # fmt: skip
+        for (s, key, r, arr, recv), payloads in zip(kept, rows, strict=True):
+            topic, w = viewer_segment_topic(r.name), s.writer
+            make = lambda w=w, tp=topic: w.protobuf_channel(tp, FrameTransform)  # noqa: E731
+            out[(id(s), key)] = [(topic, make, arr["t_ns"], recv, payloads)]
 
     def _channel(self, s: Session, topic: str, make: Callable[[], int]) -> int:
         cid = s.channels.get(topic)
         if cid is None:
             cid = s.channels[topic] = make()
         return cid
-
-    def _viewer_block(self, s: Session, r: Route, arr: np.ndarray, recv: np.ndarray) -> None:
-        w = s.writer
-        if r.viewer == "imu":
-            seen = s.imu_seen.get(r.frame_id, 0)
-            s.imu_seen[r.frame_id] = seen + len(arr)
-            if s.imu_decimation > 1:
-                keep = vc.decimate_mask(len(arr), start=seen, every=s.imu_decimation)
-                arr, recv = arr[keep], recv[keep]
-                if not len(arr):
-                    return
-            t = arr["t_host_ns"]
-            unit, _, sensor = r.frame_id.partition("/")
-            topic = viewer_imu_topic(unit, sensor)
-            cid = self._channel(s, topic, lambda: w.ros2_channel(topic, vc.IMU))
-            payloads = vc.imu_cdr(t_ns=t, acc=arr["acc"], gyr=arr["gyr"], frame_id=r.frame_id)
-            w.write_many(topic, cid, log_times=t, publish_times=recv, payloads=payloads)
-            mtopic = viewer_mag_topic(unit, sensor)
-            cid = self._channel(s, mtopic, lambda: w.ros2_channel(mtopic, vc.MAGNETIC_FIELD))
-            payloads = vc.magnetic_field_cdr(t_ns=t, mag_ut=arr["mag"], frame_id=r.frame_id)
-            w.write_many(mtopic, cid, log_times=t, publish_times=recv, payloads=payloads)
-        elif r.viewer == "joint":
-            topic = viewer_joint_topic(r.name)
-            cid = self._channel(s, topic, lambda: w.ros2_channel(topic, vc.JOINT_STATE))
-            t = arr["t_ns"]
-            payloads = vc.joint_state_cdr(
-                t_ns=t, positions_rad=arr["angles"][:, : len(r.names)], names=r.names
-            )
-            w.write_many(topic, cid, log_times=t, publish_times=recv, payloads=payloads)
-
-    def _viewer_segments(self, s: Session, segs: dict[str, tuple[np.ndarray, np.ndarray]]):
-        from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
-
-        w = s.writer
-        origins = s.layout.origins({k: (a["t_ns"], a["quat"]) for k, (a, _) in segs.items()})
-        for name, (arr, recv) in segs.items():
-            topic = viewer_segment_topic(name)
-            cid = self._channel(
-                s, topic, lambda topic=topic: w.protobuf_channel(topic, FrameTransform)
-            )
-            t = arr["t_ns"]
-            payloads = vc.frame_transforms_rows(
-                t_ns=t,
-                quat_wxyz=arr["quat"],
-                translation_m=origins[name],
-                parent=VIEWER_WORLD_FRAME,
-                child=name,
-            )
-            w.write_many(topic, cid, log_times=t, publish_times=recv, payloads=payloads)
 
     def _schema(self, model: type[Message]) -> bytes:
         """The model's JSON Schema as the channels record it (encoded once per model: every
@@ -1127,13 +1193,17 @@ class Recorder:
     def tick(self) -> None:
         """Flush chunks older than the chunk period; end idle and stopped sessions."""
         now = self._mono()
-        for s in list(self.sessions.values()):
+        sessions, viewers = list(self.sessions.values()), []
+        for s in sessions:
             if s.ok and s.writer.due:  # what is held goes into the chunk about to close
-                # The viewer channels (derived, a fixed cost per call) less often.
-                viewer = now - s.viewer_flushed_s >= self.settings.viewer_period_s
-                if viewer:
+                # The viewer channels (derived, a fixed cost per call) less often, and for
+                # every session due at once.
+                if now - s.viewer_flushed_s >= self.settings.viewer_period_s:
                     s.viewer_flushed_s = now
-                self._flush_all(s, viewer=viewer)
+                    viewers.append(s)
+                self._flush_held(s)
+        self._flush_viewers(viewers)
+        for s in sessions:
             if s.ok:
                 try:
                     if s.writer.maybe_flush():
@@ -1147,5 +1217,9 @@ class Recorder:
             self._apply(action)
 
     def close(self, reason: str = "shutdown") -> None:
+        ok = [s for s in self.sessions.values() if s.ok]
+        for s in ok:  # what every session holds first, the viewer channels in one go
+            self._flush_held(s)
+        self._flush_viewers(ok)
         for action in self.manager.close_all(reason):
             self._apply(action)

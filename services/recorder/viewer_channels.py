@@ -219,24 +219,103 @@ def _stamped(tpl: _Template, t_ns: np.ndarray, **values: np.ndarray) -> np.ndarr
     return raw.reshape(len(t_ns), tpl.dtype.itemsize)
 
 
+def _bounds(counts) -> np.ndarray:
+    """Stream i's rows of a concatenation: [ends[i] - counts[i], ends[i]) (ends returned)."""
+    return np.cumsum(np.asarray(counts, dtype=np.int64))
+
+
+def _stamped_streams(
+    tpls: list[_Template], counts, t_ns: np.ndarray, **values: np.ndarray
+) -> list[np.ndarray]:
+    """`_stamped` of several streams at once: stream i is the next counts[i] rows of `t_ns`
+    and `values`, of template tpls[i]; returns each one's (counts[i], itemsize) messages.
+    Streams whose templates share a layout (the same fields at the same offsets: e.g. frame
+    ids of similar length) are filled in one go, their constant bytes repeated per row."""
+    ends = _bounds(counts)
+    out: list[np.ndarray] = [np.empty((0, 0), np.uint8)] * len(tpls)
+    groups: dict[np.dtype, list[int]] = {}
+    for i, tpl in enumerate(tpls):
+        groups.setdefault(tpl.dtype, []).append(i)
+    for dt, idx in groups.items():
+        n = np.asarray([counts[i] for i in idx], dtype=np.int64)
+        if len(idx) == len(tpls):
+            sel: slice | np.ndarray = slice(None)
+        else:
+            sel = np.concatenate([np.arange(ends[i] - counts[i], ends[i]) for i in idx])
+        consts = b"".join(tpls[i].record for i in idx)
+        raw = np.repeat(np.frombuffer(consts, np.uint8).reshape(len(idx), dt.itemsize), n, 0)
+        arr = raw.reshape(-1).view(dt)  # writing a field keeps the constant bytes around it
+        arr["sec"], arr["nsec"] = _stamp(t_ns[sel])
+        for name, v in values.items():
+            arr[name] = v[sel]
+        for i, rows in zip(idx, np.split(raw, np.cumsum(n)[:-1]), strict=True):
+            out[i] = rows
+    return out
+
+
+def imu_cdr_streams(
+    *, t_ns: np.ndarray, acc: np.ndarray, gyr: np.ndarray, frame_ids: list[str], counts
+) -> list[np.ndarray]:
+    """`imu_cdr` of several streams at once: stream i is the next counts[i] samples of the
+    arrays, of frame frame_ids[i]; returns each one's (counts[i], L) messages."""
+    tpls = [_imu_template(f) for f in frame_ids]
+    return _stamped_streams(tpls, counts, np.asarray(t_ns), gyr=gyr, acc=acc)
+
+
+def magnetic_field_cdr_streams(
+    *, t_ns: np.ndarray, mag_ut: np.ndarray, frame_ids: list[str], counts
+) -> list[np.ndarray]:
+    """`magnetic_field_cdr` of several streams at once (as `imu_cdr_streams`)."""
+    tpls = [_mag_template(f) for f in frame_ids]
+    tesla = np.asarray(mag_ut, dtype=np.float64) * 1e-6
+    return _stamped_streams(tpls, counts, np.asarray(t_ns), mag=tesla)
+
+
+def joint_state_cdr_streams(
+    *, t_ns: np.ndarray, angles: np.ndarray, names: list[tuple[str, ...]], counts
+) -> list[np.ndarray]:
+    """`joint_state_cdr` of several streams at once: stream i is the next counts[i] samples,
+    its positions the first len(names[i]) columns of `angles` (N, k) radians."""
+    ends, out = _bounds(counts), []
+    tpls = [_joint_state_template(tuple(n)) for n in names]
+    by_names: dict[tuple[str, ...], list[int]] = {}
+    for i, n in enumerate(names):
+        by_names.setdefault(tuple(n), []).append(i)
+    out = [np.empty((0, 0), np.uint8)] * len(names)
+    for n, idx in by_names.items():  # one width of positions per set of names
+        sel = np.concatenate([np.arange(ends[i] - counts[i], ends[i]) for i in idx])
+        pos = np.asarray(angles[sel, : len(n)], dtype=np.float64)
+        rows = _stamped_streams([tpls[i] for i in idx], [counts[i] for i in idx],
+                                np.asarray(t_ns)[sel], pos=pos)  # fmt: skip
+        for i, r in zip(idx, rows, strict=True):
+            out[i] = r
+    return out
+
+
 def imu_cdr(*, t_ns: np.ndarray, acc: np.ndarray, gyr: np.ndarray, frame_id: str) -> np.ndarray:
     """One CDR `sensor_msgs/msg/Imu` per sample.
 
     t_ns: (N,) ns; acc: (N, 3) m/s² (linear_acceleration); gyr: (N, 3) rad/s (angular_velocity);
     covariances 0 (unknown), orientation flagged absent.
     """
+    return _stamped(_imu_template(frame_id), t_ns, gyr=gyr, acc=acc)
+
+
+def _imu_template(frame_id: str) -> _Template:
     # 37 float64s: orientation (x y z w) = (0 0 0 1) and orientation_covariance[0] = -1 ("no
     # orientation"), angular_velocity at 13, linear_acceleration at 25.
-    tpl = _sensor_template(
+    return _sensor_template(
         "imu", frame_id, 37, {"gyr": (13, (3,)), "acc": (25, (3,))}, ((3, 1.0), (4, -1.0))
     )
-    return _stamped(tpl, t_ns, gyr=gyr, acc=acc)
+
+
+def _mag_template(frame_id: str) -> _Template:
+    return _sensor_template("mag", frame_id, 12, {"mag": (0, (3,))})
 
 
 def magnetic_field_cdr(*, t_ns: np.ndarray, mag_ut: np.ndarray, frame_id: str) -> np.ndarray:
     """One CDR `sensor_msgs/msg/MagneticField` per sample. mag_ut: (N, 3) µT -> tesla."""
-    tpl = _sensor_template("mag", frame_id, 12, {"mag": (0, (3,))})
-    return _stamped(tpl, t_ns, mag=np.asarray(mag_ut, dtype=np.float64) * 1e-6)
+    return _stamped(_mag_template(frame_id), t_ns, mag=np.asarray(mag_ut, dtype=np.float64) * 1e-6)
 
 
 _VARINT_STEPS = np.array([1 << (7 * k) for k in range(1, 9)], dtype=np.int64)
@@ -354,6 +433,34 @@ def frame_transforms_rows(
     keep[:, 3:8] = j < ks[:, None]
     keep[:, 9:14] = j < kn[:, None]
     return rows, keep
+
+
+def frame_transforms_streams(
+    *,
+    t_ns: np.ndarray,
+    quat_wxyz: np.ndarray,
+    translation_m: np.ndarray,
+    parent: str,
+    children: list[str],
+    counts,
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """`frame_transforms_rows` of several streams at once: stream i is the next counts[i]
+    samples of the arrays (translation_m (N, 3)), child frame children[i]; one pass per child
+    frame (rows of one child share a layout)."""
+    ends = _bounds(counts)
+    by_child: dict[str, list[int]] = {}
+    for i, c in enumerate(children):
+        by_child.setdefault(c, []).append(i)
+    out: list[tuple[np.ndarray, np.ndarray]] = [(np.empty((0, 0), np.uint8),) * 2] * len(counts)
+    for child, idx in by_child.items():
+        sel = np.concatenate([np.arange(ends[i] - counts[i], ends[i]) for i in idx])
+        rows, keep = frame_transforms_rows(t_ns=t_ns[sel], quat_wxyz=quat_wxyz[sel],
+                                           translation_m=translation_m[sel], parent=parent,
+                                           child=child)  # fmt: skip
+        cuts = np.cumsum([counts[i] for i in idx])[:-1]
+        for i, r, k in zip(idx, np.split(rows, cuts), np.split(keep, cuts), strict=True):
+            out[i] = (r, k)
+    return out
 
 
 def split_packed(flat: np.ndarray, sizes: np.ndarray) -> list[bytes]:
@@ -490,3 +597,28 @@ def rate_mask(t_ns: np.ndarray, *, period_ns: int, last_bucket: int) -> tuple[np
     before = np.maximum.accumulate(np.concatenate([[last_bucket], b]))[:-1]
     keep = b > before
     return keep, int(max(last_bucket, int(b.max()) if len(b) else last_bucket))
+
+
+def rate_masks(
+    t_ns: np.ndarray, counts, *, period_ns: int, last_buckets: list[int]
+) -> tuple[np.ndarray, list[int]]:
+    """`rate_mask` of several streams at once: stream i is the next counts[i] (>= 1) of `t_ns`
+    with its newest kept bucket last_buckets[i]; returns the mask of them all and each one's
+    newest bucket. (Each stream's buckets are lifted into a range of their own, so one running
+    maximum serves them all.)"""
+    n = np.asarray(counts, dtype=np.int64)
+    b = np.asarray(t_ns, dtype=np.int64) // period_ns
+    # |b| < 2**63 / period < 2**44 for periods >= 1 ms (viewer_rate_hz <= 1000): streams
+    # 2**45 apart stay apart, and inside int64 for < 2**18 streams.
+    lift = np.repeat(np.arange(len(n), dtype=np.int64) << 45, n)
+    starts = np.cumsum(n) - n
+    lifted = b + lift
+    # Each stream's rows after its `last`: the running maximum before a row is then its
+    # stream's rate_mask `before` (lifted): every earlier stream's values are below.
+    last = np.asarray(last_buckets, dtype=np.int64) + lift[starts]
+    seq = np.insert(lifted, starts, last)
+    rowpos = np.arange(len(b)) + np.repeat(np.arange(1, len(n) + 1), n)
+    keep = lifted > np.maximum.accumulate(seq)[rowpos - 1]
+    last -= lift[starts]
+    newest = np.maximum(np.maximum.reduceat(b, starts), last)
+    return keep, newest.tolist()

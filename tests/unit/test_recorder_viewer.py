@@ -318,3 +318,54 @@ def test_viewer_channels_keep_their_rate_and_the_lossless_channels_every_sample(
     viewer = {k: v for k, v in counts.items() if k.startswith("/viewer/")}
     assert viewer and set(viewer.values()) == {7}, viewer
     assert set(samples.values()) == {20}, samples  # the lossless channels lose nothing
+
+
+def test_rate_masks_of_many_streams_are_each_streams_rate_mask():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        counts = rng.integers(1, 30, rng.integers(1, 8)).tolist()
+        period = int(rng.choice([1_000_000, 33_333_333, 1_000_000_000]))
+        ts = [T0 + rng.integers(-(10**9), 10**10, c) for c in counts]  # unsorted too
+        ts = [np.sort(t) if rng.random() < 0.7 else t for t in ts]
+        lasts = [int(rng.choice([-1, T0 // period + int(rng.integers(-5, 300))])) for _ in ts]
+        keep, newest = vc.rate_masks(np.concatenate(ts), counts, period_ns=period,
+                                     last_buckets=lasts)  # fmt: skip
+        want = [
+            vc.rate_mask(t, period_ns=period, last_bucket=b) for t, b in zip(ts, lasts, strict=True)
+        ]
+        assert keep.tolist() == np.concatenate([w[0] for w in want]).tolist()
+        assert newest == [w[1] for w in want]
+
+
+def test_viewer_messages_of_many_streams_are_each_streams_own():
+    """The bulk encoders (every bed's streams in one pass) give each stream exactly the bytes
+    the one-stream encoders give it: frame ids of other lengths, other joints and children."""
+    counts = [3, 1, 5, 2]
+    n = sum(counts)
+    t = _times(n)
+    acc, gyr, mag = RNG.normal(size=(n, 3)), RNG.normal(size=(n, 3)), RNG.normal(size=(n, 3))
+    angles = RNG.normal(size=(n, 3))
+    q = Rotation.random(n, random_state=5).as_quat()[:, [3, 0, 1, 2]]
+    tr = RNG.normal(size=(n, 3))
+    frames = ["u1/0", "unit-22/1", "u1/0", "a-very-long-unit-name/12"]
+    names = [("a_flexion", "a_pronation"), ("b_x",), ("a_flexion", "a_pronation"), ("b_x",)]
+    children = ["right_upper_arm", "right_forearm", "right_upper_arm", "head"]
+    imu = vc.imu_cdr_streams(t_ns=t, acc=acc, gyr=gyr, frame_ids=frames, counts=counts)
+    mf = vc.magnetic_field_cdr_streams(t_ns=t, mag_ut=mag, frame_ids=frames, counts=counts)
+    js = vc.joint_state_cdr_streams(t_ns=t, angles=angles, names=names, counts=counts)
+    ft = vc.frame_transforms_streams(t_ns=t, quat_wxyz=q, translation_m=tr, parent="world",
+                                     children=children, counts=counts)  # fmt: skip
+    ends = np.cumsum(counts)
+    for i, (a, b) in enumerate(zip(ends - counts, ends, strict=True)):
+        one = slice(a, b)
+        want = vc.imu_cdr(t_ns=t[one], acc=acc[one], gyr=gyr[one], frame_id=frames[i])
+        assert imu[i].tobytes() == want.tobytes() and imu[i].shape == want.shape
+        want = vc.magnetic_field_cdr(t_ns=t[one], mag_ut=mag[one], frame_id=frames[i])
+        assert mf[i].tobytes() == want.tobytes() and mf[i].shape == want.shape
+        k = len(names[i])
+        want = vc.joint_state_cdr(t_ns=t[one], positions_rad=angles[one, :k], names=names[i])
+        assert js[i].tobytes() == want.tobytes() and js[i].shape == want.shape
+        rows, keep = vc.frame_transforms_rows(t_ns=t[one], quat_wxyz=q[one],
+                                              translation_m=tr[one], parent="world",
+                                              child=children[i])  # fmt: skip
+        assert ft[i][0][ft[i][1]].tobytes() == rows[keep].tobytes()
