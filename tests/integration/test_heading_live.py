@@ -15,23 +15,9 @@ import pytest
 from recording.format import META_REPROCESSED, reprocessed_path
 from recording.reader import open_recording
 from tests.conftest import cli, free_port, kinestream, stop
-from tests.integration.pipeline_support import true_seconds
+from tests.integration.truth_support import live_calibrated_from_s, truth_rmse
 
 pytestmark = pytest.mark.integration
-UNIT = "imocap-sim00"
-COLS = ("right_elbow_flexion_deg", "right_forearm_pronation_deg")
-
-
-def _rmse(path, z, *, from_true_s: float) -> tuple[float, float]:
-    rec = open_recording(path)
-    t_ns, angles = rec.joint_angles()
-    ts = true_seconds(rec, t_ns, z, unit=UNIT)
-    keep = ts > from_true_s
-    out = []
-    for col in COLS:
-        err = angles[col][keep] - np.interp(ts[keep], z[f"{UNIT}/t_s"], z[f"{UNIT}/{col}"])
-        out.append(float(np.sqrt(np.nanmean(err**2))))
-    return out[0], out[1]
 
 
 def _record(tmp, heading: str):
@@ -74,8 +60,8 @@ def test_joint_heading_live_through_kinestream_run(tmp_path):
         static = [c for c in rec.calibrations() if c.ok and c.method == "static"]
         assert static and all(c.heading == heading for c in static)
         assert json.loads(rec.metadata["kinestream.assignment"]["bed"])["heading"] == heading
-        start = float(true_seconds(rec, min(c.t_ns for c in static), z, unit=UNIT))
-        figures[heading] = _rmse(live, z, from_true_s=start)
+        start = live_calibrated_from_s(live, z)
+        figures[heading] = truth_rmse(live, z, from_true_s=start)
         print(f"live, heading {heading}: flexion, pronation {figures[heading]}")
     (fm, pm), (fj, pj) = figures["magnetometer"], figures["joint"]
     assert abs(fj - fm) < 0.05  # flexion untouched
@@ -88,6 +74,6 @@ def test_joint_heading_live_through_kinestream_run(tmp_path):
     method = json.loads(meta["method"])
     assert method["heading"] == "joint"
     assert method["heading_from_joint_constraint"] == ["right_elbow"]
-    rf, rp = _rmse(reprocessed_path(live), z, from_true_s=start)
+    rf, rp = truth_rmse(reprocessed_path(live), z, from_true_s=start)
     print(f"reprocessed, heading joint: flexion {rf:.3f} pronation {rp:.3f}")
     assert rp < 0.4
