@@ -259,7 +259,7 @@ class _Sink:
     def __init__(self) -> None:
         self.msgs: dict[str, list[int]] = {}
         self.joints = hashlib.sha256()  # of every joint bundle, in order (the same code or not)
-        self.streams: dict[tuple[str, str], list[bytes]] = {}  # (bed, joint) -> its samples
+        self.data: list[bytes] = []  # the joint bundles (decoded after the timing)
 
     def __call__(self, out) -> None:
         for key, payload in out:
@@ -270,16 +270,19 @@ class _Sink:
             m[1] += len(payload)
             if kind == "data":
                 self.joints.update(payload)
-                for st in bundles.decode(payload):
-                    self.streams.setdefault((st.owner, st.name), []).append(st.samples.tobytes())
+                self.data.append(payload)
 
     def angles_digest(self) -> str:
         """sha256 of every joint stream's samples in order, whatever the bundles they came in
         (rounds of several passes give other bundles, the same angles)."""
+        streams: dict[tuple[str, str], list[bytes]] = {}  # (bed, joint) -> its samples
+        for payload in self.data:
+            for st in bundles.decode(payload):
+                streams.setdefault((st.owner, st.name), []).append(st.samples.tobytes())
         h = hashlib.sha256()
-        for k in sorted(self.streams):
+        for k in sorted(streams):
             h.update(repr(k).encode())
-            h.update(b"".join(self.streams[k]))
+            h.update(b"".join(streams[k]))
         return h.hexdigest()[:16]
 
 

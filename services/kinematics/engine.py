@@ -182,7 +182,6 @@ class Engine:
             self.refuse("time", int((rotation & ~t_ok).sum()))
             ok = rotation & t_ok
         clean = bool(ok.all())
-        flags = f.tolist()
         spans: dict[tuple[str, str], list[tuple[int, int]]] = {}
         lo = 0
         for s in mine:
@@ -196,30 +195,9 @@ class Engine:
                     b.mag.push(segment, t[a:e], f[a:e])
         lens = [s.n for s in mine]
         if clean and min(lens) > 0:
-            # Each stream's first and last time in two numpy calls for the round (the
-            # timeline check's usual case needs only those), not two per stream.
-            starts = np.cumsum([0, *lens[:-1]])
-            t_min = dict(zip(starts.tolist(), np.minimum.reduceat(t, starts).tolist(), strict=True))
-            t_max = dict(zip(starts.tolist(), np.maximum.reduceat(t, starts).tolist(), strict=True))
-            for (bed, segment), parts in spans.items():
-                # Calibrated or not per batch (a calibration applies between batches): batches
-                # join only while that stays the same.
-                cals = [flags[a] & flags[b - 1] & FLAG_CALIBRATED for a, b in parts]
-                if len(parts) == 1:
-                    a, b = parts[0]
-                    bounds = (t_min[a], t_max[a])
-                    self._push_timed(bed, segment, t[a:b], q[a:b], bool(cals[0]), now_ns, bounds)
-                    continue
-                bounds = (min(t_min[a] for a, _ in parts), max(t_max[a] for a, _ in parts))
-                if len(set(cals)) == 1:
-                    ts = np.concatenate([t[a:b] for a, b in parts])
-                    qs = np.concatenate([q[a:b] for a, b in parts])
-                    self._push_timed(bed, segment, ts, qs, bool(cals[0]), now_ns, bounds)
-                    continue
-                for (a, b), cal in zip(parts, cals, strict=True):
-                    bounds = (t_min[a], t_max[a])
-                    self._push_timed(bed, segment, t[a:b], q[a:b], bool(cal), now_ns, bounds)
+            self._push_clean(spans, lens, t, q, f, now_ns)
             return
+        flags = f.tolist()
         for (bed, segment), parts in spans.items():
             cals = [bool(flags[a] & flags[b - 1] & FLAG_CALIBRATED) for a, b in parts]
             if clean and len(parts) > 1 and len(set(cals)) == 1:
@@ -245,6 +223,61 @@ class Engine:
                             cal = bool(int(kept[0]) & int(kept[-1]) & FLAG_CALIBRATED)
                 if len(ts):
                     self._push_timed(bed, segment, ts, qs, cal, now_ns)
+
+    def _push_clean(
+        self,
+        spans: dict[tuple[str, str], list[tuple[int, int]]],
+        lens: list[int],
+        t: np.ndarray,
+        q: np.ndarray,
+        f: np.ndarray,
+        now_ns: int,
+    ) -> None:
+        """`on_segment_bundles` of a round whose samples are all valid and streams non-empty
+        (the usual case): each (bed, segment)'s samples pushed once, with its time bounds and
+        FLAG_CALIBRATED from a few numpy calls for the whole round. The streams of a
+        (bed, segment) in several bundles (a gathered round, a backlog) are made contiguous
+        by one gather of the round's rows (stable: arrival order within each), not joined one
+        by one; a (bed, segment) whose batches differ in FLAG_CALIBRATED (a calibration
+        applies between batches) is pushed batch by batch."""
+        parts = [p for ps in spans.values() for p in ps]  # (row lo, row hi), by (bed, segment)
+        n_groups = len(spans)
+        if len(parts) > n_groups:  # rows of each (bed, segment) brought together
+            starts = np.fromiter((a for a, _ in parts), np.int64, len(parts))
+            n = np.fromiter((b - a for a, b in parts), np.int64, len(parts))
+            lo = np.zeros(len(parts), np.int64)
+            np.cumsum(n[:-1], out=lo[1:])
+            rows = np.repeat(starts - lo, n) + np.arange(len(t))
+            t, q, f = t[rows], q[rows], f[rows]
+            first = np.cumsum([0, *[len(ps) for ps in spans.values()][:-1]])
+        else:
+            lo = np.cumsum([0, *lens[:-1]])
+            first = None
+        ends = np.empty_like(lo)
+        ends[:-1], ends[-1] = lo[1:], len(t)
+        cal = f[lo] & f[ends - 1] & FLAG_CALIBRATED  # per batch
+        if first is None:
+            g_lo, g_cal, mixed = lo, cal, None
+        else:
+            g_lo, g_cal = lo[first], np.minimum.reduceat(cal, first)
+            mixed = (g_cal != np.maximum.reduceat(cal, first)).tolist()
+        g_hi = np.empty_like(g_lo)
+        g_hi[:-1], g_hi[-1] = g_lo[1:], len(t)
+        rounds = zip(
+            spans, g_lo.tolist(), g_hi.tolist(), g_cal.astype(bool).tolist(),
+            np.minimum.reduceat(t, g_lo).tolist(), np.maximum.reduceat(t, g_lo).tolist(),
+            strict=True,
+        )  # fmt: skip
+        push = self._push_timed
+        for k, ((bed, segment), a, b, c, t_lo, t_hi) in enumerate(rounds):
+            if mixed is None or not mixed[k]:
+                push(bed, segment, t[a:b], q[a:b], c, now_ns, (t_lo, t_hi))
+                continue
+            at = int(first[k])  # type: ignore[index]
+            for i in range(at, at + len(spans[bed, segment])):
+                a, b = int(lo[i]), int(ends[i])
+                bounds = (int(t[a:b].min()), int(t[a:b].max()))
+                push(bed, segment, t[a:b], q[a:b], bool(cal[i]), now_ns, bounds)
 
     def _streams(self, payload: bytes) -> list[bundles.RawStream]:
         """This worker's segment streams of a bundle; refusals counted."""
