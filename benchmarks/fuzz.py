@@ -550,14 +550,9 @@ class Watch:
         return h.datagrams if h is not None else 0
 
     def wait(self, pred, timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
+        """Whether `pred(self.health)` held within `timeout_s` (checked on each report)."""
         with self.changed:
-            while not pred(self.health):
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return False
-                self.changed.wait(left)
-        return True
+            return bool(self.changed.wait_for(lambda: pred(self.health), timeout_s))
 
     def settled(self, timeout_s: float, quiet_s: float = 1.5) -> dict:
         """The health reports once every service's counters have not moved for `quiet_s`
