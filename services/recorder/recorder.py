@@ -434,7 +434,7 @@ class Recorder:
             self.refuse("bundle", example=f"{stage}: {err}")
             return
         cached, unpack, stamp = self._held, _I64.unpack_from, self.received
-        touched: list[Session] = []
+        touched: list[str] = []  # the beds of the open sessions fed
         seen: set[str] = set()  # beds whose session state the slow path updated
         for st in streams:
             sid = (stage, st.owner, st.name, st.kind.code)  # the code: cheaper to hash
@@ -451,20 +451,23 @@ class Recorder:
                 self.bad_times += 1
                 self.refuse("time", example=f"on {hs[0].key}: t_ns {t0}..{t1}")
                 t0 = t1 = recv_ns
-            for h in hs:  # _hold_batch, inline
+            for h in hs:  # _hold_batch and HeldBatch.hold, inline
                 s = h.session
                 if s.touched != stamp:
                     s.touched = stamp
-                    touched.append(s)
-                h.hold(records, n, t0, t1, recv_ns)
+                    touched.append(s.bed)
+                if not h.parts:
+                    h.log_time, h.publish_time = t0, recv_ns
+                h.parts.append(records)
+                h.n += n
+                h.last_ns = t1
+                if h.recv is not None:
+                    h.recv.append(recv_ns)
                 s.held_n += n
                 if s.held_n >= _HELD_BLOCK:
                     self._flush_held(s)
-        if touched:  # open sessions: on_data only notes the time (no actions)
-            now = self._mono()
-            for s in touched:
-                if s.bed not in seen:
-                    self.manager.on_data(s.bed, now)
+        if touched:  # open sessions: on_data would only note the time (no actions)
+            self.manager.note_data([b for b in touched if b not in seen], self._mono())
 
     def _stream_slow(self, sid: tuple, st, recv_ns: int, seen: set[str]) -> None:
         """One stream of a bundle by the general path; caches its HeldBatch objects for the

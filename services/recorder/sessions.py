@@ -203,6 +203,12 @@ class SessionManager:
             st.dropped += 1
         return []
 
+    def note_data(self, beds: list[str], now: float) -> None:
+        """`on_data` of beds recording (their session open): no actions, only the time."""
+        states = self.beds
+        for bed in beds:
+            states[bed].last_data_s = now
+
     def on_command(self, bed: str, cmd: SessionCommand, now: float) -> list[Action]:
         st = self._bed(bed)
         out: list[Action] = []
