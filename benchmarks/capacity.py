@@ -845,14 +845,8 @@ class Live:
 
     def wait(self, pred, timeout_s: float) -> bool:
         """Wait (on health reports) until `pred(self.health)` holds."""
-        deadline = time.monotonic() + timeout_s
         with self.changed:
-            while not pred(self.health):
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return False
-                self.changed.wait(left)
-        return True
+            return self.changed.wait_for(lambda: pred(self.health), timeout_s)
 
     def close(self) -> None:
         for s in self.subs:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import ClassVar, Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
 from runtime.settings import ShardedSettings
@@ -48,9 +48,3 @@ class FusionSettings(ShardedSettings):
     # Calibrations kept here survive a restart of this process within a session (state.py).
     state_dir: Path | None = None
     health_interval_s: float = Field(1.0, gt=0)
-
-    @model_validator(mode="after")
-    def _worker_in_range(self) -> FusionSettings:
-        if self.worker >= self.workers:
-            raise ValueError(f"worker {self.worker} must be < workers {self.workers}")
-        return self
