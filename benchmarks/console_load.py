@@ -15,9 +15,9 @@ With `--cpu` (no browser): the console's CPU per live sample at the capacity ben
 shape (`--beds` x 2 segments x `--hz`, a segment and a joint bundle of every bed every
 `--pass-ms`, pre-encoded so the sender costs little), read from the console process's own CPU
 time (/proc) over `--seconds`, with no page open and with `--watchers` websocket clients on the
-overview (every bed, the heaviest page), for each of `--trees` (e.g. the tree before a change,
-`git archive` into a folder) alternating over `--rounds`, and each as a ratio to the first tree
-in the same run:
+overview (every bed, the heaviest page; `--view bed-1`: that bed's page), for each of
+`--trees` (e.g. the tree before a change, `git archive` into a folder) alternating over
+`--rounds`, and each as a ratio to the first tree in the same run:
 
     .venv/bin/python benchmarks/console_load.py --cpu --beds 250 --seconds 10 \
         --trees /tmp/old,. --rounds 2
@@ -115,13 +115,13 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def watcher(url: str, cookie: str, stop: threading.Event, frames: list[int]) -> None:
-    """A page on the overview: reads every frame the console sends."""
+def watcher(url: str, cookie: str, view: str, stop: threading.Event, frames: list[int]) -> None:
+    """A page (the overview, or a bed's page: `view` is its bed): reads every frame sent."""
     from websockets.sync.client import connect
 
     ws_url = url.replace("http://", "ws://") + "/ws"
     with connect(ws_url, additional_headers={"Cookie": cookie}, max_size=None) as ws:
-        ws.send(json.dumps({"view": "all"}))
+        ws.send(json.dumps({"view": "all"} if view == "all" else {"view": "bed", "bed": view}))
         while not stop.is_set():
             try:
                 ws.recv(timeout=0.5)
@@ -171,7 +171,9 @@ def cpu_step(tree: Path, args, session, anchor: str, *, watchers: int) -> dict:
                 time.sleep(0.2)
         cookie = login_cookie(url)
         for _ in range(watchers):
-            th = threading.Thread(target=watcher, args=(url, cookie, stop, frames), daemon=True)
+            th = threading.Thread(
+                target=watcher, args=(url, cookie, args.view, stop, frames), daemon=True
+            )
             th.start()
             threads.append(th)
         sent = owed = 0.0
@@ -203,7 +205,8 @@ def cpu_step(tree: Path, args, session, anchor: str, *, watchers: int) -> dict:
         console.terminate()
         console.wait(timeout=20)
     return {
-        "tree": str(tree), "watchers": watchers, "beds": args.beds,
+        "tree": str(tree), "watchers": watchers, "view": args.view if watchers else None,
+        "beds": args.beds,
         "samples_per_s": round(sent / wall), "console_cpu_pct": round(100 * cpu / wall, 2),
         "us_per_sample": round(1e6 * cpu / sent, 3), "frames_per_s": round(got / wall, 1),
     }  # fmt: skip
@@ -274,7 +277,8 @@ def main() -> int:
     ap.add_argument("--bed-page", action="store_true", help="also bed-1's page: 3D against 2D")
     ap.add_argument("--cpu", action="store_true", help="the console's CPU per sample, no browser")
     ap.add_argument("--hz", type=float, default=120.0, help="--cpu: samples/s per sensor")
-    ap.add_argument("--watchers", type=int, default=1, help="--cpu: pages on the overview")
+    ap.add_argument("--watchers", type=int, default=1, help="--cpu: pages open")
+    ap.add_argument("--view", default="all", help="--cpu: what they show: all, or a bed id")
     ap.add_argument("--trees", default=str(ROOT), help="--cpu: source trees, comma-separated")
     ap.add_argument("--rounds", type=int, default=1, help="--cpu: alternations of the trees")
     args = ap.parse_args()

@@ -11,7 +11,8 @@ Live joint and segment data (site-wide bundles, `schemas.bundles`) are decoded i
 (hundreds a second at clinic scale) but a page shows 10-30 frames a second: `on_live` only keeps
 the payload, and the state reads what came since the last read when something asks for it
 (a snapshot, a calibration's announcement, the health report): each stream's sample count (the
-per-sensor rate and last seen) and, once per read, each stream's newest sample.
+per-sensor rate and last seen) and each stream's newest sample, as bytes, whose values are read
+when a page shows the bed.
 """
 
 from __future__ import annotations
@@ -273,6 +274,8 @@ class ClinicState:
         self._seq = 0  # arrival order of quality figures and poor-calibration warnings
         self._pending: deque[tuple[float, bytes]] = deque()  # (now_s, payload) not read yet
         self._sensor_of: dict[tuple[str, str], _Sensor] = {}  # (bed, segment) -> its sensor
+        # bed -> (joint?, segment or joint) -> its newest stream heard and when, not shown yet
+        self._unread: dict[str, dict[tuple[bool, str], tuple[RawStream, float]]] = {}
         # When the console last began to follow the live data (None: always followed): it
         # does not listen while no page is open (services.console.edge.Bus.watch).
         self.live_since: float | None = None
@@ -317,6 +320,7 @@ class ClinicState:
                     ):  # fmt: skip
                         setattr(bed, name, getattr(prev, name))
                 self._beds[b.id] = bed
+            self._unread = {b: self._unread.get(b, {}) for b in self._beds}
             self._sensor_of = {
                 (bed.id, seg): sensor
                 for bed in self._beds.values()
@@ -359,15 +363,12 @@ class ClinicState:
 
     def _read_live(self) -> None:
         """Fold the payloads heard since the last read into the state (the lock held): every
-        stream's sample count with the time it came (rate, last seen), then each stream's
-        newest sample once (angles, orientation, calibration flags)."""
+        stream's sample count with the time it came (rate, last seen); each stream's newest
+        sample is kept as bytes, its values read when a page shows the bed (`_apply`)."""
         pending = self._pending
         if not pending:
             return
-        sensor_of = self._sensor_of
-        # (bed, segment or joint) -> its newest stream and when it came
-        segments: dict[tuple[str, str], tuple[RawStream, float]] = {}
-        joints: dict[tuple[str, str], tuple[RawStream, float]] = {}
+        sensor_of, unread_of = self._sensor_of, self._unread
         segment, joint = batches.SEGMENT, batches.JOINT
         while pending:
             now_s, payload = pending.popleft()
@@ -379,27 +380,36 @@ class ClinicState:
             for st in streams:
                 kind = st.kind
                 if kind is segment:
-                    ident = (st.owner, st.name)
-                    segments[ident] = (st, now_s)
-                    sensor = sensor_of.get(ident)
+                    sensor = sensor_of.get((st.owner, st.name))
                     if sensor is not None:
                         seen = sensor.seen
                         sensor.last_s = now_s
                         seen.append((now_s, st.n, (seen[-1][2] if seen else 0) + st.n))
+                    key = (False, st.name)
                 elif kind is joint:
-                    joints[(st.owner, st.name)] = (st, now_s)
-        beds = self._beds
-        seg_last, seg_size = _LAST[segment], segment.dtype.itemsize
-        for (owner, name), (st, _) in segments.items():
-            bed = beds.get(owner)
-            if bed is not None:
-                self._segment(bed, name, seg_last.unpack_from(st.records, (st.n - 1) * seg_size))
-        joint_last, joint_size = _LAST[joint], joint.dtype.itemsize
-        for (owner, name), (st, now_s) in joints.items():
-            bed = beds.get(owner)
-            if bed is not None:
-                v = joint_last.unpack_from(st.records, (st.n - 1) * joint_size)
+                    if _joint_columns(st.name) is None:  # no joint of ours
+                        self._decode_errors += 1
+                        continue
+                    key = (True, st.name)
+                else:
+                    continue
+                unread = unread_of.get(st.owner)
+                if unread is not None:
+                    unread[key] = (st, now_s)
+
+    def _apply(self, bed: _Bed) -> None:
+        """The newest samples heard of a bed's streams into what it shows (the lock held)."""
+        unread = self._unread.get(bed.id)
+        if not unread:
+            return
+        for (is_joint, name), (st, now_s) in unread.items():
+            kind = st.kind
+            v = _LAST[kind].unpack_from(st.records, (st.n - 1) * kind.dtype.itemsize)
+            if is_joint:
                 self._joint(bed, name, v, now_s)
+            else:
+                self._segment(bed, name, v)
+        unread.clear()
 
     def _segment(self, bed: _Bed, name: str, v: tuple) -> None:
         bed.calibrated_flags[name] = bool(v[5] & batches.FLAG_CALIBRATED)
@@ -409,11 +419,7 @@ class ClinicState:
             bed.quats[name] = [round(x, 4) for x in q]
 
     def _joint(self, bed: _Bed, name: str, v: tuple, now_s: float) -> None:
-        columns = _joint_columns(name)
-        if columns is None:
-            self._decode_errors += 1
-            return
-        for k, col in enumerate(columns):
+        for k, col in enumerate(_joint_columns(name)):
             d = math.degrees(v[1 + k])
             if math.isfinite(d):
                 bed.angles[col] = round(d, 1)
@@ -436,6 +442,7 @@ class ClinicState:
             bed = self._beds.get(msg.bed)
             if bed is None:
                 return
+            self._apply(bed)
             if msg.method == "functional":  # kinematics' elbow axes: beside the static one
                 bed.functional = msg
             elif msg.ok:
@@ -576,6 +583,7 @@ class ClinicState:
         return view
 
     def _bed_view(self, b: _Bed, now_s: float) -> dict:
+        self._apply(b)
         sensors = [self._sensor_view(s, now_s) for s in b.sensors.values()]
         ever = any(s.last_s is not None for s in b.sensors.values())
         problems = [f"{v['segment_label']}: {v['problem']}" for v in sensors if v["problem"]]

@@ -526,3 +526,10 @@ def test_a_snapshot_of_some_beds_only() -> None:
         "deg"
     ] == 28.6
     assert st.snapshot(now_s=1.0, beds=())["beds"] == []
+    # A bed not shown: its newest samples wait as bytes, then show as they were.
+    _feed(st, 2.0, flexion_rad=1.0, pronation_rad=0.0)
+    _feed(st, 2.1, flexion_rad=1.5, pronation_rad=0.0)
+    b2 = st.snapshot(now_s=2.2, beds=("bed-2",))
+    assert [b["id"] for b in b2["beds"]] == ["bed-2"]
+    (b1,) = st.snapshot(now_s=2.2, beds=("bed-1",))["beds"]
+    assert b1["angles"][0]["deg"] == round(math.degrees(1.5), 1) and b1["data_age_s"] == 0.1
