@@ -75,7 +75,7 @@ def calibrate_request(payload: bytes) -> CalibrateRequest:
     return from_bytes(CalibrateRequest, payload) if payload else CalibrateRequest()
 
 
-def session_command(engine: FusionEngine, bed: str, payload: bytes, *, now_ns: int) -> None:
+def command_bed(engine: FusionEngine, bed: str, payload: bytes, *, now_ns: int) -> None:
     """A `SessionCommand` for `bed` (a start begins a new session); a bad one is counted
     (`command`) and logged at most once per 10 s."""
     try:

@@ -72,7 +72,7 @@ class Edge:
             return engine.handle_bundle(payload, now_ns=now_ns)  # counts what it drops
         (what, bed), q = tag, payload
         if what == "cmd":  # a session command (start, stop) for the bed
-            return control.session_command(engine, bed, payload, now_ns=time.time_ns())
+            return control.command_bed(engine, bed, payload, now_ns=time.time_ns())
         body = q.payload.to_bytes() if q.payload is not None else b""
         if what == "cal":
             why = control.calibrate(engine, bed, body, now_ns=time.time_ns(), token=(bed, q))

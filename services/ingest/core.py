@@ -15,7 +15,7 @@ from schemas import keys
 from schemas.config import ClinicConfig
 from schemas.messages import UnitStatus
 from services.ingest.batcher import bundle
-from services.ingest.health import IngestStats, RejectLog
+from services.ingest.health import DrainRejectLog, IngestStats
 from services.ingest.protocol import parse_datagrams
 from services.ingest.settings import IngestSettings
 from services.ingest.sources import SourceFilter, allowed_units
@@ -48,7 +48,7 @@ class Ingest:
             SourceFilter(settings.allow_sources) if settings.allow_sources is not None else None
         )
         self.stats = IngestStats()
-        self.rejects = RejectLog(period_s=settings.reject_log_period_s)
+        self.rejects = DrainRejectLog(period_s=settings.reject_log_period_s)
         self._data_key = keys.data(self.site, "raw", settings.instance)
         self._health_key = keys.health(self.site, "ingest", settings.instance)
         self._mono = mono

@@ -54,7 +54,7 @@ class IngestStats:
         )
 
 
-class RejectLog(_RejectLog):
+class DrainRejectLog(_RejectLog):
     """`runtime.rejects.RejectLog` of a drain's rejected records, each example with its sender."""
 
     def __init__(self, *, period_s: float = 10.0) -> None:

@@ -34,7 +34,7 @@ SHOULDER_HALF_WIDTH_M = 0.18
 _P = np.diag([1.0, 1.0, -1.0])
 
 
-def body_frame(heading_rad: float) -> Rotation:
+def body_frame_facing(heading_rad: float) -> Rotation:
     """R_EB for a body facing `heading_rad` (counter-clockwise from east) in ENU."""
     c, s = np.cos(heading_rad), np.sin(heading_rad)
     facing = np.array([c, s, 0.0])

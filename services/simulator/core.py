@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from schemas.joints import JOINTS
 from schemas.quat import from_rotation
-from services.simulator.body import SECOND_MOTION, ArmModel, body_frame
+from services.simulator.body import SECOND_MOTION, ArmModel, body_frame_facing
 from services.simulator.impair import ImpairPlan, plan_impairments
 from services.simulator.imu import EARTH_FIELD_UT, G, synthesize
 from services.simulator.protocol_joints import build_joint_protocol
@@ -181,7 +181,7 @@ def simulate_session(
     model = ArmModel(
         protocol=protocol,
         arm=arm,
-        r_eb=body_frame(np.deg2rad(heading)),
+        r_eb=body_frame_facing(np.deg2rad(heading)),
         sway_rad=np.deg2rad(sway_deg) * np.array([1.0, 0.5, 1.0]),
         sway_hz=sway_hz,
         sway_phase=sway_phase,

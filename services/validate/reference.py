@@ -38,7 +38,7 @@ def axis_vector(spec: str) -> np.ndarray:
     return v
 
 
-def body_frame(*, facing: str = "+z", up: str = "+y") -> Rotation:
+def motive_body_frame(*, facing: str = "+z", up: str = "+y") -> Rotation:
     """R_WB: body frame (X facing, Y up, Z right) -> Motive world. Motive's default world is Y
     up; with the patient facing +Z, right is -X."""
     x, y = axis_vector(facing), axis_vector(up)
@@ -156,7 +156,7 @@ def reference_angles(
     win = np.arange(a, b)[ok[a:b]]
     if len(win) < 2:
         raise ValidateError("the calibration window has no frames with both rigid bodies tracked")
-    r_wb = body_frame(facing=facing, up=up)
+    r_wb = motive_body_frame(facing=facing, up=up)
     mounts = []
     for q in (qp, qd):
         r_wr0 = to_rotation(q[win]).mean()

@@ -24,7 +24,7 @@ def test_control_plane_refusals_are_counted_by_reason_and_logged_once(caplog) ->
     eng = FusionEngine(cfg, FusionSettings(site=SITE))
     caplog.set_level(logging.INFO, logger="kinestream.fusion")
     for i in range(100):
-        control.session_command(eng, "bed-1", b'{"action": %d}' % i, now_ns=1)
+        control.command_bed(eng, "bed-1", b'{"action": %d}' % i, now_ns=1)
     for _ in range(7):
         assert control.calibrate(eng, "bed-1", b"[1, 2]", now_ns=1, token=None)
         a = control.answer(eng, "get", b"{}", now_ns=1)  # a payload on the read-only key
@@ -33,7 +33,7 @@ def test_control_plane_refusals_are_counted_by_reason_and_logged_once(caplog) ->
         assert not a.reply.ok and a.changed is None
     eng.intake.bundle(b"junk", now_ns=1)
     good = SessionCommand(action="start").to_bytes()
-    control.session_command(eng, "bed-1", good, now_ns=1)  # accepted: not counted
+    control.command_bed(eng, "bed-1", good, now_ns=1)  # accepted: not counted
     h = from_bytes(FusionHealth, eng.health(1, failures=3).to_bytes())
     assert h.rejected == {
         "assignment": 14,

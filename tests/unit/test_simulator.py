@@ -129,10 +129,10 @@ def test_sensor_quats_and_true_mounts_reproduce_truth(arm: str, right, left) -> 
 
 def test_left_arm_is_the_mirror_image(right, left) -> None:
     """Same seed: the left forearm's position in the body frame mirrors the right one's."""
-    from services.simulator.body import body_frame
+    from services.simulator.body import body_frame_facing
 
     def in_body(s: SimSession) -> np.ndarray:
-        return body_frame(np.deg2rad(s.heading_deg)).inv().apply(s.sensor_pos[1])
+        return body_frame_facing(np.deg2rad(s.heading_deg)).inv().apply(s.sensor_pos[1])
 
     a = simulate_session(arm="right", seed=3, sway_deg=0.0)
     b = simulate_session(arm="left", seed=3, sway_deg=0.0)

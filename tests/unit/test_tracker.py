@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from services.ingest.batcher import DrainPolicy, bundle
-from services.ingest.health import IngestStats, RejectLog
+from services.ingest.health import DrainRejectLog, IngestStats
 from services.ingest.protocol import parse_datagram, parse_datagrams
 from services.ingest.tracker import SEQ_MOD, SeqTracker, TrackerSet
 from tests.seq_support import reference_counts
@@ -285,7 +285,7 @@ def test_stats_report() -> None:
 
 
 def test_reject_log_one_line_per_reason_per_period() -> None:
-    log = RejectLog(period_s=10.0)
+    log = DrainRejectLog(period_s=10.0)
     bad = parse_datagram(b"junk\nIMC1,u,0,1,2,R,nan,0,0,0,0,0,0,0,0")
     log.add(bad, sources=["10.0.0.7:5000"])
     first = log.lines(100.0)
