@@ -7,6 +7,7 @@ each model's JSON Schema (`model_json_schema()`) with the channel that records i
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Annotated, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -191,6 +192,15 @@ class Analytics(Message):
     joint: str  # right_elbow
     motions: list[MotionAnalytics]
     calibration_quality: CalibrationQuality | None = None  # None: no evidence (yet)
+
+
+def latest_analytics(messages: Sequence[Analytics]) -> list[Analytics]:
+    """The last Analytics per joint, by joint name (each is cumulative over its session)."""
+    last: dict[str, Analytics] = {}
+    for a in messages:
+        if a.joint not in last or a.t_ns >= last[a.joint].t_ns:
+            last[a.joint] = a
+    return [last[j] for j in sorted(last)]
 
 
 class KinematicsHealth(Message):

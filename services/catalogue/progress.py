@@ -102,7 +102,7 @@ table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #dde3ee;paddi
 th{background:#eef2f8}td.n{text-align:right}img{width:100%;max-width:1400px}"""
 
 
-def render_html(data: dict[str, list[Point]], *, patient: str, png: bytes) -> str:
+def render_progress_html(data: dict[str, list[Point]], *, patient: str, png: bytes) -> str:
     parts = []
     for col, pts in data.items():
         rows = "".join(
@@ -143,7 +143,7 @@ def build_progress(
     png_path = out / f"progress-{patient}.png"
     png_path.write_bytes(png)
     html_path = out / f"progress-{patient}.html"
-    html_path.write_text(render_html(data, patient=patient, png=png), encoding="utf-8")
+    html_path.write_text(render_progress_html(data, patient=patient, png=png), encoding="utf-8")
     return png_path, html_path
 
 

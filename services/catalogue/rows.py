@@ -15,7 +15,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 from schemas.errors import KinestreamError
-from schemas.messages import Analytics, Calibration, SessionSummary
+from schemas.messages import Analytics, Calibration, SessionSummary, latest_analytics
 
 
 class CatalogueError(KinestreamError):
@@ -68,15 +68,6 @@ class SessionRow:
     def key(self) -> tuple[str, str, str, str]:
         """What makes a session unique in the archive (exactly once)."""
         return (self.site, self.bed, self.session_id, self.sha256)
-
-
-def latest_analytics(messages: Sequence[Analytics]) -> list[Analytics]:
-    """The last Analytics per joint (they are cumulative over a session)."""
-    last: dict[str, Analytics] = {}
-    for a in messages:
-        if a.joint not in last or a.t_ns >= last[a.joint].t_ns:
-            last[a.joint] = a
-    return [last[j] for j in sorted(last)]
 
 
 def motion_rows(analytics: Sequence[Analytics]) -> list[MotionRow]:

@@ -34,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the replies as JSON")
 
 
-def describe(config: ClinicConfig) -> str:
+def describe_assignment(config: ClinicConfig) -> str:
     lines = [f"site {config.site}, auto_calibrate {str(config.auto_calibrate).lower()}"]
     for b in config.beds:
         lines.append(f"  {b.id} (patient {b.patient})")
@@ -77,5 +77,5 @@ def run(args: argparse.Namespace) -> int:
         head = f"worker reply {i + 1}/{len(replies)}: " + ("ok" if r.ok else f"refused: {r.reason}")
         print(head)
         if r.config is not None:
-            print(describe(r.config))
+            print(describe_assignment(r.config))
     return 0 if all(r.ok for r in replies) else 1

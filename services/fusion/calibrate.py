@@ -28,7 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the Calibration message as JSON")
 
 
-def describe(msg: Calibration) -> str:
+def describe_calibration(msg: Calibration) -> str:
     """The result as a clinician-readable block."""
     if not msg.ok:
         return f"bed {msg.bed}: calibration refused: {msg.reason}"
@@ -59,7 +59,10 @@ def run(args: argparse.Namespace) -> int:
                 continue
             msg = from_bytes(Calibration, reply.ok.payload.to_bytes())
             ok = ok or msg.ok
-            print(msg.model_dump_json(indent=2) if args.json else describe(msg), flush=True)
+            print(
+                msg.model_dump_json(indent=2) if args.json else describe_calibration(msg),
+                flush=True,
+            )
     if not replies:
         print(
             f"bed {args.bed}: no fusion worker answered within {args.timeout:g} s "

@@ -8,8 +8,8 @@ from pathlib import Path
 
 from recording.format import META_ASSIGNMENT, META_REPROCESSED, META_SESSION_END
 from recording.reader import RecordedSession, open_recording
-from schemas.messages import Analytics, IngestHealth
-from services.report.core import ReportData, latest_analytics, render_report, sensor_counters
+from schemas.messages import Analytics, IngestHealth, latest_analytics
+from services.report.core import ReportData, render_report, sensor_counters
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -505,15 +505,6 @@ def render_report(data: ReportData) -> tuple[bytes, str]:
     return png, render_html(data, png=png)
 
 
-def latest_analytics(messages: Sequence[Analytics]) -> list[Analytics]:
-    """The last Analytics per joint (they are cumulative over the session)."""
-    last: dict[str, Analytics] = {}
-    for a in messages:
-        if a.joint not in last or a.t_ns >= last[a.joint].t_ns:
-            last[a.joint] = a
-    return list(last.values())
-
-
 def sensor_counters(
     health: Sequence[Mapping], *, units: set[str] | None = None
 ) -> list[dict[str, int | str]]:

@@ -22,7 +22,7 @@ from services.simulator.core import simulate_session
 from services.simulator.impair import plan_impairments
 from services.simulator.motive import PATIENT_SPACING_M, MotiveSubject, write_motive_csv
 from services.simulator.outputs import UnitRun, clinic_toml, summarize, write_json, write_truth
-from services.simulator.sender import open_socket, send_datagrams
+from services.simulator.sender import open_sender_socket, send_datagrams
 from services.simulator.settings import SimulatorSettings
 from services.simulator.wire import SEQ_MOD, format_frames
 
@@ -194,7 +194,7 @@ def run(ns: argparse.Namespace) -> int:
         stop = threading.Event()
         previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
         try:
-            with open_socket(broadcast=cfg.broadcast) as sock:
+            with open_sender_socket(broadcast=cfg.broadcast) as sock:
                 n_sent = send_datagrams(
                     sock, (host, cfg.port), payloads, due, speed=cfg.speed_factor(), stop=stop
                 )

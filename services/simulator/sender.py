@@ -16,7 +16,7 @@ MAX_RATE_DPS = 20_000.0
 _CHECK_EVERY = 64
 
 
-def open_socket(*, broadcast: bool = False) -> socket.socket:
+def open_sender_socket(*, broadcast: bool = False) -> socket.socket:
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     if broadcast:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
