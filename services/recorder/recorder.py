@@ -773,11 +773,9 @@ class Recorder:
             msgs = [m for key in topics for m in out.get((id(s), key), ())]
             if not msgs or not s.ok:
                 continue
-            w = s.writer
             try:
-                for topic, make, lt, pt, payloads in msgs:
-                    cid = self._channel(s, topic, make)
-                    w.write_many(topic, cid, log_times=lt, publish_times=pt, payloads=payloads)
+                recs = [(tp, self._channel(s, tp, make), lt, pt, p) for tp, make, lt, pt, p in msgs]
+                s.writer.write_channels(recs)
             except SessionWriteError as err:
                 self._failed(s, err)
 

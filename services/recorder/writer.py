@@ -420,24 +420,63 @@ class SessionWriter:
             blob = full.tobytes()
             rel = np.arange(n, dtype=np.int64) * full.shape[1]
         else:
-            flat, sizes = _as_packed(payloads)
-            head = self._records(channel_id, lt, pt, None, sizes)
-            hs = _RECORD_HEAD
-            total = hs + sizes
-            rel = np.concatenate(([0], np.cumsum(total)[:-1]))
-            out = np.empty(int(total.sum()), dtype=np.uint8)
-            out[rel[:, None] + np.arange(hs)] = head
-            src = np.concatenate(([0], np.cumsum(sizes)[:-1]))
-            out[np.repeat(rel + hs - src, sizes) + np.arange(len(flat))] = flat
-            blob = out.tobytes()
+            blob, rel = self._packed_records(channel_id, lt, pt, *_as_packed(payloads))
         self._append_records(channel_id, lt, rel, blob)
         self.messages[topic] += n
 
+    def write_channels(
+        self,
+        messages: Sequence[tuple[str, int, np.ndarray, np.ndarray, np.ndarray | tuple]],
+    ) -> None:
+        """Messages of several channels, in order, appended in one go: (topic, channel id, log
+        times (N,) ns, publish times (N,) ns, payloads (N, L) uint8 or ((N, L) uint8, (N, L)
+        bool) as `write_many` takes them) each; the same records as one `write_many` each."""
+        if self.failed or not messages:
+            return
+        if not self._bulk:
+            for topic, cid, lt, pt, payloads in messages:
+                self.write_many(topic, cid, log_times=lt, publish_times=pt, payloads=payloads)
+            return
+        flats, sizes, counts = [], [], []
+        for _, _, _, _, p in messages:
+            if isinstance(p, np.ndarray):
+                flats.append(p.reshape(-1))
+                sizes.append(np.full(len(p), p.shape[1], dtype=np.int64))
+            else:
+                rows, keep = p
+                flats.append(rows[keep])
+                sizes.append(keep.sum(axis=1))
+            counts.append(len(sizes[-1]))
+        lts = [np.asarray(m[2], dtype=np.uint64) for m in messages]
+        lt = np.concatenate(lts)
+        pt = np.concatenate([np.asarray(m[3], dtype=np.uint64) for m in messages])
+        cids = np.repeat(np.asarray([m[1] for m in messages], dtype=np.int64), counts)
+        blob, rel = self._packed_records(cids, lt, pt, np.concatenate(flats),
+                                         np.concatenate(sizes))  # fmt: skip
+        ends = np.cumsum(counts).tolist()
+        per = [(m[1], t, rel[e - len(t) : e]) for m, t, e in zip(messages, lts, ends, strict=True)]
+        self._append(lt, blob, per)
+        for (topic, *_), n in zip(messages, counts, strict=True):
+            self.messages[topic] += n
+
+    def _packed_records(self, channel_id, lt, pt, flat: np.ndarray, sizes: np.ndarray):
+        """The Message records of messages given as their concatenated bytes `flat` and (N,)
+        `sizes`, as one blob, and each record's offset in it (N,)."""
+        head = self._records(channel_id, lt, pt, None, sizes)
+        hs = _RECORD_HEAD
+        total = hs + sizes
+        rel = np.concatenate(([0], np.cumsum(total)[:-1]))
+        out = np.empty(int(total.sum()), dtype=np.uint8)
+        out[rel[:, None] + np.arange(hs)] = head
+        src = np.concatenate(([0], np.cumsum(sizes)[:-1]))
+        out[np.repeat(rel + hs - src, sizes) + np.arange(len(flat))] = flat
+        return out.tobytes(), rel
+
     @staticmethod
-    def _records(channel_id: int, lt: np.ndarray, pt: np.ndarray, data, sizes) -> np.ndarray:
+    def _records(channel_id, lt: np.ndarray, pt: np.ndarray, data, sizes) -> np.ndarray:
         """(N, 31 + L) uint8: each row a Message record's head (opcode, length from `sizes`
-        (N,) or one size, channel, sequence 0, log and publish time) then `data` (N, L) (None:
-        the heads alone)."""
+        (N,) or one size, channel (one or (N,)), sequence 0, log and publish time) then `data`
+        (N, L) (None: the heads alone)."""
         n = len(lt)
         width = _RECORD_HEAD + (0 if data is None else data.shape[1])
         full = np.empty((n, width), dtype=np.uint8)
@@ -445,7 +484,7 @@ class SessionWriter:
         full[:, 1:9] = (
             (np.asarray(sizes, dtype="<u8") + _MESSAGE_HEADER).reshape(-1, 1).view(np.uint8)
         )
-        full[:, 9:11] = np.frombuffer(struct.pack("<H", channel_id), dtype=np.uint8)
+        full[:, 9:11] = np.asarray(channel_id, dtype="<u2").reshape(-1, 1).view(np.uint8)
         full[:, 11:15] = 0
         full[:, 15:23] = lt.astype("<u8").reshape(n, 1).view(np.uint8)
         full[:, 23:31] = pt.astype("<u8").reshape(n, 1).view(np.uint8)
@@ -454,8 +493,16 @@ class SessionWriter:
         return full
 
     def _append_records(self, channel_id: int, lt: np.ndarray, rel: np.ndarray, blob: bytes):
-        """Add ready-made Message records to the open chunk, with their index and statistics
-        (what mcap's ChunkBuilder.add_message and Writer.add_message do per message)."""
+        """Add ready-made Message records of one channel to the open chunk (see `_append`)."""
+        self._append(lt, blob, [(channel_id, lt, rel)])
+
+    def _append(
+        self, lt: np.ndarray, blob: bytes, channels: list[tuple[int, np.ndarray, np.ndarray]]
+    ):
+        """Add ready-made Message records (log times `lt`, all of them) to the open chunk, with
+        their index and statistics (what mcap's ChunkBuilder.add_message and Writer.add_message
+        do per message): `channels` (channel id, its log times, their records' offsets in
+        `blob`), in the blob's order."""
         cb, st = self._chunk, self._stats
         t_min, t_max = int(lt.min()), int(lt.max())
         base = cb.record_writer.count
@@ -464,13 +511,17 @@ class SessionWriter:
         else:
             cb.message_start_time = min(cb.message_start_time, t_min)
         cb.message_end_time = max(cb.message_end_time, t_max)
-        idx = cb.message_indices.get(channel_id)
-        if idx is None:
-            idx = cb.message_indices[channel_id] = _ArrayIndex(channel_id=channel_id, records=[])
-        if isinstance(idx, _ArrayIndex):
-            idx.add(lt, rel, base)
-        else:
-            idx.records.extend(zip(lt.tolist(), (rel + base).tolist(), strict=True))
+        for channel_id, t, rel in channels:
+            idx = cb.message_indices.get(channel_id)
+            if idx is None:
+                idx = cb.message_indices[channel_id] = _ArrayIndex(
+                    channel_id=channel_id, records=[]
+                )
+            if isinstance(idx, _ArrayIndex):
+                idx.add(t, rel, base)
+            else:
+                idx.records.extend(zip(t.tolist(), (rel + base).tolist(), strict=True))
+            st.channel_message_counts[channel_id] += len(t)
         cb.num_messages += len(lt)
         cb.record_writer.write(blob)
         if st.message_count == 0:
@@ -478,7 +529,6 @@ class SessionWriter:
         else:
             st.message_start_time = min(st.message_start_time, t_min)
         st.message_end_time = max(st.message_end_time, t_max)
-        st.channel_message_counts[channel_id] += len(lt)
         st.message_count += len(lt)
         self._guard(self._maybe_finalize)
 

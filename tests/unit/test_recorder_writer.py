@@ -744,3 +744,36 @@ def test_own_zstd_chunks_are_mcaps_at_its_level_and_level_1_reads_the_same(tmp_p
             got = [(ch.topic, m.log_time, m.publish_time, m.data)
                    for _, ch, m in reader.iter_messages(log_time_order=False)]  # fmt: skip
         assert got == msgs
+
+
+def test_write_channels_makes_the_same_file_as_one_write_many_each(tmp_path):
+    """Several channels' messages (fixed rows and (rows, keep)) appended in one go: the file is
+    byte for byte the one consecutive write_many calls make."""
+    rng = np.random.default_rng(2)
+    fixed = rng.integers(0, 255, (4, 9), dtype=np.uint8)
+    rows = rng.integers(0, 255, (3, 12), dtype=np.uint8)
+    keep = rng.random((3, 12)) < 0.6
+    lt = [1000 + np.arange(4) * 7, 900 + np.arange(3) * 5, 2000 + np.arange(4)]
+    pt = [t + 1 for t in lt]
+    paths = []
+    for one_go in (True, False):
+        w = SessionWriter(tmp_path / f"{one_go}.mcap")
+        cids = [w.json_channel(t, None, None) for t in ("a", "b", "a2")]
+        msgs = [("a", cids[0], lt[0], pt[0], fixed), ("b", cids[1], lt[1], pt[1], (rows, keep)),
+                ("a2", cids[2], lt[2], pt[2], fixed[::-1].copy())]  # fmt: skip
+        for _ in range(2):  # the second time into the same chunk's indexes
+            if one_go:
+                w.write_channels(msgs)
+            else:
+                for topic, cid, t, p, payloads in msgs:
+                    w.write_many(topic, cid, log_times=t, publish_times=p, payloads=payloads)
+        w.close()
+        assert w.messages == {"a": 8, "b": 6, "a2": 8}
+        paths.append(w.path)
+    assert paths[0].read_bytes() == paths[1].read_bytes()
+    got = [(ch.topic, m.data) for _, ch, m in scan(paths[0])]
+    want = [("a", r.tobytes()) for r in fixed] + [
+        ("b", r[k].tobytes()) for r, k in zip(rows, keep, strict=True)
+    ]
+    want += [("a2", r.tobytes()) for r in fixed[::-1]]
+    assert got == want * 2
