@@ -210,7 +210,6 @@ def create_app(console: Console) -> Starlette:
         period = 1.0 / c.rate_hz
         checked = c.clock()
         c.stats.add("clients")
-        c.watch()
         view: list[str | None] = [None]  # what the page shows (it says so on each route)
 
         async def listen() -> None:
@@ -220,8 +219,10 @@ def create_app(console: Console) -> Starlette:
             except (WebSocketDisconnect, RuntimeError, OSError, KeyError):  # it went away
                 return
 
-        listener = asyncio.create_task(listen())
+        listener = None
         try:
+            c.watch()
+            listener = asyncio.create_task(listen())
             # Live data just followed again: the first frame once it is current (a pass or
             # two of fusion's, at most stale_s), not the state from before nobody watched.
             for _ in range(int(c.state.stale_s / 0.02) + 1):
@@ -245,7 +246,8 @@ def create_app(console: Console) -> Starlette:
         except (WebSocketDisconnect, RuntimeError, OSError):  # the client went away
             return
         finally:
-            listener.cancel()
+            if listener is not None:
+                listener.cancel()
             c.unwatch()
             c.stats.add("clients", -1)
 
