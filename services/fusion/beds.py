@@ -282,7 +282,7 @@ class Beds:
             self.trim()
 
     def trim(self) -> None:
-        """Drop ring chunks that no calibration window can use any more."""
+        """Drop the passes from the rings that no calibration window can use any more."""
         assert self.assignment is not None
         oldest_pending = {
             bid: min(p.start_ns for p in b.pending) for bid, b in self.beds.items() if b.pending
@@ -306,7 +306,7 @@ class Beds:
             if ring.latest_ns is None:
                 continue
             # A sensor that stopped keeps nothing older than 2 x keep_s before its bed's newest
-            # data: no window can use it (the others' data of then is trimmed), and its chunks
+            # data: no window can use it (the others' data of then is trimmed), and its passes
             # hold whole pass arrays.
             keep = ring.latest_ns - keep_ns
             if slot is not None:
