@@ -23,10 +23,10 @@ Zenoh hop, on a virtual monotonic clock): `--beds` beds of one unit of 2 sensors
 arm, forearm) at 120 Hz doing elbow flexion and pronation repetitions, each bed's static
 calibration first, then one segment bundle per fusion pass (`--pass-ms`: every bed's samples of
 the pass in one message), the loop stepped at each arrival and at its own wake-ups (joint
-angles, a big clinic's rounds gathering `gather_ms` of passes, and its 50 ms tick: timeouts,
+angles, a big clinic's rounds at most every `round_period_ms`, and its 50 ms tick: timeouts,
 functional calibration, live analytics, health). Prints the CPU per raw (segment) sample, what
 each output kind cost in messages and bytes, the same work without the ticks (joints only: what
-the tick adds), the loop with rounds not gathered (`gather_ms` 0: one round per bundle, the
+the tick adds), the loop with rounds not gathered (`round_period_ms` 0: a round per bundle, the
 joint angles compared), and the per-sample scipy loop as the same-run baseline.
 `--profile` adds cProfile's top functions of the mix.
 """
@@ -37,6 +37,7 @@ import argparse
 import gc
 import hashlib
 import inspect
+import os
 import sys
 import time
 from pathlib import Path
@@ -365,8 +366,8 @@ def mix_main(a) -> int:
         ("loop, analytics shed", {"shed": True}),
         ("loop with ticks", {"profile": a.profile}),
     ]
-    if "gather_ms" in KinematicsSettings.model_fields:  # (not in a version before it)
-        modes.append(("loop, rounds not gathered", {"settings": {"gather_ms": 0}}))
+    if "round_period_ms" in KinematicsSettings.model_fields:  # (not in a version before it)
+        modes.append(("loop, rounds not gathered", {"settings": {"round_period_ms": 0}}))
     best: dict[str, tuple] = {}
     for _ in range(a.repeat):  # interleaved; the least CPU of each (the least disturbed)
         for name, kw in modes:
@@ -401,6 +402,111 @@ def mix_main(a) -> int:
     return 0
 
 
+def _cpu_s(pid: int) -> float:
+    """utime + stime of a process, s (/proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def service_main(a) -> int:
+    """`--service`: the `--mix` inbox published over Zenoh (loopback, explicit endpoints) to a
+    real `kinestream kinematics` process, paced to real time; its CPU per raw sample, against
+    the same messages through `Loop` in this process (the row "loop with ticks")."""
+    import threading
+
+    from _local import free_port, start, stop_all, wait_until
+
+    from runtime.transport import ZenohSettings, declare_publisher, open_session
+    from schemas import keys
+
+    msgs, raw = mix_messages(a.beds, a.pass_ms, a.seconds)
+    data = make_data(a.baseline_samples)
+    base = baseline(data[1], data[3])
+    cpu_loop, _, _ = mix(msgs)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    session = open_session(ZenohSettings(listen=[endpoint], connect=[]))
+    got: list[tuple[int, int, int]] = []  # (receive ns, joint samples, newest t_ns)
+    health: list[bytes] = []
+    lock = threading.Lock()
+
+    def on_joint(sample) -> None:
+        now = time.time_ns()
+        streams = bundles.decode(sample.payload.to_bytes())
+        with lock:
+            got.append((now, sum(len(x.samples) for x in streams),
+                        max(int(x.samples["t_ns"].max()) for x in streams)))  # fmt: skip
+
+    subs = [
+        session.declare_subscriber(keys.data_any("bench", "joint"), on_joint),
+        session.declare_subscriber(
+            keys.health("bench", "kinematics", "0"),
+            lambda s: health.append(s.payload.to_bytes()),
+        ),
+    ]
+    env = dict(os.environ, KINESTREAM_ZENOH_CONNECT=endpoint,
+               KINESTREAM_ZENOH_LISTEN="tcp/127.0.0.1:0")  # fmt: skip
+    log = Path(a.log)
+    proc = start(["kinematics", "--site", "bench", "--log-level", "WARNING"], log, env=env)
+    try:
+        wait_until(lambda: bool(health), 60.0, "the kinematics process's health report")
+        pubs = {k: declare_publisher(session, k) for k in {m[1][1] for m in msgs}}
+        wait_until(lambda: all(p.matching_status.matching for p in pubs.values()), 20.0, "routes")
+        segs = [(now, item) for now, item in msgs if item[0] == "segment"]
+        for _, (_, key, payload) in (m for m in msgs if m[1][0] != "segment"):
+            pubs[key].put(payload)
+        time.sleep(1.0)  # the calibrations in (not timed; a second of idle cost below)
+        nows = np.array([now for now, _ in segs], np.int64)
+        expected = raw // 2  # one elbow sample per frame
+        cpu0, t0 = _cpu_s(proc.pid), time.monotonic_ns()
+        wall0 = time.time_ns()
+        for now, (_, key, payload) in segs:
+            due = t0 + int(now - nows[0])
+            delay = (due - time.monotonic_ns()) / 1e9
+            if delay > 0:
+                time.sleep(delay)
+            pubs[key].put(payload)
+        sent_s = (time.monotonic_ns() - t0) / 1e9
+        count = lambda: sum(n for _, n, _ in got)  # noqa: E731
+        last = [-1]
+
+        def drained() -> bool:  # every angle in, or nothing new for a second
+            n = count()
+            done = n >= expected or n == last[0]
+            last[0] = n
+            return done
+
+        while not drained():
+            time.sleep(1.0)
+        cpu = _cpu_s(proc.pid) - cpu0
+        window_s = (time.monotonic_ns() - t0) / 1e9
+    finally:
+        stop_all([proc])
+        for sub in subs:
+            sub.undeclare()
+        session.close()
+    # Latency: receive time - when the bundle that carried the message's newest sample was
+    # sent (its pass: the first at or after the sample's time).
+    rx = np.array([r for r, _, _ in got], np.int64)
+    newest = np.array([t for _, _, t in got], np.int64)
+    sent_at = wall0 + (nows[np.minimum(np.searchsorted(nows, newest), len(nows) - 1)] - nows[0])
+    lat_ms = (rx - sent_at) / 1e6
+    us, us_loop = cpu / raw * 1e6, cpu_loop / raw * 1e6
+    print(
+        f"kinematics service: {a.beds} beds x 2 sensors x {MIX_RATE_HZ:.0f} Hz"
+        f" ({raw / a.seconds:,.0f} raw samples/s), one bundle per {a.pass_ms:g} ms pass, sent"
+        f" in {sent_s:.1f} s, CPU counted over {window_s:.1f} s"
+    )
+    print(f"joint samples received {count():,} of {expected:,} in {len(got)} messages")
+    print(f"service CPU {cpu:.2f} s = {us:.2f} us per raw sample ({100 * cpu / window_s:.0f} % of"
+          f" a core); the loop in-process {us_loop:.2f} us; ratio {us / us_loop:.2f}")  # fmt: skip
+    print(
+        f"latency bundle sent -> joint message received: p50 {np.percentile(lat_ms, 50):.1f}"
+        f" ms, p99 {np.percentile(lat_ms, 99):.1f} ms (of the message's newest sample)"
+    )
+    print(f"baseline: per-sample scipy loop {base:,.0f} samples/s ({1e6 / base:.1f} us/sample)")
+    return 0
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--samples", type=int, default=120_000, help="joint samples per row")
@@ -411,7 +517,11 @@ def main() -> int:
     p.add_argument("--seconds", type=float, default=20.0, help="seconds of data")
     p.add_argument("--profile", action="store_true")
     p.add_argument("--repeat", type=int, default=1, help="runs of each mix row (least CPU)")
+    p.add_argument("--service", action="store_true", help="the mix through a real process")
+    p.add_argument("--log", default="/tmp/kinematics-bench.log", help="--service: its log")
     a = p.parse_args()
+    if a.service:
+        return service_main(a)
     if a.mix:
         return mix_main(a)
     data = make_data(a.samples)

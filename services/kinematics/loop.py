@@ -27,11 +27,13 @@ class Loop:
     service answers each fusion bundle at once), under load at least every `PROCESS_S`, so a
     backlog goes through as a few large rounds; `tick` work every `TICK_S`.
 
-    A big clinic's round (more than `gather_above_streams` streams in the latest) waits for
-    the bundles that arrive within `gather_ms` of its first: a round's cost is mostly per
-    (bed, segment) stream, whatever its samples, so two or three fusion passes in one round
-    cost little more than one (the angles are the same, bit for bit; the oldest samples of a
-    round wait up to `gather_ms` longer).
+    A big clinic's rounds (more than `gather_above_streams` streams in the latest) are
+    `round_period_ms` apart or more: a round's cost is mostly per (bed, segment) stream,
+    whatever its samples, so two fusion passes in one round cost little more than one (the
+    angles are the same, bit for bit). A bundle that comes a period or more after the last
+    round goes at once, with those held; one that comes sooner is held for the next, at most
+    a period (so a round starts as a pass comes in: its newest bundle does not wait, the
+    others about one pass).
 
     `mono_ns` the monotonic clock of every timeout and idle time (injected: tests never
     sleep; a wall clock step must not end a session); `wall_ns` the clock of the edge's
@@ -59,14 +61,14 @@ class Loop:
         self._last_process = self._next_tick = mono_ns()
         self._logged: set[str] = set()
         s = engine.settings
-        self._gather_ns = int(s.gather_ms * 1e6)
+        self._period_ns = int(s.round_period_ms * 1e6)
         self._held: list[bytes] = []  # segment bundles of the round being gathered
-        self._held_mono = self._held_wall = 0  # when its first was taken / stamped by the edge
+        self._held_since = 0  # when its first was taken
 
     @property
     def gathering(self) -> bool:
         """Rounds gather bundles (see the class): the latest round was a big clinic's."""
-        return self._gather_ns > 0 and (
+        return self._period_ns > 0 and (
             self.engine.round_streams > self.engine.settings.gather_above_streams
         )
 
@@ -75,13 +77,11 @@ class Loop:
         tick (a driver on a virtual clock steps the loop then)."""
         if not self._held:
             return self._next_tick
-        return min(self._next_tick, self.mono_ns() + self._gather_left_ns(self.mono_ns()))
+        return min(self._next_tick, self._held_since + self._period_ns)
 
-    def _gather_left_ns(self, now_ns: int) -> int:
-        """How long the gathered round may still wait: its first bundle's age by either clock
-        (the edge's receive stamp or when it was taken), so neither clock's step holds it."""
-        age = max(now_ns - self._held_mono, self.wall_ns() - self._held_wall)
-        return min(self._gather_ns, max(0, self._gather_ns - age))
+    def _round_left_ns(self, now_ns: int) -> int:
+        """How long the gathered round may still wait without a new bundle."""
+        return max(0, self._held_since + self._period_ns - now_ns)
 
     def step(self, timeout_s: float = TICK_S) -> None:
         """Take what is queued (waiting at most `timeout_s` for a first message, less while a
@@ -89,7 +89,7 @@ class Loop:
         bundles goes to the engine at once (each bed's samples joined: a backlog costs less
         per bundle)."""
         if self._held:
-            timeout_s = min(timeout_s, self._gather_left_ns(self.mono_ns()) / 1e9)
+            timeout_s = min(timeout_s, self._round_left_ns(self.mono_ns()) / 1e9)
         try:
             msgs = [self.inbox.get(timeout=timeout_s) if timeout_s > 0 else self.inbox.get_nowait()]
         except queue.Empty:
@@ -103,18 +103,22 @@ class Loop:
         if msgs and len(msgs[0]) > 3:  # the edge's receive time: the oldest taken is first
             # (a wall clock step forward reads as one long wait: one period shed at most)
             self.waited_ns = max(self.waited_ns, self.wall_ns() - msgs[0][3])
-        for kind, key, payload, *stamp in msgs:  # (the edge's Inbox adds a receive time)
+        took = False
+        for kind, key, payload, *_ in msgs:  # (the edge's Inbox adds a receive time)
             if kind == "segment":
                 if not self._held:
-                    self._held_mono = now
-                    self._held_wall = stamp[0] if stamp else self.wall_ns()
+                    self._held_since = now
                 self._held.append(payload)
+                took = True
                 continue
             self._push_held(now)  # in arrival order
             self.handle(kind, key, payload, now_ns=now)
         round_due = False
         if self._held and (
-            not self.gathering or len(self._held) >= MAX_DRAIN or self._gather_left_ns(now) == 0
+            not self.gathering
+            or len(self._held) >= MAX_DRAIN
+            or (took and now - self._last_process >= self._period_ns)
+            or self._round_left_ns(now) == 0
         ):
             round_due = self.gathering
             self._push_held(now)

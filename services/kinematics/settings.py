@@ -34,11 +34,11 @@ class KinematicsSettings(ShardedSettings):
     shed_analytics_above: int = Field(200, ge=1)
     shed_analytics_after_ms: float = Field(100.0, gt=0)
     # --- rounds: an idle service computes each fusion bundle at once; once a round carried
-    # more than `gather_above_streams` (bed, segment) streams, a round gathers the bundles
-    # that arrive within `gather_ms` of its first (a round costs mostly per stream, so two
-    # or three passes of a big clinic cost little more than one). 0 ms: never gather.
+    # more than `gather_above_streams` (bed, segment) streams, rounds are `round_period_ms`
+    # apart or more: a bundle sooner waits for the next (at most that long), so a round takes
+    # two passes of a big clinic at little more than the cost of one. 0: never gather.
     gather_above_streams: int = Field(100, ge=0)
-    gather_ms: float = Field(30.0, ge=0, le=1000)
+    round_period_ms: float = Field(30.0, ge=0, le=1000)
     # --- bed tables: ids come from the network; past this many beds the one fed longest ago
     # is forgotten (counted in health), so made-up bed ids cannot exhaust memory.
     max_beds: int = Field(1_000, ge=1)

@@ -1,7 +1,9 @@
 """The kinematics loop's rounds (issue 9): an idle service computes each fusion bundle at once;
-once a round carried more than `gather_above_streams` streams (a big clinic), a round gathers
-the bundles of `gather_ms`, so the per-stream cost of a round is paid once for several passes.
-The joint angles are the same bit for bit; no sample waits more than `gather_ms` longer."""
+once a round carried more than `gather_above_streams` streams (a big clinic), rounds are
+`round_period_ms` apart or more (a bundle sooner is held for the next), so the per-stream cost
+of a round is paid once for several passes. The joint angles are the same bit for bit; no
+sample waits more than `round_period_ms` longer; a round starts as a pass comes in, and a
+bundle after a quiet period goes at once."""
 
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ from services.kinematics.settings import KinematicsSettings
 
 BEDS = 4  # x 2 segments: 8 streams a round
 PASS_MS = 20.0
+PERIOD_MS = 30.0
 JOINT_KEY = keys.data("bench", "joint", "0")
 
 
@@ -32,7 +35,7 @@ class _Run:
     loop's own wake-ups (`due_ns`), as the service's `step` timeouts would; what was put,
     with the clock at the put."""
 
-    def __init__(self, *, wall_offset_ns: int = 0, **settings) -> None:
+    def __init__(self, **settings) -> None:
         msgs = _messages()
         self.clock = [msgs[0][0]]
         self.puts: list[tuple[int, str, bytes]] = []
@@ -43,7 +46,7 @@ class _Run:
             inbox,
             self._put,
             mono_ns=lambda: self.clock[0],
-            wall_ns=lambda: self.clock[0] + wall_offset_ns,
+            wall_ns=lambda: self.clock[0],
         )
         self.segments = 0
         for now, item in msgs:
@@ -51,7 +54,7 @@ class _Run:
                 self.clock[0] = max(self.clock[0], due)
                 loop.step(timeout_s=0)
             self.clock[0] = now
-            inbox.put((*item, now))  # stamped before any step of the wall clock
+            inbox.put((*item, now))
             self.segments += item[0] == "segment"
             loop.step(timeout_s=0)
         self.held_at_end = len(loop._held)
@@ -90,12 +93,12 @@ def test_a_small_clinic_computes_each_bundle_at_once() -> None:
 
 
 def test_a_big_clinic_gathers_rounds_and_the_angles_are_the_same_bit_for_bit() -> None:
-    each = _Run(gather_ms=0, gather_above_streams=4)  # never gathered
-    gathered = _Run(gather_ms=30, gather_above_streams=4)
+    each = _Run(round_period_ms=0, gather_above_streams=4)  # never gathered
+    gathered = _Run(round_period_ms=PERIOD_MS, gather_above_streams=4)
     assert gathered.loop.gathering and not each.loop.gathering
     assert each.loop.rounds == each.segments
-    # Passes 20 ms apart, rounds of 30 ms: two passes a round, after the first round alone.
-    assert gathered.loop.rounds == 1 + (gathered.segments - 1 + 1) // 2
+    # Passes 20 ms apart, rounds 30 ms or more: two passes a round, after the first alone.
+    assert gathered.loop.rounds == 1 + gathered.segments // 2
     a, b = each.joints(), gathered.joints()
     assert sorted(a) == sorted(b) == [(f"bed-{i}", "right_elbow") for i in range(BEDS)]
     for k in a:
@@ -103,43 +106,48 @@ def test_a_big_clinic_gathers_rounds_and_the_angles_are_the_same_bit_for_bit() -
     assert (
         sum(x.angles_out for x in gathered.engine.beds.values()) == BEDS * 3 * 120
     )  # every frame's angles, none held back
-    # No sample waited longer than the pass plus the gathering; most waited more than alone.
+    # No sample waited longer than its pass plus one pass more: each round starts as its
+    # second pass comes in.
     w_each, w = each.waits_ms(), gathered.waits_ms()
-    assert w_each.max() <= PASS_MS < w.max() <= PASS_MS + 30
+    assert w_each.max() <= PASS_MS < w.max() <= 2 * PASS_MS
     # Functional calibration and live analytics come out alike (ticks at the same times).
     kinds = lambda r: sorted(k for _, k, _ in r.puts if k != JOINT_KEY)  # noqa: E731
     assert kinds(each) == kinds(gathered)
 
 
-def test_the_round_is_bounded_by_the_monotonic_clock_whatever_the_wall_clock() -> None:
-    """The wall clock stepped an hour back after the edge stamped the bundles: a gathered
-    round still goes out `gather_ms` after it was taken; an hour ahead: at once."""
-    back = _Run(gather_ms=30, gather_above_streams=4, wall_offset_ns=-3600 * 10**9)
-    assert back.waits_ms().max() <= PASS_MS + 30
-    assert back.loop.rounds == 1 + back.segments // 2
-    ahead = _Run(gather_ms=30, gather_above_streams=4, wall_offset_ns=3600 * 10**9)
-    assert ahead.loop.rounds == ahead.segments and ahead.waits_ms().max() <= PASS_MS
-
-
-def test_a_stopping_loop_computes_the_round_it_gathered() -> None:
+def test_a_bundle_after_a_pause_goes_at_once_and_a_stopping_loop_computes_what_it_held() -> None:
     msgs = _messages()
     clock = [msgs[0][0]]
     out: list = []
     inbox: queue.SimpleQueue = queue.SimpleQueue()
-    settings = KinematicsSettings(site="bench", gather_ms=30, gather_above_streams=4)
-    loop = Loop(Engine(settings), inbox, out.extend, mono_ns=lambda: clock[0], wall_ns=lambda: 0)
+    settings = KinematicsSettings(site="bench", round_period_ms=PERIOD_MS, gather_above_streams=4)
+    loop = Loop(Engine(settings), inbox, out.extend, mono_ns=lambda: clock[0])
     segs = [(now, item) for now, item in msgs if item[0] == "segment"]
-    for now, item in [m for m in msgs if m[1][0] != "segment"] + segs[:3]:
+
+    def take(now: int, item: tuple) -> None:
         clock[0] = now
-        inbox.put((*item, 0))
+        inbox.put(item)
         loop.step(timeout_s=0)
-    # The first bundle at once (no round yet), the next two held (within 30 ms)
-    assert loop.rounds == 1 and len(loop._held) == 2
-    n = sum(b.angles_out for b in loop.engine.beds.values())
-    loop.flush()
-    assert loop.rounds == 2 and not loop._held
-    assert sum(b.angles_out for b in loop.engine.beds.values()) > n
-    assert [k for k, _ in out].count(JOINT_KEY) == 2
+
+    for now, item in [m for m in msgs if m[1][0] != "segment"] + segs[:2]:
+        take(now, item)
+    # The first bundle at once (no round yet), the second (20 ms later) held for the next
+    assert loop.rounds == 1 and len(loop._held) == 1
+    while loop.rounds == 1:  # no third: the loop's wake-ups (its tick first), out a period on
+        clock[0] = loop.due_ns()
+        loop.step(timeout_s=0)
+    assert clock[0] == segs[1][0] + int(PERIOD_MS * 1e6) and not loop._held
+    # A pause longer than the period: the next bundle at once, in its own step.
+    take(segs[2][0] + 10**9, segs[2][1])
+    assert loop.rounds == 3 and not loop._held
+    take(segs[3][0] + 10**9, segs[3][1])  # 20 ms later: held
+    assert loop.rounds == 3 and len(loop._held) == 1
+    angles = lambda: sum(b.angles_out for b in loop.engine.beds.values())  # noqa: E731
+    n = angles()
+    loop.flush()  # the service stopping
+    frames = sum(len(x.samples) for x in bundles.decode(segs[3][1][2]) if x.name == "right_forearm")
+    assert loop.rounds == 4 and not loop._held and angles() == n + frames > n
+    assert [k for k, _ in out].count(JOINT_KEY) == 4
 
 
 def test_control_messages_between_bundles_keep_their_order_and_every_bundle() -> None:
@@ -164,7 +172,7 @@ def test_control_messages_between_bundles_keep_their_order_and_every_bundle() ->
                 inbox.put((*item, clock[0]))
                 inbox.put((*junk, clock[0]))
             loop.step(timeout_s=0)
-            clock[0] += 60_000_000  # each step's round is due (60 ms > 30 ms)
+            clock[0] += 60_000_000  # each step's round is due (60 ms > the period)
         loop.flush()
         assert eng.rejected["command"] == len(segs)
         assert sum(b.angles_out for b in eng.beds.values()) == BEDS * 3 * 120
