@@ -2,6 +2,7 @@
 
     python benchmarks/kinematics.py [--samples 120000] [--baseline-samples 10000]
     python benchmarks/kinematics.py --mix [--beds 250] [--pass-ms 20] [--seconds 20] [--profile]
+    python benchmarks/kinematics.py --service [--beds 250] [--seconds 8]
 
 Data: one right elbow at 60 Hz, the upper arm and forearm on two units (timestamps 7 ms
 apart), smoothly turning. Rows:
@@ -29,6 +30,12 @@ each output kind cost in messages and bytes, the same work without the ticks (jo
 the tick adds), the loop with rounds not gathered (`round_period_ms` 0: a round per bundle, the
 joint angles compared), and the per-sample scipy loop as the same-run baseline.
 `--profile` adds cProfile's top functions of the mix.
+
+`--service`: the same inbox published over Zenoh (loopback, explicit endpoints) to a real
+`kinestream kinematics` process, paced to real time: the process's CPU per raw sample (from
+/proc) against the loop in this process (what Zenoh, the inbox and publishing add), the joint
+samples received, and the latency from a bundle's send to the joint message carrying its newest
+sample.
 """
 
 from __future__ import annotations
