@@ -45,6 +45,7 @@ class Collector:
         self.analytics: list[Analytics] = []
         self.calibrations: list[Calibration] = []
         self.health: list[KinematicsHealth] = []
+        self.joint_messages = 0
         self.subs = [
             session.declare_subscriber(keys.data_any(SITE, "joint"), self._joint),
             session.declare_subscriber(keys.bed_leaf_any(SITE, "analytics"), self._analytics),
@@ -57,6 +58,7 @@ class Collector:
         streams = per_stream(str(s.key_expr), s.payload.to_bytes())
         with self.lock:
             self.joint_keys.add(str(s.key_expr))
+            self.joint_messages += 1
             for topic, x in streams:
                 self.joints[topic].append(x.copy())
 
@@ -309,3 +311,47 @@ def test_any_payload_on_any_key_leaves_the_good_data_exact(service, zsession) ->
     assert r["calibration"] == n and r["command"] == n  # each junk message, counted once
     assert "error" not in r  # nothing reached a handler it could break
     assert proc.poll() is None
+
+
+def test_a_big_clinic_in_rounds_of_several_passes_loses_and_changes_nothing(
+    anchor, zsession
+) -> None:
+    """60 beds (120 streams a round, above `gather_above_streams`): the process computes
+    rounds of several fusion passes (`round_period_ms` 200 here, passes 20 ms apart), and
+    every joint angle comes out, bit for bit those of the same bundles through the engine one
+    at a time."""
+    from benchmarks.kinematics import mix_messages
+    from services.kinematics.engine import Engine
+    from services.kinematics.settings import KinematicsSettings
+
+    msgs, raw = mix_messages(60, 20.0, 2.0)
+    segs = [item[2] for _, item in msgs if item[0] == "segment"]
+    expected = raw // 2  # one elbow sample per frame
+    col = Collector(zsession)
+    env = service_env(anchor, KINESTREAM_KINEMATICS_ROUND_PERIOD_MS="200")
+    proc = kinestream(["kinematics", "--site", SITE, "--no-functional"], env=env)
+    try:
+        assert wait_for(lambda: bool(col.health), timeout=30)
+        assert routed(zsession, keys.data(SITE, "segment", "0"))
+        pub = zsession.declare_publisher(keys.data(SITE, "segment", "0"))
+        for payload in segs:
+            pub.put(payload)
+            time.sleep(0.02)  # fusion's pace
+        assert wait_for(lambda: col.health[-1].angles_out == expected, timeout=30)
+        received = lambda: sum(len(x) for v in col.joints.values() for x in v)  # noqa: E731
+        assert wait_for(lambda: received() == expected, timeout=10)
+    finally:
+        out = stop(proc)
+    assert "Traceback" not in out, out
+    # Rounds of several passes (a round per bundle would be one message per bundle).
+    assert col.joint_messages <= len(segs) // 3
+    eng = Engine(KinematicsSettings(site=SITE, functional=False))
+    clean: dict[str, list[np.ndarray]] = defaultdict(list)
+    for payload in segs:
+        eng.on_segments(payload, now_ns=0)
+        for key, p in eng.process(now_ns=0):
+            for topic, x in per_stream(key, p):
+                clean[topic].append(x)
+    assert sorted(clean) == sorted(col.joints) and len(clean) == 60
+    for topic, parts in clean.items():
+        assert concat(JOINT, col.joints[topic]).tobytes() == concat(JOINT, parts).tobytes()
