@@ -24,6 +24,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -232,6 +233,16 @@ class ViewerBlock:
     parts: list[bytes] = field(default_factory=list)  # packed records
     counts: list[int] = field(default_factory=list)  # samples per received batch
     recv: list[int] = field(default_factory=list)  # receive time per received batch, ns
+
+
+class Kept(NamedTuple):
+    """One stream's samples kept for its viewer channels (at most `viewer_rate_hz`)."""
+
+    session: Session
+    key: str  # the stream's topic
+    route: Route
+    samples: np.ndarray
+    recv: np.ndarray  # receive time per sample, ns
 
 
 @dataclass(slots=True, eq=False)
@@ -779,9 +790,9 @@ class Recorder:
             except SessionWriteError as err:
                 self._failed(s, err)
 
-    def _viewer_rows(self, items: list[tuple[Session, str, ViewerBlock]]) -> list[tuple]:
+    def _viewer_rows(self, items: list[tuple[Session, str, ViewerBlock]]) -> list[Kept]:
         """The samples of `items` (one viewer kind) as one array, at most `viewer_rate_hz` per
-        stream: [(session, key, route, samples, receive times)] for the streams left any."""
+        stream: the streams left any."""
         dtype = items[0][2].route.kind.dtype  # type: ignore[union-attr]
         arr = np.frombuffer(b"".join(p for _, _, q in items for p in q.parts), dtype=dtype)
         recv = np.repeat(
@@ -804,19 +815,20 @@ class Recorder:
                 counts = np.add.reduceat(keep, np.cumsum(counts) - counts).tolist()
         ends = np.cumsum(counts).tolist()
         return [
-            (s, key, q.route, arr[e - n : e], recv[e - n : e])
+            Kept(s, key, q.route, arr[e - n : e], recv[e - n : e])
             for (s, key, q), n, e in zip(items, counts, ends, strict=True)
             if n
         ]
 
     @staticmethod
-    def _concat(kept: list[tuple], field: str) -> np.ndarray:
-        return np.concatenate([k[3][field] for k in kept]) if len(kept) > 1 else kept[0][3][field]
+    def _concat(kept: list[Kept], field: str) -> np.ndarray:
+        parts = [k.samples[field] for k in kept]
+        return np.concatenate(parts) if len(parts) > 1 else parts[0]
 
-    def _viewer_imu(self, kept: list[tuple], out: dict) -> None:
+    def _viewer_imu(self, kept: list[Kept], out: dict) -> None:
         """Imu and MagneticField messages per raw sample kept (one in `imu_viewer_decimation`
         of each stream, counted across calls)."""
-        picked = []
+        picked: list[Kept] = []
         for s, key, r, arr, recv in kept:
             seen = s.imu_seen.get(r.frame_id, 0)
             s.imu_seen[r.frame_id] = seen + len(arr)
@@ -824,11 +836,11 @@ class Recorder:
                 keep = vc.decimate_mask(len(arr), start=seen, every=s.imu_decimation)
                 arr, recv = arr[keep], recv[keep]
             if len(arr):
-                picked.append((s, key, r, arr, recv))
+                picked.append(Kept(s, key, r, arr, recv))
         if not picked:
             return
         t = self._concat(picked, "t_host_ns")
-        frames, counts = [p[2].frame_id for p in picked], [len(p[3]) for p in picked]
+        frames, counts = [p.route.frame_id for p in picked], [len(p.samples) for p in picked]
         imu = vc.imu_cdr_streams(t_ns=t, acc=self._concat(picked, "acc"),
                                  gyr=self._concat(picked, "gyr"), frame_ids=frames,
                                  counts=counts)  # fmt: skip
@@ -844,36 +856,37 @@ class Recorder:
                  recv, m_rows),
             ]  # fmt: skip
 
-    def _viewer_joints(self, kept: list[tuple], out: dict) -> None:
+    def _viewer_joints(self, kept: list[Kept], out: dict) -> None:
         """A JointState per joint sample kept (radians)."""
         rows = vc.joint_state_cdr_streams(
             t_ns=self._concat(kept, "t_ns"), angles=self._concat(kept, "angles"),
-            names=[k[2].names for k in kept], counts=[len(k[3]) for k in kept],
+            names=[k.route.names for k in kept], counts=[len(k.samples) for k in kept],
         )  # fmt: skip
         for (s, key, r, arr, recv), payloads in zip(kept, rows, strict=True):
             topic, w = viewer_joint_topic(r.name), s.writer
             make = lambda w=w, tp=topic: w.ros2_channel(tp, vc.JOINT_STATE)  # noqa: E731
             out[(id(s), key)] = [(topic, make, arr["t_ns"], recv, payloads)]
 
-    def _viewer_segments(self, kept: list[tuple], out: dict) -> None:
+    def _viewer_segments(self, kept: list[Kept], out: dict) -> None:
         """A FrameTransform per segment sample kept, placed by each session's layout."""
         from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 
-        origins: list[np.ndarray] = []
-        by_session: dict[int, list[tuple]] = {}
+        by_session: dict[int, list[Kept]] = {}
         for k in kept:
-            by_session.setdefault(id(k[0]), []).append(k)
+            by_session.setdefault(id(k.session), []).append(k)
         placed: dict[tuple[int, str], np.ndarray] = {}
         for ks in by_session.values():  # the chain of each session's segments together
-            s = ks[0][0]
-            got = s.layout.origins({k[2].name: (k[3]["t_ns"], k[3]["quat"]) for k in ks})
-            placed |= {(id(s), k[2].name): got[k[2].name] for k in ks}
-        origins = [placed[(id(k[0]), k[2].name)] for k in kept]
+            s = ks[0].session
+            got = s.layout.origins(
+                {k.route.name: (k.samples["t_ns"], k.samples["quat"]) for k in ks}
+            )
+            placed |= {(id(s), k.route.name): got[k.route.name] for k in ks}
+        origins = [placed[(id(k.session), k.route.name)] for k in kept]
         rows = vc.frame_transforms_streams(
             t_ns=self._concat(kept, "t_ns"), quat_wxyz=self._concat(kept, "quat"),
             translation_m=np.concatenate(origins) if len(origins) > 1 else origins[0],
-            parent=VIEWER_WORLD_FRAME, children=[k[2].name for k in kept],
-            counts=[len(k[3]) for k in kept],
+            parent=VIEWER_WORLD_FRAME, children=[k.route.name for k in kept],
+            counts=[len(k.samples) for k in kept],
         )  # fmt: skip
         for (s, key, r, arr, recv), payloads in zip(kept, rows, strict=True):
             topic, w = viewer_segment_topic(r.name), s.writer
