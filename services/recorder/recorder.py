@@ -360,9 +360,10 @@ class Recorder:
         self._streams: keys.RouteCache[tuple, tuple[str, Route] | None] = keys.RouteCache(
             self._stream_route
         )
-        # A bundle's stream -> the open sessions' HeldBatch of its topic (every bed it routes
-        # to has a session): the hot path. Emptied when sessions or routes change.
-        self._held: dict[tuple, tuple[HeldBatch, ...]] = {}
+        # A bundle's stream -> its route's time offset and record size, and the open sessions'
+        # HeldBatch of its topic (every bed it routes to has a session): the hot path. Emptied
+        # when sessions or routes change.
+        self._held: dict[tuple, tuple[int, int, tuple[HeldBatch, ...]]] = {}
         self._schemas: dict[type[Message], bytes] = {}
         self._mono = mono
         self._wall_ns = wall_ns
@@ -448,16 +449,15 @@ class Recorder:
         touched: list[str] = []  # the beds of the open sessions fed
         seen: set[str] = set()  # beds whose session state the slow path updated
         for st in streams:
-            sid = (stage, st.owner, st.name, st.kind.code)  # the code: cheaper to hash
-            hs = cached.get(sid)
-            if hs is None:  # the first of this stream, or no session for one of its beds
+            kind, owner, name, records, n = st  # n >= 1 in a bundle
+            sid = (stage, owner, name, kind.code)  # the code: cheaper to hash
+            hit = cached.get(sid)
+            if hit is None:  # the first of this stream, or no session for one of its beds
                 self._stream_slow(sid, st, recv_ns, seen)
                 continue
-            records, n = st.records, st.n  # n >= 1 in a bundle
-            r = hs[0].route
-            off = r.time_offset
+            off, size, hs = hit
             t0 = unpack(records, off)[0]
-            t1 = unpack(records, (n - 1) * r.itemsize + off)[0] if n > 1 else t0
+            t1 = unpack(records, (n - 1) * size + off)[0] if n > 1 else t0
             if t0 < 0 or t1 < 0:  # not a time MCAP can hold (from another publisher)
                 self.bad_times += 1
                 self.refuse("time", example=f"on {hs[0].key}: t_ns {t0}..{t1}")
@@ -506,7 +506,7 @@ class Recorder:
             hs.append(h)
         if len(self._held) >= keys.MAX_ROUTES:  # bounded: stream names come from the network
             self._held.clear()
-        self._held[sid] = tuple(hs)
+        self._held[sid] = (r.time_offset, r.itemsize, tuple(hs))
 
     def _stream_route(self, stream: tuple) -> tuple[str, Route] | None:
         stage, owner, name, code = stream
