@@ -20,14 +20,16 @@ The axes must be the joint's own: in the static frames a mounting error tilts th
 them. δ(t) is piecewise linear (knots every `knot_s`), fitted to the whole series at once with a
 smoothness prior and δ ≈ 0 at an anchor (the calibration pose), so stretches without
 information (the arm hanging, stillness) carry the estimate over from both sides
-(`estimate_heading`, reprocessing). Live, `LiveHeading` is the causal counterpart: δ a random
-walk, one scalar Gauss-Newton (Kalman) update per batch of aligned samples. A bed's `auto`
+(`estimate_heading`, reprocessing). Live, `LiveHeading` is the causal counterpart: δ and its
+rate a Kalman state (a disturbance coming in turns a heading steadily), one Gauss-Newton update
+per batch of aligned samples. A bed's `auto`
 setting switches per joint on fusion's FLAG_MAG_DIST (`MagDisturbance`): the constraint from
 when either segment's filter reports a disturbance (a flag after the filter had a reference
 field) until `MAG_HOLD_S` after it, or, if a segment's filter never had a reference (its
 heading followed the field in), until the magnetometer's heading agrees with the constraint
-again; the magnetometer's heading otherwise (δ decays back to 0), bit for bit where nothing was
-disturbed.
+again; the magnetometer's heading otherwise (the applied δ decays back to 0), bit for bit where
+nothing was disturbed. The constraint's δ is estimated all along, also while the magnetometer's
+heading is applied, so a disturbance starts from it.
 
 Why not `qmt.headingCorrection` (MIT, by the VQF authors; its 2D `euler` constraint is the
 same equation): its start-up tries δ and δ + π and keeps the lower cost, and with the upper arm
@@ -302,31 +304,41 @@ class MagDisturbance:
 
 @dataclass(frozen=True)
 class LiveHeadingParams:
-    """The live filter: δ is a random walk (`walk_deg_sqrt_s`, °/√s: the 6D drift, a
-    disturbance coming in), each sample's constraint has `noise_deg` of error at `sample_hz`
-    (denser samples count proportionally less: neighbours carry the same information), and δ
-    starts at 0 ± `start_deg` at the static calibration (both frames agree there). `auto`
-    without a disturbance: δ decays to 0 with `mag_tau_s` (the magnetometer's heading); after
-    one, on a pair with a segment whose filter had no reference field, only once |δ| ≤
-    `release_deg` (the magnetometer's heading agrees with the constraint again)."""
+    """The live filter: δ moves at a rate that decays with `rate_tau_s` (a disturbance coming
+    in turns a 9D heading at a steady ~1°/s for seconds, which a plain random walk of δ trails
+    by a degree), with random walks on δ (`walk_deg_sqrt_s`, °/√s: the 6D drift) and on the
+    rate (`rate_walk_deg_s`, °/s/√s); each sample's constraint has `noise_deg` of error at
+    `sample_hz` (denser samples count proportionally less: neighbours carry the same
+    information), and δ starts at 0 ± `start_deg` (rate 0 ± `start_rate_deg_s`) at the static
+    calibration (both frames agree there). `auto` without a disturbance: the applied δ decays
+    to 0 with `mag_tau_s` (the magnetometer's heading) while the constraint's δ is still
+    estimated; after a disturbance, on a pair with a segment whose filter had no reference
+    field, the constraint stays until |δ| ≤ `release_deg` (the magnetometer's heading agrees
+    with it again)."""
 
-    walk_deg_sqrt_s: float = 0.4
+    walk_deg_sqrt_s: float = 0.2
     noise_deg: float = 0.5
     sample_hz: float = 10.0
     start_deg: float = 0.1
     mag_tau_s: float = MAG_TAU_S
     release_deg: float = MAG_RELEASE_DEG
+    rate_walk_deg_s: float = 0.5
+    rate_tau_s: float = 3.0
+    start_rate_deg_s: float = 0.1
 
 
 class LiveHeading:
-    """The joint-constraint heading of one joint, causal (kinematics): a scalar Gauss-Newton /
-    Kalman update of δ per batch of aligned samples, O(batch) numpy, no history kept. The
+    """The joint-constraint heading of one joint, causal (kinematics): a Gauss-Newton / Kalman
+    update of (δ, its rate) per batch of aligned samples, O(batch) numpy, no history kept. The
     batch's samples are corrected with the δ that includes them.
 
     With `mag` (the bed's `MagDisturbance`, `auto`) and the joint's two `segments`, a batch
-    during which either segment is disturbed engages the constraint (δ updated from it);
-    otherwise the magnetometer's heading is trusted: δ returns to 0 (time constant
-    `mag_tau_s`, no jump) and its uncertainty to `start_deg`, as at the calibration. The
+    during which either segment is disturbed engages the constraint (its δ applied);
+    otherwise the magnetometer's heading is trusted: the applied δ (`applied_rad`) returns to
+    0 (time constant `mag_tau_s`, no jump) while δ is still estimated from every batch, so
+    that a disturbance starts from the constraint's current δ (the magnetometer's relative
+    heading is itself ~1° off on the simulator: restarting δ at 0 ± `start_deg` when a flag
+    rose cost that much for seconds). The
     constraint is released when the disturbance is over: at once if both segments' filters
     had a reference field (VQF held their headings on the gyroscope meanwhile, so they are
     right again), else only once |δ| ≤ `release_deg`: a filter without a reference corrects
@@ -335,7 +347,9 @@ class LiveHeading:
     the samples corrected from the constraint, `magnetic` the others."""
 
     __slots__ = (
+        "applied_rad",
         "constrained",
+        "cov",
         "delta_rad",
         "engaged",
         "joint",
@@ -343,6 +357,7 @@ class LiveHeading:
         "magnetic",
         "p",
         "segments",
+        "state",
         "t_ns",
         "var",
     )
@@ -363,12 +378,17 @@ class LiveHeading:
         self.p = params or LiveHeadingParams()
         self.delta_rad = 0.0
         self.var = np.deg2rad(self.p.start_deg) ** 2
+        self.state = (0.0, 0.0)  # (δ rad, its rate rad/s)
+        # (a floor: with no rate at all, as δ alone, the covariance stays invertible)
+        rate_var = float(np.deg2rad(max(self.p.start_rate_deg_s, 1e-6)) ** 2)
+        self.cov = ((float(self.var), 0.0), (0.0, rate_var))  # of (δ, rate)
         self.t_ns: int | None = None
         self.mag = mag
         self.segments = segments or ("", "")
         self.constrained = 0
         self.magnetic = 0
         self.engaged = False  # `auto`: the constraint in force (a disturbance, not yet over)
+        self.applied_rad = 0.0  # the δ applied to the last batch (`auto`: 0 on the magnetometer)
 
     def update(
         self,
@@ -387,8 +407,14 @@ class LiveHeading:
         t_last = int(t_ns[-1])
         dt = max(t_last - self.t_ns, 0) * 1e-9 if self.t_ns is not None else 0.0
         self.t_ns = t_last
+        # The constraint's δ is estimated on every batch, `auto` too while the magnetometer's
+        # heading is in force (then only kept, not applied), so a disturbance finds it
+        # converged: the magnetometer's own relative heading is ~1° off on the simulator,
+        # which a δ restarted at 0 ± start_deg took the disturbance's length to learn.
+        disturbed = self.mag is not None and bool(self.mag.disturbed(self.segments, t_ns).any())
+        self._constrain(t_ns, q_prox, q_dist, k_prox=k_prox, k_dist=k_dist, dt=dt)
         if self.mag is not None:
-            if self.mag.disturbed(self.segments, t_ns).any():
+            if disturbed:
                 self.engaged = True
             elif self.engaged and (
                 all(seg in self.mag.referenced for seg in self.segments)
@@ -397,28 +423,61 @@ class LiveHeading:
                 self.engaged = False
         if self.mag is not None and not self.engaged:
             self.magnetic += len(t_ns)
-            self.delta_rad *= float(np.exp(-dt / p.mag_tau_s))
-            self.var = np.deg2rad(p.start_deg) ** 2
-            if self.delta_rad == 0.0:
+            self.applied_rad *= float(np.exp(-dt / p.mag_tau_s))
+            if self.applied_rad == 0.0:
                 return q_dist
-            return correct_heading(q_dist, np.full(len(t_ns), self.delta_rad))
+            return correct_heading(q_dist, np.full(len(t_ns), self.applied_rad))
         self.constrained += len(t_ns)
-        self.var += np.deg2rad(p.walk_deg_sqrt_s) ** 2 * dt
+        self.applied_rad = self.delta_rad
+        return correct_heading(q_dist, np.full(len(t_ns), self.delta_rad))
+
+    def _constrain(
+        self,
+        t_ns: np.ndarray,
+        q_prox: np.ndarray,
+        q_dist: np.ndarray,
+        *,
+        k_prox: np.ndarray | None,
+        k_dist: np.ndarray | None,
+        dt: float,
+    ) -> None:
+        """δ, its rate and their covariance updated from one batch's constraint: predict
+        (δ += rate dt, the rate decays with `rate_tau_s`; random walks on both), then a
+        Gauss-Newton step of the batch's constraint about the prediction."""
+        p = self.p
+        d0, v0 = self.state
+        (s00, s01), (_, s11) = self.cov
+        if dt > 0.0:  # predict; 2×2 in plain floats (numpy's per-call cost is the batch's)
+            f = float(np.exp(-dt / p.rate_tau_s)) if p.rate_tau_s > 0 else 0.0
+            d0, v0 = d0 + dt * v0, f * v0
+            s00, s01, s11 = (
+                s00 + 2.0 * dt * s01 + dt * dt * s11 + np.deg2rad(p.walk_deg_sqrt_s) ** 2 * dt,
+                f * (s01 + dt * s11),
+                f * f * s11 + np.deg2rad(p.rate_walk_deg_s) ** 2 * dt,
+            )
         qp = q_prox if k_prox is None else qmul(q_prox, k_prox)
         qd = q_dist if k_dist is None else qmul(q_dist, k_dist)
         a, b, c = constraint_terms(qp, qd, joint=self.joint)
         rate = (
-            len(t_ns) / max((t_last - int(t_ns[0])) * 1e-9, 1e-3) if len(t_ns) > 1 else p.sample_hz
+            len(t_ns) / max((int(t_ns[-1]) - int(t_ns[0])) * 1e-9, 1e-3)
+            if len(t_ns) > 1
+            else p.sample_hz
         )
         w = min(p.sample_hz / rate, 1.0) / np.deg2rad(p.noise_deg) ** 2
-        d = self.delta_rad
+        det = s00 * s11 - s01 * s01
+        i00, i01, i11 = s11 / det, -s01 / det, s00 / det  # the prior's information
+        d, v = d0, v0
         for _ in range(2):  # Gauss-Newton about the prior; the second step is a refinement
             r = a * np.cos(d) + b * np.sin(d) + c
             h = b * np.cos(d) - a * np.sin(d)
-            info = w * float(h @ h) + 1.0 / self.var
-            d = d - (w * float(h @ r) + (d - self.delta_rad) / self.var) / info
-        self.delta_rad, self.var = float(d), 1.0 / info
-        return correct_heading(q_dist, np.full(len(t_ns), self.delta_rad))
+            j00 = i00 + w * float(h @ h)  # the posterior's information (j01 = i01, j11 = i11)
+            g0 = i00 * (d - d0) + i01 * (v - v0) + w * float(h @ r)
+            g1 = i01 * (d - d0) + i11 * (v - v0)
+            jdet = j00 * i11 - i01 * i01
+            d, v = d - (i11 * g0 - i01 * g1) / jdet, v - (j00 * g1 - i01 * g0) / jdet
+        self.state = (float(d), float(v))
+        self.cov = ((i11 / jdet, -i01 / jdet), (-i01 / jdet, j00 / jdet))
+        self.delta_rad, self.var = float(d), i11 / jdet
 
 
 def live_heading(

@@ -121,3 +121,35 @@ def test_the_live_filter_follows_the_drift_causally() -> None:
     assert np.sqrt(np.mean(e**2)) < LIVE_RMS_DEG
     assert np.abs(e).max() < LIVE_MAX_DEG
     assert np.abs(np.rad2deg(out[: int(MOVE_S * RATE_HZ)])).max() < 0.05
+
+
+def _ramp_lag_deg(params) -> float:
+    """The live filter's largest error (deg) while δ ramps at 1°/s for 6 s (a disturbance
+    coming in turns a 9D heading so) on the hinge session's movement, 6-sample batches."""
+    from services.kinematics.heading import LiveHeading
+
+    t, qp, _, _, q_true = hinge_session(noise_deg=0.1)
+    ts = t * 1e-9
+    delta = np.deg2rad(np.clip(ts - 40.0, 0.0, 6.0))
+    qd = from_rotation(_z(-delta) * to_rotation(q_true))
+    h = LiveHeading("elbow", params=params)
+    h.t_ns = int(t[0])
+    out = np.empty(len(t))
+    for k in range(0, len(t), 6):
+        h.update(t[k : k + 6], qp[k : k + 6], qd[k : k + 6])
+        out[k : k + 6] = h.delta_rad
+    m = (ts > 40.0) & (ts < 50.0)
+    return float(np.abs(np.rad2deg(out - delta)[m]).max())
+
+
+def test_the_live_filter_follows_a_heading_that_turns_steadily() -> None:
+    """δ's rate is part of the live state: a steady turn is followed without the lag of a
+    random walk (the filter before: δ alone, 0.4°/√s)."""
+    from services.kinematics.heading import LiveHeadingParams
+
+    new = _ramp_lag_deg(LiveHeadingParams())
+    old = _ramp_lag_deg(
+        LiveHeadingParams(walk_deg_sqrt_s=0.4, rate_walk_deg_s=0.0, start_rate_deg_s=0.0)
+    )
+    assert old > 1.5  # measured 1.95°
+    assert new < 1.0  # measured 0.72°

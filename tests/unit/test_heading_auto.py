@@ -246,6 +246,28 @@ def test_auto_keeps_the_constraint_until_a_heading_without_reference_is_back() -
     assert np.abs(got["auto"][1][end] - got["magnetometer"][1][end]).max() < 0.05  # ... and back
 
 
+def test_auto_engages_with_the_constraints_delta_already_learnt() -> None:
+    """The magnetometer's relative heading is 1.5° off before the disturbance too (the
+    simulator's is ~1°): auto reads the magnetometer's angles bit for bit until the flag, but
+    the constraint's δ was estimated all along, so from the first disturbed batch auto is on
+    it (the filter before restarted δ at 0 ± 0.1° there: pronation ~1.5° off for seconds)."""
+    t, qu, q_true, _, flags, _ = elbow_session(carrying_deg=0.0)
+    ts = t / S
+    a, _ = DIST_S
+    delta = np.deg2rad(1.5) + np.deg2rad(8.0) * np.clip((ts - a) / 10.0, 0.0, 1.0)
+    q_meas = from_rotation(_z(-delta) * Rotation.from_quat(q_true[:, [1, 2, 3, 0]]))
+    clean = np.full(len(t), FLAG_CALIBRATED, np.uint8)
+    t_ref, ref, _ = run("magnetometer", q_true, clean, t, qu)
+    got = {h: run(h, q_meas, flags, t, qu) for h in ("magnetometer", "auto")}
+    tj = t_ref / S
+    err = {h: np.abs(x - ref)[:, 1] for h, (_, x, _) in got.items()}
+    before = tj < a
+    assert np.array_equal(got["auto"][1][before], got["magnetometer"][1][before])
+    assert err["magnetometer"][before & (tj > 10.0)].mean() > 0.5  # the 1.5° shows (0.88°)
+    first = (tj >= a + 0.2) & (tj < a + 2.0)  # the disturbance's first seconds
+    assert err["auto"][first].max() < 0.3
+
+
 def test_the_service_engine_reads_the_flags_from_fusions_bundles() -> None:
     """The same session through kinematics' `Engine` (the service's logic: fusion's segment
     bundles and the bed's static Calibration with `heading = "auto"` as bytes), one bundle
