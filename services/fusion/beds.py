@@ -353,13 +353,16 @@ class Beds:
         latest = self._latest_common_ns(bed_id)
         if latest is None or bed.auto_grid_ns is None:
             return
-        # The rings hold no window older than `_keep_ns`: a grid further behind (the session
+        # The rings hold no window older than twice `_keep_ns` (what `trim` keeps for a bed
+        # whose next window waits on the tick's budget): a grid further behind (the session
         # time jumped forward: a unit's clock, or a spoofed time) skips to what they hold, and
-        # one ahead of the data by more (the time went back) follows it. So a pass costs at
-        # most `_keep_ns / AUTO_STEP_NS` windows per bed, whatever times arrive.
+        # one ahead of the data by more than `_keep_ns` (the time went back) follows it. So a
+        # jump costs at most `2 * _keep_ns / AUTO_STEP_NS` windows per bed, whatever times
+        # arrive, and the tick's budget spreads them.
         keep = self._keep_ns()
-        if latest - bed.auto_grid_ns > keep:
-            bed.auto_grid_ns += (latest - keep - bed.auto_grid_ns) // AUTO_STEP_NS * AUTO_STEP_NS
+        lag = 2 * keep - int(self.settings.auto_window_s * 1e9)
+        if latest - bed.auto_grid_ns > lag:
+            bed.auto_grid_ns += (latest - lag - bed.auto_grid_ns) // AUTO_STEP_NS * AUTO_STEP_NS
         elif bed.auto_grid_ns - latest > keep:
             bed.auto_grid_ns = latest + int(self.settings.auto_window_s * 1e9)
         while bed.auto_armed and bed.auto_grid_ns <= latest and self._auto_budget_left():

@@ -42,7 +42,7 @@ class FusionSettings(ShardedSettings):
     max_tilt_deg: float = Field(45.0, gt=0, le=90)  # reference segment's Y axis vs. vertical
     # CPU a timer tick spends on auto-calibration windows at most, all beds together (a
     # window costs milliseconds; one is always evaluated): ms.
-    auto_calibration_ms_per_tick: float = Field(20.0, ge=0, le=1000)
+    auto_calibration_ms_per_tick: float = Field(10.0, ge=0, le=1000)
     recent_s: float = Field(1.0, ge=0)  # a command may use a still window ending this recently
     session_idle_s: float = Field(5.0, gt=0)  # no data this long: the next data is a new session
     # Calibrations kept here survive a restart of this process within a session (state.py).
