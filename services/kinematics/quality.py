@@ -139,10 +139,12 @@ def _hyp(*xs: float) -> float:
 
 
 def _functional_deg(f: FunctionalResult) -> float | None:
-    """The functional fit's own uncertainty (module docstring), None if it tells nothing."""
+    """The functional fit's own uncertainty (module docstring), None if it tells nothing (an
+    estimate from one measurement has an infinite σ: it is not evidence of anything)."""
     sig = [s for s in (f.heading_upper, f.heading_fore) if s is not None]
     if f.stage == "pronation" and f.tilt is not None:
         sig.append(f.tilt)
+    sig = [s for s in sig if np.isfinite(s.sigma_deg) and np.isfinite(s.value_deg)]
     if not sig:
         return None
     if f.ok:
