@@ -327,6 +327,14 @@ class LiveHeadingParams:
     start_rate_deg_s: float = 0.1
 
 
+# Per joint where the defaults are not the best (measured, docs/benchmarks.md): the simulator's
+# knee read 0.01-0.03° more tibial rotation with δ's rate in the state, clean or disturbed, so
+# it keeps δ a plain random walk.
+LIVE_HEADING_PARAMS: dict[str, LiveHeadingParams] = {
+    "knee": LiveHeadingParams(walk_deg_sqrt_s=0.4, rate_walk_deg_s=0.0, start_rate_deg_s=0.0),
+}
+
+
 class LiveHeading:
     """The joint-constraint heading of one joint, causal (kinematics): a Gauss-Newton / Kalman
     update of (δ, its rate) per batch of aligned samples, O(batch) numpy, no history kept. The
@@ -375,7 +383,7 @@ class LiveHeading:
         if mag is not None and segments is None:
             raise HeadingError(f"{joint}: auto heading needs the joint's two segments")
         self.joint = joint
-        self.p = params or LiveHeadingParams()
+        self.p = params or LIVE_HEADING_PARAMS.get(joint) or LiveHeadingParams()
         self.delta_rad = 0.0
         self.var = np.deg2rad(self.p.start_deg) ** 2
         self.state = (0.0, 0.0)  # (δ rad, its rate rad/s)

@@ -340,7 +340,12 @@ MAG_DIST_MIN_S = 1.0  # "auto": a pair whose filters reported this much disturba
 
 
 def _joint_heading(mode: str, joint: str, a: np.ndarray, b: np.ndarray, p: OfflineParams) -> bool:
-    """Whether a joint's heading comes from its constraint (`reprocess_bed`'s `heading`)."""
+    """Whether a joint's heading comes from its constraint (`reprocess_bed`'s `heading`).
+
+    `auto` counts every flag, also a filter's before it has a reference field (which the live
+    rule, `heading.MagDisturbance`, leaves out), so every 9D pair qualifies and reprocessed
+    `auto` is `joint`: on purpose, the whole-session fit beat the magnetometer's heading on
+    every simulated session, clean ones too (docs/joints.md, "Modes")."""
     if mode == "magnetometer" or joint not in HEADING_JOINTS:
         return False
     if mode == "joint" or not p.mode9d:
