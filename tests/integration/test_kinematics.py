@@ -17,14 +17,14 @@ from schemas.messages import (
     Analytics,
     Calibration,
     KinematicsHealth,
-    SensorCalibration,
     SessionCommand,
     from_bytes,
 )
-from schemas.quat import from_rotation, to_rotation
+from schemas.quat import to_rotation
 from services.kinematics.angles import joint_angles
 from services.simulator.core import simulate_session
 from tests.bundles_support import bundle, per_stream
+from tests.calibration_support import identity_static, long_axis_residual
 from tests.conftest import kinestream, routed, service_env, stop, wait_for
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
@@ -187,24 +187,8 @@ def test_functional_calibration_is_published(service, zsession) -> None:
     s = simulate_session(arm="left", seed=4, misalign_deg=0.0)
     # Both segment frames off by 4° about the vertical: what fusion's static calibration
     # leaves from a forearm mount error about the long axis.
-    err = Rotation.from_euler("y", 4.0, degrees=True)
-    quats = {seg: from_rotation(to_rotation(q) * err) for seg, q in s.segment_quat.items()}
-    static = Calibration(
-        site=SITE,
-        bed=BED,
-        t_ns=T0_NS,
-        ok=True,
-        method="static",
-        sensors=[
-            SensorCalibration(
-                unit="imocap-sim00", sensor=i, segment=seg, mount_nominal=(1, 0, 0, 0),
-                sensor_to_segment=(1, 0, 0, 0), correction_deg=0.0, acc_mean=(0, 9.8, 0),
-                mag_mean=(20, 0, -40), basis=((1, 0, 0), (0, 1, 0), (0, 0, 1)),
-                m_matrix=((1, 0, 0), (0, 1, 0), (0, 0, 1)), gyr_norm_max=0.01, acc_std_max=0.01,
-            )
-            for i, seg in enumerate(s.segments)
-        ],
-    )  # fmt: skip
+    quats = long_axis_residual(s.segment_quat, deg=4.0)
+    static = identity_static(site=SITE, bed=BED, t_ns=T0_NS, segments=s.segments)
     zsession.put(keys.bed_calibration(SITE, BED), static.to_bytes())
     # Applied before the data comes: the calibration alone makes the bed (health's `beds`).
     assert wait_for(lambda: bool(col.health) and col.health[-1].beds == 1, timeout=10)
@@ -219,6 +203,7 @@ def test_functional_calibration_is_published(service, zsession) -> None:
         # sensor_to_segment = K⁻¹ R_AS with R_AS = identity here and K = err⁻¹ (the joint frame
         # in the erroneous one): the new mount takes the error up, R_EA = R_ES R_AS⁻¹ is right.
         q_as = to_rotation(np.array(x.sensor_to_segment))
+        err = Rotation.from_euler("y", 4.0, degrees=True)
         assert np.rad2deg((q_as.inv() * err).magnitude()) < 0.3
     # Once applied, the left pronation reads the truth again (within the estimate's accuracy):
     # the same session once more, later on the timeline.
