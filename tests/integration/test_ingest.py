@@ -19,6 +19,7 @@ from schemas import keys
 from schemas.messages import IngestHealth, UnitStatus, from_bytes
 from tests.bundles_support import per_stream
 from tests.conftest import ROOT, free_port, kinestream, service_env, stop, wait_for
+from tests.seq_support import reference_counts
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
 
@@ -258,21 +259,6 @@ def test_hostile_datagrams_never_stop_ingest_and_every_good_record_arrives(inges
 
 
 # --- (2) injected loss, duplication, reordering, reboot: exact counters -------------------------
-def reference_counts(wire: list[int]) -> dict[str, int]:
-    """Counters of a stream given as unwrapped positions in wire order (no reboot)."""
-    seen: set[int] = set()
-    newest, dup, late = None, 0, 0
-    for k in wire:
-        if k in seen:
-            dup += 1
-            continue
-        late += newest is not None and k < newest
-        seen.add(k)
-        newest = k if newest is None else max(newest, k)
-    return {"received": len(seen), "lost": max(seen) - min(seen) + 1 - len(seen),
-            "duplicate": dup, "late": late}  # fmt: skip
-
-
 def test_loss_dup_reorder_counters_are_exact(ingest) -> None:
     _, port, col = ingest
     n, start = 600, SEQ_MOD - 250  # wraps
