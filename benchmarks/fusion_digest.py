@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import hashlib
 import sys
+from itertools import groupby
+from operator import itemgetter
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the tests' helpers
@@ -24,7 +26,8 @@ from schemas.config import parse_clinic_config
 from services.fusion.engine import BatchesOut, CalibrationOut, EventOut, FusionEngine
 from services.fusion.settings import FusionSettings
 from tests.bundles_support import bundle
-from tests.unit.test_fusion_fastpath import HOST0, PASS_NS, SITE, three_beds
+from tests.fusion_support import HOST0, SITE, bundle_streams, passes
+from tests.unit.test_fusion_fastpath import three_beds
 
 
 def digest(mode: str) -> str:
@@ -34,16 +37,10 @@ def digest(mode: str) -> str:
     )
     h = hashlib.sha256()
     n = {"passes": 0, "calibrations": 0, "events": 0}
-    k = end = 0
-    for p in range((msgs[-1][0] - HOST0) // PASS_NS + 200):
-        end = HOST0 + (p + 1) * PASS_NS
-        while k < len(msgs) and msgs[k][0] < end:
-            arrival, group = msgs[k][0], []
-            while k < len(msgs) and msgs[k][0] == arrival:  # one ingest drain, one bundle
-                _, unit, s, kind, x = msgs[k]
-                group.append((kind, unit, s, x))
-                k += 1
-            eng.handle_bundle(bundle(group), now_ns=arrival)
+    end = HOST0
+    for end, arrived in passes(msgs, after=200):
+        for arrival, same in groupby(arrived, key=itemgetter(0)):  # one ingest drain, one bundle
+            eng.handle_bundle(bundle(bundle_streams(list(same))), now_ns=arrival)
         eng.tick(end)
         for o in eng.drain_batches():
             if isinstance(o, BatchesOut):

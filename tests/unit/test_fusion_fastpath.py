@@ -48,10 +48,9 @@ from services.fusion.settings import FusionSettings
 from services.simulator.core import simulate_session
 from tests.bundles_support import bundle, one
 
-# benchmarks/fusion_digest.py takes HOST0, PASS_NS, SITE and three_beds from here.
+# benchmarks/fusion_digest.py takes three_beds from here.
 from tests.fusion_support import (
     HOST0,
-    PASS_NS,  # noqa: F401
     SITE,
     bed,
     bundle_streams,
