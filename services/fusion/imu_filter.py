@@ -98,6 +98,22 @@ _ACC_OFFSET = _fields["acc"][1]
 assert _fields["gyr"][1] == _ACC_OFFSET + 24 and _fields["mag"][1] == _ACC_OFFSET + 48
 
 
+def vqf_outputs(
+    out: dict, *, mode9d: bool, rows: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """VQF's `updateBatch` output as (quat (N, 4), flags (N,) FLAG_REST | FLAG_MAG_DIST, gyro
+    bias (N, 3)); only `rows` (the real samples among interpolated steps) when given. Live and
+    offline both, so that they flag alike."""
+    q = out["quat9D"] if mode9d else out["quat6D"]
+    fl = out["restDetected"].astype(np.uint8) * np.uint8(FLAG_REST)
+    if mode9d:
+        fl |= out["magDistDetected"].astype(np.uint8) * np.uint8(FLAG_MAG_DIST)
+    b = out["bias"]
+    if rows is not None:
+        q, fl, b = q[rows], fl[rows], b[rows]
+    return q, fl, b
+
+
 def raw_values(rec: np.ndarray) -> np.ndarray:
     """acc | gyr | mag of IMU records (adjacent in the record) as one (N, 9) float64 view: the
     irregular path interpolates them in one go (element by element, the same numbers)."""
@@ -323,13 +339,7 @@ class ImuFilter:
             self.filled += sum(steps) - len(steps)
         acc, gyr, mag = _contig(v[:, 0:3]), _contig(v[:, 3:6]), _contig(v[:, 6:9])
         out = self._f.updateBatch(gyr, acc, mag if self.mode9d else None)
-        q = out["quat9D"] if self.mode9d else out["quat6D"]
-        fl = out["restDetected"].astype(np.uint8) * np.uint8(FLAG_REST)
-        if self.mode9d:
-            fl |= out["magDistDetected"].astype(np.uint8) * np.uint8(FLAG_MAG_DIST)
-        b = out["bias"]
-        if real is not None:
-            q, fl, b = q[real], fl[real], b[real]
+        q, fl, b = vqf_outputs(out, mode9d=self.mode9d, rows=real)
         quat[:] = q
         bias[:] = b
         flags |= fl

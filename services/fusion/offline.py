@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import vqf
 
-from schemas.batches import DEVICE_QUAT, FLAG_DEVICE, FLAG_MAG_DIST, FLAG_REST, FLAG_RESYNC
+from schemas.batches import DEVICE_QUAT, FLAG_DEVICE, FLAG_RESYNC
 from services.fusion.calibration import (
     BedCalibration,
     SensorWindow,
@@ -43,6 +43,7 @@ from services.fusion.calibration import (
 from services.fusion.clock import fit_lower_envelope
 from services.fusion.device import euler_to_quat, normalize_quat, pseudo_imu
 from services.fusion.filters import NOMINAL_RATES_HZ, Orientations, estimate_period
+from services.fusion.imu_filter import vqf_outputs
 
 
 @dataclass(frozen=True)
@@ -146,14 +147,7 @@ def offline_orientations(
             (g, pos), (ac, _), (m, _) = (_interpolate(x[a:b], st) for x in (gyr, acc, mag))
         else:
             g, ac, m, pos = gyr[a:b], acc[a:b], mag[a:b], None
-        out = _filter(g, ac, m, period, p)
-        q = out["quat9D"] if p.mode9d else out["quat6D"]
-        fl = out["restDetected"].astype(np.uint8) * np.uint8(FLAG_REST)
-        if p.mode9d:
-            fl |= out["magDistDetected"].astype(np.uint8) * np.uint8(FLAG_MAG_DIST)
-        bi = out["bias"]
-        if pos is not None:
-            q, fl, bi = q[pos], fl[pos], bi[pos]
+        q, fl, bi = vqf_outputs(_filter(g, ac, m, period, p), mode9d=p.mode9d, rows=pos)
         quat[a:b], bias[a:b], flags[a:b] = q, bi, fl
         flags[a] |= FLAG_RESYNC
     return Orientations(t, quat, bias, flags, acc, gyr, mag, resync_at=int(starts[-1]))
