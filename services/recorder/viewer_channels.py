@@ -127,7 +127,10 @@ class _Template:
         return raw, raw.view(self.dtype)
 
 
-def _template(lay: _CdrLayout, fields: dict[str, tuple[int, str, tuple[int, ...]]]) -> _Template:
+def _template(
+    buf: bytes | bytearray, fields: dict[str, tuple[int, str, tuple[int, ...]]]
+) -> _Template:
+    """The record `buf` with `fields` (name: offset, format, shape) as a structured dtype."""
     names = list(fields)
     dt = np.dtype(
         {
@@ -136,10 +139,10 @@ def _template(lay: _CdrLayout, fields: dict[str, tuple[int, str, tuple[int, ...]
                 (fields[n][1], fields[n][2]) if fields[n][2] else fields[n][1] for n in names
             ],
             "offsets": [fields[n][0] for n in names],
-            "itemsize": len(lay.buf),
+            "itemsize": len(buf),
         }
     )
-    return _Template(dt, bytes(lay.buf))
+    return _Template(dt, bytes(buf))
 
 
 _JS_CACHE: dict[tuple[str, ...], _Template] = {}
@@ -160,7 +163,7 @@ def _joint_state_template(names: tuple[str, ...]) -> _Template:
         lay.u32(0)  # velocity: empty
         lay.u32(0)  # effort: empty
         tpl = _template(
-            lay,
+            lay.buf,
             {
                 "sec": (stamp, "<i4", ()),
                 "nsec": (stamp + 4, "<u4", ()),
@@ -205,7 +208,7 @@ def _sensor_template(
             lay.buf[body + 8 * word : body + 8 * word + 8] = struct.pack("<d", value)
         layout = {"sec": (stamp, "<i4", ()), "nsec": (stamp + 4, "<u4", ())}
         layout |= {name: (body + 8 * w, "<f8", shape) for name, (w, shape) in fields.items()}
-        tpl = _FRAME_CACHE[key] = _template(lay, layout)
+        tpl = _FRAME_CACHE[key] = _template(lay.buf, layout)
     return tpl
 
 
@@ -366,18 +369,7 @@ def _ft_template(parent: str, child: str, ks: int, kn: int) -> _Template:
             buf.append(0x09 + 8 * i)
             fields[name] = (len(buf), "<f8", ())
             buf += bytes(8)
-        names = list(fields)
-        dt = np.dtype(
-            {
-                "names": names,
-                "formats": [
-                    (fields[n][1], fields[n][2]) if fields[n][2] else fields[n][1] for n in names
-                ],
-                "offsets": [fields[n][0] for n in names],
-                "itemsize": len(buf),
-            }
-        )
-        tpl = _FT_CACHE[key] = _Template(dt, bytes(buf))
+        tpl = _FT_CACHE[key] = _template(buf, fields)
     return tpl
 
 
