@@ -15,7 +15,7 @@ import pytest
 from mcap.reader import make_reader
 
 from recording.format import BATCH_ENCODING, META_ASSIGNMENT, META_SESSION, META_SESSION_END
-from recording.reader import RecordingError, open_recording, scan
+from recording.reader import RecordedSession, RecordingError, open_recording, scan
 from schemas import keys
 from schemas.batches import HEADER_SIZE, IMU, JOINT, SEGMENT, BatchKind, decode, encode
 from schemas.config import parse_clinic_config
@@ -131,6 +131,15 @@ def _records(payloads: list[bytes]) -> bytes:
     return b"".join(decode(p)[1].tobytes() for p in payloads)
 
 
+def _batch_payloads(rs: RecordedSession) -> dict[str, list[bytes]]:
+    """A recording's batch messages per topic, in order."""
+    got: dict[str, list[bytes]] = {}
+    for r in rs.records():
+        if r.encoding == BATCH_ENCODING:
+            got.setdefault(r.topic, []).append(r.data)
+    return got
+
+
 def _files(rec: Recorder) -> dict[str, Path]:
     return {p.parent.name: p for p, _, _ in rec.closed_files}
 
@@ -161,10 +170,7 @@ def test_every_batch_is_recorded_unchanged_in_order_one_file_per_bed(tmp_path):
         assert path.parent.parent.name == SITE and path.suffix == ".mcap"
         rs = open_recording(path)
         assert not rs.torn
-        got: dict[str, list[bytes]] = {}
-        for r in rs.records():
-            if r.encoding == BATCH_ENCODING:
-                got.setdefault(r.topic, []).append(r.data)
+        got = _batch_payloads(rs)
         want = {k: v for k, v in sent.items() if _streams()[k][1] == bed}
         # Every sample, byte for byte, in order, and nothing of the other bed; a topic's
         # samples of one chunk are written as one message, so fewer messages than were sent.
@@ -255,10 +261,7 @@ def test_bundles_are_recorded_as_one_batch_per_stream_on_its_own_topic(tmp_path)
     assert sorted(files) == ["bed-1", "bed-2"]
     for bed, path in files.items():
         rs = open_recording(path)
-        got: dict[str, list[bytes]] = {}
-        for r in rs.records():
-            if r.encoding == BATCH_ENCODING:
-                got.setdefault(r.topic, []).append(r.data)
+        got = _batch_payloads(rs)
         want = {k: v for k, v in sent.items() if _streams()[k][1] == bed}
         # Every stream's samples, byte for byte, in order, on its own topic (however the
         # recorder groups them into messages).
