@@ -17,7 +17,7 @@ from mcap.reader import make_reader
 from recording.format import BATCH_ENCODING, META_ASSIGNMENT, META_SESSION, META_SESSION_END
 from recording.reader import RecordedSession, RecordingError, open_recording, scan
 from schemas import keys
-from schemas.batches import HEADER_SIZE, IMU, JOINT, SEGMENT, BatchKind, decode, encode
+from schemas.batches import HEADER_SIZE, IMU, JOINT, SEGMENT, BatchKind, encode
 from schemas.config import parse_clinic_config
 from schemas.messages import (
     Analytics,
@@ -124,11 +124,6 @@ def _feed(rec: Recorder, *, batches: int = 12, n: int = 4, clock: Clock | None =
         if clock is not None:
             clock.t += n * DT * 1e-9
     return sent
-
-
-def _records(payloads: list[bytes]) -> bytes:
-    """The samples of a list of batch payloads, joined (headers checked and dropped)."""
-    return b"".join(decode(p)[1].tobytes() for p in payloads)
 
 
 def _batch_payloads(rs: RecordedSession) -> dict[str, list[bytes]]:
