@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from typing import TypeVar
 
 from runtime.transport import ask, declare_publisher
 from schemas import keys
@@ -25,6 +26,7 @@ from schemas.messages import (
     AssignmentReply,
     CalibrateRequest,
     Calibration,
+    Message,
     SessionCommand,
     SessionEvent,
     UnitStatus,
@@ -32,6 +34,8 @@ from schemas.messages import (
 )
 from services.console.core import ClinicState, live_selectors
 from services.console.settings import ConsoleSettings
+
+M = TypeVar("M", bound=Message)
 
 log = logging.getLogger("kinestream.console")
 
@@ -130,11 +134,17 @@ class Bus:
         self._subs.clear()
 
     # --- what comes in ---
-    def _message(self, sample, model) -> None:
+    def _decode(self, sample, model: type[M]) -> M | None:
+        """The sample's message, or None after counting a decode error."""
         try:
-            msg = from_bytes(model, sample.payload.to_bytes())
+            return from_bytes(model, sample.payload.to_bytes())
         except KinestreamError:
             self.state.count_decode_error()
+            return None
+
+    def _message(self, sample, model) -> None:
+        msg = self._decode(sample, model)
+        if msg is None:
             return
         if isinstance(msg, Analytics):
             self.state.on_analytics(msg)
@@ -144,10 +154,8 @@ class Bus:
             self.state.on_event(msg)
 
     def _status(self, sample) -> None:
-        try:
-            msg = from_bytes(UnitStatus, sample.payload.to_bytes())
-        except KinestreamError:
-            self.state.count_decode_error()
+        msg = self._decode(sample, UnitStatus)
+        if msg is None:
             return
         self.state.on_unit_status(msg, now_s=time.monotonic())
 
@@ -162,10 +170,8 @@ class Bus:
         self.state.on_health(parts["service"], parts["instance"], msg, now_s=time.monotonic())
 
     def _current(self, sample) -> None:
-        try:
-            reply = from_bytes(AssignmentReply, sample.payload.to_bytes())
-        except KinestreamError:
-            self.state.count_decode_error()
+        reply = self._decode(sample, AssignmentReply)
+        if reply is None:
             return
         self._follow(reply)
         self._heard_current = True
