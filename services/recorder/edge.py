@@ -22,7 +22,7 @@ import zenoh
 from runtime.service import Faults, Inbox
 from runtime.transport import ask
 from schemas import keys
-from services.recorder.intake import REPLY, Intake, health
+from services.recorder.intake import REPLY, Intake, health_message
 from services.recorder.recorder import Recorder
 from services.recorder.recover import sweep
 from services.recorder.settings import RecorderSettings
@@ -88,7 +88,7 @@ class Edge:
 
     def report(self) -> None:
         inbox = self.inbox
-        h = health(self.rec, self.settings, t_ns=time.time_ns(), queued=inbox.qsize(),
+        h = health_message(self.rec, self.settings, t_ns=time.time_ns(), queued=inbox.qsize(),
                    recovered=len(self.recovered), dropped=inbox.dropped,
                    failures=self.faults.total)  # fmt: skip
         self.rec.publish(self.health_key, h.to_bytes())

@@ -49,7 +49,7 @@ class Intake:
             self.rec.handle(key, payload, recv_ns)
 
 
-def health(
+def health_message(
     rec: Recorder, settings: RecorderSettings, *, t_ns: int, queued: int, recovered: int,
     dropped: int, failures: int = 0,
 ) -> RecorderHealth:  # fmt: skip

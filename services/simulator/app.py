@@ -139,7 +139,7 @@ def build_runs(cfg: SimulatorSettings) -> list[UnitRun]:
     return runs
 
 
-def schedule(runs: list[UnitRun]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def merge_schedule(runs: list[UnitRun]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Merge every unit's wire order by due time: (unit index, datagram index, due s), (M,)."""
     units, dgrams, due = [], [], []
     for i, r in enumerate(runs):
@@ -158,7 +158,7 @@ def run(ns: argparse.Namespace) -> int:
     start_wall = dt.datetime.now()
     cfg = settings_from_args(ns)
     runs = build_runs(cfg)
-    u_idx, d_idx, due = schedule(runs)
+    u_idx, d_idx, due = merge_schedule(runs)
 
     if ns.truth:
         write_truth(ns.truth, runs)

@@ -12,7 +12,7 @@ from recording.reader import open_recording
 from schemas import keys
 from schemas.batches import IMU, JOINT, SEGMENT, encode
 from schemas.messages import Analytics, MotionAnalytics
-from services.recorder.intake import health
+from services.recorder.intake import health_message
 from services.recorder.recorder import Recorder
 from services.recorder.settings import RecorderSettings
 from services.recorder.writer import SessionWriter
@@ -57,7 +57,7 @@ def test_refusals_counted_by_reason_not_recorded_and_logged_once(tmp_path, caplo
     rec.refusals.flush()
     lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("rejected")]
     assert len(lines) == 9 and "rejected 199 message(s) [model] in the last 11 s" in lines[-1]
-    h = health(rec, rec.settings, t_ns=T0, queued=0, recovered=0, dropped=0, failures=2)
+    h = health_message(rec, rec.settings, t_ns=T0, queued=0, recovered=0, dropped=0, failures=2)
     assert h.rejected == {**expected, "error": 2}
     rec.close()
     (path,) = [p for p, _, _ in rec.closed_files]
