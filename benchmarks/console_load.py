@@ -139,11 +139,16 @@ def login_cookie(url: str) -> str:
         return r.headers["Set-Cookie"].split(";", 1)[0]
 
 
-def cpu_step(tree: Path, args, session, anchor: str, *, watchers: int) -> dict:
-    """One fresh console of `tree` fed for `args.seconds`: its CPU per segment sample."""
-    tmp = Path(tempfile.mkdtemp(prefix="console-cpu-"))
+def start_console(
+    tree: Path, args, anchor: str, *, prefix: str, pythonpath: bool
+) -> tuple[subprocess.Popen, str]:
+    """A console of `tree` (its clinic of `args.beds` beds, a fresh data folder, the admin
+    `load`) connected to `anchor`, `tree` on PYTHONPATH if `pythonpath`: (process, url)."""
+    tmp = Path(tempfile.mkdtemp(prefix=prefix))
     (tmp / "clinic.toml").write_text(clinic_toml(args.beds))
-    env = {**os.environ, "KINESTREAM_CONSOLE_PASSWORD": "load-pass-123", "PYTHONPATH": str(tree)}
+    env = {**os.environ, "KINESTREAM_CONSOLE_PASSWORD": "load-pass-123"}
+    if pythonpath:
+        env["PYTHONPATH"] = str(tree)
     run = [sys.executable, "-m", "services.cli", "console", "--data", str(tmp / "data")]
     subprocess.run([*run, "--add-user", "load", "--role", "admin"], env=env, check=True,
                    cwd=tree, capture_output=True)  # fmt: skip
@@ -153,7 +158,23 @@ def cpu_step(tree: Path, args, session, anchor: str, *, watchers: int) -> dict:
          "--rate", str(args.rate), "--log-level", "WARNING"],
         cwd=tree, env=env,
     )  # fmt: skip
-    url = f"http://127.0.0.1:{port}"
+    return console, f"http://127.0.0.1:{port}"
+
+
+def wait_up(url: str, *, timeout_s: float = 30.0) -> None:
+    """Until the console answers (or `timeout_s`: the next request then says why)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            urllib.request.urlopen(url + "/login", timeout=1).close()
+            break
+        except OSError:
+            time.sleep(0.2)
+
+
+def cpu_step(tree: Path, args, session, anchor: str, *, watchers: int) -> dict:
+    """One fresh console of `tree` fed for `args.seconds`: its CPU per segment sample."""
+    console, url = start_console(tree, args, anchor, prefix="console-cpu-", pythonpath=True)
     stop = threading.Event()
     frames = [0]
     threads = []
@@ -162,13 +183,7 @@ def cpu_step(tree: Path, args, session, anchor: str, *, watchers: int) -> dict:
     pool = {n: cpu_bundles(args.beds, n) for n in (int(per_pass), int(per_pass) + 1)}
     seg_key, joint_key = keys.data(SITE, "segment", "0"), keys.data(SITE, "joint", "0")
     try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:
-            try:
-                urllib.request.urlopen(url + "/login", timeout=1).close()
-                break
-            except OSError:
-                time.sleep(0.2)
+        wait_up(url)
         cookie = login_cookie(url)
         for _ in range(watchers):
             th = threading.Thread(
@@ -288,30 +303,12 @@ def main() -> int:
         return cpu_main(args)
     from playwright.sync_api import sync_playwright
 
-    tmp = Path(tempfile.mkdtemp(prefix="console-load-"))
-    (tmp / "clinic.toml").write_text(clinic_toml(args.beds))
     anchor = f"tcp/127.0.0.1:{free_port()}"
     host = open_session(ZenohSettings(listen=[anchor], connect=[]))
     session = open_session(ZenohSettings(connect=[anchor]))
-    env = {**os.environ, "KINESTREAM_CONSOLE_PASSWORD": "load-pass-123"}
-    run = [sys.executable, "-m", "services.cli", "console", "--data", str(tmp / "data")]
-    subprocess.run([*run, "--add-user", "load", "--role", "admin"], env=env, check=True,
-                   cwd=ROOT, capture_output=True)  # fmt: skip
-    port = free_port()
-    console = subprocess.Popen(
-        [*run, "--config", str(tmp / "clinic.toml"), "--port", str(port), "--connect", anchor,
-         "--rate", str(args.rate), "--log-level", "WARNING"],
-        cwd=ROOT, env=env,
-    )  # fmt: skip
-    url = f"http://127.0.0.1:{port}"
+    console, url = start_console(ROOT, args, anchor, prefix="console-load-", pythonpath=False)
     try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:
-            try:
-                urllib.request.urlopen(url + "/login", timeout=1).close()
-                break
-            except OSError:
-                time.sleep(0.2)
+        wait_up(url)
         with sync_playwright() as pw:
 
             def browser(*extra: str):
