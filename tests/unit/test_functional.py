@@ -15,6 +15,7 @@ from services.kinematics.functional import (
     corrections,
     estimate_elbow,
 )
+from tests.segments_support import hinge_segment_feed
 
 ELBOW = JOINTS["elbow"]
 RATE = 60.0
@@ -343,24 +344,6 @@ def test_pipeline_learns_only_from_calibrated_frames_and_applies_the_estimate() 
     assert bed.joints["right_elbow"].result is None
 
 
-def segment_feed(t: np.ndarray, q_rel: np.ndarray, *, flags: int, n: int = 6):
-    """Upper-arm and forearm `SEGMENT` batches of `n` samples (any heading) giving R_rel."""
-    from schemas.batches import SEGMENT
-
-    up = Rotation.from_euler("z", 30, degrees=True)
-    segs = {
-        "right_upper_arm": np.tile(from_rotation(up), (len(t), 1)),
-        "right_forearm": from_rotation(up * to_rotation(q_rel)),
-    }
-    for k in range(0, len(t), n):
-        out = []
-        for name, q in segs.items():
-            x = SEGMENT.empty(len(t[k : k + n]))
-            x["t_ns"], x["quat"], x["flags"] = t[k : k + n], q[k : k + n], flags
-            out.append((name, x))
-        yield out
-
-
 def test_engine_publishes_the_early_estimate_at_once_and_refusals_only_at_debug(caplog) -> None:
     import logging
 
@@ -378,7 +361,9 @@ def test_engine_publishes_the_early_estimate_at_once_and_refusals_only_at_debug(
     eng = Engine(KinematicsSettings(site="s"))
     cals: list[tuple[int, Calibration]] = []
     caplog.set_level(logging.DEBUG, logger="kinestream.kinematics")
-    for batches in segment_feed(t, q, flags=FLAG_CALIBRATED):
+    for batches in hinge_segment_feed(
+        t, q, proximal="right_upper_arm", distal="right_forearm", flags=FLAG_CALIBRATED
+    ):
         now = int(batches[0][1]["t_ns"][-1])
         eng.on_segments(bundle((SEGMENT, "b", name, x) for name, x in batches), now_ns=now)
         for key, payload in eng.tick(now_ns=now):
@@ -407,7 +392,9 @@ def test_pipeline_withdraws_an_estimate_more_movement_does_not_support() -> None
     q = np.where(early[:, None], measured(r, c, c), from_rotation(r))
     bed = BedKinematics(site="s", bed="b")
     cals = []
-    for batches in segment_feed(t, q, flags=FLAG_CALIBRATED):
+    for batches in hinge_segment_feed(
+        t, q, proximal="right_upper_arm", distal="right_forearm", flags=FLAG_CALIBRATED
+    ):
         for name, x in batches:
             bed.push(name, x, now_ns=0)
         bed.process(now_ns=0)

@@ -14,12 +14,13 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from benchmarks.functional_joints import JointResult, session, through_fusion
-from schemas.batches import FLAG_CALIBRATED, SEGMENT
+from schemas.batches import FLAG_CALIBRATED
 from schemas.joints import JOINTS
 from schemas.quat import from_rotation, qangle, qconj, qmul, to_rotation
 from services.kinematics.angles import euler, joint_frame_quat, motions_from_euler
 from services.kinematics.functional import JOINT_SPECS, estimate_joint
 from services.kinematics.pipeline import FUNCTIONAL_JOINTS, BedKinematics
+from tests.segments_support import hinge_segment_feed
 
 RATE = 60.0
 
@@ -164,21 +165,6 @@ def test_knee_rotation_refines_only_when_significant_and_the_knee_meets_the_elbo
     assert max(hinge_only.functional) <= 0.6
 
 
-def _knee_feed(t: np.ndarray, q_rel: np.ndarray, n: int = 6):
-    thigh = Rotation.from_euler("z", 30, degrees=True)
-    segs = {
-        "right_thigh": np.tile(from_rotation(thigh), (len(t), 1)),
-        "right_shank": from_rotation(thigh * to_rotation(q_rel)),
-    }
-    for k in range(0, len(t), n):
-        out = []
-        for name, q in segs.items():
-            x = SEGMENT.empty(len(t[k : k + n]))
-            x["t_ns"], x["quat"], x["flags"] = t[k : k + n], q[k : k + n], FLAG_CALIBRATED
-            out.append((name, x))
-        yield out
-
-
 def test_pipeline_withdraws_a_knee_estimate_more_movement_does_not_support() -> None:
     # The first three knee flexions see a 0.8° heading error, the next twelve none.
     t, r = hinge_protocol("knee", n=15)
@@ -187,7 +173,9 @@ def test_pipeline_withdraws_a_knee_estimate_more_movement_does_not_support() -> 
     q = np.where(early[:, None], from_rotation(c.inv() * r * c), from_rotation(r))
     bed = BedKinematics(site="s", bed="b")
     cals = []
-    for batches in _knee_feed(t, q):
+    for batches in hinge_segment_feed(
+        t, q, proximal="right_thigh", distal="right_shank", flags=FLAG_CALIBRATED
+    ):
         for name, x in batches:
             bed.push(name, x, now_ns=0)
         bed.process(now_ns=0)
