@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from schemas.batches import FLAG_CALIBRATED, IMU
 from schemas.bundles import BundleWriter
+from schemas.config import Bed, ClinicConfig, SensorAssignment
 from schemas.joints import JOINTS
 from schemas.quat import from_rotation, to_rotation
 from services.kinematics.align import JointAligner
@@ -51,6 +53,7 @@ from services.simulator.core import SimSession, simulate_session
 ELBOW = JOINTS["elbow"]
 T0_NS = 1_700_000_000_000_000_000  # host clock at the simulated session start
 LATENCY_NS = 2_000_000  # one-way network delay (the session clock's lower envelope)
+UNIT = "imocap-sim00"  # the simulated unit
 
 
 @dataclass
@@ -132,6 +135,45 @@ def imu_batches(s: SimSession, i: int, *, batch: int, rng: np.random.Generator) 
     return [x[k : k + batch] for k in range(0, s.n, batch)]
 
 
+def sim_bed(s: SimSession, *, heading: str = "magnetometer") -> Bed:
+    """The simulated unit's bed: sensor i on the session's segment i at its nominal mount."""
+    return Bed(
+        id="bed-1",
+        patient="p-001",
+        heading=heading,
+        sensors=[
+            SensorAssignment(
+                unit=UNIT, sensor=i, segment=s.segments[i], mount_deg=tuple(s.mount_nominal_deg[i])
+            )
+            for i in range(2)
+        ],
+    )
+
+
+def sim_fusion(s: SimSession, *, heading: str = "magnetometer"):
+    """Fusion's engine for `sim_bed` (site "bench")."""
+    from services.fusion.engine import FusionEngine
+    from services.fusion.settings import FusionSettings
+
+    config = ClinicConfig(site="bench", beds=[sim_bed(s, heading=heading)])
+    return FusionEngine(config, FusionSettings(site="bench"))
+
+
+def fused(fusion, feeds: list[list[np.ndarray]]) -> Iterator[tuple[int, list]]:
+    """The two sensors' batches (`imu_batches`) through `fusion` drain by drain: per drain
+    (host ns now, its outputs one per sensor); the caller takes them before the next."""
+    from services.fusion.engine import expand
+
+    for k in range(len(feeds[0])):
+        now = int(max(feeds[i][k]["t_host_ns"].max() for i in range(2)))
+        w = BundleWriter()  # both sensors of a drain in one bundle, as ingest publishes them
+        for i in range(2):
+            w.add(IMU, UNIT, str(i), feeds[i][k])
+        fusion.handle_bundle(w.finish(), now_ns=now)
+        fusion.tick(now)
+        yield now, expand(fusion.drain_batches())
+
+
 def through_fusion(s: SimSession, *, batch: int = 6, seed: int = 0) -> Result:
     """Raw IMU -> fusion engine -> segment batches -> kinematics (see the module docstring).
 
@@ -140,24 +182,9 @@ def through_fusion(s: SimSession, *, batch: int = 6, seed: int = 0) -> Result:
     its own functional estimate applied once accepted, attempted as the engine does) runs
     alongside for `live`, `live_accepted`, `live_accepted_s` and `live_counts`.
     """
-    from schemas.config import parse_clinic_config
-    from services.fusion.engine import CalibrationOut, FusionEngine, SegmentOut, expand
-    from services.fusion.settings import FusionSettings
+    from services.fusion.engine import CalibrationOut, SegmentOut
 
-    unit = "imocap-sim00"
-    sensors = [
-        {
-            "unit": unit,
-            "sensor": i,
-            "segment": s.segments[i],
-            "mount_deg": list(s.mount_nominal_deg[i]),
-        }
-        for i in range(2)
-    ]
-    config = parse_clinic_config(
-        {"site": "bench", "beds": [{"id": "bed-1", "patient": "p-001", "sensors": sensors}]}
-    )
-    fusion = FusionEngine(config, FusionSettings(site="bench"))
+    fusion = sim_fusion(s)
     live = BedKinematics(site="bench", bed="bed-1")
     aligner = JointAligner()
     rng = np.random.default_rng(seed)
@@ -165,14 +192,8 @@ def through_fusion(s: SimSession, *, batch: int = 6, seed: int = 0) -> Result:
     cal_end: int | None = None
     published: list[np.ndarray] = []
     accepted_ns: int | None = None
-    for k in range(len(feeds[0])):
-        now = int(max(feeds[i][k]["t_host_ns"].max() for i in range(2)))
-        w = BundleWriter()  # both sensors of a drain in one bundle, as ingest publishes them
-        for i in range(2):
-            w.add(IMU, unit, str(i), feeds[i][k])
-        fusion.handle_bundle(w.finish(), now_ns=now)
-        fusion.tick(now)
-        for out in expand(fusion.drain_batches()):
+    for now, outs in fused(fusion, feeds):
+        for out in outs:
             if isinstance(out, CalibrationOut) and out.msg.ok and cal_end is None:
                 live.on_calibration(out.msg)
                 cal_end = out.msg.t_ns  # from when segments are calibrated

@@ -31,9 +31,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.accuracy import LATENCY_NS, T0_NS, imu_batches
-from schemas.batches import FLAG_CALIBRATED, IMU
-from schemas.bundles import BundleWriter
+from benchmarks.accuracy import LATENCY_NS, T0_NS, fused, imu_batches, sim_fusion
+from schemas.batches import FLAG_CALIBRATED
 from schemas.joints import JOINTS
 from schemas.messages import Calibration
 from services.kinematics.align import JointAligner
@@ -102,24 +101,9 @@ def through_fusion(
 ) -> JointResult:
     """Raw IMU -> fusion engine -> segments -> kinematics (module docstring; `params` the
     live pipeline's tuning)."""
-    from schemas.config import parse_clinic_config
-    from services.fusion.engine import CalibrationOut, FusionEngine, SegmentOut, expand
-    from services.fusion.settings import FusionSettings
+    from services.fusion.engine import CalibrationOut, SegmentOut
 
-    unit = "imocap-sim00"
-    sensors = [
-        {
-            "unit": unit,
-            "sensor": i,
-            "segment": s.segments[i],
-            "mount_deg": list(s.mount_nominal_deg[i]),
-        }
-        for i in range(2)
-    ]
-    config = parse_clinic_config(
-        {"site": "bench", "beds": [{"id": "bed-1", "patient": "p-001", "sensors": sensors}]}
-    )
-    fusion = FusionEngine(config, FusionSettings(site="bench"))
+    fusion = sim_fusion(s)
     live = BedKinematics(site="bench", bed="bed-1", params=params)
     aligner = JointAligner()
     rng = np.random.default_rng(seed)
@@ -127,14 +111,8 @@ def through_fusion(
     static: Calibration | None = None
     published: list[np.ndarray] = []
     messages: list[Calibration] = []
-    for k in range(len(feeds[0])):
-        now = int(max(feeds[i][k]["t_host_ns"].max() for i in range(2)))
-        w = BundleWriter()
-        for i in range(2):
-            w.add(IMU, unit, str(i), feeds[i][k])
-        fusion.handle_bundle(w.finish(), now_ns=now)
-        fusion.tick(now)
-        for out in expand(fusion.drain_batches()):
+    for now, outs in fused(fusion, feeds):
+        for out in outs:
             if isinstance(out, CalibrationOut) and out.msg.ok and static is None:
                 live.on_calibration(out.msg)
                 static = out.msg

@@ -33,16 +33,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from accuracy import LATENCY_NS, T0_NS, imu_batches
+from accuracy import LATENCY_NS, T0_NS, UNIT, fused, imu_batches, sim_bed, sim_fusion
 
-from schemas.batches import IMU
-from schemas.bundles import BundleWriter
-from schemas.config import Bed, ClinicConfig, SensorAssignment
 from services.fusion.offline import OfflineParams
 from services.simulator.core import SimSession, simulate_session
 from services.supervisor.reprocess import reprocess_bed
-
-UNIT = "imocap-sim00"
 
 
 def truth_at(s: SimSession, t_true_s: np.ndarray) -> np.ndarray:
@@ -56,47 +51,20 @@ def _rms(a: np.ndarray) -> tuple[float, float]:
     return float(np.sqrt(np.mean(a[:, 0] ** 2))), float(np.sqrt(np.mean(a[:, 1] ** 2)))
 
 
-def sim_bed(s: SimSession, *, heading: str = "magnetometer") -> Bed:
-    """The simulated unit's bed: sensor i on the session's segment i at its nominal mount."""
-    return Bed(
-        id="bed-1",
-        patient="p-001",
-        heading=heading,
-        sensors=[
-            SensorAssignment(
-                unit=UNIT, sensor=i, segment=s.segments[i], mount_deg=tuple(s.mount_nominal_deg[i])
-            )
-            for i in range(2)
-        ],
-    )
-
-
 def live(
     s: SimSession, feeds: list[list[np.ndarray]], *, heading: str = "magnetometer"
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """The live pipeline on the feeds (the bed's `heading` setting): joint times (M,) ns,
     angles (M, 2) rad and the session time its static calibration applies from."""
-    from services.fusion import engine
-    from services.fusion.engine import CalibrationOut, FusionEngine, SegmentOut
-    from services.fusion.settings import FusionSettings
-
-    # The engine's output API is being reworked (drain -> expand(drain_batches())): take either.
-    expand = getattr(engine, "expand", None)
+    from services.fusion.engine import CalibrationOut, SegmentOut
     from services.kinematics.pipeline import BedKinematics
 
-    config = ClinicConfig(site="bench", beds=[sim_bed(s, heading=heading)])
-    fusion = FusionEngine(config, FusionSettings(site="bench"))
+    fusion = sim_fusion(s, heading=heading)
     kin = BedKinematics(site="bench", bed="bed-1")
     cal_ns = None
     out = []
-    for k in range(len(feeds[0])):
-        now = int(max(feeds[i][k]["t_host_ns"].max() for i in range(2)))
-        w = BundleWriter()
-        for i in range(2):
-            w.add(IMU, UNIT, str(i), feeds[i][k])
-        fusion.handle_bundle(w.finish(), now_ns=now)
-        fusion.tick(now)
-        for o in expand(fusion.drain_batches()) if expand else fusion.drain():
+    for now, outs in fused(fusion, feeds):
+        for o in outs:
             if isinstance(o, CalibrationOut) and o.msg.ok and cal_ns is None:
                 kin.on_calibration(o.msg)
                 cal_ns = o.msg.t_ns
