@@ -38,6 +38,7 @@ from schemas.batches import FLAG_CALIBRATED, IMU
 from schemas.bundles import BundleWriter
 from schemas.config import Bed, ClinicConfig, SensorAssignment
 from schemas.joints import JOINTS
+from schemas.messages import Calibration
 from schemas.quat import from_rotation, to_rotation
 from services.kinematics.align import JointAligner
 from services.kinematics.angles import (
@@ -174,6 +175,32 @@ def fused(fusion, feeds: list[list[np.ndarray]]) -> Iterator[tuple[int, list]]:
         yield now, expand(fusion.drain_batches())
 
 
+def fusion_to_kinematics(
+    s: SimSession, fusion, feeds: list[list[np.ndarray]], live: BedKinematics, aligner=None
+) -> Iterator[tuple[int, Calibration | None, list[np.ndarray]]]:
+    """`fused` into the live pipeline (everything, as the service does; fusion's first accepted
+    static calibration applied) and, from that calibration on, the calibrated segments into
+    `aligner` (a `JointAligner`, if given): per drain (host ns now, the static calibration or
+    None, the joint batches `live` published); the caller takes them before the next."""
+    from services.fusion.engine import CalibrationOut, SegmentOut
+
+    static: Calibration | None = None
+    for now, outs in fused(fusion, feeds):
+        for out in outs:
+            if isinstance(out, CalibrationOut) and out.msg.ok and static is None:
+                live.on_calibration(out.msg)
+                static = out.msg  # from when segments are calibrated
+            elif isinstance(out, SegmentOut):
+                live.push(out.segment, out.data, now_ns=now)
+                if aligner is None or static is None:
+                    continue
+                if np.all(out.data["flags"] & FLAG_CALIBRATED):
+                    first = out.segment == s.segments[0]
+                    push = aligner.push_proximal if first else aligner.push_distal
+                    push(out.data["t_ns"], out.data["quat"], now_ns=now)
+        yield now, static, [x for _, x in live.process(now_ns=now)]
+
+
 def through_fusion(s: SimSession, *, batch: int = 6, seed: int = 0) -> Result:
     """Raw IMU -> fusion engine -> segment batches -> kinematics (see the module docstring).
 
@@ -182,35 +209,23 @@ def through_fusion(s: SimSession, *, batch: int = 6, seed: int = 0) -> Result:
     its own functional estimate applied once accepted, attempted as the engine does) runs
     alongside for `live`, `live_accepted`, `live_accepted_s` and `live_counts`.
     """
-    from services.fusion.engine import CalibrationOut, SegmentOut
-
-    fusion = sim_fusion(s)
     live = BedKinematics(site="bench", bed="bed-1")
     aligner = JointAligner()
     rng = np.random.default_rng(seed)
     feeds = [imu_batches(s, i, batch=batch, rng=rng) for i in range(2)]
-    cal_end: int | None = None
+    static: Calibration | None = None
     published: list[np.ndarray] = []
     accepted_ns: int | None = None
-    for now, outs in fused(fusion, feeds):
-        for out in outs:
-            if isinstance(out, CalibrationOut) and out.msg.ok and cal_end is None:
-                live.on_calibration(out.msg)
-                cal_end = out.msg.t_ns  # from when segments are calibrated
-            elif isinstance(out, SegmentOut):
-                # The live pipeline sees everything, as the service does.
-                live.push(out.segment, out.data, now_ns=now)
-                if cal_end is not None and np.all(out.data["flags"] & FLAG_CALIBRATED):
-                    first = out.segment == s.segments[0]
-                    push = aligner.push_proximal if first else aligner.push_distal
-                    push(out.data["t_ns"], out.data["quat"], now_ns=now)
-        published += [x for _, x in live.process(now_ns=now)]
+    # `static` after the loop: the static calibration the session ended with.
+    for now, static, joints in fusion_to_kinematics(s, sim_fusion(s), feeds, live, aligner):  # noqa: B007
+        published += joints
         # As the engine does: when a repetition completed.
         if live.try_functional(news_only=True) and accepted_ns is None:
             accepted_ns = now
     published += [x for _, x in live.process(now_ns=0, flush=True)]
-    if cal_end is None:
+    if static is None:
         raise RuntimeError("fusion never calibrated the simulated session")
+    cal_end = static.t_ns
     a = aligner.pull(flush=True)
     t_true = (a.t_ns - T0_NS - LATENCY_NS) * 1e-9
     res = evaluate(s, t_true, relative_quat(a.q_prox, a.q_dist))

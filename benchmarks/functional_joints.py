@@ -31,8 +31,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.accuracy import LATENCY_NS, T0_NS, fused, imu_batches, sim_fusion
-from schemas.batches import FLAG_CALIBRATED
+from benchmarks.accuracy import LATENCY_NS, T0_NS, fusion_to_kinematics, imu_batches, sim_fusion
 from schemas.joints import JOINTS
 from schemas.messages import Calibration
 from services.kinematics.align import JointAligner
@@ -101,9 +100,6 @@ def through_fusion(
 ) -> JointResult:
     """Raw IMU -> fusion engine -> segments -> kinematics (module docstring; `params` the
     live pipeline's tuning)."""
-    from services.fusion.engine import CalibrationOut, SegmentOut
-
-    fusion = sim_fusion(s)
     live = BedKinematics(site="bench", bed="bed-1", params=params)
     aligner = JointAligner()
     rng = np.random.default_rng(seed)
@@ -111,18 +107,9 @@ def through_fusion(
     static: Calibration | None = None
     published: list[np.ndarray] = []
     messages: list[Calibration] = []
-    for now, outs in fused(fusion, feeds):
-        for out in outs:
-            if isinstance(out, CalibrationOut) and out.msg.ok and static is None:
-                live.on_calibration(out.msg)
-                static = out.msg
-            elif isinstance(out, SegmentOut):
-                live.push(out.segment, out.data, now_ns=now)
-                if static is not None and np.all(out.data["flags"] & FLAG_CALIBRATED):
-                    first = out.segment == s.segments[0]
-                    push = aligner.push_proximal if first else aligner.push_distal
-                    push(out.data["t_ns"], out.data["quat"], now_ns=now)
-        published += [x for _, x in live.process(now_ns=now)]
+    # `static` after the loop: the static calibration the session ended with.
+    for _, static, joints in fusion_to_kinematics(s, sim_fusion(s), feeds, live, aligner):  # noqa: B007
+        published += joints
         messages += live.try_functional(news_only=True)
     published += [x for _, x in live.process(now_ns=0, flush=True)]
     messages += live.try_functional()

@@ -33,7 +33,15 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from accuracy import LATENCY_NS, T0_NS, UNIT, fused, imu_batches, sim_bed, sim_fusion
+from accuracy import (
+    LATENCY_NS,
+    T0_NS,
+    UNIT,
+    fusion_to_kinematics,
+    imu_batches,
+    sim_bed,
+    sim_fusion,
+)
 
 from services.fusion.offline import OfflineParams
 from services.simulator.core import SimSession, simulate_session
@@ -56,27 +64,20 @@ def live(
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """The live pipeline on the feeds (the bed's `heading` setting): joint times (M,) ns,
     angles (M, 2) rad and the session time its static calibration applies from."""
-    from services.fusion.engine import CalibrationOut, SegmentOut
     from services.kinematics.pipeline import BedKinematics
 
-    fusion = sim_fusion(s, heading=heading)
     kin = BedKinematics(site="bench", bed="bed-1")
-    cal_ns = None
+    static = None
     out = []
-    for now, outs in fused(fusion, feeds):
-        for o in outs:
-            if isinstance(o, CalibrationOut) and o.msg.ok and cal_ns is None:
-                kin.on_calibration(o.msg)
-                cal_ns = o.msg.t_ns
-            elif isinstance(o, SegmentOut):
-                kin.push(o.segment, o.data, now_ns=now)
-        out += [x for _, x in kin.process(now_ns=now)]
+    # `static` after the loop: the static calibration the session ended with.
+    for _, static, joints in fusion_to_kinematics(s, sim_fusion(s, heading=heading), feeds, kin):  # noqa: B007
+        out += joints
         kin.try_functional(news_only=True)
     out += [x for _, x in kin.process(now_ns=0, flush=True)]
-    if cal_ns is None:
+    if static is None:
         raise RuntimeError("the live pipeline never calibrated")
     j = np.concatenate(out)
-    return j["t_ns"], j["angles"][:, :2], cal_ns
+    return j["t_ns"], j["angles"][:, :2], static.t_ns
 
 
 def compare(
