@@ -8,8 +8,10 @@ from collections.abc import Iterator
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from schemas.batches import SEGMENT
+from schemas.batches import FLAG_CALIBRATED, SEGMENT
+from schemas.messages import Calibration
 from schemas.quat import from_rotation, to_rotation
+from services.kinematics.pipeline import BedKinematics
 
 
 def hinge_segment_feed(
@@ -30,3 +32,21 @@ def hinge_segment_feed(
             x["t_ns"], x["quat"], x["flags"] = t[k : k + n], q[k : k + n], flags
             out.append((name, x))
         yield out
+
+
+def live_functional_messages(
+    t: np.ndarray, q_rel: np.ndarray, *, proximal: str, distal: str
+) -> tuple[BedKinematics, list[Calibration]]:
+    """A fresh bed's live pipeline fed `hinge_segment_feed` (calibrated segments), and the
+    functional calibrations (accepted or withdrawn) it published, attempted after every round
+    as the engine does."""
+    bed = BedKinematics(site="s", bed="b")
+    cals: list[Calibration] = []
+    for batches in hinge_segment_feed(
+        t, q_rel, proximal=proximal, distal=distal, flags=FLAG_CALIBRATED
+    ):
+        for name, x in batches:
+            bed.push(name, x, now_ns=0)
+        bed.process(now_ns=0)
+        cals += bed.try_functional(news_only=True)
+    return bed, cals

@@ -15,7 +15,7 @@ from services.kinematics.functional import (
     corrections,
     estimate_elbow,
 )
-from tests.segments_support import hinge_segment_feed
+from tests.segments_support import hinge_segment_feed, live_functional_messages
 
 ELBOW = JOINTS["elbow"]
 RATE = 60.0
@@ -381,24 +381,13 @@ def test_engine_publishes_the_early_estimate_at_once_and_refusals_only_at_debug(
 
 
 def test_pipeline_withdraws_an_estimate_more_movement_does_not_support() -> None:
-    from schemas.batches import FLAG_CALIBRATED
-    from services.kinematics.pipeline import BedKinematics
-
     # The first three flexions see a 0.8° heading error, the next twelve none: early on the
     # correction is significant, pooled over all fifteen it is not.
     t, r, *_ = protocol(n_flex=15, n_pron=0)
     c = Rotation.from_euler("y", 0.8, degrees=True)
     early = t - t[0] < 11e9
     q = np.where(early[:, None], measured(r, c, c), from_rotation(r))
-    bed = BedKinematics(site="s", bed="b")
-    cals = []
-    for batches in hinge_segment_feed(
-        t, q, proximal="right_upper_arm", distal="right_forearm", flags=FLAG_CALIBRATED
-    ):
-        for name, x in batches:
-            bed.push(name, x, now_ns=0)
-        bed.process(now_ns=0)
-        cals += bed.try_functional(news_only=True)
+    bed, cals = live_functional_messages(t, q, proximal="right_upper_arm", distal="right_forearm")
     assert [c.ok for c in cals] == [True, False]
     assert "not significant" in cals[1].reason
     assert bed.joints["right_elbow"].result is None  # the static frames again

@@ -14,13 +14,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from benchmarks.functional_joints import JointResult, session, through_fusion
-from schemas.batches import FLAG_CALIBRATED
 from schemas.joints import JOINTS
 from schemas.quat import from_rotation, qangle, qconj, qmul, to_rotation
 from services.kinematics.angles import euler, joint_frame_quat, motions_from_euler
 from services.kinematics.functional import JOINT_SPECS, estimate_joint
-from services.kinematics.pipeline import FUNCTIONAL_JOINTS, BedKinematics
-from tests.segments_support import hinge_segment_feed
+from services.kinematics.pipeline import FUNCTIONAL_JOINTS
+from tests.segments_support import live_functional_messages
 
 RATE = 60.0
 
@@ -171,15 +170,7 @@ def test_pipeline_withdraws_a_knee_estimate_more_movement_does_not_support() -> 
     c = Rotation.from_euler("y", 0.8, degrees=True)
     early = t - t[0] < 11e9
     q = np.where(early[:, None], from_rotation(c.inv() * r * c), from_rotation(r))
-    bed = BedKinematics(site="s", bed="b")
-    cals = []
-    for batches in hinge_segment_feed(
-        t, q, proximal="right_thigh", distal="right_shank", flags=FLAG_CALIBRATED
-    ):
-        for name, x in batches:
-            bed.push(name, x, now_ns=0)
-        bed.process(now_ns=0)
-        cals += bed.try_functional(news_only=True)
+    bed, cals = live_functional_messages(t, q, proximal="right_thigh", distal="right_shank")
     assert [c.ok for c in cals] == [True, False]
     assert "not significant" in cals[1].reason and "thigh" in cals[1].reason
     assert bed.joints["right_knee"].result is None
