@@ -104,7 +104,7 @@ def joint_streams(key: str, payload: bytes) -> list[tuple[str, str, np.ndarray]]
     `keys.data(site, "joint", instance)` (`schemas.bundles`)."""
     from schemas import bundles
 
-    return [(s.owner, s.name, s.samples["t_ns"]) for s in bundles.decode(payload)]
+    return [(s.owner, s.name, s.samples["t_ns"]) for s in bundles.decode_streams(payload)]
 
 
 @dataclass

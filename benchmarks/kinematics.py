@@ -285,7 +285,7 @@ class _Sink:
         (rounds of several passes give other bundles, the same angles)."""
         streams: dict[tuple[str, str], list[bytes]] = {}  # (bed, joint) -> its samples
         for payload in self.data:
-            for st in bundles.decode(payload):
+            for st in bundles.decode_streams(payload):
                 streams.setdefault((st.owner, st.name), []).append(st.samples.tobytes())
         h = hashlib.sha256()
         for k in sorted(streams):
@@ -438,7 +438,7 @@ def service_main(a) -> int:
 
     def on_joint(sample) -> None:
         now = time.time_ns()
-        streams = bundles.decode(sample.payload.to_bytes())
+        streams = bundles.decode_streams(sample.payload.to_bytes())
         with lock:
             got.append((now, sum(len(x.samples) for x in streams),
                         max(int(x.samples["t_ns"].max()) for x in streams)))  # fmt: skip

@@ -143,11 +143,11 @@ def bench_view(beds: int) -> None:
         joints = BundleWriter()
         joints.add(JOINT, "bed-1", "right_elbow", arr)
         items.append((keys.data(site, "joint", "0"), joints.finish()))
-    samples = sum(len(st.samples) for _, p in items for st in bundles.decode(p))
+    samples = sum(len(st.samples) for _, p in items for st in bundles.decode_streams(p))
 
     def decode_only() -> None:
         for _, p in items:
-            bundles.decode(p)
+            bundles.decode_streams(p)
 
     def log_all(group: int) -> None:
         with tempfile.TemporaryDirectory() as d:

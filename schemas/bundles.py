@@ -156,7 +156,7 @@ def iter_raw(payload: bytes) -> Iterator[RawStream]:
         raise BatchDecodeError(f"{size - off} bytes after the last stream of a bundle")
 
 
-def decode(payload: bytes) -> list[Stream]:
+def decode_streams(payload: bytes) -> list[Stream]:
     """Every stream of a bundle as a read-only structured array (see `iter_raw`)."""
     return [
         Stream(s.kind, s.owner, s.name, np.frombuffer(s.records, dtype=s.kind.dtype, count=s.n))

@@ -33,7 +33,7 @@ def one(kind: BatchKind, owner: str, name: str | int, samples: np.ndarray) -> by
 
 def streams(payload: bytes) -> list[tuple[BatchKind, str, str, np.ndarray]]:
     """A bundle as (kind, owner, name, samples), in order."""
-    return [(s.kind, s.owner, s.name, s.samples) for s in bundles.decode(payload)]
+    return [(s.kind, s.owner, s.name, s.samples) for s in bundles.decode_streams(payload)]
 
 
 def joined(payloads: Iterable[bytes], *, kind: BatchKind | None = None) -> dict:
@@ -41,7 +41,7 @@ def joined(payloads: Iterable[bytes], *, kind: BatchKind | None = None) -> dict:
     (streams of another kind than `kind`, if given, raise: a bundle carries one stage)."""
     parts: dict[tuple[str, str], list[np.ndarray]] = defaultdict(list)
     for p in payloads:
-        for s in bundles.decode(p):
+        for s in bundles.decode_streams(p):
             if kind is not None and s.kind is not kind:
                 raise AssertionError(f"a {s.kind.name} stream where {kind.name} was expected")
             parts[(s.owner, s.name)].append(s.samples)
@@ -67,4 +67,4 @@ def per_stream(key: str, payload: bytes) -> list[tuple[str, np.ndarray]]:
     p = keys.parse(key)
     if p["scope"] != "data":
         raise ValueError(f"not a data key: {key!r}")
-    return [(topic(p["site"], p["stage"], s), s.samples) for s in bundles.decode(payload)]
+    return [(topic(p["site"], p["stage"], s), s.samples) for s in bundles.decode_streams(payload)]

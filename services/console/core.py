@@ -65,7 +65,7 @@ def live_selectors(site: str) -> list[str]:
 def live_streams(key: str, payload: bytes) -> list[Stream]:
     """Decode one live message into its segment and joint streams (`owner` = the bed).
     Raises KinestreamError for a payload that is no bundle."""
-    return [s for s in bundles.decode(payload) if s.kind in _LIVE_KINDS]
+    return [s for s in bundles.decode_streams(payload) if s.kind in _LIVE_KINDS]
 
 
 @dataclass(frozen=True, slots=True)

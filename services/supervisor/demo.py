@@ -82,7 +82,7 @@ class Progress:
             if parts["scope"] == "health":
                 self.health.add(parts["service"])
             elif parts["scope"] == "data" and parts["stage"] == "joint":
-                for s in bundles.decode(payload):
+                for s in bundles.decode_streams(payload):
                     if s.kind is not batches.JOINT:
                         continue
                     side, joint = split_joint_id(s.name)

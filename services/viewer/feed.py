@@ -46,7 +46,7 @@ def process(
             bed = at + bed if bed is not None else None
             if parts["scope"] == "data" and parts["stage"] in _BATCH_LEAVES:
                 leaf, kind = parts["stage"], _BATCH_LEAVES[parts["stage"]]
-                for s in bundles.decode(payload):
+                for s in bundles.decode_streams(payload):
                     if s.kind is kind and (only is None or s.owner == only):
                         k = (at + s.owner, leaf, s.name)
                         batches.setdefault(k, (*k, []))[3].append(s.samples)

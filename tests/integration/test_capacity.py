@@ -40,7 +40,7 @@ class Live:
 
     def _on_joint(self, sample) -> None:
         with self._lock:
-            for s in bundles.decode(sample.payload.to_bytes()):
+            for s in bundles.decode_streams(sample.payload.to_bytes()):
                 self.joints.setdefault((s.owner, s.name), []).append(s.samples["t_ns"].copy())
 
     def _on_health(self, sample) -> None:

@@ -89,7 +89,7 @@ def _published(tap: Tap, bed: str, segment: str) -> np.ndarray:
     out = [
         s.samples["quat"]
         for _, payload in tap.snapshot()
-        for s in bundles.decode(payload)
+        for s in bundles.decode_streams(payload)
         if s.owner == bed and s.name == segment
     ]
     return np.concatenate(out) if out else np.empty((0, 4))
@@ -469,7 +469,7 @@ def test_console_in_a_real_browser(clinic_console) -> None:
                 t = [
                     s.samples["t_ns"]
                     for _, payload in segments.snapshot()[since:]
-                    for s in bundles.decode(payload)
+                    for s in bundles.decode_streams(payload)
                     if s.owner == "bed-1"
                 ]
                 t_ns = np.concatenate(t) if t else np.empty(0, np.int64)

@@ -54,7 +54,7 @@ class Joints:
 
     def _on(self, sample) -> None:
         now = time.monotonic()
-        for st in bundles.decode(sample.payload.to_bytes()):
+        for st in bundles.decode_streams(sample.payload.to_bytes()):
             with self._lock:
                 self.items.append((now, st.owner, st.samples["t_ns"].copy()))
 

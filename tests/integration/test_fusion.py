@@ -57,7 +57,7 @@ class Collector:
             if parts["scope"] == "data" and parts["stage"] in ("segment", "orientation"):
                 stage = parts["stage"]
                 to = self.segments if stage == "segment" else self.orientations
-                for st in bundles.decode(payload):
+                for st in bundles.decode_streams(payload):
                     assert st.kind is (SEGMENT if stage == "segment" else ORIENTATION)
                     to[(st.owner, st.name)].append(st.samples.copy())
                     self.publishers[(stage, st.owner, st.name)].add(parts["instance"])

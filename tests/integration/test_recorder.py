@@ -465,7 +465,7 @@ def _unbundled(got: list[tuple[str, bytes]], data_key: str) -> dict[str, list[by
     for key, payload in got:
         if key == data_key:
             ((topic, _),) = per_stream(key, payload)
-            (st,) = bundles.decode(payload)
+            (st,) = bundles.decode_streams(payload)
             key, payload = topic, st.batch()
         per.setdefault(key, []).append(payload)
     return per

@@ -63,7 +63,7 @@ class Arrivals:
         self._sub = session.declare_subscriber(key_expr, self._on)
 
     def _on(self, sample) -> None:
-        streams = bundles.decode(sample.payload.to_bytes())
+        streams = bundles.decode_streams(sample.payload.to_bytes())
         with self._lock:
             for st in streams:
                 self.times.append(time.monotonic())

@@ -252,7 +252,7 @@ def test_engine_routes_bytes_and_counts_bad_input() -> None:
         ]
     )
     (out,) = put("b1", "right_forearm", mixed)
-    assert [(s.owner, s.name, len(s.samples)) for s in bundles.decode(out[1])] == [
+    assert [(s.owner, s.name, len(s.samples)) for s in bundles.decode_streams(out[1])] == [
         ("b1", "right_elbow", 12)
     ]
     health = [p for k, p in eng.tick(now_ns=1) if k == keys.health("s", "kinematics", "0")]
@@ -378,7 +378,7 @@ def _run_engine(
     got: dict = {}
     for key, p in out:
         if "/data/joint/" in key:
-            for st in bundles.decode(p):
+            for st in bundles.decode_streams(p):
                 got.setdefault((st.owner, st.name), []).append(st.samples)
     return {k: np.concatenate(v) for k, v in got.items()}
 
@@ -607,7 +607,7 @@ def test_a_failing_handler_is_counted_and_the_loop_goes_on(monkeypatch) -> None:
     from schemas import bundles
 
     joint = np.concatenate(
-        [s.samples for k, p in out if "/data/joint/" in k for s in bundles.decode(p)]
+        [s.samples for k, p in out if "/data/joint/" in k for s in bundles.decode_streams(p)]
     )
     assert joint.tobytes() == clean[("bed-0", "right_elbow")].tobytes()
     (h,) = [from_bytes(KinematicsHealth, p) for k, p in eng.tick(now_ns=10**12) if "health" in k]

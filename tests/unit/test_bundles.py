@@ -19,7 +19,14 @@ from schemas.batches import (
     BatchKind,
     encode,
 )
-from schemas.bundles import MAX_STREAMS, BundleWriter, Stream, decode, encode_streams, iter_raw
+from schemas.bundles import (
+    MAX_STREAMS,
+    BundleWriter,
+    Stream,
+    decode_streams,
+    encode_streams,
+    iter_raw,
+)
 from schemas.errors import BatchDecodeError, KinestreamError
 
 
@@ -60,7 +67,7 @@ def test_round_trip_of_every_kind_keeps_order_names_and_bytes() -> None:
     records = sum(s.samples.nbytes for s in want)
     assert len(payload) == HEADER_SIZE + 7 * len(want) + ids + records
     assert payload[:4] == b"KS\x01\x10" and struct.unpack_from("<I", payload, 4) == (len(want),)
-    got = decode(payload)
+    got = decode_streams(payload)
     assert [(s.kind, s.owner, s.name, len(s.samples)) for s in got] == [
         (k, o, m, n) for k, o, m, n in STREAMS
     ]
@@ -86,7 +93,7 @@ def test_writer_leaves_out_empty_streams_and_converts_dtypes() -> None:
     for n in SEGMENT.dtype.names:
         other[n] = x[n]
     w.add(SEGMENT, "b", "thorax", other)
-    (s,) = decode(w.finish())
+    (s,) = decode_streams(w.finish())
     assert (s.owner, s.name) == ("b", "thorax") and s.samples.tobytes() == x.tobytes()
     with pytest.raises(ValueError, match="need"):
         BundleWriter().add_records(IMU, "u1", "0", b"\0" * (IMU.dtype.itemsize - 1), 1)
@@ -95,57 +102,57 @@ def test_writer_leaves_out_empty_streams_and_converts_dtypes() -> None:
 def test_a_bundle_of_no_streams() -> None:
     payload = BundleWriter().finish()
     assert payload == encode_streams([]) and len(payload) == HEADER_SIZE
-    assert decode(payload) == [] and list(iter_raw(payload)) == []
+    assert decode_streams(payload) == [] and list(iter_raw(payload)) == []
     with pytest.raises(BatchDecodeError):  # but it must still say so whole
-        decode(payload[:-1])
+        decode_streams(payload[:-1])
 
 
 def test_every_truncation_is_refused() -> None:
     payload = encode_streams(sample_streams()[:3])
     for cut in range(len(payload)):
         with pytest.raises(BatchDecodeError):
-            decode(payload[:cut])
+            decode_streams(payload[:cut])
 
 
 def test_oversized_and_trailing_bytes_are_refused() -> None:
     one = encode_streams([Stream(IMU, "u1", "0", filled(IMU, 2, seed=1))])
     with pytest.raises(BatchDecodeError, match="after the last stream"):
-        decode(one + b"\0")
+        decode_streams(one + b"\0")
     # More samples claimed than sent.
     n_at = HEADER_SIZE
     bigger = bytearray(one)
     struct.pack_into("<I", bigger, n_at, 3)
     with pytest.raises(BatchDecodeError, match="truncated"):
-        decode(bytes(bigger))
+        decode_streams(bytes(bigger))
     struct.pack_into("<I", bigger, n_at, 0xFFFFFFFF)
     with pytest.raises(BatchDecodeError):
-        decode(bytes(bigger))
+        decode_streams(bytes(bigger))
     # More streams claimed than any bundle may hold: refused before anything is read.
     many = bytearray(one)
     struct.pack_into("<I", many, 4, MAX_STREAMS + 1)
     with pytest.raises(BatchDecodeError, match="claims"):
-        decode(bytes(many))
+        decode_streams(bytes(many))
     # A count larger than what follows.
     struct.pack_into("<I", many, 4, 2)
     with pytest.raises(BatchDecodeError, match="truncated"):
-        decode(bytes(many))
+        decode_streams(bytes(many))
 
 
 def test_not_a_bundle_and_unknown_kinds_are_refused() -> None:
     x = filled(IMU, 2, seed=2)
     one = bytearray(encode_streams([Stream(IMU, "u1", "0", x)]))
     with pytest.raises(BatchDecodeError, match="not a bundle"):
-        decode(encode(IMU, x))  # a plain batch
+        decode_streams(encode(IMU, x))  # a plain batch
     for at, value in ((0, ord("X")), (2, 2), (3, 1)):  # magic, version, kind
         bad = bytearray(one)
         bad[at] = value
         with pytest.raises(BatchDecodeError, match="not a bundle"):
-            decode(bytes(bad))
+            decode_streams(bytes(bad))
     for code in (0, 7, bundles.BUNDLE_CODE, 255):  # no batch kind; a bundle in a bundle
         bad = bytearray(one)
         bad[HEADER_SIZE + 4] = code
         with pytest.raises(BatchDecodeError, match="unknown batch kind"):
-            decode(bytes(bad))
+            decode_streams(bytes(bad))
     assert issubclass(BatchDecodeError, KinestreamError)
 
 
@@ -172,24 +179,24 @@ def _with_ids(owner: bytes, name: bytes, n: int = 1) -> bytes:
 )
 def test_identities_outside_the_key_grammar_are_refused(owner: bytes, name: bytes) -> None:
     with pytest.raises(BatchDecodeError):
-        decode(_with_ids(owner, name))
+        decode_streams(_with_ids(owner, name))
     with pytest.raises(BatchDecodeError):  # the same again: a refusal is not cached as good
-        decode(_with_ids(owner, name))
+        decode_streams(_with_ids(owner, name))
 
 
 def test_the_identity_cache_tells_the_split_apart() -> None:
     """("ab", "c") and ("a", "bc") have the same bytes; the cache keys on the lengths too."""
     x = filled(JOINT, 1, seed=4)
     both = encode_streams([Stream(JOINT, "ab", "c", x), Stream(JOINT, "a", "bc", x)])
-    assert [(s.owner, s.name) for s in decode(both)] == [("ab", "c"), ("a", "bc")]
+    assert [(s.owner, s.name) for s in decode_streams(both)] == [("ab", "c"), ("a", "bc")]
     # And across bundles, in the other order, after both are cached.
     for owner, name in (("a", "bc"), ("ab", "c"), ("a", "bc")):
-        (s,) = decode(encode_streams([Stream(JOINT, owner, name, x)]))
+        (s,) = decode_streams(encode_streams([Stream(JOINT, owner, name, x)]))
         assert (s.owner, s.name) == (owner, name)
     # A good identity cached does not make a bad one with the same letters pass.
-    decode(_with_ids(b"ab", b"c"))
+    decode_streams(_with_ids(b"ab", b"c"))
     with pytest.raises(BatchDecodeError):
-        decode(_with_ids(b"abc", b""))
+        decode_streams(_with_ids(b"abc", b""))
 
 
 def test_data_keys() -> None:

@@ -245,7 +245,7 @@ def test_published_bundles_are_the_outputs(run) -> None:
     for expanded, ori, seg in published:
         o_outs = [o for o in expanded if isinstance(o, OrientationOut) and len(o.data)]
         s_outs = [o for o in expanded if isinstance(o, SegmentOut) and len(o.data)]
-        got_o, got_s = bundles.decode(ori), bundles.decode(seg)
+        got_o, got_s = bundles.decode_streams(ori), bundles.decode_streams(seg)
         assert [(s.kind, s.owner, s.name) for s in got_o] == [
             (ORIENTATION, o.unit, str(o.sensor)) for o in o_outs
         ]

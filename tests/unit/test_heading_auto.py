@@ -293,7 +293,7 @@ def test_the_service_engine_reads_the_flags_from_fusions_bundles() -> None:
             eng.on_calibration(keys.bed_calibration("s", "b"), cal.to_bytes())
         for key, payload in eng.process(now_ns=int(t[sl][-1])):
             if "/data/joint/" in key:
-                got += [st.samples for st in bundles.decode(payload)]
+                got += [st.samples for st in bundles.decode_streams(payload)]
     a = np.rad2deg(np.concatenate(got)["angles"][:, :2])
     n = min(len(a), len(want))
     assert n > len(t) - 12

@@ -69,7 +69,7 @@ class _Run:
         out: dict[tuple[str, str], list[np.ndarray]] = {}
         for _, k, p in self.puts:
             if k == JOINT_KEY:
-                for s in bundles.decode(p):
+                for s in bundles.decode_streams(p):
                     out.setdefault((s.owner, s.name), []).append(s.samples)
         return {k: np.concatenate(v) for k, v in out.items()}
 
@@ -80,7 +80,7 @@ class _Run:
             (at - s.samples["t_ns"]) / 1e6
             for at, k, p in self.puts
             if k == JOINT_KEY
-            for s in bundles.decode(p)
+            for s in bundles.decode_streams(p)
         ]
         return np.concatenate(w)
 
@@ -145,7 +145,9 @@ def test_a_bundle_after_a_pause_goes_at_once_and_a_stopping_loop_computes_what_i
     angles = lambda: sum(b.angles_out for b in loop.engine.beds.values())  # noqa: E731
     n = angles()
     loop.flush()  # the service stopping
-    frames = sum(len(x.samples) for x in bundles.decode(segs[3][1][2]) if x.name == "right_forearm")
+    frames = sum(
+        len(x.samples) for x in bundles.decode_streams(segs[3][1][2]) if x.name == "right_forearm"
+    )
     assert loop.rounds == 4 and not loop._held and angles() == n + frames > n
     assert [k for k, _ in out].count(JOINT_KEY) == 4
 

@@ -38,7 +38,7 @@ def run(times, forge=None, *, now_step_ns: int = DT) -> tuple[Engine, list[float
         if forge is not None:
             e.on_segment_bundles(forge(k), now_ns=now)
         for _, p in e.process(now_ns=now):
-            for s in bundles.decode(p):
+            for s in bundles.decode_streams(p):
                 angles += np.degrees(s.samples["angles"][:, 0]).tolist()
         now += now_step_ns
         e.tick(now_ns=now)
@@ -71,7 +71,9 @@ def test_forged_first_sample_does_not_own_the_bed() -> None:
             [seg("bed-1", "right_upper_arm", t), seg("bed-1", "right_forearm", t, BENT)],
             now_ns=now,
         )
-        n += sum(len(s.samples) for _, p in e.process(now_ns=now) for s in bundles.decode(p))
+        n += sum(
+            len(s.samples) for _, p in e.process(now_ns=now) for s in bundles.decode_streams(p)
+        )
         now += DT
         e.tick(now_ns=now)
     refused = e.rejected["time"]
@@ -115,7 +117,9 @@ def test_a_backlog_longer_than_the_bounds_is_taken_whole_and_a_jump_inside_it_re
         e.on_segment_bundles([seg("bed-1", "right_upper_arm", T0 - DT)], now_ns=10**9)
         e.on_segment_bundles(bundle_of(times), now_ns=10**9 + DT)
         got = sum(
-            len(s.samples) for _, p in e.process(now_ns=10**9 + DT) for s in bundles.decode(p)
+            len(s.samples)
+            for _, p in e.process(now_ns=10**9 + DT)
+            for s in bundles.decode_streams(p)
         )
         assert dict(e.rejected) == rejected
         assert got >= n - 2  # every frame but the forged one (the newest waits for a later one)

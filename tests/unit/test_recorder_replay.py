@@ -103,7 +103,7 @@ def test_a_recorded_batch_goes_back_as_bundles_on_its_data_key():
         wire = to_wire_all([topic], [encode(kind, x)], [100])
         assert [(m.key, m.time_ns) for m in wire] == [(keys.data(S, stage, "replay"), t)
                                                       for t in (100, 250)]  # fmt: skip
-        got = [bundles.decode(m.payload) for m in wire]
+        got = [bundles.decode_streams(m.payload) for m in wire]
         assert [[(s.kind, s.owner, s.name) for s in g] for g in got] == [[(kind, owner, name)]] * 2
         assert b"".join(g[0].samples.tobytes() for g in got) == x.tobytes()
     # JSON goes back as recorded, on its own key; so does what nobody replays as a bundle.
@@ -143,6 +143,8 @@ def test_samples_that_arrived_together_are_replayed_as_one_bundle():
         (raw, 10), (status, 15), (raw, 20), (raw, 30)
     ]  # fmt: skip
     per = [
-        [(s.name, len(s.samples)) for s in bundles.decode(m.payload)] for m in wire if m.key == raw
+        [(s.name, len(s.samples)) for s in bundles.decode_streams(m.payload)]
+        for m in wire
+        if m.key == raw
     ]
     assert per == [[("0", 1), ("1", 1)], [("0", 1), ("1", 1)], [("0", 1)]]

@@ -212,13 +212,13 @@ def test_trackerset_counts_across_drains() -> None:
 
 # --- batching -----------------------------------------------------------------------------------
 def test_bundle_groups_streams_and_splits() -> None:
-    from schemas.bundles import decode
+    from schemas.bundles import decode_streams
 
     lines = (
         [rec("u", 0, s) for s in (1, 2, 3)] + [rec("v", 1, 9)] + [rec("u", 0, s) for s in (4, 5, 6)]
     )
     p = parse_datagram("\n".join(lines).encode())
-    out = decode(bundle(p, max_batch=4).finish())
+    out = decode_streams(bundle(p, max_batch=4).finish())
     assert [(s.kind.name, s.owner, s.name, s.samples["seq"].tolist()) for s in out] == [
         ("imu", "u", "0", [1, 2, 3, 4]),
         ("imu", "u", "0", [5, 6]),
@@ -228,7 +228,7 @@ def test_bundle_groups_streams_and_splits() -> None:
     # One record per stream (a small drain's usual shape): the same streams, in arrival order.
     lines = [rec(u, s, 7) for u in ("a", "b") for s in (0, 1)] + [rec("c", 0, 1, "Q")]
     p = parse_datagram("\n".join(lines).encode())
-    out = decode(bundle(p).finish())
+    out = decode_streams(bundle(p).finish())
     assert [(s.kind.name, s.owner, s.name) for s in out] == [
         ("imu", "a", "0"), ("imu", "a", "1"), ("imu", "b", "0"), ("imu", "b", "1"),
         ("device_quat", "c", "0"),
