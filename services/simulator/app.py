@@ -155,6 +155,20 @@ def merge_schedule(runs: list[UnitRun]) -> tuple[np.ndarray, np.ndarray, np.ndar
 
 
 def run(ns: argparse.Namespace) -> int:
+    """SIGINT and SIGTERM end the sending (what was sent is summarised), whatever this process
+    inherited: a shell's background job (and all it starts) begins with SIGINT ignored, so
+    Ctrl-C or a test's SIGINT would otherwise go unheard until every datagram was sent."""
+    stop = threading.Event()
+    signals = (signal.SIGINT, signal.SIGTERM)
+    previous = [signal.signal(sig, lambda *_: stop.set()) for sig in signals]
+    try:
+        return _simulate(ns, stop=stop)
+    finally:
+        for sig, handler in zip(signals, previous, strict=True):
+            signal.signal(sig, handler)
+
+
+def _simulate(ns: argparse.Namespace, *, stop: threading.Event) -> int:
     start_wall = dt.datetime.now()
     cfg = settings_from_args(ns)
     runs = build_runs(cfg)
@@ -191,15 +205,10 @@ def run(ns: argparse.Namespace) -> int:
     n_sent = 0
     if not ns.dry_run:
         host = cfg.host or ("255.255.255.255" if cfg.broadcast else "127.0.0.1")
-        stop = threading.Event()
-        previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
-        try:
-            with open_sender_socket(broadcast=cfg.broadcast) as sock:
-                n_sent = send_datagrams(
-                    sock, (host, cfg.port), payloads, due, speed=cfg.speed_factor(), stop=stop
-                )
-        finally:
-            signal.signal(signal.SIGTERM, previous)
+        with open_sender_socket(broadcast=cfg.broadcast) as sock:
+            n_sent = send_datagrams(
+                sock, (host, cfg.port), payloads, due, speed=cfg.speed_factor(), stop=stop
+            )
     # A dry run logs and summarises the plan as if it had all been sent.
     n_out = len(payloads) if ns.dry_run else n_sent
     complete = n_out == len(payloads)
