@@ -21,7 +21,7 @@ TOOL_TIMEOUT_S = 180.0
 _STAMP_RE = re.compile(r"^(\d{8}T\d{6}Z)")
 
 
-class RecordingError(KinestreamError):
+class RecordingUnavailable(KinestreamError):
     """A session file is missing, or its report or export could not be made."""
 
 
@@ -38,7 +38,7 @@ class Recordings:
         """The recording of one session; ids are checked so no path can leave the bed's dir."""
         p = self._bed_dir(bed) / f"{keys.check_id(session, what='session')}.mcap"
         if not p.is_file():
-            raise RecordingError(f"no recording {session} of bed {bed}")
+            raise RecordingUnavailable(f"no recording {session} of bed {bed}")
         return p
 
     def out_dir(self, bed: str) -> Path:
@@ -97,7 +97,7 @@ class Recordings:
             o.mkdir(parents=True, exist_ok=True)
             await _kinestream("report", str(src), "--out", str(o))
         if not html.is_file():
-            raise RecordingError(f"the report of {session} was not written")
+            raise RecordingUnavailable(f"the report of {session} was not written")
         return png, html
 
     async def csv(self, bed: str, session: str) -> Path:
@@ -117,7 +117,7 @@ class Recordings:
             d.mkdir(parents=True, exist_ok=True)
             await _kinestream("export", str(src), "--opensim", str(d))
         if not out.is_file():
-            raise RecordingError(f"session {session} has no OpenSim .{ext} (no data for it)")
+            raise RecordingUnavailable(f"session {session} has no OpenSim .{ext} (no data for it)")
         return out
 
 
@@ -177,12 +177,12 @@ async def _kinestream(*args: str) -> str:
     except TimeoutError:
         proc.kill()
         await proc.wait()
-        raise RecordingError(
+        raise RecordingUnavailable(
             f"kinestream {args[0]} took longer than {TOOL_TIMEOUT_S:.0f} s"
         ) from None
     text = out.decode(errors="replace").strip()
     if proc.returncode != 0:
-        raise RecordingError(
+        raise RecordingUnavailable(
             f"kinestream {args[0]} failed: {text.splitlines()[-1] if text else proc.returncode}"
         )
     return text

@@ -38,7 +38,7 @@ from services.console.core import (
     with_beds,
     with_patient,
 )
-from services.console.recordings import RecordingError, Recordings
+from services.console.recordings import Recordings, RecordingUnavailable
 
 STATIC = Path(__file__).parent / "static"
 COOKIE = "ks_console"
@@ -365,7 +365,7 @@ def create_app(console: Console) -> Starlette:
                 return FileResponse(path, filename=f"{bed}-{sid}.{ext}")
         except ValueError as err:
             return _error(400, str(err))
-        except RecordingError as err:
+        except RecordingUnavailable as err:
             return _error(404, str(err))
         return _error(404, f"nothing called {what}")
 

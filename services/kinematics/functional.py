@@ -308,7 +308,7 @@ def _cone(
 
 
 @dataclass(frozen=True)
-class Repetition:
+class AxisRepetition:
     """One repetition's evidence: per increment stream k, scatter Σ v vᵀ (k, 3, 3) rad², total
     rotation (k,) rad and count (k,); `t_end_ns` when it ended; `peak_deg` its peak reading."""
 
@@ -333,7 +333,7 @@ class Repetitions:
         self.min_range = min_range_deg
         self.max_ns = max_ns
         self.streams = streams
-        self.done: deque[Repetition] = deque(maxlen=MAX_REPS)
+        self.done: deque[AxisRepetition] = deque(maxlen=MAX_REPS)
         self.completed = 0  # ever, including forgotten ones
         self.open = False
         self._rest = np.inf  # lowest reading since the last excursion
@@ -411,7 +411,7 @@ class Repetitions:
             and self._n.min() >= 3
         ):
             self.done.append(
-                Repetition(
+                AxisRepetition(
                     self._s.copy(),
                     self._exc.copy(),
                     self._n.copy(),
@@ -438,7 +438,7 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def axis_estimate(
-    reps: list[Repetition], stream: int, prior: np.ndarray, *, max_spread_deg: float
+    reps: list[AxisRepetition], stream: int, prior: np.ndarray, *, max_spread_deg: float
 ) -> AxisEstimate:
     """Pooled and per-repetition axes of increment stream `stream` of `reps` (non-empty).
 
@@ -468,7 +468,7 @@ def axis_estimate(
     )
 
 
-def half_axes(rep: Repetition, stream: int, axis: np.ndarray) -> np.ndarray | None:
+def half_axes(rep: AxisRepetition, stream: int, axis: np.ndarray) -> np.ndarray | None:
     """(2, 3) the principal axes of a repetition's rising and falling halves of increment
     stream `stream`, signed like `axis`; None when a half has fewer than 3 increments."""
     if rep.halves is None or rep.half_count is None or rep.half_count[:, stream].min() < 3:
@@ -789,8 +789,8 @@ def _refine_problem(
     tilt: Significance,
     kd1: np.ndarray,
     kd2: np.ndarray,
-    flex: list[Repetition],
-    pron_reps: list[Repetition],
+    flex: list[AxisRepetition],
+    pron_reps: list[AxisRepetition],
     p: FunctionalParams,
     spec: JointSpec = JOINT_SPECS["elbow"],
 ) -> str | None:
