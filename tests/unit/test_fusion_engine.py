@@ -335,7 +335,7 @@ def test_a_flood_of_calibrate_requests_is_refused_past_a_few(sim) -> None:
 
 def test_a_moving_patients_auto_windows_are_refused_without_being_built(sim, monkeypatch) -> None:
     """Auto-calibration looks at a candidate window every 250 ms while a bed is uncalibrated: a
-    sensor that turned within it is refused ("moved", kept to itself) from the chunks' cached
+    sensor that turned within it is refused ("moved", kept to itself) from the passes' cached
     gyro maxima, before the window is built; the outputs are the same bit for bit."""
     from services.fusion import beds as beds_mod
 
