@@ -1,7 +1,7 @@
 """Knee, wrist and shoulder accuracy with the functional calibration, on simulated sessions.
 
     python benchmarks/functional_joints.py [--joints knee,wrist,shoulder] [--seeds 0,1,2,3]
-        [--misalign 0,3,6,10] [--rate 60] [--arm right]
+        [--misalign 0,3,6,10] [--rate 60] [--arm right] [--bound] [--progressive DEG]
 
 Per joint the simulator's functional protocol (`services/simulator/protocol_joints.py`: knee
 curls and tibial rotation at 90°, wrist flexion-extension, shoulder pendulum swings), with a
@@ -12,9 +12,12 @@ engine attempts it). RMSE (deg) against the simulator's truth of the joint's two
 every sample after the static calibration: the static frames alone ("static"), the functional
 estimate from the whole session applied to all of it ("functional", as `kinestream reprocess`
 does), what the live pipeline published ("live": static frames until its estimate is accepted
-after the second hinge repetition) and the live angles from that acceptance on ("live_after",
-mean over the sessions where it was accepted); `--bound`: the whole-session estimate applied
-from a moment on, static frames before (the best a live acceptance then could do). The ratio
+at the end of the first hinge repetition; with `--progressive DEG`, while it rises, from DEG
+above its rest on, `FunctionalParams.progressive_range_deg`) and the live angles from that
+acceptance on ("live_after", mean over the sessions where it was accepted); `--bound`: the
+whole-session estimate applied from a moment on (the first repetition's rise through 20, 30,
+45, 60° of the hinge, and 0.5 s after, its peak, the end of repetitions 1-3), static frames
+before (the best a live acceptance then could do). The ratio
 column is against the static row of the same block (same run). `movements="none"` sessions
 check that nothing is corrected without the movement (the tests,
 tests/unit/test_functional_joints.py, use the same code).
@@ -36,7 +39,7 @@ from schemas.joints import JOINTS
 from schemas.messages import Calibration
 from services.kinematics.align import JointAligner
 from services.kinematics.angles import euler, joint_frame_quat, motions_from_euler, relative_quat
-from services.kinematics.functional import FunctionalResult, estimate_joint
+from services.kinematics.functional import FunctionalParams, FunctionalResult, estimate_joint
 from services.kinematics.pipeline import BedKinematics, Params
 from services.simulator.body import SECOND_MOTION
 from services.simulator.core import SimSession, simulate_session
@@ -126,7 +129,15 @@ def through_fusion(
     moments = {"start": -np.inf}
     if hinge:
         # The simulator's hinge strokes are symmetric: the peak is halfway.
-        moments["rep 1 peak"] = (hinge[0][1] + hinge[0][2]) / 2
+        t0, t1 = hinge[0][1], (hinge[0][1] + hinge[0][2]) / 2
+        h = np.abs(s.angles[columns(s, joint)[0]])
+        rise = (s.t_s >= t0) & (s.t_s <= t1)
+        for deg in (20, 30, 45, 60):  # the first repetition's rise through this hinge angle
+            over = np.flatnonzero(rise & (h >= deg))
+            if len(over):
+                moments[f"rep 1 at {deg}°"] = float(s.t_s[over[0]])
+                moments[f"rep 1 at {deg}° + 0.5 s"] = float(s.t_s[over[0]]) + 0.5
+        moments["rep 1 peak"] = t1
         moments |= {f"rep {k + 1} end": hinge[k][2] for k in range(min(3, len(hinge)))}
     applied_from = {}
     for name, t_from in moments.items():
@@ -166,10 +177,19 @@ def main() -> int:
         "--bound",
         action="store_true",
         help="also the whole-session estimate applied from the start, the first hinge "
-        "repetition's peak, the end of repetitions 1-3 (the best a live acceptance then gives)",
+        "repetition's rise and peak, the end of repetitions 1-3 (the best a live acceptance "
+        "then gives)",
+    )
+    p.add_argument(
+        "--progressive",
+        type=float,
+        default=0.0,
+        help="the live estimate of the first repetition while it rises, from this many "
+        "degrees above its rest (0: off, the default)",
     )
     a = p.parse_args()
     seeds = [int(x) for x in a.seeds.split(",")]
+    params = Params(functional_params=FunctionalParams(progressive_range_deg=a.progressive))
     print(
         f"RMSE vs simulator truth, deg ({a.arm} side, {a.rate:g} Hz, seeds {a.seeds}), fusion path"
     )
@@ -177,7 +197,11 @@ def main() -> int:
     for joint in a.joints.split(","):
         for mis in (float(x) for x in a.misalign.split(",")):
             rs = [
-                through_fusion(session(joint, misalign=mis, seed=k, rate=a.rate, arm=a.arm), joint)
+                through_fusion(
+                    session(joint, misalign=mis, seed=k, rate=a.rate, arm=a.arm),
+                    joint,
+                    params=params,
+                )
                 for k in seeds
             ]
             names = "/".join(

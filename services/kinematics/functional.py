@@ -109,6 +109,8 @@ class FunctionalParams:
     `max_correction_deg`,
     `max_zero_shift_deg`, `significance`, `heading_noise_deg`, `upper_heading_noise_deg`,
     `tilt_noise_deg` (degrees); `min_consistency_gain` the cross-talk drop stage 2 needs.
+    `progressive_range_deg`, `progressive_step_deg`: the estimate of the first repetition while
+    it rises (module docstring).
     """
 
     lag_s: float = 0.05
@@ -125,6 +127,16 @@ class FunctionalParams:
     # longer in the static frames, 3 another ~3 s, neither safer at 0° mounting.
     min_flexion_reps: int = 1
     min_pronation_reps: int = 4
+    # Before `min_flexion_reps` are complete, the open repetition is estimated from as it
+    # rises: at `progressive_range_deg` above its rest and every `progressive_step_deg` more
+    # (0 = off); its significance takes the scatter between the first and the second half of
+    # its increments so far. A long-axis error leaks into the knee's tibial rotation more the
+    # more it is bent, so the first curl's upper half is what a live session loses. Off until
+    # the pipeline stages an estimate at `FunctionalCalibrator.evidence_ns` (a rising
+    # repetition has no end time to stage it after; applied at once it would depend on when
+    # the attempt runs, not on the data).
+    progressive_range_deg: float = 0.0
+    progressive_step_deg: float = 10.0
     max_axis_ratio: float = 0.25
     max_spread_deg: float = 2.0
     max_outlier_fraction: float = 0.25
@@ -326,19 +338,45 @@ class AxisRepetition:
 class Repetitions:
     """Cuts a reading (deg) into excursions above `low_deg` and keeps those that rise at least
     `min_range_deg` above the rest before them within `max_ns`, each with the scatter of
-    `streams` increment streams (streaming: state carries over between `feed` calls)."""
+    `streams` increment streams (streaming: state carries over between `feed` calls).
 
-    def __init__(self, *, low_deg: float, min_range_deg: float, max_ns: int, streams: int) -> None:
+    With `checkpoint_deg` > 0, until `checkpoint_reps` are complete: each time the open
+    excursion rises through `checkpoint_deg` + k `checkpoint_step_deg` above its rest,
+    `partial` becomes the repetition so far (ending at that sample; `halves` its first and
+    second half of increments), until the excursion ends. `events` counts completions,
+    checkpoints and the end of an excursion that had a `partial` without becoming one."""
+
+    def __init__(
+        self,
+        *,
+        low_deg: float,
+        min_range_deg: float,
+        max_ns: int,
+        streams: int,
+        checkpoint_deg: float = 0.0,
+        checkpoint_step_deg: float = 10.0,
+        checkpoint_reps: int = 1,
+    ) -> None:
         self.low = low_deg
         self.min_range = min_range_deg
         self.max_ns = max_ns
         self.streams = streams
+        self.checkpoint = checkpoint_deg
+        self.checkpoint_step = max(checkpoint_step_deg, 1e-6)
+        self.checkpoint_reps = checkpoint_reps
         self.done: deque[AxisRepetition] = deque(maxlen=MAX_REPS)
         self.completed = 0  # ever, including forgotten ones
+        self.events = 0
+        self.partial: AxisRepetition | None = None
         self.open = False
         self._rest = np.inf  # lowest reading since the last excursion
         self._last_ns = 0
         self._reset_run()
+
+    @property
+    def progressive(self) -> bool:
+        """Checkpoints are taken: fewer than `checkpoint_reps` repetitions completed so far."""
+        return self.checkpoint > 0 and self.completed < self.checkpoint_reps
 
     def _reset_run(self) -> None:
         self._start_ns = 0
@@ -348,6 +386,9 @@ class Repetitions:
         self._n = np.zeros(self.streams, dtype=np.int64)
         self._halves = np.zeros((2, self.streams, 3, 3))  # up to the peak so far, after it
         self._half_n = np.zeros((2, self.streams), dtype=np.int64)
+        self._incs: list[list[np.ndarray]] = [[] for _ in range(self.streams)]  # progressive
+        self._level = 0  # checkpoints this excursion has passed
+        self.partial = None
 
     def feed(
         self,
@@ -380,6 +421,7 @@ class Repetitions:
                 self.open = True
                 self._reset_run()
                 self._start_ns = int(t_ns[a])
+            c = self._checkpoint(value[a:b]) if self.progressive else None
             j = int(np.argmax(value[a:b]))
             split = 0  # increments [a, a + split) rise to a new peak, the rest fall after it
             if float(value[a + j]) > self._peak:
@@ -398,12 +440,53 @@ class Repetitions:
                     uh = v[sl][m[sl]]
                     self._halves[h, k] += uh.T @ uh
                     self._half_n[h, k] += len(uh)
+                if self.progressive:
+                    self._incs[k].append(u)
+            if c is not None:
+                self._snapshot(a, c, t_ns, value, vecs)
         self._last_ns = int(t_ns[-1])
+
+    def _checkpoint(self, value: np.ndarray) -> int | None:
+        """Offset in `value` (a run's readings) of the newest checkpoint passed in it, if any."""
+        rest = self._rest if np.isfinite(self._rest) else self.low
+        level = np.floor(
+            (np.maximum.accumulate(value) - rest - self.checkpoint) / self.checkpoint_step
+        )
+        level = level.astype(np.int64) + 1
+        new = np.flatnonzero(level > self._level)
+        if not len(new):
+            return None
+        top = int(level[new[-1]])
+        c = int(new[np.searchsorted(level[new], top)])  # where the newest level was reached
+        self._level = top
+        return c
+
+    def _snapshot(self, a: int, c: int, t_ns: np.ndarray, value: np.ndarray, vecs: list) -> None:
+        """`partial`: the open excursion up to pair a + c (the increments of this run before
+        pair a are in `_incs` minus the latest chunk, which holds [a, b))."""
+        scat, exc, cnt = np.zeros((self.streams, 3, 3)), np.zeros(self.streams), []
+        halves = np.zeros((2, self.streams, 3, 3))
+        half_n = np.zeros((2, self.streams), dtype=np.int64)
+        for k, (v, _, m) in enumerate(vecs):
+            sl = slice(a, a + c + 1)
+            u = np.concatenate([*self._incs[k][:-1], v[sl][m[sl]]])
+            scat[k] = u.T @ u
+            exc[k] = float(np.linalg.norm(u, axis=1).sum())
+            cnt.append(len(u))
+            mid = len(u) // 2  # first and second half of the increments: two measurements
+            halves[0, k], halves[1, k] = u[:mid].T @ u[:mid], u[mid:].T @ u[mid:]
+            half_n[:, k] = (mid, len(u) - mid)
+        t_c = int(t_ns[a + c])
+        self.partial = AxisRepetition(
+            scat, exc, np.asarray(cnt), t_c, float(value[a + c]), halves, half_n
+        )
+        self.events += 1
 
     def _close(self, t_end_ns: int, clean: bool) -> None:
         self.open = False
         rest = self._rest if np.isfinite(self._rest) else self.low
         self._rest = np.inf
+        had_partial, self.partial, self._incs = self.partial is not None, None, []
         if (
             clean
             and t_end_ns - self._start_ns <= self.max_ns
@@ -422,6 +505,9 @@ class Repetitions:
                 )
             )
             self.completed += 1
+            self.events += 1
+        elif had_partial:  # what a progressive estimate took did not become a repetition
+            self.events += 1
 
 
 # --- axes, headings, frames -------------------------------------------------------------------
@@ -626,7 +712,13 @@ class FunctionalCalibrator:
         # Flexion: streams 0 = forearm (body), 1 = upper arm (spatial); pronation: 0 = forearm.
         flex_range, pron_range = p.min_flexion_range_deg, p.min_pronation_range_deg
         self.flexion = Repetitions(
-            low_deg=p.flexion_low_deg, min_range_deg=flex_range, max_ns=max_ns, streams=2
+            low_deg=p.flexion_low_deg,
+            min_range_deg=flex_range,
+            max_ns=max_ns,
+            streams=2,
+            checkpoint_deg=p.progressive_range_deg,
+            checkpoint_step_deg=p.progressive_step_deg,
+            checkpoint_reps=p.min_flexion_reps,
         )
         self.pronation = Repetitions(
             low_deg=p.pronation_low_deg, min_range_deg=pron_range, max_ns=max_ns, streams=1
@@ -640,7 +732,9 @@ class FunctionalCalibrator:
         self._digest_at: int | None = None  # digest once the stream reaches this time (ns)
         self._above = (False, False)  # latest batch's flexion, |pronation| above their `low`
         self._last_t = 0
-        self._seen = (0, 0)  # repetitions completed at the latest estimate
+        self._seen = (0, 0)  # repetition events (`Repetitions.events`) at the latest estimate
+        self._partial_ok = False  # the latest accepted estimate came from a rising repetition
+        self.evidence_ns = 0  # session time of the newest movement the latest estimate used
 
     def push(self, t_ns: np.ndarray, q_rel: np.ndarray) -> None:
         """Add relative orientations (N, 4) wxyz (mirrored space) at times (N,) ns.
@@ -656,7 +750,9 @@ class FunctionalCalibrator:
         f, pr = _joint_reading_deg(self.spec, q_rel[-1])
         above = (f > p.flexion_low_deg, abs(pr) > p.pronation_low_deg)
         fell = (self._above[0] and not above[0]) or (self._above[1] and not above[1])
-        if fell and self._digest_at is None:
+        # While the first repetition rises, every batch is digested: its checkpoints are prompt.
+        rising = above[0] and self.flexion.progressive
+        if (fell or rising) and self._digest_at is None:
             self._digest_at = int(t_ns[-1]) + max(int(p.lag_s * 1e9), 1)
         self._above = above
         self._pending_t.append(np.asarray(t_ns, dtype=np.int64))
@@ -676,8 +772,9 @@ class FunctionalCalibrator:
 
     @property
     def has_news(self) -> bool:
-        """A repetition completed (in what was digested) since the latest `estimate`."""
-        return (self.flexion.completed, self.pronation.completed) != self._seen
+        """A repetition completed (in what was digested) since the latest `estimate`, or the
+        rising first one passed a checkpoint or ended without becoming a repetition."""
+        return (self.flexion.events, self.pronation.events) != self._seen
 
     def _digest(self) -> None:
         if not self._pending_n:
@@ -720,12 +817,26 @@ class FunctionalCalibrator:
             self.pronation.feed(tk[1:], np.abs(pron), ok, [(body, n_b, pron_use)])
 
     def estimate(self) -> FunctionalResult:
-        """Estimate now from every repetition so far (cheap: a few 3×3 eigenproblems)."""
+        """Estimate now from every repetition so far (cheap: a few 3×3 eigenproblems); before
+        `min_flexion_reps` are complete, with the rising one up to its newest checkpoint."""
+        self._digest()
+        self._seen = (self.flexion.events, self.pronation.events)
+        flex = list(self.flexion.done)
+        partial = self.flexion.partial if self.flexion.progressive else None
+        ends = [r.t_end_ns for reps in (self.flexion.done, self.pronation.done) for r in reps]
+        self.evidence_ns = max([*ends, partial.t_end_ns if partial else 0])
+        res = self._estimate(flex if partial is None else [*flex, partial])
+        if res.ok:
+            self._partial_ok = partial is not None
+        elif self._partial_ok:
+            # What a rising repetition gave is not confirmed: withdrawn (the static frames).
+            self._partial_ok = False
+            res = replace(res, not_significant=True)
+        return res
+
+    def _estimate(self, flex: list[AxisRepetition]) -> FunctionalResult:
         p, spec = self.params, self.spec
         hinge, hn, pn, dn = spec.hinge, spec.hinge_name, spec.proximal_name, spec.distal_name
-        self._digest()
-        self._seen = (self.flexion.completed, self.pronation.completed)
-        flex = list(self.flexion.done)
         if len(flex) < p.min_flexion_reps:
             return FunctionalResult(
                 False,
@@ -825,8 +936,10 @@ def estimate_joint(
     s0: np.ndarray = IDENTITY,
 ) -> FunctionalResult:
     """One-shot estimate of `joint` (a key of `JOINT_SPECS`) from a whole recording: times
-    (N,) ns, R_rel' (N, 4) wxyz (mirrored)."""
-    cal = FunctionalCalibrator(params=params, s0=s0, joint=joint)
+    (N,) ns, R_rel' (N, 4) wxyz (mirrored); from completed repetitions only (the estimate of
+    a rising one is the live calibrator's)."""
+    p = replace(joint_params(joint, params), progressive_range_deg=0.0)
+    cal = FunctionalCalibrator(params=p, s0=s0, joint=joint)
     cal.push(t_ns, q_rel)
     return cal.estimate()
 

@@ -412,3 +412,85 @@ def test_one_odd_repetition_is_left_out_many_refuse() -> None:
     np.testing.assert_allclose(got[ok, 1], pron[ok], atol=1e-6)  # the others, exactly
     res = estimate_elbow(t, with_odd([1, 3, 4]))
     assert not res.ok and "not repeatable" in res.reason
+
+
+PROGRESSIVE = FunctionalParams(progressive_range_deg=30.0, progressive_step_deg=10.0)
+
+
+def _progressive_run(t: np.ndarray, q: np.ndarray, *, chunk: int = 6) -> list:
+    """A calibrator with the rising estimate fed `chunk` samples at a time, estimated whenever
+    it has news (as the engine does): (evidence time s, completed repetitions, result)."""
+    cal = FunctionalCalibrator(params=PROGRESSIVE)
+    out = []
+    for i in range(0, len(t), chunk):
+        cal.push(t[i : i + chunk], q[i : i + chunk])
+        if cal.has_news:
+            res = cal.estimate()
+            out.append(((cal.evidence_ns - t[0]) * 1e-9, cal.flexion.completed, res))
+    return out
+
+
+def test_the_first_flexion_is_estimated_while_it_rises() -> None:
+    """4° about the long axes: accepted at a checkpoint of the first flexion's rise (2 s rest,
+    then 0 -> 120° over 1.5 s), before the repetition is complete, within 0.5° (0.3° noise
+    per sample); the completed repetition confirms it."""
+    t, r, flex, pron = protocol(n_pron=0, noise_deg=0.3, seed=2)
+    c = Rotation.from_euler("y", 4, degrees=True)
+    q = measured(r, c, c)
+    seen = _progressive_run(t, q)
+    when, done, first = next(x for x in seen if x[2].ok)
+    assert done == 0 and 2.5 <= when < 3.5  # rising: 30° above the rest at 2.5 s, peak at 3.5
+    at = int(np.searchsorted(t, t[0] + int(when * 1e9)))
+    assert 30.0 <= flex[at] < 120.0
+    h, hu = first.heading_fore, first.heading_upper
+    assert h.z >= 3 and hu.z >= 3 and h.sigma_deg < 1.0
+    assert abs(h.value_deg + 4.0) < 0.5 and abs(hu.value_deg + 4.0) < 0.5
+    static, func = read(q), read(q, first.correction)
+    assert rms(func[:, 1] - pron) < 0.3 * rms(static[:, 1] - pron)
+    after = [res for _, n, res in seen if n >= 1]
+    assert after and all(res.ok for res in after)
+    # The same checkpoints whatever the batches (the estimate does not depend on chunking).
+    other = _progressive_run(t, q, chunk=1)
+    assert next(w for w, _, res in other if res.ok) == when
+
+
+def test_a_rise_that_is_no_repetition_is_withdrawn() -> None:
+    """A flexion to 50° and back (less than the 60° a repetition needs): what its rise gave
+    is withdrawn when it ends (not_significant: the pipeline goes back to the static frames)."""
+    t = (np.arange(0, 6.0, 1 / RATE) * 1e9).astype(np.int64)
+    ts = t * 1e-9
+    flex = np.where((ts > 2) & (ts < 5), 25.0 * (1 - np.cos(2 * np.pi * (ts - 2) / 3.0)), 0.0)
+    r = Rotation.from_euler("ZXY", np.deg2rad(np.column_stack([flex, 0 * flex, 0 * flex])))
+    c = Rotation.from_euler("y", 4, degrees=True)
+    seen = _progressive_run(t, measured(r, c, c))
+    oks = [res.ok for _, _, res in seen]
+    assert True in oks  # accepted while rising (30° and 40° above the rest) ...
+    _, done, last = seen[-1]
+    assert done == 0 and not last.ok and last.not_significant  # ... withdrawn at the end
+    assert "0 repetition(s)" in last.reason
+
+
+def test_the_rising_estimate_of_a_well_mounted_session_corrects_nothing() -> None:
+    t, r, *_ = protocol(n_pron=0, noise_deg=0.3, seed=2)
+    ident = Rotation.identity()
+    seen = _progressive_run(t, measured(r, ident, ident))
+    assert seen and not any(res.ok for _, _, res in seen)
+    assert any(n == 0 for _, n, _ in seen)  # the first rise's checkpoints were estimated
+
+
+def test_the_rising_estimate_refuses_a_movement_without_a_dominant_axis() -> None:
+    # Random rotations whose reading crosses the checkpoints: never accepted.
+    rng = np.random.default_rng(1)
+    rv = np.cumsum(np.deg2rad(3.0) * rng.standard_normal((3000, 3)), axis=0)
+    t = (np.arange(3000) / RATE * 1e9).astype(np.int64)
+    seen = _progressive_run(t, from_rotation(Rotation.from_rotvec(rv)))
+    assert not any(res.ok for _, _, res in seen)
+
+
+def test_the_one_shot_estimate_uses_completed_repetitions_only() -> None:
+    # A recording that ends while the first flexion still rises: nothing to estimate from.
+    t, r, *_ = protocol(n_pron=0, noise_deg=0.3, seed=2)
+    c = Rotation.from_euler("y", 4, degrees=True)
+    end = int(np.searchsorted(t, t[0] + int(3.2e9)))
+    res = estimate_elbow(t[:end], measured(r, c, c)[:end], params=PROGRESSIVE)
+    assert not res.ok and "0 repetition(s)" in res.reason
