@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Iterator
+from itertools import chain
 from typing import NamedTuple
 
 import numpy as np
@@ -37,6 +38,8 @@ from schemas.keys import check_id
 BUNDLE_CODE = 16
 _HEAD = struct.Struct("<2sBBI")
 _STREAM = struct.Struct("<IBBB")
+# The bundle header and a stream's header, for receivers that walk them themselves.
+BUNDLE_HEAD, STREAM_HEAD = _HEAD, _STREAM
 MAX_STREAMS = 65_536  # a bundle claiming more is refused before anything is read
 _NAMES_MAX = 100_000  # validated (owner, name) byte strings remembered
 
@@ -97,6 +100,43 @@ class BundleWriter:
 
     def finish(self) -> bytes:
         return _HEAD.pack(MAGIC, VERSION, BUNDLE_CODE, self._count) + b"".join(self._parts)
+
+
+def stream_head(kind: BatchKind, owner: str, name: str) -> bytes:
+    """A stream's header less its sample count (kind code, lengths, owner, name), for
+    `join_streams`; the identity is checked against the key grammar."""
+    o = check_id(owner, what="stream owner").encode()
+    m = check_id(name, what="stream name").encode()
+    return bytes((kind.code, len(o), len(m))) + o + m
+
+
+def join_streams(kind: BatchKind, heads: list[bytes], records: bytes, ends: list[int]) -> bytes:
+    """One bundle of streams of `kind`: stream k has header `heads[k]` (`stream_head`) and the
+    packed records ends[k-1]:ends[k] (ends[-1] = 0) of `records`; empty ones are left out. The
+    same bytes as `BundleWriter.add_records` of each, made with no Python call per stream
+    (a fusion pass writes a thousand)."""
+    size = kind.dtype.itemsize
+    e = np.asarray(ends, dtype=np.int64)
+    total = int(e[-1]) if len(e) else 0
+    if len(records) != total * size:
+        raise ValueError(f"{total} {kind.name} samples need {total * size} bytes")
+    n = np.diff(e, prepend=0)
+    if (n < 0).any():
+        raise ValueError("stream ends must not decrease")
+    if not n.all():  # rare: keep the streams with samples
+        keep = np.flatnonzero(n > 0).tolist()
+        heads, e, n = [heads[k] for k in keep], e[keep], n[keep]
+    counts = n.astype("<u4").tobytes()
+    cut = list(range(0, len(counts) + 1, 4))
+    b = (e * size).tolist()
+    parts = zip(
+        map(counts.__getitem__, map(slice, cut, cut[1:])),
+        heads,
+        map(records.__getitem__, map(slice, [0, *b[:-1]], b)),
+        strict=True,
+    )
+    head = _HEAD.pack(MAGIC, VERSION, BUNDLE_CODE, len(n))
+    return head + b"".join(chain.from_iterable(parts))
 
 
 _names: dict[bytes, tuple[str, str]] = {}

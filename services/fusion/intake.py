@@ -6,6 +6,12 @@ worker, another worker's sensor (skipped), no bed's (counted as unassigned, by w
 every worker sees every unit), or a name that is no sensor number (a decode error). The records
 join the inbox as they are (bytes, no array per stream). A bad bundle is dropped whole and
 counted, never raised.
+
+A bundle costs per stream, and at clinic scale a stream is one or two samples (ingest drains
+every few ms), so the common case takes one loop over the stream headers: every stream's
+identity (its header's kind code, lengths, owner and name bytes) was met before, checked by
+`schemas.bundles.iter_raw`, and maps straight to its route and record size. Any other bundle
+(a new identity, a fault anywhere) goes through `iter_raw` whole, with the same outcome.
 """
 
 from __future__ import annotations
@@ -14,8 +20,28 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from schemas.batches import DEVICE_EULER, DEVICE_QUAT, IMU, T_HOST_NS_MAX, T_US_MAX, BatchKind
-from schemas.bundles import RawStream, iter_raw
+from schemas.batches import (
+    DEVICE_EULER,
+    DEVICE_QUAT,
+    HEADER_SIZE,
+    IMU,
+    MAGIC,
+    ORIENTATION,
+    SEGMENT,
+    T_HOST_NS_MAX,
+    T_US_MAX,
+    VERSION,
+    BatchKind,
+)
+from schemas.bundles import (
+    BUNDLE_CODE,
+    BUNDLE_HEAD,
+    MAX_STREAMS,
+    STREAM_HEAD,
+    RawStream,
+    iter_raw,
+    stream_head,
+)
 from schemas.errors import KinestreamError
 from services.fusion.assignment import Slot
 from services.fusion.beds import conj_bytes
@@ -39,11 +65,12 @@ class Route:
 
     conj: R_AS⁻¹ of the nominal mount (w x y z); ring, stream, clock: the sensor's calibration
     ring, filter stream and its unit's session clock, None until they exist; arrival: host ns
-    of its newest input."""
+    of its newest input; ori_head, seg_head: its orientation and segment streams' headers in
+    the output bundles (`schemas.bundles.stream_head`)."""
 
     __slots__ = (
-        "arrival", "bed", "bed_id", "clock", "conj", "key", "ring", "segment", "sensor",
-        "sensor_name", "slot", "stream", "unit",
+        "arrival", "bed", "bed_id", "clock", "conj", "key", "ori_head", "ring", "seg_head",
+        "segment", "sensor", "sensor_name", "slot", "stream", "unit",
     )  # fmt: skip
 
     def __init__(
@@ -61,6 +88,8 @@ class Route:
         self.conj = conj_bytes(slot.mount)
         self.ring, self.stream, self.clock = ring, stream, clock
         self.arrival = 0
+        self.ori_head = stream_head(ORIENTATION, self.unit, self.sensor_name)
+        self.seg_head = stream_head(SEGMENT, self.bed_id, self.segment)
 
 
 Inbox = dict[Route, list[Part]]
@@ -130,6 +159,10 @@ class Intake:
         self._claimed: set[tuple[str, int]] = set()
         # (unit, sensor name) -> route; None: no bed claims it; _OTHER: another worker's
         self._keys: dict[tuple[str, str], Any] = {}
+        # A stream header's identity bytes (kind code, lengths, owner, name), checked before ->
+        # (route, None or _OTHER as in _keys; kind; record size; owner): the common case's
+        # one lookup per stream (`_known_bundle`).
+        self._known: dict[bytes, tuple[Any, BatchKind, int, str]] = {}
 
     @property
     def has_input(self) -> bool:
@@ -146,6 +179,7 @@ class Intake:
         site claims. What waits follows the new routes, or is counted unassigned."""
         self._routes, self._claimed = routes, claimed
         self._keys.clear()
+        self._known.clear()
         self.unassigned_units.clear()  # refilled by what still arrives unclaimed
         inbox, self._inbox = self._inbox, {}
         for r, parts in inbox.items():
@@ -159,6 +193,8 @@ class Intake:
 
     def bundle(self, payload: bytes, *, now_ns: int) -> None:
         """One ingest bundle, host receive time `now_ns`."""
+        if self._known and self._known_bundle(payload, now_ns):
+            return
         try:
             streams = list(iter_raw(payload))  # all or nothing, as every receiver has it
         except KinestreamError:
@@ -166,6 +202,54 @@ class Intake:
             return
         for s in streams:
             self._stream(s, now_ns)
+
+    def _known_bundle(self, payload: bytes, now_ns: int) -> bool:
+        """`bundle` when every stream's identity is known and the bundle is whole (what
+        `iter_raw` checks besides the identities: header, counts, sizes); False, having
+        changed nothing, for anything else."""
+        raw = payload if payload.__class__ is bytes else bytes(payload)
+        size = len(raw)
+        if size < HEADER_SIZE:
+            return False
+        magic, version, code, count = BUNDLE_HEAD.unpack_from(raw)
+        if magic != MAGIC or version != VERSION or code != BUNDLE_CODE or count > MAX_STREAMS:
+            return False
+        known, unpack = self._known, STREAM_HEAD.unpack_from
+        got = []
+        off = HEADER_SIZE
+        for _ in range(count):
+            if off + 7 > size:
+                return False
+            n, _, lo, ln = unpack(raw, off)
+            b = off + 7 + lo + ln
+            hit = known.get(raw[off + 4 : b])
+            if hit is None:
+                return False
+            end = b + n * hit[2]
+            if end > size or not n:
+                return False
+            got.append((hit, raw[b:end], n))
+            off = end
+        if off != size:
+            return False
+        inbox, new = self._inbox, tuple.__new__
+        samples = 0
+        for (r, kind, _, owner), records, n in got:
+            if r.__class__ is Route:
+                samples += n
+                part = new(Part, (kind, owner, r.sensor_name, records, n))
+                box = inbox.get(r)
+                if box is None:
+                    inbox[r] = [part]
+                else:
+                    box.append(part)
+                r.arrival = now_ns
+            elif r is None and self.worker == 0:
+                self.unassigned += n
+                if len(self.unassigned_units) < 1000:
+                    self.unassigned_units.add(owner)
+        self.samples_in += samples
+        return True
 
     def _stream(self, s: RawStream, now_ns: int) -> None:
         kind = s.kind
@@ -178,7 +262,13 @@ class Intake:
             r = self._route_of(s.owner, s.name)
             if len(self._keys) >= MAX_ROUTE_KEYS:
                 self._keys.clear()
+                self._known.clear()
             self._keys[rk] = r
+        if r is not _BAD:
+            o, m = s.owner.encode(), s.name.encode()  # as in the header (checked ASCII)
+            head = bytes((kind.code, len(o), len(m))) + o + m
+            if head not in self._known:
+                self._known[head] = (r, kind, kind.dtype.itemsize, s.owner)
         if r is None or r is _OTHER or r is _BAD:
             if r is _BAD:
                 self.decode_errors += 1

@@ -4,17 +4,22 @@ orientation and segment samples, calibrations and session events."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from operator import attrgetter
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from schemas import keys
 from schemas.batches import ORIENTATION, SEGMENT, decode, encode_split
-from schemas.bundles import BundleWriter
+from schemas.bundles import join_streams
 from schemas.messages import Calibration, SessionEvent
 
 if TYPE_CHECKING:
     from services.fusion.intake import Route
+
+
+_ori_head = attrgetter("ori_head")  # Route -> its stream headers in the output bundles
+_seg_head = attrgetter("seg_head")
 
 
 @dataclass(slots=True)
@@ -62,18 +67,15 @@ class BatchesOut:
     ends: list[int]
 
     def bundles(self) -> tuple[bytes, bytes]:
-        """The orientation and the segment bundle (`schemas.bundles`), as published."""
-        ori, seg = BundleWriter(), BundleWriter()
-        o_raw, s_raw = self.orientation.tobytes(), self.segment.tobytes()
-        o_size, s_size = ORIENTATION.dtype.itemsize, SEGMENT.dtype.itemsize
-        a = 0
-        for r, e in zip(self.routes, self.ends, strict=True):
-            ori.add_records(
-                ORIENTATION, r.unit, r.sensor_name, o_raw[a * o_size : e * o_size], e - a
-            )
-            seg.add_records(SEGMENT, r.bed_id, r.segment, s_raw[a * s_size : e * s_size], e - a)
-            a = e
-        return ori.finish(), seg.finish()
+        """The orientation and the segment bundle (`schemas.bundles`), as published: every
+        sensor's stream at once (`join_streams`, the routes' stream headers made once)."""
+        routes, ends = self.routes, self.ends
+        return (
+            join_streams(
+                ORIENTATION, list(map(_ori_head, routes)), self.orientation.tobytes(), ends
+            ),
+            join_streams(SEGMENT, list(map(_seg_head, routes)), self.segment.tobytes(), ends),
+        )
 
     def expand(self) -> list[OrientationOut | SegmentOut]:
         """As OrientationOut and SegmentOut, sensor by sensor."""

@@ -40,6 +40,8 @@ from services.fusion.settings import FusionSettings
 log = logging.getLogger("kinestream.fusion")
 _clock_of = attrgetter("clock")  # Route -> its SessionClock, for map() over a pass's routes
 _newest_piece_issued = SessionClock.newest_piece_issued
+_kind_of, _records_of, _n_of = attrgetter("kind"), attrgetter("records"), attrgetter("n")  # Part
+_ONLY_IMU = {IMU}
 # A sensor's output of a pass: its `Orientations`, or k: sensor k of the pass block, whose
 # released rows went through VQF as they are (its output in the block's `vqf` columns).
 Result = tuple[Route, "Orientations | int"]
@@ -191,13 +193,14 @@ class FusionPass:
                 chunks.append(p.records)
                 n = p.n
             else:
-                if any(p.kind is not IMU for p in parts):
+                # Many parts (a busy pass gathers several ingest bundles): C-level maps.
+                if set(map(_kind_of, parts)) != _ONLY_IMU:
                     continue
                 held = st.buffer
                 if held.pending:
                     chunks.append(held.held_records)
-                chunks.extend(p.records for p in parts)
-                n = sum(p.n for p in parts)
+                chunks.extend(map(_records_of, parts))
+                n = sum(map(_n_of, parts))
             n_held.append(held.pending)
             n_new.append(n)
             next_seq.append(held.next_seq)
