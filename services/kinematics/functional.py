@@ -69,6 +69,17 @@ session), `tilt_noise_deg` for the tilt (the static Y carries the filter's tilt 
 calibration window). An insignificant α is left at 0 (that segment keeps its static frame);
 if nothing is significant the estimate is refused and the static frames stay, so a
 well-mounted session is not made worse.
+
+The first repetition while it rises (`progressive_range_deg` > 0; off by default): until
+`min_flexion_reps` are complete, each time the open flexion excursion rises through
+`progressive_range_deg` + k `progressive_step_deg` above its rest (a checkpoint: data time,
+`evidence_ns`), the estimate is made from it up to there, its significance from the first and
+the second half of its increments so far (n = 2, as the halves above), with the same guard.
+What a rise gave is withdrawn (`not_significant`, the pipeline's withdrawal) if the excursion
+ends without becoming a repetition or the completed repetition is refused. A long-axis error
+leaks into the long-axis angle the more the joint is bent (the knee's tibial rotation at 90°
+reads it nearly whole), so the first curl's upper half is what a live session otherwise loses.
+The one-shot `estimate_joint` uses completed repetitions only.
 """
 
 from __future__ import annotations
