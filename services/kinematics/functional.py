@@ -379,6 +379,7 @@ class Repetitions:
         self.completed = 0  # ever, including forgotten ones
         self.events = 0
         self.partial: AxisRepetition | None = None
+        self.ended_ns = 0  # when the latest excursion that had a `partial` ended
         self.open = False
         self._rest = np.inf  # lowest reading since the last excursion
         self._last_ns = 0
@@ -498,6 +499,8 @@ class Repetitions:
         rest = self._rest if np.isfinite(self._rest) else self.low
         self._rest = np.inf
         had_partial, self.partial, self._incs = self.partial is not None, None, []
+        if had_partial:
+            self.ended_ns = t_end_ns
         if (
             clean
             and t_end_ns - self._start_ns <= self.max_ns
@@ -835,7 +838,7 @@ class FunctionalCalibrator:
         flex = list(self.flexion.done)
         partial = self.flexion.partial if self.flexion.progressive else None
         ends = [r.t_end_ns for reps in (self.flexion.done, self.pronation.done) for r in reps]
-        self.evidence_ns = max([*ends, partial.t_end_ns if partial else 0])
+        self.evidence_ns = max([*ends, partial.t_end_ns if partial else 0, self.flexion.ended_ns])
         res = self._estimate(flex if partial is None else [*flex, partial])
         if res.ok:
             self._partial_ok = partial is not None

@@ -465,8 +465,9 @@ def test_a_rise_that_is_no_repetition_is_withdrawn() -> None:
     seen = _progressive_run(t, measured(r, c, c))
     oks = [res.ok for _, _, res in seen]
     assert True in oks  # accepted while rising (30° and 40° above the rest) ...
-    _, done, last = seen[-1]
+    when, done, last = seen[-1]
     assert done == 0 and not last.ok and last.not_significant  # ... withdrawn at the end
+    assert 4.2 < when < 4.5  # its data time: the excursion fell below 20° at 4.35 s
     assert "0 repetition(s)" in last.reason
 
 
