@@ -3,6 +3,8 @@
     python benchmarks/kinematics.py [--samples 120000] [--baseline-samples 10000]
     python benchmarks/kinematics.py --mix [--beds 250] [--pass-ms 20] [--seconds 20] [--profile]
     python benchmarks/kinematics.py --service [--beds 250] [--seconds 8]
+    python benchmarks/kinematics.py --session [--beds 100] [--seconds 120] [--window-s 10]
+        [--baseline-tree DIR]
 
 Data: one right elbow at 60 Hz, the upper arm and forearm on two units (timestamps 7 ms
 apart), smoothly turning. Rows:
@@ -36,6 +38,17 @@ joint angles compared), and the per-sample scipy loop as the same-run baseline.
 /proc) against the loop in this process (what Zenoh, the inbox and publishing add), the joint
 samples received, and the latency from a bundle's send to the joint message carrying its newest
 sample.
+
+`--session`: a long session, as a clinic's beds run for minutes: `--beds` beds (one unit of 2
+sensors at 120 Hz) doing the simulator's Table 4 protocol (`simulate_session`: a few patterns,
+each bed at its own phase, the ~66 s protocol over and over, so repetitions accumulate) for
+`--seconds`, through `loop.Loop` as in `--mix` (fed one bundle per pass, built as it goes:
+only the loop's steps are timed). Prints the CPU per raw sample in each `--window-s` of the
+session (late windows against the first: what grows with the session) and the analytics
+messages' size. `--baseline-tree DIR` (e.g. `git worktree add --detach /tmp/kin-base <commit>`)
+runs the same session on that tree's code in a subprocess in the same run: the ratio per
+window, and whether every Analytics payload is byte-identical (sha256 of them in order) and
+the joint angles too.
 """
 
 from __future__ import annotations
@@ -52,7 +65,9 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# `--tree DIR`: the services of another checkout (a baseline in `--session`).
+sys.path.insert(0, sys.argv[sys.argv.index("--tree") + 1] if "--tree" in sys.argv[:-1]
+                else str(Path(__file__).resolve().parents[1]))  # fmt: skip
 
 from schemas import bundles
 from schemas.batches import FLAG_CALIBRATED, SEGMENT
@@ -514,6 +529,210 @@ def service_main(a) -> int:
     return 0
 
 
+SESSION_PATTERNS = 4  # simulated Table 4 sessions the beds share (each at its own phase)
+
+
+def session_motion(patterns: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(q_upper_arm, q_forearm) (N, 4) wxyz of `patterns` simulated Table 4 sessions at
+    120 Hz (truth segment orientations; each starts and ends in the still pose, so it loops)."""
+    from services.simulator.core import simulate_session
+
+    out = []
+    for p in range(patterns):
+        s = simulate_session(rate_hz=MIX_RATE_HZ, seed=100 + p, clock_drift_ppm=0.0)
+        out.append((s.segment_quat[UP][:-1], s.segment_quat[FORE][:-1]))
+    return out
+
+
+def session_messages(beds: int, pass_ms: float, seconds: float):
+    """The `--session` inbox, built as it is taken: (now_ns, (kind, key, payload)), each bed's
+    static calibration first, then one segment bundle per pass (every bed's frames of it)."""
+    from schemas import keys
+
+    motion = session_motion(SESSION_PATTERNS)
+    t0 = 1_700_000_000_000_000_000
+    period_ns = round(1e9 / MIX_RATE_HZ)
+    cal = static_calibration("bed-0", t0)
+    for bed in range(beds):
+        b = f"bed-{bed}"
+        c = cal.model_copy(update={"bed": b})
+        yield t0, ("calibration", keys.bed_calibration("bench", b), c.to_bytes())
+    n = int(seconds * MIX_RATE_HZ)
+    stagger = np.array([bed * period_ns // beds for bed in range(beds)], np.int64)
+    # Bed b: pattern b % P from frame `phase[b]` on (its own point of the protocol).
+    phase = [(bed * 977) % len(motion[bed % SESSION_PATTERNS][0]) for bed in range(beds)]
+    pass_ns = int(pass_ms * 1e6)
+    key = keys.data("bench", "segment", "0")
+    lo = np.zeros(beds, np.int64)
+    now = t0 + pass_ns
+    last = t0 + (n - 1) * period_ns + int(stagger[-1])
+    while now <= last + pass_ns:
+        w = BundleWriter()
+        # frames k with t0 + k * period + stagger <= now
+        his = np.minimum((now - t0 - stagger) // period_ns + 1, n)
+        for bed in range(beds):
+            hi = int(his[bed])
+            if hi <= lo[bed]:
+                continue
+            k = np.arange(lo[bed], hi)
+            qu, qf = motion[bed % SESSION_PATTERNS]
+            i = (k + phase[bed]) % len(qu)
+            for seg, q in ((UP, qu), (FORE, qf)):
+                x = SEGMENT.empty(len(k))
+                x["t_ns"] = t0 + k * period_ns + stagger[bed]
+                x["quat"], x["flags"] = q[i], FLAG_CALIBRATED
+                w.add(SEGMENT, f"bed-{bed}", seg, x)
+            lo[bed] = hi
+        if len(w):
+            yield now, ("segment", key, w.finish())
+        now += pass_ns
+
+
+def session(a) -> dict:
+    """`--session` on this process's tree: CPU s per window, messages, and digests."""
+    import queue
+
+    from services.kinematics.loop import Loop
+
+    msgs = session_messages(a.beds, a.pass_ms, a.seconds)
+    now0, first = next(msgs)
+    clock = [now0]
+    sink = _Sink()
+    ana = hashlib.sha256()  # every Analytics payload in order
+    ana_n, ana_bytes = [], []  # per window: analytics messages and bytes
+
+    def put(out) -> None:
+        sink(out)
+        for key, payload in out:
+            if key.endswith("/analytics"):
+                ana.update(payload)
+                ana_n[-1] += 1
+                ana_bytes[-1] += len(payload)
+
+    # The CPU of the live analytics (each bed's snapshots of the period: its joints' queued
+    # digests, the messages and their bytes), per window, within the loop's.
+    ana_cpu: list[int] = []
+    analytics = Engine._analytics
+
+    def timed(self, bed: str):
+        c = time.thread_time_ns()
+        out = analytics(self, bed)
+        ana_cpu[-1] += time.thread_time_ns() - c
+        return out
+
+    Engine._analytics = timed
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    loop = Loop(Engine(KinematicsSettings(site="bench")), inbox, put,
+                mono_ns=lambda: clock[0], wall_ns=lambda: clock[0])  # fmt: skip
+    window_ns = int(a.window_s * 1e9)
+    cpu: list[int] = []  # thread CPU ns of the loop's steps per window of session time
+    raw: list[int] = []  # raw samples fed per window
+    gc.collect()
+
+    def step(now: int) -> None:
+        w = (now - now0) // window_ns
+        while len(cpu) <= w:
+            cpu.append(0)
+            raw.append(0)
+            ana_n.append(0)
+            ana_bytes.append(0)
+            ana_cpu.append(0)
+        c = time.thread_time_ns()
+        loop.step(timeout_s=0)
+        cpu[-1] += time.thread_time_ns() - c
+
+    import itertools
+
+    for now, item in itertools.chain([(now0, first)], msgs):
+        while (due := loop.due_ns()) < now:
+            clock[0] = max(clock[0], due)
+            step(clock[0])
+        clock[0] = now
+        if item[0] == "segment":
+            n_raw = sum(len(st.samples) for st in bundles.decode_streams(item[2]))
+        inbox.put((*item, now))
+        step(now)
+        if item[0] == "segment":
+            raw[-1] += n_raw
+    c = time.thread_time_ns()
+    loop.flush()
+    cpu[-1] += time.thread_time_ns() - c
+    return {
+        "cpu_ns": cpu,
+        "raw": raw,
+        "analytics_cpu_ns": ana_cpu,
+        "analytics_msgs": ana_n,
+        "analytics_bytes": ana_bytes,
+        "analytics_sha256": ana.hexdigest()[:16],
+        "angles_sha256": sink.angles_digest(),
+        "angles": sum(b.angles_out for b in loop.engine.beds.values()),
+    }
+
+
+def session_main(a) -> int:
+    import json
+    import subprocess
+
+    if a.json:
+        print(json.dumps(session(a)))
+        return 0
+    # Both trees in subprocesses, alternated (`--repeat`): the least CPU of each window.
+    trees = {"this tree": str(Path(__file__).resolve().parents[1])}
+    if a.baseline_tree:
+        trees["baseline"] = a.baseline_tree
+    rows: dict[str, dict] = {}
+    for _ in range(a.repeat):
+        for name, tree in trees.items():
+            cmd = [sys.executable, __file__, "--session", "--json", "--tree", tree]
+            cmd += ["--beds", str(a.beds), "--seconds", str(a.seconds), "--window-s",
+                    str(a.window_s), "--pass-ms", str(a.pass_ms)]  # fmt: skip
+            res = subprocess.run(cmd, check=True, capture_output=True, text=True)
+            r = json.loads(res.stdout)
+            if name in rows:
+                r["cpu_ns"] = [
+                    min(x, y) for x, y in zip(r["cpu_ns"], rows[name]["cpu_ns"], strict=True)
+                ]
+            rows[name] = r
+    print(
+        f"kinematics, long session: {a.beds} beds x 2 sensors x {MIX_RATE_HZ:.0f} Hz, simulated"
+        f" Table 4 protocol ({SESSION_PATTERNS} patterns, looped), one bundle per {a.pass_ms:g}"
+        f" ms pass, {a.seconds:g} s; CPU per raw sample (us) per {a.window_s:g} s window"
+    )
+    names = list(rows)
+    two = len(names) == 2
+    head = f"{'window s':>10}" + "".join(f" {n:>10}" for n in names) + (" ratio" if two else "")
+    head += " | analytics: us/msg" + "".join(f" {n:>10}" for n in names)
+    print(head + (" ratio" if two else "") + f" {'msgs':>6} {'kB/msg':>7}")
+    ref = rows[names[0]]
+    for w in range(len(ref["cpu_ns"]) - 1):  # (the last: the flush after the data)
+        us = [r["cpu_ns"][w] / 1e3 / max(r["raw"][w], 1) for r in rows.values()]
+        n, b = ref["analytics_msgs"][w], ref["analytics_bytes"][w]
+        ana = [r["analytics_cpu_ns"][w] / 1e3 / max(n, 1) for r in rows.values()]
+        line = f"{w * a.window_s:4g}-{(w + 1) * a.window_s:<5g}" + "".join(
+            f" {u:10.3f}" for u in us
+        )
+        line += f" {us[0] / us[1]:5.2f}" if two else ""
+        line += " |" + " " * 18 + "".join(f" {u:10.1f}" for u in ana)
+        line += f" {ana[0] / ana[1]:5.2f}" if two else ""
+        print(line + f" {n:6,} {b / max(n, 1) / 1e3:7.1f}")
+    for name, r in rows.items():
+        cpu, raw = r["cpu_ns"], r["raw"]
+        first, last = cpu[0] / raw[0], cpu[-2] / raw[-2]
+        tot = sum(cpu) / 1e3 / sum(raw)
+        share = sum(r["analytics_cpu_ns"]) / sum(cpu)
+        print(
+            f"{name}: {tot:.3f} us per raw sample over the session ({100 * share:.1f} % live"
+            f" analytics); the last full window / the first {last / first:.2f};"
+            f" {r['angles']:,} angles; analytics sha256"
+            f" {r['analytics_sha256']}; joint angles sha256 {r['angles_sha256']}"
+        )
+    if len(names) == 2:
+        same = [k for k in ("analytics_sha256", "angles_sha256") if rows[names[0]][k] ==
+                rows[names[1]][k]]  # fmt: skip
+        print(f"identical to the baseline: {', '.join(same) or 'nothing'}")
+    return 0
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--samples", type=int, default=120_000, help="joint samples per row")
@@ -526,7 +745,14 @@ def main() -> int:
     p.add_argument("--repeat", type=int, default=1, help="runs of each mix row (least CPU)")
     p.add_argument("--service", action="store_true", help="the mix through a real process")
     p.add_argument("--log", default="/tmp/kinematics-bench.log", help="--service: its log")
+    p.add_argument("--session", action="store_true", help="a long session (see above)")
+    p.add_argument("--window-s", type=float, default=10.0, help="--session: CPU per window")
+    p.add_argument("--baseline-tree", help="--session: also run this checkout's code")
+    p.add_argument("--tree", help="import the services from this checkout")
+    p.add_argument("--json", action="store_true", help="--session: the figures as JSON")
     a = p.parse_args()
+    if a.session:
+        return session_main(a)
     if a.service:
         return service_main(a)
     if a.mix:

@@ -12,7 +12,13 @@ angular velocity (a difference over `velocity_span_s`, deg/s) and a repetition d
 A repetition longer than `max_rep_s` is a held posture (e.g. the elbow kept at 90° for the
 pronation block), not counted. Hysteresis (two thresholds) keeps noise around one threshold
 from counting twice. The detectors run on runs of threshold zones, so per-sample Python work is
-avoided: cost is a few numpy passes per batch.
+avoided: cost is a few numpy passes per batch. A joint's trackers share what only depends on
+the times (the velocity's time base: one 2-D pass for all motions while every angle is finite).
+
+Live analytics are cumulative (every repetition so far, each period): a finished repetition
+never changes, so its JSON is kept and a snapshot's payload (`JointAnalytics.payload`) costs the
+new repetitions plus a byte join, not the whole session again (the same bytes as
+`snapshot(...).to_bytes()`).
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from schemas.joints import JOINTS, Joint
-from schemas.messages import Analytics, MotionAnalytics, Repetition
+from schemas.messages import Analytics, CalibrationQuality, MotionAnalytics, Repetition
 
 
 @dataclass(frozen=True)
@@ -63,6 +69,9 @@ _MIN, _MAX = np.minimum.reduce, np.maximum.reduce  # array.min()/max() without t
 REST, BOTH, VOID = 0, 2, 9
 DIGEST_SAMPLES = 256  # JointAnalytics runs its trackers on chunks this large
 REST_MARGIN_DEG = 2.0  # a repetition starts where the angle last sat this close to its rest level
+# A motion's empty repetition list in an Analytics payload (a key: inside a JSON string its
+# quotes would be escaped, so the bytes occur once per motion, in order).
+_NO_REPS = b'"repetitions":[]'
 
 
 @dataclass
@@ -107,6 +116,20 @@ class MotionTracker:
         self._state = REST  # excursion: 1 active; cycle: +1/-1 one extreme seen, BOTH
         self._start = 0  # index in _buf of the last rest sample before the candidate
         self._rest_first = 0  # index in _buf where the rest before the candidate began
+        self._reps_json: list[bytes] = []  # each repetition's JSON (finished: never changes)
+        self._reps_joined = (0, b"")  # (repetitions joined, their JSON list's items)
+        # Zone table (see `_zones`): with side="right", bin i holds edges[i-1] <= a < edges[i].
+        lo, hi, up = detector.low_deg, detector.high_deg, np.inf
+        self._edges: np.ndarray | None = None
+        self._lut = np.zeros(0, np.int8)
+        cycle = detector.kind == "cycle"
+        if (0 < lo < hi) if cycle else (lo < hi):  # (else the masks' overriding order decides)
+            if cycle:  # a < -hi; [-hi, -lo]; (-lo, lo); [lo, hi]; a > hi
+                self._edges = np.array([-hi, np.nextafter(-lo, up), lo, np.nextafter(hi, up)])
+                self._lut = np.array([-1, 9, 0, 9, 1], np.int8)
+            else:  # a < lo; [lo, hi]; a > hi
+                self._edges = np.array([lo, np.nextafter(hi, up)])
+                self._lut = np.array([0, 9, 1], np.int8)
 
     # --- input -----------------------------------------------------------------------------
     def push(self, t_ns: np.ndarray, deg: np.ndarray) -> list[Repetition]:
@@ -121,13 +144,27 @@ class MotionTracker:
         if len(t_ns) == 0:
             return []
         w = self._velocity(t_ns, deg)
-        self.min_deg = min(self.min_deg, float(_MIN(deg)))
-        self.max_deg = max(self.max_deg, float(_MAX(deg)))
         fin = np.isfinite(w)
         n_fin = np.count_nonzero(fin)
-        if n_fin:
-            aw = np.abs(w if n_fin == len(w) else w[fin])
-            self.peak_velocity = max(self.peak_velocity, float(_MAX(aw)))
+        peak = float(_MAX(np.abs(w if n_fin == len(w) else w[fin]))) if n_fin else None
+        return self._add(t_ns, deg, w, peak)
+
+    def _add(
+        self,
+        t_ns: np.ndarray,
+        deg: np.ndarray,
+        w: np.ndarray,
+        peak: float | None,
+        *,
+        column: np.ndarray | None = None,
+    ) -> list[Repetition]:
+        """Finite samples with their velocities (`peak` the largest finite |w|, None: none;
+        `column` the same angles as `deg` where the range is taken, default `deg`)."""
+        c = deg if column is None else column
+        self.min_deg = min(self.min_deg, float(_MIN(c)))
+        self.max_deg = max(self.max_deg, float(_MAX(c)))
+        if peak is not None:
+            self.peak_velocity = max(self.peak_velocity, peak)
         base = len(self._buf.t)
         self._buf.extend(t_ns, deg, w)
         new = self._detect(base)
@@ -142,10 +179,10 @@ class MotionTracker:
         tn = ht[n_hist:]  # the new samples
         j = ht.searchsorted(tn - self.span_ns, side="right") - 1
         np.maximum(j, 0, out=j)
-        dt = (tn - ht[j]) * 1e-9
+        dt = (tn - ht.take(j)) * 1e-9  # (take: the same as ht[j], cheaper)
         ok = (dt > 0) & (dt <= 4 * self.span_ns * 1e-9)
         w = np.full(len(tn), np.nan)
-        np.divide(ha[n_hist:] - ha[j], dt, out=w, where=ok)
+        np.divide(ha[n_hist:] - ha.take(j), dt, out=w, where=ok)
         # The history: samples within 2 spans of the newest (times increase: a suffix).
         cut = int(ht.searchsorted(ht[-1] - 2 * self.span_ns, side="left"))
         self._hist_t, self._hist_a = ht[cut:], ha[cut:]
@@ -153,6 +190,14 @@ class MotionTracker:
 
     # --- repetitions -----------------------------------------------------------------------
     def _zones(self, a: np.ndarray) -> np.ndarray:
+        """Zone of each (finite) angle: 0 rest, +1/-1 past the high threshold, 9 between."""
+        # One searchsorted over the thresholds and a table: the same zones as the masks
+        # (z[a < low] = 0; z[a > high] = 1; ...), strict inequalities kept by nextafter.
+        if self._edges is None:
+            return self._zones_masks(a)
+        return self._lut[self._edges.searchsorted(a, side="right")]
+
+    def _zones_masks(self, a: np.ndarray) -> np.ndarray:
         d = self.detector
         z = np.full(len(a), 9, np.int8)  # 9 = between thresholds: does not change state
         if d.kind == "cycle":
@@ -171,14 +216,18 @@ class MotionTracker:
         if len(idx) == 0:
             return []
         zz = z[idx]
-        starts = np.concatenate(([0], (zz[1:] != zz[:-1]).nonzero()[0] + 1))
-        ends = np.concatenate([starts[1:], [len(zz)]]) - 1
+        change = (zz[1:] != zz[:-1]).nonzero()[0]
+        if len(change) == 0:  # one run (most batches): no run arrays to build
+            runs = [(int(zz[0]), int(idx[0]) + base, int(idx[-1]) + base)]
+        else:
+            starts = np.concatenate(([0], change + 1))
+            ends = np.concatenate([starts[1:], [len(zz)]]) - 1
+            runs = zip(
+                zz[starts].tolist(), (idx[starts] + base).tolist(), (idx[ends] + base).tolist(),
+                strict=True,
+            )  # fmt: skip
         cycle = self.detector.kind == "cycle"
         new: list[Repetition] = []
-        runs = zip(
-            zz[starts].tolist(), (idx[starts] + base).tolist(), (idx[ends] + base).tolist(),
-            strict=True,
-        )  # fmt: skip
         for zone, first, last in runs:
             st = self._state
             if zone == 0:
@@ -254,15 +303,29 @@ class MotionTracker:
 
     # --- output ----------------------------------------------------------------------------
     def snapshot(self) -> MotionAnalytics:
+        return self._snapshot(list(self.repetitions))
+
+    def _snapshot(self, repetitions: list[Repetition]) -> MotionAnalytics:
         has = np.isfinite(self.min_deg)
         return MotionAnalytics(
             column=self.column,
             min_deg=float(self.min_deg) if has else 0.0,
             max_deg=float(self.max_deg) if has else 0.0,
             peak_velocity_deg_s=self.peak_velocity,
-            repetitions=list(self.repetitions),
+            repetitions=repetitions,
             counts=dict(self.counts),
         )
+
+    def repetitions_json(self) -> bytes:
+        """The items of `repetitions` as JSON (`snapshot().to_bytes()`'s list, without the
+        brackets): each repetition serialised once, the list joined once per new repetition."""
+        n, joined = self._reps_joined
+        if n != len(self.repetitions):
+            for rep in self.repetitions[len(self._reps_json) :]:
+                self._reps_json.append(rep.to_bytes())
+            joined = b",".join(self._reps_json)
+            self._reps_joined = (len(self._reps_json), joined)
+        return joined
 
 
 class JointAnalytics:
@@ -277,6 +340,11 @@ class JointAnalytics:
         self._pending_t: list[np.ndarray] = []
         self._pending_a: list[np.ndarray] = []
         self._pending_n = 0
+        # The trackers' velocity history while every angle was finite (one for all motions,
+        # `_velocity`); `_shared` False: each tracker keeps its own (a column dropped samples).
+        self._shared = True
+        self._hist_t = np.zeros(0, np.int64)
+        self._hist_a = np.zeros((len(self.joint.motions), 0))  # (M, K)
         self.trackers = [
             MotionTracker(
                 column=col,
@@ -309,18 +377,96 @@ class JointAnalytics:
         t = np.concatenate(self._pending_t)
         deg = np.rad2deg(np.concatenate(self._pending_a))
         self._pending_t, self._pending_a, self._pending_n = [], [], 0
+        m = len(self.trackers)
         new: list[Repetition] = []
+        # Each motion's angles as a contiguous row (cheap row-wise numpy calls).
+        rows = np.ascontiguousarray(deg[:, :m].T)
+        fin = np.isfinite(rows)
+        if np.count_nonzero(fin) == fin.size:
+            if self._shared:
+                w, peaks = self._velocity(t, rows)
+                for k, tr in enumerate(self.trackers):
+                    # (min/max over the column, as `push` takes it: the same reduction loop)
+                    new += tr._add(t, rows[k], w[k], None if peaks is None else peaks[k],
+                                   column=deg[:, k])  # fmt: skip
+                return new
+        elif self._shared:  # a column dropped samples: each tracker on its own from here
+            self._shared = False
+            for k, tr in enumerate(self.trackers):
+                tr._hist_t, tr._hist_a = self._hist_t, self._hist_a[k]
         for k, tr in enumerate(self.trackers):
             new += tr.push(t, deg[:, k])
+        h = self.trackers[0]._hist_t
+        if all(np.array_equal(tr._hist_t, h) for tr in self.trackers[1:]):
+            # The same velocity history again (the dropped samples aged out): shared.
+            self._hist_t = h
+            self._hist_a = np.stack([tr._hist_a for tr in self.trackers])
+            self._shared = True
         return new
 
-    def snapshot(self, *, site: str, bed: str, t_ns: int | None = None) -> Analytics:
+    def _velocity(self, t: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, list[float] | None]:
+        """`MotionTracker._velocity` of every motion at once (the same times, all finite;
+        `a` (M, N) degrees): (M, N) deg/s, and each motion's largest finite |velocity| (None:
+        none finite)."""
+        ht = np.concatenate([self._hist_t, t])
+        ha = np.concatenate([self._hist_a, a], axis=1)
+        span = self.trackers[0].span_ns
+        j = ht.searchsorted(t - span, side="right") - 1
+        np.maximum(j, 0, out=j)
+        dt = (t - ht.take(j)) * 1e-9
+        ok = (dt > 0) & (dt <= 4 * span * 1e-9)
+        w = np.full(a.shape, np.nan)
+        np.divide(a - ha.take(j, axis=1), dt, out=w, where=ok)
+        cut = int(ht.searchsorted(ht[-1] - 2 * span, side="left"))
+        self._hist_t, self._hist_a = ht[cut:], ha[:, cut:]
+        # Where the time base is valid the velocity is finite (finite angles, dt > 0).
+        n_ok = np.count_nonzero(ok)
+        if not n_ok:
+            return w, None
+        aw = np.abs(w if n_ok == len(t) else w[:, ok])
+        return w, _MAX(aw, axis=1).tolist()
+
+    def snapshot(
+        self,
+        *,
+        site: str,
+        bed: str,
+        t_ns: int | None = None,
+        calibration_quality: CalibrationQuality | None = None,
+    ) -> Analytics:
         """`schemas.messages.Analytics` of everything pushed so far."""
         self.digest()
+        return self._analytics(site, bed, t_ns, calibration_quality,
+                               [tr.snapshot() for tr in self.trackers])  # fmt: skip
+
+    def _analytics(self, site, bed, t_ns, quality, motions) -> Analytics:
         return Analytics(
             site=site,
             bed=bed,
             t_ns=self.last_t_ns if t_ns is None else int(t_ns),
             joint=self.joint_id,
-            motions=[tr.snapshot() for tr in self.trackers],
+            motions=motions,
+            calibration_quality=quality,
         )
+
+    def payload(
+        self,
+        *,
+        site: str,
+        bed: str,
+        t_ns: int | None = None,
+        calibration_quality: CalibrationQuality | None = None,
+    ) -> bytes:
+        """`snapshot(...).to_bytes()`, byte for byte, at the cost of the repetitions new since
+        the last payload: the message without repetitions, each motion's kept JSON joined in."""
+        self.digest()
+        motions = [tr._snapshot([]) for tr in self.trackers]
+        light = self._analytics(site, bed, t_ns, calibration_quality, motions).to_bytes()
+        parts = light.split(_NO_REPS)
+        if len(parts) != len(self.trackers) + 1:  # (cannot happen: see _NO_REPS)
+            return self.snapshot(site=site, bed=bed, t_ns=t_ns,
+                                 calibration_quality=calibration_quality).to_bytes()  # fmt: skip
+        out = [parts[0]]
+        for tr, part in zip(self.trackers, parts[1:], strict=True):
+            out += (b'"repetitions":[', tr.repetitions_json(), b"]", part)
+        return b"".join(out)

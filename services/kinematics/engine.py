@@ -608,7 +608,7 @@ class Engine:
 
     def _analytics(self, bed: str) -> Out:
         key = keys.bed_analytics(self.site, bed)
-        return [(key, a.to_bytes()) for a in self.beds[bed].analytics()]
+        return [(key, payload) for payload in self.beds[bed].analytics_payloads()]
 
     def _summary(self, bed: str, *, now_ns: int) -> Out:
         """End of a session: everything pending decided, final analytics out, analytics reset."""

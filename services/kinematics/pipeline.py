@@ -26,7 +26,7 @@ import numpy as np
 
 from schemas.batches import FLAG_CALIBRATED
 from schemas.joints import joints_for, split_joint_id
-from schemas.messages import Analytics, Calibration, SensorCalibration
+from schemas.messages import Analytics, Calibration, CalibrationQuality, SensorCalibration
 from schemas.quat import qangle, qconj, qmirror, qmul
 from services.kinematics.align import MS, Aligned, JointAligner
 from services.kinematics.analytics import JointAnalytics
@@ -483,13 +483,28 @@ class BedKinematics:
     # --- analytics -------------------------------------------------------------------------
     def analytics(self) -> list[Analytics]:
         """Current analytics of every joint that produced samples."""
+        return [
+            js.analytics.snapshot(site=self.site, bed=self.bed, calibration_quality=q)
+            for js, q in self._analytics_joints()
+        ]
+
+    def analytics_payloads(self) -> list[bytes]:
+        """`analytics()` as their messages' bytes (the same bytes), at the cost of what is new
+        since the last (`JointAnalytics.payload`): what the service publishes every period."""
+        return [
+            js.analytics.payload(site=self.site, bed=self.bed, calibration_quality=q)
+            for js, q in self._analytics_joints()
+        ]
+
+    def _analytics_joints(self) -> list[tuple[JointState, CalibrationQuality | None]]:
+        """The joints that produced samples, with their calibration quality message."""
         out = []
         t_cal = self.static.t_ns if self.static is not None else 0
         for js in self.joints.values():
             if not js.analytics.samples:
                 continue
-            a = js.analytics.snapshot(site=self.site, bed=self.bed)
             q = self.joint_quality(js)
+            msg = None
             if q is not None:
                 # The message of a figure is built once (the figure changes with a calibration
                 # or an estimate, the analytics every period).
@@ -497,8 +512,7 @@ class BedKinematics:
                 if seen is not q or t_seen != t_cal:
                     msg = q.message(calibration_t_ns=t_cal)
                     js.quality_message = (q, t_cal, msg)
-                a = a.model_copy(update={"calibration_quality": msg})
-            out.append(a)
+            out.append((js, msg))
         return out
 
     def reset_session(self) -> None:

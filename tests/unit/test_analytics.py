@@ -167,3 +167,86 @@ def test_engine_publishes_the_summary_on_stop_and_when_idle() -> None:
     (b,) = analytics(eng.tick(now_ns=10**11 + 6 * 10**9))
     assert [m.counts for m in b.motions] == [m.counts for m in a.motions]  # started afresh
     assert analytics(eng.tick(now_ns=10**11 + 9 * 10**9)) == []  # once
+
+
+def _session_deg(seed: int, *, nan_at: tuple[int, int] | None = None):
+    """A simulated elbow session (flexion, pronation, an unused third column) in degrees with
+    measurement noise; `nan_at` (first, last) sample rows where the pronation is missing."""
+    s = simulate_session(arm="right", rate_hz=120.0, seed=seed)
+    t = (s.t_s * 1e9).astype(np.int64)
+    rng = np.random.default_rng(seed)
+    deg = np.column_stack([s.angles["right_elbow_flexion_deg"],
+                           s.angles["right_forearm_pronation_deg"], np.zeros(len(t))])  # fmt: skip
+    deg[:, :2] += rng.normal(scale=0.5, size=(len(t), 2))
+    if nan_at is not None:
+        deg[nan_at[0] : nan_at[1], 1] = np.nan
+    return t, deg
+
+
+@pytest.mark.parametrize("nan_at", [None, (1310, 1325), (3119, 3120), (3000, 3001), (0, 600)])
+def test_joint_analytics_equal_each_motion_tracked_alone(nan_at) -> None:
+    # The joint's trackers share the velocity's time base while every angle is finite, and go
+    # back to their own after a column drops samples (then share again): the analytics are
+    # those of one MotionTracker per column fed on its own, value for value.
+    t, deg = _session_deg(3, nan_at=nan_at)
+    ja = JointAnalytics(side="right", joint="elbow")
+    alone = [
+        MotionTracker(column=tr.column, name=tr.exercise, detector=tr.detector)
+        for tr in ja.trackers
+    ]
+    rad = np.deg2rad(deg)
+    shared_seen = []
+    for i in range(0, len(t), 120):  # a digest per second, as the live analytics take them
+        ja.push(t[i : i + 120], rad[i : i + 120])
+        ja.digest()
+        shared_seen.append(ja._shared)
+        for k, tr in enumerate(alone):
+            tr.push(t[i : i + 120], np.rad2deg(rad[i : i + 120, k]))
+    got = ja.snapshot(site="s", bed="b").motions
+    assert got == [tr.snapshot() for tr in alone]
+    assert got[0].counts == {"flexion_90": 5, "flexion_max": 5}
+    assert got[1].counts == {"pronation": 5}
+    # Shared again at the end; a digest ending with the pronation's last samples missing
+    # left the trackers on their own histories (NaN inside a digest: shared again at once).
+    assert shared_seen[-1]
+    assert all(shared_seen) == (nan_at is None or nan_at == (3000, 3001))
+
+
+@pytest.mark.parametrize("chunk", [3, 120, 1000])
+def test_payload_is_the_snapshots_bytes_throughout_a_session(chunk: int) -> None:
+    # The cumulative Analytics payload, built from each repetition's kept JSON, is the
+    # message's own serialisation byte for byte at every period (with a quality figure too).
+    from schemas.messages import Analytics, CalibrationQuality, from_bytes
+
+    q = CalibrationQuality(joint="right_elbow", grade="fair", uncertainty_deg=1.25,
+                           stillness_deg=0.1, stillness_margin=3.0, gravity_deg=0.5,
+                           notes=['a "quoted" note: "repetitions":[]'])  # fmt: skip
+    t, deg = _session_deg(4, nan_at=(2000, 2100))
+    ja = JointAnalytics(side="right", joint="elbow")
+    rad = np.deg2rad(deg)
+    n_reps = []
+    for i in range(0, len(t), chunk):
+        ja.push(t[i : i + chunk], rad[i : i + chunk])
+        if i % 360 < chunk:
+            quality = q if i % 720 < chunk else None
+            p = ja.payload(site="s", bed="b-1", calibration_quality=quality)
+            snap = ja.snapshot(site="s", bed="b-1", calibration_quality=quality)
+            assert p == snap.to_bytes()
+            assert from_bytes(Analytics, p) == snap
+            n_reps.append(sum(len(m.repetitions) for m in snap.motions))
+    assert n_reps[-1] == 15 and len(set(n_reps)) > 5  # repetitions came in between them
+
+
+def test_zone_table_equals_the_threshold_masks() -> None:
+    # The zones from one searchsorted are those of the masks, at the thresholds exactly too.
+    from services.kinematics.analytics import DETECTORS
+
+    rng = np.random.default_rng(0)
+    for det in [*DETECTORS.values(), DEFAULT_DETECTOR, Detector("cycle", 0.0, 5.0)]:
+        tr = MotionTracker(column="c", name="m", detector=det)
+        edges = [det.low_deg, det.high_deg]
+        exact = np.array([s * np.nextafter(e, d) for e in edges for s in (1, -1)
+                          for d in (-np.inf, 0, np.inf)] + [0.0, -0.0])  # fmt: skip
+        a = np.concatenate([exact, rng.uniform(-200, 200, 1000)])
+        assert np.array_equal(tr._zones(a), tr._zones_masks(a)), det
+        assert tr._zones(a).dtype == np.int8
