@@ -126,17 +126,18 @@ def join_streams(kind: BatchKind, heads: list[bytes], records: bytes, ends: list
     if not n.all():  # rare: keep the streams with samples
         keep = np.flatnonzero(n > 0).tolist()
         heads, e, n = [heads[k] for k in keep], e[keep], n[keep]
-    counts = n.astype("<u4").tobytes()
-    cut = list(range(0, len(counts) + 1, 4))
+    # Views, not copies: the join copies every byte once.
+    counts, recs = memoryview(n.astype("<u4").tobytes()), memoryview(records)
+    cut = range(0, 4 * len(n) + 1, 4)
     b = (e * size).tolist()
     parts = zip(
         map(counts.__getitem__, map(slice, cut, cut[1:])),
         heads,
-        map(records.__getitem__, map(slice, [0, *b[:-1]], b)),
+        map(recs.__getitem__, map(slice, [0, *b[:-1]], b)),
         strict=True,
     )
     head = _HEAD.pack(MAGIC, VERSION, BUNDLE_CODE, len(n))
-    return head + b"".join(chain.from_iterable(parts))
+    return b"".join(chain((head,), chain.from_iterable(parts)))
 
 
 _names: dict[bytes, tuple[str, str]] = {}

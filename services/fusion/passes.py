@@ -12,7 +12,8 @@ per-sensor path (`_run`), which gives the same numbers.
 from __future__ import annotations
 
 import logging
-from operator import attrgetter
+from itertools import repeat
+from operator import attrgetter, is_not
 from typing import Any
 
 import numpy as np
@@ -41,7 +42,6 @@ log = logging.getLogger("kinestream.fusion")
 _clock_of = attrgetter("clock")  # Route -> its SessionClock, for map() over a pass's routes
 _newest_piece_issued = SessionClock.newest_piece_issued
 _kind_of, _records_of, _n_of = attrgetter("kind"), attrgetter("records"), attrgetter("n")  # Part
-_ONLY_IMU = {IMU}
 # A sensor's output of a pass: its `Orientations`, or k: sensor k of the pass block, whose
 # released rows went through VQF as they are (its output in the block's `vqf` columns).
 Result = tuple[Route, "Orientations | int"]
@@ -194,7 +194,7 @@ class FusionPass:
                 n = p.n
             else:
                 # Many parts (a busy pass gathers several ingest bundles): C-level maps.
-                if set(map(_kind_of, parts)) != _ONLY_IMU:
+                if any(map(is_not, map(_kind_of, parts), repeat(IMU))):  # (no kind hashing)
                     continue
                 held = st.buffer
                 if held.pending:
