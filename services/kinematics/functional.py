@@ -148,6 +148,10 @@ class FunctionalParams:
     # the attempt runs, not on the data).
     progressive_range_deg: float = 0.0
     progressive_step_deg: float = 10.0
+    # The rising estimate also takes the movement's start below `flexion_low_deg` (the usable
+    # increments of this long before the excursion opened): the 30° checkpoint then has the
+    # rise from the rest, not only from 20°.
+    progressive_lead_s: float = 0.5
     max_axis_ratio: float = 0.25
     max_spread_deg: float = 2.0
     max_outlier_fraction: float = 0.25
@@ -344,6 +348,9 @@ class AxisRepetition:
     # of the axis within one repetition, the first repetition's significance
     halves: np.ndarray | None = None
     half_count: np.ndarray | None = None  # (2, k)
+    # A rising repetition's (`Repetitions.partial`) per stream: the direction of each of its
+    # increments (n_k, 3), each a measurement of the axis (its significance)
+    part_axes: tuple[np.ndarray, ...] | None = None
 
 
 class Repetitions:
@@ -352,10 +359,12 @@ class Repetitions:
     `streams` increment streams (streaming: state carries over between `feed` calls).
 
     With `checkpoint_deg` > 0, until `checkpoint_reps` are complete: each time the open
-    excursion rises through `checkpoint_deg` + k `checkpoint_step_deg` above its rest,
-    `partial` becomes the repetition so far (ending at that sample; `halves` its first and
-    second half of increments), until the excursion ends. `events` counts completions,
-    checkpoints and the end of an excursion that had a `partial` without becoming one."""
+    excursion rises through `checkpoint_deg` + k `checkpoint_step_deg` above its rest, the
+    repetition so far (ending at that pair; `part_axes` its increments' directions, with those
+    of the movement's start below `low` over `lead_ns`) is queued in `partials`, until one is
+    `settled` (accepted: no more checkpoints) or the excursion ends. `events` counts
+    completions, checkpoints and the end of an excursion that had one without becoming a
+    repetition."""
 
     def __init__(
         self,
@@ -367,6 +376,7 @@ class Repetitions:
         checkpoint_deg: float = 0.0,
         checkpoint_step_deg: float = 10.0,
         checkpoint_reps: int = 1,
+        lead_ns: int = 0,
     ) -> None:
         self.low = low_deg
         self.min_range = min_range_deg
@@ -375,11 +385,16 @@ class Repetitions:
         self.checkpoint = checkpoint_deg
         self.checkpoint_step = max(checkpoint_step_deg, 1e-6)
         self.checkpoint_reps = checkpoint_reps
+        self.lead_ns = lead_ns
+        # The usable increments of the last `lead_ns` below `low` (the movement's start before
+        # the excursion opens), per stream: (end times, increments) chunks; `partials` only.
+        self._lead: list[list[tuple[np.ndarray, np.ndarray]]] = [[] for _ in range(streams)]
         self.done: deque[AxisRepetition] = deque(maxlen=MAX_REPS)
         self.completed = 0  # ever, including forgotten ones
         self.events = 0
-        self.partial: AxisRepetition | None = None
-        self.ended_ns = 0  # when the latest excursion that had a `partial` ended
+        self.partials: list[AxisRepetition] = []  # the open excursion's, not yet estimated
+        self.settled: AxisRepetition | None = None  # the open excursion's accepted one
+        self.ended_ns = 0  # when the latest excursion that had a checkpoint ended
         self.open = False
         self._rest = np.inf  # lowest reading since the last excursion
         self._last_ns = 0
@@ -400,7 +415,8 @@ class Repetitions:
         self._half_n = np.zeros((2, self.streams), dtype=np.int64)
         self._incs: list[list[np.ndarray]] = [[] for _ in range(self.streams)]  # progressive
         self._level = 0  # checkpoints this excursion has passed
-        self.partial = None
+        self._snapped = False  # it had a checkpoint
+        self.partials, self.settled = [], None
 
     def feed(
         self,
@@ -417,6 +433,8 @@ class Repetitions:
         if not self.open and not inside.any():  # the common case: resting, or other movement
             if ok.any():
                 self._rest = min(self._rest, float(value[ok].min()))
+            if self.lead_ns and self.progressive:
+                self._keep_lead(t_ns, vecs, 0, len(t_ns))
             self._last_ns = int(t_ns[-1])
             return
         flips = np.flatnonzero(inside[1:] != inside[:-1]) + 1
@@ -428,12 +446,19 @@ class Repetitions:
                 good = ok[a:b]
                 if good.any():
                     self._rest = min(self._rest, float(value[a:b][good].min()))
+                if self.lead_ns and self.progressive:
+                    self._keep_lead(t_ns, vecs, a, b)
                 continue
             if not self.open:
                 self.open = True
                 self._reset_run()
                 self._start_ns = int(t_ns[a])
-            c = self._checkpoint(value[a:b]) if self.progressive else None
+                if self.progressive:  # the movement's start below `low` leads the excursion
+                    since = self._start_ns - self.lead_ns
+                    for k in range(self.streams):
+                        self._incs[k] = [u[tl >= since] for tl, u in self._lead[k]]
+                self._lead = [[] for _ in range(self.streams)]
+            cps = self._checkpoints(value[a:b]) if self.progressive and not self.settled else []
             j = int(np.argmax(value[a:b]))
             split = 0  # increments [a, a + split) rise to a new peak, the rest fall after it
             if float(value[a + j]) > self._peak:
@@ -454,51 +479,61 @@ class Repetitions:
                     self._half_n[h, k] += len(uh)
                 if self.progressive:
                     self._incs[k].append(u)
-            if c is not None:
+            for c in cps:
                 self._snapshot(a, c, t_ns, value, vecs)
         self._last_ns = int(t_ns[-1])
 
-    def _checkpoint(self, value: np.ndarray) -> int | None:
-        """Offset in `value` (a run's readings) of the newest checkpoint passed in it, if any."""
+    def _keep_lead(self, t_ns: np.ndarray, vecs: list, a: int, b: int) -> None:
+        """Keep the usable increments of pairs [a, b) (below `low`) of the last `lead_ns`."""
+        since = int(t_ns[b - 1]) - self.lead_ns
+        for k, (v, _, m) in enumerate(vecs):
+            use = m[a:b]
+            chunks = [(tl, u) for tl, u in self._lead[k] if tl[-1] >= since]
+            if use.any():
+                chunks.append((t_ns[a:b][use], v[a:b][use]))
+            self._lead[k] = chunks
+
+    def _checkpoints(self, value: np.ndarray) -> list[int]:
+        """Offsets in `value` (a run's readings) where it passed a new checkpoint, in order
+        (every one, however the stream was chunked)."""
         rest = self._rest if np.isfinite(self._rest) else self.low
         level = np.floor(
             (np.maximum.accumulate(value) - rest - self.checkpoint) / self.checkpoint_step
         )
-        level = level.astype(np.int64) + 1
-        new = np.flatnonzero(level > self._level)
-        if not len(new):
-            return None
-        top = int(level[new[-1]])
-        c = int(new[np.searchsorted(level[new], top)])  # where the newest level was reached
-        self._level = top
-        return c
+        level = np.maximum(level.astype(np.int64) + 1, self._level)
+        up = np.flatnonzero(np.diff(np.concatenate([[self._level], level])) > 0)
+        if len(up):
+            self._level = int(level[-1])
+        return up.tolist()
 
     def _snapshot(self, a: int, c: int, t_ns: np.ndarray, value: np.ndarray, vecs: list) -> None:
-        """`partial`: the open excursion up to pair a + c (the increments of this run before
-        pair a are in `_incs` minus the latest chunk, which holds [a, b))."""
+        """Queue the open excursion up to pair a + c in `partials` (the increments of this run
+        before pair a are in `_incs` minus the latest chunk, which holds [a, b))."""
         scat, exc, cnt = np.zeros((self.streams, 3, 3)), np.zeros(self.streams), []
-        halves = np.zeros((2, self.streams, 3, 3))
-        half_n = np.zeros((2, self.streams), dtype=np.int64)
+        parts = []
         for k, (v, _, m) in enumerate(vecs):
             sl = slice(a, a + c + 1)
             u = np.concatenate([*self._incs[k][:-1], v[sl][m[sl]]])
             scat[k] = u.T @ u
-            exc[k] = float(np.linalg.norm(u, axis=1).sum())
+            norm = np.linalg.norm(u, axis=1)
+            exc[k] = float(norm.sum())
             cnt.append(len(u))
-            mid = len(u) // 2  # first and second half of the increments: two measurements
-            halves[0, k], halves[1, k] = u[:mid].T @ u[:mid], u[mid:].T @ u[mid:]
-            half_n[:, k] = (mid, len(u) - mid)
+            parts.append(u / norm[:, None])
         t_c = int(t_ns[a + c])
-        self.partial = AxisRepetition(
-            scat, exc, np.asarray(cnt), t_c, float(value[a + c]), halves, half_n
+        self.partials.append(
+            AxisRepetition(
+                scat, exc, np.asarray(cnt), t_c, float(value[a + c]), part_axes=tuple(parts)
+            )
         )
+        self._snapped = True
         self.events += 1
 
     def _close(self, t_end_ns: int, clean: bool) -> None:
         self.open = False
         rest = self._rest if np.isfinite(self._rest) else self.low
         self._rest = np.inf
-        had_partial, self.partial, self._incs = self.partial is not None, None, []
+        had_partial, self._incs = self._snapped, []
+        self.partials, self.settled, self._snapped = [], None, False
         if had_partial:
             self.ended_ns = t_end_ns
         if (
@@ -570,7 +605,11 @@ def axis_estimate(
 
 def half_axes(rep: AxisRepetition, stream: int, axis: np.ndarray) -> np.ndarray | None:
     """(2, 3) the principal axes of a repetition's rising and falling halves of increment
-    stream `stream`, signed like `axis`; None when a half has fewer than 3 increments."""
+    stream `stream`, signed like `axis`; None when a half has fewer than 3 increments. A
+    rising repetition's: its increments' directions (n, 3), None when fewer than 3."""
+    if rep.part_axes is not None:
+        ax = rep.part_axes[stream]
+        return ax * np.where(ax @ axis < 0, -1.0, 1.0)[:, None] if len(ax) >= 3 else None
     if rep.halves is None or rep.half_count is None or rep.half_count[:, stream].min() < 3:
         return None
     ax = np.linalg.eigh(rep.halves[:, stream])[1][:, :, 2]
@@ -733,6 +772,7 @@ class FunctionalCalibrator:
             checkpoint_deg=p.progressive_range_deg,
             checkpoint_step_deg=p.progressive_step_deg,
             checkpoint_reps=p.min_flexion_reps,
+            lead_ns=int(p.progressive_lead_s * 1e9),
         )
         self.pronation = Repetitions(
             low_deg=p.pronation_low_deg, min_range_deg=pron_range, max_ns=max_ns, streams=1
@@ -835,11 +875,24 @@ class FunctionalCalibrator:
         `min_flexion_reps` are complete, with the rising one up to its newest checkpoint."""
         self._digest()
         self._seen = (self.flexion.events, self.pronation.events)
-        flex = list(self.flexion.done)
-        partial = self.flexion.partial if self.flexion.progressive else None
-        ends = [r.t_end_ns for reps in (self.flexion.done, self.pronation.done) for r in reps]
-        self.evidence_ns = max([*ends, partial.t_end_ns if partial else 0, self.flexion.ended_ns])
-        res = self._estimate(flex if partial is None else [*flex, partial])
+        fx = self.flexion
+        flex = list(fx.done)
+        ends = [r.t_end_ns for reps in (fx.done, self.pronation.done) for r in reps]
+        partial = None
+        if fx.progressive and fx.settled is not None:  # the open excursion's accepted one
+            partial = fx.settled
+            res = self._estimate([*flex, partial])
+        elif fx.progressive and fx.partials:
+            # Every checkpoint in order until one is accepted (then no more this excursion):
+            # the same outcome however the stream was chunked and the attempts timed.
+            while fx.partials:
+                partial = fx.partials.pop(0)
+                res = self._estimate([*flex, partial])
+                if res.ok:
+                    fx.settled, fx.partials = partial, []
+        else:
+            res = self._estimate(flex)
+        self.evidence_ns = max([*ends, partial.t_end_ns if partial else fx.ended_ns])
         if res.ok:
             self._partial_ok = partial is not None
         elif self._partial_ok:
