@@ -22,7 +22,12 @@ on a simulated clock (ticks every 50 ms of session time, chunks every 0.5 s, vie
 30 Hz as by default); printed: CPU µs per raw sample and the ratio to the bare loop writing the
 same messages.
 
-    python benchmarks/recorder.py --pipeline [--beds 250] [--seconds 4] [--repeat 3]
+    python benchmarks/recorder.py --pipeline [--beds 250] [--seconds 4] [--repeat 3] [--topics]
+
+`--topics` also prints, for the first bed's file of the last run, each topic's share of the
+message bytes (record heads included: what the chunks compress) and of the file, and the size
+of each health report as published and as that bed's file holds it (services/recorder/
+bed_health.py: only the bed's own entries).
 """
 
 from __future__ import annotations
@@ -284,6 +289,8 @@ def pipeline_main(a) -> None:
             split = ", ".join(f"{k} {v / n * 1e6:.2f}" for k, v in cpu.items())
             print(f"  run {rep}: {us:.2f} µs CPU per raw sample (steady state: {split}), bare"
                   f" loop {base_us:.2f} µs")  # fmt: skip
+            if a.topics and rep == a.repeat - 1:
+                print_topics(min(files, key=lambda f: int(f.parent.name.split("-")[1])), msgs)
             shutil.rmtree(data, ignore_errors=True)
             (root / f"bare-{rep}.mcap").unlink()
         print(
@@ -293,6 +300,49 @@ def pipeline_main(a) -> None:
         )
     finally:
         shutil.rmtree(root, ignore_errors=True)
+
+
+def _topic_group(topic: str) -> str:
+    """A topic with its unit, sensor, segment and joint left out (`unit/*/imu`)."""
+    if "/health/" in topic:
+        return "health/" + topic.split("/health/")[1]
+    if topic.startswith("/viewer/"):
+        return "/viewer/" + topic.split("/")[2]
+    if "/unit/" in topic:
+        return "unit/*/" + topic.rsplit("/", 1)[1]
+    if "/bed/" in topic:
+        return "bed/*/" + topic.split("/bed/")[1].split("/")[1]
+    return topic
+
+
+def print_topics(path: Path, msgs) -> None:
+    """Each topic group's share of one file's message bytes, and each health report's size
+    as published (the last of each) and as this file holds it."""
+    import zstandard
+
+    size: dict[str, int] = {}
+    count: dict[str, int] = {}
+    data: dict[str, list[bytes]] = {}
+    written: dict[str, int] = {}
+    for _, ch, m in scan(path):
+        g = _topic_group(ch.topic)
+        size[g] = size.get(g, 0) + len(m.data) + 31  # the Message record's head
+        count[g] = count.get(g, 0) + 1
+        data.setdefault(g, []).append(m.data)
+        if g.startswith("health/"):
+            written[g] = len(m.data)
+    z = zstandard.ZstdCompressor(level=1)
+    packed = {g: len(z.compress(b"".join(v))) for g, v in data.items()}
+    total, ztotal = sum(size.values()), sum(packed.values())
+    print(f"{path.parent.name}'s file: {path.stat().st_size:,} bytes, messages {total:,} bytes")
+    print(f"  {'bytes %':>7s} {'zstd %':>6s} {'bytes':>10s} {'msgs':>6s}  topic   (zstd %: each"
+          " topic's messages compressed alone, at level 1)")  # fmt: skip
+    for g in sorted(size, key=size.get, reverse=True):
+        print(f"  {size[g] / total * 100:7.2f} {packed[g] / ztotal * 100:6.2f} {size[g]:10,d}"
+              f" {count[g]:6d}  {g}")  # fmt: skip
+    published = {_topic_group(k): len(p) for k, p, _ in msgs if "/health/" in k}
+    for g, n in sorted(published.items()):
+        print(f"  {g}: {n:,} bytes published, {written.get(g, 0):,} in this file")
 
 
 def run_recorder(msgs, cfg, data: Path, *, viewer: bool, decimation: int = 1) -> tuple[float, list]:
@@ -421,6 +471,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="best of N runs (CPU time)")
     ap.add_argument("--zenoh", action="store_true", help="also: a real recorder process via Zenoh")
     ap.add_argument("--pipeline", action="store_true", help="the pipeline's mix (issue 9)")
+    ap.add_argument("--topics", action="store_true", help="--pipeline: bytes per topic, health")
     a = ap.parse_args()
     a.beds = a.beds or (250 if a.pipeline else 10)
     a.seconds = a.seconds or (4.0 if a.pipeline else 6.0)

@@ -50,8 +50,10 @@ from schemas.batches import (
     IMU,
     JOINT,
     KINDS,
+    MAGIC,
     ORIENTATION,
     SEGMENT,
+    VERSION,
     BatchKind,
     decode,
     header,
@@ -67,6 +69,7 @@ from schemas.messages import (
     IngestHealth,
     KinematicsHealth,
     Message,
+    RecorderHealth,
     SessionCommand,
     SessionEvent,
     SessionSummary,
@@ -74,6 +77,7 @@ from schemas.messages import (
     from_bytes,
 )
 from services.recorder import viewer_channels as vc
+from services.recorder.bed_health import BedShare
 from services.recorder.sessions import (
     ALL_ACTIVE,
     BedRouter,
@@ -109,6 +113,13 @@ _BED_JSON: dict[str, type[Message]] = {
     "summary": SessionSummary,
     "command": SessionCommand,
 }
+
+
+def _sensors_of(config: ClinicConfig | None) -> dict[str, tuple[tuple[str, int], ...]] | None:
+    """bed -> its (unit, sensor) pairs in the configuration's order (None: no configuration)."""
+    if config is None:
+        return None
+    return {b.id: tuple((a.unit, a.sensor) for a in b.sensors) for b in config.beds}
 
 
 def software_version() -> str:
@@ -348,6 +359,7 @@ class Recorder:
         self.settings = settings
         self.site = settings.site
         self.config = config
+        self._sensors_of = _sensors_of(config)
         self.router = BedRouter(
             site=self.site, config=config, beds=settings.beds, owns=settings.owns
         )
@@ -361,9 +373,13 @@ class Recorder:
             self._stream_route
         )
         # A bundle's stream -> its route's time offset and record size, and the open sessions'
-        # HeldBatch of its topic (every bed it routes to has a session): the hot path. Emptied
-        # when sessions or routes change.
+        # HeldBatch of its topic (every bed it routes to has a session; none: a stream no bed
+        # claims): the hot path. Emptied when sessions or routes change (`_forget_streams`).
         self._held: dict[tuple, tuple[int, int, tuple[HeldBatch, ...]]] = {}
+        # The same per stage, by the stream's identity as a bundle spells it (its header less
+        # the count: kind code, lengths, owner, name), validated when it was cached: a bundle
+        # whose streams all have one is recorded without decoding a name (`_bundle_fast`).
+        self._fast: dict[str, dict[bytes, tuple[int, int, tuple[HeldBatch, ...]]]] = {}
         self._schemas: dict[type[Message], bytes] = {}
         self._mono = mono
         self._wall_ns = wall_ns
@@ -381,6 +397,9 @@ class Recorder:
         # Publishes the recorder's own session events and summaries (set by the Zenoh edge,
         # which must not deliver them back to this process).
         self.publish: Callable[[str, bytes], None] | None = None
+        # What a session's end announces, published once its file (or, at `close`, every
+        # file) has its footer: a publication that blocks must not leave files torn.
+        self._outbox: list[tuple[str, bytes]] | None = None
         self._trigger_ns: int | None = None
         # counters (also for the logs at exit)
         self.received = 0
@@ -422,10 +441,16 @@ class Recorder:
     def set_config(self, config: ClinicConfig | None) -> None:
         """A new sensor assignment (run time): new keys route by it; open sessions continue."""
         self.config = config
+        self._sensors_of = _sensors_of(config)
         self.router.set_config(config)
         self._routes.clear()
         self._streams.clear()
+        self._forget_streams()
+
+    def _forget_streams(self) -> None:
+        """Empty the hot path's caches (sessions or routes changed)."""
         self._held.clear()
+        self._fast.clear()
 
     def _classify(self, key: str) -> Route:
         return classify(key, self.router.beds_for(key))
@@ -436,6 +461,9 @@ class Recorder:
         `bed_joint`), exactly as if it had come alone. The common path does per stream only
         dictionary lookups and byte joins: arrays are built per topic when written."""
         self.received += 1
+        fast = self._fast.get(stage)
+        if fast is not None and self._bundle_fast(fast, payload, recv_ns):
+            return
         if stage not in _TOPICS:
             self.unrouted += 1
             return
@@ -456,6 +484,9 @@ class Recorder:
                 self._stream_slow(sid, st, recv_ns, seen)
                 continue
             off, size, hs = hit
+            if not hs:  # no bed claims it
+                self.unrouted += 1
+                continue
             t0 = unpack(records, off)[0]
             t1 = unpack(records, (n - 1) * size + off)[0] if n > 1 else t0
             if t0 < 0 or t1 < 0:  # not a time MCAP can hold (from another publisher)
@@ -479,6 +510,79 @@ class Recorder:
                     self._flush_held(s)
         if touched:  # open sessions: on_data would only note the time (no actions)
             self.manager.note_data([b for b in touched if b not in seen], self._mono())
+        # The streams cached now, for the next bundles' hot path: by their bytes. (After the
+        # loop: opening a session empties the caches.)
+        fast = self._fast.setdefault(stage, {})
+        for kind, owner, name, _, _ in streams:
+            hit = cached.get((stage, owner, name, kind.code))
+            if hit is not None:
+                o, m = owner.encode(), name.encode()
+                if len(fast) >= keys.MAX_ROUTES:  # bounded, as _held
+                    fast.clear()
+                fast[bytes((kind.code, len(o), len(m))) + o + m] = hit
+
+    def _bundle_fast(self, fast: dict, payload: bytes, recv_ns: int) -> bool:
+        """`handle_bundle`'s common case: a bundle whose every stream is in `fast` (by its
+        identity bytes), walked as `bundles.iter_raw` does and checked whole first; the same
+        samples held, the same counts. False (nothing done): not that case, the general path
+        decides (a fault, a new stream)."""
+        raw = payload if type(payload) is bytes else bytes(payload)
+        size = len(raw)
+        if size < HEADER_SIZE:
+            return False
+        magic, version, code, count = bundles.BUNDLE_HEAD.unpack_from(raw)
+        if magic != MAGIC or version != VERSION or code != bundles.BUNDLE_CODE:
+            return False
+        if count > bundles.MAX_STREAMS:
+            return False
+        head, get = bundles.STREAM_HEAD.unpack_from, fast.get
+        off, found = HEADER_SIZE, []
+        for _ in range(count):
+            if off + 7 > size:
+                return False
+            n, _, lo, ln = head(raw, off)
+            b = off + 7 + lo + ln
+            hit = get(raw[off + 4 : b])
+            if hit is None:
+                return False
+            end = b + n * hit[1]
+            if end > size or not n:
+                return False
+            found.append((hit, b, end, n))
+            off = end
+        if off != size:
+            return False
+        unpack, stamp = _I64.unpack_from, self.received
+        touched: list[str] = []  # the beds of the open sessions fed
+        for (toff, itemsize, hs), b, end, n in found:  # handle_bundle's loop, the same
+            if not hs:  # no bed claims it
+                self.unrouted += 1
+                continue
+            records = raw[b:end]
+            t0 = unpack(raw, b + toff)[0]
+            t1 = unpack(raw, b + (n - 1) * itemsize + toff)[0] if n > 1 else t0
+            if t0 < 0 or t1 < 0:  # not a time MCAP can hold (from another publisher)
+                self.bad_times += 1
+                self.refuse("time", example=f"on {hs[0].key}: t_ns {t0}..{t1}")
+                t0 = t1 = recv_ns
+            for h in hs:
+                s = h.session
+                if s.touched != stamp:
+                    s.touched = stamp
+                    touched.append(s.bed)
+                if not h.parts:
+                    h.log_time, h.publish_time = t0, recv_ns
+                h.parts.append(records)
+                h.n += n
+                h.last_ns = t1
+                if h.recv is not None:
+                    h.recv.append(recv_ns)
+                s.held_n += n
+                if s.held_n >= _HELD_BLOCK:
+                    self._flush_held(s)
+        if touched:
+            self.manager.note_data(touched, self._mono())
+        return True
 
     def _stream_slow(self, sid: tuple, st, recv_ns: int, seen: set[str]) -> None:
         """One stream of a bundle by the general path; caches its HeldBatch objects for the
@@ -495,6 +599,9 @@ class Recorder:
         key, r = hit
         if not r.beds:
             self.unrouted += 1
+            if len(self._held) >= keys.MAX_ROUTES:
+                self._forget_streams()
+            self._held[sid] = (0, st.kind.dtype.itemsize, ())  # counted, never held
             return
         self._batch_of(key, r, st.records, st.n, recv_ns, seen)
         hs = []
@@ -505,7 +612,7 @@ class Recorder:
                 return
             hs.append(h)
         if len(self._held) >= keys.MAX_ROUTES:  # bounded: stream names come from the network
-            self._held.clear()
+            self._forget_streams()
         self._held[sid] = (r.time_offset, r.itemsize, tuple(hs))
 
     def _stream_route(self, stream: tuple) -> tuple[str, Route] | None:
@@ -593,7 +700,14 @@ class Recorder:
                 return
         t = getattr(msg, "t_ns", None) or getattr(msg, "t_host_ns", None)
         log_time = int(t) if isinstance(t, int) and 0 < t < _T_MAX else recv_ns
-        beds = tuple(self.manager.active_beds()) if r.beds == (ALL_ACTIVE,) else r.beds
+        share = None
+        if r.beds == (ALL_ACTIVE,):
+            beds = tuple(self.manager.active_beds())
+            if isinstance(msg, IngestHealth | KinematicsHealth | RecorderHealth):
+                # Each bed's file: the report less other beds' entries (bed_health.py).
+                share = BedShare(msg, payload, sensors=self._sensors_of)
+        else:
+            beds = r.beds
         now = self._mono()
         for bed in beds:
             if r.what == "command" and isinstance(msg, SessionCommand):
@@ -601,10 +715,11 @@ class Recorder:
                     self._apply(action)
             s = self.sessions.get(bed)
             if s is not None:
+                data = payload if share is None else share.payload(bed)
                 self._write_json(
-                    s, key, r.model if msg is not None else None, payload, log_time, recv_ns
+                    s, key, r.model if msg is not None else None, data, log_time, recv_ns
                 )
-                self._note(s, msg)
+                self._note(s, msg)  # the whole report: its counters, as published
             # A summary for this very session (its id was announced by our start event)
             # closes it; any other summary is only recorded.
             mine = s is not None and getattr(msg, "session_id", None) == s.session_id
@@ -620,12 +735,12 @@ class Recorder:
         elif isinstance(msg, Calibration):
             if msg.ok or s.calibration is None or not s.calibration.ok:
                 s.calibration = msg
-        elif isinstance(msg, IngestHealth) and self.config is not None:
+        elif isinstance(msg, IngestHealth) and self._sensors_of is not None:
             lost = self._lost_of(msg)
-            for a in self._bed_sensors(s.bed):
-                n = lost.get((a.unit, a.sensor))
+            for unit, sensor in self._sensors_of.get(s.bed, ()):
+                n = lost.get((unit, sensor))
                 if n is not None:
-                    s.lost.note(f"{a.unit}/{a.sensor}", n)
+                    s.lost.note(f"{unit}/{sensor}", n)
             if msg.rx_dropped >= 0:
                 s.drops.note(f"host_dropped_datagrams/ingest-{msg.instance}", msg.rx_dropped)
         if isinstance(msg, FusionHealth | KinematicsHealth):
@@ -1048,7 +1163,7 @@ class Recorder:
             queue_dropped_at_open=self.queue_dropped,
         )
         self.sessions[a.bed] = s
-        self._held.clear()  # the streams of this bed: to this session from now on
+        self._forget_streams()  # the streams of this bed: to this session from now on
         self._reopen(s)  # no file (yet): what arrives waits in memory, retried
         self._announce_event(s, "start", start_ns, f"trigger={a.trigger}")
         log.info("bed %s: session %s started (%s) -> %s", a.bed, a.session_id, a.trigger, path)
@@ -1060,11 +1175,20 @@ class Recorder:
         self._announce(s, keys.bed_event(self.site, s.bed), ev)
 
     def _announce(self, s: Session, key: str, msg: Message) -> None:
-        """Write one of the recorder's own messages into the session and publish it."""
+        """Write one of the recorder's own messages into the session and publish it (once the
+        files being closed are whole)."""
         payload = msg.to_bytes()
         t = getattr(msg, "t_ns", 0) or getattr(msg, "t_end_ns", 0) or self._wall_ns()
         self._write_json(s, key, type(msg), payload, t, self._wall_ns())
-        if self.publish is not None:
+        if self._outbox is not None:
+            self._outbox.append((key, payload))
+        else:
+            self._send([(key, payload)])
+
+    def _send(self, messages: list[tuple[str, bytes]]) -> None:
+        for key, payload in messages:
+            if self.publish is None:
+                return
             try:
                 self.publish(key, payload)
             except Exception as err:  # publishing is a courtesy; the file is what counts
@@ -1134,10 +1258,21 @@ class Recorder:
         )
 
     def _close(self, a: Close) -> None:
+        if self._outbox is not None:  # `close`: it publishes once every file is closed
+            self._close_file(a)
+            return
+        self._outbox = []
+        try:
+            self._close_file(a)
+        finally:
+            out, self._outbox = self._outbox, None
+            self._send(out)
+
+    def _close_file(self, a: Close) -> None:
         s = self.sessions.pop(a.bed, None)
         if s is None:
             return
-        self._held.clear()  # no more data into this session
+        self._forget_streams()  # no more data into this session
         end_ns = self._wall_ns()
         self._flush_all(s)
         self._announce_event(s, "stop", end_ns, f"reason={a.reason}")
@@ -1231,9 +1366,16 @@ class Recorder:
             self._apply(action)
 
     def close(self, reason: str = "shutdown") -> None:
+        """End every session: every file closed first, then their stop events and summaries
+        published."""
         ok = [s for s in self.sessions.values() if s.ok]
         for s in ok:  # what every session holds first, the viewer channels in one go
             self._flush_held(s)
         self._flush_viewers(ok)
-        for action in self.manager.close_all(reason):
-            self._apply(action)
+        self._outbox = []
+        try:
+            for action in self.manager.close_all(reason):
+                self._apply(action)
+        finally:
+            out, self._outbox = self._outbox, None
+            self._send(out)

@@ -102,3 +102,28 @@ def test_open_sessions_are_bounded(tmp_path):
         rec.handle_bundle("raw", one(IMU, f"u{b}", 0, _imu(0, 2)), T0)
     assert sorted(rec.sessions) == ["bed-0", "bed-1", "bed-2"] and rec.refused_sessions == 2
     rec.close()
+
+
+def test_a_damaged_bundle_of_known_streams_is_refused_whole(tmp_path):
+    """The hot path (streams cached by their bytes) checks a bundle whole as the general path
+    does: a damaged one records nothing; a stream no bed claims is counted every time."""
+    from tests.bundles_support import bundle
+
+    rec = Recorder(RecorderSettings(site=SITE, data_dir=tmp_path), config=CFG)
+    sent = []
+    for i in range(4):  # the first opens the session and caches; the others take the hot path
+        a = _imu(4 * i, 4)
+        sent.append(a)
+        rec.handle_bundle("raw", bundle([(IMU, "u1", 0, a), (IMU, "u9", 0, _imu(0, 2))]), T0)
+    assert rec.unrouted == 4 and rec.decode_errors == 0
+    good = bundle([(IMU, "u1", 0, _imu(100, 4)), (IMU, "u9", 0, _imu(0, 2))])
+    for damaged in (good[:-1], good + b"\x00", good[:4] + b"\x03" + good[5:]):
+        rec.handle_bundle("raw", damaged, T0)
+    assert rec.rejected["bundle"] == 3 and rec.decode_errors == 3 and rec.unrouted == 4
+    rec.close()
+    ((path, _, _),) = rec.closed_files
+    topic = keys.unit_imu(SITE, "u1", 0)
+    got = [np.frombuffer(r.data[8:], dtype=IMU.dtype)
+           for r in open_recording(path).records(topic=lambda t: t == topic)
+           if r.encoding == BATCH_ENCODING]  # fmt: skip
+    assert np.concatenate(got).tobytes() == np.concatenate(sent).tobytes()
