@@ -29,6 +29,11 @@ from services.recorder.settings import RecorderSettings
 
 log = logging.getLogger("kinestream.recorder")
 DRAIN = 4096  # messages handled between two tick checks
+# At a stop, what waits is written for at most this long (s), then the files are closed: the
+# process has 20 s in all (app.py's grace; past it the watchdog ends it and every open file is
+# left without footer), and a backlog of bundles (up to max_queue) can take longer than that.
+STOP_DRAIN_S = 10.0
+_STOP_EVERY = 64  # messages handled between two looks at the stop event or the drain's clock
 
 
 class Edge:
@@ -44,9 +49,13 @@ class Edge:
         inbox: Inbox,
         faults: Faults,
         recovered: list[Path],
+        stop: threading.Event | None = None,
     ) -> None:
+        """stop: set, the loop's `take` leaves what it took to the (bounded) drain of `close`."""
         self.session, self.rec, self.settings = session, rec, settings
         self.inbox, self.faults, self.recovered = inbox, faults, recovered
+        self.stop = stop
+        self._left: list[tuple] = []  # taken, not handled: a stop came (for `close`)
         self.intake = Intake(rec)
         self.health_key = keys.health(settings.site, "recorder", settings.instance)
         self._sub = session.declare_subscriber(keys.site_all(settings.site), inbox.callback())
@@ -77,6 +86,14 @@ class Edge:
         self._handle(inbox.take(DRAIN, timeout_s=timeout_s))  # bounded: chunks close on time
 
     def _handle(self, items: list[tuple]) -> None:
+        stop = self.stop
+        for i in range(0, len(items), _STOP_EVERY):
+            if stop is not None and stop.is_set():  # the drain (bounded) takes the rest
+                self._left += items[i:]
+                return
+            self._handle_all(items[i : i + _STOP_EVERY])
+
+    def _handle_all(self, items: list[tuple]) -> None:
         for item in items:  # no payload on any key may stop the recording
             self.faults.call("recording a message", self.intake, item, about=item[1])
 
@@ -93,14 +110,31 @@ class Edge:
                    failures=self.faults.total)  # fmt: skip
         self.rec.publish(self.health_key, h.to_bytes())
 
-    def close(self) -> None:
+    def close(self, *, drain_s: float = STOP_DRAIN_S) -> None:
         """Files first: whatever happens to the session afterwards, they are complete. What is
-        queued is written; what still arrives is not (the drain must end, data flowing or
-        not)."""
-        self.inbox.close()
-        while items := self.inbox.take(DRAIN):
-            self._handle(items)
-        self.rec.close("shutdown")
+        queued is written for at most `drain_s`; what is left then, and what still arrives, is
+        not (the drain must end, data flowing or not, and the files must get their footers
+        within the process's grace): it is counted as the queue's (`queue_dropped`, in every
+        open session's loss)."""
+        inbox, rec = self.inbox, self.rec
+        inbox.close()
+        deadline = time.monotonic() + drain_s
+        items, self._left = self._left, []
+        while items or (items := inbox.take(DRAIN)):
+            for i in range(0, len(items), _STOP_EVERY):
+                if time.monotonic() >= deadline:
+                    left = len(items) - i
+                    while more := inbox.take(DRAIN):
+                        left += len(more)
+                    inbox.dropped += left
+                    log.warning("stopping: %d queued messages not written (the drain had %g s)",
+                                left, drain_s)  # fmt: skip
+                    items = []
+                    break
+                self._handle_all(items[i : i + _STOP_EVERY])
+            items = []
+        rec.queue_dropped = inbox.dropped
+        rec.close("shutdown")
         self._sub.undeclare()
 
 

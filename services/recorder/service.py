@@ -29,7 +29,9 @@ def main(conf: zenoh.Config, settings: RecorderSettings, *, stop: threading.Even
     inbox, faults = Inbox(settings.max_queue), Faults(log)
     with zenoh.open(conf) as session:
         recovered = start_sweeper(settings, stop)
-        edge = Edge(session, rec, settings, inbox=inbox, faults=faults, recovered=recovered)
+        edge = Edge(
+            session, rec, settings, inbox=inbox, faults=faults, recovered=recovered, stop=stop
+        )
         edge.ask_assignment()
         log.info("recording site %s (beds: %s) into %s",
                  site, ", ".join(settings.beds) or "all", settings.data_dir)  # fmt: skip
