@@ -545,8 +545,9 @@ def session_motion(patterns: int) -> list[tuple[np.ndarray, np.ndarray]]:
 
 
 def session_messages(beds: int, pass_ms: float, seconds: float):
-    """The `--session` inbox, built as it is taken: (now_ns, (kind, key, payload)), each bed's
-    static calibration first, then one segment bundle per pass (every bed's frames of it)."""
+    """The `--session` inbox, built as it is taken: (now_ns, (kind, key, payload), raw samples),
+    each bed's static calibration first, then one segment bundle per pass (every bed's frames
+    of it)."""
     from schemas import keys
 
     motion = session_motion(SESSION_PATTERNS)
@@ -556,7 +557,7 @@ def session_messages(beds: int, pass_ms: float, seconds: float):
     for bed in range(beds):
         b = f"bed-{bed}"
         c = cal.model_copy(update={"bed": b})
-        yield t0, ("calibration", keys.bed_calibration("bench", b), c.to_bytes())
+        yield t0, ("calibration", keys.bed_calibration("bench", b), c.to_bytes()), 0
     n = int(seconds * MIX_RATE_HZ)
     stagger = np.array([bed * period_ns // beds for bed in range(beds)], np.int64)
     # Bed b: pattern b % P from frame `phase[b]` on (its own point of the protocol).
@@ -568,6 +569,7 @@ def session_messages(beds: int, pass_ms: float, seconds: float):
     last = t0 + (n - 1) * period_ns + int(stagger[-1])
     while now <= last + pass_ns:
         w = BundleWriter()
+        lo0 = lo.copy()
         # frames k with t0 + k * period + stagger <= now
         his = np.minimum((now - t0 - stagger) // period_ns + 1, n)
         for bed in range(beds):
@@ -584,7 +586,7 @@ def session_messages(beds: int, pass_ms: float, seconds: float):
                 w.add(SEGMENT, f"bed-{bed}", seg, x)
             lo[bed] = hi
         if len(w):
-            yield now, ("segment", key, w.finish())
+            yield now, ("segment", key, w.finish()), int(2 * (his - np.minimum(lo0, his)).sum())
         now += pass_ns
 
 
@@ -595,7 +597,7 @@ def session(a) -> dict:
     from services.kinematics.loop import Loop
 
     msgs = session_messages(a.beds, a.pass_ms, a.seconds)
-    now0, first = next(msgs)
+    now0, first, _ = next(msgs)
     clock = [now0]
     sink = _Sink()
     ana = hashlib.sha256()  # every Analytics payload in order
@@ -643,17 +645,14 @@ def session(a) -> dict:
 
     import itertools
 
-    for now, item in itertools.chain([(now0, first)], msgs):
+    for now, item, n_raw in itertools.chain([(now0, first, 0)], msgs):
         while (due := loop.due_ns()) < now:
             clock[0] = max(clock[0], due)
             step(clock[0])
         clock[0] = now
-        if item[0] == "segment":
-            n_raw = sum(len(st.samples) for st in bundles.decode_streams(item[2]))
         inbox.put((*item, now))
         step(now)
-        if item[0] == "segment":
-            raw[-1] += n_raw
+        raw[-1] += n_raw
     c = time.thread_time_ns()
     loop.flush()
     cpu[-1] += time.thread_time_ns() - c

@@ -72,6 +72,7 @@ REST_MARGIN_DEG = 2.0  # a repetition starts where the angle last sat this close
 # A motion's empty repetition list in an Analytics payload (a key: inside a JSON string its
 # quotes would be escaped, so the bytes occur once per motion, in order).
 _NO_REPS = b'"repetitions":[]'
+_NO_MOTIONS = b'"motions":[]'  # (the same for the message's motions)
 
 
 @dataclass
@@ -118,6 +119,7 @@ class MotionTracker:
         self._rest_first = 0  # index in _buf where the rest before the candidate began
         self._reps_json: list[bytes] = []  # each repetition's JSON (finished: never changes)
         self._reps_joined = (0, b"")  # (repetitions joined, their JSON list's items)
+        self._motion_json: tuple = (None, b"")  # (figures, snapshot's JSON) (`motion_json`)
         # Zone table (see `_zones`): with side="right", bin i holds edges[i-1] <= a < edges[i].
         lo, hi, up = detector.low_deg, detector.high_deg, np.inf
         self._edges: np.ndarray | None = None
@@ -316,6 +318,25 @@ class MotionTracker:
             counts=dict(self.counts),
         )
 
+    def motion_json(self) -> bytes:
+        """`snapshot().to_bytes()`, byte for byte: kept until a figure or the repetitions
+        change (late in a session most periods change nothing but the message's time)."""
+        # The figures' own objects: a kept float is the same object (min/max return one of
+        # their arguments), so `is` tells exactly that nothing changed.
+        key = (self.min_deg, self.max_deg, self.peak_velocity, len(self.repetitions))
+        seen, out = self._motion_json
+        same = seen is not None and seen[3] == key[3]
+        if same and seen[0] is key[0] and seen[1] is key[1] and seen[2] is key[2]:
+            return out
+        light = self._snapshot([]).to_bytes()
+        parts = light.split(_NO_REPS)
+        if len(parts) != 2:  # (cannot happen: see _NO_REPS)
+            out = self.snapshot().to_bytes()
+        else:
+            out = b"".join((parts[0], b'"repetitions":[', self.repetitions_json(), b"]", parts[1]))
+        self._motion_json = (key, out)
+        return out
+
     def repetitions_json(self) -> bytes:
         """The items of `repetitions` as JSON (`snapshot().to_bytes()`'s list, without the
         brackets): each repetition serialised once, the list joined once per new repetition."""
@@ -457,16 +478,13 @@ class JointAnalytics:
         t_ns: int | None = None,
         calibration_quality: CalibrationQuality | None = None,
     ) -> bytes:
-        """`snapshot(...).to_bytes()`, byte for byte, at the cost of the repetitions new since
-        the last payload: the message without repetitions, each motion's kept JSON joined in."""
+        """`snapshot(...).to_bytes()`, byte for byte, at the cost of what changed since the
+        last payload: the message without motions, each motion's kept JSON joined in."""
         self.digest()
-        motions = [tr._snapshot([]) for tr in self.trackers]
-        light = self._analytics(site, bed, t_ns, calibration_quality, motions).to_bytes()
-        parts = light.split(_NO_REPS)
-        if len(parts) != len(self.trackers) + 1:  # (cannot happen: see _NO_REPS)
+        light = self._analytics(site, bed, t_ns, calibration_quality, []).to_bytes()
+        parts = light.split(_NO_MOTIONS)
+        if len(parts) != 2:  # (cannot happen: see _NO_REPS)
             return self.snapshot(site=site, bed=bed, t_ns=t_ns,
                                  calibration_quality=calibration_quality).to_bytes()  # fmt: skip
-        out = [parts[0]]
-        for tr, part in zip(self.trackers, parts[1:], strict=True):
-            out += (b'"repetitions":[', tr.repetitions_json(), b"]", part)
-        return b"".join(out)
+        motions = b",".join([tr.motion_json() for tr in self.trackers])
+        return b"".join((parts[0], b'"motions":[', motions, b"]", parts[1]))

@@ -235,6 +235,10 @@ def test_payload_is_the_snapshots_bytes_throughout_a_session(chunk: int) -> None
             assert from_bytes(Analytics, p) == snap
             n_reps.append(sum(len(m.repetitions) for m in snap.motions))
     assert n_reps[-1] == 15 and len(set(n_reps)) > 5  # repetitions came in between them
+    for t_ns in (5, 6):  # nothing new: the motions' kept JSON, another message time
+        assert ja.payload(site="s", bed="b-1", t_ns=t_ns, calibration_quality=q) == (
+            ja.snapshot(site="s", bed="b-1", t_ns=t_ns, calibration_quality=q).to_bytes()
+        )
 
 
 def test_zone_table_equals_the_threshold_masks() -> None:
