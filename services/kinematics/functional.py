@@ -73,13 +73,17 @@ well-mounted session is not made worse.
 The first repetition while it rises (`progressive_range_deg` > 0; off by default): until
 `min_flexion_reps` are complete, each time the open flexion excursion rises through
 `progressive_range_deg` + k `progressive_step_deg` above its rest (a checkpoint: data time,
-`evidence_ns`), the estimate is made from it up to there, its significance from the first and
-the second half of its increments so far (n = 2, as the halves above), with the same guard.
-What a rise gave is withdrawn (`not_significant`, the pipeline's withdrawal) if the excursion
-ends without becoming a repetition or the completed repetition is refused. A long-axis error
-leaks into the long-axis angle the more the joint is bent (the knee's tibial rotation at 90°
-reads it nearly whole), so the first curl's upper half is what a live session otherwise loses.
-The one-shot `estimate_joint` uses completed repetitions only.
+`evidence_ns`), the estimate is made from it up to there, with the movement's start below
+`flexion_low_deg` (its usable increments of the `progressive_lead_s` before the excursion
+opened). Its significance takes each increment's direction as a measurement of the axis
+(n = their count in σ² = s²/n + σ_f²; two halves of a few increments each gave z >= 3 by
+chance), with the same guard. Checkpoints are estimated in order until one is accepted (no
+more in that excursion), so the outcome does not depend on how the stream was chunked or
+when the attempts ran. What a rise gave is withdrawn (`not_significant`, the pipeline's
+withdrawal) if the excursion ends without becoming a repetition or the completed repetition
+is refused. A long-axis error leaks into the long-axis angle the more the joint is bent (the
+knee's tibial rotation at 90° reads it nearly whole), so the first curl's upper half is what
+a live session otherwise loses. The one-shot `estimate_joint` uses completed repetitions only.
 """
 
 from __future__ import annotations
@@ -140,9 +144,9 @@ class FunctionalParams:
     min_pronation_reps: int = 4
     # Before `min_flexion_reps` are complete, the open repetition is estimated from as it
     # rises: at `progressive_range_deg` above its rest and every `progressive_step_deg` more
-    # (0 = off); its significance takes the scatter between the first and the second half of
-    # its increments so far. A long-axis error leaks into the knee's tibial rotation more the
-    # more it is bent, so the first curl's upper half is what a live session loses. Off until
+    # (0 = off); its significance from its increments' directions (module docstring). A
+    # long-axis error leaks into the knee's tibial rotation more the more it is bent, so the
+    # first curl's upper half is what a live session loses. Off until
     # the pipeline stages an estimate at `FunctionalCalibrator.evidence_ns` (a rising
     # repetition has no end time to stage it after; applied at once it would depend on when
     # the attempt runs, not on the data).
