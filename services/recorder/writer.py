@@ -24,6 +24,7 @@ import threading
 import time
 import zlib
 from collections.abc import Callable, Sequence
+from itertools import chain
 from pathlib import Path
 from typing import BinaryIO
 
@@ -97,6 +98,11 @@ class _ArrayIndex(MessageIndex):
         self.blocks.append(pairs)
 
     def write(self, stream) -> None:
+        if not self.blocks:  # entries appended the ordinary way only (a lossless channel's few)
+            recs, n = self.records, 16 * len(self.records)
+            stream.write(struct.pack(f"<BQHI{n // 8}Q", Opcode.MESSAGE_INDEX, 6 + n,
+                                     self.channel_id, n, *chain.from_iterable(recs)))  # fmt: skip
+            return
         parts = list(self.blocks)
         if self.records:  # entries appended the ordinary way
             parts.append(np.asarray(self.records, dtype="<u8").reshape(-1, 2))

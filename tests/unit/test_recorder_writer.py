@@ -775,3 +775,25 @@ def test_write_channels_makes_the_same_file_as_one_write_many_each(tmp_path):
     ]
     want += [("a2", r.tobytes()) for r in fixed[::-1]]
     assert got == want * 2
+
+
+def test_the_bulk_message_index_is_mcaps_own_record():
+    """The writer's MessageIndex (numpy blocks, or a lossless channel's few entries packed at
+    once) is byte for byte mcap's own record of the same entries."""
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import MessageIndex
+
+    from services.recorder.writer import _ArrayIndex
+
+    def raw(index) -> bytes:
+        rb = RecordBuilder()
+        index.write(rb)
+        return rb.end()
+
+    entries = [(T0 + 5, 31), (T0, 97), (2**63 + 1, 2**40)]
+    for n in (0, 1, 3):
+        assert raw(_ArrayIndex(7, list(entries[:n]))) == raw(MessageIndex(7, entries[:n]))
+    blocks = _ArrayIndex(9, [(T0 + 9, 500)])
+    blocks.add(np.array([T0 + 1, T0 + 2], dtype=np.uint64), np.array([0, 40]), base=100)
+    want = MessageIndex(9, [(T0 + 1, 100), (T0 + 2, 140), (T0 + 9, 500)])
+    assert raw(blocks) == raw(want)
