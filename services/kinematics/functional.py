@@ -409,6 +409,15 @@ class Repetitions:
         """Checkpoints are taken: fewer than `checkpoint_reps` repetitions completed so far."""
         return self.checkpoint > 0 and self.completed < self.checkpoint_reps
 
+    def rising(self, t_ns: int) -> bool:
+        """Checkpoints may come at `t_ns`: progressive, none accepted in the open excursion,
+        and that not older than `max_ns` (it could not become a repetition any more)."""
+        return (
+            self.progressive
+            and self.settled is None
+            and not (self.open and t_ns - self._start_ns > self.max_ns)
+        )
+
     def _reset_run(self) -> None:
         self._start_ns = 0
         self._peak = -np.inf
@@ -462,7 +471,9 @@ class Repetitions:
                     for k in range(self.streams):
                         self._incs[k] = [u[tl >= since] for tl, u in self._lead[k]]
                 self._lead = [[] for _ in range(self.streams)]
-            cps = self._checkpoints(value[a:b]) if self.progressive and not self.settled else []
+            track = self.progressive and self.settled is None
+            young = (t_ns[a:b] - self._start_ns <= self.max_ns) if track else None
+            cps = self._checkpoints(value[a:b], young) if track else []
             j = int(np.argmax(value[a:b]))
             split = 0  # increments [a, a + split) rise to a new peak, the rest fall after it
             if float(value[a + j]) > self._peak:
@@ -481,8 +492,8 @@ class Repetitions:
                     uh = v[sl][m[sl]]
                     self._halves[h, k] += uh.T @ uh
                     self._half_n[h, k] += len(uh)
-                if self.progressive:
-                    self._incs[k].append(u)
+                if track:
+                    self._incs[k].append(u[young[use]])
             for c in cps:
                 self._snapshot(a, c, t_ns, value, vecs)
         self._last_ns = int(t_ns[-1])
@@ -497,14 +508,14 @@ class Repetitions:
                 chunks.append((t_ns[a:b][use], v[a:b][use]))
             self._lead[k] = chunks
 
-    def _checkpoints(self, value: np.ndarray) -> list[int]:
-        """Offsets in `value` (a run's readings) where it passed a new checkpoint, in order
-        (every one, however the stream was chunked)."""
+    def _checkpoints(self, value: np.ndarray, young: np.ndarray) -> list[int]:
+        """Offsets in `value` (a run's readings; `young` those within `max_ns` of its start)
+        where it passed a new checkpoint, in order (every one, however the stream was
+        chunked)."""
         rest = self._rest if np.isfinite(self._rest) else self.low
-        level = np.floor(
-            (np.maximum.accumulate(value) - rest - self.checkpoint) / self.checkpoint_step
-        )
-        level = np.maximum(level.astype(np.int64) + 1, self._level)
+        peak = np.maximum.accumulate(np.where(young, value, -np.inf))
+        level = np.floor((peak - rest - self.checkpoint) / self.checkpoint_step)
+        level = np.maximum(np.where(np.isfinite(level), level + 1, 0).astype(np.int64), self._level)
         up = np.flatnonzero(np.diff(np.concatenate([[self._level], level])) > 0)
         if len(up):
             self._level = int(level[-1])
@@ -809,7 +820,7 @@ class FunctionalCalibrator:
         above = (f > p.flexion_low_deg, abs(pr) > p.pronation_low_deg)
         fell = (self._above[0] and not above[0]) or (self._above[1] and not above[1])
         # While the first repetition rises, every batch is digested: its checkpoints are prompt.
-        rising = above[0] and self.flexion.progressive
+        rising = above[0] and self.flexion.rising(int(t_ns[-1]))
         if (fell or rising) and self._digest_at is None:
             self._digest_at = int(t_ns[-1]) + max(int(p.lag_s * 1e9), 1)
         self._above = above

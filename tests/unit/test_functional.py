@@ -503,3 +503,21 @@ def test_the_one_shot_estimate_uses_completed_repetitions_only() -> None:
     end = int(np.searchsorted(t, t[0] + int(3.2e9)))
     res = estimate_elbow(t[:end], measured(r, c, c)[:end], params=PROGRESSIVE)
     assert not res.ok and "0 repetition(s)" in res.reason
+
+
+def test_no_checkpoints_in_an_excursion_too_long_for_a_repetition() -> None:
+    """A rise over 20 s (20° -> 100°, a held posture, no repetition): checkpoints only in
+    its first 10 s (`max_rep_s`), and nothing kept of it after (bounded)."""
+    t = (np.arange(0, 25.0, 1 / RATE) * 1e9).astype(np.int64)
+    ts = t * 1e-9
+    flex = np.clip(4.0 * (ts - 1.0), 0.0, 100.0) + 2.0 * np.sin(2 * np.pi * 1.5 * ts) * (ts > 1)
+    r = Rotation.from_euler("ZXY", np.deg2rad(np.column_stack([flex, 0 * flex, 0 * flex])))
+    c = Rotation.from_euler("y", 4, degrees=True)
+    seen = _progressive_run(t, measured(r, c, c))
+    opened = ts[np.argmax(flex > 20.0)]
+    assert seen and max(w for w, _, _ in seen) <= opened + 10.0
+    cal = FunctionalCalibrator(params=PROGRESSIVE)
+    cal.push(t, measured(r, c, c))
+    assert cal.flexion.open and not cal.flexion.rising(int(t[-1]))
+    kept = sum(len(u) for inc in cal.flexion._incs for u in inc)
+    assert kept < 10.0 / PROGRESSIVE.lag_s * 2  # the first 10 s of increments at most
