@@ -603,13 +603,18 @@ def session(a) -> dict:
     ana = hashlib.sha256()  # every Analytics payload in order
     ana_n, ana_bytes = [], []  # per window: analytics messages and bytes
 
+    burst = [0]  # the most analytics messages one output of the loop carried (a tick's)
+
     def put(out) -> None:
         sink(out)
+        n = 0
         for key, payload in out:
             if key.endswith("/analytics"):
                 ana.update(payload)
-                ana_n[-1] += 1
+                n += 1
                 ana_bytes[-1] += len(payload)
+        ana_n[-1] += n
+        burst[0] = max(burst[0], n)
 
     # The CPU of the live analytics (each bed's snapshots of the period: its joints' queued
     # digests, the messages and their bytes), per window, within the loop's.
@@ -661,6 +666,7 @@ def session(a) -> dict:
         "raw": raw,
         "analytics_cpu_ns": ana_cpu,
         "analytics_msgs": ana_n,
+        "analytics_burst": burst[0],
         "analytics_bytes": ana_bytes,
         "analytics_sha256": ana.hexdigest()[:16],
         "angles_sha256": sink.angles_digest(),
@@ -722,7 +728,8 @@ def session_main(a) -> int:
         print(
             f"{name}: {tot:.3f} us per raw sample over the session ({100 * share:.1f} % live"
             f" analytics); the last full window / the first {last / first:.2f};"
-            f" {r['angles']:,} angles; analytics sha256"
+            f" {r['angles']:,} angles; at most {r['analytics_burst']} analytics messages in one"
+            f" output of the loop; analytics sha256"
             f" {r['analytics_sha256']}; joint angles sha256 {r['angles_sha256']}"
         )
     if len(names) == 2:
