@@ -443,27 +443,33 @@ class SessionWriter:
             for topic, cid, lt, pt, payloads in messages:
                 self.write_many(topic, cid, log_times=lt, publish_times=pt, payloads=payloads)
             return
-        flats, sizes, counts = [], [], []
-        for _, _, _, _, p in messages:
+        # Each channel's records built as one 2-D block (its messages have one size, or a
+        # row mask), the blocks joined: no per-byte index arrays.
+        blobs, per, lts = [], [], []
+        at = 0
+        for topic, cid, lt, pt, p in messages:
+            lt = np.asarray(lt, dtype=np.uint64)
+            pt = np.asarray(pt, dtype=np.uint64)
             if isinstance(p, np.ndarray):
-                flats.append(p.reshape(-1))
-                sizes.append(np.full(len(p), p.shape[1], dtype=np.int64))
+                full = self._records(cid, lt, pt, p, p.shape[1])
+                blob = full.tobytes()
+                rel = np.arange(len(lt), dtype=np.int64) * full.shape[1]
             else:
                 rows, keep = p
-                flats.append(rows[keep])
-                sizes.append(keep.sum(axis=1))
-            counts.append(len(sizes[-1]))
-        lts = [np.asarray(m[2], dtype=np.uint64) for m in messages]
-        lt = np.concatenate(lts)
-        pt = np.concatenate([np.asarray(m[3], dtype=np.uint64) for m in messages])
-        cids = np.repeat(np.asarray([m[1] for m in messages], dtype=np.int64), counts)
-        blob, rel = self._packed_records(cids, lt, pt, np.concatenate(flats),
-                                         np.concatenate(sizes))  # fmt: skip
-        ends = np.cumsum(counts).tolist()
-        per = [(m[1], t, rel[e - len(t) : e]) for m, t, e in zip(messages, lts, ends, strict=True)]
-        self._append(lt, blob, per)
-        for (topic, *_), n in zip(messages, counts, strict=True):
-            self.messages[topic] += n
+                sizes = keep.sum(axis=1)
+                full = self._records(cid, lt, pt, rows, sizes)
+                mask = np.empty(full.shape, dtype=bool)
+                mask[:, :_RECORD_HEAD] = True
+                mask[:, _RECORD_HEAD:] = keep
+                blob = full[mask].tobytes()  # row by row: each record's head and kept bytes
+                total = _RECORD_HEAD + sizes
+                rel = np.concatenate(([0], np.cumsum(total)[:-1]))
+            per.append((cid, lt, rel + at))
+            blobs.append(blob)
+            lts.append(lt)
+            at += len(blob)
+            self.messages[topic] += len(lt)
+        self._append(np.concatenate(lts), b"".join(blobs), per)
 
     def _packed_records(self, channel_id, lt, pt, flat: np.ndarray, sizes: np.ndarray):
         """The Message records of messages given as their concatenated bytes `flat` and (N,)
