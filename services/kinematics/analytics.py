@@ -436,12 +436,15 @@ class JointAnalytics:
         np.maximum(j, 0, out=j)
         dt = (t - ht.take(j)) * 1e-9
         ok = (dt > 0) & (dt <= 4 * span * 1e-9)
-        w = np.full(a.shape, np.nan)
-        np.divide(a - ha.take(j, axis=1), dt, out=w, where=ok)
+        n_ok = np.count_nonzero(ok)
+        if n_ok == len(t):  # (the usual case: the same quotients, no mask or fill needed)
+            w = np.divide(a - ha.take(j, axis=1), dt)
+        else:
+            w = np.full(a.shape, np.nan)
+            np.divide(a - ha.take(j, axis=1), dt, out=w, where=ok)
         cut = int(ht.searchsorted(ht[-1] - 2 * span, side="left"))
         self._hist_t, self._hist_a = ht[cut:], ha[:, cut:]
         # Where the time base is valid the velocity is finite (finite angles, dt > 0).
-        n_ok = np.count_nonzero(ok)
         if not n_ok:
             return w, None
         aw = np.abs(w if n_ok == len(t) else w[:, ok])
