@@ -521,3 +521,34 @@ def test_no_checkpoints_in_an_excursion_too_long_for_a_repetition() -> None:
     assert cal.flexion.open and not cal.flexion.rising(int(t[-1]))
     kept = sum(len(u) for inc in cal.flexion._incs for u in inc)
     assert kept < 10.0 / PROGRESSIVE.lag_s * 2  # the first 10 s of increments at most
+
+
+def test_pipeline_applies_a_rising_estimate_and_withdraws_it() -> None:
+    """Through the live pipeline (the rising estimate on): a knee curl to 50° and back (no
+    repetition) with 4° about the long axes is corrected while it rises, then withdrawn (the
+    static frames again); a full curl afterwards is accepted again."""
+    from schemas.batches import FLAG_CALIBRATED
+    from services.kinematics.pipeline import BedKinematics, Params
+
+    t = (np.arange(0, 12.0, 1 / RATE) * 1e9).astype(np.int64)
+    ts = t * 1e-9
+    bump = 25.0 * (1 - np.cos(2 * np.pi * (ts - 2) / 3.0)) * ((ts > 2) & (ts < 5))
+    curl = 45.0 * (1 - np.cos(2 * np.pi * (ts - 7) / 3.0)) * ((ts > 7) & (ts < 10))
+    flex = -(bump + curl)  # the knee's flexion turns the shank negative about Z
+    r = Rotation.from_euler("ZXY", np.deg2rad(np.column_stack([flex, 0 * flex, 0 * flex])))
+    c = Rotation.from_euler("y", 4, degrees=True)
+    bed = BedKinematics(site="s", bed="b", params=Params(functional_params=PROGRESSIVE))
+    cals, corrected_at = [], []
+    for batches in hinge_segment_feed(
+        t, measured(r, c, c), proximal="right_thigh", distal="right_shank", flags=FLAG_CALIBRATED
+    ):
+        for name, x in batches:
+            bed.push(name, x, now_ns=0)
+        bed.process(now_ns=0)
+        cals += bed.try_functional(news_only=True)
+        corrected_at.append(bed.joints["right_knee"].result is not None)
+    assert [x.ok for x in cals] == [True, False, True]
+    assert "0 repetition(s)" in cals[1].reason
+    js = bed.joints["right_knee"]
+    assert js.result is not None and abs(js.result.heading_fore.value_deg + 4.0) < 0.5
+    assert True in corrected_at[: int(4.0 * RATE / 6)]  # applied during the first bump
