@@ -722,8 +722,10 @@ class Recorder:
                 self._note(s, msg)  # the whole report: its counters, as published
             # A summary for this very session (its id was announced by our start event)
             # closes it; any other summary is only recorded.
-            mine = s is not None and getattr(msg, "session_id", None) == s.session_id
-            if r.what == "summary" and mine:
+            if (
+                r.what == "summary" and isinstance(msg, SessionSummary)
+                and s is not None and msg.session_id == s.session_id
+            ):  # fmt: skip
                 s.summary_seen = True
                 for action in self.manager.on_summary(bed, now):
                     self._apply(action)
