@@ -160,9 +160,9 @@ class Intake:
         # (unit, sensor name) -> route; None: no bed claims it; _OTHER: another worker's
         self._keys: dict[tuple[str, str], Any] = {}
         # A stream header's identity bytes (kind code, lengths, owner, name), checked before ->
-        # (route, None or _OTHER as in _keys; kind; record size; owner): the common case's
-        # one lookup per stream (`_known_bundle`).
-        self._known: dict[bytes, tuple[Any, BatchKind, int, str]] = {}
+        # (route, None or _OTHER as in _keys; kind; record size; owner; name): the common
+        # case's one lookup per stream (`_known_bundle`).
+        self._known: dict[bytes, tuple[Any, BatchKind, int, str, str]] = {}
 
     @property
     def has_input(self) -> bool:
@@ -214,8 +214,9 @@ class Intake:
         magic, version, code, count = BUNDLE_HEAD.unpack_from(raw)
         if magic != MAGIC or version != VERSION or code != BUNDLE_CODE or count > MAX_STREAMS:
             return False
-        known, unpack = self._known, STREAM_HEAD.unpack_from
-        got = []
+        known, unpack, new = self._known, STREAM_HEAD.unpack_from, tuple.__new__
+        routes: list[Any] = []
+        parts: list[Part] = []
         off = HEADER_SIZE
         for _ in range(count):
             if off + 7 > size:
@@ -225,19 +226,20 @@ class Intake:
             hit = known.get(raw[off + 4 : b])
             if hit is None:
                 return False
-            end = b + n * hit[2]
+            r, kind, item, owner, name = hit
+            end = b + n * item
             if end > size or not n:
                 return False
-            got.append((hit, raw[b:end], n))
+            routes.append(r)
+            parts.append(new(Part, (kind, owner, name, raw[b:end], n)))
             off = end
         if off != size:
             return False
-        inbox, new = self._inbox, tuple.__new__
+        inbox = self._inbox
         samples = 0
-        for (r, kind, _, owner), records, n in got:
+        for r, part in zip(routes, parts, strict=True):
             if r.__class__ is Route:
-                samples += n
-                part = new(Part, (kind, owner, r.sensor_name, records, n))
+                samples += part.n
                 box = inbox.get(r)
                 if box is None:
                     inbox[r] = [part]
@@ -245,9 +247,9 @@ class Intake:
                     box.append(part)
                 r.arrival = now_ns
             elif r is None and self.worker == 0:
-                self.unassigned += n
+                self.unassigned += part.n
                 if len(self.unassigned_units) < 1000:
-                    self.unassigned_units.add(owner)
+                    self.unassigned_units.add(part.owner)
         self.samples_in += samples
         return True
 
@@ -268,7 +270,7 @@ class Intake:
             o, m = s.owner.encode(), s.name.encode()  # as in the header (checked ASCII)
             head = bytes((kind.code, len(o), len(m))) + o + m
             if head not in self._known:
-                self._known[head] = (r, kind, kind.dtype.itemsize, s.owner)
+                self._known[head] = (r, kind, kind.dtype.itemsize, s.owner, s.name)
         if r is None or r is _OTHER or r is _BAD:
             if r is _BAD:
                 self.decode_errors += 1

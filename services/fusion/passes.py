@@ -12,8 +12,7 @@ per-sensor path (`_run`), which gives the same numbers.
 from __future__ import annotations
 
 import logging
-from itertools import repeat
-from operator import attrgetter, is_not
+from operator import attrgetter
 from typing import Any
 
 import numpy as np
@@ -41,7 +40,7 @@ from services.fusion.settings import FusionSettings
 log = logging.getLogger("kinestream.fusion")
 _clock_of = attrgetter("clock")  # Route -> its SessionClock, for map() over a pass's routes
 _newest_piece_issued = SessionClock.newest_piece_issued
-_kind_of, _records_of, _n_of = attrgetter("kind"), attrgetter("records"), attrgetter("n")  # Part
+_records_of = attrgetter("records")  # Part -> its records
 # A sensor's output of a pass: its `Orientations`, or k: sensor k of the pass block, whose
 # released rows went through VQF as they are (its output in the block's `vqf` columns).
 Result = tuple[Route, "Orientations | int"]
@@ -193,14 +192,19 @@ class FusionPass:
                 chunks.append(p.records)
                 n = p.n
             else:
-                # Many parts (a busy pass gathers several ingest bundles): C-level maps.
-                if any(map(is_not, map(_kind_of, parts), repeat(IMU))):  # (no kind hashing)
+                # Many parts (a busy pass gathers several ingest bundles): one plain loop.
+                n = 0
+                for p in parts:
+                    if p.kind is not IMU:
+                        n = -1
+                        break
+                    n += p.n
+                if n < 0:
                     continue
                 held = st.buffer
                 if held.pending:
                     chunks.append(held.held_records)
                 chunks.extend(map(_records_of, parts))
-                n = sum(map(_n_of, parts))
             n_held.append(held.pending)
             n_new.append(n)
             next_seq.append(held.next_seq)
