@@ -1,12 +1,15 @@
 """Fusion's cost per (sensor, pass): instructions (cachegrind), a profile, and an output digest.
 
     python benchmarks/fusion_passcost.py make --sensors 1000 --per-pass 4 --out /tmp/l.pkl
+        [--fs HZ --pass-ms 20 --drains 1 --warmup 0.5 --seconds 0.3 --loss 0]
     python benchmarks/fusion_passcost.py run --load /tmp/l.pkl --passes 12 [--digest]
     python benchmarks/fusion_passcost.py profile --load /tmp/l.pkl [--sort tottime]
     python benchmarks/fusion_passcost.py instr --load /tmp/l.pkl [--python PY] [--tree DIR]
+    python benchmarks/fusion_passcost.py vqf [--samples 1,4,8,16]
 
-`make`: one load of `fusion_throughput.make_load` (sensors x per-pass samples every 20 ms pass:
-`fs` = per-pass / 20 ms; 0.5 s of warm-up, seed 1), pickled, so that every run and every tree
+`make`: one load of `fusion_throughput.make_load` (sensors x per-pass samples per pass of
+`--pass-ms`, i.e. fs = per-pass / pass length, or `--fs`; each pass in `--drains` ingest
+bundles; seed 1), pickled, so that every run and every tree
 meets the same bytes. `run`: the load through `FusionEngine` as `fusion_throughput.run_service`
 does it (`tune_gc`, `handle_bundle`, `tick`, the two bundles of each `drain_batches` pass), the
 warm-up passes and then `--passes` more; `--digest` prints the SHA-256 of every published
@@ -15,7 +18,9 @@ bundle (orientation and segment) in order, to show a change bit-identical on a b
 (`--tool=cachegrind --cache-sim=no`, `OPENBLAS_NUM_THREADS=1`), with 2 and 12 passes after the
 warm-up; the difference over 10 passes x the sensors is the instructions per (sensor, pass),
 load-independent (VQF and the output bundles included). `--tree DIR` runs another tree's
-services (`PYTHONPATH=DIR`, e.g. from `git archive`) with this load.
+services (`PYTHONPATH=DIR`, e.g. from `git archive`) with this load. `vqf`: instructions of
+one `vqf.VQF.updateBatch` call (9D) of k samples and the four `tobytes` of its outputs that a
+pass makes, by the same difference (2,000 calls against none), for each `--samples` k.
 """
 
 from __future__ import annotations
@@ -122,6 +127,20 @@ def instructions(cmd: list[str], env: dict[str, str]) -> int:
     return int(m.group(1))
 
 
+_VQF_CALLS = """
+import sys, numpy as np, vqf
+calls, k = int(sys.argv[1]), int(sys.argv[2])
+f, rng = vqf.VQF(1 / 120), np.random.default_rng(1)
+gyr = np.ascontiguousarray(0.1 * rng.standard_normal((k, 3)))
+acc = np.ascontiguousarray([0.0, 0.0, 9.81] + 0.02 * rng.standard_normal((k, 3)))
+mag = np.ascontiguousarray([0.0, 25.0, -40.0] + 0.3 * rng.standard_normal((k, 3)))
+for _ in range(calls):
+    o = f.updateBatch(gyr, acc, mag)
+    o["quat9D"].tobytes(), o["magDistDetected"].tobytes(), o["bias"].tobytes()
+    o["restDetected"].tobytes()
+"""
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -148,6 +167,9 @@ def main() -> None:
     ins.add_argument("--load", required=True)
     ins.add_argument("--python", default=sys.executable)
     ins.add_argument("--tree", help="another tree's services (PYTHONPATH)")
+    vq = sub.add_parser("vqf")
+    vq.add_argument("--samples", default="1,4,8,16")
+    vq.add_argument("--python", default=sys.executable)
     a = p.parse_args()
     if a.cmd == "make":
         make(a)
@@ -158,6 +180,13 @@ def main() -> None:
         prof = cProfile.Profile()
         run(_load(a.load), a.passes, prof=prof)
         pstats.Stats(prof).sort_stats(a.sort).print_stats(a.lines)
+    elif a.cmd == "vqf":
+        env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+        for k in [int(v) for v in a.samples.split(",")]:
+            base = [a.python, "-c", _VQF_CALLS]
+            i0 = instructions([*base, "0", str(k)], env)
+            i1 = instructions([*base, "2000", str(k)], env)
+            print(f"updateBatch of {k} samples: {(i1 - i0) / 2000 / 1e3:.1f}k instructions")
     else:
         load = _load(a.load)
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
