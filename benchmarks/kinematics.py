@@ -5,6 +5,8 @@
     python benchmarks/kinematics.py --service [--beds 250] [--seconds 8]
     python benchmarks/kinematics.py --session [--beds 100] [--seconds 120] [--window-s 10]
         [--baseline-tree DIR]
+    python benchmarks/kinematics.py --analytics [--seconds 300] [--baseline-tree DIR]
+        [--instructions]
 
 Data: one right elbow at 60 Hz, the upper arm and forearm on two units (timestamps 7 ms
 apart), smoothly turning. Rows:
@@ -49,6 +51,13 @@ messages' size. `--baseline-tree DIR` (e.g. `git worktree add --detach /tmp/kin-
 runs the same session on that tree's code in a subprocess in the same run: the ratio per
 window, and whether every Analytics payload is byte-identical (sha256 of them in order) and
 the joint angles too.
+
+`--analytics`: the live analytics of one elbow alone (`JointAnalytics`, the Table 4 angles
+with noise, looped for `--seconds`), as the service runs them: a push per 25 ms round, a
+digest and an Analytics payload per second. Prints the CPU per second of session of pushes,
+digest and payload, over the first and the last 30 s, for this tree and `--baseline-tree`
+(least of `--repeat` runs, subprocesses alternated). `--instructions`: instructions instead
+(valgrind cachegrind: two sessions minus none, the same on a busy host).
 """
 
 from __future__ import annotations
@@ -739,6 +748,106 @@ def session_main(a) -> int:
     return 0
 
 
+def analytics_run(a) -> dict:
+    """`--analytics` on this process's tree: ns per second of session (pushes, digest,
+    payload) over the first and the last 30 s; `a.runs` sessions (0: the data only)."""
+    from services.kinematics.analytics import JointAnalytics
+    from services.simulator.protocol_table4 import build_protocol
+
+    pr = build_protocol(rng=np.random.default_rng(1))
+    t = np.arange(0, a.seconds, 1 / MIX_RATE_HZ)
+    f, p = pr.angles(t % pr.duration_s)
+    noise = np.random.default_rng(0).normal(scale=0.3, size=(len(t), 2))
+    rad = np.deg2rad(np.column_stack([f, p, 0 * t]) + np.column_stack([noise, 0 * t]))
+    t_ns = (t * 1e9).astype(np.int64)
+    per = int(MIX_RATE_HZ) // 40  # samples per 25 ms round
+    rounds = [(t_ns[i : i + per], rad[i : i + per]) for i in range(0, len(t), per)]
+    cpu = np.zeros((2, 3), np.int64)  # (first, last 30 s) x (pushes, digest, payload)
+    out = {}
+    clock = time.thread_time_ns
+    for _ in range(a.runs):
+        ja = JointAnalytics(side="right", joint="elbow")
+        payload = getattr(ja, "payload", None)  # (not in a version before it)
+        h = hashlib.sha256()
+        for k in range(0, len(rounds), 40):
+            c0 = clock()
+            for x, y in rounds[k : k + 40]:
+                ja.push(x, y)
+            c1 = clock()
+            ja.digest()
+            c2 = clock()
+            b = payload(site="s", bed="b") if payload else ja.snapshot(site="s", bed="b").to_bytes()
+            c3 = clock()
+            h.update(b)
+            s_ = k // 40
+            w = 0 if s_ < 30 else 1 if s_ >= a.seconds - 30 else None
+            if w is not None:
+                cpu[w] += (c1 - c0, c2 - c1, c3 - c2)
+        out = {"sha256": h.hexdigest()[:16], "bytes": len(b),
+               "reps": sum(len(tr.repetitions) for tr in ja.trackers)}  # fmt: skip
+    out["ns_per_s"] = (cpu / 30 / max(a.runs, 1)).tolist()
+    return out
+
+
+def analytics_main(a) -> int:
+    import json
+    import subprocess
+
+    if a.json:
+        print(json.dumps(analytics_run(a)))
+        return 0
+    trees = {"this tree": str(Path(__file__).resolve().parents[1])}
+    if a.baseline_tree:
+        trees["baseline"] = a.baseline_tree
+    args = ["--analytics", "--json", "--seconds", str(a.seconds)]
+    rows: dict[str, dict] = {}
+    for _ in range(1 if a.instructions else a.repeat):
+        for name, tree in trees.items():
+            cmd = [sys.executable, __file__, *args, "--tree", tree]
+            if not a.instructions:
+                r = json.loads(subprocess.run(cmd, check=True, capture_output=True,
+                                              text=True).stdout)  # fmt: skip
+                if name in rows:
+                    r["ns_per_s"] = np.minimum(r["ns_per_s"], rows[name]["ns_per_s"]).tolist()
+                rows[name] = r
+                continue
+            ir = []
+            for runs in (0, 2):
+                vg = ["valgrind", "--tool=cachegrind", "--cache-sim=no",
+                      "--cachegrind-out-file=/dev/null"]  # fmt: skip
+                res = subprocess.run([*vg, *cmd, "--runs", str(runs)], check=True,
+                                     capture_output=True, text=True)  # fmt: skip
+                line = next(x for x in res.stderr.splitlines() if "I   refs" in x)
+                ir.append(int(line.split()[-1].replace(",", "")))
+                rows[name] = json.loads(res.stdout)
+            # All of both sessions: per second of session over the whole of it.
+            rows[name]["ir_per_s"] = (ir[1] - ir[0]) / 2 / a.seconds
+    unit = "instructions" if a.instructions else "CPU us"
+    print(f"kinematics live analytics of one elbow, {a.seconds:g} s of the Table 4 protocol"
+          f" (looped): {unit} per second of session")  # fmt: skip
+    for name, r in rows.items():
+        if a.instructions:
+            line = f"{r['ir_per_s']:,.0f} instructions per second of session"
+        else:
+            (p0, d0, s0), (p1, d1, s1) = (np.array(x) / 1e3 for x in r["ns_per_s"])
+            line = (f"first 30 s: pushes {p0:.1f}, digest {d0:.1f}, payload {s0:.1f};"
+                    f" last 30 s: pushes {p1:.1f}, digest {d1:.1f}, payload {s1:.1f}")  # fmt: skip
+        print(f"{name:>10}: {line}; {r['reps']} repetitions, the last payload {r['bytes']:,} B,"
+              f" payloads sha256 {r['sha256']}")  # fmt: skip
+    if len(rows) == 2:
+        r0, r1 = rows.values()
+        if a.instructions:
+            print(f"ratio this tree / baseline: {r0['ir_per_s'] / r1['ir_per_s']:.3f}")
+        else:
+            x0, x1 = np.array(r0["ns_per_s"]), np.array(r1["ns_per_s"])
+            r_first, r_last = x0[0].sum() / x1[0].sum(), x0[1].sum() / x1[1].sum()
+            print(f"ratio this tree / baseline, all three: first 30 s {r_first:.3f},"
+                  f" last 30 s {r_last:.3f}")  # fmt: skip
+        same = "identical" if r0["sha256"] == r1["sha256"] else "DIFFERENT"
+        print(f"Analytics payloads: {same}")
+    return 0
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--samples", type=int, default=120_000, help="joint samples per row")
@@ -756,7 +865,12 @@ def main() -> int:
     p.add_argument("--baseline-tree", help="--session: also run this checkout's code")
     p.add_argument("--tree", help="import the services from this checkout")
     p.add_argument("--json", action="store_true", help="--session: the figures as JSON")
+    p.add_argument("--analytics", action="store_true", help="one joint's analytics (see above)")
+    p.add_argument("--instructions", action="store_true", help="--analytics: valgrind counts")
+    p.add_argument("--runs", type=int, default=1, help="--analytics --json: sessions run")
     a = p.parse_args()
+    if a.analytics:
+        return analytics_main(a)
     if a.session:
         return session_main(a)
     if a.service:
