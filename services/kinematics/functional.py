@@ -149,7 +149,7 @@ class FunctionalParams:
     # first curl's upper half is what a live session loses. Off until
     # the pipeline stages an estimate at `FunctionalCalibrator.evidence_ns` (a rising
     # repetition has no end time to stage it after; applied at once it would depend on when
-    # the attempt runs, not on the data).
+    # the attempt runs, not on the data); 20 is the measured setting (docs/joints.md).
     progressive_range_deg: float = 0.0
     progressive_step_deg: float = 10.0
     # The rising estimate also takes the movement's start below `flexion_low_deg` (the usable

@@ -414,7 +414,7 @@ def test_one_odd_repetition_is_left_out_many_refuse() -> None:
     assert not res.ok and "not repeatable" in res.reason
 
 
-PROGRESSIVE = FunctionalParams(progressive_range_deg=30.0, progressive_step_deg=10.0)
+PROGRESSIVE = FunctionalParams(progressive_range_deg=20.0, progressive_step_deg=10.0)
 
 
 def _progressive_run(t: np.ndarray, q: np.ndarray, *, chunk: int = 6) -> list:
@@ -440,9 +440,9 @@ def test_the_first_flexion_is_estimated_while_it_rises() -> None:
     q = measured(r, c, c)
     seen = _progressive_run(t, q)
     when, done, first = next(x for x in seen if x[2].ok)
-    assert done == 0 and 2.5 <= when < 3.5  # rising: 30° above the rest at 2.5 s, peak at 3.5
+    assert done == 0 and 2.4 <= when < 3.5  # rising: 20° above the rest at 2.4 s, peak at 3.5
     at = int(np.searchsorted(t, t[0] + int(when * 1e9)))
-    assert 29.9 <= flex[at] < 120.0
+    assert 19.9 <= flex[at] < 120.0
     h, hu = first.heading_fore, first.heading_upper
     assert h.z >= 3 and hu.z >= 3 and h.sigma_deg < 1.0
     assert abs(h.value_deg + 4.0) < 0.5 and abs(hu.value_deg + 4.0) < 0.5
@@ -469,7 +469,7 @@ def test_a_rise_that_is_no_repetition_is_withdrawn() -> None:
     c = Rotation.from_euler("y", 4, degrees=True)
     seen = _progressive_run(t, measured(r, c, c))
     oks = [res.ok for _, _, res in seen]
-    assert True in oks  # accepted while rising (30° and 40° above the rest) ...
+    assert True in oks  # accepted while rising (20°, 30°, 40° above the rest) ...
     when, done, last = seen[-1]
     assert done == 0 and not last.ok and last.not_significant  # ... withdrawn at the end
     assert 4.2 < when < 4.5  # its data time: the excursion fell below 20° at 4.35 s
