@@ -70,7 +70,7 @@ calibration window). An insignificant α is left at 0 (that segment keeps its st
 if nothing is significant the estimate is refused and the static frames stay, so a
 well-mounted session is not made worse.
 
-The first repetition while it rises (`progressive_range_deg` > 0; off by default): until
+The first repetition while it rises (`progressive_range_deg` > 0; 20° by default): until
 `min_flexion_reps` are complete, each time the open flexion excursion rises through
 `progressive_range_deg` + k `progressive_step_deg` above its rest (a checkpoint: data time,
 `evidence_ns`), the estimate is made from it up to there, with the movement's start below
@@ -146,11 +146,10 @@ class FunctionalParams:
     # rises: at `progressive_range_deg` above its rest and every `progressive_step_deg` more
     # (0 = off); its significance from its increments' directions (module docstring). A
     # long-axis error leaks into the knee's tibial rotation more the more it is bent, so the
-    # first curl's upper half is what a live session loses. Off until
-    # the pipeline stages an estimate at `FunctionalCalibrator.evidence_ns` (a rising
-    # repetition has no end time to stage it after; applied at once it would depend on when
-    # the attempt runs, not on the data); 20 is the measured setting (docs/joints.md).
-    progressive_range_deg: float = 0.0
+    # first curl's upper half is what a live session loses. The pipeline stages an estimate
+    # at `FunctionalCalibrator.evidence_ns` + its apply delay (data time: a rising repetition
+    # has no end time to stage it after); 20 is the measured setting (docs/joints.md).
+    progressive_range_deg: float = 20.0
     progressive_step_deg: float = 10.0
     # The rising estimate also takes the movement's start below `flexion_low_deg` (the usable
     # increments of this long before the excursion opened): the 30° checkpoint then has the

@@ -52,7 +52,7 @@ FUNCTIONAL_JOINTS = tuple(JOINT_SPECS)  # joints with a functional calibration
 RECENT_NS = 1_000_000_000
 RECENT_BATCHES = 64
 REPUBLISH_DEG = 0.25  # a refined estimate replaces the applied one when it moved this much
-APPLY_DELAY_NS = 500_000_000  # an estimate applies this long after its last repetition ended
+APPLY_DELAY_NS = 500_000_000  # an estimate applies this long after the data it used
 
 
 def _corrected(q_rel: np.ndarray, result: FunctionalResult | None) -> np.ndarray:
@@ -224,13 +224,11 @@ class JointState:
         self.heading: LiveHeading | None = None  # the joint-constraint heading, if the bed's
 
     def stage(self, result: FunctionalResult | None) -> int:
-        """Apply `result` from APPLY_DELAY after the newest completed repetition; returns that
-        session time (ns)."""
+        """Apply `result` from APPLY_DELAY after the newest movement its estimate used (the
+        calibrator's `evidence_ns`: a completed repetition's end, or a rising one's checkpoint);
+        returns that session time (ns)."""
         f = self.functional
-        ends = (
-            [r.t_end_ns for reps in (f.flexion.done, f.pronation.done) for r in reps] if f else []
-        )
-        from_ns = (max(ends) if ends else 0) + APPLY_DELAY_NS
+        from_ns = (f.evidence_ns if f else 0) + APPLY_DELAY_NS
         self.staged = (result, from_ns)
         return from_ns
 

@@ -351,6 +351,7 @@ def test_engine_publishes_the_early_estimate_at_once_and_refusals_only_at_debug(
     from schemas.batches import FLAG_CALIBRATED, SEGMENT
     from schemas.messages import Calibration, from_bytes
     from services.kinematics.engine import Engine
+    from services.kinematics.pipeline import APPLY_DELAY_NS
     from services.kinematics.settings import KinematicsSettings
     from tests.bundles_support import bundle
 
@@ -369,11 +370,13 @@ def test_engine_publishes_the_early_estimate_at_once_and_refusals_only_at_debug(
         for key, payload in eng.tick(now_ns=now):
             if key == keys.bed_calibration("s", "b"):
                 cals.append((now, from_bytes(Calibration, payload)))
-    # Published once, as soon as the first flexion is back below 20° (at 4.6 s: 2 s rest,
-    # 3 s per flexion) and digested (0.5 s at most).
+    # Published once, while the first flexion still rises (2 s rest, then 3 s per flexion,
+    # so its top at 3.5 s): its 20° checkpoint, digested (0.5 s at most); applied from half a
+    # second after that checkpoint (data time).
     ((when, cal),) = cals
     assert cal.ok and cal.method == "functional"
-    assert 4.6e9 <= when - t[0] <= 5.2e9
+    assert 2.0e9 < when - t[0] <= 3.5e9
+    assert when <= cal.t_ns <= when + APPLY_DELAY_NS
     refused = [x for x in caplog.records if "refused" in x.getMessage()]
     assert all(x.levelno == logging.DEBUG for x in refused)  # (none before the first flexion)
     infos = [x for x in caplog.records if x.levelno >= logging.INFO]
