@@ -354,6 +354,88 @@ class AxisRepetition:
     # A rising repetition's (`Repetitions.partial`) per stream: the direction of each of its
     # increments (n_k, 3), each a measurement of the axis (its significance)
     part_axes: tuple[np.ndarray, ...] | None = None
+    # (k, 3, 3) eigenvectors of each stream's scatter (principal axis the last column): a
+    # repetition never changes, so its own axis is solved once, not at every estimate
+    eigvecs: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "eigvecs", np.linalg.eigh(self.scatter)[1])
+
+
+@dataclass(frozen=True)
+class RepStack:
+    """Repetitions' evidence stacked (n first), in order: `scatter` (n, k, 3, 3), `eigvecs`
+    (n, k, 3, 3), `excitation` (n, k), `count` (n, k), `t_end_ns` (n,)."""
+
+    scatter: np.ndarray
+    eigvecs: np.ndarray
+    excitation: np.ndarray
+    count: np.ndarray
+    t_end_ns: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t_end_ns)
+
+    @staticmethod
+    def of(reps: list[AxisRepetition]) -> RepStack:
+        return RepStack(
+            np.stack([r.scatter for r in reps]),
+            np.stack([r.eigvecs for r in reps]),
+            np.stack([r.excitation for r in reps]),
+            np.stack([r.count for r in reps]),
+            np.asarray([r.t_end_ns for r in reps], dtype=np.int64),
+        )
+
+    def plus(self, rep: AxisRepetition) -> RepStack:
+        """These and `rep` after them."""
+        one = RepStack.of([rep])
+        return RepStack(
+            *(np.concatenate([a, b]) for a, b in zip(self.fields(), one.fields(), strict=True))
+        )
+
+    def fields(self) -> tuple[np.ndarray, ...]:
+        return (self.scatter, self.eigvecs, self.excitation, self.count, self.t_end_ns)
+
+    def scatter_sum(self, stream: int) -> np.ndarray:
+        """Σ of the scatters of `stream` (3, 3), added in order from 0 (as Python's `sum`)."""
+        s = self.scatter[:, stream]
+        return np.cumsum(np.concatenate([np.zeros((1, 3, 3)), s]), axis=0)[-1]
+
+
+class _RepBuffer:
+    """The newest `MAX_REPS` completed repetitions' arrays (as `Repetitions.done`), appended in
+    O(1) amortised and read as contiguous slices (no restacking per estimate)."""
+
+    def __init__(self, streams: int) -> None:
+        cap = 2 * MAX_REPS
+        self._a = (
+            np.zeros((cap, streams, 3, 3)),
+            np.zeros((cap, streams, 3, 3)),
+            np.zeros((cap, streams)),
+            np.zeros((cap, streams), dtype=np.int64),
+            np.zeros(cap, dtype=np.int64),
+        )
+        self._lo = self._hi = 0
+
+    def append(self, rep: AxisRepetition) -> None:
+        if self._hi == len(self._a[4]):  # full: move the kept ones to the front
+            n = self._hi - self._lo
+            for a in self._a:
+                a[:n] = a[self._lo : self._hi]
+            self._lo, self._hi = 0, n
+        i = self._hi
+        for a, v in zip(
+            self._a,
+            (rep.scatter, rep.eigvecs, rep.excitation, rep.count, rep.t_end_ns),
+            strict=True,
+        ):
+            a[i] = v
+        self._hi += 1
+        if self._hi - self._lo > MAX_REPS:
+            self._lo += 1
+
+    def stack(self) -> RepStack:
+        return RepStack(*(a[self._lo : self._hi] for a in self._a))
 
 
 class Repetitions:
@@ -393,6 +475,7 @@ class Repetitions:
         # the excursion opens), per stream: (end times, increments) chunks; `partials` only.
         self._lead: list[list[tuple[np.ndarray, np.ndarray]]] = [[] for _ in range(streams)]
         self.done: deque[AxisRepetition] = deque(maxlen=MAX_REPS)
+        self._buf = _RepBuffer(streams)  # `done` as arrays
         self.completed = 0  # ever, including forgotten ones
         self.events = 0
         self.partials: list[AxisRepetition] = []  # the open excursion's, not yet estimated
@@ -402,6 +485,10 @@ class Repetitions:
         self._rest = np.inf  # lowest reading since the last excursion
         self._last_ns = 0
         self._reset_run()
+
+    def stack(self) -> RepStack:
+        """`done` as arrays (views: valid until the next repetition completes)."""
+        return self._buf.stack()
 
     @property
     def progressive(self) -> bool:
@@ -556,17 +643,17 @@ class Repetitions:
             and self._peak - rest >= self.min_range
             and self._n.min() >= 3
         ):
-            self.done.append(
-                AxisRepetition(
-                    self._s.copy(),
-                    self._exc.copy(),
-                    self._n.copy(),
-                    t_end_ns,
-                    self._peak,
-                    self._halves.copy(),
-                    self._half_n.copy(),
-                )
+            rep = AxisRepetition(
+                self._s.copy(),
+                self._exc.copy(),
+                self._n.copy(),
+                t_end_ns,
+                self._peak,
+                self._halves.copy(),
+                self._half_n.copy(),
             )
+            self.done.append(rep)
+            self._buf.append(rep)
             self.completed += 1
             self.events += 1
         elif had_partial:  # what a progressive estimate took did not become a repetition
@@ -587,16 +674,23 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def axis_estimate(
-    reps: list[AxisRepetition], stream: int, prior: np.ndarray, *, max_spread_deg: float
+    reps: list[AxisRepetition] | RepStack,
+    stream: int,
+    prior: np.ndarray,
+    *,
+    max_spread_deg: float,
 ) -> AxisEstimate:
     """Pooled and per-repetition axes of increment stream `stream` of `reps` (non-empty).
 
     Repetitions whose own axis is more than `max_spread_deg` off the pooled one (an odd
     movement) are left out and the rest pooled again, so one of them does not spoil a session.
     """
-    s = np.stack([r.scatter[stream] for r in reps])
-    rep_axes = np.linalg.eigh(s)[1][:, :, 2]  # each repetition's principal axis, (n, 3)
-    keep = np.ones(len(reps), dtype=bool)
+    st = reps if isinstance(reps, RepStack) else RepStack.of(reps)
+    s = st.scatter[:, stream]  # s[keep] below: a contiguous copy, as from np.stack
+    # each repetition's principal axis, (n, 3), solved when it was made (a strided view, as
+    # the stacked eigh's was: the same matmul path, the same bits)
+    rep_axes = st.eigvecs[:, stream, :, 2]
+    keep = np.ones(len(st), dtype=bool)
     for _ in range(2):  # pool, drop the repetitions far off it, pool the rest
         axis, ratio = _principal(s[keep].sum(axis=0), prior)
         off = np.rad2deg(np.arccos(np.clip(np.abs(rep_axes @ axis), -1.0, 1.0)))
@@ -604,12 +698,13 @@ def axis_estimate(
         if not keep.any():
             keep = off <= off.min()
     rep_axes = rep_axes * np.where(rep_axes @ axis < 0, -1.0, 1.0)[:, None]
-    used = [r for r, k in zip(reps, keep, strict=True) if k]
+    # Added in order (cumsum is sequential, as the sum over the repetitions was).
+    exc = np.cumsum(st.excitation[keep, stream])[-1]
     return AxisEstimate(
         axis=axis,
         rep_axes=rep_axes[keep],
-        excitation_deg=float(np.rad2deg(sum(r.excitation[stream] for r in used))),
-        increments=int(sum(r.count[stream] for r in used)),
+        excitation_deg=float(np.rad2deg(exc)),
+        increments=int(st.count[keep, stream].sum()),
         axis_ratio=ratio,
         spread_deg=float(off[keep].max()),
         from_prior_deg=_angle_deg(axis, prior),
@@ -717,7 +812,7 @@ def _readings_deg(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _reading_deg(q: np.ndarray) -> tuple[float, float]:
     """`_readings_deg` of one quaternion (4,), in plain floats (cheap per batch)."""
-    w, x, y, z = (float(v) for v in q)
+    w, x, y, z = q.tolist()
     f = math.atan2(-2.0 * (x * y - w * z), 1.0 - 2.0 * (x * x + z * z))
     pr = math.atan2(-2.0 * (x * z - w * y), 1.0 - 2.0 * (x * x + y * y))
     return math.degrees(f), math.degrees(pr)
@@ -890,22 +985,23 @@ class FunctionalCalibrator:
         self._digest()
         self._seen = (self.flexion.events, self.pronation.events)
         fx = self.flexion
-        flex = list(fx.done)
-        ends = [r.t_end_ns for reps in (fx.done, self.pronation.done) for r in reps]
+        flex, pron = fx.stack(), self.pronation.stack()
+        first = fx.done[0] if len(fx.done) else None
+        ends = [int(st.t_end_ns.max()) for st in (flex, pron) if len(st)]
         partial = None
         if fx.progressive and fx.settled is not None:  # the open excursion's accepted one
             partial = fx.settled
-            res = self._estimate([*flex, partial])
+            res = self._estimate(flex.plus(partial), first or partial, pron)
         elif fx.progressive and fx.partials:
             # Every checkpoint in order until one is accepted (then no more this excursion):
             # the same outcome however the stream was chunked and the attempts timed.
             while fx.partials:
                 partial = fx.partials.pop(0)
-                res = self._estimate([*flex, partial])
+                res = self._estimate(flex.plus(partial), first or partial, pron)
                 if res.ok:
                     fx.settled, fx.partials = partial, []
         else:
-            res = self._estimate(flex)
+            res = self._estimate(flex, first, pron)
         self.evidence_ns = max([*ends, partial.t_end_ns if partial else fx.ended_ns])
         if res.ok:
             self._partial_ok = partial is not None
@@ -915,7 +1011,11 @@ class FunctionalCalibrator:
             res = replace(res, not_significant=True)
         return res
 
-    def _estimate(self, flex: list[AxisRepetition]) -> FunctionalResult:
+    def _estimate(
+        self, flex: RepStack, first: AxisRepetition | None, pron_reps: RepStack
+    ) -> FunctionalResult:
+        """From the flexion repetitions `flex` (`first` the first of them) and the pronation
+        strokes `pron_reps`."""
         p, spec = self.params, self.spec
         hinge, hn, pn, dn = spec.hinge, spec.hinge_name, spec.proximal_name, spec.distal_name
         if len(flex) < p.min_flexion_reps:
@@ -929,9 +1029,9 @@ class FunctionalCalibrator:
         problems = fore.problems(f"{hn} ({dn})", p) + upper.problems(f"{hn} ({pn})", p)
         a_d, a_p = float(heading(fore.axis, hinge)), float(heading(upper.axis, hinge))
         per_d, per_p = fore.rep_axes, upper.rep_axes
-        if len(flex) == 1:  # the first repetition: its rising and falling halves (or none)
-            per_d = _or(half_axes(flex[0], 0, fore.axis), per_d)
-            per_p = _or(half_axes(flex[0], 1, upper.axis), per_p)
+        if len(flex) == 1 and first is not None:  # the first: its rising and falling halves
+            per_d = _or(half_axes(first, 0, fore.axis), per_d)
+            per_p = _or(half_axes(first, 1, upper.axis), per_p)
         sig_d = _significance(a_d, heading(per_d, hinge), p.heading_noise_deg)
         sig_p = _significance(a_p, heading(per_p, hinge), p.upper_heading_noise_deg)
         # An insignificant rotation is not applied: that segment keeps its static frame.
@@ -950,7 +1050,6 @@ class FunctionalCalibrator:
         if problems:
             return FunctionalResult(False, "; ".join(problems), **info)
         stage, refine_reason, tilt, pron = "flexion", None, None, None
-        pron_reps = list(self.pronation.done)
         if spec.axial and len(pron_reps) >= p.min_pronation_reps:
             pron = axis_estimate(pron_reps, 0, Y_AXIS, max_spread_deg=p.max_spread_deg)
             tilt_vec = pron.axis[[0, 2]]  # small-angle tilt of the pronation axis off static Y
@@ -981,8 +1080,8 @@ def _refine_problem(
     tilt: Significance,
     kd1: np.ndarray,
     kd2: np.ndarray,
-    flex: list[AxisRepetition],
-    pron_reps: list[AxisRepetition],
+    flex: RepStack,
+    pron_reps: RepStack,
     p: FunctionalParams,
     spec: JointSpec = JOINT_SPECS["elbow"],
 ) -> str | None:
@@ -993,8 +1092,7 @@ def _refine_problem(
         return "; ".join(problems)
     if tilt.z < p.significance:
         return f"{an} axis tilt {tilt} not significant"
-    s_flex = sum(r.scatter[0] for r in flex)
-    s_pron = sum(r.scatter[0] for r in pron_reps)
+    s_flex, s_pron = flex.scatter_sum(0), pron_reps.scatter_sum(0)
 
     def crosstalk(kd: np.ndarray) -> float:
         return _off_axis(s_pron, _rotate(kd, Y_AXIS)) + _off_axis(s_flex, _rotate(kd, Z_AXIS))
