@@ -11,17 +11,35 @@ The edge (`service.py`) only subscribes, calls these methods and puts what they 
 
 from __future__ import annotations
 
+import itertools
 import logging
 import time
 import zlib
 from collections import Counter, OrderedDict
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 
 from schemas import bundles, keys
-from schemas.batches import FLAG_CALIBRATED, JOINT, SEGMENT, T_HOST_NS_MAX, concat
-from schemas.bundles import BundleWriter
+from schemas.batches import (
+    FLAG_CALIBRATED,
+    HEADER_SIZE,
+    JOINT,
+    MAGIC,
+    SEGMENT,
+    T_HOST_NS_MAX,
+    VERSION,
+    concat,
+)
+from schemas.bundles import (
+    BUNDLE_CODE,
+    BUNDLE_HEAD,
+    MAX_STREAMS,
+    STREAM_HEAD,
+    BundleWriter,
+    stream_head,
+)
 from schemas.errors import KinestreamError
 from schemas.joints import SEGMENTS
 from schemas.messages import (
@@ -51,6 +69,17 @@ BEHIND_NS = 10_000_000_000
 # clock) while samples off its timeline kept coming: a real step of fusion's clock; the bed
 # takes the new timeline (a step back starts its kinematics over, the static calibration kept).
 REANCHOR_NS = 2_000_000_000
+MAX_KNOWN_STREAMS = 100_000  # stream identities remembered (they come from the network)
+_SEGMENT_SIZE = SEGMENT.dtype.itemsize
+
+
+class SegmentPart(NamedTuple):
+    """One segment stream of a bundle for this worker: its (bed, segment), its packed
+    `SEGMENT` records and their count."""
+
+    stream: tuple[str, str]
+    records: bytes
+    n: int
 
 
 class _Timeline:
@@ -110,6 +139,12 @@ class Engine:
         self._round_newest: dict[str, int] = {}  # bed -> its newest before this round
         self._joint_key = keys.data(self.site, "joint", settings.instance)
         self.round_streams = 0  # (bed, segment) streams of the latest round (the loop's gather)
+        # A segment stream's header identity (kind code, lengths, bed, segment; as
+        # `bundles.stream_head`) seen and checked before -> its (bed, segment) if this worker
+        # computes the bed, None if another does: a bundle of known streams is walked with one
+        # lookup per stream (`_known_parts`).
+        self._known: dict[bytes, tuple[str, str] | None] = {}
+        self._joint_heads: dict[tuple[str, str], bytes] = {}  # (bed, joint) -> its stream head
 
     def accepts(self, bed: str) -> bool:
         s = self.settings
@@ -165,7 +200,7 @@ class Engine:
         """Several bundles in arrival order (a backlog), as `on_segments` one after the other
         would take them, but each bed's segment handed over once: the streams of one
         (bed, segment) are joined first, so the cost per stream is a few dictionary steps."""
-        mine: list[bundles.RawStream] = []
+        mine: list[SegmentPart] = []
         for payload in payloads:
             mine += self._streams(payload)
         if not mine:
@@ -185,7 +220,7 @@ class Engine:
         spans: dict[tuple[str, str], list[tuple[int, int]]] = {}
         lo = 0
         for s in mine:
-            spans.setdefault((s.owner, s.name), []).append((lo, lo + s.n))
+            spans.setdefault(s.stream, []).append((lo, lo + s.n))
             lo += s.n
         self.round_streams = len(spans)
         for (bed, segment), parts in spans.items():  # heading `auto`: the disturbance flags
@@ -279,8 +314,11 @@ class Engine:
                 bounds = (int(t[a:b].min()), int(t[a:b].max()))
                 push(bed, segment, t[a:b], q[a:b], bool(cal[i]), now_ns, bounds)
 
-    def _streams(self, payload: bytes) -> list[bundles.RawStream]:
+    def _streams(self, payload: bytes) -> list[SegmentPart]:
         """This worker's segment streams of a bundle; refusals counted."""
+        known = self._known_parts(payload) if self._known else None
+        if known is not None:
+            return known
         try:
             raws = list(bundles.iter_raw(payload))
         except KinestreamError as err:
@@ -288,7 +326,7 @@ class Engine:
             self.refuse("bundle")
             log.debug("bad segment bundle: %s", err)
             return []
-        mine: list[bundles.RawStream] = []
+        mine: list[SegmentPart] = []
         for s in raws:
             if s.kind is not SEGMENT:
                 self.decode_errors += 1
@@ -297,9 +335,43 @@ class Engine:
             if s.name not in KNOWN_SEGMENTS:
                 self.refuse("segment")
                 continue
-            if self._mine.get(s.owner):
-                mine.append(s)
+            stream = (s.owner, s.name) if self._mine.get(s.owner) else None
+            if len(self._known) >= MAX_KNOWN_STREAMS:
+                self._known.clear()
+            self._known[stream_head(SEGMENT, s.owner, s.name)] = stream
+            if stream is not None:
+                mine.append(SegmentPart(stream, s.records, s.n))
         return mine
+
+    def _known_parts(self, payload: bytes) -> list[SegmentPart] | None:
+        """`_streams` of a bundle whose every stream identity is known (`_known`: checked and
+        routed before) and which is whole (what `bundles.iter_raw` checks besides the
+        identities: header, counts, sizes): one walk, one lookup per stream. None, having
+        counted nothing, for anything else (`_streams` then decodes it in full)."""
+        raw = payload if payload.__class__ is bytes else bytes(payload)
+        size = len(raw)
+        if size < HEADER_SIZE:
+            return None
+        magic, version, code, count = BUNDLE_HEAD.unpack_from(raw)
+        if magic != MAGIC or version != VERSION or code != BUNDLE_CODE or count > MAX_STREAMS:
+            return None
+        known, unpack, new = self._known, STREAM_HEAD.unpack_from, tuple.__new__
+        missing = known  # (a sentinel no identity maps to)
+        mine: list[SegmentPart] = []
+        off = HEADER_SIZE
+        for _ in range(count):
+            if off + 7 > size:
+                return None
+            n, _, lo, ln = unpack(raw, off)
+            b = off + 7 + lo + ln
+            stream = known.get(raw[off + 4 : b], missing)
+            end = b + n * _SEGMENT_SIZE
+            if stream is missing or end > size or not n:
+                return None
+            if stream is not None:
+                mine.append(new(SegmentPart, (stream, raw[b:end], n)))
+            off = end
+        return mine if off == size else None
 
     def _push_timed(
         self,
@@ -421,10 +493,20 @@ class Engine:
                 self._waiting.pop(bed, None)
         if not pulled:
             return []
-        w = BundleWriter()
-        for b, js, x in joint_batches(pulled):
-            w.add(JOINT, b.bed, js.jid, x)
-        return [(self._joint_key, w.finish())]
+        # One bundle of every joint stream, joined at once (`bundles.join_streams`: the same
+        # bytes as a `BundleWriter.add` of each).
+        done = joint_batches(pulled)
+        heads = self._joint_heads
+        if len(heads) >= MAX_KNOWN_STREAMS:
+            heads.clear()
+        ids = [(b.bed, js.jid) for b, js, _ in done]
+        for i in ids:
+            if i not in heads:
+                heads[i] = stream_head(JOINT, *i)
+        ends = list(itertools.accumulate(len(x) for *_, x in done))
+        records = b"".join([x for *_, x in done])  # (JOINT arrays: contiguous, packed)
+        payload = bundles.join_streams(JOINT, [heads[i] for i in ids], records, ends)
+        return [(self._joint_key, payload)]
 
     def on_calibration(self, key: str, payload: bytes, *, now_ns: int = 0) -> None:
         """A calibration result: a new static one resets the bed's functional estimate."""
