@@ -568,16 +568,27 @@ class Repetitions:
                 self._half_n[0] += self._half_n[1]
                 self._halves[1], self._half_n[1] = 0.0, 0
                 split = j + 1
+            whole = 0 if split == b - a else 1 if split == 0 else None  # the half = the run
             for k, (v, norm, m) in enumerate(vecs):
                 use = m[a:b]
                 u = v[a:b][use]
-                self._s[k] += u.T @ u
-                self._exc[k] += norm[a:b][use].sum()
-                self._n[k] += len(u)
-                for h, sl in ((0, slice(a, a + split)), (1, slice(a + split, b))):
-                    uh = v[sl][m[sl]]
-                    self._halves[h, k] += uh.T @ uh
-                    self._half_n[h, k] += len(uh)
+                # Only where there are increments: the sums start at +0.0 and so never become
+                # -0.0, and adding +0.0 changes no bit. A half that is the whole run takes its
+                # scatter (the same array product).
+                if len(u):
+                    g = u.T @ u
+                    self._s[k] += g
+                    self._exc[k] += norm[a:b][use].sum()
+                    self._n[k] += len(u)
+                    if whole is not None:
+                        self._halves[whole, k] += g
+                        self._half_n[whole, k] += len(u)
+                    else:
+                        for h, sl in ((0, slice(a, a + split)), (1, slice(a + split, b))):
+                            uh = v[sl][m[sl]]
+                            if len(uh):
+                                self._halves[h, k] += uh.T @ uh
+                                self._half_n[h, k] += len(uh)
                 if track:
                     self._incs[k].append(u[young[use]])
             for c in cps:
