@@ -125,7 +125,9 @@ def test_live_joint_heading_improves_pronation_on_a_disturbed_session() -> None:
         e = np.rad2deg(a[m]) - truth_at(s, t_true)
         out[h] = np.sqrt(np.mean(e**2, axis=0))
     assert out["magnetometer"][1] == pytest.approx(2.17, abs=0.1)
-    assert out["joint"][1] == pytest.approx(0.36, abs=0.05)  # 0.51 with δ a plain random walk
+    # 0.36 with the functional calibration from the first repetition's end, 0.51 with δ a plain
+    # random walk
+    assert out["joint"][1] == pytest.approx(0.30, abs=0.05)
     assert out["joint"][0] == pytest.approx(out["magnetometer"][0], abs=0.03)  # flexion 0.35°
 
 
