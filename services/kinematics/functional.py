@@ -909,6 +909,9 @@ class FunctionalCalibrator:
         self._seen = (0, 0)  # repetition events (`Repetitions.events`) at the latest estimate
         self._partial_ok = False  # the latest accepted estimate came from a rising repetition
         self.evidence_ns = 0  # session time of the newest movement the latest estimate used
+        # `push` runs once per batch: its constants at hand
+        self._flexion_low, self._pronation_low = p.flexion_low_deg, p.pronation_low_deg
+        self._lag_ns = max(int(p.lag_s * 1e9), 1)
 
     def push(self, t_ns: np.ndarray, q_rel: np.ndarray) -> None:
         """Add relative orientations (N, 4) wxyz (mirrored space) at times (N,) ns.
@@ -920,22 +923,22 @@ class FunctionalCalibrator:
         """
         if len(t_ns) == 0:
             return
-        p = self.params
+        t_last = int(t_ns[-1])
         f, pr = _joint_reading_deg(self.spec, q_rel[-1])
-        above = (f > p.flexion_low_deg, abs(pr) > p.pronation_low_deg)
-        fell = (self._above[0] and not above[0]) or (self._above[1] and not above[1])
-        # While the first repetition rises, every batch is digested: its checkpoints are prompt.
-        rising = above[0] and self.flexion.rising(int(t_ns[-1]))
-        if (fell or rising) and self._digest_at is None:
-            self._digest_at = int(t_ns[-1]) + max(int(p.lag_s * 1e9), 1)
+        above = (f > self._flexion_low, abs(pr) > self._pronation_low)
+        if self._digest_at is None:
+            fell = (self._above[0] and not above[0]) or (self._above[1] and not above[1])
+            # While the first repetition rises, every batch is digested: prompt checkpoints.
+            if fell or (above[0] and self.flexion.rising(t_last)):
+                self._digest_at = t_last + self._lag_ns
         self._above = above
         self._pending_t.append(np.asarray(t_ns, dtype=np.int64))
         self._pending_q.append(np.asarray(q_rel, dtype=np.float64))
         self._pending_n += len(t_ns)
-        self._last_t = int(t_ns[-1])
+        self._last_t = t_last
         if self._origin is None:
             self._origin = int(t_ns[0])
-        due = self._digest_at is not None and self._last_t >= self._digest_at
+        due = self._digest_at is not None and t_last >= self._digest_at
         if self._pending_n >= DIGEST_SAMPLES or due:
             self._digest()
 
