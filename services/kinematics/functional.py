@@ -787,6 +787,11 @@ def _pose_pronation_deg(
     return float(np.rad2deg(to_rotation(s).as_euler(spec.sequence)[2]))
 
 
+def _refined_dist(pronation_axis: np.ndarray, fore_axis: np.ndarray) -> np.ndarray:
+    """Stage 2's K_d (4,): Y the pronation axis, X = Y × the forearm's flexion axis."""
+    return from_matrix(_frame(pronation_axis, 1, fore_axis))
+
+
 def corrections(
     upper_axis: np.ndarray,
     fore_axis: np.ndarray,
@@ -808,7 +813,7 @@ def corrections(
     if pronation_axis is None:
         kd = from_axis_angle(Y_AXIS, heading(fore_axis, spec.hinge))
     else:
-        kd = from_matrix(_frame(pronation_axis, 1, fore_axis))
+        kd = _refined_dist(pronation_axis, fore_axis)
     return _flexion_zero(kp, kd, np.asarray(s0, dtype=np.float64), spec), kd
 
 
@@ -846,10 +851,6 @@ def _joint_reading_deg(spec: JointSpec, q: np.ndarray) -> tuple[float, float]:
         return spec.hinge_sign * f, pr
     fs, prs = _joint_readings_deg(spec, np.asarray(q, dtype=np.float64)[None])
     return float(fs[0]), float(prs[0])
-
-
-def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    return to_rotation(q).apply(v)
 
 
 def _off_axis(s: np.ndarray, u: np.ndarray) -> float:
@@ -1070,7 +1071,7 @@ class FunctionalCalibrator:
             tilt = _significance(
                 float(np.linalg.norm(tilt_vec)), pron.rep_axes[:, [0, 2]], p.tilt_noise_deg
             )
-            _, kd2 = corrections(z_p, z_d, pron.axis)
+            kd2 = _refined_dist(pron.axis, z_d)  # `corrections`' K_d (its K_p not needed)
             refine_reason = _refine_problem(pron, tilt, kd, kd2, flex, pron_reps, p, spec)
             if refine_reason is None:
                 kp, kd = corrections(z_p, z_d, pron.axis, s0=self.s0)
@@ -1109,7 +1110,8 @@ def _refine_problem(
     s_flex, s_pron = flex.scatter_sum(0), pron_reps.scatter_sum(0)
 
     def crosstalk(kd: np.ndarray) -> float:
-        return _off_axis(s_pron, _rotate(kd, Y_AXIS)) + _off_axis(s_flex, _rotate(kd, Z_AXIS))
+        r = to_rotation(kd)  # once for both axes (the same rotation, the same bits)
+        return _off_axis(s_pron, r.apply(Y_AXIS)) + _off_axis(s_flex, r.apply(Z_AXIS))
 
     before, after = crosstalk(kd1), crosstalk(kd2)
     if after > (1.0 - p.min_consistency_gain) * before:
