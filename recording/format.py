@@ -6,7 +6,8 @@ A session whose file hit a write error (disk full, too many open files) goes on 
 `kinestream.session` metadata has the part's id as `session_id`, plus `part` and `part_of`: the
 session's id); the file before the error is cut back to its last whole chunk and kept.
 
-Lossless channels carry every Zenoh payload exactly as received:
+Lossless channels carry every Zenoh payload exactly as received, but for health reports, which
+each bed's file holds cut to that bed's entries (docs/encoding.md, "Health in a bed's file"):
 
 - batches: topic = the Zenoh key, message encoding `kinestream.batch.v1` (the `schemas.batches`
   payload, bytes unchanged), schema `kinestream.batch.<kind>` with encoding `kinestream.dtype`
