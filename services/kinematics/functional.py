@@ -681,7 +681,8 @@ def _principal(s: np.ndarray, prior: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.rad2deg(np.arccos(np.clip(abs(a @ b), -1.0, 1.0))))
+    # |.| >= 0 (or NaN): np.minimum is the clip to [-1, 1] (the same bits), and cheaper
+    return float(np.rad2deg(np.arccos(np.minimum(abs(a @ b), 1.0))))
 
 
 def axis_estimate(
@@ -704,7 +705,7 @@ def axis_estimate(
     keep = np.ones(len(st), dtype=bool)
     for _ in range(2):  # pool, drop the repetitions far off it, pool the rest
         axis, ratio = _principal(s[keep].sum(axis=0), prior)
-        off = np.rad2deg(np.arccos(np.clip(np.abs(rep_axes @ axis), -1.0, 1.0)))
+        off = np.rad2deg(np.arccos(np.minimum(np.abs(rep_axes @ axis), 1.0)))  # as _angle_deg
         keep = off <= max_spread_deg
         if not keep.any():
             keep = off <= off.min()
