@@ -911,6 +911,7 @@ class FunctionalCalibrator:
         self._seen = (0, 0)  # repetition events (`Repetitions.events`) at the latest estimate
         self._partial_ok = False  # the latest accepted estimate came from a rising repetition
         self.evidence_ns = 0  # session time of the newest movement the latest estimate used
+        self._stage1_memo: tuple[tuple[bytes, bytes], tuple] | None = None  # `_stage1`
         # `push` runs once per batch: its constants at hand
         self._flexion_low, self._pronation_low = p.flexion_low_deg, p.pronation_low_deg
         self._lag_ns = max(int(p.lag_s * 1e9), 1)
@@ -1027,6 +1028,18 @@ class FunctionalCalibrator:
             res = replace(res, not_significant=True)
         return res
 
+    def _stage1(self, z_p: np.ndarray, z_d: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """`corrections` (K_p, K_d) of stage 1 and the long-axis angle the calibration pose
+        would read through them (0 in the static frames). The same axes as the latest
+        estimate's (both segments insignificant: the hinge) give the same, kept (copies)."""
+        key = (z_p.tobytes(), z_d.tobytes())
+        if self._stage1_memo is None or self._stage1_memo[0] != key:
+            kp, kd = corrections(z_p, z_d, s0=self.s0, spec=self.spec)
+            shift = abs(_pose_pronation_deg(kp, kd, self.s0, self.spec))
+            self._stage1_memo = (key, (kp, kd, shift))
+        kp, kd, shift = self._stage1_memo[1]
+        return kp.copy(), kd.copy(), shift
+
     def _estimate(
         self, flex: RepStack, first: AxisRepetition | None, pron_reps: RepStack
     ) -> FunctionalResult:
@@ -1054,9 +1067,7 @@ class FunctionalCalibrator:
         use_d, use_p = sig_d.z >= p.significance, sig_p.z >= p.significance
         z_d = fore.axis if use_d else hinge
         z_p = upper.axis if use_p else hinge
-        kp, kd = corrections(z_p, z_d, s0=self.s0, spec=spec)
-        # The long-axis angle the calibration pose would read (0 in the static frames).
-        shift = abs(_pose_pronation_deg(kp, kd, self.s0, spec))
+        kp, kd, shift = self._stage1(z_p, z_d)
         if shift > p.max_zero_shift_deg:
             problems.append(
                 f"{hn} axes of {dn} and {pn} {shift:.1f}° apart (max "
