@@ -637,6 +637,17 @@ def session(a) -> dict:
         return out
 
     Engine._analytics = timed
+    # Likewise the segment intake (each round's bundles decoded and pushed to the beds).
+    intake_cpu: list[int] = []
+    intake = Engine.on_segment_bundles
+
+    def timed_intake(self, payloads, *, now_ns: int):
+        c = time.thread_time_ns()
+        out = intake(self, payloads, now_ns=now_ns)
+        intake_cpu[-1] += time.thread_time_ns() - c
+        return out
+
+    Engine.on_segment_bundles = timed_intake
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     loop = Loop(Engine(KinematicsSettings(site="bench")), inbox, put,
                 mono_ns=lambda: clock[0], wall_ns=lambda: clock[0])  # fmt: skip
@@ -653,6 +664,7 @@ def session(a) -> dict:
             ana_n.append(0)
             ana_bytes.append(0)
             ana_cpu.append(0)
+            intake_cpu.append(0)
         c = time.thread_time_ns()
         loop.step(timeout_s=0)
         cpu[-1] += time.thread_time_ns() - c
@@ -674,6 +686,7 @@ def session(a) -> dict:
         "cpu_ns": cpu,
         "raw": raw,
         "analytics_cpu_ns": ana_cpu,
+        "intake_cpu_ns": intake_cpu,
         "analytics_msgs": ana_n,
         "analytics_burst": burst[0],
         "analytics_bytes": ana_bytes,
@@ -734,9 +747,12 @@ def session_main(a) -> int:
         first, last = cpu[0] / raw[0], cpu[-2] / raw[-2]
         tot = sum(cpu) / 1e3 / sum(raw)
         share = sum(r["analytics_cpu_ns"]) / sum(cpu)
+        intake = sum(r["intake_cpu_ns"]) / sum(cpu)
+        intake_us = sum(r["intake_cpu_ns"]) / 1e3 / sum(raw)
         print(
             f"{name}: {tot:.3f} us per raw sample over the session ({100 * share:.1f} % live"
-            f" analytics); the last full window / the first {last / first:.2f};"
+            f" analytics, {100 * intake:.1f} % segment intake: {intake_us:.3f} us per raw"
+            f" sample); the last full window / the first {last / first:.2f};"
             f" {r['angles']:,} angles; at most {r['analytics_burst']} analytics messages in one"
             f" output of the loop; analytics sha256"
             f" {r['analytics_sha256']}; joint angles sha256 {r['angles_sha256']}"
