@@ -115,3 +115,31 @@ def test_the_scatter_sum_adds_in_pythons_order() -> None:
     assert got.tobytes() == want.tobytes()
     # pairwise (np.sum over a flattened axis) would not be guaranteed: the order matters
     assert np.allclose(got, np.stack([r.scatter[0] for r in reps]).sum(axis=0), rtol=1e-12)
+
+
+def test_repeated_estimates_of_a_well_mounted_session_are_equal_and_independent() -> None:
+    """Stage 1 of the hinge (nothing significant) is solved once and handed out as copies."""
+    from scipy.spatial.transform import Rotation
+
+    from schemas.quat import from_rotation
+    from services.kinematics.functional import FunctionalCalibrator, corrections
+
+    rate = 60.0
+    tt = np.arange(0, 12.0, 1 / rate)
+    flex = np.concatenate([np.zeros(120), 60.0 * (1 - np.cos(2 * np.pi * tt / 3.0))])
+    rng = np.random.default_rng(2)
+    r = Rotation.from_euler("ZXY", np.deg2rad(np.column_stack([flex, 0 * flex, 0 * flex])))
+    r = r * Rotation.from_rotvec(np.deg2rad(0.3) * rng.standard_normal((len(r), 3)))
+    t_ns, q = (np.arange(len(flex)) / rate * 1e9).astype(np.int64), from_rotation(r)
+    cal = FunctionalCalibrator()
+    results = []
+    for i in range(0, len(t_ns), 30):
+        cal.push(t_ns[i : i + 30], q[i : i + 30])
+        if cal.has_news:
+            results.append(cal.estimate())
+    assert len(results) >= 3 and all(x.not_significant for x in results)
+    kp, kd = corrections(Z_AXIS, Z_AXIS)
+    for x in results:
+        assert x.k_prox.tobytes() == kp.tobytes() and x.k_dist.tobytes() == kd.tobytes()
+    results[0].k_prox[:] = np.nan  # one result's arrays are its own
+    assert np.isfinite(cal.estimate().k_prox).all()
