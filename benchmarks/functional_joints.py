@@ -11,9 +11,10 @@ kinematics pipeline (`BedKinematics`: alignment, angles, the live functional cal
 engine attempts it). RMSE (deg) against the simulator's truth of the joint's two angles over
 every sample after the static calibration: the static frames alone ("static"), the functional
 estimate from the whole session applied to all of it ("functional", as `kinestream reprocess`
-does), what the live pipeline published ("live": static frames until its estimate is accepted
-at the end of the first hinge repetition; with `--progressive DEG`, while it rises, from DEG
-above its rest on, `FunctionalParams.progressive_range_deg`) and the live angles from that
+does), what the live pipeline published ("live": static frames until its estimate is accepted while
+the first hinge repetition rises, from `--progressive DEG` above its rest on, the service's
+`FunctionalParams.progressive_range_deg` by default; `--progressive 0`: at that repetition's
+end) and the live angles from that
 acceptance on ("live_after", mean over the sessions where it was accepted); `--bound`: the
 whole-session estimate applied from a moment on (the first repetition's rise through 20, 30,
 45, 60° of the hinge, and 0.5 s after, its peak, the end of repetitions 1-3), static frames
@@ -183,9 +184,9 @@ def main() -> int:
     p.add_argument(
         "--progressive",
         type=float,
-        default=0.0,
+        default=FunctionalParams().progressive_range_deg,
         help="the live estimate of the first repetition while it rises, from this many "
-        "degrees above its rest (0: off, the default)",
+        "degrees above its rest (default: the service's; 0: at its end)",
     )
     a = p.parse_args()
     seeds = [int(x) for x in a.seeds.split(",")]
