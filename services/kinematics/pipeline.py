@@ -163,13 +163,18 @@ def joint_batches(pulled: list[Pulled]) -> list[tuple[BedKinematics, JointState,
             elif js.result is not None:
                 fixed.append((lo, hi, js.result))
         if fixed:
-            if q is q_rel:
-                q = q_rel.copy()
-            rows = np.concatenate([np.arange(lo, hi) for lo, hi, _ in fixed])
             reps = [hi - lo for lo, hi, _ in fixed]
             kp = np.repeat(np.stack([r.correction[0] for *_, r in fixed]), reps, axis=0)
             kd = np.repeat(np.stack([r.correction[1] for *_, r in fixed]), reps, axis=0)
-            q[rows] = qmul(qmul(qconj(kp), q[rows]), kd)
+            if len(kp) == len(q_rel):  # every row (the usual case once all are accepted)
+                q = qmul(qmul(qconj(kp), q_rel), kd)
+            else:
+                if q is q_rel:
+                    q = q_rel.copy()
+                # The fixed rows: each range's start, then + 1 (one arange for all of them).
+                starts = np.array([a for a, _, _ in fixed], np.int64)
+                rows = np.repeat(starts - np.cumsum([0, *reps[:-1]]), reps) + np.arange(len(kp))
+                q[rows] = qmul(qmul(qconj(kp), q[rows]), kd)
         angles = motions_from_euler(js0.joint, euler(js0.joint, q))
         batch = joint_batch(t, angles)
         for k, (bed, js, a) in enumerate(items):
