@@ -50,6 +50,76 @@ def _lower_hull(t_arr: np.ndarray, y_arr: np.ndarray) -> list[int]:
     return hull
 
 
+def _lower_hull_lists(t: list[float], y: list[float]) -> list[int]:
+    """`_lower_hull` on Python lists, the hull's coordinates kept beside its indices (the same
+    comparisons on the same floats, so the same hull)."""
+    hull: list[int] = []
+    ht: list[float] = []
+    hy: list[float] = []
+    for i, ti in enumerate(t):
+        yi = y[i]
+        while len(hull) >= 2:
+            ta, ya = ht[-2], hy[-2]
+            if (hy[-1] - ya) * (ti - ta) >= (yi - ya) * (ht[-1] - ta):
+                hull.pop()
+                ht.pop()
+                hy.pop()
+            else:
+                break
+        hull.append(i)
+        ht.append(ti)
+        hy.append(yi)
+    return hull
+
+
+def _np_sum(a: list[float], lo: int, n: int) -> float:
+    """`np.sum` of a[lo:lo + n] in numpy's own order (pairwise: 8 running sums in blocks of up
+    to 128), so that `_np_sum(a, 0, n) / n` is bit for bit `np.mean` (tests/unit/test_clock_refit.py
+    checks it against the installed numpy)."""
+    if n < 8:
+        r = 0.0
+        for i in range(lo, lo + n):
+            r += a[i]
+        return r
+    if n <= 128:
+        r0, r1, r2, r3, r4, r5, r6, r7 = a[lo : lo + 8]
+        end = lo + n - n % 8
+        for j in range(lo + 8, end, 8):
+            r0 += a[j]
+            r1 += a[j + 1]
+            r2 += a[j + 2]
+            r3 += a[j + 3]
+            r4 += a[j + 4]
+            r5 += a[j + 5]
+            r6 += a[j + 6]
+            r7 += a[j + 7]
+        r = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+        for j in range(end, lo + n):
+            r += a[j]
+        return r
+    n2 = n // 2
+    n2 -= n2 % 8
+    return _np_sum(a, lo, n2) + _np_sum(a, lo + n2, n - n2)
+
+
+def _fit_lists(
+    t: list[float], y: list[float], max_slope: float, min_span_us: float
+) -> tuple[float, float]:
+    """`fit_lower_envelope` on Python floats already sorted by t (no numpy for ~60 points: the
+    live refit's cost); the same operations in the same order, so the same (c, s) bit for bit."""
+    s = 0.0
+    n = len(t)
+    if n >= 2 and t[-1] - t[0] >= min_span_us:
+        hull = _lower_hull_lists(t, y)
+        tm = _np_sum(t, 0, n) / n
+        for a, b in itertools.pairwise(hull):
+            if t[a] <= tm <= t[b]:
+                s = (y[b] - y[a]) / (t[b] - t[a])
+                break
+        s = min(max(s, -max_slope), max_slope)  # np.clip
+    return min([yi - s * ti for ti, yi in zip(t, y, strict=True)]), s
+
+
 def fit_lower_envelope(
     t_us: np.ndarray, y_ns: np.ndarray, *, max_slope: float, min_span_us: float
 ) -> tuple[float, float]:
@@ -88,8 +158,9 @@ class SessionClock:
 
     __slots__ = (
         "_buckets", "_c", "_l_ns", "_l_rate", "_l_start", "_last_bucket", "_max_issued", "_max_obs",
-        "_p_ns", "_p_rate", "_p_start", "_s", "_t_origin", "bucket_us", "history_us", "max_slope",
-        "min_span_us", "reboot_back_us", "resets", "slew_us", "step_ns", "window_buckets",
+        "_p_arr", "_p_ns", "_p_rate", "_p_start", "_s", "_t_origin", "bucket_us", "history_us",
+        "max_slope", "min_span_us", "reboot_back_us", "resets", "slew_us", "step_ns",
+        "window_buckets",
     )  # fmt: skip
 
     def __init__(
@@ -125,10 +196,12 @@ class SessionClock:
         self._max_obs: int | None = None
         self._max_issued: int | None = None
         self._last_bucket: int | None = None
-        # Mapping pieces: start t_us, session ns at start, rate ns/µs.
-        self._p_start = np.zeros(0, dtype=np.int64)
-        self._p_ns = np.zeros(0, dtype=np.int64)
-        self._p_rate = np.zeros(0, dtype=np.float64)
+        # Mapping pieces: start t_us, session ns at start, rate ns/µs (Python lists: a replan
+        # edits a handful; `_pieces` makes the arrays when a late time needs an older piece).
+        self._p_start: list[int] = []
+        self._p_ns: list[int] = []
+        self._p_rate: list[float] = []
+        self._p_arr: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._l_start: int | None = None  # the newest piece as Python scalars (fast path)
         self._l_ns = 0
         self._l_rate = 1000.0
@@ -287,47 +360,69 @@ class SessionClock:
         return False
 
     def _refit(self) -> bool:
+        # Python floats, not numpy: ~60 points, where numpy's per-call overhead dominates. The
+        # same float operations in the same order as `fit_lower_envelope` (same bits).
         origin = self._t_origin or 0
-        pts = np.array(list(self._buckets.values()), dtype=np.int64)
-        c, s = fit_lower_envelope(
-            (pts[:, 1] - origin).astype(np.float64),
-            pts[:, 0].astype(np.float64),
-            max_slope=self.max_slope,
-            min_span_us=self.min_span_us,
-        )
-        self._c, self._s = c, s
+        vals = self._buckets.values()
+        t = [float(v[1] - origin) for v in vals]
+        y = [float(v[0]) for v in vals]
+        if any(itertools.starmap(float.__gt__, itertools.pairwise(t))):
+            # Buckets are made in time order (only times past the newest open one), so this
+            # stable sort (argsort's order) is a safeguard.
+            order = sorted(range(len(t)), key=t.__getitem__)
+            t, y = [t[i] for i in order], [y[i] for i in order]
+        self._c, self._s = _fit_lists(t, y, self.max_slope, self.min_span_us)
         return self._replan()
+
+    def _model_at(self, t_us: int) -> int:
+        """`model_ns` of one time, on Python scalars (rint is round: both round half to even)."""
+        return t_us * 1000 + round(self._c + self._s * float(t_us - (self._t_origin or 0)))
 
     def _replan(self) -> bool:
         """Start a new mapping piece at the newest issued time, slewing onto the model."""
-        if self._max_issued is None or len(self._p_start) == 0:
+        if self._max_issued is None or not self._p_start:
             start = int(min(v[1] for v in self._buckets.values()))
-            self._set_pieces([start], [int(self.model_ns(start))], [1000.0 + self._s])
+            self._set_pieces([start], [self._model_at(start)], [1000.0 + self._s])
             return False
         tb = self._max_issued
-        nb = int(self.map(np.array([tb], dtype=np.int64), _issue=False)[0])
-        err = float(self.model_ns(tb)) - nb
+        if tb >= self._l_start:
+            nb = round((tb - self._l_start) * self._l_rate) + self._l_ns  # `map`'s fast path
+        else:
+            nb = int(self.map(np.array([tb], dtype=np.int64), _issue=False)[0])
+        err = float(self._model_at(tb)) - nb
         if abs(err) > self.step_ns:
             # Far off (host clock stepped, unit clock jumped): restart the mapping there.
-            self._set_pieces([tb], [int(self.model_ns(tb))], [1000.0 + self._s])
+            self._set_pieces([tb], [self._model_at(tb)], [1000.0 + self._s])
             self.resets += 1
             return True
-        target = float(self.model_ns(int(tb + self.slew_us)))
-        rate = float(np.clip((target - nb) / self.slew_us, 500.0, 2000.0))
-        keep = self._p_start >= tb - self.history_us
-        keep[-1] = True  # the piece in force at tb stays, so tb maps continuously
+        target = float(self._model_at(int(tb + self.slew_us)))
+        rate = min(max((target - nb) / self.slew_us, 500.0), 2000.0)  # np.clip
+        lo = tb - self.history_us
+        ps = self._p_start
+        # The piece in force at tb (the last) stays, so tb maps continuously.
+        keep = [i for i in range(len(ps) - 1) if ps[i] >= lo]
+        keep.append(len(ps) - 1)
         self._set_pieces(
-            [*self._p_start[keep].tolist(), tb],
-            [*self._p_ns[keep].tolist(), nb],
-            [*self._p_rate[keep].tolist(), rate],
+            [*(ps[i] for i in keep), tb],
+            [*(self._p_ns[i] for i in keep), nb],
+            [*(self._p_rate[i] for i in keep), rate],
         )
         return False
 
     def _set_pieces(self, start: list[int], ns: list[int], rate: list[float]) -> None:
-        self._p_start = np.asarray(start, dtype=np.int64)
-        self._p_ns = np.asarray(ns, dtype=np.int64)
-        self._p_rate = np.asarray(rate, dtype=np.float64)
+        self._p_start, self._p_ns, self._p_rate = start, ns, rate
+        self._p_arr = None
         self._l_start, self._l_ns, self._l_rate = int(start[-1]), int(ns[-1]), float(rate[-1])
+
+    def _pieces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The mapping pieces as arrays (start int64, session ns int64, rate float64)."""
+        if self._p_arr is None:
+            self._p_arr = (
+                np.asarray(self._p_start, dtype=np.int64),
+                np.asarray(self._p_ns, dtype=np.int64),
+                np.asarray(self._p_rate, dtype=np.float64),
+            )
+        return self._p_arr
 
     # --- mapping ---------------------------------------------------------------------------------
     def newest_piece(self, t0_us: int) -> tuple[int, int, float] | None:
@@ -370,8 +465,9 @@ class SessionClock:
             out = np.rint((t - self._l_start) * self._l_rate).astype(np.int64)
             out += self._l_ns
         else:
-            i = np.clip(np.searchsorted(self._p_start, t, side="right") - 1, 0, None)
-            out = self._p_ns[i] + np.rint((t - self._p_start[i]) * self._p_rate[i]).astype(np.int64)
+            p_start, p_ns, p_rate = self._pieces()
+            i = np.clip(np.searchsorted(p_start, t, side="right") - 1, 0, None)
+            out = p_ns[i] + np.rint((t - p_start[i]) * p_rate[i]).astype(np.int64)
         if _issue and (self._max_issued is None or tmax > self._max_issued):
             self._max_issued = tmax
         return out
