@@ -7,7 +7,8 @@ import numpy as np
 from schemas import batches, bundles
 from schemas.bundles import BundleWriter
 from services.kinematics.engine import Engine
-from services.kinematics.pipeline import BedKinematics
+from services.kinematics.functional import FunctionalResult
+from services.kinematics.pipeline import BedKinematics, joint_batches
 from services.kinematics.settings import KinematicsSettings
 
 T0 = 1_800_000_000_000_000_000
@@ -101,3 +102,40 @@ def test_unknown_streams_in_a_bundle_of_known_ones_are_counted_as_before() -> No
     feed(e, [bundle(["bed-1"], 6, extra=extra)], 10**9 + 6 * DT)
     assert dict(e.rejected) == {"segment": 2, "kind": 2}
     assert e.beds["bed-1"].segments_in == 2 * 3 * 3
+
+
+def _pulled(n_beds: int, corrected: set[int]):
+    """Aligned elbow samples of `n_beds` beds (each its own motion), beds in `corrected` with
+    an accepted functional estimate (its own K_p, K_d)."""
+    rng = np.random.default_rng(7)
+    out = []
+    for i in range(n_beds):
+        b = BedKinematics(site="s", bed=f"bed-{i}")
+        n = 4 + i
+        t = T0 + np.arange(n, dtype=np.int64) * DT
+        for name in ("right_upper_arm", "right_forearm"):
+            q = rng.normal(size=(n, 4))
+            b.push_columns(name, t, q / np.linalg.norm(q, axis=1, keepdims=True),
+                           calibrated=False, now_ns=10**9)  # fmt: skip
+        (_, js, a) = b.pull(now_ns=10**9, flush=True)[0]
+        if i in corrected:
+            k = rng.normal(size=(2, 4))
+            k /= np.linalg.norm(k, axis=1, keepdims=True)
+            js.result = FunctionalResult(ok=True, k_prox=k[0], k_dist=k[1])
+        out.append((b, js, a))
+    return out
+
+
+def test_joint_batches_of_many_beds_give_each_what_one_call_per_joint_gives() -> None:
+    """Some, all or none of the beds with a functional correction: bit for bit the angles
+    of a call per joint."""
+    for corrected in (set(), {1, 3}, {0, 1, 2, 3, 4}):
+        pulled = _pulled(5, corrected)
+        alone = [joint_batches([p])[0][2] for p in _pulled(5, corrected)]
+        together = [x for _, _, x in joint_batches(pulled)]
+        assert len(together) == 5
+        for x, y in zip(together, alone, strict=True):
+            assert x.tobytes() == y.tobytes()
+        if corrected:  # the correction was applied: other angles than without it
+            plain = [x for _, _, x in joint_batches(_pulled(5, set()))]
+            assert plain[min(corrected)].tobytes() != together[min(corrected)].tobytes()
