@@ -51,24 +51,25 @@ def _lower_hull(t_arr: np.ndarray, y_arr: np.ndarray) -> list[int]:
 
 
 def _lower_hull_lists(t: list[float], y: list[float]) -> list[int]:
-    """`_lower_hull` on Python lists, the hull's coordinates kept beside its indices (the same
-    comparisons on the same floats, so the same hull)."""
-    hull: list[int] = []
-    ht: list[float] = []
-    hy: list[float] = []
-    for i, ti in enumerate(t):
+    """`_lower_hull` on Python lists with the top two hull points in locals: the same
+    comparisons on the same floats in the same order, so the same hull."""
+    n = len(t)
+    if n < 3:
+        return list(range(n))
+    hull = [0, 1]
+    ta, ya, tb, yb = t[0], y[0], t[1], y[1]  # hull[-2], hull[-1]
+    for i in range(2, n):
+        ti = t[i]
         yi = y[i]
-        while len(hull) >= 2:
-            ta, ya = ht[-2], hy[-2]
-            if (hy[-1] - ya) * (ti - ta) >= (yi - ya) * (ht[-1] - ta):
-                hull.pop()
-                ht.pop()
-                hy.pop()
-            else:
+        while (yb - ya) * (ti - ta) >= (yi - ya) * (tb - ta):
+            hull.pop()
+            tb, yb = ta, ya
+            if len(hull) == 1:
                 break
+            j = hull[-2]
+            ta, ya = t[j], y[j]
         hull.append(i)
-        ht.append(ti)
-        hy.append(yi)
+        ta, ya, tb, yb = tb, yb, ti, yi
     return hull
 
 
@@ -366,7 +367,7 @@ class SessionClock:
         vals = self._buckets.values()
         t = [float(v[1] - origin) for v in vals]
         y = [float(v[0]) for v in vals]
-        if any(itertools.starmap(float.__gt__, itertools.pairwise(t))):
+        if sorted(t) != t:
             # Buckets are made in time order (only times past the newest open one), so this
             # stable sort (argsort's order) is a safeguard.
             order = sorted(range(len(t)), key=t.__getitem__)

@@ -13,7 +13,7 @@ import itertools
 import numpy as np
 import pytest
 
-from services.fusion.clock import SessionClock, _fit_lists, _minmax, _np_sum
+from services.fusion.clock import SessionClock, _fit_lists, _lower_hull_lists, _minmax, _np_sum
 
 HOST0 = 1_700_000_000_000_000_000
 
@@ -158,6 +158,15 @@ def point_sets():
         yield t, np.full(n, float(HOST0))
     yield np.array([0.0, 1e6]), np.array([float(HOST0), float(HOST0)])  # below min span
     yield np.array([5e6]), np.array([float(HOST0)])
+
+
+def test_lower_hull_lists_equals_numpy_hull():
+    sizes = set()
+    for t, y in point_sets():
+        hull = _lower_hull_lists(t.tolist(), y.tolist())
+        assert hull == _old_lower_hull(t, y)
+        sizes.add(len(hull))
+    assert {1, 2, 3} <= sizes and max(sizes) > 5  # collinear, tents and noisy hulls met
 
 
 @pytest.mark.parametrize("min_span_us", [2e6, 0.0])
