@@ -158,10 +158,10 @@ class SessionClock:
     """
 
     __slots__ = (
-        "_buckets", "_c", "_l_ns", "_l_rate", "_l_start", "_last_bucket", "_max_issued", "_max_obs",
-        "_p_arr", "_p_ns", "_p_rate", "_p_start", "_s", "_t_origin", "bucket_us", "history_us",
-        "max_slope", "min_span_us", "reboot_back_us", "resets", "slew_us", "step_ns",
-        "window_buckets",
+        "_buckets", "_c", "_fit_cache", "_l_ns", "_l_rate", "_l_start", "_last_bucket",
+        "_max_issued", "_max_obs", "_p_arr", "_p_ns", "_p_rate", "_p_start", "_s", "_t_origin",
+        "bucket_us", "history_us", "max_slope", "min_span_us", "reboot_back_us", "resets",
+        "slew_us", "step_ns", "window_buckets",
     )  # fmt: skip
 
     def __init__(
@@ -192,6 +192,9 @@ class SessionClock:
         """Forget everything (unit reboot): the next observation starts a new mapping."""
         self._buckets: dict[int, tuple[int, int]] = {}  # bucket -> (min y ns, t_us at min)
         self._t_origin: int | None = None  # µs; fit times are relative to it (float precision)
+        # The last refit's bucket values and their floats (same origin): a window that slid or
+        # whose newest minimum dropped converts only the buckets that changed.
+        self._fit_cache: tuple[list, list[float], list[float]] | None = None
         self._c = 0.0  # model offset at t_origin, ns
         self._s = 0.0  # model drift, ns/µs
         self._max_obs: int | None = None
@@ -364,9 +367,9 @@ class SessionClock:
         # Python floats, not numpy: ~60 points, where numpy's per-call overhead dominates. The
         # same float operations in the same order as `fit_lower_envelope` (same bits).
         origin = self._t_origin or 0
-        vals = self._buckets.values()
-        t = [float(v[1] - origin) for v in vals]
-        y = [float(v[0]) for v in vals]
+        vals = list(self._buckets.values())
+        t, y = self._fit_floats(vals, origin)
+        self._fit_cache = vals, t, y
         if sorted(t) != t:
             # Buckets are made in time order (only times past the newest open one), so this
             # stable sort (argsort's order) is a safeguard.
@@ -374,6 +377,26 @@ class SessionClock:
             t, y = [t[i] for i in order], [y[i] for i in order]
         self._c, self._s = _fit_lists(t, y, self.max_slope, self.min_span_us)
         return self._replan()
+
+    def _fit_floats(self, vals: list, origin: int) -> tuple[list[float], list[float]]:
+        """Bucket times (µs from `origin`) and minima (ns) as floats: the last refit's floats
+        where its buckets are still there (a bucket's floats depend only on its values)."""
+        m, k = 0, 0
+        if self._fit_cache is not None and vals:
+            pv, pt, py = self._fit_cache
+            if vals[0] in pv:
+                k = pv.index(vals[0])  # expired buckets before it
+                m = min(len(pv) - k, len(vals))
+                if pv[k : k + m] != vals[:m]:
+                    m -= 1  # the previous newest bucket's minimum dropped since
+                    if m <= 0 or pv[k : k + m] != vals[:m]:
+                        m = 0
+        t = [float(v[1] - origin) for v in vals[m:]]
+        y = [float(v[0]) for v in vals[m:]]
+        if m:
+            t = pt[k : k + m] + t
+            y = py[k : k + m] + y
+        return t, y
 
     def _model_at(self, t_us: int) -> int:
         """`model_ns` of one time, on Python scalars (rint is round: both round half to even)."""
