@@ -15,6 +15,9 @@ One unit's stream (60 Hz, 20 ms passes, 40 ppm drift, one-sided exponential netw
 `--baseline REV` (default HEAD) also runs a `git worktree` of REV in the same run (child
 processes alternate, best of `--repeat`), prints both and the ratio, and checks that both
 trees issue the same session times and model parameters (a digest of every mapped time).
+Issue 9's refit rewrite: `--baseline 949261e` (the numpy refit). Its share of fusion: divide
+by fusion's CPU per second at the same units, e.g. `fusion_throughput.py --cpu --sensors ''
+--clinic 500x120 --seconds 61` (250 units, the window full after 60 s): 60k / its samples/s.
 """
 
 from __future__ import annotations
