@@ -67,9 +67,9 @@ def make(a: argparse.Namespace) -> None:
 
 
 def run(load: ft.Load, passes: int, *, digest: bool = False, prof: cProfile.Profile | None = None):
+    from runtime.service import tune_gc
     from schemas.config import parse_clinic_config
     from services.fusion.engine import BatchesOut, FusionEngine
-    from services.fusion.service import tune_gc
     from services.fusion.settings import FusionSettings
 
     ft.PASS_S = getattr(load, "pass_s", ft.PASS_S)  # pass_end_ns: the load's pass length

@@ -28,7 +28,7 @@ hop: for every ingest bundle `FusionEngine.handle_bundle` (bundle walk, identity
 lookup, inbox), then `FusionEngine.tick` (session clock, reorder buffer, VQF, segment
 orientation, calibration ring), then the orientation and segment bundles of each
 `drain_batches()` pass (`BatchesOut.bundles()`); with the service's GC settings
-(`service.tune_gc`). "bare VQF"
+(`runtime.service.tune_gc`). "bare VQF"
 column: `vqf.VQF(period).updateBatch(gyr, acc, mag)` on the same per-(sensor, pass) arrays,
 made contiguous beforehand (the filter alone: the floor). Printed: samples/s of both (best of
 --repeat runs each: the machine is shared), their ratio, and the time per (sensor, pass)
@@ -46,11 +46,11 @@ from dataclasses import dataclass
 import numpy as np
 import vqf
 
+from runtime.service import tune_gc
 from schemas.batches import IMU
 from schemas.bundles import BundleWriter
 from schemas.config import parse_clinic_config
 from services.fusion.engine import BatchesOut, FusionEngine
-from services.fusion.service import tune_gc
 from services.fusion.settings import FusionSettings
 
 SITE = "bench"

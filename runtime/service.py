@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import logging
 import queue
 import time
@@ -46,6 +47,16 @@ def run_service(
     conf = zenoh_config(zenoh_settings(args))
     stop = stop_on_signals(grace_s=grace_s)
     return int(main(conf, settings, stop=stop) or 0)
+
+
+def tune_gc() -> None:
+    """Once a service is set up, before its loop: freeze the start-up heap out of the cyclic
+    collector and collect young objects less often. Every round of a busy service allocates
+    thousands of short-lived containers; with the default thresholds a full collection over
+    every bed's state came every few seconds and held the loop for tens of ms (latency)."""
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(50_000, 20, 10)
 
 
 class Inbox:

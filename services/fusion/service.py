@@ -8,14 +8,13 @@ health (the handlers: edge.py).
 
 from __future__ import annotations
 
-import gc
 import logging
 import threading
 import time
 
 import zenoh
 
-from runtime.service import Faults, Inbox, Periodic
+from runtime.service import Faults, Inbox, Periodic, tune_gc
 from services.fusion.edge import Edge
 from services.fusion.engine import FusionEngine
 from services.fusion.settings import FusionSettings
@@ -23,14 +22,6 @@ from services.fusion.state import Store
 
 log = logging.getLogger("kinestream.fusion")
 _DRAIN_MAX = 5000  # queue items handled before a pass at the latest
-
-
-def tune_gc() -> None:
-    """Freeze the start-up heap out of the collector, collect young objects less often (a pass
-    allocates thousands of short-lived containers)."""
-    gc.collect()
-    gc.freeze()
-    gc.set_threshold(50_000, 20, 10)
 
 
 def main(conf: zenoh.Config, settings: FusionSettings, *, stop: threading.Event) -> int:

@@ -10,7 +10,7 @@ import time
 
 import zenoh
 
-from runtime.service import Faults, Periodic, Publishers
+from runtime.service import Faults, Periodic, Publishers, tune_gc
 from schemas.config import load_clinic_config
 from services.ingest.core import Ingest
 from services.ingest.settings import IngestSettings
@@ -48,6 +48,7 @@ def main(conf: zenoh.Config, settings: IngestSettings, *, stop: threading.Event)
             flush=True,
         )
         health = Periodic(settings.health_period_s, start=ingest.started)
+        tune_gc()
         while not stop.is_set():
             if select.select([udp], [], [], health.wait_s(time.monotonic(), most=0.25))[0]:
                 batch = udp.drain(sensors=len(ingest.trackers))

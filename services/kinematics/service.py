@@ -14,7 +14,7 @@ import threading
 
 import zenoh
 
-from runtime.service import Inbox, Publishers
+from runtime.service import Inbox, Publishers, tune_gc
 from schemas import keys
 from services.kinematics.engine import Engine
 from services.kinematics.loop import Loop
@@ -48,6 +48,7 @@ def main(conf: zenoh.Config, settings: KinematicsSettings, *, stop: threading.Ev
             ",".join(settings.beds) or "all",
         )
         print(f"kinematics ready on site {site}", flush=True)
+        tune_gc()
         while not stop.is_set():
             loop.dropped = inbox.dropped
             loop.step()

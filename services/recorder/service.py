@@ -9,7 +9,7 @@ import time
 
 import zenoh
 
-from runtime.service import Faults, Inbox, Periodic
+from runtime.service import Faults, Inbox, Periodic, tune_gc
 from schemas.config import load_clinic_config
 from services.recorder.edge import Edge, start_sweeper
 from services.recorder.recorder import Recorder
@@ -37,6 +37,7 @@ def main(conf: zenoh.Config, settings: RecorderSettings, *, stop: threading.Even
                  site, ", ".join(settings.beds) or "all", settings.data_dir)  # fmt: skip
         print(f"recorder ready: site {site} -> {settings.data_dir}", flush=True)
         tick, report = Periodic(_TICK_S), Periodic(_HEALTH_S)
+        tune_gc()
         while not stop.is_set():
             edge.take(timeout_s=0.005)
             now = time.monotonic()
