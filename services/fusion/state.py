@@ -1,10 +1,14 @@
 """What outlives a fusion process: calibrations and the run-time assignment (edge: file I/O).
 
 A crashed and restarted fusion must not leave a patient uncalibrated until they hold still
-again: every second the edge writes each calibrated bed's calibration and the host time of its
-latest data to `<state_dir>/<site>/<bed>.json`. At start-up a saved calibration is restored
-only if that bed's data paused for less than `session_idle_s` (the same session goes on; a
-longer pause is a new session, where the sensors may have been re-strapped).
+again: each calibration a bed takes is written to `<state_dir>/<site>/<bed>.json` (with the
+host time of the bed's latest data then), and every second one file per worker,
+`<state_dir>/<site>/last-data.<instance>.json`, has the newest data time of each of its
+calibrated beds (one file a second, not one per bed: a clinic's hundreds of small atomic writes
+held the fusion loop). At start-up a saved calibration is restored only if that bed's data
+paused for less than `session_idle_s` (the same session goes on; a longer pause is a new
+session, where the sensors may have been re-strapped); its newest data time is the latest of
+its own file's and of every worker's `last-data` file (a bed may have moved between workers).
 
 Nor must a restart undo `kinestream assign --set`: an accepted assignment is written to
 `<state_dir>/<site>/assignment.<instance>.json` (bed ids have no dots, so names never clash)
@@ -47,17 +51,48 @@ def _write(p: Path, text: str) -> None:
 def save(
     state_dir: Path, *, site: str, bed: str, calibration: Calibration | bytes, last_data_ns: int
 ) -> None:
-    """`calibration`: the message, or its `to_bytes()` (a caller saving every second keeps
-    those: serialising is most of the cost)."""
+    """`calibration`: the message, or its `to_bytes()`."""
     cal = calibration if isinstance(calibration, bytes) else calibration.to_bytes()
     text = f'{{"last_data_ns": {int(last_data_ns)}, "calibration": {cal.decode()}}}'
     _write(_path(state_dir, site, bed), text)
 
 
+def _last_data_path(state_dir: Path, site: str, instance: str) -> Path:
+    return Path(state_dir) / site / f"last-data.{instance}.json"
+
+
+def save_last_data(
+    state_dir: Path, *, site: str, instance: str, last_data_ns: dict[str, int]
+) -> None:
+    """`last_data_ns`: bed -> the host time of its latest data, ns (one worker's beds)."""
+    body = ", ".join(f"{json.dumps(bed)}: {int(ns)}" for bed, ns in last_data_ns.items())
+    _write(_last_data_path(state_dir, site, instance), f'{{"last_data_ns": {{{body}}}}}')
+
+
+def load_last_data(state_dir: Path, *, site: str) -> dict[str, int]:
+    """bed -> its newest data time over every worker's `last-data` file (unreadable: skipped)."""
+    out: dict[str, int] = {}
+    for p in sorted((Path(state_dir) / site).glob("last-data.*.json")):
+        try:
+            beds = json.loads(p.read_text(encoding="utf-8"))["last_data_ns"]
+            for bed, ns in beds.items():
+                out[bed] = max(out.get(bed, 0), int(ns))
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
+            log.warning("ignoring unreadable data times %s: %s", p, err)
+    return out
+
+
 def load(
-    state_dir: Path, *, site: str, bed: str, now_ns: int, max_pause_s: float
+    state_dir: Path,
+    *,
+    site: str,
+    bed: str,
+    now_ns: int,
+    max_pause_s: float,
+    last_data: dict[str, int] | None = None,
 ) -> tuple[Calibration, int] | None:
-    """The saved calibration and its last data time if the session is still going, else None."""
+    """The saved calibration and its last data time if the session is still going, else None.
+    `last_data`: `load_last_data` (read once for every bed); its time wins if newer."""
     p = _path(state_dir, site, bed)
     try:
         body = json.loads(p.read_text(encoding="utf-8"))
@@ -68,6 +103,7 @@ def load(
     except (OSError, ValueError, KeyError, TypeError, MessageDecodeError) as err:
         log.warning("ignoring unreadable calibration state %s: %s", p, err)
         return None
+    last = max(last, (last_data or {}).get(bed, 0))
     if not cal.ok or now_ns - last > max_pause_s * 1e9:
         return None
     return cal, last
@@ -142,7 +178,7 @@ class Store:
     def __init__(self, settings: FusionSettings) -> None:
         self.dir, self.site, self.settings = settings.state_dir, settings.site, settings
         self.digest = file_digest(settings.config)  # before anything reads the file
-        self._cal_bytes: dict[str, tuple[Calibration, bytes]] = {}  # bed -> (calibration, JSON)
+        self._saved: dict[str, Calibration] = {}  # bed -> the calibration in its file
 
     def config(self) -> ClinicConfig:
         return initial_config(self.settings, digest=self.digest)
@@ -164,28 +200,41 @@ class Store:
         """Saved calibrations of the engine's beds whose session goes on."""
         if self.dir is None:
             return
+        last_data = load_last_data(self.dir, site=self.site)
         for bed in list(engine.beds):
             saved = load(
                 self.dir, site=self.site, bed=bed, now_ns=now_ns,
-                max_pause_s=self.settings.session_idle_s,
+                max_pause_s=self.settings.session_idle_s, last_data=last_data,
             )  # fmt: skip
             if saved is not None and engine.restore(saved[0], last_data_ns=saved[1]):
+                self._saved[bed] = saved[0]  # the file has it already
                 log.info("bed %s: calibration restored from %s", bed, self.dir)
 
     def save(self, engine: FusionEngine) -> None:
-        """Every calibrated bed's calibration and the time of its latest data."""
+        """A calibration new since the last call to its bed's file; every calibrated bed's
+        latest data time to this worker's `last-data` file."""
         if self.dir is None:
             return
+        last: dict[str, int] = {}
         for bed_id, bed in engine.beds.items():
             cal = bed.calibration
-            if cal is not None and cal.ok and bed.last_data_ns:
-                text = self._cal_bytes.get(bed_id)
-                if text is None or text[0] is not cal:  # serialised once per calibration
-                    text = self._cal_bytes[bed_id] = (cal, cal.to_bytes())
+            if cal is None or not cal.ok or not bed.last_data_ns:
+                continue
+            if self._saved.get(bed_id) is not cal:
                 try:
                     save(
-                        self.dir, site=self.site, bed=bed_id, calibration=text[1],
+                        self.dir, site=self.site, bed=bed_id, calibration=cal,
                         last_data_ns=bed.last_data_ns,
                     )  # fmt: skip
-                except OSError as err:
+                except OSError as err:  # tried again on the next call
                     log.warning("cannot save calibration state in %s: %s", self.dir, err)
+                    continue
+                self._saved[bed_id] = cal
+            last[bed_id] = bed.last_data_ns
+        if last:
+            try:
+                save_last_data(
+                    self.dir, site=self.site, instance=self.settings.instance, last_data_ns=last
+                )
+            except OSError as err:
+                log.warning("cannot save data times in %s: %s", self.dir, err)

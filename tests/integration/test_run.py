@@ -117,7 +117,7 @@ def test_run_restarts_a_killed_fusion_and_sigint_leaves_no_process(tmp_path) -> 
         # each bed's calibration in fusion's state directory (`kinestream run`: <data>/.state).
         assert wait_for(lambda: any(segments.calibrated_after(0)), 20), "never calibrated"
         state = clinic.data / ".state" / clinic.site
-        saved = [state / f"{b.id}.json" for b in clinic.clinic.beds]
+        saved = [state / f"{b.id}.json" for b in clinic.clinic.beds] + [state / "last-data.0.json"]
         assert wait_for(lambda: all(p.exists() for p in saved), 10), "calibrations not saved"
         fusion = next(p for p, c in kids.items() if " fusion " in f"{c} ")
         t_kill = time.monotonic()

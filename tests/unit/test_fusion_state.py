@@ -103,3 +103,49 @@ def test_a_run_time_assignment_outlives_a_restart_while_the_clinic_file_is_uncha
     # A torn or foreign file is ignored, never fatal.
     (d / "s" / "assignment.0.json").write_text('{"base": null, "config": {"beds": 3}}')
     assert state.load_assignment(d, site="s", instance="0", base=None) is None
+
+
+def test_the_store_writes_a_calibration_once_and_every_beds_data_time_in_one_file(
+    tmp_path, monkeypatch
+) -> None:
+    written: list[str] = []
+    real_write = state._write
+    monkeypatch.setattr(
+        state, "_write", lambda p, text: (written.append(p.name), real_write(p, text))
+    )
+    settings = FusionSettings(site="s", state_dir=tmp_path, instance="0")
+    engine = FusionEngine(parse_clinic_config(CONFIG), settings)
+    store = state.Store(settings)
+    now = time.time_ns()
+    store.save(engine)  # nothing calibrated: nothing written
+    assert written == []
+    assert engine.restore(_calibration(), last_data_ns=now)
+    store.save(engine)
+    engine.beds["bed-1"].last_data_ns = now + 10 * 10**9  # the session goes on
+    store.save(engine)
+    assert written == ["bed-1.json", "last-data.0.json", "last-data.0.json"]
+    assert state.load_last_data(tmp_path, site="s") == {"bed-1": now + 10 * 10**9}
+    # 12 s after the calibration was written, 2 s after the latest data: the session goes on.
+    restarted = FusionEngine(parse_clinic_config(CONFIG), settings)
+    state.Store(settings).restore(restarted, now_ns=now + 12 * 10**9)
+    bed = restarted.beds["bed-1"]
+    assert bed.calibration == _calibration() and bed.last_data_ns == now + 10 * 10**9
+    # The bed's own file alone is 12 s old: a new session.
+    assert (
+        state.load(tmp_path, site="s", bed="bed-1", now_ns=now + 12 * 10**9, max_pause_s=5) is None
+    )
+
+
+def test_the_newest_data_time_of_any_worker_wins_and_a_torn_file_is_skipped(tmp_path) -> None:
+    now = time.time_ns()
+    state.save(tmp_path, site="s", bed="bed-1", calibration=_calibration(), last_data_ns=now)
+    state.save_last_data(tmp_path, site="s", instance="0", last_data_ns={"bed-1": now + 1})
+    state.save_last_data(tmp_path, site="s", instance="1", last_data_ns={"bed-1": now + 7 * 10**9})
+    (tmp_path / "s" / "last-data.2.json").write_text('{"last_data_ns": [1, 2')
+    last = state.load_last_data(tmp_path, site="s")
+    assert last == {"bed-1": now + 7 * 10**9}
+    got = state.load(
+        tmp_path, site="s", bed="bed-1", now_ns=now + 9 * 10**9, max_pause_s=5, last_data=last
+    )
+    assert got is not None and got[1] == now + 7 * 10**9
+    assert state.load_last_data(tmp_path, site="other") == {}
