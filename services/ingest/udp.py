@@ -27,6 +27,9 @@ log = logging.getLogger("kinestream.ingest")
 # batching window and scheduling delays do not blur the host clock fusion aligns units to.
 SO_TIMESTAMPNS = 35 if sys.platform == "linux" else None
 _TIMESPEC = struct.Struct("qq")
+# A receive buffer beyond net.core.rmem_max, for a process with CAP_NET_ADMIN (Python does not
+# name SO_RCVBUFFORCE either).
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33 if sys.platform == "linux" else None)
 _CMSG_SPACE = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 0
 
 Drained = tuple[list[bytes], list[int], list[tuple]]  # datagrams, receive ns, senders
@@ -52,10 +55,12 @@ def open_socket(settings: IngestSettings) -> tuple[socket.socket, int]:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, settings.rcvbuf)
-    force = getattr(socket, "SO_RCVBUFFORCE", None)
-    if force is not None and sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) < settings.rcvbuf:
+    if (
+        SO_RCVBUFFORCE is not None
+        and sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) < settings.rcvbuf
+    ):
         with contextlib.suppress(OSError):  # beyond rmem_max: needs CAP_NET_ADMIN
-            sock.setsockopt(socket.SOL_SOCKET, force, settings.rcvbuf)
+            sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, settings.rcvbuf)
     try:
         sock.bind((settings.host, settings.port))
     except OSError as err:

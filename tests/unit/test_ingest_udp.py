@@ -3,10 +3,12 @@ drain gives: the same datagrams whole and in order, their senders, kernel receiv
 
 from __future__ import annotations
 
+import os
 import select
 import socket
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -75,7 +77,9 @@ def test_recvmmsg_drain_equals_the_single_drain() -> None:
             data, t_host, sources = got[name]
             assert data == sent, name  # whole (the 15-45 kB ones too) and in order
             assert sources == [("127.0.0.1", ports[i % 2]) for i in range(len(sent))]
-            assert t_host == sorted(t_host) and t_send <= t_host[0] and t_host[-1] <= t_read + 10**9
+            # Kernel stamps: when each datagram reached the host. Those reassembled from IP
+            # fragments (the 15-45 kB ones) need not follow the queue's order (seen: 1 ms).
+            assert t_send <= min(t_host) and max(t_host) <= t_read + 10**9
         assert got["single"][0] == got["multi"][0] and got["single"][2] == got["multi"][2]
     finally:
         sock.close()
@@ -127,3 +131,16 @@ def test_a_few_datagrams_per_call_read_the_same() -> None:
             assert rx.receive(64) is None  # nothing waiting
     finally:
         sock.close()
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="Linux socket options")
+def test_the_receive_buffer_goes_beyond_rmem_max_when_the_process_may() -> None:
+    rmem_max = int(Path("/proc/sys/net/core/rmem_max").read_text())
+    request = 2 * rmem_max + (1 << 20)  # more than the cap allows anyone
+    settings = IngestSettings(site="t", host="127.0.0.1", port=0, rcvbuf=request)
+    sock, rcvbuf = open_socket(settings)
+    sock.close()
+    if os.geteuid() == 0:  # CAP_NET_ADMIN: SO_RCVBUFFORCE (Linux reports twice the size)
+        assert rcvbuf == 2 * request
+    else:
+        assert rcvbuf == 2 * rmem_max
