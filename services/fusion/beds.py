@@ -31,6 +31,7 @@ from services.fusion.settings import FusionSettings
 MAX_PENDING_CALIBRATIONS = 4  # per bed: more requests while those capture are refused
 AUTO_STEP_NS = 250_000_000  # auto-calibration candidate windows end every 250 ms of session time
 APPLY_DELAY_S = 0.5  # > the data one pass can carry past a window end (20 ms passes)
+AUTO_CATCH_UP = 4.0  # a late tick has the auto-calibration budget of this many intervals at most
 log = logging.getLogger("kinestream.fusion")
 
 
@@ -210,6 +211,7 @@ class Beds:
         self.auto = True
         self._next_trim_ns = 0
         self._auto_deadline = 0.0  # this tick's auto-calibration budget ends (cpu_clock, s)
+        self._last_tick_clock: float | None = None  # cpu_clock at the previous tick's end, s
         self._auto_evaluated = 0  # windows evaluated in this tick
         self._auto_turn = 0  # the bed (index) whose auto-calibration goes first next tick
 
@@ -252,13 +254,22 @@ class Beds:
     def tick(self, now_ns: int) -> None:
         """Answer pending calibrations, promote staged ones, try auto-calibration, trim rings.
 
-        Auto-calibration spends at most `auto_calibration_ms_per_tick` of CPU per tick (one
-        window at least; a window costs milliseconds, and a clinic whose beds all hold still at
-        once must not hold up every bed's passes), the beds taking turns. A bed left waiting
-        keeps its place on the grid and its rings, and an accepted window applies from its end
-        + `APPLY_DELAY_S`, so the outputs do not depend on the wait."""
-        budget_s = self.settings.auto_calibration_ms_per_tick * 1e-3
-        self._auto_deadline = self.cpu_clock() + budget_s
+        Auto-calibration spends at most `auto_calibration_ms_per_tick` of CPU per
+        `process_interval_s` since the previous tick ended (one window at least; a window costs
+        milliseconds, and a clinic whose beds all hold still at once must not hold up every
+        bed's passes), the beds taking turns. A tick that comes late (a busy loop) has the
+        budget of the intervals it missed, up to `AUTO_CATCH_UP` of them: a fixed budget per
+        tick would let a loaded host's rarer ticks evaluate too few windows before the last
+        beds' still poses leave their rings. A bed left waiting keeps its place on the grid and
+        its rings, and an accepted window applies from its end + `APPLY_DELAY_S`, so the
+        outputs do not depend on a short wait."""
+        now_c = self.cpu_clock()
+        period_s = self.settings.process_interval_s
+        intervals = 1.0
+        if self._last_tick_clock is not None:
+            intervals = min(max((now_c - self._last_tick_clock) / period_s, 1.0), AUTO_CATCH_UP)
+        budget_s = self.settings.auto_calibration_ms_per_tick * 1e-3 * intervals
+        self._auto_deadline = now_c + budget_s
         self._auto_evaluated = 0
         items = list(self.beds.items())
         turn = self._auto_turn % len(items) if items else 0
@@ -280,6 +291,7 @@ class Beds:
         if now_ns >= self._next_trim_ns:
             self._next_trim_ns = now_ns + 500_000_000  # rings hold seconds: twice a second
             self.trim()
+        self._last_tick_clock = self.cpu_clock()  # the next tick's intervals: from here
 
     def trim(self) -> None:
         """Drop the passes from the rings that no calibration window can use any more."""

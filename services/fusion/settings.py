@@ -40,8 +40,9 @@ class FusionSettings(ShardedSettings):
     still_spread_deg: float = Field(3.0, gt=0)  # max orientation deviation from the window mean
     max_gap_s: float = Field(0.25, gt=0)  # a longer hole in the window refuses calibration
     max_tilt_deg: float = Field(45.0, gt=0, le=90)  # reference segment's Y axis vs. vertical
-    # CPU a timer tick spends on auto-calibration windows at most, all beds together (a
-    # window costs milliseconds; one is always evaluated): ms.
+    # CPU the timers spend on auto-calibration windows at most, all beds together, per
+    # process_interval_s (a late tick has the intervals it missed, up to 4; a window costs
+    # milliseconds; one is always evaluated): ms.
     auto_calibration_ms_per_tick: float = Field(10.0, ge=0, le=1000)
     recent_s: float = Field(1.0, ge=0)  # a command may use a still window ending this recently
     session_idle_s: float = Field(5.0, gt=0)  # no data this long: the next data is a new session

@@ -67,3 +67,39 @@ def test_beds_still_at_once_take_turns_and_calibrate_on_the_same_windows(monkeyp
         assert [s.sensor_to_segment for s in other.sensors] == [
             s.sensor_to_segment for s in cal.sensors
         ], b
+
+
+def test_a_late_tick_has_the_budget_of_the_intervals_it_missed(monkeypatch) -> None:
+    """A fake CPU clock: each window costs `cost_s`; the next tick comes `gap_s` after the
+    previous one ended (20 ms: on time; more: a busy loop). 10 ms per 20 ms interval."""
+
+    def most_per_tick(gap_s: float, cost_s: float) -> tuple[int, int]:
+        clock = [0.0]
+        evaluate, tick = beds_mod.Beds._evaluate, beds_mod.Beds.tick
+        evaluated = [0, 0]  # this tick, most in a tick
+
+        def costly(self, *args):
+            clock[0] += cost_s
+            evaluated[0] += 1
+            evaluated[1] = max(evaluated[1], evaluated[0])
+            return evaluate(self, *args)
+
+        def later(self, now_ns):
+            clock[0] += gap_s
+            evaluated[0] = 0
+            tick(self, now_ns)
+
+        monkeypatch.setattr(beds_mod.Beds, "cpu_clock", staticmethod(lambda: clock[0]))
+        monkeypatch.setattr(beds_mod.Beds, "_evaluate", costly)
+        monkeypatch.setattr(beds_mod.Beds, "tick", later)
+        first, _ = _run(10.0, monkeypatch)
+        monkeypatch.setattr(beds_mod.Beds, "tick", tick)
+        return evaluated[1], len(first)
+
+    # On time: 10 ms, so windows start at 0, 4.5 and 9 ms of it (3); late by 60 ms: 40 ms,
+    # every bed's window (6 of the 9 it allows).
+    assert most_per_tick(0.02, 0.0045) == (3, BEDS)
+    assert most_per_tick(0.08, 0.0045) == (BEDS, BEDS)
+    # Capped at 4 intervals (40 ms: windows at 0, 9, ..., 36 ms), however late the tick.
+    assert most_per_tick(0.02, 0.009) == (2, BEDS)
+    assert most_per_tick(1.0, 0.009) == (5, BEDS)
