@@ -411,20 +411,10 @@ class SessionWriter:
             for t, p, d in zip(lt.tolist(), pt.tolist(), _as_list(payloads), strict=True):
                 self.write(topic, channel_id, log_time=t, publish_time=p, data=d)
             return
-        if isinstance(payloads, tuple) and np.ndim(payloads[0]) == 2:  # (rows, keep)
-            rows, keep = payloads
-            sizes = keep.sum(axis=1)
-            full = self._records(channel_id, lt, pt, rows, sizes)
-            mask = np.empty(full.shape, dtype=bool)
-            mask[:, :_RECORD_HEAD] = True
-            mask[:, _RECORD_HEAD:] = keep
-            blob = full[mask].tobytes()  # row by row: each record's head and kept bytes
-            total = _RECORD_HEAD + sizes
-            rel = np.concatenate(([0], np.cumsum(total)[:-1]))
-        elif isinstance(payloads, np.ndarray):  # (N, L): one message per row
-            full = self._records(channel_id, lt, pt, payloads, payloads.shape[1])
-            blob = full.tobytes()
-            rel = np.arange(n, dtype=np.int64) * full.shape[1]
+        if isinstance(payloads, np.ndarray) or (
+            isinstance(payloads, tuple) and np.ndim(payloads[0]) == 2  # (rows, keep)
+        ):
+            blob, rel = self._block(channel_id, lt, pt, payloads)
         else:
             blob, rel = self._packed_records(channel_id, lt, pt, *_as_packed(payloads))
         self._append_records(channel_id, lt, rel, blob)
@@ -443,33 +433,36 @@ class SessionWriter:
             for topic, cid, lt, pt, payloads in messages:
                 self.write_many(topic, cid, log_times=lt, publish_times=pt, payloads=payloads)
             return
-        # Each channel's records built as one 2-D block (its messages have one size, or a
-        # row mask), the blocks joined: no per-byte index arrays.
+        # Each channel's records built as one 2-D block, the blocks joined.
         blobs, per, lts = [], [], []
         at = 0
         for topic, cid, lt, pt, p in messages:
             lt = np.asarray(lt, dtype=np.uint64)
             pt = np.asarray(pt, dtype=np.uint64)
-            if isinstance(p, np.ndarray):
-                full = self._records(cid, lt, pt, p, p.shape[1])
-                blob = full.tobytes()
-                rel = np.arange(len(lt), dtype=np.int64) * full.shape[1]
-            else:
-                rows, keep = p
-                sizes = keep.sum(axis=1)
-                full = self._records(cid, lt, pt, rows, sizes)
-                mask = np.empty(full.shape, dtype=bool)
-                mask[:, :_RECORD_HEAD] = True
-                mask[:, _RECORD_HEAD:] = keep
-                blob = full[mask].tobytes()  # row by row: each record's head and kept bytes
-                total = _RECORD_HEAD + sizes
-                rel = np.concatenate(([0], np.cumsum(total)[:-1]))
+            blob, rel = self._block(cid, lt, pt, p)
             per.append((cid, lt, rel + at))
             blobs.append(blob)
             lts.append(lt)
             at += len(blob)
             self.messages[topic] += len(lt)
         self._append(np.concatenate(lts), b"".join(blobs), per)
+
+    def _block(self, channel_id, lt, pt, payloads) -> tuple[bytes, np.ndarray]:
+        """The Message records of payloads (N, L) uint8 (one size) or ((N, L) uint8, (N, L)
+        bool) (a row mask: each row's kept bytes) as one blob built as one 2-D block (no
+        per-byte index arrays), and each record's offset in it (N,)."""
+        if isinstance(payloads, np.ndarray):
+            full = self._records(channel_id, lt, pt, payloads, payloads.shape[1])
+            return full.tobytes(), np.arange(len(lt), dtype=np.int64) * full.shape[1]
+        rows, keep = payloads
+        sizes = keep.sum(axis=1)
+        full = self._records(channel_id, lt, pt, rows, sizes)
+        mask = np.empty(full.shape, dtype=bool)
+        mask[:, :_RECORD_HEAD] = True
+        mask[:, _RECORD_HEAD:] = keep
+        total = _RECORD_HEAD + sizes
+        # row by row: each record's head and kept bytes
+        return full[mask].tobytes(), np.concatenate(([0], np.cumsum(total)[:-1]))
 
     def _packed_records(self, channel_id, lt, pt, flat: np.ndarray, sizes: np.ndarray):
         """The Message records of messages given as their concatenated bytes `flat` and (N,)
