@@ -25,7 +25,7 @@ checked here, once, so nothing downstream sees a name the key space refuses.
 from __future__ import annotations
 
 import struct
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping
 from itertools import chain
 from typing import NamedTuple
 
@@ -195,6 +195,54 @@ def iter_raw(payload: bytes) -> Iterator[RawStream]:
         off = end
     if off != size:
         raise BatchDecodeError(f"{size - off} bytes after the last stream of a bundle")
+
+
+class KnownStream(NamedTuple):
+    """A stream of a bundle walked by `known_streams`: the caller's value for its identity,
+    its records' bytes `start:end` of the bundle and its sample count."""
+
+    value: object
+    start: int
+    end: int
+    n: int
+
+
+def known_streams(
+    payload: bytes, known: Mapping[bytes, object], item_size: Callable[[object], int]
+) -> tuple[bytes, list[KnownStream]] | None:
+    """The hot path of a receiver that has seen a bundle's streams before: if every stream's
+    identity (the `stream_head` bytes) is a key of `known` and the bundle is whole (what
+    `iter_raw` checks besides the identities: header, counts, sizes), the bundle's bytes and
+    each stream's value and records, in one walk with one lookup per stream; `item_size(value)`
+    the stream's record size, bytes. None for anything else (then `iter_raw` decodes it)."""
+    raw = payload if payload.__class__ is bytes else bytes(payload)
+    size = len(raw)
+    if size < HEADER_SIZE:
+        return None
+    magic, version, code, count = _HEAD.unpack_from(raw)
+    if magic != MAGIC or version != VERSION or code != BUNDLE_CODE or count > MAX_STREAMS:
+        return None
+    unpack, get, new = _STREAM.unpack_from, known.get, tuple.__new__
+    missing = _MISSING
+    out: list[KnownStream] = []
+    off = HEADER_SIZE
+    for _ in range(count):
+        if off + 7 > size:
+            return None
+        n, _, lo, ln = unpack(raw, off)
+        b = off + 7 + lo + ln
+        value = get(raw[off + 4 : b], missing)
+        if value is missing:
+            return None
+        end = b + n * item_size(value)
+        if end > size or not n:
+            return None
+        out.append(new(KnownStream, (value, b, end, n)))
+        off = end
+    return (raw, out) if off == size else None
+
+
+_MISSING = object()  # no identity maps to it
 
 
 def decode_streams(payload: bytes) -> list[Stream]:

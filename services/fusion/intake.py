@@ -16,6 +16,7 @@ identity (its header's kind code, lengths, owner and name bytes) was met before,
 
 from __future__ import annotations
 
+from operator import itemgetter
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -23,25 +24,14 @@ import numpy as np
 from schemas.batches import (
     DEVICE_EULER,
     DEVICE_QUAT,
-    HEADER_SIZE,
     IMU,
-    MAGIC,
     ORIENTATION,
     SEGMENT,
     T_HOST_NS_MAX,
     T_US_MAX,
-    VERSION,
     BatchKind,
 )
-from schemas.bundles import (
-    BUNDLE_CODE,
-    BUNDLE_HEAD,
-    MAX_STREAMS,
-    STREAM_HEAD,
-    RawStream,
-    iter_raw,
-    stream_head,
-)
+from schemas.bundles import RawStream, iter_raw, known_streams, stream_head
 from schemas.errors import KinestreamError
 from services.fusion.assignment import Slot
 from services.fusion.beds import conj_bytes
@@ -52,6 +42,7 @@ if TYPE_CHECKING:
     from services.fusion.filters import SensorStream
 
 MAX_ROUTE_KEYS = 100_000  # the route cache's bound: stream names come from the network
+_ITEM_SIZE = itemgetter(2)  # of a `_known` value (route, kind, item size, owner, name)
 
 
 # Samples of one sensor waiting for the pass: `n` records of `kind` (`records`: the bundle's
@@ -207,39 +198,15 @@ class Intake:
         """`bundle` when every stream's identity is known and the bundle is whole (what
         `iter_raw` checks besides the identities: header, counts, sizes); False, having
         changed nothing, for anything else."""
-        raw = payload if payload.__class__ is bytes else bytes(payload)
-        size = len(raw)
-        if size < HEADER_SIZE:
+        walked = known_streams(payload, self._known, _ITEM_SIZE)
+        if walked is None:
             return False
-        magic, version, code, count = BUNDLE_HEAD.unpack_from(raw)
-        if magic != MAGIC or version != VERSION or code != BUNDLE_CODE or count > MAX_STREAMS:
-            return False
-        known, unpack, new = self._known, STREAM_HEAD.unpack_from, tuple.__new__
-        routes: list[Any] = []
-        parts: list[Part] = []
-        off = HEADER_SIZE
-        for _ in range(count):
-            if off + 7 > size:
-                return False
-            n, _, lo, ln = unpack(raw, off)
-            b = off + 7 + lo + ln
-            hit = known.get(raw[off + 4 : b])
-            if hit is None:
-                return False
-            r, kind, item, owner, name = hit
-            end = b + n * item
-            if end > size or not n:
-                return False
-            routes.append(r)
-            parts.append(new(Part, (kind, owner, name, raw[b:end], n)))
-            off = end
-        if off != size:
-            return False
-        inbox = self._inbox
-        samples = 0
-        for r, part in zip(routes, parts, strict=True):
+        raw, streams = walked
+        inbox, new, samples = self._inbox, tuple.__new__, 0
+        for (r, kind, _, owner, name), b, end, n in streams:
             if r.__class__ is Route:
-                samples += part.n
+                samples += n
+                part = new(Part, (kind, owner, name, raw[b:end], n))
                 box = inbox.get(r)
                 if box is None:
                     inbox[r] = [part]
@@ -247,9 +214,9 @@ class Intake:
                     box.append(part)
                 r.arrival = now_ns
             elif r is None and self.worker == 0:
-                self.unassigned += part.n
+                self.unassigned += n
                 if len(self.unassigned_units) < 1000:
-                    self.unassigned_units.add(part.owner)
+                    self.unassigned_units.add(owner)
         self.samples_in += samples
         return True
 

@@ -22,24 +22,8 @@ from typing import NamedTuple
 import numpy as np
 
 from schemas import bundles, keys
-from schemas.batches import (
-    FLAG_CALIBRATED,
-    HEADER_SIZE,
-    JOINT,
-    MAGIC,
-    SEGMENT,
-    T_HOST_NS_MAX,
-    VERSION,
-    concat,
-)
-from schemas.bundles import (
-    BUNDLE_CODE,
-    BUNDLE_HEAD,
-    MAX_STREAMS,
-    STREAM_HEAD,
-    BundleWriter,
-    stream_head,
-)
+from schemas.batches import FLAG_CALIBRATED, JOINT, SEGMENT, T_HOST_NS_MAX, concat
+from schemas.bundles import BundleWriter, known_streams, stream_head
 from schemas.errors import KinestreamError
 from schemas.joints import SEGMENTS
 from schemas.messages import (
@@ -71,6 +55,10 @@ BEHIND_NS = 10_000_000_000
 REANCHOR_NS = 2_000_000_000
 MAX_KNOWN_STREAMS = 100_000  # stream identities remembered (they come from the network)
 _SEGMENT_SIZE = SEGMENT.dtype.itemsize
+
+
+def _segment_size(_stream: object) -> int:
+    return _SEGMENT_SIZE
 
 
 class SegmentPart(NamedTuple):
@@ -345,33 +333,18 @@ class Engine:
 
     def _known_parts(self, payload: bytes) -> list[SegmentPart] | None:
         """`_streams` of a bundle whose every stream identity is known (`_known`: checked and
-        routed before) and which is whole (what `bundles.iter_raw` checks besides the
-        identities: header, counts, sizes): one walk, one lookup per stream. None, having
-        counted nothing, for anything else (`_streams` then decodes it in full)."""
-        raw = payload if payload.__class__ is bytes else bytes(payload)
-        size = len(raw)
-        if size < HEADER_SIZE:
+        routed before; `bundles.known_streams`). None, having counted nothing, for anything
+        else (`_streams` then decodes it in full)."""
+        walked = known_streams(payload, self._known, _segment_size)
+        if walked is None:
             return None
-        magic, version, code, count = BUNDLE_HEAD.unpack_from(raw)
-        if magic != MAGIC or version != VERSION or code != BUNDLE_CODE or count > MAX_STREAMS:
-            return None
-        known, unpack, new = self._known, STREAM_HEAD.unpack_from, tuple.__new__
-        missing = known  # (a sentinel no identity maps to)
-        mine: list[SegmentPart] = []
-        off = HEADER_SIZE
-        for _ in range(count):
-            if off + 7 > size:
-                return None
-            n, _, lo, ln = unpack(raw, off)
-            b = off + 7 + lo + ln
-            stream = known.get(raw[off + 4 : b], missing)
-            end = b + n * _SEGMENT_SIZE
-            if stream is missing or end > size or not n:
-                return None
-            if stream is not None:
-                mine.append(new(SegmentPart, (stream, raw[b:end], n)))
-            off = end
-        return mine if off == size else None
+        raw, streams = walked
+        new = tuple.__new__
+        return [
+            new(SegmentPart, (stream, raw[b:end], n))
+            for stream, b, end, n in streams
+            if stream is not None
+        ]
 
     def _push_timed(
         self,

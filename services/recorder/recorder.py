@@ -23,6 +23,7 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
+from operator import itemgetter
 from pathlib import Path
 from typing import NamedTuple
 
@@ -50,10 +51,8 @@ from schemas.batches import (
     IMU,
     JOINT,
     KINDS,
-    MAGIC,
     ORIENTATION,
     SEGMENT,
-    VERSION,
     BatchKind,
     decode,
     header,
@@ -91,6 +90,7 @@ from services.recorder.writer import SessionWriteError, SessionWriter
 
 log = logging.getLogger("kinestream.recorder")
 _I64 = struct.Struct("<q")
+_ITEM_SIZE = itemgetter(1)  # of a fast-path value (time offset, record size, held batches)
 _T_MAX = 1 << 63  # MCAP times are unsigned 64-bit; ours are int64 ns
 # The topic each stream of a bundle is recorded under, per stage (schemas.keys.data), from the
 # stream's (kind, owner, name).
@@ -489,25 +489,7 @@ class Recorder:
                 continue
             t0 = unpack(records, off)[0]
             t1 = unpack(records, (n - 1) * size + off)[0] if n > 1 else t0
-            if t0 < 0 or t1 < 0:  # not a time MCAP can hold (from another publisher)
-                self.bad_times += 1
-                self.refuse("time", example=f"on {hs[0].key}: t_ns {t0}..{t1}")
-                t0 = t1 = recv_ns
-            for h in hs:  # _hold_batch and HeldBatch.hold, inline
-                s = h.session
-                if s.touched != stamp:
-                    s.touched = stamp
-                    touched.append(s.bed)
-                if not h.parts:
-                    h.log_time, h.publish_time = t0, recv_ns
-                h.parts.append(records)
-                h.n += n
-                h.last_ns = t1
-                if h.recv is not None:
-                    h.recv.append(recv_ns)
-                s.held_n += n
-                if s.held_n >= _HELD_BLOCK:
-                    self._flush_held(s)
+            self._hold_stream(hs, records, n, t0, t1, recv_ns, stamp, touched)
         if touched:  # open sessions: on_data would only note the time (no actions)
             self.manager.note_data([b for b in touched if b not in seen], self._mono())
         # The streams cached now, for the next bundles' hot path: by their bytes. (After the
@@ -523,66 +505,52 @@ class Recorder:
 
     def _bundle_fast(self, fast: dict, payload: bytes, recv_ns: int) -> bool:
         """`handle_bundle`'s common case: a bundle whose every stream is in `fast` (by its
-        identity bytes), walked as `bundles.iter_raw` does and checked whole first; the same
-        samples held, the same counts. False (nothing done): not that case, the general path
+        identity bytes; `bundles.known_streams`: checked whole first); the same samples
+        held, the same counts. False (nothing done): not that case, the general path
         decides (a fault, a new stream)."""
-        raw = payload if type(payload) is bytes else bytes(payload)
-        size = len(raw)
-        if size < HEADER_SIZE:
+        walked = bundles.known_streams(payload, fast, _ITEM_SIZE)
+        if walked is None:
             return False
-        magic, version, code, count = bundles.BUNDLE_HEAD.unpack_from(raw)
-        if magic != MAGIC or version != VERSION or code != bundles.BUNDLE_CODE:
-            return False
-        if count > bundles.MAX_STREAMS:
-            return False
-        head, get = bundles.STREAM_HEAD.unpack_from, fast.get
-        off, found = HEADER_SIZE, []
-        for _ in range(count):
-            if off + 7 > size:
-                return False
-            n, _, lo, ln = head(raw, off)
-            b = off + 7 + lo + ln
-            hit = get(raw[off + 4 : b])
-            if hit is None:
-                return False
-            end = b + n * hit[1]
-            if end > size or not n:
-                return False
-            found.append((hit, b, end, n))
-            off = end
-        if off != size:
-            return False
+        raw, found = walked
         unpack, stamp = _I64.unpack_from, self.received
         touched: list[str] = []  # the beds of the open sessions fed
         for (toff, itemsize, hs), b, end, n in found:  # handle_bundle's loop, the same
             if not hs:  # no bed claims it
                 self.unrouted += 1
                 continue
-            records = raw[b:end]
             t0 = unpack(raw, b + toff)[0]
             t1 = unpack(raw, b + (n - 1) * itemsize + toff)[0] if n > 1 else t0
-            if t0 < 0 or t1 < 0:  # not a time MCAP can hold (from another publisher)
-                self.bad_times += 1
-                self.refuse("time", example=f"on {hs[0].key}: t_ns {t0}..{t1}")
-                t0 = t1 = recv_ns
-            for h in hs:
-                s = h.session
-                if s.touched != stamp:
-                    s.touched = stamp
-                    touched.append(s.bed)
-                if not h.parts:
-                    h.log_time, h.publish_time = t0, recv_ns
-                h.parts.append(records)
-                h.n += n
-                h.last_ns = t1
-                if h.recv is not None:
-                    h.recv.append(recv_ns)
-                s.held_n += n
-                if s.held_n >= _HELD_BLOCK:
-                    self._flush_held(s)
+            self._hold_stream(hs, raw[b:end], n, t0, t1, recv_ns, stamp, touched)
         if touched:
             self.manager.note_data(touched, self._mono())
         return True
+
+    def _hold_stream(
+        self, hs: list, records: bytes, n: int, t0: int, t1: int, recv_ns: int, stamp: int,
+        touched: list[str],
+    ) -> None:  # fmt: skip
+        """One stream's `n` records (times t0..t1 ns) held for every bed recording it (`hs`:
+        `_hold_batch` and `HeldBatch.hold` inline, for the bundle paths); the beds fed first in
+        this bundle (`stamp`) appended to `touched`."""
+        if t0 < 0 or t1 < 0:  # not a time MCAP can hold (from another publisher)
+            self.bad_times += 1
+            self.refuse("time", example=f"on {hs[0].key}: t_ns {t0}..{t1}")
+            t0 = t1 = recv_ns
+        for h in hs:
+            s = h.session
+            if s.touched != stamp:
+                s.touched = stamp
+                touched.append(s.bed)
+            if not h.parts:
+                h.log_time, h.publish_time = t0, recv_ns
+            h.parts.append(records)
+            h.n += n
+            h.last_ns = t1
+            if h.recv is not None:
+                h.recv.append(recv_ns)
+            s.held_n += n
+            if s.held_n >= _HELD_BLOCK:
+                self._flush_held(s)
 
     def _stream_slow(self, sid: tuple, st, recv_ns: int, seen: set[str]) -> None:
         """One stream of a bundle by the general path; caches its HeldBatch objects for the

@@ -232,3 +232,24 @@ def test_a_stream_without_samples_is_refused() -> None:
     empty = b"KS\x01\x10" + struct.pack("<I", 1) + struct.pack("<IBBB", 0, IMU.code, 2, 1) + b"u10"
     with pytest.raises(BatchDecodeError, match="without owner, name or samples"):
         list(iter_raw(empty))
+
+
+def test_known_streams_walks_what_iter_raw_reads_and_nothing_else() -> None:
+    want = sample_streams()
+    payload = encode_streams(want)
+    known = {
+        bundles.stream_head(s.kind, s.owner, s.name): (i, s.kind.dtype.itemsize)
+        for i, s in enumerate(want)
+    }
+    raw, got = bundles.known_streams(memoryview(payload), known, lambda v: v[1])
+    assert raw == payload
+    assert [(v[0], raw[a:b], n) for v, a, b, n in got] == [
+        (i, r.records, r.n) for i, r in enumerate(iter_raw(payload))
+    ]
+    # One identity not known, a truncation, a trailing byte, another kind of message: None.
+    partial = dict(list(known.items())[1:])
+    assert bundles.known_streams(payload, partial, lambda v: v[1]) is None
+    for cut in range(len(payload)):
+        assert bundles.known_streams(payload[:cut], known, lambda v: v[1]) is None
+    assert bundles.known_streams(payload + b"\0", known, lambda v: v[1]) is None
+    assert bundles.known_streams(b"KS\x01\x01" + payload[4:], known, lambda v: v[1]) is None
