@@ -23,35 +23,10 @@ from _local import ROOT
 sys.path.insert(0, str(ROOT))
 
 from schemas.config import parse_clinic_config
-from schemas.messages import Calibration, SensorCalibration
 from services.fusion import state
-from services.fusion.assignment import mount_quat
 from services.fusion.engine import FusionEngine
 from services.fusion.settings import FusionSettings
-
-SEGMENTS = (("right_upper_arm", (0, 0, 90)), ("right_forearm", (180, 0, 90)))
-EYE = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
-
-
-def calibration(bed: str, unit: str) -> Calibration:
-    sensors = [
-        SensorCalibration(
-            unit=unit,
-            sensor=i,
-            segment=seg,
-            mount_nominal=tuple(mount_quat(m)),
-            sensor_to_segment=(1.0, 0.0, 0.0, 0.0),
-            correction_deg=3.0,
-            acc_mean=(0.0, 9.8, 0.0),
-            mag_mean=(0.0, 20.0, -40.0),
-            basis=EYE,
-            m_matrix=EYE,
-            gyr_norm_max=0.01,
-            acc_std_max=0.01,
-        )
-        for i, (seg, m) in enumerate(SEGMENTS)
-    ]
-    return Calibration(site="bench", bed=bed, t_ns=1, ok=True, sensors=sensors)
+from tests.fusion_support import ARM_MOUNTS, arm_calibration
 
 
 def main() -> None:
@@ -66,7 +41,7 @@ def main() -> None:
             "patient": f"p-{b}",
             "sensors": [
                 {"unit": f"u{b}", "sensor": i, "segment": seg, "mount_deg": list(m)}
-                for i, (seg, m) in enumerate(SEGMENTS)
+                for i, (seg, m) in enumerate(ARM_MOUNTS)
             ],
         }
         for b in range(a.beds)
@@ -76,7 +51,8 @@ def main() -> None:
         engine = FusionEngine(parse_clinic_config({"site": "bench", "beds": beds}), settings)
         now = time.time_ns()
         for b in range(a.beds):
-            assert engine.restore(calibration(f"bed-{b}", f"u{b}"), last_data_ns=now)
+            cal = arm_calibration(site="bench", bed=f"bed-{b}", unit=f"u{b}")
+            assert engine.restore(cal, last_data_ns=now)
         store = state.Store(settings)
         store.save(engine)  # the calibrations' files: once per calibration
 

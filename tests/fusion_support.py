@@ -12,6 +12,8 @@ from collections.abc import Callable, Iterator
 import numpy as np
 
 from schemas.batches import IMU, BatchKind
+from schemas.messages import Calibration, SensorCalibration
+from services.fusion.assignment import mount_quat
 from services.fusion.engine import FusionEngine
 from services.fusion.outputs import Out
 from services.simulator.core import SimSession
@@ -117,3 +119,30 @@ def feed(
             eng.handle_bundle(bundle(streams), now_ns=end - 1)
         eng.tick(end)
         yield eng.drain_batches()
+
+
+ARM_MOUNTS = (("right_upper_arm", (0, 0, 90)), ("right_forearm", (180, 0, 90)))
+
+
+def arm_calibration(*, site: str, bed: str, unit: str, mounts: tuple = ARM_MOUNTS) -> Calibration:
+    """An accepted calibration of one unit's sensors 0, 1 on (segment, nominal mount_deg)
+    `mounts` (identity corrections, a level still pose): what a restored state holds."""
+    eye = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    sensors = [
+        SensorCalibration(
+            unit=unit,
+            sensor=i,
+            segment=seg,
+            mount_nominal=tuple(mount_quat(m)),
+            sensor_to_segment=(1.0, 0.0, 0.0, 0.0),
+            correction_deg=3.0,
+            acc_mean=(0.0, 9.8, 0.0),
+            mag_mean=(0.0, 20.0, -40.0),
+            basis=eye,
+            m_matrix=eye,
+            gyr_norm_max=0.01,
+            acc_std_max=0.01,
+        )
+        for i, (seg, m) in enumerate(mounts)
+    ]
+    return Calibration(site=site, bed=bed, t_ns=5, ok=True, sensors=sensors)

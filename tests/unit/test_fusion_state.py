@@ -5,11 +5,11 @@ from __future__ import annotations
 import time
 
 from schemas.config import parse_clinic_config
-from schemas.messages import Calibration, SensorCalibration
+from schemas.messages import Calibration
 from services.fusion import state
-from services.fusion.assignment import mount_quat
 from services.fusion.engine import FusionEngine
 from services.fusion.settings import FusionSettings
+from tests.fusion_support import arm_calibration
 
 CONFIG = {
     "site": "s",
@@ -27,25 +27,10 @@ CONFIG = {
 
 
 def _calibration(mounts: tuple = ((0, 0, 90), (180, 0, 90))) -> Calibration:
-    eye = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
-    sensors = [
-        SensorCalibration(
-            unit="u",
-            sensor=i,
-            segment=seg,
-            mount_nominal=tuple(mount_quat(m)),
-            sensor_to_segment=(1.0, 0.0, 0.0, 0.0),
-            correction_deg=3.0,
-            acc_mean=(0.0, 9.8, 0.0),
-            mag_mean=(0.0, 20.0, -40.0),
-            basis=eye,
-            m_matrix=eye,
-            gyr_norm_max=0.01,
-            acc_std_max=0.01,
-        )
-        for i, (seg, m) in enumerate(zip(("right_upper_arm", "right_forearm"), mounts, strict=True))
-    ]
-    return Calibration(site="s", bed="bed-1", t_ns=5, ok=True, sensors=sensors)
+    segments = ("right_upper_arm", "right_forearm")
+    return arm_calibration(
+        site="s", bed="bed-1", unit="u", mounts=tuple(zip(segments, mounts, strict=True))
+    )
 
 
 def test_saved_calibration_comes_back_only_while_the_session_goes_on(tmp_path) -> None:
