@@ -38,8 +38,6 @@ from schemas.keys import check_id
 BUNDLE_CODE = 16
 _HEAD = struct.Struct("<2sBBI")
 _STREAM = struct.Struct("<IBBB")
-# The bundle header and a stream's header, for receivers that walk them themselves.
-BUNDLE_HEAD, STREAM_HEAD = _HEAD, _STREAM
 MAX_STREAMS = 65_536  # a bundle claiming more is refused before anything is read
 _NAMES_MAX = 100_000  # validated (owner, name) byte strings remembered
 

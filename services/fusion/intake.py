@@ -234,8 +234,7 @@ class Intake:
                 self._known.clear()
             self._keys[rk] = r
         if r is not _BAD:
-            o, m = s.owner.encode(), s.name.encode()  # as in the header (checked ASCII)
-            head = bytes((kind.code, len(o), len(m))) + o + m
+            head = stream_head(kind, s.owner, s.name)  # as in the bundle
             if head not in self._known:
                 self._known[head] = (r, kind, kind.dtype.itemsize, s.owner, s.name)
         if r is None or r is _OTHER or r is _BAD:

@@ -49,11 +49,10 @@ def _write(p: Path, text: str) -> None:
 
 
 def save(
-    state_dir: Path, *, site: str, bed: str, calibration: Calibration | bytes, last_data_ns: int
+    state_dir: Path, *, site: str, bed: str, calibration: Calibration, last_data_ns: int
 ) -> None:
-    """`calibration`: the message, or its `to_bytes()`."""
-    cal = calibration if isinstance(calibration, bytes) else calibration.to_bytes()
-    text = f'{{"last_data_ns": {int(last_data_ns)}, "calibration": {cal.decode()}}}'
+    cal = calibration.to_bytes().decode()
+    text = f'{{"last_data_ns": {int(last_data_ns)}, "calibration": {cal}}}'
     _write(_path(state_dir, site, bed), text)
 
 
@@ -65,8 +64,8 @@ def save_last_data(
     state_dir: Path, *, site: str, instance: str, last_data_ns: dict[str, int]
 ) -> None:
     """`last_data_ns`: bed -> the host time of its latest data, ns (one worker's beds)."""
-    body = ", ".join(f"{json.dumps(bed)}: {int(ns)}" for bed, ns in last_data_ns.items())
-    _write(_last_data_path(state_dir, site, instance), f'{{"last_data_ns": {{{body}}}}}')
+    body = {"last_data_ns": {bed: int(ns) for bed, ns in last_data_ns.items()}}
+    _write(_last_data_path(state_dir, site, instance), json.dumps(body))
 
 
 def load_last_data(state_dir: Path, *, site: str) -> dict[str, int]:

@@ -498,10 +498,9 @@ class Recorder:
         for kind, owner, name, _, _ in streams:
             hit = cached.get((stage, owner, name, kind.code))
             if hit is not None:
-                o, m = owner.encode(), name.encode()
                 if len(fast) >= keys.MAX_ROUTES:  # bounded, as _held
                     fast.clear()
-                fast[bytes((kind.code, len(o), len(m))) + o + m] = hit
+                fast[bundles.stream_head(kind, owner, name)] = hit
 
     def _bundle_fast(self, fast: dict, payload: bytes, recv_ns: int) -> bool:
         """`handle_bundle`'s common case: a bundle whose every stream is in `fast` (by its

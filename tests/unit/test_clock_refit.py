@@ -1,51 +1,28 @@
 """The session clock's Python-float refit against the numpy one it replaced, bit for bit.
 
-`OldClock` is the clock with the refit, replan and mapping of 949261e (numpy arrays), copied
-here as the reference; both clocks take the same observation sequences (drift beyond the bound,
-host clock steps, gaps, reboots, reordering, duplicates, late samples, zero jitter, points on a
-grid) and must hold the same model, the same mapping pieces and issue the same session times.
+`OldClock` is the clock with the refit, replan and mapping of 949261e (numpy arrays; its fit is
+`fit_lower_envelope`, which the offline clock still uses), copied here as the reference; both
+clocks take the same observation sequences (drift beyond the bound, host clock steps, gaps,
+reboots, reordering, duplicates, late samples, zero jitter, points on a grid) and must hold
+the same model, the same mapping pieces and issue the same session times.
 """
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 import pytest
 
-from services.fusion.clock import SessionClock, _fit_lists, _lower_hull_lists, _minmax, _np_sum
+from services.fusion.clock import (
+    SessionClock,
+    _fit_lists,
+    _lower_hull,
+    _lower_hull_lists,
+    _minmax,
+    _np_sum,
+    fit_lower_envelope,
+)
 
 HOST0 = 1_700_000_000_000_000_000
-
-
-def _old_lower_hull(t_arr: np.ndarray, y_arr: np.ndarray) -> list[int]:
-    t, y = t_arr.tolist(), y_arr.tolist()
-    hull: list[int] = []
-    for i in range(len(t)):
-        while len(hull) >= 2:
-            a, b = hull[-2], hull[-1]
-            if (y[b] - y[a]) * (t[i] - t[a]) >= (y[i] - y[a]) * (t[b] - t[a]):
-                hull.pop()
-            else:
-                break
-        hull.append(i)
-    return hull
-
-
-def _old_fit(t_us, y_ns, *, max_slope: float, min_span_us: float) -> tuple[float, float]:
-    order = np.argsort(t_us, kind="stable")
-    t, y = t_us[order].astype(np.float64), y_ns[order].astype(np.float64)
-    s = 0.0
-    if len(t) >= 2 and t[-1] - t[0] >= min_span_us:
-        hull = _old_lower_hull(t, y)
-        tm = float(np.mean(t))
-        for a, b in itertools.pairwise(hull):
-            if t[a] <= tm <= t[b]:
-                s = (y[b] - y[a]) / (t[b] - t[a])
-                break
-        s = float(np.clip(s, -max_slope, max_slope))
-    c = float(np.min(y - s * t))
-    return c, s
 
 
 class OldClock(SessionClock):
@@ -54,7 +31,7 @@ class OldClock(SessionClock):
     def _refit(self) -> bool:
         origin = self._t_origin or 0
         pts = np.array(list(self._buckets.values()), dtype=np.int64)
-        c, s = _old_fit(
+        c, s = fit_lower_envelope(
             (pts[:, 1] - origin).astype(np.float64),
             pts[:, 0].astype(np.float64),
             max_slope=self.max_slope,
@@ -164,7 +141,7 @@ def test_lower_hull_lists_equals_numpy_hull():
     sizes = set()
     for t, y in point_sets():
         hull = _lower_hull_lists(t.tolist(), y.tolist())
-        assert hull == _old_lower_hull(t, y)
+        assert hull == _lower_hull(t, y)
         sizes.add(len(hull))
     assert {1, 2, 3} <= sizes and max(sizes) > 5  # collinear, tents and noisy hulls met
 
@@ -173,7 +150,7 @@ def test_lower_hull_lists_equals_numpy_hull():
 def test_fit_lists_equals_numpy_fit(min_span_us):
     count = 0
     for t, y in point_sets():
-        old = _old_fit(t, y, max_slope=0.5, min_span_us=min_span_us)
+        old = fit_lower_envelope(t, y, max_slope=0.5, min_span_us=min_span_us)
         assert _fit_lists(t.tolist(), y.tolist(), 0.5, min_span_us) == old
         count += 1
     assert count > 1000
