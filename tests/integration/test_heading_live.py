@@ -64,7 +64,10 @@ def test_joint_heading_live_through_kinestream_run(tmp_path):
         figures[heading] = truth_rmse(live, z, from_true_s=start)
         print(f"live, heading {heading}: flexion, pronation {figures[heading]}")
     (fm, pm), (fj, pj) = figures["magnetometer"], figures["joint"]
-    assert abs(fj - fm) < 0.05  # flexion untouched
+    # The joint heading must not cost flexion; it may help it (a heading error between the two
+    # segments leaks into flexion). Live runs of one session move by a few hundredths of a degree
+    # (the auto-calibration and the heading estimate run on the wall clock), hence the margin.
+    assert fj < fm + 0.1 and fj < 0.4, figures
     assert pj < pm - 0.3, figures
     # Reprocessing takes the recorded bed's setting.
     res = cli("reprocess", str(live))
