@@ -104,6 +104,7 @@ def test_a_high_rate_burst_loses_nothing(tmp_path: Path) -> None:
     finally:
         out = stop(run, timeout=60)
         watch.close()
+    print(out)  # all of it on a failure (an assertion message's repr is cut short)
     assert "Traceback" not in out, out
     calibrated = 0
     for b in range(BEDS):
