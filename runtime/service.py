@@ -13,9 +13,11 @@ import argparse
 import contextlib
 import gc
 import logging
+import os
 import queue
 import time
 from collections.abc import Callable, Iterable
+from pathlib import Path
 from typing import Any, TypeVar
 
 from runtime.cli import flags, setup_logging, stop_on_signals, zenoh_settings
@@ -44,9 +46,29 @@ def run_service(
     settings = load_settings(
         settings_cls, config=getattr(args, "config", None), **flags(args, *names), **values
     )
+    yield_cpu(settings.cpu_nice)
     conf = zenoh_config(zenoh_settings(args))
     stop = stop_on_signals(grace_s=grace_s)
     return int(main(conf, settings, stop=stop) or 0)
+
+
+def yield_cpu(nice: int, *, autogroup: Path = Path("/proc/self/autogroup")) -> None:
+    """Lower this process's CPU priority to `nice` (0: leave it): the sinks (recorder, console,
+    archive) yield to the live path (ingest, fusion, kinematics) when the cores are busy, and
+    catch up from their queues. Every thread so far gets it (Linux's nice is per thread; later
+    threads inherit it). Where Linux groups processes by session (autogroup, the default on
+    most distributions) a nice value counts only within the group, and `kinestream run` starts
+    each service in a session of its own: the group gets it too, but only if this process
+    leads its session (a service started from a shell must not slow the shell's programs)."""
+    if nice <= 0 or not hasattr(os, "setpriority"):
+        return
+    for tid in os.listdir("/proc/self/task") if os.path.isdir("/proc/self/task") else [0]:
+        with contextlib.suppress(OSError):  # (a thread that just ended)
+            prio = os.getpriority(os.PRIO_PROCESS, int(tid))
+            os.setpriority(os.PRIO_PROCESS, int(tid), max(prio, nice))
+    if os.getsid(0) == os.getpid() and autogroup.exists():
+        with contextlib.suppress(OSError):
+            autogroup.write_text(str(nice))
 
 
 def tune_gc() -> None:

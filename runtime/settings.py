@@ -74,6 +74,9 @@ class ServiceSettings(LayeredSettings):
     site: str = "clinic"
     config: Path | None = None  # the clinic TOML file
     instance: str = "0"  # this process's id within its service (health keys, load sharing)
+    # The process's nice value (0-19; runtime.service.yield_cpu): the sinks yield the CPU to the
+    # live path, whose latency is the clinic's, and catch up from their queues.
+    cpu_nice: int = Field(0, ge=0, le=19)
 
 
 class ShardedSettings(ServiceSettings):

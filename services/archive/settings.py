@@ -18,6 +18,7 @@ class ArchiveSettings(ServiceSettings):
 
     model_config = SettingsConfigDict(env_prefix="KINESTREAM_ARCHIVE_", extra="forbid", frozen=True)
     section: ClassVar[str] = "archive"
+    cpu_nice: int = Field(10, ge=0, le=19)  # a sink (runtime.service.yield_cpu)
 
     # `kinestream run` starts the sender too (also `run --archive`). Off by default: a clinic
     # without a cloud sends nothing.

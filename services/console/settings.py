@@ -22,6 +22,9 @@ class ConsoleSettings(ServiceSettings):
     # still come from it.
     section: ClassVar[str] = ""
 
+    # The pages are drawn at rate_hz from the newest data: it yields the CPU to the live path
+    # (runtime.service.yield_cpu).
+    cpu_nice: int = Field(10, ge=0, le=19)
     port: int = Field(8080, ge=0, le=65535)
     bind: str = "127.0.0.1"  # loopback unless the clinic puts it on its network (then HTTPS)
     data_dir: Path = Path("data")  # the recorder's directory: <data>/<site>/<bed>/<session>.mcap

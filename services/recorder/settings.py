@@ -19,6 +19,9 @@ class RecorderSettings(ShardedSettings):
 
     # Files go to <data_dir>/<site>/<bed>/<session-id>.mcap.
     data_dir: Path = Path("data")
+    # A sink: it yields the CPU to the live path and catches up from its queue
+    # (runtime.service.yield_cpu; 0 to compete as an equal).
+    cpu_nice: int = Field(10, ge=0, le=19)
     # Record only these beds (empty: every bed of the site), of this worker's share
     # (`workers`/`worker`: the beds partitioned by a stable hash, as fusion's).
     beds: EnvList = []
