@@ -46,7 +46,7 @@ def run_service(
     settings = load_settings(
         settings_cls, config=getattr(args, "config", None), **flags(args, *names), **values
     )
-    yield_cpu(settings.cpu_nice)
+    yield_cpu(getattr(settings, "cpu_nice", 0))  # (the cloud's receiver has no such field)
     conf = zenoh_config(zenoh_settings(args))
     stop = stop_on_signals(grace_s=grace_s)
     return int(main(conf, settings, stop=stop) or 0)
