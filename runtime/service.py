@@ -27,6 +27,7 @@ from runtime.transport import declare_publisher, zenoh_config
 S = TypeVar("S", bound=ServiceSettings)
 # main(conf: zenoh.Config, settings: S, *, stop: threading.Event) -> exit code (None: 0)
 ServiceMain = Callable[..., "int | None"]
+_AUTOGROUP = Path("/proc/self/autogroup")  # Linux's per-session CPU group (yield_cpu)
 
 
 def run_service(
@@ -46,13 +47,13 @@ def run_service(
     settings = load_settings(
         settings_cls, config=getattr(args, "config", None), **flags(args, *names), **values
     )
-    yield_cpu(getattr(settings, "cpu_nice", 0))  # (the cloud's receiver has no such field)
+    yield_cpu(settings.cpu_nice)
     conf = zenoh_config(zenoh_settings(args))
     stop = stop_on_signals(grace_s=grace_s)
     return int(main(conf, settings, stop=stop) or 0)
 
 
-def yield_cpu(nice: int, *, autogroup: Path = Path("/proc/self/autogroup")) -> None:
+def yield_cpu(nice: int) -> None:
     """Lower this process's CPU priority to `nice` (0: leave it): the sinks (recorder, console,
     archive) yield to the live path (ingest, fusion, kinematics) when the cores are busy, and
     catch up from their queues. Every thread so far gets it (Linux's nice is per thread; later
@@ -66,9 +67,9 @@ def yield_cpu(nice: int, *, autogroup: Path = Path("/proc/self/autogroup")) -> N
         with contextlib.suppress(OSError):  # (a thread that just ended)
             prio = os.getpriority(os.PRIO_PROCESS, int(tid))
             os.setpriority(os.PRIO_PROCESS, int(tid), max(prio, nice))
-    if os.getsid(0) == os.getpid() and autogroup.exists():
+    if os.getsid(0) == os.getpid() and _AUTOGROUP.exists():
         with contextlib.suppress(OSError):
-            autogroup.write_text(str(nice))
+            _AUTOGROUP.write_text(str(nice))
 
 
 def tune_gc() -> None:

@@ -9,7 +9,7 @@ from typing import Annotated, ClassVar
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from runtime.settings import EnvList, LayeredSettings
+from runtime.settings import EnvList, LayeredSettings, ServiceSettings
 from services.catalogue.db import default_url
 
 
@@ -29,7 +29,7 @@ class CatalogueSettings(LayeredSettings):
         return self.url or default_url(self.archive_dir)
 
 
-class CloudSettings(LayeredSettings):
+class CloudSettings(ServiceSettings):
     """`kinestream cloud`: the cloud's receiver."""
 
     model_config = SettingsConfigDict(env_prefix="KINESTREAM_CLOUD_", extra="forbid", frozen=True)

@@ -17,7 +17,7 @@ PROBE = """
 import json, os, threading
 from runtime.service import yield_cpu
 done = threading.Event()
-early = threading.Thread(target=done.wait)  # a thread already running gets it too
+early = threading.Thread(target=done.wait, daemon=True)  # one already running gets it too
 early.start()
 before = open("/proc/self/autogroup").read() if os.path.exists("/proc/self/autogroup") else ""
 yield_cpu(NICE)
