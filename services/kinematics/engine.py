@@ -1,8 +1,9 @@
 """The kinematics service's logic without Zenoh: (key, payload) in, (key, payload) out.
 
 `Engine` routes segment batches to one `BedKinematics` per bed of this worker, and on `tick`
-decides samples that waited too long, publishes live analytics, attempts the functional
-calibration, reports health and closes idle sessions. When a calibration arrives (fusion's
+decides samples that waited too long, schedules live analytics, reports health and closes
+idle sessions; the derived work (the functional calibrators' digests and estimates, the live
+analytics) waits for `derive`, piece by piece. When a calibration arrives (fusion's
 static one, or a functional estimate accepted or withdrawn here) each joint's calibration
 quality figure is computed; a joint whose grade becomes "poor" is said at once, before the
 exercise is recorded: a warning in the log and a `SessionEvent(kind="calibration_poor")`.
@@ -121,6 +122,10 @@ class Engine:
         self._start_ns: int | None = None  # the first tick: a new bed's analytics are due at
         # a period boundary from there (at once at the first tick), as when they were global
         self._queued: Out = []  # outputs of input handlers, sent with the next tick
+        # Derived work waiting, first in first out (`derive`): ("digest", bed, joint) a
+        # calibrator's queued samples, ("estimate", bed, joint) its estimate after a completed
+        # repetition, ("analytics", bed, "") a bed's live analytics.
+        self._jobs: dict[tuple[str, str, str], None] = {}
         # bed -> whether this worker computes it (bed ids come from the network: bounded)
         self._mine: keys.RouteCache[str, bool] = keys.RouteCache(self.accepts)
         self._timelines: dict[str, _Timeline] = {}  # bed -> its newest accepted sample time
@@ -467,8 +472,11 @@ class Engine:
         if not pulled:
             return []
         # One bundle of every joint stream, joined at once (`bundles.join_streams`: the same
-        # bytes as a `BundleWriter.add` of each).
-        done = joint_batches(pulled)
+        # bytes as a `BundleWriter.add` of each). The calibrators' digests wait (`derive`).
+        digests: list = []
+        done = joint_batches(pulled, digests=digests)
+        for b, js in digests:
+            self._jobs["digest", b.bed, js.jid] = None
         heads = self._joint_heads
         if len(heads) >= MAX_KNOWN_STREAMS:
             heads.clear()
@@ -554,8 +562,9 @@ class Engine:
 
     # --- periodic --------------------------------------------------------------------------
     def tick(self, *, now_ns: int, behind: bool = False) -> Out:
-        """Timeouts, live analytics, functional calibration, idle sessions and health.
-        `behind`: the input queue is backing up, so live analytics wait (counted as shed)."""
+        """Timeouts, live analytics due (queued for `derive`), functional calibration, idle
+        sessions and health. `behind`: the input queue is backing up, so live analytics wait
+        (counted as shed)."""
         s = self.settings
         beds, self._pushed = {**self._waiting, **self._pushed}, {}
         out = self._decide(beds, now_ns=now_ns)
@@ -582,12 +591,14 @@ class Engine:
                     self._phased.add(bed)
                     phase = self._phase(bed, period_ns)
                 self._due[bed] = now_ns + period_ns + phase
-                if behind:  # counted as the messages not sent (one per joint with samples)
+                job = ("analytics", bed, "")
+                if behind or job in self._jobs:  # (the last period's not done yet: one)
+                    # counted as the messages not sent (one per joint with samples)
                     self.analytics_shed += sum(
                         1 for js in self.beds[bed].joints.values() if js.analytics.samples
                     )
                 else:
-                    out += self._analytics(bed)
+                    self._jobs[job] = None
         idle_ns = int(s.idle_summary_s * 1e9)
         for bed in sorted(self._open):
             if now_ns - self.beds[bed].last_data_ns > idle_ns:
@@ -613,16 +624,57 @@ class Engine:
         for bed, b in beds.items():
             if self.beds.get(bed) is not b:
                 continue  # forgotten meanwhile
-            cals = b.try_functional(news_only=True)
-            for cal in cals:
-                what = "accepted" if cal.ok else "withdrawn (the static frames apply again)"
-                log.info("bed %s: functional calibration %s", bed, what)
-                out.append((keys.bed_calibration(self.site, bed), cal.to_bytes()))
-            # Also for joints that appeared after the calibration (figures are cached: cheap).
-            if b.static is not None:
-                out += self._quality_warnings(b)
-            for jid, reason in b.refusals:
-                log.debug("bed %s: functional calibration of %s refused: %s", bed, jid, reason)
+            out += self._functional_out(b, b.try_functional(news_only=True))
+        return out
+
+    def _functional_out(self, b: BedKinematics, cals: list[Calibration]) -> Out:
+        """The messages of a bed's functional attempt (`BedKinematics.refusals` logged)."""
+        out: Out = []
+        for cal in cals:
+            what = "accepted" if cal.ok else "withdrawn (the static frames apply again)"
+            log.info("bed %s: functional calibration %s", b.bed, what)
+            out.append((keys.bed_calibration(self.site, b.bed), cal.to_bytes()))
+        # Also for joints that appeared after the calibration (figures are cached: cheap).
+        if b.static is not None:
+            out += self._quality_warnings(b)
+        for jid, reason in b.refusals:
+            log.debug("bed %s: functional calibration of %s refused: %s", b.bed, jid, reason)
+        return out
+
+    # --- derived work ----------------------------------------------------------------------
+    @property
+    def derived_waiting(self) -> int:
+        """Pieces of derived work waiting for `derive`."""
+        return len(self._jobs)
+
+    def derive(self) -> Out:
+        """The oldest piece of derived work, done: a joint calibrator's queued samples
+        digested (a completed repetition queues its estimate: digests before it coalesce),
+        its estimate, or a bed's due live analytics. None changes the joint angles already
+        out, so the loop runs them after a round is published, one at a time between its
+        inputs (a clinic whose beds all end a repetition at once must not hold one round for
+        all their estimates). [] if none waits."""
+        if not self._jobs:
+            return []
+        job = next(iter(self._jobs))
+        del self._jobs[job]
+        kind, bed, jid = job
+        b = self.beds.get(bed)
+        if b is None:  # forgotten meanwhile
+            return []
+        if kind == "analytics":
+            return self._analytics(bed)
+        if kind == "digest":
+            if b.digest_functional(jid):
+                self._jobs["estimate", bed, jid] = None
+            return []
+        return self._functional_out(b, b.estimate_functional(jid))
+
+    def derive_all(self) -> Out:
+        """Every piece of derived work waiting (a caller without the loop's spare time)."""
+        out: Out = []
+        while self._jobs:
+            out += self.derive()
         return out
 
     def health(self, now_ns: int) -> bytes:
@@ -674,5 +726,6 @@ class Engine:
         b.reset_session()
         self._open.discard(bed)
         self._dirty.discard(bed)
+        self._jobs.pop(("analytics", bed, ""), None)  # (the final ones are out)
         log.info("bed %s: session summary published", bed)
         return out

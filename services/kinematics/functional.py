@@ -916,13 +916,15 @@ class FunctionalCalibrator:
         self._flexion_low, self._pronation_low = p.flexion_low_deg, p.pronation_low_deg
         self._lag_ns = max(int(p.lag_s * 1e9), 1)
 
-    def push(self, t_ns: np.ndarray, q_rel: np.ndarray) -> None:
+    def push(self, t_ns: np.ndarray, q_rel: np.ndarray, *, digest: bool = True) -> None:
         """Add relative orientations (N, 4) wxyz (mirrored space) at times (N,) ns.
 
         Cheap: samples are queued and turned into increments in chunks of `DIGEST_SAMPLES`,
         and as soon as a repetition may have ended (the batch's last reading fell below a
         repetition threshold: digested one keyframe later, when the pair that ends it is in),
-        so `has_news` is prompt. The result does not depend on the chunking.
+        so `has_news` is prompt. The result does not depend on the chunking. `digest` False:
+        only queued; `digest_due` says when the caller should call `digest` (a service puts
+        that work after its joint angles are out).
         """
         if len(t_ns) == 0:
             return
@@ -941,9 +943,18 @@ class FunctionalCalibrator:
         self._last_t = t_last
         if self._origin is None:
             self._origin = int(t_ns[0])
-        due = self._digest_at is not None and t_last >= self._digest_at
-        if self._pending_n >= DIGEST_SAMPLES or due:
+        if digest and self.digest_due:
             self._digest()
+
+    @property
+    def digest_due(self) -> bool:
+        """Queued samples make a chunk, or a repetition may have ended (see `push`)."""
+        at = self._digest_at
+        return self._pending_n >= DIGEST_SAMPLES or (at is not None and self._last_t >= at)
+
+    def digest(self) -> None:
+        """Turn the queued samples into increments now (`has_news` may change)."""
+        self._digest()
 
     @property
     def span_ns(self) -> tuple[int, int]:

@@ -19,13 +19,16 @@ log = logging.getLogger("kinestream.kinematics")
 TICK_S = 0.05  # timeouts and periodic work run at least this often
 PROCESS_S = 0.02  # under load, joint angles are computed at least this often
 MAX_DRAIN = 256  # messages taken per step at most (ticks stay timely under a backlog)
+DERIVE_S = 0.005  # derived work per step at most, after its first piece, while nothing waits
 
 
 class Loop:
     """The service's loop without Zenoh: messages (kind, key, payload) from `inbox`, outputs
     to `put`. Joint angles are computed as soon as the inbox is empty (event-driven: an idle
     service answers each fusion bundle at once), under load at least every `PROCESS_S`, so a
-    backlog goes through as a few large rounds; `tick` work every `TICK_S`.
+    backlog goes through as a few large rounds; `tick` work every `TICK_S`. Derived work
+    (`Engine.derive`: functional calibration, live analytics) fills the time between: a piece
+    per step at least, more while no message waits, `DERIVE_S` at most.
 
     A big clinic's rounds (more than `gather_above_streams` streams in the latest) are
     `round_period_ms` apart or more: a round's cost is mostly per (bed, segment) stream,
@@ -88,7 +91,9 @@ class Loop:
         round is gathered; at most `MAX_DRAIN`), compute and tick when due. A run of segment
         bundles goes to the engine at once (each bed's samples joined: a backlog costs less
         per bundle)."""
-        if self._held:
+        if self.engine.derived_waiting:
+            timeout_s = 0.0  # (what is waiting is taken, then more derived work)
+        elif self._held:
             timeout_s = min(timeout_s, self._round_left_ns(self.mono_ns()) / 1e9)
         try:
             msgs = [self.inbox.get(timeout=timeout_s) if timeout_s > 0 else self.inbox.get_nowait()]
@@ -140,13 +145,32 @@ class Loop:
             )
             self.waited_ns = 0
             self._guarded("tick", lambda: self.put(e.tick(now_ns=now, behind=behind)))
+        self._derive()
+
+    def _derive(self) -> None:
+        """Derived work in the loop's spare time: one piece (it always progresses), then more
+        until a message waits, a gathered round is due or `DERIVE_S` has passed."""
+        e = self.engine
+        end = self.mono_ns() + int(DERIVE_S * 1e9)
+        while e.derived_waiting:
+            self._guarded("derive", lambda: self.put(e.derive()))
+            now = self.mono_ns()
+            if (
+                not self.inbox.empty()
+                or now >= end
+                or (self._held and self._round_left_ns(now) == 0)
+            ):
+                return
 
     def flush(self) -> None:
-        """Compute what is gathered or pushed now (the service stopping)."""
+        """Compute what is gathered or pushed now, and the derived work (the service
+        stopping)."""
         now = self.mono_ns()
         self._push_held(now)
         if self._fresh:
             self._process(now)
+        while self.engine.derived_waiting:
+            self._guarded("derive", lambda: self.put(self.engine.derive()))
 
     def _push_held(self, now_ns: int) -> None:
         if self._held:

@@ -121,12 +121,16 @@ def _heading_corrected(bed: BedKinematics, js: JointState, a: Aligned) -> Pulled
     return bed, js, Aligned(a.t_ns, a.q_prox, qd, a.stale)
 
 
-def joint_batches(pulled: list[Pulled]) -> list[tuple[BedKinematics, JointState, np.ndarray]]:
+def joint_batches(
+    pulled: list[Pulled], *, digests: list[tuple[BedKinematics, JointState]] | None = None
+) -> list[tuple[BedKinematics, JointState, np.ndarray]]:
     """Joint angles of aligned samples, every joint of a kind and side at once: (bed, joint,
     `JOINT` batch) in the order of `pulled`. Relative orientation, mirroring, the functional
     correction and the Euler decomposition are row by row, so one call over many beds' rows
     gives each row exactly what a call per joint gives (bit for bit), at the cost of one.
-    Feeds each joint's functional calibrator and analytics on the way."""
+    Feeds each joint's functional calibrator and analytics on the way; with `digests`, the
+    calibrators only queue, and those with a digest due are appended there (the caller
+    digests them later: `BedKinematics.digest_functional`)."""
     groups: dict[tuple[str, str], list[int]] = {}
     for i, (_, js, _) in enumerate(pulled):
         groups.setdefault((js.joint.name, js.side), []).append(i)
@@ -148,7 +152,10 @@ def joint_batches(pulled: list[Pulled]) -> list[tuple[BedKinematics, JointState,
         for k, (bed, js, a) in enumerate(items):
             lo, hi = bounds[k], bounds[k + 1]
             if js.functional is not None and bed._calibrated(js):
-                js.functional.push(a.t_ns, q_rel[lo:hi])
+                f = js.functional
+                f.push(a.t_ns, q_rel[lo:hi], digest=digests is None)
+                if digests is not None and f.digest_due:
+                    digests.append((bed, js))
             if js.staged is not None:  # samples from the staged time on take the new one
                 if q is q_rel:
                     q = q_rel.copy()
@@ -363,29 +370,50 @@ class BedKinematics:
         repetition that makes it acceptable is in). Refusals whose reason changed are listed
         in `refusals` (joint id, reason) until the next call.
         """
-        out: list[Calibration] = []
         self.refusals = []
+        out: list[Calibration] = []
         for js in self.joints.values():
             if js.functional is None or (news_only and not js.functional.has_news):
                 continue
-            res = js.estimate = js.functional.estimate()
-            if not res.ok:
-                if res.reason != js.last_reason:
-                    self.refusals.append((js.jid, res.reason or ""))
-                js.last_reason = res.reason
-                if res.not_significant and js.latest is not None:
-                    # More movement no longer supports the applied correction: back to the
-                    # static frames, and say so. Other refusals (e.g. one odd repetition)
-                    # leave the estimate accepted earlier applied.
-                    from_ns = js.stage(None)
-                    out.append(self.functional_message(js, withdrawn=res.reason, t_ns=from_ns))
-                continue
-            js.last_reason = None
-            if js.latest is not None and _moved_deg(js.latest, res) <= REPUBLISH_DEG:
-                continue
-            from_ns = js.stage(res)
-            out.append(self.functional_message(js, result=res, t_ns=from_ns))
+            out += self._estimate(js)
         return out
+
+    def digest_functional(self, jid: str) -> bool:
+        """The joint's queued samples digested (see `joint_batches`): whether a repetition
+        completed (`estimate_functional` has news). False for a joint that is gone."""
+        js = self.joints.get(jid)
+        if js is None or js.functional is None:
+            return False
+        js.functional.digest()
+        return js.functional.has_news
+
+    def estimate_functional(self, jid: str) -> list[Calibration]:
+        """`try_functional` for one joint, if it has news (as `news_only`)."""
+        self.refusals = []
+        js = self.joints.get(jid)
+        if js is None or js.functional is None or not js.functional.has_news:
+            return []
+        return self._estimate(js)
+
+    def _estimate(self, js: JointState) -> list[Calibration]:
+        assert js.functional is not None
+        res = js.estimate = js.functional.estimate()
+        if not res.ok:
+            if res.reason != js.last_reason:
+                self.refusals.append((js.jid, res.reason or ""))
+            js.last_reason = res.reason
+            if res.not_significant and js.latest is not None:
+                # More movement no longer supports the applied correction: back to the
+                # static frames, and say so. Other refusals (e.g. one odd repetition)
+                # leave the estimate accepted earlier applied.
+                from_ns = js.stage(None)
+                return [self.functional_message(js, withdrawn=res.reason, t_ns=from_ns)]
+            return []
+        js.last_reason = None
+        if js.latest is not None and _moved_deg(js.latest, res) <= REPUBLISH_DEG:
+            return []
+        from_ns = js.stage(res)
+        return [self.functional_message(js, result=res, t_ns=from_ns)]
 
     def functional_message(
         self,

@@ -154,8 +154,9 @@ def test_engine_publishes_the_summary_on_stop_and_when_idle() -> None:
         return [from_bytes(Analytics, p) for k, p in out if k == keys.bed_analytics("s", "b")]
 
     send(now=0)
-    eng.tick(now_ns=1)  # the first live analytics (period 600 s: the only one for a while)
-    assert analytics(eng.tick(now_ns=2)) == []
+    # The first live analytics (period 600 s: the only one for a while), then none.
+    assert len(analytics(eng.tick(now_ns=1) + eng.derive_all())) == 1
+    assert analytics(eng.tick(now_ns=2) + eng.derive_all()) == []
     stop = SessionCommand(action="stop").to_bytes()
     out = eng.on_command(keys.session_command("s", "b"), stop, now_ns=3)
     (a,) = analytics(out)
@@ -163,10 +164,10 @@ def test_engine_publishes_the_summary_on_stop_and_when_idle() -> None:
     assert [m.counts for m in a.motions] == [{"flexion_90": 5, "flexion_max": 5}, {"pronation": 5}]
     # A second session, not stopped: the summary comes once the bed has been idle 5 s.
     send(now=10**11)
-    assert analytics(eng.tick(now_ns=10**11 + 10**9)) == []
-    (b,) = analytics(eng.tick(now_ns=10**11 + 6 * 10**9))
+    assert analytics(eng.tick(now_ns=10**11 + 10**9) + eng.derive_all()) == []
+    (b,) = analytics(eng.tick(now_ns=10**11 + 6 * 10**9) + eng.derive_all())
     assert [m.counts for m in b.motions] == [m.counts for m in a.motions]  # started afresh
-    assert analytics(eng.tick(now_ns=10**11 + 9 * 10**9)) == []  # once
+    assert analytics(eng.tick(now_ns=10**11 + 9 * 10**9) + eng.derive_all()) == []  # once
 
 
 def _session_deg(seed: int, *, nan_at: tuple[int, int] | None = None):

@@ -128,13 +128,18 @@ def _feed_still(e: Engine, bed: str, n: int = 30) -> None:
     e.process(now_ns=1)
 
 
+def _tick(e: Engine, *, now_ns: int) -> list[tuple[str, bytes]]:
+    """A tick and the derived work it queued (the live analytics), as the loop runs them."""
+    return e.tick(now_ns=now_ns) + e.derive_all()
+
+
 def test_a_poor_calibration_warns_at_once_and_shows_in_analytics_and_health(caplog) -> None:
     e = _engine()
     _feed_still(e, "b")
     bad = static_calibration(tilt_deg=2.5, wobble_deg=1.0)
     with caplog.at_level(logging.WARNING, logger="kinestream.kinematics"):
         e.on_calibration(keys.bed_calibration("s", "b"), bad.to_bytes(), now_ns=2)
-        out = e.tick(now_ns=3)
+        out = _tick(e, now_ns=3)
     events = [from_bytes(SessionEvent, p) for k, p in out if k == keys.bed_event("s", "b")]
     assert [ev.kind for ev in events] == ["calibration_poor"]
     assert events[0].detail.startswith("right_elbow: poor, ±")
@@ -150,11 +155,11 @@ def test_a_poor_calibration_warns_at_once_and_shows_in_analytics_and_health(capl
     assert health.calibration_grades == {"b/right_elbow": "poor"}
     # Said once per calibration: not again on later ticks, again for another poor one; a good
     # recalibration clears it silently.
-    assert not any(k == keys.bed_event("s", "b") for k, _ in e.tick(now_ns=5))
+    assert not any(k == keys.bed_event("s", "b") for k, _ in _tick(e, now_ns=5))
     e.on_calibration(keys.bed_calibration("s", "b"), bad.to_bytes(), now_ns=5)
-    assert sum(k == keys.bed_event("s", "b") for k, _ in e.tick(now_ns=6)) == 1
+    assert sum(k == keys.bed_event("s", "b") for k, _ in _tick(e, now_ns=6)) == 1
     e.on_calibration(keys.bed_calibration("s", "b"), static_calibration().to_bytes(), now_ns=7)
-    out = e.tick(now_ns=8)
+    out = _tick(e, now_ns=8)
     assert not any(k == keys.bed_event("s", "b") for k, _ in out)
     assert from_bytes(KinematicsHealth, e.health(now_ns=9)).calibration_grades == {
         "b/right_elbow": "fair"  # static only: the long axes are not checked yet
@@ -197,7 +202,7 @@ def test_report_shows_the_quality_per_joint() -> None:
     e = _engine()
     _feed_still(e, "b")
     e.on_calibration(keys.bed_calibration("s", "b"), static_calibration(tilt_deg=2.5).to_bytes())
-    out = e.tick(now_ns=3)
+    out = _tick(e, now_ns=3)
     an = [from_bytes(Analytics, p) for k, p in out if k == keys.bed_analytics("s", "b")]
     data = ReportData(t_ns=np.zeros(0, np.int64), angles={}, analytics=an)
     lines = calibration_quality_lines(data)
@@ -239,7 +244,7 @@ def test_the_recorded_figure_reaches_the_report(tmp_path) -> None:
     _feed_still(e, RBED)
     bad = static_calibration(tilt_deg=2.5).model_copy(update={"site": RSITE, "bed": RBED})
     e.on_calibration(keys.bed_calibration(RSITE, RBED), bad.to_bytes(), now_ns=2)
-    out = e.tick(now_ns=3)
+    out = _tick(e, now_ns=3)
     an = [from_bytes(Analytics, p) for k, p in out if k == keys.bed_analytics(RSITE, RBED)]
     assert len(an) == 1 and an[0].calibration_quality.grade == "poor"
     t_ns = T0 + np.arange(600) * 16_666_667

@@ -367,7 +367,7 @@ def test_engine_publishes_the_early_estimate_at_once_and_refusals_only_at_debug(
     ):
         now = int(batches[0][1]["t_ns"][-1])
         eng.on_segments(bundle((SEGMENT, "b", name, x) for name, x in batches), now_ns=now)
-        for key, payload in eng.tick(now_ns=now):
+        for key, payload in eng.tick(now_ns=now) + eng.derive_all():
             if key == keys.bed_calibration("s", "b"):
                 cals.append((now, from_bytes(Calibration, payload)))
     # Published once, while the first flexion still rises (2 s rest, then 3 s per flexion,

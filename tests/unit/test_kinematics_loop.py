@@ -3,7 +3,8 @@ once a round carried more than `gather_above_streams` streams (a big clinic), ro
 `round_period_ms` apart or more (a bundle sooner is held for the next), so the per-stream cost
 of a round is paid once for several passes. The joint angles are the same bit for bit; no
 sample waits more than `round_period_ms` longer; a round starts as a pass comes in, and a
-bundle after a quiet period goes at once."""
+bundle after a quiet period goes at once. Derived work (functional calibration, live
+analytics) comes after a round, a slice at a time, and changes no angle."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import numpy as np
 
 from benchmarks.kinematics import mix_messages
 from schemas import bundles, keys
+from schemas.messages import Calibration, from_bytes
 from services.kinematics.engine import Engine
 from services.kinematics.loop import Loop
 from services.kinematics.settings import KinematicsSettings
@@ -35,12 +37,22 @@ class _Run:
     loop's own wake-ups (`due_ns`), as the service's `step` timeouts would; what was put,
     with the clock at the put."""
 
-    def __init__(self, **settings) -> None:
-        msgs = _messages()
+    def __init__(self, *, msgs: tuple = (), piece_ns: int = 0, **settings) -> None:
+        msgs = msgs or _messages()
         self.clock = [msgs[0][0]]
         self.puts: list[tuple[int, str, bytes]] = []
+        self.steps: list[list[str]] = []  # the keys put by each step, in order
+        self.left: list[int] = []  # derived work waiting after each step
         inbox: queue.SimpleQueue = queue.SimpleQueue()
-        eng = Engine(KinematicsSettings(site="bench", **settings))
+        clock = self.clock
+
+        class _Timed(Engine):
+            def derive(self):  # each piece of derived work takes `piece_ns` of the clock
+                out = super().derive()
+                clock[0] += piece_ns
+                return out
+
+        eng = _Timed(KinematicsSettings(site="bench", **settings))
         self.loop = loop = Loop(
             eng,
             inbox,
@@ -52,17 +64,24 @@ class _Run:
         for now, item in msgs:
             while (due := loop.due_ns()) < now:
                 self.clock[0] = max(self.clock[0], due)
-                loop.step(timeout_s=0)
-            self.clock[0] = now
+                self._step()
+            self.clock[0] = max(self.clock[0], now)  # (derived pieces may have moved it on)
             inbox.put((*item, now))
             self.segments += item[0] == "segment"
-            loop.step(timeout_s=0)
+            self._step()
         self.held_at_end = len(loop._held)
         loop.flush()
         self.engine = eng
 
+    def _step(self) -> None:
+        self.steps.append([])
+        self.loop.step(timeout_s=0)
+        self.left.append(self.loop.engine.derived_waiting)
+
     def _put(self, out) -> None:
         self.puts += [(self.clock[0], k, p) for k, p in out]
+        if self.steps:
+            self.steps[-1] += [k for k, _ in out]
 
     def joints(self) -> dict[tuple[str, str], np.ndarray]:
         """(bed, joint) -> every joint sample put, in order."""
@@ -180,3 +199,61 @@ def test_control_messages_between_bundles_keep_their_order_and_every_bundle() ->
         assert sum(b.angles_out for b in eng.beds.values()) == BEDS * 3 * 120
         results.append(b"".join(p for k, p in out if k == JOINT_KEY))
     assert results[0] == results[1] and results[0]
+
+
+@cache
+def _flexions() -> tuple:
+    """BEDS beds flexing their elbow at once (four flexions, the forearm's sensor 4° off its
+    static frame: each bed's functional calibration is accepted), one bundle of every bed's
+    6 frames at a time, as fusion's passes."""
+    from scipy.spatial.transform import Rotation
+
+    from schemas.batches import FLAG_CALIBRATED, SEGMENT
+    from schemas.bundles import BundleWriter
+    from tests.segments_support import hinge_segment_feed
+    from tests.unit.test_functional import measured, protocol
+
+    t, r, *_ = protocol(n_flex=4, n_pron=0)
+    c = Rotation.from_euler("y", 4, degrees=True)
+    key = keys.data("bench", "segment", "0")
+    feed = hinge_segment_feed(
+        t, measured(r, c, c), proximal="right_upper_arm", distal="right_forearm",
+        flags=FLAG_CALIBRATED,
+    )  # fmt: skip
+    out = []
+    for batches in feed:
+        w = BundleWriter()
+        for bed in range(BEDS):
+            for name, x in batches:
+                w.add(SEGMENT, f"bed-{bed}", name, x)
+        out.append((int(batches[0][1]["t_ns"][-1]), ("segment", key, w.finish())))
+    return tuple(out)
+
+
+def test_derived_work_comes_after_the_round_a_slice_at_a_time_and_changes_no_angle() -> None:
+    """Functional calibration and live analytics (`Engine.derive`) run after a round's joint
+    angles are out, a piece at a time: when they take time, a step stops after `DERIVE_S`
+    and the next ones go on (each round first); the joint angles are the same bit for bit,
+    the calibrations and analytics the same messages, and nothing is left at the stop."""
+    at_once = _Run(msgs=_flexions())  # the clock stands still: all in the step that queued it
+    sliced = _Run(msgs=_flexions(), piece_ns=3_000_000)  # 3 ms a piece: a slice ends at two
+    assert max(at_once.left) == 0 and max(sliced.left) >= 3 and sum(map(bool, sliced.left)) >= 10
+    assert at_once.engine.derived_waiting == sliced.engine.derived_waiting == 0  # flushed
+    for run in (at_once, sliced):
+        firsts = [keys_[0] for keys_ in run.steps if JOINT_KEY in keys_]
+        assert len(firsts) == run.loop.rounds and set(firsts) == {JOINT_KEY}
+    a, b = at_once.joints(), sliced.joints()
+    assert sorted(a) == sorted(b) and all(a[k].tobytes() == b[k].tobytes() for k in a)
+
+    # The same estimates applied from the same sample on; only how far the data pushed
+    # reached when each was made (`window_end_ns`) depends on when it ran.
+    def cal(r: _Run) -> list[dict]:
+        return [
+            from_bytes(Calibration, p).model_dump(exclude={"window_end_ns"})
+            for _, k, p in r.puts
+            if k.endswith("/calibration")
+        ]
+
+    assert len(cal(at_once)) == BEDS and cal(at_once) == cal(sliced)
+    kinds = lambda r: sorted(k for _, k, _ in r.puts if k != JOINT_KEY)  # noqa: E731
+    assert kinds(at_once) == kinds(sliced)

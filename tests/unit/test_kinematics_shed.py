@@ -120,3 +120,29 @@ def test_analytics_resume_once_caught_up_and_the_threshold_is_a_setting() -> Non
     # A larger threshold: the same waits shed nothing.
     out, eng = _run(lambda i: 300 if i < n // 2 else 0, shed_analytics_after_ms=1000)
     assert eng.analytics_shed == 0 and len(_live(out)) == _on_time_live()
+
+
+def test_analytics_still_waiting_from_the_last_period_are_shed_once_counted() -> None:
+    """A bed's live analytics wait in the derived queue (`Engine.derive`); if the next period
+    comes before they ran, that period's are not queued twice but counted as shed."""
+    data = _messages()[:-BEDS]  # not the stops
+    eng = Engine(KinematicsSettings(site="bench", analytics_period_s=1.0))
+
+    def feed(msgs) -> None:
+        for now, (kind, key, payload) in msgs:
+            if kind == "calibration":
+                eng.on_calibration(key, payload, now_ns=now)
+            else:
+                eng.on_segments(payload, now_ns=now)
+        eng.process(now_ns=0)
+
+    half = len(data) // 2
+    feed(data[:half])
+    eng.derive_all()  # (the calibrators' digests)
+    eng.tick(now_ns=0)  # every bed's first analytics queued, not run
+    assert eng.derived_waiting == BEDS and eng.analytics_shed == 0
+    feed(data[half:])
+    eng.tick(now_ns=3 * 10**9)  # a period and more later, new samples: the first still wait
+    assert eng.derived_waiting >= BEDS and eng.analytics_shed == BEDS  # one joint a bed
+    out = eng.derive_all()
+    assert len([k for k, _ in out if k.endswith("/analytics")]) == BEDS and not eng.derived_waiting
