@@ -15,6 +15,7 @@ import gc
 import logging
 import os
 import queue
+import threading
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -86,18 +87,25 @@ class Inbox:
     """Samples from Zenoh callbacks, taken by one loop thread, so the core needs no locks and
     Zenoh's threads never wait on it. Items are (tag, key, payload, receive ns); at most `limit`
     wait (bounded: a stalled consumer must not exhaust memory), the rest are counted in
-    `dropped`. After `close` callbacks take nothing (not counted: the service is stopping)."""
+    `dropped`. After `close` callbacks take nothing (not counted: the service is stopping).
+
+    The loop waits on a `threading.Event`, never in `SimpleQueue.get(timeout=...)`: in CPython
+    3.11 a signal handled while that waits, once the timeout has passed, makes its next wait
+    endless (the timeout recomputed goes negative). The stop signal is such a signal: services
+    went on waiting for input that would never come until their watchdog ended them (the
+    recorder's files then without their footers)."""
 
     def __init__(self, limit: int, *, wall_ns: Callable[[], int] = time.time_ns) -> None:
         self.limit = limit
         self.dropped = 0
         self._q: queue.SimpleQueue[tuple[Any, str, bytes, int]] = queue.SimpleQueue()
+        self._ready = threading.Event()  # set by every put; cleared by a waiting loop
         self._closed = False
         self._wall_ns = wall_ns
 
     def callback(self, tag: Any = None) -> Callable[[Any], None]:
         """A Zenoh subscriber callback appending its samples with `tag`."""
-        q, wall_ns = self._q, self._wall_ns
+        q, ready, wall_ns = self._q, self._ready, self._wall_ns
 
         def on_sample(sample: Any) -> None:
             if self._closed:
@@ -106,15 +114,30 @@ class Inbox:
                 self.dropped += 1
                 return
             q.put((tag, str(sample.key_expr), sample.payload.to_bytes(), wall_ns()))
+            if not ready.is_set():  # (the waiter clears it, then looks again: nothing missed)
+                ready.set()
 
         return on_sample
 
     def put(self, item: tuple) -> None:
         self._q.put(item)
+        self._ready.set()
 
     def get(self, timeout: float | None = None) -> tuple:
-        """The next item, waiting up to `timeout` s (queue.Empty if none came)."""
-        return self._q.get(timeout=timeout)
+        """The next item, waiting up to `timeout` s (None: until one comes; queue.Empty if
+        none came)."""
+        q = self._q
+        try:
+            return q.get_nowait()
+        except queue.Empty:
+            if timeout is not None and timeout <= 0:
+                raise
+        self._ready.clear()
+        try:  # one put between the first look and the clear
+            return q.get_nowait()
+        except queue.Empty:
+            self._ready.wait(timeout)
+        return q.get_nowait()  # (queue.Empty if none came)
 
     def get_nowait(self) -> tuple:
         return self._q.get_nowait()
@@ -122,7 +145,7 @@ class Inbox:
     def take(self, most: int, *, timeout_s: float = 0.0) -> list[tuple]:
         """Up to `most` items: waits up to `timeout_s` for the first, not for the others."""
         try:
-            out = [self._q.get(timeout=timeout_s) if timeout_s > 0 else self._q.get_nowait()]
+            out = [self.get(timeout=timeout_s)]
         except queue.Empty:
             return []
         while len(out) < most:
