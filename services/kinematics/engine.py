@@ -460,11 +460,17 @@ class Engine:
         beds, self._pushed = self._pushed, {}
         return self._decide(beds, now_ns=now_ns)
 
-    def _decide(self, beds: dict[str, BedKinematics], *, now_ns: int) -> Out:
+    def flush(self, *, now_ns: int) -> Out:
+        """`process`, and every sample still waiting decided now (the service stopping: a
+        distal sample that waits for a newer proximal one would otherwise be lost)."""
+        beds, self._pushed = {**self._waiting, **self._pushed}, {}
+        return self._decide(beds, now_ns=now_ns, flush=True)
+
+    def _decide(self, beds: dict[str, BedKinematics], *, now_ns: int, flush: bool = False) -> Out:
         pulled = []
         self._computed.update(beds)
         for bed, b in beds.items():
-            pulled += b.pull(now_ns=now_ns)
+            pulled += b.pull(now_ns=now_ns, flush=flush)
             if b.waiting:
                 self._waiting[bed] = b
             else:

@@ -163,12 +163,18 @@ class Loop:
                 return
 
     def flush(self) -> None:
-        """Compute what is gathered or pushed now, and the derived work (the service
-        stopping)."""
+        """Compute what is gathered or pushed now, every sample still waiting decided, and
+        the derived work (the service stopping)."""
         now = self.mono_ns()
         self._push_held(now)
-        if self._fresh:
-            self._process(now)
+        self._fresh = False
+
+        def last_round() -> None:
+            out = self.engine.flush(now_ns=now)
+            self.rounds += bool(out)
+            self.put(out)
+
+        self._guarded("process", last_round)
         while self.engine.derived_waiting:
             self._guarded("derive", lambda: self.put(self.engine.derive()))
 

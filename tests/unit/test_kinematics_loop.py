@@ -257,3 +257,34 @@ def test_derived_work_comes_after_the_round_a_slice_at_a_time_and_changes_no_ang
     assert len(cal(at_once)) == BEDS and cal(at_once) == cal(sliced)
     kinds = lambda r: sorted(k for _, k, _ in r.puts if k != JOINT_KEY)  # noqa: E731
     assert kinds(at_once) == kinds(sliced)
+
+
+def test_a_stopping_loop_decides_the_samples_still_waiting() -> None:
+    """A distal sample newer than the newest proximal one waits for the next (up to
+    `max_wait_ms`); a loop that stops before then decides it with what it has, so a
+    session's last frame is not lost at a stop."""
+    from schemas.batches import FLAG_CALIBRATED, SEGMENT
+    from schemas.bundles import BundleWriter
+
+    n, t0 = 24, 10**18
+    t = t0 + np.arange(n, dtype=np.int64) * 8_333_333
+    w = BundleWriter()
+    for seg, dt in (("right_upper_arm", 0), ("right_forearm", 3_000_000)):  # 3 ms later
+        x = SEGMENT.empty(n)
+        x["t_ns"], x["quat"], x["flags"] = t + dt, [1.0, 0.0, 0.0, 0.0], FLAG_CALIBRATED
+        w.add(SEGMENT, "bed-0", seg, x)
+    puts: list = []
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    loop = Loop(Engine(KinematicsSettings(site="bench")), inbox, puts.extend,
+                mono_ns=lambda: t0, wall_ns=lambda: t0)  # fmt: skip
+    inbox.put(("segment", keys.data("bench", "segment", "0"), w.finish(), t0))
+    loop.step(timeout_s=0)
+
+    def samples() -> int:
+        return sum(
+            len(s.samples) for k, p in puts if k == JOINT_KEY for s in bundles.decode_streams(p)
+        )
+
+    assert samples() == n - 1  # the last distal sample waits for a newer proximal one
+    loop.flush()
+    assert samples() == n
