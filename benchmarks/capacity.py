@@ -890,7 +890,11 @@ def frames_after(t_us: np.ndarray, clock: tuple[np.ndarray, np.ndarray] | None, 
         return len(t_us)
     if clock is None or not len(clock[0]):
         return 0
-    return int((np.interp(t_us, clock[0], clock[1]) >= cal_ns).sum())
+    # Relative to the clock's first t_ns: float64 has 53 bits, and session times of ~1.8e18 ns
+    # would round to 256 ns, so a frame just before the calibration could count as after it.
+    base = int(clock[1][0])
+    rel = np.interp(t_us, clock[0], (clock[1] - base).astype(np.float64))
+    return int((rel >= cal_ns - base).sum())
 
 
 def run_step(a, shape: Shape, beds: int, root: Path) -> dict:

@@ -90,6 +90,12 @@ def test_frames_after_maps_unit_time_through_the_recorded_clock():
     assert capacity.frames_after(t_us, clock, 9_000_000) == 6  # t_us 4000 .. 9000
     assert capacity.frames_after(t_us, clock, None) == 10  # uncalibrated: every frame
     assert capacity.frames_after(t_us, None, 9_000_000) == 0
+    # Session times as fusion's (~1.8e18 ns: float64 steps of 256 ns there): a calibration
+    # 103 ns after frame 4 counts frames 5.. only (once counted 4 too: one joint "missing").
+    t0 = 1_797_617_074_747_435_529
+    big = (clock[0], clock[1] - 5_000_000 + t0)  # frame k at t0 + k µs
+    assert capacity.frames_after(t_us, big, t0 + 4_000_103) == 5
+    assert capacity.frames_after(t_us, big, t0 + 4_000_000) == 6
 
 
 def test_joint_streams_decodes_every_joint_stream_of_a_bundle():
