@@ -214,6 +214,9 @@ class KinematicsHealth(Message):
     invalid: int = 0  # segment samples that are no rotation (NaN, infinity, norm far from 1)
     queue_dropped: int = 0  # input messages lost because the queue was full (a problem)
     analytics_shed: int = 0  # live analytics updates skipped while behind (derived work)
+    # pieces of derived work waiting now (functional calibration digests and estimates, live
+    # analytics: run after each round); one that keeps growing is a kinematics behind
+    derived_waiting: int = 0
     rejected: dict[str, int] = Field(default_factory=dict)  # reason -> input refused
     beds: int = 0  # beds in the tables now (at most the max_beds setting)
     beds_evicted: int = 0  # beds forgotten to make room (the longest idle first)

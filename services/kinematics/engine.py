@@ -696,6 +696,7 @@ class Engine:
             invalid=self.invalid,
             queue_dropped=self.queue_dropped,
             analytics_shed=self.analytics_shed,
+            derived_waiting=self.derived_waiting,
             rejected=dict(self.rejected),
             beds=len(self.beds),
             beds_evicted=self.beds_evicted,

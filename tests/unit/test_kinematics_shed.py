@@ -144,5 +144,7 @@ def test_analytics_still_waiting_from_the_last_period_are_shed_once_counted() ->
     feed(data[half:])
     eng.tick(now_ns=3 * 10**9)  # a period and more later, new samples: the first still wait
     assert eng.derived_waiting >= BEDS and eng.analytics_shed == BEDS  # one joint a bed
+    h = from_bytes(KinematicsHealth, eng.health(0))
+    assert h.derived_waiting == eng.derived_waiting and h.analytics_shed == BEDS
     out = eng.derive_all()
     assert len([k for k, _ in out if k.endswith("/analytics")]) == BEDS and not eng.derived_waiting
