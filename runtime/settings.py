@@ -68,15 +68,19 @@ def worker_of(bed: str, workers: int) -> int:
     return zlib.crc32(bed.encode()) % workers
 
 
+Nice = Annotated[int, Field(ge=0, le=19)]  # a Linux nice value a service may take
+SINK_NICE = 10  # the recorder's, the console's and the archive sender's `cpu_nice`
+
+
 class ServiceSettings(LayeredSettings):
     """Base of every service's settings."""
 
     site: str = "clinic"
     config: Path | None = None  # the clinic TOML file
     instance: str = "0"  # this process's id within its service (health keys, load sharing)
-    # The process's nice value (0-19; runtime.service.yield_cpu): the sinks yield the CPU to the
-    # live path, whose latency is the clinic's, and catch up from their queues.
-    cpu_nice: int = Field(0, ge=0, le=19)
+    # The process's nice value (runtime.service.yield_cpu): the sinks (`SINK_NICE`) yield the
+    # CPU to the live path, whose latency is the clinic's, and catch up from their queues.
+    cpu_nice: Nice = 0
 
 
 class ShardedSettings(ServiceSettings):

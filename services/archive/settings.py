@@ -10,7 +10,7 @@ from typing import Annotated, ClassVar
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from runtime.settings import ServiceSettings
+from runtime.settings import SINK_NICE, Nice, ServiceSettings
 
 
 class ArchiveSettings(ServiceSettings):
@@ -18,7 +18,7 @@ class ArchiveSettings(ServiceSettings):
 
     model_config = SettingsConfigDict(env_prefix="KINESTREAM_ARCHIVE_", extra="forbid", frozen=True)
     section: ClassVar[str] = "archive"
-    cpu_nice: int = Field(10, ge=0, le=19)  # a sink (runtime.service.yield_cpu)
+    cpu_nice: Nice = SINK_NICE  # a sink (runtime.service.yield_cpu)
 
     # `kinestream run` starts the sender too (also `run --archive`). Off by default: a clinic
     # without a cloud sends nothing.

@@ -8,7 +8,7 @@ from typing import ClassVar
 from pydantic import Field, model_validator
 from pydantic_settings import SettingsConfigDict
 
-from runtime.settings import ServiceSettings
+from runtime.settings import SINK_NICE, Nice, ServiceSettings
 from schemas.errors import KinestreamError
 
 
@@ -24,7 +24,7 @@ class ConsoleSettings(ServiceSettings):
 
     # The pages are drawn at rate_hz from the newest data: it yields the CPU to the live path
     # (runtime.service.yield_cpu).
-    cpu_nice: int = Field(10, ge=0, le=19)
+    cpu_nice: Nice = SINK_NICE
     port: int = Field(8080, ge=0, le=65535)
     bind: str = "127.0.0.1"  # loopback unless the clinic puts it on its network (then HTTPS)
     data_dir: Path = Path("data")  # the recorder's directory: <data>/<site>/<bed>/<session>.mcap

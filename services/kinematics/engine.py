@@ -463,8 +463,12 @@ class Engine:
     def flush(self, *, now_ns: int) -> Out:
         """`process`, and every sample still waiting decided now (the service stopping: a
         distal sample that waits for a newer proximal one would otherwise be lost)."""
+        return self._decide(self._take_open(), now_ns=now_ns, flush=True)
+
+    def _take_open(self) -> dict[str, BedKinematics]:
+        """The beds fed since the last round and those with samples left to decide."""
         beds, self._pushed = {**self._waiting, **self._pushed}, {}
-        return self._decide(beds, now_ns=now_ns, flush=True)
+        return beds
 
     def _decide(self, beds: dict[str, BedKinematics], *, now_ns: int, flush: bool = False) -> Out:
         pulled = []
@@ -572,8 +576,7 @@ class Engine:
         sessions and health. `behind`: the input queue is backing up, so live analytics wait
         (counted as shed)."""
         s = self.settings
-        beds, self._pushed = {**self._waiting, **self._pushed}, {}
-        out = self._decide(beds, now_ns=now_ns)
+        out = self._decide(self._take_open(), now_ns=now_ns)
         out += self._functional(now_ns=now_ns)
         out, self._queued = self._queued + out, []
         period_ns = int(s.analytics_period_s * 1e9)

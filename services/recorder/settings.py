@@ -8,7 +8,7 @@ from typing import Annotated, ClassVar, Literal
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from runtime.settings import EnvList, ShardedSettings
+from runtime.settings import SINK_NICE, EnvList, Nice, ShardedSettings
 
 
 class RecorderSettings(ShardedSettings):
@@ -21,7 +21,7 @@ class RecorderSettings(ShardedSettings):
     data_dir: Path = Path("data")
     # A sink: it yields the CPU to the live path and catches up from its queue
     # (runtime.service.yield_cpu; 0 to compete as an equal).
-    cpu_nice: int = Field(10, ge=0, le=19)
+    cpu_nice: Nice = SINK_NICE
     # Record only these beds (empty: every bed of the site), of this worker's share
     # (`workers`/`worker`: the beds partitioned by a stable hash, as fusion's).
     beds: EnvList = []
